@@ -1,0 +1,98 @@
+#!/usr/bin/env python3
+"""
+Set up (on first use) and run t3mpc_ros from a fresh clone with nothing but python3.
+
+Usage::
+
+    python3 tools/dev.py run [ARGS...]    # the main job (see README)
+    python3 tools/dev.py test [PYTEST_ARGS...]
+    python3 tools/dev.py shell CMD...     # run CMD inside the environment
+
+The first call creates ``.venv`` in the repository and installs the pinned requirements
+(requirements-test.txt, which includes requirements.txt); later calls reuse it and
+reinstall only when a requirements file changed.  No activation and no sudo are needed.
+Every command runs with DDS kept on loopback (config/fastdds_loopback.xml) and, unless
+the caller set one, a ROS_DOMAIN_ID of its own.
+"""
+
+import hashlib
+import os
+from pathlib import Path
+import subprocess
+import sys
+import venv
+
+ROOT = Path(__file__).resolve().parent.parent
+VENV = ROOT / '.venv'
+STAMP = VENV / '.t3mpc_requirements.sha256'
+REQUIREMENTS = [ROOT / 'requirements.txt', ROOT / 'requirements-test.txt']
+
+
+def _python() -> Path:
+    return VENV / 'bin' / 'python'
+
+
+def _requirements_hash() -> str:
+    digest = hashlib.sha256()
+    for path in REQUIREMENTS:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def ensure_venv() -> None:
+    """Create .venv and install the pinned requirements unless already done."""
+    wanted = _requirements_hash()
+    if _python().exists() and STAMP.exists() and STAMP.read_text().strip() == wanted:
+        return
+    if not _python().exists():
+        print('[dev] creating', VENV, flush=True)
+        venv.EnvBuilder(with_pip=True, clear=False).create(VENV)
+    print('[dev] installing pinned requirements (first use only)', flush=True)
+    cmd = [str(_python()), '-m', 'pip', 'install', '--disable-pip-version-check', '-q',
+           '-r', str(ROOT / 'requirements-test.txt')]
+    result = subprocess.run(cmd)
+    if result.returncode != 0:
+        sys.exit('[dev] pip install failed (exit {}); see the messages above'.format(
+            result.returncode))
+    STAMP.write_text(wanted + '\n')
+
+
+def environment() -> dict:
+    """Environment for every command: package importable, DDS on loopback only."""
+    env = dict(os.environ)
+    env['PYTHONPATH'] = os.pathsep.join(
+        [str(ROOT)] + ([env['PYTHONPATH']] if env.get('PYTHONPATH') else []))
+    env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(ROOT / 'config' / 'fastdds_loopback.xml')
+    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    # A domain of its own per invocation, so that parallel runs never see each other.
+    env.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
+    env.setdefault('MPLBACKEND', 'Agg')
+    env.setdefault('PYTHONDONTWRITEBYTECODE', '1')
+    env['VIRTUAL_ENV'] = str(VENV)
+    env['PATH'] = os.pathsep.join([str(VENV / 'bin'), env.get('PATH', '')])
+    return env
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in ('run', 'test', 'shell'):
+        print(__doc__, file=sys.stderr)
+        return 2
+    command, rest = argv[0], argv[1:]
+    ensure_venv()
+    py = str(_python())
+    if command == 'run':
+        cmd = [py, '-m', 't3mpc_ros.main_job'] + rest
+    elif command == 'test':
+        cmd = [py, '-m', 'pytest', str(ROOT / 'test')] + rest
+    else:
+        if not rest:
+            print('[dev] shell needs a command', file=sys.stderr)
+            return 2
+        cmd = rest
+    return subprocess.run(cmd, cwd=str(ROOT), env=environment()).returncode
+
+
+if __name__ == '__main__':
+    sys.exit(main())
