@@ -1,0 +1,404 @@
+"""
+Constrained MPC in the paper's form: feedback linearization (22) and the delta-u QP (31)-(54).
+
+Model.  With the T3-FLS estimate fhat of F + d, the paper applies (22) so that the third
+chained state obeys x3' = V + alpha x1 (23), and writes the closed loop as the linear model
+(24)-(27)::
+
+    x' = A x + B v,   A = [[0, 0, 0], [0, 0, 0], [alpha, 0, 0]],   B = I,   v = (u1, u2, V).
+
+As ERRATA.md section 2 explains, this treats u1, u2 and V as three independent inputs.  On
+the three-input plant (:class:`~t3mpc_ros.core.plants.PaperPlant`, x3' = F + d + u3) the
+input applied to the third channel is u3 = V + alpha x1 - fhat, which reproduces (23) exactly
+when fhat = F + d; that is the model the paper's figures show ("u1, u2, u3").  On the real
+two-input plant, (22) has to turn V into u1 = (-fhat + V + alpha x1) / x2, which overrides the
+MPC's own u1 and is singular at x2 = 0; :meth:`PaperMPC.two_input_command` does that with an
+explicit guard (see its docstring) for comparison only.  Robot mode (``robot_mpc``) is the
+controller for a real robot.
+
+Discretization (28)-(30).  A is nilpotent (A @ A = 0), so e^{AT} = I + AT exactly, and the
+exact input matrix is int_0^T e^{A tau} B dtau = T I + A T^2 / 2; the paper's (29) drops the
+second term (B_d ~ B T).  ``discretization='exact'`` (default) uses the exact matrix,
+``'paper'`` the printed approximation; they differ by alpha T^2 / 2 = 4e-4 in one entry.
+The disturbance enters as D_d = [0, 0, d]^T T (30); ERRATA section 5 notes that (35) and (41)
+need it, so the prediction carries it (``d_hat``, default 0 because fhat already cancels F + d).
+
+Delta-u form (31)-(33).  With the augmented state xi_k = [x_k; v_{k-1}] (n + p = 6)::
+
+    xi_{k+1} = At xi_k + Bt dv_k + Dt,   y_k = Ct xi_k,
+    At = [[Ad, Bd], [0, I]],   Bt = [Bd; I],   Ct = [C, 0],   Dt = [Dd; 0].
+
+Stacking ny predictions with nu moves (moves beyond nu are zero, i.e. v is held) gives (35)::
+
+    Y = Phi xi + Gamma dV + Psi,
+
+where Phi, Gamma (34)-(41) are built once in the constructor (the model is time invariant)
+and Psi is the response to Dt.  The cost (44) with Q = W_y, R = W_u and R2 the weight on v::
+
+    J = (Y - W)^T Q (Y - W) + dV^T R dV + V^T R2 V,   V = S dV + c v_{k-1}   (55)-(56)
+
+is a QP in dV: 1/2 dV^T H dV + g^T dV with H = 2 (Gamma^T Q Gamma + R + S^T R2 S) and
+g = 2 (Gamma^T Q (Phi xi + Psi - W) + S^T R2 c v_{k-1}).  The constraints (46)-(54) become
+l <= A_c dV <= u with A_c = [I; S; Gamma] (bounds on dv, on v and on y).  H and A_c do not
+change between steps, so OSQP is set up once and each step only updates q, l and u (and warm
+starts from the previous solution).  With R2 = 0 and no active constraint the minimizer is
+(43): dV = (Gamma^T Q Gamma + R)^-1 Gamma^T Q (W - Phi xi - Psi).
+"""
+
+from dataclasses import dataclass, field
+import math
+import time
+from typing import Optional
+
+import numpy as np
+import osqp
+from scipy import sparse
+
+from t3mpc_ros.core.settings import fail, require_choice, require_finite, require_positive
+
+INF = math.inf
+_OSQP_INF = 1.0e30
+
+
+def _vec3(obj, name, value, allow_inf=False):
+    if len(value) != 3:
+        fail(obj, name, value, 'a list of 3 numbers')
+    for item in value:
+        if isinstance(item, bool) or not isinstance(item, (int, float)) or math.isnan(item):
+            fail(obj, name, value, 'a list of 3 numbers')
+        if not allow_inf and not math.isfinite(item):
+            fail(obj, name, value, 'a list of 3 finite numbers')
+
+
+@dataclass(frozen=True)
+class PaperMPCSettings:
+    """
+    Settings of the paper-mode MPC.
+
+    Vectors of three are per input channel (u1, u2, V) or per output (x1, x2, x3).  Bounds
+    may be +-inf (``.inf`` in YAML) for "no bound".
+    """
+
+    T: float = 0.02                       #: sample time [s] (Table 2)
+    alpha: float = 2.0                    #: alpha of (22)-(24) (Table 2)
+    ny: int = 10                          #: prediction horizon [samples]
+    nu: int = 10                          #: control horizon [samples], 1 <= nu <= ny
+    q_weights: tuple = (100.0, 100.0, 100.0)   #: W_y diagonal per output (tiled over ny)
+    r_weights: tuple = (0.1, 0.1, 0.1)    #: W_u diagonal on delta-v per input (tiled over nu)
+    r2_weights: tuple = (0.0, 0.0, 0.0)   #: R2 diagonal on v itself (44)
+    u_min: tuple = (-INF, -INF, -INF)     #: lower bound on v = (u1, u2, V)
+    u_max: tuple = (INF, INF, INF)        #: upper bound on v
+    du_min: tuple = (-INF, -INF, -INF)    #: lower bound on delta-v per sample
+    du_max: tuple = (INF, INF, INF)       #: upper bound on delta-v per sample
+    y_min: tuple = (-INF, -INF, -INF)     #: lower bound on predicted outputs
+    y_max: tuple = (INF, INF, INF)        #: upper bound on predicted outputs
+    discretization: str = 'exact'         #: 'exact' or 'paper' (B_d = B T as printed)
+    eps_abs: float = 1.0e-5               #: OSQP absolute tolerance
+    eps_rel: float = 1.0e-5               #: OSQP relative tolerance
+    max_iter: int = 4000                  #: OSQP iteration limit
+    polish: bool = False                  #: OSQP solution polishing
+    x2_min: float = 0.05                  #: |x2| below which (22) counts as singular
+
+    def __post_init__(self):
+        require_positive(self, 'T', self.T)
+        require_finite(self, 'alpha', self.alpha)
+        for name in ('ny', 'nu', 'max_iter'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                fail(self, name, value, 'an integer >= 1')
+        if self.nu > self.ny:
+            fail(self, 'nu', self.nu, '<= ny ({})'.format(self.ny))
+        for name in ('q_weights', 'r_weights', 'r2_weights'):
+            _vec3(self, name, getattr(self, name))
+            if min(getattr(self, name)) < 0.0:
+                fail(self, name, getattr(self, name), 'non-negative weights')
+        if min(self.r_weights) <= 0.0:
+            fail(self, 'r_weights', self.r_weights, 'positive (the QP must be strictly convex)')
+        for low, high in (('u_min', 'u_max'), ('du_min', 'du_max'), ('y_min', 'y_max')):
+            _vec3(self, low, getattr(self, low), allow_inf=True)
+            _vec3(self, high, getattr(self, high), allow_inf=True)
+            for a, b in zip(getattr(self, low), getattr(self, high)):
+                if not a < b:
+                    fail(self, high, getattr(self, high),
+                         'greater than {} = {} element by element'.format(low, getattr(self, low)))
+        for a, b in zip(self.u_min, self.u_max):
+            if not a <= 0.0 <= b:
+                fail(self, 'u_min', self.u_min, 'such that u_min <= 0 <= u_max (zero is the '
+                     'safe command)')
+        for a, b in zip(self.du_min, self.du_max):
+            if not a <= 0.0 <= b:
+                fail(self, 'du_min', self.du_min, 'such that du_min <= 0 <= du_max')
+        require_choice(self, 'discretization', self.discretization, ('exact', 'paper'))
+        require_positive(self, 'eps_abs', self.eps_abs)
+        require_positive(self, 'eps_rel', self.eps_rel)
+        require_positive(self, 'x2_min', self.x2_min)
+
+
+@dataclass(frozen=True)
+class MPCStep:
+    """
+    Result of one MPC step.
+
+    ``v`` is the decision vector (u1, u2, V) after the step (what the bounds apply to);
+    ``command`` is what goes to the plant: (u1, u2, u3) for the three-input plant
+    (:meth:`PaperMPC.step`) or (u1, u2) from :meth:`PaperMPC.two_input_command`.
+    """
+
+    v: np.ndarray
+    command: np.ndarray
+    status: str            #: 'solved', or the reason of a fallback / rejection
+    fallback: bool         #: True when the QP was not solved and a bounded fallback was used
+    iterations: int
+    solve_time: float      #: wall time of the QP solve [s]
+    active: bool = False   #: some bound active (within 1e-6) at the first move
+    singular: bool = False  #: (22) near its x2 = 0 singularity (two-input command only)
+
+
+@dataclass
+class MPCCounters:
+    """Running counts, reported on /diagnostics by the controller node."""
+
+    steps: int = 0
+    fallbacks: int = 0
+    rejected: int = 0
+    singular: int = 0
+    last_status: str = ''
+    statuses: dict = field(default_factory=dict)
+
+
+def discrete_model(settings: PaperMPCSettings):
+    """
+    Return (Ad, Bd, Dd_unit) of (28)-(30) for the linear model (24).
+
+    Dd_unit is the response of the state to a unit disturbance d over one sample.
+    """
+    T, alpha = settings.T, settings.alpha
+    A = np.zeros((3, 3))
+    A[2, 0] = alpha
+    Ad = np.eye(3) + A * T                       # exact: A is nilpotent
+    if settings.discretization == 'exact':
+        Bd = np.eye(3) * T + A * T * T / 2.0     # int_0^T (I + A tau) dtau
+    else:
+        Bd = np.eye(3) * T                       # (29) as printed
+    Dd_unit = np.array([0.0, 0.0, T])            # (30): D_d = [0, 0, d]^T T
+    return Ad, Bd, Dd_unit
+
+
+class PaperMPC:
+    """
+    The paper's constrained MPC on the linearized model (24), solved with OSQP.
+
+    :param settings: validated :class:`PaperMPCSettings`.
+    """
+
+    n = 3  #: states
+    p = 3  #: inputs (u1, u2, V)
+    q = 3  #: outputs
+
+    def __init__(self, settings: PaperMPCSettings = PaperMPCSettings()):
+        self.settings = settings
+        s = settings
+        n, p, q, ny, nu = self.n, self.p, self.q, s.ny, s.nu
+        Ad, Bd, Dd_unit = discrete_model(s)
+        # Augmented model (32).
+        At = np.block([[Ad, Bd], [np.zeros((p, n)), np.eye(p)]])
+        Bt = np.vstack([Bd, np.eye(p)])
+        Ct = np.hstack([np.eye(q), np.zeros((q, p))])
+        Dt = np.concatenate([Dd_unit, np.zeros(p)])
+        # Prediction matrices (39)-(41): Phi = [Ct At; ...; Ct At^ny], Gamma lower
+        # block-triangular with blocks Ct At^(i-j) Bt, moves beyond nu held at zero.
+        self.Phi = np.zeros((ny * q, n + p))
+        self.Gamma = np.zeros((ny * q, nu * p))
+        self.Psi_unit = np.zeros(ny * q)   # response of Y to a unit d over the horizon
+        power = np.eye(n + p)
+        markov = []                        # Ct At^i Bt, i = 0..ny-1
+        dist = np.zeros(n + p)
+        for i in range(ny):
+            markov.append(Ct @ power @ Bt)
+            dist = At @ dist + Dt
+            power = At @ power
+            self.Phi[i * q:(i + 1) * q] = Ct @ power
+            self.Psi_unit[i * q:(i + 1) * q] = Ct @ dist
+        for i in range(ny):
+            for j in range(min(i + 1, nu)):
+                self.Gamma[i * q:(i + 1) * q, j * p:(j + 1) * p] = markov[i - j]
+        self.Q = np.diag(np.tile(np.asarray(s.q_weights, float), ny))
+        self.R = np.diag(np.tile(np.asarray(s.r_weights, float), nu))
+        self.R2 = np.diag(np.tile(np.asarray(s.r2_weights, float), nu))
+        # (56): V = S dV + c v_prev.
+        self.S = np.kron(np.tril(np.ones((nu, nu))), np.eye(p))
+        self.c = np.kron(np.ones((nu, 1)), np.eye(p))
+        self.H = 2.0 * (self.Gamma.T @ self.Q @ self.Gamma + self.R + self.S.T @ self.R2 @ self.S)
+        self.H = 0.5 * (self.H + self.H.T)
+        # Linear term pieces: g = G_res @ (Phi xi + Psi - W) + G_prev @ v_prev.
+        self._G_res = 2.0 * self.Gamma.T @ self.Q
+        self._G_prev = 2.0 * self.S.T @ self.R2 @ self.c
+        # Unconstrained gain (43) generalized with R2: dV = -H^-1 g.
+        self._H_inv = np.linalg.inv(self.H)
+        self._has_y = bool(np.isfinite(s.y_min).any() or np.isfinite(s.y_max).any())
+        blocks = [np.eye(nu * p), self.S] + ([self.Gamma] if self._has_y else [])
+        self.A_c = np.vstack(blocks)
+        self._du_lo = np.tile(np.maximum(np.asarray(s.du_min, float), -_OSQP_INF), nu)
+        self._du_hi = np.tile(np.minimum(np.asarray(s.du_max, float), _OSQP_INF), nu)
+        self._u_lo = np.tile(np.maximum(np.asarray(s.u_min, float), -_OSQP_INF), nu)
+        self._u_hi = np.tile(np.minimum(np.asarray(s.u_max, float), _OSQP_INF), nu)
+        self._y_lo = np.tile(np.maximum(np.asarray(s.y_min, float), -_OSQP_INF), ny)
+        self._y_hi = np.tile(np.minimum(np.asarray(s.y_max, float), _OSQP_INF), ny)
+        self._solver = osqp.OSQP()
+        l0, u0 = self._bounds(np.zeros(p), np.zeros(ny * q))
+        self._solver.setup(
+            P=sparse.triu(sparse.csc_matrix(self.H), format='csc'),
+            q=np.zeros(nu * p), A=sparse.csc_matrix(self.A_c), l=l0, u=u0,
+            eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter, polishing=s.polish,
+            warm_starting=True, verbose=False)
+        self.counters = MPCCounters()
+        self.v_prev = np.zeros(p)
+
+    # ---------------------------------------------------------------- helpers
+    def _free_response(self, x, v_prev, d_hat):
+        xi = np.concatenate([x, v_prev])
+        return self.Phi @ xi + self.Psi_unit * d_hat
+
+    def _bounds(self, v_prev, free):
+        cv = np.tile(v_prev, self.settings.nu)
+        lower = [self._du_lo, self._u_lo - cv]
+        upper = [self._du_hi, self._u_hi - cv]
+        if self._has_y:
+            lower.append(self._y_lo - free)
+            upper.append(self._y_hi - free)
+        return (np.maximum(np.concatenate(lower), -_OSQP_INF),
+                np.minimum(np.concatenate(upper), _OSQP_INF))
+
+    def linear_term(self, x, v_prev, w, d_hat=0.0):
+        """
+        Return the QP's linear term g for state x, previous input v_prev and reference w.
+
+        :param x: chained state, shape (3,).
+        :param v_prev: previous decision vector (u1, u2, V), shape (3,).
+        :param w: reference over the horizon, shape (ny, 3) (r_{k+1} .. r_{k+ny}).
+        :param d_hat: disturbance estimate for the prediction (30).
+        """
+        free = self._free_response(x, v_prev, d_hat)
+        return self._G_res @ (free - np.asarray(w, float).reshape(-1)) + self._G_prev @ v_prev
+
+    def unconstrained(self, x, v_prev, w, d_hat=0.0) -> np.ndarray:
+        """
+        Return the unconstrained minimizer dV of the cost, (43) when R2 = 0.
+
+        :returns: stacked moves, shape (nu * 3,).
+        """
+        return -self._H_inv @ self.linear_term(x, v_prev, w, d_hat)
+
+    def _project(self, v_prev, dv):
+        """Clip the first move to the dv box, then v to its box (always feasible)."""
+        s = self.settings
+        dv = np.clip(dv, s.du_min, s.du_max)
+        return np.clip(v_prev + dv, s.u_min, s.u_max)
+
+    # ------------------------------------------------------------------- step
+    def reset(self, v_prev: Optional[np.ndarray] = None) -> None:
+        """Forget the previous input (default: zero) and the warm start."""
+        self.v_prev = np.zeros(self.p) if v_prev is None else np.asarray(v_prev, float).copy()
+        self._solver.warm_start(x=np.zeros(self.settings.nu * self.p))
+
+    def solve(self, x, w, d_hat: float = 0.0) -> MPCStep:
+        """
+        Solve the QP for state x and reference preview w; update v_prev.
+
+        Non-finite x, w or d_hat are rejected: the decision vector becomes zero (the safe
+        command) and the step reports ``rejected_nonfinite``.  Any OSQP status other than
+        ``solved`` gives the fallback: the first move of the unconstrained solution projected
+        onto the dv and v boxes, which is bounded by construction.
+
+        :param x: chained state (x1, x2, x3), shape (3,).
+        :param w: references r_{k+1} .. r_{k+ny}, shape (ny, 3).
+        :param d_hat: disturbance for the prediction (30).
+        :returns: an :class:`MPCStep` whose ``command`` equals ``v``.
+        """
+        s = self.settings
+        x = np.asarray(x, float)
+        w = np.asarray(w, float)
+        self.counters.steps += 1
+        if w.shape != (s.ny, 3):
+            raise ValueError('reference preview has shape {}, expected ({}, 3)'.format(
+                w.shape, s.ny))
+        if not (np.isfinite(x).all() and np.isfinite(w).all() and math.isfinite(d_hat)):
+            self.counters.rejected += 1
+            self._count('rejected_nonfinite')
+            self.v_prev = np.zeros(self.p)
+            zero = np.zeros(self.p)
+            return MPCStep(zero, zero.copy(), 'rejected_nonfinite', True, 0, 0.0)
+        free = self._free_response(x, self.v_prev, d_hat)
+        g = self._G_res @ (free - w.reshape(-1)) + self._G_prev @ self.v_prev
+        lower, upper = self._bounds(self.v_prev, free)
+        self._solver.update(q=g, l=lower, u=upper)
+        start = time.perf_counter()
+        result = self._solver.solve(raise_error=False)
+        elapsed = time.perf_counter() - start
+        status = str(result.info.status)
+        dv = None
+        if status == 'solved' and result.x is not None and np.isfinite(result.x).all():
+            dv = result.x[:self.p]
+        fallback = dv is None
+        if fallback:
+            self.counters.fallbacks += 1
+            dv = (-self._H_inv @ g)[:self.p]
+            status = 'fallback_' + status.replace(' ', '_')
+        v = self._project(self.v_prev, dv)
+        active = bool(np.any(np.abs(v - np.asarray(s.u_min)) < 1e-6)
+                      or np.any(np.abs(v - np.asarray(s.u_max)) < 1e-6)
+                      or np.any(np.abs(v - self.v_prev - np.asarray(s.du_min)) < 1e-6)
+                      or np.any(np.abs(v - self.v_prev - np.asarray(s.du_max)) < 1e-6))
+        self.v_prev = v
+        self._count(status)
+        return MPCStep(v, v.copy(), status, fallback, int(result.info.iter), elapsed, active)
+
+    def step(self, x, w, fhat: float, d_hat: float = 0.0) -> MPCStep:
+        """
+        One step for the three-input plant: command (u1, u2, u3) with u3 = V + alpha x1 - fhat.
+
+        A non-finite fhat is treated as 0 (no compensation) and counted as rejected.
+
+        :param x: chained state, shape (3,).
+        :param w: references r_{k+1} .. r_{k+ny}, shape (ny, 3).
+        :param fhat: estimate of F + d at x (T3-FLS).
+        """
+        if not math.isfinite(fhat):
+            self.counters.rejected += 1
+            fhat = 0.0
+        result = self.solve(x, w, d_hat)
+        if result.status == 'rejected_nonfinite':
+            return result
+        u1, u2, V = result.v
+        u3 = V + self.settings.alpha * float(x[0]) - fhat
+        return MPCStep(result.v, np.array([u1, u2, u3]), result.status, result.fallback,
+                       result.iterations, result.solve_time, result.active)
+
+    def two_input_command(self, x, w, fhat: float, d_hat: float = 0.0) -> MPCStep:
+        """
+        One step for the real two-input plant with the paper's (22), for comparison.
+
+        u1 = (-fhat + V + alpha x1) / x2 is singular at x2 = 0.  The guard replaces 1 / x2 by
+        the damped inverse x2 / (x2^2 + x2_min^2), which equals 1 / x2 to within 1 % for
+        |x2| > 10 x2_min and goes to zero (instead of infinity) as x2 -> 0, and then clips u1
+        to [u_min, u_max] of channel 1.  Steps with |x2| < x2_min are counted as singular.
+        ERRATA section 2 measured why this cannot work well: x1 is no longer controlled
+        (the MPC's u1 is overridden).  Use robot mode on a real robot.
+        """
+        s = self.settings
+        result = self.step(x, w, fhat, d_hat)
+        if result.status == 'rejected_nonfinite':
+            return MPCStep(result.v, np.zeros(2), result.status, True, 0, 0.0)
+        x2 = float(x[1])
+        numerator = result.command[2]             # -fhat + V + alpha x1
+        u1 = numerator * x2 / (x2 * x2 + s.x2_min * s.x2_min)
+        u1 = float(np.clip(u1, s.u_min[0], s.u_max[0]))
+        singular = abs(x2) < s.x2_min
+        if singular:
+            self.counters.singular += 1
+        return MPCStep(result.v, np.array([u1, result.v[1]]), result.status, result.fallback,
+                       result.iterations, result.solve_time, result.active, singular)
+
+    def _count(self, status):
+        self.counters.last_status = status
+        self.counters.statuses[status] = self.counters.statuses.get(status, 0) + 1
