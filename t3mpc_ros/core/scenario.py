@@ -1,0 +1,381 @@
+"""
+Scenarios and the ROS-free closed loop: reference -> T3-FLS + MPC -> plant -> estimator.
+
+A scenario is a mapping (usually a YAML file in ``config/scenarios``) with these keys, each
+section filled into the settings dataclass of the matching core module (unknown keys are
+errors, missing keys take the documented defaults)::
+
+    name, description        free text
+    duration: 25.0           simulated time [s]
+    settle_time: 2.0         RMSE "after settling" ignores t < settle_time [s]
+    model: paper             'paper' (paper-mode MPC, eqs. 22-54) or 'robot' (robot-mode LTV MPC)
+    estimator: t3            't3', 'it2', 't1' fuzzy estimate of F + d, or 'none' (fhat = 0)
+    plant: {...}             PlantSettings (model chained | paper | unicycle, x0, F, d, T)
+    reference: {...}         ReferenceSettings
+    mpc: {...}               PaperMPCSettings (model: paper)
+    robot_mpc: {...}         RobotMPCSettings (model: robot)
+    fuzzy: {...}             FuzzySettings (kind is set from ``estimator``)
+    rls: {...}               EstimatorSettings
+
+:class:`ClosedLoop` runs one sample at a time in exactly the order the ROS graph does
+(state k -> estimate k -> command k -> plant step -> estimator update with (x_k, u_k, x_k+1)),
+so that a lockstep ROS run can be compared with it number for number.
+"""
+
+from dataclasses import dataclass, field, replace
+import math
+import time
+from typing import Any, Dict, List, Mapping, Optional
+
+import numpy as np
+
+from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
+                                  OnlineEstimator)
+from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
+from t3mpc_ros.core.plants import make_plant, PlantSettings, unicycle_to_chained_inputs
+from t3mpc_ros.core.references import make_reference, ReferenceSettings
+from t3mpc_ros.core.settings import from_mapping, SettingsError
+
+MODELS = ('paper', 'robot')
+ESTIMATORS = ('t3', 'it2', 't1', 'none')
+_TOP_KEYS = {'name', 'description', 'duration', 'settle_time', 'model', 'estimator', 'plant',
+             'reference', 'mpc', 'robot_mpc', 'fuzzy', 'rls'}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario; build it with :func:`scenario_from_mapping`."""
+
+    name: str
+    description: str
+    duration: float
+    settle_time: float
+    model: str
+    estimator: str
+    plant: PlantSettings
+    reference: ReferenceSettings
+    mpc: PaperMPCSettings
+    robot_mpc: Any          # RobotMPCSettings (imported lazily: robot mode is optional code)
+    fuzzy: FuzzySettings
+    rls: EstimatorSettings
+
+    @property
+    def steps(self) -> int:
+        """Return the number of samples in the run."""
+        return int(round(self.duration / self.plant.T))
+
+
+def _robot_settings(data, where):
+    from t3mpc_ros.core.robot_mpc import RobotMPCSettings
+    return from_mapping(RobotMPCSettings, data, where)
+
+
+def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> Scenario:
+    """
+    Validate a scenario mapping and build its settings objects.
+
+    :param data: the parsed YAML mapping.
+    :param source: where it came from (file name), for error messages.
+    :raises SettingsError: naming the key and value that are wrong.
+    """
+    if not isinstance(data, Mapping):
+        raise SettingsError('{}: a scenario must be a mapping, got {!r}'.format(source, data))
+    unknown = sorted(set(data) - _TOP_KEYS)
+    if unknown:
+        raise SettingsError('{}: unknown key(s) {}; allowed: {}'.format(
+            source, ', '.join(unknown), ', '.join(sorted(_TOP_KEYS))))
+    model = data.get('model', 'paper')
+    if model not in MODELS:
+        raise SettingsError('{}: model = {!r} is invalid: must be one of {}'.format(
+            source, model, ', '.join(MODELS)))
+    estimator = data.get('estimator', 't3')
+    if estimator not in ESTIMATORS:
+        raise SettingsError('{}: estimator = {!r} is invalid: must be one of {}'.format(
+            source, estimator, ', '.join(ESTIMATORS)))
+    duration = data.get('duration', 25.0)
+    settle = data.get('settle_time', 2.0)
+    for key, value in (('duration', duration), ('settle_time', settle)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                not math.isfinite(value) or value < 0.0:
+            raise SettingsError('{}: {} = {!r} is invalid: must be a number >= 0'.format(
+                source, key, value))
+    if duration <= settle:
+        raise SettingsError('{}: duration = {} must exceed settle_time = {}'.format(
+            source, duration, settle))
+    plant = from_mapping(PlantSettings, data.get('plant'), source + ': plant')
+    if model == 'paper' and plant.model == 'unicycle':
+        raise SettingsError('{}: plant.model = unicycle needs model: robot (the paper-mode MPC '
+                            'commands chained or three-input plants)'.format(source))
+    if model == 'robot' and plant.model == 'paper':
+        raise SettingsError('{}: plant.model = paper (three inputs) needs model: paper'.format(
+            source))
+    reference_data = dict(data.get('reference') or {})
+    reference_data.setdefault('T', plant.T)
+    reference = from_mapping(ReferenceSettings, reference_data, source + ': reference')
+    if abs(reference.T - plant.T) > 1e-12:
+        raise SettingsError('{}: reference.T = {} differs from plant.T = {}'.format(
+            source, reference.T, plant.T))
+    mpc_data = dict(data.get('mpc') or {})
+    mpc_data.setdefault('T', plant.T)
+    mpc = from_mapping(PaperMPCSettings, mpc_data, source + ': mpc')
+    robot = None
+    if model == 'robot':
+        robot_data = dict(data.get('robot_mpc') or {})
+        robot_data.setdefault('T', plant.T)
+        robot = _robot_settings(robot_data, source + ': robot_mpc')
+    elif data.get('robot_mpc'):
+        raise SettingsError('{}: robot_mpc is given but model is paper'.format(source))
+    fuzzy_data = dict(data.get('fuzzy') or {})
+    if 'kind' in fuzzy_data:
+        raise SettingsError('{}: fuzzy.kind is set by the top-level estimator key'.format(source))
+    fuzzy_data['kind'] = 't3' if estimator == 'none' else estimator
+    fuzzy = from_mapping(FuzzySettings, fuzzy_data, source + ': fuzzy')
+    rls = from_mapping(EstimatorSettings, data.get('rls'), source + ': rls')
+    return Scenario(str(data.get('name', source)), str(data.get('description', '')),
+                    float(duration), float(settle), model, estimator, plant, reference, mpc,
+                    robot, fuzzy, rls)
+
+
+@dataclass
+class Trace:
+    """Per-sample record of a run; arrays are filled by :class:`ClosedLoop`."""
+
+    t: List[float] = field(default_factory=list)
+    z: List[np.ndarray] = field(default_factory=list)         # chained state at k
+    r: List[np.ndarray] = field(default_factory=list)         # reference at k
+    u: List[np.ndarray] = field(default_factory=list)         # command sent to the plant
+    v: List[np.ndarray] = field(default_factory=list)         # MPC decision vector
+    fhat: List[float] = field(default_factory=list)           # estimate of F + d at k
+    truth: List[float] = field(default_factory=list)          # true F + d at k
+    compute: List[float] = field(default_factory=list)        # controller + estimator [s]
+    status: List[str] = field(default_factory=list)
+    pose: List[np.ndarray] = field(default_factory=list)      # unicycle pose, if any
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        """Return the trace as numpy arrays."""
+        out = {name: np.asarray(getattr(self, name)) for name in
+               ('t', 'z', 'r', 'u', 'v', 'fhat', 'truth', 'compute')}
+        out['status'] = np.asarray(self.status, dtype=object)
+        if self.pose:
+            out['pose'] = np.asarray(self.pose)
+        return out
+
+
+def make_estimator(scenario: Scenario) -> Optional[OnlineEstimator]:
+    """Return the scenario's online estimator, or None for ``estimator: none``."""
+    if scenario.estimator == 'none':
+        return None
+    return OnlineEstimator(scenario.fuzzy, scenario.rls)
+
+
+def make_controller(scenario: Scenario):
+    """Return the scenario's MPC (PaperMPC or RobotMPC)."""
+    if scenario.model == 'paper':
+        return PaperMPC(scenario.mpc)
+    from t3mpc_ros.core.robot_mpc import RobotMPC
+    return RobotMPC(scenario.robot_mpc)
+
+
+def horizon(scenario: Scenario) -> int:
+    """Return the reference preview length the controller needs."""
+    return scenario.mpc.ny if scenario.model == 'paper' else scenario.robot_mpc.N
+
+
+def target_model(plant_model: str) -> str:
+    """Identification-target model for a plant model (see fuzzy.identification_target)."""
+    return 'paper' if plant_model == 'paper' else 'chained'
+
+
+class ClosedLoop:
+    """
+    The closed loop of one scenario, one sample at a time.
+
+    :param scenario: a validated :class:`Scenario`.
+    :param key: optional secret for a keyed chaotic reference (never stored in YAML).
+    :param patrol_id: patrol id for the keyed reference.
+    """
+
+    def __init__(self, scenario: Scenario, key: Optional[bytes] = None, patrol_id: str = ''):
+        self.scenario = scenario
+        self.plant = make_plant(scenario.plant)
+        self.reference = make_reference(scenario.reference, key=key, patrol_id=patrol_id)
+        self.estimator = make_estimator(scenario)
+        self.controller = make_controller(scenario)
+        self.n = horizon(scenario)
+        self.u_prev = np.zeros(self.plant.n_inputs)      # last command applied
+        self.u_chained_prev = np.zeros(3 if scenario.plant.model == 'paper' else 2)
+        self.trace = Trace()
+        self.k = 0
+        self.ok = True
+        self.stop_reason = ''
+
+    def estimate(self, z: np.ndarray):
+        """Return (fhat, gradient) of the estimator at z (zeros without an estimator)."""
+        if self.estimator is None:
+            return 0.0, np.zeros(3)
+        return (self.estimator.predict(z, self.u_chained_prev),
+                self.estimator.gradient(z, self.u_chained_prev))
+
+    def command(self, k: int, z: np.ndarray, fhat: float, grad: np.ndarray):
+        """
+        Return (command for the plant, decision vector, status) for sample k.
+
+        :param z: chained state at k.
+        :param fhat: estimate of F + d at z.
+        :param grad: its gradient with respect to z.
+        """
+        preview = self.reference.preview(k, self.n)
+        if self.scenario.model == 'paper':
+            if self.plant.n_inputs == 3:
+                result = self.controller.step(z, preview, fhat)
+            else:
+                result = self.controller.two_input_command(z, preview, fhat)
+            return result.command, result.v, result.status
+        u_ref = self.reference.input_preview(k, self.n)
+        result = self.controller.step(z, preview, u_ref, (fhat, grad))
+        if self.scenario.plant.model == 'unicycle':
+            return np.asarray(result.cmd, float), np.asarray(result.u, float), result.status
+        return np.asarray(result.u, float), np.asarray(result.u, float), result.status
+
+    def step(self) -> bool:
+        """Advance one sample; return False when the plant refused to go on."""
+        k = self.k
+        z = self.plant.chained_state
+        truth = self.plant.truth()
+        start = time.perf_counter()
+        fhat, grad = self.estimate(z)
+        u, v, status = self.command(k, z, fhat, grad)
+        compute = time.perf_counter() - start
+        tr = self.trace
+        tr.t.append(k * self.scenario.plant.T)
+        tr.z.append(z)
+        tr.r.append(self.reference.value(k))
+        tr.u.append(np.asarray(u, float))
+        tr.v.append(np.asarray(v, float))
+        tr.fhat.append(fhat)
+        tr.truth.append(truth)
+        tr.status.append(status)
+        if self.scenario.plant.model == 'unicycle':
+            tr.pose.append(self.plant.state)
+            u_chained = unicycle_to_chained_inputs(self.plant.state, u[0], u[1])
+        else:
+            u_chained = np.asarray(u, float)
+        plant_step = self.plant.step(u)
+        start = time.perf_counter()
+        if self.estimator is not None:
+            target = identification_target(z, u_chained, self.plant.chained_state,
+                                           self.scenario.plant.T,
+                                           target_model(self.scenario.plant.model))
+            self.estimator.update(z, self.u_chained_prev, target)
+        tr.compute.append(compute + time.perf_counter() - start)
+        self.u_prev = np.asarray(u, float)
+        self.u_chained_prev = u_chained
+        self.k += 1
+        if not plant_step.ok:
+            self.ok = False
+            self.stop_reason = plant_step.status
+        return plant_step.ok
+
+    def run(self, steps: Optional[int] = None) -> Trace:
+        """Run ``steps`` samples (default: the scenario's duration) and return the trace."""
+        for _ in range(self.scenario.steps if steps is None else steps):
+            if not self.step():
+                break
+        return self.trace
+
+
+def rmse(err: np.ndarray) -> List[float]:
+    """Root-mean-square over axis 0, as a list."""
+    err = np.asarray(err, float)
+    if err.size == 0:
+        return [math.nan] * (err.shape[1] if err.ndim == 2 else 1)
+    return np.sqrt(np.mean(err * err, axis=0)).tolist()
+
+
+def _violation(values: np.ndarray, low, high) -> float:
+    low, high = np.asarray(low, float), np.asarray(high, float)
+    over = np.maximum(values - high, 0.0)
+    under = np.maximum(low - values, 0.0)
+    return float(np.max(np.concatenate([over.ravel(), under.ravel(), [0.0]])))
+
+
+def metrics(scenario: Scenario, trace: Trace) -> Dict[str, Any]:
+    """
+    Compute the result table of a run.
+
+    RMSE of z - r per chained state over the whole run and for t >= settle_time; max |u| per
+    command channel; the largest bound violation of the constrained quantities (the MPC
+    decision vector and its increments in paper mode; v, omega and their rates in robot mode);
+    QP fallbacks; estimator RMSE (fhat - (F + d)); compute time per step (median and p99).
+    """
+    a = trace.arrays()
+    T = scenario.plant.T
+    n = len(a['t'])
+    after = a['t'] >= scenario.settle_time - 1e-9
+    err = a['z'] - a['r'] if n else np.zeros((0, 3))
+    out = {
+        'scenario': scenario.name,
+        'model': scenario.model,
+        'plant': scenario.plant.model,
+        'estimator': scenario.estimator,
+        'reference': scenario.reference.kind,
+        'steps': int(n),
+        'duration': n * T,
+        'rmse': rmse(err),
+        'rmse_after_settle': rmse(err[after]),
+        'settle_time': scenario.settle_time,
+        'max_abs_u': np.max(np.abs(a['u']), axis=0).tolist() if n else [],
+        'fallbacks': int(sum(1 for s in trace.status if s != 'solved')),
+        'estimator_rmse': rmse((a['fhat'] - a['truth'])[:, None])[0] if n else math.nan,
+        'estimator_rmse_after_settle':
+            rmse((a['fhat'] - a['truth'])[after][:, None])[0] if n else math.nan,
+        'compute_median_us': float(np.median(a['compute']) * 1e6) if n else math.nan,
+        'compute_p99_us': float(np.percentile(a['compute'], 99) * 1e6) if n else math.nan,
+    }
+    statuses: Dict[str, int] = {}
+    for s in trace.status:
+        statuses[s] = statuses.get(s, 0) + 1
+    out['statuses'] = statuses
+    if scenario.model == 'paper' and n:
+        m = scenario.mpc
+        v = a['v']
+        dv = np.diff(np.vstack([np.zeros((1, 3)), v]), axis=0)
+        out['max_bound_violation'] = max(_violation(v, m.u_min, m.u_max),
+                                         _violation(dv, m.du_min, m.du_max))
+    elif n:
+        out.update(robot_violations(scenario, trace))
+    return out
+
+
+def robot_violations(scenario: Scenario, trace: Trace) -> Dict[str, float]:
+    """Largest violation of the robot-mode physical bounds over a run."""
+    s = scenario.robot_mpc
+    a = trace.arrays()
+    T = scenario.plant.T
+    if scenario.plant.model == 'unicycle':
+        vw = a['u']
+        theta = a['pose'][:, 2]
+    else:
+        theta = np.arctan(a['z'][:, 1])
+        c = np.cos(theta)
+        vw = np.stack([a['u'][:, 0] / c, a['u'][:, 1] * c * c], axis=1)
+    rates = np.diff(np.vstack([np.zeros((1, 2)), vw]), axis=0) / T
+    theta_max = math.radians(s.theta_max_deg)
+    return {
+        'max_speed_violation': _violation(vw[:, :1], [-s.v_max], [s.v_max]),
+        'max_omega_violation': _violation(vw[:, 1:], [-s.omega_max], [s.omega_max]),
+        'max_accel_violation': _violation(rates[:, :1], [-s.a_max], [s.a_max]),
+        'max_alpha_violation': _violation(rates[:, 1:], [-s.alpha_max], [s.alpha_max]),
+        'max_abs_theta_deg': float(np.degrees(np.max(np.abs(theta)))),
+        'theta_violation_deg': float(max(0.0, np.degrees(np.max(np.abs(theta)) - theta_max))),
+        'max_bound_violation': max(
+            _violation(vw[:, :1], [-s.v_max], [s.v_max]),
+            _violation(vw[:, 1:], [-s.omega_max], [s.omega_max]),
+            _violation(rates[:, :1], [-s.a_max], [s.a_max]),
+            _violation(rates[:, 1:], [-s.alpha_max], [s.alpha_max])),
+    }
+
+
+def with_overrides(scenario: Scenario, **changes) -> Scenario:
+    """Return a copy of the scenario with top-level fields replaced (e.g. duration)."""
+    return replace(scenario, **changes)

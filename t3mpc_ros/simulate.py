@@ -1,0 +1,194 @@
+"""
+``simulate``: run scenarios offline (no ROS) and write their results and plots.
+
+Usage::
+
+    simulate SCENARIO [SCENARIO ...] [--out DIR] [--duration S] [--model paper|robot]
+             [--plant chained|paper|unicycle] [--estimator t3|it2|t1|none] [--no-plots]
+             [--key-file PATH --patrol-id ID]
+
+SCENARIO is a YAML file or the name of a shipped scenario (``simulate --list``).  For each
+scenario, ``DIR/NAME/result.json`` holds the metrics (per-state RMSE over the run and after
+the settling time, max |u|, max bound violation, QP fallbacks, estimator RMSE, compute time
+median and p99) and ``DIR/NAME/*.png`` the plots.  Exit status: 0 on success, 2 for bad
+input (the message names the file, key and value), 1 if a run stopped early.
+"""
+
+import argparse
+import json
+import math
+from pathlib import Path
+import sys
+from typing import Any, Dict, List, Optional
+
+from t3mpc_ros.core.scenario import ClosedLoop, metrics, Scenario, scenario_from_mapping
+from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.paths import resolve_scenario, scenario_names
+import yaml
+
+
+class InputError(Exception):
+    """Bad command-line input or scenario file; the message says what and where."""
+
+
+def load_scenario_mapping(name_or_path: str) -> Dict[str, Any]:
+    """Read a scenario YAML into a mapping; InputError on a missing file or bad YAML."""
+    try:
+        path = resolve_scenario(name_or_path)
+        with open(path, 'r', encoding='utf-8') as handle:
+            data = yaml.safe_load(handle)
+    except FileNotFoundError as err:
+        raise InputError(str(err)) from None
+    except yaml.YAMLError as err:
+        raise InputError('{}: not valid YAML: {}'.format(name_or_path, err)) from None
+    if not isinstance(data, dict):
+        raise InputError('{}: a scenario file must hold a mapping, got {!r}'.format(
+            name_or_path, type(data).__name__))
+    data.setdefault('name', path.stem)
+    return data
+
+
+def apply_cli_overrides(data: Dict[str, Any], model: Optional[str], plant: Optional[str],
+                        estimator: Optional[str], duration: Optional[float]) -> Dict[str, Any]:
+    """
+    Apply --model/--plant/--estimator/--duration to a scenario mapping.
+
+    ``--model robot`` on a scenario written for the three-input paper plant switches the
+    plant to the two-input chained robot (same F, d and initial state), since robot mode
+    drives two inputs; ``--plant`` chooses the plant explicitly.
+    """
+    data = dict(data)
+    if model is not None:
+        if model != data.get('model', 'paper'):
+            data.pop('robot_mpc', None) if model == 'paper' else data.pop('mpc', None)
+        data['model'] = model
+        plant_data = dict(data.get('plant') or {})
+        if model == 'robot' and plant_data.get('model', 'chained') == 'paper':
+            plant_data['model'] = 'chained'
+        data['plant'] = plant_data
+    if plant is not None:
+        data['plant'] = dict(data.get('plant') or {}, model=plant)
+    if estimator is not None:
+        data['estimator'] = estimator
+    if duration is not None:
+        data['duration'] = duration
+    return data
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
+            key: Optional[bytes] = None, patrol_id: str = '') -> Dict[str, Any]:
+    """Run a scenario; write result.json and plots under out_dir/NAME; return the metrics."""
+    loop = ClosedLoop(scenario, key=key, patrol_id=patrol_id)
+    trace = loop.run()
+    result = metrics(scenario, trace)
+    result['completed'] = loop.ok
+    result['stop_reason'] = loop.stop_reason
+    if out_dir is not None:
+        target = Path(out_dir) / scenario.name
+        target.mkdir(parents=True, exist_ok=True)
+        if plots:
+            from t3mpc_ros.plots import plot_run
+            a = trace.arrays()
+            labels = {'paper': ['u1', 'u2', 'u3'], 'chained': ['u1', 'u2'],
+                      'unicycle': ['v [m/s]', 'omega [rad/s]']}[scenario.plant.model]
+            result['plots'] = plot_run(
+                target, a['t'], a['z'], a['r'], a['u'], scenario.name, labels,
+                None if scenario.estimator == 'none' else a['fhat'], a['truth'])
+        with open(target / 'result.json', 'w', encoding='utf-8') as handle:
+            json.dump(_json_safe(result), handle, indent=2, sort_keys=True)
+        result['result_file'] = str(target / 'result.json')
+    return result
+
+
+def format_table(results: List[Dict[str, Any]]) -> str:
+    """Format the RMSE table printed at the end of a run."""
+    head = ('{:<24} {:<6} {:<9} {:<4} {:>8} {:>8} {:>8}   {:>8} {:>8} {:>8} {:>6} {:>9}'
+            .format('scenario', 'model', 'plant', 'est', 'x1', 'x2', 'x3',
+                    'x1@set', 'x2@set', 'x3@set', 'fallbk', 'est.rmse'))
+    lines = [head, '-' * len(head)]
+    for res in results:
+        a, b = res['rmse'], res['rmse_after_settle']
+        lines.append('{:<24} {:<6} {:<9} {:<4} {:>8.4f} {:>8.4f} {:>8.4f}   {:>8.4f} {:>8.4f} '
+                     '{:>8.4f} {:>6d} {:>9.4f}'.format(
+                         res['scenario'][:24], res['model'], res['plant'], res['estimator'],
+                         a[0], a[1], a[2], b[0], b[1], b[2], res['fallbacks'],
+                         res['estimator_rmse'] if res['estimator'] != 'none' else math.nan))
+    lines.append('RMSE of z - r per chained state over the whole run and after the settling '
+                 'time (@set); fallbk = QP steps not solved; est.rmse = RMSE of fhat - (F + d).')
+    return '\n'.join(lines)
+
+
+def _read_key(path: Optional[str]) -> Optional[bytes]:
+    if path is None:
+        return None
+    try:
+        data = Path(path).read_bytes().strip()
+    except OSError as err:
+        raise InputError('cannot read key file {}: {}'.format(path, err.strerror)) from None
+    if len(data) < 16:
+        raise InputError('key file {} holds {} bytes; at least 16 are needed'.format(
+            path, len(data)))
+    return data
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='simulate', description=__doc__.split('\n\n')[0])
+    parser.add_argument('scenarios', nargs='*', help='scenario YAML files or shipped names')
+    parser.add_argument('--list', action='store_true', help='list the shipped scenarios')
+    parser.add_argument('--out', default='out/simulate', help='output directory')
+    parser.add_argument('--duration', type=float, help='override the duration [s]')
+    parser.add_argument('--model', choices=('paper', 'robot'), help='controller model')
+    parser.add_argument('--plant', choices=('chained', 'paper', 'unicycle'), help='plant')
+    parser.add_argument('--estimator', choices=('t3', 'it2', 't1', 'none'),
+                        help='fuzzy estimator of F + d')
+    parser.add_argument('--no-plots', action='store_true', help='write result.json only')
+    parser.add_argument('--key-file', help='secret for a keyed chaotic reference')
+    parser.add_argument('--patrol-id', default='', help='patrol id for the keyed reference')
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``simulate``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    if args.list:
+        print('\n'.join(scenario_names()))
+        return 0
+    if not args.scenarios:
+        print('simulate: give at least one scenario (shipped: {})'.format(
+            ', '.join(scenario_names())), file=sys.stderr)
+        return 2
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        print('simulate: --duration must be a positive number of seconds, got {}'.format(
+            args.duration), file=sys.stderr)
+        return 2
+    try:
+        key = _read_key(args.key_file)
+        scenarios = []
+        for name in args.scenarios:
+            data = apply_cli_overrides(load_scenario_mapping(name), args.model, args.plant,
+                                       args.estimator, args.duration)
+            scenarios.append(scenario_from_mapping(data, name))
+    except (InputError, SettingsError) as err:
+        print('simulate: {}'.format(err), file=sys.stderr)
+        return 2
+    results = []
+    for scenario in scenarios:
+        results.append(run_one(scenario, Path(args.out), not args.no_plots, key,
+                               args.patrol_id))
+    print(format_table(results))
+    print('results and plots: {}'.format(Path(args.out).resolve()))
+    return 0 if all(r['completed'] for r in results) else 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())

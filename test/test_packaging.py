@@ -1,0 +1,110 @@
+"""
+Packaging: one version everywhere, and a colcon build whose install tree `ros2 run` can use.
+
+The colcon build uses colcon from PyPI (colcon-core, colcon-ros, colcon-python-setup-py),
+which builds ament_python packages without a ROS installation.  The test then checks the
+install tree the way ``ros2 run t3mpc_ros EXE`` looks things up: the ament index marker
+share/ament_index/resource_index/packages/t3mpc_ros under a prefix in AMENT_PREFIX_PATH,
+and the executable at <prefix>/lib/t3mpc_ros/EXE.
+"""
+
+import ast
+import os
+from pathlib import Path
+import re
+import shutil
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _setup_py():
+    return ast.parse((ROOT / 'setup.py').read_text())
+
+
+def _setup_constant(name):
+    for node in _setup_py().body:
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], 'id', None) == name:
+            return ast.literal_eval(node.value)
+    raise AssertionError('setup.py has no constant {}'.format(name))
+
+
+def test_one_version_string():
+    xml_version = ET.parse(ROOT / 'package.xml').getroot().findtext('version')
+    init = (ROOT / 't3mpc_ros' / '__init__.py').read_text()
+    init_version = re.search(r"__version__ = '([^']+)'", init).group(1)
+    assert xml_version == _setup_constant('version') == init_version
+
+
+def test_package_xml_declares_runtime_dependencies():
+    root = ET.parse(ROOT / 'package.xml').getroot()
+    assert root.get('format') == '3'
+    deps = {e.text for e in root.iter('exec_depend')}
+    for key in ('rclpy', 'std_msgs', 'geometry_msgs', 'nav_msgs', 'diagnostic_msgs',
+                'std_srvs', 'python3-numpy', 'python3-scipy', 'python3-serial',
+                'python3-matplotlib', 'python3-yaml', 'python3-osqp-pip',
+                'python3-rosbags-pip'):
+        assert key in deps, key
+    assert root.find('export/build_type').text == 'ament_python'
+
+
+@pytest.fixture(scope='module')
+def colcon_install(tmp_path_factory):
+    """Run `colcon build` on a copy of the package; return the install prefix."""
+    work = tmp_path_factory.mktemp('colcon')
+    src = work / 'src' / 't3mpc_ros'
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
+        '.venv', '.git', 'build', 'install', 'log', 'out', '__pycache__', '.pytest_cache'))
+    colcon = Path(sys.executable).parent / 'colcon'
+    env = dict(os.environ, COLCON_HOME=str(work / '.colcon'))
+    result = subprocess.run(
+        [str(colcon), 'build', '--base-paths', 'src', '--event-handlers', 'console_direct+'],
+        cwd=work, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    return work / 'install' / 't3mpc_ros'
+
+
+def test_colcon_install_tree(colcon_install):
+    prefix = colcon_install
+    assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' /
+            't3mpc_ros').is_file()
+    assert (prefix / 'share' / 't3mpc_ros' / 'package.xml').is_file()
+    shipped = sorted(p.name for p in (ROOT / 'config').glob('*.yaml'))
+    installed = sorted(p.name for p in (prefix / 'share' / 't3mpc_ros' / 'config')
+                       .glob('*.yaml'))
+    assert installed == shipped
+    scenarios = sorted(p.name for p in (ROOT / 'config' / 'scenarios').glob('*.yaml'))
+    assert scenarios and sorted(
+        p.name for p in (prefix / 'share' / 't3mpc_ros' / 'config' / 'scenarios')
+        .glob('*.yaml')) == scenarios
+    for name in _setup_constant('executables'):
+        exe = prefix / 'lib' / 't3mpc_ros' / name
+        assert exe.is_file() and os.access(exe, os.X_OK), name
+
+
+def _ros2_run_lookup(prefixes, package, executable):
+    """Find an executable as `ros2 run` does: ament index marker, then prefix/lib/package."""
+    for prefix in prefixes:
+        marker = Path(prefix) / 'share' / 'ament_index' / 'resource_index' / 'packages'
+        if (marker / package).is_file():
+            candidate = Path(prefix) / 'lib' / package / executable
+            if candidate.is_file() and os.access(candidate, os.X_OK):
+                return candidate
+    raise LookupError('{} {} not found'.format(package, executable))
+
+
+def test_ros2_run_lookup_starts_simulate(colcon_install, tmp_path):
+    prefix = colcon_install
+    env = dict(os.environ, AMENT_PREFIX_PATH=str(prefix))
+    env.pop('PYTHONPATH', None)
+    site = next((prefix / 'lib').glob('python3*/site-packages'))
+    env['PYTHONPATH'] = str(site)
+    exe = _ros2_run_lookup(env['AMENT_PREFIX_PATH'].split(os.pathsep), 't3mpc_ros', 'simulate')
+    result = subprocess.run([sys.executable, str(exe), '--list'], env=env,
+                            capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'chaotic' in result.stdout.split()

@@ -1,0 +1,119 @@
+"""The ROS-free closed loop and the `simulate` command: numbers, files and bad input."""
+
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from t3mpc_ros import simulate
+from t3mpc_ros.core.scenario import ClosedLoop, metrics, scenario_from_mapping
+from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.paths import resolve_scenario
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _load(name, **changes):
+    data = simulate.load_scenario_mapping(name)
+    data.update(changes)
+    return scenario_from_mapping(data, name)
+
+
+def test_shipped_scenarios_are_valid():
+    for name in ('unconstrained', 'constrained_pulse', 'chaotic'):
+        scenario = _load(name)
+        assert scenario.model == 'paper' and scenario.steps == 1250
+
+
+def test_unconstrained_tracking_and_estimator_benefit():
+    # Paper mode on the three-input plant: essentially exact tracking after 2 s, and the
+    # T3-FLS estimate of F + d reduces the x3 error against fhat = 0 (measured 0.0006 versus
+    # 0.022 after settling; the bounds leave a wide margin for round-off across machines).
+    with_est = metrics(*_run(_load('unconstrained', duration=10.0)))
+    without = metrics(*_run(_load('unconstrained', duration=10.0, estimator='none')))
+    assert max(with_est['rmse_after_settle']) < 0.005
+    assert with_est['rmse_after_settle'][2] < 0.3 * without['rmse_after_settle'][2]
+    assert with_est['estimator_rmse_after_settle'] < 0.1
+    assert with_est['fallbacks'] == 0
+
+
+def _run(scenario):
+    loop = ClosedLoop(scenario)
+    return scenario, loop.run()
+
+
+def test_constrained_run_respects_input_bounds():
+    scenario, trace = _run(_load('constrained_pulse', duration=10.0))
+    result = metrics(scenario, trace)
+    assert result['max_bound_violation'] <= 1e-9
+    v = np.asarray(trace.v)
+    assert np.max(np.abs(v)) <= 2.0 + 1e-9
+    assert np.max(np.abs(v)) > 1.9          # the constraint is active somewhere
+
+
+def test_run_is_deterministic():
+    a = metrics(*_run(_load('chaotic', duration=4.0)))
+    b = metrics(*_run(_load('chaotic', duration=4.0)))
+    assert a['rmse'] == b['rmse'] and a['estimator_rmse'] == b['estimator_rmse']
+
+
+def test_cli_writes_result_and_plots(tmp_path):
+    code = simulate.main(['chaotic', '--duration', '3', '--out', str(tmp_path)])
+    assert code == 0
+    result = json.loads((tmp_path / 'chaotic' / 'result.json').read_text())
+    for key in ('rmse', 'rmse_after_settle', 'max_abs_u', 'max_bound_violation', 'fallbacks',
+                'estimator_rmse', 'compute_median_us', 'compute_p99_us'):
+        assert key in result
+    assert result['steps'] == 150
+    for name in ('states', 'controls', 'phase2d', 'phase3d', 'estimate'):
+        assert (tmp_path / 'chaotic' / (name + '.png')).stat().st_size > 1000
+
+
+@pytest.mark.parametrize('change, message', [
+    ({'model': 'fast'}, 'model'),
+    ({'estimator': 't4'}, 'estimator'),
+    ({'bogus': 1}, 'bogus'),
+    ({'mpc': {'ny': 0}}, 'ny'),
+    ({'plant': {'model': 'unicycle', 'x0': [0.0, 0.0, 0.0]}}, 'unicycle'),
+    ({'duration': 1.0, 'settle_time': 2.0}, 'settle_time'),
+    ({'reference': {'kind': 'spiral'}}, 'kind'),
+])
+def test_bad_scenarios_are_rejected_with_the_key(change, message):
+    data = simulate.load_scenario_mapping('unconstrained')
+    data.update(change)
+    with pytest.raises(SettingsError, match=message):
+        scenario_from_mapping(data, 'test')
+
+
+def _cli(*args, cwd):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, '-m', 't3mpc_ros.simulate', *args], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_cli_bad_input_exits_2_with_a_clear_message(tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text(yaml.safe_dump({'model': 'paper', 'mpc': {'nu': 20, 'ny': 10}}))
+    cases = [
+        (['no_such_scenario'], 'no scenario named'),
+        ([str(tmp_path / 'missing.yaml')], 'does not exist'),
+        ([str(bad)], 'nu'),
+        (['chaotic', '--duration', '-1'], 'duration'),
+    ]
+    broken = tmp_path / 'broken.yaml'
+    broken.write_text('model: [paper\n')
+    cases.append(([str(broken)], 'not valid YAML'))
+    for args, message in cases:
+        result = _cli(*args, '--out', str(tmp_path / 'o'), cwd=tmp_path)
+        assert result.returncode == 2, (args, result.stderr)
+        assert message in result.stderr, (args, result.stderr)
+        assert 'Traceback' not in result.stderr
+
+
+def test_resolve_scenario_by_name_and_path():
+    assert resolve_scenario('chaotic') == ROOT / 'config' / 'scenarios' / 'chaotic.yaml'
+    assert resolve_scenario(str(ROOT / 'config' / 'scenarios' / 'chaotic.yaml')).is_file()
