@@ -1,0 +1,637 @@
+"""
+Type-3 fuzzy logic system (T3-FLS) of the paper, eqs. (3)-(16), with online learning.
+
+The paper identifies the unknown part ``F(z) + d`` of the chained-form robot (1) with a
+type-3 fuzzy system whose output is linear in the rule consequents, ``f = theta^T beta(x)``
+(14).  This module implements that system, an interval type-2 and a type-1 variant that
+share the code, and a recursive-least-squares estimator of the consequents (the paper gives
+no learning law).  See ERRATA.md section 4 for what is wrong with the print.
+
+Memberships, eqs. (3)-(6)
+-------------------------
+For input ``z_i`` (already divided by its scale and clipped, see :meth:`FuzzySystem.normalize`)
+and the membership ``j`` with centre ``c_j``::
+
+    r_ij = |z_i - c_j| / s     with s = spread_left if z_i <= c_j else spread_right
+    upper grade at level a:  H_up(a) = 1 - r**a        (r < 1), 0 otherwise   (3), (4)
+    lower grade at level a:  H_lo(a) = 1 - r**(1/a)    (r < 1), 0 otherwise   (5), (6)
+
+Both are computed as ``1 - min(r, 1)**e``, which is 0 for r >= 1 and avoids a branch.  For
+``a > 1`` the "upper" grade ``1 - r**a`` is >= the "lower" grade ``1 - r**(1/a)`` as the names
+say.  For ``a < 1`` (the paper's alpha_lower = 0.5) the printed formulas give an "upper" grade
+``1 - r**0.5`` that is *below* the "lower" grade ``1 - r**2``: the roles swap in value.  We keep
+the paper's naming (upper = exponent a, lower = exponent 1/a) because the consequent layout
+(15)-(16) is named after it; only the values swap, nothing else depends on the order.
+
+Rules and firings, eqs. (7)-(10)
+--------------------------------
+Rule ``l`` picks one membership per input (all ``len(centers)**n_inputs`` combinations; with
+Table 2's two centres, ``2**n_inputs``); its firing at a grade exponent ``e`` is the product of
+the inputs' grades.  The rule index table is precomputed once, so a firing set is one
+``take`` and one ``prod`` (no Python loop over rules).
+
+Output, eqs. (11)-(13)
+----------------------
+At each alpha level ``a`` the level value is the Nie-Tan style average of upper and lower
+firings, each with its *own* consequent (the print repeats the symbol theta-bar in both terms
+of (12)-(13); (15)-(16) list separate lower theta and upper theta-bar, ``4 n_rules`` in all)::
+
+    l(a) = sum_l (mu_up^l(a) theta_up[l, a] + mu_lo^l(a) theta_lo[l, a])
+           / sum_l (mu_up^l(a) + mu_lo^l(a))                                  (12), (13)
+
+(12) is the level at alpha_upper (``l_bar``), (13) the level at alpha_lower (``l_under``).
+Eq. (11) as printed pairs each level value with the *other* alpha as its weight::
+
+    f = (alpha_lower * l_bar + alpha_upper * l_under) / (alpha_lower + alpha_upper)    (11)
+
+i.e. the level at alpha_upper = 2 gets weight 0.5 and the level at alpha_lower = 0.5 gets
+weight 2.  We implement exactly that pairing.  (The garbled (19)-(20) pair alpha_upper with
+the level alpha_upper, which contradicts (11); we derive beta from (11) instead.)
+
+Basis, eqs. (14)-(16)
+---------------------
+Since every level value is linear in its consequents, with ``w_a`` the normalized weight of
+level ``a`` and ``D_a = sum_l (mu_up^l(a) + mu_lo^l(a))``::
+
+    beta_up[l, a] = w_a * mu_up^l(a) / D_a,     beta_lo[l, a] = w_a * mu_lo^l(a) / D_a
+
+and ``f = theta @ beta`` holds exactly.  The layout follows (15)-(16): blocks of ``n_rules``
+in the order [lower @ alpha_lower, lower @ alpha_upper, upper @ alpha_lower, upper @
+alpha_upper] (the paper's theta without bar = lower, theta-bar = upper consequent).
+
+Rank (ERRATA 4)
+---------------
+With exponents ``a`` and ``1/a`` and alpha_lower = 1/alpha_upper (Table 2: 0.5 and 2) the two
+levels use the *same two* grade functions, ``1 - r**2`` and ``1 - r**0.5``, with the roles of
+upper and lower swapped, and the same denominator ``D``.  So the 32 basis functions are only
+the 16 distinct functions ``prod(1 - r**2)/D`` and ``prod(1 - r**0.5)/D`` (each appearing twice,
+scaled by the two level weights): the rank is ``2 n_rules = 16`` for 3 inputs, whatever the
+weights.  The rank drops to ``n_rules = 8`` only when upper and lower grades coincide, i.e.
+``a = 1/a = 1`` (alpha_lower = alpha_upper = 1, which is also the case of equal level
+weights that ERRATA describes; equal alphas of 2 keep rank 16).  Alphas that are not
+reciprocal (e.g. 0.3 and 2) give four distinct grade functions and rank ``4 n_rules - 1``
+(31): the betas of each level sum to that level's weight, one linear relation between the
+two levels.
+The estimator below is built to stay well-behaved in the unexcited directions.
+
+Variants
+--------
+* ``it2``: one level ``a = alpha_upper``, upper/lower grades ``1 - r**a`` and ``1 - r**(1/a)``,
+  the same Nie-Tan average; ``2 n_rules`` parameters, layout [lower, upper].
+* ``t1``: triangular grades ``1 - r`` and normalized product firings; ``n_rules`` parameters.
+
+Inputs beyond every support would make all firings zero and (12)-(13) 0/0.  The scaled
+inputs are therefore clipped to ``[min(c) - s_left + m, max(c) + s_right - m]`` (m = clip
+margin); with overlapping supports (checked in the settings) at least one membership per
+input is then > 0, so every denominator is > 0.  The denominators are still guarded.
+"""
+
+from dataclasses import dataclass, replace
+import itertools
+import math
+from typing import Optional
+
+import numpy as np
+
+from t3mpc_ros.core.settings import (fail, require_choice, require_finite, require_positive,
+                                     require_range)
+
+KINDS = ('t3', 'it2', 't1')
+INPUT_NAMES = ('x1', 'x2', 'x3', 'u1', 'u2', 'u3')
+_TINY = 1.0e-300          # denominator guard: a zero denominator means all firings are zero
+_JACOBIAN_STEP = 1.0e-6   # central-difference step, in *scaled* input units
+
+
+def _require_scale_tuple(obj, field: str, value, length: int) -> None:
+    """Fail unless value is () or a tuple of ``length`` finite numbers > 0."""
+    if not isinstance(value, tuple):
+        fail(obj, field, value, 'a tuple (empty for all 1.0)')
+    if value == ():
+        return
+    if len(value) != length:
+        fail(obj, field, value, 'empty or of length {}'.format(length))
+    for v in value:
+        if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                or v <= 0.0):
+            fail(obj, field, value, 'a tuple of finite numbers > 0')
+
+
+@dataclass(frozen=True)
+class FuzzySettings:
+    """
+    Structure of the fuzzy system (defaults: Table 2 of the paper).
+
+    :param n_inputs: number of inputs n (rules: ``len(centers)**n_inputs``), 1..8.
+    :param kind: 't3' (type-3, eqs. 3-16), 'it2' (interval type-2) or 't1' (type-1).
+    :param centers: membership centres, strictly increasing, in scaled input units
+        (Table 2: -1 and +1, i.e. two memberships per input).
+    :param spread_left: left spread s of every membership (Table 2: 2), > 0.
+    :param spread_right: right spread s-bar of every membership (Table 2: 2), > 0.
+        Consecutive supports must overlap: ``c[j+1] - c[j] < spread_left + spread_right``.
+    :param alpha_lower: lower alpha level (Table 2: 0.5), > 0 and <= alpha_upper.
+    :param alpha_upper: upper alpha level (Table 2: 2), > 0.
+    :param input_scale: per-input divisor applied before the memberships (physical units
+        per scaled unit); () means all 1.0; otherwise n_inputs numbers > 0.
+    :param clip_margin: scaled inputs are clipped to
+        ``[min(c) - spread_left + m, max(c) + spread_right - m]`` so that at least one
+        membership is > 0; in (0, min(spread_left, spread_right)).
+    """
+
+    n_inputs: int = 3
+    kind: str = 't3'
+    centers: tuple = (-1.0, 1.0)
+    spread_left: float = 2.0
+    spread_right: float = 2.0
+    alpha_lower: float = 0.5
+    alpha_upper: float = 2.0
+    input_scale: tuple = ()
+    clip_margin: float = 0.05
+
+    def __post_init__(self):
+        """Validate every field once."""
+        if isinstance(self.n_inputs, bool) or not isinstance(self.n_inputs, int):
+            fail(self, 'n_inputs', self.n_inputs, 'an integer in [1, 8]')
+        require_range(self, 'n_inputs', self.n_inputs, 1, 8)
+        require_choice(self, 'kind', self.kind, KINDS)
+        require_positive(self, 'spread_left', self.spread_left)
+        require_positive(self, 'spread_right', self.spread_right)
+        if not isinstance(self.centers, tuple) or len(self.centers) < 1:
+            fail(self, 'centers', self.centers, 'a non-empty tuple of numbers')
+        for c in self.centers:
+            require_finite(self, 'centers', c)
+        for a, b in zip(self.centers[:-1], self.centers[1:]):
+            if not b > a:
+                fail(self, 'centers', self.centers, 'strictly increasing')
+            if b - a >= self.spread_left + self.spread_right:
+                fail(self, 'centers', self.centers,
+                     'spaced by less than spread_left + spread_right = {} (overlapping '
+                     'supports, so that some membership is > 0 everywhere)'.format(
+                         self.spread_left + self.spread_right))
+        require_positive(self, 'alpha_lower', self.alpha_lower)
+        require_positive(self, 'alpha_upper', self.alpha_upper)
+        if self.alpha_lower > self.alpha_upper:
+            fail(self, 'alpha_lower', self.alpha_lower,
+                 '<= alpha_upper = {}'.format(self.alpha_upper))
+        _require_scale_tuple(self, 'input_scale', self.input_scale, self.n_inputs)
+        require_range(self, 'clip_margin', self.clip_margin, 0.0,
+                      min(self.spread_left, self.spread_right), low_open=True, high_open=True)
+
+
+def membership_grades(z, centers, spread_left: float, spread_right: float,
+                      exponent: float) -> np.ndarray:
+    """
+    Grades ``1 - r**exponent`` (0 outside the support) of eqs. (3)-(6).
+
+    :param z: scaled inputs, shape (..., n).
+    :param centers: membership centres, shape (m,).
+    :param spread_left: spread used when ``z <= c``.
+    :param spread_right: spread used when ``z > c``.
+    :param exponent: a (upper grade) or 1/a (lower grade); 1 gives the type-1 triangle.
+    :returns: grades in [0, 1], shape (..., n, m).
+    """
+    z = np.asarray(z, dtype=float)[..., None]
+    c = np.asarray(centers, dtype=float)
+    r = np.abs(z - c) / np.where(z <= c, spread_left, spread_right)
+    # min(r, 1)**e is 1 at and beyond the support edge, so the grade is exactly 0 there.
+    return 1.0 - np.minimum(r, 1.0) ** exponent
+
+
+class FuzzySystem:
+    """
+    Fuzzy system with output linear in its consequents: ``f(x) = theta @ basis(x)``.
+
+    :param settings: the structure (see :class:`FuzzySettings`).
+    """
+
+    def __init__(self, settings: FuzzySettings):
+        self.settings = settings
+        n = settings.n_inputs
+        m = len(settings.centers)
+        self._centers = np.asarray(settings.centers, dtype=float)
+        self._scale = (np.ones(n) if settings.input_scale == ()
+                       else np.asarray(settings.input_scale, dtype=float))
+        self._low = (min(settings.centers) - settings.spread_left + settings.clip_margin)
+        self._high = (max(settings.centers) + settings.spread_right - settings.clip_margin)
+        # Rule table: row l lists the membership index of each input (itertools.product
+        # order: the last input varies fastest).  Flattened into indices of the (n, m)
+        # grade array so that all firings are grades.reshape(..., n*m)[..., flat].prod(-1).
+        table = np.array(list(itertools.product(range(m), repeat=n)), dtype=np.intp)
+        self.rule_table = table
+        self._flat = (np.arange(n) * m)[None, :] + table
+        self.n_rules = table.shape[0]
+
+        # Levels and parameter blocks.  Each block of n_rules consequents pairs with the
+        # firings at one grade exponent, inside one level; levels are averaged with weights.
+        a_lo, a_up = settings.alpha_lower, settings.alpha_upper
+        if settings.kind == 't3':
+            # Level 0 = alpha_lower (its value is l_under, (13)), level 1 = alpha_upper
+            # (l_bar, (12)).  (11): l_bar is weighted by alpha_lower, l_under by alpha_upper.
+            weights = [a_up, a_lo]
+            # (15)-(16) order: lower@a_lo, lower@a_up, upper@a_lo, upper@a_up.
+            blocks = [(1.0 / a_lo, 0), (1.0 / a_up, 1), (a_lo, 0), (a_up, 1)]
+        elif settings.kind == 'it2':
+            weights = [1.0]
+            blocks = [(1.0 / a_up, 0), (a_up, 0)]       # [lower, upper]
+        else:
+            weights = [1.0]
+            blocks = [(1.0, 0)]
+        exponents = sorted({e for e, _ in blocks})
+        self._exponents = np.asarray(exponents)
+        self._block_exp = np.array([exponents.index(e) for e, _ in blocks], dtype=np.intp)
+        self._block_level = np.array([lv for _, lv in blocks], dtype=np.intp)
+        self.level_weights = np.asarray(weights, dtype=float) / sum(weights)
+        self.n_levels = len(weights)
+        # member[level, block] = 1 if the block belongs to the level: sums blocks per level.
+        self._member = (self._block_level[None, :] == np.arange(self.n_levels)[:, None])
+        self._member = self._member.astype(float)
+        self.n_blocks = len(blocks)
+        self.n_params = self.n_blocks * self.n_rules
+
+    # -- inputs ------------------------------------------------------------------------
+    def normalize(self, x) -> np.ndarray:
+        """
+        Scale and clip the inputs.
+
+        :param x: inputs in physical units, shape (n_inputs,) (or (k, n_inputs)).
+        :returns: ``clip(x / input_scale, low, high)``, same shape; NaN stays NaN.
+        """
+        x = np.asarray(x, dtype=float)
+        if x.shape[-1:] != (self.settings.n_inputs,):
+            raise ValueError('FuzzySystem: expected inputs of shape ({},), got {}'.format(
+                self.settings.n_inputs, x.shape))
+        return np.clip(x / self._scale, self._low, self._high)
+
+    # -- firings -----------------------------------------------------------------------
+    def _firings(self, z: np.ndarray) -> np.ndarray:
+        """Return the firings of every rule at each grade exponent: z (k, n) -> (E, k, R)."""
+        s = self.settings
+        grades = membership_grades(z, self._centers, s.spread_left, s.spread_right,
+                                   self._exponents[:, None, None, None])   # (E, k, n, m)
+        flat = grades.reshape(grades.shape[0], grades.shape[1], -1)
+        return flat[:, :, self._flat].prod(axis=-1)
+
+    def _blocks(self, z: np.ndarray):
+        """Return the firings per parameter block (B, k, R) and level denominators (L, k)."""
+        blocks = self._firings(z)[self._block_exp]
+        return blocks, self._member @ blocks.sum(axis=-1)
+
+    def denominators(self, x) -> np.ndarray:
+        """
+        Return the firing denominators of (12)-(13) per level (before the guard).
+
+        :param x: inputs in physical units, shape (n_inputs,).
+        :returns: shape (n_levels,) (t3: [level alpha_lower, level alpha_upper]).
+        """
+        return self._blocks(self.normalize(x).reshape(1, -1))[1][:, 0]
+
+    # -- basis and output --------------------------------------------------------------
+    def _basis_scaled(self, z: np.ndarray) -> np.ndarray:
+        """Basis for scaled, clipped inputs z of shape (k, n): (k, n_params)."""
+        blocks, den = self._blocks(z)
+        coef = self.level_weights[:, None] / np.maximum(den, _TINY)      # (L, k): w_a / D_a
+        blocks = blocks * coef[self._block_level][:, :, None]            # (B, k, R)
+        return blocks.transpose(1, 0, 2).reshape(z.shape[0], self.n_params)
+
+    def basis(self, x) -> np.ndarray:
+        """
+        Regressor beta(x) with ``f(x) = theta @ beta(x)`` (14), layout of (15).
+
+        :param x: inputs in physical units, shape (n_inputs,).
+        :returns: shape (n_params,), entries in [0, 1] summing to 1 (NaN if x has NaN).
+        """
+        return self._basis_scaled(self.normalize(x).reshape(1, -1))[0]
+
+    def output(self, x, theta) -> float:
+        """
+        Output f computed directly from (11)-(13) (level values, then their weighted mean).
+
+        :param x: inputs in physical units, shape (n_inputs,).
+        :param theta: consequents, shape (n_params,), layout of (16).
+        :returns: f (same units as theta).
+        """
+        theta = np.asarray(theta, dtype=float).reshape(self.n_blocks, self.n_rules)
+        blocks = self._firings(self.normalize(x).reshape(1, -1))[self._block_exp][:, 0]  # (B, R)
+        # Numerators of (12)-(13): sum_l mu_up theta_up + mu_lo theta_lo, per level.
+        numerators = self._member @ np.sum(blocks * theta, axis=1)
+        denominators = self._member @ blocks.sum(axis=1)
+        levels = numerators / np.maximum(denominators, _TINY)      # l_under, l_bar (t3)
+        # (11): sum of weight * level value / sum of weights (weights pre-normalized).
+        return float(self.level_weights @ levels)
+
+    def basis_jacobian(self, x) -> np.ndarray:
+        """
+        Jacobian d beta / d x by central finite differences.
+
+        The step is 1e-6 in scaled units (1e-6 * input_scale_i in physical units): the
+        truncation error is O(h^2) and the round-off O(1e-16 / h) = O(1e-10).  The clipping is
+        differentiated too (zero columns where x is clipped).  At a membership centre the
+        lower grade 1 - sqrt(r) has a cusp; there the difference is the mean of both slopes.
+
+        :param x: inputs in physical units, shape (n_inputs,).
+        :returns: shape (n_params, n_inputs).
+        """
+        x = np.asarray(x, dtype=float)
+        n = self.settings.n_inputs
+        if x.shape != (n,):
+            raise ValueError('FuzzySystem: expected inputs of shape ({},), got {}'.format(
+                n, x.shape))
+        h = _JACOBIAN_STEP * self._scale
+        steps = np.diag(h)
+        both = np.concatenate([x + steps, x - steps])              # (2n, n)
+        beta = self._basis_scaled(self.normalize(both))            # (2n, P)
+        return ((beta[:n] - beta[n:]) / (2.0 * h[:, None])).T
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """
+    Recursive least squares on the fuzzy consequents.
+
+    :param forgetting: forgetting factor lambda, in [0.5, 1] (the cheap covariance bound
+        used here needs lambda >= 0.5; practical values are 0.95-1).
+    :param p0: initial covariance P = p0 I, > 0 and <= p_max.
+    :param p_max: bound on the covariance eigenvalues, > 0.
+    :param output_cap: |fhat| <= output_cap (targets are clipped to it for learning), > 0.
+    :param theta_cap: |theta_i| <= theta_cap, > 0.
+    :param inputs: FLS inputs, distinct names among x1 x2 x3 (state at the sample) and
+        u1 u2 u3 (input applied over the previous sample).
+    :param input_scale: per-input divisors (as FuzzySettings.input_scale), used when the
+        FuzzySettings has none; () or one number > 0 per input.
+    """
+
+    forgetting: float = 0.995
+    p0: float = 100.0
+    p_max: float = 1.0e4
+    output_cap: float = 50.0
+    theta_cap: float = 1.0e3
+    inputs: tuple = ('x1', 'x2', 'x3')
+    input_scale: tuple = ()
+
+    def __post_init__(self):
+        """Validate every field once."""
+        require_range(self, 'forgetting', self.forgetting, 0.5, 1.0)
+        require_positive(self, 'p_max', self.p_max)
+        require_positive(self, 'p0', self.p0)
+        if self.p0 > self.p_max:
+            fail(self, 'p0', self.p0, '<= p_max = {}'.format(self.p_max))
+        require_positive(self, 'output_cap', self.output_cap)
+        require_positive(self, 'theta_cap', self.theta_cap)
+        if (not isinstance(self.inputs, tuple) or len(self.inputs) == 0
+                or any(name not in INPUT_NAMES for name in self.inputs)
+                or len(set(self.inputs)) != len(self.inputs)):
+            fail(self, 'inputs', self.inputs,
+                 'a non-empty tuple of distinct names among {}'.format(', '.join(INPUT_NAMES)))
+        _require_scale_tuple(self, 'input_scale', self.input_scale, len(self.inputs))
+
+
+@dataclass(frozen=True)
+class EstimatorStep:
+    """
+    Result of one :meth:`OnlineEstimator.update`.
+
+    :param accepted: False if the features or the target were non-finite (theta untouched).
+    :param target: the target as given.
+    :param prediction: fhat before the update (capped; 0.0 for non-finite features).
+    :param error: target - prediction (nan if not accepted).
+    :param status: 'updated', 'target_clipped' (|target| > output_cap: learned on the
+        clipped value), 'covariance_reset' (P lost finiteness/positivity and was reset to
+        p0 I) or 'rejected_nonfinite'.
+    """
+
+    accepted: bool
+    target: float
+    prediction: float
+    error: float
+    status: str
+
+
+class OnlineEstimator:
+    """
+    Online identification of ``F + d`` by RLS on the consequents of a fuzzy system.
+
+    Learning law (the paper gives none).  f is linear in theta, so recursive least squares
+    with exponential forgetting minimizes sum_k lambda^(N-k) (y_k - theta^T b_k)^2::
+
+        e = y - theta^T b,  K = P b / (lambda + b^T P b),  theta += K e
+        P' = (P - K b^T P) / lambda
+
+    Covariance bound.  In directions the data never excite (half of them for the t3 basis,
+    whose rank is 16 of 32, and all but one for a constant input), P' grows by 1/lambda each
+    step without limit.  Clipping eigenvalues needs an eigendecomposition (about 75 us for
+    32 x 32 here, as much as the whole step budget), and trace rescaling bounds the mean
+    eigenvalue only.  We use the -delta P^2 term of Salgado, Goodwin and Middleton's EFRA
+    (exponential forgetting and resetting, 1988)::
+
+        P = P' - delta P'^2,   delta = lambda (1 - lambda) / p_max
+
+    P' and P share eigenvectors; an eigenvalue q of P' becomes h(q) = q - delta q^2.  h is
+    increasing on [0, 1/(2 delta)], and the measurement update never increases eigenvalues,
+    so if lambda_max(P) <= p_max then lambda_max(P') <= p_max / lambda <= 1/(2 delta) (this is
+    where lambda >= 1/2 is needed) and lambda_max(P_next) <= h(p_max / lambda) = p_max
+    exactly.  Also h(q) >= q/2 > 0, so P stays positive definite.  In excited directions
+    (q << p_max) the term changes q by the relative amount delta q ~ 5e-7 q: negligible.
+    Cost: one 32 x 32 matrix product.  P is then symmetrized, (P + P^T) / 2.  If P ever
+    loses finiteness or a positive diagonal (round-off), it is reset to p0 I and the step
+    reports 'covariance_reset'.
+
+    :param fuzzy: structure of the fuzzy system (None: Table 2 defaults); its n_inputs must
+        equal ``len(settings.inputs)``.
+    :param settings: estimator settings (None: defaults).
+    """
+
+    def __init__(self, fuzzy: Optional[FuzzySettings] = None,
+                 settings: Optional[EstimatorSettings] = None):
+        fuzzy = FuzzySettings() if fuzzy is None else fuzzy
+        settings = EstimatorSettings() if settings is None else settings
+        if fuzzy.n_inputs != len(settings.inputs):
+            fail(settings, 'inputs', settings.inputs,
+                 'of length FuzzySettings.n_inputs = {}'.format(fuzzy.n_inputs))
+        if fuzzy.input_scale == () and settings.input_scale != ():
+            fuzzy = replace(fuzzy, input_scale=settings.input_scale)
+        self.settings = settings
+        self.system = FuzzySystem(fuzzy)
+        # Feature picking: index into concatenate([x (3), u_prev padded to 3]).
+        self._pick = np.array([INPUT_NAMES.index(name) for name in settings.inputs],
+                              dtype=np.intp)
+        self._needs_u = max(0, int(self._pick.max()) - 2)   # how many u entries are needed
+        self._delta = settings.forgetting * (1.0 - settings.forgetting) / settings.p_max
+        self.reset()
+
+    # -- state -------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Set theta = 0, P = p0 I and the update/rejection counters to 0."""
+        n = self.system.n_params
+        self._theta = np.zeros(n)
+        self._p = self.settings.p0 * np.eye(n)
+        self.n_updates = 0
+        self.n_rejected = 0
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Copy of the consequents, shape (n_params,)."""
+        return self._theta.copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Copy of the RLS covariance P, shape (n_params, n_params)."""
+        return self._p.copy()
+
+    # -- features ----------------------------------------------------------------------
+    def features(self, x, u_prev) -> np.ndarray:
+        """
+        Pick the FLS inputs named in settings.inputs.
+
+        :param x: state at the sample, shape (3,).
+        :param u_prev: input applied over the previous sample, shape (2,) or (3,); may be
+            None when no u-input is used.
+        :returns: shape (n_inputs,), physical units.
+        :raises ValueError: on wrong shapes, or u_prev too short / None when needed.
+        """
+        x = np.asarray(x, dtype=float)
+        if x.shape != (3,):
+            raise ValueError('OnlineEstimator: x must have shape (3,), got {}'.format(x.shape))
+        if self._needs_u == 0:
+            return x[self._pick]
+        if u_prev is None:
+            raise ValueError('OnlineEstimator: inputs {} need u_prev'.format(
+                self.settings.inputs))
+        u = np.asarray(u_prev, dtype=float)
+        if u.shape not in ((2,), (3,)) or u.shape[0] < self._needs_u:
+            raise ValueError('OnlineEstimator: u_prev must have shape (2,) or (3,) and at '
+                             'least {} entries for inputs {}, got {}'.format(
+                                 self._needs_u, self.settings.inputs, u.shape))
+        return np.concatenate([x, u, np.zeros(3 - u.shape[0])])[self._pick]
+
+    def _cap(self, value: float) -> float:
+        cap = self.settings.output_cap
+        return min(max(value, -cap), cap)
+
+    # -- use ---------------------------------------------------------------------------
+    def predict(self, x, u_prev=None) -> float:
+        """
+        Estimate fhat of F + d at (x, u_prev).
+
+        :param x: state, shape (3,).
+        :param u_prev: previous input, shape (2,) or (3,), or None if unused.
+        :returns: fhat, capped to +-output_cap; 0.0 if the features are non-finite.
+        """
+        z = self.features(x, u_prev)
+        if not np.all(np.isfinite(z)):
+            return 0.0
+        return self._cap(float(self._theta @ self.system.basis(z)))
+
+    def gradient(self, x, u_prev=None) -> np.ndarray:
+        """
+        Gradient of :meth:`predict` with respect to the state x only.
+
+        :param x: state, shape (3,).
+        :param u_prev: previous input, shape (2,) or (3,), or None if unused.
+        :returns: d fhat / d x, shape (3,); zero for states not used as inputs, where the
+            output cap is active, and for non-finite features.
+        """
+        z = self.features(x, u_prev)
+        grad = np.zeros(3)
+        if not np.all(np.isfinite(z)):
+            return grad
+        f = float(self._theta @ self.system.basis(z))
+        if abs(f) >= self.settings.output_cap:
+            return grad
+        g = self._theta @ self.system.basis_jacobian(z)            # d f / d features
+        for k, idx in enumerate(self._pick):
+            if idx < 3:
+                grad[idx] += g[k]
+        return grad
+
+    def update(self, x, u_prev, target: float) -> EstimatorStep:
+        """
+        One RLS step on (features(x, u_prev), target).
+
+        :param x: state at the sample, shape (3,).
+        :param u_prev: previous input, shape (2,) or (3,), or None if unused.
+        :param target: measured F + d (see :func:`identification_target`).
+        :returns: the step result; theta and P are untouched unless accepted.
+        """
+        z = self.features(x, u_prev)
+        target = float(target)
+        if not (np.all(np.isfinite(z)) and math.isfinite(target)):
+            self.n_rejected += 1
+            prediction = self.predict(x, u_prev)
+            return EstimatorStep(False, target, prediction, math.nan, 'rejected_nonfinite')
+        s = self.settings
+        b = self.system.basis(z)
+        raw = float(self._theta @ b)
+        prediction = self._cap(raw)
+        status = 'updated'
+        learn = target
+        if abs(target) > s.output_cap:
+            learn = self._cap(target)
+            status = 'target_clipped'
+        lam = s.forgetting
+        p = self._p
+        pb = p @ b
+        k = pb / (lam + b @ pb)
+        theta = self._theta + k * (learn - raw)
+        np.clip(theta, -s.theta_cap, s.theta_cap, out=theta)
+        p = (p - np.outer(k, pb)) / lam
+        p -= self._delta * (p @ p)
+        # One symmetrization per step: the asymmetry of the two lines above is round-off
+        # only (P is symmetric on entry), and without removing it it accumulates (ERRATA 4).
+        p = 0.5 * (p + p.T)
+        # A non-finite entry P_ij reaches the diagonal through the P^2 term ((P^2)_ii sums
+        # P_ik^2), so checking the diagonal catches any loss of finiteness or positivity.
+        diag = np.diagonal(p)
+        if not (diag.min() > 0.0 and diag.max() < math.inf):
+            p = s.p0 * np.eye(self.system.n_params)
+            status = 'covariance_reset'
+        self._theta = theta
+        self._p = p
+        self.n_updates += 1
+        return EstimatorStep(True, target, prediction, target - prediction, status)
+
+
+def identification_target(x, u, x_next, T: float, model: str = 'chained') -> float:
+    """
+    Measured value of F + d over one sample, the RLS target.
+
+    'chained' (plant x1' = u1, x2' = u2, x3' = F + x2 u1 + d, u = (u1, u2) held over the
+    step): x2 is linear in t during the step, so the integral of x2 u1 over it is exactly
+    u1 T (x2 + x2_next) / 2 and::
+
+        target = (x3_next - x3) / T - u1 (x2 + x2_next) / 2
+
+    'paper' (three-input model x3' = F + d + u3 of (23)-(27), u = (u1, u2, u3))::
+
+        target = (x3_next - x3) / T - u3
+
+    Either way the target is the mean of F + d over the step (exact if F + d is constant).
+
+    :param x: state at the start of the step, shape (3,).
+    :param u: input held over the step, shape (2,) or (3,) ('paper': (3,)).
+    :param x_next: state at the end of the step, shape (3,).
+    :param T: sample time in s, > 0.
+    :param model: 'chained' or 'paper'.
+    :returns: the target (non-finite if the data are).
+    :raises ValueError: for an unknown model, T <= 0 or wrong shapes.
+    """
+    if model not in ('chained', 'paper'):
+        raise ValueError("identification_target: model must be 'chained' or 'paper', "
+                         'got {!r}'.format(model))
+    if not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0.0):
+        raise ValueError('identification_target: T must be finite and > 0, got {!r}'.format(T))
+    x = np.asarray(x, dtype=float)
+    x_next = np.asarray(x_next, dtype=float)
+    u = np.asarray(u, dtype=float)
+    if x.shape != (3,) or x_next.shape != (3,):
+        raise ValueError('identification_target: x and x_next must have shape (3,)')
+    rate = (x_next[2] - x[2]) / T
+    if model == 'chained':
+        if u.shape not in ((2,), (3,)):
+            raise ValueError('identification_target: chained u must have shape (2,) or (3,)')
+        return float(rate - u[0] * 0.5 * (x[1] + x_next[1]))
+    if u.shape != (3,):
+        raise ValueError('identification_target: paper u must have shape (3,)')
+    return float(rate - u[2])
+
+
+__all__ = ('FuzzySettings', 'FuzzySystem', 'EstimatorSettings', 'EstimatorStep',
+           'OnlineEstimator', 'identification_target', 'membership_grades')
