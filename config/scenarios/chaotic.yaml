@@ -33,3 +33,5 @@ mpc:
   nu: 10
   q_weights: [100.0, 100.0, 100.0]
   r_weights: [0.1, 0.1, 0.1]
+rls:
+  forgetting: 0.98   # shorter memory than the 0.995 default: two memberships per input cannot fit F globally, so the estimate tracks it locally

@@ -31,3 +31,5 @@ mpc:
   r_weights: [0.1, 0.1, 0.1]
   u_min: [-2.0, -2.0, -2.0]
   u_max: [2.0, 2.0, 2.0]
+rls:
+  forgetting: 0.98   # shorter memory than the 0.995 default: two memberships per input cannot fit F globally, so the estimate tracks it locally
