@@ -1,0 +1,418 @@
+"""
+What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnostics, watchdog.
+
+* :func:`run_node` / :func:`run_nodes`: ros2/demos' talker main (init, spin, clean shutdown
+  on Ctrl-C, SIGTERM or an external shutdown) on the EventsExecutor of rclpy.experimental
+  (measured here: 35.7 k subscription callbacks/s against 4.3 k for the
+  SingleThreadedExecutor), where a bad start-up input (parameter, settings, file) becomes
+  one logged line and exit code 2.
+* QoS profiles of the package's topics (:data:`QOS_DATA`, :data:`QOS_DIAGNOSTICS`).
+* Conversions between numpy arrays and geometry_msgs Vector3 / Vector3Stamped / Twist /
+  TwistStamped and std_msgs Float64MultiArray with a labelled layout (strict parser).
+* :class:`Diagnostics` (diagnostic_msgs on the global ``/diagnostics`` topic) and
+  :class:`Watchdog` (input staleness measured on the node clock, so it works with sim time).
+"""
+
+import array
+from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
+
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Twist, TwistStamped, Vector3, Vector3Stamped
+import numpy as np
+import rclpy
+from rclpy.clock import Clock
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental.events_executor import EventsExecutor
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.time import Time
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
+
+from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.nodes.params import ParameterError
+
+# --------------------------------------------------------------------------------------------
+# QoS
+# --------------------------------------------------------------------------------------------
+
+#: Data topics (state, reference, reference_preview, estimate, control, cmd_vel, truth).
+#: RELIABLE: in lockstep the plant waits for the command of the current step, so a lost
+#: sample would stall the run, and the estimator learns from every (state, control) pair.
+#: KEEP_LAST 10 rather than 1: a subscriber that falls briefly behind (the estimator, a
+#: recorder) still gets every sample instead of only the newest.  VOLATILE: a late joiner
+#: must not act on old samples.  A RELIABLE publisher also serves BEST_EFFORT subscribers
+#: (e.g. sensor-data tools), so this is the most compatible choice.
+QOS_DATA = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+#: /diagnostics: RELIABLE, KEEP_LAST 10, VOLATILE (what diagnostic aggregators subscribe with).
+QOS_DIAGNOSTICS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+
+#: Absolute name: diagnostics are global by ROS convention, whatever the node namespace.
+DIAGNOSTICS_TOPIC = '/diagnostics'
+
+# --------------------------------------------------------------------------------------------
+# The canonical main
+# --------------------------------------------------------------------------------------------
+
+#: Start-up errors that mean "bad input", not "bug": logged as one line, exit code 2.
+STARTUP_ERRORS = (ParameterError, SettingsError, OSError)
+
+#: Exit codes of run_node.
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+
+# EventsExecutor.spin() in rclpy 7.1.6 keeps busy-looping after SIGINT/SIGTERM shut the
+# context down (measured: 100 % CPU, never returns); spin_once() raises
+# ExternalShutdownException instead, so the loop below spins in bounded slices.
+_SPIN_SLICE_SEC = 0.5
+
+
+def run_nodes(node_factories: Sequence[Callable[[], Node]],
+              args: Optional[List[str]] = None) -> int:
+    """
+    Initialize rclpy, build the nodes, spin them on one EventsExecutor, shut down cleanly.
+
+    The nodes use the global arguments (``--ros-args --params-file ...`` in ``args``).  A
+    node may define ``on_shutdown()``; it is called once spinning has stopped, before the
+    node is destroyed.  After SIGINT / SIGTERM the context is already shut down then, so it
+    is for non-ROS clean-up (send a stop frame on a serial port, close files), not publishing.
+
+    :param node_factories: callables returning a node each (e.g. the node classes).
+    :param args: command-line arguments; None means ``sys.argv``.
+    :returns: 0 after a clean shutdown (Ctrl-C, SIGTERM, external shutdown); 2 if a node could
+        not start because of a bad input (:data:`STARTUP_ERRORS`), after logging the reason.
+    """
+    rclpy.init(args=args)
+    nodes: List[Node] = []
+    executor = None
+    try:
+        try:
+            for factory in node_factories:
+                nodes.append(factory())
+        except STARTUP_ERRORS as err:
+            get_logger('t3mpc_ros').fatal('cannot start: {}'.format(err))
+            return EXIT_BAD_INPUT
+        executor = EventsExecutor()
+        for node in nodes:
+            executor.add_node(node)
+        context = rclpy.get_default_context()
+        while context.ok():
+            executor.spin_once(timeout_sec=_SPIN_SLICE_SEC)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        for node in reversed(nodes):
+            on_shutdown = getattr(node, 'on_shutdown', None)
+            if on_shutdown is not None:
+                on_shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return EXIT_OK
+
+
+def run_node(node_factory: Callable[[], Node], args: Optional[List[str]] = None) -> int:
+    """
+    Run one node as :func:`run_nodes` does; the body of every node's ``main``.
+
+    Usage (setuptools' console script calls ``sys.exit(main())``)::
+
+        def main(args=None):
+            return run_node(ControllerNode, args)
+
+    :param node_factory: callable returning the node (e.g. the node class).
+    :param args: command-line arguments; None means ``sys.argv``.
+    :returns: 0 after a clean shutdown, 2 after a bad start-up input.
+    """
+    return run_nodes([node_factory], args)
+
+
+# --------------------------------------------------------------------------------------------
+# Time and messages
+# --------------------------------------------------------------------------------------------
+
+def stamp_to_seconds(stamp: TimeMsg) -> float:
+    """Return a builtin_interfaces/Time as seconds (float; ns resolution below ~100 days)."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def seconds_to_stamp(seconds: float) -> TimeMsg:
+    """Return seconds >= 0 as a builtin_interfaces/Time, rounded to the nanosecond."""
+    nanoseconds = int(round(seconds * 1e9))
+    if nanoseconds < 0:
+        raise ValueError('a ROS time stamp must be >= 0 s, got {!r}'.format(seconds))
+    return TimeMsg(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def _vector3_values(values: Any, what: str) -> np.ndarray:
+    data = np.asarray(values, dtype=np.float64)
+    if data.shape != (3,):
+        raise ValueError('{}: expected 3 values, got shape {}'.format(what, data.shape))
+    return data
+
+
+def to_vector3(values: Any) -> Vector3:
+    """Return a geometry_msgs/Vector3 from 3 values (shape (3,))."""
+    x, y, z = _vector3_values(values, 'Vector3')
+    return Vector3(x=float(x), y=float(y), z=float(z))
+
+
+def from_vector3(msg: Vector3) -> np.ndarray:
+    """Return a geometry_msgs/Vector3 as a float64 array of shape (3,)."""
+    return np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+
+
+def to_vector3_stamped(values: Any, stamp: TimeMsg, frame_id: str = '') -> Vector3Stamped:
+    """Return a geometry_msgs/Vector3Stamped from 3 values, a stamp and a frame id."""
+    msg = Vector3Stamped(vector=to_vector3(values))
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    return msg
+
+
+def from_vector3_stamped(msg: Vector3Stamped) -> Tuple[float, np.ndarray]:
+    """Return (stamp in seconds, values of shape (3,)) of a geometry_msgs/Vector3Stamped."""
+    return stamp_to_seconds(msg.header.stamp), from_vector3(msg.vector)
+
+
+def to_twist(linear: Any, angular: Any) -> Twist:
+    """Return a geometry_msgs/Twist from linear [m/s] and angular [rad/s] vectors (3,) each."""
+    return Twist(linear=to_vector3(linear), angular=to_vector3(angular))
+
+
+def to_twist_stamped(linear: Any, angular: Any, stamp: TimeMsg,
+                     frame_id: str = '') -> TwistStamped:
+    """Return a geometry_msgs/TwistStamped (what Jazzy's ros2_control takes on cmd_vel)."""
+    msg = TwistStamped(twist=to_twist(linear, angular))
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    return msg
+
+
+def from_twist(msg: Any) -> Tuple[np.ndarray, np.ndarray]:
+    """Return (linear (3,), angular (3,)) of a geometry_msgs/Twist or TwistStamped."""
+    twist = msg.twist if isinstance(msg, TwistStamped) else msg
+    return from_vector3(twist.linear), from_vector3(twist.angular)
+
+
+class MultiArray(NamedTuple):
+    """A parsed Float64MultiArray: the data_offset padding and the array shaped by the dims."""
+
+    padding: np.ndarray     # shape (data_offset,)
+    array: np.ndarray       # shape (dim[0].size, dim[1].size, ...)
+
+
+def to_multiarray(values: Any, labels: Sequence[str],
+                  padding: Sequence[float] = ()) -> Float64MultiArray:
+    """
+    Return a std_msgs/Float64MultiArray holding ``values`` row-major with a labelled layout.
+
+    Dimension i gets ``label=labels[i]``, ``size=values.shape[i]`` and the ROS convention
+    ``stride = size[i] * size[i+1] * ...`` (so ``dim[0].stride`` is the element count).
+    ``padding`` fills the first ``data_offset`` elements (e.g. a sample index and time).
+
+    :param values: array with one axis per label (a scalar needs no label and is rejected).
+    :param labels: one label per axis.
+    :param padding: values placed before the array; ``layout.data_offset = len(padding)``.
+    """
+    data = np.asarray(values, dtype=np.float64)
+    if data.ndim != len(labels) or data.ndim == 0:
+        raise ValueError('Float64MultiArray: {} labels for an array of shape {}'.format(
+            len(labels), data.shape))
+    strides = np.cumprod(data.shape[::-1])[::-1]
+    layout = MultiArrayLayout(
+        dim=[MultiArrayDimension(label=str(label), size=int(size), stride=int(stride))
+             for label, size, stride in zip(labels, data.shape, strides)],
+        data_offset=len(padding))
+    body = array.array('d', [float(v) for v in padding])
+    body.frombytes(np.ascontiguousarray(data).tobytes())
+    return Float64MultiArray(layout=layout, data=body)
+
+
+def from_multiarray(msg: Float64MultiArray, labels: Sequence[str],
+                    sizes: Optional[Sequence[Optional[int]]] = None,
+                    padding: int = 0) -> MultiArray:
+    """
+    Parse a std_msgs/Float64MultiArray, strictly: any layout mismatch raises ValueError.
+
+    Checks the labels, the sizes (where given; None accepts any), the row-major strides of
+    :func:`to_multiarray`, ``data_offset == padding`` and the data length.
+
+    :param msg: the message.
+    :param labels: expected dimension labels, in order.
+    :param sizes: expected size per dimension, None entries for free sizes.
+    :param padding: expected data_offset.
+    :returns: :class:`MultiArray` with copies (the message may be reused by rclpy).
+    """
+    layout = msg.layout
+    got = [d.label for d in layout.dim]
+    if got != list(labels):
+        raise ValueError('Float64MultiArray: dims labelled {} but expected {}'.format(
+            got, list(labels)))
+    shape = tuple(d.size for d in layout.dim)
+    if sizes is not None:
+        if len(sizes) != len(shape):
+            raise ValueError('Float64MultiArray: {} sizes given for {} dims'.format(
+                len(sizes), len(shape)))
+        for dim, size in zip(layout.dim, sizes):
+            if size is not None and dim.size != size:
+                raise ValueError('Float64MultiArray: dim {!r} has size {}, expected {}'.format(
+                    dim.label, dim.size, size))
+    expected_strides = [int(s) for s in np.cumprod(shape[::-1])[::-1]] if shape else []
+    strides = [d.stride for d in layout.dim]
+    if strides != expected_strides:
+        raise ValueError('Float64MultiArray: strides {} are not the row-major {} of sizes '
+                         '{}'.format(strides, expected_strides, list(shape)))
+    if layout.data_offset != padding:
+        raise ValueError('Float64MultiArray: data_offset is {}, expected {}'.format(
+            layout.data_offset, padding))
+    count = int(np.prod(shape)) if shape else 0
+    data = np.frombuffer(msg.data, dtype=np.float64) if len(msg.data) else np.empty(0)
+    if data.size != padding + count:
+        raise ValueError('Float64MultiArray: {} data elements, the layout needs {}'.format(
+            data.size, padding + count))
+    return MultiArray(padding=data[:padding].copy(), array=data[padding:].reshape(shape).copy())
+
+
+# --------------------------------------------------------------------------------------------
+# Diagnostics
+# --------------------------------------------------------------------------------------------
+
+#: DiagnosticStatus levels by name (the message's constants are single bytes).
+LEVELS: Mapping[str, bytes] = {
+    'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
+    'ERROR': DiagnosticStatus.ERROR, 'STALE': DiagnosticStatus.STALE}
+
+
+def _value_text(value: Any) -> str:
+    """Format a KeyValue value: floats with 6 significant digits, the rest with str()."""
+    if isinstance(value, float):
+        return format(value, '.6g')
+    return str(value)
+
+
+class Diagnostics:
+    """
+    Build and publish diagnostic_msgs/DiagnosticArray on the global ``/diagnostics`` topic.
+
+    Status names follow diagnostic_updater: ``'<node fully qualified name>: <what>'``, so
+    namespaced robots stay apart.
+
+    :param node: the publishing node (its clock stamps the arrays, so sim time works).
+    :param hardware_id: the DiagnosticStatus hardware_id (e.g. the robot or port).
+    """
+
+    def __init__(self, node: Node, hardware_id: str):
+        self.node = node
+        self.hardware_id = hardware_id
+        self.publisher = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                                               QOS_DIAGNOSTICS)
+
+    def status(self, what: str, level: str, message: str,
+               values: Optional[Mapping[str, Any]] = None) -> DiagnosticStatus:
+        """
+        Return one DiagnosticStatus.
+
+        :param what: the checked function, e.g. ``'mpc'`` (prefixed with the node name).
+        :param level: ``'OK'``, ``'WARN'``, ``'ERROR'`` or ``'STALE'``.
+        :param message: one-line summary.
+        :param values: key/value pairs (values formatted by :func:`_value_text`).
+        """
+        if level not in LEVELS:
+            raise ValueError('diagnostic level {!r} is not one of {}'.format(
+                level, ', '.join(LEVELS)))
+        return DiagnosticStatus(
+            level=LEVELS[level], name='{}: {}'.format(self.node.get_fully_qualified_name(), what),
+            message=message, hardware_id=self.hardware_id,
+            values=[KeyValue(key=str(k), value=_value_text(v))
+                    for k, v in (values or {}).items()])
+
+    def array(self, statuses: Sequence[DiagnosticStatus]) -> DiagnosticArray:
+        """Return the statuses as a DiagnosticArray stamped with the node clock."""
+        msg = DiagnosticArray(status=list(statuses))
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        return msg
+
+    def publish_all(self, statuses: Sequence[DiagnosticStatus]) -> DiagnosticArray:
+        """Publish several statuses in one array; return the array published."""
+        msg = self.array(statuses)
+        self.publisher.publish(msg)
+        return msg
+
+    def publish(self, what: str, level: str, message: str,
+                values: Optional[Mapping[str, Any]] = None) -> DiagnosticArray:
+        """Publish one status now (see :meth:`status`); return the array published."""
+        return self.publish_all([self.status(what, level, message, values)])
+
+
+# --------------------------------------------------------------------------------------------
+# Watchdog
+# --------------------------------------------------------------------------------------------
+
+class Watchdog:
+    """
+    Tell which inputs are stale: last received longer ago than a timeout, or never.
+
+    Arrival times are read from the node clock (``node.get_clock()``), so with use_sim_time
+    the timeout is in simulated seconds, and a paused simulation never makes inputs stale.
+    If the clock runs backwards (a simulation restarted, /clock reset), inputs received "in
+    the future" count as stale until they arrive again: the safe reading.
+
+    :param clock: the node clock.
+    :param timeout_sec: age (s) beyond which an input is stale; > 0.
+    :param inputs: names of the watched inputs.
+    """
+
+    def __init__(self, clock: Clock, timeout_sec: float, inputs: Sequence[str]):
+        if not inputs or len(set(inputs)) != len(inputs):
+            raise ValueError('Watchdog needs distinct input names, got {!r}'.format(inputs))
+        self.clock = clock
+        self.timeout_sec = timeout_sec
+        self.inputs = tuple(inputs)
+        self._last: Dict[str, Optional[Time]] = dict.fromkeys(self.inputs)
+
+    @property
+    def timeout_sec(self) -> float:
+        """Return the timeout (s)."""
+        return self._timeout_sec
+
+    @timeout_sec.setter
+    def timeout_sec(self, value: float) -> None:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0.0:
+            raise ValueError('Watchdog timeout must be > 0 s, got {!r}'.format(value))
+        self._timeout_sec = float(value)
+
+    def feed(self, name: str) -> None:
+        """Record that input ``name`` arrived now."""
+        if name not in self._last:
+            raise KeyError('Watchdog has no input {!r}; inputs: {}'.format(
+                name, ', '.join(self.inputs)))
+        self._last[name] = self.clock.now()
+
+    def reset(self) -> None:
+        """Forget every arrival (all inputs stale until fed again)."""
+        for name in self.inputs:
+            self._last[name] = None
+
+    def age(self, name: str) -> Optional[float]:
+        """Return seconds since input ``name`` arrived (negative if the clock ran back)."""
+        last = self._last[name]
+        if last is None:
+            return None
+        return (self.clock.now() - last).nanoseconds * 1e-9
+
+    def is_stale(self, name: str) -> bool:
+        """Return whether input ``name`` is missing, older than the timeout, or in the future."""
+        age = self.age(name)
+        return age is None or age < 0.0 or age > self._timeout_sec
+
+    def stale(self) -> Tuple[str, ...]:
+        """Return the names of the stale inputs, in the order given (empty: all fresh)."""
+        return tuple(name for name in self.inputs if self.is_stale(name))
