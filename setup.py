@@ -11,6 +11,11 @@ version = '0.1.0'  # keep equal to package.xml and t3mpc_ros/__init__.py (a test
 # name -> module:function; installed to lib/t3mpc_ros/ (setup.cfg), where `ros2 run` looks.
 executables = {
     'simulate': 't3mpc_ros.simulate:main',
+    'bringup': 't3mpc_ros.bringup:main',
+    'reference': 't3mpc_ros.nodes.reference:main',
+    'estimator': 't3mpc_ros.nodes.estimator:main',
+    'controller': 't3mpc_ros.nodes.controller:main',
+    'plant': 't3mpc_ros.nodes.plant:main',
 }
 
 setup(

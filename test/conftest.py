@@ -13,7 +13,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(ROOT / 'config' / 'fastdds_loopback.xml')
 os.environ['RMW_IMPLEMENTATION'] = 'rmw_fastrtps_cpp'
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# Not LOCALHOST: with it, rmw_fastrtps (Jazzy) adds a 0.0.0.0 discovery locator after
+# loading the profile, which binds sockets on every interface (measured with /proc).
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
 # Distinct per test run (pid based), within the range Fast DDS accepts (0..232).
 os.environ['ROS_DOMAIN_ID'] = str(101 + os.getpid() % 100)
 os.environ['MPLBACKEND'] = 'Agg'

@@ -64,7 +64,8 @@ def environment() -> dict:
         [str(ROOT)] + ([env['PYTHONPATH']] if env.get('PYTHONPATH') else []))
     env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(ROOT / 'config' / 'fastdds_loopback.xml')
     env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    # Not LOCALHOST: rmw_fastrtps then adds a 0.0.0.0 locator that binds every interface.
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
     # A domain of its own per invocation, so that parallel runs never see each other.
     env.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
     env.setdefault('MPLBACKEND', 'Agg')

@@ -458,6 +458,24 @@ class OnlineEstimator:
         self.reset()
 
     # -- state -------------------------------------------------------------------------
+    def with_settings(self, settings: EstimatorSettings) -> 'OnlineEstimator':
+        """
+        Return an estimator with new learning settings that keeps what this one has learnt.
+
+        theta, P (clipped to the new p_max) and the counters carry over; the inputs must not
+        change, since theta belongs to the rule base they define.  Used by the estimator
+        node to apply a parameter change at a sample boundary without forgetting.
+        """
+        if tuple(settings.inputs) != tuple(self.settings.inputs):
+            fail(settings, 'inputs', settings.inputs,
+                 'unchanged at run time ({})'.format(self.settings.inputs))
+        other = OnlineEstimator(self.system.settings, settings)
+        other._theta = np.clip(self._theta, -settings.theta_cap, settings.theta_cap)
+        scale = max(1.0, float(np.max(np.abs(np.linalg.eigvalsh(self._p)))) / settings.p_max)
+        other._p = self._p / scale
+        other.n_updates, other.n_rejected = self.n_updates, self.n_rejected
+        return other
+
     def reset(self) -> None:
         """Set theta = 0, P = p0 I and the update/rejection counters to 0."""
         n = self.system.n_params

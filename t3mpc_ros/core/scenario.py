@@ -178,7 +178,7 @@ def make_controller(scenario: Scenario):
 
 def horizon(scenario: Scenario) -> int:
     """Return the reference preview length the controller needs."""
-    return scenario.mpc.ny if scenario.model == 'paper' else scenario.robot_mpc.N
+    return scenario.mpc.ny if scenario.model == 'paper' else scenario.robot_mpc.horizon
 
 
 def target_model(plant_model: str) -> str:

@@ -14,6 +14,7 @@ What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnost
 """
 
 import array
+import signal
 from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 from builtin_interfaces.msg import Time as TimeMsg
@@ -27,6 +28,7 @@ from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
@@ -70,7 +72,35 @@ EXIT_BAD_INPUT = 2
 # EventsExecutor.spin() in rclpy 7.1.6 keeps busy-looping after SIGINT/SIGTERM shut the
 # context down (measured: 100 % CPU, never returns); spin_once() raises
 # ExternalShutdownException instead, so the loop below spins in bounded slices.
-_SPIN_SLICE_SEC = 0.5
+_SPIN_SLICE_SEC = 0.1
+
+
+class _StopFlag:
+    """
+    SIGINT / SIGTERM handler that only records the request.
+
+    rclpy's default handling re-raises KeyboardInterrupt at whatever Python line is running,
+    which inside a callback was logged as a FATAL "exception in callback" with a traceback
+    (seen at every bringup shutdown).  Recording the signal and leaving the spin loop between
+    callbacks shuts every node down without that noise.
+    """
+
+    def __init__(self):
+        self.signal = None
+        self._old = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._record)
+        return self
+
+    def _record(self, signum, frame):
+        self.signal = signum
+
+    def __exit__(self, *exc):
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        return False
 
 
 def run_nodes(node_factories: Sequence[Callable[[], Node]],
@@ -80,17 +110,19 @@ def run_nodes(node_factories: Sequence[Callable[[], Node]],
 
     The nodes use the global arguments (``--ros-args --params-file ...`` in ``args``).  A
     node may define ``on_shutdown()``; it is called once spinning has stopped, before the
-    node is destroyed.  After SIGINT / SIGTERM the context is already shut down then, so it
-    is for non-ROS clean-up (send a stop frame on a serial port, close files), not publishing.
+    node is destroyed.  SIGINT / SIGTERM only end the spin loop (see :class:`_StopFlag`), so
+    the context is still valid then and ``on_shutdown`` may publish a last message or send a
+    stop frame on a serial port; after an external shutdown it is not.
 
     :param node_factories: callables returning a node each (e.g. the node classes).
     :param args: command-line arguments; None means ``sys.argv``.
     :returns: 0 after a clean shutdown (Ctrl-C, SIGTERM, external shutdown); 2 if a node could
         not start because of a bad input (:data:`STARTUP_ERRORS`), after logging the reason.
     """
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     nodes: List[Node] = []
     executor = None
+    stop = _StopFlag().__enter__()
     try:
         try:
             for factory in node_factories:
@@ -102,7 +134,7 @@ def run_nodes(node_factories: Sequence[Callable[[], Node]],
         for node in nodes:
             executor.add_node(node)
         context = rclpy.get_default_context()
-        while context.ok():
+        while context.ok() and stop.signal is None:
             executor.spin_once(timeout_sec=_SPIN_SLICE_SEC)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -115,6 +147,7 @@ def run_nodes(node_factories: Sequence[Callable[[], Node]],
                 on_shutdown()
             node.destroy_node()
         rclpy.try_shutdown()
+        stop.__exit__()
     return EXIT_OK
 
 

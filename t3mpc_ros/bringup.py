@@ -1,0 +1,408 @@
+"""
+``bringup``: start the t3mpc_ros graph without ROS launch, and report the run.
+
+Usage::
+
+    bringup [--scenario NAME|FILE] [--duration S] [--namespace NS] [--robots N]
+            [--realtime] [--single-process] [--out DIR] [--keep-params]
+
+For each robot it starts ``reference``, ``estimator``, ``controller`` and ``plant`` as
+separate processes (``python -m t3mpc_ros.nodes.NAME --ros-args -r __ns:=NS --params-file
+FILE``), each with a parameter file generated from the scenario (kept under
+``DIR/params``), plus a monitor node in this process that records the chained state,
+reference, command, estimate and true F + d of every sample.  When the run ends it prints
+the same RMSE table as ``simulate`` and writes ``DIR/result.json``.
+
+Lockstep (the default): the plant owns ``/clock`` and advances one sample per command, the
+other nodes use sim time; the run is deterministic and faster than real time, and its
+numbers equal the offline ``simulate`` run of the same scenario.  Lockstep drives one
+robot; ``--robots N`` (N > 1, namespaces ``/robot1`` ... or ``NS1`` ...) needs
+``--realtime``, where every node runs on its own 50 Hz timer.
+
+SIGINT / SIGTERM are forwarded to every child, which shuts down cleanly; children also get
+SIGTERM if bringup itself dies (PR_SET_PDEATHSIG), so nothing is left behind.  If a child
+exits on its own, bringup stops the others, names the node and exits 1.  Exit 2: bad
+arguments or scenario.  ``--single-process`` runs every node in this process on one
+EventsExecutor instead (fastest; no process isolation).
+"""
+
+import argparse
+import ctypes
+import json
+import math
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from t3mpc_ros.core.scenario import metrics, Scenario, scenario_from_mapping, Trace
+from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.nodes.scenario_params import node_parameters
+from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, format_table, InputError,
+                                load_scenario_mapping)
+import yaml
+
+NODES = ('reference', 'estimator', 'controller', 'plant')
+WAITED_SUBSCRIBERS = ('estimator', 'controller', 'bringup_monitor')
+# Topics whose publishers the monitor must have discovered before the plant starts.
+MONITORED = ('reference', 'estimate', 'control')
+STOP_GRACE = 5.0          # [s] after SIGINT before SIGTERM, and again before SIGKILL
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent():
+    """In the child: get SIGTERM when bringup dies, whatever the way (no orphans)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+def namespaces(namespace: str, robots: int) -> List[str]:
+    """Namespaces of the robots: '' or NS for one, NS1..NSn (default /robot1..) for more."""
+    base = namespace.rstrip('/')
+    if base and not base.startswith('/'):
+        base = '/' + base
+    if robots == 1:
+        return [base]
+    return ['{}{}'.format(base or '/robot', i + 1) for i in range(robots)]
+
+
+def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path) -> Dict[str, Path]:
+    """Write one parameter file per node for robot namespace ns; return node -> path."""
+    directory.mkdir(parents=True, exist_ok=True)
+    params = node_parameters(scenario)
+    params['plant']['lockstep'] = lockstep
+    # Lockstep: hold sample 0 until the estimator, the controller and bringup's monitor
+    # subscribe to state, so that nobody misses the first samples.
+    params['plant']['wait_subscribers'] = len(WAITED_SUBSCRIBERS) if lockstep else 0
+    if not lockstep:
+        params['plant']['duration'] = 0.0       # real time: bringup stops the run
+    params['reference']['patrol_id'] = ns or '/'
+    files = {}
+    tag = ns.strip('/').replace('/', '_') or 'root'
+    for node in NODES:
+        values = dict(params[node])
+        if node != 'plant':
+            values['use_sim_time'] = lockstep
+        path = directory / '{}_{}.yaml'.format(tag, node)
+        # '/**/NAME' matches the node in any namespace, so a file can be reused elsewhere.
+        with open(path, 'w', encoding='utf-8') as handle:
+            yaml.safe_dump({'/**/' + node: {'ros__parameters': values}}, handle,
+                           default_flow_style=None, sort_keys=True)
+        files[node] = path
+    return files
+
+
+class Monitor:
+    """
+    A node's subscriptions that record every sample of one robot for the end-of-run table.
+
+    Lockstep: samples are keyed by k = round(stamp / T), so they pair exactly, and the
+    command of sample k is the ``control`` message stamped t_k.  Real time: each ``control``
+    message closes a sample with the newest state, reference, estimate and truth.
+    """
+
+    def __init__(self, node, ns: str, scenario: Scenario, lockstep: bool):
+        from geometry_msgs.msg import Vector3Stamped
+        from std_msgs.msg import Float64MultiArray
+        from t3mpc_ros.nodes.common import QOS_DATA
+        self.scenario = scenario
+        self.lockstep = lockstep
+        self.T = scenario.plant.T
+        self.data = {name: {} for name in ('state', 'reference', 'control', 'estimate',
+                                           'truth')}
+        self.newest = {}
+        prefix = (ns + '/') if ns else ''
+        for topic, kind in (('state', Vector3Stamped), ('reference', Vector3Stamped),
+                            ('control', Vector3Stamped)):
+            node.create_subscription(kind, prefix + topic,
+                                     lambda msg, name=topic: self._vector(name, msg), QOS_DATA)
+        node.create_subscription(Float64MultiArray, prefix + 'estimate', self._estimate,
+                                 QOS_DATA)
+        node.create_subscription(Float64MultiArray, prefix + 'truth', self._truth, QOS_DATA)
+
+    def _put(self, name, k, value):
+        if self.lockstep:
+            self.data[name][k] = value
+            return
+        self.newest[name] = value
+        if name == 'control' and len(self.newest) == len(self.data):
+            k = len(self.data['control'])
+            for key, item in self.newest.items():
+                self.data[key][k] = item
+
+    def _vector(self, name, msg):
+        stamp = msg.header.stamp
+        k = int(round((stamp.sec + stamp.nanosec * 1e-9) / self.T))
+        self._put(name, k, np.array([msg.vector.x, msg.vector.y, msg.vector.z]))
+
+    def _estimate(self, msg):
+        from t3mpc_ros.nodes.layouts import parse_estimate
+        k, _, fhat, _ = parse_estimate(msg)
+        self._put('estimate', k, fhat)
+
+    def _truth(self, msg):
+        from t3mpc_ros.nodes.layouts import parse_truth
+        k, _, value = parse_truth(msg)
+        self._put('truth', k, value)
+
+    def complete(self) -> int:
+        """Return the number of leading samples for which everything was recorded."""
+        k = 0
+        while all(k in table for table in self.data.values()):
+            k += 1
+        return k
+
+    def trace(self) -> Trace:
+        """Build the Trace of the recorded samples (as simulate's ClosedLoop does)."""
+        trace = Trace()
+        n_u = 3 if self.scenario.plant.model == 'paper' else 2
+        alpha = self.scenario.mpc.alpha
+        for k in range(self.complete()):
+            z = self.data['state'][k]
+            u = self.data['control'][k][:n_u]
+            fhat = self.data['estimate'][k]
+            trace.t.append(k * self.T)
+            trace.z.append(z)
+            trace.r.append(self.data['reference'][k])
+            trace.fhat.append(fhat)
+            trace.truth.append(self.data['truth'][k])
+            trace.compute.append(0.0)
+            trace.status.append('solved')
+            if self.scenario.model == 'paper' and n_u == 3:
+                # The MPC's decision vector (u1, u2, V) with u3 = V + alpha z1 - fhat.
+                trace.v.append(np.array([u[0], u[1], u[2] - alpha * z[0] + fhat]))
+            else:
+                trace.v.append(u)
+            if self.scenario.plant.model == 'unicycle':
+                theta = math.atan(z[1])
+                trace.pose.append(np.array([z[0], z[2], theta]))
+                c = math.cos(theta)
+                trace.u.append(np.array([u[0] / c, u[1] * c * c]))   # (v, omega)
+            else:
+                trace.u.append(u)
+        return trace
+
+
+def _child_env():
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
+    if root not in paths and (Path(root) / 't3mpc_ros').is_dir():
+        env['PYTHONPATH'] = os.pathsep.join([root] + paths)
+    return env
+
+
+class Supervisor:
+    """Start, watch and stop the child processes."""
+
+    def __init__(self):
+        self.children: List[tuple] = []          # (label, Popen)
+        self.stopping = False
+
+    def start(self, label: str, cmd: List[str]):
+        proc = subprocess.Popen(cmd, env=_child_env(), preexec_fn=_die_with_parent)
+        self.children.append((label, proc))
+
+    def failed(self) -> Optional[str]:
+        """Return a message naming the first child that exited on its own, or None."""
+        for label, proc in self.children:
+            code = proc.poll()
+            if code is not None and not self.stopping:
+                return 'node {} (pid {}) exited with code {}'.format(label, proc.pid, code)
+        return None
+
+    def stop(self):
+        """SIGINT every child, then SIGTERM, then SIGKILL stragglers; wait for all."""
+        self.stopping = True
+        for sig, grace in ((signal.SIGINT, STOP_GRACE), (signal.SIGTERM, STOP_GRACE),
+                           (signal.SIGKILL, 1.0)):
+            alive = [p for _, p in self.children if p.poll() is None]
+            if not alive:
+                return
+            for proc in alive:
+                proc.send_signal(sig)
+            deadline = time.monotonic() + grace
+            while time.monotonic() < deadline and any(p.poll() is None for p in alive):
+                time.sleep(0.05)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='bringup', description=__doc__.split('\n\n')[0])
+    parser.add_argument('--scenario', default='chaotic',
+                        help='scenario YAML or shipped name (default: chaotic)')
+    parser.add_argument('--duration', type=float, help='override the duration [s]')
+    parser.add_argument('--namespace', default='', help='robot namespace (prefix if N > 1)')
+    parser.add_argument('--robots', type=int, default=1, help='number of robots')
+    parser.add_argument('--model', choices=('paper', 'robot'), help='controller model')
+    parser.add_argument('--plant', choices=('chained', 'paper', 'unicycle'),
+                        help='simulated plant model')
+    parser.add_argument('--realtime', action='store_true',
+                        help='every node on its own 50 Hz timer (no lockstep)')
+    parser.add_argument('--single-process', action='store_true',
+                        help='all nodes in this process on one EventsExecutor')
+    parser.add_argument('--out', default='out/bringup', help='output directory')
+    parser.add_argument('--timeout', type=float, default=0.0,
+                        help='give up after this wall time [s] (0: 10 x duration + 30)')
+    return parser
+
+
+def _load(args) -> Scenario:
+    data = apply_cli_overrides(load_scenario_mapping(args.scenario), args.model, args.plant,
+                               None, args.duration)
+    return scenario_from_mapping(data, args.scenario)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``bringup``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    if args.robots < 1:
+        print('bringup: --robots must be >= 1, got {}'.format(args.robots), file=sys.stderr)
+        return 2
+    if args.robots > 1 and not args.realtime:
+        print('bringup: --robots {} needs --realtime (lockstep has one /clock owner, so it '
+              'drives one robot)'.format(args.robots), file=sys.stderr)
+        return 2
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        print('bringup: --duration must be a positive number of seconds, got {}'.format(
+            args.duration), file=sys.stderr)
+        return 2
+    try:
+        scenario = _load(args)
+    except (InputError, SettingsError) as err:
+        print('bringup: {}'.format(err), file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    lockstep = not args.realtime
+    spaces = namespaces(args.namespace, args.robots)
+    files = {ns: write_params(scenario, ns, lockstep, out / 'params') for ns in spaces}
+    return _run(args, scenario, spaces, files, out, lockstep)
+
+
+def _run(args, scenario, spaces, files, out, lockstep) -> int:
+    import rclpy
+    from rclpy.experimental.events_executor import EventsExecutor
+    interrupted = []
+
+    def on_signal(signum, frame):
+        interrupted.append(signum)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    context = rclpy.Context()
+    rclpy.init(args=['--ros-args', '-p', 'use_sim_time:=false'], context=context,
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    executor = EventsExecutor(context=context)
+    monitor_node = rclpy.create_node('bringup_monitor', context=context)
+    monitors = {ns: Monitor(monitor_node, ns, scenario, lockstep) for ns in spaces}
+    executor.add_node(monitor_node)
+    supervisor = Supervisor()
+    composed = []
+    failure = None
+    try:
+        limit = args.timeout or (10.0 * scenario.duration + 30.0)
+        start = time.monotonic()
+        # The plant starts last, once the monitor has discovered the other nodes'
+        # publishers, so that the monitor records every sample from k = 0.
+        for stage in (NODES[:-1], NODES[-1:]):
+            if args.single_process:
+                composed += _compose(context, executor, spaces, files, stage)
+            else:
+                for ns in spaces:
+                    for node in stage:
+                        supervisor.start('{}/{}'.format(ns, node), [
+                            sys.executable, '-m', 't3mpc_ros.nodes.' + node, '--ros-args',
+                            '-r', '__ns:=' + (ns or '/'), '--params-file',
+                            str(files[ns][node])])
+            while stage != NODES[-1:] and not interrupted and not supervisor.failed() and \
+                    time.monotonic() - start < limit and not all(
+                        monitor_node.count_publishers(_topic(ns, t)) > 0
+                        for ns in spaces for t in MONITORED):
+                executor.spin_once(timeout_sec=0.05)
+        steps = scenario.steps
+        print('bringup: {} robot(s), {} mode, scenario {}, {:.1f} s simulated'.format(
+            len(spaces), 'lockstep' if lockstep else 'real-time', scenario.name,
+            scenario.duration), flush=True)
+        while not interrupted:
+            executor.spin_once(timeout_sec=0.05)
+            failure = supervisor.failed()
+            if failure:
+                break
+            elapsed = time.monotonic() - start
+            if lockstep and all(m.complete() >= steps for m in monitors.values()):
+                break
+            if not lockstep and elapsed >= scenario.duration:
+                break
+            if elapsed > limit:
+                failure = 'timed out after {:.0f} s of wall time'.format(elapsed)
+                break
+    finally:
+        supervisor.stop()
+        for node in composed:
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown()
+        monitor_node.destroy_node()
+        rclpy.shutdown(context=context)
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    results = []
+    for ns, monitor in monitors.items():
+        trace = monitor.trace()
+        if not trace.t:
+            continue
+        result = metrics(scenario, trace)
+        result['scenario'] = (ns or scenario.name) if len(spaces) > 1 else scenario.name
+        result['namespace'] = ns or '/'
+        result['mode'] = 'lockstep' if lockstep else 'realtime'
+        for key in ('compute_median_us', 'compute_p99_us', 'statuses', 'fallbacks'):
+            result.pop(key, None)
+        result['fallbacks'] = 0
+        results.append(result)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / 'result.json', 'w', encoding='utf-8') as handle:
+        json.dump(_json_safe(results), handle, indent=2, sort_keys=True)
+    if results:
+        print(format_table(results))
+        print('(fallbk is not observed by bringup: see the controller diagnostics)')
+    print('results: {}'.format((out / 'result.json').resolve()))
+    if interrupted:
+        print('bringup: stopped by {}'.format(signal.Signals(interrupted[0]).name),
+              file=sys.stderr)
+        return 128 + interrupted[0]
+    if failure:
+        print('bringup: {}'.format(failure), file=sys.stderr)
+        return 1
+    return 0
+
+
+def _topic(ns: str, name: str) -> str:
+    return '{}/{}'.format(ns, name) if ns else '/' + name
+
+
+def _compose(context, executor, spaces, files, names=NODES):
+    """Create the given nodes of every robot in this process (``--single-process``)."""
+    from t3mpc_ros.nodes.controller import ControllerNode
+    from t3mpc_ros.nodes.estimator import EstimatorNode
+    from t3mpc_ros.nodes.plant import PlantNode
+    from t3mpc_ros.nodes.reference import ReferenceNode
+    classes = {'reference': ReferenceNode, 'estimator': EstimatorNode,
+               'controller': ControllerNode, 'plant': PlantNode}
+    nodes = []
+    for ns in spaces:
+        for name in names:
+            node = classes[name](name, context=context, cli_args=[
+                '--ros-args', '-r', '__ns:=' + (ns or '/'), '--params-file',
+                str(files[ns][name])], use_global_arguments=False)
+            executor.add_node(node)
+            nodes.append(node)
+    return nodes
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,206 @@
+"""
+``estimator``: the online T3-FLS (or IT2 / T1) estimate of the unknown F + d.
+
+Subscribes ``state`` (the chained state) and ``control`` (the chained inputs applied), and
+publishes ``estimate`` (std_msgs/Float64MultiArray: k, t_k, fhat, dfhat/dz; docs/graph.md).
+For each new state z_k it first learns from the last sample, with the measured
+F + d = identification_target(z_{k-1}, u_{k-1}, z_k) (recursive least squares with
+forgetting, core.fuzzy), then publishes fhat(z_k) and its gradient.  With use_sim_time
+(lockstep) states and controls are paired by their stamps, exactly as the offline loop
+does; in real time the newest control is used.  ``~/reset`` (std_srvs/Trigger) forgets
+what was learnt (theta = 0, P = p0 I).  ``estimator: none`` publishes zeros.
+"""
+
+import math
+
+from geometry_msgs.msg import Vector3Stamped
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.time import Time
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
+                                  OnlineEstimator)
+from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
+from t3mpc_ros.nodes.layouts import estimate_message
+from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
+from t3mpc_ros.nodes.scenario_params import estimator_settings, settings_specs
+
+MAX_PENDING = 200      # samples of state/control kept while waiting for their partner
+
+SPECS = [
+    ParamSpec('estimator', 't3', 'fuzzy system: t3 (type-3, the paper), it2 (interval '
+              'type-2), t1 (type-1), or none (publish fhat = 0)',
+              choices=('t3', 'it2', 't1', 'none'), read_only=True),
+    ParamSpec('target_model', 'chained', 'plant model of the identification target: chained '
+              "(z3' = F + z2 u1 + d) or paper (z3' = F + d + u3)",
+              choices=('chained', 'paper'), read_only=True),
+    ParamSpec('T', 0.02, 'sample time', range=(1e-4, 1.0), unit='s', read_only=True),
+] + settings_specs(FuzzySettings, 'fuzzy', skip=('kind',),
+                   read_only=('n_inputs', 'centers', 'spread_left', 'spread_right',
+                              'alpha_lower', 'alpha_upper', 'input_scale', 'clip_margin'),
+                   defaults={'input_scale': (1.0, 1.0, 1.0)}) + \
+    settings_specs(EstimatorSettings, 'rls', skip=('input_scale',), read_only=('inputs',))
+
+
+class EstimatorNode(Node):
+    """
+    The online fuzzy estimator.
+
+    :param node_name: ROS node name.
+    :param kwargs: passed to rclpy Node.
+    """
+
+    def __init__(self, node_name: str = 'estimator', **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.params = declare_parameters(self, SPECS, cross_check=self._cross_check)
+        values = self.params.values
+        self.kind, fuzzy, rls = estimator_settings(values)
+        self.estimator = None if self.kind == 'none' else OnlineEstimator(fuzzy, rls)
+        self.T = float(values['T'])
+        self.target_model = values['target_model']
+        self.n_u = 3 if self.target_model == 'paper' else 2
+        self.lockstep = bool(self.get_parameter('use_sim_time').value)
+        self.pub = self.create_publisher(Float64MultiArray, 'estimate', QOS_DATA)
+        self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
+        self.create_subscription(Vector3Stamped, 'control', self._on_control, QOS_DATA)
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.diagnostics = Diagnostics(self, 'estimator')
+        self.states = {}         # lockstep: k -> z_k
+        self.controls = {}       # lockstep: k -> u_k
+        self.k_next = 0          # lockstep: next sample to publish
+        self.prev = None         # (k, z, u_before) of the last published sample
+        self.last_control = None
+        self.u_before = np.zeros(self.n_u)   # input applied before the current sample
+        self.published = 0
+        self.last_message = None
+        self.errors = []         # recent |target - prediction|
+        self.bad_messages = 0
+        self.resets = 0
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(1.0, self._report, clock=wall)
+
+    def _cross_check(self, proposed):
+        try:
+            estimator_settings(proposed)
+        except ValueError as err:
+            return str(err)
+        return None
+
+    def _apply_changes(self):
+        """Apply accepted parameter changes at a sample boundary, keeping theta and P."""
+        if self.params.apply_pending() and self.estimator is not None:
+            _, _, rls = estimator_settings(self.params.values)
+            self.estimator = self.estimator.with_settings(rls)
+
+    # ----------------------------------------------------------------- messages
+    @staticmethod
+    def _vector(msg):
+        return np.array([msg.vector.x, msg.vector.y, msg.vector.z], float)
+
+    def _k(self, stamp):
+        return int(round(Time.from_msg(stamp).nanoseconds * 1e-9 / self.T))
+
+    def _on_control(self, msg: Vector3Stamped):
+        u = self._vector(msg)[:self.n_u]
+        if self.lockstep:
+            self.controls[self._k(msg.header.stamp)] = u
+            self._trim(self.controls)
+            self._process()
+        else:
+            self.last_control = u
+
+    def _on_state(self, msg: Vector3Stamped):
+        z = self._vector(msg)
+        if self.lockstep:
+            k = self._k(msg.header.stamp)
+            if k == self.k_next - 1 and self.last_message is not None:
+                self.pub.publish(self.last_message)    # re-sent sample: re-send its estimate
+                return
+            self.states[k] = (z, msg.header.stamp)
+            self._trim(self.states)
+            self._process()
+            return
+        u = self.last_control if self.last_control is not None else np.zeros(self.n_u)
+        k = 0 if self.prev is None else self.prev[0] + 1
+        self._sample(k, z, msg.header.stamp, u)
+
+    @staticmethod
+    def _trim(table):
+        while len(table) > MAX_PENDING:
+            del table[min(table)]
+
+    def _process(self):
+        """Lockstep: publish every sample whose state (and previous control) is in."""
+        while self.k_next in self.states:
+            k = self.k_next
+            if k > 0 and (k - 1) not in self.controls:
+                return                       # wait for u_{k-1}
+            z, stamp = self.states.pop(k)
+            u = self.controls.pop(k - 1, np.zeros(self.n_u)) if k > 0 else np.zeros(self.n_u)
+            self._sample(k, z, stamp, u)
+            self.k_next = k + 1
+
+    def _sample(self, k, z, stamp, u_last):
+        """Learn from (z_{k-1}, u_{k-1}, z_k), then publish the estimate at z_k."""
+        self._apply_changes()
+        if not np.isfinite(z).all():
+            self.bad_messages += 1
+        est = self.estimator
+        if est is not None and self.prev is not None:
+            k_prev, z_prev, u_before_prev = self.prev
+            if np.isfinite(z).all() and np.isfinite(z_prev).all() and \
+                    np.isfinite(u_last).all():
+                target = identification_target(z_prev, u_last, z, self.T, self.target_model)
+                step = est.update(z_prev, u_before_prev, target)
+                if step.accepted and math.isfinite(step.error):
+                    self.errors.append(abs(step.error))
+                    del self.errors[:-200]
+        self.u_before = u_last
+        if est is None:
+            fhat, grad = 0.0, np.zeros(3)
+        else:
+            fhat, grad = est.predict(z, u_last), est.gradient(z, u_last)
+        t = Time.from_msg(stamp).nanoseconds * 1e-9
+        self.last_message = estimate_message(k, t, fhat, grad)
+        if self.context.ok():          # not shutting down
+            self.pub.publish(self.last_message)
+        self.published += 1
+        self.prev = (k, z, u_last)
+
+    def _on_reset(self, request, response):
+        if self.estimator is not None:
+            self.estimator.reset()
+        self.errors.clear()
+        self.resets += 1
+        response.success = True
+        response.message = 'estimator reset: theta = 0, P = p0 I'
+        self.get_logger().info(response.message)
+        return response
+
+    def _report(self):
+        est = self.estimator
+        values = {'kind': self.kind, 'published': self.published, 'resets': self.resets,
+                  'bad_messages': self.bad_messages}
+        level, message = 'OK', 'learning'
+        if est is not None:
+            values.update({'updates': est.n_updates, 'rejected': est.n_rejected,
+                           'theta_norm': round(float(np.linalg.norm(est.theta)), 6)})
+            if self.errors:
+                values['mean_abs_prediction_error'] = round(float(np.mean(self.errors)), 6)
+            if not np.isfinite(est.theta).all():
+                level, message = 'ERROR', 'non-finite consequents'
+        else:
+            message = 'disabled (fhat = 0)'
+        self.diagnostics.publish('estimator health', level, message, values)
+
+
+def main(args=None):
+    """Run the estimator node (``ros2 run t3mpc_ros estimator``)."""
+    return run_node(EstimatorNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

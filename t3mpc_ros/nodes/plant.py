@@ -1,0 +1,265 @@
+"""
+``plant``: the simulated robot (chained, paper three-input or unicycle) with unknown F and d.
+
+Publishes ``state`` (geometry_msgs/Vector3Stamped, the chained state), ``truth`` (F + d, for
+evaluation), ``odom`` (nav_msgs/Odometry, unicycle only) and, in lockstep mode, ``/clock``.
+Consumes ``control`` (geometry_msgs/Vector3Stamped: u1, u2, u3) for the chained and paper
+plants and ``cmd_vel`` (TwistStamped, or Twist with ``cmd_vel_stamped: false``) for the
+unicycle.  See docs/graph.md for the lockstep protocol.
+
+Lockstep (``lockstep: true``): the plant owns ``/clock``; it holds sample k until the command
+stamped t_k arrives, then integrates one sample and publishes k + 1.  Real time: a wall-clock
+timer at 1/T integrates with the newest command, or with zero when the newest command is
+older than ``command_timeout`` (a stale command must never keep a robot moving).
+"""
+
+import math
+
+from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
+from nav_msgs.msg import Odometry
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.time import Time
+from rosgraph_msgs.msg import Clock as ClockMsg
+from std_msgs.msg import Float64MultiArray
+
+from t3mpc_ros.core.plants import make_plant, PLANT_MODELS
+from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
+from t3mpc_ros.nodes.layouts import truth_message
+from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
+from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
+
+RESEND_PERIOD = 0.5     # [s, wall] re-send the held sample while waiting for a command
+
+
+def _terms_reason(value):
+    try:
+        parse_terms(value)
+    except ValueError as err:
+        return str(err)
+    return None
+
+
+def _sinusoids_reason(value):
+    try:
+        parse_sinusoids(value)
+    except ValueError as err:
+        return str(err)
+    return None
+
+
+def _x0_reason(value):
+    if len(value) != 3 or not all(math.isfinite(v) for v in value):
+        return 'x0 must be 3 finite numbers (chained z0, or pose x [m], y [m], theta [rad])'
+    return None
+
+
+SPECS = [
+    ParamSpec('model', 'chained', 'plant model: chained (two inputs, eq. 1/21), paper '
+              '(three inputs, ERRATA section 2) or unicycle (pose x, y, theta; inputs v, '
+              'omega)', choices=PLANT_MODELS, read_only=True),
+    ParamSpec('T', 0.02, 'sample time', range=(1e-4, 1.0), unit='s', read_only=True),
+    ParamSpec('substeps', 4, 'RK4 sub-steps per sample (inputs held)', range=(1, 1000),
+              read_only=True),
+    ParamSpec('x0', [0.0, 0.0, 0.0], 'initial chained state z0, or initial pose (x, y, '
+              'theta) for the unicycle', validator=_x0_reason, read_only=True),
+    ParamSpec('theta_limit_deg', 80.0, 'unicycle: |theta| beyond this stops the run (the '
+              'chained map needs |theta| < 90 deg)', range=(1.0, 89.0), unit='deg',
+              read_only=True),
+    ParamSpec('F.terms', '', 'unknown dynamics F(z) as "kind coef i [j]; ..." with kind '
+              'const|linear|sin|cos|square|prod (e.g. "sin 0.5 1; prod 0.3 2 3")',
+              validator=_terms_reason),
+    ParamSpec('d.constant', 0.0, 'constant part of the perturbation d(t)', range=(-100.0, 100.0)),
+    ParamSpec('d.sinusoids', '', 'sinusoids of d(t) as "amplitude frequency_hz phase_rad; ..."',
+              validator=_sinusoids_reason),
+    ParamSpec('d.noise_std', 0.0, 'std of white noise in d, held over each sample',
+              range=(0.0, 100.0)),
+    ParamSpec('d.seed', 0, 'seed of the noise in d', range=(0, 2 ** 31 - 1)),
+    ParamSpec('lockstep', False, 'own /clock and advance one sample per command (use with '
+              'use_sim_time on the other nodes)', read_only=True),
+    ParamSpec('wait_subscribers', 0, 'lockstep: hold sample 0 until state has this many '
+              'subscribers (bringup sets it so that no node or recorder misses a sample)',
+              range=(0, 1000), read_only=True),
+    ParamSpec('duration', 0.0, 'stop stepping after this simulated time (0 = never)',
+              range=(0.0, 1.0e6), unit='s'),
+    ParamSpec('command_timeout', 0.1, 'real time: a command older than this is replaced by '
+              'zero', range=(0.001, 10.0), unit='s'),
+    ParamSpec('cmd_vel_stamped', True, 'unicycle: cmd_vel is TwistStamped (Jazzy '
+              'ros2_control default) rather than Twist', read_only=True),
+    ParamSpec('frame_id', 'odom', 'frame of odom and state', read_only=True),
+]
+
+
+class PlantNode(Node):
+    """
+    The simulated plant.
+
+    :param node_name: ROS node name.
+    :param kwargs: passed to rclpy Node (context, parameter_overrides, cli_args, ...).
+    """
+
+    def __init__(self, node_name: str = 'plant', **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.params = declare_parameters(self, SPECS, cross_check=self._cross_check)
+        values = self.params.values
+        self.settings = plant_settings(values)
+        self.plant = make_plant(self.settings)
+        self.T = self.settings.T
+        self.lockstep = bool(values['lockstep'])
+        self.unicycle = self.settings.model == 'unicycle'
+        self.state_pub = self.create_publisher(Vector3Stamped, 'state', QOS_DATA)
+        self.truth_pub = self.create_publisher(Float64MultiArray, 'truth', QOS_DATA)
+        self.odom_pub = (self.create_publisher(Odometry, 'odom', QOS_DATA)
+                         if self.unicycle else None)
+        self.clock_pub = (self.create_publisher(ClockMsg, '/clock', 10)
+                          if self.lockstep else None)
+        if self.unicycle:
+            kind = TwistStamped if values['cmd_vel_stamped'] else Twist
+            self.create_subscription(kind, 'cmd_vel', self._on_cmd_vel, QOS_DATA)
+        else:
+            self.create_subscription(Vector3Stamped, 'control', self._on_control, QOS_DATA)
+        self.diagnostics = Diagnostics(self, 'plant')
+        self.commands = 0
+        self.stale = 0
+        self.finished = False
+        self._last = None            # (u, receive time) of the newest command
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.started = not self.lockstep
+        if self.lockstep:
+            self._start_if_ready()
+            self.create_timer(RESEND_PERIOD, self._resend, clock=wall)
+        else:
+            self.create_timer(self.T, self._realtime_step, clock=wall)
+        self.create_timer(1.0, self._report, clock=wall)
+
+    # ------------------------------------------------------------------ helpers
+    def _cross_check(self, proposed):
+        try:
+            plant_settings(proposed)
+        except ValueError as err:
+            return str(err)
+        return None
+
+    def _stamp_time(self):
+        if self.lockstep:
+            return Time(nanoseconds=int(round(self.plant.k * self.T * 1e9)))
+        return self.get_clock().now()
+
+    def _publish_sample(self):
+        """Publish /clock (lockstep), state, truth and odom for the current sample."""
+        if not self.context.ok():      # shutting down (SIGINT arrived during a callback)
+            return
+        now = self._stamp_time()
+        if self.clock_pub is not None:
+            self.clock_pub.publish(ClockMsg(clock=now.to_msg()))
+        z = self.plant.chained_state
+        msg = Vector3Stamped()
+        msg.header.stamp = now.to_msg()
+        msg.header.frame_id = 'chained'
+        msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in z)
+        self.state_pub.publish(msg)
+        self.truth_pub.publish(truth_message(self.plant.k, now.nanoseconds * 1e-9,
+                                             self.plant.truth()))
+        if self.odom_pub is not None:
+            self._publish_odom(now)
+
+    def _publish_odom(self, now):
+        x, y, theta = self.plant.state
+        odom = Odometry()
+        odom.header.stamp = now.to_msg()
+        odom.header.frame_id = self.params.values['frame_id']
+        odom.child_frame_id = 'base_link'
+        odom.pose.pose.position.x = float(x)
+        odom.pose.pose.position.y = float(y)
+        odom.pose.pose.orientation.z = math.sin(theta / 2.0)
+        odom.pose.pose.orientation.w = math.cos(theta / 2.0)
+        if self._last is not None:
+            odom.twist.twist.linear.x = float(self._last[0][0])
+            odom.twist.twist.angular.z = float(self._last[0][1])
+        self.odom_pub.publish(odom)
+
+    def _done(self):
+        duration = self.params.values['duration']
+        return duration > 0.0 and self.plant.k * self.T >= duration - 1e-9
+
+    def _advance(self, u):
+        self.params.apply_pending()
+        step = self.plant.step(np.asarray(u, float))
+        if not step.ok:
+            self.finished = True
+            self.get_logger().error('plant stopped at t = {:.2f} s: {}'.format(
+                step.t, step.status))
+        if self._done():
+            self.finished = True
+        self._publish_sample()
+
+    def _accept(self, u, stamp):
+        """Handle a command (u, its header stamp or None for an unstamped Twist)."""
+        u = np.asarray(u, float)
+        if not np.isfinite(u).all():
+            self.stale += 1
+            self.get_logger().error('non-finite command {} ignored'.format(u.tolist()),
+                                    throttle_duration_sec=1.0)
+            return
+        self.commands += 1
+        self._last = (u, self.get_clock().now())
+        if self.lockstep and self.started and not self.finished:
+            if stamp is None:
+                self.get_logger().error('lockstep needs stamped commands (TwistStamped)',
+                                        throttle_duration_sec=1.0)
+                return
+            k = int(round(Time.from_msg(stamp).nanoseconds * 1e-9 / self.T))
+            if k == self.plant.k:
+                self._advance(u)
+
+    def _on_control(self, msg: Vector3Stamped):
+        n = self.plant.n_inputs
+        u = [msg.vector.x, msg.vector.y, msg.vector.z][:n]
+        self._accept(u, msg.header.stamp)
+
+    def _on_cmd_vel(self, msg):
+        twist = msg.twist if isinstance(msg, TwistStamped) else msg
+        stamp = msg.header.stamp if isinstance(msg, TwistStamped) else None
+        self._accept([twist.linear.x, twist.angular.z], stamp)
+
+    def _start_if_ready(self):
+        wanted = self.params.values['wait_subscribers']
+        if self.state_pub.get_subscription_count() >= wanted:
+            self.started = True
+            self._publish_sample()
+
+    def _resend(self):
+        if not self.started:
+            self._start_if_ready()
+        elif not self.finished:
+            self._publish_sample()
+
+    def _realtime_step(self):
+        if self.finished:
+            return
+        timeout = self.params.values['command_timeout']
+        u = np.zeros(self.plant.n_inputs)
+        if self._last is not None:
+            age = (self.get_clock().now() - self._last[1]).nanoseconds * 1e-9
+            if age <= timeout:
+                u = self._last[0]
+            else:
+                self.stale += 1
+        self._advance(u)
+
+    def _report(self):
+        self.diagnostics.publish('simulation', 'OK' if not self.finished else 'WARN',
+                                 'finished' if self.finished else 'running',
+                                 {'sample': self.plant.k, 'time_s': round(self.plant.t, 4),
+                                  'commands': self.commands, 'stale_or_bad_commands':
+                                  self.stale, 'model': self.settings.model})
+
+
+def main(args=None):
+    """Run the plant node (``ros2 run t3mpc_ros plant``)."""
+    return run_node(PlantNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

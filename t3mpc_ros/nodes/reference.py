@@ -1,0 +1,135 @@
+"""
+``reference``: publishes the reference r_k and a preview of the next samples.
+
+``reference`` (geometry_msgs/Vector3Stamped) carries r_k, ``reference_preview``
+(std_msgs/Float64MultiArray, layout in docs/graph.md) r_{k+1..k+n} and the reference inputs.
+Kinds: chaotic (the corrected hyperchaotic (62) or the printed form; optionally keyed),
+pulse, sine, constant and feasible (a kinematically feasible path for the two-input robot,
+with its inputs).  With use_sim_time the node publishes sample k when ``/clock`` reaches
+t_k (lockstep); otherwise a timer at 1/T does.
+
+Keyed patrol: with ``key_file`` or ``key_env`` set, the chaotic initial condition is derived
+from HMAC-SHA256(key, patrol_id): unpredictable without the key, reproducible with it.  The
+key is read from the file or environment variable named by the parameter, never from YAML,
+and never logged.
+"""
+
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.time import Time
+from rosgraph_msgs.msg import Clock as ClockMsg
+from std_msgs.msg import Float64MultiArray
+
+from t3mpc_ros.core.protocol import load_key
+from t3mpc_ros.core.references import make_reference, ReferenceSettings
+from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
+from t3mpc_ros.nodes.layouts import preview_message
+from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
+from t3mpc_ros.nodes.scenario_params import reference_settings, settings_specs
+
+STRUCTURAL = ('kind', 'T', 'form', 'x0', 'time_scale', 'warmup', 'channels', 'feasible_x0')
+
+SPECS = settings_specs(ReferenceSettings, read_only=STRUCTURAL) + [
+    ParamSpec('preview_length', 10, 'number of future samples in reference_preview (the '
+              'MPC horizon)', range=(1, 1000), read_only=True),
+    ParamSpec('key_file', '', 'file holding the patrol key (hex or raw, 16-64 bytes); empty '
+              '= not keyed', read_only=True),
+    ParamSpec('key_env', '', 'environment variable holding the patrol key in hex; empty = '
+              'not keyed', read_only=True),
+    ParamSpec('patrol_id', '', 'patrol id mixed with the key into the initial condition',
+              read_only=True),
+]
+
+
+class ReferenceNode(Node):
+    """
+    The reference generator.
+
+    :param node_name: ROS node name.
+    :param kwargs: passed to rclpy Node.
+    """
+
+    def __init__(self, node_name: str = 'reference', **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.params = declare_parameters(self, SPECS, cross_check=self._cross_check)
+        values = self.params.values
+        key = None
+        if values['key_file'] or values['key_env']:
+            key = load_key(values['key_file'] or None, values['key_env'] or None)
+        self.keyed = key is not None
+        self.key, self.patrol_id = key, values['patrol_id']
+        self.reference = make_reference(reference_settings(values), key=key,
+                                        patrol_id=values['patrol_id'])
+        self.T = self.reference.T
+        self.n = int(values['preview_length'])
+        self.ref_pub = self.create_publisher(Vector3Stamped, 'reference', QOS_DATA)
+        self.preview_pub = self.create_publisher(Float64MultiArray, 'reference_preview',
+                                                 QOS_DATA)
+        self.diagnostics = Diagnostics(self, 'reference')
+        self.k = -1
+        self.published = 0
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.sim_time = bool(self.get_parameter('use_sim_time').value)
+        if self.sim_time:
+            self.create_subscription(ClockMsg, '/clock', self._on_clock, 10)
+        else:
+            self._t0 = self.get_clock().now()
+            self.create_timer(self.T, self._on_timer, clock=wall)
+        self.create_timer(1.0, self._report, clock=wall)
+
+    def _cross_check(self, proposed):
+        try:
+            reference_settings(proposed)
+        except ValueError as err:
+            return str(err)
+        return None
+
+    def _rebuild(self):
+        """Apply accepted parameter changes at a sample boundary."""
+        if self.params.apply_pending():
+            self.reference = make_reference(reference_settings(self.params.values),
+                                            key=self.key, patrol_id=self.patrol_id)
+
+    def publish(self, k: int, stamp: Time):
+        """Publish r_k and the preview r_{k+1..k+n} stamped ``stamp``."""
+        if not self.context.ok():      # shutting down
+            return
+        self._rebuild()
+        r = self.reference.value(k)
+        msg = Vector3Stamped()
+        msg.header.stamp = stamp.to_msg()
+        msg.header.frame_id = 'chained'
+        msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in r)
+        self.ref_pub.publish(msg)
+        self.preview_pub.publish(preview_message(
+            k, stamp.nanoseconds * 1e-9, self.reference.preview(k, self.n),
+            self.reference.input_preview(k, self.n)))
+        self.published += 1
+
+    def _on_clock(self, msg: ClockMsg):
+        t = Time.from_msg(msg.clock)
+        k = int(round(t.nanoseconds * 1e-9 / self.T))
+        # A repeated /clock (the plant re-sends a held sample) re-sends r_k too, so that a
+        # subscriber that matched late still gets it; the controller ignores duplicates.
+        if k >= self.k:
+            self.k = k
+            self.publish(k, Time(nanoseconds=int(round(k * self.T * 1e9))))
+
+    def _on_timer(self):
+        self.k += 1
+        self.publish(self.k, self.get_clock().now())
+
+    def _report(self):
+        self.diagnostics.publish('reference', 'OK', self.reference.name,
+                                 {'sample': self.k, 'published': self.published,
+                                  'keyed': self.keyed, 'preview_length': self.n})
+
+
+def main(args=None):
+    """Run the reference node (``ros2 run t3mpc_ros reference``)."""
+    return run_node(ReferenceNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,94 @@
+"""
+The node layer's Watchdog (on sim time) and Diagnostics (on /diagnostics), in-process.
+
+A node with use_sim_time gets /clock from the probe, so the watchdog's notion of "stale"
+follows simulated time exactly, with no wall-clock waits.
+"""
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import pytest
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_helpers import executor, probe, ros_context, spin_until  # noqa: F401
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from t3mpc_ros.nodes.common import Diagnostics, seconds_to_stamp, stamp_to_seconds, Watchdog
+
+
+@pytest.fixture
+def sim_node(ros_context, executor):  # noqa: F811
+    node = Node('sim_node', context=ros_context,
+                parameter_overrides=[Parameter('use_sim_time', value=True)])
+    executor.add_node(node)
+    try:
+        yield node
+    finally:
+        executor.remove_node(node)
+        node.destroy_node()
+
+
+def _set_sim_time(executor, probe, node, publisher, seconds):  # noqa: F811
+    publisher.publish(ClockMsg(clock=seconds_to_stamp(seconds)))
+    assert spin_until(executor, lambda: node.get_clock().now().nanoseconds ==
+                      int(round(seconds * 1e9)))
+
+
+def test_watchdog_follows_sim_time(sim_node, probe, executor):  # noqa: F811
+    clock_pub = probe.create_publisher(
+        ClockMsg, '/clock', QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+    _set_sim_time(executor, probe, sim_node, clock_pub, 10.0)
+    watchdog = Watchdog(sim_node.get_clock(), 0.1, ('state', 'reference'))
+    assert watchdog.stale() == ('state', 'reference')          # never received
+    watchdog.feed('state')
+    watchdog.feed('reference')
+    assert watchdog.stale() == ()
+    _set_sim_time(executor, probe, sim_node, clock_pub, 10.1)  # exactly the timeout: fresh
+    assert watchdog.age('state') == pytest.approx(0.1, abs=1e-9)
+    assert watchdog.stale() == ()
+    watchdog.feed('reference')
+    _set_sim_time(executor, probe, sim_node, clock_pub, 10.15)
+    assert watchdog.stale() == ('state',)
+    _set_sim_time(executor, probe, sim_node, clock_pub, 5.0)   # sim restarted: safe side
+    assert watchdog.stale() == ('state', 'reference')
+    with pytest.raises(KeyError):
+        watchdog.feed('estimate')
+    with pytest.raises(ValueError):
+        watchdog.timeout_sec = 0.0
+
+
+def test_diagnostics_reach_the_global_topic(ros_context, executor, probe):  # noqa: F811
+    node = Node('controller', namespace='robot1', context=ros_context)
+    executor.add_node(node)
+    got = []
+    probe.create_subscription(DiagnosticArray, '/diagnostics', got.append, 10)
+    diagnostics = Diagnostics(node, 'sim')
+    try:
+        assert spin_until(executor, lambda: probe.count_publishers('/diagnostics') >= 1)
+
+        def publish_and_wait():
+            diagnostics.publish('mpc', 'WARN', 'fallback used',
+                                {'fallbacks': 3, 'compute_ms': 0.1234567, 'ok': True})
+            executor.spin_once(timeout_sec=0.05)
+            return bool(got)
+        assert spin_until(executor, publish_and_wait)
+    finally:
+        executor.remove_node(node)
+        node.destroy_node()
+    status = got[0].status[0]
+    assert status.name == '/robot1/controller: mpc'
+    assert status.level == DiagnosticStatus.WARN
+    assert status.hardware_id == 'sim'
+    assert status.message == 'fallback used'
+    assert [(kv.key, kv.value) for kv in status.values] == [
+        ('fallbacks', '3'), ('compute_ms', '0.123457'), ('ok', 'True')]
+    with pytest.raises(ValueError, match='not one of OK, WARN, ERROR, STALE'):
+        diagnostics.status('mpc', 'FINE', '')
+
+
+def test_stamp_conversions():
+    stamp = seconds_to_stamp(12.000000001)
+    assert (stamp.sec, stamp.nanosec) == (12, 1)
+    assert stamp_to_seconds(stamp) == pytest.approx(12.000000001, abs=1e-12)
+    with pytest.raises(ValueError):
+        seconds_to_stamp(-0.5)
