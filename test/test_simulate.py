@@ -117,3 +117,33 @@ def test_cli_bad_input_exits_2_with_a_clear_message(tmp_path):
 def test_resolve_scenario_by_name_and_path():
     assert resolve_scenario('chaotic') == ROOT / 'config' / 'scenarios' / 'chaotic.yaml'
     assert resolve_scenario(str(ROOT / 'config' / 'scenarios' / 'chaotic.yaml')).is_file()
+
+
+def test_robot_mode_tracks_feasible_reference_within_bounds():
+    # Issue 3 acceptance: F = d = 0, RMSE after 2 s <= 0.03 per chained state (measured
+    # 0.0002 / 0.0019 / 0.0005 over 25 s), and the unicycle never exceeds its limits.
+    scenario, trace = _run(_load('robot_feasible', duration=12.0))
+    result = metrics(scenario, trace)
+    assert max(result['rmse_after_settle']) <= 0.03
+    assert result['max_bound_violation'] <= 1e-9
+    assert result['theta_violation_deg'] == 0.0
+    v = np.asarray(trace.u)
+    assert np.max(np.abs(v[:, 0])) <= scenario.robot_mpc.v_max + 1e-12
+    assert np.max(np.abs(v[:, 1])) <= scenario.robot_mpc.omega_max + 1e-12
+
+
+def test_robot_mode_estimator_improves_x3_under_drift():
+    # Measured over 25 s: x3 RMSE after settling 0.020 with the T3-FLS versus 0.107 with
+    # fhat = 0; the bound below leaves room for run-to-run differences of the solver.
+    with_est = metrics(*_run(_load('robot_perturbed', duration=15.0)))
+    without = metrics(*_run(_load('robot_perturbed', duration=15.0, estimator='none')))
+    assert with_est['rmse_after_settle'][2] < 0.5 * without['rmse_after_settle'][2]
+
+
+def test_model_robot_override_switches_three_input_plant_to_chained(tmp_path):
+    data = simulate.apply_cli_overrides(simulate.load_scenario_mapping('chaotic'), 'robot',
+                                        None, None, 3.0)
+    scenario = scenario_from_mapping(data, 'chaotic')
+    assert scenario.model == 'robot' and scenario.plant.model == 'chained'
+    assert simulate.main(['chaotic', '--model', 'robot', '--duration', '3', '--no-plots',
+                          '--out', str(tmp_path)]) == 0
