@@ -118,6 +118,7 @@ class Monitor:
         self.data = {name: {} for name in ('state', 'reference', 'control', 'estimate',
                                            'truth')}
         self.newest = {}
+        self._complete = 0
         prefix = (ns + '/') if ns else ''
         for topic, kind in (('state', Vector3Stamped), ('reference', Vector3Stamped),
                             ('control', Vector3Stamped)):
@@ -154,9 +155,12 @@ class Monitor:
 
     def complete(self) -> int:
         """Return the number of leading samples for which everything was recorded."""
-        k = 0
+        # Incremental: called after every spin slice, so it must not rescan from k = 0
+        # (a rescan made the monitor fall behind and lose samples on long runs).
+        k = self._complete
         while all(k in table for table in self.data.values()):
             k += 1
+        self._complete = k
         return k
 
     def trace(self) -> Trace:
