@@ -48,7 +48,7 @@ def ensure_venv() -> None:
         print('[dev] creating', VENV, flush=True)
         venv.EnvBuilder(with_pip=True, clear=False).create(VENV)
     print('[dev] installing pinned requirements (first use only)', flush=True)
-    cmd = [str(_python()), '-m', 'pip', 'install', '--disable-pip-version-check', '-q',
+    cmd = [str(_python()), '-m', 'pip', 'install', '--disable-pip-version-check', '-qq',
            '-r', str(ROOT / 'requirements-test.txt')]
     result = subprocess.run(cmd)
     if result.returncode != 0:
