@@ -16,6 +16,8 @@ executables = {
     'estimator': 't3mpc_ros.nodes.estimator:main',
     'controller': 't3mpc_ros.nodes.controller:main',
     'plant': 't3mpc_ros.nodes.plant:main',
+    'recorder': 't3mpc_ros.nodes.recorder:main',
+    'report': 't3mpc_ros.report:main',
 }
 
 setup(

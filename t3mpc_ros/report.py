@@ -1,0 +1,629 @@
+"""
+``report``: results, plots and a Markdown summary of a recorded run, from its bag alone.
+
+Usage::
+
+    report BAG [--out DIR] [--settle S] [--scenario NAME|FILE] [--no-plots]
+
+BAG is a bag directory written by ``recorder`` (mcap or sqlite3), or the folder of the parts
+of a split recording (``NAME_0000``, ``NAME_0001``, ...; a part recovered with
+``recorder --recover`` is used in place of the unfinished one).  It is read with rosbags'
+Reader and deserialized with the rosbags typestore for Jazzy (``Stores.ROS2_JAZZY``; a
+connection whose type hash differs from Jazzy's is refused), not with rclpy.
+
+For each robot namespace with a ``state`` topic, the per-sample trace is built as bringup's
+monitor builds it, and its numbers come from :func:`t3mpc_ros.core.scenario.metrics`, so
+they equal ``simulate``'s for the same lockstep scenario:
+
+* lockstep bags (``/clock`` recorded): messages are paired by sample index, k = round(stamp
+  / T) for ``state``, ``reference`` and ``control`` (header stamps) and k from the data of
+  ``estimate`` and ``truth``; re-sent samples (the plant re-sends while it waits) count
+  once; the trace holds the leading samples for which all of them are recorded, at most
+  the scenario's duration / T (as simulate; the command the nodes compute for the plant's
+  final state z_N is never applied);
+* real-time bags: in bag order, each ``control`` message closes a sample with the newest
+  ``state``, ``reference``, ``estimate`` (and ``truth``).
+
+Reported: per-state RMSE of z - r over the run and for t >= the settling time, control
+extremes (min, max, max |u| per channel), the largest bound violation of the constrained
+quantities, estimator RMSE of fhat - (F + d) where ``truth`` is recorded (else n/a), and from
+the controller's last ``/diagnostics`` status (``<ns>/controller: mpc``, 1 Hz, cumulative
+counters): deadline misses (compute > T), QP fallbacks, solver status counts and compute
+time.  The bounds, T and the settling time come from the scenario: the one the recorder
+stored in the bag (``scenario_file``; topic ``/t3mpc_ros/scenario``), or ``--scenario``,
+which wins; ``--settle`` overrides the settling time.
+
+Written to DIR (default ``BAG_report`` beside the bag): ``result.json`` (a list, one entry
+per robot, keys as in simulate's result.json), ``report.md`` (tables and the images) and the
+plots of ``simulate`` (states versus references, controls, 2-D and 3-D phase portraits and,
+with an estimator and truth, the estimate), in ``DIR/<robot>/`` when there are several.
+
+Exit status: 0 on success; 2 for bad input (not a bag, a bag that was not closed, a
+truncated or corrupt bag, a bag without the needed topics, no scenario, bad arguments), with
+one ``report: ...`` line saying what is wrong, never a traceback.
+"""
+
+import argparse
+from dataclasses import dataclass, field
+import json
+import math
+from pathlib import Path
+import sqlite3
+import sys
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+from rosbags.rosbag2 import Reader, ReaderError
+from rosbags.serde import SerdeError
+from rosbags.typesys import get_typestore, Stores
+
+from t3mpc_ros.core.scenario import metrics, Scenario, scenario_from_mapping, Trace, \
+    with_overrides
+from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.nodes.layouts import parse_estimate, parse_truth
+from t3mpc_ros.simulate import _json_safe, format_table, InputError, load_scenario_mapping
+import yaml
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+VECTOR = 'geometry_msgs/msg/Vector3Stamped'
+ARRAY = 'std_msgs/msg/Float64MultiArray'
+DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
+STRING = 'std_msgs/msg/String'
+#: Topics of one robot the trace is built from, and their types; truth is optional.
+ROBOT_INPUTS = {'state': VECTOR, 'reference': VECTOR, 'control': VECTOR, 'estimate': ARRAY,
+                'truth': ARRAY}
+REQUIRED = ('state', 'reference', 'control', 'estimate')
+SCENARIO_TOPIC = '/t3mpc_ros/scenario'      # see t3mpc_ros.nodes.recorder
+RECOVERED_SUFFIX = '_recovered'
+#: A lockstep stamp is t_k = k T rounded to the ns, so |stamp / T - k| <= 0.5 ns / T.
+_ALIGNMENT = 1e-6
+
+
+class ReportError(Exception):
+    """Bad input: the message says what is wrong and, where possible, what to do."""
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+
+def _is_bag(path: Path) -> bool:
+    return (path / 'metadata.yaml').is_file()
+
+
+def _unfinished(path: Path) -> ReportError:
+    return ReportError(
+        '{} was not closed (it has a storage file but no metadata.yaml): the recorder '
+        'crashed or was killed.  Run `recorder --recover {}` and report {}{}'.format(
+            path, path, path, RECOVERED_SUFFIX))
+
+
+def bag_parts(path) -> List[Path]:
+    """
+    Return the bag directories of a recording, in order.
+
+    :param path: a bag directory, its storage file, or the folder of a split recording.
+    :raises ReportError: when it is none of these, or a part was not closed.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ReportError('{} does not exist'.format(path))
+    if path.is_file():
+        if path.suffix in ('.mcap', '.db3') and _is_bag(path.parent):
+            return [path.parent]
+        raise ReportError('{} is a file, not a rosbag2 bag (give the bag directory, the one '
+                          'holding metadata.yaml)'.format(path))
+    if _is_bag(path):
+        return [path]
+    if any(path.glob('*.mcap')) or any(path.glob('*.db3')):
+        raise _unfinished(path)
+    parts = []
+    names = sorted(d for d in path.iterdir() if d.is_dir() and d.name.startswith(
+        path.name + '_') and d.name[len(path.name) + 1:].isdigit())
+    for part in names:
+        recovered = part.with_name(part.name + RECOVERED_SUFFIX)
+        if _is_bag(part):
+            parts.append(part)
+        elif _is_bag(recovered):
+            parts.append(recovered)
+        else:
+            raise _unfinished(part)
+    if not parts:
+        raise ReportError('{} is not a rosbag2 bag: no metadata.yaml, no .mcap or .db3 file '
+                          'and no bag parts {}_NNNN in it'.format(path, path.name))
+    return parts
+
+
+def _namespace(topic: str, name: str) -> Optional[str]:
+    """Return the namespace of ``<ns>/<name>`` ('' for ``/<name>``), or None."""
+    if topic == '/' + name:
+        return ''
+    if topic.endswith('/' + name):
+        return topic[:-len(name) - 1]
+    return None
+
+
+def _wanted(topic: str, msgtype: str) -> bool:
+    if topic == '/diagnostics':
+        return msgtype == DIAGNOSTICS
+    if topic == SCENARIO_TOPIC:
+        return msgtype == STRING
+    return any(_namespace(topic, name) is not None and msgtype == kind
+               for name, kind in ROBOT_INPUTS.items())
+
+
+@dataclass
+class BagData:
+    """What report needs from a bag: the selected messages, deserialized, in bag order."""
+
+    parts: List[Path]
+    storage: str
+    messages: List[Tuple[int, str, Any]] = field(default_factory=list)   # (stamp, topic, msg)
+    counts: Dict[str, int] = field(default_factory=dict)                 # every topic
+    types: Dict[str, str] = field(default_factory=dict)
+    start_ns: Optional[int] = None
+    end_ns: Optional[int] = None
+
+    @property
+    def topics(self) -> List[str]:
+        """Return the recorded topic names, sorted."""
+        return sorted(self.counts)
+
+
+def read_bag(path) -> BagData:
+    """
+    Read the topics report uses from a bag with rosbags (Jazzy typestore).
+
+    :raises ReportError: not a bag, not closed, truncated or corrupt, foreign type
+        definitions.
+    """
+    parts = bag_parts(path)
+    data = BagData(parts, '')
+    for part in parts:
+        try:
+            with Reader(part) as reader:
+                _read_part(reader, part, data)
+        except (ReaderError, SerdeError, sqlite3.Error) as err:
+            raise ReportError('{} cannot be read as a rosbag2 bag (truncated or corrupt?): '
+                              '{}'.format(part, err or type(err).__name__)) from None
+        except FileNotFoundError as err:
+            raise ReportError('{}: a file of the bag is missing: {}'.format(part, err)) from None
+    files = [f for part in parts for f in (list(part.glob('*.mcap')) + list(part.glob('*.db3')))]
+    data.storage = ', '.join(sorted({'mcap' if f.suffix == '.mcap' else 'sqlite3' for f in files}))
+    return data
+
+
+def _read_part(reader: Reader, part: Path, data: BagData) -> None:
+    wanted = []
+    for conn in reader.connections:
+        data.counts[conn.topic] = data.counts.get(conn.topic, 0) + conn.msgcount
+        data.types.setdefault(conn.topic, conn.msgtype)
+        if not _wanted(conn.topic, conn.msgtype):
+            continue
+        expected = TYPESTORE.hash_rihs01(conn.msgtype)
+        if conn.digest and conn.digest != expected:
+            raise ReportError('{}: topic {} has type {} with hash {}, not the Jazzy one {}'.format(
+                part, conn.topic, conn.msgtype, conn.digest, expected))
+        wanted.append(conn)
+    if reader.message_count:
+        data.start_ns = min(reader.start_time, data.start_ns if data.start_ns is not None
+                            else reader.start_time)
+        data.end_ns = max(reader.end_time, data.end_ns or 0)
+    if not wanted:
+        return
+    for conn, stamp, raw in reader.messages(connections=wanted):
+        data.messages.append((stamp, conn.topic, TYPESTORE.deserialize_cdr(raw, conn.msgtype)))
+
+
+# --------------------------------------------------------------------------------------------
+# The trace
+# --------------------------------------------------------------------------------------------
+
+def robot_namespaces(data: BagData) -> List[str]:
+    """Return the namespaces ('' for the root) that have a Vector3Stamped ``state`` topic."""
+    spaces = [_namespace(t, 'state') for t in data.topics if data.types[t] == VECTOR]
+    return sorted(ns for ns in spaces if ns is not None)
+
+
+def _stamp(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def _vector(msg) -> np.ndarray:
+    return np.array([msg.vector.x, msg.vector.y, msg.vector.z], dtype=np.float64)
+
+
+def _value(name: str, msg) -> Tuple[Optional[float], Any]:
+    """Return (time, value) of one message: header stamp or t_k of the array layout."""
+    if name == 'estimate':
+        k, t, fhat, _ = parse_estimate(msg)
+        return t, (k, fhat)
+    if name == 'truth':
+        k, t, value = parse_truth(msg)
+        return t, (k, value)
+    return _stamp(msg), _vector(msg)
+
+
+@dataclass
+class Samples:
+    """The per-sample tables of one robot and how they were paired."""
+
+    tables: Dict[str, Dict[int, Any]]
+    complete: int               # leading samples with every input
+    resent: int = 0             # messages of a sample already recorded (lockstep re-sends)
+    rejected: int = 0           # arrays with a wrong layout
+    has_truth: bool = True
+
+
+def pair_samples(data: BagData, ns: str, T: float, lockstep: bool) -> Samples:
+    """
+    Pair one robot's messages into samples, as bringup's Monitor does.
+
+    :raises ReportError: a needed topic is missing, or lockstep stamps are not multiples
+        of T (wrong scenario).
+    """
+    prefix = ns + '/'
+    names = {prefix + name: name for name in ROBOT_INPUTS}
+    missing = [name for name in REQUIRED if data.counts.get(prefix + name, 0) == 0 or
+               data.types.get(prefix + name) != ROBOT_INPUTS[name]]
+    if missing:
+        raise ReportError('robot {}: the bag has no messages on {} (a report needs {} of '
+                          'types {}); its topics: {}'.format(
+                              ns or '/', ', '.join(prefix + m for m in missing),
+                              ', '.join(prefix + m for m in REQUIRED),
+                              ', '.join(sorted({ROBOT_INPUTS[m] for m in REQUIRED})),
+                              ', '.join(data.topics)))
+    has_truth = data.counts.get(prefix + 'truth', 0) > 0
+    needed = list(REQUIRED) + (['truth'] if has_truth else [])
+    samples = Samples({name: {} for name in needed}, 0, has_truth=has_truth)
+    newest: Dict[str, Any] = {}
+    for _, topic, msg in data.messages:
+        name = names.get(topic)
+        if name not in samples.tables:
+            continue
+        try:
+            t, value = _value(name, msg)
+        except ValueError:
+            samples.rejected += 1
+            continue
+        if name in ('estimate', 'truth'):
+            k, value = value
+        else:
+            k = int(round(t / T))
+            if lockstep and abs(t / T - k) > _ALIGNMENT:
+                raise ReportError('{}: stamp {:.9f} s is not a multiple of T = {} s, the '
+                                  "scenario's sample time (wrong --scenario?)".format(
+                                      topic, t, T))
+        if lockstep:
+            if k in samples.tables[name]:
+                samples.resent += 1
+            samples.tables[name][k] = value
+            continue
+        newest[name] = value
+        if name == 'control' and len(newest) == len(needed):
+            index = len(samples.tables['control'])
+            for key, item in newest.items():
+                samples.tables[key][index] = item
+    k = 0
+    while all(k in table for table in samples.tables.values()):
+        k += 1
+    samples.complete = k
+    if k == 0:
+        raise ReportError('robot {}: no complete sample (state, reference, control, estimate{} '
+                          'of one sample k); messages per topic: {}'.format(
+                              ns or '/', ', truth' if has_truth else '',
+                              ', '.join('{} {}'.format(prefix + n, data.counts.get(prefix + n, 0))
+                                        for n in needed)))
+    return samples
+
+
+def build_trace(scenario: Scenario, samples: Samples) -> Trace:
+    """
+    Build the Trace of the paired samples exactly as bringup's ``Monitor.trace`` does.
+
+    It holds the leading complete samples, at most ``scenario.steps`` of them.
+    """
+    trace = Trace()
+    T = scenario.plant.T
+    n_u = 3 if scenario.plant.model == 'paper' else 2
+    alpha = scenario.mpc.alpha
+    tables = samples.tables
+    # At most the scenario's samples, as simulate runs: after its last step the plant still
+    # publishes z_N, and the nodes answer it with an estimate and a command never applied.
+    for k in range(min(samples.complete, scenario.steps)):
+        z = tables['state'][k]
+        u = tables['control'][k][:n_u]
+        fhat = tables['estimate'][k]
+        trace.t.append(k * T)
+        trace.z.append(z)
+        trace.r.append(tables['reference'][k])
+        trace.fhat.append(fhat)
+        trace.truth.append(tables['truth'][k] if samples.has_truth else math.nan)
+        trace.compute.append(0.0)
+        trace.status.append('solved')
+        if scenario.model == 'paper' and n_u == 3:
+            # The MPC's decision vector (u1, u2, V) with u3 = V + alpha z1 - fhat.
+            trace.v.append(np.array([u[0], u[1], u[2] - alpha * z[0] + fhat]))
+        else:
+            trace.v.append(u)
+        if scenario.plant.model == 'unicycle':
+            theta = math.atan(z[1])
+            trace.pose.append(np.array([z[0], z[2], theta]))
+            c = math.cos(theta)
+            trace.u.append(np.array([u[0] / c, u[1] * c * c]))      # (v, omega)
+        else:
+            trace.u.append(u)
+    return trace
+
+
+def _number(text: str) -> Any:
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def controller_diagnostics(data: BagData, ns: str) -> Optional[Dict[str, Any]]:
+    """Return the values of the last ``<ns>/<node>: mpc`` diagnostic status, or None."""
+    last = None
+    for _, topic, msg in data.messages:
+        if topic != '/diagnostics':
+            continue
+        for status in msg.status:
+            fqn, _, what = status.name.rpartition(': ')
+            if what == 'mpc' and fqn.rpartition('/')[0] == ns:
+                last = {kv.key: _number(kv.value) for kv in status.values}
+                last['level'] = int(status.level)
+                last['message'] = status.message
+    return last
+
+
+# --------------------------------------------------------------------------------------------
+# The report
+# --------------------------------------------------------------------------------------------
+
+def load_scenario(data: BagData, name_or_path: Optional[str]) -> Tuple[Scenario, str]:
+    """Return (scenario, where it came from): --scenario, else the one stored in the bag."""
+    try:
+        if name_or_path is not None:
+            return (scenario_from_mapping(load_scenario_mapping(name_or_path), name_or_path),
+                    '--scenario {}'.format(name_or_path))
+        texts = [msg.data for _, topic, msg in data.messages if topic == SCENARIO_TOPIC]
+        if not texts:
+            raise ReportError('the bag holds no scenario (the recorder was started without '
+                              'scenario_file): pass --scenario NAME|FILE, the scenario of '
+                              'the run, for its bounds, sample time and settling time')
+        try:
+            mapping = yaml.safe_load(texts[0])
+        except yaml.YAMLError as err:
+            raise ReportError('the scenario stored in the bag is not valid YAML: {}'.format(
+                err)) from None
+        if isinstance(mapping, dict):
+            mapping.setdefault('name', 'recorded')
+        return scenario_from_mapping(mapping, 'scenario stored in the bag'), 'stored in the bag'
+    except (InputError, SettingsError) as err:
+        raise ReportError(str(err)) from None
+
+
+def _robot_result(data: BagData, ns: str, scenario: Scenario, lockstep: bool,
+                  multiple: bool) -> Tuple[Dict[str, Any], Trace, Samples]:
+    samples = pair_samples(data, ns, scenario.plant.T, lockstep)
+    trace = build_trace(scenario, samples)
+    result = metrics(scenario, trace)
+    for key in ('compute_median_us', 'compute_p99_us', 'statuses', 'fallbacks'):
+        result.pop(key, None)
+    if not samples.has_truth:
+        result['estimator_rmse'] = math.nan
+        result['estimator_rmse_after_settle'] = math.nan
+    u = np.asarray(trace.u)
+    result.update({
+        'scenario': (ns or '/') if multiple else scenario.name,
+        'namespace': ns or '/',
+        'mode': 'lockstep' if lockstep else 'realtime',
+        'samples_expected': scenario.steps,
+        'complete': samples.complete >= scenario.steps,
+        'resent_messages': samples.resent,
+        'rejected_messages': samples.rejected,
+        'truth_recorded': samples.has_truth,
+        'u_min': u.min(axis=0).tolist(),
+        'u_max': u.max(axis=0).tolist(),
+        'bounds': _bounds(scenario),
+    })
+    diag = controller_diagnostics(data, ns)
+    result['controller_diagnostics'] = diag
+    result['deadline_misses'] = diag.get('deadline_misses') if diag else None
+    result['fallbacks'] = diag.get('fallbacks') if diag else None
+    return result, trace, samples
+
+
+def _bounds(scenario: Scenario) -> Dict[str, Any]:
+    if scenario.model == 'paper':
+        m = scenario.mpc
+        return {'u_min': list(m.u_min), 'u_max': list(m.u_max), 'du_min': list(m.du_min),
+                'du_max': list(m.du_max)}
+    s = scenario.robot_mpc
+    return {'v_max': s.v_max, 'omega_max': s.omega_max, 'a_max': s.a_max,
+            'alpha_max': s.alpha_max, 'theta_max_deg': s.theta_max_deg}
+
+
+def _u_labels(scenario: Scenario) -> List[str]:
+    return {'paper': ['u1', 'u2', 'u3'], 'chained': ['u1', 'u2'],
+            'unicycle': ['v [m/s]', 'omega [rad/s]']}[scenario.plant.model]
+
+
+def report_bag(bag, out_dir=None, scenario: Optional[str] = None,
+               settle: Optional[float] = None, plots: bool = True) -> Dict[str, Any]:
+    """
+    Read a bag, compute the results, write result.json, report.md and the plots.
+
+    :param bag: bag directory (or split-recording folder).
+    :param out_dir: output directory (default ``BAG_report`` beside the bag).
+    :param scenario: scenario name or file; default: the one stored in the bag.
+    :param settle: settling time [s] overriding the scenario's.
+    :param plots: write the plots.
+    :returns: ``{'results': [...], 'markdown': path, 'result_file': path, 'out_dir': path}``.
+    :raises ReportError: bad input (see the module docstring).
+    """
+    data = read_bag(bag)
+    spaces = robot_namespaces(data)
+    if not spaces:
+        raise ReportError('{} has no t3mpc_ros state topic ({} on /state or <ns>/state); its '
+                          'topics: {}'.format(bag, VECTOR, ', '.join(data.topics) or 'none'))
+    chosen, source = load_scenario(data, scenario)
+    if settle is not None:
+        if not (math.isfinite(settle) and settle >= 0.0):
+            raise ReportError('--settle must be a number of seconds >= 0, got {}'.format(settle))
+        chosen = with_overrides(chosen, settle_time=float(settle))
+    lockstep = data.counts.get('/clock', 0) > 0
+    bag = Path(bag)
+    out = Path(out_dir) if out_dir is not None else bag.with_name(bag.name + '_report')
+    out.mkdir(parents=True, exist_ok=True)
+    results, images = [], {}
+    for ns in spaces:
+        result, trace, _ = _robot_result(data, ns, chosen, lockstep, len(spaces) > 1)
+        if plots:
+            from t3mpc_ros.plots import plot_run
+            target = out / (ns.strip('/').replace('/', '_') or 'root') if len(spaces) > 1 \
+                else out
+            a = trace.arrays()
+            files = plot_run(target, a['t'], a['z'], a['r'], a['u'], result['scenario'],
+                             _u_labels(chosen),
+                             None if chosen.estimator == 'none' else a['fhat'],
+                             a['truth'] if result['truth_recorded'] else None)
+            result['plots'] = files
+            images[ns] = files
+        results.append(result)
+    result_file = out / 'result.json'
+    with open(result_file, 'w', encoding='utf-8') as handle:
+        json.dump(_json_safe(results), handle, indent=2, sort_keys=True)
+    markdown = out / 'report.md'
+    markdown.write_text(format_markdown(data, chosen, source, lockstep, results, images, out),
+                        encoding='utf-8')
+    return {'results': results, 'markdown': markdown, 'result_file': result_file,
+            'out_dir': out}
+
+
+def _cell(value: Any, digits: int = 4) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return 'n/a'
+    if isinstance(value, float) and math.isinf(value):
+        return 'inf' if value > 0 else '-inf'
+    if isinstance(value, float):
+        return '{:.{}f}'.format(value, digits)
+    if isinstance(value, (list, tuple)):
+        return '(' + ', '.join(_cell(v, digits) for v in value) + ')'
+    return str(value)
+
+
+def _counter(res: Dict[str, Any], key: str) -> str:
+    """Format a diagnostics counter with the number of steps it was counted over."""
+    diag = res['controller_diagnostics']
+    if not diag or key not in diag:
+        return 'n/a'
+    return '{} (of {} steps counted)'.format(diag[key], diag.get('steps', '?'))
+
+
+def format_markdown(data: BagData, scenario: Scenario, source: str, lockstep: bool,
+                    results: Sequence[Dict[str, Any]], images: Dict[str, Dict[str, str]],
+                    out: Path) -> str:
+    """Return the Markdown summary: run facts, result tables, diagnostics, topics, images."""
+    span = ((data.end_ns - data.start_ns) * 1e-9 if data.start_ns is not None else 0.0)
+    lines = [
+        '# Run report: {}'.format(scenario.name), '',
+        '- bag: `{}` ({}, {} part(s), {} messages, {:.2f} s of node-clock time)'.format(
+            data.parts[0] if len(data.parts) == 1 else data.parts[0].parent, data.storage,
+            len(data.parts), sum(data.counts.values()), span),
+        '- scenario: {} ({}): {} mode, {} plant, estimator {}, T = {} s, settling time {} s'
+        .format(scenario.name, source, scenario.model, scenario.plant.model, scenario.estimator,
+                scenario.plant.T, scenario.settle_time),
+        '- pairing: {}'.format(
+            'lockstep, by sample index k = round(stamp / T)' if lockstep else
+            'real time, each control message closes a sample with the newest inputs'),
+        '',
+        '## Tracking, estimation and constraints', '',
+        '| robot | samples | RMSE x1 | RMSE x2 | RMSE x3 | x1 after settling | x2 after '
+        'settling | x3 after settling | estimator RMSE | max bound violation | deadline misses '
+        '| QP fallbacks |',
+        '|---|---|---|---|---|---|---|---|---|---|---|---|',
+    ]
+    for res in results:
+        lines.append('| {} | {} of {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |'.format(
+            res['namespace'], res['steps'], res['samples_expected'],
+            *[_cell(v) for v in res['rmse']], *[_cell(v) for v in res['rmse_after_settle']],
+            _cell(res['estimator_rmse']), _cell(res.get('max_bound_violation'), 6),
+            _counter(res, 'deadline_misses'), _counter(res, 'fallbacks')))
+    lines += ['', 'RMSE of z - r per chained state; "after settling" is t >= {} s.  Estimator '
+              'RMSE: fhat - (F + d) (n/a without a recorded truth).  Deadline misses and '
+              "fallbacks: the controller's cumulative counters in its last /diagnostics "
+              'status (published at 1 Hz, so the last second may be missing).'.format(
+                  scenario.settle_time), '',
+              '## Control extremes and bounds', '',
+              '| robot | min u | max u | max abs u | bounds |', '|---|---|---|---|---|']
+    for res in results:
+        lines.append('| {} | {} | {} | {} | {} |'.format(
+            res['namespace'], _cell(res['u_min']), _cell(res['u_max']),
+            _cell(res['max_abs_u']), ', '.join('{} = {}'.format(k, _cell(v))
+                                               for k, v in res['bounds'].items())))
+    for res in results:
+        diag = res['controller_diagnostics']
+        lines += ['', '## Controller diagnostics: {}'.format(res['namespace']), '']
+        if not diag:
+            lines.append('No controller status on /diagnostics in the bag.')
+            continue
+        lines += ['| key | value |', '|---|---|']
+        lines += ['| {} | {} |'.format(k, v) for k, v in sorted(diag.items())]
+    lines += ['', '## Messages per topic', '', '| topic | type | messages |', '|---|---|---|']
+    lines += ['| {} | {} | {} |'.format(t, data.types[t], data.counts[t]) for t in data.topics]
+    for ns, files in images.items():
+        lines += ['', '## Plots{}'.format(': ' + (ns or '/') if len(images) > 1 else ''), '']
+        for kind, path in files.items():
+            lines.append('![{}]({})'.format(kind, Path(path).relative_to(out).as_posix()))
+    return '\n'.join(lines) + '\n'
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser of ``report``."""
+    parser = argparse.ArgumentParser(prog='report', description=__doc__.split('\n\n')[0])
+    parser.add_argument('bag', help='bag directory written by recorder (or its split folder)')
+    parser.add_argument('--out', help='output directory (default: BAG_report beside the bag)')
+    parser.add_argument('--settle', type=float, help='settling time [s] (default: the '
+                        "scenario's)")
+    parser.add_argument('--scenario', help='scenario name or YAML (default: the one stored '
+                        'in the bag)')
+    parser.add_argument('--no-plots', action='store_true', help='write no plots')
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``report``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        out = report_bag(args.bag, args.out, args.scenario, args.settle, not args.no_plots)
+    except ReportError as err:
+        print('report: {}'.format(err), file=sys.stderr)
+        return 2
+    except OSError as err:
+        print('report: {}: {}'.format(err.filename or args.bag, err.strerror or err),
+              file=sys.stderr)
+        return 2
+    rows = [dict(r, fallbacks=r['fallbacks'] if isinstance(r['fallbacks'], int) else 0)
+            for r in out['results']]
+    print(format_table(rows))
+    if any(not isinstance(r['fallbacks'], int) for r in out['results']):
+        print('(fallbk: no controller diagnostics in the bag)')
+    for res in out['results']:
+        if not res['complete']:
+            print('report: robot {}: {} of {} samples recorded (the run was stopped early?)'
+                  .format(res['namespace'], res['steps'], res['samples_expected']))
+    print('report: {}'.format(Path(out['markdown']).resolve()))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
