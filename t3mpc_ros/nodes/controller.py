@@ -120,7 +120,12 @@ class ControllerNode(Node):
             self.n = settings.ny
         else:
             settings = robot_mpc_settings(values)
+            # Keep the command in force: a fresh MPC assumes the robot at rest, and its
+            # rate limits would brake a moving robot at once (|dv| up to v_max in one step).
+            cmd_prev = getattr(getattr(self, 'mpc', None), 'cmd_prev', None)
             self.mpc = RobotMPC(settings)
+            if cmd_prev is not None:
+                self.mpc.reset(cmd_prev)
             self.n = settings.horizon
         self.T = settings.T
 
@@ -192,6 +197,9 @@ class ControllerNode(Node):
         self._step(z, payload['reference_preview'], payload['estimate'], stamp)
 
     def _on_timer(self):
+        # The step boundary: apply staged changes here, not only in _step, so that a change
+        # to input_timeout also reaches a controller whose watchdog holds the command.
+        self._apply_changes()
         now = self.get_clock().now()
         timeout = self.params.values['input_timeout']
         stale = [name for name, item in self.latest.items()
@@ -216,9 +224,13 @@ class ControllerNode(Node):
         self.mpc.reset()
         self._publish(np.zeros(3), np.zeros(2), stamp)
 
-    def _step(self, z, preview, estimate, stamp):
+    def _apply_changes(self):
+        """Apply accepted parameter changes (at a step boundary), rebuilding the MPC."""
         if self.params.apply_pending():
             self._build()
+
+    def _step(self, z, preview, estimate, stamp):
+        self._apply_changes()
         fhat, grad = estimate
         start = time.perf_counter()
         if self.model == 'paper':

@@ -24,7 +24,7 @@ from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
-from t3mpc_ros.core.plants import make_plant, PLANT_MODELS
+from t3mpc_ros.core.plants import Disturbance, make_plant, PLANT_MODELS, UnknownDynamics
 from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
 from t3mpc_ros.nodes.layouts import truth_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
@@ -183,8 +183,16 @@ class PlantNode(Node):
         duration = self.params.values['duration']
         return duration > 0.0 and self.plant.k * self.T >= duration - 1e-9
 
+    def _apply_changes(self):
+        """At a sample boundary: swap in accepted changes of the unknown F and d."""
+        if any(name.startswith(('F.', 'd.')) for name in self.params.apply_pending()):
+            self.settings = plant_settings(self.params.values)
+            self.plant.settings = self.settings
+            self.plant.F = UnknownDynamics(self.settings.F)
+            self.plant.d = Disturbance(self.settings.d, self.settings.T)
+
     def _advance(self, u):
-        self.params.apply_pending()
+        self._apply_changes()
         step = self.plant.step(np.asarray(u, float))
         if not step.ok:
             self.finished = True

@@ -1,0 +1,322 @@
+"""
+``bringup`` as a process: lockstep numbers equal ``simulate``'s, failures and signals.
+
+Each test starts ``python -m t3mpc_ros.bringup`` as a child (conftest's DDS settings, a
+fresh ``--out`` directory per test) and looks at it from outside: its exit code and output,
+its children (``/proc/<pid>/task/*/children`` and their command lines), the processes left
+on the machine, and, for the namespaced real-time run, the ROS graph through a probe node.
+
+Tolerances of the lockstep comparison.  In paper mode the graph computes what
+``ClosedLoop.step`` computes, in the same order, on the same doubles (messages carry
+float64 exactly), so the runs agree to the last bit; 1e-9 relative leaves room only for a
+last-bit difference in the metric sums, nothing that a wrong pairing of samples or a lost
+sample could hide under (they change the RMSE in the 2nd-4th digit).  Robot mode on the
+unicycle is not bit-exact (measured: 3e-6 relative on rmse_after_settle, 5e-9 on
+max |theta|): the controller node hands the estimator the chained inputs of its command
+computed from x2 = tan(theta) (``command_to_chained``), while the offline loop computes them
+from the plant's pose (``unicycle_to_chained_inputs``); the last-bit difference then moves
+an OSQP solve (eps 1e-4) by much more than a bit.  With ``command_to_chained`` in the offline
+loop too, the two agree to the last bit (checked by hand), so 1e-4 relative bounds the
+solver's tolerance, not a modelling difference.
+"""
+
+import json
+import math
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+from typing import Dict, List
+
+from geometry_msgs.msg import Vector3Stamped
+import pytest
+from ros_helpers import (child_env, executor, has_topics, LineReader,  # noqa: F401
+                         probe, ros_context, spin_until)
+from t3mpc_ros.nodes.common import QOS_DATA
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+NODES = ('reference', 'estimator', 'controller', 'plant')
+# Wall-clock bound for a bringup to stop after a signal or a failure (its own grace periods
+# are 5 s for SIGINT and 5 s for SIGTERM); only an upper bound, never waited for in full.
+STOP_SEC = 30.0
+
+
+class Bringup:
+    """A bringup child process whose merged stdout/stderr is read on a thread."""
+
+    def __init__(self, args: List[str], out: Path):
+        self.out = out
+        self.proc = subprocess.Popen(
+            [sys.executable, '-m', 't3mpc_ros.bringup', *args, '--out', str(out)],
+            env=child_env(), cwd=out.parent, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True)
+        self.output = LineReader(self.proc.stdout)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def wait(self, timeout: float = STOP_SEC) -> int:
+        code = self.proc.wait(timeout=timeout)
+        self.output.wait_for(r'$^', timeout_sec=2.0)       # read to the end of the stream
+        return code
+
+    def text(self) -> str:
+        return '\n'.join(self.output.lines)
+
+    def children(self) -> Dict[str, int]:
+        """Return node name -> pid of the node processes this bringup started."""
+        found = {}
+        for task in Path('/proc/{}/task'.format(self.pid)).iterdir():
+            try:
+                pids = (task / 'children').read_text().split()
+            except FileNotFoundError:
+                continue
+            for pid in pids:
+                argv = _cmdline(int(pid))
+                for node in NODES:
+                    if 't3mpc_ros.nodes.' + node in argv:
+                        found[node] = int(pid)
+        return found
+
+
+@pytest.fixture
+def bringups():
+    """Start Bringup processes; stop any still running at the end (SIGINT, then SIGKILL)."""
+    started: List[Bringup] = []
+
+    def start(args: List[str], out: Path) -> Bringup:
+        run = Bringup(args, out)
+        started.append(run)
+        return run
+
+    yield start
+    for run in started:
+        if run.proc.poll() is None:
+            run.proc.send_signal(signal.SIGINT)
+            try:
+                run.proc.wait(timeout=STOP_SEC)
+            except subprocess.TimeoutExpired:
+                run.proc.kill()
+                run.proc.wait()
+        # Only after a failed test can node processes of this run be left: end them by pid.
+        for pid in _node_processes(str(run.out)):
+            os.kill(pid, signal.SIGKILL)
+
+
+def _cmdline(pid: int) -> List[str]:
+    try:
+        raw = Path('/proc/{}/cmdline'.format(pid)).read_bytes()
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        return []
+    return raw.decode(errors='replace').split('\0')
+
+
+def _node_processes(marker: str) -> List[int]:
+    """Return the pids of live t3mpc_ros node processes whose command line holds marker."""
+    pids = []
+    for entry in Path('/proc').iterdir():
+        if entry.name.isdigit():
+            argv = ' '.join(_cmdline(int(entry.name)))     # a zombie's cmdline is empty
+            if 't3mpc_ros.nodes.' in argv and marker in argv:
+                pids.append(int(entry.name))
+    return pids
+
+
+def _wait_no_nodes(marker: str, timeout: float = STOP_SEC) -> List[int]:
+    """Poll until no node process of that bringup is left; return those still there."""
+    deadline = time.monotonic() + timeout
+    while _node_processes(marker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return _node_processes(marker)
+
+
+def _wait_running(bringup: Bringup, probe, executor, topic: str = '/control'):  # noqa: F811
+    """Wait until commands flow (every node is up and spinning) and return the children."""
+    received = []
+    probe.create_subscription(Vector3Stamped, topic, received.append, QOS_DATA)
+    ok = spin_until(executor, lambda: len(received) >= 3 or bringup.proc.poll() is not None,
+                    timeout_sec=60.0)
+    assert ok and bringup.proc.poll() is None, bringup.text()
+    children = bringup.children()
+    assert sorted(children) == sorted(NODES), children
+    return children
+
+
+# --------------------------------------------------------------------------------------------
+# Lockstep bringup == simulate
+# --------------------------------------------------------------------------------------------
+
+# Keys that only one side can know: bringup does not see the solver (fallbacks, statuses,
+# compute time) and adds its mode and namespace.
+NOT_COMPARED = {'fallbacks', 'statuses', 'compute_median_us', 'compute_p99_us', 'completed',
+                'stop_reason', 'result_file', 'mode', 'namespace'}
+
+
+def _compare(got, want, rel, abs_tol, where=''):
+    if isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for i, (a, b) in enumerate(zip(got, want)):
+            _compare(a, b, rel, abs_tol, '{}[{}]'.format(where, i))
+    elif isinstance(want, float) or isinstance(got, float):
+        assert math.isclose(got, want, rel_tol=rel, abs_tol=abs_tol), (where, got, want)
+    else:
+        assert got == want, (where, got, want)
+
+
+@pytest.mark.parametrize('scenario, rel', [('chaotic', 1e-9), ('robot_feasible', 1e-4)])
+def test_lockstep_bringup_matches_simulate(bringups, tmp_path, scenario, rel):
+    duration = '2.5'        # 125 samples; the shipped settle time is 2.0 s
+    run = bringups(['--scenario', scenario, '--duration', duration], tmp_path / 'bringup')
+    simulate = subprocess.run(
+        [sys.executable, '-m', 't3mpc_ros.simulate', scenario, '--duration', duration,
+         '--no-plots', '--out', str(tmp_path / 'simulate')], env=child_env(), cwd=tmp_path,
+        capture_output=True, text=True, timeout=120)
+    assert simulate.returncode == 0, simulate.stderr
+    assert run.wait(timeout=120) == 0, run.text()
+    assert 'lockstep mode' in run.text()
+    results = json.loads((tmp_path / 'bringup' / 'result.json').read_text())
+    assert isinstance(results, list) and len(results) == 1
+    got = results[0]
+    want = json.loads((tmp_path / 'simulate' / scenario / 'result.json').read_text())
+    assert want['completed'] is True and want['steps'] == 125
+    assert got['mode'] == 'lockstep' and got['namespace'] == '/'
+    assert set(got) - NOT_COMPARED <= set(want)
+    compared = sorted(set(want) - NOT_COMPARED)
+    assert {'rmse', 'rmse_after_settle', 'estimator_rmse', 'max_abs_u', 'steps'} <= \
+        set(compared)
+    for key in compared:
+        _compare(got[key], want[key], rel, 1e-9, key)
+    # The printed table is simulate's (same formatter, same numbers).
+    table_row = next(line for line in simulate.stdout.splitlines()
+                     if line.startswith(scenario + ' '))
+    if rel <= 1e-9:
+        assert table_row in run.output.lines
+
+
+# --------------------------------------------------------------------------------------------
+# Failures and signals
+# --------------------------------------------------------------------------------------------
+
+def test_a_child_that_dies_makes_bringup_fail_naming_it(bringups, probe, executor,  # noqa: F811
+                                                        tmp_path):
+    out = tmp_path / 'bringup'
+    run = bringups(['--scenario', 'chaotic', '--duration', '60'], out)
+    children = _wait_running(run, probe, executor)
+    victim = children['estimator']
+    os.kill(victim, signal.SIGKILL)
+    assert run.wait() == 1, run.text()
+    assert 'bringup: node /estimator (pid {}) exited with code -9'.format(victim) in \
+        run.output.lines, run.text()
+    assert _wait_no_nodes(str(out)) == []
+    assert 'Traceback' not in run.text()
+
+
+def test_sigint_stops_everything_cleanly(bringups, probe, executor, tmp_path):  # noqa: F811
+    out = tmp_path / 'bringup'
+    run = bringups(['--scenario', 'chaotic', '--duration', '60'], out)
+    children = _wait_running(run, probe, executor)
+    assert sorted(_node_processes(str(out))) == sorted(children.values())
+    run.proc.send_signal(signal.SIGINT)
+    assert run.wait() == 128 + signal.SIGINT, run.text()
+    assert 'bringup: stopped by SIGINT' in run.output.lines
+    assert _wait_no_nodes(str(out)) == []
+    # Every node shut down on SIGINT without a traceback, and the partial run is reported.
+    assert 'Traceback' not in run.text()
+    results = json.loads((out / 'result.json').read_text())
+    assert len(results) == 1 and results[0]['steps'] > 0
+
+
+def test_children_die_with_a_killed_bringup(bringups, probe, executor, tmp_path):  # noqa: F811
+    """SIGKILL leaves bringup no chance to clean up: PR_SET_PDEATHSIG ends the children."""
+    out = tmp_path / 'bringup'
+    run = bringups(['--scenario', 'chaotic', '--duration', '60'], out)
+    children = _wait_running(run, probe, executor)
+    assert sorted(_node_processes(str(out))) == sorted(children.values())
+    run.proc.kill()
+    assert run.wait() == -signal.SIGKILL
+    assert _wait_no_nodes(str(out)) == []
+
+
+def test_two_robots_in_real_time_get_namespaced_sets(bringups, probe, executor,  # noqa: F811
+                                                     tmp_path):
+    out = tmp_path / 'bringup'
+    run = bringups(['--scenario', 'chaotic', '--robots', '2', '--realtime', '--duration',
+                    '120'], out)
+    expected = {}
+    for ns in ('/robot1', '/robot2'):
+        for topic, kind in (('state', 'Vector3Stamped'), ('reference', 'Vector3Stamped'),
+                            ('control', 'Vector3Stamped'), ('reference_preview',
+                                                            'Float64MultiArray'),
+                            ('estimate', 'Float64MultiArray'), ('truth',
+                                                                'Float64MultiArray')):
+            package = 'geometry_msgs' if kind == 'Vector3Stamped' else 'std_msgs'
+            expected['{}/{}'.format(ns, topic)] = '{}/msg/{}'.format(package, kind)
+    wanted_nodes = {(node, ns) for node in NODES for ns in ('/robot1', '/robot2')}
+    # A real-time controller publishes zeros until its inputs arrive; a non-zero command
+    # shows that the robot's whole set runs.
+    moving = {'/robot1': [], '/robot2': []}
+    for ns, items in moving.items():
+        probe.create_subscription(
+            Vector3Stamped, ns + '/control',
+            lambda msg, items=items: items.append(msg) if msg.vector.x or msg.vector.y
+            else None, QOS_DATA)
+
+    def ready():
+        return (has_topics(probe, expected) and all(moving.values()) and
+                wanted_nodes <= set(probe.get_node_names_and_namespaces()))
+
+    assert spin_until(executor, lambda: ready() or run.proc.poll() is not None,
+                      timeout_sec=90.0), run.text()
+    assert run.proc.poll() is None, run.text()
+    graph = dict(probe.get_topic_names_and_types())
+    assert not any(name in graph for name in ('/state', '/control', '/clock'))
+    assert len(_node_processes(str(out))) == 8
+    run.proc.send_signal(signal.SIGINT)
+    assert run.wait() == 128 + signal.SIGINT, run.text()
+    assert 'real-time mode' in run.text()
+    assert _wait_no_nodes(str(out)) == []
+    assert 'Traceback' not in run.text()
+    # The stop path ran to the end and reported per robot.  How many robots have samples
+    # depends on how soon bringup's own monitor discovered the plants (it waits for the
+    # reference, estimate and control publishers only), so only their labels are checked.
+    results = json.loads((out / 'result.json').read_text())
+    assert isinstance(results, list)
+    assert {r['namespace'] for r in results} <= {'/robot1', '/robot2'}
+    assert all(r['mode'] == 'realtime' for r in results)
+
+
+def _bad_scenario(tmp_path: Path, mistake: str) -> Path:
+    data = yaml.safe_load((ROOT / 'config' / 'scenarios' / 'chaotic.yaml').read_text())
+    if mistake == 'ny':
+        data['mpc']['ny'] = 0
+    else:
+        data['bogus_key'] = 1.0
+    path = tmp_path / 'bad_scenario.yaml'
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.mark.parametrize('args, fragments', [
+    (['--scenario', 'no_such_scenario'], ['no_such_scenario']),
+    (['--scenario', '{ny}'], ['PaperMPCSettings.ny = 0 is invalid', '>= 1']),
+    (['--scenario', '{key}'], ['bad_scenario.yaml: unknown key(s) bogus_key']),
+    (['--robots', '2'], ['--robots 2 needs --realtime']),
+    (['--robots', '0'], ['--robots must be >= 1']),
+    (['--duration', '-1'], ['--duration must be a positive number']),
+], ids=['unknown-scenario', 'invalid-field', 'unknown-key', 'robots-without-realtime',
+        'no-robots', 'negative-duration'])
+def test_bad_arguments_exit_2_with_a_clear_message(tmp_path, args, fragments):
+    args = [str(_bad_scenario(tmp_path, a[1:-1])) if a.startswith('{') else a for a in args]
+    result = subprocess.run(
+        [sys.executable, '-m', 't3mpc_ros.bringup', *args, '--out', str(tmp_path / 'out')],
+        env=child_env(), cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert result.stderr.startswith('bringup: '), result.stderr
+    for fragment in fragments:
+        assert fragment in result.stderr, result.stderr
+    assert 'Traceback' not in result.stderr
+    assert not (tmp_path / 'out').exists()          # nothing was started or written
