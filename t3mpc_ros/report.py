@@ -57,8 +57,8 @@ from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.serde import SerdeError
 from rosbags.typesys import get_typestore, Stores
 
-from t3mpc_ros.core.scenario import metrics, Scenario, scenario_from_mapping, Trace, \
-    with_overrides
+from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
+                                     trace_from_samples, with_overrides)
 from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_truth
 from t3mpc_ros.simulate import _json_safe, format_table, InputError, load_scenario_mapping
@@ -318,42 +318,8 @@ def pair_samples(data: BagData, ns: str, T: float, lockstep: bool) -> Samples:
 
 
 def build_trace(scenario: Scenario, samples: Samples) -> Trace:
-    """
-    Build the Trace of the paired samples exactly as bringup's ``Monitor.trace`` does.
-
-    It holds the leading complete samples, at most ``scenario.steps`` of them.
-    """
-    trace = Trace()
-    T = scenario.plant.T
-    n_u = 3 if scenario.plant.model == 'paper' else 2
-    alpha = scenario.mpc.alpha
-    tables = samples.tables
-    # At most the scenario's samples, as simulate runs: after its last step the plant still
-    # publishes z_N, and the nodes answer it with an estimate and a command never applied.
-    for k in range(min(samples.complete, scenario.steps)):
-        z = tables['state'][k]
-        u = tables['control'][k][:n_u]
-        fhat = tables['estimate'][k]
-        trace.t.append(k * T)
-        trace.z.append(z)
-        trace.r.append(tables['reference'][k])
-        trace.fhat.append(fhat)
-        trace.truth.append(tables['truth'][k] if samples.has_truth else math.nan)
-        trace.compute.append(0.0)
-        trace.status.append('solved')
-        if scenario.model == 'paper' and n_u == 3:
-            # The MPC's decision vector (u1, u2, V) with u3 = V + alpha z1 - fhat.
-            trace.v.append(np.array([u[0], u[1], u[2] - alpha * z[0] + fhat]))
-        else:
-            trace.v.append(u)
-        if scenario.plant.model == 'unicycle':
-            theta = math.atan(z[1])
-            trace.pose.append(np.array([z[0], z[2], theta]))
-            c = math.cos(theta)
-            trace.u.append(np.array([u[0] / c, u[1] * c * c]))      # (v, omega)
-        else:
-            trace.u.append(u)
-    return trace
+    """Build the Trace of the paired samples exactly as bringup's monitor does."""
+    return trace_from_samples(scenario, samples.tables, samples.complete)
 
 
 def _number(text: str) -> Any:

@@ -284,6 +284,52 @@ class ClosedLoop:
         return self.trace
 
 
+def trace_from_samples(scenario: Scenario, tables: Mapping[str, Mapping[int, Any]],
+                       count: int) -> Trace:
+    """
+    Build the Trace of samples recorded from the ROS graph (bringup's monitor, a bag).
+
+    :param tables: {'state', 'reference', 'control', 'estimate', 'truth'} -> {k: value};
+        vectors for the first three (control = (u1, u2, u3) as on the ``control`` topic),
+        floats for the others (truth may be missing: NaN is used).
+    :param count: number of leading complete samples; at most ``scenario.steps`` are used,
+        as simulate runs (after its last step the plant still publishes z_N, and the nodes
+        answer it with an estimate and a command that is never applied).
+
+    The MPC's decision vector of paper mode is recovered from u3 = V + alpha z1 - fhat, and a
+    unicycle's (v, omega) from the chained inputs, so that :func:`metrics` computes what it
+    computes for a ClosedLoop trace.
+    """
+    trace = Trace()
+    T = scenario.plant.T
+    n_u = 3 if scenario.plant.model == 'paper' else 2
+    alpha = scenario.mpc.alpha
+    truth = tables.get('truth', {})
+    for k in range(min(count, scenario.steps)):
+        z = np.asarray(tables['state'][k], float)
+        u = np.asarray(tables['control'][k], float)[:n_u]
+        fhat = float(tables['estimate'][k])
+        trace.t.append(k * T)
+        trace.z.append(z)
+        trace.r.append(np.asarray(tables['reference'][k], float))
+        trace.fhat.append(fhat)
+        trace.truth.append(float(truth[k]) if k in truth else math.nan)
+        trace.compute.append(0.0)
+        trace.status.append('solved')
+        if scenario.model == 'paper' and n_u == 3:
+            trace.v.append(np.array([u[0], u[1], u[2] - alpha * z[0] + fhat]))
+        else:
+            trace.v.append(u)
+        if scenario.plant.model == 'unicycle':
+            theta = math.atan(z[1])
+            trace.pose.append(np.array([z[0], z[2], theta]))
+            c = math.cos(theta)
+            trace.u.append(np.array([u[0] / c, u[1] * c * c]))      # (v, omega)
+        else:
+            trace.u.append(u)
+    return trace
+
+
 def rmse(err: np.ndarray) -> List[float]:
     """Root-mean-square over axis 0, as a list."""
     err = np.asarray(err, float)
