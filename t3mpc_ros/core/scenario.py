@@ -32,8 +32,9 @@ import numpy as np
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
 from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
-from t3mpc_ros.core.plants import make_plant, PlantSettings, unicycle_to_chained_inputs
+from t3mpc_ros.core.plants import make_plant, PlantSettings
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
+from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
 from t3mpc_ros.core.settings import from_mapping, SettingsError
 
 MODELS = ('paper', 'robot')
@@ -55,7 +56,7 @@ class Scenario:
     plant: PlantSettings
     reference: ReferenceSettings
     mpc: PaperMPCSettings
-    robot_mpc: Any          # RobotMPCSettings (imported lazily: robot mode is optional code)
+    robot_mpc: Optional[RobotMPCSettings]   # None in paper mode
     fuzzy: FuzzySettings
     rls: EstimatorSettings
 
@@ -66,7 +67,6 @@ class Scenario:
 
 
 def _robot_settings(data, where):
-    from t3mpc_ros.core.robot_mpc import RobotMPCSettings
     return from_mapping(RobotMPCSettings, data, where)
 
 
@@ -172,7 +172,6 @@ def make_controller(scenario: Scenario):
     """Return the scenario's MPC (PaperMPC or RobotMPC)."""
     if scenario.model == 'paper':
         return PaperMPC(scenario.mpc)
-    from t3mpc_ros.core.robot_mpc import RobotMPC
     return RobotMPC(scenario.robot_mpc)
 
 
@@ -257,7 +256,8 @@ class ClosedLoop:
         tr.status.append(status)
         if self.scenario.plant.model == 'unicycle':
             tr.pose.append(self.plant.state)
-            u_chained = unicycle_to_chained_inputs(self.plant.state, u[0], u[1])
+            # As the controller node does, so that a lockstep ROS run is bit-exact.
+            u_chained = command_to_chained(z[1], u)
         else:
             u_chained = np.asarray(u, float)
         plant_step = self.plant.step(u)

@@ -88,4 +88,9 @@ def from_mapping(cls: Type[T], data: Mapping[str, Any], where: str = '') -> T:
     if unknown:
         raise SettingsError('{}: unknown key(s) {} for {}; allowed: {}'.format(
             where or cls.__name__, ', '.join(unknown), cls.__name__, ', '.join(sorted(names))))
-    return cls(**{k: _freeze(v) for k, v in data.items()})
+    try:
+        return cls(**{k: _freeze(v) for k, v in data.items()})
+    except SettingsError as err:
+        if where:       # say where the bad value came from (file and section)
+            raise SettingsError('{}: {}'.format(where, err)) from None
+        raise
