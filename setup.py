@@ -18,6 +18,8 @@ executables = {
     'plant': 't3mpc_ros.nodes.plant:main',
     'recorder': 't3mpc_ros.nodes.recorder:main',
     'report': 't3mpc_ros.report:main',
+    'serial_bridge': 't3mpc_ros.nodes.serial_bridge:main',
+    'robot_emulator': 't3mpc_ros.robot_emulator:main',
 }
 
 setup(

@@ -4,7 +4,8 @@
 Usage::
 
     bringup [--scenario NAME|FILE] [--duration S] [--namespace NS] [--robots N]
-            [--realtime] [--single-process] [--out DIR] [--keep-params]
+            [--model paper|robot] [--plant chained|paper|unicycle|radio]
+            [--realtime] [--single-process] [--out DIR] [--timeout S]
 
 For each robot it starts ``reference``, ``estimator``, ``controller`` and ``plant`` as
 separate processes (``python -m t3mpc_ros.nodes.NAME --ros-args -r __ns:=NS --params-file
@@ -24,14 +25,28 @@ SIGTERM if bringup itself dies (PR_SET_PDEATHSIG), so nothing is left behind.  I
 exits on its own, bringup stops the others, names the node and exits 1.  Exit 2: bad
 arguments or scenario.  ``--single-process`` runs every node in this process on one
 EventsExecutor instead (fastest; no process isolation).
+
+Radio path (``--plant radio``, robot-mode scenarios such as ``robot_perturbed``): instead of
+the plant, each robot gets a ``robot_emulator`` process playing the robot on a pseudo-
+terminal (``DIR/radio/<ns>.tty``, the unicycle with the scenario's x0, F and d) and a
+``serial_bridge`` node on that port, so the loop is controller -> cmd_vel -> serial_bridge
+-> 9600-baud frames -> robot_emulator -> telemetry -> serial_bridge -> state.  The link runs
+in real time (9600 baud is real time), so ``--plant radio`` implies ``--realtime``.  A fresh
+link key is generated per run (``DIR/radio/link.key``, mode 600, never printed), so the
+command counters start afresh.  There is no ``truth`` topic (the robot cannot measure
+F + d), so est.rmse is NaN; the emulators' link statistics are written to
+``DIR/radio/<ns>_robot_stats.json`` and summarised in ``result.json`` (key ``radio``).
+The emulators are stopped after the nodes, so the bridges' STOP frames reach them.
 """
 
 import argparse
 import ctypes
+import dataclasses
 import json
 import math
 import os
 from pathlib import Path
+import secrets
 import signal
 import subprocess
 import sys
@@ -48,6 +63,13 @@ from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, format_table, I
 import yaml
 
 NODES = ('reference', 'estimator', 'controller', 'plant')
+# --plant radio: the plant's place is taken by serial_bridge (and a robot_emulator process).
+# Start order and the topics the monitor must see before the next stage starts.
+RADIO_STAGES = ((('serial_bridge',), ('state',)),
+                (('estimator', 'controller'), ('estimate', 'control')),
+                (('reference',), ()))
+# Wall-clock bound for an emulator to create its pty link [s] (an upper bound only).
+RADIO_START_SEC = 30.0
 WAITED_SUBSCRIBERS = ('estimator', 'controller', 'bringup_monitor')
 # Topics whose publishers the monitor must have discovered before the plant starts.
 MONITORED = ('reference', 'estimate', 'control')
@@ -99,24 +121,74 @@ def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path) -
     return files
 
 
+def _plain(value):
+    """Return value with tuples turned into lists (recursively), for yaml.safe_dump."""
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+def write_radio_files(scenario: Scenario, ns: str, directory: Path,
+                      key_file: Path) -> Dict[str, Path]:
+    """
+    Write what the radio path of robot ns needs; return name -> path.
+
+    ``serial_bridge``: the bridge's parameter file (port = the emulator's pty link, key
+    file); ``robot``: a scenario file holding the plant section, for ``robot_emulator
+    --scenario``; ``link``: the pty link path; ``key``: the key file; ``stats``: the
+    emulator's statistics file.
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    tag = ns.strip('/').replace('/', '_') or 'root'
+    link = directory / '{}.tty'.format(tag)
+    bridge = directory / '{}_serial_bridge.yaml'.format(tag)
+    values = {'port': str(link.resolve()), 'key_file': str(key_file.resolve()),
+              'command_input': 'cmd_vel', 'use_sim_time': False}
+    with open(bridge, 'w', encoding='utf-8') as handle:
+        yaml.safe_dump({'/**/serial_bridge': {'ros__parameters': values}}, handle,
+                       default_flow_style=None, sort_keys=True)
+    robot = directory / '{}_robot.yaml'.format(tag)
+    with open(robot, 'w', encoding='utf-8') as handle:
+        yaml.safe_dump({'plant': _plain(dataclasses.asdict(scenario.plant))}, handle,
+                       default_flow_style=None, sort_keys=True)
+    return {'serial_bridge': bridge, 'robot': robot, 'link': link, 'key': key_file,
+            'stats': directory / '{}_robot_stats.json'.format(tag)}
+
+
+def write_link_key(directory: Path) -> Path:
+    """Write a fresh random 32-byte link key (hex, mode 600) and return its path."""
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / 'link.key'
+    if path.exists():
+        path.unlink()
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(descriptor, 'w', encoding='ascii') as handle:
+        handle.write(secrets.token_hex(32) + '\n')
+    return path
+
+
 class Monitor:
     """
     A node's subscriptions that record every sample of one robot for the end-of-run table.
 
     Lockstep: samples are keyed by k = round(stamp / T), so they pair exactly, and the
     command of sample k is the ``control`` message stamped t_k.  Real time: each ``control``
-    message closes a sample with the newest state, reference, estimate and truth.
+    message closes a sample with the newest state, reference, estimate and truth.  With
+    ``truth=False`` (the radio path: a real robot has no ``truth`` topic) samples close
+    without it and the trace holds NaN for F + d.
     """
 
-    def __init__(self, node, ns: str, scenario: Scenario, lockstep: bool):
+    def __init__(self, node, ns: str, scenario: Scenario, lockstep: bool, truth: bool = True):
         from geometry_msgs.msg import Vector3Stamped
         from std_msgs.msg import Float64MultiArray
         from t3mpc_ros.nodes.common import QOS_DATA
         self.scenario = scenario
         self.lockstep = lockstep
         self.T = scenario.plant.T
-        self.data = {name: {} for name in ('state', 'reference', 'control', 'estimate',
-                                           'truth')}
+        names = ('state', 'reference', 'control', 'estimate') + (('truth',) if truth else ())
+        self.data = {name: {} for name in names}
         self.newest = {}
         self._complete = 0
         prefix = (ns + '/') if ns else ''
@@ -126,7 +198,9 @@ class Monitor:
                                      lambda msg, name=topic: self._vector(name, msg), QOS_DATA)
         node.create_subscription(Float64MultiArray, prefix + 'estimate', self._estimate,
                                  QOS_DATA)
-        node.create_subscription(Float64MultiArray, prefix + 'truth', self._truth, QOS_DATA)
+        if truth:
+            node.create_subscription(Float64MultiArray, prefix + 'truth', self._truth,
+                                     QOS_DATA)
 
     def _put(self, name, k, value):
         if self.lockstep:
@@ -163,12 +237,13 @@ class Monitor:
         self._complete = k
         return k
 
-    def trace(self) -> Trace:
-        """Build the Trace of the recorded samples (as simulate's ClosedLoop does)."""
+    def trace(self, limit: Optional[int] = None) -> Trace:
+        """Build the Trace of the recorded samples (at most ``limit``), as ClosedLoop does."""
         trace = Trace()
         n_u = 3 if self.scenario.plant.model == 'paper' else 2
         alpha = self.scenario.mpc.alpha
-        for k in range(self.complete()):
+        count = self.complete() if limit is None else min(self.complete(), limit)
+        for k in range(count):
             z = self.data['state'][k]
             u = self.data['control'][k][:n_u]
             fhat = self.data['estimate'][k]
@@ -176,7 +251,7 @@ class Monitor:
             trace.z.append(z)
             trace.r.append(self.data['reference'][k])
             trace.fhat.append(fhat)
-            trace.truth.append(self.data['truth'][k])
+            trace.truth.append(self.data['truth'][k] if 'truth' in self.data else math.nan)
             trace.compute.append(0.0)
             trace.status.append('solved')
             if self.scenario.model == 'paper' and n_u == 3:
@@ -245,8 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--namespace', default='', help='robot namespace (prefix if N > 1)')
     parser.add_argument('--robots', type=int, default=1, help='number of robots')
     parser.add_argument('--model', choices=('paper', 'robot'), help='controller model')
-    parser.add_argument('--plant', choices=('chained', 'paper', 'unicycle'),
-                        help='simulated plant model')
+    parser.add_argument('--plant', choices=('chained', 'paper', 'unicycle', 'radio'),
+                        help='simulated plant model, or radio: a robot_emulator behind a '
+                        'serial_bridge over a 9600-baud pty (robot mode, real time)')
     parser.add_argument('--realtime', action='store_true',
                         help='every node on its own 50 Hz timer (no lockstep)')
     parser.add_argument('--single-process', action='store_true',
@@ -258,9 +334,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load(args) -> Scenario:
-    data = apply_cli_overrides(load_scenario_mapping(args.scenario), args.model, args.plant,
+    plant = 'unicycle' if args.plant == 'radio' else args.plant
+    data = apply_cli_overrides(load_scenario_mapping(args.scenario), args.model, plant,
                                None, args.duration)
-    return scenario_from_mapping(data, args.scenario)
+    scenario = scenario_from_mapping(data, args.scenario)
+    if args.plant == 'radio' and scenario.model != 'robot':
+        raise InputError('--plant radio drives a unicycle robot with cmd_vel, which needs '
+                         'model: robot; the scenario {} has model: {} (use e.g. --scenario '
+                         'robot_perturbed, or --model robot)'.format(args.scenario,
+                                                                     scenario.model))
+    return scenario
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -283,13 +366,55 @@ def main(argv: Optional[List[str]] = None) -> int:
         print('bringup: {}'.format(err), file=sys.stderr)
         return 2
     out = Path(args.out)
-    lockstep = not args.realtime
+    radio = args.plant == 'radio'
+    if radio and not args.realtime:
+        print('bringup: --plant radio runs in real time (the 9600-baud link is not '
+              'lockstep)', flush=True)
+    lockstep = not (args.realtime or radio)
     spaces = namespaces(args.namespace, args.robots)
     files = {ns: write_params(scenario, ns, lockstep, out / 'params') for ns in spaces}
-    return _run(args, scenario, spaces, files, out, lockstep)
+    if radio:
+        key_file = write_link_key(out / 'radio')
+        for ns in spaces:
+            files[ns].update(write_radio_files(scenario, ns, out / 'radio', key_file))
+    return _run(args, scenario, spaces, files, out, lockstep, radio)
 
 
-def _run(args, scenario, spaces, files, out, lockstep) -> int:
+def _start_radio(robots: 'Supervisor', spaces, files) -> Optional[str]:
+    """Start one robot_emulator per robot; return a failure message or None when ready."""
+    for ns in spaces:
+        link = files[ns]['link']
+        if os.path.lexists(link):
+            link.unlink()
+        robots.start('{}/robot_emulator'.format(ns), [
+            sys.executable, '-m', 't3mpc_ros.robot_emulator', '--pty', str(link),
+            '--key-file', str(files[ns]['key']), '--scenario', str(files[ns]['robot']),
+            '--stats-file', str(files[ns]['stats'])])
+    deadline = time.monotonic() + RADIO_START_SEC
+    while not all(os.path.exists(files[ns]['link']) for ns in spaces):
+        failure = robots.failed()
+        if failure:
+            return failure
+        if time.monotonic() > deadline:
+            return 'robot_emulator did not create its pty link within {:.0f} s'.format(
+                RADIO_START_SEC)
+        time.sleep(0.05)
+    return None
+
+
+def _radio_summary(spaces, files) -> Dict[str, dict]:
+    """Return ns -> the emulator's final statistics (those it wrote), for result.json."""
+    summary = {}
+    for ns in spaces:
+        try:
+            with open(files[ns]['stats'], 'r', encoding='utf-8') as handle:
+                summary[ns or '/'] = json.load(handle)
+        except (OSError, ValueError):
+            summary[ns or '/'] = None
+    return summary
+
+
+def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     import rclpy
     from rclpy.experimental.events_executor import EventsExecutor
     interrupted = []
@@ -303,17 +428,30 @@ def _run(args, scenario, spaces, files, out, lockstep) -> int:
                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     executor = EventsExecutor(context=context)
     monitor_node = rclpy.create_node('bringup_monitor', context=context)
-    monitors = {ns: Monitor(monitor_node, ns, scenario, lockstep) for ns in spaces}
+    monitors = {ns: Monitor(monitor_node, ns, scenario, lockstep, truth=not radio)
+                for ns in spaces}
     executor.add_node(monitor_node)
     supervisor = Supervisor()
+    robots = Supervisor()                     # the radio path's emulators, stopped last
     composed = []
     failure = None
     try:
         limit = args.timeout or (10.0 * scenario.duration + 30.0)
         start = time.monotonic()
         # The plant starts last, once the monitor has discovered the other nodes'
-        # publishers, so that the monitor records every sample from k = 0.
-        for stage in (NODES[:-1], NODES[-1:]):
+        # publishers, so that the monitor records every sample from k = 0.  The radio
+        # robots start first instead (emulator and bridge take seconds to come up, and in
+        # real time the reference runs from its own start): the others follow once the
+        # monitor sees the bridges' state.
+        # The reference comes last there: it counts samples from its own start, and a
+        # reference running ahead of a robot that is not yet driven is a start-up error
+        # that the RMSE would charge to the controller.
+        stages = RADIO_STAGES if radio else ((NODES[:-1], MONITORED), (NODES[-1:], ()))
+        for stage, waited in stages:
+            if radio and stage == ('serial_bridge',):
+                failure = _start_radio(robots, spaces, files)
+                if failure:
+                    break
             if args.single_process:
                 composed += _compose(context, executor, spaces, files, stage)
             else:
@@ -323,24 +461,26 @@ def _run(args, scenario, spaces, files, out, lockstep) -> int:
                             sys.executable, '-m', 't3mpc_ros.nodes.' + node, '--ros-args',
                             '-r', '__ns:=' + (ns or '/'), '--params-file',
                             str(files[ns][node])])
-            while stage != NODES[-1:] and not interrupted and not supervisor.failed() and \
+            while waited and not interrupted and not supervisor.failed() and \
                     time.monotonic() - start < limit and not all(
                         monitor_node.count_publishers(_topic(ns, t)) > 0
-                        for ns in spaces for t in MONITORED):
+                        for ns in spaces for t in waited):
                 executor.spin_once(timeout_sec=0.05)
         steps = scenario.steps
         print('bringup: {} robot(s), {} mode, scenario {}, {:.1f} s simulated'.format(
             len(spaces), 'lockstep' if lockstep else 'real-time', scenario.name,
             scenario.duration), flush=True)
-        while not interrupted:
+        while not interrupted and not failure:
             executor.spin_once(timeout_sec=0.05)
-            failure = supervisor.failed()
+            failure = supervisor.failed() or robots.failed()
             if failure:
                 break
             elapsed = time.monotonic() - start
             if lockstep and all(m.complete() >= steps for m in monitors.values()):
                 break
-            if not lockstep and elapsed >= scenario.duration:
+            if radio and all(m.complete() >= steps for m in monitors.values()):
+                break               # radio: duration counted from the robots' first sample
+            if not lockstep and not radio and elapsed >= scenario.duration:
                 break
             if elapsed > limit:
                 failure = 'timed out after {:.0f} s of wall time'.format(elapsed)
@@ -349,7 +489,11 @@ def _run(args, scenario, spaces, files, out, lockstep) -> int:
         supervisor.stop()
         for node in composed:
             executor.remove_node(node)
+            on_shutdown = getattr(node, 'on_shutdown', None)
+            if on_shutdown is not None:
+                on_shutdown()             # the serial bridge's STOP frames
             node.destroy_node()
+        robots.stop()
         executor.shutdown()
         monitor_node.destroy_node()
         rclpy.shutdown(context=context)
@@ -357,7 +501,8 @@ def _run(args, scenario, spaces, files, out, lockstep) -> int:
             signal.signal(s, handler)
     results = []
     for ns, monitor in monitors.items():
-        trace = monitor.trace()
+        # Radio: samples keep coming while the nodes stop; the run is its first `steps`.
+        trace = monitor.trace(scenario.steps if radio else None)
         if not trace.t:
             continue
         result = metrics(scenario, trace)
@@ -368,6 +513,10 @@ def _run(args, scenario, spaces, files, out, lockstep) -> int:
             result.pop(key, None)
         result['fallbacks'] = 0
         results.append(result)
+    if radio:
+        link_stats = _radio_summary(spaces, files)
+        for result in results:
+            result['radio'] = link_stats.get(result['namespace'])
     out.mkdir(parents=True, exist_ok=True)
     with open(out / 'result.json', 'w', encoding='utf-8') as handle:
         json.dump(_json_safe(results), handle, indent=2, sort_keys=True)
@@ -395,8 +544,10 @@ def _compose(context, executor, spaces, files, names=NODES):
     from t3mpc_ros.nodes.estimator import EstimatorNode
     from t3mpc_ros.nodes.plant import PlantNode
     from t3mpc_ros.nodes.reference import ReferenceNode
+    from t3mpc_ros.nodes.serial_bridge import SerialBridgeNode
     classes = {'reference': ReferenceNode, 'estimator': EstimatorNode,
-               'controller': ControllerNode, 'plant': PlantNode}
+               'controller': ControllerNode, 'plant': PlantNode,
+               'serial_bridge': SerialBridgeNode}
     nodes = []
     for ns in spaces:
         for name in names:

@@ -1,0 +1,1017 @@
+r"""
+``robot_emulator``: the robot's end of the radio link, emulated on a serial port.
+
+The emulated robot is what the paper's robot is to the laptop: a microcontroller that
+receives COMMAND frames (v, omega) over the 9600-baud link, drives a unicycle, and sends a
+TELEMETRY frame (x, y, theta, v, omega) back every 20 ms (docs/protocol.md).  It decodes
+with :class:`t3mpc_ros.core.protocol.FrameDecoder`, drives a
+:class:`t3mpc_ros.core.plants.UnicyclePlant` (with the unknown F and d of a scenario), and
+behaves as real firmware must:
+
+* bytes are paced at the baud rate in both directions (8N1: 10 bits per byte, 1.04 ms at
+  9600 baud): a frame written by the laptop reaches the decoder one byte time per byte
+  later, telemetry leaves no faster than the wire allows, and a sender above the budget
+  builds a measurable backlog (``rx_backlog_max``);
+* commands are applied at the next 20 ms physics step, clamped to the robot's own limits
+  (``v_max``, ``omega_max``);
+* until its first driving (non-STOP) command the robot is parked: the plant is not
+  integrated, so the unknown F and d (which in the chained model push even a robot that
+  stands still) do not move it before the experiment starts, and d(t) starts at t = 0 with
+  the first command (as the lockstep plant holds sample 0 until its subscribers are up);
+  telemetry is sent all the same;
+* the robot stops on its own when no valid command has arrived for ``command_timeout``
+  (default 0.2 s, as ros2_control's cmd_vel_timeout and PX4's offboard failsafe do), and at
+  once on a STOP frame;
+* optional fault injection for tests: each frame, in the chosen direction(s), is dropped
+  with probability ``drop_rate`` or else gets one random bit flipped with probability
+  ``flip_rate`` (seeded, reproducible).
+
+Usage::
+
+    robot_emulator (--pty LINK | --port PATH|URL) (--key-file F | --key-env VAR | --no-auth)
+                   [--scenario NAME|FILE] [--x0 X Y THETA] [--F-terms TEXT]
+                   [--d-constant C] [--d-sinusoids TEXT] [--d-noise-std S] [--d-seed N]
+                   [--baud 9600] [--timeout 0.2] [--v-max 1.27] [--omega-max 3.175]
+                   [--drop-rate P] [--flip-rate P] [--fault-seed N]
+                   [--faults both|commands|telemetry]
+                   [--stats-file FILE] [--report-period S] [--duration S]
+
+``--pty LINK`` creates a pseudo-terminal pair, keeps the master and points the symlink
+LINK at the slave (like ``/dev/serial/by-id/...``); the bridge opens LINK::
+
+    robot_emulator --pty /tmp/robot.tty --key-file link.key --scenario robot_perturbed &
+    ros2 run t3mpc_ros serial_bridge --ros-args -p port:=/tmp/robot.tty \
+        -p key_file:=link.key
+
+``--port`` opens an existing port with ``serial.serial_for_url`` (a USB adapter wired to
+the laptop's, a socat pty, ``socket://host:port``).  The scenario's ``plant`` section (model
+unicycle) gives the initial pose, F, d and T; the options override it.  The key comes from
+a file or an environment variable (never from a scenario); authentication is off only with
+``--no-auth``.  It runs until SIGINT/SIGTERM (or ``--duration``), then writes its
+statistics (JSON) to ``--stats-file`` and prints a summary.  Exit 0 after a clean stop,
+2 on bad input (the message says what and where).
+
+Pure Python on the core and pyserial: no rclpy.
+"""
+
+import argparse
+import collections
+import dataclasses
+import errno
+import json
+import math
+import numbers
+import os
+import random
+import signal
+import sys
+import threading
+import time
+import tty
+from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
+
+import serial
+
+from t3mpc_ros.core import protocol
+from t3mpc_ros.core.plants import (DisturbanceSettings, PlantSettings, UnicyclePlant,
+                                   UnknownDynamicsSettings)
+from t3mpc_ros.core.settings import (fail, from_mapping, require_choice, require_positive,
+                                     require_range, SettingsError)
+import yaml
+
+FAULT_DIRECTIONS = ('both', 'commands', 'telemetry')
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+
+# Longest delimiter-free run the command fault injector holds back as one frame; anything
+# longer is garbage and is passed on untouched (the decoder's buffer cap deals with it).
+_SEGMENT_MAX = 256
+# Telemetry frames waiting for the wire at most, besides the one being sent (newest wins).
+# At a baud rate that fits the budget (checked at construction) a frame is on the wire
+# before the next one is made, so only a stalled process ever queues.
+_TX_QUEUE_MAX = 2
+# Bytes waiting to cross the wire towards the robot at most (a UART buffer of 1 s at 9600
+# baud); beyond it the oldest are lost, as in a real receive buffer overrun.
+_RX_BACKLOG_MAX = 1024
+# Physics further behind than this (the process was stalled) restarts the step schedule
+# instead of integrating a burst of catch-up steps.
+_MAX_LAG = 0.5
+_READ_MAX = 4096
+
+
+# --------------------------------------------------------------------------------------------
+# Settings and statistics
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class EmulatorSettings:
+    """
+    How the emulated robot and its link behave.
+
+    :param baud: serial speed, 8N1 (10 bits per byte on the wire); telemetry at 1/T must stay
+        within 80 % of baud / 10 bytes/s (checked by :class:`RobotEmulator`).
+    :param command_timeout: the robot stops when the newest accepted command is older than
+        this [s]; real firmware uses 0.1-0.25 s.
+    :param v_max: the robot's own limit on |v| [m/s], applied on top of the laptop's.
+    :param omega_max: the robot's own limit on |omega| [rad/s].
+    :param drop_rate: probability that a frame is dropped (fault injection), in [0, 1].
+    :param flip_rate: probability that a frame that was not dropped gets one random bit of
+        its bytes (between the delimiters) flipped, in [0, 1].
+    :param fault_seed: seed of the fault draws (commands and telemetry use separate streams).
+    :param faults: which direction the faults act on: 'both', 'commands' (laptop -> robot)
+        or 'telemetry' (robot -> laptop).
+    """
+
+    baud: int = protocol.BAUD
+    command_timeout: float = 0.2
+    v_max: float = 1.27
+    omega_max: float = 3.175
+    drop_rate: float = 0.0
+    flip_rate: float = 0.0
+    fault_seed: int = 0
+    faults: str = 'both'
+
+    def __post_init__(self):
+        """Validate every field once."""
+        if isinstance(self.baud, bool) or not isinstance(self.baud, numbers.Integral) or \
+                not 300 <= self.baud <= 4_000_000:
+            fail(self, 'baud', self.baud, 'an integer in [300, 4000000]')
+        require_range(self, 'command_timeout', self.command_timeout, 0.0, 10.0, low_open=True)
+        require_positive(self, 'v_max', self.v_max)
+        require_positive(self, 'omega_max', self.omega_max)
+        require_range(self, 'drop_rate', self.drop_rate, 0.0, 1.0)
+        require_range(self, 'flip_rate', self.flip_rate, 0.0, 1.0)
+        if isinstance(self.fault_seed, bool) or not isinstance(
+                self.fault_seed, numbers.Integral) or self.fault_seed < 0:
+            fail(self, 'fault_seed', self.fault_seed, 'a non-negative integer')
+        require_choice(self, 'faults', self.faults, FAULT_DIRECTIONS)
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultCounts:
+    """
+    What a :class:`FaultInjector` did.
+
+    :param frames: frames it saw.
+    :param dropped: frames it dropped.
+    :param flipped: frames it corrupted with one bit flip.
+    """
+
+    frames: int = 0
+    dropped: int = 0
+    flipped: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class EmulatorStats:
+    """
+    A snapshot of the emulator's counters.
+
+    :param uptime_s: seconds since the first poll.
+    :param steps: physics steps done (one per T, parked ones excluded).
+    :param parked_periods: periods spent parked, before the first driving command.
+    :param late_resyncs: times the step schedule was restarted after a stall > 0.5 s.
+    :param pose: (x m, y m, theta rad) now.
+    :param applied: (v m/s, omega rad/s) applied in the last step.
+    :param stop_reason: why the robot stands still ('' while it drives): 'no command',
+        'stop frame' or 'timeout'.
+    :param commands: accepted command frames.
+    :param stop_frames: accepted command frames with the STOP flag.
+    :param limited: steps whose command was clamped to v_max / omega_max.
+    :param stops: times the robot went from driving to standing still.
+    :param watchdog_stops: those of them the robot made on its own (the newest command
+        older than the timeout).
+    :param last_stop_cause: the stop_reason of the latest stop ('' if none yet).
+    :param last_stop_delay_s: for the latest stop, the time from the arrival of the last
+        command it drove with to the physics step that stopped it (NaN if none): below the
+        timeout for a STOP frame, in (timeout, timeout + T] for the watchdog.
+    :param last_stop_at: clock time of that physics step [s] (NaN if none).
+    :param telemetry_frames: telemetry frames produced (before fault injection).
+    :param bytes_in: bytes read from the port.
+    :param bytes_out: bytes written to the port.
+    :param tx_lost: telemetry bytes the port would not take (nobody reading, no port).
+    :param tx_frames_dropped: telemetry frames dropped unsent because newer ones queued
+        behind them (only after a stall of the process: newest wins).
+    :param rx_backlog_max: most bytes ever waiting for the wire towards the robot (a sender
+        above the budget makes it grow).
+    :param rx_lost: received bytes lost because the backlog exceeded 1024 bytes.
+    :param port_errors: read/write errors of the port (the emulator keeps running).
+    :param decoder: the command decoder's :class:`t3mpc_ros.core.protocol.DecoderStats`.
+    :param command_faults: faults injected on commands.
+    :param telemetry_faults: faults injected on telemetry.
+    """
+
+    uptime_s: float
+    steps: int
+    parked_periods: int
+    late_resyncs: int
+    pose: Tuple[float, float, float]
+    applied: Tuple[float, float]
+    stop_reason: str
+    commands: int
+    stop_frames: int
+    limited: int
+    stops: int
+    watchdog_stops: int
+    last_stop_cause: str
+    last_stop_delay_s: float
+    last_stop_at: float
+    telemetry_frames: int
+    bytes_in: int
+    bytes_out: int
+    tx_lost: int
+    tx_frames_dropped: int
+    rx_backlog_max: int
+    rx_lost: int
+    port_errors: int
+    last_port_error: str
+    decoder: protocol.DecoderStats
+    command_faults: FaultCounts
+    telemetry_faults: FaultCounts
+
+    def as_dict(self) -> Dict[str, Any]:
+        """Return the snapshot as plain JSON-ready data (NaN becomes None)."""
+        data = dataclasses.asdict(self)
+        for key in ('last_stop_delay_s', 'last_stop_at'):
+            if math.isnan(data[key]):
+                data[key] = None
+        data['pose'] = list(self.pose)
+        data['applied'] = list(self.applied)
+        return data
+
+
+class FaultInjector:
+    """
+    Per-frame faults: drop a frame with ``drop_rate``, else flip one bit with ``flip_rate``.
+
+    A frame here is the bytes between two delimiters (the COBS form).  The flipped bit is
+    drawn uniformly among the frame's bits; the delimiters are left alone, so every injected
+    fault destroys exactly one frame (the receiver sees a CRC error, or a malformed
+    candidate when the flip made a zero byte and split the frame, and a gap in the sequence).
+
+    :param drop_rate: probability of dropping a frame.
+    :param flip_rate: probability of flipping one bit of a frame that was not dropped.
+    :param seed: seed of the draws.
+    """
+
+    def __init__(self, drop_rate: float, flip_rate: float, seed: int):
+        self.drop_rate = drop_rate
+        self.flip_rate = flip_rate
+        self._rng = random.Random(seed)
+        self.frames = 0
+        self.dropped = 0
+        self.flipped = 0
+
+    @property
+    def counts(self) -> FaultCounts:
+        """Return what was injected so far."""
+        return FaultCounts(self.frames, self.dropped, self.flipped)
+
+    def apply(self, frame: bytes) -> bytes:
+        """
+        Return the frame as it arrives: unchanged, empty (dropped) or with one bit flipped.
+
+        :param frame: the bytes between two delimiters (non-empty).
+        """
+        self.frames += 1
+        # Two draws per frame whatever the rates, so one seed gives one fault pattern.
+        drop_draw, flip_draw = self._rng.random(), self._rng.random()
+        position = self._rng.randrange(8 * len(frame))
+        if drop_draw < self.drop_rate:
+            self.dropped += 1
+            return b''
+        if flip_draw < self.flip_rate:
+            self.flipped += 1
+            corrupted = bytearray(frame)
+            corrupted[position // 8] ^= 1 << (position % 8)
+            return bytes(corrupted)
+        return frame
+
+
+# --------------------------------------------------------------------------------------------
+# Ports
+# --------------------------------------------------------------------------------------------
+
+class FdPort:
+    """
+    A non-blocking file descriptor as the emulator's port (e.g. the master end of a pty).
+
+    ``read()`` returns what is there (b'' if nothing), ``write()`` writes what fits and
+    returns the count.  A pty master reads EIO while no slave is open; that is "nobody
+    connected", not an error, and reads as b''.
+
+    :param fd: the descriptor (made non-blocking; closed by :meth:`close`).
+    :param name: for messages.
+    """
+
+    def __init__(self, fd: int, name: str):
+        os.set_blocking(fd, False)
+        self.fd = fd
+        self.name = name
+
+    def read(self) -> bytes:
+        """Return the bytes available now (at most 4096)."""
+        try:
+            return os.read(self.fd, _READ_MAX)
+        except BlockingIOError:
+            return b''
+        except OSError as err:
+            if err.errno == errno.EIO:
+                return b''
+            raise
+
+    def write(self, data: bytes) -> int:
+        """Write what the descriptor takes now; return the number of bytes written."""
+        try:
+            return os.write(self.fd, data)
+        except BlockingIOError:
+            return 0
+
+    def close(self) -> None:
+        """Close the descriptor (idempotent)."""
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+class PtyLink:
+    """
+    A pseudo-terminal pair whose slave is reached through a symlink, the emulator on the master.
+
+    The slave is put in raw mode (no echo, no line editing, bytes unchanged) and kept open
+    here, so the settings stay and the master does not read EIO while the bridge is
+    away.  :meth:`close` closes both ends: to the bridge that is a cable pulled out (its
+    reads and writes fail); a new ``PtyLink`` on the same link path is the cable plugged
+    back in (on a new ``/dev/pts/N``, which the link follows, as udev's by-id links do).
+
+    :param link: path of the symlink to create or replace (atomically), or None.
+    """
+
+    def __init__(self, link: Optional[str] = None):
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        self.slave_name = os.ttyname(slave)
+        self._slave = slave
+        self.link = link
+        if link is not None:
+            temporary = '{}.{}.tmp'.format(link, os.getpid())
+            if os.path.lexists(temporary):
+                os.unlink(temporary)
+            os.symlink(self.slave_name, temporary)
+            os.replace(temporary, link)
+        self.port = FdPort(master, link or self.slave_name)
+
+    @property
+    def path(self) -> str:
+        """Return what the bridge opens: the link, or the slave's name without one."""
+        return self.link or self.slave_name
+
+    def close(self) -> None:
+        """Close master and slave (the link is left; it dangles until replaced)."""
+        self.port.close()
+        if self._slave >= 0:
+            os.close(self._slave)
+            self._slave = -1
+
+
+class SerialPort:
+    """
+    A pyserial port (``serial.serial_for_url``) as the emulator's port, non-blocking.
+
+    :param url: device path or pyserial URL.
+    :param baud: baud rate.
+    :raises serial.SerialException: if it cannot be opened.
+    :raises ValueError: on a URL pyserial does not know.
+    """
+
+    def __init__(self, url: str, baud: int):
+        self.name = url
+        self._serial = serial.serial_for_url(url, baudrate=baud, timeout=0, write_timeout=0)
+
+    def read(self) -> bytes:
+        """Return the bytes available now."""
+        waiting = self._serial.in_waiting
+        return self._serial.read(min(max(waiting, 1), _READ_MAX))
+
+    def write(self, data: bytes) -> int:
+        """Write what the port takes now; return the count."""
+        return self._serial.write(data) or 0
+
+    def close(self) -> None:
+        """Close the port."""
+        self._serial.close()
+
+
+# --------------------------------------------------------------------------------------------
+# The emulated robot
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class _Command:
+    v: float
+    omega: float
+    stop: bool
+    arrival: float      # clock time at which the decoder accepted it [s]
+
+
+class RobotEmulator:
+    """
+    The robot's end of the link: decode commands, drive a unicycle, send telemetry at 1/T.
+
+    Call :meth:`poll` often (every millisecond or two; :meth:`run` does, sleeping in
+    between): it reads the port, releases received bytes to the decoder at the baud rate,
+    runs the physics steps that are due (one per T, on the clock's schedule) and writes
+    telemetry bytes as the wire would carry them.  Everything is a function of the clock
+    values passed in, so a test can drive it with a fake clock and a fake port.
+
+    :param plant: settings of the unicycle (model must be 'unicycle'; T is the physics and
+        telemetry period, x0 the initial pose, F and d the unknown dynamics).
+    :param settings: link and robot behaviour.
+    :param key: the link key (16..64 bytes), or None together with authenticate=False.
+    :param authenticate: accept only authenticated commands (False must be explicit).
+    :param port: an object with ``read() -> bytes``, ``write(bytes) -> int`` and
+        ``close()``, or None (attach one later).
+    :param clock: monotonic time source [s].
+    :raises SettingsError: on a plant that is not a unicycle or telemetry over the budget.
+    :raises t3mpc_ros.core.protocol.ProtocolError: on an invalid key / authenticate pair.
+    """
+
+    def __init__(self, plant: PlantSettings, settings: EmulatorSettings = EmulatorSettings(),
+                 key: Optional[bytes] = None, authenticate: bool = True, port: Any = None,
+                 clock: Callable[[], float] = time.monotonic):
+        if not isinstance(plant, PlantSettings) or plant.model != 'unicycle':
+            raise SettingsError('RobotEmulator: plant.model = {!r} is invalid: the emulated '
+                                'robot is a unicycle (model: unicycle)'.format(
+                                    getattr(plant, 'model', plant)))
+        if not isinstance(settings, EmulatorSettings):
+            raise SettingsError('RobotEmulator: settings must be an EmulatorSettings')
+        need = protocol.wire_length(protocol.FrameType.TELEMETRY, False) / plant.T
+        limit = protocol.BUDGET_LIMIT * settings.baud / 10.0
+        if need > limit:
+            raise SettingsError(
+                'RobotEmulator: telemetry every T = {} s needs {:.1f} bytes/s, above 80 % of '
+                'the {} baud link ({:.1f} bytes/s); use T >= {:.4f} s or a faster '
+                'link'.format(plant.T, need, settings.baud, limit,
+                              protocol.wire_length(protocol.FrameType.TELEMETRY, False)
+                              / limit))
+        self.plant_settings = plant
+        self.plant = UnicyclePlant(plant)
+        self.T = plant.T
+        self._decoder = protocol.FrameDecoder(key, authenticate)
+        self._encoder = protocol.TelemetryEncoder()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._port = port
+        self._settings = settings
+        self._byte_time = 10.0 / settings.baud
+        self._cmd_faults = FaultInjector(0.0, 0.0, 0)
+        self._tlm_faults = FaultInjector(0.0, 0.0, 0)
+        self._configure_faults(settings)
+        self._t0: Optional[float] = None
+        self._next_step = 0.0
+        self._command: Optional[_Command] = None
+        self._applied = (0.0, 0.0)
+        self._driving = False
+        self._parked = True           # until the first driving command (see the module doc)
+        self._stop_reason = 'no command'
+        self._rx = bytearray()        # received, not yet through the wire model
+        self._rx_clock = 0.0          # time the last released byte finished arriving
+        self._segment = bytearray()   # partial command frame (fault injection)
+        self._tx = bytearray()        # the telemetry frame on the wire (rest of it)
+        self._tx_queue: Deque[bytes] = collections.deque()   # frames not started yet
+        self._tx_clock = 0.0          # time the last sent byte finished
+        self._counts = dict.fromkeys(
+            ('steps', 'parked_periods', 'late_resyncs', 'commands', 'stop_frames', 'limited',
+             'stops', 'watchdog_stops', 'telemetry_frames', 'bytes_in', 'bytes_out', 'tx_lost',
+             'tx_frames_dropped', 'rx_backlog_max', 'rx_lost', 'port_errors'), 0)
+        self._stop_delay = math.nan
+        self._stop_at = math.nan
+        self._stop_cause = ''
+        self._drive_arrival = 0.0     # arrival of the command the robot last drove with
+        self._last_port_error = ''
+
+    # -- configuration ---------------------------------------------------------------------
+    @property
+    def settings(self) -> EmulatorSettings:
+        """Return the settings in force."""
+        return self._settings
+
+    def _configure_faults(self, settings: EmulatorSettings) -> None:
+        """Start fresh fault streams for the settings (counts carry over)."""
+        old_cmd, old_tlm = self._cmd_faults, self._tlm_faults
+        on_cmd = settings.faults in ('both', 'commands')
+        on_tlm = settings.faults in ('both', 'telemetry')
+        # Separate, reproducible streams per direction: seed 2s for commands, 2s+1 telemetry.
+        self._cmd_faults = FaultInjector(settings.drop_rate if on_cmd else 0.0,
+                                         settings.flip_rate if on_cmd else 0.0,
+                                         2 * settings.fault_seed)
+        self._tlm_faults = FaultInjector(settings.drop_rate if on_tlm else 0.0,
+                                         settings.flip_rate if on_tlm else 0.0,
+                                         2 * settings.fault_seed + 1)
+        for new, old in ((self._cmd_faults, old_cmd), (self._tlm_faults, old_tlm)):
+            new.frames, new.dropped, new.flipped = old.frames, old.dropped, old.flipped
+
+    def set_faults(self, drop_rate: float, flip_rate: float, seed: int = 0,
+                   faults: str = 'both') -> None:
+        """
+        Change the fault injection from now on (thread-safe; validated as the settings are).
+
+        :param drop_rate: probability of dropping a frame.
+        :param flip_rate: probability of flipping one bit of a frame.
+        :param seed: seed of the new fault streams.
+        :param faults: 'both', 'commands' or 'telemetry'.
+        """
+        settings = dataclasses.replace(self._settings, drop_rate=drop_rate,
+                                       flip_rate=flip_rate, fault_seed=seed, faults=faults)
+        with self._lock:
+            self._settings = settings
+            self._configure_faults(settings)
+
+    def attach(self, port: Any) -> None:
+        """Use ``port`` from the next poll on (thread-safe); pending bytes are discarded."""
+        with self._lock:
+            self._port = port
+            self._rx.clear()
+            self._segment.clear()
+            self._tx.clear()
+            self._tx_queue.clear()
+
+    def detach(self) -> Any:
+        """Stop using the port (the robot keeps running); return it, not closed."""
+        with self._lock:
+            port, self._port = self._port, None
+            return port
+
+    # -- statistics --------------------------------------------------------------------------
+    @property
+    def stats(self) -> EmulatorStats:
+        """Return a snapshot of the counters (thread-safe)."""
+        with self._lock:
+            now = self._clock()
+            return EmulatorStats(
+                uptime_s=0.0 if self._t0 is None else now - self._t0,
+                steps=self._counts['steps'], parked_periods=self._counts['parked_periods'],
+                late_resyncs=self._counts['late_resyncs'],
+                pose=tuple(float(v) for v in self.plant.state),
+                applied=self._applied, stop_reason=self._stop_reason,
+                commands=self._counts['commands'], stop_frames=self._counts['stop_frames'],
+                limited=self._counts['limited'], stops=self._counts['stops'],
+                watchdog_stops=self._counts['watchdog_stops'],
+                last_stop_cause=self._stop_cause, last_stop_delay_s=self._stop_delay,
+                last_stop_at=self._stop_at,
+                telemetry_frames=self._counts['telemetry_frames'],
+                bytes_in=self._counts['bytes_in'], bytes_out=self._counts['bytes_out'],
+                tx_lost=self._counts['tx_lost'],
+                tx_frames_dropped=self._counts['tx_frames_dropped'],
+                rx_backlog_max=self._counts['rx_backlog_max'], rx_lost=self._counts['rx_lost'],
+                port_errors=self._counts['port_errors'],
+                last_port_error=self._last_port_error, decoder=self._decoder.stats,
+                command_faults=self._cmd_faults.counts,
+                telemetry_faults=self._tlm_faults.counts)
+
+    # -- the loop ----------------------------------------------------------------------------
+    def poll(self, now: Optional[float] = None) -> float:
+        """
+        Do everything that is due at time ``now``: read, receive, step, transmit.
+
+        :param now: clock time [s]; None reads the clock.
+        :returns: the clock time of the next scheduled event (a byte to release or send,
+            or a physics step); the caller may sleep until then, or less.
+        """
+        with self._lock:
+            if now is None:
+                now = self._clock()
+            if self._t0 is None:
+                self._t0 = now
+                self._next_step = now + self.T
+                self._send_telemetry(now)      # the pose at t0, before any command
+            self._read(now)
+            self._release_rx(now)
+            self._transmit(now)
+            self._physics(now)
+            self._transmit(now)
+            due = self._next_step
+            if self._rx:
+                due = min(due, self._rx_clock + self._byte_time)
+            if self._tx or self._tx_queue:
+                due = min(due, self._tx_clock + self._byte_time)
+            return due
+
+    def run(self, stop: threading.Event, max_sleep: float = 0.002,
+            sleep: Callable[[float], None] = time.sleep) -> None:
+        """
+        Poll until ``stop`` is set, sleeping up to ``max_sleep`` [s] between polls.
+
+        The sleep is bounded so that bytes written by the laptop are seen within
+        ``max_sleep``; byte release itself follows the baud rate whatever the sleep.
+        """
+        while not stop.is_set():
+            due = self.poll()
+            wait = min(max(due - self._clock(), 0.0), max_sleep)
+            if wait > 0.0:
+                sleep(wait)
+
+    # -- receive -----------------------------------------------------------------------------
+    def _port_error(self, err: OSError) -> None:
+        self._counts['port_errors'] += 1
+        self._last_port_error = str(err)
+
+    def _read(self, now: float) -> None:
+        if self._port is None:
+            return
+        try:
+            data = self._port.read()
+        except OSError as err:       # serial.SerialException is an OSError
+            self._port_error(err)
+            return
+        if not data:
+            return
+        self._counts['bytes_in'] += len(data)
+        if not self._rx:
+            # An idle wire: the first byte starts arriving now.
+            self._rx_clock = max(self._rx_clock, now)
+        self._rx += data
+        if len(self._rx) > _RX_BACKLOG_MAX:
+            excess = len(self._rx) - _RX_BACKLOG_MAX
+            del self._rx[:excess]
+            self._counts['rx_lost'] += excess
+        self._counts['rx_backlog_max'] = max(self._counts['rx_backlog_max'], len(self._rx))
+
+    def _release_rx(self, now: float) -> None:
+        """Hand the decoder the bytes that have finished crossing the wire by ``now``."""
+        if not self._rx:
+            return
+        count = min(len(self._rx), int((now - self._rx_clock) / self._byte_time + 1e-9))
+        if count <= 0:
+            return
+        chunk = bytes(self._rx[:count])
+        del self._rx[:count]
+        self._rx_clock += count * self._byte_time
+        self._receive(self._with_command_faults(chunk), now)
+
+    def _with_command_faults(self, chunk: bytes) -> bytes:
+        """Apply per-frame faults to complete delimited frames; hold back a partial one."""
+        injector = self._cmd_faults
+        out = bytearray()
+        pieces = chunk.split(b'\x00')
+        for piece in pieces[:-1]:
+            self._segment += piece
+            if self._segment:
+                out += injector.apply(bytes(self._segment))
+                self._segment.clear()
+            out += b'\x00'
+        self._segment += pieces[-1]
+        if len(self._segment) > _SEGMENT_MAX:
+            out += self._segment        # garbage, not a frame: pass it on
+            self._segment.clear()
+        return bytes(out)
+
+    def _receive(self, data: bytes, now: float) -> None:
+        for frame in self._decoder.feed(data):
+            if isinstance(frame, protocol.CommandFrame):
+                self._command = _Command(frame.v, frame.omega, frame.stop, now)
+                self._counts['commands'] += 1
+                if frame.stop:
+                    self._counts['stop_frames'] += 1
+
+    # -- physics -----------------------------------------------------------------------------
+    def _physics(self, now: float) -> None:
+        if now - self._next_step > _MAX_LAG:
+            self._counts['late_resyncs'] += 1
+            self._next_step = now
+        while self._next_step <= now:
+            self._step(self._next_step)
+            self._next_step += self.T
+
+    def _step(self, t: float) -> None:
+        """One physics step at schedule time t, then its telemetry."""
+        settings = self._settings
+        command = self._command
+        v = omega = 0.0
+        if command is None:
+            reason = 'no command'
+        elif command.stop:
+            reason = 'stop frame'
+        elif t - command.arrival > settings.command_timeout:
+            reason = 'timeout'          # the watchdog, not the laptop, stops the robot
+        else:
+            reason = ''
+            self._drive_arrival = command.arrival
+            v = min(max(command.v, -settings.v_max), settings.v_max)
+            omega = min(max(command.omega, -settings.omega_max), settings.omega_max)
+            if v != command.v or omega != command.omega:
+                self._counts['limited'] += 1
+        if self._driving and reason:
+            self._counts['stops'] += 1
+            self._counts['watchdog_stops'] += reason == 'timeout'
+            self._stop_cause = reason
+            self._stop_delay = t - self._drive_arrival
+            self._stop_at = t
+        self._driving = reason == ''
+        self._stop_reason = reason
+        self._applied = (v, omega)
+        if self._driving:
+            self._parked = False
+        if self._parked:
+            self._counts['parked_periods'] += 1
+        else:
+            self.plant.step((v, omega))
+            self._counts['steps'] += 1
+        self._send_telemetry(t)
+
+    # -- transmit ----------------------------------------------------------------------------
+    def _send_telemetry(self, t: float) -> None:
+        x, y, theta = (float(c) for c in self.plant.state)
+        v, omega = self._applied
+        wire = self._encoder.encode(x, y, theta, v, omega)
+        self._counts['telemetry_frames'] += 1
+        body = self._tlm_faults.apply(wire[1:-1])
+        if not body:
+            return
+        if not self._tx and not self._tx_queue:
+            self._tx_clock = max(self._tx_clock, t)      # an idle wire starts now
+        self._tx_queue.append(b'\x00' + body + b'\x00')
+        if len(self._tx_queue) > _TX_QUEUE_MAX:
+            self._tx_queue.popleft()
+            self._counts['tx_frames_dropped'] += 1
+
+    def _transmit(self, now: float) -> None:
+        """Write the telemetry bytes whose transmission has ended by ``now``."""
+        count = int((now - self._tx_clock) / self._byte_time + 1e-9)
+        chunk = bytearray()
+        while count > 0 and (self._tx or self._tx_queue):
+            if not self._tx:
+                self._tx += self._tx_queue.popleft()
+            take = min(count, len(self._tx))
+            chunk += self._tx[:take]
+            del self._tx[:take]
+            count -= take
+            self._tx_clock += take * self._byte_time
+        if not chunk:
+            return
+        if self._port is None:
+            self._counts['tx_lost'] += len(chunk)
+            return
+        try:
+            written = self._port.write(bytes(chunk))
+        except OSError as err:
+            self._port_error(err)
+            written = 0
+        self._counts['bytes_out'] += written
+        self._counts['tx_lost'] += len(chunk) - written
+
+
+class EmulatorThread:
+    """
+    Run a :class:`RobotEmulator` on a background thread (for tests and embedding).
+
+    Use as a context manager, or call :meth:`start` and :meth:`stop`.
+
+    :param emulator: the emulator to run.
+    """
+
+    def __init__(self, emulator: RobotEmulator):
+        self.emulator = emulator
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=emulator.run, args=(self._stop,),
+                                        name='robot_emulator', daemon=True)
+
+    def start(self) -> 'EmulatorThread':
+        """Start polling."""
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop polling and wait for the thread."""
+        self._stop.set()
+        self._thread.join(timeout)
+
+    def __enter__(self) -> 'EmulatorThread':
+        """Start the thread."""
+        return self.start()
+
+    def __exit__(self, *exc) -> bool:
+        """Stop the thread."""
+        self.stop()
+        return False
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+class InputError(Exception):
+    """Bad command-line input; the message says what and where."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser of ``robot_emulator``."""
+    parser = argparse.ArgumentParser(
+        prog='robot_emulator', description='Emulate the robot end of the 9600-baud radio '
+        'link on a serial port (see the module documentation).')
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument('--pty', metavar='LINK', help='create a pty pair, keep the master and '
+                       'point the symlink LINK at the slave (the bridge opens LINK)')
+    where.add_argument('--port', metavar='PATH|URL',
+                       help='open this port with serial.serial_for_url')
+    auth = parser.add_mutually_exclusive_group()
+    auth.add_argument('--key-file', help='file holding the link key (hex or raw, 16-64 bytes)')
+    auth.add_argument('--key-env', help='environment variable holding the key in hex')
+    auth.add_argument('--no-auth', action='store_true',
+                      help='accept unauthenticated commands (bench work only)')
+    parser.add_argument('--scenario', help='scenario YAML or shipped name; its plant section '
+                        '(model unicycle) gives x0, F, d and T')
+    parser.add_argument('--x0', nargs=3, type=float, metavar=('X', 'Y', 'THETA'),
+                        help='initial pose [m, m, rad]')
+    parser.add_argument('--F-terms', dest='f_terms',
+                        help='unknown F(z) as "kind coef i [j]; ..." (e.g. "sin 0.3 1")')
+    parser.add_argument('--d-constant', type=float, help='constant part of d(t)')
+    parser.add_argument('--d-sinusoids', help='sinusoids of d(t): "amplitude freq_hz phase; ..."')
+    parser.add_argument('--d-noise-std', type=float, help='white noise std of d, held per step')
+    parser.add_argument('--d-seed', type=int, help='seed of the noise of d')
+    defaults = EmulatorSettings()
+    parser.add_argument('--baud', type=int, default=defaults.baud, help='baud rate (8N1)')
+    parser.add_argument('--timeout', type=float, default=defaults.command_timeout,
+                        help='stop when no valid command for this long [s] (default 0.2)')
+    parser.add_argument('--v-max', type=float, default=defaults.v_max,
+                        help='robot limit on |v| [m/s]')
+    parser.add_argument('--omega-max', type=float, default=defaults.omega_max,
+                        help='robot limit on |omega| [rad/s]')
+    parser.add_argument('--drop-rate', type=float, default=0.0,
+                        help='fault injection: probability of dropping a frame')
+    parser.add_argument('--flip-rate', type=float, default=0.0,
+                        help='fault injection: probability of flipping one bit of a frame')
+    parser.add_argument('--fault-seed', type=int, default=0, help='seed of the faults')
+    parser.add_argument('--faults', choices=FAULT_DIRECTIONS, default='both',
+                        help='direction(s) the faults act on')
+    parser.add_argument('--stats-file', help='write the final statistics (JSON) here')
+    parser.add_argument('--report-period', type=float, default=0.0,
+                        help='print the statistics (one JSON line) this often [s]; 0: never')
+    parser.add_argument('--duration', type=float, default=0.0,
+                        help='stop after this many seconds; 0: run until SIGINT/SIGTERM')
+    return parser
+
+
+def _plant_mapping(scenario: Optional[str]) -> Dict[str, Any]:
+    """Return the plant section of a scenario (or a default unicycle)."""
+    if scenario is None:
+        return {'model': 'unicycle'}
+    from t3mpc_ros.paths import resolve_scenario
+    try:
+        path = resolve_scenario(scenario)
+        with open(path, 'r', encoding='utf-8') as handle:
+            data = yaml.safe_load(handle)
+    except (OSError, yaml.YAMLError) as err:
+        raise InputError('--scenario {}: {}'.format(scenario, err)) from None
+    if not isinstance(data, dict) or not isinstance(data.get('plant', {}), dict):
+        raise InputError('--scenario {}: expected a mapping with a plant section'.format(
+            scenario))
+    return dict(data.get('plant') or {})
+
+
+def plant_from_args(args: argparse.Namespace) -> PlantSettings:
+    """
+    Build the robot's PlantSettings: the scenario's plant section, then the options.
+
+    :raises InputError: on a missing/invalid scenario or option (the message names it).
+    """
+    from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms
+    mapping = _plant_mapping(args.scenario)
+    if mapping.get('model', 'chained') != 'unicycle':
+        raise InputError('--scenario {}: plant.model = {!r}, but the emulated robot is a '
+                         'unicycle (use a robot-mode scenario such as robot_feasible)'.format(
+                             args.scenario, mapping.get('model', 'chained')))
+    try:
+        plant = from_mapping(PlantSettings, mapping, 'plant')
+        changes: Dict[str, Any] = {}
+        if args.x0 is not None:
+            changes['x0'] = tuple(args.x0)
+        if args.f_terms is not None:
+            changes['F'] = UnknownDynamicsSettings(terms=parse_terms(args.f_terms))
+        d_changes: Dict[str, Any] = {}
+        if args.d_constant is not None:
+            d_changes['constant'] = args.d_constant
+        if args.d_sinusoids is not None:
+            d_changes['sinusoids'] = parse_sinusoids(args.d_sinusoids)
+        if args.d_noise_std is not None:
+            d_changes['noise_std'] = args.d_noise_std
+        if args.d_seed is not None:
+            d_changes['seed'] = args.d_seed
+        if d_changes:
+            changes['d'] = dataclasses.replace(plant.d, **d_changes) if isinstance(
+                plant.d, DisturbanceSettings) else DisturbanceSettings(**d_changes)
+        return dataclasses.replace(plant, **changes) if changes else plant
+    except SettingsError as err:
+        raise InputError(str(err)) from None
+
+
+def _key_from_args(args: argparse.Namespace) -> Tuple[Optional[bytes], bool]:
+    if args.no_auth:
+        return None, False
+    if args.key_file is None and args.key_env is None:
+        raise InputError('give --key-file or --key-env (the link key), or --no-auth to run '
+                         'without authentication explicitly')
+    try:
+        return protocol.load_key(args.key_file, args.key_env), True
+    except protocol.ProtocolError as err:
+        raise InputError(str(err)) from None
+
+
+def _open_port(args: argparse.Namespace, baud: int):
+    """Return (port, PtyLink or None) for --pty / --port."""
+    if args.pty is not None:
+        try:
+            link = PtyLink(args.pty)
+        except OSError as err:
+            raise InputError('--pty {}: cannot create the link: {}'.format(
+                args.pty, err.strerror or err)) from None
+        return link.port, link
+    try:
+        return SerialPort(args.port, baud), None
+    except (serial.SerialException, ValueError) as err:
+        raise InputError('--port {}: {}'.format(args.port, err)) from None
+
+
+def _setup(args: argparse.Namespace):
+    """Validate everything; return (emulator, PtyLink or None)."""
+    for name in ('report_period', 'duration'):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value >= 0.0):
+            raise InputError('--{} must be a number of seconds >= 0, got {}'.format(
+                name.replace('_', '-'), value))
+    try:
+        settings = EmulatorSettings(
+            baud=args.baud, command_timeout=args.timeout, v_max=args.v_max,
+            omega_max=args.omega_max, drop_rate=args.drop_rate, flip_rate=args.flip_rate,
+            fault_seed=args.fault_seed, faults=args.faults)
+    except SettingsError as err:
+        raise InputError(str(err)) from None
+    plant = plant_from_args(args)
+    key, authenticate = _key_from_args(args)
+    try:
+        emulator = RobotEmulator(plant, settings, key, authenticate)
+    except SettingsError as err:
+        raise InputError(str(err)) from None
+    port, link = _open_port(args, settings.baud)
+    emulator.attach(port)
+    return emulator, link
+
+
+def _write_stats(path: Optional[str], stats: EmulatorStats) -> None:
+    if path is None:
+        return
+    temporary = '{}.tmp'.format(path)
+    with open(temporary, 'w', encoding='utf-8') as handle:
+        json.dump(stats.as_dict(), handle, indent=2, sort_keys=True)
+    os.replace(temporary, path)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``robot_emulator``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        emulator, link = _setup(args)
+    except InputError as err:
+        print('robot_emulator: {}'.format(err), file=sys.stderr)
+        return EXIT_BAD_INPUT
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda signum, frame: stop.set())
+           for s in (signal.SIGINT, signal.SIGTERM)}
+    where = args.port if link is None else '{} -> {}'.format(link.path, link.slave_name)
+    print('robot_emulator: ready on {} ({} baud, telemetry every {} s, command timeout {} s, '
+          'authentication {})'.format(where, emulator.settings.baud, emulator.T,
+                                      emulator.settings.command_timeout,
+                                      'off' if args.no_auth else 'on'), flush=True)
+    start = time.monotonic()
+    next_report = start + args.report_period
+    try:
+        while not stop.is_set():
+            due = emulator.poll()
+            now = time.monotonic()
+            if args.duration and now - start >= args.duration:
+                break
+            if args.report_period and now >= next_report:
+                next_report += args.report_period
+                print(json.dumps(emulator.stats.as_dict(), sort_keys=True), flush=True)
+            wait = min(max(due - time.monotonic(), 0.0), 0.002)
+            if wait > 0.0:
+                time.sleep(wait)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        port = emulator.detach()
+        if link is not None:
+            link.close()
+        elif port is not None:
+            port.close()
+        stats = emulator.stats
+        _write_stats(args.stats_file, stats)
+    print('robot_emulator: stopped after {:.1f} s: {} steps, {} commands accepted, {} '
+          'watchdog stops, decoder {}'.format(
+              stats.uptime_s, stats.steps, stats.commands, stats.watchdog_stops,
+              dataclasses.asdict(stats.decoder)), flush=True)
+    return EXIT_OK
+
+
+if __name__ == '__main__':
+    sys.exit(main())

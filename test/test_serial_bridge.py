@@ -1,0 +1,725 @@
+"""
+``serial_bridge`` over a pseudo-terminal: parameters, the wire, unplugging, the closed loop.
+
+The bridge opens the slave of a pty through a symlink (``PtyLink``), as it would open
+/dev/ttyUSB0; the robot's end is either the test itself (it reads and decodes the master's
+bytes) or :class:`t3mpc_ros.robot_emulator.RobotEmulator` on a thread.  Nothing needs
+hardware.
+
+The closed loop (one module fixture, about 25 s of real time) runs reference, estimator,
+controller and serial_bridge in this process on robot_perturbed (model robot, unicycle,
+lateral drift F + d) against the emulated robot: 12 s clean, 8 s with faults in both
+directions (drop 10 %, flip 5 % of the frames), 1 s clean, then the controller is removed.
+
+Tracking over the radio versus simulation.  The offline ``ClosedLoop`` (what ``simulate``
+and a lockstep bringup report) has no latency: the command for sample k acts on the state
+of sample k.  Over the radio the loop is real time and each command acts 30-90 ms late (up
+to 20 ms until the controller's next tick, the same until the bridge's next send, 15.6 ms
+on the wire, up to 20 ms until the robot's next step, and 15.6 ms for the telemetry back;
+three independent 50 Hz clocks, so the total depends on their phases), and poses are
+quantised to 1 mm and 1 mrad.  RMSE after settling (from 2 s after the first command to
+12 s), radio / offline, measured over 5 runs on the shared 2-core VM: 1.3-2.7 (x),
+1.1-1.4 (tan theta), 2.1-3.6 (y); in the fault phase 0.9-2.1, 1.0-1.1, 1.1-3.0.  The
+documented bound is RADIO_RMSE_FACTOR = 5 on every chained state.  The RMSE is taken on
+every state message, with the reference interpolated at its stamp.
+
+The controller's input_timeout is 0.3 s here instead of 0.1 s: with every node and the
+emulator in one process on a shared VM, scheduling stalls of about 100 ms occur (measured:
+up to 107 ms between two state messages), trip the controller's watchdog, which zeroes the
+command for a sample while the drift F + d keeps pushing, and the ratio then reached 9.  The
+link's own fail-safes (bridge 0.1 s, robot 0.2 s) keep their defaults.
+"""
+
+import math
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+from typing import Any, Dict, List
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
+from nav_msgs.msg import Odometry
+import numpy as np
+import pytest
+from rclpy.experimental.events_executor import EventsExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from ros_helpers import (child_env, DEADLINE_SEC, executor, fresh_context,  # noqa: F401
+                         has_topics, LineReader, ParamClient, probe, ros_context, spin_until)
+from t3mpc_ros.core import protocol
+from t3mpc_ros.core.scenario import ClosedLoop, rmse, scenario_from_mapping
+from t3mpc_ros.nodes.common import QOS_DATA, QOS_DIAGNOSTICS
+from t3mpc_ros.nodes.controller import ControllerNode
+from t3mpc_ros.nodes.estimator import EstimatorNode
+from t3mpc_ros.nodes.params import ParameterError
+from t3mpc_ros.nodes.reference import ReferenceNode
+from t3mpc_ros.nodes.scenario_params import node_parameters
+from t3mpc_ros.nodes.serial_bridge import CounterStore, SerialBridgeNode, SPECS
+from t3mpc_ros.robot_emulator import EmulatorSettings, EmulatorThread, PtyLink, RobotEmulator
+from t3mpc_ros.simulate import load_scenario_mapping
+
+KEY = bytes(range(32))
+T = 0.02
+RADIO_RMSE_FACTOR = 5.0
+CLEAN_SEC = 12.0
+FAULT_SEC = 8.0
+SETTLE_SEC = 2.0
+DROP, FLIP = 0.1, 0.05
+CONTROLLER_INPUT_TIMEOUT = 0.3
+
+
+def _seconds(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def _key_file(directory: Path, key: bytes = KEY) -> Path:
+    path = directory / 'link.key'
+    path.write_text(key.hex() + '\n')
+    path.chmod(0o600)
+    return path
+
+
+def _overrides(values: Dict[str, Any]) -> List[Parameter]:
+    return [Parameter(name, value=value) for name, value in values.items()]
+
+
+def binomial_ok(count: int, n: int, p: float, slack: int = 0) -> bool:
+    """Return whether a count of n Bernoulli(p) draws is within 4.5 sigma (plus slack)."""
+    return abs(count - n * p) <= 4.5 * math.sqrt(n * p * (1.0 - p)) + 1.0 + slack
+
+
+class Wire:
+    """
+    The test as the robot: read the master end of a PtyLink and decode the commands.
+
+    With ``heading`` set, every pump also sends a telemetry frame at that heading.
+    """
+
+    def __init__(self, link: PtyLink, heading=None):
+        self.link = link
+        self.data = bytearray()
+        self.heading = heading
+        self.telemetry = protocol.TelemetryEncoder()
+
+    def pump(self) -> None:
+        if self.heading is not None:
+            self.link.port.write(self.telemetry.encode(1.0, 2.0, self.heading, 0.0, 0.0))
+        while True:
+            chunk = self.link.port.read()
+            if not chunk:
+                return
+            self.data += chunk
+
+    def commands(self) -> List[protocol.CommandFrame]:
+        """Every command accepted by a fresh decoder with the link key, in order."""
+        return protocol.FrameDecoder(KEY).feed(bytes(self.data))
+
+
+def _spin_for(executor, seconds: float, also=None) -> None:  # noqa: F811
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.01)
+        if also is not None:
+            also()
+
+
+@pytest.fixture
+def link(tmp_path):
+    pty = PtyLink(str(tmp_path / 'robot.tty'))
+    yield pty
+    pty.close()
+
+
+@pytest.fixture
+def make_bridge(ros_context, executor, tmp_path):  # noqa: F811
+    """Return make(port, **overrides): a SerialBridgeNode spun by ``executor``."""
+    nodes = []
+    key_file = _key_file(tmp_path)
+
+    def make(port: str, **values):
+        params = {'port': port, 'key_file': str(key_file)}
+        params.update(values)
+        node = SerialBridgeNode(context=ros_context, parameter_overrides=_overrides(params))
+        executor.add_node(node)
+        nodes.append(node)
+        return node
+
+    yield make
+    for node in nodes:
+        executor.remove_node(node)
+        node.on_shutdown()
+        node.destroy_node()
+
+
+class CmdPublisher:
+    """Publish cmd_vel (TwistStamped) from the probe at ``rate`` Hz while ``on``."""
+
+    def __init__(self, node: Node, v: float = 0.3, omega: float = 0.1, rate: float = 50.0):
+        self.node = node
+        self.v, self.omega = v, omega
+        self.on = True
+        self.sent = 0
+        self.pub = node.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
+        node.create_timer(1.0 / rate, self._tick)
+
+    def _tick(self) -> None:
+        if not self.on:
+            return
+        msg = TwistStamped()
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        msg.twist.linear.x, msg.twist.angular.z = self.v, self.omega
+        self.pub.publish(msg)
+        self.sent += 1
+
+
+class DiagnosticsLog:
+    """Record the bridge's '<node>: link' statuses (level, message, values, stamp)."""
+
+    def __init__(self, node: Node):
+        self.items = []
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on, QOS_DIAGNOSTICS)
+
+    def _on(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.endswith(': link'):
+                self.items.append((_seconds(msg.header.stamp), status.level, status.message,
+                                   {kv.key: kv.value for kv in status.values}))
+
+    def levels(self):
+        return [level for _, level, _, _ in self.items]
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters
+# --------------------------------------------------------------------------------------------
+
+def test_parameters_are_declared_with_descriptors(link, make_bridge, probe, executor):  # noqa
+    node = make_bridge(link.path)
+    client = ParamClient(probe, executor, node.get_fully_qualified_name())
+    names = [spec.name for spec in SPECS]
+    assert set(names) <= set(client.names())
+    descriptors = client.describe(names)
+    for spec in SPECS:
+        descriptor = descriptors[spec.name]
+        assert descriptor.description == spec.full_description() and descriptor.description
+        assert descriptor.read_only == spec.read_only
+    assert descriptors['port'].read_only and descriptors['key_file'].read_only
+    assert descriptors['command_timeout'].floating_point_range[0].from_value == 0.001
+    # Run time: out of range and read-only are rejected with a reason; a good value sticks.
+    assert not client.set_one('command_timeout', -1.0).successful
+    rejected = client.set_one('port', '/dev/ttyUSB1')
+    assert not rejected.successful and 'read-only' in rejected.reason
+    assert not client.set_one('reconnect_min', 5.0).successful       # > reconnect_max
+    assert client.set_one('command_timeout', 0.3).successful
+    assert client.get(['command_timeout', 'port']) == {'command_timeout': 0.3,
+                                                       'port': link.path}
+
+
+@pytest.mark.parametrize('values, fragment', [
+    ({'key_file': ''}, 'exactly one of key_file or key_env'),
+    ({'key_env': 'T3MPC_SOME_KEY'}, 'exactly one of key_file or key_env'),
+    ({'authenticate': False}, 'key_file must be empty'),
+    ({'reconnect_min': 1.0, 'reconnect_max': 0.5}, 'reconnect_min'),
+    ({'key_file': '/nonexistent/link.key'}, 'cannot read'),
+    ({'port': ' '}, 'port'),
+    ({'port': 'nonsense://robot'}, 'invalid'),
+    ({'command_timeout': 0.0}, 'command_timeout'),
+    ({'baud': 9600.0}, 'baud'),
+])
+def test_bad_startup_parameters_are_rejected_with_a_reason(
+        ros_context, tmp_path, values, fragment):  # noqa: F811
+    params = {'port': str(tmp_path / 'missing.tty'), 'key_file': str(_key_file(tmp_path))}
+    params.update(values)
+    with pytest.raises(ParameterError, match=fragment):
+        SerialBridgeNode(context=ros_context, parameter_overrides=_overrides(params))
+
+
+def test_a_bad_key_is_rejected_without_showing_it(ros_context, tmp_path):  # noqa: F811
+    short = bytes.fromhex('a1b2c3d4e5f60718')
+    params = {'port': str(tmp_path / 'missing.tty'),
+              'key_file': str(_key_file(tmp_path, short))}
+    with pytest.raises(ParameterError) as err:
+        SerialBridgeNode(context=ros_context, parameter_overrides=_overrides(params))
+    assert '8 bytes' in str(err.value) and short.hex() not in str(err.value)
+
+
+def test_authentication_off_only_explicitly(link, make_bridge, executor):  # noqa: F811
+    node = make_bridge(link.path, authenticate=False, key_file='')
+    wire = Wire(link)
+    _spin_for(executor, 0.3, wire.pump)
+    frames = protocol.FrameDecoder(None, authenticate=False).feed(bytes(wire.data))
+    assert frames and not any(f.authenticated for f in frames)
+    assert protocol.FrameDecoder(KEY).feed(bytes(wire.data)) == []     # robot with key
+    assert node.encoder.authenticated is False
+
+
+def test_counter_file_resumes_above_every_used_counter(tmp_path):
+    path = str(tmp_path / 'counter')
+    store = CounterStore(path, reserve=100)
+    assert store.start == 0 and int(Path(path).read_text()) == 100
+    for counter in range(1, 251):
+        store.used(counter)
+    # Used up to 250: the mark always stays at or above it, written ahead of use.
+    assert int(Path(path).read_text()) >= 250
+    again = CounterStore(path, reserve=100)
+    assert again.start >= 250
+    Path(path).write_text('twelve\n')
+    with pytest.raises(ValueError, match='counter_file'):
+        CounterStore(path)
+
+
+# --------------------------------------------------------------------------------------------
+# The wire, with the test as the robot
+# --------------------------------------------------------------------------------------------
+
+def test_stale_input_streams_stop_frames_not_the_last_command(
+        link, make_bridge, probe, executor):  # noqa: F811
+    make_bridge(link.path, command_timeout=0.1)
+    diagnostics = DiagnosticsLog(probe)
+    commands = CmdPublisher(probe, 0.3, 0.1)
+    wire = Wire(link)
+    _spin_for(executor, 1.5, wire.pump)
+    commands.on = False
+    driving = len(wire.commands())
+    _spin_for(executor, 1.5, wire.pump)
+    frames = wire.commands()
+    # A SYNC frame first (a fresh robot accepts it), then STOP frames after connecting.
+    assert frames[0].counter == 1 and all(f.stop for f in frames[:5])
+    moving = [i for i, f in enumerate(frames) if not f.stop]
+    assert moving and all((frames[i].v, frames[i].omega) == (0.3, 0.1) for i in moving)
+    # Once the input went stale: STOP frames (v = omega = 0), still streamed every cycle.
+    tail = frames[moving[-1] + 1:]
+    assert all(f.stop and f.v == 0.0 and f.omega == 0.0 for f in tail)
+    assert len(frames) - driving >= 40 and len(tail) >= 40
+    assert [f.counter for f in frames] == list(range(1, len(frames) + 1))
+    assert diagnostics.items and diagnostics.items[-1][3]['sending_stop'] == 'True'
+
+
+def test_newest_command_wins_and_nothing_queues(link, make_bridge, probe, executor):  # noqa
+    make_bridge(link.path)
+    commands = CmdPublisher(probe, 0.0, 0.0, rate=200.0)
+
+    def ramp():
+        commands.v = round(0.001 * commands.sent, 3)   # a new value every message
+        wire.pump()
+
+    wire = Wire(link)
+    _spin_for(executor, 2.0, ramp)
+    sent = [f.v for f in wire.commands() if not f.stop]
+    # About four messages per frame: the frames skip values, never queue old ones, and
+    # never go back to an older value.
+    assert len(sent) >= 30 and commands.sent >= 2.5 * len(sent)
+    assert all(b >= a for a, b in zip(sent, sent[1:])) and sent[-1] > sent[0]
+
+
+def test_shutdown_sends_stop_frames_then_closes(link, make_bridge, probe, executor):  # noqa
+    node = make_bridge(link.path, stop_frames=4)
+    commands = CmdPublisher(probe, 0.3, 0.0)
+    wire = Wire(link)
+    _spin_for(executor, 1.0, wire.pump)
+    assert not wire.commands()[-1].stop              # driving, input fresh
+    executor.remove_node(node)
+    node.on_shutdown()
+    wire.pump()
+    frames = wire.commands()
+    assert [f.stop for f in frames[-5:]] == [False, True, True, True, True]
+    assert not node.connected
+    commands.on = False
+    _spin_for(executor, 0.2)
+    wire.pump()
+    assert len(wire.commands()) == len(frames)       # nothing after closing
+
+
+def test_unplug_and_replug_recover(link, make_bridge, probe, executor, tmp_path):  # noqa
+    emulator = RobotEmulator(scenario().plant, EmulatorSettings(), KEY, True, link.port)
+    thread = EmulatorThread(emulator).start()
+    second = None
+    try:
+        node = make_bridge(link.path, reconnect_min=0.05, reconnect_max=0.4)
+        diagnostics = DiagnosticsLog(probe)
+        CmdPublisher(probe, 0.3, 0.0)
+        states = []
+        probe.create_subscription(Vector3Stamped, 'state', states.append, QOS_DATA)
+        assert spin_until(executor, lambda: emulator.stats.applied == (0.3, 0.0))
+        # Pull the cable: the robot's end closes.
+        emulator.detach()
+        link.close()
+        assert spin_until(executor, lambda: not node.connected)
+        assert spin_until(executor, lambda: DiagnosticStatus.ERROR in diagnostics.levels())
+        error = [item for item in diagnostics.items if item[1] == DiagnosticStatus.ERROR][0]
+        assert 'port error' in error[2] and error[3]['connected'] == 'False'
+        assert spin_until(executor, lambda: emulator.stats.last_stop_cause == 'timeout')
+        _spin_for(executor, 0.5)                       # retries fail meanwhile: no crash
+        assert not node.connected
+        # Plug it back in (a new /dev/pts/N behind the same link), tapping what arrives.
+        second = PtyLink(link.path)
+        tap = Tap(second.port)
+        emulator.attach(tap)
+        assert spin_until(executor, lambda: node.connected)
+        before = len(states)
+        assert spin_until(executor, lambda: emulator.stats.applied == (0.3, 0.0) and
+                          len(states) > before + 10)
+        frames = protocol.FrameDecoder(KEY).feed(bytes(tap.data))
+        # SYNC first (a robot that missed any number of frames accepts it), then zeros.
+        first = protocol.cobs_decode(next(p for p in bytes(tap.data).split(b'\x00') if p))
+        assert first[0] == protocol.FLAG_SYNC | protocol.FLAG_STOP | protocol.FLAG_AUTH | 0x40
+        assert len(frames) > 5 and all(f.stop for f in frames[:5])
+        assert not frames[-1].stop and frames[-1].v == 0.3
+        stats = node.link_stats()
+        assert stats['connections'] == 2 and stats['disconnections'] == 1
+        assert spin_until(executor, lambda: diagnostics.levels()[-1] == DiagnosticStatus.OK)
+    finally:
+        thread.stop()
+        if second is not None:
+            second.close()
+
+
+class Tap:
+    """A port wrapper that records every byte the robot reads."""
+
+    def __init__(self, port):
+        self.port = port
+        self.data = bytearray()
+
+    def read(self) -> bytes:
+        chunk = self.port.read()
+        self.data += chunk
+        return chunk
+
+    def write(self, data: bytes) -> int:
+        return self.port.write(data)
+
+    def close(self) -> None:
+        self.port.close()
+
+
+def test_the_executable_stops_the_robot_on_sigint_and_keeps_the_key_secret(
+        link, probe, executor):  # noqa: F811
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 't3mpc_ros.nodes.serial_bridge', '--ros-args', '-p',
+         'port:=' + link.path, '-p', 'key_env:=T3MPC_TEST_LINK_KEY', '-p', 'stop_frames:=3'],
+        env=child_env(T3MPC_TEST_LINK_KEY=KEY.hex()), stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+    output = LineReader(proc.stdout)
+    CmdPublisher(probe, 0.2, 0.0)
+    wire = Wire(link)
+    try:
+        assert spin_until(executor, lambda: (wire.pump() or True) and any(
+            not f.stop for f in wire.commands()))
+        proc.send_signal(signal.SIGINT)
+        assert spin_until(executor, lambda: (wire.pump() or True) and proc.poll() is not None)
+        assert proc.wait(timeout=DEADLINE_SEC) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    wire.pump()
+    frames = wire.commands()
+    # The input was fresh to the end: the last frames are the shutdown's STOP frames.
+    assert [f.stop for f in frames[-4:]] == [False, True, True, True]
+    output.wait_for('never matches', timeout_sec=1.0)
+    assert KEY.hex() not in '\n'.join(output.lines)
+
+
+def test_a_bad_start_up_exits_2(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, '-m', 't3mpc_ros.nodes.serial_bridge', '--ros-args', '-p',
+         'port:=' + str(tmp_path / 'tty')], env=child_env(), capture_output=True, text=True,
+        timeout=60)
+    assert proc.returncode == 2
+    assert 'key_file or key_env' in proc.stdout + proc.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# The closed loop over the radio
+# --------------------------------------------------------------------------------------------
+
+def scenario(duration: float = 25.0):
+    data = load_scenario_mapping('robot_perturbed')
+    data['duration'] = duration
+    return scenario_from_mapping(data, 'robot_perturbed')
+
+
+class Run:
+    """What the closed-loop fixture recorded."""
+
+    def __init__(self):
+        self.states: List[tuple] = []       # (stamp, z1, z2, z3)
+        self.references: List[tuple] = []
+        self.commands: List[tuple] = []     # (stamp, v, omega)
+        self.odom: List[Odometry] = []
+        self.marks: Dict[str, float] = {}   # ROS time of phase boundaries
+        self.emulator: Dict[str, Any] = {}  # phase -> EmulatorStats
+        self.bridge: Dict[str, Dict[str, Any]] = {}
+        self.topics = {}
+
+    def rmse(self, start: float, end: float) -> np.ndarray:
+        """RMSE of z - r over the state messages stamped in [start, end]."""
+        states = np.array(self.states)
+        refs = np.array(self.references)
+        chosen = states[(states[:, 0] >= start) & (states[:, 0] <= end)]
+        err = np.stack([chosen[:, i] - np.interp(chosen[:, 0], refs[:, 0], refs[:, i])
+                        for i in (1, 2, 3)], axis=1)
+        return np.asarray(rmse(err))
+
+
+def _now(node) -> float:
+    return node.get_clock().now().nanoseconds * 1e-9
+
+
+@pytest.fixture(scope='module')
+def radio_run(tmp_path_factory):
+    directory = tmp_path_factory.mktemp('radio')
+    key_file = _key_file(directory)
+    sc = scenario()
+    params = node_parameters(sc)
+    params['controller']['input_timeout'] = CONTROLLER_INPUT_TIMEOUT
+    run = Run()
+    link = PtyLink(str(directory / 'robot.tty'))
+    emulator = RobotEmulator(sc.plant, EmulatorSettings(), KEY, True, link.port)
+    thread = EmulatorThread(emulator).start()
+    with fresh_context() as context:
+        spinner = EventsExecutor(context=context)
+        nodes = []
+        try:
+            bridge = SerialBridgeNode(context=context, parameter_overrides=_overrides(
+                {'port': link.path, 'key_file': str(key_file)}))
+            watcher = Node('radio_probe', context=context)
+            nodes += [bridge, watcher]
+            diagnostics = DiagnosticsLog(watcher)
+            watcher.create_subscription(
+                Vector3Stamped, 'state', lambda m: run.states.append(
+                    (_seconds(m.header.stamp), m.vector.x, m.vector.y, m.vector.z)), QOS_DATA)
+            watcher.create_subscription(
+                Vector3Stamped, 'reference', lambda m: run.references.append(
+                    (_seconds(m.header.stamp), m.vector.x, m.vector.y, m.vector.z)), QOS_DATA)
+            watcher.create_subscription(
+                TwistStamped, 'cmd_vel', lambda m: run.commands.append(
+                    (_seconds(m.header.stamp), m.twist.linear.x, m.twist.angular.z)), QOS_DATA)
+            watcher.create_subscription(Odometry, 'odom', run.odom.append, QOS_DATA)
+            for node in nodes:
+                spinner.add_node(node)
+            assert spin_until(spinner, lambda: len(run.states) > 5)
+            # As bringup's radio path: the reference last, so it does not run ahead.
+            for cls, name in ((EstimatorNode, 'estimator'), (ControllerNode, 'controller'),
+                              (ReferenceNode, 'reference')):
+                node = cls(context=context, parameter_overrides=_overrides(params[name]))
+                nodes.append(node)
+                spinner.add_node(node)
+            controller = nodes[3]
+            assert spin_until(spinner, lambda: any(v != 0.0 for _, v, _ in run.commands))
+            run.marks['start'] = next(t for t, v, _ in run.commands if v != 0.0)
+            run.topics = dict(watcher.get_topic_names_and_types())
+            _spin_for(spinner, CLEAN_SEC - (_now(watcher) - run.marks['start']))
+            run.marks['faults'] = _now(watcher)
+            run.emulator['clean'] = emulator.stats
+            run.bridge['clean'] = bridge.link_stats()
+            emulator.set_faults(DROP, FLIP, seed=5, faults='both')
+            _spin_for(spinner, FAULT_SEC)
+            emulator.set_faults(0.0, 0.0)
+            run.marks['faults_end'] = _now(watcher)
+            _spin_for(spinner, 1.0)                    # clean frames close the last gaps
+            run.emulator['faults'] = emulator.stats
+            run.bridge['faults'] = bridge.link_stats()
+            # Stop the controller (no longer spun: it publishes nothing more; destroyed with
+            # the others, since the EventsExecutor may still hold an event of it); the
+            # robot must stop within its timeout.
+            spinner.remove_node(controller)
+            run.marks['controller_stopped'] = _now(watcher)
+            run.controller_stopped_at = time.monotonic()     # the emulator's clock
+            _spin_for(spinner, 1.0)
+            run.emulator['stopped'] = emulator.stats
+            _spin_for(spinner, 0.5)
+            run.emulator['later'] = emulator.stats
+            run.diagnostics = list(diagnostics.items)
+            run.offline = ClosedLoop(sc).run(int(round(
+                (CLEAN_SEC + FAULT_SEC + 1.0) / sc.plant.T)))
+            run.scenario = sc
+        finally:
+            bridge_node = nodes[0] if nodes else None
+            for node in nodes:
+                spinner.remove_node(node)
+            if bridge_node is not None:
+                bridge_node.on_shutdown()
+            for node in nodes:
+                node.destroy_node()
+            spinner.shutdown()
+            thread.stop()
+            link.close()
+    return run
+
+
+def _offline_rmse(run: Run, start: float, end: float) -> np.ndarray:
+    a = run.offline.arrays()
+    chosen = (a['t'] >= start) & (a['t'] <= end)
+    return np.asarray(rmse((a['z'] - a['r'])[chosen]))
+
+
+def test_radio_loop_tracks_within_the_documented_factor_of_simulation(radio_run):
+    start = radio_run.marks['start']
+    radio = radio_run.rmse(start + SETTLE_SEC, start + CLEAN_SEC)
+    offline = _offline_rmse(radio_run, SETTLE_SEC, CLEAN_SEC)
+    assert np.all(np.isfinite(radio))
+    assert np.all(radio <= RADIO_RMSE_FACTOR * offline), (radio, offline)
+
+
+def test_the_loop_keeps_working_with_faults(radio_run):
+    start, end = radio_run.marks['faults'], radio_run.marks['faults_end']
+    radio = radio_run.rmse(start, end)
+    offline = _offline_rmse(radio_run, start - radio_run.marks['start'],
+                            end - radio_run.marks['start'])
+    assert np.all(radio <= RADIO_RMSE_FACTOR * offline), (radio, offline)
+    stats = radio_run.emulator['faults']
+    assert stats.watchdog_stops == 0            # never left without a command long enough
+
+
+def test_link_load_each_way_stays_within_80_percent_of_960(radio_run):
+    window = [(t, values) for t, _, _, values in radio_run.diagnostics
+              if radio_run.marks['start'] <= t <= radio_run.marks['faults']]
+    (t0, first), (t1, last) = window[0], window[-1]
+    assert t1 - t0 >= 5.0
+    out_rate = (int(last['bytes_out']) - int(first['bytes_out'])) / (t1 - t0)
+    in_rate = (int(last['bytes_in']) - int(first['bytes_in'])) / (t1 - t0)
+    assert float(first['budget_bytes_per_s']) == 960.0
+    assert out_rate <= 0.8 * 960 and in_rate <= 0.8 * 960, (out_rate, in_rate)
+    # 50 frames/s each way would be 15.12 x 50 = 756 and 15 x 50 = 750 bytes/s; a timer tick
+    # or a telemetry frame lost to a stall of this shared VM only lowers the rate.
+    assert out_rate >= 0.85 * 756.0 and in_rate >= 0.85 * 750.0, (out_rate, in_rate)
+
+
+def test_fault_statistics_match_the_injected_rates(radio_run):
+    before, after = radio_run.emulator['clean'], radio_run.emulator['faults']
+    bridge0, bridge1 = radio_run.bridge['clean'], radio_run.bridge['faults']
+    for faults0, faults1 in ((before.command_faults, after.command_faults),
+                             (before.telemetry_faults, after.telemetry_faults)):
+        frames = faults1.frames - faults0.frames
+        dropped = faults1.dropped - faults0.dropped
+        flipped = faults1.flipped - faults0.flipped
+        assert frames >= 0.9 * (FAULT_SEC + 1.0) / T
+        assert binomial_ok(dropped, frames, DROP * FAULT_SEC / (FAULT_SEC + 1.0), 3)
+        assert flipped > 0 and binomial_ok(flipped, frames - dropped,
+                                           FLIP * FAULT_SEC / (FAULT_SEC + 1.0), 3)
+    # Robot side: each injected fault is one lost command; flips are CRC errors (or two
+    # malformed halves), never MAC errors, never accepted.
+    tele = after.telemetry_faults
+    cmd = after.command_faults
+    d0, d1 = before.decoder, after.decoder
+    injected = (cmd.dropped - before.command_faults.dropped +
+                cmd.flipped - before.command_faults.flipped)
+    flips = cmd.flipped - before.command_faults.flipped
+    assert abs((d1.frames_lost - d0.frames_lost) - injected) <= 2
+    rejected = (d1.crc_errors + d1.malformed) - (d0.crc_errors + d0.malformed)
+    assert flips - 2 <= rejected <= 2 * flips + 2
+    assert d1.mac_errors == d0.mac_errors == 0
+    # Laptop side, from the bridge's own statistics (what /diagnostics carries).
+    injected = (tele.dropped - before.telemetry_faults.dropped + tele.flipped -
+                before.telemetry_faults.flipped +
+                after.tx_frames_dropped - before.tx_frames_dropped)
+    flips = tele.flipped - before.telemetry_faults.flipped
+    assert abs((bridge1['frames_lost'] - bridge0['frames_lost']) - injected) <= 2
+    rejected = (bridge1['crc_errors'] + bridge1['malformed']) - \
+        (bridge0['crc_errors'] + bridge0['malformed'])
+    assert flips - 2 <= rejected <= 2 * flips + 2
+    assert bridge1['sequence_gaps'] > bridge0['sequence_gaps']
+
+
+def test_stopping_the_controller_stops_the_robot_within_its_timeout(radio_run):
+    stopped, later = radio_run.emulator['stopped'], radio_run.emulator['later']
+    timeout = EmulatorSettings().command_timeout
+    assert stopped.applied == (0.0, 0.0)
+    # The bridge went stale (0.1 s) and streamed STOP frames, before the robot's own
+    # watchdog (0.2 s) had to act: stopped within the robot's timeout of the controller.
+    assert stopped.last_stop_cause == 'stop frame'
+    assert 0.0 < stopped.last_stop_at - radio_run.controller_stopped_at <= timeout
+    assert stopped.stops == radio_run.emulator['faults'].stops + 1
+    # Standing: only the unknown drift F + d moves it, never a command.
+    assert later.applied == (0.0, 0.0) and later.stop_frames > stopped.stop_frames
+
+
+def test_diagnostics_carry_the_link_statistics(radio_run):
+    _, level, message, values = radio_run.diagnostics[-1]
+    for key in ('frames_sent', 'telemetry_frames', 'crc_errors', 'mac_errors',
+                'sequence_gaps', 'frames_lost', 'bytes_out_per_s', 'bytes_in_per_s',
+                'budget_bytes_per_s', 'load_out_pct', 'load_in_pct', 'telemetry_age_s',
+                'connected', 'disconnections'):
+        assert key in values, key
+    clean = [item for item in radio_run.diagnostics
+             if radio_run.marks['start'] + 1.0 <= item[0] <= radio_run.marks['faults']]
+    assert clean and all(item[1] == DiagnosticStatus.OK for item in clean)
+    assert all(0.0 <= float(item[3]['telemetry_age_s']) <= 0.2 for item in clean)
+    # After the controller stopped: streaming STOP is reported.
+    assert level == DiagnosticStatus.WARN and 'STOP' in message
+
+
+def test_the_graph_sees_the_plant_topics(radio_run):
+    topics = radio_run.topics
+    assert 'geometry_msgs/msg/Vector3Stamped' in topics['/state']
+    assert 'nav_msgs/msg/Odometry' in topics['/odom']
+    assert 'geometry_msgs/msg/TwistStamped' in topics['/cmd_vel']
+    odom = radio_run.odom[-1]
+    assert odom.header.frame_id == 'odom' and odom.child_frame_id == 'base_link'
+    theta = 2.0 * math.atan2(odom.pose.pose.orientation.z, odom.pose.pose.orientation.w)
+    pose = radio_run.emulator['later'].pose
+    assert abs(odom.pose.pose.position.x - pose[0]) < 0.05
+    assert abs(theta - pose[2]) < 0.01
+    assert odom.pose.covariance[0] > 0.0
+
+
+def test_twist_input(link, make_bridge, probe, executor):  # noqa: F811
+    make_bridge(link.path, cmd_vel_stamped=False)
+    pub = probe.create_publisher(Twist, 'cmd_vel', QOS_DATA)
+    wire = Wire(link)
+
+    def publish():
+        msg = Twist()
+        msg.linear.x, msg.angular.z = 0.25, -0.5
+        pub.publish(msg)
+        wire.pump()
+
+    _spin_for(executor, 1.0, publish)
+    assert any((f.v, f.omega) == (0.25, -0.5) and not f.stop for f in wire.commands())
+    assert has_topics(probe, {'/cmd_vel': 'geometry_msgs/msg/Twist'})
+
+
+def test_control_input_is_converted_at_the_telemetry_heading(
+        link, make_bridge, probe, executor):  # noqa: F811
+    make_bridge(link.path, command_input='control')
+    pub = probe.create_publisher(Vector3Stamped, 'control', QOS_DATA)
+    states = []
+    probe.create_subscription(Vector3Stamped, 'state', states.append, QOS_DATA)
+    wire = Wire(link)
+
+    def publish():
+        msg = Vector3Stamped()
+        msg.vector.x, msg.vector.y = 0.3, 0.2          # chained u1, u2
+        pub.publish(msg)
+        wire.pump()
+
+    _spin_for(executor, 0.5, publish)
+    # No telemetry, no heading: u cannot be turned into (v, omega), so STOP.
+    assert wire.commands() and all(f.stop for f in wire.commands())
+    wire.heading = 0.5
+    _spin_for(executor, 1.0, publish)
+    moving = [f for f in wire.commands() if not f.stop]
+    # v = u1 / cos(theta), omega = u2 cos^2(theta), to the 1 mm/s of the wire.
+    assert moving
+    assert moving[-1].v == pytest.approx(0.3 / math.cos(0.5), abs=0.0006)
+    assert moving[-1].omega == pytest.approx(0.2 * math.cos(0.5) ** 2, abs=0.0006)
+    # The state is the chained map of the telemetry pose (1, 2, 0.5): (x, tan theta, y).
+    assert states and (states[-1].vector.x, states[-1].vector.z) == (1.0, 2.0)
+    assert states[-1].vector.y == pytest.approx(math.tan(0.5), abs=1e-12)
+
+
+def test_a_pyserial_url_works_as_the_port(make_bridge, probe, executor):  # noqa: F811
+    # loop:// echoes what is written: the bridge reads its own commands back; its telemetry
+    # decoder has no key, so it rejects them as authenticated commands (auth_mismatch),
+    # and it stays connected.
+    node = make_bridge('loop://')
+    CmdPublisher(probe, 0.2, 0.0)
+    assert spin_until(executor, lambda: node.link_stats()['auth_mismatch'] > 20)
+    stats = node.link_stats()
+    assert stats['connected'] and stats['disconnections'] == 0
+    assert stats['frames_sent'] >= stats['auth_mismatch'] and stats['crc_errors'] == 0
+    assert stats['telemetry_frames'] == 0
