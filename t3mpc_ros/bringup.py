@@ -55,7 +55,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from t3mpc_ros.core.scenario import metrics, Scenario, scenario_from_mapping, Trace
+from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
+                                     trace_from_samples)
 from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, format_table, InputError,
@@ -95,14 +96,16 @@ def namespaces(namespace: str, robots: int) -> List[str]:
     return ['{}{}'.format(base or '/robot', i + 1) for i in range(robots)]
 
 
-def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path) -> Dict[str, Path]:
+def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path,
+                 recording: bool = False) -> Dict[str, Path]:
     """Write one parameter file per node for robot namespace ns; return node -> path."""
     directory.mkdir(parents=True, exist_ok=True)
     params = node_parameters(scenario)
     params['plant']['lockstep'] = lockstep
     # Lockstep: hold sample 0 until the estimator, the controller and bringup's monitor
     # subscribe to state, so that nobody misses the first samples.
-    params['plant']['wait_subscribers'] = len(WAITED_SUBSCRIBERS) if lockstep else 0
+    params['plant']['wait_subscribers'] = \
+        (len(WAITED_SUBSCRIBERS) + int(recording)) if lockstep else 0
     if not lockstep:
         params['plant']['duration'] = 0.0       # real time: bringup stops the run
     params['reference']['patrol_id'] = ns or '/'
@@ -239,34 +242,8 @@ class Monitor:
 
     def trace(self, limit: Optional[int] = None) -> Trace:
         """Build the Trace of the recorded samples (at most ``limit``), as ClosedLoop does."""
-        trace = Trace()
-        n_u = 3 if self.scenario.plant.model == 'paper' else 2
-        alpha = self.scenario.mpc.alpha
         count = self.complete() if limit is None else min(self.complete(), limit)
-        for k in range(count):
-            z = self.data['state'][k]
-            u = self.data['control'][k][:n_u]
-            fhat = self.data['estimate'][k]
-            trace.t.append(k * self.T)
-            trace.z.append(z)
-            trace.r.append(self.data['reference'][k])
-            trace.fhat.append(fhat)
-            trace.truth.append(self.data['truth'][k] if 'truth' in self.data else math.nan)
-            trace.compute.append(0.0)
-            trace.status.append('solved')
-            if self.scenario.model == 'paper' and n_u == 3:
-                # The MPC's decision vector (u1, u2, V) with u3 = V + alpha z1 - fhat.
-                trace.v.append(np.array([u[0], u[1], u[2] - alpha * z[0] + fhat]))
-            else:
-                trace.v.append(u)
-            if self.scenario.plant.model == 'unicycle':
-                theta = math.atan(z[1])
-                trace.pose.append(np.array([z[0], z[2], theta]))
-                c = math.cos(theta)
-                trace.u.append(np.array([u[0] / c, u[1] * c * c]))   # (v, omega)
-            else:
-                trace.u.append(u)
-        return trace
+        return trace_from_samples(self.scenario, self.data, count)
 
 
 def _child_env():
@@ -328,16 +305,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--single-process', action='store_true',
                         help='all nodes in this process on one EventsExecutor')
     parser.add_argument('--out', default='out/bringup', help='output directory')
+    parser.add_argument('--record', metavar='DIR',
+                        help='record the run to a bag under DIR and write its report')
+    parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
+                        help='bag storage with --record (default mcap)')
     parser.add_argument('--timeout', type=float, default=0.0,
                         help='give up after this wall time [s] (0: 10 x duration + 30)')
     return parser
 
 
-def _load(args) -> Scenario:
+def _scenario_mapping(args) -> dict:
     plant = 'unicycle' if args.plant == 'radio' else args.plant
-    data = apply_cli_overrides(load_scenario_mapping(args.scenario), args.model, plant,
+    return apply_cli_overrides(load_scenario_mapping(args.scenario), args.model, plant,
                                None, args.duration)
-    scenario = scenario_from_mapping(data, args.scenario)
+
+
+def _load(args) -> Scenario:
+    scenario = scenario_from_mapping(_scenario_mapping(args), args.scenario)
     if args.plant == 'radio' and scenario.model != 'robot':
         raise InputError('--plant radio drives a unicycle robot with cmd_vel, which needs '
                          'model: robot; the scenario {} has model: {} (use e.g. --scenario '
@@ -372,7 +356,14 @@ def main(argv: Optional[List[str]] = None) -> int:
               'lockstep)', flush=True)
     lockstep = not (args.realtime or radio)
     spaces = namespaces(args.namespace, args.robots)
-    files = {ns: write_params(scenario, ns, lockstep, out / 'params') for ns in spaces}
+    files = {ns: write_params(scenario, ns, lockstep, out / 'params', bool(args.record))
+             for ns in spaces}
+    if args.record:
+        # The scenario as run (after the command-line overrides), stored in the bag so that
+        # `report` knows the bounds and the settling time.
+        with open(out / 'params' / 'scenario.yaml', 'w', encoding='utf-8') as handle:
+            yaml.safe_dump(_plain(_scenario_mapping(args)), handle, default_flow_style=None,
+                           sort_keys=True)
     if radio:
         key_file = write_link_key(out / 'radio')
         for ns in spaces:
@@ -433,6 +424,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     executor.add_node(monitor_node)
     supervisor = Supervisor()
     robots = Supervisor()                     # the radio path's emulators, stopped last
+    recorder = Supervisor()                   # stopped after the nodes: it gets every message
     composed = []
     failure = None
     try:
@@ -447,6 +439,11 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         # reference running ahead of a robot that is not yet driven is a start-up error
         # that the RMSE would charge to the controller.
         stages = RADIO_STAGES if radio else ((NODES[:-1], MONITORED), (NODES[-1:], ()))
+        if args.record:
+            failure = _start_recorder(args, recorder, monitor_node, executor, spaces, out,
+                                      lockstep, limit, start, interrupted)
+            if failure:
+                stages = ()
         for stage, waited in stages:
             if radio and stage == ('serial_bridge',):
                 failure = _start_radio(robots, spaces, files)
@@ -494,6 +491,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                 on_shutdown()             # the serial bridge's STOP frames
             node.destroy_node()
         robots.stop()
+        recorder.stop()
         executor.shutdown()
         monitor_node.destroy_node()
         rclpy.shutdown(context=context)
@@ -524,6 +522,9 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         print(format_table(results))
         print('(fallbk is not observed by bringup: see the controller diagnostics)')
     print('results: {}'.format((out / 'result.json').resolve()))
+    if args.record and not failure:
+        report_failure = _report(args)
+        failure = failure or report_failure
     if interrupted:
         print('bringup: stopped by {}'.format(signal.Signals(interrupted[0]).name),
               file=sys.stderr)
@@ -532,6 +533,39 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         print('bringup: {}'.format(failure), file=sys.stderr)
         return 1
     return 0
+
+
+def _start_recorder(args, recorder, monitor_node, executor, spaces, out, lockstep, limit,
+                    start, interrupted) -> Optional[str]:
+    """Start the recorder and wait until it has subscribed; return a failure or None."""
+    from t3mpc_ros.nodes.recorder import recorder_command, recorder_ready
+    recorder.start('recorder', recorder_command(
+        Path(args.record), spaces, use_sim_time=lockstep, storage=args.storage,
+        scenario_file=out / 'params' / 'scenario.yaml'))
+    while not recorder_ready(monitor_node, spaces):
+        failure = recorder.failed()
+        if failure or interrupted:
+            return failure
+        if time.monotonic() - start > limit:
+            return 'the recorder did not subscribe within {:.0f} s'.format(limit)
+        executor.spin_once(timeout_sec=0.05)
+    return None
+
+
+def _report(args) -> Optional[str]:
+    """Write the report of the newest recording under --record; return a failure or None."""
+    from t3mpc_ros.nodes.recorder import recordings
+    from t3mpc_ros.report import report_bag, ReportError
+    bags = recordings(Path(args.record))
+    if not bags:
+        return 'no recording found under {}'.format(args.record)
+    try:
+        written = report_bag(bags[-1])
+    except ReportError as err:
+        return 'report of {} failed: {}'.format(bags[-1], err)
+    print('bag: {}'.format(bags[-1].resolve()))
+    print('report: {}'.format(Path(written['markdown']).resolve()))
+    return None
 
 
 def _topic(ns: str, name: str) -> str:

@@ -5,9 +5,10 @@ The main job of the README's first command.
    ``chaotic``: paper-mode MPC + T3-FLS on the three-input plant) and the two robot-mode
    scenarios (``robot_feasible``, ``robot_perturbed``: LTV MPC on a unicycle), with their
    RMSE table and plots under ``out/main/simulate``.
-2. The ROS 2 graph: ``bringup`` of the chaotic scenario in lockstep (reference, estimator,
-   controller and plant as separate processes), printing its RMSE table (equal to the
-   offline one) and writing ``out/main/bringup/result.json``.
+2. The ROS 2 graph: ``bringup --record`` of the chaotic scenario in lockstep (reference,
+   estimator, controller, plant and recorder as separate processes), printing its RMSE
+   table (equal to the offline one), writing ``out/main/bringup/result.json``, the bag under
+   ``out/main/bags`` and its report (``report.md``, plots) beside the bag.
 
 Arguments: ``--offline-only`` skips step 2; ``--duration S`` shortens both.
 """
@@ -34,8 +35,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     code = simulate.main(SCENARIOS + ['--out', args.out + '/simulate'] + extra)
     if code != 0 or args.offline_only:
         return code
-    print('\n== 2. the ROS 2 graph in lockstep (bringup), chaotic scenario', flush=True)
-    return bringup.main(['--scenario', 'chaotic', '--out', args.out + '/bringup'] + extra)
+    print('\n== 2. the ROS 2 graph in lockstep (bringup --record), chaotic scenario',
+          flush=True)
+    return bringup.main(['--scenario', 'chaotic', '--out', args.out + '/bringup',
+                         '--record', args.out + '/bags'] + extra)
 
 
 if __name__ == '__main__':

@@ -6,18 +6,12 @@ fresh ``--out`` directory per test) and looks at it from outside: its exit code 
 its children (``/proc/<pid>/task/*/children`` and their command lines), the processes left
 on the machine, and, for the namespaced real-time run, the ROS graph through a probe node.
 
-Tolerances of the lockstep comparison.  In paper mode the graph computes what
-``ClosedLoop.step`` computes, in the same order, on the same doubles (messages carry
-float64 exactly), so the runs agree to the last bit; 1e-9 relative leaves room only for a
-last-bit difference in the metric sums, nothing that a wrong pairing of samples or a lost
-sample could hide under (they change the RMSE in the 2nd-4th digit).  Robot mode on the
-unicycle is not bit-exact (measured: 3e-6 relative on rmse_after_settle, 5e-9 on
-max |theta|): the controller node hands the estimator the chained inputs of its command
-computed from x2 = tan(theta) (``command_to_chained``), while the offline loop computes them
-from the plant's pose (``unicycle_to_chained_inputs``); the last-bit difference then moves
-an OSQP solve (eps 1e-4) by much more than a bit.  With ``command_to_chained`` in the offline
-loop too, the two agree to the last bit (checked by hand), so 1e-4 relative bounds the
-solver's tolerance, not a modelling difference.
+Tolerances of the lockstep comparison.  The graph computes what ``ClosedLoop.step``
+computes, in the same order, on the same doubles (messages carry float64 exactly; in robot
+mode both map the unicycle command to chained inputs with ``command_to_chained``), so the
+runs agree to the last bit; 1e-9 relative leaves room only for a last-bit difference in the
+metric sums, nothing that a wrong pairing of samples or a lost sample could hide under
+(they change the RMSE in the 2nd-4th digit).
 """
 
 import json
@@ -167,7 +161,7 @@ def _compare(got, want, rel, abs_tol, where=''):
         assert got == want, (where, got, want)
 
 
-@pytest.mark.parametrize('scenario, rel', [('chaotic', 1e-9), ('robot_feasible', 1e-4)])
+@pytest.mark.parametrize('scenario, rel', [('chaotic', 1e-9), ('robot_feasible', 1e-9)])
 def test_lockstep_bringup_matches_simulate(bringups, tmp_path, scenario, rel):
     duration = '2.5'        # 125 samples; the shipped settle time is 2.0 s
     run = bringups(['--scenario', scenario, '--duration', duration], tmp_path / 'bringup')
@@ -195,6 +189,24 @@ def test_lockstep_bringup_matches_simulate(bringups, tmp_path, scenario, rel):
                      if line.startswith(scenario + ' '))
     if rel <= 1e-9:
         assert table_row in run.output.lines
+
+
+def test_record_writes_a_bag_and_its_report(bringups, tmp_path):
+    # bringup --record: the recorder subscribes before the plant starts, so the bag holds
+    # every sample, and the report read back from the bag equals bringup's own numbers.
+    run = bringups(['--scenario', 'chaotic', '--duration', '2.5', '--record',
+                    str(tmp_path / 'bags')], tmp_path / 'bringup')
+    assert run.wait(timeout=120) == 0, run.text()
+    bags = [p for p in (tmp_path / 'bags').iterdir() if not p.name.endswith('_report')]
+    assert len(bags) == 1 and (bags[0] / 'metadata.yaml').is_file()
+    report_dir = bags[0].with_name(bags[0].name + '_report')
+    assert (report_dir / 'report.md').is_file()
+    assert 'report: ' in run.text() and str(report_dir.name) in run.text()
+    mine = json.loads((tmp_path / 'bringup' / 'result.json').read_text())[0]
+    report = json.loads((report_dir / 'result.json').read_text())[0]
+    assert report['steps'] == mine['steps'] == 125
+    for key in ('rmse', 'rmse_after_settle', 'estimator_rmse'):
+        _compare(report[key], mine[key], 1e-9, 1e-12, key)
 
 
 # --------------------------------------------------------------------------------------------
