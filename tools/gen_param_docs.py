@@ -29,7 +29,7 @@ def render() -> str:
     """Return the Markdown text of docs/parameters.md."""
     from t3mpc_ros.nodes.params import parameter_table_markdown
     parts = ['# Node parameters', '',
-             'Generated from the nodes\' parameter descriptors by `tools/gen_param_docs.py`; '
+             "Generated from the nodes' parameter descriptors by `tools/gen_param_docs.py`; "
              'a test fails when this file and the descriptors disagree. Every parameter is '
              'declared with this description, its range or allowed values, and read-only '
              'when structural (set at start-up only). Set them in a params YAML keyed '
