@@ -42,11 +42,14 @@ from t3mpc_ros.nodes.params import ParameterError
 #: Data topics (state, reference, reference_preview, estimate, control, cmd_vel, truth).
 #: RELIABLE: in lockstep the plant waits for the command of the current step, so a lost
 #: sample would stall the run, and the estimator learns from every (state, control) pair.
-#: KEEP_LAST 10 rather than 1: a subscriber that falls briefly behind (the estimator, a
-#: recorder) still gets every sample instead of only the newest.  VOLATILE: a late joiner
-#: must not act on old samples.  A RELIABLE publisher also serves BEST_EFFORT subscribers
-#: (e.g. sensor-data tools), so this is the most compatible choice.
-QOS_DATA = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+#: KEEP_LAST 100 rather than 1 or 10: with KEEP_LAST a reliable writer drops a sample that a
+#: slow reader has not acknowledged once depth newer ones were written, and lockstep runs
+#: at 100-250 samples/s here, so a recorder that pauses 50 ms to flush a chunk lost samples
+#: at depth 10 (measured: 83 of 126 estimates in a bag).  100 samples cover a 0.4 s pause
+#: in lockstep and 2 s at 50 Hz, for a few kB per topic.  VOLATILE: a late joiner must not
+#: act on old samples.  A RELIABLE publisher also serves BEST_EFFORT subscribers (e.g.
+#: sensor-data tools), so this is the most compatible choice.
+QOS_DATA = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 
