@@ -30,7 +30,7 @@ from t3mpc_ros.core.plants import PLANT_MODELS
 from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
 from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview
-from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
+from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_settings,
                                              settings_specs)
 
@@ -99,14 +99,8 @@ class ControllerNode(Node):
             return 'plant_model unicycle needs model robot (paper mode has no cmd_vel)'
         if proposed['model'] == 'robot' and proposed['plant_model'] == 'paper':
             return 'plant_model paper (three inputs) needs model paper'
-        try:
-            if proposed['model'] == 'paper':
-                paper_mpc_settings(proposed)
-            else:
-                robot_mpc_settings(proposed)
-        except ValueError as err:
-            return str(err)
-        return None
+        build = paper_mpc_settings if proposed['model'] == 'paper' else robot_mpc_settings
+        return reason_from(build)(proposed)
 
     def _build(self):
         """(Re)build the MPC from the current parameter values."""

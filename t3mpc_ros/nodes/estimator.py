@@ -25,7 +25,7 @@ from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identificati
                                   OnlineEstimator)
 from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
 from t3mpc_ros.nodes.layouts import estimate_message
-from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
+from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import estimator_settings, settings_specs
 
 MAX_PENDING = 200      # samples of state/control kept while waiting for their partner
@@ -55,7 +55,7 @@ class EstimatorNode(Node):
 
     def __init__(self, node_name: str = 'estimator', **kwargs):
         super().__init__(node_name, **kwargs)
-        self.params = declare_parameters(self, SPECS, cross_check=self._cross_check)
+        self.params = declare_parameters(self, SPECS, cross_check=reason_from(estimator_settings))
         values = self.params.values
         self.kind, fuzzy, rls = estimator_settings(values)
         self.estimator = None if self.kind == 'none' else OnlineEstimator(fuzzy, rls)
@@ -81,13 +81,6 @@ class EstimatorNode(Node):
         self.resets = 0
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._report, clock=wall)
-
-    def _cross_check(self, proposed):
-        try:
-            estimator_settings(proposed)
-        except ValueError as err:
-            return str(err)
-        return None
 
     def _apply_changes(self):
         """Apply accepted parameter changes at a sample boundary, keeping theta and P."""

@@ -490,6 +490,23 @@ def declare_parameters(node: Node, specs: Iterable[ParamSpec],
     return store
 
 
+def reason_from(check: Callable[[Any], Any]) -> Callable[[Any], Reason]:
+    """
+    Turn a function that raises ValueError on a bad value into a validator / cross-check.
+
+    The core validates its settings by raising (SettingsError is a ValueError); a ParamSpec
+    validator or a node's cross-check returns the reason instead.  ``reason_from(f)(value)``
+    is ``str(error)`` if ``f(value)`` raised a ValueError, else None.
+    """
+    def validator(value: Any) -> Reason:
+        try:
+            check(value)
+        except ValueError as err:
+            return str(err)
+        return None
+    return validator
+
+
 def _table_cell(text: str) -> str:
     return text.replace('|', '\\|').replace('\n', ' ')
 

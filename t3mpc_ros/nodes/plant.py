@@ -27,26 +27,10 @@ from std_msgs.msg import Float64MultiArray
 from t3mpc_ros.core.plants import Disturbance, make_plant, PLANT_MODELS, UnknownDynamics
 from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
 from t3mpc_ros.nodes.layouts import truth_message
-from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
+from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
 
 RESEND_PERIOD = 0.5     # [s, wall] re-send the held sample while waiting for a command
-
-
-def _terms_reason(value):
-    try:
-        parse_terms(value)
-    except ValueError as err:
-        return str(err)
-    return None
-
-
-def _sinusoids_reason(value):
-    try:
-        parse_sinusoids(value)
-    except ValueError as err:
-        return str(err)
-    return None
 
 
 def _x0_reason(value):
@@ -69,10 +53,10 @@ SPECS = [
               read_only=True),
     ParamSpec('F.terms', '', 'unknown dynamics F(z) as "kind coef i [j]; ..." with kind '
               'const|linear|sin|cos|square|prod (e.g. "sin 0.5 1; prod 0.3 2 3")',
-              validator=_terms_reason),
+              validator=reason_from(parse_terms)),
     ParamSpec('d.constant', 0.0, 'constant part of the perturbation d(t)', range=(-100.0, 100.0)),
     ParamSpec('d.sinusoids', '', 'sinusoids of d(t) as "amplitude frequency_hz phase_rad; ..."',
-              validator=_sinusoids_reason),
+              validator=reason_from(parse_sinusoids)),
     ParamSpec('d.noise_std', 0.0, 'std of white noise in d, held over each sample',
               range=(0.0, 100.0)),
     ParamSpec('d.seed', 0, 'seed of the noise in d', range=(0, 2 ** 31 - 1)),
@@ -101,7 +85,7 @@ class PlantNode(Node):
 
     def __init__(self, node_name: str = 'plant', **kwargs):
         super().__init__(node_name, **kwargs)
-        self.params = declare_parameters(self, SPECS, cross_check=self._cross_check)
+        self.params = declare_parameters(self, SPECS, cross_check=reason_from(plant_settings))
         values = self.params.values
         self.settings = plant_settings(values)
         self.plant = make_plant(self.settings)
@@ -134,13 +118,6 @@ class PlantNode(Node):
         self.create_timer(1.0, self._report, clock=wall)
 
     # ------------------------------------------------------------------ helpers
-    def _cross_check(self, proposed):
-        try:
-            plant_settings(proposed)
-        except ValueError as err:
-            return str(err)
-        return None
-
     def _stamp_time(self):
         if self.lockstep:
             return Time(nanoseconds=int(round(self.plant.k * self.T * 1e9)))

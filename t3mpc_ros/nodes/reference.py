@@ -25,7 +25,7 @@ from t3mpc_ros.core.protocol import load_key
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
 from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
 from t3mpc_ros.nodes.layouts import preview_message
-from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
+from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import reference_settings, settings_specs
 
 STRUCTURAL = ('kind', 'T', 'form', 'x0', 'time_scale', 'warmup', 'channels', 'feasible_x0')
@@ -52,7 +52,7 @@ class ReferenceNode(Node):
 
     def __init__(self, node_name: str = 'reference', **kwargs):
         super().__init__(node_name, **kwargs)
-        self.params = declare_parameters(self, SPECS, cross_check=self._cross_check)
+        self.params = declare_parameters(self, SPECS, cross_check=reason_from(reference_settings))
         values = self.params.values
         key = None
         if values['key_file'] or values['key_env']:
@@ -77,13 +77,6 @@ class ReferenceNode(Node):
             self._t0 = self.get_clock().now()
             self.create_timer(self.T, self._on_timer, clock=wall)
         self.create_timer(1.0, self._report, clock=wall)
-
-    def _cross_check(self, proposed):
-        try:
-            reference_settings(proposed)
-        except ValueError as err:
-            return str(err)
-        return None
 
     def _rebuild(self):
         """Apply accepted parameter changes at a sample boundary."""
