@@ -43,7 +43,6 @@ import argparse
 import ctypes
 import dataclasses
 import json
-import math
 import os
 from pathlib import Path
 import secrets
@@ -59,8 +58,8 @@ from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, T
                                      trace_from_samples)
 from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.nodes.scenario_params import node_parameters
-from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, format_table, InputError,
-                                load_scenario_mapping)
+from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, duration_error, format_table,
+                                InputError, load_scenario_mapping)
 import yaml
 
 NODES = ('reference', 'estimator', 'controller', 'plant')
@@ -340,9 +339,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         print('bringup: --robots {} needs --realtime (lockstep has one /clock owner, so it '
               'drives one robot)'.format(args.robots), file=sys.stderr)
         return 2
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        print('bringup: --duration must be a positive number of seconds, got {}'.format(
-            args.duration), file=sys.stderr)
+    if duration_error('bringup', args.duration):
+        print(duration_error('bringup', args.duration), file=sys.stderr)
         return 2
     try:
         scenario = _load(args)

@@ -75,6 +75,14 @@ def apply_cli_overrides(data: Dict[str, Any], model: Optional[str], plant: Optio
     return data
 
 
+def duration_error(prog: str, duration: Optional[float]) -> Optional[str]:
+    """Return the message for a bad --duration (None or a positive finite number is fine)."""
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        return '{}: --duration must be a positive number of seconds, got {}'.format(
+            prog, duration)
+    return None
+
+
 def _json_safe(value):
     if isinstance(value, float) and not math.isfinite(value):
         return None
@@ -167,9 +175,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         print('simulate: give at least one scenario (shipped: {})'.format(
             ', '.join(scenario_names())), file=sys.stderr)
         return 2
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        print('simulate: --duration must be a positive number of seconds, got {}'.format(
-            args.duration), file=sys.stderr)
+    if duration_error('simulate', args.duration):
+        print(duration_error('simulate', args.duration), file=sys.stderr)
         return 2
     try:
         key = _read_key(args.key_file)
