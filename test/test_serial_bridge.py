@@ -7,8 +7,8 @@ bytes) or :class:`t3mpc_ros.robot_emulator.RobotEmulator` on a thread.  Nothing 
 hardware.
 
 The closed loop (one module fixture, about 25 s of real time) runs reference, estimator,
-controller and serial_bridge in this process on robot_perturbed (model robot, unicycle,
-lateral drift F + d) against the emulated robot: 12 s clean, 8 s with faults in both
+controller and serial_bridge in this process on robot_chaotic (model robot, unicycle, the
+chaotic patrol reference, lateral drift F + d) against the emulated robot: 12 s clean, 8 s with faults in both
 directions (drop 10 %, flip 5 % of the frames), 1 s clean, then the controller is removed.
 
 Tracking over the radio versus simulation.  The offline ``ClosedLoop`` (what ``simulate``
@@ -18,9 +18,11 @@ to 20 ms until the controller's next tick, the same until the bridge's next send
 on the wire, up to 20 ms until the robot's next step, and 15.6 ms for the telemetry back;
 three independent 50 Hz clocks, so the total depends on their phases), and poses are
 quantised to 1 mm and 1 mrad.  RMSE after settling (from 2 s after the first command to
-12 s), radio / offline, measured over 5 runs on the shared 2-core VM: 1.3-2.7 (x),
-1.1-1.4 (tan theta), 2.1-3.6 (y); in the fault phase 0.9-2.1, 1.0-1.1, 1.1-3.0.  The
-documented bound is RADIO_RMSE_FACTOR = 5 on every chained state.  The RMSE is taken on
+12 s), radio / offline, measured on the shared 2-core VM: on robot_chaotic (2 runs)
+1.14-1.21 (x), 1.17-1.22 (tan theta), 0.88-1.02 (y), in the fault phase 0.71-1.03,
+1.20-1.26, 0.79-0.89; on robot_perturbed, whose drift is larger (5 runs), 1.3-2.7, 1.1-1.4,
+2.1-3.6 and 0.9-2.1, 1.0-1.1, 1.1-3.0.  The documented bound is RADIO_RMSE_FACTOR = 5 on
+every chained state.  The RMSE is taken on
 every state message, with the reference interpolated at its stamp.
 
 The controller's input_timeout is 0.3 s here instead of 0.1 s: with every node and the
@@ -437,9 +439,9 @@ def test_a_bad_start_up_exits_2(tmp_path):
 # --------------------------------------------------------------------------------------------
 
 def scenario(duration: float = 25.0):
-    data = load_scenario_mapping('robot_perturbed')
+    data = load_scenario_mapping('robot_chaotic')
     data['duration'] = duration
-    return scenario_from_mapping(data, 'robot_perturbed')
+    return scenario_from_mapping(data, 'robot_chaotic')
 
 
 class Run:
