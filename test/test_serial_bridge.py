@@ -8,8 +8,9 @@ hardware.
 
 The closed loop (one module fixture, about 25 s of real time) runs reference, estimator,
 controller and serial_bridge in this process on robot_chaotic (model robot, unicycle, the
-chaotic patrol reference, lateral drift F + d) against the emulated robot: 12 s clean, 8 s with faults in both
-directions (drop 10 %, flip 5 % of the frames), 1 s clean, then the controller is removed.
+chaotic patrol reference, lateral drift F + d) against the emulated robot: 12 s clean,
+8 s with faults in both directions (drop 10 %, flip 5 % of the frames), 1 s clean, then
+the controller is removed.
 
 Tracking over the radio versus simulation.  The offline ``ClosedLoop`` (what ``simulate``
 and a lockstep bringup report) has no latency: the command for sample k acts on the state
