@@ -41,6 +41,8 @@ TEST_DIR = Path(__file__).resolve().parent
 #: the test machine is a shared 2-core VM.  Only an upper bound: nothing waits for it when
 #: the condition holds earlier.
 DEADLINE_SEC = 20.0
+#: ParamClient re-sends a request this many times within DEADLINE_SEC (see _request).
+REQUEST_TRIES = 4
 
 
 @contextlib.contextmanager
@@ -123,25 +125,42 @@ class ParamClient:
         if not spin_until(executor, self.client.services_are_ready):
             raise TimeoutError('parameter services of {} not available'.format(remote_node))
 
+    def _request(self, send: Callable[[], Future]) -> Any:
+        """
+        Send a request and wait for its response, re-sending up to REQUEST_TRIES times.
+
+        A service response can be lost when the server answers before its response writer has
+        matched the new client's reader (a DDS discovery race across processes, seen once in a
+        fresh-clone run as a 20 s time-out right after services_are_ready).  Every request
+        made here is idempotent (a get, or a set of the same value), so re-sending is safe.
+        """
+        for attempt in range(REQUEST_TRIES):
+            try:
+                return wait_for_future(self.executor, send(), DEADLINE_SEC / REQUEST_TRIES)
+            except TimeoutError:
+                if attempt == REQUEST_TRIES - 1:
+                    raise
+        raise AssertionError('unreachable')
+
     def names(self) -> List[str]:
         """Return the names of every declared parameter (list_parameters)."""
-        return list(wait_for_future(self.executor, self.client.list_parameters()).result.names)
+        return list(self._request(self.client.list_parameters).result.names)
 
     def get(self, names: Sequence[str]) -> Dict[str, Any]:
         """Return name -> value (get_parameters); arrays come back as Python lists."""
-        response = wait_for_future(self.executor, self.client.get_parameters(list(names)))
+        response = self._request(lambda: self.client.get_parameters(list(names)))
         return {name: _plain(parameter_value_to_python(value))
                 for name, value in zip(names, response.values)}
 
     def describe(self, names: Sequence[str]) -> Dict[str, ParameterDescriptor]:
         """Return name -> ParameterDescriptor (describe_parameters)."""
-        response = wait_for_future(self.executor, self.client.describe_parameters(list(names)))
+        response = self._request(lambda: self.client.describe_parameters(list(names)))
         return {d.name: d for d in response.descriptors}
 
     def set_parameters(self, **values: Any) -> Dict[str, SetParametersResult]:
         """Set parameters one by one (set_parameters); return name -> result."""
         parameters = [Parameter(name, value=value) for name, value in values.items()]
-        response = wait_for_future(self.executor, self.client.set_parameters(parameters))
+        response = self._request(lambda: self.client.set_parameters(parameters))
         return dict(zip(values, response.results))
 
     def set_one(self, name: str, value: Any) -> SetParametersResult:
@@ -151,8 +170,7 @@ class ParamClient:
     def set_atomically(self, **values: Any) -> SetParametersResult:
         """Set parameters all or none (set_parameters_atomically); return the result."""
         parameters = [Parameter(name, value=value) for name, value in values.items()]
-        response = wait_for_future(self.executor,
-                                   self.client.set_parameters_atomically(parameters))
+        response = self._request(lambda: self.client.set_parameters_atomically(parameters))
         return response.result
 
 
