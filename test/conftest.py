@@ -8,6 +8,11 @@ Fast DDS profile: UDPv4 on 127.0.0.1 plus shared memory, nothing on other interf
 
 import os
 from pathlib import Path
+import shutil
+import subprocess
+import sys
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -20,3 +25,24 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
 os.environ['ROS_DOMAIN_ID'] = str(101 + os.getpid() % 100)
 os.environ['MPLBACKEND'] = 'Agg'
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
+
+@pytest.fixture(scope='session')
+def colcon_install(tmp_path_factory):
+    """
+    Run `colcon build` (colcon from PyPI) on a copy of the package once per test run.
+
+    :returns: the install prefix ``install/t3mpc_ros`` (used by test_packaging and the
+        ``ros2 run``-style lookup in test_nodes).
+    """
+    work = tmp_path_factory.mktemp('colcon')
+    src = work / 'src' / 't3mpc_ros'
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
+        '.venv', '.git', 'build', 'install', 'log', 'out', '__pycache__', '.pytest_cache'))
+    colcon = Path(sys.executable).parent / 'colcon'
+    env = dict(os.environ, COLCON_HOME=str(work / '.colcon'))
+    result = subprocess.run(
+        [str(colcon), 'build', '--base-paths', 'src', '--event-handlers', 'console_direct+'],
+        cwd=work, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    return work / 'install' / 't3mpc_ros'

@@ -9,8 +9,10 @@ Launch-free test toolkit for rclpy nodes (after ros2/rclpy's own tests).
 * :class:`ParamClient`: the node's real parameter services (list, get, set, set atomically,
   describe) through ``rclpy.parameter_client.AsyncParameterClient``.
 * :func:`topic_types`: topics and types as ``ros2 topic list -t`` shows them (graph API).
+* :func:`spinning`: add a node to the executor for the duration of a with-block (fixtures).
 * Processes: :func:`child_env`, :class:`LineReader` and :func:`inet_sockets` (the UDP/TCP
-  sockets a process holds, from /proc).
+  sockets a process holds, from /proc); :func:`ros2_run_lookup` finds an executable in an
+  install prefix the way ``ros2 run`` does.
 """
 
 import contextlib
@@ -76,13 +78,30 @@ def executor(ros_context: Context) -> Iterator[Executor]:
 @pytest.fixture
 def probe(ros_context: Context, executor: Executor) -> Iterator[Node]:
     """Yield a probe node (spun by ``executor``) to look at the node under test."""
-    node = Node('probe', context=ros_context)
+    with spinning(executor, Node('probe', context=ros_context)) as node:
+        yield node
+
+
+@contextlib.contextmanager
+def spinning(executor: Executor, node: Node) -> Iterator[Node]:
+    """Add ``node`` to ``executor``; remove and destroy it when the block ends."""
     executor.add_node(node)
     try:
         yield node
     finally:
         executor.remove_node(node)
         node.destroy_node()
+
+
+def ros2_run_lookup(prefixes: Sequence[str], package: str, executable: str) -> Path:
+    """Find an executable as ``ros2 run`` does: ament index marker, then prefix/lib/package."""
+    for prefix in prefixes:
+        marker = Path(prefix) / 'share' / 'ament_index' / 'resource_index' / 'packages'
+        if (marker / package).is_file():
+            candidate = Path(prefix) / 'lib' / package / executable
+            if candidate.is_file() and os.access(candidate, os.X_OK):
+                return candidate
+    raise LookupError('{} {} not found under {}'.format(package, executable, list(prefixes)))
 
 
 def spin_until(executor: Executor, predicate: Callable[[], bool],

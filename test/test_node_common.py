@@ -10,7 +10,7 @@ import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import executor, probe, ros_context, spin_until  # noqa: F401
+from ros_helpers import executor, probe, ros_context, spin_until, spinning  # noqa: F401
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from t3mpc_ros.nodes.common import Diagnostics, seconds_to_stamp, stamp_to_seconds, Watchdog
@@ -18,14 +18,9 @@ from t3mpc_ros.nodes.common import Diagnostics, seconds_to_stamp, stamp_to_secon
 
 @pytest.fixture
 def sim_node(ros_context, executor):  # noqa: F811
-    node = Node('sim_node', context=ros_context,
-                parameter_overrides=[Parameter('use_sim_time', value=True)])
-    executor.add_node(node)
-    try:
+    with spinning(executor, Node('sim_node', context=ros_context, parameter_overrides=[
+            Parameter('use_sim_time', value=True)])) as node:
         yield node
-    finally:
-        executor.remove_node(node)
-        node.destroy_node()
 
 
 def _set_sim_time(executor, probe, node, publisher, seconds):  # noqa: F811

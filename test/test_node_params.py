@@ -20,7 +20,7 @@ from rcl_interfaces.msg import ParameterType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import (child_env, DEADLINE_SEC, executor, LineReader,  # noqa: F401
-                         ParamClient, probe, ros_context, spin_until)
+                         ParamClient, probe, ros_context, spin_until, spinning)
 
 from t3mpc_ros.nodes.params import (declare_parameters, parameter_table_markdown,
                                     ParameterError, ParamSpec)
@@ -71,13 +71,8 @@ class DemoNode(Node):
 
 @pytest.fixture
 def demo(ros_context, executor):  # noqa: F811
-    node = DemoNode(context=ros_context)
-    executor.add_node(node)
-    try:
+    with spinning(executor, DemoNode(context=ros_context)) as node:
         yield node
-    finally:
-        executor.remove_node(node)
-        node.destroy_node()
 
 
 @pytest.fixture

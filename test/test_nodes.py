@@ -34,8 +34,8 @@ import pytest
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from ros_helpers import (child_env, DEADLINE_SEC, executor, LineReader,  # noqa: F401
-                         ParamClient, probe, ros_context, spin_until, topic_types,
-                         wait_for_future)
+                         ParamClient, probe, ros2_run_lookup, ros_context, spin_until,
+                         topic_types, wait_for_future)
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from t3mpc_ros.nodes import controller as controller_module
@@ -49,7 +49,6 @@ from t3mpc_ros.nodes.layouts import (estimate_message, parse_estimate, parse_tru
                                      preview_message)
 from t3mpc_ros.nodes.plant import PlantNode
 from t3mpc_ros.nodes.reference import ReferenceNode
-from test_packaging import colcon_install  # noqa: F401 (module fixture: the install tree)
 import yaml
 
 VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
@@ -679,26 +678,6 @@ def test_estimator_reset_forgets_what_was_learnt(spawn, probe, executor):  # noq
 # The colcon install tree and a `ros2 run`-style lookup of the controller
 # --------------------------------------------------------------------------------------------
 
-EXECUTABLES = ('reference', 'estimator', 'controller', 'plant', 'bringup', 'simulate')
-
-
-def _ros2_run_lookup(prefixes: List[str], package: str, executable: str) -> Path:
-    """Find an executable as ``ros2 run`` does: ament index marker, then prefix/lib/package."""
-    for prefix in prefixes:
-        marker = Path(prefix) / 'share' / 'ament_index' / 'resource_index' / 'packages'
-        if (marker / package).is_file():
-            candidate = Path(prefix) / 'lib' / package / executable
-            if candidate.is_file() and os.access(candidate, os.X_OK):
-                return candidate
-    raise LookupError('{} {} not found under {}'.format(package, executable, prefixes))
-
-
-def test_install_tree_holds_every_executable(colcon_install):  # noqa: F811
-    for name in EXECUTABLES:
-        exe = colcon_install / 'lib' / 't3mpc_ros' / name
-        assert exe.is_file() and os.access(exe, os.X_OK), name
-
-
 def test_ros2_run_lookup_starts_the_controller(colcon_install, probe, executor,  # noqa: F811
                                                tmp_path):
     prefix = colcon_install
@@ -706,8 +685,8 @@ def test_ros2_run_lookup_starts_the_controller(colcon_install, probe, executor, 
     # Only the install tree: no source checkout on the path (cwd is a scratch directory).
     env = dict(os.environ, AMENT_PREFIX_PATH=str(prefix), PYTHONPATH=str(site),
                PYTHONUNBUFFERED='1')
-    exe = _ros2_run_lookup(env['AMENT_PREFIX_PATH'].split(os.pathsep), 't3mpc_ros',
-                           'controller')
+    exe = ros2_run_lookup(env['AMENT_PREFIX_PATH'].split(os.pathsep), 't3mpc_ros',
+                          'controller')
     path = _params_file(tmp_path, 'controller',
                         {'mpc.ny': 8, 'mpc.nu': 8, 'input_timeout': 0.25})
     # ros2 run executes the file itself (its shebang names the interpreter).

@@ -5,19 +5,19 @@ The colcon build uses colcon from PyPI (colcon-core, colcon-ros, colcon-python-s
 which builds ament_python packages without a ROS installation.  The test then checks the
 install tree the way ``ros2 run t3mpc_ros EXE`` looks things up: the ament index marker
 share/ament_index/resource_index/packages/t3mpc_ros under a prefix in AMENT_PREFIX_PATH,
-and the executable at <prefix>/lib/t3mpc_ros/EXE.
+and the executable at <prefix>/lib/t3mpc_ros/EXE.  The build is conftest's session-scoped
+``colcon_install`` fixture, shared with test_nodes.
 """
 
 import ast
 import os
 from pathlib import Path
 import re
-import shutil
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
 
-import pytest
+from ros_helpers import ros2_run_lookup
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -52,22 +52,6 @@ def test_package_xml_declares_runtime_dependencies():
     assert root.find('export/build_type').text == 'ament_python'
 
 
-@pytest.fixture(scope='module')
-def colcon_install(tmp_path_factory):
-    """Run `colcon build` on a copy of the package; return the install prefix."""
-    work = tmp_path_factory.mktemp('colcon')
-    src = work / 'src' / 't3mpc_ros'
-    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
-        '.venv', '.git', 'build', 'install', 'log', 'out', '__pycache__', '.pytest_cache'))
-    colcon = Path(sys.executable).parent / 'colcon'
-    env = dict(os.environ, COLCON_HOME=str(work / '.colcon'))
-    result = subprocess.run(
-        [str(colcon), 'build', '--base-paths', 'src', '--event-handlers', 'console_direct+'],
-        cwd=work, env=env, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
-    return work / 'install' / 't3mpc_ros'
-
-
 def test_colcon_install_tree(colcon_install):
     prefix = colcon_install
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' /
@@ -81,20 +65,13 @@ def test_colcon_install_tree(colcon_install):
     assert scenarios and sorted(
         p.name for p in (prefix / 'share' / 't3mpc_ros' / 'config' / 'scenarios')
         .glob('*.yaml')) == scenarios
+    # Every node, the entry scripts and the tools (issue 4: all under lib/t3mpc_ros).
+    assert {'reference', 'estimator', 'controller', 'plant', 'bringup', 'simulate',
+            'serial_bridge', 'robot_emulator', 'recorder', 'report'} <= \
+        set(_setup_constant('executables'))
     for name in _setup_constant('executables'):
         exe = prefix / 'lib' / 't3mpc_ros' / name
         assert exe.is_file() and os.access(exe, os.X_OK), name
-
-
-def _ros2_run_lookup(prefixes, package, executable):
-    """Find an executable as `ros2 run` does: ament index marker, then prefix/lib/package."""
-    for prefix in prefixes:
-        marker = Path(prefix) / 'share' / 'ament_index' / 'resource_index' / 'packages'
-        if (marker / package).is_file():
-            candidate = Path(prefix) / 'lib' / package / executable
-            if candidate.is_file() and os.access(candidate, os.X_OK):
-                return candidate
-    raise LookupError('{} {} not found'.format(package, executable))
 
 
 def test_ros2_run_lookup_starts_simulate(colcon_install, tmp_path):
@@ -103,7 +80,7 @@ def test_ros2_run_lookup_starts_simulate(colcon_install, tmp_path):
     env.pop('PYTHONPATH', None)
     site = next((prefix / 'lib').glob('python3*/site-packages'))
     env['PYTHONPATH'] = str(site)
-    exe = _ros2_run_lookup(env['AMENT_PREFIX_PATH'].split(os.pathsep), 't3mpc_ros', 'simulate')
+    exe = ros2_run_lookup(env['AMENT_PREFIX_PATH'].split(os.pathsep), 't3mpc_ros', 'simulate')
     result = subprocess.run([sys.executable, str(exe), '--list'], env=env,
                             capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
