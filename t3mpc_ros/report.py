@@ -523,7 +523,8 @@ def format_markdown(data: BagData, scenario: Scenario, source: str, lockstep: bo
     lines += ['', 'RMSE of z - r per chained state; "after settling" is t >= {} s.  Estimator '
               'RMSE: fhat - (F + d) (n/a without a recorded truth).  Deadline misses and '
               "fallbacks: the controller's cumulative counters in its last /diagnostics "
-              'status (published at 1 Hz, so the last second may be missing).'.format(
+              'status (1 Hz, and a last one with the final counters when the controller shuts '
+              'down cleanly; "of N steps" says how many steps they cover).'.format(
                   scenario.settle_time), '',
               '## Control extremes and bounds', '',
               '| robot | min u | max u | max abs u | bounds |', '|---|---|---|---|---|']

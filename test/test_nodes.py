@@ -538,6 +538,32 @@ def test_watchdog_zeroes_the_command_when_an_input_stops(spawn, probe, executor,
         np.abs(_vector(m)).max() > 5.0 for _, m in controls.items[resumed:]))
 
 
+def test_shutdown_sends_a_zero_command_and_final_counters(spawn, probe,  # noqa: F811
+                                                          executor):  # noqa: F811
+    node, feeder, controls = _realtime_controller(spawn, probe, model='robot')
+    commands = Recorder(probe, TwistStamped, 'cmd_vel')
+    diagnostics = Recorder(probe, DiagnosticArray, '/diagnostics')
+    assert spin_until(executor, lambda: sum(
+        np.abs(_twist(m)).max() > 0.0 for _, m in commands.items) >= 10)
+    # As run_nodes does on SIGINT: the node is no longer spun, then on_shutdown.
+    executor.remove_node(node)
+    feeder.stopped.update(controller_module.INPUTS)
+    steps = node.counts['steps']
+    sent = len(commands)
+    node.on_shutdown()
+
+    def final_status():
+        found = [s for _, msg in diagnostics.items for s in msg.status
+                 if s.name == '/controller: mpc']
+        return found and {kv.key: kv.value for kv in found[-1].values}.get('steps') == str(
+            steps)
+
+    assert spin_until(executor, final_status)
+    assert len(commands) == sent + 1 and not np.any(_twist(commands.items[-1][1]))
+    assert _is_zero(controls.items[-1][1])
+    executor.add_node(node)          # for the fixture's clean-up
+
+
 NAN_CASES = [('paper', 'state'), ('paper', 'preview'), ('paper', 'fhat'),
              ('robot', 'state'), ('robot', 'preview'), ('robot', 'fhat'),
              ('robot', 'gradient')]

@@ -157,6 +157,9 @@ def test_report_equals_simulate(storage, run, simulated, tmp_path):
     assert result['mode'] == 'lockstep' and result['truth_recorded']
     assert result['controller_diagnostics'] is not None
     assert result['deadline_misses'] == result['controller_diagnostics']['deadline_misses']
+    # The controller's last status, published as it shuts down, counts every step: the
+    # scenario's steps and the command for the final state (computed, never applied).
+    assert int(result['controller_diagnostics']['steps']) == scenario.steps + 1
     files = json.loads(out['result_file'].read_text())
     assert files[0]['rmse'] == result['rmse']
     text = out['markdown'].read_text()

@@ -5,7 +5,7 @@ Subscribes ``state``, ``reference``, ``reference_preview`` and ``estimate``; pub
 ``control`` (geometry_msgs/Vector3Stamped: the chained inputs u1, u2, u3 applied, u3 = 0 for
 a two-input plant) and, in robot mode, ``cmd_vel`` (TwistStamped by default, Twist with
 ``cmd_vel_stamped: false``).  Diagnostics on /diagnostics at 1 Hz: solver status counts,
-compute time per step (median, p99 and max over the last second), deadline misses
+compute time per step (median, p99 and max over the last 500 steps), deadline misses
 (compute > T), fallbacks, rejected inputs and watchdog trips.
 
 Lockstep (use_sim_time): the command for sample k is computed as soon as state, reference,
@@ -13,7 +13,8 @@ preview and estimate for k are all in (paired by stamp), as the offline loop doe
 Real time: a timer at 1/T uses the newest inputs; when any of them is older than
 ``input_timeout`` (or was never received) the watchdog publishes a zero command and a WARN
 diagnostic, never the last command.  A non-finite command is never published: it is
-replaced by zero and counted.
+replaced by zero and counted.  On shutdown (SIGINT/SIGTERM) a real-time controller
+publishes one zero command, and every controller a last status with its final counters.
 """
 
 import time
@@ -21,6 +22,7 @@ import time
 from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 import numpy as np
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
@@ -36,6 +38,7 @@ from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_setti
 
 INPUTS = ('state', 'reference', 'reference_preview', 'estimate')
 MAX_PENDING = 200
+SHUTDOWN_ACK_SEC = 0.5   # [s] per publisher, for the last messages to be acknowledged
 
 SPECS = [
     ParamSpec('model', 'paper', 'controller: paper (feedback linearization (22) + delta-u QP, '
@@ -297,6 +300,27 @@ class ControllerNode(Node):
         elif counters.fallbacks or self.counts['nonfinite_out']:
             level, message = 'WARN', 'solver fallbacks used'
         self.diagnostics.publish('mpc', level, message, values)
+
+    def on_shutdown(self):
+        """
+        End the run: a zero command in real time, and a last status with the final counters.
+
+        The 1 Hz status would otherwise leave up to a second of steps uncounted on
+        /diagnostics (and in a bag's report).  In real time a robot driver that holds the
+        last command until its own timeout gets an explicit stop; in lockstep the plant
+        stops with the run, and an extra command would only be a message for a step that
+        never comes.  Both waits are bounded: a subscriber that never acknowledges does not
+        hold up the shutdown.
+        """
+        if not self.context.ok():
+            return
+        publishers = [self.diagnostics.publisher]
+        if not self.lockstep:
+            self._publish(np.zeros(3), np.zeros(2), self.get_clock().now().to_msg())
+            publishers += [pub for pub in (self.control_pub, self.cmd_pub) if pub is not None]
+        self._report()
+        for publisher in publishers:
+            publisher.wait_for_all_acked(Duration(seconds=SHUTDOWN_ACK_SEC))
 
 
 def main(args=None):
