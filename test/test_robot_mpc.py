@@ -282,6 +282,28 @@ def test_t3fls_estimate_improves_x3_tracking_under_the_perturbation():
     assert results['oracle'][2] < 0.5 * results['none'][2]
 
 
+def test_where_the_estimate_cannot_help_a_drift_faster_than_the_robot():
+    # The same perturbation with v_max = 0.5 m/s: the drift reaches 0.6 m/s sideways, more
+    # than the robot can drive, so no controller holds the reference, not even one given the
+    # exact F + d.  The README quotes these numbers (x1 RMSE after 2 s: 2.74 with fhat = 0,
+    # 2.80 with the T3-FLS, 2.79 exact; x3: 0.34, 0.25, 0.24): the estimate still lowers the
+    # x3 error but costs x1.
+    s = RobotMPCSettings(v_max=0.5)
+    results = {}
+    for mode in ('none', 'value', 'oracle'):
+        plant = make_plant(PlantSettings(model='chained', x0=(0.0, 0.1, 0.05),
+                                         F={'terms': PERTURBATION_F}, d=PERTURBATION_D))
+        estimator = OnlineEstimator() if mode == 'value' else None
+        errors, _, _, _ = _run(RobotMPC(s), plant, _feasible_reference(speed=0.5), 1500,
+                               mode, estimator)
+        results[mode] = _rmse(errors)
+    print('drift faster than v_max, RMSE after 2 s: fhat = 0 {}, T3-FLS {}, exact {}'.format(
+        results['none'], results['value'], results['oracle']))
+    assert min(r[0] for r in results.values()) > 1.0       # nobody holds x1
+    assert results['value'][0] >= results['none'][0]      # the estimate does not rescue it
+    assert results['value'][2] < results['none'][2]       # but x3 still improves
+
+
 # --------------------------------------------------------------------------- hard cases
 def test_standstill_lateral_offset_is_detected_and_the_robot_reaches_the_goal():
     s = RobotMPCSettings()
