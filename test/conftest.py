@@ -15,14 +15,18 @@ import sys
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / 'tools'))
+import ros_domain  # noqa: E402, I100 (tools/ is not a package)
 
 os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(ROOT / 'config' / 'fastdds_loopback.xml')
 os.environ['RMW_IMPLEMENTATION'] = 'rmw_fastrtps_cpp'
 # Not LOCALHOST: with it, rmw_fastrtps (Jazzy) adds a 0.0.0.0 discovery locator after
 # loading the profile, which binds sockets on every interface (measured with /proc).
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
-# Distinct per test run (pid based), within the range Fast DDS accepts (0..232).
-os.environ['ROS_DOMAIN_ID'] = str(101 + os.getpid() % 100)
+# A domain of its own per test run, locked for the run's lifetime (tools/ros_domain.py), so
+# that concurrent runs on this machine never see each other.
+DOMAIN_ID, _DOMAIN_LOCK = ros_domain.acquire()
+os.environ['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
 os.environ['MPLBACKEND'] = 'Agg'
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 

@@ -22,8 +22,11 @@ import subprocess
 import sys
 import venv
 
+import ros_domain   # noqa: I100 (tools/, next to this file)
+
 ROOT = Path(__file__).resolve().parent.parent
 VENV = ROOT / '.venv'
+_DOMAIN_LOCKS = []          # open lock files: the domain stays ours while they are open
 STAMP = VENV / '.t3mpc_requirements.sha256'
 REQUIREMENTS = [ROOT / 'requirements.txt', ROOT / 'requirements-test.txt']
 
@@ -66,8 +69,12 @@ def environment() -> dict:
     env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
     # Not LOCALHOST: rmw_fastrtps then adds a 0.0.0.0 locator that binds every interface.
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
-    # A domain of its own per invocation, so that parallel runs never see each other.
-    env.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
+    # A domain of its own per invocation, so that parallel runs never see each other: the
+    # lock is held until this process exits (see tools/ros_domain.py).
+    if 'ROS_DOMAIN_ID' not in env:
+        domain, lock = ros_domain.acquire()
+        _DOMAIN_LOCKS.append(lock)
+        env['ROS_DOMAIN_ID'] = str(domain)
     env.setdefault('MPLBACKEND', 'Agg')
     env.setdefault('PYTHONDONTWRITEBYTECODE', '1')
     env['VIRTUAL_ENV'] = str(VENV)
