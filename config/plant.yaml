@@ -1,6 +1,7 @@
 # Simulated plant: the paper three-input model with an unknown F and d (the "chaotic" scenario).
 # Generated from config/scenarios/chaotic.yaml (bringup writes such files for any
-# scenario); "/**/plant" matches the node in any namespace.
+# scenario), except that this file runs in real time with no end (lockstep false,
+# duration 0) for `ros2 run`; "/**/plant" matches the node in any namespace.
 /**/plant:
   ros__parameters:
     F.terms: sin 0.5 1 1; prod 0.3 2 3; square 0.2 2 1
