@@ -93,8 +93,7 @@ from typing import Optional
 
 import numpy as np
 
-from t3mpc_ros.core.settings import (fail, require_choice, require_finite, require_positive,
-                                     require_range)
+from t3mpc_ros.core.settings import bounded, fail, require_choice, require_finite, require_ranges
 
 KINDS = ('t3', 'it2', 't1')
 INPUT_NAMES = ('x1', 'x2', 'x3', 'u1', 'u2', 'u3')
@@ -121,40 +120,38 @@ class FuzzySettings:
     """
     Structure of the fuzzy system (defaults: Table 2 of the paper).
 
-    :param n_inputs: number of inputs n (rules: ``len(centers)**n_inputs``), 1..8.
+    :param n_inputs: number of inputs n (rules: ``len(centers)**n_inputs``), in [1, 8].
     :param kind: 't3' (type-3, eqs. 3-16), 'it2' (interval type-2) or 't1' (type-1).
     :param centers: membership centres, strictly increasing, in scaled input units
         (Table 2: -1 and +1, i.e. two memberships per input).
-    :param spread_left: left spread s of every membership (Table 2: 2), > 0.
-    :param spread_right: right spread s-bar of every membership (Table 2: 2), > 0.
+    :param spread_left: left spread s of every membership (Table 2: 2), in [1e-3, 1e3].
+    :param spread_right: right spread s-bar of every membership (Table 2: 2), in [1e-3, 1e3].
         Consecutive supports must overlap: ``c[j+1] - c[j] < spread_left + spread_right``.
-    :param alpha_lower: lower alpha level (Table 2: 0.5), > 0 and <= alpha_upper.
-    :param alpha_upper: upper alpha level (Table 2: 2), > 0.
+    :param alpha_lower: lower alpha level (Table 2: 0.5), in [0.01, 100] and <= alpha_upper.
+    :param alpha_upper: upper alpha level (Table 2: 2), in [0.01, 100].
     :param input_scale: per-input divisor applied before the memberships (physical units
         per scaled unit); () means all 1.0; otherwise n_inputs numbers > 0.
     :param clip_margin: scaled inputs are clipped to
         ``[min(c) - spread_left + m, max(c) + spread_right - m]`` so that at least one
-        membership is > 0; in (0, min(spread_left, spread_right)).
+        membership is > 0; in [1e-6, 10] and < min(spread_left, spread_right).
     """
 
-    n_inputs: int = 3
+    # Ranges: 8 inputs are already 2**8 = 256 rules (1024 t3 consequents) with two centres;
+    # spreads and alphas span decades either side of Table 2's values.
+    n_inputs: int = bounded(3, 1, 8)
     kind: str = 't3'
     centers: tuple = (-1.0, 1.0)
-    spread_left: float = 2.0
-    spread_right: float = 2.0
-    alpha_lower: float = 0.5
-    alpha_upper: float = 2.0
+    spread_left: float = bounded(2.0, 1.0e-3, 1.0e3)
+    spread_right: float = bounded(2.0, 1.0e-3, 1.0e3)
+    alpha_lower: float = bounded(0.5, 1.0e-2, 1.0e2)
+    alpha_upper: float = bounded(2.0, 1.0e-2, 1.0e2)
     input_scale: tuple = ()
-    clip_margin: float = 0.05
+    clip_margin: float = bounded(0.05, 1.0e-6, 10.0)
 
     def __post_init__(self):
         """Validate every field once."""
-        if isinstance(self.n_inputs, bool) or not isinstance(self.n_inputs, int):
-            fail(self, 'n_inputs', self.n_inputs, 'an integer in [1, 8]')
-        require_range(self, 'n_inputs', self.n_inputs, 1, 8)
+        require_ranges(self)
         require_choice(self, 'kind', self.kind, KINDS)
-        require_positive(self, 'spread_left', self.spread_left)
-        require_positive(self, 'spread_right', self.spread_right)
         if not isinstance(self.centers, tuple) or len(self.centers) < 1:
             fail(self, 'centers', self.centers, 'a non-empty tuple of numbers')
         for c in self.centers:
@@ -167,14 +164,13 @@ class FuzzySettings:
                      'spaced by less than spread_left + spread_right = {} (overlapping '
                      'supports, so that some membership is > 0 everywhere)'.format(
                          self.spread_left + self.spread_right))
-        require_positive(self, 'alpha_lower', self.alpha_lower)
-        require_positive(self, 'alpha_upper', self.alpha_upper)
         if self.alpha_lower > self.alpha_upper:
             fail(self, 'alpha_lower', self.alpha_lower,
                  '<= alpha_upper = {}'.format(self.alpha_upper))
         _require_scale_tuple(self, 'input_scale', self.input_scale, self.n_inputs)
-        require_range(self, 'clip_margin', self.clip_margin, 0.0,
-                      min(self.spread_left, self.spread_right), low_open=True, high_open=True)
+        if not self.clip_margin < min(self.spread_left, self.spread_right):
+            fail(self, 'clip_margin', self.clip_margin, '< min(spread_left, spread_right) = '
+                 '{}'.format(min(self.spread_left, self.spread_right)))
 
 
 def membership_grades(z, centers, spread_left: float, spread_right: float,
@@ -349,33 +345,31 @@ class EstimatorSettings:
 
     :param forgetting: forgetting factor lambda, in [0.5, 1] (the cheap covariance bound
         used here needs lambda >= 0.5; practical values are 0.95-1).
-    :param p0: initial covariance P = p0 I, > 0 and <= p_max.
-    :param p_max: bound on the covariance eigenvalues, > 0.
-    :param output_cap: |fhat| <= output_cap (targets are clipped to it for learning), > 0.
-    :param theta_cap: |theta_i| <= theta_cap, > 0.
+    :param p0: initial covariance P = p0 I, in [1e-6, 1e8] and <= p_max.
+    :param p_max: bound on the covariance eigenvalues, in [1e-6, 1e8].
+    :param output_cap: |fhat| <= output_cap (targets are clipped to it for learning), in
+        [1e-3, 1e6].
+    :param theta_cap: |theta_i| <= theta_cap, in [1e-3, 1e9].
     :param inputs: FLS inputs, distinct names among x1 x2 x3 (state at the sample) and
         u1 u2 u3 (input applied over the previous sample).
     :param input_scale: per-input divisors (as FuzzySettings.input_scale), used when the
         FuzzySettings has none; () or one number > 0 per input.
     """
 
-    forgetting: float = 0.995
-    p0: float = 100.0
-    p_max: float = 1.0e4
-    output_cap: float = 50.0
-    theta_cap: float = 1.0e3
+    # Ranges: decades either side of the defaults (finite, so that a node can declare them).
+    forgetting: float = bounded(0.995, 0.5, 1.0)
+    p0: float = bounded(100.0, 1.0e-6, 1.0e8)
+    p_max: float = bounded(1.0e4, 1.0e-6, 1.0e8)
+    output_cap: float = bounded(50.0, 1.0e-3, 1.0e6)
+    theta_cap: float = bounded(1.0e3, 1.0e-3, 1.0e9)
     inputs: tuple = ('x1', 'x2', 'x3')
     input_scale: tuple = ()
 
     def __post_init__(self):
         """Validate every field once."""
-        require_range(self, 'forgetting', self.forgetting, 0.5, 1.0)
-        require_positive(self, 'p_max', self.p_max)
-        require_positive(self, 'p0', self.p0)
+        require_ranges(self)
         if self.p0 > self.p_max:
             fail(self, 'p0', self.p0, '<= p_max = {}'.format(self.p_max))
-        require_positive(self, 'output_cap', self.output_cap)
-        require_positive(self, 'theta_cap', self.theta_cap)
         if (not isinstance(self.inputs, tuple) or len(self.inputs) == 0
                 or any(name not in INPUT_NAMES for name in self.inputs)
                 or len(set(self.inputs)) != len(self.inputs)):

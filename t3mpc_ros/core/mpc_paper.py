@@ -54,7 +54,7 @@ import numpy as np
 import osqp
 from scipy import sparse
 
-from t3mpc_ros.core.settings import fail, require_choice, require_finite, require_positive
+from t3mpc_ros.core.settings import bounded, fail, require_choice, require_ranges
 
 INF = math.inf
 _OSQP_INF = 1.0e30
@@ -77,35 +77,43 @@ class PaperMPCSettings:
 
     Vectors of three are per input channel (u1, u2, V) or per output (x1, x2, x3).  Bounds
     may be +-inf (``.inf`` in YAML) for "no bound".
+
+    :param q_weights: W_y diagonal per output (tiled over ny): three numbers >= 0.
+    :param r_weights: W_u diagonal on delta-v per input (tiled over nu): three numbers > 0
+        (the QP must be strictly convex).
+    :param r2_weights: R2 diagonal on v itself (44): three numbers >= 0.
+    :param u_min: lower bound on v = (u1, u2, V): three numbers <= 0 or -.inf, each < u_max.
+    :param u_max: upper bound on v: three numbers >= 0 or .inf.
+    :param du_min: lower bound on delta-v per sample: three numbers <= 0 or -.inf, each <
+        du_max.
+    :param du_max: upper bound on delta-v per sample: three numbers >= 0 or .inf.
+    :param y_min: lower bound on predicted outputs: three numbers or -.inf, each < y_max.
+    :param y_max: upper bound on predicted outputs: three numbers or .inf.
     """
 
-    T: float = 0.02                       #: sample time [s] (Table 2)
-    alpha: float = 2.0                    #: alpha of (22)-(24) (Table 2)
-    ny: int = 10                          #: prediction horizon [samples]
-    nu: int = 10                          #: control horizon [samples], 1 <= nu <= ny
-    q_weights: tuple = (100.0, 100.0, 100.0)   #: W_y diagonal per output (tiled over ny)
-    r_weights: tuple = (0.1, 0.1, 0.1)    #: W_u diagonal on delta-v per input (tiled over nu)
-    r2_weights: tuple = (0.0, 0.0, 0.0)   #: R2 diagonal on v itself (44)
-    u_min: tuple = (-INF, -INF, -INF)     #: lower bound on v = (u1, u2, V)
-    u_max: tuple = (INF, INF, INF)        #: upper bound on v
-    du_min: tuple = (-INF, -INF, -INF)    #: lower bound on delta-v per sample
-    du_max: tuple = (INF, INF, INF)       #: upper bound on delta-v per sample
-    y_min: tuple = (-INF, -INF, -INF)     #: lower bound on predicted outputs
-    y_max: tuple = (INF, INF, INF)        #: upper bound on predicted outputs
-    discretization: str = 'exact'         #: 'exact' or 'paper' (B_d = B T as printed)
-    eps_abs: float = 1.0e-5               #: OSQP absolute tolerance
-    eps_rel: float = 1.0e-5               #: OSQP relative tolerance
-    max_iter: int = 4000                  #: OSQP iteration limit
-    polish: bool = False                  #: OSQP solution polishing
-    x2_min: float = 0.05                  #: |x2| below which (22) counts as singular
+    # Scalar ranges (closed, as ROS parameter ranges are) are declared with bounded().
+    T: float = bounded(0.02, 1.0e-4, 1.0)          #: sample time [s] (Table 2)
+    alpha: float = bounded(2.0, -100.0, 100.0)     #: alpha of (22)-(24) (Table 2) [1/s]
+    ny: int = bounded(10, 1, 200)                  #: prediction horizon [samples]
+    nu: int = bounded(10, 1, 200)                  #: control horizon [samples], nu <= ny
+    q_weights: tuple = (100.0, 100.0, 100.0)
+    r_weights: tuple = (0.1, 0.1, 0.1)
+    r2_weights: tuple = (0.0, 0.0, 0.0)
+    u_min: tuple = (-INF, -INF, -INF)
+    u_max: tuple = (INF, INF, INF)
+    du_min: tuple = (-INF, -INF, -INF)
+    du_max: tuple = (INF, INF, INF)
+    y_min: tuple = (-INF, -INF, -INF)
+    y_max: tuple = (INF, INF, INF)
+    discretization: str = 'exact'                  #: 'exact' or 'paper' (B_d = B T as printed)
+    eps_abs: float = bounded(1.0e-5, 1.0e-12, 0.1)  #: OSQP absolute tolerance
+    eps_rel: float = bounded(1.0e-5, 1.0e-12, 0.1)  #: OSQP relative tolerance
+    max_iter: int = bounded(4000, 1, 1000000)      #: OSQP iteration limit
+    polish: bool = False                           #: OSQP solution polishing
+    x2_min: float = bounded(0.05, 1.0e-6, 1.0)     #: |x2| below which (22) counts as singular
 
     def __post_init__(self):
-        require_positive(self, 'T', self.T)
-        require_finite(self, 'alpha', self.alpha)
-        for name in ('ny', 'nu', 'max_iter'):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                fail(self, name, value, 'an integer >= 1')
+        require_ranges(self)
         if self.nu > self.ny:
             fail(self, 'nu', self.nu, '<= ny ({})'.format(self.ny))
         for name in ('q_weights', 'r_weights', 'r2_weights'):
@@ -129,9 +137,6 @@ class PaperMPCSettings:
             if not a <= 0.0 <= b:
                 fail(self, 'du_min', self.du_min, 'such that du_min <= 0 <= du_max')
         require_choice(self, 'discretization', self.discretization, ('exact', 'paper'))
-        require_positive(self, 'eps_abs', self.eps_abs)
-        require_positive(self, 'eps_rel', self.eps_rel)
-        require_positive(self, 'x2_min', self.x2_min)
 
 
 @dataclass(frozen=True)

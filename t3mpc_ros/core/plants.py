@@ -32,8 +32,8 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from t3mpc_ros.core.settings import (fail, from_mapping, require_choice, require_finite,
-                                     require_positive, require_range, SettingsError)
+from t3mpc_ros.core.settings import (bounded, fail, from_mapping, require_choice, require_finite,
+                                     require_ranges, SettingsError)
 
 TERM_KINDS = ('const', 'linear', 'sin', 'cos', 'square', 'prod')
 PLANT_MODELS = ('chained', 'paper', 'unicycle')
@@ -220,22 +220,23 @@ class DisturbanceSettings:
     """
     Settings of the perturbation d(t) = constant + sum of sinusoids + held white noise.
 
-    :param constant: constant part.
+    :param constant: constant part, in [-100, 100].
     :param sinusoids: tuple of (amplitude, frequency_hz, phase_rad) triples; each adds
         ``amplitude * sin(2 pi frequency_hz t + phase_rad)``.
     :param noise_std: standard deviation of the white-noise part, drawn once per sample
-        (held over the sample, zero-order hold); >= 0.
-    :param seed: non-negative integer seed of the noise; sample k's draw depends on
+        (held over the sample, zero-order hold); in [0, 100].
+    :param seed: integer seed of the noise, in [0, 2**31 - 1]; sample k's draw depends on
         (seed, k) only.
     """
 
-    constant: float = 0.0
+    # Closed ranges, declared with bounded() (the plant node's parameters use the same).
+    constant: float = bounded(0.0, -100.0, 100.0)
     sinusoids: tuple = ()
-    noise_std: float = 0.0
-    seed: int = 0
+    noise_std: float = bounded(0.0, 0.0, 100.0)
+    seed: int = bounded(0, 0, 2 ** 31 - 1)
 
     def __post_init__(self) -> None:
-        require_finite(self, 'constant', self.constant)
+        require_ranges(self)
         if isinstance(self.sinusoids, (str, bytes, Mapping)) or not isinstance(
                 self.sinusoids, (Sequence, np.ndarray)):
             fail(self, 'sinusoids', self.sinusoids,
@@ -248,10 +249,6 @@ class DisturbanceSettings:
                 fail(self, where, triple, 'a triple with frequency_hz >= 0')
             triples.append((amp, freq, phase))
         object.__setattr__(self, 'sinusoids', tuple(triples))
-        require_range(self, 'noise_std', self.noise_std, 0.0, math.inf, high_open=True)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) \
-                or self.seed < 0:
-            fail(self, 'seed', self.seed, 'a non-negative integer')
 
 
 class Disturbance:
@@ -331,36 +328,32 @@ class PlantSettings:
 
     :param model: 'chained' (two inputs, eq. (1)/(21)), 'paper' (three inputs, ERRATA
         section 2) or 'unicycle' (pose (x, y, theta), inputs (v, omega)).
-    :param T: sampling period in seconds.
-    :param substeps: RK4 sub-steps per sample (inputs held), >= 1.
+    :param T: sampling period in seconds, in [1e-4, 1].
+    :param substeps: RK4 sub-steps per sample (inputs held), in [1, 1000].
     :param x0: initial chained state z0, or the initial pose (x m, y m, theta rad) for
         'unicycle' (|theta| must be within theta_limit_deg).
     :param F: :class:`UnknownDynamicsSettings` (or a mapping of its fields).
     :param d: :class:`DisturbanceSettings` (or a mapping of its fields).
-    :param theta_limit_deg: unicycle only: |theta| beyond this bound (degrees, in (0, 90))
+    :param theta_limit_deg: unicycle only: |theta| beyond this bound (degrees, in [1, 89])
         flags the step with status 'theta_limit', since the chained map z2 = tan(theta)
-        degenerates at 90 degrees.
+        degenerates at 90 degrees (its conversions' default limit is 89).
     """
 
+    # Closed ranges, declared with bounded() (the plant node's parameters use the same).
     model: str = 'chained'
-    T: float = 0.02
-    substeps: int = 4
+    T: float = bounded(0.02, 1.0e-4, 1.0)
+    substeps: int = bounded(4, 1, 1000)
     x0: tuple = (0.0, 0.0, 0.0)
     F: UnknownDynamicsSettings = field(default_factory=UnknownDynamicsSettings)
     d: DisturbanceSettings = field(default_factory=DisturbanceSettings)
-    theta_limit_deg: float = 80.0
+    theta_limit_deg: float = bounded(80.0, 1.0, 89.0)
 
     def __post_init__(self) -> None:
+        require_ranges(self)
         require_choice(self, 'model', self.model, PLANT_MODELS)
-        require_positive(self, 'T', self.T)
-        if isinstance(self.substeps, bool) or not isinstance(self.substeps, numbers.Integral) \
-                or self.substeps < 1:
-            fail(self, 'substeps', self.substeps, 'an integer >= 1')
         object.__setattr__(self, 'x0', _require_vector(self, 'x0', self.x0, 3))
         object.__setattr__(self, 'F', _sub_settings(self, 'F', self.F, UnknownDynamicsSettings))
         object.__setattr__(self, 'd', _sub_settings(self, 'd', self.d, DisturbanceSettings))
-        require_range(self, 'theta_limit_deg', self.theta_limit_deg, 0.0, 90.0,
-                      low_open=True, high_open=True)
         if self.model == 'unicycle' and abs(math.degrees(self.x0[2])) > self.theta_limit_deg:
             fail(self, 'x0', self.x0, 'a pose with |theta| <= theta_limit_deg = {} deg'.format(
                 self.theta_limit_deg))

@@ -45,8 +45,7 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from t3mpc_ros.core.settings import (fail, from_mapping, require_choice, require_finite,
-                                     require_positive, require_range)
+from t3mpc_ros.core.settings import bounded, fail, from_mapping, require_choice, require_ranges
 
 REFERENCE_KINDS = ('chaotic', 'pulse', 'sine', 'feasible', 'constant')
 CHAOTIC_FORMS = ('hyperchaotic', 'printed')
@@ -250,70 +249,72 @@ class ReferenceSettings:
     Fields not used by the selected kind are validated but ignored.
 
     :param kind: 'chaotic', 'pulse', 'sine', 'feasible' or 'constant'.
-    :param T: sampling period, s.
+    :param T: sampling period, s, in [1e-4, 1].
     :param form: chaotic: 'hyperchaotic' (sign-corrected (62), default) or 'printed'.
-    :param x0: chaotic: initial (x11, x12, x13, x14); ignored when a key is given.
-    :param time_scale: chaotic: seconds of chaotic time per second of robot time (> 0); the
+    :param x0: chaotic: initial (x11, x12, x13, x14), four finite numbers; ignored when a
+        key is given.
+    :param time_scale: chaotic: seconds of chaotic time per second of robot time, in
+        [1e-4, 10]; the
         system advances time_scale * T per sample.  The reference rates scale with it: at
         0.1 with the default amplitudes, |r'| has median (0.76, 0.57, 0.31) and 99th
         percentile (4.4, 4.9, 1.9) per second (peaks 11, 16, 5.6), so a robot limited to
         |u| <= 2 needs about 0.03 to follow it closely.
     :param warmup: chaotic: seconds of (unscaled) chaotic time integrated and discarded first
-        so the orbit is on the attractor (>= 0).
-    :param channels: chaotic: indices 0..3 of the chaotic states feeding r1, r2, r3
+        so the orbit is on the attractor, in [0, 1000].
+    :param channels: chaotic: three indices in 0..3 of the chaotic states feeding r1, r2, r3
         (paper: x11, x12, x13 = (0, 1, 2)).
-    :param amplitude: chaotic: per-output gain on (state - ATTRACTOR_CENTRE).
-    :param offset: chaotic: per-output offset.
-    :param levels_low: pulse: per-output low level.
-    :param levels_high: pulse: per-output high level.
-    :param period: pulse: period, s (> 0).
-    :param duty: pulse: fraction of the period at the high level, in (0, 1).
-    :param sine_amplitude: sine: per-output amplitude.
-    :param sine_frequency_hz: sine: per-output frequency, Hz (>= 0).
-    :param sine_phase: sine: per-output phase, rad.
-    :param sine_offset: sine: per-output offset.
-    :param constant_value: constant: the value of (r1, r2, r3).
-    :param speed: feasible: mean reference input u1r (m/s along z1).
-    :param speed_amplitude: feasible: amplitude of the u1r oscillation.
-    :param speed_frequency_hz: feasible: frequency of the u1r oscillation, Hz (>= 0).
-    :param steer_amplitude: feasible: amplitude of u2r (1/s); r2 swings by
+    :param amplitude: chaotic: per-output gain on (state - ATTRACTOR_CENTRE), three finite
+        numbers.
+    :param offset: chaotic: per-output offset, three finite numbers.
+    :param levels_low: pulse: per-output low level, three finite numbers.
+    :param levels_high: pulse: per-output high level, three finite numbers.
+    :param period: pulse: period, s, in [1e-3, 1e4].
+    :param duty: pulse: fraction of the period at the high level, in [0.01, 0.99].
+    :param sine_amplitude: sine: per-output amplitude, three finite numbers.
+    :param sine_frequency_hz: sine: per-output frequency, Hz, three finite numbers >= 0.
+    :param sine_phase: sine: per-output phase, rad, three finite numbers.
+    :param sine_offset: sine: per-output offset, three finite numbers.
+    :param constant_value: constant: the value of (r1, r2, r3), three finite numbers.
+    :param speed: feasible: mean reference input u1r (m/s along z1), in [-10, 10].
+    :param speed_amplitude: feasible: amplitude of the u1r oscillation (m/s), in [-10, 10].
+    :param speed_frequency_hz: feasible: frequency of the u1r oscillation, Hz, in [0, 100].
+    :param steer_amplitude: feasible: amplitude of u2r (1/s), in [-10, 10]; r2 swings by
         steer_amplitude / (2 pi steer_frequency_hz) about its start.
-    :param steer_frequency_hz: feasible: frequency of u2r, Hz (> 0).
-    :param feasible_x0: feasible: r at k = 0.
+    :param steer_frequency_hz: feasible: frequency of u2r, Hz, in [1e-4, 100].
+    :param feasible_x0: feasible: r at k = 0, three finite numbers.
     """
 
+    # Scalar ranges (closed, as ROS parameter ranges are) are declared with bounded().
     kind: str = 'chaotic'
-    T: float = 0.02
+    T: float = bounded(0.02, 1.0e-4, 1.0)
     form: str = 'hyperchaotic'
     x0: tuple = (1.0, 1.0, 1.0, 1.0)
-    time_scale: float = 0.1
-    warmup: float = 5.0
+    time_scale: float = bounded(0.1, 1.0e-4, 10.0)
+    warmup: float = bounded(5.0, 0.0, 1000.0)
     channels: tuple = (0, 1, 2)
     amplitude: tuple = (0.05, 0.2, 0.2)
     offset: tuple = (0.0, 0.0, 0.0)
     levels_low: tuple = (0.0, 0.0, 0.0)
     levels_high: tuple = (1.0, 1.0, 1.0)
-    period: float = 8.0
-    duty: float = 0.5
+    period: float = bounded(8.0, 1.0e-3, 1.0e4)
+    duty: float = bounded(0.5, 0.01, 0.99)
     sine_amplitude: tuple = (1.0, 1.0, 1.0)
     sine_frequency_hz: tuple = (0.1, 0.2, 0.1)
     sine_phase: tuple = (0.0, 0.0, 1.5707963267948966)
     sine_offset: tuple = (0.0, 0.0, 0.0)
     constant_value: tuple = (0.0, 0.0, 0.0)
-    speed: float = 0.3
-    speed_amplitude: float = 0.0
-    speed_frequency_hz: float = 0.05
-    steer_amplitude: float = 0.4
-    steer_frequency_hz: float = 0.1
+    speed: float = bounded(0.3, -10.0, 10.0)
+    speed_amplitude: float = bounded(0.0, -10.0, 10.0)
+    speed_frequency_hz: float = bounded(0.05, 0.0, 100.0)
+    steer_amplitude: float = bounded(0.4, -10.0, 10.0)
+    steer_frequency_hz: float = bounded(0.1, 1.0e-4, 100.0)
     feasible_x0: tuple = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        require_ranges(self)
         require_choice(self, 'kind', self.kind, REFERENCE_KINDS)
-        require_positive(self, 'T', self.T)
         require_choice(self, 'form', self.form, CHAOTIC_FORMS)
         object.__setattr__(self, 'x0', _vector(self, 'x0', self.x0, 4))
-        require_positive(self, 'time_scale', self.time_scale)
-        require_range(self, 'warmup', self.warmup, 0.0, math.inf, high_open=True)
         ch = self.channels
         if isinstance(ch, (str, bytes, Mapping)) or not isinstance(ch, (Sequence, np.ndarray)) \
                 or len(ch) != 3 or any(isinstance(c, bool) or not isinstance(c, numbers.Integral)
@@ -326,14 +327,6 @@ class ReferenceSettings:
             object.__setattr__(self, name, _vector(self, name, getattr(self, name), 3))
         if min(self.sine_frequency_hz) < 0.0:
             fail(self, 'sine_frequency_hz', self.sine_frequency_hz, 'three frequencies >= 0')
-        require_positive(self, 'period', self.period)
-        require_range(self, 'duty', self.duty, 0.0, 1.0, low_open=True, high_open=True)
-        require_finite(self, 'speed', self.speed)
-        require_finite(self, 'speed_amplitude', self.speed_amplitude)
-        require_range(self, 'speed_frequency_hz', self.speed_frequency_hz, 0.0, math.inf,
-                      high_open=True)
-        require_finite(self, 'steer_amplitude', self.steer_amplitude)
-        require_positive(self, 'steer_frequency_hz', self.steer_frequency_hz)
 
 
 class Reference:

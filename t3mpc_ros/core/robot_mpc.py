@@ -131,8 +131,7 @@ import numpy as np
 import osqp
 from scipy import sparse
 
-from t3mpc_ros.core.settings import (fail, require_choice, require_finite, require_positive,
-                                     require_range)
+from t3mpc_ros.core.settings import bounded, fail, require_choice, require_finite, require_ranges
 
 _OSQP_INF = 1.0e30
 #: A clip larger than this (in m/s or rad/s) sets the step's ``clipped`` flag.
@@ -163,11 +162,6 @@ def _triple(obj, name, value):
             fail(obj, name, value, 'a list of 3 non-negative numbers')
 
 
-def _integer(obj, name, value, low):
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        fail(obj, name, value, 'an integer >= {}'.format(low))
-
-
 @dataclass(frozen=True)
 class RobotMPCSettings:
     """
@@ -175,68 +169,58 @@ class RobotMPCSettings:
 
     Units: x1, x3 in m, x2 = tan(theta) dimensionless, u1 in m/s, u2 in 1/s, v in m/s,
     omega in rad/s.  Weights are per chained state (3) or per chained input (2).
+
+    :param q_weights: Q, state tracking (stages 1..N-1): three numbers >= 0.
+    :param terminal_weights: Q_N, stage N: three numbers >= 0.
+    :param r_du: R_du, on u_i - u_{i-1} per sample: two numbers > 0.
+    :param r_u: R_u, on u_i - u_ref_i: two numbers >= 0.
     """
 
-    T: float = 0.02                                #: sample time [s]
-    horizon: int = 25                              #: N, prediction horizon [samples]
-    q_weights: tuple = (300.0, 1.0, 300.0)         #: Q, state tracking (stages 1..N-1)
-    terminal_weights: tuple = (600.0, 2.0, 600.0)  #: Q_N, stage N
-    r_du: tuple = (1.0, 0.01)                      #: R_du, on u_i - u_{i-1} per sample
-    r_u: tuple = (0.01, 0.001)                     #: R_u, on u_i - u_ref_i
-    v_max: float = 0.5                             #: |v| bound [m/s]
-    omega_max: float = 2.0                         #: |omega| bound [rad/s]
-    a_max: float = 1.0                             #: |dv/dt| bound [m/s^2]
-    alpha_max: float = 5.0                         #: |domega/dt| bound [rad/s^2]
-    theta_max_deg: float = 60.0                    #: |theta| bound [deg], < 90
-    track_width: float = 0.0                       #: wheel separation b [m]; 0 = no wheels
-    wheel_speed_max: float = 0.0                   #: |v +- omega b/2| bound [m/s]; 0 = off
-    bound_margin: float = 0.02                     #: tightening of predicted-stage bounds
-    theta_slack_l1: float = 1.0e3                  #: w1, linear penalty on the heading slack
-    theta_slack_l2: float = 1.0e4                  #: w2, quadratic penalty on the slack
-    gradient_clip: float = 0.1                     #: bound on |d fhat / dx_i| used [1/s]
-    iterations: int = 1                            #: linearize + solve per step (RTI: 1)
-    eps_abs: float = 1.0e-4                        #: OSQP absolute tolerance
-    eps_rel: float = 1.0e-4                        #: OSQP relative tolerance
-    max_iter: int = 4000                           #: OSQP iteration limit
-    polish: bool = False                           #: OSQP solution polishing
-    standstill_tolerance: float = 0.02             #: lateral error [m] that is an offset
-    standstill_speed: float = 0.01                 #: |v| [m/s] (and ref speed) "at rest"
-    standstill_min_distance: float = 0.2           #: shortest manoeuvre excursion [m]
-    standstill_max_attempts: int = 3               #: manoeuvres before only reporting
-    standstill_settle: float = 1.0                 #: time at the goal ending a manoeuvre [s]
-    infeasible_tolerance: float = 0.05             #: kinematic residual flag [m/s]
-    fallback_decay: float = 0.8                    #: hold-and-decay factor per step
-    reject_stop: str = 'ramp'                      #: 'ramp' (decelerate) or 'zero'
+    # Scalar ranges (closed, as ROS parameter ranges are) are declared with bounded(); the
+    # limits span decades either side of a small wheeled robot's values.
+    T: float = bounded(0.02, 1.0e-4, 1.0)                   #: sample time [s]
+    horizon: int = bounded(25, 2, 200)                      #: N, prediction horizon [samples]
+    q_weights: tuple = (300.0, 1.0, 300.0)
+    terminal_weights: tuple = (600.0, 2.0, 600.0)
+    r_du: tuple = (1.0, 0.01)
+    r_u: tuple = (0.01, 0.001)
+    v_max: float = bounded(0.5, 1.0e-3, 100.0)              #: |v| bound [m/s]
+    omega_max: float = bounded(2.0, 1.0e-3, 100.0)          #: |omega| bound [rad/s]
+    a_max: float = bounded(1.0, 1.0e-3, 1000.0)             #: |dv/dt| bound [m/s^2]
+    alpha_max: float = bounded(5.0, 1.0e-3, 1000.0)         #: |domega/dt| bound [rad/s^2]
+    theta_max_deg: float = bounded(60.0, 1.0, 89.0)         #: |theta| bound [deg]
+    track_width: float = bounded(0.0, 0.0, 10.0)  #: wheel separation b [m]; 0 = no wheels
+    wheel_speed_max: float = bounded(0.0, 0.0, 100.0)  #: |v +- omega b/2| bound [m/s]; 0 = off
+    bound_margin: float = bounded(0.02, 0.0, 0.45)  #: tightening of predicted-stage bounds
+    theta_slack_l1: float = bounded(1.0e3, 1.0e-6, 1.0e9)  #: w1, linear penalty on heading slack
+    theta_slack_l2: float = bounded(1.0e4, 1.0e-6, 1.0e9)  #: w2, quadratic penalty on the slack
+    # .inf (no clip) passes an exact model's gradient unchanged: the one infinite end.
+    gradient_clip: float = bounded(0.1, 0.0, math.inf)  #: bound on |d fhat / dx_i| used [1/s]
+    iterations: int = bounded(1, 1, 100)                    #: linearize + solve per step (RTI: 1)
+    eps_abs: float = bounded(1.0e-4, 1.0e-12, 0.1)          #: OSQP absolute tolerance
+    eps_rel: float = bounded(1.0e-4, 1.0e-12, 0.1)          #: OSQP relative tolerance
+    max_iter: int = bounded(4000, 1, 1000000)               #: OSQP iteration limit
+    polish: bool = False                                    #: OSQP solution polishing
+    standstill_tolerance: float = bounded(0.02, 1e-6, 10.0)  #: lateral error [m] that is an offset
+    standstill_speed: float = bounded(0.01, 1e-6, 10.0)  #: |v| [m/s] (and ref speed) "at rest"
+    standstill_min_distance: float = bounded(0.2, 1e-3, 100.0)  #: shortest manoeuvre excursion [m]
+    standstill_max_attempts: int = bounded(3, 0, 1000)      #: manoeuvres before only reporting
+    standstill_settle: float = bounded(1.0, 1e-3, 3600.0)  #: time at goal ending a manoeuvre [s]
+    infeasible_tolerance: float = bounded(0.05, 1.0e-6, 1000.0)  #: kinematic residual flag [m/s]
+    fallback_decay: float = bounded(0.8, 0.0, 1.0)          #: hold-and-decay factor per step
+    reject_stop: str = 'ramp'                               #: 'ramp' (decelerate) or 'zero'
 
     def __post_init__(self):
         """Validate every field once."""
-        require_positive(self, 'T', self.T)
-        _integer(self, 'horizon', self.horizon, 2)
-        _integer(self, 'iterations', self.iterations, 1)
-        _integer(self, 'max_iter', self.max_iter, 1)
-        _integer(self, 'standstill_max_attempts', self.standstill_max_attempts, 0)
+        require_ranges(self)
         for name in ('q_weights', 'terminal_weights'):
             _triple(self, name, getattr(self, name))
         _pair(self, 'r_du', self.r_du, positive=True)
         _pair(self, 'r_u', self.r_u)
-        for name in ('v_max', 'omega_max', 'a_max', 'alpha_max', 'eps_abs', 'eps_rel',
-                     'theta_slack_l1', 'theta_slack_l2', 'standstill_tolerance',
-                     'standstill_speed', 'standstill_min_distance', 'infeasible_tolerance'):
-            require_positive(self, name, getattr(self, name))
-        gc = self.gradient_clip
-        if isinstance(gc, bool) or not isinstance(gc, (int, float)) or not gc >= 0.0:
-            fail(self, 'gradient_clip', gc, 'a number >= 0 (.inf: no bound, 0: ignore the '
-                 'gradient)')
-        require_range(self, 'theta_max_deg', self.theta_max_deg, 0.0, 90.0,
-                      low_open=True, high_open=True)
-        require_range(self, 'track_width', self.track_width, 0.0, math.inf, high_open=True)
-        require_range(self, 'wheel_speed_max', self.wheel_speed_max, 0.0, math.inf,
-                      high_open=True)
         if (self.track_width > 0.0) != (self.wheel_speed_max > 0.0):
             fail(self, 'wheel_speed_max', self.wheel_speed_max,
                  'positive together with track_width = {} (both 0 disables the wheel '
                  'limits)'.format(self.track_width))
-        require_range(self, 'bound_margin', self.bound_margin, 0.0, 0.5, high_open=True)
         # Feasibility of the QP (module docstring): scaling the previous command by
         # 1 - bound_margin must be reachable within one sample of acceleration.
         if self.bound_margin * self.v_max > self.a_max * self.T + 1e-15:
@@ -247,8 +231,6 @@ class RobotMPCSettings:
             fail(self, 'bound_margin', self.bound_margin,
                  '<= alpha_max T / omega_max = {:.6g} (so that the tightened bounds are '
                  'reachable in one sample)'.format(self.alpha_max * self.T / self.omega_max))
-        require_positive(self, 'standstill_settle', self.standstill_settle)
-        require_range(self, 'fallback_decay', self.fallback_decay, 0.0, 1.0)
         require_choice(self, 'reject_stop', self.reject_stop, ('ramp', 'zero'))
         if not isinstance(self.polish, bool):
             fail(self, 'polish', self.polish, 'true or false')

@@ -6,11 +6,19 @@ value raises :class:`SettingsError` (a ``ValueError``) whose message names the d
 field, the offending value and what is allowed.  :func:`from_mapping` builds such a dataclass
 from a YAML mapping and rejects unknown keys, so that a typo in a scenario file is an error
 rather than a silently ignored setting.
+
+Scalar numeric fields declare their allowed closed range next to the field with
+:func:`bounded`; :func:`require_ranges` (called first in each ``__post_init__``) enforces it
+and :func:`field_range` reads it back.  The node parameter descriptors take their
+``FloatingPointRange`` / ``IntegerRange`` from the same declaration, so the range a node
+advertises and the range the core accepts cannot drift apart.  Cross-field rules (``nu <=
+ny``, ``p0 <= p_max``) stay hand-written in each ``__post_init__``.
 """
 
 import dataclasses
 import math
-from typing import Any, Mapping, Type, TypeVar
+import numbers
+from typing import Any, Mapping, Optional, Tuple, Type, TypeVar
 
 T = TypeVar('T')
 
@@ -54,6 +62,85 @@ def require_range(obj: Any, field: str, value: float, low: float, high: float,
     if too_low or too_high:
         fail(obj, field, value, 'in {}{}, {}{}'.format(
             '(' if low_open else '[', low, high, ')' if high_open else ']'))
+
+
+#: Key of a dataclass field's metadata holding its closed range (low, high).
+RANGE = 'range'
+
+
+def bounded(default: Any, low: Any, high: Any) -> Any:
+    """
+    Return a dataclass field with ``default`` whose allowed values are the closed [low, high].
+
+    The range is closed because ROS parameter ranges are (``FloatingPointRange`` and
+    ``IntegerRange`` include both ends).  An int default makes an integer field (ints only,
+    int bounds); a float default a real field (bounds stored as floats; ints such as 1 from a
+    YAML file are accepted as values).  ``high`` may be ``math.inf`` for a field whose "no
+    bound" value is ``.inf``; rclpy accepts inf at an infinite end (``math.isclose(inf, inf)``).
+
+    :param default: the field's default, inside [low, high].
+    :param low: smallest allowed value.
+    :param high: largest allowed value, >= low.
+    :raises TypeError: if the declaration itself is inconsistent (a programming error).
+    """
+    integral = isinstance(default, int) and not isinstance(default, bool)
+    if integral:
+        if not all(isinstance(b, int) and not isinstance(b, bool) for b in (low, high)):
+            raise TypeError('bounded({!r}, {!r}, {!r}): an integer field needs integer '
+                            'bounds'.format(default, low, high))
+    elif isinstance(default, float):
+        low, high = float(low), float(high)
+        if math.isnan(low) or math.isnan(high):
+            raise TypeError('bounded({!r}): NaN bound'.format(default))
+    else:
+        raise TypeError('bounded({!r}): the default must be an int or a float'.format(default))
+    if not low <= default <= high:
+        raise TypeError('bounded({!r}, {!r}, {!r}): the default is outside the range'.format(
+            default, low, high))
+    return dataclasses.field(default=default, metadata={RANGE: (low, high)})
+
+
+def field_range(cls: Any, name: str) -> Optional[Tuple[Any, Any]]:
+    """
+    Return the closed range (low, high) declared with :func:`bounded`, or None.
+
+    :param cls: a settings dataclass (or an instance of one).
+    :param name: field name.
+    :raises KeyError: if cls has no field of that name.
+    """
+    for f in dataclasses.fields(cls):
+        if f.name == name:
+            return f.metadata.get(RANGE)
+    raise KeyError('{} has no field {!r}'.format(getattr(cls, '__name__', cls), name))
+
+
+def require_ranges(obj: Any) -> None:
+    """
+    Fail unless every field declared with :func:`bounded` has a value in its closed range.
+
+    Integer fields take integers only (not bools, not 2.0); real fields take ints and floats
+    (not bools, not NaN).  The ends are exact: rclpy accepts a double within a relative 1e-6
+    of an end (``Node.PARAM_REL_TOL``), and the nodes validate every change by building the
+    settings, so such a value is rejected here and a node accepts exactly [low, high].
+
+    :param obj: a settings dataclass instance.
+    """
+    for f in dataclasses.fields(obj):
+        span = f.metadata.get(RANGE)
+        if span is None:
+            continue
+        low, high = span
+        value = getattr(obj, f.name)
+        if isinstance(low, int):
+            ok = (not isinstance(value, bool) and isinstance(value, numbers.Integral)
+                  and low <= value <= high)
+            kind = 'an integer'
+        else:
+            ok = (not isinstance(value, bool) and isinstance(value, numbers.Real)
+                  and low <= value <= high)       # False for NaN
+            kind = 'a number'
+        if not ok:
+            fail(obj, f.name, value, '{} in [{}, {}]'.format(kind, low, high))
 
 
 def require_choice(obj: Any, field: str, value: Any, choices) -> None:
