@@ -329,6 +329,8 @@ def test_parameter_table_is_rendered_from_the_descriptors(demo, client):
      'a range needs a number'),
     ({'name': 'x', 'default': 1, 'description': 'd', 'range': (0.0, 2.0)}, 'int bounds'),
     ({'name': 'x', 'default': 1.0, 'description': 'd', 'range': (2.0, 0.0)}, 'low < high'),
+    ({'name': 'x', 'default': 1.0, 'description': 'd', 'range': (0.0, math.nan)},
+     'number (not NaN) bounds'),
     ({'name': 'x', 'default': 1.0, 'description': 'd', 'choices': ('a',)}, 'choices'),
     ({'name': 'x', 'default': 9.0, 'description': 'd', 'range': (0.0, 5.0)},
      'the default is invalid: x = 9.0 is invalid: must be in [0.0, 5.0]'),
@@ -339,6 +341,25 @@ def test_malformed_spec_is_refused(kwargs, message):
     with pytest.raises(ParameterError) as caught:
         ParamSpec(**kwargs)
     assert message in str(caught.value)
+
+
+def test_an_infinite_range_end_is_an_allowed_value(ros_context, executor, probe):  # noqa: F811
+    """A range end of .inf ("no bound", e.g. robot_mpc.gradient_clip) is a value rclpy takes."""
+    spec = ParamSpec('clip', 0.1, 'gradient bound', range=(0.0, math.inf))
+    assert spec.check(math.inf) is None
+    assert spec.check(-0.1) == 'clip = -0.1 is invalid: must be in [0.0, inf]'
+    assert spec.check(math.nan) == 'clip = nan is invalid: must not be NaN'
+    with spinning(executor, Node('inf_demo', context=ros_context)) as node:
+        store = declare_parameters(node, [spec])
+        client = ParamClient(probe, executor, '/inf_demo')
+        described = client.describe(['clip'])['clip']
+        assert [(r.from_value, r.to_value, r.step) for r in described.floating_point_range] \
+            == [(0.0, math.inf, 0.0)]
+        assert client.set_one('clip', math.inf).successful       # math.isclose(inf, inf)
+        assert client.get(['clip']) == {'clip': math.inf}
+        rejected = client.set_one('clip', -0.1)
+        assert not rejected.successful and 'out of range' in rejected.reason
+        assert store.apply_pending() == {'clip'} and store['clip'] == math.inf
 
 
 def test_unbounded_floats_may_be_infinite_but_never_nan():

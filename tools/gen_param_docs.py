@@ -25,21 +25,38 @@ NODES = [
 ]
 
 
+def unranged(specs) -> list:
+    """Return the names of integer and double parameters declared without a range."""
+    return [spec.name for spec in specs
+            if spec.type_name in ('integer', 'double') and spec.range is None]
+
+
 def render() -> str:
-    """Return the Markdown text of docs/parameters.md."""
+    """
+    Return the Markdown text of docs/parameters.md.
+
+    :raises ValueError: if an integer or double parameter has no range (the header below
+        says that every one has).
+    """
     from t3mpc_ros.nodes.params import parameter_table_markdown
     parts = ['# Node parameters', '',
              "Generated from the nodes' parameter descriptors by `tools/gen_param_docs.py`; "
              'a test fails when this file and the descriptors disagree. Every parameter is '
-             'declared with this description, its range or allowed values, and read-only '
-             'when structural (set at start-up only). Set them in a params YAML keyed '
-             '`<node name>: ros__parameters:` (or `/**/<node name>:`), write floats as '
-             '`1.0`, not `1`.', '']
+             'declared with this description, and read-only when structural (set at '
+             'start-up only). Every integer and double parameter has its closed range '
+             '(`IntegerRange` / `FloatingPointRange` with step 0, i.e. continuous; both ends '
+             'allowed); what an array or a string may hold is given by its choices, element '
+             'range or constraint in the allowed column, or in its description. Set them in '
+             'a params YAML keyed `<node name>: ros__parameters:` (or `/**/<node name>:`), '
+             'write floats as `1.0`, not `1`.', '']
     for name, module in NODES:
         try:
             specs = importlib.import_module(module).SPECS
         except ModuleNotFoundError:
             continue
+        missing = unranged(specs)
+        if missing:
+            raise ValueError('node {}: no range for {}'.format(name, ', '.join(missing)))
         parts += ['## `{}`'.format(name), '', parameter_table_markdown(specs), '']
     return '\n'.join(parts)
 

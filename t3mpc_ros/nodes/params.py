@@ -134,7 +134,8 @@ class ParamSpec:
         infinite (e.g. "no bound") unless a range is given; NaN is never accepted.
     :param description: what the parameter means (the descriptor's description).
     :param range: inclusive (low, high) for an int, a float, or every element of a number
-        list.  Int parameters need int bounds; float bounds are converted to float.
+        list.  Int parameters need int bounds; float bounds are converted to float and may
+        be infinite (then that end, e.g. ``.inf`` for "no bound", is an allowed value).
     :param choices: the allowed values of a string (or of every element of a string list).
     :param read_only: structural parameter (horizon length, serial port): set at start-up
         only; rclpy rejects later changes.
@@ -195,12 +196,14 @@ class ParamSpec:
         integral = kind in (_INT, _INT_ARRAY)
         if integral and numbers and all(isinstance(b, int) for b in bounds):
             low, high = bounds
-        elif not integral and numbers and all(math.isfinite(b) for b in bounds):
+        elif not integral and numbers and not any(math.isnan(b) for b in bounds):
+            # An infinite end is allowed where .inf is itself a meaningful value ("no
+            # bound"): rclpy accepts inf there, since math.isclose(inf, inf) is True.
             low, high = float(bounds[0]), float(bounds[1])
         else:
-            raise ParameterError('ParamSpec {!r}: range {!r} must be (low, high) with finite '
+            raise ParameterError('ParamSpec {!r}: range {!r} must be (low, high) with '
                                  '{} bounds'.format(self.name, self.range,
-                                                    'int' if integral else 'number'))
+                                                    'int' if integral else 'number (not NaN)'))
         if not low < high:
             raise ParameterError('ParamSpec {!r}: range {!r} needs low < high'.format(
                 self.name, self.range))

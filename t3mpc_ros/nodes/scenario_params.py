@@ -30,7 +30,7 @@ from t3mpc_ros.core.plants import DisturbanceSettings, PlantSettings, Term
 from t3mpc_ros.core.plants import UnknownDynamicsSettings
 from t3mpc_ros.core.references import ReferenceSettings
 from t3mpc_ros.core.scenario import horizon, Scenario, target_model
-from t3mpc_ros.core.settings import from_mapping, SettingsError
+from t3mpc_ros.core.settings import field_range, from_mapping, SettingsError
 
 
 def _plain(value: Any) -> Any:
@@ -207,8 +207,12 @@ def settings_specs(cls, prefix: str = '', skip=(), read_only=(), defaults=None):
 
     Defaults are the dataclass defaults (tuples become lists; an empty tuple needs an entry
     in ``defaults`` because a ROS parameter cannot be an empty array), descriptions come from
-    :func:`field_docs`.  Values are validated by building the dataclass in the node's
-    cross-check, so the core's own validation gives the rejection reason.
+    :func:`field_docs`, and each scalar field's closed range (declared next to the field
+    with :func:`t3mpc_ros.core.settings.bounded`) becomes the descriptor's
+    ``FloatingPointRange`` / ``IntegerRange``: the core's declaration is the one source, so
+    the advertised range and the accepted one cannot differ.  Values are validated by
+    building the dataclass in the node's cross-check, so the core's own validation gives the
+    rejection reason (and decides at a range end, where rclpy allows a relative 1e-6).
     """
     from t3mpc_ros.nodes.params import ParamSpec
     docs = field_docs(cls)
@@ -225,5 +229,5 @@ def settings_specs(cls, prefix: str = '', skip=(), read_only=(), defaults=None):
                 cls.__name__, f.name))
         name = prefix + '.' + f.name if prefix else f.name
         specs.append(ParamSpec(name, default, docs.get(f.name, f.name),
-                               read_only=f.name in read_only))
+                               range=field_range(cls, f.name), read_only=f.name in read_only))
     return specs
