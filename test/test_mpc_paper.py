@@ -75,6 +75,26 @@ def _quadprog_solve(mpc, x, v_prev, w):
     return quadprog.solve_qp(mpc.H, -g, C.T, b)[0]
 
 
+def _plan_violation(s, x, v_prev, plan, d=0.0):
+    """
+    Return the largest bound excess of a whole plan dV, checked independently of the class.
+
+    The moves, the inputs they add up to and the outputs they predict (simulated with the
+    discrete model, as the first test does) against du, u and y bounds.
+    """
+    Ad, Bd, Dd = discrete_model(s)
+    moves = plan.reshape(s.nu, 3)
+    excess, xs, v = [], np.asarray(x, float), np.asarray(v_prev, float)
+    for i in range(s.ny):
+        if i < s.nu:
+            excess += [moves[i] - s.du_max, s.du_min - moves[i]]
+            v = v + moves[i]
+            excess += [v - s.u_max, s.u_min - v]
+        xs = Ad @ xs + Bd @ v + Dd * d
+        excess += [xs - s.y_max, s.y_min - xs]
+    return float(np.max(np.concatenate(excess)))
+
+
 @pytest.mark.parametrize('seed', range(6))
 def test_constrained_solution_matches_exact_solver(seed):
     rng = np.random.default_rng(100 + seed)
@@ -91,7 +111,16 @@ def test_constrained_solution_matches_exact_solver(seed):
     exact = _quadprog_solve(mpc, x, v_prev, w)
     result = mpc.solve(x, w)
     assert result.status == 'solved'
-    np.testing.assert_allclose(result.v, np.clip(v_prev + exact[:3], -2, 2), atol=1e-5)
+    # The whole plan, as OSQP returned it (before any projection), is the exact optimum,
+    # and it respects every du, u and y bound over the horizon.
+    np.testing.assert_allclose(result.plan, exact, atol=1e-5)
+    assert _plan_violation(s, x, v_prev, result.plan) <= 1e-6
+    # ... and some bound is active at the optimum (largest excess ~ 0, not negative), or
+    # this would not test the constraints.
+    assert -1e-6 < _plan_violation(s, x, v_prev, exact) <= 1e-9
+    # What is applied is the plan's first move, moved by at most the solver tolerance.
+    np.testing.assert_allclose(result.v, v_prev + result.plan[:3], atol=1e-6)
+    assert result.clip <= 1e-6
 
 
 def test_closed_loop_respects_every_bound():
@@ -101,7 +130,7 @@ def test_closed_loop_respects_every_bound():
     x = np.array([2.0, -1.0, 1.5])
     Ad, Bd, _ = discrete_model(s)
     v_prev = np.zeros(3)
-    n_active = 0
+    n_active, max_clip = 0, 0.0
     for k in range(500):
         w = 3.0 * np.sign(np.sin(0.01 * (k + 1 + np.arange(s.ny))))[:, None] * np.ones(3)
         result = mpc.solve(x, w)
@@ -109,10 +138,16 @@ def test_closed_loop_respects_every_bound():
         assert np.all(result.v <= 2.0 + 1e-12) and np.all(result.v >= -2.0 - 1e-12)
         dv = result.v - v_prev
         assert np.all(np.abs(dv) <= 0.2 + 1e-12)
+        # The QP's own solution already respects the bounds (to OSQP's tolerance): the
+        # projection that guarantees the applied bounds only removes round-off.
+        assert _plan_violation(s, x, v_prev, result.plan) <= 10 * s.eps_abs
+        assert result.clip <= 10 * s.eps_abs
+        max_clip = max(max_clip, result.clip)
         n_active += result.active
         v_prev = result.v
         x = Ad @ x + Bd @ result.v
     assert n_active > 50      # the test exercises active constraints
+    assert mpc.counters.max_clip == max_clip
 
 
 def test_solver_failure_gives_counted_bounded_fallback():

@@ -258,6 +258,20 @@ def test_every_returned_command_is_feasible_from_random_situations():
         np.testing.assert_allclose(res.u, command_to_chained(x[1], res.cmd))
 
 
+def test_a_command_on_the_wheel_limit_again_is_kept_not_a_division_by_zero():
+    # Found by simulate with wheel limits (test_simulate): the previous command sat on the
+    # wheel diamond up to round-off and the candidate was the same point, so the back-off
+    # along the segment divided 0 by 0 and the step raised ZeroDivisionError.
+    s = RobotMPCSettings(track_width=0.4, wheel_speed_max=0.45)
+    mpc = RobotMPC(s)
+    w = 0.5
+    v = 0.45 - 0.2 * w + 1e-12            # on the limit, 1e-12 over (inside round-off)
+    mpc.reset((v, w))
+    v1, w1, clip = mpc._limit(v, w, 0.0)
+    assert (v1, w1) == (v, w) and clip == 0.0
+    assert abs(v1) + 0.2 * abs(w1) <= 0.45 + 1e-9
+
+
 # ---------------------------------------------------------------------------- estimator
 def test_t3fls_estimate_improves_x3_tracking_under_the_perturbation():
     # Scenario: ChainedPlant with F = 0.3 sin(x1), d = 0.2 + 0.1 sin(0.5 t), a feasible snake

@@ -53,6 +53,10 @@ def test_constrained_run_respects_input_bounds():
     v = np.asarray(trace.v)
     assert np.max(np.abs(v)) <= 2.0 + 1e-9
     assert np.max(np.abs(v)) > 1.9          # the constraint is active somewhere
+    # Before the projection that guarantees the applied bounds: the QP's own first move was
+    # within them to the solver tolerance (eps_abs), not merely clipped into them.
+    assert 0.0 <= result['max_qp_clip'] <= 10 * scenario.mpc.eps_abs
+    assert result['max_output_violation'] == 0.0      # no output bounds in this scenario
 
 
 def test_run_is_deterministic():
@@ -127,9 +131,26 @@ def test_robot_mode_tracks_feasible_reference_within_bounds():
     assert max(result['rmse_after_settle']) <= 0.03
     assert result['max_bound_violation'] <= 1e-9
     assert result['theta_violation_deg'] == 0.0
+    assert result['max_qp_clip'] <= 10 * scenario.robot_mpc.eps_abs   # the QP's own excess
     v = np.asarray(trace.u)
     assert np.max(np.abs(v[:, 0])) <= scenario.robot_mpc.v_max + 1e-12
     assert np.max(np.abs(v[:, 1])) <= scenario.robot_mpc.omega_max + 1e-12
+
+
+def test_wheel_speed_limits_are_reported_and_respected():
+    data = simulate.load_scenario_mapping('robot_feasible')
+    data['duration'] = 6.0
+    data['robot_mpc'] = dict(data.get('robot_mpc') or {}, track_width=0.4,
+                             wheel_speed_max=0.45)
+    scenario, trace = _run(scenario_from_mapping(data, 'wheels'))
+    result = metrics(scenario, trace)
+    vw = np.asarray(trace.u)
+    wheels = np.abs(vw[:, 0:1]) + 0.2 * np.abs(vw[:, 1:2])
+    assert np.max(wheels) > 0.44                    # the wheel bound is active
+    assert result['max_wheel_violation'] <= 1e-9
+    assert result['max_wheel_violation'] == pytest.approx(
+        max(0.0, float(np.max(wheels)) - 0.45), abs=1e-12)
+    assert result['max_bound_violation'] >= result['max_wheel_violation']
 
 
 def test_robot_mode_estimator_improves_x3_under_drift():

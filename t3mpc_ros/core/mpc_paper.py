@@ -147,6 +147,9 @@ class MPCStep:
     ``v`` is the decision vector (u1, u2, V) after the step (what the bounds apply to);
     ``command`` is what goes to the plant: (u1, u2, u3) for the three-input plant
     (:meth:`PaperMPC.step`) or (u1, u2) from :meth:`PaperMPC.two_input_command`.
+    ``plan`` is the QP's whole solution dV as the solver returned it (None when it was not
+    used); ``v`` is its first move projected onto the du and u boxes, and ``clip`` says how
+    far that projection moved it (max abs change; solver round-off for a solved QP).
     """
 
     v: np.ndarray
@@ -157,6 +160,8 @@ class MPCStep:
     solve_time: float      #: wall time of the QP solve [s]
     active: bool = False   #: some bound active (within 1e-6) at the first move
     singular: bool = False  #: (22) near its x2 = 0 singularity (two-input command only)
+    plan: Optional[np.ndarray] = None  #: QP solution dV, shape (nu * 3,), before projection
+    clip: float = 0.0      #: max |v - (v_prev + first move)| made by the projection
 
 
 @dataclass
@@ -167,6 +172,7 @@ class MPCCounters:
     fallbacks: int = 0
     rejected: int = 0
     singular: int = 0
+    max_clip: float = 0.0  #: largest MPCStep.clip so far
     last_status: str = ''
     statuses: dict = field(default_factory=dict)
 
@@ -341,22 +347,27 @@ class PaperMPC:
         result = self._solver.solve(raise_error=False)
         elapsed = time.perf_counter() - start
         status = str(result.info.status)
-        dv = None
+        plan = None
         if status == 'solved' and result.x is not None and np.isfinite(result.x).all():
-            dv = result.x[:self.p]
-        fallback = dv is None
+            plan = np.array(result.x, float)
+        fallback = plan is None
         if fallback:
             self.counters.fallbacks += 1
             dv = (-self._H_inv @ g)[:self.p]
             status = 'fallback_' + status.replace(' ', '_')
+        else:
+            dv = plan[:self.p]
         v = self._project(self.v_prev, dv)
+        clip = float(np.max(np.abs(v - (self.v_prev + dv))))
+        self.counters.max_clip = max(self.counters.max_clip, clip)
         active = bool(np.any(np.abs(v - np.asarray(s.u_min)) < 1e-6)
                       or np.any(np.abs(v - np.asarray(s.u_max)) < 1e-6)
                       or np.any(np.abs(v - self.v_prev - np.asarray(s.du_min)) < 1e-6)
                       or np.any(np.abs(v - self.v_prev - np.asarray(s.du_max)) < 1e-6))
         self.v_prev = v
         self._count(status)
-        return MPCStep(v, v.copy(), status, fallback, int(result.info.iter), elapsed, active)
+        return MPCStep(v, v.copy(), status, fallback, int(result.info.iter), elapsed, active,
+                       plan=plan, clip=clip)
 
     def step(self, x, w, fhat: float, d_hat: float = 0.0) -> MPCStep:
         """
@@ -377,7 +388,8 @@ class PaperMPC:
         u1, u2, V = result.v
         u3 = V + self.settings.alpha * float(x[0]) - fhat
         return MPCStep(result.v, np.array([u1, u2, u3]), result.status, result.fallback,
-                       result.iterations, result.solve_time, result.active)
+                       result.iterations, result.solve_time, result.active,
+                       plan=result.plan, clip=result.clip)
 
     def two_input_command(self, x, w, fhat: float, d_hat: float = 0.0) -> MPCStep:
         """
@@ -402,7 +414,8 @@ class PaperMPC:
         if singular:
             self.counters.singular += 1
         return MPCStep(result.v, np.array([u1, result.v[1]]), result.status, result.fallback,
-                       result.iterations, result.solve_time, result.active, singular)
+                       result.iterations, result.solve_time, result.active, singular,
+                       plan=result.plan, clip=result.clip)
 
     def _count(self, status):
         self.counters.last_status = status

@@ -833,7 +833,9 @@ class RobotMPC:
                 ga = sv * va + sw * wa
                 gc = sv * v1 + sw * w1
                 if gc > wmax:
-                    t = min(t, max(0.0, wmax - ga) / (gc - ga))
+                    # The anchor is inside to within tol, so gc > ga unless both sit on the
+                    # limit up to round-off (gc == ga then): go back to the anchor.
+                    t = min(t, max(0.0, wmax - ga) / (gc - ga)) if gc > ga else 0.0
             if t < 1.0:
                 t = max(0.0, t * (1.0 - 1e-12))
                 v1, w1 = va + t * (v1 - va), wa + t * (w1 - wa)

@@ -150,6 +150,9 @@ class Trace:
     compute: List[float] = field(default_factory=list)        # controller + estimator [s]
     status: List[str] = field(default_factory=list)
     pose: List[np.ndarray] = field(default_factory=list)      # unicycle pose, if any
+    # How far the bounds moved the QP's first move (paper: the box projection; robot: the
+    # limits on (v, omega)); only a ClosedLoop records it (a bag does not carry it).
+    clip: List[float] = field(default_factory=list)
 
     def arrays(self) -> Dict[str, np.ndarray]:
         """Return the trace as numpy arrays."""
@@ -217,7 +220,7 @@ class ClosedLoop:
 
     def command(self, k: int, z: np.ndarray, fhat: float, grad: np.ndarray):
         """
-        Return (command for the plant, decision vector, status) for sample k.
+        Return (command for the plant, decision vector, status, clip) for sample k.
 
         :param z: chained state at k.
         :param fhat: estimate of F + d at z.
@@ -229,12 +232,14 @@ class ClosedLoop:
                 result = self.controller.step(z, preview, fhat)
             else:
                 result = self.controller.two_input_command(z, preview, fhat)
-            return result.command, result.v, result.status
+            return result.command, result.v, result.status, result.clip
         u_ref = self.reference.input_preview(k, self.n)
         result = self.controller.step(z, preview, u_ref, (fhat, grad))
         if self.scenario.plant.model == 'unicycle':
-            return np.asarray(result.cmd, float), np.asarray(result.u, float), result.status
-        return np.asarray(result.u, float), np.asarray(result.u, float), result.status
+            return (np.asarray(result.cmd, float), np.asarray(result.u, float), result.status,
+                    result.clip_amount)
+        return (np.asarray(result.u, float), np.asarray(result.u, float), result.status,
+                result.clip_amount)
 
     def step(self) -> bool:
         """Advance one sample; return False when the plant refused to go on."""
@@ -243,7 +248,7 @@ class ClosedLoop:
         truth = self.plant.truth()
         start = time.perf_counter()
         fhat, grad = self.estimate(z)
-        u, v, status = self.command(k, z, fhat, grad)
+        u, v, status, clip = self.command(k, z, fhat, grad)
         compute = time.perf_counter() - start
         tr = self.trace
         tr.t.append(k * self.scenario.plant.T)
@@ -254,6 +259,7 @@ class ClosedLoop:
         tr.fhat.append(fhat)
         tr.truth.append(truth)
         tr.status.append(status)
+        tr.clip.append(float(clip))
         if self.scenario.plant.model == 'unicycle':
             tr.pose.append(self.plant.state)
             # As the controller node does, so that a lockstep ROS run is bit-exact.
@@ -351,8 +357,12 @@ def metrics(scenario: Scenario, trace: Trace) -> Dict[str, Any]:
 
     RMSE of z - r per chained state over the whole run and for t >= settle_time; max |u| per
     command channel; the largest bound violation of the constrained quantities (the MPC
-    decision vector and its increments in paper mode; v, omega and their rates in robot mode);
-    QP fallbacks; estimator RMSE (fhat - (F + d)); compute time per step (median and p99).
+    decision vector and its increments in paper mode; v, omega, their rates and the wheel
+    speeds in robot mode) in what was applied, and, before that, how far the bounds had to
+    move the QP's own first move (``max_qp_clip``, about the solver tolerance when the QP
+    solution is feasible); in paper mode also how far the plant left the output bounds
+    (``max_output_violation``); QP fallbacks; estimator RMSE (fhat - (F + d)); compute time
+    per step (median and p99).
     """
     a = trace.arrays()
     T = scenario.plant.T
@@ -388,8 +398,12 @@ def metrics(scenario: Scenario, trace: Trace) -> Dict[str, Any]:
         dv = np.diff(np.vstack([np.zeros((1, 3)), v]), axis=0)
         out['max_bound_violation'] = max(_violation(v, m.u_min, m.u_max),
                                          _violation(dv, m.du_min, m.du_max))
+        # The y bounds hold for the QP's prediction; the true plant (unknown F + d, an
+        # imperfect estimate) may still leave them, and this is by how much.
+        out['max_output_violation'] = _violation(a['z'], m.y_min, m.y_max)
     elif n:
         out.update(robot_violations(scenario, trace))
+    out['max_qp_clip'] = float(max(trace.clip)) if trace.clip and n else None
     return out
 
 
@@ -407,6 +421,11 @@ def robot_violations(scenario: Scenario, trace: Trace) -> Dict[str, float]:
         vw = np.stack([a['u'][:, 0] / c, a['u'][:, 1] * c * c], axis=1)
     rates = np.diff(np.vstack([np.zeros((1, 2)), vw]), axis=0) / T
     theta_max = math.radians(s.theta_max_deg)
+    wheel = 0.0
+    if s.track_width > 0.0:          # differential drive: wheel speeds v -+ omega b / 2
+        half = 0.5 * s.track_width * vw[:, 1:]
+        wheels = np.hstack([vw[:, :1] - half, vw[:, :1] + half])
+        wheel = _violation(wheels, [-s.wheel_speed_max] * 2, [s.wheel_speed_max] * 2)
     return {
         'max_speed_violation': _violation(vw[:, :1], [-s.v_max], [s.v_max]),
         'max_omega_violation': _violation(vw[:, 1:], [-s.omega_max], [s.omega_max]),
@@ -414,11 +433,12 @@ def robot_violations(scenario: Scenario, trace: Trace) -> Dict[str, float]:
         'max_alpha_violation': _violation(rates[:, 1:], [-s.alpha_max], [s.alpha_max]),
         'max_abs_theta_deg': float(np.degrees(np.max(np.abs(theta)))),
         'theta_violation_deg': float(max(0.0, np.degrees(np.max(np.abs(theta)) - theta_max))),
+        'max_wheel_violation': wheel,
         'max_bound_violation': max(
             _violation(vw[:, :1], [-s.v_max], [s.v_max]),
             _violation(vw[:, 1:], [-s.omega_max], [s.omega_max]),
             _violation(rates[:, :1], [-s.a_max], [s.a_max]),
-            _violation(rates[:, 1:], [-s.alpha_max], [s.alpha_max])),
+            _violation(rates[:, 1:], [-s.alpha_max], [s.alpha_max]), wheel),
     }
 
 
