@@ -23,4 +23,7 @@
     mpc.x2_min: 0.05
     mpc.y_max: [.inf, .inf, .inf]
     mpc.y_min: [-.inf, -.inf, -.inf]
+    mpc.y_slack_l1: 1000.0
+    mpc.y_slack_l2: 1000.0
+    mpc.y_soft: true
     plant_model: paper

@@ -64,15 +64,14 @@ def test_unconstrained_qp_equals_equation_43():
 
 
 def _quadprog_solve(mpc, x, v_prev, w):
-    """Solve the same QP exactly with quadprog (dense active set): min 1/2 z'Hz + g'z."""
-    g = mpc.linear_term(x, v_prev, w)
-    free = mpc.Phi @ np.concatenate([x, v_prev])
-    lower, upper = mpc._bounds(v_prev, free)
+    """Solve the step's QP exactly with quadprog (dense active set); return dV and slacks."""
+    P, g, A, lower, upper = mpc.qp(x, v_prev, w)
     finite_hi, finite_lo = upper < 1e29, lower > -1e29
     # quadprog: min 1/2 z'Gz - a'z s.t. C'z >= b.
-    C = np.vstack([-mpc.A_c[finite_hi], mpc.A_c[finite_lo]])
+    C = np.vstack([-A[finite_hi], A[finite_lo]])
     b = np.concatenate([-upper[finite_hi], lower[finite_lo]])
-    return quadprog.solve_qp(mpc.H, -g, C.T, b)[0]
+    z = quadprog.solve_qp(P, -g, C.T, b)[0]
+    return z[:mpc.n_dv], z[mpc.n_dv:]
 
 
 def _plan_violation(s, x, v_prev, plan, d=0.0):
@@ -95,22 +94,26 @@ def _plan_violation(s, x, v_prev, plan, d=0.0):
     return float(np.max(np.concatenate(excess)))
 
 
+@pytest.mark.parametrize('y_soft', [True, False])
 @pytest.mark.parametrize('seed', range(6))
-def test_constrained_solution_matches_exact_solver(seed):
+def test_constrained_solution_matches_exact_solver(seed, y_soft):
     rng = np.random.default_rng(100 + seed)
     s = PaperMPCSettings(ny=8, nu=4, u_min=(-2.0, -2.0, -2.0), u_max=(2.0, 2.0, 2.0),
                          du_min=(-0.5, -0.5, -0.5), du_max=(0.5, 0.5, 0.5),
                          y_min=(-3.0, -3.0, -3.0), y_max=(3.0, 3.0, 3.0),
-                         r2_weights=(0.01, 0.01, 0.01),
+                         r2_weights=(0.01, 0.01, 0.01), y_soft=y_soft,
                          eps_abs=1e-9, eps_rel=1e-9, polish=True, max_iter=20000)
     mpc = PaperMPC(s)
     x = rng.uniform(-1.5, 1.5, size=3)
     v_prev = rng.uniform(-1.5, 1.5, size=3)
     w = rng.uniform(-4.0, 4.0, size=(s.ny, 3))   # far references: constraints active
     mpc.reset(v_prev)
-    exact = _quadprog_solve(mpc, x, v_prev, w)
+    exact, slack = _quadprog_solve(mpc, x, v_prev, w)
     result = mpc.solve(x, w)
     assert result.status == 'solved'
+    # Feasible instances: the soft bounds' exact penalty gives the hard solution, s = 0.
+    assert slack.size == (3 if y_soft else 0) and np.all(np.abs(slack) <= 1e-7)
+    assert result.slack <= 1e-6
     # The whole plan, as OSQP returned it (before any projection), is the exact optimum,
     # and it respects every du, u and y bound over the horizon.
     np.testing.assert_allclose(result.plan, exact, atol=1e-5)

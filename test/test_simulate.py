@@ -59,6 +59,36 @@ def test_constrained_run_respects_input_bounds():
     assert result['max_output_violation'] == 0.0      # no output bounds in this scenario
 
 
+def _pulse_with_tight_output_bound(y_soft):
+    # The pulse (amplitude 1) with |x3| <= 0.5, starting inside: the unknown F + d and the
+    # estimate still learning push the plant past the bound where |V| <= 2 cannot bring the
+    # next prediction back, so hard output bounds (as printed) make the QP infeasible.
+    data = simulate.load_scenario_mapping('constrained_pulse')
+    data['duration'] = 6.0
+    data['mpc'] = dict(data.get('mpc') or {}, y_min=[-10.0, -10.0, -0.5],
+                       y_max=[10.0, 10.0, 0.5], y_soft=y_soft)
+    data['plant'] = dict(data['plant'], x0=[0.0, 0.0, 0.0])
+    loop = ClosedLoop(scenario_from_mapping(data, 'bounded_outputs'))
+    trace = loop.run()
+    return metrics(loop.scenario, trace), np.asarray(trace.z), loop.controller.counters
+
+
+def test_soft_output_bounds_stay_feasible_where_hard_ones_fail():
+    # Measured (300 steps): hard 186 primal-infeasible steps (their fallback ignores y) and
+    # max |x3| 1.02; soft (default) no fallback and max |x3| 0.53.  The README quotes these.
+    hard, z_hard, _ = _pulse_with_tight_output_bound(False)
+    soft, z_soft, counters = _pulse_with_tight_output_bound(True)
+    print('hard: {}, max |x3| {:.3f}; soft: {}, {} softened, max |x3| {:.3f}'.format(
+        hard['statuses'], np.abs(z_hard[:, 2]).max(), soft['statuses'], counters.softened,
+        np.abs(z_soft[:, 2]).max()))
+    assert hard['statuses'].get('fallback_primal_infeasible', 0) > 100
+    assert soft['fallbacks'] == 0 and counters.softened > 0
+    for result, z in ((hard, z_hard), (soft, z_soft)):
+        assert result['max_output_violation'] == pytest.approx(
+            max(0.0, np.abs(z[:, 2]).max() - 0.5), abs=1e-12)
+    assert soft['max_output_violation'] < 0.1 < 0.4 < hard['max_output_violation']
+
+
 def test_run_is_deterministic():
     a = metrics(*_run(_load('chaotic', duration=4.0)))
     b = metrics(*_run(_load('chaotic', duration=4.0)))

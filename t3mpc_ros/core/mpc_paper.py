@@ -43,6 +43,22 @@ l <= A_c dV <= u with A_c = [I; S; Gamma] (bounds on dv, on v and on y).  H and 
 change between steps, so OSQP is set up once and each step only updates q, l and u (and warm
 starts from the previous solution).  With R2 = 0 and no active constraint the minimizer is
 (43): dV = (Gamma^T Q Gamma + R)^-1 Gamma^T Q (W - Phi xi - Psi).
+
+Output bounds, soft by default.  Hard bounds on the predicted y, as printed (50)-(54), make
+the QP infeasible as soon as the plant is where the bounded inputs cannot bring the next
+prediction back inside: an unknown disturbance, an estimate still learning, or bounds
+tighter than the input limits allow.  Then no solution exists and only the fallback (which
+ignores y) is left; measured on the pulse scenario with |x3| <= 0.5 (test_simulate), 186 of
+300 steps were primal infeasible and |x3| reached 1.02.  With ``y_soft`` (default: no
+fallback, |x3| <= 0.53 in the same run) each output channel j gets
+a slack s_j >= 0 over the whole horizon, the rows become y - s <= y_max and y + s >= y_min,
+and the cost adds y_slack_l1 sum(s) + y_slack_l2 s^T s.  The L1 term is an exact penalty:
+for y_slack_l1 above the bound rows' multipliers the soft QP returns the hard solution (and
+s = 0) whenever that exists (the default 1e3 did on every random instance of the tests, and
+larger weights slowed OSQP down: median step 2.5 ms at 1e5), so nothing changes while the
+bounds can be met; when they
+cannot, the QP stays feasible, keeps the u and du bounds, and violates y as little as the
+penalty allows.  ``y_soft: false`` keeps the printed hard form for comparison.
 """
 
 from dataclasses import dataclass, field
@@ -89,6 +105,8 @@ class PaperMPCSettings:
     :param du_max: upper bound on delta-v per sample: three numbers >= 0 or .inf.
     :param y_min: lower bound on predicted outputs: three numbers or -.inf, each < y_max.
     :param y_max: upper bound on predicted outputs: three numbers or .inf.
+    :param y_soft: output bounds as soft constraints with one slack per output (see the
+        module docstring); False gives the printed hard bounds (50)-(54).
     """
 
     # Scalar ranges (closed, as ROS parameter ranges are) are declared with bounded().
@@ -105,6 +123,9 @@ class PaperMPCSettings:
     du_max: tuple = (INF, INF, INF)
     y_min: tuple = (-INF, -INF, -INF)
     y_max: tuple = (INF, INF, INF)
+    y_soft: bool = True                            #: soft output bounds (False: hard, printed)
+    y_slack_l1: float = bounded(1.0e3, 0.0, 1.0e9)  #: L1 weight on the output slacks
+    y_slack_l2: float = bounded(1.0e3, 1.0e-6, 1.0e9)  #: L2 weight on the output slacks
     discretization: str = 'exact'                  #: 'exact' or 'paper' (B_d = B T as printed)
     eps_abs: float = bounded(1.0e-5, 1.0e-12, 0.1)  #: OSQP absolute tolerance
     eps_rel: float = bounded(1.0e-5, 1.0e-12, 0.1)  #: OSQP relative tolerance
@@ -162,6 +183,7 @@ class MPCStep:
     singular: bool = False  #: (22) near its x2 = 0 singularity (two-input command only)
     plan: Optional[np.ndarray] = None  #: QP solution dV, shape (nu * 3,), before projection
     clip: float = 0.0      #: max |v - (v_prev + first move)| made by the projection
+    slack: float = 0.0     #: largest output slack (soft y bounds): how far y may be exceeded
 
 
 @dataclass
@@ -173,6 +195,7 @@ class MPCCounters:
     rejected: int = 0
     singular: int = 0
     max_clip: float = 0.0  #: largest MPCStep.clip so far
+    softened: int = 0      #: steps whose plan exceeds the output bounds (slack > 1e-6)
     last_status: str = ''
     statuses: dict = field(default_factory=dict)
 
@@ -247,8 +270,23 @@ class PaperMPC:
         # Unconstrained gain (43) generalized with R2: dV = -H^-1 g.
         self._H_inv = np.linalg.inv(self.H)
         self._has_y = bool(np.isfinite(s.y_min).any() or np.isfinite(s.y_max).any())
-        blocks = [np.eye(nu * p), self.S] + ([self.Gamma] if self._has_y else [])
-        self.A_c = np.vstack(blocks)
+        self._soft = self._has_y and s.y_soft
+        self.n_slack = q if self._soft else 0
+        self.n_dv = nu * p
+        # The QP's variables z = [dV; s]: H_qp, g_qp and A_c are those of the problem OSQP
+        # solves (dV only, unless the output bounds are soft).
+        if self._soft:
+            E = np.tile(np.eye(q), (ny, 1))          # slack j relaxes output j at every row
+            Z = np.zeros((nu * p, q))
+            self.A_c = np.block([[np.eye(nu * p), Z], [self.S, Z], [self.Gamma, -E],
+                                 [self.Gamma, E], [np.zeros((q, nu * p)), np.eye(q)]])
+            self.H_qp = np.block([[self.H, Z], [Z.T, 2.0 * s.y_slack_l2 * np.eye(q)]])
+            self._g_slack = np.full(q, s.y_slack_l1)
+        else:
+            blocks = [np.eye(nu * p), self.S] + ([self.Gamma] if self._has_y else [])
+            self.A_c = np.vstack(blocks)
+            self.H_qp = self.H
+            self._g_slack = np.zeros(0)
         self._du_lo = np.tile(np.maximum(np.asarray(s.du_min, float), -_OSQP_INF), nu)
         self._du_hi = np.tile(np.minimum(np.asarray(s.du_max, float), _OSQP_INF), nu)
         self._u_lo = np.tile(np.maximum(np.asarray(s.u_min, float), -_OSQP_INF), nu)
@@ -258,8 +296,8 @@ class PaperMPC:
         self._solver = osqp.OSQP()
         l0, u0 = self._bounds(np.zeros(p), np.zeros(ny * q))
         self._solver.setup(
-            P=sparse.triu(sparse.csc_matrix(self.H), format='csc'),
-            q=np.zeros(nu * p), A=sparse.csc_matrix(self.A_c), l=l0, u=u0,
+            P=sparse.triu(sparse.csc_matrix(self.H_qp), format='csc'),
+            q=np.zeros(self.n_dv + self.n_slack), A=sparse.csc_matrix(self.A_c), l=l0, u=u0,
             eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter, polishing=s.polish,
             warm_starting=True, verbose=False)
         self.counters = MPCCounters()
@@ -274,7 +312,12 @@ class PaperMPC:
         cv = np.tile(v_prev, self.settings.nu)
         lower = [self._du_lo, self._u_lo - cv]
         upper = [self._du_hi, self._u_hi - cv]
-        if self._has_y:
+        if self._soft:
+            # y - s <= y_max and y + s >= y_min (one-sided rows), s >= 0.
+            big = np.full_like(free, _OSQP_INF)
+            lower += [-big, self._y_lo - free, np.zeros(self.n_slack)]
+            upper += [self._y_hi - free, big, np.full(self.n_slack, _OSQP_INF)]
+        elif self._has_y:
             lower.append(self._y_lo - free)
             upper.append(self._y_hi - free)
         return (np.maximum(np.concatenate(lower), -_OSQP_INF),
@@ -291,6 +334,18 @@ class PaperMPC:
         """
         free = self._free_response(x, v_prev, d_hat)
         return self._G_res @ (free - np.asarray(w, float).reshape(-1)) + self._G_prev @ v_prev
+
+    def qp(self, x, v_prev, w, d_hat=0.0):
+        """
+        Return the QP solved for this step: (P, q, A, l, u) of min 1/2 z'Pz + q'z, l <= Az <= u.
+
+        z = dV (shape (nu * 3,)), followed by the three output slacks when the output bounds
+        are soft.  Dense arrays, for checking against another solver.
+        """
+        free = self._free_response(np.asarray(x, float), np.asarray(v_prev, float), d_hat)
+        g = np.concatenate([self.linear_term(x, v_prev, w, d_hat), self._g_slack])
+        lower, upper = self._bounds(np.asarray(v_prev, float), free)
+        return self.H_qp, g, self.A_c, lower, upper
 
     def unconstrained(self, x, v_prev, w, d_hat=0.0) -> np.ndarray:
         """
@@ -310,7 +365,7 @@ class PaperMPC:
     def reset(self, v_prev: Optional[np.ndarray] = None) -> None:
         """Forget the previous input (default: zero) and the warm start."""
         self.v_prev = np.zeros(self.p) if v_prev is None else np.asarray(v_prev, float).copy()
-        self._solver.warm_start(x=np.zeros(self.settings.nu * self.p))
+        self._solver.warm_start(x=np.zeros(self.n_dv + self.n_slack))
 
     def solve(self, x, w, d_hat: float = 0.0) -> MPCStep:
         """
@@ -342,14 +397,18 @@ class PaperMPC:
         free = self._free_response(x, self.v_prev, d_hat)
         g = self._G_res @ (free - w.reshape(-1)) + self._G_prev @ self.v_prev
         lower, upper = self._bounds(self.v_prev, free)
-        self._solver.update(q=g, l=lower, u=upper)
+        self._solver.update(q=np.concatenate([g, self._g_slack]), l=lower, u=upper)
         start = time.perf_counter()
         result = self._solver.solve(raise_error=False)
         elapsed = time.perf_counter() - start
         status = str(result.info.status)
-        plan = None
+        plan, slack = None, 0.0
         if status == 'solved' and result.x is not None and np.isfinite(result.x).all():
-            plan = np.array(result.x, float)
+            plan = np.array(result.x[:self.n_dv], float)
+            if self.n_slack:
+                slack = float(max(0.0, np.max(result.x[self.n_dv:])))
+                if slack > 1e-6:
+                    self.counters.softened += 1
         fallback = plan is None
         if fallback:
             self.counters.fallbacks += 1
@@ -367,7 +426,7 @@ class PaperMPC:
         self.v_prev = v
         self._count(status)
         return MPCStep(v, v.copy(), status, fallback, int(result.info.iter), elapsed, active,
-                       plan=plan, clip=clip)
+                       plan=plan, clip=clip, slack=slack)
 
     def step(self, x, w, fhat: float, d_hat: float = 0.0) -> MPCStep:
         """
@@ -389,7 +448,7 @@ class PaperMPC:
         u3 = V + self.settings.alpha * float(x[0]) - fhat
         return MPCStep(result.v, np.array([u1, u2, u3]), result.status, result.fallback,
                        result.iterations, result.solve_time, result.active,
-                       plan=result.plan, clip=result.clip)
+                       plan=result.plan, clip=result.clip, slack=result.slack)
 
     def two_input_command(self, x, w, fhat: float, d_hat: float = 0.0) -> MPCStep:
         """
@@ -415,7 +474,7 @@ class PaperMPC:
             self.counters.singular += 1
         return MPCStep(result.v, np.array([u1, result.v[1]]), result.status, result.fallback,
                        result.iterations, result.solve_time, result.active, singular,
-                       plan=result.plan, clip=result.clip)
+                       plan=result.plan, clip=result.clip, slack=result.slack)
 
     def _count(self, status):
         self.counters.last_status = status
