@@ -11,8 +11,15 @@ For each robot it starts ``reference``, ``estimator``, ``controller`` and ``plan
 separate processes (``python -m t3mpc_ros.nodes.NAME --ros-args -r __ns:=NS --params-file
 FILE``), each with a parameter file generated from the scenario (kept under
 ``DIR/params``), plus a monitor node in this process that records the chained state,
-reference, command, estimate and true F + d of every sample.  When the run ends it prints
-the same RMSE table as ``simulate`` and writes ``DIR/result.json``.
+reference, command, estimate and true F + d of every sample, and the controller's
+``/diagnostics`` status.  When the run ends it prints the same RMSE table as ``simulate``
+and writes ``DIR/result.json``.  Its ``fallbacks`` (the fallbk column) and
+``deadline_misses`` are the controller's own counters: from the last status it publishes as
+it shuts down (``controller_diagnostics.final`` true; it counts every step the controller
+computed, the command for the final state included), which bringup waits for after stopping
+the nodes; if that status never came (a controller that died), from the newest 1 Hz status
+(``final`` false; ``controller_diagnostics.steps`` says how many steps it covers); null when
+none was received.
 
 Lockstep (the default): the plant owns ``/clock`` and advances one sample per command, the
 other nodes use sim time; the run is deterministic and faster than real time, and its
@@ -20,8 +27,9 @@ numbers equal the offline ``simulate`` run of the same scenario.  Lockstep drive
 robot; ``--robots N`` (N > 1, namespaces ``/robot1`` ... or ``NS1`` ...) needs
 ``--realtime``, where every node runs on its own 50 Hz timer.
 
-SIGINT / SIGTERM are forwarded to every child, which shuts down cleanly; children also get
-SIGTERM if bringup itself dies (PR_SET_PDEATHSIG), so nothing is left behind.  If a child
+SIGINT / SIGTERM are forwarded to every child, which shuts down cleanly, and bringup writes
+what was run and exits 128 + the signal number (130, 143); children also get SIGTERM if
+bringup itself dies (PR_SET_PDEATHSIG), so nothing is left behind.  If a child
 exits on its own, bringup stops the others, names the node and exits 1.  Exit 2: bad
 arguments or scenario.  ``--single-process`` runs every node in this process on one
 EventsExecutor instead (fastest; no process isolation).
@@ -74,6 +82,10 @@ WAITED_SUBSCRIBERS = ('estimator', 'controller', 'bringup_monitor')
 # Topics whose publishers the monitor must have discovered before the plant starts.
 MONITORED = ('reference', 'estimate', 'control')
 STOP_GRACE = 5.0          # [s] after SIGINT before SIGTERM, and again before SIGKILL
+# Wall-clock bound for the final controller statuses to arrive once the nodes stopped [s]
+# (an upper bound only: the wait ends as soon as they are all in).
+FINAL_STATUS_SEC = 5.0
+DIAGNOSTICS_DEPTH = 1000  # the monitor's /diagnostics queue (see ControllerStatus)
 _PR_SET_PDEATHSIG = 1
 
 
@@ -245,6 +257,61 @@ class Monitor:
         return trace_from_samples(self.scenario, self.data, count)
 
 
+class ControllerStatus:
+    """
+    The newest ``<ns>/controller: mpc`` status of every robot, as the monitor receives it.
+
+    :param node: the monitor node (subscribes ``/diagnostics``).
+    :param spaces: the robot namespaces.
+    """
+
+    def __init__(self, node, spaces: List[str]):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.qos import QoSProfile
+        from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS
+        self.names = {_topic(ns, 'controller') + ': mpc': ns for ns in spaces}
+        self.latest: Dict[str, dict] = {}
+        # Deeper than the publishers' 10: while bringup stops the nodes it does not spin,
+        # and every node's last status (and the recorder's) arrives then; a KEEP_LAST 10
+        # reader could drop a controller's final status under 10 newer arrays.
+        qos = QoSProfile(history=QOS_DIAGNOSTICS.history, depth=DIAGNOSTICS_DEPTH,
+                         reliability=QOS_DIAGNOSTICS.reliability,
+                         durability=QOS_DIAGNOSTICS.durability)
+        node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, qos)
+
+    def _on_diagnostics(self, msg):
+        from t3mpc_ros.nodes.common import status_values
+        for status in msg.status:
+            ns = self.names.get(status.name)
+            if ns is not None:
+                self.latest[ns] = status_values(status)
+
+    def final(self, ns: str) -> bool:
+        """Return whether the controller's last status (published at shutdown) is in."""
+        from t3mpc_ros.nodes.common import FINAL_KEY
+        return self.latest.get(ns, {}).get(FINAL_KEY) is True
+
+    def wait_final(self, node, executor, spaces) -> None:
+        """
+        Spin ``node`` alone until the final status of every namespace given is in (bounded).
+
+        The node moves from ``executor`` to an executor of its own for the wait: the shared
+        EventsExecutor still holds queued events of the composed nodes that were just
+        removed (``--single-process``), and spinning it would run their callbacks on
+        destroyed nodes.
+        """
+        from rclpy.executors import SingleThreadedExecutor
+        executor.remove_node(node)
+        alone = SingleThreadedExecutor(context=node.context)
+        alone.add_node(node)
+        try:
+            deadline = time.monotonic() + FINAL_STATUS_SEC
+            while not all(self.final(ns) for ns in spaces) and time.monotonic() < deadline:
+                alone.spin_once(timeout_sec=0.05)
+        finally:
+            alone.shutdown()
+
+
 def _child_env():
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parent.parent)
@@ -264,6 +331,13 @@ class Supervisor:
     def start(self, label: str, cmd: List[str]):
         proc = subprocess.Popen(cmd, env=_child_env(), preexec_fn=_die_with_parent)
         self.children.append((label, proc))
+
+    def exit_code(self, label: str) -> Optional[int]:
+        """Return the exit code of the child ``label`` (None: not started or still running)."""
+        for name, proc in self.children:
+            if name == label:
+                return proc.poll()
+        return None
 
     def failed(self) -> Optional[str]:
         """Return a message naming the first child that exited on its own, or None."""
@@ -419,6 +493,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     monitor_node = rclpy.create_node('bringup_monitor', context=context)
     monitors = {ns: Monitor(monitor_node, ns, scenario, lockstep, truth=not radio)
                 for ns in spaces}
+    controller_status = ControllerStatus(monitor_node, spaces)
     executor.add_node(monitor_node)
     supervisor = Supervisor()
     robots = Supervisor()                     # the radio path's emulators, stopped last
@@ -482,12 +557,19 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                 break
     finally:
         supervisor.stop()
+        # A controller that shut down cleanly published a last status with its final
+        # counters (and waited for the monitor to acknowledge it): wait for those.
+        clean = [ns for ns in spaces
+                 if supervisor.exit_code('{}/controller'.format(ns)) == 0]
         for node in composed:
             executor.remove_node(node)
+            if node.get_name() == 'controller':
+                clean += [ns for ns in spaces if (ns or '/') == node.get_namespace()]
             on_shutdown = getattr(node, 'on_shutdown', None)
             if on_shutdown is not None:
-                on_shutdown()             # the serial bridge's STOP frames
+                on_shutdown()    # the serial bridge's STOP frames, the final statuses
             node.destroy_node()
+        controller_status.wait_final(monitor_node, executor, clean)
         robots.stop()
         recorder.stop()
         executor.shutdown()
@@ -507,7 +589,10 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         result['mode'] = 'lockstep' if lockstep else 'realtime'
         for key in ('compute_median_us', 'compute_p99_us', 'statuses', 'fallbacks'):
             result.pop(key, None)
-        result['fallbacks'] = 0
+        status = controller_status.latest.get(ns)
+        result['controller_diagnostics'] = status
+        result['fallbacks'] = status.get('fallbacks') if status else None
+        result['deadline_misses'] = status.get('deadline_misses') if status else None
         results.append(result)
     if radio:
         link_stats = _radio_summary(spaces, files)
@@ -517,8 +602,9 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     with open(out / 'result.json', 'w', encoding='utf-8') as handle:
         json.dump(_json_safe(results), handle, indent=2, sort_keys=True)
     if results:
-        print(format_table(results))
-        print('(fallbk is not observed by bringup: see the controller diagnostics)')
+        print(format_table([dict(r, fallbacks=r['fallbacks'] or 0) for r in results]))
+        for result in results:
+            print(_fallbacks_note(result))
     print('results: {}'.format((out / 'result.json').resolve()))
     if args.record and not failure:
         report_failure = _report(args)
@@ -531,6 +617,18 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         print('bringup: {}'.format(failure), file=sys.stderr)
         return 1
     return 0
+
+
+def _fallbacks_note(result) -> str:
+    """Say where a result's fallbk number comes from (the controller, which status)."""
+    status = result['controller_diagnostics']
+    if not status:
+        return ('({}: fallbk n/a, no controller status on /diagnostics was received; 0 '
+                'printed)'.format(result['namespace']))
+    return ("({}: fallbk = the controller's QP fallbacks over the {} steps it computed, "
+            'from its {} /diagnostics status)'.format(
+                result['namespace'], status.get('steps', '?'),
+                'final' if status.get('final') is True else 'newest (not final)'))
 
 
 def _start_recorder(args, recorder, monitor_node, executor, spaces, out, lockstep, limit,

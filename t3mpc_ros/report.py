@@ -29,9 +29,12 @@ extremes (min, max, max |u| per channel), the largest bound violation of the con
 quantities, estimator RMSE of fhat - (F + d) where ``truth`` is recorded (else n/a), and from
 the controller's last ``/diagnostics`` status (``<ns>/controller: mpc``, 1 Hz, cumulative
 counters): deadline misses (compute > T), QP fallbacks, solver status counts and compute
-time.  The bounds, T and the settling time come from the scenario: the one the recorder
-stored in the bag (``scenario_file``; topic ``/t3mpc_ros/scenario``), or ``--scenario``,
-which wins; ``--settle`` overrides the settling time.
+time.  Beside the messages per topic in the bag, the summary shows how many the nodes
+published (their own counts, ``published:<topic>`` in their last ``/diagnostics`` status,
+the final one at a clean stop), so that lost messages show.  The bounds, T and the
+settling time come from the scenario: the one the recorder stored in the bag
+(``scenario_file``; topic ``/t3mpc_ros/scenario``), or ``--scenario``, which wins;
+``--settle`` overrides the settling time.
 
 Written to DIR (default ``BAG_report`` beside the bag): ``result.json`` (a list, one entry
 per robot, keys as in simulate's result.json), ``report.md`` (tables and the images) and the
@@ -60,6 +63,7 @@ from rosbags.typesys import get_typestore, Stores
 from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
                                      trace_from_samples, with_overrides)
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.nodes.common import FINAL_KEY, published_counts, status_values
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_truth
 from t3mpc_ros.simulate import _json_safe, format_table, InputError, load_scenario_mapping
 import yaml
@@ -322,15 +326,6 @@ def build_trace(scenario: Scenario, samples: Samples) -> Trace:
     return trace_from_samples(scenario, samples.tables, samples.complete)
 
 
-def _number(text: str) -> Any:
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
-
-
 def controller_diagnostics(data: BagData, ns: str) -> Optional[Dict[str, Any]]:
     """Return the values of the last ``<ns>/<node>: mpc`` diagnostic status, or None."""
     last = None
@@ -340,10 +335,36 @@ def controller_diagnostics(data: BagData, ns: str) -> Optional[Dict[str, Any]]:
         for status in msg.status:
             fqn, _, what = status.name.rpartition(': ')
             if what == 'mpc' and fqn.rpartition('/')[0] == ns:
-                last = {kv.key: _number(kv.value) for kv in status.values}
+                last = status_values(status)
                 last['level'] = int(status.level)
                 last['message'] = status.message
     return last
+
+
+def published_at_source(data: BagData) -> Dict[str, Optional[int]]:
+    """
+    Return topic -> messages its publishers counted, from their statuses in the bag.
+
+    Each node's newest status with ``published:`` counts is used (the final one, published
+    as the node shuts down, when it is there); the counts of nodes publishing the same topic
+    add up.  A topic is mapped to None when any of its counts comes from a status that is not
+    final (the node published on after it: the count is a lower bound).
+    """
+    newest: Dict[str, Dict[str, Any]] = {}
+    for _, topic, msg in data.messages:
+        if topic != '/diagnostics':
+            continue
+        for status in msg.status:
+            values = status_values(status)
+            if published_counts(values):
+                newest[status.name] = values
+    totals: Dict[str, Optional[int]] = {}
+    for values in newest.values():
+        final = values.get(FINAL_KEY) is True
+        for topic, count in published_counts(values).items():
+            known = totals.get(topic, 0)
+            totals[topic] = known + count if final and known is not None else None
+    return totals
 
 
 # --------------------------------------------------------------------------------------------
@@ -541,8 +562,17 @@ def format_markdown(data: BagData, scenario: Scenario, source: str, lockstep: bo
             continue
         lines += ['| key | value |', '|---|---|']
         lines += ['| {} | {} |'.format(k, v) for k, v in sorted(diag.items())]
-    lines += ['', '## Messages per topic', '', '| topic | type | messages |', '|---|---|---|']
-    lines += ['| {} | {} | {} |'.format(t, data.types[t], data.counts[t]) for t in data.topics]
+    published = published_at_source(data)
+    lines += ['', '## Messages per topic', '',
+              '| topic | type | messages | published (counted by the node) |',
+              '|---|---|---|---|']
+    lines += ['| {} | {} | {} | {} |'.format(t, data.types[t], data.counts[t],
+                                             _cell(published.get(t)))
+              for t in data.topics]
+    lines += ['', "published: the publishing nodes' own counts in their final /diagnostics "
+              'status (n/a: no final status in the bag, or a topic no t3mpc_ros node counts, '
+              'such as /diagnostics); fewer messages in the bag than published were lost on '
+              'the way or published before the recorder subscribed.']
     for ns, files in images.items():
         lines += ['', '## Plots{}'.format(': ' + (ns or '/') if len(images) > 1 else ''), '']
         for kind, path in files.items():

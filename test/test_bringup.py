@@ -24,8 +24,10 @@ import sys
 import time
 from typing import Dict, List
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
 import pytest
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from ros_helpers import (child_env, executor, has_topics, LineReader,  # noqa: F401
                          probe, ros_context, spin_until)
 from t3mpc_ros.nodes.common import QOS_DATA
@@ -144,10 +146,14 @@ def _wait_running(bringup: Bringup, probe, executor, topic: str = '/control'):  
 # Lockstep bringup == simulate
 # --------------------------------------------------------------------------------------------
 
-# Keys that only one side can know: bringup does not see the solver (fallbacks, statuses,
-# compute time) and adds its mode and namespace.
+# Keys that only one side can know: bringup takes fallbacks and deadline misses from the
+# controller's diagnostics (which count the command for the final state too, see
+# test_result_has_the_controllers_fallbacks), does not see the solver's statuses, compute
+# times or how far the limits moved the QP's first move (max_qp_clip: null in bringup),
+# and adds its mode and namespace.
 NOT_COMPARED = {'fallbacks', 'statuses', 'compute_median_us', 'compute_p99_us', 'completed',
-                'stop_reason', 'result_file', 'mode', 'namespace'}
+                'stop_reason', 'result_file', 'mode', 'namespace', 'controller_diagnostics',
+                'deadline_misses', 'max_qp_clip'}
 
 
 def _compare(got, want, rel, abs_tol, where=''):
@@ -161,23 +167,42 @@ def _compare(got, want, rel, abs_tol, where=''):
         assert got == want, (where, got, want)
 
 
-@pytest.mark.parametrize('scenario, rel', [('chaotic', 1e-9), ('robot_feasible', 1e-9)])
-def test_lockstep_bringup_matches_simulate(bringups, tmp_path, scenario, rel):
+@pytest.mark.parametrize('scenario, rel, single', [
+    ('chaotic', 1e-9, False), ('robot_feasible', 1e-9, False), ('chaotic', 1e-9, True),
+    ('robot_feasible', 1e-9, True)],
+    ids=['chaotic', 'robot_feasible', 'chaotic-single-process',
+         'robot_feasible-single-process'])
+def test_lockstep_bringup_matches_simulate(bringups, tmp_path, scenario, rel, single):
     duration = '2.5'        # 125 samples; the shipped settle time is 2.0 s
-    run = bringups(['--scenario', scenario, '--duration', duration], tmp_path / 'bringup')
+    out = tmp_path / 'bringup'
+    run = bringups(['--scenario', scenario, '--duration', duration] +
+                   (['--single-process'] if single else []), out)
+    # Node processes of this run (their parameter files are under its --out) while it
+    # runs: the four children, or none when bringup composes the nodes in itself.
+    seen = set()
+    deadline = time.monotonic() + 120.0
+    while run.proc.poll() is None and time.monotonic() < deadline:
+        seen.update(_node_processes(str(out)))
+        time.sleep(0.05)
+    assert run.wait(timeout=120) == 0, run.text()
+    assert len(seen) == (0 if single else len(NODES)), seen
     simulate = subprocess.run(
         [sys.executable, '-m', 't3mpc_ros.simulate', scenario, '--duration', duration,
          '--no-plots', '--out', str(tmp_path / 'simulate')], env=child_env(), cwd=tmp_path,
         capture_output=True, text=True, timeout=120)
     assert simulate.returncode == 0, simulate.stderr
-    assert run.wait(timeout=120) == 0, run.text()
     assert 'lockstep mode' in run.text()
-    results = json.loads((tmp_path / 'bringup' / 'result.json').read_text())
+    results = json.loads((out / 'result.json').read_text())
     assert isinstance(results, list) and len(results) == 1
     got = results[0]
     want = json.loads((tmp_path / 'simulate' / scenario / 'result.json').read_text())
     assert want['completed'] is True and want['steps'] == 125
     assert got['mode'] == 'lockstep' and got['namespace'] == '/'
+    # fallbacks: the controller's counter from the last status it published as it shut
+    # down (no QP fails in these scenarios, offline or in the graph).
+    assert got['controller_diagnostics']['final'] is True
+    assert got['fallbacks'] == got['controller_diagnostics']['fallbacks'] == \
+        want['fallbacks'] == 0
     assert set(got) - NOT_COMPARED <= set(want)
     compared = sorted(set(want) - NOT_COMPARED)
     assert {'rmse', 'rmse_after_settle', 'estimator_rmse', 'max_abs_u', 'steps'} <= \
@@ -187,8 +212,58 @@ def test_lockstep_bringup_matches_simulate(bringups, tmp_path, scenario, rel):
     # The printed table is simulate's (same formatter, same numbers).
     table_row = next(line for line in simulate.stdout.splitlines()
                      if line.startswith(scenario + ' '))
-    if rel <= 1e-9:
-        assert table_row in run.output.lines
+    assert table_row in run.output.lines
+
+
+def test_result_has_the_controllers_fallbacks(bringups, probe, executor,  # noqa: F811
+                                              tmp_path):
+    """
+    result.json's and the table's fallbacks are the controller's counter, not a constant.
+
+    With mpc.max_iter = 1 OSQP stops after one iteration (it checks for convergence only
+    every 25 by default), so every step of the paper MPC falls back: simulate counts 125
+    fallbacks in 125 steps (measured).  The controller counts the steps it computed: the
+    125 of the run, and the command for the final state if it came before bringup stopped
+    the nodes (computed, never applied; bringup stops as soon as the run is complete, so
+    126 or 125).  The probe receives the controller's final status independently of
+    bringup.
+    """
+    data = yaml.safe_load((ROOT / 'config' / 'scenarios' / 'chaotic.yaml').read_text())
+    data['name'] = 'fallbacks'
+    data['mpc']['max_iter'] = 1
+    scenario = tmp_path / 'fallbacks.yaml'
+    scenario.write_text(yaml.safe_dump(data))
+    statuses = []
+    probe.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda msg: statuses.extend(s for s in msg.status if s.name == '/controller: mpc'),
+        QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                   reliability=ReliabilityPolicy.RELIABLE,
+                   durability=DurabilityPolicy.VOLATILE))
+    out = tmp_path / 'bringup'
+    # --single-process: 2 s instead of 8 (no node processes to start); the multi-process
+    # path of the final status is checked by the lockstep and signal tests.
+    run = bringups(['--scenario', str(scenario), '--duration', '2.5', '--single-process'],
+                   out)
+    assert run.wait(timeout=120) == 0, run.text()
+
+    def finals():
+        return [v for v in ({kv.key: kv.value for kv in s.values} for s in statuses)
+                if v.get('final') == 'True']
+
+    assert spin_until(executor, lambda: bool(finals()))
+    (final,) = finals()
+    (result,) = json.loads((out / 'result.json').read_text())
+    assert result['controller_diagnostics']['final'] is True
+    steps = int(final['steps'])
+    assert steps in (125, 126)
+    assert result['fallbacks'] == int(final['fallbacks']) == steps
+    assert result['controller_diagnostics']['steps'] == steps
+    assert result['deadline_misses'] == int(final['deadline_misses'])
+    row = next(line for line in run.output.lines if line.startswith('fallbacks '))
+    assert row.split()[10] == str(steps), row
+    assert ("(/: fallbk = the controller's QP fallbacks over the {} steps it computed, "
+            'from its final /diagnostics status)'.format(steps)) in run.output.lines
 
 
 def test_record_writes_a_bag_and_its_report(bringups, tmp_path):
@@ -227,19 +302,24 @@ def test_a_child_that_dies_makes_bringup_fail_naming_it(bringups, probe, executo
     assert 'Traceback' not in run.text()
 
 
-def test_sigint_stops_everything_cleanly(bringups, probe, executor, tmp_path):  # noqa: F811
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_a_signal_stops_everything_cleanly(bringups, probe, executor, tmp_path,  # noqa: F811
+                                           sig):
+    """SIGINT or SIGTERM: every child stops, exit code 128 + signal (bringup's docstring)."""
     out = tmp_path / 'bringup'
     run = bringups(['--scenario', 'chaotic', '--duration', '60'], out)
     children = _wait_running(run, probe, executor)
     assert sorted(_node_processes(str(out))) == sorted(children.values())
-    run.proc.send_signal(signal.SIGINT)
-    assert run.wait() == 128 + signal.SIGINT, run.text()
-    assert 'bringup: stopped by SIGINT' in run.output.lines
+    run.proc.send_signal(sig)
+    assert run.wait() == 128 + sig, run.text()
+    assert 'bringup: stopped by {}'.format(sig.name) in run.output.lines
     assert _wait_no_nodes(str(out)) == []
-    # Every node shut down on SIGINT without a traceback, and the partial run is reported.
+    # Every node shut down without a traceback, and the partial run is reported, with the
+    # controller's final counters.
     assert 'Traceback' not in run.text()
     results = json.loads((out / 'result.json').read_text())
     assert len(results) == 1 and results[0]['steps'] > 0
+    assert results[0]['controller_diagnostics']['final'] is True
 
 
 def test_children_die_with_a_killed_bringup(bringups, probe, executor, tmp_path):  # noqa: F811
@@ -314,7 +394,7 @@ def _bad_scenario(tmp_path: Path, mistake: str) -> Path:
 
 @pytest.mark.parametrize('args, fragments', [
     (['--scenario', 'no_such_scenario'], ['no_such_scenario']),
-    (['--scenario', '{ny}'], ['PaperMPCSettings.ny = 0 is invalid', '>= 1']),
+    (['--scenario', '{ny}'], ['PaperMPCSettings.ny = 0 is invalid', 'an integer in [1, ']),
     (['--scenario', '{key}'], ['bad_scenario.yaml: unknown key(s) bogus_key']),
     (['--robots', '2'], ['--robots 2 needs --realtime']),
     (['--robots', '0'], ['--robots must be >= 1']),

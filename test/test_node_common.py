@@ -1,11 +1,12 @@
 """
-The node layer's Watchdog (on sim time) and Diagnostics (on /diagnostics), in-process.
+The node layer's Watchdog (on sim time), Diagnostics and PublishCounts, in-process.
 
 A node with use_sim_time gets /clock from the probe, so the watchdog's notion of "stale"
 follows simulated time exactly, with no wall-clock waits.
 """
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Vector3Stamped
 import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -13,7 +14,9 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import executor, probe, ros_context, spin_until, spinning  # noqa: F401
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from t3mpc_ros.nodes.common import Diagnostics, seconds_to_stamp, stamp_to_seconds, Watchdog
+from t3mpc_ros.nodes.common import (Diagnostics, PublishCounts, published_counts, QOS_DATA,
+                                    seconds_to_stamp, stamp_to_seconds, wait_for_acks,
+                                    Watchdog)
 
 
 @pytest.fixture
@@ -79,6 +82,28 @@ def test_diagnostics_reach_the_global_topic(ros_context, executor, probe):  # no
         ('fallbacks', '3'), ('compute_ms', '0.123457'), ('ok', 'True')]
     with pytest.raises(ValueError, match='not one of OK, WARN, ERROR, STALE'):
         diagnostics.status('mpc', 'FINE', '')
+
+
+def test_publish_counts_count_at_the_source(ros_context, executor, probe):  # noqa: F811
+    """Counts per resolved topic, zero until published; the status keys parse back."""
+    node = Node('plant', namespace='robot3', context=ros_context)
+    with spinning(executor, node):
+        counts = PublishCounts(node)
+        state = counts.create_publisher(Vector3Stamped, 'state', QOS_DATA)
+        clock = counts.create_publisher(ClockMsg, '/clock', 10)
+        assert counts.values() == {'published:/clock': 0, 'published:/robot3/state': 0}
+        received = []
+        probe.create_subscription(Vector3Stamped, '/robot3/state', received.append, QOS_DATA)
+        assert spin_until(executor, lambda: state.get_subscription_count() == 1)
+        for _ in range(7):
+            state.publish(Vector3Stamped())      # the same sample re-sent counts each time
+        clock.publish(ClockMsg())
+        wait_for_acks(counts.publishers)
+        assert spin_until(executor, lambda: len(received) == 7)
+        assert counts.values() == {'published:/clock': 1, 'published:/robot3/state': 7}
+        text = {key: str(value) for key, value in counts.values().items()}
+        text['published'] = '3'                  # an unrelated key is not a topic count
+        assert published_counts(text) == {'/clock': 1, '/robot3/state': 7}
 
 
 def test_stamp_conversions():

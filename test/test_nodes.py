@@ -118,6 +118,14 @@ def _twist(msg) -> np.ndarray:
     return np.array([twist.linear.x, twist.angular.z])
 
 
+def _mpc_statuses(diagnostics: Recorder, name: str = '/controller: mpc'):
+    return [s for _, msg in diagnostics.items for s in msg.status if s.name == name]
+
+
+def _values(status) -> Dict[str, str]:
+    return {kv.key: kv.value for kv in status.values}
+
+
 class Feeder:
     """
     Publish the controller's four inputs from the probe at 1/T, stamped with wall time.
@@ -323,7 +331,8 @@ BAD_VALUES = [
     ('controller', {}, 'input_timeout', 20.0, ['out of range']),
     ('controller', {}, 'mpc.alpha', 'fast', ['Wrong parameter type']),
     ('controller', {}, 'mpc.q_weights', [1.0, 2.0], ['q_weights']),
-    ('estimator', {}, 'rls.forgetting', 1.5, ['EstimatorSettings', 'forgetting', '1.5']),
+    # Outside the descriptor's range (the core's range): rclpy's own check rejects it.
+    ('estimator', {}, 'rls.forgetting', 1.5, ['rls.forgetting', 'out of range', '1.5']),
     ('estimator', {}, 'rls.p0', -1.0, ['p0']),
     ('plant', {}, 'F.terms', 'garbage', ["F.terms = 'garbage' is invalid", "'garbage'",
                                          'kind coef i [j]']),
@@ -362,7 +371,8 @@ def _params_file(tmp_path: Path, node: str, values: Dict[str, Any]) -> Path:
 BAD_STARTUP = [
     ('controller', {'mpc.u_min': [-1.0, -1.0, -1.0], 'mpc.u_max': [-2.0, -2.0, -2.0]},
      ["node '/controller'", 'inconsistent', 'u_max', 'greater than u_min']),
-    ('controller', {'mpc.ny': 0}, ["node '/controller'", 'PaperMPCSettings.ny = 0', '>= 1']),
+    ('controller', {'mpc.ny': 0}, ["node '/controller'", "parameter 'mpc.ny'", 'out of range',
+                                   'an integer, in [1, ']),
     ('estimator', {'rls.forgetting': 1.5}, ["node '/estimator'", 'forgetting', '1.5']),
     ('plant', {'F.terms': 'garbage'}, ["node '/plant'", "parameter 'F.terms'", "'garbage'"]),
 ]
@@ -481,11 +491,14 @@ def test_robot_change_keeps_the_acceleration_bound(spawn, probe, executor):  # n
 
     assert spin_until(executor, lambda: max(map(abs, speeds()), default=0.0) > 0.2)
     client = ParamClient(probe, executor, '/controller')
+    counted = node.mpc.counters.steps
     result = client.set_one('robot_mpc.q_weights', [310.0, 1.0, 300.0])
     assert result.successful, result.reason
     accepted_at = probe.get_clock().now().nanoseconds * 1e-9
     assert spin_until(executor, lambda: sum(t > accepted_at for t, _ in commands.items) >= 10)
     assert node.params.values['robot_mpc.q_weights'] == (310.0, 1.0, 300.0)
+    # The rebuilt MPC goes on with the run's counters (what /diagnostics reports).
+    assert node.mpc.counters.steps >= counted + 10
     a_max_step = node.params.values['robot_mpc.a_max'] * T
     jumps = [abs(b - a) for a, b in zip(speeds(), speeds()[1:])]
     assert max(jumps) <= a_max_step + 1e-9, max(jumps)
@@ -559,9 +572,78 @@ def test_shutdown_sends_a_zero_command_and_final_counters(spawn, probe,  # noqa:
             steps)
 
     assert spin_until(executor, final_status)
+    final = _values(_mpc_statuses(diagnostics)[-1])
+    assert final['final'] == 'True'
+    # Counted at the source: every control and cmd_vel the node published, the zero too.
+    assert int(final['published:/cmd_vel']) == node.publish_counts.counts['/cmd_vel'] >= \
+        sent + 1
+    assert int(final['published:/control']) == node.publish_counts.counts['/control']
     assert len(commands) == sent + 1 and not np.any(_twist(commands.items[-1][1]))
     assert _is_zero(controls.items[-1][1])
     executor.add_node(node)          # for the fixture's clean-up
+
+
+BROCKETT = 'standstill with a lateral offset (Brockett)'
+
+
+@pytest.mark.parametrize('attempts, condition', [(3, 'manoeuvre running'),
+                                                 (0, 'no more manoeuvres')],
+                         ids=['manoeuvre', 'gave-up'])
+def test_robot_standstill_with_a_lateral_offset_is_reported(spawn, probe,  # noqa: F811
+                                                            executor, capfd,  # noqa: F811
+                                                            attempts, condition):
+    """
+    At rest with a lateral offset (Brockett): a WARN that names the condition, never silence.
+
+    The fed state z = (0, 0, 0.3) is 0.3 m off the line of the goal, a reference at rest at
+    the origin (standstill_tolerance is 0.02 m), and the robot starts at rest.  With
+    attempts left the core starts a manoeuvre (the fed state never moves, so it runs for
+    its whole length: 577 steps, measured with the core alone); with none the core only
+    detects the condition, which a status must report.
+    """
+    node, feeder, _ = _realtime_controller(
+        spawn, probe, 'robot', **{'robot_mpc.standstill_max_attempts': attempts})
+    feeder.state = np.array([0.0, 0.0, 0.3])
+    diagnostics = Recorder(probe, DiagnosticArray, '/diagnostics')
+
+    def warned():
+        return [s for s in _mpc_statuses(diagnostics) if s.level == DiagnosticStatus.WARN
+                and BROCKETT in s.message and condition in s.message]
+
+    assert spin_until(executor, lambda: bool(warned()))
+    values = _values(warned()[0])
+    assert int(values['standstill_detected']) >= 1
+    assert int(values['manoeuvres']) == (1 if attempts else 0)
+    assert values['infeasible_reference_steps'] == '0'
+    # The log says it too (rcutils writes to this process's stderr).
+    assert spin_until(executor, lambda: BROCKETT in capfd.readouterr().err, timeout_sec=5.0)
+
+
+def test_robot_infeasible_reference_is_reported(spawn, probe, executor):  # noqa: F811
+    """
+    A reference that is not kinematically feasible gives a WARN with its residual.
+
+    The preview steps r3 by 0.5 m between two samples with r1 and r2 constant: the
+    kinematic residual |r3' - r2 r1'| is 0.5 m / T = 25 m/s there, far above the default
+    infeasible_tolerance of 0.05 m/s (and the reference is not at rest: no standstill).
+    """
+    node, feeder, _ = _realtime_controller(spawn, probe, 'robot')
+    preview = np.zeros((node.n, 3))
+    preview[node.n // 2:, 2] = 0.5
+    feeder.preview = preview
+    diagnostics = Recorder(probe, DiagnosticArray, '/diagnostics')
+
+    def warned():
+        return [s for s in _mpc_statuses(diagnostics) if s.level == DiagnosticStatus.WARN
+                and 'reference not kinematically feasible' in s.message]
+
+    assert spin_until(executor, lambda: bool(warned()))
+    status = warned()[0]
+    values = _values(status)
+    assert int(values['infeasible_reference_steps']) >= 1
+    assert float(values['infeasible_residual_max']) == pytest.approx(0.5 / T, rel=1e-6)
+    assert 'residual 25 m/s' in status.message and BROCKETT not in status.message
+    assert values['standstill_detected'] == '0'
 
 
 NAN_CASES = [('paper', 'state'), ('paper', 'preview'), ('paper', 'fhat'),

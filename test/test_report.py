@@ -34,7 +34,8 @@ from rosbags.rosbag2 import Reader
 from t3mpc_ros import report
 from t3mpc_ros.core.scenario import scenario_from_mapping, with_overrides
 from t3mpc_ros.nodes import recorder as rec
-from t3mpc_ros.nodes.common import QOS_DATA, seconds_to_stamp
+from t3mpc_ros.nodes.common import (FINAL_KEY, published_counts, QOS_DATA, seconds_to_stamp,
+                                    status_values)
 from t3mpc_ros.nodes.layouts import estimate_message
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.simulate import apply_cli_overrides, load_scenario_mapping, run_one
@@ -189,6 +190,61 @@ def test_bag_holds_every_sample_in_order(storage, run):
         assert values == sorted(values), topic
     # Sim time, not wall time: z_N arrives with /clock = t_N, whose callback may run after.
     assert round((DURATION - 0.02) * 1e9) <= max(stamps['/state']) <= round(DURATION * 1e9)
+
+
+# The status each node of the graph publishes (with its publish counts), by name.
+NODE_STATUSES = {'/reference: reference': 'reference', '/estimator: estimator health':
+                 'estimator', '/controller: mpc': 'controller', '/plant: simulation': 'plant'}
+# Every topic of the lockstep graph with a paper plant, and who publishes it.
+COUNTED = {'/state': 'plant', '/truth': 'plant', '/clock': 'plant', '/reference': 'reference',
+           '/reference_preview': 'reference', '/estimate': 'estimator',
+           '/control': 'controller'}
+
+
+@pytest.mark.parametrize('storage', STORAGES)
+def test_bag_holds_exactly_what_the_nodes_published(storage, run, tmp_path):
+    """
+    Per topic, the bag holds exactly the messages its publisher counted.
+
+    The counts come from the source: each node counts every message it publishes
+    (common.PublishCounts) and puts the counts in the last status it publishes as it shuts
+    down (``final``), after which it publishes nothing but waits until the readers have
+    acknowledged it all.  Re-sends are messages too (the plant re-sends a held sample
+    every 0.5 s until the command comes, and the reference and estimator answer a re-sent
+    sample again), so the number of steps cannot stand in for these counts.
+    """
+    _, bags = run
+    counts, finals = {}, {}
+    with Reader(bags[storage]) as reader:
+        for conn, _, raw in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            if conn.topic != '/diagnostics':
+                continue
+            for status in rec.TYPESTORE.deserialize_cdr(raw, conn.msgtype).status:
+                values = status_values(status)
+                if status.name in NODE_STATUSES and values.get(FINAL_KEY) is True:
+                    assert status.name not in finals, status.name      # one final each
+                    finals[NODE_STATUSES[status.name]] = published_counts(values)
+    assert set(finals) == set(NODES)
+    published = {topic: n for node in NODES for topic, n in finals[node].items()}
+    assert set(published) == set(COUNTED)
+    for topic, node in COUNTED.items():
+        assert topic in finals[node], (topic, node)
+        assert counts.get(topic, 0) == published[topic], (topic, counts.get(topic),
+                                                          published[topic])
+    steps = int(round(DURATION / 0.02))
+    assert published['/state'] >= steps + 1 and published['/control'] >= steps
+    # report shows the same per topic, beside the bag's numbers.
+    text = report.report_bag(bags[storage], tmp_path / 'report', plots=False)[
+        'markdown'].read_text()
+    for topic, n in published.items():
+        assert '| {} | {} | {} | {} |'.format(topic, _bag_type(bags[storage], topic), n, n) \
+            in text, topic
+
+
+def _bag_type(bag, topic):
+    with Reader(bag) as reader:
+        return next(c.msgtype for c in reader.connections if c.topic == topic)
 
 
 def test_report_cli_with_settle_and_scenario(run, simulated, tmp_path):

@@ -11,6 +11,9 @@ What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnost
   TwistStamped and std_msgs Float64MultiArray with a labelled layout (strict parser).
 * :class:`Diagnostics` (diagnostic_msgs on the global ``/diagnostics`` topic) and
   :class:`Watchdog` (input staleness measured on the node clock, so it works with sim time).
+* :class:`PublishCounts`: messages published per topic, counted at the source, for the
+  diagnostics (``published:<topic>`` keys) and :func:`wait_for_acks` for a last status at
+  shutdown.
 """
 
 import array
@@ -23,10 +26,12 @@ from geometry_msgs.msg import Twist, TwistStamped, Vector3, Vector3Stamped
 import numpy as np
 import rclpy
 from rclpy.clock import Clock
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
@@ -386,6 +391,123 @@ class Diagnostics:
                 values: Optional[Mapping[str, Any]] = None) -> DiagnosticArray:
         """Publish one status now (see :meth:`status`); return the array published."""
         return self.publish_all([self.status(what, level, message, values)])
+
+
+#: Key of the status a node publishes as it shuts down, with its final counters
+#: (``'True'`` there, ``'False'`` in the periodic ones).
+FINAL_KEY = 'final'
+
+#: Prefix of the per-topic publish counts in a status: ``published:/robot1/state``.
+PUBLISHED_PREFIX = 'published:'
+
+#: [s] per publisher: how long a node waits at shutdown for its last messages to be
+#: acknowledged (bounded, so that a reader that never acknowledges cannot hold it up).
+SHUTDOWN_ACK_SEC = 0.5
+
+
+class CountedPublisher:
+    """
+    A publisher that counts what it publishes (see :class:`PublishCounts`).
+
+    :param publisher: the rclpy publisher.
+    :param counts: the dict the count lives in, keyed by the resolved topic name.
+    """
+
+    def __init__(self, publisher: Publisher, counts: Dict[str, int]):
+        self.publisher = publisher
+        self.topic_name = publisher.topic_name
+        self._counts = counts
+        counts.setdefault(self.topic_name, 0)
+
+    def publish(self, msg: Any) -> None:
+        """Publish ``msg`` and count it (not counted if rclpy raised)."""
+        self.publisher.publish(msg)
+        self._counts[self.topic_name] += 1
+
+    def get_subscription_count(self) -> int:
+        """Return the number of matched subscriptions (rclpy Publisher's)."""
+        return self.publisher.get_subscription_count()
+
+    def wait_for_all_acked(self, timeout: Duration) -> bool:
+        """Wait until the matched readers acknowledged every sample (rclpy Publisher's)."""
+        return self.publisher.wait_for_all_acked(timeout)
+
+
+class PublishCounts:
+    """
+    The messages a node published, per resolved topic name, counted at the source.
+
+    Every publish goes through a :class:`CountedPublisher`, so re-sends (the lockstep plant
+    re-sends a held sample, the reference and estimator answer it again) are counted too:
+    the number of steps does not give these numbers, the publish path does.  A recorded run
+    can then be checked against what was really sent.
+
+    :param node: the node that owns the publishers.
+    """
+
+    def __init__(self, node: Node):
+        self.node = node
+        self.counts: Dict[str, int] = {}
+        self.publishers: List[CountedPublisher] = []
+
+    def create_publisher(self, msg_type: Any, topic: str, qos: Any) -> CountedPublisher:
+        """Create a counted publisher (arguments as ``Node.create_publisher``)."""
+        publisher = CountedPublisher(self.node.create_publisher(msg_type, topic, qos),
+                                     self.counts)
+        self.publishers.append(publisher)
+        return publisher
+
+    def values(self) -> Dict[str, int]:
+        """Return ``{'published:<topic>': count}`` for a diagnostic status."""
+        return {PUBLISHED_PREFIX + topic: count for topic, count in sorted(self.counts.items())}
+
+
+def status_values(status: Any) -> Dict[str, Any]:
+    """
+    Return the key/values of a DiagnosticStatus with the values parsed back.
+
+    The inverse of :func:`_value_text` as far as it goes: integers, floats and
+    ``'True'`` / ``'False'`` become int, float and bool; other text stays text.  Works on
+    rclpy's and rosbags' messages alike (both have ``values`` of ``key`` / ``value``).
+
+    :param status: a diagnostic_msgs/DiagnosticStatus.
+    """
+    values: Dict[str, Any] = {}
+    for pair in status.values:
+        text = pair.value
+        value: Any = {'True': True, 'False': False}.get(text, text)
+        for kind in (int, float):
+            if value is text:
+                try:
+                    value = kind(text)
+                except ValueError:
+                    pass
+        values[pair.key] = value
+    return values
+
+
+def published_counts(values: Mapping[str, str]) -> Dict[str, int]:
+    """
+    Return topic -> count from the key/values of a status (the inverse of ``values()``).
+
+    :param values: a status's values as a mapping key -> text (KeyValue pairs).
+    """
+    return {key[len(PUBLISHED_PREFIX):]: int(value) for key, value in values.items()
+            if key.startswith(PUBLISHED_PREFIX)}
+
+
+def wait_for_acks(publishers: Sequence[Any], timeout_sec: float = SHUTDOWN_ACK_SEC) -> None:
+    """
+    Wait (bounded, per publisher) until every matched reader acknowledged what was sent.
+
+    Used at shutdown, after the last status: a reliable sample still in the writer when the
+    process exits is lost to a reader that had not yet acknowledged it.
+
+    :param publishers: rclpy publishers or :class:`CountedPublisher` s.
+    :param timeout_sec: bound per publisher [s, wall].
+    """
+    for publisher in publishers:
+        publisher.wait_for_all_acked(Duration(seconds=timeout_sec))
 
 
 # --------------------------------------------------------------------------------------------

@@ -6,7 +6,14 @@ Subscribes ``state``, ``reference``, ``reference_preview`` and ``estimate``; pub
 a two-input plant) and, in robot mode, ``cmd_vel`` (TwistStamped by default, Twist with
 ``cmd_vel_stamped: false``).  Diagnostics on /diagnostics at 1 Hz: solver status counts,
 compute time per step (median, p99 and max over the last 500 steps), deadline misses
-(compute > T), fallbacks, rejected inputs and watchdog trips.
+(compute > T), fallbacks, rejected inputs, watchdog trips and the messages published per
+topic.  In robot mode also the hard cases the core detects (core.robot_mpc, "Hard cases"):
+the standstill with a lateral offset (Brockett's condition: a smooth MPC at rest would
+output zero forever), the manoeuvres run against it, and kinematically infeasible
+references.  The status is WARN, with a message naming the condition, when at the last
+step or at any step since the previous status a manoeuvre ran, the manoeuvres had given up
+(the robot at rest off the goal and no attempts left: never silent), or the reference was
+infeasible; each also gives a throttled warning in the log.
 
 Lockstep (use_sim_time): the command for sample k is computed as soon as state, reference,
 preview and estimate for k are all in (paired by stamp), as the offline loop does.
@@ -22,7 +29,6 @@ import time
 from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 import numpy as np
 from rclpy.clock import Clock, ClockType
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
@@ -30,7 +36,8 @@ from std_msgs.msg import Float64MultiArray
 from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.plants import PLANT_MODELS
 from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
-from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, PublishCounts, QOS_DATA,
+                                    run_node, wait_for_acks)
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_settings,
@@ -38,7 +45,7 @@ from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_setti
 
 INPUTS = ('state', 'reference', 'reference_preview', 'estimate')
 MAX_PENDING = 200
-SHUTDOWN_ACK_SEC = 0.5   # [s] per publisher, for the last messages to be acknowledged
+LOG_THROTTLE_SEC = 5.0   # [s] between repeated warnings of one hard case in the log
 
 SPECS = [
     ParamSpec('model', 'paper', 'controller: paper (feedback linearization (22) + delta-u QP, '
@@ -71,11 +78,13 @@ class ControllerNode(Node):
         self.plant_model = values['plant_model']
         self._build()
         self.lockstep = bool(self.get_parameter('use_sim_time').value)
-        self.control_pub = self.create_publisher(Vector3Stamped, 'control', QOS_DATA)
+        self.publish_counts = PublishCounts(self)
+        create = self.publish_counts.create_publisher
+        self.control_pub = create(Vector3Stamped, 'control', QOS_DATA)
         self.cmd_pub = None
         if self.model == 'robot':
             kind = TwistStamped if values['cmd_vel_stamped'] else Twist
-            self.cmd_pub = self.create_publisher(kind, 'cmd_vel', QOS_DATA)
+            self.cmd_pub = create(kind, 'cmd_vel', QOS_DATA)
         self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
         self.create_subscription(Vector3Stamped, 'reference', self._on_reference, QOS_DATA)
         self.create_subscription(Float64MultiArray, 'reference_preview', self._on_preview,
@@ -91,6 +100,14 @@ class ControllerNode(Node):
         self.compute = []
         self.watchdog_tripped = False
         self.last_status = ''
+        # Robot mode: the hard cases of the last step (core RobotStep flags), the largest
+        # kinematic residual of a reference seen, and the core counters at the last status
+        # (a condition that came and went between two statuses still gives a WARN).
+        self.hard_case = {'standstill': False, 'manoeuvre': False, 'infeasible': False,
+                          'residual': 0.0}
+        self.residual_max = 0.0
+        self.residual_window = 0.0   # the largest since the previous status
+        self.reported = {'standstill': 0, 'manoeuvres': 0, 'infeasible_reference': 0}
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         if not self.lockstep:
             self.create_timer(self.T, self._on_timer)
@@ -108,6 +125,7 @@ class ControllerNode(Node):
     def _build(self):
         """(Re)build the MPC from the current parameter values."""
         values = self.params.values
+        counters = getattr(getattr(self, 'mpc', None), 'counters', None)
         if self.model == 'paper':
             settings = paper_mpc_settings(values)
             v_prev = getattr(getattr(self, 'mpc', None), 'v_prev', None)
@@ -124,6 +142,10 @@ class ControllerNode(Node):
             if cmd_prev is not None:
                 self.mpc.reset(cmd_prev)
             self.n = settings.horizon
+        if counters is not None:
+            # The diagnostics' counters are the run's, not the latest MPC's: a run-time
+            # parameter change must not reset the fallbacks reported so far.
+            self.mpc.counters = counters
         self.T = settings.T
 
     # ------------------------------------------------------------- messages
@@ -219,6 +241,9 @@ class ControllerNode(Node):
         self.watchdog_tripped = True
         self.last_status = 'watchdog: ' + reason
         self.mpc.reset()
+        # The reset forgot any manoeuvre: the last step's hard cases no longer hold.
+        self.hard_case = dict(self.hard_case, standstill=False, manoeuvre=False,
+                              infeasible=False)
         self._publish(np.zeros(3), np.zeros(2), stamp)
 
     def _apply_changes(self):
@@ -240,6 +265,7 @@ class ControllerNode(Node):
             cmd = np.zeros(2)
         else:
             result = self.mpc.step(z, preview[0], preview[1], (fhat, grad))
+            self._note_hard_cases(result)
             cmd = np.asarray(result.cmd, float)
             if self.plant_model == 'unicycle':
                 chained = np.append(command_to_chained(z[1], cmd), 0.0)
@@ -259,6 +285,75 @@ class ControllerNode(Node):
             self.mpc.reset()
             chained, cmd = np.zeros(3), np.zeros(2)
         self._publish(chained, cmd, stamp)
+
+    def _note_hard_cases(self, result):
+        """Keep the robot step's hard-case flags for the status; warn in the log (throttled)."""
+        self.hard_case = {'standstill': bool(result.standstill_condition),
+                          'manoeuvre': bool(result.manoeuvre),
+                          'infeasible': bool(result.infeasible_reference),
+                          'residual': float(result.infeasibility)}
+        if result.infeasible_reference:
+            self.residual_max = max(self.residual_max, float(result.infeasibility))
+            self.residual_window = max(self.residual_window, float(result.infeasibility))
+        # One call site per case: rclpy throttles per call site, so a frequent case must not
+        # silence another.
+        if result.standstill_condition and not result.manoeuvre:
+            self.get_logger().warning(self._standstill_text(),
+                                      throttle_duration_sec=LOG_THROTTLE_SEC)
+        elif result.manoeuvre:
+            self.get_logger().warning(self._manoeuvre_text(),
+                                      throttle_duration_sec=LOG_THROTTLE_SEC)
+        if result.infeasible_reference:
+            self.get_logger().warning(self._infeasible_text(float(result.infeasibility)),
+                                      throttle_duration_sec=LOG_THROTTLE_SEC)
+
+    def _standstill_text(self):
+        return ('standstill with a lateral offset (Brockett): at rest off the goal and no '
+                'more manoeuvres (robot_mpc.standstill_max_attempts = {} per standstill); '
+                'the robot stays at rest'.format(self.mpc.settings.standstill_max_attempts))
+
+    def _manoeuvre_text(self):
+        return ('standstill with a lateral offset (Brockett): manoeuvre running ({} started '
+                'in this run, at most {} per standstill)'.format(
+                    self.mpc.counters.manoeuvres, self.mpc.settings.standstill_max_attempts))
+
+    def _infeasible_text(self, residual):
+        return ('reference not kinematically feasible: residual {:.3g} m/s > '
+                'robot_mpc.infeasible_tolerance = {:.3g} m/s; tracking its feasible '
+                'part'.format(residual, self.mpc.settings.infeasible_tolerance))
+
+    def _robot_report(self, values):
+        """
+        Add the robot hard cases to the status values; return the WARN messages.
+
+        A case counts if it holds at the last step or held at any step since the previous
+        status (from the core counters' increase), so that a short one is not missed by a
+        1 Hz status.  A detection that starts no manoeuvre is one after the manoeuvres gave
+        up (each manoeuvre start is also a detection).
+        """
+        counters = self.mpc.counters
+        case = self.hard_case
+        new = {key: getattr(counters, key) - count for key, count in self.reported.items()}
+        gave_up = case['standstill'] and not case['manoeuvre']
+        values.update({
+            'standstill_detected': counters.standstill, 'manoeuvres': counters.manoeuvres,
+            'manoeuvre_active': case['manoeuvre'], 'standstill_gave_up': gave_up,
+            'infeasible_reference_steps': counters.infeasible_reference,
+            'infeasible_reference': case['infeasible'],
+            'infeasible_residual_last': case['residual'],
+            'infeasible_residual_max': self.residual_max,
+            'clipped_commands': counters.clipped, 'max_clip': counters.max_clip})
+        messages = []
+        if gave_up or new['standstill'] > new['manoeuvres']:
+            messages.append(self._standstill_text())
+        elif case['manoeuvre'] or new['manoeuvres']:
+            messages.append(self._manoeuvre_text())
+        if new['infeasible_reference']:
+            messages.append('{} ({} step(s) since the last status)'.format(
+                self._infeasible_text(self.residual_window), new['infeasible_reference']))
+        self.reported = {key: getattr(counters, key) for key in self.reported}
+        self.residual_window = 0.0
+        return messages
 
     def _publish(self, chained, cmd, stamp):
         self.last_command = (chained, cmd, stamp)
@@ -281,7 +376,7 @@ class ControllerNode(Node):
             else:
                 self.cmd_pub.publish(twist)
 
-    def _report(self):
+    def _report(self, final=False):
         counters = self.mpc.counters
         values = dict(self.counts)
         values.update({'model': self.model, 'plant_model': self.plant_model,
@@ -289,16 +384,19 @@ class ControllerNode(Node):
                        'last_status': self.last_status,
                        'statuses': ' '.join('{}={}'.format(k, v)
                                             for k, v in sorted(counters.statuses.items()))})
+        values.update(self.publish_counts.values())
+        values[FINAL_KEY] = final
+        warnings = self._robot_report(values) if self.model == 'robot' else []
         if self.compute:
             c = np.asarray(self.compute) * 1e6
             values.update({'compute_median_us': round(float(np.median(c)), 1),
                            'compute_p99_us': round(float(np.percentile(c, 99)), 1),
                            'compute_max_us': round(float(c.max()), 1)})
-        level, message = 'OK', 'running'
         if self.watchdog_tripped:
-            level, message = 'WARN', self.last_status
+            warnings.insert(0, self.last_status)
         elif counters.fallbacks or self.counts['nonfinite_out']:
-            level, message = 'WARN', 'solver fallbacks used'
+            warnings.append('solver fallbacks used')
+        level, message = ('WARN', '; '.join(warnings)) if warnings else ('OK', 'running')
         self.diagnostics.publish('mpc', level, message, values)
 
     def on_shutdown(self):
@@ -309,18 +407,16 @@ class ControllerNode(Node):
         /diagnostics (and in a bag's report).  In real time a robot driver that holds the
         last command until its own timeout gets an explicit stop; in lockstep the plant
         stops with the run, and an extra command would only be a message for a step that
-        never comes.  Both waits are bounded: a subscriber that never acknowledges does not
-        hold up the shutdown.
+        never comes.  The status (``final: True``) counts the messages published per topic,
+        and the node then waits until every reader acknowledged them (bounded per
+        publisher: a subscriber that never acknowledges does not hold up the shutdown).
         """
         if not self.context.ok():
             return
-        publishers = [self.diagnostics.publisher]
         if not self.lockstep:
             self._publish(np.zeros(3), np.zeros(2), self.get_clock().now().to_msg())
-            publishers += [pub for pub in (self.control_pub, self.cmd_pub) if pub is not None]
-        self._report()
-        for publisher in publishers:
-            publisher.wait_for_all_acked(Duration(seconds=SHUTDOWN_ACK_SEC))
+        self._report(final=True)
+        wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
 
 
 def main(args=None):

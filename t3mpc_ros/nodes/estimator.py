@@ -8,7 +8,9 @@ F + d = identification_target(z_{k-1}, u_{k-1}, z_k) (recursive least squares wi
 forgetting, core.fuzzy), then publishes fhat(z_k) and its gradient.  With use_sim_time
 (lockstep) states and controls are paired by their stamps, exactly as the offline loop
 does; in real time the newest control is used.  ``~/reset`` (std_srvs/Trigger) forgets
-what was learnt (theta = 0, P = p0 I).  ``estimator: none`` publishes zeros.
+what was learnt (theta = 0, P = p0 I).  ``estimator: none`` publishes zeros.  Its status
+on /diagnostics counts the messages published per topic (and a last one at shutdown has
+the final counts).
 """
 
 import math
@@ -23,7 +25,8 @@ from std_srvs.srv import Trigger
 
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
-from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, PublishCounts, QOS_DATA,
+                                    run_node, wait_for_acks)
 from t3mpc_ros.nodes.layouts import estimate_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import estimator_settings, settings_specs
@@ -63,7 +66,8 @@ class EstimatorNode(Node):
         self.target_model = values['target_model']
         self.n_u = 3 if self.target_model == 'paper' else 2
         self.lockstep = bool(self.get_parameter('use_sim_time').value)
-        self.pub = self.create_publisher(Float64MultiArray, 'estimate', QOS_DATA)
+        self.publish_counts = PublishCounts(self)
+        self.pub = self.publish_counts.create_publisher(Float64MultiArray, 'estimate', QOS_DATA)
         self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
         self.create_subscription(Vector3Stamped, 'control', self._on_control, QOS_DATA)
         self.create_service(Trigger, '~/reset', self._on_reset)
@@ -173,10 +177,12 @@ class EstimatorNode(Node):
         self.get_logger().info(response.message)
         return response
 
-    def _report(self):
+    def _report(self, final=False):
         est = self.estimator
         values = {'kind': self.kind, 'published': self.published, 'resets': self.resets,
                   'bad_messages': self.bad_messages}
+        values.update(self.publish_counts.values())
+        values[FINAL_KEY] = final
         level, message = 'OK', 'learning'
         if est is not None:
             values.update({'updates': est.n_updates, 'rejected': est.n_rejected,
@@ -188,6 +194,18 @@ class EstimatorNode(Node):
         else:
             message = 'disabled (fhat = 0)'
         self.diagnostics.publish('estimator health', level, message, values)
+
+    def on_shutdown(self):
+        """
+        Publish a last status with the final counts (``final: True``); wait for acks.
+
+        The 1 Hz status would otherwise leave the last second's messages uncounted; the
+        waits are bounded per publisher (common.wait_for_acks).
+        """
+        if not self.context.ok():
+            return
+        self._report(final=True)
+        wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
 
 
 def main(args=None):

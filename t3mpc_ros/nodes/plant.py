@@ -10,7 +10,9 @@ unicycle.  See docs/graph.md for the lockstep protocol.
 Lockstep (``lockstep: true``): the plant owns ``/clock``; it holds sample k until the command
 stamped t_k arrives, then integrates one sample and publishes k + 1.  Real time: a wall-clock
 timer at 1/T integrates with the newest command, or with zero when the newest command is
-older than ``command_timeout`` (a stale command must never keep a robot moving).
+older than ``command_timeout`` (a stale command must never keep a robot moving).  Its
+status on /diagnostics counts the messages published per topic, re-sends included (and a
+last one at shutdown has the final counts).
 """
 
 import math
@@ -25,7 +27,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
 from t3mpc_ros.core.plants import Disturbance, make_plant, PLANT_MODELS, UnknownDynamics
-from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, PublishCounts, QOS_DATA,
+                                    run_node, wait_for_acks)
 from t3mpc_ros.nodes.layouts import truth_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
@@ -92,12 +95,12 @@ class PlantNode(Node):
         self.T = self.settings.T
         self.lockstep = bool(values['lockstep'])
         self.unicycle = self.settings.model == 'unicycle'
-        self.state_pub = self.create_publisher(Vector3Stamped, 'state', QOS_DATA)
-        self.truth_pub = self.create_publisher(Float64MultiArray, 'truth', QOS_DATA)
-        self.odom_pub = (self.create_publisher(Odometry, 'odom', QOS_DATA)
-                         if self.unicycle else None)
-        self.clock_pub = (self.create_publisher(ClockMsg, '/clock', 10)
-                          if self.lockstep else None)
+        self.publish_counts = PublishCounts(self)
+        create = self.publish_counts.create_publisher
+        self.state_pub = create(Vector3Stamped, 'state', QOS_DATA)
+        self.truth_pub = create(Float64MultiArray, 'truth', QOS_DATA)
+        self.odom_pub = create(Odometry, 'odom', QOS_DATA) if self.unicycle else None
+        self.clock_pub = create(ClockMsg, '/clock', 10) if self.lockstep else None
         if self.unicycle:
             kind = TwistStamped if values['cmd_vel_stamped'] else Twist
             self.create_subscription(kind, 'cmd_vel', self._on_cmd_vel, QOS_DATA)
@@ -233,12 +236,26 @@ class PlantNode(Node):
                 self.stale += 1
         self._advance(u)
 
-    def _report(self):
+    def _report(self, final=False):
+        values = {'sample': self.plant.k, 'time_s': round(self.plant.t, 4),
+                  'commands': self.commands, 'stale_or_bad_commands': self.stale,
+                  'model': self.settings.model}
+        values.update(self.publish_counts.values())
+        values[FINAL_KEY] = final
         self.diagnostics.publish('simulation', 'OK' if not self.finished else 'WARN',
-                                 'finished' if self.finished else 'running',
-                                 {'sample': self.plant.k, 'time_s': round(self.plant.t, 4),
-                                  'commands': self.commands, 'stale_or_bad_commands':
-                                  self.stale, 'model': self.settings.model})
+                                 'finished' if self.finished else 'running', values)
+
+    def on_shutdown(self):
+        """
+        Publish a last status with the final counts (``final: True``); wait for acks.
+
+        The 1 Hz status would otherwise leave the last second's messages uncounted; the
+        waits are bounded per publisher (common.wait_for_acks).
+        """
+        if not self.context.ok():
+            return
+        self._report(final=True)
+        wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
 
 
 def main(args=None):

@@ -6,7 +6,8 @@
 Kinds: chaotic (the corrected hyperchaotic (62) or the printed form; optionally keyed),
 pulse, sine, constant and feasible (a kinematically feasible path for the two-input robot,
 with its inputs).  With use_sim_time the node publishes sample k when ``/clock`` reaches
-t_k (lockstep); otherwise a timer at 1/T does.
+t_k (lockstep); otherwise a timer at 1/T does.  Its status on /diagnostics counts the
+messages published per topic (and a last one at shutdown has the final counts).
 
 Keyed patrol: with ``key_file`` or ``key_env`` set, the chaotic initial condition is derived
 from HMAC-SHA256(key, patrol_id): unpredictable without the key, reproducible with it.  The
@@ -23,7 +24,8 @@ from std_msgs.msg import Float64MultiArray
 
 from t3mpc_ros.core.protocol import load_key
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
-from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, PublishCounts, QOS_DATA,
+                                    run_node, wait_for_acks)
 from t3mpc_ros.nodes.layouts import preview_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import reference_settings, settings_specs
@@ -63,9 +65,10 @@ class ReferenceNode(Node):
                                         patrol_id=values['patrol_id'])
         self.T = self.reference.T
         self.n = int(values['preview_length'])
-        self.ref_pub = self.create_publisher(Vector3Stamped, 'reference', QOS_DATA)
-        self.preview_pub = self.create_publisher(Float64MultiArray, 'reference_preview',
-                                                 QOS_DATA)
+        self.publish_counts = PublishCounts(self)
+        create = self.publish_counts.create_publisher
+        self.ref_pub = create(Vector3Stamped, 'reference', QOS_DATA)
+        self.preview_pub = create(Float64MultiArray, 'reference_preview', QOS_DATA)
         self.diagnostics = Diagnostics(self, 'reference')
         self.k = -1
         self.published = 0
@@ -113,10 +116,24 @@ class ReferenceNode(Node):
         self.k += 1
         self.publish(self.k, self.get_clock().now())
 
-    def _report(self):
-        self.diagnostics.publish('reference', 'OK', self.reference.name,
-                                 {'sample': self.k, 'published': self.published,
-                                  'keyed': self.keyed, 'preview_length': self.n})
+    def _report(self, final=False):
+        values = {'sample': self.k, 'published': self.published, 'keyed': self.keyed,
+                  'preview_length': self.n}
+        values.update(self.publish_counts.values())
+        values[FINAL_KEY] = final
+        self.diagnostics.publish('reference', 'OK', self.reference.name, values)
+
+    def on_shutdown(self):
+        """
+        Publish a last status with the final counts (``final: True``); wait for acks.
+
+        The 1 Hz status would otherwise leave the last second's messages uncounted; the
+        waits are bounded per publisher (common.wait_for_acks).
+        """
+        if not self.context.ok():
+            return
+        self._report(final=True)
+        wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
 
 
 def main(args=None):
