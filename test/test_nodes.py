@@ -646,6 +646,32 @@ def test_robot_infeasible_reference_is_reported(spawn, probe, executor):  # noqa
     assert values['standstill_detected'] == '0'
 
 
+def test_paper_mode_reports_softened_output_bounds(spawn, probe, executor):  # noqa: F811
+    # x3 = 1 with |x3| <= 0.5 and |v| <= 2: no plan gets the next prediction inside, so the
+    # soft bounds' slack is used; the status says so (a hard QP would be infeasible here).
+    node, feeder, controls = _realtime_controller(
+        spawn, probe, **{'mpc.u_min': [-2.0] * 3, 'mpc.u_max': [2.0] * 3,
+                         'mpc.y_min': [-10.0, -10.0, -0.5], 'mpc.y_max': [10.0, 10.0, 0.5]})
+    diagnostics = Recorder(probe, DiagnosticArray, '/diagnostics')
+    feeder.state = np.array([0.0, 0.0, 1.0])
+    feeder.reference = np.array([0.0, 0.0, 1.0])
+    feeder.preview[:] = feeder.reference
+
+    def softened():
+        for _, msg in diagnostics.items:
+            for status in msg.status:
+                values = {kv.key: kv.value for kv in status.values}
+                if (status.name == '/controller: mpc' and status.level == DiagnosticStatus.WARN
+                        and 'output bounds softened' in status.message
+                        and int(values['output_softened']) > 0):
+                    return True
+        return False
+
+    assert spin_until(executor, softened)
+    assert node.mpc.counters.softened > 0 and node.mpc.counters.fallbacks == 0
+    assert all(np.all(np.abs(_vector(m)[:2]) <= 2.0 + 1e-9) for _, m in controls.items)
+
+
 NAN_CASES = [('paper', 'state'), ('paper', 'preview'), ('paper', 'fhat'),
              ('robot', 'state'), ('robot', 'preview'), ('robot', 'fhat'),
              ('robot', 'gradient')]

@@ -13,7 +13,10 @@ output zero forever), the manoeuvres run against it, and kinematically infeasibl
 references.  The status is WARN, with a message naming the condition, when at the last
 step or at any step since the previous status a manoeuvre ran, the manoeuvres had given up
 (the robot at rest off the goal and no attempts left: never silent), or the reference was
-infeasible; each also gives a throttled warning in the log.
+infeasible; each also gives a throttled warning in the log.  In paper mode the status
+counts the steps whose plan had to exceed the soft output bounds (``output_softened``,
+WARN when it grew since the previous status) and the largest change the bounds made to the
+QP's own first move (``max_clip``).
 
 Lockstep (use_sim_time): the command for sample k is computed as soon as state, reference,
 preview and estimate for k are all in (paired by stamp), as the offline loop does.
@@ -108,6 +111,7 @@ class ControllerNode(Node):
         self.residual_max = 0.0
         self.residual_window = 0.0   # the largest since the previous status
         self.reported = {'standstill': 0, 'manoeuvres': 0, 'infeasible_reference': 0}
+        self.reported_softened = 0   # paper mode: MPCCounters.softened at the last status
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         if not self.lockstep:
             self.create_timer(self.T, self._on_timer)
@@ -355,6 +359,25 @@ class ControllerNode(Node):
         self.residual_window = 0.0
         return messages
 
+    def _paper_report(self, values):
+        """
+        Add the paper-mode QP facts to the status values; return the WARN messages.
+
+        ``output_softened``: steps whose plan exceeds the soft output bounds (y could not
+        be kept inside with the input bounds); ``max_clip``: the largest change the bounds
+        made to the QP's own first move (solver tolerance when all is well).
+        """
+        counters = self.mpc.counters
+        values.update({'output_softened': counters.softened, 'max_clip': counters.max_clip})
+        new = counters.softened - self.reported_softened
+        self.reported_softened = counters.softened
+        if new:
+            self.get_logger().warning(
+                'output bounds exceeded by the plan in {} step(s): the input bounds cannot '
+                'keep y inside them'.format(new), throttle_duration_sec=5.0)
+            return ['output bounds softened in {} step(s) since the last status'.format(new)]
+        return []
+
     def _publish(self, chained, cmd, stamp):
         self.last_command = (chained, cmd, stamp)
         if not self.context.ok():      # shutting down (SIGINT arrived during a callback)
@@ -386,7 +409,8 @@ class ControllerNode(Node):
                                             for k, v in sorted(counters.statuses.items()))})
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
-        warnings = self._robot_report(values) if self.model == 'robot' else []
+        warnings = self._robot_report(values) if self.model == 'robot' else \
+            self._paper_report(values)
         if self.compute:
             c = np.asarray(self.compute) * 1e6
             values.update({'compute_median_us': round(float(np.median(c)), 1),
