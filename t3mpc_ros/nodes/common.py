@@ -510,6 +510,24 @@ def wait_for_acks(publishers: Sequence[Any], timeout_sec: float = SHUTDOWN_ACK_S
         publisher.wait_for_all_acked(Duration(seconds=timeout_sec))
 
 
+class FinalStatus:
+    """
+    Mixin for a node whose ``_report(final=...)`` publishes its status: a last one at shutdown.
+
+    The 1 Hz status would otherwise leave the last second's counts unreported (messages per
+    topic, steps, fallbacks).  :func:`run_nodes` calls ``on_shutdown`` once spinning has
+    stopped; the node needs ``self.diagnostics`` and ``self.publish_counts``.  The waits for
+    acknowledgements are bounded per publisher (:func:`wait_for_acks`).
+    """
+
+    def on_shutdown(self) -> None:
+        """Publish a last status with the final counts (``final: True``); wait for acks."""
+        if not self.context.ok():
+            return
+        self._report(final=True)
+        wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
+
+
 # --------------------------------------------------------------------------------------------
 # Watchdog
 # --------------------------------------------------------------------------------------------

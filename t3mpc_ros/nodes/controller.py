@@ -39,8 +39,8 @@ from std_msgs.msg import Float64MultiArray
 from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.plants import PLANT_MODELS
 from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, PublishCounts, QOS_DATA,
-                                    run_node, wait_for_acks)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
+                                    QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_settings,
@@ -65,7 +65,7 @@ SPECS = [
     settings_specs(RobotMPCSettings, 'robot_mpc', read_only=('T', 'horizon'))
 
 
-class ControllerNode(Node):
+class ControllerNode(FinalStatus, Node):
     """
     The MPC controller.
 
@@ -435,12 +435,9 @@ class ControllerNode(Node):
         and the node then waits until every reader acknowledged them (bounded per
         publisher: a subscriber that never acknowledges does not hold up the shutdown).
         """
-        if not self.context.ok():
-            return
-        if not self.lockstep:
+        if self.context.ok() and not self.lockstep:
             self._publish(np.zeros(3), np.zeros(2), self.get_clock().now().to_msg())
-        self._report(final=True)
-        wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
+        super().on_shutdown()
 
 
 def main(args=None):

@@ -25,8 +25,8 @@ from std_srvs.srv import Trigger
 
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, PublishCounts, QOS_DATA,
-                                    run_node, wait_for_acks)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
+                                    QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import estimate_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import estimator_settings, settings_specs
@@ -48,7 +48,7 @@ SPECS = [
     settings_specs(EstimatorSettings, 'rls', skip=('input_scale',), read_only=('inputs',))
 
 
-class EstimatorNode(Node):
+class EstimatorNode(FinalStatus, Node):
     """
     The online fuzzy estimator.
 
@@ -194,18 +194,6 @@ class EstimatorNode(Node):
         else:
             message = 'disabled (fhat = 0)'
         self.diagnostics.publish('estimator health', level, message, values)
-
-    def on_shutdown(self):
-        """
-        Publish a last status with the final counts (``final: True``); wait for acks.
-
-        The 1 Hz status would otherwise leave the last second's messages uncounted; the
-        waits are bounded per publisher (common.wait_for_acks).
-        """
-        if not self.context.ok():
-            return
-        self._report(final=True)
-        wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
 
 
 def main(args=None):

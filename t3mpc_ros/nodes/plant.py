@@ -27,8 +27,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
 from t3mpc_ros.core.plants import Disturbance, make_plant, PLANT_MODELS, UnknownDynamics
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, PublishCounts, QOS_DATA,
-                                    run_node, wait_for_acks)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
+                                    QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import truth_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
@@ -78,7 +78,7 @@ SPECS = [
 ]
 
 
-class PlantNode(Node):
+class PlantNode(FinalStatus, Node):
     """
     The simulated plant.
 
@@ -244,18 +244,6 @@ class PlantNode(Node):
         values[FINAL_KEY] = final
         self.diagnostics.publish('simulation', 'OK' if not self.finished else 'WARN',
                                  'finished' if self.finished else 'running', values)
-
-    def on_shutdown(self):
-        """
-        Publish a last status with the final counts (``final: True``); wait for acks.
-
-        The 1 Hz status would otherwise leave the last second's messages uncounted; the
-        waits are bounded per publisher (common.wait_for_acks).
-        """
-        if not self.context.ok():
-            return
-        self._report(final=True)
-        wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
 
 
 def main(args=None):

@@ -24,8 +24,8 @@ from std_msgs.msg import Float64MultiArray
 
 from t3mpc_ros.core.protocol import load_key
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, PublishCounts, QOS_DATA,
-                                    run_node, wait_for_acks)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
+                                    QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import preview_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import reference_settings, settings_specs
@@ -44,7 +44,7 @@ SPECS = settings_specs(ReferenceSettings, read_only=STRUCTURAL) + [
 ]
 
 
-class ReferenceNode(Node):
+class ReferenceNode(FinalStatus, Node):
     """
     The reference generator.
 
@@ -122,18 +122,6 @@ class ReferenceNode(Node):
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
         self.diagnostics.publish('reference', 'OK', self.reference.name, values)
-
-    def on_shutdown(self):
-        """
-        Publish a last status with the final counts (``final: True``); wait for acks.
-
-        The 1 Hz status would otherwise leave the last second's messages uncounted; the
-        waits are bounded per publisher (common.wait_for_acks).
-        """
-        if not self.context.ok():
-            return
-        self._report(final=True)
-        wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
 
 
 def main(args=None):
