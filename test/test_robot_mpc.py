@@ -273,14 +273,16 @@ def test_a_command_on_the_wheel_limit_again_is_kept_not_a_division_by_zero():
 
 
 # ---------------------------------------------------------------------------- estimator
-def test_t3fls_estimate_improves_x3_tracking_under_the_perturbation():
-    # Scenario: ChainedPlant with F = 0.3 sin(x1), d = 0.2 + 0.1 sin(0.5 t), a feasible snake
-    # at u1r = 0.5 m/s and v_max = 1 m/s (the drift reaches 0.6 m/s sideways, so a slower
-    # robot cannot compensate it at all).  x2 must deviate by about (F + d) / u1 to hold x3,
-    # so the x2 error is structural.  The estimate is given as value + gradient at the
-    # state, as the estimator node publishes it.
-    s = RobotMPCSettings(v_max=1.0)
-    results = {}
+def _perturbed_runs(v_max: float):
+    """
+    Track a feasible snake at u1r = 0.5 m/s under F = 0.3 sin(x1), d = 0.2 + 0.1 sin(0.5 t).
+
+    Three estimates of F + d: none (fhat = 0), the online T3-FLS, and the exact value
+    (oracle), given as value + gradient at the state as the estimator node publishes it.
+    Returns {mode: RMSE after 2 s per chained state} and {mode: fallback count}.
+    """
+    s = RobotMPCSettings(v_max=v_max)
+    results, fallbacks = {}, {}
     for mode in ('none', 'value', 'oracle'):
         plant = make_plant(PlantSettings(model='chained', x0=(0.0, 0.1, 0.05),
                                          F={'terms': PERTURBATION_F}, d=PERTURBATION_D))
@@ -288,31 +290,29 @@ def test_t3fls_estimate_improves_x3_tracking_under_the_perturbation():
         errors, _, _, steps = _run(RobotMPC(s), plant, _feasible_reference(speed=0.5), 1500,
                                    mode, estimator)
         results[mode] = _rmse(errors)
-        assert sum(st.fallback for st in steps) <= 15
-    print('perturbed, RMSE after 2 s: fhat = 0 {}, T3-FLS {}, exact F + d {}'.format(
-        results['none'], results['value'], results['oracle']))
+        fallbacks[mode] = sum(st.fallback for st in steps)
+    print('v_max {}, RMSE after 2 s: fhat = 0 {}, T3-FLS {}, exact F + d {}'.format(
+        v_max, results['none'], results['value'], results['oracle']))
+    return results, fallbacks
+
+
+def test_t3fls_estimate_improves_x3_tracking_under_the_perturbation():
+    # v_max = 1 m/s: the drift reaches 0.6 m/s sideways, so a slower robot cannot
+    # compensate it at all (next test).  x2 must deviate by about (F + d) / u1 to hold x3,
+    # so the x2 error is structural.
+    results, fallbacks = _perturbed_runs(1.0)
+    assert max(fallbacks.values()) <= 15
     assert results['value'][2] < 0.5 * results['none'][2]
     assert results['value'][0] < results['none'][0]
     assert results['oracle'][2] < 0.5 * results['none'][2]
 
 
 def test_where_the_estimate_cannot_help_a_drift_faster_than_the_robot():
-    # The same perturbation with v_max = 0.5 m/s: the drift reaches 0.6 m/s sideways, more
-    # than the robot can drive, so no controller holds the reference, not even one given the
-    # exact F + d.  The README quotes these numbers (x1 RMSE after 2 s: 2.74 with fhat = 0,
-    # 2.80 with the T3-FLS, 2.79 exact; x3: 0.34, 0.25, 0.24): the estimate still lowers the
-    # x3 error but costs x1.
-    s = RobotMPCSettings(v_max=0.5)
-    results = {}
-    for mode in ('none', 'value', 'oracle'):
-        plant = make_plant(PlantSettings(model='chained', x0=(0.0, 0.1, 0.05),
-                                         F={'terms': PERTURBATION_F}, d=PERTURBATION_D))
-        estimator = OnlineEstimator() if mode == 'value' else None
-        errors, _, _, _ = _run(RobotMPC(s), plant, _feasible_reference(speed=0.5), 1500,
-                               mode, estimator)
-        results[mode] = _rmse(errors)
-    print('drift faster than v_max, RMSE after 2 s: fhat = 0 {}, T3-FLS {}, exact {}'.format(
-        results['none'], results['value'], results['oracle']))
+    # v_max = 0.5 m/s against a drift of up to 0.6 m/s: no controller holds the reference,
+    # not even one given the exact F + d.  The README quotes these numbers (x1 RMSE after
+    # 2 s: 2.74 with fhat = 0, 2.80 with the T3-FLS, 2.79 exact; x3: 0.34, 0.25, 0.24): the
+    # estimate still lowers the x3 error but costs x1.
+    results, _ = _perturbed_runs(0.5)
     assert min(r[0] for r in results.values()) > 1.0       # nobody holds x1
     assert results['value'][0] >= results['none'][0]      # the estimate does not rescue it
     assert results['value'][2] < results['none'][2]       # but x3 still improves
