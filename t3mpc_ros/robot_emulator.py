@@ -3,7 +3,10 @@ r"""
 
 The emulated robot is what the paper's robot is to the laptop: a microcontroller that
 receives COMMAND frames (v, omega) over the 9600-baud link, drives a unicycle, and sends a
-TELEMETRY frame (x, y, theta, v, omega) back every 20 ms (docs/protocol.md).  It decodes
+TELEMETRY frame (x, y, theta, v, omega) back every 20 ms, except that every 50th frame (once a
+second) is a STATUS frame with the robot's own link counters: commands accepted, CRC, MAC and
+replay rejections, commands without MAC, sequence gaps, watchdog stops (docs/protocol.md), so
+the laptop sees what the robot rejected.  It decodes
 with :class:`t3mpc_ros.core.protocol.FrameDecoder`, drives a
 :class:`t3mpc_ros.core.plants.UnicyclePlant` (with the unknown F and d of a scenario), and
 behaves as real firmware must:
@@ -24,7 +27,8 @@ behaves as real firmware must:
   once on a STOP frame;
 * optional fault injection for tests: each frame, in the chosen direction(s), is dropped
   with probability ``drop_rate`` or else gets one random bit flipped with probability
-  ``flip_rate`` (seeded, reproducible).
+  ``flip_rate`` (seeded, reproducible); and :meth:`RobotEmulator.inject` hands the robot's
+  decoder frames as an attacker's radio would (forged, replayed), past the serial leg.
 
 Usage::
 
@@ -120,6 +124,8 @@ class EmulatorSettings:
     :param fault_seed: seed of the fault draws (commands and telemetry use separate streams).
     :param faults: which direction the faults act on: 'both', 'commands' (laptop -> robot)
         or 'telemetry' (robot -> laptop).
+    :param status_every: a STATUS frame replaces every ``status_every``-th telemetry frame
+        (protocol.LinkSettings.status_every; >= 12 keeps the load <= 80 %).
     """
 
     baud: int = protocol.BAUD
@@ -130,6 +136,7 @@ class EmulatorSettings:
     flip_rate: float = 0.0
     fault_seed: int = 0
     faults: str = 'both'
+    status_every: int = protocol.LinkSettings.status_every
 
     def __post_init__(self):
         """Validate every field once."""
@@ -145,6 +152,12 @@ class EmulatorSettings:
                 self.fault_seed, numbers.Integral) or self.fault_seed < 0:
             fail(self, 'fault_seed', self.fault_seed, 'a non-negative integer')
         require_choice(self, 'faults', self.faults, FAULT_DIRECTIONS)
+        if isinstance(self.status_every, bool) or not isinstance(
+                self.status_every, numbers.Integral) or not 2 <= self.status_every <= 10000 \
+                or protocol.robot_stream_bytes_per_cycle(self.status_every) > \
+                protocol.BUDGET_LIMIT * protocol.BUDGET_BYTES_PER_CYCLE:
+            fail(self, 'status_every', self.status_every, 'an integer in [12, 10000] (at '
+                 'most one STATUS frame in 12 keeps the robot -> laptop load <= 80 %)')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,6 +200,9 @@ class EmulatorStats:
         timeout for a STOP frame, in (timeout, timeout + T] for the watchdog.
     :param last_stop_at: clock time of that physics step [s] (NaN if none).
     :param telemetry_frames: telemetry frames produced (before fault injection).
+    :param status_frames: STATUS frames produced (before fault injection), one in place of
+        every 50th telemetry frame.
+    :param injected_frames: frames handed to the decoder by :meth:`RobotEmulator.inject`.
     :param bytes_in: bytes read from the port.
     :param bytes_out: bytes written to the port.
     :param tx_lost: telemetry bytes the port would not take (nobody reading, no port).
@@ -217,6 +233,8 @@ class EmulatorStats:
     last_stop_delay_s: float
     last_stop_at: float
     telemetry_frames: int
+    status_frames: int
+    injected_frames: int
     bytes_in: int
     bytes_out: int
     tx_lost: int
@@ -445,20 +463,21 @@ class RobotEmulator:
                                     getattr(plant, 'model', plant)))
         if not isinstance(settings, EmulatorSettings):
             raise SettingsError('RobotEmulator: settings must be an EmulatorSettings')
-        need = protocol.wire_length(protocol.FrameType.TELEMETRY, False) / plant.T
+        # Telemetry every T with one STATUS frame in place of every status_every-th one.
+        per_frame = protocol.robot_stream_bytes_per_cycle(settings.status_every)
+        need = per_frame / plant.T
         limit = protocol.BUDGET_LIMIT * settings.baud / 10.0
         if need > limit:
             raise SettingsError(
                 'RobotEmulator: telemetry every T = {} s needs {:.1f} bytes/s, above 80 % of '
                 'the {} baud link ({:.1f} bytes/s); use T >= {:.4f} s or a faster '
-                'link'.format(plant.T, need, settings.baud, limit,
-                              protocol.wire_length(protocol.FrameType.TELEMETRY, False)
-                              / limit))
+                'link'.format(plant.T, need, settings.baud, limit, per_frame / limit))
         self.plant_settings = plant
         self.plant = UnicyclePlant(plant)
         self.T = plant.T
         self._decoder = protocol.FrameDecoder(key, authenticate)
-        self._encoder = protocol.TelemetryEncoder()
+        self._encoder = protocol.TelemetryEncoder(
+            settings=protocol.LinkSettings(status_every=int(settings.status_every)))
         self._clock = clock
         self._lock = threading.Lock()
         self._port = port
@@ -480,10 +499,12 @@ class RobotEmulator:
         self._tx = bytearray()        # the telemetry frame on the wire (rest of it)
         self._tx_queue: Deque[bytes] = collections.deque()   # frames not started yet
         self._tx_clock = 0.0          # time the last sent byte finished
+        self._injected: List[bytes] = []  # frames for the decoder from inject()
         self._counts = dict.fromkeys(
             ('steps', 'parked_periods', 'late_resyncs', 'commands', 'stop_frames', 'limited',
-             'stops', 'watchdog_stops', 'telemetry_frames', 'bytes_in', 'bytes_out', 'tx_lost',
-             'tx_frames_dropped', 'rx_backlog_max', 'rx_lost', 'port_errors'), 0)
+             'stops', 'watchdog_stops', 'telemetry_frames', 'status_frames', 'injected_frames',
+             'bytes_in', 'bytes_out', 'tx_lost', 'tx_frames_dropped', 'rx_backlog_max',
+             'rx_lost', 'port_errors'), 0)
         self._stop_delay = math.nan
         self._stop_at = math.nan
         self._stop_cause = ''
@@ -527,6 +548,19 @@ class RobotEmulator:
             self._settings = settings
             self._configure_faults(settings)
 
+    def inject(self, frames: List[bytes]) -> None:
+        """
+        Hand frames to the robot's decoder at the next poll, as an attacker's radio would.
+
+        They arrive over the air, not through the serial leg: no pacing, no fault injection,
+        and never inside a genuine frame (the decoder is fed whole frames only, see
+        ``_with_command_faults``).  Thread-safe; for tests of forgery and replay.
+
+        :param frames: wire frames (``00 COBS 00`` each), e.g. forged or recorded commands.
+        """
+        with self._lock:
+            self._injected.extend(bytes(frame) for frame in frames)
+
     def attach(self, port: Any) -> None:
         """Use ``port`` from the next poll on (thread-safe); pending bytes are discarded."""
         with self._lock:
@@ -560,6 +594,8 @@ class RobotEmulator:
                 last_stop_cause=self._stop_cause, last_stop_delay_s=self._stop_delay,
                 last_stop_at=self._stop_at,
                 telemetry_frames=self._counts['telemetry_frames'],
+                status_frames=self._counts['status_frames'],
+                injected_frames=self._counts['injected_frames'],
                 bytes_in=self._counts['bytes_in'], bytes_out=self._counts['bytes_out'],
                 tx_lost=self._counts['tx_lost'],
                 tx_frames_dropped=self._counts['tx_frames_dropped'],
@@ -587,6 +623,7 @@ class RobotEmulator:
                 self._send_telemetry(now)      # the pose at t0, before any command
             self._read(now)
             self._release_rx(now)
+            self._receive_injected(now)
             self._transmit(now)
             self._physics(now)
             self._transmit(now)
@@ -666,6 +703,20 @@ class RobotEmulator:
             self._segment.clear()
         return bytes(out)
 
+    def _receive_injected(self, now: float) -> None:
+        """
+        Feed the frames of inject() to the decoder.
+
+        Each starts with a delimiter, and the serial path feeds the decoder whole frames only
+        (``_with_command_faults`` holds a partial one back), so an injected frame never lands
+        inside a genuine one and destroys nothing but itself.
+        """
+        if not self._injected:
+            return
+        frames, self._injected = self._injected, []
+        self._counts['injected_frames'] += len(frames)
+        self._receive(b''.join(frames), now)
+
     def _receive(self, data: bytes, now: float) -> None:
         for frame in self._decoder.feed(data):
             if isinstance(frame, protocol.CommandFrame):
@@ -721,10 +772,15 @@ class RobotEmulator:
 
     # -- transmit ----------------------------------------------------------------------------
     def _send_telemetry(self, t: float) -> None:
-        x, y, theta = (float(c) for c in self.plant.state)
-        v, omega = self._applied
-        wire = self._encoder.encode(x, y, theta, v, omega)
-        self._counts['telemetry_frames'] += 1
+        """Queue this period's frame: telemetry, or the STATUS frame when it is due."""
+        if self._encoder.status_due:
+            wire = self._encoder.encode_status(self._status())
+            self._counts['status_frames'] += 1
+        else:
+            x, y, theta = (float(c) for c in self.plant.state)
+            v, omega = self._applied
+            wire = self._encoder.encode(x, y, theta, v, omega)
+            self._counts['telemetry_frames'] += 1
         body = self._tlm_faults.apply(wire[1:-1])
         if not body:
             return
@@ -734,6 +790,15 @@ class RobotEmulator:
         if len(self._tx_queue) > _TX_QUEUE_MAX:
             self._tx_queue.popleft()
             self._counts['tx_frames_dropped'] += 1
+
+    def _status(self) -> protocol.RobotStatus:
+        """Return the counters a STATUS frame reports (docs/protocol.md, STATUS)."""
+        decoder = self._decoder.stats
+        return protocol.RobotStatus(
+            accepted=self._counts['commands'], crc_errors=decoder.crc_errors,
+            mac_errors=decoder.mac_errors, replays=decoder.replays,
+            auth_mismatch=decoder.auth_mismatch, sequence_gaps=decoder.sequence_gaps,
+            watchdog_stops=self._counts['watchdog_stops'])
 
     def _transmit(self, now: float) -> None:
         """Write the telemetry bytes whose transmission has ended by ``now``."""

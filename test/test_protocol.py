@@ -22,6 +22,9 @@ GOLDEN_AUTH = '000d4846d204f401b966de7fcd0b00'            # counter 0x12346, v 1
 GOLDEN_STOP = '00034c470101010728956f4c372900'            # counter 0x12347, STOP
 GOLDEN_UNAUTH = '0009402a9cffe803acc500'                  # seq 42, v -0.1, w 1.0
 GOLDEN_TELEMETRY = '000d5007dc0536f711031eec993a00'       # seq 7, see test_golden_telemetry
+GOLDEN_STATUS = '001160318feefcfff8fffdfffefffafeb7cf00'  # seq 0x31, see test_golden_status
+STATUS = p.RobotStatus(accepted=70000, crc_errors=3, mac_errors=7, replays=2, auth_mismatch=1,
+                       sequence_gaps=5, watchdog_stops=1)
 
 
 def reference_crc(data: bytes) -> int:
@@ -164,6 +167,22 @@ def test_golden_telemetry():
                          saturated=False)]
 
 
+def test_golden_status():
+    # accepted = 70000 is sent modulo 2**16: 4464 = 0x1170; every counter bit-inverted.
+    wire = p.encode_status(0x31, STATUS)
+    assert wire.hex() == GOLDEN_STATUS and len(wire) == 19
+    body = struct.pack('<BBHHHHHBB', 0x60, 0x31, 0xFFFF - 4464, 0xFFFF - 3, 0xFFFF - 7,
+                       0xFFFF - 2, 0xFFFF - 1, 0xFF - 5, 0xFF - 1)
+    assert raw_of(wire) == body + struct.pack('<H', reference_crc(body))
+    assert 0 not in raw_of(wire)      # small counts inverted: no zero byte, one COBS block
+    dec = p.FrameDecoder(None, authenticate=False)
+    assert dec.feed(bytes.fromhex(GOLDEN_STATUS)) == [p.StatusFrame(
+        seq=0x31, status=p.RobotStatus(accepted=4464, crc_errors=3, mac_errors=7, replays=2,
+                                       auth_mismatch=1, sequence_gaps=5, watchdog_stops=1))]
+    # An authenticating decoder (the robot's) reads robot frames without a key as well.
+    assert len(p.FrameDecoder(KEY).feed(wire)) == 1
+
+
 # --------------------------------------------------------------------------------------------
 # Fixed point: round trip, rounding, saturation, non-finite input
 # --------------------------------------------------------------------------------------------
@@ -253,6 +272,30 @@ def test_telemetry_saturation_sets_flag(args, field, expected):
     assert getattr(frame, field) == expected and frame.saturated
 
 
+counter = st.integers(min_value=0, max_value=1 << 40)
+
+
+@given(st.integers(min_value=0, max_value=255), counter, counter, counter, counter, counter,
+       counter, counter)
+def test_status_round_trip(seq, accepted, crc, mac, replays, plain, gaps, stops):
+    status = p.RobotStatus(accepted=accepted, crc_errors=crc, mac_errors=mac, replays=replays,
+                           auth_mismatch=plain, sequence_gaps=gaps, watchdog_stops=stops)
+    frame = decode_one(p.encode_status(seq, status), key=None)
+    assert frame == p.StatusFrame(seq=seq, status=status.wrapped())
+    for (name, width) in p.STATUS_FIELDS:
+        assert getattr(frame.status, name) == getattr(status, name) % (1 << width)
+
+
+@pytest.mark.parametrize('bad', [-1, True, 1.0, None])
+def test_status_counters_must_be_non_negative_ints(bad):
+    with pytest.raises(ValueError, match='RobotStatus.mac_errors'):
+        p.RobotStatus(mac_errors=bad)
+    with pytest.raises(ValueError):
+        p.encode_status(256, p.RobotStatus())
+    with pytest.raises(ValueError):
+        p.TelemetryEncoder().encode_status((1, 2, 3))
+
+
 def test_telemetry_theta_wraps_instead_of_saturating():
     frame = decode_one(p.encode_telemetry(0, 0, 0, 7 * math.pi / 2, 0, 0), key=None)
     assert frame.theta == -1.571 and not frame.saturated
@@ -271,6 +314,12 @@ def test_budget_constants_and_limits():
     assert cmd == pytest.approx(15.12) and cmd <= limit
     assert tlm == 15.0 and tlm <= limit
     assert plain == 11.0
+    # Robot -> laptop: 49 telemetry frames and one STATUS frame of 19 bytes per 50 cycles.
+    robot = p.robot_stream_bytes_per_cycle()
+    assert p.wire_length(p.FrameType.STATUS, False) == 19 < 19.2   # fits in one cycle
+    assert robot == pytest.approx((49 * 15 + 19) / 50) == pytest.approx(15.08)
+    assert robot <= limit
+    assert p.robot_stream_bytes_per_cycle(12) <= limit < p.robot_stream_bytes_per_cycle(11)
     # The occasional SYNC frame still fits in one cycle (no backlog builds up).
     assert p.wire_length(p.FrameType.COMMAND, True, sync=True) == 18 < 19.2
     with pytest.raises(ValueError):
@@ -296,6 +345,45 @@ def test_sync_period_is_limited_by_budget():
         from_mapping(p.LinkSettings, {'window': 64})
     with pytest.raises(SettingsError, match='buffer_cap'):
         p.LinkSettings(buffer_cap=8)
+    assert p.LinkSettings(status_every=12).status_every == 12
+    with pytest.raises(SettingsError, match='status_every'):
+        p.LinkSettings(status_every=11)
+
+
+def test_robot_stream_schedule_and_load_match_the_real_encoder():
+    enc = p.TelemetryEncoder(seq_start=250)
+    frames = []
+    for k in range(1000):
+        if enc.status_due:
+            frames.append(enc.encode_status(p.RobotStatus(accepted=k, mac_errors=k % 7)))
+        else:
+            frames.append(enc.encode(0.001 * k, -0.002 * k, 0.01 * k, 0.5, -0.5))
+    assert all(len(f) - 2 <= p.RADIO_PAYLOAD_MAX for f in frames)
+    assert sum(map(len, frames)) / len(frames) == pytest.approx(
+        p.robot_stream_bytes_per_cycle())
+    dec = p.FrameDecoder(None, authenticate=False)
+    got = dec.feed(b''.join(frames))
+    # One sequence for both kinds: no gaps; STATUS at frames 49, 99, ... (a pose first).
+    assert [f.seq for f in got] == [(250 + k) & 0xFF for k in range(1000)]
+    kinds = [k for k, f in enumerate(got) if isinstance(f, p.StatusFrame)]
+    assert kinds == list(range(49, 1000, 50))
+    assert dec.stats.sequence_gaps == 0 and dec.stats.frames_ok == 1000
+    assert got[99].status == p.RobotStatus(accepted=99, mac_errors=99 % 7)
+    # A lost STATUS frame is a gap of the robot's stream, as a lost pose is.
+    dec = p.FrameDecoder(None, authenticate=False)
+    dec.feed(b''.join(frames[:49] + frames[50:60]))
+    assert dec.stats.sequence_gaps == 1 and dec.stats.frames_lost == 1
+
+
+def test_status_layout_errors_are_malformed():
+    raw = raw_of(p.encode_status(3, STATUS))
+    body = raw[:-2]
+    dec = p.FrameDecoder(None, authenticate=False)
+    for bad in (bytes([0x61]) + body[1:], bytes([0x68]) + body[1:], body[:-1], body + b'\x01',
+                bytes([0x70]) + body[1:]):     # reserved bits, AUTH, short, long, type 3
+        assert dec.feed(wire_of(bad)) == []
+    assert dec.stats.malformed == 5 and dec.stats.crc_errors == 0
+    assert len(dec.feed(wire_of(body))) == 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -381,10 +469,11 @@ def codewords():
         'sync': raw_of(auth_stream(1)[0]),
         'plain': raw_of(p.encode_command(0.3, -0.2, counter=9, key=None)),
         'telemetry': raw_of(p.encode_telemetry(3, 1.0, 2.0, 0.5, 0.2, 0.1)),
+        'status': raw_of(p.encode_status(3, STATUS)),
     }
 
 
-@pytest.mark.parametrize('name', ['auth', 'sync', 'plain', 'telemetry'])
+@pytest.mark.parametrize('name', ['auth', 'sync', 'plain', 'telemetry', 'status'])
 def test_crc_detects_every_1_2_3_bit_error_exhaustively(name):
     # The CRC's guarantee (Hamming distance 4 up to 32751 data bits) holds for the bits it
     # covers: body [+ MAC] + CRC before COBS.  Checked exhaustively (64 to 120 bits).
@@ -399,13 +488,14 @@ def test_crc_detects_every_1_2_3_bit_error_exhaustively(name):
     assert checked == nbits + math.comb(nbits, 2) + math.comb(nbits, 3)
 
 
-@pytest.mark.parametrize('name, key', [('auth', KEY), ('plain', None), ('telemetry', None)],
-                         ids=['auth', 'plain', 'telemetry'])
+@pytest.mark.parametrize('name, key', [('auth', KEY), ('plain', None), ('telemetry', None),
+                                       ('status', None)],
+                         ids=['auth', 'plain', 'telemetry', 'status'])
 def test_decoder_rejects_every_small_error_on_the_wire(name, key):
     # On the wire a flipped COBS code byte or delimiter moves zeros around, which is not a
     # low-weight error of the CRC codeword, so the guarantee above does not carry over; this
     # checks the whole pipeline (COBS, length, CRC, MAC) exhaustively on every 1-, 2- and
-    # 3-bit error of the 15- or 11-byte wire frame, delimiters included.
+    # 3-bit error of the 11- to 19-byte wire frame, delimiters included.
     wire = b'\x00' + p.cobs_encode(codewords()[name]) + b'\x00'
     dec = p.FrameDecoder(key, authenticate=key is not None)
     for k in (1, 2, 3):
@@ -414,6 +504,34 @@ def test_decoder_rejects_every_small_error_on_the_wire(name, key):
     assert dec.stats.frames_ok == 0
     dec.feed(b'\x00')
     assert len(dec.feed(wire)) == 1  # not wedged
+
+
+def test_zero_bytes_expose_a_frame_to_cobs_reframing_at_the_crc_probability():
+    # The limit of the test above: a frame whose raw bytes hold zeros (here a pose at the
+    # origin, standing still) has several COBS code bytes, and a flipped code byte moves
+    # zeros around, which the length checks do not see; the CRC then rejects the result
+    # with probability 1 - 2**-16 only.  Every 1- and 2-bit error is still rejected; of
+    # the 3-bit errors a few are not, each with a flipped code byte (none in the data).
+    # Hence STATUS counters are sent bit-inverted (no zero byte for small counts).
+    raw = raw_of(p.encode_telemetry(3, 0.0, 0.1, 0.0, 0.0, 0.0))
+    assert raw.count(0) >= 5
+    encoded = p.cobs_encode(raw)
+    wire = b'\x00' + encoded + b'\x00'
+    codes, at = {1}, 1             # wire offsets of the COBS code bytes
+    while at + encoded[at - 1] < len(wire) - 1:
+        at += encoded[at - 1]
+        codes.add(at)
+    dec = p.FrameDecoder(None, authenticate=False)
+    accepted, touching = [], 0
+    for k in (1, 2, 3):
+        for bits in itertools.combinations(range(8 * len(wire)), k):
+            on_code = any(bit // 8 in codes for bit in bits)
+            touching += on_code
+            if dec.feed(flip(wire, bits)):
+                accepted.append((k, on_code))
+            dec.feed(b'\x00')
+    assert all(k == 3 and on_code for k, on_code in accepted), accepted
+    assert len(accepted) <= touching / 2 ** 16, (len(accepted), touching)
 
 
 # --------------------------------------------------------------------------------------------
@@ -612,6 +730,43 @@ def test_counter_exhaustion_raises():
     assert frame.counter == p.COUNTER_MAX
     with pytest.raises(OverflowError):
         enc.encode(0, 0)
+
+
+# --------------------------------------------------------------------------------------------
+# The robot's counters, extended on the laptop
+# --------------------------------------------------------------------------------------------
+
+def test_robot_counters_extend_the_wrapped_wire_values():
+    counters = p.RobotCounters()
+    assert counters.totals is None
+    first = counters.update(p.RobotStatus(accepted=65530, mac_errors=3, sequence_gaps=250))
+    assert first == p.RobotStatus(accepted=65530, mac_errors=3, sequence_gaps=250)
+    # accepted wraps 65530 -> 14 (+20), sequence_gaps 250 -> 4 (+10): increments stay right.
+    step = counters.update(p.RobotStatus(accepted=70000 % 65536, mac_errors=5,
+                                         sequence_gaps=260 % 256))
+    assert step == p.RobotStatus(accepted=4470, mac_errors=2, sequence_gaps=10)
+    assert counters.totals == p.RobotStatus(accepted=70000, mac_errors=5, sequence_gaps=260)
+    assert counters.restarts == 0 and counters.frames == 2
+    # The robot restarted: its counters went back; the new values are new.
+    step = counters.update(p.RobotStatus(accepted=40, mac_errors=1))
+    assert step == p.RobotStatus(accepted=40, mac_errors=1)
+    assert counters.restarts == 1
+    assert counters.totals == p.RobotStatus(accepted=70040, mac_errors=6, sequence_gaps=260)
+
+
+@given(st.lists(st.tuples(*[st.integers(min_value=0, max_value=(1 << (w - 1)) - 1)
+                            for _, w in p.STATUS_FIELDS]), min_size=1, max_size=40))
+def test_robot_counters_are_exact_below_half_the_range_per_frame(steps):
+    # Whatever the increments between two STATUS frames (below half the wire range), the
+    # extended totals equal the robot's true totals, across any number of wraps.
+    true = dict.fromkeys((name for name, _ in p.STATUS_FIELDS), 0)
+    counters = p.RobotCounters()
+    for increments in steps:
+        for (name, _), inc in zip(p.STATUS_FIELDS, increments):
+            true[name] += inc
+        counters.update(p.RobotStatus(**true).wrapped())
+        assert counters.totals == p.RobotStatus(**true)
+    assert counters.restarts == 0
 
 
 # --------------------------------------------------------------------------------------------

@@ -104,9 +104,22 @@ def drive(emulator, clock, port, until, sender=None, start=None):
         t = round(t + POLL, 9)
 
 
-def telemetry(data: bytes):
+def robot_frames(data: bytes):
+    """Return (every frame the robot sent: telemetry and STATUS, decoder stats)."""
     decoder = protocol.FrameDecoder(None, authenticate=False)
     return decoder.feed(data), decoder.stats
+
+
+def telemetry(data: bytes):
+    """Return (the telemetry frames the robot sent, decoder stats)."""
+    frames, stats = robot_frames(data)
+    return [f for f in frames if isinstance(f, protocol.TelemetryFrame)], stats
+
+
+def statuses(data: bytes):
+    """Return the robot's STATUS frames' counters, in order."""
+    frames, _ = robot_frames(data)
+    return [f.status for f in frames if isinstance(f, protocol.StatusFrame)]
 
 
 def binomial_ok(count: int, n: int, p: float) -> bool:
@@ -120,13 +133,18 @@ def binomial_ok(count: int, n: int, p: float) -> bool:
 def test_telemetry_every_period_and_paced_at_the_baud_rate():
     clock, port, emulator = make()
     drive(emulator, clock, port, END)
-    frames, stats = telemetry(port.output())
-    # One frame at start-up, then one per period; all valid, none lost.
+    frames, stats = robot_frames(port.output())
+    # One frame at start-up, then one per period; all valid, none lost; frames 49 and 99
+    # are STATUS frames in place of telemetry, in the same sequence.
     assert abs(len(frames) - (2.0 / T + 1)) <= 1
-    assert len(frames) == emulator.stats.telemetry_frames
+    status_at = [k for k, f in enumerate(frames) if isinstance(f, protocol.StatusFrame)]
+    assert status_at == [49, 99]
+    assert len(frames) - 2 == emulator.stats.telemetry_frames
+    assert emulator.stats.status_frames == 2
     assert stats.crc_errors == stats.malformed == stats.frames_lost == 0
     assert [f.seq for f in frames] == [k % 256 for k in range(len(frames))]
-    assert all((f.x, f.y, f.theta, f.v, f.omega) == (0.0, 0.1, 0.0, 0.0, 0.0) for f in frames)
+    poses, _ = telemetry(port.output())
+    assert all((f.x, f.y, f.theta, f.v, f.omega) == (0.0, 0.1, 0.0, 0.0, 0.0) for f in poses)
     # Pacing: between any two writes no more bytes leave than the wire carries meanwhile.
     times = np.array([t for t, _ in port.written])
     sizes = np.cumsum([len(d) for _, d in port.written])
@@ -134,10 +152,12 @@ def test_telemetry_every_period_and_paced_at_the_baud_rate():
     sent = sizes[None, :] - sizes[:, None]
     upper = np.triu(np.ones_like(sent, dtype=bool), 1)
     assert np.all(sent[upper] <= carried[upper] + 1e-6)
-    # 15 bytes per 20 ms: 750 bytes/s, 78 % of 960 (below the 80 % limit).
+    # 15 bytes per 20 ms with a 19-byte STATUS frame in 50: 754 bytes/s, 78.5 % of 960
+    # (below the 80 % limit).
     rate = sizes[-1] / (times[-1] - times[0] + BYTE_TIME)
     assert rate <= 0.8 * 960
-    assert rate == pytest.approx(750.0, rel=0.02)
+    assert rate == pytest.approx(754.0, rel=0.02)
+    assert sizes[-1] == 15 * (len(frames) - 2) + 19 * 2
 
 
 def test_commands_cross_the_wire_one_byte_time_per_byte():
@@ -193,7 +213,8 @@ def _drive_then_quiet(plant, v, omega, seconds=1.0, until=END, **settings):
 
 @pytest.mark.parametrize('plant', [PLANT, PERTURBED], ids=['no_F_d', 'lateral_drift'])
 def test_the_robot_moves_as_the_core_plant_with_its_unknown_dynamics(plant):
-    emulator, port = _drive_then_quiet(plant, 0.4, 0.25)
+    # Every step's input must be in the telemetry to replay it: no STATUS frame in 2 s.
+    emulator, port = _drive_then_quiet(plant, 0.4, 0.25, status_every=10000)
     frames, _ = telemetry(port.output())
     stats = emulator.stats
     # Replay the inputs the telemetry reports (0.4 and 0.25 are exact in both fixed-point
@@ -297,6 +318,68 @@ def test_forged_tampered_replayed_and_unauthenticated_commands_do_not_move_it():
     assert stats.applied == (0.0, 0.0) and stats.last_stop_cause == 'timeout'
 
 
+def test_status_frames_report_what_the_robot_rejected():
+    clock, port, emulator = make()
+    genuine = protocol.CommandEncoder(KEY)
+    recorded = []
+
+    def sender(k):
+        # Genuine commands for 0.5 s, lost every tenth (gaps), then nothing (watchdog).
+        if k * T >= 0.5:
+            return b''
+        frame = genuine.encode(0.3, 0.0)
+        recorded.append(frame)
+        return frame if k % 10 != 7 else b''
+
+    drive(emulator, clock, port, 0.7, sender)
+    # An attacker's radio: 6 forged (random MAC, right CRC), 4 replayed genuine, 3 without
+    # MAC, and 2 frames with a broken CRC.
+    body = protocol.cobs_decode(recorded[3][1:-1])[:6]
+    forged = [_wire(body + bytes([i, 1, 2, 3])) for i in range(6)]
+    plain = protocol.CommandEncoder(None, authenticate=False)
+    broken = [bytearray(f) for f in recorded[1:3]]
+    for frame in broken:
+        frame[4] ^= 0x10
+    emulator.inject(forged + recorded[10:14] + [plain.encode(0.5, 0.0) for _ in range(3)] +
+                    [bytes(f) for f in broken])
+    drive(emulator, clock, port, 2.017)
+    stats = emulator.stats
+    assert stats.injected_frames == 15 and stats.commands == 25 - 2
+    decoder = stats.decoder
+    assert (decoder.mac_errors, decoder.replays, decoder.auth_mismatch) == (6, 4, 3)
+    assert decoder.crc_errors == 2 and decoder.sequence_gaps == 2
+    assert stats.watchdog_stops == 1
+    reports = statuses(port.output())
+    assert len(reports) == 2 == stats.status_frames
+    # Frame 49 (t = 0.98 s) and 99 (1.98 s): both after everything happened; both exact.
+    assert reports[-1] == reports[0] == protocol.RobotStatus(
+        accepted=23, crc_errors=2, mac_errors=6, replays=4, auth_mismatch=3,
+        sequence_gaps=2, watchdog_stops=1)
+
+
+def _wire(payload: bytes) -> bytes:
+    """Frame a payload with a correct CRC, as an attacker who knows the format can."""
+    raw = payload + protocol.crc16(payload).to_bytes(2, 'little')
+    return b'\x00' + protocol.cobs_encode(raw) + b'\x00'
+
+
+def test_status_counters_wrap_and_the_laptop_extends_them():
+    # 70000 accepted commands do not fit 16 bits; the receiver's totals stay exact.
+    clock, port, emulator = make(status_every=12)
+    encoder = protocol.CommandEncoder(KEY)
+    counters = protocol.RobotCounters()
+    seen = 0
+    for _ in range(10):
+        emulator.inject([encoder.encode(0.1, 0.0) for _ in range(7000)])
+        drive(emulator, clock, port, clock.now + 12 * T)     # one STATUS frame
+        for status in statuses(port.output())[seen:]:
+            counters.update(status)
+            seen += 1
+    assert emulator.stats.commands == 70000
+    assert counters.totals.accepted == 70000 and counters.restarts == 0
+    assert statuses(port.output())[-1].accepted == 70000 - 65536
+
+
 # --------------------------------------------------------------------------------------------
 # Fault injection
 # --------------------------------------------------------------------------------------------
@@ -327,7 +410,7 @@ def test_telemetry_faults_show_in_the_receiver_statistics():
     emulator.set_faults(0.0, 0.0)               # clean last frames close any gap
     drive(emulator, clock, port, 40.117)
     faults = emulator.stats.telemetry_faults
-    frames, stats = telemetry(port.output())
+    frames, stats = robot_frames(port.output())   # STATUS frames are faulted as poses are
     assert binomial_ok(faults.dropped, faults.frames, 0.1)
     assert binomial_ok(faults.flipped, faults.frames - faults.dropped, 0.05)
     # Every injected fault is exactly one lost frame at the receiver; a flip is a CRC error,
@@ -367,7 +450,8 @@ def test_command_faults_show_in_the_robot_statistics_and_it_keeps_driving():
 @pytest.mark.parametrize('field, value', [('baud', 0), ('command_timeout', 0.0),
                                           ('command_timeout', math.nan), ('v_max', -1.0),
                                           ('drop_rate', 1.5), ('flip_rate', -0.1),
-                                          ('fault_seed', -1), ('faults', 'sideways')])
+                                          ('fault_seed', -1), ('faults', 'sideways'),
+                                          ('status_every', 11)])
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(SettingsError, match='EmulatorSettings.{}'.format(field)):
         EmulatorSettings(**{field: value})

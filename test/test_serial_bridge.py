@@ -9,8 +9,11 @@ hardware.
 The closed loop (one module fixture, about 25 s of real time) runs reference, estimator,
 controller and serial_bridge in this process on robot_chaotic (model robot, unicycle, the
 chaotic patrol reference, lateral drift F + d) against the emulated robot: 12 s clean,
-8 s with faults in both directions (drop 10 %, flip 5 % of the frames), 1 s clean, then
-the controller is removed.
+faults in both directions (drop 10 %, flip 5 % of the frames) until 400 frames each way
+have passed them (8 s at 50 Hz), clean again until the robot has reported its counters
+twice more, then the controller is removed.  Checks on that run compare counters with
+counters (frames sent, telemetry frames, the robot's STATUS counters, the fault
+injectors'), not with elapsed time, except the required upper bound of the load.
 
 Tracking over the radio versus simulation.  The offline ``ClosedLoop`` (what ``simulate``
 and a lockstep bringup report) has no latency: the command for sample k acts on the state
@@ -67,7 +70,7 @@ KEY = bytes(range(32))
 T = 0.02
 RADIO_RMSE_FACTOR = 5.0
 CLEAN_SEC = 12.0
-FAULT_SEC = 8.0
+FAULT_FRAMES = 400              # frames each way through the fault injectors (8 s at 50 Hz)
 SETTLE_SEC = 2.0
 DROP, FLIP = 0.1, 0.05
 CONTROLLER_INPUT_TIMEOUT = 0.3
@@ -105,6 +108,8 @@ class Wire:
         self.data = bytearray()
         self.heading = heading
         self.telemetry = protocol.TelemetryEncoder()
+        self._decoder = protocol.FrameDecoder(KEY)
+        self._frames: List[protocol.CommandFrame] = []
 
     def pump(self) -> None:
         if self.heading is not None:
@@ -114,10 +119,15 @@ class Wire:
             if not chunk:
                 return
             self.data += chunk
+            self._frames += self._decoder.feed(chunk)
 
     def commands(self) -> List[protocol.CommandFrame]:
-        """Every command accepted by a fresh decoder with the link key, in order."""
-        return protocol.FrameDecoder(KEY).feed(bytes(self.data))
+        """Every command accepted by a decoder with the link key fed all data, in order."""
+        return list(self._frames)
+
+    def until(self, predicate):
+        """Return a spin_until predicate that pumps first."""
+        return lambda: (self.pump() or True) and predicate()
 
 
 def _spin_for(executor, seconds: float, also=None) -> None:  # noqa: F811
@@ -277,44 +287,89 @@ def test_counter_file_resumes_above_every_used_counter(tmp_path):
 # The wire, with the test as the robot
 # --------------------------------------------------------------------------------------------
 
+def _tail_after_driving(frames) -> List[protocol.CommandFrame]:
+    moving = [i for i, f in enumerate(frames) if not f.stop]
+    return frames[moving[-1] + 1:] if moving else []
+
+
 def test_stale_input_streams_stop_frames_not_the_last_command(
         link, make_bridge, probe, executor):  # noqa: F811
     make_bridge(link.path, command_timeout=0.1)
     diagnostics = DiagnosticsLog(probe)
     commands = CmdPublisher(probe, 0.3, 0.1)
     wire = Wire(link)
-    _spin_for(executor, 1.5, wire.pump)
+    # Counts, not time: wait for ten driving frames, then for 40 frames after the last one (a
+    # bridge that kept sending the last command would never get there).
+    assert spin_until(executor, wire.until(
+        lambda: sum(not f.stop for f in wire.commands()) >= 10))
     commands.on = False
-    driving = len(wire.commands())
-    _spin_for(executor, 1.5, wire.pump)
+    assert spin_until(executor, wire.until(
+        lambda: len(_tail_after_driving(wire.commands())) >= 40))
     frames = wire.commands()
     # A SYNC frame first (a fresh robot accepts it), then STOP frames after connecting.
     assert frames[0].counter == 1 and all(f.stop for f in frames[:5])
     moving = [i for i, f in enumerate(frames) if not f.stop]
     assert moving and all((frames[i].v, frames[i].omega) == (0.3, 0.1) for i in moving)
     # Once the input went stale: STOP frames (v = omega = 0), still streamed every cycle.
-    tail = frames[moving[-1] + 1:]
+    tail = _tail_after_driving(frames)
     assert all(f.stop and f.v == 0.0 and f.omega == 0.0 for f in tail)
-    assert len(frames) - driving >= 40 and len(tail) >= 40
     assert [f.counter for f in frames] == list(range(1, len(frames) + 1))
-    assert diagnostics.items and diagnostics.items[-1][3]['sending_stop'] == 'True'
+    assert spin_until(executor, lambda: diagnostics.items and
+                      diagnostics.items[-1][3]['sending_stop'] == 'True')
 
 
 def test_newest_command_wins_and_nothing_queues(link, make_bridge, probe, executor):  # noqa
-    make_bridge(link.path)
-    commands = CmdPublisher(probe, 0.0, 0.0, rate=200.0)
-
-    def ramp():
-        commands.v = round(0.001 * commands.sent, 3)   # a new value every message
-        wire.pump()
-
+    # Bursts of four commands; once the bridge has taken all four, every frame it encodes
+    # carries the fourth (a queue would send the first three first).  Counted with the
+    # bridge's own counters, not timed; a long command_timeout keeps a stall of this process
+    # from turning a checked frame into a STOP frame.
+    node = make_bridge(link.path, command_timeout=5.0)
+    pub = probe.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
     wire = Wire(link)
-    _spin_for(executor, 2.0, ramp)
-    sent = [f.v for f in wire.commands() if not f.stop]
-    # About four messages per frame: the frames skip values, never queue old ones, and
-    # never go back to an older value.
-    assert len(sent) >= 30 and commands.sent >= 2.5 * len(sent)
-    assert all(b >= a for a, b in zip(sent, sent[1:])) and sent[-1] > sent[0]
+    assert spin_until(executor, wire.until(
+        lambda: pub.get_subscription_count() >= 1 and node.counts['stop_frames_sent'] >= 5))
+    value = 0
+    windows = []                     # (newest v, counters encoded after all four arrived)
+    for _ in range(8):
+        received = node.counts['commands_received']
+        for _ in range(4):
+            value += 1
+            msg = TwistStamped()
+            msg.twist.linear.x = 0.001 * value
+            pub.publish(msg)
+        assert spin_until(executor, lambda: node.counts['commands_received'] >= received + 4)
+        after = node.encoder.counter
+        assert spin_until(executor, lambda: node.encoder.counter >= after + 2)
+        windows.append((round(0.001 * value, 3), after, node.encoder.counter))
+    assert spin_until(executor, wire.until(
+        lambda: wire.commands()[-1].counter >= windows[-1][2]))
+    frames = wire.commands()
+    assert [f.counter for f in frames] == list(range(1, len(frames) + 1))
+    for newest, after, last in windows:
+        checked = [f for f in frames if after < f.counter <= last]
+        assert len(checked) == last - after >= 2
+        assert all(not f.stop and f.v == newest for f in checked), (newest, checked)
+    sent = [f.v for f in frames if not f.stop]
+    assert all(b >= a for a, b in zip(sent, sent[1:])) and sent[-1] == 0.032
+
+
+def test_a_robot_above_the_budget_makes_the_link_warn(link, make_bridge, probe, executor):  # noqa
+    node = make_bridge(link.path)
+    diagnostics = DiagnosticsLog(probe)
+    robot = protocol.TelemetryEncoder()
+
+    def flood():
+        # Several telemetry frames per call, far more than 768 bytes/s.
+        for _ in range(4):
+            link.port.write(robot.encode(1.0, 2.0, 0.3, 0.0, 0.0))
+        link.port.read()
+        return any('link load above 80 %' in item[2] for item in diagnostics.items)
+
+    assert spin_until(executor, flood)
+    warned = next(item for item in diagnostics.items if 'link load above' in item[2])
+    assert warned[1] == DiagnosticStatus.WARN
+    assert float(warned[3]['bytes_in_per_s']) > 0.8 * 960
+    assert node.counts['telemetry_frames'] > 0
 
 
 def test_shutdown_sends_stop_frames_then_closes(link, make_bridge, probe, executor):  # noqa
@@ -398,6 +453,84 @@ class Tap:
         self.port.close()
 
 
+def _ints(values: Dict[str, str], *keys: str) -> tuple:
+    return tuple(int(values[key]) for key in keys)
+
+
+ROBOT_REJECTIONS = ('robot_mac_errors', 'robot_replays', 'robot_auth_mismatch')
+
+
+def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
+        link, make_bridge, probe, executor):  # noqa: F811
+    # Commands are verified on the robot: what it rejects reaches the laptop only in its
+    # STATUS frames.  The attacker's frames are handed to the emulated robot's decoder as a
+    # radio in range would deliver them (RobotEmulator.inject), past the serial leg.
+    emulator = RobotEmulator(scenario().plant, EmulatorSettings(), KEY, True)
+    tap = Tap(link.port)
+    emulator.attach(tap)
+    thread = EmulatorThread(emulator).start()
+    try:
+        make_bridge(link.path, robot_rejection_hold=3.0)
+        diagnostics = DiagnosticsLog(probe)
+        CmdPublisher(probe, 0.3, 0.0)
+        # First a clean link: the robot's counters arrive and show no rejection.
+        assert spin_until(executor, lambda: emulator.stats.applied == (0.3, 0.0) and any(
+            int(item[3]['robot_commands_accepted']) > 30 for item in diagnostics.items)), (
+                emulator.stats, diagnostics.items[-1:])
+        clean = [item for item in diagnostics.items
+                 if int(item[3]['robot_commands_accepted']) > 0]
+        assert all(_ints(item[3], *ROBOT_REJECTIONS) == (0, 0, 0) and
+                   'attack' not in item[2] for item in clean)
+        # Genuine frames the robot has read, with their counters (the tap saw them).
+        recorder = protocol.FrameDecoder(KEY)
+        genuine = []
+        for piece in bytes(tap.data).split(b'\x00'):
+            frame = b'\x00' + piece + b'\x00'
+            if piece and recorder.feed(frame):
+                genuine.append(frame)
+        assert len(genuine) > 30
+        replayed = genuine[-30:-20]               # 0.4 s old or more: the robot has them
+        # Forged: the header, seq and values of a genuine normal (not SYNC) frame with a
+        # made-up MAC and a correct CRC.
+        body = next(raw[:6] for raw in (protocol.cobs_decode(f[1:-1]) for f in genuine[-25:])
+                    if raw[0] == 0x48)
+        forged = []
+        for i in range(7):
+            raw = body + bytes([i, 0x5A, 0xA5, 0x3C])
+            raw += protocol.crc16(raw).to_bytes(2, 'little')
+            forged.append(b'\x00' + protocol.cobs_encode(raw) + b'\x00')
+        plain = protocol.CommandEncoder(None, authenticate=False)
+        unauthenticated = [plain.encode(1.0, 1.0) for _ in range(3)]
+        emulator.inject(forged + replayed + unauthenticated)
+        # The robot rejects them all and counts them; its next STATUS frame tells the bridge,
+        # which reports them as robot-side counters with a WARN.
+        assert spin_until(executor, lambda: any(
+            _ints(item[3], *ROBOT_REJECTIONS) == (7, 10, 3) for item in diagnostics.items)), (
+                emulator.stats.decoder, emulator.stats.injected_frames,
+                [{k: v for k, v in item[3].items() if k.startswith('robot_')}
+                 for item in diagnostics.items[-1:]])
+        decoder = emulator.stats.decoder
+        assert (decoder.mac_errors, decoder.replays, decoder.auth_mismatch) == (7, 10, 3)
+        assert emulator.stats.injected_frames == 20
+        first = next(item for item in diagnostics.items
+                     if _ints(item[3], *ROBOT_REJECTIONS) == (7, 10, 3))
+        assert first[1] == DiagnosticStatus.WARN, first
+        assert 'possible forgery or replay attack' in first[2], first[2]
+        assert '20 commands' in first[2] and first[3]['robot_rejections_recent'] == '20'
+        # Genuine commands still drive the robot; the laptop side saw nothing of the attack.
+        assert emulator.stats.applied == (0.3, 0.0)
+        assert 'mac_errors' not in first[3] and first[3]['crc_errors'] == '0'
+        # When the hold (3 s here) has passed without new rejections, the link is OK again;
+        # the totals stay.
+        assert spin_until(executor, lambda: diagnostics.levels()[-1] == DiagnosticStatus.OK)
+        last = diagnostics.items[-1][3]
+        assert _ints(last, *ROBOT_REJECTIONS) == (7, 10, 3)
+        assert last['robot_rejections_recent'] == '0'
+        assert int(last['robot_commands_accepted']) > int(first[3]['robot_commands_accepted'])
+    finally:
+        thread.stop()
+
+
 def test_the_executable_stops_the_robot_on_sigint_and_keeps_the_key_secret(
         link, probe, executor):  # noqa: F811
     proc = subprocess.Popen(
@@ -476,7 +609,7 @@ def _now(node) -> float:
 def radio_run(tmp_path_factory):
     directory = tmp_path_factory.mktemp('radio')
     key_file = _key_file(directory)
-    sc = scenario()
+    sc = scenario(40.0)    # about 25 s are used; the rest is room for a slow fault phase
     params = node_parameters(sc)
     params['controller']['input_timeout'] = CONTROLLER_INPUT_TIMEOUT
     run = Run()
@@ -520,10 +653,18 @@ def radio_run(tmp_path_factory):
             run.emulator['clean'] = emulator.stats
             run.bridge['clean'] = bridge.link_stats()
             emulator.set_faults(DROP, FLIP, seed=5, faults='both')
-            _spin_for(spinner, FAULT_SEC)
+            clean = run.emulator['clean']
+            assert spin_until(spinner, lambda: min(
+                emulator.stats.command_faults.frames - clean.command_faults.frames,
+                emulator.stats.telemetry_faults.frames - clean.telemetry_faults.frames)
+                >= FAULT_FRAMES, timeout_sec=60.0)
+            run.emulator['faults_end'] = emulator.stats
             emulator.set_faults(0.0, 0.0)
             run.marks['faults_end'] = _now(watcher)
-            _spin_for(spinner, 1.0)                    # clean frames close the last gaps
+            # Clean frames close the last gaps; two more STATUS frames make sure that the
+            # robot's counters the bridge holds include everything the faults did.
+            reported = bridge.counts['status_frames']
+            assert spin_until(spinner, lambda: bridge.counts['status_frames'] >= reported + 2)
             run.emulator['faults'] = emulator.stats
             run.bridge['faults'] = bridge.link_stats()
             # Stop the controller (no longer spun: it publishes nothing more; destroyed with
@@ -538,7 +679,7 @@ def radio_run(tmp_path_factory):
             run.emulator['later'] = emulator.stats
             run.diagnostics = list(diagnostics.items)
             run.offline = ClosedLoop(sc).run(int(round(
-                (CLEAN_SEC + FAULT_SEC + 1.0) / sc.plant.T)))
+                (run.marks['controller_stopped'] - run.marks['start']) / sc.plant.T)) + 1)
             run.scenario = sc
         finally:
             bridge_node = nodes[0] if nodes else None
@@ -578,32 +719,52 @@ def test_the_loop_keeps_working_with_faults(radio_run):
     assert stats.watchdog_stops == 0            # never left without a command long enough
 
 
+def _delta(first: Dict[str, str], last: Dict[str, str], key: str) -> int:
+    return int(last[key]) - int(first[key])
+
+
 def test_link_load_each_way_stays_within_80_percent_of_960(radio_run):
     window = [(t, values) for t, _, _, values in radio_run.diagnostics
               if radio_run.marks['start'] <= t <= radio_run.marks['faults']]
+    assert len(window) >= 2
     (t0, first), (t1, last) = window[0], window[-1]
-    assert t1 - t0 >= 5.0
-    out_rate = (int(last['bytes_out']) - int(first['bytes_out'])) / (t1 - t0)
-    in_rate = (int(last['bytes_in']) - int(first['bytes_in'])) / (t1 - t0)
     assert float(first['budget_bytes_per_s']) == 960.0
+    # Laptop -> robot, from the bridge's own counters: the bytes are exactly those of the
+    # frames it sent (15 each, 18 for the SYNC frame of every 25), so the load per cycle is
+    # the mean frame, within 80 % of 19.2 bytes.
+    c0, c1 = int(first['command_counter']), int(last['command_counter'])
+    frames = _delta(first, last, 'frames_sent')
+    assert frames == c1 - c0 > 0 and _delta(first, last, 'short_writes') == 0
+    out_bytes = _delta(first, last, 'bytes_out')
+    assert out_bytes == sum(18 if (c - 1) % 25 == 0 else 15 for c in range(c0 + 1, c1 + 1))
+    assert out_bytes / frames <= 0.8 * 19.2
+    # Robot -> laptop: 15 bytes per pose and 19 per STATUS frame (at most one in 50), up to
+    # one frame read in part at each end of the window.
+    poses = _delta(first, last, 'telemetry_frames')
+    reports = _delta(first, last, 'status_frames')
+    in_bytes = _delta(first, last, 'bytes_in')
+    assert poses > 0 and reports > 0 and reports <= (poses + reports) // 50 + 1
+    assert abs(in_bytes - (15 * poses + 19 * reports)) <= 2 * 19, (in_bytes, poses, reports)
+    assert (15 * poses + 19 * reports) / (poses + reports) <= 0.8 * 19.2
+    # The requirement itself, against the wall clock: at most 80 % of 960 bytes/s each way
+    # (a stall of this process can only lower a measured rate).
+    out_rate, in_rate = out_bytes / (t1 - t0), in_bytes / (t1 - t0)
     assert out_rate <= 0.8 * 960 and in_rate <= 0.8 * 960, (out_rate, in_rate)
-    # 50 frames/s each way would be 15.12 x 50 = 756 and 15 x 50 = 750 bytes/s; a timer tick
-    # or a telemetry frame lost to a stall of this shared VM only lowers the rate.
-    assert out_rate >= 0.85 * 756.0 and in_rate >= 0.85 * 750.0, (out_rate, in_rate)
 
 
 def test_fault_statistics_match_the_injected_rates(radio_run):
-    before, after = radio_run.emulator['clean'], radio_run.emulator['faults']
+    before, during = radio_run.emulator['clean'], radio_run.emulator['faults_end']
+    after = radio_run.emulator['faults']
     bridge0, bridge1 = radio_run.bridge['clean'], radio_run.bridge['faults']
-    for faults0, faults1 in ((before.command_faults, after.command_faults),
-                             (before.telemetry_faults, after.telemetry_faults)):
+    for faults0, faults1 in ((before.command_faults, during.command_faults),
+                             (before.telemetry_faults, during.telemetry_faults)):
         frames = faults1.frames - faults0.frames
         dropped = faults1.dropped - faults0.dropped
         flipped = faults1.flipped - faults0.flipped
-        assert frames >= 0.9 * (FAULT_SEC + 1.0) / T
-        assert binomial_ok(dropped, frames, DROP * FAULT_SEC / (FAULT_SEC + 1.0), 3)
-        assert flipped > 0 and binomial_ok(flipped, frames - dropped,
-                                           FLIP * FAULT_SEC / (FAULT_SEC + 1.0), 3)
+        assert frames >= FAULT_FRAMES                 # the fixture waited for them
+        # (slack 3: a frame may pass between a snapshot and the change of the rates)
+        assert binomial_ok(dropped, frames, DROP, 3)
+        assert flipped > 0 and binomial_ok(flipped, frames - dropped, FLIP, 3)
     # Robot side: each injected fault is one lost command; flips are CRC errors (or two
     # malformed halves), never MAC errors, never accepted.
     tele = after.telemetry_faults
@@ -616,6 +777,16 @@ def test_fault_statistics_match_the_injected_rates(radio_run):
     rejected = (d1.crc_errors + d1.malformed) - (d0.crc_errors + d0.malformed)
     assert flips - 2 <= rejected <= 2 * flips + 2
     assert d1.mac_errors == d0.mac_errors == 0
+    # ... and the same robot-side counters as the bridge publishes them, from the robot's
+    # STATUS frames (the fixture waited for two after the faults ended, so they are final).
+    assert bridge1['robot_crc_errors'] == d1.crc_errors > bridge0['robot_crc_errors']
+    assert bridge1['robot_sequence_gaps'] == d1.sequence_gaps
+    assert bridge1['robot_watchdog_stops'] == after.watchdog_stops == 0
+    assert (bridge1['robot_mac_errors'], bridge1['robot_replays'],
+            bridge1['robot_auth_mismatch']) == (0, 0, 0)
+    assert bridge1['robot_counter_restarts'] == 0
+    # Noise is no attack: no rejection warning at any time of the run.
+    assert not any('attack' in item[2] for item in radio_run.diagnostics)
     # Laptop side, from the bridge's own statistics (what /diagnostics carries).
     injected = (tele.dropped - before.telemetry_faults.dropped + tele.flipped -
                 before.telemetry_faults.flipped +
@@ -641,27 +812,52 @@ def test_stopping_the_controller_stops_the_robot_within_its_timeout(radio_run):
     assert later.applied == (0.0, 0.0) and later.stop_frames > stopped.stop_frames
 
 
+STALL_WARNINGS = ('command input stale: streaming STOP', 'no valid telemetry for')
+
+
 def test_diagnostics_carry_the_link_statistics(radio_run):
     _, level, message, values = radio_run.diagnostics[-1]
-    for key in ('frames_sent', 'telemetry_frames', 'crc_errors', 'mac_errors',
+    for key in ('frames_sent', 'telemetry_frames', 'status_frames', 'crc_errors',
                 'sequence_gaps', 'frames_lost', 'bytes_out_per_s', 'bytes_in_per_s',
                 'budget_bytes_per_s', 'load_out_pct', 'load_in_pct', 'telemetry_age_s',
-                'connected', 'disconnections'):
+                'connected', 'disconnections', 'robot_commands_accepted', 'robot_crc_errors',
+                'robot_mac_errors', 'robot_replays', 'robot_auth_mismatch',
+                'robot_sequence_gaps', 'robot_watchdog_stops', 'robot_status_age_s',
+                'robot_rejections_recent', 'robot_counter_restarts'):
         assert key in values, key
+    # The laptop's decoder sees no MAC (telemetry and STATUS frames carry none).
+    assert 'mac_errors' not in values
     clean = [item for item in radio_run.diagnostics
              if radio_run.marks['start'] + 1.0 <= item[0] <= radio_run.marks['faults']]
-    # A clean link is OK.  The only WARN a healthy link may show is the one a stall of the
-    # test process itself causes (all nodes and the emulator share one interpreter here; a
-    # loaded CI machine once held the command stream past command_timeout = 0.1 s): stale
-    # command or telemetry, seldom.  An ERROR or a load above the budget never.
-    not_ok = [(item[2], item[3]['telemetry_age_s']) for item in clean
-              if item[1] != DiagnosticStatus.OK]
-    assert len(clean) >= 8, len(clean)
-    assert len(not_ok) <= len(clean) // 8, not_ok
-    assert all(message.startswith(('command input stale', 'no valid telemetry for'))
-               for message, _ in not_ok), not_ok
-    ages = sorted(float(item[3]['telemetry_age_s']) for item in clean)
-    assert ages[0] >= 0.0 and ages[len(ages) // 2] <= 0.05, ages
+    assert clean
+    # A clean link is OK, and OK means what it says.  The only WARN a healthy link may show
+    # is the one a stall of the test process itself causes (all nodes and the emulator share
+    # one interpreter here; a loaded CI machine once held the command stream past
+    # command_timeout = 0.1 s): stale command or telemetry, and then the values show it.
+    # An ERROR, a load above the budget or a rejection never.
+    timeout = next(spec.default for spec in SPECS if spec.name == 'telemetry_timeout')
+    assert any(item[1] == DiagnosticStatus.OK for item in clean), clean
+    for _, lvl, msg, vals in clean:
+        age = float(vals['telemetry_age_s'])
+        if lvl == DiagnosticStatus.OK:
+            assert msg == 'link up' and 0.0 <= age <= timeout, (msg, vals)
+            assert vals['sending_stop'] == 'False'
+            continue
+        assert lvl == DiagnosticStatus.WARN, (lvl, msg)
+        parts = msg.split('; ')
+        assert all(part.startswith(STALL_WARNINGS) for part in parts), msg
+        assert any(p.startswith('no valid telemetry') for p in parts) == (age > timeout), msg
+        assert any(p.startswith('command input') for p in parts) == (
+            vals['sending_stop'] == 'True'), msg
+    # End to end, in counts: over the clean phase the robot accepted what the bridge sent.
+    # Its counters are those of its latest STATUS frame (once per 50 frames), so each end of
+    # the window may lag by up to 50 frames and the few in flight.
+    first, last = clean[0][3], clean[-1][3]
+    accepted = _delta(first, last, 'robot_commands_accepted')
+    sent = _delta(first, last, 'frames_sent')
+    assert accepted > 0 and abs(accepted - sent) <= 2 * (50 + 5), (accepted, sent)
+    assert _delta(first, last, 'robot_crc_errors') == 0
+    assert _delta(first, last, 'robot_sequence_gaps') == 0
     # After the controller stopped: streaming STOP is reported.
     assert level == DiagnosticStatus.WARN and 'STOP' in message
 
@@ -735,4 +931,7 @@ def test_a_pyserial_url_works_as_the_port(make_bridge, probe, executor):  # noqa
     stats = node.link_stats()
     assert stats['connected'] and stats['disconnections'] == 0
     assert stats['frames_sent'] >= stats['auth_mismatch'] and stats['crc_errors'] == 0
-    assert stats['telemetry_frames'] == 0
+    assert stats['telemetry_frames'] == stats['status_frames'] == 0
+    # No robot: no STATUS frame, so the robot-side counters are unknown (-1), not zero.
+    assert stats['robot_mac_errors'] == stats['robot_commands_accepted'] == -1
+    assert stats['robot_status_age_s'] == -1.0 and 'mac_errors' not in stats

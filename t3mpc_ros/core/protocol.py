@@ -2,8 +2,12 @@
 Wire protocol of the laptop <-> robot radio link (NRF24L01 relayed over 9600 baud serial).
 
 The link carries one COMMAND (laptop -> robot) and one TELEMETRY frame (robot -> laptop) per
-20 ms cycle.  At 9600 baud 8N1 a direction moves 960 bytes/s, i.e. 19.2 bytes per cycle; every
-frame here stays within 80 % of that, framing and authentication included.  The byte layouts,
+20 ms cycle; once per ``status_every`` = 50 cycles (1 s) the robot sends a STATUS frame with
+its own link counters (commands accepted, CRC, MAC and replay rejections, ...) in place of
+the telemetry frame, so that what the robot rejects (a forgery or replay attack is only
+visible there) reaches the laptop.  At 9600 baud 8N1 a direction moves 960 bytes/s, i.e.
+19.2 bytes per cycle; every frame fits in one cycle and the steady load each way stays
+within 80 % of that, framing and authentication included.  The byte layouts,
 the CRC and MAC parameters, the counter reconstruction and golden byte vectors are specified in
 ``docs/protocol.md``; this module is the reference implementation of that document.
 
@@ -64,6 +68,7 @@ FLAG_SATURATED = 0x04  # same bit as STOP, telemetry frames only
 FLAG_SYNC = 0x02
 _RESERVED_CMD = 0x01
 _RESERVED_TLM = FLAG_AUTH | FLAG_SYNC | 0x01
+_RESERVED_STATUS = 0x0F  # no flags are defined for STATUS frames
 
 MAC_LEN = 4
 CRC_LEN = 2
@@ -81,10 +86,11 @@ INT8_LIMIT = 127          # symmetric saturation: -128 is never emitted
 
 
 class FrameType(enum.IntEnum):
-    """Frame type, as carried in bits 5-4 of the header byte."""
+    """Frame type, as carried in bits 5-4 of the header byte (3 is reserved)."""
 
     COMMAND = 0
     TELEMETRY = 1
+    STATUS = 2
 
 
 # Body lengths (header included, MAC and CRC excluded), see docs/protocol.md.
@@ -94,8 +100,15 @@ _TLM_BODY = struct.Struct('<BBhhhbb')     # header, seq, x, y, theta, v, omega
 _CRC = struct.Struct('<H')
 _COUNTER = struct.Struct('<I')
 
-#: Largest raw frame (sync command: 9 body + 4 MAC + 2 CRC) and its COBS form.
-MAX_FRAME_LEN = _CMD_SYNC_BODY.size + MAC_LEN + CRC_LEN
+#: The counters of a STATUS frame in wire order, with their widths in bits.  Each is sent
+#: modulo 2**width (it wraps); the receiver extends them (:class:`RobotCounters`).
+STATUS_FIELDS = (('accepted', 16), ('crc_errors', 16), ('mac_errors', 16), ('replays', 16),
+                 ('auth_mismatch', 16), ('sequence_gaps', 8), ('watchdog_stops', 8))
+_STATUS_BODY = struct.Struct('<BB' + ''.join('H' if width == 16 else 'B'
+                                             for _, width in STATUS_FIELDS))
+
+#: Largest raw frame (STATUS: 14 body + 2 CRC) and its COBS form.
+MAX_FRAME_LEN = max(_CMD_SYNC_BODY.size + MAC_LEN + CRC_LEN, _STATUS_BODY.size + CRC_LEN)
 MAX_ENCODED_LEN = MAX_FRAME_LEN + 1
 
 KEY_MIN_LEN = 16
@@ -113,6 +126,12 @@ class ProtocolError(ValueError):
 def _sync_share_ok(sync_every: int) -> bool:
     """Return whether the mean authenticated command load stays within the 80 % limit."""
     return _mean_command_bytes(sync_every) <= BUDGET_LIMIT * BUDGET_BYTES_PER_CYCLE + 1e-9
+
+
+def _status_share_ok(status_every: int) -> bool:
+    """Return whether the mean robot -> laptop load stays within the 80 % limit."""
+    return robot_stream_bytes_per_cycle(status_every) <= \
+        BUDGET_LIMIT * BUDGET_BYTES_PER_CYCLE + 1e-9
 
 
 def _require_int(obj, field: str, value, low: int, high: int) -> None:
@@ -137,12 +156,17 @@ class LinkSettings:
     :param resync_frames: telemetry and unauthenticated commands only: after this many
         consecutive CRC-valid frames outside the forward window (a restarted sender), the
         decoder accepts the next one and re-bases its sequence.
+    :param status_every: the robot sends a STATUS frame in place of every
+        ``status_every``-th telemetry frame (50: once a second at 50 Hz, poses at 49 Hz);
+        >= 12 keeps the mean robot -> laptop load <= 80 % (a STATUS frame is 19 bytes on
+        the wire, telemetry 15).
     """
 
     replay_window: int = 128
     sync_every: int = 25
     buffer_cap: int = 64
     resync_frames: int = 4
+    status_every: int = 50
 
     def __post_init__(self):
         """Validate every field once."""
@@ -153,6 +177,10 @@ class LinkSettings:
                  '>= 9 so that the mean command load stays <= 80 % of the budget')
         _require_int(self, 'buffer_cap', self.buffer_cap, MAX_ENCODED_LEN, 4096)
         _require_int(self, 'resync_frames', self.resync_frames, 1, 255)
+        _require_int(self, 'status_every', self.status_every, 2, 10000)
+        if not _status_share_ok(self.status_every):
+            fail(self, 'status_every', self.status_every,
+                 '>= 12 so that the mean robot -> laptop load stays <= 80 % of the budget')
 
 
 # --------------------------------------------------------------------------------------------
@@ -397,6 +425,73 @@ def encode_telemetry(seq: int, x: float, y: float, theta: float, v: float,
     return _frame(body)
 
 
+@dataclasses.dataclass(frozen=True)
+class RobotStatus:
+    """
+    The robot's own link counters, as a STATUS frame carries them (robot -> laptop).
+
+    Counts since the robot's boot.  On the wire each is sent modulo 2**width
+    (:data:`STATUS_FIELDS`: 16 bits, 8 for the last two), so a decoded frame holds the
+    wrapped values; :class:`RobotCounters` extends them again on the receiving side.
+
+    :param accepted: command frames the robot accepted (u16 on the wire).
+    :param crc_errors: command candidates whose CRC failed (u16).
+    :param mac_errors: CRC-valid authenticated commands whose MAC fit no acceptable counter:
+        forged, tampered, wrong key, or out of the window until the next SYNC (u16).
+    :param replays: authentic but not fresh commands: duplicates and older frames (u16).
+    :param auth_mismatch: commands without a MAC at the authenticating robot (u16).
+    :param sequence_gaps: accepted commands that followed lost ones (u8).
+    :param watchdog_stops: times the robot stopped on its own because no valid command had
+        arrived within its timeout (u8).
+    :raises ProtocolError: unless every field is a non-negative int.
+    """
+
+    accepted: int = 0
+    crc_errors: int = 0
+    mac_errors: int = 0
+    replays: int = 0
+    auth_mismatch: int = 0
+    sequence_gaps: int = 0
+    watchdog_stops: int = 0
+
+    def __post_init__(self):
+        """Check that every counter is a non-negative int."""
+        for name, _ in STATUS_FIELDS:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ProtocolError('RobotStatus.{} = {!r} is invalid: must be an int '
+                                    '>= 0'.format(name, value))
+
+    def wrapped(self) -> 'RobotStatus':
+        """Return the values as the wire carries them (each modulo 2**width)."""
+        return RobotStatus(**{name: getattr(self, name) & ((1 << width) - 1)
+                              for name, width in STATUS_FIELDS})
+
+
+def encode_status(seq: int, status: RobotStatus) -> bytes:
+    """
+    Build one STATUS frame as written to the wire (delimiters included).
+
+    :param seq: 8-bit sequence number (0..255), shared with the robot's telemetry frames.
+    :param status: the robot's counters; each is sent modulo 2**width (it wraps).
+    :returns: the wire bytes (19 of them).
+    :raises ProtocolError: on a bad seq or status.
+    """
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq <= 0xFF:
+        raise ProtocolError('seq = {!r} is invalid: must be an int in [0, 255]'.format(seq))
+    if not isinstance(status, RobotStatus):
+        raise ProtocolError('status must be a RobotStatus, got {}'.format(
+            type(status).__name__))
+    # Each counter is sent bit-inverted: small counts, the common case, then hold no zero
+    # byte (0x0003 becomes FC FF, not 03 00).  Zero bytes make COBS code bytes, and a bit
+    # error in a code byte moves zeros around (a re-framing the CRC catches only with
+    # probability 1 - 2**-16, docs/protocol.md section 3); zero-free frames do not have it.
+    body = _STATUS_BODY.pack(_header(FrameType.STATUS, 0), seq,
+                             *(~getattr(status, name) & ((1 << width) - 1)
+                               for name, width in STATUS_FIELDS))
+    return _frame(body)
+
+
 # --------------------------------------------------------------------------------------------
 # Budget
 # --------------------------------------------------------------------------------------------
@@ -405,17 +500,18 @@ def wire_length(frame_type: FrameType, authenticated: bool, sync: bool = False) 
     """
     Bytes one frame occupies on the serial wire: 2 delimiters + COBS(body [+ MAC] + CRC).
 
-    :param frame_type: FrameType.COMMAND or FrameType.TELEMETRY.
+    :param frame_type: FrameType.COMMAND, TELEMETRY or STATUS.
     :param authenticated: whether the frame carries a MAC (commands only).
     :param sync: a SYNC command (full counter; authenticated commands only).
     :returns: the byte count.
     :raises ProtocolError: for combinations the protocol does not define.
     """
     frame_type = FrameType(frame_type)
-    if frame_type == FrameType.TELEMETRY:
+    if frame_type in (FrameType.TELEMETRY, FrameType.STATUS):
         if authenticated or sync:
-            raise ProtocolError('telemetry frames are neither authenticated nor sync')
-        raw = _TLM_BODY.size + CRC_LEN
+            raise ProtocolError('robot frames are neither authenticated nor sync')
+        body = _TLM_BODY if frame_type == FrameType.TELEMETRY else _STATUS_BODY
+        raw = body.size + CRC_LEN
     else:
         if sync and not authenticated:
             raise ProtocolError('sync frames exist only with authentication')
@@ -447,6 +543,18 @@ def wire_bytes_per_cycle(frame_type: FrameType, authenticated: bool,
     if frame_type == FrameType.COMMAND and authenticated:
         return _mean_command_bytes(sync_every)
     return float(wire_length(frame_type, authenticated))
+
+
+def robot_stream_bytes_per_cycle(status_every: int = LinkSettings.status_every) -> float:
+    """
+    Steady-state wire bytes per cycle the robot sends: telemetry, one STATUS per status_every.
+
+    :param status_every: STATUS period in frames (LinkSettings.status_every).
+    :returns: ((status_every - 1) x 15 + 19) / status_every; 15.08 for the default 50.
+    """
+    telemetry = wire_length(FrameType.TELEMETRY, False)
+    status = wire_length(FrameType.STATUS, False)
+    return ((status_every - 1) * telemetry + status) / status_every
 
 
 # --------------------------------------------------------------------------------------------
@@ -517,19 +625,36 @@ class CommandEncoder:
 
 
 class TelemetryEncoder:
-    """Stateful TELEMETRY encoder (the robot's side, or an emulated robot): assigns seq."""
+    """
+    Stateful encoder of the robot's stream (the robot, or an emulated robot): assigns seq.
 
-    def __init__(self, seq_start: int = 0):
+    TELEMETRY and STATUS frames share one sequence.  The robot sends a STATUS frame instead
+    of telemetry whenever :attr:`status_due` is true: every ``settings.status_every``-th
+    frame (frames status_every - 1, 2 status_every - 1, ... counting from 0), so the first
+    frame after boot is a pose.
+    """
+
+    def __init__(self, seq_start: int = 0, settings: LinkSettings = LinkSettings()):
         """
         Build the encoder.
 
         :param seq_start: sequence number of the first frame (0..255).
+        :param settings: link settings (STATUS period).
         """
         if isinstance(seq_start, bool) or not isinstance(seq_start, int) or not (
                 0 <= seq_start <= 0xFF):
             raise ProtocolError('TelemetryEncoder: seq_start = {!r} must be in [0, 255]'.format(
                 seq_start))
+        if not isinstance(settings, LinkSettings):
+            raise ProtocolError('TelemetryEncoder: settings must be a LinkSettings')
         self._seq = seq_start
+        self._status_every = settings.status_every
+        self._frames = 0
+
+    @property
+    def status_due(self) -> bool:
+        """Return whether the next frame should be a STATUS frame."""
+        return self._frames % self._status_every == self._status_every - 1
 
     def encode(self, x: float, y: float, theta: float, v: float, omega: float) -> bytes:
         """
@@ -539,8 +664,24 @@ class TelemetryEncoder:
         :raises ProtocolError: (a ValueError) on non-finite input.
         """
         frame = encode_telemetry(self._seq, x, y, theta, v, omega)
-        self._seq = (self._seq + 1) & 0xFF
+        self._advance()
         return frame
+
+    def encode_status(self, status: RobotStatus) -> bytes:
+        """
+        Encode the next frame as a STATUS frame (see :func:`encode_status`).
+
+        :param status: the robot's counters.
+        :returns: the wire bytes (delimiters included).
+        :raises ProtocolError: on a bad status.
+        """
+        frame = encode_status(self._seq, status)
+        self._advance()
+        return frame
+
+    def _advance(self) -> None:
+        self._seq = (self._seq + 1) & 0xFF
+        self._frames += 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -592,7 +733,20 @@ class TelemetryFrame:
     saturated: bool
 
 
-DecodedFrame = Union[CommandFrame, TelemetryFrame]
+@dataclasses.dataclass(frozen=True)
+class StatusFrame:
+    """
+    An accepted STATUS frame: the robot's link counters.
+
+    :param seq: 8-bit sequence number (the same sequence as telemetry).
+    :param status: the counters as sent, i.e. modulo 2**width each (see RobotStatus).
+    """
+
+    seq: int
+    status: RobotStatus
+
+
+DecodedFrame = Union[CommandFrame, TelemetryFrame, StatusFrame]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -674,7 +828,7 @@ class FrameDecoder:
         self._buf = bytearray()
         self._skipping = False
         self._stats = {f.name: 0 for f in dataclasses.fields(DecoderStats)}
-        self._tlm = _SeqTracker()
+        self._tlm = _SeqTracker()        # the robot's stream: TELEMETRY and STATUS frames
         self._plain_cmd = _SeqTracker()
 
     @property
@@ -751,8 +905,22 @@ class FrameDecoder:
             return self._command(header, payload)
         if frame_type == FrameType.TELEMETRY:
             return self._telemetry(header, payload)
+        if frame_type == FrameType.STATUS:
+            return self._status(header, payload)
         self._stats['malformed'] += 1
         return None
+
+    def _status(self, header: int, payload: bytes) -> Optional[StatusFrame]:
+        """Check layout and freshness of a CRC-valid STATUS payload (robot stream)."""
+        if header & _RESERVED_STATUS or len(payload) != _STATUS_BODY.size:
+            self._stats['malformed'] += 1
+            return None
+        _, seq, *values = _STATUS_BODY.unpack(payload)
+        if not self._fresh(self._tlm, seq):
+            return None
+        return StatusFrame(seq=seq, status=RobotStatus(   # sent bit-inverted (encode_status)
+            **{name: ~value & ((1 << width) - 1)
+               for (name, width), value in zip(STATUS_FIELDS, values)}))
 
     def _telemetry(self, header: int, payload: bytes) -> Optional[TelemetryFrame]:
         """Check layout and freshness of a CRC-valid telemetry payload."""
@@ -876,6 +1044,66 @@ class FrameDecoder:
         tracker.last = seq
         tracker.extended += delta
         return True
+
+
+# --------------------------------------------------------------------------------------------
+# The robot's counters on the receiving side
+# --------------------------------------------------------------------------------------------
+
+class RobotCounters:
+    """
+    Totals of the robot's counters, extended from the wrapped values of its STATUS frames.
+
+    Per field, the increment since the previous STATUS frame is
+    ``(new - old) mod 2**width``, which is exact while fewer than 2**(width - 1) increments
+    (32768; 128 for the 8-bit fields) pass between two received STATUS frames.  An
+    increment of half the range or more is a counter that went backwards: the robot
+    restarted and counts from 0 again, so the new value itself is the increment (and
+    :attr:`restarts` counts it).  The first frame's values are all new.
+
+    The bounds hold with margin at one STATUS frame a second: the robot's radio cannot
+    deliver 32768 frames a second (each nRF24L01 transmission takes over 130 us of PLL
+    settling plus its air time, a few thousand payloads a second at most), and gaps and
+    watchdog stops need accepted commands, which come at 50 Hz (at most 25 gaps and
+    fewer watchdog stops a second, so 8-bit fields survive 5 s of lost STATUS frames).
+    """
+
+    def __init__(self):
+        """Start with no frame seen."""
+        self._last: Optional[RobotStatus] = None
+        self._totals = {name: 0 for name, _ in STATUS_FIELDS}
+        self.frames = 0
+        self.restarts = 0
+
+    @property
+    def totals(self) -> Optional[RobotStatus]:
+        """Return the extended totals, or None before the first STATUS frame."""
+        return None if self._last is None else RobotStatus(**self._totals)
+
+    def update(self, status: RobotStatus) -> RobotStatus:
+        """
+        Take the counters of one accepted STATUS frame.
+
+        :param status: the frame's (wrapped) counters.
+        :returns: the increments since the previous frame.
+        """
+        increments = {}
+        restarted = False
+        for name, width in STATUS_FIELDS:
+            new = getattr(status, name)
+            if self._last is None:
+                increment = new
+            else:
+                increment = (new - getattr(self._last, name)) & ((1 << width) - 1)
+                if increment >= 1 << (width - 1):
+                    increment = new
+                    restarted = True
+            increments[name] = increment
+            self._totals[name] += increment
+        self._last = status
+        self.frames += 1
+        self.restarts += int(restarted)
+        return RobotStatus(**increments)
 
 
 # --------------------------------------------------------------------------------------------

@@ -22,7 +22,31 @@ Topics (relative, as the plant's):
   (the chained map needs |theta| < 90 deg).
 * ``/diagnostics`` at 1 Hz and at every (dis)connection: status ``<node>: link`` with the
   link statistics (frames and bytes each way, bytes/s against the 960 bytes/s budget, CRC
-  and MAC failures, sequence gaps, age of the last valid telemetry, reconnections).
+  failures, sequence gaps, age of the last valid telemetry, reconnections) from both ends:
+
+  - laptop side, what the bridge's own decoder saw of the robot's stream (telemetry and
+    STATUS frames, which carry no MAC, so there is no laptop-side MAC counter):
+    ``crc_errors``, ``malformed``, ``overruns``, ``replays`` (duplicate or old robot
+    frames), ``sequence_gaps``, ``frames_lost``, ``resyncs``, ``frames_ok``, and
+    ``auth_mismatch`` (commands arriving on the telemetry input, e.g. an echoing
+    ``loop://``);
+  - robot side, the counters the robot reports in its STATUS frames (once a second, in
+    place of a telemetry frame; commands are verified there, so a forgery or replay attack
+    is only visible there): ``robot_commands_accepted``, ``robot_crc_errors``,
+    ``robot_mac_errors``, ``robot_replays``, ``robot_auth_mismatch`` (commands without
+    MAC), ``robot_sequence_gaps``, ``robot_watchdog_stops``: the robot's totals, extended
+    past their 16/8-bit wire widths (core.protocol.RobotCounters; -1 before the first
+    STATUS frame), ``robot_counter_restarts`` (robot reboots seen as counters going back),
+    ``robot_status_age_s`` and ``robot_rejections_recent`` (MAC + replay + no-MAC
+    rejections reported within ``robot_rejection_hold``).  While that is non-zero the
+    level is WARN and the message says the robot rejected commands: a possible forgery or
+    replay attack (or a wrong key, or the burst a robot reboot causes: docs/protocol.md
+    6.3).
+
+  The level is also WARN when telemetry is older than ``telemetry_timeout``, when STOP is
+  streamed for stale input, and when the load of either direction is above 80 % of the
+  budget over the rate window (judged on its bytes less one largest frame, 19 bytes: a
+  frame at the window's edge is timing, not load); the message lists every reason.
 
 Behaviour:
 
@@ -63,7 +87,7 @@ import collections
 import math
 import os
 import time
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Deque, Dict, List, Optional, Tuple
 
 from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
@@ -85,6 +109,8 @@ READ_MAX = 4096
 #: even when every byte went out, and its non-blocking write spins on a full buffer, so
 #: the bridge writes only when the port has room and counts short writes.
 MAX_BACKLOG = protocol.wire_length(protocol.FrameType.COMMAND, True, sync=True)
+#: The largest frame on the wire either way (STATUS, 19 bytes; a SYNC command is 18).
+LARGEST_FRAME = max(protocol.wire_length(protocol.FrameType.STATUS, False), MAX_BACKLOG)
 #: Counters reserved per write of counter_file (60 s at 50 Hz).
 COUNTER_RESERVE = 3000
 #: Window of the reported byte rates [s]: long enough that one frame more or less at its
@@ -96,7 +122,15 @@ _VAR_HEADING = 0.001 ** 2 / 12.0       # 1 mrad
 _VAR_SPEED = 0.01 ** 2 / 12.0          # 10 mm/s
 _VAR_RATE = 0.025 ** 2 / 12.0          # 25 mrad/s
 
-_STATS_KEYS = tuple(f for f in protocol.DecoderStats.__dataclass_fields__)
+# The telemetry decoder's counters on /diagnostics.  Not mac_errors: telemetry and STATUS
+# frames carry no MAC, and a decoder without key rejects commands as auth_mismatch, so it
+# would always be 0 (the robot's MAC failures are robot_mac_errors); not bytes_in, which is
+# the port's count (it includes bytes_skipped_at_connect).
+_STATS_KEYS = tuple(f for f in protocol.DecoderStats.__dataclass_fields__
+                    if f not in ('mac_errors', 'bytes_in'))
+# Robot-side keys: the STATUS field, published as robot_<key>.
+_ROBOT_KEYS = tuple(('commands_accepted' if name == 'accepted' else name, name)
+                    for name, _ in protocol.STATUS_FIELDS)
 
 
 def _port_reason(value: str) -> Optional[str]:
@@ -136,6 +170,10 @@ SPECS = [
               unit='s'),
     ParamSpec('telemetry_timeout', 0.2, 'telemetry older than this makes the link WARN',
               range=(0.001, 10.0), unit='s'),
+    ParamSpec('robot_rejection_hold', 5.0, 'after the robot reports rejected commands (MAC '
+              'failures, replays, commands without MAC: a possible forgery or replay '
+              'attack) in a STATUS frame, the link stays WARN this long', range=(0.5, 3600.0),
+              unit='s'),
     ParamSpec('poll_period', 0.005, 'period of the non-blocking read of the port',
               range=(0.001, 0.02), unit='s', read_only=True),
     ParamSpec('theta_limit_deg', 89.0, 'a telemetry heading beyond this is not published as '
@@ -240,8 +278,14 @@ class SerialBridgeNode(Node):
             counter_start = self._counters.start
         self.encoder = protocol.CommandEncoder(self._key, values['authenticate'],
                                                counter_start=counter_start)
-        self.decoder = protocol.FrameDecoder(None, authenticate=False)   # telemetry only
+        self.decoder = protocol.FrameDecoder(None, authenticate=False)   # robot stream only
         self._retired = dict.fromkeys(_STATS_KEYS, 0)     # stats of earlier connections
+        # The robot's counters (kept over reconnections: it is the same robot).
+        self.robot = protocol.RobotCounters()
+        self._status_at: Optional[float] = None
+        # (arrival, MAC errors, replays, commands without MAC) of STATUS frames reporting new
+        # rejections, within robot_rejection_hold.
+        self._rejections: Deque[Tuple[float, int, int, int]] = collections.deque()
         self.state_pub = self.create_publisher(Vector3Stamped, 'state', QOS_DATA)
         self.odom_pub = self.create_publisher(Odometry, 'odom', QOS_DATA)
         self.control_input = values['command_input'] == 'control'
@@ -263,14 +307,16 @@ class SerialBridgeNode(Node):
         self._last_error = ''
         self.counts = dict.fromkeys(
             ('frames_sent', 'stop_frames_sent', 'bytes_out', 'bytes_in', 'telemetry_frames',
-             'commands_received', 'bad_commands', 'pose_saturated', 'pose_beyond_limit',
-             'unexpected_frames', 'short_writes', 'send_skipped', 'bytes_skipped_at_connect',
-             'connections', 'disconnections', 'counter_file_errors'), 0)
+             'status_frames', 'commands_received', 'bad_commands', 'pose_saturated',
+             'pose_beyond_limit', 'unexpected_frames', 'short_writes', 'send_skipped',
+             'bytes_skipped_at_connect', 'connections', 'disconnections',
+             'counter_file_errors'), 0)
         self._syncing = True
         # (time, bytes_out, bytes_in) at each report, for the rates over RATE_WINDOW.
         self._history = collections.deque(maxlen=int(RATE_WINDOW) + 1)
         self._since_connect = (time.monotonic(), 0, 0)
         self._rates = (0.0, 0.0)
+        self._over_budget = False
         self._open(startup=True)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(SEND_PERIOD, self._on_send, clock=wall)
@@ -499,8 +545,31 @@ class SerialBridgeNode(Node):
         for frame in self.decoder.feed(data):
             if isinstance(frame, protocol.TelemetryFrame):
                 self._on_telemetry(frame)
+            elif isinstance(frame, protocol.StatusFrame):
+                self._on_status(frame)
             else:
                 self.counts['unexpected_frames'] += 1
+
+    def _on_status(self, frame: protocol.StatusFrame) -> None:
+        """Take the robot's counters; remember new rejections for the WARN."""
+        self.counts['status_frames'] += 1
+        now = time.monotonic()
+        self._status_at = now
+        new = self.robot.update(frame.status)
+        if new.mac_errors or new.replays or new.auth_mismatch:
+            self._rejections.append((now, new.mac_errors, new.replays, new.auth_mismatch))
+            self.get_logger().warning(
+                'the robot rejected {} forged or tampered (MAC), {} replayed and {} '
+                'unauthenticated commands: possible attack'.format(
+                    new.mac_errors, new.replays, new.auth_mismatch),
+                throttle_duration_sec=5.0)
+
+    def _recent_rejections(self, now: float) -> Tuple[int, int, int]:
+        """Return (MAC errors, replays, without MAC) reported within robot_rejection_hold."""
+        hold = self.params.values['robot_rejection_hold']
+        while self._rejections and now - self._rejections[0][0] > hold:
+            self._rejections.popleft()
+        return tuple(sum(item[i] for item in self._rejections) for i in (1, 2, 3))
 
     def _on_telemetry(self, frame: protocol.TelemetryFrame) -> None:
         self.counts['telemetry_frames'] += 1
@@ -559,14 +628,23 @@ class SerialBridgeNode(Node):
 
         Byte rates: ``bytes_*_per_s`` over the last 10 s (since the connection if shorter)
         and ``bytes_*_per_s_mean`` since the last connection, against ``budget_bytes_per_s``
-        (baud / 10) and its 80 % ``limit_bytes_per_s``.  Decoder counters (telemetry:
-        crc_errors, malformed, sequence_gaps, frames_lost, ...) accumulate over connections.
+        (baud / 10) and its 80 % ``limit_bytes_per_s``.  Laptop-side decoder counters (the
+        robot's stream: crc_errors, malformed, sequence_gaps, frames_lost, ...) accumulate
+        over connections; ``robot_*`` are the robot's own counters from its STATUS frames
+        (-1 before the first), see the module documentation.
         """
         now = time.monotonic()
         decoder = self.decoder.stats
         stats: Dict[str, Any] = {'port': self.port_name, 'connected': self.connected}
         stats.update(self.counts)
         stats.update({key: self._retired[key] + getattr(decoder, key) for key in _STATS_KEYS})
+        totals = self.robot.totals
+        stats.update({'robot_' + key: -1 if totals is None else getattr(totals, name)
+                      for key, name in _ROBOT_KEYS})
+        stats['robot_counter_restarts'] = self.robot.restarts
+        stats['robot_status_age_s'] = (now - self._status_at) if self._status_at is not None \
+            else -1.0
+        stats['robot_rejections_recent'] = sum(self._recent_rejections(now))
         since, out0, in0 = self._since_connect
         elapsed = now - since
         stats.update({
@@ -595,23 +673,41 @@ class SerialBridgeNode(Node):
             self._history.append((now, self.counts['bytes_out'], self.counts['bytes_in']))
             start, out0, in0 = self._history[0]
             if now - start > 0.5:
-                self._rates = ((self.counts['bytes_out'] - out0) / (now - start),
-                               (self.counts['bytes_in'] - in0) / (now - start))
+                out_bytes = self.counts['bytes_out'] - out0
+                in_bytes = self.counts['bytes_in'] - in0
+                self._rates = (out_bytes / (now - start), in_bytes / (now - start))
+                # A window may hold one frame more than its duration carries (the frame at
+                # its start edge), which over the short windows after a connection is more
+                # than the 14 bytes/s between the robot's 754 and the 768 limit: judge the
+                # load on the count less one largest frame.
+                limit = protocol.BUDGET_LIMIT * self.budget * (now - start)
+                self._over_budget = max(out_bytes, in_bytes) - LARGEST_FRAME > limit
         else:
             self._rates = (0.0, 0.0)
+            self._over_budget = False
         stats = self.link_stats()
-        limit = stats['limit_bytes_per_s']
         age = stats['telemetry_age_s']
         timeout = self.params.values['telemetry_timeout']
+        warnings: List[str] = []
+        mac, replays, plain = self._recent_rejections(now)
+        if mac or replays or plain:
+            # First: of all the warnings this is the one that may mean an attacker.
+            warnings.append(
+                'the robot rejected {} commands in the last {:g} s ({} MAC failures, {} '
+                'replays, {} without MAC): possible forgery or replay attack'.format(
+                    mac + replays + plain, self.params.values['robot_rejection_hold'], mac,
+                    replays, plain))
+        if age < 0.0 or age > timeout:
+            warnings.append('no valid telemetry' + (
+                ' for {:.2f} s'.format(age) if age >= 0.0 else ' yet'))
+        if self._over_budget:
+            warnings.append('link load above 80 % of the budget')
+        if self._sent_stop:
+            warnings.append('command input stale: streaming STOP')
         if not self.connected:
             level, message = 'ERROR', 'port error: {}'.format(self._last_error)
-        elif age < 0.0 or age > timeout:
-            level, message = 'WARN', 'no valid telemetry' + (
-                ' for {:.2f} s'.format(age) if age >= 0.0 else ' yet')
-        elif self._rates[0] > limit or self._rates[1] > limit:
-            level, message = 'WARN', 'link load above 80 % of the budget'
-        elif self._sent_stop:
-            level, message = 'WARN', 'command input stale: streaming STOP'
+        elif warnings:
+            level, message = 'WARN', '; '.join(warnings)
         else:
             level, message = 'OK', 'link up'
         self.diagnostics.publish('link', level, message, stats)
