@@ -37,13 +37,34 @@ def test_two_runs_never_share_an_id_and_closing_frees_it():
     second, lock2 = ros_domain.acquire(start=start)
     try:
         assert len({first, second, conftest.DOMAIN_ID}) == 3
-        lock1.close()
+        os.close(lock1)
+        lock1 = None
         third, lock3 = ros_domain.acquire(start=start)
-        lock3.close()
+        os.close(lock3)
         assert third == first
     finally:
-        lock1.close()
-        lock2.close()
+        for fd in (lock1, lock2):
+            if fd is not None:
+                os.close(fd)
+
+
+def test_ids_stay_below_the_ephemeral_ports():
+    # Fast DDS ports are 7400 + 250 d + offsets (up to 7400 + 250 d + 11 for a few
+    # participants); Linux hands out ephemeral ports from 32768.
+    assert ros_domain.LOW == 1 and 7400 + 250 * ros_domain.HIGH + 11 < 32768
+
+
+def test_another_users_directory_falls_back_to_a_private_one(tmp_path, monkeypatch):
+    # A shared directory this user cannot write (here: a file in its place) is skipped.
+    monkeypatch.setattr(ros_domain.tempfile, 'gettempdir', lambda: str(tmp_path))
+    (tmp_path / 't3mpc_ros-domains').write_text('not a directory')
+    domain, fd = ros_domain.acquire(start=0)
+    try:
+        assert domain == ros_domain.LOW
+        assert (tmp_path / 't3mpc_ros-domains-{}'.format(os.getuid()) /
+                '{}.lock'.format(domain)).exists()
+    finally:
+        os.close(fd)
 
 
 def test_a_full_range_is_a_clear_error():

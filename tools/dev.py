@@ -26,7 +26,7 @@ import ros_domain   # noqa: I100 (tools/, next to this file)
 
 ROOT = Path(__file__).resolve().parent.parent
 VENV = ROOT / '.venv'
-_DOMAIN_LOCKS = []          # open lock files: the domain stays ours while they are open
+_DOMAIN_LOCKS = []          # open lock descriptors: the domain stays ours while they are open
 STAMP = VENV / '.t3mpc_requirements.sha256'
 REQUIREMENTS = [ROOT / 'requirements.txt', ROOT / 'requirements-test.txt']
 
@@ -60,8 +60,13 @@ def ensure_venv() -> None:
     STAMP.write_text(wanted + '\n')
 
 
-def environment() -> dict:
-    """Environment for every command: package importable, DDS on loopback only."""
+def environment(own_domain: bool = True) -> dict:
+    """
+    Environment for every command: package importable, DDS on loopback only.
+
+    :param own_domain: lock a ROS_DOMAIN_ID for this run unless the caller set one (the
+        test suite takes its own in test/conftest.py, whatever the caller set).
+    """
     env = dict(os.environ)
     env['PYTHONPATH'] = os.pathsep.join(
         [str(ROOT)] + ([env['PYTHONPATH']] if env.get('PYTHONPATH') else []))
@@ -71,8 +76,11 @@ def environment() -> dict:
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
     # A domain of its own per invocation, so that parallel runs never see each other: the
     # lock is held until this process exits (see tools/ros_domain.py).
-    if 'ROS_DOMAIN_ID' not in env:
-        domain, lock = ros_domain.acquire()
+    if own_domain and 'ROS_DOMAIN_ID' not in env:
+        try:
+            domain, lock = ros_domain.acquire()
+        except RuntimeError as err:
+            sys.exit('[dev] {}'.format(err))
         _DOMAIN_LOCKS.append(lock)
         env['ROS_DOMAIN_ID'] = str(domain)
     env.setdefault('MPLBACKEND', 'Agg')
@@ -99,7 +107,8 @@ def main(argv=None) -> int:
             print('[dev] shell needs a command', file=sys.stderr)
             return 2
         cmd = rest
-    return subprocess.run(cmd, cwd=str(ROOT), env=environment()).returncode
+    return subprocess.run(cmd, cwd=str(ROOT),
+                          env=environment(own_domain=command != 'test')).returncode
 
 
 if __name__ == '__main__':
