@@ -562,23 +562,23 @@ def test_shutdown_sends_a_zero_command_and_final_counters(spawn, probe,  # noqa:
     executor.remove_node(node)
     feeder.stopped.update(controller_module.INPUTS)
     steps = node.counts['steps']
-    sent = len(commands)
+    before = node.publish_counts.counts['/cmd_vel']      # published so far, maybe not all in
     node.on_shutdown()
 
     def final_status():
-        found = [s for _, msg in diagnostics.items for s in msg.status
-                 if s.name == '/controller: mpc']
-        return found and {kv.key: kv.value for kv in found[-1].values}.get('steps') == str(
-            steps)
+        found = [_values(s) for s in _mpc_statuses(diagnostics)]
+        return any(v.get('final') == 'True' for v in found)
 
-    assert spin_until(executor, final_status)
-    final = _values(_mpc_statuses(diagnostics)[-1])
-    assert final['final'] == 'True'
-    # Counted at the source: every control and cmd_vel the node published, the zero too.
-    assert int(final['published:/cmd_vel']) == node.publish_counts.counts['/cmd_vel'] >= \
-        sent + 1
+    # Wait for the final status and for every command the node published (counted at the
+    # source, the zero included), whatever the delivery lag of a loaded machine.
+    assert spin_until(executor, lambda: final_status() and len(commands) ==
+                      node.publish_counts.counts['/cmd_vel'])
+    final = next(v for v in map(_values, _mpc_statuses(diagnostics)) if v.get('final') == 'True')
+    assert final['steps'] == str(steps)
+    assert int(final['published:/cmd_vel']) == node.publish_counts.counts['/cmd_vel'] == \
+        before + 1
     assert int(final['published:/control']) == node.publish_counts.counts['/control']
-    assert len(commands) == sent + 1 and not np.any(_twist(commands.items[-1][1]))
+    assert not np.any(_twist(commands.items[-1][1]))      # the last one is the stop
     assert _is_zero(controls.items[-1][1])
     executor.add_node(node)          # for the fixture's clean-up
 

@@ -159,8 +159,10 @@ def test_report_equals_simulate(storage, run, simulated, tmp_path):
     assert result['controller_diagnostics'] is not None
     assert result['deadline_misses'] == result['controller_diagnostics']['deadline_misses']
     # The controller's last status, published as it shuts down, counts every step: the
-    # scenario's steps and the command for the final state (computed, never applied).
-    assert int(result['controller_diagnostics']['steps']) == scenario.steps + 1
+    # scenario's steps and, if it came before the SIGINT, the command for the final state
+    # (computed, never applied); a 1 Hz status would have missed the last second.
+    counted = int(result['controller_diagnostics']['steps'])
+    assert counted in (scenario.steps, scenario.steps + 1)
     files = json.loads(out['result_file'].read_text())
     assert files[0]['rmse'] == result['rmse']
     text = out['markdown'].read_text()
