@@ -825,3 +825,61 @@ def test_load_key_errors_never_show_the_key(tmp_path, monkeypatch):
             assert env in message
     with pytest.raises(ValueError, match='15 bytes'):
         p.load_key(str(tmp_path / 'short.hex'), None)
+
+
+# --------------------------------------------------------------------------------------------
+# LoadMeter: the bridge's load judgement
+# --------------------------------------------------------------------------------------------
+
+def _drive(meter, rate, seconds, t0=0.0, stall_at=None, stall=0.0, counts=(0, 0)):
+    """
+    Feed a LoadMeter as the bridge does: a read every 5 ms, a report every second.
+
+    Bytes arrive at ``rate`` per second each way; during a stall (no reads, no reports,
+    from ``stall_at`` for ``stall`` s) they wait in the port and the first read after it
+    takes them all.  After the stall the report runs before the read, the order that puts
+    the late bytes into the next window.  Returns the over_budget flags of the reports.
+    """
+    out, arrived_in = counts
+    read_in = arrived_in
+    t, next_report, flags = t0, t0 + 1.0, []
+    while t < t0 + seconds:
+        if stall_at is not None and stall_at <= t < stall_at + stall:
+            t = stall_at + stall
+            arrived = rate * t
+            meter.sample(t, int(rate * t), read_in)   # report first, the backlog not yet read
+            flags.append(meter.over_budget)
+            next_report = t + 1.0
+            meter.poll(t)
+            read_in = int(arrived)
+            continue
+        t += 0.005
+        meter.poll(t)
+        read_in = int(rate * t)
+        if t >= next_report:
+            meter.sample(t, int(rate * t), read_in)
+            flags.append(meter.over_budget)
+            next_report += 1.0
+    return flags
+
+
+def test_load_meter_a_stall_is_not_over_budget_but_a_flood_is():
+    budget = 960.0
+    largest = p.wire_length(p.FrameType.STATUS, False)
+    steady = 15.08 * 50          # the robot's stream, 754 bytes/s (78.5 %)
+    meter = p.LoadMeter(budget, largest, 10.0)
+    meter.reset(0.0)
+    flags = _drive(meter, steady, 25.0, stall_at=3.0, stall=0.6)
+    assert not any(flags)
+    assert meter.rates[1] == pytest.approx(steady, rel=0.02)
+    # Without the stall allowance the same run is judged over budget once the window
+    # starts just after the stall (10 s later): what the allowance is for.
+    naive = p.LoadMeter(budget, largest, 10.0)
+    naive.poll = lambda now: None
+    naive.reset(0.0)
+    assert any(_drive(naive, steady, 25.0, stall_at=3.0, stall=0.6))
+    # A robot sending at 1.2 x the limit is over budget, stall or not.
+    flood = p.LoadMeter(budget, largest, 10.0)
+    flood.reset(0.0)
+    flags = _drive(flood, 1.2 * 0.8 * budget, 12.0, stall_at=3.0, stall=0.6)
+    assert flags[-1] and sum(flags) >= len(flags) - 2

@@ -738,12 +738,15 @@ def test_link_load_each_way_stays_within_80_percent_of_960(radio_run):
     out_bytes = _delta(first, last, 'bytes_out')
     assert out_bytes == sum(18 if (c - 1) % 25 == 0 else 15 for c in range(c0 + 1, c1 + 1))
     assert out_bytes / frames <= 0.8 * 19.2
-    # Robot -> laptop: 15 bytes per pose and 19 per STATUS frame (at most one in 50), up to
-    # one frame read in part at each end of the window.
+    # Robot -> laptop: 15 bytes per pose and 19 per STATUS frame (one in 50 of the robot's
+    # sequence numbers, lost frames included: a stalled machine loses poses at the robot's
+    # full transmit buffer), up to one frame read in part at each end of the window.
     poses = _delta(first, last, 'telemetry_frames')
     reports = _delta(first, last, 'status_frames')
+    lost = _delta(first, last, 'frames_lost')
     in_bytes = _delta(first, last, 'bytes_in')
-    assert poses > 0 and reports > 0 and reports <= (poses + reports) // 50 + 1
+    assert poses > 0 and reports > 0 and reports <= (poses + reports + lost) // 50 + 1, (
+        poses, reports, lost)
     assert abs(in_bytes - (15 * poses + 19 * reports)) <= 2 * 19, (in_bytes, poses, reports)
     assert (15 * poses + 19 * reports) / (poses + reports) <= 0.8 * 19.2
     # The requirement itself, against the wall clock: at most 80 % of 960 bytes/s each way

@@ -1168,3 +1168,66 @@ def load_key(path: Optional[str], env: Optional[str]) -> bytes:
         raise ProtocolError('{}: key is {} bytes long, must be {}..{} bytes'.format(
             where, len(key), KEY_MIN_LEN, KEY_MAX_LEN))
     return key
+
+
+# --------------------------------------------------------------------------------------------
+# Link load, as the laptop measures it
+# --------------------------------------------------------------------------------------------
+
+class LoadMeter:
+    """
+    Byte rates each way over a sliding window, and whether the link is above its budget.
+
+    The bridge calls :meth:`poll` at every read of the port and :meth:`sample` at every
+    report with its byte counters.  The rates are bytes over the window (up to ``window``
+    seconds, the samples' own span).  The budget judgement allows two things that are not
+    load: one frame more than the window's duration carries (the frame at its start edge),
+    and the bytes that arrived during a stall of the process just before the window start
+    (they are read late, so counted in the window; at most a stall's worth at the baud
+    rate).  Over a short window either is more than the 14 bytes/s between the robot's 754
+    and the 768 limit.
+
+    :param budget: bytes per second of the link (baud / 10).
+    :param largest_frame: the largest frame on the wire either way [bytes].
+    :param window: longest window [s].
+    """
+
+    def __init__(self, budget: float, largest_frame: int, window: float = 10.0):
+        self.budget = budget
+        self.largest_frame = largest_frame
+        self.window = window
+        self.rates = (0.0, 0.0)
+        self.over_budget = False
+        self._samples: List[tuple] = []     # (time, bytes_out, bytes_in, longest poll gap)
+        self._last_poll: Optional[float] = None
+        self._gap = 0.0
+
+    def reset(self, now: float) -> None:
+        """Forget the history (a new connection starts at ``now``)."""
+        self._samples = []
+        self._last_poll = now
+        self._gap = 0.0
+        self.rates = (0.0, 0.0)
+        self.over_budget = False
+
+    def poll(self, now: float) -> None:
+        """Note a read of the port at ``now`` (the gap since the last one may be a stall)."""
+        if self._last_poll is not None:
+            self._gap = max(self._gap, now - self._last_poll)
+        self._last_poll = now
+
+    def sample(self, now: float, bytes_out: int, bytes_in: int) -> None:
+        """Add the byte counters at ``now``; update :attr:`rates` and :attr:`over_budget`."""
+        self._samples.append((now, bytes_out, bytes_in, self._gap))
+        self._gap = 0.0
+        while len(self._samples) > 2 and now - self._samples[1][0] >= self.window:
+            del self._samples[0]
+        start, out0, in0, _ = self._samples[0]
+        span = now - start
+        if span <= 0.5:
+            return
+        out_bytes, in_bytes = bytes_out - out0, bytes_in - in0
+        self.rates = (out_bytes / span, in_bytes / span)
+        stall = max(entry[3] for entry in self._samples[1:])
+        allowance = self.largest_frame + self.budget * stall
+        self.over_budget = max(out_bytes, in_bytes) - allowance > BUDGET_LIMIT * self.budget * span

@@ -313,10 +313,8 @@ class SerialBridgeNode(Node):
              'counter_file_errors'), 0)
         self._syncing = True
         # (time, bytes_out, bytes_in) at each report, for the rates over RATE_WINDOW.
-        self._history = collections.deque(maxlen=int(RATE_WINDOW) + 1)
+        self._load = protocol.LoadMeter(self.budget, LARGEST_FRAME, RATE_WINDOW)
         self._since_connect = (time.monotonic(), 0, 0)
-        self._rates = (0.0, 0.0)
-        self._over_budget = False
         self._open(startup=True)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(SEND_PERIOD, self._on_send, clock=wall)
@@ -384,7 +382,7 @@ class SerialBridgeNode(Node):
                 self._key, self._key is not None, counter_start=self.encoder.counter)
         self.counts['connections'] += 1
         self._since_connect = (now, self.counts['bytes_out'], self.counts['bytes_in'])
-        self._history.clear()
+        self._load.reset(now)
         self.get_logger().info('connected to {}'.format(self.port_name))
         if not startup:
             self._report()
@@ -519,6 +517,7 @@ class SerialBridgeNode(Node):
 
     # ------------------------------------------------------------------ telemetry
     def _on_poll(self) -> None:
+        self._load.poll(time.monotonic())
         if self.port is None:
             if time.monotonic() >= self._next_attempt:
                 self._open()
@@ -634,6 +633,7 @@ class SerialBridgeNode(Node):
         (-1 before the first), see the module documentation.
         """
         now = time.monotonic()
+        rates = self._load.rates
         decoder = self.decoder.stats
         stats: Dict[str, Any] = {'port': self.port_name, 'connected': self.connected}
         stats.update(self.counts)
@@ -650,9 +650,9 @@ class SerialBridgeNode(Node):
         stats.update({
             'budget_bytes_per_s': self.budget,
             'limit_bytes_per_s': protocol.BUDGET_LIMIT * self.budget,
-            'bytes_out_per_s': self._rates[0], 'bytes_in_per_s': self._rates[1],
-            'load_out_pct': 100.0 * self._rates[0] / self.budget,
-            'load_in_pct': 100.0 * self._rates[1] / self.budget,
+            'bytes_out_per_s': rates[0], 'bytes_in_per_s': rates[1],
+            'load_out_pct': 100.0 * rates[0] / self.budget,
+            'load_in_pct': 100.0 * rates[1] / self.budget,
             'bytes_out_per_s_mean': (self.counts['bytes_out'] - out0) / elapsed
             if self.connected and elapsed > 0.0 else 0.0,
             'bytes_in_per_s_mean': (self.counts['bytes_in'] - in0) / elapsed
@@ -670,21 +670,9 @@ class SerialBridgeNode(Node):
             return
         now = time.monotonic()
         if self.connected:
-            self._history.append((now, self.counts['bytes_out'], self.counts['bytes_in']))
-            start, out0, in0 = self._history[0]
-            if now - start > 0.5:
-                out_bytes = self.counts['bytes_out'] - out0
-                in_bytes = self.counts['bytes_in'] - in0
-                self._rates = (out_bytes / (now - start), in_bytes / (now - start))
-                # A window may hold one frame more than its duration carries (the frame at
-                # its start edge), which over the short windows after a connection is more
-                # than the 14 bytes/s between the robot's 754 and the 768 limit: judge the
-                # load on the count less one largest frame.
-                limit = protocol.BUDGET_LIMIT * self.budget * (now - start)
-                self._over_budget = max(out_bytes, in_bytes) - LARGEST_FRAME > limit
+            self._load.sample(now, self.counts['bytes_out'], self.counts['bytes_in'])
         else:
-            self._rates = (0.0, 0.0)
-            self._over_budget = False
+            self._load.reset(now)
         stats = self.link_stats()
         age = stats['telemetry_age_s']
         timeout = self.params.values['telemetry_timeout']
@@ -700,7 +688,7 @@ class SerialBridgeNode(Node):
         if age < 0.0 or age > timeout:
             warnings.append('no valid telemetry' + (
                 ' for {:.2f} s'.format(age) if age >= 0.0 else ' yet'))
-        if self._over_budget:
+        if self._load.over_budget:
             warnings.append('link load above 80 % of the budget')
         if self._sent_stop:
             warnings.append('command input stale: streaming STOP')
