@@ -16,6 +16,7 @@ last one at shutdown has the final counts).
 """
 
 import math
+import time
 
 from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
@@ -34,6 +35,7 @@ from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
 
 RESEND_PERIOD = 0.5     # [s, wall] re-send the held sample while waiting for a command
+MATCH_GRACE_SEC = 2.0   # [s, wall] longest wait for known readers to match before sample 0
 
 
 def _x0_reason(value):
@@ -101,6 +103,9 @@ class PlantNode(FinalStatus, Node):
         self.truth_pub = create(Float64MultiArray, 'truth', QOS_DATA)
         self.odom_pub = create(Odometry, 'odom', QOS_DATA) if self.unicycle else None
         self.clock_pub = create(ClockMsg, '/clock', 10) if self.lockstep else None
+        self._data_publishers = [pub for pub in (self.state_pub, self.truth_pub, self.odom_pub,
+                                                 self.clock_pub) if pub is not None]
+        self._ready_since = None      # wall time at which state first had its subscribers
         if self.unicycle:
             kind = TwistStamped if values['cmd_vel_stamped'] else Twist
             self.create_subscription(kind, 'cmd_vel', self._on_cmd_vel, QOS_DATA)
@@ -212,10 +217,31 @@ class PlantNode(FinalStatus, Node):
         self._accept([twist.linear.x, twist.angular.z], stamp)
 
     def _start_if_ready(self):
+        """
+        Lockstep: publish sample 0 once ``state`` has its subscribers and they have matched.
+
+        Reliable, volatile topics lose a sample to a reader that matches after it was sent,
+        and each of our writers matches each reader on its own: a recorder already matched
+        on ``state`` may not yet be on ``truth`` or ``/clock`` (seen once as a bag short of
+        sample 0 on a loaded machine).  So we also wait until every reader the graph knows
+        on each topic we publish has matched our writer; a reader that can never match (a
+        QoS it is incompatible with) holds us at most MATCH_GRACE_SEC, then a warning.
+        """
         wanted = self.params.values['wait_subscribers']
-        if self.state_pub.get_subscription_count() >= wanted:
-            self.started = True
-            self._publish_sample()
+        if self.state_pub.get_subscription_count() < wanted:
+            return
+        now = time.monotonic()
+        if self._ready_since is None:
+            self._ready_since = now
+        unmatched = [pub.topic_name for pub in self._data_publishers
+                     if pub.get_subscription_count() < self.count_subscribers(pub.topic_name)]
+        if unmatched:
+            if now - self._ready_since < MATCH_GRACE_SEC:
+                return
+            self.get_logger().warning('starting with readers not yet matched on {}'.format(
+                ', '.join(unmatched)))
+        self.started = True
+        self._publish_sample()
 
     def _resend(self):
         if not self.started:
