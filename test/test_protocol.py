@@ -752,6 +752,11 @@ def test_robot_counters_extend_the_wrapped_wire_values():
     assert step == p.RobotStatus(accepted=40, mac_errors=1)
     assert counters.restarts == 1
     assert counters.totals == p.RobotStatus(accepted=70040, mac_errors=6, sequence_gaps=260)
+    # A restart (seen on accepted, 1000 -> 30) restarts every counter: mac_errors 1 -> 3
+    # then counts 3 new failures, not 2, although it did not go backwards itself.
+    counters.update(p.RobotStatus(accepted=1000, mac_errors=1))
+    step = counters.update(p.RobotStatus(accepted=30, mac_errors=3))
+    assert step == p.RobotStatus(accepted=30, mac_errors=3) and counters.restarts == 2
 
 
 @given(st.lists(st.tuples(*[st.integers(min_value=0, max_value=(1 << (w - 1)) - 1)

@@ -1058,8 +1058,8 @@ class RobotCounters:
     ``(new - old) mod 2**width``, which is exact while fewer than 2**(width - 1) increments
     (32768; 128 for the 8-bit fields) pass between two received STATUS frames.  An
     increment of half the range or more is a counter that went backwards: the robot
-    restarted and counts from 0 again, so the new value itself is the increment (and
-    :attr:`restarts` counts it).  The first frame's values are all new.
+    restarted and counts from 0 again, so the new values themselves are the increments, for
+    every field (and :attr:`restarts` counts it).  The first frame's values are all new.
 
     The bounds hold with margin at one STATUS frame a second: the robot's radio cannot
     deliver 32768 frames a second (each nRF24L01 transmission takes over 130 us of PLL
@@ -1092,13 +1092,15 @@ class RobotCounters:
         for name, width in STATUS_FIELDS:
             new = getattr(status, name)
             if self._last is None:
-                increment = new
-            else:
-                increment = (new - getattr(self._last, name)) & ((1 << width) - 1)
-                if increment >= 1 << (width - 1):
-                    increment = new
-                    restarted = True
-            increments[name] = increment
+                increments[name] = new
+                continue
+            increments[name] = (new - getattr(self._last, name)) & ((1 << width) - 1)
+            restarted |= increments[name] >= 1 << (width - 1)
+        if restarted:
+            # One counter that went backwards means the robot restarted: all of them count
+            # from 0 again, including those that happen to be above their old values.
+            increments = {name: getattr(status, name) for name, _ in STATUS_FIELDS}
+        for name, increment in increments.items():
             self._totals[name] += increment
         self._last = status
         self.frames += 1
