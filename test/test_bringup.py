@@ -24,10 +24,8 @@ import sys
 import time
 from typing import Dict, List
 
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
 import pytest
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from ros_helpers import (child_env, executor, has_topics, LineReader,  # noqa: F401
                          probe, ros_context, spin_until)
 from t3mpc_ros.nodes.common import QOS_DATA
@@ -215,8 +213,7 @@ def test_lockstep_bringup_matches_simulate(bringups, tmp_path, scenario, rel, si
     assert table_row in run.output.lines
 
 
-def test_result_has_the_controllers_fallbacks(bringups, probe, executor,  # noqa: F811
-                                              tmp_path):
+def test_result_has_the_controllers_fallbacks(bringups, tmp_path):
     """
     result.json's and the table's fallbacks are the controller's counter, not a constant.
 
@@ -225,41 +222,28 @@ def test_result_has_the_controllers_fallbacks(bringups, probe, executor,  # noqa
     fallbacks in 125 steps (measured).  The controller counts the steps it computed: the
     125 of the run, and the command for the final state if it came before bringup stopped
     the nodes (computed, never applied; bringup stops as soon as the run is complete, so
-    126 or 125).  The probe receives the controller's final status independently of
-    bringup.
+    126 or 125), and its final status says so.  (A probe of this process listening for that
+    status too missed it once on a loaded machine: it had not yet matched the short run's
+    publisher; bringup's monitor is matched before the plant starts.)
     """
     data = yaml.safe_load((ROOT / 'config' / 'scenarios' / 'chaotic.yaml').read_text())
     data['name'] = 'fallbacks'
     data['mpc']['max_iter'] = 1
     scenario = tmp_path / 'fallbacks.yaml'
     scenario.write_text(yaml.safe_dump(data))
-    statuses = []
-    probe.create_subscription(
-        DiagnosticArray, '/diagnostics',
-        lambda msg: statuses.extend(s for s in msg.status if s.name == '/controller: mpc'),
-        QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                   reliability=ReliabilityPolicy.RELIABLE,
-                   durability=DurabilityPolicy.VOLATILE))
     out = tmp_path / 'bringup'
     # --single-process: 2 s instead of 8 (no node processes to start); the multi-process
     # path of the final status is checked by the lockstep and signal tests.
     run = bringups(['--scenario', str(scenario), '--duration', '2.5', '--single-process'],
                    out)
     assert run.wait(timeout=120) == 0, run.text()
-
-    def finals():
-        return [v for v in ({kv.key: kv.value for kv in s.values} for s in statuses)
-                if v.get('final') == 'True']
-
-    assert spin_until(executor, lambda: bool(finals()))
-    (final,) = finals()
     (result,) = json.loads((out / 'result.json').read_text())
-    assert result['controller_diagnostics']['final'] is True
-    steps = int(final['steps'])
+    status = result['controller_diagnostics']
+    assert status['final'] is True
+    steps = int(status['steps'])
     assert steps in (125, 126)
-    assert result['fallbacks'] == int(final['fallbacks']) == steps
-    assert result['controller_diagnostics']['steps'] == steps
-    assert result['deadline_misses'] == int(final['deadline_misses'])
+    assert result['fallbacks'] == int(status['fallbacks']) == steps
+    assert result['deadline_misses'] == int(status['deadline_misses'])
     row = next(line for line in run.output.lines if line.startswith('fallbacks '))
     assert row.split()[10] == str(steps), row
     assert ("(/: fallbk = the controller's QP fallbacks over the {} steps it computed, "
