@@ -187,6 +187,16 @@ def _realtime_controller(spawn, probe, model: str = 'paper', **overrides):  # no
 # Topics and types in the graph
 # --------------------------------------------------------------------------------------------
 
+def _wait_for_graph(probe, executor, expected):  # noqa: F811
+    """Wait until every expected topic has its type (as `ros2 topic list -t`); return graph."""
+    assert spin_until(executor, lambda: all(
+        kind in topic_types(probe).get(name, ()) for name, kind in expected.items()))
+    graph = topic_types(probe)
+    for name, kind in expected.items():
+        assert graph[name] == [kind], name
+    return graph
+
+
 def test_lockstep_graph_topics_types_and_clock(spawn, probe, executor):  # noqa: F811
     """Paper plant in lockstep: the contract's topics, their owners, QoS, and /clock."""
     sim = {'use_sim_time': True}
@@ -200,11 +210,7 @@ def test_lockstep_graph_topics_types_and_clock(spawn, probe, executor):  # noqa:
         '/state': VECTOR3_STAMPED, '/truth': MULTIARRAY, '/reference': VECTOR3_STAMPED,
         '/reference_preview': MULTIARRAY, '/estimate': MULTIARRAY, '/control': VECTOR3_STAMPED,
         '/clock': 'rosgraph_msgs/msg/Clock', '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
-    assert spin_until(executor, lambda: all(
-        kind in topic_types(probe).get(name, ()) for name, kind in expected.items()))
-    graph = topic_types(probe)
-    for name, kind in expected.items():
-        assert graph[name] == [kind], name
+    graph = _wait_for_graph(probe, executor, expected)
     assert '/cmd_vel' not in graph and '/odom' not in graph
     owners = {'/state': 'plant', '/truth': 'plant', '/clock': 'plant', '/reference': 'reference',
               '/reference_preview': 'reference', '/estimate': 'estimator',
@@ -247,11 +253,7 @@ def test_robot_graph_in_a_namespace_has_cmd_vel_and_odom(spawn, probe, executor,
         '/robot7/reference_preview': MULTIARRAY, '/robot7/estimate': MULTIARRAY,
         '/robot7/control': VECTOR3_STAMPED, '/robot7/cmd_vel': twist,
         '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
-    assert spin_until(executor, lambda: all(
-        kind in topic_types(probe).get(name, ()) for name, kind in expected.items()))
-    graph = topic_types(probe)
-    for name, kind in expected.items():
-        assert graph[name] == [kind], name
+    graph = _wait_for_graph(probe, executor, expected)
     assert '/clock' not in graph and '/state' not in graph
     assert [p.node_name for p in probe.get_publishers_info_by_topic('/robot7/cmd_vel')] == \
         ['controller']

@@ -332,8 +332,15 @@ class PaperMPC:
         :param w: reference over the horizon, shape (ny, 3) (r_{k+1} .. r_{k+ny}).
         :param d_hat: disturbance estimate for the prediction (30).
         """
+        return self._terms(x, v_prev, w, d_hat)[0]
+
+    def _terms(self, x, v_prev, w, d_hat):
+        """Return (g of dV, lower, upper): the step's linear term and constraint bounds."""
+        x, v_prev = np.asarray(x, float), np.asarray(v_prev, float)
         free = self._free_response(x, v_prev, d_hat)
-        return self._G_res @ (free - np.asarray(w, float).reshape(-1)) + self._G_prev @ v_prev
+        g = self._G_res @ (free - np.asarray(w, float).reshape(-1)) + self._G_prev @ v_prev
+        lower, upper = self._bounds(v_prev, free)
+        return g, lower, upper
 
     def qp(self, x, v_prev, w, d_hat=0.0):
         """
@@ -342,10 +349,8 @@ class PaperMPC:
         z = dV (shape (nu * 3,)), followed by the three output slacks when the output bounds
         are soft.  Dense arrays, for checking against another solver.
         """
-        free = self._free_response(np.asarray(x, float), np.asarray(v_prev, float), d_hat)
-        g = np.concatenate([self.linear_term(x, v_prev, w, d_hat), self._g_slack])
-        lower, upper = self._bounds(np.asarray(v_prev, float), free)
-        return self.H_qp, g, self.A_c, lower, upper
+        g, lower, upper = self._terms(x, v_prev, w, d_hat)
+        return self.H_qp, np.concatenate([g, self._g_slack]), self.A_c, lower, upper
 
     def unconstrained(self, x, v_prev, w, d_hat=0.0) -> np.ndarray:
         """
@@ -394,9 +399,7 @@ class PaperMPC:
             self.v_prev = np.zeros(self.p)
             zero = np.zeros(self.p)
             return MPCStep(zero, zero.copy(), 'rejected_nonfinite', True, 0, 0.0)
-        free = self._free_response(x, self.v_prev, d_hat)
-        g = self._G_res @ (free - w.reshape(-1)) + self._G_prev @ self.v_prev
-        lower, upper = self._bounds(self.v_prev, free)
+        g, lower, upper = self._terms(x, self.v_prev, w, d_hat)
         self._solver.update(q=np.concatenate([g, self._g_slack]), l=lower, u=upper)
         start = time.perf_counter()
         result = self._solver.solve(raise_error=False)

@@ -129,27 +129,25 @@ class ControllerNode(FinalStatus, Node):
     def _build(self):
         """(Re)build the MPC from the current parameter values."""
         values = self.params.values
-        counters = getattr(getattr(self, 'mpc', None), 'counters', None)
+        old = getattr(self, 'mpc', None)
         if self.model == 'paper':
             settings = paper_mpc_settings(values)
-            v_prev = getattr(getattr(self, 'mpc', None), 'v_prev', None)
             self.mpc = PaperMPC(settings)
-            if v_prev is not None:
-                self.mpc.reset(v_prev)
+            if old is not None:
+                self.mpc.reset(old.v_prev)
             self.n = settings.ny
         else:
             settings = robot_mpc_settings(values)
             # Keep the command in force: a fresh MPC assumes the robot at rest, and its
             # rate limits would brake a moving robot at once (|dv| up to v_max in one step).
-            cmd_prev = getattr(getattr(self, 'mpc', None), 'cmd_prev', None)
             self.mpc = RobotMPC(settings)
-            if cmd_prev is not None:
-                self.mpc.reset(cmd_prev)
+            if old is not None:
+                self.mpc.reset(old.cmd_prev)
             self.n = settings.horizon
-        if counters is not None:
+        if old is not None:
             # The diagnostics' counters are the run's, not the latest MPC's: a run-time
             # parameter change must not reset the fallbacks reported so far.
-            self.mpc.counters = counters
+            self.mpc.counters = old.counters
         self.T = settings.T
 
     # ------------------------------------------------------------- messages
