@@ -635,12 +635,14 @@ def test_gaps_are_counted():
     got = dec.feed(b''.join(f for i, f in enumerate(frames) if i not in dropped))
     assert len(got) == 300 - len(dropped)
     assert dec.stats.sequence_gaps == 3 and dec.stats.frames_lost == 7
+    assert dec.stats.largest_gap == 3                # 10, 11, 12 and 255, 256, 257
     tlm = p.TelemetryEncoder()
     tframes = [tlm.encode(i, 0, 0, 0, 0) for i in range(300)]
     tdec = p.FrameDecoder(None, authenticate=False)
     got = tdec.feed(b''.join(f for i, f in enumerate(tframes) if i not in dropped))
     assert len(got) == 300 - len(dropped)
     assert tdec.stats.sequence_gaps == 3 and tdec.stats.frames_lost == 7
+    assert tdec.stats.largest_gap == 3
 
 
 def test_outage_beyond_window_recovers_at_next_sync():
@@ -652,7 +654,7 @@ def test_outage_beyond_window_recovers_at_next_sync():
     assert dec.stats.mac_errors == 15
     got = dec.feed(b''.join(frames[225:240]))
     assert [f.counter for f in got] == list(range(226, 241))
-    assert dec.stats.frames_lost == 215
+    assert dec.stats.frames_lost == 215 and dec.stats.largest_gap == 215
 
 
 def test_rebooted_receiver_resyncs_on_sync_frame():

@@ -716,7 +716,11 @@ def test_the_loop_keeps_working_with_faults(radio_run):
                             end - radio_run.marks['start'])
     assert np.all(radio <= RADIO_RMSE_FACTOR * offline), (radio, offline)
     stats = radio_run.emulator['faults']
-    assert stats.watchdog_stops == 0            # never left without a command long enough
+    # The losses never left the robot without a command for its timeout: fewer commands
+    # lost in a row than timeout / T.  (Its watchdog may still act if this process stalls
+    # that long, all nodes and the emulator sharing one interpreter: seen once on a loaded
+    # machine, so the stops themselves are not counted here, only what the faults did.)
+    assert stats.decoder.largest_gap < EmulatorSettings().command_timeout / T
 
 
 def _delta(first: Dict[str, str], last: Dict[str, str], key: str) -> int:
@@ -784,7 +788,7 @@ def test_fault_statistics_match_the_injected_rates(radio_run):
     # STATUS frames (the fixture waited for two after the faults ended, so they are final).
     assert bridge1['robot_crc_errors'] == d1.crc_errors > bridge0['robot_crc_errors']
     assert bridge1['robot_sequence_gaps'] == d1.sequence_gaps
-    assert bridge1['robot_watchdog_stops'] == after.watchdog_stops == 0
+    assert bridge1['robot_watchdog_stops'] == after.watchdog_stops
     assert (bridge1['robot_mac_errors'], bridge1['robot_replays'],
             bridge1['robot_auth_mismatch']) == (0, 0, 0)
     assert bridge1['robot_counter_restarts'] == 0

@@ -765,6 +765,8 @@ class DecoderStats:
         MAC-verified replays of commands up to 256 counters old).
     :param sequence_gaps: accepted frames that followed a gap in the sequence.
     :param frames_lost: total sequence numbers/counters skipped between accepted frames.
+    :param largest_gap: most sequence numbers/counters skipped at once (a robot whose
+        commands are lost this many in a row is without one for that many periods).
     :param malformed: bad COBS, wrong length, unknown version/type, reserved bits set, or
         more than ``buffer_cap`` bytes without a delimiter.
     :param overruns: times the buffer cap was hit (also counted in malformed).
@@ -779,6 +781,7 @@ class DecoderStats:
     replays: int = 0
     sequence_gaps: int = 0
     frames_lost: int = 0
+    largest_gap: int = 0
     malformed: int = 0
     overruns: int = 0
     resyncs: int = 0
@@ -1007,13 +1010,18 @@ class FrameDecoder:
         """Constant-time check of a MAC for a given counter."""
         return hmac.compare_digest(mac32(self._key, counter, body), tag)
 
+    def _gap(self, skipped: int) -> None:
+        """Count a gap of ``skipped`` frames before an accepted one."""
+        self._stats['sequence_gaps'] += 1
+        self._stats['frames_lost'] += skipped
+        self._stats['largest_gap'] = max(self._stats['largest_gap'], skipped)
+
     def _advance(self, counter: int) -> None:
         """Accept a command counter: update the gap statistics and the window."""
         if self._counter_synced:
             skipped = counter - self._last_counter - 1
             if skipped > 0:
-                self._stats['sequence_gaps'] += 1
-                self._stats['frames_lost'] += skipped
+                self._gap(skipped)
         self._counter_synced = True
         self._last_counter = counter
 
@@ -1031,8 +1039,7 @@ class FrameDecoder:
         delta = (seq - tracker.last) & 0xFF
         if 1 <= delta <= self._settings.replay_window:
             if delta > 1:
-                self._stats['sequence_gaps'] += 1
-                self._stats['frames_lost'] += delta - 1
+                self._gap(delta - 1)
         elif delta != 0 and tracker.stale_run + 1 >= self._settings.resync_frames:
             self._stats['resyncs'] += 1
         else:

@@ -125,9 +125,10 @@ _VAR_RATE = 0.025 ** 2 / 12.0          # 25 mrad/s
 # The telemetry decoder's counters on /diagnostics.  Not mac_errors: telemetry and STATUS
 # frames carry no MAC, and a decoder without key rejects commands as auth_mismatch, so it
 # would always be 0 (the robot's MAC failures are robot_mac_errors); not bytes_in, which is
-# the port's count (it includes bytes_skipped_at_connect).
+# the port's count (it includes bytes_skipped_at_connect); not largest_gap, a maximum that
+# does not add up over connections.
 _STATS_KEYS = tuple(f for f in protocol.DecoderStats.__dataclass_fields__
-                    if f not in ('mac_errors', 'bytes_in'))
+                    if f not in ('mac_errors', 'bytes_in', 'largest_gap'))
 # Robot-side keys: the STATUS field, published as robot_<key>.
 _ROBOT_KEYS = tuple(('commands_accepted' if name == 'accepted' else name, name)
                     for name, _ in protocol.STATUS_FIELDS)
