@@ -10,11 +10,13 @@ Usage::
 SCENARIO is a YAML file or the name of a shipped scenario (``simulate --list``).  For each
 scenario, ``DIR/NAME/result.json`` holds the metrics (per-state RMSE over the run and after
 the settling time, max |u|, max bound violation, QP fallbacks, estimator RMSE, compute time
-median and p99) and ``DIR/NAME/*.png`` the plots.  Exit status: 0 on success, 2 for bad
-input (the message names the file, key and value), 1 if a run stopped early.
+median and p99) and ``DIR/NAME/*.png`` the plots.  Exit status (docs/errors.md): 0 on
+success; 2 for bad input, found before anything runs (one line naming the file, key and
+value); 3 if a run stopped early (diverged: a non-finite state or an error beyond the
+scenario's ``divergence_error``; or the plant left its valid range); 4 if a run completed
+but more than ``max_fallback_share`` of its steps were QP fallbacks.
 """
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -23,27 +25,25 @@ from typing import Any, Dict, List, Optional
 
 from t3mpc_ros.core.scenario import ClosedLoop, metrics, Scenario, scenario_from_mapping
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.inputs import (check_output_dir, check_run_name, EXIT_BAD_INPUT, EXIT_DIVERGED,
+                              EXIT_FALLBACKS, EXIT_OK, InputError, load_yaml, one_line,
+                              OneLineParser)
 from t3mpc_ros.paths import resolve_scenario, scenario_names
-import yaml
 
-
-class InputError(Exception):
-    """Bad command-line input or scenario file; the message says what and where."""
+#: Re-exported: bringup and report import it from here.
+__all__ = ['InputError', 'load_scenario_mapping', 'main', 'run_one']
 
 
 def load_scenario_mapping(name_or_path: str) -> Dict[str, Any]:
     """Read a scenario YAML into a mapping; InputError on a missing file or bad YAML."""
     try:
         path = resolve_scenario(name_or_path)
-        with open(path, 'r', encoding='utf-8') as handle:
-            data = yaml.safe_load(handle)
     except FileNotFoundError as err:
         raise InputError(str(err)) from None
-    except yaml.YAMLError as err:
-        raise InputError('{}: not valid YAML: {}'.format(name_or_path, err)) from None
+    data = load_yaml(path)
     if not isinstance(data, dict):
-        raise InputError('{}: a scenario file must hold a mapping, got {!r}'.format(
-            name_or_path, type(data).__name__))
+        raise InputError('{}: a scenario file must hold a mapping (key: value lines), got {}'
+                         .format(name_or_path, type(data).__name__))
     data.setdefault('name', path.stem)
     return data
 
@@ -94,13 +94,32 @@ def _json_safe(value):
 
 
 def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
-            key: Optional[bytes] = None, patrol_id: str = '') -> Dict[str, Any]:
-    """Run a scenario; write result.json and plots under out_dir/NAME; return the metrics."""
-    loop = ClosedLoop(scenario, key=key, patrol_id=patrol_id)
+            key: Optional[bytes] = None, patrol_id: str = '',
+            loop: Optional[ClosedLoop] = None) -> Dict[str, Any]:
+    """
+    Run a scenario; write result.json and plots under out_dir/NAME; return the metrics.
+
+    Besides :func:`~t3mpc_ros.core.scenario.metrics`: ``completed``, ``stop_reason``,
+    ``diverged`` and ``divergence`` (why), ``fallback_share`` and ``excessive_fallbacks``
+    (share above the scenario's ``max_fallback_share``), and ``exit_code`` (docs/errors.md).
+
+    :param loop: the ClosedLoop to run (built by the caller to check the inputs first), or
+        None to build it here.
+    """
+    if loop is None:
+        loop = ClosedLoop(scenario, key=key, patrol_id=patrol_id)
     trace = loop.run()
     result = metrics(scenario, trace)
     result['completed'] = loop.ok
     result['stop_reason'] = loop.stop_reason
+    result['diverged'] = loop.stop_reason == 'diverged'
+    result['divergence'] = loop.divergence
+    steps = max(result['steps'], 1)
+    result['fallback_share'] = result['fallbacks'] / steps
+    result['max_fallback_share'] = scenario.max_fallback_share
+    result['excessive_fallbacks'] = result['fallback_share'] > scenario.max_fallback_share
+    result['exit_code'] = (EXIT_DIVERGED if not loop.ok else
+                           EXIT_FALLBACKS if result['excessive_fallbacks'] else EXIT_OK)
     if out_dir is not None:
         target = Path(out_dir) / scenario.name
         target.mkdir(parents=True, exist_ok=True)
@@ -113,9 +132,23 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
                 target, a['t'], a['z'], a['r'], a['u'], scenario.name, labels,
                 None if scenario.estimator == 'none' else a['fhat'], a['truth'])
         with open(target / 'result.json', 'w', encoding='utf-8') as handle:
-            json.dump(_json_safe(result), handle, indent=2, sort_keys=True)
+            json.dump(_json_safe(result), handle, indent=2, sort_keys=True, allow_nan=False)
         result['result_file'] = str(target / 'result.json')
     return result
+
+
+def failure_line(result: Dict[str, Any]) -> Optional[str]:
+    """Return the one-line notice of a run that ended with a non-zero code, or None."""
+    if result['exit_code'] == EXIT_DIVERGED:
+        why = result['divergence'] or 'the plant stopped: {}'.format(result['stop_reason'])
+        return '{} stopped after {} steps: {} (exit {})'.format(
+            result['scenario'], result['steps'], why, EXIT_DIVERGED)
+    if result['exit_code'] == EXIT_FALLBACKS:
+        return ('{}: {} of {} steps ({:.1%}) were QP fallbacks, more than max_fallback_share '
+                '= {:g} (exit {})'.format(
+                    result['scenario'], result['fallbacks'], result['steps'],
+                    result['fallback_share'], result['max_fallback_share'], EXIT_FALLBACKS))
+    return None
 
 
 def format_table(results: List[Dict[str, Any]]) -> str:
@@ -149,8 +182,8 @@ def _read_key(path: Optional[str]) -> Optional[bytes]:
     return data
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog='simulate', description=__doc__.split('\n\n')[0])
+def build_parser() -> OneLineParser:
+    parser = OneLineParser(prog='simulate', description=__doc__.split('\n\n')[0])
     parser.add_argument('scenarios', nargs='*', help='scenario YAML files or shipped names')
     parser.add_argument('--list', action='store_true', help='list the shipped scenarios')
     parser.add_argument('--out', default='out/simulate', help='output directory')
@@ -165,36 +198,70 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_key_use(scenario: Scenario, source: str, key: Optional[bytes], option: str) -> None:
+    """Refuse a key for a scenario whose reference is not chaotic (InputError)."""
+    if key is not None and scenario.reference.kind != 'chaotic':
+        raise InputError('{}: {} applies only to a chaotic reference, but reference.kind = '
+                         '{!r}'.format(source, option, scenario.reference.kind))
+
+
+def prepare(args) -> List[ClosedLoop]:
+    """
+    Check every input before anything runs; return the closed loops to run.
+
+    :raises InputError: on a bad scenario, key, run name or output directory.
+    :raises SettingsError: on a bad key or value in a scenario.
+    """
+    key = _read_key(args.key_file)
+    loops, names = [], set()
+    for name in args.scenarios:
+        data = apply_cli_overrides(load_scenario_mapping(name), args.model, args.plant,
+                                   args.estimator, args.duration)
+        scenario = scenario_from_mapping(data, name)
+        check_run_name(scenario.name, name)
+        if scenario.name in names:
+            raise InputError('{}: name = {!r} is used by another scenario of this run (both '
+                             'would write OUT/{})'.format(name, scenario.name, scenario.name))
+        names.add(scenario.name)
+        check_key_use(scenario, name, key, '--key-file')
+        try:
+            loops.append(ClosedLoop(scenario, key=key, patrol_id=args.patrol_id))
+        except ValueError as err:        # SettingsError included
+            raise InputError('{}: {}'.format(name, one_line(err))) from None
+    out = check_output_dir(args.out)
+    for loop in loops:
+        check_output_dir(out / loop.scenario.name, '--out/NAME')
+    return loops
+
+
 def main(argv: Optional[List[str]] = None) -> int:
-    """Entry point of ``simulate``; returns the exit status."""
+    """Entry point of ``simulate``; returns the exit status (docs/errors.md)."""
     args = build_parser().parse_args(argv)
     if args.list:
         print('\n'.join(scenario_names()))
-        return 0
+        return EXIT_OK
     if not args.scenarios:
         print('simulate: give at least one scenario (shipped: {})'.format(
             ', '.join(scenario_names())), file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     if duration_error('simulate', args.duration):
         print(duration_error('simulate', args.duration), file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     try:
-        key = _read_key(args.key_file)
-        scenarios = []
-        for name in args.scenarios:
-            data = apply_cli_overrides(load_scenario_mapping(name), args.model, args.plant,
-                                       args.estimator, args.duration)
-            scenarios.append(scenario_from_mapping(data, name))
+        loops = prepare(args)
     except (InputError, SettingsError) as err:
-        print('simulate: {}'.format(err), file=sys.stderr)
-        return 2
+        print(one_line(err, 'simulate'), file=sys.stderr)
+        return EXIT_BAD_INPUT
     results = []
-    for scenario in scenarios:
-        results.append(run_one(scenario, Path(args.out), not args.no_plots, key,
-                               args.patrol_id))
+    for loop in loops:
+        results.append(run_one(loop.scenario, Path(args.out), not args.no_plots, loop=loop))
+        line = failure_line(results[-1])
+        if line:
+            print('simulate: ' + line, file=sys.stderr)
     print(format_table(results))
     print('results and plots: {}'.format(Path(args.out).resolve()))
-    return 0 if all(r['completed'] for r in results) else 1
+    codes = {r['exit_code'] for r in results}
+    return EXIT_DIVERGED if EXIT_DIVERGED in codes else max(codes)
 
 
 if __name__ == '__main__':

@@ -70,7 +70,7 @@ import numpy as np
 import osqp
 from scipy import sparse
 
-from t3mpc_ros.core.settings import bounded, fail, require_choice, require_ranges
+from t3mpc_ros.core.settings import bounded, fail, MAX_WEIGHT, require_choice, require_ranges
 
 INF = math.inf
 _OSQP_INF = 1.0e30
@@ -94,10 +94,10 @@ class PaperMPCSettings:
     Vectors of three are per input channel (u1, u2, V) or per output (x1, x2, x3).  Bounds
     may be +-inf (``.inf`` in YAML) for "no bound".
 
-    :param q_weights: W_y diagonal per output (tiled over ny): three numbers >= 0.
-    :param r_weights: W_u diagonal on delta-v per input (tiled over nu): three numbers > 0
-        (the QP must be strictly convex).
-    :param r2_weights: R2 diagonal on v itself (44): three numbers >= 0.
+    :param q_weights: W_y diagonal per output (tiled over ny): three numbers in [0, 1e6].
+    :param r_weights: W_u diagonal on delta-v per input (tiled over nu): three numbers in
+        (0, 1e6] (the QP must be strictly convex).
+    :param r2_weights: R2 diagonal on v itself (44): three numbers in [0, 1e6].
     :param u_min: lower bound on v = (u1, u2, V): three numbers <= 0 or -.inf, each < u_max.
     :param u_max: upper bound on v: three numbers >= 0 or .inf.
     :param du_min: lower bound on delta-v per sample: three numbers <= 0 or -.inf, each <
@@ -139,8 +139,9 @@ class PaperMPCSettings:
             fail(self, 'nu', self.nu, '<= ny ({})'.format(self.ny))
         for name in ('q_weights', 'r_weights', 'r2_weights'):
             _vec3(self, name, getattr(self, name))
-            if min(getattr(self, name)) < 0.0:
-                fail(self, name, getattr(self, name), 'non-negative weights')
+            if min(getattr(self, name)) < 0.0 or max(getattr(self, name)) > MAX_WEIGHT:
+                fail(self, name, getattr(self, name), 'non-negative weights <= {:g}'.format(
+                    MAX_WEIGHT))
         if min(self.r_weights) <= 0.0:
             fail(self, 'r_weights', self.r_weights, 'positive (the QP must be strictly convex)')
         for low, high in (('u_min', 'u_max'), ('du_min', 'du_max'), ('y_min', 'y_max')):

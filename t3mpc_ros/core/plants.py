@@ -32,10 +32,17 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from t3mpc_ros.core.settings import (bounded, fail, from_mapping, require_choice, require_finite,
-                                     require_ranges, SettingsError)
+from t3mpc_ros.core.settings import (bounded, fail, from_mapping, require_choice,
+                                     require_magnitude, require_ranges, SettingsError)
 
 TERM_KINDS = ('const', 'linear', 'sin', 'cos', 'square', 'prod')
+#: Caps on magnitudes (docs/errors.md): beyond them a run only overflows.  |x0| [m, or
+#: tan(theta)], |coef| of an F term, |amplitude| of a d sinusoid (as d.constant) and its
+#: frequency [Hz].
+MAX_X0 = 1.0e3
+MAX_COEF = 1.0e3
+MAX_D_AMPLITUDE = 100.0
+MAX_D_FREQUENCY = 1.0e3
 PLANT_MODELS = ('chained', 'paper', 'unicycle')
 
 # Samples of white noise drawn at once per (seed, block) stream; one Generator per block.
@@ -88,7 +95,7 @@ class Term:
     ``square`` c x_i^2; ``prod`` c x_i x_j.
 
     :param kind: one of 'const', 'linear', 'sin', 'cos', 'square', 'prod'.
-    :param coef: coefficient c (finite).
+    :param coef: coefficient c, |c| <= 1000.
     :param i: state index 1..3 (ignored by 'const').
     :param j: second state index 1..3 for 'prod' (ignored otherwise).
     """
@@ -100,7 +107,7 @@ class Term:
 
     def __post_init__(self) -> None:
         require_choice(self, 'kind', self.kind, TERM_KINDS)
-        require_finite(self, 'coef', self.coef)
+        require_magnitude(self, 'coef', self.coef, MAX_COEF)
         _require_index(self, 'i', self.i)
         _require_index(self, 'j', self.j)
         object.__setattr__(self, 'coef', float(self.coef))
@@ -222,7 +229,8 @@ class DisturbanceSettings:
 
     :param constant: constant part, in [-100, 100].
     :param sinusoids: tuple of (amplitude, frequency_hz, phase_rad) triples; each adds
-        ``amplitude * sin(2 pi frequency_hz t + phase_rad)``.
+        ``amplitude * sin(2 pi frequency_hz t + phase_rad)``; |amplitude| <= 100,
+        0 <= frequency_hz <= 1000.
     :param noise_std: standard deviation of the white-noise part, drawn once per sample
         (held over the sample, zero-order hold); in [0, 100].
     :param seed: integer seed of the noise, in [0, 2**31 - 1]; sample k's draw depends on
@@ -245,8 +253,9 @@ class DisturbanceSettings:
         for n, triple in enumerate(self.sinusoids):
             where = 'sinusoids[{}]'.format(n)
             amp, freq, phase = _require_vector(self, where, triple, 3)
-            if freq < 0.0:
-                fail(self, where, triple, 'a triple with frequency_hz >= 0')
+            if not (abs(amp) <= MAX_D_AMPLITUDE and 0.0 <= freq <= MAX_D_FREQUENCY):
+                fail(self, where, triple, 'a triple with |amplitude| <= {} and frequency_hz in '
+                     '[0, {}]'.format(MAX_D_AMPLITUDE, MAX_D_FREQUENCY))
             triples.append((amp, freq, phase))
         object.__setattr__(self, 'sinusoids', tuple(triples))
 
@@ -331,7 +340,7 @@ class PlantSettings:
     :param T: sampling period in seconds, in [1e-4, 1].
     :param substeps: RK4 sub-steps per sample (inputs held), in [1, 1000].
     :param x0: initial chained state z0, or the initial pose (x m, y m, theta rad) for
-        'unicycle' (|theta| must be within theta_limit_deg).
+        'unicycle' (|theta| must be within theta_limit_deg); each |x0_i| <= 1000.
     :param F: :class:`UnknownDynamicsSettings` (or a mapping of its fields).
     :param d: :class:`DisturbanceSettings` (or a mapping of its fields).
     :param theta_limit_deg: unicycle only: |theta| beyond this bound (degrees, in [1, 89])
@@ -352,6 +361,7 @@ class PlantSettings:
         require_ranges(self)
         require_choice(self, 'model', self.model, PLANT_MODELS)
         object.__setattr__(self, 'x0', _require_vector(self, 'x0', self.x0, 3))
+        require_magnitude(self, 'x0', self.x0, MAX_X0)
         object.__setattr__(self, 'F', _sub_settings(self, 'F', self.F, UnknownDynamicsSettings))
         object.__setattr__(self, 'd', _sub_settings(self, 'd', self.d, DisturbanceSettings))
         if self.model == 'unicycle' and abs(math.degrees(self.x0[2])) > self.theta_limit_deg:
@@ -499,6 +509,22 @@ class Plant:
         noise = self.d.noise(k)
         x = self._x
         truth = self.F.value3(*self._chained(x)) + self.d.smooth(t0) + noise
+        try:
+            x = self._integrate(t0, x, uu, noise)
+        except (ValueError, OverflowError):
+            # math.sin/cos of an infinite state, or a float overflow: the state has left the
+            # finite numbers inside this sample.
+            x = (math.nan, math.nan, math.nan)
+        self._x = x
+        self._k = k + 1
+        status = self._status(x)
+        return PlantStep(k=self._k, t=self._k * self.T, state=np.array(x),
+                         chained=np.array(self._chained(x)), truth=truth,
+                         ok=status == 'ok', status=status)
+
+    def _integrate(self, t0: float, x: Tuple[float, float, float], uu: Tuple[float, ...],
+                   noise: float) -> Tuple[float, float, float]:
+        """Return the state after one sample from x at t0 (RK4, ``substeps`` sub-steps)."""
         h = self._h
         half = 0.5 * h
         deriv = self._deriv
@@ -514,12 +540,7 @@ class Plant:
             x = (x[0] + s6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
                  x[1] + s6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
                  x[2] + s6 * (c1 + 2.0 * c2 + 2.0 * c3 + c4))
-        self._x = x
-        self._k = k + 1
-        status = self._status(x)
-        return PlantStep(k=self._k, t=self._k * self.T, state=np.array(x),
-                         chained=np.array(self._chained(x)), truth=truth,
-                         ok=status == 'ok', status=status)
+        return x
 
 
 class ChainedPlant(Plant):

@@ -45,7 +45,8 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from t3mpc_ros.core.settings import bounded, fail, from_mapping, require_choice, require_ranges
+from t3mpc_ros.core.settings import (bounded, fail, from_mapping, require_choice,
+                                     require_magnitude, require_ranges)
 
 REFERENCE_KINDS = ('chaotic', 'pulse', 'sine', 'feasible', 'constant')
 CHAOTIC_FORMS = ('hyperchaotic', 'printed')
@@ -65,6 +66,13 @@ MAX_CHAOTIC_STEP = 0.005
 WARMUP_STEP = 0.002
 #: Samples per generated chunk.
 CHUNK = 1000
+#: Caps on magnitudes (docs/errors.md): |levels, amplitudes, offsets, values| [m, or
+#: tan(theta)]; sine frequencies [Hz]; |chaotic x0|: from every corner of [-20, 20]^4 both
+#: forms stay finite without warm-up at the largest integration step (measured; from corners
+#: of [-40, 40]^4, 72 of 162 runs overflowed, and x0 = 1e10 gives NaN at once).
+MAX_VALUE = 1.0e3
+MAX_FREQUENCY = 100.0
+MAX_CHAOTIC_X0 = 20.0
 #: Chunks kept in the cache.
 CACHED_CHUNKS = 8
 
@@ -246,13 +254,14 @@ class ReferenceSettings:
     """
     Settings of a reference signal (filled from the ``reference:`` section of a scenario).
 
-    Fields not used by the selected kind are validated but ignored.
+    Fields not used by the selected kind are validated but ignored.  Every level, amplitude,
+    offset and value below is capped at |.| <= 1000 (docs/errors.md).
 
     :param kind: 'chaotic', 'pulse', 'sine', 'feasible' or 'constant'.
     :param T: sampling period, s, in [1e-4, 1].
     :param form: chaotic: 'hyperchaotic' (sign-corrected (62), default) or 'printed'.
-    :param x0: chaotic: initial (x11, x12, x13, x14), four finite numbers; ignored when a
-        key is given.
+    :param x0: chaotic: initial (x11, x12, x13, x14), four numbers with |x0_i| <= 20;
+        ignored when a key is given.
     :param time_scale: chaotic: seconds of chaotic time per second of robot time, in
         [1e-4, 10]; the
         system advances time_scale * T per sample.  The reference rates scale with it: at
@@ -271,7 +280,7 @@ class ReferenceSettings:
     :param period: pulse: period, s, in [1e-3, 1e4].
     :param duty: pulse: fraction of the period at the high level, in [0.01, 0.99].
     :param sine_amplitude: sine: per-output amplitude, three finite numbers.
-    :param sine_frequency_hz: sine: per-output frequency, Hz, three finite numbers >= 0.
+    :param sine_frequency_hz: sine: per-output frequency, Hz, three numbers in [0, 100].
     :param sine_phase: sine: per-output phase, rad, three finite numbers.
     :param sine_offset: sine: per-output offset, three finite numbers.
     :param constant_value: constant: the value of (r1, r2, r3), three finite numbers.
@@ -325,8 +334,11 @@ class ReferenceSettings:
                      'sine_frequency_hz', 'sine_phase', 'sine_offset', 'constant_value',
                      'feasible_x0'):
             object.__setattr__(self, name, _vector(self, name, getattr(self, name), 3))
-        if min(self.sine_frequency_hz) < 0.0:
-            fail(self, 'sine_frequency_hz', self.sine_frequency_hz, 'three frequencies >= 0')
+            require_magnitude(self, name, getattr(self, name), MAX_VALUE)
+        if not all(0.0 <= f <= MAX_FREQUENCY for f in self.sine_frequency_hz):
+            fail(self, 'sine_frequency_hz', self.sine_frequency_hz,
+                 'three frequencies in [0, {}]'.format(MAX_FREQUENCY))
+        require_magnitude(self, 'x0', self.x0, MAX_CHAOTIC_X0)
 
 
 class Reference:

@@ -131,7 +131,8 @@ import numpy as np
 import osqp
 from scipy import sparse
 
-from t3mpc_ros.core.settings import bounded, fail, require_choice, require_finite, require_ranges
+from t3mpc_ros.core.settings import (bounded, fail, MAX_WEIGHT, require_choice, require_finite,
+                                     require_ranges)
 
 _OSQP_INF = 1.0e30
 #: A clip larger than this (in m/s or rad/s) sets the step's ``clipped`` flag.
@@ -143,23 +144,14 @@ Estimate = Union[None, Callable[[np.ndarray], Tuple[float, np.ndarray]],
                  Tuple[float, np.ndarray]]
 
 
-def _pair(obj, name, value, positive=False):
-    if isinstance(value, (str, bytes)) or not hasattr(value, '__len__') or len(value) != 2:
-        fail(obj, name, value, 'a list of 2 numbers')
+def _weights(obj, name, value, n, positive=False):
+    if isinstance(value, (str, bytes)) or not hasattr(value, '__len__') or len(value) != n:
+        fail(obj, name, value, 'a list of {} numbers'.format(n))
     for item in value:
         require_finite(obj, name, item)
-        if item < 0.0 or (positive and item == 0.0):
-            fail(obj, name, value, 'a list of 2 {} numbers'.format(
-                'positive' if positive else 'non-negative'))
-
-
-def _triple(obj, name, value):
-    if isinstance(value, (str, bytes)) or not hasattr(value, '__len__') or len(value) != 3:
-        fail(obj, name, value, 'a list of 3 numbers')
-    for item in value:
-        require_finite(obj, name, item)
-        if item < 0.0:
-            fail(obj, name, value, 'a list of 3 non-negative numbers')
+        if item < 0.0 or (positive and item == 0.0) or item > MAX_WEIGHT:
+            fail(obj, name, value, 'a list of {} {} numbers <= {:g}'.format(
+                n, 'positive' if positive else 'non-negative', MAX_WEIGHT))
 
 
 @dataclass(frozen=True)
@@ -170,10 +162,10 @@ class RobotMPCSettings:
     Units: x1, x3 in m, x2 = tan(theta) dimensionless, u1 in m/s, u2 in 1/s, v in m/s,
     omega in rad/s.  Weights are per chained state (3) or per chained input (2).
 
-    :param q_weights: Q, state tracking (stages 1..N-1): three numbers >= 0.
-    :param terminal_weights: Q_N, stage N: three numbers >= 0.
-    :param r_du: R_du, on u_i - u_{i-1} per sample: two numbers > 0.
-    :param r_u: R_u, on u_i - u_ref_i: two numbers >= 0.
+    :param q_weights: Q, state tracking (stages 1..N-1): three numbers in [0, 1e6].
+    :param terminal_weights: Q_N, stage N: three numbers in [0, 1e6].
+    :param r_du: R_du, on u_i - u_{i-1} per sample: two numbers in (0, 1e6].
+    :param r_u: R_u, on u_i - u_ref_i: two numbers in [0, 1e6].
     """
 
     # Scalar ranges (closed, as ROS parameter ranges are) are declared with bounded(); the
@@ -214,9 +206,9 @@ class RobotMPCSettings:
         """Validate every field once."""
         require_ranges(self)
         for name in ('q_weights', 'terminal_weights'):
-            _triple(self, name, getattr(self, name))
-        _pair(self, 'r_du', self.r_du, positive=True)
-        _pair(self, 'r_u', self.r_u)
+            _weights(self, name, getattr(self, name), 3)
+        _weights(self, 'r_du', self.r_du, 2, positive=True)
+        _weights(self, 'r_u', self.r_u, 2)
         if (self.track_width > 0.0) != (self.wheel_speed_max > 0.0):
             fail(self, 'wheel_speed_max', self.wheel_speed_max,
                  'positive together with track_width = {} (both 0 disables the wheel '

@@ -16,6 +16,14 @@ errors, missing keys take the documented defaults)::
     robot_mpc: {...}         RobotMPCSettings (model: robot)
     fuzzy: {...}             FuzzySettings (kind is set from ``estimator``)
     rls: {...}               EstimatorSettings
+    divergence_error: 50.0   the run stops as diverged when |z_i - r_i| exceeds it [m]
+    max_fallback_share: 0.1  a run whose share of fallback steps exceeds it is flagged
+
+Bounds (docs/errors.md): duration <= MAX_DURATION (one day of simulated time) and at least
+one sample after settle_time.  A run *diverges* when the plant state becomes non-finite
+(or the plant cannot evaluate its dynamics there), or when a chained state is farther than
+``divergence_error`` from the reference; :class:`ClosedLoop` then stops and says why
+(``stop_reason`` 'diverged', ``divergence`` the sample, state and value).
 
 :class:`ClosedLoop` runs one sample at a time in exactly the order the ROS graph does
 (state k -> estimate k -> command k -> plant step -> estimator update with (x_k, u_k, x_k+1)),
@@ -40,7 +48,15 @@ from t3mpc_ros.core.settings import from_mapping, SettingsError
 MODELS = ('paper', 'robot')
 ESTIMATORS = ('t3', 'it2', 't1', 'none')
 _TOP_KEYS = {'name', 'description', 'duration', 'settle_time', 'model', 'estimator', 'plant',
-             'reference', 'mpc', 'robot_mpc', 'fuzzy', 'rls'}
+             'reference', 'mpc', 'robot_mpc', 'fuzzy', 'rls', 'divergence_error',
+             'max_fallback_share'}
+_SECTIONS = ('plant', 'reference', 'mpc', 'robot_mpc', 'fuzzy', 'rls')
+#: Longest simulated run [s]: one day (4.3 M samples at T = 0.02 s).
+MAX_DURATION = 86400.0
+#: Default and allowed range of divergence_error [m] and of max_fallback_share.
+DIVERGENCE_ERROR = 50.0
+DIVERGENCE_ERROR_RANGE = (1.0e-3, 1.0e6)
+MAX_FALLBACK_SHARE = 0.1
 
 
 @dataclass(frozen=True)
@@ -59,6 +75,8 @@ class Scenario:
     robot_mpc: Optional[RobotMPCSettings]   # None in paper mode
     fuzzy: FuzzySettings
     rls: EstimatorSettings
+    divergence_error: float = DIVERGENCE_ERROR
+    max_fallback_share: float = MAX_FALLBACK_SHARE
 
     @property
     def steps(self) -> int:
@@ -68,6 +86,26 @@ class Scenario:
 
 def _robot_settings(data, where):
     return from_mapping(RobotMPCSettings, data, where)
+
+
+def _section(data: Mapping[str, Any], key: str, source: str) -> Dict[str, Any]:
+    """Return a copy of section ``key`` (a mapping, or empty when missing or null)."""
+    value = data.get(key)
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise SettingsError('{}: {} = {!r} is invalid: must be a mapping of its fields '
+                            '(key: value lines under {}:)'.format(source, key, value, key))
+    return dict(value)
+
+
+def _number(source: str, key: str, value: Any, low: float, high: float) -> float:
+    """Return value as a float if it is a number in [low, high], else raise SettingsError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+            not math.isfinite(value) or not low <= value <= high:
+        raise SettingsError('{}: {} = {!r} is invalid: must be a number in [{}, {}]'.format(
+            source, key, value, low, high))
+    return float(value)
 
 
 def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> Scenario:
@@ -80,60 +118,73 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> 
     """
     if not isinstance(data, Mapping):
         raise SettingsError('{}: a scenario must be a mapping, got {!r}'.format(source, data))
-    unknown = sorted(set(data) - _TOP_KEYS)
+    unknown = sorted((str(k) for k in set(data) - _TOP_KEYS))
     if unknown:
         raise SettingsError('{}: unknown key(s) {}; allowed: {}'.format(
             source, ', '.join(unknown), ', '.join(sorted(_TOP_KEYS))))
     model = data.get('model', 'paper')
-    if model not in MODELS:
+    if not isinstance(model, str) or model not in MODELS:
         raise SettingsError('{}: model = {!r} is invalid: must be one of {}'.format(
             source, model, ', '.join(MODELS)))
     estimator = data.get('estimator', 't3')
-    if estimator not in ESTIMATORS:
+    if not isinstance(estimator, str) or estimator not in ESTIMATORS:
         raise SettingsError('{}: estimator = {!r} is invalid: must be one of {}'.format(
             source, estimator, ', '.join(ESTIMATORS)))
-    duration = data.get('duration', 25.0)
-    settle = data.get('settle_time', 2.0)
-    for key, value in (('duration', duration), ('settle_time', settle)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-                not math.isfinite(value) or value < 0.0:
-            raise SettingsError('{}: {} = {!r} is invalid: must be a number >= 0'.format(
-                source, key, value))
+    for key in ('name', 'description'):
+        if key in data and not isinstance(data[key], (str, int, float)):
+            raise SettingsError('{}: {} = {!r} is invalid: must be text'.format(
+                source, key, data[key]))
+    duration = _number(source, 'duration', data.get('duration', 25.0), 0.0, MAX_DURATION)
+    settle = _number(source, 'settle_time', data.get('settle_time', 2.0), 0.0, MAX_DURATION)
     if duration <= settle:
         raise SettingsError('{}: duration = {} must exceed settle_time = {}'.format(
             source, duration, settle))
-    plant = from_mapping(PlantSettings, data.get('plant'), source + ': plant')
+    divergence = _number(source, 'divergence_error',
+                         data.get('divergence_error', DIVERGENCE_ERROR), *DIVERGENCE_ERROR_RANGE)
+    share = _number(source, 'max_fallback_share',
+                    data.get('max_fallback_share', MAX_FALLBACK_SHARE), 0.0, 1.0)
+    sections = {key: _section(data, key, source) for key in _SECTIONS}
+    plant = from_mapping(PlantSettings, sections['plant'], source + ': plant')
+    steps = int(round(duration / plant.T))
+    if steps < 1 or settle > (steps - 1) * plant.T + 1e-9:
+        raise SettingsError('{}: duration = {} with settle_time = {} and T = {} leaves no sample '
+                            'after the settling time: make duration >= settle_time + 2 T'.format(
+                                source, duration, settle, plant.T))
     if model == 'paper' and plant.model == 'unicycle':
         raise SettingsError('{}: plant.model = unicycle needs model: robot (the paper-mode MPC '
                             'commands chained or three-input plants)'.format(source))
     if model == 'robot' and plant.model == 'paper':
         raise SettingsError('{}: plant.model = paper (three inputs) needs model: paper'.format(
             source))
-    reference_data = dict(data.get('reference') or {})
+    reference_data = sections['reference']
     reference_data.setdefault('T', plant.T)
     reference = from_mapping(ReferenceSettings, reference_data, source + ': reference')
     if abs(reference.T - plant.T) > 1e-12:
         raise SettingsError('{}: reference.T = {} differs from plant.T = {}'.format(
             source, reference.T, plant.T))
-    mpc_data = dict(data.get('mpc') or {})
+    mpc_data = sections['mpc']
     mpc_data.setdefault('T', plant.T)
     mpc = from_mapping(PaperMPCSettings, mpc_data, source + ': mpc')
     robot = None
     if model == 'robot':
-        robot_data = dict(data.get('robot_mpc') or {})
+        robot_data = sections['robot_mpc']
         robot_data.setdefault('T', plant.T)
         robot = _robot_settings(robot_data, source + ': robot_mpc')
-    elif data.get('robot_mpc'):
+    elif sections['robot_mpc']:
         raise SettingsError('{}: robot_mpc is given but model is paper'.format(source))
-    fuzzy_data = dict(data.get('fuzzy') or {})
+    fuzzy_data = sections['fuzzy']
     if 'kind' in fuzzy_data:
         raise SettingsError('{}: fuzzy.kind is set by the top-level estimator key'.format(source))
     fuzzy_data['kind'] = 't3' if estimator == 'none' else estimator
     fuzzy = from_mapping(FuzzySettings, fuzzy_data, source + ': fuzzy')
-    rls = from_mapping(EstimatorSettings, data.get('rls'), source + ': rls')
+    rls = from_mapping(EstimatorSettings, sections['rls'], source + ': rls')
+    if len(rls.inputs) != fuzzy.n_inputs:
+        raise SettingsError('{}: rls.inputs = {} has {} name(s) but fuzzy.n_inputs = {}: they '
+                            'must agree (one FLS input per name)'.format(
+                                source, list(rls.inputs), len(rls.inputs), fuzzy.n_inputs))
     return Scenario(str(data.get('name', source)), str(data.get('description', '')),
-                    float(duration), float(settle), model, estimator, plant, reference, mpc,
-                    robot, fuzzy, rls)
+                    duration, settle, model, estimator, plant, reference, mpc,
+                    robot, fuzzy, rls, divergence, share)
 
 
 @dataclass
@@ -210,6 +261,7 @@ class ClosedLoop:
         self.k = 0
         self.ok = True
         self.stop_reason = ''
+        self.divergence = ''          # why the run diverged (sample, state, value), if it did
 
     def estimate(self, z: np.ndarray):
         """Return (fhat, gradient) of the estimator at z (zeros without an estimator)."""
@@ -242,7 +294,7 @@ class ClosedLoop:
                 result.clip_amount)
 
     def step(self) -> bool:
-        """Advance one sample; return False when the plant refused to go on."""
+        """Advance one sample; return False when the plant refused to go on or it diverged."""
         k = self.k
         z = self.plant.chained_state
         truth = self.plant.truth()
@@ -280,10 +332,34 @@ class ClosedLoop:
         if not plant_step.ok:
             self.ok = False
             self.stop_reason = plant_step.status
-        return plant_step.ok
+            if plant_step.status == 'non_finite':
+                self._diverged('the plant state became {} at t = {:.6g} s'.format(
+                    plant_step.chained.tolist(), plant_step.t))
+        else:
+            self._check_error(plant_step)
+        return self.ok
+
+    def _diverged(self, why: str) -> None:
+        self.ok = False
+        self.stop_reason = 'diverged'
+        self.divergence = why
+
+    def _check_error(self, plant_step) -> None:
+        """Stop as diverged when a state is farther than divergence_error from r."""
+        error = np.abs(plant_step.chained - self.reference.value(plant_step.k))
+        worst = int(np.argmax(error))
+        if not error[worst] <= self.scenario.divergence_error:      # also True for NaN
+            self._diverged('|x{} - r{}| = {:.6g} > divergence_error = {:.6g} at t = {:.6g} s'
+                           .format(worst + 1, worst + 1, float(error[worst]),
+                                   self.scenario.divergence_error, plant_step.t))
 
     def run(self, steps: Optional[int] = None) -> Trace:
-        """Run ``steps`` samples (default: the scenario's duration) and return the trace."""
+        """
+        Run ``steps`` samples (default: the scenario's duration) and return the trace.
+
+        The run stops early when the plant refuses a step or the run diverges (``ok`` False,
+        ``stop_reason`` and ``divergence`` say why).
+        """
         for _ in range(self.scenario.steps if steps is None else steps):
             if not self.step():
                 break

@@ -22,6 +22,10 @@ from typing import Any, Mapping, Optional, Tuple, Type, TypeVar
 
 T = TypeVar('T')
 
+#: Cap on every MPC weight (docs/errors.md): larger ones only make the QP ill-conditioned (a
+#: q_weight of 1e300 made every step fall back).
+MAX_WEIGHT = 1.0e6
+
 
 class SettingsError(ValueError):
     """A settings field has a value outside what is allowed."""
@@ -44,6 +48,21 @@ def require_finite(obj: Any, field: str, value: float) -> None:
     """Fail unless value is a finite real number."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         fail(obj, field, value, 'a finite number')
+
+
+def require_magnitude(obj: Any, field: str, value: Any, cap: float) -> None:
+    """
+    Fail unless value (a number or a sequence of numbers) is finite with |value| <= cap.
+
+    The caps keep a run inside the floating-point range: a state, coefficient or amplitude
+    beyond them only overflows (docs/errors.md lists them).
+    """
+    items = value if isinstance(value, (tuple, list)) else (value,)
+    for item in items:
+        if isinstance(item, bool) or not isinstance(item, numbers.Real) or \
+                not abs(item) <= cap:        # False for NaN
+            fail(obj, field, value, 'finite with |value| <= {:g}{}'.format(
+                cap, ' for each element' if items is value else ''))
 
 
 def require_positive(obj: Any, field: str, value: float) -> None:
@@ -171,7 +190,7 @@ def from_mapping(cls: Type[T], data: Mapping[str, Any], where: str = '') -> T:
         raise SettingsError('{}: expected a mapping of {} fields, got {!r}'.format(
             where or cls.__name__, cls.__name__, data))
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    unknown = sorted(str(k) for k in set(data) - names)
     if unknown:
         raise SettingsError('{}: unknown key(s) {} for {}; allowed: {}'.format(
             where or cls.__name__, ', '.join(unknown), cls.__name__, ', '.join(sorted(names))))
@@ -181,3 +200,8 @@ def from_mapping(cls: Type[T], data: Mapping[str, Any], where: str = '') -> T:
         if where:       # say where the bad value came from (file and section)
             raise SettingsError('{}: {}'.format(where, err)) from None
         raise
+    except (TypeError, ValueError, OverflowError) as err:
+        # A value of a type no validator expected (a mapping for a number, a huge int): the
+        # input is at fault, so it is reported like any other bad value.
+        raise SettingsError('{}: invalid value for {}: {}'.format(
+            where or cls.__name__, cls.__name__, ' '.join(str(err).split()))) from None

@@ -39,6 +39,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayou
 
 from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.nodes.params import ParameterError
+from t3mpc_ros.nodes.startup import node_name_of
 
 # --------------------------------------------------------------------------------------------
 # QoS
@@ -136,7 +137,7 @@ def run_nodes(node_factories: Sequence[Callable[[], Node]],
             for factory in node_factories:
                 nodes.append(factory())
         except STARTUP_ERRORS as err:
-            get_logger('t3mpc_ros').fatal('cannot start: {}'.format(err))
+            get_logger(node_name_of(factory)).fatal('cannot start: {}'.format(err))
             return EXIT_BAD_INPUT
         executor = EventsExecutor()
         for node in nodes:

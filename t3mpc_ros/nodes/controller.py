@@ -440,7 +440,8 @@ class ControllerNode(FinalStatus, Node):
 
 def main(args=None):
     """Run the controller node (``ros2 run t3mpc_ros controller``)."""
-    return run_node(ControllerNode, args)
+    from t3mpc_ros.nodes.startup import check_startup     # before rclpy.init
+    return check_startup('controller', SPECS, args) or run_node(ControllerNode, args)
 
 
 if __name__ == '__main__':

@@ -198,7 +198,8 @@ class EstimatorNode(FinalStatus, Node):
 
 def main(args=None):
     """Run the estimator node (``ros2 run t3mpc_ros estimator``)."""
-    return run_node(EstimatorNode, args)
+    from t3mpc_ros.nodes.startup import check_startup     # before rclpy.init
+    return check_startup('estimator', SPECS, args) or run_node(EstimatorNode, args)
 
 
 if __name__ == '__main__':

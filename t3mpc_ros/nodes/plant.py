@@ -274,7 +274,8 @@ class PlantNode(FinalStatus, Node):
 
 def main(args=None):
     """Run the plant node (``ros2 run t3mpc_ros plant``)."""
-    return run_node(PlantNode, args)
+    from t3mpc_ros.nodes.startup import check_startup     # before rclpy.init
+    return check_startup('plant', SPECS, args) or run_node(PlantNode, args)
 
 
 if __name__ == '__main__':

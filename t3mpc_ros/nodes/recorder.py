@@ -939,6 +939,9 @@ def main(args: Optional[List[str]] = None) -> int:
         at = argv.index('--recover')
         if at < ros_args:
             return recover_main(argv[at + 1:ros_args])
+    from t3mpc_ros.nodes.startup import check_startup     # before rclpy.init
+    if check_startup('recorder', SPECS, argv):
+        return 2
     nodes: List[RecorderNode] = []
 
     def factory() -> RecorderNode:

@@ -126,7 +126,8 @@ class ReferenceNode(FinalStatus, Node):
 
 def main(args=None):
     """Run the reference node (``ros2 run t3mpc_ros reference``)."""
-    return run_node(ReferenceNode, args)
+    from t3mpc_ros.nodes.startup import check_startup     # before rclpy.init
+    return check_startup('reference', SPECS, args) or run_node(ReferenceNode, args)
 
 
 if __name__ == '__main__':

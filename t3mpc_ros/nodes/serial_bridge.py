@@ -725,7 +725,8 @@ class SerialBridgeNode(Node):
 
 def main(args=None):
     """Run the serial bridge (``ros2 run t3mpc_ros serial_bridge``)."""
-    return run_node(SerialBridgeNode, args)
+    from t3mpc_ros.nodes.startup import check_startup     # before rclpy.init
+    return check_startup('serial_bridge', SPECS, args) or run_node(SerialBridgeNode, args)
 
 
 if __name__ == '__main__':
