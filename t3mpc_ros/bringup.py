@@ -51,8 +51,10 @@ import argparse
 import ctypes
 import dataclasses
 import json
+import math
 import os
 from pathlib import Path
+import re
 import secrets
 import signal
 import subprocess
@@ -65,6 +67,7 @@ import numpy as np
 from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
                                      trace_from_samples)
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.inputs import check_output_dir, one_line, OneLineParser
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, duration_error, format_table,
                                 InputError, load_scenario_mapping)
@@ -363,7 +366,7 @@ class Supervisor:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog='bringup', description=__doc__.split('\n\n')[0])
+    parser = OneLineParser(prog='bringup', description=__doc__.split('\n\n')[0])
     parser.add_argument('--scenario', default='chaotic',
                         help='scenario YAML or shipped name (default: chaotic)')
     parser.add_argument('--duration', type=float, help='override the duration [s]')
@@ -393,6 +396,21 @@ def _scenario_mapping(args) -> dict:
                                None, args.duration)
 
 
+#: A ROS namespace: tokens of letters, digits and underscores, not starting with a digit.
+_NAMESPACE = re.compile(r'^/?([A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*)?$')
+
+
+def _check_arguments(args) -> None:
+    """Refuse a --timeout or --namespace that the run could not use (InputError)."""
+    if not (math.isfinite(args.timeout) and args.timeout >= 0.0):
+        raise InputError('--timeout must be a number of seconds >= 0 (0: 10 x duration + 30), '
+                         'got {}'.format(args.timeout))
+    if not _NAMESPACE.match(args.namespace):
+        raise InputError('--namespace {!r} is not a ROS namespace: tokens of letters, digits '
+                         'and _, separated by /, none starting with a digit'.format(
+                             args.namespace))
+
+
 def _load(args) -> Scenario:
     scenario = scenario_from_mapping(_scenario_mapping(args), args.scenario)
     if args.plant == 'radio' and scenario.model != 'robot':
@@ -417,9 +435,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(duration_error('bringup', args.duration), file=sys.stderr)
         return 2
     try:
+        _check_arguments(args)
         scenario = _load(args)
+        check_output_dir(args.out)
+        if args.record:
+            check_output_dir(args.record, '--record')
     except (InputError, SettingsError) as err:
-        print('bringup: {}'.format(err), file=sys.stderr)
+        print(one_line(err, 'bringup'), file=sys.stderr)
         return 2
     out = Path(args.out)
     radio = args.plant == 'radio'

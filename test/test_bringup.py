@@ -151,7 +151,10 @@ def _wait_running(bringup: Bringup, probe, executor, topic: str = '/control'):  
 # and adds its mode and namespace.
 NOT_COMPARED = {'fallbacks', 'statuses', 'compute_median_us', 'compute_p99_us', 'completed',
                 'stop_reason', 'result_file', 'mode', 'namespace', 'controller_diagnostics',
-                'deadline_misses', 'max_qp_clip'}
+                'deadline_misses', 'max_qp_clip',
+                # simulate's verdict on its own run (divergence, fallback share, exit code)
+                'diverged', 'divergence', 'fallback_share', 'max_fallback_share',
+                'excessive_fallbacks', 'exit_code'}
 
 
 def _compare(got, want, rel, abs_tol, where=''):

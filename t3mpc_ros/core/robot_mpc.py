@@ -106,8 +106,12 @@ Hard cases.
     in the step, ``counters.standstill``) and a documented manoeuvre replaces the reference
     temporarily: a feasible out-and-back path (see :class:`StandstillManoeuvre`) along x1 that
     reaches the goal's line on the way out (x3 moves through x2 u1 while driving) and returns
-    along it to the goal.  After ``standstill_max_attempts`` unsuccessful manoeuvres the
-    condition is still reported on every step.
+    along it to the goal, in a time bounded by the distance, the offset and the limits
+    (:func:`manoeuvre_time_bound`).  A goal whose heading is at or beyond theta_max cannot
+    be held, so it is refused at once (``unreachable_goal`` in the step, with
+    ``goal_heading_deg``; ``counters.unreachable_goal``) and the robot stays at rest.
+    After ``standstill_max_attempts`` unsuccessful manoeuvres the condition is still
+    reported on every step.
 (b) Cusps and reversals: nothing special (see above).
 (c) Kinematically infeasible references: the residual of r3' = r2 r1' over the preview
     (exact for the sampled kinematics, trapezoidal in r2) is reported as ``infeasibility``
@@ -258,6 +262,8 @@ class RobotStep:
     infeasibility: float = 0.0    #: max |r3' - r2 r1'| over the preview [m/s]
     clipped: bool = False         #: clip_amount > CLIP_FLAG
     clip_amount: float = 0.0      #: max change of (v, omega) made by the limits
+    unreachable_goal: bool = False  #: standstill goal heading beyond theta_max: refused
+    goal_heading_deg: float = 0.0   #: that goal's heading [deg] (when unreachable_goal)
 
 
 @dataclass
@@ -269,6 +275,7 @@ class RobotMPCCounters:
     rejected: int = 0
     standstill: int = 0
     manoeuvres: int = 0
+    unreachable_goal: int = 0
     infeasible_reference: int = 0
     clipped: int = 0
     max_clip: float = 0.0
@@ -351,26 +358,39 @@ class StandstillManoeuvre:
     """
     Auxiliary reference that moves a robot at rest onto a goal it cannot reach by a smooth MPC.
 
-    Path.  From the start (x1s, x2s, x3s) the robot drives along x1 to x1e (past the goal's
-    x1 by the excursion D, in the direction of the goal or forward when x1s = g1) and back
-    to the goal g = (g1, g2, g3):
+    Path.  From the start (x1s, x2s, x3s) to the goal g = (g1, g2, g3), with the goal's line
+    r3 = g3 + g2 (r1 - g1) and the lateral offset L = x3s - g3 - g2 (x1s - g1) from it:
 
-    * out: r3 = p(r1), the cubic Hermite in r1 with p(x1s) = x3s, p'(x1s) = x2s,
-      p(x1e) = g3 + g2 (x1e - g1) (on the goal's line), p'(x1e) = g2; r2 = p'(r1),
-      u2r = p''(r1) u1r.  This is kinematically feasible (r3' = r2 r1' by construction).
-    * back: along the goal's line r3 = g3 + g2 (r1 - g1), r2 = g2, u2r = 0.
-    * r1 follows a half-cosine on each leg, r1 = a + (b - a)(1 - cos(pi t / T_leg)) / 2, so
-      the speed is zero at both ends of each leg (the cusp at x1e is a reversal of u1).
+    * turn: at rest, the heading turns from atan(x2s) to atan(g2) (half-cosine in theta,
+      r1 and r3 held; feasible since r3' = r2 r1' = 0);
+    * out: along x1 to x1e, past both x1s and g1 by the excursion D in the direction d (+1
+      or -1), on r3 = g3 + g2 (r1 - g1) + L H(tau), H(tau) = 2 tau^3 - 3 tau^2 + 1,
+      tau = (r1 - x1s) / h, h = x1e - x1s: it starts at the robot and ends on the goal's
+      line, with slope g2 at both ends; r2 = dr3/dr1, u2r = (d^2 r3 / dr1^2) u1r, so it is
+      kinematically feasible by construction;
+    * back: along the goal's line to the goal, r2 = g2 (a reversal of u1 at x1e);
+    * settle: the goal is held for ``standstill_settle`` seconds.
 
-    D starts at max(standstill_min_distance, 1.5 |lateral| / tan(theta_max / 2)) (for a
-    Hermite with zero end slopes the largest slope is 1.5 |lateral| / D) and is lengthened
-    until the path's slope stays within tan(theta_max / 2) (or the end slopes).  Each leg's
-    duration keeps the reference within MANOEUVRE_SHARE of v_max, a_max and omega_max.
-    Afterwards the goal is held for ``standstill_settle`` seconds, then the manoeuvre ends.
+    r1 follows a half-cosine on each leg, so the speed is zero at both ends of each leg.
+
+    Slope.  On the out leg dr3/dr1 = g2 + (L / h)(6 tau^2 - 6 tau) lies between g2 and
+    g2 - 1.5 L / h.  It stays within S = tan((theta_max + |theta_g|) / 2) (theta_g =
+    atan(g2), so S > |g2| for every reachable goal, and S >= tan(theta_max / 2)) when
+    |h| >= 1.5 |L| / (S + |g2|) if L d g2 > 0 (the path bends back towards zero slope) and
+    1.5 |L| / (S - |g2|) otherwise; D is the smallest excursion (at least
+    ``standstill_min_distance``) that gives that |h|, and of the two directions the one with
+    the shorter duration is taken.  A goal with |theta_g| >= theta_max is unreachable (the
+    robot may not hold that heading) and :func:`goal_reachable` says so; the MPC refuses it
+    at once rather than planning an endless manoeuvre.
+
+    Time.  Each leg's duration keeps the reference within MANOEUVRE_SHARE of v_max, a_max
+    and omega_max (and the turn of omega_max and alpha_max); :func:`manoeuvre_time_bound`
+    is the closed-form bound on the total, stated there, and the tests check it.
 
     :param x: chained state at the start, shape (3,).
-    :param goal: goal (r1, r2, r3), shape (3,).
+    :param goal: goal (r1, r2, r3), shape (3,), reachable (:func:`goal_reachable`).
     :param settings: the MPC settings (limits, T).
+    :raises ValueError: if the goal is not reachable.
     """
 
     def __init__(self, x: np.ndarray, goal: np.ndarray, settings: RobotMPCSettings):
@@ -378,76 +398,59 @@ class StandstillManoeuvre:
         self.T = s.T
         self.start = np.asarray(x, float).copy()
         self.goal = np.asarray(goal, float).copy()
-        x1s, x2s, x3s = self.start
-        g1, g2, g3 = self.goal
-        lateral = (x3s - g3) - g2 * (x1s - g1)
-        slope_cap = max(math.tan(0.5 * math.radians(s.theta_max_deg)), abs(x2s), abs(g2))
-        direction = 1.0 if g1 >= x1s else -1.0
-        D = max(s.standstill_min_distance,
-                1.5 * abs(lateral) / math.tan(0.5 * math.radians(s.theta_max_deg)))
-        tau = np.linspace(0.0, 1.0, 101)
-        for _ in range(12):
-            x1e = (max(x1s, g1) + D) if direction > 0 else (min(x1s, g1) - D)
-            coef = self._hermite(x1s, x2s, x3s, x1e, g1, g2, g3)
+        if not goal_reachable(self.goal, s):
+            raise ValueError('StandstillManoeuvre: goal heading {:.3f} deg is beyond '
+                             'theta_max_deg = {}'.format(goal_heading_deg(self.goal),
+                                                         s.theta_max_deg))
+        x1s, x2s, _ = self.start
+        g1, g2, _ = self.goal
+        self.lateral = _lateral(self.start, self.goal)
+        self.theta0, self.theta_goal = math.atan(x2s), math.atan(g2)
+        self.T0 = _turn_time(abs(self.theta_goal - self.theta0), s)
+        best = None
+        for d in (1.0, -1.0):
+            x1e = (max(x1s, g1) if d > 0 else min(x1s, g1)) + d * _excursion(
+                self.lateral, g2, d, d * (g1 - x1s), s)
             h = x1e - x1s
-            slope = np.polyval(np.polyder(coef), tau) / h
-            if np.max(np.abs(slope)) <= slope_cap * (1.0 + 1e-9):
-                break
-            D *= 1.5
-        self.x1e = x1e
-        self._coef = coef                         # p(tau), highest power first
-        self._d1 = np.polyder(coef)
-        self._d2 = np.polyder(coef, 2)
-        self._h = h
-        max_slope = float(np.max(np.abs(slope)))
-        max_curv = float(np.max(np.abs(np.polyval(self._d2, tau)))) / (h * h)
-        self.T1 = self._leg_time(abs(h), max_slope, max_curv, s)
-        self.T2 = self._leg_time(abs(g1 - x1e), abs(g2), 0.0, s)
-        self.duration = self.T1 + self.T2 + s.standstill_settle
+            slope = max(abs(g2), abs(g2 - 1.5 * self.lateral / h))
+            T1 = _leg_time(abs(h), slope, 6.0 * abs(self.lateral) / (h * h), s)
+            T2 = _leg_time(abs(g1 - x1e), abs(g2), 0.0, s)
+            if best is None or T1 + T2 < best[0] + best[1] - 1e-12:
+                best = (T1, T2, x1e, h, slope)
+        self.T1, self.T2, self.x1e, self._h, self.max_slope = best
+        self.duration = self.T0 + self.T1 + self.T2 + s.standstill_settle
         self.steps = int(math.ceil(self.duration / s.T - 1e-9))
-
-    @staticmethod
-    def _hermite(x1s, x2s, x3s, x1e, g1, g2, g3):
-        """Coefficients (highest first) of the cubic p(tau), tau = (r1 - x1s) / (x1e - x1s)."""
-        h = x1e - x1s
-        x3e = g3 + g2 * (x1e - g1)
-        delta = x3e - x3s
-        a1 = h * x2s
-        a2 = 3.0 * delta - 2.0 * h * x2s - h * g2
-        a3 = -2.0 * delta + h * x2s + h * g2
-        return np.array([a3, a2, a1, x3s])
-
-    @staticmethod
-    def _leg_time(length, slope, curvature, s):
-        """Duration of a half-cosine leg of this length within the share of the limits."""
-        if length <= 0.0:
-            return 0.0
-        c = math.sqrt(1.0 + slope * slope)        # v = c u1 on this leg, at most
-        k = MANOEUVRE_SHARE
-        t_speed = math.pi * length / (2.0 * k * s.v_max / c)
-        t_accel = math.pi * math.sqrt(length / (2.0 * k * s.a_max / c))
-        t_turn = math.pi * length * curvature / (2.0 * k * s.omega_max)
-        return max(t_speed, t_accel, t_turn, 0.5)
 
     def _at(self, t: np.ndarray):
         """Return reference values (n, 3) and inputs (n, 2) at times t (s since the start)."""
         g1, g2, g3 = self.goal
-        x1s = self.start[0]
+        x1s, _, x3s = self.start
         r = np.tile(self.goal, (t.size, 1))
         u = np.zeros((t.size, 2))
-        out = t < self.T1
-        if self.T1 > 0.0 and out.any():
-            ph = math.pi * t[out] / self.T1
+        turn = t < self.T0
+        if turn.any():
+            ph = math.pi * t[turn] / self.T0
+            dth = self.theta_goal - self.theta0
+            theta = self.theta0 + dth * 0.5 * (1.0 - np.cos(ph))
+            omega = dth * math.pi / (2.0 * self.T0) * np.sin(ph)
+            r[turn] = np.column_stack([np.full(theta.size, x1s), np.tan(theta),
+                                       np.full(theta.size, x3s)])
+            u[turn, 1] = omega / np.cos(theta) ** 2          # u2 = omega / cos^2 theta
+        out = (t >= self.T0) & (t < self.T0 + self.T1)
+        if out.any():
+            ph = math.pi * (t[out] - self.T0) / self.T1
             tau = 0.5 * (1.0 - np.cos(ph))
-            r1dot = self._h * math.pi / (2.0 * self.T1) * np.sin(ph)
-            r[out, 0] = x1s + self._h * tau
-            r[out, 1] = np.polyval(self._d1, tau) / self._h
-            r[out, 2] = np.polyval(self._coef, tau)
+            h, lat = self._h, self.lateral
+            r1dot = h * math.pi / (2.0 * self.T1) * np.sin(ph)
+            r[out, 0] = x1s + h * tau
+            r[out, 1] = g2 + lat / h * (6.0 * tau * tau - 6.0 * tau)
+            r[out, 2] = (g3 + g2 * (r[out, 0] - g1)
+                         + lat * (2.0 * tau ** 3 - 3.0 * tau * tau + 1.0))
             u[out, 0] = r1dot
-            u[out, 1] = np.polyval(self._d2, tau) / (self._h * self._h) * r1dot
-        back = (t >= self.T1) & (t < self.T1 + self.T2)
-        if self.T2 > 0.0 and back.any():
-            ph = math.pi * (t[back] - self.T1) / self.T2
+            u[out, 1] = lat / (h * h) * (12.0 * tau - 6.0) * r1dot
+        back = (t >= self.T0 + self.T1) & (t < self.T0 + self.T1 + self.T2)
+        if back.any():
+            ph = math.pi * (t[back] - self.T0 - self.T1) / self.T2
             length = g1 - self.x1e
             r[back, 0] = self.x1e + length * 0.5 * (1.0 - np.cos(ph))
             r[back, 1] = g2
@@ -464,6 +467,92 @@ class StandstillManoeuvre:
         idx = j + np.arange(n + 1, dtype=float)
         r, u = self._at(idx * self.T)
         return r[1:], u[:-1]
+
+
+def goal_heading_deg(goal) -> float:
+    """Return the heading of a chained goal (r1, r2 = tan theta, r3) in degrees."""
+    return math.degrees(math.atan(float(goal[1])))
+
+
+def goal_reachable(goal, settings: RobotMPCSettings) -> bool:
+    """Return whether a robot may hold the goal's heading: |theta_g| < theta_max."""
+    return abs(goal_heading_deg(goal)) < settings.theta_max_deg
+
+
+def _lateral(x, goal) -> float:
+    """Offset of x3 from the goal's line r3 = g3 + g2 (r1 - g1) at x1 [m]."""
+    return float((x[2] - goal[2]) - goal[1] * (x[0] - goal[0]))
+
+
+def _slope_cap(g2: float, s: RobotMPCSettings) -> float:
+    """S = tan((theta_max + |theta_g|) / 2): between |g2| and tan(theta_max)."""
+    return math.tan(0.5 * (math.radians(s.theta_max_deg) + abs(math.atan(g2))))
+
+
+def _excursion(lateral: float, g2: float, d: float, ahead: float, s: RobotMPCSettings):
+    """
+    Excursion D past the start and goal in direction d (class docstring, Slope).
+
+    :param ahead: d (g1 - x1s), how far the goal lies ahead in that direction.
+    """
+    cap = _slope_cap(g2, s)
+    bends_back = lateral * d * g2 > 0.0
+    need = 1.5 * abs(lateral) / (cap + abs(g2) if bends_back else cap - abs(g2))
+    return max(s.standstill_min_distance, need - max(0.0, ahead))
+
+
+def _leg_time(length, slope, curvature, s):
+    """Duration of a half-cosine leg of this length within the share of the limits."""
+    if length <= 0.0:
+        return 0.0
+    c = math.sqrt(1.0 + slope * slope)        # v = c u1 on this leg, at most
+    k = MANOEUVRE_SHARE
+    t_speed = math.pi * length / (2.0 * k * s.v_max / c)
+    t_accel = math.pi * math.sqrt(length / (2.0 * k * s.a_max / c))
+    t_turn = math.pi * length * curvature / (2.0 * k * s.omega_max)
+    return max(t_speed, t_accel, t_turn, 0.5)
+
+
+def _turn_time(angle: float, s: RobotMPCSettings) -> float:
+    """Duration of a half-cosine turn in place by angle [rad] within the share of the limits."""
+    if angle <= 1e-12:
+        return 0.0
+    k = MANOEUVRE_SHARE
+    return max(math.pi * angle / (2.0 * k * s.omega_max),
+               math.pi * math.sqrt(angle / (2.0 * k * s.alpha_max)), 0.5)
+
+
+def manoeuvre_time_bound(x, goal, settings: RobotMPCSettings) -> float:
+    """
+    Return the stated bound on a standstill manoeuvre's duration [s] (reachable goal).
+
+    With Dx = |g1 - x1s|, L the lateral offset, S the slope cap (class docstring),
+    D* = max(standstill_min_distance, 1.5 |L| / (S + |g2|)) and T_leg(length, slope,
+    curvature) = max(pi length c / (2 k v_max), pi sqrt(length c / (2 k a_max)),
+    pi length curvature / (2 k omega_max), 0.5 s), c = sqrt(1 + slope^2), k =
+    MANOEUVRE_SHARE::
+
+        duration <= T_turn(|atan x2s - atan g2|) + 2 T_leg(Dx + D*, S, 6 |L| / D*^2)
+                    + standstill_settle
+
+    since the direction with L d g2 >= 0 needs no more than D* and both of its legs are at
+    most Dx + D* long with slopes <= S.  It grows linearly with the distance and the offset
+    (and as 1 / v_max); it does not blow up as the goal heading nears theta_max.
+
+    :raises ValueError: if the goal is not reachable.
+    """
+    s = settings
+    if not goal_reachable(goal, s):
+        raise ValueError('manoeuvre_time_bound: goal heading {:.3f} deg is beyond '
+                         'theta_max_deg = {}'.format(goal_heading_deg(goal), s.theta_max_deg))
+    g2 = float(goal[1])
+    lateral = abs(_lateral(x, goal))
+    cap = _slope_cap(g2, s)
+    best = max(s.standstill_min_distance, 1.5 * lateral / (cap + abs(g2)))
+    dx = abs(float(goal[0]) - float(x[0]))
+    return (_turn_time(abs(math.atan(float(x[1])) - math.atan(g2)), s)
+            + 2.0 * _leg_time(dx + best, cap, 6.0 * lateral / (best * best), s)
+            + s.standstill_settle)
 
 
 # ------------------------------------------------------------------------------ the MPC
@@ -853,6 +942,7 @@ class RobotMPC:
         self._plan_u = None
         self._plan_shift = 0
         self._manoeuvre = None
+        self._unreachable = (False, 0.0)     # (flag, goal heading) of the last step
         self._manoeuvre_step = 0
         self._attempts = 0
         self._solver.warm_start(x=np.zeros(self.n_variables))
@@ -1005,11 +1095,12 @@ class RobotMPC:
         return RobotStep(u, cmd, status, fallback, iterations, lin, solve_time,
                          time.perf_counter() - t_start, np.array(pred_x, float),
                          np.array(pred_u, float), standstill, manoeuvre, infeasible,
-                         float(infeasibility), clipped, float(clip))
+                         float(infeasibility), clipped, float(clip), *self._unreachable)
 
     def _reject(self, t_start):
         s, N, T = self.settings, self.N, self.settings.T
         self.counters.rejected += 1
+        self._unreachable = (False, 0.0)
         if s.reject_stop == 'zero':
             v, w = 0.0, 0.0
         else:
@@ -1030,6 +1121,7 @@ class RobotMPC:
         :returns: (condition detected, manoeuvre active, reference, reference inputs).
         """
         s, N, T = self.settings, self.N, self.settings.T
+        self._unreachable = (False, 0.0)
         span = np.ptp(ref, axis=0)
         ref_at_rest = (float(span.max()) <= s.standstill_speed * N * T
                        and float(np.max(np.abs(uref))) <= s.standstill_speed)
@@ -1052,6 +1144,12 @@ class RobotMPC:
                 self._attempts = 0
             return False, False, ref, uref
         self.counters.standstill += 1
+        if not goal_reachable(goal, s):
+            # A robot may not hold this heading: no manoeuvre can end there, so none is
+            # planned (the node warns, naming the heading).
+            self.counters.unreachable_goal += 1
+            self._unreachable = (True, goal_heading_deg(goal))
+            return True, False, ref, uref
         if self._attempts >= s.standstill_max_attempts:
             return True, False, ref, uref
         self._attempts += 1

@@ -333,7 +333,7 @@ class ClosedLoop:
             self.ok = False
             self.stop_reason = plant_step.status
             if plant_step.status == 'non_finite':
-                self._diverged('the plant state became {} at t = {:.6g} s'.format(
+                self._diverged('the plant state became non-finite, {}, at t = {:.6g} s'.format(
                     plant_step.chained.tolist(), plant_step.t))
         else:
             self._check_error(plant_step)

@@ -111,6 +111,7 @@ class ControllerNode(FinalStatus, Node):
         self.residual_max = 0.0
         self.residual_window = 0.0   # the largest since the previous status
         self.reported = {'standstill': 0, 'manoeuvres': 0, 'infeasible_reference': 0}
+        self.last_unreachable = None     # heading of a refused goal since the last status
         self.reported_softened = 0   # paper mode: MPCCounters.softened at the last status
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         if not self.lockstep:
@@ -290,6 +291,8 @@ class ControllerNode(FinalStatus, Node):
 
     def _note_hard_cases(self, result):
         """Keep the robot step's hard-case flags for the status; warn in the log (throttled)."""
+        if result.unreachable_goal:
+            self.last_unreachable = float(result.goal_heading_deg)
         self.hard_case = {'standstill': bool(result.standstill_condition),
                           'manoeuvre': bool(result.manoeuvre),
                           'infeasible': bool(result.infeasible_reference),
@@ -299,7 +302,10 @@ class ControllerNode(FinalStatus, Node):
             self.residual_window = max(self.residual_window, float(result.infeasibility))
         # One call site per case: rclpy throttles per call site, so a frequent case must not
         # silence another.
-        if result.standstill_condition and not result.manoeuvre:
+        if result.unreachable_goal:
+            self.get_logger().warning(self._unreachable_text(result.goal_heading_deg),
+                                      throttle_duration_sec=LOG_THROTTLE_SEC)
+        elif result.standstill_condition and not result.manoeuvre:
             self.get_logger().warning(self._standstill_text(),
                                       throttle_duration_sec=LOG_THROTTLE_SEC)
         elif result.manoeuvre:
@@ -313,6 +319,11 @@ class ControllerNode(FinalStatus, Node):
         return ('standstill with a lateral offset (Brockett): at rest off the goal and no '
                 'more manoeuvres (robot_mpc.standstill_max_attempts = {} per standstill); '
                 'the robot stays at rest'.format(self.mpc.settings.standstill_max_attempts))
+
+    def _unreachable_text(self, heading_deg):
+        return ('standstill goal refused: its heading {:.1f} deg is beyond robot_mpc.'
+                'theta_max_deg = {:g} deg, so no manoeuvre can end there; the robot stays '
+                'at rest'.format(heading_deg, self.mpc.settings.theta_max_deg))
 
     def _manoeuvre_text(self):
         return ('standstill with a lateral offset (Brockett): manoeuvre running ({} started '
@@ -340,13 +351,17 @@ class ControllerNode(FinalStatus, Node):
         values.update({
             'standstill_detected': counters.standstill, 'manoeuvres': counters.manoeuvres,
             'manoeuvre_active': case['manoeuvre'], 'standstill_gave_up': gave_up,
+            'unreachable_goal': counters.unreachable_goal,
             'infeasible_reference_steps': counters.infeasible_reference,
             'infeasible_reference': case['infeasible'],
             'infeasible_residual_last': case['residual'],
             'infeasible_residual_max': self.residual_max,
             'clipped_commands': counters.clipped, 'max_clip': counters.max_clip})
         messages = []
-        if gave_up or new['standstill'] > new['manoeuvres']:
+        if self.last_unreachable is not None:
+            messages.append(self._unreachable_text(self.last_unreachable))
+            self.last_unreachable = None
+        elif gave_up or new['standstill'] > new['manoeuvres']:
             messages.append(self._standstill_text())
         elif case['manoeuvre'] or new['manoeuvres']:
             messages.append(self._manoeuvre_text())
