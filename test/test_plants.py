@@ -229,8 +229,10 @@ def test_non_finite_input_raises():
 
 
 def test_non_finite_state_is_flagged():
-    plant = make_plant(PlantSettings(F={'terms': [{'kind': 'square', 'coef': 1.0, 'i': 3}]},
-                                     x0=(0.0, 0.0, 1e200)))
+    # x3' = 1000 x3^2 from x3 = 1000 overflows within the sample; cos(inf) must not raise
+    # (issue 10: math.cos(inf) ended a run with 'math domain error').
+    terms = [{'kind': 'square', 'coef': 1000.0, 'i': 3}, {'kind': 'cos', 'coef': 0.5, 'i': 3}]
+    plant = make_plant(PlantSettings(F={'terms': terms}, x0=(0.0, 0.0, 1000.0)))
     res = plant.step((0.0, 0.0))
     assert not res.ok and res.status == 'non_finite'
 

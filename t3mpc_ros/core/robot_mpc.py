@@ -109,7 +109,8 @@ Hard cases.
     along it to the goal, in a time bounded by the distance, the offset and the limits
     (:func:`manoeuvre_time_bound`).  A goal whose heading is at or beyond theta_max cannot
     be held, so it is refused at once (``unreachable_goal`` in the step, with
-    ``goal_heading_deg``; ``counters.unreachable_goal``) and the robot stays at rest.
+    ``goal_heading_deg``; ``counters.unreachable_goal``): the robot does not drive (it may
+    still turn in place).
     After ``standstill_max_attempts`` unsuccessful manoeuvres the condition is still
     reported on every step.
 (b) Cusps and reversals: nothing special (see above).
@@ -476,7 +477,8 @@ def goal_heading_deg(goal) -> float:
 
 def goal_reachable(goal, settings: RobotMPCSettings) -> bool:
     """Return whether a robot may hold the goal's heading: |theta_g| < theta_max."""
-    return abs(goal_heading_deg(goal)) < settings.theta_max_deg
+    # 1e-9 deg: tan and atan round, and a goal written as tan(theta_max) is at the bound.
+    return abs(goal_heading_deg(goal)) < settings.theta_max_deg - 1e-9
 
 
 def _lateral(x, goal) -> float:
@@ -527,17 +529,18 @@ def manoeuvre_time_bound(x, goal, settings: RobotMPCSettings) -> float:
     Return the stated bound on a standstill manoeuvre's duration [s] (reachable goal).
 
     With Dx = |g1 - x1s|, L the lateral offset, S the slope cap (class docstring),
-    D* = max(standstill_min_distance, 1.5 |L| / (S + |g2|)) and T_leg(length, slope,
-    curvature) = max(pi length c / (2 k v_max), pi sqrt(length c / (2 k a_max)),
-    pi length curvature / (2 k omega_max), 0.5 s), c = sqrt(1 + slope^2), k =
-    MANOEUVRE_SHARE::
+    D* = max(standstill_min_distance, 1.5 |L| / (S + |g2|)), c = sqrt(1 + S^2) and
+    k = MANOEUVRE_SHARE::
 
-        duration <= T_turn(|atan x2s - atan g2|) + 2 T_leg(Dx + D*, S, 6 |L| / D*^2)
-                    + standstill_settle
+        duration <= T_turn(|atan x2s - atan g2|) + 2 T_leg + standstill_settle,
+        T_leg = max(pi (Dx + D*) c / (2 k v_max), pi sqrt((Dx + D*) c / (2 k a_max)),
+                    6 pi |L| / (2 k omega_max D*), 0.5 s)
 
-    since the direction with L d g2 >= 0 needs no more than D* and both of its legs are at
-    most Dx + D* long with slopes <= S.  It grows linearly with the distance and the offset
-    (and as 1 / v_max); it does not blow up as the goal heading nears theta_max.
+    since in the direction with L d g2 >= 0 the out leg is at least D* and both legs at
+    most Dx + D* long, with slopes <= S, and a leg's turn-rate time pi |h| curvature /
+    (2 k omega_max), curvature <= 6 |L| / h^2, falls with its length |h|.  It grows
+    linearly with the distance and the offset (and as 1 / v_max), and stays finite as the
+    goal heading nears theta_max.
 
     :raises ValueError: if the goal is not reachable.
     """
@@ -549,9 +552,10 @@ def manoeuvre_time_bound(x, goal, settings: RobotMPCSettings) -> float:
     lateral = abs(_lateral(x, goal))
     cap = _slope_cap(g2, s)
     best = max(s.standstill_min_distance, 1.5 * lateral / (cap + abs(g2)))
-    dx = abs(float(goal[0]) - float(x[0]))
-    return (_turn_time(abs(math.atan(float(x[1])) - math.atan(g2)), s)
-            + 2.0 * _leg_time(dx + best, cap, 6.0 * lateral / (best * best), s)
+    length = abs(float(goal[0]) - float(x[0])) + best
+    leg = max(_leg_time(length, cap, 0.0, s),
+              math.pi * 6.0 * lateral / (2.0 * MANOEUVRE_SHARE * s.omega_max * best))
+    return (_turn_time(abs(math.atan(float(x[1])) - math.atan(g2)), s) + 2.0 * leg
             + s.standstill_settle)
 
 

@@ -322,8 +322,8 @@ class ControllerNode(FinalStatus, Node):
 
     def _unreachable_text(self, heading_deg):
         return ('standstill goal refused: its heading {:.1f} deg is beyond robot_mpc.'
-                'theta_max_deg = {:g} deg, so no manoeuvre can end there; the robot stays '
-                'at rest'.format(heading_deg, self.mpc.settings.theta_max_deg))
+                'theta_max_deg = {:g} deg, so no manoeuvre can end there; the robot does '
+                'not drive'.format(heading_deg, self.mpc.settings.theta_max_deg))
 
     def _manoeuvre_text(self):
         return ('standstill with a lateral offset (Brockett): manoeuvre running ({} started '
