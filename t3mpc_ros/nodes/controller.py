@@ -200,7 +200,7 @@ class ControllerNode(FinalStatus, Node):
 
     def _bad(self, topic, reason):
         self.counts['bad_messages'] += 1
-        self.get_logger().warning('dropped a {} message: {}'.format(topic, reason),
+        self.get_logger().warning('dropped an invalid {} message: {}'.format(topic, reason),
                                   throttle_duration_sec=1.0)
 
     # ---------------------------------------------------------------- steps
@@ -433,7 +433,8 @@ class ControllerNode(FinalStatus, Node):
             warnings.insert(0, self.last_status)
         elif counters.fallbacks or self.counts['nonfinite_out']:
             warnings.append('solver fallbacks used')
-        level, message = ('WARN', '; '.join(warnings)) if warnings else ('OK', 'running')
+        level, message = ('WARN', '; '.join(warnings)) if warnings else \
+            ('OK', 'stopped' if final else 'running')
         self.diagnostics.publish('mpc', level, message, values)
 
     def on_shutdown(self):

@@ -183,7 +183,7 @@ class EstimatorNode(FinalStatus, Node):
                   'bad_messages': self.bad_messages}
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
-        level, message = 'OK', 'learning'
+        level, message = 'OK', 'stopped' if final else 'learning'
         if est is not None:
             values.update({'updates': est.n_updates, 'rejected': est.n_rejected,
                            'theta_norm': round(float(np.linalg.norm(est.theta)), 6)})

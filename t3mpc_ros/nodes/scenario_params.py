@@ -24,11 +24,12 @@ parameter changes).
 import dataclasses
 from typing import Any, Dict, Mapping
 
-from t3mpc_ros.core.fuzzy import EstimatorSettings, FuzzySettings
+from t3mpc_ros.core.fuzzy import EstimatorSettings, FuzzySettings, INPUT_NAMES
 from t3mpc_ros.core.mpc_paper import PaperMPCSettings
 from t3mpc_ros.core.plants import DisturbanceSettings, PlantSettings, Term
 from t3mpc_ros.core.plants import UnknownDynamicsSettings
-from t3mpc_ros.core.references import ReferenceSettings
+from t3mpc_ros.core.references import CHAOTIC_FORMS, REFERENCE_KINDS, ReferenceSettings
+from t3mpc_ros.core.robot_mpc import RobotMPCSettings
 from t3mpc_ros.core.scenario import horizon, Scenario, target_model
 from t3mpc_ros.core.settings import field_range, from_mapping, SettingsError
 
@@ -173,7 +174,6 @@ def paper_mpc_settings(values: Mapping[str, Any]) -> PaperMPCSettings:
 
 def robot_mpc_settings(values: Mapping[str, Any]):
     """Build RobotMPCSettings from controller-node parameter values (``robot_mpc.*``)."""
-    from t3mpc_ros.core.robot_mpc import RobotMPCSettings
     return from_mapping(RobotMPCSettings, prefixed(values, 'robot_mpc'),
                         'controller parameters robot_mpc')
 
@@ -199,6 +199,17 @@ def field_docs(cls) -> Dict[str, str]:
     for match in re.finditer(r'^\s+(\w+)\s*:[^=\n]*=.*?#:\s*(.+)$', source, re.M):
         docs.setdefault(match.group(1), match.group(2).strip())
     return docs
+
+
+#: The allowed values of the core's string fields, so that their descriptors list them as
+#: ``additional_constraints`` (``ros2 param describe``), not only in the description.
+CHOICES = {
+    (ReferenceSettings, 'kind'): REFERENCE_KINDS,
+    (ReferenceSettings, 'form'): CHAOTIC_FORMS,
+    (PaperMPCSettings, 'discretization'): ('exact', 'paper'),
+    (RobotMPCSettings, 'reject_stop'): ('ramp', 'zero'),
+    (EstimatorSettings, 'inputs'): INPUT_NAMES,
+}
 
 
 def settings_specs(cls, prefix: str = '', skip=(), read_only=(), defaults=None):
@@ -229,5 +240,6 @@ def settings_specs(cls, prefix: str = '', skip=(), read_only=(), defaults=None):
                 cls.__name__, f.name))
         name = prefix + '.' + f.name if prefix else f.name
         specs.append(ParamSpec(name, default, docs.get(f.name, f.name),
-                               range=field_range(cls, f.name), read_only=f.name in read_only))
+                               range=field_range(cls, f.name), read_only=f.name in read_only,
+                               choices=CHOICES.get((cls, f.name))))
     return specs
