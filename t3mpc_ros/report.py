@@ -65,6 +65,7 @@ from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, T
 from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.nodes.common import FINAL_KEY, published_counts, status_values
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_truth
+from t3mpc_ros.inputs import OneLineParser
 from t3mpc_ros.simulate import _json_safe, format_table, InputError, load_scenario_mapping
 import yaml
 
@@ -586,7 +587,7 @@ def format_markdown(data: BagData, scenario: Scenario, source: str, lockstep: bo
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of ``report``."""
-    parser = argparse.ArgumentParser(prog='report', description=__doc__.split('\n\n')[0])
+    parser = OneLineParser(prog='report', description=__doc__.split('\n\n')[0])
     parser.add_argument('bag', help='bag directory written by recorder (or its split folder)')
     parser.add_argument('--out', help='output directory (default: BAG_report beside the bag)')
     parser.add_argument('--settle', type=float, help='settling time [s] (default: the '

@@ -621,6 +621,31 @@ def test_robot_standstill_with_a_lateral_offset_is_reported(spawn, probe,  # noq
     assert spin_until(executor, lambda: BROCKETT in capfd.readouterr().err, timeout_sec=5.0)
 
 
+def test_robot_unreachable_standstill_goal_is_refused_with_a_warn(
+        spawn, probe, executor, capfd):  # noqa: F811
+    """
+    A goal at rest whose heading is beyond theta_max: refused at once, a WARN names it.
+
+    Issue 10: an 80 deg goal heading with theta_max 30 deg planned a 34-hour manoeuvre and
+    nothing was flagged.  The fed state is at rest 1 m off the goal's line.
+    """
+    node, feeder, _ = _realtime_controller(spawn, probe, 'robot',
+                                           **{'robot_mpc.theta_max_deg': 30.0})
+    feeder.state = np.zeros(3)
+    feeder.preview = np.tile([0.0, math.tan(math.radians(80.0)), 1.0], (node.n, 1))
+    diagnostics = Recorder(probe, DiagnosticArray, '/diagnostics')
+    text = 'standstill goal refused: its heading 80.0 deg is beyond robot_mpc.theta_max_deg'
+
+    def warned():
+        return [s for s in _mpc_statuses(diagnostics) if s.level == DiagnosticStatus.WARN
+                and text in s.message]
+
+    assert spin_until(executor, lambda: bool(warned()))
+    values = _values(warned()[0])
+    assert int(values['unreachable_goal']) >= 1 and values['manoeuvres'] == '0'
+    assert spin_until(executor, lambda: text in capfd.readouterr().err, timeout_sec=5.0)
+
+
 def test_robot_infeasible_reference_is_reported(spawn, probe, executor):  # noqa: F811
     """
     A reference that is not kinematically feasible gives a WARN with its residual.

@@ -944,8 +944,8 @@ def main(args: Optional[List[str]] = None) -> int:
         return 2
     nodes: List[RecorderNode] = []
 
-    def factory() -> RecorderNode:
-        node = RecorderNode()
+    def factory(node_name: str = 'recorder') -> RecorderNode:      # (the logger's name)
+        node = RecorderNode(node_name)
         nodes.append(node)
         return node
 
