@@ -63,9 +63,9 @@ from rosbags.typesys import get_typestore, Stores
 from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
                                      trace_from_samples, with_overrides)
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.inputs import OneLineParser
 from t3mpc_ros.nodes.common import FINAL_KEY, published_counts, status_values
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_truth
-from t3mpc_ros.inputs import OneLineParser
 from t3mpc_ros.simulate import _json_safe, format_table, InputError, load_scenario_mapping
 import yaml
 
