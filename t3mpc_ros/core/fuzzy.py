@@ -173,6 +173,36 @@ class FuzzySettings:
                  '{}'.format(min(self.spread_left, self.spread_right)))
 
 
+def _pairwise_sum(values) -> float:
+    """
+    Sum a list of floats in the order of numpy's pairwise summation (``np.sum``).
+
+    numpy adds fewer than 8 numbers one by one, up to 128 in 8 interleaved partial sums
+    combined as ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)), and more by halves (a
+    multiple of 8 first).  Summing in that order gives the same last bit as the batched
+    basis (:meth:`FuzzySystem._basis_scaled`), so the single-point basis equals it exactly.
+    """
+    n = len(values)
+    if n < 8:
+        total = 0.0
+        for v in values:
+            total += v
+        return total
+    if n <= 128:
+        r = values[:8]
+        i = 8
+        while i < n - n % 8:
+            r = [a + b for a, b in zip(r, values[i:i + 8])]
+            i += 8
+        total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        for v in values[i:]:
+            total += v
+        return total
+    half = n // 2
+    half -= half % 8
+    return _pairwise_sum(values[:half]) + _pairwise_sum(values[half:])
+
+
 def membership_grades(z, centers, spread_left: float, spread_right: float,
                       exponent: float) -> np.ndarray:
     """
@@ -242,6 +272,16 @@ class FuzzySystem:
         self._member = self._member.astype(float)
         self.n_blocks = len(blocks)
         self.n_params = self.n_blocks * self.n_rules
+        # The same structure as Python lists, for the single-point basis (:meth:`_point_basis`):
+        # at 3 inputs a loop over 12 grades and 16 firings on floats costs a third of the
+        # ~20 numpy calls of the batched form, whose time is call overhead, not arithmetic.
+        self._scale_list = self._scale.tolist()
+        self._center_list = self._centers.tolist()
+        self._exponent_list = exponents
+        self._block_list = [(int(e), int(lv)) for e, lv in zip(self._block_exp,
+                                                                self._block_level)]
+        self._weight_list = self.level_weights.tolist()
+        self._equal_spreads = settings.spread_left == settings.spread_right
 
     # -- inputs ------------------------------------------------------------------------
     def normalize(self, x) -> np.ndarray:
@@ -255,14 +295,22 @@ class FuzzySystem:
         if x.shape[-1:] != (self.settings.n_inputs,):
             raise ValueError('FuzzySystem: expected inputs of shape ({},), got {}'.format(
                 self.settings.n_inputs, x.shape))
-        return np.clip(x / self._scale, self._low, self._high)
+        # minimum(maximum()) is np.clip's own definition (NaN propagates), without its wrapper.
+        return np.minimum(np.maximum(x / self._scale, self._low), self._high)
 
     # -- firings -----------------------------------------------------------------------
     def _firings(self, z: np.ndarray) -> np.ndarray:
         """Return the firings of every rule at each grade exponent: z (k, n) -> (E, k, R)."""
         s = self.settings
-        grades = membership_grades(z, self._centers, s.spread_left, s.spread_right,
-                                   self._exponents[:, None, None, None])   # (E, k, n, m)
+        if self._equal_spreads:
+            # membership_grades with one spread: the same operations without the where().
+            r = np.abs(z[..., None] - self._centers)
+            r /= s.spread_left
+            np.minimum(r, 1.0, out=r)
+            grades = 1.0 - r ** self._exponents[:, None, None, None]            # (E, k, n, m)
+        else:
+            grades = membership_grades(z, self._centers, s.spread_left, s.spread_right,
+                                       self._exponents[:, None, None, None])
         flat = grades.reshape(grades.shape[0], grades.shape[1], -1)
         return flat[:, :, self._flat].prod(axis=-1)
 
@@ -288,6 +336,46 @@ class FuzzySystem:
         blocks = blocks * coef[self._block_level][:, :, None]            # (B, k, R)
         return blocks.transpose(1, 0, 2).reshape(z.shape[0], self.n_params)
 
+    def _point_basis(self, x) -> np.ndarray:
+        """
+        Basis at one point given as a sequence of n_inputs floats (physical units).
+
+        The single-point form of :meth:`_basis_scaled` on Python floats: the same grades,
+        products, sums (in numpy's order) and weights, so the same values to the last bit
+        (a test checks it); without the ~20 numpy calls, whose time is call overhead.
+        """
+        low, high, m = self._low, self._high, len(self._center_list)
+        left, right = self.settings.spread_left, self.settings.spread_right
+        z = [min(max(v / s, low), high) for v, s in zip(x, self._scale_list)]
+        # Distances r_ij = |z_i - c_j| / s (the spread by side), capped at 1 as in (3)-(6).
+        r = [min(abs(zi - c) / (left if zi <= c else right), 1.0)
+             for zi in z for c in self._center_list]
+        firings, sums = [], []
+        for e in self._exponent_list:
+            # numpy's power with one exponent for the whole array takes r * r for 2, sqrt(r)
+            # for 0.5 and r for 1 (the batched form does); pow() may differ in the last bit.
+            if e == 2.0:
+                grades = [1.0 - ri * ri for ri in r]
+            elif e == 0.5:
+                grades = [1.0 - math.sqrt(ri) for ri in r]
+            elif e == 1.0:
+                grades = [1.0 - ri for ri in r]
+            else:
+                grades = [1.0 - ri ** e for ri in r]
+            # Products over the inputs in itertools.product order (last input fastest).
+            fire = grades[:m]
+            for i in range(m, len(grades), m):
+                row = grades[i:i + m]
+                fire = [f * g for f in fire for g in row]
+            firings.append(fire)
+            sums.append(_pairwise_sum(fire))
+        den = [0.0] * len(self._weight_list)
+        for e, level in self._block_list:
+            den[level] += sums[e]
+        coef = [w / max(d, _TINY) for w, d in zip(self._weight_list, den)]
+        return np.array([f * coef[level] for e, level in self._block_list
+                         for f in firings[e]])
+
     def basis(self, x) -> np.ndarray:
         """
         Regressor beta(x) with ``f(x) = theta @ beta(x)`` (14), layout of (15).
@@ -295,7 +383,11 @@ class FuzzySystem:
         :param x: inputs in physical units, shape (n_inputs,).
         :returns: shape (n_params,), entries in [0, 1] summing to 1 (NaN if x has NaN).
         """
-        return self._basis_scaled(self.normalize(x).reshape(1, -1))[0]
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.settings.n_inputs,):
+            raise ValueError('FuzzySystem: expected inputs of shape ({},), got {}'.format(
+                self.settings.n_inputs, x.shape))
+        return self._point_basis(x.tolist())
 
     def output(self, x, theta) -> float:
         """
@@ -449,6 +541,7 @@ class OnlineEstimator:
                               dtype=np.intp)
         self._needs_u = max(0, int(self._pick.max()) - 2)   # how many u entries are needed
         self._delta = settings.forgetting * (1.0 - settings.forgetting) / settings.p_max
+        self._identity_pick = self._pick.tolist() == [0, 1, 2]
         self.reset()
 
     # -- state -------------------------------------------------------------------------
@@ -477,6 +570,15 @@ class OnlineEstimator:
         self._p = self.settings.p0 * np.eye(n)
         self.n_updates = 0
         self.n_rejected = 0
+        # Work arrays of the RLS step (it writes into them instead of allocating), and the
+        # basis at the last features seen: predict, gradient and update at one sample share
+        # it (the closed loop predicts and then updates at z_k; the estimator node updates at
+        # z_k-1, which it predicted at one sample before).  A pure function of the features,
+        # so the cache changes no value.
+        self._work = (np.empty((n, n)), np.empty((n, n)))
+        self._outer = np.empty((n, n))
+        self._cache_key = None
+        self._cache_basis = None
 
     @property
     def theta(self) -> np.ndarray:
@@ -489,6 +591,28 @@ class OnlineEstimator:
         return self._p.copy()
 
     # -- features ----------------------------------------------------------------------
+    def _feature_tuple(self, x, u_prev):
+        """Return the features as a tuple of floats, or None if one is not finite."""
+        if self._identity_pick:
+            x = np.asarray(x, dtype=float)
+            if x.shape != (3,):
+                raise ValueError('OnlineEstimator: x must have shape (3,), got {}'.format(
+                    x.shape))
+            z = tuple(x.tolist())
+        else:
+            z = tuple(self.features(x, u_prev).tolist())
+        for v in z:
+            if not math.isfinite(v):
+                return None
+        return z
+
+    def _basis_at(self, z) -> np.ndarray:
+        """Return the basis at the feature tuple z (finite), from the one-entry cache."""
+        if z != self._cache_key:
+            self._cache_basis = self.system._point_basis(z)
+            self._cache_key = z
+        return self._cache_basis
+
     def features(self, x, u_prev) -> np.ndarray:
         """
         Pick the FLS inputs named in settings.inputs.
@@ -527,10 +651,10 @@ class OnlineEstimator:
         :param u_prev: previous input, shape (2,) or (3,), or None if unused.
         :returns: fhat, capped to +-output_cap; 0.0 if the features are non-finite.
         """
-        z = self.features(x, u_prev)
-        if not np.all(np.isfinite(z)):
+        z = self._feature_tuple(x, u_prev)
+        if z is None:
             return 0.0
-        return self._cap(float(self._theta @ self.system.basis(z)))
+        return self._cap(float(self._theta @ self._basis_at(z)))
 
     def gradient(self, x, u_prev=None) -> np.ndarray:
         """
@@ -541,14 +665,14 @@ class OnlineEstimator:
         :returns: d fhat / d x, shape (3,); zero for states not used as inputs, where the
             output cap is active, and for non-finite features.
         """
-        z = self.features(x, u_prev)
+        z = self._feature_tuple(x, u_prev)
         grad = np.zeros(3)
-        if not np.all(np.isfinite(z)):
+        if z is None:
             return grad
-        f = float(self._theta @ self.system.basis(z))
+        f = float(self._theta @ self._basis_at(z))
         if abs(f) >= self.settings.output_cap:
             return grad
-        g = self._theta @ self.system.basis_jacobian(z)            # d f / d features
+        g = self._theta @ self.system.basis_jacobian(np.array(z))   # d f / d features
         for k, idx in enumerate(self._pick):
             if idx < 3:
                 grad[idx] += g[k]
@@ -563,14 +687,14 @@ class OnlineEstimator:
         :param target: measured F + d (see :func:`identification_target`).
         :returns: the step result; theta and P are untouched unless accepted.
         """
-        z = self.features(x, u_prev)
+        z = self._feature_tuple(x, u_prev)
         target = float(target)
-        if not (np.all(np.isfinite(z)) and math.isfinite(target)):
+        if z is None or not math.isfinite(target):
             self.n_rejected += 1
             prediction = self.predict(x, u_prev)
             return EstimatorStep(False, target, prediction, math.nan, 'rejected_nonfinite')
         s = self.settings
-        b = self.system.basis(z)
+        b = self._basis_at(z)
         raw = float(self._theta @ b)
         prediction = self._cap(raw)
         status = 'updated'
@@ -583,20 +707,32 @@ class OnlineEstimator:
         pb = p @ b
         k = pb / (lam + b @ pb)
         theta = self._theta + k * (learn - raw)
-        np.clip(theta, -s.theta_cap, s.theta_cap, out=theta)
-        p = (p - np.outer(k, pb)) / lam
-        p -= self._delta * (p @ p)
+        # np.clip(theta, -cap, cap) is minimum(maximum()), here without its Python wrapper.
+        np.minimum(np.maximum(theta, -s.theta_cap, out=theta), s.theta_cap, out=theta)
+        # The operations of  p = (p - outer(k, pb)) / lam;  p -= delta (p @ p);
+        # p = (p + p.T) / 2, in place in the work arrays (the same values, no allocation).
+        work, square = self._work
+        outer = np.multiply.outer(k, pb, out=self._outer)
+        np.subtract(p, outer, out=work)
+        work /= lam
+        np.matmul(work, work, out=square)
+        square *= self._delta
+        work -= square
         # One symmetrization per step: the asymmetry of the two lines above is round-off
         # only (P is symmetric on entry), and without removing it it accumulates (ERRATA 4).
-        p = 0.5 * (p + p.T)
+        np.add(work, work.T, out=square)
+        square *= 0.5
+        new_p = square
         # A non-finite entry P_ij reaches the diagonal through the P^2 term ((P^2)_ii sums
         # P_ik^2), so checking the diagonal catches any loss of finiteness or positivity.
-        diag = np.diagonal(p)
-        if not (diag.min() > 0.0 and diag.max() < math.inf):
-            p = s.p0 * np.eye(self.system.n_params)
+        diag = new_p.diagonal()
+        if diag.min() > 0.0 and diag.max() < math.inf:
+            self._work = (work, p)              # the old P is the next step's work array
+        else:
+            new_p = s.p0 * np.eye(self.system.n_params)
             status = 'covariance_reset'
         self._theta = theta
-        self._p = p
+        self._p = new_p
         self.n_updates += 1
         return EstimatorStep(True, target, prediction, target - prediction, status)
 
