@@ -278,8 +278,7 @@ class FuzzySystem:
         self._scale_list = self._scale.tolist()
         self._center_list = self._centers.tolist()
         self._exponent_list = exponents
-        self._block_list = [(int(e), int(lv)) for e, lv in zip(self._block_exp,
-                                                                self._block_level)]
+        self._block_list = list(zip(self._block_exp.tolist(), self._block_level.tolist()))
         self._weight_list = self.level_weights.tolist()
         self._equal_spreads = settings.spread_left == settings.spread_right
 

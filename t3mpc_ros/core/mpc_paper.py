@@ -67,8 +67,6 @@ import time
 from typing import Optional
 
 import numpy as np
-import osqp
-from scipy import sparse
 
 from t3mpc_ros.core.settings import bounded, fail, require_choice, require_ranges
 
@@ -293,7 +291,20 @@ class PaperMPC:
         self._u_hi = np.tile(np.minimum(np.asarray(s.u_max, float), _OSQP_INF), nu)
         self._y_lo = np.tile(np.maximum(np.asarray(s.y_min, float), -_OSQP_INF), ny)
         self._y_hi = np.tile(np.minimum(np.asarray(s.y_max, float), _OSQP_INF), ny)
-        self._solver = osqp.OSQP()
+        # Constant parts of the step's vectors, built once (_terms fills the rest in place).
+        self._tile = np.tile(np.arange(p), nu)               # v_prev[_tile] = tile(v_prev, nu)
+        self._q_buf = np.concatenate([np.zeros(nu * p), self._g_slack])
+        lower0, upper0 = self._bounds_lists(np.zeros(p), np.zeros(ny * q))
+        self._l_buf = np.concatenate(lower0)
+        self._u_buf = np.concatenate(upper0)
+        self._has_prev_term = bool(np.any(self._G_prev))
+        self._box = tuple(np.asarray(b, float).tolist() for b in (s.du_min, s.du_max,
+                                                                  s.u_min, s.u_max))
+        # scipy and the solver only where a QP is set up: the other nodes import this module
+        # for its settings and need neither (scipy.sparse is most of the import time).
+        from scipy import sparse
+        from t3mpc_ros.core.qp import FastOSQP
+        self._solver = FastOSQP()
         l0, u0 = self._bounds(np.zeros(p), np.zeros(ny * q))
         self._solver.setup(
             P=sparse.triu(sparse.csc_matrix(self.H_qp), format='csc'),
@@ -306,9 +317,44 @@ class PaperMPC:
     # ---------------------------------------------------------------- helpers
     def _free_response(self, x, v_prev, d_hat):
         xi = np.concatenate([x, v_prev])
-        return self.Phi @ xi + self.Psi_unit * d_hat
+        free = self.Phi @ xi
+        if d_hat != 0.0:                  # + Psi 0 would only turn a -0.0 into +0.0
+            free += self.Psi_unit * d_hat
+        return free
 
     def _bounds(self, v_prev, free):
+        lower, upper = self._bounds_lists(v_prev, free)
+        return (np.maximum(np.concatenate(lower), -_OSQP_INF),
+                np.minimum(np.concatenate(upper), _OSQP_INF))
+
+    def _bounds_into(self, v_prev, free):
+        """
+        Write the bounds of :meth:`_bounds` into the preallocated l and u; return them.
+
+        Only the rows that depend on the step change: u - c v_prev and, with output bounds,
+        y - free (the du rows, the infinite sides and the slack rows stay as built).
+        """
+        nu, p = self.settings.nu, self.p
+        lo, hi = self._l_buf, self._u_buf
+        cv = v_prev[self._tile]
+        r = nu * p
+        np.subtract(self._u_lo, cv, out=lo[r:2 * r])
+        np.subtract(self._u_hi, cv, out=hi[r:2 * r])
+        if self._has_y:
+            n = free.size
+            r = 2 * r
+            if self._soft:
+                # Rows [r, r + n): y - s <= y_max; rows [r + n, r + 2n): y + s >= y_min.
+                np.subtract(self._y_hi, free, out=hi[r:r + n])
+                np.subtract(self._y_lo, free, out=lo[r + n:r + 2 * n])
+            else:
+                np.subtract(self._y_lo, free, out=lo[r:r + n])
+                np.subtract(self._y_hi, free, out=hi[r:r + n])
+        np.maximum(lo, -_OSQP_INF, out=lo)
+        np.minimum(hi, _OSQP_INF, out=hi)
+        return lo, hi
+
+    def _bounds_lists(self, v_prev, free):
         cv = np.tile(v_prev, self.settings.nu)
         lower = [self._du_lo, self._u_lo - cv]
         upper = [self._du_hi, self._u_hi - cv]
@@ -320,8 +366,7 @@ class PaperMPC:
         elif self._has_y:
             lower.append(self._y_lo - free)
             upper.append(self._y_hi - free)
-        return (np.maximum(np.concatenate(lower), -_OSQP_INF),
-                np.minimum(np.concatenate(upper), _OSQP_INF))
+        return lower, upper
 
     def linear_term(self, x, v_prev, w, d_hat=0.0):
         """
@@ -334,12 +379,19 @@ class PaperMPC:
         """
         return self._terms(x, v_prev, w, d_hat)[0]
 
-    def _terms(self, x, v_prev, w, d_hat):
-        """Return (g of dV, lower, upper): the step's linear term and constraint bounds."""
+    def _terms(self, x, v_prev, w, d_hat, into=False):
+        """
+        Return (g of dV, lower, upper): the step's linear term and constraint bounds.
+
+        With ``into`` the bounds are the preallocated arrays that the next call overwrites
+        (the solver copies them); otherwise fresh arrays.
+        """
         x, v_prev = np.asarray(x, float), np.asarray(v_prev, float)
         free = self._free_response(x, v_prev, d_hat)
-        g = self._G_res @ (free - np.asarray(w, float).reshape(-1)) + self._G_prev @ v_prev
-        lower, upper = self._bounds(v_prev, free)
+        g = self._G_res @ (free - np.asarray(w, float).reshape(-1))
+        if self._has_prev_term:           # G_prev is zero without R2: + 0 changes nothing
+            g += self._G_prev @ v_prev
+        lower, upper = (self._bounds_into if into else self._bounds)(v_prev, free)
         return g, lower, upper
 
     def qp(self, x, v_prev, w, d_hat=0.0):
@@ -362,9 +414,10 @@ class PaperMPC:
 
     def _project(self, v_prev, dv):
         """Clip the first move to the dv box, then v to its box (always feasible)."""
-        s = self.settings
-        dv = np.clip(dv, s.du_min, s.du_max)
-        return np.clip(v_prev + dv, s.u_min, s.u_max)
+        # np.clip's min(max()) on the three floats (the same values, no array calls).
+        du_lo, du_hi, u_lo, u_hi = self._box
+        return np.array([min(max(p + min(max(d, a), b), c), e) for p, d, a, b, c, e in zip(
+            v_prev.tolist(), dv.tolist(), du_lo, du_hi, u_lo, u_hi)])
 
     # ------------------------------------------------------------------- step
     def reset(self, v_prev: Optional[np.ndarray] = None) -> None:
@@ -399,8 +452,9 @@ class PaperMPC:
             self.v_prev = np.zeros(self.p)
             zero = np.zeros(self.p)
             return MPCStep(zero, zero.copy(), 'rejected_nonfinite', True, 0, 0.0)
-        g, lower, upper = self._terms(x, self.v_prev, w, d_hat)
-        self._solver.update(q=np.concatenate([g, self._g_slack]), l=lower, u=upper)
+        g, lower, upper = self._terms(x, self.v_prev, w, d_hat, into=True)
+        self._q_buf[:self.n_dv] = g
+        self._solver.update(q=self._q_buf, l=lower, u=upper)
         start = time.perf_counter()
         result = self._solver.solve(raise_error=False)
         elapsed = time.perf_counter() - start
@@ -420,12 +474,15 @@ class PaperMPC:
         else:
             dv = plan[:self.p]
         v = self._project(self.v_prev, dv)
-        clip = float(np.max(np.abs(v - (self.v_prev + dv))))
+        # The clip and the active flag on floats: max |v - (v_prev + dv)| and whether v or
+        # v - v_prev is within 1e-6 of a bound.
+        du_lo, du_hi, u_lo, u_hi = self._box
+        vl, pl = v.tolist(), self.v_prev.tolist()
+        clip = max(abs(a - (b + d)) for a, b, d in zip(vl, pl, dv.tolist()))
         self.counters.max_clip = max(self.counters.max_clip, clip)
-        active = bool(np.any(np.abs(v - np.asarray(s.u_min)) < 1e-6)
-                      or np.any(np.abs(v - np.asarray(s.u_max)) < 1e-6)
-                      or np.any(np.abs(v - self.v_prev - np.asarray(s.du_min)) < 1e-6)
-                      or np.any(np.abs(v - self.v_prev - np.asarray(s.du_max)) < 1e-6))
+        active = any(abs(a - lo) < 1e-6 or abs(a - hi) < 1e-6 or abs(a - b - dlo) < 1e-6
+                     or abs(a - b - dhi) < 1e-6
+                     for a, b, lo, hi, dlo, dhi in zip(vl, pl, u_lo, u_hi, du_lo, du_hi))
         self.v_prev = v
         self._count(status)
         return MPCStep(v, v.copy(), status, fallback, int(result.info.iter), elapsed, active,

@@ -128,8 +128,6 @@ import time
 from typing import Callable, Tuple, Union
 
 import numpy as np
-import osqp
-from scipy import sparse
 
 from t3mpc_ros.core.settings import bounded, fail, require_choice, require_finite, require_ranges
 
@@ -492,7 +490,8 @@ class RobotMPC:
         self._build_cost()
         self._build_constraints()
         self.n_constraints = self._n_rows
-        self._solver = osqp.OSQP()
+        from t3mpc_ros.core.qp import FastOSQP     # noqa: I100 (imported where it is used)
+        self._solver = FastOSQP()
         self._solver.setup(
             P=self._P, q=np.zeros(nz), A=self._A, l=self._l.copy(), u=self._u.copy(),
             eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter, polishing=s.polish,
@@ -502,6 +501,7 @@ class RobotMPC:
 
     # --------------------------------------------------------------- QP structure (once)
     def _build_cost(self):
+        from scipy import sparse        # only where a QP is built (see mpc_paper)
         s, N = self.settings, self.N
         q = np.tile(np.asarray(s.q_weights, float), N)
         q[-3:] = s.terminal_weights
@@ -525,6 +525,7 @@ class RobotMPC:
         self._q[5 * N:] = s.theta_slack_l1
 
     def _build_constraints(self):
+        from scipy import sparse
         s, N, T = self.settings, self.N, self.settings.T
         i_all = np.arange(N)
         i_pos = np.arange(1, N)

@@ -212,11 +212,18 @@ class ClosedLoop:
         self.stop_reason = ''
 
     def estimate(self, z: np.ndarray):
-        """Return (fhat, gradient) of the estimator at z (zeros without an estimator)."""
+        """
+        Return (fhat, gradient) of the estimator at z (zeros without an estimator).
+
+        The paper-mode MPC uses fhat only, so its gradient (2 n_inputs more evaluations of
+        the basis) is computed for robot mode only; the estimator node still publishes it.
+        """
         if self.estimator is None:
             return 0.0, np.zeros(3)
-        return (self.estimator.predict(z, self.u_chained_prev),
-                self.estimator.gradient(z, self.u_chained_prev))
+        fhat = self.estimator.predict(z, self.u_chained_prev)
+        if self.scenario.model == 'paper':
+            return fhat, np.zeros(3)
+        return fhat, self.estimator.gradient(z, self.u_chained_prev)
 
     def command(self, k: int, z: np.ndarray, fhat: float, grad: np.ndarray):
         """
