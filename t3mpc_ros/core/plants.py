@@ -143,6 +143,25 @@ class UnknownDynamicsSettings:
 
 
 _KIND_CODE = {kind: n for n, kind in enumerate(TERM_KINDS)}
+_TERM_CODE = {'const': '{c!r}', 'linear': '{c!r} * x{i}', 'sin': '{c!r} * sin(x{i})',
+              'cos': '{c!r} * cos(x{i})', 'square': '{c!r} * x{i} * x{i}',
+              'prod': '{c!r} * x{i} * x{j}'}
+
+
+def _compile_sum(args: str, first: str, terms) -> Any:
+    """
+    Return ``lambda args: (((first + t1) + t2) + ...)``, the terms as Python source.
+
+    The integrators evaluate F and d 16 times per sample; a loop over the terms that
+    dispatches on their kind costs several times the arithmetic.  The source is built only
+    from validated settings (floats written with repr, which reads back exactly, and
+    integer indices), so the compiled sum adds the same products in the same order as the
+    loop it replaces: the same value to the last bit.
+    """
+    body = first
+    for term in terms:
+        body = '({} + {})'.format(body, term)
+    return eval('lambda {}: {}'.format(args, body), {'sin': math.sin, 'cos': math.cos})
 
 
 class UnknownDynamics:
@@ -156,6 +175,9 @@ class UnknownDynamics:
         self.settings = settings
         # (code, coef, i0, j0) with 0-based indices, for a tight evaluation loop.
         self._terms = [(_KIND_CODE[t.kind], t.coef, t.i - 1, t.j - 1) for t in settings.terms]
+        #: F(x1, x2, x3) on floats, compiled from the terms (:func:`_compile_sum`).
+        self.fast3 = _compile_sum('x1, x2, x3', '0.0', [
+            _TERM_CODE[t.kind].format(c=t.coef, i=t.i, j=t.j) for t in settings.terms])
 
     def value3(self, x1: float, x2: float, x3: float) -> float:
         """F at (x1, x2, x3) given as floats (the fast path used by the integrators)."""
@@ -274,6 +296,9 @@ class Disturbance:
         self._sines = [(a, 2.0 * math.pi * f, p) for a, f, p in settings.sinusoids]
         self._std = settings.noise_std
         self._blocks: Dict[int, np.ndarray] = {}
+        #: smooth(t), compiled from the constant and the sinusoids (plants._compile_sum).
+        self.fast_smooth = _compile_sum('t', repr(float(self._constant)), [
+            '{!r} * sin({!r} * t + {!r})'.format(a, w, p) for a, w, p in self._sines])
 
     def smooth(self, t: float) -> float:
         """Deterministic part (constant + sinusoids) at time t (s)."""
@@ -463,8 +488,9 @@ class Plant:
         return self.F.value3(*z) + self.d.smooth(t) + self.d.noise(self._k)
 
     # -- integration -------------------------------------------------------------------------
-    def _deriv(self, t: float, x: Tuple[float, float, float], u: Tuple[float, ...],
+    def _deriv(self, x: Tuple[float, float, float], u: Tuple[float, ...], smooth: float,
                noise: float) -> Tuple[float, float, float]:
+        """Right-hand side at state x with d = smooth + noise (smooth part at the stage)."""
         raise NotImplementedError
 
     def _status(self, x: Tuple[float, float, float]) -> str:
@@ -498,18 +524,21 @@ class Plant:
         t0 = k * self.T
         noise = self.d.noise(k)
         x = self._x
-        truth = self.F.value3(*self._chained(x)) + self.d.smooth(t0) + noise
+        smooth = self.d.fast_smooth
+        truth = self.F.fast3(*self._chained(x)) + smooth(t0) + noise
         h = self._h
         half = 0.5 * h
         deriv = self._deriv
         for m in range(self._substeps):
             ts = t0 + m * h
-            a1, b1, c1 = deriv(ts, x, uu, noise)
-            a2, b2, c2 = deriv(ts + half, (x[0] + half * a1, x[1] + half * b1,
-                                           x[2] + half * c1), uu, noise)
-            a3, b3, c3 = deriv(ts + half, (x[0] + half * a2, x[1] + half * b2,
-                                           x[2] + half * c2), uu, noise)
-            a4, b4, c4 = deriv(ts + h, (x[0] + h * a3, x[1] + h * b3, x[2] + h * c3), uu, noise)
+            # d at the stage times; the two middle stages share theirs.
+            s1, s2, s4 = smooth(ts), smooth(ts + half), smooth(ts + h)
+            a1, b1, c1 = deriv(x, uu, s1, noise)
+            a2, b2, c2 = deriv((x[0] + half * a1, x[1] + half * b1, x[2] + half * c1), uu,
+                               s2, noise)
+            a3, b3, c3 = deriv((x[0] + half * a2, x[1] + half * b2, x[2] + half * c2), uu,
+                               s2, noise)
+            a4, b4, c4 = deriv((x[0] + h * a3, x[1] + h * b3, x[2] + h * c3), uu, s4, noise)
             s6 = h / 6.0
             x = (x[0] + s6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
                  x[1] + s6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
@@ -531,10 +560,9 @@ class ChainedPlant(Plant):
 
     n_inputs = 2
 
-    def _deriv(self, t, x, u, noise):
+    def _deriv(self, x, u, smooth, noise):
         u1, u2 = u
-        return (u1, u2, self.F.value3(x[0], x[1], x[2]) + x[1] * u1
-                + self.d.smooth(t) + noise)
+        return (u1, u2, self.F.fast3(x[0], x[1], x[2]) + x[1] * u1 + smooth + noise)
 
 
 class PaperPlant(Plant):
@@ -547,9 +575,9 @@ class PaperPlant(Plant):
 
     n_inputs = 3
 
-    def _deriv(self, t, x, u, noise):
+    def _deriv(self, x, u, smooth, noise):
         u1, u2, u3 = u
-        return (u1, u2, self.F.value3(x[0], x[1], x[2]) + self.d.smooth(t) + noise + u3)
+        return (u1, u2, self.F.fast3(x[0], x[1], x[2]) + smooth + noise + u3)
 
 
 class UnicyclePlant(Plant):
@@ -579,13 +607,13 @@ class UnicyclePlant(Plant):
                              'theta_limit_deg = {:.6g} deg'.format(
                                  math.degrees(x0[2]), self.settings.theta_limit_deg))
 
-    def _deriv(self, t, x, u, noise):
+    def _deriv(self, x, u, smooth, noise):
         v, omega = u
         th = x[2]
         c = math.cos(th)
         s = math.sin(th)
-        f = self.F.value3(x[0], math.tan(th), x[1])
-        return (v * c, v * s + f + self.d.smooth(t) + noise, omega)
+        f = self.F.fast3(x[0], math.tan(th), x[1])
+        return (v * c, v * s + f + smooth + noise, omega)
 
     def _status(self, x):
         status = super()._status(x)
