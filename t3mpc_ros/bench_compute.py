@@ -1,0 +1,484 @@
+"""
+Compute benchmark: controller steps, estimator, offline simulation, QP solvers, imports.
+
+Usage::
+
+    benchmark compute [--quick] [--json FILE] [--markdown FILE] [--against REV]
+
+(also ``python -m t3mpc_ros.bench_compute``).  Every figure is a median and p99 over many
+repetitions on real closed-loop data (the QPs have the active sets of a real run), with
+a machine reference (a Python loop and a numpy matvec) so that figures from two machines
+can be compared.  ``--against REV`` also runs the core of git revision REV (read with
+``git show`` into a package of its own in this process) side by side, step by step
+interleaved, so that machine noise hits both alike, and reports the ratio old / new;
+it needs the git repository this file is in.  ``--quick`` (for CI) uses short runs; the
+full mode (for docs/performance.md) runs the 25 s scenarios.
+
+Figures: paper-mode step (estimate + QP + RLS update) at ny = 10 and 20; robot-mode step
+with the estimate at N = 25 and 50; T3 / IT2 / T1 predict + update; offline simulation
+speed as x real time; the paper-mode QP with OSQP set up once and updated (the package)
+against set up anew every step, and against DAQP, quadprog, Clarabel, PIQP and proxsuite
+when installed (the same QPs; the error of the first move, the one applied, against
+quadprog's exact active-set solution, and status counts); the import time of each node's
+module and whether it loads scipy, osqp or matplotlib.  Exit status 0, or 2 for bad arguments.
+"""
+
+import argparse
+import importlib
+import importlib.util
+import json
+from pathlib import Path
+import subprocess
+import sys
+import time
+import types
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+NODE_MODULES = ('reference', 'estimator', 'controller', 'plant')
+_CORE_MODULES = ('settings', 'fuzzy', 'plants', 'references', 'qp', 'mpc_paper',
+                 'robot_mpc', 'scenario')
+
+
+def stats(seconds) -> Dict[str, float]:
+    """Return median and p99 in microseconds of a list of durations in seconds."""
+    a = np.asarray(seconds, float) * 1e6
+    return {'median_us': float(np.median(a)), 'p99_us': float(np.percentile(a, 99)),
+            'n': int(a.size)}
+
+
+def machine_reference(repeats: int) -> Dict[str, float]:
+    """Return the time of 10^6 Python additions [ms] and of a 32 x 32 matvec [us]."""
+    loop, matvec = [], []
+    m = np.random.default_rng(0).normal(size=(32, 32))
+    v = np.ones(32)
+    for _ in range(repeats):
+        start = time.perf_counter()
+        total = 0.0
+        for i in range(1000000):
+            total += i
+        loop.append(time.perf_counter() - start)
+        for _ in range(200):
+            start = time.perf_counter()
+            m @ v
+            matvec.append(time.perf_counter() - start)
+    return {'python_1e6_additions_ms': float(np.median(loop) * 1e3),
+            'numpy_matvec_32_us': stats(matvec)['median_us']}
+
+
+# ----------------------------------------------------------------- an older core, in-process
+def core_at(rev: str):
+    """
+    Return the package ``t3mpc_ros.core`` of git revision rev, loaded under another name.
+
+    Its modules import each other as ``t3mpc_ros.core.X``; the source is rewritten to the
+    new package name, so the old and the current core live side by side in one process.
+    """
+    name = 'bench_core_' + ''.join(c if c.isalnum() else '_' for c in rev)
+    if name in sys.modules:
+        return sys.modules[name]
+    listing = subprocess.run(['git', '-C', str(ROOT), 'ls-tree', '--name-only', rev,
+                              't3mpc_ros/core/'], capture_output=True, text=True)
+    if listing.returncode != 0:
+        raise RuntimeError('--against {}: git ls-tree failed: {}'.format(
+            rev, listing.stderr.strip()))
+    sources = {}
+    for path in listing.stdout.split():
+        if path.endswith('.py'):
+            text = subprocess.run(['git', '-C', str(ROOT), 'show', '{}:{}'.format(rev, path)],
+                                  capture_output=True, text=True, check=True).stdout
+            sources[path.rsplit('/', 1)[1][:-3]] = text.replace('t3mpc_ros.core.',
+                                                                name + '.')
+
+    class Loader:
+        def create_module(self, spec):
+            return None
+
+        def exec_module(self, module):
+            short = module.__name__[len(name) + 1:]
+            exec(compile(sources[short], '<{}:{}>'.format(rev, short), 'exec'),
+                 module.__dict__)
+
+    class Finder:
+        def find_spec(self, fullname, path=None, target=None):
+            if fullname.startswith(name + '.') and fullname[len(name) + 1:] in sources:
+                return importlib.util.spec_from_loader(fullname, Loader())
+            return None
+
+    package = types.ModuleType(name)
+    package.__path__ = []
+    sys.modules[name] = package
+    sys.meta_path.insert(0, Finder())
+    for short in _CORE_MODULES:
+        if short in sources:
+            setattr(package, short, importlib.import_module(name + '.' + short))
+    return package
+
+
+def _current_core():
+    from t3mpc_ros.core import fuzzy, scenario
+    return types.SimpleNamespace(fuzzy=fuzzy, scenario=scenario)
+
+
+# ------------------------------------------------------------------------- closed loops
+def _scenario(core, name: str, duration: float, section: str, changes: Dict[str, Any]):
+    from t3mpc_ros import simulate
+    data = simulate.load_scenario_mapping(name)
+    data['duration'] = duration
+    if changes:
+        data[section] = dict(data.get(section) or {}, **changes)
+    return core.scenario.scenario_from_mapping(data, name)
+
+
+def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
+                old=None) -> Dict[str, Any]:
+    """
+    Run a scenario's closed loop (and the old core's, step by step interleaved).
+
+    :returns: the controller step (estimate + command + update, as ``simulate`` reports it)
+        and the whole sample (plant and reference included), and x real time.
+    """
+    cores = {'new': _current_core()}
+    if old is not None:
+        cores['old'] = old
+    loops, wall = {}, {}
+    for key, core in cores.items():
+        scenario = _scenario(core, name, steps * 0.02 + 2.5, section, changes)
+        loops[key] = core.scenario.ClosedLoop(scenario)
+        wall[key] = []
+    order = list(loops)
+    for k in range(steps):
+        for key in (order if k % 2 == 0 else order[::-1]):
+            start = time.perf_counter()
+            loops[key].step()
+            wall[key].append(time.perf_counter() - start)
+    T = loops['new'].scenario.plant.T
+    out = {}
+    for key, loop in loops.items():
+        out[key] = {'step': stats(loop.trace.compute), 'sample': stats(wall[key]),
+                    'x_real_time': float(steps * T / np.sum(wall[key]))}
+    if old is not None:
+        a, b = np.asarray(loops['old'].trace.z), np.asarray(loops['new'].trace.z)
+        out['max_state_difference'] = float(np.max(np.abs(a - b)))
+    return out
+
+
+def fls(steps: int, old=None) -> Dict[str, Any]:
+    """Predict + RLS update of the T3, IT2 and T1 estimators, interleaved (and the old)."""
+    cores = {'new': _current_core()}
+    if old is not None:
+        cores['old'] = old
+    rng = np.random.default_rng(0)
+    ests, times = {}, {}
+    for key, core in cores.items():
+        for kind in ('t3', 'it2', 't1'):
+            ests[key, kind] = core.fuzzy.OnlineEstimator(core.fuzzy.FuzzySettings(kind=kind),
+                                                         core.fuzzy.EstimatorSettings())
+            times[key, kind] = []
+    order = list(ests)
+    for k in range(steps):
+        x = np.array([np.sin(0.01 * k), np.cos(0.013 * k), np.sin(0.007 * k + 1)])
+        target = 0.5 * np.sin(x[0]) * x[2] + 0.2 * x[1] ** 2 + 0.01 * rng.normal()
+        for item in (order if k % 2 == 0 else order[::-1]):
+            est = ests[item]
+            start = time.perf_counter()
+            est.predict(x, None)
+            est.update(x, None, target)
+            times[item].append(time.perf_counter() - start)
+    out = {}
+    for (key, kind), samples in times.items():
+        out.setdefault(key, {})[kind] = stats(samples)
+    return out
+
+
+# ---------------------------------------------------------------------------- QP solvers
+def record_paper_qps(ny: int, steps: int):
+    """
+    Return the paper-mode QPs of a constrained pulse-tracking run, and the package's times.
+
+    |u| <= 2, |du| <= 0.5, ny = nu, the package's default tolerances; each QP as
+    (P, q, A, l, u) dense, with the time of ``PaperMPC.solve`` (OSQP set up once, updated,
+    warm started) on it.
+    """
+    from t3mpc_ros.core.mpc_paper import discrete_model, PaperMPC, PaperMPCSettings
+    s = PaperMPCSettings(ny=ny, nu=ny, u_min=(-2.0,) * 3, u_max=(2.0,) * 3,
+                         du_min=(-0.5,) * 3, du_max=(0.5,) * 3)
+    mpc = PaperMPC(s)
+    Ad, Bd, _ = discrete_model(s)
+    x = np.array([0.5, -0.5, 1.5])
+    qps, times, active = [], [], 0
+    for k in range(steps):
+        t = (k + 1 + np.arange(ny)) * s.T
+        w = np.stack([np.sign(np.sin(0.8 * t + j)) for j in range(3)], axis=1)
+        qps.append(mpc.qp(x, mpc.v_prev, w) + (mpc.v_prev.copy(),))
+        start = time.perf_counter()
+        result = mpc.solve(x, w)
+        times.append(time.perf_counter() - start)
+        qps[-1] += (np.asarray(result.plan if result.plan is not None else result.v),)
+        active += result.active
+        x = Ad @ x + Bd @ result.v
+    return mpc, qps, times, active / steps
+
+
+def _inequalities(A, lo, hi):
+    """Rows C z >= b of l <= A z <= u without the infinite sides."""
+    up, down = hi < 1e29, lo > -1e29
+    return np.vstack([-A[up], A[down]]), np.concatenate([-hi[up], lo[down]])
+
+
+def _solvers(settings) -> Dict[str, Any]:
+    """Return {name: solve(P, q, A, l, u) -> (z or None, status)} for installed solvers."""
+    solvers = {}
+    try:
+        import quadprog
+
+        def solve_quadprog(P, q, A, lo, hi):
+            C, b = _inequalities(A, lo, hi)
+            return quadprog.solve_qp(P, -q, C.T, b)[0], 'solved'
+        solvers['quadprog'] = solve_quadprog
+    except ImportError:
+        pass
+    import osqp
+    from scipy import sparse
+
+    def solve_osqp_fresh(P, q, A, lo, hi):
+        fresh = osqp.OSQP()
+        fresh.setup(P=sparse.triu(sparse.csc_matrix(P), format='csc'), q=q,
+                    A=sparse.csc_matrix(A), l=lo, u=hi, eps_abs=settings.eps_abs,
+                    eps_rel=settings.eps_rel, verbose=False)
+        result = fresh.solve(raise_error=False)
+        return result.x, str(result.info.status)
+    solvers['osqp_setup_each_step'] = solve_osqp_fresh
+    try:
+        import daqp
+
+        def solve_daqp(P, q, A, lo, hi):
+            z, _, flag, _ = daqp.solve(P, q, A, np.minimum(hi, 1e30), np.maximum(lo, -1e30))
+            return z, 'solved' if flag >= 1 else 'exitflag_{}'.format(flag)
+        solvers['daqp'] = solve_daqp
+    except ImportError:
+        pass
+    try:
+        import clarabel
+
+        def solve_clarabel(P, q, A, lo, hi):
+            C, b = _inequalities(A, lo, hi)
+            opts = clarabel.DefaultSettings()
+            opts.verbose = False
+            solver = clarabel.DefaultSolver(
+                sparse.triu(sparse.csc_matrix(P), format='csc'), q, sparse.csc_matrix(-C),
+                -b, [clarabel.NonnegativeConeT(b.size)], opts)
+            result = solver.solve()
+            return np.asarray(result.x), str(result.status)
+        solvers['clarabel'] = solve_clarabel
+    except ImportError:
+        pass
+    try:
+        import piqp
+
+        def solve_piqp(P, q, A, lo, hi):
+            solver = piqp.DenseSolver()
+            solver.settings.verbose = False
+            solver.setup(P, q, None, None, A, np.maximum(lo, -1e30), np.minimum(hi, 1e30))
+            status = solver.solve()
+            return solver.result.x, str(status).split('.')[-1]
+        solvers['piqp'] = solve_piqp
+    except ImportError:
+        pass
+    try:
+        from proxsuite import proxqp
+
+        def solve_proxsuite(P, q, A, lo, hi):
+            result = proxqp.dense.solve(P, q, None, None, A, np.maximum(lo, -1e20),
+                                        np.minimum(hi, 1e20), eps_abs=settings.eps_abs)
+            return result.x, str(result.info.status).split('.')[-1]
+        solvers['proxsuite'] = solve_proxsuite
+    except ImportError:
+        pass
+    return solvers
+
+
+def solver_comparison(ny: int, steps: int) -> Dict[str, Any]:
+    """Solve the same recorded paper-mode QPs with every installed solver, interleaved."""
+    mpc, qps, package_times, active = record_paper_qps(ny, steps)
+    solvers = _solvers(mpc.settings)
+    times = {name: [] for name in solvers}
+    errors = {name: [] for name in solvers}
+    statuses: Dict[str, Dict[str, int]] = {name: {} for name in solvers}
+    exact = []
+    for P, q, A, lo, hi, _, plan in qps:
+        ref = None
+        for name, solve in solvers.items():
+            start = time.perf_counter()
+            try:
+                z, status = solve(P, q, A, lo, hi)
+            except Exception as err:          # a solver's own failure is a status here
+                z, status = None, 'error_' + type(err).__name__
+            times[name].append(time.perf_counter() - start)
+            statuses[name][status] = statuses[name].get(status, 0) + 1
+            if name == 'quadprog':
+                ref = z
+            if ref is not None and z is not None:
+                errors[name].append(float(np.max(np.abs(np.asarray(z)[:3] - ref[:3]))))
+        if ref is not None:
+            exact.append(float(np.max(np.abs(plan[:3] - ref[:3]))))
+    out = {'variables': int(mpc.A_c.shape[1]), 'constraints': int(mpc.A_c.shape[0]),
+           'active_constraint_fraction': active,
+           'osqp_update_warm (package)': dict(stats(package_times),
+                                              max_error_vs_quadprog=max(exact, default=None),
+                                              statuses={'solved': steps})}
+    for name in solvers:
+        out[name] = dict(stats(times[name]), statuses=statuses[name],
+                         max_error_vs_quadprog=max(errors[name], default=None))
+    return out
+
+
+# ------------------------------------------------------------------------------- imports
+def imports(repeats: int) -> Dict[str, Any]:
+    """Import time of each node module in a fresh interpreter, and what it loads."""
+    probe = ('import sys, time; t = time.perf_counter(); import t3mpc_ros.nodes.{}; '
+             'print(time.perf_counter() - t, *(m in sys.modules for m in '
+             '("scipy.sparse", "osqp", "matplotlib")))')
+    out = {}
+    # What the lazy imports spare the nodes that set up no QP.
+    probe_solver = ('import time; t = time.perf_counter(); import scipy.sparse, osqp; '
+                    'print(time.perf_counter() - t)')
+    samples = [float(subprocess.run([sys.executable, '-c', probe_solver], capture_output=True,
+                                    text=True, check=True).stdout) for _ in range(repeats)]
+    out['scipy.sparse + osqp alone'] = {'import_ms': float(np.median(samples) * 1e3),
+                                        'loads': {'scipy.sparse': True, 'osqp': True,
+                                                  'matplotlib': False}}
+    for node in NODE_MODULES:
+        samples, loads = [], None
+        for _ in range(repeats):
+            result = subprocess.run([sys.executable, '-c', probe.format(node)],
+                                    capture_output=True, text=True, cwd=str(ROOT))
+            if result.returncode != 0:
+                out[node] = {'error': result.stderr.strip().splitlines()[-1:]}
+                break
+            fields = result.stdout.split()
+            samples.append(float(fields[0]))
+            loads = dict(zip(('scipy.sparse', 'osqp', 'matplotlib'),
+                             (f == 'True' for f in fields[1:])))
+        else:
+            out[node] = {'import_ms': float(np.median(samples) * 1e3), 'loads': loads}
+    return out
+
+
+# ------------------------------------------------------------------------------- reports
+def run(quick: bool, against: Optional[str]) -> Dict[str, Any]:
+    """Measure every figure; return the results as a JSON-ready mapping."""
+    old = core_at(against) if against else None
+    steps_paper, steps_robot, steps_fls, steps_qp = ((40, 20, 200, 40) if quick else
+                                                     (1250, 1250, 3000, 2000))
+    results: Dict[str, Any] = {
+        'mode': 'quick' if quick else 'full', 'against': against,
+        'machine': machine_reference(1 if quick else 5)}
+    results['paper_step'] = {'ny={}'.format(ny): closed_loop(
+        'chaotic', steps_paper, 'mpc', {'ny': ny, 'nu': ny}, old) for ny in (10, 20)}
+    results['robot_step'] = {'N={}'.format(n): closed_loop(
+        'robot_perturbed', steps_robot, 'robot_mpc', {'horizon': n}, old) for n in (25, 50)}
+    results['fls_predict_update'] = fls(steps_fls, old)
+    results['paper_qp_solvers'] = {'ny={}'.format(ny): solver_comparison(ny, steps_qp)
+                                   for ny in (10, 20)}
+    results['node_imports'] = imports(1 if quick else 5)
+    return results
+
+
+def _ratio(old: Optional[dict], new: dict) -> str:
+    if not old:
+        return ''
+    return '{:.2f}'.format(old['median_us'] / new['median_us'])
+
+
+def markdown(results: Dict[str, Any]) -> str:
+    """Format the results as Markdown tables (medians / p99 in microseconds)."""
+    m = results['machine']
+    lines = ['Machine reference: 10^6 Python additions {:.1f} ms, numpy 32 x 32 matvec '
+             '{:.2f} us. Mode: {}.'.format(m['python_1e6_additions_ms'],
+                                           m['numpy_matvec_32_us'], results['mode']), '']
+    against = results['against']
+    head = '| figure | median [us] | p99 [us] |'
+    rule = '|---|---|---|'
+    if against:
+        head += ' {} median [us] | ratio {} / now |'.format(against, against)
+        rule += '---|---|'
+    lines += [head, rule]
+
+    def row(label, new, old=None):
+        text = '| {} | {:.1f} | {:.1f} |'.format(label, new['median_us'], new['p99_us'])
+        if against:
+            text += ' {} | {} |'.format('{:.1f}'.format(old['median_us']) if old else '',
+                                        _ratio(old, new))
+        lines.append(text)
+
+    for group, label in (('paper_step', 'paper-mode step'), ('robot_step', 'robot-mode step')):
+        for size, res in results[group].items():
+            row('{}, {} (estimate + MPC + RLS update)'.format(label, size), res['new']['step'],
+                res.get('old', {}).get('step'))
+            row('{}, {}: whole sample (plant, reference)'.format(label, size),
+                res['new']['sample'], res.get('old', {}).get('sample'))
+    for kind, res in results['fls_predict_update']['new'].items():
+        row('{} FLS predict + RLS update'.format(kind.upper()), res,
+            results['fls_predict_update'].get('old', {}).get(kind))
+    lines += ['', '| offline closed loop | x real time now | {} |'.format(
+        'x real time at ' + against if against else ''), '|---|---|---|']
+    for group in ('paper_step', 'robot_step'):
+        for size, res in results[group].items():
+            lines.append('| {} {} | {:.0f} | {} |'.format(
+                group.split('_')[0], size, res['new']['x_real_time'],
+                '{:.0f}'.format(res['old']['x_real_time']) if 'old' in res else ''))
+    for size, res in results['paper_qp_solvers'].items():
+        lines += ['', 'Paper-mode QP, {}: {} variables, {} constraints, {:.0f} % of steps with '
+                  'an active bound at the first move.'.format(
+                      size, res['variables'], res['constraints'],
+                      100 * res['active_constraint_fraction']), '',
+                  '| solver | median [us] | p99 [us] | first move: max error vs quadprog '
+                  '| statuses |',
+                  '|---|---|---|---|---|']
+        for name, value in res.items():
+            if isinstance(value, dict):
+                err = value['max_error_vs_quadprog']
+                lines.append('| {} | {:.1f} | {:.1f} | {} | {} |'.format(
+                    name, value['median_us'], value['p99_us'],
+                    '' if err is None else '{:.1e}'.format(err),
+                    ', '.join('{} {}'.format(k, v) for k, v in value['statuses'].items())))
+    lines += ['', '| node module | import [ms] | loads scipy.sparse / osqp / matplotlib |',
+              '|---|---|---|']
+    for node, res in results['node_imports'].items():
+        if 'error' in res:
+            lines.append('| {} | error: {} | |'.format(node, ' '.join(res['error'])))
+        else:
+            lines.append('| {} | {:.0f} | {} |'.format(node, res['import_ms'], ' / '.join(
+                'yes' if v else 'no' for v in res['loads'].values())))
+    return '\n'.join(lines) + '\n'
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``benchmark compute``; returns the exit status."""
+    parser = argparse.ArgumentParser(prog='benchmark compute',
+                                     description=__doc__.split('\n\n')[0])
+    parser.add_argument('--quick', action='store_true', help='short runs (CI)')
+    parser.add_argument('--json', help='write the results to this JSON file')
+    parser.add_argument('--markdown', help='write the tables to this Markdown file')
+    parser.add_argument('--against', metavar='REV',
+                        help='also time the core of this git revision, side by side')
+    args = parser.parse_args(argv)
+    try:
+        results = run(args.quick, args.against)
+    except RuntimeError as err:
+        print('benchmark compute: {}'.format(err), file=sys.stderr)
+        return 2
+    text = markdown(results)
+    print(text, end='')
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + '\n')
+    if args.markdown:
+        Path(args.markdown).write_text(text)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,209 @@
+"""
+The fast paths of the core compute what the plain forms compute (issue 11).
+
+The compute benchmark runs and writes every figure.  Each fast path is checked against the plainer form it replaced, kept in the package (the
+batched numpy basis, the term loop of F, osqp.OSQP, the concatenated bounds) or written
+out here (np.clip, the RLS step as the estimator's docstring states it).  No test times
+anything.
+"""
+
+import json
+import math
+
+import numpy as np
+import osqp
+import pytest
+from scipy import sparse
+from t3mpc_ros import bench_compute
+from t3mpc_ros.core import fuzzy
+from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
+from t3mpc_ros.core.plants import (Disturbance, DisturbanceSettings, Term, UnknownDynamics,
+                                   UnknownDynamicsSettings)
+from t3mpc_ros.core.qp import FastOSQP, OSQP_INFTY
+
+
+@pytest.mark.parametrize('n', [1, 8, 9, 16, 17, 127, 128, 129, 256, 300])
+def test_pairwise_sum_adds_in_numpys_order(n):
+    rng = np.random.default_rng(n)
+    values = rng.normal(size=n) * np.exp(rng.uniform(-20.0, 20.0, n))
+    assert fuzzy._pairwise_sum(values.tolist()) == float(np.sum(values))
+
+
+@pytest.mark.parametrize('kind', ['t3', 'it2', 't1'])
+@pytest.mark.parametrize('kwargs', [{}, {'n_inputs': 4}, {'n_inputs': 5, 'input_scale': (
+    0.5, 1.0, 2.0, 1.0, 3.0)}, {'spread_left': 1.5, 'spread_right': 2.5,
+                                'centers': (-1.0, 0.0, 1.0)}])
+def test_point_basis_equals_the_batched_basis_to_the_last_bit(kind, kwargs):
+    system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(kind=kind, **kwargs))
+    rng = np.random.default_rng(7)
+    n = system.settings.n_inputs
+    points = np.vstack([rng.uniform(-4, 4, (40, n)), rng.uniform(-1e3, 1e3, (5, n)),
+                        np.zeros((1, n)), np.ones((1, n))])
+    for x in points:
+        # One point at a time, as basis() computed it before (a batch of several points
+        # may let numpy sum along another axis first).
+        expected = system._basis_scaled(system.normalize(x).reshape(1, -1))[0]
+        assert np.array_equal(system.basis(x), expected)
+    assert np.isnan(system.basis(np.full(n, math.nan))).all()
+
+
+def test_other_alphas_agree_within_round_off():
+    # Not reciprocal levels (four grade exponents): the same values to a few ulp.
+    system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(alpha_lower=0.3, alpha_upper=2.0))
+    points = np.random.default_rng(3).uniform(-4, 4, (200, 3))
+    for x in points:
+        expected = system._basis_scaled(system.normalize(x).reshape(1, -1))[0]
+        assert np.max(np.abs(system.basis(x) - expected)) <= 1e-15
+
+
+def _rls_reference(theta, p, b, target, s, delta):
+    """One step of the learning law in OnlineEstimator's docstring, written plainly."""
+    raw = float(theta @ b)
+    pb = p @ b
+    k = pb / (s.forgetting + b @ pb)
+    theta = np.clip(theta + k * (min(max(target, -s.output_cap), s.output_cap) - raw),
+                    -s.theta_cap, s.theta_cap)
+    p = (p - np.outer(k, pb)) / s.forgetting
+    p = p - delta * (p @ p)
+    return theta, 0.5 * (p + p.T)
+
+
+def test_estimator_steps_equal_the_plain_learning_law_and_the_cache_changes_nothing():
+    settings = fuzzy.EstimatorSettings(forgetting=0.98, p0=50.0)
+    est = fuzzy.OnlineEstimator(fuzzy.FuzzySettings(), settings)
+    fresh = fuzzy.OnlineEstimator(fuzzy.FuzzySettings(), settings)
+    theta, p = est.theta, est.covariance
+    delta = settings.forgetting * (1.0 - settings.forgetting) / settings.p_max
+    rng = np.random.default_rng(0)
+    x_prev = None
+    for k in range(300):
+        x = rng.uniform(-2, 2, 3)
+        target = float(np.sin(x[0]) * x[2] + rng.normal(scale=0.01))
+        # Closed-loop order (predict, gradient, update at x) on one, node order (update at
+        # the previous point, then predict) on the other; the cache must not matter.
+        f = est.predict(x)
+        grad = est.gradient(x)
+        step = est.update(x, None, target)
+        assert step.prediction == f
+        if x_prev is not None:
+            fresh.update(*x_prev)
+        fresh._cache_key = None
+        assert fresh.predict(x) == f and np.array_equal(fresh.gradient(x), grad)
+        x_prev = (x, None, target)
+        theta, p = _rls_reference(theta, p, est.system.basis(x), target, settings, delta)
+        assert np.array_equal(est.theta, theta) and np.array_equal(est.covariance, p)
+
+
+def test_compiled_unknown_dynamics_and_disturbance_equal_their_loops():
+    rng = np.random.default_rng(5)
+    kinds = ('const', 'linear', 'sin', 'cos', 'square', 'prod')
+    for _ in range(20):
+        terms = tuple(Term(kinds[rng.integers(6)], float(rng.normal()), int(rng.integers(1, 4)),
+                           int(rng.integers(1, 4))) for _ in range(rng.integers(0, 6)))
+        F = UnknownDynamics(UnknownDynamicsSettings(terms))
+        for x in rng.normal(size=(20, 3)) * 3:
+            assert F.fast3(*x.tolist()) == F.value3(*x.tolist())
+    sines = ((0.5, 0.7, 0.1), (-1.2, 3.0, 2.0))
+    d = Disturbance(DisturbanceSettings(constant=0.3, sinusoids=sines))
+    for t in rng.uniform(0, 100, 50):
+        assert d.fast_smooth(float(t)) == d.smooth(float(t))
+
+
+def _qp(seed, m=12, n=6):
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(n, n))
+    P = M @ M.T + np.eye(n)
+    A = rng.normal(size=(m, n))
+    lo, hi = -rng.uniform(0.1, 1, m), rng.uniform(0.1, 1, m)
+    return P, rng.normal(size=n) * 5, A, lo, hi
+
+
+@pytest.mark.parametrize('case', ['solved', 'primal_infeasible', 'max_iter'])
+def test_fast_osqp_returns_what_osqp_returns(case):
+    P, q, A, lo, hi = _qp(1)
+    settings = {'verbose': False, 'max_iter': 3 if case == 'max_iter' else 4000}
+    solvers = []
+    for cls in (osqp.OSQP, FastOSQP):
+        solver = cls()
+        solver.setup(P=sparse.triu(sparse.csc_matrix(P), format='csc'), q=q,
+                     A=sparse.csc_matrix(A), l=lo, u=hi, **settings)
+        solvers.append(solver)
+    assert OSQP_INFTY == solvers[0].constant('OSQP_INFTY')
+    if case == 'primal_infeasible':
+        lo, hi = lo.copy(), hi.copy()
+        lo[0], hi[0] = 5.0, 6.0
+        A = A.copy()
+        A[1] = A[0]                         # rows 0 and 1 equal, bounds disjoint
+        lo[1], hi[1] = -6.0, -5.0
+    q2 = q[::-1].copy()
+    results = []
+    for solver in solvers:
+        solver.update(q=q2, l=np.append(lo[:-1], -1e40), u=hi,
+                      Ax=sparse.csc_matrix(A).data)
+        results.append(solver.solve(raise_error=False))
+    old, new = results
+    assert new.info.status == old.info.status and new.info.iter == old.info.iter
+    assert {'solved': 'solved', 'primal_infeasible': 'primal infeasible',
+            'max_iter': 'maximum iterations reached'}[case] == new.info.status
+    assert new.info.status_val == old.info.status_val
+    if case != 'primal_infeasible':
+        assert np.array_equal(new.x, old.x)
+    if case != 'solved':
+        with pytest.raises(osqp.OSQPException):
+            solvers[1].solve(raise_error=True)
+
+
+@pytest.mark.parametrize('y', ['none', 'hard', 'soft'])
+def test_paper_bounds_in_place_equal_the_concatenated_ones(y):
+    kwargs = {'u_min': (-2.0, -1.0, -3.0), 'u_max': (2.0, 1.0, math.inf),
+              'du_min': (-0.5, -math.inf, -0.2), 'du_max': (0.5, math.inf, 0.3)}
+    if y != 'none':
+        kwargs.update(y_min=(-10.0, -math.inf, -0.5), y_max=(10.0, 4.0, 0.5),
+                      y_soft=y == 'soft')
+    mpc = PaperMPC(PaperMPCSettings(ny=6, nu=4, **kwargs))
+    rng = np.random.default_rng(2)
+    for _ in range(10):
+        v_prev, free = rng.normal(size=3), rng.normal(size=18)
+        lo, hi = mpc._bounds(v_prev, free)
+        lo2, hi2 = mpc._bounds_into(v_prev, free)
+        assert np.array_equal(lo, lo2) and np.array_equal(hi, hi2)
+        dv = rng.normal(size=3)
+        s = mpc.settings
+        expected = np.clip(v_prev + np.clip(dv, s.du_min, s.du_max), s.u_min, s.u_max)
+        assert np.array_equal(mpc._project(v_prev, dv), expected)
+
+
+def test_core_at_a_revision_loads_beside_the_current_core():
+    old = bench_compute.core_at('HEAD')
+    assert old.fuzzy is not fuzzy and old.fuzzy.__name__.startswith('bench_core_')
+    x = np.array([0.3, -0.2, 0.5])
+    assert np.allclose(old.fuzzy.FuzzySystem(old.fuzzy.FuzzySettings()).basis(x),
+                       fuzzy.FuzzySystem(fuzzy.FuzzySettings()).basis(x), rtol=0, atol=1e-15)
+    assert bench_compute.main(['--quick', '--against', 'no-such-revision']) == 2
+
+
+def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
+    out_json, out_md = tmp_path / 'compute.json', tmp_path / 'compute.md'
+    assert bench_compute.main(['--quick', '--json', str(out_json),
+                               '--markdown', str(out_md)]) == 0
+    res = json.loads(out_json.read_text())
+    assert set(res['machine']) == {'python_1e6_additions_ms', 'numpy_matvec_32_us'}
+    for group, sizes in (('paper_step', ('ny=10', 'ny=20')), ('robot_step', ('N=25', 'N=50'))):
+        for size in sizes:
+            new = res[group][size]['new']
+            assert new['step']['n'] > 0 and new['step']['median_us'] > 0
+            assert new['x_real_time'] > 0
+    assert set(res['fls_predict_update']['new']) == {'t3', 'it2', 't1'}
+    for size in ('ny=10', 'ny=20'):
+        qp = res['paper_qp_solvers'][size]
+        assert {'osqp_update_warm (package)', 'osqp_setup_each_step', 'quadprog'} <= set(qp)
+        # The package's OSQP (eps 1e-5) agrees with quadprog's exact solution.
+        assert qp['osqp_update_warm (package)']['max_error_vs_quadprog'] < 1e-2
+        assert qp['quadprog']['statuses'] == {'solved': 40}
+    for node in bench_compute.NODE_MODULES:
+        assert res['node_imports'][node]['import_ms'] > 0
+        # No node module imports scipy.sparse, osqp or matplotlib by itself.
+        assert not any(res['node_imports'][node]['loads'].values())
+    text = out_md.read_text()
+    assert text == capsys.readouterr().out
+    assert 'T3 FLS predict + RLS update' in text and '| quadprog |' in text
