@@ -348,8 +348,9 @@ def kinematic_residual(ref_preview: np.ndarray, T: float) -> float:
     :param T: sample time [s].
     """
     r = ref_preview
-    res = np.diff(r[:, 2]) - 0.5 * (r[1:, 1] + r[:-1, 1]) * np.diff(r[:, 0])
-    return float(np.max(np.abs(res)) / T) if res.size else 0.0
+    # a[1:] - a[:-1] is np.diff(a) (without its wrapper).
+    res = (r[1:, 2] - r[:-1, 2]) - 0.5 * (r[1:, 1] + r[:-1, 1]) * (r[1:, 0] - r[:-1, 0])
+    return float(np.abs(res).max() / T) if res.size else 0.0
 
 
 # ------------------------------------------------------------------- standstill manoeuvre
@@ -615,6 +616,10 @@ class RobotMPC:
         nominal_g = np.full((N, 3), 0.01)
         self._l = np.zeros(r0)
         self._u = np.zeros(r0)
+        # m_0 = 1 (measured first stage), m_i = 1 - bound_margin (module docstring).
+        self._margins = np.full(N, 1.0 - s.bound_margin)
+        self._margins[0] = 1.0
+        self._constant_rows = False
         self._fill(nominal_x, nominal_u, np.zeros(N), nominal_g, np.zeros(2))
         self._A = sparse.csc_matrix((self._vals[self._perm], self._A_indices, self._A_indptr),
                                     shape=(r0, 6 * N))
@@ -659,8 +664,7 @@ class RobotMPC:
         hi[:3 * N] = rhs
         c = np.sqrt(1.0 + x2 * x2)
         ic2 = 1.0 / (c * c)
-        m = np.full(N, 1.0 - s.bound_margin)
-        m[0] = 1.0
+        m = self._margins
         r = self._r_ub
         hi[r:r + 2 * N:2] = m * s.v_max / c
         hi[r + 1:r + 2 * N:2] = m * s.omega_max * c * c
@@ -670,21 +674,29 @@ class RobotMPC:
         vals[pos['acc_w']] = ic2
         vals[pos['acc_w_prev']] = -ic2[:-1]
         r = self._r_acc
-        hi[r:r + 2 * N:2] = s.a_max * T
-        hi[r + 1:r + 2 * N:2] = s.alpha_max * T
-        lo[r:r + 2 * N] = -hi[r:r + 2 * N]
-        hi[r] += cmd_prev[0]
-        lo[r] += cmd_prev[0]
-        hi[r + 1] += cmd_prev[1]
-        lo[r + 1] += cmd_prev[1]
+        # Only the first stage's acceleration rows move with the previous command.
+        hi[r], lo[r] = s.a_max * T + cmd_prev[0], -(s.a_max * T) + cmd_prev[0]
+        hi[r + 1], lo[r + 1] = s.alpha_max * T + cmd_prev[1], -(s.alpha_max * T) + cmd_prev[1]
         if self._wheels:
             half = 0.5 * s.track_width
             vals[pos['wh_pv']] = c
             vals[pos['wh_pw']] = half * ic2
             vals[pos['wh_mv']] = c
             vals[pos['wh_mw']] = -half * ic2
+        if not self._constant_rows:
+            self._fill_constant_rows()
+
+    def _fill_constant_rows(self):
+        """Write the rows of l, u that no linearization changes (once, at set-up)."""
+        s, N, T = self.settings, self.N, self.settings.T
+        lo, hi = self._l, self._u
+        r = self._r_acc
+        hi[r + 2:r + 2 * N:2] = s.a_max * T
+        hi[r + 3:r + 2 * N:2] = s.alpha_max * T
+        lo[r + 2:r + 2 * N] = -hi[r + 2:r + 2 * N]
+        if self._wheels:
             r = self._r_wh
-            hi[r:r + 2 * N] = np.repeat(m * s.wheel_speed_max, 2)
+            hi[r:r + 2 * N] = np.repeat(self._margins * s.wheel_speed_max, 2)
             lo[r:r + 2 * N] = -hi[r:r + 2 * N]
         r = self._r_th
         tmax = s.tan_theta_max
@@ -695,6 +707,7 @@ class RobotMPC:
         r += 2 * N
         lo[r:r + N] = 0.0
         hi[r:r + N] = _OSQP_INF
+        self._constant_rows = True
 
     def _rollout(self, x0, ub, estimate):
         """
@@ -706,12 +719,12 @@ class RobotMPC:
         N, T = self.N, self.settings.T
         clip = self.settings.gradient_clip
         kind, f0, g0, fn = estimate
-        g0 = np.clip(g0, -clip, clip)
+        g0 = np.minimum(np.maximum(g0, -clip), clip)          # np.clip without its wrapper
         xb = np.empty((N + 1, 3))
         xb[0] = x0
         # x1 and x2 are integrators: cumulative sums, no loop.
-        xb[1:, 0] = x0[0] + T * np.cumsum(ub[:, 0])
-        xb[1:, 1] = x0[1] + T * np.cumsum(ub[:, 1])
+        xb[1:, 0] = x0[0] + T * ub[:, 0].cumsum()
+        xb[1:, 1] = x0[1] + T * ub[:, 1].cumsum()
         u1 = ub[:, 0].tolist()
         u2 = ub[:, 1].tolist()
         x2 = xb[:, 1].tolist()
@@ -744,7 +757,8 @@ class RobotMPC:
             x3 = x3 + T * value + T * x2[i] * u1[i] + 0.5 * T * T * u1[i] * u2[i]
             x3s.append(x3)
         xb[:, 2] = x3s
-        gb = np.broadcast_to(g0, (N, 3))
+        gb = np.empty((N, 3))
+        gb[:] = g0
         return xb, fb, gb
 
     def _linear_term(self, ref, uref, u_prev):
