@@ -20,7 +20,8 @@ speed as x real time; the paper-mode QP with OSQP set up once and updated (the p
 against set up anew every step, and against DAQP, quadprog, Clarabel, PIQP and proxsuite
 when installed (the same QPs; the error of the first move, the one applied, against
 quadprog's exact active-set solution, and status counts); the import time of each node's
-module and whether it loads scipy, osqp or matplotlib.  Exit status 0, or 2 for bad arguments.
+module and whether it loads scipy, osqp or matplotlib; do-mpc (CasADi + IPOPT) on the
+same paper-mode problem when installed.  Exit status 0, or 2 for bad arguments.
 """
 
 import argparse
@@ -32,6 +33,7 @@ import subprocess
 import sys
 import time
 import types
+import warnings
 from typing import Any, Dict, List, Optional
 
 import numpy as np
@@ -335,6 +337,83 @@ def solver_comparison(ny: int, steps: int) -> Dict[str, Any]:
     return out
 
 
+def do_mpc_comparison(steps: int) -> Dict[str, Any]:
+    """
+    Time do-mpc (CasADi + IPOPT) against the package on the paper-mode pulse run, ny = 10.
+
+    do-mpc gets the same problem: the delta-u augmented model (32) as its discrete model
+    with du as input, the weights 100 on y - r and 0.1 on du over the same horizon, |du|
+    <= 0.5 as input bounds and |v| <= 2 as bounds on the state's v part; each step both
+    solve from the same state (the package's closed loop drives it).
+    """
+    try:
+        with warnings.catch_warnings():       # do-mpc warns about its optional extras
+            warnings.simplefilter('ignore')
+            import casadi
+            import do_mpc
+    except ImportError:
+        return {'available': False}
+    from t3mpc_ros.core.mpc_paper import discrete_model, PaperMPC, PaperMPCSettings
+    ny = 10
+    s = PaperMPCSettings(ny=ny, nu=ny, u_min=(-2.0,) * 3, u_max=(2.0,) * 3,
+                         du_min=(-0.5,) * 3, du_max=(0.5,) * 3)
+    mpc = PaperMPC(s)
+    Ad, Bd, _ = discrete_model(s)
+    At = np.block([[Ad, Bd], [np.zeros((3, 3)), np.eye(3)]])
+    Bt = np.vstack([Bd, np.eye(3)])
+    model = do_mpc.model.Model('discrete')
+    xi = model.set_variable('_x', 'xi', shape=(6, 1))
+    du = model.set_variable('_u', 'du', shape=(3, 1))
+    ref = model.set_variable('_tvp', 'r', shape=(3, 1))
+    model.set_rhs('xi', At @ xi + Bt @ du)
+    model.setup()
+    dm = do_mpc.controller.MPC(model)
+    dm.settings.n_horizon = ny
+    dm.settings.t_step = s.T
+    dm.settings.store_full_solution = False
+    dm.settings.nlpsol_opts = {'ipopt.print_level': 0, 'ipopt.sb': 'yes', 'print_time': 0}
+    err = xi[:3] - ref
+    dm.set_objective(lterm=100.0 * casadi.sumsqr(err) + 0.1 * casadi.sumsqr(du),
+                     mterm=100.0 * casadi.sumsqr(err))
+    dm.bounds['lower', '_u', 'du'] = -0.5
+    dm.bounds['upper', '_u', 'du'] = 0.5
+    dm.bounds['lower', '_x', 'xi'] = np.array([-1e20] * 3 + [-2.0] * 3)
+    dm.bounds['upper', '_x', 'xi'] = np.array([1e20] * 3 + [2.0] * 3)
+    template = dm.get_tvp_template()
+    now = {'k': 0}
+
+    def pulse(k):
+        t = k * s.T
+        return np.array([np.sign(np.sin(0.8 * t + j)) for j in range(3)])
+
+    def tvp(t_now):
+        for i in range(ny + 1):
+            template['_tvp', i, 'r'] = pulse(now['k'] + i)
+        return template
+    dm.set_tvp_fun(tvp)
+    dm.setup()
+    x = np.array([0.5, -0.5, 1.5])
+    dm.x0 = np.concatenate([x, np.zeros(3)])
+    dm.set_initial_guess()
+    times = {'do_mpc': [], 'package': []}
+    diff = []
+    for k in range(steps):
+        now['k'] = k
+        w = np.stack([pulse(k + 1 + i) for i in range(ny)])
+        xi0 = np.concatenate([x, mpc.v_prev])
+        start = time.perf_counter()
+        move = np.asarray(dm.make_step(xi0.reshape(-1, 1))).ravel()
+        middle = time.perf_counter()
+        result = mpc.solve(x, w)
+        times['package'].append(time.perf_counter() - middle)
+        times['do_mpc'].append(middle - start)
+        diff.append(float(np.max(np.abs(result.v - xi0[3:] - move))))
+        x = Ad @ x + Bd @ result.v
+    return {'available': True, 'do_mpc_make_step': stats(times['do_mpc']),
+            'package_solve': stats(times['package']),
+            'max_first_move_difference': max(diff)}
+
+
 # ------------------------------------------------------------------------------- imports
 def imports(repeats: int) -> Dict[str, Any]:
     """Import time of each node module in a fresh interpreter, and what it loads."""
@@ -383,6 +462,7 @@ def run(quick: bool, against: Optional[str]) -> Dict[str, Any]:
     results['fls_predict_update'] = fls(steps_fls, old)
     results['paper_qp_solvers'] = {'ny={}'.format(ny): solver_comparison(ny, steps_qp)
                                    for ny in (10, 20)}
+    results['do_mpc'] = do_mpc_comparison(20 if quick else 300)
     results['node_imports'] = imports(1 if quick else 5)
     return results
 
@@ -445,6 +525,19 @@ def markdown(results: Dict[str, Any]) -> str:
                     name, value['median_us'], value['p99_us'],
                     '' if err is None else '{:.1e}'.format(err),
                     ', '.join('{} {}'.format(k, v) for k, v in value['statuses'].items())))
+    dm = results['do_mpc']
+    if dm['available']:
+        lines += ['', '| paper-mode QP, ny = 10, pulse run | median [us] | p99 [us] |',
+                  '|---|---|---|',
+                  '| do-mpc make_step (CasADi + IPOPT) | {:.0f} | {:.0f} |'.format(
+                      dm['do_mpc_make_step']['median_us'], dm['do_mpc_make_step']['p99_us']),
+                  '| the package (OSQP updated, warm start) | {:.0f} | {:.0f} |'.format(
+                      dm['package_solve']['median_us'], dm['package_solve']['p99_us']), '',
+                  'do-mpc / package: {:.0f} x; largest difference of the first moves {:.1e}.'
+                  .format(dm['do_mpc_make_step']['median_us'] / dm['package_solve']['median_us'],
+                          dm['max_first_move_difference'])]
+    else:
+        lines += ['', 'do-mpc: not installed (`pip install do-mpc` adds it to this benchmark).']
     lines += ['', '| node module | import [ms] | loads scipy.sparse / osqp / matplotlib |',
               '|---|---|---|']
     for node, res in results['node_imports'].items():

@@ -200,6 +200,8 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
         # The package's OSQP (eps 1e-5) agrees with quadprog's exact solution.
         assert qp['osqp_update_warm (package)']['max_error_vs_quadprog'] < 1e-2
         assert qp['quadprog']['statuses'] == {'solved': 40}
+    # do-mpc is measured when installed (it is no requirement of the package).
+    assert res['do_mpc']['available'] in (True, False)
     for node in bench_compute.NODE_MODULES:
         assert res['node_imports'][node]['import_ms'] > 0
         # No node module imports scipy.sparse, osqp or matplotlib by itself.
