@@ -145,22 +145,27 @@ def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
     cores = {'new': _current_core()}
     if old is not None:
         cores['old'] = old
-    loops, wall = {}, {}
+    loops, wall, cpu = {}, {}, {}
     for key, core in cores.items():
         scenario = _scenario(core, name, steps * 0.02 + 2.5, section, changes)
         loops[key] = core.scenario.ClosedLoop(scenario)
-        wall[key] = []
+        wall[key], cpu[key] = [], []
     order = list(loops)
     for k in range(steps):
         for key in (order if k % 2 == 0 else order[::-1]):
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.thread_time()
             loops[key].step()
             wall[key].append(time.perf_counter() - start)
+            cpu[key].append(time.thread_time() - start_cpu)
     T = loops['new'].scenario.plant.T
     out = {}
     for key, loop in loops.items():
+        # x real time on the wall clock, and on this thread's CPU time (what the run would
+        # take on this machine without the other processes sharing its cores).
         out[key] = {'step': stats(loop.trace.compute), 'sample': stats(wall[key]),
-                    'x_real_time': float(steps * T / np.sum(wall[key]))}
+                    'sample_cpu': stats(cpu[key]),
+                    'x_real_time': float(steps * T / np.sum(wall[key])),
+                    'x_real_time_cpu': float(steps * T / np.sum(cpu[key]))}
     if old is not None:
         a, b = np.asarray(loops['old'].trace.z), np.asarray(loops['new'].trace.z)
         out['max_state_difference'] = float(np.max(np.abs(a - b)))
@@ -500,16 +505,20 @@ def markdown(results: Dict[str, Any]) -> str:
                 res.get('old', {}).get('step'))
             row('{}, {}: whole sample (plant, reference)'.format(label, size),
                 res['new']['sample'], res.get('old', {}).get('sample'))
+            row('{}, {}: whole sample, thread CPU time'.format(label, size),
+                res['new']['sample_cpu'], res.get('old', {}).get('sample_cpu'))
     for kind, res in results['fls_predict_update']['new'].items():
         row('{} FLS predict + RLS update'.format(kind.upper()), res,
             results['fls_predict_update'].get('old', {}).get(kind))
-    lines += ['', '| offline closed loop | x real time now | {} |'.format(
-        'x real time at ' + against if against else ''), '|---|---|---|']
+    lines += ['', '| offline closed loop | x real time (wall) | x real time (CPU) | {} |'.format(
+        'at {}: wall / CPU'.format(against) if against else ''), '|---|---|---|---|']
     for group in ('paper_step', 'robot_step'):
         for size, res in results[group].items():
-            lines.append('| {} {} | {:.0f} | {} |'.format(
-                group.split('_')[0], size, res['new']['x_real_time'],
-                '{:.0f}'.format(res['old']['x_real_time']) if 'old' in res else ''))
+            new = res['new']
+            lines.append('| {} {} | {:.0f} | {:.0f} | {} |'.format(
+                group.split('_')[0], size, new['x_real_time'], new['x_real_time_cpu'],
+                '{:.0f} / {:.0f}'.format(res['old']['x_real_time'], res['old']['x_real_time_cpu'])
+                if 'old' in res else ''))
     for size, res in results['paper_qp_solvers'].items():
         lines += ['', 'Paper-mode QP, {}: {} variables, {} constraints, {:.0f} % of steps with '
                   'an active bound at the first move.'.format(
