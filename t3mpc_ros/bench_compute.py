@@ -344,6 +344,18 @@ def solver_comparison(ny: int, steps: int) -> Dict[str, Any]:
 
 def do_mpc_comparison(steps: int) -> Dict[str, Any]:
     """
+    Return :func:`_do_mpc_comparison`, quietly.
+
+    do-mpc warns about its optional extras and its unset rterm (du is its input here and is
+    weighted in lterm), CasADi about numpy calls inside do-mpc; none concerns the figure.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        return _do_mpc_comparison(steps)
+
+
+def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
+    """
     Time do-mpc (CasADi + IPOPT) against the package on the paper-mode pulse run, ny = 10.
 
     do-mpc gets the same problem: the delta-u augmented model (32) as its discrete model
@@ -352,10 +364,8 @@ def do_mpc_comparison(steps: int) -> Dict[str, Any]:
     solve from the same state (the package's closed loop drives it).
     """
     try:
-        with warnings.catch_warnings():       # do-mpc warns about its optional extras
-            warnings.simplefilter('ignore')
-            import casadi
-            import do_mpc
+        import casadi
+        import do_mpc
     except ImportError:
         return {'available': False}
     from t3mpc_ros.core.mpc_paper import discrete_model, PaperMPC, PaperMPCSettings

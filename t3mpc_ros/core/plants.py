@@ -485,7 +485,7 @@ class Plant:
         """F(z) + d(t) at the current state and time."""
         z = self._chained(self._x)
         t = self.t
-        return self.F.value3(*z) + self.d.smooth(t) + self.d.noise(self._k)
+        return self.F.fast3(*z) + self.d.fast_smooth(t) + self.d.noise(self._k)
 
     # -- integration -------------------------------------------------------------------------
     def _deriv(self, x: Tuple[float, float, float], u: Tuple[float, ...], smooth: float,
