@@ -15,8 +15,6 @@ asked for.  Derivatives (``adjoint_derivative_*``) are not available on it; noth
 uses them.
 """
 
-from types import SimpleNamespace
-
 import numpy as np
 import osqp
 
@@ -36,6 +34,22 @@ class _Info:
 
     def __getattr__(self, name):
         return getattr(self._live, name)
+
+
+class _Result:
+    """x of one solve (read at once), y and the info as ``osqp.OSQP.solve`` returns them."""
+
+    __slots__ = ('x', 'info', '_solution')
+
+    def __init__(self, solution, info):
+        self._solution = solution
+        self.x = solution.x
+        self.info = info
+
+    @property
+    def y(self):
+        """Return the dual solution (read when asked for: the MPCs never use it)."""
+        return self._solution.y
 
 
 class FastOSQP(osqp.OSQP):
@@ -61,5 +75,4 @@ class FastOSQP(osqp.OSQP):
         info = _Info(solver.info)
         if raise_error and info.status != 'solved':
             raise osqp.OSQPException(solver.info.status_val)
-        solution = solver.solution
-        return SimpleNamespace(x=solution.x, y=solution.y, info=info)
+        return _Result(solver.solution, info)
