@@ -33,8 +33,8 @@ import subprocess
 import sys
 import time
 import types
-import warnings
 from typing import Any, Dict, List, Optional
+import warnings
 
 import numpy as np
 

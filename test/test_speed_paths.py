@@ -1,10 +1,10 @@
 """
 The fast paths of the core compute what the plain forms compute (issue 11).
 
-The compute benchmark runs and writes every figure.  Each fast path is checked against the plainer form it replaced, kept in the package (the
-batched numpy basis, the term loop of F, osqp.OSQP, the concatenated bounds) or written
-out here (np.clip, the RLS step as the estimator's docstring states it).  No test times
-anything.
+The compute benchmark runs and writes every figure.  Each fast path is checked against
+the plainer form it replaced, kept in the package (the batched numpy basis, the term loop
+of F, osqp.OSQP, the concatenated bounds) or written out here (np.clip, the RLS step as
+the estimator's docstring states it).  No test times anything.
 """
 
 import json
