@@ -76,7 +76,7 @@ from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
 
 import serial
 
-from t3mpc_ros.core import protocol
+from t3mpc_ros.core import protocol_v1 as protocol
 from t3mpc_ros.core.plants import (DisturbanceSettings, PlantSettings, UnicyclePlant,
                                    UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import (fail, from_mapping, require_choice, require_positive,

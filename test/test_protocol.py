@@ -1,9 +1,9 @@
-"""Tests of the radio-link wire protocol (t3mpc_ros.core.protocol, docs/protocol.md)."""
+"""Tests of the radio-link wire protocol v2 (t3mpc_ros.core.protocol, docs/protocol.md)."""
 
 import hashlib
-import hmac
 import itertools
 import math
+import os
 import random
 import struct
 
@@ -11,20 +11,25 @@ from hypothesis import given, settings as hyp_settings, strategies as st
 import pytest
 
 from t3mpc_ros.core import protocol as p
-from t3mpc_ros.core.settings import from_mapping, SettingsError
+from t3mpc_ros.core.settings import SettingsError
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
+EPOCH = 0x1A2B3C4D
+K = p.CommandKind
 
-# Golden vectors of docs/protocol.md (wire bytes, both delimiters included).
-GOLDEN_SYNC = '00054a4523010bf40106ff7e342854dfdc00'      # counter 0x12345, v 0.5, w -0.25
-GOLDEN_AUTH = '000d4846d204f401b966de7fcd0b00'            # counter 0x12346, v 1.234, w 0.5
-GOLDEN_STOP = '00034c470101010728956f4c372900'            # counter 0x12347, STOP
-GOLDEN_UNAUTH = '0009402a9cffe803acc500'                  # seq 42, v -0.1, w 1.0
-GOLDEN_TELEMETRY = '000d5007dc0536f711031eec993a00'       # seq 7, see test_golden_telemetry
-GOLDEN_STATUS = '001160318feefcfff8fffdfffefffafeb7cf00'  # seq 0x31, see test_golden_status
-STATUS = p.RobotStatus(accepted=70000, crc_errors=3, mac_errors=7, replays=2, auth_mismatch=1,
-                       sequence_gaps=5, watchdog_stops=1)
+# Golden vectors of docs/protocol.md section 14 (wire bytes, both delimiters included).
+GOLDEN = {
+    'hello': '00058f4523010250010101077a02ede9618e00',
+    'sync': '00058a4623010c65f40106ffbd018c47e7be00',
+    'normal': '000d8876d204f401278b4e3aceef00',
+    'stop': '00038c870101010730 3c2fcd7e6e00'.replace(' ', ''),
+    'plain': '0009802a9cffe8039c7b00',
+    'telemetry': '000d9007dc0536f711031eecb7ac00',
+    'announce': '0008a00c4d3c2b1a03084672e343fffb9800',
+    'page1': '0010a1168feefcfff8fffafdcea10d1c9d00',
+    'boot': '0002a0054d3c2b1a0101070ec93f0ea27400',
+}
 
 
 def reference_crc(data: bytes) -> int:
@@ -50,10 +55,16 @@ def wire_of(payload: bytes) -> bytes:
     return b'\x00' + p.cobs_encode(raw) + b'\x00'
 
 
-def auth_stream(n, counter_start=0, link=p.LinkSettings()):
-    """Return n authenticated command frames with distinct values."""
-    enc = p.CommandEncoder(KEY, settings=link, counter_start=counter_start)
-    return [enc.encode(0.001 * (i % 500), -0.002 * (i % 300)) for i in range(n)]
+def ref_mac(message: bytes) -> bytes:
+    """HMAC-SHA256 truncated to 4 bytes, written from hashlib (not the module's mac4)."""
+    inner = hashlib.sha256(bytes(b ^ 0x36 for b in KEY.ljust(64, b'\x00')) + message).digest()
+    return hashlib.sha256(bytes(b ^ 0x5C for b in KEY.ljust(64, b'\x00')) + inner).digest()[:4]
+
+
+def block_bodies(tick: int, x0: float):
+    """Return the telemetry bodies of the golden block ending before seal tick ``tick``."""
+    return [struct.pack('<BBhhhbb', 0x90, (tick - 9 + i) & 0xFF,
+                        int(round(1000 * x0)) + 10 * i, 500, 250, 50, 0) for i in range(9)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -107,353 +118,297 @@ def test_cobs_decode_rejects_malformed(bad):
 
 
 # --------------------------------------------------------------------------------------------
-# Golden vectors
+# Golden vectors: the module reproduces them, and they follow from the document's layouts
+# (struct packing and a hashlib HMAC written here, not the module's builders)
 # --------------------------------------------------------------------------------------------
 
-def test_golden_authenticated_commands_encode():
-    enc = p.CommandEncoder(KEY, counter_start=0x12344)
-    assert enc.encode(0.5, -0.25).hex() == GOLDEN_SYNC          # first frame is SYNC
-    assert enc.encode(1.234, 0.5).hex() == GOLDEN_AUTH
-    assert enc.encode(0.0, 0.0, stop=True).hex() == GOLDEN_STOP
-    assert enc.counter == 0x12347
+def test_golden_commands_from_the_module():
+    assert p.command_frame(K.HELLO, 0, 0, counter=0x12345, key=KEY).hex() == GOLDEN['hello']
+    assert p.command_frame(K.SYNC, 0.5, -0.25, counter=0x12346, key=KEY, epoch=EPOCH,
+                           echo_tick=773).hex() == GOLDEN['sync']
+    assert p.command_frame(K.NORMAL, 1.234, 0.5, counter=0x12347, key=KEY, epoch=EPOCH,
+                           echo_tick=774).hex() == GOLDEN['normal']
+    assert p.command_frame(K.NORMAL, 9.0, 9.0, counter=0x12348, key=KEY, epoch=EPOCH,
+                           echo_tick=775, stop=True).hex() == GOLDEN['stop']
+    assert p.command_frame(K.PLAIN, -0.1, 1.0, counter=42).hex() == GOLDEN['plain']
+    assert p.telemetry_frame(7, 1.5, -2.25, 0.7854, 0.3, -0.5).hex() == GOLDEN['telemetry']
 
 
-def test_golden_authenticated_commands_decode():
-    dec = p.FrameDecoder(KEY, last_counter=0x12344)
-    frames = dec.feed(bytes.fromhex(GOLDEN_SYNC + GOLDEN_AUTH + GOLDEN_STOP))
-    assert frames == [
-        p.CommandFrame(seq=0x45, counter=0x12345, v=0.5, omega=-0.25, stop=False,
-                       authenticated=True),
-        p.CommandFrame(seq=0x46, counter=0x12346, v=1.234, omega=0.5, stop=False,
-                       authenticated=True),
-        p.CommandFrame(seq=0x47, counter=0x12347, v=0.0, omega=0.0, stop=True,
-                       authenticated=True),
-    ]
-    assert dec.last_counter == 0x12347
-    assert dec.stats.frames_ok == 3 and dec.stats.mac_errors == 0
+def test_golden_commands_follow_the_documented_layout():
+    def command(body, epoch, counter, echo):
+        message = b'C' + struct.pack('<III', epoch, counter, echo) + body
+        return wire_of(body + ref_mac(message)).hex()
+
+    assert command(struct.pack('<BIBhh', 0x8F, 0x12345, 0x50, 0, 0), 0, 0x12345, 0) == \
+        GOLDEN['hello']
+    assert command(struct.pack('<BIBhh', 0x8A, 0x12346, 0x65, 500, -250), EPOCH, 0x12346,
+                   773) == GOLDEN['sync']
+    assert command(struct.pack('<BBhh', 0x88, 0x76, 1234, 500), EPOCH, 0x12347, 774) == \
+        GOLDEN['normal']
+    assert command(struct.pack('<BBhh', 0x8C, 0x87, 0, 0), EPOCH, 0x12348, 775) == \
+        GOLDEN['stop']
+    assert wire_of(struct.pack('<BBhh', 0x80, 42, -100, 1000)).hex() == GOLDEN['plain']
+    assert wire_of(struct.pack('<BBhhhbb', 0x90, 7, 1500, -2250, 785, 30, -20)).hex() == \
+        GOLDEN['telemetry']
 
 
-def test_golden_vectors_layout_independently():
-    # Recompute MAC and CRC with hmac/hashlib/reference CRC, following the document.
-    raw = raw_of(bytes.fromhex(GOLDEN_AUTH))
-    body, tag, crc = raw[:6], raw[6:10], raw[10:]
-    assert body == struct.pack('<BBhh', 0x48, 0x46, 1234, 500)
-    expected_tag = hmac.new(KEY, struct.pack('<I', 0x12346) + body, hashlib.sha256).digest()[:4]
-    assert tag == expected_tag
-    assert crc == struct.pack('<H', reference_crc(body + tag))
-    sync = raw_of(bytes.fromhex(GOLDEN_SYNC))
-    assert sync[:9] == struct.pack('<BIhh', 0x4A, 0x12345, 500, -250)
-    unauth = raw_of(bytes.fromhex(GOLDEN_UNAUTH))
-    assert unauth == struct.pack('<BBhhH', 0x40, 42, -100, 1000,
-                                 reference_crc(struct.pack('<BBhh', 0x40, 42, -100, 1000)))
+def test_golden_seals_from_the_module_and_the_layout():
+    bodies = block_bodies(780, 1.0)
+    assert bodies == [p.telemetry_body((771 + i) & 0xFF, 1.0 + 0.01 * i, 0.5, 0.25, 0.5, 0.0)
+                      for i in range(9)]
+    announce = p.seal_frame(780, p.announce_payload(EPOCH, 780, 0x12346), bodies, key=KEY,
+                            epoch=EPOCH, echo_counter=0x12346)
+    assert announce.hex() == GOLDEN['announce']
+    seal_body = struct.pack('<BBIHB', 0xA0, 780 & 0xFF, EPOCH, 780 >> 8, 0x46)
+    message = b'R' + struct.pack('<II', EPOCH, 780) + b''.join(bodies) + seal_body + \
+        struct.pack('<I', 0x12346)
+    assert wire_of(seal_body + ref_mac(message)).hex() == GOLDEN['announce']
+    counts = {'accepted': 70000, 'crc_errors': 3, 'mac_errors': 7, 'sequence_gaps': 5}
+    page = p.seal_frame(790, p.status_payload(1, counts), block_bodies(790, 1.09), key=KEY,
+                        epoch=EPOCH)
+    assert page.hex() == GOLDEN['page1']
+    seal_body = struct.pack('<BBHHHB', 0xA1, 790 & 0xFF, 0xFFFF - 4464, 0xFFFF - 3, 0xFFFF - 7,
+                            0xFF - 5)
+    message = b'R' + struct.pack('<II', EPOCH, 790) + b''.join(block_bodies(790, 1.09)) + \
+        seal_body
+    assert wire_of(seal_body + ref_mac(message)).hex() == GOLDEN['page1']
+    boot = p.seal_frame(0, p.announce_payload(EPOCH, 0, 0), [], key=KEY, epoch=EPOCH)
+    assert boot.hex() == GOLDEN['boot']
+    seal_body = struct.pack('<BBIHB', 0xA0, 0, EPOCH, 0, 0)
+    message = b'R' + struct.pack('<II', EPOCH, 0) + seal_body + struct.pack('<I', 0)
+    assert wire_of(seal_body + ref_mac(message)).hex() == GOLDEN['boot']
 
 
-def test_golden_unauthenticated_command():
-    assert p.encode_command(-0.1, 1.0, counter=42, key=None).hex() == GOLDEN_UNAUTH
-    dec = p.FrameDecoder(None, authenticate=False)
-    assert dec.feed(bytes.fromhex(GOLDEN_UNAUTH)) == [
-        p.CommandFrame(seq=42, counter=42, v=-0.1, omega=1.0, stop=False,
-                       authenticated=False)]
+def robot_at(tick: int, epoch: int = EPOCH, key=KEY, **settings) -> p.RobotLink:
+    """Return a RobotLink in ``epoch`` whose newest frame is ``tick``."""
+    robot = p.RobotLink(key, key is not None, p.LinkSettings(**settings), epoch=epoch)
+    for _ in range(tick + 1):
+        robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+    return robot
 
 
-def test_golden_telemetry():
-    enc = p.TelemetryEncoder(seq_start=7)
-    wire = enc.encode(1.5, -2.25, 0.7854, 0.3, -0.5)
-    assert wire.hex() == GOLDEN_TELEMETRY
-    assert raw_of(wire)[:10] == struct.pack('<BBhhhbb', 0x50, 7, 1500, -2250, 785, 30, -20)
-    dec = p.FrameDecoder(None, authenticate=False)
-    assert dec.feed(bytes.fromhex(GOLDEN_TELEMETRY)) == [
-        p.TelemetryFrame(seq=7, x=1.5, y=-2.25, theta=0.785, v=0.3, omega=-0.5,
-                         saturated=False)]
+def test_golden_commands_are_accepted_as_the_document_says():
+    robot = robot_at(775)
+    frames = [bytes.fromhex(GOLDEN[name]) for name in ('sync', 'normal', 'stop')]
+    accepted = robot.feed(b''.join(frames))
+    assert [(c.counter, c.age_ticks, c.stop) for c in accepted] == [
+        (0x12346, 2, False), (0x12347, 1, False), (0x12348, 0, True)]
+    assert accepted[0].v == 0.5 and accepted[0].omega == -0.25
+    assert accepted[1].v == 1.234 and accepted[1].omega == 0.5
+    assert robot.feed(frames[2]) == [] and robot.counts['replays'] == 1
+    assert robot.feed(frames[1]) == [] and robot.counts['mac_errors'] == 1
+    late = robot_at(786)
+    assert late.feed(frames[0] + frames[1]) == [] and late.counts['stale'] == 2
+    unplaced = robot_at(775)
+    assert unplaced.feed(frames[1]) == [] and unplaced.counts['unsynced'] == 1
+    assert late.counts['mac_errors'] == unplaced.counts['mac_errors'] == 0
+    hello = robot_at(775)
+    assert hello.feed(bytes.fromhex(GOLDEN['hello'])) == []
+    assert hello.echo_counter == 0x12345 and hello.counts['hello'] == 1
 
 
-def test_golden_status():
-    # accepted = 70000 is sent modulo 2**16: 4464 = 0x1170; every counter bit-inverted.
-    wire = p.encode_status(0x31, STATUS)
-    assert wire.hex() == GOLDEN_STATUS and len(wire) == 19
-    body = struct.pack('<BBHHHHHBB', 0x60, 0x31, 0xFFFF - 4464, 0xFFFF - 3, 0xFFFF - 7,
-                       0xFFFF - 2, 0xFFFF - 1, 0xFF - 5, 0xFF - 1)
-    assert raw_of(wire) == body + struct.pack('<H', reference_crc(body))
-    assert 0 not in raw_of(wire)      # small counts inverted: no zero byte, one COBS block
-    dec = p.FrameDecoder(None, authenticate=False)
-    assert dec.feed(bytes.fromhex(GOLDEN_STATUS)) == [p.StatusFrame(
-        seq=0x31, status=p.RobotStatus(accepted=4464, crc_errors=3, mac_errors=7, replays=2,
-                                       auth_mismatch=1, sequence_gaps=5, watchdog_stops=1))]
-    # An authenticating decoder (the robot's) reads robot frames without a key as well.
-    assert len(p.FrameDecoder(KEY).feed(wire)) == 1
+def test_golden_seals_verify_at_the_laptop():
+    bridge = p.BridgeLink(KEY, counter_start=0x12346 + 50)   # the echo is 50 counters old
+    stream = b''.join(p.telemetry_frame((771 + i) & 0xFF, 1.0 + 0.01 * i, 0.5, 0.25, 0.5, 0.0)
+                      for i in range(9)) + bytes.fromhex(GOLDEN['announce'])
+    events = bridge.feed(stream)
+    assert len(events) == 9 and bridge.epoch == EPOCH and bridge.latest_tick == 780
+    assert bridge.counts['epochs_adopted'] == 1 and bridge.counts['blocks_verified'] == 1
+    stream = b''.join(p.telemetry_frame((781 + i) & 0xFF, 1.09 + 0.01 * i, 0.5, 0.25, 0.5, 0.0)
+                      for i in range(9)) + bytes.fromhex(GOLDEN['page1'])
+    events = bridge.feed(stream)
+    assert events[-1] == p.StatusPage(epoch=EPOCH, page=1, failsafe=False, values={
+        'accepted': 4464, 'crc_errors': 3, 'mac_errors': 7, 'sequence_gaps': 5})
+    assert bridge.counts['spoof_detected'] == 0
 
 
 # --------------------------------------------------------------------------------------------
-# Fixed point: round trip, rounding, saturation, non-finite input
+# Fixed point and rounding
 # --------------------------------------------------------------------------------------------
 
-def decode_one(wire, key=KEY, **kwargs):
-    dec = p.FrameDecoder(key, authenticate=key is not None, **kwargs)
-    frames = dec.feed(wire)
-    assert len(frames) == 1, dec.stats
-    return frames[0]
+@pytest.mark.parametrize('x, expected', [
+    (0.5, 1), (-0.5, -1), (1.5, 2), (2.5, 3), (-2.5, -3), (0.49999999999999994, 0),
+    (-0.49999999999999994, 0), (4503599627370495.5, 4503599627370496), (0.0, 0), (-0.0, 0),
+    (1e-300, 0), (2.4999999999999996, 2)])
+def test_lround_is_c_lround(x, expected):
+    assert p.lround(x) == expected
 
 
-value = st.floats(min_value=-32.767, max_value=32.767)
+@given(st.floats(min_value=-1e6, max_value=1e6))
+def test_lround_matches_exact_decimal_rounding(x):
+    from decimal import Decimal, ROUND_HALF_UP
+    assert p.lround(x) == int(Decimal(x).quantize(Decimal(1), rounding=ROUND_HALF_UP))
 
 
-@given(value, value, st.booleans(), st.integers(min_value=1, max_value=p.COUNTER_MAX),
-       st.booleans())
-def test_command_round_trip(v, omega, stop, counter, sync):
-    wire = p.encode_command(v, omega, counter=counter, key=KEY, stop=stop, sync=sync)
-    last = counter - 1 if sync else max(0, counter - 1)
-    frame = decode_one(wire, last_counter=last)
-    assert frame.counter == counter and frame.seq == counter & 0xFF
-    assert frame.stop == stop and frame.authenticated
-    if stop:
-        assert frame.v == 0.0 and frame.omega == 0.0
-    else:
-        # Resolution 1 mm/s and 1 mrad/s: error at most half a unit.
-        assert abs(frame.v - v) <= 0.0005 + 1e-12
-        assert abs(frame.omega - omega) <= 0.0005 + 1e-12
-        assert round(frame.v * 1000) / 1000 == frame.v  # a whole number of mm/s
-
-
-@given(value, value)
-def test_unauthenticated_command_round_trip(v, omega):
-    frame = decode_one(p.encode_command(v, omega, counter=5, key=None), key=None)
-    assert abs(frame.v - v) <= 0.0005 + 1e-12 and abs(frame.omega - omega) <= 0.0005 + 1e-12
-    assert not frame.authenticated
-
-
-@pytest.mark.parametrize('v, expected', [
-    (0.0025, 0.003), (-0.0025, -0.003), (0.0015, 0.002), (0.0004, 0.0), (-0.0006, -0.001),
-    (32.767, 32.767), (32.7674, 32.767), (32.7675, 32.767), (40.0, 32.767),
-    (-40.0, -32.767), (1e300, 32.767), (-1e300, -32.767),
-])
-def test_command_rounding_half_away_and_saturation(v, expected):
-    frame = decode_one(p.encode_command(v, v, counter=1, key=KEY))
-    assert frame.v == expected and frame.omega == expected
+def test_telemetry_rounds_as_lround():
+    # 0.004999999999999999 x 100 = 0.49999999999999994 in double: lround gives 0.
+    near = p.telemetry_body(0, 0.0, 0.0, 0.0, 0.004999999999999999, 0.0)
+    assert struct.unpack('<BBhhhbb', near)[5] == 0
+    assert struct.unpack('<BBhhhbb', p.telemetry_body(0, 0, 0, 0, 0.005, 0))[5] == 1
+    assert struct.unpack('<BBhh', raw_of(p.command_frame(
+        K.PLAIN, 0.0025, -0.0025, counter=1))[:6])[2:] == (3, -3)
 
 
 @pytest.mark.parametrize('bad', [math.nan, math.inf, -math.inf, None, 'fast', True])
-def test_non_finite_or_non_number_raises(bad):
-    enc = p.CommandEncoder(KEY)
-    for args in ((bad, 0.0), (0.0, bad)):
-        with pytest.raises(ValueError):
-            enc.encode(*args)
-        with pytest.raises(ValueError):
-            enc.encode(*args, stop=True)
-    assert enc.counter == 0  # a rejected input does not use up a counter
+def test_non_finite_or_non_number_raises_and_uses_nothing(bad):
+    bridge = p.BridgeLink(KEY)
     with pytest.raises(ValueError):
-        p.TelemetryEncoder().encode(0.0, 0.0, bad, 0.0, 0.0)
+        bridge.command(bad, 0.0)
+    assert bridge.counter == 0
+    robot = robot_at(0)                 # the next frame (tick 1) is telemetry
     with pytest.raises(ValueError):
-        p.encode_command(bad, 0.0, counter=1, key=None)
+        robot.next_frame(0.0, bad, 0.0, 0.0, 0.0)
+    assert robot.tick == 1
 
 
-@given(st.floats(min_value=-32.767, max_value=32.767),
-       st.floats(min_value=-32.767, max_value=32.767),
-       st.floats(min_value=-100.0, max_value=100.0),
-       st.floats(min_value=-1.27, max_value=1.27),
-       st.floats(min_value=-3.175, max_value=3.175),
-       st.integers(min_value=0, max_value=255))
-def test_telemetry_round_trip(x, y, theta, v, omega, seq):
-    frame = decode_one(p.encode_telemetry(seq, x, y, theta, v, omega), key=None)
-    assert frame.seq == seq and not frame.saturated
-    assert abs(frame.x - x) <= 0.0005 + 1e-12 and abs(frame.y - y) <= 0.0005 + 1e-12
-    assert -3.142 <= frame.theta <= 3.142
-    # Same angle modulo 2 pi, within half a mrad.
-    assert abs(math.remainder(frame.theta - theta, 2 * math.pi)) <= 0.0005 + 1e-9
-    assert abs(frame.v - v) <= 0.005 + 1e-12
-    assert abs(frame.omega - omega) <= 0.0125 + 1e-12
-
-
-@pytest.mark.parametrize('args, field, expected', [
-    ((40.0, 0, 0, 0, 0), 'x', 32.767), ((0, -40.0, 0, 0, 0), 'y', -32.767),
-    ((0, 0, 0, 2.0, 0), 'v', 1.27), ((0, 0, 0, 0, -9.0), 'omega', -3.175),
-])
-def test_telemetry_saturation_sets_flag(args, field, expected):
-    frame = decode_one(p.encode_telemetry(0, *args), key=None)
-    assert getattr(frame, field) == expected and frame.saturated
-
-
-counter = st.integers(min_value=0, max_value=1 << 40)
-
-
-@given(st.integers(min_value=0, max_value=255), counter, counter, counter, counter, counter,
-       counter, counter)
-def test_status_round_trip(seq, accepted, crc, mac, replays, plain, gaps, stops):
-    status = p.RobotStatus(accepted=accepted, crc_errors=crc, mac_errors=mac, replays=replays,
-                           auth_mismatch=plain, sequence_gaps=gaps, watchdog_stops=stops)
-    frame = decode_one(p.encode_status(seq, status), key=None)
-    assert frame == p.StatusFrame(seq=seq, status=status.wrapped())
-    for (name, width) in p.STATUS_FIELDS:
-        assert getattr(frame.status, name) == getattr(status, name) % (1 << width)
-
-
-@pytest.mark.parametrize('bad', [-1, True, 1.0, None])
-def test_status_counters_must_be_non_negative_ints(bad):
-    with pytest.raises(ValueError, match='RobotStatus.mac_errors'):
-        p.RobotStatus(mac_errors=bad)
-    with pytest.raises(ValueError):
-        p.encode_status(256, p.RobotStatus())
-    with pytest.raises(ValueError):
-        p.TelemetryEncoder().encode_status((1, 2, 3))
-
-
-def test_telemetry_theta_wraps_instead_of_saturating():
-    frame = decode_one(p.encode_telemetry(0, 0, 0, 7 * math.pi / 2, 0, 0), key=None)
-    assert frame.theta == -1.571 and not frame.saturated
+def test_telemetry_saturation_and_theta_wrap():
+    frame = p.parse_payload(raw_of(p.telemetry_frame(1, 40.0, 0.0, 3 * math.pi, 0.0, 0.0))[:-2])
+    assert frame.saturated and frame.x == 32.767
+    assert abs(frame.theta) == pytest.approx(math.pi, abs=1e-3)
+    frame = p.parse_payload(raw_of(p.telemetry_frame(1, 32.767, 0.0, 0.0, 1.27, 0.0))[:-2])
+    assert not frame.saturated
 
 
 # --------------------------------------------------------------------------------------------
 # Budget
 # --------------------------------------------------------------------------------------------
 
-def test_budget_constants_and_limits():
-    assert p.BAUD == 9600 and p.RATE_HZ == 50 and p.BUDGET_BYTES_PER_CYCLE == 19.2
-    limit = 0.8 * p.BUDGET_BYTES_PER_CYCLE
-    cmd = p.wire_bytes_per_cycle(p.FrameType.COMMAND, True)
-    tlm = p.wire_bytes_per_cycle(p.FrameType.TELEMETRY, False)
-    plain = p.wire_bytes_per_cycle(p.FrameType.COMMAND, False)
-    assert cmd == pytest.approx(15.12) and cmd <= limit
-    assert tlm == 15.0 and tlm <= limit
-    assert plain == 11.0
-    # Robot -> laptop: 49 telemetry frames and one STATUS frame of 19 bytes per 50 cycles.
-    robot = p.robot_stream_bytes_per_cycle()
-    assert p.wire_length(p.FrameType.STATUS, False) == 19 < 19.2   # fits in one cycle
-    assert robot == pytest.approx((49 * 15 + 19) / 50) == pytest.approx(15.08)
-    assert robot <= limit
-    assert p.robot_stream_bytes_per_cycle(12) <= limit < p.robot_stream_bytes_per_cycle(11)
-    # The occasional SYNC frame still fits in one cycle (no backlog builds up).
-    assert p.wire_length(p.FrameType.COMMAND, True, sync=True) == 18 < 19.2
-    with pytest.raises(ValueError):
-        p.wire_bytes_per_cycle(p.FrameType.TELEMETRY, True)
-
-
-def test_budget_matches_real_encoder_output():
-    frames = auth_stream(1000)
-    assert sum(map(len, frames)) / len(frames) == pytest.approx(
-        p.wire_bytes_per_cycle(p.FrameType.COMMAND, True))
-    assert all(len(f) - 2 <= p.RADIO_PAYLOAD_MAX for f in frames)
-    tlm = p.TelemetryEncoder()
-    assert all(len(tlm.encode(i, -i, i, 1, -1)) == 15 for i in range(50))
-    assert len(p.CommandEncoder(None, authenticate=False).encode(1, 1)) == 11
-
-
-def test_sync_period_is_limited_by_budget():
-    assert p.LinkSettings(sync_every=9).sync_every == 9
+def test_budget_constants_and_frame_lengths():
+    assert p.BUDGET_BYTES_PER_CYCLE == pytest.approx(19.2)
+    limit = p.BUDGET_LIMIT * p.BUDGET_BYTES_PER_CYCLE
+    lengths = {name: len(bytes.fromhex(GOLDEN[name])) for name in GOLDEN}
+    assert lengths == {'hello': 19, 'sync': 19, 'normal': 15, 'stop': 15, 'plain': 11,
+                       'telemetry': 15, 'announce': 18, 'page1': 18, 'boot': 18}
+    assert p.wire_length(p.FrameType.COMMAND, K.NORMAL) == 15
+    assert p.wire_length(p.FrameType.COMMAND, K.SYNC) == 19
+    assert p.wire_length(p.FrameType.SEAL) == 18
+    assert p.mean_command_bytes() == 15.25 <= limit
+    assert p.robot_stream_bytes_per_cycle() == 15.3 <= limit
+    assert max(lengths.values()) <= p.BUDGET_BYTES_PER_CYCLE
+    assert max(lengths.values()) - 2 <= p.RADIO_PAYLOAD_MAX
+    assert p.mean_command_bytes(12) <= limit < p.mean_command_bytes(11)
     with pytest.raises(SettingsError, match='sync_every'):
-        p.LinkSettings(sync_every=8)
-    assert from_mapping(p.LinkSettings, {'replay_window': 64}).replay_window == 64
-    with pytest.raises(SettingsError):
-        from_mapping(p.LinkSettings, {'window': 64})
-    with pytest.raises(SettingsError, match='buffer_cap'):
-        p.LinkSettings(buffer_cap=8)
-    assert p.LinkSettings(status_every=12).status_every == 12
-    with pytest.raises(SettingsError, match='status_every'):
-        p.LinkSettings(status_every=11)
+        p.LinkSettings(sync_every=11)
+    with pytest.raises(SettingsError, match='sync_every'):
+        p.LinkSettings(sync_every=17)
 
 
-def test_robot_stream_schedule_and_load_match_the_real_encoder():
-    enc = p.TelemetryEncoder(seq_start=250)
-    frames = []
-    for k in range(1000):
-        if enc.status_due:
-            frames.append(enc.encode_status(p.RobotStatus(accepted=k, mac_errors=k % 7)))
-        else:
-            frames.append(enc.encode(0.001 * k, -0.002 * k, 0.01 * k, 0.5, -0.5))
-    assert all(len(f) - 2 <= p.RADIO_PAYLOAD_MAX for f in frames)
-    assert sum(map(len, frames)) / len(frames) == pytest.approx(
-        p.robot_stream_bytes_per_cycle())
-    dec = p.FrameDecoder(None, authenticate=False)
-    got = dec.feed(b''.join(frames))
-    # One sequence for both kinds: no gaps; STATUS at frames 49, 99, ... (a pose first).
-    assert [f.seq for f in got] == [(250 + k) & 0xFF for k in range(1000)]
-    kinds = [k for k, f in enumerate(got) if isinstance(f, p.StatusFrame)]
-    assert kinds == list(range(49, 1000, 50))
-    assert dec.stats.sequence_gaps == 0 and dec.stats.frames_ok == 1000
-    assert got[99].status == p.RobotStatus(accepted=99, mac_errors=99 % 7)
-    # A lost STATUS frame is a gap of the robot's stream, as a lost pose is.
-    dec = p.FrameDecoder(None, authenticate=False)
-    dec.feed(b''.join(frames[:49] + frames[50:60]))
-    assert dec.stats.sequence_gaps == 1 and dec.stats.frames_lost == 1
+def run_session(cycles, robot=None, bridge=None, latency=1, on_cycle=None):
+    """
+    Run a robot and a bridge against each other, one frame each way per cycle.
+
+    Frames take ``latency`` cycles to arrive.  Returns (robot, bridge, accepted commands,
+    events, bytes sent each way).
+    """
+    robot = robot or p.RobotLink(KEY, rng=random.Random(3))
+    bridge = bridge or p.BridgeLink(KEY)
+    up, down, accepted, events = [], [], [], []
+    sent = [0, 0]
+    for k in range(cycles):
+        frame = robot.next_frame(1.0 + 0.001 * k, 0.5, 0.1, 0.05, 0.0)
+        sent[1] += len(frame)
+        down.append(frame)
+        if on_cycle is not None:
+            on_cycle(k, robot, bridge, up, down)
+        if len(down) > latency:
+            events += bridge.feed(down.pop(0))
+        command = bridge.command(0.3, 0.1)
+        if command is not None:
+            sent[0] += len(command)
+            up.append(command)
+        if len(up) > latency:
+            accepted += robot.feed(up.pop(0))
+    return robot, bridge, accepted, events, sent
 
 
-def test_status_layout_errors_are_malformed():
-    raw = raw_of(p.encode_status(3, STATUS))
-    body = raw[:-2]
-    dec = p.FrameDecoder(None, authenticate=False)
-    for bad in (bytes([0x61]) + body[1:], bytes([0x68]) + body[1:], body[:-1], body + b'\x01',
-                bytes([0x70]) + body[1:]):     # reserved bits, AUTH, short, long, type 3
-        assert dec.feed(wire_of(bad)) == []
-    assert dec.stats.malformed == 5 and dec.stats.crc_errors == 0
-    assert len(dec.feed(wire_of(body))) == 1
+def test_genuine_session_runs_at_full_rate_within_the_budget():
+    robot, bridge, accepted, events, sent = run_session(1600)
+    # Adoption within the first ANNOUNCE blocks, then one command per cycle.
+    assert bridge.counts['epochs_adopted'] == 1
+    first = accepted[0].counter
+    assert [c.counter for c in accepted] == list(range(first, first + len(accepted)))
+    assert len(accepted) >= 1600 - 40
+    assert {c.age_ticks for c in accepted} == {2}
+    assert all(robot.counts[name] == 0 for name in (
+        'mac_errors', 'stale', 'replays', 'unsynced', 'failsafe_trips', 'window_rejects'))
+    assert bridge.counts['spoof_detected'] == 0 and bridge.counts['pose_implausible'] == 0
+    poses = [e for e in events if isinstance(e, p.TelemetryFrame)]
+    assert len(poses) == 1600 - 1 - 160          # one seal in ten; one frame in flight
+    # Seals at ticks 0 and 10 come before the first HELLO was answered: not verified.
+    assert bridge.counts['blocks_verified'] == 160 - 2
+    # Steady-state bytes per cycle, measured on the encoders' output after adoption.
+    limit = p.BUDGET_LIMIT * p.BUDGET_BYTES_PER_CYCLE
+    assert sent[1] / 1600 == pytest.approx(15.3, abs=0.01) and sent[1] / 1600 <= limit
+    assert sent[0] / 1600 <= limit
+
+
+def test_status_pages_carry_the_robot_counters():
+    robot, bridge, accepted, events, _ = run_session(400)
+    pages = [e for e in events if isinstance(e, p.StatusPage)]
+    assert {page.page for page in pages} == {1, 2, 3}
+    counters = p.RobotCounters()
+    for page in pages:
+        counters.update(page)
+    last_page1 = [page for page in pages if page.page == 1][-1]
+    assert counters.totals['accepted'] == last_page1.values['accepted'] <= len(accepted)
+    assert counters.totals['mac_errors'] == 0 and counters.epochs == 1
+
+
+def test_robot_counters_extend_wrapped_values_per_epoch():
+    counters = p.RobotCounters()
+    counters.update(p.StatusPage(1, 1, {'accepted': 65000, 'sequence_gaps': 250}, False))
+    inc = counters.update(p.StatusPage(1, 1, {'accepted': 100, 'sequence_gaps': 3}, False))
+    assert inc == {'accepted': 636, 'sequence_gaps': 9}
+    inc = counters.update(p.StatusPage(2, 1, {'accepted': 7, 'sequence_gaps': 0}, False))
+    assert inc == {'accepted': 7, 'sequence_gaps': 0}
+    assert counters.totals['accepted'] == 65000 + 636 + 7 and counters.epochs == 2
 
 
 # --------------------------------------------------------------------------------------------
-# Decoder robustness
+# Robustness of the framing
 # --------------------------------------------------------------------------------------------
+
+def reader():
+    counts = dict.fromkeys(('bytes_in', 'crc_errors', 'malformed', 'overruns'), 0)
+    return p.FrameReader(64, counts), counts
+
 
 @hyp_settings(max_examples=300)
 @given(st.binary(max_size=3000))
-def test_decoder_never_raises_and_accepts_no_garbage(data):
-    dec = p.FrameDecoder(KEY)
-    assert dec.feed(data) == []
-    assert dec.stats.bytes_in == len(data) and dec.stats.frames_ok == 0
-    assert dec.buffered <= p.LinkSettings().buffer_cap
-    plain = p.FrameDecoder(None, authenticate=False)
-    plain.feed(data)  # may in principle accept a CRC-valid frame; must not raise
-    assert plain.stats.bytes_in == len(data)
+def test_ends_never_raise_and_accept_nothing_from_garbage(data):
+    robot = robot_at(20)
+    assert robot.feed(data) == [] or robot.counts['accepted'] == 0
+    assert robot.counts['accepted'] == 0
+    bridge = p.BridgeLink(KEY)
+    bridge.feed(data)
+    assert bridge.counts['blocks_verified'] == 0 and bridge.epoch is None
 
 
-@given(st.binary(max_size=200), st.binary(max_size=200))
-def test_frame_survives_garbage_before_and_after(before, after):
-    wire = auth_stream(1)[0]
-    dec = p.FrameDecoder(KEY)
-    frames = dec.feed(before + wire + after)
-    assert len(frames) == 1 and frames[0].counter == 1
-
-
-@given(st.lists(st.integers(min_value=0, max_value=15 * 20), max_size=30))
-def test_chunking_does_not_matter(cuts):
-    stream = b''.join(auth_stream(20))
+@given(st.binary(max_size=200), st.binary(max_size=200),
+       st.lists(st.integers(min_value=0, max_value=400), max_size=20))
+def test_frames_survive_garbage_and_any_chunking(before, after, cuts):
+    frames = [p.command_frame(K.PLAIN, 0.01 * i, 0.0, counter=i + 1) for i in range(10)]
+    stream = before + b''.join(frames) + after
     points = sorted({c for c in cuts if c <= len(stream)})
-    dec = p.FrameDecoder(KEY)
-    frames = []
+    read, _ = reader()
+    got = []
     for a, b in zip([0] + points, points + [len(stream)]):
-        frames += dec.feed(stream[a:b])
-    assert [f.counter for f in frames] == list(range(1, 21))
+        got += read.feed(stream[a:b])
+    assert [f.nibble for f in got if isinstance(f, p.CommandWire)][-10:] == list(range(1, 11))
 
 
-def test_random_garbage_with_zeros_accepts_nothing():
-    rng = random.Random(1234)
-    garbage = rng.randbytes(1 << 20)
-    dec = p.FrameDecoder(KEY)
-    for i in range(0, len(garbage), 4096):
-        assert dec.feed(garbage[i:i + 4096]) == []
-    stats = dec.stats
-    assert stats.frames_ok == 0 and stats.bytes_in == 1 << 20
-    assert stats.crc_errors + stats.malformed > 1000
-
-
-def test_memory_bounded_on_endless_non_zero_garbage():
+def test_memory_bounded_and_truncated_frames_recovered():
+    read, counts = reader()
     rng = random.Random(99)
-    garbage = bytes(b or 1 for b in rng.randbytes(1 << 20))
-    dec = p.FrameDecoder(KEY)
+    garbage = bytes(b or 1 for b in rng.randbytes(1 << 18))
     for i in range(0, len(garbage), 1000):
-        dec.feed(garbage[i:i + 1000])
-        assert dec.buffered <= 64
-    assert dec.stats.overruns >= 1 and dec.stats.frames_ok == 0
-    # The first delimiter ends the discarded run: the next frame is decoded.
-    assert len(dec.feed(auth_stream(1)[0])) == 1
-
-
-def test_frame_after_truncated_frame_is_recovered():
-    first, second = auth_stream(2)
+        read.feed(garbage[i:i + 1000])
+        assert read.buffered <= 64
+    assert counts['overruns'] >= 1
+    first, second = (p.command_frame(K.PLAIN, 0.0, 0.0, counter=c) for c in (1, 2))
     for cut in range(1, len(first) - 1):
-        dec = p.FrameDecoder(KEY)
-        frames = dec.feed(first[:cut] + second)
-        assert [f.counter for f in frames] == [2], cut
-    # A byte lost in the middle of the first frame.
-    dec = p.FrameDecoder(KEY)
-    assert [f.counter for f in dec.feed(first[:5] + first[6:] + second)] == [2]
-    assert dec.stats.crc_errors + dec.stats.malformed == 1
+        read, _ = reader()
+        assert [f.nibble for f in read.feed(first[:cut] + second)] == [2], cut
 
 
 def flip(data: bytes, bits) -> bytes:
@@ -464,316 +419,316 @@ def flip(data: bytes, bits) -> bytes:
 
 
 def codewords():
+    bodies = block_bodies(780, 1.0)
     return {
-        'auth': raw_of(auth_stream(2)[1]),
-        'sync': raw_of(auth_stream(1)[0]),
-        'plain': raw_of(p.encode_command(0.3, -0.2, counter=9, key=None)),
-        'telemetry': raw_of(p.encode_telemetry(3, 1.0, 2.0, 0.5, 0.2, 0.1)),
-        'status': raw_of(p.encode_status(3, STATUS)),
+        'normal': raw_of(bytes.fromhex(GOLDEN['normal'])),
+        'sync': raw_of(bytes.fromhex(GOLDEN['sync'])),
+        'plain': raw_of(bytes.fromhex(GOLDEN['plain'])),
+        'telemetry': raw_of(p.telemetry_frame(3, 1.0, 2.0, 0.5, 0.2, 0.1)),
+        'seal': raw_of(p.seal_frame(790, p.status_payload(1, {'accepted': 3}), bodies,
+                                    key=KEY, epoch=EPOCH)),
     }
 
 
-@pytest.mark.parametrize('name', ['auth', 'sync', 'plain', 'telemetry', 'status'])
+@pytest.mark.parametrize('name', ['normal', 'sync', 'plain', 'telemetry', 'seal'])
 def test_crc_detects_every_1_2_3_bit_error_exhaustively(name):
-    # The CRC's guarantee (Hamming distance 4 up to 32751 data bits) holds for the bits it
-    # covers: body [+ MAC] + CRC before COBS.  Checked exhaustively (64 to 120 bits).
+    # The CRC's guarantee (Hamming distance 4 up to 32751 data bits) on body [+ MAC] + CRC.
     raw = codewords()[name]
     nbits = 8 * len(raw)
-    checked = 0
     for k in (1, 2, 3):
         for bits in itertools.combinations(range(nbits), k):
             bad = flip(raw, bits)
             assert p.crc16(bad[:-2]) != struct.unpack('<H', bad[-2:])[0], bits
-            checked += 1
-    assert checked == nbits + math.comb(nbits, 2) + math.comb(nbits, 3)
 
 
-@pytest.mark.parametrize('name, key', [('auth', KEY), ('plain', None), ('telemetry', None),
-                                       ('status', None)],
-                         ids=['auth', 'plain', 'telemetry', 'status'])
-def test_decoder_rejects_every_small_error_on_the_wire(name, key):
-    # On the wire a flipped COBS code byte or delimiter moves zeros around, which is not a
-    # low-weight error of the CRC codeword, so the guarantee above does not carry over; this
-    # checks the whole pipeline (COBS, length, CRC, MAC) exhaustively on every 1-, 2- and
-    # 3-bit error of the 11- to 19-byte wire frame, delimiters included.
-    wire = b'\x00' + p.cobs_encode(codewords()[name]) + b'\x00'
-    dec = p.FrameDecoder(key, authenticate=key is not None)
+@pytest.mark.parametrize('name', ['normal', 'plain', 'telemetry', 'seal'])
+def test_no_small_error_on_the_wire_passes_the_framing(name):
+    # A flipped COBS code byte or delimiter moves zeros around (not a low-weight error of
+    # the CRC codeword): the whole pipeline is checked on every 1-, 2- and 3-bit error of
+    # the wire frame, delimiters included (these frames hold no zero byte in raw).
+    raw = codewords()[name]
+    assert 0 not in raw
+    wire = b'\x00' + p.cobs_encode(raw) + b'\x00'
+    read, counts = reader()
     for k in (1, 2, 3):
         for bits in itertools.combinations(range(8 * len(wire)), k):
-            assert dec.feed(flip(wire, bits)) == [], bits
-    assert dec.stats.frames_ok == 0
-    dec.feed(b'\x00')
-    assert len(dec.feed(wire)) == 1  # not wedged
+            assert read.feed(flip(wire, bits)) == [], bits
+    read.feed(b'\x00')
+    assert len(read.feed(wire)) == 1
 
 
-def test_zero_bytes_expose_a_frame_to_cobs_reframing_at_the_crc_probability():
-    # The limit of the test above: a frame whose raw bytes hold zeros (here a pose at the
-    # origin, standing still) has several COBS code bytes, and a flipped code byte moves
-    # zeros around, which the length checks do not see; the CRC then rejects the result
-    # with probability 1 - 2**-16 only.  Every 1- and 2-bit error is still rejected; of
-    # the 3-bit errors a few are not, each with a flipped code byte (none in the data).
-    # Hence STATUS counters are sent bit-inverted (no zero byte for small counts).
-    raw = raw_of(p.encode_telemetry(3, 0.0, 0.1, 0.0, 0.0, 0.0))
-    assert raw.count(0) >= 5
-    encoded = p.cobs_encode(raw)
-    wire = b'\x00' + encoded + b'\x00'
-    codes, at = {1}, 1             # wire offsets of the COBS code bytes
-    while at + encoded[at - 1] < len(wire) - 1:
-        at += encoded[at - 1]
-        codes.add(at)
-    dec = p.FrameDecoder(None, authenticate=False)
-    accepted, touching = [], 0
-    for k in (1, 2, 3):
-        for bits in itertools.combinations(range(8 * len(wire)), k):
-            on_code = any(bit // 8 in codes for bit in bits)
-            touching += on_code
-            if dec.feed(flip(wire, bits)):
-                accepted.append((k, on_code))
-            dec.feed(b'\x00')
-    assert all(k == 3 and on_code for k, on_code in accepted), accepted
-    assert len(accepted) <= touching / 2 ** 16, (len(accepted), touching)
+@pytest.mark.parametrize('payload', [
+    bytes([0x48]) + bytes(9),                      # version 1
+    bytes([0xB0]) + bytes(9),                      # type 3
+    bytes([0x89]) + bytes(9),                      # HELLO without SYNC
+    bytes([0x8B]) + bytes(13),                     # HELLO without STOP
+    bytes([0x82]) + bytes(13),                     # SYNC without AUTH
+    bytes([0x91]) + bytes(9),                      # telemetry reserved bit
+    bytes([0xA4]) + bytes(12),                     # seal reserved bit
+    bytes([0x88]) + bytes(8),                      # short
+    struct.pack('<BIB', 0x8A, 0x12346, 0x75) + bytes(8),   # nibble differs from counter
+])
+def test_layout_errors_are_malformed(payload):
+    read, counts = reader()
+    assert read.feed(wire_of(payload)) == []
+    assert counts['malformed'] == 1 and counts['crc_errors'] == 0
 
 
 # --------------------------------------------------------------------------------------------
-# Authentication and replay protection
+# The attacks of issue 13 at the protocol level (the emulator and bridge tests repeat them
+# end to end)
 # --------------------------------------------------------------------------------------------
 
-def test_forged_tampered_and_wrong_key_commands_are_rejected():
-    wire = auth_stream(2)[1]  # counter 2, non-sync
-    raw = raw_of(wire)
-    body = raw[:6]
-    rng = random.Random(5)
-    dec = p.FrameDecoder(KEY, last_counter=1)
-    # Forged: random MAC, correct CRC.
-    for _ in range(200):
-        assert dec.feed(wire_of(body + rng.randbytes(4))) == []
-    assert dec.stats.mac_errors == 200
-    # Tampered: one bit of v flipped, CRC recomputed by the attacker.
-    for bit in range(16, 48):
-        assert dec.feed(wire_of(flip(raw[:10], [bit]))) == []
-    assert dec.stats.mac_errors == 232
-    # Wrong key, otherwise a perfectly valid frame.
-    other = p.CommandEncoder(OTHER_KEY, counter_start=1).encode(0.002, 0.0)
-    assert dec.feed(other) == []
-    assert dec.stats.mac_errors == 233 and dec.stats.crc_errors == 0
-    assert dec.last_counter == 1
-    assert len(dec.feed(wire)) == 1  # the genuine frame still passes afterwards
+def record(cycles=300):
+    """Run a genuine session; return (robot, bridge, the bridge's frames as sent)."""
+    recorded = []
+
+    def tap(k, robot, bridge, up, down):
+        if up:
+            recorded.append(up[-1])
+
+    robot, bridge, accepted, _, _ = run_session(cycles, on_cycle=tap)
+    assert len(accepted) > cycles - 60
+    return robot, bridge, recorded
 
 
-def test_forged_sync_cannot_move_the_counter():
-    body = struct.pack('<BIhh', 0x4A, 0xFFFFFFF0, 1000, 0)
-    dec = p.FrameDecoder(KEY)
-    assert dec.feed(wire_of(body + b'\x01\x02\x03\x04')) == []
-    assert dec.stats.mac_errors == 1 and dec.last_counter == 0
+def test_attack_replay_after_reboot_is_rejected_and_trips_the_failsafe():
+    _, _, recorded = record()
+    mac_errors = 0
+    for wait in range(16):          # every phase of the replay against the robot's ticks
+        robot = p.RobotLink(KEY, rng=random.Random(wait))    # the robot rebooted
+        for _ in range(30 + wait):
+            robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+        accepted = []
+        for frame in recorded:
+            accepted += robot.feed(frame)
+            robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+        assert accepted == [] and robot.counts['accepted'] == 0
+        # Stale echoes, SYNC frames of another epoch (MAC), normal frames that cannot be
+        # placed; HELLO frames never move the robot.
+        assert robot.counts['mac_errors'] + robot.counts['stale'] + \
+            robot.counts['unsynced'] + robot.counts['hello'] == len(recorded)
+        mac_errors += robot.counts['mac_errors']
+    assert mac_errors > 0         # where the echoes look fresh, the SYNC frames fail the MAC
 
 
-def test_replays_are_rejected_and_counted():
-    frames = auth_stream(40)
-    dec = p.FrameDecoder(KEY)
-    assert len(dec.feed(frames[0] + frames[1])) == 2
-    assert dec.feed(frames[1]) == []                   # immediate duplicate
-    assert dec.stats.replays == 1
-    assert len(dec.feed(b''.join(frames[2:30]))) == 28
-    assert dec.feed(frames[10] + frames[0] + frames[25]) == []  # old, old SYNC, old
-    assert dec.stats.replays == 4 and dec.stats.mac_errors == 0
-    assert len(dec.feed(frames[30])) == 1
-
-
-def test_very_old_replay_is_rejected():
-    frames = auth_stream(600)
-    dec = p.FrameDecoder(KEY)
-    assert len(dec.feed(b''.join(frames))) == 600
-    for old in (frames[5], frames[300], frames[343]):  # 595, 300 and 257 counters old
-        assert dec.feed(old) == []
-    assert dec.stats.replays + dec.stats.mac_errors == 3
-    assert dec.last_counter == 600
-
-
-def test_authentication_must_be_disabled_explicitly():
-    for cls in (p.CommandEncoder, p.FrameDecoder):
-        with pytest.raises(ValueError, match='authenticate=False'):
-            cls(None)
-        with pytest.raises(ValueError):
-            cls(KEY, authenticate=False)
-        cls(None, authenticate=False)
-        with pytest.raises(ValueError) as err:
-            cls(b'0123456789abcde')  # 15 bytes
-        assert '0123456789abcde' not in str(err.value)
-        with pytest.raises(ValueError):
-            cls(bytes(65))
-
-
-def test_authentication_mode_mismatch_is_rejected():
-    dec = p.FrameDecoder(KEY)
-    assert dec.feed(p.encode_command(0.1, 0.0, counter=1, key=None)) == []
-    plain = p.FrameDecoder(None, authenticate=False)
-    assert plain.feed(auth_stream(1)[0]) == []
-    assert dec.stats.auth_mismatch == 1 and plain.stats.auth_mismatch == 1
-
-
-def test_wrap_around_over_300_frames():
-    for link in (p.LinkSettings(), p.LinkSettings(sync_every=250)):
-        dec = p.FrameDecoder(KEY, settings=link)
-        frames = dec.feed(b''.join(auth_stream(300, counter_start=100, link=link)))
-        assert [f.counter for f in frames] == list(range(101, 401))
-        assert [f.seq for f in frames] == [c & 0xFF for c in range(101, 401)]
-        assert dec.stats.sequence_gaps == 0 and dec.stats.replays == 0
-    enc = p.CommandEncoder(None, authenticate=False)
-    dec = p.FrameDecoder(None, authenticate=False)
-    frames = dec.feed(b''.join(enc.encode(0.1, 0.1) for _ in range(300)))
-    assert [f.counter for f in frames] == list(range(1, 301))
-    tlm = p.TelemetryEncoder(seq_start=200)
-    frames = dec.feed(b''.join(tlm.encode(0, 0, 0, 0, 0) for _ in range(300)))
-    assert [f.seq for f in frames] == [(200 + i) & 0xFF for i in range(300)]
-    assert dec.stats.frames_ok == 600 and dec.stats.sequence_gaps == 0
-
-
-def test_gaps_are_counted():
-    dropped = {5, 10, 11, 12, 255, 256, 257}
-    frames = auth_stream(300)
-    dec = p.FrameDecoder(KEY)
-    got = dec.feed(b''.join(f for i, f in enumerate(frames) if i not in dropped))
-    assert len(got) == 300 - len(dropped)
-    assert dec.stats.sequence_gaps == 3 and dec.stats.frames_lost == 7
-    assert dec.stats.largest_gap == 3                # 10, 11, 12 and 255, 256, 257
-    tlm = p.TelemetryEncoder()
-    tframes = [tlm.encode(i, 0, 0, 0, 0) for i in range(300)]
-    tdec = p.FrameDecoder(None, authenticate=False)
-    got = tdec.feed(b''.join(f for i, f in enumerate(tframes) if i not in dropped))
-    assert len(got) == 300 - len(dropped)
-    assert tdec.stats.sequence_gaps == 3 and tdec.stats.frames_lost == 7
-    assert tdec.stats.largest_gap == 3
-
-
-def test_outage_beyond_window_recovers_at_next_sync():
-    frames = auth_stream(400)  # SYNC at frames 0, 25, 50, ...
-    dec = p.FrameDecoder(KEY)
-    assert len(dec.feed(b''.join(frames[:10]))) == 10
-    # 200 frames lost (> replay_window = 128): frames 210..224 cannot be placed.
-    assert dec.feed(b''.join(frames[210:225])) == []
-    assert dec.stats.mac_errors == 15
-    got = dec.feed(b''.join(frames[225:240]))
-    assert [f.counter for f in got] == list(range(226, 241))
-    assert dec.stats.frames_lost == 215 and dec.stats.largest_gap == 215
-
-
-def test_rebooted_receiver_resyncs_on_sync_frame():
-    frames = auth_stream(80, counter_start=5_000_000)
-    dec = p.FrameDecoder(KEY)  # robot lost its counter: last_counter = 0
-    got = dec.feed(b''.join(frames[30:80]))
-    assert got[0].counter == 5_000_051 and len(got) == 30  # from the SYNC at frame 50 on
-    # A receiver that persisted a higher counter rejects the whole stream as replays.
-    dec = p.FrameDecoder(KEY, last_counter=6_000_000)
-    assert dec.feed(b''.join(frames)) == []
-    assert dec.stats.replays == 4  # the SYNC frames; the others cannot be placed
-    assert dec.stats.mac_errors == 76
-
-
-def test_unauthenticated_stream_resyncs_after_sender_restart():
-    dec = p.FrameDecoder(None, authenticate=False)
-    assert len(dec.feed(b''.join(p.encode_telemetry(s, 0, 0, 0, 0, 0)
-                                 for s in range(100, 140)))) == 40
-    # The robot restarts at seq 20, which looks 119 frames old (outside the 128 window).
-    got = dec.feed(b''.join(p.encode_telemetry(s, 0, 0, 0, 0, 0) for s in range(20, 30)))
-    assert [f.seq for f in got] == list(range(23, 30))
-    assert dec.stats.resyncs == 1 and dec.stats.replays == 3
-
-
-channel_op = st.one_of(
-    st.tuples(st.just('send'), st.integers(0, 0)),
-    st.tuples(st.just('drop'), st.integers(1, 200)),
-    st.tuples(st.just('replay'), st.integers(1, 400)),
-    st.tuples(st.just('corrupt'), st.integers(0, 10 ** 6)),
-    st.tuples(st.just('truncate'), st.integers(1, 14)),
-    st.tuples(st.just('garbage'), st.integers(0, 10 ** 6)),
-)
-
-
-@hyp_settings(max_examples=150, deadline=None)
-@given(st.lists(channel_op, max_size=60))
-def test_hostile_channel_accepts_only_fresh_genuine_frames(ops):
-    # A channel that drops, replays, corrupts, truncates and injects: whatever it does, the
-    # receiver accepts only frames that were sent, each once, with increasing counters.
-    enc = p.CommandEncoder(KEY)
-    sent = {}
-    history = []
-    dec = p.FrameDecoder(KEY)
+def test_attack_jam_and_replay_later_is_stale():
+    robot, bridge, recorded = record()
+    # The attacker jams the link and records 50 frames the robot never gets...
+    jammed = []
+    for _ in range(50):
+        robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+        jammed.append(bridge.command(0.5, 0.0))
+        bridge.feed(robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0))
+    # ...and plays them back 11 ticks (220 ms) later, in order, jamming everything else.
+    for _ in range(11):
+        robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+    stale = robot.counts['stale']
     accepted = []
-    for op, arg in ops:
-        frame = enc.encode(0.001 * (enc.counter % 997), -0.001 * (enc.counter % 991))
-        sent[enc.counter] = frame
-        history.append(frame)
-        rng = random.Random(arg)
-        if op == 'send':
-            chunk = frame
-        elif op == 'drop':
-            for _ in range(arg - 1):
-                enc.encode(0.0, 0.0)
-            continue
-        elif op == 'replay':
-            chunk = history[max(0, len(history) - 1 - arg)]
-        elif op == 'corrupt':
-            chunk = flip(frame, [rng.randrange(8 * len(frame))])
-        elif op == 'truncate':
-            chunk = frame[:arg]
-        else:
-            chunk = rng.randbytes(rng.randrange(40)) + frame
-        accepted += dec.feed(chunk)
-    counters = [f.counter for f in accepted]
-    assert counters == sorted(set(counters))
-    for f in accepted:
-        assert p.FrameDecoder(KEY, last_counter=f.counter - 1).feed(sent[f.counter]) == [f]
-    assert dec.stats.frames_ok == len(accepted)
+    for frame in jammed:
+        accepted += robot.feed(frame)
+        robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+    assert accepted == []
+    assert robot.counts['stale'] - stale + robot.counts['mac_errors'] + \
+        robot.counts['unsynced'] == len(jammed)
 
 
-def test_counter_exhaustion_raises():
-    enc = p.CommandEncoder(KEY, counter_start=p.COUNTER_MAX - 1)
-    frame = decode_one(enc.encode(0, 0), last_counter=p.COUNTER_MAX - 1)
-    assert frame.counter == p.COUNTER_MAX
-    with pytest.raises(OverflowError):
-        enc.encode(0, 0)
+def test_replay_within_the_bound_is_only_a_delay():
+    robot = robot_at(100)
+    frames = [p.command_frame(K.SYNC if i == 0 else K.NORMAL, 0.1 * i, 0.0, counter=500 + i,
+                              key=KEY, epoch=EPOCH, echo_tick=100) for i in range(5)]
+    for _ in range(9):
+        robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+    assert [c.counter for c in robot.feed(b''.join(frames))] == list(range(500, 505))
+    assert robot.feed(b''.join(frames)) == []           # never twice, never reordered
+    assert robot.feed(b''.join(reversed(frames))) == []
+
+
+def test_attack_forged_sync_cannot_lock_out():
+    robot = robot_at(50)
+    sync = p.command_frame(K.SYNC, 0, 0, counter=1000, key=KEY, epoch=EPOCH, echo_tick=50)
+    assert len(robot.feed(sync)) == 1
+    body = struct.pack('<BIBhh', 0x8A, 0xFFFFFFFF, 0xF2, 0, 0)
+    rng = random.Random(2)
+    for _ in range(5):
+        assert robot.feed(wire_of(body + rng.randbytes(4))) == []       # no key: MAC fails
+    # Even with the key, a SYNC beyond sync_window is refused; the counter stays.
+    far = p.command_frame(K.SYNC, 0, 0, counter=0xFFFFFFFF, key=KEY, epoch=EPOCH, echo_tick=50)
+    assert robot.feed(far) == [] and robot.counts['window_rejects'] == 1
+    assert robot.last_counter == 1000
+    follow = p.command_frame(K.NORMAL, 0.2, 0, counter=1001, key=KEY, epoch=EPOCH,
+                             echo_tick=50)
+    assert [c.counter for c in robot.feed(follow)] == [1001]
+
+
+def test_stuck_syncs_start_a_new_epoch():
+    robot = robot_at(50, stuck_limit=3)
+    first = robot.epoch
+    robot.feed(p.command_frame(K.SYNC, 0, 0, counter=5000, key=KEY, epoch=EPOCH, echo_tick=50))
+    for counter in (10, 26, 42):          # a key holder's counter that went back
+        robot.feed(p.command_frame(K.SYNC, 0, 0, counter=counter, key=KEY, epoch=first,
+                                   echo_tick=50))
+    assert robot.epoch != first and robot.tick == 0 and robot.last_counter is None
+
+
+def test_attack_forgery_trips_the_failsafe_and_only_the_genuine_stream_releases_it():
+    robot = robot_at(60)
+    sync = p.command_frame(K.SYNC, 0.3, 0, counter=100, key=KEY, epoch=EPOCH, echo_tick=60)
+    assert len(robot.feed(sync)) == 1
+    rng = random.Random(7)
+    counter = 100
+    for i in range(8):
+        body = struct.pack('<BBhh', 0x88, ((counter + 1) & 15) << 4 | (60 & 15), 1000, 0)
+        robot.feed(wire_of(body + rng.randbytes(4)))
+    assert robot.failsafe and robot.counts['failsafe_trips'] == 1
+    assert robot.counts['mac_errors'] == 8
+    accepted = []
+    for i in range(30):
+        robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+        counter += 1
+        accepted += robot.feed(p.command_frame(
+            K.NORMAL, 0.3, 0, counter=counter, key=KEY, epoch=EPOCH, echo_tick=robot.tick - 2))
+    # 25 consecutive authentic commands release it; the 25th is the first acted on.
+    assert not robot.failsafe and robot.counts['failsafe_held'] == 24
+    assert [c.counter for c in accepted] == list(range(125, 131))
+
+
+def test_failsafe_window_lets_sparse_noise_through():
+    robot = robot_at(10)
+    rng = random.Random(8)
+    for k in range(400):
+        robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+        if k % 8 == 0:                      # 6 failures per 50 ticks: below the limit
+            body = struct.pack('<BIBhh', 0x8A, 7, 0x70 | (robot.tick - 1) & 15, 0, 0)
+            robot.feed(wire_of(body + rng.randbytes(4)))
+    assert robot.counts['mac_errors'] == 50 and not robot.failsafe
+
+
+def feed_block(bridge, start, x0, spoof=None):
+    """Feed the bridge telemetry ticks start .. start+8 and return its poses."""
+    out = []
+    for i in range(9):
+        x = x0 + 0.01 * i
+        if spoof is not None:
+            out += bridge.feed(p.telemetry_frame((start + i) & 0xFF, spoof, 0.5, 0.25, 0, 0))
+        out += bridge.feed(p.telemetry_frame((start + i) & 0xFF, x, 0.5, 0.25, 0.5, 0.0))
+    return out
+
+
+def continue_session(robot, bridge, frames):
+    """Feed the bridge the robot's next ``frames`` frames; return the poses published."""
+    out = []
+    for _ in range(frames):
+        out += bridge.feed(robot.next_frame(1.2, 0.5, 0.1, 0.0, 0.0))
+    return out
+
+
+def test_attack_spoofed_telemetry_first_is_detected_within_a_tick():
+    robot, bridge, _, _, _ = run_session(200)
+    continue_session(robot, bridge, 2)      # ticks 200 (a seal) and 201
+    tick = robot.tick
+    assert bridge.feed(p.telemetry_frame(tick & 0xFF, 5.0, 5.0, 0.0, 0.0, 0.0)) == []
+    assert bridge.counts['pose_implausible'] == 1     # a jump: not published
+    spoofed = p.telemetry_frame((tick + 1) & 0xFF, 1.21, 0.5, 0.1, 0.0, 0.0)
+    assert len(bridge.feed(spoofed)) == 1             # plausible: published before the seal
+    assert continue_session(robot, bridge, 2) == []   # the genuine ticks: the second differs
+    assert bridge.counts['seq_conflicts'] == 1 and bridge.counts['spoof_detected'] == 1
+    assert not bridge.trusted
+    assert continue_session(robot, bridge, 7) == []   # withheld until a block verifies
+    assert bridge.counts['poses_withheld'] == 7 - 1
+    # The seal of this block covers the spoofed bodies: it fails too; the next verifies.
+    events = continue_session(robot, bridge, 30)
+    assert len([e for e in events if isinstance(e, p.TelemetryFrame)]) == 18
+    assert bridge.trusted
+    assert bridge.counts['bad_seals'] == 1
+
+
+def test_attack_spoofed_block_fails_the_seal_and_a_forged_status_is_not_taken():
+    robot, bridge, _, _, _ = run_session(200)
+    fake = p.RobotLink(OTHER_KEY, epoch=bridge.epoch)    # the attacker has no key
+    for _ in range(robot.tick):
+        fake.next_frame(1.2, 0.5, 0.1, 0.0, 0.0)
+    verified = bridge.counts['blocks_verified']
+    # The attacker jams the robot and sends a whole block and its seal instead.
+    events = []
+    for _ in range(20):
+        robot.next_frame(1.2, 0.5, 0.1, 0.0, 0.0)              # jammed
+        events += bridge.feed(fake.next_frame(1.205, 0.5, 0.1, 0.0, 0.0))
+    # (The first seal, tick 200, finds its block incomplete: frame 199 was in flight.)
+    assert bridge.counts['bad_seals'] == 1 and bridge.counts['spoof_detected'] == 1
+    assert bridge.counts['blocks_verified'] == verified
+    assert not any(isinstance(e, p.StatusPage) for e in events) and not bridge.trusted
+    assert len([e for e in events if isinstance(e, p.TelemetryFrame)]) == 9
+    # The genuine robot is heard again: its first seal covers bodies the laptop got from the
+    # attacker (a second alarm), the next two verify and the laptop trusts the link again.
+    continue_session(robot, bridge, 21)
+    assert bridge.counts['bad_seals'] == 2
+    assert bridge.trusted and bridge.counts['blocks_verified'] == verified + 2
+
+
+def test_announce_of_an_earlier_boot_is_never_adopted():
+    recorded = []
+
+    def tap(k, robot, bridge, up, down):
+        recorded.append(down[-1])
+
+    robot, bridge, _, _, _ = run_session(200, on_cycle=tap)
+    # A bridge whose counter has moved on (restarted): authentic but stale, not adopted.
+    near = p.BridgeLink(KEY, counter_start=bridge.counter + 300)
+    # One whose counter moved on further: no candidate echo fits, counted as a forgery.
+    far = p.BridgeLink(KEY, counter_start=bridge.counter + 3000)
+    for later in (near, far):
+        for frame in recorded:
+            later.feed(frame)
+            later.command(0.0, 0.0)
+        assert later.epoch is None and later.counts['epochs_adopted'] == 0
+    assert near.counts['announces_stale'] >= 8 and near.counts['spoof_detected'] == 0
+    assert far.counts['bad_seals'] >= 8 and far.counts['announces_stale'] == 0
+
+
+def test_robot_reboot_and_bridge_restart_recover():
+    def reboot(k, robot, bridge, up, down):
+        if k == 400:
+            robot.new_epoch()
+
+    robot, bridge, accepted, _, _ = run_session(800, on_cycle=reboot)
+    assert bridge.counts['epochs_adopted'] == 2 and bridge.counts['epoch_changes'] == 1
+    assert robot.counts['mac_errors'] == 0 and robot.counts['failsafe_trips'] == 0
+    after = [c for c in accepted if c.counter > 400]
+    assert len(after) > 300
+    restarted = p.BridgeLink(KEY, counter_start=bridge.counter + 3000)
+    robot2, bridge2, accepted2, _, _ = run_session(300, robot=robot, bridge=restarted)
+    assert bridge2.counts['epochs_adopted'] == 1 and len(accepted2) > 250
+    assert robot.counts['window_rejects'] == 0 and robot.counts['mac_errors'] == 0
 
 
 # --------------------------------------------------------------------------------------------
-# The robot's counters, extended on the laptop
+# Sequences
 # --------------------------------------------------------------------------------------------
 
-def test_robot_counters_extend_the_wrapped_wire_values():
-    counters = p.RobotCounters()
-    assert counters.totals is None
-    first = counters.update(p.RobotStatus(accepted=65530, mac_errors=3, sequence_gaps=250))
-    assert first == p.RobotStatus(accepted=65530, mac_errors=3, sequence_gaps=250)
-    # accepted wraps 65530 -> 14 (+20), sequence_gaps 250 -> 4 (+10): increments stay right.
-    step = counters.update(p.RobotStatus(accepted=70000 % 65536, mac_errors=5,
-                                         sequence_gaps=260 % 256))
-    assert step == p.RobotStatus(accepted=4470, mac_errors=2, sequence_gaps=10)
-    assert counters.totals == p.RobotStatus(accepted=70000, mac_errors=5, sequence_gaps=260)
-    assert counters.restarts == 0 and counters.frames == 2
-    # The robot restarted: its counters went back; the new values are new.
-    step = counters.update(p.RobotStatus(accepted=40, mac_errors=1))
-    assert step == p.RobotStatus(accepted=40, mac_errors=1)
-    assert counters.restarts == 1
-    assert counters.totals == p.RobotStatus(accepted=70040, mac_errors=6, sequence_gaps=260)
-    # A restart (seen on accepted, 1000 -> 30) restarts every counter: mac_errors 1 -> 3
-    # then counts 3 new failures, not 2, although it did not go backwards itself.
-    counters.update(p.RobotStatus(accepted=1000, mac_errors=1))
-    step = counters.update(p.RobotStatus(accepted=30, mac_errors=3))
-    assert step == p.RobotStatus(accepted=30, mac_errors=3) and counters.restarts == 2
+def test_resync_needs_a_consecutive_run():
+    tracker = p.SeqTracker(128, 4)
+    assert tracker.check(60) == tracker.NEW
+    verdicts = [tracker.check(s) for s in [200, 9, 201, 9, 202, 9, 203]]
+    assert tracker.RESYNC not in verdicts and tracker.last == 60
+    verdicts = [tracker.check(s) for s in [0, 1, 2, 3]]
+    assert verdicts == [tracker.OLD] * 3 + [tracker.RESYNC] and tracker.last == 3
+    assert tracker.check(4) == tracker.NEW
+    tracker = p.SeqTracker(128, 4)
+    tracker.check(60)
+    assert [tracker.check(s) for s in [200, 201, 61, 202, 203]][-1] == tracker.OLD
 
 
-@given(st.lists(st.tuples(*[st.integers(min_value=0, max_value=(1 << (w - 1)) - 1)
-                            for _, w in p.STATUS_FIELDS]), min_size=1, max_size=40))
-def test_robot_counters_are_exact_below_half_the_range_per_frame(steps):
-    # Whatever the increments between two STATUS frames (below half the wire range), the
-    # extended totals equal the robot's true totals, across any number of wraps.
-    true = dict.fromkeys((name for name, _ in p.STATUS_FIELDS), 0)
-    counters = p.RobotCounters()
-    for increments in steps:
-        for (name, _), inc in zip(p.STATUS_FIELDS, increments):
-            true[name] += inc
-        counters.update(p.RobotStatus(**true).wrapped())
-        assert counters.totals == p.RobotStatus(**true)
-    assert counters.restarts == 0
+def test_plain_link_round_trip_without_keys():
+    robot = p.RobotLink(None, authenticate=False, epoch=5)
+    bridge = p.BridgeLink(None, authenticate=False)
+    robot, bridge, accepted, events, _ = run_session(100, robot=robot, bridge=bridge)
+    assert len(accepted) == 99 and bridge.epoch == 5
+    with pytest.raises(ValueError, match='authenticate=False'):
+        p.RobotLink(None)
+    with pytest.raises(ValueError, match='key=None'):
+        p.BridgeLink(KEY, authenticate=False)
+    assert robot_at(3).feed(p.command_frame(K.PLAIN, 1.0, 0.0, counter=1)) == []
 
 
 # --------------------------------------------------------------------------------------------
@@ -788,50 +743,57 @@ def assert_secret_absent(message: str):
         assert form not in message
 
 
-def test_load_key_from_hex_file_raw_file_and_env(tmp_path, monkeypatch):
-    hex_file = tmp_path / 'key.hex'
-    hex_file.write_text(SECRET.hex() + '\n')
-    assert p.load_key(str(hex_file), None) == SECRET
-    raw_file = tmp_path / 'key.bin'
-    raw_file.write_bytes(SECRET)
-    assert p.load_key(str(raw_file), None) == SECRET
-    monkeypatch.setenv('T3MPC_TEST_KEY', SECRET.hex().upper())
+def key_file(path, content, mode=0o600):
+    path.write_bytes(content)
+    os.chmod(path, mode)
+    return str(path)
+
+
+def test_load_key_one_format_for_file_and_env(tmp_path, monkeypatch):
+    text = SECRET.hex()
+    assert p.load_key(key_file(tmp_path / 'k', (text + '\n').encode()), None) == SECRET
+    monkeypatch.setenv('T3MPC_TEST_KEY', text.upper())
     assert p.load_key(None, 'T3MPC_TEST_KEY') == SECRET
+    # The text that gave a 48-byte raw key from a file in version 1 is now rejected alike.
+    for content in (SECRET.hex()[:40] + 'zz', '0x' + text, text + 'a'):
+        with pytest.raises(ValueError, match='hexadecimal'):
+            p.load_key(key_file(tmp_path / 'bad', content.encode()), None)
+        monkeypatch.setenv('T3MPC_TEST_KEY', content)
+        with pytest.raises(ValueError, match='hexadecimal'):
+            p.load_key(None, 'T3MPC_TEST_KEY')
+    with pytest.raises(ValueError, match='hexadecimal'):
+        p.load_key(key_file(tmp_path / 'raw', SECRET), None)
+
+
+@pytest.mark.parametrize('mode', [0o640, 0o604, 0o660, 0o644, 0o700 | 0o020])
+def test_load_key_refuses_a_file_open_to_group_or_others(tmp_path, mode):
+    path = key_file(tmp_path / 'k', SECRET.hex().encode(), mode)
+    with pytest.raises(ValueError, match='chmod 600') as err:
+        p.load_key(path, None)
+    assert_secret_absent(str(err.value))
+    os.chmod(path, 0o400)
+    assert p.load_key(path, None) == SECRET
 
 
 def test_load_key_errors_never_show_the_key(tmp_path, monkeypatch):
-    short = SECRET[:15]
-    cases = []
-    f = tmp_path / 'short.hex'
-    f.write_text(short.hex())
-    cases.append((str(f), None))
-    f = tmp_path / 'long.bin'
-    f.write_bytes(SECRET * 3)
-    cases.append((str(f), None))
-    f = tmp_path / 'odd.hex'
-    f.write_text(SECRET.hex() + 'a')
-    cases.append((str(f), None))
-    cases.append((str(tmp_path / 'missing'), None))
-    monkeypatch.setenv('T3MPC_BAD_HEX', SECRET.hex() + 'zz')
-    cases.append((None, 'T3MPC_BAD_HEX'))
+    cases = [(key_file(tmp_path / 'short', SECRET[:15].hex().encode()), None),
+             (key_file(tmp_path / 'long', (SECRET * 3).hex().encode()), None),
+             (str(tmp_path / 'missing'), None), (None, 'T3MPC_UNSET_VARIABLE_XYZ'),
+             (None, None), (str(tmp_path / 'short'), 'T3MPC_SHORT')]
     monkeypatch.setenv('T3MPC_SHORT', SECRET.hex()[:30])
     cases.append((None, 'T3MPC_SHORT'))
-    cases.append((None, 'T3MPC_UNSET_VARIABLE_XYZ'))
-    cases.append((None, None))
-    cases.append((str(f), 'T3MPC_SHORT'))
     for path, env in cases:
         with pytest.raises(ValueError) as err:
             p.load_key(path, env)
         message = str(err.value)
         assert_secret_absent(message)
         assert err.value.__cause__ is None
-        assert err.value.__context__ is None or err.value.__suppress_context__
         if path is not None and env is None:
             assert path in message
         if env is not None and path is None:
             assert env in message
     with pytest.raises(ValueError, match='15 bytes'):
-        p.load_key(str(tmp_path / 'short.hex'), None)
+        p.load_key(str(tmp_path / 'short'), None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -872,8 +834,8 @@ def _drive(meter, rate, seconds, t0=0.0, stall_at=None, stall=0.0, counts=(0, 0)
 
 def test_load_meter_a_stall_is_not_over_budget_but_a_flood_is():
     budget = 960.0
-    largest = p.wire_length(p.FrameType.STATUS, False)
-    steady = 15.08 * 50          # the robot's stream, 754 bytes/s (78.5 %)
+    largest = p.wire_length(p.FrameType.COMMAND, p.CommandKind.SYNC)
+    steady = 15.3 * 50           # the robot's stream, 765 bytes/s (79.7 %)
     meter = p.LoadMeter(budget, largest, 10.0)
     meter.reset(0.0)
     flags = _drive(meter, steady, 25.0, stall_at=3.0, stall=0.6)

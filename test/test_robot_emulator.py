@@ -25,7 +25,7 @@ import pytest
 from ros_helpers import child_env, DEADLINE_SEC, LineReader
 import serial
 from t3mpc_ros import robot_emulator
-from t3mpc_ros.core import protocol
+from t3mpc_ros.core import protocol_v1 as protocol
 from t3mpc_ros.core.plants import (DisturbanceSettings, PlantSettings, UnicyclePlant,
                                    UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import SettingsError

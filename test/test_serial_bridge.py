@@ -54,7 +54,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import (child_env, DEADLINE_SEC, executor, fresh_context,  # noqa: F401
                          has_topics, LineReader, ParamClient, probe, ros_context, spin_until)
-from t3mpc_ros.core import protocol
+from t3mpc_ros.core import protocol_v1 as protocol
 from t3mpc_ros.core.scenario import ClosedLoop, rmse, scenario_from_mapping
 from t3mpc_ros.nodes.common import QOS_DATA, QOS_DIAGNOSTICS
 from t3mpc_ros.nodes.controller import ControllerNode

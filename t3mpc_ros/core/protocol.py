@@ -1,42 +1,42 @@
 """
-Wire protocol of the laptop <-> robot radio link (NRF24L01 relayed over 9600 baud serial).
+Wire protocol (version 2) of the laptop <-> robot radio link (NRF24L01 over 9600 baud serial).
 
-The link carries one COMMAND (laptop -> robot) and one TELEMETRY frame (robot -> laptop) per
-20 ms cycle; once per ``status_every`` = 50 cycles (1 s) the robot sends a STATUS frame with
-its own link counters (commands accepted, CRC, MAC and replay rejections, ...) in place of
-the telemetry frame, so that what the robot rejects (a forgery or replay attack is only
-visible there) reaches the laptop.  At 9600 baud 8N1 a direction moves 960 bytes/s, i.e.
-19.2 bytes per cycle; every frame fits in one cycle and the steady load each way stays
-within 80 % of that, framing and authentication included.  The byte layouts,
-the CRC and MAC parameters, the counter reconstruction and golden byte vectors are specified in
-``docs/protocol.md``; this module is the reference implementation of that document.
+The byte layouts, MAC inputs, receiver rules, the threat model and golden byte vectors are
+specified in ``docs/protocol.md``; this module is the reference implementation of that
+document, for both ends:
 
-Layers, from the wire inwards:
+* :class:`RobotLink` is the robot's end (what the firmware does): it verifies commands and
+  produces its frame stream (telemetry, and every tenth frame a SEAL frame);
+* :class:`BridgeLink` is the laptop's end: it produces commands and verifies the robot's
+  stream.
 
-* delimiters: a sender writes ``0x00 + COBS(frame) + 0x00`` for every frame; a receiver treats
-  any run of zero bytes as one delimiter, so a frame that follows a truncated one survives;
-* COBS (consistent overhead byte stuffing) removes every 0x00 from the frame, for one byte of
-  overhead (frames are far below 254 bytes);
-* frame = body [+ 4-byte MAC] + CRC-16/CCITT-FALSE (little-endian) over everything before it;
-* body: a header byte (version, type, flags), an 8-bit sequence number and int16/int8
-  little-endian fixed-point values.
+Security in one paragraph (details in the document): the robot starts a random 32-bit
+*epoch* at every boot; every command MAC covers the epoch, a 32-bit command counter that
+never repeats for a key, and the robot *tick* (its frame number) the laptop saw last, so a
+command is valid only in the robot's current boot and only while that tick is at most
+``freshness_ticks`` (10, 200 ms) old on the robot's own clock.  The laptop adopts an epoch
+only from an authenticated ANNOUNCE seal that echoes one of its own recent counters.  Every
+SEAL frame carries a 4-byte MAC over itself and the nine telemetry frames of its block, so
+spoofed telemetry is detected within a block (0.2 s).  The robot latches a fail-safe stop
+after ``failsafe_limit`` MAC failures within ``failsafe_window_ticks``.
 
-Commands are authenticated with HMAC-SHA256 truncated to 4 bytes over a 32-bit counter
-(never sent in full in the steady state) and the body.  Telemetry is not authenticated: the
-4 MAC bytes do not fit its budget (see the document for the consequences).
-
-Pure standard library (no numpy, no rclpy).
+Layers, from the wire inwards: ``0x00 + COBS(raw) + 0x00`` per frame; raw = body [+ 4-byte
+truncated HMAC-SHA256] + CRC-16/CCITT-FALSE (little-endian); body = a header byte (version,
+type, flags) and little-endian fixed-point fields.  Pure standard library (no rclpy).
 """
 
 import binascii
+import collections
 import dataclasses
 import enum
 import hmac
 import math
 import numbers
 import os
+import random
+import stat
 import struct
-from typing import List, Optional, Union
+from typing import Callable, Deque, Dict, List, Optional, Tuple, Union
 
 from t3mpc_ros.core.settings import fail
 
@@ -46,7 +46,7 @@ from t3mpc_ros.core.settings import fail
 
 #: Serial speed of the laptop <-> relay leg (8N1: 10 bits on the wire per byte).
 BAUD = 9600
-#: Control rate: one command and one telemetry frame per cycle.
+#: Control rate: one command and one robot frame per cycle.
 RATE_HZ = 50
 #: Bytes one direction can carry per cycle: 9600 / 10 / 50.
 BUDGET_BYTES_PER_CYCLE = BAUD / 10.0 / RATE_HZ
@@ -56,25 +56,44 @@ BUDGET_LIMIT = 0.8
 RADIO_PAYLOAD_MAX = 32
 
 # --------------------------------------------------------------------------------------------
-# Header byte: bits 7-6 version, 5-4 type, 3 AUTH, 2 STOP/SATURATED, 1 SYNC, 0 reserved (0)
+# Header byte: bits 7-6 version, 5-4 type, 3-0 flags (docs/protocol.md section 4)
 # --------------------------------------------------------------------------------------------
 
-VERSION = 1
+VERSION = 2
 _VERSION_SHIFT = 6
 _TYPE_SHIFT = 4
+# Commands
 FLAG_AUTH = 0x08
 FLAG_STOP = 0x04
-FLAG_SATURATED = 0x04  # same bit as STOP, telemetry frames only
 FLAG_SYNC = 0x02
-_RESERVED_CMD = 0x01
-_RESERVED_TLM = FLAG_AUTH | FLAG_SYNC | 0x01
-_RESERVED_STATUS = 0x0F  # no flags are defined for STATUS frames
+FLAG_HELLO = 0x01
+# Telemetry
+FLAG_SATURATED = 0x04
+_RESERVED_TLM = 0x0B
+# Seal: bit 3 FAILSAFE, bit 2 reserved, bits 1-0 page
+FLAG_FAILSAFE = 0x08
+_RESERVED_SEAL = 0x04
+_PAGE_MASK = 0x03
 
 MAC_LEN = 4
 CRC_LEN = 2
 COUNTER_MAX = 0xFFFFFFFF
+#: The robot starts a new epoch before its tick reaches 2**24 (93 h at 50 Hz), so a tick is
+#: always sent in full by an ANNOUNCE seal (8 bits of seq + 16 bits of tick_hi).
+TICK_LIMIT = 1 << 24
+#: Frames per block: a SEAL frame at every tick that is a multiple of 10, authenticating the
+#: nine telemetry frames before it (the SEAL at tick 0, the first frame after a boot,
+#: authenticates none: it announces the new epoch at once).
+BLOCK_FRAMES = 10
+#: Width of the counter and echo fields of a normal authenticated command (4 bits each).
+_NIBBLE = 0x0F
+#: Normal authenticated commands are placed within 15 counters of the last accepted one.
+COUNTER_WINDOW = 15
+#: Domain-separation bytes at the start of every MAC input.
+_DOMAIN_COMMAND = b'C'
+_DOMAIN_ROBOT = b'R'
 
-# Fixed-point scales (code = value * scale, rounded half away from zero, then saturated).
+# Fixed-point scales (code = lround(value * scale), then saturated symmetrically).
 CMD_V_SCALE = 1000.0      # mm/s per m/s
 CMD_OMEGA_SCALE = 1000.0  # mrad/s per rad/s
 TLM_POS_SCALE = 1000.0    # mm per m
@@ -90,25 +109,39 @@ class FrameType(enum.IntEnum):
 
     COMMAND = 0
     TELEMETRY = 1
-    STATUS = 2
+    SEAL = 2
 
 
-# Body lengths (header included, MAC and CRC excluded), see docs/protocol.md.
-_CMD_BODY = struct.Struct('<BBhh')        # header, seq, v, omega
-_CMD_SYNC_BODY = struct.Struct('<BIhh')   # header, counter (its low byte is seq), v, omega
-_TLM_BODY = struct.Struct('<BBhhhbb')     # header, seq, x, y, theta, v, omega
+class CommandKind(enum.Enum):
+    """The four command layouts (docs/protocol.md section 5)."""
+
+    NORMAL = 'normal'      # authenticated, 4-bit counter and echo
+    SYNC = 'sync'          # authenticated, full 32-bit counter
+    HELLO = 'hello'        # authenticated without epoch: asks the robot to announce itself
+    PLAIN = 'plain'        # unauthenticated (bench only)
+
+
+# Bodies (header included, MAC and CRC excluded), see docs/protocol.md section 5.
+_CMD_BODY = struct.Struct('<BBhh')         # header, ce (counter4 << 4 | echo4), v, omega
+_CMD_SYNC_BODY = struct.Struct('<BIBhh')   # header, counter, ce, v, omega
+_TLM_BODY = struct.Struct('<BBhhhbb')      # header, seq, x, y, theta, v, omega
+_SEAL_BODY = struct.Struct('<BB7s')        # header, seq, page payload
+_ANNOUNCE = struct.Struct('<IHB')          # epoch, tick bits 8..23, echo (low byte)
 _CRC = struct.Struct('<H')
-_COUNTER = struct.Struct('<I')
+_U32 = struct.Struct('<I')
 
-#: The counters of a STATUS frame in wire order, with their widths in bits.  Each is sent
-#: modulo 2**width (it wraps); the receiver extends them (:class:`RobotCounters`).
-STATUS_FIELDS = (('accepted', 16), ('crc_errors', 16), ('mac_errors', 16), ('replays', 16),
-                 ('auth_mismatch', 16), ('sequence_gaps', 8), ('watchdog_stops', 8))
-_STATUS_BODY = struct.Struct('<BB' + ''.join('H' if width == 16 else 'B'
-                                             for _, width in STATUS_FIELDS))
+#: Counters of the three STATUS pages of SEAL frames (pages 1-3), in wire order, with their
+#: widths in bits.  Each is sent bit-inverted modulo 2**width (docs/protocol.md 5.6).
+STATUS_PAGES = (
+    (('accepted', 16), ('crc_errors', 16), ('mac_errors', 16), ('sequence_gaps', 8)),
+    (('replays', 16), ('stale', 16), ('auth_mismatch', 16), ('watchdog_stops', 8)),
+    (('unsynced', 16), ('window_rejects', 16), ('malformed', 16), ('failsafe_trips', 8)),
+)
+STATUS_FIELDS = tuple(field for page in STATUS_PAGES for field in page)
+_PAGE_STRUCT = struct.Struct('<HHHB')
 
-#: Largest raw frame (STATUS: 14 body + 2 CRC) and its COBS form.
-MAX_FRAME_LEN = max(_CMD_SYNC_BODY.size + MAC_LEN + CRC_LEN, _STATUS_BODY.size + CRC_LEN)
+#: Largest raw frame (SYNC command: 10 body + 4 MAC + 2 CRC) and its COBS form.
+MAX_FRAME_LEN = _CMD_SYNC_BODY.size + MAC_LEN + CRC_LEN
 MAX_ENCODED_LEN = MAX_FRAME_LEN + 1
 
 KEY_MIN_LEN = 16
@@ -116,23 +149,12 @@ KEY_MAX_LEN = 64
 
 
 class ProtocolError(ValueError):
-    """An encoder or key argument is invalid (never raised by the decoder)."""
+    """An encoder or key argument is invalid (never raised by the decoders)."""
 
 
 # --------------------------------------------------------------------------------------------
 # Settings
 # --------------------------------------------------------------------------------------------
-
-def _sync_share_ok(sync_every: int) -> bool:
-    """Return whether the mean authenticated command load stays within the 80 % limit."""
-    return _mean_command_bytes(sync_every) <= BUDGET_LIMIT * BUDGET_BYTES_PER_CYCLE + 1e-9
-
-
-def _status_share_ok(status_every: int) -> bool:
-    """Return whether the mean robot -> laptop load stays within the 80 % limit."""
-    return robot_stream_bytes_per_cycle(status_every) <= \
-        BUDGET_LIMIT * BUDGET_BYTES_PER_CYCLE + 1e-9
-
 
 def _require_int(obj, field: str, value, low: int, high: int) -> None:
     """Fail unless value is an int (not bool) in [low, high]."""
@@ -143,44 +165,66 @@ def _require_int(obj, field: str, value, low: int, high: int) -> None:
 @dataclasses.dataclass(frozen=True)
 class LinkSettings:
     """
-    Tunables of the link shared by encoders and decoders.
+    Tunables of the link; both ends must use the same values (the defaults are the protocol).
 
-    :param replay_window: a non-sync authenticated command is accepted when its counter is in
-        (last, last + replay_window]; also the forward window of the 8-bit sequence check of
-        telemetry and unauthenticated commands (frames further ahead count as old).
-    :param sync_every: an authenticating command encoder sends a SYNC frame (full 32-bit
-        counter) as its first frame and then every ``sync_every`` frames; >= 9 keeps the mean
-        command load <= 80 % of the budget (a sync frame is 18 bytes on the wire, others 15).
-    :param buffer_cap: bytes the decoder buffers without seeing a delimiter before it discards
-        them and skips to the next delimiter (bounds memory on endless garbage).
-    :param resync_frames: telemetry and unauthenticated commands only: after this many
-        consecutive CRC-valid frames outside the forward window (a restarted sender), the
-        decoder accepts the next one and re-bases its sequence.
-    :param status_every: the robot sends a STATUS frame in place of every
-        ``status_every``-th telemetry frame (50: once a second at 50 Hz, poses at 49 Hz);
-        >= 12 keeps the mean robot -> laptop load <= 80 % (a STATUS frame is 19 bytes on
-        the wire, telemetry 15).
+    :param freshness_ticks: the robot rejects a command whose echoed tick is older than this
+        many of its frames (10: 200 ms); at most 15, the reach of the 4-bit echo.
+    :param placement_ticks: the robot places a normal (4-bit counter) command only if it
+        accepted a command within this many ticks; otherwise it waits for a SYNC frame
+        (the bridge may have sent more than 15 frames since).
+    :param sync_every: the bridge sends a SYNC frame (full counter) first and then every
+        ``sync_every`` frames; >= 12 keeps the mean command load <= 80 % of the budget.
+    :param sync_window: a SYNC counter is accepted only within (last, last + sync_window].
+    :param stuck_limit: this many authentic, fresh SYNC frames rejected in a row (old or
+        beyond the window: the counters of robot and bridge no longer meet) make the robot
+        start a new epoch, so that the bridge re-synchronises (only a key holder can cause it).
+    :param hello_every: without an epoch the bridge sends a HELLO frame every this many
+        cycles (and nothing in between).
+    :param echo_window: the bridge adopts an epoch only from an ANNOUNCE that echoes one of
+        its last ``echo_window`` counters (100: 2 s).
+    :param failsafe_limit: MAC failures within ``failsafe_window_ticks`` that latch the
+        robot's fail-safe stop.
+    :param failsafe_window_ticks: window of the MAC failure count [robot ticks] (50: 1 s).
+    :param failsafe_resume: consecutive accepted commands, with no MAC failure in between,
+        that release the fail-safe (25: 0.5 s of the genuine stream).
+    :param buffer_cap: bytes a receiver buffers without a delimiter before it discards them.
+    :param resync_frames: an unauthenticated sequence re-bases after this many consecutive
+        frames outside its window whose numbers follow each other (a restarted sender).
+    :param seq_window: forward window of the 8-bit sequences (robot stream, plain commands).
     """
 
-    replay_window: int = 128
-    sync_every: int = 25
+    freshness_ticks: int = 10
+    placement_ticks: int = 12
+    sync_every: int = 16
+    sync_window: int = 1 << 16
+    stuck_limit: int = 3
+    hello_every: int = 2
+    echo_window: int = 100
+    failsafe_limit: int = 8
+    failsafe_window_ticks: int = 50
+    failsafe_resume: int = 25
     buffer_cap: int = 64
     resync_frames: int = 4
-    status_every: int = 50
+    seq_window: int = 128
 
     def __post_init__(self):
         """Validate every field once."""
-        _require_int(self, 'replay_window', self.replay_window, 1, 255)
-        _require_int(self, 'sync_every', self.sync_every, 1, 10000)
-        if not _sync_share_ok(self.sync_every):
+        _require_int(self, 'freshness_ticks', self.freshness_ticks, 1, _NIBBLE)
+        _require_int(self, 'placement_ticks', self.placement_ticks, 1, COUNTER_WINDOW - 1)
+        _require_int(self, 'sync_every', self.sync_every, 1, COUNTER_WINDOW + 1)
+        if mean_command_bytes(self.sync_every) > BUDGET_LIMIT * BUDGET_BYTES_PER_CYCLE:
             fail(self, 'sync_every', self.sync_every,
-                 '>= 9 so that the mean command load stays <= 80 % of the budget')
+                 '>= 12 so that the mean command load stays <= 80 % of the budget')
+        _require_int(self, 'sync_window', self.sync_window, 1, COUNTER_MAX)
+        _require_int(self, 'stuck_limit', self.stuck_limit, 1, 255)
+        _require_int(self, 'hello_every', self.hello_every, 2, 1000)
+        _require_int(self, 'echo_window', self.echo_window, 1, 255)
+        _require_int(self, 'failsafe_limit', self.failsafe_limit, 1, 255)
+        _require_int(self, 'failsafe_window_ticks', self.failsafe_window_ticks, 1, 65535)
+        _require_int(self, 'failsafe_resume', self.failsafe_resume, 1, 65535)
         _require_int(self, 'buffer_cap', self.buffer_cap, MAX_ENCODED_LEN, 4096)
         _require_int(self, 'resync_frames', self.resync_frames, 1, 255)
-        _require_int(self, 'status_every', self.status_every, 2, 10000)
-        if not _status_share_ok(self.status_every):
-            fail(self, 'status_every', self.status_every,
-                 '>= 12 so that the mean robot -> laptop load stays <= 80 % of the budget')
+        _require_int(self, 'seq_window', self.seq_window, 1, 255)
 
 
 # --------------------------------------------------------------------------------------------
@@ -265,36 +309,61 @@ def cobs_decode(data: bytes) -> bytes:
     return bytes(out)
 
 
-def mac32(key: bytes, counter: int, body: bytes) -> bytes:
+def mac4(key: bytes, message: bytes) -> bytes:
+    """Return the first 4 bytes of HMAC-SHA256(key, message)."""
+    return hmac.digest(key, message, 'sha256')[:MAC_LEN]
+
+
+def command_mac_input(epoch: int, counter: int, echo_tick: int, body: bytes) -> bytes:
     """
-    Compute a command's MAC: the first 4 bytes of HMAC-SHA256(key, counter_le32 || body).
+    Return the MAC input of a command: 'C' || epoch || counter || echo_tick || body.
 
-    :param key: 16..64 byte secret.
-    :param counter: 32-bit message counter (not necessarily on the wire).
-    :param body: the frame body (header byte up to and including omega).
-    :returns: 4 bytes.
+    All three integers are u32 little-endian; a HELLO frame uses epoch = echo_tick = 0.
     """
-    return hmac.digest(key, _COUNTER.pack(counter) + body, 'sha256')[:MAC_LEN]
+    return _DOMAIN_COMMAND + struct.pack('<III', epoch, counter, echo_tick) + body
 
 
-def _round_half_away(x: float) -> int:
-    """Round to the nearest integer, halves away from zero (as C's lround)."""
-    r = math.floor(abs(x) + 0.5)
-    return int(r) if x >= 0.0 else -int(r)
-
-
-def _fixed(value: float, scale: float, limit: int):
+def seal_mac_input(epoch: int, tick: int, bodies: List[bytes], seal_body: bytes,
+                   echo_counter: Optional[int] = None) -> bytes:
     """
-    Return (code, saturated): value * scale rounded half away from zero, clamped to +-limit.
+    Return the MAC input of a SEAL frame.
+
+    'R' || epoch || tick (of the seal) || the telemetry bodies of the block in tick order
+    (ticks tick-9 .. tick-1; none at tick 0) || the seal's own body || (ANNOUNCE page only)
+    the full 32-bit echoed counter.
+    """
+    message = _DOMAIN_ROBOT + struct.pack('<II', epoch, tick) + b''.join(bodies) + seal_body
+    if echo_counter is not None:
+        message += _U32.pack(echo_counter)
+    return message
+
+
+def lround(x: float) -> int:
+    """
+    Round to the nearest integer, halves away from zero, exactly as C's ``lround``.
+
+    ``floor(|x| + 0.5)`` is not the same: the addition rounds, so 0.49999999999999994 gave 1.
+    Here the fraction ``|x| - floor(|x|)`` is exact in binary floating point (no rounding),
+    so it is compared with 0.5 exactly.
+    """
+    magnitude = abs(x)
+    whole = math.floor(magnitude)
+    code = int(whole) + (1 if magnitude - whole >= 0.5 else 0)
+    return code if x >= 0.0 else -code
+
+
+def _fixed(value: float, scale: float, limit: int) -> Tuple[int, bool]:
+    """
+    Return (code, saturated): lround(value * scale) clamped to +-limit.
 
     ``saturated`` is True when the rounded code had to be clamped (a value that rounds to
-    the limit itself is not saturated).  Values far out of range are clamped before the
-    int conversion, so huge finite values cannot overflow anything.
+    the limit itself is not saturated).  Values far out of range are clamped before the int
+    conversion, so huge finite values cannot overflow anything.
     """
     scaled = value * scale
     if abs(scaled) > limit + 1:
         return (limit if scaled > 0 else -limit), True
-    code = _round_half_away(scaled)
+    code = lround(scaled)
     if abs(code) > limit:
         return (limit if code > 0 else -limit), True
     return code, False
@@ -313,8 +382,16 @@ def _finite(name: str, value) -> float:
     return as_float
 
 
+def _require_u(name: str, value, low: int, high: int) -> int:
+    """Return value if it is an int in [low, high]; raise ProtocolError otherwise."""
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ProtocolError('{} = {!r} is invalid: must be an int in [{}, {}]'.format(
+            name, value, low, high))
+    return value
+
+
 def _check_key(key, authenticate, who: str) -> Optional[bytes]:
-    """Validate the (key, authenticate) pair of an encoder/decoder; never echo the key."""
+    """Validate the (key, authenticate) pair of an end of the link; never echo the key."""
     if not isinstance(authenticate, bool):
         raise ProtocolError('{}: authenticate must be True or False, got {!r}'.format(
             who, authenticate))
@@ -348,71 +425,77 @@ def _header(frame_type: FrameType, flags: int) -> int:
 
 
 # --------------------------------------------------------------------------------------------
-# Stateless frame builders (used by the encoders and for golden vectors)
+# Stateless frame builders (used by both ends and for the golden vectors)
 # --------------------------------------------------------------------------------------------
 
-def encode_command(v: float, omega: float, *, counter: int, key: Optional[bytes],
-                   stop: bool = False, sync: bool = False) -> bytes:
+def _command_codes(v: float, omega: float, stop: bool) -> Tuple[int, int]:
+    v = _finite('v', v)
+    omega = _finite('omega', omega)
+    if stop:
+        return 0, 0
+    return _fixed(v, CMD_V_SCALE, INT16_LIMIT)[0], _fixed(omega, CMD_OMEGA_SCALE, INT16_LIMIT)[0]
+
+
+def command_frame(kind: CommandKind, v: float, omega: float, *, counter: int,
+                  key: Optional[bytes] = None, epoch: int = 0, echo_tick: int = 0,
+                  stop: bool = False) -> bytes:
     """
     Build one COMMAND frame as written to the wire (delimiters included).
 
-    :param v: linear speed [m/s]; sent as int16 mm/s, rounded half away from zero,
-        saturated to +-32.767 m/s.  Sent as 0 when ``stop``.
-    :param omega: angular rate [rad/s]; sent as int16 mrad/s, same rules.
-    :param counter: 32-bit counter, 1..2**32-1; its low byte is the sequence number.
-    :param key: MAC key (16..64 bytes), or None for an unauthenticated frame.
-    :param stop: set the STOP flag (the robot must stop; values are sent as zero).
-    :param sync: send the full counter (SYNC frame); authenticated frames only.
-    :returns: the wire bytes ``00 COBS(frame) 00``.
-    :raises ProtocolError: on non-finite values, a counter out of range or sync without key.
+    :param kind: NORMAL, SYNC, HELLO (always STOP, v = omega = 0, epoch = echo = 0) or
+        PLAIN (unauthenticated; counter's low byte is the seq).
+    :param v: linear speed [m/s]; int16 mm/s, lround, saturated to +-32.767 m/s.
+    :param omega: angular rate [rad/s]; int16 mrad/s, same rules.
+    :param counter: 32-bit command counter, 1..2**32-1.
+    :param key: MAC key (16..64 bytes); required unless PLAIN.
+    :param epoch: the robot's epoch (1..2**32-1) for NORMAL and SYNC.
+    :param echo_tick: full robot tick echoed (NORMAL and SYNC; its low 4 bits are sent).
+    :param stop: STOP flag (the robot stops; values sent as zero).
+    :returns: the wire bytes ``00 COBS(raw) 00``.
+    :raises ProtocolError: on non-finite values or arguments out of range.
     """
-    v = _finite('v', v)
-    omega = _finite('omega', omega)
-    if isinstance(counter, bool) or not isinstance(counter, int) or not (
-            1 <= counter <= COUNTER_MAX):
-        raise ProtocolError('counter = {!r} is invalid: must be an int in [1, {}]'.format(
-            counter, COUNTER_MAX))
-    if sync and key is None:
-        raise ProtocolError('sync frames carry an authenticated counter: key required')
-    if stop:
-        v_code, w_code = 0, 0
+    _require_u('counter', counter, 1, COUNTER_MAX)
+    if kind == CommandKind.HELLO:
+        stop, v, omega, epoch, echo_tick = True, 0.0, 0.0, 0, 0
+    v_code, w_code = _command_codes(v, omega, stop)
+    stop_flag = FLAG_STOP if stop else 0
+    if kind == CommandKind.PLAIN:
+        return _frame(_CMD_BODY.pack(_header(FrameType.COMMAND, stop_flag), counter & 0xFF,
+                                     v_code, w_code))
+    if key is None:
+        raise ProtocolError('{} command frames are authenticated: key required'.format(
+            kind.value))
+    if kind != CommandKind.HELLO:
+        _require_u('epoch', epoch, 1, COUNTER_MAX)
+        _require_u('echo_tick', echo_tick, 0, TICK_LIMIT - 1)
+    ce = (counter & _NIBBLE) << 4 | (echo_tick & _NIBBLE)
+    if kind == CommandKind.NORMAL:
+        body = _CMD_BODY.pack(_header(FrameType.COMMAND, FLAG_AUTH | stop_flag), ce, v_code,
+                              w_code)
     else:
-        v_code, _ = _fixed(v, CMD_V_SCALE, INT16_LIMIT)
-        w_code, _ = _fixed(omega, CMD_OMEGA_SCALE, INT16_LIMIT)
-    flags = (FLAG_STOP if stop else 0) | (FLAG_AUTH if key is not None else 0)
-    if sync:
-        body = _CMD_SYNC_BODY.pack(_header(FrameType.COMMAND, flags | FLAG_SYNC), counter,
-                                   v_code, w_code)
-    else:
-        body = _CMD_BODY.pack(_header(FrameType.COMMAND, flags), counter & 0xFF,
-                              v_code, w_code)
-    if key is not None:
-        body += mac32(key, counter, body)
-    return _frame(body)
+        flags = FLAG_AUTH | stop_flag | FLAG_SYNC | (FLAG_HELLO if kind == CommandKind.HELLO
+                                                     else 0)
+        body = _CMD_SYNC_BODY.pack(_header(FrameType.COMMAND, flags), counter, ce, v_code,
+                                   w_code)
+    return _frame(body + mac4(key, command_mac_input(epoch, counter, echo_tick, body)))
 
 
-def encode_telemetry(seq: int, x: float, y: float, theta: float, v: float,
-                     omega: float) -> bytes:
+def telemetry_body(seq: int, x: float, y: float, theta: float, v: float,
+                   omega: float) -> bytes:
     """
-    Build one TELEMETRY frame as written to the wire (delimiters included).
+    Return the 10-byte body of a TELEMETRY frame (header .. omega, no CRC).
 
-    :param seq: 8-bit sequence number (0..255).
+    :param seq: low 8 bits of the robot tick.
     :param x: position [m]; int16 mm, saturated to +-32.767 m.
     :param y: position [m]; int16 mm, saturated to +-32.767 m.
     :param theta: heading [rad]; wrapped to [-pi, pi] (math.remainder), then int16 mrad.
-    :param v: measured linear speed [m/s]; int8 in 10 mm/s units, saturated to +-1.27 m/s.
-    :param omega: measured angular rate [rad/s]; int8 in 25 mrad/s units, saturated to
-        +-3.175 rad/s.
-    :returns: the wire bytes; the SATURATED flag is set if x, y, v or omega saturated.
+    :param v: measured linear speed [m/s]; int8 in 10 mm/s units (+-1.27 m/s).
+    :param omega: measured angular rate [rad/s]; int8 in 25 mrad/s units (+-3.175 rad/s).
     :raises ProtocolError: on non-finite values or a bad seq.
     """
-    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq <= 0xFF:
-        raise ProtocolError('seq = {!r} is invalid: must be an int in [0, 255]'.format(seq))
-    x = _finite('x', x)
-    y = _finite('y', y)
-    theta = _finite('theta', theta)
-    v = _finite('v', v)
-    omega = _finite('omega', omega)
+    _require_u('seq', seq, 0, 0xFF)
+    x, y, theta = _finite('x', x), _finite('y', y), _finite('theta', theta)
+    v, omega = _finite('v', v), _finite('omega', omega)
     x_code, sat_x = _fixed(x, TLM_POS_SCALE, INT16_LIMIT)
     y_code, sat_y = _fixed(y, TLM_POS_SCALE, INT16_LIMIT)
     # remainder() is exact and lands in [-pi, pi]; 1000 * pi rounds to 3142 < 32767.
@@ -420,308 +503,162 @@ def encode_telemetry(seq: int, x: float, y: float, theta: float, v: float,
     v_code, sat_v = _fixed(v, TLM_V_SCALE, INT8_LIMIT)
     w_code, sat_w = _fixed(omega, TLM_OMEGA_SCALE, INT8_LIMIT)
     flags = FLAG_SATURATED if (sat_x or sat_y or sat_v or sat_w) else 0
-    body = _TLM_BODY.pack(_header(FrameType.TELEMETRY, flags), seq, x_code, y_code, t_code,
+    return _TLM_BODY.pack(_header(FrameType.TELEMETRY, flags), seq, x_code, y_code, t_code,
                           v_code, w_code)
-    return _frame(body)
 
 
-@dataclasses.dataclass(frozen=True)
-class RobotStatus:
+def telemetry_frame(seq: int, x: float, y: float, theta: float, v: float,
+                    omega: float) -> bytes:
+    """Build one TELEMETRY frame as written to the wire (see :func:`telemetry_body`)."""
+    return _frame(telemetry_body(seq, x, y, theta, v, omega))
+
+
+def status_payload(page: int, counters: Dict[str, int]) -> bytes:
     """
-    The robot's own link counters, as a STATUS frame carries them (robot -> laptop).
+    Return the 7-byte payload of STATUS page 1, 2 or 3: its counters, bit-inverted.
 
-    Counts since the robot's boot.  On the wire each is sent modulo 2**width
-    (:data:`STATUS_FIELDS`: 16 bits, 8 for the last two), so a decoded frame holds the
-    wrapped values; :class:`RobotCounters` extends them again on the receiving side.
-
-    :param accepted: command frames the robot accepted (u16 on the wire).
-    :param crc_errors: command candidates whose CRC failed (u16).
-    :param mac_errors: CRC-valid authenticated commands whose MAC fit no acceptable counter:
-        forged, tampered, wrong key, or out of the window until the next SYNC (u16).
-    :param replays: authentic but not fresh commands: duplicates and older frames (u16).
-    :param auth_mismatch: commands without a MAC at the authenticating robot (u16).
-    :param sequence_gaps: accepted commands that followed lost ones (u8).
-    :param watchdog_stops: times the robot stopped on its own because no valid command had
-        arrived within its timeout (u8).
-    :raises ProtocolError: unless every field is a non-negative int.
+    Each counter is sent as ``~count mod 2**width``: small counts, the common case, then hold
+    no zero byte (3 is FC FF, not 03 00), which keeps the frame clear of COBS re-framing.
     """
-
-    accepted: int = 0
-    crc_errors: int = 0
-    mac_errors: int = 0
-    replays: int = 0
-    auth_mismatch: int = 0
-    sequence_gaps: int = 0
-    watchdog_stops: int = 0
-
-    def __post_init__(self):
-        """Check that every counter is a non-negative int."""
-        for name, _ in STATUS_FIELDS:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ProtocolError('RobotStatus.{} = {!r} is invalid: must be an int '
-                                    '>= 0'.format(name, value))
-
-    def wrapped(self) -> 'RobotStatus':
-        """Return the values as the wire carries them (each modulo 2**width)."""
-        return RobotStatus(**{name: getattr(self, name) & ((1 << width) - 1)
-                              for name, width in STATUS_FIELDS})
+    fields = STATUS_PAGES[page - 1]
+    return _PAGE_STRUCT.pack(*(~counters.get(name, 0) & ((1 << width) - 1)
+                               for name, width in fields))
 
 
-def encode_status(seq: int, status: RobotStatus) -> bytes:
+def announce_payload(epoch: int, tick: int, echo_counter: int) -> bytes:
+    """Return the 7-byte payload of an ANNOUNCE page: epoch, tick bits 8..23, echo's low byte."""
+    return _ANNOUNCE.pack(epoch, (tick >> 8) & 0xFFFF, echo_counter & 0xFF)
+
+
+def seal_page(tick: int) -> int:
     """
-    Build one STATUS frame as written to the wire (delimiters included).
+    Return the page a SEAL frame at robot tick ``tick`` carries.
 
-    :param seq: 8-bit sequence number (0..255), shared with the robot's telemetry frames.
-    :param status: the robot's counters; each is sent modulo 2**width (it wraps).
-    :returns: the wire bytes (19 of them).
-    :raises ProtocolError: on a bad seq or status.
+    Block b = tick // 10: ANNOUNCE (0) on even blocks, STATUS pages 1, 2, 3 in turn on odd
+    ones, so an ANNOUNCE every 0.4 s and each STATUS page every 1.2 s.
     """
-    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq <= 0xFF:
-        raise ProtocolError('seq = {!r} is invalid: must be an int in [0, 255]'.format(seq))
-    if not isinstance(status, RobotStatus):
-        raise ProtocolError('status must be a RobotStatus, got {}'.format(
-            type(status).__name__))
-    # Each counter is sent bit-inverted: small counts, the common case, then hold no zero
-    # byte (0x0003 becomes FC FF, not 03 00).  Zero bytes make COBS code bytes, and a bit
-    # error in a code byte moves zeros around (a re-framing the CRC catches only with
-    # probability 1 - 2**-16, docs/protocol.md section 3); zero-free frames do not have it.
-    body = _STATUS_BODY.pack(_header(FrameType.STATUS, 0), seq,
-                             *(~getattr(status, name) & ((1 << width) - 1)
-                               for name, width in STATUS_FIELDS))
-    return _frame(body)
+    block = tick // BLOCK_FRAMES
+    return 0 if block % 2 == 0 else 1 + (block // 2) % 3
+
+
+def seal_frame(tick: int, payload: bytes, bodies: List[bytes], *, key: Optional[bytes],
+               epoch: int, echo_counter: int = 0, failsafe: bool = False) -> bytes:
+    """
+    Build one SEAL frame as written to the wire (delimiters included).
+
+    :param tick: the seal's robot tick (a multiple of 10); its low byte is the seq.
+    :param payload: 7 bytes: :func:`announce_payload` or :func:`status_payload` of the page
+        :func:`seal_page` gives for this tick.
+    :param bodies: the nine telemetry bodies of the block (ticks tick-9 .. tick-1; none
+        at tick 0).
+    :param key: MAC key, or None on an unauthenticated link (the MAC field is then zero).
+    :param epoch: the robot's epoch.
+    :param echo_counter: the full echoed command counter (ANNOUNCE page; in the MAC only).
+    :param failsafe: the robot's fail-safe is latched.
+    :returns: the wire bytes (18 of them).
+    """
+    _require_u('tick', tick, 0, TICK_LIMIT - 1)
+    if tick % BLOCK_FRAMES:
+        raise ProtocolError('tick = {} is not a seal tick (a multiple of 10)'.format(tick))
+    if len(payload) != 7 or len(bodies) != (BLOCK_FRAMES - 1 if tick else 0):
+        raise ProtocolError('a seal needs a 7-byte payload and the 9 telemetry bodies of '
+                            'its block (none at tick 0)')
+    page = seal_page(tick)
+    header = _header(FrameType.SEAL, page | (FLAG_FAILSAFE if failsafe else 0))
+    body = _SEAL_BODY.pack(header, tick & 0xFF, payload)
+    if key is None:
+        return _frame(body + bytes(MAC_LEN))
+    message = seal_mac_input(epoch, tick, bodies, body, echo_counter if page == 0 else None)
+    return _frame(body + mac4(key, message))
 
 
 # --------------------------------------------------------------------------------------------
 # Budget
 # --------------------------------------------------------------------------------------------
 
-def wire_length(frame_type: FrameType, authenticated: bool, sync: bool = False) -> int:
+def wire_length(frame_type: FrameType, kind: Optional[CommandKind] = None) -> int:
     """
-    Bytes one frame occupies on the serial wire: 2 delimiters + COBS(body [+ MAC] + CRC).
+    Bytes one frame occupies on the serial wire: 2 delimiters + COBS(raw).
 
-    :param frame_type: FrameType.COMMAND, TELEMETRY or STATUS.
-    :param authenticated: whether the frame carries a MAC (commands only).
-    :param sync: a SYNC command (full counter; authenticated commands only).
+    :param frame_type: COMMAND (give ``kind``), TELEMETRY or SEAL.
+    :param kind: the command layout.
     :returns: the byte count.
-    :raises ProtocolError: for combinations the protocol does not define.
     """
     frame_type = FrameType(frame_type)
-    if frame_type in (FrameType.TELEMETRY, FrameType.STATUS):
-        if authenticated or sync:
-            raise ProtocolError('robot frames are neither authenticated nor sync')
-        body = _TLM_BODY if frame_type == FrameType.TELEMETRY else _STATUS_BODY
-        raw = body.size + CRC_LEN
+    if frame_type == FrameType.TELEMETRY:
+        raw = _TLM_BODY.size + CRC_LEN
+    elif frame_type == FrameType.SEAL:
+        raw = _SEAL_BODY.size + MAC_LEN + CRC_LEN
+    elif kind == CommandKind.PLAIN:
+        raw = _CMD_BODY.size + CRC_LEN
+    elif kind == CommandKind.NORMAL:
+        raw = _CMD_BODY.size + MAC_LEN + CRC_LEN
+    elif kind in (CommandKind.SYNC, CommandKind.HELLO):
+        raw = _CMD_SYNC_BODY.size + MAC_LEN + CRC_LEN
     else:
-        if sync and not authenticated:
-            raise ProtocolError('sync frames exist only with authentication')
-        raw = (_CMD_SYNC_BODY.size if sync else _CMD_BODY.size) + CRC_LEN
-        raw += MAC_LEN if authenticated else 0
+        raise ProtocolError('wire_length: a COMMAND needs its kind')
     # COBS adds exactly one byte below 254 bytes; the sender writes both delimiters.
     return raw + 1 + 2
 
 
-def _mean_command_bytes(sync_every: int) -> float:
-    """Mean wire bytes per cycle of authenticated commands: one sync frame per sync_every."""
-    normal = wire_length(FrameType.COMMAND, True)
-    synced = wire_length(FrameType.COMMAND, True, sync=True)
+def mean_command_bytes(sync_every: int = LinkSettings.sync_every) -> float:
+    """Mean wire bytes per cycle of authenticated commands: one SYNC per sync_every frames."""
+    normal = wire_length(FrameType.COMMAND, CommandKind.NORMAL)
+    synced = wire_length(FrameType.COMMAND, CommandKind.SYNC)
     return ((sync_every - 1) * normal + synced) / sync_every
 
 
-def wire_bytes_per_cycle(frame_type: FrameType, authenticated: bool,
-                         sync_every: int = LinkSettings.sync_every) -> float:
-    """
-    Steady-state wire bytes per 20 ms cycle for one frame per cycle of the given type.
-
-    :param frame_type: FrameType.COMMAND or FrameType.TELEMETRY.
-    :param authenticated: commands with MAC (the mean includes one SYNC frame per
-        ``sync_every`` frames).
-    :param sync_every: SYNC period of authenticated commands, in frames.
-    :returns: bytes per cycle, to compare with BUDGET_BYTES_PER_CYCLE (19.2).
-    """
-    frame_type = FrameType(frame_type)
-    if frame_type == FrameType.COMMAND and authenticated:
-        return _mean_command_bytes(sync_every)
-    return float(wire_length(frame_type, authenticated))
-
-
-def robot_stream_bytes_per_cycle(status_every: int = LinkSettings.status_every) -> float:
-    """
-    Steady-state wire bytes per cycle the robot sends: telemetry, one STATUS per status_every.
-
-    :param status_every: STATUS period in frames (LinkSettings.status_every).
-    :returns: ((status_every - 1) x 15 + 19) / status_every; 15.08 for the default 50.
-    """
-    telemetry = wire_length(FrameType.TELEMETRY, False)
-    status = wire_length(FrameType.STATUS, False)
-    return ((status_every - 1) * telemetry + status) / status_every
+def robot_stream_bytes_per_cycle() -> float:
+    """Mean wire bytes per cycle of the robot: nine telemetry frames and one SEAL per block."""
+    return ((BLOCK_FRAMES - 1) * wire_length(FrameType.TELEMETRY)
+            + wire_length(FrameType.SEAL)) / BLOCK_FRAMES
 
 
 # --------------------------------------------------------------------------------------------
-# Encoders
-# --------------------------------------------------------------------------------------------
-
-class CommandEncoder:
-    """
-    Stateful COMMAND encoder: assigns the counter and the sequence, schedules SYNC frames.
-
-    The first frame carries counter ``counter_start + 1``.  The counter must never repeat for
-    a key: a bridge that restarts must resume above the highest counter it has used (persist
-    it) or use a fresh key, otherwise the robot rejects its frames as replays.
-    """
-
-    def __init__(self, key: Optional[bytes], authenticate: bool = True,
-                 settings: LinkSettings = LinkSettings(), counter_start: int = 0):
-        """
-        Build the encoder.
-
-        :param key: 16..64 byte MAC key, or None together with authenticate=False.
-        :param authenticate: must be False, explicitly, when key is None.
-        :param settings: link settings (sync period).
-        :param counter_start: the last counter already used with this key (0..2**32-2).
-        :raises ProtocolError: on an invalid key/authenticate pair or counter_start.
-        """
-        self._key = _check_key(key, authenticate, 'CommandEncoder')
-        if not isinstance(settings, LinkSettings):
-            raise ProtocolError('CommandEncoder: settings must be a LinkSettings')
-        if isinstance(counter_start, bool) or not isinstance(counter_start, int) or not (
-                0 <= counter_start < COUNTER_MAX):
-            raise ProtocolError(
-                'CommandEncoder: counter_start = {!r} must be an int in [0, {}]'.format(
-                    counter_start, COUNTER_MAX - 1))
-        self._settings = settings
-        self._counter = counter_start
-        self._frames = 0
-
-    @property
-    def counter(self) -> int:
-        """Counter of the last frame encoded (counter_start before the first)."""
-        return self._counter
-
-    @property
-    def authenticated(self) -> bool:
-        """Whether frames carry a MAC."""
-        return self._key is not None
-
-    def encode(self, v: float, omega: float, stop: bool = False) -> bytes:
-        """
-        Encode the next command.
-
-        :param v: linear speed [m/s] (finite; saturated to +-32.767).
-        :param omega: angular rate [rad/s] (finite; saturated to +-32.767).
-        :param stop: STOP flag: the robot stops; v and omega are sent as zero.
-        :returns: the wire bytes (delimiters included).
-        :raises ProtocolError: (a ValueError) on non-finite input; the counter is not used up.
-        :raises OverflowError: when the 32-bit counter is exhausted (rotate the key).
-        """
-        if self._counter >= COUNTER_MAX:
-            raise OverflowError('CommandEncoder: 32-bit counter exhausted; rotate the key')
-        sync = self._key is not None and self._frames % self._settings.sync_every == 0
-        frame = encode_command(v, omega, counter=self._counter + 1, key=self._key,
-                               stop=bool(stop), sync=sync)
-        self._counter += 1
-        self._frames += 1
-        return frame
-
-
-class TelemetryEncoder:
-    """
-    Stateful encoder of the robot's stream (the robot, or an emulated robot): assigns seq.
-
-    TELEMETRY and STATUS frames share one sequence.  The robot sends a STATUS frame instead
-    of telemetry whenever :attr:`status_due` is true: every ``settings.status_every``-th
-    frame (frames status_every - 1, 2 status_every - 1, ... counting from 0), so the first
-    frame after boot is a pose.
-    """
-
-    def __init__(self, seq_start: int = 0, settings: LinkSettings = LinkSettings()):
-        """
-        Build the encoder.
-
-        :param seq_start: sequence number of the first frame (0..255).
-        :param settings: link settings (STATUS period).
-        """
-        if isinstance(seq_start, bool) or not isinstance(seq_start, int) or not (
-                0 <= seq_start <= 0xFF):
-            raise ProtocolError('TelemetryEncoder: seq_start = {!r} must be in [0, 255]'.format(
-                seq_start))
-        if not isinstance(settings, LinkSettings):
-            raise ProtocolError('TelemetryEncoder: settings must be a LinkSettings')
-        self._seq = seq_start
-        self._status_every = settings.status_every
-        self._frames = 0
-
-    @property
-    def status_due(self) -> bool:
-        """Return whether the next frame should be a STATUS frame."""
-        return self._frames % self._status_every == self._status_every - 1
-
-    def encode(self, x: float, y: float, theta: float, v: float, omega: float) -> bytes:
-        """
-        Encode the next telemetry frame (see :func:`encode_telemetry` for units and ranges).
-
-        :returns: the wire bytes (delimiters included).
-        :raises ProtocolError: (a ValueError) on non-finite input.
-        """
-        frame = encode_telemetry(self._seq, x, y, theta, v, omega)
-        self._advance()
-        return frame
-
-    def encode_status(self, status: RobotStatus) -> bytes:
-        """
-        Encode the next frame as a STATUS frame (see :func:`encode_status`).
-
-        :param status: the robot's counters.
-        :returns: the wire bytes (delimiters included).
-        :raises ProtocolError: on a bad status.
-        """
-        frame = encode_status(self._seq, status)
-        self._advance()
-        return frame
-
-    def _advance(self) -> None:
-        self._seq = (self._seq + 1) & 0xFF
-        self._frames += 1
-
-
-# --------------------------------------------------------------------------------------------
-# Decoder
+# Framing and parsing (no keys, no state beyond the byte buffer)
 # --------------------------------------------------------------------------------------------
 
 @dataclasses.dataclass(frozen=True)
-class CommandFrame:
+class CommandWire:
     """
-    An accepted COMMAND.
+    A CRC-valid, well-formed COMMAND as parsed (nothing verified yet).
 
-    :param seq: 8-bit sequence number on the wire.
-    :param counter: the 32-bit counter (authenticated: reconstructed and MAC-verified;
-        unauthenticated: the decoder's local extension of seq, not verified).
-    :param v: linear speed [m/s] (0.0 in a STOP frame).
-    :param omega: angular rate [rad/s] (0.0 in a STOP frame).
+    :param kind: the layout.
     :param stop: STOP flag.
-    :param authenticated: whether a MAC was verified.
+    :param counter: the full counter (SYNC, HELLO), else None.
+    :param nibble: the counter's low 4 bits (authenticated) or its low byte (PLAIN).
+    :param echo: the echoed tick's low 4 bits (authenticated kinds).
+    :param v_code: v in mm/s as sent (0 with STOP).
+    :param omega_code: omega in mrad/s as sent.
+    :param body: the bytes the MAC covers after its prefix.
+    :param mac: the 4 MAC bytes (b'' for PLAIN).
     """
 
-    seq: int
-    counter: int
-    v: float
-    omega: float
+    kind: CommandKind
     stop: bool
-    authenticated: bool
+    counter: Optional[int]
+    nibble: int
+    echo: int
+    v_code: int
+    omega_code: int
+    body: bytes
+    mac: bytes
 
 
 @dataclasses.dataclass(frozen=True)
 class TelemetryFrame:
     """
-    An accepted TELEMETRY frame.
+    A TELEMETRY frame (the laptop's view).
 
-    :param seq: 8-bit sequence number.
-    :param x: position [m], resolution 1 mm, range +-32.767 m.
+    :param seq: low 8 bits of the robot tick.
+    :param x: position [m], resolution 1 mm.
     :param y: position [m].
-    :param theta: heading [rad] in [-3.142, 3.142] (wrapped; unwrap on the receiving side).
-    :param v: measured speed [m/s], resolution 0.01, range +-1.27.
-    :param omega: measured angular rate [rad/s], resolution 0.025, range +-3.175.
+    :param theta: heading [rad] in [-3.142, 3.142].
+    :param v: measured speed [m/s], resolution 0.01.
+    :param omega: measured angular rate [rad/s], resolution 0.025.
     :param saturated: the sender clamped x, y, v or omega.
+    :param body: the 10 bytes the block's seal covers.
+    :param tick: the full robot tick (0 until the laptop knows it).
     """
 
     seq: int
@@ -731,452 +668,858 @@ class TelemetryFrame:
     v: float
     omega: float
     saturated: bool
+    body: bytes
+    tick: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
-class StatusFrame:
+class SealWire:
     """
-    An accepted STATUS frame: the robot's link counters.
+    A CRC-valid, well-formed SEAL frame as parsed (MAC not verified).
 
-    :param seq: 8-bit sequence number (the same sequence as telemetry).
-    :param status: the counters as sent, i.e. modulo 2**width each (see RobotStatus).
+    :param seq: low 8 bits of the robot tick.
+    :param page: 0 ANNOUNCE, 1-3 STATUS.
+    :param failsafe: FAILSAFE flag.
+    :param payload: the 7 page bytes.
+    :param body: header, seq, payload (9 bytes).
+    :param mac: the 4 MAC bytes.
     """
 
     seq: int
-    status: RobotStatus
+    page: int
+    failsafe: bool
+    payload: bytes
+    body: bytes
+    mac: bytes
 
 
-DecodedFrame = Union[CommandFrame, TelemetryFrame, StatusFrame]
+WireFrame = Union[CommandWire, TelemetryFrame, SealWire]
 
 
-@dataclasses.dataclass(frozen=True)
-class DecoderStats:
+def parse_payload(payload: bytes) -> Optional[WireFrame]:
     """
-    Counters of a :class:`FrameDecoder` (a snapshot).
+    Parse a CRC-checked payload (raw without CRC); None if it is malformed.
 
-    :param bytes_in: bytes fed.
-    :param frames_ok: frames accepted and returned.
-    :param crc_errors: COBS-valid candidates whose CRC failed.
-    :param mac_errors: CRC-valid commands whose MAC matched no acceptable counter (forgery,
-        tampering, wrong key, or a frame out of the replay window before the next SYNC).
-    :param auth_mismatch: commands without MAC at an authenticating decoder, or with MAC at a
-        decoder without key; rejected.
-    :param replays: authentic but not fresh frames: duplicates and older frames (including
-        MAC-verified replays of commands up to 256 counters old).
-    :param sequence_gaps: accepted frames that followed a gap in the sequence.
-    :param frames_lost: total sequence numbers/counters skipped between accepted frames.
-    :param largest_gap: most sequence numbers/counters skipped at once (a robot whose
-        commands are lost this many in a row is without one for that many periods).
-    :param malformed: bad COBS, wrong length, unknown version/type, reserved bits set, or
-        more than ``buffer_cap`` bytes without a delimiter.
-    :param overruns: times the buffer cap was hit (also counted in malformed).
-    :param resyncs: sequence re-bases of telemetry / unauthenticated commands.
+    Checks version, type, reserved bits and the exact length for the flags.
+    """
+    header = payload[0]
+    if header >> _VERSION_SHIFT != VERSION:
+        return None
+    frame_type = (header >> _TYPE_SHIFT) & 0x03
+    flags = header & 0x0F
+    if frame_type == FrameType.COMMAND:
+        return _parse_command(flags, payload)
+    if frame_type == FrameType.TELEMETRY:
+        if flags & _RESERVED_TLM or len(payload) != _TLM_BODY.size:
+            return None
+        _, seq, x, y, theta, v, omega = _TLM_BODY.unpack(payload)
+        return TelemetryFrame(seq=seq, x=x / TLM_POS_SCALE, y=y / TLM_POS_SCALE,
+                              theta=theta / TLM_THETA_SCALE, v=v / TLM_V_SCALE,
+                              omega=omega / TLM_OMEGA_SCALE,
+                              saturated=bool(flags & FLAG_SATURATED), body=bytes(payload))
+    if frame_type == FrameType.SEAL:
+        if flags & _RESERVED_SEAL or len(payload) != _SEAL_BODY.size + MAC_LEN:
+            return None
+        body = bytes(payload[:_SEAL_BODY.size])
+        _, seq, page_bytes = _SEAL_BODY.unpack(body)
+        page = flags & _PAGE_MASK
+        return SealWire(seq=seq, page=page, failsafe=bool(flags & FLAG_FAILSAFE),
+                        payload=page_bytes, body=body, mac=bytes(payload[_SEAL_BODY.size:]))
+    return None
+
+
+def _parse_command(flags: int, payload: bytes) -> Optional[CommandWire]:
+    auth, stop = bool(flags & FLAG_AUTH), bool(flags & FLAG_STOP)
+    sync, hello = bool(flags & FLAG_SYNC), bool(flags & FLAG_HELLO)
+    if not auth:
+        if sync or hello or len(payload) != _CMD_BODY.size:
+            return None
+        _, seq, v, omega = _CMD_BODY.unpack(payload)
+        kind, counter, nibble, echo, body, tag = CommandKind.PLAIN, None, seq, 0, payload, b''
+    elif sync:
+        if len(payload) != _CMD_SYNC_BODY.size + MAC_LEN or (hello and not stop):
+            return None
+        body, tag = payload[:_CMD_SYNC_BODY.size], payload[_CMD_SYNC_BODY.size:]
+        _, counter, ce, v, omega = _CMD_SYNC_BODY.unpack(body)
+        nibble, echo = ce >> 4, ce & _NIBBLE
+        kind = CommandKind.HELLO if hello else CommandKind.SYNC
+        # The SYNC frame repeats the counter's low nibble; HELLO echoes nothing.
+        if nibble != counter & _NIBBLE or counter == 0 or (hello and (echo or v or omega)):
+            return None
+    else:
+        if hello or len(payload) != _CMD_BODY.size + MAC_LEN:
+            return None
+        body, tag = payload[:_CMD_BODY.size], payload[_CMD_BODY.size:]
+        _, ce, v, omega = _CMD_BODY.unpack(body)
+        kind, counter, nibble, echo = CommandKind.NORMAL, None, ce >> 4, ce & _NIBBLE
+    if stop:
+        v, omega = 0, 0     # a receiver applies zero whatever the fields hold
+    return CommandWire(kind=kind, stop=stop, counter=counter, nibble=nibble, echo=echo,
+                       v_code=v, omega_code=omega, body=bytes(body), mac=bytes(tag))
+
+
+class FrameReader:
+    """
+    Split a byte stream into CRC-valid payloads: delimiters, COBS, buffer cap, CRC.
+
+    Never raises on input bytes and keeps at most ``buffer_cap`` bytes.  Counts ``crc_errors``
+    (COBS-valid candidates with a wrong CRC), ``malformed`` (bad COBS, too short, over-long
+    runs, and what :func:`parse_payload` rejects) and ``overruns`` in :attr:`counts`.
     """
 
-    bytes_in: int = 0
-    frames_ok: int = 0
-    crc_errors: int = 0
-    mac_errors: int = 0
-    auth_mismatch: int = 0
-    replays: int = 0
-    sequence_gaps: int = 0
-    frames_lost: int = 0
-    largest_gap: int = 0
-    malformed: int = 0
-    overruns: int = 0
-    resyncs: int = 0
-
-
-class _SeqTracker:
-    """Freshness of an unauthenticated 8-bit sequence stream (telemetry, plain commands)."""
-
-    def __init__(self):
-        self.last: Optional[int] = None  # last accepted seq, None before the first frame
-        self.extended = 0                # local count of seq advances
-        self.stale_run = 0               # consecutive CRC-valid frames outside the window
-
-
-class FrameDecoder:
-    """
-    Streaming decoder for both directions: feed it bytes, get accepted frames back.
-
-    It never raises on input bytes, keeps at most ``settings.buffer_cap`` bytes buffered,
-    rejects bad CRCs and MACs, drops duplicates and old frames and counts all of it in
-    :attr:`stats`.
-    """
-
-    def __init__(self, key: Optional[bytes], authenticate: bool = True,
-                 settings: LinkSettings = LinkSettings(), last_counter: int = 0):
-        """
-        Build the decoder.
-
-        :param key: 16..64 byte MAC key, or None together with authenticate=False (then
-            only unauthenticated commands are accepted).  Telemetry never needs the key.
-        :param authenticate: must be False, explicitly, when key is None.
-        :param settings: link settings (replay window, buffer cap, resync rule).
-        :param last_counter: highest command counter already accepted with this key (a robot
-            that persists it across reboots passes it here); 0 for a fresh key.
-        :raises ProtocolError: on an invalid key/authenticate pair or last_counter.
-        """
-        self._key = _check_key(key, authenticate, 'FrameDecoder')
-        if not isinstance(settings, LinkSettings):
-            raise ProtocolError('FrameDecoder: settings must be a LinkSettings')
-        if isinstance(last_counter, bool) or not isinstance(last_counter, int) or not (
-                0 <= last_counter <= COUNTER_MAX):
-            raise ProtocolError('FrameDecoder: last_counter = {!r} must be in [0, {}]'.format(
-                last_counter, COUNTER_MAX))
-        self._settings = settings
-        self._last_counter = last_counter
-        self._counter_synced = False  # gaps are counted only after a first accepted command
+    def __init__(self, buffer_cap: int, counts: Dict[str, int]):
+        self._cap = buffer_cap
         self._buf = bytearray()
         self._skipping = False
-        self._stats = {f.name: 0 for f in dataclasses.fields(DecoderStats)}
-        self._tlm = _SeqTracker()        # the robot's stream: TELEMETRY and STATUS frames
-        self._plain_cmd = _SeqTracker()
-
-    @property
-    def stats(self) -> DecoderStats:
-        """Snapshot of the counters."""
-        return DecoderStats(**self._stats)
+        self.counts = counts
 
     @property
     def buffered(self) -> int:
-        """Return the number of bytes held, never more than settings.buffer_cap."""
+        """Return the bytes held, never more than the cap."""
         return len(self._buf)
 
-    @property
-    def last_counter(self) -> int:
-        """Highest authenticated command counter accepted so far (persist it on a robot)."""
-        return self._last_counter
-
-    def feed(self, data: bytes) -> List[DecodedFrame]:
-        """
-        Consume bytes from the wire.
-
-        :param data: any bytes (split anywhere, garbage allowed).
-        :returns: the frames accepted from these bytes, in order.
-        """
+    def feed(self, data: bytes) -> List[WireFrame]:
+        """Consume bytes; return the well-formed frames they complete, in order."""
         data = bytes(data)
-        self._stats['bytes_in'] += len(data)
-        out: List[DecodedFrame] = []
+        self.counts['bytes_in'] += len(data)
+        out: List[WireFrame] = []
         pieces = data.split(b'\x00')
         last_index = len(pieces) - 1
-        cap = self._settings.buffer_cap
         for index, piece in enumerate(pieces):
             delimited = index < last_index  # a delimiter follows this piece
             if self._skipping:
                 # Inside an over-long run: drop bytes until the next delimiter.
                 self._skipping = not delimited
                 continue
-            if len(self._buf) + len(piece) > cap:
+            if len(self._buf) + len(piece) > self._cap:
                 self._buf.clear()
-                self._stats['overruns'] += 1
-                self._stats['malformed'] += 1
+                self.counts['overruns'] += 1
+                self.counts['malformed'] += 1
                 self._skipping = not delimited
                 continue
             self._buf += piece
             if delimited and self._buf:
-                frame = self._decode(bytes(self._buf))
+                frame = self._candidate(bytes(self._buf))
                 self._buf.clear()
                 if frame is not None:
-                    self._stats['frames_ok'] += 1
                     out.append(frame)
         return out
 
-    # -- one delimited candidate ---------------------------------------------------------
-
-    def _decode(self, encoded: bytes) -> Optional[DecodedFrame]:
-        """Decode one delimited candidate; return the frame or None (counted)."""
+    def _candidate(self, encoded: bytes) -> Optional[WireFrame]:
         try:
             raw = cobs_decode(encoded)
         except ValueError:
-            self._stats['malformed'] += 1
+            self.counts['malformed'] += 1
             return None
         if len(raw) < 1 + CRC_LEN:
-            self._stats['malformed'] += 1
+            self.counts['malformed'] += 1
             return None
         payload, crc = raw[:-CRC_LEN], _CRC.unpack(raw[-CRC_LEN:])[0]
         if crc16(payload) != crc:
-            self._stats['crc_errors'] += 1
+            self.counts['crc_errors'] += 1
             return None
-        header = payload[0]
-        if header >> _VERSION_SHIFT != VERSION:
-            self._stats['malformed'] += 1
-            return None
-        frame_type = (header >> _TYPE_SHIFT) & 0x03
-        if frame_type == FrameType.COMMAND:
-            return self._command(header, payload)
-        if frame_type == FrameType.TELEMETRY:
-            return self._telemetry(header, payload)
-        if frame_type == FrameType.STATUS:
-            return self._status(header, payload)
-        self._stats['malformed'] += 1
-        return None
+        frame = parse_payload(payload)
+        if frame is None:
+            self.counts['malformed'] += 1
+        return frame
 
-    def _status(self, header: int, payload: bytes) -> Optional[StatusFrame]:
-        """Check layout and freshness of a CRC-valid STATUS payload (robot stream)."""
-        if header & _RESERVED_STATUS or len(payload) != _STATUS_BODY.size:
-            self._stats['malformed'] += 1
-            return None
-        _, seq, *values = _STATUS_BODY.unpack(payload)
-        if not self._fresh(self._tlm, seq):
-            return None
-        return StatusFrame(seq=seq, status=RobotStatus(   # sent bit-inverted (encode_status)
-            **{name: ~value & ((1 << width) - 1)
-               for (name, width), value in zip(STATUS_FIELDS, values)}))
 
-    def _telemetry(self, header: int, payload: bytes) -> Optional[TelemetryFrame]:
-        """Check layout and freshness of a CRC-valid telemetry payload."""
-        if header & _RESERVED_TLM or len(payload) != _TLM_BODY.size:
-            self._stats['malformed'] += 1
-            return None
-        _, seq, x, y, theta, v, omega = _TLM_BODY.unpack(payload)
-        if not self._fresh(self._tlm, seq):
-            return None
-        return TelemetryFrame(seq=seq, x=x / TLM_POS_SCALE, y=y / TLM_POS_SCALE,
-                              theta=theta / TLM_THETA_SCALE, v=v / TLM_V_SCALE,
-                              omega=omega / TLM_OMEGA_SCALE,
-                              saturated=bool(header & FLAG_SATURATED))
+class SeqTracker:
+    """
+    Freshness of an 8-bit sequence (the robot's stream at the laptop, plain commands).
 
-    def _command(self, header: int, payload: bytes) -> Optional[CommandFrame]:
-        """Check layout, authentication and freshness of a CRC-valid command payload."""
-        auth = bool(header & FLAG_AUTH)
-        sync = bool(header & FLAG_SYNC)
-        body_len = _CMD_SYNC_BODY.size if sync else _CMD_BODY.size
-        expected = body_len + (MAC_LEN if auth else 0)
-        if header & _RESERVED_CMD or (sync and not auth) or len(payload) != expected:
-            self._stats['malformed'] += 1
-            return None
-        if auth != (self._key is not None):
-            self._stats['auth_mismatch'] += 1
-            return None
-        body = payload[:body_len]
-        if sync:
-            _, counter, v, omega = _CMD_SYNC_BODY.unpack(body)
-            seq = counter & 0xFF
-        else:
-            _, seq, v, omega = _CMD_BODY.unpack(body)
-        stop = bool(header & FLAG_STOP)
-        if auth:
-            counter = self._authentic_counter(body, payload[body_len:], seq,
-                                              counter if sync else None)
-            if counter is None:
-                return None
-        else:
-            if not self._fresh(self._plain_cmd, seq):
-                return None
-            counter = self._plain_cmd.extended
-        if stop:
-            v, omega = 0, 0
-        return CommandFrame(seq=seq, counter=counter, v=v / CMD_V_SCALE,
-                            omega=omega / CMD_OMEGA_SCALE, stop=stop, authenticated=auth)
+    delta = (seq - last) mod 256: 0 is a duplicate, 1..window is new (delta - 1 lost),
+    larger is old.  A restarted sender is let through after ``resync_frames`` old frames
+    *in a row whose numbers follow each other* (each one more than the previous): frames of
+    the genuine stream interleaved with stale ones never add up to a resync.
+    """
 
-    # -- freshness -----------------------------------------------------------------------
+    NEW, DUPLICATE, OLD, RESYNC = 'new', 'duplicate', 'old', 'resync'
 
-    def _authentic_counter(self, body: bytes, tag: bytes, seq: int,
-                           full: Optional[int]) -> Optional[int]:
-        """
-        Return the verified fresh counter of an authenticated command, or None (counted).
+    def __init__(self, window: int, resync_frames: int):
+        self.window = window
+        self.resync_frames = resync_frames
+        self.last: Optional[int] = None   # last accepted seq
+        self.extended = 0                 # local extension of the accepted sequence
+        self.delta = 0                    # of the last accepted frame
+        self._run = 0                     # length of the current run of consecutive old frames
+        self._run_seq = 0                 # seq of the run's last frame
 
-        Non-sync frames: delta = (seq - last) mod 256.  A delta in [1, window] means the
-        counter last + delta, which must carry a valid MAC.  Otherwise (or when that MAC
-        fails) the frame is tested against the most recent counter <= last with the same
-        low byte: a valid MAC there is a replay, anything else a MAC error.
-        """
-        last = self._last_counter
-        if full is not None:
-            if not self._mac_ok(full, body, tag):
-                self._stats['mac_errors'] += 1
-                return None
-            if full <= last:
-                self._stats['replays'] += 1
-                return None
-            self._advance(full)
-            return full
-        delta = (seq - last) & 0xFF
-        if 1 <= delta <= self._settings.replay_window:
-            candidate = last + delta
-            if candidate <= COUNTER_MAX and self._mac_ok(candidate, body, tag):
-                self._advance(candidate)
-                return candidate
-        old = last - ((last - seq) & 0xFF)
-        if old >= 1 and self._mac_ok(old, body, tag):
-            self._stats['replays'] += 1
-        else:
-            self._stats['mac_errors'] += 1
-        return None
-
-    def _mac_ok(self, counter: int, body: bytes, tag: bytes) -> bool:
-        """Constant-time check of a MAC for a given counter."""
-        return hmac.compare_digest(mac32(self._key, counter, body), tag)
-
-    def _gap(self, skipped: int) -> None:
-        """Count a gap of ``skipped`` frames before an accepted one."""
-        self._stats['sequence_gaps'] += 1
-        self._stats['frames_lost'] += skipped
-        self._stats['largest_gap'] = max(self._stats['largest_gap'], skipped)
-
-    def _advance(self, counter: int) -> None:
-        """Accept a command counter: update the gap statistics and the window."""
-        if self._counter_synced:
-            skipped = counter - self._last_counter - 1
-            if skipped > 0:
-                self._gap(skipped)
-        self._counter_synced = True
-        self._last_counter = counter
-
-    def _fresh(self, tracker: _SeqTracker, seq: int) -> bool:
-        """
-        Decide whether an unauthenticated seq is new; update the tracker and statistics.
-
-        delta = (seq - last) mod 256: 0 is a duplicate, 1..window is new (delta - 1 frames
-        were lost), larger is old, unless ``resync_frames`` such frames came in a row.
-        """
-        if tracker.last is None:
-            tracker.last = seq
-            tracker.extended = seq
-            return True
-        delta = (seq - tracker.last) & 0xFF
-        if 1 <= delta <= self._settings.replay_window:
-            if delta > 1:
-                self._gap(delta - 1)
-        elif delta != 0 and tracker.stale_run + 1 >= self._settings.resync_frames:
-            self._stats['resyncs'] += 1
-        else:
-            if delta != 0:
-                tracker.stale_run += 1
-            self._stats['replays'] += 1
-            return False
-        tracker.stale_run = 0
-        tracker.last = seq
-        tracker.extended += delta
-        return True
+    def check(self, seq: int) -> str:
+        """Classify seq and, when it is accepted (NEW or RESYNC), advance to it."""
+        if self.last is None:
+            self.last, self.extended, self.delta = seq, 0, 0
+            return self.NEW
+        delta = (seq - self.last) & 0xFF
+        if delta == 0:
+            self._run = 0
+            return self.DUPLICATE
+        if delta <= self.window:
+            self._run = 0
+            self.last, self.extended, self.delta = seq, self.extended + delta, delta
+            return self.NEW
+        self._run = self._run + 1 if self._run and seq == (self._run_seq + 1) & 0xFF else 1
+        self._run_seq = seq
+        if self._run < self.resync_frames:
+            return self.OLD
+        self._run = 0
+        # A new base: the extension jumps by a full window so it never goes back.
+        self.last, self.extended, self.delta = seq, self.extended + 256, 0
+        return self.RESYNC
 
 
 # --------------------------------------------------------------------------------------------
-# The robot's counters on the receiving side
+# The robot's end
+# --------------------------------------------------------------------------------------------
+
+#: The robot's link counters: those of :data:`STATUS_FIELDS`, plus what is not on the wire.
+ROBOT_COUNTERS = tuple(name for name, _ in STATUS_FIELDS) + (
+    'bytes_in', 'overruns', 'hello', 'failsafe_held', 'frames_lost', 'epochs')
+
+
+@dataclasses.dataclass(frozen=True)
+class Command:
+    """
+    A command the robot accepted and acts on.
+
+    :param counter: the verified 32-bit counter (plain: the local extension of seq).
+    :param v: linear speed [m/s] (0.0 with STOP).
+    :param omega: angular rate [rad/s] (0.0 with STOP).
+    :param stop: STOP flag.
+    :param echo_tick: the robot tick the laptop echoed (verified; plain: -1).
+    :param age_ticks: robot ticks between the echoed tick and the robot's newest frame.
+    """
+
+    counter: int
+    v: float
+    omega: float
+    stop: bool
+    echo_tick: int
+    age_ticks: int
+
+
+class RobotLink:
+    """
+    The robot's end of the link: verify commands, produce the telemetry / SEAL stream.
+
+    This is what the firmware implements (docs/protocol.md section 7); the emulator runs it.
+    Call :meth:`next_frame` once per period with the pose (it returns a TELEMETRY frame, or
+    the block's SEAL frame when due), and :meth:`feed` with received bytes (it returns the
+    commands to act on).  :attr:`failsafe` is true while the fail-safe is latched: the robot
+    must stand still.
+
+    :param key: link key (16..64 bytes), or None together with authenticate=False.
+    :param authenticate: accept only authenticated commands (False must be explicit).
+    :param settings: link settings.
+    :param epoch: the first epoch (1..2**32-1); None draws one from ``rng``.
+    :param rng: source of epochs (``random.SystemRandom()`` by default; firmware: a
+        hardware RNG or HMAC(key, 'E' || boot counter kept in EEPROM), never repeating).
+    """
+
+    def __init__(self, key: Optional[bytes], authenticate: bool = True,
+                 settings: LinkSettings = LinkSettings(), epoch: Optional[int] = None,
+                 rng: Optional[random.Random] = None):
+        self._key = _check_key(key, authenticate, 'RobotLink')
+        if not isinstance(settings, LinkSettings):
+            raise ProtocolError('RobotLink: settings must be a LinkSettings')
+        self.settings = settings
+        self._rng = rng if rng is not None else random.SystemRandom()
+        self.counts: Dict[str, int] = dict.fromkeys(ROBOT_COUNTERS, 0)
+        self._reader = FrameReader(settings.buffer_cap, self.counts)
+        self._plain = SeqTracker(settings.seq_window, settings.resync_frames)
+        self.new_epoch(epoch)
+
+    # -- epoch ---------------------------------------------------------------------------
+    def new_epoch(self, epoch: Optional[int] = None) -> None:
+        """
+        Start a new epoch: what a boot does (counters from 0, tick 0, no counter accepted).
+
+        :param epoch: the new epoch, or None to draw one (never 0).
+        """
+        if epoch is None:
+            epoch = self._rng.randrange(1, COUNTER_MAX + 1)
+        self.epoch = _require_u('epoch', epoch, 1, COUNTER_MAX)
+        epochs = self.counts['epochs'] + 1
+        for name in ROBOT_COUNTERS:
+            if name != 'bytes_in':
+                self.counts[name] = 0
+        self.counts['epochs'] = epochs
+        self.tick = 0                   # tick of the next frame
+        self._last: Optional[int] = None
+        self._last_tick = 0
+        self.echo_counter = 0           # highest authentic HELLO / SYNC counter seen
+        self._failures: Deque[int] = collections.deque()
+        self.failsafe = False
+        self._fresh_run = 0
+        self._stuck = 0
+        self._bodies: List[bytes] = []
+
+    @property
+    def last_counter(self) -> Optional[int]:
+        """Return the highest command counter accepted in this epoch (None before one)."""
+        return self._last
+
+    # -- transmit ------------------------------------------------------------------------
+    def next_frame(self, x: float, y: float, theta: float, v: float, omega: float) -> bytes:
+        """
+        Return the robot's frame for this period: telemetry, or the SEAL when due.
+
+        :raises ProtocolError: on non-finite values (the tick is not used up).
+        """
+        tick = self.tick
+        if tick % BLOCK_FRAMES == 0:
+            page = seal_page(tick)
+            payload = (announce_payload(self.epoch, tick, self.echo_counter) if page == 0
+                       else status_payload(page, self.counts))
+            frame = seal_frame(tick, payload, self._bodies, key=self._key, epoch=self.epoch,
+                               echo_counter=self.echo_counter, failsafe=self.failsafe)
+            self._bodies = []
+        else:
+            body = telemetry_body(tick & 0xFF, x, y, theta, v, omega)
+            self._bodies.append(body)
+            frame = _frame(body)
+        self.tick += 1
+        if self.tick >= TICK_LIMIT:
+            self.new_epoch()
+        return frame
+
+    def count(self, name: str, increment: int = 1) -> None:
+        """Add to one of the robot's counters (e.g. ``watchdog_stops``, kept by the robot)."""
+        self.counts[name] += increment
+
+    # -- receive -------------------------------------------------------------------------
+    def feed(self, data: bytes) -> List[Command]:
+        """Consume received bytes; return the commands to act on, in order."""
+        out = []
+        for frame in self._reader.feed(data):
+            if not isinstance(frame, CommandWire):
+                self.counts['malformed'] += 1       # a robot frame on the command input
+                continue
+            command = self._command(frame)
+            if command is not None:
+                out.append(command)
+        return out
+
+    def _command(self, frame: CommandWire) -> Optional[Command]:
+        if (frame.kind == CommandKind.PLAIN) != (self._key is None):
+            self.counts['auth_mismatch'] += 1
+            return None
+        if frame.kind == CommandKind.PLAIN:
+            return self._plain_command(frame)
+        if frame.kind == CommandKind.HELLO:
+            if self._mac_ok(0, frame.counter, 0, frame):
+                self.counts['hello'] += 1
+                self.echo_counter = max(self.echo_counter, frame.counter)
+            return None
+        now = self.tick - 1                  # the robot's newest frame
+        echo_tick = now - ((now - frame.echo) & _NIBBLE)
+        if now < 0 or echo_tick < 0 or now - echo_tick > self.settings.freshness_ticks:
+            self.counts['stale'] += 1        # no MAC is computed for a stale frame
+            return None
+        if frame.kind == CommandKind.SYNC:
+            counter = frame.counter
+        elif self._last is None or now - self._last_tick > self.settings.placement_ticks:
+            self.counts['unsynced'] += 1     # waiting for a SYNC frame; no MAC computed
+            return None
+        else:
+            counter = self._last + ((frame.nibble - self._last) & _NIBBLE)
+        if counter > COUNTER_MAX or not self._mac_ok(self.epoch, counter, echo_tick, frame):
+            return None
+        sync = frame.kind == CommandKind.SYNC
+        if sync:
+            self.echo_counter = max(self.echo_counter, counter)
+        if self._last is not None and counter <= self._last:
+            self.counts['replays'] += 1
+            return self._stuck_sync() if sync else None
+        if sync and self._last is not None and counter - self._last > self.settings.sync_window:
+            self.counts['window_rejects'] += 1
+            return self._stuck_sync()
+        if sync:
+            self._stuck = 0
+        if self._last is not None and counter - self._last > 1:
+            self.counts['sequence_gaps'] += 1
+            self.counts['frames_lost'] += counter - self._last - 1
+        self._last, self._last_tick = counter, now
+        self.counts['accepted'] += 1
+        if self.failsafe:
+            self._fresh_run += 1
+            if self._fresh_run < self.settings.failsafe_resume:
+                self.counts['failsafe_held'] += 1
+                return None
+            self.failsafe = False
+        return Command(counter=counter, v=frame.v_code / CMD_V_SCALE,
+                       omega=frame.omega_code / CMD_OMEGA_SCALE, stop=frame.stop,
+                       echo_tick=echo_tick, age_ticks=now - echo_tick)
+
+    def _plain_command(self, frame: CommandWire) -> Optional[Command]:
+        verdict = self._plain.check(frame.nibble)
+        if verdict in (SeqTracker.DUPLICATE, SeqTracker.OLD):
+            self.counts['replays'] += 1
+            return None
+        if self._plain.delta > 1:
+            self.counts['sequence_gaps'] += 1
+            self.counts['frames_lost'] += self._plain.delta - 1
+        self.counts['accepted'] += 1
+        return Command(counter=self._plain.extended, v=frame.v_code / CMD_V_SCALE,
+                       omega=frame.omega_code / CMD_OMEGA_SCALE, stop=frame.stop,
+                       echo_tick=-1, age_ticks=0)
+
+    def _mac_ok(self, epoch: int, counter: int, echo_tick: int, frame: CommandWire) -> bool:
+        """Check a command MAC (constant time); count a failure towards the fail-safe."""
+        expected = mac4(self._key, command_mac_input(epoch, counter, echo_tick, frame.body))
+        if hmac.compare_digest(expected, frame.mac):
+            return True
+        self.counts['mac_errors'] += 1
+        now = self.tick - 1
+        self._failures.append(now)
+        while self._failures and now - self._failures[0] >= self.settings.failsafe_window_ticks:
+            self._failures.popleft()
+        self._fresh_run = 0
+        if not self.failsafe and len(self._failures) >= self.settings.failsafe_limit:
+            self.failsafe = True
+            self.counts['failsafe_trips'] += 1
+        return False
+
+    def _stuck_sync(self) -> None:
+        """Count an authentic fresh SYNC that was rejected; renew the epoch at the limit."""
+        self._stuck += 1
+        if self._stuck >= self.settings.stuck_limit:
+            self.new_epoch()
+        return None
+
+
+# --------------------------------------------------------------------------------------------
+# The laptop's end
+# --------------------------------------------------------------------------------------------
+
+#: The laptop end's counters (BridgeLink.counts).
+BRIDGE_COUNTERS = (
+    'bytes_in', 'crc_errors', 'malformed', 'overruns', 'telemetry_frames', 'seal_frames',
+    'replays', 'sequence_gaps', 'frames_lost', 'resyncs', 'commands_on_input',
+    'blocks_verified', 'blocks_unverified', 'spoof_detected', 'seq_conflicts', 'bad_seals',
+    'pose_implausible', 'poses_withheld', 'epochs_adopted', 'epoch_changes',
+    'announces_stale', 'hello_sent', 'commands_sent')
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseLimits:
+    """
+    The plausibility check of poses: the largest motion between two frames.
+
+    :param v_max: a position may move by at most v_max x (ticks between the frames) x period,
+        plus 2 mm of quantisation [m/s].
+    :param omega_max: the heading likewise [rad/s] (plus 2 mrad).
+    :param period: robot tick period [s].
+    """
+
+    v_max: float = 1.27
+    omega_max: float = 3.175
+    period: float = 1.0 / RATE_HZ
+
+    def __post_init__(self):
+        """Validate the limits."""
+        for name in ('v_max', 'omega_max', 'period'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                    math.isfinite(value) and value > 0.0):
+                fail(self, name, value, 'a finite number > 0')
+
+    def plausible(self, previous: TelemetryFrame, ticks: int, pose: TelemetryFrame) -> bool:
+        """Return whether ``pose``, ``ticks`` after ``previous``, is physically reachable."""
+        span = max(ticks, 1) * self.period
+        jump = math.hypot(pose.x - previous.x, pose.y - previous.y)
+        turn = abs(math.remainder(pose.theta - previous.theta, 2.0 * math.pi))
+        return jump <= self.v_max * span + 0.002 and turn <= self.omega_max * span + 0.002
+
+
+@dataclasses.dataclass(frozen=True)
+class StatusPage:
+    """
+    A verified STATUS page of the robot (its counters in this epoch, as sent: wrapped).
+
+    :param epoch: the epoch the counts belong to.
+    :param page: 1, 2 or 3.
+    :param values: counter name -> value modulo 2**width.
+    :param failsafe: the robot's fail-safe was latched when it sent it.
+    """
+
+    epoch: int
+    page: int
+    values: Dict[str, int]
+    failsafe: bool
+
+
+RobotEvent = Union[TelemetryFrame, StatusPage]
+
+
+class BridgeLink:
+    """
+    The laptop's end of the link: produce commands, verify the robot's stream.
+
+    Call :meth:`command` once per send period (it returns the frame to write, or None when
+    nothing is to be sent this cycle) and :meth:`feed` with received bytes (it returns the
+    poses to publish and the verified STATUS pages).  Without an epoch (at start, after a
+    robot reboot) it sends HELLO frames until an authenticated, fresh ANNOUNCE arrives.
+
+    :param key: link key, or None together with authenticate=False.
+    :param authenticate: False must be explicit.
+    :param settings: link settings (the robot's).
+    :param counter_start: every counter <= this may have been used with the key.
+    :param before_use: called with a counter before it is used (persist a reservation; an
+        exception stops the frame and propagates, the counter stays unused).
+    :param limits: the pose plausibility limits.
+    """
+
+    def __init__(self, key: Optional[bytes], authenticate: bool = True,
+                 settings: LinkSettings = LinkSettings(), counter_start: int = 0,
+                 before_use: Optional[Callable[[int], None]] = None,
+                 limits: PoseLimits = PoseLimits()):
+        self._key = _check_key(key, authenticate, 'BridgeLink')
+        if not isinstance(settings, LinkSettings):
+            raise ProtocolError('BridgeLink: settings must be a LinkSettings')
+        self.settings = settings
+        self.counter = _require_u('counter_start', counter_start, 0, COUNTER_MAX - 1)
+        self._before_use = before_use
+        self.limits = limits
+        self.counts: Dict[str, int] = dict.fromkeys(BRIDGE_COUNTERS, 0)
+        self._reader = FrameReader(settings.buffer_cap, self.counts)
+        self.epoch: Optional[int] = None
+        self._cycle = 0                 # cycles since the epoch was set or lost
+        self._tracker = SeqTracker(settings.seq_window, settings.resync_frames)
+        self._offset: Optional[int] = None    # full tick = extended + offset (once known)
+        self._bodies: Dict[int, bytes] = {}   # extended index -> telemetry body
+        self._latest: Optional[int] = None    # extended index of the newest robot frame
+        self.trusted = True             # False from a detected spoof to the next verified block
+        self._reference: Optional[Tuple[int, TelemetryFrame]] = None  # plausibility base
+        self.robot_failsafe = False
+
+    # -- state ---------------------------------------------------------------------------
+    @property
+    def authenticated(self) -> bool:
+        """Return whether the link runs with a key."""
+        return self._key is not None
+
+    @property
+    def latest_tick(self) -> Optional[int]:
+        """Return the full tick of the newest robot frame (None until the tick is known)."""
+        if self._offset is None or self._latest is None:
+            return None
+        return self._latest + self._offset
+
+    def lose_epoch(self) -> None:
+        """Forget the epoch (a new connection, or a robot that announced another one)."""
+        self.epoch = None
+        self._cycle = 0
+
+    # -- commands ------------------------------------------------------------------------
+    def command(self, v: float, omega: float, stop: bool = False) -> Optional[bytes]:
+        """
+        Return the frame to send this cycle (None: nothing to send).
+
+        Without an epoch: a HELLO every ``hello_every`` cycles.  With one: a NORMAL frame,
+        or a SYNC frame first and every ``sync_every`` frames, echoing the newest robot tick.
+
+        :raises ProtocolError: on non-finite values (no counter is used).
+        :raises OverflowError: when the 32-bit counter is exhausted (rotate the key).
+        :raises OSError: from ``before_use`` (the counter could not be persisted).
+        """
+        _command_codes(v, omega, stop)       # validate before using up anything
+        cycle = self._cycle
+        self._cycle += 1
+        if self._key is None:
+            return self._send(CommandKind.PLAIN, v, omega, stop)
+        if self.epoch is None or self.latest_tick is None:
+            if cycle % self.settings.hello_every:
+                return None
+            self.counts['hello_sent'] += 1
+            return self._send(CommandKind.HELLO, 0.0, 0.0, True)
+        kind = CommandKind.SYNC if cycle % self.settings.sync_every == 0 else CommandKind.NORMAL
+        return self._send(kind, v, omega, stop)
+
+    def _send(self, kind: CommandKind, v: float, omega: float, stop: bool) -> bytes:
+        if self.counter >= COUNTER_MAX:
+            raise OverflowError('BridgeLink: 32-bit counter exhausted; rotate the key')
+        counter = self.counter + 1
+        if self._before_use is not None:
+            self._before_use(counter)
+        frame = command_frame(kind, v, omega, counter=counter, key=self._key,
+                              epoch=self.epoch or 0, echo_tick=self.latest_tick or 0,
+                              stop=stop)
+        self.counter = counter
+        self.counts['commands_sent'] += 1
+        return frame
+
+    # -- the robot's stream --------------------------------------------------------------
+    def feed(self, data: bytes) -> List[RobotEvent]:
+        """Consume received bytes; return poses to publish and verified STATUS pages."""
+        out: List[RobotEvent] = []
+        for frame in self._reader.feed(data):
+            if isinstance(frame, CommandWire):
+                self.counts['commands_on_input'] += 1    # e.g. an echoing loop://
+                continue
+            event = self._robot_frame(frame)
+            if event is not None:
+                out.append(event)
+        return out
+
+    def _robot_frame(self, frame) -> Optional[RobotEvent]:
+        verdict = self._tracker.check(frame.seq)
+        if verdict == SeqTracker.DUPLICATE:
+            previous = self._bodies.get(self._tracker.extended)
+            if isinstance(frame, TelemetryFrame) and previous is not None \
+                    and previous != frame.body:
+                # Two different frames with one tick: someone else transmits.
+                self.counts['seq_conflicts'] += 1
+                self._spoof()
+            else:
+                self.counts['replays'] += 1
+            return None
+        if verdict == SeqTracker.OLD:
+            self.counts['replays'] += 1
+            return None
+        if verdict == SeqTracker.RESYNC:
+            self.counts['resyncs'] += 1
+            self._offset = None              # the tick must be learned again (ANNOUNCE)
+            self._bodies.clear()
+            self._reference = None
+        elif self._tracker.delta > 1:
+            self.counts['sequence_gaps'] += 1
+            self.counts['frames_lost'] += self._tracker.delta - 1
+        index = self._tracker.extended
+        self._latest = index
+        for old in [k for k in self._bodies if k < index - 2 * BLOCK_FRAMES]:
+            del self._bodies[old]
+        if isinstance(frame, TelemetryFrame):
+            self._bodies[index] = frame.body
+            return self._telemetry(frame, index)
+        self.counts['seal_frames'] += 1
+        return self._seal(frame, index)
+
+    def _telemetry(self, frame: TelemetryFrame, index: int) -> Optional[TelemetryFrame]:
+        self.counts['telemetry_frames'] += 1
+        if not self.trusted:
+            self.counts['poses_withheld'] += 1
+            return None
+        if self._reference is not None and not frame.saturated:
+            ticks = index - self._reference[0]
+            if not self.limits.plausible(self._reference[1], ticks, frame):
+                self.counts['pose_implausible'] += 1
+                return None
+        if not frame.saturated:
+            self._reference = (index, frame)
+        tick = index + self._offset if self._offset is not None else 0
+        return dataclasses.replace(frame, tick=tick)
+
+    def _spoof(self) -> None:
+        self.counts['spoof_detected'] += 1
+        self.trusted = False
+
+    def _seal(self, seal: SealWire, index: int) -> Optional[StatusPage]:
+        self.robot_failsafe = seal.failsafe
+        bodies = [self._bodies.get(k) for k in range(index - BLOCK_FRAMES + 1, index)]
+        complete = all(body is not None for body in bodies)
+        if seal.page == 0:
+            return self._announce(seal, index, bodies if complete else None)
+        if self.epoch is None or self._offset is None or not complete:
+            self.counts['blocks_unverified'] += 1
+            return None
+        tick = index + self._offset
+        if self._key is not None and not self._seal_ok(seal, self.epoch, tick, bodies, None):
+            self.counts['bad_seals'] += 1
+            self._spoof()
+            return None
+        self._verified(index)
+        page = STATUS_PAGES[seal.page - 1]
+        values = _PAGE_STRUCT.unpack(seal.payload)
+        return StatusPage(epoch=self.epoch, page=seal.page, failsafe=seal.failsafe,
+                          values={name: ~value & ((1 << width) - 1)
+                                  for (name, width), value in zip(page, values)})
+
+    def _seal_ok(self, seal: SealWire, epoch: int, tick: int, bodies: List[bytes],
+                 echo_counter: Optional[int]) -> bool:
+        message = seal_mac_input(epoch, tick, bodies, seal.body, echo_counter)
+        return hmac.compare_digest(mac4(self._key, message), seal.mac)
+
+    def _announce(self, seal: SealWire, index: int,
+                  bodies: Optional[List[bytes]]) -> None:
+        epoch, tick_hi, echo = _ANNOUNCE.unpack(seal.payload)
+        tick = tick_hi << 8 | seal.seq
+        if tick == 0:
+            bodies = []
+        if bodies is None or epoch == 0 or tick % BLOCK_FRAMES:
+            self.counts['blocks_unverified'] += 1
+            return None
+        fresh = False
+        if self._key is None:
+            fresh = True
+        else:
+            # The echo is the robot's highest authentic HELLO / SYNC counter; its full value
+            # is in the MAC.  Candidates: the most recent of our counters with that low byte,
+            # then up to 7 x 256 older ones (an old echo after a long outage is authentic
+            # but not fresh: no adoption, and no false alarm).
+            newest = self.counter - ((self.counter - echo) & 0xFF)
+            match = next((c for c in (newest - 256 * j for j in range(8))
+                          if c >= 0 and self._seal_ok(seal, epoch, tick, bodies, c)), None)
+            if match is None:
+                self.counts['bad_seals'] += 1
+                self._spoof()
+                return None
+            fresh = match >= 1 and self.counter - match < self.settings.echo_window
+        if epoch == self.epoch:
+            if self._offset is not None and self._offset != tick - index:
+                # An authentic ANNOUNCE of this epoch at another tick: a recorded block
+                # played back ahead of the genuine frames.
+                self.counts['bad_seals'] += 1
+                self._spoof()
+                return None
+            self._offset = tick - index
+        elif fresh:
+            self.epoch = epoch
+            self._offset = tick - index
+            self._cycle = 0                   # the next command is a SYNC frame
+            self.counts['epochs_adopted'] += 1
+        else:
+            self.counts['announces_stale'] += 1
+            if self.epoch is not None:
+                # The robot runs another epoch (a reboot), or this is a recorded ANNOUNCE:
+                # ask with HELLO frames; only a fresh ANNOUNCE sets the epoch again.
+                self.counts['epoch_changes'] += 1
+                self.lose_epoch()
+            return None
+        self._verified(index)
+        return None
+
+    def _verified(self, index: int) -> None:
+        self.counts['blocks_verified'] += 1
+        self.trusted = True
+        last = self._bodies.get(index - 1)
+        if last is not None:
+            frame = parse_payload(last)
+            if isinstance(frame, TelemetryFrame) and not frame.saturated:
+                self._reference = (index - 1, frame)     # a verified pose is the new base
+
+
+# --------------------------------------------------------------------------------------------
+# The robot's counters on the laptop
 # --------------------------------------------------------------------------------------------
 
 class RobotCounters:
     """
-    Totals of the robot's counters, extended from the wrapped values of its STATUS frames.
+    Totals of the robot's counters, extended from the wrapped values of its STATUS pages.
 
-    Per field, the increment since the previous STATUS frame is
-    ``(new - old) mod 2**width``, which is exact while fewer than 2**(width - 1) increments
-    (32768; 128 for the 8-bit fields) pass between two received STATUS frames.  An
-    increment of half the range or more is a counter that went backwards: the robot
-    restarted and counts from 0 again, so the new values themselves are the increments, for
-    every field (and :attr:`restarts` counts it).  The first frame's values are all new.
-
-    The bounds hold with margin at one STATUS frame a second: the robot's radio cannot
-    deliver 32768 frames a second (each nRF24L01 transmission takes over 130 us of PLL
-    settling plus its air time, a few thousand payloads a second at most), and gaps and
-    watchdog stops need accepted commands, which come at 50 Hz (at most 25 gaps and
-    fewer watchdog stops a second, so 8-bit fields survive 5 s of lost STATUS frames).
+    Counters count from 0 in each robot epoch.  Per field, the increment since the previous
+    verified page of the same epoch is ``(new - old) mod 2**width``, exact while fewer than
+    2**(width - 1) increments pass between two (one page every 1.2 s: 32768 for u16 fields
+    is far above what the radio can deliver; the u8 fields, gaps, watchdog stops and
+    fail-safe trips, are bounded by the 50 Hz commands).  The first page of a new epoch
+    counts its values as they are.
     """
 
     def __init__(self):
-        """Start with no frame seen."""
-        self._last: Optional[RobotStatus] = None
+        """Start with no page seen."""
+        self._epoch: Optional[int] = None
+        self._last: Dict[str, int] = {}
         self._totals = {name: 0 for name, _ in STATUS_FIELDS}
-        self.frames = 0
-        self.restarts = 0
+        self.pages = 0
+        self.epochs = 0
 
     @property
-    def totals(self) -> Optional[RobotStatus]:
-        """Return the extended totals, or None before the first STATUS frame."""
-        return None if self._last is None else RobotStatus(**self._totals)
+    def totals(self) -> Optional[Dict[str, int]]:
+        """Return the totals over all epochs seen, or None before the first page."""
+        return None if self._epoch is None else dict(self._totals)
 
-    def update(self, status: RobotStatus) -> RobotStatus:
-        """
-        Take the counters of one accepted STATUS frame.
-
-        :param status: the frame's (wrapped) counters.
-        :returns: the increments since the previous frame.
-        """
+    def update(self, page: StatusPage) -> Dict[str, int]:
+        """Take one verified page; return the increments of its counters."""
+        if page.epoch != self._epoch:
+            self._epoch = page.epoch
+            self._last = {}
+            self.epochs += 1
         increments = {}
-        restarted = False
-        for name, width in STATUS_FIELDS:
-            new = getattr(status, name)
-            if self._last is None:
-                increments[name] = new
-                continue
-            increments[name] = (new - getattr(self._last, name)) & ((1 << width) - 1)
-            restarted |= increments[name] >= 1 << (width - 1)
-        if restarted:
-            # One counter that went backwards means the robot restarted: all of them count
-            # from 0 again, including those that happen to be above their old values.
-            increments = {name: getattr(status, name) for name, _ in STATUS_FIELDS}
-        for name, increment in increments.items():
-            self._totals[name] += increment
-        self._last = status
-        self.frames += 1
-        self.restarts += int(restarted)
-        return RobotStatus(**increments)
+        widths = dict(STATUS_FIELDS)
+        for name, value in page.values.items():
+            old = self._last.get(name)
+            increments[name] = value if old is None else (value - old) & (
+                (1 << widths[name]) - 1)
+            self._totals[name] += increments[name]
+            self._last[name] = value
+        self.pages += 1
+        return increments
 
 
 # --------------------------------------------------------------------------------------------
 # Keys
 # --------------------------------------------------------------------------------------------
 
-_HEX_DIGITS = frozenset(b'0123456789abcdefABCDEF')
-# Hex key of 64 bytes plus generous whitespace; anything larger is not a key file.
+_HEX_DIGITS = frozenset('0123456789abcdefABCDEF')
+# A hex key of 64 bytes plus generous whitespace; anything larger is not a key file.
 _KEY_FILE_MAX = 4 * KEY_MAX_LEN
 
 
-def _parse_hex(text: bytes, where: str) -> bytes:
-    """Decode hex text; the error names where it came from, never the content."""
-    try:
-        return bytes.fromhex(text.decode('ascii'))
-    except (UnicodeDecodeError, ValueError):
-        raise ProtocolError('{}: key is not valid hexadecimal (expected {}..{} hex '
-                            'digits)'.format(where, 2 * KEY_MIN_LEN, 2 * KEY_MAX_LEN)) from None
+def parse_key(text: str, where: str) -> bytes:
+    """
+    Decode the one key format: 32..128 hex digits, surrounding whitespace ignored.
+
+    :param text: the text of the file or of the environment variable.
+    :param where: names the source in errors (never the content).
+    :raises ProtocolError: on anything else.
+    """
+    stripped = text.strip()
+    count = len(stripped)
+    if not stripped or any(c not in _HEX_DIGITS for c in stripped) or count % 2:
+        raise ProtocolError(
+            '{}: the key must be {}..{} hexadecimal digits (an even number; no 0x prefix, '
+            'no other characters), found {} characters that are not'.format(
+                where, 2 * KEY_MIN_LEN, 2 * KEY_MAX_LEN, count))
+    key = bytes.fromhex(stripped)
+    if not KEY_MIN_LEN <= len(key) <= KEY_MAX_LEN:
+        raise ProtocolError('{}: key is {} bytes long, must be {}..{} bytes ({}..{} hex '
+                            'digits)'.format(where, len(key), KEY_MIN_LEN, KEY_MAX_LEN,
+                                             2 * KEY_MIN_LEN, 2 * KEY_MAX_LEN))
+    return key
 
 
 def load_key(path: Optional[str], env: Optional[str]) -> bytes:
     """
-    Load the link's MAC key from a file or an environment variable (exactly one of them).
+    Load the link key from a file or an environment variable (exactly one of them).
 
-    File: if its content, stripped of surrounding whitespace, consists only of hex digits it
-    is read as hex (recommended: ``python3 -c 'import secrets; print(secrets.token_hex(32))'``);
-    otherwise the file's bytes are the key as is.  Environment variable: hex.  The key must
-    be 16..64 bytes.  Error messages name the source and the length, never the key.
+    Both hold the same format (:func:`parse_key`: hex digits).  A key file must be a regular
+    file readable by its owner only (no group or other permission bits: ``chmod 600``).
+    Error messages name the source and the length, never the key.
 
-    :param path: key file path, or None.
-    :param env: name of an environment variable holding the key in hex, or None.
-    :returns: the key bytes.
-    :raises ProtocolError: (a ValueError) on no/both sources, unreadable file, missing
-        variable, bad hex or bad length.
+    :raises ProtocolError: (a ValueError) on no/both sources, an unreadable or too open
+        file, a missing variable, or a key in another format.
     """
     if (path is None) == (env is None):
         raise ProtocolError('load_key: give exactly one of path or env (got {})'.format(
             'both' if path is not None else 'neither'))
-    if path is not None:
-        where = 'key file {!r}'.format(path)
-        try:
-            with open(path, 'rb') as handle:
-                content = handle.read(_KEY_FILE_MAX + 1)
-        except OSError as err:
-            raise ProtocolError('{}: cannot read ({})'.format(
-                where, err.strerror or type(err).__name__)) from None
-        if len(content) > _KEY_FILE_MAX:
-            raise ProtocolError('{}: file is larger than {} bytes, not a key file'.format(
-                where, _KEY_FILE_MAX))
-        stripped = content.strip()
-        if stripped and all(b in _HEX_DIGITS for b in stripped):
-            key = _parse_hex(stripped, where)
-        else:
-            key = content
-    else:
+    if env is not None:
         where = 'environment variable {!r}'.format(env)
         value = os.environ.get(env)
         if value is None:
             raise ProtocolError('{} is not set'.format(where))
-        key = _parse_hex(value.strip().encode('utf-8', 'replace'), where)
-    if not KEY_MIN_LEN <= len(key) <= KEY_MAX_LEN:
-        raise ProtocolError('{}: key is {} bytes long, must be {}..{} bytes'.format(
-            where, len(key), KEY_MIN_LEN, KEY_MAX_LEN))
-    return key
+        return parse_key(value, where)
+    where = 'key file {!r}'.format(path)
+    try:
+        with open(path, 'rb') as handle:
+            mode = os.fstat(handle.fileno()).st_mode
+            content = handle.read(_KEY_FILE_MAX + 1)
+    except OSError as err:
+        raise ProtocolError('{}: cannot read ({})'.format(
+            where, err.strerror or type(err).__name__)) from None
+    if not stat.S_ISREG(mode):
+        raise ProtocolError('{}: not a regular file'.format(where))
+    if mode & 0o077:
+        raise ProtocolError('{}: mode {:04o} lets group or others access the key; '
+                            'chmod 600 it'.format(where, stat.S_IMODE(mode)))
+    if len(content) > _KEY_FILE_MAX:
+        raise ProtocolError('{}: file is larger than {} bytes, not a key file'.format(
+            where, _KEY_FILE_MAX))
+    try:
+        text = content.decode('ascii')
+    except UnicodeDecodeError:
+        raise ProtocolError('{}: the key must be hexadecimal text (found non-ASCII '
+                            'bytes)'.format(where)) from None
+    return parse_key(text, where)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1193,8 +1536,7 @@ class LoadMeter:
     load: one frame more than the window's duration carries (the frame at its start edge),
     and the bytes that arrived during a stall of the process just before the window start
     (they are read late, so counted in the window; at most a stall's worth at the baud
-    rate).  Over a short window either is more than the 14 bytes/s between the robot's 754
-    and the 768 limit.
+    rate).
 
     :param budget: bytes per second of the link (baud / 10).
     :param largest_frame: the largest frame on the wire either way [bytes].

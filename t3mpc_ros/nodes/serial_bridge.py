@@ -95,7 +95,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 import serial
 
-from t3mpc_ros.core import protocol
+from t3mpc_ros.core import protocol_v1 as protocol
 from t3mpc_ros.core.plants import chained_to_unicycle_inputs, unicycle_to_chained
 from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParameterError, ParamSpec
