@@ -159,7 +159,10 @@ def write_radio_files(scenario: Scenario, ns: str, directory: Path,
     link = directory / '{}.tty'.format(tag)
     bridge = directory / '{}_serial_bridge.yaml'.format(tag)
     values = {'port': str(link.resolve()), 'key_file': str(key_file.resolve()),
-              'command_input': 'cmd_vel', 'use_sim_time': False}
+              'command_input': 'cmd_vel', 'use_sim_time': False,
+              # A fresh key per run (write_link_key), so its counter starts at 0.
+              'counter_file': str((directory / '{}.counter'.format(tag)).resolve()),
+              'counter_file_init': True}
     with open(bridge, 'w', encoding='utf-8') as handle:
         yaml.safe_dump({'/**/serial_bridge': {'ros__parameters': values}}, handle,
                        default_flow_style=None, sort_keys=True)

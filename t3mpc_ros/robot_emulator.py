@@ -3,11 +3,13 @@ r"""
 
 The emulated robot is what the paper's robot is to the laptop: a microcontroller that
 receives COMMAND frames (v, omega) over the 9600-baud link, drives a unicycle, and sends a
-TELEMETRY frame (x, y, theta, v, omega) back every 20 ms, except that every 50th frame (once a
-second) is a STATUS frame with the robot's own link counters: commands accepted, CRC, MAC and
-replay rejections, commands without MAC, sequence gaps, watchdog stops (docs/protocol.md), so
-the laptop sees what the robot rejected.  It decodes
-with :class:`t3mpc_ros.core.protocol.FrameDecoder`, drives a
+frame back every 20 ms: TELEMETRY (x, y, theta, v, omega), and at every tenth tick a SEAL
+frame that authenticates the nine before it and carries the robot's epoch (ANNOUNCE) or its
+link counters (STATUS pages: commands accepted, CRC, MAC, stale and replay rejections,
+watchdog stops, fail-safe trips; docs/protocol.md version 2), so the laptop sees what the
+robot rejected.  The protocol is :class:`t3mpc_ros.core.protocol.RobotLink` (the firmware's
+end: a random epoch per boot, commands fresh within 200 ms of robot time, the fail-safe
+latch after repeated MAC failures); the emulator drives a
 :class:`t3mpc_ros.core.plants.UnicyclePlant` (with the unknown F and d of a scenario), and
 behaves as real firmware must:
 
@@ -23,8 +25,10 @@ behaves as real firmware must:
   the first command (as the lockstep plant holds sample 0 until its subscribers are up);
   telemetry is sent all the same;
 * the robot stops on its own when no valid command has arrived for ``command_timeout``
-  (default 0.2 s, as ros2_control's cmd_vel_timeout and PX4's offboard failsafe do), and at
-  once on a STOP frame;
+  (default 0.2 s, as ros2_control's cmd_vel_timeout and PX4's offboard failsafe do), at
+  once on a STOP frame, and while the link's fail-safe is latched;
+* :meth:`RobotEmulator.reboot` restarts the robot's link (a new epoch), as a power cycle of
+  its microcontroller would;
 * optional fault injection for tests: each frame, in the chosen direction(s), is dropped
   with probability ``drop_rate`` or else gets one random bit flipped with probability
   ``flip_rate`` (seeded, reproducible); and :meth:`RobotEmulator.inject` hands the robot's
@@ -76,7 +80,7 @@ from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
 
 import serial
 
-from t3mpc_ros.core import protocol_v1 as protocol
+from t3mpc_ros.core import protocol
 from t3mpc_ros.core.plants import (DisturbanceSettings, PlantSettings, UnicyclePlant,
                                    UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import (fail, from_mapping, require_choice, require_positive,
@@ -124,8 +128,6 @@ class EmulatorSettings:
     :param fault_seed: seed of the fault draws (commands and telemetry use separate streams).
     :param faults: which direction the faults act on: 'both', 'commands' (laptop -> robot)
         or 'telemetry' (robot -> laptop).
-    :param status_every: a STATUS frame replaces every ``status_every``-th telemetry frame
-        (protocol.LinkSettings.status_every; >= 12 keeps the load <= 80 %).
     """
 
     baud: int = protocol.BAUD
@@ -136,7 +138,6 @@ class EmulatorSettings:
     flip_rate: float = 0.0
     fault_seed: int = 0
     faults: str = 'both'
-    status_every: int = protocol.LinkSettings.status_every
 
     def __post_init__(self):
         """Validate every field once."""
@@ -152,12 +153,6 @@ class EmulatorSettings:
                 self.fault_seed, numbers.Integral) or self.fault_seed < 0:
             fail(self, 'fault_seed', self.fault_seed, 'a non-negative integer')
         require_choice(self, 'faults', self.faults, FAULT_DIRECTIONS)
-        if isinstance(self.status_every, bool) or not isinstance(
-                self.status_every, numbers.Integral) or not 2 <= self.status_every <= 10000 \
-                or protocol.robot_stream_bytes_per_cycle(self.status_every) > \
-                protocol.BUDGET_LIMIT * protocol.BUDGET_BYTES_PER_CYCLE:
-            fail(self, 'status_every', self.status_every, 'an integer in [12, 10000] (at '
-                 'most one STATUS frame in 12 keeps the robot -> laptop load <= 80 %)')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,7 +182,7 @@ class EmulatorStats:
     :param pose: (x m, y m, theta rad) now.
     :param applied: (v m/s, omega rad/s) applied in the last step.
     :param stop_reason: why the robot stands still ('' while it drives): 'no command',
-        'stop frame' or 'timeout'.
+        'stop frame', 'timeout' or 'failsafe'.
     :param commands: accepted command frames.
     :param stop_frames: accepted command frames with the STOP flag.
     :param limited: steps whose command was clamped to v_max / omega_max.
@@ -200,8 +195,10 @@ class EmulatorStats:
         timeout for a STOP frame, in (timeout, timeout + T] for the watchdog.
     :param last_stop_at: clock time of that physics step [s] (NaN if none).
     :param telemetry_frames: telemetry frames produced (before fault injection).
-    :param status_frames: STATUS frames produced (before fault injection), one in place of
-        every 50th telemetry frame.
+    :param status_frames: SEAL frames produced (before fault injection), one every tenth
+        tick.
+    :param reboots: calls of :meth:`RobotEmulator.reboot`.
+    :param failsafe_stops: times the robot stopped because the link's fail-safe latched.
     :param injected_frames: frames handed to the decoder by :meth:`RobotEmulator.inject`.
     :param bytes_in: bytes read from the port.
     :param bytes_out: bytes written to the port.
@@ -212,7 +209,11 @@ class EmulatorStats:
         above the budget makes it grow).
     :param rx_lost: received bytes lost because the backlog exceeded 1024 bytes.
     :param port_errors: read/write errors of the port (the emulator keeps running).
-    :param decoder: the command decoder's :class:`t3mpc_ros.core.protocol.DecoderStats`.
+    :param link: the robot link's counters in its current epoch
+        (:data:`t3mpc_ros.core.protocol.ROBOT_COUNTERS`).
+    :param epoch: the link's current epoch.
+    :param tick: the tick of the link's next frame.
+    :param failsafe: whether the link's fail-safe is latched.
     :param command_faults: faults injected on commands.
     :param telemetry_faults: faults injected on telemetry.
     """
@@ -234,6 +235,8 @@ class EmulatorStats:
     last_stop_at: float
     telemetry_frames: int
     status_frames: int
+    reboots: int
+    failsafe_stops: int
     injected_frames: int
     bytes_in: int
     bytes_out: int
@@ -243,7 +246,10 @@ class EmulatorStats:
     rx_lost: int
     port_errors: int
     last_port_error: str
-    decoder: protocol.DecoderStats
+    link: Dict[str, int]
+    epoch: int
+    tick: int
+    failsafe: bool
     command_faults: FaultCounts
     telemetry_faults: FaultCounts
 
@@ -447,6 +453,7 @@ class RobotEmulator:
     :param settings: link and robot behaviour.
     :param key: the link key (16..64 bytes), or None together with authenticate=False.
     :param authenticate: accept only authenticated commands (False must be explicit).
+    :param epoch_rng: source of the link's epochs (default: the system's random source).
     :param port: an object with ``read() -> bytes``, ``write(bytes) -> int`` and
         ``close()``, or None (attach one later).
     :param clock: monotonic time source [s].
@@ -456,15 +463,16 @@ class RobotEmulator:
 
     def __init__(self, plant: PlantSettings, settings: EmulatorSettings = EmulatorSettings(),
                  key: Optional[bytes] = None, authenticate: bool = True, port: Any = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic,
+                 epoch_rng: Optional[random.Random] = None):
         if not isinstance(plant, PlantSettings) or plant.model != 'unicycle':
             raise SettingsError('RobotEmulator: plant.model = {!r} is invalid: the emulated '
                                 'robot is a unicycle (model: unicycle)'.format(
                                     getattr(plant, 'model', plant)))
         if not isinstance(settings, EmulatorSettings):
             raise SettingsError('RobotEmulator: settings must be an EmulatorSettings')
-        # Telemetry every T with one STATUS frame in place of every status_every-th one.
-        per_frame = protocol.robot_stream_bytes_per_cycle(settings.status_every)
+        # A frame every T: nine telemetry frames and one SEAL per block.
+        per_frame = protocol.robot_stream_bytes_per_cycle()
         need = per_frame / plant.T
         limit = protocol.BUDGET_LIMIT * settings.baud / 10.0
         if need > limit:
@@ -475,9 +483,7 @@ class RobotEmulator:
         self.plant_settings = plant
         self.plant = UnicyclePlant(plant)
         self.T = plant.T
-        self._decoder = protocol.FrameDecoder(key, authenticate)
-        self._encoder = protocol.TelemetryEncoder(
-            settings=protocol.LinkSettings(status_every=int(settings.status_every)))
+        self._link = protocol.RobotLink(key, authenticate, rng=epoch_rng)
         self._clock = clock
         self._lock = threading.Lock()
         self._port = port
@@ -503,6 +509,7 @@ class RobotEmulator:
         self._counts = dict.fromkeys(
             ('steps', 'parked_periods', 'late_resyncs', 'commands', 'stop_frames', 'limited',
              'stops', 'watchdog_stops', 'telemetry_frames', 'status_frames', 'injected_frames',
+             'reboots', 'failsafe_stops',
              'bytes_in', 'bytes_out', 'tx_lost', 'tx_frames_dropped', 'rx_backlog_max',
              'rx_lost', 'port_errors'), 0)
         self._stop_delay = math.nan
@@ -595,13 +602,15 @@ class RobotEmulator:
                 last_stop_at=self._stop_at,
                 telemetry_frames=self._counts['telemetry_frames'],
                 status_frames=self._counts['status_frames'],
+                reboots=self._counts['reboots'], failsafe_stops=self._counts['failsafe_stops'],
                 injected_frames=self._counts['injected_frames'],
                 bytes_in=self._counts['bytes_in'], bytes_out=self._counts['bytes_out'],
                 tx_lost=self._counts['tx_lost'],
                 tx_frames_dropped=self._counts['tx_frames_dropped'],
                 rx_backlog_max=self._counts['rx_backlog_max'], rx_lost=self._counts['rx_lost'],
                 port_errors=self._counts['port_errors'],
-                last_port_error=self._last_port_error, decoder=self._decoder.stats,
+                last_port_error=self._last_port_error, link=dict(self._link.counts),
+                epoch=self._link.epoch, tick=self._link.tick, failsafe=self._link.failsafe,
                 command_faults=self._cmd_faults.counts,
                 telemetry_faults=self._tlm_faults.counts)
 
@@ -718,12 +727,24 @@ class RobotEmulator:
         self._receive(b''.join(frames), now)
 
     def _receive(self, data: bytes, now: float) -> None:
-        for frame in self._decoder.feed(data):
-            if isinstance(frame, protocol.CommandFrame):
-                self._command = _Command(frame.v, frame.omega, frame.stop, now)
-                self._counts['commands'] += 1
-                if frame.stop:
-                    self._counts['stop_frames'] += 1
+        for frame in self._link.feed(data):
+            self._command = _Command(frame.v, frame.omega, frame.stop, now)
+            self._counts['commands'] += 1
+            if frame.stop:
+                self._counts['stop_frames'] += 1
+
+    def reboot(self) -> None:
+        """
+        Restart the robot's microcontroller (thread-safe): a new epoch, no command.
+
+        The robot stands where it is (the plant is physical); its link starts over as at a
+        boot (tick 0, counters 0, a new random epoch), so commands of the earlier boot are
+        never valid again.
+        """
+        with self._lock:
+            self._link.new_epoch()
+            self._command = None
+            self._counts['reboots'] += 1
 
     # -- physics -----------------------------------------------------------------------------
     def _physics(self, now: float) -> None:
@@ -739,7 +760,10 @@ class RobotEmulator:
         settings = self._settings
         command = self._command
         v = omega = 0.0
-        if command is None:
+        if self._link.failsafe:
+            reason = 'failsafe'         # the link latched it after repeated MAC failures
+            self._command = None        # a released fail-safe waits for a new command
+        elif command is None:
             reason = 'no command'
         elif command.stop:
             reason = 'stop frame'
@@ -755,6 +779,9 @@ class RobotEmulator:
         if self._driving and reason:
             self._counts['stops'] += 1
             self._counts['watchdog_stops'] += reason == 'timeout'
+            self._counts['failsafe_stops'] += reason == 'failsafe'
+            if reason == 'timeout':
+                self._link.count('watchdog_stops')
             self._stop_cause = reason
             self._stop_delay = t - self._drive_arrival
             self._stop_at = t
@@ -772,15 +799,12 @@ class RobotEmulator:
 
     # -- transmit ----------------------------------------------------------------------------
     def _send_telemetry(self, t: float) -> None:
-        """Queue this period's frame: telemetry, or the STATUS frame when it is due."""
-        if self._encoder.status_due:
-            wire = self._encoder.encode_status(self._status())
-            self._counts['status_frames'] += 1
-        else:
-            x, y, theta = (float(c) for c in self.plant.state)
-            v, omega = self._applied
-            wire = self._encoder.encode(x, y, theta, v, omega)
-            self._counts['telemetry_frames'] += 1
+        """Queue this period's frame: telemetry, or the SEAL frame when it is due."""
+        seal = self._link.tick % protocol.BLOCK_FRAMES == 0
+        x, y, theta = (float(c) for c in self.plant.state)
+        v, omega = self._applied
+        wire = self._link.next_frame(x, y, theta, v, omega)
+        self._counts['status_frames' if seal else 'telemetry_frames'] += 1
         body = self._tlm_faults.apply(wire[1:-1])
         if not body:
             return
@@ -790,15 +814,6 @@ class RobotEmulator:
         if len(self._tx_queue) > _TX_QUEUE_MAX:
             self._tx_queue.popleft()
             self._counts['tx_frames_dropped'] += 1
-
-    def _status(self) -> protocol.RobotStatus:
-        """Return the counters a STATUS frame reports (docs/protocol.md, STATUS)."""
-        decoder = self._decoder.stats
-        return protocol.RobotStatus(
-            accepted=self._counts['commands'], crc_errors=decoder.crc_errors,
-            mac_errors=decoder.mac_errors, replays=decoder.replays,
-            auth_mismatch=decoder.auth_mismatch, sequence_gaps=decoder.sequence_gaps,
-            watchdog_stops=self._counts['watchdog_stops'])
 
     def _transmit(self, now: float) -> None:
         """Write the telemetry bytes whose transmission has ended by ``now``."""
@@ -1072,9 +1087,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         stats = emulator.stats
         _write_stats(args.stats_file, stats)
     print('robot_emulator: stopped after {:.1f} s: {} steps, {} commands accepted, {} '
-          'watchdog stops, decoder {}'.format(
+          'watchdog stops, link {}'.format(
               stats.uptime_s, stats.steps, stats.commands, stats.watchdog_stops,
-              dataclasses.asdict(stats.decoder)), flush=True)
+              stats.link), flush=True)
     return EXIT_OK
 
 

@@ -16,6 +16,7 @@ import math
 import os
 from pathlib import Path
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -25,7 +26,7 @@ import pytest
 from ros_helpers import child_env, DEADLINE_SEC, LineReader
 import serial
 from t3mpc_ros import robot_emulator
-from t3mpc_ros.core import protocol_v1 as protocol
+from t3mpc_ros.core import protocol
 from t3mpc_ros.core.plants import (DisturbanceSettings, PlantSettings, UnicyclePlant,
                                    UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import SettingsError
@@ -105,25 +106,62 @@ def drive(emulator, clock, port, until, sender=None, start=None):
 
 
 def robot_frames(data: bytes):
-    """Return (every frame the robot sent: telemetry and STATUS, decoder stats)."""
-    decoder = protocol.FrameDecoder(None, authenticate=False)
-    return decoder.feed(data), decoder.stats
+    """Return (every frame the robot sent, the reader's counts), parsed without keys."""
+    counts = dict.fromkeys(('bytes_in', 'crc_errors', 'malformed', 'overruns'), 0)
+    return protocol.FrameReader(64, counts).feed(data), counts
 
 
 def telemetry(data: bytes):
-    """Return (the telemetry frames the robot sent, decoder stats)."""
-    frames, stats = robot_frames(data)
-    return [f for f in frames if isinstance(f, protocol.TelemetryFrame)], stats
+    """Return the telemetry frames the robot sent."""
+    return [f for f in robot_frames(data)[0] if isinstance(f, protocol.TelemetryFrame)]
 
 
-def statuses(data: bytes):
-    """Return the robot's STATUS frames' counters, in order."""
-    frames, _ = robot_frames(data)
-    return [f.status for f in frames if isinstance(f, protocol.StatusFrame)]
+class Laptop:
+    """
+    The laptop's end on the fake clock: a BridgeLink that reads what the robot wrote.
+
+    Called once per cycle (as ``drive``'s sender) it feeds the robot's new bytes to its
+    link and returns the command frame of this cycle (b'' when there is none): v, omega and
+    stop are attributes the test changes.
+    """
+
+    def __init__(self, port: 'FakePort', key=KEY, v=0.0, omega=0.0, stop=False,
+                 counter_start=0):
+        self.port = port
+        self.link = protocol.BridgeLink(key, key is not None, counter_start=counter_start)
+        self.v, self.omega, self.stop = v, omega, stop
+        self.read = 0
+        self.events = []
+        self.sent = []
+        self.active = True
+
+    def __call__(self, k: int) -> bytes:
+        written = self.port.written
+        for _, data in written[self.read:]:
+            self.events += self.link.feed(data)
+        self.read = len(written)
+        if not self.active:
+            return b''
+        frame = self.link.command(self.v, self.omega, self.stop)
+        if frame is None:
+            return b''
+        self.sent.append(frame)
+        return frame
+
+    def pages(self):
+        return [e for e in self.events if isinstance(e, protocol.StatusPage)]
 
 
 def binomial_ok(count: int, n: int, p: float) -> bool:
     return abs(count - n * p) <= 4.5 * math.sqrt(n * p * (1.0 - p)) + 1.0
+
+
+def adopted(emulator, clock, port, laptop, until=1.0):
+    """Drive until the laptop has adopted the robot's epoch; return the time."""
+    while laptop.link.epoch is None:
+        assert clock.now < until, 'no epoch adopted'
+        drive(emulator, clock, port, clock.now + T, laptop)
+    return clock.now
 
 
 # --------------------------------------------------------------------------------------------
@@ -132,19 +170,19 @@ def binomial_ok(count: int, n: int, p: float) -> bool:
 
 def test_telemetry_every_period_and_paced_at_the_baud_rate():
     clock, port, emulator = make()
-    drive(emulator, clock, port, END)
-    frames, stats = robot_frames(port.output())
-    # One frame at start-up, then one per period; all valid, none lost; frames 49 and 99
-    # are STATUS frames in place of telemetry, in the same sequence.
+    drive(emulator, clock, port, 2.0195)        # the SEAL of tick 100 (18.75 ms) is out
+    frames, counts = robot_frames(port.output())
+    # One frame at start-up (tick 0, a SEAL announcing the epoch), then one per period;
+    # every tenth is a SEAL, all in one sequence.
     assert abs(len(frames) - (2.0 / T + 1)) <= 1
-    status_at = [k for k, f in enumerate(frames) if isinstance(f, protocol.StatusFrame)]
-    assert status_at == [49, 99]
-    assert len(frames) - 2 == emulator.stats.telemetry_frames
-    assert emulator.stats.status_frames == 2
-    assert stats.crc_errors == stats.malformed == stats.frames_lost == 0
+    seal_at = [k for k, f in enumerate(frames) if isinstance(f, protocol.SealWire)]
+    assert seal_at == list(range(0, len(frames), 10))
+    assert len(frames) - len(seal_at) == emulator.stats.telemetry_frames
+    assert emulator.stats.status_frames == len(seal_at)
+    assert counts['crc_errors'] == counts['malformed'] == 0
     assert [f.seq for f in frames] == [k % 256 for k in range(len(frames))]
-    poses, _ = telemetry(port.output())
-    assert all((f.x, f.y, f.theta, f.v, f.omega) == (0.0, 0.1, 0.0, 0.0, 0.0) for f in poses)
+    assert all((f.x, f.y, f.theta, f.v, f.omega) == (0.0, 0.1, 0.0, 0.0, 0.0)
+               for f in telemetry(port.output()))
     # Pacing: between any two writes no more bytes leave than the wire carries meanwhile.
     times = np.array([t for t, _ in port.written])
     sizes = np.cumsum([len(d) for _, d in port.written])
@@ -152,44 +190,43 @@ def test_telemetry_every_period_and_paced_at_the_baud_rate():
     sent = sizes[None, :] - sizes[:, None]
     upper = np.triu(np.ones_like(sent, dtype=bool), 1)
     assert np.all(sent[upper] <= carried[upper] + 1e-6)
-    # 15 bytes per 20 ms with a 19-byte STATUS frame in 50: 754 bytes/s, 78.5 % of 960
-    # (below the 80 % limit).
+    # 15 bytes per 20 ms with an 18-byte SEAL in 10: 765 bytes/s, 79.7 % of 960.
     rate = sizes[-1] / (times[-1] - times[0] + BYTE_TIME)
     assert rate <= 0.8 * 960
-    assert rate == pytest.approx(754.0, rel=0.02)
-    assert sizes[-1] == 15 * (len(frames) - 2) + 19 * 2
+    assert rate == pytest.approx(765.0, rel=0.02)
+    assert sizes[-1] == 15 * (len(frames) - len(seal_at)) + 18 * len(seal_at)
 
 
 def test_commands_cross_the_wire_one_byte_time_per_byte():
     clock, port, emulator = make()
     drive(emulator, clock, port, 0.1)
-    encoder = protocol.CommandEncoder(KEY)
-    frame = encoder.encode(0.4, 0.0)             # first frame: SYNC, 18 bytes
+    tick = int(round(clock.now / T))
+    frame = protocol.command_frame(protocol.CommandKind.SYNC, 0.4, 0.0, counter=1, key=KEY,
+                                   epoch=emulator.stats.epoch, echo_tick=tick - 1)
     port.inbox += frame
     start = clock.now
     while emulator.stats.commands == 0:
+        assert clock.now < start + 0.1
         clock.now = round(clock.now + 0.0001, 9)
         emulator.poll(clock.now)
-    # The decoder sees the frame when its last byte has arrived, not before.
+    # The robot sees the frame when its last byte has arrived, not before.
     assert clock.now - start == pytest.approx(len(frame) * BYTE_TIME, abs=2e-4)
 
 
 def test_a_sender_above_the_budget_builds_a_backlog():
-    def at_budget(k):
-        return encoder.encode(0.1, 0.0)
-
-    def twice(k):
-        return encoder.encode(0.1, 0.0) + encoder.encode(0.1, 0.0)
-
-    for sender, backlog in ((at_budget, 18), (twice, 300)):
+    for twice, backlog in ((False, 2 * 19), (True, 300)):
         clock, port, emulator = make()
-        encoder = protocol.CommandEncoder(KEY)
+        laptop = Laptop(port, v=0.1)
+
+        def sender(k):
+            frame = laptop(k)
+            return frame + frame if twice else frame
+
         drive(emulator, clock, port, 2.0, sender)
-        stats = emulator.stats
-        if sender is at_budget:
-            assert stats.rx_backlog_max <= backlog        # one frame at a time
+        if twice:
+            assert emulator.stats.rx_backlog_max > backlog   # 30-38 bytes per 19.2 of wire
         else:
-            assert stats.rx_backlog_max > backlog         # 36 bytes per 19.2 of wire
+            assert emulator.stats.rx_backlog_max <= backlog  # one frame at a time
 
 
 # --------------------------------------------------------------------------------------------
@@ -201,29 +238,34 @@ END = 2.017
 
 
 def _drive_then_quiet(plant, v, omega, seconds=1.0, until=END, **settings):
+    """Drive with (v, omega) for ``seconds`` after the epoch is adopted, then send nothing."""
     clock, port, emulator = make(plant, **settings)
-    encoder = protocol.CommandEncoder(KEY)
+    laptop = Laptop(port, v=v, omega=omega)
+    start = adopted(emulator, clock, port, laptop)
+    inputs = []
+    step = emulator.plant.step
+    emulator.plant.step = lambda u: inputs.append(tuple(u)) or step(u)
 
     def sender(k):
-        return encoder.encode(v, omega) if k * T < seconds else b''
+        laptop.active = k * T < start + seconds
+        return laptop(k)
 
-    drive(emulator, clock, port, until, sender)
-    return emulator, port
+    drive(emulator, clock, port, until + start, sender)
+    return emulator, port, inputs
 
 
 @pytest.mark.parametrize('plant', [PLANT, PERTURBED], ids=['no_F_d', 'lateral_drift'])
 def test_the_robot_moves_as_the_core_plant_with_its_unknown_dynamics(plant):
-    # Every step's input must be in the telemetry to replay it: no STATUS frame in 2 s.
-    emulator, port = _drive_then_quiet(plant, 0.4, 0.25, status_every=10000)
-    frames, _ = telemetry(port.output())
+    emulator, port, inputs = _drive_then_quiet(plant, 0.4, 0.25)
     stats = emulator.stats
-    # Replay the inputs the telemetry reports (0.4 and 0.25 are exact in both fixed-point
-    # formats) on the core plant, from the first step after parking.
-    applied = [(f.v, f.omega) for f in frames[1 + stats.parked_periods:]]
-    assert len(applied) == stats.steps
-    assert set(applied) == {(0.4, 0.25), (0.0, 0.0)}
+    assert len(inputs) == stats.steps and set(inputs) == {(0.4, 0.25), (0.0, 0.0)}
+    # The telemetry reports the input of each step (0.4 and 0.25 are exact in both fixed
+    # point formats); the SEAL ticks carry none.
+    frames = telemetry(port.output())
+    reported = {f.seq: (f.v, f.omega) for f in frames}
+    assert any(u == (0.4, 0.25) for u in reported.values())
     replay = UnicyclePlant(plant)
-    for u in applied:
+    for u in inputs:
         replay.step(u)
     assert np.allclose(stats.pose, replay.state, rtol=0.0, atol=1e-12)
     # The telemetry pose is the plant pose to the millimetre.
@@ -232,26 +274,27 @@ def test_the_robot_moves_as_the_core_plant_with_its_unknown_dynamics(plant):
     if plant is PERTURBED:
         # F and d act: the same inputs without them end elsewhere.
         still = UnicyclePlant(PLANT)
-        for u in applied:
+        for u in inputs:
             still.step(u)
         assert abs(still.state[1] - stats.pose[1]) > 0.05
 
 
 def test_parked_until_the_first_driving_command():
     clock, port, emulator = make(PERTURBED)
-    encoder = protocol.CommandEncoder(KEY)
+    laptop = Laptop(port, stop=True)
     # STOP frames only (a bridge without input): the drift must not move a parked robot.
-    drive(emulator, clock, port, 1.0, lambda k: encoder.encode(0.0, 0.0, stop=True))
+    drive(emulator, clock, port, 1.0, laptop)
     stats = emulator.stats
-    assert stats.steps == 0 and stats.parked_periods >= 45
+    assert stats.steps == 0 and stats.parked_periods >= 45 and stats.stop_frames > 20
     assert stats.pose == PERTURBED.x0
-    drive(emulator, clock, port, 1.5, lambda k: encoder.encode(0.3, 0.0))
+    laptop.stop, laptop.v = False, 0.3
+    drive(emulator, clock, port, 1.5, laptop)
     assert emulator.stats.steps > 0 and emulator.stats.pose[0] > 0.0
 
 
 def test_the_robot_enforces_its_own_speed_limits():
-    emulator, port = _drive_then_quiet(PLANT, 2.0, -5.0, v_max=1.0, omega_max=1.5)
-    frames, _ = telemetry(port.output())
+    emulator, port, _ = _drive_then_quiet(PLANT, 2.0, -5.0, v_max=1.0, omega_max=1.5)
+    frames = telemetry(port.output())
     assert max(f.v for f in frames) == 1.0
     assert min(f.omega for f in frames) == -1.5
     assert emulator.stats.limited > 0
@@ -259,102 +302,31 @@ def test_the_robot_enforces_its_own_speed_limits():
 
 @pytest.mark.parametrize('timeout', [0.1, 0.2, 0.25])
 def test_the_robot_stops_on_its_own_within_its_timeout(timeout):
-    emulator, port = _drive_then_quiet(PLANT, 0.4, 0.0, command_timeout=timeout)
+    emulator, port, _ = _drive_then_quiet(PLANT, 0.4, 0.0, command_timeout=timeout)
     stats = emulator.stats
     assert stats.stop_reason == 'timeout' and stats.last_stop_cause == 'timeout'
     assert stats.watchdog_stops == stats.stops == 1
     # Stopped at the first step after the timeout had passed.
     assert timeout < stats.last_stop_delay_s <= timeout + T + 1e-9
-    frames, _ = telemetry(port.output())
-    tail = frames[-int(0.5 / T):]
+    tail = telemetry(port.output())[-int(0.4 / T):]
     assert all(f.v == 0.0 for f in tail) and len({f.x for f in tail}) == 1
 
 
 def test_a_stop_frame_stops_the_robot_at_once():
     clock, port, emulator = make()
-    encoder = protocol.CommandEncoder(KEY)
+    laptop = Laptop(port, v=0.4)
+    start = adopted(emulator, clock, port, laptop)
 
     def sender(k):
-        return encoder.encode(0.4, 0.0, stop=k * T >= 0.5)
+        laptop.stop = k * T >= start + 0.5
+        return laptop(k)
 
-    drive(emulator, clock, port, 1.5, sender)
+    drive(emulator, clock, port, start + 1.5, sender)
     stats = emulator.stats
     assert stats.last_stop_cause == 'stop frame' and stats.watchdog_stops == 0
     # The STOP frame came one cycle after the last driving command.
-    assert stats.last_stop_delay_s <= 2 * T + 18 * BYTE_TIME
+    assert stats.last_stop_delay_s <= 2 * T + 19 * BYTE_TIME
     assert stats.stop_frames > 40
-
-
-def test_forged_tampered_replayed_and_unauthenticated_commands_do_not_move_it():
-    clock, port, emulator = make()
-    wrong = protocol.CommandEncoder(bytes(range(1, 33)))
-    plain = protocol.CommandEncoder(None, authenticate=False)
-    genuine = protocol.CommandEncoder(KEY)
-    recorded = [genuine.encode(0.4, 0.0) for _ in range(30)]
-
-    def tampered(k):
-        # A genuine normal frame with v changed and the CRC recomputed (an attacker can).
-        raw = bytearray(protocol.cobs_decode(recorded[1 + k % 29][1:-1]))
-        raw[2] ^= 0x01               # low byte of v
-        raw[-2:] = protocol.crc16(bytes(raw[:-2])).to_bytes(2, 'little')
-        return b'\x00' + protocol.cobs_encode(bytes(raw)) + b'\x00'
-
-    def playback():
-        frames = iter(recorded)
-        return lambda k: next(frames, b'')
-
-    drive(emulator, clock, port, 0.6, lambda k: wrong.encode(0.4, 0.0))
-    drive(emulator, clock, port, 1.2, lambda k: plain.encode(0.4, 0.0))
-    drive(emulator, clock, port, 1.8, tampered)
-    stats = emulator.stats
-    assert stats.commands == 0 and stats.steps == 0 and stats.pose == PLANT.x0
-    assert stats.decoder.mac_errors >= 29 + 29 and stats.decoder.auth_mismatch >= 29
-    # Genuine frames are accepted once; played again, every one is a replay.
-    drive(emulator, clock, port, 2.5, playback())
-    assert emulator.stats.commands == 30 and emulator.stats.steps > 0
-    drive(emulator, clock, port, 3.2, playback())
-    stats = emulator.stats
-    assert stats.commands == 30 and stats.decoder.replays == 30
-    assert stats.applied == (0.0, 0.0) and stats.last_stop_cause == 'timeout'
-
-
-def test_status_frames_report_what_the_robot_rejected():
-    clock, port, emulator = make()
-    genuine = protocol.CommandEncoder(KEY)
-    recorded = []
-
-    def sender(k):
-        # Genuine commands for 0.5 s, lost every tenth (gaps), then nothing (watchdog).
-        if k * T >= 0.5:
-            return b''
-        frame = genuine.encode(0.3, 0.0)
-        recorded.append(frame)
-        return frame if k % 10 != 7 else b''
-
-    drive(emulator, clock, port, 0.7, sender)
-    # An attacker's radio: 6 forged (random MAC, right CRC), 4 replayed genuine, 3 without
-    # MAC, and 2 frames with a broken CRC.
-    body = protocol.cobs_decode(recorded[3][1:-1])[:6]
-    forged = [_wire(body + bytes([i, 1, 2, 3])) for i in range(6)]
-    plain = protocol.CommandEncoder(None, authenticate=False)
-    broken = [bytearray(f) for f in recorded[1:3]]
-    for frame in broken:
-        frame[4] ^= 0x10
-    emulator.inject(forged + recorded[10:14] + [plain.encode(0.5, 0.0) for _ in range(3)] +
-                    [bytes(f) for f in broken])
-    drive(emulator, clock, port, 2.017)
-    stats = emulator.stats
-    assert stats.injected_frames == 15 and stats.commands == 25 - 2
-    decoder = stats.decoder
-    assert (decoder.mac_errors, decoder.replays, decoder.auth_mismatch) == (6, 4, 3)
-    assert decoder.crc_errors == 2 and decoder.sequence_gaps == 2
-    assert stats.watchdog_stops == 1
-    reports = statuses(port.output())
-    assert len(reports) == 2 == stats.status_frames
-    # Frame 49 (t = 0.98 s) and 99 (1.98 s): both after everything happened; both exact.
-    assert reports[-1] == reports[0] == protocol.RobotStatus(
-        accepted=23, crc_errors=2, mac_errors=6, replays=4, auth_mismatch=3,
-        sequence_gaps=2, watchdog_stops=1)
 
 
 def _wire(payload: bytes) -> bytes:
@@ -363,21 +335,152 @@ def _wire(payload: bytes) -> bytes:
     return b'\x00' + protocol.cobs_encode(raw) + b'\x00'
 
 
-def test_status_counters_wrap_and_the_laptop_extends_them():
-    # 70000 accepted commands do not fit 16 bits; the receiver's totals stay exact.
-    clock, port, emulator = make(status_every=12)
-    encoder = protocol.CommandEncoder(KEY)
+def test_forged_tampered_replayed_and_unauthenticated_commands_do_not_move_it():
+    clock, port, emulator = make()
+    wrong = Laptop(port, key=bytes(range(1, 33)), v=0.4)   # cannot even adopt the epoch
+    plain = Laptop(port, key=None, v=0.4)
+    drive(emulator, clock, port, 0.6, wrong)
+    assert wrong.link.epoch is None and wrong.link.counts['spoof_detected'] > 0
+    drive(emulator, clock, port, 1.2, plain)
+    stats = emulator.stats
+    assert stats.link['mac_errors'] >= 10 and stats.link['auth_mismatch'] >= 29
+    assert stats.link['failsafe_trips'] == 1           # the wrong key's HELLOs latched it
+    # A genuine session, recorded; then tampered copies and a later replay.
+    genuine = Laptop(port, v=0.4, counter_start=wrong.link.counter + plain.link.counter)
+    start = adopted(emulator, clock, port, genuine, until=3.0)
+    drive(emulator, clock, port, start + 0.6, genuine)
+    recorded = list(genuine.sent)
+    genuine.active = False
+    drive(emulator, clock, port, start + 1.2, genuine)  # the watchdog stops it
+    moved, x = emulator.stats.commands, emulator.stats.pose[0]
+    assert moved > 0 and not emulator.stats.failsafe   # the genuine stream released it
+
+    def tampered(k):
+        raw = bytearray(protocol.cobs_decode(recorded[-1 - k % 20][1:-1]))
+        raw[2] ^= 0x01               # low byte of v (NORMAL) or of the counter (SYNC)
+        return _wire(bytes(raw[:-2]))
+
+    frames = iter(recorded)
+    drive(emulator, clock, port, start + 1.8, tampered)
+    drive(emulator, clock, port, start + 3.0, lambda k: next(frames, b''))
+    stats = emulator.stats
+    assert stats.commands == moved and stats.pose[0] == x
+    assert stats.applied == (0.0, 0.0)
+    assert stats.link['stale'] + stats.link['unsynced'] + stats.link['mac_errors'] > 50
+
+
+def test_status_pages_report_what_the_robot_rejected():
+    clock, port, emulator = make()
+    laptop = Laptop(port, v=0.3)
+    start = adopted(emulator, clock, port, laptop)
+    dropped = []
+
+    def sender(k):
+        # Genuine commands for 0.5 s, lost every tenth (gaps), then nothing (watchdog).
+        laptop.active = k * T < start + 0.5
+        frame = laptop(k)
+        if frame and k % 10 == 7:
+            dropped.append(frame)
+            return b''
+        return frame
+
+    drive(emulator, clock, port, start + 0.7, sender)
+    # An attacker's radio: 3 forged (random MAC, right CRC, fresh echo), 4 recorded
+    # genuine, 3 without MAC, and 2 frames with a broken CRC.
+    tick = int(round(clock.now / T)) - 1
+    forged = [_wire(struct.pack('<BIBhh', 0x8A, 7 + 16 * i, 7 << 4 | tick % 16, 500, 0) +
+                    bytes([i, 1, 2, 3])) for i in range(3)]
+    plain = [protocol.command_frame(protocol.CommandKind.PLAIN, 0.5, 0.0, counter=i + 1)
+             for i in range(3)]
+    commands = [f for f in laptop.sent if protocol.cobs_decode(f[1:-1])[0] != 0x8F]
+    broken = []
+    for frame in commands[1:3]:
+        raw = bytearray(protocol.cobs_decode(frame[1:-1]))
+        raw[-1] ^= 0x40                # the CRC no longer fits
+        broken.append(b'\x00' + protocol.cobs_encode(bytes(raw)) + b'\x00')
+    emulator.inject(forged + commands[1:5] + plain + broken)
+    drive(emulator, clock, port, start + 4.0, laptop)
+    stats = emulator.stats
+    assert stats.injected_frames == 12 and stats.commands == len(commands) - len(dropped)
+    link = stats.link
+    assert link['auth_mismatch'] == 3 and link['crc_errors'] == 2
+    # A recorded frame is stale, or its echo aliases to a recent tick and the MAC fails, or
+    # (a normal frame, the robot idle since) it cannot be placed.
+    assert link['mac_errors'] + link['stale'] + link['unsynced'] == 3 + 4
+    assert link['mac_errors'] >= 3
+    assert link['sequence_gaps'] == len(dropped) and stats.watchdog_stops == 1
+    assert link['failsafe_trips'] == 0         # at most 7 failures: below the limit of 8
+    # The laptop's totals from the verified STATUS pages equal the robot's counters.
     counters = protocol.RobotCounters()
-    seen = 0
+    for page in laptop.pages():
+        counters.update(page)
+    totals = counters.totals
+    for name, _ in protocol.STATUS_FIELDS:
+        assert totals[name] == link[name], name
+    assert laptop.link.counts['spoof_detected'] == 0
+
+
+def test_status_counters_wrap_and_the_laptop_extends_them():
+    # 70000 accepted commands do not fit 16 bits; the laptop's totals stay exact.
+    clock, port, emulator = make()
+    laptop = Laptop(port)
+    adopted(emulator, clock, port, laptop)
+    counter = laptop.link.counter + 10
+    laptop.active = False
     for _ in range(10):
-        emulator.inject([encoder.encode(0.1, 0.0) for _ in range(7000)])
-        drive(emulator, clock, port, clock.now + 12 * T)     # one STATUS frame
-        for status in statuses(port.output())[seen:]:
-            counters.update(status)
-            seen += 1
+        tick = int(round(clock.now / T)) - 1
+        frames = []
+        for i in range(7000):
+            counter += 1
+            kind = protocol.CommandKind.SYNC if i == 0 else protocol.CommandKind.NORMAL
+            frames.append(protocol.command_frame(kind, 0.1, 0.0, counter=counter, key=KEY,
+                                                 epoch=emulator.stats.epoch, echo_tick=tick))
+        emulator.inject(frames)
+        drive(emulator, clock, port, clock.now + 1.3, laptop)   # every page once
     assert emulator.stats.commands == 70000
-    assert counters.totals.accepted == 70000 and counters.restarts == 0
-    assert statuses(port.output())[-1].accepted == 70000 - 65536
+    counters = protocol.RobotCounters()
+    for page in laptop.pages():
+        counters.update(page)
+    assert counters.totals['accepted'] == 70000
+    assert [p for p in laptop.pages() if p.page == 1][-1].values['accepted'] == 70000 - 65536
+
+
+def test_a_reboot_starts_a_new_epoch_the_old_commands_die_and_the_laptop_follows():
+    clock, port, emulator = make()
+    laptop = Laptop(port, v=0.3)
+    start = adopted(emulator, clock, port, laptop)
+    drive(emulator, clock, port, start + 0.5, laptop)
+    first = emulator.stats.epoch
+    recorded = list(laptop.sent)
+    emulator.reboot()
+    assert emulator.stats.epoch != first and emulator.stats.reboots == 1
+    emulator.inject(recorded)
+    drive(emulator, clock, port, start + 1.5, laptop)
+    stats = emulator.stats
+    assert laptop.link.epoch == stats.epoch and laptop.link.counts['epochs_adopted'] == 2
+    assert stats.link['accepted'] > 20 and stats.applied == (0.3, 0.0)
+    assert stats.link['failsafe_trips'] == 0 or not stats.failsafe
+
+
+def test_the_failsafe_stops_a_driving_robot_and_the_genuine_stream_releases_it():
+    clock, port, emulator = make()
+    laptop = Laptop(port, v=0.3)
+    start = adopted(emulator, clock, port, laptop)
+    drive(emulator, clock, port, start + 0.5, laptop)
+    assert emulator.stats.applied == (0.3, 0.0)
+    tick = int(round(clock.now / T)) - 1
+    body = bytes([0x8A]) + (7).to_bytes(4, 'little') + bytes([0x70 | tick % 16]) + bytes(4)
+    emulator.inject([_wire(body + bytes([i, 9, 9, 9])) for i in range(8)])
+    drive(emulator, clock, port, clock.now + 2 * T, laptop)
+    stats = emulator.stats
+    assert stats.failsafe and stats.stop_reason == 'failsafe' and stats.failsafe_stops == 1
+    assert stats.link['failsafe_trips'] == 1
+    drive(emulator, clock, port, clock.now + 0.25, laptop)     # the next SEAL reports it
+    assert emulator.stats.failsafe and laptop.link.robot_failsafe
+    drive(emulator, clock, port, clock.now + 0.7, laptop)
+    stats = emulator.stats
+    assert not stats.failsafe and stats.applied == (0.3, 0.0)
+    assert laptop.link.robot_failsafe is False
 
 
 # --------------------------------------------------------------------------------------------
@@ -410,35 +513,38 @@ def test_telemetry_faults_show_in_the_receiver_statistics():
     emulator.set_faults(0.0, 0.0)               # clean last frames close any gap
     drive(emulator, clock, port, 40.117)
     faults = emulator.stats.telemetry_faults
-    frames, stats = robot_frames(port.output())   # STATUS frames are faulted as poses are
+    laptop = protocol.BridgeLink(KEY)
+    laptop.feed(port.output())
+    counts = laptop.counts
     assert binomial_ok(faults.dropped, faults.frames, 0.1)
     assert binomial_ok(faults.flipped, faults.frames - faults.dropped, 0.05)
     # Every injected fault is exactly one lost frame at the receiver; a flip is a CRC error,
     # or two rejected candidates when it made a zero byte; nothing bad is accepted.
-    assert stats.frames_lost == faults.dropped + faults.flipped
-    assert len(frames) == faults.frames - faults.dropped - faults.flipped
-    rejected = stats.crc_errors + stats.malformed
-    assert faults.flipped <= rejected <= 2 * faults.flipped
-    assert emulator.stats.command_faults.frames == 0
+    assert counts['frames_lost'] == faults.dropped + faults.flipped
+    assert counts['telemetry_frames'] + counts['seal_frames'] == \
+        faults.frames - faults.dropped - faults.flipped
+    assert faults.flipped <= counts['crc_errors'] + counts['malformed'] <= 2 * faults.flipped
+    assert counts['spoof_detected'] == 0 and emulator.stats.command_faults.frames == 0
 
 
 def test_command_faults_show_in_the_robot_statistics_and_it_keeps_driving():
     clock, port, emulator = make()
-    encoder = protocol.CommandEncoder(KEY)
-    drive(emulator, clock, port, 0.1, lambda k: encoder.encode(0.3, 0.0))
+    laptop = Laptop(port, v=0.3)
+    start = adopted(emulator, clock, port, laptop)
+    drive(emulator, clock, port, start + 0.2, laptop)
     emulator.set_faults(0.1, 0.05, seed=11, faults='commands')
-    drive(emulator, clock, port, 30.0, lambda k: encoder.encode(0.3, 0.0))
+    drive(emulator, clock, port, start + 30.0, laptop)
     emulator.set_faults(0.0, 0.0, faults='commands')
-    drive(emulator, clock, port, 30.2, lambda k: encoder.encode(0.3, 0.0))
+    drive(emulator, clock, port, start + 30.2, laptop)
     stats = emulator.stats
     faults = stats.command_faults
     assert faults.frames >= 1490
     assert binomial_ok(faults.dropped, faults.frames, 0.1)
     assert binomial_ok(faults.flipped, faults.frames - faults.dropped, 0.05)
-    decoder = stats.decoder
-    assert decoder.frames_lost == faults.dropped + faults.flipped
-    assert faults.flipped <= decoder.crc_errors + decoder.malformed <= 2 * faults.flipped
-    assert decoder.mac_errors == 0 and decoder.replays == 0
+    link = stats.link
+    assert link['frames_lost'] == faults.dropped + faults.flipped
+    assert faults.flipped <= link['crc_errors'] + link['malformed'] <= 2 * faults.flipped
+    assert link['mac_errors'] == link['replays'] == link['stale'] == link['unsynced'] == 0
     # Ten frames in a row would have to be lost for the watchdog to stop it.
     assert stats.watchdog_stops == 0 and stats.applied == (0.3, 0.0)
 
@@ -450,8 +556,7 @@ def test_command_faults_show_in_the_robot_statistics_and_it_keeps_driving():
 @pytest.mark.parametrize('field, value', [('baud', 0), ('command_timeout', 0.0),
                                           ('command_timeout', math.nan), ('v_max', -1.0),
                                           ('drop_rate', 1.5), ('flip_rate', -0.1),
-                                          ('fault_seed', -1), ('faults', 'sideways'),
-                                          ('status_every', 11)])
+                                          ('fault_seed', -1), ('faults', 'sideways')])
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(SettingsError, match='EmulatorSettings.{}'.format(field)):
         EmulatorSettings(**{field: value})
@@ -509,15 +614,18 @@ def test_the_executable_plays_the_robot_on_a_pty_until_sigterm(tmp_path):
     try:
         assert output.wait_for('ready on') is not None
         port = serial.serial_for_url(str(link), baudrate=9600, timeout=0)
-        encoder = protocol.CommandEncoder(KEY)
-        decoder = protocol.FrameDecoder(None, authenticate=False)
+        laptop = protocol.BridgeLink(KEY)
         frames = []
-        deadline = time.monotonic() + 1.5
+        deadline = time.monotonic() + 2.5
         while time.monotonic() < deadline:
-            port.write(encoder.encode(0.3, 0.0))
+            frame = laptop.command(0.3, 0.0)
+            if frame is not None:
+                port.write(frame)
             time.sleep(T)
-            frames += decoder.feed(port.read(max(port.in_waiting, 1)))
+            frames += laptop.feed(port.read(max(port.in_waiting, 1)))
         port.close()
+        assert laptop.epoch is not None
+        frames = [f for f in frames if isinstance(f, protocol.TelemetryFrame)]
         assert len(frames) > 20 and frames[-1].x > 0.05 and frames[-1].v == 0.3
         assert output.wait_for(r'"commands": [1-9]') is not None     # periodic report
         proc.send_signal(signal.SIGTERM)
@@ -528,8 +636,8 @@ def test_the_executable_plays_the_robot_on_a_pty_until_sigterm(tmp_path):
             proc.wait()
     output.wait_for('stopped after')
     stats = json.loads(stats_file.read_text())
-    assert stats['commands'] > 40 and stats['decoder']['crc_errors'] == 0
-    assert stats['decoder']['mac_errors'] == 0
+    assert stats['commands'] > 40 and stats['link']['crc_errors'] == 0
+    assert stats['link']['mac_errors'] == 0
     assert KEY.hex() not in '\n'.join(output.lines)
 
 
@@ -576,7 +684,7 @@ def test_bringup_radio_path_closes_the_loop_over_the_emulator(tmp_path):
     assert result['estimator_rmse'] is None           # no truth over a radio link
     radio = result['radio']
     assert radio['commands'] > 250 and radio['steps'] > 250
-    assert radio['decoder']['crc_errors'] == radio['decoder']['mac_errors'] == 0
+    assert radio['link']['crc_errors'] == radio['link']['mac_errors'] == 0
     # The bridges stopped before the emulators: the robot's last stop is a STOP frame.
     assert radio['last_stop_cause'] == 'stop frame'
     key = (out / 'radio' / 'link.key').read_text().strip()

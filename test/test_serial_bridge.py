@@ -37,8 +37,11 @@ link's own fail-safes (bridge 0.1 s, robot 0.2 s) keep their defaults.
 """
 
 import math
+import os
 from pathlib import Path
 import signal
+import stat
+import struct
 import subprocess
 import sys
 import time
@@ -54,7 +57,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import (child_env, DEADLINE_SEC, executor, fresh_context,  # noqa: F401
                          has_topics, LineReader, ParamClient, probe, ros_context, spin_until)
-from t3mpc_ros.core import protocol_v1 as protocol
+from t3mpc_ros.core import protocol
 from t3mpc_ros.core.scenario import ClosedLoop, rmse, scenario_from_mapping
 from t3mpc_ros.nodes.common import QOS_DATA, QOS_DIAGNOSTICS
 from t3mpc_ros.nodes.controller import ControllerNode
@@ -80,6 +83,10 @@ def _seconds(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
+def _counter(directory: Path) -> Dict[str, Any]:
+    return {'counter_file': str(directory / 'counter'), 'counter_file_init': True}
+
+
 def _key_file(directory: Path, key: bytes = KEY) -> Path:
     path = directory / 'link.key'
     path.write_text(key.hex() + '\n')
@@ -98,31 +105,35 @@ def binomial_ok(count: int, n: int, p: float, slack: int = 0) -> bool:
 
 class Wire:
     """
-    The test as the robot: read the master end of a PtyLink and decode the commands.
+    The test as the robot: a RobotLink on the master end of a PtyLink.
 
-    With ``heading`` set, every pump also sends a telemetry frame at that heading.
+    Every pump reads what the bridge wrote (the commands the robot accepts are kept) and,
+    once per 20 ms of wall time, sends the robot's next frame: telemetry at (1, 2,
+    ``heading``) or its SEAL, so the bridge can adopt the robot's epoch.
     """
 
-    def __init__(self, link: PtyLink, heading=None):
+    def __init__(self, link: PtyLink, heading=0.0, key=KEY):
         self.link = link
         self.data = bytearray()
         self.heading = heading
-        self.telemetry = protocol.TelemetryEncoder()
-        self._decoder = protocol.FrameDecoder(KEY)
-        self._frames: List[protocol.CommandFrame] = []
+        self.robot = protocol.RobotLink(key, key is not None)
+        self._next = 0.0
+        self._frames: List[protocol.Command] = []
 
     def pump(self) -> None:
-        if self.heading is not None:
-            self.link.port.write(self.telemetry.encode(1.0, 2.0, self.heading, 0.0, 0.0))
+        now = time.monotonic()
+        if now >= self._next:
+            self._next = max(self._next + T, now - T)
+            self.link.port.write(self.robot.next_frame(1.0, 2.0, self.heading, 0.0, 0.0))
         while True:
             chunk = self.link.port.read()
             if not chunk:
                 return
             self.data += chunk
-            self._frames += self._decoder.feed(chunk)
+            self._frames += self.robot.feed(chunk)
 
-    def commands(self) -> List[protocol.CommandFrame]:
-        """Every command accepted by a decoder with the link key fed all data, in order."""
+    def commands(self) -> List[protocol.Command]:
+        """Every command the robot accepted, in order."""
         return list(self._frames)
 
     def until(self, predicate):
@@ -152,7 +163,9 @@ def make_bridge(ros_context, executor, tmp_path):  # noqa: F811
     key_file = _key_file(tmp_path)
 
     def make(port: str, **values):
-        params = {'port': port, 'key_file': str(key_file)}
+        params = {'port': port, 'key_file': str(key_file),
+                  'counter_file': str(tmp_path / 'counter{}'.format(len(nodes))),
+                  'counter_file_init': True}
         params.update(values)
         node = SerialBridgeNode(context=ros_context, parameter_overrides=_overrides(params))
         executor.add_node(node)
@@ -240,10 +253,14 @@ def test_parameters_are_declared_with_descriptors(link, make_bridge, probe, exec
     ({'port': 'nonsense://robot'}, 'invalid'),
     ({'command_timeout': 0.0}, 'command_timeout'),
     ({'baud': 9600.0}, 'baud'),
+    ({'counter_file': ''}, 'counter_file must name'),
+    ({'counter_file_init': False}, 'counter_file_init: true'),
+    ({'pose_v_max': 0.0}, 'pose_v_max'),
 ])
 def test_bad_startup_parameters_are_rejected_with_a_reason(
         ros_context, tmp_path, values, fragment):  # noqa: F811
     params = {'port': str(tmp_path / 'missing.tty'), 'key_file': str(_key_file(tmp_path))}
+    params.update(_counter(tmp_path))
     params.update(values)
     with pytest.raises(ParameterError, match=fragment):
         SerialBridgeNode(context=ros_context, parameter_overrides=_overrides(params))
@@ -252,42 +269,85 @@ def test_bad_startup_parameters_are_rejected_with_a_reason(
 def test_a_bad_key_is_rejected_without_showing_it(ros_context, tmp_path):  # noqa: F811
     short = bytes.fromhex('a1b2c3d4e5f60718')
     params = {'port': str(tmp_path / 'missing.tty'),
-              'key_file': str(_key_file(tmp_path, short))}
+              'key_file': str(_key_file(tmp_path, short)), **_counter(tmp_path)}
     with pytest.raises(ParameterError) as err:
         SerialBridgeNode(context=ros_context, parameter_overrides=_overrides(params))
     assert '8 bytes' in str(err.value) and short.hex() not in str(err.value)
 
 
 def test_authentication_off_only_explicitly(link, make_bridge, executor):  # noqa: F811
-    node = make_bridge(link.path, authenticate=False, key_file='')
-    wire = Wire(link)
+    node = make_bridge(link.path, authenticate=False, key_file='', counter_file='')
+    wire = Wire(link, key=None)
     _spin_for(executor, 0.3, wire.pump)
-    frames = protocol.FrameDecoder(None, authenticate=False).feed(bytes(wire.data))
-    assert frames and not any(f.authenticated for f in frames)
-    assert protocol.FrameDecoder(KEY).feed(bytes(wire.data)) == []     # robot with key
-    assert node.encoder.authenticated is False
+    assert wire.commands() and all(c.echo_tick == -1 for c in wire.commands())
+    keyed = protocol.RobotLink(KEY, epoch=5)
+    keyed.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+    assert keyed.feed(bytes(wire.data)) == [] and keyed.counts['auth_mismatch'] > 5
+    assert node.link.authenticated is False
 
 
-def test_counter_file_resumes_above_every_used_counter(tmp_path):
+def test_counter_file_resumes_above_every_used_counter(tmp_path, monkeypatch):
     path = str(tmp_path / 'counter')
-    store = CounterStore(path, reserve=100)
+    with pytest.raises(ValueError, match='counter_file_init'):
+        CounterStore(path)                      # missing: an error unless created explicitly
+    store = CounterStore(path, reserve=100, create=True)
     assert store.start == 0 and int(Path(path).read_text()) == 100
     for counter in range(1, 251):
-        store.used(counter)
-    # Used up to 250: the mark always stays at or above it, written ahead of use.
-    assert int(Path(path).read_text()) >= 250
+        store.before_use(counter)
+        # Every counter used is at or below the mark on disk, written ahead of use.
+        assert int(Path(path).read_text()) >= counter
     again = CounterStore(path, reserve=100)
     assert again.start >= 250
+    # The file and its directory are fsynced at every reservation.
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, 'fsync', lambda fd: synced.append(os.fstat(fd).st_mode) or
+                        real_fsync(fd))
+    again.before_use(again.mark + 1)
+    assert len(synced) == 2 and stat.S_ISREG(synced[0]) and stat.S_ISDIR(synced[1])
     Path(path).write_text('twelve\n')
     with pytest.raises(ValueError, match='counter_file'):
         CounterStore(path)
+
+
+def test_a_counter_that_cannot_be_persisted_stops_the_sending(
+        link, make_bridge, probe, executor, tmp_path):  # noqa: F811
+    node = make_bridge(link.path, counter_reserve=20)
+    diagnostics = DiagnosticsLog(probe)
+    CmdPublisher(probe, 0.3, 0.0)
+    wire = Wire(link)
+    assert spin_until(executor, wire.until(lambda: any(not c.stop for c in wire.commands())))
+    store = node._counters
+    write = store.write
+
+    def full_disk(mark):
+        raise OSError(28, 'No space left on device')
+
+    # The disk refuses writes: the bridge uses the counters it reserved, then stops.
+    store.write = full_disk
+    mark = store.mark
+    assert spin_until(executor, wire.until(lambda: node.counts['counter_file_errors'] > 3))
+    sent = node.counts['frames_sent']
+    _spin_for(executor, 0.3, wire.pump)
+    assert node.counts['frames_sent'] == sent and node.link.counter == mark
+    assert max(c.counter for c in wire.commands()) <= mark
+    assert spin_until(executor, lambda: diagnostics.items and
+                      diagnostics.items[-1][1] == DiagnosticStatus.ERROR)
+    assert 'cannot be written' in diagnostics.items[-1][2]
+    # The robot stops on its own (no frame reaches it any more).
+    assert int(Path(store.path).read_text()) == mark
+    # Writable again: sending resumes above the old mark.
+    store.write = write
+    assert spin_until(executor, wire.until(lambda: node.counts['frames_sent'] > sent + 5))
+    assert int(Path(store.path).read_text()) > mark
+    assert spin_until(executor, lambda: diagnostics.items[-1][1] != DiagnosticStatus.ERROR)
 
 
 # --------------------------------------------------------------------------------------------
 # The wire, with the test as the robot
 # --------------------------------------------------------------------------------------------
 
-def _tail_after_driving(frames) -> List[protocol.CommandFrame]:
+def _tail_after_driving(frames) -> List[protocol.Command]:
     moving = [i for i, f in enumerate(frames) if not f.stop]
     return frames[moving[-1] + 1:] if moving else []
 
@@ -306,14 +366,17 @@ def test_stale_input_streams_stop_frames_not_the_last_command(
     assert spin_until(executor, wire.until(
         lambda: len(_tail_after_driving(wire.commands())) >= 40))
     frames = wire.commands()
-    # A SYNC frame first (a fresh robot accepts it), then STOP frames after connecting.
-    assert frames[0].counter == 1 and all(f.stop for f in frames[:5])
+    # HELLO frames until the robot's epoch is adopted (never accepted as commands), then a
+    # SYNC frame and the STOP frames after connecting.
+    assert frames[0].counter > 1 and all(f.stop for f in frames[:5])
     moving = [i for i, f in enumerate(frames) if not f.stop]
     assert moving and all((frames[i].v, frames[i].omega) == (0.3, 0.1) for i in moving)
     # Once the input went stale: STOP frames (v = omega = 0), still streamed every cycle.
     tail = _tail_after_driving(frames)
     assert all(f.stop and f.v == 0.0 and f.omega == 0.0 for f in tail)
-    assert [f.counter for f in frames] == list(range(1, len(frames) + 1))
+    assert [f.counter for f in frames] == list(range(frames[0].counter,
+                                                     frames[0].counter + len(frames)))
+    assert all(f.age_ticks <= 10 for f in frames)
     assert spin_until(executor, lambda: diagnostics.items and
                       diagnostics.items[-1][3]['sending_stop'] == 'True')
 
@@ -327,7 +390,7 @@ def test_newest_command_wins_and_nothing_queues(link, make_bridge, probe, execut
     pub = probe.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
     wire = Wire(link)
     assert spin_until(executor, wire.until(
-        lambda: pub.get_subscription_count() >= 1 and node.counts['stop_frames_sent'] >= 5))
+        lambda: pub.get_subscription_count() >= 1 and len(wire.commands()) >= 5))
     value = 0
     windows = []                     # (newest v, counters encoded after all four arrived)
     for _ in range(8):
@@ -338,13 +401,14 @@ def test_newest_command_wins_and_nothing_queues(link, make_bridge, probe, execut
             msg.twist.linear.x = 0.001 * value
             pub.publish(msg)
         assert spin_until(executor, lambda: node.counts['commands_received'] >= received + 4)
-        after = node.encoder.counter
-        assert spin_until(executor, lambda: node.encoder.counter >= after + 2)
-        windows.append((round(0.001 * value, 3), after, node.encoder.counter))
+        after = node.link.counter
+        assert spin_until(executor, wire.until(lambda: node.link.counter >= after + 2))
+        windows.append((round(0.001 * value, 3), after, node.link.counter))
     assert spin_until(executor, wire.until(
         lambda: wire.commands()[-1].counter >= windows[-1][2]))
     frames = wire.commands()
-    assert [f.counter for f in frames] == list(range(1, len(frames) + 1))
+    assert [f.counter for f in frames] == list(range(frames[0].counter,
+                                                     frames[0].counter + len(frames)))
     for newest, after, last in windows:
         checked = [f for f in frames if after < f.counter <= last]
         assert len(checked) == last - after >= 2
@@ -356,12 +420,12 @@ def test_newest_command_wins_and_nothing_queues(link, make_bridge, probe, execut
 def test_a_robot_above_the_budget_makes_the_link_warn(link, make_bridge, probe, executor):  # noqa
     node = make_bridge(link.path)
     diagnostics = DiagnosticsLog(probe)
-    robot = protocol.TelemetryEncoder()
+    robot = protocol.RobotLink(KEY)
 
     def flood():
-        # Several telemetry frames per call, far more than 768 bytes/s.
+        # Several robot frames per call, far more than 768 bytes/s.
         for _ in range(4):
-            link.port.write(robot.encode(1.0, 2.0, 0.3, 0.0, 0.0))
+            link.port.write(robot.next_frame(1.0, 2.0, 0.3, 0.0, 0.0))
         link.port.read()
         return any('link load above 80 %' in item[2] for item in diagnostics.items)
 
@@ -376,7 +440,8 @@ def test_shutdown_sends_stop_frames_then_closes(link, make_bridge, probe, execut
     node = make_bridge(link.path, stop_frames=4)
     commands = CmdPublisher(probe, 0.3, 0.0)
     wire = Wire(link)
-    _spin_for(executor, 1.0, wire.pump)
+    assert spin_until(executor, wire.until(lambda: len(wire.commands()) > 10))
+    _spin_for(executor, 0.2, wire.pump)
     assert not wire.commands()[-1].stop              # driving, input fresh
     executor.remove_node(node)
     node.on_shutdown()
@@ -419,12 +484,14 @@ def test_unplug_and_replug_recover(link, make_bridge, probe, executor, tmp_path)
         before = len(states)
         assert spin_until(executor, lambda: emulator.stats.applied == (0.3, 0.0) and
                           len(states) > before + 10)
-        frames = protocol.FrameDecoder(KEY).feed(bytes(tap.data))
-        # SYNC first (a robot that missed any number of frames accepts it), then zeros.
-        first = protocol.cobs_decode(next(p for p in bytes(tap.data).split(b'\x00') if p))
-        assert first[0] == protocol.FLAG_SYNC | protocol.FLAG_STOP | protocol.FLAG_AUTH | 0x40
-        assert len(frames) > 5 and all(f.stop for f in frames[:5])
-        assert not frames[-1].stop and frames[-1].v == 0.3
+        counts = dict.fromkeys(('bytes_in', 'crc_errors', 'malformed', 'overruns'), 0)
+        frames = protocol.FrameReader(64, counts).feed(bytes(tap.data))
+        # HELLO first (the robot may have rebooted meanwhile), then a SYNC and STOP frames.
+        kinds = [f.kind for f in frames]
+        assert kinds[0] == protocol.CommandKind.HELLO
+        after = frames[kinds.index(protocol.CommandKind.SYNC):]
+        assert len(after) > 5 and all(f.stop for f in after[:5])
+        assert not frames[-1].stop and frames[-1].v_code == 300
         stats = node.link_stats()
         assert stats['connections'] == 2 and stats['disconnections'] == 1
         assert spin_until(executor, lambda: diagnostics.levels()[-1] == DiagnosticStatus.OK)
@@ -457,14 +524,14 @@ def _ints(values: Dict[str, str], *keys: str) -> tuple:
     return tuple(int(values[key]) for key in keys)
 
 
-ROBOT_REJECTIONS = ('robot_mac_errors', 'robot_replays', 'robot_auth_mismatch')
+ROBOT_REJECTIONS = ('robot_mac_errors', 'robot_stale', 'robot_auth_mismatch')
 
 
 def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
         link, make_bridge, probe, executor):  # noqa: F811
     # Commands are verified on the robot: what it rejects reaches the laptop only in its
-    # STATUS frames.  The attacker's frames are handed to the emulated robot's decoder as a
-    # radio in range would deliver them (RobotEmulator.inject), past the serial leg.
+    # STATUS pages.  The attacker's frames are handed to the emulated robot as a radio in
+    # range would deliver them (RobotEmulator.inject), past the serial leg.
     emulator = RobotEmulator(scenario().plant, EmulatorSettings(), KEY, True)
     tap = Tap(link.port)
     emulator.attach(tap)
@@ -481,50 +548,49 @@ def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
                  if int(item[3]['robot_commands_accepted']) > 0]
         assert all(_ints(item[3], *ROBOT_REJECTIONS) == (0, 0, 0) and
                    'attack' not in item[2] for item in clean)
-        # Genuine frames the robot has read, with their counters (the tap saw them).
-        recorder = protocol.FrameDecoder(KEY)
-        genuine = []
-        for piece in bytes(tap.data).split(b'\x00'):
-            frame = b'\x00' + piece + b'\x00'
-            if piece and recorder.feed(frame):
-                genuine.append(frame)
-        assert len(genuine) > 30
-        replayed = genuine[-30:-20]               # 0.4 s old or more: the robot has them
-        # Forged: the header, seq and values of a genuine normal (not SYNC) frame with a
-        # made-up MAC and a correct CRC.
-        body = next(raw[:6] for raw in (protocol.cobs_decode(f[1:-1]) for f in genuine[-25:])
-                    if raw[0] == 0x48)
+        # Genuine frames the robot has read (the tap saw them), recorded 0.5 s and more ago.
+        genuine = [b'\x00' + piece + b'\x00' for piece in bytes(tap.data).split(b'\x00')
+                   if piece][-40:-25]
+        replayed = genuine[:4]
+        # Forged: a SYNC frame with a fresh echo, a made-up MAC and a correct CRC (three,
+        # below the fail-safe's limit of eight, so the genuine stream keeps driving).
+        tick = emulator.stats.tick - 1
         forged = []
-        for i in range(7):
-            raw = body + bytes([i, 0x5A, 0xA5, 0x3C])
+        for i in range(3):
+            raw = struct.pack('<BIBhh', 0x8A, 7 + 16 * i, (7 << 4) | tick % 16, 1000, 0) + \
+                bytes([i, 0x5A, 0xA5, 0x3C])
             raw += protocol.crc16(raw).to_bytes(2, 'little')
             forged.append(b'\x00' + protocol.cobs_encode(raw) + b'\x00')
-        plain = protocol.CommandEncoder(None, authenticate=False)
-        unauthenticated = [plain.encode(1.0, 1.0) for _ in range(3)]
+        unauthenticated = [protocol.command_frame(protocol.CommandKind.PLAIN, 1.0, 1.0,
+                                                  counter=i + 1) for i in range(3)]
         emulator.inject(forged + replayed + unauthenticated)
-        # The robot rejects them all and counts them; its next STATUS frame tells the bridge,
+        # The robot rejects them all and counts them; its next STATUS pages tell the bridge,
         # which reports them as robot-side counters with a WARN.
-        assert spin_until(executor, lambda: any(
-            _ints(item[3], *ROBOT_REJECTIONS) == (7, 10, 3) for item in diagnostics.items)), (
-                emulator.stats.decoder, emulator.stats.injected_frames,
-                [{k: v for k, v in item[3].items() if k.startswith('robot_')}
-                 for item in diagnostics.items[-1:]])
-        decoder = emulator.stats.decoder
-        assert (decoder.mac_errors, decoder.replays, decoder.auth_mismatch) == (7, 10, 3)
-        assert emulator.stats.injected_frames == 20
-        first = next(item for item in diagnostics.items
-                     if _ints(item[3], *ROBOT_REJECTIONS) == (7, 10, 3))
+        expected = {'mac_stale': 7, 'plain': 3}
+
+        def reported(item):
+            mac, stale, plain = _ints(item[3], *ROBOT_REJECTIONS)
+            return mac + stale == expected['mac_stale'] and plain == expected['plain']
+
+        assert spin_until(executor, lambda: any(reported(item) for item in diagnostics.items)), (
+            emulator.stats.link, [{k: v for k, v in item[3].items() if k.startswith('robot_')}
+                                  for item in diagnostics.items[-1:]])
+        link_counts = emulator.stats.link
+        assert link_counts['mac_errors'] >= 3 and link_counts['auth_mismatch'] == 3
+        assert link_counts['mac_errors'] + link_counts['stale'] == 7
+        assert emulator.stats.injected_frames == 10 and not emulator.stats.failsafe
+        first = next(item for item in diagnostics.items if reported(item))
         assert first[1] == DiagnosticStatus.WARN, first
         assert 'possible forgery or replay attack' in first[2], first[2]
-        assert '20 commands' in first[2] and first[3]['robot_rejections_recent'] == '20'
+        assert first[3]['robot_rejections_recent'] == '10'
         # Genuine commands still drive the robot; the laptop side saw nothing of the attack.
         assert emulator.stats.applied == (0.3, 0.0)
-        assert 'mac_errors' not in first[3] and first[3]['crc_errors'] == '0'
+        assert first[3]['crc_errors'] == '0' and first[3]['spoof_detected'] == '0'
         # When the hold (3 s here) has passed without new rejections, the link is OK again;
         # the totals stay.
         assert spin_until(executor, lambda: diagnostics.levels()[-1] == DiagnosticStatus.OK)
         last = diagnostics.items[-1][3]
-        assert _ints(last, *ROBOT_REJECTIONS) == (7, 10, 3)
+        assert sum(_ints(last, *ROBOT_REJECTIONS)) == 10
         assert last['robot_rejections_recent'] == '0'
         assert int(last['robot_commands_accepted']) > int(first[3]['robot_commands_accepted'])
     finally:
@@ -532,10 +598,11 @@ def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
 
 
 def test_the_executable_stops_the_robot_on_sigint_and_keeps_the_key_secret(
-        link, probe, executor):  # noqa: F811
+        link, probe, executor, tmp_path):  # noqa: F811
     proc = subprocess.Popen(
         [sys.executable, '-m', 't3mpc_ros.nodes.serial_bridge', '--ros-args', '-p',
-         'port:=' + link.path, '-p', 'key_env:=T3MPC_TEST_LINK_KEY', '-p', 'stop_frames:=3'],
+         'port:=' + link.path, '-p', 'key_env:=T3MPC_TEST_LINK_KEY', '-p', 'stop_frames:=3',
+         '-p', 'counter_file:=' + str(tmp_path / 'counter'), '-p', 'counter_file_init:=true'],
         env=child_env(T3MPC_TEST_LINK_KEY=KEY.hex()), stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True)
     output = LineReader(proc.stdout)
@@ -621,7 +688,7 @@ def radio_run(tmp_path_factory):
         nodes = []
         try:
             bridge = SerialBridgeNode(context=context, parameter_overrides=_overrides(
-                {'port': link.path, 'key_file': str(key_file)}))
+                {'port': link.path, 'key_file': str(key_file), **_counter(directory)}))
             watcher = Node('radio_probe', context=context)
             nodes += [bridge, watcher]
             diagnostics = DiagnosticsLog(watcher)
@@ -661,10 +728,11 @@ def radio_run(tmp_path_factory):
             run.emulator['faults_end'] = emulator.stats
             emulator.set_faults(0.0, 0.0)
             run.marks['faults_end'] = _now(watcher)
-            # Clean frames close the last gaps; two more STATUS frames make sure that the
-            # robot's counters the bridge holds include everything the faults did.
+            # Clean frames close the last gaps; four more STATUS pages (each page at least
+            # once) make sure that the robot's counters the bridge holds include everything
+            # the faults did.
             reported = bridge.counts['status_frames']
-            assert spin_until(spinner, lambda: bridge.counts['status_frames'] >= reported + 2)
+            assert spin_until(spinner, lambda: bridge.counts['status_frames'] >= reported + 4)
             run.emulator['faults'] = emulator.stats
             run.bridge['faults'] = bridge.link_stats()
             # Stop the controller (no longer spun: it publishes nothing more; destroyed with
@@ -720,7 +788,7 @@ def test_the_loop_keeps_working_with_faults(radio_run):
     # lost in a row than timeout / T.  (Its watchdog may still act if this process stalls
     # that long, all nodes and the emulator sharing one interpreter: seen once on a loaded
     # machine, so the stops themselves are not counted here, only what the faults did.)
-    assert stats.decoder.largest_gap < EmulatorSettings().command_timeout / T
+    assert stats.link['largest_gap'] < EmulatorSettings().command_timeout / T
 
 
 def _delta(first: Dict[str, str], last: Dict[str, str], key: str) -> int:
@@ -734,25 +802,28 @@ def test_link_load_each_way_stays_within_80_percent_of_960(radio_run):
     (t0, first), (t1, last) = window[0], window[-1]
     assert float(first['budget_bytes_per_s']) == 960.0
     # Laptop -> robot, from the bridge's own counters: the bytes are exactly those of the
-    # frames it sent (15 each, 18 for the SYNC frame of every 25), so the load per cycle is
+    # frames it sent (15 each, 19 for the SYNC frame of every 16), so the load per cycle is
     # the mean frame, within 80 % of 19.2 bytes.
     c0, c1 = int(first['command_counter']), int(last['command_counter'])
     frames = _delta(first, last, 'frames_sent')
     assert frames == c1 - c0 > 0 and _delta(first, last, 'short_writes') == 0
     out_bytes = _delta(first, last, 'bytes_out')
-    assert out_bytes == sum(18 if (c - 1) % 25 == 0 else 15 for c in range(c0 + 1, c1 + 1))
+    syncs = (out_bytes - 15 * frames) / 4
+    assert syncs == int(syncs) and abs(syncs - frames / 16) <= 1, (out_bytes, frames)
     assert out_bytes / frames <= 0.8 * 19.2
-    # Robot -> laptop: 15 bytes per pose and 19 per STATUS frame (one in 50 of the robot's
-    # sequence numbers, lost frames included: a stalled machine loses poses at the robot's
-    # full transmit buffer), up to one frame read in part at each end of the window.
+    # Robot -> laptop: 15 bytes per pose and 18 per SEAL (one in 10 of the robot's ticks,
+    # lost frames included: a stalled machine loses frames at the robot's full transmit
+    # buffer), up to one frame read in part at each end of the window.
     poses = _delta(first, last, 'telemetry_frames')
-    reports = _delta(first, last, 'status_frames')
+    seals = _delta(first, last, 'seal_frames')
     lost = _delta(first, last, 'frames_lost')
     in_bytes = _delta(first, last, 'bytes_in')
-    assert poses > 0 and reports > 0 and reports <= (poses + reports + lost) // 50 + 1, (
-        poses, reports, lost)
-    assert abs(in_bytes - (15 * poses + 19 * reports)) <= 2 * 19, (in_bytes, poses, reports)
-    assert (15 * poses + 19 * reports) / (poses + reports) <= 0.8 * 19.2
+    assert poses > 0 and abs(seals - (poses + seals + lost) / 10) <= 2, (poses, seals, lost)
+    assert abs(in_bytes - (15 * poses + 18 * seals)) <= 2 * 18, (in_bytes, poses, seals)
+    assert (15 * poses + 18 * seals) / (poses + seals) <= 0.8 * 19.2
+    # Every block of the clean phase verified, but those a stall cut.
+    assert _delta(first, last, 'spoof_detected') == 0
+    assert _delta(first, last, 'blocks_verified') >= seals - 2 - lost
     # The requirement itself, against the wall clock: at most 80 % of 960 bytes/s each way
     # (a stall of this process can only lower a measured rate).
     out_rate, in_rate = out_bytes / (t1 - t0), in_bytes / (t1 - t0)
@@ -776,22 +847,28 @@ def test_fault_statistics_match_the_injected_rates(radio_run):
     # malformed halves), never MAC errors, never accepted.
     tele = after.telemetry_faults
     cmd = after.command_faults
-    d0, d1 = before.decoder, after.decoder
+    d0, d1 = before.link, after.link
     injected = (cmd.dropped - before.command_faults.dropped +
                 cmd.flipped - before.command_faults.flipped)
     flips = cmd.flipped - before.command_faults.flipped
-    assert abs((d1.frames_lost - d0.frames_lost) - injected) <= 2
-    rejected = (d1.crc_errors + d1.malformed) - (d0.crc_errors + d0.malformed)
+    # (A gap longer than placement_ticks waits for the next SYNC: frames lost then are
+    # counted as unsynced, not in frames_lost.)
+    # Frames the robot received but did not accept (stale after a stall of this process,
+    # or unplaced until the next SYNC) are counter gaps too.
+    dropped = sum(d1[key] - d0[key] for key in ('stale', 'unsynced'))
+    lost = d1['frames_lost'] - d0['frames_lost']
+    assert abs(lost - injected - dropped) <= 2, (lost, injected, dropped)
+    rejected = (d1['crc_errors'] + d1['malformed']) - (d0['crc_errors'] + d0['malformed'])
     assert flips - 2 <= rejected <= 2 * flips + 2
-    assert d1.mac_errors == d0.mac_errors == 0
+    assert d1['mac_errors'] == d0['mac_errors'] == 0 and d1['failsafe_trips'] == 0
     # ... and the same robot-side counters as the bridge publishes them, from the robot's
-    # STATUS frames (the fixture waited for two after the faults ended, so they are final).
-    assert bridge1['robot_crc_errors'] == d1.crc_errors > bridge0['robot_crc_errors']
-    assert bridge1['robot_sequence_gaps'] == d1.sequence_gaps
+    # STATUS pages (the fixture waited for four after the faults ended, so they are final).
+    assert bridge1['robot_crc_errors'] == d1['crc_errors'] > bridge0['robot_crc_errors']
+    assert bridge1['robot_sequence_gaps'] == d1['sequence_gaps']
     assert bridge1['robot_watchdog_stops'] == after.watchdog_stops
     assert (bridge1['robot_mac_errors'], bridge1['robot_replays'],
             bridge1['robot_auth_mismatch']) == (0, 0, 0)
-    assert bridge1['robot_counter_restarts'] == 0
+    assert bridge1['robot_epochs'] == 1 and bridge1['spoof_detected'] == 0
     # Noise is no attack: no rejection warning at any time of the run.
     assert not any('attack' in item[2] for item in radio_run.diagnostics)
     # Laptop side, from the bridge's own statistics (what /diagnostics carries).
@@ -821,7 +898,8 @@ def test_stopping_the_controller_stops_the_robot_within_its_timeout(radio_run):
     assert later.applied == (0.0, 0.0) and later.stop_frames > stopped.stop_frames
 
 
-STALL_WARNINGS = ('command input stale: streaming STOP', 'no valid telemetry for')
+STALL_WARNINGS = ('command input stale: streaming STOP', 'no valid telemetry for',
+                  'no authenticated telemetry block for', 'the robot dropped')
 
 
 def test_diagnostics_carry_the_link_statistics(radio_run):
@@ -832,10 +910,10 @@ def test_diagnostics_carry_the_link_statistics(radio_run):
                 'connected', 'disconnections', 'robot_commands_accepted', 'robot_crc_errors',
                 'robot_mac_errors', 'robot_replays', 'robot_auth_mismatch',
                 'robot_sequence_gaps', 'robot_watchdog_stops', 'robot_status_age_s',
-                'robot_rejections_recent', 'robot_counter_restarts'):
+                'robot_rejections_recent', 'robot_epochs', 'robot_stale', 'robot_failsafe',
+                'robot_failsafe_trips', 'blocks_verified', 'spoof_detected',
+                'pose_implausible', 'epochs_adopted', 'verified_age_s'):
         assert key in values, key
-    # The laptop's decoder sees no MAC (telemetry and STATUS frames carry none).
-    assert 'mac_errors' not in values
     clean = [item for item in radio_run.diagnostics
              if radio_run.marks['start'] + 1.0 <= item[0] <= radio_run.marks['faults']]
     assert clean
@@ -859,14 +937,16 @@ def test_diagnostics_carry_the_link_statistics(radio_run):
         assert any(p.startswith('command input') for p in parts) == (
             vals['sending_stop'] == 'True'), msg
     # End to end, in counts: over the clean phase the robot accepted what the bridge sent.
-    # Its counters are those of its latest STATUS frame (once per 50 frames), so each end of
-    # the window may lag by up to 50 frames and the few in flight.
+    # Its counters are those of its latest page 1 (once per 60 frames), so each end of the
+    # window may lag by up to 60 frames and the few in flight.
     first, last = clean[0][3], clean[-1][3]
     accepted = _delta(first, last, 'robot_commands_accepted')
     sent = _delta(first, last, 'frames_sent')
-    assert accepted > 0 and abs(accepted - sent) <= 2 * (50 + 5), (accepted, sent)
+    assert accepted > 0 and abs(accepted - sent) <= 2 * (60 + 5), (accepted, sent)
     assert _delta(first, last, 'robot_crc_errors') == 0
-    assert _delta(first, last, 'robot_sequence_gaps') == 0
+    # Gaps only where this process stalled (the robot drops commands more than 200 ms late).
+    assert _delta(first, last, 'robot_sequence_gaps') <= _delta(first, last, 'robot_stale') + \
+        _delta(first, last, 'robot_unsynced')
     # After the controller stopped: streaming STOP is reported.
     assert level == DiagnosticStatus.WARN and 'STOP' in message
 
@@ -907,7 +987,7 @@ def test_control_input_is_converted_at_the_telemetry_heading(
     pub = probe.create_publisher(Vector3Stamped, 'control', QOS_DATA)
     states = []
     probe.create_subscription(Vector3Stamped, 'state', states.append, QOS_DATA)
-    wire = Wire(link)
+    wire = Wire(link, heading=1.6)                     # beyond theta_limit_deg
 
     def publish():
         msg = Vector3Stamped()
@@ -915,8 +995,8 @@ def test_control_input_is_converted_at_the_telemetry_heading(
         pub.publish(msg)
         wire.pump()
 
-    _spin_for(executor, 0.5, publish)
-    # No telemetry, no heading: u cannot be turned into (v, omega), so STOP.
+    assert spin_until(executor, lambda: (publish() or True) and len(wire.commands()) > 10)
+    # No usable heading: u cannot be turned into (v, omega), so STOP.
     assert wire.commands() and all(f.stop for f in wire.commands())
     wire.heading = 0.5
     _spin_for(executor, 1.0, publish)
@@ -931,16 +1011,16 @@ def test_control_input_is_converted_at_the_telemetry_heading(
 
 
 def test_a_pyserial_url_works_as_the_port(make_bridge, probe, executor):  # noqa: F811
-    # loop:// echoes what is written: the bridge reads its own commands back; its telemetry
-    # decoder has no key, so it rejects them as authenticated commands (auth_mismatch),
-    # and it stays connected.
+    # loop:// echoes what is written: the bridge reads its own HELLO frames back (no robot
+    # announces an epoch), counts them as commands on its input and stays connected.
     node = make_bridge('loop://')
     CmdPublisher(probe, 0.2, 0.0)
-    assert spin_until(executor, lambda: node.link_stats()['auth_mismatch'] > 20)
+    assert spin_until(executor, lambda: node.link_stats()['commands_on_input'] > 10)
     stats = node.link_stats()
     assert stats['connected'] and stats['disconnections'] == 0
-    assert stats['frames_sent'] >= stats['auth_mismatch'] and stats['crc_errors'] == 0
+    assert stats['frames_sent'] >= stats['commands_on_input'] and stats['crc_errors'] == 0
     assert stats['telemetry_frames'] == stats['status_frames'] == 0
-    # No robot: no STATUS frame, so the robot-side counters are unknown (-1), not zero.
+    assert stats['hello_sent'] == stats['frames_sent'] and not stats['epoch_adopted']
+    # No robot: no STATUS page, so the robot-side counters are unknown (-1), not zero.
     assert stats['robot_mac_errors'] == stats['robot_commands_accepted'] == -1
-    assert stats['robot_status_age_s'] == -1.0 and 'mac_errors' not in stats
+    assert stats['robot_status_age_s'] == -1.0

@@ -169,9 +169,10 @@ class LinkSettings:
 
     :param freshness_ticks: the robot rejects a command whose echoed tick is older than this
         many of its frames (10: 200 ms); at most 15, the reach of the 4-bit echo.
-    :param placement_ticks: the robot places a normal (4-bit counter) command only if it
-        accepted a command within this many ticks; otherwise it waits for a SYNC frame
-        (the bridge may have sent more than 15 frames since).
+    :param placement_ticks: the robot places a normal (4-bit counter) command only while
+        the ticks since its last accepted command plus the authenticated frames it has
+        received since (stale or rejected ones) are at most this many; otherwise the
+        bridge may have used more than 15 counters since, and it waits for a SYNC frame.
     :param sync_every: the bridge sends a SYNC frame (full counter) first and then every
         ``sync_every`` frames; >= 12 keeps the mean command load <= 80 % of the budget.
     :param sync_window: a SYNC counter is accepted only within (last, last + sync_window].
@@ -874,7 +875,7 @@ class SeqTracker:
 
 #: The robot's link counters: those of :data:`STATUS_FIELDS`, plus what is not on the wire.
 ROBOT_COUNTERS = tuple(name for name, _ in STATUS_FIELDS) + (
-    'bytes_in', 'overruns', 'hello', 'failsafe_held', 'frames_lost', 'epochs')
+    'bytes_in', 'overruns', 'hello', 'failsafe_held', 'frames_lost', 'largest_gap', 'epochs')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -947,6 +948,7 @@ class RobotLink:
         self.tick = 0                   # tick of the next frame
         self._last: Optional[int] = None
         self._last_tick = 0
+        self._since_accept = 0          # authenticated frames received since the last accept
         self.echo_counter = 0           # highest authentic HELLO / SYNC counter seen
         self._failures: Deque[int] = collections.deque()
         self.failsafe = False
@@ -1013,12 +1015,15 @@ class RobotLink:
             return None
         now = self.tick - 1                  # the robot's newest frame
         echo_tick = now - ((now - frame.echo) & _NIBBLE)
+        placeable = self._last is not None and \
+            now - self._last_tick + self._since_accept <= self.settings.placement_ticks
+        self._since_accept += 1
         if now < 0 or echo_tick < 0 or now - echo_tick > self.settings.freshness_ticks:
             self.counts['stale'] += 1        # no MAC is computed for a stale frame
             return None
         if frame.kind == CommandKind.SYNC:
             counter = frame.counter
-        elif self._last is None or now - self._last_tick > self.settings.placement_ticks:
+        elif not placeable:
             self.counts['unsynced'] += 1     # waiting for a SYNC frame; no MAC computed
             return None
         else:
@@ -1037,9 +1042,8 @@ class RobotLink:
         if sync:
             self._stuck = 0
         if self._last is not None and counter - self._last > 1:
-            self.counts['sequence_gaps'] += 1
-            self.counts['frames_lost'] += counter - self._last - 1
-        self._last, self._last_tick = counter, now
+            self._gap(counter - self._last - 1)
+        self._last, self._last_tick, self._since_accept = counter, now, 0
         self.counts['accepted'] += 1
         if self.failsafe:
             self._fresh_run += 1
@@ -1057,12 +1061,16 @@ class RobotLink:
             self.counts['replays'] += 1
             return None
         if self._plain.delta > 1:
-            self.counts['sequence_gaps'] += 1
-            self.counts['frames_lost'] += self._plain.delta - 1
+            self._gap(self._plain.delta - 1)
         self.counts['accepted'] += 1
         return Command(counter=self._plain.extended, v=frame.v_code / CMD_V_SCALE,
                        omega=frame.omega_code / CMD_OMEGA_SCALE, stop=frame.stop,
                        echo_tick=-1, age_ticks=0)
+
+    def _gap(self, skipped: int) -> None:
+        self.counts['sequence_gaps'] += 1
+        self.counts['frames_lost'] += skipped
+        self.counts['largest_gap'] = max(self.counts['largest_gap'], skipped)
 
     def _mac_ok(self, epoch: int, counter: int, echo_tick: int, frame: CommandWire) -> bool:
         """Check a command MAC (constant time); count a failure towards the fail-safe."""
@@ -1210,6 +1218,27 @@ class BridgeLink:
         """Forget the epoch (a new connection, or a robot that announced another one)."""
         self.epoch = None
         self._cycle = 0
+
+    def resync(self) -> None:
+        """Make the next command a SYNC frame (after a stall of the sender, for instance)."""
+        if self.epoch is not None:
+            self._cycle = 0
+
+    def reconnect(self) -> None:
+        """
+        Start over on a new connection: no epoch, no tick, an empty receive buffer.
+
+        The counter and the counts carry on (the counter never goes back for a key).
+        """
+        self.lose_epoch()
+        self._reader = FrameReader(self.settings.buffer_cap, self.counts)
+        self._tracker = SeqTracker(self.settings.seq_window, self.settings.resync_frames)
+        self._offset = None
+        self._bodies.clear()
+        self._latest = None
+        self._reference = None
+        self.trusted = True
+        self.robot_failsafe = False
 
     # -- commands ------------------------------------------------------------------------
     def command(self, v: float, omega: float, stop: bool = False) -> Optional[bytes]:

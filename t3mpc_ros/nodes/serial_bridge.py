@@ -4,7 +4,10 @@ r"""
 It takes the controller's command, sends it to the robot as authenticated COMMAND frames at
 a fixed 50 Hz, and turns the robot's TELEMETRY frames back into the topics the simulated
 plant publishes, so the rest of the graph cannot tell a radio robot from a simulated one.
-The wire format is docs/protocol.md (``t3mpc_ros.core.protocol``).
+The wire format is docs/protocol.md version 2 (``t3mpc_ros.core.protocol.BridgeLink``): the
+bridge adopts the robot's epoch from an authenticated ANNOUNCE (sending HELLO frames until
+then), echoes the robot's newest tick in every command (the robot drops commands older than
+200 ms of its own time), and verifies every block of telemetry by its SEAL frame.
 
 Topics (relative, as the plant's):
 
@@ -24,29 +27,31 @@ Topics (relative, as the plant's):
   link statistics (frames and bytes each way, bytes/s against the 960 bytes/s budget, CRC
   failures, sequence gaps, age of the last valid telemetry, reconnections) from both ends:
 
-  - laptop side, what the bridge's own decoder saw of the robot's stream (telemetry and
-    STATUS frames, which carry no MAC, so there is no laptop-side MAC counter):
-    ``crc_errors``, ``malformed``, ``overruns``, ``replays`` (duplicate or old robot
-    frames), ``sequence_gaps``, ``frames_lost``, ``resyncs``, ``frames_ok``, and
-    ``auth_mismatch`` (commands arriving on the telemetry input, e.g. an echoing
-    ``loop://``);
-  - robot side, the counters the robot reports in its STATUS frames (once a second, in
-    place of a telemetry frame; commands are verified there, so a forgery or replay attack
-    is only visible there): ``robot_commands_accepted``, ``robot_crc_errors``,
-    ``robot_mac_errors``, ``robot_replays``, ``robot_auth_mismatch`` (commands without
-    MAC), ``robot_sequence_gaps``, ``robot_watchdog_stops``: the robot's totals, extended
-    past their 16/8-bit wire widths (core.protocol.RobotCounters; -1 before the first
-    STATUS frame), ``robot_counter_restarts`` (robot reboots seen as counters going back),
-    ``robot_status_age_s`` and ``robot_rejections_recent`` (MAC + replay + no-MAC
-    rejections reported within ``robot_rejection_hold``).  While that is non-zero the
-    level is WARN and the message says the robot rejected commands: a possible forgery or
-    replay attack (or a wrong key, or the burst a robot reboot causes: docs/protocol.md
-    6.3).
+  - laptop side, the link's counters (core.protocol.BRIDGE_COUNTERS): ``crc_errors``,
+    ``malformed``, ``overruns``, ``replays`` (duplicate or old robot frames),
+    ``sequence_gaps``, ``frames_lost``, ``resyncs``, ``blocks_verified``,
+    ``blocks_unverified`` (a frame of the block lost), ``spoof_detected`` (``bad_seals``:
+    a SEAL whose MAC does not fit the block received; ``seq_conflicts``: two different
+    frames with one tick), ``pose_implausible``, ``poses_withheld``, ``epochs_adopted``,
+    ``epoch_changes``, ``announces_stale``, ``hello_sent``, ``commands_on_input``;
+  - robot side, the counters of the robot's verified STATUS pages (commands are verified
+    there, so a forgery or replay attack is only visible there): ``robot_commands_accepted``,
+    ``robot_crc_errors``, ``robot_mac_errors``, ``robot_replays``, ``robot_stale``,
+    ``robot_auth_mismatch``, ``robot_unsynced``, ``robot_window_rejects``,
+    ``robot_malformed``, ``robot_sequence_gaps``, ``robot_watchdog_stops``,
+    ``robot_failsafe_trips``: totals over the robot's epochs (core.protocol.RobotCounters;
+    -1 before the first page), ``robot_epochs``, ``robot_failsafe``, ``robot_status_age_s``
+    and ``robot_rejections_recent`` (MAC failures, replays, stale, plain and beyond-window
+    commands and fail-safe trips reported within ``robot_rejection_hold``).
 
-  The level is also WARN when telemetry is older than ``telemetry_timeout``, when STOP is
-  streamed for stale input, and when the load of either direction is above 80 % of the
-  budget over the rate window (judged on its bytes less one largest frame, 19 bytes: a
-  frame at the window's edge is timing, not load); the message lists every reason.
+  The level is WARN, the message listing every reason, while the robot reports rejected
+  commands (a possible forgery or replay attack; a robot reboot causes a few stale ones),
+  while its fail-safe is latched, for ``robot_rejection_hold`` after a detected spoof or an
+  implausible pose, while no telemetry block has verified for ``telemetry_auth_timeout``,
+  when telemetry is older than ``telemetry_timeout``, when STOP is streamed for stale input,
+  before the robot's epoch is adopted, and when the load of either direction is above 80 %
+  of the budget over the rate window.  It is ERROR when the port is gone or the command
+  counter cannot be persisted (then no command is sent at all).
 
 Behaviour:
 
@@ -60,24 +65,30 @@ Behaviour:
 * Unplug/replug: any serial.SerialException / OSError of the port closes it, reports ERROR
   on /diagnostics and retries with exponential backoff (``reconnect_min`` doubling up to
   ``reconnect_max``).  After each (re)connection it flushes the input, forgets commands
-  and poses from before, starts a new telemetry decoder (statistics accumulate), restarts
-  the command encoder at the next counter with a SYNC frame, and sends
-  ``zero_frames_after_connect`` STOP frames before any command.
+  and poses from before, forgets the robot's epoch (HELLO frames until a fresh ANNOUNCE;
+  the counter carries on, statistics accumulate), and sends ``zero_frames_after_connect``
+  STOP frames before any command.
+* Telemetry: a pose is published as it arrives unless it is implausible (further than
+  ``pose_v_max`` x elapsed ticks x 20 ms from the last accepted pose, or turned more than
+  ``pose_omega_max`` allows) or a spoof was detected and no block has verified since.
 * Shutdown (``on_shutdown``, called by run_node while the context is still valid): sends
   ``stop_frames`` STOP frames, waits (bounded) for them to leave, closes the port.
 * Keys: ``key_file`` or ``key_env`` names where the key is (docs/protocol.md section 9);
   the key itself is never a parameter and never logged.  ``authenticate: false`` (with no
-  key) is the only way to run unauthenticated.  ``counter_file`` persists the command
-  counter's high-water mark so that a restarted bridge does not reuse counters with the
-  same key (the robot would reject them as replays); without it, use a fresh key per
-  session or restart the robot.
+  key) is the only way to run unauthenticated.  ``counter_file`` (required with a key)
+  persists the command counter's high-water mark, reserved 3000 counters (60 s) ahead and
+  fsynced with its directory, so that a restarted bridge never reuses a counter with the
+  same key; a missing file is an error unless ``counter_file_init: true`` creates it (the
+  first use of a key).  A mark that cannot be written stops the sending (the robot stops on
+  its watchdog) and the link reports ERROR until it can be written again.
 
 Run on a real robot (set the FTDI latency timer to 1 ms first; its 16 ms default holds
 received bytes for most of a cycle)::
 
     echo 1 | sudo tee /sys/bus/usb-serial/devices/ttyUSB0/latency_timer
     ros2 run t3mpc_ros serial_bridge --ros-args -p port:=/dev/ttyUSB0 \
-        -p key_file:=$HOME/.config/t3mpc/link.key -p counter_file:=$HOME/.cache/t3mpc/counter
+        -p key_file:=$HOME/.config/t3mpc/link.key -p counter_file:=$HOME/.cache/t3mpc/counter \
+        -p counter_file_init:=true      # the first time only
 
 Without hardware, ``robot_emulator --pty /tmp/robot.tty --key-file link.key`` plays the
 robot on a pseudo-terminal, and ``-p port:=/tmp/robot.tty`` connects to it.
@@ -95,7 +106,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 import serial
 
-from t3mpc_ros.core import protocol_v1 as protocol
+from t3mpc_ros.core import protocol
 from t3mpc_ros.core.plants import chained_to_unicycle_inputs, unicycle_to_chained
 from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParameterError, ParamSpec
@@ -108,9 +119,9 @@ READ_MAX = 4096
 #: non-blocking (write_timeout 0): pyserial's timed write raises a timeout after a stall
 #: even when every byte went out, and its non-blocking write spins on a full buffer, so
 #: the bridge writes only when the port has room and counts short writes.
-MAX_BACKLOG = protocol.wire_length(protocol.FrameType.COMMAND, True, sync=True)
-#: The largest frame on the wire either way (STATUS, 19 bytes; a SYNC command is 18).
-LARGEST_FRAME = max(protocol.wire_length(protocol.FrameType.STATUS, False), MAX_BACKLOG)
+MAX_BACKLOG = protocol.wire_length(protocol.FrameType.COMMAND, protocol.CommandKind.SYNC)
+#: The largest frame on the wire either way (a SYNC command, 19 bytes; a SEAL is 18).
+LARGEST_FRAME = max(protocol.wire_length(protocol.FrameType.SEAL), MAX_BACKLOG)
 #: Counters reserved per write of counter_file (60 s at 50 Hz).
 COUNTER_RESERVE = 3000
 #: Window of the reported byte rates [s]: long enough that one frame more or less at its
@@ -122,16 +133,16 @@ _VAR_HEADING = 0.001 ** 2 / 12.0       # 1 mrad
 _VAR_SPEED = 0.01 ** 2 / 12.0          # 10 mm/s
 _VAR_RATE = 0.025 ** 2 / 12.0          # 25 mrad/s
 
-# The telemetry decoder's counters on /diagnostics.  Not mac_errors: telemetry and STATUS
-# frames carry no MAC, and a decoder without key rejects commands as auth_mismatch, so it
-# would always be 0 (the robot's MAC failures are robot_mac_errors); not bytes_in, which is
-# the port's count (it includes bytes_skipped_at_connect); not largest_gap, a maximum that
-# does not add up over connections.
-_STATS_KEYS = tuple(f for f in protocol.DecoderStats.__dataclass_fields__
-                    if f not in ('mac_errors', 'bytes_in', 'largest_gap'))
+# The link's counters on /diagnostics; not bytes_in, which is the port's count (it includes
+# bytes_skipped_at_connect), nor commands_sent (frames_sent is the count written).
+_STATS_KEYS = tuple(f for f in protocol.BRIDGE_COUNTERS
+                    if f not in ('bytes_in', 'commands_sent'))
 # Robot-side keys: the STATUS field, published as robot_<key>.
 _ROBOT_KEYS = tuple(('commands_accepted' if name == 'accepted' else name, name)
                     for name, _ in protocol.STATUS_FIELDS)
+# Robot counters that mean someone sent the robot commands it rejected (an attack, a wrong
+# key, a replay).  Stale commands are reported apart: a stall of the laptop makes them too.
+_REJECTIONS = ('mac_errors', 'replays', 'auth_mismatch', 'window_rejects', 'failsafe_trips')
 
 
 def _port_reason(value: str) -> Optional[str]:
@@ -160,8 +171,23 @@ SPECS = [
     ParamSpec('key_env', '', 'environment variable holding the link key in hex',
               read_only=True),
     ParamSpec('counter_file', '', 'file persisting the command counter high-water mark '
-              'across restarts (empty: counters start at 1; use a fresh key per session)',
+              'across restarts; required with authentication (a counter is never reused '
+              'for a key)', read_only=True),
+    ParamSpec('counter_reserve', COUNTER_RESERVE, 'counters reserved per write of '
+              'counter_file (3000: one write a minute at 50 Hz; a crash skips at most this '
+              'many)', range=(1, 1000000), read_only=True),
+    ParamSpec('counter_file_init', False, 'create a missing counter_file at 0 (only for '
+              'the first use of a key; otherwise a missing file is an error)',
               read_only=True),
+    ParamSpec('pose_v_max', 2.54, 'plausibility: a pose further from the last accepted one '
+              'than this speed allows is not published (default: twice the telemetry limit, '
+              'room for the unknown drift F + d on top of the commanded speed)',
+              range=(0.01, 100.0), unit='m/s', read_only=True),
+    ParamSpec('pose_omega_max', 6.35, 'plausibility: the same for the heading',
+              range=(0.01, 100.0), unit='rad/s', read_only=True),
+    ParamSpec('telemetry_auth_timeout', 0.5, 'the link WARNs when no telemetry block has '
+              'verified for this long (spoofing, or heavy loss)', range=(0.2, 60.0),
+              unit='s'),
     ParamSpec('stop_frames', 3, 'STOP frames sent on shutdown', range=(1, 50)),
     ParamSpec('zero_frames_after_connect', 5, 'STOP frames sent after each (re)connection '
               'before any command', range=(1, 500)),
@@ -195,6 +221,9 @@ def _cross_check(values: Dict[str, Any]) -> Optional[str]:
         return ('authenticate is true: set exactly one of key_file or key_env (got {}); '
                 'authenticate: false disables authentication explicitly'.format(
                     ' and '.join(sources) or 'neither'))
+    if values['authenticate'] and not values['counter_file']:
+        return ('authenticate is true: counter_file must name the file that persists the '
+                'command counter (with counter_file_init: true the first time)')
     if not values['authenticate'] and sources:
         return 'authenticate is false: {} must be empty'.format(' and '.join(sources))
     return None
@@ -204,23 +233,32 @@ class CounterStore:
     """
     Persist the command counter's high-water mark H: every counter <= H may have been used.
 
-    On start the encoder resumes after H; before any counter above the stored mark is used,
-    the store writes a new mark ``reserve`` counters ahead, so the file is written once per
-    ``reserve`` frames, atomically (a temporary file renamed over it).  A crash loses at most
-    the unused rest of a reservation, never reuses a counter.
+    On start the bridge resumes after H.  Before a counter above the stored mark is used,
+    :meth:`before_use` writes a new mark ``reserve`` counters ahead: to a temporary file,
+    fsynced, renamed over the file, and the directory fsynced, so that a power loss cannot
+    roll the mark back.  A crash loses at most the unused rest of a reservation, never
+    reuses a counter.  A failed write raises, and the counter is not used.
 
-    :param path: the file (one decimal integer; missing means 0).
+    :param path: the file (one decimal integer).
     :param reserve: counters reserved per write.
-    :raises ValueError: if the file holds something else.
+    :param create: create a missing file at 0 (the first use of a key); otherwise a missing
+        file is an error, since it cannot be told from a lost one.
+    :raises ValueError: if the file is missing (without ``create``) or holds something else.
+    :raises OSError: if the first reservation cannot be written.
     """
 
-    def __init__(self, path: str, reserve: int = COUNTER_RESERVE):
+    def __init__(self, path: str, reserve: int = COUNTER_RESERVE, create: bool = False):
         self.path = path
         self.reserve = reserve
         try:
             with open(path, 'r', encoding='ascii') as handle:
                 text = handle.read(64).strip()
         except FileNotFoundError:
+            if not create:
+                raise ValueError(
+                    'counter_file {!r} does not exist: without it a counter could be reused; '
+                    'set counter_file_init: true to create it (only the first time a key is '
+                    'used)'.format(path)) from None
             text = '0'
         except (OSError, UnicodeDecodeError) as err:
             raise ValueError('counter_file {!r}: cannot read ({})'.format(
@@ -231,23 +269,28 @@ class CounterStore:
                                  path, protocol.COUNTER_MAX))
         self.start = int(text)
         self.mark = self.start
-        self.reserve_from(self.start)
+        self.write(self.start + self.reserve)
 
-    def reserve_from(self, counter: int) -> None:
-        """Write a mark ``reserve`` counters above ``counter``; raises OSError on failure."""
-        mark = min(counter + self.reserve, protocol.COUNTER_MAX - 1)
+    def write(self, mark: int) -> None:
+        """Persist ``mark`` (file and directory fsynced); raises OSError on failure."""
+        mark = min(mark, protocol.COUNTER_MAX - 1)
         temporary = '{}.tmp'.format(self.path)
         with open(temporary, 'w', encoding='ascii') as handle:
             handle.write('{}\n'.format(mark))
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(temporary, self.path)
+        directory = os.open(os.path.dirname(os.path.abspath(self.path)), os.O_RDONLY)
+        try:
+            os.fsync(directory)
+        finally:
+            os.close(directory)
         self.mark = mark
 
-    def used(self, counter: int) -> None:
-        """Record that ``counter`` was used; extend the reservation when it is exhausted."""
-        if counter >= self.mark:
-            self.reserve_from(counter)
+    def before_use(self, counter: int) -> None:
+        """Make sure ``counter`` is below the stored mark (write a new one if it is not)."""
+        if counter > self.mark:
+            self.write(counter + self.reserve)
 
 
 class SerialBridgeNode(Node):
@@ -272,21 +315,30 @@ class SerialBridgeNode(Node):
         counter_start = 0
         if values['counter_file']:
             try:
-                self._counters = CounterStore(values['counter_file'])
+                self._counters = CounterStore(values['counter_file'],
+                                              reserve=values['counter_reserve'],
+                                              create=values['counter_file_init'])
             except (ValueError, OSError) as err:
                 raise ParameterError("node '{}': {}".format(
                     self.get_fully_qualified_name(), err)) from None
             counter_start = self._counters.start
-        self.encoder = protocol.CommandEncoder(self._key, values['authenticate'],
-                                               counter_start=counter_start)
-        self.decoder = protocol.FrameDecoder(None, authenticate=False)   # robot stream only
-        self._retired = dict.fromkeys(_STATS_KEYS, 0)     # stats of earlier connections
+        try:
+            limits = protocol.PoseLimits(values['pose_v_max'], values['pose_omega_max'])
+        except ValueError as err:
+            raise ParameterError("node '{}': {}".format(
+                self.get_fully_qualified_name(), err)) from None
+        self.link = protocol.BridgeLink(
+            self._key, values['authenticate'], counter_start=counter_start, limits=limits,
+            before_use=None if self._counters is None else self._counters.before_use)
+        self._persist_error = ''              # set while the counter cannot be persisted
         # The robot's counters (kept over reconnections: it is the same robot).
         self.robot = protocol.RobotCounters()
         self._status_at: Optional[float] = None
-        # (arrival, MAC errors, replays, commands without MAC) of STATUS frames reporting new
-        # rejections, within robot_rejection_hold.
-        self._rejections: Deque[Tuple[float, int, int, int]] = collections.deque()
+        self._verified_at: Optional[float] = None
+        # (arrival, {counter: increment}) of STATUS pages reporting new rejections, and
+        # (time, kind) of spoofs and implausible poses, within robot_rejection_hold.
+        self._rejections: Deque[Tuple[float, Dict[str, int]]] = collections.deque()
+        self._alarms: Deque[Tuple[float, str]] = collections.deque()
         self.state_pub = self.create_publisher(Vector3Stamped, 'state', QOS_DATA)
         self.odom_pub = self.create_publisher(Odometry, 'odom', QOS_DATA)
         self.control_input = values['command_input'] == 'control'
@@ -301,6 +353,7 @@ class SerialBridgeNode(Node):
         self._next_attempt = 0.0
         self._connected_at: Optional[float] = None
         self._zeros_left = 0
+        self._sent_at: Optional[float] = None
         self._command: Optional[Tuple[float, float, float]] = None   # (a, b, arrival)
         self._z = None                       # newest chained state (for control input)
         self._telemetry_at: Optional[float] = None
@@ -309,8 +362,8 @@ class SerialBridgeNode(Node):
         self.counts = dict.fromkeys(
             ('frames_sent', 'stop_frames_sent', 'bytes_out', 'bytes_in', 'telemetry_frames',
              'status_frames', 'commands_received', 'bad_commands', 'pose_saturated',
-             'pose_beyond_limit', 'unexpected_frames', 'short_writes', 'send_skipped',
-             'bytes_skipped_at_connect', 'connections', 'disconnections',
+             'pose_beyond_limit', 'short_writes', 'send_skipped',
+             'bytes_skipped_at_connect', 'connections', 'disconnections', 'send_stalls',
              'counter_file_errors'), 0)
         self._syncing = True
         # (time, bytes_out, bytes_in) at each report, for the rates over RATE_WINDOW.
@@ -375,12 +428,9 @@ class SerialBridgeNode(Node):
         self._z = None
         self._telemetry_at = None
         self._syncing = True                  # skip to the first delimiter (see _on_poll)
-        self._retire_decoder()
-        if self.counts['frames_sent']:
-            # The robot may have missed more than the replay window: lead with a SYNC frame
-            # (a new encoder's first frame) carrying the next counter.
-            self.encoder = protocol.CommandEncoder(
-                self._key, self._key is not None, counter_start=self.encoder.counter)
+        # The robot may have rebooted meanwhile: learn its epoch again (HELLO / ANNOUNCE).
+        self.link.reconnect()
+        self._verified_at = None
         self.counts['connections'] += 1
         self._since_connect = (now, self.counts['bytes_out'], self.counts['bytes_in'])
         self._load.reset(now)
@@ -388,12 +438,6 @@ class SerialBridgeNode(Node):
         if not startup:
             self._report()
         return True
-
-    def _retire_decoder(self) -> None:
-        stats = self.decoder.stats
-        for key in _STATS_KEYS:
-            self._retired[key] += getattr(stats, key)
-        self.decoder = protocol.FrameDecoder(None, authenticate=False)
 
     def _failed(self, err: Exception, opening: bool = False) -> None:
         """Handle a port error: close, report ERROR, schedule a reconnection with backoff."""
@@ -470,8 +514,17 @@ class SerialBridgeNode(Node):
         if self._backlog() > MAX_BACKLOG:
             self.counts['send_skipped'] += 1
             return
-        v, omega, stop, _ = self.command_to_send(time.monotonic())
-        if self._zeros_left > 0:
+        now = time.monotonic()
+        if self._sent_at is not None and now - self._sent_at > 2.5 * SEND_PERIOD:
+            # This process stalled: the robot may have dropped our last frames as stale and
+            # wait for a SYNC to place the next ones (docs/protocol.md 7.3).
+            self.link.resync()
+            self.counts['send_stalls'] += 1
+        self._sent_at = now
+        v, omega, stop, _ = self.command_to_send(now)
+        # The STOP frames after a connection count once commands can reach the robot.
+        if self._zeros_left > 0 and (self.link.epoch is not None or
+                                     not self.link.authenticated):
             self._zeros_left -= 1
         self._send(v, omega, stop)
 
@@ -483,20 +536,29 @@ class SerialBridgeNode(Node):
             return 0
 
     def _send(self, v: float, omega: float, stop: bool) -> bool:
-        """Encode and write one command frame; return whether it was written."""
+        """Encode and write this cycle's frame (if any); return whether one was written."""
         try:
-            frame = self.encoder.encode(v, omega, stop=stop)
+            frame = self.link.command(v, omega, stop=stop)
         except OverflowError as err:
             self._last_error = str(err)
             self.get_logger().fatal(str(err), throttle_duration_sec=10.0)
             return False
-        if self._counters is not None:
-            try:
-                self._counters.used(self.encoder.counter)
-            except OSError as err:
-                self.counts['counter_file_errors'] += 1
-                self.get_logger().error('counter_file: {}'.format(err),
-                                        throttle_duration_sec=10.0)
+        except OSError as err:
+            # The reservation could not be persisted: a counter above the stored mark could
+            # be reused after a restart, so nothing is sent (the robot stops on its
+            # watchdog) until the file can be written again.
+            self.counts['counter_file_errors'] += 1
+            if not self._persist_error:
+                self._persist_error = 'counter_file {!r} cannot be written ({}): not ' \
+                    'sending commands'.format(self._counters.path, err.strerror or err)
+                self._report()
+            self.get_logger().error(self._persist_error, throttle_duration_sec=5.0)
+            return False
+        if self._persist_error:
+            self._persist_error = ''
+            self.get_logger().info('counter_file written again: sending commands')
+        if frame is None:
+            return False                      # no epoch yet: no HELLO this cycle
         try:
             written = self.port.write(frame)
         except serial.SerialTimeoutException:
@@ -542,34 +604,53 @@ class SerialBridgeNode(Node):
             self.counts['bytes_skipped_at_connect'] += skipped
             data = data[skipped:]
             self._syncing = cut < 0
-        for frame in self.decoder.feed(data):
-            if isinstance(frame, protocol.TelemetryFrame):
-                self._on_telemetry(frame)
-            elif isinstance(frame, protocol.StatusFrame):
-                self._on_status(frame)
+        counts = self.link.counts
+        before = (counts['spoof_detected'], counts['pose_implausible'],
+                  counts['blocks_verified'])
+        events = self.link.feed(data)
+        now = time.monotonic()
+        if counts['blocks_verified'] > before[2]:
+            self._verified_at = now
+        for kind, old in (('spoof_detected', before[0]), ('pose_implausible', before[1])):
+            if counts[kind] > old:
+                self._alarms.append((now, kind))
+                self.get_logger().warning(
+                    'spoofed telemetry detected (a SEAL that does not fit its block, or two '
+                    'frames with one tick): poses withheld until a block verifies'
+                    if kind == 'spoof_detected' else
+                    'implausible pose (a jump beyond pose_v_max / pose_omega_max) not '
+                    'published', throttle_duration_sec=1.0)
+        for event in events:
+            if isinstance(event, protocol.TelemetryFrame):
+                self._on_telemetry(event)
             else:
-                self.counts['unexpected_frames'] += 1
+                self._on_status(event)
 
-    def _on_status(self, frame: protocol.StatusFrame) -> None:
-        """Take the robot's counters; remember new rejections for the WARN."""
+    def _on_status(self, page: protocol.StatusPage) -> None:
+        """Take a verified page of the robot's counters; remember new rejections."""
         self.counts['status_frames'] += 1
         now = time.monotonic()
         self._status_at = now
-        new = self.robot.update(frame.status)
-        if new.mac_errors or new.replays or new.auth_mismatch:
-            self._rejections.append((now, new.mac_errors, new.replays, new.auth_mismatch))
+        new = self.robot.update(page)
+        rejected = {key: new[key] for key in _REJECTIONS + ('stale',) if new.get(key)}
+        if rejected:
+            self._rejections.append((now, rejected))
             self.get_logger().warning(
-                'the robot rejected {} forged or tampered (MAC), {} replayed and {} '
-                'unauthenticated commands: possible attack'.format(
-                    new.mac_errors, new.replays, new.auth_mismatch),
+                'the robot rejected commands ({}): possible forgery or replay attack'.format(
+                    ', '.join('{} {}'.format(n, key) for key, n in rejected.items())),
                 throttle_duration_sec=5.0)
 
-    def _recent_rejections(self, now: float) -> Tuple[int, int, int]:
-        """Return (MAC errors, replays, without MAC) reported within robot_rejection_hold."""
+    def _recent(self, now: float) -> Tuple[Dict[str, int], Dict[str, int]]:
+        """Return the rejections and the alarms (by kind) within robot_rejection_hold."""
         hold = self.params.values['robot_rejection_hold']
         while self._rejections and now - self._rejections[0][0] > hold:
             self._rejections.popleft()
-        return tuple(sum(item[i] for item in self._rejections) for i in (1, 2, 3))
+        while self._alarms and now - self._alarms[0][0] > hold:
+            self._alarms.popleft()
+        rejections: Dict[str, int] = collections.Counter()
+        for _, item in self._rejections:
+            rejections.update(item)
+        return dict(rejections), dict(collections.Counter(kind for _, kind in self._alarms))
 
     def _on_telemetry(self, frame: protocol.TelemetryFrame) -> None:
         self.counts['telemetry_frames'] += 1
@@ -635,17 +716,21 @@ class SerialBridgeNode(Node):
         """
         now = time.monotonic()
         rates = self._load.rates
-        decoder = self.decoder.stats
         stats: Dict[str, Any] = {'port': self.port_name, 'connected': self.connected}
         stats.update(self.counts)
-        stats.update({key: self._retired[key] + getattr(decoder, key) for key in _STATS_KEYS})
+        stats.update({key: self.link.counts[key] for key in _STATS_KEYS})
         totals = self.robot.totals
-        stats.update({'robot_' + key: -1 if totals is None else getattr(totals, name)
+        stats.update({'robot_' + key: -1 if totals is None else totals[name]
                       for key, name in _ROBOT_KEYS})
-        stats['robot_counter_restarts'] = self.robot.restarts
+        stats['robot_epochs'] = self.robot.epochs
+        stats['robot_failsafe'] = self.link.robot_failsafe
+        stats['epoch_adopted'] = self.link.epoch is not None
+        stats['telemetry_trusted'] = self.link.trusted
         stats['robot_status_age_s'] = (now - self._status_at) if self._status_at is not None \
             else -1.0
-        stats['robot_rejections_recent'] = sum(self._recent_rejections(now))
+        stats['verified_age_s'] = (now - self._verified_at) if self._verified_at is not None \
+            else -1.0
+        stats['robot_rejections_recent'] = sum(self._recent(now)[0].values())
         since, out0, in0 = self._since_connect
         elapsed = now - since
         stats.update({
@@ -660,7 +745,7 @@ class SerialBridgeNode(Node):
             if self.connected and elapsed > 0.0 else 0.0,
             'telemetry_age_s': (now - self._telemetry_at) if self._telemetry_at is not None
             else -1.0,
-            'command_counter': self.encoder.counter,
+            'command_counter': self.link.counter,
             'sending_stop': self._sent_stop,
             'last_error': self._last_error,
         })
@@ -678,14 +763,33 @@ class SerialBridgeNode(Node):
         age = stats['telemetry_age_s']
         timeout = self.params.values['telemetry_timeout']
         warnings: List[str] = []
-        mac, replays, plain = self._recent_rejections(now)
-        if mac or replays or plain:
-            # First: of all the warnings this is the one that may mean an attacker.
+        rejections, alarms = self._recent(now)
+        hold = self.params.values['robot_rejection_hold']
+        stale = rejections.pop('stale', 0)
+        if rejections:
+            # First: of all the warnings these are the ones that may mean an attacker.
             warnings.append(
-                'the robot rejected {} commands in the last {:g} s ({} MAC failures, {} '
-                'replays, {} without MAC): possible forgery or replay attack'.format(
-                    mac + replays + plain, self.params.values['robot_rejection_hold'], mac,
-                    replays, plain))
+                'the robot rejected {} commands in the last {:g} s ({}): possible forgery '
+                'or replay attack'.format(sum(rejections.values()), hold, ', '.join(
+                    '{} {}'.format(n, key) for key, n in sorted(rejections.items()))))
+        if stale:
+            warnings.append('the robot dropped {} stale commands in the last {:g} s (late '
+                            'laptop, or a replay after a jam)'.format(stale, hold))
+        if alarms.get('spoof_detected'):
+            warnings.append('spoofed telemetry detected {} times in the last {:g} s'.format(
+                alarms['spoof_detected'], hold))
+        if alarms.get('pose_implausible'):
+            warnings.append('{} implausible poses in the last {:g} s'.format(
+                alarms['pose_implausible'], hold))
+        if self.link.robot_failsafe:
+            warnings.append('the fail-safe of the robot is latched (repeated MAC failures)')
+        if self.link.authenticated and self.connected:
+            verified = stats['verified_age_s']
+            if self.link.epoch is None:
+                warnings.append('waiting for the epoch of the robot (HELLO)')
+            elif verified < 0.0 or verified > self.params.values['telemetry_auth_timeout']:
+                warnings.append('no authenticated telemetry block' + (
+                    ' for {:.2f} s'.format(verified) if verified >= 0.0 else ' yet'))
         if age < 0.0 or age > timeout:
             warnings.append('no valid telemetry' + (
                 ' for {:.2f} s'.format(age) if age >= 0.0 else ' yet'))
@@ -695,6 +799,8 @@ class SerialBridgeNode(Node):
             warnings.append('command input stale: streaming STOP')
         if not self.connected:
             level, message = 'ERROR', 'port error: {}'.format(self._last_error)
+        elif self._persist_error:
+            level, message = 'ERROR', '; '.join([self._persist_error] + warnings)
         elif warnings:
             level, message = 'WARN', '; '.join(warnings)
         else:
