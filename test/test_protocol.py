@@ -8,6 +8,7 @@ import random
 import struct
 
 from hypothesis import given, settings as hyp_settings, strategies as st
+from hypothesis.stateful import invariant, rule, RuleBasedStateMachine
 import pytest
 
 from t3mpc_ros.core import protocol as p
@@ -492,7 +493,7 @@ def record(cycles=300):
     return robot, bridge, recorded
 
 
-def test_attack_replay_after_reboot_is_rejected_and_trips_the_failsafe():
+def test_attack_replay_after_reboot_is_rejected():
     _, _, recorded = record()
     mac_errors = 0
     for wait in range(16):          # every phase of the replay against the robot's ticks
@@ -852,3 +853,145 @@ def test_load_meter_a_stall_is_not_over_budget_but_a_flood_is():
     flood.reset(0.0)
     flags = _drive(flood, 1.2 * 0.8 * budget, 12.0, stall_at=3.0, stall=0.6)
     assert flags[-1] and sum(flags) >= len(flags) - 2
+
+
+# --------------------------------------------------------------------------------------------
+# A hostile channel against a legitimate session: the invariant, by Hypothesis
+# --------------------------------------------------------------------------------------------
+
+class HostileLink(RuleBasedStateMachine):
+    """
+    A robot and a bridge, the channel between them in the attacker's hands.
+
+    The attacker records everything either end sends, jams (drops), reorders, delays,
+    replays recorded frames in either direction at any later time, and forges frames (random
+    MACs with correct CRCs, fresh echoes).  The robot reboots and the bridge restarts (with
+    its persisted counter) at any time.  Invariant: every command the robot acts on was sent
+    by the legitimate bridge, in the robot's current epoch, echoing a tick of that epoch at
+    most ``freshness_ticks`` old when it is accepted, and never twice.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.rng = random.Random(0)
+        self.robot = p.RobotLink(KEY, rng=self.rng)
+        self.bridge = p.BridgeLink(KEY)
+        self.up, self.down = [], []          # in flight
+        self.recorded_up, self.recorded_down = [], []
+        self.ledger = {}                     # counter -> (epoch the bridge used, echo tick)
+        self.accepted_counters = set()
+        self.accepted = 0
+
+    def _robot_feed(self, data: bytes):
+        for command in self.robot.feed(data):
+            assert command.counter in self.ledger, command
+            epoch, echo = self.ledger[command.counter]
+            assert epoch == self.robot.epoch, (epoch, self.robot.epoch)
+            assert echo == command.echo_tick <= self.robot.tick - 1
+            assert self.robot.tick - 1 - echo <= self.robot.settings.freshness_ticks
+            key = (self.robot.epoch, command.counter)
+            assert key not in self.accepted_counters
+            self.accepted_counters.add(key)
+            self.accepted += 1
+
+    @rule(cycles=st.integers(min_value=1, max_value=30))
+    def genuine_cycles(self, cycles):
+        """Run the legitimate session: a frame each way per cycle, delivered a cycle later."""
+        for _ in range(cycles):
+            frame = self.robot.next_frame(1.0, 0.5, 0.1, 0.0, 0.0)
+            self.down.append(frame)
+            self.recorded_down.append(frame)
+            while len(self.down) > 1:
+                self.bridge.feed(self.down.pop(0))
+            command = self.bridge.command(0.3, 0.1)
+            if command is not None:
+                raw = p.cobs_decode(command[1:-1])
+                if raw[0] & p.FLAG_AUTH and not raw[0] & p.FLAG_HELLO:
+                    self.ledger[self.bridge.counter] = (
+                        self.bridge.epoch, self.bridge.latest_tick)
+                self.up.append(command)
+                self.recorded_up.append(command)
+            while len(self.up) > 1:
+                self._robot_feed(self.up.pop(0))
+
+    @rule(ticks=st.integers(min_value=1, max_value=40))
+    def jam_both_ways(self, ticks):
+        """Nothing gets through while the robot's clock runs (and the bridge keeps sending)."""
+        for _ in range(ticks):
+            self.recorded_down.append(self.robot.next_frame(1.0, 0.5, 0.1, 0.0, 0.0))
+            command = self.bridge.command(0.5, 0.0)
+            if command is not None:
+                if self.bridge.epoch is not None:
+                    self.ledger[self.bridge.counter] = (
+                        self.bridge.epoch, self.bridge.latest_tick)
+                self.recorded_up.append(command)
+        self.up.clear()
+        self.down.clear()
+
+    @rule(data=st.data())
+    def replay_to_robot(self, data):
+        """Play recorded laptop frames to the robot, in any order, any time later."""
+        if self.recorded_up:
+            frames = data.draw(st.lists(st.sampled_from(self.recorded_up), max_size=20))
+            for frame in frames:
+                self._robot_feed(frame)
+
+    @rule(data=st.data())
+    def replay_to_bridge(self, data):
+        """Play recorded robot frames to the bridge (old blocks, old ANNOUNCEs)."""
+        if self.recorded_down:
+            for frame in data.draw(st.lists(st.sampled_from(self.recorded_down), max_size=20)):
+                self.bridge.feed(frame)
+
+    @rule()
+    def reorder(self):
+        """Swap the frames in flight."""
+        self.up.reverse()
+        self.down.reverse()
+
+    @rule(seed=st.integers(min_value=0, max_value=2 ** 32 - 1), sync=st.booleans())
+    def forge(self, seed, sync):
+        """Forged commands with a fresh echo and correct CRC, and forged telemetry."""
+        rng = random.Random(seed)
+        tick = max(self.robot.tick - 1, 0)
+        ce = rng.randrange(16) << 4 | tick % 16
+        if sync:
+            body = struct.pack('<BIBhh', 0x8A, (rng.getrandbits(28) << 4) | ce >> 4, ce,
+                               1000, 0)
+        else:
+            body = struct.pack('<BBhh', 0x88, ce, 1000, 0)
+        self._robot_feed(wire_of(body + rng.randbytes(4)))
+        self.bridge.feed(p.telemetry_frame(rng.randrange(256), 5.0, 5.0, 0.0, 0.0, 0.0))
+
+    @rule()
+    def reboot_robot(self):
+        self.robot.new_epoch()
+
+    @rule()
+    def restart_bridge(self):
+        """Restart the bridge: it resumes above its persisted counter (reserve 3000)."""
+        self.bridge = p.BridgeLink(KEY, counter_start=self.bridge.counter + 3000)
+        self.up.clear()
+
+    @invariant()
+    def the_robot_is_fail_safe_or_consistent(self):
+        assert self.robot.last_counter is None or self.robot.last_counter in self.ledger
+
+
+TestHostileLink = HostileLink.TestCase
+TestHostileLink.settings = hyp_settings(max_examples=60, stateful_step_count=40,
+                                        deadline=None)
+
+
+def test_hostile_link_machine_drives_genuine_sessions_through():
+    # The machine's invariant holds trivially if nothing is ever accepted: a fixed run of
+    # its rules (reboots and restarts included) accepts genuine commands.
+    machine = HostileLink()
+    machine.genuine_cycles(60)
+    machine.reboot_robot()
+    machine.genuine_cycles(60)
+    machine.restart_bridge()
+    machine.genuine_cycles(80)
+    machine.jam_both_ways(30)
+    machine.genuine_cycles(60)
+    assert machine.accepted > 150

@@ -597,6 +597,40 @@ def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
         thread.stop()
 
 
+def test_spoofed_telemetry_is_detected_withheld_and_warned(
+        link, make_bridge, probe, executor):  # noqa: F811
+    # An attacker who sends each tick first (issue 13: 1000 of 1000 fake poses accepted in
+    # version 1): the genuine frame of the same tick arrives with another body, the bridge
+    # detects it within that tick, withholds poses until a block verifies and WARNs.
+    node = make_bridge(link.path, robot_rejection_hold=2.0)
+    diagnostics = DiagnosticsLog(probe)
+    states = []
+    probe.create_subscription(Vector3Stamped, 'state', states.append, QOS_DATA)
+    wire = Wire(link)
+    assert spin_until(executor, wire.until(lambda: node.link.epoch is not None and states))
+    robot = wire.robot
+    while robot.tick % 10 in (9, 0):         # not at a SEAL tick
+        wire._next = 0.0
+        wire.pump()
+    fake = protocol.telemetry_frame(robot.tick & 0xFF, 1.004, 2.0, 0.0, 0.0, 0.0)
+    link.port.write(fake)                    # plausible, and first: published
+    wire._next = 0.0
+    wire.pump()                              # the genuine frame of that tick
+    assert spin_until(executor, wire.until(lambda: node.link.counts['spoof_detected'] >= 1))
+    assert node.link.counts['seq_conflicts'] == 1 and not node.link.trusted
+    withheld = node.link.counts['poses_withheld']
+    assert spin_until(executor, wire.until(lambda: any(
+        'spoofed telemetry detected' in item[2] for item in diagnostics.items)))
+    warned = next(item for item in diagnostics.items if 'spoofed telemetry' in item[2])
+    # (The block's SEAL, over the genuine body, then fails against the spoofed one: 2.)
+    assert warned[1] == DiagnosticStatus.WARN and int(warned[3]['spoof_detected']) >= 1
+    # The next verified block restores the link: poses flow again.
+    assert spin_until(executor, wire.until(lambda: node.link.trusted and
+                                           node.link.counts['poses_withheld'] > withheld))
+    count = len(states)
+    assert spin_until(executor, wire.until(lambda: len(states) > count + 5))
+
+
 def test_the_executable_stops_the_robot_on_sigint_and_keeps_the_key_secret(
         link, probe, executor, tmp_path):  # noqa: F811
     proc = subprocess.Popen(
@@ -808,9 +842,13 @@ def test_link_load_each_way_stays_within_80_percent_of_960(radio_run):
     frames = _delta(first, last, 'frames_sent')
     assert frames == c1 - c0 > 0 and _delta(first, last, 'short_writes') == 0
     out_bytes = _delta(first, last, 'bytes_out')
+    # (After a stall of this process's send timer the next frame is a SYNC too: the stall
+    # left out at least one frame of 15 bytes, so the 4 more bytes add no load per second.)
     syncs = (out_bytes - 15 * frames) / 4
-    assert syncs == int(syncs) and abs(syncs - frames / 16) <= 1, (out_bytes, frames)
-    assert out_bytes / frames <= 0.8 * 19.2
+    stalls = _delta(first, last, 'send_stalls')
+    assert syncs == int(syncs) and frames / 16 - 1 <= syncs <= frames / 16 + 1 + stalls, (
+        out_bytes, frames, stalls)
+    assert (out_bytes - 4 * stalls) / frames <= 0.8 * 19.2
     # Robot -> laptop: 15 bytes per pose and 18 per SEAL (one in 10 of the robot's ticks,
     # lost frames included: a stalled machine loses frames at the robot's full transmit
     # buffer), up to one frame read in part at each end of the window.
