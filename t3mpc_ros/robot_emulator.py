@@ -895,7 +895,7 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument('--port', metavar='PATH|URL',
                        help='open this port with serial.serial_for_url')
     auth = parser.add_mutually_exclusive_group()
-    auth.add_argument('--key-file', help='file holding the link key (hex or raw, 16-64 bytes)')
+    auth.add_argument('--key-file', help='file holding the link key (32-128 hex digits, mode 600)')
     auth.add_argument('--key-env', help='environment variable holding the key in hex')
     auth.add_argument('--no-auth', action='store_true',
                       help='accept unauthenticated commands (bench work only)')

@@ -35,7 +35,7 @@ STRUCTURAL = ('kind', 'T', 'form', 'x0', 'time_scale', 'warmup', 'channels', 'fe
 SPECS = settings_specs(ReferenceSettings, read_only=STRUCTURAL) + [
     ParamSpec('preview_length', 10, 'number of future samples in reference_preview (the '
               'MPC horizon)', range=(1, 1000), read_only=True),
-    ParamSpec('key_file', '', 'file holding the patrol key (hex or raw, 16-64 bytes); empty '
+    ParamSpec('key_file', '', 'file holding the patrol key (32-128 hex digits, mode 600); empty '
               '= not keyed', read_only=True),
     ParamSpec('key_env', '', 'environment variable holding the patrol key in hex; empty = '
               'not keyed', read_only=True),

@@ -166,7 +166,7 @@ SPECS = [
               'sent instead', range=(0.001, 10.0), unit='s'),
     ParamSpec('authenticate', True, 'authenticate commands (HMAC); false only for bench '
               'work, and then key_file and key_env must be empty', read_only=True),
-    ParamSpec('key_file', '', 'file holding the link key (hex or raw, 16-64 bytes); the key '
+    ParamSpec('key_file', '', 'file holding the link key (32-128 hex digits, mode 600); the key '
               'is never a parameter itself', read_only=True),
     ParamSpec('key_env', '', 'environment variable holding the link key in hex',
               read_only=True),
@@ -199,7 +199,7 @@ SPECS = [
               range=(0.001, 10.0), unit='s'),
     ParamSpec('robot_rejection_hold', 5.0, 'after the robot reports rejected commands (MAC '
               'failures, replays, commands without MAC: a possible forgery or replay '
-              'attack) in a STATUS frame, the link stays WARN this long', range=(0.5, 3600.0),
+              'attack) in a STATUS page, the link stays WARN this long', range=(0.5, 3600.0),
               unit='s'),
     ParamSpec('poll_period', 0.005, 'period of the non-blocking read of the port',
               range=(0.001, 0.02), unit='s', read_only=True),
@@ -711,7 +711,7 @@ class SerialBridgeNode(Node):
         and ``bytes_*_per_s_mean`` since the last connection, against ``budget_bytes_per_s``
         (baud / 10) and its 80 % ``limit_bytes_per_s``.  Laptop-side decoder counters (the
         robot's stream: crc_errors, malformed, sequence_gaps, frames_lost, ...) accumulate
-        over connections; ``robot_*`` are the robot's own counters from its STATUS frames
+        over connections; ``robot_*`` are the robot's own counters from its STATUS pages
         (-1 before the first), see the module documentation.
         """
         now = time.monotonic()
