@@ -563,26 +563,28 @@ def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
             forged.append(b'\x00' + protocol.cobs_encode(raw) + b'\x00')
         unauthenticated = [protocol.command_frame(protocol.CommandKind.PLAIN, 1.0, 1.0,
                                                   counter=i + 1) for i in range(3)]
+        base = emulator.stats.link
         emulator.inject(forged + replayed + unauthenticated)
         # The robot rejects them all and counts them; its next STATUS pages tell the bridge,
-        # which reports them as robot-side counters with a WARN.
-        expected = {'mac_stale': 7, 'plain': 3}
+        # which reports them as robot-side counters with a WARN.  (A stall of this process
+        # can make genuine commands stale too: counted on top, never fewer.)
 
         def reported(item):
             mac, stale, plain = _ints(item[3], *ROBOT_REJECTIONS)
-            return mac + stale == expected['mac_stale'] and plain == expected['plain']
+            return mac + stale >= base['mac_errors'] + base['stale'] + 7 and \
+                plain == base['auth_mismatch'] + 3
 
         assert spin_until(executor, lambda: any(reported(item) for item in diagnostics.items)), (
             emulator.stats.link, [{k: v for k, v in item[3].items() if k.startswith('robot_')}
                                   for item in diagnostics.items[-1:]])
         link_counts = emulator.stats.link
-        assert link_counts['mac_errors'] >= 3 and link_counts['auth_mismatch'] == 3
-        assert link_counts['mac_errors'] + link_counts['stale'] == 7
+        assert link_counts['mac_errors'] - base['mac_errors'] >= 3
+        assert link_counts['auth_mismatch'] - base['auth_mismatch'] == 3
         assert emulator.stats.injected_frames == 10 and not emulator.stats.failsafe
         first = next(item for item in diagnostics.items if reported(item))
         assert first[1] == DiagnosticStatus.WARN, first
         assert 'possible forgery or replay attack' in first[2], first[2]
-        assert first[3]['robot_rejections_recent'] == '10'
+        assert int(first[3]['robot_rejections_recent']) >= 10
         # Genuine commands still drive the robot; the laptop side saw nothing of the attack.
         assert emulator.stats.applied == (0.3, 0.0)
         assert first[3]['crc_errors'] == '0' and first[3]['spoof_detected'] == '0'
@@ -590,7 +592,7 @@ def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
         # the totals stay.
         assert spin_until(executor, lambda: diagnostics.levels()[-1] == DiagnosticStatus.OK)
         last = diagnostics.items[-1][3]
-        assert sum(_ints(last, *ROBOT_REJECTIONS)) == 10
+        assert sum(_ints(last, *ROBOT_REJECTIONS)) >= 10
         assert last['robot_rejections_recent'] == '0'
         assert int(last['robot_commands_accepted']) > int(first[3]['robot_commands_accepted'])
     finally:
