@@ -949,6 +949,7 @@ class RobotLink:
         self._last: Optional[int] = None
         self._last_tick = 0
         self._since_accept = 0          # authenticated frames received since the last accept
+        self._bad_at_accept = 0         # crc_errors + malformed at the last accept
         self.echo_counter = 0           # highest authentic HELLO / SYNC counter seen
         self._failures: Deque[int] = collections.deque()
         self.failsafe = False
@@ -1015,8 +1016,11 @@ class RobotLink:
             return None
         now = self.tick - 1                  # the robot's newest frame
         echo_tick = now - ((now - frame.echo) & _NIBBLE)
+        # Candidates that failed the CRC or the layout may have been frames with counters too.
+        received = self._since_accept + self.counts['crc_errors'] + self.counts['malformed'] \
+            - self._bad_at_accept
         placeable = self._last is not None and \
-            now - self._last_tick + self._since_accept <= self.settings.placement_ticks
+            now - self._last_tick + received <= self.settings.placement_ticks
         self._since_accept += 1
         if now < 0 or echo_tick < 0 or now - echo_tick > self.settings.freshness_ticks:
             self.counts['stale'] += 1        # no MAC is computed for a stale frame
@@ -1044,6 +1048,7 @@ class RobotLink:
         if self._last is not None and counter - self._last > 1:
             self._gap(counter - self._last - 1)
         self._last, self._last_tick, self._since_accept = counter, now, 0
+        self._bad_at_accept = self.counts['crc_errors'] + self.counts['malformed']
         self.counts['accepted'] += 1
         if self.failsafe:
             self._fresh_run += 1
