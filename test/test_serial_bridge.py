@@ -810,7 +810,10 @@ def test_radio_loop_tracks_within_the_documented_factor_of_simulation(radio_run)
     radio = radio_run.rmse(start + SETTLE_SEC, start + CLEAN_SEC)
     offline = _offline_rmse(radio_run, SETTLE_SEC, CLEAN_SEC)
     assert np.all(np.isfinite(radio))
-    assert np.all(radio <= RADIO_RMSE_FACTOR * offline), (radio, offline)
+    clean = radio_run.emulator['clean']
+    assert np.all(radio <= RADIO_RMSE_FACTOR * offline), (radio, offline, str(clean.link),
+                                                          clean.watchdog_stops,
+                                                          clean.late_resyncs)
 
 
 def test_the_loop_keeps_working_with_faults(radio_run):
@@ -818,7 +821,12 @@ def test_the_loop_keeps_working_with_faults(radio_run):
     radio = radio_run.rmse(start, end)
     offline = _offline_rmse(radio_run, start - radio_run.marks['start'],
                             end - radio_run.marks['start'])
-    assert np.all(radio <= RADIO_RMSE_FACTOR * offline), (radio, offline)
+    bridge = radio_run.bridge['faults']
+    assert np.all(radio <= RADIO_RMSE_FACTOR * offline), (radio, offline, str({
+        key: bridge[key] for key in ('spoof_detected', 'bad_seals', 'seq_conflicts',
+                                     'poses_withheld', 'pose_implausible', 'pose_beyond_limit',
+                                     'blocks_verified', 'blocks_unverified', 'send_stalls')}),
+        str(radio_run.emulator['faults'].link))
     stats = radio_run.emulator['faults']
     # The losses never left the robot without a command for its timeout: fewer commands
     # lost in a row than timeout / T.  (Its watchdog may still act if this process stalls
