@@ -1,0 +1,398 @@
+/*
+ * t3robot_host: a robot built from the t3link library, on a POSIX serial port or pty.
+ *
+ * What a robot's firmware does, with a simulated unicycle in place of the motors and
+ * encoders: feed every received byte to t3_link_feed, apply t3_link_drive once per period
+ * T (clamped to the robot's own limits), integrate the unicycle, and send the next frame
+ * of its stream (t3_link_next_frame: telemetry, a STATUS frame every 50th period).  The
+ * plant is the one of t3mpc_ros.core.plants.UnicyclePlant:
+ *     x' = v cos(theta),  y' = v sin(theta) + F(z) + d(t),  theta' = omega,
+ * z = (x, tan theta, y), RK4 with the input held over T, so that the closed loop of a
+ * robot-mode scenario can be compared with the Python emulator and the offline loop.  As
+ * the emulator, the robot is parked (not integrated) until its first driving command.
+ *
+ *   t3robot_host (--fd N | --port PATH) (--key-file F | --no-auth)
+ *                [--x0 X Y THETA] [--F KIND COEF I J]... [--d-constant C]
+ *                [--d-sin AMPLITUDE FREQ_HZ PHASE]... [--T 0.02] [--substeps 4]
+ *                [--timeout-ms 200] [--v-max 1.27] [--omega-max 3.175]
+ *                [--duration S] [--stats FILE]
+ *   t3robot_host [plant options] --simulate STEPS V OMEGA    (last option)
+ *
+ * KIND is const, linear, sin, cos, square or prod (indices 1..3 into z).  It runs until
+ * SIGINT/SIGTERM or --duration, then writes its statistics (JSON) to --stats.  Exit 0, or
+ * 2 with a one-line message on bad arguments.  --simulate integrates STEPS periods with
+ * (V, OMEGA) held, prints the pose (%.17g) and exits: a check of the plant model alone.
+ */
+#define _POSIX_C_SOURCE 200809L
+#include <errno.h>
+#include <fcntl.h>
+#include <math.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "t3link.h"
+
+#define MAX_TERMS 8
+#define MAX_SINES 8
+
+typedef struct {
+    int kind;                  /* index into kinds[] */
+    double coef;
+    int i, j;                  /* 0-based */
+} term;
+
+static const char *const kinds[] = {"const", "linear", "sin", "cos", "square", "prod"};
+
+static struct {
+    term terms[MAX_TERMS];
+    int n_terms;
+    double d_constant;
+    double sines[MAX_SINES][3];
+    int n_sines;
+} model;
+
+static volatile sig_atomic_t stop_requested;
+
+static void on_signal(int sig)
+{
+    (void)sig;
+    stop_requested = 1;
+}
+
+static void die(const char *what, const char *value, const char *allowed)
+{
+    fprintf(stderr, "t3robot_host: %s = '%s' is invalid: %s\n", what, value, allowed);
+    exit(2);
+}
+
+static double number_arg(const char *what, const char *text)
+{
+    char *end;
+    double value = strtod(text, &end);
+    if (*text == '\0' || *end != '\0' || !isfinite(value)) die(what, text, "a finite number");
+    return value;
+}
+
+static double F_value(const double z[3])
+{
+    double total = 0.0;
+    int n;
+    for (n = 0; n < model.n_terms; ++n) {
+        const term *t = &model.terms[n];
+        switch (t->kind) {
+        case 0: total += t->coef; break;
+        case 1: total += t->coef * z[t->i]; break;
+        case 2: total += t->coef * sin(z[t->i]); break;
+        case 3: total += t->coef * cos(z[t->i]); break;
+        case 4: total += t->coef * z[t->i] * z[t->i]; break;
+        default: total += t->coef * z[t->i] * z[t->j]; break;
+        }
+    }
+    return total;
+}
+
+static double d_smooth(double t)
+{
+    double total = model.d_constant;
+    int n;
+    for (n = 0; n < model.n_sines; ++n)
+        total += model.sines[n][0] *
+                 sin(2.0 * 3.141592653589793 * model.sines[n][1] * t + model.sines[n][2]);
+    return total;
+}
+
+static void deriv(double t, const double x[3], double v, double omega, double out[3])
+{
+    double z[3];
+    z[0] = x[0];
+    z[1] = tan(x[2]);
+    z[2] = x[1];
+    out[0] = v * cos(x[2]);
+    out[1] = v * sin(x[2]) + F_value(z) + d_smooth(t);
+    out[2] = omega;
+}
+
+/* One sample T with (v, omega) held: classic RK4 with `substeps` sub-steps. */
+static void plant_step(double x[3], double t0, double T, int substeps, double v, double omega)
+{
+    double h = T / substeps, k1[3], k2[3], k3[3], k4[3], tmp[3];
+    int m, i;
+    for (m = 0; m < substeps; ++m) {
+        double ts = t0 + m * h;
+        deriv(ts, x, v, omega, k1);
+        for (i = 0; i < 3; ++i) tmp[i] = x[i] + 0.5 * h * k1[i];
+        deriv(ts + 0.5 * h, tmp, v, omega, k2);
+        for (i = 0; i < 3; ++i) tmp[i] = x[i] + 0.5 * h * k2[i];
+        deriv(ts + 0.5 * h, tmp, v, omega, k3);
+        for (i = 0; i < 3; ++i) tmp[i] = x[i] + h * k3[i];
+        deriv(ts + h, tmp, v, omega, k4);
+        for (i = 0; i < 3; ++i) x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+    }
+}
+
+static double now_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static int read_key(const char *path, uint8_t *key, size_t *len)
+{
+    /* The bridge's format (docs/protocol.md section 9): hex digits, whitespace around. */
+    char text[300];
+    size_t n, i, start = 0, end;
+    FILE *f = fopen(path, "r");
+    if (!f) return -1;
+    n = fread(text, 1, sizeof text - 1, f);
+    fclose(f);
+    text[n] = '\0';
+    while (start < n && (text[start] == ' ' || text[start] == '\n' || text[start] == '\r' ||
+                         text[start] == '\t'))
+        ++start;
+    end = start;
+    while (end < n && strchr("0123456789abcdefABCDEF", text[end]) && text[end]) ++end;
+    if ((end - start) % 2 || (end - start) / 2 < T3_KEY_MIN || (end - start) / 2 > T3_KEY_MAX)
+        return -1;
+    for (i = 0; i < (end - start) / 2; ++i) {
+        unsigned value;
+        if (sscanf(text + start + 2 * i, "%2x", &value) != 1) return -1;
+        key[i] = (uint8_t)value;
+    }
+    *len = (end - start) / 2;
+    return 0;
+}
+
+int main(int argc, char **argv)
+{
+    int fd = -1, auth = -1, substeps = 4, a;
+    const char *stats_path = NULL;
+    uint8_t key[T3_KEY_MAX];
+    size_t key_len = 0;
+    double x[3] = {0.0, 0.0, 0.0}, T = 0.02, v_max = 1.27, omega_max = 3.175, duration = 0.0;
+    long timeout_ms = T3_COMMAND_TIMEOUT_MS;
+    static t3_link link;
+    /* Statistics beyond the library's. */
+    unsigned long steps = 0, parked_periods = 0, limited = 0, telemetry_frames = 0,
+                  status_frames = 0, bytes_out = 0, tx_lost = 0, late_resyncs = 0,
+                  read_errors = 0;
+    int parked = 1;
+    double applied[2] = {0.0, 0.0};
+
+    for (a = 1; a < argc; ++a) {
+        const char *opt = argv[a];
+#define NEED(k) do { if (a + (k) >= argc) die(opt, "", "needs more values"); } while (0)
+        if (!strcmp(opt, "--fd")) {
+            NEED(1);
+            fd = (int)number_arg(opt, argv[++a]);
+        } else if (!strcmp(opt, "--port")) {
+            struct termios tio;
+            NEED(1);
+            fd = open(argv[++a], O_RDWR | O_NOCTTY);
+            if (fd < 0) die(opt, argv[a], strerror(errno));
+            if (tcgetattr(fd, &tio) == 0) {
+                /* Raw 8N1 (what cfmakeraw does, which POSIX does not define). */
+                tio.c_iflag &= ~(tcflag_t)(IGNBRK | BRKINT | PARMRK | ISTRIP | INLCR | IGNCR |
+                                           ICRNL | IXON);
+                tio.c_oflag &= ~(tcflag_t)OPOST;
+                tio.c_lflag &= ~(tcflag_t)(ECHO | ECHONL | ICANON | ISIG | IEXTEN);
+                tio.c_cflag &= ~(tcflag_t)(CSIZE | PARENB);
+                tio.c_cflag |= CS8;
+                cfsetispeed(&tio, B9600);
+                cfsetospeed(&tio, B9600);
+                tcsetattr(fd, TCSANOW, &tio);
+            }
+        } else if (!strcmp(opt, "--key-file")) {
+            NEED(1);
+            if (read_key(argv[++a], key, &key_len) != 0)
+                die(opt, argv[a], "a readable file holding a 16..64-byte key in hex");
+            auth = 1;
+        } else if (!strcmp(opt, "--no-auth")) {
+            auth = 0;
+        } else if (!strcmp(opt, "--x0")) {
+            NEED(3);
+            x[0] = number_arg(opt, argv[++a]);
+            x[1] = number_arg(opt, argv[++a]);
+            x[2] = number_arg(opt, argv[++a]);
+        } else if (!strcmp(opt, "--F")) {
+            term *t = &model.terms[model.n_terms];
+            int k;
+            NEED(4);
+            if (model.n_terms == MAX_TERMS) die(opt, argv[a + 1], "at most 8 terms");
+            for (k = 0; k < 6 && strcmp(argv[a + 1], kinds[k]); ++k) {}
+            if (k == 6) die(opt, argv[a + 1], "const, linear, sin, cos, square or prod");
+            t->kind = k;
+            t->coef = number_arg(opt, argv[a + 2]);
+            t->i = (int)number_arg(opt, argv[a + 3]) - 1;
+            t->j = (int)number_arg(opt, argv[a + 4]) - 1;
+            if (t->i < 0 || t->i > 2 || t->j < 0 || t->j > 2)
+                die(opt, argv[a + 3], "indices I and J in 1..3");
+            model.n_terms++;
+            a += 4;
+        } else if (!strcmp(opt, "--d-constant")) {
+            NEED(1);
+            model.d_constant = number_arg(opt, argv[++a]);
+        } else if (!strcmp(opt, "--d-sin")) {
+            NEED(3);
+            if (model.n_sines == MAX_SINES) die(opt, argv[a + 1], "at most 8 sinusoids");
+            model.sines[model.n_sines][0] = number_arg(opt, argv[++a]);
+            model.sines[model.n_sines][1] = number_arg(opt, argv[++a]);
+            model.sines[model.n_sines][2] = number_arg(opt, argv[++a]);
+            model.n_sines++;
+        } else if (!strcmp(opt, "--T")) {
+            NEED(1);
+            T = number_arg(opt, argv[++a]);
+            if (T < 0.02) die(opt, argv[a], ">= 0.02 s (the link carries one frame per 20 ms)");
+        } else if (!strcmp(opt, "--substeps")) {
+            NEED(1);
+            substeps = (int)number_arg(opt, argv[++a]);
+            if (substeps < 1 || substeps > 1000) die(opt, argv[a], "an integer in 1..1000");
+        } else if (!strcmp(opt, "--timeout-ms")) {
+            NEED(1);
+            timeout_ms = (long)number_arg(opt, argv[++a]);
+            if (timeout_ms < 1 || timeout_ms > 10000) die(opt, argv[a], "1..10000 ms");
+        } else if (!strcmp(opt, "--v-max")) {
+            NEED(1);
+            v_max = number_arg(opt, argv[++a]);
+        } else if (!strcmp(opt, "--omega-max")) {
+            NEED(1);
+            omega_max = number_arg(opt, argv[++a]);
+        } else if (!strcmp(opt, "--duration")) {
+            NEED(1);
+            duration = number_arg(opt, argv[++a]);
+        } else if (!strcmp(opt, "--simulate")) {
+            long k, n;
+            double v, omega;
+            NEED(3);
+            n = (long)number_arg(opt, argv[++a]);
+            v = number_arg(opt, argv[++a]);
+            omega = number_arg(opt, argv[++a]);
+            for (k = 0; k < n; ++k) plant_step(x, k * T, T, substeps, v, omega);
+            printf("%.17g %.17g %.17g\n", x[0], x[1], x[2]);
+            return 0;
+        } else if (!strcmp(opt, "--stats")) {
+            NEED(1);
+            stats_path = argv[++a];
+        } else {
+            die("option", opt, "see the usage at the top of t3robot_host.c");
+        }
+    }
+    if (fd < 0) die("port", "", "give --fd N or --port PATH");
+    if (auth < 0) die("key", "", "give --key-file F, or --no-auth explicitly");
+    if (t3_link_init(&link, auth ? key : NULL, key_len, (uint8_t)auth, 0,
+                     (uint16_t)timeout_ms) != 0)
+        die("key", "", "16..64 bytes");
+    memset(key, 0, sizeof key);
+    fcntl(fd, F_SETFL, fcntl(fd, F_GETFL) | O_NONBLOCK);
+    signal(SIGINT, on_signal);
+    signal(SIGTERM, on_signal);
+    printf("ready\n");
+    fflush(stdout);
+
+    {
+        double t0 = now_s(), next_step = t0 + T;
+        uint8_t out[T3_WIRE_MAX], in[256];
+        int first = 1;
+        while (!stop_requested) {
+            double now = now_s();
+            uint32_t now_ms = (uint32_t)((now - t0) * 1000.0);
+            struct pollfd pfd;
+            ssize_t got;
+            int wait_ms = (int)ceil((next_step - now) * 1000.0);
+            if (duration > 0.0 && now - t0 >= duration) break;
+            if (!first) {
+                pfd.fd = fd;
+                pfd.events = POLLIN;
+                if (poll(&pfd, 1, wait_ms > 0 ? (wait_ms < 5 ? wait_ms : 5) : 0) < 0 &&
+                    errno != EINTR)
+                    break;
+                while ((got = read(fd, in, sizeof in)) > 0) {
+                    ssize_t i;
+                    t3_command cmd;
+                    now_ms = (uint32_t)((now_s() - t0) * 1000.0);
+                    for (i = 0; i < got; ++i) t3_link_feed(&link, in[i], now_ms, &cmd);
+                }
+                if (got < 0 && errno != EAGAIN && errno != EWOULDBLOCK && errno != EIO)
+                    read_errors++;
+                now = now_s();
+                if (now - next_step > 0.5) {       /* stalled: restart the schedule */
+                    late_resyncs++;
+                    next_step = now;
+                }
+                if (now < next_step) continue;
+            }
+            /* One period: the watchdog's command, the robot's limits, the plant, a frame. */
+            {
+                int16_t vc = 0, wc = 0;
+                uint8_t driving = first ? 0 : t3_link_drive(
+                    &link, (uint32_t)((next_step - t0) * 1000.0), &vc, &wc);
+                double v = vc / 1000.0, omega = wc / 1000.0;
+                t3_pose pose;
+                size_t n;
+                ssize_t written;
+                if (fabs(v) > v_max || fabs(omega) > omega_max) limited++;
+                if (v > v_max) v = v_max;
+                if (v < -v_max) v = -v_max;
+                if (omega > omega_max) omega = omega_max;
+                if (omega < -omega_max) omega = -omega_max;
+                if (driving) parked = 0;
+                if (!first) {
+                    if (parked) {
+                        parked_periods++;
+                    } else {
+                        plant_step(x, steps * T, T, substeps, v, omega);
+                        steps++;
+                    }
+                    next_step += T;
+                }
+                applied[0] = v;
+                applied[1] = omega;
+                first = 0;
+                t3_pose_from_si(&pose, x[0], x[1], x[2], v, omega);
+                if (link.frames == T3_STATUS_EVERY - 1) status_frames++;
+                else telemetry_frames++;
+                n = t3_link_next_frame(&link, &pose, out);
+                written = write(fd, out, n);
+                if (written > 0) bytes_out += (unsigned long)written;
+                if (written < (ssize_t)n) tx_lost += n - (written > 0 ? (size_t)written : 0);
+            }
+        }
+    }
+    if (stats_path) {
+        FILE *f = fopen(stats_path, "w");
+        const t3_stats *s = &link.rx.stats;
+        if (!f) {
+            fprintf(stderr, "t3robot_host: cannot write --stats %s: %s\n", stats_path,
+                    strerror(errno));
+            return 1;
+        }
+        fprintf(f, "{\"steps\": %lu, \"parked_periods\": %lu, \"late_resyncs\": %lu, "
+                   "\"limited\": %lu, \"telemetry_frames\": %lu, \"status_frames\": %lu, "
+                   "\"bytes_out\": %lu, \"tx_lost\": %lu, \"read_errors\": %lu, "
+                   "\"pose\": [%.17g, %.17g, %.17g], \"applied\": [%.17g, %.17g], "
+                   "\"stops\": %lu, \"watchdog_stops\": %lu, \"decoder\": {"
+                   "\"bytes_in\": %lu, \"frames_ok\": %lu, \"crc_errors\": %lu, "
+                   "\"mac_errors\": %lu, \"auth_mismatch\": %lu, \"replays\": %lu, "
+                   "\"sequence_gaps\": %lu, \"frames_lost\": %lu, \"largest_gap\": %lu, "
+                   "\"malformed\": %lu, \"overruns\": %lu, \"resyncs\": %lu, "
+                   "\"foreign\": %lu}}\n",
+                steps, parked_periods, late_resyncs, limited, telemetry_frames, status_frames,
+                bytes_out, tx_lost, read_errors, x[0], x[1], x[2], applied[0], applied[1],
+                (unsigned long)link.wd.stops, (unsigned long)link.wd.watchdog_stops,
+                (unsigned long)s->bytes_in, (unsigned long)s->frames_ok,
+                (unsigned long)s->crc_errors, (unsigned long)s->mac_errors,
+                (unsigned long)s->auth_mismatch, (unsigned long)s->replays,
+                (unsigned long)s->sequence_gaps, (unsigned long)s->frames_lost,
+                (unsigned long)s->largest_gap, (unsigned long)s->malformed,
+                (unsigned long)s->overruns, (unsigned long)s->resyncs,
+                (unsigned long)s->foreign);
+        fclose(f);
+    }
+    return 0;
+}

@@ -1,0 +1,197 @@
+#!/usr/bin/env python3
+"""
+Build the robot-side C library (firmware/t3link) for the host, or measure it for the AVR.
+
+Usage::
+
+    python3 tools/firmware.py build OUT_DIR [--sanitize]   # host programs, system cc
+    python3 tools/firmware.py avr-size                     # flash and RAM on ATmega328P
+
+``build`` compiles firmware/t3link with the host programs of firmware/host (t3link_cli,
+t3robot_host, t3link_fuzz) at ``-std=c99 -Wall -Wextra -Werror -pedantic``, with
+AddressSanitizer and UBSan when asked; the tests (test/test_firmware.py) call
+:func:`build`.  The compiler is ``$CC``, else the first of cc, gcc, clang on PATH.
+
+``avr-size`` compiles the library and firmware/avr/size_probe.c (a bare-metal robot main
+loop: UART bytes in, the link, odometry in float, frames out) with avr-gcc for the
+ATmega328P (-Os, unused sections dropped) and prints flash (text + data), static RAM
+(data + bss) and the stack of the deepest call chain (from -fstack-usage).  Install the
+tool chain first: ``apt-get install -y gcc-avr avr-libc binutils-avr``.  Exit 0, or 2 with
+a one-line message when a tool is missing or a build fails.
+"""
+
+import argparse
+import os
+from pathlib import Path
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from typing import Dict, Iterable, List, Optional
+
+ROOT = Path(__file__).resolve().parent.parent
+LIBRARY = ROOT / 'firmware' / 't3link'
+HOST = ROOT / 'firmware' / 'host'
+AVR_PROBE = ROOT / 'firmware' / 'avr' / 'size_probe.c'
+PROGRAMS = ('t3link_cli', 't3robot_host', 't3link_fuzz')
+#: What the sanitizer build needs (the pty robot runs in its plain build only).
+SANITIZED = ('t3link_cli', 't3link_fuzz')
+STRICT = ['-std=c99', '-Wall', '-Wextra', '-Werror', '-pedantic']
+SANITIZE = ['-O1', '-g', '-fno-omit-frame-pointer', '-fsanitize=address,undefined',
+            '-fno-sanitize-recover=all']
+AVR_FLAGS = ['-mmcu=atmega328p', '-DF_CPU=16000000UL', '-Os', '-ffunction-sections',
+             '-fdata-sections', '-Wl,--gc-sections', '-fstack-usage']
+#: The receive path's deepest chain: byte -> candidate -> command -> counter check -> MAC.
+AVR_CHAIN = ('main', 't3_link_feed', 't3_rx_byte', 'candidate', 'command',
+             'authentic_counter', 'mac_ok', 'mac_of', 't3_hmac_end', 't3_sha256_final',
+             'compress')
+
+
+class FirmwareError(RuntimeError):
+    """A tool is missing or a build failed (the message says which and how to fix it)."""
+
+
+def library_sources() -> List[Path]:
+    """Return the library's C files."""
+    return sorted(LIBRARY.glob('*.c'))
+
+
+def find_compiler(env: Optional[Dict[str, str]] = None) -> str:
+    """
+    Return the host C compiler: $CC, else cc, gcc or clang on PATH.
+
+    :param env: environment to look in (default os.environ).
+    :raises FirmwareError: when there is none.
+    """
+    env = os.environ if env is None else env
+    path = env.get('PATH', '')
+    for name in ([env['CC']] if env.get('CC') else []) + ['cc', 'gcc', 'clang']:
+        found = shutil.which(name, path=path)
+        if found:
+            return found
+    raise FirmwareError(
+        'no C compiler found ($CC = {!r}, none of cc, gcc, clang on PATH): the firmware '
+        'tests compile firmware/t3link with the system compiler; install one '
+        '(apt-get install -y gcc) or set CC'.format(env.get('CC', '')))
+
+
+def _run(cmd: List[str], what: str) -> str:
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise FirmwareError('{} failed (exit {}): {}\n{}'.format(
+            what, result.returncode, ' '.join(cmd), (result.stdout + result.stderr)[-4000:]))
+    return result.stdout
+
+
+def build(out_dir: Path, programs: Iterable[str] = PROGRAMS, sanitize: bool = False,
+          cc: Optional[str] = None) -> Dict[str, Path]:
+    """
+    Compile the host programs with the library, strictly; return name -> executable.
+
+    :param out_dir: directory for the executables (created).
+    :param programs: names of firmware/host/<name>.c.
+    :param sanitize: build with AddressSanitizer and UBSan (any finding aborts).
+    :param cc: compiler (default :func:`find_compiler`).
+    :raises FirmwareError: no compiler, or a warning or error in the build.
+    """
+    cc = cc or find_compiler()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    flags = STRICT + (SANITIZE if sanitize else ['-O2'])
+    jobs = {}
+    for name in programs:
+        target = out_dir / (name + ('_asan' if sanitize else ''))
+        cmd = [cc] + flags + ['-I', str(LIBRARY)] + [str(p) for p in library_sources()] + \
+            [str(HOST / (name + '.c')), '-lm', '-o', str(target)]
+        jobs[name] = (target, cmd, subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    built = {}
+    errors = []
+    for name, (target, cmd, proc) in jobs.items():
+        output, _ = proc.communicate()
+        if proc.returncode != 0:
+            errors.append('compiling {} failed (exit {}): {}\n{}'.format(
+                name, proc.returncode, ' '.join(cmd), output[-4000:]))
+        built[name] = target
+    if errors:
+        raise FirmwareError('\n'.join(errors))
+    return built
+
+
+def _stack_usage(directory: Path) -> Dict[str, int]:
+    """Read the -fstack-usage files: function -> bytes of its own frame."""
+    usage = {}
+    for su in directory.glob('*.su'):
+        for line in su.read_text().splitlines():
+            # file.c:LINE:COL:function<TAB>bytes<TAB>static|dynamic
+            match = re.match(r'.*:(\w+)\t(\d+)\t', line)
+            if match:
+                usage[match.group(1)] = max(usage.get(match.group(1), 0), int(match.group(2)))
+    return usage
+
+
+def avr_size() -> Dict[str, int]:
+    """
+    Measure the library with a bare-metal robot loop for the ATmega328P.
+
+    :returns: text, data, bss, flash (text + data), ram_static (data + bss), stack (the
+        frames of AVR_CHAIN summed, plus 2 bytes of return address per call) and ram
+        (ram_static + stack).
+    :raises FirmwareError: avr-gcc or avr-size missing, or the build failed.
+    """
+    for tool in ('avr-gcc', 'avr-size'):
+        if shutil.which(tool) is None:
+            raise FirmwareError('{} not found: apt-get update && apt-get install -y gcc-avr '
+                                'avr-libc binutils-avr'.format(tool))
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        elf = work / 'probe.elf'
+        objects = []
+        for source in library_sources() + [AVR_PROBE]:
+            obj = work / (source.stem + '.o')
+            _run(['avr-gcc'] + AVR_FLAGS + STRICT +
+                 ['-I', str(LIBRARY), '-c', str(source), '-o', str(obj)],
+                 'avr-gcc ' + source.name)
+            objects.append(str(obj))
+        _run(['avr-gcc'] + AVR_FLAGS + objects + ['-lm', '-o', str(elf)], 'avr-gcc link')
+        # Berkeley format: text data bss dec hex filename
+        fields = _run(['avr-size', '-B', str(elf)], 'avr-size').splitlines()[1].split()
+        text, data, bss = (int(v) for v in fields[:3])
+        frames = _stack_usage(work)
+    missing = [name for name in AVR_CHAIN if name not in frames]
+    # A function inlined into its caller has no frame of its own: its stack is the caller's.
+    stack = sum(frames.get(name, 0) + 2 for name in AVR_CHAIN)
+    return {'text': text, 'data': data, 'bss': bss, 'flash': text + data,
+            'ram_static': data + bss, 'stack': stack, 'ram': data + bss + stack,
+            'inlined': len(missing)}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the command line (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
+    sub = parser.add_subparsers(dest='command', required=True)
+    build_cmd = sub.add_parser('build', help='compile the host programs')
+    build_cmd.add_argument('out_dir')
+    build_cmd.add_argument('--sanitize', action='store_true', help='ASan + UBSan build')
+    sub.add_parser('avr-size', help='flash and RAM of the library on an ATmega328P')
+    args = parser.parse_args(argv)
+    try:
+        if args.command == 'build':
+            for name, path in build(Path(args.out_dir), sanitize=args.sanitize).items():
+                print('{}: {}'.format(name, path))
+        else:
+            size = avr_size()
+            print('ATmega328P (32768 bytes flash, 2048 bytes RAM), avr-gcc -Os:')
+            print('  flash {flash} bytes (text {text} + data {data})'.format(**size))
+            print('  RAM   {ram} bytes: static {ram_static} (data {data} + bss {bss}) + '
+                  'stack {stack} (deepest receive chain, {inlined} of its functions '
+                  'inlined)'.format(**size))
+    except FirmwareError as err:
+        print('firmware: {}'.format(err), file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
