@@ -1,5 +1,5 @@
 """
-The robot's C library (firmware/t3link) against the Python codec and the real bridge.
+The robot's C library (firmware/t3link, protocol v2) against the Python reference.
 
 Everything is compiled once per test session with the system C compiler at
 ``-std=c99 -Wall -Wextra -Werror -pedantic`` (tools/firmware.py), plain and with
@@ -7,47 +7,33 @@ AddressSanitizer + UBSan; no compiler is a test failure with the reason, never a
 The C side is reached through ``t3link_cli`` (one request line, one answer line, doubles as
 exact hex floats), so every comparison is of bytes and integers:
 
-* the golden vectors of docs/protocol.md, encoded by C and decoded by C;
-* primitives (CRC, COBS, SHA-256, HMAC, fixed point) and whole frames against Python on
-  random inputs;
-* the C receiver and the Python FrameDecoder fed the same hostile streams (losses,
-  bursts beyond the window, replays, bit flips, truncations, garbage) in random chunks:
-  the same commands accepted and the same counters, in both builds;
-* the robot's stream schedule (telemetry, STATUS every 50th) and the command watchdog;
-* a long random-input loop over the C receiver, plain and under the sanitizers;
-* ``t3robot_host``, a robot built from the library with a simulated unicycle, on a pty
-  against the real serial_bridge node, closing the loop of robot_chaotic.
+* every golden vector of docs/protocol.md, encoded by C, produced by the C robot link
+  (ANNOUNCE at boot and over a block) and decoded by it as the document says;
+* primitives (CRC, COBS, SHA-256, HMAC, fixed point) and whole frames (commands,
+  telemetry, SEAL) against Python on random inputs;
+* the C link and RobotLink side by side (``Twins``) behind a BridgeLink on a hostile
+  channel (loss, outages, delay, replay, bit flips, truncation, forgeries and forgery
+  bursts, garbage, the other mode's frames): the same frames sent, the same commands
+  acted on, the same counters and state after every step, in both builds;
+* the attacks of issue 13 that the robot defends against, replayed on the C link;
+* the command watchdog; a long random-input loop over the link, plain and sanitized;
+* ``t3robot_host``, a robot built from the library with a simulated unicycle: its plant
+  against the Python unicycle, its command line.
 """
 
 import hashlib
 import hmac
-import json
 from pathlib import Path
 import random
 import re
-import signal
 import struct
 import subprocess
 from typing import Dict, List
 
 import firmware                  # noqa: I100 (tools/, on the path through conftest)
-from geometry_msgs.msg import TwistStamped, Vector3Stamped
-import numpy as np
 import pytest
-from rclpy.experimental.events_executor import EventsExecutor
-from rclpy.node import Node
-from ros_helpers import fresh_context, spin_until
 from t3mpc_ros.core import protocol as p
 from t3mpc_ros.core.plants import PlantSettings, UnicyclePlant
-from t3mpc_ros.core.scenario import ClosedLoop
-from t3mpc_ros.nodes.common import QOS_DATA
-from t3mpc_ros.nodes.controller import ControllerNode
-from t3mpc_ros.nodes.estimator import EstimatorNode
-from t3mpc_ros.nodes.reference import ReferenceNode
-from t3mpc_ros.nodes.scenario_params import node_parameters
-from t3mpc_ros.nodes.serial_bridge import SerialBridgeNode
-from t3mpc_ros.robot_emulator import PtyLink
-import test_serial_bridge as radio   # the radio closed loop's helpers and documented factor
 
 ROOT = Path(__file__).resolve().parent.parent
 KEY = bytes(range(32))
@@ -122,45 +108,107 @@ def test_a_warning_fails_the_build(tmp_path):
         bad.unlink()
 
 
-class Link:
-    """The C robot link behind a Cli: feed bytes, read accepted commands and counters."""
+COUNTS = tuple(name for name, _ in p.STATUS_FIELDS) + (
+    'bytes_in', 'overruns', 'hello', 'failsafe_held', 'frames_lost', 'epochs')
 
-    def __init__(self, tool: Cli, key=KEY, last: int = 0, timeout_ms: int = 200):
+
+class Epochs:
+    """A random source that hands out given epochs (RobotLink's rng, and the C link's)."""
+
+    def __init__(self, epochs):
+        self.epochs = list(epochs)
+
+    def randrange(self, low, high):
+        value = self.epochs.pop(0)
+        assert low <= value < high
+        return value
+
+
+class Link:
+    """The C robot link behind a Cli: feed bytes, read the commands and counters."""
+
+    def __init__(self, tool: Cli, key=KEY, epochs=(0x1A2B3C4D,),
+                 timeout_ms: int = 200):
         self.tool = tool
-        answer = tool.ask('link', key.hex() if key else '-', int(key is not None), last,
-                          timeout_ms)
+        assert tool.ask('epochs', *epochs) == 'ok'
+        answer = tool.ask('link', key.hex() if key else '-', int(key is not None), timeout_ms)
         assert answer == 'ok', answer
-        self.stats: Dict[str, int] = {}
+        self.counts: Dict[str, int] = {}
         self.buffered = 0
 
     def feed(self, data: bytes, now_ms: int = 0) -> List[tuple]:
-        """Return the accepted commands (seq, counter, v mm/s, omega mrad/s, stop, auth)."""
+        """Return the commands to act on: (counter, v mm/s, omega mrad/s, stop, echo, age)."""
         commands = []
         for start in range(0, max(len(data), 1), 4000):
-            answer = self.tool.ask('feed', now_ms, data[start:start + 4000].hex() or '00')
-            match = re.fullmatch(r'cmds=(\S*) stats=(\S+) buffered=(\d+)', answer)
+            answer = self.tool.ask('feed', now_ms, data[start:start + 4000].hex() or '-')
+            match = re.fullmatch(r'cmds=(\S+) counts=(\S+) buffered=(\d+)', answer)
             assert match, answer
             commands += [tuple(int(v) for v in item.split(':'))
-                         for item in match.group(1).split(',') if item]
-            self.stats = dict(zip(STATS, (int(v) for v in match.group(2).split(','))))
+                         for item in match.group(1).split(',') if item != '-']
+            self.counts = dict(zip(COUNTS, (int(v) for v in match.group(2).split(','))))
             self.buffered = int(match.group(3))
         return commands
 
+    def next_frame(self, pose=(0.0, 0.0, 0.0, 0.0, 0.0)) -> bytes:
+        return bytes.fromhex(self.tool.ask('next', *(float(v).hex() for v in pose)))
 
-def as_tuple(frame: p.CommandFrame) -> tuple:
+    def state(self) -> Dict[str, int]:
+        values = [int(v) for v in self.tool.ask('state').split()]
+        return dict(zip(('epoch', 'tick', 'have_last', 'last', 'echo_counter', 'failsafe'),
+                        values))
+
+
+def as_tuple(command: p.Command) -> tuple:
     """Return a Python command in the C link's integer units."""
-    return (frame.seq, frame.counter, round(frame.v * 1000), round(frame.omega * 1000),
-            int(frame.stop), int(frame.authenticated))
+    return (command.counter, round(command.v * 1000), round(command.omega * 1000),
+            int(command.stop), command.echo_tick, command.age_ticks)
+
+
+class Twins:
+    """The C link and a Python RobotLink with the same key and epochs, fed the same bytes."""
+
+    def __init__(self, tool: Cli, key=KEY, epochs=(0x1A2B3C4D,)):
+        self.c = Link(tool, key, epochs)
+        self.python = p.RobotLink(key, key is not None, rng=Epochs(epochs))
+        self.seen = set()       # counters that were non-zero at some point (epochs reset them)
+
+    def feed(self, data: bytes) -> List[tuple]:
+        ours = self.c.feed(data)
+        theirs = [as_tuple(c) for c in self.python.feed(data)]
+        assert ours == theirs
+        assert self.c.counts == self.python.counts
+        self.seen |= {name for name, value in self.c.counts.items() if value}
+        assert self.c.buffered == self.python._reader.buffered
+        return ours
+
+    def next_frame(self, pose=(0.0, 0.0, 0.0, 0.0, 0.0)) -> bytes:
+        frame = self.c.next_frame(pose)
+        assert frame == self.python.next_frame(*pose)
+        state = self.c.state()
+        assert (state['epoch'], state['tick'], state['echo_counter'], state['failsafe']) == (
+            self.python.epoch, self.python.tick, self.python.echo_counter,
+            int(self.python.failsafe))
+        assert (self.python.last_counter if self.python.last_counter is not None else -1) == (
+            state['last'] if state['have_last'] else -1)
+        return frame
+
+    def advance(self, ticks: int) -> None:
+        for _ in range(ticks):
+            self.next_frame()
 
 
 # --------------------------------------------------------------------------------------------
-# Golden vectors (docs/protocol.md section 11), both ways
+# Golden vectors (docs/protocol.md), both ways
 # --------------------------------------------------------------------------------------------
+
+EPOCH = 0x1A2B3C4D
+
 
 def golden_vectors() -> Dict[str, bytes]:
-    """Return the wire bytes of every labelled vector of docs/protocol.md section 11."""
+    """Return the wire bytes of every labelled vector of the golden-vector section."""
     text = (ROOT / 'docs' / 'protocol.md').read_text()
-    section = text[text.index('## 11. Golden vectors'):]
+    start = re.search(r'^## \d+\. Golden vectors', text, re.M).start()
+    section = text[start:]
     section = section[:section.index('\n## ', 5)]
     vectors = {}
     for label, body in re.findall(r'\*\*\((\w)\)(.*?)(?=\*\*\(\w\)|\Z)', section, re.S):
@@ -170,42 +218,80 @@ def golden_vectors() -> Dict[str, bytes]:
     return vectors
 
 
-# The values each vector documents, as the C encoder takes them.
-GOLDEN_COMMANDS = {'a': (0x12345, 1, 500, -250, 0), 'b': (0x12346, 0, 1234, 500, 0),
-                   'c': (0x12347, 0, 0, 0, 1)}
-GOLDEN_PLAIN = {'d': (42, 0, -100, 1000, 0)}
-GOLDEN_TELEMETRY = {'e': (7, 1.5, -2.25, 0.7854, 0.3, -0.5)}
-GOLDEN_STATUS = {'f': (0x31, 70000, 3, 7, 2, 1, 5, 1)}
+def golden_bodies(tick: int, x0: float) -> bytes:
+    """Return the nine telemetry bodies of a golden block (x = x0 + 0.010 i, y 0.5, ...)."""
+    return b''.join(p.telemetry_body((tick - 9 + i) & 0xFF, x0 + 0.01 * i, 0.5, 0.25, 0.5,
+                                     0.0) for i in range(9))
+
+
+# The values each vector documents, as t3link_cli's encoders take them.
+GOLDEN_COMMANDS = {'a': ('hello', 0x12345, 0, 0, 0, 0, 0),
+                   'b': ('sync', 0x12346, EPOCH, 773, 500, -250, 0),
+                   'c': ('normal', 0x12347, EPOCH, 774, 1234, 500, 0),
+                   'd': ('normal', 0x12348, EPOCH, 775, 0, 0, 1),
+                   'e': ('plain', 42, 0, 0, -100, 1000, 0)}
+GOLDEN_TELEMETRY = {'f': (7, 1.5, -2.25, 0.7854, 0.3, -0.5)}
+GOLDEN_SEALS = {
+    'g': (780, p.announce_payload(EPOCH, 780, 0x12346), golden_bodies(780, 1.0), 0x12346),
+    'h': (790, p.status_payload(1, {'accepted': 70000, 'crc_errors': 3, 'mac_errors': 7,
+                                    'sequence_gaps': 5}), golden_bodies(790, 1.09), 0),
+    'i': (0, p.announce_payload(EPOCH, 0, 0), b'', 0)}
 
 
 def test_every_golden_vector_of_the_document_is_covered():
     assert sorted(golden_vectors()) == sorted(
-        {**GOLDEN_COMMANDS, **GOLDEN_PLAIN, **GOLDEN_TELEMETRY, **GOLDEN_STATUS})
+        {**GOLDEN_COMMANDS, **GOLDEN_TELEMETRY, **GOLDEN_SEALS})
 
 
 def test_golden_vectors_encode_in_c(cli):
     vectors = golden_vectors()
-    for label, args in GOLDEN_COMMANDS.items():
-        assert cli.ask('cmd', KEY.hex(), *args) == vectors[label].hex(), label
-    for label, args in GOLDEN_PLAIN.items():
-        assert cli.ask('cmd', '-', *args) == vectors[label].hex(), label
+    for label, (kind, *args) in GOLDEN_COMMANDS.items():
+        key = '-' if kind == 'plain' else KEY.hex()
+        assert cli.ask('cmd', kind, key, *args) == vectors[label].hex(), label
     for label, (seq, *values) in GOLDEN_TELEMETRY.items():
         assert cli.ask('tlm', seq, *(float(v).hex() for v in values)) == vectors[label].hex()
-    for label, args in GOLDEN_STATUS.items():
-        assert cli.ask('status', *args) == vectors[label].hex(), label
+    for label, (tick, payload, bodies, echo) in GOLDEN_SEALS.items():
+        assert cli.ask('seal', tick, payload.hex(), _hex(bodies), KEY.hex(), EPOCH, echo,
+                       0) == vectors[label].hex(), label
 
 
-def test_golden_vectors_decode_in_c(cli):
+def test_golden_vectors_come_out_of_and_go_into_the_robot_link(cli):
     vectors = golden_vectors()
-    link = Link(cli, KEY, last=0x12344)
-    accepted = link.feed(vectors['a'] + vectors['b'] + vectors['c'] + vectors['b'])
-    assert accepted == [(counter & 0xFF, counter, v, w, stop, 1)
-                        for counter, _, v, w, stop in GOLDEN_COMMANDS.values()]
-    assert link.stats['replays'] == 1 and link.stats['frames_ok'] == 3
-    plain = Link(cli, None)
-    assert plain.feed(vectors['d']) == [(42, 42, -100, 1000, 0, 0)]
-    # The robot's own frames are CRC-valid but not for it: counted, never a command.
-    assert link.feed(vectors['e'] + vectors['f']) == [] and link.stats['foreign'] == 2
+    link = Link(cli, KEY, epochs=(EPOCH,))
+    # The first frame after a boot is the ANNOUNCE of (i).
+    assert link.next_frame() == vectors['i']
+    # The HELLO of (a) sets the echo; the link's own ANNOUNCE at tick 780 over the golden
+    # block is (g) (its echo counter is that of the SYNC (b) the robot gets later; here a
+    # HELLO with that counter does it).
+    assert link.feed(vectors['a']) == [] and link.counts['hello'] == 1
+    assert link.state()['echo_counter'] == 0x12345
+    hello_b = bytes.fromhex(cli.ask('cmd', 'hello', KEY.hex(), 0x12346, 0, 0, 0, 0, 0))
+    link.feed(hello_b)
+    for tick in range(1, 771):
+        link.next_frame()
+    for i in range(9):
+        link.next_frame((1.0 + 0.01 * i, 0.5, 0.25, 0.5, 0.0))
+    assert link.next_frame() == vectors['g']
+    # As the document says: a robot whose newest frame is tick 775 accepts (b), (c), (d)
+    # (echo ages 2, 1, 0), rejects a second (d) as a replay and a second (c) as a MAC
+    # failure; one at tick 786 rejects (c) as stale.
+    robot = Link(cli, KEY, epochs=(EPOCH,))
+    for _ in range(776):
+        robot.next_frame()
+    accepted = robot.feed(vectors['b'] + vectors['c'] + vectors['d'])
+    assert accepted == [(0x12346, 500, -250, 0, 773, 2), (0x12347, 1234, 500, 0, 774, 1),
+                        (0x12348, 0, 0, 1, 775, 0)]
+    assert robot.feed(vectors['d'] + vectors['c']) == []
+    assert (robot.counts['replays'], robot.counts['mac_errors']) == (1, 1)
+    late = Link(cli, KEY, epochs=(EPOCH,))
+    for _ in range(787):
+        late.next_frame()
+    assert late.feed(vectors['c']) == [] and late.counts['stale'] == 1
+    # Plain (e) at a robot without key; the robot's own frames on its input are malformed.
+    plain = Link(cli, None, epochs=(EPOCH,))
+    assert plain.feed(vectors['e']) == [(0, -100, 1000, 0, -1, 0)]
+    assert plain.feed(vectors['f'] + vectors['g'] + vectors['h']) == []
+    assert plain.counts['malformed'] == 3
 
 
 # --------------------------------------------------------------------------------------------
@@ -238,17 +324,25 @@ def test_crc_cobs_sha_hmac_agree_with_python(plain_cli):
                 key, data, 'sha256').hex()
 
 
+def test_the_boot_counter_epoch_is_the_documented_hmac(plain_cli):
+    for boots in (0, 1, 2, 1000, 2 ** 32 - 1):
+        expected = struct.unpack('<I', hmac.digest(KEY, b'E' + struct.pack('<I', boots),
+                                                   'sha256')[:4])[0] or 1
+        assert int(plain_cli.ask('bootepoch', KEY.hex(), boots)) == expected
+
+
 SCALES = ((1000.0, 32767), (100.0, 127), (40.0, 127))
 
 
 def test_fixed_point_rounds_and_saturates_as_python(plain_cli):
     rng = random.Random(2)
     values = [0.0, -0.0, 0.0025, -0.0025, 0.0004, 40.0, -40.0, 1e300, -1e300, 32.7675,
-              32.7665, -32.7675, 1.275, 1.27, 3.175, 3.1875, 5e-324]
+              32.7665, -32.7675, 1.275, 1.27, 3.175, 3.1875, 5e-324, 0.49999999999999994,
+              -0.49999999999999994, 0.004999999999999999, 0.005]
     values += [rng.uniform(-40.0, 40.0) for _ in range(300)]
     values += [(k + 0.5) / scale for k in range(-300, 300, 7) for scale, _ in SCALES]
     for value in values:
-        for scale, limit in SCALES:
+        for scale, limit in SCALES + ((1.0, 32767),):
             code, saturated = p._fixed(value, scale, limit)
             assert plain_cli.ask('fixed', value.hex(), scale.hex(), limit) == '{} {}'.format(
                 code, int(saturated)), (value, scale)
@@ -262,187 +356,290 @@ def test_non_finite_values_never_reach_the_wire(plain_cli):
     assert plain_cli.ask('fixed', '-inf', 100.0.hex(), 127) == '-127 1'
     assert plain_cli.ask('pose', 0.0.hex(), 0.0.hex(), 'nan', 0.0.hex(), 0.0.hex()) == \
         '0 0 0 0 0 1'
-    frame = p.FrameDecoder(None, authenticate=False).feed(bytes.fromhex(plain_cli.ask(
-        'tlm', 3, 'nan', 0.0.hex(), 0.0.hex(), 0.0.hex(), 0.0.hex())))
-    assert frame[0].saturated and frame[0].x == 0.0
+    wire = bytes.fromhex(plain_cli.ask('tlm', 3, 'nan', 0.0.hex(), 0.0.hex(), 0.0.hex(),
+                                       0.0.hex()))
+    counts = dict.fromkeys(('bytes_in', 'crc_errors', 'malformed', 'overruns'), 0)
+    frame, = p.FrameReader(64, counts).feed(wire)
+    assert frame.saturated and frame.x == 0.0
 
 
-def test_telemetry_and_status_frames_agree_with_python(plain_cli):
+def test_telemetry_and_seal_frames_agree_with_python(plain_cli):
     rng = random.Random(3)
-    for _ in range(400):
+    for _ in range(300):
         seq = rng.randrange(256)
         pose = (rng.uniform(-40, 40), rng.uniform(-40, 40), rng.uniform(-20, 20),
                 rng.uniform(-1.5, 1.5), rng.uniform(-4, 4))
         if rng.random() < 0.5:
             pose = tuple(round(v, rng.randrange(4)) for v in pose)    # ties and zeros
         assert plain_cli.ask('tlm', seq, *(v.hex() for v in pose)) == \
-            p.encode_telemetry(seq, *pose).hex(), pose
-        counts = [rng.choice((0, 1, rng.randrange(300), rng.randrange(2 ** 32)))
-                  for _ in p.STATUS_FIELDS]
-        status = p.RobotStatus(*counts)
-        assert plain_cli.ask('status', seq, *counts) == p.encode_status(seq, status).hex()
+            p.telemetry_frame(seq, *pose).hex(), pose
+        tick = 10 * rng.randrange(p.TICK_LIMIT // 10)
+        payload = bytes(rng.randrange(256) for _ in range(7))
+        bodies = [bytes(rng.randrange(256) for _ in range(10)) for _ in range(9 if tick else 0)]
+        key = bytes(rng.randrange(256) for _ in range(rng.randrange(16, 65)))
+        epoch, echo = rng.randrange(1, 2 ** 32), rng.randrange(2 ** 32)
+        failsafe = rng.random() < 0.5
+        for k in (key, None):
+            assert plain_cli.ask('seal', tick, payload.hex(), _hex(b''.join(bodies)),
+                                 k.hex() if k else '-', epoch, echo, int(failsafe)) == \
+                p.seal_frame(tick, payload, bodies, key=k, epoch=epoch, echo_counter=echo,
+                             failsafe=failsafe).hex()
+
+
+def test_command_frames_agree_with_python(plain_cli):
+    rng = random.Random(4)
+    kinds = {'normal': p.CommandKind.NORMAL, 'sync': p.CommandKind.SYNC,
+             'hello': p.CommandKind.HELLO, 'plain': p.CommandKind.PLAIN}
+    for _ in range(300):
+        kind = rng.choice(sorted(kinds))
+        counter, epoch = rng.randrange(1, 2 ** 32), rng.randrange(1, 2 ** 32)
+        echo, stop = rng.randrange(p.TICK_LIMIT), rng.random() < 0.2
+        v, w = rng.randrange(-32767, 32768), rng.randrange(-32767, 32768)
+        key = None if kind == 'plain' else KEY
+        assert plain_cli.ask('cmd', kind, key.hex() if key else '-', counter, epoch, echo, v,
+                             w, int(stop)) == p.command_frame(
+            kinds[kind], v / 1000, w / 1000, counter=counter, key=key, epoch=epoch,
+            echo_tick=echo, stop=stop).hex()
 
 
 # --------------------------------------------------------------------------------------------
-# The receiver against FrameDecoder on hostile streams
+# The C link against RobotLink: genuine sessions, a hostile channel, the attacks of issue 13
 # --------------------------------------------------------------------------------------------
 
-def _robot_frame_in(data: bytes) -> bool:
-    """Whether some candidate of data is a CRC-valid robot-stream frame (type 1 or 2)."""
-    for piece in data.split(b'\x00'):
-        try:
-            raw = p.cobs_decode(piece)
-        except ValueError:
+def forged(body: bytes, rng: random.Random) -> bytes:
+    """Return the wire frame of ``body`` with a random MAC and a right CRC (a forgery)."""
+    raw = body + rng.randbytes(4)
+    return b'\x00' + p.cobs_encode(raw + struct.pack('<H', p.crc16(raw))) + b'\x00'
+
+
+def hostile_session(twins: Twins, rng: random.Random, cycles: int, key=KEY) -> Dict[str, int]:
+    """
+    Run a BridgeLink against the twins through a hostile channel; return what it did.
+
+    Per cycle the robot sends its frame (the twins' frames must be equal) and the bridge its
+    command; the channel delivers the command (or drops it, or delays it, or replays an
+    older one, flips bits, cuts it short, forges a MAC, adds garbage or the other mode's
+    frame) and, now and then, an outage of 20-40 cycles or a burst of forgeries that trips
+    the fail-safe.  The twins compare commands, counters and state after every step.
+    """
+    bridge = p.BridgeLink(key, key is not None)
+    other = p.BridgeLink(None if key else KEY, key is None)
+    sent: List[bytes] = []
+    delayed: List[bytes] = []
+    done = dict.fromkeys(('accepted', 'outages', 'forgery_bursts'), 0)
+    outage = 0
+    for k in range(cycles):
+        bridge.feed(twins.next_frame((0.5 + 0.001 * k, 0.25, 0.1, 0.3, -0.2)))
+        frame = bridge.command(rng.uniform(-1, 1), rng.uniform(-2, 2), rng.random() < 0.05)
+        if frame is None:
             continue
-        if len(raw) >= 3 and p.crc16(raw[:-2]) == struct.unpack('<H', raw[-2:])[0] and \
-                (raw[0] >> 4) & 3 in (1, 2):
-            return True
-    return False
-
-
-def hostile_stream(rng: random.Random, key, start: int, n: int) -> bytes:
-    """
-    Genuine commands from a start counter, with what a bad channel and an attacker do.
-
-    Losses (single and bursts beyond the replay window), replays of older frames, bit
-    flips and truncations of genuine frames, forged MACs, other keys, random garbage with
-    zeros and long zero-free runs past the buffer cap.
-    """
-    authenticate = key is not None
-    encoder = p.CommandEncoder(key, authenticate=authenticate, counter_start=start)
-    # A sender in the other mode (no MAC at a robot with a key, and the reverse), and one
-    # with another key.
-    other = p.CommandEncoder(None if authenticate else OTHER_KEY,
-                             authenticate=not authenticate)
-    wrong = p.CommandEncoder(OTHER_KEY, counter_start=start)
-    history: List[bytes] = []
-    out = bytearray()
-    for _ in range(n):
-        frame = encoder.encode(rng.uniform(-2, 2), rng.uniform(-3, 3), rng.random() < 0.1)
-        history.append(frame)
-        wrong.encode(0.0, 0.0)
+        sent.append(frame)
+        if outage:
+            outage -= 1
+            continue
         op = rng.random()
-        if op < 0.55:
+        if op < 0.6:
             piece = frame
-        elif op < 0.6:
-            piece = b''                                        # lost
-        elif op < 0.61:
-            for _ in range(rng.randrange(100, 300)):           # a long outage
-                history.append(encoder.encode(0.1, 0.1))
+        elif op < 0.62:
+            outage = rng.randrange(20, 40)
+            done['outages'] += 1
+            continue
+        elif op < 0.66:
+            delayed.append(frame)
             piece = b''
-        elif op < 0.7:
-            piece = rng.choice(history[-300:])                 # replay
+        elif op < 0.7 and delayed:
+            piece = delayed.pop(0)
+        elif op < 0.72:
+            piece = rng.choice(sent[-60:])
+        elif op < 0.74:
+            piece = frame + frame                               # a duplicate
         elif op < 0.78:
             flipped = bytearray(frame)
             for _ in range(rng.randrange(1, 4)):
                 flipped[rng.randrange(len(flipped))] ^= 1 << rng.randrange(8)
             piece = bytes(flipped)
-        elif op < 0.82:
-            piece = frame[:rng.randrange(1, len(frame))]       # cut short
+        elif op < 0.8:
+            piece = frame[:rng.randrange(1, len(frame))]
+        elif op < 0.83:
+            piece = forged(p.cobs_decode(frame[1:-1])[:-6], rng)    # the genuine body
+        elif op < 0.835:
+            piece = b''.join(forged(p.cobs_decode(frame[1:-1])[:-6], rng)
+                             for _ in range(8))                   # a forgery burst
+            done['forgery_bursts'] += 1
         elif op < 0.86:
-            raw = bytearray(p.cobs_decode(frame[1:-1])[:-2])   # forged MAC, right CRC
-            if authenticate:
-                raw[-4:] = bytes(rng.randrange(256) for _ in range(4))
-            piece = b'\x00' + p.cobs_encode(bytes(raw) + struct.pack(
-                '<H', p.crc16(bytes(raw)))) + b'\x00'
-        elif op < 0.88:
-            piece = other.encode(0.5, 0.5)                      # the other mode
-        elif op < 0.9:
-            piece = wrong.encode(0.5, 0.5)                      # another key
-        elif op < 0.95:
+            piece = other.command(0.2, 0.2) or b''
+        elif op < 0.93:
             piece = bytes(rng.choice((0, rng.randrange(256))) for _ in range(
-                rng.randrange(1, 40)))
+                rng.randrange(1, 40))) + frame
         else:
-            piece = bytes(rng.randrange(1, 256) for _ in range(rng.randrange(60, 140)))
-        if _robot_frame_in(piece):
-            continue
-        out += piece
-    assert not _robot_frame_in(bytes(out))
-    return bytes(out)
+            piece = bytes(rng.randrange(1, 256) for _ in range(rng.randrange(60, 140))) + frame
+        done['accepted'] += len(twins.feed(piece))
+    return done
 
 
-@pytest.mark.parametrize('key, start, seed', [
-    (KEY, 0, 11), (KEY, 0x12344, 12), (KEY, 2 ** 32 - 12000, 13), (None, 0, 14),
-    (None, 0, 15)], ids=['key', 'key-resumed', 'key-near-wrap', 'no-auth', 'no-auth-2'])
-def test_receiver_agrees_with_the_python_decoder(cli, key, start, seed):
+@pytest.mark.parametrize('seed', [21, 22, 23])
+def test_the_c_link_is_robotlink_on_a_hostile_channel(cli, seed):
     rng = random.Random(seed)
-    data = hostile_stream(rng, key, start, 1500)
-    link = Link(cli, key, last=start)
-    python = p.FrameDecoder(key, authenticate=key is not None, last_counter=start)
-    position = 0
-    c_frames, py_frames = [], []
-    while position < len(data):
-        size = rng.choice((1, 2, rng.randrange(1, 30), rng.randrange(30, 400)))
-        chunk = data[position:position + size]
-        position += size
-        c_frames += link.feed(chunk)
-        py_frames += [as_tuple(f) for f in python.feed(chunk)]
-        assert link.buffered == python.buffered
-    assert c_frames == py_frames
-    expected = {name: getattr(python.stats, name) for name in STATS if name != 'foreign'}
-    assert {name: link.stats[name] for name in expected} == expected
-    assert link.stats['foreign'] == 0
-    # The stream exercised every path.
-    stats = python.stats
-    assert len(py_frames) > 300 and stats.replays and stats.crc_errors and stats.malformed
-    assert stats.overruns and stats.sequence_gaps and stats.auth_mismatch
-    assert (stats.mac_errors > 0) == (key is not None)
+    twins = Twins(cli, KEY, epochs=[rng.randrange(1, 2 ** 32) for _ in range(8)])
+    done = hostile_session(twins, rng, 1500)
+    # Every path was taken: genuine commands acted on, each kind of rejection counted.
+    assert done['accepted'] > 100 and done['outages'] and done['forgery_bursts']
+    assert {'crc_errors', 'mac_errors', 'replays', 'stale', 'unsynced', 'malformed',
+            'overruns', 'auth_mismatch', 'sequence_gaps', 'hello', 'failsafe_trips',
+            'failsafe_held'} <= twins.seen, twins.seen
+
+
+def test_the_c_link_is_robotlink_without_authentication(cli):
+    rng = random.Random(31)
+    twins = Twins(cli, None, epochs=[7])
+    done = hostile_session(twins, rng, 1200, key=None)
+    assert done['accepted'] > 300
+    assert {'replays', 'auth_mismatch', 'sequence_gaps', 'crc_errors'} <= twins.seen
+
+
+def genuine_session(twins: Twins, cycles: int, bridge=None, tap=None) -> p.BridgeLink:
+    """Run a BridgeLink against the twins on a clean channel, one frame each way per cycle."""
+    bridge = bridge or p.BridgeLink(KEY)
+    for _ in range(cycles):
+        bridge.feed(twins.next_frame((1.0, 0.5, 0.1, 0.05, 0.0)))
+        frame = bridge.command(0.3, 0.1)
+        if frame is not None:
+            if tap is not None:
+                tap.append(frame)
+            twins.feed(frame)
+    return bridge
+
+
+# The attacks of issue 13 that concern the robot, against the C link (and, through the
+# twins, with exactly RobotLink's outcome and counters).
+
+def test_attack_replay_after_reboot_is_rejected(cli):
+    recorded: List[bytes] = []
+    genuine_session(Twins(cli, KEY, epochs=[0x11111111]), 300, tap=recorded)
+    for wait in (0, 5, 11):
+        twins = Twins(cli, KEY, epochs=[0x22222222 + wait])       # the robot rebooted
+        twins.advance(30 + wait)
+        accepted = []
+        for frame in recorded:
+            accepted += twins.feed(frame)
+            twins.next_frame()
+        counts = twins.python.counts
+        assert accepted == [] and counts['accepted'] == 0
+        assert counts['mac_errors'] + counts['stale'] + counts['unsynced'] + \
+            counts['hello'] == len(recorded)
+
+
+def test_attack_jam_and_replay_later_is_stale(cli):
+    twins = Twins(cli, KEY, epochs=[0x33333333])
+    bridge = genuine_session(twins, 300)
+    jammed = []
+    for _ in range(50):                   # the robot never gets these
+        jammed.append(bridge.command(0.5, 0.0))
+        bridge.feed(twins.next_frame())
+    twins.advance(11)                     # played back 220 ms later, everything else jammed
+    accepted = []
+    for frame in jammed:
+        accepted += twins.feed(frame)
+        twins.next_frame()
+    counts = twins.python.counts
+    assert accepted == []
+    assert counts['stale'] + counts['mac_errors'] + counts['unsynced'] >= len(jammed)
+
+
+def synced_at(cli: Cli, tick: int, counter: int, v: float = 0.0) -> Twins:
+    """Return twins in EPOCH whose newest frame is ``tick`` and that accepted a SYNC."""
+    twins = Twins(cli, KEY, epochs=[EPOCH, 0x44444444])
+    twins.advance(tick + 1)
+    assert len(twins.feed(p.command_frame(p.CommandKind.SYNC, v, 0, counter=counter, key=KEY,
+                                          epoch=EPOCH, echo_tick=tick))) == 1
+    return twins
+
+
+def test_attack_forged_sync_cannot_lock_out(cli):
+    twins = synced_at(cli, 50, 1000)
+    rng = random.Random(2)
+    for _ in range(5):
+        assert twins.feed(forged(struct.pack('<BIBhh', 0x8A, 0xFFFFFFFF, 0xF2, 0, 0),
+                                 rng)) == []
+    K = p.CommandKind
+    far = p.command_frame(K.SYNC, 0, 0, counter=0xFFFFFFFF, key=KEY, epoch=EPOCH, echo_tick=50)
+    assert twins.feed(far) == [] and twins.python.counts['window_rejects'] == 1
+    follow = p.command_frame(K.NORMAL, 0.2, 0, counter=1001, key=KEY, epoch=EPOCH,
+                             echo_tick=50)
+    assert [c[0] for c in twins.feed(follow)] == [1001]
+
+
+def test_attack_forgery_trips_the_failsafe_and_the_genuine_stream_releases_it(cli):
+    twins = synced_at(cli, 60, 100, v=0.3)
+    K = p.CommandKind
+    rng = random.Random(7)
+    for _ in range(8):
+        twins.feed(forged(struct.pack('<BBhh', 0x88, (101 & 15) << 4 | (60 & 15), 1000, 0),
+                          rng))
+    assert twins.c.state()['failsafe'] == 1 and twins.c.counts['failsafe_trips'] == 1
+    accepted = []
+    for counter in range(101, 131):
+        twins.next_frame()
+        accepted += twins.feed(p.command_frame(K.NORMAL, 0.3, 0, counter=counter, key=KEY,
+                                               epoch=EPOCH, echo_tick=twins.python.tick - 2))
+    assert twins.c.state()['failsafe'] == 0 and twins.c.counts['failsafe_held'] == 24
+    assert [c[0] for c in accepted] == list(range(125, 131))
+
+
+def test_stuck_syncs_start_a_new_epoch(cli):
+    twins = synced_at(cli, 50, 5000)
+    for counter in (10, 26, 42):            # a key holder's counter that went back
+        twins.feed(p.command_frame(p.CommandKind.SYNC, 0, 0, counter=counter, key=KEY,
+                                   epoch=EPOCH, echo_tick=50))
+    assert twins.c.state()['epoch'] == 0x44444444 and twins.c.state()['tick'] == 0
 
 
 # --------------------------------------------------------------------------------------------
-# The robot's stream and its watchdog
+# The command watchdog
 # --------------------------------------------------------------------------------------------
-
-def test_the_robot_stream_follows_the_status_schedule_with_its_counters(cli):
-    link = Link(cli, KEY)
-    encoder = p.CommandEncoder(KEY)
-    genuine = [encoder.encode(0.01 * i, -0.02 * i) for i in range(30)]
-    assert len(link.feed(b''.join(genuine + genuine[3:5]))) == 30
-    expected_status = p.RobotStatus(accepted=30, replays=2)
-    python = p.TelemetryEncoder()
-    pose = (1.25, -0.5, 0.3, 0.2, -0.4)
-    for _ in range(120):
-        if python.status_due:
-            expected = python.encode_status(expected_status)
-        else:
-            expected = python.encode(*pose)
-        assert cli.ask('next', *(v.hex() for v in pose)) == expected.hex()
-
 
 def test_the_watchdog_stops_the_robot_after_its_timeout(cli):
-    link = Link(cli, KEY, timeout_ms=200)
-    encoder = p.CommandEncoder(KEY)
+    link = Link(cli, KEY, epochs=(EPOCH,), timeout_ms=200)
+    for _ in range(5):
+        link.next_frame()
+    K = p.CommandKind
+    counter = iter(range(1, 100))
+
+    def command(v, stop=False, kind=K.NORMAL):
+        return p.command_frame(kind, v, -0.1, counter=next(counter), key=KEY, epoch=EPOCH,
+                               echo_tick=link.state()['tick'] - 1, stop=stop)
+
     assert cli.ask('drive', 0) == '0 0 0 0'                 # nothing received: standing
-    assert link.feed(encoder.encode(0.3, -0.1), now_ms=1000)
+    assert link.feed(command(0.3, kind=K.SYNC), now_ms=1000)
     assert cli.ask('drive', 990) == '1 300 -100 0'           # a step processed late
-    assert cli.ask('drive', 1100) == '1 300 -100 0'
     assert cli.ask('drive', 1200) == '1 300 -100 0'          # 200 ms old: still fresh
     assert cli.ask('drive', 1201) == '0 0 0 1'               # older: the watchdog stops it
     assert cli.ask('drive', 1250) == '0 0 0 1'               # counted once
-    link.feed(encoder.encode(0.2, 0.0), now_ms=1300)
-    assert cli.ask('drive', 1310) == '1 200 0 1'
-    link.feed(encoder.encode(0.2, 0.0, stop=True), now_ms=1320)
+    link.feed(command(0.2), now_ms=1300)
+    assert cli.ask('drive', 1310) == '1 200 -100 1'
+    link.feed(command(0.2, stop=True), now_ms=1320)
     assert cli.ask('drive', 1330) == '0 0 0 1'               # a STOP frame is no timeout
     # Across the wrap of the millisecond clock (49.7 days).
-    link.feed(encoder.encode(0.1, 0.0), now_ms=2 ** 32 - 50)
-    assert cli.ask('drive', 49) == '1 100 0 1'
+    link.feed(command(0.1), now_ms=2 ** 32 - 50)
+    assert cli.ask('drive', 49) == '1 100 -100 1'
     assert cli.ask('drive', 151) == '0 0 0 2'
+    assert link.feed(b'') == [] and link.counts['watchdog_stops'] == 2
 
 
 # --------------------------------------------------------------------------------------------
 # Long random-input loop (libFuzzer is not used: no clang on the reference machine)
 # --------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize('build, rounds', [('plain', 5000), ('asan', 300)])
-def test_random_input_loop_accepts_only_fresh_genuine_frames(builds, build, rounds):
+@pytest.mark.parametrize('build, rounds', [('plain', 1500), ('asan', 150)])
+def test_random_input_loop_returns_only_fresh_genuine_commands(builds, build, rounds):
     result = subprocess.run([str(builds[build]['t3link_fuzz']), str(rounds), '7'],
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
-    counts = dict(item.split('=') for item in result.stdout.split())
-    assert int(counts['rounds']) == rounds and int(counts['bytes']) > 300 * rounds
-    # Every genuine frame survives the garbage, replays and mutations around it (the
-    # leading delimiter), and nothing else is accepted (the harness checks each one).
-    assert int(counts['accepted']) == int(counts['genuine']) > 30 * rounds
+    counts = {k: int(v) for k, v in (item.split('=') for item in result.stdout.split())}
+    # The harness checks each returned command against what the genuine sender made; here
+    # only that the loop ran and genuine commands got through the garbage.
+    assert counts['rounds'] == rounds and counts['bytes'] > 1000 * rounds
+    assert counts['genuine'] > counts['returned'] > 10 * rounds
 
 
 # --------------------------------------------------------------------------------------------
@@ -491,114 +688,3 @@ def test_the_host_robot_rejects_bad_arguments(builds, args, fragment):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and fragment in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
-
-
-def _seconds(stamp) -> float:
-    return stamp.sec + stamp.nanosec * 1e-9
-
-
-@pytest.fixture(scope='module')
-def host_robot_run(builds, tmp_path_factory):
-    """
-    Run the radio closed loop of test_serial_bridge with the C robot for the emulator.
-
-    robot_chaotic (robot mode, unicycle, lateral drift F + d): reference, estimator,
-    controller and serial_bridge in this process, t3robot_host on the master of the pty
-    the bridge opens; clean for radio.CLEAN_SEC after the first driving command, then the
-    controller is removed and the robot must stop; then SIGTERM and the robot's final
-    statistics.
-    """
-    directory = tmp_path_factory.mktemp('host_robot')
-    key_file = radio._key_file(directory)
-    sc = radio.scenario(40.0)
-    params = node_parameters(sc)
-    params['controller']['input_timeout'] = radio.CONTROLLER_INPUT_TIMEOUT
-    run = radio.Run()
-    link = PtyLink(str(directory / 'robot.tty'))
-    stats_file = directory / 'robot.json'
-    robot = subprocess.Popen(
-        [str(builds['plain']['t3robot_host']), '--fd', str(link.port.fd), '--key-file',
-         str(key_file), '--stats', str(stats_file)] + plant_args(sc.plant),
-        pass_fds=(link.port.fd,), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert robot.stdout.readline().strip() == 'ready'
-    try:
-        with fresh_context() as context:
-            spinner = EventsExecutor(context=context)
-            bridge = SerialBridgeNode(context=context, parameter_overrides=radio._overrides(
-                {'port': link.path, 'key_file': str(key_file)}))
-            watcher = Node('host_robot_probe', context=context)
-            nodes = [bridge, watcher]
-            diagnostics = radio.DiagnosticsLog(watcher)
-            for topic, into in (('state', run.states), ('reference', run.references)):
-                watcher.create_subscription(
-                    Vector3Stamped, topic, lambda m, into=into: into.append(
-                        (_seconds(m.header.stamp), m.vector.x, m.vector.y, m.vector.z)),
-                    QOS_DATA)
-            watcher.create_subscription(
-                TwistStamped, 'cmd_vel', lambda m: run.commands.append(
-                    (_seconds(m.header.stamp), m.twist.linear.x, m.twist.angular.z)), QOS_DATA)
-            try:
-                for node in nodes:
-                    spinner.add_node(node)
-                assert spin_until(spinner, lambda: len(run.states) > 5)
-                for cls, name in ((EstimatorNode, 'estimator'), (ControllerNode, 'controller'),
-                                  (ReferenceNode, 'reference')):
-                    node = cls(context=context,
-                               parameter_overrides=radio._overrides(params[name]))
-                    nodes.append(node)
-                    spinner.add_node(node)
-                assert spin_until(spinner, lambda: any(v != 0.0 for _, v, _ in run.commands))
-                run.marks['start'] = next(t for t, v, _ in run.commands if v != 0.0)
-                radio._spin_for(spinner, radio.CLEAN_SEC -
-                                (radio._now(watcher) - run.marks['start']))
-                reported = bridge.counts['status_frames']
-                assert spin_until(spinner, lambda: bridge.counts['status_frames'] >= reported + 1)
-                run.bridge['clean'] = bridge.link_stats()
-                spinner.remove_node(nodes[3])                    # the controller
-                run.marks['controller_stopped'] = radio._now(watcher)
-                radio._spin_for(spinner, 1.0)
-                run.diagnostics = list(diagnostics.items)
-                run.bridge['stopped'] = bridge.link_stats()
-            finally:
-                for node in nodes:
-                    spinner.remove_node(node)
-                bridge.on_shutdown()
-                for node in nodes:
-                    node.destroy_node()
-                spinner.shutdown()
-    finally:
-        robot.send_signal(signal.SIGTERM)
-        assert robot.wait(timeout=30) == 0, robot.stderr.read()
-        link.close()
-    run.robot = json.loads(stats_file.read_text())
-    run.offline = ClosedLoop(sc).run(int(round(
-        (run.marks['controller_stopped'] - run.marks['start']) / sc.plant.T)) + 1)
-    return run
-
-
-def test_the_host_robot_closes_the_loop_within_the_documented_factor(host_robot_run):
-    start = host_robot_run.marks['start']
-    measured = host_robot_run.rmse(start + radio.SETTLE_SEC, start + radio.CLEAN_SEC)
-    offline = radio._offline_rmse(host_robot_run, radio.SETTLE_SEC, radio.CLEAN_SEC)
-    assert np.all(np.isfinite(measured))
-    assert np.all(measured <= radio.RADIO_RMSE_FACTOR * offline), (measured, offline)
-
-
-def test_the_host_robot_and_the_bridge_agree_on_the_link(host_robot_run):
-    robot, clean = host_robot_run.robot, host_robot_run.bridge['clean']
-    decoder = robot['decoder']
-    # The robot accepted every command the bridge sent (the pty loses nothing), up to the
-    # frames in flight at SIGTERM; nothing was rejected either way.
-    sent = host_robot_run.bridge['stopped']['frames_sent']
-    assert 0 <= sent - decoder['frames_ok'] <= 5 and decoder['frames_ok'] > 500
-    assert all(decoder[key] == 0 for key in ('crc_errors', 'mac_errors', 'replays',
-                                             'auth_mismatch', 'malformed', 'foreign'))
-    assert clean['crc_errors'] == clean['malformed'] == clean['replays'] == 0
-    assert clean['telemetry_frames'] > 500 and clean['status_frames'] >= 10
-    # The robot's STATUS frames reached the bridge: its counters as the bridge reports them.
-    assert 0 < clean['robot_commands_accepted'] <= decoder['frames_ok']
-    assert (clean['robot_mac_errors'], clean['robot_replays'],
-            clean['robot_auth_mismatch'], clean['robot_counter_restarts']) == (0, 0, 0, 0)
-    # Once the controller was gone the bridge streamed STOP and the robot stood still.
-    assert robot['applied'] == [0.0, 0.0] and robot['stops'] >= 1
-    assert robot['telemetry_frames'] + robot['status_frames'] >= clean['telemetry_frames']

@@ -43,9 +43,8 @@ SANITIZE = ['-O1', '-g', '-fno-omit-frame-pointer', '-fsanitize=address,undefine
 AVR_FLAGS = ['-mmcu=atmega328p', '-DF_CPU=16000000UL', '-Os', '-ffunction-sections',
              '-fdata-sections', '-Wl,--gc-sections', '-fstack-usage']
 #: The receive path's deepest chain: byte -> candidate -> command -> counter check -> MAC.
-AVR_CHAIN = ('main', 't3_link_feed', 't3_rx_byte', 'candidate', 'command',
-             'authentic_counter', 'mac_ok', 'mac_of', 't3_hmac_end', 't3_sha256_final',
-             'compress')
+AVR_CHAIN = ('main', 't3_link_feed', 'candidate', 'command', 'mac_ok', 'command_mac',
+             't3_hmac_end', 't3_sha256_final', 'compress')
 
 
 class FirmwareError(RuntimeError):

@@ -3,7 +3,7 @@
  * t3link library costs in flash and RAM (python3 tools/firmware.py avr-size).
  *
  * It does what the robot sketch does, without the Arduino core and RF24: the key from
- * EEPROM, UART bytes into t3_link_feed, every 20 ms t3_link_drive to two PWM outputs,
+ * EEPROM, epochs from an EEPROM boot counter, UART bytes into t3_link_feed, every 20 ms t3_link_drive to two PWM outputs,
  * float dead-reckoning odometry from the applied command, and t3_link_next_frame out of
  * the UART.  Never flashed to a robot.
  */
@@ -35,6 +35,16 @@ static void uart_put(uint8_t byte)
 
 static t3_link link;
 
+/* docs/protocol.md 7.2: the boot counter is incremented and written before its epoch is
+ * used (the key is already expanded in link.key when the link asks). */
+static uint32_t boot_epoch(void *ctx)
+{
+    uint32_t *address = (uint32_t *)ctx;
+    uint32_t boots = eeprom_read_dword(address) + 1;
+    eeprom_write_dword(address, boots);
+    return t3_epoch_from_boot_count(&link.key, boots);
+}
+
 int main(void)
 {
     uint8_t key[32];
@@ -52,7 +62,7 @@ int main(void)
     TCCR1B = (1 << CS11);
     sei();
     eeprom_read_block(key, (const void *)0, sizeof key);
-    t3_link_init(&link, key, sizeof key, 1, 0, T3_COMMAND_TIMEOUT_MS);
+    t3_link_init(&link, key, sizeof key, 1, boot_epoch, (void *)64, T3_COMMAND_TIMEOUT_MS);
     for (;;) {
         if (UCSR0A & (1 << RXC0)) {
             t3_command cmd;

@@ -4,18 +4,21 @@
  *
  * One request per line, one answer line per request; byte strings are hex ("-" is the
  * empty one), doubles are C99 hex floats (Python float.hex()), so no value is rounded on
- * the way.
+ * the way.  Integers are decimal.
  *
  *   crc HEX | cobs HEX | uncobs HEX | sha HEX | hmac KEY MSG
- *   fixed VALUE SCALE LIMIT                  -> CODE SATURATED
- *   pose X Y THETA V OMEGA                   -> X Y THETA V OMEGA SATURATED (codes)
- *   cmd KEY|- COUNTER SYNC V OMEGA STOP      -> wire hex (V, OMEGA in mm/s, mrad/s)
- *   tlm SEQ X Y THETA V OMEGA                -> wire hex
- *   status SEQ ACC CRC MAC REPLAYS AUTH GAPS WD -> wire hex
- *   link KEY|- AUTH LAST TIMEOUT_MS          -> ok | ERR
- *   feed NOW_MS HEX                          -> cmds=... stats=...
- *   drive NOW_MS                             -> DRIVING V OMEGA WATCHDOG_STOPS
- *   next X Y THETA V OMEGA                   -> wire hex of the link's next frame
+ *   fixed VALUE SCALE LIMIT                       -> CODE SATURATED
+ *   pose X Y THETA V OMEGA                        -> X Y THETA V OMEGA SATURATED (codes)
+ *   cmd KIND KEY|- COUNTER EPOCH ECHO V OMEGA STOP -> wire hex (KIND normal|sync|hello|plain)
+ *   tlm SEQ X Y THETA V OMEGA                     -> wire hex
+ *   seal TICK PAYLOAD BODIES|- KEY|- EPOCH ECHO_COUNTER FAILSAFE -> wire hex
+ *   bootepoch KEY BOOT_COUNT                      -> epoch
+ *   epochs E...                                   -> ok (the epochs the link draws, in order)
+ *   link KEY|- AUTH TIMEOUT_MS                    -> ok | ERR
+ *   feed NOW_MS HEX                               -> cmds=... counts=... buffered=N
+ *   drive NOW_MS                                  -> DRIVING V OMEGA WATCHDOG_STOPS
+ *   next X Y THETA V OMEGA                        -> wire hex of the link's next frame
+ *   state                                         -> EPOCH TICK HAVE_LAST LAST ECHO FAILSAFE
  */
 #include <stdio.h>
 #include <stdlib.h>
@@ -25,11 +28,21 @@
 
 #define LINE_MAX_CHARS 20000
 #define DATA_MAX (LINE_MAX_CHARS / 2)
+#define MAX_EPOCHS 64
 
 static char line[LINE_MAX_CHARS];
 static uint8_t data[DATA_MAX];
 static uint8_t data2[DATA_MAX];
 static t3_link link_state;
+static uint32_t epochs[MAX_EPOCHS];
+static unsigned n_epochs, next_epoch;
+
+static uint32_t queued_epoch(void *ctx)
+{
+    (void)ctx;
+    /* The tests give every epoch the link will draw; 0 (refused) shows a missing one. */
+    return next_epoch < n_epochs ? epochs[next_epoch++] : 0;
+}
 
 static int unhex(const char *s, uint8_t *out, size_t cap)
 {
@@ -52,29 +65,42 @@ static void print_hex(const uint8_t *p, size_t n)
 }
 
 static double number(const char *s) { return strtod(s, NULL); }
+static unsigned long integer(const char *s) { return strtoul(s, NULL, 10); }
 
-static int pose_args(char **argv, t3_pose *pose)
+static void pose_args(char **argv, t3_pose *pose)
 {
     t3_pose_from_si(pose, number(argv[0]), number(argv[1]), number(argv[2]), number(argv[3]),
                     number(argv[4]));
-    return 0;
 }
 
-static void print_stats(const t3_stats *s)
+/* A key argument: "-" is none (returns NULL), else hex expanded into *key. */
+static const t3_hmac_key *key_arg(const char *s, t3_hmac_key *key, int *bad)
 {
-    printf(" stats=%lu,%lu,%lu,%lu,%lu,%lu,%lu,%lu,%lu,%lu,%lu,%lu,%lu",
-           (unsigned long)s->bytes_in, (unsigned long)s->frames_ok,
-           (unsigned long)s->crc_errors, (unsigned long)s->mac_errors,
-           (unsigned long)s->auth_mismatch, (unsigned long)s->replays,
-           (unsigned long)s->sequence_gaps, (unsigned long)s->frames_lost,
-           (unsigned long)s->largest_gap, (unsigned long)s->malformed,
-           (unsigned long)s->overruns, (unsigned long)s->resyncs, (unsigned long)s->foreign);
+    int k;
+    if (!strcmp(s, "-")) return NULL;
+    k = unhex(s, data2, DATA_MAX);
+    if (k < 1 || t3_hmac_init(key, data2, (size_t)k) != 0) *bad = 1;
+    return key;
+}
+
+static void print_counts(const t3_counts *c)
+{
+    const uint32_t values[] = {c->accepted, c->crc_errors, c->mac_errors, c->sequence_gaps,
+                               c->replays, c->stale, c->auth_mismatch, c->watchdog_stops,
+                               c->unsynced, c->window_rejects, c->malformed,
+                               c->failsafe_trips, c->bytes_in, c->overruns, c->hello,
+                               c->failsafe_held, c->frames_lost, c->epochs};
+    size_t i;
+    printf(" counts=");
+    for (i = 0; i < sizeof values / sizeof values[0]; ++i)
+        printf("%s%lu", i ? "," : "", (unsigned long)values[i]);
 }
 
 static int handle(int argc, char **argv)
 {
     const char *op = argv[0];
-    int n;
+    int n, bad = 0;
+    t3_hmac_key key;
     if (!strcmp(op, "crc") && argc == 2) {
         if ((n = unhex(argv[1], data, DATA_MAX)) < 0) return -1;
         printf("%04x", t3_crc16(data, (size_t)n));
@@ -96,7 +122,6 @@ static int handle(int argc, char **argv)
         t3_sha256_final(&ctx, digest);
         print_hex(digest, sizeof digest);
     } else if (!strcmp(op, "hmac") && argc == 3) {
-        t3_hmac_key key;
         uint8_t mac[T3_SHA256_DIGEST];
         int k = unhex(argv[1], data2, DATA_MAX);
         if (k < 0 || (n = unhex(argv[2], data, DATA_MAX)) < 0) return -1;
@@ -105,76 +130,92 @@ static int handle(int argc, char **argv)
         print_hex(mac, sizeof mac);
     } else if (!strcmp(op, "fixed") && argc == 4) {
         uint8_t sat;
-        long code = t3_fixed(number(argv[1]), number(argv[2]), strtol(argv[3], NULL, 10), &sat);
+        long code = t3_fixed(number(argv[1]), number(argv[2]), (long)integer(argv[3]), &sat);
         printf("%ld %u", code, sat);
     } else if (!strcmp(op, "pose") && argc == 6) {
         t3_pose pose;
         pose_args(argv + 1, &pose);
         printf("%d %d %d %d %d %u", pose.x, pose.y, pose.theta, pose.v, pose.omega,
                pose.saturated);
-    } else if (!strcmp(op, "cmd") && argc == 7) {
-        t3_hmac_key key;
-        int k;
-        if (strcmp(argv[1], "-")) {
-            if ((k = unhex(argv[1], data2, DATA_MAX)) < 0) return -1;
-            if (t3_hmac_init(&key, data2, (size_t)k) != 0) return -1;
-        }
-        print_hex(data, t3_encode_command((uint32_t)strtoul(argv[2], NULL, 10),
-                                          (uint8_t)atoi(argv[3]), (int16_t)atoi(argv[4]),
-                                          (int16_t)atoi(argv[5]), (uint8_t)atoi(argv[6]),
-                                          strcmp(argv[1], "-") ? &key : NULL, data));
+    } else if (!strcmp(op, "cmd") && argc == 9) {
+        static const char *const kinds[] = {"normal", "sync", "hello", "plain"};
+        uint8_t kind;
+        const t3_hmac_key *k = key_arg(argv[2], &key, &bad);
+        for (kind = 0; kind < 4 && strcmp(argv[1], kinds[kind]); ++kind) {}
+        if (kind == 4 || bad || (k == NULL && kind != T3_KIND_PLAIN)) return -1;
+        print_hex(data, t3_encode_command(kind, (uint32_t)integer(argv[3]),
+                                          (uint32_t)integer(argv[4]),
+                                          (uint32_t)integer(argv[5]), (int16_t)atoi(argv[6]),
+                                          (int16_t)atoi(argv[7]), (uint8_t)atoi(argv[8]), k,
+                                          data));
     } else if (!strcmp(op, "tlm") && argc == 7) {
         t3_pose pose;
+        uint8_t raw[T3_TLM_BODY + T3_CRC_LEN];
         pose_args(argv + 2, &pose);
-        print_hex(data, t3_encode_telemetry((uint8_t)strtoul(argv[1], NULL, 10), &pose, data));
-    } else if (!strcmp(op, "status") && argc == 9) {
-        t3_status s;
-        s.accepted = (uint32_t)strtoul(argv[2], NULL, 10);
-        s.crc_errors = (uint32_t)strtoul(argv[3], NULL, 10);
-        s.mac_errors = (uint32_t)strtoul(argv[4], NULL, 10);
-        s.replays = (uint32_t)strtoul(argv[5], NULL, 10);
-        s.auth_mismatch = (uint32_t)strtoul(argv[6], NULL, 10);
-        s.sequence_gaps = (uint32_t)strtoul(argv[7], NULL, 10);
-        s.watchdog_stops = (uint32_t)strtoul(argv[8], NULL, 10);
-        print_hex(data, t3_encode_status((uint8_t)strtoul(argv[1], NULL, 10), &s, data));
-    } else if (!strcmp(op, "link") && argc == 5) {
+        t3_telemetry_body((uint8_t)integer(argv[1]), &pose, raw);
+        print_hex(data, t3_frame(raw, T3_TLM_BODY, data));
+    } else if (!strcmp(op, "seal") && argc == 8) {
+        uint8_t payload[7], bodies[T3_BLOCK_FRAMES - 1][T3_TLM_BODY];
+        int m = unhex(argv[3], bodies[0], sizeof bodies);
+        const t3_hmac_key *k = key_arg(argv[4], &key, &bad);
+        if (unhex(argv[2], payload, 7) != 7 || bad || (m != 0 && m != (int)sizeof bodies))
+            return -1;
+        print_hex(data, t3_encode_seal((uint32_t)integer(argv[1]), payload,
+                                       m ? (const uint8_t(*)[T3_TLM_BODY])bodies : NULL, k,
+                                       (uint32_t)integer(argv[5]), (uint32_t)integer(argv[6]),
+                                       (uint8_t)atoi(argv[7]), data));
+    } else if (!strcmp(op, "bootepoch") && argc == 3) {
+        if (key_arg(argv[1], &key, &bad) == NULL || bad) return -1;
+        printf("%lu", (unsigned long)t3_epoch_from_boot_count(&key, (uint32_t)integer(argv[2])));
+    } else if (!strcmp(op, "epochs") && argc >= 2) {
+        int i;
+        n_epochs = next_epoch = 0;
+        for (i = 1; i < argc && n_epochs < MAX_EPOCHS; ++i)
+            epochs[n_epochs++] = (uint32_t)integer(argv[i]);
+        printf("ok");
+    } else if (!strcmp(op, "link") && argc == 4) {
         int k = 0;
-        const uint8_t *key = NULL;
+        const uint8_t *secret = NULL;
         if (strcmp(argv[1], "-")) {
             if ((k = unhex(argv[1], data2, DATA_MAX)) < 0) return -1;
-            key = data2;
+            secret = data2;
         }
-        if (t3_link_init(&link_state, key, (size_t)k, (uint8_t)atoi(argv[2]),
-                         (uint32_t)strtoul(argv[3], NULL, 10),
-                         (uint16_t)strtoul(argv[4], NULL, 10)) != 0)
+        if (t3_link_init(&link_state, secret, (size_t)k, (uint8_t)atoi(argv[2]), queued_epoch,
+                         NULL, (uint16_t)integer(argv[3])) != 0)
             printf("ERR");
         else
             printf("ok");
     } else if (!strcmp(op, "feed") && argc == 3) {
-        uint32_t now = (uint32_t)strtoul(argv[1], NULL, 10);
+        uint32_t now = (uint32_t)integer(argv[1]);
         int i, first = 1;
         if ((n = unhex(argv[2], data, DATA_MAX)) < 0) return -1;
         printf("cmds=");
         for (i = 0; i < n; ++i) {
             t3_command cmd;
             if (t3_link_feed(&link_state, data[i], now, &cmd)) {
-                printf("%s%u:%lu:%d:%d:%u:%u", first ? "" : ",", cmd.seq,
-                       (unsigned long)cmd.counter, cmd.v, cmd.omega, cmd.stop,
-                       cmd.authenticated);
+                printf("%s%lu:%d:%d:%u:%ld:%u", first ? "" : ",", (unsigned long)cmd.counter,
+                       cmd.v, cmd.omega, cmd.stop,
+                       cmd.echo_tick == 0xFFFFFFFFUL ? -1L : (long)cmd.echo_tick,
+                       cmd.age_ticks);
                 first = 0;
             }
         }
-        print_stats(&link_state.rx.stats);
-        printf(" buffered=%u", link_state.rx.len);
+        if (first) printf("-");
+        print_counts(&link_state.counts);
+        printf(" buffered=%u", link_state.len);
     } else if (!strcmp(op, "drive") && argc == 2) {
         int16_t v, w;
-        uint8_t driving = t3_link_drive(&link_state, (uint32_t)strtoul(argv[1], NULL, 10), &v,
-                                        &w);
-        printf("%u %d %d %lu", driving, v, w, (unsigned long)link_state.wd.watchdog_stops);
+        uint8_t driving = t3_link_drive(&link_state, (uint32_t)integer(argv[1]), &v, &w);
+        printf("%u %d %d %lu", driving, v, w, (unsigned long)link_state.counts.watchdog_stops);
     } else if (!strcmp(op, "next") && argc == 6) {
         t3_pose pose;
         pose_args(argv + 1, &pose);
         print_hex(data, t3_link_next_frame(&link_state, &pose, data));
+    } else if (!strcmp(op, "state") && argc == 1) {
+        printf("%lu %lu %u %lu %lu %u", (unsigned long)link_state.epoch,
+               (unsigned long)link_state.tick, link_state.have_last,
+               (unsigned long)link_state.last, (unsigned long)link_state.echo_counter,
+               link_state.failsafe);
     } else {
         return -1;
     }
@@ -184,10 +225,10 @@ static int handle(int argc, char **argv)
 int main(void)
 {
     while (fgets(line, sizeof line, stdin)) {
-        char *argv[12];
+        char *argv[16];
         int argc = 0;
         char *token = strtok(line, " \t\r\n");
-        while (token && argc < 12) {
+        while (token && argc < 16) {
             argv[argc++] = token;
             token = strtok(NULL, " \t\r\n");
         }

@@ -1,17 +1,20 @@
 /*
- * t3link_fuzz: a long random-input loop over the t3link receiver (and a libFuzzer entry
- * point when built with clang -fsanitize=fuzzer -DT3_LIBFUZZER).
+ * t3link_fuzz: a long random-input loop over the robot's link (and a libFuzzer entry point
+ * when built with clang -fsanitize=fuzzer -DT3_LIBFUZZER).
  *
- * Each round feeds one receiver a stream that mixes random bytes, runs of zeros, genuine
- * authenticated commands (made here with the link key), and those commands mutated (bit
- * flips, truncation, splices, replays of older ones).  Invariants checked after every
- * byte, so that a sanitizer build (ASan/UBSan) sees every path:
+ * Each round runs one robot link (a fresh epoch) for up to 300 ticks.  Per tick it sends
+ * its frame, and receives a mix of genuine commands (made here with the key, echoing a
+ * recent tick, SYNC first and every 16th, as the bridge does), replays of older genuine
+ * frames, genuine frames with flipped bits or cut short, forged MACs, random bytes with
+ * zeros, long zero-free runs past the buffer cap, and random headers behind a valid CRC.
+ * Checked after every byte, so that a sanitizer build (ASan/UBSan) sees every path:
  *   - the buffer never holds more than T3_BUFFER_CAP bytes;
- *   - an accepted command is one the genuine sender made, with its values, and its
- *     counter is above every counter accepted before (no replay, no forgery);
- *   - frames_ok counts exactly the accepted commands.
+ *   - a command the link returns is one the genuine sender made, with its values and the
+ *     tick it echoed, at most T3_FRESHNESS_TICKS old, its counter above every counter
+ *     returned before, and never while the fail-safe is latched;
+ *   - the counters add up: accepted >= commands returned, frames never lost in the count.
  *
- *   t3link_fuzz ROUNDS SEED   -> prints "rounds=... bytes=... accepted=... genuine=..."
+ *   t3link_fuzz ROUNDS SEED   -> "rounds=... bytes=... returned=... genuine=... epochs=..."
  * and exits 1 with a message on the first violated invariant.
  */
 #include <stdio.h>
@@ -28,9 +31,10 @@ static const uint8_t link_key[32] = {0,  1,  2,  3,  4,  5,  6,  7,  8,  9,  10,
 static t3_hmac_key mac_key;
 static int16_t sent_v[MAX_COUNTER + 1], sent_w[MAX_COUNTER + 1];
 static uint8_t sent_stop[MAX_COUNTER + 1];
-static unsigned long total_bytes, total_accepted, total_genuine;
-
+static uint32_t sent_echo[MAX_COUNTER + 1];
+static unsigned long total_bytes, total_returned, total_genuine, total_epochs;
 static uint32_t rng_state = 1;
+static uint32_t epoch_counter;
 
 static uint32_t rnd(void)
 {
@@ -41,11 +45,10 @@ static uint32_t rnd(void)
     return rng_state;
 }
 
-/* A genuine command frame, as the bridge's encoder makes it (SYNC every 25). */
-static size_t genuine(uint32_t counter, int16_t v, int16_t w, int stop, uint8_t *out)
+static uint32_t next_epoch(void *ctx)
 {
-    return t3_encode_command(counter, (counter - 1) % 25 == 0, v, w, (uint8_t)stop, &mac_key,
-                             out);
+    (void)ctx;
+    return ++epoch_counter * 2654435761UL | 1;
 }
 
 static void fail(const char *what, unsigned long round)
@@ -55,22 +58,24 @@ static void fail(const char *what, unsigned long round)
 }
 
 /* Feed bytes; check the invariants after each. */
-static void feed(t3_rx *rx, const uint8_t *p, size_t n, uint32_t *highest,
-                 unsigned long *accepted, unsigned long round)
+static void feed(t3_link *link, const uint8_t *p, size_t n, uint32_t *highest,
+                 unsigned long *returned, unsigned long round)
 {
     size_t i;
     for (i = 0; i < n; ++i) {
         t3_command cmd;
-        int got = t3_rx_byte(rx, p[i], &cmd);
-        if (rx->len > T3_BUFFER_CAP) fail("buffer above its cap", round);
+        int got = t3_link_feed(link, p[i], 0, &cmd);
+        if (link->len > T3_BUFFER_CAP) fail("buffer above its cap", round);
         if (!got) continue;
-        ++*accepted;
-        if (cmd.counter == 0 || cmd.counter > MAX_COUNTER || !cmd.authenticated)
-            fail("accepted a counter the sender never used", round);
-        if (cmd.counter <= *highest) fail("accepted a replay", round);
+        ++*returned;
+        if (cmd.counter == 0 || cmd.counter > MAX_COUNTER || cmd.counter <= *highest)
+            fail("returned a counter the sender never used, or not above the last", round);
         if (cmd.v != sent_v[cmd.counter] || cmd.omega != sent_w[cmd.counter] ||
-            cmd.stop != sent_stop[cmd.counter])
-            fail("accepted values the sender did not send", round);
+            cmd.stop != sent_stop[cmd.counter] || cmd.echo_tick != sent_echo[cmd.counter])
+            fail("returned values the sender did not send", round);
+        if (cmd.age_ticks > T3_FRESHNESS_TICKS || link->tick - 1 - cmd.echo_tick != cmd.age_ticks)
+            fail("returned a stale command", round);
+        if (link->failsafe) fail("returned a command while the fail-safe is latched", round);
         *highest = cmd.counter;
     }
     total_bytes += n;
@@ -78,36 +83,53 @@ static void feed(t3_rx *rx, const uint8_t *p, size_t n, uint32_t *highest,
 
 static void round_of(unsigned long round)
 {
-    static t3_rx rx;
+    static t3_link link;
     static uint8_t frames[64][T3_WIRE_MAX + 4];
     static size_t lengths[64];
-    uint32_t counter = 0, highest = 0;
-    unsigned long accepted = 0;
-    int made = 0, step;
-    t3_rx_init(&rx, link_key, sizeof link_key, 1, 0);
-    for (step = 0; step < 200 && counter < MAX_COUNTER; ++step) {
-        uint8_t buf[80];
+    uint32_t counter = 0, highest = 0, epoch;
+    unsigned long returned = 0;
+    int made = 0, step, resync = 1;
+    t3_link_init(&link, link_key, sizeof link_key, 1, next_epoch, NULL, 200);
+    epoch = link.epoch;
+    for (step = 0; step < 300 && counter < MAX_COUNTER; ++step) {
+        uint8_t out[T3_WIRE_MAX], buf[80];
+        t3_pose pose = {0, 0, 0, 0, 0, 0};
         size_t n = 0, k;
-        uint32_t kind = rnd() % 8;
-        if (kind <= 2) {
-            /* A genuine frame (SYNC every 25, as the bridge), remembered for replays. */
+        uint32_t kind = rnd() % 10;
+        t3_link_next_frame(&link, &pose, out);
+        if (link.epoch != epoch) {
+            /* The stuck rule (three authentic fresh SYNC frames that do not fit: here
+             * replays of a recent genuine SYNC) started a new epoch; the genuine sender
+             * follows, as the bridge does through HELLO / ANNOUNCE. */
+            epoch = link.epoch;
+            ++total_epochs;
+            resync = 1;
+        }
+        if (kind <= 3) {
+            /* A genuine frame, echoing a tick 0..3 old, SYNC first and every 16th. */
             int16_t v = (int16_t)(rnd() % 2001) - 1000, w = (int16_t)(rnd() % 2001) - 1000;
-            int stop = rnd() % 10 == 0;
+            uint8_t stop = rnd() % 10 == 0;
+            uint32_t lag = rnd() % 4, now = link.tick - 1;
+            uint32_t echo = now >= lag ? now - lag : 0;
             ++counter;
             sent_v[counter] = stop ? 0 : v;
             sent_w[counter] = stop ? 0 : w;
-            sent_stop[counter] = (uint8_t)stop;
-            n = genuine(counter, v, w, stop, buf);
+            sent_stop[counter] = stop;
+            sent_echo[counter] = echo;
+            n = t3_encode_command(resync || (counter - 1) % 16 == 0 ? T3_KIND_SYNC
+                                                                    : T3_KIND_NORMAL,
+                                  counter, epoch, echo, v, w, stop, &mac_key, buf);
+            resync = 0;
             memcpy(frames[made % 64], buf, n);
             lengths[made % 64] = n;
             ++made;
             ++total_genuine;
-        } else if (kind == 3 && made) {
+        } else if (kind == 4 && made) {
             /* Replay an older genuine frame unchanged. */
             int which = (int)(rnd() % (uint32_t)(made < 64 ? made : 64));
             n = lengths[which];
             memcpy(buf, frames[which], n);
-        } else if (kind == 4 && made) {
+        } else if (kind == 5 && made) {
             /* A genuine frame with 1..3 flipped bits, or cut short. */
             int which = (int)(rnd() % (uint32_t)(made < 64 ? made : 64));
             n = lengths[which];
@@ -117,41 +139,49 @@ static void round_of(unsigned long round)
             } else {
                 n = 1 + rnd() % (n - 1);
             }
-        } else if (kind == 5) {
+        } else if (kind == 6) {
             /* Random bytes, sometimes long non-zero runs past the cap. */
             n = 1 + rnd() % (sizeof buf - 1);
             for (k = 0; k < n; ++k) buf[k] = (uint8_t)(rnd() % 4 ? (1 + rnd() % 255) : rnd());
-        } else if (kind == 6) {
+        } else if (kind == 7) {
             n = 1 + rnd() % 4;
             memset(buf, 0, n);
         } else {
-            /* Random header and length behind a valid CRC: every layout check. */
+            /* Random header and length behind a valid CRC (every layout check), or a
+             * well-formed command with a random MAC (a forgery). */
             uint8_t raw[40];
             size_t m = 1 + rnd() % 30;
-            uint16_t crc;
-            for (k = 0; k < m; ++k) raw[k] = (uint8_t)rnd();
-            crc = t3_crc16(raw, m);
-            raw[m] = (uint8_t)crc;
-            raw[m + 1] = (uint8_t)(crc >> 8);
-            n = t3_frame(raw, m + 2, buf);
+            for (k = 0; k < m + 2; ++k) raw[k] = (uint8_t)rnd();
+            if (kind == 9) {
+                m = 10;
+                raw[0] = 0x88;
+                raw[1] = (uint8_t)(((counter + 1) & 15) << 4 | ((link.tick - 1) & 15));
+            }
+            n = t3_frame(raw, m, buf);
         }
-        feed(&rx, buf, n, &highest, &accepted, round);
+        feed(&link, buf, n, &highest, &returned, round);
     }
-    if (rx.stats.frames_ok != accepted) fail("frames_ok differs from the accepted count", round);
-    total_accepted += accepted;
+    if (link.counts.accepted < returned) fail("accepted below the commands returned", round);
+    total_returned += returned;
 }
 
 #ifdef T3_LIBFUZZER
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
-    static t3_rx rx;
+    static t3_link link;
     uint32_t highest = 0;
-    unsigned long accepted = 0;
+    unsigned long returned = 0;
+    size_t at;
     t3_hmac_init(&mac_key, link_key, sizeof link_key);
-    t3_rx_init(&rx, link_key, sizeof link_key, 1, 0);
-    feed(&rx, data, size, &highest, &accepted, 0);
+    t3_link_init(&link, link_key, sizeof link_key, 1, next_epoch, NULL, 200);
+    for (at = 0; at < size; at += 16) {
+        uint8_t out[T3_WIRE_MAX];
+        t3_pose pose = {0, 0, 0, 0, 0, 0};
+        t3_link_next_frame(&link, &pose, out);
+        feed(&link, data + at, size - at < 16 ? size - at : 16, &highest, &returned, 0);
+    }
     /* Nothing the fuzzer makes carries a valid MAC (no genuine sender here). */
-    if (accepted) fail("accepted a frame nobody with the key made", 0);
+    if (returned) fail("returned a frame nobody with the key made", 0);
     return 0;
 }
 #else
@@ -166,8 +196,8 @@ int main(int argc, char **argv)
     rng_state = (uint32_t)strtoul(argv[2], NULL, 10) | 1u;
     t3_hmac_init(&mac_key, link_key, sizeof link_key);
     for (round = 0; round < rounds; ++round) round_of(round);
-    printf("rounds=%lu bytes=%lu accepted=%lu genuine=%lu\n", rounds, total_bytes,
-           total_accepted, total_genuine);
+    printf("rounds=%lu bytes=%lu returned=%lu genuine=%lu epochs=%lu\n", rounds,
+           total_bytes, total_returned, total_genuine, total_epochs);
     return 0;
 }
 #endif

@@ -4,7 +4,8 @@
  * What a robot's firmware does, with a simulated unicycle in place of the motors and
  * encoders: feed every received byte to t3_link_feed, apply t3_link_drive once per period
  * T (clamped to the robot's own limits), integrate the unicycle, and send the next frame
- * of its stream (t3_link_next_frame: telemetry, a STATUS frame every 50th period).  The
+ * of its stream (t3_link_next_frame: telemetry, a SEAL every 10th tick).  Its epochs come
+ * from /dev/urandom (the firmware's hardware RNG or EEPROM boot counter).  The
  * plant is the one of t3mpc_ros.core.plants.UnicyclePlant:
  *     x' = v cos(theta),  y' = v sin(theta) + F(z) + d(t),  theta' = omega,
  * z = (x, tan theta, y), RK4 with the input held over T, so that the closed loop of a
@@ -58,6 +59,16 @@ static struct {
 } model;
 
 static volatile sig_atomic_t stop_requested;
+static FILE *urandom;
+
+static uint32_t random_epoch(void *ctx)
+{
+    uint32_t epoch = 0;
+    (void)ctx;
+    while (epoch == 0)
+        if (fread(&epoch, sizeof epoch, 1, urandom) != 1) return 0;
+    return epoch;
+}
 
 static void on_signal(int sig)
 {
@@ -180,8 +191,8 @@ int main(int argc, char **argv)
     static t3_link link;
     /* Statistics beyond the library's. */
     unsigned long steps = 0, parked_periods = 0, limited = 0, telemetry_frames = 0,
-                  status_frames = 0, bytes_out = 0, tx_lost = 0, late_resyncs = 0,
-                  read_errors = 0;
+                  seal_frames = 0, bytes_out = 0, tx_lost = 0, late_resyncs = 0,
+                  read_errors = 0, stops = 0, watchdog_stops = 0;
     int parked = 1;
     double applied[2] = {0.0, 0.0};
 
@@ -285,7 +296,9 @@ int main(int argc, char **argv)
     }
     if (fd < 0) die("port", "", "give --fd N or --port PATH");
     if (auth < 0) die("key", "", "give --key-file F, or --no-auth explicitly");
-    if (t3_link_init(&link, auth ? key : NULL, key_len, (uint8_t)auth, 0,
+    urandom = fopen("/dev/urandom", "rb");
+    if (urandom == NULL) die("epoch source", "/dev/urandom", strerror(errno));
+    if (t3_link_init(&link, auth ? key : NULL, key_len, (uint8_t)auth, random_epoch, NULL,
                      (uint16_t)timeout_ms) != 0)
         die("key", "", "16..64 bytes");
     memset(key, 0, sizeof key);
@@ -330,6 +343,8 @@ int main(int argc, char **argv)
             /* One period: the watchdog's command, the robot's limits, the plant, a frame. */
             {
                 int16_t vc = 0, wc = 0;
+                uint8_t was_driving = link.driving;
+                uint32_t wd_before = link.counts.watchdog_stops;
                 uint8_t driving = first ? 0 : t3_link_drive(
                     &link, (uint32_t)((next_step - t0) * 1000.0), &vc, &wc);
                 double v = vc / 1000.0, omega = wc / 1000.0;
@@ -342,6 +357,8 @@ int main(int argc, char **argv)
                 if (omega > omega_max) omega = omega_max;
                 if (omega < -omega_max) omega = -omega_max;
                 if (driving) parked = 0;
+                stops += link.driving != was_driving && was_driving;
+                watchdog_stops += link.counts.watchdog_stops - wd_before;
                 if (!first) {
                     if (parked) {
                         parked_periods++;
@@ -355,7 +372,7 @@ int main(int argc, char **argv)
                 applied[1] = omega;
                 first = 0;
                 t3_pose_from_si(&pose, x[0], x[1], x[2], v, omega);
-                if (link.frames == T3_STATUS_EVERY - 1) status_frames++;
+                if (link.tick % T3_BLOCK_FRAMES == 0) seal_frames++;
                 else telemetry_frames++;
                 n = t3_link_next_frame(&link, &pose, out);
                 written = write(fd, out, n);
@@ -366,32 +383,36 @@ int main(int argc, char **argv)
     }
     if (stats_path) {
         FILE *f = fopen(stats_path, "w");
-        const t3_stats *s = &link.rx.stats;
+        const t3_counts *c = &link.counts;
         if (!f) {
             fprintf(stderr, "t3robot_host: cannot write --stats %s: %s\n", stats_path,
                     strerror(errno));
             return 1;
         }
         fprintf(f, "{\"steps\": %lu, \"parked_periods\": %lu, \"late_resyncs\": %lu, "
-                   "\"limited\": %lu, \"telemetry_frames\": %lu, \"status_frames\": %lu, "
+                   "\"limited\": %lu, \"telemetry_frames\": %lu, \"seal_frames\": %lu, "
                    "\"bytes_out\": %lu, \"tx_lost\": %lu, \"read_errors\": %lu, "
                    "\"pose\": [%.17g, %.17g, %.17g], \"applied\": [%.17g, %.17g], "
-                   "\"stops\": %lu, \"watchdog_stops\": %lu, \"decoder\": {"
-                   "\"bytes_in\": %lu, \"frames_ok\": %lu, \"crc_errors\": %lu, "
-                   "\"mac_errors\": %lu, \"auth_mismatch\": %lu, \"replays\": %lu, "
-                   "\"sequence_gaps\": %lu, \"frames_lost\": %lu, \"largest_gap\": %lu, "
-                   "\"malformed\": %lu, \"overruns\": %lu, \"resyncs\": %lu, "
-                   "\"foreign\": %lu}}\n",
-                steps, parked_periods, late_resyncs, limited, telemetry_frames, status_frames,
+                   "\"stops\": %lu, \"watchdog_stops_total\": %lu, \"epoch\": %lu, "
+                   "\"failsafe\": %u, \"counts\": {",
+                steps, parked_periods, late_resyncs, limited, telemetry_frames, seal_frames,
                 bytes_out, tx_lost, read_errors, x[0], x[1], x[2], applied[0], applied[1],
-                (unsigned long)link.wd.stops, (unsigned long)link.wd.watchdog_stops,
-                (unsigned long)s->bytes_in, (unsigned long)s->frames_ok,
-                (unsigned long)s->crc_errors, (unsigned long)s->mac_errors,
-                (unsigned long)s->auth_mismatch, (unsigned long)s->replays,
-                (unsigned long)s->sequence_gaps, (unsigned long)s->frames_lost,
-                (unsigned long)s->largest_gap, (unsigned long)s->malformed,
-                (unsigned long)s->overruns, (unsigned long)s->resyncs,
-                (unsigned long)s->foreign);
+                stops, watchdog_stops, (unsigned long)link.epoch, link.failsafe);
+        fprintf(f, "\"accepted\": %lu, \"crc_errors\": %lu, \"mac_errors\": %lu, "
+                   "\"sequence_gaps\": %lu, \"replays\": %lu, \"stale\": %lu, "
+                   "\"auth_mismatch\": %lu, \"watchdog_stops\": %lu, \"unsynced\": %lu, "
+                   "\"window_rejects\": %lu, \"malformed\": %lu, \"failsafe_trips\": %lu, "
+                   "\"bytes_in\": %lu, \"overruns\": %lu, \"hello\": %lu, "
+                   "\"failsafe_held\": %lu, \"frames_lost\": %lu, \"epochs\": %lu}}\n",
+                (unsigned long)c->accepted, (unsigned long)c->crc_errors,
+                (unsigned long)c->mac_errors, (unsigned long)c->sequence_gaps,
+                (unsigned long)c->replays, (unsigned long)c->stale,
+                (unsigned long)c->auth_mismatch, (unsigned long)c->watchdog_stops,
+                (unsigned long)c->unsynced, (unsigned long)c->window_rejects,
+                (unsigned long)c->malformed, (unsigned long)c->failsafe_trips,
+                (unsigned long)c->bytes_in, (unsigned long)c->overruns,
+                (unsigned long)c->hello, (unsigned long)c->failsafe_held,
+                (unsigned long)c->frames_lost, (unsigned long)c->epochs);
         fclose(f);
     }
     return 0;

@@ -1,4 +1,5 @@
-/* t3link: the robot's side of the radio link, see t3link.h and docs/protocol.md. */
+/* t3link: the robot's end of the radio link (protocol v2), see t3link.h and
+ * docs/protocol.md. */
 #include "t3link.h"
 
 #include <math.h>
@@ -10,7 +11,8 @@
 
 #define HEADER(type, flags) ((uint8_t)((T3_VERSION << 6) | ((type) << 4) | (flags)))
 #define CMD_BODY 6
-#define CMD_SYNC_BODY 9
+#define CMD_SYNC_BODY 10
+#define NIBBLE 0x0F
 
 /* -- primitives ----------------------------------------------------------------------- */
 
@@ -68,11 +70,24 @@ int t3_cobs_decode(const uint8_t *in, size_t len, uint8_t *out)
     return (int)o;
 }
 
-size_t t3_frame(const uint8_t *raw, size_t len, uint8_t *out)
+static void put16(uint8_t *p, uint16_t v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+}
+
+static void put32(uint8_t *p, uint32_t v)
+{
+    put16(p, (uint16_t)v);
+    put16(p + 2, (uint16_t)(v >> 16));
+}
+
+size_t t3_frame(uint8_t *raw, size_t len, uint8_t *out)
 {
     size_t n;
+    put16(raw + len, t3_crc16(raw, len));
     out[0] = 0;
-    n = t3_cobs_encode(raw, len, out + 1);
+    n = t3_cobs_encode(raw, len + T3_CRC_LEN, out + 1);
     out[n + 1] = 0;
     return n + 2;
 }
@@ -110,245 +125,8 @@ static uint32_t get32(const uint8_t *p)
            ((uint32_t)p[3] << 24);
 }
 
-static void put16(uint8_t *p, uint16_t v)
-{
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
-}
 
-static void put32(uint8_t *p, uint32_t v)
-{
-    put16(p, (uint16_t)v);
-    put16(p + 2, (uint16_t)(v >> 16));
-}
-
-/* Append the CRC to raw[0..len) and frame it. */
-static size_t finish(uint8_t *raw, size_t len, uint8_t *out)
-{
-    put16(raw + len, t3_crc16(raw, len));
-    return t3_frame(raw, len + T3_CRC_LEN, out);
-}
-
-/* -- receive side --------------------------------------------------------------------- */
-
-int t3_rx_init(t3_rx *rx, const uint8_t *key, size_t key_len, uint8_t authenticate,
-               uint32_t last_counter)
-{
-    memset(rx, 0, sizeof *rx);
-    if (authenticate) {
-        if (key == NULL || key_len < T3_KEY_MIN || key_len > T3_KEY_MAX) return -1;
-        t3_hmac_init(&rx->key, key, key_len);
-    } else if (key != NULL) {
-        return -1;
-    }
-    rx->authenticate = authenticate ? 1 : 0;
-    rx->last_counter = last_counter;
-    return 0;
-}
-
-/* The MAC of docs/protocol.md 6.1: HMAC-SHA256(key, counter_le32 || body), 32 bytes. */
-static void mac_of(const t3_hmac_key *key, uint32_t counter, const uint8_t *body,
-                   uint8_t len, uint8_t mac[T3_SHA256_DIGEST])
-{
-    uint8_t le[4];
-    t3_sha256 ctx;
-    put32(le, counter);
-    t3_hmac_begin(key, &ctx);
-    t3_sha256_update(&ctx, le, 4);
-    t3_sha256_update(&ctx, body, len);
-    t3_hmac_end(key, &ctx, mac);
-}
-
-static int mac_ok(const t3_rx *rx, uint32_t counter, const uint8_t *body, uint8_t len,
-                  const uint8_t *tag)
-{
-    uint8_t mac[T3_SHA256_DIGEST];
-    mac_of(&rx->key, counter, body, len, mac);
-    return t3_equal(mac, tag, T3_MAC_LEN);   /* the first 4 bytes are the MAC */
-}
-
-size_t t3_encode_command(uint32_t counter, uint8_t sync, int16_t v, int16_t omega,
-                         uint8_t stop, const t3_hmac_key *key, uint8_t *out)
-{
-    uint8_t raw[CMD_SYNC_BODY + T3_MAC_LEN + T3_CRC_LEN];
-    uint8_t n;
-    sync = key != NULL && sync;
-    raw[0] = HEADER(T3_TYPE_COMMAND, (stop ? T3_FLAG_STOP : 0) | (key ? T3_FLAG_AUTH : 0) |
-                                         (sync ? T3_FLAG_SYNC : 0));
-    if (sync) put32(raw + 1, counter);
-    else raw[1] = (uint8_t)counter;
-    n = sync ? CMD_SYNC_BODY : CMD_BODY;
-    put16(raw + n - 4, stop ? 0 : (uint16_t)v);
-    put16(raw + n - 2, stop ? 0 : (uint16_t)omega);
-    if (key) {
-        uint8_t mac[T3_SHA256_DIGEST];
-        mac_of(key, counter, raw, n, mac);
-        memcpy(raw + n, mac, T3_MAC_LEN);
-        n += T3_MAC_LEN;
-    }
-    return finish(raw, n, out);
-}
-
-static void gap(t3_stats *s, uint32_t skipped)
-{
-    s->sequence_gaps++;
-    s->frames_lost += skipped;
-    if (skipped > s->largest_gap) s->largest_gap = skipped;
-}
-
-static void advance(t3_rx *rx, uint32_t counter)
-{
-    if (rx->counter_synced && counter - rx->last_counter > 1)
-        gap(&rx->stats, counter - rx->last_counter - 1);
-    rx->counter_synced = 1;
-    rx->last_counter = counter;
-}
-
-/* docs/protocol.md 6.3: the verified fresh counter of an authenticated command, or 0. */
-static uint32_t authentic_counter(t3_rx *rx, const uint8_t *body, uint8_t body_len,
-                                  const uint8_t *tag, uint8_t seq, const uint32_t *full)
-{
-    uint32_t last = rx->last_counter;
-    uint8_t delta, back;
-    if (full) {
-        if (!mac_ok(rx, *full, body, body_len, tag)) {
-            rx->stats.mac_errors++;
-            return 0;
-        }
-        if (*full <= last) {
-            rx->stats.replays++;
-            return 0;
-        }
-        advance(rx, *full);
-        return *full;
-    }
-    delta = (uint8_t)(seq - (uint8_t)last);
-    if (delta >= 1 && delta <= T3_REPLAY_WINDOW && delta <= 0xFFFFFFFFUL - last &&
-        mac_ok(rx, last + delta, body, body_len, tag)) {
-        advance(rx, last + delta);
-        return last + delta;
-    }
-    /* The most recent counter <= last with this low byte: an authentic one is a replay. */
-    back = (uint8_t)((uint8_t)last - seq);
-    if (last > back && mac_ok(rx, last - back, body, body_len, tag))
-        rx->stats.replays++;
-    else
-        rx->stats.mac_errors++;
-    return 0;
-}
-
-/* docs/protocol.md 7: freshness of an unauthenticated 8-bit sequence. */
-static int fresh(t3_rx *rx, t3_seq_tracker *t, uint8_t seq)
-{
-    uint8_t delta;
-    if (!t->started) {
-        t->started = 1;
-        t->last = seq;
-        t->extended = seq;
-        return 1;
-    }
-    delta = (uint8_t)(seq - t->last);
-    if (delta >= 1 && delta <= T3_REPLAY_WINDOW) {
-        if (delta > 1) gap(&rx->stats, (uint32_t)(delta - 1));
-    } else if (delta != 0 && t->stale_run + 1 >= T3_RESYNC_FRAMES) {
-        rx->stats.resyncs++;
-    } else {
-        if (delta != 0) t->stale_run++;
-        rx->stats.replays++;
-        return 0;
-    }
-    t->stale_run = 0;
-    t->last = seq;
-    t->extended += delta;
-    return 1;
-}
-
-static int command(t3_rx *rx, const uint8_t *p, uint8_t n, t3_command *cmd)
-{
-    uint8_t header = p[0];
-    uint8_t auth = (header & T3_FLAG_AUTH) != 0, sync = (header & T3_FLAG_SYNC) != 0;
-    uint8_t body_len = sync ? CMD_SYNC_BODY : CMD_BODY;
-    uint32_t counter;
-    const uint8_t *values;
-    if ((header & 0x01) || (sync && !auth) || n != body_len + (auth ? T3_MAC_LEN : 0)) {
-        rx->stats.malformed++;
-        return 0;
-    }
-    if (auth != rx->authenticate) {
-        rx->stats.auth_mismatch++;
-        return 0;
-    }
-    cmd->seq = p[1];
-    values = p + body_len - 4;
-    if (auth) {
-        uint32_t full = get32(p + 1);
-        counter = authentic_counter(rx, p, body_len, p + body_len, p[1], sync ? &full : NULL);
-        if (counter == 0) return 0;
-    } else {
-        if (!fresh(rx, &rx->plain, p[1])) return 0;
-        counter = rx->plain.extended;
-    }
-    cmd->counter = counter;
-    cmd->stop = (header & T3_FLAG_STOP) != 0;
-    cmd->authenticated = auth;
-    cmd->v = cmd->stop ? 0 : (int16_t)get16(values);
-    cmd->omega = cmd->stop ? 0 : (int16_t)get16(values + 2);
-    return 1;
-}
-
-/* One delimited candidate in rx->buf[0..rx->len). */
-static int candidate(t3_rx *rx, t3_command *cmd)
-{
-    int n = t3_cobs_decode(rx->buf, rx->len, rx->buf);
-    uint8_t type;
-    if (n < 1 + T3_CRC_LEN) {
-        rx->stats.malformed++;
-        return 0;
-    }
-    n -= T3_CRC_LEN;
-    if (t3_crc16(rx->buf, (size_t)n) != get16(rx->buf + n)) {
-        rx->stats.crc_errors++;
-        return 0;
-    }
-    type = (rx->buf[0] >> 4) & 0x03;
-    if ((rx->buf[0] >> 6) != T3_VERSION || type > T3_TYPE_STATUS) {
-        rx->stats.malformed++;
-        return 0;
-    }
-    if (type != T3_TYPE_COMMAND) {
-        rx->stats.foreign++;
-        return 0;
-    }
-    if (!command(rx, rx->buf, (uint8_t)n, cmd)) return 0;
-    rx->stats.frames_ok++;
-    return 1;
-}
-
-int t3_rx_byte(t3_rx *rx, uint8_t byte, t3_command *cmd)
-{
-    int accepted = 0;
-    rx->stats.bytes_in++;
-    if (byte == 0) {
-        /* A delimiter: decode what was buffered (runs of zeros: nothing buffered). */
-        if (!rx->skipping && rx->len > 0) accepted = candidate(rx, cmd);
-        rx->skipping = 0;
-        rx->len = 0;
-        return accepted;
-    }
-    if (rx->skipping) return 0;
-    if (rx->len >= T3_BUFFER_CAP) {
-        /* Over-long run: drop it and everything up to the next delimiter. */
-        rx->len = 0;
-        rx->skipping = 1;
-        rx->stats.overruns++;
-        rx->stats.malformed++;
-        return 0;
-    }
-    rx->buf[rx->len++] = byte;
-    return 0;
-}
-
-/* -- transmit side -------------------------------------------------------------------- */
+/* -- frames --------------------------------------------------------------------------- */
 
 static double wrap_pi(double theta)
 {
@@ -373,115 +151,508 @@ void t3_pose_from_si(t3_pose *pose, double x, double y, double theta, double v, 
     pose->saturated = (uint8_t)(sx | sy | st | sv | sw);
 }
 
-size_t t3_encode_telemetry(uint8_t seq, const t3_pose *pose, uint8_t *out)
+void t3_telemetry_body(uint8_t seq, const t3_pose *pose, uint8_t body[T3_TLM_BODY])
 {
-    uint8_t raw[T3_TLM_BODY + T3_CRC_LEN];
-    raw[0] = HEADER(T3_TYPE_TELEMETRY, pose->saturated ? T3_FLAG_SATURATED : 0);
-    raw[1] = seq;
-    put16(raw + 2, (uint16_t)pose->x);
-    put16(raw + 4, (uint16_t)pose->y);
-    put16(raw + 6, (uint16_t)pose->theta);
-    raw[8] = (uint8_t)pose->v;
-    raw[9] = (uint8_t)pose->omega;
-    return finish(raw, T3_TLM_BODY, out);
+    body[0] = HEADER(T3_TYPE_TELEMETRY, pose->saturated ? T3_FLAG_SATURATED : 0);
+    body[1] = seq;
+    put16(body + 2, (uint16_t)pose->x);
+    put16(body + 4, (uint16_t)pose->y);
+    put16(body + 6, (uint16_t)pose->theta);
+    body[8] = (uint8_t)pose->v;
+    body[9] = (uint8_t)pose->omega;
 }
 
-size_t t3_encode_status(uint8_t seq, const t3_status *s, uint8_t *out)
+/* docs/protocol.md 6.1: the command MAC input 'C' || epoch || counter || echo_tick || body. */
+static void command_mac(const t3_hmac_key *key, uint32_t epoch, uint32_t counter,
+                        uint32_t echo_tick, const uint8_t *body, uint8_t len,
+                        uint8_t mac[T3_SHA256_DIGEST])
 {
-    /* Every counter bit-inverted (docs/protocol.md 5.6): small counts hold no zero byte. */
-    uint8_t raw[T3_STATUS_BODY + T3_CRC_LEN];
-    raw[0] = HEADER(T3_TYPE_STATUS, 0);
-    raw[1] = seq;
-    put16(raw + 2, (uint16_t)~s->accepted);
-    put16(raw + 4, (uint16_t)~s->crc_errors);
-    put16(raw + 6, (uint16_t)~s->mac_errors);
-    put16(raw + 8, (uint16_t)~s->replays);
-    put16(raw + 10, (uint16_t)~s->auth_mismatch);
-    raw[12] = (uint8_t)~s->sequence_gaps;
-    raw[13] = (uint8_t)~s->watchdog_stops;
-    return finish(raw, T3_STATUS_BODY, out);
+    uint8_t prefix[13];
+    t3_sha256 ctx;
+    prefix[0] = 'C';
+    put32(prefix + 1, epoch);
+    put32(prefix + 5, counter);
+    put32(prefix + 9, echo_tick);
+    t3_hmac_begin(key, &ctx);
+    t3_sha256_update(&ctx, prefix, sizeof prefix);
+    t3_sha256_update(&ctx, body, len);
+    t3_hmac_end(key, &ctx, mac);
 }
 
-/* -- watchdog ------------------------------------------------------------------------- */
-
-void t3_watchdog_init(t3_watchdog *wd, uint16_t timeout_ms)
+size_t t3_encode_command(uint8_t kind, uint32_t counter, uint32_t epoch, uint32_t echo_tick,
+                         int16_t v, int16_t omega, uint8_t stop, const t3_hmac_key *key,
+                         uint8_t *out)
 {
-    memset(wd, 0, sizeof *wd);
-    wd->timeout_ms = timeout_ms;
-}
-
-void t3_watchdog_command(t3_watchdog *wd, const t3_command *cmd, uint32_t now_ms)
-{
-    wd->have = 1;
-    wd->arrival_ms = now_ms;
-    wd->stop = cmd->stop;
-    wd->v = cmd->v;
-    wd->omega = cmd->omega;
-}
-
-uint8_t t3_watchdog_step(t3_watchdog *wd, uint32_t now_ms, int16_t *v, int16_t *omega)
-{
-    /* The age as a signed difference: correct across the wrap of a millisecond clock, and
-     * a command that arrived after the instant asked about (a step processed late) is
-     * fresh, not 49 days old. */
-    int32_t age = (int32_t)(now_ms - wd->arrival_ms);
-    uint8_t timed_out = wd->have && !wd->stop && age > (int32_t)wd->timeout_ms;
-    uint8_t drive = wd->have && !wd->stop && !timed_out;
-    if (wd->driving && !drive) {
-        wd->stops++;
-        wd->watchdog_stops += timed_out;
+    uint8_t raw[CMD_SYNC_BODY + T3_MAC_LEN + T3_CRC_LEN];
+    uint8_t n, at;
+    if (kind == T3_KIND_HELLO) {
+        stop = 1;
+        epoch = echo_tick = 0;
     }
-    wd->driving = drive;
-    *v = drive ? wd->v : 0;
-    *omega = drive ? wd->omega : 0;
-    return drive;
+    if (stop) v = omega = 0;
+    if (kind == T3_KIND_PLAIN) {
+        raw[0] = HEADER(T3_TYPE_COMMAND, stop ? T3_FLAG_STOP : 0);
+        raw[1] = (uint8_t)counter;
+        put16(raw + 2, (uint16_t)v);
+        put16(raw + 4, (uint16_t)omega);
+        return t3_frame(raw, CMD_BODY, out);
+    }
+    raw[0] = HEADER(T3_TYPE_COMMAND, T3_FLAG_AUTH | (stop ? T3_FLAG_STOP : 0) |
+                                         (kind != T3_KIND_NORMAL ? T3_FLAG_SYNC : 0) |
+                                         (kind == T3_KIND_HELLO ? T3_FLAG_HELLO : 0));
+    at = 1;
+    if (kind != T3_KIND_NORMAL) {
+        put32(raw + 1, counter);
+        at = 5;
+    }
+    raw[at] = (uint8_t)((counter & NIBBLE) << 4 | (echo_tick & NIBBLE));
+    put16(raw + at + 1, (uint16_t)v);
+    put16(raw + at + 3, (uint16_t)omega);
+    n = (uint8_t)(at + 5);
+    {
+        uint8_t mac[T3_SHA256_DIGEST];
+        command_mac(key, epoch, counter, echo_tick, raw, n, mac);
+        memcpy(raw + n, mac, T3_MAC_LEN);
+    }
+    return t3_frame(raw, n + T3_MAC_LEN, out);
 }
 
-/* -- the robot's link ----------------------------------------------------------------- */
+uint8_t t3_seal_page(uint32_t tick)
+{
+    uint32_t block = tick / T3_BLOCK_FRAMES;
+    return (uint8_t)(block % 2 == 0 ? 0 : 1 + (block / 2) % 3);
+}
+
+/* Start the inner hash of a SEAL MAC: 'R' || epoch || the seal's tick (section 6.2). */
+static void seal_begin(const t3_hmac_key *key, t3_sha256 *ctx, uint32_t epoch, uint32_t tick)
+{
+    uint8_t prefix[9];
+    prefix[0] = 'R';
+    put32(prefix + 1, epoch);
+    put32(prefix + 5, tick);
+    t3_hmac_begin(key, ctx);
+    t3_sha256_update(ctx, prefix, sizeof prefix);
+}
+
+/* Finish a SEAL: raw[0..9) is its body; the MAC (ANNOUNCE: over the full echo counter too)
+ * and the frame go to out. */
+static size_t seal_finish(const t3_hmac_key *key, t3_sha256 *ctx, uint8_t *raw,
+                          uint32_t echo_counter, uint8_t *out)
+{
+    if (key) {
+        uint8_t mac[T3_SHA256_DIGEST];
+        t3_sha256_update(ctx, raw, T3_SEAL_BODY);
+        if ((raw[0] & 0x03) == 0) {
+            uint8_t echo[4];
+            put32(echo, echo_counter);
+            t3_sha256_update(ctx, echo, sizeof echo);
+        }
+        t3_hmac_end(key, ctx, mac);
+        memcpy(raw + T3_SEAL_BODY, mac, T3_MAC_LEN);
+    } else {
+        memset(raw + T3_SEAL_BODY, 0, T3_MAC_LEN);
+    }
+    return t3_frame(raw, T3_SEAL_BODY + T3_MAC_LEN, out);
+}
+
+static void seal_head(uint8_t *raw, uint32_t tick, const uint8_t payload[7], uint8_t failsafe)
+{
+    raw[0] = HEADER(T3_TYPE_SEAL, t3_seal_page(tick) | (failsafe ? T3_FLAG_FAILSAFE : 0));
+    raw[1] = (uint8_t)tick;
+    memcpy(raw + 2, payload, 7);
+}
+
+size_t t3_encode_seal(uint32_t tick, const uint8_t payload[7],
+                      const uint8_t bodies[][T3_TLM_BODY], const t3_hmac_key *key,
+                      uint32_t epoch, uint32_t echo_counter, uint8_t failsafe, uint8_t *out)
+{
+    uint8_t raw[T3_SEAL_BODY + T3_MAC_LEN + T3_CRC_LEN];
+    t3_sha256 ctx;
+    seal_head(raw, tick, payload, failsafe);
+    if (key) {
+        uint8_t i;
+        seal_begin(key, &ctx, epoch, tick);
+        for (i = 0; bodies && tick && i < T3_BLOCK_FRAMES - 1; ++i)
+            t3_sha256_update(&ctx, bodies[i], T3_TLM_BODY);
+    }
+    return seal_finish(key, &ctx, raw, echo_counter, out);
+}
+
+uint32_t t3_epoch_from_boot_count(const t3_hmac_key *key, uint32_t boot_count)
+{
+    uint8_t message[5], mac[T3_SHA256_DIGEST];
+    uint32_t epoch;
+    message[0] = 'E';
+    put32(message + 1, boot_count);
+    t3_hmac(key, message, sizeof message, mac);
+    epoch = get32(mac);
+    return epoch ? epoch : 1;
+}
+
+/* -- the robot's link: epochs ----------------------------------------------------------- */
+
+static void block_begin(t3_link *link, uint32_t seal_tick)
+{
+    if (link->authenticate) seal_begin(&link->key, &link->seal, link->epoch, seal_tick);
+}
+
+void t3_link_new_epoch(t3_link *link)
+{
+    uint32_t bytes_in = link->counts.bytes_in, epochs = link->counts.epochs + 1;
+    uint32_t epoch = link->epoch_fn(link->epoch_ctx);
+    link->epoch = epoch ? epoch : 1;           /* the function must never give 0 */
+    memset(&link->counts, 0, sizeof link->counts);
+    link->counts.bytes_in = bytes_in;
+    link->counts.epochs = epochs;
+    link->tick = 0;
+    link->have_last = 0;
+    link->last = link->last_tick = 0;
+    link->echo_counter = 0;
+    link->n_failures = link->next_failure = 0;
+    link->failsafe = 0;
+    link->fresh_run = 0;
+    link->stuck = 0;
+    block_begin(link, 0);
+}
 
 int t3_link_init(t3_link *link, const uint8_t *key, size_t key_len, uint8_t authenticate,
-                 uint32_t last_counter, uint16_t timeout_ms)
+                 t3_epoch_fn epoch_fn, void *epoch_ctx, uint16_t timeout_ms)
 {
     memset(link, 0, sizeof *link);
-    t3_watchdog_init(&link->wd, timeout_ms);
-    return t3_rx_init(&link->rx, key, key_len, authenticate, last_counter);
+    if (epoch_fn == NULL) return -1;
+    if (authenticate) {
+        if (key == NULL || key_len < T3_KEY_MIN || key_len > T3_KEY_MAX) return -1;
+        t3_hmac_init(&link->key, key, key_len);
+    } else if (key != NULL) {
+        return -1;
+    }
+    link->authenticate = authenticate ? 1 : 0;
+    link->epoch_fn = epoch_fn;
+    link->epoch_ctx = epoch_ctx;
+    link->timeout_ms = timeout_ms;
+    t3_link_new_epoch(link);
+    return 0;
+}
+
+/* -- the robot's link: receiving (docs/protocol.md 7.3, 7.4) ---------------------------- */
+
+typedef struct {
+    uint8_t kind, stop, nibble, echo, body_len;
+    uint32_t counter;
+    int16_t v, omega;
+    const uint8_t *body, *mac;
+} wire_command;
+
+/* parse_payload for a command: 0 if malformed (section 4 and 5 layout rules). */
+static int parse_command(const uint8_t *p, uint8_t n, wire_command *c)
+{
+    uint8_t flags = p[0] & 0x0F;
+    uint8_t auth = flags & T3_FLAG_AUTH, sync = flags & T3_FLAG_SYNC;
+    uint8_t hello = flags & T3_FLAG_HELLO;
+    const uint8_t *values;
+    c->stop = (flags & T3_FLAG_STOP) != 0;
+    c->body = p;
+    c->counter = 0;
+    if (!auth) {
+        if (sync || hello || n != CMD_BODY) return 0;
+        c->kind = T3_KIND_PLAIN;
+        c->nibble = p[1];
+        c->echo = 0;
+        c->body_len = CMD_BODY;
+        values = p + 2;
+    } else if (sync) {
+        uint8_t ce = p[5];
+        if (n != CMD_SYNC_BODY + T3_MAC_LEN || (hello && !c->stop)) return 0;
+        c->kind = hello ? T3_KIND_HELLO : T3_KIND_SYNC;
+        c->counter = get32(p + 1);
+        c->nibble = ce >> 4;
+        c->echo = ce & NIBBLE;
+        c->body_len = CMD_SYNC_BODY;
+        values = p + 6;
+        /* The SYNC frame repeats the counter's low nibble; HELLO echoes nothing. */
+        if (c->nibble != (c->counter & NIBBLE) || c->counter == 0 ||
+            (hello && (c->echo || get16(values) || get16(values + 2))))
+            return 0;
+    } else {
+        if (hello || n != CMD_BODY + T3_MAC_LEN) return 0;
+        c->kind = T3_KIND_NORMAL;
+        c->nibble = p[1] >> 4;
+        c->echo = p[1] & NIBBLE;
+        c->body_len = CMD_BODY;
+        values = p + 2;
+    }
+    c->mac = p + c->body_len;
+    c->v = c->stop ? 0 : (int16_t)get16(values);
+    c->omega = c->stop ? 0 : (int16_t)get16(values + 2);
+    return 1;
+}
+
+/* The robot's newest frame, as a signed tick (-1 before the first frame). */
+static int32_t newest(const t3_link *link) { return (int32_t)link->tick - 1; }
+
+/* Check a command MAC (constant time); a failure counts towards the fail-safe. */
+static int mac_ok(t3_link *link, uint32_t epoch, uint32_t counter, uint32_t echo_tick,
+                  const wire_command *c)
+{
+    uint8_t mac[T3_SHA256_DIGEST];
+    int32_t now = newest(link);
+    command_mac(&link->key, epoch, counter, echo_tick, c->body, c->body_len, mac);
+    if (t3_equal(mac, c->mac, T3_MAC_LEN)) return 1;
+    link->counts.mac_errors++;
+    link->failures[link->next_failure] = (uint32_t)now;
+    link->next_failure = (uint8_t)((link->next_failure + 1) % T3_FAILSAFE_LIMIT);
+    if (link->n_failures < T3_FAILSAFE_LIMIT) link->n_failures++;
+    link->fresh_run = 0;
+    /* failsafe_limit failures within the window: the oldest of the ring is recent enough. */
+    if (!link->failsafe && link->n_failures == T3_FAILSAFE_LIMIT &&
+        now - (int32_t)link->failures[link->next_failure] < T3_FAILSAFE_WINDOW_TICKS) {
+        link->failsafe = 1;
+        link->counts.failsafe_trips++;
+    }
+    return 0;
+}
+
+static void stuck_sync(t3_link *link)
+{
+    if (++link->stuck >= T3_STUCK_LIMIT) t3_link_new_epoch(link);
+}
+
+static int plain_command(t3_link *link, const wire_command *c, t3_command *cmd)
+{
+    /* SeqTracker (section 9): new within the window, old frames resync only after a run of
+     * resync_frames consecutive sequence numbers. */
+    uint8_t seq = c->nibble, delta;
+    if (!link->plain_started) {
+        link->plain_started = 1;
+        link->plain_last = seq;
+        link->plain_extended = 0;
+        delta = 0;
+    } else {
+        delta = (uint8_t)(seq - link->plain_last);
+        if (delta == 0) {
+            link->plain_run = 0;
+            link->counts.replays++;
+            return 0;
+        }
+        if (delta <= T3_SEQ_WINDOW) {
+            link->plain_run = 0;
+            link->plain_last = seq;
+            link->plain_extended += delta;
+        } else {
+            link->plain_run = (uint8_t)(link->plain_run &&
+                                                seq == (uint8_t)(link->plain_run_seq + 1)
+                                            ? link->plain_run + 1 : 1);
+            link->plain_run_seq = seq;
+            if (link->plain_run < T3_RESYNC_FRAMES) {
+                link->counts.replays++;
+                return 0;
+            }
+            link->plain_run = 0;
+            link->plain_last = seq;
+            link->plain_extended += 256;
+            delta = 0;
+        }
+    }
+    if (delta > 1) {
+        link->counts.sequence_gaps++;
+        link->counts.frames_lost += (uint32_t)(delta - 1);
+    }
+    link->counts.accepted++;
+    cmd->counter = link->plain_extended;
+    cmd->v = c->v;
+    cmd->omega = c->omega;
+    cmd->stop = c->stop;
+    cmd->echo_tick = 0xFFFFFFFFUL;
+    cmd->age_ticks = 0;
+    return 1;
+}
+
+static int command(t3_link *link, const wire_command *c, t3_command *cmd)
+{
+    int32_t now = newest(link);
+    uint8_t age;
+    uint32_t counter, echo_tick;
+    uint8_t sync = c->kind == T3_KIND_SYNC;
+    if ((c->kind == T3_KIND_PLAIN) != !link->authenticate) {
+        link->counts.auth_mismatch++;
+        return 0;
+    }
+    if (c->kind == T3_KIND_PLAIN) return plain_command(link, c, cmd);
+    if (c->kind == T3_KIND_HELLO) {
+        /* Never moves the robot: only the counter to echo in the next ANNOUNCE. */
+        if (mac_ok(link, 0, c->counter, 0, c)) {
+            link->counts.hello++;
+            if (c->counter > link->echo_counter) link->echo_counter = c->counter;
+        }
+        return 0;
+    }
+    /* echo_tick: the newest tick <= now with the echoed low 4 bits. */
+    age = (uint8_t)(((uint32_t)now - c->echo) & NIBBLE);
+    if (now < 0 || age > now || age > T3_FRESHNESS_TICKS) {
+        link->counts.stale++;                  /* no MAC is computed for a stale frame */
+        return 0;
+    }
+    echo_tick = (uint32_t)now - age;
+    if (sync) {
+        counter = c->counter;
+    } else if (!link->have_last || (uint32_t)now - link->last_tick > T3_PLACEMENT_TICKS) {
+        link->counts.unsynced++;               /* waiting for a SYNC frame; no MAC computed */
+        return 0;
+    } else {
+        uint8_t step = (uint8_t)((c->nibble - link->last) & NIBBLE);
+        if (link->last > 0xFFFFFFFFUL - step) return 0;     /* beyond the counter's range */
+        counter = link->last + step;
+    }
+    if (!mac_ok(link, link->epoch, counter, echo_tick, c)) return 0;
+    if (sync && counter > link->echo_counter) link->echo_counter = counter;
+    if (link->have_last && counter <= link->last) {
+        link->counts.replays++;
+        if (sync) stuck_sync(link);
+        return 0;
+    }
+    if (sync && link->have_last && counter - link->last > T3_SYNC_WINDOW) {
+        link->counts.window_rejects++;
+        stuck_sync(link);
+        return 0;
+    }
+    if (sync) link->stuck = 0;
+    if (link->have_last && counter - link->last > 1) {
+        link->counts.sequence_gaps++;
+        link->counts.frames_lost += counter - link->last - 1;
+    }
+    link->have_last = 1;
+    link->last = counter;
+    link->last_tick = (uint32_t)now;
+    link->counts.accepted++;
+    if (link->failsafe) {
+        if (++link->fresh_run < T3_FAILSAFE_RESUME) {
+            link->counts.failsafe_held++;
+            return 0;
+        }
+        link->failsafe = 0;
+    }
+    cmd->counter = counter;
+    cmd->v = c->v;
+    cmd->omega = c->omega;
+    cmd->stop = c->stop;
+    cmd->echo_tick = echo_tick;
+    cmd->age_ticks = age;
+    return 1;
+}
+
+/* One delimited candidate in link->buf[0..link->len): COBS, length, CRC, layout, rules. */
+static int candidate(t3_link *link, t3_command *cmd)
+{
+    int n = t3_cobs_decode(link->buf, link->len, link->buf);
+    wire_command c;
+    if (n < 1 + T3_CRC_LEN) {
+        link->counts.malformed++;
+        return 0;
+    }
+    n -= T3_CRC_LEN;
+    if (t3_crc16(link->buf, (size_t)n) != get16(link->buf + n)) {
+        link->counts.crc_errors++;
+        return 0;
+    }
+    /* A robot frame (telemetry, SEAL) on the command input is malformed here, as is any
+     * other version, type or layout. */
+    if ((link->buf[0] >> 6) != T3_VERSION || ((link->buf[0] >> 4) & 0x03) != T3_TYPE_COMMAND ||
+        !parse_command(link->buf, (uint8_t)n, &c)) {
+        link->counts.malformed++;
+        return 0;
+    }
+    return command(link, &c, cmd);
 }
 
 int t3_link_feed(t3_link *link, uint8_t byte, uint32_t now_ms, t3_command *cmd)
 {
-    if (!t3_rx_byte(&link->rx, byte, cmd)) return 0;
-    t3_watchdog_command(&link->wd, cmd, now_ms);
-    return 1;
+    link->counts.bytes_in++;
+    if (byte == 0) {
+        /* A delimiter: decode what was buffered (runs of zeros: nothing buffered). */
+        int accepted = !link->skipping && link->len > 0 && candidate(link, cmd);
+        link->skipping = 0;
+        link->len = 0;
+        if (accepted) {
+            link->have_cmd = 1;
+            link->arrival_ms = now_ms;
+            link->stop = cmd->stop;
+            link->v = cmd->v;
+            link->omega = cmd->omega;
+        }
+        return accepted;
+    }
+    if (link->skipping) return 0;
+    if (link->len >= T3_BUFFER_CAP) {
+        /* Over-long run: drop it and everything up to the next delimiter. */
+        link->len = 0;
+        link->skipping = 1;
+        link->counts.overruns++;
+        link->counts.malformed++;
+        return 0;
+    }
+    link->buf[link->len++] = byte;
+    return 0;
 }
+
+/* -- the robot's link: watchdog and sending -------------------------------------------- */
 
 uint8_t t3_link_drive(t3_link *link, uint32_t now_ms, int16_t *v, int16_t *omega)
 {
-    return t3_watchdog_step(&link->wd, now_ms, v, omega);
+    /* The age as a signed difference: correct across the wrap of a millisecond clock, and
+     * a command that arrived after the instant asked about (a step processed late) is
+     * fresh, not 49 days old. */
+    int32_t age = (int32_t)(now_ms - link->arrival_ms);
+    uint8_t moving = link->have_cmd && !link->stop && !link->failsafe;
+    uint8_t timed_out = moving && age > (int32_t)link->timeout_ms;
+    uint8_t drive = moving && !timed_out;
+    if (link->driving && timed_out) link->counts.watchdog_stops++;
+    link->driving = drive;
+    *v = drive ? link->v : 0;
+    *omega = drive ? link->omega : 0;
+    return drive;
 }
 
-void t3_link_status(const t3_link *link, t3_status *s)
+static void status_payload(const t3_counts *c, uint8_t page, uint8_t payload[7])
 {
-    const t3_stats *r = &link->rx.stats;
-    s->accepted = r->frames_ok;
-    s->crc_errors = r->crc_errors;
-    s->mac_errors = r->mac_errors;
-    s->replays = r->replays;
-    s->auth_mismatch = r->auth_mismatch;
-    s->sequence_gaps = r->sequence_gaps;
-    s->watchdog_stops = link->wd.watchdog_stops;
+    /* Pages 1-3 (section 5.6), every counter bit-inverted: small counts hold no zero. */
+    uint32_t a, b, d, e;
+    if (page == 1) {
+        a = c->accepted, b = c->crc_errors, d = c->mac_errors, e = c->sequence_gaps;
+    } else if (page == 2) {
+        a = c->replays, b = c->stale, d = c->auth_mismatch, e = c->watchdog_stops;
+    } else {
+        a = c->unsynced, b = c->window_rejects, d = c->malformed, e = c->failsafe_trips;
+    }
+    put16(payload, (uint16_t)~a);
+    put16(payload + 2, (uint16_t)~b);
+    put16(payload + 4, (uint16_t)~d);
+    payload[6] = (uint8_t)~e;
 }
 
 size_t t3_link_next_frame(t3_link *link, const t3_pose *pose, uint8_t *out)
 {
+    uint32_t tick = link->tick;
     size_t n;
-    if (link->frames % T3_STATUS_EVERY == T3_STATUS_EVERY - 1) {
-        t3_status s;
-        t3_link_status(link, &s);
-        n = t3_encode_status(link->seq, &s, out);
+    if (tick % T3_BLOCK_FRAMES == 0) {
+        uint8_t raw[T3_SEAL_BODY + T3_MAC_LEN + T3_CRC_LEN], payload[7];
+        uint8_t page = t3_seal_page(tick);
+        if (page == 0) {
+            put32(payload, link->epoch);
+            put16(payload + 4, (uint16_t)(tick >> 8));
+            payload[6] = (uint8_t)link->echo_counter;
+        } else {
+            status_payload(&link->counts, page, payload);
+        }
+        seal_head(raw, tick, payload, link->failsafe);
+        n = seal_finish(link->authenticate ? &link->key : NULL, &link->seal, raw,
+                        link->echo_counter, out);
+        block_begin(link, tick + T3_BLOCK_FRAMES);
     } else {
-        n = t3_encode_telemetry(link->seq, pose, out);
+        uint8_t raw[T3_TLM_BODY + T3_CRC_LEN];
+        t3_telemetry_body((uint8_t)tick, pose, raw);
+        if (link->authenticate) t3_sha256_update(&link->seal, raw, T3_TLM_BODY);
+        n = t3_frame(raw, T3_TLM_BODY, out);
     }
-    link->seq++;
-    link->frames = (uint16_t)((link->frames + 1) % T3_STATUS_EVERY);
+    if (++link->tick >= T3_TICK_LIMIT) t3_link_new_epoch(link);
     return n;
 }

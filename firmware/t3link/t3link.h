@@ -1,15 +1,19 @@
 /*
- * t3link: the robot's side of the t3mpc_ros radio link (docs/protocol.md), in C99.
+ * t3link: the robot's end of the t3mpc_ros radio link, protocol version 2
+ * (docs/protocol.md; the Python reference is t3mpc_ros.core.protocol.RobotLink), in C99.
  *
- * Fixed buffers only, no dynamic allocation, no floating point in the receive path.  The
- * main loop of a firmware calls
+ * Fixed buffers only, no dynamic allocation, no floating point in the receive path.  A
+ * firmware's main loop calls
  *
- *     t3_link_feed(&link, byte, now_ms, &cmd)   for every received byte (1: cmd accepted)
- *     t3_link_drive(&link, now_ms, &v, &w)      at every control step (watchdog applied)
- *     t3_link_next_frame(&link, &pose, out)     once per 20 ms: telemetry, or STATUS when due
+ *     t3_link_feed(&link, byte, now_ms, &cmd)   for every received byte (1: act on cmd)
+ *     t3_link_drive(&link, now_ms, &v, &w)      at every control step (watchdog, fail-safe)
+ *     t3_link_next_frame(&link, &pose, out)     once per 20 ms tick: telemetry, or the
+ *                                               block's SEAL at every 10th tick
  *
- * and writes the returned bytes to its radio or serial port.  The protocol constants
- * below are those of docs/protocol.md; the tunables can be overridden with -D.
+ * and writes the returned bytes to its radio.  Epochs come from a function the firmware
+ * provides (a hardware RNG, or t3_epoch_from_boot_count with an EEPROM boot counter); the
+ * link asks for one at init, when its tick would reach 2^24, and on the stuck rule.
+ * The protocol's tunables (LinkSettings defaults) can be overridden with -D.
  */
 #ifndef T3LINK_H
 #define T3LINK_H
@@ -23,39 +27,61 @@
 extern "C" {
 #endif
 
-/* -- wire constants (docs/protocol.md sections 2, 4, 5) --------------------------------- */
-#define T3_VERSION 1
+/* -- wire constants (docs/protocol.md sections 4, 5) ---------------------------------- */
+#define T3_VERSION 2
 #define T3_TYPE_COMMAND 0
 #define T3_TYPE_TELEMETRY 1
-#define T3_TYPE_STATUS 2
+#define T3_TYPE_SEAL 2
 #define T3_FLAG_AUTH 0x08
 #define T3_FLAG_STOP 0x04
-#define T3_FLAG_SATURATED 0x04
 #define T3_FLAG_SYNC 0x02
+#define T3_FLAG_HELLO 0x01
+#define T3_FLAG_SATURATED 0x04
+#define T3_FLAG_FAILSAFE 0x08
 #define T3_MAC_LEN 4
 #define T3_CRC_LEN 2
 #define T3_KEY_MIN 16
 #define T3_KEY_MAX 64
 #define T3_TLM_BODY 10
-#define T3_STATUS_BODY 14
-/* Largest frame the robot writes: STATUS, 2 delimiters + COBS(14 + 2). */
+#define T3_SEAL_BODY 9
+#define T3_BLOCK_FRAMES 10
+#define T3_TICK_LIMIT 0x1000000UL
+/* Largest frame: SYNC/HELLO, 2 delimiters + COBS(10 + 4 + 2); the robot's own are <= 18. */
 #define T3_WIRE_MAX 19
 
-/* -- tunables ------------------------------------------------------------------------- */
+/* -- tunables (LinkSettings) ----------------------------------------------------------- */
 #ifndef T3_BUFFER_CAP
-#define T3_BUFFER_CAP 64        /* bytes buffered without a delimiter (LinkSettings) */
+#define T3_BUFFER_CAP 64
 #endif
-#ifndef T3_REPLAY_WINDOW
-#define T3_REPLAY_WINDOW 128
+#ifndef T3_FRESHNESS_TICKS
+#define T3_FRESHNESS_TICKS 10
+#endif
+#ifndef T3_PLACEMENT_TICKS
+#define T3_PLACEMENT_TICKS 12
+#endif
+#ifndef T3_SYNC_WINDOW
+#define T3_SYNC_WINDOW 65536UL
+#endif
+#ifndef T3_STUCK_LIMIT
+#define T3_STUCK_LIMIT 3
+#endif
+#ifndef T3_FAILSAFE_LIMIT
+#define T3_FAILSAFE_LIMIT 8
+#endif
+#ifndef T3_FAILSAFE_WINDOW_TICKS
+#define T3_FAILSAFE_WINDOW_TICKS 50
+#endif
+#ifndef T3_FAILSAFE_RESUME
+#define T3_FAILSAFE_RESUME 25
 #endif
 #ifndef T3_RESYNC_FRAMES
 #define T3_RESYNC_FRAMES 4
 #endif
-#ifndef T3_STATUS_EVERY
-#define T3_STATUS_EVERY 50
+#ifndef T3_SEQ_WINDOW
+#define T3_SEQ_WINDOW 128
 #endif
 #ifndef T3_COMMAND_TIMEOUT_MS
-#define T3_COMMAND_TIMEOUT_MS 200   /* docs/protocol.md section 10: 100-250 ms */
+#define T3_COMMAND_TIMEOUT_MS 200   /* docs/protocol.md section 13: 100-250 ms */
 #endif
 
 /* -- primitives ----------------------------------------------------------------------- */
@@ -66,125 +92,123 @@ size_t t3_cobs_encode(const uint8_t *in, size_t len, uint8_t *out);
 /* COBS-decode (no delimiters; in and out may be the same buffer): the decoded length, or
  * -1 if a code byte is zero or points past the end, or the input is empty. */
 int t3_cobs_decode(const uint8_t *in, size_t len, uint8_t *out);
-/* Frame raw bytes (len <= 254, CRC already appended): 00 COBS(raw) 00; returns len + 3. */
-size_t t3_frame(const uint8_t *raw, size_t len, uint8_t *out);
-/* value * scale rounded half away from zero (C lround), clamped to +-limit; *saturated
- * (may be NULL) is set when the rounded code lay beyond the limit (section 5.5).  A NaN
- * gives 0 and *saturated = 1 (the laptop does not use a SATURATED pose); +-inf clamps.
- * On AVR double is a 32-bit float, so codes there are those of the float value. */
+/* Append the CRC to raw[0..len) (raw needs 2 more bytes) and write 00 COBS(raw) 00 to out;
+ * returns len + 5. */
+size_t t3_frame(uint8_t *raw, size_t len, uint8_t *out);
+/* lround(value * scale) clamped to +-limit; *saturated (may be NULL) is set when the
+ * rounded code lay beyond the limit (section 5.5).  A NaN gives 0 and *saturated = 1 (the
+ * laptop does not use a SATURATED pose); +-inf clamps.  On AVR double is a 32-bit float, so
+ * codes there are those of the float value. */
 long t3_fixed(double value, double scale, long limit, uint8_t *saturated);
 
-/* -- receive side --------------------------------------------------------------------- */
-typedef struct {
-    uint32_t bytes_in;
-    uint32_t frames_ok;      /* commands accepted */
-    uint32_t crc_errors;
-    uint32_t mac_errors;
-    uint32_t auth_mismatch;
-    uint32_t replays;
-    uint32_t sequence_gaps;
-    uint32_t frames_lost;
-    uint32_t largest_gap;
-    uint32_t malformed;
-    uint32_t overruns;
-    uint32_t resyncs;
-    uint32_t foreign;        /* CRC-valid robot-stream frames (telemetry, STATUS): ignored */
-} t3_stats;
-
-typedef struct {
-    uint32_t counter;        /* verified counter (unauthenticated: local extension of seq) */
-    int16_t v;               /* mm/s, 0 in a STOP frame */
-    int16_t omega;           /* mrad/s, 0 in a STOP frame */
-    uint8_t seq;
-    uint8_t stop;
-    uint8_t authenticated;
-} t3_command;
-
-typedef struct {
-    uint8_t last;            /* last accepted seq */
-    uint8_t started;         /* a first frame was accepted */
-    uint8_t stale_run;       /* consecutive frames outside the window */
-    uint32_t extended;
-} t3_seq_tracker;
-
-typedef struct {
-    t3_hmac_key key;
-    uint8_t authenticate;
-    uint32_t last_counter;
-    uint8_t counter_synced;
-    t3_seq_tracker plain;
-    uint8_t buf[T3_BUFFER_CAP];
-    uint8_t len;
-    uint8_t skipping;
-    t3_stats stats;
-} t3_rx;
-
-/* Start a receiver.  key == NULL with authenticate == 0 runs without MAC (bench work
- * only); otherwise key must be 16..64 bytes.  Returns 0, or -1 on a bad key/mode pair. */
-int t3_rx_init(t3_rx *rx, const uint8_t *key, size_t key_len, uint8_t authenticate,
-               uint32_t last_counter);
-/* Feed one received byte; returns 1 and fills *cmd when it completed an accepted command. */
-int t3_rx_byte(t3_rx *rx, uint8_t byte, t3_command *cmd);
-
-/* -- transmit side -------------------------------------------------------------------- */
+/* -- frames --------------------------------------------------------------------------- */
 typedef struct {
     int16_t x, y, theta;     /* mm, mm, mrad (wrapped to [-pi, pi]) */
     int8_t v, omega;         /* 10 mm/s, 25 mrad/s */
     uint8_t saturated;
 } t3_pose;
 
-typedef struct {
-    uint32_t accepted, crc_errors, mac_errors, replays, auth_mismatch;
-    uint32_t sequence_gaps, watchdog_stops;
-} t3_status;
-
 /* Fixed-point pose from SI values (x, y m; theta rad, any value; v m/s; omega rad/s);
  * saturated is set when x, y, v or omega was clamped, or any value was not finite. */
 void t3_pose_from_si(t3_pose *pose, double x, double y, double theta, double v, double omega);
-/* Wire frames (delimiters included) into out[T3_WIRE_MAX]; return the byte count. */
-size_t t3_encode_telemetry(uint8_t seq, const t3_pose *pose, uint8_t *out);
-size_t t3_encode_status(uint8_t seq, const t3_status *status, uint8_t *out);
+/* The 10-byte body of a TELEMETRY frame (section 5.4). */
+void t3_telemetry_body(uint8_t seq, const t3_pose *pose, uint8_t body[T3_TLM_BODY]);
 
-/* A COMMAND frame as the laptop's encoder makes it (docs/protocol.md 5.1-5.3): counter
- * 1..2^32-1, v in mm/s, omega in mrad/s (sent as 0 with stop); key NULL for an
- * unauthenticated frame (no sync then).  The robot never sends commands: this is for
- * a C laptop side and for the tests (the linker drops it from a robot's image). */
-size_t t3_encode_command(uint32_t counter, uint8_t sync, int16_t v, int16_t omega,
-                         uint8_t stop, const t3_hmac_key *key, uint8_t *out);
+#define T3_KIND_NORMAL 0
+#define T3_KIND_SYNC 1
+#define T3_KIND_HELLO 2
+#define T3_KIND_PLAIN 3
+/* A COMMAND frame as the laptop makes it (section 5.1-5.3) into out[T3_WIRE_MAX]; returns
+ * its length.  v, omega in mm/s and mrad/s (sent as 0 with stop; HELLO is always STOP with
+ * epoch = echo_tick = 0); key NULL only for PLAIN.  The robot never sends commands: this is
+ * for a C laptop side and for the tests (the linker drops it from a robot's image). */
+size_t t3_encode_command(uint8_t kind, uint32_t counter, uint32_t epoch, uint32_t echo_tick,
+                         int16_t v, int16_t omega, uint8_t stop, const t3_hmac_key *key,
+                         uint8_t *out);
+/* The SEAL page of a tick (a multiple of 10): 0 ANNOUNCE on even blocks, 1..3 on odd. */
+uint8_t t3_seal_page(uint32_t tick);
+/* A SEAL frame from its parts (section 5.6): bodies holds the nine telemetry bodies of the
+ * block (NULL at tick 0), payload the 7 page bytes; key NULL: zero MAC.  The link itself
+ * hashes the bodies as it sends them and does not keep them. */
+size_t t3_encode_seal(uint32_t tick, const uint8_t payload[7],
+                      const uint8_t bodies[][T3_TLM_BODY], const t3_hmac_key *key,
+                      uint32_t epoch, uint32_t echo_counter, uint8_t failsafe, uint8_t *out);
 
-/* -- command watchdog (docs/protocol.md section 10) ----------------------------------- */
+/* -- the robot's link ----------------------------------------------------------------- */
+/* Counters in the current epoch: the STATUS pages' twelve, then those not on the wire. */
 typedef struct {
-    uint32_t arrival_ms;     /* arrival of the newest accepted command */
+    uint32_t accepted, crc_errors, mac_errors, sequence_gaps;        /* page 1 */
+    uint32_t replays, stale, auth_mismatch, watchdog_stops;          /* page 2 */
+    uint32_t unsynced, window_rejects, malformed, failsafe_trips;    /* page 3 */
+    uint32_t bytes_in, overruns, hello, failsafe_held, frames_lost, epochs;
+} t3_counts;
+
+typedef struct {
+    uint32_t counter;        /* verified counter (plain: local extension of seq) */
+    int16_t v;               /* mm/s, 0 with STOP */
+    int16_t omega;           /* mrad/s, 0 with STOP */
+    uint8_t stop;
+    uint8_t age_ticks;       /* robot ticks between the echoed tick and the newest frame */
+    uint32_t echo_tick;      /* verified echoed tick (plain: 0xFFFFFFFF) */
+} t3_command;
+
+/* A new epoch, never 0, never repeating for the key. */
+typedef uint32_t (*t3_epoch_fn)(void *ctx);
+
+typedef struct {
+    /* configuration */
+    t3_hmac_key key;
+    uint8_t authenticate;
+    t3_epoch_fn epoch_fn;
+    void *epoch_ctx;
+    /* epoch state (docs/protocol.md 7.1) */
+    uint32_t epoch;
+    uint32_t tick;           /* tick of the next frame */
+    uint32_t last;           /* highest counter accepted in this epoch (if have_last) */
+    uint32_t last_tick;
+    uint32_t echo_counter;
+    uint32_t failures[T3_FAILSAFE_LIMIT];   /* ticks of the latest MAC failures (ring) */
+    uint8_t n_failures, next_failure;
+    uint8_t have_last, failsafe, stuck;
+    uint16_t fresh_run;
+    /* plain (unauthenticated) sequence */
+    uint8_t plain_last, plain_started, plain_run, plain_run_seq;
+    uint32_t plain_extended;
+    /* the block's running SEAL MAC (inner hash: 'R' epoch tick bodies...) */
+    t3_sha256 seal;
+    /* receive buffer */
+    uint8_t buf[T3_BUFFER_CAP];
+    uint8_t len, skipping;
+    /* command watchdog (section 13) */
+    uint32_t arrival_ms;
     uint16_t timeout_ms;
     int16_t v, omega;
-    uint8_t have, stop, driving;
-    uint32_t watchdog_stops; /* driving -> standing because the newest command timed out */
-    uint32_t stops;          /* driving -> standing, any cause */
-} t3_watchdog;
-
-void t3_watchdog_init(t3_watchdog *wd, uint16_t timeout_ms);
-void t3_watchdog_command(t3_watchdog *wd, const t3_command *cmd, uint32_t now_ms);
-/* The command to apply now (0, 0 after a STOP, before any command, or after the timeout);
- * returns 1 while driving.  Call once per control step: it counts the stops. */
-uint8_t t3_watchdog_step(t3_watchdog *wd, uint32_t now_ms, int16_t *v, int16_t *omega);
-
-/* -- the robot's link: receiver + watchdog + its frame stream ------------------------- */
-typedef struct {
-    t3_rx rx;
-    t3_watchdog wd;
-    uint8_t seq;
-    uint16_t frames;
+    uint8_t have_cmd, stop, driving;
+    t3_counts counts;
 } t3_link;
 
+/* Start the link: key of 16..64 bytes with authenticate = 1, or key NULL with
+ * authenticate = 0 (bench work only); epoch_fn gives the epochs; timeout_ms is the
+ * watchdog's.  Returns 0, or -1 on a bad key/mode pair or no epoch_fn. */
 int t3_link_init(t3_link *link, const uint8_t *key, size_t key_len, uint8_t authenticate,
-                 uint32_t last_counter, uint16_t timeout_ms);
+                 t3_epoch_fn epoch_fn, void *epoch_ctx, uint16_t timeout_ms);
+/* What a boot does: a new epoch, tick 0, no counter, counters 0 (bytes_in kept). */
+void t3_link_new_epoch(t3_link *link);
+/* Feed one received byte; returns 1 and fills *cmd when it completed a command to act on
+ * (the watchdog takes it at now_ms). */
 int t3_link_feed(t3_link *link, uint8_t byte, uint32_t now_ms, t3_command *cmd);
+/* The command to apply now: (0, 0) after STOP, before any command, after the timeout, and
+ * while the fail-safe is latched; returns 1 while driving.  Call once per control step: it
+ * counts the watchdog's stops (watchdog_stops). */
 uint8_t t3_link_drive(t3_link *link, uint32_t now_ms, int16_t *v, int16_t *omega);
-/* The robot's counters as a STATUS frame reports them. */
-void t3_link_status(const t3_link *link, t3_status *status);
-/* The next frame of the robot's stream: a STATUS frame in place of every
- * T3_STATUS_EVERY-th one (frames 49, 99, ... counting the first as 0), else telemetry. */
+/* The robot's frame for this tick into out[T3_WIRE_MAX]: telemetry of pose, or the SEAL
+ * when the tick is a multiple of 10; returns its length. */
 size_t t3_link_next_frame(t3_link *link, const t3_pose *pose, uint8_t *out);
+
+/* The epoch of the docs/protocol.md 7.2 recipe: the first 4 bytes of
+ * HMAC-SHA256(key, 'E' || boot_count u32 LE) (1 if they are 0).  The firmware increments
+ * and writes its EEPROM boot counter before using the epoch. */
+uint32_t t3_epoch_from_boot_count(const t3_hmac_key *key, uint32_t boot_count);
 
 #ifdef __cplusplus
 }
