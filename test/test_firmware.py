@@ -688,3 +688,20 @@ def test_the_host_robot_rejects_bad_arguments(builds, args, fragment):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and fragment in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_the_key_header_carries_the_bridge_key_and_stays_private(tmp_path):
+    key_file = tmp_path / 'link.key'
+    key_file.write_text(KEY.hex() + '\n')
+    key_file.chmod(0o600)
+    header = tmp_path / 'link_key.h'
+    assert firmware.main(['key-header', str(key_file), str(header)]) == 0
+    assert header.stat().st_mode & 0o777 == 0o600
+    text = header.read_text()
+    assert bytes(int(v, 16) for v in re.findall(r'0x([0-9a-f]{2})', text)) == KEY
+    assert 'T3_LINK_KEY[32]' in text
+    # The bridge's rules: a key file others can read is refused (exit 2, no header).
+    key_file.chmod(0o644)
+    other = tmp_path / 'other.h'
+    assert firmware.main(['key-header', str(key_file), str(other)]) == 2
+    assert not other.exists()

@@ -5,7 +5,8 @@ Build the robot-side C library (firmware/t3link) for the host, or measure it for
 Usage::
 
     python3 tools/firmware.py build OUT_DIR [--sanitize]   # host programs, system cc
-    python3 tools/firmware.py avr-size                     # flash and RAM on ATmega328P
+    python3 tools/firmware.py avr-size [--rf24 DIR]        # flash and RAM on ATmega328P
+    python3 tools/firmware.py key-header KEY_FILE OUT.h     # the robot sketch's key
 
 ``build`` compiles firmware/t3link with the host programs of firmware/host (t3link_cli,
 t3robot_host, t3link_fuzz) at ``-std=c99 -Wall -Wextra -Werror -pedantic``, with
@@ -16,8 +17,17 @@ AddressSanitizer and UBSan when asked; the tests (test/test_firmware.py) call
 loop: UART bytes in, the link, odometry in float, frames out) with avr-gcc for the
 ATmega328P (-Os, unused sections dropped) and prints flash (text + data), static RAM
 (data + bss) and the stack of the deepest call chain (from -fstack-usage).  Install the
-tool chain first: ``apt-get install -y gcc-avr avr-libc binutils-avr``.  Exit 0, or 2 with
-a one-line message when a tool is missing or a build fails.
+tool chain first: ``apt-get install -y gcc-avr avr-libc binutils-avr``.  With ``--rf24 DIR``
+(an RF24 library checkout, e.g. ~/Arduino/libraries/RF24) it also builds the two sketches
+of firmware/arduino for the Uno as the Arduino IDE does (its platform.txt flags, -flto) with
+the Arduino AVR core (``apt-get install -y arduino-core-avr``, or ``--arduino DIR``) and a
+throw-away key, and prints their flash and static RAM.
+
+``key-header`` reads the laptop's key file as the bridge does (docs/protocol.md section 11:
+hex, mode 600) and writes it as a C header for the robot sketch
+(firmware/arduino/t3robot/link_key.h, git-ignored), created with mode 600.
+
+Exit 0, or 2 with a one-line message when a tool is missing, a build fails or a key is bad.
 """
 
 import argparse
@@ -166,6 +176,101 @@ def avr_size() -> Dict[str, int]:
             'inlined': len(missing)}
 
 
+def key_header(key_file: str, out: Path) -> None:
+    """
+    Write the link key of ``key_file`` as the C header the robot sketch includes.
+
+    :raises FirmwareError: the key file is refused (the message says why, never the key).
+    """
+    sys.path.insert(0, str(ROOT))
+    from t3mpc_ros.core import protocol
+    try:
+        key = protocol.load_key(key_file, None)
+    except protocol.ProtocolError as err:
+        raise FirmwareError(str(err)) from None
+    rows = [', '.join('0x{:02x}'.format(b) for b in key[i:i + 12])
+            for i in range(0, len(key), 12)]
+    text = ('/* The radio link key, from {} by tools/firmware.py key-header.  Secret:\n'
+            ' * never commit it (git-ignored); lock the flash after programming\n'
+            ' * (firmware/README.md). */\n'
+            '#ifndef T3_LINK_KEY_H\n#define T3_LINK_KEY_H\n#include <stdint.h>\n'
+            'static const uint8_t T3_LINK_KEY[{}] = {{\n    {}}};\n#endif\n').format(
+                os.path.basename(key_file), len(key), ',\n    '.join(rows))
+    out = Path(out)
+    descriptor = os.open(str(out), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(descriptor, 'w') as handle:
+        handle.write(text)
+    os.chmod(str(out), 0o600)
+
+
+ARDUINO_AVR = Path('/usr/share/arduino/hardware/arduino/avr')
+SKETCHES = ROOT / 'firmware' / 'arduino'
+#: The Arduino IDE's flags for an Uno (platform.txt of the AVR core 1.8).
+_UNO = ['-mmcu=atmega328p', '-DF_CPU=16000000L', '-DARDUINO=10819', '-DARDUINO_AVR_UNO',
+        '-DARDUINO_ARCH_AVR', '-Os', '-g', '-ffunction-sections', '-fdata-sections', '-flto']
+_UNO_C = ['-std=gnu11', '-fno-fat-lto-objects']
+# DECIMAL_DIG: Debian's core (1.8.19) takes it from a newer avr-libc's float.h than the
+# avr-libc 2.0 beside Debian's avr-gcc 5.4; 17 is its value for a 64-bit double.
+_UNO_CPP = ['-std=gnu++11', '-fpermissive', '-fno-exceptions', '-fno-threadsafe-statics',
+            '-Wno-error=narrowing', '-DDECIMAL_DIG=17']
+
+
+def sketch_sizes(rf24: Path, arduino: Path = ARDUINO_AVR) -> Dict[str, Dict[str, int]]:
+    """
+    Build firmware/arduino/t3robot and t3bridge for an Uno; return their sizes.
+
+    :param rf24: an RF24 library directory (RF24.cpp, RF24.h).
+    :param arduino: the Arduino AVR core (cores/, variants/, libraries/).
+    :returns: sketch -> {'flash', 'ram_static'} in bytes.
+    :raises FirmwareError: a directory or tool is missing, or a build failed.
+    """
+    rf24, arduino = Path(rf24), Path(arduino)
+    for path, what in ((rf24 / 'RF24.cpp', 'an RF24 checkout (--rf24)'),
+                       (arduino / 'cores' / 'arduino' / 'Arduino.h',
+                        'the Arduino AVR core (apt-get install -y arduino-core-avr)')):
+        if not path.exists():
+            raise FirmwareError('{} not found: need {}'.format(path, what))
+    core = arduino / 'cores' / 'arduino'
+    includes = ['-I', str(core), '-I', str(arduino / 'variants' / 'standard'),
+                '-I', str(arduino / 'libraries' / 'SPI' / 'src'),
+                '-I', str(arduino / 'libraries' / 'EEPROM' / 'src'), '-I', str(rf24),
+                '-I', str(LIBRARY)]
+    sizes = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        # A throw-away key: the size does not depend on its value.
+        (work / 'link_key.h').write_text(
+            'static const unsigned char T3_LINK_KEY[32] = {' +
+            ', '.join(str(i) for i in range(32)) + '};\n')
+        common = sorted(core.glob('*.c')) + sorted(core.glob('*.cpp')) + sorted(
+            core.glob('*.S')) + [arduino / 'libraries' / 'SPI' / 'src' / 'SPI.cpp',
+                                 rf24 / 'RF24.cpp'] + library_sources()
+        objects = []
+        for n, source in enumerate(common):
+            obj = work / '{}_{}.o'.format(n, source.stem)
+            cpp = source.suffix == '.cpp'
+            _run(['avr-g++' if cpp else 'avr-gcc'] + _UNO + (_UNO_CPP if cpp else _UNO_C) +
+                 (['-x', 'assembler-with-cpp'] if source.suffix == '.S' else []) +
+                 includes + ['-c', str(source), '-o', str(obj)], 'compiling ' + source.name)
+            objects.append(str(obj))
+        for sketch in ('t3robot', 't3bridge'):
+            source = work / (sketch + '.cpp')
+            ino = SKETCHES / sketch / (sketch + '.ino')
+            source.write_text('#include <Arduino.h>\n#line 1 "{}"\n{}'.format(
+                ino.name, ino.read_text()))
+            obj = work / (sketch + '.o')
+            _run(['avr-g++'] + _UNO + _UNO_CPP + ['-I', str(work)] + includes +
+                 ['-c', str(source), '-o', str(obj)], 'compiling ' + ino.name)
+            elf = work / (sketch + '.elf')
+            _run(['avr-gcc', '-mmcu=atmega328p', '-Os', '-flto', '-fuse-linker-plugin',
+                  '-Wl,--gc-sections', str(obj)] + objects + ['-lm', '-o', str(elf)],
+                 'linking ' + sketch)
+            fields = _run(['avr-size', '-B', str(elf)], 'avr-size').splitlines()[1].split()
+            text, data, bss = (int(v) for v in fields[:3])
+            sizes[sketch] = {'flash': text + data, 'ram_static': data + bss}
+    return sizes
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
@@ -173,12 +278,20 @@ def main(argv: Optional[List[str]] = None) -> int:
     build_cmd = sub.add_parser('build', help='compile the host programs')
     build_cmd.add_argument('out_dir')
     build_cmd.add_argument('--sanitize', action='store_true', help='ASan + UBSan build')
-    sub.add_parser('avr-size', help='flash and RAM of the library on an ATmega328P')
+    size_cmd = sub.add_parser('avr-size', help='flash and RAM on an ATmega328P')
+    size_cmd.add_argument('--rf24', help='RF24 library directory: also size the sketches')
+    size_cmd.add_argument('--arduino', default=str(ARDUINO_AVR), help='Arduino AVR core')
+    header_cmd = sub.add_parser('key-header', help="the robot sketch's key header")
+    header_cmd.add_argument('key_file')
+    header_cmd.add_argument('out')
     args = parser.parse_args(argv)
     try:
         if args.command == 'build':
             for name, path in build(Path(args.out_dir), sanitize=args.sanitize).items():
                 print('{}: {}'.format(name, path))
+        elif args.command == 'key-header':
+            key_header(args.key_file, Path(args.out))
+            print('wrote {} (mode 600)'.format(args.out))
         else:
             size = avr_size()
             print('ATmega328P (32768 bytes flash, 2048 bytes RAM), avr-gcc -Os:')
@@ -186,6 +299,11 @@ def main(argv: Optional[List[str]] = None) -> int:
             print('  RAM   {ram} bytes: static {ram_static} (data {data} + bss {bss}) + '
                   'stack {stack} (deepest receive chain, {inlined} of its functions '
                   'inlined)'.format(**size))
+            if args.rf24:
+                for sketch, numbers in sketch_sizes(Path(args.rf24), Path(args.arduino)).items():
+                    print('  sketch {}: flash {} bytes, static RAM {} bytes (Uno, Arduino '
+                          'core flags, -flto)'.format(sketch, numbers['flash'],
+                                                      numbers['ram_static']))
     except FirmwareError as err:
         print('firmware: {}'.format(err), file=sys.stderr)
         return 2
