@@ -18,22 +18,29 @@ exact hex floats), so every comparison is of bytes and integers:
 * the attacks of issue 13 that the robot defends against, replayed on the C link;
 * the command watchdog; a long random-input loop over the link, plain and sanitized;
 * ``t3robot_host``, a robot built from the library with a simulated unicycle: its plant
-  against the Python unicycle, its command line.
+  against the Python unicycle, its command line, and in real time on a pty against a
+  BridgeLink.
 """
 
+import contextlib
 import hashlib
 import hmac
+import json
+import os
 from pathlib import Path
 import random
 import re
+import signal
 import struct
 import subprocess
+import time
 from typing import Dict, List
 
 import firmware                  # noqa: I100 (tools/, on the path through conftest)
 import pytest
 from t3mpc_ros.core import protocol as p
 from t3mpc_ros.core.plants import PlantSettings, UnicyclePlant
+from t3mpc_ros.robot_emulator import FdPort, PtyLink
 
 ROOT = Path(__file__).resolve().parent.parent
 KEY = bytes(range(32))
@@ -705,3 +712,72 @@ def test_the_key_header_carries_the_bridge_key_and_stays_private(tmp_path):
     other = tmp_path / 'other.h'
     assert firmware.main(['key-header', str(key_file), str(other)]) == 2
     assert not other.exists()
+
+
+class HostRobot:
+    """t3robot_host on the master of a PtyLink; SIGTERM on exit, then its statistics."""
+
+    def __init__(self, program: Path, directory: Path, plant: List[str] = ()):
+        key_file = directory / 'link.key'
+        key_file.write_text(KEY.hex() + '\n')
+        key_file.chmod(0o600)
+        self.link = PtyLink(str(directory / 'robot.tty'))
+        self._stats_file = directory / 'robot.json'
+        self.proc = subprocess.Popen(
+            [str(program), '--fd', str(self.link.port.fd), '--key-file', str(key_file),
+             '--stats', str(self._stats_file)] + list(plant),
+            pass_fds=(self.link.port.fd,), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True)
+        self.key_file = key_file
+        self.stats: Dict = {}
+
+    def __enter__(self) -> 'HostRobot':
+        assert self.proc.stdout.readline().strip() == 'ready', self.proc.stderr.read()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        assert self.proc.wait(timeout=30) == 0, self.proc.stderr.read()
+        self.link.close()
+        self.stats = json.loads(self._stats_file.read_text())
+
+
+def test_the_host_robot_answers_a_bridgelink_on_a_pty_in_real_time(builds, tmp_path):
+    bridge = p.BridgeLink(KEY)
+    poses = []
+
+    def run(seconds: float, v: float, stop: bool) -> None:
+        # One command per 20 ms of the wall clock; everything the robot sent, decoded.
+        end = time.monotonic() + seconds
+        next_send = time.monotonic()
+        while time.monotonic() < end:
+            poses.extend(e for e in bridge.feed(port.read())
+                         if isinstance(e, p.TelemetryFrame))
+            if time.monotonic() >= next_send:
+                next_send += 0.02
+                frame = bridge.command(v, 0.0, stop)
+                if frame is not None:
+                    port.write(frame)
+            time.sleep(0.002)
+
+    with HostRobot(builds['plain']['t3robot_host'], tmp_path) as robot:
+        # The laptop's end: the pty's slave, as the bridge opens /dev/ttyUSB0.
+        port = FdPort(os.open(robot.link.path, os.O_RDWR | os.O_NOCTTY), robot.link.path)
+        try:
+            run(3.0, 0.3, False)
+            moving = len(poses)
+            run(0.5, 0.0, True)
+        finally:
+            port.close()
+    stats = robot.stats
+    counts = bridge.counts
+    # The bridge adopted the robot's epoch and verified its blocks: no spoof, no bad seal.
+    assert counts['epochs_adopted'] == 1 and counts['blocks_verified'] > 5
+    assert counts['spoof_detected'] == counts['bad_seals'] == counts['crc_errors'] == 0
+    assert bridge.epoch == stats['epoch']
+    # The robot acted on the stream (no MAC failure on a clean pty) and drove along x at
+    # 0.3 m/s (F = d = 0) until the STOP frames, then stood still.
+    assert stats['counts']['accepted'] > 50 and stats['counts']['mac_errors'] == 0
+    assert stats['failsafe'] == 0 and stats['applied'] == [0.0, 0.0]
+    assert moving > 50 and poses[moving - 1].x > poses[0].x + 0.3
+    assert abs(poses[-1].y) < 0.01 and stats['pose'][0] == pytest.approx(poses[-1].x, abs=0.02)
