@@ -22,7 +22,6 @@ exact hex floats), so every comparison is of bytes and integers:
   BridgeLink.
 """
 
-import contextlib
 import hashlib
 import hmac
 import json
