@@ -18,8 +18,9 @@ exact hex floats), so every comparison is of bytes and integers:
 * the attacks of issue 13 that the robot defends against, replayed on the C link;
 * the command watchdog; a long random-input loop over the link, plain and sanitized;
 * ``t3robot_host``, a robot built from the library with a simulated unicycle: its plant
-  against the Python unicycle, its command line, and in real time on a pty against a
-  BridgeLink.
+  against the Python unicycle, its command line, in real time on a pty against a
+  BridgeLink, and against the real serial_bridge node closing the loop of robot_chaotic
+  (RMSE within the factor documented for the Python emulator).
 """
 
 import hashlib
@@ -36,17 +37,27 @@ import time
 from typing import Dict, List
 
 import firmware                  # noqa: I100 (tools/, on the path through conftest)
+from geometry_msgs.msg import TwistStamped, Vector3Stamped
+import numpy as np
 import pytest
+from rclpy.experimental.events_executor import EventsExecutor
+from rclpy.node import Node
+from ros_helpers import fresh_context, spin_until
 from t3mpc_ros.core import protocol as p
 from t3mpc_ros.core.plants import PlantSettings, UnicyclePlant
+from t3mpc_ros.core.scenario import ClosedLoop
+from t3mpc_ros.nodes.common import QOS_DATA
+from t3mpc_ros.nodes.controller import ControllerNode
+from t3mpc_ros.nodes.estimator import EstimatorNode
+from t3mpc_ros.nodes.reference import ReferenceNode
+from t3mpc_ros.nodes.scenario_params import node_parameters
+from t3mpc_ros.nodes.serial_bridge import SerialBridgeNode
 from t3mpc_ros.robot_emulator import FdPort, PtyLink
+import test_serial_bridge as radio   # the radio closed loop's helpers and documented factor
 
 ROOT = Path(__file__).resolve().parent.parent
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
-STATS = ('bytes_in', 'frames_ok', 'crc_errors', 'mac_errors', 'auth_mismatch', 'replays',
-         'sequence_gaps', 'frames_lost', 'largest_gap', 'malformed', 'overruns', 'resyncs',
-         'foreign')
 
 
 # --------------------------------------------------------------------------------------------
@@ -114,8 +125,8 @@ def test_a_warning_fails_the_build(tmp_path):
         bad.unlink()
 
 
-COUNTS = tuple(name for name, _ in p.STATUS_FIELDS) + (
-    'bytes_in', 'overruns', 'hello', 'failsafe_held', 'frames_lost', 'epochs')
+# The C link prints its counters in RobotLink's order.
+COUNTS = p.ROBOT_COUNTERS
 
 
 class Epochs:
@@ -780,3 +791,95 @@ def test_the_host_robot_answers_a_bridgelink_on_a_pty_in_real_time(builds, tmp_p
     assert stats['failsafe'] == 0 and stats['applied'] == [0.0, 0.0]
     assert moving > 50 and poses[moving - 1].x > poses[0].x + 0.3
     assert abs(poses[-1].y) < 0.01 and stats['pose'][0] == pytest.approx(poses[-1].x, abs=0.02)
+
+
+@pytest.fixture(scope='module')
+def host_robot_run(builds, tmp_path_factory):
+    """
+    Run the radio closed loop of test_serial_bridge with the C robot for the emulator.
+
+    robot_chaotic (robot mode, unicycle, lateral drift F + d): reference, estimator,
+    controller and the serial_bridge node in this process, t3robot_host on the master of
+    the pty the bridge opens; clean for radio.CLEAN_SEC after the first driving command,
+    then the controller is removed and the robot must stop; then SIGTERM and the robot's
+    final statistics.
+    """
+    directory = tmp_path_factory.mktemp('host_robot')
+    sc = radio.scenario(40.0)
+    params = node_parameters(sc)
+    params['controller']['input_timeout'] = radio.CONTROLLER_INPUT_TIMEOUT
+    run = radio.Run()
+    with HostRobot(builds['plain']['t3robot_host'], directory, plant_args(sc.plant)) as robot, \
+            fresh_context() as context:
+        spinner = EventsExecutor(context=context)
+        bridge = SerialBridgeNode(context=context, parameter_overrides=radio._overrides(
+            {'port': robot.link.path, 'key_file': str(robot.key_file),
+             'counter_file': str(directory / 'counter'), 'counter_file_init': True}))
+        watcher = Node('host_robot_probe', context=context)
+        nodes = [bridge, watcher]
+        diagnostics = radio.DiagnosticsLog(watcher)
+        for topic, into in (('state', run.states), ('reference', run.references)):
+            watcher.create_subscription(Vector3Stamped, topic, lambda m, into=into: into.append(
+                (radio._seconds(m.header.stamp), m.vector.x, m.vector.y, m.vector.z)), QOS_DATA)
+        watcher.create_subscription(TwistStamped, 'cmd_vel', lambda m: run.commands.append(
+            (radio._seconds(m.header.stamp), m.twist.linear.x, m.twist.angular.z)), QOS_DATA)
+        try:
+            for node in nodes:
+                spinner.add_node(node)
+            assert spin_until(spinner, lambda: len(run.states) > 5)
+            for cls, name in ((EstimatorNode, 'estimator'), (ControllerNode, 'controller'),
+                              (ReferenceNode, 'reference')):
+                node = cls(context=context, parameter_overrides=radio._overrides(params[name]))
+                nodes.append(node)
+                spinner.add_node(node)
+            assert spin_until(spinner, lambda: any(v != 0.0 for _, v, _ in run.commands))
+            run.marks['start'] = next(t for t, v, _ in run.commands if v != 0.0)
+            elapsed = radio._now(watcher) - run.marks['start']
+            radio._spin_for(spinner, radio.CLEAN_SEC - elapsed)
+            reported = bridge.counts['status_frames']
+            assert spin_until(spinner, lambda: bridge.counts['status_frames'] >= reported + 3)
+            run.bridge['clean'] = bridge.link_stats()
+            spinner.remove_node(nodes[3])                    # the controller
+            run.marks['controller_stopped'] = radio._now(watcher)
+            radio._spin_for(spinner, 1.0)
+            run.diagnostics = list(diagnostics.items)
+        finally:
+            for node in nodes:
+                spinner.remove_node(node)
+            bridge.on_shutdown()
+            run.bridge['stopped'] = bridge.link_stats()
+            for node in nodes:
+                node.destroy_node()
+            spinner.shutdown()
+    run.robot = robot.stats
+    run.offline = ClosedLoop(sc).run(int(round(
+        (run.marks['controller_stopped'] - run.marks['start']) / sc.plant.T)) + 1)
+    return run
+
+
+def test_the_host_robot_closes_the_loop_within_the_documented_factor(host_robot_run):
+    start = host_robot_run.marks['start']
+    measured = host_robot_run.rmse(start + radio.SETTLE_SEC, start + radio.CLEAN_SEC)
+    offline = radio._offline_rmse(host_robot_run, radio.SETTLE_SEC, radio.CLEAN_SEC)
+    assert np.all(np.isfinite(measured))
+    assert np.all(measured <= radio.RADIO_RMSE_FACTOR * offline), (measured, offline)
+
+
+def test_the_host_robot_and_the_bridge_agree_on_the_link(host_robot_run):
+    robot, clean = host_robot_run.robot, host_robot_run.bridge['clean']
+    counts = robot['counts']
+    # One epoch, adopted by the bridge; the robot acted on the bridge's commands (the pty
+    # loses nothing; the bridge's first frames are HELLOs, and stale ones are what a stall
+    # of this shared process makes) and rejected nothing as forged.
+    assert counts['epochs'] == 1 and robot['failsafe'] == 0
+    assert counts['accepted'] > 500 and counts['mac_errors'] == counts['crc_errors'] == 0
+    assert counts['malformed'] == counts['replays'] == counts['auth_mismatch'] == 0
+    assert counts['accepted'] + counts['stale'] + counts['unsynced'] + counts['hello'] <= \
+        host_robot_run.bridge['stopped']['frames_sent']
+    # The robot's stream verified at the bridge, and its STATUS pages reached it.
+    assert clean['crc_errors'] == clean['malformed'] == 0
+    assert clean['telemetry_frames'] > 500 and clean['status_frames'] >= 3
+    assert 0 < clean['robot_commands_accepted'] <= counts['accepted']
+    assert clean['robot_mac_errors'] == clean['robot_replays'] == 0
+    # Once the controller was gone the bridge streamed STOP and the robot stood still.
+    assert robot['applied'] == [0.0, 0.0] and robot['stops'] >= 1

@@ -89,7 +89,8 @@ static void print_counts(const t3_counts *c)
                                c->replays, c->stale, c->auth_mismatch, c->watchdog_stops,
                                c->unsynced, c->window_rejects, c->malformed,
                                c->failsafe_trips, c->bytes_in, c->overruns, c->hello,
-                               c->failsafe_held, c->frames_lost, c->epochs};
+                               c->failsafe_held, c->frames_lost, c->largest_gap,
+                               c->epochs};
     size_t i;
     printf(" counts=");
     for (i = 0; i < sizeof values / sizeof values[0]; ++i)

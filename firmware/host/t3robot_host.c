@@ -403,7 +403,8 @@ int main(int argc, char **argv)
                    "\"auth_mismatch\": %lu, \"watchdog_stops\": %lu, \"unsynced\": %lu, "
                    "\"window_rejects\": %lu, \"malformed\": %lu, \"failsafe_trips\": %lu, "
                    "\"bytes_in\": %lu, \"overruns\": %lu, \"hello\": %lu, "
-                   "\"failsafe_held\": %lu, \"frames_lost\": %lu, \"epochs\": %lu}}\n",
+                   "\"failsafe_held\": %lu, \"frames_lost\": %lu, \"largest_gap\": %lu, "
+                   "\"epochs\": %lu}}\n",
                 (unsigned long)c->accepted, (unsigned long)c->crc_errors,
                 (unsigned long)c->mac_errors, (unsigned long)c->sequence_gaps,
                 (unsigned long)c->replays, (unsigned long)c->stale,
@@ -412,7 +413,8 @@ int main(int argc, char **argv)
                 (unsigned long)c->malformed, (unsigned long)c->failsafe_trips,
                 (unsigned long)c->bytes_in, (unsigned long)c->overruns,
                 (unsigned long)c->hello, (unsigned long)c->failsafe_held,
-                (unsigned long)c->frames_lost, (unsigned long)c->epochs);
+                (unsigned long)c->frames_lost, (unsigned long)c->largest_gap,
+                (unsigned long)c->epochs);
         fclose(f);
     }
     return 0;

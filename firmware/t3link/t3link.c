@@ -312,6 +312,7 @@ void t3_link_new_epoch(t3_link *link)
     link->failsafe = 0;
     link->fresh_run = 0;
     link->stuck = 0;
+    link->since_accept = 0;
     block_begin(link, 0);
 }
 
@@ -412,6 +413,13 @@ static int mac_ok(t3_link *link, uint32_t epoch, uint32_t counter, uint32_t echo
     return 0;
 }
 
+static void gap(t3_counts *counts, uint32_t skipped)
+{
+    counts->sequence_gaps++;
+    counts->frames_lost += skipped;
+    if (skipped > counts->largest_gap) counts->largest_gap = skipped;
+}
+
 static void stuck_sync(t3_link *link)
 {
     if (++link->stuck >= T3_STUCK_LIMIT) t3_link_new_epoch(link);
@@ -453,10 +461,7 @@ static int plain_command(t3_link *link, const wire_command *c, t3_command *cmd)
             delta = 0;
         }
     }
-    if (delta > 1) {
-        link->counts.sequence_gaps++;
-        link->counts.frames_lost += (uint32_t)(delta - 1);
-    }
+    if (delta > 1) gap(&link->counts, (uint32_t)(delta - 1));
     link->counts.accepted++;
     cmd->counter = link->plain_extended;
     cmd->v = c->v;
@@ -470,7 +475,7 @@ static int plain_command(t3_link *link, const wire_command *c, t3_command *cmd)
 static int command(t3_link *link, const wire_command *c, t3_command *cmd)
 {
     int32_t now = newest(link);
-    uint8_t age;
+    uint8_t age, placeable;
     uint32_t counter, echo_tick;
     uint8_t sync = c->kind == T3_KIND_SYNC;
     if ((c->kind == T3_KIND_PLAIN) != !link->authenticate) {
@@ -486,6 +491,12 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
         }
         return 0;
     }
+    /* A normal frame is placed only while the bridge cannot have used more than 15
+     * counters since the last accept: at most one per tick for lost frames plus one per
+     * frame received (stale and rejected ones too), counted before this one. */
+    placeable = link->have_last &&
+                (uint32_t)now - link->last_tick + link->since_accept <= T3_PLACEMENT_TICKS;
+    if (link->since_accept < 0xFFFF) link->since_accept++;
     /* echo_tick: the newest tick <= now with the echoed low 4 bits. */
     age = (uint8_t)(((uint32_t)now - c->echo) & NIBBLE);
     if (now < 0 || age > now || age > T3_FRESHNESS_TICKS) {
@@ -495,7 +506,7 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
     echo_tick = (uint32_t)now - age;
     if (sync) {
         counter = c->counter;
-    } else if (!link->have_last || (uint32_t)now - link->last_tick > T3_PLACEMENT_TICKS) {
+    } else if (!placeable) {
         link->counts.unsynced++;               /* waiting for a SYNC frame; no MAC computed */
         return 0;
     } else {
@@ -516,13 +527,11 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
         return 0;
     }
     if (sync) link->stuck = 0;
-    if (link->have_last && counter - link->last > 1) {
-        link->counts.sequence_gaps++;
-        link->counts.frames_lost += counter - link->last - 1;
-    }
+    if (link->have_last && counter - link->last > 1) gap(&link->counts, counter - link->last - 1);
     link->have_last = 1;
     link->last = counter;
     link->last_tick = (uint32_t)now;
+    link->since_accept = 0;
     link->counts.accepted++;
     if (link->failsafe) {
         if (++link->fresh_run < T3_FAILSAFE_RESUME) {

@@ -140,7 +140,7 @@ typedef struct {
     uint32_t accepted, crc_errors, mac_errors, sequence_gaps;        /* page 1 */
     uint32_t replays, stale, auth_mismatch, watchdog_stops;          /* page 2 */
     uint32_t unsynced, window_rejects, malformed, failsafe_trips;    /* page 3 */
-    uint32_t bytes_in, overruns, hello, failsafe_held, frames_lost, epochs;
+    uint32_t bytes_in, overruns, hello, failsafe_held, frames_lost, largest_gap, epochs;
 } t3_counts;
 
 typedef struct {
@@ -171,6 +171,7 @@ typedef struct {
     uint8_t n_failures, next_failure;
     uint8_t have_last, failsafe, stuck;
     uint16_t fresh_run;
+    uint16_t since_accept;   /* NORMAL and SYNC frames received since the last accept */
     /* plain (unauthenticated) sequence */
     uint8_t plain_last, plain_started, plain_run, plain_run_seq;
     uint32_t plain_extended;
