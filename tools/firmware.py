@@ -93,10 +93,27 @@ def _run(cmd: List[str], what: str) -> str:
     return result.stdout
 
 
+def _parallel(jobs: List[tuple]) -> None:
+    """Run (what, cmd) jobs side by side; raise FirmwareError naming every one that failed."""
+    running = [(what, cmd, subprocess.Popen(cmd, stdout=subprocess.PIPE,
+                                            stderr=subprocess.STDOUT, text=True))
+               for what, cmd in jobs]
+    errors = []
+    for what, cmd, proc in running:
+        output, _ = proc.communicate()
+        if proc.returncode != 0:
+            errors.append('{} failed (exit {}): {}\n{}'.format(
+                what, proc.returncode, ' '.join(cmd), output[-4000:]))
+    if errors:
+        raise FirmwareError('\n'.join(errors))
+
+
 def build(out_dir: Path, programs: Iterable[str] = PROGRAMS, sanitize: bool = False,
           cc: Optional[str] = None) -> Dict[str, Path]:
     """
     Compile the host programs with the library, strictly; return name -> executable.
+
+    The library is compiled once, then each program against its objects.
 
     :param out_dir: directory for the executables (created).
     :param programs: names of firmware/host/<name>.c.
@@ -107,24 +124,15 @@ def build(out_dir: Path, programs: Iterable[str] = PROGRAMS, sanitize: bool = Fa
     cc = cc or find_compiler()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    flags = STRICT + (SANITIZE if sanitize else ['-O2'])
-    jobs = {}
-    for name in programs:
-        target = out_dir / (name + ('_asan' if sanitize else ''))
-        cmd = [cc] + flags + ['-I', str(LIBRARY)] + [str(p) for p in library_sources()] + \
-            [str(HOST / (name + '.c')), '-lm', '-o', str(target)]
-        jobs[name] = (target, cmd, subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-    built = {}
-    errors = []
-    for name, (target, cmd, proc) in jobs.items():
-        output, _ = proc.communicate()
-        if proc.returncode != 0:
-            errors.append('compiling {} failed (exit {}): {}\n{}'.format(
-                name, proc.returncode, ' '.join(cmd), output[-4000:]))
-        built[name] = target
-    if errors:
-        raise FirmwareError('\n'.join(errors))
+    suffix = '_asan' if sanitize else ''
+    flags = STRICT + (SANITIZE if sanitize else ['-O2']) + ['-I', str(LIBRARY)]
+    objects = [out_dir / '{}{}.o'.format(source.stem, suffix) for source in library_sources()]
+    _parallel([('compiling ' + source.name, [cc] + flags + ['-c', str(source), '-o', str(obj)])
+               for source, obj in zip(library_sources(), objects)])
+    built = {name: out_dir / (name + suffix) for name in programs}
+    _parallel([('compiling ' + name, [cc] + flags + [str(HOST / (name + '.c'))] +
+                [str(obj) for obj in objects] + ['-lm', '-o', str(target)])
+               for name, target in built.items()])
     return built
 
 
