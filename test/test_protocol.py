@@ -513,6 +513,56 @@ def test_attack_replay_after_reboot_is_rejected():
     assert mac_errors > 0         # where the echoes look fresh, the SYNC frames fail the MAC
 
 
+def _stalled_bridge(use_clock: bool):
+    """
+    A session in which the bridge's reader stalls for 0.5 s (25 robot ticks) while its sender
+    goes on: the echo it would send is 25 ticks old, and 25 & 15 aliases to a recent tick.
+
+    Returns (robot, bridge, commands the robot accepted after the stall).
+    """
+    robot = p.RobotLink(KEY, rng=random.Random(5))
+    bridge = p.BridgeLink(KEY)
+    clock = [0.0]
+
+    def now():
+        return clock[0] if use_clock else None
+
+    def cycle(read=True):
+        clock[0] += 0.02
+        frame = robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+        if read:
+            bridge.feed(frame, now())
+        command = bridge.command(0.2, 0.0, now=now())
+        return robot.feed(command) if command is not None else []
+
+    for _ in range(100):
+        cycle()
+    assert bridge.epoch is not None
+    accepted = []
+    for _ in range(25):
+        accepted += cycle(read=False)
+    for _ in range(30):
+        accepted += cycle()
+    return robot, bridge, accepted
+
+
+def test_a_stalled_reader_makes_mac_failures_without_the_clock():
+    robot, bridge, _ = _stalled_bridge(use_clock=False)
+    assert robot.counts['mac_errors'] > 0
+
+
+def test_the_bridge_holds_commands_whose_echo_is_too_old_and_resumes_with_a_sync():
+    robot, bridge, accepted = _stalled_bridge(use_clock=True)
+    assert robot.counts['mac_errors'] == 0 and robot.counts['stale'] == 0
+    assert not robot.failsafe
+    # freshness_ticks periods after the last pose, every cycle of the stall is held back.
+    assert bridge.counts['echo_too_old'] == 25 - p.LinkSettings().freshness_ticks
+    # The first frame after the stall is a SYNC, and the stream goes on from it.
+    assert accepted and len(accepted) >= 28
+    counters = [c.counter for c in accepted]
+    assert counters == sorted(counters)
+
+
 def test_attack_jam_and_replay_later_is_stale():
     robot, bridge, recorded = record()
     # The attacker jams the link and records 50 frames the robot never gets...

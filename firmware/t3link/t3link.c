@@ -493,7 +493,7 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
     }
     /* A normal frame is placed only while the bridge cannot have used more than 15
      * counters since the last accept: at most one per tick for lost frames plus one per
-     * frame received (stale and rejected ones too), counted before this one. */
+     * frame received (stale, rejected and corrupted ones too), counted before this one. */
     placeable = link->have_last &&
                 (uint32_t)now - link->last_tick + link->since_accept <= T3_PLACEMENT_TICKS;
     if (link->since_accept < 0xFFFF) link->since_accept++;
@@ -549,25 +549,33 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
     return 1;
 }
 
+/* A candidate that failed COBS, the CRC or the layout may have been a command whose counter
+ * the bridge used: it counts towards the placement bound like a received frame (7.3). */
+static void count_bad(t3_link *link, uint32_t *counter)
+{
+    (*counter)++;
+    if (link->since_accept < 0xFFFF) link->since_accept++;
+}
+
 /* One delimited candidate in link->buf[0..link->len): COBS, length, CRC, layout, rules. */
 static int candidate(t3_link *link, t3_command *cmd)
 {
     int n = t3_cobs_decode(link->buf, link->len, link->buf);
     wire_command c;
     if (n < 1 + T3_CRC_LEN) {
-        link->counts.malformed++;
+        count_bad(link, &link->counts.malformed);
         return 0;
     }
     n -= T3_CRC_LEN;
     if (t3_crc16(link->buf, (size_t)n) != get16(link->buf + n)) {
-        link->counts.crc_errors++;
+        count_bad(link, &link->counts.crc_errors);
         return 0;
     }
     /* A robot frame (telemetry, SEAL) on the command input is malformed here, as is any
      * other version, type or layout. */
     if ((link->buf[0] >> 6) != T3_VERSION || ((link->buf[0] >> 4) & 0x03) != T3_TYPE_COMMAND ||
         !parse_command(link->buf, (uint8_t)n, &c)) {
-        link->counts.malformed++;
+        count_bad(link, &link->counts.malformed);
         return 0;
     }
     return command(link, &c, cmd);
@@ -596,7 +604,7 @@ int t3_link_feed(t3_link *link, uint8_t byte, uint32_t now_ms, t3_command *cmd)
         link->len = 0;
         link->skipping = 1;
         link->counts.overruns++;
-        link->counts.malformed++;
+        count_bad(link, &link->counts.malformed);
         return 0;
     }
     link->buf[link->len++] = byte;

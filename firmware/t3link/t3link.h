@@ -171,7 +171,7 @@ typedef struct {
     uint8_t n_failures, next_failure;
     uint8_t have_last, failsafe, stuck;
     uint16_t fresh_run;
-    uint16_t since_accept;   /* NORMAL and SYNC frames received since the last accept */
+    uint16_t since_accept;   /* frames received since the last accept (corrupted ones too) */
     /* plain (unauthenticated) sequence */
     uint8_t plain_last, plain_started, plain_run, plain_run_seq;
     uint32_t plain_extended;

@@ -1111,7 +1111,7 @@ BRIDGE_COUNTERS = (
     'replays', 'sequence_gaps', 'frames_lost', 'resyncs', 'commands_on_input',
     'blocks_verified', 'blocks_unverified', 'spoof_detected', 'seq_conflicts', 'bad_seals',
     'pose_implausible', 'poses_withheld', 'epochs_adopted', 'epoch_changes',
-    'announces_stale', 'hello_sent', 'commands_sent')
+    'announces_stale', 'hello_sent', 'commands_sent', 'echo_too_old')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1202,6 +1202,7 @@ class BridgeLink:
         self._offset: Optional[int] = None    # full tick = extended + offset (once known)
         self._bodies: Dict[int, bytes] = {}   # extended index -> telemetry body
         self._latest: Optional[int] = None    # extended index of the newest robot frame
+        self._latest_at: Optional[float] = None  # caller's clock when it arrived [s]
         self.trusted = True             # False from a detected spoof to the next verified block
         self._reference: Optional[Tuple[int, TelemetryFrame]] = None  # plausibility base
         self.robot_failsafe = False
@@ -1241,17 +1242,26 @@ class BridgeLink:
         self._offset = None
         self._bodies.clear()
         self._latest = None
+        self._latest_at = None
         self._reference = None
         self.trusted = True
         self.robot_failsafe = False
 
     # -- commands ------------------------------------------------------------------------
-    def command(self, v: float, omega: float, stop: bool = False) -> Optional[bytes]:
+    def command(self, v: float, omega: float, stop: bool = False,
+                now: Optional[float] = None) -> Optional[bytes]:
         """
         Return the frame to send this cycle (None: nothing to send).
 
         Without an epoch: a HELLO every ``hello_every`` cycles.  With one: a NORMAL frame,
         or a SYNC frame first and every ``sync_every`` frames, echoing the newest robot tick.
+
+        With ``now`` (the clock :meth:`feed` was given), nothing is sent while the newest robot
+        frame is more than ``freshness_ticks`` periods old (counted as ``echo_too_old``): the
+        robot would reject such a command as stale, and once the echo is 16 or more ticks old
+        its 4 bits alias to a recent tick, which the robot verifies with the wrong tick and
+        counts as a MAC failure (a stall of this process would push the robot towards its
+        fail-safe).  The robot's watchdog stops it meanwhile.
 
         :raises ProtocolError: on non-finite values (no counter is used).
         :raises OverflowError: when the 32-bit counter is exhausted (rotate the key).
@@ -1267,6 +1277,11 @@ class BridgeLink:
                 return None
             self.counts['hello_sent'] += 1
             return self._send(CommandKind.HELLO, 0.0, 0.0, True)
+        if now is not None and self._latest_at is not None and \
+                now - self._latest_at > self.settings.freshness_ticks * self.limits.period:
+            self.counts['echo_too_old'] += 1
+            self._cycle = 0          # the next frame is a SYNC: the robot may need one to place
+            return None
         kind = CommandKind.SYNC if cycle % self.settings.sync_every == 0 else CommandKind.NORMAL
         return self._send(kind, v, omega, stop)
 
@@ -1284,9 +1299,14 @@ class BridgeLink:
         return frame
 
     # -- the robot's stream --------------------------------------------------------------
-    def feed(self, data: bytes) -> List[RobotEvent]:
-        """Consume received bytes; return poses to publish and verified STATUS pages."""
+    def feed(self, data: bytes, now: Optional[float] = None) -> List[RobotEvent]:
+        """
+        Consume received bytes; return poses to publish and verified STATUS pages.
+
+        :param now: the caller's clock [s] (monotonic), for the echo age in :meth:`command`.
+        """
         out: List[RobotEvent] = []
+        latest = self._latest
         for frame in self._reader.feed(data):
             if isinstance(frame, CommandWire):
                 self.counts['commands_on_input'] += 1    # e.g. an echoing loop://
@@ -1294,6 +1314,8 @@ class BridgeLink:
             event = self._robot_frame(frame)
             if event is not None:
                 out.append(event)
+        if now is not None and self._latest != latest:
+            self._latest_at = now
         return out
 
     def _robot_frame(self, frame) -> Optional[RobotEvent]:

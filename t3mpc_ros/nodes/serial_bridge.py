@@ -33,7 +33,8 @@ Topics (relative, as the plant's):
     ``blocks_unverified`` (a frame of the block lost), ``spoof_detected`` (``bad_seals``:
     a SEAL whose MAC does not fit the block received; ``seq_conflicts``: two different
     frames with one tick), ``pose_implausible``, ``poses_withheld``, ``epochs_adopted``,
-    ``epoch_changes``, ``announces_stale``, ``hello_sent``, ``commands_on_input``;
+    ``epoch_changes``, ``announces_stale``, ``hello_sent``, ``commands_on_input``,
+    ``echo_too_old`` (cycles not sent after a stall: the newest pose too old to echo);
   - robot side, the counters of the robot's verified STATUS pages (commands are verified
     there, so a forgery or replay attack is only visible there): ``robot_commands_accepted``,
     ``robot_crc_errors``, ``robot_mac_errors``, ``robot_replays``, ``robot_stale``,
@@ -538,7 +539,7 @@ class SerialBridgeNode(Node):
     def _send(self, v: float, omega: float, stop: bool) -> bool:
         """Encode and write this cycle's frame (if any); return whether one was written."""
         try:
-            frame = self.link.command(v, omega, stop=stop)
+            frame = self.link.command(v, omega, stop=stop, now=time.monotonic())
         except OverflowError as err:
             self._last_error = str(err)
             self.get_logger().fatal(str(err), throttle_duration_sec=10.0)
@@ -607,8 +608,8 @@ class SerialBridgeNode(Node):
         counts = self.link.counts
         before = (counts['spoof_detected'], counts['pose_implausible'],
                   counts['blocks_verified'])
-        events = self.link.feed(data)
         now = time.monotonic()
+        events = self.link.feed(data, now)
         if counts['blocks_verified'] > before[2]:
             self._verified_at = now
         for kind, old in (('spoof_detected', before[0]), ('pose_implausible', before[1])):
