@@ -67,7 +67,7 @@ def test_colcon_install_tree(colcon_install):
         .glob('*.yaml')) == scenarios
     # Every node, the entry scripts and the tools (issue 4: all under lib/t3mpc_ros).
     assert {'reference', 'estimator', 'controller', 'plant', 'bringup', 'simulate',
-            'serial_bridge', 'robot_emulator', 'recorder', 'report'} <= \
+            'serial_bridge', 'robot_emulator', 'recorder', 'report', 'compare'} <= \
         set(_setup_constant('executables'))
     for name in _setup_constant('executables'):
         exe = prefix / 'lib' / 't3mpc_ros' / name

@@ -1,0 +1,106 @@
+"""The `compare` command: equal tuning on training seeds, held-out evaluation, its files."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from t3mpc_ros import compare, simulate
+from t3mpc_ros.core import comparison as cmp
+
+ROW_KEYS = ('controller', 'scenario', 'seed', 'rmse_after_settle', 'max_abs_u',
+            'max_bound_violation', 'compute_median_us')
+
+
+def test_seeds_draw_initial_state_and_disturbance_reproducibly():
+    data = simulate.load_scenario_mapping('constrained_pulse')
+    a, b, again = (cmp.seeded_mapping(data, s) for s in (0, 1, 0))
+    assert a == again and a != b
+    assert a['plant']['x0'] != b['plant']['x0']
+    assert a['plant']['d']['seed'] == 0 and b['plant']['d']['seed'] == 1
+    offset = np.asarray(a['plant']['x0']) - np.asarray(data['plant']['x0'])
+    assert np.all(np.abs(offset) <= 0.5)
+    assert 0.1 <= a['plant']['d']['constant'] <= 0.3          # 0.2 times [0.5, 1.5]
+    assert set(cmp.train_seeds(4)).isdisjoint(cmp.eval_seeds(50))
+
+
+def test_candidates_are_nominal_first_then_in_the_box():
+    for name in ('chaotic', 'robot_feasible'):
+        data = simulate.load_scenario_mapping(name)
+        for controller in cmp.CONTROLLERS:
+            cands = cmp.candidates(controller, name, data, 6)
+            assert len(cands) == 6
+            assert cands[0] == cmp.nominal(controller, data)
+            assert cands == cmp.candidates(controller, name, data, 6)   # deterministic
+            space = cmp.search_space(controller, data['model'])
+            for cand in cands[1:]:
+                assert set(cand) == set(space)
+                for key, (_, low, high) in space.items():
+                    assert low <= cand[key] <= high
+    # Every controller gets the same budget; the estimator-free MPCs have no forgetting.
+    assert 'forgetting' not in cmp.search_space('mpc-oracle', 'paper')
+    assert cmp.select([3.0, 1.0, math.inf, 1.0]) == 1
+    assert cmp.tuning_cost([{'completed': True, 'rmse_after_settle': [1.0, 2.0, 3.0]},
+                            {'completed': True, 'rmse_after_settle': [0.0, 0.0, 2.0]}]) == 4.0
+    assert cmp.tuning_cost([{'completed': False, 'rmse_after_settle': [0.0] * 3}]) == math.inf
+
+
+def test_tuning_sees_only_training_seeds_and_evaluation_uses_the_winner():
+    # A fake runner scores each job by a function of its parameters, so the winner is known;
+    # the evaluation must then run that winner, and only on the held-out seeds.
+    names = ('chaotic', 'robot_feasible')
+    scenarios = {name: simulate.load_scenario_mapping(name) for name in names}
+    seen = []
+
+    def fake(jobs, workers):
+        seen.extend(jobs)
+        return [{'seed': job['seed'], 'completed': True, 'controller': job['controller'],
+                 'rmse_after_settle': [sum(job['params'].values()), 0.0, 0.0]}
+                for job in jobs]
+
+    train, held_out = cmp.train_seeds(2), cmp.eval_seeds(3)
+    tuning = compare.tune(scenarios, 4, train, 8.0, 1, runner=fake)
+    assert {job['seed'] for job in seen} == set(train)
+    assert len(seen) == len(scenarios) * len(cmp.CONTROLLERS) * 4 * 2
+    for key, result in tuning.items():
+        costs = [c['cost'] for c in result['candidates']]
+        assert result['chosen'] == int(np.argmin(costs))
+        assert result['candidates'][0]['seeds'] == train
+    seen.clear()
+    compare.evaluate(scenarios, tuning, held_out, None, 1, runner=fake)
+    assert {job['seed'] for job in seen} == set(held_out)
+    for job in seen:
+        name = next(n for n, d in scenarios.items() if d is job['data'])
+        assert job['params'] == tuning['{}/{}'.format(job['controller'], name)]['params']
+
+
+def test_compare_quick_covers_every_controller_and_scenario(tmp_path):
+    # --budget 1 (the nominal candidates, no training runs) keeps the test small; the
+    # tuning itself is covered above.
+    assert compare.main(['--quick', '--budget', '1', '--out', str(tmp_path)]) == 0
+    result = json.loads((tmp_path / 'compare.json').read_text())
+    rows = result['rows']
+    cells = {(r['controller'], r['scenario']) for r in rows}
+    assert cells == {(c, s) for c in cmp.CONTROLLERS for s in cmp.SCENARIOS}
+    assert len(rows) == len(cells)                               # one seed in quick mode
+    for row in rows:
+        for key in ROW_KEYS:
+            assert row[key] is not None, (row['controller'], row['scenario'], key)
+        assert len(row['rmse_after_settle']) == 3
+        assert all(math.isfinite(v) for v in row['rmse_after_settle'])
+        assert row['seed'] in result['settings']['eval_seeds']
+        assert row['max_bound_violation'] <= 1e-9
+    assert set(result['tuning']) == {'{}/{}'.format(c, s) for c in cmp.CONTROLLERS
+                                     for s in cmp.SCENARIOS}
+    table = (tmp_path / 'table.md').read_text()
+    for token in cmp.CONTROLLERS + cmp.SCENARIOS + ('1.3157', '0.2107', '0.0791'):
+        assert token in table
+    for name in ['fig{}'.format(n) for n in range(4, 11)] + ['comparison']:
+        assert (tmp_path / 'figures').joinpath(result['figures'][name]).is_file()
+
+
+@pytest.mark.parametrize('argv', [['--seeds', '0'], ['--budget', '-1'], ['--jobs', '0']])
+def test_bad_arguments_exit_2(argv, capsys, tmp_path):
+    assert compare.main(argv + ['--out', str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('compare: --') and 'must be an integer >= 1' in err
