@@ -107,7 +107,8 @@ def tune(scenarios: Dict[str, Dict[str, Any]], budget: int, seeds: List[int],
                 runs = grouped.get((controller, name, i), [])
                 cands.append({'params': params,
                               'cost': cmp.tuning_cost(runs) if runs else None,
-                              'seeds': [r['seed'] for r in runs]})
+                              'seeds': [r['seed'] for r in runs],
+                              'errors': [r['error'] for r in runs if 'error' in r]})
             chosen = cmp.select([math.inf if c['cost'] is None else c['cost'] for c in cands])
             out['{}/{}'.format(controller, name)] = {
                 'candidates': cands, 'chosen': chosen, 'params': cands[chosen]['params']}
@@ -307,6 +308,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         json.dump(_json_safe({'settings': settings, 'rows': rows, 'tuning': tuning,
                               'figures': figures}), handle, indent=1, sort_keys=True)
     print((out / 'table.md').read_text(encoding='utf-8'))
+    errors = [row for row in rows if 'error' in row] + [
+        c for t in tuning.values() for c in t['candidates'] if c['errors']]
+    if errors:
+        print('compare: {} run(s) raised an error (see compare.json)'.format(len(errors)),
+              file=sys.stderr)
     print('compare: {} rows in {:.0f} s; results in {}'.format(
         len(rows), settings['wall_s'], out.resolve()))
     return 0 if all(row['completed'] for row in rows) else 1

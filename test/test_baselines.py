@@ -69,6 +69,10 @@ def test_settings_enforce_the_chattering_bound():
     s = SMCSettings.from_rate(1.0, 0.3, 0.5, kind='it2', phi=0.2)
     assert s.rho == pytest.approx(1.0) and s.rho3 == pytest.approx(0.5)
     assert s.eta == pytest.approx(0.3 / 0.02)
+    # Any layer width: a thin one (where the default k alone would chatter) too.
+    for phi in (1e-3, 0.0142, 5.0):
+        assert SMCSettings.from_rate(0.7, 0.99, 0.1, phi=phi, phi3=phi).rho == \
+            pytest.approx(0.7)
     with pytest.raises(SettingsError, match='kind'):
         SMCSettings(kind='t3')
 

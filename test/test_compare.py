@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from t3mpc_ros import compare, simulate
 from t3mpc_ros.core import comparison as cmp
+from t3mpc_ros.core.scenario import scenario_from_mapping
 
 ROW_KEYS = ('controller', 'scenario', 'seed', 'rmse_after_settle', 'max_abs_u',
             'max_bound_violation', 'compute_median_us')
@@ -37,6 +38,14 @@ def test_candidates_are_nominal_first_then_in_the_box():
                 assert set(cand) == set(space)
                 for key, (_, low, high) in space.items():
                     assert low <= cand[key] <= high
+    # Every candidate builds valid settings (none is lost to a settings error).
+    for name in cmp.SCENARIOS:
+        data = simulate.load_scenario_mapping(name)
+        for controller in cmp.CONTROLLERS:
+            for cand in cmp.candidates(controller, name, data, 30):
+                scenario = scenario_from_mapping(cmp.configure(controller, data, cand), name)
+                if controller.startswith('smc'):
+                    assert cmp.smc_settings(controller, scenario, cand).rho <= 1.0 + 1e-12
     # Every controller gets the same budget; the estimator-free MPCs have no forgetting.
     assert 'forgetting' not in cmp.search_space('mpc-oracle', 'paper')
     assert cmp.select([3.0, 1.0, math.inf, 1.0]) == 1
@@ -83,6 +92,7 @@ def test_compare_quick_covers_every_controller_and_scenario(tmp_path):
     cells = {(r['controller'], r['scenario']) for r in rows}
     assert cells == {(c, s) for c in cmp.CONTROLLERS for s in cmp.SCENARIOS}
     assert len(rows) == len(cells)                               # one seed in quick mode
+    assert not any('error' in row for row in rows)
     for row in rows:
         for key in ROW_KEYS:
             assert row[key] is not None, (row['controller'], row['scenario'], key)

@@ -227,13 +227,15 @@ class SMCSettings:
         chattering bound.  rho3 sets (eta3, k3) in the same way with phi3 and the same share
         (None keeps the defaults).  The other fields (kind, T, phi, ...) are passed on.
         """
-        probe = cls(**fields)
-        L = switching_gain(probe.kind, probe.alpha_it2)
-        fields.update(eta=share * rho / probe.T,
-                      k=(1.0 - share) * rho * probe.phi / (probe.T * L))
+        defaults = cls()
+        get = fields.get
+        L = switching_gain(get('kind', defaults.kind), get('alpha_it2', defaults.alpha_it2))
+        T = get('T', defaults.T)
+        fields.update(eta=share * rho / T,
+                      k=(1.0 - share) * rho * get('phi', defaults.phi) / (T * L))
         if rho3 is not None:
-            fields.update(eta3=share * rho3 / probe.T,
-                          k3=(1.0 - share) * rho3 * probe.phi3 / (probe.T * L))
+            fields.update(eta3=share * rho3 / T,
+                          k3=(1.0 - share) * rho3 * get('phi3', defaults.phi3) / (T * L))
         return cls(**fields)
 
 
