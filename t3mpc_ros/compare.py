@@ -4,6 +4,7 @@
 Usage::
 
     compare [--quick] [--out DIR] [--seeds N] [--budget B] [--train-seeds M] [--jobs J]
+            [--scenarios NAME ...] [--render]
 
 Runs every controller of :data:`~t3mpc_ros.core.comparison.CONTROLLERS` (MPC with the T3,
 IT2 and T1 FLS, with no estimator and with the true F + d; the type-1 and interval type-2
@@ -150,8 +151,15 @@ def summary(rows: List[Dict[str, Any]]) -> Dict[tuple, Dict[str, Any]]:
     return out
 
 
+def _num(value: float) -> str:
+    """Four decimals as in Table 3, or two significant digits below 1e-3."""
+    if value != 0.0 and abs(value) < 1e-3:
+        return '{:.1e}'.format(value)
+    return '{:.4f}'.format(value)
+
+
 def _cell(stats, i):
-    return '{:.4f} ± {:.4f}'.format(stats['mean'][i], stats['std'][i])
+    return '{} ± {:.1g}'.format(_num(stats['mean'][i]), stats['std'][i])
 
 
 def format_table(rows: List[Dict[str, Any]], settings: Dict[str, Any]) -> str:
@@ -190,8 +198,9 @@ def format_table(rows: List[Dict[str, Any]], settings: Dict[str, Any]) -> str:
             st = stats.get((controller, name))
             if st is None:
                 continue
-            lines.append('| {} (`{}`) | {} | {} | {} | {} | {:.4f} | {:.4f} | {:.4f} |'.format(
-                PUBLISHED_NAMES[controller], controller, *pub, name, *st['mean']))
+            lines.append('| {} (`{}`) | {} | {} | {} | {} | {} | {} | {} |'.format(
+                PUBLISHED_NAMES[controller], controller, *pub, name,
+                *(_num(v) for v in st['mean'])))
     lines += ['', '## Ablation: x3 RMSE relative to mpc-t3', '',
               'Mean x3 RMSE of each controller divided by that of mpc-t3 on the same scenario '
               '(> 1: worse than mpc-t3).', '',
@@ -215,7 +224,7 @@ def format_table(rows: List[Dict[str, Any]], settings: Dict[str, Any]) -> str:
 def write_figures(out: Path, rows: List[Dict[str, Any]],
                   traces: Dict[str, Dict[str, Any]]) -> Dict[str, str]:
     """Write Figs. 4-10 (mpc-t3) and the bar plot; return figure name -> file."""
-    from t3mpc_ros.plots import _save, plot_run, plt
+    from t3mpc_ros.plots import plot_run
     figures: Dict[str, str] = {}
     files: Dict[str, Dict[str, str]] = {}
     for name, a in traces.items():
@@ -226,6 +235,14 @@ def write_figures(out: Path, rows: List[Dict[str, Any]],
             figures['fig{}'.format(number)] = files[name][kind]
             if number == 9:
                 figures['fig9_3d'] = files[name]['phase3d']
+    figures.update(write_bar_plot(out, rows))
+    return figures
+
+
+def write_bar_plot(out: Path, rows: List[Dict[str, Any]]) -> Dict[str, str]:
+    """Write out/comparison.png, the table as bars; return {'comparison': file}."""
+    from t3mpc_ros.plots import _save, plt
+    figures: Dict[str, str] = {}
     stats = summary(rows)
     scenarios = [s for s in cmp.SCENARIOS if any(k[1] == s for k in stats)]
     if scenarios:
@@ -264,12 +281,31 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--jobs', type=int, default=1, help='worker processes (default 1)')
     parser.add_argument('--scenarios', nargs='+', choices=cmp.SCENARIOS,
                         help='a subset of the scenarios (default: all five)')
+    parser.add_argument('--render', action='store_true',
+                        help='only rewrite DIR/table.md and the bar plot from DIR/compare.json')
     return parser
+
+
+def render(out: Path) -> int:
+    """Rewrite table.md and the bar plot of an earlier run from its compare.json."""
+    try:
+        result = json.loads((out / 'compare.json').read_text(encoding='utf-8'))
+        rows, settings = result['rows'], result['settings']
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        print('compare: --render needs {}: {}'.format(out / 'compare.json', err),
+              file=sys.stderr)
+        return 2
+    write_bar_plot(out / 'figures', rows)
+    (out / 'table.md').write_text(format_table(rows, settings), encoding='utf-8')
+    print((out / 'table.md').read_text(encoding='utf-8'))
+    return 0
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Entry point of ``compare``; returns the exit status."""
     args = build_parser().parse_args(argv)
+    if args.render:
+        return render(Path(args.out))
     plan = dict(QUICK if args.quick else FULL)
     for key, value in (('seeds', args.seeds), ('budget', args.budget),
                        ('train_seeds', args.train_seeds), ('jobs', args.jobs)):

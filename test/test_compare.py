@@ -107,6 +107,11 @@ def test_compare_quick_covers_every_controller_and_scenario(tmp_path):
         assert token in table
     for name in ['fig{}'.format(n) for n in range(4, 11)] + ['comparison']:
         assert (tmp_path / 'figures').joinpath(result['figures'][name]).is_file()
+    # --render rebuilds the same table from compare.json alone.
+    (tmp_path / 'table.md').unlink()
+    assert compare.main(['--render', '--out', str(tmp_path)]) == 0
+    assert (tmp_path / 'table.md').read_text() == table
+    assert compare.main(['--render', '--out', str(tmp_path / 'nothing')]) == 2
 
 
 @pytest.mark.parametrize('argv', [['--seeds', '0'], ['--budget', '-1'], ['--jobs', '0']])
