@@ -31,7 +31,7 @@ three memberships N, Z, P centred at -1, 0, +1 (spread 1), consequents -1, 0, +1
 * interval type-2 (``it2``): upper grades 1 - r**a and lower grades 1 - r**(1/a)
   (a = ``alpha_it2``, the package's IT2 footprint), **Nie-Tan** type reduction (the average of
   the upper and lower firings as the firing, then centre of sets; no Karnik-Mendel
-  iterations).  psi is odd, increasing, psi(+-1) = +-1, steeper than x near 0 and flatter at
+  iterations).  psi is odd, increasing, psi(+-1) = +-1, above x near 0 and below it near
   the edge (sup psi(x) / x = 1.302 for a = 2, measured by :func:`switching_gain`).
 
 Outside the layer (|s| > phi) both give psi = sign(s): the full switching gain k.
