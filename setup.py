@@ -20,6 +20,7 @@ executables = {
     'report': 't3mpc_ros.report:main',
     'serial_bridge': 't3mpc_ros.nodes.serial_bridge:main',
     'robot_emulator': 't3mpc_ros.robot_emulator:main',
+    'benchmark': 't3mpc_ros.benchmark:main',
 }
 
 setup(

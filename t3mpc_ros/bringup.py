@@ -185,25 +185,20 @@ def write_link_key(directory: Path) -> Path:
 
 class Monitor:
     """
-    A node's subscriptions that record every sample of one robot for the end-of-run table.
+    A node's subscriptions that record every sample of one robot in lockstep.
 
-    Lockstep: samples are keyed by k = round(stamp / T), so they pair exactly, and the
-    command of sample k is the ``control`` message stamped t_k.  Real time: each ``control``
-    message closes a sample with the newest state, reference, estimate and truth.  With
-    ``truth=False`` (the radio path: a real robot has no ``truth`` topic) samples close
-    without it and the trace holds NaN for F + d.
+    Samples are keyed by k = round(stamp / T), so they pair exactly, and the command of
+    sample k is the ``control`` message stamped t_k.  (Real time: :class:`RealtimeMonitor`.)
     """
 
-    def __init__(self, node, ns: str, scenario: Scenario, lockstep: bool, truth: bool = True):
+    def __init__(self, node, ns: str, scenario: Scenario):
         from geometry_msgs.msg import Vector3Stamped
         from std_msgs.msg import Float64MultiArray
         from t3mpc_ros.nodes.common import QOS_DATA
         self.scenario = scenario
-        self.lockstep = lockstep
         self.T = scenario.plant.T
-        names = ('state', 'reference', 'control', 'estimate') + (('truth',) if truth else ())
+        names = ('state', 'reference', 'control', 'estimate', 'truth')
         self.data = {name: {} for name in names}
-        self.newest = {}
         self._complete = 0
         prefix = (ns + '/') if ns else ''
         for topic, kind in (('state', Vector3Stamped), ('reference', Vector3Stamped),
@@ -212,19 +207,10 @@ class Monitor:
                                      lambda msg, name=topic: self._vector(name, msg), QOS_DATA)
         node.create_subscription(Float64MultiArray, prefix + 'estimate', self._estimate,
                                  QOS_DATA)
-        if truth:
-            node.create_subscription(Float64MultiArray, prefix + 'truth', self._truth,
-                                     QOS_DATA)
+        node.create_subscription(Float64MultiArray, prefix + 'truth', self._truth, QOS_DATA)
 
     def _put(self, name, k, value):
-        if self.lockstep:
-            self.data[name][k] = value
-            return
-        self.newest[name] = value
-        if name == 'control' and len(self.newest) == len(self.data):
-            k = len(self.data['control'])
-            for key, item in self.newest.items():
-                self.data[key][k] = item
+        self.data[name][k] = value
 
     def _vector(self, name, msg):
         stamp = msg.header.stamp
@@ -255,6 +241,146 @@ class Monitor:
         """Build the Trace of the recorded samples (at most ``limit``), as ClosedLoop does."""
         count = self.complete() if limit is None else min(self.complete(), limit)
         return trace_from_samples(self.scenario, self.data, count)
+
+
+class RealtimeMonitor:
+    """
+    Record one robot's real-time run, paired by the stamp of each state.
+
+    The run is the patrol: it starts at the reference's t_0 (known from the first preview
+    with k >= 1: t_0 = t_k - k T; before it the reference holds its first sample) and its
+    samples are the states stamped t >= t_0, in order.  Sample j pairs state j with the
+    command stamped like it (a state left without one, its command late or lost, gets the
+    one before: what the plant kept applying; counted in ``missed``), the estimate and
+    the truth carrying its stamp, and the reference at its time, interpolated between the
+    reference samples around it (the plant's clock and the reference's grid are
+    independent).
+
+    :param node: the monitor node.
+    :param ns: the robot namespace.
+    :param scenario: the scenario run.
+    :param truth: subscribe ``truth`` (False on the radio path: NaN is used).
+    """
+
+    def __init__(self, node, ns: str, scenario: Scenario, truth: bool = True):
+        from geometry_msgs.msg import Vector3Stamped
+        from std_msgs.msg import Float64MultiArray
+        from t3mpc_ros.nodes.common import QOS_DATA
+        self.scenario = scenario
+        self.T = scenario.plant.T
+        self.truth = truth
+        self.t0 = None
+        self.states = {}          # stamp [ns] -> z
+        self.controls = {}        # stamp [ns] -> u (the stamp of the state it answers)
+        self.estimates = {}       # round(t / PAIR) -> fhat
+        self.truths = {}          # round(t / PAIR) -> F + d
+        self.references = []      # (t [s], r) in arrival order
+        prefix = (ns + '/') if ns else ''
+        create = node.create_subscription
+        create(Vector3Stamped, prefix + 'state', self._state, QOS_DATA)
+        create(Vector3Stamped, prefix + 'control', self._control, QOS_DATA)
+        create(Vector3Stamped, prefix + 'reference', self._reference, QOS_DATA)
+        create(Float64MultiArray, prefix + 'reference_preview', self._preview, QOS_DATA)
+        create(Float64MultiArray, prefix + 'estimate', self._estimate, QOS_DATA)
+        if truth:
+            create(Float64MultiArray, prefix + 'truth', self._truth, QOS_DATA)
+        self.missed = 0
+
+    # Estimates and truths carry t as float64 seconds (resolution ~0.4 us today): they are
+    # keyed to 10 us, and looked up at the state's key and its neighbours.
+    _PAIR = 1e-5
+
+    @staticmethod
+    def _ns(stamp) -> int:
+        return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+    @staticmethod
+    def _xyz(msg) -> np.ndarray:
+        return np.array([msg.vector.x, msg.vector.y, msg.vector.z])
+
+    def _state(self, msg):
+        self.states[self._ns(msg.header.stamp)] = self._xyz(msg)
+
+    def _control(self, msg):
+        self.controls[self._ns(msg.header.stamp)] = self._xyz(msg)
+
+    def _reference(self, msg):
+        self.references.append((self._ns(msg.header.stamp) * 1e-9, self._xyz(msg)))
+
+    def _preview(self, msg):
+        k, t = msg.data[0], msg.data[1]
+        if self.t0 is None and k >= 1:
+            self.t0 = t - k * self.T
+
+    def _estimate(self, msg):
+        from t3mpc_ros.nodes.layouts import parse_estimate
+        _, t, fhat, _ = parse_estimate(msg)
+        self.estimates[int(round(t / self._PAIR))] = fhat
+
+    def _truth(self, msg):
+        from t3mpc_ros.nodes.layouts import parse_truth
+        _, t, value = parse_truth(msg)
+        self.truths[int(round(t / self._PAIR))] = value
+
+    def _lookup(self, table, stamp_ns):
+        key = int(round(stamp_ns * 1e-9 / self._PAIR))
+        for candidate in (key, key - 1, key + 1):
+            if candidate in table:
+                return table[candidate]
+        return None
+
+    def _run_stamps(self) -> List[int]:
+        if self.t0 is None:
+            return []
+        start = int(round(self.t0 * 1e9)) - 1000    # 1 us: t_0 itself is in
+        return sorted(k for k in self.states if k >= start)
+
+    def complete(self) -> int:
+        """Return the number of samples of the patrol whose state has been answered or passed."""
+        stamps = self._run_stamps()
+        if not stamps:
+            return 0
+        return len(stamps) - (0 if stamps[-1] in self.controls else 1)
+
+    def _reference_at(self, t: float, times: np.ndarray, values: np.ndarray) -> np.ndarray:
+        i = int(np.searchsorted(times, t, side='right'))
+        if i == 0:
+            return values[0]
+        if i == len(times):
+            return values[-1]
+        t_a, t_b = times[i - 1], times[i]
+        w = (t - t_a) / (t_b - t_a) if t_b > t_a else 0.0
+        return values[i - 1] + w * (values[i] - values[i - 1])
+
+    def trace(self, limit: Optional[int] = None) -> Trace:
+        """Build the Trace of the patrol's samples (at most ``limit`` and the scenario's steps)."""
+        stamps = self._run_stamps()[:self.complete()]
+        if limit is not None:
+            stamps = stamps[:limit]
+        # Reference samples by time (held samples before t_0 are r_0 too); a re-sent stamp
+        # keeps its newest value.
+        by_time = dict(self.references)
+        times = np.array(sorted(by_time))
+        values = np.array([by_time[t] for t in times]) if len(times) else np.zeros((1, 3))
+        data = {name: {} for name in ('state', 'reference', 'control', 'estimate', 'truth')}
+        u_prev, fhat_prev = np.zeros(3), 0.0
+        self.missed = 0
+        for j, stamp in enumerate(stamps):
+            u = self.controls.get(stamp)
+            if u is None:
+                self.missed += 1
+                u = u_prev
+            fhat = self._lookup(self.estimates, stamp)
+            fhat = fhat_prev if fhat is None else fhat
+            truth = self._lookup(self.truths, stamp) if self.truth else None
+            data['state'][j] = self.states[stamp]
+            data['reference'][j] = self._reference_at(stamp * 1e-9, times, values)
+            data['control'][j] = u
+            data['estimate'][j] = fhat
+            if truth is not None:
+                data['truth'][j] = truth
+            u_prev, fhat_prev = u, fhat
+        return trace_from_samples(self.scenario, data, len(stamps))
 
 
 class ControllerStatus:
@@ -319,6 +445,75 @@ def _child_env():
     if root not in paths and (Path(root) / 't3mpc_ros').is_dir():
         env['PYTHONPATH'] = os.pathsep.join([root] + paths)
     return env
+
+
+def process_cpu_seconds(pid: int) -> Optional[float]:
+    """Return the CPU time (user + system) process ``pid`` used so far [s], from /proc."""
+    try:
+        with open('/proc/{}/stat'.format(pid), 'r', encoding='ascii') as handle:
+            fields = handle.read().rsplit(')', 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    # Fields after the command name: state is field 3 of stat(5), utime 14, stime 15.
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+class CpuMeter:
+    """
+    CPU used by the node processes over the measured window of a real-time run.
+
+    The window opens when every patrol has started (start-up and imports are not counted)
+    and closes when the run is complete.  Per child process (label ``<ns>/<node>``) the
+    share of one core; with ``--single-process`` the whole bringup process (the monitor
+    included), shared equally among the robots.
+
+    :param supervisor: the node processes' :class:`Supervisor`.
+    :param single: the nodes run in this process.
+    """
+
+    def __init__(self, supervisor: 'Supervisor', single: bool):
+        self.supervisor = supervisor
+        self.single = single
+        self.started = None
+        self._first: Dict[str, float] = {}
+        self.shares: Dict[str, float] = {}
+
+    def _sample(self) -> Dict[str, float]:
+        if self.single:
+            return {'': time.process_time()}
+        found = {}
+        for label, proc in self.supervisor.children:
+            seconds = process_cpu_seconds(proc.pid)
+            if seconds is not None:
+                found[label] = seconds
+        return found
+
+    def start(self) -> None:
+        """Open the window."""
+        self.started = time.monotonic()
+        self._first = self._sample()
+
+    def stop(self) -> None:
+        """Close the window and keep each process's share of one core."""
+        if self.started is None or self.shares:
+            return
+        wall = time.monotonic() - self.started
+        last = self._sample()
+        self.shares = {label: (last[label] - self._first[label]) / wall
+                       for label in last if label in self._first and wall > 0.0}
+
+    def share(self, ns: str, robots: int) -> Optional[dict]:
+        """Return {'per_node': {node: share}, 'total': share} of one robot, or None."""
+        if not self.shares:
+            return None
+        if self.single:
+            return {'per_node': {}, 'total': round(self.shares[''] / robots, 4),
+                    'scope': 'single process / robots'}
+        prefix = '{}/'.format(ns)
+        mine = {label[len(prefix):]: round(value, 4) for label, value in self.shares.items()
+                if label.startswith(prefix) and '/' not in label[len(prefix):]}
+        return {'per_node': mine, 'total': round(sum(mine.values()), 4),
+                'scope': 'node processes'}
 
 
 class Supervisor:
@@ -491,11 +686,16 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     executor = EventsExecutor(context=context)
     monitor_node = rclpy.create_node('bringup_monitor', context=context)
-    monitors = {ns: Monitor(monitor_node, ns, scenario, lockstep, truth=not radio)
-                for ns in spaces}
+    if lockstep:
+        monitors = {ns: Monitor(monitor_node, ns, scenario) for ns in spaces}
+    else:
+        monitors = {ns: RealtimeMonitor(monitor_node, ns, scenario, truth=not radio)
+                    for ns in spaces}
+
     controller_status = ControllerStatus(monitor_node, spaces)
     executor.add_node(monitor_node)
     supervisor = Supervisor()
+    cpu = CpuMeter(supervisor, args.single_process)
     robots = Supervisor()                     # the radio path's emulators, stopped last
     recorder = Supervisor()                   # stopped after the nodes: it gets every message
     composed = []
@@ -546,11 +746,12 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             if failure:
                 break
             elapsed = time.monotonic() - start
-            if lockstep and all(m.complete() >= steps for m in monitors.values()):
-                break
-            if radio and all(m.complete() >= steps for m in monitors.values()):
-                break               # radio: duration counted from the robots' first sample
-            if not lockstep and not radio and elapsed >= scenario.duration:
+            if not lockstep and cpu.started is None and \
+                    all(m.t0 is not None for m in monitors.values()):
+                cpu.start()         # every patrol has started: the measured window opens
+            # Real time: the run is the patrol, counted from each reference's start.
+            if all(m.complete() >= steps for m in monitors.values()):
+                cpu.stop()
                 break
             if elapsed > limit:
                 failure = 'timed out after {:.0f} s of wall time'.format(elapsed)
@@ -580,7 +781,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     results = []
     for ns, monitor in monitors.items():
         # Radio: samples keep coming while the nodes stop; the run is its first `steps`.
-        trace = monitor.trace(scenario.steps if radio else None)
+        trace = monitor.trace(None if lockstep else scenario.steps)
         if not trace.t:
             continue
         result = metrics(scenario, trace)
@@ -593,6 +794,9 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         result['controller_diagnostics'] = status
         result['fallbacks'] = status.get('fallbacks') if status else None
         result['deadline_misses'] = status.get('deadline_misses') if status else None
+        if not lockstep:
+            result['missed_commands'] = monitor.missed
+            result['cpu'] = cpu.share(ns, len(spaces))
         results.append(result)
     if radio:
         link_stats = _radio_summary(spaces, files)

@@ -33,16 +33,17 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from rclpy.time import Time
 from ros_helpers import (child_env, DEADLINE_SEC, executor, LineReader,  # noqa: F401
                          ParamClient, probe, ros2_run_lookup, ros_context, spin_until,
                          topic_types, wait_for_future)
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Bool, Float64MultiArray
 from std_srvs.srv import Trigger
 from t3mpc_ros.nodes import controller as controller_module
 from t3mpc_ros.nodes import estimator as estimator_module
 from t3mpc_ros.nodes import plant as plant_module
 from t3mpc_ros.nodes import reference as reference_module
-from t3mpc_ros.nodes.common import QOS_DATA
+from t3mpc_ros.nodes.common import QOS_DATA, QOS_READY, READY_TOPIC
 from t3mpc_ros.nodes.controller import ControllerNode
 from t3mpc_ros.nodes.estimator import EstimatorNode
 from t3mpc_ros.nodes.layouts import (estimate_message, parse_estimate, parse_truth,
@@ -145,6 +146,7 @@ class Feeder:
         self.gradient = np.zeros(3)
         self.stopped = set()
         self.every: Dict[str, int] = {}      # name -> publish every n-th tick only
+        self.state_stamps: List[int] = []    # [ns] of every state published
         self.k = 0
         self.pubs = {
             'state': probe.create_publisher(Vector3Stamped, 'state', QOS_DATA),
@@ -168,6 +170,8 @@ class Feeder:
         for name, publisher in self.pubs.items():
             if name not in self.stopped and self.k % self.every.get(name, 1) == 0:
                 publisher.publish(messages[name])
+                if name == 'state':
+                    self.state_stamps.append(now.nanoseconds)
         self.k += 1
 
 
@@ -464,7 +468,9 @@ def test_timeout_change_applies_while_the_watchdog_holds(spawn, probe, executor)
     """
     node, feeder, controls = _realtime_controller(spawn, probe, input_timeout=0.001)
     feeder.every['state'] = 5
-    assert spin_until(executor, lambda: node.counts['watchdog'] >= 20)
+    # Stops before the first command computed from fresh inputs are start-up waiting.
+    assert spin_until(executor, lambda: node.counts['watchdog'] +
+                      node.counts['startup_stale'] >= 20)
     client = ParamClient(probe, executor, '/controller')
     assert client.set_one('input_timeout', 0.5).successful
     accepted_at = probe.get_clock().now().nanoseconds * 1e-9
@@ -702,6 +708,145 @@ def test_nan_input_never_gives_a_nan_command(spawn, probe, executor, model,  # n
         assert all(np.isfinite(_twist(m)).all() for _, m in commands.items)
     # The NaN did reach the controller: the core rejected it or the node replaced it.
     assert node.mpc.counters.rejected + node.counts['nonfinite_out'] >= 10
+
+
+# --------------------------------------------------------------------------------------------
+# Real time: the start gate, commands answering states, the bounded step, the ramp down
+# --------------------------------------------------------------------------------------------
+
+def _previews(probe):  # noqa: F811
+    """Record (k, t_k) of every reference_preview message on the probe."""
+    seen: List[Tuple[int, float]] = []
+
+    def on_preview(msg):
+        seen.append((int(msg.data[0]), float(msg.data[1])))
+
+    probe.create_subscription(Float64MultiArray, 'reference_preview', on_preview, QOS_DATA)
+    return seen
+
+
+@pytest.mark.parametrize('ready_first', [False, True], ids=['ready-later', 'ready-latched'])
+def test_reference_holds_its_first_sample_until_the_controller_is_ready(
+        spawn, probe, executor, ready_first):  # noqa: F811
+    """
+    start_on ready: sample 0 only, until controller_ready reads True; then t_k = t_0 + k T.
+
+    ready-latched: the True is published before the reference exists (nodes started one
+    by one); the latched topic still delivers it, and the patrol starts at once.
+    """
+    ready = probe.create_publisher(Bool, READY_TOPIC, QOS_READY)
+    if ready_first:
+        ready.publish(Bool(data=True))
+    node = spawn('reference', {'preview_length': 10})
+    seen = _previews(probe)
+    if not ready_first:
+        assert spin_until(executor, lambda: len(seen) >= 25)
+        assert {k for k, _ in seen} == {0} and node.t0_ns is None
+        assert node.held >= 25
+        ready.publish(Bool(data=True))
+    assert spin_until(executor, lambda: sum(k >= 1 for k, _ in seen) >= 20)
+    started = [(k, t) for k, t in seen if k >= 1]
+    t0 = started[0][1] - started[0][0] * T
+    # Every sample once, in order, on the grid (stamps are exact nanoseconds).
+    ks = [k for k, _ in started]
+    assert ks == list(range(ks[0], ks[0] + len(ks)))
+    assert all(abs(t - (t0 + k * T)) < 1e-6 for k, t in started)
+    assert node.t0_ns is not None and abs(node.t0_ns * 1e-9 - t0) < 1e-6
+
+
+def test_reference_start_on_now_needs_no_controller(spawn, probe, executor):  # noqa: F811
+    node = spawn('reference', {'start_on': 'now'})
+    seen = _previews(probe)
+    assert spin_until(executor, lambda: sum(k >= 1 for k, _ in seen) >= 10)
+    assert node.held == 0
+
+
+def test_commands_answer_states_with_their_stamp(spawn, probe, executor):  # noqa: F811
+    """
+    Event-driven: each command carries the stamp of the state it answers; latency reported.
+
+    The probe holds every input back at first: the zero commands then are start-up waiting
+    (``startup_stale``), not watchdog trips, and controller_ready is False until the first
+    command computed from fresh inputs.
+    """
+    node, feeder, controls = _realtime_controller(spawn, probe)
+    readiness: List[bool] = []
+    probe.create_subscription(Bool, READY_TOPIC, lambda msg: readiness.append(msg.data),
+                              QOS_READY)
+    diagnostics = Recorder(probe, DiagnosticArray, '/diagnostics')
+    feeder.stopped.update(controller_module.INPUTS)
+    assert spin_until(executor, lambda: node.counts['startup_stale'] >= 10)
+    assert node.counts['watchdog'] == 0 and not node.ever_ready
+    assert all(_is_zero(m) for _, m in controls.items)
+    feeder.stopped.clear()
+    assert spin_until(executor, lambda: sum(not _is_zero(m) for _, m in controls.items) >= 30)
+    assert readiness and readiness[-1] is True and False in readiness
+    computed = [m for _, m in controls.items if not _is_zero(m)]
+    stamps = set(feeder.state_stamps)
+    for msg in computed:
+        assert Time.from_msg(msg.header.stamp).nanoseconds in stamps
+    assert node.counts['watchdog'] == 0
+
+    def latency_status():
+        return [_values(s) for s in _mpc_statuses(diagnostics)
+                if 'latency_p99_ms' in _values(s)]
+
+    assert spin_until(executor, lambda: bool(latency_status()))
+    values = latency_status()[-1]
+    assert 0.0 < float(values['latency_median_ms']) <= float(values['latency_p99_ms'])
+    assert values['ready'] == 'True'
+
+
+def test_a_tiny_solver_budget_gives_counted_bounded_fallbacks(spawn, probe,  # noqa: F811
+                                                              executor):  # noqa: F811
+    """
+    solver_time_share set to 1e-6 of T (20 ns) while driving: OSQP stops at once, every step.
+
+    Each such step takes the bounded fallback (the shifted previous plan while it lasts,
+    then hold-and-decay), is counted with OSQP's status, and the commands keep the
+    acceleration limits across the change.
+    """
+    node, feeder, _ = _realtime_controller(spawn, probe, 'robot')
+    commands = Recorder(probe, TwistStamped, 'cmd_vel')
+    feeder.state = np.array([0.0, 0.0, 0.0])
+    feeder.preview = np.column_stack([np.linspace(0.2, 5.0, node.n), np.zeros(node.n),
+                                      np.zeros(node.n)])
+    assert spin_until(executor, lambda: any(_twist(m)[0] > 0.2 for _, m in commands.items))
+    # (The default budget, T / 2, can run out too on a loaded machine: counted the same.)
+    before = dict(node.mpc.counters.statuses)
+    client = ParamClient(probe, executor, '/controller')
+    assert client.set_one('solver_time_share', 1e-6).successful
+    counters = node.mpc.counters
+    limited = 'fallback_run_time_limit_reached'
+    assert spin_until(executor, lambda: counters.statuses.get(limited, 0) >=
+                      before.get(limited, 0) + 20)
+    assert counters.fallbacks == counters.steps - counters.statuses['solved']
+    speeds = [_twist(m)[0] for _, m in commands.items]
+    a_max_step = node.params.values['robot_mpc.a_max'] * T
+    assert all(abs(b - a) <= a_max_step + 1e-9 for a, b in zip(speeds, speeds[1:]))
+
+
+def test_watchdog_ramps_down_at_the_acceleration_limits(spawn, probe, executor):  # noqa: F811
+    """
+    Robot mode, watchdog_stop ramp (default): a stopped state input decelerates the robot.
+
+    Driven to speed first (the reference runs ahead), then the state stops: the commands
+    go to zero in steps of at most a_max T (never a jump to zero), and the trips count.
+    """
+    node, feeder, _ = _realtime_controller(spawn, probe, 'robot', input_timeout=0.1)
+    commands = Recorder(probe, TwistStamped, 'cmd_vel')
+    feeder.state = np.array([0.0, 0.0, 0.0])
+    feeder.preview = np.column_stack([np.linspace(0.2, 5.0, node.n), np.zeros(node.n),
+                                      np.zeros(node.n)])
+    assert spin_until(executor, lambda: any(_twist(m)[0] > 0.2 for _, m in commands.items))
+    feeder.stopped.add('state')
+    moving = len(commands)
+    assert spin_until(executor, lambda: node.counts['watchdog'] >= 5 and
+                      _twist(commands.items[-1][1])[0] == 0.0)
+    speeds = [_twist(m)[0] for _, m in commands.items]
+    a_max_step = node.params.values['robot_mpc.a_max'] * T
+    assert all(abs(b - a) <= a_max_step + 1e-9 for a, b in zip(speeds, speeds[1:]))
+    assert max(speeds[moving:]) > a_max_step        # it did ramp: not a jump to zero
 
 
 def test_nan_state_gives_a_finite_estimate(spawn, probe, executor):  # noqa: F811

@@ -76,6 +76,21 @@ INF = math.inf
 _OSQP_INF = 1.0e30
 
 
+#: OSQP's own "no time limit" (osqp_api_constants.h: OSQP_TIME_LIMIT = 1e10 s); 0 is refused.
+NO_TIME_LIMIT = 1.0e10
+
+
+def osqp_time_limit(solver: osqp.OSQP, seconds: float) -> None:
+    """
+    Bound OSQP's run time per solve to ``seconds`` (wall); 0 or less removes the bound.
+
+    A solve stopped by the bound returns the status 'run time limit reached', which the MPCs
+    treat like any other unsolved QP: the bounded fallback, counted.  OSQP checks the time
+    once per iteration, so a solve ends within one iteration (a few us here) of the bound.
+    """
+    solver.update_settings(time_limit=float(seconds) if seconds > 0.0 else NO_TIME_LIMIT)
+
+
 def _vec3(obj, name, value, allow_inf=False):
     if len(value) != 3:
         fail(obj, name, value, 'a list of 3 numbers')
@@ -367,6 +382,10 @@ class PaperMPC:
         return np.clip(v_prev + dv, s.u_min, s.u_max)
 
     # ------------------------------------------------------------------- step
+    def set_time_limit(self, seconds: float) -> None:
+        """Bound the QP's solve time [s, wall] (0: no bound); see :func:`osqp_time_limit`."""
+        osqp_time_limit(self._solver, seconds)
+
     def reset(self, v_prev: Optional[np.ndarray] = None) -> None:
         """Forget the previous input (default: zero) and the warm start."""
         self.v_prev = np.zeros(self.p) if v_prev is None else np.asarray(v_prev, float).copy()

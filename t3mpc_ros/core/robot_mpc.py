@@ -131,6 +131,7 @@ import numpy as np
 import osqp
 from scipy import sparse
 
+from t3mpc_ros.core.mpc_paper import osqp_time_limit
 from t3mpc_ros.core.settings import bounded, fail, require_choice, require_finite, require_ranges
 
 _OSQP_INF = 1.0e30
@@ -842,6 +843,33 @@ class RobotMPC:
         return float(v1), float(w1), float(max(abs(v1 - v), abs(w1 - w)))
 
     # ----------------------------------------------------------------------- public
+    def set_time_limit(self, seconds: float) -> None:
+        """Bound each QP's solve time [s, wall] (0: no bound); see :func:`osqp_time_limit`."""
+        osqp_time_limit(self._solver, seconds)
+
+    def ramp_down(self) -> np.ndarray:
+        """
+        Return the next command of a stop at the acceleration limits; forget the plan.
+
+        (v, omega) move towards zero by at most a_max T and alpha_max T per call from the
+        last command, so a stop ordered from outside (a watchdog) keeps the limits the QP
+        keeps; the command is stored as the last one, and the next step linearizes afresh.
+        """
+        v, w = self._ramped()
+        self.cmd_prev = (v, w)
+        self.u_prev = command_to_chained(self._last_x2, np.array([v, w]))
+        self._plan_x = self._plan_u = None
+        self._manoeuvre = None
+        return np.array([v, w])
+
+    def _ramped(self) -> Tuple[float, float]:
+        """Return the last command moved towards zero by one sample at the acceleration limits."""
+        s, T = self.settings, self.settings.T
+        vp, wp = self.cmd_prev
+        v = vp - min(max(vp, -s.a_max * T), s.a_max * T)
+        w = wp - min(max(wp, -s.alpha_max * T), s.alpha_max * T)
+        return min(max(v, -s.v_max), s.v_max), min(max(w, -s.omega_max), s.omega_max)
+
     def reset(self, cmd_prev=(0.0, 0.0)) -> None:
         """
         Forget the plan, the manoeuvre and the warm start; set the last applied command.
@@ -1016,16 +1044,9 @@ class RobotMPC:
                          float(infeasibility), clipped, float(clip))
 
     def _reject(self, t_start):
-        s, N, T = self.settings, self.N, self.settings.T
+        s, N = self.settings, self.N
         self.counters.rejected += 1
-        if s.reject_stop == 'zero':
-            v, w = 0.0, 0.0
-        else:
-            vp, wp = self.cmd_prev
-            v = vp - min(max(vp, -s.a_max * T), s.a_max * T)
-            w = wp - min(max(wp, -s.alpha_max * T), s.alpha_max * T)
-            v = min(max(v, -s.v_max), s.v_max)
-            w = min(max(w, -s.omega_max), s.omega_max)
+        v, w = (0.0, 0.0) if s.reject_stop == 'zero' else self._ramped()
         nan_x = np.full((N + 1, 3), math.nan)
         nan_u = np.full((N, 2), math.nan)
         return self._finish(v, w, self._last_x2, 'rejected_nonfinite', True, 0, 0, 0.0,

@@ -14,6 +14,9 @@ What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnost
 * :class:`PublishCounts`: messages published per topic, counted at the source, for the
   diagnostics (``published:<topic>`` keys) and :func:`wait_for_acks` for a last status at
   shutdown.
+* :class:`Ring`: the last values of a per-step quantity (compute time, latency) in a
+  preallocated array, summarised as median / p99 / max only when a status is built.
+* The real-time start gate: :data:`READY_TOPIC` with :data:`QOS_READY` (latched).
 """
 
 import array
@@ -65,6 +68,18 @@ QOS_DIAGNOSTICS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 
 #: Absolute name: diagnostics are global by ROS convention, whatever the node namespace.
 DIAGNOSTICS_TOPIC = '/diagnostics'
+
+#: The controller's start signal (std_msgs/Bool, relative: one per robot).  True once every
+#: input of a real-time controller is fresh and a command was computed from them; False
+#: while its watchdog holds the robot.  The reference (``start_on: ready``) holds its first
+#: sample until it reads True.
+READY_TOPIC = 'controller_ready'
+
+#: Latched (TRANSIENT_LOCAL, KEEP_LAST 1, RELIABLE): a reference started after the
+#: controller still gets the controller's current readiness, as with ``ros2 run`` one by one.
+QOS_READY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 # --------------------------------------------------------------------------------------------
 # The canonical main
@@ -526,6 +541,45 @@ class FinalStatus:
             return
         self._report(final=True)
         wait_for_acks([self.diagnostics.publisher] + self.publish_counts.publishers)
+
+
+class Ring:
+    """
+    The newest ``size`` values of a per-step quantity, in a preallocated float array.
+
+    Adding is one store (no allocation on the control path); :meth:`summary` sorts a copy,
+    and is called only when a status is built (1 Hz).
+
+    :param size: how many values are kept.
+    """
+
+    def __init__(self, size: int = 4096):
+        self._data = np.zeros(int(size))
+        self.count = 0          # values added since the start (may exceed size)
+
+    def add(self, value: float) -> None:
+        """Add one value (the oldest is overwritten once the ring is full)."""
+        self._data[self.count % self._data.size] = value
+        self.count += 1
+
+    def values(self) -> np.ndarray:
+        """Return a copy of what is kept, in ring order rather than by age."""
+        return self._data[:min(self.count, self._data.size)].copy()
+
+    def summary(self, name: str, unit: str, scale: float, digits: int = 1) -> Dict[str, float]:
+        """
+        Return ``{name_median_unit, name_p99_unit, name_max_unit}`` of the values x ``scale``.
+
+        Empty when nothing was added yet.
+        """
+        kept = self.values()
+        if not kept.size:
+            return {}
+        kept *= scale
+        stats = (('median', np.median(kept)), ('p99', np.percentile(kept, 99)),
+                 ('max', kept.max()))
+        return {'{}_{}_{}'.format(name, what, unit): round(float(value), digits)
+                for what, value in stats}
 
 
 # --------------------------------------------------------------------------------------------

@@ -20,13 +20,28 @@ QP's own first move (``max_clip``).
 
 Lockstep (use_sim_time): the command for sample k is computed as soon as state, reference,
 preview and estimate for k are all in (paired by stamp), as the offline loop does.
-Real time: a timer at 1/T uses the newest inputs; when any of them is older than
-``input_timeout`` (or was never received) the watchdog publishes a zero command and a WARN
-diagnostic, never the last command.  A non-finite command is never published: it is
-replaced by zero and counted.  On shutdown (SIGINT/SIGTERM) a real-time controller
-publishes one zero command, and every controller a last status with its final counters.
+
+Real time, event-driven: the command for a state is computed as soon as the state and its
+estimate (the estimate message carrying the state's stamp) are in, with the reference at
+the state's time taken from the newest preview (published ahead of time, interpolated
+between its rows), and published stamped with the state's stamp; the state-to-command
+latency (now - that stamp) is reported as ``latency_*_ms``.  A state whose estimate is
+later than ``estimate_wait`` is answered with the newest estimate (``late_estimates``).
+The timer at 1/T is only the deadline and the watchdog: when an input is older than
+``input_timeout`` (or never came) it publishes a stop, never the last command: in robot
+mode a ramp down at the acceleration limits (``watchdog_stop: ramp``, default) or zero at
+once (``zero``: a hard stop); in paper mode zero.  Stale inputs before the controller was
+first ready are start-up waiting (``startup_stale``, zero commands, status OK), apart from
+``watchdog`` trips during operation (WARN).  The latched ``controller_ready``
+(std_msgs/Bool) turns True with the first command computed from fresh inputs (the
+reference's start gate) and False while the watchdog holds.  OSQP may take at most
+``solver_time_share`` of T per QP; a QP stopped by it takes the core's bounded fallback,
+counted.  A non-finite command is never published: it is replaced by zero and counted.
+On shutdown (SIGINT/SIGTERM) a real-time controller publishes one zero command (a hard
+stop: the node is going away), and every controller a last status with its final counters.
 """
 
+from collections import deque
 import time
 
 from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
@@ -34,13 +49,14 @@ import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.time import Time
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Bool, Float64MultiArray
 
 from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.plants import PLANT_MODELS
 from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
-                                    QOS_DATA, run_node)
+                                    QOS_DATA, QOS_READY, READY_TOPIC, Ring, run_node,
+                                    Watchdog)
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_settings,
@@ -49,6 +65,10 @@ from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_setti
 INPUTS = ('state', 'reference', 'reference_preview', 'estimate')
 MAX_PENDING = 200
 LOG_THROTTLE_SEC = 5.0   # [s] between repeated warnings of one hard case in the log
+KEPT = 8                 # real time: newest previews and estimates kept for pairing
+# [s] an estimate answers the state whose stamp it carries; the layout holds t as float64
+# seconds (~0.4 us resolution at today's epoch), so equality is to within this.
+PAIR_TOLERANCE = 1e-4
 
 SPECS = [
     ParamSpec('model', 'paper', 'controller: paper (feedback linearization (22) + delta-u QP, '
@@ -61,8 +81,32 @@ SPECS = [
               '(zero command)', range=(0.001, 10.0), unit='s'),
     ParamSpec('cmd_vel_stamped', True, 'publish cmd_vel as TwistStamped (Jazzy ros2_control '
               'default) rather than Twist', read_only=True),
+    ParamSpec('solver_time_share', 0.5, 'real time: OSQP may take at most this share of the '
+              'period T per QP (its time_limit; 0 = no bound); a QP stopped by it takes the '
+              'bounded fallback, counted', range=(0.0, 1.0)),
+    ParamSpec('watchdog_stop', 'ramp', 'robot mode: a watchdog stop ramps (v, omega) down at '
+              'the acceleration limits (ramp) or commands zero at once (zero, a hard stop); '
+              'paper mode always commands zero', choices=('ramp', 'zero')),
+    ParamSpec('estimate_wait', 0.01, 'real time: a state whose estimate has not come this long '
+              'after it is answered with the newest estimate (checked every T by the deadline '
+              'timer; counted as late_estimates)', range=(0.0, 1.0), unit='s'),
 ] + settings_specs(PaperMPCSettings, 'mpc', read_only=('T', 'ny', 'nu', 'discretization')) + \
     settings_specs(RobotMPCSettings, 'robot_mpc', read_only=('T', 'horizon'))
+
+
+def _interpolate(rows, base, n, frac):
+    """
+    Return rows base..base+n-1 moved ``frac`` (in [0, 1)) of a row on, linearly.
+
+    Rows past the end of the preview repeat its last row (a preview that is late by more
+    than its lead: the horizon's tail is held).
+    """
+    part = rows[base:base + n + 1]
+    if part.shape[0] < n + 1:
+        part = np.vstack([part, np.repeat(part[-1:], n + 1 - part.shape[0], axis=0)])
+    if not frac:
+        return part[:n]
+    return part[:n] + frac * (part[1:] - part[:n])
 
 
 class ControllerNode(FinalStatus, Node):
@@ -79,15 +123,22 @@ class ControllerNode(FinalStatus, Node):
         values = self.params.values
         self.model = values['model']
         self.plant_model = values['plant_model']
-        self._build()
         self.lockstep = bool(self.get_parameter('use_sim_time').value)
+        self._build()
         self.publish_counts = PublishCounts(self)
         create = self.publish_counts.create_publisher
         self.control_pub = create(Vector3Stamped, 'control', QOS_DATA)
+        # Messages built once and refilled per command (publish serializes at once).
+        self._control_msg = Vector3Stamped()
+        self._control_msg.header.frame_id = 'chained'
         self.cmd_pub = None
         if self.model == 'robot':
             kind = TwistStamped if values['cmd_vel_stamped'] else Twist
             self.cmd_pub = create(kind, 'cmd_vel', QOS_DATA)
+            self._cmd_msg = kind()
+            if kind is TwistStamped:
+                self._cmd_msg.header.frame_id = 'base_link'
+        self.ready_pub = None if self.lockstep else create(Bool, READY_TOPIC, QOS_READY)
         self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
         self.create_subscription(Vector3Stamped, 'reference', self._on_reference, QOS_DATA)
         self.create_subscription(Float64MultiArray, 'reference_preview', self._on_preview,
@@ -95,12 +146,21 @@ class ControllerNode(FinalStatus, Node):
         self.create_subscription(Float64MultiArray, 'estimate', self._on_estimate, QOS_DATA)
         self.diagnostics = Diagnostics(self, 'controller')
         self.pending = {name: {} for name in INPUTS}     # lockstep: k -> payload
-        self.latest = dict.fromkeys(INPUTS)    # real time: (payload, receive time)
+        # Real time: the state not yet answered (z, stamp, t [s], arrival [monotonic s]),
+        # the newest estimates (t, (fhat, grad)) and previews (t_k, rows, inputs).
+        self.waiting = None
+        self.estimates = deque(maxlen=KEPT)
+        self.previews = deque(maxlen=KEPT)
+        self.watchdog = Watchdog(self.get_clock(), values['input_timeout'], INPUTS)
+        self.ever_ready = False
+        self.ready = None            # the value last published on controller_ready
         self.done_k = -1
         self.last_command = None
         self.counts = {'steps': 0, 'watchdog': 0, 'deadline_misses': 0, 'nonfinite_out': 0,
-                       'bad_messages': 0}
-        self.compute = []
+                       'bad_messages': 0, 'startup_stale': 0, 'late_estimates': 0,
+                       'superseded_states': 0, 'preview_gaps': 0, 'preview_short': 0}
+        self.compute = Ring()
+        self.latency = Ring()        # real time: state stamp -> command published [ns]
         self.watchdog_tripped = False
         self.last_status = ''
         # Robot mode: the hard cases of the last step (core RobotStep flags), the largest
@@ -149,20 +209,23 @@ class ControllerNode(FinalStatus, Node):
             # parameter change must not reset the fallbacks reported so far.
             self.mpc.counters = old.counters
         self.T = settings.T
+        if not self.lockstep:
+            # The bounded step.  Lockstep has no deadline, and a bound on wall time there
+            # would make a run depend on the machine's load (it must equal simulate).
+            self.mpc.set_time_limit(values['solver_time_share'] * self.T)
+        if hasattr(self, 'watchdog'):
+            self.watchdog.timeout_sec = values['input_timeout']
 
     # ------------------------------------------------------------- messages
     def _k(self, t):
         return int(round(t / self.T))
 
     def _store(self, name, k, payload):
-        if self.lockstep:
-            table = self.pending[name]
-            table[k] = payload
-            while len(table) > MAX_PENDING:
-                del table[min(table)]
-            self._try_lockstep(k)
-        else:
-            self.latest[name] = (payload, self.get_clock().now())
+        table = self.pending[name]
+        table[k] = payload
+        while len(table) > MAX_PENDING:
+            del table[min(table)]
+        self._try_lockstep(k)
 
     @staticmethod
     def _vector(msg):
@@ -170,15 +233,27 @@ class ControllerNode(FinalStatus, Node):
 
     def _on_state(self, msg):
         t = Time.from_msg(msg.header.stamp).nanoseconds * 1e-9
-        self._store('state', self._k(t), (self._vector(msg), msg.header.stamp))
+        if self.lockstep:
+            self._store('state', self._k(t), (self._vector(msg), msg.header.stamp))
+            return
+        self.watchdog.feed('state')
+        if self.waiting is not None:
+            # Its estimate never came before the next state: that state got no command.
+            self.counts['superseded_states'] += 1
+            self.counts['deadline_misses'] += 1
+        self.waiting = (self._vector(msg), msg.header.stamp, t, time.monotonic())
+        self._answer_if_paired()
 
     def _on_reference(self, msg):
-        t = Time.from_msg(msg.header.stamp).nanoseconds * 1e-9
-        self._store('reference', self._k(t), self._vector(msg))
+        if self.lockstep:
+            t = Time.from_msg(msg.header.stamp).nanoseconds * 1e-9
+            self._store('reference', self._k(t), self._vector(msg))
+        else:
+            self.watchdog.feed('reference')
 
     def _on_preview(self, msg):
         try:
-            k, _, preview, inputs = parse_preview(msg)
+            k, t, preview, inputs = parse_preview(msg)
         except ValueError as err:
             self._bad('reference_preview', err)
             return
@@ -186,16 +261,25 @@ class ControllerNode(FinalStatus, Node):
             self._bad('reference_preview', 'has {} samples, the horizon needs {}'.format(
                 preview.shape[0], self.n))
             return
-        self._store('reference_preview', k, (preview[:self.n],
-                                             None if inputs is None else inputs[:self.n]))
+        if self.lockstep:
+            self._store('reference_preview', k, (preview[:self.n],
+                                                 None if inputs is None else inputs[:self.n]))
+            return
+        self.watchdog.feed('reference_preview')
+        self.previews.append((t, preview, inputs))
 
     def _on_estimate(self, msg):
         try:
-            k, _, fhat, grad = parse_estimate(msg)
+            k, t, fhat, grad = parse_estimate(msg)
         except ValueError as err:
             self._bad('estimate', err)
             return
-        self._store('estimate', k, (fhat, grad))
+        if self.lockstep:
+            self._store('estimate', k, (fhat, grad))
+            return
+        self.watchdog.feed('estimate')
+        self.estimates.append((t, (fhat, grad)))
+        self._answer_if_paired()
 
     def _bad(self, topic, reason):
         self.counts['bad_messages'] += 1
@@ -217,35 +301,118 @@ class ControllerNode(FinalStatus, Node):
         z, stamp = payload['state']
         self._step(z, payload['reference_preview'], payload['estimate'], stamp)
 
-    def _on_timer(self):
-        # The step boundary: apply staged changes here, not only in _step, so that a change
-        # to input_timeout also reaches a controller whose watchdog holds the command.
+    # ------------------------------------------------------------ real time
+    def _answer_if_paired(self):
+        """Answer the waiting state once the estimate carrying its stamp is in."""
+        if self.waiting is None:
+            return
+        t = self.waiting[2]
+        for t_est, estimate in reversed(self.estimates):
+            if abs(t_est - t) <= PAIR_TOLERANCE:
+                self._answer(estimate)
+                return
+
+    def _preview_at(self, t):
+        """
+        Return (r_{t+T..t+nT} (n, 3), inputs (n, 2) or None) from the newest fitting preview.
+
+        The preview of sample k (stamp t_k) holds r at t_k + (i + 1) T, i = 0, 1, ...; a
+        state at t needs r at t + j T, j = 1..n: rows s + j - 1 with s = (t - t_k) / T,
+        interpolated linearly between neighbouring rows (s is fractional: the plant's clock
+        and the reference's grid are independent).  The newest preview with t_k <= t is
+        used; None when the state time is past its last row (the reference is more than
+        its whole preview late); rows missing at the end are held (``preview_short``).
+        """
+        for t_k, rows, inputs in reversed(self.previews):
+            shift = (t - t_k) / self.T
+            if shift < -PAIR_TOLERANCE / self.T:
+                continue                   # published ahead: for a later state
+            shift = max(shift, 0.0)
+            base = int(shift)
+            frac = shift - base
+            if frac < PAIR_TOLERANCE / self.T:
+                frac = 0.0
+            if base >= rows.shape[0]:
+                return None
+            if base + self.n + (frac > 0.0) > rows.shape[0]:
+                self.counts['preview_short'] += 1
+            return (_interpolate(rows, base, self.n, frac),
+                    None if inputs is None else _interpolate(inputs, base, self.n, frac))
+        return None
+
+    def _answer(self, estimate):
+        """Compute and publish the command for the waiting state (real time)."""
+        z, stamp, t, _ = self.waiting
+        self.waiting = None
         self._apply_changes()
-        now = self.get_clock().now()
-        timeout = self.params.values['input_timeout']
-        stale = [name for name, item in self.latest.items()
-                 if item is None or (now - item[1]).nanoseconds * 1e-9 > timeout]
-        if stale:
-            self._zero(now.to_msg(), 'stale input: ' + ', '.join(stale))
+        if self.watchdog.stale():
+            return                       # the deadline timer stops the robot
+        preview = self._preview_at(t)
+        if preview is None:
+            self.counts['preview_gaps'] += 1
+            self._stop(stamp, 'no reference preview reaches the state time')
             return
         if self.watchdog_tripped:
             self.get_logger().info('inputs fresh again; control resumes')
             self.watchdog_tripped = False
-        z, _ = self.latest['state'][0]
-        self._step(z, self.latest['reference_preview'][0], self.latest['estimate'][0],
-                   now.to_msg())
+        self._step(z, preview, estimate, stamp)
+        latency = time.time_ns() - Time.from_msg(stamp).nanoseconds
+        self.latency.add(latency)
+        if latency > self.T * 1e9:
+            self.counts['deadline_misses'] += 1
+        self.ever_ready = True
+        self._set_ready(True)
 
-    def _zero(self, stamp, reason):
-        """Watchdog: publish a zero command and forget the plan (we really sent zero)."""
+    def _set_ready(self, ready):
+        if self.ready is not ready and self.context.ok():
+            self.ready = ready
+            self.ready_pub.publish(Bool(data=ready))
+
+    def _on_timer(self):
+        """Deadline and watchdog (real time): the commands themselves are event-driven."""
+        # The step boundary: apply staged changes here too, so that a change to
+        # input_timeout also reaches a controller whose watchdog holds the command.
+        self._apply_changes()
+        stale = self.watchdog.stale()
+        if stale:
+            self._stop(self.get_clock().now().to_msg(), 'stale input: ' + ', '.join(stale))
+            return
+        waiting = self.waiting
+        if waiting is not None and self.estimates and \
+                time.monotonic() - waiting[3] > self.params.values['estimate_wait']:
+            self.counts['late_estimates'] += 1
+            self._answer(self.estimates[-1][1])
+
+    def _stop(self, stamp, reason):
+        """
+        Stop for stale inputs: zero, or a ramp down at the acceleration limits (robot mode).
+
+        Before the controller was first ready this is the start-up wait (zero commands,
+        counted as ``startup_stale``); afterwards a watchdog trip (counted, WARN, logged).
+        """
+        self._set_ready(False)
+        if not self.ever_ready:
+            self.counts['startup_stale'] += 1
+            self.last_status = 'waiting for inputs: ' + reason
+            self.mpc.reset()
+            self._publish(np.zeros(3), np.zeros(2), stamp)
+            return
         self.counts['watchdog'] += 1
+        ramp = self.model == 'robot' and self.params.values['watchdog_stop'] == 'ramp'
         if not self.watchdog_tripped:
-            self.get_logger().warning('watchdog: {}; publishing zero commands'.format(reason))
+            self.get_logger().warning('watchdog: {}; {}'.format(
+                reason, 'ramping down at the acceleration limits' if ramp
+                else 'publishing zero commands'))
         self.watchdog_tripped = True
         self.last_status = 'watchdog: ' + reason
-        self.mpc.reset()
-        # The reset forgot any manoeuvre: the last step's hard cases no longer hold.
+        # The stop forgets any manoeuvre: the last step's hard cases no longer hold.
         self.hard_case = dict(self.hard_case, standstill=False, manoeuvre=False,
                               infeasible=False)
+        if ramp:
+            cmd = self.mpc.ramp_down()
+            self._publish(np.append(self.mpc.u_prev, 0.0), cmd, stamp)
+            return
+        self.mpc.reset()
         self._publish(np.zeros(3), np.zeros(2), stamp)
 
     def _apply_changes(self):
@@ -274,10 +441,9 @@ class ControllerNode(FinalStatus, Node):
             else:
                 chained = np.append(np.asarray(result.u, float), 0.0)
         elapsed = time.perf_counter() - start
-        self.compute.append(elapsed)
-        del self.compute[:-500]
+        self.compute.add(elapsed)
         self.counts['steps'] += 1
-        if elapsed > self.T:
+        if self.lockstep and elapsed > self.T:
             self.counts['deadline_misses'] += 1
         self.last_status = result.status
         if not (np.isfinite(chained).all() and np.isfinite(cmd).all()):
@@ -380,22 +546,19 @@ class ControllerNode(FinalStatus, Node):
         self.last_command = (chained, cmd, stamp)
         if not self.context.ok():      # shutting down (SIGINT arrived during a callback)
             return
-        msg = Vector3Stamped()
+        msg = self._control_msg
         msg.header.stamp = stamp
-        msg.header.frame_id = 'chained'
         msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in chained)
         self.control_pub.publish(msg)
         if self.cmd_pub is not None:
-            twist = Twist()
-            twist.linear.x, twist.angular.z = float(cmd[0]), float(cmd[1])
-            if self.params.values['cmd_vel_stamped']:
-                out = TwistStamped()
+            out = self._cmd_msg
+            if isinstance(out, TwistStamped):
                 out.header.stamp = stamp
-                out.header.frame_id = 'base_link'
-                out.twist = twist
-                self.cmd_pub.publish(out)
+                twist = out.twist
             else:
-                self.cmd_pub.publish(twist)
+                twist = out
+            twist.linear.x, twist.angular.z = float(cmd[0]), float(cmd[1])
+            self.cmd_pub.publish(out)
 
     def _report(self, final=False):
         counters = self.mpc.counters
@@ -409,16 +572,17 @@ class ControllerNode(FinalStatus, Node):
         values[FINAL_KEY] = final
         warnings = self._robot_report(values) if self.model == 'robot' else \
             self._paper_report(values)
-        if self.compute:
-            c = np.asarray(self.compute) * 1e6
-            values.update({'compute_median_us': round(float(np.median(c)), 1),
-                           'compute_p99_us': round(float(np.percentile(c, 99)), 1),
-                           'compute_max_us': round(float(c.max()), 1)})
+        values.update(self.compute.summary('compute', 'us', 1e6))
+        if not self.lockstep:
+            values['ready'] = bool(self.ready)
+            values.update(self.latency.summary('latency', 'ms', 1e-6, 3))
         if self.watchdog_tripped:
             warnings.insert(0, self.last_status)
         elif counters.fallbacks or self.counts['nonfinite_out']:
             warnings.append('solver fallbacks used')
-        level, message = ('WARN', '; '.join(warnings)) if warnings else ('OK', 'running')
+        waiting = not (self.lockstep or self.ever_ready)
+        level, message = ('WARN', '; '.join(warnings)) if warnings else \
+            ('OK', (self.last_status or 'waiting for inputs') if waiting else 'running')
         self.diagnostics.publish('mpc', level, message, values)
 
     def on_shutdown(self):

@@ -10,9 +10,12 @@ unicycle.  See docs/graph.md for the lockstep protocol.
 Lockstep (``lockstep: true``): the plant owns ``/clock``; it holds sample k until the command
 stamped t_k arrives, then integrates one sample and publishes k + 1.  Real time: a wall-clock
 timer at 1/T integrates with the newest command, or with zero when the newest command is
-older than ``command_timeout`` (a stale command must never keep a robot moving).  Its
-status on /diagnostics counts the messages published per topic, re-sends included (and a
-last one at shutdown has the final counts).
+older than ``command_timeout`` (a stale command must never keep a robot moving).  In real
+time the plant also counts, once commands answer its states (they carry the stamp of the
+state they answer), the samples integrated without the command for the state published
+before (``missed_commands``: it came too late, or never).  Its status on /diagnostics
+counts the messages published per topic, re-sends included (and a last one at shutdown has
+the final counts).
 """
 
 import math
@@ -114,6 +117,9 @@ class PlantNode(FinalStatus, Node):
         self.diagnostics = Diagnostics(self, 'plant')
         self.commands = 0
         self.stale = 0
+        self.missed = 0               # real time: samples without the answer to the last state
+        self.answered = 0             # real time: samples with it
+        self._state_ns = None         # real time: stamp of the last state published [ns]
         self.finished = False
         self._last = None            # (u, receive time) of the newest command
         wall = Clock(clock_type=ClockType.STEADY_TIME)
@@ -136,6 +142,7 @@ class PlantNode(FinalStatus, Node):
         if not self.context.ok():      # shutting down (SIGINT arrived during a callback)
             return
         now = self._stamp_time()
+        self._state_ns = now.nanoseconds
         if self.clock_pub is not None:
             self.clock_pub.publish(ClockMsg(clock=now.to_msg()))
         z = self.plant.chained_state
@@ -196,7 +203,8 @@ class PlantNode(FinalStatus, Node):
                                     throttle_duration_sec=1.0)
             return
         self.commands += 1
-        self._last = (u, self.get_clock().now())
+        self._last = (u, self.get_clock().now(),
+                      None if stamp is None else Time.from_msg(stamp).nanoseconds)
         if self.lockstep and self.started and not self.finished:
             if stamp is None:
                 self.get_logger().error('lockstep needs stamped commands (TwistStamped)',
@@ -260,12 +268,20 @@ class PlantNode(FinalStatus, Node):
                 u = self._last[0]
             else:
                 self.stale += 1
+            if self._last[2] is not None and self._state_ns is not None:
+                if self._last[2] == self._state_ns:
+                    self.answered += 1
+                elif self.answered:
+                    self.missed += 1
         self._advance(u)
 
     def _report(self, final=False):
         values = {'sample': self.plant.k, 'time_s': round(self.plant.t, 4),
                   'commands': self.commands, 'stale_or_bad_commands': self.stale,
                   'model': self.settings.model}
+        if not self.lockstep:
+            values.update({'answered_commands': self.answered,
+                           'missed_commands': self.missed})
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
         self.diagnostics.publish('simulation', 'OK' if not self.finished else 'WARN',

@@ -6,8 +6,19 @@
 Kinds: chaotic (the corrected hyperchaotic (62) or the printed form; optionally keyed),
 pulse, sine, constant and feasible (a kinematically feasible path for the two-input robot,
 with its inputs).  With use_sim_time the node publishes sample k when ``/clock`` reaches
-t_k (lockstep); otherwise a timer at 1/T does.  Its status on /diagnostics counts the
-messages published per topic (and a last one at shutdown has the final counts).
+t_k (lockstep).  Its status on /diagnostics counts the messages published per topic (and a
+last one at shutdown has the final counts).
+
+Real time.  The patrol starts when the loop is closed: with ``start_on: ready`` (default)
+the node holds its first sample (sample 0, re-stamped with the time of each publication)
+until the controller's latched ``controller_ready`` (std_msgs/Bool) reads True, i.e. every
+controller input is fresh and a command was computed from them; ``start_on: now`` starts
+at once.  At the start, t_0 = now + T, and sample k is stamped t_k = t_0 + k T on a
+wall-clock grid and published up to one period *before* t_k, with ``preview_lead`` extra
+preview rows: the controller takes the reference at the time of each state it answers
+from the newest preview (interpolating between rows), so the reference is never on the
+path from a state to its command.  Held samples have k = 0; the first message with k >= 1
+fixes t_0 = t_k - k T.
 
 Keyed patrol: with ``key_file`` or ``key_env`` set, the chaotic initial condition is derived
 from HMAC-SHA256(key, patrol_id): unpredictable without the key, reproducible with it.  The
@@ -20,12 +31,12 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Bool, Float64MultiArray
 
 from t3mpc_ros.core.protocol import load_key
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
-                                    QOS_DATA, run_node)
+                                    QOS_DATA, QOS_READY, READY_TOPIC, run_node)
 from t3mpc_ros.nodes.layouts import preview_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import reference_settings, settings_specs
@@ -41,7 +52,19 @@ SPECS = settings_specs(ReferenceSettings, read_only=STRUCTURAL) + [
               'not keyed', read_only=True),
     ParamSpec('patrol_id', '', 'patrol id mixed with the key into the initial condition',
               read_only=True),
+    ParamSpec('start_on', 'ready', 'real time: start the patrol when the controller reports '
+              'all its inputs fresh (ready, on controller_ready), or at once (now); until '
+              'then the first sample is held', choices=('ready', 'now'), read_only=True),
+    ParamSpec('preview_lead', 5, 'real time: preview rows beyond preview_length, so that a '
+              'state up to this many samples newer than the newest preview still finds its '
+              'reference (the preview is published ahead of time)', range=(1, 1000),
+              read_only=True),
 ]
+
+# Real time: sample k is published when now >= t_k - PUBLISH_AHEAD * T, and a stall of
+# more than CATCH_UP samples is skipped rather than published in a burst.
+PUBLISH_AHEAD = 1
+CATCH_UP = 10
 
 
 class ReferenceNode(FinalStatus, Node):
@@ -74,10 +97,17 @@ class ReferenceNode(FinalStatus, Node):
         self.published = 0
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.sim_time = bool(self.get_parameter('use_sim_time').value)
+        self.start_on = values['start_on']
+        self.rows = self.n
+        self.ready = False       # the controller's latest readiness
+        self.t0_ns = None        # real time: t_0 of the patrol (None: first sample held)
+        self.held = 0            # held samples published
         if self.sim_time:
             self.create_subscription(ClockMsg, '/clock', self._on_clock, 10)
         else:
-            self._t0 = self.get_clock().now()
+            self.rows = self.n + int(values['preview_lead'])
+            if self.start_on == 'ready':
+                self.create_subscription(Bool, READY_TOPIC, self._on_ready, QOS_READY)
             self.create_timer(self.T, self._on_timer, clock=wall)
         self.create_timer(1.0, self._report, clock=wall)
 
@@ -88,7 +118,7 @@ class ReferenceNode(FinalStatus, Node):
                                             key=self.key, patrol_id=self.patrol_id)
 
     def publish(self, k: int, stamp: Time):
-        """Publish r_k and the preview r_{k+1..k+n} stamped ``stamp``."""
+        """Publish r_k and the preview r_{k+1..k+rows} stamped ``stamp``."""
         if not self.context.ok():      # shutting down
             return
         self._rebuild()
@@ -99,8 +129,8 @@ class ReferenceNode(FinalStatus, Node):
         msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in r)
         self.ref_pub.publish(msg)
         self.preview_pub.publish(preview_message(
-            k, stamp.nanoseconds * 1e-9, self.reference.preview(k, self.n),
-            self.reference.input_preview(k, self.n)))
+            k, stamp.nanoseconds * 1e-9, self.reference.preview(k, self.rows),
+            self.reference.input_preview(k, self.rows)))
         self.published += 1
 
     def _on_clock(self, msg: ClockMsg):
@@ -112,13 +142,33 @@ class ReferenceNode(FinalStatus, Node):
             self.k = k
             self.publish(k, Time(nanoseconds=int(round(k * self.T * 1e9))))
 
+    def _on_ready(self, msg: Bool):
+        if bool(msg.data) and not self.ready and self.t0_ns is None:
+            self.get_logger().info('controller ready: the patrol starts')
+        self.ready = bool(msg.data)
+
     def _on_timer(self):
-        self.k += 1
-        self.publish(self.k, self.get_clock().now())
+        now = self.get_clock().now().nanoseconds
+        period = int(round(self.T * 1e9))
+        if self.t0_ns is None:
+            if not (self.ready or self.start_on == 'now'):
+                self.held += 1
+                self.publish(0, Time(nanoseconds=now))
+                return
+            self.t0_ns = now + period
+        due = (now - self.t0_ns) // period + PUBLISH_AHEAD      # newest k with t_k - T <= now
+        if due - self.k > CATCH_UP:
+            self.k = due - CATCH_UP
+        while self.k < due:
+            self.k += 1
+            self.publish(self.k, Time(nanoseconds=self.t0_ns + self.k * period))
 
     def _report(self, final=False):
         values = {'sample': self.k, 'published': self.published, 'keyed': self.keyed,
-                  'preview_length': self.n}
+                  'preview_length': self.n, 'preview_rows': self.rows}
+        if not self.sim_time:
+            values.update({'start_on': self.start_on, 'started': self.t0_ns is not None,
+                           'held_samples': self.held, 'controller_ready': self.ready})
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
         self.diagnostics.publish('reference', 'OK', self.reference.name, values)

@@ -1,0 +1,249 @@
+"""
+``benchmark``: measured figures of the package, one subcommand per kind.
+
+Usage::
+
+    benchmark realtime [--quick] [--out DIR] [--robots 1,2,5,10] [--duration S]
+                       [--scenarios NAME,...] [--single-process]
+
+``realtime`` runs ``bringup --realtime`` for each robot count (separate node processes by
+default; ``--single-process``: every node of every robot in one process on one executor)
+and, for the same scenarios, the lockstep figures (the offline ``simulate`` run, which a
+lockstep bringup equals to 1e-9, test_bringup), and reports per robot count: the RMSE
+after settling per chained state as a ratio to lockstep (median and worst robot), the
+state-to-command latency (median of the robots' medians, worst p99; from the
+controllers' final /diagnostics), CPU per robot (share of one core over the patrol,
+from /proc: bringup's ``cpu``), deadline misses (commands later than T after their state,
+or never computed, as a share of the steps), watchdog trips after the start (start-up
+waiting is counted apart, ``startup_stale``), QP fallbacks and commands the monitor never
+received.  The first robot count also runs every scenario of ``--scenarios``; the others
+the first scenario only.  It writes ``DIR/realtime.json`` and prints a Markdown table with
+the machine's load average at the start (the figures are only as quiet as the machine).
+``--quick``: one robot, the first scenario, 5 s.
+
+Subcommands are entries of :data:`SUBCOMMANDS` (name -> ``main(argv) -> exit code``), so a
+new kind of benchmark is one more entry.  Bad arguments: one line, exit code 2.
+"""
+
+import argparse
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+import time
+from typing import Callable, Dict, List, Optional
+
+STATES = ('x1', 'x2', 'x3')
+DEFAULT_SCENARIOS = ('robot_perturbed', 'robot_chaotic', 'chaotic')
+QUICK_DURATION = 5.0
+
+
+class BenchmarkError(ValueError):
+    """A bad argument or a run that produced no result (one line, exit code 2)."""
+
+
+def _robot_counts(text: str) -> List[int]:
+    try:
+        counts = [int(part) for part in text.split(',') if part.strip()]
+    except ValueError:
+        counts = []
+    if not counts or any(n < 1 for n in counts):
+        raise BenchmarkError('--robots {!r} is invalid: a comma-separated list of integers '
+                             '>= 1, e.g. 1,2,5,10'.format(text))
+    return counts
+
+
+def _child_env() -> Dict[str, str]:
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    env['PYTHONPATH'] = os.pathsep.join([root] + [p for p in env.get('PYTHONPATH', '')
+                                                  .split(os.pathsep) if p])
+    return env
+
+
+def _run(cmd: List[str], what: str, log: Path) -> None:
+    """Run a child to the end, its output to ``log``; BenchmarkError if it failed."""
+    with open(log, 'w', encoding='utf-8') as handle:
+        code = subprocess.run(cmd, env=_child_env(), stdout=handle,
+                              stderr=subprocess.STDOUT).returncode
+    if code != 0:
+        raise BenchmarkError('{} exited with code {} (output: {})'.format(what, code, log))
+
+
+def lockstep_result(scenario: str, duration: float, out: Path) -> dict:
+    """Return the offline (= lockstep) result of ``scenario`` over ``duration`` seconds."""
+    _run([sys.executable, '-m', 't3mpc_ros.simulate', scenario, '--duration', str(duration),
+          '--no-plots', '--out', str(out)], 'simulate ' + scenario,
+         out.with_name(out.name + '_' + scenario + '.log'))
+    with open(out / scenario / 'result.json', 'r', encoding='utf-8') as handle:
+        return json.load(handle)
+
+
+def realtime_results(scenario: str, robots: int, duration: float, single: bool,
+                     out: Path) -> List[dict]:
+    """Run ``bringup --realtime`` and return its per-robot results (result.json)."""
+    out.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', scenario, '--realtime',
+           '--robots', str(robots), '--duration', str(duration), '--out', str(out)]
+    if single:
+        cmd.append('--single-process')
+    _run(cmd, 'bringup --scenario {} --robots {}'.format(scenario, robots),
+         out / 'bringup.log')
+    with open(out / 'result.json', 'r', encoding='utf-8') as handle:
+        results = json.load(handle)
+    if len(results) != robots:
+        raise BenchmarkError('bringup --robots {} reported {} robot(s) ({})'.format(
+            robots, len(results), out / 'result.json'))
+    return results
+
+
+def _median(values):
+    ordered = sorted(values)
+    n = len(ordered)
+    if not n:
+        return None
+    return ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
+
+
+def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -> dict:
+    """Return the row of one run: ratios to lockstep, latency, CPU and counts."""
+    base = lockstep['rmse_after_settle']
+    ratios = [[r['rmse_after_settle'][i] / base[i] if base[i] > 0.0 else None
+               for i in range(3)] for r in results]
+    status = [r.get('controller_diagnostics') or {} for r in results]
+    steps = sum(int(s.get('steps', 0)) for s in status)
+    cpu = [r['cpu']['total'] for r in results if r.get('cpu')]
+
+    def total(key):
+        return sum(int(s.get(key, 0)) for s in status)
+
+    return {
+        'scenario': scenario, 'robots': robots,
+        'lockstep_rmse_after_settle': base,
+        'realtime_rmse_after_settle': [r['rmse_after_settle'] for r in results],
+        'ratio_median': [_median([q[i] for q in ratios if q[i] is not None])
+                         for i in range(3)],
+        'ratio_worst': [max((q[i] for q in ratios if q[i] is not None), default=None)
+                        for i in range(3)],
+        'latency_median_ms': _median([s['latency_median_ms'] for s in status
+                                      if 'latency_median_ms' in s]),
+        'latency_p99_ms': max((s['latency_p99_ms'] for s in status if 'latency_p99_ms' in s),
+                              default=None),
+        'cpu_per_robot': (sum(cpu) / len(cpu)) if cpu else None,
+        'cpu_scope': results[0].get('cpu', {}).get('scope') if results[0].get('cpu') else None,
+        'steps': steps,
+        'deadline_misses': total('deadline_misses'),
+        'deadline_miss_share': (total('deadline_misses') / steps) if steps else None,
+        'watchdog_after_start': total('watchdog'),
+        'startup_stale': total('startup_stale'),
+        'fallbacks': total('fallbacks'),
+        'missed_commands': sum(int(r.get('missed_commands') or 0) for r in results),
+        'all_final': all(s.get('final') is True for s in status),
+    }
+
+
+def _cell(value, digits=2):
+    if value is None:
+        return 'n/a'
+    if isinstance(value, float):
+        return '{:.{}f}'.format(value, digits)
+    return str(value)
+
+
+def table(rows: List[dict], load: tuple, single: bool) -> str:
+    """Return the Markdown table of the rows, with the machine it was measured on."""
+    lines = [
+        'real time vs lockstep ({}; {} cores, load average {:.2f} / {:.2f} / {:.2f} at the '
+        'start)'.format('all nodes in one process' if single else 'separate node processes',
+                        os.cpu_count(), *load),
+        '',
+        '| scenario | robots | RMSE ratio x1 / x2 / x3 (median) | worst robot | latency '
+        'median / p99 [ms] | CPU per robot [% of a core] | deadline misses | watchdog after '
+        'start | fallbacks |',
+        '|---|---|---|---|---|---|---|---|---|']
+    for row in rows:
+        share = row['deadline_miss_share']
+        lines.append('| {} | {} | {} | {} | {} / {} | {} | {} ({}) | {} | {} |'.format(
+            row['scenario'], row['robots'],
+            ' / '.join(_cell(v) for v in row['ratio_median']),
+            ' / '.join(_cell(v) for v in row['ratio_worst']),
+            _cell(row['latency_median_ms']), _cell(row['latency_p99_ms']),
+            _cell(None if row['cpu_per_robot'] is None else 100.0 * row['cpu_per_robot'], 1),
+            row['deadline_misses'], 'n/a' if share is None else '{:.1%}'.format(share),
+            row['watchdog_after_start'], row['fallbacks']))
+    return '\n'.join(lines)
+
+
+def realtime_main(argv: Optional[List[str]] = None) -> int:
+    """Run ``benchmark realtime``; return the exit status."""
+    parser = argparse.ArgumentParser(prog='benchmark realtime',
+                                     description='real-time figures against lockstep')
+    parser.add_argument('--quick', action='store_true',
+                        help='one robot, the first scenario, {:.0f} s'.format(QUICK_DURATION))
+    parser.add_argument('--out', default='out/benchmark', help='output directory')
+    parser.add_argument('--robots', default='1,2,5,10', help='robot counts, e.g. 1,2,5,10,20')
+    parser.add_argument('--duration', type=float, default=20.0, help='patrol length [s]')
+    parser.add_argument('--scenarios', default=','.join(DEFAULT_SCENARIOS),
+                        help='scenarios of the first robot count (the others: the first)')
+    parser.add_argument('--single-process', action='store_true',
+                        help='every node of every robot in one process')
+    args = parser.parse_args(argv)
+    try:
+        counts = _robot_counts(args.robots)
+        scenarios = [s for s in args.scenarios.split(',') if s.strip()]
+        if not scenarios:
+            raise BenchmarkError('--scenarios is empty: name at least one scenario')
+        duration = QUICK_DURATION if args.quick else args.duration
+        if not duration > 0.0:
+            raise BenchmarkError('--duration must be > 0 s, got {}'.format(duration))
+        if args.quick:
+            counts, scenarios = [1], scenarios[:1]
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        load = os.getloadavg()
+        started = time.monotonic()
+        lockstep = {s: lockstep_result(s, duration, out / 'lockstep') for s in scenarios}
+        rows = []
+        for i, robots in enumerate(counts):
+            for scenario in (scenarios if i == 0 else scenarios[:1]):
+                results = realtime_results(scenario, robots, duration, args.single_process,
+                                           out / 'realtime_{}_{}'.format(scenario, robots))
+                rows.append(summarize(scenario, robots, results, lockstep[scenario]))
+                print(table(rows[-1:], os.getloadavg(), args.single_process).splitlines()[-1],
+                      flush=True)
+    except BenchmarkError as err:
+        print('benchmark realtime: {}'.format(err), file=sys.stderr)
+        return 2
+    report = {'machine': {'cpus': os.cpu_count(), 'load_average_at_start': list(load),
+                          'load_average_at_end': list(os.getloadavg())},
+              'duration_s': duration, 'single_process': args.single_process,
+              'wall_s': round(time.monotonic() - started, 1), 'rows': rows}
+    with open(out / 'realtime.json', 'w', encoding='utf-8') as handle:
+        json.dump(report, handle, indent=2, sort_keys=True)
+    print()
+    print(table(rows, load, args.single_process))
+    print('\nwritten: {} ({:.0f} s)'.format((out / 'realtime.json').resolve(),
+                                            report['wall_s']))
+    return 0
+
+
+#: name -> main(argv) -> exit status.
+SUBCOMMANDS: Dict[str, Callable[[List[str]], int]] = {
+    'realtime': realtime_main,
+}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``benchmark``: dispatch to a subcommand."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in SUBCOMMANDS:
+        given = 'no subcommand' if not argv else 'unknown subcommand {!r}'.format(argv[0])
+        print('benchmark: {}; choose one of: {}'.format(given, ', '.join(SUBCOMMANDS)),
+              file=sys.stderr)
+        return 2
+    return SUBCOMMANDS[argv[0]](argv[1:])
+
+
+if __name__ == '__main__':
+    sys.exit(main())
