@@ -4,10 +4,11 @@
 Usage::
 
     benchmark realtime [--quick] [--out DIR] [--robots 1,2,5,10] [--duration S]
-                       [--scenarios NAME,...] [--single-process]
+                       [--scenarios NAME,...] [--compose auto|processes|per-kind|single]
 
-``realtime`` runs ``bringup --realtime`` for each robot count (separate node processes by
-default; ``--single-process``: every node of every robot in one process on one executor)
+``realtime`` runs ``bringup --realtime`` for each robot count (``--compose``: ``processes``
+one per node, ``per-kind`` one per node kind hosting every robot, ``single`` one for
+everything; ``auto``, the default: processes for one robot, per-kind for a fleet)
 and, for the same scenarios, the lockstep figures (the offline ``simulate`` run, which a
 lockstep bringup equals to 1e-9, test_bringup), and reports per robot count: the RMSE
 after settling per chained state as a ratio to lockstep (median and worst robot), the
@@ -80,14 +81,26 @@ def lockstep_result(scenario: str, duration: float, out: Path) -> dict:
         return json.load(handle)
 
 
-def realtime_results(scenario: str, robots: int, duration: float, single: bool,
+#: --compose choices -> the bringup option (processes: one process per node).
+COMPOSE = {'processes': [], 'per-kind': ['--per-kind'], 'single': ['--single-process']}
+#: --compose auto: separate processes for one robot, a process per node kind for a fleet.
+AUTO = 'auto'
+
+
+def compose_for(compose: str, robots: int) -> str:
+    """Return the composition a run uses (``auto``: processes for 1 robot, else per-kind)."""
+    if compose == AUTO:
+        return 'processes' if robots == 1 else 'per-kind'
+    return compose
+
+
+def realtime_results(scenario: str, robots: int, duration: float, compose: str,
                      out: Path) -> List[dict]:
     """Run ``bringup --realtime`` and return its per-robot results (result.json)."""
     out.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', scenario, '--realtime',
            '--robots', str(robots), '--duration', str(duration), '--out', str(out)]
-    if single:
-        cmd.append('--single-process')
+    cmd += COMPOSE[compose]
     _run(cmd, 'bringup --scenario {} --robots {}'.format(scenario, robots),
          out / 'bringup.log')
     with open(out / 'result.json', 'r', encoding='utf-8') as handle:
@@ -151,21 +164,21 @@ def _cell(value, digits=2):
     return str(value)
 
 
-def table(rows: List[dict], load: tuple, single: bool) -> str:
+def table(rows: List[dict], load: tuple) -> str:
     """Return the Markdown table of the rows, with the machine it was measured on."""
     lines = [
-        'real time vs lockstep ({}; {} cores, load average {:.2f} / {:.2f} / {:.2f} at the '
-        'start)'.format('all nodes in one process' if single else 'separate node processes',
-                        os.cpu_count(), *load),
+        'real time vs lockstep ({} cores, load average {:.2f} / {:.2f} / {:.2f} at the '
+        'start; processes: one per node, per-kind: one per node kind hosting every '
+        'robot, single: one for all)'.format(os.cpu_count(), *load),
         '',
-        '| scenario | robots | RMSE ratio x1 / x2 / x3 (median) | worst robot | latency '
-        'median / p99 [ms] | CPU per robot [% of a core] | deadline misses | watchdog after '
-        'start | fallbacks |',
-        '|---|---|---|---|---|---|---|---|---|']
+        '| scenario | robots | processes | RMSE ratio x1 / x2 / x3 (median) | worst robot | '
+        'latency median / p99 [ms] | CPU per robot [% of a core] | deadline misses | '
+        'watchdog after start | fallbacks |',
+        '|---|---|---|---|---|---|---|---|---|---|']
     for row in rows:
         share = row['deadline_miss_share']
-        lines.append('| {} | {} | {} | {} | {} / {} | {} | {} ({}) | {} | {} |'.format(
-            row['scenario'], row['robots'],
+        lines.append('| {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) | {} | {} |'.format(
+            row['scenario'], row['robots'], row['compose'],
             ' / '.join(_cell(v) for v in row['ratio_median']),
             ' / '.join(_cell(v) for v in row['ratio_worst']),
             _cell(row['latency_median_ms']), _cell(row['latency_p99_ms']),
@@ -186,8 +199,10 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
     parser.add_argument('--duration', type=float, default=20.0, help='patrol length [s]')
     parser.add_argument('--scenarios', default=','.join(DEFAULT_SCENARIOS),
                         help='scenarios of the first robot count (the others: the first)')
-    parser.add_argument('--single-process', action='store_true',
-                        help='every node of every robot in one process')
+    parser.add_argument('--compose', choices=(AUTO,) + tuple(COMPOSE), default=AUTO,
+                        help='processes (one per node), per-kind (one per node kind, '
+                        'hosting every robot), single (one for everything) or auto '
+                        '(default: processes for one robot, per-kind for more)')
     args = parser.parse_args(argv)
     try:
         counts = _robot_counts(args.robots)
@@ -207,22 +222,23 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
         rows = []
         for i, robots in enumerate(counts):
             for scenario in (scenarios if i == 0 else scenarios[:1]):
-                results = realtime_results(scenario, robots, duration, args.single_process,
+                compose = compose_for(args.compose, robots)
+                results = realtime_results(scenario, robots, duration, compose,
                                            out / 'realtime_{}_{}'.format(scenario, robots))
-                rows.append(summarize(scenario, robots, results, lockstep[scenario]))
-                print(table(rows[-1:], os.getloadavg(), args.single_process).splitlines()[-1],
-                      flush=True)
+                rows.append(dict(summarize(scenario, robots, results, lockstep[scenario]),
+                                 compose=compose))
+                print(table(rows[-1:], os.getloadavg()).splitlines()[-1], flush=True)
     except BenchmarkError as err:
         print('benchmark realtime: {}'.format(err), file=sys.stderr)
         return 2
     report = {'machine': {'cpus': os.cpu_count(), 'load_average_at_start': list(load),
                           'load_average_at_end': list(os.getloadavg())},
-              'duration_s': duration, 'single_process': args.single_process,
+              'duration_s': duration, 'compose': args.compose,
               'wall_s': round(time.monotonic() - started, 1), 'rows': rows}
     with open(out / 'realtime.json', 'w', encoding='utf-8') as handle:
         json.dump(report, handle, indent=2, sort_keys=True)
     print()
-    print(table(rows, load, args.single_process))
+    print(table(rows, load))
     print('\nwritten: {} ({:.0f} s)'.format((out / 'realtime.json').resolve(),
                                             report['wall_s']))
     return 0

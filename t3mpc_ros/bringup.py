@@ -5,7 +5,7 @@ Usage::
 
     bringup [--scenario NAME|FILE] [--duration S] [--namespace NS] [--robots N]
             [--model paper|robot] [--plant chained|paper|unicycle|radio]
-            [--realtime] [--single-process] [--out DIR] [--timeout S]
+            [--realtime] [--single-process | --per-kind] [--out DIR] [--timeout S]
 
 For each robot it starts ``reference``, ``estimator``, ``controller`` and ``plant`` as
 separate processes (``python -m t3mpc_ros.nodes.NAME --ros-args -r __ns:=NS --params-file
@@ -25,14 +25,24 @@ Lockstep (the default): the plant owns ``/clock`` and advances one sample per co
 other nodes use sim time; the run is deterministic and faster than real time, and its
 numbers equal the offline ``simulate`` run of the same scenario.  Lockstep drives one
 robot; ``--robots N`` (N > 1, namespaces ``/robot1`` ... or ``NS1`` ...) needs
-``--realtime``, where every node runs on its own 50 Hz timer.
+``--realtime``.
 
 SIGINT / SIGTERM are forwarded to every child, which shuts down cleanly, and bringup writes
 what was run and exits 128 + the signal number (130, 143); children also get SIGTERM if
 bringup itself dies (PR_SET_PDEATHSIG), so nothing is left behind.  If a child
 exits on its own, bringup stops the others, names the node and exits 1.  Exit 2: bad
 arguments or scenario.  ``--single-process`` runs every node in this process on one
-EventsExecutor instead (fastest; no process isolation).
+EventsExecutor instead (fastest; no process isolation).  ``--per-kind`` (a fleet) starts
+four processes, one per node kind, each hosting that node of every robot on one executor
+(``t3mpc_ros.nodes.fleet``).
+
+Real time (``--realtime``): each reference holds its first sample until its controller is
+ready (``start_on``), and the run is the patrol from that start: ``duration`` seconds of
+states, each paired with the command, estimate and truth carrying its stamp and the
+reference at its time (:class:`RealtimeMonitor`).  ``result.json`` adds per robot
+``missed_commands`` (states whose command never reached the monitor) and ``cpu``: the
+share of one core each node process used over the patrol (from /proc; per-kind and
+single-process runs share their processes' use equally among the robots).
 
 Radio path (``--plant radio``, robot-mode scenarios such as ``robot_perturbed``): instead of
 the plant, each robot gets a ``robot_emulator`` process playing the robot on a pseudo-
@@ -87,6 +97,7 @@ STOP_GRACE = 5.0          # [s] after SIGINT before SIGTERM, and again before SI
 FINAL_STATUS_SEC = 5.0
 DIAGNOSTICS_DEPTH = 1000  # the monitor's /diagnostics queue (see ControllerStatus)
 _PR_SET_PDEATHSIG = 1
+FLEET_PREFIX = 'fleet/'   # --per-kind: the label of the process hosting one node kind
 
 
 def _die_with_parent():
@@ -509,6 +520,12 @@ class CpuMeter:
         if self.single:
             return {'per_node': {}, 'total': round(self.shares[''] / robots, 4),
                     'scope': 'single process / robots'}
+        if any(label.startswith(FLEET_PREFIX) for label in self.shares):
+            mine = {label[len(FLEET_PREFIX):]: round(value / robots, 4)
+                    for label, value in self.shares.items()
+                    if label.startswith(FLEET_PREFIX)}
+            return {'per_node': mine, 'total': round(sum(mine.values()), 4),
+                    'scope': 'per-kind processes / robots'}
         prefix = '{}/'.format(ns)
         mine = {label[len(prefix):]: round(value, 4) for label, value in self.shares.items()
                 if label.startswith(prefix) and '/' not in label[len(prefix):]}
@@ -572,6 +589,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help='every node on its own 50 Hz timer (no lockstep)')
     parser.add_argument('--single-process', action='store_true',
                         help='all nodes in this process on one EventsExecutor')
+    parser.add_argument('--per-kind', action='store_true',
+                        help='one process per node kind, hosting that node of every robot '
+                        'on one EventsExecutor (nodes/fleet.py)')
     parser.add_argument('--out', default='out/bringup', help='output directory')
     parser.add_argument('--record', metavar='DIR',
                         help='record the run to a bag under DIR and write its report')
@@ -607,6 +627,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.robots > 1 and not args.realtime:
         print('bringup: --robots {} needs --realtime (lockstep has one /clock owner, so it '
               'drives one robot)'.format(args.robots), file=sys.stderr)
+        return 2
+    if args.per_kind and (args.single_process or args.plant == 'radio'):
+        print('bringup: --per-kind composes the simulated graph in four processes; it does '
+              'not combine with {}'.format('--single-process' if args.single_process
+                                           else '--plant radio'), file=sys.stderr)
         return 2
     if duration_error('bringup', args.duration):
         print(duration_error('bringup', args.duration), file=sys.stderr)
@@ -724,6 +749,11 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                     break
             if args.single_process:
                 composed += _compose(context, executor, spaces, files, stage)
+            elif args.per_kind:
+                for node in stage:
+                    supervisor.start(FLEET_PREFIX + node, [
+                        sys.executable, '-m', 't3mpc_ros.nodes.fleet', node] + [
+                        '{}={}'.format(ns or '/', files[ns][node]) for ns in spaces])
             else:
                 for ns in spaces:
                     for node in stage:
@@ -761,7 +791,8 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         # A controller that shut down cleanly published a last status with its final
         # counters (and waited for the monitor to acknowledge it): wait for those.
         clean = [ns for ns in spaces
-                 if supervisor.exit_code('{}/controller'.format(ns)) == 0]
+                 if supervisor.exit_code('{}/controller'.format(ns)) == 0 or
+                 supervisor.exit_code(FLEET_PREFIX + 'controller') == 0]
         for node in composed:
             executor.remove_node(node)
             if node.get_name() == 'controller':

@@ -250,6 +250,41 @@ def test_result_has_the_controllers_fallbacks(bringups, tmp_path):
             'from its final /diagnostics status)'.format(steps)) in run.output.lines
 
 
+def test_realtime_bringup_is_close_to_lockstep(bringups, tmp_path):
+    """
+    Real time, separate processes: the patrol starts when the loop is closed, and tracks.
+
+    robot_perturbed over 6 s (300 samples; settling 2 s).  The run is counted from the
+    reference's start, so it has exactly the scenario's samples; every sample's command is
+    the one stamped like its state (few or none missing).  Quality: RMSE after settling
+    within 3 x the lockstep (= simulate) figure per chained state, a loose bound that holds
+    on a loaded machine (the benchmark measures the real ratio: ``benchmark realtime``).
+    Start-up waiting is reported apart from watchdog trips, and CPU per node process is
+    measured over the patrol.
+    """
+    duration = '6'
+    out = tmp_path / 'bringup'
+    run = bringups(['--scenario', 'robot_perturbed', '--realtime', '--duration', duration],
+                   out)
+    assert run.wait(timeout=240) == 0, run.text()
+    simulate = subprocess.run(
+        [sys.executable, '-m', 't3mpc_ros.simulate', 'robot_perturbed', '--duration',
+         duration, '--no-plots', '--out', str(tmp_path / 'simulate')], env=child_env(),
+        cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert simulate.returncode == 0, simulate.stderr
+    (got,) = json.loads((out / 'result.json').read_text())
+    want = json.loads((tmp_path / 'simulate' / 'robot_perturbed' / 'result.json').read_text())
+    assert got['mode'] == 'realtime' and got['steps'] == want['steps'] == 300
+    for state, (rt, ls) in enumerate(zip(got['rmse_after_settle'], want['rmse_after_settle'])):
+        assert rt <= 3.0 * ls, (state, got['rmse_after_settle'], want['rmse_after_settle'])
+    assert got['missed_commands'] <= 30, got['missed_commands']
+    status = got['controller_diagnostics']
+    assert status['final'] is True
+    assert {'startup_stale', 'watchdog', 'latency_median_ms', 'latency_p99_ms'} <= set(status)
+    assert set(got['cpu']['per_node']) == set(NODES)
+    assert all(share > 0.0 for share in got['cpu']['per_node'].values())
+
+
 def test_record_writes_a_bag_and_its_report(bringups, tmp_path):
     # bringup --record: the recorder subscribes before the plant starts, so the bag holds
     # every sample, and the report read back from the bag equals bringup's own numbers.

@@ -850,18 +850,37 @@ def test_watchdog_ramps_down_at_the_acceleration_limits(spawn, probe, executor):
 
 
 def test_nan_state_gives_a_finite_estimate(spawn, probe, executor):  # noqa: F811
-    spawn('estimator')
+    node = spawn('estimator')
     states = probe.create_publisher(Vector3Stamped, 'state', QOS_DATA)
     estimates = Recorder(probe, Float64MultiArray, 'estimate')
+    start = probe.get_clock().now().nanoseconds
     for k in range(12):
         msg = Vector3Stamped()
-        msg.header.stamp = probe.get_clock().now().to_msg()
+        # Stamped one sample apart: every state after the first is learnt from.
+        msg.header.stamp = Time(nanoseconds=start + k * int(T * 1e9)).to_msg()
         msg.vector.x, msg.vector.y, msg.vector.z = 0.1 * k, math.nan if k % 3 else 0.2, 0.3
         states.publish(msg)
         assert spin_until(executor, lambda: len(estimates) > k)
     for _, msg in estimates.items:
         _, _, fhat, gradient = parse_estimate(msg)
         assert math.isfinite(fhat) and np.isfinite(gradient).all()
+    assert node.skipped_updates == 0
+
+
+def test_estimator_learns_only_across_one_sample(spawn, probe, executor):  # noqa: F811
+    """Real time: a state 3 T after the previous one (a plant that caught up) is not learnt."""
+    node = spawn('estimator')
+    states = probe.create_publisher(Vector3Stamped, 'state', QOS_DATA)
+    estimates = Recorder(probe, Float64MultiArray, 'estimate')
+    start = probe.get_clock().now().nanoseconds
+    for i, k in enumerate((0, 1, 2, 5, 6)):
+        msg = Vector3Stamped()
+        msg.header.stamp = Time(nanoseconds=start + k * int(T * 1e9)).to_msg()
+        msg.vector.x, msg.vector.y, msg.vector.z = 0.1 * k, 0.2, 0.05 * k
+        states.publish(msg)
+        assert spin_until(executor, lambda: len(estimates) > i)
+    assert node.skipped_updates == 1
+    assert node.estimator.n_updates + node.estimator.n_rejected == 3
 
 
 @pytest.mark.parametrize('model', ['chained', 'unicycle'])

@@ -27,8 +27,10 @@ the state's time taken from the newest preview (published ahead of time, interpo
 between its rows), and published stamped with the state's stamp; the state-to-command
 latency (now - that stamp) is reported as ``latency_*_ms``.  A state whose estimate is
 later than ``estimate_wait`` is answered with the newest estimate (``late_estimates``).
-The timer at 1/T is only the deadline and the watchdog: when an input is older than
-``input_timeout`` (or never came) it publishes a stop, never the last command: in robot
+The timer at 1/T is only the deadline and the watchdog: when an input arrived longer
+than ``input_timeout`` ago (or never came), or a state is older than that by its stamp (a
+backlog behind a stalled process: ``old_states``), it publishes a stop, never the last
+command: in robot
 mode a ramp down at the acceleration limits (``watchdog_stop: ramp``, default) or zero at
 once (``zero``: a hard stop); in paper mode zero.  Stale inputs before the controller was
 first ready are start-up waiting (``startup_stale``, zero commands, status OK), apart from
@@ -158,10 +160,12 @@ class ControllerNode(FinalStatus, Node):
         self.last_command = None
         self.counts = {'steps': 0, 'watchdog': 0, 'deadline_misses': 0, 'nonfinite_out': 0,
                        'bad_messages': 0, 'startup_stale': 0, 'late_estimates': 0,
-                       'superseded_states': 0, 'preview_gaps': 0, 'preview_short': 0}
+                       'superseded_states': 0, 'preview_gaps': 0, 'preview_short': 0,
+                       'old_states': 0}
         self.compute = Ring()
         self.latency = Ring()        # real time: state stamp -> command published [ns]
         self.watchdog_tripped = False
+        self.shut_down = False
         self.last_status = ''
         # Robot mode: the hard cases of the last step (core RobotStep flags), the largest
         # kinematic residual of a reference seen, and the core counters at the last status
@@ -347,6 +351,14 @@ class ControllerNode(FinalStatus, Node):
         self._apply_changes()
         if self.watchdog.stale():
             return                       # the deadline timer stops the robot
+        age = time.time_ns() - Time.from_msg(stamp).nanoseconds
+        if age > self.params.values['input_timeout'] * 1e9:
+            # Arrived in time order but late (a backlog behind a stalled process): a command
+            # for it would act on where the robot was, not where it is.
+            self.counts['old_states'] += 1
+            self.counts['deadline_misses'] += 1
+            self._stop(stamp, 'state {:.0f} ms old'.format(age * 1e-6))
+            return
         preview = self._preview_at(t)
         if preview is None:
             self.counts['preview_gaps'] += 1
@@ -364,7 +376,7 @@ class ControllerNode(FinalStatus, Node):
         self._set_ready(True)
 
     def _set_ready(self, ready):
-        if self.ready is not ready and self.context.ok():
+        if self.ready is not ready and self.context.ok() and not self.shut_down:
             self.ready = ready
             self.ready_pub.publish(Bool(data=ready))
 
@@ -544,8 +556,8 @@ class ControllerNode(FinalStatus, Node):
 
     def _publish(self, chained, cmd, stamp):
         self.last_command = (chained, cmd, stamp)
-        if not self.context.ok():      # shutting down (SIGINT arrived during a callback)
-            return
+        if not self.context.ok() or self.shut_down:   # SIGINT came during a callback, or
+            return                                     # the final status is out: silence
         msg = self._control_msg
         msg.header.stamp = stamp
         msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in chained)
@@ -599,6 +611,7 @@ class ControllerNode(FinalStatus, Node):
         """
         if self.context.ok() and not self.lockstep:
             self._publish(np.zeros(3), np.zeros(2), self.get_clock().now().to_msg())
+        self.shut_down = True      # an event still queued must not follow the final status
         super().on_shutdown()
 
 

@@ -7,7 +7,9 @@ For each new state z_k it first learns from the last sample, with the measured
 F + d = identification_target(z_{k-1}, u_{k-1}, z_k) (recursive least squares with
 forgetting, core.fuzzy), then publishes fhat(z_k) and its gradient.  With use_sim_time
 (lockstep) states and controls are paired by their stamps, exactly as the offline loop
-does; in real time the newest control is used.  ``~/reset`` (std_srvs/Trigger) forgets
+does; in real time the newest control is used, and a state that does not follow the
+previous one by T (+-T/2, from the stamps) is predicted at but not learnt from
+(``skipped_updates``).  ``~/reset`` (std_srvs/Trigger) forgets
 what was learnt (theta = 0, P = p0 I).  ``estimator: none`` publishes zeros.  Its status
 on /diagnostics counts the messages published per topic (and a last one at shutdown has
 the final counts).
@@ -83,6 +85,8 @@ class EstimatorNode(FinalStatus, Node):
         self.errors = []         # recent |target - prediction|
         self.bad_messages = 0
         self.resets = 0
+        self.skipped_updates = 0   # real time: states not one sample after the previous
+        self._prev_ns = None       # real time: stamp of the previous state [ns]
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._report, clock=wall)
 
@@ -122,7 +126,16 @@ class EstimatorNode(FinalStatus, Node):
             return
         u = self.last_control if self.last_control is not None else np.zeros(self.n_u)
         k = 0 if self.prev is None else self.prev[0] + 1
-        self._sample(k, z, msg.header.stamp, u)
+        # The identification target is over one sample: a state that does not follow the
+        # previous one by T (a sample lost, or a plant that caught up after a stall) is
+        # not learnt from, only predicted at.
+        stamp_ns = Time.from_msg(msg.header.stamp).nanoseconds
+        gap = None if self._prev_ns is None else (stamp_ns - self._prev_ns) * 1e-9
+        self._prev_ns = stamp_ns
+        learn = gap is not None and abs(gap - self.T) <= 0.5 * self.T
+        if gap is not None and not learn:
+            self.skipped_updates += 1
+        self._sample(k, z, msg.header.stamp, u, learn)
 
     @staticmethod
     def _trim(table):
@@ -140,13 +153,13 @@ class EstimatorNode(FinalStatus, Node):
             self._sample(k, z, stamp, u)
             self.k_next = k + 1
 
-    def _sample(self, k, z, stamp, u_last):
-        """Learn from (z_{k-1}, u_{k-1}, z_k), then publish the estimate at z_k."""
+    def _sample(self, k, z, stamp, u_last, learn=True):
+        """Learn from (z_{k-1}, u_{k-1}, z_k) (if ``learn``), then publish the estimate at z_k."""
         self._apply_changes()
         if not np.isfinite(z).all():
             self.bad_messages += 1
         est = self.estimator
-        if est is not None and self.prev is not None:
+        if est is not None and self.prev is not None and learn:
             k_prev, z_prev, u_before_prev = self.prev
             if np.isfinite(z).all() and np.isfinite(z_prev).all() and \
                     np.isfinite(u_last).all():
@@ -181,6 +194,8 @@ class EstimatorNode(FinalStatus, Node):
         est = self.estimator
         values = {'kind': self.kind, 'published': self.published, 'resets': self.resets,
                   'bad_messages': self.bad_messages}
+        if not self.lockstep:
+            values['skipped_updates'] = self.skipped_updates
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
         level, message = 'OK', 'learning'

@@ -10,7 +10,9 @@ unicycle.  See docs/graph.md for the lockstep protocol.
 Lockstep (``lockstep: true``): the plant owns ``/clock``; it holds sample k until the command
 stamped t_k arrives, then integrates one sample and publishes k + 1.  Real time: a wall-clock
 timer at 1/T integrates with the newest command, or with zero when the newest command is
-older than ``command_timeout`` (a stale command must never keep a robot moving).  In real
+older than ``command_timeout`` (a stale command must never keep a robot moving), on a
+wall-clock grid: state k is stamped t_0 + k T, and a late tick integrates every sample
+that has passed (``late_samples``), as a robot keeps moving while a computer stalls.  In real
 time the plant also counts, once commands answer its states (they carry the stamp of the
 state they answer), the samples integrated without the command for the state published
 before (``missed_commands``: it came too late, or never).  Its status on /diagnostics
@@ -38,6 +40,7 @@ from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
 
 RESEND_PERIOD = 0.5     # [s, wall] re-send the held sample while waiting for a command
+CATCH_UP_SAMPLES = 50   # real time: most samples one late tick integrates (1 s)
 MATCH_GRACE_SEC = 2.0   # [s, wall] longest wait for known readers to match before sample 0
 
 
@@ -118,6 +121,9 @@ class PlantNode(FinalStatus, Node):
         self.commands = 0
         self.stale = 0
         self.missed = 0               # real time: samples without the answer to the last state
+        self.late_samples = 0         # real time: samples integrated by a late tick
+        self._grid_t0 = None          # real time: wall time of sample 0 [ns]
+        self._period = int(round(self.T * 1e9))
         self.answered = 0             # real time: samples with it
         self._state_ns = None         # real time: stamp of the last state published [ns]
         self.finished = False
@@ -135,7 +141,8 @@ class PlantNode(FinalStatus, Node):
     def _stamp_time(self):
         if self.lockstep:
             return Time(nanoseconds=int(round(self.plant.k * self.T * 1e9)))
-        return self.get_clock().now()
+        # Real time: sample k was taken at t_0 + k T on the plant's own wall-clock grid.
+        return Time(nanoseconds=self._grid_t0 + self.plant.k * self._period)
 
     def _publish_sample(self):
         """Publish /clock (lockstep), state, truth and odom for the current sample."""
@@ -183,16 +190,21 @@ class PlantNode(FinalStatus, Node):
             self.plant.F = UnknownDynamics(self.settings.F)
             self.plant.d = Disturbance(self.settings.d, self.settings.T)
 
-    def _advance(self, u):
+    def _advance(self, u, samples=1, publish=True):
+        """Integrate ``samples`` samples with u held, then publish the newest sample."""
         self._apply_changes()
-        step = self.plant.step(np.asarray(u, float))
-        if not step.ok:
-            self.finished = True
-            self.get_logger().error('plant stopped at t = {:.2f} s: {}'.format(
-                step.t, step.status))
-        if self._done():
-            self.finished = True
-        self._publish_sample()
+        for _ in range(samples):
+            step = self.plant.step(np.asarray(u, float))
+            if not step.ok:
+                self.finished = True
+                self.get_logger().error('plant stopped at t = {:.2f} s: {}'.format(
+                    step.t, step.status))
+            if self._done():
+                self.finished = True
+            if self.finished:
+                break
+        if publish:
+            self._publish_sample()
 
     def _accept(self, u, stamp):
         """Handle a command (u, its header stamp or None for an unstamped Twist)."""
@@ -258,22 +270,46 @@ class PlantNode(FinalStatus, Node):
             self._publish_sample()
 
     def _realtime_step(self):
+        """
+        Integrate up to now on the wall-clock grid with the newest command; publish the state.
+
+        A robot keeps moving while this process is descheduled: a tick that comes late
+        integrates every sample that has passed (at most CATCH_UP_SAMPLES), with the newest
+        command while it is younger than command_timeout and zero after, as the robot
+        would; the simulated time stays on the wall clock that the reference runs on.
+        Only the newest state is published.
+        """
         if self.finished:
             return
-        timeout = self.params.values['command_timeout']
-        u = np.zeros(self.plant.n_inputs)
+        now = self.get_clock().now().nanoseconds
+        if self._grid_t0 is None:
+            self._grid_t0 = now - self._period        # this tick ends sample 0 -> 1
+        # Samples passed by now, to the nearest (timer jitter moves a tick either way).
+        due = (now - self._grid_t0 + self._period // 2) // self._period - self.plant.k
+        if due < 1:
+            return          # a burst of missed ticks (the executor catching up): done
+        if due > 1:
+            self.late_samples += due - 1
+        samples = min(due, CATCH_UP_SAMPLES)
+        timeout_ns = self.params.values['command_timeout'] * 1e9
+        held = 0            # samples (of those passed) for which the newest command holds
         if self._last is not None:
-            age = (self.get_clock().now() - self._last[1]).nanoseconds * 1e-9
-            if age <= timeout:
-                u = self._last[0]
-            else:
+            # The robot applies the command until its own timeout, then stops: sample j of
+            # those passed starts at t_0 + (k + j) T.
+            start = self._grid_t0 + self.plant.k * self._period
+            age = start - self._last[1].nanoseconds
+            held = min(samples, max(0, int((timeout_ns - age) // self._period) + 1))
+            if held < samples:
                 self.stale += 1
             if self._last[2] is not None and self._state_ns is not None:
                 if self._last[2] == self._state_ns:
                     self.answered += 1
                 elif self.answered:
                     self.missed += 1
-        self._advance(u)
+        if held:
+            self._advance(self._last[0], held, publish=held == samples)
+        if held < samples:
+            self._advance(np.zeros(self.plant.n_inputs), samples - held)
 
     def _report(self, final=False):
         values = {'sample': self.plant.k, 'time_s': round(self.plant.t, 4),
@@ -281,7 +317,7 @@ class PlantNode(FinalStatus, Node):
                   'model': self.settings.model}
         if not self.lockstep:
             values.update({'answered_commands': self.answered,
-                           'missed_commands': self.missed})
+                           'missed_commands': self.missed, 'late_samples': self.late_samples})
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
         self.diagnostics.publish('simulation', 'OK' if not self.finished else 'WARN',

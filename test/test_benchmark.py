@@ -1,0 +1,66 @@
+"""
+``benchmark``: the subcommand dispatch, bad arguments and the real-time summary.
+
+The runs themselves are bringup's (test_bringup's real-time test); here the summary is
+checked on results written the way bringup writes them, and bad arguments give one line
+and exit code 2 before anything is started.
+"""
+
+import subprocess
+import sys
+
+import pytest
+from ros_helpers import child_env
+from t3mpc_ros import benchmark
+
+
+def _result(rmse, steps=1000, **status):
+    values = {'steps': steps, 'deadline_misses': 0, 'watchdog': 0, 'startup_stale': 0,
+              'fallbacks': 0, 'final': True}
+    values.update(status)
+    return {'rmse_after_settle': rmse, 'controller_diagnostics': values,
+            'missed_commands': 0, 'cpu': {'total': 0.2, 'scope': 'node processes'}}
+
+
+def test_summary_is_ratios_to_lockstep_and_run_totals():
+    lockstep = {'rmse_after_settle': [0.01, 0.5, 0.02]}
+    results = [
+        _result([0.01, 0.5, 0.04], latency_median_ms=1.0, latency_p99_ms=3.0,
+                deadline_misses=5, watchdog=1, fallbacks=2),
+        _result([0.03, 0.5, 0.02], latency_median_ms=2.0, latency_p99_ms=9.0,
+                deadline_misses=15, startup_stale=40)]
+    row = benchmark.summarize('robot_perturbed', 2, results, lockstep)
+    assert row['ratio_median'] == pytest.approx([2.0, 1.0, 1.5])
+    assert row['ratio_worst'] == pytest.approx([3.0, 1.0, 2.0])
+    assert row['latency_median_ms'] == 1.5 and row['latency_p99_ms'] == 9.0
+    assert row['steps'] == 2000 and row['deadline_misses'] == 20
+    assert row['deadline_miss_share'] == pytest.approx(0.01)
+    assert row['watchdog_after_start'] == 1 and row['startup_stale'] == 40
+    assert row['fallbacks'] == 2 and row['cpu_per_robot'] == pytest.approx(0.2)
+    assert row['all_final'] is True
+    line = benchmark.table([dict(row, compose='per-kind')], (1.0, 2.0, 3.0)).splitlines()[-1]
+    assert line.startswith('| robot_perturbed | 2 | per-kind | 2.00 / 1.00 / 1.50 |')
+
+
+@pytest.mark.parametrize('args, fragment', [
+    ([], 'benchmark: no subcommand; choose one of: realtime'),
+    (['bogus'], "benchmark: unknown subcommand 'bogus'"),
+    (['realtime', '--robots', '1,x'], "--robots '1,x' is invalid"),
+    (['realtime', '--robots', '0'], "--robots '0' is invalid"),
+    (['realtime', '--duration', '-1'], '--duration must be > 0 s, got -1.0'),
+], ids=['none', 'unknown', 'not-a-number', 'zero-robots', 'negative-duration'])
+def test_bad_arguments_exit_2_with_one_line(tmp_path, args, fragment):
+    result = subprocess.run([sys.executable, '-m', 't3mpc_ros.benchmark', *args,
+                             *(['--out', str(tmp_path / 'out')] if args[:1] == ['realtime']
+                               else [])],
+                            env=child_env(), cwd=tmp_path, capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert fragment in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / 'out').exists()
+
+
+def test_auto_composition_is_processes_for_one_robot_and_per_kind_for_a_fleet():
+    assert benchmark.compose_for('auto', 1) == 'processes'
+    assert benchmark.compose_for('auto', 5) == 'per-kind'
+    assert benchmark.compose_for('single', 5) == 'single'
