@@ -15,12 +15,14 @@ after settling per chained state as a ratio to lockstep (median and worst robot)
 state-to-command latency (median of the robots' medians, worst p99; from the
 controllers' final /diagnostics), CPU per robot (share of one core over the patrol,
 from /proc: bringup's ``cpu``), deadline misses (commands later than T after their state,
-or never computed, as a share of the steps), watchdog trips after the start (start-up
+or never computed, as a share of the patrols' samples), watchdog trips after the start (start-up
 waiting is counted apart, ``startup_stale``), QP fallbacks and commands the monitor never
 received.  The first robot count also runs every scenario of ``--scenarios``; the others
 the first scenario only.  It writes ``DIR/realtime.json`` and prints a Markdown table with
 the machine's load average at the start (the figures are only as quiet as the machine).
-``--quick``: one robot, the first scenario, 5 s.
+``--quick``: one robot, the first scenario, 5 s.  A run that did not complete (a plant that
+stopped at its theta limit, a timeout) is kept with what it measured, marked
+``(incomplete)``, and the command exits 1 once everything is written.
 
 Subcommands are entries of :data:`SUBCOMMANDS` (name -> ``main(argv) -> exit code``), so a
 new kind of benchmark is one more entry.  Bad arguments: one line, exit code 2.
@@ -38,6 +40,10 @@ from typing import Callable, Dict, List, Optional
 STATES = ('x1', 'x2', 'x3')
 DEFAULT_SCENARIOS = ('robot_perturbed', 'robot_chaotic', 'chaotic')
 QUICK_DURATION = 5.0
+# bringup --timeout per run: TIMEOUT_FACTOR x duration + TIMEOUT_SEC [s, wall] (start-up
+# of up to 40 processes on 2 cores included); an upper bound only.
+TIMEOUT_FACTOR = 3.0
+TIMEOUT_SEC = 60.0
 
 
 class BenchmarkError(ValueError):
@@ -63,13 +69,22 @@ def _child_env() -> Dict[str, str]:
     return env
 
 
-def _run(cmd: List[str], what: str, log: Path) -> None:
-    """Run a child to the end, its output to ``log``; BenchmarkError if it failed."""
+def _run(cmd: List[str], what: str, log: Path, check: bool = True) -> Optional[str]:
+    """
+    Run a child to the end, its output to ``log``.
+
+    :returns: None, or (``check`` False) why it failed; with ``check`` a failure raises
+        BenchmarkError.
+    """
     with open(log, 'w', encoding='utf-8') as handle:
         code = subprocess.run(cmd, env=_child_env(), stdout=handle,
                               stderr=subprocess.STDOUT).returncode
-    if code != 0:
-        raise BenchmarkError('{} exited with code {} (output: {})'.format(what, code, log))
+    if code == 0:
+        return None
+    failure = '{} exited with code {} (output: {})'.format(what, code, log)
+    if check:
+        raise BenchmarkError(failure)
+    return failure
 
 
 def lockstep_result(scenario: str, duration: float, out: Path) -> dict:
@@ -95,20 +110,28 @@ def compose_for(compose: str, robots: int) -> str:
 
 
 def realtime_results(scenario: str, robots: int, duration: float, compose: str,
-                     out: Path) -> List[dict]:
-    """Run ``bringup --realtime`` and return its per-robot results (result.json)."""
+                     out: Path):
+    """
+    Run ``bringup --realtime``; return (its per-robot results, None or why it failed).
+
+    A run that did not complete (a robot whose plant stopped, a timeout) keeps what its
+    result.json holds: the row says so, and the benchmark goes on.
+    """
     out.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', scenario, '--realtime',
            '--robots', str(robots), '--duration', str(duration), '--out', str(out)]
-    cmd += COMPOSE[compose]
-    _run(cmd, 'bringup --scenario {} --robots {}'.format(scenario, robots),
-         out / 'bringup.log')
-    with open(out / 'result.json', 'r', encoding='utf-8') as handle:
-        results = json.load(handle)
-    if len(results) != robots:
-        raise BenchmarkError('bringup --robots {} reported {} robot(s) ({})'.format(
-            robots, len(results), out / 'result.json'))
-    return results
+    cmd += COMPOSE[compose] + ['--timeout', str(TIMEOUT_FACTOR * duration + TIMEOUT_SEC)]
+    failure = _run(cmd, 'bringup --scenario {} --robots {}'.format(scenario, robots),
+                   out / 'bringup.log', check=False)
+    try:
+        with open(out / 'result.json', 'r', encoding='utf-8') as handle:
+            results = json.load(handle)
+    except (OSError, ValueError):
+        results = []
+    if len(results) != robots and failure is None:
+        failure = 'bringup --robots {} reported {} robot(s) ({})'.format(
+            robots, len(results), out / 'result.json')
+    return results, failure
 
 
 def _median(values):
@@ -121,11 +144,12 @@ def _median(values):
 
 def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -> dict:
     """Return the row of one run: ratios to lockstep, latency, CPU and counts."""
+    results = [r for r in results if r.get('rmse_after_settle')]
     base = lockstep['rmse_after_settle']
     ratios = [[r['rmse_after_settle'][i] / base[i] if base[i] > 0.0 else None
                for i in range(3)] for r in results]
     status = [r.get('controller_diagnostics') or {} for r in results]
-    steps = sum(int(s.get('steps', 0)) for s in status)
+    samples = sum(int(r.get('steps', 0)) for r in results)     # the patrols' samples
     cpu = [r['cpu']['total'] for r in results if r.get('cpu')]
 
     def total(key):
@@ -144,10 +168,11 @@ def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -
         'latency_p99_ms': max((s['latency_p99_ms'] for s in status if 'latency_p99_ms' in s),
                               default=None),
         'cpu_per_robot': (sum(cpu) / len(cpu)) if cpu else None,
-        'cpu_scope': results[0].get('cpu', {}).get('scope') if results[0].get('cpu') else None,
-        'steps': steps,
+        'cpu_scope': next((r['cpu'].get('scope') for r in results if r.get('cpu')), None),
+        'samples': samples,
+        'controller_steps': total('steps'),
         'deadline_misses': total('deadline_misses'),
-        'deadline_miss_share': (total('deadline_misses') / steps) if steps else None,
+        'deadline_miss_share': (total('deadline_misses') / samples) if samples else None,
         'watchdog_after_start': total('watchdog'),
         'startup_stale': total('startup_stale'),
         'fallbacks': total('fallbacks'),
@@ -177,8 +202,9 @@ def table(rows: List[dict], load: tuple) -> str:
         '|---|---|---|---|---|---|---|---|---|---|']
     for row in rows:
         share = row['deadline_miss_share']
+        robots = str(row['robots']) + (' (incomplete)' if row.get('failure') else '')
         lines.append('| {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) | {} | {} |'.format(
-            row['scenario'], row['robots'], row['compose'],
+            row['scenario'], robots, row['compose'],
             ' / '.join(_cell(v) for v in row['ratio_median']),
             ' / '.join(_cell(v) for v in row['ratio_worst']),
             _cell(row['latency_median_ms']), _cell(row['latency_p99_ms']),
@@ -223,10 +249,11 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
         for i, robots in enumerate(counts):
             for scenario in (scenarios if i == 0 else scenarios[:1]):
                 compose = compose_for(args.compose, robots)
-                results = realtime_results(scenario, robots, duration, compose,
-                                           out / 'realtime_{}_{}'.format(scenario, robots))
+                results, failure = realtime_results(
+                    scenario, robots, duration, compose,
+                    out / 'realtime_{}_{}'.format(scenario, robots))
                 rows.append(dict(summarize(scenario, robots, results, lockstep[scenario]),
-                                 compose=compose))
+                                 compose=compose, failure=failure))
                 print(table(rows[-1:], os.getloadavg()).splitlines()[-1], flush=True)
     except BenchmarkError as err:
         print('benchmark realtime: {}'.format(err), file=sys.stderr)
@@ -239,9 +266,13 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
         json.dump(report, handle, indent=2, sort_keys=True)
     print()
     print(table(rows, load))
+    for row in rows:
+        if row.get('failure'):
+            print('incomplete: {} robots {}: {}'.format(
+                row['scenario'], row['robots'], row['failure']))
     print('\nwritten: {} ({:.0f} s)'.format((out / 'realtime.json').resolve(),
                                             report['wall_s']))
-    return 0
+    return 1 if any(row.get('failure') for row in rows) else 0
 
 
 #: name -> main(argv) -> exit status.

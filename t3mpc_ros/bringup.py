@@ -58,6 +58,7 @@ The emulators are stopped after the nodes, so the bridges' STOP frames reach the
 """
 
 import argparse
+import bisect
 import ctypes
 import dataclasses
 import json
@@ -98,6 +99,7 @@ FINAL_STATUS_SEC = 5.0
 DIAGNOSTICS_DEPTH = 1000  # the monitor's /diagnostics queue (see ControllerStatus)
 _PR_SET_PDEATHSIG = 1
 FLEET_PREFIX = 'fleet/'   # --per-kind: the label of the process hosting one node kind
+CHECK_PERIOD = 0.05       # [s] between checks of the children and of the run's progress
 
 
 def _die_with_parent():
@@ -282,6 +284,8 @@ class RealtimeMonitor:
         self.truth = truth
         self.t0 = None
         self.states = {}          # stamp [ns] -> z
+        self._order = []          # state stamps in arrival order (= stamp order: one writer)
+        self._first = None        # index in _order of the first state of the patrol
         self.controls = {}        # stamp [ns] -> u (the stamp of the state it answers)
         self.estimates = {}       # round(t / PAIR) -> fhat
         self.truths = {}          # round(t / PAIR) -> F + d
@@ -310,7 +314,10 @@ class RealtimeMonitor:
         return np.array([msg.vector.x, msg.vector.y, msg.vector.z])
 
     def _state(self, msg):
-        self.states[self._ns(msg.header.stamp)] = self._xyz(msg)
+        stamp = self._ns(msg.header.stamp)
+        if stamp not in self.states:
+            self._order.append(stamp)
+        self.states[stamp] = self._xyz(msg)
 
     def _control(self, msg):
         self.controls[self._ns(msg.header.stamp)] = self._xyz(msg)
@@ -343,15 +350,18 @@ class RealtimeMonitor:
     def _run_stamps(self) -> List[int]:
         if self.t0 is None:
             return []
-        start = int(round(self.t0 * 1e9)) - 1000    # 1 us: t_0 itself is in
-        return sorted(k for k in self.states if k >= start)
+        if self._first is None:
+            start = int(round(self.t0 * 1e9)) - 1000    # 1 us: t_0 itself is in
+            self._first = bisect.bisect_left(self._order, start)
+        return self._order[self._first:]
 
     def complete(self) -> int:
         """Return the number of samples of the patrol whose state has been answered or passed."""
-        stamps = self._run_stamps()
-        if not stamps:
+        if self.t0 is None or not self._order:
             return 0
-        return len(stamps) - (0 if stamps[-1] in self.controls else 1)
+        self._run_stamps()
+        count = len(self._order) - self._first
+        return max(0, count - (0 if self._order[-1] in self.controls else 1))
 
     def _reference_at(self, t: float, times: np.ndarray, values: np.ndarray) -> np.ndarray:
         i = int(np.searchsorted(times, t, side='right'))
@@ -771,7 +781,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             len(spaces), 'lockstep' if lockstep else 'real-time', scenario.name,
             scenario.duration), flush=True)
         while not interrupted and not failure:
-            executor.spin_once(timeout_sec=0.05)
+            _spin_for(executor, CHECK_PERIOD)
             failure = supervisor.failed() or robots.failed()
             if failure:
                 break
@@ -897,6 +907,19 @@ def _report(args) -> Optional[str]:
     print('bag: {}'.format(bags[-1].resolve()))
     print('report: {}'.format(Path(written['markdown']).resolve()))
     return None
+
+
+def _spin_for(executor, seconds: float) -> None:
+    """
+    Spin ``executor`` for about ``seconds`` in short slices (common.SPIN_SLICE_SEC).
+
+    ``--single-process`` nodes share this executor: a long spin_once timeout would delay
+    their events (see common.SPIN_SLICE_SEC); the children are polled between calls.
+    """
+    from t3mpc_ros.nodes.common import SPIN_SLICE_SEC
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=SPIN_SLICE_SEC)
 
 
 def _topic(ns: str, name: str) -> str:

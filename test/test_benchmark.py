@@ -18,7 +18,7 @@ def _result(rmse, steps=1000, **status):
     values = {'steps': steps, 'deadline_misses': 0, 'watchdog': 0, 'startup_stale': 0,
               'fallbacks': 0, 'final': True}
     values.update(status)
-    return {'rmse_after_settle': rmse, 'controller_diagnostics': values,
+    return {'rmse_after_settle': rmse, 'controller_diagnostics': values, 'steps': steps,
             'missed_commands': 0, 'cpu': {'total': 0.2, 'scope': 'node processes'}}
 
 
@@ -33,7 +33,7 @@ def test_summary_is_ratios_to_lockstep_and_run_totals():
     assert row['ratio_median'] == pytest.approx([2.0, 1.0, 1.5])
     assert row['ratio_worst'] == pytest.approx([3.0, 1.0, 2.0])
     assert row['latency_median_ms'] == 1.5 and row['latency_p99_ms'] == 9.0
-    assert row['steps'] == 2000 and row['deadline_misses'] == 20
+    assert row['samples'] == 2000 and row['deadline_misses'] == 20
     assert row['deadline_miss_share'] == pytest.approx(0.01)
     assert row['watchdog_after_start'] == 1 and row['startup_stale'] == 40
     assert row['fallbacks'] == 2 and row['cpu_per_robot'] == pytest.approx(0.2)

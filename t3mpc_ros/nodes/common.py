@@ -94,8 +94,13 @@ EXIT_BAD_INPUT = 2
 
 # EventsExecutor.spin() in rclpy 7.1.6 keeps busy-looping after SIGINT/SIGTERM shut the
 # context down (measured: 100 % CPU, never returns); spin_once() raises
-# ExternalShutdownException instead, so the loop below spins in bounded slices.
-_SPIN_SLICE_SEC = 0.1
+# ExternalShutdownException instead, so the loop below spins in bounded slices.  The slice
+# is short because a slice also delays events: with several nodes on one EventsExecutor a
+# spin_once(0.1) held ready callbacks back for up to its timeout (measured, bringup
+# --per-kind with 2 robots in real time: state-to-command latency median 99 ms with 0.1 s,
+# 12 ms with 0.01 s and 0.001 s, on the loaded 2-core VM).  1 ms costs an idle process
+# about a thousand returns a second (a few us each).
+SPIN_SLICE_SEC = 0.001
 
 
 class _StopFlag:
@@ -158,7 +163,7 @@ def run_nodes(node_factories: Sequence[Callable[[], Node]],
             executor.add_node(node)
         context = rclpy.get_default_context()
         while context.ok() and stop.signal is None:
-            executor.spin_once(timeout_sec=_SPIN_SLICE_SEC)
+            executor.spin_once(timeout_sec=SPIN_SLICE_SEC)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
