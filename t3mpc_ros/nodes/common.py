@@ -98,8 +98,9 @@ EXIT_BAD_INPUT = 2
 # is short because a slice also delays events: with several nodes on one EventsExecutor a
 # spin_once(0.1) held ready callbacks back for up to its timeout (measured, bringup
 # --per-kind with 2 robots in real time: state-to-command latency median 99 ms with 0.1 s,
-# 12 ms with 0.01 s and 0.001 s, on the loaded 2-core VM).  1 ms costs an idle process
-# about a thousand returns a second (a few us each).
+# 12 ms with 0.01 s and 0.001 s, on the loaded 2-core VM).  The price is polling: an idle
+# estimator process used 3.6 % of a core with 1 ms slices, 1.9 % with 5 ms and 0.2 % with
+# 0.1 s (10 s each, /proc, same loaded VM, one after the other).
 SPIN_SLICE_SEC = 0.001
 
 
