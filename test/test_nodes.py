@@ -820,7 +820,8 @@ def test_a_tiny_solver_budget_gives_counted_bounded_fallbacks(spawn, probe,  # n
     limited = 'fallback_run_time_limit_reached'
     assert spin_until(executor, lambda: counters.statuses.get(limited, 0) >=
                       before.get(limited, 0) + 20)
-    assert counters.fallbacks == counters.steps - counters.statuses['solved']
+    assert counters.fallbacks == counters.steps - counters.statuses['solved'] - \
+        counters.statuses.get('solved inaccurate', 0)
     speeds = [_twist(m)[0] for _, m in commands.items]
     a_max_step = node.params.values['robot_mpc.a_max'] * T
     assert all(abs(b - a) <= a_max_step + 1e-9 for a, b in zip(speeds, speeds[1:]))

@@ -116,10 +116,11 @@ Hard cases.
 
 Stale or bad inputs.  A non-finite state, reference or estimate is rejected: status
 'rejected_nonfinite', counted, and the command goes to zero (at the deceleration limits with
-``reject_stop='ramp'``, at once with ``'zero'``).  A QP that OSQP does not solve gives a
-bounded fallback: the next input of the last solved plan (shifted) while it lasts, otherwise
-the last command decayed by ``fallback_decay``; then the same limits.  Status
-'fallback_<osqp status>', ``fallback`` True, counted.
+``reject_stop='ramp'``, at once with ``'zero'``).  A QP that OSQP does not solve (any
+status but 'solved' and 'solved inaccurate', see USABLE) gives a bounded fallback: the next
+input of the last solved plan (shifted) while it lasts, otherwise the last command decayed
+by ``fallback_decay``; then the same limits.  Status 'fallback_<osqp status>',
+``fallback`` True, counted.
 """
 
 from dataclasses import dataclass, field
@@ -133,6 +134,12 @@ from scipy import sparse
 
 from t3mpc_ros.core.mpc_paper import osqp_time_limit
 from t3mpc_ros.core.settings import bounded, fail, require_choice, require_finite, require_ranges
+
+# OSQP statuses whose solution is used.  'solved inaccurate' (OSQP stopped, by max_iter
+# or a time limit, with its residuals within 10 x the tolerances) is used rather than the
+# fallback: the command is limited exactly either way, and at a real-time budget of T / 2
+# this status came in about 1 step in 20 on a loaded machine.
+USABLE = ('solved', 'solved inaccurate')
 
 _OSQP_INF = 1.0e30
 #: A clip larger than this (in m/s or rad/s) sets the step's ``clipped`` flag.
@@ -993,7 +1000,7 @@ class RobotMPC:
             iterations += int(result.info.iter)
             status = str(result.info.status)
             z = result.x
-            if status != 'solved' or z is None or not np.isfinite(z).all():
+            if status not in USABLE or z is None or not np.isfinite(z).all():
                 solved = None
                 break
             solved = z
