@@ -146,7 +146,9 @@ def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -
     """Return the row of one run: ratios to lockstep, latency, CPU and counts."""
     results = [r for r in results if r.get('rmse_after_settle')]
     base = lockstep['rmse_after_settle']
-    ratios = [[r['rmse_after_settle'][i] / base[i] if base[i] > 0.0 else None
+    # A robot of an incomplete run may have no figure (null in result.json): left out.
+    ratios = [[r['rmse_after_settle'][i] / base[i]
+               if base[i] > 0.0 and r['rmse_after_settle'][i] is not None else None
                for i in range(3)] for r in results]
     status = [r.get('controller_diagnostics') or {} for r in results]
     samples = sum(int(r.get('steps', 0)) for r in results)     # the patrols' samples

@@ -28,7 +28,8 @@ def test_summary_is_ratios_to_lockstep_and_run_totals():
         _result([0.01, 0.5, 0.04], latency_median_ms=1.0, latency_p99_ms=3.0,
                 deadline_misses=5, watchdog=1, fallbacks=2),
         _result([0.03, 0.5, 0.02], latency_median_ms=2.0, latency_p99_ms=9.0,
-                deadline_misses=15, startup_stale=40)]
+                deadline_misses=15, startup_stale=40),
+        _result([None, None, None], steps=0)]      # a robot of an incomplete run
     row = benchmark.summarize('robot_perturbed', 2, results, lockstep)
     assert row['ratio_median'] == pytest.approx([2.0, 1.0, 1.5])
     assert row['ratio_worst'] == pytest.approx([3.0, 1.0, 2.0])
