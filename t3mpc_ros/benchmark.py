@@ -1,0 +1,298 @@
+"""
+``benchmark``: measured figures of the package, one subcommand per kind.
+
+Usage::
+
+    benchmark realtime [--quick] [--out DIR] [--robots 1,2,5,10] [--duration S]
+                       [--scenarios NAME,...] [--compose auto|processes|per-kind|single]
+
+``realtime`` runs ``bringup --realtime`` for each robot count (``--compose``: ``processes``
+one per node, ``per-kind`` one per node kind hosting every robot, ``single`` one for
+everything; ``auto``, the default: processes for one robot, per-kind for a fleet)
+and, for the same scenarios, the lockstep figures (the offline ``simulate`` run, which a
+lockstep bringup equals to 1e-9, test_bringup), and reports per robot count: the RMSE
+after settling per chained state as a ratio to lockstep (median and worst robot), the
+state-to-command latency (median of the robots' medians, worst p99; from the
+controllers' final /diagnostics), CPU per robot (share of one core over the patrol,
+from /proc: bringup's ``cpu``), deadline misses (commands later than T after their state,
+or never computed, as a share of the patrols' samples), watchdog trips after the start (start-up
+waiting is counted apart, ``startup_stale``), QP fallbacks and commands the monitor never
+received.  The first robot count also runs every scenario of ``--scenarios``; the others
+the first scenario only.  It writes ``DIR/realtime.json`` and prints a Markdown table with
+the machine's load average at the start (the figures are only as quiet as the machine).
+``--quick``: one robot, the first scenario, 5 s.  A run that did not complete (a plant that
+stopped at its theta limit, a timeout) is kept with what it measured, marked
+``(incomplete)``, and the command exits 1 once everything is written.
+
+Subcommands are entries of :data:`SUBCOMMANDS` (name -> ``main(argv) -> exit code``), so a
+new kind of benchmark is one more entry.  Bad arguments: one line, exit code 2.
+"""
+
+import argparse
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+import time
+from typing import Callable, Dict, List, Optional
+
+STATES = ('x1', 'x2', 'x3')
+DEFAULT_SCENARIOS = ('robot_perturbed', 'robot_chaotic', 'chaotic')
+QUICK_DURATION = 5.0
+# bringup --timeout per run: TIMEOUT_FACTOR x duration + TIMEOUT_SEC [s, wall] (start-up
+# of up to 40 processes on 2 cores included); an upper bound only.
+TIMEOUT_FACTOR = 3.0
+TIMEOUT_SEC = 60.0
+
+
+class BenchmarkError(ValueError):
+    """A bad argument or a run that produced no result (one line, exit code 2)."""
+
+
+def _robot_counts(text: str) -> List[int]:
+    try:
+        counts = [int(part) for part in text.split(',') if part.strip()]
+    except ValueError:
+        counts = []
+    if not counts or any(n < 1 for n in counts):
+        raise BenchmarkError('--robots {!r} is invalid: a comma-separated list of integers '
+                             '>= 1, e.g. 1,2,5,10'.format(text))
+    return counts
+
+
+def _child_env() -> Dict[str, str]:
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    env['PYTHONPATH'] = os.pathsep.join([root] + [p for p in env.get('PYTHONPATH', '')
+                                                  .split(os.pathsep) if p])
+    return env
+
+
+def _run(cmd: List[str], what: str, log: Path, check: bool = True) -> Optional[str]:
+    """
+    Run a child to the end, its output to ``log``.
+
+    :returns: None, or (``check`` False) why it failed; with ``check`` a failure raises
+        BenchmarkError.
+    """
+    with open(log, 'w', encoding='utf-8') as handle:
+        code = subprocess.run(cmd, env=_child_env(), stdout=handle,
+                              stderr=subprocess.STDOUT).returncode
+    if code == 0:
+        return None
+    failure = '{} exited with code {} (output: {})'.format(what, code, log)
+    if check:
+        raise BenchmarkError(failure)
+    return failure
+
+
+def lockstep_result(scenario: str, duration: float, out: Path) -> dict:
+    """Return the offline (= lockstep) result of ``scenario`` over ``duration`` seconds."""
+    _run([sys.executable, '-m', 't3mpc_ros.simulate', scenario, '--duration', str(duration),
+          '--no-plots', '--out', str(out)], 'simulate ' + scenario,
+         out.with_name(out.name + '_' + scenario + '.log'))
+    with open(out / scenario / 'result.json', 'r', encoding='utf-8') as handle:
+        return json.load(handle)
+
+
+#: --compose choices -> the bringup option (processes: one process per node).
+COMPOSE = {'processes': [], 'per-kind': ['--per-kind'], 'single': ['--single-process']}
+#: --compose auto: separate processes for one robot, a process per node kind for a fleet.
+AUTO = 'auto'
+
+
+def compose_for(compose: str, robots: int) -> str:
+    """Return the composition a run uses (``auto``: processes for 1 robot, else per-kind)."""
+    if compose == AUTO:
+        return 'processes' if robots == 1 else 'per-kind'
+    return compose
+
+
+def realtime_results(scenario: str, robots: int, duration: float, compose: str,
+                     out: Path):
+    """
+    Run ``bringup --realtime``; return (its per-robot results, None or why it failed).
+
+    A run that did not complete (a robot whose plant stopped, a timeout) keeps what its
+    result.json holds: the row says so, and the benchmark goes on.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', scenario, '--realtime',
+           '--robots', str(robots), '--duration', str(duration), '--out', str(out)]
+    cmd += COMPOSE[compose] + ['--timeout', str(TIMEOUT_FACTOR * duration + TIMEOUT_SEC)]
+    failure = _run(cmd, 'bringup --scenario {} --robots {}'.format(scenario, robots),
+                   out / 'bringup.log', check=False)
+    try:
+        with open(out / 'result.json', 'r', encoding='utf-8') as handle:
+            results = json.load(handle)
+    except (OSError, ValueError):
+        results = []
+    if len(results) != robots and failure is None:
+        failure = 'bringup --robots {} reported {} robot(s) ({})'.format(
+            robots, len(results), out / 'result.json')
+    return results, failure
+
+
+def _median(values):
+    ordered = sorted(values)
+    n = len(ordered)
+    if not n:
+        return None
+    return ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
+
+
+def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -> dict:
+    """Return the row of one run: ratios to lockstep, latency, CPU and counts."""
+    results = [r for r in results if r.get('rmse_after_settle')]
+    base = lockstep['rmse_after_settle']
+    # A robot of an incomplete run may have no figure (null in result.json): left out.
+    ratios = [[r['rmse_after_settle'][i] / base[i]
+               if base[i] > 0.0 and r['rmse_after_settle'][i] is not None else None
+               for i in range(3)] for r in results]
+    status = [r.get('controller_diagnostics') or {} for r in results]
+    samples = sum(int(r.get('steps', 0)) for r in results)     # the patrols' samples
+    cpu = [r['cpu']['total'] for r in results if r.get('cpu')]
+
+    def total(key):
+        return sum(int(s.get(key, 0)) for s in status)
+
+    return {
+        'scenario': scenario, 'robots': robots,
+        'lockstep_rmse_after_settle': base,
+        'realtime_rmse_after_settle': [r['rmse_after_settle'] for r in results],
+        'ratio_median': [_median([q[i] for q in ratios if q[i] is not None])
+                         for i in range(3)],
+        'ratio_worst': [max((q[i] for q in ratios if q[i] is not None), default=None)
+                        for i in range(3)],
+        'latency_median_ms': _median([s['latency_median_ms'] for s in status
+                                      if 'latency_median_ms' in s]),
+        'latency_p99_ms': max((s['latency_p99_ms'] for s in status if 'latency_p99_ms' in s),
+                              default=None),
+        'cpu_per_robot': (sum(cpu) / len(cpu)) if cpu else None,
+        'cpu_scope': next((r['cpu'].get('scope') for r in results if r.get('cpu')), None),
+        'samples': samples,
+        'controller_steps': total('steps'),
+        'deadline_misses': total('deadline_misses'),
+        'deadline_miss_share': (total('deadline_misses') / samples) if samples else None,
+        'watchdog_after_start': total('watchdog'),
+        'startup_stale': total('startup_stale'),
+        'fallbacks': total('fallbacks'),
+        'missed_commands': sum(int(r.get('missed_commands') or 0) for r in results),
+        'all_final': all(s.get('final') is True for s in status),
+    }
+
+
+def _cell(value, digits=2):
+    if value is None:
+        return 'n/a'
+    if isinstance(value, float):
+        return '{:.{}f}'.format(value, digits)
+    return str(value)
+
+
+def table(rows: List[dict], load: tuple) -> str:
+    """Return the Markdown table of the rows, with the machine it was measured on."""
+    lines = [
+        'real time vs lockstep ({} cores, load average {:.2f} / {:.2f} / {:.2f} at the '
+        'start; processes: one per node, per-kind: one per node kind hosting every '
+        'robot, single: one for all)'.format(os.cpu_count(), *load),
+        '',
+        '| scenario | robots | processes | RMSE ratio x1 / x2 / x3 (median) | worst robot | '
+        'latency median / p99 [ms] | CPU per robot [% of a core] | deadline misses | '
+        'watchdog after start | fallbacks |',
+        '|---|---|---|---|---|---|---|---|---|---|']
+    for row in rows:
+        share = row['deadline_miss_share']
+        robots = str(row['robots']) + (' (incomplete)' if row.get('failure') else '')
+        lines.append('| {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) | {} | {} |'.format(
+            row['scenario'], robots, row['compose'],
+            ' / '.join(_cell(v) for v in row['ratio_median']),
+            ' / '.join(_cell(v) for v in row['ratio_worst']),
+            _cell(row['latency_median_ms']), _cell(row['latency_p99_ms']),
+            _cell(None if row['cpu_per_robot'] is None else 100.0 * row['cpu_per_robot'], 1),
+            row['deadline_misses'], 'n/a' if share is None else '{:.1%}'.format(share),
+            row['watchdog_after_start'], row['fallbacks']))
+    return '\n'.join(lines)
+
+
+def realtime_main(argv: Optional[List[str]] = None) -> int:
+    """Run ``benchmark realtime``; return the exit status."""
+    parser = argparse.ArgumentParser(prog='benchmark realtime',
+                                     description='real-time figures against lockstep')
+    parser.add_argument('--quick', action='store_true',
+                        help='one robot, the first scenario, {:.0f} s'.format(QUICK_DURATION))
+    parser.add_argument('--out', default='out/benchmark', help='output directory')
+    parser.add_argument('--robots', default='1,2,5,10', help='robot counts, e.g. 1,2,5,10,20')
+    parser.add_argument('--duration', type=float, default=20.0, help='patrol length [s]')
+    parser.add_argument('--scenarios', default=','.join(DEFAULT_SCENARIOS),
+                        help='scenarios of the first robot count (the others: the first)')
+    parser.add_argument('--compose', choices=(AUTO,) + tuple(COMPOSE), default=AUTO,
+                        help='processes (one per node), per-kind (one per node kind, '
+                        'hosting every robot), single (one for everything) or auto '
+                        '(default: processes for one robot, per-kind for more)')
+    args = parser.parse_args(argv)
+    try:
+        counts = _robot_counts(args.robots)
+        scenarios = [s for s in args.scenarios.split(',') if s.strip()]
+        if not scenarios:
+            raise BenchmarkError('--scenarios is empty: name at least one scenario')
+        duration = QUICK_DURATION if args.quick else args.duration
+        if not duration > 0.0:
+            raise BenchmarkError('--duration must be > 0 s, got {}'.format(duration))
+        if args.quick:
+            counts, scenarios = [1], scenarios[:1]
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        load = os.getloadavg()
+        started = time.monotonic()
+        lockstep = {s: lockstep_result(s, duration, out / 'lockstep') for s in scenarios}
+        rows = []
+        for i, robots in enumerate(counts):
+            for scenario in (scenarios if i == 0 else scenarios[:1]):
+                compose = compose_for(args.compose, robots)
+                results, failure = realtime_results(
+                    scenario, robots, duration, compose,
+                    out / 'realtime_{}_{}'.format(scenario, robots))
+                rows.append(dict(summarize(scenario, robots, results, lockstep[scenario]),
+                                 compose=compose, failure=failure))
+                print(table(rows[-1:], os.getloadavg()).splitlines()[-1], flush=True)
+    except BenchmarkError as err:
+        print('benchmark realtime: {}'.format(err), file=sys.stderr)
+        return 2
+    report = {'machine': {'cpus': os.cpu_count(), 'load_average_at_start': list(load),
+                          'load_average_at_end': list(os.getloadavg())},
+              'duration_s': duration, 'compose': args.compose,
+              'wall_s': round(time.monotonic() - started, 1), 'rows': rows}
+    with open(out / 'realtime.json', 'w', encoding='utf-8') as handle:
+        json.dump(report, handle, indent=2, sort_keys=True)
+    print()
+    print(table(rows, load))
+    for row in rows:
+        if row.get('failure'):
+            print('incomplete: {} robots {}: {}'.format(
+                row['scenario'], row['robots'], row['failure']))
+    print('\nwritten: {} ({:.0f} s)'.format((out / 'realtime.json').resolve(),
+                                            report['wall_s']))
+    return 1 if any(row.get('failure') for row in rows) else 0
+
+
+#: name -> main(argv) -> exit status.
+SUBCOMMANDS: Dict[str, Callable[[List[str]], int]] = {
+    'realtime': realtime_main,
+}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``benchmark``: dispatch to a subcommand."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in SUBCOMMANDS:
+        given = 'no subcommand' if not argv else 'unknown subcommand {!r}'.format(argv[0])
+        print('benchmark: {}; choose one of: {}'.format(given, ', '.join(SUBCOMMANDS)),
+              file=sys.stderr)
+        return 2
+    return SUBCOMMANDS[argv[0]](argv[1:])
+
+
+if __name__ == '__main__':
+    sys.exit(main())
