@@ -278,8 +278,16 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
 
 
 #: name -> main(argv) -> exit status.
+def compute_main(argv: List[str]) -> int:
+    """``benchmark compute``: the core's step times and solvers (t3mpc_ros.bench_compute)."""
+    # Imported here: the real-time benchmark needs none of it.
+    from t3mpc_ros import bench_compute
+    return bench_compute.main(argv)
+
+
 SUBCOMMANDS: Dict[str, Callable[[List[str]], int]] = {
     'realtime': realtime_main,
+    'compute': compute_main,
 }
 
 

@@ -65,3 +65,10 @@ def test_auto_composition_is_processes_for_one_robot_and_per_kind_for_a_fleet():
     assert benchmark.compose_for('auto', 1) == 'processes'
     assert benchmark.compose_for('auto', 5) == 'per-kind'
     assert benchmark.compose_for('single', 5) == 'single'
+
+
+def test_compute_is_a_subcommand_and_rejects_bad_arguments(capsys):
+    with pytest.raises(SystemExit) as stop:
+        benchmark.main(['compute', '--no-such-option'])
+    assert stop.value.code == 2
+    assert 'benchmark compute' in capsys.readouterr().err
