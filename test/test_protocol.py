@@ -515,9 +515,9 @@ def test_attack_replay_after_reboot_is_rejected():
 
 def _stalled_bridge(use_clock: bool):
     """
-    A session in which the bridge's reader stalls for 0.5 s (25 robot ticks) while its sender
-    goes on: the echo it would send is 25 ticks old, and 25 & 15 aliases to a recent tick.
+    Run a session in which the bridge's reader stalls for 0.5 s while its sender goes on.
 
+    The echo it would send is then 25 ticks old, and 25 & 15 aliases to a recent tick.
     Returns (robot, bridge, commands the robot accepted after the stall).
     """
     robot = p.RobotLink(KEY, rng=random.Random(5))

@@ -78,7 +78,7 @@ _OSQP_INF = 1.0e30
 NO_TIME_LIMIT = 1.0e10
 
 
-def osqp_time_limit(solver: osqp.OSQP, seconds: float) -> None:
+def osqp_time_limit(solver, seconds: float) -> None:
     """
     Bound OSQP's run time per solve to ``seconds`` (wall); 0 or less removes the bound.
 
