@@ -555,8 +555,11 @@ def test_the_bridge_holds_commands_whose_echo_is_too_old_and_resumes_with_a_sync
     robot, bridge, accepted = _stalled_bridge(use_clock=True)
     assert robot.counts['mac_errors'] == 0 and robot.counts['stale'] == 0
     assert not robot.failsafe
-    # freshness_ticks periods after the last pose, every cycle of the stall is held back.
-    assert bridge.counts['echo_too_old'] == 25 - p.LinkSettings().freshness_ticks
+    # From freshness_ticks periods after the last pose on, every cycle of the stall is held
+    # back (the cycle at exactly the bound may fall on either side of it by the clock's
+    # rounding).
+    held = 25 - p.LinkSettings().freshness_ticks
+    assert held <= bridge.counts['echo_too_old'] <= held + 1
     # The first frame after the stall is a SYNC, and the stream goes on from it.
     assert accepted and len(accepted) >= 28
     counters = [c.counter for c in accepted]
