@@ -203,7 +203,9 @@ def fls(steps: int, old=None) -> Dict[str, Any]:
 # ---------------------------------------------------------------------------- QP solvers
 def record_paper_qps(ny: int, steps: int):
     """
-    Return the paper-mode QPs of a constrained pulse-tracking run, and the package's times.
+    Return the paper-mode QPs of a constrained pulse-tracking run and the package's results.
+
+    The package's results are its times and its statuses ({status: count}).
 
     |u| <= 2, |du| <= 0.5, ny = nu, the package's default tolerances; each QP as
     (P, q, A, l, u) dense, with the time of ``PaperMPC.solve`` (OSQP set up once, updated,
@@ -215,7 +217,7 @@ def record_paper_qps(ny: int, steps: int):
     mpc = PaperMPC(s)
     Ad, Bd, _ = discrete_model(s)
     x = np.array([0.5, -0.5, 1.5])
-    qps, times, active = [], [], 0
+    qps, times, active, statuses = [], [], 0, {}
     for k in range(steps):
         t = (k + 1 + np.arange(ny)) * s.T
         w = np.stack([np.sign(np.sin(0.8 * t + j)) for j in range(3)], axis=1)
@@ -225,14 +227,19 @@ def record_paper_qps(ny: int, steps: int):
         times.append(time.perf_counter() - start)
         qps[-1] += (np.asarray(result.plan if result.plan is not None else result.v),)
         active += result.active
+        statuses[result.status] = statuses.get(result.status, 0) + 1
         x = Ad @ x + Bd @ result.v
-    return mpc, qps, times, active / steps
+    return mpc, qps, times, active / steps, statuses
 
 
 def _inequalities(A, lo, hi):
     """Rows C z >= b of l <= A z <= u without the infinite sides."""
     up, down = hi < 1e29, lo > -1e29
     return np.vstack([-A[up], A[down]]), np.concatenate([-hi[up], lo[down]])
+
+
+#: Solvers measured when they are installed (none is a dependency of the package).
+OPTIONAL_SOLVERS = ('quadprog', 'daqp', 'clarabel', 'piqp', 'proxsuite')
 
 
 def _solvers(settings) -> Dict[str, Any]:
@@ -309,7 +316,7 @@ def _solvers(settings) -> Dict[str, Any]:
 
 def solver_comparison(ny: int, steps: int) -> Dict[str, Any]:
     """Solve the same recorded paper-mode QPs with every installed solver, interleaved."""
-    mpc, qps, package_times, active = record_paper_qps(ny, steps)
+    mpc, qps, package_times, active, package_statuses = record_paper_qps(ny, steps)
     solvers = _solvers(mpc.settings)
     times = {name: [] for name in solvers}
     errors = {name: [] for name in solvers}
@@ -335,10 +342,11 @@ def solver_comparison(ny: int, steps: int) -> Dict[str, Any]:
            'active_constraint_fraction': active,
            'osqp_update_warm (package)': dict(stats(package_times),
                                               max_error_vs_quadprog=max(exact, default=None),
-                                              statuses={'solved': steps})}
+                                              statuses=package_statuses)}
     for name in solvers:
         out[name] = dict(stats(times[name]), statuses=statuses[name],
                          max_error_vs_quadprog=max(errors[name], default=None))
+    out['not_installed'] = sorted(set(OPTIONAL_SOLVERS) - set(solvers))
     return out
 
 
@@ -544,6 +552,9 @@ def markdown(results: Dict[str, Any]) -> str:
                     name, value['median_us'], value['p99_us'],
                     '' if err is None else '{:.1e}'.format(err),
                     ', '.join('{} {}'.format(k, v) for k, v in value['statuses'].items())))
+        if res['not_installed']:
+            lines += ['', 'Not installed, not measured: {}.'.format(
+                ', '.join(res['not_installed']))]
     dm = results['do_mpc']
     if dm['available']:
         lines += ['', '| paper-mode QP, ny = 10, pulse run | median [us] | p99 [us] |',

@@ -7,6 +7,7 @@ of F, osqp.OSQP, the concatenated bounds) or written out here (np.clip, the RLS 
 the estimator's docstring states it).  No test times anything.
 """
 
+import importlib.util
 import json
 import math
 
@@ -200,8 +201,13 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
         # The package's OSQP (eps 1e-5) agrees with quadprog's exact solution.
         assert qp['osqp_update_warm (package)']['max_error_vs_quadprog'] < 1e-2
         assert qp['quadprog']['statuses'] == {'solved': 40}
-    # do-mpc is measured when installed (it is no requirement of the package).
-    assert res['do_mpc']['available'] in (True, False)
+        # The package's statuses are the ones its solver reported, one per step.
+        assert sum(qp['osqp_update_warm (package)']['statuses'].values()) == 40
+        missing = [name for name in bench_compute.OPTIONAL_SOLVERS
+                   if importlib.util.find_spec(name) is None]
+        assert qp['not_installed'] == sorted(missing)
+    # do-mpc is measured exactly when installed (it is no requirement of the package).
+    assert res['do_mpc']['available'] == (importlib.util.find_spec('do_mpc') is not None)
     for node in bench_compute.NODE_MODULES:
         assert res['node_imports'][node]['import_ms'] > 0
         # No node module imports scipy.sparse, osqp or matplotlib by itself.
