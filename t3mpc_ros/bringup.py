@@ -936,15 +936,18 @@ def _report(args) -> Optional[str]:
 
 def _spin_for(executor, seconds: float) -> None:
     """
-    Spin ``executor`` for about ``seconds`` in short slices (common.SPIN_SLICE_SEC).
+    Spin ``executor`` for about ``seconds`` in slices of at most common.SPIN_SLICE_SEC.
 
-    ``--single-process`` nodes share this executor: a long spin_once timeout would delay
-    their events (see common.SPIN_SLICE_SEC); the children are polled between calls.
+    ``--single-process`` nodes share this executor; events are handled as they come (a
+    slice only bounds the wait), and the children are polled between calls.
     """
     from t3mpc_ros.nodes.common import SPIN_SLICE_SEC
     deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=SPIN_SLICE_SEC)
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0.0:
+            return
+        executor.spin_once(timeout_sec=min(SPIN_SLICE_SEC, left))
 
 
 def _topic(ns: str, name: str) -> str:

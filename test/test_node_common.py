@@ -112,3 +112,46 @@ def test_stamp_conversions():
     assert stamp_to_seconds(stamp) == pytest.approx(12.000000001, abs=1e-12)
     with pytest.raises(ValueError):
         seconds_to_stamp(-0.5)
+
+
+def test_an_idle_process_does_not_poll(monkeypatch):
+    """
+    run_nodes waits in slices of SPIN_SLICE_SEC: an idle node wakes a few times a second.
+
+    The node does nothing but end the run after 0.5 s (a one-shot timer calling
+    rclpy.shutdown, an external shutdown); every spin_once call is counted.  With the 1 ms
+    slices of an earlier version this was about 500 calls, each a wake-up of an idle
+    process; now it is at most one per slice plus the timer's own event.
+    """
+    import rclpy
+    from rclpy.experimental.events_executor import EventsExecutor
+    from t3mpc_ros.nodes import common
+
+    calls = []
+
+    class CountingExecutor:
+        def __init__(self):
+            self._inner = EventsExecutor()
+
+        def spin_once(self, timeout_sec=None):
+            calls.append(timeout_sec)
+            self._inner.spin_once(timeout_sec=timeout_sec)
+
+        def __getattr__(self, name):
+            return getattr(self._inner, name)
+
+    class Idle(Node):
+        def __init__(self):
+            super().__init__('idle_probe')
+            self.timer = self.create_timer(0.5, self._end)
+
+        def _end(self):
+            self.timer.cancel()
+            rclpy.shutdown()
+
+    monkeypatch.setattr(common, 'EventsExecutor', CountingExecutor)
+    assert common.run_nodes([Idle], args=['idle']) == common.EXIT_OK
+    assert calls and all(t == common.SPIN_SLICE_SEC for t in calls)
+    # 0.5 s / 0.1 s slices = 5 wake-ups, the timer's event and the external shutdown; a
+    # few more on a loaded machine, never hundreds.
+    assert len(calls) <= 15, len(calls)

@@ -94,15 +94,19 @@ EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 
 # EventsExecutor.spin() in rclpy 7.1.6 keeps busy-looping after SIGINT/SIGTERM shut the
-# context down (measured: 100 % CPU, never returns); spin_once() raises
-# ExternalShutdownException instead, so the loop below spins in bounded slices.  The slice
-# is short because a slice also delays events: with several nodes on one EventsExecutor a
-# spin_once(0.1) held ready callbacks back for up to its timeout (measured, bringup
-# --per-kind with 2 robots in real time: state-to-command latency median 99 ms with 0.1 s,
-# 12 ms with 0.01 s and 0.001 s, on the loaded 2-core VM).  The price is polling: an idle
-# estimator process used 3.6 % of a core with 1 ms slices, 1.9 % with 5 ms and 0.2 % with
-# 0.1 s (10 s each, /proc, same loaded VM, one after the other).
-SPIN_SLICE_SEC = 0.001
+# context down (measured: 100 % CPU, never returns), and spin_once() without a timeout
+# busy-loops too (94 % of a core, idle); spin_once(timeout) raises
+# ExternalShutdownException instead, so the loop below spins in bounded slices.  A slice
+# is a bound, not a delay: spin_once returns as soon as one event is handled, and an event
+# arriving during the wait wakes it (measured: a 50 Hz topic from another thread reached
+# its callback 0.16-0.26 ms median after publication with 0.5 s, 0.1 s and 0.001 s slices
+# alike; bringup --per-kind with 2 robots in real time, 0.1 s slices: state-to-command
+# latency median 2.9 ms, as with 0.001 s).  So the slice only sets how often an idle
+# process wakes up to look at the stop flag (the signal handler runs between slices, so a
+# Ctrl-C is handled within one slice): 1 ms slices cost an idle node 1.6 % of a core and a
+# real-time robot's four node processes about 8 % of a core together (36-42 % against
+# 31-33 % with 0.1 s, 20 s robot_perturbed runs side by side on the 2-core VM).
+SPIN_SLICE_SEC = 0.1
 
 
 class _StopFlag:
