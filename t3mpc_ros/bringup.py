@@ -273,7 +273,9 @@ class RealtimeMonitor:
     one before: what the plant kept applying; counted in ``missed``), the estimate and
     the truth carrying its stamp, and the reference at its time, interpolated between the
     reference samples around it (the plant's clock and the reference's grid are
-    independent).
+    independent).  The newest answered state before t_0 is sample -1: the robot is already
+    moving when the patrol starts (it drove to the held first reference sample), so the
+    rates of the first sample are measured from its command, not from rest.
 
     :param node: the monitor node.
     :param ns: the robot namespace.
@@ -361,6 +363,13 @@ class RealtimeMonitor:
             self._first = bisect.bisect_left(self._order, start)
         return self._order[self._first:]
 
+    def _before_patrol(self) -> Optional[int]:
+        """Return the stamp of the newest answered state before the patrol, if any."""
+        for stamp in reversed(self._order[:self._first or 0]):
+            if stamp in self.controls:
+                return stamp
+        return None
+
     def complete(self) -> int:
         """Return the number of samples of the patrol whose state has been answered or passed."""
         if self.t0 is None or not self._order:
@@ -391,6 +400,17 @@ class RealtimeMonitor:
         values = np.array([by_time[t] for t in times]) if len(times) else np.zeros((1, 3))
         data = {name: {} for name in ('state', 'reference', 'control', 'estimate', 'truth')}
         u_prev, fhat_prev = np.zeros(3), 0.0
+        before = self._before_patrol()
+        if before is not None:
+            # Sample -1: the robot is moving when the patrol starts (it drove to the held
+            # first reference sample), so the first rates are measured from this command.
+            stamp = before
+            u_prev = self.controls[stamp]
+            fhat = self._lookup(self.estimates, stamp)
+            fhat_prev = 0.0 if fhat is None else fhat
+            data['state'][-1] = self.states[stamp]
+            data['control'][-1] = u_prev
+            data['estimate'][-1] = fhat_prev
         self.missed = 0
         for j, stamp in enumerate(stamps):
             u = self.controls.get(stamp)

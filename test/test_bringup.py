@@ -281,6 +281,12 @@ def test_realtime_bringup_is_close_to_lockstep(bringups, tmp_path):
     for state, (rt, ls) in enumerate(zip(got['rmse_after_settle'], want['rmse_after_settle'])):
         assert rt <= 3.0 * ls, (state, got['rmse_after_settle'], want['rmse_after_settle'])
     assert got['missed_commands'] <= 30, got['missed_commands']
+    # Every command the robot got respects its limits, the first one of the patrol
+    # included (the robot is already moving then: its rates are taken from the command
+    # before, not from rest).
+    for key in ('max_speed_violation', 'max_omega_violation', 'max_accel_violation',
+                'max_alpha_violation', 'max_wheel_violation'):
+        assert got[key] <= 1e-6, (key, got[key])
     status = got['controller_diagnostics']
     assert status['final'] is True
     assert {'startup_stale', 'watchdog', 'latency_median_ms', 'latency_p99_ms'} <= set(status)

@@ -198,3 +198,33 @@ def test_model_robot_override_switches_three_input_plant_to_chained(tmp_path):
     assert scenario.model == 'robot' and scenario.plant.model == 'chained'
     assert simulate.main(['chaotic', '--model', 'robot', '--duration', '3', '--no-plots',
                           '--out', str(tmp_path)]) == 0
+
+
+def test_rates_of_a_recorded_run_start_from_the_command_before_it():
+    """
+    A run recorded from the graph may start with the robot moving (a real-time patrol).
+
+    trace_from_samples takes the command of a sample k = -1 as the one in force before
+    sample 0, so the first sample's acceleration is measured from it; without it the run is
+    taken to start at rest, and a robot moving at 0.5 m/s shows a jump of 25 m/s^2.
+    """
+    from t3mpc_ros.core.scenario import trace_from_samples
+    scenario = _load('robot_perturbed')
+    assert scenario.plant.model == 'unicycle' and scenario.robot_mpc.a_max < 5.0
+    T = scenario.plant.T
+    steps = 5
+    # The robot drives straight along x (theta = 0: chained u1 = v, u2 = omega) at 0.5 m/s,
+    # speeding up by half the acceleration limit per sample.
+    v = 0.5 + 0.5 * scenario.robot_mpc.a_max * T * np.arange(-1, steps)
+    tables = {name: {} for name in ('state', 'reference', 'control', 'estimate', 'truth')}
+    for k in range(-1, steps):
+        tables['state'][k] = np.array([0.5 * k * T, 0.0, 0.0])
+        tables['reference'][k] = tables['state'][k]
+        tables['control'][k] = np.array([v[k + 1], 0.0, 0.0])
+        tables['estimate'][k] = 0.0
+    moving = metrics(scenario, trace_from_samples(scenario, tables, steps))
+    assert moving['max_accel_violation'] == 0.0
+    for table in tables.values():
+        table.pop(-1, None)
+    at_rest = metrics(scenario, trace_from_samples(scenario, tables, steps))
+    assert at_rest['max_accel_violation'] > 20.0

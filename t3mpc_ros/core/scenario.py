@@ -204,6 +204,13 @@ class Trace:
     # How far the bounds moved the QP's first move (paper: the box projection; robot: the
     # limits on (v, omega)); only a ClosedLoop records it (a bag does not carry it).
     clip: List[float] = field(default_factory=list)
+    # The command in force before the first sample (MPC decision vector and command sent,
+    # as v and u): None means at rest, as a ClosedLoop starts.  A real-time patrol starts
+    # with the robot already moving (it drove to the held first reference sample while
+    # the start gate was closed), so the rates of its first sample are taken from these.
+    v_before: Optional[np.ndarray] = None
+    u_before: Optional[np.ndarray] = None
+    z_before: Optional[np.ndarray] = None      # the chained state it answered
 
     def arrays(self) -> Dict[str, np.ndarray]:
         """Return the trace as numpy arrays."""
@@ -381,9 +388,11 @@ def trace_from_samples(scenario: Scenario, tables: Mapping[str, Mapping[int, Any
     :param tables: {'state', 'reference', 'control', 'estimate', 'truth'} -> {k: value};
         vectors for the first three (control = (u1, u2, u3) as on the ``control`` topic),
         floats for the others (truth may be missing: NaN is used).
-    :param count: number of leading complete samples; at most ``scenario.steps`` are used,
-        as simulate runs (after its last step the plant still publishes z_N, and the nodes
-        answer it with an estimate and a command that is never applied).
+    :param count: number of leading complete samples (k = 0..count-1); at most
+        ``scenario.steps`` are used, as simulate runs (after its last step the plant still
+        publishes z_N, and the nodes answer it with an estimate and a command that is never
+        applied).  A sample k = -1 in the state, control and estimate tables is the one
+        before the run: its command becomes ``v_before`` / ``u_before`` (rates of sample 0).
 
     The MPC's decision vector of paper mode is recovered from u3 = V + alpha z1 - fhat, and a
     unicycle's (v, omega) from the chained inputs, so that :func:`metrics` computes what it
@@ -394,28 +403,36 @@ def trace_from_samples(scenario: Scenario, tables: Mapping[str, Mapping[int, Any
     n_u = 3 if scenario.plant.model == 'paper' else 2
     alpha = scenario.mpc.alpha
     truth = tables.get('truth', {})
-    for k in range(min(count, scenario.steps)):
+
+    def commands(k):
+        # (MPC decision vector, command sent, unicycle pose or None) of sample k.
         z = np.asarray(tables['state'][k], float)
         u = np.asarray(tables['control'][k], float)[:n_u]
         fhat = float(tables['estimate'][k])
+        v = np.array([u[0], u[1], u[2] - alpha * z[0] + fhat]) \
+            if scenario.model == 'paper' and n_u == 3 else u
+        if scenario.plant.model != 'unicycle':
+            return v, u, None
+        theta = math.atan(z[1])
+        c = math.cos(theta)
+        return v, np.array([u[0] / c, u[1] * c * c]), np.array([z[0], z[2], theta])
+
+    for k in range(min(count, scenario.steps)):
+        v, u, pose = commands(k)
         trace.t.append(k * T)
-        trace.z.append(z)
+        trace.z.append(np.asarray(tables['state'][k], float))
         trace.r.append(np.asarray(tables['reference'][k], float))
-        trace.fhat.append(fhat)
+        trace.fhat.append(float(tables['estimate'][k]))
         trace.truth.append(float(truth[k]) if k in truth else math.nan)
         trace.compute.append(0.0)
         trace.status.append('solved')
-        if scenario.model == 'paper' and n_u == 3:
-            trace.v.append(np.array([u[0], u[1], u[2] - alpha * z[0] + fhat]))
-        else:
-            trace.v.append(u)
-        if scenario.plant.model == 'unicycle':
-            theta = math.atan(z[1])
-            trace.pose.append(np.array([z[0], z[2], theta]))
-            c = math.cos(theta)
-            trace.u.append(np.array([u[0] / c, u[1] * c * c]))      # (v, omega)
-        else:
-            trace.u.append(u)
+        trace.v.append(v)
+        trace.u.append(u)
+        if pose is not None:
+            trace.pose.append(pose)
+    if all(-1 in tables[name] for name in ('state', 'control', 'estimate')):
+        trace.v_before, trace.u_before, _ = commands(-1)
+        trace.z_before = np.asarray(tables['state'][-1], float)
     return trace
 
 
@@ -478,7 +495,8 @@ def metrics(scenario: Scenario, trace: Trace) -> Dict[str, Any]:
     if scenario.model == 'paper' and n:
         m = scenario.mpc
         v = a['v']
-        dv = np.diff(np.vstack([np.zeros((1, 3)), v]), axis=0)
+        before = np.zeros(3) if trace.v_before is None else trace.v_before
+        dv = np.diff(np.vstack([before, v]), axis=0)
         out['max_bound_violation'] = max(_violation(v, m.u_min, m.u_max),
                                          _violation(dv, m.du_min, m.du_max))
         # The y bounds hold for the QP's prediction; the true plant (unknown F + d, an
@@ -502,7 +520,13 @@ def robot_violations(scenario: Scenario, trace: Trace) -> Dict[str, float]:
         theta = np.arctan(a['z'][:, 1])
         c = np.cos(theta)
         vw = np.stack([a['u'][:, 0] / c, a['u'][:, 1] * c * c], axis=1)
-    rates = np.diff(np.vstack([np.zeros((1, 2)), vw]), axis=0) / T
+    before = np.zeros(2)
+    if trace.u_before is not None:
+        before = np.asarray(trace.u_before, float)
+        if scenario.plant.model != 'unicycle':      # chained inputs -> (v, omega)
+            c_0 = math.cos(math.atan(trace.z_before[1]))
+            before = np.array([before[0] / c_0, before[1] * c_0 * c_0])
+    rates = np.diff(np.vstack([before, vw]), axis=0) / T
     theta_max = math.radians(s.theta_max_deg)
     wheel = 0.0
     if s.track_width > 0.0:          # differential drive: wheel speeds v -+ omega b / 2
