@@ -155,3 +155,48 @@ def test_an_idle_process_does_not_poll(monkeypatch):
     # 0.5 s / 0.1 s slices = 5 wake-ups, the timer's event and the external shutdown; a
     # few more on a loaded machine, never hundreds.
     assert len(calls) <= 15, len(calls)
+
+
+def test_watchdog_on_the_system_clock(ros_context):  # noqa: F811
+    """Without sim time the watchdog reads the system clock: ages match the node clock."""
+    import time
+    node = Node('wall_node', context=ros_context)
+    try:
+        watchdog = Watchdog(node.get_clock(), 0.005, ('state',))
+        assert watchdog.stale() == ('state',) and watchdog.age('state') is None
+        before = node.get_clock().now().nanoseconds
+        watchdog.feed('state')
+        after = node.get_clock().now().nanoseconds
+        age = watchdog.age('state')
+        assert 0.0 <= age <= (node.get_clock().now().nanoseconds - before) * 1e-9
+        assert before <= watchdog._last['state'] <= after
+        time.sleep(0.01)          # at least twice the timeout
+        assert watchdog.stale() == ('state',)
+        watchdog.feed('state')
+        watchdog.timeout_sec = 60.0
+        assert watchdog.stale() == ()
+    finally:
+        node.destroy_node()
+
+
+def test_log_throttle_logs_once_per_period():
+    """LogThrottle passes a key's first message, then none until its period is over."""
+    from t3mpc_ros.nodes.common import LogThrottle
+
+    class Recorder:
+        def __init__(self):
+            self.lines = []
+
+        def warning(self, message):
+            self.lines.append(message)
+
+    logger = Recorder()
+    throttle = LogThrottle(logger)
+    for i in range(50):
+        throttle.log('a', 60.0, 'warning', 'a{}'.format(i))
+        throttle.log('b', 60.0, 'warning', 'b{}'.format(i))
+        throttle.log('c', 0.0, 'warning', 'c{}'.format(i))
+    # One key does not silence another; a zero period passes every message.
+    assert logger.lines[:3] == ['a0', 'b0', 'c0']
+    assert logger.lines.count('a0') == 1 and not any(x in logger.lines for x in ('a1', 'b1'))
+    assert sum(line.startswith('c') for line in logger.lines) == 50

@@ -21,6 +21,7 @@ What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnost
 
 import array
 import signal
+import time
 from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 from builtin_interfaces.msg import Time as TimeMsg
@@ -28,7 +29,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Twist, TwistStamped, Vector3, Vector3Stamped
 import numpy as np
 import rclpy
-from rclpy.clock import Clock
+from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental.events_executor import EventsExecutor
@@ -37,7 +38,6 @@ from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from t3mpc_ros.core.settings import SettingsError
@@ -597,6 +597,39 @@ class Ring:
 # Watchdog
 # --------------------------------------------------------------------------------------------
 
+class LogThrottle:
+    """
+    Throttle log messages in Python, per key, before they reach rclpy's logger.
+
+    rclpy decides its own ``throttle_duration_sec`` only after the logger has identified
+    the call site (rcutils_logger.CallerId: inspect.getframeinfo, which reads the source
+    file): measured 2.1 ms per suppressed call on the 2-core VM (27 ms for the first), so a
+    warning throttled at every step cost a real-time controller about a tenth of its
+    period.  Here the check is a dict lookup and a monotonic clock read, and rclpy is
+    called (unthrottled) only when a message is due.
+
+    :param logger: the node's logger (``node.get_logger()``).
+    """
+
+    def __init__(self, logger: Any):
+        self.logger = logger
+        self._last: Dict[str, float] = {}
+
+    def due(self, key: str, period_sec: float) -> bool:
+        """Return whether a message under ``key`` may be logged now (and note it if so)."""
+        now = time.monotonic()
+        last = self._last.get(key)
+        if last is not None and now - last < period_sec:
+            return False
+        self._last[key] = now
+        return True
+
+    def log(self, key: str, period_sec: float, level: str, message: str) -> None:
+        """Log ``message`` at ``level`` (info, warning, error, fatal) at most once a period."""
+        if self.due(key, period_sec):
+            getattr(self.logger, level)(message)
+
+
 class Watchdog:
     """
     Tell which inputs are stale: last received longer ago than a timeout, or never.
@@ -617,7 +650,7 @@ class Watchdog:
         self.clock = clock
         self.timeout_sec = timeout_sec
         self.inputs = tuple(inputs)
-        self._last: Dict[str, Optional[Time]] = dict.fromkeys(self.inputs)
+        self._last: Dict[str, Optional[int]] = dict.fromkeys(self.inputs)   # [ns]
 
     @property
     def timeout_sec(self) -> float:
@@ -630,30 +663,45 @@ class Watchdog:
             raise ValueError('Watchdog timeout must be > 0 s, got {!r}'.format(value))
         self._timeout_sec = float(value)
 
+    def _now_ns(self) -> int:
+        # rclpy's Clock.now() costs about 15 us here (a Time object per call); without
+        # simulated time the node clock is the system clock, which time.time_ns() reads
+        # directly.  With use_sim_time (or a clock of another type) the clock is asked.
+        clock = self.clock
+        if clock.clock_type == ClockType.ROS_TIME and \
+                getattr(clock, 'ros_time_is_active', True) is False:
+            return time.time_ns()
+        return clock.now().nanoseconds
+
     def feed(self, name: str) -> None:
         """Record that input ``name`` arrived now."""
         if name not in self._last:
             raise KeyError('Watchdog has no input {!r}; inputs: {}'.format(
                 name, ', '.join(self.inputs)))
-        self._last[name] = self.clock.now()
+        self._last[name] = self._now_ns()
 
     def reset(self) -> None:
         """Forget every arrival (all inputs stale until fed again)."""
         for name in self.inputs:
             self._last[name] = None
 
+    def _age(self, name: str, now_ns: int) -> Optional[float]:
+        last = self._last[name]
+        return None if last is None else (now_ns - last) * 1e-9
+
     def age(self, name: str) -> Optional[float]:
         """Return seconds since input ``name`` arrived (negative if the clock ran back)."""
-        last = self._last[name]
-        if last is None:
-            return None
-        return (self.clock.now() - last).nanoseconds * 1e-9
+        return self._age(name, self._now_ns())
+
+    def _stale_at(self, name: str, now_ns: int) -> bool:
+        age = self._age(name, now_ns)
+        return age is None or age < 0.0 or age > self._timeout_sec
 
     def is_stale(self, name: str) -> bool:
         """Return whether input ``name`` is missing, older than the timeout, or in the future."""
-        age = self.age(name)
-        return age is None or age < 0.0 or age > self._timeout_sec
+        return self._stale_at(name, self._now_ns())
 
     def stale(self) -> Tuple[str, ...]:
         """Return the names of the stale inputs, in the order given (empty: all fresh)."""
-        return tuple(name for name in self.inputs if self.is_stale(name))
+        now_ns = self._now_ns()
+        return tuple(name for name in self.inputs if self._stale_at(name, now_ns))

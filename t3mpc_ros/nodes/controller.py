@@ -56,9 +56,9 @@ from std_msgs.msg import Bool, Float64MultiArray
 from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.plants import PLANT_MODELS
 from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
-                                    QOS_DATA, QOS_READY, READY_TOPIC, Ring, run_node,
-                                    Watchdog)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
+                                    PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC, Ring,
+                                    run_node, Watchdog)
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_settings,
@@ -147,6 +147,7 @@ class ControllerNode(FinalStatus, Node):
                                  QOS_DATA)
         self.create_subscription(Float64MultiArray, 'estimate', self._on_estimate, QOS_DATA)
         self.diagnostics = Diagnostics(self, 'controller')
+        self.throttled = LogThrottle(self.get_logger())
         self.pending = {name: {} for name in INPUTS}     # lockstep: k -> payload
         # Real time: the state not yet answered (z, stamp, t [s], arrival [monotonic s]),
         # the newest estimates (t, (fhat, grad)) and previews (t_k, rows, inputs).
@@ -288,8 +289,8 @@ class ControllerNode(FinalStatus, Node):
 
     def _bad(self, topic, reason):
         self.counts['bad_messages'] += 1
-        self.get_logger().warning('dropped an invalid {} message: {}'.format(topic, reason),
-                                  throttle_duration_sec=1.0)
+        self.throttled.log('bad_' + topic, 1.0, 'warning',
+                           'dropped an invalid {} message: {}'.format(topic, reason))
 
     # ---------------------------------------------------------------- steps
     def _try_lockstep(self, k):
@@ -461,8 +462,7 @@ class ControllerNode(FinalStatus, Node):
         self.last_status = result.status
         if not (np.isfinite(chained).all() and np.isfinite(cmd).all()):
             self.counts['nonfinite_out'] += 1
-            self.get_logger().error('non-finite command replaced by zero',
-                                    throttle_duration_sec=1.0)
+            self.throttled.log('nonfinite', 1.0, 'error', 'non-finite command replaced by zero')
             self.mpc.reset()
             chained, cmd = np.zeros(3), np.zeros(2)
         self._publish(chained, cmd, stamp)
@@ -478,20 +478,20 @@ class ControllerNode(FinalStatus, Node):
         if result.infeasible_reference:
             self.residual_max = max(self.residual_max, float(result.infeasibility))
             self.residual_window = max(self.residual_window, float(result.infeasibility))
-        # One call site per case: rclpy throttles per call site, so a frequent case must not
-        # silence another.
+        # One key per case: a frequent case must not silence another.  The texts are built
+        # only when due (these run at every step of a hard case).
+        log = self.throttled
         if result.unreachable_goal:
-            self.get_logger().warning(self._unreachable_text(result.goal_heading_deg),
-                                      throttle_duration_sec=LOG_THROTTLE_SEC)
+            if log.due('unreachable', LOG_THROTTLE_SEC):
+                log.logger.warning(self._unreachable_text(result.goal_heading_deg))
         elif result.standstill_condition and not result.manoeuvre:
-            self.get_logger().warning(self._standstill_text(),
-                                      throttle_duration_sec=LOG_THROTTLE_SEC)
+            if log.due('standstill', LOG_THROTTLE_SEC):
+                log.logger.warning(self._standstill_text())
         elif result.manoeuvre:
-            self.get_logger().warning(self._manoeuvre_text(),
-                                      throttle_duration_sec=LOG_THROTTLE_SEC)
-        if result.infeasible_reference:
-            self.get_logger().warning(self._infeasible_text(float(result.infeasibility)),
-                                      throttle_duration_sec=LOG_THROTTLE_SEC)
+            if log.due('manoeuvre', LOG_THROTTLE_SEC):
+                log.logger.warning(self._manoeuvre_text())
+        if result.infeasible_reference and log.due('infeasible', LOG_THROTTLE_SEC):
+            log.logger.warning(self._infeasible_text(float(result.infeasibility)))
 
     def _standstill_text(self):
         return ('standstill with a lateral offset (Brockett): at rest off the goal and no '
@@ -563,9 +563,10 @@ class ControllerNode(FinalStatus, Node):
         new = counters.softened - self.reported_softened
         self.reported_softened = counters.softened
         if new:
-            self.get_logger().warning(
+            self.throttled.log(
+                'softened', 5.0, 'warning',
                 'output bounds exceeded by the plan in {} step(s): the input bounds cannot '
-                'keep y inside them'.format(new), throttle_duration_sec=5.0)
+                'keep y inside them'.format(new))
             return ['output bounds softened in {} step(s) since the last status'.format(new)]
         return []
 

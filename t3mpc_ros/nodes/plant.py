@@ -33,8 +33,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
 from t3mpc_ros.core.plants import Disturbance, make_plant, PLANT_MODELS, UnknownDynamics
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
-                                    QOS_DATA, run_node)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
+                                    PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import truth_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
@@ -118,6 +118,7 @@ class PlantNode(FinalStatus, Node):
         else:
             self.create_subscription(Vector3Stamped, 'control', self._on_control, QOS_DATA)
         self.diagnostics = Diagnostics(self, 'plant')
+        self.throttled = LogThrottle(self.get_logger())
         self.commands = 0
         self.stale = 0
         self.missed = 0               # real time: samples without the answer to the last state
@@ -211,16 +212,16 @@ class PlantNode(FinalStatus, Node):
         u = np.asarray(u, float)
         if not np.isfinite(u).all():
             self.stale += 1
-            self.get_logger().error('non-finite command {} ignored'.format(u.tolist()),
-                                    throttle_duration_sec=1.0)
+            self.throttled.log('nonfinite_command', 1.0, 'error',
+                               'non-finite command {} ignored'.format(u.tolist()))
             return
         self.commands += 1
         self._last = (u, self.get_clock().now(),
                       None if stamp is None else Time.from_msg(stamp).nanoseconds)
         if self.lockstep and self.started and not self.finished:
             if stamp is None:
-                self.get_logger().error('lockstep needs stamped commands (TwistStamped)',
-                                        throttle_duration_sec=1.0)
+                self.throttled.log('unstamped_command', 1.0, 'error',
+                                   'lockstep needs stamped commands (TwistStamped)')
                 return
             k = int(round(Time.from_msg(stamp).nanoseconds * 1e-9 / self.T))
             if k == self.plant.k:

@@ -109,7 +109,7 @@ import serial
 
 from t3mpc_ros.core import protocol
 from t3mpc_ros.core.plants import chained_to_unicycle_inputs, unicycle_to_chained
-from t3mpc_ros.nodes.common import Diagnostics, QOS_DATA, run_node
+from t3mpc_ros.nodes.common import Diagnostics, LogThrottle, QOS_DATA, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParameterError, ParamSpec
 
 #: Send period: one command per cycle of the link (50 Hz).
@@ -349,6 +349,7 @@ class SerialBridgeNode(Node):
             kind = TwistStamped if values['cmd_vel_stamped'] else Twist
             self.create_subscription(kind, 'cmd_vel', self._on_cmd_vel, QOS_DATA)
         self.diagnostics = Diagnostics(self, self.port_name)
+        self.throttled = LogThrottle(self.get_logger())
         self.port = None
         self._backoff = values['reconnect_min']
         self._next_attempt = 0.0
@@ -454,9 +455,8 @@ class SerialBridgeNode(Node):
         delay = self._backoff
         self._next_attempt = time.monotonic() + delay
         self._backoff = min(2.0 * self._backoff, self.params.values['reconnect_max'])
-        self.get_logger().error('{} {}: {}; retrying in {:.2f} s'.format(
-            'cannot open' if opening else 'lost', self.port_name, err, delay),
-            throttle_duration_sec=5.0)
+        self.throttled.log('port', 5.0, 'error', '{} {}: {}; retrying in {:.2f} s'.format(
+            'cannot open' if opening else 'lost', self.port_name, err, delay))
         if was_open:
             self._report()
 
@@ -470,8 +470,8 @@ class SerialBridgeNode(Node):
         if not (math.isfinite(a) and math.isfinite(b)):
             self.counts['bad_commands'] += 1
             self._command = None              # send STOP from the next cycle on
-            self.get_logger().error('non-finite command ({}, {}) ignored; sending STOP'.format(
-                a, b), throttle_duration_sec=1.0)
+            self.throttled.log('nonfinite_command', 1.0, 'error',
+                               'non-finite command ({}, {}) ignored; sending STOP'.format(a, b))
             return
         self.counts['commands_received'] += 1
         self._command = (a, b, time.monotonic())
@@ -542,7 +542,7 @@ class SerialBridgeNode(Node):
             frame = self.link.command(v, omega, stop=stop, now=time.monotonic())
         except OverflowError as err:
             self._last_error = str(err)
-            self.get_logger().fatal(str(err), throttle_duration_sec=10.0)
+            self.throttled.log('overflow', 10.0, 'fatal', str(err))
             return False
         except OSError as err:
             # The reservation could not be persisted: a counter above the stored mark could
@@ -553,7 +553,7 @@ class SerialBridgeNode(Node):
                 self._persist_error = 'counter_file {!r} cannot be written ({}): not ' \
                     'sending commands'.format(self._counters.path, err.strerror or err)
                 self._report()
-            self.get_logger().error(self._persist_error, throttle_duration_sec=5.0)
+            self.throttled.log('counter_file', 5.0, 'error', self._persist_error)
             return False
         if self._persist_error:
             self._persist_error = ''
@@ -615,12 +615,13 @@ class SerialBridgeNode(Node):
         for kind, old in (('spoof_detected', before[0]), ('pose_implausible', before[1])):
             if counts[kind] > old:
                 self._alarms.append((now, kind))
-                self.get_logger().warning(
+                self.throttled.log(
+                    kind, 1.0, 'warning',
                     'spoofed telemetry detected (a SEAL that does not fit its block, or two '
                     'frames with one tick): poses withheld until a block verifies'
                     if kind == 'spoof_detected' else
                     'implausible pose (a jump beyond pose_v_max / pose_omega_max) not '
-                    'published', throttle_duration_sec=1.0)
+                    'published')
         for event in events:
             if isinstance(event, protocol.TelemetryFrame):
                 self._on_telemetry(event)
@@ -636,10 +637,10 @@ class SerialBridgeNode(Node):
         rejected = {key: new[key] for key in _REJECTIONS + ('stale',) if new.get(key)}
         if rejected:
             self._rejections.append((now, rejected))
-            self.get_logger().warning(
+            self.throttled.log(
+                'robot_rejections', 5.0, 'warning',
                 'the robot rejected commands ({}): possible forgery or replay attack'.format(
-                    ', '.join('{} {}'.format(n, key) for key, n in rejected.items())),
-                throttle_duration_sec=5.0)
+                    ', '.join('{} {}'.format(n, key) for key, n in rejected.items())))
 
     def _recent(self, now: float) -> Tuple[Dict[str, int], Dict[str, int]]:
         """Return the rejections and the alarms (by kind) within robot_rejection_hold."""
@@ -671,9 +672,9 @@ class SerialBridgeNode(Node):
         except ValueError:
             self.counts['pose_beyond_limit'] += 1
             self._z = None
-            self.get_logger().warning('heading {:.3f} rad is beyond theta_limit_deg: state not '
-                                      'published'.format(frame.theta),
-                                      throttle_duration_sec=1.0)
+            self.throttled.log('heading_limit', 1.0, 'warning',
+                               'heading {:.3f} rad is beyond theta_limit_deg: state not '
+                               'published'.format(frame.theta))
             return
         self._z = z
         msg = Vector3Stamped()
