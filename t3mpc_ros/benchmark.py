@@ -97,7 +97,8 @@ def lockstep_result(scenario: str, duration: float, out: Path) -> dict:
 
 
 #: --compose choices -> the bringup option (processes: one process per node).
-COMPOSE = {'processes': [], 'per-kind': ['--per-kind'], 'single': ['--single-process']}
+COMPOSE = {'processes': [], 'per-kind': ['--per-kind'], 'per-robot': ['--per-robot'],
+           'single': ['--single-process']}
 #: --compose auto: separate processes for one robot, a process per node kind for a fleet.
 AUTO = 'auto'
 

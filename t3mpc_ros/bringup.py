@@ -5,7 +5,8 @@ Usage::
 
     bringup [--scenario NAME|FILE] [--duration S] [--namespace NS] [--robots N]
             [--model paper|robot] [--plant chained|paper|unicycle|radio]
-            [--realtime] [--single-process | --per-kind] [--out DIR] [--timeout S]
+            [--realtime] [--single-process | --per-kind | --per-robot] [--out DIR]
+            [--timeout S]
 
 For each robot it starts ``reference``, ``estimator``, ``controller`` and ``plant`` as
 separate processes (``python -m t3mpc_ros.nodes.NAME --ros-args -r __ns:=NS --params-file
@@ -33,8 +34,9 @@ bringup itself dies (PR_SET_PDEATHSIG), so nothing is left behind.  If a child
 exits on its own, bringup stops the others, names the node and exits 1.  Exit 2: bad
 arguments or scenario.  ``--single-process`` runs every node in this process on one
 EventsExecutor instead (fastest; no process isolation).  ``--per-kind`` (a fleet) starts
-four processes, one per node kind, each hosting that node of every robot on one executor
-(``t3mpc_ros.nodes.fleet``).
+four processes, one per node kind, each hosting that node of every robot on one executor,
+and ``--per-robot`` one process per robot hosting its four nodes (``t3mpc_ros.nodes.fleet``;
+the robot's messages stay in one DDS participant: the cheapest composition per robot).
 
 Real time (``--realtime``): each reference holds its first sample until its controller is
 ready (``start_on``), and the run is the patrol from that start: ``duration`` seconds of
@@ -42,7 +44,8 @@ states, each paired with the command, estimate and truth carrying its stamp and 
 reference at its time (:class:`RealtimeMonitor`).  ``result.json`` adds per robot
 ``missed_commands`` (states whose command never reached the monitor) and ``cpu``: the
 share of one core each node process used over the patrol (from /proc; per-kind and
-single-process runs share their processes' use equally among the robots).
+single-process runs share their processes' use equally among the robots; a per-robot run
+gives each robot its process's share).
 
 Radio path (``--plant radio``, robot-mode scenarios such as ``robot_perturbed``): instead of
 the plant, each robot gets a ``robot_emulator`` process playing the robot on a pseudo-
@@ -102,6 +105,7 @@ FINAL_STATUS_SEC = 5.0
 DIAGNOSTICS_DEPTH = 1000  # the monitor's /diagnostics queue (see ControllerStatus)
 _PR_SET_PDEATHSIG = 1
 FLEET_PREFIX = 'fleet/'   # --per-kind: the label of the process hosting one node kind
+ROBOT_PREFIX = 'robot:'   # --per-robot: the label of the process hosting one robot's nodes
 CHECK_PERIOD = 0.05       # [s] between checks of the children and of the run's progress
 
 
@@ -129,10 +133,10 @@ def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path,
     directory.mkdir(parents=True, exist_ok=True)
     params = node_parameters(scenario)
     params['plant']['lockstep'] = lockstep
-    # Lockstep: hold sample 0 until the estimator, the controller and bringup's monitor
-    # subscribe to state, so that nobody misses the first samples.
-    params['plant']['wait_subscribers'] = \
-        (len(WAITED_SUBSCRIBERS) + int(recording)) if lockstep else 0
+    # Hold sample 0 (lockstep) or the plant's clock (real time) until the estimator, the
+    # controller and bringup's monitor subscribe to state, so that nobody misses the first
+    # samples (in real time the monitor then sees the robot from its first state on).
+    params['plant']['wait_subscribers'] = len(WAITED_SUBSCRIBERS) + int(recording)
     if not lockstep:
         params['plant']['duration'] = 0.0       # real time: bringup stops the run
     params['reference']['patrol_id'] = ns or '/'
@@ -562,6 +566,9 @@ class CpuMeter:
                     if label.startswith(FLEET_PREFIX)}
             return {'per_node': mine, 'total': round(sum(mine.values()), 4),
                     'scope': 'per-kind processes / robots'}
+        if ROBOT_PREFIX + ns in self.shares:
+            return {'per_node': {}, 'total': round(self.shares[ROBOT_PREFIX + ns], 4),
+                    'scope': 'robot process'}
         prefix = '{}/'.format(ns)
         mine = {label[len(prefix):]: round(value, 4) for label, value in self.shares.items()
                 if label.startswith(prefix) and '/' not in label[len(prefix):]}
@@ -628,6 +635,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--per-kind', action='store_true',
                         help='one process per node kind, hosting that node of every robot '
                         'on one EventsExecutor (nodes/fleet.py)')
+    parser.add_argument('--per-robot', action='store_true',
+                        help='one process per robot, hosting its four nodes on one '
+                        'EventsExecutor (nodes/fleet.py)')
     parser.add_argument('--out', default='out/bringup', help='output directory')
     parser.add_argument('--record', metavar='DIR',
                         help='record the run to a bag under DIR and write its report')
@@ -679,10 +689,16 @@ def main(argv: Optional[List[str]] = None) -> int:
         print('bringup: --robots {} needs --realtime (lockstep has one /clock owner, so it '
               'drives one robot)'.format(args.robots), file=sys.stderr)
         return 2
-    if args.per_kind and (args.single_process or args.plant == 'radio'):
-        print('bringup: --per-kind composes the simulated graph in four processes; it does '
-              'not combine with {}'.format('--single-process' if args.single_process
-                                           else '--plant radio'), file=sys.stderr)
+    composes = [flag for flag, on in (('--single-process', args.single_process),
+                                      ('--per-kind', args.per_kind),
+                                      ('--per-robot', args.per_robot)) if on]
+    if len(composes) > 1:
+        print('bringup: {} are different compositions of the graph; choose one'.format(
+            ' and '.join(composes)), file=sys.stderr)
+        return 2
+    if composes in (['--per-kind'], ['--per-robot']) and args.plant == 'radio':
+        print('bringup: {} composes the simulated graph; it does not combine with --plant '
+              'radio'.format(composes[0]), file=sys.stderr)
         return 2
     if duration_error('bringup', args.duration):
         print(duration_error('bringup', args.duration), file=sys.stderr)
@@ -804,6 +820,14 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                     break
             if args.single_process:
                 composed += _compose(context, executor, spaces, files, stage)
+            elif args.per_robot:
+                # The whole robot in one process, started with the first stage: its
+                # plant then waits for the readers as in four processes (lockstep), and
+                # in real time its reference holds until the controller is ready.
+                for ns in spaces if stage == stages[0][0] else ():
+                    supervisor.start(ROBOT_PREFIX + ns, [
+                        sys.executable, '-m', 't3mpc_ros.nodes.fleet', 'robot', ns or '/'] + [
+                        '{}={}'.format(node, files[ns][node]) for node in NODES])
             elif args.per_kind:
                 for node in stage:
                     supervisor.start(FLEET_PREFIX + node, [

@@ -180,7 +180,7 @@ def test_watchdog_on_the_system_clock(ros_context):  # noqa: F811
 
 
 def test_log_throttle_logs_once_per_period():
-    """LogThrottle passes a key's first message, then none until its period is over."""
+    """The log throttle passes a key's first message, then none until its period is over."""
     from t3mpc_ros.nodes.common import LogThrottle
 
     class Recorder:

@@ -516,7 +516,7 @@ def test_robot_change_keeps_the_acceleration_bound(spawn, probe, executor):  # n
 # Watchdog, NaN inputs, estimator reset
 # --------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize('stale', ['state', 'reference', 'estimate'])
+@pytest.mark.parametrize('stale', ['state', 'reference_preview', 'estimate'])
 def test_watchdog_zeroes_the_command_when_an_input_stops(spawn, probe, executor,  # noqa: F811
                                                          stale):
     node, feeder, controls = _realtime_controller(spawn, probe)

@@ -293,14 +293,35 @@ def to_multiarray(values: Any, labels: Sequence[str],
     if data.ndim != len(labels) or data.ndim == 0:
         raise ValueError('Float64MultiArray: {} labels for an array of shape {}'.format(
             len(labels), data.shape))
-    strides = np.cumprod(data.shape[::-1])[::-1]
-    layout = MultiArrayLayout(
-        dim=[MultiArrayDimension(label=str(label), size=int(size), stride=int(stride))
-             for label, size, stride in zip(labels, data.shape, strides)],
-        data_offset=len(padding))
-    body = array.array('d', [float(v) for v in padding])
+    msg = Float64MultiArray()
+    msg.layout = _layout(tuple(labels), data.shape, len(padding))
+    body = array.array('d', padding)
     body.frombytes(np.ascontiguousarray(data).tobytes())
-    return Float64MultiArray(layout=layout, data=body)
+    msg.data = body
+    return msg
+
+
+#: Layouts built so far, by (labels, shape, data_offset).  Building one (a MultiArrayLayout
+#: and its dimensions, each field checked by the generated setters) cost more than the
+#: rest of a message; the few layouts a graph uses are built once and shared by the
+#: messages (publish serializes at once; a caller must not modify a layout it received).
+_LAYOUTS: Dict[Tuple[Tuple[str, ...], Tuple[int, ...], int], MultiArrayLayout] = {}
+_LAYOUTS_KEPT = 256
+
+
+def _layout(labels: Tuple[str, ...], shape: Tuple[int, ...], offset: int) -> MultiArrayLayout:
+    key = (labels, shape, offset)
+    layout = _LAYOUTS.get(key)
+    if layout is None:
+        strides = np.cumprod(shape[::-1])[::-1]
+        layout = MultiArrayLayout(
+            dim=[MultiArrayDimension(label=str(label), size=int(size), stride=int(stride))
+                 for label, size, stride in zip(labels, shape, strides)],
+            data_offset=offset)
+        if len(_LAYOUTS) >= _LAYOUTS_KEPT:
+            _LAYOUTS.clear()
+        _LAYOUTS[key] = layout
+    return layout
 
 
 def from_multiarray(msg: Float64MultiArray, labels: Sequence[str],

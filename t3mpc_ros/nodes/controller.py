@@ -1,7 +1,8 @@
 """
 ``controller``: the constrained MPC (paper mode or robot mode) at T = 0.02 s.
 
-Subscribes ``state``, ``reference``, ``reference_preview`` and ``estimate``; publishes
+Subscribes ``state``, ``reference_preview``, ``estimate`` and, in lockstep, ``reference``
+(in real time the references come from the preview alone); publishes
 ``control`` (geometry_msgs/Vector3Stamped: the chained inputs u1, u2, u3 applied, u3 = 0 for
 a two-input plant) and, in robot mode, ``cmd_vel`` (TwistStamped by default, Twist with
 ``cmd_vel_stamped: false``).  Diagnostics on /diagnostics at 1 Hz: solver status counts,
@@ -65,6 +66,7 @@ from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_setti
                                              settings_specs)
 
 INPUTS = ('state', 'reference', 'reference_preview', 'estimate')
+REALTIME_INPUTS = ('state', 'reference_preview', 'estimate')     # watched in real time
 MAX_PENDING = 200
 LOG_THROTTLE_SEC = 5.0   # [s] between repeated warnings of one hard case in the log
 KEPT = 8                 # real time: newest previews and estimates kept for pairing
@@ -142,7 +144,11 @@ class ControllerNode(FinalStatus, Node):
                 self._cmd_msg.header.frame_id = 'base_link'
         self.ready_pub = None if self.lockstep else create(Bool, READY_TOPIC, QOS_READY)
         self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
-        self.create_subscription(Vector3Stamped, 'reference', self._on_reference, QOS_DATA)
+        if self.lockstep:
+            # Lockstep pairs every input of sample k; in real time the references come from
+            # the preview, and this topic would only be one more message per step to take.
+            self.create_subscription(Vector3Stamped, 'reference', self._on_reference,
+                                     QOS_DATA)
         self.create_subscription(Float64MultiArray, 'reference_preview', self._on_preview,
                                  QOS_DATA)
         self.create_subscription(Float64MultiArray, 'estimate', self._on_estimate, QOS_DATA)
@@ -154,7 +160,8 @@ class ControllerNode(FinalStatus, Node):
         self.waiting = None
         self.estimates = deque(maxlen=KEPT)
         self.previews = deque(maxlen=KEPT)
-        self.watchdog = Watchdog(self.get_clock(), values['input_timeout'], INPUTS)
+        self.watchdog = Watchdog(self.get_clock(), values['input_timeout'],
+                                 INPUTS if self.lockstep else REALTIME_INPUTS)
         self.ever_ready = False
         self.ready = None            # the value last published on controller_ready
         self.done_k = -1
@@ -251,11 +258,8 @@ class ControllerNode(FinalStatus, Node):
         self._answer_if_paired()
 
     def _on_reference(self, msg):
-        if self.lockstep:
-            t = Time.from_msg(msg.header.stamp).nanoseconds * 1e-9
-            self._store('reference', self._k(t), self._vector(msg))
-        else:
-            self.watchdog.feed('reference')
+        t = Time.from_msg(msg.header.stamp).nanoseconds * 1e-9      # lockstep only
+        self._store('reference', self._k(t), self._vector(msg))
 
     def _on_preview(self, msg):
         try:

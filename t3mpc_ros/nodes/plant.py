@@ -73,8 +73,9 @@ SPECS = [
     ParamSpec('d.seed', 0, 'seed of the noise in d', range=(0, 2 ** 31 - 1)),
     ParamSpec('lockstep', False, 'own /clock and advance one sample per command (use with '
               'use_sim_time on the other nodes)', read_only=True),
-    ParamSpec('wait_subscribers', 0, 'lockstep: hold sample 0 until state has this many '
-              'subscribers (bringup sets it so that no node or recorder misses a sample)',
+    ParamSpec('wait_subscribers', 0, 'hold sample 0 (lockstep) or the start of the clock (real '
+              'time) until state has this many subscribers, matched (bringup sets it so that '
+              'no node, monitor or recorder misses a sample)',
               range=(0, 1000), read_only=True),
     ParamSpec('duration', 0.0, 'stop stepping after this simulated time (0 = never)',
               range=(0.0, 1.0e6), unit='s'),
@@ -109,6 +110,10 @@ class PlantNode(FinalStatus, Node):
         self.truth_pub = create(Float64MultiArray, 'truth', QOS_DATA)
         self.odom_pub = create(Odometry, 'odom', QOS_DATA) if self.unicycle else None
         self.clock_pub = create(ClockMsg, '/clock', 10) if self.lockstep else None
+        self._state_msg = Vector3Stamped()
+        self._state_msg.header.frame_id = 'chained'
+        self._odom_msg = Odometry()
+        self._odom_msg.child_frame_id = 'base_link'
         self._data_publishers = [pub for pub in (self.state_pub, self.truth_pub, self.odom_pub,
                                                  self.clock_pub) if pub is not None]
         self._ready_since = None      # wall time at which state first had its subscribers
@@ -130,7 +135,7 @@ class PlantNode(FinalStatus, Node):
         self.finished = False
         self._last = None            # (u, receive time) of the newest command
         wall = Clock(clock_type=ClockType.STEADY_TIME)
-        self.started = not self.lockstep
+        self.started = not self.lockstep and values['wait_subscribers'] == 0
         if self.lockstep:
             self._start_if_ready()
             self.create_timer(RESEND_PERIOD, self._resend, clock=wall)
@@ -154,10 +159,10 @@ class PlantNode(FinalStatus, Node):
         if self.clock_pub is not None:
             self.clock_pub.publish(ClockMsg(clock=now.to_msg()))
         z = self.plant.chained_state
-        msg = Vector3Stamped()
+        msg = self._state_msg           # refilled: publish serializes at once
         msg.header.stamp = now.to_msg()
-        msg.header.frame_id = 'chained'
-        msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in z)
+        vector = msg.vector
+        vector.x, vector.y, vector.z = float(z[0]), float(z[1]), float(z[2])
         self.state_pub.publish(msg)
         self.truth_pub.publish(truth_message(self.plant.k, now.nanoseconds * 1e-9,
                                              self.plant.truth()))
@@ -166,17 +171,20 @@ class PlantNode(FinalStatus, Node):
 
     def _publish_odom(self, now):
         x, y, theta = self.plant.state
-        odom = Odometry()
+        odom = self._odom_msg           # refilled (an Odometry is costly to build)
         odom.header.stamp = now.to_msg()
         odom.header.frame_id = self.params.values['frame_id']
-        odom.child_frame_id = 'base_link'
-        odom.pose.pose.position.x = float(x)
-        odom.pose.pose.position.y = float(y)
-        odom.pose.pose.orientation.z = math.sin(theta / 2.0)
-        odom.pose.pose.orientation.w = math.cos(theta / 2.0)
+        pose = odom.pose.pose
+        pose.position.x = float(x)
+        pose.position.y = float(y)
+        pose.orientation.z = math.sin(theta / 2.0)
+        pose.orientation.w = math.cos(theta / 2.0)
+        twist = odom.twist.twist
         if self._last is not None:
-            odom.twist.twist.linear.x = float(self._last[0][0])
-            odom.twist.twist.angular.z = float(self._last[0][1])
+            twist.linear.x = float(self._last[0][0])
+            twist.angular.z = float(self._last[0][1])
+        else:
+            twist.linear.x = twist.angular.z = 0.0
         self.odom_pub.publish(odom)
 
     def _done(self):
@@ -239,7 +247,12 @@ class PlantNode(FinalStatus, Node):
 
     def _start_if_ready(self):
         """
-        Lockstep: publish sample 0 once ``state`` has its subscribers and they have matched.
+        Start once ``state`` has its subscribers and they have matched.
+
+        Lockstep: publish sample 0 then.  Real time: the wall-clock grid starts at the next
+        tick, so no reader misses the first states (bringup's monitor measures the run
+        from them; a real robot has no such wait, and ``wait_subscribers: 0`` starts at
+        once).
 
         Reliable, volatile topics lose a sample to a reader that matches after it was sent,
         and each of our writers matches each reader on its own: a recorder already matched
@@ -262,7 +275,8 @@ class PlantNode(FinalStatus, Node):
             self.get_logger().warning('starting with readers not yet matched on {}'.format(
                 ', '.join(unmatched)))
         self.started = True
-        self._publish_sample()
+        if self.lockstep:
+            self._publish_sample()
 
     def _resend(self):
         if not self.started:
@@ -282,6 +296,10 @@ class PlantNode(FinalStatus, Node):
         """
         if self.finished:
             return
+        if not self.started:
+            self._start_if_ready()
+            if not self.started:
+                return
         now = self.get_clock().now().nanoseconds
         if self._grid_t0 is None:
             self._grid_t0 = now - self._period        # this tick ends sample 0 -> 1

@@ -92,6 +92,8 @@ class ReferenceNode(FinalStatus, Node):
         create = self.publish_counts.create_publisher
         self.ref_pub = create(Vector3Stamped, 'reference', QOS_DATA)
         self.preview_pub = create(Float64MultiArray, 'reference_preview', QOS_DATA)
+        self._ref_msg = Vector3Stamped()
+        self._ref_msg.header.frame_id = 'chained'
         self.diagnostics = Diagnostics(self, 'reference')
         self.k = -1
         self.published = 0
@@ -123,10 +125,10 @@ class ReferenceNode(FinalStatus, Node):
             return
         self._rebuild()
         r = self.reference.value(k)
-        msg = Vector3Stamped()
+        msg = self._ref_msg             # refilled: publish serializes at once
         msg.header.stamp = stamp.to_msg()
-        msg.header.frame_id = 'chained'
-        msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in r)
+        vector = msg.vector
+        vector.x, vector.y, vector.z = float(r[0]), float(r[1]), float(r[2])
         self.ref_pub.publish(msg)
         self.preview_pub.publish(preview_message(
             k, stamp.nanoseconds * 1e-9, self.reference.preview(k, self.rows),
