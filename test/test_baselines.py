@@ -25,11 +25,11 @@ def _nominal(name, duration, x0=None, **changes):
 
 
 def _loop(controller, data, **smc_fields):
-    mapping = cmp.configure(controller, data, cmp.nominal(controller, data))
+    mapping = cmp.configure(controller, data, cmp.nominal(controller, data['model']))
     scenario = scenario_from_mapping(mapping, data['name'])
     smc = None
     if controller.startswith('smc'):
-        smc = cmp.smc_settings(controller, scenario, cmp.nominal(controller, data))
+        smc = cmp.smc_settings(controller, scenario, cmp.nominal(controller, data['model']))
         if smc_fields:
             smc = SMCSettings(**dict(smc.__dict__, **smc_fields))
     loop = cmp.VariantLoop(scenario, controller, smc)
@@ -183,6 +183,7 @@ def test_mpc_t3_variant_equals_the_package_closed_loop():
     data = simulate.load_scenario_mapping('constrained_pulse')
     data['duration'] = 3.0
     _, trace, _ = _loop('mpc-t3', data)
-    reference = simulate.run_one(scenario_from_mapping(data, 'constrained_pulse'), None)
-    ours = metrics(scenario_from_mapping(data, 'constrained_pulse'), trace)
+    configured = cmp.configure('mpc-t3', data, cmp.nominal('mpc-t3', 'paper'))
+    reference = simulate.run_one(scenario_from_mapping(configured, 'constrained_pulse'), None)
+    ours = metrics(scenario_from_mapping(configured, 'constrained_pulse'), trace)
     assert ours['rmse'] == reference['rmse']

@@ -25,13 +25,13 @@ def test_seeds_draw_initial_state_and_disturbance_reproducibly():
     assert set(cmp.train_seeds(4)).isdisjoint(cmp.eval_seeds(50))
 
 
-def test_candidates_are_nominal_first_then_in_the_box():
+def test_candidates_are_the_box_centre_first_then_in_the_box():
     for name in ('chaotic', 'robot_feasible'):
         data = simulate.load_scenario_mapping(name)
         for controller in cmp.CONTROLLERS:
             cands = cmp.candidates(controller, name, data, 6)
             assert len(cands) == 6
-            assert cands[0] == cmp.nominal(controller, data)
+            assert cands[0] == cmp.nominal(controller, data['model'])
             assert cands == cmp.candidates(controller, name, data, 6)   # deterministic
             space = cmp.search_space(controller, data['model'])
             for cand in cands[1:]:
@@ -52,6 +52,43 @@ def test_candidates_are_nominal_first_then_in_the_box():
     assert cmp.tuning_cost([{'completed': True, 'rmse_after_settle': [1.0, 2.0, 3.0]},
                             {'completed': True, 'rmse_after_settle': [0.0, 0.0, 2.0]}]) == 4.0
     assert cmp.tuning_cost([{'completed': False, 'rmse_after_settle': [0.0] * 3}]) == math.inf
+
+
+def test_the_starting_candidate_depends_only_on_the_box():
+    # Candidate 0 is the centre of each parameter's range, computed by hand here ...
+    assert cmp.centre({'a': ('log', 0.01, 1.0), 'b': ('lin', 0.95, 0.999)}) == {
+        'a': pytest.approx(0.1), 'b': pytest.approx(0.9745)}
+    for controller in cmp.CONTROLLERS:
+        for model in ('paper', 'robot'):
+            start = cmp.nominal(controller, model)
+            for key, (kind, low, high) in cmp.search_space(controller, model).items():
+                mid = math.sqrt(low * high) if kind == 'log' else 0.5 * (low + high)
+                assert start[key] == pytest.approx(mid, rel=1e-12), (controller, key)
+    # ... and a scenario file's weights and forgetting factor change neither candidate 0 nor
+    # the controller it configures: only the plant, reference and limits come from the file.
+    for name in cmp.SCENARIOS:
+        data = simulate.load_scenario_mapping(name)
+        edited = json.loads(json.dumps(data))
+        edited['rls'] = {'forgetting': 0.9}
+        if data['model'] == 'paper':
+            edited['mpc'] = dict(edited['mpc'], q_weights=[1.0, 5.0, 9.0],
+                                 r_weights=[3.0, 2.0, 1.0], r2_weights=[0.5, 0.5, 0.5])
+        else:
+            edited['robot_mpc'] = dict(edited['robot_mpc'], q_weights=[7.0, 7.0, 7.0],
+                                       terminal_weights=[1.0, 1.0, 1.0], r_du=[5.0, 5.0],
+                                       r_u=[1.0, 1.0])
+        for controller in cmp.CONTROLLERS:
+            first = cmp.candidates(controller, name, data, 3)
+            assert cmp.candidates(controller, name, edited, 3) == first
+            a = scenario_from_mapping(cmp.configure(controller, data, first[0]), name)
+            b = scenario_from_mapping(cmp.configure(controller, edited, first[0]), name)
+            settings = a.mpc if data['model'] == 'paper' else a.robot_mpc
+            other = b.mpc if data['model'] == 'paper' else b.robot_mpc
+            if controller.startswith('mpc'):
+                assert settings == other, (controller, name)
+            if controller not in ('mpc-none', 'mpc-oracle'):
+                assert cmp.configure(controller, edited, first[0])['rls']['forgetting'] == \
+                    pytest.approx(0.9745)
 
 
 def test_tuning_sees_only_training_seeds_and_evaluation_uses_the_winner():

@@ -19,15 +19,19 @@ sample-held noise added to d (std :data:`NOISE_STD`: 0.05 in paper mode, 0.02 m/
 mode).  Training seeds are ``TRAIN_SEED_BASE + i``, evaluation seeds ``i``: disjoint sets.
 
 Equal tuning (:func:`candidates`, :func:`select`).  Every controller has a box of free
-parameters (:func:`search_space`); each gets the same budget of B candidates per scenario:
-candidate 0 is its nominal setting (MPC: the scenario file's weights and forgetting factor;
-SMC: the defaults of :class:`~t3mpc_ros.core.baselines.SMCSettings`, with rho = 0.1 in robot
-mode), candidates 1..B-1 are
+parameters (:func:`search_space`); each gets the same budget of B candidates per scenario,
+chosen blind by one rule for all: candidate 0 is the centre of the box (:func:`centre`: the
+geometric centre sqrt(low high) of a log-scaled range, the midpoint of a linear one), derived
+from the box alone, not from the scenario file nor from any result; candidates 1..B-1 are
 drawn log-uniformly (uniformly for share and forgetting) from the box with a generator
-seeded by the controller and scenario names.  Each candidate runs on the training seeds;
-its cost is the mean over them of the sum of the per-state RMSE after settling (a run that
-stops early costs inf); the cheapest candidate (the first on a tie) is evaluated on the
-held-out seeds.  Nothing else is chosen by hand for one controller.
+seeded by the controller and scenario names.  :func:`configure` then writes every tuned
+quantity and every weight of the MPC's cost, so a scenario file's weights and forgetting
+factor play no part; what stays from the scenario is the plant, the reference, the sample
+time, the horizons, alpha and the physical limits, the same for every controller (limits
+are never tuned).  Each candidate runs on the training seeds; its cost is the mean over
+them of the sum of the per-state RMSE after settling (a run that stops early costs inf);
+the cheapest candidate (the first on a tie) is evaluated on the held-out seeds.  Nothing
+else is chosen by hand for one controller.
 """
 
 import math
@@ -38,7 +42,6 @@ import zlib
 import numpy as np
 
 from t3mpc_ros.core.baselines import PaperFuzzySMC, RobotFuzzySMC, SMCSettings
-from t3mpc_ros.core.robot_mpc import RobotMPCSettings
 from t3mpc_ros.core.scenario import ClosedLoop, metrics, Scenario, scenario_from_mapping
 
 CONTROLLERS = ('mpc-t3', 'mpc-it2', 'mpc-t1', 'mpc-none', 'mpc-oracle', 'smc-t1', 'smc-it2')
@@ -50,7 +53,21 @@ SCENARIOS = ('unconstrained', 'constrained_pulse', 'chaotic', 'robot_feasible', 
 SALT = 12
 TRAIN_SEED_BASE = 1000
 NOISE_STD = {'paper': 0.05, 'robot': 0.02}
-ROBOT_NOMINAL_RHO = 0.1
+#: The box of every MPC weight ratio: from an input (or x2) weight of 1e-4 of the x1
+#: weight, almost free, to one equal to it.
+WEIGHT_RATIO = ('log', 1.0e-4, 1.0)
+#: The scale of the paper-mode MPC's cost: q = Q_SCALE per output, r = r_ratio Q_SCALE per
+#: input (the minimiser depends on the ratio only; the scale is the one OSQP's tolerances
+#: were set for, PaperMPCSettings' default q).
+PAPER_Q_SCALE = 100.0
+#: Fixed shape of the robot-mode MPC's cost around its two tuned ratios (RobotMPCSettings'
+#: defaults, as the SMC's fixed internals are SMCSettings' defaults): the x1 (= x3) stage
+#: weight, the terminal weight's factor on the stage weight, omega's rate weight as a
+#: fraction of v's, and the weights on u - u_ref.
+ROBOT_Q1 = 300.0
+ROBOT_TERMINAL_FACTOR = 2.0
+ROBOT_OMEGA_RATE_SHARE = 0.01
+ROBOT_R_U = (0.01, 0.001)
 _ZERO3 = np.zeros(3)
 
 
@@ -96,15 +113,19 @@ def search_space(controller: str, model: str) -> Dict[str, tuple]:
     """
     Return the free parameters of a controller: name -> ('log' | 'lin', low, high).
 
-    MPC: a factor on the input weights (paper: r_weights; robot: r_du) and the RLS
-    forgetting factor (not for mpc-none and mpc-oracle, which have no estimator).  SMC: the
+    MPC: the input weight as a ratio to the output weight (paper: r_weights / q_weights;
+    robot: v's rate weight r_du / the x1 weight), in robot mode also the x2 weight as a ratio
+    to the x1 weight, both in :data:`WEIGHT_RATIO`, and the RLS forgetting factor (not for
+    mpc-none and mpc-oracle, which have no estimator).  SMC: the
     surface slopes, the boundary layer, rho and eta's share of it (:class:`SMCSettings`), the
     x3 surface's own layer and rate (robot), the heading filter (robot) and the forgetting
     factor.
     """
     space: Dict[str, tuple] = {}
     if controller.startswith('mpc'):
-        space['r_scale'] = ('log', 0.1, 10.0)
+        space['r_ratio'] = WEIGHT_RATIO
+        if model == 'robot':
+            space['q2_ratio'] = WEIGHT_RATIO
     elif model == 'paper':
         space.update(lam=('log', 0.5, 20.0), phi=('log', 0.01, 1.0))
     else:
@@ -118,21 +139,15 @@ def search_space(controller: str, model: str) -> Dict[str, tuple]:
     return space
 
 
-def nominal(controller: str, data: Mapping[str, Any]) -> Dict[str, float]:
-    """Return candidate 0: the nominal values of the search space's parameters."""
-    model = data.get('model', 'paper')
-    defaults = SMCSettings()
-    base = {'r_scale': 1.0, 'forgetting': float((data.get('rls') or {}).get('forgetting',
-                                                                            0.995)),
-            'rho': defaults.rho, 'rho3': defaults.rho3,
-            'share': defaults.eta * defaults.T / defaults.rho}
-    base.update({name: getattr(defaults, name) for name in ('lam', 'lam3', 'phi', 'phi3',
-                                                            'tau')})
-    if model == 'robot':
-        # The heading loop runs against omega's rate and acceleration limits: the paper-mode
-        # rate (rho / T = 25 1/s) made it oscillate on the first try, a fifth of it did not.
-        base['rho'] = ROBOT_NOMINAL_RHO
-    return {name: base[name] for name in search_space(controller, model)}
+def centre(space: Mapping[str, tuple]) -> Dict[str, float]:
+    """Return a box's centre: sqrt(low high) of a log range, (low + high) / 2 of a linear one."""
+    return {name: (math.sqrt(low * high) if kind == 'log' else 0.5 * (low + high))
+            for name, (kind, low, high) in space.items()}
+
+
+def nominal(controller: str, model: str) -> Dict[str, float]:
+    """Return candidate 0 of a controller in a mode: the centre of its box, nothing else."""
+    return centre(search_space(controller, model))
 
 
 def candidates(controller: str, scenario: str, data: Mapping[str, Any],
@@ -145,7 +160,7 @@ def candidates(controller: str, scenario: str, data: Mapping[str, Any],
     space = search_space(controller, data.get('model', 'paper'))
     rng = np.random.default_rng((SALT, zlib.crc32('{}/{}'.format(controller, scenario)
                                                   .encode())))
-    out = [nominal(controller, data)]
+    out = [nominal(controller, data.get('model', 'paper'))]
     for _ in range(max(0, budget - 1)):
         cand = {}
         for name, (kind, low, high) in space.items():
@@ -188,17 +203,18 @@ def configure(controller: str, data: Mapping[str, Any],
     out['estimator'] = ESTIMATOR_OF[controller]
     if 'forgetting' in params:
         out['rls'] = dict(out.get('rls') or {}, forgetting=float(params['forgetting']))
-    if 'r_scale' in params:
+    if 'r_ratio' in params:
+        ratio = float(params['r_ratio'])
         if out.get('model', 'paper') == 'paper':
-            mpc = dict(out.get('mpc') or {})
-            r = mpc.get('r_weights', (0.1, 0.1, 0.1))
-            mpc['r_weights'] = [float(v) * params['r_scale'] for v in r]
-            out['mpc'] = mpc
+            out['mpc'] = dict(out.get('mpc') or {}, q_weights=[PAPER_Q_SCALE] * 3,
+                              r_weights=[ratio * PAPER_Q_SCALE] * 3, r2_weights=[0.0] * 3)
         else:
-            robot = dict(out.get('robot_mpc') or {})
-            r = robot.get('r_du', RobotMPCSettings().r_du)
-            robot['r_du'] = [float(v) * params['r_scale'] for v in r]
-            out['robot_mpc'] = robot
+            q = [ROBOT_Q1, float(params['q2_ratio']) * ROBOT_Q1, ROBOT_Q1]
+            out['robot_mpc'] = dict(
+                out.get('robot_mpc') or {}, q_weights=q,
+                terminal_weights=[ROBOT_TERMINAL_FACTOR * v for v in q],
+                r_du=[ratio * ROBOT_Q1, ratio * ROBOT_Q1 * ROBOT_OMEGA_RATE_SHARE],
+                r_u=list(ROBOT_R_U))
     return out
 
 
@@ -312,6 +328,6 @@ def run(controller: str, data: Mapping[str, Any], params: Mapping[str, float],
     return row
 
 
-__all__ = ('CONTROLLERS', 'ESTIMATOR_OF', 'SCENARIOS', 'VariantLoop', 'candidates',
+__all__ = ('CONTROLLERS', 'ESTIMATOR_OF', 'SCENARIOS', 'VariantLoop', 'candidates', 'centre',
            'configure', 'eval_seeds', 'nominal', 'run', 'search_space', 'seeded_mapping',
            'select', 'smc_settings', 'train_seeds', 'tuning_cost')
