@@ -82,7 +82,7 @@ def tune(scenarios: Dict[str, Dict[str, Any]], budget: int, seeds: List[int],
     """
     Run the equal tuning: every controller's candidates on the training seeds only.
 
-    With a budget of 1 the nominal candidate is chosen without running it (cost None).
+    With a budget of 1 candidate 0 (the box's centre) is chosen without running it (cost None).
 
     :param runner: function (jobs, workers) -> rows (default :func:`run_jobs`).
     :returns: 'controller/scenario' -> {'candidates': [{params, cost, seeds}], 'chosen': i,

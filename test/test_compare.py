@@ -46,6 +46,13 @@ def test_candidates_are_the_box_centre_first_then_in_the_box():
                 scenario = scenario_from_mapping(cmp.configure(controller, data, cand), name)
                 if controller.startswith('smc'):
                     assert cmp.smc_settings(controller, scenario, cand).rho <= 1.0 + 1e-12
+    # The same box gives the same candidates (common random numbers), another box others.
+    data = simulate.load_scenario_mapping('chaotic')
+    t3, it2, t1, none, smc1, smc2 = (cmp.candidates(c, 'chaotic', data, 6) for c in (
+        'mpc-t3', 'mpc-it2', 'mpc-t1', 'mpc-none', 'smc-t1', 'smc-it2'))
+    assert t3 == it2 == t1 and smc1 == smc2
+    assert t3[1] != cmp.candidates('mpc-t3', 'unconstrained', data, 6)[1]
+    assert none[1]['r_ratio'] != t3[1]['r_ratio']
     # Every controller gets the same budget; the estimator-free MPCs have no forgetting.
     assert 'forgetting' not in cmp.search_space('mpc-oracle', 'paper')
     assert cmp.select([3.0, 1.0, math.inf, 1.0]) == 1

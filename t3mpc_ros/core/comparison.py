@@ -24,7 +24,10 @@ chosen blind by one rule for all: candidate 0 is the centre of the box (:func:`c
 geometric centre sqrt(low high) of a log-scaled range, the midpoint of a linear one), derived
 from the box alone, not from the scenario file nor from any result; candidates 1..B-1 are
 drawn log-uniformly (uniformly for share and forgetting) from the box with a generator
-seeded by the controller and scenario names.  :func:`configure` then writes every tuned
+seeded by the scenario's name and the box's parameter names, so that controllers with the
+same box get the same candidates (common random numbers: mpc-t3, mpc-it2 and mpc-t1 try the
+same settings, so the estimator, not the luck of the draw, tells them apart; likewise
+mpc-none and mpc-oracle, smc-t1 and smc-it2).  :func:`configure` then writes every tuned
 quantity and every weight of the MPC's cost, so a scenario file's weights and forgetting
 factor play no part; what stays from the scenario is the plant, the reference, the sample
 time, the horizons, alpha and the physical limits, the same for every controller (limits
@@ -155,10 +158,11 @@ def candidates(controller: str, scenario: str, data: Mapping[str, Any],
     """
     Return the controller's ``budget`` candidates for a scenario (module docstring).
 
-    Deterministic: the generator is seeded by crc32 of the controller and scenario names.
+    Deterministic: the generator is seeded by crc32 of the scenario's name and the box's
+    parameter names (the same box gives the same candidates).
     """
     space = search_space(controller, data.get('model', 'paper'))
-    rng = np.random.default_rng((SALT, zlib.crc32('{}/{}'.format(controller, scenario)
+    rng = np.random.default_rng((SALT, zlib.crc32('{}/{}'.format(scenario, ','.join(space))
                                                   .encode())))
     out = [nominal(controller, data.get('model', 'paper'))]
     for _ in range(max(0, budget - 1)):
