@@ -169,22 +169,24 @@ def format_table(rows: List[Dict[str, Any]], settings: Dict[str, Any]) -> str:
     lines = ['# Table 3, measured', '',
              'RMSE of z - r per chained state after the settling time, mean ± std over {} '
              'held-out seed(s) ({}); every controller tuned with the same budget of {} '
-             'candidate(s) on {} training seed(s) (docs/compare.md). `viol.` is the largest '
+             'candidate(s) on {} training seed(s) (docs/compare.md). `sum` is x1 + x2 + x3, '
+             'what the tuning minimises (on the training seeds), `viol.` the largest '
              'bound violation of any applied command, `step` the median compute time per '
              'step (us, this run, shared machine).'.format(
                  settings['seeds'], ', '.join(str(s) for s in settings['eval_seeds']),
                  settings['budget'], settings['train_seeds']), '']
     for name in scenarios:
         lines += ['## {}'.format(name), '',
-                  '| controller | x1 | x2 | x3 | viol. | step [us] |', '|---|---|---|---|---|---|']
+                  '| controller | x1 | x2 | x3 | sum | viol. | step [us] |',
+                  '|---|---|---|---|---|---|---|']
         for controller in cmp.CONTROLLERS:
             st = stats.get((controller, name))
             if st is None:
                 continue
             flag = '' if st['completed'] else ' (stopped early)'
-            lines.append('| {}{} | {} | {} | {} | {:.1e} | {:.0f} |'.format(
-                controller, flag, _cell(st, 0), _cell(st, 1), _cell(st, 2), st['violation'],
-                st['compute_us']))
+            lines.append('| {}{} | {} | {} | {} | {} | {:.1e} | {:.0f} |'.format(
+                controller, flag, _cell(st, 0), _cell(st, 1), _cell(st, 2),
+                _num(sum(st['mean'])), st['violation'], st['compute_us']))
         lines.append('')
     lines += ['## Beside the published Table 3', '',
               'The paper prints one RMSE per method and does not say for which scenario, '
