@@ -4,11 +4,13 @@
 Usage::
 
     benchmark realtime [--quick] [--out DIR] [--robots 1,2,5,10] [--duration S]
-                       [--scenarios NAME,...] [--compose auto|processes|per-kind|single]
+                       [--scenarios NAME,...]
+                       [--compose auto|processes|per-kind|per-robot|single] [--cpu-hog]
 
 ``realtime`` runs ``bringup --realtime`` for each robot count (``--compose``: ``processes``
-one per node, ``per-kind`` one per node kind hosting every robot, ``single`` one for
-everything; ``auto``, the default: processes for one robot, per-kind for a fleet)
+one per node, ``per-kind`` one per node kind hosting every robot, ``per-robot`` one per
+robot hosting its nodes, ``single`` one for everything; ``auto``, the default: processes
+for one robot, per-robot for a fleet)
 and, for the same scenarios, the lockstep figures (the offline ``simulate`` run, which a
 lockstep bringup equals to 1e-9, test_bringup), and reports per robot count: the RMSE
 after settling per chained state as a ratio to lockstep (median and worst robot), the
@@ -17,7 +19,10 @@ controllers' final /diagnostics), CPU per robot (share of one core over the patr
 from /proc: bringup's ``cpu``), deadline misses (commands later than T after their state,
 or never computed, as a share of the patrols' samples), watchdog trips after the start (start-up
 waiting is counted apart, ``startup_stale``), QP fallbacks and commands the monitor never
-received.  The first robot count also runs every scenario of ``--scenarios``; the others
+received, and the largest violation of an input bound (speed, turn rate, their
+accelerations, wheel speeds) in what the robots were sent.  ``--cpu-hog`` runs a busy loop
+(one Python process, one core) beside every real-time run, as the acceptance's loaded
+case.  The first robot count also runs every scenario of ``--scenarios``; the others
 the first scenario only.  It writes ``DIR/realtime.json`` and prints a Markdown table with
 the machine's load average at the start (the figures are only as quiet as the machine).
 ``--quick``: one robot, the first scenario, 5 s.  A run that did not complete (a plant that
@@ -99,31 +104,39 @@ def lockstep_result(scenario: str, duration: float, out: Path) -> dict:
 #: --compose choices -> the bringup option (processes: one process per node).
 COMPOSE = {'processes': [], 'per-kind': ['--per-kind'], 'per-robot': ['--per-robot'],
            'single': ['--single-process']}
-#: --compose auto: separate processes for one robot, a process per node kind for a fleet.
+HOG = 'while True:\n    pass\n'     # --cpu-hog: one core kept busy
+#: --compose auto: separate processes for one robot, a process per robot for a fleet.
 AUTO = 'auto'
 
 
 def compose_for(compose: str, robots: int) -> str:
-    """Return the composition a run uses (``auto``: processes for 1 robot, else per-kind)."""
+    """Return the composition a run uses (``auto``: processes for 1 robot, else per-robot)."""
     if compose == AUTO:
-        return 'processes' if robots == 1 else 'per-kind'
+        return 'processes' if robots == 1 else 'per-robot'
     return compose
 
 
 def realtime_results(scenario: str, robots: int, duration: float, compose: str,
-                     out: Path):
+                     out: Path, hog: bool = False):
     """
     Run ``bringup --realtime``; return (its per-robot results, None or why it failed).
 
     A run that did not complete (a robot whose plant stopped, a timeout) keeps what its
-    result.json holds: the row says so, and the benchmark goes on.
+    result.json holds: the row says so, and the benchmark goes on.  ``hog``: a busy loop
+    runs beside it (started before, killed after).
     """
     out.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', scenario, '--realtime',
            '--robots', str(robots), '--duration', str(duration), '--out', str(out)]
     cmd += COMPOSE[compose] + ['--timeout', str(TIMEOUT_FACTOR * duration + TIMEOUT_SEC)]
-    failure = _run(cmd, 'bringup --scenario {} --robots {}'.format(scenario, robots),
-                   out / 'bringup.log', check=False)
+    busy = subprocess.Popen([sys.executable, '-c', HOG]) if hog else None
+    try:
+        failure = _run(cmd, 'bringup --scenario {} --robots {}'.format(scenario, robots),
+                       out / 'bringup.log', check=False)
+    finally:
+        if busy is not None:
+            busy.kill()
+            busy.wait()
     try:
         with open(out / 'result.json', 'r', encoding='utf-8') as handle:
             results = json.load(handle)
@@ -180,6 +193,9 @@ def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -
         'startup_stale': total('startup_stale'),
         'fallbacks': total('fallbacks'),
         'missed_commands': sum(int(r.get('missed_commands') or 0) for r in results),
+        'max_bound_violation': max((r['max_bound_violation'] for r in results
+                                    if r.get('max_bound_violation') is not None),
+                                   default=None),
         'all_final': all(s.get('final') is True for s in status),
     }
 
@@ -192,28 +208,31 @@ def _cell(value, digits=2):
     return str(value)
 
 
-def table(rows: List[dict], load: tuple) -> str:
+def table(rows: List[dict], load: tuple, hog: bool = False) -> str:
     """Return the Markdown table of the rows, with the machine it was measured on."""
     lines = [
         'real time vs lockstep ({} cores, load average {:.2f} / {:.2f} / {:.2f} at the '
-        'start; processes: one per node, per-kind: one per node kind hosting every '
-        'robot, single: one for all)'.format(os.cpu_count(), *load),
+        'start{}; processes: one per node, per-kind: one per node kind hosting every '
+        'robot, per-robot: one per robot, single: one for all; violation: the largest of '
+        'an input bound in what was sent)'.format(os.cpu_count(), *load,
+                                                   ', a CPU hog beside each run' if hog else ''),
         '',
         '| scenario | robots | processes | RMSE ratio x1 / x2 / x3 (median) | worst robot | '
         'latency median / p99 [ms] | CPU per robot [% of a core] | deadline misses | '
-        'watchdog after start | fallbacks |',
-        '|---|---|---|---|---|---|---|---|---|---|']
+        'watchdog after start | fallbacks | violation |',
+        '|---|---|---|---|---|---|---|---|---|---|---|']
     for row in rows:
         share = row['deadline_miss_share']
         robots = str(row['robots']) + (' (incomplete)' if row.get('failure') else '')
-        lines.append('| {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) | {} | {} |'.format(
+        lines.append('| {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) | {} | {} | {} |'.format(
             row['scenario'], robots, row['compose'],
             ' / '.join(_cell(v) for v in row['ratio_median']),
             ' / '.join(_cell(v) for v in row['ratio_worst']),
             _cell(row['latency_median_ms']), _cell(row['latency_p99_ms']),
             _cell(None if row['cpu_per_robot'] is None else 100.0 * row['cpu_per_robot'], 1),
             row['deadline_misses'], 'n/a' if share is None else '{:.1%}'.format(share),
-            row['watchdog_after_start'], row['fallbacks']))
+            row['watchdog_after_start'], row['fallbacks'],
+            _cell(row.get('max_bound_violation'), 3)))
     return '\n'.join(lines)
 
 
@@ -230,8 +249,11 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
                         help='scenarios of the first robot count (the others: the first)')
     parser.add_argument('--compose', choices=(AUTO,) + tuple(COMPOSE), default=AUTO,
                         help='processes (one per node), per-kind (one per node kind, '
-                        'hosting every robot), single (one for everything) or auto '
-                        '(default: processes for one robot, per-kind for more)')
+                        'hosting every robot), per-robot (one per robot), single (one for '
+                        'everything) or auto (default: processes for one robot, per-robot '
+                        'for more)')
+    parser.add_argument('--cpu-hog', action='store_true',
+                        help='run a busy loop on one core beside every real-time run')
     args = parser.parse_args(argv)
     try:
         counts = _robot_counts(args.robots)
@@ -254,21 +276,22 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
                 compose = compose_for(args.compose, robots)
                 results, failure = realtime_results(
                     scenario, robots, duration, compose,
-                    out / 'realtime_{}_{}'.format(scenario, robots))
+                    out / 'realtime_{}_{}'.format(scenario, robots), hog=args.cpu_hog)
                 rows.append(dict(summarize(scenario, robots, results, lockstep[scenario]),
                                  compose=compose, failure=failure))
-                print(table(rows[-1:], os.getloadavg()).splitlines()[-1], flush=True)
+                print(table(rows[-1:], os.getloadavg(), args.cpu_hog).splitlines()[-1],
+                      flush=True)
     except BenchmarkError as err:
         print('benchmark realtime: {}'.format(err), file=sys.stderr)
         return 2
     report = {'machine': {'cpus': os.cpu_count(), 'load_average_at_start': list(load),
                           'load_average_at_end': list(os.getloadavg())},
-              'duration_s': duration, 'compose': args.compose,
+              'duration_s': duration, 'compose': args.compose, 'cpu_hog': args.cpu_hog,
               'wall_s': round(time.monotonic() - started, 1), 'rows': rows}
     with open(out / 'realtime.json', 'w', encoding='utf-8') as handle:
         json.dump(report, handle, indent=2, sort_keys=True)
     print()
-    print(table(rows, load))
+    print(table(rows, load, args.cpu_hog))
     for row in rows:
         if row.get('failure'):
             print('incomplete: {} robots {}: {}'.format(

@@ -285,9 +285,13 @@ class RealtimeMonitor:
     :param ns: the robot namespace.
     :param scenario: the scenario run.
     :param truth: subscribe ``truth`` (False on the radio path: NaN is used).
+    :param subscribe_state: subscribe ``state`` now; False: at :meth:`subscribe_state`
+        (``--per-robot``: the plants, which wait for this reader, start together once every
+        robot's process is up, not while the others still start).
     """
 
-    def __init__(self, node, ns: str, scenario: Scenario, truth: bool = True):
+    def __init__(self, node, ns: str, scenario: Scenario, truth: bool = True,
+                 subscribe_state: bool = True):
         from geometry_msgs.msg import Vector3Stamped
         from std_msgs.msg import Float64MultiArray
         from t3mpc_ros.nodes.common import QOS_DATA
@@ -303,8 +307,11 @@ class RealtimeMonitor:
         self.truths = {}          # round(t / PAIR) -> F + d
         self.references = []      # (t [s], r) in arrival order
         prefix = (ns + '/') if ns else ''
+        self._node, self._prefix = node, prefix
         create = node.create_subscription
-        create(Vector3Stamped, prefix + 'state', self._state, QOS_DATA)
+        self.state_subscription = None
+        if subscribe_state:
+            self.subscribe_state()
         create(Vector3Stamped, prefix + 'control', self._control, QOS_DATA)
         create(Vector3Stamped, prefix + 'reference', self._reference, QOS_DATA)
         create(Float64MultiArray, prefix + 'reference_preview', self._preview, QOS_DATA)
@@ -312,6 +319,14 @@ class RealtimeMonitor:
         if truth:
             create(Float64MultiArray, prefix + 'truth', self._truth, QOS_DATA)
         self.missed = 0
+
+    def subscribe_state(self) -> None:
+        """Subscribe ``state`` (once): a plant that waits for its readers then starts."""
+        if self.state_subscription is None:
+            from geometry_msgs.msg import Vector3Stamped
+            from t3mpc_ros.nodes.common import QOS_DATA
+            self.state_subscription = self._node.create_subscription(
+                Vector3Stamped, self._prefix + 'state', self._state, QOS_DATA)
 
     # Estimates and truths carry t as float64 seconds (resolution ~0.4 us today): they are
     # keyed to 10 us, and looked up at the state's key and its neighbours.
@@ -785,7 +800,8 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     if lockstep:
         monitors = {ns: Monitor(monitor_node, ns, scenario) for ns in spaces}
     else:
-        monitors = {ns: RealtimeMonitor(monitor_node, ns, scenario, truth=not radio)
+        monitors = {ns: RealtimeMonitor(monitor_node, ns, scenario, truth=not radio,
+                                        subscribe_state=not args.per_robot)
                     for ns in spaces}
 
     controller_status = ControllerStatus(monitor_node, spaces)
@@ -845,6 +861,10 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                         monitor_node.count_publishers(_topic(ns, t)) > 0
                         for ns in spaces for t in waited):
                 executor.spin_once(timeout_sec=0.05)
+            if args.per_robot and not lockstep:
+                # Every robot's process is up: now the plants get their last reader.
+                for monitor in monitors.values():
+                    monitor.subscribe_state()
         steps = scenario.steps
         print('bringup: {} robot(s), {} mode, scenario {}, {:.1f} s simulated'.format(
             len(spaces), 'lockstep' if lockstep else 'real-time', scenario.name,
@@ -870,8 +890,9 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         # A controller that shut down cleanly published a last status with its final
         # counters (and waited for the monitor to acknowledge it): wait for those.
         clean = [ns for ns in spaces
-                 if supervisor.exit_code('{}/controller'.format(ns)) == 0 or
-                 supervisor.exit_code(FLEET_PREFIX + 'controller') == 0]
+                 if 0 in (supervisor.exit_code('{}/controller'.format(ns)),
+                          supervisor.exit_code(FLEET_PREFIX + 'controller'),
+                          supervisor.exit_code(ROBOT_PREFIX + ns))]
         for node in composed:
             executor.remove_node(node)
             if node.get_name() == 'controller':

@@ -19,14 +19,15 @@ def _result(rmse, steps=1000, **status):
               'fallbacks': 0, 'final': True}
     values.update(status)
     return {'rmse_after_settle': rmse, 'controller_diagnostics': values, 'steps': steps,
-            'missed_commands': 0, 'cpu': {'total': 0.2, 'scope': 'node processes'}}
+            'missed_commands': 0, 'cpu': {'total': 0.2, 'scope': 'node processes'},
+            'max_bound_violation': status.pop('violation', 0.0)}
 
 
 def test_summary_is_ratios_to_lockstep_and_run_totals():
     lockstep = {'rmse_after_settle': [0.01, 0.5, 0.02]}
     results = [
         _result([0.01, 0.5, 0.04], latency_median_ms=1.0, latency_p99_ms=3.0,
-                deadline_misses=5, watchdog=1, fallbacks=2),
+                deadline_misses=5, watchdog=1, fallbacks=2, violation=0.25),
         _result([0.03, 0.5, 0.02], latency_median_ms=2.0, latency_p99_ms=9.0,
                 deadline_misses=15, startup_stale=40),
         _result([None, None, None], steps=0)]      # a robot of an incomplete run
@@ -38,9 +39,42 @@ def test_summary_is_ratios_to_lockstep_and_run_totals():
     assert row['deadline_miss_share'] == pytest.approx(0.01)
     assert row['watchdog_after_start'] == 1 and row['startup_stale'] == 40
     assert row['fallbacks'] == 2 and row['cpu_per_robot'] == pytest.approx(0.2)
-    assert row['all_final'] is True
+    assert row['all_final'] is True and row['max_bound_violation'] == 0.25
     line = benchmark.table([dict(row, compose='per-kind')], (1.0, 2.0, 3.0)).splitlines()[-1]
     assert line.startswith('| robot_perturbed | 2 | per-kind | 2.00 / 1.00 / 1.50 |')
+    assert line.endswith('| 1 | 2 | 0.250 |')
+
+
+def test_cpu_hog_runs_beside_each_run_and_stops_after(tmp_path, monkeypatch):
+    """--cpu-hog: a busy-loop child exists while bringup runs, and not after."""
+    from pathlib import Path
+    import os
+
+    def hogs():
+        found = []
+        for entry in Path('/proc').iterdir():
+            if entry.name.isdigit():
+                try:
+                    argv = (entry / 'cmdline').read_bytes().split(b'\0')
+                    ppid = (entry / 'stat').read_text().rsplit(')', 1)[1].split()[1]
+                except OSError:
+                    continue
+                if benchmark.HOG.encode() in argv and int(ppid) == os.getpid():
+                    found.append(int(entry.name))
+        return found
+
+    seen = []
+
+    def fake_run(cmd, what, log, check=True):
+        seen.append(hogs())
+        return 'not run'
+
+    monkeypatch.setattr(benchmark, '_run', fake_run)
+    for hog in (True, False):
+        benchmark.realtime_results('robot_perturbed', 1, 1.0, 'processes',
+                                   tmp_path / str(hog), hog=hog)
+    assert len(seen[0]) == 1 and seen[1] == []
+    assert hogs() == []
 
 
 @pytest.mark.parametrize('args, fragment', [
@@ -61,9 +95,9 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, args, fragment):
     assert not (tmp_path / 'out').exists()
 
 
-def test_auto_composition_is_processes_for_one_robot_and_per_kind_for_a_fleet():
+def test_auto_composition_is_processes_for_one_robot_and_per_robot_for_a_fleet():
     assert benchmark.compose_for('auto', 1) == 'processes'
-    assert benchmark.compose_for('auto', 5) == 'per-kind'
+    assert benchmark.compose_for('auto', 5) == 'per-robot'
     assert benchmark.compose_for('single', 5) == 'single'
 
 

@@ -409,6 +409,50 @@ def test_two_robots_in_real_time_get_namespaced_sets(bringups, probe, executor, 
     assert all(r['mode'] == 'realtime' for r in results)
 
 
+def test_a_fleet_composed_per_robot_runs_each_patrol(bringups, tmp_path):
+    """
+    --per-robot: one process per robot hosting its four nodes; every patrol runs through.
+
+    Two robots on robot_perturbed for 3 s (150 samples each): each robot's result is the
+    real-time patrol from its first state (the plants start together once both processes
+    are up), with its process's CPU, every command inside the input bounds, and RMSE after
+    settling within 3 x lockstep (a loose bound for a loaded machine).
+    """
+    out = tmp_path / 'bringup'
+    run = bringups(['--scenario', 'robot_perturbed', '--robots', '2', '--realtime',
+                    '--per-robot', '--duration', '3'], out)
+    assert run.wait(timeout=240) == 0, run.text()
+    results = json.loads((out / 'result.json').read_text())
+    assert sorted(r['namespace'] for r in results) == ['/robot1', '/robot2']
+    simulate = subprocess.run(
+        [sys.executable, '-m', 't3mpc_ros.simulate', 'robot_perturbed', '--duration', '3',
+         '--no-plots', '--out', str(tmp_path / 'simulate')], env=child_env(),
+        cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert simulate.returncode == 0, simulate.stderr
+    want = json.loads((tmp_path / 'simulate' / 'robot_perturbed' / 'result.json').read_text())
+    for got in results:
+        assert got['mode'] == 'realtime' and got['steps'] == 150
+        assert got['cpu']['scope'] == 'robot process' and got['cpu']['total'] > 0.0
+        assert got['max_bound_violation'] <= 1e-6, got['max_bound_violation']
+        assert got['controller_diagnostics']['final'] is True
+        for rt, ls in zip(got['rmse_after_settle'], want['rmse_after_settle']):
+            assert rt <= 3.0 * ls, (got['namespace'], got['rmse_after_settle'],
+                                    want['rmse_after_settle'])
+    assert 'Traceback' not in run.text()
+
+
+@pytest.mark.parametrize('flags', [['--per-kind', '--per-robot'],
+                                   ['--single-process', '--per-robot']],
+                         ids=['per-kind', 'single-process'])
+def test_two_compositions_at_once_are_refused(bringups, tmp_path, flags):
+    run = bringups(['--scenario', 'robot_perturbed', '--robots', '2', '--realtime'] + flags,
+                   tmp_path / 'bringup')
+    assert run.wait(timeout=60) == 2
+    text = run.text().strip()
+    assert 'are different compositions of the graph; choose one' in text, text
+    assert len(text.splitlines()) == 1, text
+
+
 def _bad_scenario(tmp_path: Path, mistake: str) -> Path:
     data = yaml.safe_load((ROOT / 'config' / 'scenarios' / 'chaotic.yaml').read_text())
     if mistake == 'ny':
