@@ -210,12 +210,12 @@ def _cell(value, digits=2):
 
 def table(rows: List[dict], load: tuple, hog: bool = False) -> str:
     """Return the Markdown table of the rows, with the machine it was measured on."""
+    beside = ', a CPU hog beside each run' if hog else ''
     lines = [
         'real time vs lockstep ({} cores, load average {:.2f} / {:.2f} / {:.2f} at the '
         'start{}; processes: one per node, per-kind: one per node kind hosting every '
         'robot, per-robot: one per robot, single: one for all; violation: the largest of '
-        'an input bound in what was sent)'.format(os.cpu_count(), *load,
-                                                   ', a CPU hog beside each run' if hog else ''),
+        'an input bound in what was sent)'.format(os.cpu_count(), *load, beside),
         '',
         '| scenario | robots | processes | RMSE ratio x1 / x2 / x3 (median) | worst robot | '
         'latency median / p99 [ms] | CPU per robot [% of a core] | deadline misses | '
