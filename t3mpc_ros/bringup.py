@@ -357,15 +357,18 @@ class RealtimeMonitor:
         if self.t0 is None and k >= 1:
             self.t0 = t - k * self.T
 
+    # The monitor takes every message of every robot (a fleet of 10: 3000 a second), so it
+    # reads t_k and the first value where the layouts put them (docs/graph.md: k, t_k,
+    # then the values) instead of checking each layout in full as the nodes do.
     def _estimate(self, msg):
-        from t3mpc_ros.nodes.layouts import parse_estimate
-        _, t, fhat, _ = parse_estimate(msg)
-        self.estimates[int(round(t / self._PAIR))] = fhat
+        data = msg.data
+        if len(data) >= 3:
+            self.estimates[int(round(data[1] / self._PAIR))] = data[2]
 
     def _truth(self, msg):
-        from t3mpc_ros.nodes.layouts import parse_truth
-        _, t, value = parse_truth(msg)
-        self.truths[int(round(t / self._PAIR))] = value
+        data = msg.data
+        if len(data) >= 3:
+            self.truths[int(round(data[1] / self._PAIR))] = data[2]
 
     def _lookup(self, table, stamp_ns):
         key = int(round(stamp_ns * 1e-9 / self._PAIR))

@@ -173,3 +173,22 @@ def test_vector3_stamped_round_trip():
     assert tuple(values) == VECTOR
     with pytest.raises(ValueError, match='expected 3 values'):
         to_vector3_stamped((1.0, 2.0), seconds_to_stamp(0.0))
+
+
+def test_multiarray_buffer_refills_one_message_and_rebuilds_on_a_new_shape():
+    from t3mpc_ros.nodes.common import MultiArrayBuffer
+    buffer = MultiArrayBuffer(LABELS)
+    first = buffer.fill(TABLE, PADDING)
+    layout = first.layout
+    second = buffer.fill(TABLE + 1.0, PADDING)
+    # The same message and layout, refilled: it parses as a fresh one would.
+    assert second is first and second.layout is layout
+    parsed = from_multiarray(second, LABELS, (None, 5), 2)
+    np.testing.assert_array_equal(parsed.array, TABLE + 1.0)
+    assert parsed.padding.tolist() == list(PADDING)
+    # A new shape gets a new layout; a layout is never shared with to_multiarray's.
+    third = buffer.fill(TABLE[:1], PADDING)
+    assert third.layout.dim[0].size == 1 and layout.dim[0].size == TABLE.shape[0]
+    np.testing.assert_array_equal(from_multiarray(third, LABELS, (None, 5), 2).array,
+                                  TABLE[:1])
+    assert to_multiarray(TABLE, LABELS, PADDING).layout is not third.layout

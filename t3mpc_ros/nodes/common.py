@@ -293,35 +293,45 @@ def to_multiarray(values: Any, labels: Sequence[str],
     if data.ndim != len(labels) or data.ndim == 0:
         raise ValueError('Float64MultiArray: {} labels for an array of shape {}'.format(
             len(labels), data.shape))
-    msg = Float64MultiArray()
-    msg.layout = _layout(tuple(labels), data.shape, len(padding))
+    strides = np.cumprod(data.shape[::-1])[::-1]
+    layout = MultiArrayLayout(
+        dim=[MultiArrayDimension(label=str(label), size=int(size), stride=int(stride))
+             for label, size, stride in zip(labels, data.shape, strides)],
+        data_offset=len(padding))
     body = array.array('d', padding)
     body.frombytes(np.ascontiguousarray(data).tobytes())
-    msg.data = body
-    return msg
+    return Float64MultiArray(layout=layout, data=body)
 
 
-#: Layouts built so far, by (labels, shape, data_offset).  Building one (a MultiArrayLayout
-#: and its dimensions, each field checked by the generated setters) cost more than the
-#: rest of a message; the few layouts a graph uses are built once and shared by the
-#: messages (publish serializes at once; a caller must not modify a layout it received).
-_LAYOUTS: Dict[Tuple[Tuple[str, ...], Tuple[int, ...], int], MultiArrayLayout] = {}
-_LAYOUTS_KEPT = 256
+class MultiArrayBuffer:
+    """
+    One Float64MultiArray of a publisher, refilled per message (:func:`to_multiarray`'s layout).
 
+    Building the layout (a MultiArrayLayout and its dimensions, every field checked by the
+    generated setters) cost more than the rest of a message; a publisher's arrays keep their
+    shape, so the layout is built again only when the shape or padding changes.  The message
+    is this buffer's own (publish serializes at once): reuse it only for one publisher.
 
-def _layout(labels: Tuple[str, ...], shape: Tuple[int, ...], offset: int) -> MultiArrayLayout:
-    key = (labels, shape, offset)
-    layout = _LAYOUTS.get(key)
-    if layout is None:
-        strides = np.cumprod(shape[::-1])[::-1]
-        layout = MultiArrayLayout(
-            dim=[MultiArrayDimension(label=str(label), size=int(size), stride=int(stride))
-                 for label, size, stride in zip(labels, shape, strides)],
-            data_offset=offset)
-        if len(_LAYOUTS) >= _LAYOUTS_KEPT:
-            _LAYOUTS.clear()
-        _LAYOUTS[key] = layout
-    return layout
+    :param labels: one label per axis, as for :func:`to_multiarray`.
+    """
+
+    def __init__(self, labels: Sequence[str]):
+        self.labels = tuple(labels)
+        self.msg: Optional[Float64MultiArray] = None
+        self._key: Optional[Tuple[Tuple[int, ...], int]] = None
+
+    def fill(self, values: Any, padding: Sequence[float] = ()) -> Float64MultiArray:
+        """Return the message holding ``values`` after ``padding`` (the buffer's message)."""
+        data = np.asarray(values, dtype=np.float64)
+        key = (data.shape, len(padding))
+        if key != self._key:
+            self.msg = to_multiarray(data, self.labels, padding)
+            self._key = key
+            return self.msg
+        body = array.array('d', padding)
+        body.frombytes(np.ascontiguousarray(data).tobytes())
+        self.msg.data = body
+        return self.msg
 
 
 def from_multiarray(msg: Float64MultiArray, labels: Sequence[str],

@@ -29,7 +29,8 @@ from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identificati
                                   OnlineEstimator)
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
                                     QOS_DATA, run_node)
-from t3mpc_ros.nodes.layouts import estimate_message
+from t3mpc_ros.nodes.common import MultiArrayBuffer
+from t3mpc_ros.nodes.layouts import ESTIMATE_LABELS, estimate_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import estimator_settings, settings_specs
 
@@ -70,6 +71,7 @@ class EstimatorNode(FinalStatus, Node):
         self.lockstep = bool(self.get_parameter('use_sim_time').value)
         self.publish_counts = PublishCounts(self)
         self.pub = self.publish_counts.create_publisher(Float64MultiArray, 'estimate', QOS_DATA)
+        self._estimate_buffer = MultiArrayBuffer(ESTIMATE_LABELS)
         self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
         self.create_subscription(Vector3Stamped, 'control', self._on_control, QOS_DATA)
         self.create_service(Trigger, '~/reset', self._on_reset)
@@ -174,7 +176,7 @@ class EstimatorNode(FinalStatus, Node):
         else:
             fhat, grad = est.predict(z, u_last), est.gradient(z, u_last)
         t = Time.from_msg(stamp).nanoseconds * 1e-9
-        self.last_message = estimate_message(k, t, fhat, grad)
+        self.last_message = estimate_message(k, t, fhat, grad, self._estimate_buffer)
         if self.context.ok():          # not shutting down
             self.pub.publish(self.last_message)
         self.published += 1

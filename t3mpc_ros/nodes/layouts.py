@@ -13,12 +13,15 @@ from typing import Optional
 import numpy as np
 from std_msgs.msg import Float64MultiArray
 
-from t3mpc_ros.nodes.common import from_multiarray, to_multiarray
+from t3mpc_ros.nodes.common import from_multiarray, MultiArrayBuffer, to_multiarray
 
 PREVIEW_COLUMNS = 'r1,r2,r3,u1r,u2r'
 ESTIMATE_LABEL = 'fhat,dfdz1,dfdz2,dfdz3'
 TRUTH_LABEL = 'F_plus_d'
 OFFSET = 2
+PREVIEW_LABELS = ('sample', PREVIEW_COLUMNS)
+ESTIMATE_LABELS = (ESTIMATE_LABEL,)
+TRUTH_LABELS = (TRUTH_LABEL,)
 
 
 def _sample(padding: np.ndarray):
@@ -29,18 +32,27 @@ def _sample(padding: np.ndarray):
     return int(k), float(t)
 
 
-def preview_message(k: int, t: float, preview: np.ndarray,
-                    inputs: Optional[np.ndarray]) -> Float64MultiArray:
+def _build(labels, values, padding, out: Optional[MultiArrayBuffer]):
+    if out is None:
+        return to_multiarray(values, labels, padding)
+    if out.labels != labels:
+        raise ValueError('a buffer for {} cannot hold {}'.format(out.labels, labels))
+    return out.fill(values, padding)
+
+
+def preview_message(k: int, t: float, preview: np.ndarray, inputs: Optional[np.ndarray],
+                    out: Optional[MultiArrayBuffer] = None) -> Float64MultiArray:
     """
     Build ``reference_preview`` for sample k.
 
     :param preview: r_{k+1..k+n}, shape (n, 3).
     :param inputs: reference inputs u_r[k..k+n-1], shape (n, 2), or None (NaN is sent).
+    :param out: the publisher's buffer (:data:`PREVIEW_LABELS`) to refill, or None.
     """
     preview = np.asarray(preview, float)
     n = preview.shape[0]
     u = np.full((n, 2), math.nan) if inputs is None else np.asarray(inputs, float)
-    return to_multiarray(np.hstack([preview, u]), ('sample', PREVIEW_COLUMNS), (k, t))
+    return _build(PREVIEW_LABELS, np.hstack([preview, u]), (k, t), out)
 
 
 def parse_preview(msg: Float64MultiArray):
@@ -56,10 +68,11 @@ def parse_preview(msg: Float64MultiArray):
     return k, t, table[:, :3].copy(), (None if np.isnan(inputs).all() else inputs.copy())
 
 
-def estimate_message(k: int, t: float, fhat: float, gradient: np.ndarray) -> Float64MultiArray:
-    """Build ``estimate`` for sample k: fhat and its gradient (3,)."""
-    return to_multiarray(np.concatenate([[fhat], np.asarray(gradient, float)]),
-                         (ESTIMATE_LABEL,), (k, t))
+def estimate_message(k: int, t: float, fhat: float, gradient: np.ndarray,
+                     out: Optional[MultiArrayBuffer] = None) -> Float64MultiArray:
+    """Build ``estimate`` for sample k: fhat and its gradient (3,) (``out``: as above)."""
+    return _build(ESTIMATE_LABELS, np.concatenate([[fhat], np.asarray(gradient, float)]),
+                  (k, t), out)
 
 
 def parse_estimate(msg: Float64MultiArray):
@@ -69,9 +82,10 @@ def parse_estimate(msg: Float64MultiArray):
     return k, t, float(parsed.array[0]), parsed.array[1:4].copy()
 
 
-def truth_message(k: int, t: float, value: float) -> Float64MultiArray:
-    """Build ``truth`` for sample k: the simulated F(z_k) + d(t_k)."""
-    return to_multiarray(np.array([value]), (TRUTH_LABEL,), (k, t))
+def truth_message(k: int, t: float, value: float,
+                  out: Optional[MultiArrayBuffer] = None) -> Float64MultiArray:
+    """Build ``truth`` for sample k: the simulated F(z_k) + d(t_k) (``out``: as above)."""
+    return _build(TRUTH_LABELS, np.array([value]), (k, t), out)
 
 
 def parse_truth(msg: Float64MultiArray):

@@ -35,7 +35,8 @@ from std_msgs.msg import Float64MultiArray
 from t3mpc_ros.core.plants import Disturbance, make_plant, PLANT_MODELS, UnknownDynamics
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
                                     PublishCounts, QOS_DATA, run_node)
-from t3mpc_ros.nodes.layouts import truth_message
+from t3mpc_ros.nodes.common import MultiArrayBuffer
+from t3mpc_ros.nodes.layouts import TRUTH_LABELS, truth_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
 
@@ -110,6 +111,7 @@ class PlantNode(FinalStatus, Node):
         self.truth_pub = create(Float64MultiArray, 'truth', QOS_DATA)
         self.odom_pub = create(Odometry, 'odom', QOS_DATA) if self.unicycle else None
         self.clock_pub = create(ClockMsg, '/clock', 10) if self.lockstep else None
+        self._truth_buffer = MultiArrayBuffer(TRUTH_LABELS)
         self._state_msg = Vector3Stamped()
         self._state_msg.header.frame_id = 'chained'
         self._odom_msg = Odometry()
@@ -165,7 +167,7 @@ class PlantNode(FinalStatus, Node):
         vector.x, vector.y, vector.z = float(z[0]), float(z[1]), float(z[2])
         self.state_pub.publish(msg)
         self.truth_pub.publish(truth_message(self.plant.k, now.nanoseconds * 1e-9,
-                                             self.plant.truth()))
+                                             self.plant.truth(), self._truth_buffer))
         if self.odom_pub is not None:
             self._publish_odom(now)
 

@@ -37,7 +37,8 @@ from t3mpc_ros.core.protocol import load_key
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
                                     QOS_DATA, QOS_READY, READY_TOPIC, run_node)
-from t3mpc_ros.nodes.layouts import preview_message
+from t3mpc_ros.nodes.common import MultiArrayBuffer
+from t3mpc_ros.nodes.layouts import PREVIEW_LABELS, preview_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import reference_settings, settings_specs
 
@@ -92,6 +93,7 @@ class ReferenceNode(FinalStatus, Node):
         create = self.publish_counts.create_publisher
         self.ref_pub = create(Vector3Stamped, 'reference', QOS_DATA)
         self.preview_pub = create(Float64MultiArray, 'reference_preview', QOS_DATA)
+        self._preview_buffer = MultiArrayBuffer(PREVIEW_LABELS)
         self._ref_msg = Vector3Stamped()
         self._ref_msg.header.frame_id = 'chained'
         self.diagnostics = Diagnostics(self, 'reference')
@@ -132,7 +134,7 @@ class ReferenceNode(FinalStatus, Node):
         self.ref_pub.publish(msg)
         self.preview_pub.publish(preview_message(
             k, stamp.nanoseconds * 1e-9, self.reference.preview(k, self.rows),
-            self.reference.input_preview(k, self.rows)))
+            self.reference.input_preview(k, self.rows), self._preview_buffer))
         self.published += 1
 
     def _on_clock(self, msg: ClockMsg):
