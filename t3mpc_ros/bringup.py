@@ -31,9 +31,16 @@ SIGINT / SIGTERM are forwarded to every child, which shuts down cleanly, and bri
 what was run and exits 128 + the signal number (130, 143); children also get SIGTERM if
 bringup itself dies (PR_SET_PDEATHSIG), so nothing is left behind.  If a child
 exits on its own, bringup stops the others, names the node and exits 1.  Exit 2: bad
-arguments or scenario.  ``--single-process`` runs every node in this process on one
-EventsExecutor instead (fastest; no process isolation).  ``--per-kind`` (a fleet) starts
-four processes, one per node kind, each hosting that node of every robot on one executor
+arguments or scenario.  Exits 3 and 4 are simulate's (docs/errors.md): a robot whose state
+diverges (:class:`DivergenceWatch`, checked as each state arrives) or leaves the plant's
+valid range stops there (the run ends when every robot has stopped or completed), exit 3;
+a run whose controller fell back in more than ``max_fallback_share`` of the steps it
+computed, exit 4; result.json says why (``completed``, ``stop_reason``, ``divergence``,
+``fallback_share``, ``exit_code``, ...) and stderr has one line per such robot.
+
+``--single-process`` runs every node in this process on one EventsExecutor instead
+(fastest; no process isolation).  ``--per-kind`` (a fleet) starts four processes, one
+per node kind, each hosting that node of every robot on one executor
 (``t3mpc_ros.nodes.fleet``).
 
 Real time (``--realtime``): each reference holds its first sample until its controller is
@@ -71,14 +78,15 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
-                                     trace_from_samples)
+from t3mpc_ros.core.scenario import (divergence, metrics, Scenario, scenario_from_mapping,
+                                     Trace, trace_from_samples)
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.inputs import check_output_dir, one_line, OneLineParser
+from t3mpc_ros.inputs import (check_output_dir, failure_line, one_line, OneLineParser,
+                              overall_exit, run_outcome)
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, duration_error, format_table,
                                 InputError, load_scenario_mapping)
@@ -408,6 +416,115 @@ class RealtimeMonitor:
                 data['truth'][j] = truth
             u_prev, fhat_prev = u, fhat
         return trace_from_samples(self.scenario, data, len(stamps))
+
+
+class DivergenceWatch:
+    """
+    Every robot's states checked as they arrive, so that a diverging run stops at once.
+
+    The check is simulate's (:func:`_stop`): a non-finite state (the plant then holds it,
+    and the run would only end at its timeout), a chained state farther than
+    ``divergence_error`` from the reference, or a unicycle beyond ``theta_limit_deg`` (the
+    plant stops there too).  Lockstep: state k (k >= 1) is checked against reference k,
+    exactly as simulate checks it.  Real time: against the newest reference received; the
+    recorded run is checked again after it ends (:func:`_stopped_at`), with the reference
+    at each state's time.  Its own subscriptions: it depends on neither monitor class.
+
+    :param node: the monitor node.
+    :param spaces: the robot namespaces.
+    :param scenario: the scenario run.
+    :param lockstep: the mode.
+    """
+
+    def __init__(self, node, spaces: List[str], scenario: Scenario, lockstep: bool):
+        from geometry_msgs.msg import Vector3Stamped
+        from t3mpc_ros.nodes.common import QOS_DATA
+        self.scenario = scenario
+        self.lockstep = lockstep
+        #: ns -> (sample k in lockstep, else None; stop reason; why) of its first state
+        #: that stops the run.
+        self.found: Dict[str, tuple] = {}
+        self._states = {ns: {} for ns in spaces}        # lockstep: k -> z, until checked
+        self._references = {ns: {} for ns in spaces}    # lockstep: k -> r; real time: -1 -> r
+        self._first = {}                                # real time: ns -> first state [s]
+        for ns in spaces:
+            node.create_subscription(Vector3Stamped, _topic(ns, 'state'),
+                                     lambda msg, ns=ns: self._state(ns, msg), QOS_DATA)
+            node.create_subscription(Vector3Stamped, _topic(ns, 'reference'),
+                                     lambda msg, ns=ns: self._reference(ns, msg), QOS_DATA)
+
+    @staticmethod
+    def _unpack(msg):
+        stamp = msg.header.stamp
+        return (stamp.sec + stamp.nanosec * 1e-9,
+                np.array([msg.vector.x, msg.vector.y, msg.vector.z]))
+
+    def _key(self, t: float) -> int:
+        return int(round(t / self.scenario.plant.T)) if self.lockstep else -1
+
+    def _reference(self, ns: str, msg) -> None:
+        t, r = self._unpack(msg)
+        self._references[ns][self._key(t)] = r
+        if self.lockstep:
+            self._check(ns, self._key(t))
+
+    def _state(self, ns: str, msg) -> None:
+        t, z = self._unpack(msg)
+        if self.lockstep:
+            k = self._key(t)
+            if k >= 1:
+                self._states[ns][k] = z
+                self._check(ns, k)
+        elif -1 in self._references[ns] and ns not in self.found:
+            t0 = self._first.setdefault(ns, t)
+            reason, why = _stop(self.scenario, t - t0, z, self._references[ns][-1])
+            if reason:
+                self.found[ns] = (None, reason, why and why + ' (of the states received)')
+
+    def _check(self, ns: str, k: int) -> None:
+        """Lockstep: check state k once its reference is in (then forget both)."""
+        states, references = self._states[ns], self._references[ns]
+        if k in states and k in references and ns not in self.found:
+            reason, why = _stop(self.scenario, k * self.scenario.plant.T, states.pop(k),
+                                references.pop(k))
+            if reason:
+                self.found[ns] = (k, reason, why)
+
+
+def _head(trace: Trace, count: int) -> Trace:
+    """Return the first ``count`` samples of a trace."""
+    return Trace(**{f.name: getattr(trace, f.name)[:count]
+                    for f in dataclasses.fields(Trace)})
+
+
+def _stop(scenario: Scenario, t: float, z, r) -> Tuple[str, str]:
+    """
+    Return (stop reason, why) if simulate would stop at state z (time t, reference r).
+
+    ('theta_limit', '') when a unicycle's heading atan(z2) is beyond ``theta_limit_deg``
+    (where ``Plant.step`` flags the step and the plant node stops); ('diverged', why) for
+    :func:`t3mpc_ros.core.scenario.divergence`; else ('', '').
+    """
+    plant = scenario.plant
+    if plant.model == 'unicycle' and np.isfinite(z[1]) and \
+            abs(math.atan(z[1])) > math.radians(plant.theta_limit_deg):
+        return 'theta_limit', ''
+    why = divergence(scenario, t, z, r)
+    return ('diverged', why) if why else ('', '')
+
+
+def _stopped_at(scenario: Scenario, trace: Trace) -> tuple:
+    """
+    Return (j, reason, why) of the first sample j >= 1 of a trace that stops the run.
+
+    That is, where simulate would have stopped (:func:`_stop`); (None, '', '') if none.
+    simulate's run of the same scenario then has j samples.
+    """
+    for j in range(1, len(trace.t)):
+        reason, why = _stop(scenario, trace.t[j], trace.z[j], trace.r[j])
+        if reason:
+            return j, reason, why
+    return None, '', ''
 
 
 class ControllerStatus:
@@ -753,6 +870,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                     for ns in spaces}
 
     controller_status = ControllerStatus(monitor_node, spaces)
+    watch = DivergenceWatch(monitor_node, spaces, scenario, lockstep)
     executor.add_node(monitor_node)
     supervisor = Supervisor()
     cpu = CpuMeter(supervisor, args.single_process)
@@ -807,6 +925,12 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             scenario.duration), flush=True)
         while not interrupted and not failure:
             _spin_for(executor, CHECK_PERIOD)
+            # A robot that diverged is done (the others run on); checked before the
+            # children, since a node may die of the diverged state it was sent.
+            if watch.found and all(ns in watch.found or monitors[ns].complete() >= steps
+                                   for ns in spaces):
+                cpu.stop()
+                break
             failure = supervisor.failed() or robots.failed()
             if failure:
                 break
@@ -848,6 +972,12 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     for ns, monitor in monitors.items():
         # Radio: samples keep coming while the nodes stop; the run is its first `steps`.
         trace = monitor.trace(None if lockstep else scenario.steps)
+        at, reason, why = _stopped_at(scenario, trace)
+        if at is not None:
+            trace = _head(trace, at)
+        elif ns in watch.found:           # its stopping state came after the recorded ones
+            at, reason, why = watch.found[ns]
+            trace = trace if at is None else _head(trace, at)
         if not trace.t:
             continue
         result = metrics(scenario, trace)
@@ -860,6 +990,10 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         result['controller_diagnostics'] = status
         result['fallbacks'] = status.get('fallbacks') if status else None
         result['deadline_misses'] = status.get('deadline_misses') if status else None
+        # The controller's fallbacks over the steps it computed (its own counters).
+        result.update(run_outcome(scenario.max_fallback_share, reason, why,
+                                  result['fallbacks'],
+                                  status.get('steps') if status else None))
         if not lockstep:
             result['missed_commands'] = monitor.missed
             result['cpu'] = cpu.share(ns, len(spaces))
@@ -886,7 +1020,11 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     if failure:
         print('bringup: {}'.format(failure), file=sys.stderr)
         return 1
-    return 0
+    for result in results:
+        line = failure_line(result)
+        if line:
+            print('bringup: ' + line, file=sys.stderr)
+    return overall_exit(r['exit_code'] for r in results)
 
 
 def _fallbacks_note(result) -> str:

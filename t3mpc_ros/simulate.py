@@ -25,9 +25,9 @@ from typing import Any, Dict, List, Optional
 
 from t3mpc_ros.core.scenario import ClosedLoop, metrics, Scenario, scenario_from_mapping
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.inputs import (check_output_dir, check_run_name, EXIT_BAD_INPUT, EXIT_DIVERGED,
-                              EXIT_FALLBACKS, EXIT_OK, InputError, load_yaml, one_line,
-                              OneLineParser)
+from t3mpc_ros.inputs import (check_output_dir, check_run_name, EXIT_BAD_INPUT, EXIT_OK,
+                              failure_line, InputError, load_yaml, one_line, OneLineParser,
+                              overall_exit, run_outcome)
 from t3mpc_ros.paths import resolve_scenario, scenario_names
 
 #: Re-exported: bringup and report import it from here.
@@ -101,7 +101,8 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
 
     Besides :func:`~t3mpc_ros.core.scenario.metrics`: ``completed``, ``stop_reason``,
     ``diverged`` and ``divergence`` (why), ``fallback_share`` and ``excessive_fallbacks``
-    (share above the scenario's ``max_fallback_share``), and ``exit_code`` (docs/errors.md).
+    (share above the scenario's ``max_fallback_share``), and ``exit_code`` (docs/errors.md):
+    :func:`t3mpc_ros.inputs.run_outcome`.
 
     :param loop: the ClosedLoop to run (built by the caller to check the inputs first), or
         None to build it here.
@@ -110,16 +111,8 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
         loop = ClosedLoop(scenario, key=key, patrol_id=patrol_id)
     trace = loop.run()
     result = metrics(scenario, trace)
-    result['completed'] = loop.ok
-    result['stop_reason'] = loop.stop_reason
-    result['diverged'] = loop.stop_reason == 'diverged'
-    result['divergence'] = loop.divergence
-    steps = max(result['steps'], 1)
-    result['fallback_share'] = result['fallbacks'] / steps
-    result['max_fallback_share'] = scenario.max_fallback_share
-    result['excessive_fallbacks'] = result['fallback_share'] > scenario.max_fallback_share
-    result['exit_code'] = (EXIT_DIVERGED if not loop.ok else
-                           EXIT_FALLBACKS if result['excessive_fallbacks'] else EXIT_OK)
+    result.update(run_outcome(scenario.max_fallback_share, loop.stop_reason,
+                              loop.divergence, result['fallbacks'], result['steps']))
     if out_dir is not None:
         target = Path(out_dir) / scenario.name
         target.mkdir(parents=True, exist_ok=True)
@@ -135,20 +128,6 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
             json.dump(_json_safe(result), handle, indent=2, sort_keys=True, allow_nan=False)
         result['result_file'] = str(target / 'result.json')
     return result
-
-
-def failure_line(result: Dict[str, Any]) -> Optional[str]:
-    """Return the one-line notice of a run that ended with a non-zero code, or None."""
-    if result['exit_code'] == EXIT_DIVERGED:
-        why = result['divergence'] or 'the plant stopped: {}'.format(result['stop_reason'])
-        return '{} stopped after {} steps: {} (exit {})'.format(
-            result['scenario'], result['steps'], why, EXIT_DIVERGED)
-    if result['exit_code'] == EXIT_FALLBACKS:
-        return ('{}: {} of {} steps ({:.1%}) were QP fallbacks, more than max_fallback_share '
-                '= {:g} (exit {})'.format(
-                    result['scenario'], result['fallbacks'], result['steps'],
-                    result['fallback_share'], result['max_fallback_share'], EXIT_FALLBACKS))
-    return None
 
 
 def format_table(results: List[Dict[str, Any]]) -> str:
@@ -260,8 +239,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             print('simulate: ' + line, file=sys.stderr)
     print(format_table(results))
     print('results and plots: {}'.format(Path(args.out).resolve()))
-    codes = {r['exit_code'] for r in results}
-    return EXIT_DIVERGED if EXIT_DIVERGED in codes else max(codes)
+    return overall_exit(r['exit_code'] for r in results)
 
 
 if __name__ == '__main__':

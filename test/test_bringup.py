@@ -154,7 +154,7 @@ NOT_COMPARED = {'fallbacks', 'statuses', 'compute_median_us', 'compute_p99_us', 
                 'deadline_misses', 'max_qp_clip',
                 # simulate's verdict on its own run (divergence, fallback share, exit code)
                 'diverged', 'divergence', 'fallback_share', 'max_fallback_share',
-                'excessive_fallbacks', 'exit_code'}
+                'excessive_fallbacks', 'exit_code', 'fallback_steps'}
 
 
 def _compare(got, want, rel, abs_tol, where=''):

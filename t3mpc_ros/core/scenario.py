@@ -239,6 +239,27 @@ def target_model(plant_model: str) -> str:
     return 'paper' if plant_model == 'paper' else 'chained'
 
 
+def divergence(scenario: Scenario, t: float, z: Any, r: Any) -> str:
+    """
+    Return why the chained state z at time t has diverged from the reference r, or ''.
+
+    The definition of a diverged run, shared by ``simulate`` (:class:`ClosedLoop`) and
+    ``bringup`` (each state the graph publishes): a non-finite state (the plant also makes
+    its state NaN when it cannot evaluate its dynamics, e.g. cos(inf)), or a chained state
+    farther than the scenario's ``divergence_error`` from the reference.  Checked for every
+    state after the initial one.
+    """
+    z = np.asarray(z, float)
+    if not np.isfinite(z).all():
+        return 'the plant state became non-finite, {}, at t = {:.6g} s'.format(z.tolist(), t)
+    error = np.abs(z - np.asarray(r, float))
+    worst = int(np.argmax(error))
+    if not error[worst] <= scenario.divergence_error:      # also True for NaN in r
+        return '|x{} - r{}| = {:.6g} > divergence_error = {:.6g} at t = {:.6g} s'.format(
+            worst + 1, worst + 1, float(error[worst]), scenario.divergence_error, t)
+    return ''
+
+
 class ClosedLoop:
     """
     The closed loop of one scenario, one sample at a time.
@@ -336,29 +357,17 @@ class ClosedLoop:
         self.u_prev = np.asarray(u, float)
         self.u_chained_prev = u_chained
         self.k += 1
-        if not plant_step.ok:
-            self.ok = False
-            self.stop_reason = plant_step.status
-            if plant_step.status == 'non_finite':
-                self._diverged('the plant state became non-finite, {}, at t = {:.6g} s'.format(
-                    plant_step.chained.tolist(), plant_step.t))
+        if plant_step.ok or plant_step.status == 'non_finite':
+            why = divergence(self.scenario, plant_step.t, plant_step.chained,
+                             self.reference.value(plant_step.k))
+            if why:           # always for a non-finite state
+                self.ok = False
+                self.stop_reason = 'diverged'
+                self.divergence = why
         else:
-            self._check_error(plant_step)
+            self.ok = False
+            self.stop_reason = plant_step.status      # e.g. theta_limit
         return self.ok
-
-    def _diverged(self, why: str) -> None:
-        self.ok = False
-        self.stop_reason = 'diverged'
-        self.divergence = why
-
-    def _check_error(self, plant_step) -> None:
-        """Stop as diverged when a state is farther than divergence_error from r."""
-        error = np.abs(plant_step.chained - self.reference.value(plant_step.k))
-        worst = int(np.argmax(error))
-        if not error[worst] <= self.scenario.divergence_error:      # also True for NaN
-            self._diverged('|x{} - r{}| = {:.6g} > divergence_error = {:.6g} at t = {:.6g} s'
-                           .format(worst + 1, worst + 1, float(error[worst]),
-                                   self.scenario.divergence_error, plant_step.t))
 
     def run(self, steps: Optional[int] = None) -> Trace:
         """
