@@ -166,8 +166,8 @@ def run_outcome(max_fallback_share: float, stop_reason: str, divergence: str,
     :param max_fallback_share: the scenario's bound on the share of fallback steps.
     :param stop_reason: '' for a run that ran its whole duration.
     :param divergence: why it diverged ('' if it did not).
-    :param fallbacks: QP steps that were not solved (None: not known; then the share and
-        ``excessive_fallbacks`` are None and cannot fail the run).
+    :param fallbacks: QP steps that fell back (status ``fallback_*``; None: not known,
+        then the share and ``excessive_fallbacks`` are None and cannot fail the run).
     :param steps: the steps those fallbacks were counted over.
     """
     share = None if fallbacks is None or steps is None else fallbacks / max(steps, 1)

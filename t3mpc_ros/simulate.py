@@ -113,6 +113,10 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
     result = metrics(scenario, trace)
     result.update(run_outcome(scenario.max_fallback_share, loop.stop_reason,
                               loop.divergence, result['fallbacks'], result['steps']))
+    if scenario.model == 'robot':
+        steps, heading = loop.refused_goals
+        result['refused_goals'] = {'steps': steps, 'heading_deg': heading,
+                                   'theta_max_deg': scenario.robot_mpc.theta_max_deg}
     if out_dir is not None:
         target = Path(out_dir) / scenario.name
         target.mkdir(parents=True, exist_ok=True)
@@ -130,6 +134,18 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
     return result
 
 
+def refused_goal_line(result: Dict[str, Any]) -> Optional[str]:
+    """Return the warning of a robot-mode run whose MPC refused a standstill goal, or None."""
+    refused = result.get('refused_goals')
+    if not refused or not refused['steps']:
+        return None
+    return ('warning: {}: standstill goal refused in {} steps: its heading {:.1f} deg is '
+            'beyond robot_mpc.theta_max_deg = {:g} deg, so no manoeuvre can end there; the '
+            'robot does not drive to it'.format(result['scenario'], refused['steps'],
+                                                refused['heading_deg'],
+                                                refused['theta_max_deg']))
+
+
 def format_table(results: List[Dict[str, Any]]) -> str:
     """Format the RMSE table printed at the end of a run."""
     head = ('{:<24} {:<6} {:<9} {:<4} {:>8} {:>8} {:>8}   {:>8} {:>8} {:>8} {:>6} {:>9}'
@@ -144,7 +160,7 @@ def format_table(results: List[Dict[str, Any]]) -> str:
                          a[0], a[1], a[2], b[0], b[1], b[2], res['fallbacks'],
                          res['estimator_rmse'] if res['estimator'] != 'none' else math.nan))
     lines.append('RMSE of z - r per chained state over the whole run and after the settling '
-                 'time (@set); fallbk = QP steps not solved; est.rmse = RMSE of fhat - (F + d).')
+                 'time (@set); fallbk = QP fallbacks; est.rmse = RMSE of fhat - (F + d).')
     return '\n'.join(lines)
 
 
@@ -234,9 +250,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     results = []
     for loop in loops:
         results.append(run_one(loop.scenario, Path(args.out), not args.no_plots, loop=loop))
-        line = failure_line(results[-1])
-        if line:
-            print('simulate: ' + line, file=sys.stderr)
+        for line in (refused_goal_line(results[-1]), failure_line(results[-1])):
+            if line:
+                print('simulate: ' + line, file=sys.stderr)
     print(format_table(results))
     print('results and plots: {}'.format(Path(args.out).resolve()))
     return overall_exit(r['exit_code'] for r in results)

@@ -239,7 +239,8 @@ def test_result_has_the_controllers_fallbacks(bringups, tmp_path):
     # path of the final status is checked by the lockstep and signal tests.
     run = bringups(['--scenario', str(scenario), '--duration', '2.5', '--single-process'],
                    out)
-    assert run.wait(timeout=120) == 0, run.text()
+    # Every step fell back: more than max_fallback_share (docs/errors.md), exit 4.
+    assert run.wait(timeout=120) == 4, run.text()
     (result,) = json.loads((out / 'result.json').read_text())
     status = result['controller_diagnostics']
     assert status['final'] is True

@@ -4,17 +4,23 @@ Robot mode: the standstill manoeuvre reaches every reachable goal in its stated 
 Issue 10: a parking pose with a 26.6 deg heading planned a 225 m, 55-minute excursion, and a
 goal heading of 80 deg with theta_max 30 deg a 34-hour one.  Here goals with headings
 across the allowed range are planned within :func:`manoeuvre_time_bound` and reached in
-closed loop on the unicycle; a heading at or beyond theta_max is refused at once.
+closed loop on the unicycle; a heading at or beyond theta_max is refused at once, and
+``simulate`` says so in one warning line.
 """
 
+import contextlib
+import io
+import json
 import math
 
 import numpy as np
 import pytest
+from t3mpc_ros import simulate
 from t3mpc_ros.core.plants import make_plant, PlantSettings
 from t3mpc_ros.core.robot_mpc import (kinematic_residual, MANOEUVRE_SHARE,
                                       manoeuvre_time_bound, RobotMPC, RobotMPCSettings,
                                       StandstillManoeuvre)
+import yaml
 
 S = RobotMPCSettings()
 HEADINGS = (-55.0, -40.0, -26.57, -10.0, 0.0, 10.0, 26.57, 40.0, 55.0, 59.5)
@@ -92,3 +98,33 @@ def test_an_unreachable_heading_is_refused_at_once(heading, theta_max):
     reachable = RobotMPC(s).step(np.zeros(3), np.tile(_goal(0.9 * theta_max, 1.0),
                                                       (s.horizon, 1)))
     assert reachable.manoeuvre and not reachable.unreachable_goal
+
+
+def test_simulate_warns_of_a_refused_goal_in_one_line(tmp_path):
+    # Issue 10: a goal heading of 80 deg with theta_max 30 deg: the robot never moved and
+    # simulate said nothing.  Now one warning line names the heading (exit 0: the run did
+    # what it could); a reachable parking pose (26.6 deg) is not warned about.
+    paths = []
+    for name, heading, theta_max in (('refused', 80.0, 30.0), ('parking', 26.57, 60.0)):
+        data = simulate.load_scenario_mapping('robot_feasible')
+        data.update(name=name, reference={'kind': 'constant',
+                                          'constant_value': _goal(heading, 1.0).tolist()})
+        data['plant'] = dict(data['plant'], model='unicycle', x0=[0.0, 0.0, 0.0])
+        data['robot_mpc'] = dict(data.get('robot_mpc') or {}, theta_max_deg=theta_max)
+        paths.append(tmp_path / (name + '.yaml'))
+        paths[-1].write_text(yaml.safe_dump(data))
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = simulate.main([str(p) for p in paths] + ['--duration', '3', '--no-plots',
+                                                        '--out', str(tmp_path / 'out')])
+    assert code == 0
+    refused = json.loads((tmp_path / 'out' / 'refused' / 'result.json').read_text())
+    steps = refused['refused_goals']['steps']
+    assert steps >= 1 and refused['refused_goals'] == {
+        'steps': steps, 'heading_deg': pytest.approx(80.0), 'theta_max_deg': 30.0}
+    assert err.getvalue().splitlines() == [
+        'simulate: warning: refused: standstill goal refused in {} steps: its heading 80.0 '
+        'deg is beyond robot_mpc.theta_max_deg = 30 deg, so no manoeuvre can end there; the '
+        'robot does not drive to it'.format(steps)]
+    parking = json.loads((tmp_path / 'out' / 'parking' / 'result.json').read_text())
+    assert parking['refused_goals']['steps'] == 0

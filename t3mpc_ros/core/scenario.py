@@ -283,6 +283,9 @@ class ClosedLoop:
         self.ok = True
         self.stop_reason = ''
         self.divergence = ''          # why the run diverged (sample, state, value), if it did
+        # Robot mode: (steps, heading [deg] of the last) standstill goals the MPC refused
+        # because their heading is beyond theta_max_deg (the controller node WARNs).
+        self.refused_goals = (0, None)
 
     def estimate(self, z: np.ndarray):
         """
@@ -315,6 +318,8 @@ class ClosedLoop:
             return result.command, result.v, result.status, result.clip
         u_ref = self.reference.input_preview(k, self.n)
         result = self.controller.step(z, preview, u_ref, (fhat, grad))
+        if result.unreachable_goal:
+            self.refused_goals = (self.refused_goals[0] + 1, float(result.goal_heading_deg))
         if self.scenario.plant.model == 'unicycle':
             return (np.asarray(result.cmd, float), np.asarray(result.u, float), result.status,
                     result.clip_amount)
@@ -473,7 +478,9 @@ def metrics(scenario: Scenario, trace: Trace) -> Dict[str, Any]:
         'rmse_after_settle': rmse(err[after]),
         'settle_time': scenario.settle_time,
         'max_abs_u': np.max(np.abs(a['u']), axis=0).tolist() if n else [],
-        'fallbacks': int(sum(1 for s in trace.status if s != 'solved')),
+        # The controllers' own count (``counters.fallbacks``, the controller node's
+        # ``fallbacks``): a robot-mode 'solved inaccurate' solution is used, not a fallback.
+        'fallbacks': int(sum(1 for s in trace.status if s.startswith('fallback'))),
         'estimator_rmse': rmse((a['fhat'] - a['truth'])[:, None])[0] if n else math.nan,
         'estimator_rmse_after_settle':
             rmse((a['fhat'] - a['truth'])[after][:, None])[0] if n else math.nan,
