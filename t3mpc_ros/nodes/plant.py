@@ -320,8 +320,10 @@ class PlantNode(FinalStatus, Node):
                            'missed_commands': self.missed, 'late_samples': self.late_samples})
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
-        self.diagnostics.publish('simulation', 'OK' if not self.finished else 'WARN',
-                                 'finished' if self.finished else 'running', values)
+        # The last status (at shutdown) of a plant stopped before its end says so.
+        message = 'finished' if self.finished else 'stopped' if final else 'running'
+        self.diagnostics.publish('simulation', 'OK' if not self.finished else 'WARN', message,
+                                 values)
 
 
 def main(args=None):
