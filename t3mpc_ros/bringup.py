@@ -420,38 +420,45 @@ class RealtimeMonitor:
 
 class DivergenceWatch:
     """
-    Every robot's states checked as they arrive, so that a diverging run stops at once.
+    Every robot's states checked as they come, so that a diverging run stops at once.
 
     The check is simulate's (:func:`_stop`): a non-finite state (the plant then holds it,
     and the run would only end at its timeout), a chained state farther than
     ``divergence_error`` from the reference, or a unicycle beyond ``theta_limit_deg`` (the
-    plant stops there too).  Lockstep: state k (k >= 1) is checked against reference k,
-    exactly as simulate checks it.  Real time: against the newest reference received; the
-    recorded run is checked again after it ends (:func:`_stopped_at`), with the reference
-    at each state's time.  Its own subscriptions: it depends on neither monitor class.
+    plant stops there too).  Lockstep: :meth:`poll` checks state k (k >= 1) against
+    reference k as the :class:`Monitor` records them, exactly as simulate checks it (no
+    subscription of its own: the plant starts once it counts its expected subscribers).
+    Real time: subscriptions of its own check each state against the newest reference
+    received; the recorded patrol is checked again after the run (:func:`_stopped_at`),
+    with the reference at each state's time.
 
     :param node: the monitor node.
-    :param spaces: the robot namespaces.
+    :param monitors: ns -> the robot's monitor.
     :param scenario: the scenario run.
     :param lockstep: the mode.
     """
 
-    def __init__(self, node, spaces: List[str], scenario: Scenario, lockstep: bool):
-        from geometry_msgs.msg import Vector3Stamped
-        from t3mpc_ros.nodes.common import QOS_DATA
+    def __init__(self, node, monitors: Dict[str, object], scenario: Scenario, lockstep: bool):
         self.scenario = scenario
+        self.monitors = monitors
         self.lockstep = lockstep
         #: ns -> (sample k in lockstep, else None; stop reason; why) of its first state
         #: that stops the run.
         self.found: Dict[str, tuple] = {}
-        self._states = {ns: {} for ns in spaces}        # lockstep: k -> z, until checked
-        self._references = {ns: {} for ns in spaces}    # lockstep: k -> r; real time: -1 -> r
-        self._first = {}                                # real time: ns -> first state [s]
-        for ns in spaces:
+        self._next = dict.fromkeys(monitors, 1)     # lockstep: the next sample to check
+        self._reference = {}                        # real time: ns -> newest reference
+        self._first = {}                            # real time: ns -> first state [s]
+        if lockstep:
+            return
+        from geometry_msgs.msg import Vector3Stamped
+        from t3mpc_ros.nodes.common import QOS_DATA
+        for ns in monitors:
             node.create_subscription(Vector3Stamped, _topic(ns, 'state'),
                                      lambda msg, ns=ns: self._state(ns, msg), QOS_DATA)
-            node.create_subscription(Vector3Stamped, _topic(ns, 'reference'),
-                                     lambda msg, ns=ns: self._reference(ns, msg), QOS_DATA)
+            node.create_subscription(
+                Vector3Stamped, _topic(ns, 'reference'),
+                lambda msg, ns=ns: self._reference.__setitem__(ns, self._unpack(msg)[1]),
+                QOS_DATA)
 
     @staticmethod
     def _unpack(msg):
@@ -459,36 +466,29 @@ class DivergenceWatch:
         return (stamp.sec + stamp.nanosec * 1e-9,
                 np.array([msg.vector.x, msg.vector.y, msg.vector.z]))
 
-    def _key(self, t: float) -> int:
-        return int(round(t / self.scenario.plant.T)) if self.lockstep else -1
-
-    def _reference(self, ns: str, msg) -> None:
-        t, r = self._unpack(msg)
-        self._references[ns][self._key(t)] = r
-        if self.lockstep:
-            self._check(ns, self._key(t))
-
     def _state(self, ns: str, msg) -> None:
+        """Real time: check a state against the newest reference."""
         t, z = self._unpack(msg)
-        if self.lockstep:
-            k = self._key(t)
-            if k >= 1:
-                self._states[ns][k] = z
-                self._check(ns, k)
-        elif -1 in self._references[ns] and ns not in self.found:
+        if ns in self._reference and ns not in self.found:
             t0 = self._first.setdefault(ns, t)
-            reason, why = _stop(self.scenario, t - t0, z, self._references[ns][-1])
+            reason, why = _stop(self.scenario, t - t0, z, self._reference[ns])
             if reason:
                 self.found[ns] = (None, reason, why and why + ' (of the states received)')
 
-    def _check(self, ns: str, k: int) -> None:
-        """Lockstep: check state k once its reference is in (then forget both)."""
-        states, references = self._states[ns], self._references[ns]
-        if k in states and k in references and ns not in self.found:
-            reason, why = _stop(self.scenario, k * self.scenario.plant.T, states.pop(k),
-                                references.pop(k))
-            if reason:
-                self.found[ns] = (k, reason, why)
+    def poll(self) -> None:
+        """Lockstep: check the states the monitors recorded since the last call."""
+        if not self.lockstep:
+            return
+        for ns, monitor in self.monitors.items():
+            states, references = monitor.data['state'], monitor.data['reference']
+            k = self._next[ns]
+            while ns not in self.found and k in states and k in references:
+                reason, why = _stop(self.scenario, k * self.scenario.plant.T, states[k],
+                                    references[k])
+                if reason:
+                    self.found[ns] = (k, reason, why)
+                k += 1
+            self._next[ns] = k
 
 
 def _head(trace: Trace, count: int) -> Trace:
@@ -870,7 +870,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                     for ns in spaces}
 
     controller_status = ControllerStatus(monitor_node, spaces)
-    watch = DivergenceWatch(monitor_node, spaces, scenario, lockstep)
+    watch = DivergenceWatch(monitor_node, monitors, scenario, lockstep)
     executor.add_node(monitor_node)
     supervisor = Supervisor()
     cpu = CpuMeter(supervisor, args.single_process)
@@ -925,6 +925,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             scenario.duration), flush=True)
         while not interrupted and not failure:
             _spin_for(executor, CHECK_PERIOD)
+            watch.poll()
             # A robot that diverged is done (the others run on); checked before the
             # children, since a node may die of the diverged state it was sent.
             if watch.found and all(ns in watch.found or monitors[ns].complete() >= steps

@@ -154,7 +154,9 @@ NOT_COMPARED = {'fallbacks', 'statuses', 'compute_median_us', 'compute_p99_us', 
                 'deadline_misses', 'max_qp_clip',
                 # simulate's verdict on its own run (divergence, fallback share, exit code)
                 'diverged', 'divergence', 'fallback_share', 'max_fallback_share',
-                'excessive_fallbacks', 'exit_code', 'fallback_steps'}
+                'excessive_fallbacks', 'exit_code', 'fallback_steps',
+                # simulate's note of refused standstill goals (the controller node WARNs)
+                'refused_goals'}
 
 
 def _compare(got, want, rel, abs_tol, where=''):
