@@ -5,7 +5,8 @@ Usage::
 
     bringup [--scenario NAME|FILE] [--duration S] [--namespace NS] [--robots N]
             [--model paper|robot] [--plant chained|paper|unicycle|radio]
-            [--realtime] [--single-process | --per-kind] [--out DIR] [--timeout S]
+            [--realtime] [--single-process | --per-kind | --per-robot] [--out DIR]
+            [--timeout S]
 
 For each robot it starts ``reference``, ``estimator``, ``controller`` and ``plant`` as
 separate processes (``python -m t3mpc_ros.nodes.NAME --ros-args -r __ns:=NS --params-file
@@ -40,8 +41,9 @@ computed, exit 4; result.json says why (``completed``, ``stop_reason``, ``diverg
 
 ``--single-process`` runs every node in this process on one EventsExecutor instead
 (fastest; no process isolation).  ``--per-kind`` (a fleet) starts four processes, one
-per node kind, each hosting that node of every robot on one executor
-(``t3mpc_ros.nodes.fleet``).
+per node kind, each hosting that node of every robot on one executor, and ``--per-robot``
+one process per robot hosting its four nodes (``t3mpc_ros.nodes.fleet``; the robot's
+messages stay in one DDS participant: the cheapest composition per robot).
 
 Real time (``--realtime``): each reference holds its first sample until its controller is
 ready (``start_on``), and the run is the patrol from that start: ``duration`` seconds of
@@ -49,7 +51,8 @@ states, each paired with the command, estimate and truth carrying its stamp and 
 reference at its time (:class:`RealtimeMonitor`).  ``result.json`` adds per robot
 ``missed_commands`` (states whose command never reached the monitor) and ``cpu``: the
 share of one core each node process used over the patrol (from /proc; per-kind and
-single-process runs share their processes' use equally among the robots).
+single-process runs share their processes' use equally among the robots; a per-robot run
+gives each robot its process's share).
 
 Radio path (``--plant radio``, robot-mode scenarios such as ``robot_perturbed``): instead of
 the plant, each robot gets a ``robot_emulator`` process playing the robot on a pseudo-
@@ -68,6 +71,7 @@ import argparse
 import bisect
 import ctypes
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -110,6 +114,7 @@ FINAL_STATUS_SEC = 5.0
 DIAGNOSTICS_DEPTH = 1000  # the monitor's /diagnostics queue (see ControllerStatus)
 _PR_SET_PDEATHSIG = 1
 FLEET_PREFIX = 'fleet/'   # --per-kind: the label of the process hosting one node kind
+ROBOT_PREFIX = 'robot:'   # --per-robot: the label of the process hosting one robot's nodes
 CHECK_PERIOD = 0.05       # [s] between checks of the children and of the run's progress
 
 
@@ -137,10 +142,10 @@ def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path,
     directory.mkdir(parents=True, exist_ok=True)
     params = node_parameters(scenario)
     params['plant']['lockstep'] = lockstep
-    # Lockstep: hold sample 0 until the estimator, the controller and bringup's monitor
-    # subscribe to state, so that nobody misses the first samples.
-    params['plant']['wait_subscribers'] = \
-        (len(WAITED_SUBSCRIBERS) + int(recording)) if lockstep else 0
+    # Hold sample 0 (lockstep) or the plant's clock (real time) until the estimator, the
+    # controller and bringup's monitor subscribe to state, so that nobody misses the first
+    # samples (in real time the monitor then sees the robot from its first state on).
+    params['plant']['wait_subscribers'] = len(WAITED_SUBSCRIBERS) + int(recording)
     if not lockstep:
         params['plant']['duration'] = 0.0       # real time: bringup stops the run
     params['reference']['patrol_id'] = ns or '/'
@@ -281,7 +286,9 @@ class RealtimeMonitor:
     one before: what the plant kept applying; counted in ``missed``), the estimate and
     the truth carrying its stamp, and the reference at its time, interpolated between the
     reference samples around it (the plant's clock and the reference's grid are
-    independent).
+    independent).  The newest answered state before t_0 is sample -1: the robot is already
+    moving when the patrol starts (it drove to the held first reference sample), so the
+    rates of the first sample are measured from its command, not from rest.
 
     :param node: the monitor node.
     :param ns: the robot namespace.
@@ -369,6 +376,13 @@ class RealtimeMonitor:
             self._first = bisect.bisect_left(self._order, start)
         return self._order[self._first:]
 
+    def _before_patrol(self) -> Optional[int]:
+        """Return the stamp of the newest answered state before the patrol, if any."""
+        for stamp in reversed(self._order[:self._first or 0]):
+            if stamp in self.controls:
+                return stamp
+        return None
+
     def complete(self) -> int:
         """Return the number of samples of the patrol whose state has been answered or passed."""
         if self.t0 is None or not self._order:
@@ -399,6 +413,17 @@ class RealtimeMonitor:
         values = np.array([by_time[t] for t in times]) if len(times) else np.zeros((1, 3))
         data = {name: {} for name in ('state', 'reference', 'control', 'estimate', 'truth')}
         u_prev, fhat_prev = np.zeros(3), 0.0
+        before = self._before_patrol()
+        if before is not None:
+            # Sample -1: the robot is moving when the patrol starts (it drove to the held
+            # first reference sample), so the first rates are measured from this command.
+            stamp = before
+            u_prev = self.controls[stamp]
+            fhat = self._lookup(self.estimates, stamp)
+            fhat_prev = 0.0 if fhat is None else fhat
+            data['state'][-1] = self.states[stamp]
+            data['control'][-1] = u_prev
+            data['estimate'][-1] = fhat_prev
         self.missed = 0
         for j, stamp in enumerate(stamps):
             u = self.controls.get(stamp)
@@ -425,76 +450,67 @@ class DivergenceWatch:
     The check is simulate's (:func:`_stop`): a non-finite state (the plant then holds it,
     and the run would only end at its timeout), a chained state farther than
     ``divergence_error`` from the reference, or a unicycle beyond ``theta_limit_deg`` (the
-    plant stops there too).  Lockstep: :meth:`poll` checks state k (k >= 1) against
-    reference k as the :class:`Monitor` records them, exactly as simulate checks it (no
-    subscription of its own: the plant starts once it counts its expected subscribers).
-    Real time: subscriptions of its own check each state against the newest reference
-    received; the recorded patrol is checked again after the run (:func:`_stopped_at`),
-    with the reference at each state's time.
+    plant stops there too).  :meth:`poll` checks the states the monitors recorded since its
+    last call; it has no subscription of its own (the plant starts once it counts its
+    expected subscribers on ``state``).  Lockstep: state k (k >= 1) against reference k,
+    exactly as simulate checks it.  Real time: each state against the newest reference
+    received (the monitor's ``states`` and ``references``); the recorded patrol is checked
+    again after the run (:func:`_stopped_at`), with the reference at each state's time.
 
-    :param node: the monitor node.
-    :param monitors: ns -> the robot's monitor.
+    :param monitors: ns -> the robot's :class:`Monitor` or :class:`RealtimeMonitor`.
     :param scenario: the scenario run.
     :param lockstep: the mode.
     """
 
-    def __init__(self, node, monitors: Dict[str, object], scenario: Scenario, lockstep: bool):
+    def __init__(self, monitors: Dict[str, object], scenario: Scenario, lockstep: bool):
         self.scenario = scenario
         self.monitors = monitors
         self.lockstep = lockstep
         #: ns -> (sample k in lockstep, else None; stop reason; why) of its first state
         #: that stops the run.
         self.found: Dict[str, tuple] = {}
-        self._next = dict.fromkeys(monitors, 1)     # lockstep: the next sample to check
-        self._reference = {}                        # real time: ns -> newest reference
-        self._first = {}                            # real time: ns -> first state [s]
-        if lockstep:
-            return
-        from geometry_msgs.msg import Vector3Stamped
-        from t3mpc_ros.nodes.common import QOS_DATA
-        for ns in monitors:
-            node.create_subscription(Vector3Stamped, _topic(ns, 'state'),
-                                     lambda msg, ns=ns: self._state(ns, msg), QOS_DATA)
-            node.create_subscription(
-                Vector3Stamped, _topic(ns, 'reference'),
-                lambda msg, ns=ns: self._reference.__setitem__(ns, self._unpack(msg)[1]),
-                QOS_DATA)
-
-    @staticmethod
-    def _unpack(msg):
-        stamp = msg.header.stamp
-        return (stamp.sec + stamp.nanosec * 1e-9,
-                np.array([msg.vector.x, msg.vector.y, msg.vector.z]))
-
-    def _state(self, ns: str, msg) -> None:
-        """Real time: check a state against the newest reference."""
-        t, z = self._unpack(msg)
-        if ns in self._reference and ns not in self.found:
-            t0 = self._first.setdefault(ns, t)
-            reason, why = _stop(self.scenario, t - t0, z, self._reference[ns])
-            if reason:
-                self.found[ns] = (None, reason, why and why + ' (of the states received)')
+        # Lockstep: the next sample to check; real time: the states checked so far.
+        self._next = dict.fromkeys(monitors, 1 if lockstep else 0)
 
     def poll(self) -> None:
-        """Lockstep: check the states the monitors recorded since the last call."""
-        if not self.lockstep:
-            return
+        """Check the states the monitors recorded since the last call."""
         for ns, monitor in self.monitors.items():
-            states, references = monitor.data['state'], monitor.data['reference']
-            k = self._next[ns]
-            while ns not in self.found and k in states and k in references:
-                reason, why = _stop(self.scenario, k * self.scenario.plant.T, states[k],
-                                    references[k])
-                if reason:
-                    self.found[ns] = (k, reason, why)
-                k += 1
-            self._next[ns] = k
+            if ns not in self.found:
+                (self._poll_lockstep if self.lockstep else self._poll_realtime)(ns, monitor)
+
+    def _poll_lockstep(self, ns: str, monitor) -> None:
+        states, references = monitor.data['state'], monitor.data['reference']
+        k = self._next[ns]
+        while ns not in self.found and k in states and k in references:
+            reason, why = _stop(self.scenario, k * self.scenario.plant.T, states[k],
+                                references[k])
+            if reason:
+                self.found[ns] = (k, reason, why)
+            k += 1
+        self._next[ns] = k
+
+    def _poll_realtime(self, ns: str, monitor) -> None:
+        states = monitor.states               # stamp [ns] -> z, in arrival order
+        new = len(states) - self._next[ns]
+        if new <= 0 or not monitor.references:
+            return
+        self._next[ns] = len(states)
+        r = monitor.references[-1][1]
+        first = next(iter(states))
+        # The newest `new` states, oldest first (reversed() of a dict does not copy it).
+        for stamp, z in reversed(list(itertools.islice(reversed(states.items()), new))):
+            reason, why = _stop(self.scenario, (stamp - first) * 1e-9, z, r)
+            if reason:
+                self.found[ns] = (None, reason,
+                                  why and why + ' (of the states received, t from the first)')
+                return
 
 
 def _head(trace: Trace, count: int) -> Trace:
     """Return the first ``count`` samples of a trace."""
-    return Trace(**{f.name: getattr(trace, f.name)[:count]
-                    for f in dataclasses.fields(Trace)})
+    return dataclasses.replace(trace, **{
+        f.name: getattr(trace, f.name)[:count] for f in dataclasses.fields(Trace)
+        if isinstance(getattr(trace, f.name), list)})      # the per-sample lists
 
 
 def _stop(scenario: Scenario, t: float, z, r) -> Tuple[str, str]:
@@ -659,6 +675,9 @@ class CpuMeter:
                     if label.startswith(FLEET_PREFIX)}
             return {'per_node': mine, 'total': round(sum(mine.values()), 4),
                     'scope': 'per-kind processes / robots'}
+        if ROBOT_PREFIX + ns in self.shares:
+            return {'per_node': {}, 'total': round(self.shares[ROBOT_PREFIX + ns], 4),
+                    'scope': 'robot process'}
         prefix = '{}/'.format(ns)
         mine = {label[len(prefix):]: round(value, 4) for label, value in self.shares.items()
                 if label.startswith(prefix) and '/' not in label[len(prefix):]}
@@ -725,6 +744,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--per-kind', action='store_true',
                         help='one process per node kind, hosting that node of every robot '
                         'on one EventsExecutor (nodes/fleet.py)')
+    parser.add_argument('--per-robot', action='store_true',
+                        help='one process per robot, hosting its four nodes on one '
+                        'EventsExecutor (nodes/fleet.py)')
     parser.add_argument('--out', default='out/bringup', help='output directory')
     parser.add_argument('--record', metavar='DIR',
                         help='record the run to a bag under DIR and write its report')
@@ -776,10 +798,16 @@ def main(argv: Optional[List[str]] = None) -> int:
         print('bringup: --robots {} needs --realtime (lockstep has one /clock owner, so it '
               'drives one robot)'.format(args.robots), file=sys.stderr)
         return 2
-    if args.per_kind and (args.single_process or args.plant == 'radio'):
-        print('bringup: --per-kind composes the simulated graph in four processes; it does '
-              'not combine with {}'.format('--single-process' if args.single_process
-                                           else '--plant radio'), file=sys.stderr)
+    composes = [flag for flag, on in (('--single-process', args.single_process),
+                                      ('--per-kind', args.per_kind),
+                                      ('--per-robot', args.per_robot)) if on]
+    if len(composes) > 1:
+        print('bringup: {} are different compositions of the graph; choose one'.format(
+            ' and '.join(composes)), file=sys.stderr)
+        return 2
+    if composes in (['--per-kind'], ['--per-robot']) and args.plant == 'radio':
+        print('bringup: {} composes the simulated graph; it does not combine with --plant '
+              'radio'.format(composes[0]), file=sys.stderr)
         return 2
     if duration_error('bringup', args.duration):
         print(duration_error('bringup', args.duration), file=sys.stderr)
@@ -870,7 +898,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                     for ns in spaces}
 
     controller_status = ControllerStatus(monitor_node, spaces)
-    watch = DivergenceWatch(monitor_node, monitors, scenario, lockstep)
+    watch = DivergenceWatch(monitors, scenario, lockstep)
     executor.add_node(monitor_node)
     supervisor = Supervisor()
     cpu = CpuMeter(supervisor, args.single_process)
@@ -902,6 +930,14 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                     break
             if args.single_process:
                 composed += _compose(context, executor, spaces, files, stage)
+            elif args.per_robot:
+                # The whole robot in one process, started with the first stage: its
+                # plant then waits for the readers as in four processes (lockstep), and
+                # in real time its reference holds until the controller is ready.
+                for ns in spaces if stage == stages[0][0] else ():
+                    supervisor.start(ROBOT_PREFIX + ns, [
+                        sys.executable, '-m', 't3mpc_ros.nodes.fleet', 'robot', ns or '/'] + [
+                        '{}={}'.format(node, files[ns][node]) for node in NODES])
             elif args.per_kind:
                 for node in stage:
                     supervisor.start(FLEET_PREFIX + node, [
@@ -1075,15 +1111,18 @@ def _report(args) -> Optional[str]:
 
 def _spin_for(executor, seconds: float) -> None:
     """
-    Spin ``executor`` for about ``seconds`` in short slices (common.SPIN_SLICE_SEC).
+    Spin ``executor`` for about ``seconds`` in slices of at most common.SPIN_SLICE_SEC.
 
-    ``--single-process`` nodes share this executor: a long spin_once timeout would delay
-    their events (see common.SPIN_SLICE_SEC); the children are polled between calls.
+    ``--single-process`` nodes share this executor; events are handled as they come (a
+    slice only bounds the wait), and the children are polled between calls.
     """
     from t3mpc_ros.nodes.common import SPIN_SLICE_SEC
     deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=SPIN_SLICE_SEC)
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0.0:
+            return
+        executor.spin_once(timeout_sec=min(SPIN_SLICE_SEC, left))
 
 
 def _topic(ns: str, name: str) -> str:

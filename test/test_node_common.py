@@ -112,3 +112,91 @@ def test_stamp_conversions():
     assert stamp_to_seconds(stamp) == pytest.approx(12.000000001, abs=1e-12)
     with pytest.raises(ValueError):
         seconds_to_stamp(-0.5)
+
+
+def test_an_idle_process_does_not_poll(monkeypatch):
+    """
+    run_nodes waits in slices of SPIN_SLICE_SEC: an idle node wakes a few times a second.
+
+    The node does nothing but end the run after 0.5 s (a one-shot timer calling
+    rclpy.shutdown, an external shutdown); every spin_once call is counted.  With the 1 ms
+    slices of an earlier version this was about 500 calls, each a wake-up of an idle
+    process; now it is at most one per slice plus the timer's own event.
+    """
+    import rclpy
+    from rclpy.experimental.events_executor import EventsExecutor
+    from t3mpc_ros.nodes import common
+
+    calls = []
+
+    class CountingExecutor:
+        def __init__(self):
+            self._inner = EventsExecutor()
+
+        def spin_once(self, timeout_sec=None):
+            calls.append(timeout_sec)
+            self._inner.spin_once(timeout_sec=timeout_sec)
+
+        def __getattr__(self, name):
+            return getattr(self._inner, name)
+
+    class Idle(Node):
+        def __init__(self):
+            super().__init__('idle_probe')
+            self.timer = self.create_timer(0.5, self._end)
+
+        def _end(self):
+            self.timer.cancel()
+            rclpy.shutdown()
+
+    monkeypatch.setattr(common, 'EventsExecutor', CountingExecutor)
+    assert common.run_nodes([Idle], args=['idle']) == common.EXIT_OK
+    assert calls and all(t == common.SPIN_SLICE_SEC for t in calls)
+    # 0.5 s / 0.1 s slices = 5 wake-ups, the timer's event and the external shutdown; a
+    # few more on a loaded machine, never hundreds.
+    assert len(calls) <= 15, len(calls)
+
+
+def test_watchdog_on_the_system_clock(ros_context):  # noqa: F811
+    """Without sim time the watchdog reads the system clock: ages match the node clock."""
+    import time
+    node = Node('wall_node', context=ros_context)
+    try:
+        watchdog = Watchdog(node.get_clock(), 0.005, ('state',))
+        assert watchdog.stale() == ('state',) and watchdog.age('state') is None
+        before = node.get_clock().now().nanoseconds
+        watchdog.feed('state')
+        after = node.get_clock().now().nanoseconds
+        age = watchdog.age('state')
+        assert 0.0 <= age <= (node.get_clock().now().nanoseconds - before) * 1e-9
+        assert before <= watchdog._last['state'] <= after
+        time.sleep(0.01)          # at least twice the timeout
+        assert watchdog.stale() == ('state',)
+        watchdog.feed('state')
+        watchdog.timeout_sec = 60.0
+        assert watchdog.stale() == ()
+    finally:
+        node.destroy_node()
+
+
+def test_log_throttle_logs_once_per_period():
+    """The log throttle passes a key's first message, then none until its period is over."""
+    from t3mpc_ros.nodes.common import LogThrottle
+
+    class Recorder:
+        def __init__(self):
+            self.lines = []
+
+        def warning(self, message):
+            self.lines.append(message)
+
+    logger = Recorder()
+    throttle = LogThrottle(logger)
+    for i in range(50):
+        throttle.log('a', 60.0, 'warning', 'a{}'.format(i))
+        throttle.log('b', 60.0, 'warning', 'b{}'.format(i))
+        throttle.log('c', 0.0, 'warning', 'c{}'.format(i))
+    # One key does not silence another; a zero period passes every message.
+    assert logger.lines[:3] == ['a0', 'b0', 'c0']
+    assert logger.lines.count('a0') == 1 and not any(x in logger.lines for x in ('a1', 'b1'))
+    assert sum(line.startswith('c') for line in logger.lines) == 50

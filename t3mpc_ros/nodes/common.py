@@ -21,6 +21,7 @@ What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnost
 
 import array
 import signal
+import time
 from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 from builtin_interfaces.msg import Time as TimeMsg
@@ -28,7 +29,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Twist, TwistStamped, Vector3, Vector3Stamped
 import numpy as np
 import rclpy
-from rclpy.clock import Clock
+from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental.events_executor import EventsExecutor
@@ -37,7 +38,6 @@ from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from t3mpc_ros.core.settings import SettingsError
@@ -94,15 +94,19 @@ EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 
 # EventsExecutor.spin() in rclpy 7.1.6 keeps busy-looping after SIGINT/SIGTERM shut the
-# context down (measured: 100 % CPU, never returns); spin_once() raises
-# ExternalShutdownException instead, so the loop below spins in bounded slices.  The slice
-# is short because a slice also delays events: with several nodes on one EventsExecutor a
-# spin_once(0.1) held ready callbacks back for up to its timeout (measured, bringup
-# --per-kind with 2 robots in real time: state-to-command latency median 99 ms with 0.1 s,
-# 12 ms with 0.01 s and 0.001 s, on the loaded 2-core VM).  The price is polling: an idle
-# estimator process used 3.6 % of a core with 1 ms slices, 1.9 % with 5 ms and 0.2 % with
-# 0.1 s (10 s each, /proc, same loaded VM, one after the other).
-SPIN_SLICE_SEC = 0.001
+# context down (measured: 100 % CPU, never returns), and spin_once() without a timeout
+# busy-loops too (94 % of a core, idle); spin_once(timeout) raises
+# ExternalShutdownException instead, so the loop below spins in bounded slices.  A slice
+# is a bound, not a delay: spin_once returns as soon as one event is handled, and an event
+# arriving during the wait wakes it (measured: a 50 Hz topic from another thread reached
+# its callback 0.16-0.26 ms median after publication with 0.5 s, 0.1 s and 0.001 s slices
+# alike; bringup --per-kind with 2 robots in real time, 0.1 s slices: state-to-command
+# latency median 2.9 ms, as with 0.001 s).  So the slice only sets how often an idle
+# process wakes up to look at the stop flag (the signal handler runs between slices, so a
+# Ctrl-C is handled within one slice): 1 ms slices cost an idle node 1.6 % of a core and a
+# real-time robot's four node processes about 8 % of a core together (36-42 % against
+# 31-33 % with 0.1 s, 20 s robot_perturbed runs side by side on the 2-core VM).
+SPIN_SLICE_SEC = 0.1
 
 
 class _StopFlag:
@@ -289,14 +293,35 @@ def to_multiarray(values: Any, labels: Sequence[str],
     if data.ndim != len(labels) or data.ndim == 0:
         raise ValueError('Float64MultiArray: {} labels for an array of shape {}'.format(
             len(labels), data.shape))
-    strides = np.cumprod(data.shape[::-1])[::-1]
-    layout = MultiArrayLayout(
-        dim=[MultiArrayDimension(label=str(label), size=int(size), stride=int(stride))
-             for label, size, stride in zip(labels, data.shape, strides)],
-        data_offset=len(padding))
-    body = array.array('d', [float(v) for v in padding])
+    msg = Float64MultiArray()
+    msg.layout = _layout(tuple(labels), data.shape, len(padding))
+    body = array.array('d', padding)
     body.frombytes(np.ascontiguousarray(data).tobytes())
-    return Float64MultiArray(layout=layout, data=body)
+    msg.data = body
+    return msg
+
+
+#: Layouts built so far, by (labels, shape, data_offset).  Building one (a MultiArrayLayout
+#: and its dimensions, each field checked by the generated setters) cost more than the
+#: rest of a message; the few layouts a graph uses are built once and shared by the
+#: messages (publish serializes at once; a caller must not modify a layout it received).
+_LAYOUTS: Dict[Tuple[Tuple[str, ...], Tuple[int, ...], int], MultiArrayLayout] = {}
+_LAYOUTS_KEPT = 256
+
+
+def _layout(labels: Tuple[str, ...], shape: Tuple[int, ...], offset: int) -> MultiArrayLayout:
+    key = (labels, shape, offset)
+    layout = _LAYOUTS.get(key)
+    if layout is None:
+        strides = np.cumprod(shape[::-1])[::-1]
+        layout = MultiArrayLayout(
+            dim=[MultiArrayDimension(label=str(label), size=int(size), stride=int(stride))
+                 for label, size, stride in zip(labels, shape, strides)],
+            data_offset=offset)
+        if len(_LAYOUTS) >= _LAYOUTS_KEPT:
+            _LAYOUTS.clear()
+        _LAYOUTS[key] = layout
+    return layout
 
 
 def from_multiarray(msg: Float64MultiArray, labels: Sequence[str],
@@ -593,6 +618,39 @@ class Ring:
 # Watchdog
 # --------------------------------------------------------------------------------------------
 
+class LogThrottle:
+    """
+    Throttle log messages in Python, per key, before they reach rclpy's logger.
+
+    rclpy decides its own ``throttle_duration_sec`` only after the logger has identified
+    the call site (rcutils_logger.CallerId: inspect.getframeinfo, which reads the source
+    file): measured 2.1 ms per suppressed call on the 2-core VM (27 ms for the first), so a
+    warning throttled at every step cost a real-time controller about a tenth of its
+    period.  Here the check is a dict lookup and a monotonic clock read, and rclpy is
+    called (unthrottled) only when a message is due.
+
+    :param logger: the node's logger (``node.get_logger()``).
+    """
+
+    def __init__(self, logger: Any):
+        self.logger = logger
+        self._last: Dict[str, float] = {}
+
+    def due(self, key: str, period_sec: float) -> bool:
+        """Return whether a message under ``key`` may be logged now (and note it if so)."""
+        now = time.monotonic()
+        last = self._last.get(key)
+        if last is not None and now - last < period_sec:
+            return False
+        self._last[key] = now
+        return True
+
+    def log(self, key: str, period_sec: float, level: str, message: str) -> None:
+        """Log ``message`` at ``level`` (info, warning, error, fatal) at most once a period."""
+        if self.due(key, period_sec):
+            getattr(self.logger, level)(message)
+
+
 class Watchdog:
     """
     Tell which inputs are stale: last received longer ago than a timeout, or never.
@@ -613,7 +671,7 @@ class Watchdog:
         self.clock = clock
         self.timeout_sec = timeout_sec
         self.inputs = tuple(inputs)
-        self._last: Dict[str, Optional[Time]] = dict.fromkeys(self.inputs)
+        self._last: Dict[str, Optional[int]] = dict.fromkeys(self.inputs)   # [ns]
 
     @property
     def timeout_sec(self) -> float:
@@ -626,30 +684,45 @@ class Watchdog:
             raise ValueError('Watchdog timeout must be > 0 s, got {!r}'.format(value))
         self._timeout_sec = float(value)
 
+    def _now_ns(self) -> int:
+        # rclpy's Clock.now() costs about 15 us here (a Time object per call); without
+        # simulated time the node clock is the system clock, which time.time_ns() reads
+        # directly.  With use_sim_time (or a clock of another type) the clock is asked.
+        clock = self.clock
+        if clock.clock_type == ClockType.ROS_TIME and \
+                getattr(clock, 'ros_time_is_active', True) is False:
+            return time.time_ns()
+        return clock.now().nanoseconds
+
     def feed(self, name: str) -> None:
         """Record that input ``name`` arrived now."""
         if name not in self._last:
             raise KeyError('Watchdog has no input {!r}; inputs: {}'.format(
                 name, ', '.join(self.inputs)))
-        self._last[name] = self.clock.now()
+        self._last[name] = self._now_ns()
 
     def reset(self) -> None:
         """Forget every arrival (all inputs stale until fed again)."""
         for name in self.inputs:
             self._last[name] = None
 
+    def _age(self, name: str, now_ns: int) -> Optional[float]:
+        last = self._last[name]
+        return None if last is None else (now_ns - last) * 1e-9
+
     def age(self, name: str) -> Optional[float]:
         """Return seconds since input ``name`` arrived (negative if the clock ran back)."""
-        last = self._last[name]
-        if last is None:
-            return None
-        return (self.clock.now() - last).nanoseconds * 1e-9
+        return self._age(name, self._now_ns())
+
+    def _stale_at(self, name: str, now_ns: int) -> bool:
+        age = self._age(name, now_ns)
+        return age is None or age < 0.0 or age > self._timeout_sec
 
     def is_stale(self, name: str) -> bool:
         """Return whether input ``name`` is missing, older than the timeout, or in the future."""
-        age = self.age(name)
-        return age is None or age < 0.0 or age > self._timeout_sec
+        return self._stale_at(name, self._now_ns())
 
     def stale(self) -> Tuple[str, ...]:
         """Return the names of the stale inputs, in the order given (empty: all fresh)."""
-        return tuple(name for name in self.inputs if self.is_stale(name))
+        now_ns = self._now_ns()
+        return tuple(name for name in self.inputs if self._stale_at(name, now_ns))
