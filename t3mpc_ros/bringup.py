@@ -32,11 +32,18 @@ SIGINT / SIGTERM are forwarded to every child, which shuts down cleanly, and bri
 what was run and exits 128 + the signal number (130, 143); children also get SIGTERM if
 bringup itself dies (PR_SET_PDEATHSIG), so nothing is left behind.  If a child
 exits on its own, bringup stops the others, names the node and exits 1.  Exit 2: bad
-arguments or scenario.  ``--single-process`` runs every node in this process on one
-EventsExecutor instead (fastest; no process isolation).  ``--per-kind`` (a fleet) starts
-four processes, one per node kind, each hosting that node of every robot on one executor,
-and ``--per-robot`` one process per robot hosting its four nodes (``t3mpc_ros.nodes.fleet``;
-the robot's messages stay in one DDS participant: the cheapest composition per robot).
+arguments or scenario.  Exits 3 and 4 are simulate's (docs/errors.md): a robot whose state
+diverges (:class:`DivergenceWatch`, checked as each state arrives) or leaves the plant's
+valid range stops there (the run ends when every robot has stopped or completed), exit 3;
+a run whose controller fell back in more than ``max_fallback_share`` of the steps it
+computed, exit 4; result.json says why (``completed``, ``stop_reason``, ``divergence``,
+``fallback_share``, ``exit_code``, ...) and stderr has one line per such robot.
+
+``--single-process`` runs every node in this process on one EventsExecutor instead
+(fastest; no process isolation).  ``--per-kind`` (a fleet) starts four processes, one
+per node kind, each hosting that node of every robot on one executor, and ``--per-robot``
+one process per robot hosting its four nodes (``t3mpc_ros.nodes.fleet``; the robot's
+messages stay in one DDS participant: the cheapest composition per robot).
 
 Real time (``--realtime``): each reference holds its first sample until its controller is
 ready (``start_on``), and the run is the patrol from that start: ``duration`` seconds of
@@ -64,6 +71,7 @@ import argparse
 import bisect
 import ctypes
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -74,14 +82,15 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
-                                     trace_from_samples)
+from t3mpc_ros.core.scenario import (divergence, metrics, Scenario, scenario_from_mapping,
+                                     Trace, trace_from_samples)
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.inputs import check_output_dir, one_line, OneLineParser
+from t3mpc_ros.inputs import (check_output_dir, failure_line, one_line, OneLineParser,
+                              overall_exit, run_outcome)
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, duration_error, format_table,
                                 InputError, load_scenario_mapping)
@@ -452,6 +461,106 @@ class RealtimeMonitor:
         return trace_from_samples(self.scenario, data, len(stamps))
 
 
+class DivergenceWatch:
+    """
+    Every robot's states checked as they come, so that a diverging run stops at once.
+
+    The check is simulate's (:func:`_stop`): a non-finite state (the plant then holds it,
+    and the run would only end at its timeout), a chained state farther than
+    ``divergence_error`` from the reference, or a unicycle beyond ``theta_limit_deg`` (the
+    plant stops there too).  :meth:`poll` checks the states the monitors recorded since its
+    last call; it has no subscription of its own (the plant starts once it counts its
+    expected subscribers on ``state``).  Lockstep: state k (k >= 1) against reference k,
+    exactly as simulate checks it.  Real time: each state against the newest reference
+    received (the monitor's ``states`` and ``references``); the recorded patrol is checked
+    again after the run (:func:`_stopped_at`), with the reference at each state's time.
+
+    :param monitors: ns -> the robot's :class:`Monitor` or :class:`RealtimeMonitor`.
+    :param scenario: the scenario run.
+    :param lockstep: the mode.
+    """
+
+    def __init__(self, monitors: Dict[str, object], scenario: Scenario, lockstep: bool):
+        self.scenario = scenario
+        self.monitors = monitors
+        self.lockstep = lockstep
+        #: ns -> (sample k in lockstep, else None; stop reason; why) of its first state
+        #: that stops the run.
+        self.found: Dict[str, tuple] = {}
+        # Lockstep: the next sample to check; real time: the states checked so far.
+        self._next = dict.fromkeys(monitors, 1 if lockstep else 0)
+
+    def poll(self) -> None:
+        """Check the states the monitors recorded since the last call."""
+        for ns, monitor in self.monitors.items():
+            if ns not in self.found:
+                (self._poll_lockstep if self.lockstep else self._poll_realtime)(ns, monitor)
+
+    def _poll_lockstep(self, ns: str, monitor) -> None:
+        states, references = monitor.data['state'], monitor.data['reference']
+        k = self._next[ns]
+        while ns not in self.found and k in states and k in references:
+            reason, why = _stop(self.scenario, k * self.scenario.plant.T, states[k],
+                                references[k])
+            if reason:
+                self.found[ns] = (k, reason, why)
+            k += 1
+        self._next[ns] = k
+
+    def _poll_realtime(self, ns: str, monitor) -> None:
+        states = monitor.states               # stamp [ns] -> z, in arrival order
+        new = len(states) - self._next[ns]
+        if new <= 0 or not monitor.references:
+            return
+        self._next[ns] = len(states)
+        r = monitor.references[-1][1]
+        first = next(iter(states))
+        # The newest `new` states, oldest first (reversed() of a dict does not copy it).
+        for stamp, z in reversed(list(itertools.islice(reversed(states.items()), new))):
+            reason, why = _stop(self.scenario, (stamp - first) * 1e-9, z, r)
+            if reason:
+                self.found[ns] = (None, reason,
+                                  why and why + ' (of the states received, t from the first)')
+                return
+
+
+def _head(trace: Trace, count: int) -> Trace:
+    """Return the first ``count`` samples of a trace."""
+    return dataclasses.replace(trace, **{
+        f.name: getattr(trace, f.name)[:count] for f in dataclasses.fields(Trace)
+        if isinstance(getattr(trace, f.name), list)})      # the per-sample lists
+
+
+def _stop(scenario: Scenario, t: float, z, r) -> Tuple[str, str]:
+    """
+    Return (stop reason, why) if simulate would stop at state z (time t, reference r).
+
+    ('theta_limit', '') when a unicycle's heading atan(z2) is beyond ``theta_limit_deg``
+    (where ``Plant.step`` flags the step and the plant node stops); ('diverged', why) for
+    :func:`t3mpc_ros.core.scenario.divergence`; else ('', '').
+    """
+    plant = scenario.plant
+    if plant.model == 'unicycle' and np.isfinite(z[1]) and \
+            abs(math.atan(z[1])) > math.radians(plant.theta_limit_deg):
+        return 'theta_limit', ''
+    why = divergence(scenario, t, z, r)
+    return ('diverged', why) if why else ('', '')
+
+
+def _stopped_at(scenario: Scenario, trace: Trace) -> tuple:
+    """
+    Return (j, reason, why) of the first sample j >= 1 of a trace that stops the run.
+
+    That is, where simulate would have stopped (:func:`_stop`); (None, '', '') if none.
+    simulate's run of the same scenario then has j samples.
+    """
+    for j in range(1, len(trace.t)):
+        reason, why = _stop(scenario, trace.t[j], trace.z[j], trace.r[j])
+        if reason:
+            return j, reason, why
+    return None, '', ''
+
+
 class ControllerStatus:
     """
     The newest ``<ns>/controller: mpc`` status of every robot, as the monitor receives it.
@@ -808,6 +917,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                     for ns in spaces}
 
     controller_status = ControllerStatus(monitor_node, spaces)
+    watch = DivergenceWatch(monitors, scenario, lockstep)
     executor.add_node(monitor_node)
     supervisor = Supervisor()
     cpu = CpuMeter(supervisor, args.single_process)
@@ -874,6 +984,13 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             scenario.duration), flush=True)
         while not interrupted and not failure:
             _spin_for(executor, CHECK_PERIOD)
+            watch.poll()
+            # A robot that diverged is done (the others run on); checked before the
+            # children, since a node may die of the diverged state it was sent.
+            if watch.found and all(ns in watch.found or monitors[ns].complete() >= steps
+                                   for ns in spaces):
+                cpu.stop()
+                break
             failure = supervisor.failed() or robots.failed()
             if failure:
                 break
@@ -916,6 +1033,12 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     for ns, monitor in monitors.items():
         # Radio: samples keep coming while the nodes stop; the run is its first `steps`.
         trace = monitor.trace(None if lockstep else scenario.steps)
+        at, reason, why = _stopped_at(scenario, trace)
+        if at is not None:
+            trace = _head(trace, at)
+        elif ns in watch.found:           # its stopping state came after the recorded ones
+            at, reason, why = watch.found[ns]
+            trace = trace if at is None else _head(trace, at)
         if not trace.t:
             continue
         result = metrics(scenario, trace)
@@ -928,6 +1051,10 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         result['controller_diagnostics'] = status
         result['fallbacks'] = status.get('fallbacks') if status else None
         result['deadline_misses'] = status.get('deadline_misses') if status else None
+        # The controller's fallbacks over the steps it computed (its own counters).
+        result.update(run_outcome(scenario.max_fallback_share, reason, why,
+                                  result['fallbacks'],
+                                  status.get('steps') if status else None))
         if not lockstep:
             result['missed_commands'] = monitor.missed
             result['cpu'] = cpu.share(ns, len(spaces))
@@ -954,7 +1081,11 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     if failure:
         print('bringup: {}'.format(failure), file=sys.stderr)
         return 1
-    return 0
+    for result in results:
+        line = failure_line(result)
+        if line:
+            print('bringup: ' + line, file=sys.stderr)
+    return overall_exit(r['exit_code'] for r in results)
 
 
 def _fallbacks_note(result) -> str:

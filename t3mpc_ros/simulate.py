@@ -25,9 +25,9 @@ from typing import Any, Dict, List, Optional
 
 from t3mpc_ros.core.scenario import ClosedLoop, metrics, Scenario, scenario_from_mapping
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.inputs import (check_output_dir, check_run_name, EXIT_BAD_INPUT, EXIT_DIVERGED,
-                              EXIT_FALLBACKS, EXIT_OK, InputError, load_yaml, one_line,
-                              OneLineParser)
+from t3mpc_ros.inputs import (check_output_dir, check_run_name, EXIT_BAD_INPUT, EXIT_OK,
+                              failure_line, InputError, load_yaml, one_line, OneLineParser,
+                              overall_exit, run_outcome)
 from t3mpc_ros.paths import resolve_scenario, scenario_names
 
 #: Re-exported: bringup and report import it from here.
@@ -101,7 +101,8 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
 
     Besides :func:`~t3mpc_ros.core.scenario.metrics`: ``completed``, ``stop_reason``,
     ``diverged`` and ``divergence`` (why), ``fallback_share`` and ``excessive_fallbacks``
-    (share above the scenario's ``max_fallback_share``), and ``exit_code`` (docs/errors.md).
+    (share above the scenario's ``max_fallback_share``), and ``exit_code`` (docs/errors.md):
+    :func:`t3mpc_ros.inputs.run_outcome`.
 
     :param loop: the ClosedLoop to run (built by the caller to check the inputs first), or
         None to build it here.
@@ -110,16 +111,12 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
         loop = ClosedLoop(scenario, key=key, patrol_id=patrol_id)
     trace = loop.run()
     result = metrics(scenario, trace)
-    result['completed'] = loop.ok
-    result['stop_reason'] = loop.stop_reason
-    result['diverged'] = loop.stop_reason == 'diverged'
-    result['divergence'] = loop.divergence
-    steps = max(result['steps'], 1)
-    result['fallback_share'] = result['fallbacks'] / steps
-    result['max_fallback_share'] = scenario.max_fallback_share
-    result['excessive_fallbacks'] = result['fallback_share'] > scenario.max_fallback_share
-    result['exit_code'] = (EXIT_DIVERGED if not loop.ok else
-                           EXIT_FALLBACKS if result['excessive_fallbacks'] else EXIT_OK)
+    result.update(run_outcome(scenario.max_fallback_share, loop.stop_reason,
+                              loop.divergence, result['fallbacks'], result['steps']))
+    if scenario.model == 'robot':
+        steps, heading = loop.refused_goals
+        result['refused_goals'] = {'steps': steps, 'heading_deg': heading,
+                                   'theta_max_deg': scenario.robot_mpc.theta_max_deg}
     if out_dir is not None:
         target = Path(out_dir) / scenario.name
         target.mkdir(parents=True, exist_ok=True)
@@ -137,18 +134,16 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
     return result
 
 
-def failure_line(result: Dict[str, Any]) -> Optional[str]:
-    """Return the one-line notice of a run that ended with a non-zero code, or None."""
-    if result['exit_code'] == EXIT_DIVERGED:
-        why = result['divergence'] or 'the plant stopped: {}'.format(result['stop_reason'])
-        return '{} stopped after {} steps: {} (exit {})'.format(
-            result['scenario'], result['steps'], why, EXIT_DIVERGED)
-    if result['exit_code'] == EXIT_FALLBACKS:
-        return ('{}: {} of {} steps ({:.1%}) were QP fallbacks, more than max_fallback_share '
-                '= {:g} (exit {})'.format(
-                    result['scenario'], result['fallbacks'], result['steps'],
-                    result['fallback_share'], result['max_fallback_share'], EXIT_FALLBACKS))
-    return None
+def refused_goal_line(result: Dict[str, Any]) -> Optional[str]:
+    """Return the warning of a robot-mode run whose MPC refused a standstill goal, or None."""
+    refused = result.get('refused_goals')
+    if not refused or not refused['steps']:
+        return None
+    return ('warning: {}: standstill goal refused in {} steps: its heading {:.1f} deg is '
+            'beyond robot_mpc.theta_max_deg = {:g} deg, so no manoeuvre can end there; the '
+            'robot does not drive to it'.format(result['scenario'], refused['steps'],
+                                                refused['heading_deg'],
+                                                refused['theta_max_deg']))
 
 
 def format_table(results: List[Dict[str, Any]]) -> str:
@@ -165,7 +160,7 @@ def format_table(results: List[Dict[str, Any]]) -> str:
                          a[0], a[1], a[2], b[0], b[1], b[2], res['fallbacks'],
                          res['estimator_rmse'] if res['estimator'] != 'none' else math.nan))
     lines.append('RMSE of z - r per chained state over the whole run and after the settling '
-                 'time (@set); fallbk = QP steps not solved; est.rmse = RMSE of fhat - (F + d).')
+                 'time (@set); fallbk = QP fallbacks; est.rmse = RMSE of fhat - (F + d).')
     return '\n'.join(lines)
 
 
@@ -255,13 +250,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     results = []
     for loop in loops:
         results.append(run_one(loop.scenario, Path(args.out), not args.no_plots, loop=loop))
-        line = failure_line(results[-1])
-        if line:
-            print('simulate: ' + line, file=sys.stderr)
+        for line in (refused_goal_line(results[-1]), failure_line(results[-1])):
+            if line:
+                print('simulate: ' + line, file=sys.stderr)
     print(format_table(results))
     print('results and plots: {}'.format(Path(args.out).resolve()))
-    codes = {r['exit_code'] for r in results}
-    return EXIT_DIVERGED if EXIT_DIVERGED in codes else max(codes)
+    return overall_exit(r['exit_code'] for r in results)
 
 
 if __name__ == '__main__':

@@ -154,7 +154,9 @@ NOT_COMPARED = {'fallbacks', 'statuses', 'compute_median_us', 'compute_p99_us', 
                 'deadline_misses', 'max_qp_clip',
                 # simulate's verdict on its own run (divergence, fallback share, exit code)
                 'diverged', 'divergence', 'fallback_share', 'max_fallback_share',
-                'excessive_fallbacks', 'exit_code'}
+                'excessive_fallbacks', 'exit_code', 'fallback_steps',
+                # simulate's note of refused standstill goals (the controller node WARNs)
+                'refused_goals'}
 
 
 def _compare(got, want, rel, abs_tol, where=''):
@@ -239,7 +241,8 @@ def test_result_has_the_controllers_fallbacks(bringups, tmp_path):
     # path of the final status is checked by the lockstep and signal tests.
     run = bringups(['--scenario', str(scenario), '--duration', '2.5', '--single-process'],
                    out)
-    assert run.wait(timeout=120) == 0, run.text()
+    # Every step fell back: more than max_fallback_share (docs/errors.md), exit 4.
+    assert run.wait(timeout=120) == 4, run.text()
     (result,) = json.loads((out / 'result.json').read_text())
     status = result['controller_diagnostics']
     assert status['final'] is True
