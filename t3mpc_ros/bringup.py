@@ -259,6 +259,10 @@ class Monitor:
         k, _, value = parse_truth(msg)
         self._put('truth', k, value)
 
+    def states_seen(self) -> bool:
+        """Return whether a state has come in."""
+        return bool(self.data['state'])
+
     def complete(self) -> int:
         """Return the number of leading samples for which everything was recorded."""
         # Incremental: called after every spin slice, so it must not rescan from k = 0
@@ -393,6 +397,10 @@ class RealtimeMonitor:
             start = int(round(self.t0 * 1e9)) - 1000    # 1 us: t_0 itself is in
             self._first = bisect.bisect_left(self._order, start)
         return self._order[self._first:]
+
+    def states_seen(self) -> bool:
+        """Return whether a state has come in."""
+        return bool(self._order)
 
     def _before_patrol(self) -> Optional[int]:
         """Return the stamp of the newest answered state before the patrol, if any."""
@@ -806,6 +814,16 @@ def _load(args) -> Scenario:
     return scenario
 
 
+def _since_process_start() -> Optional[float]:
+    """Return the wall seconds since this process started (interpreter start-up included)."""
+    try:
+        with open('/proc/self/stat', 'r', encoding='ascii') as handle:
+            ticks = int(handle.read().rsplit(')', 1)[1].split()[19])   # stat(5) field 22
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - ticks / os.sysconf('SC_CLK_TCK')
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Entry point of ``bringup``; returns the exit status."""
     args = build_parser().parse_args(argv)
@@ -924,6 +942,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     robots = Supervisor()                     # the radio path's emulators, stopped last
     recorder = Supervisor()                   # stopped after the nodes: it gets every message
     composed = []
+    first_sample = None
     failure = None
     try:
         limit = args.timeout or (10.0 * scenario.duration + 30.0)
@@ -984,6 +1003,8 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             scenario.duration), flush=True)
         while not interrupted and not failure:
             _spin_for(executor, CHECK_PERIOD)
+            if first_sample is None and all(m.states_seen() for m in monitors.values()):
+                first_sample = _since_process_start()
             watch.poll()
             # A robot that diverged is done (the others run on); checked before the
             # children, since a node may die of the diverged state it was sent.
@@ -1055,6 +1076,10 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         result.update(run_outcome(scenario.max_fallback_share, reason, why,
                                   result['fallbacks'],
                                   status.get('steps') if status else None))
+        # Wall seconds from the start of bringup's process to the first state of every
+        # robot at the monitor (imports, discovery and the waits included; to within
+        # CHECK_PERIOD).
+        result['first_sample_s'] = None if first_sample is None else round(first_sample, 2)
         if not lockstep:
             result['missed_commands'] = monitor.missed
             result['cpu'] = cpu.share(ns, len(spaces))
