@@ -48,6 +48,61 @@ def test_point_basis_equals_the_batched_basis_to_the_last_bit(kind, kwargs):
     assert np.isnan(system.basis(np.full(n, math.nan))).all()
 
 
+_SYSTEMS = [{}, {'n_inputs': 4}, {'n_inputs': 5, 'input_scale': (0.5, 1.0, 2.0, 1.0, 3.0)},
+            {'spread_left': 1.5, 'spread_right': 2.5, 'centers': (-1.0, 0.0, 1.0)},
+            {'alpha_lower': 0.3, 'alpha_upper': 2.0}, {'alpha_lower': 1.0, 'alpha_upper': 1.0},
+            {'n_inputs': 8}, {'n_inputs': 1}]
+
+
+@pytest.mark.parametrize('kind', ['t3', 'it2', 't1'])
+@pytest.mark.parametrize('kwargs', _SYSTEMS)
+def test_compiled_basis_equals_the_point_basis_to_the_last_bit(kind, kwargs):
+    system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(kind=kind, **kwargs))
+    n = system.settings.n_inputs
+    rng = np.random.default_rng(11)
+    points = np.vstack([rng.uniform(-4, 4, (60, n)), rng.uniform(-1e3, 1e3, (5, n)),
+                        np.zeros((1, n)), -np.zeros((1, n)), np.ones((1, n)),
+                        np.full((1, n), math.inf), np.full((1, n), -math.inf),
+                        np.full((1, n), math.nan)])
+    for x in points.tolist():
+        expected = system._point_basis(x)
+        got = system.basis(np.array(x))
+        assert np.array_equal(got, expected, equal_nan=True)
+        assert np.array_equal(np.signbit(got), np.signbit(expected))
+
+
+@pytest.mark.parametrize('kind', ['t3', 'it2', 't1'])
+@pytest.mark.parametrize('kwargs', _SYSTEMS)
+def test_jacobian_equals_the_batched_central_difference_to_the_last_bit(kind, kwargs):
+    system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(kind=kind, **kwargs))
+    n = system.settings.n_inputs
+    # Exponents other than 2, 0.5 and 1 (alphas 0.3 and 2) keep the batched form: pow() may
+    # differ from numpy's power in the last bit.
+    fast = set(system._exponent_list) <= {2.0, 0.5, 1.0}
+    assert (system._compiled_batch is None) == (not fast)
+    assert fast or (kind == 't3' and kwargs.get('alpha_lower') == 0.3)
+    h = fuzzy._JACOBIAN_STEP * system._scale
+    for x in np.random.default_rng(5).uniform(-3, 3, (40, n)):
+        both = np.concatenate([x + np.diag(h), x - np.diag(h)])
+        beta = system._basis_scaled(system.normalize(both))
+        expected = ((beta[:n] - beta[n:]) / (2.0 * h[:, None])).T
+        got = system.basis_jacobian(x)
+        assert np.array_equal(got, expected)
+        # The same memory layout, so that theta @ J sums in the same order.
+        assert got.strides == expected.strides
+        theta = np.random.default_rng(1).normal(size=system.n_params)
+        assert np.array_equal(theta @ got, theta @ expected)
+
+
+def test_a_rule_base_too_large_to_compile_uses_the_point_basis():
+    system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(n_inputs=6, centers=(-1.0, 0.0, 1.0)))
+    assert system.n_rules == 729 and system._compiled is None
+    x = np.linspace(-1.5, 1.5, 6)
+    expected = system._basis_scaled(system.normalize(x).reshape(1, -1))[0]
+    assert np.array_equal(system.basis(x), expected)
+    assert system.basis_jacobian(x).shape == (system.n_params, 6)
+
+
 def test_other_alphas_agree_within_round_off():
     # Not reciprocal levels (four grade exponents): the same values to a few ulp.
     system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(alpha_lower=0.3, alpha_upper=2.0))
@@ -167,6 +222,8 @@ def test_paper_bounds_in_place_equal_the_concatenated_ones(y):
         v_prev, free = rng.normal(size=3), rng.normal(size=18)
         lo, hi = mpc._bounds(v_prev, free)
         lo2, hi2 = mpc._bounds_into(v_prev, free)
+        # The in-place rows are clamped to OSQP's infinity by the solver's update.
+        lo2, hi2 = np.maximum(lo2, -OSQP_INFTY), np.minimum(hi2, OSQP_INFTY)
         assert np.array_equal(lo, lo2) and np.array_equal(hi, hi2)
         dv = rng.normal(size=3)
         s = mpc.settings

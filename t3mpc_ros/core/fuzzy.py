@@ -203,6 +203,106 @@ def _pairwise_sum(values) -> float:
     return _pairwise_sum(values[:half]) + _pairwise_sum(values[half:])
 
 
+def _pairwise_expr(names) -> str:
+    """Return the sum of the named floats as an expression in :func:`_pairwise_sum`'s order."""
+    n = len(names)
+    if n < 8:
+        total = '0.0'
+        for name in names:
+            total = '({} + {})'.format(total, name)
+        return total
+    if n <= 128:
+        r = list(names[:8])
+        i = 8
+        while i < n - n % 8:
+            r = ['({} + {})'.format(a, b) for a, b in zip(r, names[i:i + 8])]
+            i += 8
+        total = '((({} + {}) + ({} + {})) + (({} + {}) + ({} + {})))'.format(*r)
+        for name in names[i:]:
+            total = '({} + {})'.format(total, name)
+        return total
+    half = n // 2
+    half -= half % 8
+    return '({} + {})'.format(_pairwise_expr(names[:half]), _pairwise_expr(names[half:]))
+
+
+#: Largest rule base whose single-point basis is compiled (3 inputs: 8 rules; 8 inputs with
+#: two centres: 256, about 2000 lines, compiled in a few ms).
+_COMPILE_MAX_RULES = 256
+
+
+def _compile_point_basis(system: 'FuzzySystem', pairwise: bool = True):
+    """
+    Return :meth:`FuzzySystem._point_basis` written out as straight-line code for one system.
+
+    With ``pairwise`` False the firings are summed one by one from the first instead: the
+    order numpy takes when the batched basis (:meth:`FuzzySystem._basis_scaled`) reduces
+    several points at once (as :meth:`FuzzySystem.basis_jacobian` did), which is what the
+    Jacobian reproduces.
+
+    The generated function takes the n_inputs floats (physical units) and returns the basis
+    as a tuple: the same operations on the same floats in the same order as
+    :meth:`~FuzzySystem._point_basis` (scaling, clipping with min/max, the distances, the
+    grades with numpy's power fast paths, the firings as products in rule-table order with
+    shared prefixes, the sums in numpy's pairwise order, the guarded denominators), so the
+    same values to the last bit (a test checks it), without the loops, lists and calls.
+    A division by a scale of 1.0 is left out (x / 1.0 is x, bit for bit).
+    """
+    s = system.settings
+    n, m = s.n_inputs, len(system._center_list)
+    f = repr                                       # repr of a float reads back exactly
+    lines = ['def basis({}, _min=min, _max=max, _abs=abs, _sqrt=_math_sqrt):'.format(
+        ', '.join('x{}'.format(i) for i in range(n)))]
+    for i, scale in enumerate(system._scale_list):
+        value = 'x{}'.format(i) if scale == 1.0 else '(x{} / {})'.format(i, f(scale))
+        lines.append('    z{} = _min(_max({}, {}), {})'.format(
+            i, value, f(system._low), f(system._high)))
+    for i in range(n):
+        for j, c in enumerate(system._center_list):
+            spread = (f(s.spread_left) if system._equal_spreads else
+                      '({} if z{} <= {} else {})'.format(
+                          f(s.spread_left), i, f(c), f(s.spread_right)))
+            lines.append('    r{}_{} = _min(_abs(z{} - {}) / {}, 1.0)'.format(
+                i, j, i, f(c), spread))
+    sums = []
+    rules = [tuple(row) for row in system.rule_table.tolist()]
+
+    def tag(prefix):
+        return '_'.join(str(j) for j in prefix)
+
+    for e_index, e in enumerate(system._exponent_list):
+        for i in range(n):
+            for j in range(m):
+                r = 'r{}_{}'.format(i, j)
+                grade = {2.0: '{0} * {0}', 0.5: '_sqrt({0})', 1.0: '{0}'}.get(
+                    e, '{0} ** ' + f(e)).format(r)
+                lines.append('    g{}_{}_{} = 1.0 - {}'.format(e_index, i, j, grade))
+        # Prefix products in rule-table order: firing of prefix (j0 .. jk) times g_k+1.
+        for k in range(1, n + 1):
+            for prefix in sorted({rule[:k] for rule in rules}):
+                grade = 'g{}_{}_{}'.format(e_index, k - 1, prefix[-1])
+                lines.append('    f{}_{} = {}'.format(e_index, tag(prefix), grade if k == 1 else
+                                                      'f{}_{} * {}'.format(
+                                                          e_index, tag(prefix[:-1]), grade)))
+        names = ['f{}_{}'.format(e_index, tag(rule)) for rule in rules]
+        sums.append(_pairwise_expr(names) if pairwise else ' + '.join(names))
+    for e_index, total in enumerate(sums):
+        lines.append('    s{} = {}'.format(e_index, total))
+    for level, weight in enumerate(system._weight_list):
+        den = '0.0'
+        for e_index, lv in system._block_list:
+            if lv == level:
+                den = '({} + s{})'.format(den, e_index)
+        lines.append('    c{} = {} / _max({}, {})'.format(level, f(weight), den, f(_TINY)))
+    values = ['f{}_{} * c{}'.format(e_index, tag(rule), level)
+              for e_index, level in system._block_list for rule in rules]
+    lines.append('    return ({},)'.format(', '.join(values)))
+    namespace = {'_math_sqrt': math.sqrt}
+    exec(compile('\n'.join(lines), '<fuzzy basis {} x {}{}>'.format(
+        n, m, '' if pairwise else ', sequential sums'), 'exec'), namespace)
+    return namespace['basis']
+
+
 def membership_grades(z, centers, spread_left: float, spread_right: float,
                       exponent: float) -> np.ndarray:
     """
@@ -281,6 +381,17 @@ class FuzzySystem:
         self._block_list = list(zip(self._block_exp.tolist(), self._block_level.tolist()))
         self._weight_list = self.level_weights.tolist()
         self._equal_spreads = settings.spread_left == settings.spread_right
+        # _point_basis written out for this rule base, one Python expression per value
+        # (:func:`_compile_point_basis`); None for rule bases too large to write out.
+        compiled = self.n_rules <= _COMPILE_MAX_RULES
+        self._compiled = _compile_point_basis(self) if compiled else None
+        # For the Jacobian only where every grade takes numpy's power fast path (r * r,
+        # sqrt, r): another exponent's pow() may differ from numpy's in the last bit, which
+        # the central difference would magnify by 1 / (2 h).
+        exact = set(exponents) <= {2.0, 0.5, 1.0}
+        self._compiled_batch = _compile_point_basis(self, False) if compiled and exact else None
+        self._jacobian_steps = (_JACOBIAN_STEP * self._scale).tolist()
+        self._jacobian_divisor = 2.0 * (_JACOBIAN_STEP * self._scale)[:, None]
 
     # -- inputs ------------------------------------------------------------------------
     def normalize(self, x) -> np.ndarray:
@@ -386,7 +497,13 @@ class FuzzySystem:
         if x.shape != (self.settings.n_inputs,):
             raise ValueError('FuzzySystem: expected inputs of shape ({},), got {}'.format(
                 self.settings.n_inputs, x.shape))
-        return self._point_basis(x.tolist())
+        return self._basis_list(x.tolist())
+
+    def _basis_list(self, z) -> np.ndarray:
+        """Return the basis at a sequence of n_inputs floats (compiled when it is)."""
+        if self._compiled is None:
+            return self._point_basis(z)
+        return np.array(self._compiled(*z))
 
     def output(self, x, theta) -> float:
         """
@@ -422,11 +539,25 @@ class FuzzySystem:
         if x.shape != (n,):
             raise ValueError('FuzzySystem: expected inputs of shape ({},), got {}'.format(
                 n, x.shape))
-        h = _JACOBIAN_STEP * self._scale
-        steps = np.diag(h)
-        both = np.concatenate([x + steps, x - steps])              # (2n, n)
-        beta = self._basis_scaled(self.normalize(both))            # (2n, P)
-        return ((beta[:n] - beta[n:]) / (2.0 * h[:, None])).T
+        if self._compiled_batch is None:
+            h = _JACOBIAN_STEP * self._scale
+            steps = np.diag(h)
+            both = np.concatenate([x + steps, x - steps])          # (2n, n)
+            beta = self._basis_scaled(self.normalize(both))        # (2n, P)
+            return ((beta[:n] - beta[n:]) / (2.0 * h[:, None])).T
+        # The basis at each of the 2n points x +- h_i e_i (x_j + 0.0 off the diagonal, as
+        # x + diag(h) adds), summed in the batched basis's order: its values to the last bit
+        # (a test checks it), without its ~20 numpy calls.
+        basis = self._compiled_batch
+        xs = x.tolist()
+        rows = [basis(*[v + (h if j == i else 0.0) for j, v in enumerate(xs)])
+                for i, h in enumerate(self._jacobian_steps)]
+        rows += [basis(*[v - (h if j == i else 0.0) for j, v in enumerate(xs)])
+                 for i, h in enumerate(self._jacobian_steps)]
+        # Column-major, as the batched basis is laid out: the Jacobian then has its memory
+        # layout too, and theta @ J takes the same BLAS path (another sums in another order).
+        beta = np.array(rows, order='F')
+        return ((beta[:n] - beta[n:]) / self._jacobian_divisor).T
 
 
 @dataclass(frozen=True)
@@ -608,7 +739,7 @@ class OnlineEstimator:
     def _basis_at(self, z) -> np.ndarray:
         """Return the basis at the feature tuple z (finite), from the one-entry cache."""
         if z != self._cache_key:
-            self._cache_basis = self.system._point_basis(z)
+            self._cache_basis = self.system._basis_list(z)
             self._cache_key = z
         return self._cache_basis
 
@@ -711,7 +842,8 @@ class OnlineEstimator:
         # The operations of  p = (p - outer(k, pb)) / lam;  p -= delta (p @ p);
         # p = (p + p.T) / 2, in place in the work arrays (the same values, no allocation).
         work, square = self._work
-        outer = np.multiply.outer(k, pb, out=self._outer)
+        # k[:, None] * pb is np.outer's product (the ufunc's outer method costs more).
+        outer = np.multiply(k[:, None], pb, out=self._outer)
         np.subtract(p, outer, out=work)
         work /= lam
         np.matmul(work, work, out=square)
@@ -724,8 +856,8 @@ class OnlineEstimator:
         new_p = square
         # A non-finite entry P_ij reaches the diagonal through the P^2 term ((P^2)_ii sums
         # P_ik^2), so checking the diagonal catches any loss of finiteness or positivity.
-        diag = new_p.diagonal()
-        if diag.min() > 0.0 and diag.max() < math.inf:
+        # min > 0 and max < inf of the diagonal, on floats: a NaN fails both comparisons.
+        if all(0.0 < v < math.inf for v in new_p.diagonal().tolist()):
             self._work = (work, p)              # the old P is the next step's work array
         else:
             new_p = s.p0 * np.eye(self.system.n_params)

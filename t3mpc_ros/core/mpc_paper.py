@@ -314,6 +314,7 @@ class PaperMPC:
         self._l_buf = np.concatenate(lower0)
         self._u_buf = np.concatenate(upper0)
         self._has_prev_term = bool(np.any(self._G_prev))
+        self._xi = np.empty(n + p)                           # [x; v_prev], written per step
         self._box = tuple(np.asarray(b, float).tolist() for b in (s.du_min, s.du_max,
                                                                   s.u_min, s.u_max))
         # scipy and the solver only where a QP is set up: the other nodes import this module
@@ -332,7 +333,12 @@ class PaperMPC:
 
     # ---------------------------------------------------------------- helpers
     def _free_response(self, x, v_prev, d_hat):
-        xi = np.concatenate([x, v_prev])
+        if x.shape != (self.n,) or v_prev.shape != (self.p,):
+            raise ValueError('PaperMPC: x and v_prev must have shape (3,), got {} and {}'.format(
+                x.shape, v_prev.shape))
+        xi = self._xi                     # concatenate([x, v_prev]) in place
+        xi[:self.n] = x
+        xi[self.n:] = v_prev
         free = self.Phi @ xi
         if d_hat != 0.0:                  # + Psi 0 would only turn a -0.0 into +0.0
             free += self.Psi_unit * d_hat
@@ -348,7 +354,10 @@ class PaperMPC:
         Write the bounds of :meth:`_bounds` into the preallocated l and u; return them.
 
         Only the rows that depend on the step change: u - c v_prev and, with output bounds,
-        y - free (the du rows, the infinite sides and the slack rows stay as built).
+        y - free (the du rows, the infinite sides and the slack rows stay as built).  The
+        rows are not clamped to +-OSQP_INFTY as :meth:`_bounds` clamps them: the solver's
+        ``update`` clamps them (:class:`~t3mpc_ros.core.qp.FastOSQP`, as osqp's own does),
+        and clamping twice gives what clamping once does.
         """
         nu, p = self.settings.nu, self.p
         lo, hi = self._l_buf, self._u_buf
@@ -366,8 +375,6 @@ class PaperMPC:
             else:
                 np.subtract(self._y_lo, free, out=lo[r:r + n])
                 np.subtract(self._y_hi, free, out=hi[r:r + n])
-        np.maximum(lo, -_OSQP_INF, out=lo)
-        np.minimum(hi, _OSQP_INF, out=hi)
         return lo, hi
 
     def _bounds_lists(self, v_prev, free):
@@ -430,10 +437,14 @@ class PaperMPC:
 
     def _project(self, v_prev, dv):
         """Clip the first move to the dv box, then v to its box (always feasible)."""
+        return np.array(self._project_list(v_prev.tolist(), dv.tolist()))
+
+    def _project_list(self, v_prev, dv):
+        """:meth:`_project` on lists of three floats; returns a list."""
         # np.clip's min(max()) on the three floats (the same values, no array calls).
         du_lo, du_hi, u_lo, u_hi = self._box
-        return np.array([min(max(p + min(max(d, a), b), c), e) for p, d, a, b, c, e in zip(
-            v_prev.tolist(), dv.tolist(), du_lo, du_hi, u_lo, u_hi)])
+        return [min(max(p + min(max(d, a), b), c), e) for p, d, a, b, c, e in zip(
+            v_prev, dv, du_lo, du_hi, u_lo, u_hi)]
 
     # ------------------------------------------------------------------- step
     def set_time_limit(self, seconds: float) -> None:
@@ -459,6 +470,11 @@ class PaperMPC:
         :param d_hat: disturbance for the prediction (30).
         :returns: an :class:`MPCStep` whose ``command`` equals ``v``.
         """
+        parts = self._solve(x, w, d_hat)
+        return MPCStep(parts[0], parts[0].copy(), *parts[1:])
+
+    def _solve(self, x, w, d_hat):
+        """Return the fields of :meth:`solve`'s MPCStep but the command, as a tuple."""
         s = self.settings
         x = np.asarray(x, float)
         w = np.asarray(w, float)
@@ -466,12 +482,14 @@ class PaperMPC:
         if w.shape != (s.ny, 3):
             raise ValueError('reference preview has shape {}, expected ({}, 3)'.format(
                 w.shape, s.ny))
-        if not (np.isfinite(x).all() and np.isfinite(w).all() and math.isfinite(d_hat)):
+        # np.isfinite(...).all() on floats (the same test, without numpy's reductions).
+        isfinite = math.isfinite
+        if not (all(map(isfinite, x.tolist())) and all(map(isfinite, w.ravel().tolist()))
+                and isfinite(d_hat)):
             self.counters.rejected += 1
             self._count('rejected_nonfinite')
             self.v_prev = np.zeros(self.p)
-            zero = np.zeros(self.p)
-            return MPCStep(zero, zero.copy(), 'rejected_nonfinite', True, 0, 0.0)
+            return np.zeros(self.p), 'rejected_nonfinite', True, 0, 0.0
         g, lower, upper = self._terms(x, self.v_prev, w, d_hat, into=True)
         self._q_buf[:self.n_dv] = g
         self._solver.update(q=self._q_buf, l=lower, u=upper)
@@ -480,33 +498,36 @@ class PaperMPC:
         elapsed = time.perf_counter() - start
         status = str(result.info.status)
         plan, slack = None, 0.0
-        if status == 'solved' and result.x is not None and np.isfinite(result.x).all():
-            plan = np.array(result.x[:self.n_dv], float)
-            if self.n_slack:
-                slack = float(max(0.0, np.max(result.x[self.n_dv:])))
-                if slack > 1e-6:
-                    self.counters.softened += 1
+        z = result.x
+        if status == 'solved' and z is not None:
+            zl = z.tolist()
+            if all(map(isfinite, zl)):
+                plan = np.array(z[:self.n_dv], float)
+                dvl = zl[:self.p]
+                if self.n_slack:
+                    slack = max(0.0, max(zl[self.n_dv:]))
+                    if slack > 1e-6:
+                        self.counters.softened += 1
         fallback = plan is None
         if fallback:
             self.counters.fallbacks += 1
-            dv = (-self._H_inv @ g)[:self.p]
+            dvl = (-self._H_inv @ g)[:self.p].tolist()
             status = 'fallback_' + status.replace(' ', '_')
-        else:
-            dv = plan[:self.p]
-        v = self._project(self.v_prev, dv)
+        pl = self.v_prev.tolist()
+        vl = self._project_list(pl, dvl)
         # The clip and the active flag on floats: max |v - (v_prev + dv)| and whether v or
         # v - v_prev is within 1e-6 of a bound.
         du_lo, du_hi, u_lo, u_hi = self._box
-        vl, pl = v.tolist(), self.v_prev.tolist()
-        clip = max(abs(a - (b + d)) for a, b, d in zip(vl, pl, dv.tolist()))
+        clip = max(abs(a - (b + d)) for a, b, d in zip(vl, pl, dvl))
         self.counters.max_clip = max(self.counters.max_clip, clip)
         active = any(abs(a - lo) < 1e-6 or abs(a - hi) < 1e-6 or abs(a - b - dlo) < 1e-6
                      or abs(a - b - dhi) < 1e-6
                      for a, b, lo, hi, dlo, dhi in zip(vl, pl, u_lo, u_hi, du_lo, du_hi))
+        v = np.array(vl)
         self.v_prev = v
         self._count(status)
-        return MPCStep(v, v.copy(), status, fallback, int(result.info.iter), elapsed, active,
-                       plan=plan, clip=clip, slack=slack)
+        return (v, status, fallback, int(result.info.iter), elapsed, active, False, plan, clip,
+                slack)
 
     def step(self, x, w, fhat: float, d_hat: float = 0.0) -> MPCStep:
         """
@@ -521,14 +542,13 @@ class PaperMPC:
         if not math.isfinite(fhat):
             self.counters.rejected += 1
             fhat = 0.0
-        result = self.solve(x, w, d_hat)
-        if result.status == 'rejected_nonfinite':
-            return result
-        u1, u2, V = result.v
+        parts = self._solve(x, w, d_hat)
+        v = parts[0]
+        if parts[1] == 'rejected_nonfinite':
+            return MPCStep(v, v.copy(), *parts[1:])
+        u1, u2, V = v.tolist()
         u3 = V + self.settings.alpha * float(x[0]) - fhat
-        return MPCStep(result.v, np.array([u1, u2, u3]), result.status, result.fallback,
-                       result.iterations, result.solve_time, result.active,
-                       plan=result.plan, clip=result.clip, slack=result.slack)
+        return MPCStep(v, np.array([u1, u2, u3]), *parts[1:])
 
     def two_input_command(self, x, w, fhat: float, d_hat: float = 0.0) -> MPCStep:
         """
@@ -548,7 +568,7 @@ class PaperMPC:
         x2 = float(x[1])
         numerator = result.command[2]             # -fhat + V + alpha x1
         u1 = numerator * x2 / (x2 * x2 + s.x2_min * s.x2_min)
-        u1 = float(np.clip(u1, s.u_min[0], s.u_max[0]))
+        u1 = float(min(max(u1, s.u_min[0]), s.u_max[0]))     # np.clip on one float
         singular = abs(x2) < s.x2_min
         if singular:
             self.counters.singular += 1
