@@ -514,7 +514,7 @@ class Plant:
         if arr.shape != (self.n_inputs,):
             raise ValueError('{}.step: u = {!r} must have shape ({},), got {}'.format(
                 type(self).__name__, u, self.n_inputs, arr.shape))
-        vals = tuple(float(v) for v in arr)
+        vals = tuple(arr.tolist())               # the float() of each entry
         for n, v in enumerate(vals):
             if not math.isfinite(v):
                 raise ValueError('{}.step: u[{}] = {!r} is not finite (u = {!r})'.format(

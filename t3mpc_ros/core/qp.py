@@ -55,18 +55,17 @@ class _Result:
 class FastOSQP(osqp.OSQP):
     """``osqp.OSQP`` with a lean ``update`` and ``solve`` (module docstring)."""
 
-    def update(self, **kwargs):
+    def update(self, q=None, l=None, u=None, Px=None, Px_idx=None, Ax=None,  # noqa: E741
+               Ax_idx=None):
         """Update q, l, u and/or the values of A (and P) as ``osqp.OSQP.update`` does."""
-        q, lo, hi = kwargs.get('q'), kwargs.get('l'), kwargs.get('u')
-        if lo is not None:
-            lo = np.maximum(lo, -OSQP_INFTY)
-        if hi is not None:
-            hi = np.minimum(hi, OSQP_INFTY)
-        if q is not None or lo is not None or hi is not None:
-            self._solver.update_data_vec(q=q, l=lo, u=hi)
-        if any(key in kwargs for key in ('Px', 'Px_idx', 'Ax', 'Ax_idx')):
-            self._solver.update_data_mat(P_x=kwargs.get('Px'), P_i=kwargs.get('Px_idx'),
-                                         A_x=kwargs.get('Ax'), A_i=kwargs.get('Ax_idx'))
+        if l is not None:
+            l = np.maximum(l, -OSQP_INFTY)   # noqa: E741 (osqp's own keyword names)
+        if u is not None:
+            u = np.minimum(u, OSQP_INFTY)
+        if q is not None or l is not None or u is not None:
+            self._solver.update_data_vec(q=q, l=l, u=u)
+        if Px is not None or Px_idx is not None or Ax is not None or Ax_idx is not None:
+            self._solver.update_data_mat(P_x=Px, P_i=Px_idx, A_x=Ax, A_i=Ax_idx)
 
     def solve(self, raise_error=False):
         """Solve; return x, y and info (status, iter, ...) as ``osqp.OSQP.solve`` does."""

@@ -469,6 +469,8 @@ class Reference:
 
     @staticmethod
     def _index(k: Any, name: str) -> int:
+        if type(k) is int and k >= 0:       # the common case, without the ABC check
+            return k
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
             raise ValueError('Reference: {} = {!r} must be an integer >= 0'.format(name, k))
         return int(k)

@@ -584,6 +584,9 @@ class RobotMPC:
         self._build_cost()
         self._build_constraints()
         self.n_constraints = self._n_rows
+        # Rows of the previous plan's inputs shifted by j samples, the last one repeated:
+        # minimum(arange(N) + j, N - 1) for each j < N, built once.
+        self._shift_index = [np.minimum(np.arange(N) + j, N - 1) for j in range(N)]
         from t3mpc_ros.core.qp import FastOSQP     # noqa: I100 (imported where it is used)
         self._solver = FastOSQP()
         self._solver.setup(
@@ -644,7 +647,8 @@ class RobotMPC:
             cols.append(np.asarray(c))
             vals.append(np.broadcast_to(np.asarray(v, float), (n,)).copy())
             if name:
-                self._pos[name] = np.arange(count[0], count[0] + n)
+                # Contiguous positions: a slice writes them without fancy indexing.
+                self._pos[name] = slice(count[0], count[0] + n)
             count[0] += n
 
         # Dynamics rows 3i + j define x_{i+1}.
@@ -712,6 +716,8 @@ class RobotMPC:
         # m_0 = 1 (measured first stage), m_i = 1 - bound_margin (module docstring).
         self._margins = np.full(N, 1.0 - s.bound_margin)
         self._margins[0] = 1.0
+        self._margin_v = self._margins * s.v_max
+        self._margin_w = self._margins * s.omega_max
         self._constant_rows = False
         self._fill(nominal_x, nominal_u, np.zeros(N), nominal_g, np.zeros(2))
         self._A = sparse.csc_matrix((self._vals[self._perm], self._A_indices, self._A_indptr),
@@ -746,21 +752,19 @@ class RobotMPC:
         # Affine term e_i = g3(xb_i, ub_i) - a_i . xb_i - b_i . ub_i, g3 the exact map.
         g3 = xb[:N, 2] + T * fb + T * x2 * u1 + 0.5 * T * T * u1 * u2
         e = g3 - a31 * xb[:N, 0] - a32 * x2 - a33 * xb[:N, 2] - b31 * u1 - b32 * u2
-        rhs = np.zeros((N, 3))
-        rhs[:, 2] = e
+        # Dynamics rows: (x0_1, x0_2, e_0 + a_0 . x0) for stage 0, (0, 0, e_i) after it (the
+        # zeros are written once, by _fill_constant_rows).
         x0 = xb[0]
-        rhs[0, 0] = x0[0]
-        rhs[0, 1] = x0[1]
-        rhs[0, 2] = e[0] + a31[0] * x0[0] + a32[0] * x0[1] + a33[0] * x0[2]
-        rhs = rhs.reshape(-1)
-        lo[:3 * N] = rhs
-        hi[:3 * N] = rhs
+        lo[2:3 * N:3] = e
+        hi[2:3 * N:3] = e
+        lo[0] = hi[0] = x0[0]
+        lo[1] = hi[1] = x0[1]
+        lo[2] = hi[2] = e[0] + a31[0] * x0[0] + a32[0] * x0[1] + a33[0] * x0[2]
         c = np.sqrt(1.0 + x2 * x2)
         ic2 = 1.0 / (c * c)
-        m = self._margins
         r = self._r_ub
-        hi[r:r + 2 * N:2] = m * s.v_max / c
-        hi[r + 1:r + 2 * N:2] = m * s.omega_max * c * c
+        hi[r:r + 2 * N:2] = self._margin_v / c              # m v_max / c
+        hi[r + 1:r + 2 * N:2] = self._margin_w * c * c      # m omega_max c^2
         lo[r:r + 2 * N] = -hi[r:r + 2 * N]
         vals[pos['acc_v']] = c
         vals[pos['acc_v_prev']] = -c[:-1]
@@ -783,6 +787,9 @@ class RobotMPC:
         """Write the rows of l, u that no linearization changes (once, at set-up)."""
         s, N, T = self.settings, self.N, self.settings.T
         lo, hi = self._l, self._u
+        for j in range(2):                       # x1, x2 rows of the dynamics after stage 0
+            lo[3 + j:3 * N:3] = 0.0
+            hi[3 + j:3 * N:3] = 0.0
         r = self._r_acc
         hi[r + 2:r + 2 * N:2] = s.a_max * T
         hi[r + 3:r + 2 * N:2] = s.alpha_max * T
@@ -818,13 +825,13 @@ class RobotMPC:
         # x1 and x2 are integrators: cumulative sums, no loop.
         xb[1:, 0] = x0[0] + T * ub[:, 0].cumsum()
         xb[1:, 1] = x0[1] + T * ub[:, 1].cumsum()
-        u1 = ub[:, 0].tolist()
-        u2 = ub[:, 1].tolist()
-        x2 = xb[:, 1].tolist()
         x3 = float(x0[2])
         fb = np.empty(N)
         x3s = [x3]
         if kind == 'callable':
+            u1 = ub[:, 0].tolist()
+            u2 = ub[:, 1].tolist()
+            x2 = xb[:, 1].tolist()
             gb = np.empty((N, 3))
             for i in range(N):
                 xb[i, 2] = x3
@@ -841,14 +848,19 @@ class RobotMPC:
             return xb, fb, gb
         # First-order model about x0: f = f0 + g0 . (x - x0); its x1, x2 part is known now.
         base = f0 + g0[0] * (xb[:N, 0] - x0[0]) + g0[1] * (xb[:N, 1] - x0[1])
-        base = base.tolist()
+        # The terms of the exact map that do not depend on x3, elementwise as the loop
+        # computed them: (T x2_i) u1_i and ((0.5 T T) u1_i) u2_i.
+        drift = (T * xb[:N, 1] * ub[:, 0]).tolist()
+        bend = (0.5 * T * T * ub[:, 0] * ub[:, 1]).tolist()
         g3 = float(g0[2])
         x30 = float(x0[2])
-        for i in range(N):
-            value = base[i] + g3 * (x3 - x30)
-            fb[i] = value
-            x3 = x3 + T * value + T * x2[i] * u1[i] + 0.5 * T * T * u1[i] * u2[i]
+        values = []
+        for b, p, q in zip(base.tolist(), drift, bend):
+            value = b + g3 * (x3 - x30)
+            values.append(value)
+            x3 = x3 + T * value + p + q
             x3s.append(x3)
+        fb[:] = values
         xb[:, 2] = x3s
         gb = np.empty((N, 3))
         gb[:] = g0
@@ -1060,9 +1072,11 @@ class RobotMPC:
         est = self._parse_estimate(estimate)
         self.counters.steps += 1
         self._plan_shift += 1
-        finite = (np.isfinite(x).all() and np.isfinite(ref).all()
-                  and (uref is None or np.isfinite(uref).all())
-                  and math.isfinite(est[1]) and np.isfinite(est[2]).all())
+        # np.isfinite(...).all() on floats (the same test, without numpy's reductions).
+        isfinite = math.isfinite
+        finite = (all(map(isfinite, x.tolist())) and all(map(isfinite, ref.ravel().tolist()))
+                  and (uref is None or all(map(isfinite, uref.ravel().tolist())))
+                  and isfinite(est[1]) and all(map(isfinite, est[2].tolist())))
         if not finite:
             return self._reject(t_start)
         self._last_x2 = float(x[1])
@@ -1079,8 +1093,7 @@ class RobotMPC:
 
         # Linearization inputs: the shifted previous plan, or the reference inputs.
         if self._plan_u is not None and self._plan_shift < N:
-            idx = np.minimum(np.arange(N) + self._plan_shift, N - 1)
-            ub = self._plan_u[idx]
+            ub = self._plan_u[self._shift_index[self._plan_shift]]
         else:
             ub = uref.copy()
         iterations, solve_time, solved, status = 0, 0.0, None, 'solved'
@@ -1108,7 +1121,9 @@ class RobotMPC:
             ub = z[3 * N:5 * N].reshape(N, 2)
         c0 = math.sqrt(1.0 + x[1] * x[1])
         if solved is not None:
-            plan_x = np.vstack([x, solved[:3 * N].reshape(N, 3)])
+            plan_x = np.empty((N + 1, 3))             # vstack([x, states]) in place
+            plan_x[0] = x
+            plan_x[1:] = solved[:3 * N].reshape(N, 3)
             plan_u = solved[3 * N:5 * N].reshape(N, 2).copy()
             v_raw, w_raw = c0 * plan_u[0, 0], plan_u[0, 1] / (c0 * c0)
             fallback = False

@@ -354,6 +354,9 @@ class ClosedLoop:
     def _check_error(self, plant_step) -> None:
         """Stop as diverged when a state is farther than divergence_error from r."""
         error = np.abs(plant_step.chained - self.reference.value(plant_step.k))
+        limit = self.scenario.divergence_error
+        if all(e <= limit for e in error.tolist()):   # also False for NaN, as below
+            return
         worst = int(np.argmax(error))
         if not error[worst] <= self.scenario.divergence_error:      # also True for NaN
             self._diverged('|x{} - r{}| = {:.6g} > divergence_error = {:.6g} at t = {:.6g} s'
