@@ -902,13 +902,16 @@ def identification_target(x, u, x_next, T: float, model: str = 'chained') -> flo
     u = np.asarray(u, dtype=float)
     if x.shape != (3,) or x_next.shape != (3,):
         raise ValueError('identification_target: x and x_next must have shape (3,)')
-    rate = (x_next[2] - x[2]) / T
     if model == 'chained':
         if u.shape not in ((2,), (3,)):
             raise ValueError('identification_target: chained u must have shape (2,) or (3,)')
-        return float(rate - u[0] * 0.5 * (x[1] + x_next[1]))
-    if u.shape != (3,):
+    elif u.shape != (3,):
         raise ValueError('identification_target: paper u must have shape (3,)')
+    # On Python floats: the same IEEE operations as on numpy's scalars, without their cost.
+    (_, x2, x3), (_, x2n, x3n), u = x.tolist(), x_next.tolist(), u.tolist()
+    rate = (x3n - x3) / T
+    if model == 'chained':
+        return float(rate - u[0] * 0.5 * (x2 + x2n))
     return float(rate - u[2])
 
 

@@ -358,7 +358,7 @@ def kinematic_residual(ref_preview: np.ndarray, T: float) -> float:
     r = ref_preview
     # a[1:] - a[:-1] is np.diff(a) (without its wrapper).
     res = (r[1:, 2] - r[:-1, 2]) - 0.5 * (r[1:, 1] + r[:-1, 1]) * (r[1:, 0] - r[:-1, 0])
-    return float(np.abs(res).max() / T) if res.size else 0.0
+    return float(np.maximum.reduce(np.abs(res)) / T) if res.size else 0.0
 
 
 # ------------------------------------------------------------------- standstill manoeuvre
@@ -1184,9 +1184,11 @@ class RobotMPC:
         """
         s, N, T = self.settings, self.N, self.settings.T
         self._unreachable = (False, 0.0)
-        span = np.ptp(ref, axis=0)
-        ref_at_rest = (float(span.max()) <= s.standstill_speed * N * T
-                       and float(np.max(np.abs(uref))) <= s.standstill_speed)
+        # np.ptp (max - min) and np.max through the ufuncs' reductions (no Python wrappers).
+        span = np.maximum.reduce(ref, axis=0) - np.minimum.reduce(ref, axis=0)
+        ref_at_rest = (float(np.maximum.reduce(span)) <= s.standstill_speed * N * T
+                       and float(np.maximum.reduce(np.abs(uref), axis=None))
+                       <= s.standstill_speed)
         goal = ref[-1]
         if self._manoeuvre is not None:
             moved = float(np.max(np.abs(goal - self._manoeuvre.goal)))

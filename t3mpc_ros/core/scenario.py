@@ -304,7 +304,6 @@ class ClosedLoop:
         """Advance one sample; return False when the plant refused to go on or it diverged."""
         k = self.k
         z = self.plant.chained_state
-        truth = self.plant.truth()
         start = time.perf_counter()
         fhat, grad = self.estimate(z)
         u, v, status, clip = self.command(k, z, fhat, grad)
@@ -316,7 +315,6 @@ class ClosedLoop:
         tr.u.append(np.asarray(u, float))
         tr.v.append(np.asarray(v, float))
         tr.fhat.append(fhat)
-        tr.truth.append(truth)
         tr.status.append(status)
         tr.clip.append(float(clip))
         if self.scenario.plant.model == 'unicycle':
@@ -326,6 +324,8 @@ class ClosedLoop:
         else:
             u_chained = np.asarray(u, float)
         plant_step = self.plant.step(u)
+        # F(z_k) + d(t_k), which the plant evaluates for its step (plant.truth() before it).
+        tr.truth.append(plant_step.truth)
         start = time.perf_counter()
         if self.estimator is not None:
             target = identification_target(z, u_chained, self.plant.chained_state,
