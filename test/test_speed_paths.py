@@ -272,3 +272,36 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     text = out_md.read_text()
     assert text == capsys.readouterr().out
     assert 'T3 FLS predict + RLS update' in text and '| quadprog |' in text
+
+
+def _rollout_reference(x0, ub, f0, g0, T, clip):
+    """The robot-mode linearization trajectory as array operations (the plain form)."""
+    N = ub.shape[0]
+    g0 = np.clip(g0, -clip, clip)
+    xb = np.empty((N + 1, 3))
+    xb[0] = x0
+    xb[1:, 0] = x0[0] + T * np.cumsum(ub[:, 0])
+    xb[1:, 1] = x0[1] + T * np.cumsum(ub[:, 1])
+    base = f0 + g0[0] * (xb[:N, 0] - x0[0]) + g0[1] * (xb[:N, 1] - x0[1])
+    fb = np.empty(N)
+    x3 = x0[2]
+    for i in range(N):
+        xb[i, 2] = x3
+        fb[i] = base[i] + g0[2] * (x3 - x0[2])
+        x3 = x3 + T * fb[i] + T * xb[i, 1] * ub[i, 0] + 0.5 * T * T * ub[i, 0] * ub[i, 1]
+    xb[N, 2] = x3
+    return xb, fb, np.tile(g0, (N, 1))
+
+
+@pytest.mark.parametrize('clip', [0.1, math.inf])
+def test_robot_rollout_on_floats_equals_the_array_form(clip):
+    from t3mpc_ros.core.robot_mpc import RobotMPC, RobotMPCSettings
+    mpc = RobotMPC(RobotMPCSettings(horizon=12, gradient_clip=clip))
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        x0, ub = rng.normal(size=3), rng.normal(size=(12, 2))
+        f0, g0 = float(rng.normal()), rng.normal(size=3)
+        got = mpc._rollout(x0, ub, ('value', f0, g0, None))
+        expected = _rollout_reference(x0, ub, f0, g0, mpc.settings.T, clip)
+        for a, b in zip(got, expected):
+            assert np.array_equal(a, b)

@@ -739,16 +739,18 @@ class RobotMPC:
         vals, pos, lo, hi = self._vals, self._pos, self._l, self._u
         x2 = xb[:N, 1]
         u1, u2 = ub[:, 0], ub[:, 1]
-        a31 = T * gb[:, 0]
-        a32 = T * gb[:, 1] + T * u1
-        a33 = 1.0 + T * gb[:, 2]
+        tg = T * gb                               # T g, the three columns at once
+        a31 = tg[:, 0]
+        a32 = tg[:, 1] + T * u1
+        a33 = 1.0 + tg[:, 2]
         b31 = T * x2 + 0.5 * T * T * u2
         b32 = 0.5 * T * T * u1
-        vals[pos['b31']] = -b31
-        vals[pos['b32']] = -b32
-        vals[pos['a31']] = -a31[1:]
-        vals[pos['a32']] = -a32[1:]
-        vals[pos['a33']] = -a33[1:]
+        # vals[...] = -b written in place (np.negative into the slice, no temporary).
+        np.negative(b31, out=vals[pos['b31']])
+        np.negative(b32, out=vals[pos['b32']])
+        np.negative(a31[1:], out=vals[pos['a31']])
+        np.negative(a32[1:], out=vals[pos['a32']])
+        np.negative(a33[1:], out=vals[pos['a33']])
         # Affine term e_i = g3(xb_i, ub_i) - a_i . xb_i - b_i . ub_i, g3 the exact map.
         g3 = xb[:N, 2] + T * fb + T * x2 * u1 + 0.5 * T * T * u1 * u2
         e = g3 - a31 * xb[:N, 0] - a32 * x2 - a33 * xb[:N, 2] - b31 * u1 - b32 * u2
@@ -767,9 +769,9 @@ class RobotMPC:
         hi[r + 1:r + 2 * N:2] = self._margin_w * c * c      # m omega_max c^2
         lo[r:r + 2 * N] = -hi[r:r + 2 * N]
         vals[pos['acc_v']] = c
-        vals[pos['acc_v_prev']] = -c[:-1]
+        np.negative(c[:-1], out=vals[pos['acc_v_prev']])
         vals[pos['acc_w']] = ic2
-        vals[pos['acc_w_prev']] = -ic2[:-1]
+        np.negative(ic2[:-1], out=vals[pos['acc_w_prev']])
         r = self._r_acc
         # Only the first stage's acceleration rows move with the previous command.
         hi[r], lo[r] = s.a_max * T + cmd_prev[0], -(s.a_max * T) + cmd_prev[0]
@@ -819,16 +821,14 @@ class RobotMPC:
         N, T = self.N, self.settings.T
         clip = self.settings.gradient_clip
         kind, f0, g0, fn = estimate
-        g0 = np.minimum(np.maximum(g0, -clip), clip)          # np.clip without its wrapper
         xb = np.empty((N + 1, 3))
         xb[0] = x0
-        # x1 and x2 are integrators: cumulative sums, no loop.
-        xb[1:, 0] = x0[0] + T * ub[:, 0].cumsum()
-        xb[1:, 1] = x0[1] + T * ub[:, 1].cumsum()
-        x3 = float(x0[2])
         fb = np.empty(N)
-        x3s = [x3]
         if kind == 'callable':
+            # x1 and x2 are integrators: cumulative sums, no loop.
+            xb[1:, 0] = x0[0] + T * ub[:, 0].cumsum()
+            xb[1:, 1] = x0[1] + T * ub[:, 1].cumsum()
+            x3 = float(x0[2])
             u1 = ub[:, 0].tolist()
             u2 = ub[:, 1].tolist()
             x2 = xb[:, 1].tolist()
@@ -846,22 +846,32 @@ class RobotMPC:
                 x3 = x3 + T * value + T * x2[i] * u1[i] + 0.5 * T * T * u1[i] * u2[i]
             xb[N, 2] = x3
             return xb, fb, gb
-        # First-order model about x0: f = f0 + g0 . (x - x0); its x1, x2 part is known now.
-        base = f0 + g0[0] * (xb[:N, 0] - x0[0]) + g0[1] * (xb[:N, 1] - x0[1])
-        # The terms of the exact map that do not depend on x3, elementwise as the loop
-        # computed them: (T x2_i) u1_i and ((0.5 T T) u1_i) u2_i.
-        drift = (T * xb[:N, 1] * ub[:, 0]).tolist()
-        bend = (0.5 * T * T * ub[:, 0] * ub[:, 1]).tolist()
-        g3 = float(g0[2])
-        x30 = float(x0[2])
-        values = []
-        for b, p, q in zip(base.tolist(), drift, bend):
-            value = b + g3 * (x3 - x30)
+        # First-order model about x0: f = f0 + g0 . (x - x0).  On Python floats, stage by
+        # stage, the operations the array form does elementwise (numpy's cumsum adds in
+        # order from the first entry): the same values, without ~30 numpy calls on 25
+        # numbers.
+        x10, x20, x30 = x0.tolist()
+        # np.clip(g0, -clip, clip) on the three floats.
+        g0 = [min(max(g, -clip), clip) for g in g0.tolist()]
+        g1, g2, g3 = g0
+        half_t2 = 0.5 * T * T
+        x1s, x2s, x3s, values = [x10], [x20], [x30], []
+        s1 = s2 = None
+        x1, x2, x3 = x10, x20, x30
+        for u1, u2 in ub.tolist():
+            value = f0 + g1 * (x1 - x10) + g2 * (x2 - x20) + g3 * (x3 - x30)
             values.append(value)
-            x3 = x3 + T * value + p + q
+            x3 = x3 + T * value + T * x2 * u1 + half_t2 * u1 * u2
+            s1 = u1 if s1 is None else s1 + u1
+            s2 = u2 if s2 is None else s2 + u2
+            x1, x2 = x10 + T * s1, x20 + T * s2
+            x1s.append(x1)
+            x2s.append(x2)
             x3s.append(x3)
+        xb[1:, 0] = x1s[1:]
+        xb[1:, 1] = x2s[1:]
+        xb[1:, 2] = x3s[1:]
         fb[:] = values
-        xb[:, 2] = x3s
         gb = np.empty((N, 3))
         gb[:] = g0
         return xb, fb, gb
