@@ -134,13 +134,38 @@ def _scenario(core, name: str, duration: float, section: str, changes: Dict[str,
     return core.scenario.scenario_from_mapping(data, name)
 
 
+def _time_solver(controller) -> List[float]:
+    """
+    Time the QP solver's update and solve calls of a controller; return the running list.
+
+    The instance's ``update`` and ``solve`` are wrapped (the class is untouched); each
+    sample's OSQP time (vector and matrix updates, the KKT refactorization an update of A
+    implies, and the solve) is appended by :func:`closed_loop` after every step.
+    """
+    solver = controller._solver
+    spent = [0.0]
+    for name in ('update', 'solve'):
+        inner = getattr(solver, name)
+
+        def timed(*args, _inner=inner, **kwargs):
+            start = time.perf_counter()
+            try:
+                return _inner(*args, **kwargs)
+            finally:
+                spent[0] += time.perf_counter() - start
+        setattr(solver, name, timed)
+    return spent
+
+
 def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
                 old=None) -> Dict[str, Any]:
     """
     Run a scenario's closed loop (and the old core's, step by step interleaved).
 
     :returns: the controller step (estimate + command + update, as ``simulate`` reports it)
-        and the whole sample (plant and reference included), and x real time.
+        and the whole sample (plant and reference included), x real time, and for the
+        current core the OSQP part of each step (``osqp``: update + solve, from the
+        solver's calls; ``osqp_share``: its median over the step's median).
     """
     cores = {'new': _current_core()}
     if old is not None:
@@ -151,12 +176,15 @@ def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
         loops[key] = core.scenario.ClosedLoop(scenario)
         wall[key], cpu[key] = [], []
     order = list(loops)
+    spent, osqp = _time_solver(loops['new'].controller), []
     for k in range(steps):
         for key in (order if k % 2 == 0 else order[::-1]):
             start, start_cpu = time.perf_counter(), time.thread_time()
             loops[key].step()
             wall[key].append(time.perf_counter() - start)
             cpu[key].append(time.thread_time() - start_cpu)
+        osqp.append(spent[0])
+        spent[0] = 0.0
     T = loops['new'].scenario.plant.T
     out = {}
     for key, loop in loops.items():
@@ -166,6 +194,8 @@ def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
                     'sample_cpu': stats(cpu[key]),
                     'x_real_time': float(steps * T / np.sum(wall[key])),
                     'x_real_time_cpu': float(steps * T / np.sum(cpu[key]))}
+    out['new']['osqp'] = stats(osqp)
+    out['new']['osqp_share'] = out['new']['osqp']['median_us'] / out['new']['step']['median_us']
     if old is not None:
         a, b = np.asarray(loops['old'].trace.z), np.asarray(loops['new'].trace.z)
         out['max_state_difference'] = float(np.max(np.abs(a - b)))
@@ -525,6 +555,8 @@ def markdown(results: Dict[str, Any]) -> str:
                 res['new']['sample'], res.get('old', {}).get('sample'))
             row('{}, {}: whole sample, thread CPU time'.format(label, size),
                 res['new']['sample_cpu'], res.get('old', {}).get('sample_cpu'))
+            row('{}, {}: of the step, OSQP (update + solve, {:.0f} %)'.format(
+                label, size, 100 * res['new']['osqp_share']), res['new']['osqp'])
     for kind, res in results['fls_predict_update']['new'].items():
         row('{} FLS predict + RLS update'.format(kind.upper()), res,
             results['fls_predict_update'].get('old', {}).get(kind))

@@ -251,6 +251,8 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
             new = res[group][size]['new']
             assert new['step']['n'] > 0 and new['step']['median_us'] > 0
             assert new['x_real_time'] > 0
+            # The OSQP part of each step, timed from the solver's own calls.
+            assert new['osqp']['n'] == new['step']['n'] and 0.0 < new['osqp_share'] < 1.0
     assert set(res['fls_predict_update']['new']) == {'t3', 'it2', 't1'}
     for size in ('ny=10', 'ny=20'):
         qp = res['paper_qp_solvers'][size]

@@ -856,8 +856,10 @@ class OnlineEstimator:
         new_p = square
         # A non-finite entry P_ij reaches the diagonal through the P^2 term ((P^2)_ii sums
         # P_ik^2), so checking the diagonal catches any loss of finiteness or positivity.
-        # min > 0 and max < inf of the diagonal, on floats: a NaN fails both comparisons.
-        if all(0.0 < v < math.inf for v in new_p.diagonal().tolist()):
+        # min > 0 and max < inf through the ufuncs' reductions (what ndarray.min and max
+        # call, without their Python wrappers; a NaN propagates and fails both).
+        diag = new_p.diagonal()
+        if np.minimum.reduce(diag) > 0.0 and np.maximum.reduce(diag) < math.inf:
             self._work = (work, p)              # the old P is the next step's work array
         else:
             new_p = s.p0 * np.eye(self.system.n_params)
