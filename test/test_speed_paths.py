@@ -79,10 +79,14 @@ def test_jacobian_equals_the_batched_central_difference_to_the_last_bit(kind, kw
     # Exponents other than 2, 0.5 and 1 (alphas 0.3 and 2) keep the batched form: pow() may
     # differ from numpy's power in the last bit.
     fast = set(system._exponent_list) <= {2.0, 0.5, 1.0}
-    assert (system._compiled_batch is None) == (not fast)
+    assert (system._compiled_jacobian is None) == (not fast or system.n_rules > 32)
     assert fast or (kind == 't3' and kwargs.get('alpha_lower') == 0.3)
     h = fuzzy._JACOBIAN_STEP * system._scale
-    for x in np.random.default_rng(5).uniform(-3, 3, (40, n)):
+    # Random points, signed zeros, centres and points beyond the clip range.
+    points = np.vstack([np.random.default_rng(5).uniform(-3, 3, (40, n)), np.zeros((1, n)),
+                        -np.zeros((1, n)), np.ones((1, n)), -np.ones((1, n)),
+                        np.full((1, n), 5.0), np.full((1, n), -2.95)])
+    for x in points:
         both = np.concatenate([x + np.diag(h), x - np.diag(h)])
         beta = system._basis_scaled(system.normalize(both))
         expected = ((beta[:n] - beta[n:]) / (2.0 * h[:, None])).T
@@ -92,6 +96,14 @@ def test_jacobian_equals_the_batched_central_difference_to_the_last_bit(kind, kw
         assert got.strides == expected.strides
         theta = np.random.default_rng(1).normal(size=system.n_params)
         assert np.array_equal(theta @ got, theta @ expected)
+
+
+def test_compiled_code_is_shared_by_equal_settings():
+    a = fuzzy.FuzzySystem(fuzzy.FuzzySettings(n_inputs=4))
+    b = fuzzy.FuzzySystem(fuzzy.FuzzySettings(n_inputs=4))
+    c = fuzzy.FuzzySystem(fuzzy.FuzzySettings(n_inputs=4, spread_left=1.5))
+    assert a._compiled is b._compiled and a._compiled_jacobian is b._compiled_jacobian
+    assert c._compiled is not a._compiled
 
 
 def test_a_rule_base_too_large_to_compile_uses_the_point_basis():
@@ -277,7 +289,7 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
 
 
 def _rollout_reference(x0, ub, f0, g0, T, clip):
-    """The robot-mode linearization trajectory as array operations (the plain form)."""
+    """Return the robot-mode linearization trajectory by array operations (the plain form)."""
     N = ub.shape[0]
     g0 = np.clip(g0, -clip, clip)
     xb = np.empty((N + 1, 3))

@@ -86,6 +86,7 @@ margin); with overlapping supports (checked in the settings) at least one member
 input is then > 0, so every denominator is > 0.  The denominators are still guarded.
 """
 
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 import itertools
 import math
@@ -226,19 +227,124 @@ def _pairwise_expr(names) -> str:
     return '({} + {})'.format(_pairwise_expr(names[:half]), _pairwise_expr(names[half:]))
 
 
-#: Largest rule base whose single-point basis is compiled (3 inputs: 8 rules; 8 inputs with
-#: two centres: 256, about 2000 lines, compiled in a few ms).
+#: Largest rule base whose single-point basis is compiled (3 inputs: 8 rules, compiled in
+#: about 1 ms; 8 inputs with two centres: 256, about 40 ms), and whose 2 n Jacobian points
+#: are (5 inputs: 32 rules, about 25 ms).
 _COMPILE_MAX_RULES = 256
+_COMPILE_MAX_JACOBIAN_RULES = 32
+#: Compiled functions per FuzzySettings (a settings value always gives the same code), so
+#: that a new estimator on the same rule base (OnlineEstimator.with_settings, at a sample
+#: boundary of the estimator node) compiles nothing.  Bounded: the oldest entry goes.
+_COMPILED: 'OrderedDict' = OrderedDict()
+_COMPILED_ENTRIES = 16
 
 
-def _compile_point_basis(system: 'FuzzySystem', pairwise: bool = True):
+def _compiled_for(system: 'FuzzySystem'):
+    """Return (point basis, Jacobian points) compiled for the system, or None for each."""
+    key = system.settings
+    entry = _COMPILED.get(key)
+    if entry is None:
+        rules = system.n_rules
+        # The Jacobian only where every grade takes numpy's power fast path (r * r, sqrt,
+        # r): another exponent's pow() may differ from numpy's in the last bit, which the
+        # central difference would magnify by 1 / (2 h).
+        exact = set(system._exponent_list) <= {2.0, 0.5, 1.0}
+        entry = (_compile_point_basis(system) if rules <= _COMPILE_MAX_RULES else None,
+                 _compile_jacobian_points(system)
+                 if exact and rules <= _COMPILE_MAX_JACOBIAN_RULES else None)
+        _COMPILED[key] = entry
+        if len(_COMPILED) > _COMPILED_ENTRIES:
+            _COMPILED.popitem(last=False)
+    return entry
+
+
+def _basis_code(system: 'FuzzySystem', points, pairwise: bool, by_point: bool) -> str:
+    """
+    Return the body of a function computing the basis at several points, straight-line.
+
+    :param points: per point, per input, (expression of the physical input, tag); inputs
+        of equal tag share their grades and the firing prefixes made of them only.
+    :param pairwise: sum the firings in numpy's pairwise order (else one by one).
+    :param by_point: return the values point after point (else value index after value
+        index, i.e. the (points, n_params) array in column-major order).
+    """
+    s = system.settings
+    n, m = s.n_inputs, len(system._center_list)
+    f = repr                                       # repr of a float reads back exactly
+    rules = [tuple(row) for row in system.rule_table.tolist()]
+    lines, grades, prefixes, results = [], set(), set(), []
+    for number, point in enumerate(points):
+        for i, (expr, tag) in enumerate(point):
+            if (i, tag) in grades:
+                continue
+            grades.add((i, tag))
+            scale = system._scale_list[i]
+            value = expr if scale == 1.0 else '({} / {})'.format(expr, f(scale))
+            lines.append('    z{}{} = _min(_max({}, {}), {})'.format(
+                i, tag, value, f(system._low), f(system._high)))
+            for j, c in enumerate(system._center_list):
+                spread = (f(s.spread_left) if system._equal_spreads else
+                          '({} if z{}{} <= {} else {})'.format(
+                              f(s.spread_left), i, tag, f(c), f(s.spread_right)))
+                lines.append('    r{}{}_{} = _min(_abs(z{}{} - {}) / {}, 1.0)'.format(
+                    i, tag, j, i, tag, f(c), spread))
+            for e_index, e in enumerate(system._exponent_list):
+                for j in range(m):
+                    r = 'r{}{}_{}'.format(i, tag, j)
+                    grade = {2.0: '{0} * {0}', 0.5: '_sqrt({0})', 1.0: '{0}'}.get(
+                        e, '{0} ** ' + f(e)).format(r)
+                    lines.append('    g{}_{}{}_{} = 1.0 - {}'.format(e_index, i, tag, j, grade))
+        tags = [tag for _, tag in point]
+
+        def firing(e_index, prefix):
+            return 'f{}_{}_{}'.format(e_index, ''.join(tags[:len(prefix)]),
+                                      '_'.join(str(j) for j in prefix))
+
+        sums = []
+        for e_index in range(len(system._exponent_list)):
+            # Prefix products in rule-table order: firing of (j0 .. jk) times g_k+1.
+            for k in range(1, n + 1):
+                for prefix in sorted({rule[:k] for rule in rules}):
+                    name = firing(e_index, prefix)
+                    if name in prefixes:
+                        continue
+                    prefixes.add(name)
+                    grade = 'g{}_{}{}_{}'.format(e_index, k - 1, tags[k - 1], prefix[-1])
+                    lines.append('    {} = {}'.format(name, grade if k == 1 else '{} * {}'.format(
+                        firing(e_index, prefix[:-1]), grade)))
+            names = [firing(e_index, rule) for rule in rules]
+            sums.append(_pairwise_expr(names) if pairwise else ' + '.join(names))
+        for e_index, total in enumerate(sums):
+            lines.append('    s{}_{} = {}'.format(e_index, number, total))
+        for level, weight in enumerate(system._weight_list):
+            den = '0.0'
+            for e_index, lv in system._block_list:
+                if lv == level:
+                    den = '({} + s{}_{})'.format(den, e_index, number)
+            lines.append('    c{}_{} = {} / _max({}, {})'.format(
+                level, number, f(weight), den, f(_TINY)))
+        results.append(['{} * c{}_{}'.format(firing(e_index, rule), level, number)
+                        for e_index, level in system._block_list for rule in rules])
+    values = ([v for point in results for v in point] if by_point else
+              [point[p] for p in range(system.n_params) for point in results])
+    lines.append('    return ({},)'.format(', '.join(values)))
+    return '\n'.join(lines)
+
+
+def _compile(system: 'FuzzySystem', arguments, body: str, name: str):
+    """Compile ``def basis(arguments): body`` and return the function."""
+    source = 'def basis({}, _min=min, _max=max, _abs=abs, _sqrt=_math_sqrt):\n{}'.format(
+        ', '.join(arguments), body)
+    namespace = {'_math_sqrt': math.sqrt}
+    where = '<fuzzy {} {} x {}>'.format(
+        name, system.settings.n_inputs, len(system._center_list))
+    exec(compile(source, where, 'exec'), namespace)
+    return namespace['basis']
+
+
+def _compile_point_basis(system: 'FuzzySystem'):
     """
     Return :meth:`FuzzySystem._point_basis` written out as straight-line code for one system.
-
-    With ``pairwise`` False the firings are summed one by one from the first instead: the
-    order numpy takes when the batched basis (:meth:`FuzzySystem._basis_scaled`) reduces
-    several points at once (as :meth:`FuzzySystem.basis_jacobian` did), which is what the
-    Jacobian reproduces.
 
     The generated function takes the n_inputs floats (physical units) and returns the basis
     as a tuple: the same operations on the same floats in the same order as
@@ -248,59 +354,33 @@ def _compile_point_basis(system: 'FuzzySystem', pairwise: bool = True):
     same values to the last bit (a test checks it), without the loops, lists and calls.
     A division by a scale of 1.0 is left out (x / 1.0 is x, bit for bit).
     """
-    s = system.settings
-    n, m = s.n_inputs, len(system._center_list)
-    f = repr                                       # repr of a float reads back exactly
-    lines = ['def basis({}, _min=min, _max=max, _abs=abs, _sqrt=_math_sqrt):'.format(
-        ', '.join('x{}'.format(i) for i in range(n)))]
-    for i, scale in enumerate(system._scale_list):
-        value = 'x{}'.format(i) if scale == 1.0 else '(x{} / {})'.format(i, f(scale))
-        lines.append('    z{} = _min(_max({}, {}), {})'.format(
-            i, value, f(system._low), f(system._high)))
-    for i in range(n):
-        for j, c in enumerate(system._center_list):
-            spread = (f(s.spread_left) if system._equal_spreads else
-                      '({} if z{} <= {} else {})'.format(
-                          f(s.spread_left), i, f(c), f(s.spread_right)))
-            lines.append('    r{}_{} = _min(_abs(z{} - {}) / {}, 1.0)'.format(
-                i, j, i, f(c), spread))
-    sums = []
-    rules = [tuple(row) for row in system.rule_table.tolist()]
+    n = system.settings.n_inputs
+    arguments = ['x{}'.format(i) for i in range(n)]
+    point = [(x, '') for x in arguments]
+    return _compile(system, arguments, _basis_code(system, [point], True, True), 'basis')
 
-    def tag(prefix):
-        return '_'.join(str(j) for j in prefix)
 
-    for e_index, e in enumerate(system._exponent_list):
+def _compile_jacobian_points(system: 'FuzzySystem'):
+    """
+    Return the basis at the 2 n points x +- h_i e_i of the central difference, compiled.
+
+    The generated function takes x (n floats) and h (n floats) and returns the (2 n,
+    n_params) array of :meth:`FuzzySystem.basis_jacobian`'s batched form in column-major
+    order (its memory layout) as a flat tuple: the points x + h_i e_i, then x - h_i e_i, the
+    inputs off the diagonal x_j + 0.0 and x_j - 0.0 as the batched form adds them (their
+    grades are those of x_j + 0.0: a signed zero changes neither |z - c| nor z <= c, so
+    they are computed once and shared, as are the firing prefixes made of them), the
+    firings summed one by one from the first (the order numpy takes when it reduces several
+    points at once).  The same values to the last bit (a test checks it).
+    """
+    n = system.settings.n_inputs
+    arguments = ['x{}'.format(i) for i in range(n)] + ['h{}'.format(i) for i in range(n)]
+    points = []
+    for sign, tag in (('+', 'p'), ('-', 'm')):
         for i in range(n):
-            for j in range(m):
-                r = 'r{}_{}'.format(i, j)
-                grade = {2.0: '{0} * {0}', 0.5: '_sqrt({0})', 1.0: '{0}'}.get(
-                    e, '{0} ** ' + f(e)).format(r)
-                lines.append('    g{}_{}_{} = 1.0 - {}'.format(e_index, i, j, grade))
-        # Prefix products in rule-table order: firing of prefix (j0 .. jk) times g_k+1.
-        for k in range(1, n + 1):
-            for prefix in sorted({rule[:k] for rule in rules}):
-                grade = 'g{}_{}_{}'.format(e_index, k - 1, prefix[-1])
-                lines.append('    f{}_{} = {}'.format(e_index, tag(prefix), grade if k == 1 else
-                                                      'f{}_{} * {}'.format(
-                                                          e_index, tag(prefix[:-1]), grade)))
-        names = ['f{}_{}'.format(e_index, tag(rule)) for rule in rules]
-        sums.append(_pairwise_expr(names) if pairwise else ' + '.join(names))
-    for e_index, total in enumerate(sums):
-        lines.append('    s{} = {}'.format(e_index, total))
-    for level, weight in enumerate(system._weight_list):
-        den = '0.0'
-        for e_index, lv in system._block_list:
-            if lv == level:
-                den = '({} + s{})'.format(den, e_index)
-        lines.append('    c{} = {} / _max({}, {})'.format(level, f(weight), den, f(_TINY)))
-    values = ['f{}_{} * c{}'.format(e_index, tag(rule), level)
-              for e_index, level in system._block_list for rule in rules]
-    lines.append('    return ({},)'.format(', '.join(values)))
-    namespace = {'_math_sqrt': math.sqrt}
-    exec(compile('\n'.join(lines), '<fuzzy basis {} x {}{}>'.format(
-        n, m, '' if pairwise else ', sequential sums'), 'exec'), namespace)
-    return namespace['basis']
+            points.append([('(x{} {} h{})'.format(j, sign, j), '{}{}'.format(tag, j)) if j == i
+                           else ('(x{} + 0.0)'.format(j), 'b') for j in range(n)])
+    return _compile(system, arguments, _basis_code(system, points, False, False), 'jacobian')
 
 
 def membership_grades(z, centers, spread_left: float, spread_right: float,
@@ -381,15 +461,10 @@ class FuzzySystem:
         self._block_list = list(zip(self._block_exp.tolist(), self._block_level.tolist()))
         self._weight_list = self.level_weights.tolist()
         self._equal_spreads = settings.spread_left == settings.spread_right
-        # _point_basis written out for this rule base, one Python expression per value
-        # (:func:`_compile_point_basis`); None for rule bases too large to write out.
-        compiled = self.n_rules <= _COMPILE_MAX_RULES
-        self._compiled = _compile_point_basis(self) if compiled else None
-        # For the Jacobian only where every grade takes numpy's power fast path (r * r,
-        # sqrt, r): another exponent's pow() may differ from numpy's in the last bit, which
-        # the central difference would magnify by 1 / (2 h).
-        exact = set(exponents) <= {2.0, 0.5, 1.0}
-        self._compiled_batch = _compile_point_basis(self, False) if compiled and exact else None
+        # _point_basis and the Jacobian's 2 n points written out for this rule base
+        # (:func:`_compile_point_basis`, :func:`_compile_jacobian_points`); None where the
+        # rule base is too large to write out (or, for the Jacobian, not exact).
+        self._compiled, self._compiled_jacobian = _compiled_for(self)
         self._jacobian_steps = (_JACOBIAN_STEP * self._scale).tolist()
         self._jacobian_divisor = 2.0 * (_JACOBIAN_STEP * self._scale)[:, None]
 
@@ -539,24 +614,17 @@ class FuzzySystem:
         if x.shape != (n,):
             raise ValueError('FuzzySystem: expected inputs of shape ({},), got {}'.format(
                 n, x.shape))
-        if self._compiled_batch is None:
+        if self._compiled_jacobian is None:
             h = _JACOBIAN_STEP * self._scale
             steps = np.diag(h)
             both = np.concatenate([x + steps, x - steps])          # (2n, n)
             beta = self._basis_scaled(self.normalize(both))        # (2n, P)
             return ((beta[:n] - beta[n:]) / (2.0 * h[:, None])).T
-        # The basis at each of the 2n points x +- h_i e_i (x_j + 0.0 off the diagonal, as
-        # x + diag(h) adds), summed in the batched basis's order: its values to the last bit
-        # (a test checks it), without its ~20 numpy calls.
-        basis = self._compiled_batch
-        xs = x.tolist()
-        rows = [basis(*[v + (h if j == i else 0.0) for j, v in enumerate(xs)])
-                for i, h in enumerate(self._jacobian_steps)]
-        rows += [basis(*[v - (h if j == i else 0.0) for j, v in enumerate(xs)])
-                 for i, h in enumerate(self._jacobian_steps)]
-        # Column-major, as the batched basis is laid out: the Jacobian then has its memory
-        # layout too, and theta @ J takes the same BLAS path (another sums in another order).
-        beta = np.array(rows, order='F')
+        # The basis at the 2n points x +- h_i e_i, in the batched form's summation order and
+        # memory layout (column-major): its values to the last bit (a test checks it), and
+        # theta @ J then takes the same BLAS path (another layout sums in another order).
+        flat = self._compiled_jacobian(*x.tolist(), *self._jacobian_steps)
+        beta = np.array(flat).reshape(self.n_params, 2 * n).T
         return ((beta[:n] - beta[n:]) / self._jacobian_divisor).T
 
 
