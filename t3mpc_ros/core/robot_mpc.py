@@ -743,7 +743,8 @@ class RobotMPC:
         a31 = tg[:, 0]
         a32 = tg[:, 1] + T * u1
         a33 = 1.0 + tg[:, 2]
-        b31 = T * x2 + 0.5 * T * T * u2
+        tx2 = T * x2
+        b31 = tx2 + 0.5 * T * T * u2
         b32 = 0.5 * T * T * u1
         # vals[...] = -b written in place (np.negative into the slice, no temporary).
         np.negative(b31, out=vals[pos['b31']])
@@ -752,8 +753,10 @@ class RobotMPC:
         np.negative(a32[1:], out=vals[pos['a32']])
         np.negative(a33[1:], out=vals[pos['a33']])
         # Affine term e_i = g3(xb_i, ub_i) - a_i . xb_i - b_i . ub_i, g3 the exact map.
-        g3 = xb[:N, 2] + T * fb + T * x2 * u1 + 0.5 * T * T * u1 * u2
-        e = g3 - a31 * xb[:N, 0] - a32 * x2 - a33 * xb[:N, 2] - b31 * u1 - b32 * u2
+        # The products T x2 u1 and (T^2 / 2) u1 u2 are (T x2) u1 and b32 u2: computed once.
+        bend = b32 * u2
+        g3 = xb[:N, 2] + T * fb + tx2 * u1 + bend
+        e = g3 - a31 * xb[:N, 0] - a32 * x2 - a33 * xb[:N, 2] - b31 * u1 - bend
         # Dynamics rows: (x0_1, x0_2, e_0 + a_0 . x0) for stage 0, (0, 0, e_i) after it (the
         # zeros are written once, by _fill_constant_rows).
         x0 = xb[0]
@@ -767,7 +770,7 @@ class RobotMPC:
         r = self._r_ub
         hi[r:r + 2 * N:2] = self._margin_v / c              # m v_max / c
         hi[r + 1:r + 2 * N:2] = self._margin_w * c * c      # m omega_max c^2
-        lo[r:r + 2 * N] = -hi[r:r + 2 * N]
+        np.negative(hi[r:r + 2 * N], out=lo[r:r + 2 * N])
         vals[pos['acc_v']] = c
         np.negative(c[:-1], out=vals[pos['acc_v_prev']])
         vals[pos['acc_w']] = ic2
