@@ -237,10 +237,17 @@ def test_paper_bounds_in_place_equal_the_concatenated_ones(y):
         # The in-place rows are clamped to OSQP's infinity by the solver's update.
         lo2, hi2 = np.maximum(lo2, -OSQP_INFTY), np.minimum(hi2, OSQP_INFTY)
         assert np.array_equal(lo, lo2) and np.array_equal(hi, hi2)
-        dv = rng.normal(size=3)
+        dv = rng.normal(size=3) * (1.0 if _ % 2 else 5.0)      # some moves beyond the boxes
         s = mpc.settings
         expected = np.clip(v_prev + np.clip(dv, s.du_min, s.du_max), s.u_min, s.u_max)
         assert np.array_equal(mpc._project(v_prev, dv), expected)
+        # The clip and the active flag of the same pass, against numpy's forms.
+        v, clip, active = mpc._project_list(v_prev.tolist(), dv.tolist())
+        assert v == expected.tolist()
+        assert clip == float(np.max(np.abs(expected - (v_prev + dv))))
+        near = [np.abs(expected - np.asarray(b)) < 1e-6 for b in (s.u_min, s.u_max)]
+        near += [np.abs(expected - v_prev - np.asarray(b)) < 1e-6 for b in (s.du_min, s.du_max)]
+        assert active == bool(np.any(near))
 
 
 def test_core_at_a_revision_loads_beside_the_current_core():

@@ -437,14 +437,26 @@ class PaperMPC:
 
     def _project(self, v_prev, dv):
         """Clip the first move to the dv box, then v to its box (always feasible)."""
-        return np.array(self._project_list(v_prev.tolist(), dv.tolist()))
+        return np.array(self._project_list(v_prev.tolist(), dv.tolist())[0])
 
     def _project_list(self, v_prev, dv):
-        """:meth:`_project` on lists of three floats; returns a list."""
-        # np.clip's min(max()) on the three floats (the same values, no array calls).
-        du_lo, du_hi, u_lo, u_hi = self._box
-        return [min(max(p + min(max(d, a), b), c), e) for p, d, a, b, c, e in zip(
-            v_prev, dv, du_lo, du_hi, u_lo, u_hi)]
+        """
+        Return :meth:`_project` on lists of three floats, with the step's clip and active flag.
+
+        One pass over the channels on floats: v = clip(v_prev + clip(dv, du box), u box)
+        (np.clip's min(max())), the clip max |v - (v_prev + dv)| and whether v or v - v_prev
+        is within 1e-6 of a bound.
+
+        :returns: (v as a list, clip, active).
+        """
+        vl, clips, active = [], [], False
+        for b, d, dlo, dhi, lo, hi in zip(v_prev, dv, *self._box):
+            a = min(max(b + min(max(d, dlo), dhi), lo), hi)
+            vl.append(a)
+            clips.append(abs(a - (b + d)))
+            active = active or (abs(a - lo) < 1e-6 or abs(a - hi) < 1e-6
+                                or abs(a - b - dlo) < 1e-6 or abs(a - b - dhi) < 1e-6)
+        return vl, max(clips), active
 
     # ------------------------------------------------------------------- step
     def set_time_limit(self, seconds: float) -> None:
@@ -513,16 +525,8 @@ class PaperMPC:
             self.counters.fallbacks += 1
             dvl = (-self._H_inv @ g)[:self.p].tolist()
             status = 'fallback_' + status.replace(' ', '_')
-        pl = self.v_prev.tolist()
-        vl = self._project_list(pl, dvl)
-        # The clip and the active flag on floats: max |v - (v_prev + dv)| and whether v or
-        # v - v_prev is within 1e-6 of a bound.
-        du_lo, du_hi, u_lo, u_hi = self._box
-        clip = max(abs(a - (b + d)) for a, b, d in zip(vl, pl, dvl))
+        vl, clip, active = self._project_list(self.v_prev.tolist(), dvl)
         self.counters.max_clip = max(self.counters.max_clip, clip)
-        active = any(abs(a - lo) < 1e-6 or abs(a - hi) < 1e-6 or abs(a - b - dlo) < 1e-6
-                     or abs(a - b - dhi) < 1e-6
-                     for a, b, lo, hi, dlo, dhi in zip(vl, pl, u_lo, u_hi, du_lo, du_hi))
         v = np.array(vl)
         self.v_prev = v
         self._count(status)
