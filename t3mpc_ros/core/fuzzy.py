@@ -740,6 +740,8 @@ class OnlineEstimator:
         self._needs_u = max(0, int(self._pick.max()) - 2)   # how many u entries are needed
         self._delta = settings.forgetting * (1.0 - settings.forgetting) / settings.p_max
         self._identity_pick = self._pick.tolist() == [0, 1, 2]
+        # (feature index, state index) of the features that are states (x1, x2, x3).
+        self._state_features = [(k, idx) for k, idx in enumerate(self._pick.tolist()) if idx < 3]
         self.reset()
 
     # -- state -------------------------------------------------------------------------
@@ -870,11 +872,12 @@ class OnlineEstimator:
         f = float(self._theta @ self._basis_at(z))
         if abs(f) >= self.settings.output_cap:
             return grad
-        g = self._theta @ self.system.basis_jacobian(np.array(z))   # d f / d features
-        for k, idx in enumerate(self._pick):
-            if idx < 3:
-                grad[idx] += g[k]
-        return grad
+        g = (self._theta @ self.system.basis_jacobian(np.array(z))).tolist()   # d f / d z
+        # grad[idx] += g[k] for the features that are states, on floats (0.0 + g as above).
+        out = [0.0, 0.0, 0.0]
+        for k, idx in self._state_features:
+            out[idx] += g[k]
+        return np.array(out)
 
     def update(self, x, u_prev, target: float) -> EstimatorStep:
         """
