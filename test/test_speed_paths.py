@@ -326,3 +326,26 @@ def test_robot_rollout_on_floats_equals_the_array_form(clip):
         expected = _rollout_reference(x0, ub, f0, g0, mpc.settings.T, clip)
         for a, b in zip(got, expected):
             assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize('model', ['chained', 'paper', 'unicycle'])
+@pytest.mark.parametrize('substeps', [1, 4])
+def test_compiled_rk4_equals_the_stage_calls(model, substeps):
+    from t3mpc_ros.core.plants import make_plant, PlantSettings
+    settings = PlantSettings(
+        model=model, substeps=substeps, x0=(0.1, -0.2, 0.3),
+        F=UnknownDynamicsSettings(terms=(Term('sin', 0.3, 1), Term('prod', 0.2, 1, 3))),
+        d=DisturbanceSettings(constant=0.1, sinusoids=((0.2, 0.5, 0.3),)))
+    plant = make_plant(settings)
+    assert plant._compiled is not None
+    rng = np.random.default_rng(6)
+    for k in range(200):
+        x = tuple(rng.uniform(-1.0, 1.0, 3).tolist())
+        u = tuple(rng.normal(size=plant.n_inputs).tolist())
+        noise = float(rng.normal())
+        assert plant._compiled(k * 0.02, x, u, noise) == plant._integrate_stages(
+            k * 0.02, x, u, noise)
+    # The same failure where math cannot go on (an infinite state).
+    for integrate in (plant._compiled, plant._integrate_stages):
+        with pytest.raises((ValueError, OverflowError)):
+            integrate(0.0, (math.inf, math.inf, math.inf), (1.0,) * plant.n_inputs, 0.0)

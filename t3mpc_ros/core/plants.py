@@ -442,6 +442,10 @@ class Plant:
         self.d = Disturbance(settings.d, settings.T)
         self._x: Tuple[float, float, float] = settings.x0
         self._k = 0
+        # The RK4 sample written out for this plant class (:meth:`_compile_integrator`),
+        # where the class states its right-hand side as source (``_rhs_source``).
+        self._compiled = (self._compile_integrator()
+                          if type(self).__dict__.get('_rhs_source') else None)
         self.reset()
 
     # -- state -------------------------------------------------------------------------------
@@ -548,9 +552,58 @@ class Plant:
                          chained=np.array(self._chained(x)), truth=truth,
                          ok=status == 'ok', status=status)
 
+    #: The right-hand side as source, for :meth:`_compile_integrator`: (lines before,
+    #: (x1', x2', x3')) in the stage state y0, y1, y2, the inputs u0, u1 (, u2), the smooth
+    #: part sm and the noise nz of d, F as _F; exactly :meth:`_deriv`'s operations.  None:
+    #: :meth:`_integrate` calls :meth:`_deriv`.
+    _rhs_source: Optional[Tuple[Tuple[str, ...], Tuple[str, str, str]]] = None
+
+    def _compile_integrator(self):
+        """
+        Return :meth:`_integrate`'s RK4 sample as one generated function (same values).
+
+        The same operations in the same order on the same floats as the loop below with
+        :meth:`_deriv` (the stages' states, the shared middle d, the weighted sum), without
+        the 16 method calls and tuples per sample; F and d stay the compiled sums.
+        """
+        prelude, rhs = self._rhs_source
+        inputs = ', '.join('u{}'.format(i) for i in range(self.n_inputs))
+        lines = ['def integrate(t0, x, uu, nz, _F=_F, _sm=_sm, _h=_h):',
+                 '    {}, = uu'.format(inputs),
+                 '    x0, x1, x2 = x',
+                 '    half = 0.5 * _h',
+                 '    for m in range({}):'.format(self._substeps),
+                 '        ts = t0 + m * _h',
+                 '        s1, s2, s4 = _sm(ts), _sm(ts + half), _sm(ts + _h)']
+        stages = (('x0', 'x1', 'x2', 's1'),
+                  ('x0 + half * a1', 'x1 + half * b1', 'x2 + half * c1', 's2'),
+                  ('x0 + half * a2', 'x1 + half * b2', 'x2 + half * c2', 's2'),
+                  ('x0 + _h * a3', 'x1 + _h * b3', 'x2 + _h * c3', 's4'))
+        for n, stage in enumerate(stages, 1):
+            lines.append('        y0, y1, y2, sm = {}, {}, {}, {}'.format(*stage))
+            lines += ['        ' + line for line in prelude]
+            lines.append('        a{0}, b{0}, c{0} = {1}, {2}, {3}'.format(n, *rhs))
+        lines += ['        s6 = _h / 6.0',
+                  '        x0, x1, x2 = (x0 + s6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),',
+                  '                      x1 + s6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4),',
+                  '                      x2 + s6 * (c1 + 2.0 * c2 + 2.0 * c3 + c4))',
+                  '    return (x0, x1, x2)']
+        namespace = {'_F': self.F.fast3, '_sm': self.d.fast_smooth, '_h': self._h,
+                     '_sin': math.sin, '_cos': math.cos, '_tan': math.tan}
+        exec(compile('\n'.join(lines), '<{} RK4>'.format(type(self).__name__), 'exec'),
+             namespace)
+        return namespace['integrate']
+
     def _integrate(self, t0: float, x: Tuple[float, float, float], uu: Tuple[float, ...],
                    noise: float) -> Tuple[float, float, float]:
         """Return the state after one sample from x at t0 (RK4, ``substeps`` sub-steps)."""
+        if self._compiled is not None:
+            return self._compiled(t0, x, uu, noise)
+        return self._integrate_stages(t0, x, uu, noise)
+
+    def _integrate_stages(self, t0: float, x: Tuple[float, float, float],
+                          uu: Tuple[float, ...], noise: float) -> Tuple[float, float, float]:
+        """:meth:`_integrate` by calls of :meth:`_deriv` (the plain form)."""
         smooth = self.d.fast_smooth
         h = self._h
         half = 0.5 * h
@@ -580,6 +633,7 @@ class ChainedPlant(Plant):
     """
 
     n_inputs = 2
+    _rhs_source = ((), ('u0', 'u1', '_F(y0, y1, y2) + y1 * u0 + sm + nz'))
 
     def _deriv(self, x, u, smooth, noise):
         u1, u2 = u
@@ -595,6 +649,7 @@ class PaperPlant(Plant):
     """
 
     n_inputs = 3
+    _rhs_source = ((), ('u0', 'u1', '_F(y0, y1, y2) + sm + nz + u2'))
 
     def _deriv(self, x, u, smooth, noise):
         u1, u2, u3 = u
@@ -627,6 +682,9 @@ class UnicyclePlant(Plant):
             raise ValueError('UnicyclePlant: initial theta = {:.6g} deg is beyond '
                              'theta_limit_deg = {:.6g} deg'.format(
                                  math.degrees(x0[2]), self.settings.theta_limit_deg))
+
+    _rhs_source = (('c = _cos(y2)', 's = _sin(y2)', 'f = _F(y0, _tan(y2), y1)'),
+                   ('u0 * c', 'u0 * s + f + sm + nz', 'u1'))
 
     def _deriv(self, x, u, smooth, noise):
         v, omega = u
