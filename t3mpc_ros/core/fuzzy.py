@@ -776,7 +776,6 @@ class OnlineEstimator:
         # z_k-1, which it predicted at one sample before).  A pure function of the features,
         # so the cache changes no value.
         self._work = (np.empty((n, n)), np.empty((n, n)))
-        self._outer = np.empty((n, n))
         self._cache_key = None
         self._cache_basis = None
 
@@ -913,8 +912,10 @@ class OnlineEstimator:
         # The operations of  p = (p - outer(k, pb)) / lam;  p -= delta (p @ p);
         # p = (p + p.T) / 2, in place in the work arrays (the same values, no allocation).
         work, square = self._work
-        # k[:, None] * pb is np.outer's product (the ufunc's outer method costs more).
-        outer = np.multiply(k[:, None], pb, out=self._outer)
+        # k[:, None] * pb is np.outer's product (the ufunc's outer method costs more); it is
+        # written into the square's array, which the matmul overwrites after the subtraction
+        # has used it (three 32 x 32 arrays in play instead of four: fewer cache misses).
+        outer = np.multiply(k[:, None], pb, out=square)
         np.subtract(p, outer, out=work)
         work /= lam
         np.matmul(work, work, out=square)
