@@ -349,3 +349,25 @@ def test_compiled_rk4_equals_the_stage_calls(model, substeps):
     for integrate in (plant._compiled, plant._integrate_stages):
         with pytest.raises((ValueError, OverflowError)):
             integrate(0.0, (math.inf, math.inf, math.inf), (1.0,) * plant.n_inputs, 0.0)
+
+
+@pytest.mark.parametrize('name', ['chaotic', 'robot_perturbed'])
+def test_closed_loop_run_pauses_the_collector_and_makes_no_cycles(name):
+    import gc
+    from t3mpc_ros import simulate
+    from t3mpc_ros.core.scenario import ClosedLoop, scenario_from_mapping
+    data = simulate.load_scenario_mapping(name)
+    data['duration'] = 4.0
+    loop = ClosedLoop(scenario_from_mapping(data, name))
+    gc.collect()
+    assert gc.isenabled()
+    loop.run()
+    # Restored after the run, and nothing the run made needs the cyclic collector.
+    assert gc.isenabled() and len(loop.trace.t) == 200
+    assert gc.collect() == 0
+    gc.disable()
+    try:
+        loop.run(10)
+        assert not gc.isenabled()            # a paused collector stays paused
+    finally:
+        gc.enable()

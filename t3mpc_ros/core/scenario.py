@@ -31,6 +31,7 @@ so that a lockstep ROS run can be compared with it number for number.
 """
 
 from dataclasses import dataclass, field, replace
+import gc
 import math
 import time
 from typing import Any, Dict, List, Mapping, Optional
@@ -369,10 +370,22 @@ class ClosedLoop:
 
         The run stops early when the plant refuses a step or the run diverges (``ok`` False,
         ``stop_reason`` and ``divergence`` say why).
+
+        Python's cyclic garbage collector is paused for the run (and restored after): its
+        full collections walk every object of numpy, scipy and osqp, 3-4 ms each, and landed
+        in about 2 % of the samples (p99 of the paper-mode step 1.5 ms with it, 0.22 ms
+        without, chaotic); a step makes no reference cycles (a test checks it), so nothing
+        is left for it to collect.
         """
-        for _ in range(self.scenario.steps if steps is None else steps):
-            if not self.step():
-                break
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            for _ in range(self.scenario.steps if steps is None else steps):
+                if not self.step():
+                    break
+        finally:
+            if enabled:
+                gc.enable()
         return self.trace
 
 
