@@ -15,8 +15,9 @@ it needs the git repository this file is in.  ``--quick`` (for CI) uses short ru
 full mode (for docs/performance.md) runs the 25 s scenarios.
 
 Figures: paper-mode step (estimate + QP + RLS update) at ny = 10 and 20; robot-mode step
-with the estimate at N = 25 and 50; T3 / IT2 / T1 predict + update; offline simulation
-speed as x real time; the paper-mode QP with OSQP set up once and updated (the package)
+with the estimate at N = 25 and 50 (and the OSQP part of each step); T3 / IT2 / T1
+predict + update; offline simulation speed as x real time, of the interleaved closed loops
+and of whole ``ClosedLoop.run`` calls (what ``simulate`` runs); the paper-mode QP with OSQP set up once and updated (the package)
 against set up anew every step, and against DAQP, quadprog, Clarabel, PIQP and proxsuite
 when installed (the same QPs; the error of the first move, the one applied, against
 quadprog's exact active-set solution, and status counts); the import time of each node's
@@ -125,10 +126,15 @@ def _current_core():
 
 
 # ------------------------------------------------------------------------- closed loops
-def _scenario(core, name: str, duration: float, section: str, changes: Dict[str, Any]):
+def _scenario_mapping(name: str, duration: float) -> Dict[str, Any]:
     from t3mpc_ros import simulate
     data = simulate.load_scenario_mapping(name)
     data['duration'] = duration
+    return data
+
+
+def _scenario(core, name: str, duration: float, section: str, changes: Dict[str, Any]):
+    data = _scenario_mapping(name, duration)
     if changes:
         data[section] = dict(data.get(section) or {}, **changes)
     return core.scenario.scenario_from_mapping(data, name)
@@ -199,6 +205,31 @@ def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
     if old is not None:
         a, b = np.asarray(loops['old'].trace.z), np.asarray(loops['new'].trace.z)
         out['max_state_difference'] = float(np.max(np.abs(a - b)))
+    return out
+
+
+def offline_runs(duration: float, old=None) -> Dict[str, Any]:
+    """
+    Time ``ClosedLoop.run`` (what ``simulate`` runs) on chaotic and robot_perturbed.
+
+    One whole run per core and scenario, the cores in alternating order; x real time is the
+    simulated duration over the run's wall time (set-up excluded).
+    """
+    cores = {'new': _current_core()}
+    if old is not None:
+        cores['old'] = old
+    out: Dict[str, Any] = {}
+    for n, name in enumerate(('chaotic', 'robot_perturbed')):
+        order = list(cores) if n % 2 == 0 else list(cores)[::-1]
+        for key in order:
+            core = cores[key]
+            data = _scenario_mapping(name, duration)
+            loop = core.scenario.ClosedLoop(core.scenario.scenario_from_mapping(data, name))
+            start = time.perf_counter()
+            loop.run()
+            wall = time.perf_counter() - start
+            out.setdefault(key, {})[name] = {'x_real_time': float(duration / wall),
+                                             'steps': len(loop.trace.t)}
     return out
 
 
@@ -512,6 +543,7 @@ def run(quick: bool, against: Optional[str]) -> Dict[str, Any]:
         'chaotic', steps_paper, 'mpc', {'ny': ny, 'nu': ny}, old) for ny in (10, 20)}
     results['robot_step'] = {'N={}'.format(n): closed_loop(
         'robot_perturbed', steps_robot, 'robot_mpc', {'horizon': n}, old) for n in (25, 50)}
+    results['offline_run'] = offline_runs(3.0 if quick else 25.0, old)
     results['fls_predict_update'] = fls(steps_fls, old)
     results['paper_qp_solvers'] = {'ny={}'.format(ny): solver_comparison(ny, steps_qp)
                                    for ny in (10, 20)}
@@ -569,6 +601,13 @@ def markdown(results: Dict[str, Any]) -> str:
                 group.split('_')[0], size, new['x_real_time'], new['x_real_time_cpu'],
                 '{:.0f} / {:.0f}'.format(res['old']['x_real_time'], res['old']['x_real_time_cpu'])
                 if 'old' in res else ''))
+    runs = results['offline_run']
+    lines += ['', '| ClosedLoop.run (as simulate runs it), whole scenario | x real time | {} |'.format(
+        'at {}'.format(against) if against else ''), '|---|---|---|']
+    for name, res in runs['new'].items():
+        lines.append('| {} ({} samples) | {:.0f} | {} |'.format(
+            name, res['steps'], res['x_real_time'],
+            '{:.0f}'.format(runs['old'][name]['x_real_time']) if 'old' in runs else ''))
     for size, res in results['paper_qp_solvers'].items():
         lines += ['', 'Paper-mode QP, {}: {} variables, {} constraints, {:.0f} % of steps with '
                   'an active bound at the first move.'.format(

@@ -273,6 +273,9 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
             # The OSQP part of each step, timed from the solver's own calls.
             assert new['osqp']['n'] == new['step']['n'] and 0.0 < new['osqp_share'] < 1.0
     assert set(res['fls_predict_update']['new']) == {'t3', 'it2', 't1'}
+    for name in ('chaotic', 'robot_perturbed'):
+        run = res['offline_run']['new'][name]
+        assert run['steps'] == 150 and run['x_real_time'] > 0
     for size in ('ny=10', 'ny=20'):
         qp = res['paper_qp_solvers'][size]
         assert {'osqp_update_warm (package)', 'osqp_setup_each_step', 'quadprog'} <= set(qp)
@@ -293,6 +296,7 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     text = out_md.read_text()
     assert text == capsys.readouterr().out
     assert 'T3 FLS predict + RLS update' in text and '| quadprog |' in text
+    assert '| chaotic (150 samples) |' in text
 
 
 def _rollout_reference(x0, ub, f0, g0, T, clip):
