@@ -17,8 +17,8 @@ full mode (for docs/performance.md) runs the 25 s scenarios.
 Figures: paper-mode step (estimate + QP + RLS update) at ny = 10 and 20; robot-mode step
 with the estimate at N = 25 and 50 (and the OSQP part of each step); T3 / IT2 / T1
 predict + update; offline simulation speed as x real time, of the interleaved closed loops
-and of whole ``ClosedLoop.run`` calls (what ``simulate`` runs); the paper-mode QP with OSQP set up once and updated (the package)
-against set up anew every step, and against DAQP, quadprog, Clarabel, PIQP and proxsuite
+and of whole ``ClosedLoop.run`` calls (what ``simulate`` runs); the paper-mode QP with
+OSQP set up once and updated (the package) against set up anew every step, and against DAQP, quadprog, Clarabel, PIQP and proxsuite
 when installed (the same QPs; the error of the first move, the one applied, against
 quadprog's exact active-set solution, and status counts); the import time of each node's
 module and whether it loads scipy, osqp or matplotlib; do-mpc (CasADi + IPOPT) on the
@@ -602,8 +602,8 @@ def markdown(results: Dict[str, Any]) -> str:
                 '{:.0f} / {:.0f}'.format(res['old']['x_real_time'], res['old']['x_real_time_cpu'])
                 if 'old' in res else ''))
     runs = results['offline_run']
-    lines += ['', '| ClosedLoop.run (as simulate runs it), whole scenario | x real time | {} |'.format(
-        'at {}'.format(against) if against else ''), '|---|---|---|']
+    lines += ['', '| ClosedLoop.run (as simulate runs it), whole scenario | x real time | '
+              '{} |'.format('at {}'.format(against) if against else ''), '|---|---|---|']
     for name, res in runs['new'].items():
         lines.append('| {} ({} samples) | {:.0f} | {} |'.format(
             name, res['steps'], res['x_real_time'],
