@@ -15,14 +15,15 @@ it needs the git repository this file is in.  ``--quick`` (for CI) uses short ru
 full mode (for docs/performance.md) runs the 25 s scenarios.
 
 Figures: paper-mode step (estimate + QP + RLS update) at ny = 10 and 20; robot-mode step
-with the estimate at N = 25 and 50 (and the OSQP part of each step); T3 / IT2 / T1
-predict + update; offline simulation speed as x real time, of the interleaved closed loops
-and of whole ``ClosedLoop.run`` calls (what ``simulate`` runs); the paper-mode QP with
-OSQP set up once and updated (the package) against set up anew every step, and against
-DAQP, quadprog, Clarabel, PIQP and proxsuite when installed (the same QPs; the error of the first move, the one applied, against
-quadprog's exact active-set solution, and status counts); the import time of each node's
-module and whether it loads scipy, osqp or matplotlib; do-mpc (CasADi + IPOPT) on the
-same paper-mode problem when installed.  Exit status 0, or 2 for bad arguments.
+with the estimate at N = 25 and 50 (and the OSQP part of each step); T3 / IT2 / T1 predict
++ update; offline simulation speed as x real time, of the interleaved closed loops and of
+whole ``ClosedLoop.run`` calls (what ``simulate`` runs); the paper-mode QP with OSQP set up
+once and updated (the package) against set up anew every step, and against DAQP, quadprog,
+Clarabel, PIQP and proxsuite when installed (the same QPs; the error of the first move, the
+one applied, against quadprog's exact active-set solution, and status counts); the import
+time of each node's module and whether it loads scipy, osqp or matplotlib; do-mpc (CasADi +
+IPOPT) on the same paper-mode problem when installed.  Exit status 0, or 2 for bad
+arguments.
 """
 
 import argparse
