@@ -15,13 +15,15 @@ it needs the git repository this file is in.  ``--quick`` (for CI) uses short ru
 full mode (for docs/performance.md) runs the 25 s scenarios.
 
 Figures: paper-mode step (estimate + QP + RLS update) at ny = 10 and 20; robot-mode step
-with the estimate at N = 25 and 50; T3 / IT2 / T1 predict + update; offline simulation
-speed as x real time; the paper-mode QP with OSQP set up once and updated (the package)
-against set up anew every step, and against DAQP, quadprog, Clarabel, PIQP and proxsuite
-when installed (the same QPs; the error of the first move, the one applied, against
-quadprog's exact active-set solution, and status counts); the import time of each node's
-module and whether it loads scipy, osqp or matplotlib; do-mpc (CasADi + IPOPT) on the
-same paper-mode problem when installed.  Exit status 0, or 2 for bad arguments.
+with the estimate at N = 25 and 50 (and the OSQP part of each step); T3 / IT2 / T1 predict
++ update; offline simulation speed as x real time, of the interleaved closed loops and of
+whole ``ClosedLoop.run`` calls (what ``simulate`` runs); the paper-mode QP with OSQP set up
+once and updated (the package) against set up anew every step, and against DAQP, quadprog,
+Clarabel, PIQP and proxsuite when installed (the same QPs; the error of the first move, the
+one applied, against quadprog's exact active-set solution, and status counts); the import
+time of each node's module and whether it loads scipy, osqp or matplotlib; do-mpc (CasADi +
+IPOPT) on the same paper-mode problem when installed.  Exit status 0, or 2 for bad
+arguments.
 """
 
 import argparse
@@ -125,13 +127,41 @@ def _current_core():
 
 
 # ------------------------------------------------------------------------- closed loops
-def _scenario(core, name: str, duration: float, section: str, changes: Dict[str, Any]):
+def _scenario_mapping(name: str, duration: float) -> Dict[str, Any]:
     from t3mpc_ros import simulate
     data = simulate.load_scenario_mapping(name)
     data['duration'] = duration
+    return data
+
+
+def _scenario(core, name: str, duration: float, section: str, changes: Dict[str, Any]):
+    data = _scenario_mapping(name, duration)
     if changes:
         data[section] = dict(data.get(section) or {}, **changes)
     return core.scenario.scenario_from_mapping(data, name)
+
+
+def _time_solver(controller) -> List[float]:
+    """
+    Time the QP solver's update and solve calls of a controller; return the running list.
+
+    The instance's ``update`` and ``solve`` are wrapped (the class is untouched); each
+    sample's OSQP time (vector and matrix updates, the KKT refactorization an update of A
+    implies, and the solve) is appended by :func:`closed_loop` after every step.
+    """
+    solver = controller._solver
+    spent = [0.0]
+    for name in ('update', 'solve'):
+        inner = getattr(solver, name)
+
+        def timed(*args, _inner=inner, **kwargs):
+            start = time.perf_counter()
+            try:
+                return _inner(*args, **kwargs)
+            finally:
+                spent[0] += time.perf_counter() - start
+        setattr(solver, name, timed)
+    return spent
 
 
 def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
@@ -140,7 +170,9 @@ def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
     Run a scenario's closed loop (and the old core's, step by step interleaved).
 
     :returns: the controller step (estimate + command + update, as ``simulate`` reports it)
-        and the whole sample (plant and reference included), and x real time.
+        and the whole sample (plant and reference included), x real time, and for the
+        current core the OSQP part of each step (``osqp``: update + solve, from the
+        solver's calls; ``osqp_share``: its median over the step's median).
     """
     cores = {'new': _current_core()}
     if old is not None:
@@ -151,12 +183,15 @@ def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
         loops[key] = core.scenario.ClosedLoop(scenario)
         wall[key], cpu[key] = [], []
     order = list(loops)
+    spent, osqp = _time_solver(loops['new'].controller), []
     for k in range(steps):
         for key in (order if k % 2 == 0 else order[::-1]):
             start, start_cpu = time.perf_counter(), time.thread_time()
             loops[key].step()
             wall[key].append(time.perf_counter() - start)
             cpu[key].append(time.thread_time() - start_cpu)
+        osqp.append(spent[0])
+        spent[0] = 0.0
     T = loops['new'].scenario.plant.T
     out = {}
     for key, loop in loops.items():
@@ -166,9 +201,36 @@ def closed_loop(name: str, steps: int, section: str, changes: Dict[str, Any],
                     'sample_cpu': stats(cpu[key]),
                     'x_real_time': float(steps * T / np.sum(wall[key])),
                     'x_real_time_cpu': float(steps * T / np.sum(cpu[key]))}
+    out['new']['osqp'] = stats(osqp)
+    out['new']['osqp_share'] = out['new']['osqp']['median_us'] / out['new']['step']['median_us']
     if old is not None:
         a, b = np.asarray(loops['old'].trace.z), np.asarray(loops['new'].trace.z)
         out['max_state_difference'] = float(np.max(np.abs(a - b)))
+    return out
+
+
+def offline_runs(duration: float, old=None) -> Dict[str, Any]:
+    """
+    Time ``ClosedLoop.run`` (what ``simulate`` runs) on chaotic and robot_perturbed.
+
+    One whole run per core and scenario, the cores in alternating order; x real time is the
+    simulated duration over the run's wall time (set-up excluded).
+    """
+    cores = {'new': _current_core()}
+    if old is not None:
+        cores['old'] = old
+    out: Dict[str, Any] = {}
+    for n, name in enumerate(('chaotic', 'robot_perturbed')):
+        order = list(cores) if n % 2 == 0 else list(cores)[::-1]
+        for key in order:
+            core = cores[key]
+            data = _scenario_mapping(name, duration)
+            loop = core.scenario.ClosedLoop(core.scenario.scenario_from_mapping(data, name))
+            start = time.perf_counter()
+            loop.run()
+            wall = time.perf_counter() - start
+            out.setdefault(key, {})[name] = {'x_real_time': float(duration / wall),
+                                             'steps': len(loop.trace.t)}
     return out
 
 
@@ -482,6 +544,7 @@ def run(quick: bool, against: Optional[str]) -> Dict[str, Any]:
         'chaotic', steps_paper, 'mpc', {'ny': ny, 'nu': ny}, old) for ny in (10, 20)}
     results['robot_step'] = {'N={}'.format(n): closed_loop(
         'robot_perturbed', steps_robot, 'robot_mpc', {'horizon': n}, old) for n in (25, 50)}
+    results['offline_run'] = offline_runs(3.0 if quick else 25.0, old)
     results['fls_predict_update'] = fls(steps_fls, old)
     results['paper_qp_solvers'] = {'ny={}'.format(ny): solver_comparison(ny, steps_qp)
                                    for ny in (10, 20)}
@@ -525,6 +588,8 @@ def markdown(results: Dict[str, Any]) -> str:
                 res['new']['sample'], res.get('old', {}).get('sample'))
             row('{}, {}: whole sample, thread CPU time'.format(label, size),
                 res['new']['sample_cpu'], res.get('old', {}).get('sample_cpu'))
+            row('{}, {}: of the step, OSQP (update + solve, {:.0f} %)'.format(
+                label, size, 100 * res['new']['osqp_share']), res['new']['osqp'])
     for kind, res in results['fls_predict_update']['new'].items():
         row('{} FLS predict + RLS update'.format(kind.upper()), res,
             results['fls_predict_update'].get('old', {}).get(kind))
@@ -537,6 +602,13 @@ def markdown(results: Dict[str, Any]) -> str:
                 group.split('_')[0], size, new['x_real_time'], new['x_real_time_cpu'],
                 '{:.0f} / {:.0f}'.format(res['old']['x_real_time'], res['old']['x_real_time_cpu'])
                 if 'old' in res else ''))
+    runs = results['offline_run']
+    lines += ['', '| ClosedLoop.run (as simulate runs it), whole scenario | x real time | '
+              '{} |'.format('at {}'.format(against) if against else ''), '|---|---|---|']
+    for name, res in runs['new'].items():
+        lines.append('| {} ({} samples) | {:.0f} | {} |'.format(
+            name, res['steps'], res['x_real_time'],
+            '{:.0f}'.format(runs['old'][name]['x_real_time']) if 'old' in runs else ''))
     for size, res in results['paper_qp_solvers'].items():
         lines += ['', 'Paper-mode QP, {}: {} variables, {} constraints, {:.0f} % of steps with '
                   'an active bound at the first move.'.format(

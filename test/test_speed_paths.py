@@ -48,6 +48,73 @@ def test_point_basis_equals_the_batched_basis_to_the_last_bit(kind, kwargs):
     assert np.isnan(system.basis(np.full(n, math.nan))).all()
 
 
+_SYSTEMS = [{}, {'n_inputs': 4}, {'n_inputs': 5, 'input_scale': (0.5, 1.0, 2.0, 1.0, 3.0)},
+            {'spread_left': 1.5, 'spread_right': 2.5, 'centers': (-1.0, 0.0, 1.0)},
+            {'alpha_lower': 0.3, 'alpha_upper': 2.0}, {'alpha_lower': 1.0, 'alpha_upper': 1.0},
+            {'n_inputs': 8}, {'n_inputs': 1}]
+
+
+@pytest.mark.parametrize('kind', ['t3', 'it2', 't1'])
+@pytest.mark.parametrize('kwargs', _SYSTEMS)
+def test_compiled_basis_equals_the_point_basis_to_the_last_bit(kind, kwargs):
+    system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(kind=kind, **kwargs))
+    n = system.settings.n_inputs
+    rng = np.random.default_rng(11)
+    points = np.vstack([rng.uniform(-4, 4, (60, n)), rng.uniform(-1e3, 1e3, (5, n)),
+                        np.zeros((1, n)), -np.zeros((1, n)), np.ones((1, n)),
+                        np.full((1, n), math.inf), np.full((1, n), -math.inf),
+                        np.full((1, n), math.nan)])
+    for x in points.tolist():
+        expected = system._point_basis(x)
+        got = system.basis(np.array(x))
+        assert np.array_equal(got, expected, equal_nan=True)
+        assert np.array_equal(np.signbit(got), np.signbit(expected))
+
+
+@pytest.mark.parametrize('kind', ['t3', 'it2', 't1'])
+@pytest.mark.parametrize('kwargs', _SYSTEMS)
+def test_jacobian_equals_the_batched_central_difference_to_the_last_bit(kind, kwargs):
+    system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(kind=kind, **kwargs))
+    n = system.settings.n_inputs
+    # Exponents other than 2, 0.5 and 1 (alphas 0.3 and 2) keep the batched form: pow() may
+    # differ from numpy's power in the last bit.
+    fast = set(system._exponent_list) <= {2.0, 0.5, 1.0}
+    assert (system._compiled_jacobian is None) == (not fast or system.n_rules > 32)
+    assert fast or (kind == 't3' and kwargs.get('alpha_lower') == 0.3)
+    h = fuzzy._JACOBIAN_STEP * system._scale
+    # Random points, signed zeros, centres and points beyond the clip range.
+    points = np.vstack([np.random.default_rng(5).uniform(-3, 3, (40, n)), np.zeros((1, n)),
+                        -np.zeros((1, n)), np.ones((1, n)), -np.ones((1, n)),
+                        np.full((1, n), 5.0), np.full((1, n), -2.95)])
+    for x in points:
+        both = np.concatenate([x + np.diag(h), x - np.diag(h)])
+        beta = system._basis_scaled(system.normalize(both))
+        expected = ((beta[:n] - beta[n:]) / (2.0 * h[:, None])).T
+        got = system.basis_jacobian(x)
+        assert np.array_equal(got, expected)
+        # The same memory layout, so that theta @ J sums in the same order.
+        assert got.strides == expected.strides
+        theta = np.random.default_rng(1).normal(size=system.n_params)
+        assert np.array_equal(theta @ got, theta @ expected)
+
+
+def test_compiled_code_is_shared_by_equal_settings():
+    a = fuzzy.FuzzySystem(fuzzy.FuzzySettings(n_inputs=4))
+    b = fuzzy.FuzzySystem(fuzzy.FuzzySettings(n_inputs=4))
+    c = fuzzy.FuzzySystem(fuzzy.FuzzySettings(n_inputs=4, spread_left=1.5))
+    assert a._compiled is b._compiled and a._compiled_jacobian is b._compiled_jacobian
+    assert c._compiled is not a._compiled
+
+
+def test_a_rule_base_too_large_to_compile_uses_the_point_basis():
+    system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(n_inputs=6, centers=(-1.0, 0.0, 1.0)))
+    assert system.n_rules == 729 and system._compiled is None
+    x = np.linspace(-1.5, 1.5, 6)
+    expected = system._basis_scaled(system.normalize(x).reshape(1, -1))[0]
+    assert np.array_equal(system.basis(x), expected)
+    assert system.basis_jacobian(x).shape == (system.n_params, 6)
+
+
 def test_other_alphas_agree_within_round_off():
     # Not reciprocal levels (four grade exponents): the same values to a few ulp.
     system = fuzzy.FuzzySystem(fuzzy.FuzzySettings(alpha_lower=0.3, alpha_upper=2.0))
@@ -167,11 +234,20 @@ def test_paper_bounds_in_place_equal_the_concatenated_ones(y):
         v_prev, free = rng.normal(size=3), rng.normal(size=18)
         lo, hi = mpc._bounds(v_prev, free)
         lo2, hi2 = mpc._bounds_into(v_prev, free)
+        # The in-place rows are clamped to OSQP's infinity by the solver's update.
+        lo2, hi2 = np.maximum(lo2, -OSQP_INFTY), np.minimum(hi2, OSQP_INFTY)
         assert np.array_equal(lo, lo2) and np.array_equal(hi, hi2)
-        dv = rng.normal(size=3)
+        dv = rng.normal(size=3) * (1.0 if _ % 2 else 5.0)      # some moves beyond the boxes
         s = mpc.settings
         expected = np.clip(v_prev + np.clip(dv, s.du_min, s.du_max), s.u_min, s.u_max)
         assert np.array_equal(mpc._project(v_prev, dv), expected)
+        # The clip and the active flag of the same pass, against numpy's forms.
+        v, clip, active = mpc._project_list(v_prev.tolist(), dv.tolist())
+        assert v == expected.tolist()
+        assert clip == float(np.max(np.abs(expected - (v_prev + dv))))
+        near = [np.abs(expected - np.asarray(b)) < 1e-6 for b in (s.u_min, s.u_max)]
+        near += [np.abs(expected - v_prev - np.asarray(b)) < 1e-6 for b in (s.du_min, s.du_max)]
+        assert active == bool(np.any(near))
 
 
 def test_core_at_a_revision_loads_beside_the_current_core():
@@ -194,7 +270,12 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
             new = res[group][size]['new']
             assert new['step']['n'] > 0 and new['step']['median_us'] > 0
             assert new['x_real_time'] > 0
+            # The OSQP part of each step, timed from the solver's own calls.
+            assert new['osqp']['n'] == new['step']['n'] and 0.0 < new['osqp_share'] < 1.0
     assert set(res['fls_predict_update']['new']) == {'t3', 'it2', 't1'}
+    for name in ('chaotic', 'robot_perturbed'):
+        run = res['offline_run']['new'][name]
+        assert run['steps'] == 150 and run['x_real_time'] > 0
     for size in ('ny=10', 'ny=20'):
         qp = res['paper_qp_solvers'][size]
         assert {'osqp_update_warm (package)', 'osqp_setup_each_step', 'quadprog'} <= set(qp)
@@ -215,3 +296,82 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     text = out_md.read_text()
     assert text == capsys.readouterr().out
     assert 'T3 FLS predict + RLS update' in text and '| quadprog |' in text
+    assert '| chaotic (150 samples) |' in text
+
+
+def _rollout_reference(x0, ub, f0, g0, T, clip):
+    """Return the robot-mode linearization trajectory by array operations (the plain form)."""
+    N = ub.shape[0]
+    g0 = np.clip(g0, -clip, clip)
+    xb = np.empty((N + 1, 3))
+    xb[0] = x0
+    xb[1:, 0] = x0[0] + T * np.cumsum(ub[:, 0])
+    xb[1:, 1] = x0[1] + T * np.cumsum(ub[:, 1])
+    base = f0 + g0[0] * (xb[:N, 0] - x0[0]) + g0[1] * (xb[:N, 1] - x0[1])
+    fb = np.empty(N)
+    x3 = x0[2]
+    for i in range(N):
+        xb[i, 2] = x3
+        fb[i] = base[i] + g0[2] * (x3 - x0[2])
+        x3 = x3 + T * fb[i] + T * xb[i, 1] * ub[i, 0] + 0.5 * T * T * ub[i, 0] * ub[i, 1]
+    xb[N, 2] = x3
+    return xb, fb, np.tile(g0, (N, 1))
+
+
+@pytest.mark.parametrize('clip', [0.1, math.inf])
+def test_robot_rollout_on_floats_equals_the_array_form(clip):
+    from t3mpc_ros.core.robot_mpc import RobotMPC, RobotMPCSettings
+    mpc = RobotMPC(RobotMPCSettings(horizon=12, gradient_clip=clip))
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        x0, ub = rng.normal(size=3), rng.normal(size=(12, 2))
+        f0, g0 = float(rng.normal()), rng.normal(size=3)
+        got = mpc._rollout(x0, ub, ('value', f0, g0, None))
+        expected = _rollout_reference(x0, ub, f0, g0, mpc.settings.T, clip)
+        for a, b in zip(got, expected):
+            assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize('model', ['chained', 'paper', 'unicycle'])
+@pytest.mark.parametrize('substeps', [1, 4])
+def test_compiled_rk4_equals_the_stage_calls(model, substeps):
+    from t3mpc_ros.core.plants import make_plant, PlantSettings
+    settings = PlantSettings(
+        model=model, substeps=substeps, x0=(0.1, -0.2, 0.3),
+        F=UnknownDynamicsSettings(terms=(Term('sin', 0.3, 1), Term('prod', 0.2, 1, 3))),
+        d=DisturbanceSettings(constant=0.1, sinusoids=((0.2, 0.5, 0.3),)))
+    plant = make_plant(settings)
+    assert plant._compiled is not None
+    rng = np.random.default_rng(6)
+    for k in range(200):
+        x = tuple(rng.uniform(-1.0, 1.0, 3).tolist())
+        u = tuple(rng.normal(size=plant.n_inputs).tolist())
+        noise = float(rng.normal())
+        assert plant._compiled(k * 0.02, x, u, noise) == plant._integrate_stages(
+            k * 0.02, x, u, noise)
+    # The same failure where math cannot go on (an infinite state).
+    for integrate in (plant._compiled, plant._integrate_stages):
+        with pytest.raises((ValueError, OverflowError)):
+            integrate(0.0, (math.inf, math.inf, math.inf), (1.0,) * plant.n_inputs, 0.0)
+
+
+@pytest.mark.parametrize('name', ['chaotic', 'robot_perturbed'])
+def test_closed_loop_run_pauses_the_collector_and_makes_no_cycles(name):
+    import gc
+    from t3mpc_ros import simulate
+    from t3mpc_ros.core.scenario import ClosedLoop, scenario_from_mapping
+    data = simulate.load_scenario_mapping(name)
+    data['duration'] = 4.0
+    loop = ClosedLoop(scenario_from_mapping(data, name))
+    gc.collect()
+    assert gc.isenabled()
+    loop.run()
+    # Restored after the run, and nothing the run made needs the cyclic collector.
+    assert gc.isenabled() and len(loop.trace.t) == 200
+    assert gc.collect() == 0
+    gc.disable()
+    try:
+        loop.run(10)
+        assert not gc.isenabled()            # a paused collector stays paused
+    finally:
+        gc.enable()

@@ -86,6 +86,7 @@ margin); with overlapping supports (checked in the settings) at least one member
 input is then > 0, so every denominator is > 0.  The denominators are still guarded.
 """
 
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 import itertools
 import math
@@ -203,6 +204,185 @@ def _pairwise_sum(values) -> float:
     return _pairwise_sum(values[:half]) + _pairwise_sum(values[half:])
 
 
+def _pairwise_expr(names) -> str:
+    """Return the sum of the named floats as an expression in :func:`_pairwise_sum`'s order."""
+    n = len(names)
+    if n < 8:
+        total = '0.0'
+        for name in names:
+            total = '({} + {})'.format(total, name)
+        return total
+    if n <= 128:
+        r = list(names[:8])
+        i = 8
+        while i < n - n % 8:
+            r = ['({} + {})'.format(a, b) for a, b in zip(r, names[i:i + 8])]
+            i += 8
+        total = '((({} + {}) + ({} + {})) + (({} + {}) + ({} + {})))'.format(*r)
+        for name in names[i:]:
+            total = '({} + {})'.format(total, name)
+        return total
+    half = n // 2
+    half -= half % 8
+    return '({} + {})'.format(_pairwise_expr(names[:half]), _pairwise_expr(names[half:]))
+
+
+#: Largest rule base whose single-point basis is compiled (3 inputs: 8 rules, compiled in
+#: about 1 ms; 8 inputs with two centres: 256, about 40 ms), and whose 2 n Jacobian points
+#: are (5 inputs: 32 rules, about 25 ms).
+_COMPILE_MAX_RULES = 256
+_COMPILE_MAX_JACOBIAN_RULES = 32
+#: Compiled functions per FuzzySettings (a settings value always gives the same code), so
+#: that a new estimator on the same rule base (OnlineEstimator.with_settings, at a sample
+#: boundary of the estimator node) compiles nothing.  Bounded: the oldest entry goes.
+_COMPILED: 'OrderedDict' = OrderedDict()
+_COMPILED_ENTRIES = 16
+
+
+def _compiled_for(system: 'FuzzySystem'):
+    """Return (point basis, Jacobian points) compiled for the system, or None for each."""
+    key = system.settings
+    entry = _COMPILED.get(key)
+    if entry is None:
+        rules = system.n_rules
+        # The Jacobian only where every grade takes numpy's power fast path (r * r, sqrt,
+        # r): another exponent's pow() may differ from numpy's in the last bit, which the
+        # central difference would magnify by 1 / (2 h).
+        exact = set(system._exponent_list) <= {2.0, 0.5, 1.0}
+        entry = (_compile_point_basis(system) if rules <= _COMPILE_MAX_RULES else None,
+                 _compile_jacobian_points(system)
+                 if exact and rules <= _COMPILE_MAX_JACOBIAN_RULES else None)
+        _COMPILED[key] = entry
+        if len(_COMPILED) > _COMPILED_ENTRIES:
+            _COMPILED.popitem(last=False)
+    return entry
+
+
+def _basis_code(system: 'FuzzySystem', points, pairwise: bool, by_point: bool) -> str:
+    """
+    Return the body of a function computing the basis at several points, straight-line.
+
+    :param points: per point, per input, (expression of the physical input, tag); inputs
+        of equal tag share their grades and the firing prefixes made of them only.
+    :param pairwise: sum the firings in numpy's pairwise order (else one by one).
+    :param by_point: return the values point after point (else value index after value
+        index, i.e. the (points, n_params) array in column-major order).
+    """
+    s = system.settings
+    n, m = s.n_inputs, len(system._center_list)
+    f = repr                                       # repr of a float reads back exactly
+    rules = [tuple(row) for row in system.rule_table.tolist()]
+    lines, grades, prefixes, results = [], set(), set(), []
+    for number, point in enumerate(points):
+        for i, (expr, tag) in enumerate(point):
+            if (i, tag) in grades:
+                continue
+            grades.add((i, tag))
+            scale = system._scale_list[i]
+            value = expr if scale == 1.0 else '({} / {})'.format(expr, f(scale))
+            lines.append('    z{}{} = _min(_max({}, {}), {})'.format(
+                i, tag, value, f(system._low), f(system._high)))
+            for j, c in enumerate(system._center_list):
+                spread = (f(s.spread_left) if system._equal_spreads else
+                          '({} if z{}{} <= {} else {})'.format(
+                              f(s.spread_left), i, tag, f(c), f(s.spread_right)))
+                lines.append('    r{}{}_{} = _min(_abs(z{}{} - {}) / {}, 1.0)'.format(
+                    i, tag, j, i, tag, f(c), spread))
+            for e_index, e in enumerate(system._exponent_list):
+                for j in range(m):
+                    r = 'r{}{}_{}'.format(i, tag, j)
+                    grade = {2.0: '{0} * {0}', 0.5: '_sqrt({0})', 1.0: '{0}'}.get(
+                        e, '{0} ** ' + f(e)).format(r)
+                    lines.append('    g{}_{}{}_{} = 1.0 - {}'.format(e_index, i, tag, j, grade))
+        tags = [tag for _, tag in point]
+
+        def firing(e_index, prefix):
+            return 'f{}_{}_{}'.format(e_index, ''.join(tags[:len(prefix)]),
+                                      '_'.join(str(j) for j in prefix))
+
+        sums = []
+        for e_index in range(len(system._exponent_list)):
+            # Prefix products in rule-table order: firing of (j0 .. jk) times g_k+1.
+            for k in range(1, n + 1):
+                for prefix in sorted({rule[:k] for rule in rules}):
+                    name = firing(e_index, prefix)
+                    if name in prefixes:
+                        continue
+                    prefixes.add(name)
+                    grade = 'g{}_{}{}_{}'.format(e_index, k - 1, tags[k - 1], prefix[-1])
+                    lines.append('    {} = {}'.format(name, grade if k == 1 else '{} * {}'.format(
+                        firing(e_index, prefix[:-1]), grade)))
+            names = [firing(e_index, rule) for rule in rules]
+            sums.append(_pairwise_expr(names) if pairwise else ' + '.join(names))
+        for e_index, total in enumerate(sums):
+            lines.append('    s{}_{} = {}'.format(e_index, number, total))
+        for level, weight in enumerate(system._weight_list):
+            den = '0.0'
+            for e_index, lv in system._block_list:
+                if lv == level:
+                    den = '({} + s{}_{})'.format(den, e_index, number)
+            lines.append('    c{}_{} = {} / _max({}, {})'.format(
+                level, number, f(weight), den, f(_TINY)))
+        results.append(['{} * c{}_{}'.format(firing(e_index, rule), level, number)
+                        for e_index, level in system._block_list for rule in rules])
+    values = ([v for point in results for v in point] if by_point else
+              [point[p] for p in range(system.n_params) for point in results])
+    lines.append('    return ({},)'.format(', '.join(values)))
+    return '\n'.join(lines)
+
+
+def _compile(system: 'FuzzySystem', arguments, body: str, name: str):
+    """Compile ``def basis(arguments): body`` and return the function."""
+    source = 'def basis({}, _min=min, _max=max, _abs=abs, _sqrt=_math_sqrt):\n{}'.format(
+        ', '.join(arguments), body)
+    namespace = {'_math_sqrt': math.sqrt}
+    where = '<fuzzy {} {} x {}>'.format(
+        name, system.settings.n_inputs, len(system._center_list))
+    exec(compile(source, where, 'exec'), namespace)
+    return namespace['basis']
+
+
+def _compile_point_basis(system: 'FuzzySystem'):
+    """
+    Return :meth:`FuzzySystem._point_basis` written out as straight-line code for one system.
+
+    The generated function takes the n_inputs floats (physical units) and returns the basis
+    as a tuple: the same operations on the same floats in the same order as
+    :meth:`~FuzzySystem._point_basis` (scaling, clipping with min/max, the distances, the
+    grades with numpy's power fast paths, the firings as products in rule-table order with
+    shared prefixes, the sums in numpy's pairwise order, the guarded denominators), so the
+    same values to the last bit (a test checks it), without the loops, lists and calls.
+    A division by a scale of 1.0 is left out (x / 1.0 is x, bit for bit).
+    """
+    n = system.settings.n_inputs
+    arguments = ['x{}'.format(i) for i in range(n)]
+    point = [(x, '') for x in arguments]
+    return _compile(system, arguments, _basis_code(system, [point], True, True), 'basis')
+
+
+def _compile_jacobian_points(system: 'FuzzySystem'):
+    """
+    Return the basis at the 2 n points x +- h_i e_i of the central difference, compiled.
+
+    The generated function takes x (n floats) and h (n floats) and returns the (2 n,
+    n_params) array of :meth:`FuzzySystem.basis_jacobian`'s batched form in column-major
+    order (its memory layout) as a flat tuple: the points x + h_i e_i, then x - h_i e_i, the
+    inputs off the diagonal x_j + 0.0 and x_j - 0.0 as the batched form adds them (their
+    grades are those of x_j + 0.0: a signed zero changes neither |z - c| nor z <= c, so
+    they are computed once and shared, as are the firing prefixes made of them), the
+    firings summed one by one from the first (the order numpy takes when it reduces several
+    points at once).  The same values to the last bit (a test checks it).
+    """
+    n = system.settings.n_inputs
+    arguments = ['x{}'.format(i) for i in range(n)] + ['h{}'.format(i) for i in range(n)]
+    points = []
+    for sign, tag in (('+', 'p'), ('-', 'm')):
+        for i in range(n):
+            points.append([('(x{} {} h{})'.format(j, sign, j), '{}{}'.format(tag, j)) if j == i
+                           else ('(x{} + 0.0)'.format(j), 'b') for j in range(n)])
+    return _compile(system, arguments, _basis_code(system, points, False, False), 'jacobian')
+
+
 def membership_grades(z, centers, spread_left: float, spread_right: float,
                       exponent: float) -> np.ndarray:
     """
@@ -281,6 +461,12 @@ class FuzzySystem:
         self._block_list = list(zip(self._block_exp.tolist(), self._block_level.tolist()))
         self._weight_list = self.level_weights.tolist()
         self._equal_spreads = settings.spread_left == settings.spread_right
+        # _point_basis and the Jacobian's 2 n points written out for this rule base
+        # (:func:`_compile_point_basis`, :func:`_compile_jacobian_points`); None where the
+        # rule base is too large to write out (or, for the Jacobian, not exact).
+        self._compiled, self._compiled_jacobian = _compiled_for(self)
+        self._jacobian_steps = (_JACOBIAN_STEP * self._scale).tolist()
+        self._jacobian_divisor = 2.0 * (_JACOBIAN_STEP * self._scale)[:, None]
 
     # -- inputs ------------------------------------------------------------------------
     def normalize(self, x) -> np.ndarray:
@@ -386,7 +572,13 @@ class FuzzySystem:
         if x.shape != (self.settings.n_inputs,):
             raise ValueError('FuzzySystem: expected inputs of shape ({},), got {}'.format(
                 self.settings.n_inputs, x.shape))
-        return self._point_basis(x.tolist())
+        return self._basis_list(x.tolist())
+
+    def _basis_list(self, z) -> np.ndarray:
+        """Return the basis at a sequence of n_inputs floats (compiled when it is)."""
+        if self._compiled is None:
+            return self._point_basis(z)
+        return np.array(self._compiled(*z))
 
     def output(self, x, theta) -> float:
         """
@@ -422,11 +614,18 @@ class FuzzySystem:
         if x.shape != (n,):
             raise ValueError('FuzzySystem: expected inputs of shape ({},), got {}'.format(
                 n, x.shape))
-        h = _JACOBIAN_STEP * self._scale
-        steps = np.diag(h)
-        both = np.concatenate([x + steps, x - steps])              # (2n, n)
-        beta = self._basis_scaled(self.normalize(both))            # (2n, P)
-        return ((beta[:n] - beta[n:]) / (2.0 * h[:, None])).T
+        if self._compiled_jacobian is None:
+            h = _JACOBIAN_STEP * self._scale
+            steps = np.diag(h)
+            both = np.concatenate([x + steps, x - steps])          # (2n, n)
+            beta = self._basis_scaled(self.normalize(both))        # (2n, P)
+            return ((beta[:n] - beta[n:]) / (2.0 * h[:, None])).T
+        # The basis at the 2n points x +- h_i e_i, in the batched form's summation order and
+        # memory layout (column-major): its values to the last bit (a test checks it), and
+        # theta @ J then takes the same BLAS path (another layout sums in another order).
+        flat = self._compiled_jacobian(*x.tolist(), *self._jacobian_steps)
+        beta = np.array(flat).reshape(self.n_params, 2 * n).T
+        return ((beta[:n] - beta[n:]) / self._jacobian_divisor).T
 
 
 @dataclass(frozen=True)
@@ -541,6 +740,8 @@ class OnlineEstimator:
         self._needs_u = max(0, int(self._pick.max()) - 2)   # how many u entries are needed
         self._delta = settings.forgetting * (1.0 - settings.forgetting) / settings.p_max
         self._identity_pick = self._pick.tolist() == [0, 1, 2]
+        # (feature index, state index) of the features that are states (x1, x2, x3).
+        self._state_features = [(k, idx) for k, idx in enumerate(self._pick.tolist()) if idx < 3]
         self.reset()
 
     # -- state -------------------------------------------------------------------------
@@ -575,7 +776,6 @@ class OnlineEstimator:
         # z_k-1, which it predicted at one sample before).  A pure function of the features,
         # so the cache changes no value.
         self._work = (np.empty((n, n)), np.empty((n, n)))
-        self._outer = np.empty((n, n))
         self._cache_key = None
         self._cache_basis = None
 
@@ -608,7 +808,7 @@ class OnlineEstimator:
     def _basis_at(self, z) -> np.ndarray:
         """Return the basis at the feature tuple z (finite), from the one-entry cache."""
         if z != self._cache_key:
-            self._cache_basis = self.system._point_basis(z)
+            self._cache_basis = self.system._basis_list(z)
             self._cache_key = z
         return self._cache_basis
 
@@ -671,11 +871,12 @@ class OnlineEstimator:
         f = float(self._theta @ self._basis_at(z))
         if abs(f) >= self.settings.output_cap:
             return grad
-        g = self._theta @ self.system.basis_jacobian(np.array(z))   # d f / d features
-        for k, idx in enumerate(self._pick):
-            if idx < 3:
-                grad[idx] += g[k]
-        return grad
+        g = (self._theta @ self.system.basis_jacobian(np.array(z))).tolist()   # d f / d z
+        # grad[idx] += g[k] for the features that are states, on floats (0.0 + g as above).
+        out = [0.0, 0.0, 0.0]
+        for k, idx in self._state_features:
+            out[idx] += g[k]
+        return np.array(out)
 
     def update(self, x, u_prev, target: float) -> EstimatorStep:
         """
@@ -711,7 +912,10 @@ class OnlineEstimator:
         # The operations of  p = (p - outer(k, pb)) / lam;  p -= delta (p @ p);
         # p = (p + p.T) / 2, in place in the work arrays (the same values, no allocation).
         work, square = self._work
-        outer = np.multiply.outer(k, pb, out=self._outer)
+        # k[:, None] * pb is np.outer's product (the ufunc's outer method costs more); it is
+        # written into the square's array, which the matmul overwrites after the subtraction
+        # has used it (three 32 x 32 arrays in play instead of four: fewer cache misses).
+        outer = np.multiply(k[:, None], pb, out=square)
         np.subtract(p, outer, out=work)
         work /= lam
         np.matmul(work, work, out=square)
@@ -724,8 +928,10 @@ class OnlineEstimator:
         new_p = square
         # A non-finite entry P_ij reaches the diagonal through the P^2 term ((P^2)_ii sums
         # P_ik^2), so checking the diagonal catches any loss of finiteness or positivity.
+        # min > 0 and max < inf through the ufuncs' reductions (what ndarray.min and max
+        # call, without their Python wrappers; a NaN propagates and fails both).
         diag = new_p.diagonal()
-        if diag.min() > 0.0 and diag.max() < math.inf:
+        if np.minimum.reduce(diag) > 0.0 and np.maximum.reduce(diag) < math.inf:
             self._work = (work, p)              # the old P is the next step's work array
         else:
             new_p = s.p0 * np.eye(self.system.n_params)
@@ -770,13 +976,16 @@ def identification_target(x, u, x_next, T: float, model: str = 'chained') -> flo
     u = np.asarray(u, dtype=float)
     if x.shape != (3,) or x_next.shape != (3,):
         raise ValueError('identification_target: x and x_next must have shape (3,)')
-    rate = (x_next[2] - x[2]) / T
     if model == 'chained':
         if u.shape not in ((2,), (3,)):
             raise ValueError('identification_target: chained u must have shape (2,) or (3,)')
-        return float(rate - u[0] * 0.5 * (x[1] + x_next[1]))
-    if u.shape != (3,):
+    elif u.shape != (3,):
         raise ValueError('identification_target: paper u must have shape (3,)')
+    # On Python floats: the same IEEE operations as on numpy's scalars, without their cost.
+    (_, x2, x3), (_, x2n, x3n), u = x.tolist(), x_next.tolist(), u.tolist()
+    rate = (x3n - x3) / T
+    if model == 'chained':
+        return float(rate - u[0] * 0.5 * (x2 + x2n))
     return float(rate - u[2])
 
 

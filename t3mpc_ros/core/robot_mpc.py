@@ -358,7 +358,7 @@ def kinematic_residual(ref_preview: np.ndarray, T: float) -> float:
     r = ref_preview
     # a[1:] - a[:-1] is np.diff(a) (without its wrapper).
     res = (r[1:, 2] - r[:-1, 2]) - 0.5 * (r[1:, 1] + r[:-1, 1]) * (r[1:, 0] - r[:-1, 0])
-    return float(np.abs(res).max() / T) if res.size else 0.0
+    return float(np.maximum.reduce(np.abs(res)) / T) if res.size else 0.0
 
 
 # ------------------------------------------------------------------- standstill manoeuvre
@@ -584,6 +584,9 @@ class RobotMPC:
         self._build_cost()
         self._build_constraints()
         self.n_constraints = self._n_rows
+        # Rows of the previous plan's inputs shifted by j samples, the last one repeated:
+        # minimum(arange(N) + j, N - 1) for each j < N, built once.
+        self._shift_index = [np.minimum(np.arange(N) + j, N - 1) for j in range(N)]
         from t3mpc_ros.core.qp import FastOSQP     # noqa: I100 (imported where it is used)
         self._solver = FastOSQP()
         self._solver.setup(
@@ -644,7 +647,8 @@ class RobotMPC:
             cols.append(np.asarray(c))
             vals.append(np.broadcast_to(np.asarray(v, float), (n,)).copy())
             if name:
-                self._pos[name] = np.arange(count[0], count[0] + n)
+                # Contiguous positions: a slice writes them without fancy indexing.
+                self._pos[name] = slice(count[0], count[0] + n)
             count[0] += n
 
         # Dynamics rows 3i + j define x_{i+1}.
@@ -712,6 +716,8 @@ class RobotMPC:
         # m_0 = 1 (measured first stage), m_i = 1 - bound_margin (module docstring).
         self._margins = np.full(N, 1.0 - s.bound_margin)
         self._margins[0] = 1.0
+        self._margin_v = self._margins * s.v_max
+        self._margin_w = self._margins * s.omega_max
         self._constant_rows = False
         self._fill(nominal_x, nominal_u, np.zeros(N), nominal_g, np.zeros(2))
         self._A = sparse.csc_matrix((self._vals[self._perm], self._A_indices, self._A_indptr),
@@ -733,39 +739,42 @@ class RobotMPC:
         vals, pos, lo, hi = self._vals, self._pos, self._l, self._u
         x2 = xb[:N, 1]
         u1, u2 = ub[:, 0], ub[:, 1]
-        a31 = T * gb[:, 0]
-        a32 = T * gb[:, 1] + T * u1
-        a33 = 1.0 + T * gb[:, 2]
-        b31 = T * x2 + 0.5 * T * T * u2
+        tg = T * gb                               # T g, the three columns at once
+        a31 = tg[:, 0]
+        a32 = tg[:, 1] + T * u1
+        a33 = 1.0 + tg[:, 2]
+        tx2 = T * x2
+        b31 = tx2 + 0.5 * T * T * u2
         b32 = 0.5 * T * T * u1
-        vals[pos['b31']] = -b31
-        vals[pos['b32']] = -b32
-        vals[pos['a31']] = -a31[1:]
-        vals[pos['a32']] = -a32[1:]
-        vals[pos['a33']] = -a33[1:]
+        # vals[...] = -b written in place (np.negative into the slice, no temporary).
+        np.negative(b31, out=vals[pos['b31']])
+        np.negative(b32, out=vals[pos['b32']])
+        np.negative(a31[1:], out=vals[pos['a31']])
+        np.negative(a32[1:], out=vals[pos['a32']])
+        np.negative(a33[1:], out=vals[pos['a33']])
         # Affine term e_i = g3(xb_i, ub_i) - a_i . xb_i - b_i . ub_i, g3 the exact map.
-        g3 = xb[:N, 2] + T * fb + T * x2 * u1 + 0.5 * T * T * u1 * u2
-        e = g3 - a31 * xb[:N, 0] - a32 * x2 - a33 * xb[:N, 2] - b31 * u1 - b32 * u2
-        rhs = np.zeros((N, 3))
-        rhs[:, 2] = e
+        # The products T x2 u1 and (T^2 / 2) u1 u2 are (T x2) u1 and b32 u2: computed once.
+        bend = b32 * u2
+        g3 = xb[:N, 2] + T * fb + tx2 * u1 + bend
+        e = g3 - a31 * xb[:N, 0] - a32 * x2 - a33 * xb[:N, 2] - b31 * u1 - bend
+        # Dynamics rows: (x0_1, x0_2, e_0 + a_0 . x0) for stage 0, (0, 0, e_i) after it (the
+        # zeros are written once, by _fill_constant_rows).
         x0 = xb[0]
-        rhs[0, 0] = x0[0]
-        rhs[0, 1] = x0[1]
-        rhs[0, 2] = e[0] + a31[0] * x0[0] + a32[0] * x0[1] + a33[0] * x0[2]
-        rhs = rhs.reshape(-1)
-        lo[:3 * N] = rhs
-        hi[:3 * N] = rhs
+        lo[2:3 * N:3] = e
+        hi[2:3 * N:3] = e
+        lo[0] = hi[0] = x0[0]
+        lo[1] = hi[1] = x0[1]
+        lo[2] = hi[2] = e[0] + a31[0] * x0[0] + a32[0] * x0[1] + a33[0] * x0[2]
         c = np.sqrt(1.0 + x2 * x2)
         ic2 = 1.0 / (c * c)
-        m = self._margins
         r = self._r_ub
-        hi[r:r + 2 * N:2] = m * s.v_max / c
-        hi[r + 1:r + 2 * N:2] = m * s.omega_max * c * c
-        lo[r:r + 2 * N] = -hi[r:r + 2 * N]
+        hi[r:r + 2 * N:2] = self._margin_v / c              # m v_max / c
+        hi[r + 1:r + 2 * N:2] = self._margin_w * c * c      # m omega_max c^2
+        np.negative(hi[r:r + 2 * N], out=lo[r:r + 2 * N])
         vals[pos['acc_v']] = c
-        vals[pos['acc_v_prev']] = -c[:-1]
+        np.negative(c[:-1], out=vals[pos['acc_v_prev']])
         vals[pos['acc_w']] = ic2
-        vals[pos['acc_w_prev']] = -ic2[:-1]
+        np.negative(ic2[:-1], out=vals[pos['acc_w_prev']])
         r = self._r_acc
         # Only the first stage's acceleration rows move with the previous command.
         hi[r], lo[r] = s.a_max * T + cmd_prev[0], -(s.a_max * T) + cmd_prev[0]
@@ -783,6 +792,9 @@ class RobotMPC:
         """Write the rows of l, u that no linearization changes (once, at set-up)."""
         s, N, T = self.settings, self.N, self.settings.T
         lo, hi = self._l, self._u
+        for j in range(2):                       # x1, x2 rows of the dynamics after stage 0
+            lo[3 + j:3 * N:3] = 0.0
+            hi[3 + j:3 * N:3] = 0.0
         r = self._r_acc
         hi[r + 2:r + 2 * N:2] = s.a_max * T
         hi[r + 3:r + 2 * N:2] = s.alpha_max * T
@@ -812,19 +824,17 @@ class RobotMPC:
         N, T = self.N, self.settings.T
         clip = self.settings.gradient_clip
         kind, f0, g0, fn = estimate
-        g0 = np.minimum(np.maximum(g0, -clip), clip)          # np.clip without its wrapper
         xb = np.empty((N + 1, 3))
         xb[0] = x0
-        # x1 and x2 are integrators: cumulative sums, no loop.
-        xb[1:, 0] = x0[0] + T * ub[:, 0].cumsum()
-        xb[1:, 1] = x0[1] + T * ub[:, 1].cumsum()
-        u1 = ub[:, 0].tolist()
-        u2 = ub[:, 1].tolist()
-        x2 = xb[:, 1].tolist()
-        x3 = float(x0[2])
         fb = np.empty(N)
-        x3s = [x3]
         if kind == 'callable':
+            # x1 and x2 are integrators: cumulative sums, no loop.
+            xb[1:, 0] = x0[0] + T * ub[:, 0].cumsum()
+            xb[1:, 1] = x0[1] + T * ub[:, 1].cumsum()
+            x3 = float(x0[2])
+            u1 = ub[:, 0].tolist()
+            u2 = ub[:, 1].tolist()
+            x2 = xb[:, 1].tolist()
             gb = np.empty((N, 3))
             for i in range(N):
                 xb[i, 2] = x3
@@ -839,17 +849,32 @@ class RobotMPC:
                 x3 = x3 + T * value + T * x2[i] * u1[i] + 0.5 * T * T * u1[i] * u2[i]
             xb[N, 2] = x3
             return xb, fb, gb
-        # First-order model about x0: f = f0 + g0 . (x - x0); its x1, x2 part is known now.
-        base = f0 + g0[0] * (xb[:N, 0] - x0[0]) + g0[1] * (xb[:N, 1] - x0[1])
-        base = base.tolist()
-        g3 = float(g0[2])
-        x30 = float(x0[2])
-        for i in range(N):
-            value = base[i] + g3 * (x3 - x30)
-            fb[i] = value
-            x3 = x3 + T * value + T * x2[i] * u1[i] + 0.5 * T * T * u1[i] * u2[i]
+        # First-order model about x0: f = f0 + g0 . (x - x0).  On Python floats, stage by
+        # stage, the operations the array form does elementwise (numpy's cumsum adds in
+        # order from the first entry): the same values, without ~30 numpy calls on 25
+        # numbers.
+        x10, x20, x30 = x0.tolist()
+        # np.clip(g0, -clip, clip) on the three floats.
+        g0 = [min(max(g, -clip), clip) for g in g0.tolist()]
+        g1, g2, g3 = g0
+        half_t2 = 0.5 * T * T
+        x1s, x2s, x3s, values = [x10], [x20], [x30], []
+        s1 = s2 = None
+        x1, x2, x3 = x10, x20, x30
+        for u1, u2 in ub.tolist():
+            value = f0 + g1 * (x1 - x10) + g2 * (x2 - x20) + g3 * (x3 - x30)
+            values.append(value)
+            x3 = x3 + T * value + T * x2 * u1 + half_t2 * u1 * u2
+            s1 = u1 if s1 is None else s1 + u1
+            s2 = u2 if s2 is None else s2 + u2
+            x1, x2 = x10 + T * s1, x20 + T * s2
+            x1s.append(x1)
+            x2s.append(x2)
             x3s.append(x3)
-        xb[:, 2] = x3s
+        xb[1:, 0] = x1s[1:]
+        xb[1:, 1] = x2s[1:]
+        xb[1:, 2] = x3s[1:]
+        fb[:] = values
         gb = np.empty((N, 3))
         gb[:] = g0
         return xb, fb, gb
@@ -1060,9 +1085,11 @@ class RobotMPC:
         est = self._parse_estimate(estimate)
         self.counters.steps += 1
         self._plan_shift += 1
-        finite = (np.isfinite(x).all() and np.isfinite(ref).all()
-                  and (uref is None or np.isfinite(uref).all())
-                  and math.isfinite(est[1]) and np.isfinite(est[2]).all())
+        # np.isfinite(...).all() on floats (the same test, without numpy's reductions).
+        isfinite = math.isfinite
+        finite = (all(map(isfinite, x.tolist())) and all(map(isfinite, ref.ravel().tolist()))
+                  and (uref is None or all(map(isfinite, uref.ravel().tolist())))
+                  and isfinite(est[1]) and all(map(isfinite, est[2].tolist())))
         if not finite:
             return self._reject(t_start)
         self._last_x2 = float(x[1])
@@ -1079,8 +1106,7 @@ class RobotMPC:
 
         # Linearization inputs: the shifted previous plan, or the reference inputs.
         if self._plan_u is not None and self._plan_shift < N:
-            idx = np.minimum(np.arange(N) + self._plan_shift, N - 1)
-            ub = self._plan_u[idx]
+            ub = self._plan_u[self._shift_index[self._plan_shift]]
         else:
             ub = uref.copy()
         iterations, solve_time, solved, status = 0, 0.0, None, 'solved'
@@ -1108,7 +1134,9 @@ class RobotMPC:
             ub = z[3 * N:5 * N].reshape(N, 2)
         c0 = math.sqrt(1.0 + x[1] * x[1])
         if solved is not None:
-            plan_x = np.vstack([x, solved[:3 * N].reshape(N, 3)])
+            plan_x = np.empty((N + 1, 3))             # vstack([x, states]) in place
+            plan_x[0] = x
+            plan_x[1:] = solved[:3 * N].reshape(N, 3)
             plan_u = solved[3 * N:5 * N].reshape(N, 2).copy()
             v_raw, w_raw = c0 * plan_u[0, 0], plan_u[0, 1] / (c0 * c0)
             fallback = False
@@ -1169,9 +1197,11 @@ class RobotMPC:
         """
         s, N, T = self.settings, self.N, self.settings.T
         self._unreachable = (False, 0.0)
-        span = np.ptp(ref, axis=0)
-        ref_at_rest = (float(span.max()) <= s.standstill_speed * N * T
-                       and float(np.max(np.abs(uref))) <= s.standstill_speed)
+        # np.ptp (max - min) and np.max through the ufuncs' reductions (no Python wrappers).
+        span = np.maximum.reduce(ref, axis=0) - np.minimum.reduce(ref, axis=0)
+        ref_at_rest = (float(np.maximum.reduce(span)) <= s.standstill_speed * N * T
+                       and float(np.maximum.reduce(np.abs(uref), axis=None))
+                       <= s.standstill_speed)
         goal = ref[-1]
         if self._manoeuvre is not None:
             moved = float(np.max(np.abs(goal - self._manoeuvre.goal)))

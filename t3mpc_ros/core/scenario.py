@@ -31,6 +31,7 @@ so that a lockstep ROS run can be compared with it number for number.
 """
 
 from dataclasses import dataclass, field, replace
+import gc
 import math
 import time
 from typing import Any, Dict, List, Mapping, Optional
@@ -256,6 +257,11 @@ def divergence(scenario: Scenario, t: float, z: Any, r: Any) -> str:
     farther than the scenario's ``divergence_error`` from the reference.  Checked for every
     state after the initial one.
     """
+    limit = scenario.divergence_error
+    # The common case on floats (a check per sample): within the bound and finite.  A NaN
+    # or inf fails the comparison and takes the path below, which says why.
+    if all(abs(float(a) - float(b)) <= limit for a, b in zip(z, r)):
+        return ''
     z = np.asarray(z, float)
     if not np.isfinite(z).all():
         return 'the plant state became non-finite, {}, at t = {:.6g} s'.format(z.tolist(), t)
@@ -337,7 +343,6 @@ class ClosedLoop:
         """Advance one sample; return False when the plant refused to go on or it diverged."""
         k = self.k
         z = self.plant.chained_state
-        truth = self.plant.truth()
         start = time.perf_counter()
         fhat, grad = self.estimate(z)
         u, v, status, clip = self.command(k, z, fhat, grad)
@@ -349,7 +354,6 @@ class ClosedLoop:
         tr.u.append(np.asarray(u, float))
         tr.v.append(np.asarray(v, float))
         tr.fhat.append(fhat)
-        tr.truth.append(truth)
         tr.status.append(status)
         tr.clip.append(float(clip))
         if self.scenario.plant.model == 'unicycle':
@@ -359,6 +363,8 @@ class ClosedLoop:
         else:
             u_chained = np.asarray(u, float)
         plant_step = self.plant.step(u)
+        # F(z_k) + d(t_k), which the plant evaluates for its step (plant.truth() before it).
+        tr.truth.append(plant_step.truth)
         start = time.perf_counter()
         if self.estimator is not None:
             target = identification_target(z, u_chained, self.plant.chained_state,
@@ -387,10 +393,22 @@ class ClosedLoop:
 
         The run stops early when the plant refuses a step or the run diverges (``ok`` False,
         ``stop_reason`` and ``divergence`` say why).
+
+        Python's cyclic garbage collector is paused for the run (and restored after): its
+        full collections walk every object of numpy, scipy and osqp, 3-4 ms each, and landed
+        in about 2 % of the samples (p99 of the paper-mode step 1.5 ms with it, 0.22 ms
+        without, chaotic); a step makes no reference cycles (a test checks it), so nothing
+        is left for it to collect.
         """
-        for _ in range(self.scenario.steps if steps is None else steps):
-            if not self.step():
-                break
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            for _ in range(self.scenario.steps if steps is None else steps):
+                if not self.step():
+                    break
+        finally:
+            if enabled:
+                gc.enable()
         return self.trace
 
 
