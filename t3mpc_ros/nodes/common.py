@@ -20,6 +20,7 @@ What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnost
 """
 
 import array
+import gc
 import signal
 import time
 from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
@@ -167,6 +168,12 @@ def run_nodes(node_factories: Sequence[Callable[[], Node]],
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)
+        # Everything built so far (numpy, scipy, osqp, rclpy, the nodes) lives as long as
+        # the process: moved out of the collector's reach, so that a full collection, which
+        # otherwise walks all of it (3-4 ms here, in about 2 % of the samples of an offline
+        # run: core.scenario.ClosedLoop.run), scans only what the run allocates.
+        gc.collect()
+        gc.freeze()
         context = rclpy.get_default_context()
         while context.ok() and stop.signal is None:
             executor.spin_once(timeout_sec=SPIN_SLICE_SEC)
