@@ -149,9 +149,9 @@ def _wait_running(bringup: Bringup, probe, executor, topic: str = '/control'):  
 # test_result_has_the_controllers_fallbacks), does not see the solver's statuses, compute
 # times or how far the limits moved the QP's first move (max_qp_clip: null in bringup),
 # and adds its mode and namespace.
-NOT_COMPARED = {'fallbacks', 'statuses', 'compute_median_us', 'compute_p99_us', 'completed',
-                'stop_reason', 'result_file', 'mode', 'namespace', 'controller_diagnostics',
-                'deadline_misses', 'max_qp_clip',
+NOT_COMPARED = {'first_sample_s', 'fallbacks', 'statuses', 'compute_median_us',
+                'compute_p99_us', 'completed', 'stop_reason', 'result_file', 'mode',
+                'namespace', 'controller_diagnostics', 'deadline_misses', 'max_qp_clip',
                 # simulate's verdict on its own run (divergence, fallback share, exit code)
                 'diverged', 'divergence', 'fallback_share', 'max_fallback_share',
                 'excessive_fallbacks', 'exit_code', 'fallback_steps',

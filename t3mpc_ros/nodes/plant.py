@@ -141,8 +141,6 @@ class PlantNode(FinalStatus, Node):
         if self.lockstep:
             self._start_if_ready()
             self.create_timer(RESEND_PERIOD, self._resend, clock=wall)
-            # Until sample 0 is out, look for the readers every sample, not every re-send.
-            self._start_timer = self.create_timer(self.T, self._try_start, clock=wall)
         else:
             self.create_timer(self.T, self._realtime_step, clock=wall)
         self.create_timer(1.0, self._report, clock=wall)
@@ -281,12 +279,6 @@ class PlantNode(FinalStatus, Node):
         self.started = True
         if self.lockstep:
             self._publish_sample()
-
-    def _try_start(self):
-        if not self.started:
-            self._start_if_ready()
-        if self.started:
-            self._start_timer.cancel()
 
     def _resend(self):
         if not self.started:
