@@ -1034,3 +1034,43 @@ def test_ros2_run_lookup_starts_the_controller(colcon_install, probe, executor, 
             proc.wait()
     output.wait_for(r'$^', timeout_sec=1.0)        # drain what is left
     assert not any('Traceback' in line for line in output.lines), output.lines
+
+
+def test_realtime_plant_never_stamps_a_state_in_the_future(ros_context):  # noqa: F811
+    """
+    A late first tick: the grid is moved back onto the timer's phase, once.
+
+    The plant's clock is replaced by a fake one and its tick called by hand: the first
+    tick at t = 0 anchors the grid, the timer's next ticks come 8 ms before the grid times
+    (the first was 8 ms late).  Without the shift each state would be stamped 8 ms ahead of
+    the time it was published (a negative state-to-command latency); with it every stamp
+    is at or before its tick, one shift is counted, and every tick publishes one sample.
+    """
+    from rclpy.time import Time
+
+    class FakeClock:
+        def __init__(self):
+            self.ns = 1_000_000_000
+
+        def now(self):
+            return Time(nanoseconds=self.ns)
+
+    node = PlantNode(context=ros_context, parameter_overrides=[
+        Parameter('model', value='unicycle'), Parameter('x0', value=[0.0, 0.0, 0.0])])
+    try:
+        clock = FakeClock()
+        node.get_clock = lambda: clock
+        period = int(round(T * 1e9))
+        start = clock.ns
+        ticks = [start] + [start + k * period - 8_000_000 for k in range(1, 20)]
+        stamps = []
+        for tick in ticks:
+            clock.ns = tick
+            node._realtime_step()
+            stamps.append(node._state_ns)
+        assert all(stamp <= tick for stamp, tick in zip(stamps, ticks)), \
+            [(s - t) * 1e-6 for s, t in zip(stamps, ticks)]
+        assert node.grid_shifts == 1 and node.plant.k == len(ticks)
+        assert len(set(stamps)) == len(ticks)
+    finally:
+        node.destroy_node()

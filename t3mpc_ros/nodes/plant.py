@@ -130,6 +130,7 @@ class PlantNode(FinalStatus, Node):
         self.stale = 0
         self.missed = 0               # real time: samples without the answer to the last state
         self.late_samples = 0         # real time: samples integrated by a late tick
+        self.grid_shifts = 0          # real time: the grid moved back onto the timer's phase
         self._grid_t0 = None          # real time: wall time of sample 0 [ns]
         self._period = int(round(self.T * 1e9))
         self.answered = 0             # real time: samples with it
@@ -311,6 +312,14 @@ class PlantNode(FinalStatus, Node):
             return          # a burst of missed ticks (the executor catching up): done
         if due > 1:
             self.late_samples += due - 1
+        # Never a state stamped in the future: a tick that comes before its sample's time
+        # (the first tick was late, and the timer keeps its own phase: the grid was then
+        # anchored half a period off; seen in a per-robot process, latencies of -5 ms)
+        # moves the grid back onto the timer's phase, once.
+        ahead = self._grid_t0 + (self.plant.k + due) * self._period - now
+        if ahead > 0:
+            self._grid_t0 -= ahead
+            self.grid_shifts += 1
         samples = min(due, CATCH_UP_SAMPLES)
         timeout_ns = self.params.values['command_timeout'] * 1e9
         held = 0            # samples (of those passed) for which the newest command holds
@@ -338,7 +347,8 @@ class PlantNode(FinalStatus, Node):
                   'model': self.settings.model}
         if not self.lockstep:
             values.update({'answered_commands': self.answered,
-                           'missed_commands': self.missed, 'late_samples': self.late_samples})
+                           'missed_commands': self.missed, 'late_samples': self.late_samples,
+                           'grid_shifts': self.grid_shifts})
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
         # The last status (at shutdown) of a plant stopped before its end says so.
