@@ -14,8 +14,9 @@ adds that node of the robot in namespace NS.  Every node gets its own parameter 
 --single-process`` composes them).  The nodes share the process's executor and its clean
 shutdown (:func:`run_nodes`: each node's last status at SIGINT / SIGTERM).  Why a robot
 in one process: its messages then stay inside one DDS participant (no shared-memory
-hand-over and wake-up of another process per message), which cost about half of the CPU
-of a robot in four processes (README, real time).  Bad arguments: one line, exit code 2.
+hand-over and wake-up of another process per message): a robot used 19-28 % of a core
+so, against 26-40 % in four processes (docs/realtime.md).  Bad arguments: one line, exit
+code 2.
 """
 
 import sys
