@@ -633,14 +633,21 @@ def _child_env():
     return env
 
 
-def process_cpu_seconds(pid: int) -> Optional[float]:
-    """Return the CPU time (user + system) process ``pid`` used so far [s], from /proc."""
+def _stat_fields(pid) -> Optional[List[str]]:
+    """Return the fields of /proc/PID/stat after the command name (field 3 of stat(5) on)."""
     try:
         with open('/proc/{}/stat'.format(pid), 'r', encoding='ascii') as handle:
-            fields = handle.read().rsplit(')', 1)[1].split()
+            return handle.read().rsplit(')', 1)[1].split()
     except (OSError, IndexError):
         return None
-    # Fields after the command name: state is field 3 of stat(5), utime 14, stime 15.
+
+
+def process_cpu_seconds(pid: int) -> Optional[float]:
+    """Return the CPU time (user + system) process ``pid`` used so far [s], from /proc."""
+    fields = _stat_fields(pid)
+    if fields is None:
+        return None
+    # utime is field 14 of stat(5), stime 15.
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
@@ -816,12 +823,11 @@ def _load(args) -> Scenario:
 
 def _since_process_start() -> Optional[float]:
     """Return the wall seconds since this process started (interpreter start-up included)."""
-    try:
-        with open('/proc/self/stat', 'r', encoding='ascii') as handle:
-            ticks = int(handle.read().rsplit(')', 1)[1].split()[19])   # stat(5) field 22
-        return time.clock_gettime(time.CLOCK_BOOTTIME) - ticks / os.sysconf('SC_CLK_TCK')
-    except (OSError, ValueError, IndexError, AttributeError):
+    fields = _stat_fields('self')
+    if fields is None:
         return None
+    # starttime is field 22 of stat(5), in clock ticks since boot.
+    return time.clock_gettime(time.CLOCK_BOOTTIME) - int(fields[19]) / os.sysconf('SC_CLK_TCK')
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -284,6 +284,9 @@ def test_realtime_bringup_is_close_to_lockstep(bringups, tmp_path):
     for state, (rt, ls) in enumerate(zip(got['rmse_after_settle'], want['rmse_after_settle'])):
         assert rt <= 3.0 * ls, (state, got['rmse_after_settle'], want['rmse_after_settle'])
     assert got['missed_commands'] <= 30, got['missed_commands']
+    # Start-up is measured from the process start to the first state (a number of seconds
+    # within the run's wall time, not a speed figure).
+    assert 0.0 < got['first_sample_s'] < 240.0, got['first_sample_s']
     # Every command the robot got respects its limits, the first one of the patrol
     # included (the robot is already moving then: its rates are taken from the command
     # before, not from rest).

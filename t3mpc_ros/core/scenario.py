@@ -267,9 +267,9 @@ def divergence(scenario: Scenario, t: float, z: Any, r: Any) -> str:
         return 'the plant state became non-finite, {}, at t = {:.6g} s'.format(z.tolist(), t)
     error = np.abs(z - np.asarray(r, float))
     worst = int(np.argmax(error))
-    if not error[worst] <= scenario.divergence_error:      # also True for NaN in r
+    if not error[worst] <= limit:      # also True for NaN in r
         return '|x{} - r{}| = {:.6g} > divergence_error = {:.6g} at t = {:.6g} s'.format(
-            worst + 1, worst + 1, float(error[worst]), scenario.divergence_error, t)
+            worst + 1, worst + 1, float(error[worst]), limit, t)
     return ''
 
 

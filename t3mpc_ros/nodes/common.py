@@ -305,9 +305,14 @@ def to_multiarray(values: Any, labels: Sequence[str],
         dim=[MultiArrayDimension(label=str(label), size=int(size), stride=int(stride))
              for label, size, stride in zip(labels, data.shape, strides)],
         data_offset=len(padding))
+    return Float64MultiArray(layout=layout, data=_multiarray_data(data, padding))
+
+
+def _multiarray_data(data: np.ndarray, padding: Sequence[float]) -> array.array:
+    """Return a Float64MultiArray's data: ``padding``, then ``data`` row-major."""
     body = array.array('d', padding)
     body.frombytes(np.ascontiguousarray(data).tobytes())
-    return Float64MultiArray(layout=layout, data=body)
+    return body
 
 
 class MultiArrayBuffer:
@@ -335,9 +340,7 @@ class MultiArrayBuffer:
             self.msg = to_multiarray(data, self.labels, padding)
             self._key = key
             return self.msg
-        body = array.array('d', padding)
-        body.frombytes(np.ascontiguousarray(data).tobytes())
-        self.msg.data = body
+        self.msg.data = _multiarray_data(data, padding)
         return self.msg
 
 

@@ -27,9 +27,8 @@ from std_srvs.srv import Trigger
 
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts,
-                                    QOS_DATA, run_node)
-from t3mpc_ros.nodes.common import MultiArrayBuffer
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, MultiArrayBuffer,
+                                    PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import ESTIMATE_LABELS, estimate_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import estimator_settings, settings_specs

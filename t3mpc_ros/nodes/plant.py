@@ -34,8 +34,7 @@ from std_msgs.msg import Float64MultiArray
 
 from t3mpc_ros.core.plants import Disturbance, make_plant, PLANT_MODELS, UnknownDynamics
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
-                                    PublishCounts, QOS_DATA, run_node)
-from t3mpc_ros.nodes.common import MultiArrayBuffer
+                                    MultiArrayBuffer, PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import TRUTH_LABELS, truth_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
