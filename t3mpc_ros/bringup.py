@@ -215,6 +215,25 @@ def write_link_key(directory: Path) -> Path:
     return path
 
 
+def _matched(node, prefix: str, subscriptions, names) -> bool:
+    """
+    Return whether each named topic has a publisher matched to its subscription.
+
+    Matched is DDS endpoint matching, which delivery needs.  The graph's publisher count
+    comes from separate discovery traffic: a writer can be in the graph before it has
+    matched this reader, and what it publishes meanwhile is lost to the reader (a volatile
+    topic).  A topic without a subscription here falls back to the graph count.
+    """
+    for name in names:
+        subscription = subscriptions.get(name)
+        if subscription is None:
+            if node.count_publishers(prefix + name) == 0:
+                return False
+        elif subscription.get_publisher_count() == 0:
+            return False
+    return True
+
+
 class Monitor:
     """
     A node's subscriptions that record every sample of one robot in lockstep.
@@ -223,7 +242,7 @@ class Monitor:
     sample k is the ``control`` message stamped t_k.  (Real time: :class:`RealtimeMonitor`.)
     """
 
-    def __init__(self, node, ns: str, scenario: Scenario):
+    def __init__(self, node, ns: str, scenario: Scenario, subscribe_state: bool = True):
         from geometry_msgs.msg import Vector3Stamped
         from std_msgs.msg import Float64MultiArray
         from t3mpc_ros.nodes.common import QOS_DATA
@@ -233,13 +252,30 @@ class Monitor:
         self.data = {name: {} for name in names}
         self._complete = 0
         prefix = (ns + '/') if ns else ''
-        for topic, kind in (('state', Vector3Stamped), ('reference', Vector3Stamped),
-                            ('control', Vector3Stamped)):
-            node.create_subscription(kind, prefix + topic,
-                                     lambda msg, name=topic: self._vector(name, msg), QOS_DATA)
-        node.create_subscription(Float64MultiArray, prefix + 'estimate', self._estimate,
-                                 QOS_DATA)
-        node.create_subscription(Float64MultiArray, prefix + 'truth', self._truth, QOS_DATA)
+        self._node, self._prefix = node, prefix
+        self.subscriptions = {}
+        for topic, kind in (('reference', Vector3Stamped), ('control', Vector3Stamped)):
+            self.subscriptions[topic] = node.create_subscription(
+                kind, prefix + topic, lambda msg, name=topic: self._vector(name, msg), QOS_DATA)
+        self.subscriptions['estimate'] = node.create_subscription(
+            Float64MultiArray, prefix + 'estimate', self._estimate, QOS_DATA)
+        self.subscriptions['truth'] = node.create_subscription(
+            Float64MultiArray, prefix + 'truth', self._truth, QOS_DATA)
+        if subscribe_state:
+            self.subscribe_state()
+
+    def subscribe_state(self) -> None:
+        """Subscribe ``state`` (once): a plant that waits for its readers then starts."""
+        if 'state' not in self.subscriptions:
+            from geometry_msgs.msg import Vector3Stamped
+            from t3mpc_ros.nodes.common import QOS_DATA
+            self.subscriptions['state'] = self._node.create_subscription(
+                Vector3Stamped, self._prefix + 'state',
+                lambda msg: self._vector('state', msg), QOS_DATA)
+
+    def matched(self, names) -> bool:
+        """Return whether each of these topics has a publisher matched to this monitor."""
+        return _matched(self._node, self._prefix, self.subscriptions, names)
 
     def _put(self, name, k, value):
         self.data[name][k] = value
@@ -322,24 +358,30 @@ class RealtimeMonitor:
         prefix = (ns + '/') if ns else ''
         self._node, self._prefix = node, prefix
         create = node.create_subscription
-        self.state_subscription = None
+        self.subscriptions = {}
         if subscribe_state:
             self.subscribe_state()
-        create(Vector3Stamped, prefix + 'control', self._control, QOS_DATA)
-        create(Vector3Stamped, prefix + 'reference', self._reference, QOS_DATA)
-        create(Float64MultiArray, prefix + 'reference_preview', self._preview, QOS_DATA)
-        create(Float64MultiArray, prefix + 'estimate', self._estimate, QOS_DATA)
-        if truth:
-            create(Float64MultiArray, prefix + 'truth', self._truth, QOS_DATA)
+        for name, kind, callback in (
+                ('control', Vector3Stamped, self._control),
+                ('reference', Vector3Stamped, self._reference),
+                ('reference_preview', Float64MultiArray, self._preview),
+                ('estimate', Float64MultiArray, self._estimate),
+                ('truth', Float64MultiArray, self._truth)):
+            if name != 'truth' or truth:
+                self.subscriptions[name] = create(kind, prefix + name, callback, QOS_DATA)
         self.missed = 0
 
     def subscribe_state(self) -> None:
         """Subscribe ``state`` (once): a plant that waits for its readers then starts."""
-        if self.state_subscription is None:
+        if 'state' not in self.subscriptions:
             from geometry_msgs.msg import Vector3Stamped
             from t3mpc_ros.nodes.common import QOS_DATA
-            self.state_subscription = self._node.create_subscription(
+            self.subscriptions['state'] = self._node.create_subscription(
                 Vector3Stamped, self._prefix + 'state', self._state, QOS_DATA)
+
+    def matched(self, names) -> bool:
+        """Return whether each of these topics has a publisher matched to this monitor."""
+        return _matched(self._node, self._prefix, self.subscriptions, names)
 
     # Estimates and truths carry t as float64 seconds (resolution ~0.4 us today): they are
     # keyed to 10 us, and looked up at the state's key and its neighbours.
@@ -934,7 +976,8 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     executor = EventsExecutor(context=context)
     monitor_node = rclpy.create_node('bringup_monitor', context=context)
     if lockstep:
-        monitors = {ns: Monitor(monitor_node, ns, scenario) for ns in spaces}
+        monitors = {ns: Monitor(monitor_node, ns, scenario, subscribe_state=not args.per_robot)
+                    for ns in spaces}
     else:
         monitors = {ns: RealtimeMonitor(monitor_node, ns, scenario, truth=not radio,
                                         subscribe_state=not args.per_robot)
@@ -953,8 +996,9 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     try:
         limit = args.timeout or (10.0 * scenario.duration + 30.0)
         start = time.monotonic()
-        # The plant starts last, once the monitor has discovered the other nodes'
-        # publishers, so that the monitor records every sample from k = 0.  The radio
+        # The plant starts last, once the other nodes' publishers have matched the monitor
+        # (and, recording, the recorder: it subscribes state only then, and the plant waits
+        # for that reader), so that both record every sample from k = 0.  The radio
         # robots start first instead (emulator and bridge take seconds to come up, and in
         # real time the reference runs from its own start): the others follow once the
         # monitor sees the bridges' state.
@@ -994,12 +1038,13 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                             sys.executable, '-m', 't3mpc_ros.nodes.' + node, '--ros-args',
                             '-r', '__ns:=' + (ns or '/'), '--params-file',
                             str(files[ns][node])])
+            if args.per_robot:
+                waited = MONITORED
             while waited and not interrupted and not supervisor.failed() and \
                     time.monotonic() - start < limit and not all(
-                        monitor_node.count_publishers(_topic(ns, t)) > 0
-                        for ns in spaces for t in waited):
+                        monitors[ns].matched(waited) for ns in spaces):
                 executor.spin_once(timeout_sec=0.05)
-            if args.per_robot and not lockstep:
+            if args.per_robot:
                 # Every robot's process is up: now the plants get their last reader.
                 for monitor in monitors.values():
                     monitor.subscribe_state()
@@ -1137,8 +1182,8 @@ def _start_recorder(args, recorder, monitor_node, executor, spaces, out, lockste
     from t3mpc_ros.nodes.recorder import recorder_command, recorder_ready
     recorder.start('recorder', recorder_command(
         Path(args.record), spaces, use_sim_time=lockstep, storage=args.storage,
-        scenario_file=out / 'params' / 'scenario.yaml'))
-    while not recorder_ready(monitor_node, spaces):
+        scenario_file=out / 'params' / 'scenario.yaml', state_last=True))
+    while not recorder_ready(monitor_node, spaces, state_last=True):
         failure = recorder.failed()
         if failure or interrupted:
             return failure

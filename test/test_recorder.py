@@ -158,6 +158,33 @@ def test_regex_replaces_the_topic_list(recorders, executor, probe, tmp_path):  #
     assert set(messages) == {'/robot2/state'} and len(messages['/robot2/state']) == 5
 
 
+def test_state_last_subscribes_state_once_the_other_writers_matched(
+        recorders, executor, probe, tmp_path):  # noqa: F811
+    # bringup's start gate: the plant waits for its state readers, so a recorder that
+    # subscribes state only after it matched reference, estimate and control loses none of
+    # their first messages (seen: a controller matched 60 samples into a lockstep run).
+    node = recorders(tmp_path, state_last=True, namespaces=['/', '/robot2'])
+    topics = [name for name, _ in node.subscriptions_by_key]
+    assert '/state' not in topics and '/robot2/state' not in topics
+    assert '/control' in topics and '/robot2/estimate' in topics
+    assert spin_until(executor, lambda: rec.recorder_ready(probe, ['/', '/robot2'],
+                                                           state_last=True))
+    state = probe.create_publisher(Vector3Stamped, 'state', QOS_DATA)
+    writers = {name: probe.create_publisher(kind, name, QOS_DATA) for name, kind in (
+        ('reference', Vector3Stamped), ('control', Vector3Stamped))}
+    # Two of the three writers, and the state's own: still held (estimate not heard).
+    assert not spin_until(executor, lambda: '/state' in [
+        name for name, _ in node.subscriptions_by_key], timeout_sec=1.0)
+    assert all(w.get_subscription_count() == 1 for w in writers.values())
+    estimate_type = type(estimate_message(0, 0.0, 0.0, [0.0] * 3))
+    writers['estimate'] = probe.create_publisher(estimate_type, 'estimate', QOS_DATA)
+    assert spin_until(executor, lambda: state.get_subscription_count() == 1)
+    # The other namespace is held on its own, and the discovery timer did not subscribe it.
+    node.discover()
+    assert '/robot2/state' not in [name for name, _ in node.subscriptions_by_key]
+    assert node.pending_state == {'/robot2': '/robot2/state'}
+
+
 def test_filter_and_expected_topics():
     selected = rec.TopicFilter(['state', '/clock'])
     assert selected('/state') and selected('/robot1/state') and selected('/clock')

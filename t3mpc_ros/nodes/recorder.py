@@ -13,7 +13,13 @@ publisher exists, to the documented topics with their documented types and QoS: 
 subscriptions are what a launcher waits for (:func:`recorder_ready`) before it starts the
 graph, so that not even the first sample is lost to discovery latency.  ``state`` is
 subscribed last, so a plant that waits for its ``state`` subscribers (``wait_subscribers``)
-finds the recorder's other subscriptions already announced.
+finds the recorder's other subscriptions already announced.  That is not enough for the
+other nodes' writers: each writer matches each reader on its own, and on a loaded machine
+a controller started after the recorder was seen to match the recorder's ``control``
+reader some 60 samples into a lockstep run, so the bag missed its first commands.  With
+``state_last: true`` (bringup sets it) a namespace's ``state`` is subscribed only once its
+``reference``, ``estimate`` and ``control`` each have a matched publisher; the plant, which
+waits for that reader, then starts with every writer matched.
 
 How.  Subscriptions are raw (``raw=True``): rclpy hands over the CDR bytes as they came off
 the wire (serialized by the publisher with rclpy's/rmw's serializer), which are written
@@ -124,6 +130,10 @@ STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 BAG_VERSION = 9                 # rosbag2 metadata version of Jazzy
 RECOVERED_SUFFIX = '_recovered'
 DIAGNOSTICS_PERIOD = 1.0        # [s, wall]
+#: state_last: the topics of a namespace heard before its state is subscribed (the writers
+#: of the other nodes; the plant's own writers, state and truth, are matched by the plant).
+STATE_AFTER = ('reference', 'estimate', 'control')
+STATE_AFTER_PERIOD = 0.02       # [s, wall] between checks while a state waits
 
 #: rosbags' type definitions for Jazzy: message definitions and RIHS01 hashes for the bag.
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -189,6 +199,12 @@ SPECS = [
               'time (0: no split by time)', range=(0.0, 1.0e9), unit='s', read_only=True),
     ParamSpec('scenario_file', '', 'scenario YAML stored in the bag for report (empty: '
               'none)', read_only=True),
+    ParamSpec('state_last', False, "subscribe each namespace's state only once its "
+              'reference, estimate and control each have a matched publisher (and every '
+              'publisher the graph shows on them is matched): a plant that waits for its state '
+              'readers (wait_subscribers) then starts only when the recorder hears the other '
+              'nodes, so not even their first messages are lost to discovery; false: at '
+              'start-up', read_only=True),
 ]
 
 
@@ -223,6 +239,15 @@ class TopicFilter:
 def _topic(ns: str, name: str) -> str:
     ns = '' if ns in ('', '/') else ns.rstrip('/')
     return '{}/{}'.format(ns, name)
+
+
+def _state_namespace(topic: str) -> Optional[str]:
+    """Return the namespace of a robot's ``state`` topic (``'/'`` for ``/state``), else None."""
+    if topic == '/state':
+        return '/'
+    if topic.endswith('/state'):
+        return topic[:-len('/state')]
+    return None
 
 
 def expected_topics(namespaces: Sequence[str],
@@ -508,8 +533,20 @@ class RecorderNode(Node):
             scenario, self.get_clock().now().nanoseconds)
         try:
             self.diagnostics = Diagnostics(self, 'recorder')
+            self.state_after = STATE_AFTER if values['state_last'] else ()
+            # namespace -> its state topic, while the state subscription waits (state_last)
+            self.pending_state: Dict[str, str] = {}
             for topic, msgtype in expected_topics(values['namespaces'], self.filter):
+                ns = _state_namespace(topic)
+                if self.state_after and ns is not None:
+                    self.pending_state[ns] = topic
+                    continue
                 self._subscribe(topic, msgtype, _documented_qos(self.depth))
+            self._state_timer = None
+            if self.pending_state:
+                self._state_timer = self.create_timer(
+                    STATE_AFTER_PERIOD, self._subscribe_state_when_heard,
+                    clock=Clock(clock_type=ClockType.STEADY_TIME))
             wall = Clock(clock_type=ClockType.STEADY_TIME)
             self.create_timer(values['discovery_period'], self.discover, clock=wall)
             self.create_timer(values['flush_period'], self.flush, clock=wall)
@@ -533,6 +570,27 @@ class RecorderNode(Node):
         self.subscriptions_by_key[key] = self.create_subscription(
             kind, topic, lambda data, key=key: self._on_message(key, data), qos, raw=True)
 
+    def _subscribe_state_when_heard(self) -> None:
+        """Subscribe each pending ``state`` once its namespace's STATE_AFTER topics are heard."""
+        for ns, state_topic in list(self.pending_state.items()):
+            if all(self._heard(_topic(ns, name)) for name in self.state_after):
+                del self.pending_state[ns]
+                self._subscribe(state_topic, ROBOT_TOPICS['state'], _documented_qos(self.depth))
+                self.get_logger().info('subscribed {}: {} matched'.format(
+                    state_topic, ', '.join(self.state_after)))
+        if not self.pending_state:
+            self._state_timer.cancel()
+
+    def _heard(self, topic: str) -> bool:
+        # Matched is DDS endpoint matching, what delivery needs; the graph count comes from
+        # separate discovery traffic, so a writer can be in the graph and not matched yet.
+        subscriptions = [sub for (name, _), sub in self.subscriptions_by_key.items()
+                         if name == topic]
+        if not subscriptions:
+            return self.count_publishers(topic) > 0
+        matched = sum(sub.get_publisher_count() for sub in subscriptions)
+        return matched > 0 and matched >= self.count_publishers(topic)
+
     def _skip(self, key: Tuple[str, str], reason: str) -> None:
         if key not in self.skipped:
             self.skipped[key] = reason
@@ -547,7 +605,8 @@ class RecorderNode(Node):
                 continue
             for msgtype in types:
                 key = (topic, msgtype)
-                if key in self.subscriptions_by_key or key in self.skipped:
+                if key in self.subscriptions_by_key or key in self.skipped or \
+                        topic in self.pending_state.values():
                     continue
                 offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)
                            if info.topic_type == msgtype]
@@ -655,7 +714,7 @@ def _yaml_string(text: str) -> str:
 def recorder_command(out_dir, namespaces: Sequence[str], params_file=None, *,
                      use_sim_time: bool = False, scenario_file=None,
                      storage: Optional[str] = None, node_name: str = 'recorder',
-                     python: str = sys.executable) -> List[str]:
+                     state_last: bool = False, python: str = sys.executable) -> List[str]:
     """
     Return the argv that starts the recorder as a child process.
 
@@ -671,6 +730,7 @@ def recorder_command(out_dir, namespaces: Sequence[str], params_file=None, *,
     :param scenario_file: scenario YAML to store in the bag for ``report``.
     :param storage: ``'mcap'`` (default) or ``'sqlite3'``.
     :param node_name: node name (two recorders need two names).
+    :param state_last: set the ``state_last`` parameter (see the module docstring).
     :param python: interpreter to run.
     """
     spaces = [ns if ns not in ('', '/') else '/' for ns in namespaces] or ['/']
@@ -682,6 +742,8 @@ def recorder_command(out_dir, namespaces: Sequence[str], params_file=None, *,
             '-p', 'namespaces:=[{}]'.format(', '.join(_yaml_string(ns) for ns in spaces))]
     if use_sim_time:
         cmd += ['-p', 'use_sim_time:=true']
+    if state_last:
+        cmd += ['-p', 'state_last:=true']
     if scenario_file is not None:
         cmd += ['-p', 'scenario_file:=' + _yaml_string(scenario_file)]
     if storage is not None:
@@ -690,7 +752,8 @@ def recorder_command(out_dir, namespaces: Sequence[str], params_file=None, *,
 
 
 def recorder_ready(node: Node, namespaces: Sequence[str], node_name: str = 'recorder',
-                   selected: Optional[Callable[[str], bool]] = None) -> bool:
+                   selected: Optional[Callable[[str], bool]] = None,
+                   state_last: bool = False) -> bool:
     """
     Return whether the recorder's start-up subscriptions are visible in the graph.
 
@@ -703,8 +766,12 @@ def recorder_ready(node: Node, namespaces: Sequence[str], node_name: str = 'reco
     :param node_name: the recorder's node name.
     :param selected: the recorder's :class:`TopicFilter` if it was started with other
         ``topics`` / ``regex`` than the defaults.
+    :param state_last: the recorder runs with ``state_last``: its ``state`` subscriptions
+        come later, so they are not waited for.
     """
     for topic, _ in expected_topics(namespaces, selected):
+        if state_last and _state_namespace(topic) is not None:
+            continue
         if not any(info.node_name == node_name
                    for info in node.get_subscriptions_info_by_topic(topic)):
             return False
