@@ -6,6 +6,7 @@ Usage::
     benchmark realtime [--quick] [--out DIR] [--robots 1,2,5,10] [--duration S]
                        [--scenarios NAME,...]
                        [--compose auto|processes|per-kind|per-robot|single] [--cpu-hog]
+                       [--no-floor]
 
 ``realtime`` runs ``bringup --realtime`` for each robot count (``--compose``: ``processes``
 one per node, ``per-kind`` one per node kind hosting every robot, ``per-robot`` one per
@@ -25,6 +26,9 @@ accelerations, wheel speeds) in what the robots were sent.  ``--cpu-hog`` runs a
 case.  The first robot count also runs every scenario of ``--scenarios``; the others
 the first scenario only.  It writes ``DIR/realtime.json`` and prints a Markdown table with
 the machine's load average at the start (the figures are only as quiet as the machine).
+Then, unless ``--no-floor``, the transport floor (:mod:`t3mpc_ros.bench_floor`: the
+graph's shape with nothing computed) in separate processes and in one, for the same
+duration: the latency and CPU that the messages and wake-ups alone cost, side by side.
 ``--quick``: one robot, the first scenario, 5 s.  A run that did not complete (a plant that
 stopped at its theta limit, a timeout) is kept with what it measured, marked
 ``(incomplete)``, and the command exits 1 once everything is written.
@@ -236,6 +240,24 @@ def table(rows: List[dict], load: tuple, hog: bool = False) -> str:
     return '\n'.join(lines)
 
 
+#: The transport floor's compositions (t3mpc_ros.bench_floor): one process per node, one.
+FLOOR_COMPOSE = ('processes', 'one')
+
+
+def floor_table(floors: List[dict]) -> str:
+    """Return the Markdown table of the transport floor (t3mpc_ros.bench_floor)."""
+    lines = ["transport floor: the graph's shape with no computation (state -> estimate -> "
+             'command, 50 Hz; the same QoS, executor and spin loop; t3mpc_ros.bench_floor)',
+             '', '| processes | samples | latency median / p99 / max [ms] | CPU [% of a core] |',
+             '|---|---|---|---|']
+    for row in floors:
+        lines.append('| {} | {} | {} / {} / {} | {} |'.format(
+            row['processes'], row['samples'], _cell(row.get('latency_median_ms')),
+            _cell(row.get('latency_p99_ms')), _cell(row.get('latency_max_ms')),
+            _cell(None if row.get('cpu_share') is None else 100.0 * row['cpu_share'], 1)))
+    return '\n'.join(lines)
+
+
 def realtime_main(argv: Optional[List[str]] = None) -> int:
     """Run ``benchmark realtime``; return the exit status."""
     parser = argparse.ArgumentParser(prog='benchmark realtime',
@@ -254,6 +276,8 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
                         'for more)')
     parser.add_argument('--cpu-hog', action='store_true',
                         help='run a busy loop on one core beside every real-time run')
+    parser.add_argument('--no-floor', action='store_true',
+                        help='skip the transport floor (the graph with no computation)')
     args = parser.parse_args(argv)
     try:
         counts = _robot_counts(args.robots)
@@ -281,17 +305,25 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
                                  compose=compose, failure=failure))
                 print(table(rows[-1:], os.getloadavg(), args.cpu_hog).splitlines()[-1],
                       flush=True)
+        floors = []
+        if not args.no_floor:
+            from t3mpc_ros.bench_floor import floor
+            floors = [floor(compose, duration, out / 'floor') for compose in FLOOR_COMPOSE]
     except BenchmarkError as err:
         print('benchmark realtime: {}'.format(err), file=sys.stderr)
         return 2
     report = {'machine': {'cpus': os.cpu_count(), 'load_average_at_start': list(load),
                           'load_average_at_end': list(os.getloadavg())},
               'duration_s': duration, 'compose': args.compose, 'cpu_hog': args.cpu_hog,
-              'wall_s': round(time.monotonic() - started, 1), 'rows': rows}
+              'wall_s': round(time.monotonic() - started, 1), 'rows': rows,
+              'floor': floors}
     with open(out / 'realtime.json', 'w', encoding='utf-8') as handle:
         json.dump(report, handle, indent=2, sort_keys=True)
     print()
     print(table(rows, load, args.cpu_hog))
+    if floors:
+        print()
+        print(floor_table(floors))
     for row in rows:
         if row.get('failure'):
             print('incomplete: {} robots {}: {}'.format(

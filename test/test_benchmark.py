@@ -106,3 +106,20 @@ def test_compute_is_a_subcommand_and_rejects_bad_arguments(capsys):
         benchmark.main(['compute', '--no-such-option'])
     assert stop.value.code == 2
     assert 'benchmark compute' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('compose, processes', [('processes', 3), ('one', 1)])
+def test_transport_floor_answers_the_states_and_reports_its_figures(tmp_path, compose,
+                                                                    processes):
+    # bench_floor: the graph's shape with nothing computed; each state is answered by a
+    # command carrying its stamp, and the sink measures the latency of those answers.
+    from t3mpc_ros.bench_floor import floor
+    result = floor(compose, 2.0, tmp_path)
+    assert result['compose'] == compose and result['processes'] == processes
+    # 100 states in 2 s; the first ones may go before every reader matched (a loaded
+    # machine), but most are answered, each latency positive and the order consistent.
+    assert 50 <= result['samples'] <= 100, result
+    assert 0.0 < result['latency_median_ms'] <= result['latency_p99_ms'] <= \
+        result['latency_max_ms'], result
+    assert result['cpu_share'] > 0.0, result
+    assert (tmp_path / 'floor_{}.log'.format(compose)).is_file()
