@@ -8,7 +8,8 @@ Usage::
 Three nodes stand for the plant, the estimator and the controller of one robot, with the
 package's QoS (``QOS_DATA``), executor (EventsExecutor) and spin loop
 (:func:`~t3mpc_ros.nodes.common.run_nodes`): ``source`` publishes a Vector3Stamped
-``state`` at 50 Hz on a wall-clock timer, stamped with the time it is sent; ``relay``
+``state`` at 50 Hz on a wall-clock timer, stamped on the timer's grid as the plant
+stamps its states (a late tick is in the latency); ``relay``
 answers each state at once with an ``estimate`` carrying its stamp; ``sink`` takes both
 and answers with a ``control`` carrying the stamp, as soon as the estimate of a state it
 has is in, and records the latency (now - the state's stamp); ``source`` reads
@@ -58,13 +59,25 @@ def _nodes(roles: List[str], duration: float, out: Optional[Path]):
                                      QOS_DATA)
             self.msg = Vector3Stamped()
             self.sent, self.answered, self.limit = 0, 0, int(round(duration / PERIOD))
+            self.grid_t0 = None
             self.timer = self.create_timer(PERIOD, self._tick)
 
         def _tick(self):
             if self.pub.get_subscription_count() < 2:
                 return                            # relay and sink not matched yet
+            # Stamped on the timer's grid, as the plant stamps its states: a tick that
+            # comes late is in the latency too (the earliest tick sets the grid's phase;
+            # a tick missed altogether is a sample skipped, not a shift of the grid).
+            period = int(PERIOD * 1e9)
+            now = time.time_ns()
+            if self.grid_t0 is None:
+                self.grid_t0 = now
+            stamp = self.grid_t0 + (now - self.grid_t0 + period // 2) // period * period
+            if stamp > now:
+                self.grid_t0 -= stamp - now
+                stamp = now
             if self.sent < self.limit:
-                self.pub.publish(stamped(time.time_ns(), self.msg))
+                self.pub.publish(stamped(stamp, self.msg))
                 self.sent += 1
 
         def _on_control(self, msg):
