@@ -146,6 +146,13 @@ from t3mpc_ros.core.settings import (bounded, fail, MAX_WEIGHT, require_choice, 
 USABLE = ('solved', 'solved inaccurate')
 
 _OSQP_INF = 1.0e30
+#: OSQP's Ruiz equilibration iterations (its ``scaling`` setting; its default is 10).  OSQP
+#: re-runs the equilibration over P and A on every update of A's values, that is on every
+#: step here: with 10 it was about half of the update's cost (79 of 79 + 131 us of update +
+#: solve, the QPs of a robot_perturbed run replayed).  4 cut the update to 45 us with the
+#: same iteration counts (median 25, p99 525-575) and the same fallbacks under a tight
+#: max_iter (docs/performance.md); 3 or fewer let more QPs miss max_iter = 75.
+OSQP_SCALING = 4
 #: A clip larger than this (in m/s or rad/s) sets the step's ``clipped`` flag.
 CLIP_FLAG = 1.0e-6
 #: Fraction of each physical limit a standstill manoeuvre's reference may use.
@@ -592,7 +599,7 @@ class RobotMPC:
         self._solver.setup(
             P=self._P, q=np.zeros(nz), A=self._A, l=self._l.copy(), u=self._u.copy(),
             eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter, polishing=s.polish,
-            warm_starting=True, verbose=False)
+            warm_starting=True, verbose=False, scaling=OSQP_SCALING)
         self.counters = RobotMPCCounters()
         self.reset()
 
