@@ -20,7 +20,8 @@ with the estimate at N = 25 and 50 (and the OSQP part of each step); T3 / IT2 / 
 whole ``ClosedLoop.run`` calls (what ``simulate`` runs); the paper-mode QP with OSQP set up
 once and updated (the package) against set up anew every step, and against DAQP, quadprog,
 Clarabel, PIQP and proxsuite when installed (the same QPs; the error of the first move, the
-one applied, against quadprog's exact active-set solution, and status counts); the import
+one applied, against quadprog's exact active-set solution, and status counts); the same for
+the robot-mode QPs of robot_perturbed at N = 25, condensed for the dense solvers; the import
 time of each node's module and whether it loads scipy, osqp or matplotlib; do-mpc (CasADi +
 IPOPT) on the same paper-mode problem when installed.  Exit status 0, or 2 for bad
 arguments.
@@ -376,15 +377,19 @@ def _solvers(settings) -> Dict[str, Any]:
     return solvers
 
 
-def solver_comparison(ny: int, steps: int) -> Dict[str, Any]:
-    """Solve the same recorded paper-mode QPs with every installed solver, interleaved."""
-    mpc, qps, package_times, active, package_statuses = record_paper_qps(ny, steps)
-    solvers = _solvers(mpc.settings)
+def _compare_solvers(qps, solvers, n_first: int) -> Dict[str, Any]:
+    """
+    Solve each QP (P, q, A, l, u, the package's first move) with every solver in turn.
+
+    :returns: {solver: times, statuses and the largest error of the first move (its first
+        n_first entries) against quadprog's exact solution}, and 'package_error': the
+        largest error of the package's first moves against it.
+    """
     times = {name: [] for name in solvers}
     errors = {name: [] for name in solvers}
     statuses: Dict[str, Dict[str, int]] = {name: {} for name in solvers}
     exact = []
-    for P, q, A, lo, hi, _, plan in qps:
+    for P, q, A, lo, hi, first in qps:
         ref = None
         for name, solve in solvers.items():
             start = time.perf_counter()
@@ -397,18 +402,98 @@ def solver_comparison(ny: int, steps: int) -> Dict[str, Any]:
             if name == 'quadprog':
                 ref = z
             if ref is not None and z is not None:
-                errors[name].append(float(np.max(np.abs(np.asarray(z)[:3] - ref[:3]))))
-        if ref is not None:
-            exact.append(float(np.max(np.abs(plan[:3] - ref[:3]))))
+                errors[name].append(float(np.max(np.abs(np.asarray(z)[:n_first]
+                                                        - ref[:n_first]))))
+        if ref is not None and first is not None:
+            exact.append(float(np.max(np.abs(first[:n_first] - ref[:n_first]))))
+    out: Dict[str, Any] = {name: dict(stats(times[name]), statuses=statuses[name],
+                                      max_error_vs_quadprog=max(errors[name], default=None))
+                           for name in solvers}
+    out['package_error'] = max(exact, default=None)
+    out['not_installed'] = sorted(set(OPTIONAL_SOLVERS) - set(solvers))
+    return out
+
+
+def solver_comparison(ny: int, steps: int) -> Dict[str, Any]:
+    """Solve the same recorded paper-mode QPs with every installed solver, interleaved."""
+    mpc, qps, package_times, active, package_statuses = record_paper_qps(ny, steps)
+    compared = _compare_solvers([qp[:5] + (qp[6],) for qp in qps], _solvers(mpc.settings), 3)
     out = {'variables': int(mpc.A_c.shape[1]), 'constraints': int(mpc.A_c.shape[0]),
            'active_constraint_fraction': active,
-           'osqp_update_warm (package)': dict(stats(package_times),
-                                              max_error_vs_quadprog=max(exact, default=None),
-                                              statuses=package_statuses)}
-    for name in solvers:
-        out[name] = dict(stats(times[name]), statuses=statuses[name],
-                         max_error_vs_quadprog=max(errors[name], default=None))
-    out['not_installed'] = sorted(set(OPTIONAL_SOLVERS) - set(solvers))
+           'osqp_update_warm (package)': dict(
+               stats(package_times), max_error_vs_quadprog=compared.pop('package_error'),
+               statuses=package_statuses)}
+    out.update(compared)
+    return out
+
+
+def record_robot_qps(steps: int, changes: Optional[Dict[str, Any]] = None):
+    """
+    Return the robot-mode QPs of a robot_perturbed run (N = 25), condensed, and the package's.
+
+    Each step's QP (the sparse form the package gives OSQP: states, inputs and heading
+    slacks) is recorded after the step and condensed onto the inputs and slacks, the form
+    a dense solver takes: the dynamics rows E x = b - B w (E unit lower triangular)
+    give x = E^-1 (b - B w), so z = Z w + z0 and the QP in w has H = Z' P Z,
+    f = Z' (P z0 + q) and the remaining rows G = A_rest Z with bounds shifted by
+    A_rest z0.  The package's figure is OSQP's part of the step (update of q, l, u and A
+    with the refactorization it implies, and the solve), timed in the step.
+
+    :param changes: robot_mpc settings changed from the scenario's (tests: tolerances).
+    :returns: (the QPs as (H, f, G, l, u, the package's first move or None), the
+        package's OSQP times, its statuses, the condensing times, variables, constraints).
+    """
+    from scipy.linalg import solve_triangular
+    loop = _current_core().scenario.ClosedLoop(_scenario(
+        _current_core(), 'robot_perturbed', steps * 0.02 + 2.5, 'robot_mpc', changes or {}))
+    mpc = loop.controller
+    spent = _time_solver(mpc)
+    N = mpc.N
+    nx = 3 * N
+    upper = mpc._P.toarray()
+    P = upper + np.triu(upper, 1).T
+    pattern = mpc._A.copy()
+    qps, times, statuses, condensing = [], [], {}, []
+    for _ in range(steps):
+        spent[0] = 0.0
+        loop.step()
+        times.append(spent[0])
+        status = loop.trace.status[-1]
+        statuses[status] = statuses.get(status, 0) + 1
+        pattern.data = mpc._vals[mpc._perm]
+        A, lo, hi = pattern.toarray(), mpc._l.copy(), mpc._u.copy()
+        start = time.perf_counter()
+        Ei_b = solve_triangular(A[:nx, :nx], lo[:nx], lower=True, unit_diagonal=True)
+        Ei_B = solve_triangular(A[:nx, :nx], A[:nx, nx:], lower=True, unit_diagonal=True)
+        Z = np.vstack([-Ei_B, np.eye(A.shape[1] - nx)])
+        z0 = np.concatenate([Ei_b, np.zeros(A.shape[1] - nx)])
+        H = Z.T @ P @ Z
+        f = Z.T @ (P @ z0 + mpc._q)
+        G = A[nx:] @ Z
+        shift = A[nx:] @ z0
+        condensing.append(time.perf_counter() - start)
+        first = None if mpc._plan_u is None or mpc._plan_shift else mpc._plan_u[0].copy()
+        qps.append((H, f, G, np.where(lo[nx:] > -1e29, lo[nx:] - shift, lo[nx:]),
+                    np.where(hi[nx:] < 1e29, hi[nx:] - shift, hi[nx:]), first))
+    return qps, times, statuses, condensing, int(H.shape[0]), int(G.shape[0])
+
+
+def robot_solver_comparison(steps: int) -> Dict[str, Any]:
+    """Solve the recorded robot-mode QPs (condensed) with every installed dense solver."""
+    from t3mpc_ros.core.robot_mpc import RobotMPCSettings
+    qps, times, statuses, condensing, n, m = record_robot_qps(steps)
+    solvers = _solvers(RobotMPCSettings())
+    # OSQP set up anew on the dense condensed QP is no candidate (the package keeps the
+    # sparse form); the dense active-set solvers are the ones that suit it.
+    del solvers['osqp_setup_each_step']
+    compared = _compare_solvers(qps, solvers, 2)
+    out = {'variables': n, 'constraints': m,
+           'osqp_update_warm (package, sparse form)': dict(
+               stats(times), max_error_vs_quadprog=compared.pop('package_error'),
+               statuses=statuses),
+           'condensing (numpy, before a dense solver)': dict(
+               stats(condensing), statuses={}, max_error_vs_quadprog=None)}
+    out.update(compared)
     return out
 
 
@@ -548,6 +633,7 @@ def run(quick: bool, against: Optional[str]) -> Dict[str, Any]:
     results['fls_predict_update'] = fls(steps_fls, old)
     results['paper_qp_solvers'] = {'ny={}'.format(ny): solver_comparison(ny, steps_qp)
                                    for ny in (10, 20)}
+    results['robot_qp_solvers'] = robot_solver_comparison(steps_robot)
     results['do_mpc'] = do_mpc_comparison(20 if quick else 300)
     results['node_imports'] = imports(1 if quick else 5)
     return results
@@ -609,14 +695,12 @@ def markdown(results: Dict[str, Any]) -> str:
         lines.append('| {} ({} samples) | {:.0f} | {} |'.format(
             name, res['steps'], res['x_real_time'],
             '{:.0f}'.format(runs['old'][name]['x_real_time']) if 'old' in runs else ''))
-    for size, res in results['paper_qp_solvers'].items():
-        lines += ['', 'Paper-mode QP, {}: {} variables, {} constraints, {:.0f} % of steps with '
-                  'an active bound at the first move.'.format(
-                      size, res['variables'], res['constraints'],
-                      100 * res['active_constraint_fraction']), '',
-                  '| solver | median [us] | p99 [us] | first move: max error vs quadprog '
-                  '| statuses |',
-                  '|---|---|---|---|---|']
+
+    def solver_table(caption, res):
+        lines.extend(['', caption, '',
+                      '| solver | median [us] | p99 [us] | first move: max error vs quadprog '
+                      '| statuses |',
+                      '|---|---|---|---|---|'])
         for name, value in res.items():
             if isinstance(value, dict):
                 err = value['max_error_vs_quadprog']
@@ -625,8 +709,18 @@ def markdown(results: Dict[str, Any]) -> str:
                     '' if err is None else '{:.1e}'.format(err),
                     ', '.join('{} {}'.format(k, v) for k, v in value['statuses'].items())))
         if res['not_installed']:
-            lines += ['', 'Not installed, not measured: {}.'.format(
-                ', '.join(res['not_installed']))]
+            lines.extend(['', 'Not installed, not measured: {}.'.format(
+                ', '.join(res['not_installed']))])
+
+    for size, res in results['paper_qp_solvers'].items():
+        solver_table('Paper-mode QP, {}: {} variables, {} constraints, {:.0f} % of steps with '
+                     'an active bound at the first move.'.format(
+                         size, res['variables'], res['constraints'],
+                         100 * res['active_constraint_fraction']), res)
+    res = results['robot_qp_solvers']
+    solver_table('Robot-mode QP, N = 25, robot_perturbed: condensed onto the inputs and heading '
+                 'slacks for the dense solvers, {} variables, {} constraints (the package '
+                 'solves the sparse form).'.format(res['variables'], res['constraints']), res)
     dm = results['do_mpc']
     if dm['available']:
         lines += ['', '| paper-mode QP, ny = 10, pulse run | median [us] | p99 [us] |',

@@ -287,6 +287,13 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
         missing = [name for name in bench_compute.OPTIONAL_SOLVERS
                    if importlib.util.find_spec(name) is None]
         assert qp['not_installed'] == sorted(missing)
+    robot = res['robot_qp_solvers']
+    assert {'osqp_update_warm (package, sparse form)', 'condensing (numpy, before a dense '
+            'solver)', 'quadprog'} <= set(robot)
+    assert (robot['variables'], robot['constraints']) == (75, 175)
+    assert robot['quadprog']['statuses'] == {'solved': 20}
+    assert sum(robot['osqp_update_warm (package, sparse form)']['statuses'].values()) == 20
+    assert '| condensing (numpy, before a dense solver) |' in out_md.read_text()
     # do-mpc is measured exactly when installed (it is no requirement of the package).
     assert res['do_mpc']['available'] == (importlib.util.find_spec('do_mpc') is not None)
     for node in bench_compute.NODE_MODULES:
@@ -375,3 +382,16 @@ def test_closed_loop_run_pauses_the_collector_and_makes_no_cycles(name):
         assert not gc.isenabled()            # a paused collector stays paused
     finally:
         gc.enable()
+
+
+def test_robot_qps_condensed_for_the_dense_solvers_have_the_packages_solution():
+    # With tight OSQP tolerances the package's first moves are the exact solutions of its
+    # sparse QPs; quadprog on the condensed QPs must find the same moves.
+    import quadprog
+    qps, times, statuses, _, n, m = bench_compute.record_robot_qps(
+        8, {'eps_abs': 1e-10, 'eps_rel': 1e-10, 'max_iter': 1000000})
+    assert statuses == {'solved': 8} and len(times) == 8 and (n, m) == (75, 175)
+    for H, f, G, lo, hi, first in qps:
+        C, b = bench_compute._inequalities(G, lo, hi)
+        w = quadprog.solve_qp(H, -f, C.T, b)[0]
+        assert np.max(np.abs(w[:2] - first)) < 1e-6
