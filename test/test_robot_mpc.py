@@ -439,6 +439,24 @@ def test_fallbacks_in_a_run_use_the_shifted_plan_and_stay_bounded():
     assert np.all(_rmse(errors) <= 0.03)
 
 
+def test_the_reduced_equilibration_misses_a_tight_iteration_limit_no_more_than_osqps(
+        monkeypatch):
+    # OSQP_SCALING (4 Ruiz iterations, OSQP re-runs them on every update of A) against
+    # OSQP's default of 10, on the same closed loop with 75 iterations per QP: no more QPs
+    # may end at the limit (with 2 or 3 iterations about 4-6x as many did).
+    from t3mpc_ros.core import robot_mpc
+    counts = {}
+    for scaling in (10, robot_mpc.OSQP_SCALING):
+        monkeypatch.setattr(robot_mpc, 'OSQP_SCALING', scaling)
+        mpc = RobotMPC(RobotMPCSettings(max_iter=75))
+        plant = make_plant(PlantSettings(model='unicycle', x0=(0.0, 0.05, 0.1)))
+        steps = _run(mpc, plant, _feasible_reference(), 600)[3]
+        counts[scaling] = sum(st.fallback for st in steps)
+        assert mpc._solver._solver.get_settings().scaling == scaling
+    assert robot_mpc.OSQP_SCALING < 10
+    assert counts[robot_mpc.OSQP_SCALING] <= counts[10]
+
+
 def test_infeasible_qp_falls_back_and_the_speed_bound_wins():
     # A previous command of 2 m/s (e.g. from odometry) cannot slow to 0.5 m/s in one
     # sample: the QP is primal infeasible; the command is bounded anyway.
