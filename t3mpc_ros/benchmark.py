@@ -265,7 +265,8 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
     parser.add_argument('--quick', action='store_true',
                         help='one robot, the first scenario, {:.0f} s'.format(QUICK_DURATION))
     parser.add_argument('--out', default='out/benchmark', help='output directory')
-    parser.add_argument('--robots', default='1,2,5,10,20', help='robot counts (default 1,2,5,10,20)')
+    parser.add_argument('--robots', default='1,2,5,10,20',
+                        help='robot counts (default 1,2,5,10,20)')
     parser.add_argument('--duration', type=float, default=20.0, help='patrol length [s]')
     parser.add_argument('--scenarios', default=','.join(DEFAULT_SCENARIOS),
                         help='scenarios of the first robot count (the others: the first)')
