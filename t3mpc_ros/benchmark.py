@@ -189,6 +189,8 @@ def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -
                               default=None),
         'cpu_per_robot': (sum(cpu) / len(cpu)) if cpu else None,
         'cpu_scope': next((r['cpu'].get('scope') for r in results if r.get('cpu')), None),
+        'monitor_cpu': next((r['cpu']['monitor'] for r in results
+                             if r.get('cpu') and 'monitor' in r['cpu']), None),
         'samples': samples,
         'controller_steps': total('steps'),
         'deadline_misses': total('deadline_misses'),
@@ -212,17 +214,23 @@ def _cell(value, digits=2):
     return str(value)
 
 
+def _percent(share) -> str:
+    return _cell(None if share is None else 100.0 * share, 1)
+
+
 def table(rows: List[dict], load: tuple, hog: bool = False) -> str:
     """Return the Markdown table of the rows, with the machine it was measured on."""
     beside = ', a CPU hog beside each run' if hog else ''
     lines = [
         'real time vs lockstep ({} cores, load average {:.2f} / {:.2f} / {:.2f} at the '
         'start{}; processes: one per node, per-kind: one per node kind hosting every '
-        'robot, per-robot: one per robot, single: one for all; violation: the largest of '
+        "robot, per-robot: one per robot, single: one for all; monitor: bringup's own "
+        'process, which takes every message of every robot; violation: the largest of '
         'an input bound in what was sent)'.format(os.cpu_count(), *load, beside),
         '',
         '| scenario | robots | processes | RMSE ratio x1 / x2 / x3 (median) | worst robot | '
-        'latency median / p99 [ms] | CPU per robot [% of a core] | deadline misses | '
+        'latency median / p99 [ms] | CPU per robot (monitor) [% of a core] | '
+        'deadline misses | '
         'watchdog after start | fallbacks | violation |',
         '|---|---|---|---|---|---|---|---|---|---|---|']
     for row in rows:
@@ -233,7 +241,9 @@ def table(rows: List[dict], load: tuple, hog: bool = False) -> str:
             ' / '.join(_cell(v) for v in row['ratio_median']),
             ' / '.join(_cell(v) for v in row['ratio_worst']),
             _cell(row['latency_median_ms']), _cell(row['latency_p99_ms']),
-            _cell(None if row['cpu_per_robot'] is None else 100.0 * row['cpu_per_robot'], 1),
+            _percent(row['cpu_per_robot']) + (
+                '' if row.get('monitor_cpu') is None else
+                ' ({})'.format(_percent(row['monitor_cpu']))),
             row['deadline_misses'], 'n/a' if share is None else '{:.1%}'.format(share),
             row['watchdog_after_start'], row['fallbacks'],
             _cell(row.get('max_bound_violation'), 3)))
@@ -254,7 +264,7 @@ def floor_table(floors: List[dict]) -> str:
         lines.append('| {} | {} | {} / {} / {} | {} |'.format(
             row['processes'], row['samples'], _cell(row.get('latency_median_ms')),
             _cell(row.get('latency_p99_ms')), _cell(row.get('latency_max_ms')),
-            _cell(None if row.get('cpu_share') is None else 100.0 * row['cpu_share'], 1)))
+            _percent(row.get('cpu_share'))))
     return '\n'.join(lines)
 
 

@@ -116,6 +116,7 @@ _PR_SET_PDEATHSIG = 1
 FLEET_PREFIX = 'fleet/'   # --per-kind: the label of the process hosting one node kind
 ROBOT_PREFIX = 'robot:'   # --per-robot: the label of the process hosting one robot's nodes
 CHECK_PERIOD = 0.05       # [s] between checks of the children and of the run's progress
+MONITOR_LABEL = '@bringup'  # CpuMeter: this process (the monitor), apart from the robots
 
 
 def _die_with_parent():
@@ -716,7 +717,9 @@ class CpuMeter:
     def _sample(self) -> Dict[str, float]:
         if self.single:
             return {'': time.process_time()}
-        found = {}
+        # This process too (bringup's monitor takes every message of every robot): reported
+        # apart (``monitor``), never in a robot's share.
+        found = {MONITOR_LABEL: time.process_time()}
         for label, proc in self.supervisor.children:
             seconds = process_cpu_seconds(proc.pid)
             if seconds is not None:
@@ -738,7 +741,18 @@ class CpuMeter:
                        for label in last if label in self._first and wall > 0.0}
 
     def share(self, ns: str, robots: int) -> Optional[dict]:
-        """Return {'per_node': {node: share}, 'total': share} of one robot, or None."""
+        """
+        Return {'per_node': {node: share}, 'total': share, ...} of one robot, or None.
+
+        ``monitor``: the share of bringup's own process (its monitor), for the whole run
+        (all robots), except with ``--single-process`` (the nodes are in it too).
+        """
+        found = self._share(ns, robots)
+        if found is not None and MONITOR_LABEL in self.shares:
+            found['monitor'] = round(self.shares[MONITOR_LABEL], 4)
+        return found
+
+    def _share(self, ns: str, robots: int) -> Optional[dict]:
         if not self.shares:
             return None
         if self.single:

@@ -19,7 +19,8 @@ def _result(rmse, steps=1000, **status):
               'fallbacks': 0, 'final': True}
     values.update(status)
     return {'rmse_after_settle': rmse, 'controller_diagnostics': values, 'steps': steps,
-            'missed_commands': 0, 'cpu': {'total': 0.2, 'scope': 'node processes'},
+            'missed_commands': 0,
+            'cpu': {'total': 0.2, 'scope': 'node processes', 'monitor': 0.125},
             'max_bound_violation': status.pop('violation', 0.0)}
 
 
@@ -39,9 +40,11 @@ def test_summary_is_ratios_to_lockstep_and_run_totals():
     assert row['deadline_miss_share'] == pytest.approx(0.01)
     assert row['watchdog_after_start'] == 1 and row['startup_stale'] == 40
     assert row['fallbacks'] == 2 and row['cpu_per_robot'] == pytest.approx(0.2)
+    assert row['monitor_cpu'] == 0.125     # bringup's process, once per run, not per robot
     assert row['all_final'] is True and row['max_bound_violation'] == 0.25
     line = benchmark.table([dict(row, compose='per-kind')], (1.0, 2.0, 3.0)).splitlines()[-1]
     assert line.startswith('| robot_perturbed | 2 | per-kind | 2.00 / 1.00 / 1.50 |')
+    assert '| 20.0 (12.5) |' in line
     assert line.endswith('| 1 | 2 | 0.250 |')
 
 

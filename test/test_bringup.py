@@ -298,6 +298,7 @@ def test_realtime_bringup_is_close_to_lockstep(bringups, tmp_path):
     assert {'startup_stale', 'watchdog', 'latency_median_ms', 'latency_p99_ms'} <= set(status)
     assert set(got['cpu']['per_node']) == set(NODES)
     assert all(share > 0.0 for share in got['cpu']['per_node'].values())
+    assert got['cpu']['monitor'] > 0.0          # bringup's own process, reported apart
 
 
 def test_record_writes_a_bag_and_its_report(bringups, tmp_path):
