@@ -19,12 +19,14 @@ with the estimate at N = 25 and 50 (and the OSQP part of each step); T3 / IT2 / 
 + update; offline simulation speed as x real time, of the interleaved closed loops and of
 whole ``ClosedLoop.run`` calls (what ``simulate`` runs); the paper-mode QP with OSQP set up
 once and updated (the package) against set up anew every step, and against DAQP, quadprog,
-Clarabel, PIQP and proxsuite when installed (the same QPs; the error of the first move, the
-one applied, against quadprog's exact active-set solution, and status counts); the same for
-the robot-mode QPs of robot_perturbed at N = 25, condensed for the dense solvers; the import
+Clarabel, PIQP and proxsuite (the same QPs; the error of the first move, the one applied,
+against quadprog's exact active-set solution, and status counts); the same for the
+robot-mode QPs of robot_perturbed at N = 25, condensed for the dense solvers; the import
 time of each node's module and whether it loads scipy, osqp or matplotlib; do-mpc (CasADi +
-IPOPT) on the same paper-mode problem when installed.  Exit status 0, or 2 for bad
-arguments.
+IPOPT) on the same paper-mode problem; pyit2fls's interval type-2 TSK inference on the
+package's IT2 rule base against the package's IT2 and T3 predict.  The peers
+(requirements-test.txt pins them) are measured in both modes: a peer that does not import
+is an error.  Exit status 0, or 2 for bad arguments or a missing peer.
 """
 
 import argparse
@@ -301,24 +303,43 @@ def _inequalities(A, lo, hi):
     return np.vstack([-A[up], A[down]]), np.concatenate([-hi[up], lo[down]])
 
 
-#: Solvers measured when they are installed (none is a dependency of the package).
-OPTIONAL_SOLVERS = ('quadprog', 'daqp', 'clarabel', 'piqp', 'proxsuite')
+#: The peers measured side by side (pinned in requirements-test.txt; none is a dependency of
+#: the package's nodes): the dense QP solvers, do-mpc with CasADi, and pyit2fls.
+DENSE_SOLVERS = ('quadprog', 'daqp', 'clarabel', 'piqp', 'proxsuite')
+PEERS = DENSE_SOLVERS + ('casadi', 'do_mpc', 'pyit2fls')
+
+
+def require_peers() -> Dict[str, Any]:
+    """
+    Import every peer; return {name: module}.
+
+    :raises RuntimeError: naming the first peer that does not import (a missing peer is an
+        error, not a gap in the figures).
+    """
+    modules = {}
+    for name in PEERS:
+        try:
+            with warnings.catch_warnings():
+                # do-mpc warns at import about its optional extras (ONNX, opcua, PyTorch).
+                warnings.simplefilter('ignore')
+                modules[name] = importlib.import_module(name)
+        except ImportError as err:
+            raise RuntimeError('the peer {} does not import ({}): requirements-test.txt '
+                               'pins it, and every peer is measured'.format(name, err)) from None
+    return modules
 
 
 def _solvers(settings) -> Dict[str, Any]:
-    """Return {name: solve(P, q, A, l, u) -> (z or None, status)} for installed solvers."""
-    solvers = {}
-    try:
-        import quadprog
-
-        def solve_quadprog(P, q, A, lo, hi):
-            C, b = _inequalities(A, lo, hi)
-            return quadprog.solve_qp(P, -q, C.T, b)[0], 'solved'
-        solvers['quadprog'] = solve_quadprog
-    except ImportError:
-        pass
+    """Return {name: solve(P, q, A, l, u) -> (z or None, status)} for OSQP and the peers."""
+    peers = require_peers()
+    quadprog, daqp, clarabel, piqp = (peers[name] for name in DENSE_SOLVERS[:4])
     import osqp
+    from proxsuite import proxqp
     from scipy import sparse
+
+    def solve_quadprog(P, q, A, lo, hi):
+        C, b = _inequalities(A, lo, hi)
+        return quadprog.solve_qp(P, -q, C.T, b)[0], 'solved'
 
     def solve_osqp_fresh(P, q, A, lo, hi):
         fresh = osqp.OSQP()
@@ -327,54 +348,36 @@ def _solvers(settings) -> Dict[str, Any]:
                     eps_rel=settings.eps_rel, verbose=False)
         result = fresh.solve(raise_error=False)
         return result.x, str(result.info.status)
-    solvers['osqp_setup_each_step'] = solve_osqp_fresh
-    try:
-        import daqp
 
-        def solve_daqp(P, q, A, lo, hi):
-            z, _, flag, _ = daqp.solve(P, q, A, np.minimum(hi, 1e30), np.maximum(lo, -1e30))
-            return z, 'solved' if flag >= 1 else 'exitflag_{}'.format(flag)
-        solvers['daqp'] = solve_daqp
-    except ImportError:
-        pass
-    try:
-        import clarabel
+    def solve_daqp(P, q, A, lo, hi):
+        z, _, flag, _ = daqp.solve(P, q, A, np.minimum(hi, 1e30), np.maximum(lo, -1e30))
+        return z, 'solved' if flag >= 1 else 'exitflag_{}'.format(flag)
 
-        def solve_clarabel(P, q, A, lo, hi):
-            C, b = _inequalities(A, lo, hi)
-            opts = clarabel.DefaultSettings()
-            opts.verbose = False
-            solver = clarabel.DefaultSolver(
-                sparse.triu(sparse.csc_matrix(P), format='csc'), q, sparse.csc_matrix(-C),
-                -b, [clarabel.NonnegativeConeT(b.size)], opts)
-            result = solver.solve()
-            return np.asarray(result.x), str(result.status)
-        solvers['clarabel'] = solve_clarabel
-    except ImportError:
-        pass
-    try:
-        import piqp
+    def solve_clarabel(P, q, A, lo, hi):
+        C, b = _inequalities(A, lo, hi)
+        opts = clarabel.DefaultSettings()
+        opts.verbose = False
+        solver = clarabel.DefaultSolver(
+            sparse.triu(sparse.csc_matrix(P), format='csc'), q, sparse.csc_matrix(-C),
+            -b, [clarabel.NonnegativeConeT(b.size)], opts)
+        result = solver.solve()
+        return np.asarray(result.x), str(result.status)
 
-        def solve_piqp(P, q, A, lo, hi):
-            solver = piqp.DenseSolver()
-            solver.settings.verbose = False
-            solver.setup(P, q, None, None, A, np.maximum(lo, -1e30), np.minimum(hi, 1e30))
-            status = solver.solve()
-            return solver.result.x, str(status).split('.')[-1]
-        solvers['piqp'] = solve_piqp
-    except ImportError:
-        pass
-    try:
-        from proxsuite import proxqp
+    def solve_piqp(P, q, A, lo, hi):
+        solver = piqp.DenseSolver()
+        solver.settings.verbose = False
+        solver.setup(P, q, None, None, A, np.maximum(lo, -1e30), np.minimum(hi, 1e30))
+        status = solver.solve()
+        return solver.result.x, str(status).split('.')[-1]
 
-        def solve_proxsuite(P, q, A, lo, hi):
-            result = proxqp.dense.solve(P, q, None, None, A, np.maximum(lo, -1e20),
-                                        np.minimum(hi, 1e20), eps_abs=settings.eps_abs)
-            return result.x, str(result.info.status).split('.')[-1]
-        solvers['proxsuite'] = solve_proxsuite
-    except ImportError:
-        pass
-    return solvers
+    def solve_proxsuite(P, q, A, lo, hi):
+        result = proxqp.dense.solve(P, q, None, None, A, np.maximum(lo, -1e20),
+                                    np.minimum(hi, 1e20), eps_abs=settings.eps_abs)
+        return result.x, str(result.info.status).split('.')[-1]
+
+    return {'quadprog': solve_quadprog, 'osqp_setup_each_step': solve_osqp_fresh,
+            'daqp': solve_daqp, 'clarabel': solve_clarabel, 'piqp': solve_piqp,
+            'proxsuite': solve_proxsuite}
 
 
 def _compare_solvers(qps, solvers, n_first: int) -> Dict[str, Any]:
@@ -410,12 +413,11 @@ def _compare_solvers(qps, solvers, n_first: int) -> Dict[str, Any]:
                                       max_error_vs_quadprog=max(errors[name], default=None))
                            for name in solvers}
     out['package_error'] = max(exact, default=None)
-    out['not_installed'] = sorted(set(OPTIONAL_SOLVERS) - set(solvers))
     return out
 
 
 def solver_comparison(ny: int, steps: int) -> Dict[str, Any]:
-    """Solve the same recorded paper-mode QPs with every installed solver, interleaved."""
+    """Solve the same recorded paper-mode QPs with OSQP and every peer, interleaved."""
     mpc, qps, package_times, active, package_statuses = record_paper_qps(ny, steps)
     compared = _compare_solvers([qp[:5] + (qp[6],) for qp in qps], _solvers(mpc.settings), 3)
     out = {'variables': int(mpc.A_c.shape[1]), 'constraints': int(mpc.A_c.shape[0]),
@@ -479,7 +481,7 @@ def record_robot_qps(steps: int, changes: Optional[Dict[str, Any]] = None):
 
 
 def robot_solver_comparison(steps: int) -> Dict[str, Any]:
-    """Solve the recorded robot-mode QPs (condensed) with every installed dense solver."""
+    """Solve the recorded robot-mode QPs (condensed) with every dense peer solver."""
     from t3mpc_ros.core.robot_mpc import RobotMPCSettings
     qps, times, statuses, condensing, n, m = record_robot_qps(steps)
     solvers = _solvers(RobotMPCSettings())
@@ -518,11 +520,8 @@ def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
     <= 0.5 as input bounds and |v| <= 2 as bounds on the state's v part; each step both
     solve from the same state (the package's closed loop drives it).
     """
-    try:
-        import casadi
-        import do_mpc
-    except ImportError:
-        return {'available': False}
+    peers = require_peers()
+    casadi, do_mpc = peers['casadi'], peers['do_mpc']
     from t3mpc_ros.core.mpc_paper import discrete_model, PaperMPC, PaperMPCSettings
     ny = 10
     s = PaperMPCSettings(ny=ny, nu=ny, u_min=(-2.0,) * 3, u_max=(2.0,) * 3,
@@ -579,9 +578,147 @@ def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
         times['do_mpc'].append(middle - start)
         diff.append(float(np.max(np.abs(result.v - xi0[3:] - move))))
         x = Ad @ x + Bd @ result.v
-    return {'available': True, 'do_mpc_make_step': stats(times['do_mpc']),
+    return {'do_mpc_make_step': stats(times['do_mpc']),
             'package_solve': stats(times['package']),
             'max_first_move_difference': max(diff)}
+
+
+# ------------------------------------------------------------------------------ pyit2fls
+def _pyit2fls_grade(x, params):
+    """
+    Grade ``1 - min(r, 1)**e`` of the package's memberships (eqs. 3-6) as a pyit2fls MF.
+
+    :param x: one input (float), unscaled: the rule base compared has unit input scales.
+    :param params: [centre, left spread, right spread, exponent e].
+    """
+    c, left, right, e = params
+    return 1.0 - min(abs(x - c) / (left if x <= c else right), 1.0) ** e
+
+
+def _nie_tan(intervals):
+    """
+    Return pyit2fls's Nie-Tan reduction as the (l, r) pair its IT2TSK.evaluate takes.
+
+    IT2TSK.evaluate passes the reducer's result to crisp(), the midpoint of (l, r); Nie-Tan
+    gives one number, so it is returned as (y, y) (whose midpoint is y exactly).
+    """
+    import pyit2fls
+    y = pyit2fls.NT_algorithm(intervals)
+    return y, y
+
+
+def pyit2fls_rule_base(settings, consequents):
+    """
+    Return pyit2fls's IT2 TSK system with the rule base of the package's IT2 FLS.
+
+    The same: the inputs (x1, x2, ...), per input one interval type-2 set per centre with
+    the package's upper grade ``1 - r**a`` and lower ``1 - r**(1/a)`` (a = alpha_upper,
+    the side's spread; pyit2fls's MF library has no such shape, so the grade is passed as
+    its MF callable), every combination as a rule in the package's rule table order, the
+    product t-norm, and a constant consequent per rule.  Not the same: the package's IT2
+    gives the upper and the lower firing a consequent each, pyit2fls's TSK one per rule
+    (so the package's theta compared is [c, c]); the package scales and clips its inputs,
+    pyit2fls takes them as they come (so the inputs compared lie in the clip range, with
+    unit scales); pyit2fls's type reducer is set on ``algorithm`` (EIASC by default).
+
+    :param settings: FuzzySettings of kind 'it2' without input scales.
+    :param consequents: c, one per rule (shape (n_rules,)).
+    :raises ValueError: for another kind, input scales, or a wrong number of consequents.
+    """
+    import pyit2fls
+    from t3mpc_ros.core.fuzzy import FuzzySystem
+    if settings.kind != 'it2' or settings.input_scale != ():
+        raise ValueError('pyit2fls_rule_base: an it2 rule base with unit input scales is '
+                         'compared, got kind {!r}, input_scale {}'.format(
+                             settings.kind, settings.input_scale))
+    table = FuzzySystem(settings).rule_table
+    if len(consequents) != table.shape[0]:
+        raise ValueError('pyit2fls_rule_base: {} consequents for {} rules'.format(
+            len(consequents), table.shape[0]))
+    a = settings.alpha_upper
+    sets = [pyit2fls.IT2FS(np.array(settings.centers), _pyit2fls_grade,
+                           [c, settings.spread_left, settings.spread_right, a],
+                           _pyit2fls_grade, [c, settings.spread_left, settings.spread_right,
+                                             1.0 / a]) for c in settings.centers]
+    names = ['x{}'.format(i + 1) for i in range(settings.n_inputs)]
+    system = pyit2fls.IT2TSK(pyit2fls.product_t_norm, pyit2fls.max_s_norm)
+    for name in names:
+        system.add_input_variable(name)
+    system.add_output_variable('f')
+    for row, c in zip(table, consequents):
+        # The consequent polynomial const + sum_i k_i x_i, with every k_i = 0.
+        system.add_rule([(names[i], sets[j]) for i, j in enumerate(row)],
+                        [('f', dict(dict.fromkeys(names, 0.0), const=float(c)))])
+    return system
+
+
+def pyit2fls_comparison(points: int) -> Dict[str, Any]:
+    """
+    Time pyit2fls's IT2 TSK inference against the package's IT2 and T3 predict, interleaved.
+
+    Table 2's rule base (3 inputs, 2 centres, 8 rules, alpha 2 for the IT2), random
+    consequents c in [-1, 1] (the package's theta [c, c], and [c, c, c, c] for the T3:
+    with alpha_lower = 1 / alpha_upper its two levels use the IT2's two grade functions, so
+    it gives the IT2's output), random inputs in the clip range, each point through every
+    inference in alternating order.  pyit2fls with Nie-Tan (the package's type reduction),
+    with EIASC (its IT2TSK default) and with Karnik-Mendel; the largest difference of each
+    output from the package's IT2 predict.
+    """
+    import pyit2fls
+    from t3mpc_ros.core import fuzzy
+    require_peers()
+    settings = fuzzy.FuzzySettings(kind='it2')
+    rng = np.random.default_rng(1)
+    c = rng.uniform(-1.0, 1.0, fuzzy.FuzzySystem(settings).n_rules)
+    tsk = pyit2fls_rule_base(settings, c)
+    reducers = {'Nie-Tan': _nie_tan, 'EIASC (its IT2TSK default)': tsk.algorithm,
+                'Karnik-Mendel': pyit2fls.KM_algorithm}
+    calls = {}
+    for kind, copies in (('it2', 2), ('t3', 4)):
+        est = fuzzy.OnlineEstimator(fuzzy.FuzzySettings(kind=kind), fuzzy.EstimatorSettings())
+        est._theta = np.tile(c, copies)     # the rule base's consequents, not learnt ones
+        calls['package {} predict'.format(kind.upper())] = (
+            lambda x, _d, _est=est: _est.predict(x))
+    for name, reducer in reducers.items():
+        def evaluate(x, d, _reducer=reducer):
+            tsk.algorithm = _reducer
+            return tsk.evaluate(d)['f']
+        calls['pyit2fls IT2TSK, ' + name] = evaluate
+    low = min(settings.centers) - settings.spread_left + settings.clip_margin
+    high = max(settings.centers) + settings.spread_right - settings.clip_margin
+    times = {name: [] for name in calls}
+    values = {name: [] for name in calls}
+    order = list(calls)
+    for k in range(points):
+        x = rng.uniform(low, high, settings.n_inputs)
+        d = {'x{}'.format(i + 1): v for i, v in enumerate(x.tolist())}
+        for name in (order if k % 2 == 0 else order[::-1]):
+            start = time.perf_counter()
+            value = calls[name](x, d)
+            times[name].append(time.perf_counter() - start)
+            values[name].append(value)
+    reference = np.asarray(values['package IT2 predict'])
+    base = stats(times['package IT2 predict'])['median_us']
+    out: Dict[str, Any] = {'rules': int(c.size), 'inputs': settings.n_inputs}
+    for name in calls:
+        figure = stats(times[name])
+        out[name] = dict(figure, ratio_to_package_it2=figure['median_us'] / base,
+                         max_difference_vs_package_it2=float(np.max(np.abs(
+                             np.asarray(values[name]) - reference))))
+    return out
+
+
+def pyit2fls_table(res: Dict[str, Any]) -> List[str]:
+    """Return the Markdown lines of :func:`pyit2fls_comparison`'s result."""
+    lines = ['', '| IT2 inference, {} inputs, {} rules, the same rule base | median [us] | '
+             'p99 [us] | / package IT2 | max difference vs package IT2 |'.format(
+                 res['inputs'], res['rules']), '|---|---|---|---|---|']
+    for name, value in res.items():
+        if isinstance(value, dict):
+            lines.append('| {} | {:.1f} | {:.1f} | {:.1f} | {:.1e} |'.format(
+                name, value['median_us'], value['p99_us'], value['ratio_to_package_it2'],
+                value['max_difference_vs_package_it2']))
+    return lines
 
 
 # ------------------------------------------------------------------------------- imports
@@ -619,6 +756,7 @@ def imports(repeats: int) -> Dict[str, Any]:
 # ------------------------------------------------------------------------------- reports
 def run(quick: bool, against: Optional[str]) -> Dict[str, Any]:
     """Measure every figure; return the results as a JSON-ready mapping."""
+    require_peers()
     old = core_at(against) if against else None
     steps_paper, steps_robot, steps_fls, steps_qp = ((40, 20, 200, 40) if quick else
                                                      (1250, 1250, 3000, 2000))
@@ -635,6 +773,7 @@ def run(quick: bool, against: Optional[str]) -> Dict[str, Any]:
                                    for ny in (10, 20)}
     results['robot_qp_solvers'] = robot_solver_comparison(steps_robot)
     results['do_mpc'] = do_mpc_comparison(20 if quick else 300)
+    results['pyit2fls'] = pyit2fls_comparison(50 if quick else 3000)
     results['node_imports'] = imports(1 if quick else 5)
     return results
 
@@ -708,9 +847,6 @@ def markdown(results: Dict[str, Any]) -> str:
                     name, value['median_us'], value['p99_us'],
                     '' if err is None else '{:.1e}'.format(err),
                     ', '.join('{} {}'.format(k, v) for k, v in value['statuses'].items())))
-        if res['not_installed']:
-            lines.extend(['', 'Not installed, not measured: {}.'.format(
-                ', '.join(res['not_installed']))])
 
     for size, res in results['paper_qp_solvers'].items():
         solver_table('Paper-mode QP, {}: {} variables, {} constraints, {:.0f} % of steps with '
@@ -722,18 +858,17 @@ def markdown(results: Dict[str, Any]) -> str:
                  'slacks for the dense solvers, {} variables, {} constraints (the package '
                  'solves the sparse form).'.format(res['variables'], res['constraints']), res)
     dm = results['do_mpc']
-    if dm['available']:
-        lines += ['', '| paper-mode QP, ny = 10, pulse run | median [us] | p99 [us] |',
-                  '|---|---|---|',
-                  '| do-mpc make_step (CasADi + IPOPT) | {:.0f} | {:.0f} |'.format(
-                      dm['do_mpc_make_step']['median_us'], dm['do_mpc_make_step']['p99_us']),
-                  '| the package (OSQP updated, warm start) | {:.0f} | {:.0f} |'.format(
-                      dm['package_solve']['median_us'], dm['package_solve']['p99_us']), '',
-                  'do-mpc / package: {:.0f} x; largest difference of the first moves {:.1e}.'
-                  .format(dm['do_mpc_make_step']['median_us'] / dm['package_solve']['median_us'],
-                          dm['max_first_move_difference'])]
-    else:
-        lines += ['', 'do-mpc: not installed (`pip install do-mpc` adds it to this benchmark).']
+    lines += ['', '| paper-mode QP, ny = 10, pulse run | median [us] | p99 [us] |',
+              '|---|---|---|',
+              '| do-mpc make_step (CasADi + IPOPT) | {:.0f} | {:.0f} |'.format(
+                  dm['do_mpc_make_step']['median_us'], dm['do_mpc_make_step']['p99_us']),
+              '| the package (OSQP updated, warm start) | {:.0f} | {:.0f} |'.format(
+                  dm['package_solve']['median_us'], dm['package_solve']['p99_us']), '',
+              'do-mpc / package: {:.0f} x ({} steps); largest difference of the first moves '
+              '{:.1e}.'.format(dm['do_mpc_make_step']['median_us']
+                               / dm['package_solve']['median_us'],
+                               dm['do_mpc_make_step']['n'], dm['max_first_move_difference'])]
+    lines += pyit2fls_table(results['pyit2fls'])
     lines += ['', '| node module | import [ms] | loads scipy.sparse / osqp / matplotlib |',
               '|---|---|---|']
     for node, res in results['node_imports'].items():

@@ -7,9 +7,10 @@ of F, osqp.OSQP, the concatenated bounds) or written out here (np.clip, the RLS 
 the estimator's docstring states it).  No test times anything.
 """
 
-import importlib.util
+import itertools
 import json
 import math
+import sys
 
 import numpy as np
 import osqp
@@ -276,26 +277,51 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     for name in ('chaotic', 'robot_perturbed'):
         run = res['offline_run']['new'][name]
         assert run['steps'] == 150 and run['x_real_time'] > 0
+    peers = set(bench_compute.DENSE_SOLVERS)
     for size in ('ny=10', 'ny=20'):
         qp = res['paper_qp_solvers'][size]
-        assert {'osqp_update_warm (package)', 'osqp_setup_each_step', 'quadprog'} <= set(qp)
+        # Every peer solver, measured on every QP: a figure, an error against quadprog and
+        # one status per QP (a missing peer is an error, not a gap).
+        assert set(qp) == {'variables', 'constraints', 'active_constraint_fraction',
+                           'osqp_update_warm (package)', 'osqp_setup_each_step'} | peers
+        for name in peers | {'osqp_setup_each_step'}:
+            assert qp[name]['n'] == 40 and qp[name]['median_us'] > 0
+            assert sum(qp[name]['statuses'].values()) == 40
+            assert qp[name]['max_error_vs_quadprog'] is not None
         # The package's OSQP (eps 1e-5) agrees with quadprog's exact solution.
         assert qp['osqp_update_warm (package)']['max_error_vs_quadprog'] < 1e-2
         assert qp['quadprog']['statuses'] == {'solved': 40}
+        assert qp['daqp']['statuses'] == {'solved': 40}
+        assert qp['daqp']['max_error_vs_quadprog'] < 1e-8
         # The package's statuses are the ones its solver reported, one per step.
         assert sum(qp['osqp_update_warm (package)']['statuses'].values()) == 40
-        missing = [name for name in bench_compute.OPTIONAL_SOLVERS
-                   if importlib.util.find_spec(name) is None]
-        assert qp['not_installed'] == sorted(missing)
     robot = res['robot_qp_solvers']
-    assert {'osqp_update_warm (package, sparse form)', 'condensing (numpy, before a dense '
-            'solver)', 'quadprog'} <= set(robot)
+    assert set(robot) == {'variables', 'constraints', 'osqp_update_warm (package, sparse form)',
+                          'condensing (numpy, before a dense solver)'} | peers
+    for name in peers:
+        assert robot[name]['n'] == 20 and sum(robot[name]['statuses'].values()) == 20
     assert (robot['variables'], robot['constraints']) == (75, 175)
     assert robot['quadprog']['statuses'] == {'solved': 20}
     assert sum(robot['osqp_update_warm (package, sparse form)']['statuses'].values()) == 20
     assert '| condensing (numpy, before a dense solver) |' in out_md.read_text()
-    # do-mpc is measured exactly when installed (it is no requirement of the package).
-    assert res['do_mpc']['available'] == (importlib.util.find_spec('do_mpc') is not None)
+    # do-mpc on the same paper-mode problem, every step: its first moves are the package's
+    # to the solvers' tolerances (IPOPT's and OSQP's eps 1e-5 on the moves' scale of 0.5).
+    dm = res['do_mpc']
+    assert dm['do_mpc_make_step']['n'] == dm['package_solve']['n'] == 20
+    assert dm['do_mpc_make_step']['median_us'] > 0 and dm['max_first_move_difference'] < 5e-2
+    # pyit2fls on the same rule base: Nie-Tan is the package's IT2 (and, with the same
+    # consequents, its T3) to round-off; EIASC and Karnik-Mendel reduce differently.
+    fls_peer = res['pyit2fls']
+    assert (fls_peer['rules'], fls_peer['inputs']) == (8, 3)
+    names = {'package IT2 predict', 'package T3 predict', 'pyit2fls IT2TSK, Nie-Tan',
+             'pyit2fls IT2TSK, EIASC (its IT2TSK default)', 'pyit2fls IT2TSK, Karnik-Mendel'}
+    assert set(fls_peer) == names | {'rules', 'inputs'}
+    for name in names:
+        assert fls_peer[name]['n'] == 50 and fls_peer[name]['ratio_to_package_it2'] > 0
+    for name in ('package T3 predict', 'pyit2fls IT2TSK, Nie-Tan'):
+        assert fls_peer[name]['max_difference_vs_package_it2'] < 1e-12
+    for name in ('EIASC (its IT2TSK default)', 'Karnik-Mendel'):
+        assert fls_peer['pyit2fls IT2TSK, ' + name]['max_difference_vs_package_it2'] > 1e-3
     for node in bench_compute.NODE_MODULES:
         assert res['node_imports'][node]['import_ms'] > 0
         # No node module imports scipy.sparse, osqp or matplotlib by itself.
@@ -303,7 +329,61 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     text = out_md.read_text()
     assert text == capsys.readouterr().out
     assert 'T3 FLS predict + RLS update' in text and '| quadprog |' in text
+    assert '| do-mpc make_step (CasADi + IPOPT) |' in text and 'do-mpc / package: ' in text
+    for name in names:
+        assert '| {} |'.format(name) in text
+    for name in bench_compute.DENSE_SOLVERS:
+        assert text.count('| {} |'.format(name)) == 3      # two paper-mode QPs and robot
     assert '| chaotic (150 samples) |' in text
+
+
+def test_a_missing_peer_is_an_error_not_a_gap(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, 'piqp', None)       # import piqp now fails
+    assert bench_compute.main(['--quick']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith('benchmark compute: the peer piqp does not '
+                                               'import')
+
+
+@pytest.mark.parametrize('alpha', [2.0, 3.0])
+def test_pyit2fls_on_the_same_rule_base_gives_the_packages_it2_with_nie_tan(alpha):
+    import pyit2fls
+    settings = fuzzy.FuzzySettings(kind='it2', alpha_upper=alpha, spread_right=2.5)
+    system = fuzzy.FuzzySystem(settings)
+    rng = np.random.default_rng(3)
+    c = rng.uniform(-1.0, 1.0, system.n_rules)
+    tsk = bench_compute.pyit2fls_rule_base(settings, c)
+    assert len(tsk.rules) == system.n_rules == 8
+    est = fuzzy.OnlineEstimator(settings, fuzzy.EstimatorSettings())
+    est._theta = np.concatenate([c, c])
+    km_differs = 0
+    # Inputs in the package's clip range [-2.95, 3.45] (pyit2fls does not clip).
+    for x in rng.uniform(-2.95, 3.45, (60, 3)):
+        d = {'x1': x[0], 'x2': x[1], 'x3': x[2]}
+        tsk.algorithm = bench_compute._nie_tan
+        nie_tan = tsk.evaluate(d)['f']
+        assert abs(nie_tan - est.predict(x)) < 1e-12
+        assert abs(nie_tan - system.output(x, np.concatenate([c, c]))) < 1e-12
+        # Karnik-Mendel and EIASC return the centroid interval [y_l, y_r] (its midpoint
+        # is the output): the extremes of sum w c / sum w over w_l in {lower_l, upper_l}.
+        # The package's basis is [lower, upper] firings over one common factor, which
+        # cancels in the ratio.
+        beta = system.basis(x)
+        lower, upper = beta[:8], beta[8:]
+        assert np.all(upper >= lower)
+        ys = [float(np.where(pick, upper, lower) @ c / np.where(pick, upper, lower).sum())
+              for pick in itertools.product([False, True], repeat=8)]
+        midpoint = 0.5 * (min(ys) + max(ys))
+        for reducer in (pyit2fls.KM_algorithm, pyit2fls.EIASC_algorithm):
+            tsk.algorithm = reducer
+            assert abs(tsk.evaluate(d)['f'] - midpoint) < 1e-9
+        km_differs += abs(midpoint - nie_tan) > 1e-3
+    # The two type reductions differ (by up to about 0.3 on this rule base) at most points.
+    assert km_differs > 30
+    with pytest.raises(ValueError, match='unit input scales'):
+        bench_compute.pyit2fls_rule_base(fuzzy.FuzzySettings(kind='t3'), c)
+    with pytest.raises(ValueError, match='7 consequents for 8 rules'):
+        bench_compute.pyit2fls_rule_base(settings, c[:7])
 
 
 def _rollout_reference(x0, ub, f0, g0, T, clip):
