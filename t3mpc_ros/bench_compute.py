@@ -518,7 +518,9 @@ def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
     do-mpc gets the same problem: the delta-u augmented model (32) as its discrete model
     with du as input, the weights 100 on y - r and 0.1 on du over the same horizon, |du|
     <= 0.5 as input bounds and |v| <= 2 as bounds on the state's v part; each step both
-    solve from the same state (the package's closed loop drives it).
+    solve from the same state (the package's closed loop drives it).  The first moves
+    (the package's as applied) are checked against quadprog's exact solution of the
+    package's QP, and the package is timed again alone on the same states.
     """
     peers = require_peers()
     casadi, do_mpc = peers['casadi'], peers['do_mpc']
@@ -564,12 +566,15 @@ def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
     x = np.array([0.5, -0.5, 1.5])
     dm.x0 = np.concatenate([x, np.zeros(3)])
     dm.set_initial_guess()
-    times = {'do_mpc': [], 'package': []}
-    diff = []
+    times = {'do_mpc': [], 'package': [], 'package_back_to_back': []}
+    diff, errors, visited = [], {'do_mpc': [], 'package': []}, []
+    exact_solve = _solvers(s)['quadprog']
     for k in range(steps):
         now['k'] = k
         w = np.stack([pulse(k + 1 + i) for i in range(ny)])
         xi0 = np.concatenate([x, mpc.v_prev])
+        # The exact first move of the package's QP (quadprog, active set), untimed.
+        exact = exact_solve(*mpc.qp(x, mpc.v_prev, w))[0][:3]
         start = time.perf_counter()
         move = np.asarray(dm.make_step(xi0.reshape(-1, 1))).ravel()
         middle = time.perf_counter()
@@ -577,10 +582,22 @@ def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
         times['package'].append(time.perf_counter() - middle)
         times['do_mpc'].append(middle - start)
         diff.append(float(np.max(np.abs(result.v - xi0[3:] - move))))
+        errors['do_mpc'].append(float(np.max(np.abs(move - exact))))
+        errors['package'].append(float(np.max(np.abs(result.v - xi0[3:] - exact))))
+        visited.append((x, w))
         x = Ad @ x + Bd @ result.v
+    # The package alone on the same states, step after step: the caches are its own, not
+    # those left by a do-mpc step (which slow the interleaved package step above).
+    again = PaperMPC(s)
+    for x, w in visited:
+        start = time.perf_counter()
+        again.solve(x, w)
+        times['package_back_to_back'].append(time.perf_counter() - start)
     return {'do_mpc_make_step': stats(times['do_mpc']),
             'package_solve': stats(times['package']),
-            'max_first_move_difference': max(diff)}
+            'package_solve_back_to_back': stats(times['package_back_to_back']),
+            'max_first_move_difference': max(diff),
+            'max_first_move_error_vs_quadprog': {key: max(v) for key, v in errors.items()}}
 
 
 # ------------------------------------------------------------------------------ pyit2fls
@@ -862,12 +879,20 @@ def markdown(results: Dict[str, Any]) -> str:
               '|---|---|---|',
               '| do-mpc make_step (CasADi + IPOPT) | {:.0f} | {:.0f} |'.format(
                   dm['do_mpc_make_step']['median_us'], dm['do_mpc_make_step']['p99_us']),
-              '| the package (OSQP updated, warm start) | {:.0f} | {:.0f} |'.format(
-                  dm['package_solve']['median_us'], dm['package_solve']['p99_us']), '',
-              'do-mpc / package: {:.0f} x ({} steps); largest difference of the first moves '
-              '{:.1e}.'.format(dm['do_mpc_make_step']['median_us']
-                               / dm['package_solve']['median_us'],
-                               dm['do_mpc_make_step']['n'], dm['max_first_move_difference'])]
+              '| the package (OSQP updated, warm start), after each do-mpc step | {:.0f} | '
+              '{:.0f} |'.format(dm['package_solve']['median_us'], dm['package_solve']['p99_us']),
+              '| the package on the same states, back to back | {:.0f} | {:.0f} |'.format(
+                  dm['package_solve_back_to_back']['median_us'],
+                  dm['package_solve_back_to_back']['p99_us']), '',
+              'do-mpc / package: {:.0f} x interleaved, {:.0f} x back to back ({} steps); '
+              'largest difference of the first moves {:.1e}; against the exact solution of '
+              'the package QP (quadprog): do-mpc {:.1e}, the package {:.1e}.'.format(
+                  dm['do_mpc_make_step']['median_us'] / dm['package_solve']['median_us'],
+                  dm['do_mpc_make_step']['median_us']
+                  / dm['package_solve_back_to_back']['median_us'],
+                  dm['do_mpc_make_step']['n'], dm['max_first_move_difference'],
+                  dm['max_first_move_error_vs_quadprog']['do_mpc'],
+                  dm['max_first_move_error_vs_quadprog']['package'])]
     lines += pyit2fls_table(results['pyit2fls'])
     lines += ['', '| node module | import [ms] | loads scipy.sparse / osqp / matplotlib |',
               '|---|---|---|']
