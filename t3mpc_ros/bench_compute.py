@@ -542,6 +542,9 @@ def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
     dm.settings.n_horizon = ny
     dm.settings.t_step = s.T
     dm.settings.store_full_solution = False
+    # The v bounds hold for every move, the last included: do-mpc bounds the terminal
+    # state only with use_terminal_bounds (without it its last v went to 2.6 against 2).
+    dm.settings.use_terminal_bounds = True
     dm.settings.nlpsol_opts = {'ipopt.print_level': 0, 'ipopt.sb': 'yes', 'print_time': 0}
     err = xi[:3] - ref
     dm.set_objective(lterm=100.0 * casadi.sumsqr(err) + 0.1 * casadi.sumsqr(du),

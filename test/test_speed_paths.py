@@ -304,14 +304,15 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     assert robot['quadprog']['statuses'] == {'solved': 20}
     assert sum(robot['osqp_update_warm (package, sparse form)']['statuses'].values()) == 20
     assert '| condensing (numpy, before a dense solver) |' in out_md.read_text()
-    # do-mpc on the same paper-mode problem, every step: its first moves are the package's
-    # to the solvers' tolerances (IPOPT's and OSQP's eps 1e-5 on the moves' scale of 0.5).
+    # do-mpc on the same paper-mode problem, every step: IPOPT's first moves are the exact
+    # solution of the package's QP (the same problem, terminal v bound included), the
+    # package's are within OSQP's eps 1e-5 (on moves of up to 0.5).
     dm = res['do_mpc']
     assert (dm['do_mpc_make_step']['n'] == dm['package_solve']['n']
             == dm['package_solve_back_to_back']['n'] == 20)
-    assert dm['do_mpc_make_step']['median_us'] > 0 and dm['max_first_move_difference'] < 5e-2
-    assert set(dm['max_first_move_error_vs_quadprog']) == {'do_mpc', 'package'}
-    assert max(dm['max_first_move_error_vs_quadprog'].values()) < 5e-2
+    assert dm['do_mpc_make_step']['median_us'] > 0 and dm['max_first_move_difference'] < 1e-2
+    assert dm['max_first_move_error_vs_quadprog']['do_mpc'] < 1e-5
+    assert dm['max_first_move_error_vs_quadprog']['package'] < 1e-2
     # pyit2fls on the same rule base: Nie-Tan is the package's IT2 (and, with the same
     # consequents, its T3) to round-off; EIASC and Karnik-Mendel reduce differently.
     fls_peer = res['pyit2fls']
