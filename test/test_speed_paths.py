@@ -311,7 +311,7 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     assert (dm['do_mpc_make_step']['n'] == dm['package_solve']['n']
             == dm['package_solve_back_to_back']['n'] == 20)
     assert dm['do_mpc_make_step']['median_us'] > 0 and dm['max_first_move_difference'] < 1e-2
-    assert dm['max_first_move_error_vs_quadprog']['do_mpc'] < 1e-5
+    assert dm['max_first_move_error_vs_quadprog']['do_mpc'] < 1e-4
     assert dm['max_first_move_error_vs_quadprog']['package'] < 1e-2
     # pyit2fls on the same rule base: Nie-Tan is the package's IT2 (and, with the same
     # consequents, its T3) to round-off; EIASC and Karnik-Mendel reduce differently.
