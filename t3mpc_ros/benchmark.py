@@ -6,6 +6,8 @@ Usage::
     benchmark realtime [--quick] [--out DIR] [--robots 1,2,5,10] [--duration S]
                        [--scenarios NAME,...]
                        [--compose auto|processes|per-kind|per-robot|single] [--cpu-hog]
+    benchmark compute [--quick] [--json FILE] [--markdown FILE] [--against REV]
+    benchmark graph [--quick] [--out DIR]
 
 ``realtime`` runs ``bringup --realtime`` for each robot count (``--compose``: ``processes``
 one per node, ``per-kind`` one per node kind hosting every robot, ``per-robot`` one per
@@ -28,6 +30,12 @@ the machine's load average at the start (the figures are only as quiet as the ma
 ``--quick``: one robot, the first scenario, 5 s.  A run that did not complete (a plant that
 stopped at its theta limit, a timeout) is kept with what it measured, marked
 ``(incomplete)``, and the command exits 1 once everything is written.
+
+``compute`` (t3mpc_ros.bench_compute): the core's step times, solvers and imports.
+``graph`` (t3mpc_ros.bench_graph): lockstep bringup of ``chaotic`` per composition (one
+process per node, per robot, single process): wall time, time to the first sample and
+steady-state speed, and the resident size of every node process over a 1-hour soak
+(``--quick``: short runs, a 30 s soak); writes ``DIR/graph.json`` and ``DIR/graph.md``.
 
 Subcommands are entries of :data:`SUBCOMMANDS` (name -> ``main(argv) -> exit code``), so a
 new kind of benchmark is one more entry.  Bad arguments: one line, exit code 2.
@@ -309,9 +317,16 @@ def compute_main(argv: List[str]) -> int:
     return bench_compute.main(argv)
 
 
+def graph_main(argv: List[str]) -> int:
+    """``benchmark graph``: lockstep bringup speed, start-up, memory (t3mpc_ros.bench_graph)."""
+    from t3mpc_ros import bench_graph
+    return bench_graph.main(argv)
+
+
 SUBCOMMANDS: Dict[str, Callable[[List[str]], int]] = {
     'realtime': realtime_main,
     'compute': compute_main,
+    'graph': graph_main,
 }
 
 

@@ -991,7 +991,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     robots = Supervisor()                     # the radio path's emulators, stopped last
     recorder = Supervisor()                   # stopped after the nodes: it gets every message
     composed = []
-    first_sample = None
+    first_sample = last_sample = None
     failure = None
     try:
         limit = args.timeout or (10.0 * scenario.duration + 30.0)
@@ -1073,6 +1073,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             # Real time: the run is the patrol, counted from each reference's start.
             if all(m.complete() >= steps for m in monitors.values()):
                 cpu.stop()
+                last_sample = _since_process_start()
                 break
             if elapsed > limit:
                 failure = 'timed out after {:.0f} s of wall time'.format(elapsed)
@@ -1131,6 +1132,8 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         # robot at the monitor (imports, discovery and the waits included; to within
         # CHECK_PERIOD).
         result['first_sample_s'] = None if first_sample is None else round(first_sample, 2)
+        # ... and to the last sample of the run: the steady state lies between the two.
+        result['last_sample_s'] = None if last_sample is None else round(last_sample, 2)
         if not lockstep:
             result['missed_commands'] = monitor.missed
             result['cpu'] = cpu.share(ns, len(spaces))

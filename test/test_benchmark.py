@@ -78,7 +78,7 @@ def test_cpu_hog_runs_beside_each_run_and_stops_after(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize('args, fragment', [
-    ([], 'benchmark: no subcommand; choose one of: realtime'),
+    ([], 'benchmark: no subcommand; choose one of: realtime, compute, graph'),
     (['bogus'], "benchmark: unknown subcommand 'bogus'"),
     (['realtime', '--robots', '1,x'], "--robots '1,x' is invalid"),
     (['realtime', '--robots', '0'], "--robots '0' is invalid"),
@@ -106,3 +106,64 @@ def test_compute_is_a_subcommand_and_rejects_bad_arguments(capsys):
         benchmark.main(['compute', '--no-such-option'])
     assert stop.value.code == 2
     assert 'benchmark compute' in capsys.readouterr().err
+
+
+def test_graph_quick_runs_every_composition_and_writes_every_figure(tmp_path):
+    """Quick mode of `benchmark graph`: three lockstep compositions and a soak, all written."""
+    import json
+    from t3mpc_ros import bench_graph
+    out = tmp_path / 'graph'
+    result = subprocess.run([sys.executable, '-m', 't3mpc_ros.benchmark', 'graph', '--quick',
+                             '--out', str(out)], env=child_env(), cwd=tmp_path,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads((out / 'graph.json').read_text())
+    assert report['mode'] == 'quick' and report['scenario'] == 'chaotic'
+    assert set(report['machine']) >= {'python_1e6_additions_ms', 'numpy_matvec_32_us',
+                                      'load_average_at_start', 'load_average_at_end'}
+    assert [row['composition'] for row in report['rows']] == list(bench_graph.COMPOSITIONS)
+    for row in report['rows']:
+        (run,) = row['runs']
+        # A whole 5 s run: 250 samples, and first sample < last sample < exit.
+        assert run['steps'] == 250
+        assert 0.0 < run['first_sample_s'] < run['last_sample_s'] < run['wall_s']
+        for key in ('wall_s', 'first_sample_s', 'steady_x_real_time', 'ms_per_sample',
+                    'shutdown_s'):
+            assert row[key] == run[key] and row[key] > 0.0, (row['composition'], key)
+    soak = report['soak']
+    assert soak['simulated_s'] == 30.0 and soak['steps'] == 1500
+    # bringup's own process and the four node processes were sampled over the run.
+    assert set(soak['processes']) == {'bringup', 'reference', 'estimator', 'controller',
+                                      'plant'}
+    for label, figures in soak['processes'].items():
+        assert figures is not None and figures['samplings'] >= 2, label
+        assert 0.0 < figures['start_mib'] <= figures['peak_mib'], label
+        assert figures['end_mib'] <= figures['peak_mib'], label
+    assert soak['monitor_bytes_per_sample'] > 0.0 and soak['steady_x_real_time'] > 0.0
+    text = (out / 'graph.md').read_text()
+    assert text in result.stdout and 'Machine reference' in text
+    for name in list(bench_graph.COMPOSITIONS) + ['controller', 'plant', 'bringup']:
+        assert '| {} |'.format(name) in text, name
+
+
+def test_rss_summary_is_the_window_between_the_first_and_the_last_sample():
+    from t3mpc_ros import bench_graph
+    samples = [[0.5, 1000], [2.0, 1024], [3.0, 2048], [4.0, 3072], [5.0, 5120], [9.0, 100]]
+    figures = bench_graph.summarize_rss(samples, 1.0, 5.0, 1800.0)
+    # start 1 MiB, end 5 MiB over half a simulated hour: 8 MiB/h; the second half (the
+    # middle sampling is at 3.0 s, 2 MiB): 2 x 3 MiB per half hour = 12 MiB/h.
+    assert figures['start_mib'] == 1.0 and figures['end_mib'] == 5.0
+    assert figures['peak_mib'] == 5.0 and figures['samplings'] == 4
+    assert figures['growth_mib_per_h'] == 8.0 and figures['late_growth_mib_per_h'] == 12.0
+    assert bench_graph.summarize_rss(samples, 8.0, 9.5, 1800.0) is None
+
+
+def test_steady_state_is_the_stepping_between_the_first_and_the_last_sample():
+    from t3mpc_ros import bench_graph
+    run = {'first_sample_s': 2.0, 'last_sample_s': 4.495, 'steps': 500, 'wall_s': 5.0}
+    figures = bench_graph.steady_state(10.0, run)
+    # 499 samples of 20 ms (9.98 s simulated) in 2.495 s of wall time.
+    assert figures['steady_x_real_time'] == 4.0 and figures['ms_per_sample'] == 5.0
+    assert figures['shutdown_s'] == pytest.approx(0.505)
+    assert bench_graph.steady_state(10.0, dict(run, last_sample_s=None))[
+        'steady_x_real_time'] is None

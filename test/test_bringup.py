@@ -149,9 +149,10 @@ def _wait_running(bringup: Bringup, probe, executor, topic: str = '/control'):  
 # test_result_has_the_controllers_fallbacks), does not see the solver's statuses, compute
 # times or how far the limits moved the QP's first move (max_qp_clip: null in bringup),
 # and adds its mode and namespace.
-NOT_COMPARED = {'first_sample_s', 'fallbacks', 'statuses', 'compute_median_us',
-                'compute_p99_us', 'completed', 'stop_reason', 'result_file', 'mode',
-                'namespace', 'controller_diagnostics', 'deadline_misses', 'max_qp_clip',
+NOT_COMPARED = {'first_sample_s', 'last_sample_s', 'fallbacks', 'statuses',
+                'compute_median_us', 'compute_p99_us', 'completed', 'stop_reason',
+                'result_file', 'mode', 'namespace', 'controller_diagnostics',
+                'deadline_misses', 'max_qp_clip',
                 # simulate's verdict on its own run (divergence, fallback share, exit code)
                 'diverged', 'divergence', 'fallback_share', 'max_fallback_share',
                 'excessive_fallbacks', 'exit_code', 'fallback_steps',
@@ -207,6 +208,8 @@ def test_lockstep_bringup_matches_simulate(bringups, tmp_path, scenario, rel, si
     assert got['fallbacks'] == got['controller_diagnostics']['fallbacks'] == \
         want['fallbacks'] == 0
     assert set(got) - NOT_COMPARED <= set(want)
+    # Start-up and steady state: the first and the last sample at the monitor, in order.
+    assert 0.0 < got['first_sample_s'] <= got['last_sample_s'], got
     compared = sorted(set(want) - NOT_COMPARED)
     assert {'rmse', 'rmse_after_settle', 'estimator_rmse', 'max_abs_u', 'steps'} <= \
         set(compared)
