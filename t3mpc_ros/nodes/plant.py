@@ -42,6 +42,9 @@ from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_
 RESEND_PERIOD = 0.5     # [s, wall] re-send the held sample while waiting for a command
 CATCH_UP_SAMPLES = 50   # real time: most samples one late tick integrates (1 s)
 MATCH_GRACE_SEC = 2.0   # [s, wall] longest wait for known readers to match before sample 0
+# [s, wall] lockstep: how often the readers are checked until sample 0 is out (then the
+# check stops); at RESEND_PERIOD the start waited up to 0.5 s after the last reader matched.
+START_CHECK_SEC = 0.02
 
 
 def _x0_reason(value):
@@ -141,6 +144,8 @@ class PlantNode(FinalStatus, Node):
         if self.lockstep:
             self._start_if_ready()
             self.create_timer(RESEND_PERIOD, self._resend, clock=wall)
+            self._start_check = self.create_timer(START_CHECK_SEC, self._check_start,
+                                                  clock=wall)
         else:
             self.create_timer(self.T, self._realtime_step, clock=wall)
         self.create_timer(1.0, self._report, clock=wall)
@@ -279,6 +284,12 @@ class PlantNode(FinalStatus, Node):
         self.started = True
         if self.lockstep:
             self._publish_sample()
+
+    def _check_start(self):
+        if not self.started:
+            self._start_if_ready()
+        if self.started:
+            self._start_check.cancel()
 
     def _resend(self):
         if not self.started:
