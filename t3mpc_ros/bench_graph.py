@@ -64,7 +64,6 @@ MODES = {
 # bringup --timeout: TIMEOUT_FACTOR x duration + TIMEOUT_SEC [s, wall]; an upper bound only.
 TIMEOUT_FACTOR = 2.0
 TIMEOUT_SEC = 120.0
-MONITOR_SAMPLES = 5000      # samples fed to the monitor to measure its bytes per sample
 
 
 class RunFailed(RuntimeError):
@@ -229,13 +228,15 @@ class _Subscriber:
         return None
 
 
-def monitor_bytes_per_sample(samples: int = MONITOR_SAMPLES) -> float:
+def monitor_bytes_per_sample(samples: int) -> float:
     """
     Return what bringup's lockstep Monitor keeps per sample [bytes] (tracemalloc).
 
     The real Monitor is fed ``samples`` samples as its callbacks store them: state,
     reference and control messages (Vector3Stamped, through its own handler), the estimate
-    and the truth (the floats their parsers return).
+    and the truth (the floats their parsers return).  Measured at the run's own count:
+    its five dicts grow in steps (each resize doubles a table), so the bytes per sample
+    depend on it.
     """
     import tracemalloc
     from geometry_msgs.msg import Vector3Stamped
@@ -295,7 +296,7 @@ def measure(mode: str, out: Path, log=print) -> dict:
     processes = {label: summarize_rss(samples, soak['first_sample_s'],
                                       soak['last_sample_s'], m['soak'])
                  for label, samples in sorted(soak['rss'].items())}
-    per_sample = monitor_bytes_per_sample()
+    per_sample = monitor_bytes_per_sample(max(int(soak['steps'] or 0), 1))
     report['soak'] = {
         'simulated_s': m['soak'], 'wall_s': soak['wall_s'],
         'first_sample_s': soak['first_sample_s'], 'steps': soak['steps'],
@@ -364,9 +365,10 @@ def markdown(report: dict) -> str:
         '| process | start [MiB] | end [MiB] | peak [MiB] | growth [MiB/h] | '
         'second half [MiB/h] | kept by design |',
         '|---|---|---|---|---|---|---|']
-    design = {'bringup': "the monitor's trace: {:.0f} bytes per sample = {:.1f} MiB "
-                         'per simulated hour'.format(soak['monitor_bytes_per_sample'],
-                                                     soak['monitor_kept_mib_per_h']),
+    design = {'bringup': "the monitor's trace: {:.0f} bytes per sample at {} samples = "
+                         '{:.1f} MiB per simulated hour'.format(
+                             soak['monitor_bytes_per_sample'], soak['steps'],
+                             soak['monitor_kept_mib_per_h']),
               'controller': 'nothing that grows (rings preallocated, queues bounded)'}
     for label, figures in soak['processes'].items():
         if figures is None:
