@@ -21,6 +21,10 @@ repetitions of
   within bringup's 50 ms check period).  Start-up (interpreters, imports, discovery,
   bringup's waits) ends at the first sample and shutdown (stopping the nodes, the final
   status) begins after the last, so neither is in it: it is the stepping alone;
+* CPU per sample: the CPU time (user + system, /proc) of bringup's process and of every
+  node process between the first and the last sample (sampled every 0.1 s, interpolated
+  at the two), per sample: what the shared machine's load does not inflate as it does
+  the wall time;
 * shutdown: the wall time from the last sample to the exit.
 
 The repetitions interleave the compositions (one run of each in turn), so that the shared
@@ -64,6 +68,7 @@ MODES = {
 # bringup --timeout: TIMEOUT_FACTOR x duration + TIMEOUT_SEC [s, wall]; an upper bound only.
 TIMEOUT_FACTOR = 2.0
 TIMEOUT_SEC = 120.0
+CPU_PERIOD = 0.1            # [s, wall] CPU sampling of a run that samples no RSS
 
 
 class RunFailed(RuntimeError):
@@ -127,35 +132,42 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
     :param duration: simulated seconds.
     :param compose: a key of :data:`COMPOSITIONS`.
     :param out: bringup's --out (its log goes beside it).
-    :param rss_period: sample the processes' resident sizes every this many wall seconds
-        (None: no sampling, the process is only waited for).
+    :param rss_period: sample the processes' resident sizes (and CPU times) every this many
+        wall seconds (None: no RSS, CPU times every CPU_PERIOD).
     :returns: ``wall_s``, ``first_sample_s``, ``last_sample_s``, ``steps``,
-        ``steady_x_real_time``, ``ms_per_sample``, ``shutdown_s`` and, sampling, ``rss``:
-        label -> list of [wall seconds since the start, KiB].
+        ``steady_x_real_time``, ``ms_per_sample``, ``cpu_ms_per_sample``, ``shutdown_s``
+        and, sampling RSS, ``rss``: label -> list of [wall seconds since the start, KiB].
     :raises RunFailed: bringup exited non-zero or wrote no result.
     """
     from t3mpc_ros.benchmark import _child_env
+    from t3mpc_ros.bringup import process_cpu_seconds
     cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', SCENARIO,
            '--duration', str(duration), '--out', str(out),
            '--timeout', str(TIMEOUT_FACTOR * duration + TIMEOUT_SEC)] + COMPOSITIONS[compose]
     log = out.with_name(out.name + '.log')
     out.parent.mkdir(parents=True, exist_ok=True)
     rss: Dict[str, List[List[float]]] = {}
+    cpu: List[List[float]] = []         # [wall seconds since the start, CPU seconds]
     with open(log, 'w', encoding='utf-8') as handle:
         start = time.monotonic()
         proc = subprocess.Popen(cmd, env=_child_env(), stdout=handle,
                                 stderr=subprocess.STDOUT)
         while True:
             try:
-                proc.wait(timeout=rss_period)
+                proc.wait(timeout=rss_period or CPU_PERIOD)
                 break
             except subprocess.TimeoutExpired:
                 now = time.monotonic() - start
+                used = 0.0
                 for pid, label in [(proc.pid, 'bringup')] + [
                         (c, _label(c)) for c in _children(proc.pid)]:
-                    size = rss_kib(pid) if label else None
+                    if label is None:
+                        continue
+                    used += process_cpu_seconds(pid) or 0.0
+                    size = rss_kib(pid) if rss_period is not None else None
                     if size is not None:
                         rss.setdefault(label, []).append([round(now, 2), size])
+                cpu.append([now, used])
         wall = time.monotonic() - start
     if proc.returncode != 0:
         raise RunFailed('bringup {} --duration {} exited with code {} (log: {})'.format(
@@ -169,6 +181,7 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
     figures = {'wall_s': round(wall, 3), 'first_sample_s': result.get('first_sample_s'),
                'last_sample_s': result.get('last_sample_s'), 'steps': result.get('steps')}
     figures.update(steady_state(duration, figures))
+    figures['cpu_ms_per_sample'] = cpu_per_sample(cpu, figures)
     if rss_period is not None:
         figures['rss'] = rss
     return figures
@@ -191,6 +204,33 @@ def steady_state(duration: float, run: dict) -> Dict[str, Optional[float]]:
     return {'steady_x_real_time': round(simulated / (last - first), 2),
             'ms_per_sample': round(1e3 * (last - first) / (steps - 1), 3),
             'shutdown_s': round(run['wall_s'] - last, 3)}
+
+
+def _at(samples: List[List[float]], t: float) -> Optional[float]:
+    """Return the value of [t, value] samples at t (linear between neighbours), or None."""
+    for (t0, v0), (t1, v1) in zip(samples, samples[1:]):
+        if t0 <= t <= t1:
+            return v0 if t1 == t0 else v0 + (v1 - v0) * (t - t0) / (t1 - t0)
+    return None
+
+
+def cpu_per_sample(cpu: List[List[float]], run: dict) -> Optional[float]:
+    """
+    Return the CPU time of the run's processes per sample in the steady state [ms].
+
+    :param cpu: [wall seconds since the start, CPU seconds of bringup and its node
+        processes], in time order.
+    :param run: ``first_sample_s``, ``last_sample_s`` and ``steps``.
+    :returns: the CPU time between the first and the last sample over ``steps - 1``, or
+        None when the samplings do not span them.
+    """
+    first, last, steps = run['first_sample_s'], run['last_sample_s'], run['steps']
+    if first is None or last is None or not steps or steps < 2:
+        return None
+    used = [_at(cpu, first), _at(cpu, last)]
+    if None in used:
+        return None
+    return round(1e3 * (used[1] - used[0]) / (steps - 1), 3)
 
 
 def summarize_rss(samples: List[List[float]], first_sample_s: Optional[float],
@@ -285,7 +325,7 @@ def measure(mode: str, out: Path, log=print) -> dict:
     for compose, each in runs.items():
         row = {'composition': compose, 'options': COMPOSITIONS[compose], 'runs': each}
         for key in ('wall_s', 'first_sample_s', 'steady_x_real_time', 'ms_per_sample',
-                    'shutdown_s'):
+                    'cpu_ms_per_sample', 'shutdown_s'):
             row[key] = _median(r[key] for r in each)
             row[key + '_range'] = [min(r[key] for r in each), max(r[key] for r in each)] \
                 if all(r[key] is not None for r in each) else None
@@ -300,6 +340,7 @@ def measure(mode: str, out: Path, log=print) -> dict:
     report['soak'] = {
         'simulated_s': m['soak'], 'wall_s': soak['wall_s'],
         'first_sample_s': soak['first_sample_s'], 'steps': soak['steps'],
+        'cpu_ms_per_sample': soak['cpu_ms_per_sample'],
         'rss_period_s': m['rss_period'], 'processes': processes, 'samples': soak['rss'],
         'monitor_bytes_per_sample': round(per_sample, 1),
         'monitor_kept_mib': round(per_sample * (soak['steps'] or 0) / 2 ** 20, 1),
@@ -333,12 +374,13 @@ def markdown(report: dict) -> str:
         'composition (range in brackets): wall = the whole command; first sample = from '
         "bringup's process start to the first state at the monitor; steady state = the "
         'simulated time between the first and the last sample over the wall time between '
-        'them; shutdown = from the last sample to the exit.'.format(
+        'them; CPU per sample = of every process of the run between them; shutdown = from '
+        'the last sample to the exit.'.format(
             report['scenario'], report['duration_s'], report['repeats']),
         '',
         '| composition | wall [s] | first sample [s] | steady state [x real time] | '
-        'per sample [ms] | shutdown [s] |',
-        '|---|---|---|---|---|---|']
+        'per sample [ms] | CPU per sample [ms] | shutdown [s] |',
+        '|---|---|---|---|---|---|---|']
 
     def figure(row, key, digits=2):
         span = row[key + '_range']
@@ -348,19 +390,20 @@ def markdown(report: dict) -> str:
                                    _cell(span[1], digits))
 
     for row in report['rows']:
-        lines.append('| {} | {} | {} | {} | {} | {} |'.format(
+        lines.append('| {} | {} | {} | {} | {} | {} | {} |'.format(
             row['composition'], figure(row, 'wall_s'), figure(row, 'first_sample_s'),
             figure(row, 'steady_x_real_time', 1), figure(row, 'ms_per_sample'),
-            figure(row, 'shutdown_s')))
+            figure(row, 'cpu_ms_per_sample'), figure(row, 'shutdown_s')))
     soak = report['soak']
     lines += [
         '',
         'Soak: {:.0f} s simulated ({} samples), one process per node, {:.1f} s wall, steady '
-        'state {} x real time; resident size (VmRSS) sampled every {} s, start = the first '
-        'sampling after the first sample, end = the last before the last sample; growth per '
-        'simulated hour.'.format(
+        'state {} x real time, CPU {} ms per sample; resident size (VmRSS) sampled every '
+        '{} s, start = the first sampling after the first sample, end = the last before '
+        'the last sample; growth per simulated hour.'.format(
             soak['simulated_s'], soak['steps'], soak['wall_s'],
-            _cell(soak.get('steady_x_real_time'), 1), soak['rss_period_s']),
+            _cell(soak.get('steady_x_real_time'), 1), _cell(soak.get('cpu_ms_per_sample')),
+            soak['rss_period_s']),
         '',
         '| process | start [MiB] | end [MiB] | peak [MiB] | growth [MiB/h] | '
         'second half [MiB/h] | kept by design |',

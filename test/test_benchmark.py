@@ -128,7 +128,7 @@ def test_graph_quick_runs_every_composition_and_writes_every_figure(tmp_path):
         assert run['steps'] == 250
         assert 0.0 < run['first_sample_s'] < run['last_sample_s'] < run['wall_s']
         for key in ('wall_s', 'first_sample_s', 'steady_x_real_time', 'ms_per_sample',
-                    'shutdown_s'):
+                    'cpu_ms_per_sample', 'shutdown_s'):
             assert row[key] == run[key] and row[key] > 0.0, (row['composition'], key)
     soak = report['soak']
     assert soak['simulated_s'] == 30.0 and soak['steps'] == 1500
@@ -140,6 +140,7 @@ def test_graph_quick_runs_every_composition_and_writes_every_figure(tmp_path):
         assert 0.0 < figures['start_mib'] <= figures['peak_mib'], label
         assert figures['end_mib'] <= figures['peak_mib'], label
     assert soak['monitor_bytes_per_sample'] > 0.0 and soak['steady_x_real_time'] > 0.0
+    assert soak['cpu_ms_per_sample'] > 0.0
     text = (out / 'graph.md').read_text()
     assert text in result.stdout and 'Machine reference' in text
     for name in list(bench_graph.COMPOSITIONS) + ['controller', 'plant', 'bringup']:
@@ -167,3 +168,12 @@ def test_steady_state_is_the_stepping_between_the_first_and_the_last_sample():
     assert figures['shutdown_s'] == pytest.approx(0.505)
     assert bench_graph.steady_state(10.0, dict(run, last_sample_s=None))[
         'steady_x_real_time'] is None
+
+
+def test_cpu_per_sample_interpolates_between_the_first_and_the_last_sample():
+    from t3mpc_ros import bench_graph
+    cpu = [[1.0, 0.5], [2.0, 1.0], [4.0, 3.0], [6.0, 4.0]]
+    run = {'first_sample_s': 1.5, 'last_sample_s': 5.0, 'steps': 101}
+    # CPU 0.75 s at 1.5 s, 3.5 s at 5.0 s: 2.75 s over 100 samples.
+    assert bench_graph.cpu_per_sample(cpu, run) == pytest.approx(27.5)
+    assert bench_graph.cpu_per_sample(cpu, dict(run, last_sample_s=7.0)) is None
