@@ -132,8 +132,8 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
     :param duration: simulated seconds.
     :param compose: a key of :data:`COMPOSITIONS`.
     :param out: bringup's --out (its log goes beside it).
-    :param rss_period: sample the processes' resident sizes (and CPU times) every this many
-        wall seconds (None: no RSS, CPU times every CPU_PERIOD).
+    :param rss_period: sample the processes' resident sizes every this many wall seconds
+        (None: none); their CPU times are sampled every CPU_PERIOD.
     :returns: ``wall_s``, ``first_sample_s``, ``last_sample_s``, ``steps``,
         ``steady_x_real_time``, ``ms_per_sample``, ``cpu_ms_per_sample``, ``shutdown_s``
         and, sampling RSS, ``rss``: label -> list of [wall seconds since the start, KiB].
@@ -148,23 +148,27 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
     out.parent.mkdir(parents=True, exist_ok=True)
     rss: Dict[str, List[List[float]]] = {}
     cpu: List[List[float]] = []         # [wall seconds since the start, CPU seconds]
+    next_rss = 0.0
     with open(log, 'w', encoding='utf-8') as handle:
         start = time.monotonic()
         proc = subprocess.Popen(cmd, env=_child_env(), stdout=handle,
                                 stderr=subprocess.STDOUT)
         while True:
             try:
-                proc.wait(timeout=rss_period or CPU_PERIOD)
+                proc.wait(timeout=CPU_PERIOD)
                 break
             except subprocess.TimeoutExpired:
                 now = time.monotonic() - start
                 used = 0.0
+                sample_rss = rss_period is not None and now >= next_rss
+                if sample_rss:
+                    next_rss = now + rss_period
                 for pid, label in [(proc.pid, 'bringup')] + [
                         (c, _label(c)) for c in _children(proc.pid)]:
                     if label is None:
                         continue
                     used += process_cpu_seconds(pid) or 0.0
-                    size = rss_kib(pid) if rss_period is not None else None
+                    size = rss_kib(pid) if sample_rss else None
                     if size is not None:
                         rss.setdefault(label, []).append([round(now, 2), size])
                 cpu.append([now, used])
