@@ -13,11 +13,10 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import executor, probe, ros_context, spin_until, spinning  # noqa: F401
 from rosgraph_msgs.msg import Clock as ClockMsg
-from std_msgs.msg import Bool
 
 from t3mpc_ros.nodes.common import (Diagnostics, PublishCounts, published_counts, QOS_DATA,
-                                    QOS_READY, seconds_to_stamp, stamp_to_seconds,
-                                    wait_for_acks, Watchdog)
+                                    seconds_to_stamp, stamp_to_seconds, wait_for_acks,
+                                    Watchdog)
 
 
 @pytest.fixture
@@ -98,21 +97,13 @@ def test_publish_counts_count_at_the_source(ros_context, executor, probe):  # no
         assert spin_until(executor, lambda: state.get_subscription_count() == 1)
         for _ in range(7):
             state.publish(Vector3Stamped())      # the same sample re-sent counts each time
-        clock.publish(ClockMsg())                # no reader matched: not sent, not counted
-        latched = counts.create_publisher(Bool, 'ready', QOS_READY)
-        latched.publish(Bool(data=True))         # latched: sent for a later reader
+        clock.publish(ClockMsg())
         wait_for_acks(counts.publishers)
         assert spin_until(executor, lambda: len(received) == 7)
-        assert (clock.unread, state.unread, latched.unread) == (1, 0, 0)
-        assert counts.values() == {'published:/clock': 0, 'published:/robot3/state': 7,
-                                   'published:/robot3/ready': 1}
-        late = []
-        probe.create_subscription(Bool, '/robot3/ready', late.append, QOS_READY)
-        assert spin_until(executor, lambda: len(late) == 1)
+        assert counts.values() == {'published:/clock': 1, 'published:/robot3/state': 7}
         text = {key: str(value) for key, value in counts.values().items()}
         text['published'] = '3'                  # an unrelated key is not a topic count
-        assert published_counts(text) == {'/clock': 0, '/robot3/state': 7,
-                                          '/robot3/ready': 1}
+        assert published_counts(text) == {'/clock': 1, '/robot3/state': 7}
 
 
 def test_stamp_conversions():

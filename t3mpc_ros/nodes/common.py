@@ -476,37 +476,18 @@ class CountedPublisher:
     """
     A publisher that counts what it publishes (see :class:`PublishCounts`).
 
-    A volatile topic's message that no reader has matched reaches no one, so it is not
-    sent: publishing a Vector3Stamped costs 8 us of CPU in a tight loop here, but 80-170 us
-    as the first call after a 20 ms sleep (cold caches: the case of every 50 Hz callback,
-    docs/realtime.md), and a robot's graph has topics that nobody
-    reads unless a user looks (``odom``, ``cmd_vel`` of a plant driven by ``control``).
-    Matched is what delivery needs (a reader that matches later gets what is published
-    from then on, as with DDS itself).  Such messages are not counted as published; the
-    count is what readers could get, which a recording is checked against.  A latched
-    (transient local) topic is always sent: a late reader gets its last message.
-
     :param publisher: the rclpy publisher.
     :param counts: the dict the count lives in, keyed by the resolved topic name.
-    :param always: send even without a matched reader (default: only latched topics).
     """
 
-    def __init__(self, publisher: Publisher, counts: Dict[str, int],
-                 always: Optional[bool] = None):
+    def __init__(self, publisher: Publisher, counts: Dict[str, int]):
         self.publisher = publisher
         self.topic_name = publisher.topic_name
         self._counts = counts
         counts.setdefault(self.topic_name, 0)
-        if always is None:
-            always = publisher.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
-        self.always = always
-        self.unread = 0         # messages not sent: no reader was matched
 
     def publish(self, msg: Any) -> None:
-        """Publish ``msg`` and count it (not counted if rclpy raised, or not sent)."""
-        if not self.always and self.publisher.get_subscription_count() == 0:
-            self.unread += 1
-            return
+        """Publish ``msg`` and count it (not counted if rclpy raised)."""
         self.publisher.publish(msg)
         self._counts[self.topic_name] += 1
 
