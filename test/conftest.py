@@ -16,7 +16,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / 'tools'))
-import ros_domain  # noqa: E402, I100 (tools/ is not a package)
+import fastdds_shm  # noqa: E402, I100 (tools/ is not a package)
+import ros_domain  # noqa: E402, I100
 
 os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(ROOT / 'config' / 'fastdds_loopback.xml')
 os.environ['RMW_IMPLEMENTATION'] = 'rmw_fastrtps_cpp'
@@ -27,6 +28,9 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
 # that concurrent runs on this machine never see each other.
 DOMAIN_ID, _DOMAIN_LOCK = ros_domain.acquire()
 os.environ['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
+# Before any participant of this run exists: the shared-memory segments that earlier runs'
+# killed processes left behind (tools/fastdds_shm.py).
+fastdds_shm.remove_stale()
 os.environ['MPLBACKEND'] = 'Agg'
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 

@@ -192,3 +192,26 @@ def test_multiarray_buffer_refills_one_message_and_rebuilds_on_a_new_shape():
     np.testing.assert_array_equal(from_multiarray(third, LABELS, (None, 5), 2).array,
                                   TABLE[:1])
     assert to_multiarray(TABLE, LABELS, PADDING).layout is not third.layout
+
+
+def test_stale_shared_memory_segments_are_removed_and_live_ones_kept(tmp_path):
+    # A segment whose lock file nobody holds is a leftover of a killed participant; one
+    # whose lock is held (here by this test, as a live participant holds its own) stays,
+    # and so do the port files.
+    import fcntl
+    import fastdds_shm
+    for name in ('fastrtps_0123456789abcdef', 'fastrtps_0123456789abcdef_el',
+                 'fastrtps_fedcba9876543210', 'fastrtps_fedcba9876543210_el',
+                 'fastrtps_port7411', 'fastrtps_port7411_el', 'other'):
+        (tmp_path / name).write_bytes(b'x')
+    held = os.open(tmp_path / 'fastrtps_fedcba9876543210_el', os.O_RDONLY)
+    try:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        removed = fastdds_shm.remove_stale(tmp_path)
+    finally:
+        os.close(held)
+    assert removed == ['fastrtps_0123456789abcdef', 'fastrtps_0123456789abcdef_el']
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        'fastrtps_fedcba9876543210', 'fastrtps_fedcba9876543210_el', 'fastrtps_port7411',
+        'fastrtps_port7411_el', 'other']
+    assert fastdds_shm.remove_stale(tmp_path / 'missing') == []
