@@ -5,13 +5,18 @@ A node with use_sim_time gets /clock from the probe, so the watchdog's notion of
 follows simulated time exactly, with no wall-clock waits.
 """
 
+import signal
+import subprocess
+import sys
+
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import executor, probe, ros_context, spin_until, spinning  # noqa: F401
+from ros_helpers import (child_env, executor, probe, ros_context, spin_until,  # noqa: F401
+                         spinning)
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from t3mpc_ros.nodes.common import (Diagnostics, PublishCounts, published_counts, QOS_DATA,
@@ -150,11 +155,38 @@ def test_an_idle_process_does_not_poll(monkeypatch):
             rclpy.shutdown()
 
     monkeypatch.setattr(common, 'EventsExecutor', CountingExecutor)
+    before = signal.getitimer(signal.ITIMER_REAL)[0]      # pytest-timeout's, if any
     assert common.run_nodes([Idle], args=['idle']) == common.EXIT_OK
+    # The shutdown's bound (a kernel alarm) gave the timer of this process back.
+    after = signal.getitimer(signal.ITIMER_REAL)[0]
+    assert (after > 0.0) == (before > 0.0) and after <= before
+    assert signal.getsignal(signal.SIGALRM) is not signal.SIG_DFL or before == 0.0
     assert calls and all(t == common.SPIN_SLICE_SEC for t in calls)
     # 0.5 s / 0.1 s slices = 5 wake-ups, the timer's event and the external shutdown; a
     # few more on a loaded machine, never hundreds.
     assert len(calls) <= 15, len(calls)
+
+
+def test_a_shutdown_that_hangs_is_ended_by_the_kernel(tmp_path):
+    # A node whose shutdown never returns (here a sleep; seen: Fast DDS spinning inside
+    # destroy_node with the GIL held) is ended by SIGALRM's default action at the bound.
+    script = tmp_path / 'hang.py'
+    script.write_text(
+        'import time\n'
+        'import rclpy\n'
+        'from rclpy.node import Node\n'
+        'from t3mpc_ros.nodes import common\n'
+        'common.SHUTDOWN_BOUND_SEC = 1.0\n'
+        'class Hang(Node):\n'
+        '    def __init__(self):\n'
+        "        super().__init__('hang_probe')\n"
+        '        self.create_timer(0.2, rclpy.shutdown)\n'
+        '    def on_shutdown(self):\n'
+        '        time.sleep(60.0)\n'
+        "raise SystemExit(common.run_nodes([Hang], args=['hang']))\n", encoding='utf-8')
+    proc = subprocess.run([sys.executable, str(script)], env=child_env(), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=50)
+    assert proc.returncode == -signal.SIGALRM, (proc.returncode, proc.stderr[-2000:])
 
 
 def test_watchdog_on_the_system_clock(ros_context):  # noqa: F811

@@ -22,6 +22,7 @@ What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnost
 import array
 import gc
 import signal
+import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
@@ -108,6 +109,9 @@ EXIT_BAD_INPUT = 2
 # real-time robot's four node processes about 8 % of a core together (36-42 % against
 # 31-33 % with 0.1 s, 20 s robot_perturbed runs side by side on the 2-core VM).
 SPIN_SLICE_SEC = 0.1
+#: [s] bound on a process's shutdown (last statuses, their acknowledgements, destroying the
+#: nodes): past it the kernel ends the process (see _BoundedShutdown).
+SHUTDOWN_BOUND_SEC = 20.0
 
 
 class _StopFlag:
@@ -180,16 +184,55 @@ def run_nodes(node_factories: Sequence[Callable[[], Node]],
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if executor is not None:
-            executor.shutdown()
-        for node in reversed(nodes):
-            on_shutdown = getattr(node, 'on_shutdown', None)
-            if on_shutdown is not None:
-                on_shutdown()
-            node.destroy_node()
-        rclpy.try_shutdown()
+        with _BoundedShutdown(SHUTDOWN_BOUND_SEC):
+            if executor is not None:
+                executor.shutdown()
+            for node in reversed(nodes):
+                on_shutdown = getattr(node, 'on_shutdown', None)
+                if on_shutdown is not None:
+                    on_shutdown()
+                node.destroy_node()
+            rclpy.try_shutdown()
         stop.__exit__()
     return EXIT_OK
+
+
+class _BoundedShutdown:
+    """
+    End the process (SIGALRM's default action) if shutting down takes longer than ``seconds``.
+
+    Seen once in a test run: after SIGINT a node process spun at 95 % of a core for 20
+    minutes inside Fast DDS (``DomainParticipant::set_listener`` under ``destroy_node``,
+    holding the GIL), so neither Python code nor a Python thread could end it; a kernel
+    alarm can.  The last status and the acknowledgements come before (``on_shutdown``,
+    bounded per publisher), so a process ended this way has sent what it had to; its exit
+    status says it was killed.  A timer set by someone else in this process (pytest-timeout
+    uses the same ITIMER_REAL) is paused and restored.  Only in the main thread, where
+    signals are handled.
+    """
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self._saved = None
+
+    def __enter__(self):
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        remaining, _ = signal.setitimer(signal.ITIMER_REAL, 0.0)
+        self._saved = (signal.signal(signal.SIGALRM, signal.SIG_DFL), remaining,
+                       time.monotonic())
+        signal.setitimer(signal.ITIMER_REAL, self.seconds)
+        return self
+
+    def __exit__(self, *exc):
+        if self._saved is not None:
+            signal.setitimer(signal.ITIMER_REAL, 0.0)
+            handler, remaining, started = self._saved
+            signal.signal(signal.SIGALRM, handler)
+            if remaining > 0.0:
+                left = remaining - (time.monotonic() - started)
+                signal.setitimer(signal.ITIMER_REAL, max(left, 1e-3))
+        return False
 
 
 def run_node(node_factory: Callable[[], Node], args: Optional[List[str]] = None) -> int:
