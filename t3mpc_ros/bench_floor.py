@@ -25,8 +25,8 @@ as one JSON line and written to ``--out``.  Bad arguments: exit code 2.
 
 import argparse
 import json
-import os
 from pathlib import Path
+import signal
 import subprocess
 import sys
 import time
@@ -168,10 +168,8 @@ def floor(compose: str, duration: float, out: Path) -> dict:
     for stale in (sink_file, sink_file.with_suffix('.started')):
         if stale.exists():
             stale.unlink()
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parent.parent)
-    env['PYTHONPATH'] = os.pathsep.join([root] + [p for p in env.get('PYTHONPATH', '')
-                                                  .split(os.pathsep) if p])
+    from t3mpc_ros.benchmark import _child_env      # as bench_graph: the same children
+    env = _child_env()
     procs = []
     with open(out / 'floor_{}.log'.format(compose), 'w', encoding='utf-8') as log:
         for group in groups:
@@ -196,7 +194,7 @@ def floor(compose: str, duration: float, out: Path) -> dict:
             time.sleep(2.0)                       # the last samples and their answers
         finally:
             for proc in procs:
-                proc.send_signal(2)
+                proc.send_signal(signal.SIGINT)
             for proc in procs:
                 try:
                     proc.wait(timeout=10)
