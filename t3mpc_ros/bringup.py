@@ -48,8 +48,11 @@ messages stay in one DDS participant: the cheapest composition per robot).
 Real time (``--realtime``): each reference holds its first sample until its controller is
 ready (``start_on``), and the run is the patrol from that start: ``duration`` seconds of
 states, each paired with the command, estimate and truth carrying its stamp and the
-reference at its time (:class:`RealtimeMonitor`).  ``result.json`` adds per robot
-``missed_commands`` (states whose command never reached the monitor) and ``cpu``: the
+reference at its time (:class:`RealtimeMonitor`; the rates are those of the input the
+plant reports having applied).  The simulated plant gets the scenario's a_max and
+alpha_max as its drive's limits (``drive.*``).  ``result.json`` adds per robot
+``missed_commands`` (states whose command never reached the monitor), ``drive_limited``
+(samples whose input the drive limited, from the plant's status) and ``cpu``: the
 share of one core each node process used over the patrol (from /proc; per-kind and
 single-process runs share their processes' use equally among the robots; a per-robot run
 gives each robot its process's share).
@@ -86,6 +89,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from t3mpc_ros.core.robot_mpc import command_to_chained
 from t3mpc_ros.core.scenario import (divergence, metrics, Scenario, scenario_from_mapping,
                                      Trace, trace_from_samples)
 from t3mpc_ros.core.settings import SettingsError
@@ -147,8 +151,17 @@ def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path,
     # controller and bringup's monitor subscribe to state, so that nobody misses the first
     # samples (in real time the monitor then sees the robot from its first state on).
     params['plant']['wait_subscribers'] = len(WAITED_SUBSCRIBERS) + int(recording)
+    # Real time: ... and until a command has come in (those sent before the plant's reader
+    # matched the controller's writer hold back the later ones: the plant's wait_command).
+    params['plant']['wait_command'] = not lockstep
     if not lockstep:
         params['plant']['duration'] = 0.0       # real time: bringup stops the run
+        if scenario.robot_mpc is not None and scenario.plant.model != 'paper':
+            # The robot's drive limits its accelerations, as a real drive does: a command
+            # that came late must not make the next one a jump of two steps (lockstep has
+            # none: every command is applied over its own sample).
+            params['plant']['drive.a_max'] = scenario.robot_mpc.a_max
+            params['plant']['drive.alpha_max'] = scenario.robot_mpc.alpha_max
     params['reference']['patrol_id'] = ns or '/'
     files = {}
     tag = ns.strip('/').replace('/', '_') or 'root'
@@ -293,7 +306,7 @@ class Monitor:
 
     def _truth(self, msg):
         from t3mpc_ros.nodes.layouts import parse_truth
-        k, _, value = parse_truth(msg)
+        k, _, value, _ = parse_truth(msg)
         self._put('truth', k, value)
 
     def states_seen(self) -> bool:
@@ -323,13 +336,19 @@ class RealtimeMonitor:
     The run is the patrol: it starts at the reference's t_0 (known from the first preview
     with k >= 1: t_0 = t_k - k T; before it the reference holds its first sample) and its
     samples are the states stamped t >= t_0, in order.  Sample j pairs state j with the
-    command stamped like it (a state left without one, its command late or lost, gets the
-    one before: what the plant kept applying; counted in ``missed``), the estimate and
-    the truth carrying its stamp, and the reference at its time, interpolated between the
-    reference samples around it (the plant's clock and the reference's grid are
-    independent).  The newest answered state before t_0 is sample -1: the robot is already
-    moving when the patrol starts (it drove to the held first reference sample), so the
-    rates of the first sample are measured from its command, not from rest.
+    input the robot got after it, the estimate and the truth carrying its stamp, and the
+    reference at its time, interpolated between the reference samples around it (the
+    plant's clock and the reference's grid are independent).  The input is the one the
+    plant reports having integrated, in the truth of the next state it published: a
+    command that came late (the one before held), a watchdog stop (stamped with the
+    controller's time, not a state's: the command table never pairs it) and the plant's
+    own timeout zero are all what they were, so the rates are those the robot went
+    through.  Without that truth (the radio path, or the last sample before the next
+    state is in) it is the command stamped like state j, or the one before when there is
+    none.  States left without their command (late or lost) are counted in ``missed``.
+    The state before the first of the patrol is sample -1: the robot is already moving
+    when the patrol starts (it drove to the held first reference sample), so the rates
+    of the first sample are measured from the input it had then, not from rest.
 
     :param node: the monitor node.
     :param ns: the robot namespace.
@@ -355,6 +374,7 @@ class RealtimeMonitor:
         self.controls = {}        # stamp [ns] -> u (the stamp of the state it answers)
         self.estimates = {}       # round(t / PAIR) -> fhat
         self.truths = {}          # round(t / PAIR) -> F + d
+        self.applied = {}         # round(t / PAIR) -> the input integrated up to t (3,)
         self.references = []      # (t [s], r) in arrival order
         prefix = (ns + '/') if ns else ''
         self._node, self._prefix = node, prefix
@@ -424,7 +444,10 @@ class RealtimeMonitor:
     def _truth(self, msg):
         data = msg.data
         if len(data) >= 3:
-            self.truths[int(round(data[1] / self._PAIR))] = data[2]
+            key = int(round(data[1] / self._PAIR))
+            self.truths[key] = data[2]
+            if len(data) >= 6:
+                self.applied[key] = np.array(data[3:6])
 
     def _lookup(self, table, stamp_ns):
         key = int(round(stamp_ns * 1e-9 / self._PAIR))
@@ -451,6 +474,26 @@ class RealtimeMonitor:
             if stamp in self.controls:
                 return stamp
         return None
+
+    def _applied_after(self, index: int) -> Optional[np.ndarray]:
+        """
+        Return the chained input the robot got after state ``_order[index]``, if reported.
+
+        The plant's truth of the next state it published carries the input it integrated
+        over the last sample before it (after a late tick, the last of those it caught up;
+        they share one command unless its timeout zeroed the rest, and then the zero is what
+        came last).  A unicycle's (v, omega) is mapped to the chained inputs at the state's
+        heading, as the controller maps its commands (and as the trace maps them back).
+        """
+        if index + 1 >= len(self._order):
+            return None
+        applied = self._lookup(self.applied, self._order[index + 1])
+        if applied is None:
+            return None
+        if self.scenario.plant.model != 'unicycle':
+            return np.array(applied, float)
+        z = self.states[self._order[index]]
+        return np.append(command_to_chained(z[1], applied[:2]), 0.0)
 
     def complete(self) -> int:
         """Return the number of samples of the patrol whose state has been answered or passed."""
@@ -482,15 +525,21 @@ class RealtimeMonitor:
         values = np.array([by_time[t] for t in times]) if len(times) else np.zeros((1, 3))
         data = {name: {} for name in ('state', 'reference', 'control', 'estimate', 'truth')}
         u_prev, fhat_prev = np.zeros(3), 0.0
-        before = self._before_patrol()
+        first = self._first or 0
+        before = None
+        u_before = self._applied_after(first - 1) if first >= 1 and stamps else None
+        if u_before is not None:
+            before = self._order[first - 1]
+        else:
+            before = self._before_patrol()
+            u_before = None if before is None else self.controls[before]
         if before is not None:
             # Sample -1: the robot is moving when the patrol starts (it drove to the held
-            # first reference sample), so the first rates are measured from this command.
-            stamp = before
-            u_prev = self.controls[stamp]
-            fhat = self._lookup(self.estimates, stamp)
+            # first reference sample), so the first rates are measured from this input.
+            u_prev = u_before
+            fhat = self._lookup(self.estimates, before)
             fhat_prev = 0.0 if fhat is None else fhat
-            data['state'][-1] = self.states[stamp]
+            data['state'][-1] = self.states[before]
             data['control'][-1] = u_prev
             data['estimate'][-1] = fhat_prev
         self.missed = 0
@@ -498,6 +547,10 @@ class RealtimeMonitor:
             u = self.controls.get(stamp)
             if u is None:
                 self.missed += 1
+            applied = self._applied_after(first + j)
+            if applied is not None:
+                u = applied
+            elif u is None:
                 u = u_prev
             fhat = self._lookup(self.estimates, stamp)
             fhat = fhat_prev if fhat is None else fhat
@@ -625,7 +678,10 @@ class ControllerStatus:
         from rclpy.qos import QoSProfile
         from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS
         self.names = {_topic(ns, 'controller') + ': mpc': ns for ns in spaces}
+        self.plant_names = {_topic(ns, 'plant') + ': simulation': ns for ns in spaces}
         self.latest: Dict[str, dict] = {}
+        #: ns -> the newest status of its simulated plant (the drive limiter's counts).
+        self.plants: Dict[str, dict] = {}
         # Deeper than the publishers' 10: while bringup stops the nodes it does not spin,
         # and every node's last status (and the recorder's) arrives then; a KEEP_LAST 10
         # reader could drop a controller's final status under 10 newer arrays.
@@ -640,6 +696,8 @@ class ControllerStatus:
             ns = self.names.get(status.name)
             if ns is not None:
                 self.latest[ns] = status_values(status)
+            elif status.name in self.plant_names:
+                self.plants[self.plant_names[status.name]] = status_values(status)
 
     def final(self, ns: str) -> bool:
         """Return whether the controller's last status (published at shutdown) is in."""
@@ -1150,6 +1208,11 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         result['last_sample_s'] = None if last_sample is None else round(last_sample, 2)
         if not lockstep:
             result['missed_commands'] = monitor.missed
+            # Samples whose input the robot's drive limited (a late command's jump; a
+            # stop ramped), from the plant's newest status: null without a simulated plant.
+            plant_status = controller_status.plants.get(ns)
+            result['plant_diagnostics'] = plant_status
+            result['drive_limited'] = (plant_status or {}).get('drive_limited')
             result['cpu'] = cpu.share(ns, len(spaces))
         results.append(result)
     if radio:

@@ -244,7 +244,7 @@ def _value(name: str, msg) -> Tuple[Optional[float], Any]:
         k, t, fhat, _ = parse_estimate(msg)
         return t, (k, fhat)
     if name == 'truth':
-        k, t, value = parse_truth(msg)
+        k, t, value, _ = parse_truth(msg)
         return t, (k, value)
     return _stamp(msg), _vector(msg)
 

@@ -427,35 +427,100 @@ def test_plant_dynamics_change_applies_at_the_next_sample(spawn, probe, executor
     Lockstep plant driven by the probe: F.terms and d.constant changes reach the plant.
 
     The plant publishes truth = F(z_k) + d(t_k) for every sample: 0 with F = d = 0, then
-    2.0 for F = 'const 2.0' and 2.5 once d.constant = 0.5 too.
+    2.0 for F = 'const 2.0' and 2.5 once d.constant = 0.5 too.  The truth of sample k + 1
+    also carries the input integrated over sample k: the command that answered k.
     """
     plant = spawn('plant', {'model': 'chained', 'lockstep': True, 'x0': [0.5, 0.5, 0.5]})
-    truth: Dict[int, float] = {}
+    truth: Dict[int, tuple] = {}
 
     def on_truth(msg):
-        k, _, value = parse_truth(msg)
-        truth[k] = value
+        k, _, value, applied = parse_truth(msg)
+        truth[k] = (value, applied.tolist())
 
     probe.create_subscription(Float64MultiArray, 'truth', on_truth, QOS_DATA)
     commands = probe.create_publisher(Vector3Stamped, 'control', QOS_DATA)
 
-    def advance(k):
-        """Answer sample k with a zero command; return the truth of sample k + 1."""
+    def advance(k, u=(0.0, 0.0)):
+        """Answer sample k with command u; return the truth of sample k + 1."""
         msg = Vector3Stamped()
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(round(k * T * 1e9)),
                                                                 10 ** 9)
+        msg.vector.x, msg.vector.y = u
         commands.publish(msg)
         assert spin_until(executor, lambda: k + 1 in truth)
         return truth[k + 1]
 
     assert spin_until(executor, lambda: 0 in truth)
-    assert truth[0] == 0.0 and advance(0) == 0.0
+    assert truth[0] == (0.0, [0.0, 0.0, 0.0]) and advance(0) == (0.0, [0.0, 0.0, 0.0])
     client = ParamClient(probe, executor, '/plant')
     assert client.set_one('F.terms', 'const 2.0 1').successful
-    assert advance(1) == 2.0
+    assert advance(1, (0.25, -0.5)) == (2.0, [0.25, -0.5, 0.0])
     assert client.set_one('d.constant', 0.5).successful
-    assert advance(2) == 2.5
+    assert advance(2) == (2.5, [0.0, 0.0, 0.0])
     assert plant.plant.k == 3
+
+
+def test_plant_drive_limits_ramp_a_jump_and_count_it(spawn, probe, executor):  # noqa: F811
+    """
+    A unicycle plant with drive.a_max = 1 (a_max T = 0.02) commanded from rest to v = 0.05.
+
+    Lockstep, so each command is applied over its own sample: the applied v (in truth) goes
+    0.02, 0.04, 0.05; the first two are limited, and the node counts them.
+    """
+    plant = spawn('plant', {'model': 'unicycle', 'lockstep': True, 'drive.a_max': 1.0,
+                            'drive.alpha_max': 5.0})
+    applied: Dict[int, List[float]] = {}
+
+    def on_truth(msg):
+        k, _, _, values = parse_truth(msg)
+        applied[k] = values.tolist()
+
+    probe.create_subscription(Float64MultiArray, 'truth', on_truth, QOS_DATA)
+    commands = probe.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
+    assert spin_until(executor, lambda: 0 in applied)
+    for k in range(3):
+        msg = TwistStamped()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(round(k * T * 1e9)),
+                                                                10 ** 9)
+        msg.twist.linear.x = 0.05
+        commands.publish(msg)
+        assert spin_until(executor, lambda: k + 1 in applied)
+    assert [round(applied[k][0], 12) for k in (1, 2, 3)] == [0.02, 0.04, 0.05]
+    assert plant.drive.limited == 2
+
+
+def test_plant_drive_limits_need_a_robot_model(tmp_path):
+    """drive.* on the three-input paper plant (no v, omega) is refused at start-up."""
+    path = _params_file(tmp_path, 'plant', {'model': 'paper', 'drive.a_max': 1.0})
+    result = subprocess.run(
+        [sys.executable, '-m', 't3mpc_ros.nodes.plant', '--ros-args', '--params-file',
+         str(path)], env=child_env(), cwd=tmp_path, capture_output=True, text=True,
+        timeout=60)
+    output = result.stdout + result.stderr
+    assert result.returncode == 2, output
+    assert 'drive.a_max' in output and 'chained or unicycle' in output, output
+
+
+def test_realtime_plant_with_wait_command_starts_at_the_first_command(
+        spawn, probe, executor):  # noqa: F811
+    """
+    wait_command holds the real-time clock until a command has come in, then it runs.
+
+    No state for 25 periods without a command (the timer ticks meanwhile); then one zero
+    TwistStamped, and the states come.
+    """
+    plant = spawn('plant', {'model': 'unicycle', 'wait_command': True})
+    states = []
+    probe.create_subscription(Vector3Stamped, 'state', states.append, QOS_DATA)
+    commands = probe.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
+    assert spin_until(executor, lambda: commands.get_subscription_count() >= 1)
+    ticks = []
+    probe.create_timer(T, lambda: ticks.append(1))
+    assert spin_until(executor, lambda: len(ticks) >= 25)
+    assert states == [] and not plant.started
+    commands.publish(TwistStamped())
+    assert spin_until(executor, lambda: len(states) >= 5)
+    assert plant.started
 
 
 def test_timeout_change_applies_while_the_watchdog_holds(spawn, probe, executor):  # noqa: F811

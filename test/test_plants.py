@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from t3mpc_ros.core.plants import (chained_to_unicycle_inputs, ChainedPlant, Disturbance,
-                                   DisturbanceSettings, make_plant, PaperPlant, PlantSettings,
-                                   Term, unicycle_to_chained, unicycle_to_chained_inputs,
-                                   UnicyclePlant, UnknownDynamics, UnknownDynamicsSettings)
+                                   DisturbanceSettings, DriveLimiter, make_plant, PaperPlant,
+                                   PlantSettings, Term, unicycle_to_chained,
+                                   unicycle_to_chained_inputs, UnicyclePlant, UnknownDynamics,
+                                   UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import from_mapping, SettingsError
 
 MIXED_TERMS = (Term('const', 0.3), Term('linear', -0.7, 2), Term('sin', 0.5, 1),
@@ -265,3 +266,33 @@ def test_bad_settings_name_the_field(kwargs, field):
 def test_unknown_plant_key_is_rejected():
     with pytest.raises(SettingsError, match='subteps'):
         make_plant({'subteps': 2})
+
+
+def test_drive_limiter_spreads_a_jump_over_samples_at_the_limits():
+    """A unicycle commanded from rest to v = 0.06 with a_max T = 0.02: three samples of a_max."""
+    drive = DriveLimiter(0.02, 1.0, 5.0, chained=False)
+    applied = [drive(np.array([0.06, 0.0]), 0.0)[0] for _ in range(4)]
+    np.testing.assert_allclose(applied, [0.02, 0.04, 0.06, 0.06], rtol=0, atol=1e-15)
+    assert drive.limited == 2 and drive.max_excess[0] == pytest.approx(0.04)
+    # A stop from there ramps down too (omega's limit, 5 * 0.02 = 0.1 per sample, holds).
+    out = drive(np.array([0.0, 0.25]), 0.0)
+    assert out.tolist() == pytest.approx([0.04, 0.1])
+    assert drive.limited == 3 and drive.max_excess[1] == pytest.approx(0.15)
+
+
+def test_drive_limiter_passes_inputs_within_its_limits_unchanged():
+    for drive in (DriveLimiter(0.02, 1.0, 5.0, chained=True),
+                  DriveLimiter(0.02, 0.0, 0.0, chained=True)):
+        u = np.array([0.0101, -0.05])
+        assert drive(u, 0.5) is u
+        assert drive.limited == 0
+    assert not DriveLimiter(0.02, 0.0, 0.0, chained=False).active
+
+
+def test_drive_limiter_limits_a_chained_plant_in_v_and_omega():
+    """Chained (u1, u2) at tan(theta) = x2 are v cos(theta), omega / cos^2(theta)."""
+    drive = DriveLimiter(0.02, 1.0, 5.0, chained=True)
+    x2 = 0.75                                   # cos(theta) = 0.8
+    out = drive(np.array([0.8 * 0.5, 0.05 / 0.64]), x2)     # v = 0.5, omega = 0.05
+    assert out[0] == pytest.approx(0.8 * 0.02) and out[1] == pytest.approx(0.05 / 0.64)
+    assert drive.prev == pytest.approx([0.02, 0.05])

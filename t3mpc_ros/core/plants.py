@@ -804,3 +804,67 @@ def make_plant(settings: Any) -> Plant:
             settings))
     cls = {'chained': ChainedPlant, 'paper': PaperPlant, 'unicycle': UnicyclePlant}
     return cls[settings.model](settings)
+
+
+# Drive limits
+# --------------------------------------------------------------------------------------------
+
+class DriveLimiter:
+    """
+    The robot drive's own limits on acceleration, as a drive applies them.
+
+    Each input is moved at most a_max T (v) and alpha_max T (omega) from the one applied
+    over the sample before.  A drive does this whatever it is sent (ros2_control's
+    diff_drive_controller has the same speed limiter on cmd_vel), and it is the only place
+    where the limits can hold in real time: the controller bounds each command's change
+    from the command it sent before, but a command that came late leaves the one before it
+    applied for one more sample, and the next one then jumps two steps from what the robot
+    had (measured: rates of 2 a_max on a loaded machine).  With the limiter that jump is
+    spread over two samples, and counted.
+
+    Inputs are mapped to (v, omega) first: the unicycle's are those; the chained plant's
+    (u1, u2) are v cos theta and omega / cos^2 theta at the sample's tan theta = z2 (the
+    controller's map, core.robot_mpc.command_to_chained), and mapped back after.  A limit
+    of 0 is none; with none the input passes unchanged, bit for bit.
+
+    :param T: sample time [s].
+    :param a_max: largest |dv/dt| [m/s^2], 0 for none.
+    :param alpha_max: largest |domega/dt| [rad/s^2], 0 for none.
+    :param chained: inputs are the chained (u1, u2), else the unicycle's (v, omega).
+    """
+
+    #: An excess below this [the input's unit] is rounding (the chained map and back),
+    #: not a command beyond the limits: the input passes unchanged and is not counted.
+    TOLERANCE = 1e-9
+
+    def __init__(self, T: float, a_max: float, alpha_max: float, chained: bool) -> None:
+        self.steps = (a_max * T if a_max > 0.0 else math.inf,
+                      alpha_max * T if alpha_max > 0.0 else math.inf)
+        self.chained = chained
+        self.active = a_max > 0.0 or alpha_max > 0.0
+        self.prev = [0.0, 0.0]          # (v, omega) applied over the last sample: at rest
+        self.limited = 0                # samples whose input was moved
+        self.max_excess = [0.0, 0.0]    # the largest change removed [m/s, rad/s]
+
+    def __call__(self, u: np.ndarray, x2: float) -> np.ndarray:
+        """Return the input applied over this sample (``u``: the one commanded)."""
+        if self.chained:
+            c2 = 1.0 + x2 * x2
+            vw = [float(u[0]) * math.sqrt(c2), float(u[1]) / c2]
+        else:
+            vw = [float(u[0]), float(u[1])]
+        moved = False
+        for i in (0, 1):
+            change = vw[i] - self.prev[i]
+            excess = abs(change) - self.steps[i]
+            if excess > self.TOLERANCE:
+                vw[i] = self.prev[i] + math.copysign(self.steps[i], change)
+                self.max_excess[i] = max(self.max_excess[i], excess)
+                moved = True
+        self.prev = vw
+        if not moved:
+            return u
+        self.limited += 1
+        out = np.array(u, float)
+        out[:2] = (vw[0] / math.sqrt(c2), vw[1] * c2) if self.chained else vw
+        return out

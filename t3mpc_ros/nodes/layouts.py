@@ -17,7 +17,9 @@ from t3mpc_ros.nodes.common import from_multiarray, MultiArrayBuffer, to_multiar
 
 PREVIEW_COLUMNS = 'r1,r2,r3,u1r,u2r'
 ESTIMATE_LABEL = 'fhat,dfdz1,dfdz2,dfdz3'
-TRUTH_LABEL = 'F_plus_d'
+TRUTH_LABEL = 'F_plus_d,applied1,applied2,applied3'
+# The layout before the applied input was added (bags recorded then still read).
+TRUTH_LABEL_V1 = 'F_plus_d'
 OFFSET = 2
 PREVIEW_LABELS = ('sample', PREVIEW_COLUMNS)
 ESTIMATE_LABELS = (ESTIMATE_LABEL,)
@@ -82,14 +84,35 @@ def parse_estimate(msg: Float64MultiArray):
     return k, t, float(parsed.array[0]), parsed.array[1:4].copy()
 
 
-def truth_message(k: int, t: float, value: float,
+def truth_message(k: int, t: float, value: float, applied=(0.0, 0.0, 0.0),
                   out: Optional[MultiArrayBuffer] = None) -> Float64MultiArray:
-    """Build ``truth`` for sample k: the simulated F(z_k) + d(t_k) (``out``: as above)."""
-    return _build(TRUTH_LABELS, np.array([value]), (k, t), out)
+    """
+    Build ``truth`` for sample k: F(z_k) + d(t_k) and the input that led to z_k.
+
+    :param applied: the input the plant integrated over [t_{k-1}, t_k] (its own input
+        vector: chained u1, u2 (u3), or the unicycle's v, omega; zero-padded to 3).  In real
+        time this is what the robot got, which may differ from what the controller sent for
+        state k-1 (a command that came late, a watchdog stop, the plant's own timeout).
+    :param out: the publisher's buffer (:data:`TRUTH_LABELS`) to refill, or None.
+    """
+    values = np.zeros(4)
+    values[0] = value
+    applied = np.asarray(applied, float)
+    values[1:1 + applied.size] = applied
+    return _build(TRUTH_LABELS, values, (k, t), out)
 
 
 def parse_truth(msg: Float64MultiArray):
-    """Parse ``truth``: (k, t_k, value)."""
-    parsed = from_multiarray(msg, (TRUTH_LABEL,), (1,), OFFSET)
+    """
+    Parse ``truth``: (k, t_k, value, applied (3,) or None).
+
+    ``applied`` is None for the one-value layout of bags recorded before it was added.
+    """
+    labels = [d.label for d in msg.layout.dim]
+    if labels == [TRUTH_LABEL_V1]:
+        parsed = from_multiarray(msg, (TRUTH_LABEL_V1,), (1,), OFFSET)
+        k, t = _sample(parsed.padding)
+        return k, t, float(parsed.array[0]), None
+    parsed = from_multiarray(msg, (TRUTH_LABEL,), (4,), OFFSET)
     k, t = _sample(parsed.padding)
-    return k, t, float(parsed.array[0])
+    return k, t, float(parsed.array[0]), parsed.array[1:4].copy()

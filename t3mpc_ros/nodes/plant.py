@@ -1,8 +1,9 @@
 """
 ``plant``: the simulated robot (chained, paper three-input or unicycle) with unknown F and d.
 
-Publishes ``state`` (geometry_msgs/Vector3Stamped, the chained state), ``truth`` (F + d, for
-evaluation), ``odom`` (nav_msgs/Odometry, unicycle only) and, in lockstep mode, ``/clock``.
+Publishes ``state`` (geometry_msgs/Vector3Stamped, the chained state), ``truth`` (F + d and
+the input integrated over the sample that led to the state, for evaluation), ``odom``
+(nav_msgs/Odometry, unicycle only) and, in lockstep mode, ``/clock``.
 Consumes ``control`` (geometry_msgs/Vector3Stamped: u1, u2, u3) for the chained and paper
 plants and ``cmd_vel`` (TwistStamped, or Twist with ``cmd_vel_stamped: false``) for the
 unicycle.  See docs/graph.md for the lockstep protocol.
@@ -18,6 +19,15 @@ state they answer), the samples integrated without the command for the state pub
 before (``missed_commands``: it came too late, or never).  Its status on /diagnostics
 counts the messages published per topic, re-sends included (and a last one at shutdown has
 the final counts).
+
+Drive limits (``drive.a_max``, ``drive.alpha_max``; 0 = none, the default): the simulated
+drive moves v and omega at most that much per second from the input applied over the
+sample before, whatever it is sent, as a robot's drive does (ros2_control's
+diff_drive_controller has the same limiter).  Real time needs it: a command that comes late
+leaves the one before applied for one more sample, and the next one then jumps two of the
+controller's steps.  A stop (the controller's watchdog, its shutdown zero, this node's
+timeout zero) is then a ramp at those limits too.  The status counts the samples the limiter
+moved (``drive_limited``) and the largest change it removed.
 """
 
 import math
@@ -32,7 +42,8 @@ from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
-from t3mpc_ros.core.plants import Disturbance, make_plant, PLANT_MODELS, UnknownDynamics
+from t3mpc_ros.core.plants import (Disturbance, DriveLimiter, make_plant, PLANT_MODELS,
+                                   UnknownDynamics)
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
                                     MultiArrayBuffer, PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import TRUTH_LABELS, truth_message
@@ -80,6 +91,14 @@ SPECS = [
               'time) until state has this many subscribers, matched (bringup sets it so that '
               'no node, monitor or recorder misses a sample)',
               range=(0, 1000), read_only=True),
+    ParamSpec('wait_command', False, 'real time: hold the start of the clock, as '
+              'wait_subscribers does, until a first command (control, or cmd_vel for the '
+              'unicycle) has come in: a reliable reader delivers in order, so commands a '
+              'controller sent before our reader matched its writer hold back every later one '
+              'until DDS repairs the gap (seen: the first four answers in one burst after tick '
+              '5, and the controller then planned from speeds the robot never had).  bringup '
+              'sets it (the controller sends zero commands while it waits for its inputs)',
+              read_only=True),
     ParamSpec('duration', 0.0, 'stop stepping after this simulated time (0 = never)',
               range=(0.0, 1.0e6), unit='s'),
     ParamSpec('command_timeout', 0.1, 'real time: a command older than this is replaced by '
@@ -87,7 +106,24 @@ SPECS = [
     ParamSpec('cmd_vel_stamped', True, 'unicycle: cmd_vel is TwistStamped (Jazzy '
               'ros2_control default) rather than Twist', read_only=True),
     ParamSpec('frame_id', 'odom', 'frame of odom and state', read_only=True),
+    ParamSpec('drive.a_max', 0.0, "the drive's own limit on |dv/dt| (as diff_drive_controller's "
+              "speed limiter): each sample's v moves at most a_max T from the one before, "
+              "whatever was commanded (a late command, a stop, the timeout's zero); counted as "
+              'drive_limited.  0 = none (chained and unicycle models; bringup sets the '
+              "scenario's robot limits in real time)", range=(0.0, 1000.0), unit='m/s^2',
+              read_only=True),
+    ParamSpec('drive.alpha_max', 0.0, "the drive's own limit on |domega/dt|, as drive.a_max; "
+              '0 = none', range=(0.0, 1000.0), unit='rad/s^2', read_only=True),
 ]
+
+
+def _cross_check(values):
+    reason = reason_from(plant_settings)(values)
+    if reason is None and values['model'] == 'paper' and \
+            (values['drive.a_max'] > 0.0 or values['drive.alpha_max'] > 0.0):
+        reason = ("drive.a_max and drive.alpha_max limit a robot's (v, omega): they need "
+                  'model chained or unicycle, not paper (set them to 0)')
+    return reason
 
 
 class PlantNode(FinalStatus, Node):
@@ -100,7 +136,7 @@ class PlantNode(FinalStatus, Node):
 
     def __init__(self, node_name: str = 'plant', **kwargs):
         super().__init__(node_name, **kwargs)
-        self.params = declare_parameters(self, SPECS, cross_check=reason_from(plant_settings))
+        self.params = declare_parameters(self, SPECS, cross_check=_cross_check)
         values = self.params.values
         self.settings = plant_settings(values)
         self.plant = make_plant(self.settings)
@@ -114,6 +150,11 @@ class PlantNode(FinalStatus, Node):
         self.odom_pub = create(Odometry, 'odom', QOS_DATA) if self.unicycle else None
         self.clock_pub = create(ClockMsg, '/clock', 10) if self.lockstep else None
         self._truth_buffer = MultiArrayBuffer(TRUTH_LABELS)
+        # The input integrated over the last sample (sent with ``truth``: what the robot
+        # got, a late command held, a watchdog stop or our own timeout's zero included).
+        self._applied = np.zeros(3)
+        self.drive = DriveLimiter(self.T, values['drive.a_max'], values['drive.alpha_max'],
+                                  chained=not self.unicycle)
         self._state_msg = Vector3Stamped()
         self._state_msg.header.frame_id = 'chained'
         self._odom_msg = Odometry()
@@ -123,9 +164,11 @@ class PlantNode(FinalStatus, Node):
         self._ready_since = None      # wall time at which state first had its subscribers
         if self.unicycle:
             kind = TwistStamped if values['cmd_vel_stamped'] else Twist
-            self.create_subscription(kind, 'cmd_vel', self._on_cmd_vel, QOS_DATA)
+            self._command_sub = self.create_subscription(kind, 'cmd_vel', self._on_cmd_vel,
+                                                         QOS_DATA)
         else:
-            self.create_subscription(Vector3Stamped, 'control', self._on_control, QOS_DATA)
+            self._command_sub = self.create_subscription(Vector3Stamped, 'control',
+                                                         self._on_control, QOS_DATA)
         self.diagnostics = Diagnostics(self, 'plant')
         self.throttled = LogThrottle(self.get_logger())
         self.commands = 0
@@ -140,7 +183,8 @@ class PlantNode(FinalStatus, Node):
         self.finished = False
         self._last = None            # (u, receive time) of the newest command
         wall = Clock(clock_type=ClockType.STEADY_TIME)
-        self.started = not self.lockstep and values['wait_subscribers'] == 0
+        self.started = not self.lockstep and values['wait_subscribers'] == 0 and \
+            not values['wait_command']
         if self.lockstep:
             self._start_if_ready()
             self.create_timer(RESEND_PERIOD, self._resend, clock=wall)
@@ -172,7 +216,8 @@ class PlantNode(FinalStatus, Node):
         vector.x, vector.y, vector.z = float(z[0]), float(z[1]), float(z[2])
         self.state_pub.publish(msg)
         self.truth_pub.publish(truth_message(self.plant.k, now.nanoseconds * 1e-9,
-                                             self.plant.truth(), self._truth_buffer))
+                                             self.plant.truth(), self._applied,
+                                             self._truth_buffer))
         if self.odom_pub is not None:
             self._publish_odom(now)
 
@@ -209,8 +254,12 @@ class PlantNode(FinalStatus, Node):
     def _advance(self, u, samples=1, publish=True):
         """Integrate ``samples`` samples with u held, then publish the newest sample."""
         self._apply_changes()
+        u = np.asarray(u, float)
         for _ in range(samples):
-            step = self.plant.step(np.asarray(u, float))
+            applied = self.drive(u, self.plant.chained_state[1]) if self.drive.active else u
+            step = self.plant.step(applied)
+            self._applied[:] = 0.0
+            self._applied[:applied.size] = applied
             if not step.ok:
                 self.finished = True
                 self.get_logger().error('plant stopped at t = {:.2f} s: {}'.format(
@@ -265,17 +314,25 @@ class PlantNode(FinalStatus, Node):
         and each of our writers matches each reader on its own: a recorder already matched
         on ``state`` may not yet be on ``truth`` or ``/clock`` (seen once as a bag short of
         sample 0 on a loaded machine).  So we also wait until every reader the graph knows
-        on each topic we publish has matched our writer; a reader that can never match (a
+        on each topic we publish has matched our writer, and every writer it knows on our
+        command topic has matched our reader; a reader that can never match (a
         QoS it is incompatible with) holds us at most MATCH_GRACE_SEC, then a warning.
         """
         wanted = self.params.values['wait_subscribers']
         if self.state_pub.get_subscription_count() < wanted:
+            return
+        if self.params.values['wait_command'] and not self.lockstep and self._last is None:
             return
         now = time.monotonic()
         if self._ready_since is None:
             self._ready_since = now
         unmatched = [pub.topic_name for pub in self._data_publishers
                      if pub.get_subscription_count() < self.count_subscribers(pub.topic_name)]
+        # The same for the commands: a writer our reader matched late has what it sent
+        # meanwhile delivered late (wait_command).
+        sub = self._command_sub
+        if sub.get_publisher_count() < self.count_publishers(sub.topic_name):
+            unmatched.append(sub.topic_name)
         if unmatched:
             if now - self._ready_since < MATCH_GRACE_SEC:
                 return
@@ -355,6 +412,10 @@ class PlantNode(FinalStatus, Node):
         values = {'sample': self.plant.k, 'time_s': round(self.plant.t, 4),
                   'commands': self.commands, 'stale_or_bad_commands': self.stale,
                   'model': self.settings.model}
+        if self.drive.active:
+            values.update({'drive_limited': self.drive.limited,
+                           'drive_max_excess_v': round(self.drive.max_excess[0], 6),
+                           'drive_max_excess_omega': round(self.drive.max_excess[1], 6)})
         if not self.lockstep:
             values.update({'answered_commands': self.answered,
                            'missed_commands': self.missed, 'late_samples': self.late_samples,
