@@ -543,15 +543,23 @@ class RealtimeMonitor:
             data['control'][-1] = u_prev
             data['estimate'][-1] = fhat_prev
         self.missed = 0
+        # Entry j's input is the one reported with the next state; a plant that caught up
+        # after a late tick published only the last of the samples it integrated, so the
+        # inputs of entries j - 1 and j are that many samples apart, and the rates are taken
+        # over them (gaps).
+        gaps, period = [], self.T * 1e9
         for j, stamp in enumerate(stamps):
             u = self.controls.get(stamp)
             if u is None:
                 self.missed += 1
             applied = self._applied_after(first + j)
+            gap = 1
             if applied is not None:
                 u = applied
+                gap = max(1, int(round((self._order[first + j + 1] - stamp) / period)))
             elif u is None:
                 u = u_prev
+            gaps.append(gap)
             fhat = self._lookup(self.estimates, stamp)
             fhat = fhat_prev if fhat is None else fhat
             truth = self._lookup(self.truths, stamp) if self.truth else None
@@ -562,7 +570,9 @@ class RealtimeMonitor:
             if truth is not None:
                 data['truth'][j] = truth
             u_prev, fhat_prev = u, fhat
-        return trace_from_samples(self.scenario, data, len(stamps))
+        trace = trace_from_samples(self.scenario, data, len(stamps))
+        trace.gaps = gaps[:len(trace.t)]
+        return trace
 
 
 class DivergenceWatch:

@@ -106,3 +106,31 @@ def test_truth_of_the_one_value_layout_still_parses():
     with pytest.raises(ValueError, match='size'):
         bad = to_multiarray(np.zeros(2), ('F_plus_d,applied1,applied2,applied3',), (7, 0.14))
         parse_truth(bad)
+
+
+def test_rates_over_a_late_tick_are_taken_over_the_samples_it_caught_up():
+    """
+    A plant that caught up after a late tick published only the last state it integrated.
+
+    States 0..4, then 7 (samples 5 and 6 integrated by the same tick), then 8..10; the
+    robot sped up by a_max T over every sample.  The inputs reported with states 4 and 7 are
+    three samples apart: over those three samples, not over one (a 3 a_max jump).
+    """
+    mapping = simulate.load_scenario_mapping('robot_perturbed')
+    scenario = scenario_from_mapping(mapping, 'robot_perturbed')
+    monitor = RealtimeMonitor(_Node(), '', scenario)
+    monitor._preview(SimpleNamespace(data=[1.0, T0 + T]))
+    published = [-1, 0, 1, 2, 3, 4, 7, 8, 9, 10]
+    for j in published:
+        t = T0 + j * T
+        v = 0.5 + 0.02 * j                  # the input over the sample before state j
+        monitor._state(_vector3(t, (0.0, X2, 0.0)))
+        chained = command_to_chained(X2, (v + 0.02, OMEGA))
+        monitor._control(_vector3(t, (chained[0], chained[1], 0.0)))
+        monitor._truth(truth_message(j + 1, t, 0.0, (v, OMEGA, 0.0)))
+    trace = monitor.trace()
+    assert len(trace.t) == 9 and trace.gaps == [1, 1, 1, 1, 3, 1, 1, 1, 1]
+    got = robot_violations(scenario, trace)
+    assert got['max_accel_violation'] <= 1e-9, got
+    trace.gaps = None                       # as if every entry were one sample apart
+    assert robot_violations(scenario, trace)['max_accel_violation'] == pytest.approx(2.0)

@@ -212,6 +212,11 @@ class Trace:
     v_before: Optional[np.ndarray] = None
     u_before: Optional[np.ndarray] = None
     z_before: Optional[np.ndarray] = None      # the chained state it answered
+    # Samples from each entry's predecessor (the first: from the one before the run); None
+    # means 1 for every entry, as a ClosedLoop runs.  A real-time plant that caught up after
+    # a late tick integrated several samples but published only the last state: the change
+    # between two entries then took that many samples, and the rates are taken over them.
+    gaps: Optional[List[int]] = None
 
     def arrays(self) -> Dict[str, np.ndarray]:
         """Return the trace as numpy arrays."""
@@ -530,7 +535,7 @@ def metrics(scenario: Scenario, trace: Trace) -> Dict[str, Any]:
         m = scenario.mpc
         v = a['v']
         before = np.zeros(3) if trace.v_before is None else trace.v_before
-        dv = np.diff(np.vstack([before, v]), axis=0)
+        dv = np.diff(np.vstack([before, v]), axis=0) / _gaps(trace, n)
         out['max_bound_violation'] = max(_violation(v, m.u_min, m.u_max),
                                          _violation(dv, m.du_min, m.du_max))
         # The y bounds hold for the QP's prediction; the true plant (unknown F + d, an
@@ -540,6 +545,13 @@ def metrics(scenario: Scenario, trace: Trace) -> Dict[str, Any]:
         out.update(robot_violations(scenario, trace))
     out['max_qp_clip'] = float(max(trace.clip)) if trace.clip and n else None
     return out
+
+
+def _gaps(trace: Trace, n: int) -> np.ndarray:
+    """Return the samples between each entry and the one before it, shape (n, 1)."""
+    if trace.gaps is None:
+        return np.ones((n, 1))
+    return np.asarray(trace.gaps[:n], float).reshape(n, 1)
 
 
 def robot_violations(scenario: Scenario, trace: Trace) -> Dict[str, float]:
@@ -560,7 +572,7 @@ def robot_violations(scenario: Scenario, trace: Trace) -> Dict[str, float]:
         if scenario.plant.model != 'unicycle':      # chained inputs -> (v, omega)
             c_0 = math.cos(math.atan(trace.z_before[1]))
             before = np.array([before[0] / c_0, before[1] * c_0 * c_0])
-    rates = np.diff(np.vstack([before, vw]), axis=0) / T
+    rates = np.diff(np.vstack([before, vw]), axis=0) / (T * _gaps(trace, len(vw)))
     theta_max = math.radians(s.theta_max_deg)
     wheel = 0.0
     if s.track_width > 0.0:          # differential drive: wheel speeds v -+ omega b / 2
