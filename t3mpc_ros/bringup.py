@@ -404,6 +404,16 @@ class RealtimeMonitor:
         """Return whether each of these topics has a publisher matched to this monitor."""
         return _matched(self._node, self._prefix, self.subscriptions, names)
 
+    def drop_preview(self) -> None:
+        """
+        Unsubscribe ``reference_preview`` once t_0 is known (called between spin slices).
+
+        The monitor reads only t_0 from it, and the previews are the largest messages of
+        the graph (n rows of 5): a fleet's monitor would otherwise take every one of them.
+        """
+        if self.t0 is not None and 'reference_preview' in self.subscriptions:
+            self._node.destroy_subscription(self.subscriptions.pop('reference_preview'))
+
     # Estimates and truths carry t as float64 seconds (resolution ~0.4 us today): they are
     # keyed to 10 us, and looked up at the state's key and its neighbours.
     _PAIR = 1e-5
@@ -1149,6 +1159,9 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             if failure:
                 break
             elapsed = time.monotonic() - start
+            if not lockstep:
+                for monitor in monitors.values():
+                    monitor.drop_preview()
             if not lockstep and cpu.started is None and \
                     all(m.t0 is not None for m in monitors.values()):
                 cpu.start()         # every patrol has started: the measured window opens
