@@ -22,8 +22,10 @@ controllers' final /diagnostics), CPU per robot (share of one core over the patr
 from /proc: bringup's ``cpu``), deadline misses (commands later than T after their state,
 or never computed, as a share of the patrols' samples), watchdog trips after the start (start-up
 waiting is counted apart, ``startup_stale``), QP fallbacks and commands the monitor never
-received, and the largest violation of an input bound (speed, turn rate, their
-accelerations, wheel speeds) in what the robots were sent.  ``--cpu-hog`` runs a busy loop
+received, the largest violation of an input bound (speed, turn rate, their
+accelerations, wheel speeds) in what the robots got (the simulated plant reports the input
+it applied) and the samples whose input the plant's drive limited (``drive_limited``; n/a
+without a simulated plant).  ``--cpu-hog`` runs a busy loop
 (one Python process, one core) beside every real-time run, as the acceptance's loaded
 case.  The first robot count also runs every scenario of ``--scenarios``; the others
 the first scenario only.  It writes ``DIR/realtime.json`` and prints a Markdown table with
@@ -207,6 +209,10 @@ def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -
         'startup_stale': total('startup_stale'),
         'fallbacks': total('fallbacks'),
         'missed_commands': sum(int(r.get('missed_commands') or 0) for r in results),
+        'drive_limited': (sum(int(r['drive_limited']) for r in results
+                              if r.get('drive_limited') is not None)
+                          if any(r.get('drive_limited') is not None for r in results)
+                          else None),
         'max_bound_violation': max((r['max_bound_violation'] for r in results
                                     if r.get('max_bound_violation') is not None),
                                    default=None),
@@ -234,17 +240,19 @@ def table(rows: List[dict], load: tuple, hog: bool = False) -> str:
         'start{}; processes: one per node, per-kind: one per node kind hosting every '
         "robot, per-robot: one per robot, single: one for all; monitor: bringup's own "
         'process, which takes every message of every robot; violation: the largest of '
-        'an input bound in what was sent)'.format(os.cpu_count(), *load, beside),
+        "an input bound in what the robot got; drive limited: samples the plant's drive "
+        'limited)'.format(os.cpu_count(), *load, beside),
         '',
         '| scenario | robots | processes | RMSE ratio x1 / x2 / x3 (median) | worst robot | '
         'latency median / p99 [ms] | CPU per robot (monitor) [% of a core] | '
         'deadline misses | '
-        'watchdog after start | fallbacks | violation |',
-        '|---|---|---|---|---|---|---|---|---|---|---|']
+        'watchdog after start | fallbacks | violation | drive limited |',
+        '|---|---|---|---|---|---|---|---|---|---|---|---|']
     for row in rows:
         share = row['deadline_miss_share']
         robots = str(row['robots']) + (' (incomplete)' if row.get('failure') else '')
-        lines.append('| {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) | {} | {} | {} |'.format(
+        lines.append(('| {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) | {} | {} | {} | '
+                      '{} |').format(
             row['scenario'], robots, row['compose'],
             ' / '.join(_cell(v) for v in row['ratio_median']),
             ' / '.join(_cell(v) for v in row['ratio_worst']),
@@ -254,7 +262,7 @@ def table(rows: List[dict], load: tuple, hog: bool = False) -> str:
                 ' ({})'.format(_percent(row['monitor_cpu']))),
             row['deadline_misses'], 'n/a' if share is None else '{:.1%}'.format(share),
             row['watchdog_after_start'], row['fallbacks'],
-            _cell(row.get('max_bound_violation'), 3)))
+            _cell(row.get('max_bound_violation'), 3), _cell(row.get('drive_limited'))))
     return '\n'.join(lines)
 
 

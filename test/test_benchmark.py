@@ -19,7 +19,7 @@ def _result(rmse, steps=1000, **status):
               'fallbacks': 0, 'final': True}
     values.update(status)
     return {'rmse_after_settle': rmse, 'controller_diagnostics': values, 'steps': steps,
-            'missed_commands': 0,
+            'missed_commands': 0, 'drive_limited': status.pop('drive_limited', 0),
             'cpu': {'total': 0.2, 'scope': 'node processes', 'monitor': 0.125},
             'max_bound_violation': status.pop('violation', 0.0)}
 
@@ -28,7 +28,7 @@ def test_summary_is_ratios_to_lockstep_and_run_totals():
     lockstep = {'rmse_after_settle': [0.01, 0.5, 0.02]}
     results = [
         _result([0.01, 0.5, 0.04], latency_median_ms=1.0, latency_p99_ms=3.0,
-                deadline_misses=5, watchdog=1, fallbacks=2, violation=0.25),
+                deadline_misses=5, watchdog=1, fallbacks=2, violation=0.25, drive_limited=3),
         _result([0.03, 0.5, 0.02], latency_median_ms=2.0, latency_p99_ms=9.0,
                 deadline_misses=15, startup_stale=40),
         _result([None, None, None], steps=0)]      # a robot of an incomplete run
@@ -42,10 +42,11 @@ def test_summary_is_ratios_to_lockstep_and_run_totals():
     assert row['fallbacks'] == 2 and row['cpu_per_robot'] == pytest.approx(0.2)
     assert row['monitor_cpu'] == 0.125     # bringup's process, once per run, not per robot
     assert row['all_final'] is True and row['max_bound_violation'] == 0.25
+    assert row['drive_limited'] == 3          # the robots' sum
     line = benchmark.table([dict(row, compose='per-kind')], (1.0, 2.0, 3.0)).splitlines()[-1]
     assert line.startswith('| robot_perturbed | 2 | per-kind | 2.00 / 1.00 / 1.50 |')
     assert '| 20.0 (12.5) |' in line
-    assert line.endswith('| 1 | 2 | 0.250 |')
+    assert line.endswith('| 1 | 2 | 0.250 | 3 |')
 
 
 def test_cpu_hog_runs_beside_each_run_and_stops_after(tmp_path, monkeypatch):
