@@ -1,7 +1,8 @@
 # Simulated plant: the paper three-input model with an unknown F and d (the "chaotic" scenario).
 # Generated from config/scenarios/chaotic.yaml (bringup writes such files for any
 # scenario), except that this file runs in real time with no end (lockstep false,
-# duration 0) for `ros2 run`; "/**/plant" matches the node in any namespace.
+# duration 0) and starts its clock at the controller's first command (wait_command) for
+# `ros2 run`; "/**/plant" matches the node in any namespace.
 /**/plant:
   ros__parameters:
     F.terms: sin 0.5 1 1; prod 0.3 2 3; square 0.2 2 1
@@ -15,4 +16,5 @@
     model: paper
     substeps: 4
     theta_limit_deg: 80.0
+    wait_command: true
     x0: [0.5, -0.5, 0.5]

@@ -20,8 +20,9 @@ from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.simulate import load_scenario_mapping
 import yaml
 
-# What a file for `ros2 run` changes on purpose: the plant runs in real time, with no end.
-STANDALONE = {'plant': {'duration': 0.0, 'lockstep': False}}
+# What a file for `ros2 run` changes on purpose: the plant runs in real time, with no end,
+# and its clock starts at the first command.
+STANDALONE = {'plant': {'duration': 0.0, 'lockstep': False, 'wait_command': True}}
 NODES = {'reference': ReferenceNode, 'estimator': EstimatorNode,
          'controller': ControllerNode, 'plant': PlantNode}
 

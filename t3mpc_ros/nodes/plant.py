@@ -162,6 +162,7 @@ class PlantNode(FinalStatus, Node):
         self._data_publishers = [pub for pub in (self.state_pub, self.truth_pub, self.odom_pub,
                                                  self.clock_pub) if pub is not None]
         self._ready_since = None      # wall time at which state first had its subscribers
+        self._told_wait = False       # the wait for a first command was logged
         if self.unicycle:
             kind = TwistStamped if values['cmd_vel_stamped'] else Twist
             self._command_sub = self.create_subscription(kind, 'cmd_vel', self._on_cmd_vel,
@@ -322,6 +323,11 @@ class PlantNode(FinalStatus, Node):
         if self.state_pub.get_subscription_count() < wanted:
             return
         if self.params.values['wait_command'] and not self.lockstep and self._last is None:
+            if not self._told_wait:
+                self._told_wait = True
+                self.get_logger().info('waiting for a first command on {} before the clock '
+                                       'starts (wait_command)'.format(
+                                           self._command_sub.topic_name))
             return
         now = time.monotonic()
         if self._ready_since is None:
