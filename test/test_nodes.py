@@ -464,18 +464,25 @@ def test_plant_drive_limits_ramp_a_jump_and_count_it(spawn, probe, executor):  #
     """
     A unicycle plant with drive.a_max = 1 (a_max T = 0.02) commanded from rest to v = 0.05.
 
-    Lockstep, so each command is applied over its own sample: the applied v (in truth) goes
-    0.02, 0.04, 0.05; the first two are limited, and the node counts them.
+    Lockstep, so each command is applied over its own sample: the applied v (in truth, and
+    odom's twist: the speed the robot had) goes 0.02, 0.04, 0.05; the first two are
+    limited, and the node counts them.
     """
     plant = spawn('plant', {'model': 'unicycle', 'lockstep': True, 'drive.a_max': 1.0,
                             'drive.alpha_max': 5.0})
     applied: Dict[int, List[float]] = {}
+    odom_v: Dict[int, float] = {}
 
     def on_truth(msg):
         k, _, _, values = parse_truth(msg)
         applied[k] = values.tolist()
 
+    def on_odom(msg):
+        odom_v[int(round(Time.from_msg(msg.header.stamp).nanoseconds * 1e-9 / T))] = \
+            msg.twist.twist.linear.x
+
     probe.create_subscription(Float64MultiArray, 'truth', on_truth, QOS_DATA)
+    probe.create_subscription(Odometry, 'odom', on_odom, QOS_DATA)
     commands = probe.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
     assert spin_until(executor, lambda: 0 in applied)
     for k in range(3):
@@ -486,6 +493,8 @@ def test_plant_drive_limits_ramp_a_jump_and_count_it(spawn, probe, executor):  #
         commands.publish(msg)
         assert spin_until(executor, lambda: k + 1 in applied)
     assert [round(applied[k][0], 12) for k in (1, 2, 3)] == [0.02, 0.04, 0.05]
+    assert spin_until(executor, lambda: 3 in odom_v)
+    assert [round(odom_v[k], 12) for k in (1, 2, 3)] == [0.02, 0.04, 0.05]
     assert plant.drive.limited == 2
 
 

@@ -232,12 +232,11 @@ class PlantNode(FinalStatus, Node):
         pose.position.y = float(y)
         pose.orientation.z = math.sin(theta / 2.0)
         pose.orientation.w = math.cos(theta / 2.0)
+        # The speeds the robot had over the last sample (after the drive's limits, a held
+        # command or a timeout's zero), not the newest command.
         twist = odom.twist.twist
-        if self._last is not None:
-            twist.linear.x = float(self._last[0][0])
-            twist.angular.z = float(self._last[0][1])
-        else:
-            twist.linear.x = twist.angular.z = 0.0
+        twist.linear.x = float(self._applied[0])
+        twist.angular.z = float(self._applied[1])
         self.odom_pub.publish(odom)
 
     def _done(self):
