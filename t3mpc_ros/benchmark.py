@@ -185,6 +185,9 @@ def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -
     def total(key):
         return sum(int(s.get(key, 0)) for s in status)
 
+    # Samples the plants' drives limited (None: no robot had a simulated plant).
+    limited = [int(r['drive_limited']) for r in results
+               if r.get('drive_limited') is not None]
     return {
         'scenario': scenario, 'robots': robots,
         'lockstep_rmse_after_settle': base,
@@ -209,10 +212,7 @@ def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -
         'startup_stale': total('startup_stale'),
         'fallbacks': total('fallbacks'),
         'missed_commands': sum(int(r.get('missed_commands') or 0) for r in results),
-        'drive_limited': (sum(int(r['drive_limited']) for r in results
-                              if r.get('drive_limited') is not None)
-                          if any(r.get('drive_limited') is not None for r in results)
-                          else None),
+        'drive_limited': sum(limited) if limited else None,
         'max_bound_violation': max((r['max_bound_violation'] for r in results
                                     if r.get('max_bound_violation') is not None),
                                    default=None),

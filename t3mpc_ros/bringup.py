@@ -536,13 +536,12 @@ class RealtimeMonitor:
         data = {name: {} for name in ('state', 'reference', 'control', 'estimate', 'truth')}
         u_prev, fhat_prev = np.zeros(3), 0.0
         first = self._first or 0
-        before = None
+        # Sample -1 is the state before the patrol with the input the plant reports after
+        # it; without that report, the newest answered state before the patrol.
         u_before = self._applied_after(first - 1) if first >= 1 and stamps else None
-        if u_before is not None:
-            before = self._order[first - 1]
-        else:
-            before = self._before_patrol()
-            u_before = None if before is None else self.controls[before]
+        before = self._order[first - 1] if u_before is not None else self._before_patrol()
+        if u_before is None and before is not None:
+            u_before = self.controls[before]
         if before is not None:
             # Sample -1: the robot is moving when the patrol starts (it drove to the held
             # first reference sample), so the first rates are measured from this input.

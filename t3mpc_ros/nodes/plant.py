@@ -256,7 +256,10 @@ class PlantNode(FinalStatus, Node):
         self._apply_changes()
         u = np.asarray(u, float)
         for _ in range(samples):
-            applied = self.drive(u, self.plant.chained_state[1]) if self.drive.active else u
+            applied = u
+            if self.drive.active:      # tan(theta) for the chained map (not for a unicycle)
+                applied = self.drive(u, self.plant.chained_state[1] if self.drive.chained
+                                     else 0.0)
             step = self.plant.step(applied)
             self._applied[:] = 0.0
             self._applied[:applied.size] = applied
@@ -314,8 +317,7 @@ class PlantNode(FinalStatus, Node):
         and each of our writers matches each reader on its own: a recorder already matched
         on ``state`` may not yet be on ``truth`` or ``/clock`` (seen once as a bag short of
         sample 0 on a loaded machine).  So we also wait until every reader the graph knows
-        on each topic we publish has matched our writer, and every writer it knows on our
-        command topic has matched our reader; a reader that can never match (a
+        on each topic we publish has matched our writer; a reader that can never match (a
         QoS it is incompatible with) holds us at most MATCH_GRACE_SEC, then a warning.
         """
         wanted = self.params.values['wait_subscribers']
@@ -333,11 +335,6 @@ class PlantNode(FinalStatus, Node):
             self._ready_since = now
         unmatched = [pub.topic_name for pub in self._data_publishers
                      if pub.get_subscription_count() < self.count_subscribers(pub.topic_name)]
-        # The same for the commands: a writer our reader matched late has what it sent
-        # meanwhile delivered late (wait_command).
-        sub = self._command_sub
-        if sub.get_publisher_count() < self.count_publishers(sub.topic_name):
-            unmatched.append(sub.topic_name)
         if unmatched:
             if now - self._ready_since < MATCH_GRACE_SEC:
                 return
