@@ -1018,8 +1018,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     return _run(args, scenario, spaces, files, out, lockstep, radio)
 
 
-def _start_radio(robots: 'Supervisor', spaces, files) -> Optional[str]:
+def _start_radio(robots: 'Supervisor', scenario: Scenario, spaces, files) -> Optional[str]:
     """Start one robot_emulator per robot; return a failure message or None when ready."""
+    # The robot's drive keeps the scenario's acceleration limits, as the simulated plant's
+    # does in real time (a late radio command must not be a jump of two steps).
+    drive = [] if scenario.robot_mpc is None else [
+        '--a-max', repr(scenario.robot_mpc.a_max),
+        '--alpha-max', repr(scenario.robot_mpc.alpha_max)]
     for ns in spaces:
         link = files[ns]['link']
         if os.path.lexists(link):
@@ -1027,7 +1032,7 @@ def _start_radio(robots: 'Supervisor', spaces, files) -> Optional[str]:
         robots.start('{}/robot_emulator'.format(ns), [
             sys.executable, '-m', 't3mpc_ros.robot_emulator', '--pty', str(link),
             '--key-file', str(files[ns]['key']), '--scenario', str(files[ns]['robot']),
-            '--stats-file', str(files[ns]['stats'])])
+            '--stats-file', str(files[ns]['stats'])] + drive)
     deadline = time.monotonic() + RADIO_START_SEC
     while not all(os.path.exists(files[ns]['link']) for ns in spaces):
         failure = robots.failed()
@@ -1104,7 +1109,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                 stages = ()
         for stage, waited in stages:
             if radio and stage == ('serial_bridge',):
-                failure = _start_radio(robots, spaces, files)
+                failure = _start_radio(robots, scenario, spaces, files)
                 if failure:
                     break
             if args.single_process:

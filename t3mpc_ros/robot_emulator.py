@@ -18,7 +18,10 @@ behaves as real firmware must:
   later, telemetry leaves no faster than the wire allows, and a sender above the budget
   builds a measurable backlog (``rx_backlog_max``);
 * commands are applied at the next 20 ms physics step, clamped to the robot's own limits
-  (``v_max``, ``omega_max``);
+  (``v_max``, ``omega_max``), then moved at most ``a_max`` T and ``alpha_max`` T from the
+  speeds applied over the step before (the drive's acceleration limits, 0 = none: the
+  firmware's t3_drive, :class:`t3mpc_ros.core.plants.DriveLimiter`); a stop ramps down at
+  them too, unless ``hard_stop``;
 * until its first driving (non-STOP) command the robot is parked: the plant is not
   integrated, so the unknown F and d (which in the chained model push even a robot that
   stands still) do not move it before the experiment starts, and d(t) starts at t = 0 with
@@ -40,6 +43,7 @@ Usage::
                    [--scenario NAME|FILE] [--x0 X Y THETA] [--F-terms TEXT]
                    [--d-constant C] [--d-sinusoids TEXT] [--d-noise-std S] [--d-seed N]
                    [--baud 9600] [--timeout 0.2] [--v-max 1.27] [--omega-max 3.175]
+                   [--a-max 0] [--alpha-max 0] [--hard-stop]
                    [--drop-rate P] [--flip-rate P] [--fault-seed N]
                    [--faults both|commands|telemetry]
                    [--stats-file FILE] [--report-period S] [--duration S]
@@ -81,8 +85,8 @@ from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
 import serial
 
 from t3mpc_ros.core import protocol
-from t3mpc_ros.core.plants import (DisturbanceSettings, PlantSettings, UnicyclePlant,
-                                   UnknownDynamicsSettings)
+from t3mpc_ros.core.plants import (DisturbanceSettings, DriveLimiter, PlantSettings,
+                                   UnicyclePlant, UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import (fail, from_mapping, require_choice, require_positive,
                                      require_range, SettingsError)
 import yaml
@@ -122,6 +126,10 @@ class EmulatorSettings:
         this [s]; real firmware uses 0.1-0.25 s.
     :param v_max: the robot's own limit on |v| [m/s], applied on top of the laptop's.
     :param omega_max: the robot's own limit on |omega| [rad/s].
+    :param a_max: the drive's limit on |dv/dt| [m/s^2]; 0: none.
+    :param alpha_max: the drive's limit on |domega/dt| [rad/s^2]; 0: none.
+    :param hard_stop: a stop (STOP frame, timeout, fail-safe) is zero at once instead of a
+        ramp down at a_max / alpha_max.
     :param drop_rate: probability that a frame is dropped (fault injection), in [0, 1].
     :param flip_rate: probability that a frame that was not dropped gets one random bit of
         its bytes (between the delimiters) flipped, in [0, 1].
@@ -134,6 +142,9 @@ class EmulatorSettings:
     command_timeout: float = 0.2
     v_max: float = 1.27
     omega_max: float = 3.175
+    a_max: float = 0.0
+    alpha_max: float = 0.0
+    hard_stop: bool = False
     drop_rate: float = 0.0
     flip_rate: float = 0.0
     fault_seed: int = 0
@@ -147,6 +158,10 @@ class EmulatorSettings:
         require_range(self, 'command_timeout', self.command_timeout, 0.0, 10.0, low_open=True)
         require_positive(self, 'v_max', self.v_max)
         require_positive(self, 'omega_max', self.omega_max)
+        require_range(self, 'a_max', self.a_max, 0.0, 1000.0)
+        require_range(self, 'alpha_max', self.alpha_max, 0.0, 1000.0)
+        if not isinstance(self.hard_stop, bool):
+            fail(self, 'hard_stop', self.hard_stop, 'true or false')
         require_range(self, 'drop_rate', self.drop_rate, 0.0, 1.0)
         require_range(self, 'flip_rate', self.flip_rate, 0.0, 1.0)
         if isinstance(self.fault_seed, bool) or not isinstance(
@@ -186,6 +201,7 @@ class EmulatorStats:
     :param commands: accepted command frames.
     :param stop_frames: accepted command frames with the STOP flag.
     :param limited: steps whose command was clamped to v_max / omega_max.
+    :param drive_limited: steps whose speeds the drive's acceleration limits moved.
     :param stops: times the robot went from driving to standing still.
     :param watchdog_stops: those of them the robot made on its own (the newest command
         older than the timeout).
@@ -228,6 +244,7 @@ class EmulatorStats:
     commands: int
     stop_frames: int
     limited: int
+    drive_limited: int
     stops: int
     watchdog_stops: int
     last_stop_cause: str
@@ -496,6 +513,7 @@ class RobotEmulator:
         self._next_step = 0.0
         self._command: Optional[_Command] = None
         self._applied = (0.0, 0.0)
+        self._drive = DriveLimiter(plant.T, settings.a_max, settings.alpha_max, chained=False)
         self._driving = False
         self._parked = True           # until the first driving command (see the module doc)
         self._stop_reason = 'no command'
@@ -596,7 +614,8 @@ class RobotEmulator:
                 pose=tuple(float(v) for v in self.plant.state),
                 applied=self._applied, stop_reason=self._stop_reason,
                 commands=self._counts['commands'], stop_frames=self._counts['stop_frames'],
-                limited=self._counts['limited'], stops=self._counts['stops'],
+                limited=self._counts['limited'], drive_limited=self._drive.limited,
+                stops=self._counts['stops'],
                 watchdog_stops=self._counts['watchdog_stops'],
                 last_stop_cause=self._stop_cause, last_stop_delay_s=self._stop_delay,
                 last_stop_at=self._stop_at,
@@ -787,6 +806,9 @@ class RobotEmulator:
             self._stop_at = t
         self._driving = reason == ''
         self._stop_reason = reason
+        if reason and settings.hard_stop:
+            self._drive.prev = [0.0, 0.0]
+        v, omega = (float(u) for u in self._drive((v, omega), 0.0))
         self._applied = (v, omega)
         if self._driving:
             self._parked = False
@@ -917,6 +939,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help='robot limit on |v| [m/s]')
     parser.add_argument('--omega-max', type=float, default=defaults.omega_max,
                         help='robot limit on |omega| [rad/s]')
+    parser.add_argument('--a-max', type=float, default=defaults.a_max,
+                        help='drive limit on |dv/dt| [m/s^2]; 0: none')
+    parser.add_argument('--alpha-max', type=float, default=defaults.alpha_max,
+                        help='drive limit on |domega/dt| [rad/s^2]; 0: none')
+    parser.add_argument('--hard-stop', action='store_true',
+                        help='stop at once (default: ramp down at the drive limits)')
     parser.add_argument('--drop-rate', type=float, default=0.0,
                         help='fault injection: probability of dropping a frame')
     parser.add_argument('--flip-rate', type=float, default=0.0,
@@ -1022,7 +1050,8 @@ def _setup(args: argparse.Namespace):
     try:
         settings = EmulatorSettings(
             baud=args.baud, command_timeout=args.timeout, v_max=args.v_max,
-            omega_max=args.omega_max, drop_rate=args.drop_rate, flip_rate=args.flip_rate,
+            omega_max=args.omega_max, a_max=args.a_max, alpha_max=args.alpha_max,
+            hard_stop=args.hard_stop, drop_rate=args.drop_rate, flip_rate=args.flip_rate,
             fault_seed=args.fault_seed, faults=args.faults)
     except SettingsError as err:
         raise InputError(str(err)) from None

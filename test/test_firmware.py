@@ -44,7 +44,7 @@ from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from ros_helpers import fresh_context, spin_until
 from t3mpc_ros.core import protocol as p
-from t3mpc_ros.core.plants import PlantSettings, UnicyclePlant
+from t3mpc_ros.core.plants import DriveLimiter, PlantSettings, UnicyclePlant
 from t3mpc_ros.core.scenario import ClosedLoop
 from t3mpc_ros.nodes.common import QOS_DATA
 from t3mpc_ros.nodes.controller import ControllerNode
@@ -675,20 +675,27 @@ def plant_args(plant: PlantSettings) -> List[str]:
     return args + ['--T', repr(plant.T), '--substeps', str(plant.substeps)]
 
 
-def test_the_host_robot_integrates_the_python_unicycle(builds):
+@pytest.mark.parametrize('a_max, alpha_max', [(0.0, 0.0), (1.0, 5.0), (0.7, 0.0)])
+def test_the_host_robot_integrates_the_python_unicycle(builds, a_max, alpha_max):
+    # The plant and the drive's acceleration limits (t3_drive) against core.plants: the
+    # emulator's and the simulated plant's DriveLimiter.
     plant = PlantSettings(model='unicycle', x0=(0.2, -0.1, 0.3), substeps=3, F={'terms': [
         {'kind': kind, 'coef': 0.05 * (n + 1), 'i': 1 + n % 3, 'j': 1 + (n + 1) % 3}
         for n, kind in enumerate(('const', 'linear', 'sin', 'cos', 'square', 'prod'))]},
         d={'constant': 0.02, 'sinusoids': [(0.03, 0.5, 0.2)]})
     python = UnicyclePlant(plant)
+    drive = DriveLimiter(plant.T, a_max, alpha_max, chained=False)
     for _ in range(150):
-        python.step((0.4, -0.2))
+        python.step(drive((0.4, -0.35), 0.0))
     result = subprocess.run([str(builds['plain']['t3robot_host'])] + plant_args(plant) +
-                            ['--simulate', '150', '0.4', '-0.2'],
+                            ['--a-max', repr(a_max), '--alpha-max', repr(alpha_max),
+                             '--simulate', '150', '0.4', '-0.35'],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
-    pose = [float(v) for v in result.stdout.split()]
-    assert pose == pytest.approx(list(python.state), abs=1e-12)
+    *pose, limited = result.stdout.split()
+    assert [float(v) for v in pose] == pytest.approx(list(python.state), abs=1e-12)
+    # 0.4 m/s at 0.02 (0.014) m/s per sample: 19 (28) samples limited; omega within them.
+    assert int(limited) == drive.limited == {0.0: 0, 1.0: 19, 0.7: 28}[a_max]
 
 
 @pytest.mark.parametrize('args, fragment', [
@@ -698,6 +705,8 @@ def test_the_host_robot_integrates_the_python_unicycle(builds):
     (['--fd', '0', '--no-auth', '--F', 'cube', '1', '1', '1'], 'const, linear, sin'),
     (['--fd', '0', '--no-auth', '--T', '0.01'], '>= 0.02 s'),
     (['--fd', '0', '--no-auth', '--v-max', 'fast'], 'a finite number'),
+    (['--fd', '0', '--no-auth', '--a-max', '-1'], '>= 0 m/s^2'),
+    (['--fd', '0', '--no-auth', '--alpha-max', '-0.5'], '>= 0 rad/s^2'),
     (['--bogus'], 'option'),
 ])
 def test_the_host_robot_rejects_bad_arguments(builds, args, fragment):
@@ -770,7 +779,8 @@ def test_the_host_robot_answers_a_bridgelink_on_a_pty_in_real_time(builds, tmp_p
                     port.write(frame)
             time.sleep(0.002)
 
-    with HostRobot(builds['plain']['t3robot_host'], tmp_path) as robot:
+    # The drive's acceleration limit (t3_drive): 1 m/s^2, 0.02 m/s per 20 ms tick.
+    with HostRobot(builds['plain']['t3robot_host'], tmp_path, ['--a-max', '1.0']) as robot:
         # The laptop's end: the pty's slave, as the bridge opens /dev/ttyUSB0.
         port = FdPort(os.open(robot.link.path, os.O_RDWR | os.O_NOCTTY), robot.link.path)
         try:
@@ -791,6 +801,12 @@ def test_the_host_robot_answers_a_bridgelink_on_a_pty_in_real_time(builds, tmp_p
     assert stats['failsafe'] == 0 and stats['applied'] == [0.0, 0.0]
     assert moving > 50 and poses[moving - 1].x > poses[0].x + 0.3
     assert abs(poses[-1].y) < 0.01 and stats['pose'][0] == pytest.approx(poses[-1].x, abs=0.02)
+    # The step to 0.3 m/s and the STOP both ramped at the limit: 14 limited ticks each, and
+    # no change between telemetry frames beyond 0.02 m/s per tick between them (the SEAL
+    # ticks carry no pose; v is sent in steps of 0.01 m/s).
+    assert stats['drive_limited'] == 28
+    for a, b in zip(poses, poses[1:]):
+        assert abs(b.v - a.v) <= 0.02 * ((b.seq - a.seq) % 256) + 0.01 + 1e-9
 
 
 @pytest.fixture(scope='module')

@@ -300,6 +300,33 @@ def test_the_robot_enforces_its_own_speed_limits():
     assert emulator.stats.limited > 0
 
 
+@pytest.mark.parametrize('hard_stop', [False, True], ids=['ramp', 'hard_stop'])
+def test_the_drive_keeps_its_acceleration_limits(hard_stop):
+    # From rest to (0.4, 1.0) and, after the watchdog's timeout, back to zero: with a_max = 1
+    # and alpha_max = 5 a step moves v by at most 0.02 and omega by 0.1 (T = 0.02).
+    emulator, _, inputs = _drive_then_quiet(PLANT, 0.4, 1.0, a_max=1.0, alpha_max=5.0,
+                                            hard_stop=hard_stop)
+    v = np.array([u[0] for u in inputs])
+    omega = np.array([u[1] for u in inputs])
+    assert v[:20] == pytest.approx(0.02 * np.arange(1, 21), abs=1e-12)
+    assert omega[:10] == pytest.approx(0.1 * np.arange(1, 11), abs=1e-12)
+    assert v.max() == pytest.approx(0.4, abs=1e-12) and v[-1] == omega[-1] == 0.0
+    stop = int(np.argmax(v[20:] < 0.4)) + 20           # the first step after the timeout
+    ramped = len(v) if not hard_stop else stop
+    assert np.all(np.abs(np.diff(np.r_[0.0, v[:ramped]])) <= 0.02 + 1e-12)
+    assert np.all(np.abs(np.diff(np.r_[0.0, omega[:ramped]])) <= 0.1 + 1e-12)
+    # A sample is counted once, whichever of its inputs was limited (omega's ten steps
+    # are within v's twenty).
+    if hard_stop:
+        assert v[stop] == 0.0 and omega[stop] == 0.0
+        assert emulator.stats.drive_limited == 19
+    else:
+        assert v[stop:stop + 20] == pytest.approx(0.4 - 0.02 * np.arange(1, 21), abs=1e-12)
+        assert emulator.stats.drive_limited == 19 + 19
+    # The plant was driven with what the drive applied, and it says so.
+    assert emulator.stats.applied == (0.0, 0.0)
+
+
 @pytest.mark.parametrize('timeout', [0.1, 0.2, 0.25])
 def test_the_robot_stops_on_its_own_within_its_timeout(timeout):
     emulator, port, _ = _drive_then_quiet(PLANT, 0.4, 0.0, command_timeout=timeout)
@@ -556,7 +583,9 @@ def test_command_faults_show_in_the_robot_statistics_and_it_keeps_driving():
 @pytest.mark.parametrize('field, value', [('baud', 0), ('command_timeout', 0.0),
                                           ('command_timeout', math.nan), ('v_max', -1.0),
                                           ('drop_rate', 1.5), ('flip_rate', -0.1),
-                                          ('fault_seed', -1), ('faults', 'sideways')])
+                                          ('fault_seed', -1), ('faults', 'sideways'),
+                                          ('a_max', -1.0), ('alpha_max', math.inf),
+                                          ('hard_stop', 'yes')])
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(SettingsError, match='EmulatorSettings.{}'.format(field)):
         EmulatorSettings(**{field: value})
@@ -585,6 +614,7 @@ def test_the_emulator_checks_its_plant_and_budget_and_key():
     (['--no-auth', '--x0', '0', '0', '3'], 'theta'),
     (['--no-auth', '--baud', '1200'], '80 %'),
     (['--no-auth', '--duration', '-1'], '--duration'),
+    (['--no-auth', '--a-max', '-2'], 'a_max'),
 ])
 def test_bad_input_exits_2_with_a_clear_message(tmp_path, capsys, args, fragment):
     code = robot_emulator.main(['--pty', str(tmp_path / 'tty')] + args)
@@ -687,6 +717,8 @@ def test_bringup_radio_path_closes_the_loop_over_the_emulator(tmp_path):
     assert radio['link']['crc_errors'] == radio['link']['mac_errors'] == 0
     # The bridges stopped before the emulators: the robot's last stop is a STOP frame.
     assert radio['last_stop_cause'] == 'stop frame'
+    # bringup gave the robot's drive the scenario's limits: the stop ramped down at them.
+    assert radio['drive_limited'] > 0
     key = (out / 'radio' / 'link.key').read_text().strip()
     assert oct((out / 'radio' / 'link.key').stat().st_mode & 0o777) == '0o600'
     assert key not in proc.stdout + proc.stderr

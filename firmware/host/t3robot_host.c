@@ -3,7 +3,8 @@
  *
  * What a robot's firmware does, with a simulated unicycle in place of the motors and
  * encoders: feed every received byte to t3_link_feed, apply t3_link_drive once per period
- * T (clamped to the robot's own limits), integrate the unicycle, and send the next frame
+ * T (clamped to the robot's own limits, then to its drive's acceleration limits, t3_drive.h),
+ * integrate the unicycle, and send the next frame
  * of its stream (t3_link_next_frame: telemetry, a SEAL every 10th tick).  Its epochs come
  * from /dev/urandom (the firmware's hardware RNG or EEPROM boot counter).  The
  * plant is the one of t3mpc_ros.core.plants.UnicyclePlant:
@@ -16,13 +17,16 @@
  *                [--x0 X Y THETA] [--F KIND COEF I J]... [--d-constant C]
  *                [--d-sin AMPLITUDE FREQ_HZ PHASE]... [--T 0.02] [--substeps 4]
  *                [--timeout-ms 200] [--v-max 1.27] [--omega-max 3.175]
- *                [--duration S] [--stats FILE]
- *   t3robot_host [plant options] --simulate STEPS V OMEGA    (last option)
+ *                [--a-max 0] [--alpha-max 0] [--hard-stop] [--duration S] [--stats FILE]
+ *   t3robot_host [plant options] [drive options] --simulate STEPS V OMEGA    (last option)
  *
  * KIND is const, linear, sin, cos, square or prod (indices 1..3 into z).  It runs until
  * SIGINT/SIGTERM or --duration, then writes its statistics (JSON) to --stats.  Exit 0, or
  * 2 with a one-line message on bad arguments.  --simulate integrates STEPS periods with
- * (V, OMEGA) held, prints the pose (%.17g) and exits: a check of the plant model alone.
+ * (V, OMEGA) commanded from rest (through the drive's limits), prints the pose (%.17g) and
+ * the number of limited periods, and exits: a check of the plant model and the drive.
+ * --a-max and --alpha-max (m/s^2, rad/s^2; 0: none) are the drive's acceleration limits;
+ * stops ramp down at them unless --hard-stop (then a stop is zero at once).
  */
 #define _POSIX_C_SOURCE 200809L
 #include <errno.h>
@@ -187,6 +191,9 @@ int main(int argc, char **argv)
     uint8_t key[T3_KEY_MAX];
     size_t key_len = 0;
     double x[3] = {0.0, 0.0, 0.0}, T = 0.02, v_max = 1.27, omega_max = 3.175, duration = 0.0;
+    double a_max = 0.0, alpha_max = 0.0;
+    int hard_stop = 0;
+    t3_drive drive;
     long timeout_ms = T3_COMMAND_TIMEOUT_MS;
     static t3_link link;
     /* Statistics beyond the library's. */
@@ -274,6 +281,16 @@ int main(int argc, char **argv)
         } else if (!strcmp(opt, "--omega-max")) {
             NEED(1);
             omega_max = number_arg(opt, argv[++a]);
+        } else if (!strcmp(opt, "--a-max")) {
+            NEED(1);
+            a_max = number_arg(opt, argv[++a]);
+            if (a_max < 0.0) die(opt, argv[a], ">= 0 m/s^2 (0: no limit)");
+        } else if (!strcmp(opt, "--alpha-max")) {
+            NEED(1);
+            alpha_max = number_arg(opt, argv[++a]);
+            if (alpha_max < 0.0) die(opt, argv[a], ">= 0 rad/s^2 (0: no limit)");
+        } else if (!strcmp(opt, "--hard-stop")) {
+            hard_stop = 1;
         } else if (!strcmp(opt, "--duration")) {
             NEED(1);
             duration = number_arg(opt, argv[++a]);
@@ -284,8 +301,13 @@ int main(int argc, char **argv)
             n = (long)number_arg(opt, argv[++a]);
             v = number_arg(opt, argv[++a]);
             omega = number_arg(opt, argv[++a]);
-            for (k = 0; k < n; ++k) plant_step(x, k * T, T, substeps, v, omega);
-            printf("%.17g %.17g %.17g\n", x[0], x[1], x[2]);
+            t3_drive_init(&drive, a_max, alpha_max, T);
+            for (k = 0; k < n; ++k) {
+                double vk = v, omega_k = omega;
+                t3_drive_limit(&drive, &vk, &omega_k);
+                plant_step(x, k * T, T, substeps, vk, omega_k);
+            }
+            printf("%.17g %.17g %.17g %lu\n", x[0], x[1], x[2], (unsigned long)drive.limited);
             return 0;
         } else if (!strcmp(opt, "--stats")) {
             NEED(1);
@@ -302,6 +324,7 @@ int main(int argc, char **argv)
                      (uint16_t)timeout_ms) != 0)
         die("key", "", "16..64 bytes");
     memset(key, 0, sizeof key);
+    t3_drive_init(&drive, a_max, alpha_max, T);
     fcntl(fd, F_SETFL, fcntl(fd, F_GETFL) | O_NONBLOCK);
     signal(SIGINT, on_signal);
     signal(SIGTERM, on_signal);
@@ -356,6 +379,8 @@ int main(int argc, char **argv)
                 if (v < -v_max) v = -v_max;
                 if (omega > omega_max) omega = omega_max;
                 if (omega < -omega_max) omega = -omega_max;
+                if (!driving && hard_stop) t3_drive_hard_stop(&drive);
+                t3_drive_limit(&drive, &v, &omega);
                 if (driving) parked = 0;
                 stops += link.driving != was_driving && was_driving;
                 watchdog_stops += link.counts.watchdog_stops - wd_before;
@@ -390,12 +415,13 @@ int main(int argc, char **argv)
             return 1;
         }
         fprintf(f, "{\"steps\": %lu, \"parked_periods\": %lu, \"late_resyncs\": %lu, "
-                   "\"limited\": %lu, \"telemetry_frames\": %lu, \"seal_frames\": %lu, "
+                   "\"limited\": %lu, \"drive_limited\": %lu, \"telemetry_frames\": %lu, \"seal_frames\": %lu, "
                    "\"bytes_out\": %lu, \"tx_lost\": %lu, \"read_errors\": %lu, "
                    "\"pose\": [%.17g, %.17g, %.17g], \"applied\": [%.17g, %.17g], "
                    "\"stops\": %lu, \"watchdog_stops_total\": %lu, \"epoch\": %lu, "
                    "\"failsafe\": %u, \"counts\": {",
-                steps, parked_periods, late_resyncs, limited, telemetry_frames, seal_frames,
+                steps, parked_periods, late_resyncs, limited, (unsigned long)drive.limited,
+                telemetry_frames, seal_frames,
                 bytes_out, tx_lost, read_errors, x[0], x[1], x[2], applied[0], applied[1],
                 stops, watchdog_stops, (unsigned long)link.epoch, link.failsafe);
         fprintf(f, "\"accepted\": %lu, \"crc_errors\": %lu, \"mac_errors\": %lu, "

@@ -21,6 +21,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "t3_drive.h"
 #include "t3_sha256.h"
 
 #ifdef __cplusplus

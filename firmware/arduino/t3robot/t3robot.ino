@@ -5,7 +5,8 @@
 // motors with quadrature encoders; wheel odometry gives the pose the robot reports.
 // Wiring, pins, radio settings, keys and flashing: firmware/README.md.
 //
-// Every 20 ms tick: the link's command (after its watchdog and fail-safe) becomes wheel
+// Every 20 ms tick: the link's command (after its watchdog and fail-safe), clamped to the
+// robot's speed limits and then to its acceleration limits (t3_drive.h), becomes wheel
 // speed set-points, a PI loop per wheel turns them into PWM, the encoder counts of the
 // tick update the odometry, and the link's next frame (telemetry, or the block's SEAL)
 // goes out over the radio.  Between ticks every received payload is fed to the link.
@@ -37,6 +38,14 @@ const float TRACK_WIDTH = 0.160f;       // m, between the wheel contact points
 const float TICKS_PER_REV = 1320.0f;    // encoder edges counted per wheel revolution
 const float V_MAX = 1.0f;               // m/s, the robot's own limit on top of the laptop's
 const float OMEGA_MAX = 3.0f;           // rad/s
+// The drive's acceleration limits: the scenario's robot_mpc.a_max and alpha_max (the
+// laptop's controller plans within them, but a command that comes late over the radio
+// would otherwise be a jump of two of its steps); 0 = no limit.
+const float A_MAX = 1.0f;               // m/s^2
+const float ALPHA_MAX = 5.0f;           // rad/s^2
+// A stop (STOP, the watchdog, the fail-safe) ramps down at A_MAX / ALPHA_MAX; true: the
+// set-points drop to zero at once (the PI loops then cut the PWM).
+const bool HARD_STOP = false;
 const float WHEEL_V_FULL = 1.2f;        // m/s of a wheel at PWM 255 (feed-forward)
 const float KP = 120.0f, KI = 600.0f;   // PWM per m/s of wheel speed error, and per m
 
@@ -45,6 +54,7 @@ const int EEPROM_BOOT_COUNT = 0;                  // 4 bytes: the epoch's boot c
 
 RF24 radio(T3_RADIO_CE, T3_RADIO_CSN);   // radio pins and settings: t3link_rf24.h
 t3_link link_state;
+t3_drive drive;
 
 volatile long ticks_left = 0, ticks_right = 0;
 float x = 0.0f, y = 0.0f, theta = 0.0f;
@@ -98,6 +108,7 @@ void setup() {
   t3_radio_begin(radio, T3_ADDRESS_TO_LAPTOP, T3_ADDRESS_TO_ROBOT);
   t3_link_init(&link_state, T3_LINK_KEY, sizeof T3_LINK_KEY, 1, boot_epoch, NULL,
                T3_COMMAND_TIMEOUT_MS);
+  t3_drive_init(&drive, A_MAX, ALPHA_MAX, TICK_MS * 0.001);
   next_tick_ms = millis() + TICK_MS;
 }
 
@@ -121,9 +132,11 @@ void loop() {
 
   // The command to apply (zero after STOP, the watchdog's timeout or the fail-safe).
   int16_t v_code, omega_code;
-  t3_link_drive(&link_state, now_ms, &v_code, &omega_code);
-  float v = constrain(v_code * 0.001f, -V_MAX, V_MAX);
-  float omega = constrain(omega_code * 0.001f, -OMEGA_MAX, OMEGA_MAX);
+  uint8_t driving = t3_link_drive(&link_state, now_ms, &v_code, &omega_code);
+  double v = constrain(v_code * 0.001f, -V_MAX, V_MAX);
+  double omega = constrain(omega_code * 0.001f, -OMEGA_MAX, OMEGA_MAX);
+  if (!driving && HARD_STOP) t3_drive_hard_stop(&drive);
+  t3_drive_limit(&drive, &v, &omega);
 
   // Odometry from this tick's encoder counts (midpoint heading).
   noInterrupts();
