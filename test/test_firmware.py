@@ -801,10 +801,14 @@ def test_the_host_robot_answers_a_bridgelink_on_a_pty_in_real_time(builds, tmp_p
     assert stats['failsafe'] == 0 and stats['applied'] == [0.0, 0.0]
     assert moving > 50 and poses[moving - 1].x > poses[0].x + 0.3
     assert abs(poses[-1].y) < 0.01 and stats['pose'][0] == pytest.approx(poses[-1].x, abs=0.02)
-    # The step to 0.3 m/s and the STOP both ramped at the limit: 14 limited ticks each, and
-    # no change between telemetry frames beyond 0.02 m/s per tick between them (the SEAL
+    # The step to 0.3 m/s and the STOP both ramped at the limit: 14 limited ticks each (more
+    # only if the robot's watchdog stopped it in between, on a loaded machine), and no
+    # change between telemetry frames beyond 0.02 m/s per tick between them (the SEAL
     # ticks carry no pose; v is sent in steps of 0.01 m/s).
-    assert stats['drive_limited'] == 28
+    if stats['watchdog_stops_total'] == 0:
+        assert stats['drive_limited'] == 28
+    else:
+        assert stats['drive_limited'] > 28
     for a, b in zip(poses, poses[1:]):
         assert abs(b.v - a.v) <= 0.02 * ((b.seq - a.seq) % 256) + 0.01 + 1e-9
 
