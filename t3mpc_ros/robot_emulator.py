@@ -807,7 +807,7 @@ class RobotEmulator:
         self._driving = reason == ''
         self._stop_reason = reason
         if reason and settings.hard_stop:
-            self._drive.prev = [0.0, 0.0]
+            self._drive.hard_stop()
         v, omega = (float(u) for u in self._drive((v, omega), 0.0))
         self._applied = (v, omega)
         if self._driving:

@@ -415,7 +415,8 @@ int main(int argc, char **argv)
             return 1;
         }
         fprintf(f, "{\"steps\": %lu, \"parked_periods\": %lu, \"late_resyncs\": %lu, "
-                   "\"limited\": %lu, \"drive_limited\": %lu, \"telemetry_frames\": %lu, \"seal_frames\": %lu, "
+                   "\"limited\": %lu, \"drive_limited\": %lu, \"telemetry_frames\": %lu, "
+                   "\"seal_frames\": %lu, "
                    "\"bytes_out\": %lu, \"tx_lost\": %lu, \"read_errors\": %lu, "
                    "\"pose\": [%.17g, %.17g, %.17g], \"applied\": [%.17g, %.17g], "
                    "\"stops\": %lu, \"watchdog_stops_total\": %lu, \"epoch\": %lu, "

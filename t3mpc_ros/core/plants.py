@@ -846,6 +846,10 @@ class DriveLimiter:
         self.limited = 0                # samples whose input was moved
         self.max_excess = [0.0, 0.0]    # the largest change removed [m/s, rad/s]
 
+    def hard_stop(self) -> None:
+        """Forget the applied input: the next sample starts from rest (a hard stop)."""
+        self.prev = [0.0, 0.0]
+
     def __call__(self, u: np.ndarray, x2: float) -> np.ndarray:
         """Return the input applied over this sample (``u``: the one commanded)."""
         if self.chained:
