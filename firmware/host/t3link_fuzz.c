@@ -12,11 +12,16 @@
  *   - a command the link returns is one the genuine sender made, with its values and the
  *     tick it echoed, at most T3_FRESHNESS_TICKS old, its counter above every counter
  *     returned before, and never while the fail-safe is latched;
- *   - the counters add up: accepted >= commands returned, frames never lost in the count.
+ *   - the counters add up: accepted >= commands returned, frames never lost in the count;
+ *   - per tick, the link's command through the drive's acceleration limits (t3_drive, the
+ *     limits varied by round, none in a quarter of them, a hard stop now and then while
+ *     not driving): no applied speed moves more than its step from the tick before, and
+ *     without a limit the command passes unchanged.
  *
  *   t3link_fuzz ROUNDS SEED   -> "rounds=... bytes=... returned=... genuine=... epochs=..."
  * and exits 1 with a message on the first violated invariant.
  */
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -57,6 +62,27 @@ static void fail(const char *what, unsigned long round)
     exit(1);
 }
 
+/* The drive after the link for one tick; check that it kept its limits. */
+static void drive_tick(t3_link *link, t3_drive *drive, int step, unsigned long round)
+{
+    int16_t vc, wc;
+    double v, w, v0, w0;
+    uint8_t driving = t3_link_drive(link, 0, &vc, &wc);
+    if (!driving && step % 37 == 0) t3_drive_hard_stop(drive);
+    v0 = drive->v;
+    w0 = drive->omega;
+    v = vc * 0.001;
+    w = wc * 0.001;
+    t3_drive_limit(drive, &v, &w);
+    if (fabs(v - v0) > (drive->step_v > 0.0 ? drive->step_v + T3_DRIVE_TOLERANCE : 2.0) ||
+        fabs(w - w0) > (drive->step_omega > 0.0 ? drive->step_omega + T3_DRIVE_TOLERANCE : 2.0))
+        fail("drive: an applied speed moved beyond its step", round);
+    if ((drive->step_v == 0.0 && v != vc * 0.001) ||
+        (drive->step_omega == 0.0 && w != wc * 0.001))
+        fail("drive: a speed without a limit was changed", round);
+    if (drive->v != v || drive->omega != w) fail("drive: the applied speeds were not kept", round);
+}
+
 /* Feed bytes; check the invariants after each. */
 static void feed(t3_link *link, const uint8_t *p, size_t n, uint32_t *highest,
                  unsigned long *returned, unsigned long round)
@@ -89,7 +115,9 @@ static void round_of(unsigned long round)
     uint32_t counter = 0, highest = 0, epoch;
     unsigned long returned = 0;
     int made = 0, step, resync = 1;
+    t3_drive drive;
     t3_link_init(&link, link_key, sizeof link_key, 1, next_epoch, NULL, 200);
+    t3_drive_init(&drive, (double)(round % 4) * 0.5, (double)(round % 3) * 2.5, 0.02);
     epoch = link.epoch;
     for (step = 0; step < 300 && counter < MAX_COUNTER; ++step) {
         uint8_t out[T3_WIRE_MAX], buf[80];
@@ -160,6 +188,7 @@ static void round_of(unsigned long round)
             n = t3_frame(raw, m, buf);
         }
         feed(&link, buf, n, &highest, &returned, round);
+        drive_tick(&link, &drive, step, round);
     }
     if (link.counts.accepted < returned) fail("accepted below the commands returned", round);
     total_returned += returned;
