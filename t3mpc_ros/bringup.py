@@ -141,6 +141,19 @@ def namespaces(namespace: str, robots: int) -> List[str]:
     return ['{}{}'.format(base or '/robot', i + 1) for i in range(robots)]
 
 
+def drive_limits(scenario: Scenario) -> Optional[Tuple[float, float]]:
+    """
+    Return the robot drive's (a_max, alpha_max) for a real-time run, or None.
+
+    The robot's drive limits its accelerations, as a real drive does: a command that came
+    late must not make the next one a jump of two steps.  Robot mode only (the paper's
+    plant has no drive); lockstep needs none (every command is applied over its own sample).
+    """
+    if scenario.robot_mpc is None or scenario.plant.model == 'paper':
+        return None
+    return scenario.robot_mpc.a_max, scenario.robot_mpc.alpha_max
+
+
 def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path,
                  recording: bool = False) -> Dict[str, Path]:
     """Write one parameter file per node for robot namespace ns; return node -> path."""
@@ -156,12 +169,9 @@ def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path,
     params['plant']['wait_command'] = not lockstep
     if not lockstep:
         params['plant']['duration'] = 0.0       # real time: bringup stops the run
-        if scenario.robot_mpc is not None and scenario.plant.model != 'paper':
-            # The robot's drive limits its accelerations, as a real drive does: a command
-            # that came late must not make the next one a jump of two steps (lockstep has
-            # none: every command is applied over its own sample).
-            params['plant']['drive.a_max'] = scenario.robot_mpc.a_max
-            params['plant']['drive.alpha_max'] = scenario.robot_mpc.alpha_max
+        limits = drive_limits(scenario)
+        if limits is not None:
+            params['plant']['drive.a_max'], params['plant']['drive.alpha_max'] = limits
     params['reference']['patrol_id'] = ns or '/'
     files = {}
     tag = ns.strip('/').replace('/', '_') or 'root'
@@ -1020,11 +1030,10 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 def _start_radio(robots: 'Supervisor', scenario: Scenario, spaces, files) -> Optional[str]:
     """Start one robot_emulator per robot; return a failure message or None when ready."""
-    # The robot's drive keeps the scenario's acceleration limits, as the simulated plant's
-    # does in real time (a late radio command must not be a jump of two steps).
-    drive = [] if scenario.robot_mpc is None else [
-        '--a-max', repr(scenario.robot_mpc.a_max),
-        '--alpha-max', repr(scenario.robot_mpc.alpha_max)]
+    # The emulated robot's drive keeps the limits the simulated plant's has in real time.
+    limits = drive_limits(scenario)
+    drive = [] if limits is None else ['--a-max', repr(limits[0]), '--alpha-max',
+                                       repr(limits[1])]
     for ns in spaces:
         link = files[ns]['link']
         if os.path.lexists(link):

@@ -74,8 +74,8 @@ static void drive_tick(t3_link *link, t3_drive *drive, int step, unsigned long r
     v = vc * 0.001;
     w = wc * 0.001;
     t3_drive_limit(drive, &v, &w);
-    if (fabs(v - v0) > (drive->step_v > 0.0 ? drive->step_v + T3_DRIVE_TOLERANCE : 2.0) ||
-        fabs(w - w0) > (drive->step_omega > 0.0 ? drive->step_omega + T3_DRIVE_TOLERANCE : 2.0))
+    if ((drive->step_v > 0.0 && fabs(v - v0) > drive->step_v + T3_DRIVE_TOLERANCE) ||
+        (drive->step_omega > 0.0 && fabs(w - w0) > drive->step_omega + T3_DRIVE_TOLERANCE))
         fail("drive: an applied speed moved beyond its step", round);
     if ((drive->step_v == 0.0 && v != vc * 0.001) ||
         (drive->step_omega == 0.0 && w != wc * 0.001))
