@@ -1,10 +1,12 @@
-"""Tests of the radio-link wire protocol v2 (t3mpc_ros.core.protocol, docs/protocol.md)."""
+"""Tests of the radio-link wire protocol v3 (t3mpc_ros.core.protocol, docs/protocol.md)."""
 
 import hashlib
 import itertools
 import math
 import os
+from pathlib import Path
 import random
+import re
 import struct
 
 from hypothesis import given, settings as hyp_settings, strategies as st
@@ -18,19 +20,26 @@ KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
 EPOCH = 0x1A2B3C4D
 K = p.CommandKind
+ROOT = Path(__file__).resolve().parent.parent
 
 # Golden vectors of docs/protocol.md section 14 (wire bytes, both delimiters included).
 GOLDEN = {
-    'hello': '00058f4523010250010101077a02ede9618e00',
-    'sync': '00058a4623010c65f40106ffbd018c47e7be00',
-    'normal': '000d8876d204f401278b4e3aceef00',
-    'stop': '00038c870101010730 3c2fcd7e6e00'.replace(' ', ''),
-    'plain': '0009802a9cffe8039c7b00',
-    'telemetry': '000d9007dc0536f711031eecb7ac00',
-    'announce': '0008a00c4d3c2b1a03084672e343fffb9800',
-    'page1': '0010a1168feefcfff8fffafdcea10d1c9d00',
-    'boot': '0002a0054d3c2b1a0101070ec93f0ea27400',
+    'hello': '0005cf452301025001010107de653a5e2ec000',
+    'sync': '0005ca4623010c65a5cf79819cd734aeae6200',
+    'normal': '000dc876899409ad0e3e73c88f0f00',
+    'stop': '000dcc876cd0e1c639f11d3a7e9a00',
+    'plain': '0009c02a9cffe8038c1100',
+    'telemetry': '000dd007dc0536f711031eecadde00',
+    'announce': '0008e00c4d3c2b1a0308467b725a8f29b900',
+    'page1': '0010e12a8feefcfff8fffa66947bfadbac00',
+    'boot': '0002e0054d3c2b1a010107da4c1b03a58700',
+    'sync7': '0005ca4623010c65a5cf7981c659fd7ed43800',
+    'telemetry_enc': '000dd007e2337bd145685f57b7e300',
+    'page4': '0010e416d7fffeffe7fff9d0b929336c4c00',
+    'boot7': '0002e0054d3c2b1a0101078d5ffe05013600',
 }
+K_CMD = bytes.fromhex('d692f9619576c13eadc889ffaa6c372c6037c4f598c29edd07ef0903c3c991d1')
+K_TLM = bytes.fromhex('7d5755defb134fb07f3cd0366545b28b4ecc2c11e65dfcbcc3bc917811048461')
 
 
 def reference_crc(data: bytes) -> int:
@@ -62,10 +71,28 @@ def ref_mac(message: bytes) -> bytes:
     return hashlib.sha256(bytes(b ^ 0x5C for b in KEY.ljust(64, b'\x00')) + inner).digest()[:4]
 
 
-def block_bodies(tick: int, x0: float):
-    """Return the telemetry bodies of the golden block ending before seal tick ``tick``."""
-    return [struct.pack('<BBhhhbb', 0x90, (tick - 9 + i) & 0xFF,
+def plain_bodies(tick: int, x0: float):
+    """Return the clear telemetry bodies of the golden block ending before seal ``tick``."""
+    return [struct.pack('<BBhhhbb', 0xD0, (tick - 9 + i) & 0xFF,
                         int(round(1000 * x0)) + 10 * i, 500, 250, 50, 0) for i in range(9)]
+
+
+def ref_keystream(key: bytes, block: int, nonce: bytes) -> bytes:
+    """One ChaCha20 block (the module's block function, checked against RFC 8439 below)."""
+    return p.chacha20_block(key, block, nonce)
+
+
+def ref_encrypt_body(body: bytes, tick: int, epoch: int = EPOCH) -> bytes:
+    """Encrypt a telemetry body as section 6.3 says, from K_TLM and the block function."""
+    stream = ref_keystream(K_TLM, tick >> 3, struct.pack('<I', epoch) + bytes(8))
+    offset = 8 * (tick % 8)
+    return body[:2] + bytes(a ^ b for a, b in zip(body[2:], stream[offset:offset + 8]))
+
+
+def block_bodies(tick: int, x0: float):
+    """Return the golden block's bodies as sent (encrypted) before seal tick ``tick``."""
+    return [ref_encrypt_body(body, tick - 9 + i)
+            for i, body in enumerate(plain_bodies(tick, x0))]
 
 
 # --------------------------------------------------------------------------------------------
@@ -123,6 +150,58 @@ def test_cobs_decode_rejects_malformed(bad):
 # (struct packing and a hashlib HMAC written here, not the module's builders)
 # --------------------------------------------------------------------------------------------
 
+def test_chacha20_block_is_rfc_8439():
+    # RFC 8439 section 2.3.2: key 00..1f, nonce 00 00 00 09 00 00 00 4a 00 00 00 00, counter 1.
+    block = p.chacha20_block(bytes(range(32)), 1, bytes.fromhex('000000090000004a00000000'))
+    assert block.hex() == (
+        '10f1e7e4d13b5915500fdd1fa32071c4c7d1f4c733c068030422aa9ac3d46c4e'
+        'd2826446079faa0914c2d705d98b02a2b5129cd1de164eb9cbd083e8a2503c4e')
+    # Section 2.4.2: the sunscreen text from counter 1.
+    text = (b"Ladies and Gentlemen of the class of '99: If I could offer you only one tip "
+            b'for the future, sunscreen would be it.')
+    cipher = p.chacha20_xor(bytes(range(32)), 1, bytes.fromhex('000000000000004a00000000'),
+                            text)
+    assert cipher.hex() == (
+        '6e2e359a2568f98041ba0728dd0d6981e97e7aec1d4360c20a27afccfd9fae0b'
+        'f91b65c5524733ab8f593dabcd62b3571639d624e65152ab8f530c359f0861d8'
+        '07ca0dbf500d6a6156a38e088a22b65e52bc514d16ccf806818ce91ab7793736'
+        '5af90bbf74a35be6b40b8eedf2785e42874d')
+    assert p.chacha20_xor(bytes(range(32)), 1, bytes.fromhex('000000000000004a00000000'),
+                          cipher) == text
+    with pytest.raises(p.ProtocolError, match='32-byte key'):
+        p.chacha20_block(bytes(31), 0, bytes(12))
+
+
+def test_derived_keys_and_epochs_are_the_documented_hmacs():
+    def hmac_full(key, message):
+        inner = hashlib.sha256(bytes(b ^ 0x36 for b in key.ljust(64, b'\x00')) + message)
+        return hashlib.sha256(bytes(b ^ 0x5C for b in key.ljust(64, b'\x00'))
+                              + inner.digest()).digest()
+
+    keys = p.LinkKeys(KEY)
+    assert keys.k_cmd == hmac_full(KEY, b'KC') == K_CMD
+    assert keys.k_tlm == hmac_full(KEY, b'KT') == K_TLM
+    assert p.robot_key(KEY, 7) == hmac_full(KEY, b'I\x07\x00')
+    assert p.robot_key(KEY, 7).hex() == \
+        'fcdeaaf303cf0bef00ea9c560fbd820168e9482f46bde7a7a15b3319a069db8e'
+    assert p.robot_key(KEY, 1) != p.robot_key(KEY, 2)
+    entropy = bytes(range(8))
+    expected = struct.unpack('<I', hmac_full(KEY, b'E' + struct.pack('<HIH', 7, 5, 1)
+                                             + entropy)[:4])[0]
+    assert p.derive_epoch(KEY, 7, 5, 1, entropy) == expected == 0xFC9C9EF0
+    assert p.derive_epoch(KEY, 0, 0, 0, bytes(8)) == 0x972B8782
+    # Every input moves the epoch: an erased EEPROM (boot count back to 0) with new entropy
+    # does not repeat one.
+    assert len({p.derive_epoch(KEY, 7, 5, 1, entropy), p.derive_epoch(KEY, 6, 5, 1, entropy),
+                p.derive_epoch(KEY, 7, 4, 1, entropy), p.derive_epoch(KEY, 7, 5, 0, entropy),
+                p.derive_epoch(KEY, 7, 5, 1, bytes(8))}) == 5
+    for bad in (-1, 65536, True, 1.0):
+        with pytest.raises(p.ProtocolError, match='robot_id'):
+            p.robot_key(KEY, bad)
+    with pytest.raises(p.ProtocolError, match='entropy'):
+        p.derive_epoch(KEY, 0, 0, 0, bytes(7))
+
+
 def test_golden_commands_from_the_module():
     assert p.command_frame(K.HELLO, 0, 0, counter=0x12345, key=KEY).hex() == GOLDEN['hello']
     assert p.command_frame(K.SYNC, 0.5, -0.25, counter=0x12346, key=KEY, epoch=EPOCH,
@@ -133,51 +212,89 @@ def test_golden_commands_from_the_module():
                            echo_tick=775, stop=True).hex() == GOLDEN['stop']
     assert p.command_frame(K.PLAIN, -0.1, 1.0, counter=42).hex() == GOLDEN['plain']
     assert p.telemetry_frame(7, 1.5, -2.25, 0.7854, 0.3, -0.5).hex() == GOLDEN['telemetry']
+    assert p.command_frame(K.SYNC, 0.5, -0.25, counter=0x12346, key=KEY, epoch=EPOCH,
+                           echo_tick=773, robot_id=7).hex() == GOLDEN['sync7']
+    assert p.telemetry_frame(7, 1.5, -2.25, 0.7854, 0.3, -0.5, key=KEY, epoch=EPOCH,
+                             tick=775).hex() == GOLDEN['telemetry_enc']
 
 
 def test_golden_commands_follow_the_documented_layout():
-    def command(body, epoch, counter, echo):
-        message = b'C' + struct.pack('<III', epoch, counter, echo) + body
+    def command(head, values, epoch, counter, echo, robot_id=0):
+        if head[0] != 0xCF:        # HELLO is not encrypted
+            stream = ref_keystream(K_CMD, counter >> 4, bytes(12))
+            offset = 4 * (counter % 16)
+            values = bytes(a ^ b for a, b in zip(values, stream[offset:offset + 4]))
+        body = head + values
+        message = b'C' + struct.pack('<HIII', robot_id, epoch, counter, echo) + body
         return wire_of(body + ref_mac(message)).hex()
 
-    assert command(struct.pack('<BIBhh', 0x8F, 0x12345, 0x50, 0, 0), 0, 0x12345, 0) == \
+    assert command(struct.pack('<BIB', 0xCF, 0x12345, 0x50), bytes(4), 0, 0x12345, 0) == \
         GOLDEN['hello']
-    assert command(struct.pack('<BIBhh', 0x8A, 0x12346, 0x65, 500, -250), EPOCH, 0x12346,
-                   773) == GOLDEN['sync']
-    assert command(struct.pack('<BBhh', 0x88, 0x76, 1234, 500), EPOCH, 0x12347, 774) == \
-        GOLDEN['normal']
-    assert command(struct.pack('<BBhh', 0x8C, 0x87, 0, 0), EPOCH, 0x12348, 775) == \
+    assert command(struct.pack('<BIB', 0xCA, 0x12346, 0x65), struct.pack('<hh', 500, -250),
+                   EPOCH, 0x12346, 773) == GOLDEN['sync']
+    assert command(struct.pack('<BIB', 0xCA, 0x12346, 0x65), struct.pack('<hh', 500, -250),
+                   EPOCH, 0x12346, 773, robot_id=7) == GOLDEN['sync7']
+    assert command(struct.pack('<BB', 0xC8, 0x76), struct.pack('<hh', 1234, 500), EPOCH,
+                   0x12347, 774) == GOLDEN['normal']
+    assert command(struct.pack('<BB', 0xCC, 0x87), bytes(4), EPOCH, 0x12348, 775) == \
         GOLDEN['stop']
-    assert wire_of(struct.pack('<BBhh', 0x80, 42, -100, 1000)).hex() == GOLDEN['plain']
-    assert wire_of(struct.pack('<BBhhhbb', 0x90, 7, 1500, -2250, 785, 30, -20)).hex() == \
-        GOLDEN['telemetry']
+    assert wire_of(struct.pack('<BBhh', 0xC0, 42, -100, 1000)).hex() == GOLDEN['plain']
+    clear = struct.pack('<BBhhhbb', 0xD0, 7, 1500, -2250, 785, 30, -20)
+    assert wire_of(clear).hex() == GOLDEN['telemetry']
+    assert wire_of(ref_encrypt_body(clear, 775)).hex() == GOLDEN['telemetry_enc']
 
 
 def test_golden_seals_from_the_module_and_the_layout():
+    keys = p.LinkKeys(KEY)
     bodies = block_bodies(780, 1.0)
-    assert bodies == [p.telemetry_body((771 + i) & 0xFF, 1.0 + 0.01 * i, 0.5, 0.25, 0.5, 0.0)
-                      for i in range(9)]
+    assert plain_bodies(780, 1.0) == [
+        p.telemetry_body((771 + i) & 0xFF, 1.0 + 0.01 * i, 0.5, 0.25, 0.5, 0.0)
+        for i in range(9)]
+    assert bodies == [p.telemetry_cipher(body, keys, EPOCH, 771 + i)
+                      for i, body in enumerate(plain_bodies(780, 1.0))]
     announce = p.seal_frame(780, p.announce_payload(EPOCH, 780, 0x12346), bodies, key=KEY,
                             epoch=EPOCH, echo_counter=0x12346)
     assert announce.hex() == GOLDEN['announce']
-    seal_body = struct.pack('<BBIHB', 0xA0, 780 & 0xFF, EPOCH, 780 >> 8, 0x46)
-    message = b'R' + struct.pack('<II', EPOCH, 780) + b''.join(bodies) + seal_body + \
+    seal_body = struct.pack('<BBIHB', 0xE0, 780 & 0xFF, EPOCH, 780 >> 8, 0x46)
+    message = b'R' + struct.pack('<HII', 0, EPOCH, 780) + b''.join(bodies) + seal_body + \
         struct.pack('<I', 0x12346)
+    assert len(message) == 114
     assert wire_of(seal_body + ref_mac(message)).hex() == GOLDEN['announce']
     counts = {'accepted': 70000, 'crc_errors': 3, 'mac_errors': 7, 'sequence_gaps': 5}
-    page = p.seal_frame(790, p.status_payload(1, counts), block_bodies(790, 1.09), key=KEY,
+    assert p.seal_page(810) == 1 and p.seal_page(790) == 4
+    page = p.seal_frame(810, p.status_payload(1, counts), block_bodies(810, 1.21), key=KEY,
                         epoch=EPOCH)
     assert page.hex() == GOLDEN['page1']
-    seal_body = struct.pack('<BBHHHB', 0xA1, 790 & 0xFF, 0xFFFF - 4464, 0xFFFF - 3, 0xFFFF - 7,
+    seal_body = struct.pack('<BBHHHB', 0xE1, 810 & 0xFF, 0xFFFF - 4464, 0xFFFF - 3, 0xFFFF - 7,
                             0xFF - 5)
-    message = b'R' + struct.pack('<II', EPOCH, 790) + b''.join(block_bodies(790, 1.09)) + \
+    message = b'R' + struct.pack('<HII', 0, EPOCH, 810) + b''.join(block_bodies(810, 1.21)) + \
         seal_body
+    assert len(message) == 110
     assert wire_of(seal_body + ref_mac(message)).hex() == GOLDEN['page1']
-    boot = p.seal_frame(0, p.announce_payload(EPOCH, 0, 0), [], key=KEY, epoch=EPOCH)
-    assert boot.hex() == GOLDEN['boot']
-    seal_body = struct.pack('<BBIHB', 0xA0, 0, EPOCH, 0, 0)
-    message = b'R' + struct.pack('<II', EPOCH, 0) + seal_body + struct.pack('<I', 0)
-    assert wire_of(seal_body + ref_mac(message)).hex() == GOLDEN['boot']
+    counts4 = {'dropped': 40, 'overruns': 1, 'failsafe_held': 24, 'hello': 6}
+    page4 = p.seal_frame(790, p.status_payload(4, counts4), block_bodies(790, 1.09), key=KEY,
+                         epoch=EPOCH)
+    assert page4.hex() == GOLDEN['page4']
+    seal_body = struct.pack('<BBHHHB', 0xE4, 790 & 0xFF, 0xFFFF - 40, 0xFFFF - 1, 0xFFFF - 24,
+                            0xFF - 6)
+    message = b'R' + struct.pack('<HII', 0, EPOCH, 790) + b''.join(block_bodies(790, 1.09)) + \
+        seal_body
+    assert wire_of(seal_body + ref_mac(message)).hex() == GOLDEN['page4']
+    for robot_id, name in ((0, 'boot'), (7, 'boot7')):
+        boot = p.seal_frame(0, p.announce_payload(EPOCH, 0, 0), [], key=KEY, epoch=EPOCH,
+                            robot_id=robot_id)
+        assert boot.hex() == GOLDEN[name]
+        seal_body = struct.pack('<BBIHB', 0xE0, 0, EPOCH, 0, 0)
+        message = b'R' + struct.pack('<HII', robot_id, EPOCH, 0) + seal_body + \
+            struct.pack('<I', 0)
+        assert wire_of(seal_body + ref_mac(message)).hex() == GOLDEN[name]
+
+
+def test_every_golden_vector_of_the_document_is_tested_here():
+    text = (ROOT / 'docs' / 'protocol.md').read_text()
+    section = text[text.index('## 14. Golden vectors'):text.index('## 15.')]
+    wires = re.findall(r'wire:((?:\s+[0-9a-f]{2})+)', section)
+    assert sorted(''.join(w.split()) for w in wires) == sorted(GOLDEN.values())
 
 
 def robot_at(tick: int, epoch: int = EPOCH, key=KEY, **settings) -> p.RobotLink:
@@ -193,34 +310,60 @@ def test_golden_commands_are_accepted_as_the_document_says():
     frames = [bytes.fromhex(GOLDEN[name]) for name in ('sync', 'normal', 'stop')]
     accepted = robot.feed(b''.join(frames))
     assert [(c.counter, c.age_ticks, c.stop) for c in accepted] == [
-        (0x12346, 2, False), (0x12347, 1, False), (0x12348, 0, True)]
+        (0x12346, 2, False), (0x12347, 1, False)]
     assert accepted[0].v == 0.5 and accepted[0].omega == -0.25
     assert accepted[1].v == 1.234 and accepted[1].omega == 0.5
+    assert robot.counts['dropped'] == 1 and robot.counts['accepted'] == 2
+    robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)                    # tick 776: a new budget
+    stop, = robot.feed(frames[2])
+    assert (stop.counter, stop.age_ticks, stop.stop, stop.v, stop.omega) == (
+        0x12348, 1, True, 0.0, 0.0)
     assert robot.feed(frames[2]) == [] and robot.counts['replays'] == 1
+    robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
     assert robot.feed(frames[1]) == [] and robot.counts['mac_errors'] == 1
     late = robot_at(786)
     assert late.feed(frames[0] + frames[1]) == [] and late.counts['stale'] == 2
     unplaced = robot_at(775)
     assert unplaced.feed(frames[1]) == [] and unplaced.counts['unsynced'] == 1
     assert late.counts['mac_errors'] == unplaced.counts['mac_errors'] == 0
+    assert late.counts['dropped'] == unplaced.counts['dropped'] == 0
     hello = robot_at(775)
     assert hello.feed(bytes.fromhex(GOLDEN['hello'])) == []
     assert hello.echo_counter == 0x12345 and hello.counts['hello'] == 1
+    # robot_id binds: robot 7 takes (j), robot 0 does not, and the reverse for (b).
+    seven = p.RobotLink(KEY, robot_id=7, epoch=EPOCH)
+    zero = robot_at(775)
+    for _ in range(776):
+        seven.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
+    assert [c.counter for c in seven.feed(bytes.fromhex(GOLDEN['sync7']))] == [0x12346]
+    assert seven.feed(frames[0]) == [] and seven.counts['mac_errors'] == 1
+    assert zero.feed(bytes.fromhex(GOLDEN['sync7'])) == [] and zero.counts['mac_errors'] == 1
 
 
 def test_golden_seals_verify_at_the_laptop():
     bridge = p.BridgeLink(KEY, counter_start=0x12346 + 50)   # the echo is 50 counters old
-    stream = b''.join(p.telemetry_frame((771 + i) & 0xFF, 1.0 + 0.01 * i, 0.5, 0.25, 0.5, 0.0)
-                      for i in range(9)) + bytes.fromhex(GOLDEN['announce'])
-    events = bridge.feed(stream)
-    assert len(events) == 9 and bridge.epoch == EPOCH and bridge.latest_tick == 780
+
+    def block(tick, x0):
+        return b''.join(p.telemetry_frame((tick - 9 + i) & 0xFF, x0 + 0.01 * i, 0.5, 0.25,
+                                          0.5, 0.0, key=KEY, epoch=EPOCH, tick=tick - 9 + i)
+                        for i in range(9))
+
+    # Before the ANNOUNCE the laptop knows neither epoch nor tick: no pose can be read.
+    events = bridge.feed(block(780, 1.0) + bytes.fromhex(GOLDEN['announce']))
+    assert events == [] and bridge.epoch == EPOCH and bridge.latest_tick == 780
     assert bridge.counts['epochs_adopted'] == 1 and bridge.counts['blocks_verified'] == 1
-    stream = b''.join(p.telemetry_frame((781 + i) & 0xFF, 1.09 + 0.01 * i, 0.5, 0.25, 0.5, 0.0)
-                      for i in range(9)) + bytes.fromhex(GOLDEN['page1'])
-    events = bridge.feed(stream)
+    events = bridge.feed(block(790, 1.09) + bytes.fromhex(GOLDEN['page4']))
+    assert [round(e.x, 3) for e in events[:-1]] == [round(1.09 + 0.01 * i, 3) for i in range(9)]
+    assert events[-1] == p.StatusPage(epoch=EPOCH, page=4, failsafe=False, values={
+        'dropped': 40, 'overruns': 1, 'failsafe_held': 24, 'hello': 6})
+    events = bridge.feed(block(810, 1.21) + bytes.fromhex(GOLDEN['page1']))
     assert events[-1] == p.StatusPage(epoch=EPOCH, page=1, failsafe=False, values={
         'accepted': 4464, 'crc_errors': 3, 'mac_errors': 7, 'sequence_gaps': 5})
     assert bridge.counts['spoof_detected'] == 0
+    # Another robot's bridge (robot_id 7) takes none of robot 0's seals.
+    other = p.BridgeLink(KEY, counter_start=0x12346 + 50, robot_id=7)
+    other.feed(block(780, 1.0) + bytes.fromhex(GOLDEN['announce']))
+    assert other.epoch is None and other.counts['bad_seals'] == 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -279,7 +422,8 @@ def test_budget_constants_and_frame_lengths():
     limit = p.BUDGET_LIMIT * p.BUDGET_BYTES_PER_CYCLE
     lengths = {name: len(bytes.fromhex(GOLDEN[name])) for name in GOLDEN}
     assert lengths == {'hello': 19, 'sync': 19, 'normal': 15, 'stop': 15, 'plain': 11,
-                       'telemetry': 15, 'announce': 18, 'page1': 18, 'boot': 18}
+                       'telemetry': 15, 'announce': 18, 'page1': 18, 'boot': 18,
+                       'sync7': 19, 'telemetry_enc': 15, 'page4': 18, 'boot7': 18}
     assert p.wire_length(p.FrameType.COMMAND, K.NORMAL) == 15
     assert p.wire_length(p.FrameType.COMMAND, K.SYNC) == 19
     assert p.wire_length(p.FrameType.SEAL) == 18
@@ -334,7 +478,9 @@ def test_genuine_session_runs_at_full_rate_within_the_budget():
         'mac_errors', 'stale', 'replays', 'unsynced', 'failsafe_trips', 'window_rejects'))
     assert bridge.counts['spoof_detected'] == 0 and bridge.counts['pose_implausible'] == 0
     poses = [e for e in events if isinstance(e, p.TelemetryFrame)]
-    assert len(poses) == 1600 - 1 - 160          # one seal in ten; one frame in flight
+    # One seal in ten, one frame in flight, and none of the 18 before the first fresh
+    # ANNOUNCE (tick 20): without epoch and tick the laptop cannot decrypt a pose.
+    assert len(poses) == 1600 - 1 - 160 - 18
     # Seals at ticks 0 and 10 come before the first HELLO was answered: not verified.
     assert bridge.counts['blocks_verified'] == 160 - 2
     # Steady-state bytes per cycle, measured on the encoders' output after adoption.
@@ -346,7 +492,7 @@ def test_genuine_session_runs_at_full_rate_within_the_budget():
 def test_status_pages_carry_the_robot_counters():
     robot, bridge, accepted, events, _ = run_session(400)
     pages = [e for e in events if isinstance(e, p.StatusPage)]
-    assert {page.page for page in pages} == {1, 2, 3}
+    assert {page.page for page in pages} == {1, 2, 3, 4}
     counters = p.RobotCounters()
     for page in pages:
         counters.update(page)
@@ -460,14 +606,18 @@ def test_no_small_error_on_the_wire_passes_the_framing(name):
 
 @pytest.mark.parametrize('payload', [
     bytes([0x48]) + bytes(9),                      # version 1
-    bytes([0xB0]) + bytes(9),                      # type 3
-    bytes([0x89]) + bytes(9),                      # HELLO without SYNC
-    bytes([0x8B]) + bytes(13),                     # HELLO without STOP
-    bytes([0x82]) + bytes(13),                     # SYNC without AUTH
-    bytes([0x91]) + bytes(9),                      # telemetry reserved bit
-    bytes([0xA4]) + bytes(12),                     # seal reserved bit
-    bytes([0x88]) + bytes(8),                      # short
-    struct.pack('<BIB', 0x8A, 0x12346, 0x75) + bytes(8),   # nibble differs from counter
+    bytes([0x88]) + bytes(9),                      # version 2 (NORMAL of v2)
+    bytes([0x90]) + bytes(9),                      # version 2 (telemetry of v2)
+    bytes([0xA0]) + bytes(12),                     # version 2 (ANNOUNCE of v2)
+    bytes([0xF0]) + bytes(9),                      # type 3
+    bytes([0xC9]) + bytes(9),                      # HELLO without SYNC
+    bytes([0xCB]) + bytes(13),                     # HELLO without STOP
+    bytes([0xC2]) + bytes(13),                     # SYNC without AUTH
+    bytes([0xD1]) + bytes(9),                      # telemetry reserved bit
+    bytes([0xE5]) + bytes(12),                     # seal page 5
+    bytes([0xEF]) + bytes(12),                     # seal page 7 with FAILSAFE
+    bytes([0xC8]) + bytes(8),                      # short
+    struct.pack('<BIB', 0xCA, 0x12346, 0x75) + bytes(8),   # nibble differs from counter
 ])
 def test_layout_errors_are_malformed(payload):
     read, counts = reader()
@@ -588,7 +738,7 @@ def test_attack_jam_and_replay_later_is_stale():
 
 
 def test_replay_within_the_bound_is_only_a_delay():
-    robot = robot_at(100)
+    robot = robot_at(100, mac_budget=16)     # all in one tick (the budget: its own test)
     frames = [p.command_frame(K.SYNC if i == 0 else K.NORMAL, 0.1 * i, 0.0, counter=500 + i,
                               key=KEY, epoch=EPOCH, echo_tick=100) for i in range(5)]
     for _ in range(9):
@@ -599,10 +749,10 @@ def test_replay_within_the_bound_is_only_a_delay():
 
 
 def test_attack_forged_sync_cannot_lock_out():
-    robot = robot_at(50)
+    robot = robot_at(50, mac_budget=16)
     sync = p.command_frame(K.SYNC, 0, 0, counter=1000, key=KEY, epoch=EPOCH, echo_tick=50)
     assert len(robot.feed(sync)) == 1
-    body = struct.pack('<BIBhh', 0x8A, 0xFFFFFFFF, 0xF2, 0, 0)
+    body = struct.pack('<BIBhh', 0xCA, 0xFFFFFFFF, 0xF2, 0, 0)
     rng = random.Random(2)
     for _ in range(5):
         assert robot.feed(wire_of(body + rng.randbytes(4))) == []       # no key: MAC fails
@@ -616,7 +766,7 @@ def test_attack_forged_sync_cannot_lock_out():
 
 
 def test_stuck_syncs_start_a_new_epoch():
-    robot = robot_at(50, stuck_limit=3)
+    robot = robot_at(50, stuck_limit=3, mac_budget=16)
     first = robot.epoch
     robot.feed(p.command_frame(K.SYNC, 0, 0, counter=5000, key=KEY, epoch=EPOCH, echo_tick=50))
     for counter in (10, 26, 42):          # a key holder's counter that went back
@@ -632,7 +782,9 @@ def test_attack_forgery_trips_the_failsafe_and_only_the_genuine_stream_releases_
     rng = random.Random(7)
     counter = 100
     for i in range(8):
-        body = struct.pack('<BBhh', 0x88, ((counter + 1) & 15) << 4 | (60 & 15), 1000, 0)
+        if i % 2 == 0:
+            robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)     # two MAC checks per tick
+        body = struct.pack('<BBhh', 0xC8, ((counter + 1) & 15) << 4 | (60 & 15), 1000, 0)
         robot.feed(wire_of(body + rng.randbytes(4)))
     assert robot.failsafe and robot.counts['failsafe_trips'] == 1
     assert robot.counts['mac_errors'] == 8
@@ -640,8 +792,11 @@ def test_attack_forgery_trips_the_failsafe_and_only_the_genuine_stream_releases_
     for i in range(30):
         robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
         counter += 1
+        # The eight failures count as received frames: the genuine stream is placed again
+        # from its first SYNC (as the bridge sends one every 16 frames).
         accepted += robot.feed(p.command_frame(
-            K.NORMAL, 0.3, 0, counter=counter, key=KEY, epoch=EPOCH, echo_tick=robot.tick - 2))
+            K.SYNC if i == 0 else K.NORMAL, 0.3, 0, counter=counter, key=KEY, epoch=EPOCH,
+            echo_tick=robot.tick - 2))
     # 25 consecutive authentic commands release it; the 25th is the first acted on.
     assert not robot.failsafe and robot.counts['failsafe_held'] == 24
     assert [c.counter for c in accepted] == list(range(125, 131))
@@ -653,7 +808,7 @@ def test_failsafe_window_lets_sparse_noise_through():
     for k in range(400):
         robot.next_frame(0.0, 0.0, 0.0, 0.0, 0.0)
         if k % 8 == 0:                      # 6 failures per 50 ticks: below the limit
-            body = struct.pack('<BIBhh', 0x8A, 7, 0x70 | (robot.tick - 1) & 15, 0, 0)
+            body = struct.pack('<BIBhh', 0xCA, 7, 0x70 | (robot.tick - 1) & 15, 0, 0)
             robot.feed(wire_of(body + rng.randbytes(4)))
     assert robot.counts['mac_errors'] == 50 and not robot.failsafe
 
@@ -683,13 +838,15 @@ def test_attack_spoofed_telemetry_first_is_detected_within_a_tick():
     tick = robot.tick
     assert bridge.feed(p.telemetry_frame(tick & 0xFF, 5.0, 5.0, 0.0, 0.0, 0.0)) == []
     assert bridge.counts['pose_implausible'] == 1     # a jump: not published
+    # Without the key a pose cannot be chosen: the laptop decrypts it to noise.
     spoofed = p.telemetry_frame((tick + 1) & 0xFF, 1.21, 0.5, 0.1, 0.0, 0.0)
-    assert len(bridge.feed(spoofed)) == 1             # plausible: published before the seal
+    assert bridge.feed(spoofed) == [] and bridge.counts['pose_implausible'] == 2
     assert continue_session(robot, bridge, 2) == []   # the genuine ticks: the second differs
     assert bridge.counts['seq_conflicts'] == 1 and bridge.counts['spoof_detected'] == 1
     assert not bridge.trusted
+    withheld = bridge.counts['poses_withheld']
     assert continue_session(robot, bridge, 7) == []   # withheld until a block verifies
-    assert bridge.counts['poses_withheld'] == 7 - 1
+    assert bridge.counts['poses_withheld'] - withheld == 7 - 1
     # The seal of this block covers the spoofed bodies: it fails too; the next verifies.
     events = continue_session(robot, bridge, 30)
     assert len([e for e in events if isinstance(e, p.TelemetryFrame)]) == 18
@@ -712,7 +869,9 @@ def test_attack_spoofed_block_fails_the_seal_and_a_forged_status_is_not_taken():
     assert bridge.counts['bad_seals'] == 1 and bridge.counts['spoof_detected'] == 1
     assert bridge.counts['blocks_verified'] == verified
     assert not any(isinstance(e, p.StatusPage) for e in events) and not bridge.trusted
-    assert len([e for e in events if isinstance(e, p.TelemetryFrame)]) == 9
+    # Encrypted under another key, the attacker's poses decrypt to noise: none published.
+    assert [e for e in events if isinstance(e, p.TelemetryFrame)] == []
+    assert bridge.counts['pose_implausible'] == 9
     # The genuine robot is heard again: its first seal covers bodies the laptop got from the
     # attacker (a second alarm), the next two verify and the laptop trusts the link again.
     continue_session(robot, bridge, 21)
@@ -1009,10 +1168,10 @@ class HostileLink(RuleBasedStateMachine):
         tick = max(self.robot.tick - 1, 0)
         ce = rng.randrange(16) << 4 | tick % 16
         if sync:
-            body = struct.pack('<BIBhh', 0x8A, (rng.getrandbits(28) << 4) | ce >> 4, ce,
+            body = struct.pack('<BIBhh', 0xCA, (rng.getrandbits(28) << 4) | ce >> 4, ce,
                                1000, 0)
         else:
-            body = struct.pack('<BBhh', 0x88, ce, 1000, 0)
+            body = struct.pack('<BBhh', 0xC8, ce, 1000, 0)
         self._robot_feed(wire_of(body + rng.randbytes(4)))
         self.bridge.feed(p.telemetry_frame(rng.randrange(256), 5.0, 5.0, 0.0, 0.0, 0.0))
 

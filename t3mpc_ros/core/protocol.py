@@ -1,5 +1,5 @@
 """
-Wire protocol (version 2) of the laptop <-> robot radio link (NRF24L01 over 9600 baud serial).
+Wire protocol (version 3) of the laptop <-> robot radio link (NRF24L01 over 9600 baud serial).
 
 The byte layouts, MAC inputs, receiver rules, the threat model and golden byte vectors are
 specified in ``docs/protocol.md``; this module is the reference implementation of that
@@ -10,19 +10,23 @@ document, for both ends:
 * :class:`BridgeLink` is the laptop's end: it produces commands and verifies the robot's
   stream.
 
-Security in one paragraph (details in the document): the robot starts a random 32-bit
-*epoch* at every boot; every command MAC covers the epoch, a 32-bit command counter that
-never repeats for a key, and the robot *tick* (its frame number) the laptop saw last, so a
+Security in one paragraph (details in the document): the robot starts a new 32-bit
+*epoch* at every boot; every command MAC covers the robot's id, the epoch, a 32-bit
+command counter that never repeats for a key, and the robot *tick* (its frame number) the
+laptop saw last, so a
 command is valid only in the robot's current boot and only while that tick is at most
 ``freshness_ticks`` (10, 200 ms) old on the robot's own clock.  The laptop adopts an epoch
 only from an authenticated ANNOUNCE seal that echoes one of its own recent counters.  Every
 SEAL frame carries a 4-byte MAC over itself and the nine telemetry frames of its block, so
 spoofed telemetry is detected within a block (0.2 s).  The robot latches a fail-safe stop
-after ``failsafe_limit`` MAC failures within ``failsafe_window_ticks``.
+after ``failsafe_limit`` MAC failures within ``failsafe_window_ticks`` and computes at
+most ``mac_budget`` MACs per tick.  Command values and telemetry poses are encrypted with
+ChaCha20 (keystream per direction and per robot key), then MACed as sent.
 
 Layers, from the wire inwards: ``0x00 + COBS(raw) + 0x00`` per frame; raw = body [+ 4-byte
 truncated HMAC-SHA256] + CRC-16/CCITT-FALSE (little-endian); body = a header byte (version,
-type, flags) and little-endian fixed-point fields.  Pure standard library (no rclpy).
+type, flags) and little-endian fixed-point fields (values encrypted on an authenticated link).
+Pure standard library (no rclpy).
 """
 
 import binascii
@@ -36,7 +40,7 @@ import os
 import random
 import stat
 import struct
-from typing import Callable, Deque, Dict, List, Optional, Tuple, Union
+from typing import Callable, Deque, Dict, Iterator, List, Optional, Tuple, Union
 
 from t3mpc_ros.core.settings import fail
 
@@ -59,7 +63,7 @@ RADIO_PAYLOAD_MAX = 32
 # Header byte: bits 7-6 version, 5-4 type, 3-0 flags (docs/protocol.md section 4)
 # --------------------------------------------------------------------------------------------
 
-VERSION = 2
+VERSION = 3
 _VERSION_SHIFT = 6
 _TYPE_SHIFT = 4
 # Commands
@@ -70,10 +74,9 @@ FLAG_HELLO = 0x01
 # Telemetry
 FLAG_SATURATED = 0x04
 _RESERVED_TLM = 0x0B
-# Seal: bit 3 FAILSAFE, bit 2 reserved, bits 1-0 page
+# Seal: bit 3 FAILSAFE, bits 2-0 page (0..4; 5..7 malformed)
 FLAG_FAILSAFE = 0x08
-_RESERVED_SEAL = 0x04
-_PAGE_MASK = 0x03
+_PAGE_MASK = 0x07
 
 MAC_LEN = 4
 CRC_LEN = 2
@@ -92,6 +95,11 @@ COUNTER_WINDOW = 15
 #: Domain-separation bytes at the start of every MAC input.
 _DOMAIN_COMMAND = b'C'
 _DOMAIN_ROBOT = b'R'
+_DOMAIN_EPOCH = b'E'
+_DOMAIN_ROBOT_KEY = b'I'
+_DOMAIN_CIPHER = b'K'
+#: Robot ids are u16: 0 for a lone robot, 1..N for a fleet of N (never on the wire).
+ROBOT_ID_MAX = 0xFFFF
 
 # Fixed-point scales (code = lround(value * scale), then saturated symmetrically).
 CMD_V_SCALE = 1000.0      # mm/s per m/s
@@ -124,18 +132,23 @@ class CommandKind(enum.Enum):
 # Bodies (header included, MAC and CRC excluded), see docs/protocol.md section 5.
 _CMD_BODY = struct.Struct('<BBhh')         # header, ce (counter4 << 4 | echo4), v, omega
 _CMD_SYNC_BODY = struct.Struct('<BIBhh')   # header, counter, ce, v, omega
+_CMD_BODY_HEAD = struct.Struct('<BB')      # header, ce (the values follow)
+_CMD_SYNC_HEAD = struct.Struct('<BIB')     # header, counter, ce
+_VALUES = struct.Struct('<hh')             # v, omega: encrypted on an authenticated link
 _TLM_BODY = struct.Struct('<BBhhhbb')      # header, seq, x, y, theta, v, omega
 _SEAL_BODY = struct.Struct('<BB7s')        # header, seq, page payload
 _ANNOUNCE = struct.Struct('<IHB')          # epoch, tick bits 8..23, echo (low byte)
 _CRC = struct.Struct('<H')
 _U32 = struct.Struct('<I')
+_U16 = struct.Struct('<H')
 
-#: Counters of the three STATUS pages of SEAL frames (pages 1-3), in wire order, with their
+#: Counters of the four STATUS pages of SEAL frames (pages 1-4), in wire order, with their
 #: widths in bits.  Each is sent bit-inverted modulo 2**width (docs/protocol.md 5.6).
 STATUS_PAGES = (
     (('accepted', 16), ('crc_errors', 16), ('mac_errors', 16), ('sequence_gaps', 8)),
     (('replays', 16), ('stale', 16), ('auth_mismatch', 16), ('watchdog_stops', 8)),
     (('unsynced', 16), ('window_rejects', 16), ('malformed', 16), ('failsafe_trips', 8)),
+    (('dropped', 16), ('overruns', 16), ('failsafe_held', 16), ('hello', 8)),
 )
 STATUS_FIELDS = tuple(field for page in STATUS_PAGES for field in page)
 _PAGE_STRUCT = struct.Struct('<HHHB')
@@ -192,6 +205,10 @@ class LinkSettings:
     :param resync_frames: an unauthenticated sequence re-bases after this many consecutive
         frames outside its window whose numbers follow each other (a restarted sender).
     :param seq_window: forward window of the 8-bit sequences (robot stream, plain commands).
+    :param mac_budget: MAC computations (HELLO, SYNC, NORMAL alike) the robot makes per tick
+        (between two :meth:`RobotLink.next_frame` calls); a candidate that passes the cheap
+        checks when they are spent is dropped unchecked (``dropped``), so a flood of
+        forgeries cannot take more of the robot's CPU than this.
     """
 
     freshness_ticks: int = 10
@@ -207,6 +224,7 @@ class LinkSettings:
     buffer_cap: int = 64
     resync_frames: int = 4
     seq_window: int = 128
+    mac_budget: int = 2
 
     def __post_init__(self):
         """Validate every field once."""
@@ -226,6 +244,7 @@ class LinkSettings:
         _require_int(self, 'buffer_cap', self.buffer_cap, MAX_ENCODED_LEN, 4096)
         _require_int(self, 'resync_frames', self.resync_frames, 1, 255)
         _require_int(self, 'seq_window', self.seq_window, 1, 255)
+        _require_int(self, 'mac_budget', self.mac_budget, 1, 16)
 
 
 # --------------------------------------------------------------------------------------------
@@ -315,28 +334,196 @@ def mac4(key: bytes, message: bytes) -> bytes:
     return hmac.digest(key, message, 'sha256')[:MAC_LEN]
 
 
-def command_mac_input(epoch: int, counter: int, echo_tick: int, body: bytes) -> bytes:
+def command_mac_input(robot_id: int, epoch: int, counter: int, echo_tick: int,
+                      body: bytes) -> bytes:
     """
-    Return the MAC input of a command: 'C' || epoch || counter || echo_tick || body.
+    Return the MAC input of a command: 'C' || robot_id || epoch || counter || echo_tick || body.
 
-    All three integers are u32 little-endian; a HELLO frame uses epoch = echo_tick = 0.
+    robot_id is u16, the three others u32, all little-endian; a HELLO frame uses epoch =
+    echo_tick = 0.  ``body`` is the frame as sent (command values encrypted): 21 bytes for
+    NORMAL, 25 for SYNC / HELLO, one SHA-256 block after the key's pads.
     """
-    return _DOMAIN_COMMAND + struct.pack('<III', epoch, counter, echo_tick) + body
+    return _DOMAIN_COMMAND + struct.pack('<HIII', robot_id, epoch, counter, echo_tick) + body
 
 
-def seal_mac_input(epoch: int, tick: int, bodies: List[bytes], seal_body: bytes,
-                   echo_counter: Optional[int] = None) -> bytes:
+def seal_mac_input(robot_id: int, epoch: int, tick: int, bodies: List[bytes],
+                   seal_body: bytes, echo_counter: Optional[int] = None) -> bytes:
     """
     Return the MAC input of a SEAL frame.
 
-    'R' || epoch || tick (of the seal) || the telemetry bodies of the block in tick order
-    (ticks tick-9 .. tick-1; none at tick 0) || the seal's own body || (ANNOUNCE page only)
-    the full 32-bit echoed counter.
+    'R' || robot_id u16 || epoch || tick (of the seal) || the telemetry bodies of the block
+    as sent (encrypted), in tick order (ticks tick-9 .. tick-1; none at tick 0) || the seal's
+    own body || (ANNOUNCE page only) the full 32-bit echoed counter.
     """
-    message = _DOMAIN_ROBOT + struct.pack('<II', epoch, tick) + b''.join(bodies) + seal_body
+    message = _DOMAIN_ROBOT + struct.pack('<HII', robot_id, epoch, tick) + b''.join(bodies) \
+        + seal_body
     if echo_counter is not None:
         message += _U32.pack(echo_counter)
     return message
+
+
+# --------------------------------------------------------------------------------------------
+# Keys: per-robot keys, the epoch function, ChaCha20 (docs/protocol.md sections 6 and 11)
+# --------------------------------------------------------------------------------------------
+
+def _require_robot_id(robot_id) -> int:
+    return _require_u('robot_id', robot_id, 0, ROBOT_ID_MAX)
+
+
+def robot_key(master: bytes, robot_id: int) -> bytes:
+    """
+    Derive robot ``robot_id``'s link key from a fleet's master key.
+
+    ``HMAC-SHA256(master, 'I' || robot_id u16)``, 32 bytes: each robot holds only its own key,
+    so a robot that is opened up gives away neither the master nor another robot's key.
+
+    :param master: the master key (16..64 bytes, the key file format).
+    :param robot_id: 0..65535 (a fleet of N uses 1..N).
+    """
+    _check_key(master, True, 'robot_key')
+    return hmac.digest(bytes(master), _DOMAIN_ROBOT_KEY + _U16.pack(_require_robot_id(robot_id)),
+                       'sha256')
+
+
+def derive_epoch(key: bytes, robot_id: int, boot_count: int, sub: int,
+                 entropy: bytes) -> int:
+    """
+    Return the epoch a robot starts (docs/protocol.md section 7.2).
+
+    The first 4 bytes (LE) of HMAC-SHA256(key, 'E' || robot_id u16 || boot_count u32 || sub
+    u16 || entropy[8]), 1 if they are 0.
+
+    :param key: the robot's key.
+    :param robot_id: the robot's id.
+    :param boot_count: the EEPROM boot counter (written before use).
+    :param sub: epochs started in this boot before this one (stuck rule, tick limit).
+    :param entropy: 8 bytes gathered at boot (watchdog jitter on the chip), so an erased
+        EEPROM that repeats a boot count does not repeat an epoch.
+    """
+    _check_key(key, True, 'derive_epoch')
+    _require_u('boot_count', boot_count, 0, COUNTER_MAX)
+    _require_u('sub', sub, 0, 0xFFFF)
+    if not isinstance(entropy, (bytes, bytearray)) or len(entropy) != 8:
+        raise ProtocolError('entropy must be 8 bytes, got {!r} of length {}'.format(
+            type(entropy).__name__, len(entropy) if hasattr(entropy, '__len__') else '?'))
+    message = _DOMAIN_EPOCH + struct.pack('<HIH', _require_robot_id(robot_id), boot_count,
+                                          sub) + bytes(entropy)
+    epoch = _U32.unpack(hmac.digest(bytes(key), message, 'sha256')[:4])[0]
+    return epoch or 1
+
+
+_CHACHA_CONSTANTS = struct.unpack('<4I', b'expand 32-byte k')
+_MASK32 = 0xFFFFFFFF
+
+
+def _rotl(value: int, bits: int) -> int:
+    return ((value << bits) | (value >> (32 - bits))) & _MASK32
+
+
+def _quarter_round(state: List[int], a: int, b: int, c: int, d: int) -> None:
+    """RFC 8439 section 2.1 on four words of ``state``, in place."""
+    state[a] = (state[a] + state[b]) & _MASK32
+    state[d] = _rotl(state[d] ^ state[a], 16)
+    state[c] = (state[c] + state[d]) & _MASK32
+    state[b] = _rotl(state[b] ^ state[c], 12)
+    state[a] = (state[a] + state[b]) & _MASK32
+    state[d] = _rotl(state[d] ^ state[a], 8)
+    state[c] = (state[c] + state[d]) & _MASK32
+    state[b] = _rotl(state[b] ^ state[c], 7)
+
+
+def chacha20_block(key: bytes, counter: int, nonce: bytes) -> bytes:
+    """
+    Return one 64-byte ChaCha20 keystream block (RFC 8439 section 2.3, 20 rounds).
+
+    :param key: 32 bytes (8 little-endian words).
+    :param counter: the 32-bit block counter.
+    :param nonce: 12 bytes (3 little-endian words).
+    """
+    if len(key) != 32 or len(nonce) != 12:
+        raise ProtocolError('ChaCha20 needs a 32-byte key and a 12-byte nonce, got {} and '
+                            '{} bytes'.format(len(key), len(nonce)))
+    _require_u('counter', counter, 0, _MASK32)
+    initial = list(_CHACHA_CONSTANTS) + list(struct.unpack('<8I', key)) + [counter] + \
+        list(struct.unpack('<3I', nonce))
+    state = list(initial)
+    for _ in range(10):          # 10 double rounds: columns, then diagonals
+        _quarter_round(state, 0, 4, 8, 12)
+        _quarter_round(state, 1, 5, 9, 13)
+        _quarter_round(state, 2, 6, 10, 14)
+        _quarter_round(state, 3, 7, 11, 15)
+        _quarter_round(state, 0, 5, 10, 15)
+        _quarter_round(state, 1, 6, 11, 12)
+        _quarter_round(state, 2, 7, 8, 13)
+        _quarter_round(state, 3, 4, 9, 14)
+    return struct.pack('<16I', *((w + i) & _MASK32 for w, i in zip(state, initial)))
+
+
+def chacha20_xor(key: bytes, counter: int, nonce: bytes, data: bytes) -> bytes:
+    """
+    Encrypt (or decrypt) ``data`` with ChaCha20 from block ``counter`` on (RFC 8439 2.4).
+
+    :param key: 32 bytes.
+    :param counter: the first block's counter.
+    :param nonce: 12 bytes.
+    :param data: plaintext or ciphertext.
+    """
+    out = bytearray()
+    for start in range(0, len(data), 64):
+        block = chacha20_block(key, counter + start // 64, nonce)
+        out += bytes(a ^ b for a, b in zip(data[start:start + 64], block))
+    return bytes(out)
+
+
+def _xor(data: bytes, stream: bytes) -> bytes:
+    return bytes(a ^ b for a, b in zip(data, stream))
+
+
+class LinkKeys:
+    """
+    One robot key expanded for the link: the MAC key and the two ChaCha20 keys.
+
+    ``K_cmd = HMAC-SHA256(key, 'K' || 'C')`` for the command values, ``K_tlm = HMAC-SHA256(key,
+    'K' || 'T')`` for the telemetry bodies.  A command uses keystream bytes ``4 (c mod 16)
+    .. + 3`` of block ``c >> 4`` (nonce zero) for counter ``c``; telemetry bytes ``8 (tick mod
+    8) .. + 7`` of block ``tick >> 3`` with nonce ``epoch u32 || 8 zero bytes``.  The last
+    block of each direction is kept, so one block serves 16 commands or 8 telemetry frames.
+
+    :param key: the robot's key (16..64 bytes).
+    """
+
+    def __init__(self, key: bytes):
+        self.mac = bytes(key)
+        self.k_cmd = hmac.digest(self.mac, _DOMAIN_CIPHER + b'C', 'sha256')
+        self.k_tlm = hmac.digest(self.mac, _DOMAIN_CIPHER + b'T', 'sha256')
+        self._cmd_block: Tuple[Optional[int], bytes] = (None, b'')
+        self._tlm_block: Tuple[Optional[Tuple[int, int]], bytes] = (None, b'')
+
+    def command_stream(self, counter: int) -> bytes:
+        """Return the 4 keystream bytes of command counter ``counter``."""
+        index = counter >> 4
+        if self._cmd_block[0] != index:
+            self._cmd_block = (index, chacha20_block(self.k_cmd, index, bytes(12)))
+        offset = 4 * (counter & 15)
+        return self._cmd_block[1][offset:offset + 4]
+
+    def telemetry_stream(self, epoch: int, tick: int) -> bytes:
+        """Return the 8 keystream bytes of the telemetry frame of ``tick`` in ``epoch``."""
+        index = (epoch, tick >> 3)
+        if self._tlm_block[0] != index:
+            nonce = _U32.pack(epoch) + bytes(8)
+            self._tlm_block = (index, chacha20_block(self.k_tlm, tick >> 3, nonce))
+        offset = 8 * (tick & 7)
+        return self._tlm_block[1][offset:offset + 8]
+
+
+def telemetry_cipher(body: bytes, keys: LinkKeys, epoch: int, tick: int) -> bytes:
+    """
+    Encrypt or decrypt a 10-byte telemetry body: XOR bytes 2..9 with the tick's keystream.
+
+    Header and seq stay in clear.  The same call undoes it.
+    """
+    return body[:2] + _xor(body[2:], keys.telemetry_stream(epoch, tick))
 
 
 def lround(x: float) -> int:
@@ -438,8 +625,8 @@ def _command_codes(v: float, omega: float, stop: bool) -> Tuple[int, int]:
 
 
 def command_frame(kind: CommandKind, v: float, omega: float, *, counter: int,
-                  key: Optional[bytes] = None, epoch: int = 0, echo_tick: int = 0,
-                  stop: bool = False) -> bytes:
+                  key: Union[None, bytes, 'LinkKeys'] = None, epoch: int = 0,
+                  echo_tick: int = 0, stop: bool = False, robot_id: int = 0) -> bytes:
     """
     Build one COMMAND frame as written to the wire (delimiters included).
 
@@ -451,8 +638,10 @@ def command_frame(kind: CommandKind, v: float, omega: float, *, counter: int,
     :param key: MAC key (16..64 bytes); required unless PLAIN.
     :param epoch: the robot's epoch (1..2**32-1) for NORMAL and SYNC.
     :param echo_tick: full robot tick echoed (NORMAL and SYNC; its low 4 bits are sent).
-    :param stop: STOP flag (the robot stops; values sent as zero).
-    :returns: the wire bytes ``00 COBS(raw) 00``.
+    :param stop: STOP flag (the robot stops; values sent as zero, then encrypted).
+    :param robot_id: the addressed robot's id (in the MAC only).
+    :returns: the wire bytes ``00 COBS(raw) 00``: NORMAL and SYNC values encrypted with the
+        counter's keystream (section 6.3), then MACed as sent.
     :raises ProtocolError: on non-finite values or arguments out of range.
     """
     _require_u('counter', counter, 1, COUNTER_MAX)
@@ -466,19 +655,24 @@ def command_frame(kind: CommandKind, v: float, omega: float, *, counter: int,
     if key is None:
         raise ProtocolError('{} command frames are authenticated: key required'.format(
             kind.value))
+    keys = key if isinstance(key, LinkKeys) else LinkKeys(_check_key(key, True, 'command'))
+    _require_robot_id(robot_id)
     if kind != CommandKind.HELLO:
         _require_u('epoch', epoch, 1, COUNTER_MAX)
         _require_u('echo_tick', echo_tick, 0, TICK_LIMIT - 1)
     ce = (counter & _NIBBLE) << 4 | (echo_tick & _NIBBLE)
+    values = _VALUES.pack(v_code, w_code)
+    if kind != CommandKind.HELLO:
+        values = _xor(values, keys.command_stream(counter))
     if kind == CommandKind.NORMAL:
-        body = _CMD_BODY.pack(_header(FrameType.COMMAND, FLAG_AUTH | stop_flag), ce, v_code,
-                              w_code)
+        body = _CMD_BODY_HEAD.pack(_header(FrameType.COMMAND, FLAG_AUTH | stop_flag), ce)
     else:
         flags = FLAG_AUTH | stop_flag | FLAG_SYNC | (FLAG_HELLO if kind == CommandKind.HELLO
                                                      else 0)
-        body = _CMD_SYNC_BODY.pack(_header(FrameType.COMMAND, flags), counter, ce, v_code,
-                                   w_code)
-    return _frame(body + mac4(key, command_mac_input(epoch, counter, echo_tick, body)))
+        body = _CMD_SYNC_HEAD.pack(_header(FrameType.COMMAND, flags), counter, ce)
+    body += values
+    return _frame(body + mac4(keys.mac, command_mac_input(robot_id, epoch, counter,
+                                                          echo_tick, body)))
 
 
 def telemetry_body(seq: int, x: float, y: float, theta: float, v: float,
@@ -508,15 +702,29 @@ def telemetry_body(seq: int, x: float, y: float, theta: float, v: float,
                           v_code, w_code)
 
 
-def telemetry_frame(seq: int, x: float, y: float, theta: float, v: float,
-                    omega: float) -> bytes:
-    """Build one TELEMETRY frame as written to the wire (see :func:`telemetry_body`)."""
-    return _frame(telemetry_body(seq, x, y, theta, v, omega))
+def telemetry_frame(seq: int, x: float, y: float, theta: float, v: float, omega: float, *,
+                    key: Union[None, bytes, 'LinkKeys'] = None, epoch: int = 0,
+                    tick: Optional[int] = None) -> bytes:
+    """
+    Build one TELEMETRY frame as written to the wire (see :func:`telemetry_body`).
+
+    Without ``key`` the body is sent in clear (an unauthenticated link); with it, bytes 2..9
+    are encrypted for ``epoch`` and the full ``tick`` (whose low byte must be ``seq``).
+    """
+    body = telemetry_body(seq, x, y, theta, v, omega)
+    if key is None:
+        return _frame(body)
+    keys = key if isinstance(key, LinkKeys) else LinkKeys(_check_key(key, True, 'telemetry'))
+    _require_u('epoch', epoch, 1, COUNTER_MAX)
+    _require_u('tick', tick, 0, TICK_LIMIT - 1)
+    if tick & 0xFF != seq:
+        raise ProtocolError('tick = {} does not end in seq = {}'.format(tick, seq))
+    return _frame(telemetry_cipher(body, keys, epoch, tick))
 
 
 def status_payload(page: int, counters: Dict[str, int]) -> bytes:
     """
-    Return the 7-byte payload of STATUS page 1, 2 or 3: its counters, bit-inverted.
+    Return the 7-byte payload of STATUS page 1..4: its counters, bit-inverted.
 
     Each counter is sent as ``~count mod 2**width``: small counts, the common case, then hold
     no zero byte (3 is FC FF, not 03 00), which keeps the frame clear of COBS re-framing.
@@ -535,27 +743,30 @@ def seal_page(tick: int) -> int:
     """
     Return the page a SEAL frame at robot tick ``tick`` carries.
 
-    Block b = tick // 10: ANNOUNCE (0) on even blocks, STATUS pages 1, 2, 3 in turn on odd
-    ones, so an ANNOUNCE every 0.4 s and each STATUS page every 1.2 s.
+    Block b = tick // 10: ANNOUNCE (0) on even blocks, STATUS pages 1..4 in turn on odd
+    ones, so an ANNOUNCE every 0.4 s and each STATUS page every 1.6 s.
     """
     block = tick // BLOCK_FRAMES
-    return 0 if block % 2 == 0 else 1 + (block // 2) % 3
+    return 0 if block % 2 == 0 else 1 + (block // 2) % len(STATUS_PAGES)
 
 
 def seal_frame(tick: int, payload: bytes, bodies: List[bytes], *, key: Optional[bytes],
-               epoch: int, echo_counter: int = 0, failsafe: bool = False) -> bytes:
+               epoch: int, echo_counter: int = 0, failsafe: bool = False,
+               robot_id: int = 0) -> bytes:
     """
     Build one SEAL frame as written to the wire (delimiters included).
 
     :param tick: the seal's robot tick (a multiple of 10); its low byte is the seq.
     :param payload: 7 bytes: :func:`announce_payload` or :func:`status_payload` of the page
         :func:`seal_page` gives for this tick.
-    :param bodies: the nine telemetry bodies of the block (ticks tick-9 .. tick-1; none
-        at tick 0).
+    :param bodies: the nine telemetry bodies of the block as sent (encrypted with
+        :func:`telemetry_cipher` on an authenticated link; ticks tick-9 .. tick-1, none at
+        tick 0).
     :param key: MAC key, or None on an unauthenticated link (the MAC field is then zero).
     :param epoch: the robot's epoch.
     :param echo_counter: the full echoed command counter (ANNOUNCE page; in the MAC only).
     :param failsafe: the robot's fail-safe is latched.
+    :param robot_id: the robot's id (in the MAC only).
     :returns: the wire bytes (18 of them).
     """
     _require_u('tick', tick, 0, TICK_LIMIT - 1)
@@ -569,7 +780,9 @@ def seal_frame(tick: int, payload: bytes, bodies: List[bytes], *, key: Optional[
     body = _SEAL_BODY.pack(header, tick & 0xFF, payload)
     if key is None:
         return _frame(body + bytes(MAC_LEN))
-    message = seal_mac_input(epoch, tick, bodies, body, echo_counter if page == 0 else None)
+    key = key.mac if isinstance(key, LinkKeys) else key
+    message = seal_mac_input(_require_robot_id(robot_id), epoch, tick, bodies, body,
+                             echo_counter if page == 0 else None)
     return _frame(body + mac4(key, message))
 
 
@@ -629,10 +842,11 @@ class CommandWire:
     :param counter: the full counter (SYNC, HELLO), else None.
     :param nibble: the counter's low 4 bits (authenticated) or its low byte (PLAIN).
     :param echo: the echoed tick's low 4 bits (authenticated kinds).
-    :param v_code: v in mm/s as sent (0 with STOP).
-    :param omega_code: omega in mrad/s as sent.
+    :param v_code: v in mm/s as sent (PLAIN: 0 with STOP; authenticated: still encrypted).
+    :param omega_code: omega in mrad/s as sent (likewise).
     :param body: the bytes the MAC covers after its prefix.
     :param mac: the 4 MAC bytes (b'' for PLAIN).
+    :param values: the 4 value bytes as sent (v, omega; encrypted on an authenticated link).
     """
 
     kind: CommandKind
@@ -644,6 +858,7 @@ class CommandWire:
     omega_code: int
     body: bytes
     mac: bytes
+    values: bytes = b'\x00' * 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -658,7 +873,8 @@ class TelemetryFrame:
     :param v: measured speed [m/s], resolution 0.01.
     :param omega: measured angular rate [rad/s], resolution 0.025.
     :param saturated: the sender clamped x, y, v or omega.
-    :param body: the 10 bytes the block's seal covers.
+    :param body: the 10 bytes the block's seal covers, as sent (encrypted on an
+        authenticated link; the pose fields are then the decrypted ones).
     :param tick: the full robot tick (0 until the laptop knows it).
     """
 
@@ -679,7 +895,7 @@ class SealWire:
     A CRC-valid, well-formed SEAL frame as parsed (MAC not verified).
 
     :param seq: low 8 bits of the robot tick.
-    :param page: 0 ANNOUNCE, 1-3 STATUS.
+    :param page: 0 ANNOUNCE, 1-4 STATUS.
     :param failsafe: FAILSAFE flag.
     :param payload: the 7 page bytes.
     :param body: header, seq, payload (9 bytes).
@@ -719,11 +935,11 @@ def parse_payload(payload: bytes) -> Optional[WireFrame]:
                               omega=omega / TLM_OMEGA_SCALE,
                               saturated=bool(flags & FLAG_SATURATED), body=bytes(payload))
     if frame_type == FrameType.SEAL:
-        if flags & _RESERVED_SEAL or len(payload) != _SEAL_BODY.size + MAC_LEN:
+        page = flags & _PAGE_MASK
+        if page > len(STATUS_PAGES) or len(payload) != _SEAL_BODY.size + MAC_LEN:
             return None
         body = bytes(payload[:_SEAL_BODY.size])
         _, seq, page_bytes = _SEAL_BODY.unpack(body)
-        page = flags & _PAGE_MASK
         return SealWire(seq=seq, page=page, failsafe=bool(flags & FLAG_FAILSAFE),
                         payload=page_bytes, body=body, mac=bytes(payload[_SEAL_BODY.size:]))
     return None
@@ -753,10 +969,11 @@ def _parse_command(flags: int, payload: bytes) -> Optional[CommandWire]:
         body, tag = payload[:_CMD_BODY.size], payload[_CMD_BODY.size:]
         _, ce, v, omega = _CMD_BODY.unpack(body)
         kind, counter, nibble, echo = CommandKind.NORMAL, None, ce >> 4, ce & _NIBBLE
-    if stop:
+    if stop and not auth:
         v, omega = 0, 0     # a receiver applies zero whatever the fields hold
     return CommandWire(kind=kind, stop=stop, counter=counter, nibble=nibble, echo=echo,
-                       v_code=v, omega_code=omega, body=bytes(body), mac=bytes(tag))
+                       v_code=v, omega_code=omega, body=bytes(body), mac=bytes(tag),
+                       values=bytes(body[-_VALUES.size:]))
 
 
 class FrameReader:
@@ -781,9 +998,18 @@ class FrameReader:
 
     def feed(self, data: bytes) -> List[WireFrame]:
         """Consume bytes; return the well-formed frames they complete, in order."""
+        return list(self.frames(data))
+
+    def frames(self, data: bytes) -> Iterator[WireFrame]:
+        """
+        Consume bytes, yielding each well-formed frame as soon as its delimiter is read.
+
+        A receiver that acts on each frame before the next is taken (the robot: section 7.3
+        counts the bad candidates *before* a command, not those after it in the same chunk)
+        sees the same counts whatever the chunking.  Consume the iterator fully.
+        """
         data = bytes(data)
         self.counts['bytes_in'] += len(data)
-        out: List[WireFrame] = []
         pieces = data.split(b'\x00')
         last_index = len(pieces) - 1
         for index, piece in enumerate(pieces):
@@ -803,8 +1029,7 @@ class FrameReader:
                 frame = self._candidate(bytes(self._buf))
                 self._buf.clear()
                 if frame is not None:
-                    out.append(frame)
-        return out
+                    yield frame
 
     def _candidate(self, encoded: bytes) -> Optional[WireFrame]:
         try:
@@ -873,9 +1098,11 @@ class SeqTracker:
 # The robot's end
 # --------------------------------------------------------------------------------------------
 
-#: The robot's link counters: those of :data:`STATUS_FIELDS`, plus what is not on the wire.
-ROBOT_COUNTERS = tuple(name for name, _ in STATUS_FIELDS) + (
-    'bytes_in', 'overruns', 'hello', 'failsafe_held', 'frames_lost', 'largest_gap', 'epochs')
+#: The robot's link counters: those of :data:`STATUS_FIELDS`, plus what is not on the wire
+#: (in the order the C library prints them: pages 1-3, then the rest, ``dropped`` last).
+ROBOT_COUNTERS = tuple(name for name, _ in STATUS_FIELDS[:12]) + (
+    'bytes_in', 'overruns', 'hello', 'failsafe_held', 'frames_lost', 'largest_gap', 'epochs',
+    'dropped')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -912,22 +1139,33 @@ class RobotLink:
     :param key: link key (16..64 bytes), or None together with authenticate=False.
     :param authenticate: accept only authenticated commands (False must be explicit).
     :param settings: link settings.
-    :param epoch: the first epoch (1..2**32-1); None draws one from ``rng``.
-    :param rng: source of epochs (``random.SystemRandom()`` by default; firmware: a
-        hardware RNG or HMAC(key, 'E' || boot counter kept in EEPROM), never repeating).
+    :param epoch: the first epoch (1..2**32-1); None takes one from ``epoch_fn`` or ``rng``.
+    :param rng: source of epochs when there is no ``epoch_fn`` (``random.SystemRandom()`` by
+        default).
+    :param robot_id: this robot's id (0..65535), bound into every MAC.
+    :param epoch_fn: ``epoch_fn(sub)`` returns the epoch to start, ``sub`` the number of
+        epochs started before it since this link was made (the firmware: :func:`derive_epoch`
+        of the EEPROM boot count, ``sub`` and the boot's entropy).
     """
 
     def __init__(self, key: Optional[bytes], authenticate: bool = True,
                  settings: LinkSettings = LinkSettings(), epoch: Optional[int] = None,
-                 rng: Optional[random.Random] = None):
-        self._key = _check_key(key, authenticate, 'RobotLink')
+                 rng: Optional[random.Random] = None, robot_id: int = 0,
+                 epoch_fn: Optional[Callable[[int], int]] = None):
+        key = _check_key(key, authenticate, 'RobotLink')
+        self._keys = LinkKeys(key) if key is not None else None
+        self._key = key
         if not isinstance(settings, LinkSettings):
             raise ProtocolError('RobotLink: settings must be a LinkSettings')
         self.settings = settings
+        self.robot_id = _require_robot_id(robot_id)
         self._rng = rng if rng is not None else random.SystemRandom()
+        self._epoch_fn = epoch_fn
+        self._sub = 0                   # epochs started so far (the epoch function's sub)
         self.counts: Dict[str, int] = dict.fromkeys(ROBOT_COUNTERS, 0)
         self._reader = FrameReader(settings.buffer_cap, self.counts)
         self._plain = SeqTracker(settings.seq_window, settings.resync_frames)
+        self._macs_left = settings.mac_budget   # restored by next_frame only
         self.new_epoch(epoch)
 
     # -- epoch ---------------------------------------------------------------------------
@@ -935,10 +1173,15 @@ class RobotLink:
         """
         Start a new epoch: what a boot does (counters from 0, tick 0, no counter accepted).
 
-        :param epoch: the new epoch, or None to draw one (never 0).
+        :param epoch: the new epoch, or None to take one from the epoch function or draw one
+            (never 0).
         """
         if epoch is None:
-            epoch = self._rng.randrange(1, COUNTER_MAX + 1)
+            if self._epoch_fn is not None:
+                epoch = self._epoch_fn(self._sub)
+            else:
+                epoch = self._rng.randrange(1, COUNTER_MAX + 1)
+        self._sub += 1
         self.epoch = _require_u('epoch', epoch, 1, COUNTER_MAX)
         epochs = self.counts['epochs'] + 1
         for name in ROBOT_COUNTERS:
@@ -975,12 +1218,16 @@ class RobotLink:
             payload = (announce_payload(self.epoch, tick, self.echo_counter) if page == 0
                        else status_payload(page, self.counts))
             frame = seal_frame(tick, payload, self._bodies, key=self._key, epoch=self.epoch,
-                               echo_counter=self.echo_counter, failsafe=self.failsafe)
+                               echo_counter=self.echo_counter, failsafe=self.failsafe,
+                               robot_id=self.robot_id)
             self._bodies = []
         else:
             body = telemetry_body(tick & 0xFF, x, y, theta, v, omega)
+            if self._keys is not None:
+                body = telemetry_cipher(body, self._keys, self.epoch, tick)
             self._bodies.append(body)
             frame = _frame(body)
+        self._macs_left = self.settings.mac_budget     # a new tick: a new MAC budget
         self.tick += 1
         if self.tick >= TICK_LIMIT:
             self.new_epoch()
@@ -994,7 +1241,9 @@ class RobotLink:
     def feed(self, data: bytes) -> List[Command]:
         """Consume received bytes; return the commands to act on, in order."""
         out = []
-        for frame in self._reader.feed(data):
+        # Each frame is judged before the next is parsed (section 7.3 counts the bad
+        # candidates received before a command, whatever the chunking: the C library's way).
+        for frame in self._reader.frames(data):
             if not isinstance(frame, CommandWire):
                 self.counts['malformed'] += 1       # a robot frame on the command input
                 continue
@@ -1010,6 +1259,8 @@ class RobotLink:
         if frame.kind == CommandKind.PLAIN:
             return self._plain_command(frame)
         if frame.kind == CommandKind.HELLO:
+            if not self._spend_mac():
+                return None
             if self._mac_ok(0, frame.counter, 0, frame):
                 self.counts['hello'] += 1
                 self.echo_counter = max(self.echo_counter, frame.counter)
@@ -1021,18 +1272,25 @@ class RobotLink:
             - self._bad_at_accept
         placeable = self._last is not None and \
             now - self._last_tick + received <= self.settings.placement_ticks
-        self._since_accept += 1
         if now < 0 or echo_tick < 0 or now - echo_tick > self.settings.freshness_ticks:
+            self._since_accept += 1
             self.counts['stale'] += 1        # no MAC is computed for a stale frame
             return None
         if frame.kind == CommandKind.SYNC:
             counter = frame.counter
         elif not placeable:
+            self._since_accept += 1
             self.counts['unsynced'] += 1     # waiting for a SYNC frame; no MAC computed
             return None
         else:
             counter = self._last + ((frame.nibble - self._last) & _NIBBLE)
-        if counter > COUNTER_MAX or not self._mac_ok(self.epoch, counter, echo_tick, frame):
+        if counter > COUNTER_MAX:
+            self._since_accept += 1          # beyond the counter's range: cannot be placed
+            return None
+        if not self._spend_mac():
+            return None                      # dropped: no state changes, not "received"
+        self._since_accept += 1
+        if not self._mac_ok(self.epoch, counter, echo_tick, frame):
             return None
         sync = frame.kind == CommandKind.SYNC
         if sync:
@@ -1056,9 +1314,19 @@ class RobotLink:
                 self.counts['failsafe_held'] += 1
                 return None
             self.failsafe = False
-        return Command(counter=counter, v=frame.v_code / CMD_V_SCALE,
-                       omega=frame.omega_code / CMD_OMEGA_SCALE, stop=frame.stop,
+        v_code, w_code = (0, 0) if frame.stop else _VALUES.unpack(
+            _xor(frame.values, self._keys.command_stream(counter)))
+        return Command(counter=counter, v=v_code / CMD_V_SCALE,
+                       omega=w_code / CMD_OMEGA_SCALE, stop=frame.stop,
                        echo_tick=echo_tick, age_ticks=now - echo_tick)
+
+    def _spend_mac(self) -> bool:
+        """Take one MAC computation from this tick's budget; count a drop when it is spent."""
+        if self._macs_left <= 0:
+            self.counts['dropped'] += 1
+            return False
+        self._macs_left -= 1
+        return True
 
     def _plain_command(self, frame: CommandWire) -> Optional[Command]:
         verdict = self._plain.check(frame.nibble)
@@ -1079,9 +1347,14 @@ class RobotLink:
 
     def _mac_ok(self, epoch: int, counter: int, echo_tick: int, frame: CommandWire) -> bool:
         """Check a command MAC (constant time); count a failure towards the fail-safe."""
-        expected = mac4(self._key, command_mac_input(epoch, counter, echo_tick, frame.body))
+        expected = mac4(self._key, command_mac_input(self.robot_id, epoch, counter, echo_tick,
+                                                     frame.body))
         if hmac.compare_digest(expected, frame.mac):
             return True
+        self._mac_failure()
+        return False
+
+    def _mac_failure(self) -> None:
         self.counts['mac_errors'] += 1
         now = self.tick - 1
         self._failures.append(now)
@@ -1091,7 +1364,6 @@ class RobotLink:
         if not self.failsafe and len(self._failures) >= self.settings.failsafe_limit:
             self.failsafe = True
             self.counts['failsafe_trips'] += 1
-        return False
 
     def _stuck_sync(self) -> None:
         """Count an authentic fresh SYNC that was rejected; renew the epoch at the limit."""
@@ -1186,8 +1458,10 @@ class BridgeLink:
     def __init__(self, key: Optional[bytes], authenticate: bool = True,
                  settings: LinkSettings = LinkSettings(), counter_start: int = 0,
                  before_use: Optional[Callable[[int], None]] = None,
-                 limits: PoseLimits = PoseLimits()):
+                 limits: PoseLimits = PoseLimits(), robot_id: int = 0):
         self._key = _check_key(key, authenticate, 'BridgeLink')
+        self._keys = LinkKeys(self._key) if self._key is not None else None
+        self.robot_id = _require_robot_id(robot_id)
         if not isinstance(settings, LinkSettings):
             raise ProtocolError('BridgeLink: settings must be a LinkSettings')
         self.settings = settings
@@ -1291,9 +1565,9 @@ class BridgeLink:
         counter = self.counter + 1
         if self._before_use is not None:
             self._before_use(counter)
-        frame = command_frame(kind, v, omega, counter=counter, key=self._key,
+        frame = command_frame(kind, v, omega, counter=counter, key=self._keys,
                               epoch=self.epoch or 0, echo_tick=self.latest_tick or 0,
-                              stop=stop)
+                              stop=stop, robot_id=self.robot_id)
         self.counter = counter
         self.counts['commands_sent'] += 1
         return frame
@@ -1351,9 +1625,26 @@ class BridgeLink:
         self.counts['seal_frames'] += 1
         return self._seal(frame, index)
 
-    def _telemetry(self, frame: TelemetryFrame, index: int) -> Optional[TelemetryFrame]:
+    def _decrypted(self, body: bytes, index: int) -> Optional[TelemetryFrame]:
+        """Return the pose of a stored body (decrypted with its full tick), None if unknown."""
+        if self._keys is None:
+            frame = parse_payload(body)
+        elif self._offset is None or self.epoch is None:
+            return None                      # without the tick the pose cannot be read
+        else:
+            frame = parse_payload(telemetry_cipher(body, self._keys, self.epoch,
+                                                   index + self._offset))
+        if not isinstance(frame, TelemetryFrame):
+            return None
+        return dataclasses.replace(frame, body=body)
+
+    def _telemetry(self, wire: TelemetryFrame, index: int) -> Optional[TelemetryFrame]:
         self.counts['telemetry_frames'] += 1
         if not self.trusted:
+            self.counts['poses_withheld'] += 1
+            return None
+        frame = self._decrypted(wire.body, index)
+        if frame is None:
             self.counts['poses_withheld'] += 1
             return None
         if self._reference is not None and not frame.saturated:
@@ -1393,7 +1684,7 @@ class BridgeLink:
 
     def _seal_ok(self, seal: SealWire, epoch: int, tick: int, bodies: List[bytes],
                  echo_counter: Optional[int]) -> bool:
-        message = seal_mac_input(epoch, tick, bodies, seal.body, echo_counter)
+        message = seal_mac_input(self.robot_id, epoch, tick, bodies, seal.body, echo_counter)
         return hmac.compare_digest(mac4(self._key, message), seal.mac)
 
     def _announce(self, seal: SealWire, index: int,
@@ -1450,8 +1741,8 @@ class BridgeLink:
         self.trusted = True
         last = self._bodies.get(index - 1)
         if last is not None:
-            frame = parse_payload(last)
-            if isinstance(frame, TelemetryFrame) and not frame.saturated:
+            frame = self._decrypted(last, index - 1)
+            if frame is not None and not frame.saturated:
                 self._reference = (index - 1, frame)     # a verified pose is the new base
 
 
