@@ -343,27 +343,31 @@ def test_golden_commands_are_accepted_as_the_document_says():
 def test_golden_seals_verify_at_the_laptop():
     bridge = p.BridgeLink(KEY, counter_start=0x12346 + 50)   # the echo is 50 counters old
 
-    def block(tick, x0):
-        return b''.join(p.telemetry_frame((tick - 9 + i) & 0xFF, x0 + 0.01 * i, 0.5, 0.25,
-                                          0.5, 0.0, key=KEY, epoch=EPOCH, tick=tick - 9 + i)
-                        for i in range(9))
+    def block(tick, x0, seal):
+        # Each frame at its tick by the laptop's clock (it bounds the ticks it believes).
+        events = []
+        for i in range(9):
+            events += bridge.feed(p.telemetry_frame(
+                (tick - 9 + i) & 0xFF, x0 + 0.01 * i, 0.5, 0.25, 0.5, 0.0, key=KEY,
+                epoch=EPOCH, tick=tick - 9 + i), now=(tick - 9 + i) * 0.02)
+        return events + bridge.feed(bytes.fromhex(GOLDEN[seal]), now=tick * 0.02)
 
     # Before the ANNOUNCE the laptop knows neither epoch nor tick: no pose can be read.
-    events = bridge.feed(block(780, 1.0) + bytes.fromhex(GOLDEN['announce']))
+    events = block(780, 1.0, 'announce')
     assert events == [] and bridge.epoch == EPOCH and bridge.latest_tick == 780
     assert bridge.counts['epochs_adopted'] == 1 and bridge.counts['blocks_verified'] == 1
-    events = bridge.feed(block(790, 1.09) + bytes.fromhex(GOLDEN['page4']))
+    events = block(790, 1.09, 'page4')
     assert [round(e.x, 3) for e in events[:-1]] == [round(1.09 + 0.01 * i, 3) for i in range(9)]
     assert events[-1] == p.StatusPage(epoch=EPOCH, page=4, failsafe=False, values={
         'dropped': 40, 'overruns': 1, 'failsafe_held': 24, 'hello': 6})
-    events = bridge.feed(block(810, 1.21) + bytes.fromhex(GOLDEN['page1']))
+    events = block(810, 1.21, 'page1')
     assert events[-1] == p.StatusPage(epoch=EPOCH, page=1, failsafe=False, values={
         'accepted': 4464, 'crc_errors': 3, 'mac_errors': 7, 'sequence_gaps': 5})
     assert bridge.counts['spoof_detected'] == 0
     # Another robot's bridge (robot_id 7) takes none of robot 0's seals.
-    other = p.BridgeLink(KEY, counter_start=0x12346 + 50, robot_id=7)
-    other.feed(block(780, 1.0) + bytes.fromhex(GOLDEN['announce']))
-    assert other.epoch is None and other.counts['bad_seals'] == 1
+    bridge = p.BridgeLink(KEY, counter_start=0x12346 + 50, robot_id=7)
+    block(780, 1.0, 'announce')
+    assert bridge.epoch is None and bridge.counts['bad_seals'] == 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -829,6 +833,7 @@ def continue_session(robot, bridge, frames):
     out = []
     for _ in range(frames):
         out += bridge.feed(robot.next_frame(1.2, 0.5, 0.1, 0.0, 0.0))
+        bridge.command(0.3, 0.1)              # the laptop's clock: one period per frame
     return out
 
 
@@ -837,10 +842,11 @@ def test_attack_spoofed_telemetry_first_is_detected_within_a_tick():
     continue_session(robot, bridge, 2)      # ticks 200 (a seal) and 201
     tick = robot.tick
     assert bridge.feed(p.telemetry_frame(tick & 0xFF, 5.0, 5.0, 0.0, 0.0, 0.0)) == []
-    assert bridge.counts['pose_implausible'] == 1     # a jump: not published
+    assert bridge.counts['pose_implausible'] == 1     # noise after decryption: not published
     # Without the key a pose cannot be chosen: the laptop decrypts it to noise.
     spoofed = p.telemetry_frame((tick + 1) & 0xFF, 1.21, 0.5, 0.1, 0.0, 0.0)
-    assert bridge.feed(spoofed) == [] and bridge.counts['pose_implausible'] == 2
+    assert bridge.feed(spoofed) == []                 # a tick ahead of the clock
+    assert bridge.counts['pose_implausible'] + bridge.counts['poses_ahead'] == 2
     assert continue_session(robot, bridge, 2) == []   # the genuine ticks: the second differs
     assert bridge.counts['seq_conflicts'] == 1 and bridge.counts['spoof_detected'] == 1
     assert not bridge.trusted
@@ -865,6 +871,7 @@ def test_attack_spoofed_block_fails_the_seal_and_a_forged_status_is_not_taken():
     for _ in range(20):
         robot.next_frame(1.2, 0.5, 0.1, 0.0, 0.0)              # jammed
         events += bridge.feed(fake.next_frame(1.205, 0.5, 0.1, 0.0, 0.0))
+        bridge.command(0.3, 0.1)
     # (The first seal, tick 200, finds its block incomplete: frame 199 was in flight.)
     assert bridge.counts['bad_seals'] == 1 and bridge.counts['spoof_detected'] == 1
     assert bridge.counts['blocks_verified'] == verified

@@ -111,9 +111,28 @@ def robot_frames(data: bytes):
     return protocol.FrameReader(64, counts).feed(data), counts
 
 
-def telemetry(data: bytes):
-    """Return the telemetry frames the robot sent."""
-    return [f for f in robot_frames(data)[0] if isinstance(f, protocol.TelemetryFrame)]
+def telemetry(data: bytes, key=KEY):
+    """
+    Return the telemetry frames the robot sent, decrypted with ``key`` (None: as sent).
+
+    The epoch and the full tick come from the ANNOUNCE seals (in clear), the ticks between
+    them from the seq: what a listener holding the key can read.
+    """
+    keys = protocol.LinkKeys(key) if key is not None else None
+    out, epoch, tick = [], None, None
+    for frame in robot_frames(data)[0]:
+        if tick is not None:
+            tick += (frame.seq - tick) & 0xFF
+        if isinstance(frame, protocol.SealWire) and frame.page == 0:
+            epoch, tick_hi, _ = struct.unpack('<IHB', frame.payload)
+            tick = tick_hi << 8 | frame.seq
+        elif isinstance(frame, protocol.TelemetryFrame):
+            if keys is None:
+                out.append(frame)
+            elif tick is not None:
+                clear = protocol.telemetry_cipher(frame.body, keys, epoch, tick)
+                out.append(protocol.parse_payload(clear))
+    return out
 
 
 class Laptop:
@@ -415,17 +434,21 @@ def test_status_pages_report_what_the_robot_rejected():
     # An attacker's radio: 3 forged (random MAC, right CRC, fresh echo), 4 recorded
     # genuine, 3 without MAC, and 2 frames with a broken CRC.
     tick = int(round(clock.now / T)) - 1
-    forged = [_wire(struct.pack('<BIBhh', 0x8A, 7 + 16 * i, 7 << 4 | tick % 16, 500, 0) +
+    forged = [_wire(struct.pack('<BIBhh', 0xCA, 7 + 16 * i, 7 << 4 | tick % 16, 500, 0) +
                     bytes([i, 1, 2, 3])) for i in range(3)]
     plain = [protocol.command_frame(protocol.CommandKind.PLAIN, 0.5, 0.0, counter=i + 1)
              for i in range(3)]
-    commands = [f for f in laptop.sent if protocol.cobs_decode(f[1:-1])[0] != 0x8F]
+    commands = [f for f in laptop.sent if protocol.cobs_decode(f[1:-1])[0] != 0xCF]
     broken = []
     for frame in commands[1:3]:
         raw = bytearray(protocol.cobs_decode(frame[1:-1]))
         raw[-1] ^= 0x40                # the CRC no longer fits
         broken.append(b'\x00' + protocol.cobs_encode(bytes(raw)) + b'\x00')
-    emulator.inject(forged + commands[1:5] + plain + broken)
+    # Two a tick: the robot checks at most mac_budget = 2 MACs per tick (its own test).
+    frames = forged + commands[1:5] + plain + broken
+    for i in range(0, len(frames), 2):
+        emulator.inject(frames[i:i + 2])
+        drive(emulator, clock, port, clock.now + T, laptop)
     drive(emulator, clock, port, start + 4.0, laptop)
     stats = emulator.stats
     assert stats.injected_frames == 12 and stats.commands == len(commands) - len(dropped)
@@ -437,6 +460,7 @@ def test_status_pages_report_what_the_robot_rejected():
     assert link['mac_errors'] >= 3
     assert link['sequence_gaps'] == len(dropped) and stats.watchdog_stops == 1
     assert link['failsafe_trips'] == 0         # at most 7 failures: below the limit of 8
+    assert link['dropped'] == 0
     # The laptop's totals from the verified STATUS pages equal the robot's counters.
     counters = protocol.RobotCounters()
     for page in laptop.pages():
@@ -448,7 +472,8 @@ def test_status_pages_report_what_the_robot_rejected():
 
 
 def test_status_counters_wrap_and_the_laptop_extends_them():
-    # 70000 accepted commands do not fit 16 bits; the laptop's totals stay exact.
+    # 70000 stale commands (no MAC computed, so no budget limits them) do not fit 16 bits;
+    # the laptop's totals stay exact.
     clock, port, emulator = make()
     laptop = Laptop(port)
     adopted(emulator, clock, port, laptop)
@@ -459,17 +484,17 @@ def test_status_counters_wrap_and_the_laptop_extends_them():
         frames = []
         for i in range(7000):
             counter += 1
-            kind = protocol.CommandKind.SYNC if i == 0 else protocol.CommandKind.NORMAL
-            frames.append(protocol.command_frame(kind, 0.1, 0.0, counter=counter, key=KEY,
-                                                 epoch=emulator.stats.epoch, echo_tick=tick))
+            frames.append(protocol.command_frame(
+                protocol.CommandKind.NORMAL, 0.1, 0.0, counter=counter, key=KEY,
+                epoch=emulator.stats.epoch, echo_tick=tick - 12))
         emulator.inject(frames)
-        drive(emulator, clock, port, clock.now + 1.3, laptop)   # every page once
-    assert emulator.stats.commands == 70000
+        drive(emulator, clock, port, clock.now + 1.7, laptop)   # every page once
+    assert emulator.stats.link['stale'] == 70000
     counters = protocol.RobotCounters()
     for page in laptop.pages():
         counters.update(page)
-    assert counters.totals['accepted'] == 70000
-    assert [p for p in laptop.pages() if p.page == 1][-1].values['accepted'] == 70000 - 65536
+    assert counters.totals['stale'] == 70000
+    assert [p for p in laptop.pages() if p.page == 2][-1].values['stale'] == 70000 - 65536
 
 
 def test_a_reboot_starts_a_new_epoch_the_old_commands_die_and_the_laptop_follows():
@@ -496,9 +521,12 @@ def test_the_failsafe_stops_a_driving_robot_and_the_genuine_stream_releases_it()
     drive(emulator, clock, port, start + 0.5, laptop)
     assert emulator.stats.applied == (0.3, 0.0)
     tick = int(round(clock.now / T)) - 1
-    body = bytes([0x8A]) + (7).to_bytes(4, 'little') + bytes([0x70 | tick % 16]) + bytes(4)
-    emulator.inject([_wire(body + bytes([i, 9, 9, 9])) for i in range(8)])
-    drive(emulator, clock, port, clock.now + 2 * T, laptop)
+    body = bytes([0xCA]) + (7).to_bytes(4, 'little') + bytes([0x70 | tick % 16]) + bytes(4)
+    forged = [_wire(body + bytes([i, 9, 9, 9])) for i in range(8)]
+    for frame in forged:      # one a tick: with the laptop's, the 2 MACs a tick (mac_budget)
+        emulator.inject([frame])
+        drive(emulator, clock, port, clock.now + T, laptop)
+    drive(emulator, clock, port, clock.now + T, laptop)
     stats = emulator.stats
     assert stats.failsafe and stats.stop_reason == 'failsafe' and stats.failsafe_stops == 1
     assert stats.link['failsafe_trips'] == 1

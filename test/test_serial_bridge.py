@@ -141,6 +141,13 @@ class Wire:
         return lambda: (self.pump() or True) and predicate()
 
 
+def _sent(wire: 'Wire') -> List[protocol.CommandWire]:
+    """Every command frame the bridge wrote, parsed (not verified; values encrypted)."""
+    counts = dict.fromkeys(('bytes_in', 'crc_errors', 'malformed', 'overruns'), 0)
+    return [f for f in protocol.FrameReader(64, counts).feed(bytes(wire.data))
+            if isinstance(f, protocol.CommandWire)]
+
+
 def _spin_for(executor, seconds: float, also=None) -> None:  # noqa: F811
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -433,7 +440,7 @@ def test_a_robot_above_the_budget_makes_the_link_warn(link, make_bridge, probe, 
     warned = next(item for item in diagnostics.items if 'link load above' in item[2])
     assert warned[1] == DiagnosticStatus.WARN
     assert float(warned[3]['bytes_in_per_s']) > 0.8 * 960
-    assert node.counts['telemetry_frames'] > 0
+    assert node.link.counts['telemetry_frames'] > 0     # decoded (no epoch: none published)
 
 
 def test_shutdown_sends_stop_frames_then_closes(link, make_bridge, probe, executor):  # noqa
@@ -447,7 +454,10 @@ def test_shutdown_sends_stop_frames_then_closes(link, make_bridge, probe, execut
     node.on_shutdown()
     wire.pump()
     frames = wire.commands()
-    assert [f.stop for f in frames[-5:]] == [False, True, True, True, True]
+    # The STOP frames leave back to back: the robot acts on those its MAC budget checks in
+    # that tick (at least the first), drops the others unchecked; all four were sent.
+    assert frames[-1].stop and wire.robot.counts['dropped'] >= 1
+    assert [f.stop for f in _sent(wire)[-5:]] == [False, True, True, True, True]
     assert not node.connected
     commands.on = False
     _spin_for(executor, 0.2)
@@ -491,7 +501,8 @@ def test_unplug_and_replug_recover(link, make_bridge, probe, executor, tmp_path)
         assert kinds[0] == protocol.CommandKind.HELLO
         after = frames[kinds.index(protocol.CommandKind.SYNC):]
         assert len(after) > 5 and all(f.stop for f in after[:5])
-        assert not frames[-1].stop and frames[-1].v_code == 300
+        # Driving at 0.3 m/s (the robot applied it, above); on the wire the value is encrypted.
+        assert not frames[-1].stop and frames[-1].values != struct.pack('<hh', 300, 0)
         stats = node.link_stats()
         assert stats['connections'] == 2 and stats['disconnections'] == 1
         assert spin_until(executor, lambda: diagnostics.levels()[-1] == DiagnosticStatus.OK)
@@ -557,14 +568,17 @@ def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
         tick = emulator.stats.tick - 1
         forged = []
         for i in range(3):
-            raw = struct.pack('<BIBhh', 0x8A, 7 + 16 * i, (7 << 4) | tick % 16, 1000, 0) + \
+            raw = struct.pack('<BIBhh', 0xCA, 7 + 16 * i, (7 << 4) | tick % 16, 1000, 0) + \
                 bytes([i, 0x5A, 0xA5, 0x3C])
             raw += protocol.crc16(raw).to_bytes(2, 'little')
             forged.append(b'\x00' + protocol.cobs_encode(raw) + b'\x00')
         unauthenticated = [protocol.command_frame(protocol.CommandKind.PLAIN, 1.0, 1.0,
                                                   counter=i + 1) for i in range(3)]
         base = emulator.stats.link
-        emulator.inject(forged + replayed + unauthenticated)
+        # One a tick: with the genuine command, the robot's MAC budget (2 a tick) checks all.
+        for frame in forged + replayed + unauthenticated:
+            emulator.inject([frame])
+            _spin_for(executor, 0.025)
         # The robot rejects them all and counts them; its next STATUS pages tell the bridge,
         # which reports them as robot-side counters with a WARN.  (A stall of this process
         # can make genuine commands stale too: counted on top, never fewer.)
@@ -657,7 +671,8 @@ def test_the_executable_stops_the_robot_on_sigint_and_keeps_the_key_secret(
     wire.pump()
     frames = wire.commands()
     # The input was fresh to the end: the last frames are the shutdown's STOP frames.
-    assert [f.stop for f in frames[-4:]] == [False, True, True, True]
+    assert [f.stop for f in _sent(wire)[-4:]] == [False, True, True, True]
+    assert frames[-1].stop
     output.wait_for('never matches', timeout_sec=1.0)
     assert KEY.hex() not in '\n'.join(output.lines)
 

@@ -1377,13 +1377,22 @@ class RobotLink:
 # The laptop's end
 # --------------------------------------------------------------------------------------------
 
+#: How far ahead of its own counter the laptop looks for an authentic ANNOUNCE echo (blocks of
+#: 256 counters: 64 x 256 = 16384, 5.5 min of commands): a counter file rolled back by up to
+#: that much is recovered from the robot's announced high-water mark.
+ROLLBACK_SEARCH = 64
+#: Counters skipped beyond such an echo: the counters the earlier process may have used after
+#: the robot's last authentic HELLO / SYNC (one reservation of the counter file, 60 s).
+ROLLBACK_MARGIN = 3000
+
 #: The laptop end's counters (BridgeLink.counts).
 BRIDGE_COUNTERS = (
     'bytes_in', 'crc_errors', 'malformed', 'overruns', 'telemetry_frames', 'seal_frames',
     'replays', 'sequence_gaps', 'frames_lost', 'resyncs', 'commands_on_input',
     'blocks_verified', 'blocks_unverified', 'spoof_detected', 'seq_conflicts', 'bad_seals',
     'pose_implausible', 'poses_withheld', 'epochs_adopted', 'epoch_changes',
-    'announces_stale', 'hello_sent', 'commands_sent', 'echo_too_old')
+    'announces_stale', 'hello_sent', 'commands_sent', 'echo_too_old', 'echo_bounded',
+    'poses_ahead', 'counter_recoveries')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1478,8 +1487,18 @@ class BridgeLink:
         self._latest: Optional[int] = None    # extended index of the newest robot frame
         self._latest_at: Optional[float] = None  # caller's clock when it arrived [s]
         self.trusted = True             # False from a detected spoof to the next verified block
-        self._reference: Optional[Tuple[int, TelemetryFrame]] = None  # plausibility base
+        # Plausibility base: (extended index or None after a resync, pose, laptop cycle).
+        self._reference: Optional[Tuple[Optional[int], TelemetryFrame, int]] = None
         self.robot_failsafe = False
+        # The invariant (docs/protocol.md 8.0): what the laptop echoes is bounded by the last
+        # *verified* tick plus the periods its own clock counted since.
+        self._cycles = 0                        # command() calls, the laptop's own clock
+        self._now: Optional[float] = None       # newest caller's clock [s]
+        self._verified_tick: Optional[int] = None
+        self._verified_cycle = 0
+        self._verified_at: Optional[float] = None
+        #: Laptop clock [s] of the last verified STATUS page, per page (1..4).
+        self.page_verified_at: Dict[int, float] = {}
 
     # -- state ---------------------------------------------------------------------------
     @property
@@ -1487,12 +1506,33 @@ class BridgeLink:
         """Return whether the link runs with a key."""
         return self._key is not None
 
+    def _tick_bound(self) -> Optional[int]:
+        """Return the highest robot tick the laptop's clock allows since the last verification."""
+        if self._verified_tick is None:
+            return None
+        elapsed = self._cycles - self._verified_cycle
+        if self._now is not None and self._verified_at is not None:
+            elapsed = max(elapsed, int((self._now - self._verified_at) / self.limits.period))
+        return self._verified_tick + elapsed + 1
+
     @property
     def latest_tick(self) -> Optional[int]:
-        """Return the full tick of the newest robot frame (None until the tick is known)."""
+        """
+        Return the full tick of the newest robot frame (None until the tick is known).
+
+        Authenticated link: at most the last verified tick plus the periods counted by the
+        laptop (its :meth:`command` calls, or the ``now`` clock) since, plus one, so that
+        CRC-only frames cannot move the echo ahead (pre-play).
+        """
         if self._offset is None or self._latest is None:
             return None
-        return self._latest + self._offset
+        tick = self._latest + self._offset
+        if self._key is None:
+            return tick
+        bound = self._tick_bound()
+        if bound is None:
+            return None
+        return min(tick, bound)
 
     def lose_epoch(self) -> None:
         """Forget the epoch (a new connection, or a robot that announced another one)."""
@@ -1520,6 +1560,8 @@ class BridgeLink:
         self._reference = None
         self.trusted = True
         self.robot_failsafe = False
+        self._verified_tick = None
+        self._verified_at = None
 
     # -- commands ------------------------------------------------------------------------
     def command(self, v: float, omega: float, stop: bool = False,
@@ -1542,6 +1584,9 @@ class BridgeLink:
         :raises OSError: from ``before_use`` (the counter could not be persisted).
         """
         _command_codes(v, omega, stop)       # validate before using up anything
+        if now is not None:
+            self._now = now
+        self._cycles += 1
         cycle = self._cycle
         self._cycle += 1
         if self._key is None:
@@ -1556,6 +1601,8 @@ class BridgeLink:
             self.counts['echo_too_old'] += 1
             self._cycle = 0          # the next frame is a SYNC: the robot may need one to place
             return None
+        if self._latest + self._offset > self.latest_tick:
+            self.counts['echo_bounded'] += 1  # newer frames than the clock allows: not echoed
         kind = CommandKind.SYNC if cycle % self.settings.sync_every == 0 else CommandKind.NORMAL
         return self._send(kind, v, omega, stop)
 
@@ -1580,6 +1627,8 @@ class BridgeLink:
         :param now: the caller's clock [s] (monotonic), for the echo age in :meth:`command`.
         """
         out: List[RobotEvent] = []
+        if now is not None:
+            self._now = now
         latest = self._latest
         for frame in self._reader.feed(data):
             if isinstance(frame, CommandWire):
@@ -1609,9 +1658,12 @@ class BridgeLink:
             return None
         if verdict == SeqTracker.RESYNC:
             self.counts['resyncs'] += 1
-            self._offset = None              # the tick must be learned again (ANNOUNCE)
+            self._offset = None              # the tick must be learned again (fresh ANNOUNCE)
             self._bodies.clear()
-            self._reference = None
+            if self._reference is not None:
+                # Kept (a resync must not open the door to a teleport), but its index is
+                # meaningless now: the distance is bounded by the laptop's clock instead.
+                self._reference = (None,) + self._reference[1:]
         elif self._tracker.delta > 1:
             self.counts['sequence_gaps'] += 1
             self.counts['frames_lost'] += self._tracker.delta - 1
@@ -1647,13 +1699,20 @@ class BridgeLink:
         if frame is None:
             self.counts['poses_withheld'] += 1
             return None
+        bound = self._tick_bound()
+        if self._key is not None and (bound is None or index + self._offset > bound):
+            self.counts['poses_ahead'] += 1     # a tick the laptop's clock does not allow yet
+            return None
         if self._reference is not None and not frame.saturated:
-            ticks = index - self._reference[0]
-            if not self.limits.plausible(self._reference[1], ticks, frame):
+            ref_index, ref_frame, ref_cycle = self._reference
+            # After a resync the index distance is unknown: the laptop's clock bounds it.
+            ticks = index - ref_index if ref_index is not None else \
+                self._cycles - ref_cycle + 1
+            if not self.limits.plausible(ref_frame, ticks, frame):
                 self.counts['pose_implausible'] += 1
                 return None
         if not frame.saturated:
-            self._reference = (index, frame)
+            self._reference = (index, frame, self._cycles)
         tick = index + self._offset if self._offset is not None else 0
         return dataclasses.replace(frame, tick=tick)
 
@@ -1708,10 +1767,27 @@ class BridgeLink:
             match = next((c for c in (newest - 256 * j for j in range(8))
                           if c >= 0 and self._seal_ok(seal, epoch, tick, bodies, c)), None)
             if match is None:
+                # An authentic echo *ahead* of our counter: the robot saw counters of ours
+                # that this process does not know, so the counter file was rolled back.
+                match = next((c for c in (newest + 256 * j
+                                          for j in range(1, ROLLBACK_SEARCH + 1))
+                              if c <= COUNTER_MAX and
+                              self._seal_ok(seal, epoch, tick, bodies, c)), None)
+                if match is not None:
+                    self._recover_counter(match)
+                    return None
+            if match is None:
                 self.counts['bad_seals'] += 1
                 self._spoof()
                 return None
             fresh = match >= 1 and self.counter - match < self.settings.echo_window
+        if epoch == self.epoch and self._offset is None and not (
+                fresh and (self._verified_tick is None or tick > self._verified_tick)):
+            # After a resync only a fresh ANNOUNCE, newer than the last verified tick, sets
+            # the tick again: a recorded block of this boot replayed after a forced resync
+            # echoes an old counter (same-boot replay).
+            self.counts['announces_stale'] += 1
+            return None
         if epoch == self.epoch:
             if self._offset is not None and self._offset != tick - index:
                 # An authentic ANNOUNCE of this epoch at another tick: a recorded block
@@ -1736,14 +1812,32 @@ class BridgeLink:
         self._verified(index)
         return None
 
+    def _recover_counter(self, seen: int) -> None:
+        """
+        Move the counter past ``seen``, an authentic echo ahead of it (a rolled-back file).
+
+        The counter goes to ``seen + ROLLBACK_MARGIN`` (persisted through ``before_use``
+        first) and the epoch is dropped: HELLO frames with the new counter make the robot's
+        next ANNOUNCE fresh again, within a few hundred ms instead of (seen - counter) / 25 s.
+        """
+        target = min(seen + ROLLBACK_MARGIN, COUNTER_MAX - 1)
+        if self._before_use is not None:
+            self._before_use(target)
+        self.counter = target
+        self.counts['counter_recoveries'] += 1
+        self.lose_epoch()
+
     def _verified(self, index: int) -> None:
         self.counts['blocks_verified'] += 1
         self.trusted = True
+        self._verified_tick = index + self._offset
+        self._verified_cycle = self._cycles
+        self._verified_at = self._now
         last = self._bodies.get(index - 1)
         if last is not None:
             frame = self._decrypted(last, index - 1)
             if frame is not None and not frame.saturated:
-                self._reference = (index - 1, frame)     # a verified pose is the new base
+                self._reference = (index - 1, frame, self._cycles)   # verified: the new base
 
 
 # --------------------------------------------------------------------------------------------
