@@ -1078,56 +1078,93 @@ def test_load_meter_a_stall_is_not_over_budget_but_a_flood_is():
 # A hostile channel against a legitimate session: the invariant, by Hypothesis
 # --------------------------------------------------------------------------------------------
 
+MASTER = bytes(range(64, 96))
+
+
 class HostileLink(RuleBasedStateMachine):
     """
     A robot and a bridge, the channel between them in the attacker's hands.
 
     The attacker records everything either end sends, jams (drops), reorders, delays,
-    replays recorded frames in either direction at any later time, and forges frames (random
-    MACs with correct CRCs, fresh echoes).  The robot reboots and the bridge restarts (with
-    its persisted counter) at any time.  Invariant: every command the robot acts on was sent
-    by the legitimate bridge, in the robot's current epoch, echoing a tick of that epoch at
-    most ``freshness_ticks`` old when it is accepted, and never twice.
+    replays recorded frames in either direction at any later time, forges frames (random
+    MACs with correct CRCs, fresh echoes; CRC-only telemetry at any seq), forces resyncs
+    of the laptop's sequence, and a second robot (its own key and id from the same master)
+    shares the channel.  The robot reboots and the bridge restarts, with its persisted
+    counter or from a rolled-back counter file, at any time.  The laptop's clock is
+    :attr:`cycle` (one per period).  Invariants, after every step:
+
+    * every command the robot acts on was sent by the legitimate bridge to this robot, in
+      the robot's current epoch, echoing a tick of that epoch at most ``freshness_ticks``
+      old when it is accepted, never twice, and **at most 200 ms (10 periods) after the
+      laptop made it, by the laptop's clock**;
+    * every pose the bridge publishes is one **this robot sent in this epoch, at most 200 ms
+      plus one period (11 periods) earlier** by the laptop's clock.
     """
 
     def __init__(self):
         super().__init__()
         self.rng = random.Random(0)
-        self.robot = p.RobotLink(KEY, rng=self.rng)
-        self.bridge = p.BridgeLink(KEY)
+        self.key = p.robot_key(MASTER, 1)
+        self.robot = p.RobotLink(self.key, rng=self.rng, robot_id=1)
+        self.other = p.RobotLink(p.robot_key(MASTER, 2), rng=random.Random(5), robot_id=2)
+        self.bridge = p.BridgeLink(self.key, robot_id=1)
         self.up, self.down = [], []          # in flight
         self.recorded_up, self.recorded_down = [], []
-        self.ledger = {}                     # counter -> (epoch the bridge used, echo tick)
+        self.ledger = {}                     # (epoch, counter) -> (echo tick, laptop cycle)
+        self.sent_poses = {}                 # (epoch, tick) -> (x, laptop cycle)
         self.accepted_counters = set()
         self.accepted = 0
+        self.published = 0
+        self.cycle = 0
 
     def _robot_feed(self, data: bytes):
         for command in self.robot.feed(data):
-            assert command.counter in self.ledger, command
-            epoch, echo = self.ledger[command.counter]
-            assert epoch == self.robot.epoch, (epoch, self.robot.epoch)
+            key = (self.robot.epoch, command.counter)
+            assert key in self.ledger, command
+            echo, made = self.ledger[key]
             assert echo == command.echo_tick <= self.robot.tick - 1
             assert self.robot.tick - 1 - echo <= self.robot.settings.freshness_ticks
-            key = (self.robot.epoch, command.counter)
+            assert self.cycle - made <= self.robot.settings.freshness_ticks, (self.cycle, made)
             assert key not in self.accepted_counters
             self.accepted_counters.add(key)
             self.accepted += 1
+
+    def _bridge_feed(self, data: bytes):
+        for event in self.bridge.feed(data):
+            if isinstance(event, p.TelemetryFrame):
+                sent = self.sent_poses.get((self.bridge.epoch, event.tick))
+                assert sent is not None, event
+                assert abs(sent[0] - event.x) < 0.0006, (sent, event)
+                assert self.cycle - sent[1] <= self.robot.settings.freshness_ticks + 1
+                self.published += 1
+
+    def _robot_frame(self) -> bytes:
+        tick = self.robot.tick
+        x = 1.0 + 0.001 * (tick % 500)
+        self.sent_poses[(self.robot.epoch, tick)] = (x, self.cycle)
+        return self.robot.next_frame(x, 0.5, 0.1, 0.0, 0.0)
+
+    def _bridge_command(self, v: float, omega: float):
+        command = self.bridge.command(v, omega)
+        if command is not None:
+            raw = p.cobs_decode(command[1:-1])
+            if raw[0] & p.FLAG_AUTH and not raw[0] & p.FLAG_HELLO:
+                self.ledger[(self.bridge.epoch, self.bridge.counter)] = (
+                    self.bridge.latest_tick, self.cycle)
+        return command
 
     @rule(cycles=st.integers(min_value=1, max_value=30))
     def genuine_cycles(self, cycles):
         """Run the legitimate session: a frame each way per cycle, delivered a cycle later."""
         for _ in range(cycles):
-            frame = self.robot.next_frame(1.0, 0.5, 0.1, 0.0, 0.0)
+            self.cycle += 1
+            frame = self._robot_frame()
             self.down.append(frame)
             self.recorded_down.append(frame)
             while len(self.down) > 1:
-                self.bridge.feed(self.down.pop(0))
-            command = self.bridge.command(0.3, 0.1)
+                self._bridge_feed(self.down.pop(0))
+            command = self._bridge_command(0.3, 0.1)
             if command is not None:
-                raw = p.cobs_decode(command[1:-1])
-                if raw[0] & p.FLAG_AUTH and not raw[0] & p.FLAG_HELLO:
-                    self.ledger[self.bridge.counter] = (
-                        self.bridge.epoch, self.bridge.latest_tick)
                 self.up.append(command)
                 self.recorded_up.append(command)
             while len(self.up) > 1:
@@ -1137,12 +1174,10 @@ class HostileLink(RuleBasedStateMachine):
     def jam_both_ways(self, ticks):
         """Nothing gets through while the robot's clock runs (and the bridge keeps sending)."""
         for _ in range(ticks):
-            self.recorded_down.append(self.robot.next_frame(1.0, 0.5, 0.1, 0.0, 0.0))
-            command = self.bridge.command(0.5, 0.0)
+            self.cycle += 1
+            self.recorded_down.append(self._robot_frame())
+            command = self._bridge_command(0.5, 0.0)
             if command is not None:
-                if self.bridge.epoch is not None:
-                    self.ledger[self.bridge.counter] = (
-                        self.bridge.epoch, self.bridge.latest_tick)
                 self.recorded_up.append(command)
         self.up.clear()
         self.down.clear()
@@ -1160,7 +1195,28 @@ class HostileLink(RuleBasedStateMachine):
         """Play recorded robot frames to the bridge (old blocks, old ANNOUNCEs)."""
         if self.recorded_down:
             for frame in data.draw(st.lists(st.sampled_from(self.recorded_down), max_size=20)):
-                self.bridge.feed(frame)
+                self._bridge_feed(frame)
+
+    @rule(data=st.data(), forged=st.booleans())
+    def force_resync(self, data, forged):
+        """Four frames in a row behind the laptop's window: recorded ones, or CRC-only forged."""
+        if forged or len(self.recorded_down) < 4:
+            seq = data.draw(st.integers(min_value=0, max_value=255))
+            frames = [p.telemetry_frame((seq + i) & 0xFF, 1.2, 0.5, 0.1, 0.0, 0.0)
+                      for i in range(4)]
+        else:
+            start = data.draw(st.integers(min_value=0, max_value=len(self.recorded_down) - 4))
+            frames = self.recorded_down[start:start + 4]
+        for frame in frames:
+            self._bridge_feed(frame)
+
+    @rule(seed=st.integers(min_value=0, max_value=2 ** 32 - 1), ahead=st.integers(1, 128))
+    def forge_telemetry_ahead(self, seed, ahead):
+        """Send a CRC-only telemetry frame some ticks ahead of the stream (pre-play)."""
+        latest = self.bridge.latest_tick or 0
+        rng = random.Random(seed)
+        self._bridge_feed(p.telemetry_frame((latest + ahead) & 0xFF, rng.uniform(-3, 3),
+                                            0.5, 0.1, 0.0, 0.0))
 
     @rule()
     def reorder(self):
@@ -1180,7 +1236,25 @@ class HostileLink(RuleBasedStateMachine):
         else:
             body = struct.pack('<BBhh', 0xC8, ce, 1000, 0)
         self._robot_feed(wire_of(body + rng.randbytes(4)))
-        self.bridge.feed(p.telemetry_frame(rng.randrange(256), 5.0, 5.0, 0.0, 0.0, 0.0))
+        self._bridge_feed(p.telemetry_frame(rng.randrange(256), 5.0, 5.0, 0.0, 0.0, 0.0))
+
+    @rule(cycles=st.integers(min_value=1, max_value=20))
+    def second_robot(self, cycles):
+        """
+        Put another robot of the fleet on the channel (ours is jammed meanwhile).
+
+        Its frames reach our laptop, our laptop's commands reach it; it acts on none.
+        """
+        for _ in range(cycles):
+            self.cycle += 1
+            self.recorded_down.append(self._robot_frame())     # ours is jammed meanwhile
+            self._bridge_feed(self.other.next_frame(3.0, 3.0, 0.0, 0.0, 0.0))
+            command = self._bridge_command(0.4, 0.0)
+            if command is not None:
+                assert self.other.feed(command) == []
+                self.recorded_up.append(command)
+        self.up.clear()
+        self.down.clear()
 
     @rule()
     def reboot_robot(self):
@@ -1189,12 +1263,22 @@ class HostileLink(RuleBasedStateMachine):
     @rule()
     def restart_bridge(self):
         """Restart the bridge: it resumes above its persisted counter (reserve 3000)."""
-        self.bridge = p.BridgeLink(KEY, counter_start=self.bridge.counter + 3000)
+        self.bridge = p.BridgeLink(self.key, counter_start=self.bridge.counter + 3000,
+                                   robot_id=1)
+        self.up.clear()
+
+    @rule(back=st.integers(min_value=1, max_value=3000))
+    def restart_bridge_rolled_back(self, back):
+        """Restart from a counter file rolled back by ``back`` counters."""
+        self.bridge = p.BridgeLink(self.key, counter_start=max(0, self.bridge.counter - back),
+                                   robot_id=1)
         self.up.clear()
 
     @invariant()
     def the_robot_is_fail_safe_or_consistent(self):
-        assert self.robot.last_counter is None or self.robot.last_counter in self.ledger
+        assert self.robot.last_counter is None or \
+            (self.robot.epoch, self.robot.last_counter) in self.ledger
+        assert self.other.counts['accepted'] == 0
 
 
 TestHostileLink = HostileLink.TestCase
@@ -1213,4 +1297,8 @@ def test_hostile_link_machine_drives_genuine_sessions_through():
     machine.genuine_cycles(80)
     machine.jam_both_ways(30)
     machine.genuine_cycles(60)
-    assert machine.accepted > 150
+    machine.restart_bridge_rolled_back(2000)
+    machine.genuine_cycles(80)
+    machine.second_robot(10)
+    machine.genuine_cycles(60)
+    assert machine.accepted > 250 and machine.published > 250

@@ -1735,6 +1735,8 @@ class BridgeLink:
             self._spoof()
             return None
         self._verified(index)
+        if self._now is not None:
+            self.page_verified_at[seal.page] = self._now
         page = STATUS_PAGES[seal.page - 1]
         values = _PAGE_STRUCT.unpack(seal.payload)
         return StatusPage(epoch=self.epoch, page=seal.page, failsafe=seal.failsafe,
@@ -1941,9 +1943,15 @@ def load_key(path: Optional[str], env: Optional[str]) -> bytes:
         return parse_key(value, where)
     where = 'key file {!r}'.format(path)
     try:
-        with open(path, 'rb') as handle:
+        # The type is checked before the file is opened for reading (opening a FIFO blocks
+        # until a writer comes), and again on the open descriptor (O_NONBLOCK: a FIFO put
+        # there in between does not block either).
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            raise ProtocolError('{}: not a regular file'.format(where))
+        descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, 'O_CLOEXEC', 0))
+        with os.fdopen(descriptor, 'rb') as handle:
             mode = os.fstat(handle.fileno()).st_mode
-            content = handle.read(_KEY_FILE_MAX + 1)
+            content = handle.read(_KEY_FILE_MAX + 1) if stat.S_ISREG(mode) else b''
     except OSError as err:
         raise ProtocolError('{}: cannot read ({})'.format(
             where, err.strerror or type(err).__name__)) from None
