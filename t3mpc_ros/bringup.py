@@ -63,10 +63,12 @@ terminal (``DIR/radio/<ns>.tty``, the unicycle with the scenario's x0, F and d) 
 ``serial_bridge`` node on that port, so the loop is controller -> cmd_vel -> serial_bridge
 -> 9600-baud frames -> robot_emulator -> telemetry -> serial_bridge -> state.  The link runs
 in real time (9600 baud is real time), so ``--plant radio`` implies ``--realtime``.  A fresh
-link key is generated per run (``DIR/radio/link.key``, mode 600, never printed), so the
-command counters start afresh.  There is no ``truth`` topic (the robot cannot measure
-F + d), so est.rmse is NaN; the emulators' link statistics are written to
-``DIR/radio/<ns>_robot_stats.json`` and summarised in ``result.json`` (key ``radio``).
+master key is generated per run (``DIR/radio/link.key``, mode 600, never printed); robot i
+(1-based) gets only its own derived key (``DIR/radio/<ns>.key``) and robot id, its bridge
+derives the same key from the master (``key_is_master``), and each has its own counter
+file.  There is no ``truth`` topic (the robot cannot measure F + d), so est.rmse is NaN;
+the emulators' link statistics are written to ``DIR/radio/<ns>_robot_stats.json`` and
+summarised in ``result.json`` (key ``radio``).
 The emulators are stopped after the nodes, so the bridges' STOP frames reach them.
 """
 
@@ -95,6 +97,7 @@ from t3mpc_ros.core.scenario import (divergence, metrics, Scenario, scenario_fro
 from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.inputs import (check_output_dir, failure_line, one_line, OneLineParser,
                               overall_exit, run_outcome)
+from t3mpc_ros.link import load_key, robot_key
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, duration_error, format_table,
                                 InputError, load_scenario_mapping)
@@ -225,6 +228,30 @@ def write_radio_files(scenario: Scenario, ns: str, directory: Path,
                        default_flow_style=None, sort_keys=True)
     return {'serial_bridge': bridge, 'robot': robot, 'link': link, 'key': key_file,
             'stats': directory / '{}_robot_stats.json'.format(tag)}
+
+
+def write_robot_key(files: Dict[str, Path], master_file: Path, robot_id: int) -> dict:
+    """
+    Give robot ``robot_id`` its own key (link issue 20); return the new ``files`` entries.
+
+    Writes ``<tag>.key`` = robot_key(master, robot_id) (hex, mode 600) for the emulator, and
+    adds ``robot_id`` and ``key_is_master: true`` to the bridge's parameter file (the bridge
+    derives the same key from the master).  The counter file is already the robot's own.
+    """
+    master = load_key(str(master_file), None)
+    path = files['serial_bridge'].with_name(files['link'].stem + '.key')
+    if path.exists():
+        path.unlink()
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(descriptor, 'w', encoding='ascii') as handle:
+        handle.write(robot_key(master, robot_id).hex() + '\n')
+    with open(files['serial_bridge'], encoding='utf-8') as handle:
+        params = yaml.safe_load(handle)
+    params['/**/serial_bridge']['ros__parameters'].update(
+        {'robot_id': robot_id, 'key_is_master': True})
+    with open(files['serial_bridge'], 'w', encoding='utf-8') as handle:
+        yaml.safe_dump(params, handle, default_flow_style=None, sort_keys=True)
+    return {'robot_key': path, 'robot_id': robot_id}
 
 
 def write_link_key(directory: Path) -> Path:
@@ -1022,9 +1049,12 @@ def main(argv: Optional[List[str]] = None) -> int:
             yaml.safe_dump(_plain(_scenario_mapping(args)), handle, default_flow_style=None,
                            sort_keys=True)
     if radio:
+        # Link keys (issue 20): a master key for the fleet, robot i (1-based) gets only its
+        # own derived key and id; each bridge derives the same key from the master.
         key_file = write_link_key(out / 'radio')
-        for ns in spaces:
+        for robot_id, ns in enumerate(spaces, start=1):
             files[ns].update(write_radio_files(scenario, ns, out / 'radio', key_file))
+            files[ns].update(write_robot_key(files[ns], key_file, robot_id))
     return _run(args, scenario, spaces, files, out, lockstep, radio)
 
 
@@ -1040,7 +1070,8 @@ def _start_radio(robots: 'Supervisor', scenario: Scenario, spaces, files) -> Opt
             link.unlink()
         robots.start('{}/robot_emulator'.format(ns), [
             sys.executable, '-m', 't3mpc_ros.robot_emulator', '--pty', str(link),
-            '--key-file', str(files[ns]['key']), '--scenario', str(files[ns]['robot']),
+            '--key-file', str(files[ns]['robot_key']), '--robot-id',
+            str(files[ns]['robot_id']), '--scenario', str(files[ns]['robot']),
             '--stats-file', str(files[ns]['stats'])] + drive)
     deadline = time.monotonic() + RADIO_START_SEC
     while not all(os.path.exists(files[ns]['link']) for ns in spaces):

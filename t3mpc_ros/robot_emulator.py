@@ -7,7 +7,7 @@ frame back every 20 ms: TELEMETRY (x, y, theta, v, omega), and at every tenth ti
 frame that authenticates the nine before it and carries the robot's epoch (ANNOUNCE) or its
 link counters (STATUS pages: commands accepted, CRC, MAC, stale and replay rejections,
 watchdog stops, fail-safe trips; docs/protocol.md version 2), so the laptop sees what the
-robot rejected.  The protocol is :class:`t3mpc_ros.core.protocol.RobotLink` (the firmware's
+robot rejected.  The protocol is :class:`t3mpc_ros.link.RobotLink` (the firmware's
 end: a random epoch per boot, commands fresh within 200 ms of robot time, the fail-safe
 latch after repeated MAC failures); the emulator drives a
 :class:`t3mpc_ros.core.plants.UnicyclePlant` (with the unknown F and d of a scenario), and
@@ -69,7 +69,6 @@ Pure Python on the core and pyserial: no rclpy.
 import argparse
 import collections
 import dataclasses
-import errno
 import json
 import math
 import numbers
@@ -79,16 +78,18 @@ import signal
 import sys
 import threading
 import time
-import tty
 from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
 
 import serial
 
-from t3mpc_ros.core import protocol
+from t3mpc_ros import link as protocol
 from t3mpc_ros.core.plants import (DisturbanceSettings, DriveLimiter, PlantSettings,
                                    UnicyclePlant, UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import (fail, from_mapping, require_choice, require_positive,
                                      require_range, SettingsError)
+from t3mpc_ros.link import budget
+from t3mpc_ros.link.ports import FdPort, PtyLink, SerialPort  # noqa: F401 (API)
+from t3mpc_ros.link.wire import BLOCK_FRAMES
 import yaml
 
 FAULT_DIRECTIONS = ('both', 'commands', 'telemetry')
@@ -108,7 +109,6 @@ _RX_BACKLOG_MAX = 1024
 # Physics further behind than this (the process was stalled) restarts the step schedule
 # instead of integrating a burst of catch-up steps.
 _MAX_LAG = 0.5
-_READ_MAX = 4096
 
 
 # --------------------------------------------------------------------------------------------
@@ -226,7 +226,7 @@ class EmulatorStats:
     :param rx_lost: received bytes lost because the backlog exceeded 1024 bytes.
     :param port_errors: read/write errors of the port (the emulator keeps running).
     :param link: the robot link's counters in its current epoch
-        (:data:`t3mpc_ros.core.protocol.ROBOT_COUNTERS`).
+        (:data:`t3mpc_ros.link.robot.ROBOT_COUNTERS`).
     :param epoch: the link's current epoch.
     :param tick: the tick of the link's next frame.
     :param failsafe: whether the link's fail-safe is latched.
@@ -330,120 +330,6 @@ class FaultInjector:
 
 
 # --------------------------------------------------------------------------------------------
-# Ports
-# --------------------------------------------------------------------------------------------
-
-class FdPort:
-    """
-    A non-blocking file descriptor as the emulator's port (e.g. the master end of a pty).
-
-    ``read()`` returns what is there (b'' if nothing), ``write()`` writes what fits and
-    returns the count.  A pty master reads EIO while no slave is open; that is "nobody
-    connected", not an error, and reads as b''.
-
-    :param fd: the descriptor (made non-blocking; closed by :meth:`close`).
-    :param name: for messages.
-    """
-
-    def __init__(self, fd: int, name: str):
-        os.set_blocking(fd, False)
-        self.fd = fd
-        self.name = name
-
-    def read(self) -> bytes:
-        """Return the bytes available now (at most 4096)."""
-        try:
-            return os.read(self.fd, _READ_MAX)
-        except BlockingIOError:
-            return b''
-        except OSError as err:
-            if err.errno == errno.EIO:
-                return b''
-            raise
-
-    def write(self, data: bytes) -> int:
-        """Write what the descriptor takes now; return the number of bytes written."""
-        try:
-            return os.write(self.fd, data)
-        except BlockingIOError:
-            return 0
-
-    def close(self) -> None:
-        """Close the descriptor (idempotent)."""
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
-
-
-class PtyLink:
-    """
-    A pseudo-terminal pair whose slave is reached through a symlink, the emulator on the master.
-
-    The slave is put in raw mode (no echo, no line editing, bytes unchanged) and kept open
-    here, so the settings stay and the master does not read EIO while the bridge is
-    away.  :meth:`close` closes both ends: to the bridge that is a cable pulled out (its
-    reads and writes fail); a new ``PtyLink`` on the same link path is the cable plugged
-    back in (on a new ``/dev/pts/N``, which the link follows, as udev's by-id links do).
-
-    :param link: path of the symlink to create or replace (atomically), or None.
-    """
-
-    def __init__(self, link: Optional[str] = None):
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        self.slave_name = os.ttyname(slave)
-        self._slave = slave
-        self.link = link
-        if link is not None:
-            temporary = '{}.{}.tmp'.format(link, os.getpid())
-            if os.path.lexists(temporary):
-                os.unlink(temporary)
-            os.symlink(self.slave_name, temporary)
-            os.replace(temporary, link)
-        self.port = FdPort(master, link or self.slave_name)
-
-    @property
-    def path(self) -> str:
-        """Return what the bridge opens: the link, or the slave's name without one."""
-        return self.link or self.slave_name
-
-    def close(self) -> None:
-        """Close master and slave (the link is left; it dangles until replaced)."""
-        self.port.close()
-        if self._slave >= 0:
-            os.close(self._slave)
-            self._slave = -1
-
-
-class SerialPort:
-    """
-    A pyserial port (``serial.serial_for_url``) as the emulator's port, non-blocking.
-
-    :param url: device path or pyserial URL.
-    :param baud: baud rate.
-    :raises serial.SerialException: if it cannot be opened.
-    :raises ValueError: on a URL pyserial does not know.
-    """
-
-    def __init__(self, url: str, baud: int):
-        self.name = url
-        self._serial = serial.serial_for_url(url, baudrate=baud, timeout=0, write_timeout=0)
-
-    def read(self) -> bytes:
-        """Return the bytes available now."""
-        waiting = self._serial.in_waiting
-        return self._serial.read(min(max(waiting, 1), _READ_MAX))
-
-    def write(self, data: bytes) -> int:
-        """Write what the port takes now; return the count."""
-        return self._serial.write(data) or 0
-
-    def close(self) -> None:
-        """Close the port."""
-        self._serial.close()
-
-
-# --------------------------------------------------------------------------------------------
 # The emulated robot
 # --------------------------------------------------------------------------------------------
 
@@ -471,17 +357,18 @@ class RobotEmulator:
     :param key: the link key (16..64 bytes), or None together with authenticate=False.
     :param authenticate: accept only authenticated commands (False must be explicit).
     :param epoch_rng: source of the link's epochs (default: the system's random source).
+    :param robot_id: the robot's id (0..65535), bound into every MAC of its link.
     :param port: an object with ``read() -> bytes``, ``write(bytes) -> int`` and
         ``close()``, or None (attach one later).
     :param clock: monotonic time source [s].
     :raises SettingsError: on a plant that is not a unicycle or telemetry over the budget.
-    :raises t3mpc_ros.core.protocol.ProtocolError: on an invalid key / authenticate pair.
+    :raises t3mpc_ros.link.ProtocolError: on an invalid key / authenticate pair.
     """
 
     def __init__(self, plant: PlantSettings, settings: EmulatorSettings = EmulatorSettings(),
                  key: Optional[bytes] = None, authenticate: bool = True, port: Any = None,
                  clock: Callable[[], float] = time.monotonic,
-                 epoch_rng: Optional[random.Random] = None):
+                 epoch_rng: Optional[random.Random] = None, robot_id: int = 0):
         if not isinstance(plant, PlantSettings) or plant.model != 'unicycle':
             raise SettingsError('RobotEmulator: plant.model = {!r} is invalid: the emulated '
                                 'robot is a unicycle (model: unicycle)'.format(
@@ -489,9 +376,9 @@ class RobotEmulator:
         if not isinstance(settings, EmulatorSettings):
             raise SettingsError('RobotEmulator: settings must be an EmulatorSettings')
         # A frame every T: nine telemetry frames and one SEAL per block.
-        per_frame = protocol.robot_stream_bytes_per_cycle()
+        per_frame = budget.robot_stream_bytes_per_cycle()
         need = per_frame / plant.T
-        limit = protocol.BUDGET_LIMIT * settings.baud / 10.0
+        limit = budget.BUDGET_LIMIT * settings.baud / 10.0
         if need > limit:
             raise SettingsError(
                 'RobotEmulator: telemetry every T = {} s needs {:.1f} bytes/s, above 80 % of '
@@ -500,7 +387,7 @@ class RobotEmulator:
         self.plant_settings = plant
         self.plant = UnicyclePlant(plant)
         self.T = plant.T
-        self._link = protocol.RobotLink(key, authenticate, rng=epoch_rng)
+        self._link = protocol.RobotLink(key, authenticate, rng=epoch_rng, robot_id=robot_id)
         self._clock = clock
         self._lock = threading.Lock()
         self._port = port
@@ -822,7 +709,7 @@ class RobotEmulator:
     # -- transmit ----------------------------------------------------------------------------
     def _send_telemetry(self, t: float) -> None:
         """Queue this period's frame: telemetry, or the SEAL frame when it is due."""
-        seal = self._link.tick % protocol.BLOCK_FRAMES == 0
+        seal = self._link.tick % BLOCK_FRAMES == 0
         x, y, theta = (float(c) for c in self.plant.state)
         v, omega = self._applied
         wire = self._link.next_frame(x, y, theta, v, omega)
@@ -919,6 +806,9 @@ def build_parser() -> argparse.ArgumentParser:
     auth = parser.add_mutually_exclusive_group()
     auth.add_argument('--key-file', help='file holding the link key (32-128 hex digits, mode 600)')
     auth.add_argument('--key-env', help='environment variable holding the key in hex')
+    parser.add_argument('--robot-id', type=int, default=0,
+                        help='the robot id bound into every MAC (0..65535; a fleet uses 1..N, '
+                             'each robot with its own key)')
     auth.add_argument('--no-auth', action='store_true',
                       help='accept unauthenticated commands (bench work only)')
     parser.add_argument('--scenario', help='scenario YAML or shipped name; its plant section '
@@ -1058,8 +948,8 @@ def _setup(args: argparse.Namespace):
     plant = plant_from_args(args)
     key, authenticate = _key_from_args(args)
     try:
-        emulator = RobotEmulator(plant, settings, key, authenticate)
-    except SettingsError as err:
+        emulator = RobotEmulator(plant, settings, key, authenticate, robot_id=args.robot_id)
+    except (SettingsError, protocol.ProtocolError) as err:
         raise InputError(str(err)) from None
     port, link = _open_port(args, settings.baud)
     emulator.attach(port)

@@ -14,7 +14,7 @@ import stat
 import threading
 
 import pytest
-from t3mpc_ros.core import protocol as p
+from t3mpc_ros.link import reference as p
 from test_protocol import KEY, run_session
 
 K = p.CommandKind

@@ -1,4 +1,4 @@
-"""Tests of the radio-link wire protocol v3 (t3mpc_ros.core.protocol, docs/protocol.md)."""
+"""Tests of the radio-link wire protocol v3 (t3mpc_ros.link, docs/protocol.md)."""
 
 import hashlib
 import itertools
@@ -13,8 +13,8 @@ from hypothesis import given, settings as hyp_settings, strategies as st
 from hypothesis.stateful import invariant, rule, RuleBasedStateMachine
 import pytest
 
-from t3mpc_ros.core import protocol as p
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.link import reference as p
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))

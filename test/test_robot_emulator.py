@@ -26,10 +26,10 @@ import pytest
 from ros_helpers import child_env, DEADLINE_SEC, LineReader
 import serial
 from t3mpc_ros import robot_emulator
-from t3mpc_ros.core import protocol
 from t3mpc_ros.core.plants import (DisturbanceSettings, PlantSettings, UnicyclePlant,
                                    UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.link import reference as protocol
 from t3mpc_ros.robot_emulator import (EmulatorSettings, FaultInjector, PtyLink,
                                       RobotEmulator)
 
@@ -750,6 +750,36 @@ def test_bringup_radio_path_closes_the_loop_over_the_emulator(tmp_path):
     key = (out / 'radio' / 'link.key').read_text().strip()
     assert oct((out / 'radio' / 'link.key').stat().st_mode & 0o777) == '0o600'
     assert key not in proc.stdout + proc.stderr
+    # The robot holds only its own key (robot id 1), derived from the master.
+    robot_key = (out / 'radio' / 'root.key').read_text().strip()
+    assert robot_key == protocol.robot_key(bytes.fromhex(key), 1).hex() != key
+    assert oct((out / 'radio' / 'root.key').stat().st_mode & 0o777) == '0o600'
+
+
+def test_bringup_gives_each_radio_robot_its_own_key_id_and_counter_file(tmp_path):
+    from t3mpc_ros import bringup
+    from t3mpc_ros.core.scenario import scenario_from_mapping
+    from t3mpc_ros.simulate import load_scenario_mapping
+    import yaml
+    scenario = scenario_from_mapping(load_scenario_mapping('robot_perturbed'))
+    master_file = bringup.write_link_key(tmp_path)
+    master = protocol.load_key(str(master_file), None)
+    files = {}
+    for robot_id, ns in enumerate(bringup.namespaces('', 3), start=1):
+        files[ns] = bringup.write_radio_files(scenario, ns, tmp_path, master_file)
+        files[ns].update(bringup.write_robot_key(files[ns], master_file, robot_id))
+    keys, counters = set(), set()
+    for robot_id, ns in enumerate(bringup.namespaces('', 3), start=1):
+        robot_key = files[ns]['robot_key'].read_text().strip()
+        assert robot_key == protocol.robot_key(master, robot_id).hex()
+        assert files[ns]['robot_key'].stat().st_mode & 0o077 == 0
+        params = yaml.safe_load(files[ns]['serial_bridge'].read_text())
+        values = params['/**/serial_bridge']['ros__parameters']
+        assert values['robot_id'] == robot_id and values['key_is_master'] is True
+        assert values['key_file'] == str(master_file.resolve())
+        keys.add(robot_key)
+        counters.add(values['counter_file'])
+    assert len(keys) == len(counters) == 3
 
 
 def test_bringup_radio_needs_robot_mode(tmp_path):

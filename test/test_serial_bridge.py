@@ -57,8 +57,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import (child_env, DEADLINE_SEC, executor, fresh_context,  # noqa: F401
                          has_topics, LineReader, ParamClient, probe, ros_context, spin_until)
-from t3mpc_ros.core import protocol
 from t3mpc_ros.core.scenario import ClosedLoop, rmse, scenario_from_mapping
+from t3mpc_ros.link import reference as protocol
 from t3mpc_ros.nodes.common import QOS_DATA, QOS_DIAGNOSTICS
 from t3mpc_ros.nodes.controller import ControllerNode
 from t3mpc_ros.nodes.estimator import EstimatorNode
@@ -70,6 +70,7 @@ from t3mpc_ros.robot_emulator import EmulatorSettings, EmulatorThread, PtyLink, 
 from t3mpc_ros.simulate import load_scenario_mapping
 
 KEY = bytes(range(32))
+MASTER = bytes(range(7, 39))
 T = 0.02
 RADIO_RMSE_FACTOR = 5.0
 CLEAN_SEC = 12.0
@@ -112,11 +113,14 @@ class Wire:
     ``heading``) or its SEAL, so the bridge can adopt the robot's epoch.
     """
 
-    def __init__(self, link: PtyLink, heading=0.0, key=KEY):
+    def __init__(self, link: PtyLink, heading=0.0, key=KEY, robot_id=0, jam_page=None,
+                 junk=0):
         self.link = link
         self.data = bytearray()
         self.heading = heading
-        self.robot = protocol.RobotLink(key, key is not None)
+        self.robot = protocol.RobotLink(key, key is not None, robot_id=robot_id)
+        self.jam_page = jam_page        # SEALs of this page never reach the bridge
+        self.junk = junk                # junk candidates reaching the robot per frame
         self._next = 0.0
         self._frames: List[protocol.Command] = []
 
@@ -124,7 +128,14 @@ class Wire:
         now = time.monotonic()
         if now >= self._next:
             self._next = max(self._next + T, now - T)
-            self.link.port.write(self.robot.next_frame(1.0, 2.0, self.heading, 0.0, 0.0))
+            tick = self.robot.tick
+            frame = self.robot.next_frame(1.0, 2.0, self.heading, 0.0, 0.0)
+            if not (tick % 10 == 0 and protocol.seal_page(tick) == self.jam_page):
+                self.link.port.write(frame)
+            for i in range(self.junk):
+                # Three bytes with a CRC that does not fit: a CRC-failed candidate.
+                self.robot.feed(b'\x00' + protocol.cobs_encode(bytes([0xC8, i + 1, 0x55]))
+                                + b'\x00')
         while True:
             chunk = self.link.port.read()
             if not chunk:
@@ -424,6 +435,54 @@ def test_newest_command_wins_and_nothing_queues(link, make_bridge, probe, execut
     assert all(b >= a for a, b in zip(sent, sent[1:])) and sent[-1] == 0.032
 
 
+def test_a_jammed_status_page_and_junk_at_the_robot_make_the_link_warn(
+        link, make_bridge, probe, executor):  # noqa: F811
+    node = make_bridge(link.path, status_page_timeout=2.0)
+    diagnostics = DiagnosticsLog(probe)
+    CmdPublisher(probe, 0.2, 0.0)
+    # The attacker jams every SEAL carrying STATUS page 1 and puts 13 junk payloads per
+    # cycle on the robot's channel (the robot counts them; v2 warned of neither).
+    wire = Wire(link, jam_page=1, junk=13)
+
+    def warned():
+        return any('STATUS page 1 not verified' in item[2] and 'unsynced' in item[2]
+                   for item in diagnostics.items)
+
+    # (The CRC errors are counted on page 1, the one jammed; the unsynced frames they cause
+    # on page 3 show.)
+    assert spin_until(executor, wire.until(warned)), [i[2] for i in diagnostics.items[-3:]]
+    item = next(item for item in diagnostics.items
+                if 'STATUS page 1 not verified' in item[2] and 'unsynced' in item[2])
+    assert item[1] == DiagnosticStatus.WARN
+    assert float(item[3]['status_page1_age_s']) == -1.0        # never verified
+    assert all(float(item[3]['status_page{}_age_s'.format(page)]) >= 0.0
+               for page in (2, 3, 4))
+    assert int(item[3]['robot_unsynced']) > 0 and node.link.counts['blocks_verified'] > 0
+    assert 'STATUS page 2' not in item[2]
+
+
+def test_a_fleet_bridge_derives_its_robot_key_from_the_master(  # noqa: F811
+        link, make_bridge, probe, executor, tmp_path):  # noqa: F811
+    master_file = tmp_path / 'master.key'
+    master_file.write_text(MASTER.hex() + '\n')
+    master_file.chmod(0o600)
+    node = make_bridge(link.path, key_file=str(master_file), key_is_master=True, robot_id=3)
+    CmdPublisher(probe, 0.2, 0.0)
+    wire = Wire(link, key=protocol.robot_key(MASTER, 3), robot_id=3)
+    assert spin_until(executor, wire.until(lambda: any(not c.stop for c in wire.commands())))
+    assert node.link.robot_id == 3 and node.link_stats()['robot_id'] == 3
+    assert wire.robot.counts['mac_errors'] == 0
+
+
+def test_a_bridge_for_another_robot_id_moves_nothing(link, make_bridge, probe, executor):  # noqa
+    make_bridge(link.path, robot_id=2)
+    CmdPublisher(probe, 0.2, 0.0)
+    wire = Wire(link, robot_id=1)                  # same key, another robot
+    _spin_for(executor, 1.5, wire.pump)
+    assert wire.commands() == [] and wire.robot.counts['accepted'] == 0
+    assert wire.robot.counts['hello'] == 0          # its HELLOs fail the MAC too
+
+
 def test_a_robot_above_the_budget_makes_the_link_warn(link, make_bridge, probe, executor):  # noqa
     node = make_bridge(link.path)
     diagnostics = DiagnosticsLog(probe)
@@ -583,22 +642,27 @@ def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
         # which reports them as robot-side counters with a WARN.  (A stall of this process
         # can make genuine commands stale too: counted on top, never fewer.)
 
+        # (One that meets a tick whose MAC budget a genuine command and another injected one
+        # spent is dropped unchecked: counted too, on STATUS page 4.)
         def reported(item):
             mac, stale, plain = _ints(item[3], *ROBOT_REJECTIONS)
-            return mac + stale >= base['mac_errors'] + base['stale'] + 7 and \
-                plain == base['auth_mismatch'] + 3
+            dropped, = _ints(item[3], 'robot_dropped')
+            return mac + stale + dropped >= base['mac_errors'] + base['stale'] + \
+                base['dropped'] + 7 and plain == base['auth_mismatch'] + 3
 
         assert spin_until(executor, lambda: any(reported(item) for item in diagnostics.items)), (
             emulator.stats.link, [{k: v for k, v in item[3].items() if k.startswith('robot_')}
                                   for item in diagnostics.items[-1:]])
         link_counts = emulator.stats.link
-        assert link_counts['mac_errors'] - base['mac_errors'] >= 3
+        assert link_counts['mac_errors'] + link_counts['dropped'] - base['mac_errors'] - \
+            base['dropped'] >= 3
         assert link_counts['auth_mismatch'] - base['auth_mismatch'] == 3
         assert emulator.stats.injected_frames == 10 and not emulator.stats.failsafe
         first = next(item for item in diagnostics.items if reported(item))
         assert first[1] == DiagnosticStatus.WARN, first
         assert 'possible forgery or replay attack' in first[2], first[2]
-        assert int(first[3]['robot_rejections_recent']) >= 10
+        dropped = int(first[3]['robot_dropped']) - base['dropped']
+        assert int(first[3]['robot_rejections_recent']) >= 10 - dropped
         # Genuine commands still drive the robot; the laptop side saw nothing of the attack.
         assert emulator.stats.applied == (0.3, 0.0)
         assert first[3]['crc_errors'] == '0' and first[3]['spoof_detected'] == '0'
@@ -606,7 +670,7 @@ def test_forged_and_replayed_commands_show_on_the_bridge_diagnostics(
         # the totals stay.
         assert spin_until(executor, lambda: diagnostics.levels()[-1] == DiagnosticStatus.OK)
         last = diagnostics.items[-1][3]
-        assert sum(_ints(last, *ROBOT_REJECTIONS)) >= 10
+        assert sum(_ints(last, *ROBOT_REJECTIONS)) >= 10 - dropped
         assert last['robot_rejections_recent'] == '0'
         assert int(last['robot_commands_accepted']) > int(first[3]['robot_commands_accepted'])
     finally:

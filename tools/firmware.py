@@ -191,7 +191,7 @@ def key_header(key_file: str, out: Path) -> None:
     :raises FirmwareError: the key file is refused (the message says why, never the key).
     """
     sys.path.insert(0, str(ROOT))
-    from t3mpc_ros.core import protocol
+    from t3mpc_ros import link as protocol
     try:
         key = protocol.load_key(key_file, None)
     except protocol.ProtocolError as err:

@@ -33,8 +33,8 @@ from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Bool, Float64MultiArray
 
-from t3mpc_ros.core.protocol import load_key
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
+from t3mpc_ros.link import load_key
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, MultiArrayBuffer,
                                     PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC,
                                     run_node)

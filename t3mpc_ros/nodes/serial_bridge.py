@@ -4,10 +4,14 @@ r"""
 It takes the controller's command, sends it to the robot as authenticated COMMAND frames at
 a fixed 50 Hz, and turns the robot's TELEMETRY frames back into the topics the simulated
 plant publishes, so the rest of the graph cannot tell a radio robot from a simulated one.
-The wire format is docs/protocol.md version 2 (``t3mpc_ros.core.protocol.BridgeLink``): the
+The wire format is docs/protocol.md version 3 (``t3mpc_ros.link.BridgeLink``): the
 bridge adopts the robot's epoch from an authenticated ANNOUNCE (sending HELLO frames until
-then), echoes the robot's newest tick in every command (the robot drops commands older than
-200 ms of its own time), and verifies every block of telemetry by its SEAL frame.
+then), echoes the robot's newest tick in every command, at most the last verified tick plus
+the periods its own clock counted since (the robot drops commands older than 200 ms of its
+own time), verifies every block of telemetry by its SEAL frame, and decrypts commands'
+values and poses (ChaCha20 per robot key and direction).  The link state it acts on comes
+only from authenticated frames or is bounded by its own clock since the last one
+(docs/protocol.md section 8).
 
 Topics (relative, as the plant's):
 
@@ -27,7 +31,7 @@ Topics (relative, as the plant's):
   link statistics (frames and bytes each way, bytes/s against the 960 bytes/s budget, CRC
   failures, sequence gaps, age of the last valid telemetry, reconnections) from both ends:
 
-  - laptop side, the link's counters (core.protocol.BRIDGE_COUNTERS): ``crc_errors``,
+  - laptop side, the link's counters (link.bridge.BRIDGE_COUNTERS): ``crc_errors``,
     ``malformed``, ``overruns``, ``replays`` (duplicate or old robot frames),
     ``sequence_gaps``, ``frames_lost``, ``resyncs``, ``blocks_verified``,
     ``blocks_unverified`` (a frame of the block lost), ``spoof_detected`` (``bad_seals``:
@@ -40,7 +44,9 @@ Topics (relative, as the plant's):
     ``robot_crc_errors``, ``robot_mac_errors``, ``robot_replays``, ``robot_stale``,
     ``robot_auth_mismatch``, ``robot_unsynced``, ``robot_window_rejects``,
     ``robot_malformed``, ``robot_sequence_gaps``, ``robot_watchdog_stops``,
-    ``robot_failsafe_trips``: totals over the robot's epochs (core.protocol.RobotCounters;
+    ``robot_failsafe_trips``, ``robot_dropped`` (candidates beyond its MAC budget),
+    ``robot_overruns``, ``robot_failsafe_held``, ``robot_hello``: totals over the robot's
+    epochs (link.RobotCounters;
     -1 before the first page), ``robot_epochs``, ``robot_failsafe``, ``robot_status_age_s``
     and ``robot_rejections_recent`` (MAC failures, replays, stale, plain and beyond-window
     commands and fail-safe trips reported within ``robot_rejection_hold``).
@@ -49,7 +55,12 @@ Topics (relative, as the plant's):
   commands (a possible forgery or replay attack; a robot reboot causes a few stale ones),
   while its fail-safe is latched, for ``robot_rejection_hold`` after a detected spoof or an
   implausible pose, while no telemetry block has verified for ``telemetry_auth_timeout``,
-  when telemetry is older than ``telemetry_timeout``, when STOP is streamed for stale input,
+  when telemetry is older than ``telemetry_timeout``, when a STATUS page (1-4, each sent
+  every 1.6 s) has not verified for ``status_page_timeout`` (someone jams the SEAL that
+  carries it: its counters would stay hidden), when the robot reports at least
+  ``ROBOT_NOISE_WARN`` unsynced, malformed, CRC-failed or dropped (beyond its MAC budget)
+  candidates, or authentic commands held by its fail-safe, within ``robot_rejection_hold``
+  (junk or a trickle of forgeries on the channel), when STOP is streamed for stale input,
   before the robot's epoch is adopted, and when the load of either direction is above 80 %
   of the budget over the rate window.  It is ERROR when the port is gone or the command
   counter cannot be persisted (then no command is sent at all).
@@ -74,14 +85,18 @@ Behaviour:
   ``pose_omega_max`` allows) or a spoof was detected and no block has verified since.
 * Shutdown (``on_shutdown``, called by run_node while the context is still valid): sends
   ``stop_frames`` STOP frames, waits (bounded) for them to leave, closes the port.
-* Keys: ``key_file`` or ``key_env`` names where the key is (docs/protocol.md section 9);
-  the key itself is never a parameter and never logged.  ``authenticate: false`` (with no
-  key) is the only way to run unauthenticated.  ``counter_file`` (required with a key)
-  persists the command counter's high-water mark, reserved 3000 counters (60 s) ahead and
-  fsynced with its directory, so that a restarted bridge never reuses a counter with the
-  same key; a missing file is an error unless ``counter_file_init: true`` creates it (the
-  first use of a key).  A mark that cannot be written stops the sending (the robot stops on
-  its watchdog) and the link reports ERROR until it can be written again.
+* Keys: ``key_file`` or ``key_env`` names where the key is (docs/protocol.md section 11);
+  the key itself is never a parameter and never logged.  ``robot_id`` names the robot (it is
+  bound into every MAC); with ``key_is_master: true`` the key is a fleet's master key and
+  the bridge derives the robot's own key from it (``robot_key(master, robot_id)``).
+  ``authenticate: false`` (with no key) is the only way to run unauthenticated.
+  ``counter_file`` (required with a key) persists the command counter's high-water mark,
+  reserved 3000 counters (60 s) ahead and fsynced with its directory, so that a restarted
+  bridge never reuses a counter with the same key; a missing file is an error unless
+  ``counter_file_init: true`` creates it (the first use of a key).  A mark that cannot be
+  written stops the sending (the robot stops on its watchdog) and the link reports ERROR
+  until it can be written again.  A counter file rolled back (restored from a backup) is
+  recovered from the robot's authenticated echo ahead of it (docs/protocol.md 8.1).
 
 Run on a real robot (set the FTDI latency timer to 1 ms first; its 16 ms default holds
 received bytes for most of a cycle)::
@@ -97,7 +112,6 @@ robot on a pseudo-terminal, and ``-p port:=/tmp/robot.tty`` connects to it.
 
 import collections
 import math
-import os
 import time
 from typing import Any, Deque, Dict, List, Optional, Tuple
 
@@ -107,8 +121,11 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 import serial
 
-from t3mpc_ros.core import protocol
+from t3mpc_ros import link as protocol
 from t3mpc_ros.core.plants import chained_to_unicycle_inputs, unicycle_to_chained
+from t3mpc_ros.link import budget, wire
+from t3mpc_ros.link.bridge import BRIDGE_COUNTERS
+from t3mpc_ros.link.counters import COUNTER_RESERVE, CounterStore  # noqa: F401 (API)
 from t3mpc_ros.nodes.common import Diagnostics, LogThrottle, QOS_DATA, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParameterError, ParamSpec
 
@@ -120,11 +137,9 @@ READ_MAX = 4096
 #: non-blocking (write_timeout 0): pyserial's timed write raises a timeout after a stall
 #: even when every byte went out, and its non-blocking write spins on a full buffer, so
 #: the bridge writes only when the port has room and counts short writes.
-MAX_BACKLOG = protocol.wire_length(protocol.FrameType.COMMAND, protocol.CommandKind.SYNC)
+MAX_BACKLOG = budget.wire_length(protocol.FrameType.COMMAND, protocol.CommandKind.SYNC)
 #: The largest frame on the wire either way (a SYNC command, 19 bytes; a SEAL is 18).
-LARGEST_FRAME = max(protocol.wire_length(protocol.FrameType.SEAL), MAX_BACKLOG)
-#: Counters reserved per write of counter_file (60 s at 50 Hz).
-COUNTER_RESERVE = 3000
+LARGEST_FRAME = max(budget.wire_length(protocol.FrameType.SEAL), MAX_BACKLOG)
 #: Window of the reported byte rates [s]: long enough that one frame more or less at its
 #: ends (timer jitter) moves the rate by 1.5 bytes/s, not the 15 of a 1 s window.
 RATE_WINDOW = 10.0
@@ -136,14 +151,21 @@ _VAR_RATE = 0.025 ** 2 / 12.0          # 25 mrad/s
 
 # The link's counters on /diagnostics; not bytes_in, which is the port's count (it includes
 # bytes_skipped_at_connect), nor commands_sent (frames_sent is the count written).
-_STATS_KEYS = tuple(f for f in protocol.BRIDGE_COUNTERS
+_STATS_KEYS = tuple(f for f in BRIDGE_COUNTERS
                     if f not in ('bytes_in', 'commands_sent'))
 # Robot-side keys: the STATUS field, published as robot_<key>.
 _ROBOT_KEYS = tuple(('commands_accepted' if name == 'accepted' else name, name)
-                    for name, _ in protocol.STATUS_FIELDS)
+                    for name, _ in wire.STATUS_FIELDS)
 # Robot counters that mean someone sent the robot commands it rejected (an attack, a wrong
 # key, a replay).  Stale commands are reported apart: a stall of the laptop makes them too.
 _REJECTIONS = ('mac_errors', 'replays', 'auth_mismatch', 'window_rejects', 'failsafe_trips')
+# Robot counters of junk that costs the link frames without a MAC failure (13 three-byte
+# payloads a cycle made genuine NORMAL frames "unsynced"; a flood beyond the MAC budget is
+# "dropped"), and of authentic commands a latched fail-safe held.
+_NOISE = ('unsynced', 'malformed', 'crc_errors', 'dropped', 'failsafe_held')
+#: WARN when the robot reports at least this many of _NOISE within robot_rejection_hold
+#: (genuine traffic: a few unsynced frames after an outage, a CRC error per bit flip).
+ROBOT_NOISE_WARN = 10
 
 
 def _port_reason(value: str) -> Optional[str]:
@@ -171,6 +193,12 @@ SPECS = [
               'is never a parameter itself', read_only=True),
     ParamSpec('key_env', '', 'environment variable holding the link key in hex',
               read_only=True),
+    ParamSpec('robot_id', 0, 'id of the robot this bridge talks to (bound into every MAC; 0 '
+              'for a lone robot, 1..N in a fleet)', range=(0, wire.ROBOT_ID_MAX),
+              read_only=True),
+    ParamSpec('key_is_master', False, 'the key is a fleet master key: the bridge derives '
+              'the robot key HMAC-SHA256(master, "I" || robot_id) (the robot holds only that)',
+              read_only=True),
     ParamSpec('counter_file', '', 'file persisting the command counter high-water mark '
               'across restarts; required with authentication (a counter is never reused '
               'for a key)', read_only=True),
@@ -189,6 +217,9 @@ SPECS = [
     ParamSpec('telemetry_auth_timeout', 0.5, 'the link WARNs when no telemetry block has '
               'verified for this long (spoofing, or heavy loss)', range=(0.2, 60.0),
               unit='s'),
+    ParamSpec('status_page_timeout', 4.0, "the link WARNs when one of the robot's STATUS "
+              'pages (1-4, each every 1.6 s) has not verified for this long (a jammed SEAL '
+              'hides its counters)', range=(2.0, 600.0), unit='s'),
     ParamSpec('stop_frames', 3, 'STOP frames sent on shutdown', range=(1, 50)),
     ParamSpec('zero_frames_after_connect', 5, 'STOP frames sent after each (re)connection '
               'before any command', range=(1, 500)),
@@ -227,71 +258,9 @@ def _cross_check(values: Dict[str, Any]) -> Optional[str]:
                 'command counter (with counter_file_init: true the first time)')
     if not values['authenticate'] and sources:
         return 'authenticate is false: {} must be empty'.format(' and '.join(sources))
+    if not values['authenticate'] and values['key_is_master']:
+        return 'authenticate is false: key_is_master must be false (there is no key)'
     return None
-
-
-class CounterStore:
-    """
-    Persist the command counter's high-water mark H: every counter <= H may have been used.
-
-    On start the bridge resumes after H.  Before a counter above the stored mark is used,
-    :meth:`before_use` writes a new mark ``reserve`` counters ahead: to a temporary file,
-    fsynced, renamed over the file, and the directory fsynced, so that a power loss cannot
-    roll the mark back.  A crash loses at most the unused rest of a reservation, never
-    reuses a counter.  A failed write raises, and the counter is not used.
-
-    :param path: the file (one decimal integer).
-    :param reserve: counters reserved per write.
-    :param create: create a missing file at 0 (the first use of a key); otherwise a missing
-        file is an error, since it cannot be told from a lost one.
-    :raises ValueError: if the file is missing (without ``create``) or holds something else.
-    :raises OSError: if the first reservation cannot be written.
-    """
-
-    def __init__(self, path: str, reserve: int = COUNTER_RESERVE, create: bool = False):
-        self.path = path
-        self.reserve = reserve
-        try:
-            with open(path, 'r', encoding='ascii') as handle:
-                text = handle.read(64).strip()
-        except FileNotFoundError:
-            if not create:
-                raise ValueError(
-                    'counter_file {!r} does not exist: without it a counter could be reused; '
-                    'set counter_file_init: true to create it (only the first time a key is '
-                    'used)'.format(path)) from None
-            text = '0'
-        except (OSError, UnicodeDecodeError) as err:
-            raise ValueError('counter_file {!r}: cannot read ({})'.format(
-                path, getattr(err, 'strerror', None) or type(err).__name__)) from None
-        if not text.isdigit() or int(text) >= protocol.COUNTER_MAX:
-            raise ValueError('counter_file {!r}: must hold one integer in [0, {}) '
-                             '(the highest counter that may have been used)'.format(
-                                 path, protocol.COUNTER_MAX))
-        self.start = int(text)
-        self.mark = self.start
-        self.write(self.start + self.reserve)
-
-    def write(self, mark: int) -> None:
-        """Persist ``mark`` (file and directory fsynced); raises OSError on failure."""
-        mark = min(mark, protocol.COUNTER_MAX - 1)
-        temporary = '{}.tmp'.format(self.path)
-        with open(temporary, 'w', encoding='ascii') as handle:
-            handle.write('{}\n'.format(mark))
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, self.path)
-        directory = os.open(os.path.dirname(os.path.abspath(self.path)), os.O_RDONLY)
-        try:
-            os.fsync(directory)
-        finally:
-            os.close(directory)
-        self.mark = mark
-
-    def before_use(self, counter: int) -> None:
-        """Make sure ``counter`` is below the stored mark (write a new one if it is not)."""
-        if counter > self.mark:
-            self.write(counter + self.reserve)
 
 
 class SerialBridgeNode(Node):
@@ -330,7 +299,8 @@ class SerialBridgeNode(Node):
                 self.get_fully_qualified_name(), err)) from None
         self.link = protocol.BridgeLink(
             self._key, values['authenticate'], counter_start=counter_start, limits=limits,
-            before_use=None if self._counters is None else self._counters.before_use)
+            before_use=None if self._counters is None else self._counters.before_use,
+            robot_id=values['robot_id'])
         self._persist_error = ''              # set while the counter cannot be persisted
         # The robot's counters (kept over reconnections: it is the same robot).
         self.robot = protocol.RobotCounters()
@@ -339,6 +309,7 @@ class SerialBridgeNode(Node):
         # (arrival, {counter: increment}) of STATUS pages reporting new rejections, and
         # (time, kind) of spoofs and implausible poses, within robot_rejection_hold.
         self._rejections: Deque[Tuple[float, Dict[str, int]]] = collections.deque()
+        self._noise: Deque[Tuple[float, Dict[str, int]]] = collections.deque()
         self._alarms: Deque[Tuple[float, str]] = collections.deque()
         self.state_pub = self.create_publisher(Vector3Stamped, 'state', QOS_DATA)
         self.odom_pub = self.create_publisher(Odometry, 'odom', QOS_DATA)
@@ -389,7 +360,10 @@ class SerialBridgeNode(Node):
         if not values['authenticate']:
             return None
         try:
-            return protocol.load_key(values['key_file'] or None, values['key_env'] or None)
+            key = protocol.load_key(values['key_file'] or None, values['key_env'] or None)
+            if values['key_is_master']:
+                key = protocol.robot_key(key, values['robot_id'])
+            return key
         except protocol.ProtocolError as err:
             raise ParameterError("node '{}': {}".format(
                 self.get_fully_qualified_name(), err)) from None
@@ -634,6 +608,9 @@ class SerialBridgeNode(Node):
         now = time.monotonic()
         self._status_at = now
         new = self.robot.update(page)
+        noise = {key: new[key] for key in _NOISE if new.get(key)}
+        if noise:
+            self._noise.append((now, noise))
         rejected = {key: new[key] for key in _REJECTIONS + ('stale',) if new.get(key)}
         if rejected:
             self._rejections.append((now, rejected))
@@ -649,6 +626,8 @@ class SerialBridgeNode(Node):
             self._rejections.popleft()
         while self._alarms and now - self._alarms[0][0] > hold:
             self._alarms.popleft()
+        while self._noise and now - self._noise[0][0] > hold:
+            self._noise.popleft()
         rejections: Dict[str, int] = collections.Counter()
         for _, item in self._rejections:
             rejections.update(item)
@@ -726,6 +705,10 @@ class SerialBridgeNode(Node):
                       for key, name in _ROBOT_KEYS})
         stats['robot_epochs'] = self.robot.epochs
         stats['robot_failsafe'] = self.link.robot_failsafe
+        stats['robot_id'] = self.link.robot_id
+        for page in range(1, len(wire.STATUS_PAGES) + 1):
+            at = self.link.page_verified_at.get(page)
+            stats['status_page{}_age_s'.format(page)] = -1.0 if at is None else now - at
         stats['epoch_adopted'] = self.link.epoch is not None
         stats['telemetry_trusted'] = self.link.trusted
         stats['robot_status_age_s'] = (now - self._status_at) if self._status_at is not None \
@@ -737,7 +720,7 @@ class SerialBridgeNode(Node):
         elapsed = now - since
         stats.update({
             'budget_bytes_per_s': self.budget,
-            'limit_bytes_per_s': protocol.BUDGET_LIMIT * self.budget,
+            'limit_bytes_per_s': budget.BUDGET_LIMIT * self.budget,
             'bytes_out_per_s': rates[0], 'bytes_in_per_s': rates[1],
             'load_out_pct': 100.0 * rates[0] / self.budget,
             'load_in_pct': 100.0 * rates[1] / self.budget,
@@ -785,6 +768,20 @@ class SerialBridgeNode(Node):
                 alarms['pose_implausible'], hold))
         if self.link.robot_failsafe:
             warnings.append('the fail-safe of the robot is latched (repeated MAC failures)')
+        noise: Dict[str, int] = collections.Counter()
+        for _, item in self._noise:
+            noise.update(item)
+        if sum(noise.values()) >= ROBOT_NOISE_WARN:
+            warnings.append('the robot reports {} in the last {:g} s (junk or forgeries on '
+                            'the channel)'.format(', '.join(
+                                '{} {}'.format(n, key) for key, n in sorted(noise.items())),
+                                hold))
+        missing = self._missing_pages(now)
+        if missing:
+            warnings.append('robot STATUS page {} not verified for {:g} s (a jammed SEAL '
+                            'hides its counters)'.format(
+                                ', '.join(str(page) for page in missing),
+                                self.params.values['status_page_timeout']))
         if self.link.authenticated and self.connected:
             verified = stats['verified_age_s']
             if self.link.epoch is None:
@@ -808,6 +805,16 @@ class SerialBridgeNode(Node):
         else:
             level, message = 'OK', 'link up'
         self.diagnostics.publish('link', level, message, stats)
+
+    def _missing_pages(self, now: float) -> List[int]:
+        """Return the STATUS pages not verified within status_page_timeout (connected)."""
+        timeout = self.params.values['status_page_timeout']
+        if not (self.link.authenticated and self.connected and self.link.epoch is not None) \
+                or self._connected_at is None:
+            return []
+        since = self._connected_at
+        return [page for page in range(1, len(wire.STATUS_PAGES) + 1)
+                if now - max(self.link.page_verified_at.get(page, since), since) > timeout]
 
     # ------------------------------------------------------------------ shutdown
     def on_shutdown(self) -> None:
