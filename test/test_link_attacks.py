@@ -199,11 +199,13 @@ def test_a_fifo_as_key_file_is_refused_at_once(tmp_path):
     thread = threading.Thread(target=load, daemon=True)
     thread.start()
     thread.join(timeout=5.0)
-    if thread.is_alive():
+    hung = thread.is_alive()
+    if hung:
         # Unblock the reader of the old code (it waits for a writer) before failing.
         with open(fifo, 'w') as writer:
             writer.write(KEY.hex())
         thread.join(timeout=5.0)
+    assert not hung, 'load_key blocked on the FIFO'
     assert outcome and 'not a regular file' in outcome[0]
     assert stat.S_ISFIFO(os.stat(fifo).st_mode)
 
