@@ -27,45 +27,145 @@ static const uint32_t k_rounds[64] T3_K_STORAGE = {
     0x5b9cca4fUL, 0x682e6ff3UL, 0x748f82eeUL, 0x78a5636fUL, 0x84c87814UL, 0x8cc70208UL,
     0x90befffaUL, 0xa4506cebUL, 0xbef9a3f7UL, 0xc67178f2UL};
 
-/* Section 5.3.3: the initial hash value. */
-static const uint32_t h_initial[8] = {0x6a09e667UL, 0xbb67ae85UL, 0x3c6ef372UL,
-                                      0xa54ff53aUL, 0x510e527fUL, 0x9b05688cUL,
-                                      0x1f83d9abUL, 0x5be0cd19UL};
+/* Section 5.3.3: the initial hash value (in flash on AVR too: it is copied, never
+ * written). */
+static const uint32_t h_initial[8] T3_K_STORAGE = {0x6a09e667UL, 0xbb67ae85UL, 0x3c6ef372UL,
+                                                   0xa54ff53aUL, 0x510e527fUL, 0x9b05688cUL,
+                                                   0x1f83d9abUL, 0x5be0cd19UL};
 
-static uint32_t rotr(uint32_t x, uint8_t n) { return (x >> n) | (x << (32 - n)); }
+static void load_initial(uint32_t h[8])
+{
+#ifdef __AVR__
+    memcpy_P(h, h_initial, sizeof h_initial);
+#else
+    memcpy(h, h_initial, sizeof h_initial);
+#endif
+}
+
+/*
+ * Rotations for an 8-bit core.  avr-gcc compiles a 32-bit rotate or shift by n bits as a
+ * loop of n single-bit steps (about 7 cycles each), but a rotate by 8, 16 or 24 as byte
+ * moves and a rotate or shift by one bit as four or five instructions.  So every rotate of
+ * FIPS 180-4 is written as a byte rotation plus at most three one-bit steps, and the three
+ * rotates of each Sigma are nested so that the bit steps are shared:
+ *   Sigma0(a) = rotr2(a ^ rotr11(a ^ rotr9(a)))  = rotr2 ^ rotr13 ^ rotr22
+ *   Sigma1(e) = rotr6(e ^ rotr5(e ^ rotr14(e)))  = rotr6 ^ rotr11 ^ rotr25
+ * T3_OPAQUE keeps avr-gcc from folding consecutive one-bit shifts back into a loop.  On a
+ * 32- or 64-bit host the compiler turns all of it back into rotate instructions.
+ */
+#if defined(__GNUC__)
+#define T3_INLINE static inline __attribute__((always_inline))
+#else
+#define T3_INLINE static inline
+#endif
+#if defined(__AVR__) && defined(__GNUC__)
+#define T3_OPAQUE(x) __asm__("" : "+r"(x))
+#else
+#define T3_OPAQUE(x) ((void)0)
+#endif
+
+T3_INLINE uint32_t rotr8(uint32_t x) { return (x >> 8) | (x << 24); }
+T3_INLINE uint32_t rot16(uint32_t x) { return (x >> 16) | (x << 16); }
+T3_INLINE uint32_t rotr1(uint32_t x) { T3_OPAQUE(x); return (x >> 1) | (x << 31); }
+T3_INLINE uint32_t rotl1(uint32_t x) { T3_OPAQUE(x); return (x << 1) | (x >> 31); }
+T3_INLINE uint32_t shr1(uint32_t x) { T3_OPAQUE(x); return x >> 1; }
+
+T3_INLINE uint32_t big_sigma0(uint32_t a)
+{
+    uint32_t t = a ^ rotr1(rotr8(a));                          /* a ^ rotr9 */
+    t = a ^ rotr1(rotr1(rotr1(rotr8(t))));                     /* a ^ rotr11(..) */
+    return rotr1(rotr1(t));                                    /* rotr2(..) */
+}
+
+T3_INLINE uint32_t big_sigma1(uint32_t e)
+{
+    uint32_t t = e ^ rotl1(rotl1(rot16(e)));                   /* e ^ rotr14 */
+    t = e ^ rotl1(rotl1(rotl1(rotr8(t))));                     /* e ^ rotr5(..) */
+    return rotl1(rotl1(rotr8(t)));                             /* rotr6(..) */
+}
+
+T3_INLINE uint32_t small_sigma0(uint32_t x)
+{
+    /* rotr7 ^ rotr18 ^ shr3 */
+    return rotl1(rotr8(x)) ^ rotr1(rotr1(rot16(x))) ^ shr1(shr1(shr1(x)));
+}
+
+T3_INLINE uint32_t small_sigma1(uint32_t x)
+{
+    /* rotr17 ^ rotr19 ^ shr10: rotr19 = rotr2(rotr17); shr10 = shr2(shr8). */
+    uint32_t r17 = rotr1(rot16(x));
+    return r17 ^ rotr1(rotr1(r17)) ^ shr1(shr1(x >> 8));
+}
+
+/* The working variables and the schedule live in static storage: on AVR every access is
+ * then a 2-cycle load or store at a fixed address (a 96-byte stack frame would be reached
+ * through pointer arithmetic, as the displacement stops at 63).  compress is therefore not
+ * reentrant; nothing in t3link calls it from an interrupt. */
+static uint32_t work[8];
+static uint32_t sched[16];
+
+/* One round: variables named as for round k of an 8-round group (a = work[A], ...); wk is
+ * its schedule word.  Only d and h are written: they are the next group's e and a. */
+#define T3_ROUND(A, B, C, D, E, F, G, H, wk, kk)                                           \
+    do {                                                                                   \
+        uint32_t e_ = work[E], a_ = work[A];                                               \
+        uint32_t t1_ = work[H] + big_sigma1(e_) + (work[G] ^ (e_ & (work[F] ^ work[G]))) + \
+                       (kk) + (wk);                                                        \
+        work[D] += t1_;                                                                    \
+        work[H] = t1_ + big_sigma0(a_) + ((a_ & work[B]) | (work[C] & (a_ | work[B])));    \
+    } while (0)
 
 static void compress(uint32_t h[8], const uint8_t block[T3_SHA256_BLOCK])
 {
-    uint32_t w[16];
-    uint32_t s[8];
+    /* The schedule is computed in place in 16 words (W[t] overwrites W[t-16]).  The eight
+     * working variables do not move: round t uses them renamed by t mod 8, so the rounds
+     * are unrolled in groups of eight and each names its variables by constant index.
+     * Within a group starting at t (a multiple of 8) the schedule's half t mod 16 is `now`
+     * and the other half `other`, so W[t+k-2], W[t+k-7], W[t+k-15] all sit at constant
+     * offsets from one of the two. */
     uint8_t i;
     for (i = 0; i < 16; ++i) {
-        w[i] = ((uint32_t)block[4 * i] << 24) | ((uint32_t)block[4 * i + 1] << 16) |
-               ((uint32_t)block[4 * i + 2] << 8) | (uint32_t)block[4 * i + 3];
+        const uint8_t *b = block + 4 * i;
+        sched[i] = ((uint32_t)b[0] << 24) | ((uint32_t)b[1] << 16) | ((uint32_t)b[2] << 8) |
+                   b[3];
     }
-    memcpy(s, h, sizeof s);
-    for (i = 0; i < 64; ++i) {
-        uint32_t t1, t2;
+    memcpy(work, h, sizeof work);
+    for (i = 0; i < 64; i += 8) {
+        uint32_t *now = sched + (i & 8), *other = sched + ((i & 8) ^ 8);
         if (i >= 16) {
-            /* W[t] = s1(W[t-2]) + W[t-7] + s0(W[t-15]) + W[t-16], kept modulo 16. */
-            uint32_t a = w[(i - 15) & 15], b = w[(i - 2) & 15];
-            w[i & 15] += (rotr(b, 17) ^ rotr(b, 19) ^ (b >> 10)) + w[(i - 7) & 15] +
-                         (rotr(a, 7) ^ rotr(a, 18) ^ (a >> 3));
+            /* W[t] = s1(W[t-2]) + W[t-7] + s0(W[t-15]) + W[t-16] */
+            now[0] += small_sigma1(other[6]) + other[1] + small_sigma0(now[1]);
+            now[1] += small_sigma1(other[7]) + other[2] + small_sigma0(now[2]);
+            now[2] += small_sigma1(now[0]) + other[3] + small_sigma0(now[3]);
+            now[3] += small_sigma1(now[1]) + other[4] + small_sigma0(now[4]);
+            now[4] += small_sigma1(now[2]) + other[5] + small_sigma0(now[5]);
+            now[5] += small_sigma1(now[3]) + other[6] + small_sigma0(now[6]);
+            now[6] += small_sigma1(now[4]) + other[7] + small_sigma0(now[7]);
+            now[7] += small_sigma1(now[5]) + now[0] + small_sigma0(other[0]);
         }
-        t1 = s[7] + (rotr(s[4], 6) ^ rotr(s[4], 11) ^ rotr(s[4], 25)) +
-             ((s[4] & s[5]) ^ (~s[4] & s[6])) + T3_K(i) + w[i & 15];
-        t2 = (rotr(s[0], 2) ^ rotr(s[0], 13) ^ rotr(s[0], 22)) +
-             ((s[0] & s[1]) ^ (s[0] & s[2]) ^ (s[1] & s[2]));
-        memmove(&s[1], &s[0], 7 * sizeof s[0]);
-        s[4] += t1;
-        s[0] = t1 + t2;
+        T3_ROUND(0, 1, 2, 3, 4, 5, 6, 7, now[0], T3_K(i));
+        T3_ROUND(7, 0, 1, 2, 3, 4, 5, 6, now[1], T3_K(i + 1));
+        T3_ROUND(6, 7, 0, 1, 2, 3, 4, 5, now[2], T3_K(i + 2));
+        T3_ROUND(5, 6, 7, 0, 1, 2, 3, 4, now[3], T3_K(i + 3));
+        T3_ROUND(4, 5, 6, 7, 0, 1, 2, 3, now[4], T3_K(i + 4));
+        T3_ROUND(3, 4, 5, 6, 7, 0, 1, 2, now[5], T3_K(i + 5));
+        T3_ROUND(2, 3, 4, 5, 6, 7, 0, 1, now[6], T3_K(i + 6));
+        T3_ROUND(1, 2, 3, 4, 5, 6, 7, 0, now[7], T3_K(i + 7));
     }
-    for (i = 0; i < 8; ++i) h[i] += s[i];
+    for (i = 0; i < 8; ++i) h[i] += work[i];
+}
+
+void t3_wipe(void *p, size_t n)
+{
+    /* Through a volatile pointer: the stores are side effects the optimiser must keep,
+     * even into a buffer that is dead afterwards (a plain memset there is removed). */
+    volatile uint8_t *q = (volatile uint8_t *)p;
+    while (n--) *q++ = 0;
 }
 
 void t3_sha256_init(t3_sha256 *ctx)
 {
-    memcpy(ctx->h, h_initial, sizeof ctx->h);
+    load_initial(ctx->h);
     ctx->bytes = 0;
     ctx->fill = 0;
 }
@@ -112,9 +212,9 @@ static void pad_state(uint32_t state[8], const uint8_t *secret, size_t len, uint
     uint8_t block[T3_SHA256_BLOCK];
     size_t i;
     for (i = 0; i < T3_SHA256_BLOCK; ++i) block[i] = (uint8_t)((i < len ? secret[i] : 0) ^ pad);
-    memcpy(state, h_initial, 8 * sizeof state[0]);
+    load_initial(state);
     compress(state, block);
-    memset(block, 0, sizeof block);     /* no key material left on the stack */
+    t3_wipe(block, sizeof block);       /* no key material left on the stack */
 }
 
 int t3_hmac_init(t3_hmac_key *key, const uint8_t *secret, size_t len)

@@ -53,6 +53,10 @@ void t3_hmac_end(const t3_hmac_key *key, t3_sha256 *ctx, uint8_t mac[T3_SHA256_D
 void t3_hmac(const t3_hmac_key *key, const uint8_t *msg, size_t len,
              uint8_t mac[T3_SHA256_DIGEST]);
 
+/* Zero n bytes at p in a way the optimiser keeps (volatile stores, as Monocypher's
+ * crypto_wipe): for keys and key-derived buffers that are not read again. */
+void t3_wipe(void *p, size_t n);
+
 /* Constant-time comparison of n bytes: 1 if equal. */
 int t3_equal(const uint8_t *a, const uint8_t *b, size_t n);
 
