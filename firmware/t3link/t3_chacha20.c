@@ -1,24 +1,13 @@
 /* ChaCha20's block function, see t3_chacha20.h. */
 #include "t3_chacha20.h"
+#include "t3_bits.h"
 
-#if defined(__GNUC__)
-#define T3_INLINE static inline __attribute__((always_inline))
-#else
-#define T3_INLINE static inline
-#endif
-#if defined(__AVR__) && defined(__GNUC__)
-/* Keeps avr-gcc from folding one-bit rotations back into a loop of bit steps. */
-#define T3_OPAQUE(x) __asm__("" : "+r"(x))
-#else
-#define T3_OPAQUE(x) ((void)0)
-#endif
+/* rotl12 = rotr4 of rotl16 (four one-bit steps), rotl7 = rotr1 of rotl8 (one): see
+ * t3_bits.h for why. */
+#define rotl8 t3_rotl8
+#define rotl16 t3_rot16
+#define rotr1 t3_rotr1
 
-/* On an 8-bit core a rotate by 8 or 16 is byte moves and one by a single bit five
- * instructions, while a rotate by n bits is a loop of n steps: so rotl12 = rotr4 of rotl16
- * (four steps) and rotl7 = rotr1 of rotl8 (one step). */
-T3_INLINE uint32_t rotl8(uint32_t x) { return (x << 8) | (x >> 24); }
-T3_INLINE uint32_t rotl16(uint32_t x) { return (x << 16) | (x >> 16); }
-T3_INLINE uint32_t rotr1(uint32_t x) { T3_OPAQUE(x); return (x >> 1) | (x << 31); }
 T3_INLINE uint32_t rotl12(uint32_t x)
 {
     return rotr1(rotr1(rotr1(rotr1(rotl16(x)))));

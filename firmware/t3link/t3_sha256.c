@@ -1,5 +1,6 @@
 /* SHA-256 and HMAC-SHA256, see t3_sha256.h. */
 #include "t3_sha256.h"
+#include "t3_bits.h"
 
 #include <string.h>
 
@@ -42,33 +43,16 @@ static void load_initial(uint32_t h[8])
 #endif
 }
 
-/*
- * Rotations for an 8-bit core.  avr-gcc compiles a 32-bit rotate or shift by n bits as a
- * loop of n single-bit steps (about 7 cycles each), but a rotate by 8, 16 or 24 as byte
- * moves and a rotate or shift by one bit as four or five instructions.  So every rotate of
- * FIPS 180-4 is written as a byte rotation plus at most three one-bit steps, and the three
- * rotates of each Sigma are nested so that the bit steps are shared:
+/* Every rotate of FIPS 180-4 is a byte rotation plus at most three one-bit steps
+ * (t3_bits.h), and the three rotates of each Sigma are nested so that the bit steps are
+ * shared:
  *   Sigma0(a) = rotr2(a ^ rotr11(a ^ rotr9(a)))  = rotr2 ^ rotr13 ^ rotr22
- *   Sigma1(e) = rotr6(e ^ rotr5(e ^ rotr14(e)))  = rotr6 ^ rotr11 ^ rotr25
- * T3_OPAQUE keeps avr-gcc from folding consecutive one-bit shifts back into a loop.  On a
- * 32- or 64-bit host the compiler turns all of it back into rotate instructions.
- */
-#if defined(__GNUC__)
-#define T3_INLINE static inline __attribute__((always_inline))
-#else
-#define T3_INLINE static inline
-#endif
-#if defined(__AVR__) && defined(__GNUC__)
-#define T3_OPAQUE(x) __asm__("" : "+r"(x))
-#else
-#define T3_OPAQUE(x) ((void)0)
-#endif
-
-T3_INLINE uint32_t rotr8(uint32_t x) { return (x >> 8) | (x << 24); }
-T3_INLINE uint32_t rot16(uint32_t x) { return (x >> 16) | (x << 16); }
-T3_INLINE uint32_t rotr1(uint32_t x) { T3_OPAQUE(x); return (x >> 1) | (x << 31); }
-T3_INLINE uint32_t rotl1(uint32_t x) { T3_OPAQUE(x); return (x << 1) | (x >> 31); }
-T3_INLINE uint32_t shr1(uint32_t x) { T3_OPAQUE(x); return x >> 1; }
+ *   Sigma1(e) = rotr6(e ^ rotr5(e ^ rotr14(e)))  = rotr6 ^ rotr11 ^ rotr25 */
+#define rotr8 t3_rotr8
+#define rot16 t3_rot16
+#define rotr1 t3_rotr1
+#define rotl1 t3_rotl1
+#define shr1 t3_shr1
 
 T3_INLINE uint32_t big_sigma0(uint32_t a)
 {
