@@ -7,23 +7,34 @@
  * the way.  Integers are decimal.
  *
  *   crc HEX | cobs HEX | uncobs HEX | sha HEX | hmac KEY MSG
+ *   chacha KEY COUNTER NONCE                      -> the 64-byte block
+ *   cipherkey KEY C|T | robotkey MASTER ID        -> the 32-byte key
  *   fixed VALUE SCALE LIMIT                       -> CODE SATURATED
  *   pose X Y THETA V OMEGA                        -> X Y THETA V OMEGA SATURATED (codes)
- *   cmd KIND KEY|- COUNTER EPOCH ECHO V OMEGA STOP -> wire hex (KIND normal|sync|hello|plain)
- *   tlm SEQ X Y THETA V OMEGA                     -> wire hex
- *   seal TICK PAYLOAD BODIES|- KEY|- EPOCH ECHO_COUNTER FAILSAFE -> wire hex
- *   bootepoch KEY BOOT_COUNT                      -> epoch
+ *   cmd KIND KEY|- COUNTER EPOCH ECHO V OMEGA STOP [ROBOT_ID]
+ *                                                 -> wire hex (KIND normal|sync|hello|plain)
+ *   tlm SEQ X Y THETA V OMEGA [KEY EPOCH TICK]    -> wire hex (with KEY: encrypted)
+ *   seal TICK PAYLOAD BODIES|- KEY|- EPOCH ECHO_COUNTER FAILSAFE [ROBOT_ID] -> wire hex
+ *   epoch KEY ROBOT_ID BOOT_COUNT SUB ENTROPY     -> epoch (t3_epoch_derive)
  *   epochs E...                                   -> ok (the epochs the link draws, in order)
- *   link KEY|- AUTH TIMEOUT_MS                    -> ok | ERR
+ *   subs                                          -> the sub arguments it was asked with
+ *   link KEY|- AUTH TIMEOUT_MS [ROBOT_ID]         -> ok | ERR
  *   feed NOW_MS HEX                               -> cmds=... counts=... buffered=N
  *   drive NOW_MS                                  -> DRIVING V OMEGA WATCHDOG_STOPS
  *   next X Y THETA V OMEGA                        -> wire hex of the link's next frame
  *   state                                         -> EPOCH TICK HAVE_LAST LAST ECHO FAILSAFE
+ *   linkbytes                                     -> the t3_link struct, hex (secrets scan)
+ *   eeprom HEX                                    -> ok (the emulated EEPROM's 14 bytes)
+ *   boot WRITES TORN                              -> RESULT COUNT EEPROM_HEX: a boot whose
+ *        power fails after WRITES byte writes (-1: never), the next write storing TORN
+ *        (-1: nothing); RESULT is t3_bootcount_next's return (-1 after a failure)
+ *   bootcount                                     -> the stored count
  */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
+#include "t3_bootcount.h"
 #include "t3link.h"
 
 #define LINE_MAX_CHARS 20000
@@ -36,12 +47,38 @@ static uint8_t data2[DATA_MAX];
 static t3_link link_state;
 static uint32_t epochs[MAX_EPOCHS];
 static unsigned n_epochs, next_epoch;
+static uint16_t subs[MAX_EPOCHS];
+static unsigned n_subs;
+static uint8_t eeprom[T3_BOOTCOUNT_BYTES];
+static long writes_left, torn_value;
 
-static uint32_t queued_epoch(void *ctx)
+static uint32_t queued_epoch(void *ctx, uint16_t sub)
 {
     (void)ctx;
+    if (n_subs < MAX_EPOCHS) subs[n_subs++] = sub;
     /* The tests give every epoch the link will draw; 0 (refused) shows a missing one. */
     return next_epoch < n_epochs ? epochs[next_epoch++] : 0;
+}
+
+static uint8_t ee_read(void *ctx, uint16_t addr)
+{
+    (void)ctx;
+    return eeprom[addr % T3_BOOTCOUNT_BYTES];
+}
+
+/* The power fails after writes_left writes: the next one stores torn_value (or nothing),
+ * those after it nothing. */
+static void ee_write(void *ctx, uint16_t addr, uint8_t value)
+{
+    (void)ctx;
+    if (writes_left < 0 || writes_left-- > 0) {
+        eeprom[addr % T3_BOOTCOUNT_BYTES] = value;
+    } else if (writes_left == -1 && torn_value >= 0) {
+        eeprom[addr % T3_BOOTCOUNT_BYTES] = (uint8_t)torn_value;
+        writes_left = -2;
+    } else {
+        writes_left = -2;
+    }
 }
 
 static int unhex(const char *s, uint8_t *out, size_t cap)
@@ -90,7 +127,7 @@ static void print_counts(const t3_counts *c)
                                c->unsynced, c->window_rejects, c->malformed,
                                c->failsafe_trips, c->bytes_in, c->overruns, c->hello,
                                c->failsafe_held, c->frames_lost, c->largest_gap,
-                               c->epochs};
+                               c->epochs, c->dropped};
     size_t i;
     printf(" counts=");
     for (i = 0; i < sizeof values / sizeof values[0]; ++i)
@@ -129,6 +166,19 @@ static int handle(int argc, char **argv)
         if (t3_hmac_init(&key, data2, (size_t)k) != 0) return -1;
         t3_hmac(&key, data, (size_t)n, mac);
         print_hex(mac, sizeof mac);
+    } else if (!strcmp(op, "chacha") && argc == 4) {
+        uint8_t nonce[T3_CHACHA20_NONCE], block[T3_CHACHA20_BLOCK];
+        if (unhex(argv[1], data, DATA_MAX) != T3_CHACHA20_KEY ||
+            unhex(argv[3], nonce, sizeof nonce) != T3_CHACHA20_NONCE)
+            return -1;
+        t3_chacha20_block(data, (uint32_t)integer(argv[2]), nonce, block);
+        print_hex(block, sizeof block);
+    } else if ((!strcmp(op, "cipherkey") || !strcmp(op, "robotkey")) && argc == 3) {
+        uint8_t out[32];
+        if (key_arg(argv[1], &key, &bad) == NULL || bad) return -1;
+        if (op[0] == 'c') t3_cipher_key(&key, (uint8_t)argv[2][0], out);
+        else t3_robot_key(&key, (uint16_t)integer(argv[2]), out);
+        print_hex(out, sizeof out);
     } else if (!strcmp(op, "fixed") && argc == 4) {
         uint8_t sat;
         long code = t3_fixed(number(argv[1]), number(argv[2]), (long)integer(argv[3]), &sat);
@@ -138,7 +188,7 @@ static int handle(int argc, char **argv)
         pose_args(argv + 1, &pose);
         printf("%d %d %d %d %d %u", pose.x, pose.y, pose.theta, pose.v, pose.omega,
                pose.saturated);
-    } else if (!strcmp(op, "cmd") && argc == 9) {
+    } else if (!strcmp(op, "cmd") && (argc == 9 || argc == 10)) {
         static const char *const kinds[] = {"normal", "sync", "hello", "plain"};
         uint8_t kind;
         const t3_hmac_key *k = key_arg(argv[2], &key, &bad);
@@ -148,14 +198,22 @@ static int handle(int argc, char **argv)
                                           (uint32_t)integer(argv[4]),
                                           (uint32_t)integer(argv[5]), (int16_t)atoi(argv[6]),
                                           (int16_t)atoi(argv[7]), (uint8_t)atoi(argv[8]), k,
+                                          (uint16_t)(argc == 10 ? integer(argv[9]) : 0),
                                           data));
-    } else if (!strcmp(op, "tlm") && argc == 7) {
+    } else if (!strcmp(op, "tlm") && (argc == 7 || argc == 10)) {
         t3_pose pose;
         uint8_t raw[T3_TLM_BODY + T3_CRC_LEN];
         pose_args(argv + 2, &pose);
         t3_telemetry_body((uint8_t)integer(argv[1]), &pose, raw);
+        if (argc == 10) {
+            uint8_t tlm_key[T3_CHACHA20_KEY];
+            if (key_arg(argv[7], &key, &bad) == NULL || bad) return -1;
+            t3_cipher_key(&key, 'T', tlm_key);
+            t3_telemetry_crypt(tlm_key, (uint32_t)integer(argv[8]), (uint32_t)integer(argv[9]),
+                               raw);
+        }
         print_hex(data, t3_frame(raw, T3_TLM_BODY, data));
-    } else if (!strcmp(op, "seal") && argc == 8) {
+    } else if (!strcmp(op, "seal") && (argc == 8 || argc == 9)) {
         uint8_t payload[7], bodies[T3_BLOCK_FRAMES - 1][T3_TLM_BODY];
         int m = unhex(argv[3], bodies[0], sizeof bodies);
         const t3_hmac_key *k = key_arg(argv[4], &key, &bad);
@@ -163,26 +221,54 @@ static int handle(int argc, char **argv)
             return -1;
         print_hex(data, t3_encode_seal((uint32_t)integer(argv[1]), payload,
                                        m ? (const uint8_t(*)[T3_TLM_BODY])bodies : NULL, k,
+                                       (uint16_t)(argc == 9 ? integer(argv[8]) : 0),
                                        (uint32_t)integer(argv[5]), (uint32_t)integer(argv[6]),
                                        (uint8_t)atoi(argv[7]), data));
-    } else if (!strcmp(op, "bootepoch") && argc == 3) {
-        if (key_arg(argv[1], &key, &bad) == NULL || bad) return -1;
-        printf("%lu", (unsigned long)t3_epoch_from_boot_count(&key, (uint32_t)integer(argv[2])));
+    } else if (!strcmp(op, "epoch") && argc == 6) {
+        uint8_t entropy[T3_ENTROPY];
+        if (key_arg(argv[1], &key, &bad) == NULL || bad ||
+            unhex(argv[5], entropy, sizeof entropy) != T3_ENTROPY)
+            return -1;
+        printf("%lu", (unsigned long)t3_epoch_derive(&key, (uint16_t)integer(argv[2]),
+                                                     (uint32_t)integer(argv[3]),
+                                                     (uint16_t)integer(argv[4]), entropy));
     } else if (!strcmp(op, "epochs") && argc >= 2) {
         int i;
-        n_epochs = next_epoch = 0;
+        n_epochs = next_epoch = n_subs = 0;
         for (i = 1; i < argc && n_epochs < MAX_EPOCHS; ++i)
             epochs[n_epochs++] = (uint32_t)integer(argv[i]);
         printf("ok");
-    } else if (!strcmp(op, "link") && argc == 4) {
+    } else if (!strcmp(op, "subs") && argc == 1) {
+        unsigned i;
+        for (i = 0; i < n_subs; ++i) printf("%s%u", i ? " " : "", subs[i]);
+        if (n_subs == 0) printf("-");
+    } else if (!strcmp(op, "linkbytes") && argc == 1) {
+        print_hex((const uint8_t *)&link_state, sizeof link_state);
+    } else if (!strcmp(op, "eeprom") && argc == 2) {
+        if (unhex(argv[1], eeprom, sizeof eeprom) != (int)sizeof eeprom) return -1;
+        printf("ok");
+    } else if (!strcmp(op, "bootcount") && argc == 1) {
+        t3_eeprom ee = {ee_read, ee_write, NULL, 0};
+        printf("%lu", (unsigned long)t3_bootcount_read(&ee));
+    } else if (!strcmp(op, "boot") && argc == 3) {
+        t3_eeprom ee = {ee_read, ee_write, NULL, 0};
+        uint32_t count = 0;
+        int result;
+        writes_left = atol(argv[1]);
+        torn_value = atol(argv[2]);
+        result = t3_bootcount_next(&ee, &count);
+        printf("%d %lu ", result, (unsigned long)count);
+        print_hex(eeprom, sizeof eeprom);
+    } else if (!strcmp(op, "link") && (argc == 4 || argc == 5)) {
         int k = 0;
         const uint8_t *secret = NULL;
         if (strcmp(argv[1], "-")) {
             if ((k = unhex(argv[1], data2, DATA_MAX)) < 0) return -1;
             secret = data2;
         }
-        if (t3_link_init(&link_state, secret, (size_t)k, (uint8_t)atoi(argv[2]), queued_epoch,
-                         NULL, (uint16_t)integer(argv[3])) != 0)
+        if (t3_link_init(&link_state, secret, (size_t)k, (uint8_t)atoi(argv[2]),
+                         (uint16_t)(argc == 5 ? integer(argv[4]) : 0), queued_epoch, NULL,
+                         (uint16_t)integer(argv[3])) != 0)
             printf("ERR");
         else
             printf("ok");

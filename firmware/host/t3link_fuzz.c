@@ -12,7 +12,8 @@
  *   - a command the link returns is one the genuine sender made, with its values and the
  *     tick it echoed, at most T3_FRESHNESS_TICKS old, its counter above every counter
  *     returned before, and never while the fail-safe is latched;
- *   - the counters add up: accepted >= commands returned, frames never lost in the count;
+ *   - the counters add up: in every epoch, accepted >= the commands returned in it (the
+ *     link's counters restart with each epoch, so the sum is taken per epoch);
  *   - per tick, the link's command through the drive's acceleration limits (t3_drive, the
  *     limits varied by round, none in a quarter of them, a hard stop now and then while
  *     not driving): no applied speed moves more than its step from the tick before, and
@@ -50,9 +51,10 @@ static uint32_t rnd(void)
     return rng_state;
 }
 
-static uint32_t next_epoch(void *ctx)
+static uint32_t next_epoch(void *ctx, uint16_t sub)
 {
     (void)ctx;
+    (void)sub;
     return ++epoch_counter * 2654435761UL | 1;
 }
 
@@ -90,10 +92,15 @@ static void feed(t3_link *link, const uint8_t *p, size_t n, uint32_t *highest,
     size_t i;
     for (i = 0; i < n; ++i) {
         t3_command cmd;
+        uint32_t epoch = link->epoch;
         int got = t3_link_feed(link, p[i], 0, &cmd);
         if (link->len > T3_BUFFER_CAP) fail("buffer above its cap", round);
+        if (link->epoch != epoch) *returned = 0;      /* the stuck rule: counters restart */
         if (!got) continue;
         ++*returned;
+        ++total_returned;
+        if (link->counts.accepted < *returned)
+            fail("accepted below the commands returned in this epoch", round);
         if (cmd.counter == 0 || cmd.counter > MAX_COUNTER || cmd.counter <= *highest)
             fail("returned a counter the sender never used, or not above the last", round);
         if (cmd.v != sent_v[cmd.counter] || cmd.omega != sent_w[cmd.counter] ||
@@ -116,7 +123,7 @@ static void round_of(unsigned long round)
     unsigned long returned = 0;
     int made = 0, step, resync = 1;
     t3_drive drive;
-    t3_link_init(&link, link_key, sizeof link_key, 1, next_epoch, NULL, 200);
+    t3_link_init(&link, link_key, sizeof link_key, 1, 0, next_epoch, NULL, 200);
     t3_drive_init(&drive, (double)(round % 4) * 0.5, (double)(round % 3) * 2.5, 0.02);
     epoch = link.epoch;
     for (step = 0; step < 300 && counter < MAX_COUNTER; ++step) {
@@ -146,7 +153,7 @@ static void round_of(unsigned long round)
             sent_echo[counter] = echo;
             n = t3_encode_command(resync || (counter - 1) % 16 == 0 ? T3_KIND_SYNC
                                                                     : T3_KIND_NORMAL,
-                                  counter, epoch, echo, v, w, stop, &mac_key, buf);
+                                  counter, epoch, echo, v, w, stop, &mac_key, 0, buf);
             resync = 0;
             memcpy(frames[made % 64], buf, n);
             lengths[made % 64] = n;
@@ -182,7 +189,7 @@ static void round_of(unsigned long round)
             for (k = 0; k < m + 2; ++k) raw[k] = (uint8_t)rnd();
             if (kind == 9) {
                 m = 10;
-                raw[0] = 0x88;
+                raw[0] = (uint8_t)(T3_VERSION << 6 | T3_FLAG_AUTH);
                 raw[1] = (uint8_t)(((counter + 1) & 15) << 4 | ((link.tick - 1) & 15));
             }
             n = t3_frame(raw, m, buf);
@@ -191,7 +198,6 @@ static void round_of(unsigned long round)
         drive_tick(&link, &drive, step, round);
     }
     if (link.counts.accepted < returned) fail("accepted below the commands returned", round);
-    total_returned += returned;
 }
 
 #ifdef T3_LIBFUZZER
@@ -202,7 +208,7 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
     unsigned long returned = 0;
     size_t at;
     t3_hmac_init(&mac_key, link_key, sizeof link_key);
-    t3_link_init(&link, link_key, sizeof link_key, 1, next_epoch, NULL, 200);
+    t3_link_init(&link, link_key, sizeof link_key, 1, 0, next_epoch, NULL, 200);
     for (at = 0; at < size; at += 16) {
         uint8_t out[T3_WIRE_MAX];
         t3_pose pose = {0, 0, 0, 0, 0, 0};
@@ -222,7 +228,10 @@ int main(int argc, char **argv)
         return 2;
     }
     rounds = strtoul(argv[1], NULL, 10);
-    rng_state = (uint32_t)strtoul(argv[2], NULL, 10) | 1u;
+    /* Every seed its own stream (seed | 1 made seeds 2k and 2k + 1 the same): a
+     * multiplicative hash of the seed, never the fixed point 0 of xorshift. */
+    rng_state = (uint32_t)(strtoul(argv[2], NULL, 10) * 2654435761UL) ^ 0x6D2B79F5UL;
+    if (rng_state == 0) rng_state = 1;
     t3_hmac_init(&mac_key, link_key, sizeof link_key);
     for (round = 0; round < rounds; ++round) round_of(round);
     printf("rounds=%lu bytes=%lu returned=%lu genuine=%lu epochs=%lu\n", rounds,

@@ -5,16 +5,19 @@
  * encoders: feed every received byte to t3_link_feed, apply t3_link_drive once per period
  * T (clamped to the robot's own limits, then to its drive's acceleration limits, t3_drive.h),
  * integrate the unicycle, and send the next frame
- * of its stream (t3_link_next_frame: telemetry, a SEAL every 10th tick).  Its epochs come
- * from /dev/urandom (the firmware's hardware RNG or EEPROM boot counter).  The
+ * of its stream (t3_link_next_frame: telemetry, a SEAL every 10th tick).  Its epochs are the
+ * firmware's (protocol v3 section 6): t3_epoch_derive over its robot id, a boot counter in
+ * an emulated EEPROM file (t3_bootcount.h, --eeprom; one boot per run), the link's sub and
+ * 8 bytes of entropy from /dev/urandom (or --entropy HEX, to repeat a run); without a key,
+ * random.  The
  * plant is the one of t3mpc_ros.core.plants.UnicyclePlant:
  *     x' = v cos(theta),  y' = v sin(theta) + F(z) + d(t),  theta' = omega,
  * z = (x, tan theta, y), RK4 with the input held over T, so that the closed loop of a
  * robot-mode scenario can be compared with the Python emulator and the offline loop.  As
  * the emulator, the robot is parked (not integrated) until its first driving command.
  *
- *   t3robot_host (--fd N | --port PATH) (--key-file F | --no-auth)
- *                [--x0 X Y THETA] [--F KIND COEF I J]... [--d-constant C]
+ *   t3robot_host (--fd N | --port PATH) (--key-file F | --no-auth) [--robot-id ID]
+ *                [--eeprom FILE] [--entropy HEX16] [--x0 X Y THETA] [--F KIND COEF I J]... [--d-constant C]
  *                [--d-sin AMPLITUDE FREQ_HZ PHASE]... [--T 0.02] [--substeps 4]
  *                [--timeout-ms 200] [--v-max 1.27] [--omega-max 3.175]
  *                [--a-max 0] [--alpha-max 0] [--hard-stop] [--duration S] [--stats FILE]
@@ -37,10 +40,12 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 #include <termios.h>
 #include <time.h>
 #include <unistd.h>
 
+#include "t3_bootcount.h"
 #include "t3link.h"
 
 #define MAX_TERMS 8
@@ -65,13 +70,49 @@ static struct {
 static volatile sig_atomic_t stop_requested;
 static FILE *urandom;
 
-static uint32_t random_epoch(void *ctx)
+/* The firmware's epoch source: the link's key, this boot's count and entropy. */
+typedef struct {
+    const t3_link *link;
+    uint16_t robot_id;
+    uint32_t boot_count;
+    uint8_t entropy[T3_ENTROPY];
+} epoch_source;
+
+static uint32_t derived_epoch(void *ctx, uint16_t sub)
+{
+    const epoch_source *src = (const epoch_source *)ctx;
+    return t3_epoch_derive(&src->link->key, src->robot_id, src->boot_count, sub, src->entropy);
+}
+
+static uint32_t random_epoch(void *ctx, uint16_t sub)
 {
     uint32_t epoch = 0;
     (void)ctx;
+    (void)sub;
     while (epoch == 0)
         if (fread(&epoch, sizeof epoch, 1, urandom) != 1) return 0;
     return epoch;
+}
+
+/* The emulated EEPROM: a file of T3_BOOTCOUNT_BYTES bytes (0xFF, erased, when new). */
+static uint8_t eeprom[T3_BOOTCOUNT_BYTES];
+
+static uint8_t ee_read(void *ctx, uint16_t addr)
+{
+    (void)ctx;
+    return eeprom[addr % T3_BOOTCOUNT_BYTES];
+}
+
+static void ee_write(void *ctx, uint16_t addr, uint8_t value)
+{
+    /* Byte by byte to the file, as an EEPROM is written (a kill between two bytes is a
+     * reset between two byte writes). */
+    FILE *f = (FILE *)ctx;
+    eeprom[addr % T3_BOOTCOUNT_BYTES] = value;
+    if (fseek(f, (long)(addr % T3_BOOTCOUNT_BYTES), SEEK_SET) == 0) {
+        fputc(value, f);
+        fflush(f);
+    }
 }
 
 static void on_signal(int sig)
@@ -163,7 +204,11 @@ static int read_key(const char *path, uint8_t *key, size_t *len)
     /* The bridge's format (docs/protocol.md section 9): hex digits, whitespace around. */
     char text[300];
     size_t n, i, start = 0, end;
-    FILE *f = fopen(path, "r");
+    struct stat st;
+    FILE *f;
+    /* A regular file, checked before it is opened (a FIFO would block the open). */
+    if (stat(path, &st) != 0 || !S_ISREG(st.st_mode)) return -1;
+    f = fopen(path, "r");
     if (!f) return -1;
     n = fread(text, 1, sizeof text - 1, f);
     fclose(f);
@@ -193,6 +238,9 @@ int main(int argc, char **argv)
     double x[3] = {0.0, 0.0, 0.0}, T = 0.02, v_max = 1.27, omega_max = 3.175, duration = 0.0;
     double a_max = 0.0, alpha_max = 0.0;
     int hard_stop = 0;
+    long robot_id = 0;
+    const char *eeprom_path = NULL, *entropy_hex = NULL;
+    static epoch_source source;
     t3_drive drive;
     long timeout_ms = T3_COMMAND_TIMEOUT_MS;
     static t3_link link;
@@ -233,6 +281,26 @@ int main(int argc, char **argv)
             auth = 1;
         } else if (!strcmp(opt, "--no-auth")) {
             auth = 0;
+        } else if (!strcmp(opt, "--robot-id")) {
+            NEED(1);
+            robot_id = (long)number_arg(opt, argv[++a]);
+            if (robot_id < 0 || robot_id > 65535 || robot_id != atof(argv[a]))
+                die(opt, argv[a], "an integer in 0..65535");
+        } else if (!strcmp(opt, "--eeprom")) {
+            NEED(1);
+            eeprom_path = argv[++a];
+        } else if (!strcmp(opt, "--entropy")) {
+            unsigned k;
+            NEED(1);
+            entropy_hex = argv[++a];
+            if (strlen(entropy_hex) != 2 * T3_ENTROPY ||
+                strspn(entropy_hex, "0123456789abcdefABCDEF") != 2 * T3_ENTROPY)
+                die(opt, entropy_hex, "16 hex digits (8 bytes)");
+            for (k = 0; k < T3_ENTROPY; ++k) {
+                unsigned value;
+                sscanf(entropy_hex + 2 * k, "%2x", &value);
+                source.entropy[k] = (uint8_t)value;
+            }
         } else if (!strcmp(opt, "--x0")) {
             NEED(3);
             x[0] = number_arg(opt, argv[++a]);
@@ -320,10 +388,36 @@ int main(int argc, char **argv)
     if (auth < 0) die("key", "", "give --key-file F, or --no-auth explicitly");
     urandom = fopen("/dev/urandom", "rb");
     if (urandom == NULL) die("epoch source", "/dev/urandom", strerror(errno));
-    if (t3_link_init(&link, auth ? key : NULL, key_len, (uint8_t)auth, random_epoch, NULL,
+    if (auth) {
+        /* A boot: count it in the EEPROM first (before any epoch uses it). */
+        if (eeprom_path) {
+            FILE *f = fopen(eeprom_path, "r+b");
+            t3_eeprom ee;
+            memset(eeprom, 0xFF, sizeof eeprom);
+            if (f == NULL) f = fopen(eeprom_path, "w+b");
+            if (f == NULL) die("--eeprom", eeprom_path, strerror(errno));
+            if (fread(eeprom, 1, sizeof eeprom, f) < sizeof eeprom) {
+                rewind(f);
+                fwrite(eeprom, 1, sizeof eeprom, f);    /* a new (erased) EEPROM */
+            }
+            ee.read = ee_read;
+            ee.write = ee_write;
+            ee.ctx = f;
+            ee.base = 0;
+            if (t3_bootcount_next(&ee, &source.boot_count) != 0)
+                die("--eeprom", eeprom_path, "a boot counter that can count on");
+            fclose(f);
+        }
+        if (!entropy_hex && fread(source.entropy, 1, T3_ENTROPY, urandom) != T3_ENTROPY)
+            die("epoch source", "/dev/urandom", "8 readable bytes");
+    }
+    source.link = &link;
+    source.robot_id = (uint16_t)robot_id;
+    if (t3_link_init(&link, auth ? key : NULL, key_len, (uint8_t)auth, (uint16_t)robot_id,
+                     auth ? derived_epoch : random_epoch, &source,
                      (uint16_t)timeout_ms) != 0)
         die("key", "", "16..64 bytes");
-    memset(key, 0, sizeof key);
+    t3_wipe(key, sizeof key);
     t3_drive_init(&drive, a_max, alpha_max, T);
     fcntl(fd, F_SETFL, fcntl(fd, F_GETFL) | O_NONBLOCK);
     signal(SIGINT, on_signal);
@@ -368,8 +462,11 @@ int main(int argc, char **argv)
                 int16_t vc = 0, wc = 0;
                 uint8_t was_driving = link.driving;
                 uint32_t wd_before = link.counts.watchdog_stops;
+                /* The watchdog at the clock's time (as a firmware's millis()): never before
+                 * the arrival of a command fed above, which the unsigned age would read as
+                 * 49 days old. */
                 uint8_t driving = first ? 0 : t3_link_drive(
-                    &link, (uint32_t)((next_step - t0) * 1000.0), &vc, &wc);
+                    &link, (uint32_t)((now_s() - t0) * 1000.0), &vc, &wc);
                 double v = vc / 1000.0, omega = wc / 1000.0;
                 t3_pose pose;
                 size_t n;
@@ -420,18 +517,20 @@ int main(int argc, char **argv)
                    "\"bytes_out\": %lu, \"tx_lost\": %lu, \"read_errors\": %lu, "
                    "\"pose\": [%.17g, %.17g, %.17g], \"applied\": [%.17g, %.17g], "
                    "\"stops\": %lu, \"watchdog_stops_total\": %lu, \"epoch\": %lu, "
+                   "\"boot_count\": %lu, \"robot_id\": %ld, "
                    "\"failsafe\": %u, \"counts\": {",
                 steps, parked_periods, late_resyncs, limited, (unsigned long)drive.limited,
                 telemetry_frames, seal_frames,
                 bytes_out, tx_lost, read_errors, x[0], x[1], x[2], applied[0], applied[1],
-                stops, watchdog_stops, (unsigned long)link.epoch, link.failsafe);
+                stops, watchdog_stops, (unsigned long)link.epoch,
+                (unsigned long)source.boot_count, robot_id, link.failsafe);
         fprintf(f, "\"accepted\": %lu, \"crc_errors\": %lu, \"mac_errors\": %lu, "
                    "\"sequence_gaps\": %lu, \"replays\": %lu, \"stale\": %lu, "
                    "\"auth_mismatch\": %lu, \"watchdog_stops\": %lu, \"unsynced\": %lu, "
                    "\"window_rejects\": %lu, \"malformed\": %lu, \"failsafe_trips\": %lu, "
                    "\"bytes_in\": %lu, \"overruns\": %lu, \"hello\": %lu, "
                    "\"failsafe_held\": %lu, \"frames_lost\": %lu, \"largest_gap\": %lu, "
-                   "\"epochs\": %lu}}\n",
+                   "\"epochs\": %lu, \"dropped\": %lu}}\n",
                 (unsigned long)c->accepted, (unsigned long)c->crc_errors,
                 (unsigned long)c->mac_errors, (unsigned long)c->sequence_gaps,
                 (unsigned long)c->replays, (unsigned long)c->stale,
@@ -441,7 +540,7 @@ int main(int argc, char **argv)
                 (unsigned long)c->bytes_in, (unsigned long)c->overruns,
                 (unsigned long)c->hello, (unsigned long)c->failsafe_held,
                 (unsigned long)c->frames_lost, (unsigned long)c->largest_gap,
-                (unsigned long)c->epochs);
+                (unsigned long)c->epochs, (unsigned long)c->dropped);
         fclose(f);
     }
     return 0;

@@ -1,4 +1,4 @@
-/* t3link: the robot's end of the radio link (protocol v2), see t3link.h and
+/* t3link: the robot's end of the radio link (protocol v3), see t3link.h and
  * docs/protocol.md. */
 #include "t3link.h"
 
@@ -162,17 +162,78 @@ void t3_telemetry_body(uint8_t seq, const t3_pose *pose, uint8_t body[T3_TLM_BOD
     body[9] = (uint8_t)pose->omega;
 }
 
-/* docs/protocol.md 6.1: the command MAC input 'C' || epoch || counter || echo_tick || body. */
-static void command_mac(const t3_hmac_key *key, uint32_t epoch, uint32_t counter,
-                        uint32_t echo_tick, const uint8_t *body, uint8_t len,
-                        uint8_t mac[T3_SHA256_DIGEST])
+/* -- keys and ciphers ------------------------------------------------------------------ */
+
+void t3_cipher_key(const t3_hmac_key *key, uint8_t dir, uint8_t out[T3_CHACHA20_KEY])
 {
-    uint8_t prefix[13];
+    uint8_t message[2];
+    message[0] = 'K';
+    message[1] = dir;
+    t3_hmac(key, message, sizeof message, out);
+}
+
+void t3_robot_key(const t3_hmac_key *master, uint16_t robot_id, uint8_t out[32])
+{
+    uint8_t message[3];
+    message[0] = 'I';
+    put16(message + 1, robot_id);
+    t3_hmac(master, message, sizeof message, out);
+}
+
+static void xor_bytes(uint8_t *p, const uint8_t *stream, uint8_t n)
+{
+    while (n--) *p++ ^= *stream++;
+}
+
+static const uint8_t zero_nonce[T3_CHACHA20_NONCE] = {0};
+
+/* Keystream block `block` in cache[], computed only when it is not the one held. */
+static const uint8_t *keystream(const uint8_t key[T3_CHACHA20_KEY],
+                                const uint8_t nonce[T3_CHACHA20_NONCE], uint32_t block,
+                                uint8_t cache[T3_CHACHA20_BLOCK], uint32_t *held,
+                                uint8_t *have)
+{
+    if (!*have || *held != block) {
+        t3_chacha20_block(key, block, nonce, cache);
+        *held = block;
+        *have = 1;
+    }
+    return cache;
+}
+
+void t3_telemetry_crypt(const uint8_t tlm_key[T3_CHACHA20_KEY], uint32_t epoch,
+                        uint32_t tick, uint8_t body[T3_TLM_BODY])
+{
+    uint8_t nonce[T3_CHACHA20_NONCE] = {0}, block[T3_CHACHA20_BLOCK], have = 0;
+    uint32_t held;
+    put32(nonce, epoch);
+    xor_bytes(body + 2, keystream(tlm_key, nonce, tick >> 3, block, &held, &have) +
+                            8 * (tick & 7), 8);
+}
+
+/* The 4 value bytes of command `counter` XORed with their keystream (v3 section 4). */
+static void command_crypt(const uint8_t cmd_key[T3_CHACHA20_KEY], uint32_t counter,
+                          uint8_t values[4])
+{
+    uint8_t block[T3_CHACHA20_BLOCK], have = 0;
+    uint32_t held;
+    xor_bytes(values, keystream(cmd_key, zero_nonce, counter >> 4, block, &held, &have) +
+                          4 * (counter & 15), 4);
+}
+
+/* v3 section 3: the command MAC input
+ * 'C' || robot_id || epoch || counter || echo_tick || body. */
+static void command_mac(const t3_hmac_key *key, uint16_t robot_id, uint32_t epoch,
+                        uint32_t counter, uint32_t echo_tick, const uint8_t *body,
+                        uint8_t len, uint8_t mac[T3_SHA256_DIGEST])
+{
+    uint8_t prefix[15];
     t3_sha256 ctx;
     prefix[0] = 'C';
-    put32(prefix + 1, epoch);
-    put32(prefix + 5, counter);
-    put32(prefix + 9, echo_tick);
+    put16(prefix + 1, robot_id);
+    put32(prefix + 3, epoch);
+    put32(prefix + 7, counter);
+    put32(prefix + 11, echo_tick);
     t3_hmac_begin(key, &ctx);
     t3_sha256_update(&ctx, prefix, sizeof prefix);
     t3_sha256_update(&ctx, body, len);
@@ -181,7 +242,7 @@ static void command_mac(const t3_hmac_key *key, uint32_t epoch, uint32_t counter
 
 size_t t3_encode_command(uint8_t kind, uint32_t counter, uint32_t epoch, uint32_t echo_tick,
                          int16_t v, int16_t omega, uint8_t stop, const t3_hmac_key *key,
-                         uint8_t *out)
+                         uint16_t robot_id, uint8_t *out)
 {
     uint8_t raw[CMD_SYNC_BODY + T3_MAC_LEN + T3_CRC_LEN];
     uint8_t n, at;
@@ -209,9 +270,16 @@ size_t t3_encode_command(uint8_t kind, uint32_t counter, uint32_t epoch, uint32_
     put16(raw + at + 1, (uint16_t)v);
     put16(raw + at + 3, (uint16_t)omega);
     n = (uint8_t)(at + 5);
+    if (kind != T3_KIND_HELLO) {
+        /* Encrypt, then MAC what is sent. */
+        uint8_t cmd_key[T3_CHACHA20_KEY];
+        t3_cipher_key(key, 'C', cmd_key);
+        command_crypt(cmd_key, counter, raw + at + 1);
+        t3_wipe(cmd_key, sizeof cmd_key);
+    }
     {
         uint8_t mac[T3_SHA256_DIGEST];
-        command_mac(key, epoch, counter, echo_tick, raw, n, mac);
+        command_mac(key, robot_id, epoch, counter, echo_tick, raw, n, mac);
         memcpy(raw + n, mac, T3_MAC_LEN);
     }
     return t3_frame(raw, n + T3_MAC_LEN, out);
@@ -220,16 +288,18 @@ size_t t3_encode_command(uint8_t kind, uint32_t counter, uint32_t epoch, uint32_
 uint8_t t3_seal_page(uint32_t tick)
 {
     uint32_t block = tick / T3_BLOCK_FRAMES;
-    return (uint8_t)(block % 2 == 0 ? 0 : 1 + (block / 2) % 3);
+    return (uint8_t)(block % 2 == 0 ? 0 : 1 + (block / 2) % (T3_SEAL_PAGES - 1));
 }
 
-/* Start the inner hash of a SEAL MAC: 'R' || epoch || the seal's tick (section 6.2). */
-static void seal_begin(const t3_hmac_key *key, t3_sha256 *ctx, uint32_t epoch, uint32_t tick)
+/* Start the inner hash of a SEAL MAC: 'R' || robot_id || epoch || the seal's tick. */
+static void seal_begin(const t3_hmac_key *key, t3_sha256 *ctx, uint16_t robot_id,
+                       uint32_t epoch, uint32_t tick)
 {
-    uint8_t prefix[9];
+    uint8_t prefix[11];
     prefix[0] = 'R';
-    put32(prefix + 1, epoch);
-    put32(prefix + 5, tick);
+    put16(prefix + 1, robot_id);
+    put32(prefix + 3, epoch);
+    put32(prefix + 7, tick);
     t3_hmac_begin(key, ctx);
     t3_sha256_update(ctx, prefix, sizeof prefix);
 }
@@ -242,7 +312,7 @@ static size_t seal_finish(const t3_hmac_key *key, t3_sha256 *ctx, uint8_t *raw,
     if (key) {
         uint8_t mac[T3_SHA256_DIGEST];
         t3_sha256_update(ctx, raw, T3_SEAL_BODY);
-        if ((raw[0] & 0x03) == 0) {
+        if ((raw[0] & 0x07) == 0) {
             uint8_t echo[4];
             put32(echo, echo_counter);
             t3_sha256_update(ctx, echo, sizeof echo);
@@ -264,26 +334,31 @@ static void seal_head(uint8_t *raw, uint32_t tick, const uint8_t payload[7], uin
 
 size_t t3_encode_seal(uint32_t tick, const uint8_t payload[7],
                       const uint8_t bodies[][T3_TLM_BODY], const t3_hmac_key *key,
-                      uint32_t epoch, uint32_t echo_counter, uint8_t failsafe, uint8_t *out)
+                      uint16_t robot_id, uint32_t epoch, uint32_t echo_counter,
+                      uint8_t failsafe, uint8_t *out)
 {
     uint8_t raw[T3_SEAL_BODY + T3_MAC_LEN + T3_CRC_LEN];
     t3_sha256 ctx;
     seal_head(raw, tick, payload, failsafe);
     if (key) {
         uint8_t i;
-        seal_begin(key, &ctx, epoch, tick);
+        seal_begin(key, &ctx, robot_id, epoch, tick);
         for (i = 0; bodies && tick && i < T3_BLOCK_FRAMES - 1; ++i)
             t3_sha256_update(&ctx, bodies[i], T3_TLM_BODY);
     }
     return seal_finish(key, &ctx, raw, echo_counter, out);
 }
 
-uint32_t t3_epoch_from_boot_count(const t3_hmac_key *key, uint32_t boot_count)
+uint32_t t3_epoch_derive(const t3_hmac_key *key, uint16_t robot_id, uint32_t boot_count,
+                         uint16_t sub, const uint8_t entropy[T3_ENTROPY])
 {
-    uint8_t message[5], mac[T3_SHA256_DIGEST];
+    uint8_t message[9 + T3_ENTROPY], mac[T3_SHA256_DIGEST];
     uint32_t epoch;
     message[0] = 'E';
-    put32(message + 1, boot_count);
+    put16(message + 1, robot_id);
+    put32(message + 3, boot_count);
+    put16(message + 7, sub);
+    memcpy(message + 9, entropy, T3_ENTROPY);
     t3_hmac(key, message, sizeof message, mac);
     epoch = get32(mac);
     return epoch ? epoch : 1;
@@ -293,14 +368,18 @@ uint32_t t3_epoch_from_boot_count(const t3_hmac_key *key, uint32_t boot_count)
 
 static void block_begin(t3_link *link, uint32_t seal_tick)
 {
-    if (link->authenticate) seal_begin(&link->key, &link->seal, link->epoch, seal_tick);
+    if (link->authenticate)
+        seal_begin(&link->key, &link->seal, link->robot_id, link->epoch, seal_tick);
 }
 
 void t3_link_new_epoch(t3_link *link)
 {
     uint32_t bytes_in = link->counts.bytes_in, epochs = link->counts.epochs + 1;
-    uint32_t epoch = link->epoch_fn(link->epoch_ctx);
+    uint32_t epoch;
+    if (link->failed) return;                  /* no epoch_fn to ask, nothing to reset */
+    epoch = link->epoch_fn(link->epoch_ctx, link->sub++);
     link->epoch = epoch ? epoch : 1;           /* the function must never give 0 */
+    link->have_tlm_stream = 0;                 /* its nonce is the epoch */
     memset(&link->counts, 0, sizeof link->counts);
     link->counts.bytes_in = bytes_in;
     link->counts.epochs = epochs;
@@ -317,20 +396,31 @@ void t3_link_new_epoch(t3_link *link)
 }
 
 int t3_link_init(t3_link *link, const uint8_t *key, size_t key_len, uint8_t authenticate,
-                 t3_epoch_fn epoch_fn, void *epoch_ctx, uint16_t timeout_ms)
+                 uint16_t robot_id, t3_epoch_fn epoch_fn, void *epoch_ctx,
+                 uint16_t timeout_ms)
 {
-    memset(link, 0, sizeof *link);
+    t3_wipe(link, sizeof *link);
+    /* Until it is known to be good the link is failed: it accepts nothing, drives never,
+     * and its SEALs carry the FAILSAFE flag. */
+    link->failed = 1;
+    link->failsafe = 1;
     if (epoch_fn == NULL) return -1;
     if (authenticate) {
         if (key == NULL || key_len < T3_KEY_MIN || key_len > T3_KEY_MAX) return -1;
         t3_hmac_init(&link->key, key, key_len);
+        t3_cipher_key(&link->key, 'C', link->cmd_key);
+        t3_cipher_key(&link->key, 'T', link->tlm_key);
     } else if (key != NULL) {
         return -1;
     }
+    link->failed = 0;
+    link->failsafe = 0;
     link->authenticate = authenticate ? 1 : 0;
+    link->robot_id = robot_id;
     link->epoch_fn = epoch_fn;
     link->epoch_ctx = epoch_ctx;
     link->timeout_ms = timeout_ms;
+    link->budget = T3_MAC_BUDGET;
     t3_link_new_epoch(link);
     return 0;
 }
@@ -340,17 +430,18 @@ int t3_link_init(t3_link *link, const uint8_t *key, size_t key_len, uint8_t auth
 typedef struct {
     uint8_t kind, stop, nibble, echo, body_len;
     uint32_t counter;
-    int16_t v, omega;
-    const uint8_t *body, *mac;
+    int16_t v, omega;        /* PLAIN only: NORMAL and SYNC values are decrypted on accept */
+    uint8_t *body, *values;
+    const uint8_t *mac;
 } wire_command;
 
 /* parse_payload for a command: 0 if malformed (section 4 and 5 layout rules). */
-static int parse_command(const uint8_t *p, uint8_t n, wire_command *c)
+static int parse_command(uint8_t *p, uint8_t n, wire_command *c)
 {
     uint8_t flags = p[0] & 0x0F;
     uint8_t auth = flags & T3_FLAG_AUTH, sync = flags & T3_FLAG_SYNC;
     uint8_t hello = flags & T3_FLAG_HELLO;
-    const uint8_t *values;
+    uint8_t *values;
     c->stop = (flags & T3_FLAG_STOP) != 0;
     c->body = p;
     c->counter = 0;
@@ -383,6 +474,7 @@ static int parse_command(const uint8_t *p, uint8_t n, wire_command *c)
         values = p + 2;
     }
     c->mac = p + c->body_len;
+    c->values = values;
     c->v = c->stop ? 0 : (int16_t)get16(values);
     c->omega = c->stop ? 0 : (int16_t)get16(values + 2);
     return 1;
@@ -391,13 +483,26 @@ static int parse_command(const uint8_t *p, uint8_t n, wire_command *c)
 /* The robot's newest frame, as a signed tick (-1 before the first frame). */
 static int32_t newest(const t3_link *link) { return (int32_t)link->tick - 1; }
 
+/* Take one MAC check from this tick's budget: 0 (and the candidate counted as dropped,
+ * nothing else changed) when it is spent. */
+static int spend(t3_link *link)
+{
+    if (link->budget == 0) {
+        link->counts.dropped++;
+        return 0;
+    }
+    link->budget--;
+    return 1;
+}
+
 /* Check a command MAC (constant time); a failure counts towards the fail-safe. */
 static int mac_ok(t3_link *link, uint32_t epoch, uint32_t counter, uint32_t echo_tick,
                   const wire_command *c)
 {
     uint8_t mac[T3_SHA256_DIGEST];
     int32_t now = newest(link);
-    command_mac(&link->key, epoch, counter, echo_tick, c->body, c->body_len, mac);
+    command_mac(&link->key, link->robot_id, epoch, counter, echo_tick, c->body, c->body_len,
+                mac);
     if (t3_equal(mac, c->mac, T3_MAC_LEN)) return 1;
     link->counts.mac_errors++;
     link->failures[link->next_failure] = (uint32_t)now;
@@ -418,6 +523,12 @@ static void gap(t3_counts *counts, uint32_t skipped)
     counts->sequence_gaps++;
     counts->frames_lost += skipped;
     if (skipped > counts->largest_gap) counts->largest_gap = skipped;
+}
+
+/* One more frame since the last accept (the placement bound, 7.3). */
+static void received(t3_link *link)
+{
+    if (link->since_accept < 0xFFFF) link->since_accept++;
 }
 
 static void stuck_sync(t3_link *link)
@@ -485,7 +596,7 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
     if (c->kind == T3_KIND_PLAIN) return plain_command(link, c, cmd);
     if (c->kind == T3_KIND_HELLO) {
         /* Never moves the robot: only the counter to echo in the next ANNOUNCE. */
-        if (mac_ok(link, 0, c->counter, 0, c)) {
+        if (spend(link) && mac_ok(link, 0, c->counter, 0, c)) {
             link->counts.hello++;
             if (c->counter > link->echo_counter) link->echo_counter = c->counter;
         }
@@ -496,11 +607,11 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
      * frame received (stale, rejected and corrupted ones too), counted before this one. */
     placeable = link->have_last &&
                 (uint32_t)now - link->last_tick + link->since_accept <= T3_PLACEMENT_TICKS;
-    if (link->since_accept < 0xFFFF) link->since_accept++;
     /* echo_tick: the newest tick <= now with the echoed low 4 bits. */
     age = (uint8_t)(((uint32_t)now - c->echo) & NIBBLE);
     if (now < 0 || age > now || age > T3_FRESHNESS_TICKS) {
         link->counts.stale++;                  /* no MAC is computed for a stale frame */
+        received(link);
         return 0;
     }
     echo_tick = (uint32_t)now - age;
@@ -508,12 +619,20 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
         counter = c->counter;
     } else if (!placeable) {
         link->counts.unsynced++;               /* waiting for a SYNC frame; no MAC computed */
+        received(link);
         return 0;
     } else {
         uint8_t step = (uint8_t)((c->nibble - link->last) & NIBBLE);
-        if (link->last > 0xFFFFFFFFUL - step) return 0;     /* beyond the counter's range */
+        if (link->last > 0xFFFFFFFFUL - step) {
+            received(link);
+            return 0;                           /* beyond the counter's range */
+        }
         counter = link->last + step;
     }
+    /* The cheap checks passed: a MAC from this tick's budget, or dropped unchanged (not
+     * counted as received for placement either: the state is as if it never came). */
+    if (!spend(link)) return 0;
+    received(link);
     if (!mac_ok(link, link->epoch, counter, echo_tick, c)) return 0;
     if (sync && counter > link->echo_counter) link->echo_counter = counter;
     if (link->have_last && counter <= link->last) {
@@ -541,8 +660,16 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
         link->failsafe = 0;
     }
     cmd->counter = counter;
-    cmd->v = c->v;
-    cmd->omega = c->omega;
+    cmd->v = cmd->omega = 0;
+    if (!c->stop) {
+        /* Verified, so decrypted: bytes 4 (counter mod 16) .. + 3 of block counter >> 4,
+         * the block kept for the next commands. */
+        xor_bytes(c->values, keystream(link->cmd_key, zero_nonce, counter >> 4,
+                                       link->cmd_stream, &link->cmd_block,
+                                       &link->have_cmd_stream) + 4 * (counter & 15), 4);
+        cmd->v = (int16_t)get16(c->values);
+        cmd->omega = (int16_t)get16(c->values + 2);
+    }
     cmd->stop = c->stop;
     cmd->echo_tick = echo_tick;
     cmd->age_ticks = age;
@@ -554,7 +681,7 @@ static int command(t3_link *link, const wire_command *c, t3_command *cmd)
 static void count_bad(t3_link *link, uint32_t *counter)
 {
     (*counter)++;
-    if (link->since_accept < 0xFFFF) link->since_accept++;
+    received(link);
 }
 
 /* One delimited candidate in link->buf[0..link->len): COBS, length, CRC, layout, rules. */
@@ -584,6 +711,7 @@ static int candidate(t3_link *link, t3_command *cmd)
 int t3_link_feed(t3_link *link, uint8_t byte, uint32_t now_ms, t3_command *cmd)
 {
     link->counts.bytes_in++;
+    if (link->failed) return 0;
     if (byte == 0) {
         /* A delimiter: decode what was buffered (runs of zeros: nothing buffered). */
         int accepted = !link->skipping && link->len > 0 && candidate(link, cmd);
@@ -615,12 +743,11 @@ int t3_link_feed(t3_link *link, uint8_t byte, uint32_t now_ms, t3_command *cmd)
 
 uint8_t t3_link_drive(t3_link *link, uint32_t now_ms, int16_t *v, int16_t *omega)
 {
-    /* The age as a signed difference: correct across the wrap of a millisecond clock, and
-     * a command that arrived after the instant asked about (a step processed late) is
-     * fresh, not 49 days old. */
-    int32_t age = (int32_t)(now_ms - link->arrival_ms);
-    uint8_t moving = link->have_cmd && !link->stop && !link->failsafe;
-    uint8_t timed_out = moving && age > (int32_t)link->timeout_ms;
+    /* The age as an unsigned difference: right across the wrap of the millisecond clock,
+     * and never fresh again (a signed age turns negative, fresh, after 2^31 ms). */
+    uint32_t age = (uint32_t)(now_ms - link->arrival_ms);
+    uint8_t moving = link->have_cmd && !link->stop && !link->failsafe && !link->failed;
+    uint8_t timed_out = moving && age > (uint32_t)link->timeout_ms;
     uint8_t drive = moving && !timed_out;
     if (link->driving && timed_out) link->counts.watchdog_stops++;
     link->driving = drive;
@@ -631,14 +758,16 @@ uint8_t t3_link_drive(t3_link *link, uint32_t now_ms, int16_t *v, int16_t *omega
 
 static void status_payload(const t3_counts *c, uint8_t page, uint8_t payload[7])
 {
-    /* Pages 1-3 (section 5.6), every counter bit-inverted: small counts hold no zero. */
+    /* Pages 1-4 (section 5.6), every counter bit-inverted: small counts hold no zero. */
     uint32_t a, b, d, e;
     if (page == 1) {
         a = c->accepted, b = c->crc_errors, d = c->mac_errors, e = c->sequence_gaps;
     } else if (page == 2) {
         a = c->replays, b = c->stale, d = c->auth_mismatch, e = c->watchdog_stops;
-    } else {
+    } else if (page == 3) {
         a = c->unsynced, b = c->window_rejects, d = c->malformed, e = c->failsafe_trips;
+    } else {
+        a = c->dropped, b = c->overruns, d = c->failsafe_held, e = c->hello;
     }
     put16(payload, (uint16_t)~a);
     put16(payload + 2, (uint16_t)~b);
@@ -650,6 +779,7 @@ size_t t3_link_next_frame(t3_link *link, const t3_pose *pose, uint8_t *out)
 {
     uint32_t tick = link->tick;
     size_t n;
+    link->budget = T3_MAC_BUDGET;              /* a new tick */
     if (tick % T3_BLOCK_FRAMES == 0) {
         uint8_t raw[T3_SEAL_BODY + T3_MAC_LEN + T3_CRC_LEN], payload[7];
         uint8_t page = t3_seal_page(tick);
@@ -667,7 +797,15 @@ size_t t3_link_next_frame(t3_link *link, const t3_pose *pose, uint8_t *out)
     } else {
         uint8_t raw[T3_TLM_BODY + T3_CRC_LEN];
         t3_telemetry_body((uint8_t)tick, pose, raw);
-        if (link->authenticate) t3_sha256_update(&link->seal, raw, T3_TLM_BODY);
+        if (link->authenticate) {
+            /* Encrypt (the block kept for the next 7 frames), then hash what is sent. */
+            uint8_t nonce[T3_CHACHA20_NONCE] = {0};
+            put32(nonce, link->epoch);
+            xor_bytes(raw + 2, keystream(link->tlm_key, nonce, tick >> 3, link->tlm_stream,
+                                         &link->tlm_block, &link->have_tlm_stream) +
+                                   8 * (tick & 7), 8);
+            t3_sha256_update(&link->seal, raw, T3_TLM_BODY);
+        }
         n = t3_frame(raw, T3_TLM_BODY, out);
     }
     if (++link->tick >= T3_TICK_LIMIT) t3_link_new_epoch(link);
