@@ -92,11 +92,16 @@ static uint32_t sched[16];
  * its schedule word.  Only d and h are written: they are the next group's e and a. */
 #define T3_ROUND(A, B, C, D, E, F, G, H, wk, kk)                                           \
     do {                                                                                   \
-        uint32_t e_ = work[E], a_ = work[A];                                               \
-        uint32_t t1_ = work[H] + big_sigma1(e_) + (work[G] ^ (e_ & (work[F] ^ work[G]))) + \
-                       (kk) + (wk);                                                        \
+        uint32_t e_ = work[E], g_ = work[G], t1_, t2_, a_, b_;                             \
+        t1_ = work[H] + (kk) + (wk);                                                       \
+        t1_ += g_ ^ (e_ & (work[F] ^ g_));                                                 \
+        t1_ += big_sigma1(e_);                                                             \
         work[D] += t1_;                                                                    \
-        work[H] = t1_ + big_sigma0(a_) + ((a_ & work[B]) | (work[C] & (a_ | work[B])));    \
+        a_ = work[A];                                                                      \
+        b_ = work[B];                                                                      \
+        t2_ = (a_ & b_) | (work[C] & (a_ | b_));                                           \
+        t2_ += big_sigma0(a_);                                                             \
+        work[H] = t1_ + t2_;                                                               \
     } while (0)
 
 static void compress(uint32_t h[8], const uint8_t block[T3_SHA256_BLOCK])
@@ -171,6 +176,16 @@ void t3_sha256_update(t3_sha256 *ctx, const uint8_t *data, size_t len)
     }
 }
 
+/* Big-endian bytes with constant shifts (byte moves on AVR; a shift by a variable count
+ * is a loop of bit steps there). */
+static void put_be32(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)(v >> 24);
+    p[1] = (uint8_t)(v >> 16);
+    p[2] = (uint8_t)(v >> 8);
+    p[3] = (uint8_t)v;
+}
+
 void t3_sha256_final(t3_sha256 *ctx, uint8_t digest[T3_SHA256_DIGEST])
 {
     /* Padding (section 5.1.1): 0x80, zeros, then the length in bits as 64-bit BE. */
@@ -183,12 +198,10 @@ void t3_sha256_final(t3_sha256 *ctx, uint8_t digest[T3_SHA256_DIGEST])
         ctx->fill = 0;
     }
     memset(ctx->buf + ctx->fill, 0, T3_SHA256_BLOCK - 8 - ctx->fill);
-    for (i = 0; i < 4; ++i) {
-        ctx->buf[56 + i] = (uint8_t)(bits_hi >> (24 - 8 * i));
-        ctx->buf[60 + i] = (uint8_t)(bits_lo >> (24 - 8 * i));
-    }
+    put_be32(ctx->buf + 56, bits_hi);
+    put_be32(ctx->buf + 60, bits_lo);
     compress(ctx->h, ctx->buf);
-    for (i = 0; i < 32; ++i) digest[i] = (uint8_t)(ctx->h[i / 4] >> (24 - 8 * (i % 4)));
+    for (i = 0; i < 8; ++i) put_be32(digest + 4 * i, ctx->h[i]);
 }
 
 static void pad_state(uint32_t state[8], const uint8_t *secret, size_t len, uint8_t pad)
