@@ -30,6 +30,7 @@ import os
 from pathlib import Path
 import random
 import re
+import shutil
 import signal
 import struct
 import subprocess
@@ -125,8 +126,11 @@ def test_a_warning_fails_the_build(tmp_path):
         bad.unlink()
 
 
-# The C link prints its counters in RobotLink's order.
-COUNTS = p.ROBOT_COUNTERS
+# The order in which t3link_cli prints the C link's counters.
+COUNTS = ('accepted', 'crc_errors', 'mac_errors', 'sequence_gaps', 'replays', 'stale',
+          'auth_mismatch', 'watchdog_stops', 'unsynced', 'window_rejects', 'malformed',
+          'failsafe_trips', 'bytes_in', 'overruns', 'hello', 'failsafe_held', 'frames_lost',
+          'largest_gap', 'epochs', 'dropped')
 
 
 class Epochs:
@@ -339,13 +343,6 @@ def test_crc_cobs_sha_hmac_agree_with_python(plain_cli):
             key = bytes(rng.randrange(256) for _ in range(key_len))
             assert plain_cli.ask('hmac', key.hex(), _hex(data)) == hmac.digest(
                 key, data, 'sha256').hex()
-
-
-def test_the_boot_counter_epoch_is_the_documented_hmac(plain_cli):
-    for boots in (0, 1, 2, 1000, 2 ** 32 - 1):
-        expected = struct.unpack('<I', hmac.digest(KEY, b'E' + struct.pack('<I', boots),
-                                                   'sha256')[:4])[0] or 1
-        assert int(plain_cli.ask('bootepoch', KEY.hex(), boots)) == expected
 
 
 SCALES = ((1000.0, 32767), (100.0, 127), (40.0, 127))
@@ -628,7 +625,7 @@ def test_the_watchdog_stops_the_robot_after_its_timeout(cli):
 
     assert cli.ask('drive', 0) == '0 0 0 0'                 # nothing received: standing
     assert link.feed(command(0.3, kind=K.SYNC), now_ms=1000)
-    assert cli.ask('drive', 990) == '1 300 -100 0'           # a step processed late
+    assert cli.ask('drive', 1000) == '1 300 -100 0'
     assert cli.ask('drive', 1200) == '1 300 -100 0'          # 200 ms old: still fresh
     assert cli.ask('drive', 1201) == '0 0 0 1'               # older: the watchdog stops it
     assert cli.ask('drive', 1250) == '0 0 0 1'               # counted once
@@ -644,19 +641,373 @@ def test_the_watchdog_stops_the_robot_after_its_timeout(cli):
 
 
 # --------------------------------------------------------------------------------------------
+# Issue 19: the library's primitives, safety edges and work bound (the C side alone)
+# --------------------------------------------------------------------------------------------
+
+def test_sha256_and_hmac_meet_fips_180_4_and_rfc_4231(plain_cli):
+    # FIPS 180-4 (the NIST examples) and RFC 4231 test cases 1-4 and 5 (truncated), whose
+    # keys the expansion takes (1..64 bytes).
+    assert plain_cli.ask('sha', b'abc'.hex()) == (
+        'ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad')
+    assert plain_cli.ask('sha', b'abcdbcdecdefdefgefghfghighijhijkijkljklmklmnlmnomnopnopq'
+                         .hex()) == (
+        '248d6a61d20638b8e5c026930c3e6039a33ce45964ff2167f6ecedd419db06c1')
+    cases = [(b'\x0b' * 20, b'Hi There',
+              'b0344c61d8db38535ca8afceaf0bf12b881dc200c9833da726e9376c2e32cff7'),
+             (b'Jefe', b'what do ya want for nothing?',
+              '5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843'),
+             (b'\xaa' * 20, b'\xdd' * 50,
+              '773ea91e36800e46854db8ebd09181a72959098b3ef8c122d9635514ced565fe'),
+             (bytes(range(1, 26)), b'\xcd' * 50,
+              '82558a389a443c0ea4cc819899f2083a85f0faa3e578f8077a2e3ff46729665b')]
+    for key, message, mac in cases:
+        assert plain_cli.ask('hmac', key.hex(), message.hex()) == mac
+    assert plain_cli.ask('hmac', (b'\x0c' * 20).hex(), b'Test With Truncation'.hex())[:32] == \
+        'a3b6167473100ee06e0c796c2955552b'
+
+
+def test_chacha20_meets_rfc_8439(plain_cli):
+    # RFC 8439 section 2.3.2: key 00..1f, counter 1, nonce 000000090000004a00000000.
+    assert plain_cli.ask('chacha', bytes(range(32)).hex(), 1, '000000090000004a00000000') == (
+        '10f1e7e4d13b5915500fdd1fa32071c4c7d1f4c733c068030422aa9ac3d46c4e'
+        'd2826446079faa0914c2d705d98b02a2b5129cd1de164eb9cbd083e8a2503c4e')
+
+
+def test_keys_and_epochs_are_the_v3_recipes(plain_cli):
+    # v3-spec sections 3, 4, 6, computed here with the standard library's HMAC.
+    def mac(key, message):
+        return hmac.digest(key, message, 'sha256')
+
+    assert plain_cli.ask('cipherkey', KEY.hex(), 'C') == mac(KEY, b'KC').hex()
+    assert plain_cli.ask('cipherkey', KEY.hex(), 'T') == mac(KEY, b'KT').hex()
+    for robot_id in (0, 1, 7, 65535):
+        assert plain_cli.ask('robotkey', KEY.hex(), robot_id) == mac(
+            KEY, b'I' + struct.pack('<H', robot_id)).hex()
+    entropy = bytes.fromhex('0123456789abcdef')
+    for robot_id, boots, sub in ((0, 0, 0), (1, 1, 0), (1, 1, 1), (3, 2 ** 32 - 1, 65535)):
+        expected = struct.unpack('<I', mac(KEY, b'E' + struct.pack(
+            '<HIH', robot_id, boots, sub) + entropy)[:4])[0] or 1
+        assert int(plain_cli.ask('epoch', KEY.hex(), robot_id, boots, sub,
+                                 entropy.hex())) == expected
+
+
+def c_command(tool: Cli, kind: str, counter: int, echo: int, v: int = 0, w: int = 0,
+              stop: bool = False, epoch: int = EPOCH, key: bytes = KEY,
+              robot_id: int = 0) -> bytes:
+    """Return a command frame made by the C encoder (v3)."""
+    return bytes.fromhex(tool.ask('cmd', kind, key.hex() if key else '-', counter, epoch,
+                                  echo, v, w, int(stop), robot_id))
+
+
+def unframe(wire: bytes) -> bytes:
+    """Return the raw bytes (CRC checked and removed) of one delimited frame."""
+    raw = p.cobs_decode(wire[1:-1])
+    assert struct.unpack('<H', raw[-2:])[0] == p.crc16(raw[:-2])
+    return raw[:-2]
+
+
+def test_command_values_cross_the_air_encrypted_then_maced(plain_cli):
+    # v3-spec section 4: the 4 value bytes of NORMAL and SYNC XORed with bytes
+    # 4 (c mod 16) .. + 3 of ChaCha20 block c >> 4 under K_cmd, zero nonce; the MAC over the
+    # bytes as sent.  HELLO and PLAIN stay in clear.
+    k_cmd = hmac.digest(KEY, b'KC', 'sha256').hex()
+    for kind, counter, at in (('normal', 5, 2), ('normal', 37, 2), ('sync', 0x12346, 6)):
+        raw = unframe(c_command(plain_cli, kind, counter, 3, 1234, -500, robot_id=2))
+        stream = bytes.fromhex(plain_cli.ask('chacha', k_cmd, counter >> 4, '00' * 12))
+        pad = stream[4 * (counter % 16):4 * (counter % 16) + 4]
+        assert bytes(a ^ b for a, b in zip(raw[at:at + 4], pad)) == struct.pack('<hh', 1234,
+                                                                                -500)
+        prefix = b'C' + struct.pack('<HIII', 2, EPOCH, counter, 3 if kind == 'normal' else 3)
+        assert raw[-4:] == hmac.digest(KEY, prefix + raw[:-4], 'sha256')[:4]
+    hello = unframe(c_command(plain_cli, 'hello', 9, 0))
+    assert hello[6:10] == bytes(4) and hello[0] == 0xCF
+    plain = unframe(c_command(plain_cli, 'plain', 9, 0, 100, -100, key=None))
+    assert plain[0] == 0xC0 and plain[2:6] == struct.pack('<hh', 100, -100)
+
+
+def synced_c_link(tool: Cli, tick: int = 20, counter: int = 100, epochs=(EPOCH, 0x5555)):
+    """Return a C link whose newest frame is ``tick``, synced at ``counter`` (next tick)."""
+    link = Link(tool, KEY, epochs=epochs)
+    for _ in range(tick + 1):
+        link.next_frame()
+    assert len(link.feed(c_command(tool, 'sync', counter, tick, 300))) == 1
+    link.next_frame()
+    return link
+
+
+def test_the_mac_budget_checks_cheap_things_first_and_drops_the_rest(cli):
+    """
+    v3-spec section 5: at most T3_MAC_BUDGET = 2 MAC computations per tick.
+
+    Before v3 every CRC-valid forgery cost a MAC (two SHA-256 compressions, 391,000 cycles
+    on the chip), without bound: a flood froze the robot's loop (issue 19 point 2).
+    """
+    link = synced_c_link(cli)
+    tick = 21
+    rng = random.Random(5)
+
+    def forgery(counter):
+        raw = bytes([0xC8, (counter & 15) << 4 | (tick & 15)]) + rng.randbytes(8)
+        return b'\x00' + bytes.fromhex(cli.ask('cobs', (raw + struct.pack(
+            '<H', p.crc16(raw))).hex())) + b'\x00'
+
+    # Three forgeries and a genuine command in one tick: two MACs fail, the third forgery
+    # and the genuine command are dropped unchecked (no state change, no fail-safe count).
+    assert link.feed(b''.join(forgery(101) for _ in range(3)) +
+                     c_command(cli, 'normal', 101, tick, 200)) == []
+    assert (link.counts['mac_errors'], link.counts['dropped']) == (2, 2)
+    # Cheap rejections cost nothing: five stale frames, then the genuine one is checked.
+    link.next_frame()
+    tick += 1
+    stale = c_command(cli, 'normal', 102, (tick - 12) & 15)
+    got = link.feed(stale * 5 + c_command(cli, 'normal', 102, tick, 250))
+    assert [c[:2] for c in got] == [(102, 250)]
+    assert link.counts['stale'] == 5 and link.counts['dropped'] == 2
+    # A HELLO takes from the budget as well.
+    link.next_frame()
+    hello = c_command(cli, 'hello', 500, 0)
+    assert link.feed(hello * 3) == [] and link.counts['hello'] == 2
+    assert link.counts['dropped'] == 3 and link.state()['failsafe'] == 0
+
+
+def test_status_page_4_reports_dropped_overruns_held_and_hello(cli):
+    link = synced_c_link(cli)
+    link.feed(c_command(cli, 'hello', 7, 0) * 3 + bytes(range(1, 100)) + b'\x00')
+    counts = link.counts
+    assert (counts['dropped'], counts['overruns'], counts['hello']) == (1, 1, 2)
+    while link.state()['tick'] != 70:                  # block 7: STATUS page 1 + 3 = 4
+        link.next_frame()
+    raw = unframe(link.next_frame())
+    assert raw[0] == 0xE4 and raw[1] == 70
+    a, b, d, e = struct.unpack('<HHHB', raw[2:9])
+    assert (a ^ 0xFFFF, b ^ 0xFFFF, d ^ 0xFFFF, e ^ 0xFF) == (
+        counts['dropped'], counts['overruns'], counts['failsafe_held'], counts['hello'])
+
+
+def test_the_watchdog_age_is_unsigned_at_2_31_and_at_the_wrap(cli):
+    """
+    Issue 19 point 3: the command watchdog never un-expires.
+
+    On the old code the age was a signed 32-bit difference: 2^31 ms after the last command
+    it read as -2^31 (fresh), and t3_link_drive answered 1 with the old command again.
+    """
+    link = Link(cli, KEY, epochs=(EPOCH,), timeout_ms=200)
+    for _ in range(5):
+        link.next_frame()
+    assert link.feed(c_command(cli, 'sync', 1, 4, 300, -100), now_ms=1000)
+    assert cli.ask('drive', 1100) == '1 300 -100 0'
+    assert cli.ask('drive', 1000 + 2 ** 31) == '0 0 0 1'
+    assert cli.ask('drive', 1000 + 2 ** 31 + 1) == '0 0 0 1'
+    assert cli.ask('drive', (1000 + 2 ** 32 - 1) % 2 ** 32) == '0 0 0 1'
+    assert cli.ask('drive', 999) == '0 0 0 1'       # before the arrival: 2^32 - 1 ms old
+    # Across the wrap of the millisecond clock (49.7 days): fresh for 200 ms, then stopped.
+    link.next_frame()
+    assert link.feed(c_command(cli, 'normal', 2, 5, 100, -100), now_ms=2 ** 32 - 50)
+    assert cli.ask('drive', 2 ** 32 - 1) == '1 100 -100 1'
+    assert cli.ask('drive', 149) == '1 100 -100 1'
+    assert cli.ask('drive', 151) == '0 0 0 2'
+
+
+@pytest.mark.parametrize('key, auth', [(bytes(8), 1), (None, 1), (KEY, 0), (bytes(65), 1)])
+def test_a_failed_init_accepts_nothing_and_never_drives(cli, key, auth):
+    """
+    Issue 19 point 4: an init that fails leaves a link that accepts nothing.
+
+    On the old code t3_link_init with an 8-byte key returned -1 and left an
+    unauthenticated link: a PLAIN command was accepted and drove.
+    """
+    assert cli.ask('epochs', EPOCH) == 'ok'
+    assert cli.ask('link', key.hex() if key else '-', auth, 200) == 'ERR'
+    for _ in range(3):
+        frame = bytes.fromhex(cli.ask('next', *(0.0.hex(),) * 5))
+    answer = cli.ask('feed', 0, (c_command(cli, 'plain', 1, 0, 300, key=None) +
+                                 c_command(cli, 'sync', 5, 1, 300)).hex())
+    assert answer.startswith('cmds=- ')
+    assert cli.ask('drive', 10) == '0 0 0 0'
+    # It still sends its stream (no MAC), and every SEAL says FAILSAFE.
+    assert unframe(frame)[0] == 0xD0
+    for _ in range(8):                                  # up to tick 10, a SEAL
+        frame = bytes.fromhex(cli.ask('next', *(0.0.hex(),) * 5))
+    assert unframe(frame)[0] & 0xF8 == 0xE8 and unframe(frame)[-4:] == bytes(4)
+
+
+def key_windows(key: bytes, width: int = 8):
+    """Yield every ``width``-byte window of the key and of its two HMAC pad blocks."""
+    for pad in (0x00, 0x36, 0x5C):
+        padded = bytes(b ^ pad for b in key)
+        for at in range(len(key) - width + 1):
+            yield padded[at:at + width]
+
+
+def test_the_link_keeps_no_raw_key(cli):
+    # v3-spec section 7: after init only the pad states and the two ChaCha20 keys.
+    Link(cli, KEY)
+    state = bytes.fromhex(cli.ask('linkbytes'))
+    assert not [w for w in key_windows(KEY) if w in state]
+    for derived in (hmac.digest(KEY, b'KC', 'sha256'), hmac.digest(KEY, b'KT', 'sha256')):
+        assert derived in state
+
+
+AVR_TOOLS = 'apt-get install -y gcc-avr avr-libc simavr'
+
+
+def avr_program(name: str, directory: Path) -> Path:
+    """Compile firmware/host/<name>.c with the library for the ATmega328P (strict)."""
+    if shutil.which('avr-gcc') is None or shutil.which('simavr') is None:
+        pytest.fail('avr-gcc and simavr are needed for this test: ' + AVR_TOOLS,
+                    pytrace=False)
+    elf = directory / (name + '.elf')
+    sources = [firmware.HOST / (name + '.c')] + firmware.library_sources()
+    result = subprocess.run(
+        ['avr-gcc'] + firmware.AVR_FLAGS + firmware.STRICT + ['-I', str(firmware.LIBRARY)] +
+        [str(source) for source in sources] + ['-lm', '-o', str(elf)],
+        capture_output=True, text=True, cwd=directory)
+    assert result.returncode == 0, result.stderr
+    return elf
+
+
+def run_on_chip(elf: Path) -> Dict[str, int]:
+    """Run an ELF in simavr (ATmega328P, 16 MHz); return its "NAME VALUE" lines."""
+    result = subprocess.run(['simavr', '-m', 'atmega328p', '-f', '16000000', str(elf)],
+                            capture_output=True, text=True, timeout=300)
+    text = re.sub(r'\x1b\[[0-9;]*m', '', result.stdout + result.stderr)
+    return {name: int(value) for name, value in re.findall(r'^(\w+) (\d+)\.?$', text, re.M)}
+
+
+def test_no_key_is_left_in_the_chips_ram(tmp_path):
+    """
+    Issue 19 point 6: the key wipe survives the optimiser; no raw key in RAM after init.
+
+    On the old code avr-gcc removed the memset of pad_state's block (a dead store), so the
+    key ^ opad block stayed on the stack: this scan of the ATmega328P's RAM found 25 of
+    its 8-byte windows after t3_hmac_init (hmac_hits 25).
+    """
+    found = run_on_chip(avr_program('t3_avr_secrets', tmp_path))
+    assert found == {'hmac_hits': 0, 'link_hits': 0, 'init': 1, 'wiped': 1}
+
+
+def test_the_primitives_fit_the_chip(tmp_path):
+    # The cycle counts of t3_avr_bench (exact and repeatable in simavr); the link-level
+    # budgets (per frame, per tick, under floods) are tools/firmware.py cycles'.
+    cycles = run_on_chip(avr_program('t3_avr_bench', tmp_path))
+    assert 160000 <= cycles['delay_10ms'] <= 160200              # the timer is right
+    assert cycles['hmac_normal'] <= 90000 and cycles['hmac_sync'] <= 90000
+    assert cycles['chacha20_block'] <= 25000
+    assert cycles['sha256_block'] * 2 < cycles['hmac_sync']      # two compressions
+
+
+def test_stuck_rule_epochs_are_subs_of_the_boot(cli):
+    """
+    Issue 19 point 5: stuck-rule epochs need no EEPROM write.
+
+    The old epoch function took no argument, so the sketch drew every epoch from a new boot
+    count and wrote the EEPROM for each: three replays of the newest genuine SYNC forced a
+    write.  Now the link passes sub (0 at init, then 1, 2, ...) and the firmware derives
+    those epochs from the boot count it already wrote.
+    """
+    link = synced_c_link(cli, tick=50, counter=5000, epochs=(EPOCH, 0x4444, 0x5555))
+    assert cli.ask('subs') == '0'
+    for counter in (10, 26, 42):            # a key holder's counter that went back
+        link.feed(c_command(cli, 'sync', counter, 51))
+        link.next_frame()
+    assert link.state()['epoch'] == 0x4444 and cli.ask('subs') == '0 1'
+    for _ in range(3):
+        link.next_frame()
+    sync = c_command(cli, 'sync', 9000, 2, epoch=0x4444)
+    link.feed(sync)
+    link.next_frame()
+    link.feed(sync * 2)
+    link.next_frame()
+    link.feed(sync)
+    assert link.state()['epoch'] == 0x5555 and cli.ask('subs') == '0 1 2'
+
+
+def eeprom_slot(count: int) -> bytes:
+    """Return one boot-counter slot: 'B', count u32, CRC-16 of those five bytes."""
+    body = b'B' + struct.pack('<I', count)
+    return body + struct.pack('<H', p.crc16(body))
+
+
+@pytest.mark.parametrize('start', [(None, None), (255, 254), (0xFFFF, 0xFFFE),
+                                   (0x00FFFFFE, 0x00FFFFFF), (7, None)])
+def test_the_boot_counter_survives_a_reset_at_every_byte(plain_cli, start):
+    """
+    Issue 19 point 5: no reset during a boot-counter write gives a count used before.
+
+    The old sketch kept one u32 written low byte first: a reset between the byte writes of
+    255 -> 256 stored 0 + 0 * 256 ... = 0 (low byte written, the rest not), a smaller
+    count, so old epochs came back.  Here every boot is cut after each of its 7 byte writes
+    in turn, the cut byte left as it was, 0x00, 0xFF or a random value; the next boot must
+    give a count above every count used before, and so must the boots after it.
+    """
+    rng = random.Random(str(start))
+    slots = b''.join(eeprom_slot(c) if c is not None else b'\xff' * 7 for c in start)
+    for writes in range(8):
+        for torn in (-1, 0x00, 0xFF, rng.randrange(256)):
+            assert plain_cli.ask('eeprom', slots.hex()) == 'ok'
+            used = int(plain_cli.ask('bootcount'))
+            result, count, _ = plain_cli.ask('boot', writes, torn).split()
+            assert int(result) == (0 if writes == 7 else -1) or (writes == 6 and torn >= 0)
+            if int(result) == 0:                 # not cut (or the cut byte came out right)
+                assert int(count) == used + 1
+                used = int(count)
+            for _ in range(3):
+                result, count, _ = plain_cli.ask('boot', -1, -1).split()
+                assert int(result) == 0 and int(count) > used
+                used = int(count)
+
+
+def test_the_boot_counter_starts_on_an_erased_eeprom_and_refuses_to_wrap(plain_cli):
+    assert plain_cli.ask('eeprom', 'ff' * 14) == 'ok'
+    assert [plain_cli.ask('boot', -1, -1).split()[:2] for _ in range(3)] == [
+        ['0', '1'], ['0', '2'], ['0', '3']]
+    assert plain_cli.ask('eeprom', (eeprom_slot(2 ** 32 - 1) + eeprom_slot(5)).hex()) == 'ok'
+    assert plain_cli.ask('boot', -1, -1).split()[:2] == ['-1', '0']
+
+
+def test_the_library_manifests_are_complete_and_agree():
+    # The Arduino library manager's fields (library.properties) and PlatformIO's
+    # (library.json): the same name, version and dependency on RF24 (t3link_rf24.h).
+    text = (firmware.LIBRARY / 'library.properties').read_text()
+    props = dict(line.split('=', 1) for line in text.splitlines() if '=' in line)
+    assert {'name', 'version', 'author', 'maintainer', 'sentence', 'paragraph', 'category',
+            'url', 'architectures', 'depends'} <= set(props)
+    assert props['depends'] == 'RF24' and props['url'].startswith('https://')
+    manifest = json.loads((firmware.LIBRARY / 'library.json').read_text())
+    assert (manifest['name'], manifest['version']) == (props['name'], props['version'])
+    assert props['version'].split('.')[0] == '3' and 'nrf24/RF24' in manifest['dependencies']
+    assert manifest['homepage'] == props['url']
+
+
+# --------------------------------------------------------------------------------------------
 # Long random-input loop (libFuzzer is not used: no clang on the reference machine)
 # --------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize('build, rounds', [('plain', 1000), ('asan', 100)])
-def test_random_input_loop_returns_only_fresh_genuine_commands(builds, build, rounds):
-    result = subprocess.run([str(builds[build]['t3link_fuzz']), str(rounds), '7'],
+def fuzz(builds, build: str, rounds: int, seed: int) -> Dict[str, int]:
+    """Run t3link_fuzz; return its totals (it exits 1 on a violated invariant)."""
+    result = subprocess.run([str(builds[build]['t3link_fuzz']), str(rounds), str(seed)],
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
-    counts = {k: int(v) for k, v in (item.split('=') for item in result.stdout.split())}
+    return {k: int(v) for k, v in (item.split('=') for item in result.stdout.split())}
+
+
+@pytest.mark.parametrize('build, rounds', [('plain', 3000), ('asan', 100)])
+def test_random_input_loop_returns_only_fresh_genuine_commands(builds, build, rounds):
+    # 3000 rounds of seed 7 exited 1 at round 1142 on the old harness ("accepted below the
+    # commands returned": it summed a round's returns while the link restarts its counts
+    # with each stuck-rule epoch); the invariant is now checked per epoch, at every byte.
+    counts = fuzz(builds, build, rounds, 7)
     # The harness checks each returned command against what the genuine sender made; here
     # only that the loop ran and genuine commands got through the garbage.
     assert counts['rounds'] == rounds and counts['bytes'] > 1000 * rounds
     assert counts['genuine'] > counts['returned'] > 10 * rounds
+    assert build == 'asan' or counts['epochs'] > 0      # stuck-rule epochs were crossed
+
+
+def test_every_fuzz_seed_is_its_own_stream(builds):
+    # On the old harness the seed was taken | 1, so seeds 2k and 2k + 1 ran the same loop.
+    runs = [fuzz(builds, 'plain', 20, seed) for seed in (6, 7, 8)]
+    assert runs[0] != runs[1] != runs[2] and runs[0] != runs[2]
 
 
 # --------------------------------------------------------------------------------------------
@@ -707,6 +1058,9 @@ def test_the_host_robot_integrates_the_python_unicycle(builds, a_max, alpha_max)
     (['--fd', '0', '--no-auth', '--v-max', 'fast'], 'a finite number'),
     (['--fd', '0', '--no-auth', '--a-max', '-1'], '>= 0 m/s^2'),
     (['--fd', '0', '--no-auth', '--alpha-max', '-0.5'], '>= 0 rad/s^2'),
+    (['--fd', '0', '--no-auth', '--robot-id', '65536'], 'an integer in 0..65535'),
+    (['--fd', '0', '--no-auth', '--robot-id', '1.5'], 'an integer in 0..65535'),
+    (['--fd', '0', '--no-auth', '--entropy', '00ff'], '16 hex digits'),
     (['--bogus'], 'option'),
 ])
 def test_the_host_robot_rejects_bad_arguments(builds, args, fragment):
@@ -731,6 +1085,40 @@ def test_the_key_header_carries_the_bridge_key_and_stays_private(tmp_path):
     other = tmp_path / 'other.h'
     assert firmware.main(['key-header', str(key_file), str(other)]) == 2
     assert not other.exists()
+
+
+def test_the_host_robot_refuses_a_fifo_for_a_key_without_hanging(builds, tmp_path):
+    fifo = tmp_path / 'key.fifo'
+    os.mkfifo(fifo)
+    result = subprocess.run([str(builds['plain']['t3robot_host']), '--fd', '0', '--key-file',
+                             str(fifo)], capture_output=True, text=True, timeout=30)
+    assert result.returncode == 2 and 'a readable file' in result.stderr
+
+
+def test_the_host_robots_epochs_are_derived_from_its_boot_count(builds, plain_cli, tmp_path):
+    # v3-spec section 6 on the host robot: one boot per run counted in its EEPROM file
+    # before use, the epoch t3_epoch_derive(key, robot_id, boot_count, 0, entropy).
+    key_file = tmp_path / 'robot.key'
+    key_file.write_text(KEY.hex() + '\n')
+    key_file.chmod(0o600)
+    eeprom, stats = tmp_path / 'eeprom.bin', tmp_path / 'stats.json'
+    entropy = '0011223344556677'
+    seen = []
+    for boot in (1, 2, 3):
+        read_end, write_end = os.pipe()
+        result = subprocess.run(
+            [str(builds['plain']['t3robot_host']), '--fd', str(read_end), '--key-file',
+             str(key_file), '--robot-id', '4', '--eeprom', str(eeprom), '--entropy', entropy,
+             '--duration', '0.2', '--stats', str(stats)],
+            pass_fds=(read_end,), capture_output=True, text=True, timeout=60)
+        os.close(read_end)
+        os.close(write_end)
+        assert result.returncode == 0, result.stderr
+        run = json.loads(stats.read_text())
+        assert (run['boot_count'], run['robot_id']) == (boot, 4)
+        assert run['epoch'] == int(plain_cli.ask('epoch', KEY.hex(), 4, boot, 0, entropy))
+        seen.append(run['epoch'])
+    assert len(set(seen)) == 3 and eeprom.stat().st_size == 14
 
 
 class HostRobot:

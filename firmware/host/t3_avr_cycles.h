@@ -28,7 +28,7 @@ static void cycles_start(void)
     sei();
 }
 
-static uint32_t cycles_now(void)
+static inline uint32_t cycles_now(void)
 {
     uint8_t sreg = SREG;
     uint16_t low, high;

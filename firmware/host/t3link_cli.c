@@ -51,6 +51,7 @@ static uint16_t subs[MAX_EPOCHS];
 static unsigned n_subs;
 static uint8_t eeprom[T3_BOOTCOUNT_BYTES];
 static long writes_left, torn_value;
+static int power_lost;
 
 static uint32_t queued_epoch(void *ctx, uint16_t sub)
 {
@@ -66,18 +67,19 @@ static uint8_t ee_read(void *ctx, uint16_t addr)
     return eeprom[addr % T3_BOOTCOUNT_BYTES];
 }
 
-/* The power fails after writes_left writes: the next one stores torn_value (or nothing),
- * those after it nothing. */
+/* The power fails after writes_left writes (-1: never): the next one stores torn_value
+ * (-1: nothing), those after it nothing. */
 static void ee_write(void *ctx, uint16_t addr, uint8_t value)
 {
     (void)ctx;
-    if (writes_left < 0 || writes_left-- > 0) {
+    if (writes_left < 0) {
         eeprom[addr % T3_BOOTCOUNT_BYTES] = value;
-    } else if (writes_left == -1 && torn_value >= 0) {
-        eeprom[addr % T3_BOOTCOUNT_BYTES] = (uint8_t)torn_value;
-        writes_left = -2;
-    } else {
-        writes_left = -2;
+    } else if (writes_left > 0) {
+        eeprom[addr % T3_BOOTCOUNT_BYTES] = value;
+        --writes_left;
+    } else if (!power_lost) {
+        if (torn_value >= 0) eeprom[addr % T3_BOOTCOUNT_BYTES] = (uint8_t)torn_value;
+        power_lost = 1;
     }
 }
 
@@ -256,6 +258,7 @@ static int handle(int argc, char **argv)
         int result;
         writes_left = atol(argv[1]);
         torn_value = atol(argv[2]);
+        power_lost = 0;
         result = t3_bootcount_next(&ee, &count);
         printf("%d %lu ", result, (unsigned long)count);
         print_hex(eeprom, sizeof eeprom);
