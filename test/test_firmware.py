@@ -149,10 +149,11 @@ class Link:
     """The C robot link behind a Cli: feed bytes, read the commands and counters."""
 
     def __init__(self, tool: Cli, key=KEY, epochs=(0x1A2B3C4D,),
-                 timeout_ms: int = 200):
+                 timeout_ms: int = 200, robot_id: int = 0):
         self.tool = tool
         assert tool.ask('epochs', *epochs) == 'ok'
-        answer = tool.ask('link', key.hex() if key else '-', int(key is not None), timeout_ms)
+        answer = tool.ask('link', key.hex() if key else '-', int(key is not None), timeout_ms,
+                          robot_id)
         assert answer == 'ok', answer
         self.counts: Dict[str, int] = {}
         self.buffered = 0
@@ -240,23 +241,37 @@ def golden_vectors() -> Dict[str, bytes]:
 
 
 def golden_bodies(tick: int, x0: float) -> bytes:
-    """Return the nine telemetry bodies of a golden block (x = x0 + 0.010 i, y 0.5, ...)."""
-    return b''.join(p.telemetry_body((tick - 9 + i) & 0xFF, x0 + 0.01 * i, 0.5, 0.25, 0.5,
-                                     0.0) for i in range(9))
+    """
+    Return the nine telemetry bodies of a golden block as on the wire (encrypted).
+
+    x = x0 + 0.010 i, y 0.5, theta 0.25, v 0.5, omega 0, ticks tick - 9 .. tick - 1 of
+    EPOCH under KEY.
+    """
+    keys = p.LinkKeys(KEY)
+    return b''.join(p.telemetry_cipher(p.telemetry_body((tick - 9 + i) & 0xFF, x0 + 0.01 * i,
+                                                        0.5, 0.25, 0.5, 0.0),
+                                       keys, EPOCH, tick - 9 + i) for i in range(9))
 
 
-# The values each vector documents, as t3link_cli's encoders take them.
-GOLDEN_COMMANDS = {'a': ('hello', 0x12345, 0, 0, 0, 0, 0),
-                   'b': ('sync', 0x12346, EPOCH, 773, 500, -250, 0),
-                   'c': ('normal', 0x12347, EPOCH, 774, 1234, 500, 0),
-                   'd': ('normal', 0x12348, EPOCH, 775, 0, 0, 1),
-                   'e': ('plain', 42, 0, 0, -100, 1000, 0)}
-GOLDEN_TELEMETRY = {'f': (7, 1.5, -2.25, 0.7854, 0.3, -0.5)}
+# The values each vector documents, as t3link_cli's encoders take them (robot_id last).
+GOLDEN_COMMANDS = {'a': ('hello', 0x12345, 0, 0, 0, 0, 0, 0),
+                   'b': ('sync', 0x12346, EPOCH, 773, 500, -250, 0, 0),
+                   'c': ('normal', 0x12347, EPOCH, 774, 1234, 500, 0, 0),
+                   'd': ('normal', 0x12348, EPOCH, 775, 0, 0, 1, 0),
+                   'e': ('plain', 42, 0, 0, -100, 1000, 0, 0),
+                   'j': ('sync', 0x12346, EPOCH, 773, 500, -250, 0, 7)}
+# seq, x, y, theta, v, omega, then (key, epoch, tick) for an encrypted one
+GOLDEN_TELEMETRY = {'f': ((7, 1.5, -2.25, 0.7854, 0.3, -0.5), ()),
+                    'k': ((7, 1.5, -2.25, 0.7854, 0.3, -0.5), (KEY.hex(), EPOCH, 775))}
+# tick, payload, bodies, echo counter, robot_id
 GOLDEN_SEALS = {
-    'g': (780, p.announce_payload(EPOCH, 780, 0x12346), golden_bodies(780, 1.0), 0x12346),
-    'h': (790, p.status_payload(1, {'accepted': 70000, 'crc_errors': 3, 'mac_errors': 7,
-                                    'sequence_gaps': 5}), golden_bodies(790, 1.09), 0),
-    'i': (0, p.announce_payload(EPOCH, 0, 0), b'', 0)}
+    'g': (780, p.announce_payload(EPOCH, 780, 0x12346), golden_bodies(780, 1.0), 0x12346, 0),
+    'h': (810, p.status_payload(1, {'accepted': 70000, 'crc_errors': 3, 'mac_errors': 7,
+                                    'sequence_gaps': 5}), golden_bodies(810, 1.21), 0, 0),
+    'i': (0, p.announce_payload(EPOCH, 0, 0), b'', 0, 0),
+    'l': (790, p.status_payload(4, {'dropped': 40, 'overruns': 1, 'failsafe_held': 24,
+                                    'hello': 6}), golden_bodies(790, 1.09), 0, 0),
+    'm': (0, p.announce_payload(EPOCH, 0, 0), b'', 0, 7)}
 
 
 def test_every_golden_vector_of_the_document_is_covered():
@@ -269,45 +284,57 @@ def test_golden_vectors_encode_in_c(cli):
     for label, (kind, *args) in GOLDEN_COMMANDS.items():
         key = '-' if kind == 'plain' else KEY.hex()
         assert cli.ask('cmd', kind, key, *args) == vectors[label].hex(), label
-    for label, (seq, *values) in GOLDEN_TELEMETRY.items():
-        assert cli.ask('tlm', seq, *(float(v).hex() for v in values)) == vectors[label].hex()
-    for label, (tick, payload, bodies, echo) in GOLDEN_SEALS.items():
+    for label, ((seq, *values), crypt) in GOLDEN_TELEMETRY.items():
+        assert cli.ask('tlm', seq, *(float(v).hex() for v in values), *crypt) == \
+            vectors[label].hex(), label
+    for label, (tick, payload, bodies, echo, robot_id) in GOLDEN_SEALS.items():
         assert cli.ask('seal', tick, payload.hex(), _hex(bodies), KEY.hex(), EPOCH, echo,
-                       0) == vectors[label].hex(), label
+                       0, robot_id) == vectors[label].hex(), label
 
 
 def test_golden_vectors_come_out_of_and_go_into_the_robot_link(cli):
     vectors = golden_vectors()
     link = Link(cli, KEY, epochs=(EPOCH,))
-    # The first frame after a boot is the ANNOUNCE of (i).
+    # The first frame after a boot is the ANNOUNCE of (i); robot_id 7's is (m).
     assert link.next_frame() == vectors['i']
     # The HELLO of (a) sets the echo; the link's own ANNOUNCE at tick 780 over the golden
     # block is (g) (its echo counter is that of the SYNC (b) the robot gets later; here a
-    # HELLO with that counter does it).
+    # HELLO with that counter does it): the link encrypts its bodies as the vector's are.
     assert link.feed(vectors['a']) == [] and link.counts['hello'] == 1
     assert link.state()['echo_counter'] == 0x12345
-    hello_b = bytes.fromhex(cli.ask('cmd', 'hello', KEY.hex(), 0x12346, 0, 0, 0, 0, 0))
-    link.feed(hello_b)
+    link.feed(bytes.fromhex(cli.ask('cmd', 'hello', KEY.hex(), 0x12346, 0, 0, 0, 0, 0)))
     for tick in range(1, 771):
         link.next_frame()
     for i in range(9):
         link.next_frame((1.0 + 0.01 * i, 0.5, 0.25, 0.5, 0.0))
     assert link.next_frame() == vectors['g']
-    # As the document says: a robot whose newest frame is tick 775 accepts (b), (c), (d)
-    # (echo ages 2, 1, 0), rejects a second (d) as a replay and a second (c) as a MAC
-    # failure; one at tick 786 rejects (c) as stale.
+    assert Link(cli, KEY, epochs=(EPOCH,), robot_id=7).next_frame() == vectors['m']
+    # As the document says: a robot whose newest frame is tick 775, fed (b), (c), (d) within
+    # that tick, accepts (b) and (c) and drops (d) (the MAC budget of 2 spent); after its
+    # next frame it accepts (d) and rejects a second (d) as a replay; after one more (c) is
+    # a MAC failure; one at tick 786 rejects (b) and (c) as stale.
     robot = Link(cli, KEY, epochs=(EPOCH,))
     for _ in range(776):
         robot.next_frame()
-    accepted = robot.feed(vectors['b'] + vectors['c'] + vectors['d'])
-    assert accepted == [(0x12346, 500, -250, 0, 773, 2), (0x12347, 1234, 500, 0, 774, 1),
-                        (0x12348, 0, 0, 1, 775, 0)]
-    assert robot.feed(vectors['d'] + vectors['c']) == []
+    assert robot.feed(vectors['b'] + vectors['c'] + vectors['d']) == [
+        (0x12346, 500, -250, 0, 773, 2), (0x12347, 1234, 500, 0, 774, 1)]
+    assert robot.counts['dropped'] == 1 and robot.counts['mac_errors'] == 0
+    robot.next_frame()
+    assert robot.feed(vectors['d'] + vectors['d']) == [(0x12348, 0, 0, 1, 775, 1)]
+    robot.next_frame()
+    assert robot.feed(vectors['c']) == []
     assert (robot.counts['replays'], robot.counts['mac_errors']) == (1, 1)
     late = Link(cli, KEY, epochs=(EPOCH,))
     for _ in range(787):
         late.next_frame()
-    assert late.feed(vectors['c']) == [] and late.counts['stale'] == 1
+    assert late.feed(vectors['b'] + vectors['c']) == [] and late.counts['stale'] == 2
+    # robot_id 7 accepts (j) and counts (b) as a MAC failure; robot_id 0 the reverse.
+    for robot_id, good, bad in ((7, 'j', 'b'), (0, 'b', 'j')):
+        robot = Link(cli, KEY, epochs=(EPOCH,), robot_id=robot_id)
+        for _ in range(776):
+            robot.next_frame()
+        assert robot.feed(vectors[bad] + vectors[good]) == [(0x12346, 500, -250, 0, 773, 2)]
+        assert robot.counts['mac_errors'] == 1
     # Plain (e) at a robot without key; the robot's own frames on its input are malformed.
     plain = Link(cli, None, epochs=(EPOCH,))
     assert plain.feed(vectors['e']) == [(0, -100, 1000, 0, -1, 0)]
@@ -387,17 +414,23 @@ def test_telemetry_and_seal_frames_agree_with_python(plain_cli):
             pose = tuple(round(v, rng.randrange(4)) for v in pose)    # ties and zeros
         assert plain_cli.ask('tlm', seq, *(v.hex() for v in pose)) == \
             p.telemetry_frame(seq, *pose).hex(), pose
+        key = bytes(rng.randrange(256) for _ in range(rng.randrange(16, 65)))
+        epoch, tick = rng.randrange(1, 2 ** 32), rng.randrange(p.TICK_LIMIT)
+        assert plain_cli.ask('tlm', tick & 0xFF, *(v.hex() for v in pose), key.hex(), epoch,
+                             tick) == p.telemetry_frame(tick & 0xFF, *pose, key=key,
+                                                        epoch=epoch, tick=tick).hex(), pose
         tick = 10 * rng.randrange(p.TICK_LIMIT // 10)
         payload = bytes(rng.randrange(256) for _ in range(7))
         bodies = [bytes(rng.randrange(256) for _ in range(10)) for _ in range(9 if tick else 0)]
         key = bytes(rng.randrange(256) for _ in range(rng.randrange(16, 65)))
         epoch, echo = rng.randrange(1, 2 ** 32), rng.randrange(2 ** 32)
-        failsafe = rng.random() < 0.5
+        failsafe, robot_id = rng.random() < 0.5, rng.randrange(2 ** 16)
         for k in (key, None):
             assert plain_cli.ask('seal', tick, payload.hex(), _hex(b''.join(bodies)),
-                                 k.hex() if k else '-', epoch, echo, int(failsafe)) == \
+                                 k.hex() if k else '-', epoch, echo, int(failsafe),
+                                 robot_id) == \
                 p.seal_frame(tick, payload, bodies, key=k, epoch=epoch, echo_counter=echo,
-                             failsafe=failsafe).hex()
+                             failsafe=failsafe, robot_id=robot_id).hex()
 
 
 def test_command_frames_agree_with_python(plain_cli):
@@ -410,10 +443,11 @@ def test_command_frames_agree_with_python(plain_cli):
         echo, stop = rng.randrange(p.TICK_LIMIT), rng.random() < 0.2
         v, w = rng.randrange(-32767, 32768), rng.randrange(-32767, 32768)
         key = None if kind == 'plain' else KEY
+        robot_id = rng.randrange(2 ** 16)
         assert plain_cli.ask('cmd', kind, key.hex() if key else '-', counter, epoch, echo, v,
-                             w, int(stop)) == p.command_frame(
+                             w, int(stop), robot_id) == p.command_frame(
             kinds[kind], v / 1000, w / 1000, counter=counter, key=key, epoch=epoch,
-            echo_tick=echo, stop=stop).hex()
+            echo_tick=echo, stop=stop, robot_id=robot_id).hex()
 
 
 # --------------------------------------------------------------------------------------------
@@ -433,15 +467,15 @@ def hostile_session(twins: Twins, rng: random.Random, cycles: int, key=KEY) -> D
     Per cycle the robot sends its frame (the twins' frames must be equal) and the bridge its
     command; the channel delivers the command (or drops it, or delays it, or replays an
     older one, flips bits, cuts it short, forges a MAC, adds garbage or the other mode's
-    frame) and, now and then, an outage of 20-40 cycles or a burst of forgeries that trips
-    the fail-safe.  The twins compare commands, counters and state after every step.
+    frame) and, now and then, an outage of 20-40 cycles or a burst of forgeries (two per
+    cycle for four cycles: the robot's MAC budget) that trips the fail-safe.  The twins compare commands, counters and state after every step.
     """
     bridge = p.BridgeLink(key, key is not None)
     other = p.BridgeLink(None if key else KEY, key is None)
     sent: List[bytes] = []
     delayed: List[bytes] = []
     done = dict.fromkeys(('accepted', 'outages', 'forgery_bursts'), 0)
-    outage = 0
+    outage = burst = 0
     for k in range(cycles):
         bridge.feed(twins.next_frame((0.5 + 0.001 * k, 0.25, 0.1, 0.3, -0.2)))
         frame = bridge.command(rng.uniform(-1, 1), rng.uniform(-2, 2), rng.random() < 0.05)
@@ -450,6 +484,13 @@ def hostile_session(twins: Twins, rng: random.Random, cycles: int, key=KEY) -> D
         sent.append(frame)
         if outage:
             outage -= 1
+            continue
+        if burst:
+            # A forgery burst goes on: two forged copies of the genuine body in front of it
+            # (the robot's MAC budget of 2 spent on them: the genuine frame is dropped).
+            burst -= 1
+            body = p.cobs_decode(frame[1:-1])[:-6]
+            done['accepted'] += len(twins.feed(forged(body, rng) + forged(body, rng) + frame))
             continue
         op = rng.random()
         if op < 0.6:
@@ -477,8 +518,9 @@ def hostile_session(twins: Twins, rng: random.Random, cycles: int, key=KEY) -> D
         elif op < 0.83:
             piece = forged(p.cobs_decode(frame[1:-1])[:-6], rng)    # the genuine body
         elif op < 0.835:
-            piece = b''.join(forged(p.cobs_decode(frame[1:-1])[:-6], rng)
-                             for _ in range(8))                   # a forgery burst
+            body = p.cobs_decode(frame[1:-1])[:-6]
+            piece = forged(body, rng) + forged(body, rng)          # a forgery burst: 4 ticks
+            burst = 3
             done['forgery_bursts'] += 1
         elif op < 0.86:
             piece = other.command(0.2, 0.2) or b''
@@ -570,16 +612,21 @@ def synced_at(cli: Cli, tick: int, counter: int, v: float = 0.0) -> Twins:
 
 
 def test_attack_forged_sync_cannot_lock_out(cli):
+    # (Two candidates per tick: within the MAC budget, each is checked.)
     twins = synced_at(cli, 50, 1000)
     rng = random.Random(2)
-    for _ in range(5):
-        assert twins.feed(forged(struct.pack('<BIBhh', 0x8A, 0xFFFFFFFF, 0xF2, 0, 0),
-                                 rng)) == []
     K = p.CommandKind
     far = p.command_frame(K.SYNC, 0, 0, counter=0xFFFFFFFF, key=KEY, epoch=EPOCH, echo_tick=50)
+    for k in range(5):
+        if k % 2 == 0:
+            twins.next_frame()
+        assert twins.feed(forged(struct.pack('<BIBhh', 0xCA, 0xFFFFFFFF, 0xF2, 0, 0),
+                                 rng)) == []
+    assert twins.python.counts['mac_errors'] == 5
     assert twins.feed(far) == [] and twins.python.counts['window_rejects'] == 1
     follow = p.command_frame(K.NORMAL, 0.2, 0, counter=1001, key=KEY, epoch=EPOCH,
                              echo_tick=50)
+    twins.next_frame()
     assert [c[0] for c in twins.feed(follow)] == [1001]
 
 
@@ -587,15 +634,21 @@ def test_attack_forgery_trips_the_failsafe_and_the_genuine_stream_releases_it(cl
     twins = synced_at(cli, 60, 100, v=0.3)
     K = p.CommandKind
     rng = random.Random(7)
-    for _ in range(8):
-        twins.feed(forged(struct.pack('<BBhh', 0x88, (101 & 15) << 4 | (60 & 15), 1000, 0),
+    for k in range(8):                    # two per tick: the MAC budget
+        if k % 2 == 0:
+            twins.next_frame()
+        twins.feed(forged(struct.pack('<BBhh', 0xC8, (101 & 15) << 4 | (60 & 15), 1000, 0),
                           rng))
+    assert twins.python.counts['mac_errors'] == 8 and twins.python.counts['dropped'] == 0
     assert twins.c.state()['failsafe'] == 1 and twins.c.counts['failsafe_trips'] == 1
     accepted = []
     for counter in range(101, 131):
+        # The bridge's stream, a SYNC first (the forgeries, spread over the ticks of the
+        # MAC budget, leave NORMAL frames unplaceable until one).
         twins.next_frame()
-        accepted += twins.feed(p.command_frame(K.NORMAL, 0.3, 0, counter=counter, key=KEY,
-                                               epoch=EPOCH, echo_tick=twins.python.tick - 2))
+        accepted += twins.feed(p.command_frame(K.SYNC if counter == 101 else K.NORMAL, 0.3,
+                                               0, counter=counter, key=KEY, epoch=EPOCH,
+                                               echo_tick=twins.python.tick - 2))
     assert twins.c.state()['failsafe'] == 0 and twins.c.counts['failsafe_held'] == 24
     assert [c[0] for c in accepted] == list(range(125, 131))
 
@@ -603,6 +656,7 @@ def test_attack_forgery_trips_the_failsafe_and_the_genuine_stream_releases_it(cl
 def test_stuck_syncs_start_a_new_epoch(cli):
     twins = synced_at(cli, 50, 5000)
     for counter in (10, 26, 42):            # a key holder's counter that went back
+        twins.next_frame()
         twins.feed(p.command_frame(p.CommandKind.SYNC, 0, 0, counter=counter, key=KEY,
                                    epoch=EPOCH, echo_tick=50))
     assert twins.c.state()['epoch'] == 0x44444444 and twins.c.state()['tick'] == 0
@@ -620,6 +674,7 @@ def test_the_watchdog_stops_the_robot_after_its_timeout(cli):
     counter = iter(range(1, 100))
 
     def command(v, stop=False, kind=K.NORMAL):
+        link.next_frame()                   # one command per tick (the MAC budget)
         return p.command_frame(kind, v, -0.1, counter=next(counter), key=KEY, epoch=EPOCH,
                                echo_tick=link.state()['tick'] - 1, stop=stop)
 
