@@ -6,6 +6,7 @@ Usage::
 
     python3 tools/firmware.py build OUT_DIR [--sanitize]   # host programs, system cc
     python3 tools/firmware.py avr-size [--rf24 DIR]        # flash and RAM on ATmega328P
+    python3 tools/firmware.py cycles [--json PATH]         # CPU cycles on a 16 MHz ATmega328P
     python3 tools/firmware.py key-header KEY_FILE OUT.h     # the robot sketch's key
 
 ``build`` compiles firmware/t3link with the host programs of firmware/host (t3link_cli,
@@ -23,6 +24,13 @@ of firmware/arduino for the Uno as the Arduino IDE does (its platform.txt flags,
 the Arduino AVR core (``apt-get install -y arduino-core-avr``, or ``--arduino DIR``) and a
 throw-away key, and prints their flash and static RAM.
 
+``cycles`` compiles the library and firmware/avr/cycles.c (the robot's loop, t3_robot.h, over
+a simulated NRF24L01) for the ATmega328P and runs it in simavr at 16 MHz, once per scenario
+(clean traffic; floods of forged SYNC, stale and malformed frames at the radio's full
+rate), side by side; it prints the table of cycles and ms (firmware/README.md, "Cycles on
+the chip") and with ``--json PATH`` writes the same numbers.  Needs ``apt-get install -y
+gcc-avr avr-libc simavr``.
+
 ``key-header`` reads the laptop's key file as the bridge does (docs/protocol.md section 11:
 hex, mode 600) and writes it as a C header for the robot sketch
 (firmware/arduino/t3robot/link_key.h, git-ignored), created with mode 600.
@@ -31,6 +39,7 @@ Exit 0, or 2 with a one-line message when a tool is missing, a build fails or a 
 """
 
 import argparse
+import json
 import os
 from pathlib import Path
 import re
@@ -44,6 +53,13 @@ ROOT = Path(__file__).resolve().parent.parent
 LIBRARY = ROOT / 'firmware' / 't3link'
 HOST = ROOT / 'firmware' / 'host'
 AVR_PROBE = ROOT / 'firmware' / 'avr' / 'size_probe.c'
+AVR_CYCLES = ROOT / 'firmware' / 'avr' / 'cycles.c'
+#: The Debian packages the chip's tests need (tools/dev.py installs them as root).
+AVR_PACKAGES = ('gcc-avr', 'avr-libc', 'binutils-avr', 'simavr', 'libsimavr-dev')
+AVR_INSTALL = 'apt-get update && apt-get install -y ' + ' '.join(AVR_PACKAGES)
+CPU_HZ = 16000000
+#: cycles.c's T3_SCENARIO values: what arrives besides the laptop's commands at 50 Hz.
+SCENARIOS = ('clean', 'forged SYNC flood', 'stale flood', 'malformed flood')
 PROGRAMS = ('t3link_cli', 't3robot_host', 't3link_fuzz')
 #: What the sanitizer build needs (the pty robot runs in its plain build only).
 SANITIZED = ('t3link_cli', 't3link_fuzz')
@@ -148,6 +164,112 @@ def _stack_usage(directory: Path) -> Dict[str, int]:
     return usage
 
 
+def need_tools(*tools: str) -> None:
+    """
+    Check that the AVR tool chain's programs are on PATH.
+
+    :raises FirmwareError: naming the first one missing and the apt-get line that installs it.
+    """
+    for tool in tools:
+        if shutil.which(tool) is None:
+            raise FirmwareError('{} not found: {}'.format(tool, AVR_INSTALL))
+
+
+def avr_compile(sources: Iterable[Path], elf: Path, defines: Iterable[str] = ()) -> None:
+    """
+    Compile and link C sources with the library for the ATmega328P (-Os, strict).
+
+    :param sources: the program's own C files (the library's are added).
+    :param elf: the ELF to write.
+    :param defines: -D options.
+    :raises FirmwareError: a warning or error in the build.
+    """
+    _run(['avr-gcc'] + AVR_FLAGS[:-1] + STRICT + list(defines) + ['-I', str(LIBRARY)] +
+         [str(source) for source in list(sources) + library_sources()] + ['-lm', '-o', str(elf)],
+         'avr-gcc ' + elf.name)
+
+
+def _simavr_values(output: str) -> Dict[str, int]:
+    """Read cycles.c's `T3 name value` lines out of simavr's output (colour escapes)."""
+    return {name: int(value) for name, value in re.findall(r'T3 (\w+) (\d+)', output)}
+
+
+def avr_cycles(scenarios: Iterable[int] = range(len(SCENARIOS))) -> Dict[str, Dict]:
+    """
+    Run firmware/avr/cycles.c in simavr at 16 MHz, one process per scenario.
+
+    :param scenarios: indices into SCENARIOS.
+    :returns: scenario name -> cycles.c's values, and the derived: ``cpu_share`` (the
+        loop's cycles over the run's), ``failsafe_to_zero_ticks`` (ticks from the latch to
+        the first tick with the motors at zero; None without a latch) and ``ms`` of each
+        ``*_max`` value.
+    :raises FirmwareError: a tool missing, a build failing, or a run that did not finish.
+    """
+    need_tools('avr-gcc', 'simavr')
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        elves = {}
+        for n in scenarios:
+            elves[n] = work / 'cycles{}.elf'.format(n)
+        _parallel([('avr-gcc cycles.c scenario {}'.format(n),
+                    ['avr-gcc'] + AVR_FLAGS[:-1] + STRICT + ['-DT3_SCENARIO={}'.format(n),
+                                                             '-I', str(LIBRARY)] +
+                    [str(AVR_CYCLES)] + [str(s) for s in library_sources()] +
+                    ['-lm', '-o', str(elf)]) for n, elf in elves.items()])
+        running = {n: subprocess.Popen(['simavr', '-m', 'atmega328p', '-f', str(CPU_HZ),
+                                        str(elf)], stdout=subprocess.PIPE,
+                                       stderr=subprocess.STDOUT, text=True)
+                   for n, elf in elves.items()}
+        for n, proc in running.items():
+            output, _ = proc.communicate()
+            values = _simavr_values(output)
+            if proc.returncode != 0 or 'T3 end' not in output:
+                raise FirmwareError('simavr {} (scenario {}) did not finish (exit {}): {}'.format(
+                    elves[n].name, SCENARIOS[n], proc.returncode, output[-2000:]))
+            values['cpu_share'] = values['link_cycles'] / values['elapsed']
+            values['failsafe_to_zero_ticks'] = (
+                values['zero_tick'] - values['failsafe_tick'] if values['failsafe_seen'] and
+                values['zero_seen'] else None)
+            values['ms'] = {name[:-4]: 1000.0 * value / CPU_HZ
+                            for name, value in values.items() if name.endswith('_max')}
+            results[SCENARIOS[n]] = values
+    return results
+
+
+#: The table's columns: (heading, cycles.c's name of the largest value).
+CYCLE_COLUMNS = (('genuine', 'genuine'), ('forged', 'forged'), ('stale', 'stale'),
+                 ('malformed', 'malformed'), ('telemetry', 'telemetry'), ('SEAL', 'seal'),
+                 ('drive+limits', 'drive'), ('worst tick', 'tick'), ('latest tick', 'late'))
+
+
+def cycles_table(results: Dict[str, Dict]) -> str:
+    """Format :func:`avr_cycles`' results as the README's table (largest cycles, ms)."""
+    first = next(iter(results.values()))
+    lines = ['ATmega328P at 16 MHz in simavr (exact cycle counts; _delay_ms(10) = {} cycles)'
+             .format(first['delay_10ms']),
+             'one HMAC-SHA256 of a command: {} cycles ({:.2f} ms); t3_link_drive: {} cycles'
+             .format(first['hmac_command'], 1000.0 * first['hmac_command'] / CPU_HZ,
+                     first['drive_call']),
+             'largest per unit / tick, cycles (ms); "-" none arrived:',
+             '| scenario | ' + ' | '.join(h for h, _ in CYCLE_COLUMNS) +
+             ' | ticks late > 2 ms | CPU | fail-safe -> motors 0 |',
+             '|' + '---|' * (len(CYCLE_COLUMNS) + 4)]
+    for name, values in results.items():
+        cells = []
+        for _, key in CYCLE_COLUMNS:
+            if values[key + '_n'] == 0:
+                cells.append('-')
+            else:
+                cells.append('{:,} ({:.2f})'.format(values[key + '_max'], values['ms'][key]))
+        zero = values['failsafe_to_zero_ticks']
+        lines.append('| {} | {} | {} of {} | {:.1f} % | {} |'.format(
+            name, ' | '.join(cells), values['late_over_2ms'], values['ticks'],
+            100.0 * values['cpu_share'],
+            'no latch' if zero is None else '{} tick{}'.format(zero, '' if zero == 1 else 's')))
+    return '\n'.join(lines)
+
+
 def avr_size() -> Dict[str, int]:
     """
     Measure the library with a bare-metal robot loop for the ATmega328P.
@@ -157,10 +279,7 @@ def avr_size() -> Dict[str, int]:
         (ram_static + stack).
     :raises FirmwareError: avr-gcc or avr-size missing, or the build failed.
     """
-    for tool in ('avr-gcc', 'avr-size'):
-        if shutil.which(tool) is None:
-            raise FirmwareError('{} not found: apt-get update && apt-get install -y gcc-avr '
-                                'avr-libc binutils-avr'.format(tool))
+    need_tools('avr-gcc', 'avr-size')
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         elf = work / 'probe.elf'
@@ -289,6 +408,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     size_cmd = sub.add_parser('avr-size', help='flash and RAM on an ATmega328P')
     size_cmd.add_argument('--rf24', help='RF24 library directory: also size the sketches')
     size_cmd.add_argument('--arduino', default=str(ARDUINO_AVR), help='Arduino AVR core')
+    cycles_cmd = sub.add_parser('cycles', help='CPU cycles on a 16 MHz ATmega328P (simavr)')
+    cycles_cmd.add_argument('--json', help='also write the numbers to this JSON file')
     header_cmd = sub.add_parser('key-header', help="the robot sketch's key header")
     header_cmd.add_argument('key_file')
     header_cmd.add_argument('out')
@@ -297,6 +418,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.command == 'build':
             for name, path in build(Path(args.out_dir), sanitize=args.sanitize).items():
                 print('{}: {}'.format(name, path))
+        elif args.command == 'cycles':
+            results = avr_cycles()
+            print(cycles_table(results))
+            if args.json:
+                Path(args.json).write_text(json.dumps(
+                    {'cpu_hz': CPU_HZ, 'scenarios': results}, indent=2) + '\n')
+                print('wrote', args.json)
         elif args.command == 'key-header':
             key_header(args.key_file, Path(args.out))
             print('wrote {} (mode 600)'.format(args.out))
