@@ -1,5 +1,6 @@
 /* SHA-256 and HMAC-SHA256, see t3_sha256.h. */
 #include "t3_sha256.h"
+#include "t3_bits.h"
 
 #include <string.h>
 
@@ -27,45 +28,133 @@ static const uint32_t k_rounds[64] T3_K_STORAGE = {
     0x5b9cca4fUL, 0x682e6ff3UL, 0x748f82eeUL, 0x78a5636fUL, 0x84c87814UL, 0x8cc70208UL,
     0x90befffaUL, 0xa4506cebUL, 0xbef9a3f7UL, 0xc67178f2UL};
 
-/* Section 5.3.3: the initial hash value. */
-static const uint32_t h_initial[8] = {0x6a09e667UL, 0xbb67ae85UL, 0x3c6ef372UL,
-                                      0xa54ff53aUL, 0x510e527fUL, 0x9b05688cUL,
-                                      0x1f83d9abUL, 0x5be0cd19UL};
+/* Section 5.3.3: the initial hash value (in flash on AVR too: it is copied, never
+ * written). */
+static const uint32_t h_initial[8] T3_K_STORAGE = {0x6a09e667UL, 0xbb67ae85UL, 0x3c6ef372UL,
+                                                   0xa54ff53aUL, 0x510e527fUL, 0x9b05688cUL,
+                                                   0x1f83d9abUL, 0x5be0cd19UL};
 
-static uint32_t rotr(uint32_t x, uint8_t n) { return (x >> n) | (x << (32 - n)); }
+static void load_initial(uint32_t h[8])
+{
+#ifdef __AVR__
+    memcpy_P(h, h_initial, sizeof h_initial);
+#else
+    memcpy(h, h_initial, sizeof h_initial);
+#endif
+}
+
+/* Every rotate of FIPS 180-4 is a byte rotation plus at most three one-bit steps
+ * (t3_bits.h), and the three rotates of each Sigma are nested so that the bit steps are
+ * shared:
+ *   Sigma0(a) = rotr2(a ^ rotr11(a ^ rotr9(a)))  = rotr2 ^ rotr13 ^ rotr22
+ *   Sigma1(e) = rotr6(e ^ rotr5(e ^ rotr14(e)))  = rotr6 ^ rotr11 ^ rotr25 */
+#define rotr8 t3_rotr8
+#define rot16 t3_rot16
+#define rotr1 t3_rotr1
+#define rotl1 t3_rotl1
+#define shr1 t3_shr1
+
+T3_INLINE uint32_t big_sigma0(uint32_t a)
+{
+    uint32_t t = a ^ rotr1(rotr8(a));                          /* a ^ rotr9 */
+    t = a ^ rotr1(rotr1(rotr1(rotr8(t))));                     /* a ^ rotr11(..) */
+    return rotr1(rotr1(t));                                    /* rotr2(..) */
+}
+
+T3_INLINE uint32_t big_sigma1(uint32_t e)
+{
+    uint32_t t = e ^ rotl1(rotl1(rot16(e)));                   /* e ^ rotr14 */
+    t = e ^ rotl1(rotl1(rotl1(rotr8(t))));                     /* e ^ rotr5(..) */
+    return rotl1(rotl1(rotr8(t)));                             /* rotr6(..) */
+}
+
+T3_INLINE uint32_t small_sigma0(uint32_t x)
+{
+    /* rotr7 ^ rotr18 ^ shr3 */
+    return rotl1(rotr8(x)) ^ rotr1(rotr1(rot16(x))) ^ shr1(shr1(shr1(x)));
+}
+
+T3_INLINE uint32_t small_sigma1(uint32_t x)
+{
+    /* rotr17 ^ rotr19 ^ shr10: rotr19 = rotr2(rotr17); shr10 = shr2(shr8). */
+    uint32_t r17 = rotr1(rot16(x));
+    return r17 ^ rotr1(rotr1(r17)) ^ shr1(shr1(x >> 8));
+}
+
+/* The working variables and the schedule live in static storage: on AVR every access is
+ * then a 2-cycle load or store at a fixed address (a 96-byte stack frame would be reached
+ * through pointer arithmetic, as the displacement stops at 63).  compress is therefore not
+ * reentrant; nothing in t3link calls it from an interrupt. */
+static uint32_t work[8];
+static uint32_t sched[16];
+
+/* One round: variables named as for round k of an 8-round group (a = work[A], ...); wk is
+ * its schedule word.  Only d and h are written: they are the next group's e and a. */
+#define T3_ROUND(A, B, C, D, E, F, G, H, wk, kk)                                           \
+    do {                                                                                   \
+        uint32_t e_ = work[E], g_ = work[G], t1_, t2_, a_, b_;                             \
+        t1_ = work[H] + (kk) + (wk);                                                       \
+        t1_ += g_ ^ (e_ & (work[F] ^ g_));                                                 \
+        t1_ += big_sigma1(e_);                                                             \
+        work[D] += t1_;                                                                    \
+        a_ = work[A];                                                                      \
+        b_ = work[B];                                                                      \
+        t2_ = (a_ & b_) | (work[C] & (a_ | b_));                                           \
+        t2_ += big_sigma0(a_);                                                             \
+        work[H] = t1_ + t2_;                                                               \
+    } while (0)
 
 static void compress(uint32_t h[8], const uint8_t block[T3_SHA256_BLOCK])
 {
-    uint32_t w[16];
-    uint32_t s[8];
+    /* The schedule is computed in place in 16 words (W[t] overwrites W[t-16]).  The eight
+     * working variables do not move: round t uses them renamed by t mod 8, so the rounds
+     * are unrolled in groups of eight and each names its variables by constant index.
+     * Within a group starting at t (a multiple of 8) the schedule's half t mod 16 is `now`
+     * and the other half `other`, so W[t+k-2], W[t+k-7], W[t+k-15] all sit at constant
+     * offsets from one of the two. */
     uint8_t i;
     for (i = 0; i < 16; ++i) {
-        w[i] = ((uint32_t)block[4 * i] << 24) | ((uint32_t)block[4 * i + 1] << 16) |
-               ((uint32_t)block[4 * i + 2] << 8) | (uint32_t)block[4 * i + 3];
+        const uint8_t *b = block + 4 * i;
+        sched[i] = ((uint32_t)b[0] << 24) | ((uint32_t)b[1] << 16) | ((uint32_t)b[2] << 8) |
+                   b[3];
     }
-    memcpy(s, h, sizeof s);
-    for (i = 0; i < 64; ++i) {
-        uint32_t t1, t2;
+    memcpy(work, h, sizeof work);
+    for (i = 0; i < 64; i += 8) {
+        uint32_t *now = sched + (i & 8), *other = sched + ((i & 8) ^ 8);
         if (i >= 16) {
-            /* W[t] = s1(W[t-2]) + W[t-7] + s0(W[t-15]) + W[t-16], kept modulo 16. */
-            uint32_t a = w[(i - 15) & 15], b = w[(i - 2) & 15];
-            w[i & 15] += (rotr(b, 17) ^ rotr(b, 19) ^ (b >> 10)) + w[(i - 7) & 15] +
-                         (rotr(a, 7) ^ rotr(a, 18) ^ (a >> 3));
+            /* W[t] = s1(W[t-2]) + W[t-7] + s0(W[t-15]) + W[t-16] */
+            now[0] += small_sigma1(other[6]) + other[1] + small_sigma0(now[1]);
+            now[1] += small_sigma1(other[7]) + other[2] + small_sigma0(now[2]);
+            now[2] += small_sigma1(now[0]) + other[3] + small_sigma0(now[3]);
+            now[3] += small_sigma1(now[1]) + other[4] + small_sigma0(now[4]);
+            now[4] += small_sigma1(now[2]) + other[5] + small_sigma0(now[5]);
+            now[5] += small_sigma1(now[3]) + other[6] + small_sigma0(now[6]);
+            now[6] += small_sigma1(now[4]) + other[7] + small_sigma0(now[7]);
+            now[7] += small_sigma1(now[5]) + now[0] + small_sigma0(other[0]);
         }
-        t1 = s[7] + (rotr(s[4], 6) ^ rotr(s[4], 11) ^ rotr(s[4], 25)) +
-             ((s[4] & s[5]) ^ (~s[4] & s[6])) + T3_K(i) + w[i & 15];
-        t2 = (rotr(s[0], 2) ^ rotr(s[0], 13) ^ rotr(s[0], 22)) +
-             ((s[0] & s[1]) ^ (s[0] & s[2]) ^ (s[1] & s[2]));
-        memmove(&s[1], &s[0], 7 * sizeof s[0]);
-        s[4] += t1;
-        s[0] = t1 + t2;
+        T3_ROUND(0, 1, 2, 3, 4, 5, 6, 7, now[0], T3_K(i));
+        T3_ROUND(7, 0, 1, 2, 3, 4, 5, 6, now[1], T3_K(i + 1));
+        T3_ROUND(6, 7, 0, 1, 2, 3, 4, 5, now[2], T3_K(i + 2));
+        T3_ROUND(5, 6, 7, 0, 1, 2, 3, 4, now[3], T3_K(i + 3));
+        T3_ROUND(4, 5, 6, 7, 0, 1, 2, 3, now[4], T3_K(i + 4));
+        T3_ROUND(3, 4, 5, 6, 7, 0, 1, 2, now[5], T3_K(i + 5));
+        T3_ROUND(2, 3, 4, 5, 6, 7, 0, 1, now[6], T3_K(i + 6));
+        T3_ROUND(1, 2, 3, 4, 5, 6, 7, 0, now[7], T3_K(i + 7));
     }
-    for (i = 0; i < 8; ++i) h[i] += s[i];
+    for (i = 0; i < 8; ++i) h[i] += work[i];
+}
+
+void t3_wipe(void *p, size_t n)
+{
+    /* Through a volatile pointer: the stores are side effects the optimiser must keep,
+     * even into a buffer that is dead afterwards (a plain memset there is removed). */
+    volatile uint8_t *q = (volatile uint8_t *)p;
+    while (n--) *q++ = 0;
 }
 
 void t3_sha256_init(t3_sha256 *ctx)
 {
-    memcpy(ctx->h, h_initial, sizeof ctx->h);
+    load_initial(ctx->h);
     ctx->bytes = 0;
     ctx->fill = 0;
 }
@@ -87,6 +176,16 @@ void t3_sha256_update(t3_sha256 *ctx, const uint8_t *data, size_t len)
     }
 }
 
+/* Big-endian bytes with constant shifts (byte moves on AVR; a shift by a variable count
+ * is a loop of bit steps there). */
+static void put_be32(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)(v >> 24);
+    p[1] = (uint8_t)(v >> 16);
+    p[2] = (uint8_t)(v >> 8);
+    p[3] = (uint8_t)v;
+}
+
 void t3_sha256_final(t3_sha256 *ctx, uint8_t digest[T3_SHA256_DIGEST])
 {
     /* Padding (section 5.1.1): 0x80, zeros, then the length in bits as 64-bit BE. */
@@ -99,12 +198,10 @@ void t3_sha256_final(t3_sha256 *ctx, uint8_t digest[T3_SHA256_DIGEST])
         ctx->fill = 0;
     }
     memset(ctx->buf + ctx->fill, 0, T3_SHA256_BLOCK - 8 - ctx->fill);
-    for (i = 0; i < 4; ++i) {
-        ctx->buf[56 + i] = (uint8_t)(bits_hi >> (24 - 8 * i));
-        ctx->buf[60 + i] = (uint8_t)(bits_lo >> (24 - 8 * i));
-    }
+    put_be32(ctx->buf + 56, bits_hi);
+    put_be32(ctx->buf + 60, bits_lo);
     compress(ctx->h, ctx->buf);
-    for (i = 0; i < 32; ++i) digest[i] = (uint8_t)(ctx->h[i / 4] >> (24 - 8 * (i % 4)));
+    for (i = 0; i < 8; ++i) put_be32(digest + 4 * i, ctx->h[i]);
 }
 
 static void pad_state(uint32_t state[8], const uint8_t *secret, size_t len, uint8_t pad)
@@ -112,9 +209,9 @@ static void pad_state(uint32_t state[8], const uint8_t *secret, size_t len, uint
     uint8_t block[T3_SHA256_BLOCK];
     size_t i;
     for (i = 0; i < T3_SHA256_BLOCK; ++i) block[i] = (uint8_t)((i < len ? secret[i] : 0) ^ pad);
-    memcpy(state, h_initial, 8 * sizeof state[0]);
+    load_initial(state);
     compress(state, block);
-    memset(block, 0, sizeof block);     /* no key material left on the stack */
+    t3_wipe(block, sizeof block);       /* no key material left on the stack */
 }
 
 int t3_hmac_init(t3_hmac_key *key, const uint8_t *secret, size_t len)
