@@ -8,6 +8,7 @@ Usage::
     python3 tools/firmware.py avr-size [--rf24 DIR]        # flash and RAM on ATmega328P
     python3 tools/firmware.py cycles [--json PATH]         # CPU cycles on a 16 MHz ATmega328P
     python3 tools/firmware.py key-header KEY_FILE OUT.h     # the robot sketch's key
+    python3 tools/firmware.py sim-build KEY_FILE OUT_DIR    # the simulated chip (t3sim)
 
 ``build`` compiles firmware/t3link with the host programs of firmware/host (t3link_cli,
 t3robot_host, t3link_fuzz) at ``-std=c99 -Wall -Wextra -Werror -pedantic``, with
@@ -30,6 +31,12 @@ a simulated NRF24L01) for the ATmega328P and runs it in simavr at 16 MHz, once p
 rate), side by side; it prints the table of cycles and ms (firmware/README.md, "Cycles on
 the chip") and with ``--json PATH`` writes the same numbers.  Needs ``apt-get install -y
 gcc-avr avr-libc simavr``.
+
+``sim-build`` compiles firmware/avr/robot_main.c (the robot's firmware with the link on
+UART0) for the ATmega328P with the key of KEY_FILE, and firmware/sim/t3sim.c (simavr with
+the unicycle on the firmware's plant port and UART0 on a pty) with the system compiler
+against libsimavr (``apt-get install -y simavr libsimavr-dev``); bringup --robot avr and
+test/test_firmware_avr.py run them.
 
 ``key-header`` reads the laptop's key file as the bridge does (docs/protocol.md section 11:
 hex, mode 600) and writes it as a C header for the robot sketch
@@ -270,6 +277,44 @@ def cycles_table(results: Dict[str, Dict]) -> str:
     return '\n'.join(lines)
 
 
+SIM = ROOT / 'firmware' / 'sim' / 't3sim.c'
+AVR_ROBOT = ROOT / 'firmware' / 'avr' / 'robot_main.c'
+SIMAVR_INCLUDE = Path('/usr/include/simavr')
+
+
+def sim_build(key_file: str, out_dir: Path, limits: Iterable[str] = (),
+              cc: Optional[str] = None) -> Dict[str, Path]:
+    """
+    Build the simulated robot: the firmware ELF for the chip and the t3sim harness.
+
+    :param key_file: the link's key file (read as the bridge reads it; mode 600).
+    :param out_dir: directory for robot.elf and t3sim (created; the key header is removed
+        after the build).
+    :param limits: -D options of robot_main.c (T3_SIM_V_MAX, ..., T3_ROBOT_ID).
+    :returns: {'elf': ..., 't3sim': ...}.
+    :raises FirmwareError: a tool or header missing, the key refused, or a build failed.
+    """
+    need_tools('avr-gcc')
+    if not (SIMAVR_INCLUDE / 'sim_avr.h').exists():
+        raise FirmwareError('{} not found: {}'.format(SIMAVR_INCLUDE / 'sim_avr.h', AVR_INSTALL))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    header_dir = Path(tempfile.mkdtemp(dir=str(out_dir)))
+    try:
+        key_header(key_file, header_dir / 'link_key.h')
+        elf = out_dir / 'robot.elf'
+        avr_compile([AVR_ROBOT], elf, ['-I', str(header_dir)] + list(limits))
+    finally:
+        shutil.rmtree(str(header_dir))
+    harness = out_dir / 't3sim'
+    _run([cc or find_compiler()] + STRICT[:-1] + ['-O2', '-I', str(SIMAVR_INCLUDE),
+                                                  '-I', str(SIMAVR_INCLUDE / 'parts'),
+                                                  str(SIM), '-lsimavr', '-lsimavrparts',
+                                                  '-lpthread', '-lutil', '-lm', '-o',
+                                                  str(harness)], 'compiling t3sim.c')
+    return {'elf': elf, 't3sim': harness}
+
+
 def avr_size() -> Dict[str, int]:
     """
     Measure the library with a bare-metal robot loop for the ATmega328P.
@@ -321,7 +366,11 @@ def key_header(key_file: str, out: Path) -> None:
             ' * never commit it (git-ignored); lock the flash after programming\n'
             ' * (firmware/README.md). */\n'
             '#ifndef T3_LINK_KEY_H\n#define T3_LINK_KEY_H\n#include <stdint.h>\n'
-            'static const uint8_t T3_LINK_KEY[{}] = {{\n    {}}};\n#endif\n').format(
+            '/* In flash on AVR (copied out for init, then wiped): not a RAM copy. */\n'
+            '#ifdef __AVR__\n#include <avr/pgmspace.h>\n#define T3_KEY_STORAGE PROGMEM\n'
+            '#else\n#define T3_KEY_STORAGE\n#endif\n'
+            'static const uint8_t T3_LINK_KEY[{}] T3_KEY_STORAGE = {{\n    {}}};\n'
+            '#endif\n').format(
                 os.path.basename(key_file), len(key), ',\n    '.join(rows))
     out = Path(out)
     descriptor = os.open(str(out), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
@@ -410,6 +459,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     size_cmd.add_argument('--arduino', default=str(ARDUINO_AVR), help='Arduino AVR core')
     cycles_cmd = sub.add_parser('cycles', help='CPU cycles on a 16 MHz ATmega328P (simavr)')
     cycles_cmd.add_argument('--json', help='also write the numbers to this JSON file')
+    sim_cmd = sub.add_parser('sim-build', help='the simulated robot (firmware ELF, t3sim)')
+    sim_cmd.add_argument('key_file')
+    sim_cmd.add_argument('out_dir')
     header_cmd = sub.add_parser('key-header', help="the robot sketch's key header")
     header_cmd.add_argument('key_file')
     header_cmd.add_argument('out')
@@ -425,6 +477,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                 Path(args.json).write_text(json.dumps(
                     {'cpu_hz': CPU_HZ, 'scenarios': results}, indent=2) + '\n')
                 print('wrote', args.json)
+        elif args.command == 'sim-build':
+            for name, path in sim_build(args.key_file, Path(args.out_dir)).items():
+                print('{}: {}'.format(name, path))
         elif args.command == 'key-header':
             key_header(args.key_file, Path(args.out))
             print('wrote {} (mode 600)'.format(args.out))

@@ -24,6 +24,7 @@
  */
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/pgmspace.h>
 #include <avr/sleep.h>
 #include <stdlib.h>
 #include <string.h>
@@ -88,33 +89,39 @@ static void put_text(const char *text)
     while (*text) put_char(*text++);
 }
 
-static void put_value(const char *name, uint32_t value)
+/* Names live in flash (PSTR): the chip's 2 KB of RAM are the robot's. */
+static void put_text_P(const char *text)
+{
+    char c;
+    while ((c = (char)pgm_read_byte(text++)) != 0) put_char(c);
+}
+
+static void put_named(const char *name_P, const char *suffix_P, uint32_t value)
 {
     char digits[11];
-    put_text("T3 ");
-    put_text(name);
+    put_text_P(PSTR("T3 "));
+    put_text_P(name_P);
+    if (suffix_P) put_text_P(suffix_P);
     put_char(' ');
     put_text(ultoa(value, digits, 10));
     put_char('\n');
 }
 
-/* ---- the link's API: today's (v2) or protocol v3's ------------------------------------ */
-static const uint8_t KEY[32] = {
+#define put_value(name, value) put_named(PSTR(name), NULL, value)
+
+/* ---- the link ------------------------------------------------------------------------ */
+static const uint8_t KEY[32] PROGMEM = {
     0x00, 0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x07, 0x08, 0x09, 0x0a, 0x0b, 0x0c, 0x0d, 0x0e, 0x0f,
     0x10, 0x11, 0x12, 0x13, 0x14, 0x15, 0x16, 0x17, 0x18, 0x19, 0x1a, 0x1b, 0x1c, 0x1d, 0x1e, 0x1f};
-static const uint8_t WRONG_KEY[32] = {
+static const uint8_t WRONG_KEY[32] PROGMEM = {
     0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a,
     0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a, 0xa5, 0x5a};
 
-#if T3_VERSION >= 3
-static uint32_t fixed_epoch(void *ctx, uint16_t sub) { (void)ctx; return 0x1234567UL + sub; }
-#define LINK_INIT(link) t3_link_init(link, KEY, sizeof KEY, 1, 0, fixed_epoch, NULL, \
-                                     T3_COMMAND_TIMEOUT_MS)
-#else
-static uint32_t fixed_epoch(void *ctx) { (void)ctx; return 0x1234567UL; }
-#define LINK_INIT(link) t3_link_init(link, KEY, sizeof KEY, 1, fixed_epoch, NULL, \
-                                     T3_COMMAND_TIMEOUT_MS)
-#endif
+static uint32_t fixed_epoch(void *ctx, uint16_t sub)
+{
+    (void)ctx;
+    return 0x1234567UL + sub;
+}
 
 /* ---- the simulated radio -------------------------------------------------------------- */
 enum { GENUINE, FORGED, STALE, MALFORMED, KINDS };
@@ -181,7 +188,7 @@ static void laptop_frame(void)
     /* SYNC first and every 10th (the counter in full), NORMAL between; 0.3 m/s, 0.5 rad/s. */
     uint8_t kind = laptop_counter < 4 || laptop_counter % 10 == 0 ? T3_KIND_SYNC : T3_KIND_NORMAL;
     size_t n = t3_encode_command(kind, laptop_counter++, robot.link.epoch, newest_tick(), 300,
-                                 500, 0, &robot.link.key, frame);
+                                 500, 0, &robot.link.key, 0, frame);
     push(frame, n, GENUINE);
 }
 
@@ -294,27 +301,47 @@ static void motors(void *ctx, uint8_t driving, double v, double omega, t3_pose *
 }
 
 /* ---- main ------------------------------------------------------------------------------ */
-static void report_stat(const char *name, const stat *s)
+static void report_stat_P(const char *name_P, const stat *s)
 {
-    char key[32];
-    size_t n = strlen(name);
-    memcpy(key, name, n);
-    strcpy(key + n, "_max");
-    put_value(key, s->max);
-    strcpy(key + n, "_n");
-    put_value(key, s->n);
-    strcpy(key + n, "_total");
-    put_value(key, s->total);
+    put_named(name_P, PSTR("_max"), s->max);
+    put_named(name_P, PSTR("_n"), s->n);
+    put_named(name_P, PSTR("_total"), s->total);
+}
+
+#define report_stat(name, s) report_stat_P(PSTR(name), s)
+
+/* One HMAC-SHA256 of a command's MAC input with the expanded key: a SYNC's, the longer
+ * (27 bytes: 'C', robot id, epoch, counter, echo tick, the body less its MAC). */
+static void __attribute__((noinline)) measure_hmac(void)
+{
+    uint8_t msg[27], mac[T3_SHA256_DIGEST];
+    uint32_t start;
+    memset(msg, 0x5A, sizeof msg);
+    start = cycles();
+    t3_hmac(&robot.link.key, msg, sizeof msg, mac);
+    put_value("hmac_command", cycles() - start);
+}
+
+/* The attacker's SYNC template: a well-formed SYNC under a key that is not the link's. */
+static void __attribute__((noinline)) make_forgery(void)
+{
+    uint8_t key[32], frame[T3_WIRE_MAX];
+    t3_hmac_key wrong;
+    memcpy_P(key, WRONG_KEY, sizeof key);
+    t3_hmac_init(&wrong, key, sizeof key);
+    forged_len = (uint8_t)(t3_cobs_decode(frame + 1, t3_encode_command(
+        T3_KIND_SYNC, 1, robot.link.epoch, 0, 1000, 0, 0, &wrong, 0, frame) - 2, forged_raw) -
+        T3_CRC_LEN);
 }
 
 int main(void)
 {
-    static const char *const kind_names[KINDS] = {"genuine", "forged", "stale", "malformed"};
+    static const char name_0[] PROGMEM = "genuine", name_1[] PROGMEM = "forged",
+                      name_2[] PROGMEM = "stale", name_3[] PROGMEM = "malformed";
+    static const char *const kind_names[KINDS] = {name_0, name_1, name_2, name_3};
     t3_transport radio = {radio_receive, radio_send, NULL, 1, robot_ms};
-    uint8_t frame[T3_WIRE_MAX];
-    uint32_t start, elapsed, mac_cycles;
-    uint8_t msg[25], mac[T3_SHA256_DIGEST];
-    t3_hmac_key wrong;
+    uint32_t start, elapsed;
+    uint8_t key[32];
     int init;
     uint8_t k;
 
@@ -333,21 +360,13 @@ int main(void)
     put_value("scenario", T3_SCENARIO);
     put_value("delay_10ms", elapsed);
 
-    init = LINK_INIT(&robot.link);
+    memcpy_P(key, KEY, sizeof key);
+    init = t3_link_init(&robot.link, key, sizeof key, 1, 0, fixed_epoch, NULL,
+                        T3_COMMAND_TIMEOUT_MS);
     put_value("init_ok", init == 0);
-    /* One HMAC-SHA256 of a command's MAC input with the expanded key (21 bytes: 'C', the
-     * epoch, counter and echo tick, the NORMAL body; v3 adds the robot id: 23 + 2). */
-    memset(msg, 0x5A, sizeof msg);
-    start = cycles();
-    t3_hmac(&robot.link.key, msg, 21, mac);
-    mac_cycles = cycles() - start;
-    put_value("hmac_command", mac_cycles);
-
-    /* The attacker's SYNC template: a well-formed SYNC under a key that is not the link's. */
-    t3_hmac_init(&wrong, WRONG_KEY, sizeof WRONG_KEY);
-    forged_len = (uint8_t)t3_cobs_decode(frame + 1, t3_encode_command(
-        T3_KIND_SYNC, 1, robot.link.epoch, 0, 1000, 0, 0, &wrong, frame) - 2, forged_raw) -
-        T3_CRC_LEN;
+    t3_wipe(key, sizeof key);
+    measure_hmac();
+    make_forgery();
 
     t3_robot_init(&robot, &radio, motors, NULL, 1.0, 3.0, 1.0, 5.0, 0, 20);
     for (;;) {
@@ -371,14 +390,9 @@ int main(void)
         put_value("drive_call", cycles() - start);
     }
     for (k = 0; k < KINDS; ++k) {
-        char key[24];
-        report_stat(kind_names[k], &unit_cost[k]);
-        strcpy(key, kind_names[k]);
-        strcat(key, "_lost");
-        put_value(key, radio_lost[k]);
-        strcpy(key, kind_names[k]);
-        strcat(key, "_delivered");
-        put_value(key, delivered[k]);
+        report_stat_P(kind_names[k], &unit_cost[k]);
+        put_named(kind_names[k], PSTR("_lost"), radio_lost[k]);
+        put_named(kind_names[k], PSTR("_delivered"), delivered[k]);
     }
     report_stat("tick", &tick_cost);
     report_stat("drive", &drive_cost);
@@ -405,10 +419,8 @@ int main(void)
     put_value("failsafe_trips", robot.link.counts.failsafe_trips);
     put_value("watchdog_stops", robot.link.counts.watchdog_stops);
     put_value("unsynced", robot.link.counts.unsynced);
-#if T3_VERSION >= 3
     put_value("dropped", robot.link.counts.dropped);
-#endif
-    put_text("T3 end\n");
+    put_text_P(PSTR("T3 end\n"));
     while (!(UCSR0A & (1 << UDRE0))) {}
     _delay_ms(1);
     cli();

@@ -1,6 +1,34 @@
 /* t3_robot: the robot's bounded main loop (t3_robot.h). */
 #include "t3_robot.h"
 
+#include <string.h>
+
+static uint32_t robot_epoch(void *ctx, uint16_t sub)
+{
+    t3_robot *robot = (t3_robot *)ctx;
+    /* sub wrapped after 65535 epochs of this boot count: take the next boot count. */
+    if (sub == 0 && robot->link.epoch != 0 &&
+        t3_bootcount_next(&robot->eeprom, &robot->boot_count) != 0)
+        robot->boot_count = 0;    /* cannot go on: an epoch of count 0 is never derived */
+    return t3_epoch_derive(&robot->link.key, robot->link.robot_id, robot->boot_count, sub,
+                           robot->entropy);
+}
+
+int t3_robot_start(t3_robot *robot, const uint8_t *key, size_t key_len, uint16_t robot_id,
+                   const t3_eeprom *eeprom, const uint8_t entropy[T3_ENTROPY],
+                   uint16_t timeout_ms)
+{
+    robot->eeprom = *eeprom;
+    memcpy(robot->entropy, entropy, T3_ENTROPY);
+    if (t3_bootcount_next(&robot->eeprom, &robot->boot_count) != 0) {
+        /* No epoch can be had: a link that accepts nothing (t3_link_init fails closed). */
+        t3_link_init(&robot->link, key, key_len, 1, robot_id, NULL, NULL, timeout_ms);
+        return -1;
+    }
+    return t3_link_init(&robot->link, key, key_len, 1, robot_id, robot_epoch, robot,
+                        timeout_ms);
+}
+
 void t3_robot_init(t3_robot *robot, const t3_transport *transport, t3_tick_fn tick_fn,
                    void *tick_ctx, double v_max, double omega_max, double a_max,
                    double alpha_max, uint8_t hard_stop, uint16_t tick_ms)
@@ -75,3 +103,80 @@ uint8_t t3_robot_poll(t3_robot *robot)
     if (k == T3_ROBOT_RX_CAP) robot->capped++;
     return ticked;
 }
+
+#if defined(__AVR__)
+#include <avr/eeprom.h>
+#include <avr/interrupt.h>
+#include <avr/io.h>
+#include <avr/wdt.h>
+
+static volatile uint8_t wdt_fired;
+static volatile uint16_t wdt_sample;
+
+ISR(WDT_vect)
+{
+    wdt_sample = TCNT1;
+    wdt_fired = 1;
+}
+
+uint8_t t3_robot_entropy(uint8_t out[T3_ENTROPY])
+{
+    t3_sha256 hash;
+    uint8_t digest[T3_SHA256_DIGEST], i, sample[2], from_watchdog = 0;
+    TCCR1A = 0;
+    TCCR1B = 1 << CS10;
+    wdt_reset();
+    WDTCSR = (1 << WDCE) | (1 << WDE);
+    WDTCSR = 1 << WDIE;                      /* interrupt only, every ~16 ms */
+    t3_sha256_init(&hash);
+    sei();
+    for (i = 0; i < T3_ROBOT_ENTROPY_SAMPLES; ++i) {
+        /* At most 10 Timer1 overflows (41 ms) per sample: a watchdog that never interrupts
+         * (simavr 1.6 has no interrupt-only mode) must not hang the boot. */
+        uint8_t overflows = 0;
+        wdt_fired = 0;
+        TIFR1 = 1 << TOV1;
+        while (!wdt_fired && overflows < 10) {
+            if (TIFR1 & (1 << TOV1)) {
+                TIFR1 = 1 << TOV1;
+                overflows++;
+            }
+        }
+        if (wdt_fired) {
+            from_watchdog++;
+        } else {
+            wdt_sample = TCNT1;
+        }
+        sample[0] = (uint8_t)wdt_sample;
+        sample[1] = (uint8_t)(wdt_sample >> 8);
+        t3_sha256_update(&hash, sample, sizeof sample);
+    }
+    cli();
+    wdt_disable();
+    TCCR1B = 0;
+    t3_sha256_final(&hash, digest);
+    memcpy(out, digest, T3_ENTROPY);
+    t3_wipe(digest, sizeof digest);
+    return from_watchdog;
+}
+
+static uint8_t ee_read(void *ctx, uint16_t addr)
+{
+    (void)ctx;
+    return eeprom_read_byte((const uint8_t *)(uintptr_t)addr);
+}
+
+static void ee_write(void *ctx, uint16_t addr, uint8_t value)
+{
+    (void)ctx;
+    eeprom_update_byte((uint8_t *)(uintptr_t)addr, value);
+}
+
+void t3_robot_avr_eeprom(t3_eeprom *eeprom, uint16_t base)
+{
+    eeprom->read = ee_read;
+    eeprom->write = ee_write;
+    eeprom->ctx = NULL;
+    eeprom->base = base;
+}
+#endif

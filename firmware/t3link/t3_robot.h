@@ -19,6 +19,7 @@
 
 #include <stdint.h>
 
+#include "t3_bootcount.h"
 #include "t3link.h"
 
 #ifdef __cplusplus
@@ -68,8 +69,20 @@ typedef struct {
     uint32_t units;            /* units read */
     uint32_t capped;           /* polls that stopped at T3_ROBOT_RX_CAP */
     uint32_t guarded;          /* polls that left units unread for the coming tick */
+    /* epochs (v3 section 6) */
+    t3_eeprom eeprom;
+    uint32_t boot_count;
+    uint8_t entropy[T3_ENTROPY];
 } t3_robot;
 
+/* The boot of the link: the next boot count from the EEPROM (written before use), then
+ * t3_link_init with epochs t3_epoch_derive(key, robot_id, boot count, sub, entropy) (a new
+ * boot count when sub wraps).  Returns t3_link_init's result; a boot counter that cannot
+ * go on (or does not read back) gives -1 too, with the link closed (accepts nothing, never
+ * drives).  The caller wipes its key buffer (t3_wipe). */
+int t3_robot_start(t3_robot *robot, const uint8_t *key, size_t key_len, uint16_t robot_id,
+                   const t3_eeprom *eeprom, const uint8_t entropy[T3_ENTROPY],
+                   uint16_t timeout_ms);
 /* Set up the loop around an initialised link (the caller owns t3_link_init and its
  * result); the first tick is due tick_ms from now. */
 void t3_robot_init(t3_robot *robot, const t3_transport *transport, t3_tick_fn tick_fn,
@@ -81,6 +94,20 @@ void t3_robot_init(t3_robot *robot, const t3_transport *transport, t3_tick_fn ti
 uint8_t t3_robot_poll(t3_robot *robot);
 /* The tick alone (t3_robot_poll calls it when due): drive, limits, hardware, frame out. */
 void t3_robot_tick(t3_robot *robot, uint32_t now_ms);
+
+#if defined(__AVR__)
+#define T3_ROBOT_ENTROPY_SAMPLES 32
+/* 8 bytes of entropy from the watchdog timer's jitter: the watchdog runs on its own 128 kHz
+ * RC oscillator, the CPU on its crystal; 32 watchdog interrupts (about 0.5 s) each sample
+ * Timer1 counting CPU cycles, and SHA-256 of the samples gives the bytes.  Returns how
+ * many samples the watchdog's interrupt took (a sample waits at most 41 ms, then takes
+ * Timer1 as it is: no jitter; simavr's watchdog never interrupts, so there it is 0 and
+ * the epoch's freshness rests on the boot count alone).  Takes Timer1 and the watchdog
+ * (both left off: re-enable the watchdog after) and WDT_vect; call with interrupts off. */
+uint8_t t3_robot_entropy(uint8_t out[T3_ENTROPY]);
+/* The EEPROM of the chip (avr/eeprom.h: read byte, update byte) for t3_bootcount. */
+void t3_robot_avr_eeprom(t3_eeprom *eeprom, uint16_t base);
+#endif
 
 #ifdef __cplusplus
 }

@@ -1,0 +1,210 @@
+/*
+ * robot_main: the robot's firmware for a bare ATmega328P at 16 MHz, the one the simulated
+ * chip runs (firmware/sim/t3sim.c; built by `python3 tools/firmware.py sim-build`).
+ *
+ * The robot loop is the sketch's (t3_robot.h) with the link on UART0 at 9600 baud in place
+ * of the NRF24L01 (the laptop's serial_bridge talks to it through simavr's pty: the same
+ * bytes as over the t3bridge relay) and a "plant port" in place of the motors and the
+ * encoders: each tick the applied speeds go out through the general purpose I/O registers
+ * GPIOR1/GPIOR0 and the pose of the simulated unicycle comes back through GPIOR2 (the
+ * simulator's part; on a real board these are the motor PWM and the odometry).
+ *
+ * What the sketch does at boot and on failure, the same way: the motors (here the plant
+ * port) at zero before anything else, the hardware watchdog (60 ms; reset each tick), the
+ * link's init checked (a failure stops here with the motors off and a blink code on the
+ * LED, PB5: 3 blinks, a pause, again), the boot counter and the epoch entropy
+ * (t3_robot_entropy, watchdog-timer jitter).
+ */
+#include <avr/interrupt.h>
+#include <avr/io.h>
+#include <avr/pgmspace.h>
+#include <avr/wdt.h>
+#include <string.h>
+#include <util/delay.h>
+
+#include "link_key.h"   /* T3_LINK_KEY[]: tools/firmware.py key-header */
+#include "t3_robot.h"
+
+/* The robot's limits (tools/firmware.py sim-build sets them from the scenario; these are
+ * t3robot_host's defaults: the link's full range, no acceleration limit). */
+#ifndef T3_SIM_V_MAX
+#define T3_SIM_V_MAX 1.27
+#endif
+#ifndef T3_SIM_OMEGA_MAX
+#define T3_SIM_OMEGA_MAX 3.175
+#endif
+#ifndef T3_SIM_A_MAX
+#define T3_SIM_A_MAX 0.0
+#endif
+#ifndef T3_SIM_ALPHA_MAX
+#define T3_SIM_ALPHA_MAX 0.0
+#endif
+#ifndef T3_ROBOT_ID
+#define T3_ROBOT_ID 0
+#endif
+
+#define PORT_STEP 1         /* GPIOR0: the speeds in GPIOR1 are the tick's */
+#define PORT_BOOT 2         /* GPIOR0: the firmware started (after a reset too) */
+#define PORT_HALT 3         /* GPIOR0: init failed, halted with the motors off */
+
+/* A watchdog reset leaves the watchdog running: stop it before main (avr-libc's recipe). */
+uint8_t reset_cause __attribute__((section(".noinit")));
+void early_wdt_off(void) __attribute__((naked, used, section(".init3")));
+void early_wdt_off(void)
+{
+    reset_cause = MCUSR;
+    MCUSR = 0;
+    wdt_disable();
+}
+
+/* ---- clock: Timer2, 1 ms ----------------------------------------------------------- */
+static volatile uint32_t ms;
+
+ISR(TIMER2_COMPA_vect) { ms++; }
+
+static uint32_t now_ms(void *ctx)
+{
+    uint32_t t;
+    uint8_t sreg = SREG;
+    (void)ctx;
+    cli();
+    t = ms;
+    SREG = sreg;
+    return t;
+}
+
+/* ---- UART0 at 9600 baud, interrupt driven ------------------------------------------ */
+#define RING 64
+static volatile uint8_t rx[RING], tx[RING];
+static volatile uint8_t rx_head, rx_tail, tx_head, tx_tail;
+
+ISR(USART_RX_vect)
+{
+    uint8_t byte = UDR0, next = (uint8_t)((rx_head + 1) % RING);
+    if (next != rx_tail) {        /* full: the byte is lost, as a radio FIFO drops */
+        rx[rx_head] = byte;
+        rx_head = next;
+    }
+}
+
+ISR(USART_UDRE_vect)
+{
+    if (tx_tail == tx_head) {
+        UCSR0B &= (uint8_t)~(1 << UDRIE0);
+        return;
+    }
+    UDR0 = tx[tx_tail];
+    tx_tail = (uint8_t)((tx_tail + 1) % RING);
+}
+
+/* A unit: the bytes up to and including the first delimiter (at most one frame). */
+static uint8_t uart_receive(void *ctx, uint8_t *buf)
+{
+    uint8_t n = 0;
+    (void)ctx;
+    while (n < T3_ROBOT_UNIT && rx_tail != rx_head) {
+        uint8_t byte = rx[rx_tail];
+        rx_tail = (uint8_t)((rx_tail + 1) % RING);
+        buf[n++] = byte;
+        if (byte == 0) break;
+    }
+    return n;
+}
+
+static void uart_send(void *ctx, const uint8_t *frame, uint8_t n)
+{
+    uint8_t i;
+    (void)ctx;
+    for (i = 0; i < n; ++i) {
+        uint8_t next = (uint8_t)((tx_head + 1) % RING);
+        if (next == tx_tail) break;     /* a frame that does not fit is cut (CRC fails) */
+        tx[tx_head] = frame[i];
+        tx_head = next;
+    }
+    UCSR0B |= 1 << UDRIE0;
+}
+
+/* ---- the plant port ----------------------------------------------------------------- */
+static void port_bytes(const void *data, uint8_t n)
+{
+    const uint8_t *p = (const uint8_t *)data;
+    while (n--) GPIOR1 = *p++;
+}
+
+static void motors(void *ctx, uint8_t driving, double v, double omega, t3_pose *pose)
+{
+    float speeds[2], state[3];
+    uint8_t *p = (uint8_t *)state, i;
+    (void)ctx;
+    speeds[0] = (float)v;
+    speeds[1] = (float)omega;
+    GPIOR1 = driving;
+    port_bytes(speeds, sizeof speeds);
+    GPIOR0 = PORT_STEP;
+    for (i = 0; i < sizeof state; ++i) p[i] = GPIOR2;
+    t3_pose_from_si(pose, state[0], state[1], state[2], v, omega);
+    wdt_reset();     /* the tick ran: the watchdog's 60 ms start again */
+}
+
+static void motors_off(void)
+{
+    float zero[2] = {0.0f, 0.0f};
+    GPIOR1 = 0;
+    port_bytes(zero, sizeof zero);
+}
+
+/* ---- boot --------------------------------------------------------------------------- */
+static t3_robot robot;
+
+
+static void halt(uint8_t blinks)
+{
+    motors_off();
+    GPIOR0 = PORT_HALT;
+    wdt_disable();
+    cli();
+    DDRB |= 1 << PB5;
+    for (;;) {
+        uint8_t i;
+        for (i = 0; i < blinks; ++i) {
+            PORTB |= 1 << PB5;
+            _delay_ms(200);
+            PORTB &= (uint8_t)~(1 << PB5);
+            _delay_ms(200);
+        }
+        _delay_ms(1000);
+    }
+}
+
+int main(void)
+{
+    t3_transport uart = {uart_receive, uart_send, NULL, 0, now_ms};
+    int init;
+    motors_off();                      /* before anything else, after any reset */
+    GPIOR0 = PORT_BOOT;
+    UBRR0 = 103;                       /* 9600 8N1 at 16 MHz */
+    UCSR0B = (1 << RXEN0) | (1 << TXEN0) | (1 << RXCIE0);
+    UCSR0C = (1 << UCSZ01) | (1 << UCSZ00);
+    TCCR2A = 1 << WGM21;               /* CTC, /64, 250 counts: 1 ms */
+    TCCR2B = 1 << CS22;
+    OCR2A = 249;
+    TIMSK2 = 1 << OCIE2A;
+    {
+        /* The key from flash into a buffer that is wiped after init: no raw key in RAM. */
+        uint8_t key[sizeof T3_LINK_KEY], entropy[T3_ENTROPY];
+        t3_eeprom eeprom;
+        t3_robot_entropy(entropy);     /* interrupts off: it takes the watchdog's */
+        wdt_enable(WDTO_60MS);
+        t3_robot_avr_eeprom(&eeprom, 0);
+        memcpy_P(key, T3_LINK_KEY, sizeof key);
+        init = t3_robot_start(&robot, key, sizeof key, T3_ROBOT_ID, &eeprom, entropy,
+                              T3_COMMAND_TIMEOUT_MS);
+        t3_wipe(key, sizeof key);
+        t3_wipe(entropy, sizeof entropy);
+    }
+    sei();
+    if (init != 0) halt(3);
+    t3_robot_init(&robot, &uart, motors, NULL, T3_SIM_V_MAX, T3_SIM_OMEGA_MAX, T3_SIM_A_MAX,
+                  T3_SIM_ALPHA_MAX, 0, 20);
+    for (;;) t3_robot_poll(&robot);
+}
