@@ -1,0 +1,228 @@
+"""
+The robot's firmware on its chip: a 16 MHz ATmega328P simulated by simavr (issue 19).
+
+* The cycle budgets (``tools/firmware.py cycles``: firmware/avr/cycles.c, the robot loop of
+  t3_robot.h over a simulated NRF24L01, run in simavr; cycle counts are exact, so the
+  budgets are asserted in cycles, whatever the host's load): one HMAC-SHA256 of a command
+  at most 90,000 cycles; the loop's CPU share at 50 Hz both ways at most 35 %; under a
+  flood at the radio's full rate of forged SYNC, stale or malformed frames, no tick more
+  than 2 ms late over 10 s, and the motors at zero within one tick of the fail-safe.
+* The closed loop on the simulated chip: firmware/avr/robot_main.c in firmware/sim/t3sim.c
+  (the unicycle on the plant port, UART0 on a pty) against the real serial_bridge node,
+  reference, estimator and controller of robot_chaotic, in real time.
+
+No AVR tool chain or simavr is a test failure naming the apt-get line (tools/dev.py
+installs them when it runs as root), never a skip.
+"""
+
+import json
+from pathlib import Path
+import signal
+import subprocess
+from typing import Dict, List
+
+import firmware                  # noqa: I100 (tools/, on the path through conftest)
+from geometry_msgs.msg import TwistStamped, Vector3Stamped
+import numpy as np
+import pytest
+from rclpy.experimental.events_executor import EventsExecutor
+from rclpy.node import Node
+from ros_helpers import fresh_context, spin_until
+from t3mpc_ros.core.scenario import ClosedLoop
+from t3mpc_ros.nodes.common import QOS_DATA
+from t3mpc_ros.nodes.controller import ControllerNode
+from t3mpc_ros.nodes.estimator import EstimatorNode
+from t3mpc_ros.nodes.reference import ReferenceNode
+from t3mpc_ros.nodes.scenario_params import node_parameters
+from t3mpc_ros.nodes.serial_bridge import SerialBridgeNode
+from test_firmware import KEY, plant_args
+import test_serial_bridge as radio   # the radio closed loop's helpers and documented factor
+
+CPU_HZ = 16000000
+TICK_CYCLES = 20 * CPU_HZ // 1000
+FLOODS = ('forged SYNC flood', 'stale flood', 'malformed flood')
+
+
+@pytest.fixture(scope='module')
+def cycles() -> Dict[str, Dict]:
+    """Every scenario of firmware/avr/cycles.c, run once in simavr (side by side)."""
+    return firmware.avr_cycles()
+
+
+def test_the_cycle_counter_is_checked_against_delay_ms(cycles):
+    # _delay_ms(10) is 160,000 cycles at 16 MHz; the counter's own reads add a few.
+    for values in cycles.values():
+        assert 160000 <= values['delay_10ms'] <= 160000 + 400
+
+
+def test_one_hmac_of_a_command_fits_its_budget(cycles):
+    assert cycles['clean']['hmac_command'] <= 90000
+    # A genuine command (COBS, CRC, MAC, decryption) stays within a tick's share.
+    assert cycles['clean']['genuine_max'] <= 120000
+
+
+def test_the_link_takes_at_most_35_percent_at_50_hz_both_ways(cycles):
+    clean = cycles['clean']
+    # 50 commands a second in (all delivered and acted on), a frame a tick out.
+    assert clean['genuine_delivered'] == 500 and clean['genuine_lost'] == 0
+    assert clean['accepted'] >= 490 and clean['mac_errors'] == clean['dropped'] == 0
+    assert clean['ticks'] >= 495
+    assert clean['cpu_share'] <= 0.35
+
+
+@pytest.mark.parametrize('flood', FLOODS)
+def test_no_tick_is_late_under_a_flood_at_the_radio_s_full_rate(cycles, flood):
+    values = cycles[flood]
+    kind = flood.split()[0].lower()
+    # The flood did arrive: a payload per 340 us for 10 s, far more than the FIFO holds.
+    assert values[kind + '_delivered'] + values[kind + '_lost'] >= 29000
+    assert values[kind + '_delivered'] > 10000 or kind == 'forged'
+    # 11 s of ticks (1 s clean, then 10 s of flood): every one ran, none over 2 ms late.
+    assert values['ticks'] >= 549
+    assert values['late_over_2ms'] == 0
+    assert values['late_max'] <= 2 * CPU_HZ // 1000
+    assert values['tick_max'] < TICK_CYCLES
+
+
+def test_a_forged_flood_stops_the_motors_within_a_tick_of_the_fail_safe(cycles):
+    values = cycles['forged SYNC flood']
+    # The robot was driving on the genuine stream before the flood; the forgeries' MAC
+    # failures latched the fail-safe, and the next tick's outputs were zero.
+    assert values['moving_ticks'] >= 40
+    assert values['failsafe_seen'] == 1 and values['failsafe_trips'] >= 1
+    assert values['failsafe_to_zero_ticks'] is not None
+    assert values['failsafe_to_zero_ticks'] <= 1
+    # The MAC budget held: forgeries beyond it were dropped unchecked, and counted.
+    assert values['dropped'] > 1000
+    assert values['mac_errors'] <= 2 * values['ticks']
+
+
+def test_the_cycles_command_prints_the_table_and_writes_json(tmp_path, capsys):
+    out = tmp_path / 'cycles.json'
+    assert firmware.main(['cycles', '--json', str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert '| clean |' in printed and '| forged SYNC flood |' in printed
+    data = json.loads(out.read_text())
+    assert data['cpu_hz'] == CPU_HZ and set(data['scenarios']) == set(firmware.SCENARIOS)
+
+
+# --------------------------------------------------------------------------------------------
+# The closed loop on the simulated chip
+# --------------------------------------------------------------------------------------------
+
+class SimulatedRobot:
+    """t3sim with the robot firmware; its pty for the bridge; SIGTERM on exit, then stats."""
+
+    def __init__(self, directory: Path, plant: List[str]):
+        self.key_file = directory / 'link.key'
+        self.key_file.write_text(KEY.hex() + '\n')
+        self.key_file.chmod(0o600)
+        built = firmware.sim_build(str(self.key_file), directory / 'sim')
+        self._stats_file = directory / 'sim.json'
+        self.proc = subprocess.Popen(
+            [str(built['t3sim']), '--elf', str(built['elf']), '--stats', str(self._stats_file)] +
+            list(plant), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.path = ''
+        self.stats: Dict = {}
+
+    def __enter__(self) -> 'SimulatedRobot':
+        for line in self.proc.stdout:
+            if line.startswith('ready '):
+                self.path = line.split()[1]
+                return self
+        raise AssertionError('t3sim did not start: ' + self.proc.stderr.read())
+
+    def __exit__(self, *exc) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        assert self.proc.wait(timeout=30) == 0, self.proc.stderr.read()
+        self.stats = json.loads(self._stats_file.read_text())
+
+
+@pytest.fixture(scope='module')
+def avr_robot_run(tmp_path_factory):
+    """
+    The radio closed loop of test_serial_bridge with the simulated chip for the emulator.
+
+    As test_firmware's host_robot_run: robot_chaotic's reference, estimator, controller and
+    the serial_bridge node in this process, the chip in t3sim on the pty the bridge opens;
+    clean for radio.CLEAN_SEC after the first driving command, then the controller is
+    removed and the robot must stop.
+    """
+    directory = tmp_path_factory.mktemp('avr_robot')
+    sc = radio.scenario(40.0)
+    params = node_parameters(sc)
+    params['controller']['input_timeout'] = radio.CONTROLLER_INPUT_TIMEOUT
+    run = radio.Run()
+    with SimulatedRobot(directory, plant_args(sc.plant)) as robot, fresh_context() as context:
+        spinner = EventsExecutor(context=context)
+        bridge = SerialBridgeNode(context=context, parameter_overrides=radio._overrides(
+            {'port': robot.path, 'key_file': str(robot.key_file),
+             'counter_file': str(directory / 'counter'), 'counter_file_init': True}))
+        watcher = Node('avr_robot_probe', context=context)
+        nodes = [bridge, watcher]
+        for topic, into in (('state', run.states), ('reference', run.references)):
+            watcher.create_subscription(Vector3Stamped, topic, lambda m, into=into: into.append(
+                (radio._seconds(m.header.stamp), m.vector.x, m.vector.y, m.vector.z)), QOS_DATA)
+        watcher.create_subscription(TwistStamped, 'cmd_vel', lambda m: run.commands.append(
+            (radio._seconds(m.header.stamp), m.twist.linear.x, m.twist.angular.z)), QOS_DATA)
+        try:
+            for node in nodes:
+                spinner.add_node(node)
+            # The chip boots (entropy, boot counter) before its first frame.
+            assert spin_until(spinner, lambda: len(run.states) > 5,
+                              timeout_sec=30.0)
+            for cls, name in ((EstimatorNode, 'estimator'), (ControllerNode, 'controller'),
+                              (ReferenceNode, 'reference')):
+                node = cls(context=context, parameter_overrides=radio._overrides(params[name]))
+                nodes.append(node)
+                spinner.add_node(node)
+            assert spin_until(spinner, lambda: any(v != 0.0 for _, v, _ in run.commands))
+            run.marks['start'] = next(t for t, v, _ in run.commands if v != 0.0)
+            elapsed = radio._now(watcher) - run.marks['start']
+            radio._spin_for(spinner, radio.CLEAN_SEC - elapsed)
+            reported = bridge.counts['status_frames']
+            assert spin_until(spinner, lambda: bridge.counts['status_frames'] >= reported + 4)
+            run.bridge['clean'] = bridge.link_stats()
+            spinner.remove_node(nodes[3])                    # the controller
+            run.marks['controller_stopped'] = radio._now(watcher)
+            radio._spin_for(spinner, 1.0)
+        finally:
+            for node in nodes:
+                spinner.remove_node(node)
+            bridge.on_shutdown()
+            run.bridge['stopped'] = bridge.link_stats()
+            for node in nodes:
+                node.destroy_node()
+            spinner.shutdown()
+    run.robot = robot.stats
+    run.offline = ClosedLoop(sc).run(int(round(
+        (run.marks['controller_stopped'] - run.marks['start']) / sc.plant.T)) + 1)
+    return run
+
+
+def test_the_simulated_chip_closes_the_loop_within_the_documented_factor(avr_robot_run):
+    start = avr_robot_run.marks['start']
+    measured = avr_robot_run.rmse(start + radio.SETTLE_SEC, start + radio.CLEAN_SEC)
+    offline = radio._offline_rmse(avr_robot_run, radio.SETTLE_SEC, radio.CLEAN_SEC)
+    print('avr closed loop RMSE', measured.tolist(), 'offline', offline.tolist(),
+          'robot', avr_robot_run.robot)
+    assert np.all(np.isfinite(measured))
+    assert np.all(measured <= radio.RADIO_RMSE_FACTOR * offline), (measured, offline)
+
+
+def test_the_simulated_chip_kept_its_tick_and_its_link(avr_robot_run):
+    robot, clean = avr_robot_run.robot, avr_robot_run.bridge['clean']
+    # One boot, no halt, no crash; every tick 20 ms of the chip's clock apart (within 2 ms).
+    assert robot['boots'] == 1 and robot['halts'] == 0 and robot['crashed'] == 0
+    assert robot['port_errors'] == 0 and robot['steps'] > 500
+    assert abs(robot['step_gap_max_cycles'] - TICK_CYCLES) <= 2 * CPU_HZ // 1000
+    assert abs(robot['step_gap_min_cycles'] - TICK_CYCLES) <= 2 * CPU_HZ // 1000
+    # The bridge verified the chip's stream and saw it act on commands, with no watchdog
+    # stop while the controller ran, and no MAC failure on the clean pty.
+    assert clean['crc_errors'] == clean['malformed'] == 0
+    assert clean['telemetry_frames'] > 300 and clean['status_frames'] >= 4
+    assert clean['robot_commands_accepted'] > 200
+    assert clean['robot_mac_errors'] == 0
+    assert clean['robot_watchdog_stops'] == 0
+    # Once the controller was gone the bridge streamed STOP and the chip stood still.
+    assert robot['applied'] == [0.0, 0.0] and robot['stops'] >= 1
