@@ -28,13 +28,14 @@ import pytest
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from ros_helpers import fresh_context, spin_until
-from t3mpc_ros.core.scenario import ClosedLoop
+from t3mpc_ros.core.plants import PlantSettings
 from t3mpc_ros.nodes.common import QOS_DATA
 from t3mpc_ros.nodes.controller import ControllerNode
 from t3mpc_ros.nodes.estimator import EstimatorNode
 from t3mpc_ros.nodes.reference import ReferenceNode
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.nodes.serial_bridge import SerialBridgeNode
+from t3mpc_ros.robot_emulator import EmulatorSettings, EmulatorThread, PtyLink, RobotEmulator
 from test_firmware import KEY, plant_args
 import test_serial_bridge as radio   # the radio closed loop's helpers and documented factor
 
@@ -138,22 +139,43 @@ class SimulatedRobot:
         self.stats = json.loads(self._stats_file.read_text())
 
 
-@pytest.fixture(scope='module')
-def avr_robot_run(tmp_path_factory):
-    """
-    The radio closed loop of test_serial_bridge with the simulated chip for the emulator.
+class EmulatedRobot:
+    """The Python robot emulator on a PtyLink (test_serial_bridge's radio_run, clean)."""
 
-    As test_firmware's host_robot_run: robot_chaotic's reference, estimator, controller and
-    the serial_bridge node in this process, the chip in t3sim on the pty the bridge opens;
-    clean for radio.CLEAN_SEC after the first driving command, then the controller is
-    removed and the robot must stop.
+    def __init__(self, directory: Path, plant: PlantSettings):
+        self.key_file = radio._key_file(directory)
+        self.link = PtyLink(str(directory / 'robot.tty'))
+        self.path = self.link.path
+        self.emulator = RobotEmulator(plant, EmulatorSettings(), KEY, True, self.link.port)
+        self.thread = None
+        self.stats: Dict = {}
+
+    def __enter__(self) -> 'EmulatedRobot':
+        self.thread = EmulatorThread(self.emulator).start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.thread.stop()
+        self.link.close()
+
+
+def closed_loop(directory: Path, robot_kind: str) -> 'radio.Run':
     """
-    directory = tmp_path_factory.mktemp('avr_robot')
+    The radio closed loop of robot_chaotic with a robot on the pty the bridge opens.
+
+    As test_firmware's host_robot_run: reference, estimator, controller and the
+    serial_bridge node in this process; clean for radio.CLEAN_SEC after the first driving
+    command, then the controller is removed and the robot must stop.
+
+    :param robot_kind: 'avr' (the simulated chip in t3sim) or 'python' (the emulator).
+    """
     sc = radio.scenario(40.0)
     params = node_parameters(sc)
     params['controller']['input_timeout'] = radio.CONTROLLER_INPUT_TIMEOUT
     run = radio.Run()
-    with SimulatedRobot(directory, plant_args(sc.plant)) as robot, fresh_context() as context:
+    robot = (SimulatedRobot(directory, plant_args(sc.plant)) if robot_kind == 'avr' else
+             EmulatedRobot(directory, sc.plant))
+    with robot, fresh_context() as context:
         spinner = EventsExecutor(context=context)
         bridge = SerialBridgeNode(context=context, parameter_overrides=radio._overrides(
             {'port': robot.path, 'key_file': str(robot.key_file),
@@ -169,8 +191,7 @@ def avr_robot_run(tmp_path_factory):
             for node in nodes:
                 spinner.add_node(node)
             # The chip boots (entropy, boot counter) before its first frame.
-            assert spin_until(spinner, lambda: len(run.states) > 5,
-                              timeout_sec=30.0)
+            assert spin_until(spinner, lambda: len(run.states) > 5, timeout_sec=30.0)
             for cls, name in ((EstimatorNode, 'estimator'), (ControllerNode, 'controller'),
                               (ReferenceNode, 'reference')):
                 node = cls(context=context, parameter_overrides=radio._overrides(params[name]))
@@ -195,23 +216,30 @@ def avr_robot_run(tmp_path_factory):
                 node.destroy_node()
             spinner.shutdown()
     run.robot = robot.stats
-    run.offline = ClosedLoop(sc).run(int(round(
-        (run.marks['controller_stopped'] - run.marks['start']) / sc.plant.T)) + 1)
+    start = run.marks['start']
+    run.measured = run.rmse(start + radio.SETTLE_SEC, start + radio.CLEAN_SEC)
     return run
 
 
-def test_the_simulated_chip_closes_the_loop_within_the_documented_factor(avr_robot_run):
-    start = avr_robot_run.marks['start']
-    measured = avr_robot_run.rmse(start + radio.SETTLE_SEC, start + radio.CLEAN_SEC)
-    offline = radio._offline_rmse(avr_robot_run, radio.SETTLE_SEC, radio.CLEAN_SEC)
-    print('avr closed loop RMSE', measured.tolist(), 'offline', offline.tolist(),
-          'robot', avr_robot_run.robot)
-    assert np.all(np.isfinite(measured))
-    assert np.all(measured <= radio.RADIO_RMSE_FACTOR * offline), (measured, offline)
+@pytest.fixture(scope='module')
+def loops(tmp_path_factory) -> Dict[str, 'radio.Run']:
+    """The closed loop with the simulated chip, then with the Python emulator."""
+    return {kind: closed_loop(tmp_path_factory.mktemp(kind + '_robot'), kind)
+            for kind in ('avr', 'python')}
 
 
-def test_the_simulated_chip_kept_its_tick_and_its_link(avr_robot_run):
-    robot, clean = avr_robot_run.robot, avr_robot_run.bridge['clean']
+def test_the_simulated_chip_tracks_within_1_5_of_the_python_emulator(loops):
+    # RMSE per chained state (x, tan theta, y) after settling, the shipped C code on the
+    # simulated chip against the Python emulator, each with the real serial_bridge.
+    chip, python = loops['avr'].measured, loops['python'].measured
+    print('closed-loop RMSE: chip', chip.tolist(), 'python emulator', python.tolist(),
+          'chip stats', loops['avr'].robot)
+    assert np.all(np.isfinite(chip)) and np.all(np.isfinite(python))
+    assert np.all(chip <= 1.5 * python), (chip, python)
+
+
+def test_the_simulated_chip_kept_its_tick_and_its_link(loops):
+    robot, clean = loops['avr'].robot, loops['avr'].bridge['clean']
     # One boot, no halt, no crash; every tick 20 ms of the chip's clock apart (within 2 ms).
     assert robot['boots'] == 1 and robot['halts'] == 0 and robot['crashed'] == 0
     assert robot['port_errors'] == 0 and robot['steps'] > 500

@@ -11,13 +11,17 @@ Usage::
 The first call creates ``.venv`` in the repository and installs the pinned requirements
 (requirements-test.txt, which includes requirements.txt); later calls reuse it and
 reinstall only when a requirements file changed.  No activation and no sudo are needed.
-Every command runs with DDS kept on loopback (config/fastdds_loopback.xml) and, unless
+Before ``test`` and ``shell`` it checks the Debian packages the firmware tests need (the AVR
+tool chain and simavr, ``FIRMWARE_PACKAGES``): when one is missing it installs them with
+apt-get if it runs as root, and otherwise prints the one apt-get line to run (the firmware
+tests then fail saying the same).  Every command runs with DDS kept on loopback (config/fastdds_loopback.xml) and, unless
 the caller set one, a ROS_DOMAIN_ID of its own.
 """
 
 import hashlib
 import os
 from pathlib import Path
+import shutil
 import subprocess
 import sys
 import venv
@@ -60,6 +64,37 @@ def ensure_venv() -> None:
     STAMP.write_text(wanted + '\n')
 
 
+#: The Debian packages of the firmware tests (test_firmware_avr: avr-gcc, simavr, libsimavr).
+FIRMWARE_PACKAGES = ('gcc-avr', 'avr-libc', 'binutils-avr', 'simavr', 'libsimavr-dev')
+FIRMWARE_FILES = ('/usr/bin/avr-gcc', '/usr/bin/avr-size', '/usr/bin/simavr',
+                  '/usr/include/simavr/sim_avr.h', '/usr/lib/avr/include/avr/io.h')
+FIRMWARE_APT = 'apt-get update && apt-get install -y ' + ' '.join(FIRMWARE_PACKAGES)
+
+
+def ensure_firmware_packages() -> bool:
+    """
+    Install the firmware tests' Debian packages when missing (as root), else say how.
+
+    :returns: True when all are there afterwards.
+    """
+    if all(os.path.exists(path) for path in FIRMWARE_FILES):
+        return True
+    apt = shutil.which('apt-get')
+    if apt is None or os.geteuid() != 0:
+        print('[dev] the firmware tests need the AVR tool chain and simavr; run as root:\n'
+              '[dev]   ' + FIRMWARE_APT, file=sys.stderr, flush=True)
+        return False
+    print('[dev] installing the firmware tests\' packages: ' + ' '.join(FIRMWARE_PACKAGES),
+          flush=True)
+    env = dict(os.environ, DEBIAN_FRONTEND='noninteractive')
+    for cmd in ([apt, 'update', '-qq'], [apt, 'install', '-y', '-qq'] + list(FIRMWARE_PACKAGES)):
+        if subprocess.run(cmd, env=env).returncode != 0:
+            print('[dev] apt-get failed; the firmware tests will fail until this works:\n'
+                  '[dev]   ' + FIRMWARE_APT, file=sys.stderr, flush=True)
+            return False
+    return all(os.path.exists(path) for path in FIRMWARE_FILES)
+
+
 def environment(own_domain: bool = True) -> dict:
     """
     Environment for every command: package importable, DDS on loopback only.
@@ -97,6 +132,8 @@ def main(argv=None) -> int:
         return 2
     command, rest = argv[0], argv[1:]
     ensure_venv()
+    if command in ('test', 'shell'):
+        ensure_firmware_packages()
     py = str(_python())
     if command == 'run':
         cmd = [py, '-m', 't3mpc_ros.main_job'] + rest

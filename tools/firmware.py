@@ -15,15 +15,15 @@ t3robot_host, t3link_fuzz) at ``-std=c99 -Wall -Wextra -Werror -pedantic``, with
 AddressSanitizer and UBSan when asked; the tests (test/test_firmware.py) call
 :func:`build`.  The compiler is ``$CC``, else the first of cc, gcc, clang on PATH.
 
-``avr-size`` compiles the library and firmware/avr/size_probe.c (a bare-metal robot main
-loop: UART bytes in, the link, odometry in float, frames out) with avr-gcc for the
-ATmega328P (-Os, unused sections dropped) and prints flash (text + data), static RAM
+``avr-size`` compiles the library and firmware/avr/robot_main.c (the bare-metal robot
+firmware of the simulated chip: the t3_robot loop on UART0, a throw-away key) with avr-gcc
+for the ATmega328P (-Os, unused sections dropped) and prints flash (text + data), static RAM
 (data + bss) and the stack of the deepest call chain (from -fstack-usage).  Install the
 tool chain first: ``apt-get install -y gcc-avr avr-libc binutils-avr``.  With ``--rf24 DIR``
 (an RF24 library checkout, e.g. ~/Arduino/libraries/RF24) it also builds the two sketches
-of firmware/arduino for the Uno as the Arduino IDE does (its platform.txt flags, -flto) with
-the Arduino AVR core (``apt-get install -y arduino-core-avr``, or ``--arduino DIR``) and a
-throw-away key, and prints their flash and static RAM.
+of firmware/arduino for the Uno with arduino-builder, as the Arduino IDE does, with the
+Arduino AVR core (``apt-get install -y arduino-core-avr arduino-builder``, or ``--arduino
+DIR``) and a throw-away key, and prints their flash and static RAM.
 
 ``cycles`` compiles the library and firmware/avr/cycles.c (the robot's loop, t3_robot.h, over
 a simulated NRF24L01) for the ATmega328P and runs it in simavr at 16 MHz, once per scenario
@@ -59,7 +59,6 @@ from typing import Dict, Iterable, List, Optional
 ROOT = Path(__file__).resolve().parent.parent
 LIBRARY = ROOT / 'firmware' / 't3link'
 HOST = ROOT / 'firmware' / 'host'
-AVR_PROBE = ROOT / 'firmware' / 'avr' / 'size_probe.c'
 AVR_CYCLES = ROOT / 'firmware' / 'avr' / 'cycles.c'
 #: The Debian packages the chip's tests need (tools/dev.py installs them as root).
 AVR_PACKAGES = ('gcc-avr', 'avr-libc', 'binutils-avr', 'simavr', 'libsimavr-dev')
@@ -76,8 +75,8 @@ SANITIZE = ['-O1', '-g', '-fno-omit-frame-pointer', '-fsanitize=address,undefine
 AVR_FLAGS = ['-mmcu=atmega328p', '-DF_CPU=16000000UL', '-Os', '-ffunction-sections',
              '-fdata-sections', '-Wl,--gc-sections', '-fstack-usage']
 #: The receive path's deepest chain: byte -> candidate -> command -> counter check -> MAC.
-AVR_CHAIN = ('main', 't3_link_feed', 'candidate', 'command', 'mac_ok', 'command_mac',
-             't3_hmac_end', 't3_sha256_final', 'compress')
+AVR_CHAIN = ('main', 't3_robot_poll', 't3_link_feed', 'candidate', 'command', 'mac_ok',
+             'command_mac', 't3_hmac_end', 't3_sha256_final', 'compress')
 
 
 class FirmwareError(RuntimeError):
@@ -315,9 +314,18 @@ def sim_build(key_file: str, out_dir: Path, limits: Iterable[str] = (),
     return {'elf': elf, 't3sim': harness}
 
 
+def _throwaway_key_header(directory: Path) -> None:
+    """Write link_key.h with a throw-away key into directory (sizes do not depend on it)."""
+    key_file = directory / 'throwaway.key'
+    descriptor = os.open(str(key_file), os.O_WRONLY | os.O_CREAT, 0o600)
+    with os.fdopen(descriptor, 'w') as handle:
+        handle.write(bytes(range(32)).hex() + '\n')
+    key_header(str(key_file), directory / 'link_key.h')
+
+
 def avr_size() -> Dict[str, int]:
     """
-    Measure the library with a bare-metal robot loop for the ATmega328P.
+    Measure the library with the bare-metal robot firmware (robot_main.c) on ATmega328P.
 
     :returns: text, data, bss, flash (text + data), ram_static (data + bss), stack (the
         frames of AVR_CHAIN summed, plus 2 bytes of return address per call) and ram
@@ -327,12 +335,13 @@ def avr_size() -> Dict[str, int]:
     need_tools('avr-gcc', 'avr-size')
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        elf = work / 'probe.elf'
+        _throwaway_key_header(work)
+        elf = work / 'robot.elf'
         objects = []
-        for source in library_sources() + [AVR_PROBE]:
+        for source in library_sources() + [AVR_ROBOT]:
             obj = work / (source.stem + '.o')
             _run(['avr-gcc'] + AVR_FLAGS + STRICT +
-                 ['-I', str(LIBRARY), '-c', str(source), '-o', str(obj)],
+                 ['-I', str(LIBRARY), '-I', str(work), '-c', str(source), '-o', str(obj)],
                  'avr-gcc ' + source.name)
             objects.append(str(obj))
         _run(['avr-gcc'] + AVR_FLAGS + objects + ['-lm', '-o', str(elf)], 'avr-gcc link')
@@ -381,23 +390,19 @@ def key_header(key_file: str, out: Path) -> None:
 
 ARDUINO_AVR = Path('/usr/share/arduino/hardware/arduino/avr')
 SKETCHES = ROOT / 'firmware' / 'arduino'
-#: The Arduino IDE's flags for an Uno (platform.txt of the AVR core 1.8).
-_UNO = ['-mmcu=atmega328p', '-DF_CPU=16000000L', '-DARDUINO=10819', '-DARDUINO_AVR_UNO',
-        '-DARDUINO_ARCH_AVR', '-Os', '-g', '-ffunction-sections', '-fdata-sections', '-flto']
-_UNO_C = ['-std=gnu11', '-fno-fat-lto-objects']
-# DECIMAL_DIG: Debian's core (1.8.19) takes it from a newer avr-libc's float.h than the
-# avr-libc 2.0 beside Debian's avr-gcc 5.4; 17 is its value for a 64-bit double.
-_UNO_CPP = ['-std=gnu++11', '-fpermissive', '-fno-exceptions', '-fno-threadsafe-statics',
-            '-Wno-error=narrowing', '-DDECIMAL_DIG=17']
+BUILDER_PLATFORM = Path('/usr/share/arduino-builder')
 
 
 def sketch_sizes(rf24: Path, arduino: Path = ARDUINO_AVR) -> Dict[str, Dict[str, int]]:
     """
-    Build firmware/arduino/t3robot and t3bridge for an Uno; return their sizes.
+    Build firmware/arduino/t3robot and t3bridge for an Uno with arduino-builder.
+
+    The build is the Arduino IDE's (its platform.txt, -flto, only what is used linked in),
+    with firmware/t3link and the RF24 checkout as libraries and a throw-away key.
 
     :param rf24: an RF24 library directory (RF24.cpp, RF24.h).
-    :param arduino: the Arduino AVR core (cores/, variants/, libraries/).
-    :returns: sketch -> {'flash', 'ram_static'} in bytes.
+    :param arduino: the Arduino AVR core (its hardware folder is two levels up).
+    :returns: sketch -> {'flash', 'ram_static'} in bytes, as arduino-builder reports them.
     :raises FirmwareError: a directory or tool is missing, or a build failed.
     """
     rf24, arduino = Path(rf24), Path(arduino)
@@ -406,44 +411,37 @@ def sketch_sizes(rf24: Path, arduino: Path = ARDUINO_AVR) -> Dict[str, Dict[str,
                         'the Arduino AVR core (apt-get install -y arduino-core-avr)')):
         if not path.exists():
             raise FirmwareError('{} not found: need {}'.format(path, what))
-    core = arduino / 'cores' / 'arduino'
-    includes = ['-I', str(core), '-I', str(arduino / 'variants' / 'standard'),
-                '-I', str(arduino / 'libraries' / 'SPI' / 'src'),
-                '-I', str(arduino / 'libraries' / 'EEPROM' / 'src'), '-I', str(rf24),
-                '-I', str(LIBRARY)]
+    if shutil.which('arduino-builder') is None:
+        raise FirmwareError('arduino-builder not found: apt-get install -y arduino-builder')
     sizes = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        # A throw-away key: the size does not depend on its value.
-        (work / 'link_key.h').write_text(
-            'static const unsigned char T3_LINK_KEY[32] = {' +
-            ', '.join(str(i) for i in range(32)) + '};\n')
-        common = sorted(core.glob('*.c')) + sorted(core.glob('*.cpp')) + sorted(
-            core.glob('*.S')) + [arduino / 'libraries' / 'SPI' / 'src' / 'SPI.cpp',
-                                 rf24 / 'RF24.cpp'] + library_sources()
-        objects = []
-        for n, source in enumerate(common):
-            obj = work / '{}_{}.o'.format(n, source.stem)
-            cpp = source.suffix == '.cpp'
-            _run(['avr-g++' if cpp else 'avr-gcc'] + _UNO + (_UNO_CPP if cpp else _UNO_C) +
-                 (['-x', 'assembler-with-cpp'] if source.suffix == '.S' else []) +
-                 includes + ['-c', str(source), '-o', str(obj)], 'compiling ' + source.name)
-            objects.append(str(obj))
+        shutil.copytree(str(LIBRARY), str(work / 'libraries' / 't3link'))
+        shutil.copytree(str(rf24), str(work / 'libraries' / 'RF24'),
+                        ignore=shutil.ignore_patterns('examples*', 'docs', 'pyRF24', '.git'))
         for sketch in ('t3robot', 't3bridge'):
-            source = work / (sketch + '.cpp')
-            ino = SKETCHES / sketch / (sketch + '.ino')
-            source.write_text('#include <Arduino.h>\n#line 1 "{}"\n{}'.format(
-                ino.name, ino.read_text()))
-            obj = work / (sketch + '.o')
-            _run(['avr-g++'] + _UNO + _UNO_CPP + ['-I', str(work)] + includes +
-                 ['-c', str(source), '-o', str(obj)], 'compiling ' + ino.name)
-            elf = work / (sketch + '.elf')
-            _run(['avr-gcc', '-mmcu=atmega328p', '-Os', '-flto', '-fuse-linker-plugin',
-                  '-Wl,--gc-sections', str(obj)] + objects + ['-lm', '-o', str(elf)],
-                 'linking ' + sketch)
-            fields = _run(['avr-size', '-B', str(elf)], 'avr-size').splitlines()[1].split()
-            text, data, bss = (int(v) for v in fields[:3])
-            sizes[sketch] = {'flash': text + data, 'ram_static': data + bss}
+            folder = work / sketch
+            shutil.copytree(str(SKETCHES / sketch), str(folder))
+            _throwaway_key_header(folder)
+            (folder / 'throwaway.key').unlink()
+            build = work / ('build_' + sketch)
+            build.mkdir()
+            output = _run(['arduino-builder', '-compile',
+                           '-hardware', str(arduino.parent.parent),
+                           '-hardware', str(BUILDER_PLATFORM), '-tools', '/usr/bin',
+                           '-libraries', str(work / 'libraries'), '-fqbn', 'arduino:avr:uno',
+                           '-build-path', str(build),
+                           # Debian's core (1.8.19) takes DECIMAL_DIG from a newer avr-libc
+                           # than the 2.0 beside Debian's avr-gcc 5.4; 17 is its value.
+                           '-prefs=compiler.cpp.extra_flags=-DDECIMAL_DIG=17',
+                           '-prefs=runtime.tools.avr-gcc.path=/usr',
+                           str(folder / (sketch + '.ino'))], 'arduino-builder ' + sketch)
+            flash = re.search(r'Sketch uses (\d+) bytes', output)
+            ram = re.search(r'Global variables use (\d+) bytes', output)
+            if not flash or not ram:
+                raise FirmwareError('arduino-builder {}: no size in its output:\n{}'.format(
+                    sketch, output[-2000:]))
+            sizes[sketch] = {'flash': int(flash.group(1)), 'ram_static': int(ram.group(1))}
     return sizes
 
 
@@ -492,9 +490,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                   'inlined)'.format(**size))
             if args.rf24:
                 for sketch, numbers in sketch_sizes(Path(args.rf24), Path(args.arduino)).items():
-                    print('  sketch {}: flash {} bytes, static RAM {} bytes (Uno, Arduino '
-                          'core flags, -flto)'.format(sketch, numbers['flash'],
-                                                      numbers['ram_static']))
+                    print('  sketch {}: flash {} bytes, static RAM {} bytes (Uno, '
+                          'arduino-builder)'.format(sketch, numbers['flash'],
+                                                    numbers['ram_static']))
     except FirmwareError as err:
         print('firmware: {}'.format(err), file=sys.stderr)
         return 2

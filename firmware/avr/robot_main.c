@@ -2,7 +2,7 @@
  * robot_main: the robot's firmware for a bare ATmega328P at 16 MHz, the one the simulated
  * chip runs (firmware/sim/t3sim.c; built by `python3 tools/firmware.py sim-build`).
  *
- * The robot loop is the sketch's (t3_robot.h) with the link on UART0 at 9600 baud in place
+ * The robot loop is the sketch's (t3_robot.h) with the link on UART0 (9600 baud) in place
  * of the NRF24L01 (the laptop's serial_bridge talks to it through simavr's pty: the same
  * bytes as over the t3bridge relay) and a "plant port" in place of the motors and the
  * encoders: each tick the applied speeds go out through the general purpose I/O registers
@@ -18,6 +18,7 @@
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <avr/pgmspace.h>
+#include <avr/sleep.h>
 #include <avr/wdt.h>
 #include <string.h>
 #include <util/delay.h>
@@ -39,6 +40,15 @@
 #ifndef T3_SIM_ALPHA_MAX
 #define T3_SIM_ALPHA_MAX 0.0
 #endif
+/* UART0: 103 without U2X is 9600 baud (the t3bridge relay's serial leg, 1.04 ms a byte);
+ * 16 with U2X is 115200 (a frame in 1.5 ms: about the in-process Python emulator, which
+ * writes its frames to the pty at once). */
+#ifndef T3_SIM_UBRR
+#define T3_SIM_UBRR 103
+#endif
+#ifndef T3_SIM_U2X
+#define T3_SIM_U2X 0
+#endif
 #ifndef T3_ROBOT_ID
 #define T3_ROBOT_ID 0
 #endif
@@ -46,16 +56,6 @@
 #define PORT_STEP 1         /* GPIOR0: the speeds in GPIOR1 are the tick's */
 #define PORT_BOOT 2         /* GPIOR0: the firmware started (after a reset too) */
 #define PORT_HALT 3         /* GPIOR0: init failed, halted with the motors off */
-
-/* A watchdog reset leaves the watchdog running: stop it before main (avr-libc's recipe). */
-uint8_t reset_cause __attribute__((section(".noinit")));
-void early_wdt_off(void) __attribute__((naked, used, section(".init3")));
-void early_wdt_off(void)
-{
-    reset_cause = MCUSR;
-    MCUSR = 0;
-    wdt_disable();
-}
 
 /* ---- clock: Timer2, 1 ms ----------------------------------------------------------- */
 static volatile uint32_t ms;
@@ -180,9 +180,14 @@ int main(void)
 {
     t3_transport uart = {uart_receive, uart_send, NULL, 0, now_ms};
     int init;
+    /* A watchdog reset leaves the watchdog running at 16 ms: stop it first (the start-up
+     * code before main takes well under a millisecond on this chip). */
+    MCUSR = 0;
+    wdt_disable();
     motors_off();                      /* before anything else, after any reset */
     GPIOR0 = PORT_BOOT;
-    UBRR0 = 103;                       /* 9600 8N1 at 16 MHz */
+    UCSR0A = T3_SIM_U2X ? 1 << U2X0 : 0;
+    UBRR0 = T3_SIM_UBRR;               /* 9600 8N1 at 16 MHz by default */
     UCSR0B = (1 << RXEN0) | (1 << TXEN0) | (1 << RXCIE0);
     UCSR0C = (1 << UCSZ01) | (1 << UCSZ00);
     TCCR2A = 1 << WGM21;               /* CTC, /64, 250 counts: 1 ms */
@@ -206,5 +211,20 @@ int main(void)
     if (init != 0) halt(3);
     t3_robot_init(&robot, &uart, motors, NULL, T3_SIM_V_MAX, T3_SIM_OMEGA_MAX, T3_SIM_A_MAX,
                   T3_SIM_ALPHA_MAX, 0, 20);
-    for (;;) t3_robot_poll(&robot);
+    set_sleep_mode(SLEEP_MODE_IDLE);
+    for (;;) {
+        t3_robot_poll(&robot);
+        /* Nothing received: sleep until the next interrupt (the 1 ms clock at the latest,
+         * a received byte sooner).  Idle sleep keeps the timers, the UART and the watchdog
+         * running; it saves power on a board and makes the simulated chip cheap to run
+         * (simavr skips the sleeping cycles). */
+        cli();
+        if (rx_tail == rx_head) {
+            sleep_enable();
+            sei();
+            sleep_cpu();
+            sleep_disable();
+        }
+        sei();
+    }
 }

@@ -222,6 +222,13 @@ static uint8_t port_pose(struct avr_t *avr, avr_io_addr_t addr, void *param)
     return plant.pose_out[plant.n_out++];
 }
 
+/* simavr sleeps the wall clock through the chip's sleeps; this harness paces itself. */
+static void no_sleep(struct avr_t *avr, avr_cycle_count_t how_long)
+{
+    (void)avr;
+    (void)how_long;
+}
+
 static double now_s(void)
 {
     struct timespec ts;
@@ -233,7 +240,8 @@ int main(int argc, char **argv)
 {
     const char *elf_path = NULL, *stats_path = NULL;
     double duration = 0.0, behind_max = 0.0, t0, wall = 0.0;
-    int pace = 1, a, state = cpu_Running, crashed = 0;
+    int pace = 1, a, state = cpu_Running, crashed = 0, behind_now = 0;
+    double reported = 0.0;
     unsigned long behind_events = 0;
     elf_firmware_t firmware;
     avr_t *avr;
@@ -307,6 +315,7 @@ int main(int argc, char **argv)
     avr_load_firmware(avr, &firmware);
     avr->frequency = CPU_HZ;
     avr->log = 0;
+    avr->sleep = no_sleep;
     avr_register_io_write(avr, GPIOR0_ADDR, port_command, NULL);
     avr_register_io_write(avr, GPIOR1_ADDR, port_byte, NULL);
     avr_register_io_read(avr, GPIOR2_ADDR, port_pose, NULL);
@@ -341,17 +350,27 @@ int main(int argc, char **argv)
             ts.tv_sec = (time_t)ahead;
             ts.tv_nsec = (long)((ahead - (double)ts.tv_sec) * 1e9);
             nanosleep(&ts, NULL);
-        } else if (wall - chip > behind_max) {
-            behind_max = wall - chip;
-            if (behind_max > 0.02) {
+        } else {
+            double behind = wall - chip;
+            /* Report each time the lag first passes 20 ms (and a new largest, by 100 ms). */
+            if (behind > 0.02 && !behind_now) {
                 behind_events++;
-                fprintf(stderr, "t3sim: the chip is %.0f ms behind the wall clock\n",
-                        1000.0 * behind_max);
+                behind_now = 1;
+            }
+            if (behind > behind_max) {
+                if (behind > reported + 0.1) {
+                    fprintf(stderr, "t3sim: the chip is %.0f ms behind the wall clock\n",
+                            1000.0 * behind);
+                    reported = behind;
+                }
+                behind_max = behind;
             }
         }
+        if (pace && chip >= wall) behind_now = 0;
     }
     wall = now_s() - t0;
-    uart_pty_stop(&pty);
+    /* No uart_pty_stop: it joins the pty thread after a SIGINT, which this program's own
+     * handler catches, so the join never returns; the process's exit closes the pty. */
     if (stats_path) {
         FILE *f = fopen(stats_path, "w");
         if (!f) {
