@@ -913,6 +913,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--plant', choices=('chained', 'paper', 'unicycle', 'radio'),
                         help='simulated plant model, or radio: a robot_emulator behind a '
                         'serial_bridge over a 9600-baud pty (robot mode, real time)')
+    parser.add_argument('--robot', choices=('emulator', 'avr'), default='emulator',
+                        help='with --plant radio: the Python robot_emulator, or avr: the '
+                        'robot firmware on a simulated ATmega328P (simavr, firmware/sim)')
     parser.add_argument('--realtime', action='store_true',
                         help='every node on its own 50 Hz timer (no lockstep)')
     parser.add_argument('--single-process', action='store_true',
@@ -961,6 +964,9 @@ def _load(args) -> Scenario:
                          'model: robot; the scenario {} has model: {} (use e.g. --scenario '
                          'robot_perturbed, or --model robot)'.format(args.scenario,
                                                                      scenario.model))
+    if args.robot == 'avr' and args.plant != 'radio':
+        raise InputError('--robot avr is the robot behind the radio link: it needs --plant '
+                         'radio (got --plant {})'.format(args.plant))
     return scenario
 
 
@@ -1028,8 +1034,22 @@ def main(argv: Optional[List[str]] = None) -> int:
     return _run(args, scenario, spaces, files, out, lockstep, radio)
 
 
-def _start_radio(robots: 'Supervisor', scenario: Scenario, spaces, files) -> Optional[str]:
-    """Start one robot_emulator per robot; return a failure message or None when ready."""
+def _avr_robot(scenario: Scenario, files: Dict[str, Path]) -> List[str]:
+    """
+    The --robot avr command line: the firmware on a simulated ATmega328P (firmware/sim).
+
+    Built by the source checkout's tools/firmware.py (avr-gcc, simavr, libsimavr-dev).
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / 'tools'))
+    import firmware
+    return firmware.sim_robot_command(scenario.plant, str(files['key']),
+                                      files['link'].parent / 'avr', files['link'],
+                                      files['stats'], drive_limits(scenario))
+
+
+def _start_radio(robots: 'Supervisor', scenario: Scenario, spaces, files,
+                 robot: str = 'emulator') -> Optional[str]:
+    """Start one robot per robot ns; return a failure message or None when ready."""
     # The emulated robot's drive keeps the limits the simulated plant's has in real time.
     limits = drive_limits(scenario)
     drive = [] if limits is None else ['--a-max', repr(limits[0]), '--alpha-max',
@@ -1038,6 +1058,12 @@ def _start_radio(robots: 'Supervisor', scenario: Scenario, spaces, files) -> Opt
         link = files[ns]['link']
         if os.path.lexists(link):
             link.unlink()
+        if robot == 'avr':
+            try:
+                robots.start('{}/t3sim'.format(ns), _avr_robot(scenario, files[ns]))
+            except RuntimeError as err:       # firmware.FirmwareError: a tool or build
+                return '--robot avr: {}'.format(err)
+            continue
         robots.start('{}/robot_emulator'.format(ns), [
             sys.executable, '-m', 't3mpc_ros.robot_emulator', '--pty', str(link),
             '--key-file', str(files[ns]['key']), '--scenario', str(files[ns]['robot']),
@@ -1118,7 +1144,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                 stages = ()
         for stage, waited in stages:
             if radio and stage == ('serial_bridge',):
-                failure = _start_radio(robots, scenario, spaces, files)
+                failure = _start_radio(robots, scenario, spaces, files, args.robot)
                 if failure:
                     break
             if args.single_process:

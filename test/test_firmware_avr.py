@@ -67,7 +67,7 @@ def test_the_link_takes_at_most_35_percent_at_50_hz_both_ways(cycles):
     # 50 commands a second in (all delivered and acted on), a frame a tick out.
     assert clean['genuine_delivered'] == 500 and clean['genuine_lost'] == 0
     assert clean['accepted'] >= 490 and clean['mac_errors'] == clean['dropped'] == 0
-    assert clean['ticks'] >= 495
+    assert clean['ticks'] >= (clean['end_ms'] - clean['loop_start_ms']) // 20 - 1
     assert clean['cpu_share'] <= 0.35
 
 
@@ -79,7 +79,9 @@ def test_no_tick_is_late_under_a_flood_at_the_radio_s_full_rate(cycles, flood):
     assert values[kind + '_delivered'] + values[kind + '_lost'] >= 29000
     assert values[kind + '_delivered'] > 10000 or kind == 'forged'
     # 11 s of ticks (1 s clean, then 10 s of flood): every one ran, none over 2 ms late.
-    assert values['ticks'] >= 549
+    assert values['end_ms'] - values['loop_start_ms'] >= 10900
+    assert values['ticks'] >= (values['end_ms'] - values['loop_start_ms']) // 20 - 1
+    assert values['late_ticks'] == 0
     assert values['late_over_2ms'] == 0
     assert values['late_max'] <= 2 * CPU_HZ // 1000
     assert values['tick_max'] < TICK_CYCLES

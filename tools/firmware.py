@@ -323,6 +323,45 @@ def _throwaway_key_header(directory: Path) -> None:
     key_header(str(key_file), directory / 'link_key.h')
 
 
+def sim_plant_args(plant) -> List[str]:
+    """
+    Return t3sim's plant options for a unicycle's settings (core.plants.PlantSettings).
+
+    :raises FirmwareError: not a unicycle, or one with noise (t3sim models none).
+    """
+    if plant.model != 'unicycle' or plant.d.noise_std != 0.0:
+        raise FirmwareError('the simulated chip drives a noise-free unicycle: plant.model = '
+                            '{!r}, d.noise_std = {!r}'.format(plant.model, plant.d.noise_std))
+    args = ['--x0'] + [repr(float(v)) for v in plant.x0]
+    for term in plant.F.terms:
+        args += ['--F', term.kind, repr(term.coef), str(term.i), str(term.j)]
+    args += ['--d-constant', repr(plant.d.constant)]
+    for amplitude, frequency, phase in plant.d.sinusoids:
+        args += ['--d-sin', repr(amplitude), repr(frequency), repr(phase)]
+    return args + ['--T', repr(plant.T), '--substeps', str(plant.substeps)]
+
+
+def sim_robot_command(plant, key_file: str, out_dir: Path, link: Path, stats: Path,
+                      drive: Optional[tuple] = None) -> List[str]:
+    """
+    Build the simulated robot and return the t3sim command line that runs it.
+
+    :param plant: the unicycle (core.plants.PlantSettings).
+    :param key_file: the link's key file.
+    :param out_dir: where the ELF and t3sim go.
+    :param link: the symbolic link to the chip's pty (the bridge's port).
+    :param stats: t3sim's statistics file (JSON, written at exit).
+    :param drive: (a_max, alpha_max) of the drive, or None for no limits.
+    :raises FirmwareError: as :func:`sim_build` and :func:`sim_plant_args`.
+    """
+    plant_args = sim_plant_args(plant)
+    defines = [] if drive is None else ['-DT3_SIM_A_MAX={!r}'.format(float(drive[0])),
+                                        '-DT3_SIM_ALPHA_MAX={!r}'.format(float(drive[1]))]
+    built = sim_build(key_file, out_dir, defines)
+    return [str(built['t3sim']), '--elf', str(built['elf']), '--link', str(link),
+            '--stats', str(stats)] + plant_args
+
+
 def avr_size() -> Dict[str, int]:
     """
     Measure the library with the bare-metal robot firmware (robot_main.c) on ATmega328P.

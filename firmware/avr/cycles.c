@@ -369,6 +369,8 @@ int main(void)
     make_forgery();
 
     t3_robot_init(&robot, &radio, motors, NULL, 1.0, 3.0, 1.0, 5.0, 0, 20);
+    put_value("loop_start_ms", robot.next_tick_ms - 20);
+    put_value("end_ms", END_MS);
     for (;;) {
         uint32_t now = cycles();
         if (now >= END_MS * CYCLES_PER_MS) break;

@@ -14,9 +14,10 @@
  *
  *   t3sim --elf FIRMWARE.elf [--x0 X Y THETA] [--F KIND COEF I J]... [--d-constant C]
  *         [--d-sin AMPLITUDE FREQ_HZ PHASE]... [--T 0.02] [--substeps 4]
- *         [--duration S] [--stats FILE] [--no-pace]
+ *         [--duration S] [--stats FILE] [--link PATH] [--no-pace]
  *
- * Prints `ready PTY` once the pty is up; runs until SIGINT/SIGTERM or --duration (chip
+ * Prints `ready PTY` once the pty is up (and makes --link PATH a symbolic link to it, as
+ * t3mpc_ros.robot_emulator --pty does); runs until SIGINT/SIGTERM or --duration (chip
  * seconds), then writes its statistics (JSON) to --stats.  Exit 0, or 2 with a one-line
  * message on bad arguments, 1 when the firmware crashed.
  */
@@ -28,6 +29,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
+#include <unistd.h>
 
 #include <sim_avr.h>
 #include <sim_elf.h>
@@ -238,7 +240,7 @@ static double now_s(void)
 
 int main(int argc, char **argv)
 {
-    const char *elf_path = NULL, *stats_path = NULL;
+    const char *elf_path = NULL, *stats_path = NULL, *link_path = NULL;
     double duration = 0.0, behind_max = 0.0, t0, wall = 0.0;
     int pace = 1, a, state = cpu_Running, crashed = 0, behind_now = 0;
     double reported = 0.0;
@@ -300,6 +302,9 @@ int main(int argc, char **argv)
         } else if (!strcmp(opt, "--stats")) {
             NEED(1);
             stats_path = argv[++a];
+        } else if (!strcmp(opt, "--link")) {
+            NEED(1);
+            link_path = argv[++a];
         } else if (!strcmp(opt, "--no-pace")) {
             pace = 0;
         } else {
@@ -323,6 +328,11 @@ int main(int argc, char **argv)
     uart_pty_connect(&pty, '0');
     signal(SIGINT, on_signal);
     signal(SIGTERM, on_signal);
+    if (link_path) {
+        unlink(link_path);
+        if (symlink(pty.port[0].slavename, link_path) != 0)
+            die("--link", link_path, strerror(errno));
+    }
     printf("ready %s\n", pty.port[0].slavename);
     fflush(stdout);
 
@@ -369,6 +379,7 @@ int main(int argc, char **argv)
         if (pace && chip >= wall) behind_now = 0;
     }
     wall = now_s() - t0;
+    if (link_path) unlink(link_path);
     /* No uart_pty_stop: it joins the pty thread after a SIGINT, which this program's own
      * handler catches, so the join never returns; the process's exit closes the pty. */
     if (stats_path) {
