@@ -31,8 +31,10 @@ extern "C" {
 #endif
 #define T3_ROBOT_UNIT 32           /* largest unit: an NRF24 payload */
 #ifndef T3_ROBOT_GUARD_MS
-/* No unit is read this close to the tick: one unit costs at most one MAC check (5.6 ms at
- * the budget of 90,000 cycles), which must end before the tick is due. */
+/* No unit is read this close to the tick (more than this many ms must be left): a unit
+ * costs at most one MAC check and a decryption (5.6 ms, 89,400 cycles measured on the
+ * ATmega328P, firmware/README.md), so it ends before the tick is due.  (4 ms would let it
+ * end up to 1.6 ms late, plus interrupts: 2.0 ms measured on the simulated chip.) */
 #define T3_ROBOT_GUARD_MS 6
 #endif
 
