@@ -1036,9 +1036,10 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 def _avr_robot(scenario: Scenario, files: Dict[str, Path]) -> List[str]:
     """
-    The --robot avr command line: the firmware on a simulated ATmega328P (firmware/sim).
+    Return the --robot avr command line: the firmware on a simulated ATmega328P.
 
-    Built by the source checkout's tools/firmware.py (avr-gcc, simavr, libsimavr-dev).
+    Built by the source checkout's tools/firmware.py (avr-gcc, simavr, libsimavr-dev;
+    firmware/sim).
     """
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / 'tools'))
     import firmware

@@ -142,7 +142,7 @@ class SimulatedRobot:
 
 def closed_loop(directory: Path) -> 'radio.Run':
     """
-    The radio closed loop of robot_chaotic with a robot on the pty the bridge opens.
+    Run the radio closed loop of robot_chaotic with the chip on the pty the bridge opens.
 
     As test_firmware's host_robot_run: reference, estimator, controller and the
     serial_bridge node in this process; clean for radio.CLEAN_SEC after the first driving
@@ -209,7 +209,7 @@ def closed_loop(directory: Path) -> 'radio.Run':
 
 @pytest.fixture(scope='module')
 def chip_run(tmp_path_factory) -> 'radio.Run':
-    """The closed loop with the simulated chip."""
+    """Run the closed loop with the simulated chip once for the module."""
     return closed_loop(tmp_path_factory.mktemp('avr_robot'))
 
 

@@ -14,8 +14,8 @@ reinstall only when a requirements file changed.  No activation and no sudo are 
 Before ``test`` and ``shell`` it checks the Debian packages the firmware tests need (the AVR
 tool chain and simavr, ``FIRMWARE_PACKAGES``): when one is missing it installs them with
 apt-get if it runs as root, and otherwise prints the one apt-get line to run (the firmware
-tests then fail saying the same).  Every command runs with DDS kept on loopback (config/fastdds_loopback.xml) and, unless
-the caller set one, a ROS_DOMAIN_ID of its own.
+tests then fail saying the same).  Every command runs with DDS kept on loopback
+(config/fastdds_loopback.xml) and, unless the caller set one, a ROS_DOMAIN_ID of its own.
 """
 
 import hashlib
@@ -84,7 +84,7 @@ def ensure_firmware_packages() -> bool:
         print('[dev] the firmware tests need the AVR tool chain and simavr; run as root:\n'
               '[dev]   ' + FIRMWARE_APT, file=sys.stderr, flush=True)
         return False
-    print('[dev] installing the firmware tests\' packages: ' + ' '.join(FIRMWARE_PACKAGES),
+    print("[dev] installing the firmware tests' packages: " + ' '.join(FIRMWARE_PACKAGES),
           flush=True)
     env = dict(os.environ, DEBIAN_FRONTEND='noninteractive')
     for cmd in ([apt, 'update', '-qq'], [apt, 'install', '-y', '-qq'] + list(FIRMWARE_PACKAGES)):
