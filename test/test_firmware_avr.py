@@ -109,6 +109,43 @@ def test_the_cycles_command_prints_the_table_and_writes_json(tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------------------------
+# The firmware's boot and its failures, on the simulated chip (no laptop)
+# --------------------------------------------------------------------------------------------
+
+def run_chip(tmp_path: Path, defines: List[str], seconds: float) -> Dict:
+    """Build robot_main.c with fault defines, run it for `seconds` of chip time, unpaced."""
+    key_file = tmp_path / 'link.key'
+    key_file.write_text(KEY.hex() + '\n')
+    key_file.chmod(0o600)
+    built = firmware.sim_build(str(key_file), tmp_path / 'sim', defines)
+    stats = tmp_path / 'sim.json'
+    result = subprocess.run([str(built['t3sim']), '--elf', str(built['elf']), '--no-pace',
+                             '--duration', repr(seconds), '--stats', str(stats)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    return json.loads(stats.read_text())
+
+
+def test_a_failed_init_halts_the_chip_with_the_motors_off(tmp_path):
+    # An 8-byte key: t3_link_init refuses it (and leaves a link that accepts nothing); the
+    # firmware then halts before its first tick, motors off, blinking.
+    chip = run_chip(tmp_path, ['-DT3_SIM_KEY_LEN=8'], 3.0)
+    assert chip['boots'] == chip['boots_motors_off'] == 1
+    assert chip['halts'] == chip['halts_motors_off'] == 1
+    assert chip['steps'] == chip['parked_periods'] == 0 and chip['crashed'] == 0
+
+
+def test_the_hardware_watchdog_resets_a_hung_firmware_with_the_motors_off(tmp_path):
+    # The firmware hangs in its 50th tick: the watchdog (60 ms) resets the chip, which
+    # boots again with the motors off first and runs its ticks again.
+    chip = run_chip(tmp_path, ['-DT3_SIM_HANG_AT_TICK=50'], 4.0)
+    assert chip['boots'] == chip['boots_motors_off'] == 2 and chip['halts'] == 0
+    assert chip['parked_periods'] > 50
+    assert chip['step_gap_max_cycles'] > 60 * CPU_HZ // 1000     # the hang, then the boot
+    assert chip['step_gap_min_cycles'] == TICK_CYCLES
+
+
+# --------------------------------------------------------------------------------------------
 # The closed loop on the simulated chip
 # --------------------------------------------------------------------------------------------
 

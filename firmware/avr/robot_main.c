@@ -53,6 +53,15 @@
 #define T3_ROBOT_ID 0
 #endif
 
+/* Faults for the tests (test_firmware_avr): a key length t3_link_init refuses, and a tick
+ * after which the firmware hangs (the hardware watchdog must reset the chip). */
+#ifndef T3_SIM_KEY_LEN
+#define T3_SIM_KEY_LEN sizeof T3_LINK_KEY
+#endif
+#ifndef T3_SIM_HANG_AT_TICK
+#define T3_SIM_HANG_AT_TICK 0
+#endif
+
 #define PORT_STEP 1         /* GPIOR0: the speeds in GPIOR1 are the tick's */
 #define PORT_BOOT 2         /* GPIOR0: the firmware started (after a reset too) */
 #define PORT_HALT 3         /* GPIOR0: init failed, halted with the motors off */
@@ -124,6 +133,8 @@ static void uart_send(void *ctx, const uint8_t *frame, uint8_t n)
     UCSR0B |= 1 << UDRIE0;
 }
 
+static t3_robot robot;
+
 /* ---- the plant port ----------------------------------------------------------------- */
 static void port_bytes(const void *data, uint8_t n)
 {
@@ -144,6 +155,7 @@ static void motors(void *ctx, uint8_t driving, double v, double omega, t3_pose *
     for (i = 0; i < sizeof state; ++i) p[i] = GPIOR2;
     t3_pose_from_si(pose, state[0], state[1], state[2], v, omega);
     wdt_reset();     /* the tick ran: the watchdog's 60 ms start again */
+    if (T3_SIM_HANG_AT_TICK && robot.ticks + 1 == T3_SIM_HANG_AT_TICK) for (;;) {}
 }
 
 static void motors_off(void)
@@ -154,7 +166,6 @@ static void motors_off(void)
 }
 
 /* ---- boot --------------------------------------------------------------------------- */
-static t3_robot robot;
 
 
 static void halt(uint8_t blinks)
@@ -202,7 +213,7 @@ int main(void)
         wdt_enable(WDTO_60MS);
         t3_robot_avr_eeprom(&eeprom, 0);
         memcpy_P(key, T3_LINK_KEY, sizeof key);
-        init = t3_robot_start(&robot, key, sizeof key, T3_ROBOT_ID, &eeprom, entropy,
+        init = t3_robot_start(&robot, key, T3_SIM_KEY_LEN, T3_ROBOT_ID, &eeprom, entropy,
                               T3_COMMAND_TIMEOUT_MS);
         t3_wipe(key, sizeof key);
         t3_wipe(entropy, sizeof entropy);

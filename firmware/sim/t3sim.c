@@ -68,7 +68,8 @@ static struct {
     uint8_t pose_out[12];
     int n_out;
     int parked, driving;
-    unsigned long steps, parked_periods, boots, halts, stops, port_errors;
+    unsigned long steps, parked_periods, boots, halts, stops, port_errors, boots_motors_off,
+        halts_motors_off;
     uint64_t last_step_cycle;
     uint64_t step_gap_max, step_gap_min;
 } plant = {.parked = 1, .step_gap_min = UINT64_MAX};
@@ -168,12 +169,24 @@ static void port_command(struct avr_t *avr, avr_io_addr_t addr, uint8_t v, void 
     (void)param;
     avr->data[addr] = v;
     if (v == PORT_BOOT) {
+        /* The firmware wrote zero speeds (not driving, 0.0f, 0.0f) before anything else. */
+        int k, zero = plant.n_in == (int)sizeof plant.port_in;
+        for (k = 0; zero && k < plant.n_in; ++k) zero = plant.port_in[k] == 0;
+        plant.boots_motors_off += zero;
         plant.boots++;
+        plant.driving = 0;
+        plant.v = plant.omega = 0.0;
         plant.n_in = plant.n_out = 0;
         return;
     }
     if (v == PORT_HALT) {
+        int k, zero = plant.n_in == (int)sizeof plant.port_in;
+        for (k = 0; zero && k < plant.n_in; ++k) zero = plant.port_in[k] == 0;
         plant.halts++;
+        plant.halts_motors_off += zero;     /* it wrote zero speeds before halting */
+        plant.n_in = 0;
+        plant.driving = 0;
+        plant.v = plant.omega = 0.0;
         return;
     }
     if (v != PORT_STEP) return;
@@ -388,13 +401,15 @@ int main(int argc, char **argv)
             fprintf(stderr, "t3sim: cannot write --stats %s: %s\n", stats_path, strerror(errno));
             return 1;
         }
-        fprintf(f, "{\"steps\": %lu, \"parked_periods\": %lu, \"boots\": %lu, \"halts\": %lu, "
+        fprintf(f, "{\"steps\": %lu, \"parked_periods\": %lu, \"boots\": %lu, "
+                   "\"boots_motors_off\": %lu, \"halts\": %lu, \"halts_motors_off\": %lu, "
                    "\"stops\": %lu, \"port_errors\": %lu, \"driving\": %d, "
                    "\"pose\": [%.17g, %.17g, %.17g], \"applied\": [%.17g, %.17g], "
                    "\"step_gap_max_cycles\": %llu, \"step_gap_min_cycles\": %llu, "
                    "\"chip_seconds\": %.6f, \"wall_seconds\": %.6f, "
                    "\"behind_max_s\": %.6f, \"behind_events\": %lu, \"crashed\": %d}\n",
-                plant.steps, plant.parked_periods, plant.boots, plant.halts, plant.stops,
+                plant.steps, plant.parked_periods, plant.boots, plant.boots_motors_off,
+                plant.halts, plant.halts_motors_off, plant.stops,
                 plant.port_errors, plant.driving, plant.x[0], plant.x[1], plant.x[2],
                 plant.v, plant.omega, (unsigned long long)plant.step_gap_max,
                 (unsigned long long)(plant.step_gap_min == UINT64_MAX ? 0 : plant.step_gap_min),
