@@ -6,22 +6,37 @@ Usage::
 
     python3 tools/firmware.py build OUT_DIR [--sanitize]   # host programs, system cc
     python3 tools/firmware.py avr-size [--rf24 DIR]        # flash and RAM on ATmega328P
+    python3 tools/firmware.py cycles [--json PATH]         # CPU cycles on a 16 MHz ATmega328P
     python3 tools/firmware.py key-header KEY_FILE OUT.h     # the robot sketch's key
+    python3 tools/firmware.py sim-build KEY_FILE OUT_DIR    # the simulated chip (t3sim)
 
 ``build`` compiles firmware/t3link with the host programs of firmware/host (t3link_cli,
 t3robot_host, t3link_fuzz) at ``-std=c99 -Wall -Wextra -Werror -pedantic``, with
 AddressSanitizer and UBSan when asked; the tests (test/test_firmware.py) call
 :func:`build`.  The compiler is ``$CC``, else the first of cc, gcc, clang on PATH.
 
-``avr-size`` compiles the library and firmware/avr/size_probe.c (a bare-metal robot main
-loop: UART bytes in, the link, odometry in float, frames out) with avr-gcc for the
-ATmega328P (-Os, unused sections dropped) and prints flash (text + data), static RAM
+``avr-size`` compiles the library and firmware/avr/robot_main.c (the bare-metal robot
+firmware of the simulated chip: the t3_robot loop on UART0, a throw-away key) with avr-gcc
+for the ATmega328P (-Os, unused sections dropped) and prints flash (text + data), static RAM
 (data + bss) and the stack of the deepest call chain (from -fstack-usage).  Install the
 tool chain first: ``apt-get install -y gcc-avr avr-libc binutils-avr``.  With ``--rf24 DIR``
 (an RF24 library checkout, e.g. ~/Arduino/libraries/RF24) it also builds the two sketches
-of firmware/arduino for the Uno as the Arduino IDE does (its platform.txt flags, -flto) with
-the Arduino AVR core (``apt-get install -y arduino-core-avr``, or ``--arduino DIR``) and a
-throw-away key, and prints their flash and static RAM.
+of firmware/arduino for the Uno with arduino-builder, as the Arduino IDE does, with the
+Arduino AVR core (``apt-get install -y arduino-core-avr arduino-builder``, or ``--arduino
+DIR``) and a throw-away key, and prints their flash and static RAM.
+
+``cycles`` compiles the library and firmware/avr/cycles.c (the robot's loop, t3_robot.h, over
+a simulated NRF24L01) for the ATmega328P and runs it in simavr at 16 MHz, once per scenario
+(clean traffic; floods of forged SYNC, stale and malformed frames at the radio's full
+rate), side by side; it prints the table of cycles and ms (firmware/README.md, "Cycles on
+the chip") and with ``--json PATH`` writes the same numbers.  Needs ``apt-get install -y
+gcc-avr avr-libc simavr``.
+
+``sim-build`` compiles firmware/avr/robot_main.c (the robot's firmware with the link on
+UART0) for the ATmega328P with the key of KEY_FILE, and firmware/sim/t3sim.c (simavr with
+the unicycle on the firmware's plant port and UART0 on a pty) with the system compiler
+against libsimavr (``apt-get install -y simavr libsimavr-dev``); bringup --robot avr and
+test/test_firmware_avr.py run them.
 
 ``key-header`` reads the laptop's key file as the bridge does (docs/protocol.md section 11:
 hex, mode 600) and writes it as a C header for the robot sketch
@@ -31,6 +46,7 @@ Exit 0, or 2 with a one-line message when a tool is missing, a build fails or a 
 """
 
 import argparse
+import json
 import os
 from pathlib import Path
 import re
@@ -43,7 +59,13 @@ from typing import Dict, Iterable, List, Optional
 ROOT = Path(__file__).resolve().parent.parent
 LIBRARY = ROOT / 'firmware' / 't3link'
 HOST = ROOT / 'firmware' / 'host'
-AVR_PROBE = ROOT / 'firmware' / 'avr' / 'size_probe.c'
+AVR_CYCLES = ROOT / 'firmware' / 'avr' / 'cycles.c'
+#: The Debian packages the chip's tests need (tools/dev.py installs them as root).
+AVR_PACKAGES = ('gcc-avr', 'avr-libc', 'binutils-avr', 'simavr', 'libsimavr-dev')
+AVR_INSTALL = 'apt-get update && apt-get install -y ' + ' '.join(AVR_PACKAGES)
+CPU_HZ = 16000000
+#: cycles.c's T3_SCENARIO values: what arrives besides the laptop's commands at 50 Hz.
+SCENARIOS = ('clean', 'forged SYNC flood', 'stale flood', 'malformed flood')
 PROGRAMS = ('t3link_cli', 't3robot_host', 't3link_fuzz')
 #: What the sanitizer build needs (the pty robot runs in its plain build only).
 SANITIZED = ('t3link_cli', 't3link_fuzz')
@@ -53,8 +75,8 @@ SANITIZE = ['-O1', '-g', '-fno-omit-frame-pointer', '-fsanitize=address,undefine
 AVR_FLAGS = ['-mmcu=atmega328p', '-DF_CPU=16000000UL', '-Os', '-ffunction-sections',
              '-fdata-sections', '-Wl,--gc-sections', '-fstack-usage']
 #: The receive path's deepest chain: byte -> candidate -> command -> counter check -> MAC.
-AVR_CHAIN = ('main', 't3_link_feed', 'candidate', 'command', 'mac_ok', 'command_mac',
-             't3_hmac_end', 't3_sha256_final', 'compress')
+AVR_CHAIN = ('main', 't3_robot_poll', 't3_link_feed', 'candidate', 'command', 'mac_ok',
+             'command_mac', 't3_hmac_end', 't3_sha256_final', 'compress')
 
 
 class FirmwareError(RuntimeError):
@@ -148,27 +170,217 @@ def _stack_usage(directory: Path) -> Dict[str, int]:
     return usage
 
 
+def need_tools(*tools: str) -> None:
+    """
+    Check that the AVR tool chain's programs are on PATH.
+
+    :raises FirmwareError: naming the first one missing and the apt-get line that installs it.
+    """
+    for tool in tools:
+        if shutil.which(tool) is None:
+            raise FirmwareError('{} not found: {}'.format(tool, AVR_INSTALL))
+
+
+def avr_compile(sources: Iterable[Path], elf: Path, defines: Iterable[str] = ()) -> None:
+    """
+    Compile and link C sources with the library for the ATmega328P (-Os, strict).
+
+    :param sources: the program's own C files (the library's are added).
+    :param elf: the ELF to write.
+    :param defines: -D options.
+    :raises FirmwareError: a warning or error in the build.
+    """
+    _run(['avr-gcc'] + AVR_FLAGS[:-1] + STRICT + list(defines) + ['-I', str(LIBRARY)] +
+         [str(source) for source in list(sources) + library_sources()] + ['-lm', '-o', str(elf)],
+         'avr-gcc ' + elf.name)
+
+
+def _simavr_values(output: str) -> Dict[str, int]:
+    """Read cycles.c's `T3 name value` lines out of simavr's output (colour escapes)."""
+    return {name: int(value) for name, value in re.findall(r'T3 (\w+) (\d+)', output)}
+
+
+def avr_cycles(scenarios: Iterable[int] = range(len(SCENARIOS))) -> Dict[str, Dict]:
+    """
+    Run firmware/avr/cycles.c in simavr at 16 MHz, one process per scenario.
+
+    :param scenarios: indices into SCENARIOS.
+    :returns: scenario name -> cycles.c's values, and the derived: ``cpu_share`` (the
+        loop's cycles over the run's), ``failsafe_to_zero_ticks`` (ticks from the latch to
+        the first tick with the motors at zero; None without a latch) and ``ms`` of each
+        ``*_max`` value.
+    :raises FirmwareError: a tool missing, a build failing, or a run that did not finish.
+    """
+    need_tools('avr-gcc', 'simavr')
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        elves = {}
+        for n in scenarios:
+            elves[n] = work / 'cycles{}.elf'.format(n)
+        _parallel([('avr-gcc cycles.c scenario {}'.format(n),
+                    ['avr-gcc'] + AVR_FLAGS[:-1] + STRICT + ['-DT3_SCENARIO={}'.format(n),
+                                                             '-I', str(LIBRARY)] +
+                    [str(AVR_CYCLES)] + [str(s) for s in library_sources()] +
+                    ['-lm', '-o', str(elf)]) for n, elf in elves.items()])
+        running = {n: subprocess.Popen(['simavr', '-m', 'atmega328p', '-f', str(CPU_HZ),
+                                        str(elf)], stdout=subprocess.PIPE,
+                                       stderr=subprocess.STDOUT, text=True)
+                   for n, elf in elves.items()}
+        for n, proc in running.items():
+            output, _ = proc.communicate()
+            values = _simavr_values(output)
+            if proc.returncode != 0 or 'T3 end' not in output:
+                raise FirmwareError('simavr {} (scenario {}) did not finish (exit {}): {}'.format(
+                    elves[n].name, SCENARIOS[n], proc.returncode, output[-2000:]))
+            values['cpu_share'] = values['link_cycles'] / values['elapsed']
+            values['failsafe_to_zero_ticks'] = (
+                values['zero_tick'] - values['failsafe_tick'] if values['failsafe_seen'] and
+                values['zero_seen'] else None)
+            values['ms'] = {name[:-4]: 1000.0 * value / CPU_HZ
+                            for name, value in values.items() if name.endswith('_max')}
+            results[SCENARIOS[n]] = values
+    return results
+
+
+#: The table's columns: (heading, cycles.c's name of the largest value).
+CYCLE_COLUMNS = (('genuine', 'genuine'), ('forged', 'forged'), ('stale', 'stale'),
+                 ('malformed', 'malformed'), ('telemetry', 'telemetry'), ('SEAL', 'seal'),
+                 ('drive+limits', 'drive'), ('worst tick', 'tick'), ('latest tick', 'late'))
+
+
+def cycles_table(results: Dict[str, Dict]) -> str:
+    """Format :func:`avr_cycles`' results as the README's table (largest cycles, ms)."""
+    first = next(iter(results.values()))
+    lines = ['ATmega328P at 16 MHz in simavr (exact cycle counts; _delay_ms(10) = {} cycles)'
+             .format(first['delay_10ms']),
+             'one HMAC-SHA256 of a command: {} cycles ({:.2f} ms); t3_link_drive: {} cycles'
+             .format(first['hmac_command'], 1000.0 * first['hmac_command'] / CPU_HZ,
+                     first['drive_call']),
+             'largest per unit / tick, cycles (ms); "-" none arrived:',
+             '| scenario | ' + ' | '.join(h for h, _ in CYCLE_COLUMNS) +
+             ' | ticks late > 2 ms | CPU | fail-safe -> motors 0 |',
+             '|' + '---|' * (len(CYCLE_COLUMNS) + 4)]
+    for name, values in results.items():
+        cells = []
+        for _, key in CYCLE_COLUMNS:
+            if values[key + '_n'] == 0:
+                cells.append('-')
+            else:
+                cells.append('{:,} ({:.2f})'.format(values[key + '_max'], values['ms'][key]))
+        zero = values['failsafe_to_zero_ticks']
+        lines.append('| {} | {} | {} of {} | {:.1f} % | {} |'.format(
+            name, ' | '.join(cells), values['late_over_2ms'], values['ticks'],
+            100.0 * values['cpu_share'],
+            'no latch' if zero is None else '{} tick{}'.format(zero, '' if zero == 1 else 's')))
+    return '\n'.join(lines)
+
+
+SIM = ROOT / 'firmware' / 'sim' / 't3sim.c'
+AVR_ROBOT = ROOT / 'firmware' / 'avr' / 'robot_main.c'
+SIMAVR_INCLUDE = Path('/usr/include/simavr')
+
+
+def sim_build(key_file: str, out_dir: Path, limits: Iterable[str] = (),
+              cc: Optional[str] = None) -> Dict[str, Path]:
+    """
+    Build the simulated robot: the firmware ELF for the chip and the t3sim harness.
+
+    :param key_file: the link's key file (read as the bridge reads it; mode 600).
+    :param out_dir: directory for robot.elf and t3sim (created; the key header is removed
+        after the build).
+    :param limits: -D options of robot_main.c (T3_SIM_V_MAX, ..., T3_ROBOT_ID).
+    :returns: {'elf': ..., 't3sim': ...}.
+    :raises FirmwareError: a tool or header missing, the key refused, or a build failed.
+    """
+    need_tools('avr-gcc')
+    if not (SIMAVR_INCLUDE / 'sim_avr.h').exists():
+        raise FirmwareError('{} not found: {}'.format(SIMAVR_INCLUDE / 'sim_avr.h', AVR_INSTALL))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    header_dir = Path(tempfile.mkdtemp(dir=str(out_dir)))
+    try:
+        key_header(key_file, header_dir / 'link_key.h')
+        elf = out_dir / 'robot.elf'
+        avr_compile([AVR_ROBOT], elf, ['-I', str(header_dir)] + list(limits))
+    finally:
+        shutil.rmtree(str(header_dir))
+    harness = out_dir / 't3sim'
+    _run([cc or find_compiler()] + STRICT[:-1] + ['-O2', '-I', str(SIMAVR_INCLUDE),
+                                                  '-I', str(SIMAVR_INCLUDE / 'parts'),
+                                                  str(SIM), '-lsimavr', '-lsimavrparts',
+                                                  '-lpthread', '-lutil', '-lm', '-o',
+                                                  str(harness)], 'compiling t3sim.c')
+    return {'elf': elf, 't3sim': harness}
+
+
+def _throwaway_key_header(directory: Path) -> None:
+    """Write link_key.h with a throw-away key into directory (sizes do not depend on it)."""
+    key_file = directory / 'throwaway.key'
+    descriptor = os.open(str(key_file), os.O_WRONLY | os.O_CREAT, 0o600)
+    with os.fdopen(descriptor, 'w') as handle:
+        handle.write(bytes(range(32)).hex() + '\n')
+    key_header(str(key_file), directory / 'link_key.h')
+
+
+def sim_plant_args(plant) -> List[str]:
+    """
+    Return t3sim's plant options for a unicycle's settings (core.plants.PlantSettings).
+
+    :raises FirmwareError: not a unicycle, or one with noise (t3sim models none).
+    """
+    if plant.model != 'unicycle' or plant.d.noise_std != 0.0:
+        raise FirmwareError('the simulated chip drives a noise-free unicycle: plant.model = '
+                            '{!r}, d.noise_std = {!r}'.format(plant.model, plant.d.noise_std))
+    args = ['--x0'] + [repr(float(v)) for v in plant.x0]
+    for term in plant.F.terms:
+        args += ['--F', term.kind, repr(term.coef), str(term.i), str(term.j)]
+    args += ['--d-constant', repr(plant.d.constant)]
+    for amplitude, frequency, phase in plant.d.sinusoids:
+        args += ['--d-sin', repr(amplitude), repr(frequency), repr(phase)]
+    return args + ['--T', repr(plant.T), '--substeps', str(plant.substeps)]
+
+
+def sim_robot_command(plant, key_file: str, out_dir: Path, link: Path, stats: Path,
+                      drive: Optional[tuple] = None) -> List[str]:
+    """
+    Build the simulated robot and return the t3sim command line that runs it.
+
+    :param plant: the unicycle (core.plants.PlantSettings).
+    :param key_file: the link's key file.
+    :param out_dir: where the ELF and t3sim go.
+    :param link: the symbolic link to the chip's pty (the bridge's port).
+    :param stats: t3sim's statistics file (JSON, written at exit).
+    :param drive: (a_max, alpha_max) of the drive, or None for no limits.
+    :raises FirmwareError: as :func:`sim_build` and :func:`sim_plant_args`.
+    """
+    plant_args = sim_plant_args(plant)
+    defines = [] if drive is None else ['-DT3_SIM_A_MAX={!r}'.format(float(drive[0])),
+                                        '-DT3_SIM_ALPHA_MAX={!r}'.format(float(drive[1]))]
+    built = sim_build(key_file, out_dir, defines)
+    return [str(built['t3sim']), '--elf', str(built['elf']), '--link', str(link),
+            '--stats', str(stats)] + plant_args
+
+
 def avr_size() -> Dict[str, int]:
     """
-    Measure the library with a bare-metal robot loop for the ATmega328P.
+    Measure the library with the bare-metal robot firmware (robot_main.c) on ATmega328P.
 
     :returns: text, data, bss, flash (text + data), ram_static (data + bss), stack (the
         frames of AVR_CHAIN summed, plus 2 bytes of return address per call) and ram
         (ram_static + stack).
     :raises FirmwareError: avr-gcc or avr-size missing, or the build failed.
     """
-    for tool in ('avr-gcc', 'avr-size'):
-        if shutil.which(tool) is None:
-            raise FirmwareError('{} not found: apt-get update && apt-get install -y gcc-avr '
-                                'avr-libc binutils-avr'.format(tool))
+    need_tools('avr-gcc', 'avr-size')
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        elf = work / 'probe.elf'
+        _throwaway_key_header(work)
+        elf = work / 'robot.elf'
         objects = []
-        for source in library_sources() + [AVR_PROBE]:
+        for source in library_sources() + [AVR_ROBOT]:
             obj = work / (source.stem + '.o')
             _run(['avr-gcc'] + AVR_FLAGS + STRICT +
-                 ['-I', str(LIBRARY), '-c', str(source), '-o', str(obj)],
+                 ['-I', str(LIBRARY), '-I', str(work), '-c', str(source), '-o', str(obj)],
                  'avr-gcc ' + source.name)
             objects.append(str(obj))
         _run(['avr-gcc'] + AVR_FLAGS + objects + ['-lm', '-o', str(elf)], 'avr-gcc link')
@@ -202,7 +414,11 @@ def key_header(key_file: str, out: Path) -> None:
             ' * never commit it (git-ignored); lock the flash after programming\n'
             ' * (firmware/README.md). */\n'
             '#ifndef T3_LINK_KEY_H\n#define T3_LINK_KEY_H\n#include <stdint.h>\n'
-            'static const uint8_t T3_LINK_KEY[{}] = {{\n    {}}};\n#endif\n').format(
+            '/* In flash on AVR (copied out for init, then wiped): not a RAM copy. */\n'
+            '#ifdef __AVR__\n#include <avr/pgmspace.h>\n#define T3_KEY_STORAGE PROGMEM\n'
+            '#else\n#define T3_KEY_STORAGE\n#endif\n'
+            'static const uint8_t T3_LINK_KEY[{}] T3_KEY_STORAGE = {{\n    {}}};\n'
+            '#endif\n').format(
                 os.path.basename(key_file), len(key), ',\n    '.join(rows))
     out = Path(out)
     descriptor = os.open(str(out), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
@@ -213,23 +429,19 @@ def key_header(key_file: str, out: Path) -> None:
 
 ARDUINO_AVR = Path('/usr/share/arduino/hardware/arduino/avr')
 SKETCHES = ROOT / 'firmware' / 'arduino'
-#: The Arduino IDE's flags for an Uno (platform.txt of the AVR core 1.8).
-_UNO = ['-mmcu=atmega328p', '-DF_CPU=16000000L', '-DARDUINO=10819', '-DARDUINO_AVR_UNO',
-        '-DARDUINO_ARCH_AVR', '-Os', '-g', '-ffunction-sections', '-fdata-sections', '-flto']
-_UNO_C = ['-std=gnu11', '-fno-fat-lto-objects']
-# DECIMAL_DIG: Debian's core (1.8.19) takes it from a newer avr-libc's float.h than the
-# avr-libc 2.0 beside Debian's avr-gcc 5.4; 17 is its value for a 64-bit double.
-_UNO_CPP = ['-std=gnu++11', '-fpermissive', '-fno-exceptions', '-fno-threadsafe-statics',
-            '-Wno-error=narrowing', '-DDECIMAL_DIG=17']
+BUILDER_PLATFORM = Path('/usr/share/arduino-builder')
 
 
 def sketch_sizes(rf24: Path, arduino: Path = ARDUINO_AVR) -> Dict[str, Dict[str, int]]:
     """
-    Build firmware/arduino/t3robot and t3bridge for an Uno; return their sizes.
+    Build firmware/arduino/t3robot and t3bridge for an Uno with arduino-builder.
+
+    The build is the Arduino IDE's (its platform.txt, -flto, only what is used linked in),
+    with firmware/t3link and the RF24 checkout as libraries and a throw-away key.
 
     :param rf24: an RF24 library directory (RF24.cpp, RF24.h).
-    :param arduino: the Arduino AVR core (cores/, variants/, libraries/).
-    :returns: sketch -> {'flash', 'ram_static'} in bytes.
+    :param arduino: the Arduino AVR core (its hardware folder is two levels up).
+    :returns: sketch -> {'flash', 'ram_static'} in bytes, as arduino-builder reports them.
     :raises FirmwareError: a directory or tool is missing, or a build failed.
     """
     rf24, arduino = Path(rf24), Path(arduino)
@@ -238,44 +450,37 @@ def sketch_sizes(rf24: Path, arduino: Path = ARDUINO_AVR) -> Dict[str, Dict[str,
                         'the Arduino AVR core (apt-get install -y arduino-core-avr)')):
         if not path.exists():
             raise FirmwareError('{} not found: need {}'.format(path, what))
-    core = arduino / 'cores' / 'arduino'
-    includes = ['-I', str(core), '-I', str(arduino / 'variants' / 'standard'),
-                '-I', str(arduino / 'libraries' / 'SPI' / 'src'),
-                '-I', str(arduino / 'libraries' / 'EEPROM' / 'src'), '-I', str(rf24),
-                '-I', str(LIBRARY)]
+    if shutil.which('arduino-builder') is None:
+        raise FirmwareError('arduino-builder not found: apt-get install -y arduino-builder')
     sizes = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        # A throw-away key: the size does not depend on its value.
-        (work / 'link_key.h').write_text(
-            'static const unsigned char T3_LINK_KEY[32] = {' +
-            ', '.join(str(i) for i in range(32)) + '};\n')
-        common = sorted(core.glob('*.c')) + sorted(core.glob('*.cpp')) + sorted(
-            core.glob('*.S')) + [arduino / 'libraries' / 'SPI' / 'src' / 'SPI.cpp',
-                                 rf24 / 'RF24.cpp'] + library_sources()
-        objects = []
-        for n, source in enumerate(common):
-            obj = work / '{}_{}.o'.format(n, source.stem)
-            cpp = source.suffix == '.cpp'
-            _run(['avr-g++' if cpp else 'avr-gcc'] + _UNO + (_UNO_CPP if cpp else _UNO_C) +
-                 (['-x', 'assembler-with-cpp'] if source.suffix == '.S' else []) +
-                 includes + ['-c', str(source), '-o', str(obj)], 'compiling ' + source.name)
-            objects.append(str(obj))
+        shutil.copytree(str(LIBRARY), str(work / 'libraries' / 't3link'))
+        shutil.copytree(str(rf24), str(work / 'libraries' / 'RF24'),
+                        ignore=shutil.ignore_patterns('examples*', 'docs', 'pyRF24', '.git'))
         for sketch in ('t3robot', 't3bridge'):
-            source = work / (sketch + '.cpp')
-            ino = SKETCHES / sketch / (sketch + '.ino')
-            source.write_text('#include <Arduino.h>\n#line 1 "{}"\n{}'.format(
-                ino.name, ino.read_text()))
-            obj = work / (sketch + '.o')
-            _run(['avr-g++'] + _UNO + _UNO_CPP + ['-I', str(work)] + includes +
-                 ['-c', str(source), '-o', str(obj)], 'compiling ' + ino.name)
-            elf = work / (sketch + '.elf')
-            _run(['avr-gcc', '-mmcu=atmega328p', '-Os', '-flto', '-fuse-linker-plugin',
-                  '-Wl,--gc-sections', str(obj)] + objects + ['-lm', '-o', str(elf)],
-                 'linking ' + sketch)
-            fields = _run(['avr-size', '-B', str(elf)], 'avr-size').splitlines()[1].split()
-            text, data, bss = (int(v) for v in fields[:3])
-            sizes[sketch] = {'flash': text + data, 'ram_static': data + bss}
+            folder = work / sketch
+            shutil.copytree(str(SKETCHES / sketch), str(folder))
+            _throwaway_key_header(folder)
+            (folder / 'throwaway.key').unlink()
+            build = work / ('build_' + sketch)
+            build.mkdir()
+            output = _run(['arduino-builder', '-compile',
+                           '-hardware', str(arduino.parent.parent),
+                           '-hardware', str(BUILDER_PLATFORM), '-tools', '/usr/bin',
+                           '-libraries', str(work / 'libraries'), '-fqbn', 'arduino:avr:uno',
+                           '-build-path', str(build),
+                           # Debian's core (1.8.19) takes DECIMAL_DIG from a newer avr-libc
+                           # than the 2.0 beside Debian's avr-gcc 5.4; 17 is its value.
+                           '-prefs=compiler.cpp.extra_flags=-DDECIMAL_DIG=17',
+                           '-prefs=runtime.tools.avr-gcc.path=/usr',
+                           str(folder / (sketch + '.ino'))], 'arduino-builder ' + sketch)
+            flash = re.search(r'Sketch uses (\d+) bytes', output)
+            ram = re.search(r'Global variables use (\d+) bytes', output)
+            if not flash or not ram:
+                raise FirmwareError('arduino-builder {}: no size in its output:\n{}'.format(
+                    sketch, output[-2000:]))
+            sizes[sketch] = {'flash': int(flash.group(1)), 'ram_static': int(ram.group(1))}
     return sizes
 
 
@@ -289,6 +494,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     size_cmd = sub.add_parser('avr-size', help='flash and RAM on an ATmega328P')
     size_cmd.add_argument('--rf24', help='RF24 library directory: also size the sketches')
     size_cmd.add_argument('--arduino', default=str(ARDUINO_AVR), help='Arduino AVR core')
+    cycles_cmd = sub.add_parser('cycles', help='CPU cycles on a 16 MHz ATmega328P (simavr)')
+    cycles_cmd.add_argument('--json', help='also write the numbers to this JSON file')
+    sim_cmd = sub.add_parser('sim-build', help='the simulated robot (firmware ELF, t3sim)')
+    sim_cmd.add_argument('key_file')
+    sim_cmd.add_argument('out_dir')
     header_cmd = sub.add_parser('key-header', help="the robot sketch's key header")
     header_cmd.add_argument('key_file')
     header_cmd.add_argument('out')
@@ -296,6 +506,16 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         if args.command == 'build':
             for name, path in build(Path(args.out_dir), sanitize=args.sanitize).items():
+                print('{}: {}'.format(name, path))
+        elif args.command == 'cycles':
+            results = avr_cycles()
+            print(cycles_table(results))
+            if args.json:
+                Path(args.json).write_text(json.dumps(
+                    {'cpu_hz': CPU_HZ, 'scenarios': results}, indent=2) + '\n')
+                print('wrote', args.json)
+        elif args.command == 'sim-build':
+            for name, path in sim_build(args.key_file, Path(args.out_dir)).items():
                 print('{}: {}'.format(name, path))
         elif args.command == 'key-header':
             key_header(args.key_file, Path(args.out))
@@ -309,9 +529,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                   'inlined)'.format(**size))
             if args.rf24:
                 for sketch, numbers in sketch_sizes(Path(args.rf24), Path(args.arduino)).items():
-                    print('  sketch {}: flash {} bytes, static RAM {} bytes (Uno, Arduino '
-                          'core flags, -flto)'.format(sketch, numbers['flash'],
-                                                      numbers['ram_static']))
+                    print('  sketch {}: flash {} bytes, static RAM {} bytes (Uno, '
+                          'arduino-builder)'.format(sketch, numbers['flash'],
+                                                    numbers['ram_static']))
     except FirmwareError as err:
         print('firmware: {}'.format(err), file=sys.stderr)
         return 2
