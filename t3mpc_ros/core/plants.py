@@ -32,6 +32,7 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from t3mpc_ros.core.delay import InputDelay, MAX_DELAY
 from t3mpc_ros.core.settings import (bounded, fail, from_mapping, require_choice,
                                      require_magnitude, require_ranges, SettingsError)
 
@@ -371,6 +372,13 @@ class PlantSettings:
     :param theta_limit_deg: unicycle only: |theta| beyond this bound (degrees, in [1, 89])
         flags the step with status 'theta_limit', since the chained map z2 = tan(theta)
         degenerates at 90 degrees (its conversions' default limit is 89).
+    :param input_delay: samples from a command to the sample it first acts over, in [0, 50]
+        (core.delay.InputDelay: the radio path's delay, reproduced deterministically); 0 =
+        the command of sample k acts over sample k.
+    :param input_delay_jitter: extra delay per command, drawn uniformly from
+        0..input_delay_jitter samples, in [0, 50] (commands stay in order: a late one holds
+        back the next, and one overtaken in its sample never acts, as over the radio).
+    :param input_delay_seed: seed of the jitter draws, in [0, 2**31 - 1].
     """
 
     # Closed ranges, declared with bounded() (the plant node's parameters use the same).
@@ -381,6 +389,9 @@ class PlantSettings:
     F: UnknownDynamicsSettings = field(default_factory=UnknownDynamicsSettings)
     d: DisturbanceSettings = field(default_factory=DisturbanceSettings)
     theta_limit_deg: float = bounded(80.0, 1.0, 89.0)
+    input_delay: int = bounded(0, 0, MAX_DELAY)
+    input_delay_jitter: int = bounded(0, 0, MAX_DELAY)
+    input_delay_seed: int = bounded(0, 0, 2 ** 31 - 1)
 
     def __post_init__(self) -> None:
         require_ranges(self)
@@ -407,6 +418,8 @@ class PlantStep:
         sample just integrated, for scoring an estimator).
     :param ok: True when the new state is valid.
     :param status: 'ok', 'theta_limit' (unicycle |theta| beyond its bound) or 'non_finite'.
+    :param applied: the input integrated over the sample (the command given to step, or,
+        with an input delay, the one of an earlier sample that acted).
     """
 
     k: int
@@ -416,6 +429,7 @@ class PlantStep:
     truth: float
     ok: bool
     status: str
+    applied: Optional[np.ndarray] = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -446,6 +460,10 @@ class Plant:
         # where the class states its right-hand side as source (``_rhs_source``).
         self._compiled = (self._compile_integrator()
                           if type(self).__dict__.get('_rhs_source') else None)
+        #: The input's delay line (:class:`~t3mpc_ros.core.delay.InputDelay`); inactive, a
+        #: pass-through, without ``input_delay`` and ``input_delay_jitter``.
+        self.delay = InputDelay(settings.input_delay, settings.input_delay_jitter,
+                                settings.input_delay_seed, self.n_inputs)
         self.reset()
 
     # -- state -------------------------------------------------------------------------------
@@ -494,6 +512,7 @@ class Plant:
         self._check_x0(x)
         self._x = x
         self._k = 0
+        self.delay.reset()
 
     def truth(self) -> float:
         """F(z) + d(t) at the current state and time."""
@@ -525,15 +544,19 @@ class Plant:
                     type(self).__name__, n, v, u))
         return vals
 
-    def step(self, u: Sequence[float]) -> PlantStep:
+    def step(self, u: Sequence[float], delayed: bool = False) -> PlantStep:
         """
-        Advance one sample T with u held (zero-order hold).
+        Advance one sample T with u held (zero-order hold), through the input delay.
 
-        :param u: inputs, shape (n_inputs,), finite.
+        :param u: the command of this sample, shape (n_inputs,), finite.
+        :param delayed: u has been through :attr:`delay` already (the plant node puts its
+            drive limiter between the two, as the radio comes before the robot's drive).
         :returns: :class:`PlantStep` for the new state.
         :raises ValueError: if u has the wrong shape or a non-finite entry.
         """
         uu = self._inputs(u)
+        if not delayed and self.delay.active:
+            uu = tuple(self.delay(uu).tolist())
         k = self._k
         t0 = k * self.T
         noise = self.d.noise(k)
@@ -550,7 +573,7 @@ class Plant:
         status = self._status(x)
         return PlantStep(k=self._k, t=self._k * self.T, state=np.array(x),
                          chained=np.array(self._chained(x)), truth=truth,
-                         ok=status == 'ok', status=status)
+                         ok=status == 'ok', status=status, applied=np.array(uu))
 
     #: The right-hand side as source, for :meth:`_compile_integrator`: (lines before,
     #: (x1', x2', x3')) in the stage state y0, y1, y2, the inputs u0, u1 (, u2), the smooth

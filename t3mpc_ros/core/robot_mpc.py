@@ -119,6 +119,18 @@ Hard cases.
     (m/s) and flags ``infeasible_reference`` above ``infeasible_tolerance``; the QP tracks the
     feasible part in the least-squares sense of its cost.
 
+Input delay (``delay_samples`` = D > 0, issue 23).  Over a radio the command answering the
+state of sample k acts from sample k + D: the commands of samples k - D .. k - 1 are still
+in flight and act over samples k .. k + D - 1.  The MPC keeps the D commands it returned
+last, predicts the state of sample k + D from the measured one through them (the exact
+unicycle map with (v, omega) held, x' = v cos theta, y' = v sin theta + fhat, theta' =
+omega, chained state (x, tan theta, y); fhat as over the horizon) and plans from there:
+the caller passes the reference of samples k + D + 1 .. k + D + N, the speed, rate and
+heading limits hold at the predicted state, and the command is the first move of that plan
+(``predicted_x[0]`` is the predicted state).  D = 0 is the plain controller, bit for bit.
+A chained (not unicycle) plant realizes the chained inputs at the state they answer, so its
+prediction is approximate.
+
 Stale or bad inputs.  A non-finite state, reference or estimate is rejected: status
 'rejected_nonfinite', counted, and the command goes to zero (at the deceleration limits with
 ``reject_stop='ramp'``, at once with ``'zero'``).  A QP that OSQP does not solve (any
@@ -128,6 +140,7 @@ by ``fallback_decay``; then the same limits.  Status 'fallback_<osqp status>',
 ``fallback`` True, counted.
 """
 
+from collections import deque
 from dataclasses import dataclass, field
 import math
 import time
@@ -135,6 +148,7 @@ from typing import Callable, Tuple, Union
 
 import numpy as np
 
+from t3mpc_ros.core.delay import MAX_DELAY
 from t3mpc_ros.core.mpc_paper import osqp_time_limit
 from t3mpc_ros.core.settings import (bounded, fail, MAX_WEIGHT, require_choice, require_finite,
                                      require_ranges)
@@ -160,6 +174,15 @@ MANOEUVRE_SHARE = 0.5
 
 Estimate = Union[None, Callable[[np.ndarray], Tuple[float, np.ndarray]],
                  Tuple[float, np.ndarray]]
+
+
+def check_delay(delay_samples) -> int:
+    """Return delay_samples as an int, or raise ValueError naming it and what is allowed."""
+    if isinstance(delay_samples, bool) or not isinstance(delay_samples, (int, np.integer)) \
+            or not 0 <= delay_samples <= MAX_DELAY:
+        raise ValueError('delay_samples = {!r} is invalid: must be an integer in [0, {}] '
+                         '(0: no delay compensation)'.format(delay_samples, MAX_DELAY))
+    return int(delay_samples)
 
 
 def _weights(obj, name, value, n, positive=False):
@@ -579,10 +602,16 @@ class RobotMPC:
     Linear time-varying MPC of the two-input chained robot, solved with OSQP (module docs).
 
     :param settings: validated :class:`RobotMPCSettings`.
+    :param delay_samples: the input delay D it compensates [samples], 0..50 (module docs,
+        *Input delay*); 0 = none.
     """
 
-    def __init__(self, settings: RobotMPCSettings = RobotMPCSettings()):
+    def __init__(self, settings: RobotMPCSettings = RobotMPCSettings(),
+                 delay_samples: int = 0):
         self.settings = s = settings
+        self.delay = check_delay(delay_samples)
+        # The (v, omega) returned by the last D steps, oldest first: the commands in flight.
+        self._inflight = deque(maxlen=max(self.delay, 1))
         N = s.horizon
         self.N = N
         self._wheels = s.track_width > 0.0
@@ -982,6 +1011,64 @@ class RobotMPC:
         return float(v1), float(w1), float(max(abs(v1 - v), abs(w1 - w)))
 
     # ----------------------------------------------------------------------- public
+    def set_delay(self, delay_samples: int) -> None:
+        """
+        Compensate ``delay_samples`` from the next step on (``auto``: the link's measurement).
+
+        The commands in flight are the newest ones returned; a longer delay than before
+        assumes the oldest of them was in force before (the robot held it).
+        """
+        delay = check_delay(delay_samples)
+        if delay == self.delay:
+            return
+        old = list(self._inflight)[-delay:] if delay else []
+        pad = [old[0] if old else self.cmd_prev] * (delay - len(old))
+        self.delay = delay
+        self._inflight = deque(pad + old, maxlen=max(delay, 1))
+
+    def predict_delayed(self, x: np.ndarray, estimate: Estimate = None) -> np.ndarray:
+        """
+        Return the state D samples after x, through the commands in flight (module docs).
+
+        :param x: measured chained state, shape (3,).
+        :param estimate: as for :meth:`step`.
+        """
+        est = self._parse_estimate(estimate)
+        return self._predict(np.asarray(x, float), est)[0]
+
+    def _predict(self, x, est):
+        """Return (x_{k+D}, the estimate re-anchored there) from x_k (module docs)."""
+        if not self.delay:
+            return x, est
+        T, clip = self.settings.T, self.settings.gradient_clip
+        kind, f0, g0, fn = est
+        g = [min(max(v, -clip), clip) for v in g0.tolist()]
+        px, pt, py = float(x[0]), math.atan(float(x[1])), float(x[2])
+        x10, x20, x30 = x.tolist()
+        for v, w in self._inflight:
+            x2 = math.tan(pt)
+            if kind == 'callable':
+                f = float(fn(np.array([px, x2, py]))[0])
+            else:
+                f = f0 + g[0] * (px - x10) + g[1] * (x2 - x20) + g[2] * (py - x30)
+            if not math.isfinite(f):
+                return None, est
+            # Exact over a sample with (v, omega) held: the chord at the mean heading,
+            # sin(a) / a of the half turn a = omega T / 2.
+            a = 0.5 * w * T
+            chord = v * T * (math.sin(a) / a if abs(a) > 1e-9 else 1.0 - a * a / 6.0)
+            mid = pt + a
+            px += chord * math.cos(mid)
+            py += chord * math.sin(mid) + T * f
+            pt += w * T
+        if abs(pt) >= 0.5 * math.pi:
+            return None, est           # beyond the chained map: rejected as non-finite
+        xp = np.array([px, math.tan(pt), py])
+        if kind == 'value':
+            f0 = f0 + g[0] * (xp[0] - x10) + g[1] * (xp[1] - x20) + g[2] * (xp[2] - x30)
+            est = (kind, f0, g0, fn)
+        return xp, est
+
     def set_time_limit(self, seconds: float) -> None:
         """Bound each QP's solve time [s, wall] (0: no bound); see :func:`osqp_time_limit`."""
         osqp_time_limit(self._solver, seconds)
@@ -997,6 +1084,8 @@ class RobotMPC:
         v, w = self._ramped()
         self.cmd_prev = (v, w)
         self.u_prev = command_to_chained(self._last_x2, np.array([v, w]))
+        if self.delay:
+            self._inflight.append(self.cmd_prev)
         self._plan_x = self._plan_u = None
         self._manoeuvre = None
         return np.array([v, w])
@@ -1023,6 +1112,8 @@ class RobotMPC:
                 cmd_prev))
         self.cmd_prev = (float(cmd[0]), float(cmd[1]))
         self.u_prev = command_to_chained(0.0, cmd)
+        self._inflight.clear()
+        self._inflight.extend([self.cmd_prev] * self.delay)
         self._last_x2 = 0.0
         self._plan_x = None
         self._plan_u = None
@@ -1099,6 +1190,11 @@ class RobotMPC:
                   and isfinite(est[1]) and all(map(isfinite, est[2].tolist())))
         if not finite:
             return self._reject(t_start)
+        if self.delay:
+            x, est = self._predict(x, est)
+            if x is None:
+                return self._reject(t_start)
+            self.u_prev = command_to_chained(x[1], self.cmd_prev)
         self._last_x2 = float(x[1])
         if uref is None:
             uref = reference_inputs(ref, s.T)
@@ -1174,6 +1270,8 @@ class RobotMPC:
         u = command_to_chained(x2, cmd)
         self.cmd_prev = (float(v), float(w))
         self.u_prev = u.copy()
+        if self.delay:
+            self._inflight.append(self.cmd_prev)
         clipped = bool(clip > CLIP_FLAG)
         c = self.counters
         if clipped:

@@ -18,6 +18,9 @@ errors, missing keys take the documented defaults)::
     rls: {...}               EstimatorSettings
     divergence_error: 50.0   the run stops as diverged when |z_i - r_i| exceeds it [m]
     max_fallback_share: 0.1  a run whose share of fallback steps exceeds it is flagged
+    delay_samples: 0         the input delay [samples] the controller compensates and the
+                             estimator pairs its inputs with (robot mode; 0 = none; the
+                             plant's own delay is plant.input_delay, core.delay)
 
 Bounds (docs/errors.md): duration <= MAX_DURATION (one day of simulated time) and at least
 one sample after settle_time.  A run *diverges* when the plant state becomes non-finite
@@ -30,6 +33,7 @@ one sample after settle_time.  A run *diverges* when the plant state becomes non
 so that a lockstep ROS run can be compared with it number for number.
 """
 
+from collections import deque
 from dataclasses import dataclass, field, replace
 import gc
 import math
@@ -38,6 +42,7 @@ from typing import Any, Dict, List, Mapping, Optional
 
 import numpy as np
 
+from t3mpc_ros.core.delay import MAX_DELAY
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
 from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
@@ -50,7 +55,7 @@ MODELS = ('paper', 'robot')
 ESTIMATORS = ('t3', 'it2', 't1', 'none')
 _TOP_KEYS = {'name', 'description', 'duration', 'settle_time', 'model', 'estimator', 'plant',
              'reference', 'mpc', 'robot_mpc', 'fuzzy', 'rls', 'divergence_error',
-             'max_fallback_share'}
+             'max_fallback_share', 'delay_samples'}
 _SECTIONS = ('plant', 'reference', 'mpc', 'robot_mpc', 'fuzzy', 'rls')
 #: Longest simulated run [s]: one day (4.3 M samples at T = 0.02 s).
 MAX_DURATION = 86400.0
@@ -78,6 +83,7 @@ class Scenario:
     rls: EstimatorSettings
     divergence_error: float = DIVERGENCE_ERROR
     max_fallback_share: float = MAX_FALLBACK_SHARE
+    delay_samples: int = 0
 
     @property
     def steps(self) -> int:
@@ -144,6 +150,13 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> 
                          data.get('divergence_error', DIVERGENCE_ERROR), *DIVERGENCE_ERROR_RANGE)
     share = _number(source, 'max_fallback_share',
                     data.get('max_fallback_share', MAX_FALLBACK_SHARE), 0.0, 1.0)
+    delay = data.get('delay_samples', 0)
+    if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= MAX_DELAY:
+        raise SettingsError('{}: delay_samples = {!r} is invalid: must be an integer in [0, {}] '
+                            '(0: no delay compensation)'.format(source, delay, MAX_DELAY))
+    if delay and model != 'robot':
+        raise SettingsError('{}: delay_samples = {} needs model: robot (the paper-mode MPC '
+                            'does not compensate a delay)'.format(source, delay))
     sections = {key: _section(data, key, source) for key in _SECTIONS}
     plant = from_mapping(PlantSettings, sections['plant'], source + ': plant')
     steps = int(round(duration / plant.T))
@@ -185,7 +198,7 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> 
                                 source, list(rls.inputs), len(rls.inputs), fuzzy.n_inputs))
     return Scenario(str(data.get('name', source)), str(data.get('description', '')),
                     duration, settle, model, estimator, plant, reference, mpc,
-                    robot, fuzzy, rls, divergence, share)
+                    robot, fuzzy, rls, divergence, share, delay)
 
 
 @dataclass
@@ -239,7 +252,7 @@ def make_controller(scenario: Scenario):
     """Return the scenario's MPC (PaperMPC or RobotMPC)."""
     if scenario.model == 'paper':
         return PaperMPC(scenario.mpc)
-    return RobotMPC(scenario.robot_mpc)
+    return RobotMPC(scenario.robot_mpc, scenario.delay_samples)
 
 
 def horizon(scenario: Scenario) -> int:
@@ -296,6 +309,12 @@ class ClosedLoop:
         self.n = horizon(scenario)
         self.u_prev = np.zeros(self.plant.n_inputs)      # last command applied
         self.u_chained_prev = np.zeros(3 if scenario.plant.model == 'paper' else 2)
+        # delay_samples = D: the controller plans for sample k + D, and the estimator pairs
+        # the sample [k, k + 1] with the command of sample k - D (the chained commands of
+        # the last D + 1 samples, oldest first; at rest before the first), as the nodes do.
+        self.delay = scenario.delay_samples
+        self._sent = deque([self.u_chained_prev.copy()] * (self.delay + 1),
+                           maxlen=self.delay + 1)
         self.trace = Trace()
         self.k = 0
         self.ok = True
@@ -327,6 +346,7 @@ class ClosedLoop:
         :param fhat: estimate of F + d at z.
         :param grad: its gradient with respect to z.
         """
+        k = k + self.delay          # the sample the command will first act over
         preview = self.reference.preview(k, self.n)
         if self.scenario.model == 'paper':
             if self.plant.n_inputs == 3:
@@ -363,10 +383,15 @@ class ClosedLoop:
         tr.clip.append(float(clip))
         if self.scenario.plant.model == 'unicycle':
             tr.pose.append(self.plant.state)
-            # As the controller node does, so that a lockstep ROS run is bit-exact.
-            u_chained = command_to_chained(z[1], u)
+            # As the controller node does, so that a lockstep ROS run is bit-exact (with a
+            # delay: at the predicted state the command will act at, the MPC's own u).
+            u_chained = command_to_chained(z[1], u) if not self.delay else np.array(v)
         else:
             u_chained = np.asarray(u, float)
+        u_before = self.u_chained_prev
+        if self.delay:
+            self._sent.append(u_chained)
+            u_chained = self._sent[0]       # what acts over [k, k + 1], as assumed
         plant_step = self.plant.step(u)
         # F(z_k) + d(t_k), which the plant evaluates for its step (plant.truth() before it).
         tr.truth.append(plant_step.truth)
@@ -375,7 +400,7 @@ class ClosedLoop:
             target = identification_target(z, u_chained, self.plant.chained_state,
                                            self.scenario.plant.T,
                                            target_model(self.scenario.plant.model))
-            self.estimator.update(z, self.u_chained_prev, target)
+            self.estimator.update(z, u_before, target)
         tr.compute.append(compute + time.perf_counter() - start)
         self.u_prev = np.asarray(u, float)
         self.u_chained_prev = u_chained

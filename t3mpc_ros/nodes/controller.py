@@ -42,6 +42,15 @@ reference's start gate) and False while the watchdog holds.  OSQP may take at mo
 counted.  A non-finite command is never published: it is replaced by zero and counted.
 On shutdown (SIGINT/SIGTERM) a real-time controller publishes one zero command (a hard
 stop: the node is going away), and every controller a last status with its final counters.
+
+Input delay (robot mode, ``delay_samples`` = D > 0; core.robot_mpc, *Input delay*): the
+command for the state of sample k acts from sample k + D, so the MPC plans from the state
+predicted D samples on through the commands still in flight, with the reference of the
+samples k + D + 1 .. (lockstep: preview rows D .., the reference publishing D more rows;
+real time: the preview at the state's time + D T).  ``delay_samples: -1`` (auto) takes D
+from the link's measurement (``delay_auto`` in the serial bridge's /diagnostics status of
+this namespace, core.delay), 0 until one comes; ``delay_samples`` on /diagnostics is the D
+in use.
 """
 
 from collections import deque
@@ -54,6 +63,7 @@ from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Bool, Float64MultiArray
 
+from t3mpc_ros.core.delay import AUTO, auto_delay, MAX_DELAY
 from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.plants import PLANT_MODELS
 from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
@@ -94,6 +104,11 @@ SPECS = [
     ParamSpec('estimate_wait', 0.01, 'real time: a state whose estimate has not come this long '
               'after it is answered with the newest estimate (checked every T by the deadline '
               'timer; counted as late_estimates)', range=(0.0, 1.0), unit='s'),
+    ParamSpec('delay_samples', 0, 'robot mode: the input delay compensated, in samples (the '
+              'command for the state of sample k acts from sample k + delay_samples: the MPC '
+              'plans from the state predicted over the commands in flight); 0 = none, -1 = '
+              'auto (the serial bridge\'s measurement of this namespace, delay_auto on '
+              '/diagnostics; 0 until one comes)', range=(AUTO, MAX_DELAY), read_only=True),
 ] + settings_specs(PaperMPCSettings, 'mpc', read_only=('T', 'ny', 'nu', 'discretization')) + \
     settings_specs(RobotMPCSettings, 'robot_mpc', read_only=('T', 'horizon'))
 
@@ -128,6 +143,8 @@ class ControllerNode(FinalStatus, Node):
         self.model = values['model']
         self.plant_model = values['plant_model']
         self.lockstep = bool(self.get_parameter('use_sim_time').value)
+        self.delay_auto = values['delay_samples'] == AUTO
+        self.delay = 0 if self.delay_auto else values['delay_samples']
         self._build()
         self.publish_counts = PublishCounts(self)
         create = self.publish_counts.create_publisher
@@ -153,6 +170,11 @@ class ControllerNode(FinalStatus, Node):
                                  QOS_DATA)
         self.create_subscription(Float64MultiArray, 'estimate', self._on_estimate, QOS_DATA)
         self.diagnostics = Diagnostics(self, 'controller')
+        if self.delay_auto:
+            from diagnostic_msgs.msg import DiagnosticArray
+            from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS
+            self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                                     self._on_diagnostics, QOS_DIAGNOSTICS)
         self.throttled = LogThrottle(self.get_logger())
         self.pending = {name: {} for name in INPUTS}     # lockstep: k -> payload
         # Real time: the state not yet answered (z, stamp, t [s], arrival [monotonic s]),
@@ -192,6 +214,8 @@ class ControllerNode(FinalStatus, Node):
 
     # ------------------------------------------------------------- settings
     def _cross_check(self, proposed):
+        if proposed['model'] == 'paper' and proposed['delay_samples'] != 0:
+            return 'delay_samples needs model robot (paper mode compensates no delay): set 0'
         if proposed['model'] == 'paper' and proposed['plant_model'] == 'unicycle':
             return 'plant_model unicycle needs model robot (paper mode has no cmd_vel)'
         if proposed['model'] == 'robot' and proposed['plant_model'] == 'paper':
@@ -213,7 +237,7 @@ class ControllerNode(FinalStatus, Node):
             settings = robot_mpc_settings(values)
             # Keep the command in force: a fresh MPC assumes the robot at rest, and its
             # rate limits would brake a moving robot at once (|dv| up to v_max in one step).
-            self.mpc = RobotMPC(settings)
+            self.mpc = RobotMPC(settings, self.delay)
             if old is not None:
                 self.mpc.reset(old.cmd_prev)
             self.n = settings.horizon
@@ -267,13 +291,15 @@ class ControllerNode(FinalStatus, Node):
         except ValueError as err:
             self._bad('reference_preview', err)
             return
-        if preview.shape[0] < self.n:
-            self._bad('reference_preview', 'has {} samples, the horizon needs {}'.format(
-                preview.shape[0], self.n))
+        need = self.n + (self.delay if self.lockstep else 0)
+        if preview.shape[0] < need:
+            self._bad('reference_preview', 'has {} samples, the horizon needs {}{}'.format(
+                preview.shape[0], need, ' (delay_samples included)' if self.delay else ''))
             return
         if self.lockstep:
-            self._store('reference_preview', k, (preview[:self.n],
-                                                 None if inputs is None else inputs[:self.n]))
+            rows = slice(self.delay, self.delay + self.n)   # from the sample it will act at
+            self._store('reference_preview', k, (preview[rows],
+                                                 None if inputs is None else inputs[rows]))
             return
         self.watchdog.feed('reference_preview')
         self.previews.append((t, preview, inputs))
@@ -290,6 +316,17 @@ class ControllerNode(FinalStatus, Node):
         self.watchdog.feed('estimate')
         self.estimates.append((t, (fhat, grad)))
         self._answer_if_paired()
+
+    def _on_diagnostics(self, msg):
+        """delay_samples auto: take the link's measured delay (at a step boundary)."""
+        from t3mpc_ros.nodes.common import status_values
+        delay = auto_delay(((st.name, status_values(st)) for st in msg.status),
+                           self.get_namespace())
+        if delay is not None and delay != self.delay and self.model == 'robot':
+            self.get_logger().info('delay_samples auto: compensating {} sample(s), the '
+                                   "link's median".format(delay))
+            self.delay = delay
+            self.mpc.set_delay(delay)
 
     def _bad(self, topic, reason):
         self.counts['bad_messages'] += 1
@@ -365,7 +402,7 @@ class ControllerNode(FinalStatus, Node):
             self.counts['deadline_misses'] += 1
             self._stop(stamp, 'state {:.0f} ms old'.format(age * 1e-6))
             return
-        preview = self._preview_at(t)
+        preview = self._preview_at(t + self.delay * self.T)
         if preview is None:
             self.counts['preview_gaps'] += 1
             self._stop(stamp, 'no reference preview reaches the state time')
@@ -454,7 +491,7 @@ class ControllerNode(FinalStatus, Node):
             result = self.mpc.step(z, preview[0], preview[1], (fhat, grad))
             self._note_hard_cases(result)
             cmd = np.asarray(result.cmd, float)
-            if self.plant_model == 'unicycle':
+            if self.plant_model == 'unicycle' and not self.delay:
                 chained = np.append(command_to_chained(z[1], cmd), 0.0)
             else:
                 chained = np.append(np.asarray(result.u, float), 0.0)
@@ -596,6 +633,7 @@ class ControllerNode(FinalStatus, Node):
         counters = self.mpc.counters
         values = dict(self.counts)
         values.update({'model': self.model, 'plant_model': self.plant_model,
+                       'delay_samples': self.delay, 'delay_auto': self.delay_auto,
                        'fallbacks': counters.fallbacks, 'rejected_inputs': counters.rejected,
                        'last_status': self.last_status,
                        'statuses': ' '.join('{}={}'.format(k, v)

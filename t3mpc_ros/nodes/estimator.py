@@ -9,12 +9,17 @@ forgetting, core.fuzzy), then publishes fhat(z_k) and its gradient.  With use_si
 (lockstep) states and controls are paired by their stamps, exactly as the offline loop
 does; in real time the newest control is used, and a state that does not follow the
 previous one by T (+-T/2, from the stamps) is predicted at but not learnt from
-(``skipped_updates``).  ``~/reset`` (std_srvs/Trigger) forgets
+(``skipped_updates``).  With an input delay (``delay_samples`` = D, as the controller's)
+the input that acted over a sample is the command answering the state D samples earlier,
+and each sample is paired with that one (lockstep: the control stamped t_{k-D}; real time:
+the command D before the newest); -1 (auto) takes D from the link's measurement, as the
+controller does.  ``~/reset`` (std_srvs/Trigger) forgets
 what was learnt (theta = 0, P = p0 I).  ``estimator: none`` publishes zeros.  Its status
 on /diagnostics counts the messages published per topic (and a last one at shutdown has
 the final counts).
 """
 
+from collections import deque
 import math
 
 from geometry_msgs.msg import Vector3Stamped
@@ -25,6 +30,7 @@ from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+from t3mpc_ros.core.delay import AUTO, auto_delay, MAX_DELAY
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, MultiArrayBuffer,
@@ -43,6 +49,11 @@ SPECS = [
               "(z3' = F + z2 u1 + d) or paper (z3' = F + d + u3)",
               choices=('chained', 'paper'), read_only=True),
     ParamSpec('T', 0.02, 'sample time', range=(1e-4, 1.0), unit='s', read_only=True),
+    ParamSpec('delay_samples', 0, 'the input delay in samples, as the controller\'s: each '
+              'sample is paired with the command answering the state this many samples '
+              'before (the input that acted over it); 0 = none, -1 = auto (the serial '
+              'bridge\'s measurement of this namespace, delay_auto on /diagnostics)',
+              range=(AUTO, MAX_DELAY), read_only=True),
 ] + settings_specs(FuzzySettings, 'fuzzy', skip=('kind',),
                    read_only=('n_inputs', 'centers', 'spread_left', 'spread_right',
                               'alpha_lower', 'alpha_upper', 'input_scale', 'clip_margin'),
@@ -74,6 +85,17 @@ class EstimatorNode(FinalStatus, Node):
         self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
         self.create_subscription(Vector3Stamped, 'control', self._on_control, QOS_DATA)
         self.create_service(Trigger, '~/reset', self._on_reset)
+        self.delay_auto = values['delay_samples'] == AUTO
+        self.delay = 0 if self.delay_auto else values['delay_samples']
+        # Real time: the newest commands, oldest first (the one D before the newest acted).
+        self.recent_controls = deque(maxlen=MAX_DELAY + 1)
+        if self.delay_auto:
+            from diagnostic_msgs.msg import DiagnosticArray
+            from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS, \
+                status_values
+            self._status_values = status_values
+            self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                                     self._on_diagnostics, QOS_DIAGNOSTICS)
         self.diagnostics = Diagnostics(self, 'estimator')
         self.states = {}         # lockstep: k -> z_k
         self.controls = {}       # lockstep: k -> u_k
@@ -112,7 +134,15 @@ class EstimatorNode(FinalStatus, Node):
             self._trim(self.controls)
             self._process()
         else:
-            self.last_control = u
+            self.recent_controls.append(u)
+            if len(self.recent_controls) > self.delay:
+                self.last_control = self.recent_controls[-1 - self.delay]
+
+    def _on_diagnostics(self, msg):
+        delay = auto_delay(((st.name, self._status_values(st)) for st in msg.status),
+                           self.get_namespace())
+        if delay is not None:
+            self.delay = delay
 
     def _on_state(self, msg: Vector3Stamped):
         z = self._vector(msg)
@@ -147,10 +177,11 @@ class EstimatorNode(FinalStatus, Node):
         """Lockstep: publish every sample whose state (and previous control) is in."""
         while self.k_next in self.states:
             k = self.k_next
-            if k > 0 and (k - 1) not in self.controls:
-                return                       # wait for u_{k-1}
+            j = k - 1 - self.delay           # the command that acted over [k - 1, k]
+            if j >= 0 and j not in self.controls:
+                return                       # wait for u_j
             z, stamp = self.states.pop(k)
-            u = self.controls.pop(k - 1, np.zeros(self.n_u)) if k > 0 else np.zeros(self.n_u)
+            u = self.controls.pop(j, np.zeros(self.n_u)) if j >= 0 else np.zeros(self.n_u)
             self._sample(k, z, stamp, u)
             self.k_next = k + 1
 
@@ -194,6 +225,7 @@ class EstimatorNode(FinalStatus, Node):
     def _report(self, final=False):
         est = self.estimator
         values = {'kind': self.kind, 'published': self.published, 'resets': self.resets,
+                  'delay_samples': self.delay,
                   'bad_messages': self.bad_messages}
         if not self.lockstep:
             values['skipped_updates'] = self.skipped_updates

@@ -42,6 +42,7 @@ from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
+from t3mpc_ros.core.delay import MAX_DELAY
 from t3mpc_ros.core.plants import (Disturbance, DriveLimiter, make_plant, PLANT_MODELS,
                                    UnknownDynamics)
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
@@ -85,6 +86,15 @@ SPECS = [
     ParamSpec('d.noise_std', 0.0, 'std of white noise in d, held over each sample',
               range=(0.0, 100.0)),
     ParamSpec('d.seed', 0, 'seed of the noise in d', range=(0, 2 ** 31 - 1)),
+    ParamSpec('input_delay', 0, 'samples from a command to the sample it first acts over '
+              '(the radio path\'s delay, reproduced deterministically: core.delay.InputDelay); '
+              '0 = none.  The delay comes before the drive\'s limits, as the radio comes '
+              'before the robot\'s drive', range=(0, MAX_DELAY), read_only=True),
+    ParamSpec('input_delay_jitter', 0, 'extra delay per command, drawn uniformly from 0 to '
+              'this many samples (seeded; commands stay in order, and one overtaken within '
+              'its sample never acts)', range=(0, MAX_DELAY), read_only=True),
+    ParamSpec('input_delay_seed', 0, 'seed of the delay jitter', range=(0, 2 ** 31 - 1),
+              read_only=True),
     ParamSpec('lockstep', False, 'own /clock and advance one sample per command (use with '
               'use_sim_time on the other nodes)', read_only=True),
     ParamSpec('wait_subscribers', 0, 'hold sample 0 (lockstep) or the start of the clock (real '
@@ -256,11 +266,11 @@ class PlantNode(FinalStatus, Node):
         self._apply_changes()
         u = np.asarray(u, float)
         for _ in range(samples):
-            applied = u
+            applied = self.plant.delay(u) if self.plant.delay.active else u
             if self.drive.active:      # tan(theta) for the chained map (not for a unicycle)
                 applied = self.drive(u, self.plant.chained_state[1] if self.drive.chained
                                      else 0.0)
-            step = self.plant.step(applied)
+            step = self.plant.step(applied, delayed=True)
             self._applied[:] = 0.0
             self._applied[:applied.size] = applied
             if not step.ok:

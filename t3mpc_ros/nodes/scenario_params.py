@@ -12,6 +12,8 @@ scenario YAML and the per-node parameter YAML files say the same thing in two sh
 - ``reference``: the fields of ReferenceSettings, plus ``preview_length``.
 - ``estimator``: ``estimator`` (t3 | it2 | t1 | none), ``target_model`` (chained | paper),
   ``fuzzy.<FuzzySettings field>`` (not ``kind``) and ``rls.<EstimatorSettings field>``.
+- ``estimator`` and ``controller`` also: ``delay_samples`` (the scenario's; -1, auto, is
+  a node parameter value only).
 - ``controller``: ``model`` (paper | robot), ``plant_model``, ``mpc.<PaperMPCSettings
   field>`` and ``robot_mpc.<RobotMPCSettings field>``.
 
@@ -132,17 +134,19 @@ def node_parameters(scenario: Scenario) -> Dict[str, Dict[str, Any]]:
     Values are plain Python (lists, floats, ints, str, bool), ready for a params YAML.
     """
     reference = _fields(scenario.reference)
-    reference['preview_length'] = horizon(scenario)
+    # A delay-compensating controller plans from delay_samples on: that many rows more.
+    reference['preview_length'] = horizon(scenario) + scenario.delay_samples
     estimator = {'estimator': scenario.estimator,
                  'target_model': target_model(scenario.plant.model),
-                 'T': scenario.plant.T}
+                 'T': scenario.plant.T, 'delay_samples': scenario.delay_samples}
     fuzzy = _fields(scenario.fuzzy, skip=('kind',))
     if not fuzzy['input_scale']:
         fuzzy['input_scale'] = [1.0] * scenario.fuzzy.n_inputs
     estimator.update({'fuzzy.' + k: v for k, v in fuzzy.items()})
     rls = _fields(scenario.rls, skip=('input_scale',))
     estimator.update({'rls.' + k: v for k, v in rls.items()})
-    controller = {'model': scenario.model, 'plant_model': scenario.plant.model}
+    controller = {'model': scenario.model, 'plant_model': scenario.plant.model,
+                  'delay_samples': scenario.delay_samples}
     controller.update({'mpc.' + k: v for k, v in _fields(scenario.mpc).items()})
     if scenario.robot_mpc is not None:
         controller.update({'robot_mpc.' + k: v
