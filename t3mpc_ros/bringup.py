@@ -111,6 +111,9 @@ RADIO_START_SEC = 30.0
 WAITED_SUBSCRIBERS = ('estimator', 'controller', 'bringup_monitor')
 # Topics whose publishers the monitor must have discovered before the plant starts.
 MONITORED = ('reference', 'estimate', 'control')
+#: --delay-samples auto: preview rows beyond the horizon (the delay a controller may then
+#: compensate without holding the preview's last row; real time adds preview_lead).
+AUTO_PREVIEW_ROWS = 3
 STOP_GRACE = 5.0          # [s] after SIGINT before SIGTERM, and again before SIGKILL
 # Wall-clock bound for the final controller statuses to arrive once the nodes stopped [s]
 # (an upper bound only: the wait ends as soon as they are all in).
@@ -155,10 +158,18 @@ def drive_limits(scenario: Scenario) -> Optional[Tuple[float, float]]:
 
 
 def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path,
-                 recording: bool = False) -> Dict[str, Path]:
-    """Write one parameter file per node for robot namespace ns; return node -> path."""
+                 recording: bool = False, delay_auto: bool = False) -> Dict[str, Path]:
+    """
+    Write one parameter file per node for robot namespace ns; return node -> path.
+
+    ``delay_auto``: the controller and the estimator take their delay_samples from the
+    link's measurement (-1), and the reference previews AUTO_PREVIEW_ROWS more rows.
+    """
     directory.mkdir(parents=True, exist_ok=True)
     params = node_parameters(scenario)
+    if delay_auto:
+        params['controller']['delay_samples'] = params['estimator']['delay_samples'] = -1
+        params['reference']['preview_length'] += AUTO_PREVIEW_ROWS
     params['plant']['lockstep'] = lockstep
     # Hold sample 0 (lockstep) or the plant's clock (real time) until the estimator, the
     # controller and bringup's monitor subscribe to state, so that nobody misses the first
@@ -708,6 +719,9 @@ class ControllerStatus:
         from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS
         self.names = {_topic(ns, 'controller') + ': mpc': ns for ns in spaces}
         self.plant_names = {_topic(ns, 'plant') + ': simulation': ns for ns in spaces}
+        self.link_names = {_topic(ns, 'serial_bridge') + ': link': ns for ns in spaces}
+        #: ns -> the newest status of its serial bridge (the radio path's delay, issue 23).
+        self.links: Dict[str, dict] = {}
         self.latest: Dict[str, dict] = {}
         #: ns -> the newest status of its simulated plant (the drive limiter's counts).
         self.plants: Dict[str, dict] = {}
@@ -727,6 +741,8 @@ class ControllerStatus:
                 self.latest[ns] = status_values(status)
             elif status.name in self.plant_names:
                 self.plants[self.plant_names[status.name]] = status_values(status)
+            elif status.name in self.link_names:
+                self.links[self.link_names[status.name]] = status_values(status)
 
     def final(self, ns: str) -> bool:
         """Return whether the controller's last status (published at shutdown) is in."""
@@ -923,6 +939,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--per-robot', action='store_true',
                         help='one process per robot, hosting its four nodes on one '
                         'EventsExecutor (nodes/fleet.py)')
+    parser.add_argument('--delay-samples', metavar='N|auto',
+                        help='the input delay the controller compensates (and the estimator '
+                        'pairs with): N samples (the scenario\'s delay_samples), or auto: '
+                        'the serial bridge\'s measurement (--plant radio)')
     parser.add_argument('--out', default='out/bringup', help='output directory')
     parser.add_argument('--record', metavar='DIR',
                         help='record the run to a bag under DIR and write its report')
@@ -935,8 +955,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _scenario_mapping(args) -> dict:
     plant = 'unicycle' if args.plant == 'radio' else args.plant
-    return apply_cli_overrides(load_scenario_mapping(args.scenario), args.model, plant,
+    data = apply_cli_overrides(load_scenario_mapping(args.scenario), args.model, plant,
                                None, args.duration)
+    delay = getattr(args, 'delay_samples', None)
+    if delay not in (None, 'auto'):
+        try:
+            data['delay_samples'] = int(delay)
+        except ValueError:
+            raise InputError('--delay-samples {!r} is invalid: must be an integer >= 0 or '
+                             'auto'.format(delay)) from None
+    return data
 
 
 #: A ROS namespace: tokens of letters, digits and underscores, not starting with a digit.
@@ -1013,8 +1041,13 @@ def main(argv: Optional[List[str]] = None) -> int:
               'lockstep)', flush=True)
     lockstep = not (args.realtime or radio)
     spaces = namespaces(args.namespace, args.robots)
-    files = {ns: write_params(scenario, ns, lockstep, out / 'params', bool(args.record))
-             for ns in spaces}
+    delay_auto = args.delay_samples == 'auto'
+    if delay_auto and not radio:
+        print('bringup: --delay-samples auto needs --plant radio (the serial bridge measures '
+              'the delay)', file=sys.stderr)
+        return 2
+    files = {ns: write_params(scenario, ns, lockstep, out / 'params', bool(args.record),
+                              delay_auto) for ns in spaces}
     if args.record:
         # The scenario as run (after the command-line overrides), stored in the bag so that
         # `report` knows the bounds and the settling time.
@@ -1255,6 +1288,11 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         link_stats = _radio_summary(spaces, files)
         for result in results:
             result['radio'] = link_stats.get(result['namespace'])
+            # The state-to-application delay [samples] the bridge measured (core.delay).
+            link = controller_status.links.get('' if result['namespace'] == '/'
+                                               else result['namespace']) or {}
+            result['link_delay'] = {key[len('delay_'):]: value for key, value in link.items()
+                                    if key.startswith('delay_')} or None
     out.mkdir(parents=True, exist_ok=True)
     with open(out / 'result.json', 'w', encoding='utf-8') as handle:
         json.dump(_json_safe(results), handle, indent=2, sort_keys=True)

@@ -175,16 +175,19 @@ class LinkDelayMeter:
         self.reset()
 
     def reset(self) -> None:
-        """Forget everything (a new connection, a new epoch: the robot's ticks start over)."""
+        """Forget everything, the distribution measured so far included."""
+        self.new_clock()
+        self.histogram: Dict[int, int] = {}
+        self.unknown_stamps = 0                # commands whose state stamp was not ours
+        self.superseded = 0                    # commands replaced before a frame carried them
+
+    def new_clock(self) -> None:
+        """Forget the robot's ticks (a new connection: its ticks may have started over)."""
         # Sliding minimum of (arrival - air - tick T): (index, value), values increasing.
         self._offsets: Deque[Tuple[int, float]] = collections.deque()
         self._frames = 0
         self._stamps: 'collections.OrderedDict[int, int]' = collections.OrderedDict()
         self._pending: Optional[int] = None    # tick of the state the newest command answers
-        self._last_sent_tick: Optional[int] = None
-        self.histogram: Dict[int, int] = {}
-        self.unknown_stamps = 0                # commands whose state stamp was not ours
-        self.superseded = 0                    # commands replaced before a frame carried them
 
     # -- what the link gives --------------------------------------------------------------
     def telemetry(self, tick: int, arrival: float) -> None:
@@ -279,9 +282,13 @@ def auto_delay(statuses, namespace: str) -> Optional[int]:
         space = node.rsplit('/', 1)[0] or '/'
         if space != (namespace or '/'):
             continue
-        try:
-            value = int(values[AUTO_KEY])
-        except (TypeError, ValueError):
+        value = values[AUTO_KEY]
+        if isinstance(value, str):
+            try:
+                value = int(value)
+            except ValueError:
+                continue
+        if isinstance(value, bool) or not isinstance(value, int):
             continue
         if 0 <= value <= MAX_DELAY:
             return value

@@ -633,7 +633,8 @@ class ControllerNode(FinalStatus, Node):
         counters = self.mpc.counters
         values = dict(self.counts)
         values.update({'model': self.model, 'plant_model': self.plant_model,
-                       'delay_samples': self.delay, 'delay_auto': self.delay_auto,
+                       'delay_samples': self.delay,
+                       'delay_from': 'link' if self.delay_auto else 'parameter',
                        'fallbacks': counters.fallbacks, 'rejected_inputs': counters.rejected,
                        'last_status': self.last_status,
                        'statuses': ' '.join('{}={}'.format(k, v)

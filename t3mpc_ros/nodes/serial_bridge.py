@@ -105,9 +105,11 @@ from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.time import Time
 import serial
 
 from t3mpc_ros.core import protocol
+from t3mpc_ros.core.delay import link_status_values, LinkDelayMeter
 from t3mpc_ros.core.plants import chained_to_unicycle_inputs, unicycle_to_chained
 from t3mpc_ros.nodes.common import Diagnostics, LogThrottle, QOS_DATA, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParameterError, ParamSpec
@@ -371,6 +373,10 @@ class SerialBridgeNode(Node):
         # (time, bytes_out, bytes_in) at each report, for the rates over RATE_WINDOW.
         self._load = protocol.LoadMeter(self.budget, LARGEST_FRAME, RATE_WINDOW)
         self._since_connect = (time.monotonic(), 0, 0)
+        # Issue 23: the state-to-application delay, from the link's own facts (core.delay).
+        self.delay_meter = LinkDelayMeter(
+            protocol.RATE_HZ ** -1.0, protocol.wire_length(protocol.FrameType.TELEMETRY) *
+            10.0 / self.baud)
         self._open(startup=True)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(SEND_PERIOD, self._on_send, clock=wall)
@@ -432,6 +438,7 @@ class SerialBridgeNode(Node):
         self._syncing = True                  # skip to the first delimiter (see _on_poll)
         # The robot may have rebooted meanwhile: learn its epoch again (HELLO / ANNOUNCE).
         self.link.reconnect()
+        self.delay_meter.new_clock()
         self._verified_at = None
         self.counts['connections'] += 1
         self._since_connect = (now, self.counts['bytes_out'], self.counts['bytes_in'])
@@ -479,6 +486,8 @@ class SerialBridgeNode(Node):
     def _on_cmd_vel(self, msg) -> None:
         twist = msg.twist if isinstance(msg, TwistStamped) else msg
         self._set_command(twist.linear.x, twist.angular.z)
+        if isinstance(msg, TwistStamped) and self._command is not None:
+            self.delay_meter.command(Time.from_msg(msg.header.stamp).nanoseconds)
 
     def _on_control(self, msg: Vector3Stamped) -> None:
         self._set_command(msg.vector.x, msg.vector.y)
@@ -560,6 +569,7 @@ class SerialBridgeNode(Node):
             self.get_logger().info('counter_file written again: sending commands')
         if frame is None:
             return False                      # no epoch yet: no HELLO this cycle
+        written_at = time.monotonic()
         try:
             written = self.port.write(frame)
         except serial.SerialTimeoutException:
@@ -574,6 +584,8 @@ class SerialBridgeNode(Node):
             self.counts['short_writes'] += 1
             return False
         self.counts['frames_sent'] += 1
+        if not stop:
+            self.delay_meter.sent(written_at, len(frame) * 10.0 / self.baud)
         if stop:
             self.counts['stop_frames_sent'] += 1
         self._sent_stop = stop
@@ -662,6 +674,7 @@ class SerialBridgeNode(Node):
             self._z = None
             return
         self._telemetry_at = time.monotonic()
+        self.delay_meter.telemetry(frame.tick, self._telemetry_at)
         if not self.context.ok():
             return
         stamp = self.get_clock().now().to_msg()
@@ -682,6 +695,7 @@ class SerialBridgeNode(Node):
         msg.header.frame_id = 'chained'
         msg.vector.x, msg.vector.y, msg.vector.z = (float(c) for c in z)
         self.state_pub.publish(msg)
+        self.delay_meter.state(Time.from_msg(stamp).nanoseconds, frame.tick)
 
     def _publish_odom(self, frame: protocol.TelemetryFrame, stamp) -> None:
         odom = Odometry()
@@ -751,6 +765,7 @@ class SerialBridgeNode(Node):
             'sending_stop': self._sent_stop,
             'last_error': self._last_error,
         })
+        stats.update(link_status_values(self.delay_meter.summary()))   # delay_* (issue 23)
         return stats
 
     def _report(self) -> None:
