@@ -48,7 +48,8 @@ from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identificati
 from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.plants import make_plant, PlantSettings
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
-from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
+from t3mpc_ros.core.robot_mpc import (chained_to_command, command_to_chained, RobotMPC,
+                                      RobotMPCSettings)
 from t3mpc_ros.core.settings import from_mapping, SettingsError
 
 MODELS = ('paper', 'robot')
@@ -291,6 +292,21 @@ def divergence(scenario: Scenario, t: float, z: Any, r: Any) -> str:
     return ''
 
 
+def applied_chained(sent, x2: float, plant_model: str) -> np.ndarray:
+    """
+    Return the chained inputs a command acts with at tan(theta) = x2 (the input delay).
+
+    :param sent: (x2 of the state it answered, its chained inputs there), as the controller
+        published them.  A unicycle applies the (v, omega) they stand for, whose chained
+        inputs at the heading it has when the command acts differ (u1 = v cos theta, u2 =
+        omega / cos^2 theta); a chained plant applies the chained inputs as they are.
+    """
+    x2_sent, u = sent
+    if plant_model != 'unicycle':
+        return u
+    return command_to_chained(x2, chained_to_command(x2_sent, u))
+
+
 class ClosedLoop:
     """
     The closed loop of one scenario, one sample at a time.
@@ -313,7 +329,7 @@ class ClosedLoop:
         # the sample [k, k + 1] with the command of sample k - D (the chained commands of
         # the last D + 1 samples, oldest first; at rest before the first), as the nodes do.
         self.delay = scenario.delay_samples
-        self._sent = deque([self.u_chained_prev.copy()] * (self.delay + 1),
+        self._sent = deque([(0.0, self.u_chained_prev.copy())] * (self.delay + 1),
                            maxlen=self.delay + 1)
         self.trace = Trace()
         self.k = 0
@@ -383,15 +399,14 @@ class ClosedLoop:
         tr.clip.append(float(clip))
         if self.scenario.plant.model == 'unicycle':
             tr.pose.append(self.plant.state)
-            # As the controller node does, so that a lockstep ROS run is bit-exact (with a
-            # delay: at the predicted state the command will act at, the MPC's own u).
-            u_chained = command_to_chained(z[1], u) if not self.delay else np.array(v)
+            # As the controller node does, so that a lockstep ROS run is bit-exact.
+            u_chained = command_to_chained(z[1], u)
         else:
             u_chained = np.asarray(u, float)
         u_before = self.u_chained_prev
         if self.delay:
-            self._sent.append(u_chained)
-            u_chained = self._sent[0]       # what acts over [k, k + 1], as assumed
+            self._sent.append((float(z[1]), u_chained))
+            u_chained = applied_chained(self._sent[0], z[1], self.scenario.plant.model)
         plant_step = self.plant.step(u)
         # F(z_k) + d(t_k), which the plant evaluates for its step (plant.truth() before it).
         tr.truth.append(plant_step.truth)

@@ -491,7 +491,7 @@ class ControllerNode(FinalStatus, Node):
             result = self.mpc.step(z, preview[0], preview[1], (fhat, grad))
             self._note_hard_cases(result)
             cmd = np.asarray(result.cmd, float)
-            if self.plant_model == 'unicycle' and not self.delay:
+            if self.plant_model == 'unicycle':
                 chained = np.append(command_to_chained(z[1], cmd), 0.0)
             else:
                 chained = np.append(np.asarray(result.u, float), 0.0)

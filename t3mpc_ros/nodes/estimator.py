@@ -31,6 +31,8 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from t3mpc_ros.core.delay import AUTO, auto_delay, MAX_DELAY
+from t3mpc_ros.core.plants import PLANT_MODELS
+from t3mpc_ros.core.scenario import applied_chained
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, MultiArrayBuffer,
@@ -49,6 +51,10 @@ SPECS = [
               "(z3' = F + z2 u1 + d) or paper (z3' = F + d + u3)",
               choices=('chained', 'paper'), read_only=True),
     ParamSpec('T', 0.02, 'sample time', range=(1e-4, 1.0), unit='s', read_only=True),
+    ParamSpec('plant_model', 'chained', 'what the commands drive, for the input delay: '
+              'unicycle (a command\'s (v, omega) act at the heading the robot has when they '
+              'act: its chained inputs are taken there) or chained / paper (as published)',
+              choices=PLANT_MODELS, read_only=True),
     ParamSpec('delay_samples', 0, 'the input delay in samples, as the controller\'s: each '
               'sample is paired with the command answering the state this many samples '
               'before (the input that acted over it); 0 = none, -1 = auto (the serial '
@@ -85,10 +91,12 @@ class EstimatorNode(FinalStatus, Node):
         self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
         self.create_subscription(Vector3Stamped, 'control', self._on_control, QOS_DATA)
         self.create_service(Trigger, '~/reset', self._on_reset)
+        self.plant_model = values['plant_model']
         self.delay_auto = values['delay_samples'] == AUTO
         self.delay = 0 if self.delay_auto else values['delay_samples']
         # Real time: the newest commands, oldest first (the one D before the newest acted).
         self.recent_controls = deque(maxlen=MAX_DELAY + 1)
+        self._headings = {}      # state stamp [ns] -> its x2 (what its command was made at)
         if self.delay_auto:
             from diagnostic_msgs.msg import DiagnosticArray
             from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS, \
@@ -129,12 +137,19 @@ class EstimatorNode(FinalStatus, Node):
 
     def _on_control(self, msg: Vector3Stamped):
         u = self._vector(msg)[:self.n_u]
+        # The heading of the state it answers (by its stamp: a command re-sent for an
+        # older sample must not take the newest state's).
+        stamp_ns = Time.from_msg(msg.header.stamp).nanoseconds
+        x2 = self._headings.get(stamp_ns)
+        if x2 is None:
+            x2 = 0.0 if self.prev is None else float(self.prev[1][1])
+        sent = (x2, u)
         if self.lockstep:
-            self.controls[self._k(msg.header.stamp)] = u
+            self.controls[self._k(msg.header.stamp)] = sent
             self._trim(self.controls)
             self._process()
         else:
-            self.recent_controls.append(u)
+            self.recent_controls.append(sent)
             if len(self.recent_controls) > self.delay:
                 self.last_control = self.recent_controls[-1 - self.delay]
 
@@ -155,7 +170,8 @@ class EstimatorNode(FinalStatus, Node):
             self._trim(self.states)
             self._process()
             return
-        u = self.last_control if self.last_control is not None else np.zeros(self.n_u)
+        u = self._applied(self.last_control) if self.last_control is not None \
+            else np.zeros(self.n_u)
         k = 0 if self.prev is None else self.prev[0] + 1
         # The identification target is over one sample: a state that does not follow the
         # previous one by T (a sample lost, or a plant that caught up after a stall) is
@@ -167,6 +183,17 @@ class EstimatorNode(FinalStatus, Node):
         if gap is not None and not learn:
             self.skipped_updates += 1
         self._sample(k, z, msg.header.stamp, u, learn)
+
+    def _applied(self, sent):
+        """
+        Return the chained input the command ``sent`` = (x2 of its state, u) acted with.
+
+        It acted over the sample that starts at the last state published (self.prev), and
+        its chained inputs are taken there, as the offline loop takes them.
+        """
+        if not self.delay or self.prev is None:
+            return sent[1]            # it acts at the state it answered
+        return applied_chained(sent, self.prev[1][1], self.plant_model)
 
     @staticmethod
     def _trim(table):
@@ -181,7 +208,7 @@ class EstimatorNode(FinalStatus, Node):
             if j >= 0 and j not in self.controls:
                 return                       # wait for u_j
             z, stamp = self.states.pop(k)
-            u = self.controls.pop(j, np.zeros(self.n_u)) if j >= 0 else np.zeros(self.n_u)
+            u = self._applied(self.controls.pop(j)) if j >= 0 else np.zeros(self.n_u)
             self._sample(k, z, stamp, u)
             self.k_next = k + 1
 
@@ -211,6 +238,9 @@ class EstimatorNode(FinalStatus, Node):
             self.pub.publish(self.last_message)
         self.published += 1
         self.prev = (k, z, u_last)
+        if self.delay or self.delay_auto:
+            self._headings[Time.from_msg(stamp).nanoseconds] = float(z[1])
+            self._trim(self._headings)
 
     def _on_reset(self, request, response):
         if self.estimator is not None:

@@ -138,7 +138,8 @@ def node_parameters(scenario: Scenario) -> Dict[str, Dict[str, Any]]:
     reference['preview_length'] = horizon(scenario) + scenario.delay_samples
     estimator = {'estimator': scenario.estimator,
                  'target_model': target_model(scenario.plant.model),
-                 'T': scenario.plant.T, 'delay_samples': scenario.delay_samples}
+                 'T': scenario.plant.T, 'delay_samples': scenario.delay_samples,
+                 'plant_model': scenario.plant.model}
     fuzzy = _fields(scenario.fuzzy, skip=('kind',))
     if not fuzzy['input_scale']:
         fuzzy['input_scale'] = [1.0] * scenario.fuzzy.n_inputs

@@ -1,0 +1,48 @@
+"""A lockstep graph with an input delay: the same numbers as simulate (issue 23)."""
+
+import json
+import subprocess
+import sys
+
+from ros_helpers import child_env
+import yaml
+
+from t3mpc_ros.simulate import load_scenario_mapping
+
+
+def test_a_delayed_lockstep_run_equals_simulate(tmp_path):
+    """
+    The plant's input delay, the controller's prediction and preview rows and the estimator's
+    pairing in the graph do what ClosedLoop does, to the last bit.
+
+    With a delay of 2 and jitter the plant acts on commands 2 .. 3 samples old; the
+    controller compensates 2 (the estimator pairs with the same 2), so a wrong row or a
+    wrong pairing anywhere changes the numbers.
+    """
+    data = load_scenario_mapping('robot_perturbed')
+    data['plant'].update(input_delay=2, input_delay_jitter=1, input_delay_seed=3)
+    data['delay_samples'] = 2
+    data['duration'] = 2.5
+    path = tmp_path / 'delayed.yaml'
+    path.write_text(yaml.safe_dump(data))
+    env = child_env()
+    bringup = subprocess.run(
+        [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', str(path), '--out',
+         str(tmp_path / 'bringup')], env=env, cwd=tmp_path, capture_output=True, text=True,
+        timeout=240)
+    assert bringup.returncode == 0, bringup.stdout + bringup.stderr
+    simulate = subprocess.run(
+        [sys.executable, '-m', 't3mpc_ros.simulate', str(path), '--no-plots', '--out',
+         str(tmp_path / 'simulate')], env=env, cwd=tmp_path, capture_output=True, text=True,
+        timeout=120)
+    assert simulate.returncode == 0, simulate.stderr
+    got = json.loads((tmp_path / 'bringup' / 'result.json').read_text())[0]
+    want = json.loads((tmp_path / 'simulate' / 'robot_perturbed' / 'result.json').read_text())
+    assert want['steps'] == got['steps'] == 125
+    for key in ('rmse', 'rmse_after_settle', 'max_abs_u', 'estimator_rmse'):
+        assert got[key] == want[key], key
+    assert got['controller_diagnostics']['delay_samples'] == 2
+    # The delay cost something here (the compensation is not a no-op being compared).
+    params = yaml.safe_load((tmp_path / 'bringup' / 'params' / 'root_reference.yaml')
+                            .read_text())
+    assert params['/**/reference']['ros__parameters']['preview_length'] == 27
