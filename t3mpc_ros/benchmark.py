@@ -6,7 +6,7 @@ Usage::
     benchmark realtime [--quick] [--out DIR] [--robots 1,2,5,10,20] [--duration S]
                        [--scenarios NAME,...]
                        [--compose auto|processes|per-kind|per-robot|single] [--cpu-hog]
-                       [--no-floor]
+                       [--no-floor] [--radio NAME,... | --no-radio] [--radio-delay N|auto]
     benchmark compute [--quick] [--json FILE] [--markdown FILE] [--against REV]
     benchmark graph [--quick] [--out DIR]
 
@@ -33,7 +33,12 @@ the machine's load average at the start (the figures are only as quiet as the ma
 Then, unless ``--no-floor``, the transport floor (:mod:`t3mpc_ros.bench_floor`: the
 graph's shape with nothing computed) in separate processes and in one, for the same
 duration: the latency and CPU that the messages and wake-ups alone cost, side by side.
-``--quick``: one robot, the first scenario, 5 s.  A run that did not complete (a plant that
+Then the radio path's rows (:mod:`t3mpc_ros.bench_radio`; ``--radio``, default
+robot_feasible, robot_perturbed and robot_chaotic; ``--no-radio`` skips them): each
+scenario over serial_bridge and the robot emulator without delay compensation and with it
+(``--radio-delay``, default auto: the bridge's measurement), side by side, against
+lockstep, with the measured delay, the fallbacks by cause and the compute p99.
+``--quick``: one robot, the first scenario, 5 s, no radio rows.  A run that did not complete (a plant that
 stopped at its theta limit, a timeout) is kept with what it measured, marked
 ``(incomplete)``, and the command exits 1 once everything is written.
 
@@ -55,6 +60,8 @@ import subprocess
 import sys
 import time
 from typing import Callable, Dict, List, Optional
+
+from t3mpc_ros.bench_radio import radio_row, radio_run, RADIO_SCENARIOS, radio_table
 
 STATES = ('x1', 'x2', 'x3')
 DEFAULT_SCENARIOS = ('robot_perturbed', 'robot_chaotic', 'chaotic')
@@ -305,6 +312,11 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
                         help='run a busy loop on one core beside every real-time run')
     parser.add_argument('--no-floor', action='store_true',
                         help='skip the transport floor (the graph with no computation)')
+    parser.add_argument('--radio', default=','.join(RADIO_SCENARIOS),
+                        help='scenarios of the radio rows (default: the three robot ones)')
+    parser.add_argument('--no-radio', action='store_true', help='skip the radio rows')
+    parser.add_argument('--radio-delay', default='auto',
+                        help='delay_samples of the compensated radio runs (N or auto)')
     args = parser.parse_args(argv)
     try:
         counts = _robot_counts(args.robots)
@@ -336,6 +348,7 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
         if not args.no_floor:
             from t3mpc_ros.bench_floor import floor
             floors = [floor(compose, duration, out / 'floor') for compose in FLOOR_COMPOSE]
+        radio_rows, radio_load = _radio_rows(args, duration, out)
     except BenchmarkError as err:
         print('benchmark realtime: {}'.format(err), file=sys.stderr)
         return 2
@@ -343,7 +356,8 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
                           'load_average_at_end': list(os.getloadavg())},
               'duration_s': duration, 'compose': args.compose, 'cpu_hog': args.cpu_hog,
               'wall_s': round(time.monotonic() - started, 1), 'rows': rows,
-              'floor': floors}
+              'floor': floors, 'radio': radio_rows, 'radio_load_average_at_start': radio_load,
+              'python_1e6_additions_ms': _reference()}
     with open(out / 'realtime.json', 'w', encoding='utf-8') as handle:
         json.dump(report, handle, indent=2, sort_keys=True)
     print()
@@ -351,13 +365,45 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
     if floors:
         print()
         print(floor_table(floors))
-    for row in rows:
+    if radio_rows:
+        print()
+        print(radio_table(radio_rows, radio_load, report['python_1e6_additions_ms']))
+    for row in rows + radio_rows:
         if row.get('failure'):
             print('incomplete: {} robots {}: {}'.format(
-                row['scenario'], row['robots'], row['failure']))
+                row['scenario'], row.get('robots', '1 (radio)'), row['failure']))
     print('\nwritten: {} ({:.0f} s)'.format((out / 'realtime.json').resolve(),
                                             report['wall_s']))
-    return 1 if any(row.get('failure') for row in rows) else 0
+    return 1 if any(row.get('failure') for row in rows + radio_rows) else 0
+
+
+def _radio_rows(args, duration: float, out: Path):
+    """Return (the radio rows, the load average before them); none with --quick."""
+    if args.no_radio or args.quick:
+        return [], None
+    scenarios = [s.strip() for s in args.radio.split(',') if s.strip()]
+    if not scenarios:
+        raise BenchmarkError('--radio is empty: name a robot scenario, or --no-radio')
+    delay = args.radio_delay
+    if delay != 'auto' and not delay.isdigit():
+        raise BenchmarkError('--radio-delay {!r} is invalid: an integer >= 0 or '
+                             'auto'.format(delay))
+    load = list(os.getloadavg())
+    rows = []
+    for scenario in scenarios:
+        lockstep = lockstep_result(scenario, duration, out / 'lockstep')
+        for samples in ('0', delay):
+            result, failure = radio_run(scenario, duration, samples,
+                                        out / 'radio_{}_{}'.format(scenario, samples), _run)
+            rows.append(radio_row(scenario, samples, result, lockstep, failure))
+            print(radio_table(rows[-1:], os.getloadavg(), None).splitlines()[-1], flush=True)
+    return rows, load
+
+
+def _reference() -> float:
+    """Return the machine reference: 10^6 Python additions [ms] (bench_compute)."""
+    from t3mpc_ros.bench_compute import machine_reference
+    return round(machine_reference(5)['python_1e6_additions_ms'], 1)
 
 
 #: name -> main(argv) -> exit status.

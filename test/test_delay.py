@@ -69,7 +69,7 @@ def test_the_plant_integrates_the_delayed_input_and_reports_it():
 
 # ------------------------------------------------------------------------- link meter
 def _link(delay_ticks_after_state, latency=0.005, air_cmd=0.0156, telemetry_air=0.0125,
-          commands=200, t0=100.0):
+          commands=200, t0=100.0, meter=None, first=0):
     """
     A synthetic link: robot tick n at t0 + n T, its telemetry read after its air time and
     0 .. latency more (the bridge's poll period: the earliest reads place the ticks).
@@ -77,8 +77,8 @@ def _link(delay_ticks_after_state, latency=0.005, air_cmd=0.0156, telemetry_air=
     Each state's command is written so that it arrives (written + air_cmd) 5 ms after the
     tick time t0 + (n + delay_ticks_after_state) T - T, i.e. acts at tick n + delay_ticks.
     """
-    meter = LinkDelayMeter(T, telemetry_air)
-    for n in range(commands):
+    meter = meter or LinkDelayMeter(T, telemetry_air)
+    for n in range(first, first + commands):
         arrival = t0 + n * T + telemetry_air + latency * 0.5 * (1.0 + math.sin(n))
         meter.telemetry(n, arrival)
         meter.state(10 ** 9 + n, n)
@@ -96,6 +96,16 @@ def test_the_meter_finds_the_delay_of_a_regular_link(ticks):
     assert meter.recommended == ticks - 1
     summary = meter.summary()
     assert summary['count'] == 200 and summary['min'] == summary['max'] == ticks - 1
+
+
+def test_auto_is_the_median_of_the_recent_delays():
+    # A start-up answered late (the graph waiting for its inputs), then the steady link.
+    meter = _link(7, commands=150)
+    assert meter.recommended == 6
+    _link(3, commands=260, meter=meter, first=150)
+    summary = meter.summary()
+    assert summary['auto'] == meter.recommended == 2
+    assert summary['histogram'] == '2:260 6:150' and summary['max'] == 6
 
 
 def test_the_meter_counts_what_it_cannot_pair():

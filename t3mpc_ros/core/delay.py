@@ -148,8 +148,9 @@ class LinkDelayMeter:
     every state published with the stamp it got (:meth:`state`), every command received
     with the stamp of the state it answers (:meth:`command`) and every command frame
     written (:meth:`sent`).  :meth:`summary` gives the distribution of the delays in
-    samples (module docstring), :attr:`recommended` the median, what a controller with
-    ``delay_samples: auto`` compensates.
+    samples (module docstring), :attr:`recommended` the median of the ``recent`` newest,
+    what a controller with ``delay_samples: auto`` compensates (the start-up, while the
+    graph waits for its inputs and answers late, leaves it within ``recent`` commands).
 
     :param T: the robot's tick period [s].
     :param telemetry_air: air time of a telemetry frame [s] (its bytes at the baud rate).
@@ -158,10 +159,11 @@ class LinkDelayMeter:
     :param window: telemetry frames over which the tick offset is the earliest arrival
         (a sliding minimum follows a slow drift between the two clocks); also the number
         of stamps remembered.
+    :param recent: the newest delays whose median is :attr:`recommended` (250: 5 s).
     """
 
     def __init__(self, T: float, telemetry_air: float, pose_lead: int = 1,
-                 window: int = 500):
+                 window: int = 500, recent: int = 250):
         if not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0.0):
             raise ValueError('LinkDelayMeter: T = {!r} must be a finite number > 0'.format(T))
         if not (isinstance(telemetry_air, (int, float)) and
@@ -172,12 +174,14 @@ class LinkDelayMeter:
         self.telemetry_air = float(telemetry_air)
         self.pose_lead = _count('pose_lead', pose_lead, 0, 1)
         self.window = _count('window', window, 1, 100000)
+        self.recent = _count('recent', recent, 1, 100000)
         self.reset()
 
     def reset(self) -> None:
         """Forget everything, the distribution measured so far included."""
         self.new_clock()
         self.histogram: Dict[int, int] = {}
+        self._recent: Deque[int] = collections.deque(maxlen=self.recent)
         self.unknown_stamps = 0                # commands whose state stamp was not ours
         self.superseded = 0                    # commands replaced before a frame carried them
 
@@ -234,19 +238,22 @@ class LinkDelayMeter:
         applied = math.ceil((written + air - t0) / self.T - 1e-9)
         delay = max(0, applied - self.pose_lead - tick)
         self.histogram[delay] = self.histogram.get(delay, 0) + 1
+        self._recent.append(delay)
         return delay
 
     # -- what it tells ---------------------------------------------------------------------
     @property
     def recommended(self) -> Optional[int]:
-        """Return the median delay [samples], or None before any was measured."""
-        return histogram_summary(self.histogram)['median']
+        """Return the median of the recent delays [samples], None before any was measured."""
+        recent = collections.Counter(self._recent)
+        return histogram_summary(recent)['median']
 
     def summary(self) -> Dict[str, Any]:
-        """Return the distribution (:func:`histogram_summary`) and the counters."""
+        """Return the distribution (:func:`histogram_summary`), ``auto`` and the counters."""
         out = histogram_summary(self.histogram)
         out['superseded'] = self.superseded
         out['unknown_stamps'] = self.unknown_stamps
+        out['auto'] = self.recommended
         return out
 
 
@@ -260,10 +267,8 @@ AUTO = -1
 
 def link_status_values(summary: Dict[str, Any]) -> Dict[str, Any]:
     """Return a :meth:`LinkDelayMeter.summary` as /diagnostics values (``delay_*`` keys)."""
-    values = {'delay_' + key: (-1 if value is None else value)
-              for key, value in summary.items()}
-    values[AUTO_KEY] = -1 if summary.get('median') is None else summary['median']
-    return values
+    return {'delay_' + key: (-1 if value is None else value)
+            for key, value in summary.items()}
 
 
 def auto_delay(statuses, namespace: str) -> Optional[int]:
