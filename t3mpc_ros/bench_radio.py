@@ -97,7 +97,7 @@ def radio_table(rows: List[dict], load: tuple, reference: Optional[float]) -> st
         'radio path vs lockstep (bringup --plant radio: serial_bridge + robot_emulator on a '
         'pty at 9600 baud; load average {:.2f} / {:.2f} / {:.2f} at the start{}; delay: '
         "the bridge's measured state-to-application delay [samples], median / p90 "
-        '(histogram delay:count); compensated: the controller\'s delay_samples at the end; '
+        "(histogram delay:count); compensated: the controller's delay_samples at the end; "
         'fallbacks by cause (OSQP status))'.format(
             *load, '' if reference is None else
             ', 10^6 Python additions in {:.0f} ms'.format(reference)),

@@ -6,7 +6,8 @@ Usage::
     benchmark realtime [--quick] [--out DIR] [--robots 1,2,5,10,20] [--duration S]
                        [--scenarios NAME,...]
                        [--compose auto|processes|per-kind|per-robot|single] [--cpu-hog]
-                       [--no-floor] [--radio NAME,... | --no-radio] [--radio-delay N|auto]
+                       [--no-floor] [--radio NAME,...] [--no-radio]
+                       [--radio-delay N|auto]
     benchmark compute [--quick] [--json FILE] [--markdown FILE] [--against REV]
     benchmark graph [--quick] [--out DIR]
 
@@ -38,8 +39,9 @@ robot_feasible, robot_perturbed and robot_chaotic; ``--no-radio`` skips them): e
 scenario over serial_bridge and the robot emulator without delay compensation and with it
 (``--radio-delay``, default auto: the bridge's measurement), side by side, against
 lockstep, with the measured delay, the fallbacks by cause and the compute p99.
-``--quick``: one robot, the first scenario, 5 s, no radio rows.  A run that did not complete (a plant that
-stopped at its theta limit, a timeout) is kept with what it measured, marked
+``--quick``: one robot, the first scenario, 5 s, no radio rows.  A run that did not
+complete (a plant that stopped at its theta limit, a timeout) is kept with what it
+measured, marked
 ``(incomplete)``, and the command exits 1 once everything is written.
 
 ``compute`` (t3mpc_ros.bench_compute): the core's step times, solvers and imports.

@@ -941,8 +941,8 @@ def build_parser() -> argparse.ArgumentParser:
                         'EventsExecutor (nodes/fleet.py)')
     parser.add_argument('--delay-samples', metavar='N|auto',
                         help='the input delay the controller compensates (and the estimator '
-                        'pairs with): N samples (the scenario\'s delay_samples), or auto: '
-                        'the serial bridge\'s measurement (--plant radio)')
+                        "pairs with): N samples (the scenario's delay_samples), or auto: "
+                        "the serial bridge's measurement (--plant radio)")
     parser.add_argument('--out', default='out/bringup', help='output directory')
     parser.add_argument('--record', metavar='DIR',
                         help='record the run to a bag under DIR and write its report')

@@ -5,16 +5,16 @@ import subprocess
 import sys
 
 from ros_helpers import child_env
-import yaml
-
 from t3mpc_ros.simulate import load_scenario_mapping
+import yaml
 
 
 def test_a_delayed_lockstep_run_equals_simulate(tmp_path):
     """
-    The plant's input delay, the controller's prediction and preview rows and the estimator's
-    pairing in the graph do what ClosedLoop does, to the last bit.
+    Run the graph with a delay: it does what ClosedLoop does, to the last bit.
 
+    The plant's input delay, the controller's prediction and preview rows and the
+    estimator's pairing are all in play.
     With a delay of 2 and jitter the plant acts on commands 2 .. 3 samples old; the
     controller compensates 2 (the estimator pairs with the same 2), so a wrong row or a
     wrong pairing anywhere changes the numbers.

@@ -71,8 +71,10 @@ def test_the_plant_integrates_the_delayed_input_and_reports_it():
 def _link(delay_ticks_after_state, latency=0.005, air_cmd=0.0156, telemetry_air=0.0125,
           commands=200, t0=100.0, meter=None, first=0):
     """
-    A synthetic link: robot tick n at t0 + n T, its telemetry read after its air time and
-    0 .. latency more (the bridge's poll period: the earliest reads place the ticks).
+    Feed a synthetic link: robot tick n at t0 + n T, its telemetry read after its air time.
+
+    Each read comes 0 .. latency after it (the bridge's poll period: the earliest reads
+    place the ticks).
 
     Each state's command is written so that it arrives (written + air_cmd) 5 ms after the
     tick time t0 + (n + delay_ticks_after_state) T - T, i.e. acts at tick n + delay_ticks.

@@ -195,7 +195,7 @@ class LinkDelayMeter:
 
     # -- what the link gives --------------------------------------------------------------
     def telemetry(self, tick: int, arrival: float) -> None:
-        """A telemetry frame of robot tick ``tick`` was read at ``arrival`` [s]."""
+        """Take a telemetry frame of robot tick ``tick``, read at ``arrival`` [s]."""
         value = arrival - self.telemetry_air - tick * self.T
         index = self._frames
         self._frames += 1
@@ -207,13 +207,13 @@ class LinkDelayMeter:
             offsets.popleft()
 
     def state(self, stamp_ns: int, tick: int) -> None:
-        """The pose of robot tick ``tick`` was published as a state stamped ``stamp_ns``."""
+        """Take the pose of robot tick ``tick``, published as a state stamped ``stamp_ns``."""
         self._stamps[int(stamp_ns)] = int(tick)
         while len(self._stamps) > self.window:
             self._stamps.popitem(last=False)
 
     def command(self, stamp_ns: int) -> None:
-        """A command answering the state stamped ``stamp_ns`` came in (newest wins)."""
+        """Take a command answering the state stamped ``stamp_ns`` (the newest wins)."""
         tick = self._stamps.get(int(stamp_ns))
         if tick is None:
             self.unknown_stamps += 1      # a controller's own stamp (a watchdog stop)
@@ -224,7 +224,7 @@ class LinkDelayMeter:
 
     def sent(self, written: float, air: float) -> Optional[int]:
         """
-        A frame carrying the newest command was written at ``written`` [s].
+        Take a frame carrying the newest command, written at ``written`` [s].
 
         :param air: the frame's air time [s] (its bytes at the baud rate).
         :returns: the delay of the command [samples] the first time a frame carries it,
@@ -255,7 +255,6 @@ class LinkDelayMeter:
         out['unknown_stamps'] = self.unknown_stamps
         out['auto'] = self.recommended
         return out
-
 
 
 #: The key of a link's /diagnostics status holding the delay a controller with

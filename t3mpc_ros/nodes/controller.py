@@ -107,7 +107,7 @@ SPECS = [
     ParamSpec('delay_samples', 0, 'robot mode: the input delay compensated, in samples (the '
               'command for the state of sample k acts from sample k + delay_samples: the MPC '
               'plans from the state predicted over the commands in flight); 0 = none, -1 = '
-              'auto (the serial bridge\'s measurement of this namespace, delay_auto on '
+              "auto (the serial bridge's measurement of this namespace, delay_auto on "
               '/diagnostics; 0 until one comes)', range=(AUTO, MAX_DELAY), read_only=True),
 ] + settings_specs(PaperMPCSettings, 'mpc', read_only=('T', 'ny', 'nu', 'discretization')) + \
     settings_specs(RobotMPCSettings, 'robot_mpc', read_only=('T', 'horizon'))

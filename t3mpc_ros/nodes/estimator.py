@@ -31,10 +31,10 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from t3mpc_ros.core.delay import AUTO, auto_delay, MAX_DELAY
-from t3mpc_ros.core.plants import PLANT_MODELS
-from t3mpc_ros.core.scenario import applied_chained
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
+from t3mpc_ros.core.plants import PLANT_MODELS
+from t3mpc_ros.core.scenario import applied_chained
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, MultiArrayBuffer,
                                     PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import ESTIMATE_LABELS, estimate_message
@@ -52,13 +52,13 @@ SPECS = [
               choices=('chained', 'paper'), read_only=True),
     ParamSpec('T', 0.02, 'sample time', range=(1e-4, 1.0), unit='s', read_only=True),
     ParamSpec('plant_model', 'chained', 'what the commands drive, for the input delay: '
-              'unicycle (a command\'s (v, omega) act at the heading the robot has when they '
+              "unicycle (a command's (v, omega) act at the heading the robot has when they "
               'act: its chained inputs are taken there) or chained / paper (as published)',
               choices=PLANT_MODELS, read_only=True),
-    ParamSpec('delay_samples', 0, 'the input delay in samples, as the controller\'s: each '
+    ParamSpec('delay_samples', 0, "the input delay in samples, as the controller's: each "
               'sample is paired with the command answering the state this many samples '
               'before (the input that acted over it); 0 = none, -1 = auto (the serial '
-              'bridge\'s measurement of this namespace, delay_auto on /diagnostics)',
+              "bridge's measurement of this namespace, delay_auto on /diagnostics)",
               range=(AUTO, MAX_DELAY), read_only=True),
 ] + settings_specs(FuzzySettings, 'fuzzy', skip=('kind',),
                    read_only=('n_inputs', 'centers', 'spread_left', 'spread_right',

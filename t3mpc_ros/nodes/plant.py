@@ -87,9 +87,9 @@ SPECS = [
               range=(0.0, 100.0)),
     ParamSpec('d.seed', 0, 'seed of the noise in d', range=(0, 2 ** 31 - 1)),
     ParamSpec('input_delay', 0, 'samples from a command to the sample it first acts over '
-              '(the radio path\'s delay, reproduced deterministically: core.delay.InputDelay); '
-              '0 = none.  The delay comes before the drive\'s limits, as the radio comes '
-              'before the robot\'s drive', range=(0, MAX_DELAY), read_only=True),
+              "(the radio path's delay, reproduced deterministically: core.delay.InputDelay); "
+              "0 = none.  The delay comes before the drive's limits, as the radio comes "
+              "before the robot's drive", range=(0, MAX_DELAY), read_only=True),
     ParamSpec('input_delay_jitter', 0, 'extra delay per command, drawn uniformly from 0 to '
               'this many samples (seeded; commands stay in order, and one overtaken within '
               'its sample never acts)', range=(0, MAX_DELAY), read_only=True),
