@@ -3,6 +3,7 @@
 # scenario); "/**/controller" matches the node in any namespace.
 /**/controller:
   ros__parameters:
+    delay_samples: 0
     model: paper
     mpc.T: 0.02
     mpc.alpha: 2.0

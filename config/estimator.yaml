@@ -4,6 +4,7 @@
 /**/estimator:
   ros__parameters:
     T: 0.02
+    delay_samples: 0
     estimator: t3
     fuzzy.alpha_lower: 0.5
     fuzzy.alpha_upper: 2.0
@@ -13,6 +14,7 @@
     fuzzy.n_inputs: 3
     fuzzy.spread_left: 2.0
     fuzzy.spread_right: 2.0
+    plant_model: paper
     rls.forgetting: 0.98
     rls.inputs: [x1, x2, x3]
     rls.output_cap: 50.0

@@ -12,6 +12,9 @@
     d.seed: 0
     d.sinusoids: 0.3 0.2 0.0
     duration: 0.0
+    input_delay: 0
+    input_delay_jitter: 0
+    input_delay_seed: 0
     lockstep: false
     model: paper
     substeps: 4
