@@ -100,7 +100,7 @@ def test_the_meter_finds_the_delay_of_a_regular_link(ticks):
     assert summary['count'] == 200 and summary['min'] == summary['max'] == ticks - 1
 
 
-def test_auto_is_the_median_of_the_recent_delays():
+def test_auto_is_the_upper_quartile_of_the_recent_delays():
     # A start-up answered late (the graph waiting for its inputs), then the steady link.
     meter = _link(7, commands=150)
     assert meter.recommended == 6
@@ -133,10 +133,11 @@ def test_a_new_clock_keeps_the_distribution():
 
 
 def test_histogram_summary():
-    assert histogram_summary({}) == {'count': 0, 'min': None, 'median': None, 'p90': None,
-                                     'max': None, 'mean': None, 'histogram': ''}
+    assert histogram_summary({}) == {'count': 0, 'min': None, 'median': None, 'p75': None,
+                                     'p90': None, 'max': None, 'mean': None, 'histogram': ''}
     s = histogram_summary({1: 10, 2: 80, 4: 10})
-    assert (s['min'], s['median'], s['p90'], s['max']) == (1, 2, 2, 4)
+    assert (s['min'], s['median'], s['p75'], s['p90'], s['max']) == (1, 2, 2, 2, 4)
+    assert histogram_summary({2: 70, 3: 30})['p75'] == 3
     assert s['mean'] == pytest.approx(2.1)
     assert s['histogram'] == '1:10 2:80 4:10'
 

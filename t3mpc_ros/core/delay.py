@@ -114,13 +114,13 @@ def histogram_summary(histogram: Dict[int, int]) -> Dict[str, Any]:
     """
     Return the distribution of delays {samples: count} as plain values.
 
-    ``count``, ``min``, ``median``, ``p90``, ``max`` [samples] (None without any) and
+    ``count``, ``min``, ``median``, ``p75``, ``p90``, ``max`` [samples] (None without any) and
     ``histogram``, a text ``'delay:count ...'`` in increasing delay.
     """
     total = sum(histogram.values())
     out: Dict[str, Any] = {'count': total}
     if not total:
-        out.update(dict.fromkeys(('min', 'median', 'p90', 'max', 'mean')))
+        out.update(dict.fromkeys(('min', 'median', 'p75', 'p90', 'max', 'mean')))
         out['histogram'] = ''
         return out
     keys = sorted(histogram)
@@ -133,7 +133,8 @@ def histogram_summary(histogram: Dict[int, int]) -> Dict[str, Any]:
                 return key
         return keys[-1]
 
-    out.update({'min': keys[0], 'median': quantile(0.5), 'p90': quantile(0.9),
+    out.update({'min': keys[0], 'median': quantile(0.5), 'p75': quantile(0.75),
+                'p90': quantile(0.9),
                 'max': keys[-1],
                 'mean': round(sum(k * n for k, n in histogram.items()) / total, 3),
                 'histogram': ' '.join('{}:{}'.format(k, histogram[k]) for k in keys)})
@@ -148,9 +149,14 @@ class LinkDelayMeter:
     every state published with the stamp it got (:meth:`state`), every command received
     with the stamp of the state it answers (:meth:`command`) and every command frame
     written (:meth:`sent`).  :meth:`summary` gives the distribution of the delays in
-    samples (module docstring), :attr:`recommended` the median of the ``recent`` newest,
-    what a controller with ``delay_samples: auto`` compensates (the start-up, while the
-    graph waits for its inputs and answers late, leaves it within ``recent`` commands).
+    samples (module docstring), :attr:`recommended` the 75th percentile of the ``recent``
+    newest, what a controller with ``delay_samples: auto`` compensates (the start-up, while
+    the graph waits for its inputs and answers late, leaves it within ``recent`` commands).
+    Why above the median: commands keep their order on the link, so a late one holds back
+    the next; with delays drawn from 2..3 (or 1..3) samples, compensating 3 gave lower
+    errors than compensating the median on all three robot scenarios (simulate, 25 s,
+    core.delay.InputDelay with that jitter: robot_perturbed's x3 after settling 0.0208
+    against 0.0278, robot_feasible's x2 0.0038 against 0.0114).
 
     :param T: the robot's tick period [s].
     :param telemetry_air: air time of a telemetry frame [s] (its bytes at the baud rate).
@@ -244,9 +250,8 @@ class LinkDelayMeter:
     # -- what it tells ---------------------------------------------------------------------
     @property
     def recommended(self) -> Optional[int]:
-        """Return the median of the recent delays [samples], None before any was measured."""
-        recent = collections.Counter(self._recent)
-        return histogram_summary(recent)['median']
+        """Return the 75th percentile of the recent delays [samples] (None before any)."""
+        return histogram_summary(collections.Counter(self._recent))['p75']
 
     def summary(self) -> Dict[str, Any]:
         """Return the distribution (:func:`histogram_summary`), ``auto`` and the counters."""

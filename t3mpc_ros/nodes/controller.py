@@ -324,7 +324,7 @@ class ControllerNode(FinalStatus, Node):
                            self.get_namespace())
         if delay is not None and delay != self.delay and self.model == 'robot':
             self.get_logger().info('delay_samples auto: compensating {} sample(s), the '
-                                   "link's median".format(delay))
+                                   "link's measurement (delay_auto)".format(delay))
             self.delay = delay
             self.mpc.set_delay(delay)
 
