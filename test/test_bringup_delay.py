@@ -4,12 +4,14 @@ import json
 import subprocess
 import sys
 
+import pytest
 from ros_helpers import child_env
 from t3mpc_ros.simulate import load_scenario_mapping
 import yaml
 
 
-def test_a_delayed_lockstep_run_equals_simulate(tmp_path):
+@pytest.mark.parametrize('name', ['robot_perturbed', 'chaotic'])
+def test_a_delayed_lockstep_run_equals_simulate(tmp_path, name):
     """
     Run the graph with a delay: it does what ClosedLoop does, to the last bit.
 
@@ -19,7 +21,7 @@ def test_a_delayed_lockstep_run_equals_simulate(tmp_path):
     controller compensates 2 (the estimator pairs with the same 2), so a wrong row or a
     wrong pairing anywhere changes the numbers.
     """
-    data = load_scenario_mapping('robot_perturbed')
+    data = load_scenario_mapping(name)
     data['plant'].update(input_delay=2, input_delay_jitter=1, input_delay_seed=3)
     data['delay_samples'] = 2
     data['duration'] = 2.5
@@ -37,12 +39,13 @@ def test_a_delayed_lockstep_run_equals_simulate(tmp_path):
         timeout=120)
     assert simulate.returncode == 0, simulate.stderr
     got = json.loads((tmp_path / 'bringup' / 'result.json').read_text())[0]
-    want = json.loads((tmp_path / 'simulate' / 'robot_perturbed' / 'result.json').read_text())
+    want = json.loads((tmp_path / 'simulate' / name / 'result.json').read_text())
     assert want['steps'] == got['steps'] == 125
     for key in ('rmse', 'rmse_after_settle', 'max_abs_u', 'estimator_rmse'):
         assert got[key] == want[key], key
     assert got['controller_diagnostics']['delay_samples'] == 2
-    # The delay cost something here (the compensation is not a no-op being compared).
+    # The reference previews the delay's rows more.
     params = yaml.safe_load((tmp_path / 'bringup' / 'params' / 'root_reference.yaml')
                             .read_text())
-    assert params['/**/reference']['ros__parameters']['preview_length'] == 27
+    horizon = 25 if name == 'robot_perturbed' else 10
+    assert params['/**/reference']['ros__parameters']['preview_length'] == horizon + 2

@@ -202,8 +202,10 @@ def test_a_scenario_rejects_a_bad_delay():
     data = load_scenario_mapping('robot_perturbed')
     with pytest.raises(SettingsError, match='delay_samples'):
         scenario_from_mapping(dict(data, delay_samples=-2), 'x')
-    with pytest.raises(SettingsError, match='needs model: robot'):
-        scenario_from_mapping(dict(load_scenario_mapping('chaotic'), delay_samples=1), 'x')
+    chained = load_scenario_mapping('chaotic')
+    chained = dict(chained, delay_samples=1, plant=dict(chained['plant'], model='chained'))
+    with pytest.raises(SettingsError, match='needs plant.model: paper'):
+        scenario_from_mapping(chained, 'x')
 
 
 def _run(name, plant_delay, compensated, eps=None):
@@ -242,3 +244,19 @@ def test_a_two_sample_delay_compensated_is_within_1_2_of_none(name, eps):
     assert fallbacks == plain_fallbacks == 0
     # The contrast: without the compensation the same delay costs more than 1.2 x.
     assert (uncompensated / plain).max() > 1.2
+
+
+def test_paper_mode_compensates_a_delay_on_the_three_input_plant():
+    """
+    Predict over the commands in flight with fhat frozen: x1 and x2 as undelayed.
+
+    x3 (fhat + u3, the estimate held over the 2 samples) doubled: 0.0067 against 0.0032
+    (measured); without the compensation the loop barely holds x3 (6.7, x 2000).
+    """
+    plain, _ = _run('chaotic', 0, 0)
+    compensated, fallbacks = _run('chaotic', 2, 2)
+    uncompensated, _ = _run('chaotic', 2, 0)
+    ratio = compensated / plain
+    assert (ratio[:2] <= 1.2).all() and ratio[2] <= 2.5, ratio
+    assert fallbacks == 0
+    assert uncompensated[2] / plain[2] > 100.0

@@ -53,6 +53,15 @@ def _count(name: str, value: Any, low: int, high: int) -> int:
     return int(value)
 
 
+def check_delay(delay_samples) -> int:
+    """Return delay_samples as an int, or raise ValueError naming it and what is allowed."""
+    if isinstance(delay_samples, bool) or not isinstance(delay_samples, (int, np.integer)) \
+            or not 0 <= delay_samples <= MAX_DELAY:
+        raise ValueError('delay_samples = {!r} is invalid: must be an integer in [0, {}] '
+                         '(0: no delay compensation)'.format(delay_samples, MAX_DELAY))
+    return int(delay_samples)
+
+
 class InputDelay:
     """
     The delay line of a plant's input (module docstring).

@@ -61,6 +61,7 @@ cannot, the QP stays feasible, keeps the u and du bounds, and violates y as litt
 penalty allows.  ``y_soft: false`` keeps the printed hard form for comparison.
 """
 
+from collections import deque
 from dataclasses import dataclass, field
 import math
 import time
@@ -68,6 +69,7 @@ from typing import Optional
 
 import numpy as np
 
+from t3mpc_ros.core.delay import check_delay
 from t3mpc_ros.core.settings import bounded, fail, MAX_WEIGHT, require_choice, require_ranges
 
 INF = math.inf
@@ -243,9 +245,13 @@ class PaperMPC:
     p = 3  #: inputs (u1, u2, V)
     q = 3  #: outputs
 
-    def __init__(self, settings: PaperMPCSettings = PaperMPCSettings()):
+    def __init__(self, settings: PaperMPCSettings = PaperMPCSettings(),
+                 delay_samples: int = 0):
         self.settings = settings
         s = settings
+        #: The input delay compensated on the three-input plant (:meth:`step`), samples.
+        self.delay = check_delay(delay_samples)
+        self._inflight = deque([(0.0, 0.0, 0.0)] * self.delay, maxlen=max(self.delay, 1))
         n, p, q, ny, nu = self.n, self.p, self.q, s.ny, s.nu
         Ad, Bd, Dd_unit = discrete_model(s)
         # Augmented model (32).
@@ -467,6 +473,10 @@ class PaperMPC:
         """Forget the previous input (default: zero) and the warm start."""
         self.v_prev = np.zeros(self.p) if v_prev is None else np.asarray(v_prev, float).copy()
         self._solver.warm_start(x=np.zeros(self.n_dv + self.n_slack))
+        if self.delay:
+            # The three-input plant holds (u1, u2, u3) = (v1, v2, V + alpha x1 - fhat); at
+            # rest (the default) all zero, else the v given with its u3 unknown: V.
+            self._inflight.extend([tuple(self.v_prev.tolist())] * self.delay)
 
     def solve(self, x, w, d_hat: float = 0.0) -> MPCStep:
         """
@@ -546,13 +556,43 @@ class PaperMPC:
         if not math.isfinite(fhat):
             self.counters.rejected += 1
             fhat = 0.0
+        if self.delay:
+            x = self.predict_delayed(x, fhat)
         parts = self._solve(x, w, d_hat)
         v = parts[0]
         if parts[1] == 'rejected_nonfinite':
+            if self.delay:
+                self._inflight.append((0.0, 0.0, 0.0))
             return MPCStep(v, v.copy(), *parts[1:])
         u1, u2, V = v.tolist()
         u3 = V + self.settings.alpha * float(x[0]) - fhat
+        if self.delay:
+            self._inflight.append((u1, u2, u3))
         return MPCStep(v, np.array([u1, u2, u3]), *parts[1:])
+
+    def set_delay(self, delay_samples: int) -> None:
+        """Compensate ``delay_samples`` from the next step on (the newest commands kept)."""
+        delay = check_delay(delay_samples)
+        old = list(self._inflight)[-delay:] if delay and self.delay else []
+        pad = [old[0] if old else (0.0, 0.0, 0.0)] * (delay - len(old))
+        self.delay = delay
+        self._inflight = deque(pad + old, maxlen=max(delay, 1))
+
+    def predict_delayed(self, x, fhat: float) -> np.ndarray:
+        """
+        Return the state ``delay`` samples after x, through the commands in flight.
+
+        The three-input plant's x1' = u1, x2' = u2, x3' = fhat + u3 with the inputs held and
+        fhat frozen: exact when fhat = F + d is constant over the delay.
+
+        With ``delay_samples`` = D the caller passes the reference of samples k + D + 1 ..
+        to :meth:`step`, which plans from this state (core.robot_mpc, *Input delay*).
+        """
+        x1, x2, x3 = (float(v) for v in x)
+        T = self.settings.T
+        for u1, u2, u3 in list(self._inflight)[-self.delay:] if self.delay else ():
+            x1, x2, x3 = x1 + T * u1, x2 + T * u2, x3 + T * (fhat + u3)
+        return np.array([x1, x2, x3])
 
     def two_input_command(self, x, w, fhat: float, d_hat: float = 0.0) -> MPCStep:
         """

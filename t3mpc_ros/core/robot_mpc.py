@@ -148,7 +148,7 @@ from typing import Callable, Tuple, Union
 
 import numpy as np
 
-from t3mpc_ros.core.delay import MAX_DELAY
+from t3mpc_ros.core.delay import check_delay
 from t3mpc_ros.core.mpc_paper import osqp_time_limit
 from t3mpc_ros.core.settings import (bounded, fail, MAX_WEIGHT, require_choice, require_finite,
                                      require_ranges)
@@ -174,15 +174,6 @@ MANOEUVRE_SHARE = 0.5
 
 Estimate = Union[None, Callable[[np.ndarray], Tuple[float, np.ndarray]],
                  Tuple[float, np.ndarray]]
-
-
-def check_delay(delay_samples) -> int:
-    """Return delay_samples as an int, or raise ValueError naming it and what is allowed."""
-    if isinstance(delay_samples, bool) or not isinstance(delay_samples, (int, np.integer)) \
-            or not 0 <= delay_samples <= MAX_DELAY:
-        raise ValueError('delay_samples = {!r} is invalid: must be an integer in [0, {}] '
-                         '(0: no delay compensation)'.format(delay_samples, MAX_DELAY))
-    return int(delay_samples)
 
 
 def _weights(obj, name, value, n, positive=False):

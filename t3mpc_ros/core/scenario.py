@@ -155,9 +155,6 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> 
     if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= MAX_DELAY:
         raise SettingsError('{}: delay_samples = {!r} is invalid: must be an integer in [0, {}] '
                             '(0: no delay compensation)'.format(source, delay, MAX_DELAY))
-    if delay and model != 'robot':
-        raise SettingsError('{}: delay_samples = {} needs model: robot (the paper-mode MPC '
-                            'does not compensate a delay)'.format(source, delay))
     sections = {key: _section(data, key, source) for key in _SECTIONS}
     plant = from_mapping(PlantSettings, sections['plant'], source + ': plant')
     steps = int(round(duration / plant.T))
@@ -165,6 +162,11 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> 
         raise SettingsError('{}: duration = {} with settle_time = {} and T = {} leaves no sample '
                             'after the settling time: make duration >= settle_time + 2 T'.format(
                                 source, duration, settle, plant.T))
+    if delay and model == 'paper' and plant.model != 'paper':
+        raise SettingsError('{}: delay_samples = {} in paper mode needs plant.model: paper '
+                            '(the two-input command of (22) cannot be predicted over the '
+                            'delay; robot mode compensates it on a chained or unicycle '
+                            'plant)'.format(source, delay))
     if model == 'paper' and plant.model == 'unicycle':
         raise SettingsError('{}: plant.model = unicycle needs model: robot (the paper-mode MPC '
                             'commands chained or three-input plants)'.format(source))
@@ -252,7 +254,7 @@ def make_estimator(scenario: Scenario) -> Optional[OnlineEstimator]:
 def make_controller(scenario: Scenario):
     """Return the scenario's MPC (PaperMPC or RobotMPC)."""
     if scenario.model == 'paper':
-        return PaperMPC(scenario.mpc)
+        return PaperMPC(scenario.mpc, scenario.delay_samples)
     return RobotMPC(scenario.robot_mpc, scenario.delay_samples)
 
 

@@ -43,7 +43,8 @@ counted.  A non-finite command is never published: it is replaced by zero and co
 On shutdown (SIGINT/SIGTERM) a real-time controller publishes one zero command (a hard
 stop: the node is going away), and every controller a last status with its final counters.
 
-Input delay (robot mode, ``delay_samples`` = D > 0; core.robot_mpc, *Input delay*): the
+Input delay (``delay_samples`` = D > 0, robot mode or paper mode on the three-input plant;
+core.robot_mpc, *Input delay*, core.mpc_paper.PaperMPC.predict_delayed): the
 command for the state of sample k acts from sample k + D, so the MPC plans from the state
 predicted D samples on through the commands still in flight, with the reference of the
 samples k + D + 1 .. (lockstep: preview rows D .., the reference publishing D more rows;
@@ -104,7 +105,8 @@ SPECS = [
     ParamSpec('estimate_wait', 0.01, 'real time: a state whose estimate has not come this long '
               'after it is answered with the newest estimate (checked every T by the deadline '
               'timer; counted as late_estimates)', range=(0.0, 1.0), unit='s'),
-    ParamSpec('delay_samples', 0, 'robot mode: the input delay compensated, in samples (the '
+    ParamSpec('delay_samples', 0, 'the input delay compensated (robot mode, or paper mode on '
+              'the three-input plant), in samples (the '
               'command for the state of sample k acts from sample k + delay_samples: the MPC '
               'plans from the state predicted over the commands in flight); 0 = none, -1 = '
               "auto (the serial bridge's measurement of this namespace, delay_auto on "
@@ -214,8 +216,10 @@ class ControllerNode(FinalStatus, Node):
 
     # ------------------------------------------------------------- settings
     def _cross_check(self, proposed):
-        if proposed['model'] == 'paper' and proposed['delay_samples'] != 0:
-            return 'delay_samples needs model robot (paper mode compensates no delay): set 0'
+        if proposed['model'] == 'paper' and proposed['delay_samples'] != 0 and \
+                proposed['plant_model'] != 'paper':
+            return ('delay_samples in paper mode needs plant_model paper (the two-input '
+                    'command of (22) is not predicted over the delay): set 0')
         if proposed['model'] == 'paper' and proposed['plant_model'] == 'unicycle':
             return 'plant_model unicycle needs model robot (paper mode has no cmd_vel)'
         if proposed['model'] == 'robot' and proposed['plant_model'] == 'paper':
@@ -229,7 +233,7 @@ class ControllerNode(FinalStatus, Node):
         old = getattr(self, 'mpc', None)
         if self.model == 'paper':
             settings = paper_mpc_settings(values)
-            self.mpc = PaperMPC(settings)
+            self.mpc = PaperMPC(settings, self.delay)
             if old is not None:
                 self.mpc.reset(old.v_prev)
             self.n = settings.ny
@@ -322,7 +326,8 @@ class ControllerNode(FinalStatus, Node):
         from t3mpc_ros.nodes.common import status_values
         delay = auto_delay(((st.name, status_values(st)) for st in msg.status),
                            self.get_namespace())
-        if delay is not None and delay != self.delay and self.model == 'robot':
+        if delay is not None and delay != self.delay and \
+                (self.model == 'robot' or self.plant_model == 'paper'):
             self.get_logger().info('delay_samples auto: compensating {} sample(s), the '
                                    "link's measurement (delay_auto)".format(delay))
             self.delay = delay
