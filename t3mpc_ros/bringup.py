@@ -226,7 +226,9 @@ def write_radio_files(scenario: Scenario, ns: str, directory: Path,
               'command_input': 'cmd_vel', 'use_sim_time': False,
               # A fresh key per run (write_link_key), so its counter starts at 0.
               'counter_file': str((directory / '{}.counter'.format(tag)).resolve()),
-              'counter_file_init': True}
+              'counter_file_init': True,
+              # The emulator reports the pose after its tick's step (core.delay).
+              'delay_pose_lead': 1}
     with open(bridge, 'w', encoding='utf-8') as handle:
         yaml.safe_dump({'/**/serial_bridge': {'ros__parameters': values}}, handle,
                        default_flow_style=None, sort_keys=True)

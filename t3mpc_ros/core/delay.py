@@ -29,8 +29,9 @@ the state it answers.  0 is the undelayed loop (:class:`~t3mpc_ros.core.scenario
 without delay: z_k, then u_k over [t_k, t_k+1]).  On the emulated robot
 (t3mpc_ros.robot_emulator) the telemetry of tick n carries the pose after the step of tick
 n, which integrated the command applied at that tick: a command applied at tick m answering
-the pose of tick n has delay m - 1 - n (``pose_lead`` = 1, the default).  A robot that
-reports the pose measured before its tick's step has ``pose_lead`` = 0.
+the pose of tick n has delay m - 1 - n (``pose_lead`` = 1).  The t3robot firmware reports
+the pose its odometry measured at the tick, before the tick's command acts: delay m - n
+(``pose_lead`` = 0, serial_bridge's default).
 
 Numpy only; no ROS.
 """

@@ -206,6 +206,11 @@ SPECS = [
               unit='s'),
     ParamSpec('poll_period', 0.005, 'period of the non-blocking read of the port',
               range=(0.001, 0.02), unit='s', read_only=True),
+    ParamSpec('delay_pose_lead', 0, 'for the delay measurement (core.delay, issue 23): 0 when '
+              'the telemetry of tick n carries the pose measured at the tick (the t3robot '
+              'firmware), 1 when it carries the pose after the step of the tick '
+              '(robot_emulator; bringup --plant radio sets it)', range=(0, 1),
+              read_only=True),
     ParamSpec('theta_limit_deg', 89.0, 'a telemetry heading beyond this is not published as '
               'state (the chained map z2 = tan(theta) needs |theta| < 90 deg)',
               range=(1.0, 89.9), unit='deg'),
@@ -376,7 +381,7 @@ class SerialBridgeNode(Node):
         # Issue 23: the state-to-application delay, from the link's own facts (core.delay).
         self.delay_meter = LinkDelayMeter(
             protocol.RATE_HZ ** -1.0, protocol.wire_length(protocol.FrameType.TELEMETRY) *
-            10.0 / self.baud)
+            10.0 / self.baud, pose_lead=values['delay_pose_lead'])
         self._open(startup=True)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(SEND_PERIOD, self._on_send, clock=wall)
