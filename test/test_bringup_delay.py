@@ -49,3 +49,29 @@ def test_a_delayed_lockstep_run_equals_simulate(tmp_path, name):
                             .read_text())
     horizon = 25 if name == 'robot_perturbed' else 10
     assert params['/**/reference']['ros__parameters']['preview_length'] == horizon + 2
+
+
+def test_the_radio_path_measures_its_delay_and_the_controller_takes_it(tmp_path):
+    """
+    Run bringup --plant radio with --delay-samples auto: the bridge's measurement arrives.
+
+    The distribution is in result.json (``link_delay``) and the controller compensates what
+    the bridge reported (``delay_from`` link).  Loose bounds only (a loaded machine answers
+    later): a command cannot act before the sample after its state.
+    """
+    out = tmp_path / 'radio'
+    run = subprocess.run(
+        [sys.executable, '-m', 't3mpc_ros.bringup', '--plant', 'radio', '--scenario',
+         'robot_perturbed', '--duration', '6', '--delay-samples', 'auto', '--out', str(out)],
+        env=child_env(), cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert (out / 'result.json').exists(), run.stdout + run.stderr
+    result = json.loads((out / 'result.json').read_text())[0]
+    delay = result['link_delay']
+    assert delay is not None, run.stdout + run.stderr
+    assert delay['count'] >= 10         # of about 300 states (fewer answered under load)
+    assert 1 <= delay['min'] <= delay['median'] <= delay['p75'] <= delay['max']
+    assert delay['histogram'].count(':') >= 1
+    status = result['controller_diagnostics']
+    assert status['delay_from'] == 'link' and status['delay_samples'] >= 1
+    params = yaml.safe_load((out / 'params' / 'root_controller.yaml').read_text())
+    assert params['/**/controller']['ros__parameters']['delay_samples'] == -1
