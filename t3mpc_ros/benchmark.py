@@ -6,7 +6,7 @@ Usage::
     benchmark realtime [--quick] [--out DIR] [--robots 1,2,5,10,20] [--duration S]
                        [--scenarios NAME,...]
                        [--compose auto|processes|per-kind|per-robot|single] [--cpu-hog]
-                       [--no-floor] [--radio NAME,...] [--no-radio]
+                       [--no-floor] [--radio NAME,...] [--no-radio | --only-radio]
                        [--radio-delay N|auto]
     benchmark compute [--quick] [--json FILE] [--markdown FILE] [--against REV]
     benchmark graph [--quick] [--out DIR]
@@ -38,7 +38,8 @@ Then the radio path's rows (:mod:`t3mpc_ros.bench_radio`; ``--radio``, default
 robot_feasible, robot_perturbed and robot_chaotic; ``--no-radio`` skips them): each
 scenario over serial_bridge and the robot emulator without delay compensation and with it
 (``--radio-delay``, default auto: the bridge's measurement), side by side, against
-lockstep, with the measured delay, the fallbacks by cause and the compute p99.
+lockstep, with the measured delay, the fallbacks by cause and the compute p99
+(``--only-radio``: these rows alone).
 ``--quick``: one robot, the first scenario, 5 s, no radio rows.  A run that did not
 complete (a plant that stopped at its theta limit, a timeout) is kept with what it
 measured, marked
@@ -317,6 +318,8 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
     parser.add_argument('--radio', default=','.join(RADIO_SCENARIOS),
                         help='scenarios of the radio rows (default: the three robot ones)')
     parser.add_argument('--no-radio', action='store_true', help='skip the radio rows')
+    parser.add_argument('--only-radio', action='store_true',
+                        help='the radio rows alone (no simulated-plant rows, no floor)')
     parser.add_argument('--radio-delay', default='auto',
                         help='delay_samples of the compensated radio runs (N or auto)')
     args = parser.parse_args(argv)
@@ -334,7 +337,12 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         load = os.getloadavg()
         started = time.monotonic()
-        lockstep = {s: lockstep_result(s, duration, out / 'lockstep') for s in scenarios}
+        if args.only_radio and args.no_radio:
+            raise BenchmarkError('--only-radio and --no-radio exclude each other')
+        if args.only_radio:
+            counts = []
+        lockstep = {s: lockstep_result(s, duration, out / 'lockstep') for s in scenarios
+                    if counts}
         rows = []
         for i, robots in enumerate(counts):
             for scenario in (scenarios if i == 0 else scenarios[:1]):
@@ -347,7 +355,7 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
                 print(table(rows[-1:], os.getloadavg(), args.cpu_hog).splitlines()[-1],
                       flush=True)
         floors = []
-        if not args.no_floor:
+        if not (args.no_floor or args.only_radio):
             from t3mpc_ros.bench_floor import floor
             floors = [floor(compose, duration, out / 'floor') for compose in FLOOR_COMPOSE]
         radio_rows, radio_load = _radio_rows(args, duration, out)
@@ -363,7 +371,8 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
     with open(out / 'realtime.json', 'w', encoding='utf-8') as handle:
         json.dump(report, handle, indent=2, sort_keys=True)
     print()
-    print(table(rows, load, args.cpu_hog))
+    if rows:
+        print(table(rows, load, args.cpu_hog))
     if floors:
         print()
         print(floor_table(floors))

@@ -198,3 +198,29 @@ def test_cpu_per_sample_interpolates_between_the_first_and_the_last_sample():
     # CPU 0.75 s at 1.5 s, 3.5 s at 5.0 s: 2.75 s over 100 samples.
     assert bench_graph.cpu_per_sample(cpu, run) == pytest.approx(27.5)
     assert bench_graph.cpu_per_sample(cpu, dict(run, last_sample_s=7.0)) is None
+
+
+def test_radio_rows_count_fallbacks_by_cause_and_show_the_delay():
+    from t3mpc_ros.bench_radio import fallback_causes, radio_row, radio_table
+    assert fallback_causes('fallback_run_time_limit_reached=63 solved=900 '
+                           'fallback_interrupted=1 solved inaccurate=12') == {
+        'run_time_limit_reached': 63, 'interrupted': 1}
+    assert fallback_causes('') == {}
+    result = {'rmse_after_settle': [0.02, 0.8, 0.03],
+              'controller_diagnostics': {'delay_samples': 2, 'fallbacks': 3, 'steps': 1000,
+                                         'statuses': 'fallback_max_iter_reached=3 solved=997',
+                                         'compute_p99_us': 4200.0, 'latency_median_ms': 4.1,
+                                         'latency_p99_ms': 9.0},
+              'link_delay': {'median': 2, 'p90': 3, 'histogram': '2:700 3:150'}}
+    row = radio_row('robot_perturbed', 'auto', result,
+                    {'rmse_after_settle': [0.01, 0.8, 0.02]}, None)
+    assert row['ratio'] == pytest.approx([2.0, 1.0, 1.5])
+    assert row['fallback_causes'] == {'max_iter_reached': 3} and row['compensated'] == 2
+    line = radio_table([row], (1.0, 2.0, 3.0), 90.0).splitlines()[-1]
+    assert line.startswith('| robot_perturbed | auto | 2 | 0.0200 / 0.8000 / 0.0300 |')
+    assert '2 / 3 (2:700 3:150)' in line and '3 (max_iter_reached 3)' in line
+    assert '| 4.2 | 4.1 / 9.0 |' in line
+    # A run with no result keeps its row, marked.
+    empty = radio_row('robot_feasible', '0', {}, {'rmse_after_settle': [0.1, 0.1, 0.1]},
+                      'exited with code 3')
+    assert 'robot_feasible (incomplete)' in radio_table([empty], (0.0, 0.0, 0.0), None)
