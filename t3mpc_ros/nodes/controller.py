@@ -51,7 +51,7 @@ samples k + D + 1 .. (lockstep: preview rows D .., the reference publishing D mo
 real time: the preview at the state's time + D T).  ``delay_samples: -1`` (auto) takes D
 from the link's measurement (``delay_auto`` in the serial bridge's /diagnostics status of
 this namespace, core.delay), 0 until one comes; ``delay_samples`` on /diagnostics is the D
-in use.
+in use (``delay_from``: parameter or link).
 """
 
 from collections import deque
