@@ -103,20 +103,22 @@ def radio_table(rows: List[dict], load: tuple, reference: Optional[float]) -> st
             ', 10^6 Python additions in {:.0f} ms'.format(reference)),
         '',
         '| scenario | delay_samples | compensated | RMSE after settling x1 / x2 / x3 | '
-        'lockstep | ratio | delay median / p90 (histogram) | fallbacks (causes) | '
-        'compute p99 [ms] | latency median / p99 [ms] |',
-        '|---|---|---|---|---|---|---|---|---|---|']
+        'lockstep | ratio | excess over lockstep | delay median / p90 (histogram) | '
+        'fallbacks (causes) | compute p99 [ms] | latency median / p99 [ms] |',
+        '|---|---|---|---|---|---|---|---|---|---|---|']
     for row in rows:
         link = row.get('link_delay') or {}
         causes = ', '.join('{} {}'.format(k, v) for k, v in
                            sorted(row['fallback_causes'].items())) or 'none'
         p99 = row.get('compute_p99_us')
-        lines.append('| {}{} | {} | {} | {} | {} | {} | {} / {} ({}) | {} ({}) | {} | {} / {} |'
+        lines.append('| {}{} | {} | {} | {} | {} | {} | {} | {} / {} ({}) | {} ({}) | {} | '
+                     '{} / {} |'
                      .format(row['scenario'], ' (incomplete)' if row.get('failure') else '',
                              row['delay_samples'], _num(row.get('compensated')),
                              ' / '.join(_num(v) for v in row['rmse_after_settle']),
                              ' / '.join(_num(v) for v in row['lockstep_rmse_after_settle']),
                              ' / '.join(_num(v, 2) for v in row['ratio']),
+                             ' / '.join(_num(v) for v in row['excess']),
                              _num(link.get('median')), _num(link.get('p90')),
                              link.get('histogram', ''), _num(row.get('fallbacks')), causes,
                              _num(None if p99 is None else p99 / 1000.0, 1),

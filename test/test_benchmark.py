@@ -218,6 +218,7 @@ def test_radio_rows_count_fallbacks_by_cause_and_show_the_delay():
     assert row['fallback_causes'] == {'max_iter_reached': 3} and row['compensated'] == 2
     line = radio_table([row], (1.0, 2.0, 3.0), 90.0).splitlines()[-1]
     assert line.startswith('| robot_perturbed | auto | 2 | 0.0200 / 0.8000 / 0.0300 |')
+    assert '| 2.00 / 1.00 / 1.50 | 0.0100 / 0.0000 / 0.0100 |' in line
     assert '2 / 3 (2:700 3:150)' in line and '3 (max_iter_reached 3)' in line
     assert '| 4.2 | 4.1 / 9.0 |' in line
     # A run with no result keeps its row, marked.
