@@ -18,6 +18,9 @@ errors, missing keys take the documented defaults)::
     rls: {...}               EstimatorSettings
     divergence_error: 50.0   the run stops as diverged when |z_i - r_i| exceeds it [m]
     max_fallback_share: 0.1  a run whose share of fallback steps exceeds it is flagged
+    delay_samples: 0         the input delay [samples] the controller compensates and the
+                             estimator pairs its inputs with (robot mode; 0 = none; the
+                             plant's own delay is plant.input_delay, core.delay)
 
 Bounds (docs/errors.md): duration <= MAX_DURATION (one day of simulated time) and at least
 one sample after settle_time.  A run *diverges* when the plant state becomes non-finite
@@ -30,6 +33,7 @@ one sample after settle_time.  A run *diverges* when the plant state becomes non
 so that a lockstep ROS run can be compared with it number for number.
 """
 
+from collections import deque
 from dataclasses import dataclass, field, replace
 import gc
 import math
@@ -38,19 +42,21 @@ from typing import Any, Dict, List, Mapping, Optional
 
 import numpy as np
 
+from t3mpc_ros.core.delay import MAX_DELAY
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
 from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.plants import make_plant, PlantSettings
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
-from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
+from t3mpc_ros.core.robot_mpc import (chained_to_command, command_to_chained, RobotMPC,
+                                      RobotMPCSettings)
 from t3mpc_ros.core.settings import from_mapping, SettingsError
 
 MODELS = ('paper', 'robot')
 ESTIMATORS = ('t3', 'it2', 't1', 'none')
 _TOP_KEYS = {'name', 'description', 'duration', 'settle_time', 'model', 'estimator', 'plant',
              'reference', 'mpc', 'robot_mpc', 'fuzzy', 'rls', 'divergence_error',
-             'max_fallback_share'}
+             'max_fallback_share', 'delay_samples'}
 _SECTIONS = ('plant', 'reference', 'mpc', 'robot_mpc', 'fuzzy', 'rls')
 #: Longest simulated run [s]: one day (4.3 M samples at T = 0.02 s).
 MAX_DURATION = 86400.0
@@ -78,6 +84,7 @@ class Scenario:
     rls: EstimatorSettings
     divergence_error: float = DIVERGENCE_ERROR
     max_fallback_share: float = MAX_FALLBACK_SHARE
+    delay_samples: int = 0
 
     @property
     def steps(self) -> int:
@@ -144,6 +151,10 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> 
                          data.get('divergence_error', DIVERGENCE_ERROR), *DIVERGENCE_ERROR_RANGE)
     share = _number(source, 'max_fallback_share',
                     data.get('max_fallback_share', MAX_FALLBACK_SHARE), 0.0, 1.0)
+    delay = data.get('delay_samples', 0)
+    if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= MAX_DELAY:
+        raise SettingsError('{}: delay_samples = {!r} is invalid: must be an integer in [0, {}] '
+                            '(0: no delay compensation)'.format(source, delay, MAX_DELAY))
     sections = {key: _section(data, key, source) for key in _SECTIONS}
     plant = from_mapping(PlantSettings, sections['plant'], source + ': plant')
     steps = int(round(duration / plant.T))
@@ -151,6 +162,11 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> 
         raise SettingsError('{}: duration = {} with settle_time = {} and T = {} leaves no sample '
                             'after the settling time: make duration >= settle_time + 2 T'.format(
                                 source, duration, settle, plant.T))
+    if delay and model == 'paper' and plant.model != 'paper':
+        raise SettingsError('{}: delay_samples = {} in paper mode needs plant.model: paper '
+                            '(the two-input command of (22) cannot be predicted over the '
+                            'delay; robot mode compensates it on a chained or unicycle '
+                            'plant)'.format(source, delay))
     if model == 'paper' and plant.model == 'unicycle':
         raise SettingsError('{}: plant.model = unicycle needs model: robot (the paper-mode MPC '
                             'commands chained or three-input plants)'.format(source))
@@ -185,7 +201,7 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = 'scenario') -> 
                                 source, list(rls.inputs), len(rls.inputs), fuzzy.n_inputs))
     return Scenario(str(data.get('name', source)), str(data.get('description', '')),
                     duration, settle, model, estimator, plant, reference, mpc,
-                    robot, fuzzy, rls, divergence, share)
+                    robot, fuzzy, rls, divergence, share, delay)
 
 
 @dataclass
@@ -238,8 +254,8 @@ def make_estimator(scenario: Scenario) -> Optional[OnlineEstimator]:
 def make_controller(scenario: Scenario):
     """Return the scenario's MPC (PaperMPC or RobotMPC)."""
     if scenario.model == 'paper':
-        return PaperMPC(scenario.mpc)
-    return RobotMPC(scenario.robot_mpc)
+        return PaperMPC(scenario.mpc, scenario.delay_samples)
+    return RobotMPC(scenario.robot_mpc, scenario.delay_samples)
 
 
 def horizon(scenario: Scenario) -> int:
@@ -278,6 +294,21 @@ def divergence(scenario: Scenario, t: float, z: Any, r: Any) -> str:
     return ''
 
 
+def applied_chained(sent, x2: float, plant_model: str) -> np.ndarray:
+    """
+    Return the chained inputs a command acts with at tan(theta) = x2 (the input delay).
+
+    :param sent: (x2 of the state it answered, its chained inputs there), as the controller
+        published them.  A unicycle applies the (v, omega) they stand for, whose chained
+        inputs at the heading it has when the command acts differ (u1 = v cos theta, u2 =
+        omega / cos^2 theta); a chained plant applies the chained inputs as they are.
+    """
+    x2_sent, u = sent
+    if plant_model != 'unicycle':
+        return u
+    return command_to_chained(x2, chained_to_command(x2_sent, u))
+
+
 class ClosedLoop:
     """
     The closed loop of one scenario, one sample at a time.
@@ -296,6 +327,12 @@ class ClosedLoop:
         self.n = horizon(scenario)
         self.u_prev = np.zeros(self.plant.n_inputs)      # last command applied
         self.u_chained_prev = np.zeros(3 if scenario.plant.model == 'paper' else 2)
+        # delay_samples = D: the controller plans for sample k + D, and the estimator pairs
+        # the sample [k, k + 1] with the command of sample k - D (the chained commands of
+        # the last D + 1 samples, oldest first; at rest before the first), as the nodes do.
+        self.delay = scenario.delay_samples
+        self._sent = deque([(0.0, self.u_chained_prev.copy())] * (self.delay + 1),
+                           maxlen=self.delay + 1)
         self.trace = Trace()
         self.k = 0
         self.ok = True
@@ -327,6 +364,7 @@ class ClosedLoop:
         :param fhat: estimate of F + d at z.
         :param grad: its gradient with respect to z.
         """
+        k = k + self.delay          # the sample the command will first act over
         preview = self.reference.preview(k, self.n)
         if self.scenario.model == 'paper':
             if self.plant.n_inputs == 3:
@@ -367,6 +405,10 @@ class ClosedLoop:
             u_chained = command_to_chained(z[1], u)
         else:
             u_chained = np.asarray(u, float)
+        u_before = self.u_chained_prev
+        if self.delay:
+            self._sent.append((float(z[1]), u_chained))
+            u_chained = applied_chained(self._sent[0], z[1], self.scenario.plant.model)
         plant_step = self.plant.step(u)
         # F(z_k) + d(t_k), which the plant evaluates for its step (plant.truth() before it).
         tr.truth.append(plant_step.truth)
@@ -375,7 +417,7 @@ class ClosedLoop:
             target = identification_target(z, u_chained, self.plant.chained_state,
                                            self.scenario.plant.T,
                                            target_model(self.scenario.plant.model))
-            self.estimator.update(z, self.u_chained_prev, target)
+            self.estimator.update(z, u_before, target)
         tr.compute.append(compute + time.perf_counter() - start)
         self.u_prev = np.asarray(u, float)
         self.u_chained_prev = u_chained

@@ -9,12 +9,17 @@ forgetting, core.fuzzy), then publishes fhat(z_k) and its gradient.  With use_si
 (lockstep) states and controls are paired by their stamps, exactly as the offline loop
 does; in real time the newest control is used, and a state that does not follow the
 previous one by T (+-T/2, from the stamps) is predicted at but not learnt from
-(``skipped_updates``).  ``~/reset`` (std_srvs/Trigger) forgets
+(``skipped_updates``).  With an input delay (``delay_samples`` = D, as the controller's)
+the input that acted over a sample is the command answering the state D samples earlier,
+and each sample is paired with that one (lockstep: the control stamped t_{k-D}; real time:
+the command D before the newest); -1 (auto) takes D from the link's measurement, as the
+controller does.  ``~/reset`` (std_srvs/Trigger) forgets
 what was learnt (theta = 0, P = p0 I).  ``estimator: none`` publishes zeros.  Its status
 on /diagnostics counts the messages published per topic (and a last one at shutdown has
 the final counts).
 """
 
+from collections import deque
 import math
 
 from geometry_msgs.msg import Vector3Stamped
@@ -25,8 +30,11 @@ from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+from t3mpc_ros.core.delay import AUTO, auto_delay, MAX_DELAY
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
+from t3mpc_ros.core.plants import PLANT_MODELS
+from t3mpc_ros.core.scenario import applied_chained
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, MultiArrayBuffer,
                                     PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import ESTIMATE_LABELS, estimate_message
@@ -43,6 +51,15 @@ SPECS = [
               "(z3' = F + z2 u1 + d) or paper (z3' = F + d + u3)",
               choices=('chained', 'paper'), read_only=True),
     ParamSpec('T', 0.02, 'sample time', range=(1e-4, 1.0), unit='s', read_only=True),
+    ParamSpec('plant_model', 'chained', 'what the commands drive, for the input delay: '
+              "unicycle (a command's (v, omega) act at the heading the robot has when they "
+              'act: its chained inputs are taken there) or chained / paper (as published)',
+              choices=PLANT_MODELS, read_only=True),
+    ParamSpec('delay_samples', 0, "the input delay in samples, as the controller's: each "
+              'sample is paired with the command answering the state this many samples '
+              'before (the input that acted over it); 0 = none, -1 = auto (the serial '
+              "bridge's measurement of this namespace, delay_auto on /diagnostics)",
+              range=(AUTO, MAX_DELAY), read_only=True),
 ] + settings_specs(FuzzySettings, 'fuzzy', skip=('kind',),
                    read_only=('n_inputs', 'centers', 'spread_left', 'spread_right',
                               'alpha_lower', 'alpha_upper', 'input_scale', 'clip_margin'),
@@ -74,6 +91,19 @@ class EstimatorNode(FinalStatus, Node):
         self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
         self.create_subscription(Vector3Stamped, 'control', self._on_control, QOS_DATA)
         self.create_service(Trigger, '~/reset', self._on_reset)
+        self.plant_model = values['plant_model']
+        self.delay_auto = values['delay_samples'] == AUTO
+        self.delay = 0 if self.delay_auto else values['delay_samples']
+        # Real time: the newest commands, oldest first (the one D before the newest acted).
+        self.recent_controls = deque(maxlen=MAX_DELAY + 1)
+        self._headings = {}      # state stamp [ns] -> its x2 (what its command was made at)
+        if self.delay_auto:
+            from diagnostic_msgs.msg import DiagnosticArray
+            from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS, \
+                status_values
+            self._status_values = status_values
+            self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                                     self._on_diagnostics, QOS_DIAGNOSTICS)
         self.diagnostics = Diagnostics(self, 'estimator')
         self.states = {}         # lockstep: k -> z_k
         self.controls = {}       # lockstep: k -> u_k
@@ -107,12 +137,27 @@ class EstimatorNode(FinalStatus, Node):
 
     def _on_control(self, msg: Vector3Stamped):
         u = self._vector(msg)[:self.n_u]
+        # The heading of the state it answers (by its stamp: a command re-sent for an
+        # older sample must not take the newest state's).
+        stamp_ns = Time.from_msg(msg.header.stamp).nanoseconds
+        x2 = self._headings.get(stamp_ns)
+        if x2 is None:
+            x2 = 0.0 if self.prev is None else float(self.prev[1][1])
+        sent = (x2, u)
         if self.lockstep:
-            self.controls[self._k(msg.header.stamp)] = u
+            self.controls[self._k(msg.header.stamp)] = sent
             self._trim(self.controls)
             self._process()
         else:
-            self.last_control = u
+            self.recent_controls.append(sent)
+            if len(self.recent_controls) > self.delay:
+                self.last_control = self.recent_controls[-1 - self.delay]
+
+    def _on_diagnostics(self, msg):
+        delay = auto_delay(((st.name, self._status_values(st)) for st in msg.status),
+                           self.get_namespace())
+        if delay is not None:
+            self.delay = delay
 
     def _on_state(self, msg: Vector3Stamped):
         z = self._vector(msg)
@@ -125,7 +170,8 @@ class EstimatorNode(FinalStatus, Node):
             self._trim(self.states)
             self._process()
             return
-        u = self.last_control if self.last_control is not None else np.zeros(self.n_u)
+        u = self._applied(self.last_control) if self.last_control is not None \
+            else np.zeros(self.n_u)
         k = 0 if self.prev is None else self.prev[0] + 1
         # The identification target is over one sample: a state that does not follow the
         # previous one by T (a sample lost, or a plant that caught up after a stall) is
@@ -138,6 +184,17 @@ class EstimatorNode(FinalStatus, Node):
             self.skipped_updates += 1
         self._sample(k, z, msg.header.stamp, u, learn)
 
+    def _applied(self, sent):
+        """
+        Return the chained input the command ``sent`` = (x2 of its state, u) acted with.
+
+        It acted over the sample that starts at the last state published (self.prev), and
+        its chained inputs are taken there, as the offline loop takes them.
+        """
+        if not self.delay or self.prev is None:
+            return sent[1]            # it acts at the state it answered
+        return applied_chained(sent, self.prev[1][1], self.plant_model)
+
     @staticmethod
     def _trim(table):
         while len(table) > MAX_PENDING:
@@ -147,10 +204,11 @@ class EstimatorNode(FinalStatus, Node):
         """Lockstep: publish every sample whose state (and previous control) is in."""
         while self.k_next in self.states:
             k = self.k_next
-            if k > 0 and (k - 1) not in self.controls:
-                return                       # wait for u_{k-1}
+            j = k - 1 - self.delay           # the command that acted over [k - 1, k]
+            if j >= 0 and j not in self.controls:
+                return                       # wait for u_j
             z, stamp = self.states.pop(k)
-            u = self.controls.pop(k - 1, np.zeros(self.n_u)) if k > 0 else np.zeros(self.n_u)
+            u = self._applied(self.controls.pop(j)) if j >= 0 else np.zeros(self.n_u)
             self._sample(k, z, stamp, u)
             self.k_next = k + 1
 
@@ -180,6 +238,9 @@ class EstimatorNode(FinalStatus, Node):
             self.pub.publish(self.last_message)
         self.published += 1
         self.prev = (k, z, u_last)
+        if self.delay or self.delay_auto:
+            self._headings[Time.from_msg(stamp).nanoseconds] = float(z[1])
+            self._trim(self._headings)
 
     def _on_reset(self, request, response):
         if self.estimator is not None:
@@ -194,6 +255,7 @@ class EstimatorNode(FinalStatus, Node):
     def _report(self, final=False):
         est = self.estimator
         values = {'kind': self.kind, 'published': self.published, 'resets': self.resets,
+                  'delay_samples': self.delay,
                   'bad_messages': self.bad_messages}
         if not self.lockstep:
             values['skipped_updates'] = self.skipped_updates
