@@ -22,6 +22,7 @@ executables = {
     'robot_emulator': 't3mpc_ros.robot_emulator:main',
     'benchmark': 't3mpc_ros.benchmark:main',
     'compare': 't3mpc_ros.compare:main',
+    'patrol_security': 't3mpc_ros.patrol_security:main',
 }
 
 setup(

@@ -239,6 +239,17 @@ def write_link_key(directory: Path) -> Path:
     return path
 
 
+def add_patrol_key(files: Dict[str, Dict[str, Path]], key_file: Path) -> None:
+    """Set ``key_file`` in every robot's reference parameter file (the keyed horizon)."""
+    for node_files in files.values():
+        path = node_files['reference']
+        data = yaml.safe_load(path.read_text(encoding='utf-8'))
+        for section in data.values():
+            section['ros__parameters']['key_file'] = str(key_file.resolve())
+        with open(path, 'w', encoding='utf-8') as handle:
+            yaml.safe_dump(data, handle, default_flow_style=None, sort_keys=True)
+
+
 def _matched(node, prefix: str, subscriptions, names) -> bool:
     """
     Return whether each named topic has a publisher matched to its subscription.
@@ -1015,6 +1026,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     spaces = namespaces(args.namespace, args.robots)
     files = {ns: write_params(scenario, ns, lockstep, out / 'params', bool(args.record))
              for ns in spaces}
+    if scenario.reference.kind == 'chaotic' and scenario.reference.key_horizon > 0.0:
+        # The keyed horizon (docs/patrol.md) needs a patrol key: a fresh one per run.
+        add_patrol_key(files, write_link_key(out / 'patrol'))
     if args.record:
         # The scenario as run (after the command-line overrides), stored in the bag so that
         # `report` knows the bounds and the settling time.

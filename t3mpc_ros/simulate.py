@@ -200,6 +200,20 @@ def check_key_use(scenario: Scenario, source: str, key: Optional[bytes], option:
                          '{!r}'.format(source, option, scenario.reference.kind))
 
 
+def patrol_key(scenario: Scenario, key: Optional[bytes]) -> Optional[bytes]:
+    """
+    Return key, or a fresh random key for a keyed-horizon scenario given none.
+
+    The keyed horizon (docs/patrol.md) needs a key; a run without --key-file gets a fresh
+    one (32 random bytes in hex, never printed or saved), so its route is new each run.
+    """
+    reference = scenario.reference
+    if key is None and reference.kind == 'chaotic' and reference.key_horizon > 0.0:
+        import secrets
+        return secrets.token_hex(32).encode('ascii')
+    return key
+
+
 def prepare(args) -> List[ClosedLoop]:
     """
     Check every input before anything runs; return the closed loops to run.
@@ -220,7 +234,8 @@ def prepare(args) -> List[ClosedLoop]:
         names.add(scenario.name)
         check_key_use(scenario, name, key, '--key-file')
         try:
-            loops.append(ClosedLoop(scenario, key=key, patrol_id=args.patrol_id))
+            loops.append(ClosedLoop(scenario, key=patrol_key(scenario, key),
+                                    patrol_id=args.patrol_id))
         except ValueError as err:        # SettingsError included
             raise InputError('{}: {}'.format(name, one_line(err))) from None
     out = check_output_dir(args.out)

@@ -15,7 +15,13 @@ Kinds (``ReferenceSettings.kind``):
   amplitudes (0.05, 0.2, 0.2) the reference spans about [-1.9, 1.9] x [-1.8, 1.7] x
   [-0.72, 0.72].  For secure patrol, a secret key and a patrol id select the initial
   condition (:func:`keyed_initial_condition`): the route is reproducible with the key and
-  unpredictable without it.
+  unpredictable without it.  That alone hides only the start: the equations are public, so
+  an observer who sees the route for half a second predicts it for minutes (docs/patrol.md).
+  With ``key_horizon`` H > 0 (the *keyed horizon*), every H seconds (at t_j = j H, j >= 1)
+  the hidden state x14 is re-seeded by a keyed amount (:func:`segment_kick`, from
+  HMAC-SHA256(key, patrol id, j)) and the route blends from the old orbit to the new one
+  over ``key_blend`` seconds, so the route beyond t + H depends on key material that nothing
+  before t reveals.
 * ``'pulse'`` -- per channel, ``levels_high`` for the first ``duty`` fraction of each
   ``period`` and ``levels_low`` for the rest.
 * ``'sine'`` -- ``sine_offset + sine_amplitude * sin(2 pi sine_frequency_hz t + sine_phase)``.
@@ -75,6 +81,12 @@ MAX_FREQUENCY = 100.0
 MAX_CHAOTIC_X0 = 20.0
 #: Chunks kept in the cache.
 CACHED_CHUNKS = 8
+#: Keyed horizon: largest key_kick; the keyed |change| of x14 at a re-seed is in
+#: [key_kick, 2 key_kick] and x14's attractor range is [-83, 82], so one of the two signs
+#: always keeps x14 inside it.
+MAX_KICK = 40.0
+#: Keyed horizon: keyed candidates tried per re-seed before the farthest-moving one is taken.
+KICK_ATTEMPTS = 16
 
 
 def _coefficient(form: str) -> float:
@@ -224,18 +236,87 @@ def keyed_initial_condition(key: bytes, patrol_id: str) -> np.ndarray:
     :returns: x0, shape (4,).
     :raises ValueError: if key is not non-empty bytes or patrol_id is not a string.
     """
-    if not isinstance(key, (bytes, bytearray)) or len(key) == 0:
-        raise ValueError('keyed_initial_condition: key must be non-empty bytes, got {}'.format(
-            type(key).__name__ if not isinstance(key, (bytes, bytearray)) else 'empty bytes'))
-    if not isinstance(patrol_id, str):
-        raise ValueError('keyed_initial_condition: patrol_id = {!r} must be a string'.format(
-            patrol_id))
+    _check_key(key, patrol_id, 'keyed_initial_condition')
     digest = hmac.new(bytes(key), patrol_id.encode('utf-8'), hashlib.sha256).digest()
     x0 = np.empty(4)
     for i, (lo, hi) in enumerate(KEY_BOX):
         u = int.from_bytes(digest[8 * i:8 * i + 8], 'big') / 2.0 ** 64
         x0[i] = lo + u * (hi - lo)
     return x0
+
+
+def _check_key(key: Any, patrol_id: Any, where: str) -> None:
+    if not isinstance(key, (bytes, bytearray)) or len(key) == 0:
+        raise ValueError('{}: key must be non-empty bytes, got {}'.format(where, type(
+            key).__name__ if not isinstance(key, (bytes, bytearray)) else 'empty bytes'))
+    if not isinstance(patrol_id, str):
+        raise ValueError('{}: patrol_id = {!r} must be a string'.format(where, patrol_id))
+
+
+def segment_kick(key: bytes, patrol_id: str, segment: int, x14: float,
+                 low: float = 20.0, attempt: int = 0) -> float:
+    """
+    Return the keyed change of x14 at the re-seed that starts segment ``segment``.
+
+    The message is the patrol id (UTF-8), a zero byte, the ASCII tag ``segment``, the
+    segment index as 8 big-endian bytes and the attempt as one byte, so that it never equals
+    a bare patrol id (the initial condition's message).  Of HMAC-SHA256(key, message),
+    bytes 0-7 give the magnitude ``low (1 + u)`` in [low, 2 low] (u uniform in [0, 1)) and the low bit of byte 8
+    the sign; the sign is flipped when it would carry x14 out of its attractor range (one of
+    the two signs always stays inside, since |x14| <= 83 and the magnitude <= 2
+    :data:`MAX_KICK` = 80), so the re-seeded orbit starts inside the region the orbits
+    visit.
+
+    :param key: secret key, non-empty bytes.
+    :param patrol_id: patrol identifier.
+    :param segment: index j >= 1 of the segment (it starts at t = j key_horizon).
+    :param x14: the state x14 at the re-seed.
+    :param low: the smallest |change| (key_kick), in (0, MAX_KICK].
+    :param attempt: candidate number, 0..255 (:class:`Reference` takes the first candidate
+        that moves the route by key_spread).
+    :returns: the change of x14.
+    """
+    _check_key(key, patrol_id, 'segment_kick')
+    if isinstance(segment, bool) or not isinstance(segment, numbers.Integral) or segment < 1:
+        raise ValueError('segment_kick: segment = {!r} must be an integer >= 1'.format(segment))
+    if not 0.0 < low <= MAX_KICK:
+        raise ValueError('segment_kick: low = {!r} must be in (0, {}]'.format(low, MAX_KICK))
+    if not 0 <= attempt <= 255:
+        raise ValueError('segment_kick: attempt = {!r} must be in 0..255'.format(attempt))
+    message = patrol_id.encode('utf-8') + b'\x00segment' + int(segment).to_bytes(
+        8, 'big') + bytes((attempt,))
+    digest = hmac.new(bytes(key), message, hashlib.sha256).digest()
+    kick = low * (1.0 + int.from_bytes(digest[:8], 'big') / 2.0 ** 64)
+    if digest[8] & 1:
+        kick = -kick
+    x_lo, x_hi = ATTRACTOR_RANGES[3]
+    if not x_lo <= x14 + kick <= x_hi:
+        kick = -kick
+    return kick
+
+
+def smoothstep(tau: Any) -> Any:
+    """
+    Return the quintic blend weight 10 tau^3 - 15 tau^4 + 6 tau^5 (tau clipped to [0, 1]).
+
+    Its first and second derivatives vanish at both ends, so a blend with it keeps the
+    route's velocity and acceleration continuous.
+    """
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+
+
+def horizon_samples(settings: 'ReferenceSettings') -> Tuple[int, int]:
+    """
+    Return the keyed horizon's (samples per segment, samples per blend); (0, 0) when off.
+
+    H and key_blend are rounded to whole samples (a segment at least 2, a blend 1 to a
+    segment).  The schedule is public: only the re-seeds' changes are keyed.
+    """
+    if settings.kind != 'chaotic' or settings.key_horizon <= 0.0:
+        return 0, 0
+    segment = max(2, int(round(settings.key_horizon / settings.T)))
+    return segment, max(1, min(segment, int(round(settings.key_blend / settings.T))))
 
 
 def _vector(obj: Any, name: str, value: Any, n: int) -> Tuple[float, ...]:
@@ -275,6 +356,22 @@ class ReferenceSettings:
     :param amplitude: chaotic: per-output gain on (state - ATTRACTOR_CENTRE), three finite
         numbers.
     :param offset: chaotic: per-output offset, three finite numbers.
+    :param key_horizon: chaotic, keyed: the keyed horizon H, s of robot time, in [0, 1e4];
+        0 = off (only the initial condition is keyed).  Every H s the hidden state x14 is
+        re-seeded by a keyed amount, so that no observer predicts the route more than H +
+        key_blend s ahead (docs/patrol.md); needs a key, and H >= key_blend.
+    :param key_blend: chaotic, keyed horizon: s over which the route blends from the old
+        orbit to the re-seeded one (quintic weight, so velocity and acceleration stay
+        continuous), in [0.02, 100].
+    :param key_kick: chaotic, keyed horizon: smallest keyed |change| of the hidden x14 at a
+        re-seed (the change is in [key_kick, 2 key_kick], x14 spans [-83, 82]), in [1, 40];
+        larger leaves an observer's prediction sooner but makes the route livelier
+        (docs/patrol.md).
+    :param key_spread: chaotic, keyed horizon: distance (m, over the three outputs) by which
+        each re-seed must move the route from where it would be without it, within the
+        blend, in [0, 10]: the re-seed takes the first of up to 16 keyed candidates that does
+        (the later ones larger, key_kick x 1.25 each up to 40; else the one that moves it
+        farthest), so that no re-seed is too small to notice.
     :param levels_low: pulse: per-output low level, three finite numbers.
     :param levels_high: pulse: per-output high level, three finite numbers.
     :param period: pulse: period, s, in [1e-3, 1e4].
@@ -303,6 +400,10 @@ class ReferenceSettings:
     channels: tuple = (0, 1, 2)
     amplitude: tuple = (0.05, 0.2, 0.2)
     offset: tuple = (0.0, 0.0, 0.0)
+    key_horizon: float = bounded(0.0, 0.0, 1.0e4)
+    key_blend: float = bounded(2.0, 0.02, 100.0)
+    key_kick: float = bounded(20.0, 1.0, MAX_KICK)
+    key_spread: float = bounded(0.2, 0.0, 10.0)
     levels_low: tuple = (0.0, 0.0, 0.0)
     levels_high: tuple = (1.0, 1.0, 1.0)
     period: float = bounded(8.0, 1.0e-3, 1.0e4)
@@ -339,6 +440,12 @@ class ReferenceSettings:
             fail(self, 'sine_frequency_hz', self.sine_frequency_hz,
                  'three frequencies in [0, {}]'.format(MAX_FREQUENCY))
         require_magnitude(self, 'x0', self.x0, MAX_CHAOTIC_X0)
+        if 0.0 < self.key_horizon < self.key_blend:
+            fail(self, 'key_horizon', self.key_horizon,
+                 '0 (off) or at least key_blend = {!r}, so that blends do not overlap'.format(
+                     self.key_blend))
+        if self.key_horizon > 0.0 and self.key_horizon < 2.0 * self.T:
+            fail(self, 'key_horizon', self.key_horizon, '0 (off) or at least 2 T')
 
 
 class Reference:
@@ -349,8 +456,13 @@ class Reference:
     :param key: optional secret key (bytes) for the keyed chaotic reference (secure patrol);
         only valid with kind 'chaotic'.  Keys are never part of the settings (never in YAML).
     :param patrol_id: patrol identifier combined with the key.
-    :raises ValueError: on a key with a non-chaotic kind, a malformed key, or a chaotic
-        orbit that leaves the finite numbers.
+    :raises ValueError: on a key with a non-chaotic kind, a malformed key, a keyed horizon
+        without a key, or a chaotic orbit that leaves the finite numbers.
+
+    With ``key_horizon`` > 0, H and key_blend are rounded to whole samples
+    (:attr:`segment_samples`, :attr:`blend_samples`): the re-seed of segment j happens at
+    sample k_j = j segment_samples, and r[k_j + i] = (1 - w) map(old) + w map(new) with
+    w = smoothstep(i / blend_samples), both orbits integrated on from k_j.
     """
 
     def __init__(self, settings: ReferenceSettings, key: Optional[bytes] = None,
@@ -365,8 +477,17 @@ class Reference:
         self._cache: 'OrderedDict[int, Tuple[np.ndarray, Optional[np.ndarray]]]' = OrderedDict()
         self._checkpoints: list = []
         self._stateful = kind in ('chaotic', 'feasible')
+        self.horizon = kind == 'chaotic' and settings.key_horizon > 0.0
+        if self.horizon and not self.keyed:
+            raise ValueError('Reference: key_horizon = {!r} needs a key (the re-seeds are '
+                             'keyed); give a key or set key_horizon to 0'.format(
+                                 settings.key_horizon))
+        self._key, self._patrol_id = key, patrol_id
+        #: Keyed horizon: samples per segment and per blend (0 when off).
+        self.segment_samples, self.blend_samples = horizon_samples(settings)
         if kind == 'chaotic':
-            self.name = 'chaotic/{}{}'.format(settings.form, '/keyed' if self.keyed else '')
+            self.name = 'chaotic/{}{}{}'.format(settings.form, '/keyed' if self.keyed else '',
+                                                '/horizon' if self.horizon else '')
             self._c25 = _coefficient(settings.form)
             x0 = keyed_initial_condition(key, patrol_id) if self.keyed else settings.x0
             h = settings.time_scale * settings.T
@@ -377,7 +498,8 @@ class Reference:
             if n_warm > 0:
                 s = _rk4(s, settings.warmup / n_warm, n_warm, self._c25)
             self._check_finite(s, 0)
-            self._checkpoints.append(s)
+            # Keyed horizon: the checkpoint also holds the old orbit of a blend under way.
+            self._checkpoints.append((s, None) if self.horizon else s)
             self._channels = np.array(settings.channels)
             centre = np.array(ATTRACTOR_CENTRE)[self._channels]
             self._gain = np.array(settings.amplitude)
@@ -399,6 +521,8 @@ class Reference:
         kind = st.kind
         k = np.arange(c * CHUNK, (c + 1) * CHUNK)
         t = k * st.T
+        if kind == 'chaotic' and self.horizon:
+            return self._generate_horizon(c)
         if kind == 'chaotic':
             states = np.empty((CHUNK, 4))
             s = self._checkpoints[c]
@@ -434,6 +558,61 @@ class Reference:
                 t[:, None] * omega + np.array(st.sine_phase))
             return values, None, None
         return np.tile(np.array(st.constant_value), (CHUNK, 1)), None, None
+
+    def _reseed(self, segment: int, s: Tuple[float, ...]) -> Tuple[float, ...]:
+        """Return the re-seeded state of ``segment`` from the state s at its start."""
+        st = self.settings
+        n_blend = self.blend_samples
+        ch = self._channels
+        best, farthest = s, -1.0
+        for attempt in range(KICK_ATTEMPTS):
+            # Where the orbit hardly answers a change of x14, later candidates are larger
+            # (x 1.25 each, up to MAX_KICK), so that the route still moves.
+            low = min(MAX_KICK, st.key_kick * 1.25 ** attempt)
+            kick = segment_kick(self._key, self._patrol_id, segment, s[3], low, attempt)
+            start = (s[0], s[1], s[2], s[3] + kick)
+            x, y, moved = s, start, 0.0
+            # The route moves by w |map(new) - map(old)|: follow the blend until key_spread.
+            for i in range(1, n_blend + 1):
+                x = _rk4(x, self._hsub, self._nsub, self._c25)
+                y = _rk4(y, self._hsub, self._nsub, self._c25)
+                gap = self._gain * (np.array(y)[ch] - np.array(x)[ch])
+                moved = max(moved, float(smoothstep(i / n_blend)) * math.sqrt(
+                    float(gap @ gap)))
+                if moved >= st.key_spread:
+                    return start
+            if moved > farthest:
+                best, farthest = start, moved
+        return best
+
+    def _generate_horizon(self, c: int) -> Tuple[np.ndarray, None, Any]:
+        """Generate chunk c of the keyed-horizon chaotic reference (see the class doc)."""
+        new = np.empty((CHUNK, 4))
+        old = np.empty((CHUNK, 4))
+        weight = np.ones(CHUNK)
+        s, s_old = self._checkpoints[c]
+        n_seg, n_blend = self.segment_samples, self.blend_samples
+        for m in range(CHUNK):
+            k = c * CHUNK + m
+            i = k % n_seg                       # samples since the last re-seed
+            if k > 0 and i == 0:
+                s_old = s
+                s = self._reseed(k // n_seg, s)
+            elif s_old is not None and i >= n_blend:
+                s_old = None
+            new[m] = s
+            if s_old is None:
+                old[m] = s
+            else:
+                old[m] = s_old
+                weight[m] = float(smoothstep(i / n_blend))
+                s_old = _rk4(s_old, self._hsub, self._nsub, self._c25)
+                self._check_finite(s_old, k + 1)
+            s = _rk4(s, self._hsub, self._nsub, self._c25)
+        self._check_finite(s, (c + 1) * CHUNK)
+        w = weight[:, None]
+        states = w * new[:, self._channels] + (1.0 - w) * old[:, self._channels]
+        return self._bias + self._gain * states, None, (s, s_old)
 
     def _build(self, c: int) -> Tuple[np.ndarray, Optional[np.ndarray]]:
         values, inputs, end = self._generate(c)

@@ -23,7 +23,9 @@ fixes t_0 = t_k - k T.
 Keyed patrol: with ``key_file`` or ``key_env`` set, the chaotic initial condition is derived
 from HMAC-SHA256(key, patrol_id): unpredictable without the key, reproducible with it.  The
 key is read from the file or environment variable named by the parameter, never from YAML,
-and never logged.
+and never logged.  With ``key_horizon`` > 0 (needs the key) the route is also re-seeded
+every key_horizon seconds (docs/patrol.md); the node holds the key, so the preview of the
+next segments is exact.
 """
 
 from geometry_msgs.msg import Vector3Stamped
@@ -42,7 +44,8 @@ from t3mpc_ros.nodes.layouts import PREVIEW_LABELS, preview_message
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import reference_settings, settings_specs
 
-STRUCTURAL = ('kind', 'T', 'form', 'x0', 'time_scale', 'warmup', 'channels', 'feasible_x0')
+STRUCTURAL = ('kind', 'T', 'form', 'x0', 'time_scale', 'warmup', 'channels', 'feasible_x0',
+              'key_horizon', 'key_blend', 'key_kick', 'key_spread')
 
 SPECS = settings_specs(ReferenceSettings, read_only=STRUCTURAL) + [
     ParamSpec('preview_length', 10, 'number of future samples in reference_preview (the '

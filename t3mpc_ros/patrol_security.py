@@ -1,0 +1,230 @@
+"""
+``patrol_security``: how far ahead an observer without the key predicts a keyed patrol.
+
+Usage::
+
+    patrol_security [--quick] [--out DIR] [--scenarios NAME ...] [--patrols N]
+                    [--phases M] [--window W] [--sigmas S ...] [--distance D]
+                    [--max-horizon S] [--seed N] [--tracking K]
+
+For each scenario (default ``chaotic_keyed`` and ``robot_chaotic_keyed``) the observer of
+:mod:`t3mpc_ros.core.patrol_observer` watches N keyed patrols for W seconds with noise sigma
+and predicts; the horizon is the time until its prediction leaves distance D of the route.
+Two forms of the same reference are measured: the initial condition keyed only
+(``key_horizon`` 0, the package's keyed patrol before the keyed horizon) and the keyed
+horizon of the scenario (the bound is H + key_blend).  M window ends per patrol are spread
+over one segment.  Writes ``DIR/patrol_security.json`` (every horizon), ``DIR/table.md``
+and ``DIR/horizon.png``; prints the table.  The key is derived from ``--seed`` and is
+nothing but a test key.  ``--quick``: 4 patrols, 2 window ends, sigma 0 and 0.01, a 30 s
+cap.  ``--tracking K`` also runs each scenario's closed loop (simulate's) on K keys in both
+forms and tabulates the RMSE after settling (root mean square over the keys).  Exit status
+0; 2 for bad arguments; 1 if a keyed-horizon horizon exceeded its bound.
+"""
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+import sys
+import time
+from typing import Any, Dict, List, Optional
+
+from t3mpc_ros.core.patrol_observer import horizon_table, ObserverSettings
+from t3mpc_ros.core.scenario import scenario_from_mapping
+from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.inputs import check_output_dir, InputError, one_line, OneLineParser
+from t3mpc_ros.simulate import _json_safe, load_scenario_mapping
+
+SCENARIOS = ('chaotic_keyed', 'robot_chaotic_keyed')
+FULL = {'patrols': 20, 'phases': 4, 'sigmas': (0.0, 0.001, 0.01), 'max_horizon': 120.0}
+QUICK = {'patrols': 4, 'phases': 2, 'sigmas': (0.0, 0.01), 'max_horizon': 30.0}
+
+
+def build_parser() -> OneLineParser:
+    """Return the command-line parser."""
+    parser = OneLineParser(prog='patrol_security', description=__doc__.split('\n\n')[0])
+    parser.add_argument('--quick', action='store_true', help='a smoke run (about 20 s)')
+    parser.add_argument('--out', default='out/patrol_security', help='output directory')
+    parser.add_argument('--scenarios', nargs='+', default=list(SCENARIOS),
+                        help='scenarios with a chaotic reference')
+    parser.add_argument('--patrols', type=int, help='keyed patrols per scenario')
+    parser.add_argument('--phases', type=int, help='window ends per patrol')
+    parser.add_argument('--window', type=float, default=2.0, help='observed seconds W')
+    parser.add_argument('--sigmas', type=float, nargs='+', help='noise levels [m]')
+    parser.add_argument('--distance', type=float, default=0.1, help='distance d [m]')
+    parser.add_argument('--max-horizon', type=float, help='longest prediction checked [s]')
+    parser.add_argument('--seed', type=int, default=0, help='seed of the test key and noise')
+    parser.add_argument('--tracking', type=int, default=0, metavar='N',
+                        help='also run the closed loop on N keys per form (tracking table)')
+    return parser
+
+
+def tracking_rows(name: str, scenario, keys: int, seed: int) -> List[Dict[str, Any]]:
+    """
+    Run the scenario's closed loop (simulate's) on ``keys`` keys in both forms.
+
+    :returns: one row per form: RMSE after settling per state (root mean square over the
+        keys, and the mean), fallbacks summed, and the keys' count.
+    """
+    import numpy as np
+    from t3mpc_ros.core.scenario import ClosedLoop, metrics
+    rows = []
+    for form, ref in (('initial condition keyed', dataclasses.replace(
+            scenario.reference, key_horizon=0.0)), ('keyed horizon', scenario.reference)):
+        run = dataclasses.replace(scenario, reference=ref)
+        rmse, fallbacks = [], 0
+        for i in range(keys):
+            key = hashlib.sha256('patrol_security tracking key {} {}'.format(
+                seed, i).encode()).digest()
+            result = metrics(run, ClosedLoop(run, key=key, patrol_id='patrol').run())
+            rmse.append(result['rmse_after_settle'])
+            fallbacks += int(result['fallbacks'])
+        rmse = np.array(rmse)
+        rows.append({'scenario': name, 'form': form, 'keys': keys,
+                     'rms_after_settle': np.sqrt(np.mean(rmse ** 2, axis=0)).tolist(),
+                     'mean_after_settle': rmse.mean(axis=0).tolist(), 'fallbacks': fallbacks})
+    return rows
+
+
+def format_tracking(rows: List[Dict[str, Any]]) -> str:
+    """Return the Markdown table of the tracking rows (with the keyed/plain ratio)."""
+    lines = ['RMSE after settling, root mean square over the keys (x1 / x2 / x3).', '',
+             '| scenario | form | keys | RMSE x1 / x2 / x3 | ratio to the initial-condition '
+             'form | fallbacks |', '|---|---|---|---|---|---|']
+    for row in rows:
+        base = next(r for r in rows if r['scenario'] == row['scenario']
+                    and r['form'] == 'initial condition keyed')
+        ratio = ' / '.join('{:.2f}'.format(a / b) if b > 0 else '-' for a, b in zip(
+            row['rms_after_settle'], base['rms_after_settle']))
+        lines.append('| {} | {} | {} | {} | {} | {} |'.format(
+            row['scenario'], row['form'], row['keys'],
+            ' / '.join('{:.4f}'.format(v) for v in row['rms_after_settle']), ratio,
+            row['fallbacks']))
+    return '\n'.join(lines)
+
+
+def _settings(args) -> Dict[str, Any]:
+    """Return the run's settings (the --quick or full defaults, overridden by options)."""
+    base = dict(QUICK if args.quick else FULL)
+    for name in ('patrols', 'phases', 'sigmas', 'max_horizon'):
+        if getattr(args, name) is not None:
+            base[name] = getattr(args, name)
+    if base['patrols'] < 1 or base['phases'] < 1 or args.tracking < 0:
+        raise InputError('--patrols = {}, --phases = {} must be >= 1 and --tracking = {} >= 0'
+                         .format(base['patrols'], base['phases'], args.tracking))
+    base['observer'] = ObserverSettings(window=args.window, distance=args.distance,
+                                        max_horizon=float(base['max_horizon']))
+    for sigma in base['sigmas']:
+        ObserverSettings(sigma=sigma)           # the range check, naming the value
+    return base
+
+
+def run(args) -> Dict[str, Any]:
+    """Measure every scenario in both forms; return the JSON result."""
+    cfg = _settings(args)
+    references = []
+    for name in args.scenarios:
+        scenario = scenario_from_mapping(load_scenario_mapping(name), name)
+        ref = scenario.reference
+        if ref.kind != 'chaotic' or ref.key_horizon <= 0.0:
+            raise InputError('{}: reference.kind = {!r}, key_horizon = {!r}: a chaotic '
+                             'reference with key_horizon > 0 is needed'.format(
+                                 name, ref.kind, ref.key_horizon))
+        references.append((scenario.name, ref, scenario))
+    check_output_dir(args.out)
+    key = hashlib.sha256('patrol_security test key {}'.format(args.seed).encode()).digest()
+    rows, start = [], time.monotonic()
+    tracking = []
+    for name, ref, scenario in references:
+        if args.tracking > 0:
+            tracking.extend(tracking_rows(name, scenario, args.tracking, args.seed))
+        for form, settings in (('initial condition keyed', dataclasses.replace(
+                ref, key_horizon=0.0)), ('keyed horizon', ref)):
+            for row in horizon_table(settings, cfg['observer'], key, cfg['patrols'],
+                                     cfg['sigmas'], cfg['phases'], seed=args.seed):
+                row.update({'scenario': name, 'form': form, 'key_horizon': ref.key_horizon,
+                            'key_blend': ref.key_blend})
+                rows.append(row)
+    observer = dataclasses.asdict(cfg['observer'])
+    observer.pop('sigma')
+    return {'rows': rows, 'tracking': tracking, 'observer': observer, 'patrols': cfg['patrols'],
+            'phases': cfg['phases'], 'seed': args.seed, 'quick': bool(args.quick),
+            'wall_s': time.monotonic() - start}
+
+
+def format_table(result: Dict[str, Any]) -> str:
+    """Return the Markdown table of the horizons."""
+    obs = result['observer']
+    lines = ['Horizon (s) within d = {:g} m after W = {:g} s of observations, {} patrols x {} '
+             'window ends (capped at {:g} s).'.format(obs['distance'], obs['window'],
+                                                      result['patrols'], result['phases'],
+                                                      obs['max_horizon']), '',
+             '| scenario | form | sigma [m] | median | p10 | p90 | min | max | capped | '
+             'bound H + blend | above it |', '|---|---|---|---|---|---|---|---|---|---|---|']
+    for r in result['rows']:
+        bound = '-' if r['bound'] is None else '{:.2f}'.format(r['bound'])
+        exceed = '-' if r['exceed'] is None else str(r['exceed'])
+        lines.append('| {} | {} | {:g} | {:.2f} | {:.2f} | {:.2f} | {:.2f} | {:.2f} | {} | {} '
+                     '| {} |'.format(r['scenario'], r['form'], r['sigma'], r['median'],
+                                     r['p10'], r['p90'], r['min'], r['max'], r['censored'],
+                                     bound, exceed))
+    return '\n'.join(lines)
+
+
+def plot(result: Dict[str, Any], path: Path) -> str:
+    """Plot median and p10-p90 of the horizon against sigma, per scenario and form."""
+    from t3mpc_ros.plots import plt
+    names = sorted({r['scenario'] for r in result['rows']})
+    fig, axes = plt.subplots(1, len(names), figsize=(5.5 * len(names), 4.0), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        for form, marker in (('initial condition keyed', 'o'), ('keyed horizon', 's')):
+            rows = [r for r in result['rows'] if r['scenario'] == name and r['form'] == form]
+            x = list(range(len(rows)))
+            med = [r['median'] for r in rows]
+            err = [[m - r['p10'] for m, r in zip(med, rows)],
+                   [r['p90'] - m for m, r in zip(med, rows)]]
+            ax.errorbar(x, med, yerr=err, marker=marker, capsize=4, label=form)
+            ax.set_xticks(x, ['{:g}'.format(r['sigma']) for r in rows])
+            if rows and rows[0]['bound'] is not None and form == 'keyed horizon':
+                ax.axhline(rows[0]['bound'], color='k', ls='--', lw=1,
+                           label='H + blend = {:g} s'.format(rows[0]['bound']))
+        ax.set_yscale('log')
+        ax.set_xlabel('noise sigma [m]')
+        ax.set_ylabel('prediction horizon [s] (median, p10-p90)')
+        ax.set_title(name)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``patrol_security``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        result = run(args)
+    except (InputError, SettingsError) as err:
+        print(one_line(err, 'patrol_security'), file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = format_table(result)
+    if result['tracking']:
+        table += '\n\n' + format_tracking(result['tracking'])
+    (out / 'table.md').write_text(table + '\n', encoding='utf-8')
+    result['plot'] = plot(result, out / 'horizon.png')
+    with open(out / 'patrol_security.json', 'w', encoding='utf-8') as handle:
+        json.dump(_json_safe(result), handle, indent=2, sort_keys=True)
+    print(table)
+    print('results: {}'.format(out.resolve()))
+    exceeded = sum(r['exceed'] or 0 for r in result['rows'])
+    if exceeded:
+        print('patrol_security: {} horizons exceeded H + key_blend'.format(exceeded),
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
