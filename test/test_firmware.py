@@ -44,7 +44,7 @@ import pytest
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from ros_helpers import fresh_context, spin_until
-from t3mpc_ros.core import protocol as p
+from t3mpc_ros.link import reference as p
 from t3mpc_ros.core.plants import DriveLimiter, PlantSettings, UnicyclePlant
 from t3mpc_ros.core.scenario import ClosedLoop
 from t3mpc_ros.nodes.common import QOS_DATA

@@ -278,7 +278,7 @@ def test_bringup_runs_the_keyed_horizon_patrol_as_the_offline_loop(tmp_path):
     import subprocess
     import sys
     from ros_helpers import child_env
-    from t3mpc_ros.core.protocol import load_key
+    from t3mpc_ros.link import load_key
     from t3mpc_ros.core.scenario import ClosedLoop, metrics
     out = tmp_path / 'bringup'
     proc = subprocess.run([sys.executable, '-m', 't3mpc_ros.bringup', '--scenario',
