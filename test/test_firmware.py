@@ -468,7 +468,8 @@ def hostile_session(twins: Twins, rng: random.Random, cycles: int, key=KEY) -> D
     command; the channel delivers the command (or drops it, or delays it, or replays an
     older one, flips bits, cuts it short, forges a MAC, adds garbage or the other mode's
     frame) and, now and then, an outage of 20-40 cycles or a burst of forgeries (two per
-    cycle for four cycles: the robot's MAC budget) that trips the fail-safe.  The twins compare commands, counters and state after every step.
+    cycle for four cycles: the robot's MAC budget) that trips the fail-safe.  The twins
+    compare commands, counters and state after every step.
     """
     bridge = p.BridgeLink(key, key is not None)
     other = p.BridgeLink(None if key else KEY, key is None)
