@@ -1,5 +1,5 @@
 """
-The robot's C library (firmware/t3link, protocol v2) against the Python reference.
+The robot's C library (firmware/t3link, protocol v3) against the Python reference.
 
 Everything is compiled once per test session with the system C compiler at
 ``-std=c99 -Wall -Wextra -Werror -pedantic`` (tools/firmware.py), plain and with
@@ -17,6 +17,10 @@ exact hex floats), so every comparison is of bytes and integers:
   acted on, the same counters and state after every step, in both builds;
 * the attacks of issue 13 that the robot defends against, replayed on the C link;
 * the command watchdog; a long random-input loop over the link, plain and sanitized;
+* the library's edges of issue 19 on the C side alone: FIPS 180-4 / RFC 4231 / RFC 8439
+  vectors, the v3 key and epoch recipes, the MAC budget and STATUS page 4, the unsigned
+  watchdog age, a failed init, no key in the link or in a simulated ATmega328P's RAM
+  (simavr), stuck-rule epochs as subs, the two-slot boot counter cut at every byte;
 * ``t3robot_host``, a robot built from the library with a simulated unicycle: its plant
   against the Python unicycle, its command line, in real time on a pty against a
   BridgeLink, and against the real serial_bridge node closing the loop of robot_chaotic
