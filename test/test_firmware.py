@@ -48,16 +48,16 @@ import pytest
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from ros_helpers import fresh_context, spin_until
-from t3mpc_ros.core import protocol as p
 from t3mpc_ros.core.plants import DriveLimiter, PlantSettings, UnicyclePlant
 from t3mpc_ros.core.scenario import ClosedLoop
+from t3mpc_ros.link import reference as p
+from t3mpc_ros.link.ports import FdPort, PtyLink
 from t3mpc_ros.nodes.common import QOS_DATA
 from t3mpc_ros.nodes.controller import ControllerNode
 from t3mpc_ros.nodes.estimator import EstimatorNode
 from t3mpc_ros.nodes.reference import ReferenceNode
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.nodes.serial_bridge import SerialBridgeNode
-from t3mpc_ros.robot_emulator import FdPort, PtyLink
 import test_serial_bridge as radio   # the radio closed loop's helpers and documented factor
 
 ROOT = Path(__file__).resolve().parent.parent
