@@ -1,5 +1,5 @@
 """
-The robot's C library (firmware/t3link, protocol v2) against the Python reference.
+The robot's C library (firmware/t3link, protocol v3) against the Python reference.
 
 Everything is compiled once per test session with the system C compiler at
 ``-std=c99 -Wall -Wextra -Werror -pedantic`` (tools/firmware.py), plain and with
@@ -17,6 +17,10 @@ exact hex floats), so every comparison is of bytes and integers:
   acted on, the same counters and state after every step, in both builds;
 * the attacks of issue 13 that the robot defends against, replayed on the C link;
 * the command watchdog; a long random-input loop over the link, plain and sanitized;
+* the library's edges of issue 19 on the C side alone: FIPS 180-4 / RFC 4231 / RFC 8439
+  vectors, the v3 key and epoch recipes, the MAC budget and STATUS page 4, the unsigned
+  watchdog age, a failed init, no key in the link or in a simulated ATmega328P's RAM
+  (simavr), stuck-rule epochs as subs, the two-slot boot counter cut at every byte;
 * ``t3robot_host``, a robot built from the library with a simulated unicycle: its plant
   against the Python unicycle, its command line, in real time on a pty against a
   BridgeLink, and against the real serial_bridge node closing the loop of robot_chaotic
@@ -44,16 +48,16 @@ import pytest
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from ros_helpers import fresh_context, spin_until
-from t3mpc_ros.link import reference as p
 from t3mpc_ros.core.plants import DriveLimiter, PlantSettings, UnicyclePlant
 from t3mpc_ros.core.scenario import ClosedLoop
+from t3mpc_ros.link import reference as p
+from t3mpc_ros.link.ports import FdPort, PtyLink
 from t3mpc_ros.nodes.common import QOS_DATA
 from t3mpc_ros.nodes.controller import ControllerNode
 from t3mpc_ros.nodes.estimator import EstimatorNode
 from t3mpc_ros.nodes.reference import ReferenceNode
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.nodes.serial_bridge import SerialBridgeNode
-from t3mpc_ros.robot_emulator import FdPort, PtyLink
 import test_serial_bridge as radio   # the radio closed loop's helpers and documented factor
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -468,7 +472,8 @@ def hostile_session(twins: Twins, rng: random.Random, cycles: int, key=KEY) -> D
     command; the channel delivers the command (or drops it, or delays it, or replays an
     older one, flips bits, cuts it short, forges a MAC, adds garbage or the other mode's
     frame) and, now and then, an outage of 20-40 cycles or a burst of forgeries (two per
-    cycle for four cycles: the robot's MAC budget) that trips the fail-safe.  The twins compare commands, counters and state after every step.
+    cycle for four cycles: the robot's MAC budget) that trips the fail-safe.  The twins
+    compare commands, counters and state after every step.
     """
     bridge = p.BridgeLink(key, key is not None)
     other = p.BridgeLink(None if key else KEY, key is None)
