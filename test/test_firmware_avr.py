@@ -158,9 +158,12 @@ class SimulatedRobot:
         self.key_file.chmod(0o600)
         built = firmware.sim_build(str(self.key_file), directory / 'sim')
         self._stats_file = directory / 'sim.json'
-        self.proc = subprocess.Popen(
-            [str(built['t3sim']), '--elf', str(built['elf']), '--stats', str(self._stats_file)] +
-            list(plant), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self._stderr = directory / 't3sim.err'     # a file: nobody reads a pipe while it runs
+        with open(self._stderr, 'w') as err:
+            self.proc = subprocess.Popen(
+                [str(built['t3sim']), '--elf', str(built['elf']), '--stats',
+                 str(self._stats_file)] + list(plant), stdout=subprocess.PIPE, stderr=err,
+                text=True)
         self.path = ''
         self.stats: Dict = {}
 
@@ -169,11 +172,11 @@ class SimulatedRobot:
             if line.startswith('ready '):
                 self.path = line.split()[1]
                 return self
-        raise AssertionError('t3sim did not start: ' + self.proc.stderr.read())
+        raise AssertionError('t3sim did not start: ' + self._stderr.read_text())
 
     def __exit__(self, *exc) -> None:
         self.proc.send_signal(signal.SIGTERM)
-        assert self.proc.wait(timeout=30) == 0, self.proc.stderr.read()
+        assert self.proc.wait(timeout=30) == 0, self._stderr.read_text()
         self.stats = json.loads(self._stats_file.read_text())
 
 
@@ -185,11 +188,6 @@ def closed_loop(directory: Path) -> 'radio.Run':
     serial_bridge node in this process; clean for radio.CLEAN_SEC after the first driving
     command, then the controller is removed and the robot must stop.
 
-    The tracking figures (RMSE after settling) go in firmware/README.md; they are not
-    asserted here: on the shared 2-core VM under load both this loop and the Python
-    emulator's diverge in some runs (the heading leaves the chained map), and the chip's
-    9600-baud link adds about 35 ms of transfer each round trip that the in-process
-    emulator does not have (README, "The simulated chip").
     """
     sc = radio.scenario(40.0)
     params = node_parameters(sc)

@@ -66,6 +66,8 @@ AVR_INSTALL = 'apt-get update && apt-get install -y ' + ' '.join(AVR_PACKAGES)
 CPU_HZ = 16000000
 #: cycles.c's T3_SCENARIO values: what arrives besides the laptop's commands at 50 Hz.
 SCENARIOS = ('clean', 'forged SYNC flood', 'stale flood', 'malformed flood')
+#: A scenario is 11 s of the chip: about 20 s of one core (the laptop's HMACs add to it).
+CYCLES_TIMEOUT = 900
 PROGRAMS = ('t3link_cli', 't3robot_host', 't3link_fuzz')
 #: What the sanitizer build needs (the pty robot runs in its plain build only).
 SANITIZED = ('t3link_cli', 't3link_fuzz')
@@ -227,19 +229,31 @@ def avr_cycles(scenarios: Iterable[int] = range(len(SCENARIOS))) -> Dict[str, Di
                                         str(elf)], stdout=subprocess.PIPE,
                                        stderr=subprocess.STDOUT, text=True)
                    for n, elf in elves.items()}
-        for n, proc in running.items():
-            output, _ = proc.communicate()
-            values = _simavr_values(output)
-            if proc.returncode != 0 or 'T3 end' not in output:
-                raise FirmwareError('simavr {} (scenario {}) did not finish (exit {}): {}'.format(
-                    elves[n].name, SCENARIOS[n], proc.returncode, output[-2000:]))
-            values['cpu_share'] = values['link_cycles'] / values['elapsed']
-            values['failsafe_to_zero_ticks'] = (
-                values['zero_tick'] - values['failsafe_tick'] if values['failsafe_seen'] and
-                values['zero_seen'] else None)
-            values['ms'] = {name[:-4]: 1000.0 * value / CPU_HZ
-                            for name, value in values.items() if name.endswith('_max')}
-            results[SCENARIOS[n]] = values
+        try:
+            for n, proc in running.items():
+                try:
+                    output, _ = proc.communicate(timeout=CYCLES_TIMEOUT)
+                except subprocess.TimeoutExpired:
+                    raise FirmwareError('simavr {} (scenario {}) did not end within {} s'.format(
+                        elves[n].name, SCENARIOS[n], CYCLES_TIMEOUT)) from None
+                values = _simavr_values(output)
+                if proc.returncode != 0 or 'T3 end' not in output:
+                    raise FirmwareError('simavr {} (scenario {}) did not finish (exit {}): {}'
+                                        .format(elves[n].name, SCENARIOS[n], proc.returncode,
+                                                output[-2000:]))
+                values['cpu_share'] = values['link_cycles'] / values['elapsed']
+                values['failsafe_to_zero_ticks'] = (
+                    values['zero_tick'] - values['failsafe_tick'] if values['failsafe_seen'] and
+                    values['zero_seen'] else None)
+                values['ms'] = {name[:-4]: 1000.0 * value / CPU_HZ
+                                for name, value in values.items() if name.endswith('_max')}
+                results[SCENARIOS[n]] = values
+        finally:
+            # A program that crashed may never reach its sleep: no simavr outlives the call.
+            for proc in running.values():
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
     return results
 
 

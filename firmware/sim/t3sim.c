@@ -9,8 +9,9 @@
  * firmware/host/t3robot_host.c: x' = v cos(theta), y' = v sin(theta) + F(z) + d(t),
  * theta' = omega, z = (x, tan theta, y), RK4 with the input held over T; parked until the
  * first driving command) takes one step, and the new pose goes back through GPIOR2.
- * The chip runs paced to the wall clock (it sleeps when ahead; when it falls behind by more
- * than 20 ms it says so on stderr, and the largest lag is in the statistics).
+ * The chip runs paced to the wall clock: it sleeps when ahead; when it falls more than
+ * 20 ms behind (this process not scheduled) it goes on at real speed from there rather than
+ * race (the statistics count these pauses and their largest and total length).
  *
  *   t3sim --elf FIRMWARE.elf [--x0 X Y THETA] [--F KIND COEF I J]... [--d-constant C]
  *         [--d-sin AMPLITUDE FREQ_HZ PHASE]... [--T 0.02] [--substeps 4]
@@ -43,6 +44,7 @@
 #define PORT_STEP 1
 #define PORT_BOOT 2
 #define PORT_HALT 3
+#define CATCH_UP_S 0.02   /* the chip runs ahead of its pace to make up at most this */
 #define MAX_TERMS 8
 #define MAX_SINES 8
 
@@ -255,8 +257,8 @@ int main(int argc, char **argv)
 {
     const char *elf_path = NULL, *stats_path = NULL, *link_path = NULL;
     double duration = 0.0, behind_max = 0.0, t0, wall = 0.0;
-    int pace = 1, a, state = cpu_Running, crashed = 0, behind_now = 0;
-    double reported = 0.0;
+    int pace = 1, a, state = cpu_Running, crashed = 0;
+    double behind_total = 0.0;
     unsigned long behind_events = 0;
     elf_firmware_t firmware;
     avr_t *avr;
@@ -373,23 +375,19 @@ int main(int argc, char **argv)
             ts.tv_sec = (time_t)ahead;
             ts.tv_nsec = (long)((ahead - (double)ts.tv_sec) * 1e9);
             nanosleep(&ts, NULL);
-        } else {
+        } else if (wall - chip > CATCH_UP_S) {
+            /* Behind (this process was not scheduled): the chip does not race to catch up,
+             * which would squeeze the laptop's 50 Hz commands into fewer of its ticks and
+             * trip its watchdog; it goes on at real speed from now, as after a pause. */
             double behind = wall - chip;
-            /* Report each time the lag first passes 20 ms (and a new largest, by 100 ms). */
-            if (behind > 0.02 && !behind_now) {
-                behind_events++;
-                behind_now = 1;
-            }
-            if (behind > behind_max) {
-                if (behind > reported + 0.1) {
-                    fprintf(stderr, "t3sim: the chip is %.0f ms behind the wall clock\n",
-                            1000.0 * behind);
-                    reported = behind;
-                }
-                behind_max = behind;
-            }
+            behind_events++;
+            behind_total += behind;
+            if (behind > behind_max) behind_max = behind;
+            if (behind > 0.1)
+                fprintf(stderr, "t3sim: the chip fell %.0f ms behind the wall clock (not "
+                                "scheduled); it goes on from now\n", 1000.0 * behind);
+            t0 += behind;
         }
-        if (pace && chip >= wall) behind_now = 0;
     }
     wall = now_s() - t0;
     if (link_path) unlink(link_path);
@@ -407,13 +405,15 @@ int main(int argc, char **argv)
                    "\"pose\": [%.17g, %.17g, %.17g], \"applied\": [%.17g, %.17g], "
                    "\"step_gap_max_cycles\": %llu, \"step_gap_min_cycles\": %llu, "
                    "\"chip_seconds\": %.6f, \"wall_seconds\": %.6f, "
-                   "\"behind_max_s\": %.6f, \"behind_events\": %lu, \"crashed\": %d}\n",
+                   "\"behind_max_s\": %.6f, \"behind_total_s\": %.6f, \"behind_events\": %lu, "
+                   "\"crashed\": %d}\n",
                 plant.steps, plant.parked_periods, plant.boots, plant.boots_motors_off,
                 plant.halts, plant.halts_motors_off, plant.stops,
                 plant.port_errors, plant.driving, plant.x[0], plant.x[1], plant.x[2],
                 plant.v, plant.omega, (unsigned long long)plant.step_gap_max,
                 (unsigned long long)(plant.step_gap_min == UINT64_MAX ? 0 : plant.step_gap_min),
-                (double)(avr->cycle - c0) / CPU_HZ, wall, behind_max, behind_events, crashed);
+                (double)(avr->cycle - c0) / CPU_HZ, wall, behind_max, behind_total, behind_events,
+                crashed);
         fclose(f);
     }
     if (crashed) {
