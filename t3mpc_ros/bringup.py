@@ -1073,9 +1073,10 @@ def _avr_robot(scenario: Scenario, files: Dict[str, Path]) -> List[str]:
     """
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / 'tools'))
     import firmware
-    return firmware.sim_robot_command(scenario.plant, str(files['key']),
-                                      files['link'].parent / 'avr', files['link'],
-                                      files['stats'], drive_limits(scenario))
+    return firmware.sim_robot_command(scenario.plant, str(files['robot_key']),
+                                      files['link'].parent / 'avr_{}'.format(files['robot_id']),
+                                      files['link'], files['stats'], drive_limits(scenario),
+                                      files['robot_id'])
 
 
 def _start_radio(robots: 'Supervisor', scenario: Scenario, spaces, files,

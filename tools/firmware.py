@@ -356,7 +356,7 @@ def sim_plant_args(plant) -> List[str]:
 
 
 def sim_robot_command(plant, key_file: str, out_dir: Path, link: Path, stats: Path,
-                      drive: Optional[tuple] = None) -> List[str]:
+                      drive: Optional[tuple] = None, robot_id: int = 0) -> List[str]:
     """
     Build the simulated robot and return the t3sim command line that runs it.
 
@@ -366,11 +366,16 @@ def sim_robot_command(plant, key_file: str, out_dir: Path, link: Path, stats: Pa
     :param link: the symbolic link to the chip's pty (the bridge's port).
     :param stats: t3sim's statistics file (JSON, written at exit).
     :param drive: (a_max, alpha_max) of the drive, or None for no limits.
+    :param robot_id: the robot's id (v3: bound into every MAC; its key is the robot's own).
     :raises FirmwareError: as :func:`sim_build` and :func:`sim_plant_args`.
     """
     plant_args = sim_plant_args(plant)
-    defines = [] if drive is None else ['-DT3_SIM_A_MAX={!r}'.format(float(drive[0])),
-                                        '-DT3_SIM_ALPHA_MAX={!r}'.format(float(drive[1]))]
+    if not 0 <= int(robot_id) <= 65535:
+        raise FirmwareError('robot_id = {!r}: allowed 0..65535'.format(robot_id))
+    defines = ['-DT3_ROBOT_ID={}'.format(int(robot_id))]
+    if drive is not None:
+        defines += ['-DT3_SIM_A_MAX={!r}'.format(float(drive[0])),
+                    '-DT3_SIM_ALPHA_MAX={!r}'.format(float(drive[1]))]
     built = sim_build(key_file, out_dir, defines)
     return [str(built['t3sim']), '--elf', str(built['elf']), '--link', str(link),
             '--stats', str(stats)] + plant_args
