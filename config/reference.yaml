@@ -10,6 +10,10 @@
     duty: 0.5
     feasible_x0: [0.0, 0.0, 0.0]
     form: hyperchaotic
+    key_blend: 2.0
+    key_horizon: 0.0
+    key_kick: 20.0
+    key_spread: 0.3
     kind: chaotic
     levels_high: [1.0, 1.0, 1.0]
     levels_low: [0.0, 0.0, 0.0]

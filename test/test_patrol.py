@@ -125,10 +125,10 @@ def test_every_reseed_moves_the_route_by_key_spread_within_the_blend(name, monke
         np.testing.assert_array_equal(without[:k + 1], route[:k + 1])
         moved = np.linalg.norm(route[k:k + n_blend + 1] - without[k:k + n_blend + 1], axis=1)
         # Measured over 390 re-seeds (docs/patrol.md): all reach key_spread in paper mode;
-        # in robot mode (a 3.3 x slower orbit) 3 took the farthest of 16 candidates.
+        # in robot mode (a 3.3 x slower orbit) 7 % took the farthest of 16 candidates.
         assert moved.max() >= 0.5 * settings.key_spread, (name, j, moved.max())
         reached += moved.max() >= settings.key_spread
-    assert reached >= segments - 1
+    assert reached >= segments - (0 if name == 'chaotic_keyed' else 2)
 
 
 def test_keyed_horizon_preview_is_exact_across_chunks_and_eviction():
@@ -161,10 +161,11 @@ def test_keyed_horizon_stays_smooth_in_the_workspace_and_as_fast(name):
     hi = gain * (np.array([r[1] for r in ATTRACTOR_RANGES[:3]]) - centre)
     margin = 0.1 * (hi - lo)
     assert np.all(keyed.min(axis=0) > lo - margin) and np.all(keyed.max(axis=0) < hi + margin)
-    # Rates and accelerations near those of the plain chaotic reference (measured on these
-    # patrols: |r'| p99 1.0-1.2 x, peaks 0.8-1.2 x; |r''| p99 1.0-1.31 x, peaks up to 1.41 x):
-    # the blend is C2, so a re-seed makes no jump.
-    for order, p99_ratio, peak_ratio in ((1, 1.25, 1.3), (2, 1.4, 1.6)):
+    # Rates and accelerations near those of the plain chaotic reference (docs/patrol.md:
+    # |r'| p99 up to 1.46 x on these patrols, peaks up to 1.4 x; |r''| p99 up to 1.5 x,
+    # peaks up to 1.6 x): the blend is C2, so a re-seed makes no jump (a 0.3 m step would
+    # make |r''| 750 m/s^2, 80 x the peaks).
+    for order, p99_ratio, peak_ratio in ((1, 1.55, 1.6), (2, 1.7, 1.8)):
         rk = np.abs(np.diff(keyed, order, axis=0)) / T ** order
         rp = np.abs(np.diff(plain, order, axis=0)) / T ** order
         assert np.all(np.percentile(rk, 99, axis=0) < p99_ratio * np.percentile(rp, 99, axis=0))

@@ -1,6 +1,6 @@
 # The chaotic scenario with the keyed horizon (docs/patrol.md): every 3 s the hidden state
-# x14 is re-seeded by a keyed amount and the route blends to the new orbit over 1 s, so no
-# observer without the key predicts it more than 4 s ahead.  Needs a key: simulate and
+# x14 is re-seeded by a keyed amount and the route blends to the new orbit over 2 s, so no
+# observer without the key predicts it more than 5 s ahead.  Needs a key: simulate and
 # bringup draw a fresh one per run unless --key-file is given.
 name: chaotic_keyed
 description: paper mode, three-input plant, chaotic reference (62) with a 3 s keyed horizon
@@ -31,7 +31,7 @@ reference:
   key_horizon: 3.0
   key_blend: 2.0
   key_kick: 20.0
-  key_spread: 0.2
+  key_spread: 0.3
 mpc:
   alpha: 2.0
   ny: 10

@@ -261,11 +261,11 @@ def segment_kick(key: bytes, patrol_id: str, segment: int, x14: float,
     The message is the patrol id (UTF-8), a zero byte, the ASCII tag ``segment``, the
     segment index as 8 big-endian bytes and the attempt as one byte, so that it never equals
     a bare patrol id (the initial condition's message).  Of HMAC-SHA256(key, message),
-    bytes 0-7 give the magnitude ``low (1 + u)`` in [low, 2 low] (u uniform in [0, 1)) and the low bit of byte 8
-    the sign; the sign is flipped when it would carry x14 out of its attractor range (one of
-    the two signs always stays inside, since |x14| <= 83 and the magnitude <= 2
-    :data:`MAX_KICK` = 80), so the re-seeded orbit starts inside the region the orbits
-    visit.
+    bytes 0-7 give the magnitude ``low (1 + u)`` in [low, 2 low] (u uniform in [0, 1)) and
+    the low bit of byte 8 the sign; the sign is flipped when it would carry x14 out of its
+    attractor range (one of the two signs always stays inside, since |x14| <= 83 and the
+    magnitude <= 2 :data:`MAX_KICK` = 80), so the re-seeded orbit starts inside the region
+    the orbits visit.
 
     :param key: secret key, non-empty bytes.
     :param patrol_id: patrol identifier.
@@ -403,7 +403,7 @@ class ReferenceSettings:
     key_horizon: float = bounded(0.0, 0.0, 1.0e4)
     key_blend: float = bounded(2.0, 0.02, 100.0)
     key_kick: float = bounded(20.0, 1.0, MAX_KICK)
-    key_spread: float = bounded(0.2, 0.0, 10.0)
+    key_spread: float = bounded(0.3, 0.0, 10.0)
     levels_low: tuple = (0.0, 0.0, 0.0)
     levels_high: tuple = (1.0, 1.0, 1.0)
     period: float = bounded(8.0, 1.0e-3, 1.0e4)
