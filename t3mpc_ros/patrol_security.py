@@ -43,7 +43,8 @@ QUICK = {'patrols': 4, 'phases': 2, 'sigmas': (0.0, 0.01), 'max_horizon': 30.0}
 def build_parser() -> OneLineParser:
     """Return the command-line parser."""
     parser = OneLineParser(prog='patrol_security', description=__doc__.split('\n\n')[0])
-    parser.add_argument('--quick', action='store_true', help='a smoke run (about 20 s)')
+    parser.add_argument('--quick', action='store_true',
+                        help='a smoke run (4 patrols, 2 window ends, sigma 0 and 0.01, 30 s cap)')
     parser.add_argument('--out', default='out/patrol_security', help='output directory')
     parser.add_argument('--scenarios', nargs='+', default=list(SCENARIOS),
                         help='scenarios with a chaotic reference')
