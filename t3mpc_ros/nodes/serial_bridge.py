@@ -351,7 +351,7 @@ class SerialBridgeNode(Node):
         self._since_connect = (time.monotonic(), 0, 0)
         # Issue 23: the state-to-application delay, from the link's own facts (core.delay).
         self.delay_meter = LinkDelayMeter(
-            protocol.RATE_HZ ** -1.0, protocol.wire_length(protocol.FrameType.TELEMETRY) *
+            protocol.RATE_HZ ** -1.0, budget.wire_length(protocol.FrameType.TELEMETRY) *
             10.0 / self.baud, pose_lead=values['delay_pose_lead'])
         self._open(startup=True)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
