@@ -1074,18 +1074,6 @@ def test_every_fuzz_seed_is_its_own_stream(builds):
 # The host robot: its plant, its command line, and the loop with serial_bridge
 # --------------------------------------------------------------------------------------------
 
-def plant_args(plant: PlantSettings) -> List[str]:
-    """Return t3robot_host's plant options for a unicycle's settings (noise is not modelled)."""
-    assert plant.model == 'unicycle' and plant.d.noise_std == 0.0
-    args = ['--x0'] + [repr(float(v)) for v in plant.x0]
-    for term in plant.F.terms:
-        args += ['--F', term.kind, repr(term.coef), str(term.i), str(term.j)]
-    args += ['--d-constant', repr(plant.d.constant)]
-    for amplitude, frequency, phase in plant.d.sinusoids:
-        args += ['--d-sin', repr(amplitude), repr(frequency), repr(phase)]
-    return args + ['--T', repr(plant.T), '--substeps', str(plant.substeps)]
-
-
 @pytest.mark.parametrize('a_max, alpha_max', [(0.0, 0.0), (1.0, 5.0), (0.7, 0.0)])
 def test_the_host_robot_integrates_the_python_unicycle(builds, a_max, alpha_max):
     # The plant and the drive's acceleration limits (t3_drive) against core.plants: the
@@ -1098,7 +1086,7 @@ def test_the_host_robot_integrates_the_python_unicycle(builds, a_max, alpha_max)
     drive = DriveLimiter(plant.T, a_max, alpha_max, chained=False)
     for _ in range(150):
         python.step(drive((0.4, -0.35), 0.0))
-    result = subprocess.run([str(builds['plain']['t3robot_host'])] + plant_args(plant) +
+    result = subprocess.run([str(builds['plain']['t3robot_host'])] + firmware.plant_args(plant) +
                             ['--a-max', repr(a_max), '--alpha-max', repr(alpha_max),
                              '--simulate', '150', '0.4', '-0.35'],
                             capture_output=True, text=True, timeout=60)
@@ -1277,7 +1265,8 @@ def host_robot_run(builds, tmp_path_factory):
     params = node_parameters(sc)
     params['controller']['input_timeout'] = radio.CONTROLLER_INPUT_TIMEOUT
     run = radio.Run()
-    with HostRobot(builds['plain']['t3robot_host'], directory, plant_args(sc.plant)) as robot, \
+    host = builds['plain']['t3robot_host']
+    with HostRobot(host, directory, firmware.plant_args(sc.plant)) as robot, \
             fresh_context() as context:
         spinner = EventsExecutor(context=context)
         bridge = SerialBridgeNode(context=context, parameter_overrides=radio._overrides(

@@ -193,7 +193,7 @@ def closed_loop(directory: Path) -> 'radio.Run':
     params = node_parameters(sc)
     params['controller']['input_timeout'] = radio.CONTROLLER_INPUT_TIMEOUT
     run = radio.Run()
-    robot = SimulatedRobot(directory, firmware.sim_plant_args(sc.plant))
+    robot = SimulatedRobot(directory, firmware.plant_args(sc.plant))
     with robot, fresh_context() as context:
         spinner = EventsExecutor(context=context)
         bridge = SerialBridgeNode(context=context, parameter_overrides=radio._overrides(

@@ -337,9 +337,11 @@ def _throwaway_key_header(directory: Path) -> None:
     key_header(str(key_file), directory / 'link_key.h')
 
 
-def sim_plant_args(plant) -> List[str]:
+def plant_args(plant) -> List[str]:
     """
-    Return t3sim's plant options for a unicycle's settings (core.plants.PlantSettings).
+    Return t3sim's and t3robot_host's plant options for a unicycle's settings.
+
+    Both programs take the same options; ``plant`` is a core.plants.PlantSettings.
 
     :raises FirmwareError: not a unicycle, or one with noise (t3sim models none).
     """
@@ -367,9 +369,9 @@ def sim_robot_command(plant, key_file: str, out_dir: Path, link: Path, stats: Pa
     :param stats: t3sim's statistics file (JSON, written at exit).
     :param drive: (a_max, alpha_max) of the drive, or None for no limits.
     :param robot_id: the robot's id (v3: bound into every MAC; its key is the robot's own).
-    :raises FirmwareError: as :func:`sim_build` and :func:`sim_plant_args`.
+    :raises FirmwareError: as :func:`sim_build` and :func:`plant_args`.
     """
-    plant_args = sim_plant_args(plant)
+    plant_options = plant_args(plant)
     if not 0 <= int(robot_id) <= 65535:
         raise FirmwareError('robot_id = {!r}: allowed 0..65535'.format(robot_id))
     defines = ['-DT3_ROBOT_ID={}'.format(int(robot_id))]
@@ -378,7 +380,7 @@ def sim_robot_command(plant, key_file: str, out_dir: Path, link: Path, stats: Pa
                     '-DT3_SIM_ALPHA_MAX={!r}'.format(float(drive[1]))]
     built = sim_build(key_file, out_dir, defines)
     return [str(built['t3sim']), '--elf', str(built['elf']), '--link', str(link),
-            '--stats', str(stats)] + plant_args
+            '--stats', str(stats)] + plant_options
 
 
 def avr_size() -> Dict[str, int]:
