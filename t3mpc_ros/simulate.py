@@ -28,6 +28,7 @@ from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.inputs import (check_output_dir, check_run_name, EXIT_BAD_INPUT, EXIT_OK,
                               failure_line, InputError, load_yaml, one_line, OneLineParser,
                               overall_exit, run_outcome)
+from t3mpc_ros.link import load_key, ProtocolError
 from t3mpc_ros.paths import resolve_scenario, scenario_names
 
 #: Re-exported: bringup and report import it from here.
@@ -165,16 +166,14 @@ def format_table(results: List[Dict[str, Any]]) -> str:
 
 
 def _read_key(path: Optional[str]) -> Optional[bytes]:
+    # The nodes' format and checks (link.load_key: hex digits, a regular file of mode 600),
+    # so one key file gives the same patrol offline and in the ROS graph.
     if path is None:
         return None
     try:
-        data = Path(path).read_bytes().strip()
-    except OSError as err:
-        raise InputError('cannot read key file {}: {}'.format(path, err.strerror)) from None
-    if len(data) < 16:
-        raise InputError('key file {} holds {} bytes; at least 16 are needed'.format(
-            path, len(data)))
-    return data
+        return load_key(path, None)
+    except ProtocolError as err:
+        raise InputError('--key-file: {}'.format(err)) from None
 
 
 def build_parser() -> OneLineParser:
@@ -205,12 +204,12 @@ def patrol_key(scenario: Scenario, key: Optional[bytes]) -> Optional[bytes]:
     Return key, or a fresh random key for a keyed-horizon scenario given none.
 
     The keyed horizon (docs/patrol.md) needs a key; a run without --key-file gets a fresh
-    one (32 random bytes in hex, never printed or saved), so its route is new each run.
+    one (32 random bytes, never printed or saved), so its route is new each run.
     """
     reference = scenario.reference
     if key is None and reference.kind == 'chaotic' and reference.key_horizon > 0.0:
         import secrets
-        return secrets.token_hex(32).encode('ascii')
+        return secrets.token_bytes(32)
     return key
 
 

@@ -80,6 +80,7 @@ def _text(tmp_path, body, name='raw.yaml'):
 def _key_file(tmp_path):
     path = tmp_path / 'link.key'
     path.write_text('0123456789abcdef0123456789abcdef')
+    path.chmod(0o600)
     return path
 
 
@@ -124,7 +125,8 @@ def _bad_scenario_cases(tmp_path):
         (['no_such_scenario'], 'no scenario named'),
         (['constrained_pulse', '--key-file', str(_key_file(tmp_path))],
          "--key-file applies only to a chaotic reference, but reference.kind = 'pulse'"),
-        (['chaotic', '--key-file', str(tmp_path / 'nokey')], 'cannot read key file'),
+        (['chaotic', '--key-file', str(tmp_path / 'nokey')],
+         'cannot read (No such file or directory)'),
         (['chaotic', '--model', 'fast'], "argument --model: invalid choice: 'fast'"),
         (['chaotic', '--duration', 'abc'], "invalid float value: 'abc'"),
         (['chaotic', '--bogus'], 'unrecognized arguments: --bogus'),

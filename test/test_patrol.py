@@ -304,3 +304,11 @@ def test_bringup_runs_the_keyed_horizon_patrol_as_the_offline_loop(tmp_path):
     # Another key gives another route (the run did use the patrol key).
     other = ClosedLoop(scenario, key=b'another-key-0123456', patrol_id='/')
     assert metrics(scenario, other.run())['rmse'] != want['rmse']
+    # `simulate --key-file` reads the same file as the reference node does (hex, mode 600):
+    # the same route offline (its raw bytes as the key gave another one).
+    from t3mpc_ros import simulate
+    code = simulate.main(['chaotic_keyed', '--duration', '4', '--key-file', str(key_file),
+                          '--patrol-id', '/', '--no-plots', '--out', str(tmp_path / 'sim')])
+    assert code == 0
+    offline = json.loads((tmp_path / 'sim' / 'chaotic_keyed' / 'result.json').read_text())
+    np.testing.assert_allclose(offline['rmse'], got['rmse'], rtol=1e-9, atol=1e-12)
