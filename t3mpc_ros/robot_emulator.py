@@ -88,7 +88,7 @@ from t3mpc_ros.core.plants import (DisturbanceSettings, DriveLimiter, PlantSetti
 from t3mpc_ros.core.settings import (fail, from_mapping, require_choice, require_positive,
                                      require_range, SettingsError)
 from t3mpc_ros.link import budget
-from t3mpc_ros.link.ports import FdPort, PtyLink, SerialPort  # noqa: F401 (API)
+from t3mpc_ros.link.ports import PtyLink, SerialPort
 from t3mpc_ros.link.wire import BLOCK_FRAMES
 import yaml
 

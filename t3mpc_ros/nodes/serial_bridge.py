@@ -127,7 +127,7 @@ from t3mpc_ros.core.delay import link_status_values, LinkDelayMeter
 from t3mpc_ros.core.plants import chained_to_unicycle_inputs, unicycle_to_chained
 from t3mpc_ros.link import budget, wire
 from t3mpc_ros.link.bridge import BRIDGE_COUNTERS
-from t3mpc_ros.link.counters import COUNTER_RESERVE, CounterStore  # noqa: F401 (API)
+from t3mpc_ros.link.counters import COUNTER_RESERVE, CounterStore
 from t3mpc_ros.nodes.common import Diagnostics, LogThrottle, QOS_DATA, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParameterError, ParamSpec
 
