@@ -39,7 +39,7 @@ import signal
 import struct
 import subprocess
 import time
-from typing import Dict, List
+from typing import Dict, List, Tuple
 
 import firmware                  # noqa: I100 (tools/, on the path through conftest)
 from geometry_msgs.msg import TwistStamped, Vector3Stamped
@@ -911,27 +911,33 @@ def test_the_link_keeps_no_raw_key(cli):
 AVR_TOOLS = 'apt-get install -y gcc-avr avr-libc simavr'
 
 
-def avr_program(name: str, directory: Path) -> Path:
+def avr_program(name: str, directory: Path, defines: Tuple[str, ...] = ()) -> Path:
     """Compile firmware/host/<name>.c with the library for the ATmega328P (strict)."""
     if shutil.which('avr-gcc') is None or shutil.which('simavr') is None:
         pytest.fail('avr-gcc and simavr are needed for this test: ' + AVR_TOOLS,
                     pytrace=False)
-    elf = directory / (name + '.elf')
+    elf = directory / (name + ''.join(defines) + '.elf')
     sources = [firmware.HOST / (name + '.c')] + firmware.library_sources()
     result = subprocess.run(
-        ['avr-gcc'] + firmware.AVR_FLAGS + firmware.STRICT + ['-I', str(firmware.LIBRARY)] +
+        ['avr-gcc'] + firmware.AVR_FLAGS + firmware.STRICT + list(defines) +
+        ['-I', str(firmware.LIBRARY)] +
         [str(source) for source in sources] + ['-lm', '-o', str(elf)],
         capture_output=True, text=True, cwd=directory)
     assert result.returncode == 0, result.stderr
     return elf
 
 
-def run_on_chip(elf: Path) -> Dict[str, int]:
-    """Run an ELF in simavr (ATmega328P, 16 MHz); return its "NAME VALUE" lines."""
+def chip_output(elf: Path) -> str:
+    """Run an ELF in simavr (ATmega328P, 16 MHz); return its UART text without colours."""
     result = subprocess.run(['simavr', '-m', 'atmega328p', '-f', '16000000', str(elf)],
                             capture_output=True, text=True, timeout=300)
-    text = re.sub(r'\x1b\[[0-9;]*m', '', result.stdout + result.stderr)
-    return {name: int(value) for name, value in re.findall(r'^(\w+) (\d+)\.?$', text, re.M)}
+    return re.sub(r'\x1b\[[0-9;]*m', '', result.stdout + result.stderr)
+
+
+def run_on_chip(elf: Path) -> Dict[str, int]:
+    """Run an ELF in simavr; return its "NAME VALUE" lines."""
+    return {name: int(value)
+            for name, value in re.findall(r'^(\w+) (\d+)\.?$', chip_output(elf), re.M)}
 
 
 def test_no_key_is_left_in_the_chips_ram(tmp_path):
@@ -946,12 +952,36 @@ def test_no_key_is_left_in_the_chips_ram(tmp_path):
     assert found == {'hmac_hits': 0, 'link_hits': 0, 'init': 1, 'wiped': 1}
 
 
+@pytest.mark.parametrize('defines', [(), ('-DT3_SHA256_PORTABLE',)],
+                         ids=['assembly', 'portable-c'])
+def test_the_chips_sha256_is_hashlibs_in_both_builds(tmp_path, defines):
+    """
+    The AVR build's compression (t3_sha256_avr.S, or the C one with T3_SHA256_PORTABLE).
+
+    Every length from 0 to 130 bytes (one, two and three blocks, each padding case),
+    hashed and HMACed on the simulated chip, byte for byte as Python's hashlib and hmac.
+    """
+    text = chip_output(avr_program('t3_avr_vectors', tmp_path, defines))
+    digests = {(kind, int(length)): digest for kind, length, digest in
+               re.findall(r'^(sha|hmac) (\d+) ([0-9a-f]{64})', text, re.M)}
+    assert len(digests) == 2 * 131 and re.search(r'^vectors 262', text, re.M)
+    key = bytes(range(32))
+    for (kind, length), digest in digests.items():
+        message = bytes((7 * i + length) % 256 for i in range(length))
+        want = (hashlib.sha256(message) if kind == 'sha' else
+                hmac.new(key, message, 'sha256')).hexdigest()
+        assert digest == want, (kind, length)
+
+
 def test_the_primitives_fit_the_chip(tmp_path):
     # The cycle counts of t3_avr_bench (exact and repeatable in simavr); the link-level
-    # budgets (per frame, per tick, under floods) are tools/firmware.py cycles'.
+    # budgets (per frame, per tick, under floods) are tools/firmware.py cycles'.  The
+    # assembly compression measured 21,366 cycles per block and 44,246 per HMAC of a SYNC
+    # (the C one: 32,039 and 65,512): issue 19's aim of 50,000 per HMAC, with margin.
     cycles = run_on_chip(avr_program('t3_avr_bench', tmp_path))
     assert 160000 <= cycles['delay_10ms'] <= 160200              # the timer is right
-    assert cycles['hmac_normal'] <= 90000 and cycles['hmac_sync'] <= 90000
+    assert cycles['sha256_block'] <= 22000
+    assert cycles['hmac_normal'] <= 46000 and cycles['hmac_sync'] <= 46000
     assert cycles['chacha20_block'] <= 25000
     assert cycles['sha256_block'] * 2 < cycles['hmac_sync']      # two compressions
 

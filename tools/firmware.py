@@ -78,7 +78,9 @@ AVR_FLAGS = ['-mmcu=atmega328p', '-DF_CPU=16000000UL', '-Os', '-ffunction-sectio
              '-fdata-sections', '-Wl,--gc-sections', '-fstack-usage']
 #: The receive path's deepest chain: byte -> candidate -> command -> counter check -> MAC.
 AVR_CHAIN = ('main', 't3_robot_poll', 't3_link_feed', 'candidate', 'command', 'mac_ok',
-             'command_mac', 't3_hmac_end', 't3_sha256_final', 'compress')
+             'command_mac', 't3_hmac_end', 't3_sha256_final', 't3_sha256_compress_avr')
+#: Frames of the assembly functions (no -fstack-usage for them): the registers they push.
+AVR_ASM_FRAMES = {'t3_sha256_compress_avr': 20}
 
 
 class FirmwareError(RuntimeError):
@@ -86,8 +88,8 @@ class FirmwareError(RuntimeError):
 
 
 def library_sources() -> List[Path]:
-    """Return the library's C files."""
-    return sorted(LIBRARY.glob('*.c'))
+    """Return the library's C files and its AVR assembly (empty on other targets)."""
+    return sorted(LIBRARY.glob('*.c')) + sorted(LIBRARY.glob('*.S'))
 
 
 def find_compiler(env: Optional[Dict[str, str]] = None) -> str:
@@ -408,7 +410,7 @@ def avr_size() -> Dict[str, int]:
         # Berkeley format: text data bss dec hex filename
         fields = _run(['avr-size', '-B', str(elf)], 'avr-size').splitlines()[1].split()
         text, data, bss = (int(v) for v in fields[:3])
-        frames = _stack_usage(work)
+        frames = dict(_stack_usage(work), **AVR_ASM_FRAMES)
     missing = [name for name in AVR_CHAIN if name not in frames]
     # A function inlined into its caller has no frame of its own: its stack is the caller's.
     stack = sum(frames.get(name, 0) + 2 for name in AVR_CHAIN)
