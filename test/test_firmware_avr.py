@@ -4,7 +4,8 @@ The robot's firmware on its chip: a 16 MHz ATmega328P simulated by simavr (issue
 * The cycle budgets (``tools/firmware.py cycles``: firmware/avr/cycles.c, the robot loop of
   t3_robot.h over a simulated NRF24L01, run in simavr; cycle counts are exact, so the
   budgets are asserted in cycles, whatever the host's load): one HMAC-SHA256 of a command
-  at most 90,000 cycles; the loop's CPU share at 50 Hz both ways at most 35 %; under a
+  at most 46,000 cycles (the issue's aim of 50,000; its budget 90,000); the loop's CPU
+  share at 50 Hz both ways at most 25 % (the issue's budget 35 %); under a
   flood at the radio's full rate of forged SYNC, stale or malformed frames, no tick more
   than 2 ms late over 10 s, and the motors at zero within one tick of the fail-safe.
 * The closed loop on the simulated chip: firmware/avr/robot_main.c in firmware/sim/t3sim.c
@@ -56,9 +57,11 @@ def test_the_cycle_counter_is_checked_against_delay_ms(cycles):
 
 
 def test_one_hmac_of_a_command_fits_its_budget(cycles):
-    assert cycles['clean']['hmac_command'] <= 90000
-    # A genuine command (COBS, CRC, MAC, decryption) stays within a tick's share.
-    assert cycles['clean']['genuine_max'] <= 120000
+    # The issue's budget is 90,000 and its aim 50,000; the assembly compression
+    # (t3_sha256_avr.S) measured 44,280 (the C one 65,546), so the aim is the budget here.
+    assert cycles['clean']['hmac_command'] <= 46000
+    # A genuine command (COBS, CRC, MAC, decryption): 67,982 measured (89,278 with C).
+    assert cycles['clean']['genuine_max'] <= 72000
 
 
 def test_the_link_takes_at_most_35_percent_at_50_hz_both_ways(cycles):
@@ -67,7 +70,8 @@ def test_the_link_takes_at_most_35_percent_at_50_hz_both_ways(cycles):
     assert clean['genuine_delivered'] == 500 and clean['genuine_lost'] == 0
     assert clean['accepted'] >= 490 and clean['mac_errors'] == clean['dropped'] == 0
     assert clean['ticks'] >= (clean['end_ms'] - clean['loop_start_ms']) // 20 - 1
-    assert clean['cpu_share'] <= 0.35
+    # 22.0 % measured with the assembly compression (29.5 % with the C one).
+    assert clean['cpu_share'] <= 0.25
 
 
 @pytest.mark.parametrize('flood', FLOODS)
@@ -99,6 +103,46 @@ def test_a_forged_flood_stops_the_motors_within_a_tick_of_the_fail_safe(cycles):
     assert values['mac_errors'] <= 2 * values['ticks']
 
 
+def test_a_trickle_of_forgeries_latches_holds_and_releases_as_section_7_4_says(cycles):
+    """
+    docs/protocol.md 7.4 on the chip: a trickle of forgeries, far below the MAC budget.
+
+    cycles.c scenario 4: 7 forgeries a second (never 8 within 50 ticks) do not latch the
+    fail-safe; 10 a second do; one per 400 ms (fewer than failsafe_resume = 25 commands
+    between two failures) holds it, every held command counted in failsafe_held and the
+    motors at zero; when the forgeries stop, 25 authentic commands release it and the robot
+    drives again.  So a trickle can hold the robot stopped (a denial of service, as
+    jamming), never move it, and every attempt is counted.
+    """
+    values = cycles['forged trickle']
+    tick_ms = 20
+
+    def at_ms(tick: int) -> int:
+        return values['loop_start_ms'] + tick_ms * tick
+
+    # Below the limit (1..4 s): driven all along, no latch.
+    assert values['failsafe_trips'] == 1 and values['failsafe_seen'] == 1
+    assert at_ms(values['failsafe_tick']) >= values['trickle_burst_ms']
+    assert values['moving_ticks'] >= (values['trickle_burst_ms'] - 1000) // tick_ms
+    # The burst latches it, and the motors are at zero from that tick to the release.
+    assert at_ms(values['failsafe_tick']) < values['trickle_hold_ms']
+    assert values['zero_tick'] - values['failsafe_tick'] <= 1
+    assert values['latched_moving'] == 0
+    # Held while the trickle lasts (its last forgery at most 400 ms before it stops), let go
+    # 25 commands (500 ms) after the last failure; every command held is counted.
+    assert values['release_seen'] == 1
+    released = at_ms(values['release_tick'])
+    assert values['trickle_stop_ms'] - 400 + 500 <= released
+    assert released <= values['trickle_stop_ms'] + 500 + 2 * tick_ms
+    assert values['latched_ticks'] == values['release_tick'] - values['failsafe_tick']
+    assert values['failsafe_held'] >= values['latched_ticks'] - 2
+    assert values['released_moving'] == values['ticks'] - values['release_tick']
+    # Every forgery was MAC-checked and counted: the budget was never reached.
+    assert values['mac_errors'] == values['forged_delivered'] >= 35
+    assert values['dropped'] == 0 and values['forged_lost'] == 0
+    assert values['late_over_2ms'] == 0 and values['watchdog_stops'] == 0
+
+
 def test_the_cycles_command_prints_the_table_and_writes_json(tmp_path, capsys):
     out = tmp_path / 'cycles.json'
     assert firmware.main(['cycles', '--json', str(out)]) == 0
@@ -126,6 +170,82 @@ def run_chip(tmp_path: Path, defines: List[str], seconds: float) -> Dict:
     return json.loads(stats.read_text())
 
 
+def test_an_erased_eeprom_on_the_simulated_chip_restarts_the_count_and_its_epoch(tmp_path):
+    """
+    docs/protocol.md 7.2 and the threat model's row 7b, measured on the simulated chip.
+
+    Four boots of one chip (t3sim --eeprom keeps its EEPROM between runs): new (erased,
+    0xFF), then twice more, then after an erase.  The two-slot counter gives 1, 2, 3, then 1
+    again.  simavr 1.6's watchdog does not run t3_robot_entropy's interrupt-only mode (at
+    most 1 of its 32 samples), so every boot's 8 entropy bytes are the same, and the boot
+    after the erase repeats the first boot's epoch: in the simulation the epoch rests on
+    the boot count alone.  On a chip the watchdog's RC oscillator supplies the jitter that
+    tells the two boots apart (32 of 32 samples); simavr cannot show it.
+    """
+    key_file = tmp_path / 'link.key'
+    key_file.write_text(KEY.hex() + '\n')
+    key_file.chmod(0o600)
+    built = firmware.sim_build(str(key_file), tmp_path / 'sim')
+    eeprom, stats = tmp_path / 'eeprom.bin', tmp_path / 'sim.json'
+    boots = []
+    for erase in (False, False, False, True):
+        if erase:
+            eeprom.write_bytes(b'\xff' * 1024)
+        result = subprocess.run([str(built['t3sim']), '--elf', str(built['elf']), '--no-pace',
+                                 '--duration', '1.6', '--eeprom', str(eeprom),
+                                 '--stats', str(stats)], capture_output=True, text=True,
+                                timeout=120)
+        assert result.returncode == 0, result.stderr
+        boots.append(json.loads(stats.read_text()))
+    assert [b['boot_counts'] for b in boots] == [[1], [2], [3], [1]]
+    assert all(b['boots'] == 1 and b['port_errors'] == 0 for b in boots)
+    epochs = [b['epochs'][0] for b in boots]
+    assert len(set(epochs[:3])) == 3
+    assert all(b['entropy_samples'][0] <= 1 for b in boots)      # no jitter in simavr
+    assert epochs[3] == epochs[0]
+    # The first boot wrote slot 2 only ('B', count 1 LE, CRC): slot 1 stayed erased.
+    assert eeprom.read_bytes()[:7] == b'\xff' * 7
+    assert eeprom.read_bytes()[7:12] == b'B\x01\x00\x00\x00'
+
+
+PLANT_ERRORS = [
+    (['--F', 'cube', '1', '1', '1'],
+     "--F = 'cube' is invalid: const, linear, sin, cos, square or prod"),
+    (['--F', 'sin', '1', '4', '1'], "--F = '4' is invalid: indices I and J in 1..3"),
+    (['--x0', '0', 'north', '0'], "--x0 = 'north' is invalid: a finite number"),
+    (['--d-sin', '1', '2'], "--d-sin = '' is invalid: needs more values"),
+    (['--substeps', '0'], "--substeps = '0' is invalid: an integer in 1..1000"),
+    (['--substeps', '2.5'], "--substeps = '2.5' is invalid: an integer in 1..1000"),
+]
+
+
+def test_t3sim_and_the_host_robot_share_one_plant_and_its_options(tmp_path):
+    """
+    firmware/plant/t3plant.c: one unicycle and one option parser for both host programs.
+
+    The options tools/firmware.py plant_args writes are read by both (t3sim then stops at
+    the missing --elf, t3robot_host at the missing port), and a bad plant option gets the
+    same one-line message from each, but for the program's name.
+    """
+    key_file = tmp_path / 'link.key'
+    key_file.write_text(KEY.hex() + '\n')
+    key_file.chmod(0o600)
+    programs = {'t3sim': firmware.sim_build(str(key_file), tmp_path / 'sim')['t3sim'],
+                't3robot_host': firmware.build(tmp_path / 'host', ['t3robot_host'])[
+                    't3robot_host']}
+    plant = radio.scenario().plant
+    stops = {'t3sim': "--elf = '' is invalid", 't3robot_host': "port = '' is invalid"}
+    for name, program in programs.items():
+        result = subprocess.run([str(program)] + firmware.plant_args(plant),
+                                capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2 and stops[name] in result.stderr, result.stderr
+        for args, message in PLANT_ERRORS:
+            result = subprocess.run([str(program)] + args, capture_output=True, text=True,
+                                    timeout=60)
+            assert result.returncode == 2, result.stderr
+            assert result.stderr == '{}: {}\n'.format(name, message)
+
+
 def test_a_failed_init_halts_the_chip_with_the_motors_off(tmp_path):
     # An 8-byte key: t3_link_init refuses it (and leaves a link that accepts nothing); the
     # firmware then halts before its first tick, motors off, blinking.
@@ -142,7 +262,10 @@ def test_the_hardware_watchdog_resets_a_hung_firmware_with_the_motors_off(tmp_pa
     assert chip['boots'] == chip['boots_motors_off'] == 2 and chip['halts'] == 0
     assert chip['parked_periods'] > 50
     assert chip['step_gap_max_cycles'] > 60 * CPU_HZ // 1000     # the hang, then the boot
-    assert chip['step_gap_min_cycles'] == TICK_CYCLES
+    # Every tick on its schedule, within the loop's wake-up latency (a UART interrupt just
+    # before the clock's: 100 cycles).  The loop used to sleep when the clock's interrupt came
+    # after the poll had read the time: that tick ran 1 ms late (gaps of 336,000 then 304,000).
+    assert TICK_CYCLES - 400 <= chip['step_gap_min_cycles'] <= TICK_CYCLES
 
 
 # --------------------------------------------------------------------------------------------

@@ -64,11 +64,17 @@ AVR_CYCLES = ROOT / 'firmware' / 'avr' / 'cycles.c'
 AVR_PACKAGES = ('gcc-avr', 'avr-libc', 'binutils-avr', 'simavr', 'libsimavr-dev')
 AVR_INSTALL = 'apt-get update && apt-get install -y ' + ' '.join(AVR_PACKAGES)
 CPU_HZ = 16000000
-#: cycles.c's T3_SCENARIO values: what arrives besides the laptop's commands at 50 Hz.
-SCENARIOS = ('clean', 'forged SYNC flood', 'stale flood', 'malformed flood')
+#: cycles.c's T3_SCENARIO values: what arrives besides the laptop's commands at 50 Hz
+#: (the trickle: forgeries far below the MAC budget, against the fail-safe's latch and release).
+SCENARIOS = ('clean', 'forged SYNC flood', 'stale flood', 'malformed flood',
+             'forged trickle')
 #: A scenario is 11 s of the chip: about 20 s of one core (the laptop's HMACs add to it).
 CYCLES_TIMEOUT = 900
 PROGRAMS = ('t3link_cli', 't3robot_host', 't3link_fuzz')
+#: The simulated robot body (the unicycle and its options), shared by t3robot_host and t3sim.
+PLANT = ROOT / 'firmware' / 'plant'
+#: Host programs' sources beyond their own and the library's.
+PROGRAM_SOURCES = {'t3robot_host': [PLANT / 't3plant.c']}
 #: What the sanitizer build needs (the pty robot runs in its plain build only).
 SANITIZED = ('t3link_cli', 't3link_fuzz')
 STRICT = ['-std=c99', '-Wall', '-Wextra', '-Werror', '-pedantic']
@@ -87,9 +93,13 @@ class FirmwareError(RuntimeError):
     """A tool is missing or a build failed (the message says which and how to fix it)."""
 
 
-def library_sources() -> List[Path]:
-    """Return the library's C files and its AVR assembly (empty on other targets)."""
-    return sorted(LIBRARY.glob('*.c')) + sorted(LIBRARY.glob('*.S'))
+def library_sources(avr: bool = True) -> List[Path]:
+    """
+    Return the library's sources.
+
+    :param avr: for the ATmega328P: with its assembly (t3_sha256_avr.S); else the C only.
+    """
+    return sorted(LIBRARY.glob('*.c')) + (sorted(LIBRARY.glob('*.S')) if avr else [])
 
 
 def find_compiler(env: Optional[Dict[str, str]] = None) -> str:
@@ -152,11 +162,13 @@ def build(out_dir: Path, programs: Iterable[str] = PROGRAMS, sanitize: bool = Fa
     out_dir.mkdir(parents=True, exist_ok=True)
     suffix = '_asan' if sanitize else ''
     flags = STRICT + (SANITIZE if sanitize else ['-O2']) + ['-I', str(LIBRARY)]
-    objects = [out_dir / '{}{}.o'.format(source.stem, suffix) for source in library_sources()]
+    sources = library_sources(avr=False)
+    objects = [out_dir / '{}{}.o'.format(source.stem, suffix) for source in sources]
     _parallel([('compiling ' + source.name, [cc] + flags + ['-c', str(source), '-o', str(obj)])
-               for source, obj in zip(library_sources(), objects)])
+               for source, obj in zip(sources, objects)])
     built = {name: out_dir / (name + suffix) for name in programs}
-    _parallel([('compiling ' + name, [cc] + flags + [str(HOST / (name + '.c'))] +
+    _parallel([('compiling ' + name, [cc] + flags + ['-I', str(PLANT), str(HOST / (name + '.c'))] +
+                [str(source) for source in PROGRAM_SOURCES.get(name, [])] +
                 [str(obj) for obj in objects] + ['-lm', '-o', str(target)])
                for name, target in built.items()])
     return built
@@ -324,7 +336,9 @@ def sim_build(key_file: str, out_dir: Path, limits: Iterable[str] = (),
     harness = out_dir / 't3sim'
     _run([cc or find_compiler()] + STRICT[:-1] + ['-O2', '-I', str(SIMAVR_INCLUDE),
                                                   '-I', str(SIMAVR_INCLUDE / 'parts'),
-                                                  str(SIM), '-lsimavr', '-lsimavrparts',
+                                                  '-I', str(PLANT), str(SIM),
+                                                  str(PLANT / 't3plant.c'),
+                                                  '-lsimavr', '-lsimavrparts',
                                                   '-lpthread', '-lutil', '-lm', '-o',
                                                   str(harness)], 'compiling t3sim.c')
     return {'elf': elf, 't3sim': harness}

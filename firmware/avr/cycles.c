@@ -18,7 +18,12 @@
  *
  * T3_SCENARIO (compile time): 0 clean traffic for 10 s; 1 forged SYNC (valid CRC, guessed
  * MAC), 2 stale (echo 12 ticks old), 3 malformed (valid CRC, version 1 header) frames at
- * the radio's full rate for 10 s after 1 s of clean traffic.  The results go out of UART0
+ * the radio's full rate for 10 s after 1 s of clean traffic; 4 a trickle of forged SYNC
+ * frames, far below the MAC budget, against docs/protocol.md section 7.4 (the fail-safe
+ * latches at 8 MAC failures within 50 ticks and is released by 25 authentic commands in a
+ * row): after 1 s of clean traffic one forgery per 150 ms for 3 s (7 per second: never 8
+ * within 50 ticks), one per 100 ms for 1 s (latches), one per 400 ms for 3 s (fewer than 25
+ * commands between two failures: held), then none for 3 s (released).  The results go out of UART0
  * as `T3 name value` lines (simavr prints them), then the chip sleeps with interrupts off,
  * which ends simavr.
  */
@@ -44,6 +49,13 @@
 #define END_MS (LEAD_MS + FLOOD_MS)
 #define COMMAND_OFFSET_CYCLES (5UL * CYCLES_PER_MS)   /* genuine ones land 5 ms into a tick */
 #define FIFO_DEPTH 3
+/* Scenario 4's phases (ms of the robot's clock) and the forgeries' periods in each. */
+#define TRICKLE_BURST_MS 4000UL
+#define TRICKLE_HOLD_MS 5000UL
+#define TRICKLE_STOP_MS 8000UL
+#define TRICKLE_BELOW_PERIOD (150UL * CYCLES_PER_MS)
+#define TRICKLE_BURST_PERIOD (100UL * CYCLES_PER_MS)
+#define TRICKLE_HOLD_PERIOD (400UL * CYCLES_PER_MS)
 
 /* ---- the cycle clock ------------------------------------------------------------------ */
 static volatile uint16_t overflows;
@@ -165,7 +177,8 @@ static uint32_t newest_tick(void) { return robot.link.tick ? robot.link.tick - 1
 static void attacker_frame(void)
 {
     uint8_t raw[20], frame[T3_WIRE_MAX];
-    uint8_t kind = T3_SCENARIO == 1 ? FORGED : T3_SCENARIO == 2 ? STALE : MALFORMED;
+    uint8_t kind = T3_SCENARIO == 1 || T3_SCENARIO == 4 ? FORGED
+                   : T3_SCENARIO == 2 ? STALE : MALFORMED;
     /* The echo the attacker reads off the telemetry (its tick is in clear): the newest for
      * a forgery, 12 ticks old (beyond the freshness window of 10) for a stale frame. */
     uint32_t echo = newest_tick() - (kind == STALE ? 12 : 0);
@@ -192,6 +205,17 @@ static void laptop_frame(void)
     push(frame, n, GENUINE);
 }
 
+/* When the attacker's next payload comes after one at `at` (cycles). */
+static uint32_t next_attack(uint32_t at)
+{
+    if (T3_SCENARIO != 4) return at + FLOOD_CYCLES;
+    if (at < TRICKLE_BURST_MS * CYCLES_PER_MS) return at + TRICKLE_BELOW_PERIOD;
+    if (at < TRICKLE_HOLD_MS * CYCLES_PER_MS) return at + TRICKLE_BURST_PERIOD;
+    if (at < TRICKLE_STOP_MS * CYCLES_PER_MS - TRICKLE_HOLD_PERIOD)
+        return at + TRICKLE_HOLD_PERIOD;
+    return UINT32_MAX;                     /* the trickle has stopped */
+}
+
 /* Everything that arrived by `now` (cycles), in time order; runs with the clock stopped. */
 static void arrivals(uint32_t now)
 {
@@ -200,7 +224,7 @@ static void arrivals(uint32_t now)
         uint8_t flood = T3_SCENARIO != 0 && next_flood <= now && next_flood < next_genuine;
         if (flood) {
             attacker_frame();
-            next_flood += FLOOD_CYCLES;
+            next_flood = next_attack(next_flood);
         } else if (next_genuine <= now) {
             laptop_frame();
             next_genuine += TICK_CYCLES;
@@ -222,6 +246,10 @@ static int8_t open_kind = -1;      /* the unit being fed since unit_start, if an
 static uint8_t ticked, seal_tick;
 static uint32_t link_cycles, failsafe_tick, zero_tick, moving_ticks, late_2ms;
 static uint8_t failsafe_seen, zero_seen;
+/* After the first latch: ticks latched, those of them with the motors not at zero, the
+ * tick of the release and the ticks driven after it. */
+static uint32_t latched_ticks, latched_moving, release_tick, released_moving;
+static uint8_t release_seen;
 
 static void add(stat *s, uint32_t value)
 {
@@ -288,6 +316,12 @@ static void motors(void *ctx, uint8_t driving, double v, double omega, t3_pose *
     add(&drive_cost, now - poll_start);
     add(&late, now > due ? now - due : 0);
     if (now > due + 2UL * CYCLES_PER_MS) late_2ms++;
+    if (robot.link.failsafe) {
+        latched_ticks++;
+        latched_moving += v != 0.0 || omega != 0.0;
+    } else if (release_seen) {
+        released_moving += v != 0.0 || omega != 0.0;
+    }
     if (v != 0.0 || omega != 0.0) {
         if (!failsafe_seen) moving_ticks++;
     } else if (failsafe_seen && !zero_seen) {
@@ -383,6 +417,10 @@ int main(void)
             failsafe_seen = 1;
             failsafe_tick = robot.ticks;
         }
+        if (failsafe_seen && !robot.link.failsafe && !release_seen) {
+            release_seen = 1;
+            release_tick = robot.ticks;
+        }
     }
     elapsed = cycles();
     {
@@ -413,6 +451,15 @@ int main(void)
     put_value("failsafe_tick", failsafe_tick);
     put_value("zero_seen", zero_seen);
     put_value("zero_tick", zero_tick);
+    put_value("latched_ticks", latched_ticks);
+    put_value("latched_moving", latched_moving);
+    put_value("release_seen", release_seen);
+    put_value("release_tick", release_tick);
+    put_value("released_moving", released_moving);
+    put_value("trickle_burst_ms", TRICKLE_BURST_MS);
+    put_value("trickle_hold_ms", TRICKLE_HOLD_MS);
+    put_value("trickle_stop_ms", TRICKLE_STOP_MS);
+    put_value("failsafe_held", robot.link.counts.failsafe_held);
     put_value("accepted", robot.link.counts.accepted);
     put_value("mac_errors", robot.link.counts.mac_errors);
     put_value("stale", robot.link.counts.stale);

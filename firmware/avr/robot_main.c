@@ -65,6 +65,8 @@
 #define PORT_STEP 1         /* GPIOR0: the speeds in GPIOR1 are the tick's */
 #define PORT_BOOT 2         /* GPIOR0: the firmware started (after a reset too) */
 #define PORT_HALT 3         /* GPIOR0: init failed, halted with the motors off */
+#define PORT_EPOCH 4        /* GPIOR0: GPIOR1 had the boot count, the epoch (u32 LE each) and
+                             * how many entropy samples the watchdog's interrupt took */
 
 /* ---- clock: Timer2, 1 ms ----------------------------------------------------------- */
 static volatile uint32_t ms;
@@ -207,9 +209,9 @@ int main(void)
     TIMSK2 = 1 << OCIE2A;
     {
         /* The key from flash into a buffer that is wiped after init: no raw key in RAM. */
-        uint8_t key[sizeof T3_LINK_KEY], entropy[T3_ENTROPY];
+        uint8_t key[sizeof T3_LINK_KEY], entropy[T3_ENTROPY], from_watchdog;
         t3_eeprom eeprom;
-        t3_robot_entropy(entropy);     /* interrupts off: it takes the watchdog's */
+        from_watchdog = t3_robot_entropy(entropy);   /* interrupts off: it takes the watchdog's */
         wdt_enable(WDTO_60MS);
         t3_robot_avr_eeprom(&eeprom, 0);
         memcpy_P(key, T3_LINK_KEY, sizeof key);
@@ -217,6 +219,13 @@ int main(void)
                               T3_COMMAND_TIMEOUT_MS);
         t3_wipe(key, sizeof key);
         t3_wipe(entropy, sizeof entropy);
+        if (init == 0) {
+            /* For the harness: this boot's epoch (sent in the ANNOUNCE anyway). */
+            port_bytes(&robot.boot_count, sizeof robot.boot_count);
+            port_bytes(&robot.link.epoch, sizeof robot.link.epoch);
+            GPIOR1 = from_watchdog;
+            GPIOR0 = PORT_EPOCH;
+        }
     }
     sei();
     if (init != 0) halt(3);
@@ -224,13 +233,17 @@ int main(void)
                   T3_SIM_ALPHA_MAX, 0, 20);
     set_sleep_mode(SLEEP_MODE_IDLE);
     for (;;) {
+        uint32_t polled = now_ms(NULL);
         t3_robot_poll(&robot);
         /* Nothing received: sleep until the next interrupt (the 1 ms clock at the latest,
          * a received byte sooner).  Idle sleep keeps the timers, the UART and the watchdog
          * running; it saves power on a board and makes the simulated chip cheap to run
-         * (simavr skips the sleeping cycles). */
+         * (simavr skips the sleeping cycles).  Not when the clock moved on since the poll
+         * began: its interrupt may have come after the poll read the time (woken by the
+         * UART just before it), and the next wake-up would then run a due tick 1 ms late
+         * (seen in simavr: one tick in 20, 21 ms after the one before). */
         cli();
-        if (rx_tail == rx_head) {
+        if (rx_tail == rx_head && ms == polled) {
             sleep_enable();
             sei();
             sleep_cpu();

@@ -10,11 +10,10 @@
  * an emulated EEPROM file (t3_bootcount.h, --eeprom; one boot per run), the link's sub and
  * 8 bytes of entropy from /dev/urandom (or --entropy HEX, to repeat a run); without a key,
  * random.  The
- * plant is the one of t3mpc_ros.core.plants.UnicyclePlant:
- *     x' = v cos(theta),  y' = v sin(theta) + F(z) + d(t),  theta' = omega,
- * z = (x, tan theta, y), RK4 with the input held over T, so that the closed loop of a
- * robot-mode scenario can be compared with the Python emulator and the offline loop.  As
- * the emulator, the robot is parked (not integrated) until its first driving command.
+ * plant is the one of t3mpc_ros.core.plants.UnicyclePlant (firmware/plant/t3plant.h, shared
+ * with t3sim, options and all), so that the closed loop of a robot-mode scenario can be
+ * compared with the Python emulator and the offline loop.  As the emulator, the robot is
+ * parked (not integrated) until its first driving command.
  *
  *   t3robot_host (--fd N | --port PATH) (--key-file F | --no-auth) [--robot-id ID]
  *                [--eeprom FILE] [--entropy HEX16] [--x0 X Y THETA] [--F KIND COEF I J]... [--d-constant C]
@@ -23,7 +22,7 @@
  *                [--a-max 0] [--alpha-max 0] [--hard-stop] [--duration S] [--stats FILE]
  *   t3robot_host [plant options] [drive options] --simulate STEPS V OMEGA    (last option)
  *
- * KIND is const, linear, sin, cos, square or prod (indices 1..3 into z).  It runs until
+ * The plant options are t3plant.h's (KIND: const, linear, sin, cos, square or prod).  It runs until
  * SIGINT/SIGTERM or --duration, then writes its statistics (JSON) to --stats.  Exit 0, or
  * 2 with a one-line message on bad arguments.  --simulate integrates STEPS periods with
  * (V, OMEGA) commanded from rest (through the drive's limits), prints the pose (%.17g) and
@@ -47,25 +46,7 @@
 
 #include "t3_bootcount.h"
 #include "t3link.h"
-
-#define MAX_TERMS 8
-#define MAX_SINES 8
-
-typedef struct {
-    int kind;                  /* index into kinds[] */
-    double coef;
-    int i, j;                  /* 0-based */
-} term;
-
-static const char *const kinds[] = {"const", "linear", "sin", "cos", "square", "prod"};
-
-static struct {
-    term terms[MAX_TERMS];
-    int n_terms;
-    double d_constant;
-    double sines[MAX_SINES][3];
-    int n_sines;
-} model;
+#include "t3plant.h"
 
 static volatile sig_atomic_t stop_requested;
 static FILE *urandom;
@@ -121,76 +102,9 @@ static void on_signal(int sig)
     stop_requested = 1;
 }
 
-static void die(const char *what, const char *value, const char *allowed)
-{
-    fprintf(stderr, "t3robot_host: %s = '%s' is invalid: %s\n", what, value, allowed);
-    exit(2);
-}
-
-static double number_arg(const char *what, const char *text)
-{
-    char *end;
-    double value = strtod(text, &end);
-    if (*text == '\0' || *end != '\0' || !isfinite(value)) die(what, text, "a finite number");
-    return value;
-}
-
-static double F_value(const double z[3])
-{
-    double total = 0.0;
-    int n;
-    for (n = 0; n < model.n_terms; ++n) {
-        const term *t = &model.terms[n];
-        switch (t->kind) {
-        case 0: total += t->coef; break;
-        case 1: total += t->coef * z[t->i]; break;
-        case 2: total += t->coef * sin(z[t->i]); break;
-        case 3: total += t->coef * cos(z[t->i]); break;
-        case 4: total += t->coef * z[t->i] * z[t->i]; break;
-        default: total += t->coef * z[t->i] * z[t->j]; break;
-        }
-    }
-    return total;
-}
-
-static double d_smooth(double t)
-{
-    double total = model.d_constant;
-    int n;
-    for (n = 0; n < model.n_sines; ++n)
-        total += model.sines[n][0] *
-                 sin(2.0 * 3.141592653589793 * model.sines[n][1] * t + model.sines[n][2]);
-    return total;
-}
-
-static void deriv(double t, const double x[3], double v, double omega, double out[3])
-{
-    double z[3];
-    z[0] = x[0];
-    z[1] = tan(x[2]);
-    z[2] = x[1];
-    out[0] = v * cos(x[2]);
-    out[1] = v * sin(x[2]) + F_value(z) + d_smooth(t);
-    out[2] = omega;
-}
-
-/* One sample T with (v, omega) held: classic RK4 with `substeps` sub-steps. */
-static void plant_step(double x[3], double t0, double T, int substeps, double v, double omega)
-{
-    double h = T / substeps, k1[3], k2[3], k3[3], k4[3], tmp[3];
-    int m, i;
-    for (m = 0; m < substeps; ++m) {
-        double ts = t0 + m * h;
-        deriv(ts, x, v, omega, k1);
-        for (i = 0; i < 3; ++i) tmp[i] = x[i] + 0.5 * h * k1[i];
-        deriv(ts + 0.5 * h, tmp, v, omega, k2);
-        for (i = 0; i < 3; ++i) tmp[i] = x[i] + 0.5 * h * k2[i];
-        deriv(ts + 0.5 * h, tmp, v, omega, k3);
-        for (i = 0; i < 3; ++i) tmp[i] = x[i] + h * k3[i];
-        deriv(ts + h, tmp, v, omega, k4);
-        for (i = 0; i < 3; ++i) x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-    }
-}
+#define PROGRAM "t3robot_host"
+#define die(what, value, allowed) t3plant_die(PROGRAM, what, value, allowed)
+#define number_arg(what, text) t3plant_number(PROGRAM, what, text)
 
 static double now_s(void)
 {
@@ -231,16 +145,17 @@ static int read_key(const char *path, uint8_t *key, size_t *len)
 
 int main(int argc, char **argv)
 {
-    int fd = -1, auth = -1, substeps = 4, a;
+    int fd = -1, auth = -1, a;
     const char *stats_path = NULL;
     uint8_t key[T3_KEY_MAX];
     size_t key_len = 0;
-    double x[3] = {0.0, 0.0, 0.0}, T = 0.02, v_max = 1.27, omega_max = 3.175, duration = 0.0;
+    double x[3], T, v_max = 1.27, omega_max = 3.175, duration = 0.0;
     double a_max = 0.0, alpha_max = 0.0;
     int hard_stop = 0;
     long robot_id = 0;
     const char *eeprom_path = NULL, *entropy_hex = NULL;
     static epoch_source source;
+    t3plant plant;
     t3_drive drive;
     long timeout_ms = T3_COMMAND_TIMEOUT_MS;
     static t3_link link;
@@ -251,10 +166,14 @@ int main(int argc, char **argv)
     int parked = 1;
     double applied[2] = {0.0, 0.0};
 
+    t3plant_init(&plant);
     for (a = 1; a < argc; ++a) {
         const char *opt = argv[a];
 #define NEED(k) do { if (a + (k) >= argc) die(opt, "", "needs more values"); } while (0)
-        if (!strcmp(opt, "--fd")) {
+        if (t3plant_option(&plant, PROGRAM, argc, argv, &a)) {
+            if (!strcmp(opt, "--T") && plant.T < 0.02)
+                die(opt, argv[a], ">= 0.02 s (the link carries one frame per 20 ms)");
+        } else if (!strcmp(opt, "--fd")) {
             NEED(1);
             fd = (int)number_arg(opt, argv[++a]);
         } else if (!strcmp(opt, "--port")) {
@@ -301,44 +220,6 @@ int main(int argc, char **argv)
                 sscanf(entropy_hex + 2 * k, "%2x", &value);
                 source.entropy[k] = (uint8_t)value;
             }
-        } else if (!strcmp(opt, "--x0")) {
-            NEED(3);
-            x[0] = number_arg(opt, argv[++a]);
-            x[1] = number_arg(opt, argv[++a]);
-            x[2] = number_arg(opt, argv[++a]);
-        } else if (!strcmp(opt, "--F")) {
-            term *t = &model.terms[model.n_terms];
-            int k;
-            NEED(4);
-            if (model.n_terms == MAX_TERMS) die(opt, argv[a + 1], "at most 8 terms");
-            for (k = 0; k < 6 && strcmp(argv[a + 1], kinds[k]); ++k) {}
-            if (k == 6) die(opt, argv[a + 1], "const, linear, sin, cos, square or prod");
-            t->kind = k;
-            t->coef = number_arg(opt, argv[a + 2]);
-            t->i = (int)number_arg(opt, argv[a + 3]) - 1;
-            t->j = (int)number_arg(opt, argv[a + 4]) - 1;
-            if (t->i < 0 || t->i > 2 || t->j < 0 || t->j > 2)
-                die(opt, argv[a + 3], "indices I and J in 1..3");
-            model.n_terms++;
-            a += 4;
-        } else if (!strcmp(opt, "--d-constant")) {
-            NEED(1);
-            model.d_constant = number_arg(opt, argv[++a]);
-        } else if (!strcmp(opt, "--d-sin")) {
-            NEED(3);
-            if (model.n_sines == MAX_SINES) die(opt, argv[a + 1], "at most 8 sinusoids");
-            model.sines[model.n_sines][0] = number_arg(opt, argv[++a]);
-            model.sines[model.n_sines][1] = number_arg(opt, argv[++a]);
-            model.sines[model.n_sines][2] = number_arg(opt, argv[++a]);
-            model.n_sines++;
-        } else if (!strcmp(opt, "--T")) {
-            NEED(1);
-            T = number_arg(opt, argv[++a]);
-            if (T < 0.02) die(opt, argv[a], ">= 0.02 s (the link carries one frame per 20 ms)");
-        } else if (!strcmp(opt, "--substeps")) {
-            NEED(1);
-            substeps = (int)number_arg(opt, argv[++a]);
-            if (substeps < 1 || substeps > 1000) die(opt, argv[a], "an integer in 1..1000");
         } else if (!strcmp(opt, "--timeout-ms")) {
             NEED(1);
             timeout_ms = (long)number_arg(opt, argv[++a]);
@@ -369,11 +250,13 @@ int main(int argc, char **argv)
             n = (long)number_arg(opt, argv[++a]);
             v = number_arg(opt, argv[++a]);
             omega = number_arg(opt, argv[++a]);
+            T = plant.T;
+            memcpy(x, plant.x0, sizeof x);
             t3_drive_init(&drive, a_max, alpha_max, T);
             for (k = 0; k < n; ++k) {
                 double vk = v, omega_k = omega;
                 t3_drive_limit(&drive, &vk, &omega_k);
-                plant_step(x, k * T, T, substeps, vk, omega_k);
+                t3plant_step(&plant, x, k * T, vk, omega_k);
             }
             printf("%.17g %.17g %.17g %lu\n", x[0], x[1], x[2], (unsigned long)drive.limited);
             return 0;
@@ -384,6 +267,8 @@ int main(int argc, char **argv)
             die("option", opt, "see the usage at the top of t3robot_host.c");
         }
     }
+    T = plant.T;
+    memcpy(x, plant.x0, sizeof x);
     if (fd < 0) die("port", "", "give --fd N or --port PATH");
     if (auth < 0) die("key", "", "give --key-file F, or --no-auth explicitly");
     urandom = fopen("/dev/urandom", "rb");
@@ -485,7 +370,7 @@ int main(int argc, char **argv)
                     if (parked) {
                         parked_periods++;
                     } else {
-                        plant_step(x, steps * T, T, substeps, v, omega);
+                        t3plant_step(&plant, x, steps * T, v, omega);
                         steps++;
                     }
                     next_step += T;

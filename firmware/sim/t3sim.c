@@ -5,22 +5,23 @@
  * sim-build`) into simavr, connects its UART0 through simavr's uart_pty part to a
  * pseudo-terminal (the laptop's serial_bridge opens it at 9600 baud), and plays the robot's
  * body on the firmware's plant port: each tick the firmware writes the applied speeds to
- * GPIOR1 and GPIOR0, the unicycle of t3mpc_ros.core.plants.UnicyclePlant (as in
- * firmware/host/t3robot_host.c: x' = v cos(theta), y' = v sin(theta) + F(z) + d(t),
- * theta' = omega, z = (x, tan theta, y), RK4 with the input held over T; parked until the
- * first driving command) takes one step, and the new pose goes back through GPIOR2.
+ * GPIOR1 and GPIOR0, the unicycle of t3mpc_ros.core.plants.UnicyclePlant
+ * (firmware/plant/t3plant.h, the one t3robot_host runs, with the same options; parked until
+ * the first driving command) takes one step, and the new pose goes back through GPIOR2.
  * The chip runs paced to the wall clock: it sleeps when ahead; when it falls more than
  * 20 ms behind (this process not scheduled) it goes on at real speed from there rather than
  * race (the statistics count these pauses and their largest and total length).
  *
  *   t3sim --elf FIRMWARE.elf [--x0 X Y THETA] [--F KIND COEF I J]... [--d-constant C]
  *         [--d-sin AMPLITUDE FREQ_HZ PHASE]... [--T 0.02] [--substeps 4]
- *         [--duration S] [--stats FILE] [--link PATH] [--no-pace]
+ *         [--duration S] [--stats FILE] [--link PATH] [--eeprom FILE] [--no-pace]
  *
  * Prints `ready PTY` once the pty is up (and makes --link PATH a symbolic link to it, as
  * t3mpc_ros.robot_emulator --pty does); runs until SIGINT/SIGTERM or --duration (chip
- * seconds), then writes its statistics (JSON) to --stats.  Exit 0, or 2 with a one-line
- * message on bad arguments, 1 when the firmware crashed.
+ * seconds), then writes its statistics (JSON) to --stats.  --eeprom FILE: the chip's 1 KB
+ * EEPROM is read from FILE (a missing or short file: erased, 0xFF) and written back at the
+ * end, so that runs are boots of one chip (the boot counter, t3_bootcount.h).  Exit 0, or 2
+ * with a one-line message on bad arguments, 1 when the firmware crashed.
  */
 #define _DEFAULT_SOURCE
 #include <errno.h>
@@ -35,7 +36,10 @@
 #include <sim_avr.h>
 #include <sim_elf.h>
 #include <sim_io.h>
+#include <avr_eeprom.h>
 #include <uart_pty.h>
+
+#include "t3plant.h"
 
 #define CPU_HZ 16000000UL
 #define GPIOR0_ADDR 0x3E
@@ -44,22 +48,13 @@
 #define PORT_STEP 1
 #define PORT_BOOT 2
 #define PORT_HALT 3
+#define PORT_EPOCH 4
+#define MAX_BOOTS 16
+#define EEPROM_BYTES 1024
 #define CATCH_UP_S 0.02   /* the chip runs ahead of its pace to make up at most this */
-#define MAX_TERMS 8
-#define MAX_SINES 8
+#define PROGRAM "t3sim"
 
-static const char *const kinds[] = {"const", "linear", "sin", "cos", "square", "prod"};
-
-static struct {
-    int kind[MAX_TERMS], i[MAX_TERMS], j[MAX_TERMS];
-    double coef[MAX_TERMS];
-    int n_terms;
-    double d_constant;
-    double sines[MAX_SINES][3];
-    int n_sines;
-    double T;
-    int substeps;
-} model = {.T = 0.02, .substeps = 4};
+static t3plant model;
 
 /* The plant and what the harness saw of the firmware. */
 static struct {
@@ -74,6 +69,10 @@ static struct {
         halts_motors_off;
     uint64_t last_step_cycle;
     uint64_t step_gap_max, step_gap_min;
+    /* Per boot (PORT_EPOCH): the boot count, the epoch, the watchdog's entropy samples. */
+    uint32_t boot_count[MAX_BOOTS], epoch[MAX_BOOTS];
+    uint8_t entropy_samples[MAX_BOOTS];
+    int n_epochs;
 } plant = {.parked = 1, .step_gap_min = UINT64_MAX};
 
 static volatile sig_atomic_t stop_requested;
@@ -84,70 +83,8 @@ static void on_signal(int sig)
     stop_requested = 1;
 }
 
-static void die(const char *what, const char *value, const char *allowed)
-{
-    fprintf(stderr, "t3sim: %s = '%s' is invalid: %s\n", what, value, allowed);
-    exit(2);
-}
-
-static double number_arg(const char *what, const char *text)
-{
-    char *end;
-    double value = strtod(text, &end);
-    if (*text == '\0' || *end != '\0' || !isfinite(value)) die(what, text, "a finite number");
-    return value;
-}
-
-static double F_value(const double z[3])
-{
-    double total = 0.0;
-    int n;
-    for (n = 0; n < model.n_terms; ++n) {
-        double a = z[model.i[n]], b = z[model.j[n]], c = model.coef[n];
-        switch (model.kind[n]) {
-        case 0: total += c; break;
-        case 1: total += c * a; break;
-        case 2: total += c * sin(a); break;
-        case 3: total += c * cos(a); break;
-        case 4: total += c * a * a; break;
-        default: total += c * a * b; break;
-        }
-    }
-    return total;
-}
-
-static void deriv(double t, const double x[3], double v, double omega, double out[3])
-{
-    double z[3], d = model.d_constant;
-    int n;
-    for (n = 0; n < model.n_sines; ++n)
-        d += model.sines[n][0] *
-             sin(2.0 * 3.141592653589793 * model.sines[n][1] * t + model.sines[n][2]);
-    z[0] = x[0];
-    z[1] = tan(x[2]);
-    z[2] = x[1];
-    out[0] = v * cos(x[2]);
-    out[1] = v * sin(x[2]) + F_value(z) + d;
-    out[2] = omega;
-}
-
-/* One sample T with (v, omega) held: classic RK4 with `substeps` sub-steps. */
-static void plant_step(double x[3], double t0, double v, double omega)
-{
-    double h = model.T / model.substeps, k1[3], k2[3], k3[3], k4[3], tmp[3];
-    int m, i;
-    for (m = 0; m < model.substeps; ++m) {
-        double ts = t0 + m * h;
-        deriv(ts, x, v, omega, k1);
-        for (i = 0; i < 3; ++i) tmp[i] = x[i] + 0.5 * h * k1[i];
-        deriv(ts + 0.5 * h, tmp, v, omega, k2);
-        for (i = 0; i < 3; ++i) tmp[i] = x[i] + 0.5 * h * k2[i];
-        deriv(ts + 0.5 * h, tmp, v, omega, k3);
-        for (i = 0; i < 3; ++i) tmp[i] = x[i] + h * k3[i];
-        deriv(ts + h, tmp, v, omega, k4);
-        for (i = 0; i < 3; ++i) x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-    }
-}
+#define die(what, value, allowed) t3plant_die(PROGRAM, what, value, allowed)
+#define number_arg(what, text) t3plant_number(PROGRAM, what, text)
 
 static float get_float(const uint8_t *p)
 {
@@ -191,6 +128,17 @@ static void port_command(struct avr_t *avr, avr_io_addr_t addr, uint8_t v, void 
         plant.v = plant.omega = 0.0;
         return;
     }
+    if (v == PORT_EPOCH) {
+        if (plant.n_in != (int)sizeof plant.port_in || plant.n_epochs == MAX_BOOTS) {
+            plant.port_errors++;
+        } else {
+            memcpy(&plant.boot_count[plant.n_epochs], plant.port_in, 4);   /* LE, as here */
+            memcpy(&plant.epoch[plant.n_epochs], plant.port_in + 4, 4);
+            plant.entropy_samples[plant.n_epochs++] = plant.port_in[8];
+        }
+        plant.n_in = 0;
+        return;
+    }
     if (v != PORT_STEP) return;
     if (plant.n_in != (int)sizeof plant.port_in) {
         plant.port_errors++;
@@ -209,7 +157,7 @@ static void port_command(struct avr_t *avr, avr_io_addr_t addr, uint8_t v, void 
         if (plant.parked) {
             plant.parked_periods++;
         } else {
-            plant_step(plant.x, plant.steps * model.T, plant.v, plant.omega);
+            t3plant_step(&model, plant.x, plant.steps * model.T, plant.v, plant.omega);
             plant.steps++;
         }
         if (plant.last_step_cycle) {
@@ -255,7 +203,8 @@ static double now_s(void)
 
 int main(int argc, char **argv)
 {
-    const char *elf_path = NULL, *stats_path = NULL, *link_path = NULL;
+    const char *elf_path = NULL, *stats_path = NULL, *link_path = NULL, *eeprom_path = NULL;
+    static uint8_t eeprom[EEPROM_BYTES];
     double duration = 0.0, behind_max = 0.0, t0, wall = 0.0;
     int pace = 1, a, state = cpu_Running, crashed = 0;
     double behind_total = 0.0;
@@ -266,50 +215,16 @@ int main(int argc, char **argv)
     uint64_t c0;
 
     memset(&firmware, 0, sizeof firmware);
+    t3plant_init(&model);
     for (a = 1; a < argc; ++a) {
         const char *opt = argv[a];
 #define NEED(k) do { if (a + (k) >= argc) die(opt, "", "needs more values"); } while (0)
-        if (!strcmp(opt, "--elf")) {
+        if (t3plant_option(&model, PROGRAM, argc, argv, &a)) {
+            if (!strcmp(opt, "--T") && model.T != 0.02)
+                die(opt, argv[a], "0.02 s (the firmware's tick)");
+        } else if (!strcmp(opt, "--elf")) {
             NEED(1);
             elf_path = argv[++a];
-        } else if (!strcmp(opt, "--x0")) {
-            NEED(3);
-            plant.x[0] = number_arg(opt, argv[++a]);
-            plant.x[1] = number_arg(opt, argv[++a]);
-            plant.x[2] = number_arg(opt, argv[++a]);
-        } else if (!strcmp(opt, "--F")) {
-            int k, n = model.n_terms;
-            NEED(4);
-            if (n == MAX_TERMS) die(opt, argv[a + 1], "at most 8 terms");
-            for (k = 0; k < 6 && strcmp(argv[a + 1], kinds[k]); ++k) {}
-            if (k == 6) die(opt, argv[a + 1], "const, linear, sin, cos, square or prod");
-            model.kind[n] = k;
-            model.coef[n] = number_arg(opt, argv[a + 2]);
-            model.i[n] = (int)number_arg(opt, argv[a + 3]) - 1;
-            model.j[n] = (int)number_arg(opt, argv[a + 4]) - 1;
-            if (model.i[n] < 0 || model.i[n] > 2 || model.j[n] < 0 || model.j[n] > 2)
-                die(opt, argv[a + 3], "indices I and J in 1..3");
-            model.n_terms++;
-            a += 4;
-        } else if (!strcmp(opt, "--d-constant")) {
-            NEED(1);
-            model.d_constant = number_arg(opt, argv[++a]);
-        } else if (!strcmp(opt, "--d-sin")) {
-            NEED(3);
-            if (model.n_sines == MAX_SINES) die(opt, argv[a + 1], "at most 8 sinusoids");
-            model.sines[model.n_sines][0] = number_arg(opt, argv[++a]);
-            model.sines[model.n_sines][1] = number_arg(opt, argv[++a]);
-            model.sines[model.n_sines][2] = number_arg(opt, argv[++a]);
-            model.n_sines++;
-        } else if (!strcmp(opt, "--T")) {
-            NEED(1);
-            model.T = number_arg(opt, argv[++a]);
-            if (model.T != 0.02) die(opt, argv[a], "0.02 s (the firmware's tick)");
-        } else if (!strcmp(opt, "--substeps")) {
-            NEED(1);
-            model.substeps = (int)number_arg(opt, argv[++a]);
-            if (model.substeps < 1 || model.substeps > 1000)
-                die(opt, argv[a], "an integer in 1..1000");
         } else if (!strcmp(opt, "--duration")) {
             NEED(1);
             duration = number_arg(opt, argv[++a]);
@@ -317,6 +232,9 @@ int main(int argc, char **argv)
         } else if (!strcmp(opt, "--stats")) {
             NEED(1);
             stats_path = argv[++a];
+        } else if (!strcmp(opt, "--eeprom")) {
+            NEED(1);
+            eeprom_path = argv[++a];
         } else if (!strcmp(opt, "--link")) {
             NEED(1);
             link_path = argv[++a];
@@ -326,6 +244,7 @@ int main(int argc, char **argv)
             die("option", opt, "see the usage at the top of t3sim.c");
         }
     }
+    memcpy(plant.x, model.x0, sizeof plant.x);
     if (elf_path == NULL) die("--elf", "", "the firmware ELF (tools/firmware.py sim-build)");
     if (elf_read_firmware(elf_path, &firmware) != 0)
         die("--elf", elf_path, "a readable AVR ELF");
@@ -333,6 +252,20 @@ int main(int argc, char **argv)
     if (avr == NULL) die("mcu", "atmega328p", "a part simavr knows");
     avr_init(avr);
     avr_load_firmware(avr, &firmware);
+    if (eeprom_path) {
+        /* The chip's EEPROM from the file (erased, 0xFF, where the file is short or new). */
+        avr_eeprom_desc_t desc = {eeprom, 0, EEPROM_BYTES};
+        FILE *f = fopen(eeprom_path, "rb");
+        memset(eeprom, 0xFF, sizeof eeprom);
+        if (f) {
+            if (fread(eeprom, 1, sizeof eeprom, f) == 0 && ferror(f))
+                die("--eeprom", eeprom_path, strerror(errno));
+            fclose(f);
+        } else if (errno != ENOENT) {
+            die("--eeprom", eeprom_path, strerror(errno));
+        }
+        avr_ioctl(avr, AVR_IOCTL_EEPROM_SET, &desc);
+    }
     avr->frequency = CPU_HZ;
     avr->log = 0;
     avr->sleep = no_sleep;
@@ -393,13 +326,36 @@ int main(int argc, char **argv)
     if (link_path) unlink(link_path);
     /* No uart_pty_stop: it joins the pty thread after a SIGINT, which this program's own
      * handler catches, so the join never returns; the process's exit closes the pty. */
+    if (eeprom_path) {
+        avr_eeprom_desc_t desc = {eeprom, 0, EEPROM_BYTES};
+        FILE *f = fopen(eeprom_path, "wb");
+        avr_ioctl(avr, AVR_IOCTL_EEPROM_GET, &desc);
+        if (!f || fwrite(eeprom, 1, sizeof eeprom, f) != sizeof eeprom) {
+            fprintf(stderr, "t3sim: cannot write --eeprom %s: %s\n", eeprom_path,
+                    strerror(errno));
+            return 1;
+        }
+        fclose(f);
+    }
     if (stats_path) {
         FILE *f = fopen(stats_path, "w");
+        int k;
         if (!f) {
             fprintf(stderr, "t3sim: cannot write --stats %s: %s\n", stats_path, strerror(errno));
             return 1;
         }
-        fprintf(f, "{\"steps\": %lu, \"parked_periods\": %lu, \"boots\": %lu, "
+        /* Per boot: "boot_counts", "epochs", "entropy_samples". */
+        fprintf(f, "{\"boot_counts\": [");
+        for (k = 0; k < plant.n_epochs; ++k)
+            fprintf(f, "%s%lu", k ? ", " : "", (unsigned long)plant.boot_count[k]);
+        fprintf(f, "], \"epochs\": [");
+        for (k = 0; k < plant.n_epochs; ++k)
+            fprintf(f, "%s%lu", k ? ", " : "", (unsigned long)plant.epoch[k]);
+        fprintf(f, "], \"entropy_samples\": [");
+        for (k = 0; k < plant.n_epochs; ++k)
+            fprintf(f, "%s%u", k ? ", " : "", (unsigned)plant.entropy_samples[k]);
+        fprintf(f, "], ");
+        fprintf(f, "\"steps\": %lu, \"parked_periods\": %lu, \"boots\": %lu, "
                    "\"boots_motors_off\": %lu, \"halts\": %lu, \"halts_motors_off\": %lu, "
                    "\"stops\": %lu, \"port_errors\": %lu, \"driving\": %d, "
                    "\"pose\": [%.17g, %.17g, %.17g], \"applied\": [%.17g, %.17g], "

@@ -103,8 +103,9 @@ void t3_robot_tick(t3_robot *robot, uint32_t now_ms);
  * RC oscillator, the CPU on its crystal; 32 watchdog interrupts (about 0.5 s) each sample
  * Timer1 counting CPU cycles, and SHA-256 of the samples gives the bytes.  Returns how
  * many samples the watchdog's interrupt took (a sample waits at most 41 ms, then takes
- * Timer1 as it is: no jitter; simavr's watchdog never interrupts, so there it is 0 and
- * the epoch's freshness rests on the boot count alone).  Takes Timer1 and the watchdog
+ * Timer1 as it is: no jitter; simavr 1.6's watchdog does not run this mode, so there
+ * it is 1 of 32, the same bytes every boot, and the epoch's freshness rests on the boot
+ * count alone).  Takes Timer1 and the watchdog
  * (both left off: re-enable the watchdog after) and WDT_vect; call with interrupts off. */
 uint8_t t3_robot_entropy(uint8_t out[T3_ENTROPY]);
 /* The EEPROM of the chip (avr/eeprom.h: read byte, update byte) for t3_bootcount. */
