@@ -10,10 +10,11 @@ Usage::
     python3 tools/firmware.py key-header KEY_FILE OUT.h     # the robot sketch's key
     python3 tools/firmware.py sim-build KEY_FILE OUT_DIR    # the simulated chip (t3sim)
 
-``build`` compiles firmware/t3link with the host programs of firmware/host (t3link_cli,
-t3robot_host, t3link_fuzz) at ``-std=c99 -Wall -Wextra -Werror -pedantic``, with
-AddressSanitizer and UBSan when asked; the tests (test/test_firmware.py) call
-:func:`build`.  The compiler is ``$CC``, else the first of cc, gcc, clang on PATH.
+``build`` compiles firmware/t3link (its C: the AVR assembly is for the chip only) with the
+host programs of firmware/host (t3link_cli, t3robot_host with firmware/plant, t3link_fuzz)
+at ``-std=c99 -Wall -Wextra -Werror -pedantic``, with AddressSanitizer and UBSan when asked;
+the tests (test/test_firmware.py) call :func:`build`.  The compiler is ``$CC``, else the
+first of cc, gcc, clang on PATH.
 
 ``avr-size`` compiles the library and firmware/avr/robot_main.c (the bare-metal robot
 firmware of the simulated chip: the t3_robot loop on UART0, a throw-away key) with avr-gcc
@@ -28,9 +29,10 @@ DIR``) and a throw-away key, and prints their flash and static RAM.
 ``cycles`` compiles the library and firmware/avr/cycles.c (the robot's loop, t3_robot.h, over
 a simulated NRF24L01) for the ATmega328P and runs it in simavr at 16 MHz, once per scenario
 (clean traffic; floods of forged SYNC, stale and malformed frames at the radio's full
-rate), side by side; it prints the table of cycles and ms (firmware/README.md, "Cycles on
-the chip") and with ``--json PATH`` writes the same numbers.  Needs ``apt-get install -y
-gcc-avr avr-libc simavr``.
+rate; a trickle of forgeries against the fail-safe's latch and release), side by side; it
+prints the table of cycles and ms (firmware/README.md, "Cycles on the chip") and with
+``--json PATH`` writes the same numbers.  Needs ``apt-get install -y gcc-avr avr-libc
+simavr``.
 
 ``sim-build`` compiles firmware/avr/robot_main.c (the robot's firmware with the link on
 UART0) for the ATmega328P with the key of KEY_FILE, and firmware/sim/t3sim.c (simavr with
