@@ -44,7 +44,8 @@ def plot_states(out: Path, name: str, runs: Mapping[str, Dict[str, Any]]) -> str
     axes[0].legend(fontsize=6, ncol=4, loc='upper right')
     axes[-1].set_xlabel('t [s]')
     fig.suptitle('{}: states of every controller (draw 0, seed 0)'.format(name))
-    return save_figure(fig, out / 'states.png')
+    fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
+    return save_figure(fig, out / 'states.png', tight=False)
 
 
 def plot_controls(out: Path, name: str, runs: Mapping[str, Dict[str, Any]],
@@ -66,7 +67,8 @@ def plot_controls(out: Path, name: str, runs: Mapping[str, Dict[str, Any]],
     axes[0].legend(fontsize=6, ncol=4, loc='upper right')
     axes[-1].set_xlabel('t [s]')
     fig.suptitle('{}: control signals (red dotted: the bounds on v = (u1, u2, V))'.format(name))
-    return save_figure(fig, out / 'controls.png')
+    fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
+    return save_figure(fig, out / 'controls.png', tight=False)
 
 
 def plot_initialisations(out: Path, name: str, seeds: Mapping[Any, Dict[str, Any]]) -> str:
@@ -82,7 +84,8 @@ def plot_initialisations(out: Path, name: str, seeds: Mapping[Any, Dict[str, Any
     axes[0].legend(fontsize=7, ncol=3, loc='upper right')
     axes[-1].set_xlabel('t [s]')
     fig.suptitle('{}: mpc-t3 from each held-out initial state (draw 0)'.format(name))
-    return save_figure(fig, out / 'initialisations.png')
+    fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
+    return save_figure(fig, out / 'initialisations.png', tight=False)
 
 
 def write_figures(out: Path, runs, traces: Mapping[str, Dict[str, Any]],
@@ -121,26 +124,30 @@ def write_bar_plot(out: Path, runs) -> Dict[str, str]:
     if not scenarios:
         return {}
     Path(out).mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(len(scenarios), 3, figsize=(13, 2.3 * len(scenarios)),
+    fig, axes = plt.subplots(len(scenarios), 1, figsize=(11, 2.0 * len(scenarios)),
                              squeeze=False)
-    for row, name in zip(axes, scenarios):
-        present = [c for c in cmp.CONTROLLERS if (c, name) in table]
-        for j, ax in enumerate(row):
-            mid = np.array([table[(c, name)]['point'][j] for c in present])
-            low = np.array([table[(c, name)]['ci95'][0][j] for c in present])
-            high = np.array([table[(c, name)]['ci95'][1][j] for c in present])
-            # Linear axis from 0: the bars' lengths are the RMSE itself, so values that
-            # differ by round-off look equal (a log axis spread 1e-16 over decades).
-            ax.bar(range(len(present)), mid, color=[_colour(c) for c in present],
+    width = 0.8 / len(cmp.CONTROLLERS)
+    for ax, name in zip(axes[:, 0], scenarios):
+        for j, controller in enumerate(cmp.CONTROLLERS):
+            c = table.get((controller, name))
+            if c is None:
+                continue
+            mid, (low, high) = np.array(c['point']), np.array(c['ci95'])
+            # Linear axis from 0: a bar's length is the RMSE itself, so values that differ
+            # by round-off look equal (a log axis spread 1e-16 over decades).
+            ax.bar(np.arange(3) + (j - len(cmp.CONTROLLERS) / 2 + 0.5) * width, mid, width,
                    yerr=np.vstack([np.maximum(mid - low, 0), np.maximum(high - mid, 0)]),
-                   capsize=2)
-            ax.set_ylim(bottom=0.0)
-            ax.set_xticks(range(len(present)))
-            ax.set_xticklabels(present, rotation=60, fontsize=6)
-            ax.set_title('{}: x{}'.format(name, j + 1), fontsize=8)
-            ax.grid(True, axis='y', alpha=0.3)
+                   color=_colour(controller), label=controller, capsize=1.5)
+        ax.set_ylim(bottom=0.0)
+        ax.set_xticks(range(3))
+        ax.set_xticklabels(['x1', 'x2', 'x3'])
+        ax.set_ylabel('RMSE', fontsize=8)
+        ax.set_title(name, fontsize=8)
+        ax.grid(True, axis='y', alpha=0.3)
+    axes[0, 0].legend(fontsize=6, ncol=6, loc='upper left')
     fig.suptitle('RMSE after settling: median over draws, 95 % interval over draws and seeds')
-    return {'comparison': save_figure(fig, Path(out) / 'comparison.png')}
+    fig.subplots_adjust(left=0.07, right=0.98, top=0.96, bottom=0.02, hspace=0.45)
+    return {'comparison': save_figure(fig, Path(out) / 'comparison.png', tight=False)}
 
 
 __all__ = ('FIGURES', 'write_bar_plot', 'write_figures')

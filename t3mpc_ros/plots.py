@@ -90,11 +90,15 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
     return files
 
 
-def save_figure(fig, path: Path) -> str:
+def save_figure(fig, path: Path, tight: bool = True) -> str:
     """
     Lay a figure out, write it as a PNG (90 dpi) and close it; return the path.
+
+    :param tight: lay out with tight_layout (it draws the figure once more; figures with
+        many axes set their margins themselves and pass False).
     """
-    fig.tight_layout()
+    if tight:
+        fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return str(path)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from t3mpc_ros import simulate
 from t3mpc_ros.core import comparison as cmp
+from t3mpc_ros.core.adaptive_smc import AdaptiveFuzzyApproximator, AdaptiveSettings
 from t3mpc_ros.core.baselines import (PaperFuzzySMC, RobotFuzzySMC, SMCSettings,
                                       switching_gain, switching_map)
 from t3mpc_ros.core.mpc_paper import PaperMPCSettings
@@ -187,3 +188,61 @@ def test_mpc_t3_variant_equals_the_package_closed_loop():
     reference = simulate.run_one(scenario_from_mapping(configured, 'constrained_pulse'), None)
     ours = metrics(scenario_from_mapping(configured, 'constrained_pulse'), trace)
     assert ours['rmse'] == reference['rmse']
+
+
+def test_adaptive_basis_is_normalised_and_fires_one_rule_at_a_centre():
+    fuzzy = scenario_from_mapping(simulate.load_scenario_mapping('chaotic'), 'c').fuzzy
+    for kind in ('t1', 'it2'):
+        approx = AdaptiveFuzzyApproximator(AdaptiveSettings(kind=kind), fuzzy)
+        xi = approx.basis(np.zeros(3))
+        assert xi.shape == (27,) and xi[13] == 1.0 and np.sum(xi) == 1.0   # rule (Z, Z, Z)
+        for z in np.random.default_rng(3).uniform(-5.0, 5.0, (20, 3)):
+            xi = approx.basis(z)
+            assert np.all(xi >= 0.0) and np.sum(xi) == pytest.approx(1.0, abs=1e-12)
+    # Type 1 and interval type 2 differ off the centres (the footprint), not at them.
+    z = np.array([0.3, -0.2, 0.1]) * np.asarray(fuzzy.input_scale or (1.0,) * 3)
+    t1 = AdaptiveFuzzyApproximator(AdaptiveSettings(kind='t1'), fuzzy).basis(z)
+    it2 = AdaptiveFuzzyApproximator(AdaptiveSettings(kind='it2'), fuzzy).basis(z)
+    assert np.max(np.abs(t1 - it2)) > 1e-3
+    with pytest.raises(SettingsError, match='kind'):
+        AdaptiveSettings(kind='t3')
+
+
+def test_adaptive_law_is_gamma_s_xi_projected_and_nan_safe():
+    fuzzy = scenario_from_mapping(simulate.load_scenario_mapping('chaotic'), 'c').fuzzy
+    approx = AdaptiveFuzzyApproximator(AdaptiveSettings(gamma=4.0, theta_max=0.05), fuzzy)
+    z = np.array([0.2, 0.1, -0.3])
+    xi = approx.basis(z)
+    approx.update(z, 0.5, 0.02)
+    assert np.allclose(approx.theta, np.minimum(0.02 * 4.0 * 0.5 * xi, 0.05), atol=1e-15)
+    assert approx.predict(z) == pytest.approx(float(approx.theta @ xi))
+    for _ in range(100):
+        approx.update(z, 0.5, 0.02)
+    assert np.max(np.abs(approx.theta)) == 0.05                  # the projection holds
+    before = approx.theta.copy()
+    approx.update(np.array([math.nan, 0, 0]), 0.5, 0.02)
+    approx.update(z, math.inf, 0.02)
+    assert np.array_equal(approx.theta, before)
+    assert approx.predict(np.array([math.nan, 0, 0])) == 0.0
+
+
+@pytest.mark.parametrize('controller', ['asmc-t1', 'asmc-it2'])
+def test_adaptive_smc_learns_a_constant_perturbation(controller):
+    # F = 0, d = 0.5: the Lyapunov law drives fhat to d; x3 settles with fast adaptation
+    # (gamma at the box's top) and with slow (its floor, where the integral surface takes
+    # the constant bias).
+    data = _nominal('unconstrained', 12.0)
+    data['plant'] = dict(data['plant'], d={'constant': 0.5})
+    errors = []
+    for gamma in (cmp.GAMMA[2], cmp.GAMMA[1]):
+        params = dict(cmp.nominal(controller, 'paper'), gamma=gamma)
+        row = cmp.run(controller, data, params, None)
+        errors.append(row['rmse_after_settle'][2])
+        assert row['completed'] and row['max_bound_violation'] <= 1e-12
+    mapping = cmp.configure(controller, data, dict(cmp.nominal(controller, 'paper'),
+                                                   gamma=cmp.GAMMA[2]))
+    scenario = scenario_from_mapping(mapping, 'd')
+    loop = cmp.VariantLoop(scenario, controller, params={'gamma': cmp.GAMMA[2]})
+    trace = loop.run()
+    assert np.mean(np.asarray(trace.fhat)[-50:]) == pytest.approx(0.5, abs=0.05)
+    assert max(errors) < 0.05

@@ -354,7 +354,7 @@ class VariantLoop(ClosedLoop):
             rng = np.random.default_rng((SALT, NOISE_STREAM, 0 if seed is None else seed))
             self.noise = rng.normal(0.0, measurement_noise, (scenario.steps + 2, 3))
             if self.estimator is not None:
-                self.estimator = _NoisyUpdates(self.estimator, self)
+                self.estimator = NoisyUpdates(self.estimator, self)
         if not controller.startswith('mpc'):
             self._make_smc(scenario, smc or smc_settings(controller, scenario, {}))
         if controller.startswith('asmc'):
@@ -421,7 +421,7 @@ class VariantLoop(ClosedLoop):
                 result.clip_amount)
 
 
-class _NoisyUpdates:
+class NoisyUpdates:
     """An estimator whose identification data carry the loop's measurement noise."""
 
     def __init__(self, estimator, loop: VariantLoop):
