@@ -45,7 +45,7 @@ def _values(row: Dict[str, Any], key: str, n: int) -> List[float]:
 
 
 def _effort(row: Dict[str, Any]) -> List[float]:
-    """max |u| over the channels, mean |delta u| over the channels, share at a bound."""
+    """Return max |u| and mean |delta u| over the channels, and the share at a bound."""
     u = [v for v in _values(row, 'max_abs_u', 3) if math.isfinite(v)]
     du = [v for v in _values(row, 'mean_abs_du', 3) if math.isfinite(v)]
     share = row.get('share_at_bound')
@@ -172,13 +172,13 @@ def _scenario_lines(table: Cells, name: str) -> List[str]:
 def _pair_cell(tests, j: int) -> str:
     count = cst.verdict(tests, j)
     verdict = cst.survives(count)
-    text = '{}/{} lower, {}/{} higher'.format(count['lower'], count['draws'],
-                                               count['higher'], count['draws'])
+    text = '{}/{} lower, {}/{} higher'.format(
+        count['lower'], count['draws'], count['higher'], count['draws'])
     return '**{}**'.format(verdict) if verdict else text
 
 
 def pair_lines(table: Cells, scenarios: Sequence[str]) -> List[str]:
-    """The preview-matched and ablation pairs: ratio of medians and significance per draw."""
+    """Return the pairs section: ratios of medians and the significance per draw."""
     lines = ['## Pairs: what preview buys and what the controller buys', '',
              'A against B on the same draws and seeds: the ratio of the median sums '
              '(A / B, < 1: A lower) and, per state and for the sum, in how many draws A is '
@@ -245,7 +245,7 @@ def format_table(runs: Sequence[Dict[str, Any]], settings: Dict[str, Any]) -> st
              'tuned in each draw with the same budget of {} candidate(s) on {} training '
              'seed(s) (docs/compare.md). (-) / (+): lower / higher than mpc-t3 significantly '
              '(paired t test over seeds, p < {}) in every draw. `preview`: reference samples '
-             'the controller sees ahead (+ ff: and the reference\'s inputs). `sum` is x1 + '
+             "the controller sees ahead (+ ff: and the reference's inputs). `sum` is x1 + "
              'x2 + x3, what the tuning minimises (on the training seeds); `max abs u` the '
              'largest |command|, `mean abs du` the mean |change per sample| over the '
              'channels, `at bound` the share of samples with a bounded quantity at its bound, '

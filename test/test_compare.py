@@ -188,7 +188,7 @@ def test_intervals_and_paired_tests():
 
 
 def _fake_runs():
-    """Runs of two controllers, 3 draws x 4 seeds, mpc-t3 lower on x1 in every draw."""
+    """Return runs of four controllers, 3 draws x 4 seeds, mpc-t3 lowest on x1."""
     runs = []
     for controller, x1 in (('mpc-t3', 0.1), ('mpc-t3-p1', 0.2), ('smc-t1', 0.3),
                            ('smc-t1-pv', 0.15)):
@@ -286,8 +286,8 @@ def test_measurement_noise_reaches_the_controller_and_the_estimator_not_the_plan
     assert noisy['rmse'] == again['rmse'] and noisy['rmse'] != quiet['rmse']
     # The controller gets the true state plus the loop's noise; the trace (and so the RMSE)
     # keeps the true state; the estimator's updates see the noise too.
-    mapping = cmp.configure('mpc-t3', cmp.seeded_mapping(data, 0), cmp.nominal('mpc-t3',
-                                                                                'paper'))
+    mapping = cmp.configure('mpc-t3', cmp.seeded_mapping(data, 0),
+                            cmp.nominal('mpc-t3', 'paper'))
     mapping.pop('measurement_noise')
     mapping['duration'] = 3.0
     loop = cmp.VariantLoop(scenario_from_mapping(mapping, 'noisy'), 'mpc-t3',

@@ -8,8 +8,16 @@ Controllers (:data:`CONTROLLERS`), all on the identical plant, reference, limits
 * ``mpc-none``: the same MPC with fhat = 0;
 * ``mpc-oracle``: the same MPC given the true F + d (and, in robot mode, the true gradient
   of F) at every sample: the best any estimator could do;
-* ``smc-t1``, ``smc-it2``: the fuzzy sliding-mode baselines of
-  :mod:`t3mpc_ros.core.baselines`, with the type-1 or interval type-2 estimator.
+* ``mpc-t3-p1``: mpc-t3 seeing what the SMCs see: r[k+1] alone and no feed-forward inputs;
+* ``smc-t1``, ``smc-it2``: the strong fuzzy sliding-mode baselines of
+  :mod:`t3mpc_ros.core.baselines`, with the type-1 or interval type-2 estimator (one
+  sample of preview); ``smc-t1-pv``, ``smc-it2-pv``: the same given the MPC's preview (a
+  centred moving average of the reference, :class:`VariantLoop`);
+* ``asmc-t1``, ``asmc-it2``: the adaptive fuzzy SMCs as the literature builds them
+  (:mod:`t3mpc_ros.core.adaptive_smc`: Lyapunov adaptive law, robust term, boundary layer).
+
+On the uncertainty family (:data:`UNCERTAINTY`: the chaotic scenario with measurement noise
+or a slow drift of d) the estimators run against each other (:data:`UNCERTAINTY_CONTROLLERS`).
 
 Seeds (:func:`seeded_mapping`).  Seed n draws, from ``numpy.random.default_rng((SALT, n))``:
 an offset of the initial state (uniform in +-0.5 per chained state in paper mode; +-0.1 m,
@@ -19,15 +27,17 @@ sample-held noise added to d (std :data:`NOISE_STD`: 0.05 in paper mode, 0.02 m/
 mode).  Training seeds are ``TRAIN_SEED_BASE + i``, evaluation seeds ``i``: disjoint sets.
 
 Equal tuning (:func:`candidates`, :func:`select`).  Every controller has a box of free
-parameters (:func:`search_space`); each gets the same budget of B candidates per scenario,
-chosen blind by one rule for all: candidate 0 is the centre of the box (:func:`centre`: the
-geometric centre sqrt(low high) of a log-scaled range, the midpoint of a linear one), derived
-from the box alone, not from the scenario file nor from any result; candidates 1..B-1 are
-drawn log-uniformly (uniformly for share and forgetting) from the box with a generator
-seeded by the scenario's name and the box's parameter names, so that controllers with the
-same box get the same candidates (common random numbers: mpc-t3, mpc-it2 and mpc-t1 try the
-same settings, so the estimator, not the luck of the draw, tells them apart; likewise
-mpc-none and mpc-oracle, smc-t1 and smc-it2).  :func:`configure` then writes every tuned
+parameters (:func:`search_space`); in each tuning draw each gets the same budget of B
+candidates, chosen blind by one rule for all: in draw 0 candidate 0 is the centre of the
+box (:func:`centre`: the geometric centre sqrt(low high) of a log-scaled range, the
+midpoint of a linear one), derived from the box alone, not from the scenario file nor from
+any result; every other candidate is drawn log-uniformly (uniformly for share and
+forgetting) from the box, parameter by parameter, with a generator seeded by the draw, the
+candidate's index and the parameter's name, so that controllers sharing a parameter get
+the same values of it (common random numbers: mpc-t3, mpc-it2, mpc-t1 and mpc-t3-p1 try
+the same settings, and mpc-none the same weights, so the estimator or the preview, not the
+luck of the draw, tells them apart; likewise the SMCs among themselves), and the draws are
+independent repetitions of the whole tuning.  :func:`configure` then writes every tuned
 quantity and every weight of the MPC's cost, so a scenario file's weights and forgetting
 factor play no part; what stays from the scenario is the plant, the reference, the sample
 time, the horizons, alpha and the physical limits, the same for every controller (limits
@@ -409,7 +419,7 @@ class VariantLoop(ClosedLoop):
         return result.command, result.v, result.status, result.saturation
 
     def _one_step_command(self, k: int, z: np.ndarray, fhat: float, grad: np.ndarray):
-        """The MPC's command seeing r[k+1] alone (held) and no feed-forward inputs."""
+        """Return the MPC's command seeing r[k+1] alone (held) and no feed-forward inputs."""
         k = k + self.delay
         preview = np.repeat(self.reference.preview(k, 1), self.n, axis=0)
         if self.scenario.model == 'paper':
