@@ -198,6 +198,30 @@ def pair_lines(table: Cells, scenarios: Sequence[str]) -> List[str]:
     return lines + ['']
 
 
+def survivor_lines(table: Cells, scenarios: Sequence[str]) -> List[str]:
+    """Return the section listing every pair difference significant the same way in all draws."""
+    names = ('x1', 'x2', 'x3', 'sum')
+    lines = ['## What survives every draw', '',
+             'Every pair of the section above whose difference is significant with the same '
+             'sign in every draw, with the medians of A and B.', '']
+    for name in scenarios:
+        for a, b, what in PAIRS:
+            tests = tests_against(table, a, b, name)
+            if tests is None:
+                continue
+            for j, state in enumerate(names):
+                verdict = cst.survives(cst.verdict(tests, j))
+                if not verdict:
+                    continue
+                va, vb = ((table[(c, name)]['point'] + [table[(c, name)]['sum']])[j]
+                          for c in (a, b))
+                lines.append('- {}: {} {} than {} on {} ({} against {}; {})'.format(
+                    name, a, verdict, b, state, num(va), num(vb), what))
+    if len(lines) == 4:
+        lines.append('- nothing (with one seed per draw no difference can be tested)')
+    return lines + ['']
+
+
 def _published_lines(table: Cells, scenarios: Sequence[str]) -> List[str]:
     lines = ['## Beside the published Table 3', '',
              'The paper prints one RMSE per method and does not say for which scenario, '
@@ -258,10 +282,11 @@ def format_table(runs: Sequence[Dict[str, Any]], settings: Dict[str, Any]) -> st
     for name in scenarios:
         lines += _scenario_lines(table, name)
     lines += pair_lines(table, scenarios)
+    lines += survivor_lines(table, scenarios)
     lines += _published_lines(table, scenarios)
     lines += _ablation_lines(table, scenarios)
     return '\n'.join(lines)
 
 
 __all__ = ('PAIRS', 'PUBLISHED', 'cells', 'draw_rows', 'format_table', 'num', 'pair_lines',
-           'tests_against')
+           'survivor_lines', 'tests_against')

@@ -227,6 +227,10 @@ def test_the_table_shows_preview_matched_rows_and_the_pairs():
                for line in pairs)
     assert any('| smc-t1-pv | smc-t1 | preview, T1 SMC |' in line for line in pairs)
     assert any('| mpc-t3-p1 | smc-t1 | controller, both one-step |' in line for line in pairs)
+    survivors = table.split('## What survives every draw')[1].split('## Beside')[0]
+    assert '- constrained_pulse: mpc-t3 lower than mpc-t3-p1 on x1 (0.1160 against 0.2310; ' \
+        'preview, MPC)' in survivors
+    assert 'on x2' not in survivors                               # equal x2 everywhere
     drawn = compare_table.draw_rows(compare_table.cells(runs))
     assert len(drawn) == 4 * 3
     for row in drawn:
