@@ -276,7 +276,7 @@ def record_paper_qps(ny: int, steps: int):
     (P, q, A, l, u) dense, with the time of ``PaperMPC.solve`` (OSQP set up once, updated,
     warm started) on it.
     """
-    from t3mpc_ros.core.mpc_paper import discrete_model, PaperMPC, PaperMPCSettings
+    from t3mpc_ros.core.mpc import discrete_model, PaperMPC, PaperMPCSettings
     s = PaperMPCSettings(ny=ny, nu=ny, u_min=(-2.0,) * 3, u_max=(2.0,) * 3,
                          du_min=(-0.5,) * 3, du_max=(0.5,) * 3)
     mpc = PaperMPC(s)
@@ -482,7 +482,7 @@ def record_robot_qps(steps: int, changes: Optional[Dict[str, Any]] = None):
 
 def robot_solver_comparison(steps: int) -> Dict[str, Any]:
     """Solve the recorded robot-mode QPs (condensed) with every dense peer solver."""
-    from t3mpc_ros.core.robot_mpc import RobotMPCSettings
+    from t3mpc_ros.core.mpc import RobotMPCSettings
     qps, times, statuses, condensing, n, m = record_robot_qps(steps)
     solvers = _solvers(RobotMPCSettings())
     # OSQP set up anew on the dense condensed QP is no candidate (the package keeps the
@@ -524,7 +524,7 @@ def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
     """
     peers = require_peers()
     casadi, do_mpc = peers['casadi'], peers['do_mpc']
-    from t3mpc_ros.core.mpc_paper import discrete_model, PaperMPC, PaperMPCSettings
+    from t3mpc_ros.core.mpc import discrete_model, PaperMPC, PaperMPCSettings
     ny = 10
     s = PaperMPCSettings(ny=ny, nu=ny, u_min=(-2.0,) * 3, u_max=(2.0,) * 3,
                          du_min=(-0.5,) * 3, du_max=(0.5,) * 3)

@@ -91,9 +91,9 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from t3mpc_ros.core.robot_mpc import command_to_chained
-from t3mpc_ros.core.scenario import (divergence, metrics, Scenario, scenario_from_mapping,
-                                     Trace, trace_from_samples)
+from t3mpc_ros.core.mpc import command_to_chained
+from t3mpc_ros.core.scenario import (divergence, metrics, Scenario, scenario_from_mapping, Trace,
+                                     trace_from_samples)
 from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.inputs import (check_output_dir, failure_line, one_line, OneLineParser,
                               overall_exit, run_outcome)

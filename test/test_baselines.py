@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 from t3mpc_ros import simulate
 from t3mpc_ros.core import comparison as cmp
-from t3mpc_ros.core.baselines import (PaperFuzzySMC, RobotFuzzySMC, SMCSettings,
-                                      switching_gain, switching_map)
-from t3mpc_ros.core.mpc_paper import PaperMPCSettings
-from t3mpc_ros.core.robot_mpc import RobotMPCSettings
+from t3mpc_ros.core.baselines import (PaperFuzzySMC, RobotFuzzySMC, SMCSettings, switching_gain,
+                                      switching_map)
+from t3mpc_ros.core.mpc import PaperMPCSettings, RobotMPCSettings
 from t3mpc_ros.core.scenario import metrics, scenario_from_mapping
 from t3mpc_ros.core.settings import SettingsError
 

@@ -16,10 +16,9 @@ import math
 import numpy as np
 import pytest
 from t3mpc_ros import simulate
+from t3mpc_ros.core.mpc import (kinematic_residual, MANOEUVRE_SHARE, manoeuvre_time_bound,
+                                RobotMPC, RobotMPCSettings, StandstillManoeuvre)
 from t3mpc_ros.core.plants import make_plant, PlantSettings
-from t3mpc_ros.core.robot_mpc import (kinematic_residual, MANOEUVRE_SHARE,
-                                      manoeuvre_time_bound, RobotMPC, RobotMPCSettings,
-                                      StandstillManoeuvre)
 import yaml
 
 S = RobotMPCSettings()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import quadprog
 
-from t3mpc_ros.core.mpc_paper import discrete_model, PaperMPC, PaperMPCSettings
+from t3mpc_ros.core.mpc import discrete_model, PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.settings import SettingsError
 
 

@@ -21,10 +21,9 @@ from rclpy.parameter import Parameter
 from ros_helpers import executor, ParamClient, probe, ros_context  # noqa: F401
 
 from t3mpc_ros.core.fuzzy import EstimatorSettings, FuzzySettings
-from t3mpc_ros.core.mpc_paper import PaperMPCSettings
+from t3mpc_ros.core.mpc import PaperMPCSettings, RobotMPCSettings
 from t3mpc_ros.core.plants import DisturbanceSettings, PlantSettings
 from t3mpc_ros.core.references import ReferenceSettings
-from t3mpc_ros.core.robot_mpc import RobotMPCSettings
 from t3mpc_ros.core.settings import field_range, SettingsError
 from t3mpc_ros.nodes import controller, estimator, plant, recorder, reference, serial_bridge
 from t3mpc_ros.nodes.estimator import EstimatorNode

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from t3mpc_ros import simulate
 from t3mpc_ros.bringup import RealtimeMonitor
-from t3mpc_ros.core.robot_mpc import command_to_chained
+from t3mpc_ros.core.mpc import command_to_chained
 from t3mpc_ros.core.scenario import robot_violations, scenario_from_mapping
 from t3mpc_ros.nodes.common import to_multiarray
 from t3mpc_ros.nodes.layouts import parse_truth, truth_message

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from t3mpc_ros.core.fuzzy import identification_target, OnlineEstimator
+from t3mpc_ros.core.mpc import (chained_step, chained_to_command, command_to_chained,
+                                kinematic_residual, reference_inputs, RobotMPC, RobotMPCSettings,
+                                StandstillManoeuvre)
 from t3mpc_ros.core.plants import (chained_to_unicycle_inputs, make_plant, PlantSettings,
                                    unicycle_to_chained_inputs)
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
-from t3mpc_ros.core.robot_mpc import (chained_step, chained_to_command, command_to_chained,
-                                      kinematic_residual, reference_inputs, RobotMPC,
-                                      RobotMPCSettings, StandstillManoeuvre)
 from t3mpc_ros.core.settings import from_mapping, SettingsError
 
 T = 0.02
@@ -444,7 +444,7 @@ def test_the_reduced_equilibration_misses_a_tight_iteration_limit_no_more_than_o
     # OSQP_SCALING (4 Ruiz iterations, OSQP re-runs them on every update of A) against
     # OSQP's default of 10, on the same closed loop with 75 iterations per QP: no more QPs
     # may end at the limit (with 2 or 3 iterations about 4-6x as many did).
-    from t3mpc_ros.core import robot_mpc
+    from t3mpc_ros.core.mpc import robot as robot_mpc
     counts = {}
     for scaling in (10, robot_mpc.OSQP_SCALING):
         monkeypatch.setattr(robot_mpc, 'OSQP_SCALING', scaling)

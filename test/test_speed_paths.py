@@ -18,10 +18,10 @@ import pytest
 from scipy import sparse
 from t3mpc_ros import bench_compute
 from t3mpc_ros.core import fuzzy
-from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
+from t3mpc_ros.core.mpc import PaperMPC, PaperMPCSettings
+from t3mpc_ros.core.mpc.qp import FastOSQP, OSQP_INFTY
 from t3mpc_ros.core.plants import (Disturbance, DisturbanceSettings, Term, UnknownDynamics,
                                    UnknownDynamicsSettings)
-from t3mpc_ros.core.qp import FastOSQP, OSQP_INFTY
 
 
 @pytest.mark.parametrize('n', [1, 8, 9, 16, 17, 127, 128, 129, 256, 300])
@@ -411,7 +411,7 @@ def _rollout_reference(x0, ub, f0, g0, T, clip):
 
 @pytest.mark.parametrize('clip', [0.1, math.inf])
 def test_robot_rollout_on_floats_equals_the_array_form(clip):
-    from t3mpc_ros.core.robot_mpc import RobotMPC, RobotMPCSettings
+    from t3mpc_ros.core.mpc import RobotMPC, RobotMPCSettings
     mpc = RobotMPC(RobotMPCSettings(horizon=12, gradient_clip=clip))
     rng = np.random.default_rng(4)
     for _ in range(20):

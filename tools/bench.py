@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from t3mpc_ros.core.fuzzy import EstimatorSettings, FuzzySettings, OnlineEstimator  # noqa: E402
-from t3mpc_ros.core.mpc_paper import discrete_model, PaperMPC, PaperMPCSettings  # noqa: E402
+from t3mpc_ros.core.mpc import discrete_model, PaperMPC, PaperMPCSettings  # noqa: E402
 
 
 def _stats(samples):

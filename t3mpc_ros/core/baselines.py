@@ -88,7 +88,7 @@ exactly, no derivative of a noisy estimate) with the surface s2 = z2 - z2f::
     u2 = z2f' - eta s2 - k psi(s2 / phi).
 
 (u1, u2) are mapped to (v, omega) = (u1 sqrt(1 + z2^2), u2 / (1 + z2^2)) and limited by the
-robot-mode MPC's own limiter (:meth:`~t3mpc_ros.core.robot_mpc.RobotMPC._limit`): |v|,
+robot-mode MPC's own limiter (:meth:`~t3mpc_ros.core.mpc.robot_qp.RobotQP._limit`): |v|,
 |omega|, their accelerations, the wheel speeds and the heading guard, exactly the limits
 the MPC's commands satisfy.  The applied chained input is recomputed from the limited
 command; how far the limits moved the command is reported as ``saturation``.
@@ -107,9 +107,8 @@ from typing import Optional
 import numpy as np
 
 from t3mpc_ros.core.fuzzy import membership_grades
-from t3mpc_ros.core.mpc_paper import PaperMPCSettings
-from t3mpc_ros.core.robot_mpc import (chained_to_command, command_to_chained, RobotMPC,
-                                      RobotMPCSettings)
+from t3mpc_ros.core.mpc import (chained_to_command, command_to_chained, PaperMPCSettings, RobotMPC,
+                                RobotMPCSettings)
 from t3mpc_ros.core.settings import bounded, fail, require_choice, require_ranges
 
 SMC_KINDS = ('t1', 'it2')
@@ -292,7 +291,7 @@ class PaperFuzzySMC(_SlidingMode):
     Fuzzy SMC of the three-input paper model, bounded like the paper-mode MPC.
 
     :param settings: :class:`SMCSettings`.
-    :param mpc: the scenario's :class:`~t3mpc_ros.core.mpc_paper.PaperMPCSettings` (alpha and
+    :param mpc: the scenario's :class:`~t3mpc_ros.core.mpc.PaperMPCSettings` (alpha and
         the bounds on v and delta-v).
     """
 
@@ -338,7 +337,7 @@ class RobotFuzzySMC(_SlidingMode):
     Fuzzy SMC of the two-input chained robot, limited like the robot-mode MPC.
 
     :param settings: :class:`SMCSettings`.
-    :param robot: the scenario's :class:`~t3mpc_ros.core.robot_mpc.RobotMPCSettings` (the
+    :param robot: the scenario's :class:`~t3mpc_ros.core.mpc.RobotMPCSettings` (the
         physical limits).
     :param unicycle: True to return (v, omega) (unicycle plant), False for (u1, u2).
     """

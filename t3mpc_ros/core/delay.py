@@ -5,7 +5,7 @@ Why.  Over the 9600-baud radio a command frame takes about 16 ms on the wire, th
 telemetry frame as long the other way, and the robot applies a command at its next tick:
 the command that answers the state of sample k starts acting one to three samples later.
 A controller that plans as if it acted at once answers an old state (issue 23).  The
-delay-compensated controller (core.robot_mpc, ``delay_samples``) needs to know that delay;
+delay-compensated controller (core.mpc.robot, ``delay_samples``) needs to know that delay;
 this module gives it in both worlds, in samples of the plant's period T:
 
 * :class:`InputDelay`: the simulated plant's input delay.  The input commanded at sample k

@@ -847,7 +847,7 @@ class DriveLimiter:
 
     Inputs are mapped to (v, omega) first: the unicycle's are those; the chained plant's
     (u1, u2) are v cos theta and omega / cos^2 theta at the sample's tan theta = z2 (the
-    controller's map, core.robot_mpc.command_to_chained), and mapped back after.  A limit
+    controller's map, core.mpc.robot.command_to_chained), and mapped back after.  A limit
     of 0 is none; with none the input passes unchanged, bit for bit.
 
     :param T: sample time [s].

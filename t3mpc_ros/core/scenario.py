@@ -45,11 +45,10 @@ import numpy as np
 from t3mpc_ros.core.delay import MAX_DELAY
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
-from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
+from t3mpc_ros.core.mpc import (chained_to_command, command_to_chained, PaperMPC, PaperMPCSettings,
+                                RobotMPC, RobotMPCSettings)
 from t3mpc_ros.core.plants import make_plant, PlantSettings
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
-from t3mpc_ros.core.robot_mpc import (chained_to_command, command_to_chained, RobotMPC,
-                                      RobotMPCSettings)
 from t3mpc_ros.core.settings import from_mapping, SettingsError
 
 MODELS = ('paper', 'robot')

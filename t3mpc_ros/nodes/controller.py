@@ -8,7 +8,7 @@ a two-input plant) and, in robot mode, ``cmd_vel`` (TwistStamped by default, Twi
 ``cmd_vel_stamped: false``).  Diagnostics on /diagnostics at 1 Hz: solver status counts,
 compute time per step (median, p99 and max over the last 500 steps), deadline misses
 (compute > T), fallbacks, rejected inputs, watchdog trips and the messages published per
-topic.  In robot mode also the hard cases the core detects (core.robot_mpc, "Hard cases"):
+topic.  In robot mode also the hard cases the core detects (core.mpc.robot, "Hard cases"):
 the standstill with a lateral offset (Brockett's condition: a smooth MPC at rest would
 output zero forever), the manoeuvres run against it, and kinematically infeasible
 references.  The status is WARN, with a message naming the condition, when at the last
@@ -44,7 +44,7 @@ On shutdown (SIGINT/SIGTERM) a real-time controller publishes one zero command (
 stop: the node is going away), and every controller a last status with its final counters.
 
 Input delay (``delay_samples`` = D > 0, robot mode or paper mode on the three-input plant;
-core.robot_mpc, *Input delay*, core.mpc_paper.PaperMPC.predict_delayed): the
+core.mpc.robot, *Input delay*, core.mpc.paper.PaperMPC.predict_delayed): the
 command for the state of sample k acts from sample k + D, so the MPC plans from the state
 predicted D samples on through the commands still in flight, with the reference of the
 samples k + D + 1 .. (lockstep: preview rows D .., the reference publishing D more rows;
@@ -65,16 +65,15 @@ from rclpy.time import Time
 from std_msgs.msg import Bool, Float64MultiArray
 
 from t3mpc_ros.core.delay import AUTO, auto_delay, MAX_DELAY
-from t3mpc_ros.core.mpc_paper import PaperMPC, PaperMPCSettings
+from t3mpc_ros.core.mpc import (command_to_chained, PaperMPC, PaperMPCSettings, RobotMPC,
+                                RobotMPCSettings)
 from t3mpc_ros.core.plants import PLANT_MODELS
-from t3mpc_ros.core.robot_mpc import command_to_chained, RobotMPC, RobotMPCSettings
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
                                     PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC, Ring,
                                     run_node, Watchdog)
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
-from t3mpc_ros.nodes.scenario_params import (paper_mpc_settings, robot_mpc_settings,
-                                             settings_specs)
+from t3mpc_ros.nodes.scenario_params import paper_mpc_settings, robot_mpc_settings, settings_specs
 
 INPUTS = ('state', 'reference', 'reference_preview', 'estimate')
 REALTIME_INPUTS = ('state', 'reference_preview', 'estimate')     # watched in real time

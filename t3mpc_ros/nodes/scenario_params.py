@@ -27,11 +27,9 @@ import dataclasses
 from typing import Any, Dict, Mapping
 
 from t3mpc_ros.core.fuzzy import EstimatorSettings, FuzzySettings, INPUT_NAMES
-from t3mpc_ros.core.mpc_paper import PaperMPCSettings
-from t3mpc_ros.core.plants import DisturbanceSettings, PlantSettings, Term
-from t3mpc_ros.core.plants import UnknownDynamicsSettings
+from t3mpc_ros.core.mpc import PaperMPCSettings, RobotMPCSettings
+from t3mpc_ros.core.plants import DisturbanceSettings, PlantSettings, Term, UnknownDynamicsSettings
 from t3mpc_ros.core.references import CHAOTIC_FORMS, REFERENCE_KINDS, ReferenceSettings
-from t3mpc_ros.core.robot_mpc import RobotMPCSettings
 from t3mpc_ros.core.scenario import horizon, Scenario, target_model
 from t3mpc_ros.core.settings import field_range, from_mapping, SettingsError
 
