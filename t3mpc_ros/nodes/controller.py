@@ -64,54 +64,24 @@ from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Bool, Float64MultiArray
 
-from t3mpc_ros.core.delay import AUTO, auto_delay, MAX_DELAY
-from t3mpc_ros.core.mpc import (command_to_chained, PaperMPC, PaperMPCSettings, RobotMPC,
-                                RobotMPCSettings)
-from t3mpc_ros.core.plants import PLANT_MODELS
+from t3mpc_ros.core.delay import AUTO, auto_delay
+from t3mpc_ros.core.mpc import command_to_chained, PaperMPC, RobotMPC
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
                                     PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC, Ring,
                                     run_node, Watchdog)
+from t3mpc_ros.nodes.controller_params import SPECS
+from t3mpc_ros.nodes.controller_report import ControllerReport
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview
-from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
-from t3mpc_ros.nodes.scenario_params import paper_mpc_settings, robot_mpc_settings, settings_specs
+from t3mpc_ros.nodes.params import declare_parameters, reason_from
+from t3mpc_ros.nodes.scenario_params import paper_mpc_settings, robot_mpc_settings
 
 INPUTS = ('state', 'reference', 'reference_preview', 'estimate')
 REALTIME_INPUTS = ('state', 'reference_preview', 'estimate')     # watched in real time
 MAX_PENDING = 200
-LOG_THROTTLE_SEC = 5.0   # [s] between repeated warnings of one hard case in the log
 KEPT = 8                 # real time: newest previews and estimates kept for pairing
 # [s] an estimate answers the state whose stamp it carries; the layout holds t as float64
 # seconds (~0.4 us resolution at today's epoch), so equality is to within this.
 PAIR_TOLERANCE = 1e-4
-
-SPECS = [
-    ParamSpec('model', 'paper', 'controller: paper (feedback linearization (22) + delta-u QP, '
-              'three inputs) or robot (LTV MPC on the two-input chained kinematics)',
-              choices=('paper', 'robot'), read_only=True),
-    ParamSpec('plant_model', 'paper', 'what is driven: paper (three inputs), chained (two '
-              'inputs; paper mode then applies (22)) or unicycle (robot mode, cmd_vel)',
-              choices=PLANT_MODELS, read_only=True),
-    ParamSpec('input_timeout', 0.1, 'real time: an input older than this trips the watchdog '
-              '(zero command)', range=(0.001, 10.0), unit='s'),
-    ParamSpec('cmd_vel_stamped', True, 'publish cmd_vel as TwistStamped (Jazzy ros2_control '
-              'default) rather than Twist', read_only=True),
-    ParamSpec('solver_time_share', 0.5, 'real time: OSQP may take at most this share of the '
-              'period T per QP (its time_limit; 0 = no bound); a QP stopped by it takes the '
-              'bounded fallback, counted', range=(0.0, 1.0)),
-    ParamSpec('watchdog_stop', 'ramp', 'robot mode: a watchdog stop ramps (v, omega) down at '
-              'the acceleration limits (ramp) or commands zero at once (zero, a hard stop); '
-              'paper mode always commands zero', choices=('ramp', 'zero')),
-    ParamSpec('estimate_wait', 0.01, 'real time: a state whose estimate has not come this long '
-              'after it is answered with the newest estimate (checked every T by the deadline '
-              'timer; counted as late_estimates)', range=(0.0, 1.0), unit='s'),
-    ParamSpec('delay_samples', 0, 'the input delay compensated (robot mode, or paper mode on '
-              'the three-input plant), in samples (the '
-              'command for the state of sample k acts from sample k + delay_samples: the MPC '
-              'plans from the state predicted over the commands in flight); 0 = none, -1 = '
-              "auto (the serial bridge's measurement of this namespace, delay_auto on "
-              '/diagnostics; 0 until one comes)', range=(AUTO, MAX_DELAY), read_only=True),
-] + settings_specs(PaperMPCSettings, 'mpc', read_only=('T', 'ny', 'nu', 'discretization')) + \
-    settings_specs(RobotMPCSettings, 'robot_mpc', read_only=('T', 'horizon'))
 
 
 def _interpolate(rows, base, n, frac):
@@ -129,7 +99,7 @@ def _interpolate(rows, base, n, frac):
     return part[:n] + frac * (part[1:] - part[:n])
 
 
-class ControllerNode(FinalStatus, Node):
+class ControllerNode(ControllerReport, FinalStatus, Node):
     """
     The MPC controller.
 
@@ -511,109 +481,6 @@ class ControllerNode(FinalStatus, Node):
             self.mpc.reset()
             chained, cmd = np.zeros(3), np.zeros(2)
         self._publish(chained, cmd, stamp)
-
-    def _note_hard_cases(self, result):
-        """Keep the robot step's hard-case flags for the status; warn in the log (throttled)."""
-        if result.unreachable_goal:
-            self.last_unreachable = float(result.goal_heading_deg)
-        self.hard_case = {'standstill': bool(result.standstill_condition),
-                          'manoeuvre': bool(result.manoeuvre),
-                          'infeasible': bool(result.infeasible_reference),
-                          'residual': float(result.infeasibility)}
-        if result.infeasible_reference:
-            self.residual_max = max(self.residual_max, float(result.infeasibility))
-            self.residual_window = max(self.residual_window, float(result.infeasibility))
-        # One key per case: a frequent case must not silence another.  The texts are built
-        # only when due (these run at every step of a hard case).
-        log = self.throttled
-        if result.unreachable_goal:
-            if log.due('unreachable', LOG_THROTTLE_SEC):
-                log.logger.warning(self._unreachable_text(result.goal_heading_deg))
-        elif result.standstill_condition and not result.manoeuvre:
-            if log.due('standstill', LOG_THROTTLE_SEC):
-                log.logger.warning(self._standstill_text())
-        elif result.manoeuvre:
-            if log.due('manoeuvre', LOG_THROTTLE_SEC):
-                log.logger.warning(self._manoeuvre_text())
-        if result.infeasible_reference and log.due('infeasible', LOG_THROTTLE_SEC):
-            log.logger.warning(self._infeasible_text(float(result.infeasibility)))
-
-    def _standstill_text(self):
-        return ('standstill with a lateral offset (Brockett): at rest off the goal and no '
-                'more manoeuvres (robot_mpc.standstill_max_attempts = {} per standstill); '
-                'the robot stays at rest'.format(self.mpc.settings.standstill_max_attempts))
-
-    def _unreachable_text(self, heading_deg):
-        return ('standstill goal refused: its heading {:.1f} deg is beyond robot_mpc.'
-                'theta_max_deg = {:g} deg, so no manoeuvre can end there; the robot does '
-                'not drive'.format(heading_deg, self.mpc.settings.theta_max_deg))
-
-    def _manoeuvre_text(self):
-        return ('standstill with a lateral offset (Brockett): manoeuvre running ({} started '
-                'in this run, at most {} per standstill)'.format(
-                    self.mpc.counters.manoeuvres, self.mpc.settings.standstill_max_attempts))
-
-    def _infeasible_text(self, residual):
-        return ('reference not kinematically feasible: residual {:.3g} m/s > '
-                'robot_mpc.infeasible_tolerance = {:.3g} m/s; tracking its feasible '
-                'part'.format(residual, self.mpc.settings.infeasible_tolerance))
-
-    def _robot_report(self, values):
-        """
-        Add the robot hard cases to the status values; return the WARN messages.
-
-        A case counts if it holds at the last step or held at any step since the previous
-        status (from the core counters' increase), so that a short one is not missed by a
-        1 Hz status.  A detection that starts no manoeuvre is one after the manoeuvres gave
-        up (each manoeuvre start is also a detection).
-        """
-        counters = self.mpc.counters
-        case = self.hard_case
-        new = {key: getattr(counters, key) - count for key, count in self.reported.items()}
-        gave_up = case['standstill'] and not case['manoeuvre']
-        values.update({
-            'standstill_detected': counters.standstill, 'manoeuvres': counters.manoeuvres,
-            'manoeuvre_active': case['manoeuvre'], 'standstill_gave_up': gave_up,
-            'unreachable_goal': counters.unreachable_goal,
-            'infeasible_reference_steps': counters.infeasible_reference,
-            'infeasible_reference': case['infeasible'],
-            'infeasible_residual_last': case['residual'],
-            'infeasible_residual_max': self.residual_max,
-            'clipped_commands': counters.clipped, 'max_clip': counters.max_clip})
-        messages = []
-        if self.last_unreachable is not None:
-            messages.append(self._unreachable_text(self.last_unreachable))
-            self.last_unreachable = None
-        elif gave_up or new['standstill'] > new['manoeuvres']:
-            messages.append(self._standstill_text())
-        elif case['manoeuvre'] or new['manoeuvres']:
-            messages.append(self._manoeuvre_text())
-        if new['infeasible_reference']:
-            messages.append('{} ({} step(s) since the last status)'.format(
-                self._infeasible_text(self.residual_window), new['infeasible_reference']))
-        self.reported = {key: getattr(counters, key) for key in self.reported}
-        self.residual_window = 0.0
-        return messages
-
-    def _paper_report(self, values):
-        """
-        Add the paper-mode QP facts to the status values; return the WARN messages.
-
-        ``output_softened``: steps whose plan exceeds the soft output bounds (y could not
-        be kept inside with the input bounds); ``max_clip``: the largest change the bounds
-        made to the QP's own first move (solver tolerance when all is well).
-        """
-        counters = self.mpc.counters
-        values.update({'output_softened': counters.softened, 'max_clip': counters.max_clip})
-        new = counters.softened - self.reported_softened
-        self.reported_softened = counters.softened
-        if new:
-            self.throttled.log(
-                'softened', 5.0, 'warning',
-                'output bounds exceeded by the plan in {} step(s): the input bounds cannot '
-                'keep y inside them'.format(new))
-            return ['output bounds softened in {} step(s) since the last status'.format(new)]
-        return []
 
     def _publish(self, chained, cmd, stamp):
         self.last_command = (chained, cmd, stamp)

@@ -27,43 +27,8 @@ Topics (relative, as the plant's):
   stamped with the arrival time (the robot sends no clock).  A pose the robot flagged
   SATURATED is not published; a heading beyond ``theta_limit_deg`` gives odom but no state
   (the chained map needs |theta| < 90 deg).
-* ``/diagnostics`` at 1 Hz and at every (dis)connection: status ``<node>: link`` with the
-  link statistics (frames and bytes each way, bytes/s against the 960 bytes/s budget, CRC
-  failures, sequence gaps, age of the last valid telemetry, reconnections) from both ends:
-
-  - laptop side, the link's counters (link.bridge.BRIDGE_COUNTERS): ``crc_errors``,
-    ``malformed``, ``overruns``, ``replays`` (duplicate or old robot frames),
-    ``sequence_gaps``, ``frames_lost``, ``resyncs``, ``blocks_verified``,
-    ``blocks_unverified`` (a frame of the block lost), ``spoof_detected`` (``bad_seals``:
-    a SEAL whose MAC does not fit the block received; ``seq_conflicts``: two different
-    frames with one tick), ``pose_implausible``, ``poses_withheld``, ``epochs_adopted``,
-    ``epoch_changes``, ``announces_stale``, ``hello_sent``, ``commands_on_input``,
-    ``echo_too_old`` (cycles not sent after a stall: the newest pose too old to echo);
-  - robot side, the counters of the robot's verified STATUS pages (commands are verified
-    there, so a forgery or replay attack is only visible there): ``robot_commands_accepted``,
-    ``robot_crc_errors``, ``robot_mac_errors``, ``robot_replays``, ``robot_stale``,
-    ``robot_auth_mismatch``, ``robot_unsynced``, ``robot_window_rejects``,
-    ``robot_malformed``, ``robot_sequence_gaps``, ``robot_watchdog_stops``,
-    ``robot_failsafe_trips``, ``robot_dropped`` (candidates beyond its MAC budget),
-    ``robot_overruns``, ``robot_failsafe_held``, ``robot_hello``: totals over the robot's
-    epochs (link.RobotCounters;
-    -1 before the first page), ``robot_epochs``, ``robot_failsafe``, ``robot_status_age_s``
-    and ``robot_rejections_recent`` (MAC failures, replays, stale, plain and beyond-window
-    commands and fail-safe trips reported within ``robot_rejection_hold``).
-
-  The level is WARN, the message listing every reason, while the robot reports rejected
-  commands (a possible forgery or replay attack; a robot reboot causes a few stale ones),
-  while its fail-safe is latched, for ``robot_rejection_hold`` after a detected spoof or an
-  implausible pose, while no telemetry block has verified for ``telemetry_auth_timeout``,
-  when telemetry is older than ``telemetry_timeout``, when a STATUS page (1-4, each sent
-  every 1.6 s) has not verified for ``status_page_timeout`` (someone jams the SEAL that
-  carries it: its counters would stay hidden), when the robot reports at least
-  ``ROBOT_NOISE_WARN`` unsynced, malformed, CRC-failed or dropped (beyond its MAC budget)
-  candidates, or authentic commands held by its fail-safe, within ``robot_rejection_hold``
-  (junk or a trickle of forgeries on the channel), when STOP is streamed for stale input,
-  before the robot's epoch is adopted, and when the load of either direction is above 80 %
-  of the budget over the rate window.  It is ERROR when the port is gone or the command
-  counter cannot be persisted (then no command is sent at all).
+* ``/diagnostics`` at 1 Hz and at every (dis)connection: status ``<node>: link``, its
+  values and levels documented in :mod:`t3mpc_ros.nodes.serial_bridge_status`.
 
 Behaviour:
 
@@ -113,7 +78,7 @@ robot on a pseudo-terminal, and ``-p port:=/tmp/robot.tty`` connects to it.
 import collections
 import math
 import time
-from typing import Any, Deque, Dict, List, Optional, Tuple
+from typing import Deque, Dict, Optional, Tuple
 
 from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
@@ -123,13 +88,14 @@ from rclpy.time import Time
 import serial
 
 from t3mpc_ros import link as protocol
-from t3mpc_ros.core.delay import link_status_values, LinkDelayMeter
+from t3mpc_ros.core.delay import LinkDelayMeter
 from t3mpc_ros.core.plants import chained_to_unicycle_inputs, unicycle_to_chained
-from t3mpc_ros.link import budget, wire
-from t3mpc_ros.link.bridge import BRIDGE_COUNTERS
-from t3mpc_ros.link.counters import COUNTER_RESERVE, CounterStore
+from t3mpc_ros.link import budget
+from t3mpc_ros.link.counters import CounterStore
 from t3mpc_ros.nodes.common import Diagnostics, LogThrottle, QOS_DATA, run_node
-from t3mpc_ros.nodes.params import declare_parameters, ParameterError, ParamSpec
+from t3mpc_ros.nodes.params import declare_parameters, ParameterError
+from t3mpc_ros.nodes.serial_bridge_params import cross_check, SPECS
+from t3mpc_ros.nodes.serial_bridge_status import BridgeStatus
 
 #: Send period: one command per cycle of the link (50 Hz).
 SEND_PERIOD = 1.0 / protocol.RATE_HZ
@@ -150,14 +116,6 @@ _VAR_POSITION = 0.001 ** 2 / 12.0      # 1 mm
 _VAR_HEADING = 0.001 ** 2 / 12.0       # 1 mrad
 _VAR_SPEED = 0.01 ** 2 / 12.0          # 10 mm/s
 _VAR_RATE = 0.025 ** 2 / 12.0          # 25 mrad/s
-
-# The link's counters on /diagnostics; not bytes_in, which is the port's count (it includes
-# bytes_skipped_at_connect), nor commands_sent (frames_sent is the count written).
-_STATS_KEYS = tuple(f for f in BRIDGE_COUNTERS
-                    if f not in ('bytes_in', 'commands_sent'))
-# Robot-side keys: the STATUS field, published as robot_<key>.
-_ROBOT_KEYS = tuple(('commands_accepted' if name == 'accepted' else name, name)
-                    for name, _ in wire.STATUS_FIELDS)
 # Robot counters that mean someone sent the robot commands it rejected (an attack, a wrong
 # key, a replay).  Stale commands are reported apart: a stall of the laptop makes them too.
 _REJECTIONS = ('mac_errors', 'replays', 'auth_mismatch', 'window_rejects', 'failsafe_trips')
@@ -165,112 +123,9 @@ _REJECTIONS = ('mac_errors', 'replays', 'auth_mismatch', 'window_rejects', 'fail
 # payloads a cycle made genuine NORMAL frames "unsynced"; a flood beyond the MAC budget is
 # "dropped"), and of authentic commands a latched fail-safe held.
 _NOISE = ('unsynced', 'malformed', 'crc_errors', 'dropped', 'failsafe_held')
-#: WARN when the robot reports at least this many of _NOISE within robot_rejection_hold
-#: (genuine traffic: a few unsynced frames after an outage, a CRC error per bit flip).
-ROBOT_NOISE_WARN = 10
 
 
-def _port_reason(value: str) -> Optional[str]:
-    if not value.strip():
-        return 'port must name a device (/dev/ttyUSB0) or a pyserial URL (socket://h:p)'
-    return None
-
-
-SPECS = [
-    ParamSpec('port', '/dev/ttyUSB0', 'serial device or pyserial URL (serial_for_url: a '
-              'path, a pty, loop://, socket://host:port)', validator=_port_reason,
-              constraint='non-empty', read_only=True),
-    ParamSpec('baud', protocol.BAUD, 'baud rate of the serial leg (8N1); the protocol is '
-              'sized for 9600', range=(1200, 4000000), unit='baud', read_only=True),
-    ParamSpec('command_input', 'cmd_vel', 'cmd_vel (Twist[Stamped]: v, omega) or control '
-              '(Vector3Stamped chained u1, u2, converted at the telemetry heading)',
-              choices=('cmd_vel', 'control'), read_only=True),
-    ParamSpec('cmd_vel_stamped', True, 'cmd_vel is TwistStamped (Jazzy ros2_control '
-              'default) rather than Twist', read_only=True),
-    ParamSpec('command_timeout', 0.1, 'a command older than this is stale: STOP frames are '
-              'sent instead', range=(0.001, 10.0), unit='s'),
-    ParamSpec('authenticate', True, 'authenticate commands (HMAC); false only for bench '
-              'work, and then key_file and key_env must be empty', read_only=True),
-    ParamSpec('key_file', '', 'file holding the link key (32-128 hex digits, mode 600); the key '
-              'is never a parameter itself', read_only=True),
-    ParamSpec('key_env', '', 'environment variable holding the link key in hex',
-              read_only=True),
-    ParamSpec('robot_id', 0, 'id of the robot this bridge talks to (bound into every MAC; 0 '
-              'for a lone robot, 1..N in a fleet)', range=(0, wire.ROBOT_ID_MAX),
-              read_only=True),
-    ParamSpec('key_is_master', False, 'the key is a fleet master key: the bridge derives '
-              'the robot key HMAC-SHA256(master, "I" || robot_id) (the robot holds only that)',
-              read_only=True),
-    ParamSpec('counter_file', '', 'file persisting the command counter high-water mark '
-              'across restarts; required with authentication (a counter is never reused '
-              'for a key)', read_only=True),
-    ParamSpec('counter_reserve', COUNTER_RESERVE, 'counters reserved per write of '
-              'counter_file (3000: one write a minute at 50 Hz; a crash skips at most this '
-              'many)', range=(1, 1000000), read_only=True),
-    ParamSpec('counter_file_init', False, 'create a missing counter_file at 0 (only for '
-              'the first use of a key; otherwise a missing file is an error)',
-              read_only=True),
-    ParamSpec('pose_v_max', 2.54, 'plausibility: a pose further from the last accepted one '
-              'than this speed allows is not published (default: twice the telemetry limit, '
-              'room for the unknown drift F + d on top of the commanded speed)',
-              range=(0.01, 100.0), unit='m/s', read_only=True),
-    ParamSpec('pose_omega_max', 6.35, 'plausibility: the same for the heading',
-              range=(0.01, 100.0), unit='rad/s', read_only=True),
-    ParamSpec('telemetry_auth_timeout', 0.5, 'the link WARNs when no telemetry block has '
-              'verified for this long (spoofing, or heavy loss)', range=(0.2, 60.0),
-              unit='s'),
-    ParamSpec('status_page_timeout', 4.0, "the link WARNs when one of the robot's STATUS "
-              'pages (1-4, each every 1.6 s) has not verified for this long (a jammed SEAL '
-              'hides its counters)', range=(2.0, 600.0), unit='s'),
-    ParamSpec('stop_frames', 3, 'STOP frames sent on shutdown', range=(1, 50)),
-    ParamSpec('zero_frames_after_connect', 5, 'STOP frames sent after each (re)connection '
-              'before any command', range=(1, 500)),
-    ParamSpec('reconnect_min', 0.1, 'first reconnection delay after a port error (doubles '
-              'per failure)', range=(0.01, 60.0), unit='s'),
-    ParamSpec('reconnect_max', 2.0, 'longest reconnection delay', range=(0.01, 600.0),
-              unit='s'),
-    ParamSpec('telemetry_timeout', 0.2, 'telemetry older than this makes the link WARN',
-              range=(0.001, 10.0), unit='s'),
-    ParamSpec('robot_rejection_hold', 5.0, 'after the robot reports rejected commands (MAC '
-              'failures, replays, commands without MAC: a possible forgery or replay '
-              'attack) in a STATUS page, the link stays WARN this long', range=(0.5, 3600.0),
-              unit='s'),
-    ParamSpec('poll_period', 0.005, 'period of the non-blocking read of the port',
-              range=(0.001, 0.02), unit='s', read_only=True),
-    ParamSpec('delay_pose_lead', 0, 'for the delay measurement (core.delay, issue 23): 0 when '
-              'the telemetry of tick n carries the pose measured at the tick (the t3robot '
-              'firmware), 1 when it carries the pose after the step of the tick '
-              '(robot_emulator; bringup --plant radio sets it)', range=(0, 1),
-              read_only=True),
-    ParamSpec('theta_limit_deg', 89.0, 'a telemetry heading beyond this is not published as '
-              'state (the chained map z2 = tan(theta) needs |theta| < 90 deg)',
-              range=(1.0, 89.9), unit='deg'),
-    ParamSpec('frame_id', 'odom', 'frame of odom', read_only=True),
-    ParamSpec('child_frame_id', 'base_link', 'child frame of odom', read_only=True),
-]
-
-
-def _cross_check(values: Dict[str, Any]) -> Optional[str]:
-    """Cross-parameter rules: the backoff range, and the key source vs authenticate."""
-    if values['reconnect_min'] > values['reconnect_max']:
-        return 'reconnect_min = {} must be <= reconnect_max = {}'.format(
-            values['reconnect_min'], values['reconnect_max'])
-    sources = [name for name in ('key_file', 'key_env') if values[name]]
-    if values['authenticate'] and len(sources) != 1:
-        return ('authenticate is true: set exactly one of key_file or key_env (got {}); '
-                'authenticate: false disables authentication explicitly'.format(
-                    ' and '.join(sources) or 'neither'))
-    if values['authenticate'] and not values['counter_file']:
-        return ('authenticate is true: counter_file must name the file that persists the '
-                'command counter (with counter_file_init: true the first time)')
-    if not values['authenticate'] and sources:
-        return 'authenticate is false: {} must be empty'.format(' and '.join(sources))
-    if not values['authenticate'] and values['key_is_master']:
-        return 'authenticate is false: key_is_master must be false (there is no key)'
-    return None
-
-
-class SerialBridgeNode(Node):
+class SerialBridgeNode(BridgeStatus, Node):
     """
     The laptop end of the radio link.
 
@@ -282,7 +137,7 @@ class SerialBridgeNode(Node):
 
     def __init__(self, node_name: str = 'serial_bridge', **kwargs):
         super().__init__(node_name, **kwargs)
-        self.params = declare_parameters(self, SPECS, cross_check=_cross_check)
+        self.params = declare_parameters(self, SPECS, cross_check=cross_check)
         values = self.params.values
         self.port_name = values['port']
         self.baud = values['baud']
@@ -701,140 +556,6 @@ class SerialBridgeNode(Node):
         odom.pose.covariance = pose_cov
         odom.twist.covariance = twist_cov
         self.odom_pub.publish(odom)
-
-    # ------------------------------------------------------------------ statistics
-    def link_stats(self) -> Dict[str, Any]:
-        """
-        Return the link statistics (what /diagnostics carries), as a dict.
-
-        Byte rates: ``bytes_*_per_s`` over the last 10 s (since the connection if shorter)
-        and ``bytes_*_per_s_mean`` since the last connection, against ``budget_bytes_per_s``
-        (baud / 10) and its 80 % ``limit_bytes_per_s``.  Laptop-side decoder counters (the
-        robot's stream: crc_errors, malformed, sequence_gaps, frames_lost, ...) accumulate
-        over connections; ``robot_*`` are the robot's own counters from its STATUS pages
-        (-1 before the first), see the module documentation.
-        """
-        now = time.monotonic()
-        rates = self._load.rates
-        stats: Dict[str, Any] = {'port': self.port_name, 'connected': self.connected}
-        stats.update(self.counts)
-        stats.update({key: self.link.counts[key] for key in _STATS_KEYS})
-        totals = self.robot.totals
-        stats.update({'robot_' + key: -1 if totals is None else totals[name]
-                      for key, name in _ROBOT_KEYS})
-        stats['robot_epochs'] = self.robot.epochs
-        stats['robot_failsafe'] = self.link.robot_failsafe
-        stats['robot_id'] = self.link.robot_id
-        for page in range(1, len(wire.STATUS_PAGES) + 1):
-            at = self.link.page_verified_at.get(page)
-            stats['status_page{}_age_s'.format(page)] = -1.0 if at is None else now - at
-        stats['epoch_adopted'] = self.link.epoch is not None
-        stats['telemetry_trusted'] = self.link.trusted
-        stats['robot_status_age_s'] = (now - self._status_at) if self._status_at is not None \
-            else -1.0
-        stats['verified_age_s'] = (now - self._verified_at) if self._verified_at is not None \
-            else -1.0
-        stats['robot_rejections_recent'] = sum(self._recent(now)[0].values())
-        since, out0, in0 = self._since_connect
-        elapsed = now - since
-        stats.update({
-            'budget_bytes_per_s': self.budget,
-            'limit_bytes_per_s': budget.BUDGET_LIMIT * self.budget,
-            'bytes_out_per_s': rates[0], 'bytes_in_per_s': rates[1],
-            'load_out_pct': 100.0 * rates[0] / self.budget,
-            'load_in_pct': 100.0 * rates[1] / self.budget,
-            'bytes_out_per_s_mean': (self.counts['bytes_out'] - out0) / elapsed
-            if self.connected and elapsed > 0.0 else 0.0,
-            'bytes_in_per_s_mean': (self.counts['bytes_in'] - in0) / elapsed
-            if self.connected and elapsed > 0.0 else 0.0,
-            'telemetry_age_s': (now - self._telemetry_at) if self._telemetry_at is not None
-            else -1.0,
-            'command_counter': self.link.counter,
-            'sending_stop': self._sent_stop,
-            'last_error': self._last_error,
-        })
-        stats.update(link_status_values(self.delay_meter.summary()))   # delay_* (issue 23)
-        return stats
-
-    def _report(self) -> None:
-        if not self.context.ok():
-            return
-        now = time.monotonic()
-        if self.connected:
-            self._load.sample(now, self.counts['bytes_out'], self.counts['bytes_in'])
-        else:
-            self._load.reset(now)
-        stats = self.link_stats()
-        age = stats['telemetry_age_s']
-        timeout = self.params.values['telemetry_timeout']
-        warnings: List[str] = []
-        rejections, alarms = self._recent(now)
-        hold = self.params.values['robot_rejection_hold']
-        stale = rejections.pop('stale', 0)
-        if rejections:
-            # First: of all the warnings these are the ones that may mean an attacker.
-            warnings.append(
-                'the robot rejected {} commands in the last {:g} s ({}): possible forgery '
-                'or replay attack'.format(sum(rejections.values()), hold, ', '.join(
-                    '{} {}'.format(n, key) for key, n in sorted(rejections.items()))))
-        if stale:
-            warnings.append('the robot dropped {} stale commands in the last {:g} s (late '
-                            'laptop, or a replay after a jam)'.format(stale, hold))
-        if alarms.get('spoof_detected'):
-            warnings.append('spoofed telemetry detected {} times in the last {:g} s'.format(
-                alarms['spoof_detected'], hold))
-        if alarms.get('pose_implausible'):
-            warnings.append('{} implausible poses in the last {:g} s'.format(
-                alarms['pose_implausible'], hold))
-        if self.link.robot_failsafe:
-            warnings.append('the fail-safe of the robot is latched (repeated MAC failures)')
-        noise: Dict[str, int] = collections.Counter()
-        for _, item in self._noise:
-            noise.update(item)
-        if sum(noise.values()) >= ROBOT_NOISE_WARN:
-            warnings.append('the robot reports {} in the last {:g} s (junk or forgeries on '
-                            'the channel)'.format(', '.join(
-                                '{} {}'.format(n, key) for key, n in sorted(noise.items())),
-                                hold))
-        missing = self._missing_pages(now)
-        if missing:
-            warnings.append('robot STATUS page {} not verified for {:g} s (a jammed SEAL '
-                            'hides its counters)'.format(
-                                ', '.join(str(page) for page in missing),
-                                self.params.values['status_page_timeout']))
-        if self.link.authenticated and self.connected:
-            verified = stats['verified_age_s']
-            if self.link.epoch is None:
-                warnings.append('waiting for the epoch of the robot (HELLO)')
-            elif verified < 0.0 or verified > self.params.values['telemetry_auth_timeout']:
-                warnings.append('no authenticated telemetry block' + (
-                    ' for {:.2f} s'.format(verified) if verified >= 0.0 else ' yet'))
-        if age < 0.0 or age > timeout:
-            warnings.append('no valid telemetry' + (
-                ' for {:.2f} s'.format(age) if age >= 0.0 else ' yet'))
-        if self._load.over_budget:
-            warnings.append('link load above 80 % of the budget')
-        if self._sent_stop:
-            warnings.append('command input stale: streaming STOP')
-        if not self.connected:
-            level, message = 'ERROR', 'port error: {}'.format(self._last_error)
-        elif self._persist_error:
-            level, message = 'ERROR', '; '.join([self._persist_error] + warnings)
-        elif warnings:
-            level, message = 'WARN', '; '.join(warnings)
-        else:
-            level, message = 'OK', 'link up'
-        self.diagnostics.publish('link', level, message, stats)
-
-    def _missing_pages(self, now: float) -> List[int]:
-        """Return the STATUS pages not verified within status_page_timeout (connected)."""
-        timeout = self.params.values['status_page_timeout']
-        if not (self.link.authenticated and self.connected and self.link.epoch is not None) \
-                or self._connected_at is None:
-            return []
-        since = self._connected_at
-        return [page for page in range(1, len(wire.STATUS_PAGES) + 1)
-                if now - max(self.link.page_verified_at.get(page, since), since) > timeout]
 
     # ------------------------------------------------------------------ shutdown
     def on_shutdown(self) -> None:
