@@ -10,7 +10,7 @@ version = '0.1.0'  # keep equal to package.xml and t3mpc_ros/__init__.py (a test
 
 # name -> module:function; installed to lib/t3mpc_ros/ (setup.cfg), where `ros2 run` looks.
 executables = {
-    'simulate': 't3mpc_ros.simulate:main',
+    'simulate': 't3mpc_ros.cli.simulate:main',
     'bringup': 't3mpc_ros.bringup:main',
     'reference': 't3mpc_ros.nodes.reference:main',
     'estimator': 't3mpc_ros.nodes.estimator:main',
@@ -19,10 +19,10 @@ executables = {
     'recorder': 't3mpc_ros.nodes.recorder:main',
     'report': 't3mpc_ros.report:main',
     'serial_bridge': 't3mpc_ros.nodes.serial_bridge:main',
-    'robot_emulator': 't3mpc_ros.robot_emulator:main',
+    'robot_emulator': 't3mpc_ros.cli.robot_emulator:main',
     'benchmark': 't3mpc_ros.benchmark:main',
-    'compare': 't3mpc_ros.compare:main',
-    'patrol_security': 't3mpc_ros.patrol_security:main',
+    'compare': 't3mpc_ros.cli.compare:main',
+    'patrol_security': 't3mpc_ros.cli.patrol_security:main',
 }
 
 setup(

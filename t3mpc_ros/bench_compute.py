@@ -131,8 +131,8 @@ def _current_core():
 
 # ------------------------------------------------------------------------- closed loops
 def _scenario_mapping(name: str, duration: float) -> Dict[str, Any]:
-    from t3mpc_ros import simulate
-    data = simulate.load_scenario_mapping(name)
+    from t3mpc_ros.cli.files import load_scenario_mapping
+    data = load_scenario_mapping(name)
     data['duration'] = duration
     return data
 

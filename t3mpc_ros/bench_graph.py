@@ -285,7 +285,7 @@ def monitor_bytes_per_sample(samples: int) -> float:
     import tracemalloc
     from geometry_msgs.msg import Vector3Stamped
     from t3mpc_ros.bringup import Monitor
-    from t3mpc_ros.simulate import load_scenario_mapping
+    from t3mpc_ros.cli.files import load_scenario_mapping
     from t3mpc_ros.core.scenario import scenario_from_mapping
     scenario = scenario_from_mapping(load_scenario_mapping(SCENARIO), SCENARIO)
     monitor = Monitor(_Subscriber(), '', scenario, subscribe_state=False)

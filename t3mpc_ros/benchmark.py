@@ -34,7 +34,7 @@ the machine's load average at the start (the figures are only as quiet as the ma
 Then, unless ``--no-floor``, the transport floor (:mod:`t3mpc_ros.bench_floor`: the
 graph's shape with nothing computed) in separate processes and in one, for the same
 duration: the latency and CPU that the messages and wake-ups alone cost, side by side.
-Then the radio path's rows (:mod:`t3mpc_ros.bench_radio`; ``--radio``, default
+Then the radio path's rows (:mod:`t3mpc_ros.bench.radio`; ``--radio``, default
 robot_feasible, robot_perturbed and robot_chaotic; ``--no-radio`` skips them): each
 scenario over serial_bridge and the robot emulator without delay compensation and with it
 (``--radio-delay``, default auto: the bridge's measurement), side by side, against
@@ -64,7 +64,7 @@ import sys
 import time
 from typing import Callable, Dict, List, Optional
 
-from t3mpc_ros.bench_radio import radio_row, radio_run, RADIO_SCENARIOS, radio_table
+from t3mpc_ros.bench.radio import radio_row, radio_run, RADIO_SCENARIOS, radio_table
 
 STATES = ('x1', 'x2', 'x3')
 DEFAULT_SCENARIOS = ('robot_perturbed', 'robot_chaotic', 'chaotic')
@@ -118,7 +118,7 @@ def _run(cmd: List[str], what: str, log: Path, check: bool = True) -> Optional[s
 
 def lockstep_result(scenario: str, duration: float, out: Path) -> dict:
     """Return the offline (= lockstep) result of ``scenario`` over ``duration`` seconds."""
-    _run([sys.executable, '-m', 't3mpc_ros.simulate', scenario, '--duration', str(duration),
+    _run([sys.executable, '-m', 't3mpc_ros.cli.simulate', scenario, '--duration', str(duration),
           '--no-plots', '--out', str(out)], 'simulate ' + scenario,
          out.with_name(out.name + '_' + scenario + '.log'))
     with open(out / scenario / 'result.json', 'r', encoding='utf-8') as handle:

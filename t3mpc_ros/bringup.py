@@ -91,16 +91,18 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from t3mpc_ros.cli.errors import InputError, one_line
+from t3mpc_ros.cli.files import check_output_dir, load_scenario_mapping
+from t3mpc_ros.cli.parser import OneLineParser
+from t3mpc_ros.cli.verdict import failure_line, overall_exit, run_outcome
 from t3mpc_ros.core.mpc import command_to_chained
 from t3mpc_ros.core.scenario import (divergence, metrics, Scenario, scenario_from_mapping, Trace,
                                      trace_from_samples)
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.inputs import (check_output_dir, failure_line, one_line, OneLineParser,
-                              overall_exit, run_outcome)
 from t3mpc_ros.link import load_key, robot_key
 from t3mpc_ros.nodes.scenario_params import node_parameters
-from t3mpc_ros.simulate import (_json_safe, apply_cli_overrides, duration_error, format_table,
-                                InputError, load_scenario_mapping)
+from t3mpc_ros.offline.simulate import apply_cli_overrides, duration_error, format_table
+from t3mpc_ros.output import json_safe
 import yaml
 
 NODES = ('reference', 'estimator', 'controller', 'plant')
@@ -1146,7 +1148,7 @@ def _start_radio(robots: 'Supervisor', scenario: Scenario, spaces, files,
                 return '--robot avr: {}'.format(err)
             continue
         robots.start('{}/robot_emulator'.format(ns), [
-            sys.executable, '-m', 't3mpc_ros.robot_emulator', '--pty', str(link),
+            sys.executable, '-m', 't3mpc_ros.cli.robot_emulator', '--pty', str(link),
             '--key-file', str(files[ns]['robot_key']), '--robot-id',
             str(files[ns]['robot_id']), '--scenario', str(files[ns]['robot']),
             '--stats-file', str(files[ns]['stats'])] + drive)
@@ -1370,7 +1372,7 @@ def _run(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                                     if key.startswith('delay_')} or None
     out.mkdir(parents=True, exist_ok=True)
     with open(out / 'result.json', 'w', encoding='utf-8') as handle:
-        json.dump(_json_safe(results), handle, indent=2, sort_keys=True)
+        json.dump(json_safe(results), handle, indent=2, sort_keys=True)
     if results:
         print(format_table([dict(r, fallbacks=r['fallbacks'] or 0) for r in results]))
         for result in results:

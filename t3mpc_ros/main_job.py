@@ -17,7 +17,8 @@ import argparse
 import sys
 from typing import List, Optional
 
-from t3mpc_ros import bringup, simulate
+from t3mpc_ros import bringup
+from t3mpc_ros.cli import simulate
 
 SCENARIOS = ['unconstrained', 'constrained_pulse', 'chaotic', 'robot_feasible',
              'robot_perturbed']

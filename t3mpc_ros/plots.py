@@ -44,7 +44,7 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
         ax.legend(loc='upper right', fontsize=8)
     axes[-1].set_xlabel('t [s]')
     fig.suptitle('{}: states and references'.format(title))
-    files['states'] = _save(fig, out_dir / 'states.png')
+    files['states'] = save(fig, out_dir / 'states.png')
 
     labels = u_labels or ['u{}'.format(i + 1) for i in range(u.shape[1])]
     fig, axes = plt.subplots(u.shape[1], 1, figsize=(8, 2.2 * u.shape[1]), sharex=True)
@@ -54,7 +54,7 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
         ax.grid(True, alpha=0.3)
     np.atleast_1d(axes)[-1].set_xlabel('t [s]')
     fig.suptitle('{}: control signals'.format(title))
-    files['controls'] = _save(fig, out_dir / 'controls.png')
+    files['controls'] = save(fig, out_dir / 'controls.png')
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 4))
     for ax, (i, j) in zip(axes, ((0, 1), (0, 2), (1, 2))):
@@ -65,7 +65,7 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle('{}: phase portraits'.format(title))
-    files['phase2d'] = _save(fig, out_dir / 'phase2d.png')
+    files['phase2d'] = save(fig, out_dir / 'phase2d.png')
 
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection='3d')
@@ -76,7 +76,7 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
     ax.set_zlabel('x3')
     ax.legend(fontsize=8)
     fig.suptitle('{}: 3-D phase portrait'.format(title))
-    files['phase3d'] = _save(fig, out_dir / 'phase3d.png')
+    files['phase3d'] = save(fig, out_dir / 'phase3d.png')
 
     if fhat is not None and truth is not None:
         fig, ax = plt.subplots(figsize=(8, 3))
@@ -86,11 +86,11 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
         fig.suptitle('{}: T3-FLS estimate of F + d'.format(title))
-        files['estimate'] = _save(fig, out_dir / 'estimate.png')
+        files['estimate'] = save(fig, out_dir / 'estimate.png')
     return files
 
 
-def _save(fig, path: Path) -> str:
+def save(fig, path: Path) -> str:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

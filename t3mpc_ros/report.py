@@ -60,13 +60,16 @@ from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.serde import SerdeError
 from rosbags.typesys import get_typestore, Stores
 
+from t3mpc_ros.cli.errors import InputError
+from t3mpc_ros.cli.files import load_scenario_mapping
+from t3mpc_ros.cli.parser import OneLineParser
 from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
                                      trace_from_samples, with_overrides)
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.inputs import OneLineParser
 from t3mpc_ros.nodes.common import FINAL_KEY, published_counts, status_values
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_truth
-from t3mpc_ros.simulate import _json_safe, format_table, InputError, load_scenario_mapping
+from t3mpc_ros.offline.simulate import format_table
+from t3mpc_ros.output import json_safe
 import yaml
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -485,7 +488,7 @@ def report_bag(bag, out_dir=None, scenario: Optional[str] = None,
         results.append(result)
     result_file = out / 'result.json'
     with open(result_file, 'w', encoding='utf-8') as handle:
-        json.dump(_json_safe(results), handle, indent=2, sort_keys=True)
+        json.dump(json_safe(results), handle, indent=2, sort_keys=True)
     markdown = out / 'report.md'
     markdown.write_text(format_markdown(data, chosen, source, lockstep, results, images, out),
                         encoding='utf-8')

@@ -24,10 +24,11 @@ import warnings
 from hypothesis import given, HealthCheck, settings, strategies as st
 import pytest
 from ros_helpers import child_env
-from t3mpc_ros import bringup, simulate
-from t3mpc_ros.inputs import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_FALLBACKS, EXIT_OK
-from t3mpc_ros.nodes import (controller, estimator, plant, recorder, reference,
-                             serial_bridge)
+from t3mpc_ros import bringup
+from t3mpc_ros.cli import simulate
+from t3mpc_ros.cli.errors import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_FALLBACKS, EXIT_OK
+from t3mpc_ros.cli.files import load_scenario_mapping
+from t3mpc_ros.nodes import controller, estimator, plant, recorder, reference, serial_bridge
 from t3mpc_ros.nodes.startup import check_startup
 import yaml
 
@@ -56,7 +57,7 @@ def _one_line(text):
 
 def _scenario(tmp_path, base, file='case', **sections):
     """Write shipped scenario ``base`` with sections replaced or updated; return the path."""
-    data = simulate.load_scenario_mapping(base)
+    data = load_scenario_mapping(base)
     for key, value in sections.items():
         if isinstance(value, dict) and isinstance(data.get(key), dict):
             data[key] = dict(data[key], **value)
@@ -156,7 +157,7 @@ def test_simulate_refuses_each_bad_input_in_one_line_before_running(tmp_path):
 
 def test_simulate_process_gives_one_line_for_argparse_and_yaml_errors(tmp_path):
     broken = _text(tmp_path, 'model: [paper\n', 'broken.yaml')
-    procs = [subprocess.Popen([sys.executable, '-m', 't3mpc_ros.simulate', *argv],
+    procs = [subprocess.Popen([sys.executable, '-m', 't3mpc_ros.cli.simulate', *argv],
                               cwd=tmp_path, env=child_env(), stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
              for argv in (['chaotic', '--model', 'fast'], [str(broken)])]
@@ -358,7 +359,7 @@ def _finite_numbers(value):
                              'robot_feasible', 'robot_perturbed']),
        changes=_CHANGES, data=st.data())
 def test_random_scenarios_run_or_fail_in_one_line(base, changes, data):
-    mapping = simulate.load_scenario_mapping(base)
+    mapping = load_scenario_mapping(base)
     for section in changes:
         key = data.draw(st.sampled_from(_SECTION_KEYS[section]))
         value = data.draw(_VALUES)

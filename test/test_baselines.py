@@ -4,18 +4,19 @@ import math
 
 import numpy as np
 import pytest
-from t3mpc_ros import simulate
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core import comparison as cmp
 from t3mpc_ros.core.baselines import (PaperFuzzySMC, RobotFuzzySMC, SMCSettings, switching_gain,
                                       switching_map)
 from t3mpc_ros.core.mpc import PaperMPCSettings, RobotMPCSettings
 from t3mpc_ros.core.scenario import metrics, scenario_from_mapping
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.offline.simulate import run_one
 
 
 def _nominal(name, duration, x0=None, **changes):
     """Scenario mapping with F = d = 0 (the nominal plant), no noise."""
-    data = simulate.load_scenario_mapping(name)
+    data = load_scenario_mapping(name)
     plant = dict(data['plant'], F={'terms': []}, d={})
     if x0 is not None:
         plant['x0'] = x0
@@ -105,7 +106,7 @@ def test_unperturbed_surface_follows_the_reaching_law_into_the_layer(controller)
 
 def test_perturbed_surface_stays_in_the_boundary_layer():
     # F + d of the paper scenario, learned online: the band T max|Delta| / rho is inside phi.
-    data = simulate.load_scenario_mapping('unconstrained')
+    data = load_scenario_mapping('unconstrained')
     data['duration'] = 6.0
     loop, trace, result = _loop('smc-t1', data)
     s = np.asarray(loop.surface)[np.asarray(trace.t) >= 2.0]
@@ -116,7 +117,7 @@ def test_perturbed_surface_stays_in_the_boundary_layer():
 @pytest.mark.parametrize('controller', ['smc-t1', 'smc-it2'])
 def test_paper_mode_baselines_respect_the_mpc_bounds(controller):
     # The pulse scenario's |v| <= 2, plus |delta v| <= 0.5: the steps saturate both.
-    data = simulate.load_scenario_mapping('constrained_pulse')
+    data = load_scenario_mapping('constrained_pulse')
     data['duration'] = 6.0
     data['mpc'] = dict(data['mpc'], du_min=[-0.5] * 3, du_max=[0.5] * 3)
     loop, trace, result = _loop(controller, data)
@@ -163,13 +164,13 @@ def test_nonfinite_inputs_give_a_bounded_stop():
 
 
 def test_oracle_gets_the_true_f_plus_d_and_none_gets_zero():
-    data = simulate.load_scenario_mapping('chaotic')
+    data = load_scenario_mapping('chaotic')
     data['duration'] = 2.5
     _, oracle, _ = _loop('mpc-oracle', data)
     assert np.array_equal(np.asarray(oracle.fhat), np.asarray(oracle.truth))
     _, none, _ = _loop('mpc-none', data)
     assert np.all(np.asarray(none.fhat) == 0.0)
-    robot = simulate.load_scenario_mapping('robot_chaotic')
+    robot = load_scenario_mapping('robot_chaotic')
     robot['duration'] = 2.5
     loop, trace, _ = _loop('mpc-oracle', robot)
     assert np.array_equal(np.asarray(trace.fhat), np.asarray(trace.truth))
@@ -179,10 +180,10 @@ def test_oracle_gets_the_true_f_plus_d_and_none_gets_zero():
 def test_mpc_t3_variant_equals_the_package_closed_loop():
     # The comparison's mpc-t3 is the package's own loop (paper mode only drops the unused
     # gradient): identical numbers to simulate's.
-    data = simulate.load_scenario_mapping('constrained_pulse')
+    data = load_scenario_mapping('constrained_pulse')
     data['duration'] = 3.0
     _, trace, _ = _loop('mpc-t3', data)
     configured = cmp.configure('mpc-t3', data, cmp.nominal('mpc-t3', 'paper'))
-    reference = simulate.run_one(scenario_from_mapping(configured, 'constrained_pulse'), None)
+    reference = run_one(scenario_from_mapping(configured, 'constrained_pulse'), None)
     ours = metrics(scenario_from_mapping(configured, 'constrained_pulse'), trace)
     assert ours['rmse'] == reference['rmse']

@@ -201,7 +201,7 @@ def test_cpu_per_sample_interpolates_between_the_first_and_the_last_sample():
 
 
 def test_radio_rows_count_fallbacks_by_cause_and_show_the_delay():
-    from t3mpc_ros.bench_radio import fallback_causes, radio_row, radio_table
+    from t3mpc_ros.bench.radio import fallback_causes, radio_row, radio_table
     assert fallback_causes('fallback_run_time_limit_reached=63 solved=900 '
                            'fallback_interrupted=1 solved inaccurate=12') == {
         'run_time_limit_reached': 63, 'interrupted': 1}

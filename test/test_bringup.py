@@ -191,7 +191,7 @@ def test_lockstep_bringup_matches_simulate(bringups, tmp_path, scenario, rel, si
     assert run.wait(timeout=120) == 0, run.text()
     assert len(seen) == (0 if single else len(NODES)), seen
     simulate = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.simulate', scenario, '--duration', duration,
+        [sys.executable, '-m', 't3mpc_ros.cli.simulate', scenario, '--duration', duration,
          '--no-plots', '--out', str(tmp_path / 'simulate')], env=child_env(), cwd=tmp_path,
         capture_output=True, text=True, timeout=120)
     assert simulate.returncode == 0, simulate.stderr
@@ -277,7 +277,7 @@ def test_realtime_bringup_is_close_to_lockstep(bringups, tmp_path):
                    out)
     assert run.wait(timeout=240) == 0, run.text()
     simulate = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.simulate', 'robot_perturbed', '--duration',
+        [sys.executable, '-m', 't3mpc_ros.cli.simulate', 'robot_perturbed', '--duration',
          duration, '--no-plots', '--out', str(tmp_path / 'simulate')], env=child_env(),
         cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert simulate.returncode == 0, simulate.stderr
@@ -435,7 +435,7 @@ def test_a_fleet_composed_per_robot_runs_each_patrol(bringups, tmp_path):
     results = json.loads((out / 'result.json').read_text())
     assert sorted(r['namespace'] for r in results) == ['/robot1', '/robot2']
     simulate = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.simulate', 'robot_perturbed', '--duration', '3',
+        [sys.executable, '-m', 't3mpc_ros.cli.simulate', 'robot_perturbed', '--duration', '3',
          '--no-plots', '--out', str(tmp_path / 'simulate')], env=child_env(),
         cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert simulate.returncode == 0, simulate.stderr

@@ -15,8 +15,9 @@ import subprocess
 import sys
 
 from ros_helpers import child_env
-from t3mpc_ros import simulate
-from t3mpc_ros.inputs import EXIT_DIVERGED, EXIT_FALLBACKS, EXIT_OK
+from t3mpc_ros.cli import simulate
+from t3mpc_ros.cli.errors import EXIT_DIVERGED, EXIT_FALLBACKS, EXIT_OK
+from t3mpc_ros.cli.files import load_scenario_mapping
 import yaml
 
 # Wall-clock bound for one bringup child [s] (an upper bound only, never waited in full).
@@ -37,7 +38,7 @@ HARD_BOUNDS = {'mpc': {'y_soft': False, 'y_min': [-math.inf, -math.inf, -0.5],
 
 
 def _scenario(tmp_path: Path, base: str, name: str, sections: dict) -> Path:
-    data = simulate.load_scenario_mapping(base)
+    data = load_scenario_mapping(base)
     for key, value in sections.items():
         data[key] = dict(data[key], **value) if isinstance(value, dict) else value
     data['name'] = name

@@ -5,16 +5,18 @@ import math
 
 import numpy as np
 import pytest
-from t3mpc_ros import compare, simulate
+from t3mpc_ros.cli import compare
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core import comparison as cmp
 from t3mpc_ros.core.scenario import scenario_from_mapping
+from t3mpc_ros.offline.compare import evaluate, tune
 
 ROW_KEYS = ('controller', 'scenario', 'seed', 'rmse_after_settle', 'max_abs_u',
             'max_bound_violation', 'compute_median_us')
 
 
 def test_seeds_draw_initial_state_and_disturbance_reproducibly():
-    data = simulate.load_scenario_mapping('constrained_pulse')
+    data = load_scenario_mapping('constrained_pulse')
     a, b, again = (cmp.seeded_mapping(data, s) for s in (0, 1, 0))
     assert a == again and a != b
     assert a['plant']['x0'] != b['plant']['x0']
@@ -27,7 +29,7 @@ def test_seeds_draw_initial_state_and_disturbance_reproducibly():
 
 def test_candidates_are_the_box_centre_first_then_in_the_box():
     for name in ('chaotic', 'robot_feasible'):
-        data = simulate.load_scenario_mapping(name)
+        data = load_scenario_mapping(name)
         for controller in cmp.CONTROLLERS:
             cands = cmp.candidates(controller, name, data, 6)
             assert len(cands) == 6
@@ -40,14 +42,14 @@ def test_candidates_are_the_box_centre_first_then_in_the_box():
                     assert low <= cand[key] <= high
     # Every candidate builds valid settings (none is lost to a settings error).
     for name in cmp.SCENARIOS:
-        data = simulate.load_scenario_mapping(name)
+        data = load_scenario_mapping(name)
         for controller in cmp.CONTROLLERS:
             for cand in cmp.candidates(controller, name, data, 30):
                 scenario = scenario_from_mapping(cmp.configure(controller, data, cand), name)
                 if controller.startswith('smc'):
                     assert cmp.smc_settings(controller, scenario, cand).rho <= 1.0 + 1e-12
     # The same box gives the same candidates (common random numbers), another box others.
-    data = simulate.load_scenario_mapping('chaotic')
+    data = load_scenario_mapping('chaotic')
     t3, it2, t1, none, smc1, smc2 = (cmp.candidates(c, 'chaotic', data, 6) for c in (
         'mpc-t3', 'mpc-it2', 'mpc-t1', 'mpc-none', 'smc-t1', 'smc-it2'))
     assert t3 == it2 == t1 and smc1 == smc2
@@ -74,7 +76,7 @@ def test_the_starting_candidate_depends_only_on_the_box():
     # ... and a scenario file's weights and forgetting factor change neither candidate 0 nor
     # the controller it configures: only the plant, reference and limits come from the file.
     for name in cmp.SCENARIOS:
-        data = simulate.load_scenario_mapping(name)
+        data = load_scenario_mapping(name)
         edited = json.loads(json.dumps(data))
         edited['rls'] = {'forgetting': 0.9}
         if data['model'] == 'paper':
@@ -102,7 +104,7 @@ def test_tuning_sees_only_training_seeds_and_evaluation_uses_the_winner():
     # A fake runner scores each job by a function of its parameters, so the winner is known;
     # the evaluation must then run that winner, and only on the held-out seeds.
     names = ('chaotic', 'robot_feasible')
-    scenarios = {name: simulate.load_scenario_mapping(name) for name in names}
+    scenarios = {name: load_scenario_mapping(name) for name in names}
     seen = []
 
     def fake(jobs, workers):
@@ -112,7 +114,7 @@ def test_tuning_sees_only_training_seeds_and_evaluation_uses_the_winner():
                 for job in jobs]
 
     train, held_out = cmp.train_seeds(2), cmp.eval_seeds(3)
-    tuning = compare.tune(scenarios, 4, train, 8.0, 1, runner=fake)
+    tuning = tune(scenarios, 4, train, 8.0, 1, runner=fake)
     assert {job['seed'] for job in seen} == set(train)
     assert len(seen) == len(scenarios) * len(cmp.CONTROLLERS) * 4 * 2
     for key, result in tuning.items():
@@ -120,7 +122,7 @@ def test_tuning_sees_only_training_seeds_and_evaluation_uses_the_winner():
         assert result['chosen'] == int(np.argmin(costs))
         assert result['candidates'][0]['seeds'] == train
     seen.clear()
-    compare.evaluate(scenarios, tuning, held_out, None, 1, runner=fake)
+    evaluate(scenarios, tuning, held_out, None, 1, runner=fake)
     assert {job['seed'] for job in seen} == set(held_out)
     for job in seen:
         name = next(n for n, d in scenarios.items() if d is job['data'])

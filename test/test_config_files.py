@@ -11,13 +11,13 @@ from pathlib import Path
 
 import pytest
 from ros_helpers import fresh_context, ROOT
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.scenario import scenario_from_mapping
 from t3mpc_ros.nodes.controller import ControllerNode
 from t3mpc_ros.nodes.estimator import EstimatorNode
 from t3mpc_ros.nodes.plant import PlantNode
 from t3mpc_ros.nodes.reference import ReferenceNode
 from t3mpc_ros.nodes.scenario_params import node_parameters
-from t3mpc_ros.simulate import load_scenario_mapping
 import yaml
 
 # What a file for `ros2 run` changes on purpose: the plant runs in real time, with no end,

@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.delay import (auto_delay, histogram_summary, InputDelay, link_status_values,
                                   LinkDelayMeter)
 from t3mpc_ros.core.mpc import RobotMPC, RobotMPCSettings
 from t3mpc_ros.core.plants import make_plant, PlantSettings
 from t3mpc_ros.core.scenario import ClosedLoop, metrics, scenario_from_mapping
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.simulate import load_scenario_mapping
 
 T = 0.02
 

@@ -12,15 +12,15 @@ import json
 import numpy as np
 import pytest
 
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.patrol_observer import (horizon_table, measure, ObserverSettings,
                                             patrol_routes, RouteModel, window_ends)
-import t3mpc_ros.core.references as references
 from t3mpc_ros.core.references import (ATTRACTOR_CENTRE, ATTRACTOR_RANGES, make_reference,
                                        MAX_KICK, Reference, ReferenceSettings, segment_kick,
                                        smoothstep)
+import t3mpc_ros.core.references.reference as references
 from t3mpc_ros.core.scenario import scenario_from_mapping
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.simulate import load_scenario_mapping
 
 KEY = b'patrol-test-key-0123456789'
 
@@ -229,7 +229,7 @@ def test_window_ends_follow_the_segments():
 
 
 def test_patrol_security_writes_table_json_and_plot(tmp_path):
-    from t3mpc_ros import patrol_security
+    from t3mpc_ros.cli import patrol_security
     out = tmp_path / 'ps'
     code = patrol_security.main(['--out', str(out), '--scenarios', 'chaotic_keyed',
                                  '--patrols', '2', '--phases', '1', '--sigmas', '0', '0.01',
@@ -246,7 +246,8 @@ def test_patrol_security_writes_table_json_and_plot(tmp_path):
 
 # -- simulate and bringup run the keyed-horizon patrol -----------------------------------
 def test_simulate_runs_the_keyed_horizon_patrol_with_a_fresh_key(tmp_path, capsys):
-    from t3mpc_ros import simulate
+    from t3mpc_ros.cli import simulate
+    from t3mpc_ros.offline.simulate import patrol_key
     out = tmp_path / 'sim'
     code = simulate.main(['chaotic_keyed', 'robot_chaotic_keyed', '--duration', '4',
                           '--no-plots', '--out', str(out)])
@@ -256,17 +257,17 @@ def test_simulate_runs_the_keyed_horizon_patrol_with_a_fresh_key(tmp_path, capsy
         assert result['completed'] and result['steps'] == 200 and result['fallbacks'] == 0
     # The key is fresh per run: the same command gives another route.
     a = make_reference(_reference('chaotic_keyed'),
-                       key=simulate.patrol_key(scenario_from_mapping(
+                       key=patrol_key(scenario_from_mapping(
                            load_scenario_mapping('chaotic_keyed'), 'x'), None))
     b = make_reference(_reference('chaotic_keyed'),
-                       key=simulate.patrol_key(scenario_from_mapping(
+                       key=patrol_key(scenario_from_mapping(
                            load_scenario_mapping('chaotic_keyed'), 'x'), None))
     assert np.max(np.abs(a.preview(0, 200) - b.preview(0, 200))) > 0.01
     # A given key is kept; a scenario without a keyed horizon gets none.
     keyed = scenario_from_mapping(load_scenario_mapping('chaotic_keyed'), 'x')
-    assert simulate.patrol_key(keyed, b'given-key-0123456') == b'given-key-0123456'
+    assert patrol_key(keyed, b'given-key-0123456') == b'given-key-0123456'
     plain = scenario_from_mapping(load_scenario_mapping('chaotic'), 'x')
-    assert simulate.patrol_key(plain, None) is None
+    assert patrol_key(plain, None) is None
 
 
 def test_bringup_runs_the_keyed_horizon_patrol_as_the_offline_loop(tmp_path):
@@ -279,8 +280,8 @@ def test_bringup_runs_the_keyed_horizon_patrol_as_the_offline_loop(tmp_path):
     import subprocess
     import sys
     from ros_helpers import child_env
-    from t3mpc_ros.link import load_key
     from t3mpc_ros.core.scenario import ClosedLoop, metrics
+    from t3mpc_ros.link import load_key
     out = tmp_path / 'bringup'
     proc = subprocess.run([sys.executable, '-m', 't3mpc_ros.bringup', '--scenario',
                            'chaotic_keyed', '--duration', '4', '--out', str(out)],
@@ -306,7 +307,7 @@ def test_bringup_runs_the_keyed_horizon_patrol_as_the_offline_loop(tmp_path):
     assert metrics(scenario, other.run())['rmse'] != want['rmse']
     # `simulate --key-file` reads the same file as the reference node does (hex, mode 600):
     # the same route offline (its raw bytes as the key gave another one).
-    from t3mpc_ros import simulate
+    from t3mpc_ros.cli import simulate
     code = simulate.main(['chaotic_keyed', '--duration', '4', '--key-file', str(key_file),
                           '--patrol-id', '/', '--no-plots', '--out', str(tmp_path / 'sim')])
     assert code == 0

@@ -14,8 +14,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from t3mpc_ros import simulate
 from t3mpc_ros.bringup import RealtimeMonitor
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.mpc import command_to_chained
 from t3mpc_ros.core.scenario import robot_violations, scenario_from_mapping
 from t3mpc_ros.nodes.common import to_multiarray
@@ -55,7 +55,7 @@ def _speeds():
 
 
 def _monitor(with_applied=True):
-    mapping = simulate.load_scenario_mapping('robot_perturbed')
+    mapping = load_scenario_mapping('robot_perturbed')
     scenario = scenario_from_mapping(mapping, 'robot_perturbed')
     assert scenario.plant.model == 'unicycle' and scenario.robot_mpc.a_max == 1.0
     monitor = RealtimeMonitor(_Node(), '', scenario)
@@ -116,7 +116,7 @@ def test_rates_over_a_late_tick_are_taken_over_the_samples_it_caught_up():
     robot sped up by a_max T over every sample.  The inputs reported with states 4 and 7 are
     three samples apart: over those three samples, not over one (a 3 a_max jump).
     """
-    mapping = simulate.load_scenario_mapping('robot_perturbed')
+    mapping = load_scenario_mapping('robot_perturbed')
     scenario = scenario_from_mapping(mapping, 'robot_perturbed')
     monitor = RealtimeMonitor(_Node(), '', scenario)
     monitor._preview(SimpleNamespace(data=[1.0, T0 + T]))

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from t3mpc_ros.core.plants import ChainedPlant, PlantSettings
-from t3mpc_ros.core.references import (ATTRACTOR_CENTRE, ATTRACTOR_RANGES, CACHED_CHUNKS,
-                                       chaotic_rhs, chaotic_trajectory, CHUNK, KEY_BOX,
-                                       keyed_initial_condition, lyapunov_exponent,
-                                       make_reference, Reference, ReferenceSettings)
+from t3mpc_ros.core.references import (ATTRACTOR_CENTRE, ATTRACTOR_RANGES, chaotic_rhs,
+                                       chaotic_trajectory, KEY_BOX, keyed_initial_condition,
+                                       lyapunov_exponent, make_reference, Reference,
+                                       ReferenceSettings)
+from t3mpc_ros.core.references.reference import CACHED_CHUNKS, CHUNK
 from t3mpc_ros.core.settings import SettingsError
 
 KEY = b'patrol-secret-0123456789'

@@ -32,13 +32,14 @@ from rclpy.node import Node
 from ros_helpers import child_env, fresh_context, spin_until
 from rosbags.rosbag2 import Reader
 from t3mpc_ros import report
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.scenario import scenario_from_mapping, with_overrides
 from t3mpc_ros.nodes import recorder as rec
 from t3mpc_ros.nodes.common import (FINAL_KEY, published_counts, QOS_DATA, seconds_to_stamp,
                                     status_values)
 from t3mpc_ros.nodes.layouts import estimate_message
 from t3mpc_ros.nodes.scenario_params import node_parameters
-from t3mpc_ros.simulate import apply_cli_overrides, load_scenario_mapping, run_one
+from t3mpc_ros.offline.simulate import apply_cli_overrides, run_one
 import yaml
 
 SCENARIO = 'constrained_pulse'

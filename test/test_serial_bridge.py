@@ -3,7 +3,7 @@
 
 The bridge opens the slave of a pty through a symlink (``PtyLink``), as it would open
 /dev/ttyUSB0; the robot's end is either the test itself (it reads and decodes the master's
-bytes) or :class:`t3mpc_ros.robot_emulator.RobotEmulator` on a thread.  Nothing needs
+bytes) or :class:`t3mpc_ros.emulator.RobotEmulator` on a thread.  Nothing needs
 hardware.
 
 The closed loop (one module fixture, about 25 s of real time) runs reference, estimator,
@@ -57,8 +57,11 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import (child_env, DEADLINE_SEC, executor, fresh_context,  # noqa: F401
                          has_topics, LineReader, ParamClient, probe, ros_context, spin_until)
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.scenario import ClosedLoop, rmse, scenario_from_mapping
+from t3mpc_ros.emulator import EmulatorSettings, EmulatorThread, RobotEmulator
 from t3mpc_ros.link import reference as protocol
+from t3mpc_ros.link.ports import PtyLink
 from t3mpc_ros.nodes.common import QOS_DATA, QOS_DIAGNOSTICS
 from t3mpc_ros.nodes.controller import ControllerNode
 from t3mpc_ros.nodes.estimator import EstimatorNode
@@ -66,8 +69,6 @@ from t3mpc_ros.nodes.params import ParameterError
 from t3mpc_ros.nodes.reference import ReferenceNode
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.nodes.serial_bridge import CounterStore, SerialBridgeNode, SPECS
-from t3mpc_ros.robot_emulator import EmulatorSettings, EmulatorThread, PtyLink, RobotEmulator
-from t3mpc_ros.simulate import load_scenario_mapping
 
 KEY = bytes(range(32))
 MASTER = bytes(range(7, 39))

@@ -8,9 +8,11 @@ import sys
 
 import numpy as np
 import pytest
-from t3mpc_ros import simulate
+from t3mpc_ros.cli import simulate
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.scenario import ClosedLoop, metrics, scenario_from_mapping
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.offline.simulate import apply_cli_overrides
 from t3mpc_ros.paths import resolve_scenario
 import yaml
 
@@ -18,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _load(name, **changes):
-    data = simulate.load_scenario_mapping(name)
+    data = load_scenario_mapping(name)
     data.update(changes)
     return scenario_from_mapping(data, name)
 
@@ -63,7 +65,7 @@ def _pulse_with_tight_output_bound(y_soft):
     # The pulse (amplitude 1) with |x3| <= 0.5, starting inside: the unknown F + d and the
     # estimate still learning push the plant past the bound where |V| <= 2 cannot bring the
     # next prediction back, so hard output bounds (as printed) make the QP infeasible.
-    data = simulate.load_scenario_mapping('constrained_pulse')
+    data = load_scenario_mapping('constrained_pulse')
     data['duration'] = 6.0
     data['mpc'] = dict(data.get('mpc') or {}, y_min=[-10.0, -10.0, -0.5],
                        y_max=[10.0, 10.0, 0.5], y_soft=y_soft)
@@ -117,7 +119,7 @@ def test_cli_writes_result_and_plots(tmp_path):
     ({'reference': {'kind': 'spiral'}}, 'kind'),
 ])
 def test_bad_scenarios_are_rejected_with_the_key(change, message):
-    data = simulate.load_scenario_mapping('unconstrained')
+    data = load_scenario_mapping('unconstrained')
     data.update(change)
     with pytest.raises(SettingsError, match=message):
         scenario_from_mapping(data, 'test')
@@ -125,7 +127,7 @@ def test_bad_scenarios_are_rejected_with_the_key(change, message):
 
 def _cli(*args, cwd):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, '-m', 't3mpc_ros.simulate', *args], cwd=cwd,
+    return subprocess.run([sys.executable, '-m', 't3mpc_ros.cli.simulate', *args], cwd=cwd,
                           env=env, capture_output=True, text=True, timeout=120)
 
 
@@ -168,7 +170,7 @@ def test_robot_mode_tracks_feasible_reference_within_bounds():
 
 
 def test_wheel_speed_limits_are_reported_and_respected():
-    data = simulate.load_scenario_mapping('robot_feasible')
+    data = load_scenario_mapping('robot_feasible')
     data['duration'] = 6.0
     data['robot_mpc'] = dict(data.get('robot_mpc') or {}, track_width=0.4,
                              wheel_speed_max=0.45)
@@ -192,8 +194,7 @@ def test_robot_mode_estimator_improves_x3_under_drift():
 
 
 def test_model_robot_override_switches_three_input_plant_to_chained(tmp_path):
-    data = simulate.apply_cli_overrides(simulate.load_scenario_mapping('chaotic'), 'robot',
-                                        None, None, 3.0)
+    data = apply_cli_overrides(load_scenario_mapping('chaotic'), 'robot', None, None, 3.0)
     scenario = scenario_from_mapping(data, 'chaotic')
     assert scenario.model == 'robot' and scenario.plant.model == 'chained'
     assert simulate.main(['chaotic', '--model', 'robot', '--duration', '3', '--no-plots',

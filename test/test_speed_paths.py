@@ -449,9 +449,9 @@ def test_compiled_rk4_equals_the_stage_calls(model, substeps):
 @pytest.mark.parametrize('name', ['chaotic', 'robot_perturbed'])
 def test_closed_loop_run_pauses_the_collector_and_makes_no_cycles(name):
     import gc
-    from t3mpc_ros import simulate
+    from t3mpc_ros.cli.files import load_scenario_mapping
     from t3mpc_ros.core.scenario import ClosedLoop, scenario_from_mapping
-    data = simulate.load_scenario_mapping(name)
+    data = load_scenario_mapping(name)
     data['duration'] = 4.0
     loop = ClosedLoop(scenario_from_mapping(data, name))
     gc.collect()

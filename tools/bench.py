@@ -102,11 +102,11 @@ def bench_fuzzy(steps: int):
 
 def bench_robot(steps: int):
     """Robot-mode step on the robot_perturbed scenario, with and without the estimate."""
-    from t3mpc_ros import simulate
+    from t3mpc_ros.cli.files import load_scenario_mapping
     from t3mpc_ros.core.scenario import ClosedLoop, scenario_from_mapping
     out = {}
     for estimator in ('t3', 'none'):
-        data = simulate.load_scenario_mapping('robot_perturbed')
+        data = load_scenario_mapping('robot_perturbed')
         data.update(estimator=estimator, duration=steps * 0.02)
         loop = ClosedLoop(scenario_from_mapping(data, 'robot_perturbed'))
         trace = loop.run()

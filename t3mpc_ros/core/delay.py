@@ -27,7 +27,7 @@ this module gives it in both worlds, in samples of the plant's period T:
 Delay of a command, in samples: the sample over which it first acts minus the sample of
 the state it answers.  0 is the undelayed loop (:class:`~t3mpc_ros.core.scenario.ClosedLoop`
 without delay: z_k, then u_k over [t_k, t_k+1]).  On the emulated robot
-(t3mpc_ros.robot_emulator) the telemetry of tick n carries the pose after the step of tick
+(t3mpc_ros.emulator) the telemetry of tick n carries the pose after the step of tick
 n, which integrated the command applied at that tick: a command applied at tick m answering
 the pose of tick n has delay m - 1 - n (``pose_lead`` = 1).  The t3robot firmware reports
 the pose its odometry measured at the tick, before the tick's command acts: delay m - n

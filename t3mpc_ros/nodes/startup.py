@@ -27,7 +27,8 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequ
 
 from rclpy.logging import get_logger
 
-from t3mpc_ros.inputs import EXIT_BAD_INPUT, InputError, load_yaml
+from t3mpc_ros.cli.errors import EXIT_BAD_INPUT, InputError
+from t3mpc_ros.cli.files import load_yaml
 
 #: Parameters every rclpy node may be given besides its own (rclpy declares them itself).
 BUILTIN_PARAMETERS = ('use_sim_time', 'start_type_description_service')

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 from ros_helpers import child_env
-from t3mpc_ros.simulate import load_scenario_mapping
+from t3mpc_ros.cli.files import load_scenario_mapping
 import yaml
 
 
@@ -34,7 +34,7 @@ def test_a_delayed_lockstep_run_equals_simulate(tmp_path, name):
         timeout=240)
     assert bringup.returncode == 0, bringup.stdout + bringup.stderr
     simulate = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.simulate', str(path), '--no-plots', '--out',
+        [sys.executable, '-m', 't3mpc_ros.cli.simulate', str(path), '--no-plots', '--out',
          str(tmp_path / 'simulate')], env=env, cwd=tmp_path, capture_output=True, text=True,
         timeout=120)
     assert simulate.returncode == 0, simulate.stderr

@@ -25,13 +25,13 @@ import numpy as np
 import pytest
 from ros_helpers import child_env, DEADLINE_SEC, LineReader
 import serial
-from t3mpc_ros import robot_emulator
+from t3mpc_ros.cli import robot_emulator
 from t3mpc_ros.core.plants import (DisturbanceSettings, PlantSettings, UnicyclePlant,
                                    UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.emulator import EmulatorSettings, FaultInjector, RobotEmulator
 from t3mpc_ros.link import reference as protocol
-from t3mpc_ros.robot_emulator import (EmulatorSettings, FaultInjector, PtyLink,
-                                      RobotEmulator)
+from t3mpc_ros.link.ports import PtyLink
 
 KEY = bytes(range(32))
 T = 0.02
@@ -663,7 +663,7 @@ def test_the_executable_plays_the_robot_on_a_pty_until_sigterm(tmp_path):
     link = tmp_path / 'robot.tty'
     stats_file = tmp_path / 'stats.json'
     proc = subprocess.Popen(
-        [sys.executable, '-m', 't3mpc_ros.robot_emulator', '--pty', str(link),
+        [sys.executable, '-m', 't3mpc_ros.cli.robot_emulator', '--pty', str(link),
          '--key-env', 'T3MPC_TEST_LINK_KEY', '--scenario', 'robot_feasible',
          '--stats-file', str(stats_file), '--report-period', '0.5'],
         env=child_env(T3MPC_TEST_LINK_KEY=KEY.hex()), stdout=subprocess.PIPE,
@@ -758,8 +758,8 @@ def test_bringup_radio_path_closes_the_loop_over_the_emulator(tmp_path):
 
 def test_bringup_gives_each_radio_robot_its_own_key_id_and_counter_file(tmp_path):
     from t3mpc_ros import bringup
+    from t3mpc_ros.cli.files import load_scenario_mapping
     from t3mpc_ros.core.scenario import scenario_from_mapping
-    from t3mpc_ros.simulate import load_scenario_mapping
     import yaml
     scenario = scenario_from_mapping(load_scenario_mapping('robot_perturbed'))
     master_file = bringup.write_link_key(tmp_path)

@@ -1,54 +1,25 @@
 """
-``simulate``: run scenarios offline (no ROS) and write their results and plots.
+Offline runs of scenarios (no ROS), as ``simulate`` makes them: checks, the run, the table.
 
-Usage::
-
-    simulate SCENARIO [SCENARIO ...] [--out DIR] [--duration S] [--model paper|robot]
-             [--plant chained|paper|unicycle] [--estimator t3|it2|t1|none] [--no-plots]
-             [--key-file PATH --patrol-id ID]
-
-SCENARIO is a YAML file or the name of a shipped scenario (``simulate --list``).  For each
-scenario, ``DIR/NAME/result.json`` holds the metrics (per-state RMSE over the run and after
-the settling time, max |u|, max bound violation, QP fallbacks, estimator RMSE, compute time
-median and p99) and ``DIR/NAME/*.png`` the plots.  Exit status (docs/errors.md): 0 on
-success; 2 for bad input, found before anything runs (one line naming the file, key and
-value); 3 if a run stopped early (diverged: a non-finite state or an error beyond the
-scenario's ``divergence_error``; or the plant left its valid range); 4 if a run completed
-but more than ``max_fallback_share`` of its steps were QP fallbacks.
+:func:`prepare` checks every input before anything runs and builds the closed loops;
+:func:`run_one` runs one and writes its result.json and plots; :func:`format_table` is the
+table printed at the end.  The executable is :mod:`t3mpc_ros.cli.simulate`.
 """
 
 import json
 import math
 from pathlib import Path
-import sys
 from typing import Any, Dict, List, Optional
 
+from t3mpc_ros.cli.errors import InputError, one_line
+from t3mpc_ros.cli.files import check_output_dir, check_run_name, load_scenario_mapping
+from t3mpc_ros.cli.verdict import run_outcome
 from t3mpc_ros.core.scenario import ClosedLoop, metrics, Scenario, scenario_from_mapping
-from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.inputs import (check_output_dir, check_run_name, EXIT_BAD_INPUT, EXIT_OK,
-                              failure_line, InputError, load_yaml, one_line, OneLineParser,
-                              overall_exit, run_outcome)
 from t3mpc_ros.link import load_key, ProtocolError
-from t3mpc_ros.paths import resolve_scenario, scenario_names
+from t3mpc_ros.output import json_safe
+
 
 #: Re-exported: bringup and report import it from here.
-__all__ = ['InputError', 'load_scenario_mapping', 'main', 'run_one']
-
-
-def load_scenario_mapping(name_or_path: str) -> Dict[str, Any]:
-    """Read a scenario YAML into a mapping; InputError on a missing file or bad YAML."""
-    try:
-        path = resolve_scenario(name_or_path)
-    except FileNotFoundError as err:
-        raise InputError(str(err)) from None
-    data = load_yaml(path)
-    if not isinstance(data, dict):
-        raise InputError('{}: a scenario file must hold a mapping (key: value lines), got {}'
-                         .format(name_or_path, type(data).__name__))
-    data.setdefault('name', path.stem)
-    return data
-
-
 def apply_cli_overrides(data: Dict[str, Any], model: Optional[str], plant: Optional[str],
                         estimator: Optional[str], duration: Optional[float]) -> Dict[str, Any]:
     """
@@ -84,16 +55,6 @@ def duration_error(prog: str, duration: Optional[float]) -> Optional[str]:
     return None
 
 
-def _json_safe(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
-
-
 def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
             key: Optional[bytes] = None, patrol_id: str = '',
             loop: Optional[ClosedLoop] = None) -> Dict[str, Any]:
@@ -103,7 +64,7 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
     Besides :func:`~t3mpc_ros.core.scenario.metrics`: ``completed``, ``stop_reason``,
     ``diverged`` and ``divergence`` (why), ``fallback_share`` and ``excessive_fallbacks``
     (share above the scenario's ``max_fallback_share``), and ``exit_code`` (docs/errors.md):
-    :func:`t3mpc_ros.inputs.run_outcome`.
+    :func:`t3mpc_ros.cli.verdict.run_outcome`.
 
     :param loop: the ClosedLoop to run (built by the caller to check the inputs first), or
         None to build it here.
@@ -130,7 +91,7 @@ def run_one(scenario: Scenario, out_dir: Optional[Path], plots: bool = True,
                 target, a['t'], a['z'], a['r'], a['u'], scenario.name, labels,
                 None if scenario.estimator == 'none' else a['fhat'], a['truth'])
         with open(target / 'result.json', 'w', encoding='utf-8') as handle:
-            json.dump(_json_safe(result), handle, indent=2, sort_keys=True, allow_nan=False)
+            json.dump(json_safe(result), handle, indent=2, sort_keys=True, allow_nan=False)
         result['result_file'] = str(target / 'result.json')
     return result
 
@@ -165,7 +126,7 @@ def format_table(results: List[Dict[str, Any]]) -> str:
     return '\n'.join(lines)
 
 
-def _read_key(path: Optional[str]) -> Optional[bytes]:
+def read_key(path: Optional[str]) -> Optional[bytes]:
     # The nodes' format and checks (link.load_key: hex digits, a regular file of mode 600),
     # so one key file gives the same patrol offline and in the ROS graph.
     if path is None:
@@ -174,22 +135,6 @@ def _read_key(path: Optional[str]) -> Optional[bytes]:
         return load_key(path, None)
     except ProtocolError as err:
         raise InputError('--key-file: {}'.format(err)) from None
-
-
-def build_parser() -> OneLineParser:
-    parser = OneLineParser(prog='simulate', description=__doc__.split('\n\n')[0])
-    parser.add_argument('scenarios', nargs='*', help='scenario YAML files or shipped names')
-    parser.add_argument('--list', action='store_true', help='list the shipped scenarios')
-    parser.add_argument('--out', default='out/simulate', help='output directory')
-    parser.add_argument('--duration', type=float, help='override the duration [s]')
-    parser.add_argument('--model', choices=('paper', 'robot'), help='controller model')
-    parser.add_argument('--plant', choices=('chained', 'paper', 'unicycle'), help='plant')
-    parser.add_argument('--estimator', choices=('t3', 'it2', 't1', 'none'),
-                        help='fuzzy estimator of F + d')
-    parser.add_argument('--no-plots', action='store_true', help='write result.json only')
-    parser.add_argument('--key-file', help='secret for a keyed chaotic reference')
-    parser.add_argument('--patrol-id', default='', help='patrol id for the keyed reference')
-    return parser
 
 
 def check_key_use(scenario: Scenario, source: str, key: Optional[bytes], option: str) -> None:
@@ -220,7 +165,7 @@ def prepare(args) -> List[ClosedLoop]:
     :raises InputError: on a bad scenario, key, run name or output directory.
     :raises SettingsError: on a bad key or value in a scenario.
     """
-    key = _read_key(args.key_file)
+    key = read_key(args.key_file)
     loops, names = [], set()
     for name in args.scenarios:
         data = apply_cli_overrides(load_scenario_mapping(name), args.model, args.plant,
@@ -241,36 +186,3 @@ def prepare(args) -> List[ClosedLoop]:
     for loop in loops:
         check_output_dir(out / loop.scenario.name, '--out/NAME')
     return loops
-
-
-def main(argv: Optional[List[str]] = None) -> int:
-    """Entry point of ``simulate``; returns the exit status (docs/errors.md)."""
-    args = build_parser().parse_args(argv)
-    if args.list:
-        print('\n'.join(scenario_names()))
-        return EXIT_OK
-    if not args.scenarios:
-        print('simulate: give at least one scenario (shipped: {})'.format(
-            ', '.join(scenario_names())), file=sys.stderr)
-        return EXIT_BAD_INPUT
-    if duration_error('simulate', args.duration):
-        print(duration_error('simulate', args.duration), file=sys.stderr)
-        return EXIT_BAD_INPUT
-    try:
-        loops = prepare(args)
-    except (InputError, SettingsError) as err:
-        print(one_line(err, 'simulate'), file=sys.stderr)
-        return EXIT_BAD_INPUT
-    results = []
-    for loop in loops:
-        results.append(run_one(loop.scenario, Path(args.out), not args.no_plots, loop=loop))
-        for line in (refused_goal_line(results[-1]), failure_line(results[-1])):
-            if line:
-                print('simulate: ' + line, file=sys.stderr)
-    print(format_table(results))
-    print('results and plots: {}'.format(Path(args.out).resolve()))
-    return overall_exit(r['exit_code'] for r in results)
-
-
-if __name__ == '__main__':
-    sys.exit(main())

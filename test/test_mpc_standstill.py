@@ -15,7 +15,8 @@ import math
 
 import numpy as np
 import pytest
-from t3mpc_ros import simulate
+from t3mpc_ros.cli import simulate
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.mpc import (kinematic_residual, MANOEUVRE_SHARE, manoeuvre_time_bound,
                                 RobotMPC, RobotMPCSettings, StandstillManoeuvre)
 from t3mpc_ros.core.plants import make_plant, PlantSettings
@@ -105,7 +106,7 @@ def test_simulate_warns_of_a_refused_goal_in_one_line(tmp_path):
     # what it could); a reachable parking pose (26.6 deg) is not warned about.
     paths = []
     for name, heading, theta_max in (('refused', 80.0, 30.0), ('parking', 26.57, 60.0)):
-        data = simulate.load_scenario_mapping('robot_feasible')
+        data = load_scenario_mapping('robot_feasible')
         data.update(name=name, reference={'kind': 'constant',
                                           'constant_value': _goal(heading, 1.0).tolist()})
         data['plant'] = dict(data['plant'], model='unicycle', x0=[0.0, 0.0, 0.0])

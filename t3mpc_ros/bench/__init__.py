@@ -1,0 +1,1 @@
+"""The benchmarks behind ``benchmark``: the radio path's rows (more move here with the rest)."""
