@@ -5,10 +5,13 @@ import math
 
 import numpy as np
 import pytest
-from t3mpc_ros import compare, compare_table, simulate
+from t3mpc_ros.cli import compare
+from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core import comparison as cmp
 from t3mpc_ros.core import comparison_stats as cst
 from t3mpc_ros.core.scenario import scenario_from_mapping
+from t3mpc_ros.offline import compare_table
+from t3mpc_ros.offline.compare import evaluate, load_scenarios, tune
 
 ROW_KEYS = ('controller', 'scenario', 'seed', 'draw', 'rmse_after_settle', 'rmse', 'max_abs_u',
             'mean_abs_du', 'share_at_bound', 'preview', 'max_bound_violation',
@@ -16,7 +19,7 @@ ROW_KEYS = ('controller', 'scenario', 'seed', 'draw', 'rmse_after_settle', 'rmse
 
 
 def test_seeds_draw_initial_state_and_disturbance_reproducibly():
-    data = simulate.load_scenario_mapping('constrained_pulse')
+    data = load_scenario_mapping('constrained_pulse')
     a, b, again = (cmp.seeded_mapping(data, s) for s in (0, 1, 0))
     assert a == again and a != b
     assert a['plant']['x0'] != b['plant']['x0']
@@ -29,7 +32,7 @@ def test_seeds_draw_initial_state_and_disturbance_reproducibly():
 
 def test_candidates_are_the_box_centre_first_then_in_the_box():
     for name in ('chaotic', 'robot_feasible'):
-        data = simulate.load_scenario_mapping(name)
+        data = load_scenario_mapping(name)
         for controller in cmp.CONTROLLERS:
             cands = cmp.candidates(controller, data, 6)
             assert len(cands) == 6
@@ -44,7 +47,7 @@ def test_candidates_are_the_box_centre_first_then_in_the_box():
                     assert low <= cand[key] <= high
     # Every candidate of every draw builds valid settings (none is lost to a settings error).
     for name in cmp.SCENARIOS:
-        data = simulate.load_scenario_mapping(name)
+        data = load_scenario_mapping(name)
         for controller in cmp.CONTROLLERS:
             for cand in cmp.candidates(controller, data, 10) + cmp.candidates(
                     controller, data, 10, draw=4):
@@ -65,7 +68,7 @@ def test_controllers_sharing_a_box_get_the_same_candidates_in_every_draw():
     # another's parameters (mpc-none has no forgetting factor) still gets the same values
     # of the parameters they share; so the ablation rows differ by what they ablate only.
     for model, name in (('paper', 'chaotic'), ('robot', 'robot_chaotic')):
-        data = simulate.load_scenario_mapping(name)
+        data = load_scenario_mapping(name)
         for draw in range(5):
             get = {c: cmp.candidates(c, data, 6, draw) for c in cmp.CONTROLLERS}
             assert get['mpc-t3'] == get['mpc-it2'] == get['mpc-t1'] == get['mpc-t3-p1']
@@ -82,7 +85,7 @@ def test_controllers_sharing_a_box_get_the_same_candidates_in_every_draw():
         d0, d1 = (cmp.candidates('mpc-t3', data, 6, d) for d in (0, 1))
         assert d0[1] != d1[1] and d1[0] != d1[1]
         same_mode = 'unconstrained' if model == 'paper' else 'robot_feasible'
-        assert cmp.candidates('mpc-t3', simulate.load_scenario_mapping(same_mode), 6, 2) == \
+        assert cmp.candidates('mpc-t3', load_scenario_mapping(same_mode), 6, 2) == \
             cmp.candidates('mpc-t3', data, 6, 2)
     assert 'forgetting' not in cmp.search_space('mpc-oracle', 'paper')
     assert 'gamma' in cmp.search_space('asmc-t1', 'paper')
@@ -101,7 +104,7 @@ def test_the_starting_candidate_depends_only_on_the_box():
     # ... and a scenario file's weights and forgetting factor change neither candidate 0 nor
     # the controller it configures: only the plant, reference and limits come from the file.
     for name in cmp.SCENARIOS:
-        data = simulate.load_scenario_mapping(name)
+        data = load_scenario_mapping(name)
         edited = json.loads(json.dumps(data))
         edited['rls'] = {'forgetting': 0.9}
         if data['model'] == 'paper':
@@ -129,7 +132,7 @@ def test_tuning_sees_only_training_seeds_and_evaluation_uses_each_draws_winner()
     # A fake runner scores each job by a function of its parameters, so the winner is known;
     # the evaluation must then run each draw's winner, and only on the held-out seeds.
     names = ('chaotic', 'robot_feasible', 'chaotic_noise_0.1')
-    scenarios = compare.load_scenarios(list(names))
+    scenarios = load_scenarios(list(names))
     seen = []
 
     def fake(jobs, workers):
@@ -139,7 +142,7 @@ def test_tuning_sees_only_training_seeds_and_evaluation_uses_each_draws_winner()
                 for job in jobs]
 
     train, held_out, draws = cmp.train_seeds(2), cmp.eval_seeds(3), 3
-    tuning = compare.tune(scenarios, 4, train, 8.0, 1, runner=fake, draws=draws)
+    tuning = tune(scenarios, 4, train, 8.0, 1, runner=fake, draws=draws)
     assert {job['seed'] for job in seen} == set(train)
     cells = sum(len(cmp.controllers_for(n)) for n in names)
     assert len(seen) == cells * draws * 4 * 2
@@ -154,7 +157,7 @@ def test_tuning_sees_only_training_seeds_and_evaluation_uses_each_draws_winner()
             assert [c['params'] for c in entry['candidates']] == cmp.candidates(
                 controller, scenarios[name], 4, draw)
     seen.clear()
-    compare.evaluate(scenarios, tuning, held_out, None, 1, runner=fake)
+    evaluate(scenarios, tuning, held_out, None, 1, runner=fake)
     assert {job['seed'] for job in seen} == set(held_out)
     assert len(seen) == cells * draws * len(held_out)
     for job in seen:
@@ -241,7 +244,7 @@ def test_the_table_shows_preview_matched_rows_and_the_pairs():
 
 
 def test_smc_preview_is_the_centred_mean_and_the_one_step_mpc_holds_r_next():
-    data = json.loads(json.dumps(simulate.load_scenario_mapping('constrained_pulse')))
+    data = json.loads(json.dumps(load_scenario_mapping('constrained_pulse')))
     seen = []
     for controller in ('smc-t1-pv', 'mpc-t3-p1'):
         params = cmp.nominal(controller, 'paper')
@@ -277,7 +280,7 @@ def test_smc_preview_is_the_centred_mean_and_the_one_step_mpc_holds_r_next():
 
 
 def test_measurement_noise_reaches_the_controller_and_the_estimator_not_the_plant():
-    base = simulate.load_scenario_mapping('chaotic')
+    base = load_scenario_mapping('chaotic')
     data = cmp.family_mapping('chaotic_noise_0.1', base)
     assert data['measurement_noise'] == 0.1 and 'measurement_noise' not in base
     drift = cmp.family_mapping('chaotic_drift_2', base)

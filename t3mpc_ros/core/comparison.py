@@ -57,7 +57,7 @@ import numpy as np
 
 from t3mpc_ros.core.adaptive_smc import AdaptiveFuzzyApproximator, AdaptiveSettings
 from t3mpc_ros.core.baselines import PaperFuzzySMC, RobotFuzzySMC, SMCSettings
-from t3mpc_ros.core.robot_mpc import chained_to_command
+from t3mpc_ros.core.mpc import chained_to_command
 from t3mpc_ros.core.scenario import (ClosedLoop, horizon, metrics, Scenario,
                                      scenario_from_mapping)
 

@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any, Dict, Mapping
 
 import numpy as np
-from t3mpc_ros.compare_table import cells
 from t3mpc_ros.core import comparison as cmp
-from t3mpc_ros.plots import plot_run, plt, save_figure
+from t3mpc_ros.offline.compare_table import cells
+from t3mpc_ros.plots import plot_run, plt, save
 
 #: The paper's figures: number -> (scenario, kind).
 FIGURES = {4: ('unconstrained', 'states'), 5: ('unconstrained', 'controls'),
@@ -45,7 +45,7 @@ def plot_states(out: Path, name: str, runs: Mapping[str, Dict[str, Any]]) -> str
     axes[-1].set_xlabel('t [s]')
     fig.suptitle('{}: states of every controller (draw 0, seed 0)'.format(name))
     fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
-    return save_figure(fig, out / 'states.png', tight=False)
+    return save(fig, out / 'states.png', tight=False)
 
 
 def plot_controls(out: Path, name: str, runs: Mapping[str, Dict[str, Any]],
@@ -68,7 +68,7 @@ def plot_controls(out: Path, name: str, runs: Mapping[str, Dict[str, Any]],
     axes[-1].set_xlabel('t [s]')
     fig.suptitle('{}: control signals (red dotted: the bounds on v = (u1, u2, V))'.format(name))
     fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
-    return save_figure(fig, out / 'controls.png', tight=False)
+    return save(fig, out / 'controls.png', tight=False)
 
 
 def plot_initialisations(out: Path, name: str, seeds: Mapping[Any, Dict[str, Any]]) -> str:
@@ -85,7 +85,7 @@ def plot_initialisations(out: Path, name: str, seeds: Mapping[Any, Dict[str, Any
     axes[-1].set_xlabel('t [s]')
     fig.suptitle('{}: mpc-t3 from each held-out initial state (draw 0)'.format(name))
     fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
-    return save_figure(fig, out / 'initialisations.png', tight=False)
+    return save(fig, out / 'initialisations.png', tight=False)
 
 
 def write_figures(out: Path, runs, traces: Mapping[str, Dict[str, Any]],
@@ -147,7 +147,7 @@ def write_bar_plot(out: Path, runs) -> Dict[str, str]:
     axes[0, 0].legend(fontsize=6, ncol=6, loc='upper left')
     fig.suptitle('RMSE after settling: median over draws, 95 % interval over draws and seeds')
     fig.subplots_adjust(left=0.07, right=0.98, top=0.96, bottom=0.02, hspace=0.45)
-    return {'comparison': save_figure(fig, Path(out) / 'comparison.png', tight=False)}
+    return {'comparison': save(fig, Path(out) / 'comparison.png', tight=False)}
 
 
 __all__ = ('FIGURES', 'write_bar_plot', 'write_figures')
