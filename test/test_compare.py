@@ -186,6 +186,7 @@ def test_intervals_and_paired_tests():
     assert cst.survives(cst.verdict(cst.paired_tests(mixed, base), 0)) == ''
     assert cst.survives(cst.verdict(cst.paired_tests(base, lower), 0)) == 'higher'
     assert cst.paired_tests(base[:, :1], base[:, :1])[0] == [None]      # one seed
+    assert cst.paired_tests(base * (1 + 1e-13), base)[0] == [None]       # round-off
     with pytest.raises(ValueError, match='shapes differ'):
         cst.paired_tests(base, base[:2])
 

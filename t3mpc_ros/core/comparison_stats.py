@@ -13,7 +13,8 @@ in every draw and for every controller, so runs pair up by (draw, seed).
   the same table).  With one draw and one seed the interval is the point;
 * paired test per draw (:func:`paired_tests`): for each draw, a two-sided paired t test
   over the seeds of controller A against controller B (scipy's ``ttest_rel``), per value;
-  a difference is significant in that draw when p < :data:`ALPHA`.  A difference *survives
+  a difference is significant in that draw when p < :data:`ALPHA`; differences within
+  :data:`ROUND_OFF` (relative) of the values are round-off and are not tested.  A difference *survives
   every draw* when it is significant with the same sign in all of them (:func:`verdict`).
 """
 
@@ -23,6 +24,9 @@ import numpy as np
 from scipy import stats
 
 ALPHA = 0.05
+#: Differences within this share of the values are round-off (the solvers' and the float
+#: arithmetic's), not effects: not tested.
+ROUND_OFF = 1.0e-9
 BOOTSTRAP = 2000
 BOOTSTRAP_SEED = 22
 
@@ -68,7 +72,8 @@ def paired_tests(a: np.ndarray, b: np.ndarray) -> List[List[Optional[Dict[str, f
     :param a: shape (draws, seeds, k), controller A.
     :param b: same shape, controller B (the same draws and seeds).
     :returns: [draw][value] -> {'diff': mean of a - b, 'p': two-sided p value} or None when
-        it cannot be tested (fewer than 2 seeds, or every difference equal).
+        it cannot be tested (fewer than 2 seeds, every difference equal, or every
+        difference within :data:`ROUND_OFF` of the values).
     """
     a, b = np.asarray(a, float), np.asarray(b, float)
     if a.shape != b.shape:
@@ -78,7 +83,9 @@ def paired_tests(a: np.ndarray, b: np.ndarray) -> List[List[Optional[Dict[str, f
         row = []
         for j in range(a.shape[2]):
             diff = a[d, :, j] - b[d, :, j]
-            if len(diff) < 2 or not np.all(np.isfinite(diff)) or np.ptp(diff) == 0.0:
+            scale = ROUND_OFF * float(np.mean(np.abs(a[d, :, j]) + np.abs(b[d, :, j])))
+            if len(diff) < 2 or not np.all(np.isfinite(diff)) or np.ptp(diff) == 0.0 or \
+                    np.max(np.abs(diff)) <= scale:
                 row.append(None)
                 continue
             p = float(stats.ttest_rel(a[d, :, j], b[d, :, j]).pvalue)
