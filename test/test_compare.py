@@ -352,6 +352,7 @@ def test_compare_quick_covers_every_controller_and_scenario(tmp_path):
     (tmp_path / 'table.md').unlink()
     assert compare.main(['--render', '--out', str(tmp_path)]) == 0
     assert (tmp_path / 'table.md').read_text() == table
+    assert json.loads((tmp_path / 'compare.json').read_text())['rows'] == rows
     assert compare.main(['--render', '--out', str(tmp_path / 'nothing')]) == 2
 
 

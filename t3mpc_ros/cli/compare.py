@@ -62,12 +62,13 @@ def build_parser() -> OneLineParser:
     parser.add_argument('--scenarios', nargs='+', choices=cmp.ALL_SCENARIOS,
                         help='a subset of the scenarios (default: all)')
     parser.add_argument('--render', action='store_true',
-                        help='only rewrite DIR/table.md and the bar plot from DIR/compare.json')
+                        help='only rewrite DIR/table.md, the bar plot and the rows from '
+                        'DIR/compare.json')
     return parser
 
 
 def render(out: Path) -> int:
-    """Rewrite table.md and the bar plot of an earlier run from its compare.json."""
+    """Rewrite table.md, the bar plot and the per-draw rows of a run from its compare.json."""
     try:
         result = json.loads((out / 'compare.json').read_text(encoding='utf-8'))
         runs, settings = result['runs'], result['settings']
@@ -77,6 +78,9 @@ def render(out: Path) -> int:
         return 2
     write_bar_plot(out / 'figures', runs)
     (out / 'table.md').write_text(format_table(runs, settings), encoding='utf-8')
+    result['rows'] = draw_rows(cells(runs))
+    with open(out / 'compare.json', 'w', encoding='utf-8') as handle:
+        json.dump(json_safe(result), handle, indent=1, sort_keys=True)
     print((out / 'table.md').read_text(encoding='utf-8'))
     return 0
 
