@@ -14,8 +14,9 @@ in every draw and for every controller, so runs pair up by (draw, seed).
 * paired test per draw (:func:`paired_tests`): for each draw, a two-sided paired t test
   over the seeds of controller A against controller B (scipy's ``ttest_rel``), per value;
   a difference is significant in that draw when p < :data:`ALPHA`; differences within
-  :data:`ROUND_OFF` (relative) of the values are round-off and are not tested.  A difference *survives
-  every draw* when it is significant with the same sign in all of them (:func:`verdict`).
+  :data:`ROUND_OFF` (relative) of the values are round-off and are not tested.  A
+  difference *survives every draw* when it is significant with the same sign in all of them
+  (:func:`verdict`).
 """
 
 from typing import Dict, List, Optional, Sequence
