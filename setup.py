@@ -11,7 +11,7 @@ version = '0.1.0'  # keep equal to package.xml and t3mpc_ros/__init__.py (a test
 # name -> module:function; installed to lib/t3mpc_ros/ (setup.cfg), where `ros2 run` looks.
 executables = {
     'simulate': 't3mpc_ros.cli.simulate:main',
-    'bringup': 't3mpc_ros.bringup:main',
+    'bringup': 't3mpc_ros.cli.bringup:main',
     'reference': 't3mpc_ros.nodes.reference:main',
     'estimator': 't3mpc_ros.nodes.estimator:main',
     'controller': 't3mpc_ros.nodes.controller:main',
@@ -23,6 +23,7 @@ executables = {
     'benchmark': 't3mpc_ros.benchmark:main',
     'compare': 't3mpc_ros.cli.compare:main',
     'patrol_security': 't3mpc_ros.cli.patrol_security:main',
+    'reproduce': 't3mpc_ros.cli.reproduce:main',
 }
 
 setup(

@@ -150,7 +150,7 @@ def child_main(argv: List[str]) -> int:
 
 
 def _cpu_seconds(pid: int) -> float:
-    from t3mpc_ros.bringup import process_cpu_seconds
+    from t3mpc_ros.graph.proc import process_cpu_seconds
     return process_cpu_seconds(pid) or 0.0
 
 

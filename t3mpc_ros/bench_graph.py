@@ -35,7 +35,7 @@ the size at the first sample, at the end (the last sampling before the nodes sto
 the growth per simulated hour over the whole run and over its second half (the start-up's
 allocations are in the first).  What a run keeps by design is reported beside it: the
 monitor in bringup's process keeps every sample (measured here, in bytes per sample, by
-feeding the real :class:`t3mpc_ros.bringup.Monitor` messages), the controller's rings are
+feeding the real :class:`t3mpc_ros.graph.monitors.Monitor` messages), the controller's rings are
 preallocated (``Ring``, 4096 values each) and its pairing queues bounded, so a node
 process's growth beyond its start-up is not by design.
 
@@ -140,8 +140,8 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
     :raises RunFailed: bringup exited non-zero or wrote no result.
     """
     from t3mpc_ros.benchmark import _child_env
-    from t3mpc_ros.bringup import process_cpu_seconds
-    cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', SCENARIO,
+    from t3mpc_ros.graph.proc import process_cpu_seconds
+    cmd = [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario', SCENARIO,
            '--duration', str(duration), '--out', str(out),
            '--timeout', str(TIMEOUT_FACTOR * duration + TIMEOUT_SEC)] + COMPOSITIONS[compose]
     log = out.with_name(out.name + '.log')
@@ -284,7 +284,7 @@ def monitor_bytes_per_sample(samples: int) -> float:
     """
     import tracemalloc
     from geometry_msgs.msg import Vector3Stamped
-    from t3mpc_ros.bringup import Monitor
+    from t3mpc_ros.graph.monitors import Monitor
     from t3mpc_ros.cli.files import load_scenario_mapping
     from t3mpc_ros.core.scenario import scenario_from_mapping
     scenario = scenario_from_mapping(load_scenario_mapping(SCENARIO), SCENARIO)

@@ -150,7 +150,7 @@ def realtime_results(scenario: str, robots: int, duration: float, compose: str,
     runs beside it (started before, killed after).
     """
     out.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', scenario, '--realtime',
+    cmd = [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario', scenario, '--realtime',
            '--robots', str(robots), '--duration', str(duration), '--out', str(out)]
     cmd += COMPOSE[compose] + ['--timeout', str(TIMEOUT_FACTOR * duration + TIMEOUT_SEC)]
     busy = subprocess.Popen([sys.executable, '-c', HOG]) if hog else None

@@ -24,7 +24,7 @@ import warnings
 from hypothesis import given, HealthCheck, settings, strategies as st
 import pytest
 from ros_helpers import child_env
-from t3mpc_ros import bringup
+from t3mpc_ros.cli import bringup
 from t3mpc_ros.cli import simulate
 from t3mpc_ros.cli.errors import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_FALLBACKS, EXIT_OK
 from t3mpc_ros.cli.files import load_scenario_mapping

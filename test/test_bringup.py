@@ -1,7 +1,7 @@
 """
 ``bringup`` as a process: lockstep numbers equal ``simulate``'s, failures and signals.
 
-Each test starts ``python -m t3mpc_ros.bringup`` as a child (conftest's DDS settings, a
+Each test starts ``python -m t3mpc_ros.cli.bringup`` as a child (conftest's DDS settings, a
 fresh ``--out`` directory per test) and looks at it from outside: its exit code and output,
 its children (``/proc/<pid>/task/*/children`` and their command lines), the processes left
 on the machine, and, for the namespaced real-time run, the ROS graph through a probe node.
@@ -44,7 +44,7 @@ class Bringup:
     def __init__(self, args: List[str], out: Path):
         self.out = out
         self.proc = subprocess.Popen(
-            [sys.executable, '-m', 't3mpc_ros.bringup', *args, '--out', str(out)],
+            [sys.executable, '-m', 't3mpc_ros.cli.bringup', *args, '--out', str(out)],
             env=child_env(), cwd=out.parent, stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, text=True)
         self.output = LineReader(self.proc.stdout)
@@ -486,7 +486,7 @@ def _bad_scenario(tmp_path: Path, mistake: str) -> Path:
 def test_bad_arguments_exit_2_with_a_clear_message(tmp_path, args, fragments):
     args = [str(_bad_scenario(tmp_path, a[1:-1])) if a.startswith('{') else a for a in args]
     result = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.bringup', *args, '--out', str(tmp_path / 'out')],
+        [sys.executable, '-m', 't3mpc_ros.cli.bringup', *args, '--out', str(tmp_path / 'out')],
         env=child_env(), cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stdout + result.stderr
     assert result.stderr.startswith('bringup: '), result.stderr

@@ -1,7 +1,7 @@
 """
 ``bringup``'s verdict on a graph run: simulate's divergence and fallback exit codes.
 
-Each case runs ``python -m t3mpc_ros.bringup`` as a child (conftest's DDS settings) on a
+Each case runs ``python -m t3mpc_ros.cli.bringup`` as a child (conftest's DDS settings) on a
 scenario of issue 10 written to a temporary file, a few seconds of simulated time, and the
 same scenario through ``simulate`` in this process.  A lockstep run computes what simulate
 computes, so a diverging lockstep run stops at the same sample with the same numbers, and a
@@ -51,7 +51,7 @@ def _bringup(tmp_path: Path, scenario: Path, *args: str):
     """Run bringup on scenario; return (exit code, its own stderr lines, the results)."""
     out = tmp_path / 'bringup'
     proc = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', str(scenario), *args,
+        [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario', str(scenario), *args,
          '--out', str(out)], env=child_env(), cwd=tmp_path, capture_output=True, text=True,
         timeout=RUN_SEC)
     assert 'Traceback' not in proc.stderr, proc.stderr

@@ -136,7 +136,7 @@ def main(argv=None) -> int:
         ensure_firmware_packages()
     py = str(_python())
     if command == 'run':
-        cmd = [py, '-m', 't3mpc_ros.main_job'] + rest
+        cmd = [py, '-m', 't3mpc_ros.cli.reproduce'] + rest
     elif command == 'test':
         cmd = [py, '-m', 'pytest', str(ROOT / 'test')] + rest
     else:

@@ -1,5 +1,5 @@
 """
-The main job of the README's first command.
+``reproduce``: the main job of the README's first command (``python3 tools/dev.py run``).
 
 1. Offline (no ROS): the paper's three scenarios (``unconstrained``, ``constrained_pulse``,
    ``chaotic``: paper-mode MPC + T3-FLS on the three-input plant) and the two robot-mode
@@ -13,24 +13,28 @@ The main job of the README's first command.
 Arguments: ``--offline-only`` skips step 2; ``--duration S`` shortens both.
 """
 
-import argparse
 import sys
 from typing import List, Optional
 
-from t3mpc_ros import bringup
-from t3mpc_ros.cli import simulate
+from t3mpc_ros.cli import bringup, simulate
+from t3mpc_ros.cli.parser import OneLineParser
 
 SCENARIOS = ['unconstrained', 'constrained_pulse', 'chaotic', 'robot_feasible',
              'robot_perturbed']
 
 
-def main(argv: Optional[List[str]] = None) -> int:
-    """Run the main job; returns the first non-zero exit status, or 0."""
-    parser = argparse.ArgumentParser(prog='main_job', description=__doc__.split('\n\n')[0])
+def build_parser() -> OneLineParser:
+    """Return the argument parser of ``reproduce``."""
+    parser = OneLineParser(prog='reproduce', description=__doc__.split('\n\n')[0])
     parser.add_argument('--duration', type=float, help='override every duration [s]')
     parser.add_argument('--offline-only', action='store_true', help='skip the ROS run')
     parser.add_argument('--out', default='out/main', help='output directory')
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the main job; returns the first non-zero exit status, or 0."""
+    args = build_parser().parse_args(argv)
     extra = [] if args.duration is None else ['--duration', str(args.duration)]
     print('== 1. offline closed loop (simulate), five scenarios', flush=True)
     code = simulate.main(SCENARIOS + ['--out', args.out + '/simulate'] + extra)
