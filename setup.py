@@ -17,7 +17,7 @@ executables = {
     'controller': 't3mpc_ros.nodes.controller:main',
     'plant': 't3mpc_ros.nodes.plant:main',
     'recorder': 't3mpc_ros.nodes.recorder:main',
-    'report': 't3mpc_ros.report:main',
+    'report': 't3mpc_ros.cli.report:main',
     'serial_bridge': 't3mpc_ros.nodes.serial_bridge:main',
     'robot_emulator': 't3mpc_ros.cli.robot_emulator:main',
     'benchmark': 't3mpc_ros.benchmark:main',

@@ -29,8 +29,9 @@ from rclpy.node import Node
 from ros_helpers import child_env, DEADLINE_SEC, inet_sockets, LineReader, ROOT
 from std_msgs.msg import Float64MultiArray
 
-from t3mpc_ros.nodes.common import (from_multiarray, from_vector3_stamped, QOS_DATA, run_node,
-                                    seconds_to_stamp, to_multiarray, to_vector3_stamped)
+from t3mpc_ros.nodes.common import QOS_DATA, run_node
+from t3mpc_ros.nodes.messages import (from_multiarray, from_vector3_stamped, seconds_to_stamp,
+                                      to_multiarray, to_vector3_stamped)
 
 VECTOR = (0.125, -2.5, math.pi)
 STAMP_SEC = 12.75
@@ -176,7 +177,7 @@ def test_vector3_stamped_round_trip():
 
 
 def test_multiarray_buffer_refills_one_message_and_rebuilds_on_a_new_shape():
-    from t3mpc_ros.nodes.common import MultiArrayBuffer
+    from t3mpc_ros.nodes.messages import MultiArrayBuffer
     buffer = MultiArrayBuffer(LABELS)
     first = buffer.fill(TABLE, PADDING)
     layout = first.layout

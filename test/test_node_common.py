@@ -19,9 +19,9 @@ from ros_helpers import (child_env, executor, probe, ros_context, spin_until,  #
                          spinning)
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from t3mpc_ros.nodes.common import (Diagnostics, PublishCounts, published_counts, QOS_DATA,
-                                    seconds_to_stamp, stamp_to_seconds, wait_for_acks,
-                                    Watchdog)
+from t3mpc_ros.nodes.common import Diagnostics, PublishCounts, QOS_DATA, wait_for_acks, Watchdog
+from t3mpc_ros.nodes.messages import seconds_to_stamp, stamp_to_seconds
+from t3mpc_ros.nodes.status import published_counts
 
 
 @pytest.fixture

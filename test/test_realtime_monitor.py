@@ -18,8 +18,8 @@ from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.mpc import command_to_chained
 from t3mpc_ros.core.scenario import robot_violations, scenario_from_mapping
 from t3mpc_ros.graph.monitors import RealtimeMonitor
-from t3mpc_ros.nodes.common import to_multiarray
 from t3mpc_ros.nodes.layouts import parse_truth, truth_message
+from t3mpc_ros.nodes.messages import to_multiarray
 
 T = 0.02
 T0 = 100.0          # the patrol's t_0 [s]

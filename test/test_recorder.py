@@ -27,11 +27,12 @@ from rosbags.interfaces import QosDurability, QosReliability
 from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import String
+from t3mpc_ros.bags.reader import read_bag
 from t3mpc_ros.nodes import recorder as rec
-from t3mpc_ros.nodes.common import QOS_DATA, seconds_to_stamp
+from t3mpc_ros.nodes.common import QOS_DATA
 from t3mpc_ros.nodes.layouts import estimate_message, parse_estimate
+from t3mpc_ros.nodes.messages import seconds_to_stamp
 from t3mpc_ros.nodes.params import ParameterError
-from t3mpc_ros.report import read_bag
 import yaml
 
 T = 0.02

@@ -31,14 +31,16 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from ros_helpers import child_env, fresh_context, spin_until
 from rosbags.rosbag2 import Reader
-from t3mpc_ros import report
+from t3mpc_ros.bags import report
+from t3mpc_ros.cli import report as report_cli
 from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.scenario import scenario_from_mapping, with_overrides
 from t3mpc_ros.nodes import recorder as rec
-from t3mpc_ros.nodes.common import (FINAL_KEY, published_counts, QOS_DATA, seconds_to_stamp,
-                                    status_values)
+from t3mpc_ros.nodes.common import FINAL_KEY, QOS_DATA
 from t3mpc_ros.nodes.layouts import estimate_message
+from t3mpc_ros.nodes.messages import seconds_to_stamp
 from t3mpc_ros.nodes.scenario_params import node_parameters
+from t3mpc_ros.nodes.status import published_counts, status_values
 from t3mpc_ros.offline.simulate import apply_cli_overrides, run_one
 import yaml
 
@@ -254,7 +256,7 @@ def test_report_cli_with_settle_and_scenario(run, simulated, tmp_path):
     work, bags = run
     scenario, _ = simulated
     result = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.report', str(bags['mcap']), '--out',
+        [sys.executable, '-m', 't3mpc_ros.cli.report', str(bags['mcap']), '--out',
          str(tmp_path / 'cli'), '--settle', '1.0', '--no-plots', '--scenario',
          str(work / 'scenario.yaml')],
         env=child_env(), capture_output=True, text=True, timeout=120)
@@ -279,7 +281,7 @@ def _copy_messages(bag, out, keep):
 
 
 def _fails(args, capsys, *needles):
-    assert report.main([str(a) for a in args]) == 2
+    assert report_cli.main([str(a) for a in args]) == 2
     err = capsys.readouterr().err
     assert err.startswith('report: ') and 'Traceback' not in err
     for needle in needles:
@@ -368,7 +370,7 @@ def test_the_executable_exits_2_without_traceback(case, run, tmp_path):
         shutil.copytree(bags['mcap'], target)
         (data,) = target.glob('*.mcap')
         data.write_bytes(data.read_bytes()[:100])
-    result = subprocess.run([sys.executable, '-m', 't3mpc_ros.report', str(target)],
+    result = subprocess.run([sys.executable, '-m', 't3mpc_ros.cli.report', str(target)],
                             env=child_env(), capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert result.stderr.startswith('report: ') and 'Traceback' not in result.stderr

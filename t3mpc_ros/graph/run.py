@@ -347,8 +347,9 @@ def _start_recorder(args, recorder, monitor_node, executor, spaces, out, lockste
 
 def _report(args) -> Optional[str]:
     """Write the report of the newest recording under --record; return a failure or None."""
+    from t3mpc_ros.bags.reader import ReportError
+    from t3mpc_ros.bags.report import report_bag
     from t3mpc_ros.nodes.recorder import recordings
-    from t3mpc_ros.report import report_bag, ReportError
     bags = recordings(Path(args.record))
     if not bags:
         return 'no recording found under {}'.format(args.record)

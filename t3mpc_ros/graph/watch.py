@@ -140,7 +140,7 @@ class ControllerStatus:
         node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, qos)
 
     def _on_diagnostics(self, msg):
-        from t3mpc_ros.nodes.common import status_values
+        from t3mpc_ros.nodes.status import status_values
         for status in msg.status:
             ns = self.names.get(status.name)
             if ns is not None:

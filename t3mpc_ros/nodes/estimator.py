@@ -35,9 +35,10 @@ from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identificati
                                   OnlineEstimator)
 from t3mpc_ros.core.plants import PLANT_MODELS
 from t3mpc_ros.core.scenario import applied_chained
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, MultiArrayBuffer,
-                                    PublishCounts, QOS_DATA, run_node)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts, QOS_DATA,
+                                    run_node)
 from t3mpc_ros.nodes.layouts import ESTIMATE_LABELS, estimate_message
+from t3mpc_ros.nodes.messages import MultiArrayBuffer
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import estimator_settings, settings_specs
 
@@ -99,8 +100,8 @@ class EstimatorNode(FinalStatus, Node):
         self._headings = {}      # state stamp [ns] -> its x2 (what its command was made at)
         if self.delay_auto:
             from diagnostic_msgs.msg import DiagnosticArray
-            from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS, \
-                status_values
+            from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS
+            from t3mpc_ros.nodes.status import status_values
             self._status_values = status_values
             self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
                                      self._on_diagnostics, QOS_DIAGNOSTICS)

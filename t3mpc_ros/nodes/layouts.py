@@ -13,7 +13,7 @@ from typing import Optional
 import numpy as np
 from std_msgs.msg import Float64MultiArray
 
-from t3mpc_ros.nodes.common import from_multiarray, MultiArrayBuffer, to_multiarray
+from t3mpc_ros.nodes.messages import from_multiarray, MultiArrayBuffer, to_multiarray
 
 PREVIEW_COLUMNS = 'r1,r2,r3,u1r,u2r'
 ESTIMATE_LABEL = 'fhat,dfdz1,dfdz2,dfdz3'

@@ -46,8 +46,9 @@ from t3mpc_ros.core.delay import MAX_DELAY
 from t3mpc_ros.core.plants import (Disturbance, DriveLimiter, make_plant, PLANT_MODELS,
                                    UnknownDynamics)
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
-                                    MultiArrayBuffer, PublishCounts, QOS_DATA, run_node)
+                                    PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import TRUTH_LABELS, truth_message
+from t3mpc_ros.nodes.messages import MultiArrayBuffer
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
 

@@ -37,10 +37,10 @@ from std_msgs.msg import Bool, Float64MultiArray
 
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
 from t3mpc_ros.link import load_key
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, MultiArrayBuffer,
-                                    PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC,
-                                    run_node)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts, QOS_DATA,
+                                    QOS_READY, READY_TOPIC, run_node)
 from t3mpc_ros.nodes.layouts import PREVIEW_LABELS, preview_message
+from t3mpc_ros.nodes.messages import MultiArrayBuffer
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import reference_settings, settings_specs
 

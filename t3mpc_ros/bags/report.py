@@ -1,226 +1,37 @@
 """
-``report``: results, plots and a Markdown summary of a recorded run, from its bag alone.
+The report of a recorded run, from its bag alone: the trace per robot, its numbers, report.md.
 
-Usage::
-
-    report BAG [--out DIR] [--settle S] [--scenario NAME|FILE] [--no-plots]
-
-BAG is a bag directory written by ``recorder`` (mcap or sqlite3), or the folder of the parts
-of a split recording (``NAME_0000``, ``NAME_0001``, ...; a part recovered with
-``recorder --recover`` is used in place of the unfinished one).  It is read with rosbags'
-Reader and deserialized with the rosbags typestore for Jazzy (``Stores.ROS2_JAZZY``; a
-connection whose type hash differs from Jazzy's is refused), not with rclpy.
-
-For each robot namespace with a ``state`` topic, the per-sample trace is built as bringup's
-monitor builds it, and its numbers come from :func:`t3mpc_ros.core.scenario.metrics`, so
-they equal ``simulate``'s for the same lockstep scenario:
-
-* lockstep bags (``/clock`` recorded): messages are paired by sample index, k = round(stamp
-  / T) for ``state``, ``reference`` and ``control`` (header stamps) and k from the data of
-  ``estimate`` and ``truth``; re-sent samples (the plant re-sends while it waits) count
-  once; the trace holds the leading samples for which all of them are recorded, at most
-  the scenario's duration / T (as simulate; the command the nodes compute for the plant's
-  final state z_N is never applied);
-* real-time bags: in bag order, each ``control`` message closes a sample with the newest
-  ``state``, ``reference``, ``estimate`` (and ``truth``).
-
-Reported: per-state RMSE of z - r over the run and for t >= the settling time, control
-extremes (min, max, max |u| per channel), the largest bound violation of the constrained
-quantities, estimator RMSE of fhat - (F + d) where ``truth`` is recorded (else n/a), and from
-the controller's last ``/diagnostics`` status (``<ns>/controller: mpc``, 1 Hz, cumulative
-counters): deadline misses (compute > T), QP fallbacks, solver status counts and compute
-time.  Beside the messages per topic in the bag, the summary shows how many the nodes
-published (their own counts, ``published:<topic>`` in their last ``/diagnostics`` status,
-the final one at a clean stop), so that lost messages show.  The bounds, T and the
-settling time come from the scenario: the one the recorder stored in the bag
-(``scenario_file``; topic ``/t3mpc_ros/scenario``), or ``--scenario``, which wins;
-``--settle`` overrides the settling time.
-
-Written to DIR (default ``BAG_report`` beside the bag): ``result.json`` (a list, one entry
-per robot, keys as in simulate's result.json), ``report.md`` (tables and the images) and the
-plots of ``simulate`` (states versus references, controls, 2-D and 3-D phase portraits and,
-with an estimator and truth, the estimate), in ``DIR/<robot>/`` when there are several.
-
-Exit status: 0 on success; 2 for bad input (not a bag, a bag that was not closed, a
-truncated or corrupt bag, a bag without the needed topics, no scenario, bad arguments), with
-one ``report: ...`` line saying what is wrong, never a traceback.
+:func:`report_bag` reads the bag (:mod:`t3mpc_ros.bags.reader`), pairs its messages into the
+per-sample trace as bringup's monitor does, and writes result.json, report.md and the plots
+(what it reports and how it pairs: :mod:`t3mpc_ros.cli.report`).  No rclpy.
 """
 
-import argparse
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 import json
 import math
 from pathlib import Path
-import sqlite3
-import sys
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-from rosbags.rosbag2 import Reader, ReaderError
-from rosbags.serde import SerdeError
-from rosbags.typesys import get_typestore, Stores
 
+from t3mpc_ros.bags.reader import (bag_namespace, BagData, read_bag, ReportError, REQUIRED,
+                                   ROBOT_INPUTS, SCENARIO_TOPIC, VECTOR)
 from t3mpc_ros.cli.errors import InputError
 from t3mpc_ros.cli.files import load_scenario_mapping
-from t3mpc_ros.cli.parser import OneLineParser
 from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
                                      trace_from_samples, with_overrides)
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.nodes.common import FINAL_KEY, published_counts, status_values
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_truth
-from t3mpc_ros.offline.simulate import format_table
+from t3mpc_ros.nodes.status import FINAL_KEY, published_counts, status_values
 from t3mpc_ros.output import json_safe
 import yaml
 
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-VECTOR = 'geometry_msgs/msg/Vector3Stamped'
-ARRAY = 'std_msgs/msg/Float64MultiArray'
-DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
-STRING = 'std_msgs/msg/String'
-#: Topics of one robot the trace is built from, and their types; truth is optional.
-ROBOT_INPUTS = {'state': VECTOR, 'reference': VECTOR, 'control': VECTOR, 'estimate': ARRAY,
-                'truth': ARRAY}
-REQUIRED = ('state', 'reference', 'control', 'estimate')
-SCENARIO_TOPIC = '/t3mpc_ros/scenario'      # see t3mpc_ros.nodes.recorder
-RECOVERED_SUFFIX = '_recovered'
+
 #: A lockstep stamp is t_k = k T rounded to the ns, so |stamp / T - k| <= 0.5 ns / T.
 _ALIGNMENT = 1e-6
-
-
-class ReportError(Exception):
-    """Bad input: the message says what is wrong and, where possible, what to do."""
-
-
 # --------------------------------------------------------------------------------------------
 # Reading
 # --------------------------------------------------------------------------------------------
-
-def _is_bag(path: Path) -> bool:
-    return (path / 'metadata.yaml').is_file()
-
-
-def _unfinished(path: Path) -> ReportError:
-    return ReportError(
-        '{} was not closed (it has a storage file but no metadata.yaml): the recorder '
-        'crashed or was killed.  Run `recorder --recover {}` and report {}{}'.format(
-            path, path, path, RECOVERED_SUFFIX))
-
-
-def bag_parts(path) -> List[Path]:
-    """
-    Return the bag directories of a recording, in order.
-
-    :param path: a bag directory, its storage file, or the folder of a split recording.
-    :raises ReportError: when it is none of these, or a part was not closed.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise ReportError('{} does not exist'.format(path))
-    if path.is_file():
-        if path.suffix in ('.mcap', '.db3') and _is_bag(path.parent):
-            return [path.parent]
-        raise ReportError('{} is a file, not a rosbag2 bag (give the bag directory, the one '
-                          'holding metadata.yaml)'.format(path))
-    if _is_bag(path):
-        return [path]
-    if any(path.glob('*.mcap')) or any(path.glob('*.db3')):
-        raise _unfinished(path)
-    parts = []
-    names = sorted(d for d in path.iterdir() if d.is_dir() and d.name.startswith(
-        path.name + '_') and d.name[len(path.name) + 1:].isdigit())
-    for part in names:
-        recovered = part.with_name(part.name + RECOVERED_SUFFIX)
-        if _is_bag(part):
-            parts.append(part)
-        elif _is_bag(recovered):
-            parts.append(recovered)
-        else:
-            raise _unfinished(part)
-    if not parts:
-        raise ReportError('{} is not a rosbag2 bag: no metadata.yaml, no .mcap or .db3 file '
-                          'and no bag parts {}_NNNN in it'.format(path, path.name))
-    return parts
-
-
-def _namespace(topic: str, name: str) -> Optional[str]:
-    """Return the namespace of ``<ns>/<name>`` ('' for ``/<name>``), or None."""
-    if topic == '/' + name:
-        return ''
-    if topic.endswith('/' + name):
-        return topic[:-len(name) - 1]
-    return None
-
-
-def _wanted(topic: str, msgtype: str) -> bool:
-    if topic == '/diagnostics':
-        return msgtype == DIAGNOSTICS
-    if topic == SCENARIO_TOPIC:
-        return msgtype == STRING
-    return any(_namespace(topic, name) is not None and msgtype == kind
-               for name, kind in ROBOT_INPUTS.items())
-
-
-@dataclass
-class BagData:
-    """What report needs from a bag: the selected messages, deserialized, in bag order."""
-
-    parts: List[Path]
-    storage: str
-    messages: List[Tuple[int, str, Any]] = field(default_factory=list)   # (stamp, topic, msg)
-    counts: Dict[str, int] = field(default_factory=dict)                 # every topic
-    types: Dict[str, str] = field(default_factory=dict)
-    start_ns: Optional[int] = None
-    end_ns: Optional[int] = None
-
-    @property
-    def topics(self) -> List[str]:
-        """Return the recorded topic names, sorted."""
-        return sorted(self.counts)
-
-
-def read_bag(path) -> BagData:
-    """
-    Read the topics report uses from a bag with rosbags (Jazzy typestore).
-
-    :raises ReportError: not a bag, not closed, truncated or corrupt, foreign type
-        definitions.
-    """
-    parts = bag_parts(path)
-    data = BagData(parts, '')
-    for part in parts:
-        try:
-            with Reader(part) as reader:
-                _read_part(reader, part, data)
-        except (ReaderError, SerdeError, sqlite3.Error) as err:
-            raise ReportError('{} cannot be read as a rosbag2 bag (truncated or corrupt?): '
-                              '{}'.format(part, err or type(err).__name__)) from None
-        except FileNotFoundError as err:
-            raise ReportError('{}: a file of the bag is missing: {}'.format(part, err)) from None
-    files = [f for part in parts for f in (list(part.glob('*.mcap')) + list(part.glob('*.db3')))]
-    data.storage = ', '.join(sorted({'mcap' if f.suffix == '.mcap' else 'sqlite3' for f in files}))
-    return data
-
-
-def _read_part(reader: Reader, part: Path, data: BagData) -> None:
-    wanted = []
-    for conn in reader.connections:
-        data.counts[conn.topic] = data.counts.get(conn.topic, 0) + conn.msgcount
-        data.types.setdefault(conn.topic, conn.msgtype)
-        if not _wanted(conn.topic, conn.msgtype):
-            continue
-        expected = TYPESTORE.hash_rihs01(conn.msgtype)
-        if conn.digest and conn.digest != expected:
-            raise ReportError('{}: topic {} has type {} with hash {}, not the Jazzy one {}'.format(
-                part, conn.topic, conn.msgtype, conn.digest, expected))
-        wanted.append(conn)
-    if reader.message_count:
-        data.start_ns = min(reader.start_time, data.start_ns if data.start_ns is not None
-                            else reader.start_time)
-        data.end_ns = max(reader.end_time, data.end_ns or 0)
-    if not wanted:
-        return
-    for conn, stamp, raw in reader.messages(connections=wanted):
-        data.messages.append((stamp, conn.topic, TYPESTORE.deserialize_cdr(raw, conn.msgtype)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -229,7 +40,7 @@ def _read_part(reader: Reader, part: Path, data: BagData) -> None:
 
 def robot_namespaces(data: BagData) -> List[str]:
     """Return the namespaces ('' for the root) that have a Vector3Stamped ``state`` topic."""
-    spaces = [_namespace(t, 'state') for t in data.topics if data.types[t] == VECTOR]
+    spaces = [bag_namespace(t, 'state') for t in data.topics if data.types[t] == VECTOR]
     return sorted(ns for ns in spaces if ns is not None)
 
 
@@ -582,49 +393,6 @@ def format_markdown(data: BagData, scenario: Scenario, source: str, lockstep: bo
         for kind, path in files.items():
             lines.append('![{}]({})'.format(kind, Path(path).relative_to(out).as_posix()))
     return '\n'.join(lines) + '\n'
-
-
 # --------------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------------
-
-def build_parser() -> argparse.ArgumentParser:
-    """Return the argument parser of ``report``."""
-    parser = OneLineParser(prog='report', description=__doc__.split('\n\n')[0])
-    parser.add_argument('bag', help='bag directory written by recorder (or its split folder)')
-    parser.add_argument('--out', help='output directory (default: BAG_report beside the bag)')
-    parser.add_argument('--settle', type=float, help='settling time [s] (default: the '
-                        "scenario's)")
-    parser.add_argument('--scenario', help='scenario name or YAML (default: the one stored '
-                        'in the bag)')
-    parser.add_argument('--no-plots', action='store_true', help='write no plots')
-    return parser
-
-
-def main(argv: Optional[List[str]] = None) -> int:
-    """Entry point of ``report``; returns the exit status."""
-    args = build_parser().parse_args(argv)
-    try:
-        out = report_bag(args.bag, args.out, args.scenario, args.settle, not args.no_plots)
-    except ReportError as err:
-        print('report: {}'.format(err), file=sys.stderr)
-        return 2
-    except OSError as err:
-        print('report: {}: {}'.format(err.filename or args.bag, err.strerror or err),
-              file=sys.stderr)
-        return 2
-    rows = [dict(r, fallbacks=r['fallbacks'] if isinstance(r['fallbacks'], int) else 0)
-            for r in out['results']]
-    print(format_table(rows))
-    if any(not isinstance(r['fallbacks'], int) for r in out['results']):
-        print('(fallbk: no controller diagnostics in the bag)')
-    for res in out['results']:
-        if not res['complete']:
-            print('report: robot {}: {} of {} samples recorded (the run was stopped early?)'
-                  .format(res['namespace'], res['steps'], res['samples_expected']))
-    print('report: {}'.format(Path(out['markdown']).resolve()))
-    return 0
-
-
-if __name__ == '__main__':
-    sys.exit(main())
