@@ -29,7 +29,6 @@ package's IT2 rule base against the package's IT2 and T3 predict.  The peers
 is an error.  Exit status 0, or 2 for bad arguments or a missing peer.
 """
 
-import argparse
 import importlib
 import importlib.util
 import json
@@ -42,6 +41,8 @@ from typing import Any, Dict, List, Optional
 import warnings
 
 import numpy as np
+
+from t3mpc_ros.cli.parser import OneLineParser
 
 ROOT = Path(__file__).resolve().parent.parent
 NODE_MODULES = ('reference', 'estimator', 'controller', 'plant')
@@ -910,8 +911,8 @@ def markdown(results: Dict[str, Any]) -> str:
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Entry point of ``benchmark compute``; returns the exit status."""
-    parser = argparse.ArgumentParser(prog='benchmark compute',
-                                     description=__doc__.split('\n\n')[0])
+    parser = OneLineParser(prog='benchmark compute',
+                           description=__doc__.split('\n\n')[0])
     parser.add_argument('--quick', action='store_true', help='short runs (CI)')
     parser.add_argument('--json', help='write the results to this JSON file')
     parser.add_argument('--markdown', help='write the tables to this Markdown file')

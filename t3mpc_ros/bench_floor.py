@@ -23,7 +23,6 @@ samples answered, and the CPU time of the processes as a share of one core) is p
 as one JSON line and written to ``--out``.  Bad arguments: exit code 2.
 """
 
-import argparse
 import json
 from pathlib import Path
 import signal
@@ -31,6 +30,8 @@ import subprocess
 import sys
 import time
 from typing import List, Optional
+
+from t3mpc_ros.cli.parser import OneLineParser
 
 PERIOD = 0.02              # [s] 50 Hz, the package's T
 START_TIMEOUT_SEC = 60.0   # [s] bound for the three nodes to match (an upper bound only)
@@ -139,7 +140,7 @@ def _nodes(roles: List[str], duration: float, out: Optional[Path]):
 
 def child_main(argv: List[str]) -> int:
     """Run the nodes of the roles given (``--roles a,b``) until SIGINT; return the exit code."""
-    parser = argparse.ArgumentParser(prog='bench_floor child')
+    parser = OneLineParser(prog='bench_floor child')
     parser.add_argument('--roles', required=True)
     parser.add_argument('--duration', type=float, required=True)
     parser.add_argument('--out', default=None)
@@ -215,7 +216,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ['--child']:
         return child_main(argv[1:])
-    parser = argparse.ArgumentParser(prog='bench_floor', description=__doc__.split('\n\n')[0])
+    parser = OneLineParser(prog='bench_floor', description=__doc__.split('\n\n')[0])
     parser.add_argument('--compose', choices=('processes', 'one'), default='processes')
     parser.add_argument('--duration', type=float, default=20.0)
     parser.add_argument('--out', default=None, help='result JSON file')

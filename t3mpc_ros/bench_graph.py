@@ -46,7 +46,6 @@ Full mode: 5 repetitions of the 25 s scenario, a 3600 s soak (about 15-20 minute
 1 when a run failed (one line naming it and its log); 2 for bad arguments.
 """
 
-import argparse
 import json
 import os
 from pathlib import Path
@@ -54,6 +53,8 @@ import subprocess
 import sys
 import time
 from typing import Dict, List, Optional
+
+from t3mpc_ros.cli.parser import OneLineParser
 
 SCENARIO = 'chaotic'
 #: composition -> bringup's options.
@@ -284,9 +285,9 @@ def monitor_bytes_per_sample(samples: int) -> float:
     """
     import tracemalloc
     from geometry_msgs.msg import Vector3Stamped
-    from t3mpc_ros.graph.monitors import Monitor
     from t3mpc_ros.cli.files import load_scenario_mapping
     from t3mpc_ros.core.scenario import scenario_from_mapping
+    from t3mpc_ros.graph.monitors import Monitor
     scenario = scenario_from_mapping(load_scenario_mapping(SCENARIO), SCENARIO)
     monitor = Monitor(_Subscriber(), '', scenario, subscribe_state=False)
     msg = Vector3Stamped()
@@ -431,8 +432,8 @@ def markdown(report: dict) -> str:
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Run ``benchmark graph``; return the exit status."""
-    parser = argparse.ArgumentParser(prog='benchmark graph',
-                                     description=__doc__.split('\n\n')[0])
+    parser = OneLineParser(prog='benchmark graph',
+                           description=__doc__.split('\n\n')[0])
     parser.add_argument('--quick', action='store_true',
                         help='1 run of 5 s per composition, a 30 s soak (CI)')
     parser.add_argument('--out', default='out/benchmark', help='output directory')

@@ -55,7 +55,6 @@ Subcommands are entries of :data:`SUBCOMMANDS` (name -> ``main(argv) -> exit cod
 new kind of benchmark is one more entry.  Bad arguments: one line, exit code 2.
 """
 
-import argparse
 import json
 import os
 from pathlib import Path
@@ -65,6 +64,7 @@ import time
 from typing import Callable, Dict, List, Optional
 
 from t3mpc_ros.bench.radio import radio_row, radio_run, RADIO_SCENARIOS, radio_table
+from t3mpc_ros.cli.parser import OneLineParser
 
 STATES = ('x1', 'x2', 'x3')
 DEFAULT_SCENARIOS = ('robot_perturbed', 'robot_chaotic', 'chaotic')
@@ -296,8 +296,8 @@ def floor_table(floors: List[dict]) -> str:
 
 def realtime_main(argv: Optional[List[str]] = None) -> int:
     """Run ``benchmark realtime``; return the exit status."""
-    parser = argparse.ArgumentParser(prog='benchmark realtime',
-                                     description='real-time figures against lockstep')
+    parser = OneLineParser(prog='benchmark realtime',
+                           description='real-time figures against lockstep')
     parser.add_argument('--quick', action='store_true',
                         help='one robot, the first scenario, {:.0f} s'.format(QUICK_DURATION))
     parser.add_argument('--out', default='out/benchmark', help='output directory')
@@ -441,6 +441,10 @@ SUBCOMMANDS: Dict[str, Callable[[List[str]], int]] = {
 def main(argv: Optional[List[str]] = None) -> int:
     """Entry point of ``benchmark``: dispatch to a subcommand."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ('-h', '--help'):
+        print('usage: benchmark {{{}}} [options] (benchmark SUBCOMMAND --help: its options)\n\n'
+              '{}'.format(','.join(SUBCOMMANDS), __doc__.split('\n\n')[0].strip()))
+        return 0
     if not argv or argv[0] not in SUBCOMMANDS:
         given = 'no subcommand' if not argv else 'unknown subcommand {!r}'.format(argv[0])
         print('benchmark: {}; choose one of: {}'.format(given, ', '.join(SUBCOMMANDS)),

@@ -77,7 +77,6 @@ message up to the last flush, i.e. all but at most the last ``flush_period`` sec
 recording.
 """
 
-import argparse
 import datetime
 import importlib
 import os
@@ -102,6 +101,7 @@ from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 from rosbags.typesys import get_typestore, Stores
 
+from t3mpc_ros.cli.parser import OneLineParser
 from t3mpc_ros.nodes.common import Diagnostics, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
 
@@ -977,7 +977,7 @@ def _discard(writer: Writer, out: Path) -> None:
 
 def recover_main(argv: Sequence[str]) -> int:
     """Run ``recorder --recover BAG [BAG ...] [--out DIR]``; return the exit status."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog='recorder --recover', description='rewrite bags left unfinished by a crash '
         '(no metadata.yaml) into new complete bags NAME_recovered')
     parser.add_argument('bags', nargs='+', help='unfinished bag directories')

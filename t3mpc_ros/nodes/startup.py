@@ -27,7 +27,7 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequ
 
 from rclpy.logging import get_logger
 
-from t3mpc_ros.cli.errors import EXIT_BAD_INPUT, InputError
+from t3mpc_ros.cli.errors import EXIT_BAD_INPUT, EXIT_OK, InputError
 from t3mpc_ros.cli.files import load_yaml
 
 #: Parameters every rclpy node may be given besides its own (rclpy declares them itself).
@@ -56,6 +56,19 @@ def _ros_args(argv: Sequence[str]) -> List[str]:
         elif arg == '--' and inside:
             inside = False
         elif inside:
+            out.append(arg)
+    return out
+
+
+def _user_args(argv: Sequence[str]) -> List[str]:
+    """Return the arguments outside ``--ros-args ... [--]`` sections (rclpy ignores them)."""
+    out, inside = [], False
+    for arg in argv:
+        if arg == '--ros-args':
+            inside = True
+        elif arg == '--' and inside:
+            inside = False
+        elif not inside:
             out.append(arg)
     return out
 
@@ -201,6 +214,17 @@ def startup_problem(node: str, declared: Iterable[str], argv: Sequence[str]) -> 
     return None
 
 
+def node_usage(node: str, specs: Sequence[Any]) -> str:
+    """Return a node's ``--help``: how to start it and its parameters with their defaults."""
+    lines = ['usage: ros2 run t3mpc_ros {} [--ros-args [-r __ns:=NS] [-p NAME:=VALUE ...] '
+             '[--params-file FILE]]'.format(node), '',
+             'parameters (docs/parameters.md has the ranges and the full descriptions):']
+    for spec in specs:
+        text = ' '.join(str(spec.description).split())[:72]
+        lines.append('  {} = {!r}: {}'.format(spec.name, spec.default, text))
+    return '\n'.join(lines)
+
+
 def check_startup(node: str, specs: Iterable[Any], args: Optional[List[str]] = None
                   ) -> Optional[int]:
     """
@@ -215,6 +239,18 @@ def check_startup(node: str, specs: Iterable[Any], args: Optional[List[str]] = N
     :returns: None when the arguments are fine; EXIT_BAD_INPUT after logging one FATAL line.
     """
     argv = list(sys.argv if args is None else args)
+    specs = list(specs)
+    # rclpy ignores what is outside --ros-args, so `controller --help` or a misspelt flag
+    # would start the node silently: answer --help with the usage, refuse anything else.
+    extra = _user_args(argv[1:])
+    if '--help' in extra or '-h' in extra:
+        print(node_usage(node, specs))
+        raise SystemExit(EXIT_OK)
+    if extra:
+        print('{}: unknown argument {!r}: a node takes ROS arguments only (--ros-args -p '
+              'NAME:=VALUE, --params-file FILE; see {} --help)'.format(node, extra[0], node),
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
     problem = startup_problem(node, (s.name for s in specs), argv)
     if problem is None:
         return None
