@@ -169,8 +169,8 @@ def floor(compose: str, duration: float, out: Path) -> dict:
     for stale in (sink_file, sink_file.with_suffix('.started')):
         if stale.exists():
             stale.unlink()
-    from t3mpc_ros.benchmark import _child_env      # as bench_graph: the same children
-    env = _child_env()
+    from t3mpc_ros.graph.processes import child_env      # the one child environment
+    env = child_env()
     procs = []
     with open(out / 'floor_{}.log'.format(compose), 'w', encoding='utf-8') as log:
         for group in groups:

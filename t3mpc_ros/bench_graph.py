@@ -140,7 +140,7 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
         and, sampling RSS, ``rss``: label -> list of [wall seconds since the start, KiB].
     :raises RunFailed: bringup exited non-zero or wrote no result.
     """
-    from t3mpc_ros.benchmark import _child_env
+    from t3mpc_ros.graph.processes import child_env
     from t3mpc_ros.graph.proc import process_cpu_seconds
     cmd = [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario', SCENARIO,
            '--duration', str(duration), '--out', str(out),
@@ -152,7 +152,7 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
     next_rss = 0.0
     with open(log, 'w', encoding='utf-8') as handle:
         start = time.monotonic()
-        proc = subprocess.Popen(cmd, env=_child_env(), stdout=handle,
+        proc = subprocess.Popen(cmd, env=child_env(), stdout=handle,
                                 stderr=subprocess.STDOUT)
         while True:
             try:

@@ -65,6 +65,7 @@ from typing import Callable, Dict, List, Optional
 
 from t3mpc_ros.bench.radio import radio_row, radio_run, RADIO_SCENARIOS, radio_table
 from t3mpc_ros.cli.parser import OneLineParser
+from t3mpc_ros.graph.processes import child_env
 
 STATES = ('x1', 'x2', 'x3')
 DEFAULT_SCENARIOS = ('robot_perturbed', 'robot_chaotic', 'chaotic')
@@ -90,14 +91,6 @@ def _robot_counts(text: str) -> List[int]:
     return counts
 
 
-def _child_env() -> Dict[str, str]:
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parent.parent)
-    env['PYTHONPATH'] = os.pathsep.join([root] + [p for p in env.get('PYTHONPATH', '')
-                                                  .split(os.pathsep) if p])
-    return env
-
-
 def _run(cmd: List[str], what: str, log: Path, check: bool = True) -> Optional[str]:
     """
     Run a child to the end, its output to ``log``.
@@ -106,7 +99,7 @@ def _run(cmd: List[str], what: str, log: Path, check: bool = True) -> Optional[s
         BenchmarkError.
     """
     with open(log, 'w', encoding='utf-8') as handle:
-        code = subprocess.run(cmd, env=_child_env(), stdout=handle,
+        code = subprocess.run(cmd, env=child_env(), stdout=handle,
                               stderr=subprocess.STDOUT).returncode
     if code == 0:
         return None

@@ -222,13 +222,8 @@ def child_env(**overrides: str) -> Dict[str, str]:
     It is this process's environment (conftest's DDS settings) with the package root and the
     test directory on PYTHONPATH, and unbuffered output.
     """
-    env = dict(os.environ)
-    paths = [str(ROOT), str(TEST_DIR)] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep)
-                                          if p]
-    env['PYTHONPATH'] = os.pathsep.join(paths)
-    env['PYTHONUNBUFFERED'] = '1'
-    env.update(overrides)
-    return env
+    from t3mpc_ros.graph.processes import child_env as package_child_env
+    return package_child_env([str(TEST_DIR)], **dict({'PYTHONUNBUFFERED': '1'}, **overrides))
 
 
 class LineReader:

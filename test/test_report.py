@@ -269,6 +269,26 @@ def test_report_cli_with_settle_and_scenario(run, simulated, tmp_path):
     assert not list((tmp_path / 'cli').glob('*.png'))
 
 
+# The offline report needs no ROS: importing rclpy (or any of its modules) fails in the child.
+BLOCK_RCLPY = 'import sys\nsys.modules["rclpy"] = None\n'
+NO_RCLPY = BLOCK_RCLPY + 'from t3mpc_ros.cli import report\nsys.exit(report.main(sys.argv[1:]))\n'
+
+
+def test_report_reads_a_bag_where_rclpy_cannot_be_imported(run, simulated, tmp_path):
+    _, bags = run
+    _, expected = simulated
+    proc = subprocess.run(
+        [sys.executable, '-c', NO_RCLPY, str(bags['mcap']), '--out', str(tmp_path / 'out'),
+         '--no-plots'], env=child_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    (got,) = json.loads((tmp_path / 'out' / 'result.json').read_text())
+    for key in COMPARED:
+        assert _close(got[key], expected[key]), (key, got[key], expected[key])
+    blocked = subprocess.run([sys.executable, '-c', BLOCK_RCLPY + 'import rclpy.node\n'],
+                             env=child_env(), capture_output=True, text=True, timeout=60)
+    assert blocked.returncode != 0 and 'ImportError' in blocked.stderr
+
+
 def _copy_messages(bag, out, keep):
     """Write the chosen topics of a bag into a new one with BagWriter (no scenario)."""
     writer = rec.BagWriter(out, 'mcap', scenario=None)

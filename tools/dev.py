@@ -28,6 +28,9 @@ import venv
 
 import ros_domain   # noqa: I100 (tools/, next to this file)
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from t3mpc_ros.graph.processes import child_env  # noqa: E402, I100 (stdlib only)
+
 ROOT = Path(__file__).resolve().parent.parent
 VENV = ROOT / '.venv'
 _DOMAIN_LOCKS = []          # open lock descriptors: the domain stays ours while they are open
@@ -102,9 +105,7 @@ def environment(own_domain: bool = True) -> dict:
     :param own_domain: lock a ROS_DOMAIN_ID for this run unless the caller set one (the
         test suite takes its own in test/conftest.py, whatever the caller set).
     """
-    env = dict(os.environ)
-    env['PYTHONPATH'] = os.pathsep.join(
-        [str(ROOT)] + ([env['PYTHONPATH']] if env.get('PYTHONPATH') else []))
+    env = child_env()
     env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(ROOT / 'config' / 'fastdds_loopback.xml')
     env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
     # Not LOCALHOST: rmw_fastrtps then adds a 0.0.0.0 locator that binds every interface.
@@ -121,8 +122,35 @@ def environment(own_domain: bool = True) -> dict:
     env.setdefault('MPLBACKEND', 'Agg')
     env.setdefault('PYTHONDONTWRITEBYTECODE', '1')
     env['VIRTUAL_ENV'] = str(VENV)
-    env['PATH'] = os.pathsep.join([str(VENV / 'bin'), env.get('PATH', '')])
+    env['PATH'] = os.pathsep.join([str(executables_dir()), str(VENV / 'bin'),
+                                   env.get('PATH', '')])
     return env
+
+
+def executables_dir() -> Path:
+    """
+    Write one launcher per executable of setup.py into build/bin; return that directory.
+
+    The shared .venv has no editable install of this tree, so ``bringup``, ``simulate``, ...
+    would not be on PATH; these launchers run this tree's modules with the venv's python,
+    so the README's commands run as written inside ``dev.py shell``.
+    """
+    import ast
+    tree = ast.parse((ROOT / 'setup.py').read_text(encoding='utf-8'))
+    table = next(ast.literal_eval(node.value) for node in tree.body
+                 if isinstance(node, ast.Assign)
+                 and getattr(node.targets[0], 'id', '') == 'executables')
+    directory = ROOT / 'build' / 'bin'
+    directory.mkdir(parents=True, exist_ok=True)
+    for name, target in table.items():
+        module, function = target.split(':')
+        text = ('#!{}\nimport sys\nfrom {} import {}\nsys.exit({}())\n'.format(
+            _python(), module, function, function))
+        path = directory / name
+        if not path.exists() or path.read_text(encoding='utf-8') != text:
+            path.write_text(text, encoding='utf-8')
+            path.chmod(0o755)
+    return directory
 
 
 def main(argv=None) -> int:
@@ -144,8 +172,14 @@ def main(argv=None) -> int:
             print('[dev] shell needs a command', file=sys.stderr)
             return 2
         cmd = rest
-    return subprocess.run(cmd, cwd=str(ROOT),
-                          env=environment(own_domain=command != 'test')).returncode
+    proc = subprocess.Popen(cmd, cwd=str(ROOT), env=environment(own_domain=command != 'test'))
+    while True:
+        try:
+            return proc.wait()
+        except KeyboardInterrupt:
+            # Ctrl-C reached the child too (one process group): wait for it to stop and
+            # exit with its code, without a traceback of our own.
+            continue
 
 
 if __name__ == '__main__':

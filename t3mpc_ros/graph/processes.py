@@ -6,7 +6,7 @@ from pathlib import Path
 import signal
 import subprocess
 import time
-from typing import List, Optional
+from typing import Dict, List, Optional, Sequence
 
 _PR_SET_PDEATHSIG = 1
 
@@ -19,12 +19,25 @@ def _die_with_parent():
         pass
 
 
-def child_env():
+def child_env(extra_paths: Sequence[str] = (), **overrides: str) -> Dict[str, str]:
+    """
+    Return the environment of every child process: this one's, the package importable.
+
+    The one child environment of the package: bringup's nodes, the benchmarks' runs, the
+    tests' children and tools/dev.py all take it.  The source tree holding this package
+    (when it is one) comes first on PYTHONPATH, so a child runs the same code as its
+    parent; ``extra_paths`` follow it, then the inherited entries.
+
+    :param extra_paths: further PYTHONPATH entries (the test directory, for the tests).
+    :param overrides: variables set on top.
+    """
     env = dict(os.environ)
-    root = str(Path(__file__).resolve().parent.parent)
+    root = str(Path(__file__).resolve().parent.parent.parent)
     paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
-    if root not in paths and (Path(root) / 't3mpc_ros').is_dir():
-        env['PYTHONPATH'] = os.pathsep.join([root] + paths)
+    first = [root] if (Path(root) / 't3mpc_ros').is_dir() else []
+    first += [str(p) for p in extra_paths]
+    env['PYTHONPATH'] = os.pathsep.join(first + [p for p in paths if p not in first])
+    env.update(overrides)
     return env
 
 
