@@ -20,7 +20,7 @@ executables = {
     'report': 't3mpc_ros.cli.report:main',
     'serial_bridge': 't3mpc_ros.nodes.serial_bridge:main',
     'robot_emulator': 't3mpc_ros.cli.robot_emulator:main',
-    'benchmark': 't3mpc_ros.benchmark:main',
+    'benchmark': 't3mpc_ros.cli.benchmark:main',
     'compare': 't3mpc_ros.cli.compare:main',
     'patrol_security': 't3mpc_ros.cli.patrol_security:main',
     'reproduce': 't3mpc_ros.cli.reproduce:main',

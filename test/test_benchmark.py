@@ -11,7 +11,8 @@ import sys
 
 import pytest
 from ros_helpers import child_env
-from t3mpc_ros import benchmark
+from t3mpc_ros.bench import realtime as benchmark
+from t3mpc_ros.cli import benchmark as benchmark_cli
 
 
 def _result(rmse, steps=1000, **status):
@@ -89,7 +90,7 @@ def test_cpu_hog_runs_beside_each_run_and_stops_after(tmp_path, monkeypatch):
     (['realtime', '--duration', '-1'], '--duration must be > 0 s, got -1.0'),
 ], ids=['none', 'unknown', 'not-a-number', 'zero-robots', 'negative-duration'])
 def test_bad_arguments_exit_2_with_one_line(tmp_path, args, fragment):
-    result = subprocess.run([sys.executable, '-m', 't3mpc_ros.benchmark', *args,
+    result = subprocess.run([sys.executable, '-m', 't3mpc_ros.cli.benchmark', *args,
                              *(['--out', str(tmp_path / 'out')] if args[:1] == ['realtime']
                                else [])],
                             env=child_env(), cwd=tmp_path, capture_output=True, text=True,
@@ -107,7 +108,7 @@ def test_auto_composition_is_processes_for_one_robot_and_per_robot_for_a_fleet()
 
 def test_compute_is_a_subcommand_and_rejects_bad_arguments(capsys):
     with pytest.raises(SystemExit) as stop:
-        benchmark.main(['compute', '--no-such-option'])
+        benchmark_cli.main(['compute', '--no-such-option'])
     assert stop.value.code == 2
     assert 'benchmark compute' in capsys.readouterr().err
 
@@ -117,7 +118,7 @@ def test_transport_floor_answers_the_states_and_reports_its_figures(tmp_path, co
                                                                     processes):
     # bench_floor: the graph's shape with nothing computed; each state is answered by a
     # command carrying its stamp, and the sink measures the latency of those answers.
-    from t3mpc_ros.bench_floor import floor
+    from t3mpc_ros.bench.floor import floor
     result = floor(compose, 2.0, tmp_path)
     assert result['compose'] == compose and result['processes'] == processes
     # 100 states in 2 s; the first ones may go before every reader matched (a loaded
@@ -132,9 +133,9 @@ def test_transport_floor_answers_the_states_and_reports_its_figures(tmp_path, co
 def test_graph_quick_runs_every_composition_and_writes_every_figure(tmp_path):
     """Quick mode of `benchmark graph`: three lockstep compositions and a soak, all written."""
     import json
-    from t3mpc_ros import bench_graph
+    from t3mpc_ros.bench import graph as bench_graph
     out = tmp_path / 'graph'
-    result = subprocess.run([sys.executable, '-m', 't3mpc_ros.benchmark', 'graph', '--quick',
+    result = subprocess.run([sys.executable, '-m', 't3mpc_ros.cli.benchmark', 'graph', '--quick',
                              '--out', str(out)], env=child_env(), cwd=tmp_path,
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
@@ -169,7 +170,7 @@ def test_graph_quick_runs_every_composition_and_writes_every_figure(tmp_path):
 
 
 def test_rss_summary_is_the_window_between_the_first_and_the_last_sample():
-    from t3mpc_ros import bench_graph
+    from t3mpc_ros.bench import graph as bench_graph
     samples = [[0.5, 1000], [2.0, 1024], [3.0, 2048], [4.0, 3072], [5.0, 5120], [9.0, 100]]
     figures = bench_graph.summarize_rss(samples, 1.0, 5.0, 1800.0)
     # start 1 MiB, end 5 MiB over half a simulated hour: 8 MiB/h; the second half (the
@@ -181,7 +182,7 @@ def test_rss_summary_is_the_window_between_the_first_and_the_last_sample():
 
 
 def test_steady_state_is_the_stepping_between_the_first_and_the_last_sample():
-    from t3mpc_ros import bench_graph
+    from t3mpc_ros.bench import graph as bench_graph
     run = {'first_sample_s': 2.0, 'last_sample_s': 4.495, 'steps': 500, 'wall_s': 5.0}
     figures = bench_graph.steady_state(10.0, run)
     # 499 samples of 20 ms (9.98 s simulated) in 2.495 s of wall time.
@@ -192,7 +193,7 @@ def test_steady_state_is_the_stepping_between_the_first_and_the_last_sample():
 
 
 def test_cpu_per_sample_interpolates_between_the_first_and_the_last_sample():
-    from t3mpc_ros import bench_graph
+    from t3mpc_ros.bench import graph as bench_graph
     cpu = [[1.0, 0.5], [2.0, 1.0], [4.0, 3.0], [6.0, 4.0]]
     run = {'first_sample_s': 1.5, 'last_sample_s': 5.0, 'steps': 101}
     # CPU 0.75 s at 1.5 s, 3.5 s at 5.0 s: 2.75 s over 100 samples.

@@ -16,7 +16,7 @@ import numpy as np
 import osqp
 import pytest
 from scipy import sparse
-from t3mpc_ros import bench_compute
+from t3mpc_ros.bench import compute as bench_compute
 from t3mpc_ros.core import fuzzy
 from t3mpc_ros.core.mpc import PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.mpc.qp import FastOSQP, OSQP_INFTY

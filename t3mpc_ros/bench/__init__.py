@@ -1,1 +1,1 @@
-"""The benchmarks behind ``benchmark``: the radio path's rows (more move here with the rest)."""
+"""The benchmarks behind ``benchmark``: real time, compute, graph, transport floor, radio."""

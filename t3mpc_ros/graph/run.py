@@ -43,7 +43,7 @@ def _avr_robot(scenario: Scenario, files: Dict[str, Path]) -> List[str]:
     Built by the source checkout's tools/firmware.py (avr-gcc, simavr, libsimavr-dev;
     firmware/sim).
     """
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / 'tools'))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / 'tools'))
     import firmware
     return firmware.sim_robot_command(scenario.plant, str(files['robot_key']),
                                       files['link'].parent / 'avr_{}'.format(files['robot_id']),

@@ -42,7 +42,7 @@ process's growth beyond its start-up is not by design.
 Full mode: 5 repetitions of the 25 s scenario, a 3600 s soak (about 15-20 minutes on a
 2-core VM).  ``--quick``: 1 run of 5 s per composition, a 30 s soak.  Writes
 ``DIR/graph.json`` and ``DIR/graph.md`` (the tables, with the machine reference of
-``bench_compute.machine_reference`` and the load average) and prints the tables.  Exit 0;
+``bench.compute.machine_reference`` and the load average) and prints the tables.  Exit 0;
 1 when a run failed (one line naming it and its log); 2 for bad arguments.
 """
 
@@ -309,7 +309,7 @@ def monitor_bytes_per_sample(samples: int) -> float:
 
 def measure(mode: str, out: Path, log=print) -> dict:
     """Run every figure of ``mode``; return the report (what graph.json holds)."""
-    from t3mpc_ros.bench_compute import machine_reference
+    from t3mpc_ros.bench.compute import machine_reference
     m = MODES[mode]
     report = {'mode': mode, 'scenario': SCENARIO,
               'machine': dict(machine_reference(3 if mode == 'full' else 1),

@@ -5,7 +5,7 @@ Usage::
 
     benchmark compute [--quick] [--json FILE] [--markdown FILE] [--against REV]
 
-(also ``python -m t3mpc_ros.bench_compute``).  Every figure is a median and p99 over many
+(also ``python -m t3mpc_ros.bench.compute``).  Every figure is a median and p99 over many
 repetitions on real closed-loop data (the QPs have the active sets of a real run), with
 a machine reference (a Python loop and a numpy matvec) so that figures from two machines
 can be compared.  ``--against REV`` also runs the core of git revision REV (read with
@@ -44,7 +44,7 @@ import numpy as np
 
 from t3mpc_ros.cli.parser import OneLineParser
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 NODE_MODULES = ('reference', 'estimator', 'controller', 'plant')
 _CORE_MODULES = ('settings', 'fuzzy', 'plants', 'references', 'qp', 'mpc_paper',
                  'robot_mpc', 'scenario')
@@ -87,18 +87,24 @@ def core_at(rev: str):
     name = 'bench_core_' + ''.join(c if c.isalnum() else '_' for c in rev)
     if name in sys.modules:
         return sys.modules[name]
-    listing = subprocess.run(['git', '-C', str(ROOT), 'ls-tree', '--name-only', rev,
+    listing = subprocess.run(['git', '-C', str(ROOT), 'ls-tree', '-r', '--name-only', rev,
                               't3mpc_ros/core/'], capture_output=True, text=True)
     if listing.returncode != 0:
         raise RuntimeError('--against {}: git ls-tree failed: {}'.format(
             rev, listing.stderr.strip()))
-    sources = {}
+    # Dotted names below the core ('fuzzy', 'mpc.robot'; a package by its own name, 'mpc'),
+    # so that a revision with sub-packages (core/mpc/) loads as one with flat modules does.
+    sources, packages = {}, set()
     for path in listing.stdout.split():
         if path.endswith('.py'):
             text = subprocess.run(['git', '-C', str(ROOT), 'show', '{}:{}'.format(rev, path)],
                                   capture_output=True, text=True, check=True).stdout
-            sources[path.rsplit('/', 1)[1][:-3]] = text.replace('t3mpc_ros.core.',
-                                                                name + '.')
+            short = path[len('t3mpc_ros/core/'):-3].replace('/', '.')
+            if short.endswith('__init__'):
+                short = short[:-len('.__init__')] if '.' in short else ''
+                packages.add(short)
+            if short:
+                sources[short] = text.replace('t3mpc_ros.core.', name + '.')
 
     class Loader:
         def create_module(self, spec):
@@ -111,8 +117,10 @@ def core_at(rev: str):
 
     class Finder:
         def find_spec(self, fullname, path=None, target=None):
-            if fullname.startswith(name + '.') and fullname[len(name) + 1:] in sources:
-                return importlib.util.spec_from_loader(fullname, Loader())
+            short = fullname[len(name) + 1:]
+            if fullname.startswith(name + '.') and short in sources:
+                return importlib.util.spec_from_loader(fullname, Loader(),
+                                                       is_package=short in packages)
             return None
 
     package = types.ModuleType(name)

@@ -3,7 +3,7 @@ The transport floor of the real-time graph: its shape with no computation in it.
 
 Usage::
 
-    python -m t3mpc_ros.bench_floor [--compose processes|one] [--duration S] [--out FILE]
+    python -m t3mpc_ros.bench.floor [--compose processes|one] [--duration S] [--out FILE]
 
 Three nodes stand for the plant, the estimator and the controller of one robot, with the
 package's QoS (``QOS_DATA``), executor (EventsExecutor) and spin loop
@@ -174,7 +174,7 @@ def floor(compose: str, duration: float, out: Path) -> dict:
     procs = []
     with open(out / 'floor_{}.log'.format(compose), 'w', encoding='utf-8') as log:
         for group in groups:
-            cmd = [sys.executable, '-m', 't3mpc_ros.bench_floor', '--child', '--roles',
+            cmd = [sys.executable, '-m', 't3mpc_ros.bench.floor', '--child', '--roles',
                    ','.join(group), '--duration', str(duration)]
             if 'sink' in group:
                 cmd += ['--out', str(sink_file)]
