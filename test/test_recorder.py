@@ -27,7 +27,10 @@ from rosbags.interfaces import QosDurability, QosReliability
 from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import String
+from t3mpc_ros.bags import (qos as bag_qos, recovery as bag_recovery, topics as bag_topics,
+                            writer as bag_writer)
 from t3mpc_ros.bags.reader import read_bag
+from t3mpc_ros.graph import recording
 from t3mpc_ros.nodes import recorder as rec
 from t3mpc_ros.nodes.common import QOS_DATA
 from t3mpc_ros.nodes.layouts import estimate_message, parse_estimate
@@ -46,7 +49,7 @@ def read(bag):
             connections[conn.topic] = conn
         for conn, stamp, raw in reader.messages():
             out.setdefault(conn.topic, []).append(
-                (stamp, rec.TYPESTORE.deserialize_cdr(raw, conn.msgtype)))
+                (stamp, bag_writer.TYPESTORE.deserialize_cdr(raw, conn.msgtype)))
     return out, connections
 
 
@@ -88,7 +91,7 @@ def test_records_exactly_what_was_published(storage, recorders, executor, probe,
                                       'estimate', QOS_DATA)                # eager
     control = probe.create_publisher(Vector3Stamped, '/robot2/control', QOS_DATA)  # found
     other = probe.create_publisher(String, '/other', 10)                    # not selected
-    assert ('/state', rec.ROBOT_TOPICS['state']) in node.subscriptions_by_key
+    assert ('/state', bag_topics.ROBOT_TOPICS['state']) in node.subscriptions_by_key
     publishers = (clock, state, estimate, control)
     assert spin_until(executor, lambda: all(p.get_subscription_count() for p in publishers))
     n = 60
@@ -130,7 +133,7 @@ def test_records_exactly_what_was_published(storage, recorders, executor, probe,
             assert round((k - 1) * T * 1e9) <= s <= round(k * T * 1e9), (topic, k, s)
     conn = connections['/state']
     assert conn.msgtype == 'geometry_msgs/msg/Vector3Stamped'
-    assert conn.digest == rec.TYPESTORE.hash_rihs01(conn.msgtype)
+    assert conn.digest == bag_writer.TYPESTORE.hash_rihs01(conn.msgtype)
     offered = conn.ext.offered_qos_profiles
     assert [q.reliability for q in offered] == [QosReliability.RELIABLE]
     assert [q.durability for q in offered] == [QosDurability.VOLATILE]
@@ -168,8 +171,8 @@ def test_state_last_subscribes_state_once_the_other_writers_matched(
     topics = [name for name, _ in node.subscriptions_by_key]
     assert '/state' not in topics and '/robot2/state' not in topics
     assert '/control' in topics and '/robot2/estimate' in topics
-    assert spin_until(executor, lambda: rec.recorder_ready(probe, ['/', '/robot2'],
-                                                           state_last=True))
+    assert spin_until(executor, lambda: recording.recorder_ready(
+        probe, ['/', '/robot2'], state_last=True))
     state = probe.create_publisher(Vector3Stamped, 'state', QOS_DATA)
     writers = {name: probe.create_publisher(kind, name, QOS_DATA) for name, kind in (
         ('reference', Vector3Stamped), ('control', Vector3Stamped))}
@@ -187,15 +190,15 @@ def test_state_last_subscribes_state_once_the_other_writers_matched(
 
 
 def test_filter_and_expected_topics():
-    selected = rec.TopicFilter(['state', '/clock'])
+    selected = bag_topics.TopicFilter(['state', '/clock'])
     assert selected('/state') and selected('/robot1/state') and selected('/clock')
     assert not selected('/robot1/clock') and not selected('/mystate')
-    pairs = rec.expected_topics(['/', '/robot1'])
-    assert pairs[-2:] == [('/state', rec.ROBOT_TOPICS['state']),
-                          ('/robot1/state', rec.ROBOT_TOPICS['state'])]
+    pairs = bag_topics.expected_topics(['/', '/robot1'])
+    assert pairs[-2:] == [('/state', bag_topics.ROBOT_TOPICS['state']),
+                          ('/robot1/state', bag_topics.ROBOT_TOPICS['state'])]
     assert ('/robot1/cmd_vel', 'geometry_msgs/msg/TwistStamped') in pairs
-    assert pairs[:2] == list(rec.GLOBAL_TOPICS.items())
-    assert len(pairs) == len(set(pairs)) == 2 + 2 * len(rec.ROBOT_TOPICS)
+    assert pairs[:2] == list(bag_topics.GLOBAL_TOPICS.items())
+    assert len(pairs) == len(set(pairs)) == 2 + 2 * len(bag_topics.ROBOT_TOPICS)
 
 
 def test_bad_parameters_are_refused_before_any_directory(ros_context, tmp_path):  # noqa: F811
@@ -217,10 +220,11 @@ def test_a_second_run_never_overwrites_the_first(recorders, tmp_path, monkeypatc
     assert second_path != first_path and second_path.parent == first_path.parent
     assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
             for p in first_path.iterdir()} == before
-    assert rec.recordings(tmp_path) == [first_path, second_path]
+    assert recording.recordings(tmp_path) == [first_path, second_path]
     # Two runs in the same microsecond: the name gets a suffix instead of failing.
-    monkeypatch.setattr(rec, '_stamp_name', lambda prefix: prefix + '_20250101_000000_000000')
-    bags = [rec.BagWriter(tmp_path / 'same') for _ in range(3)]
+    monkeypatch.setattr(bag_writer, '_stamp_name',
+                        lambda prefix: prefix + '_20250101_000000_000000')
+    bags = [bag_writer.BagWriter(tmp_path / 'same') for _ in range(3)]
     for bag in bags:
         bag.close()
     assert [b.path.name for b in bags] == ['t3mpc_20250101_000000_000000',
@@ -235,7 +239,7 @@ def _serialized(k):
 
 @pytest.mark.parametrize('split', [{'split_bytes': 500}, {'split_ns': 10 * 10 ** 9}])
 def test_split_parts_are_complete_bags_read_in_order(split, tmp_path):
-    bag = rec.BagWriter(tmp_path, 'mcap', scenario='name: demo\n', **split)
+    bag = bag_writer.BagWriter(tmp_path, 'mcap', scenario='name: demo\n', **split)
     for k in range(100):
         bag.write('/state', 'geometry_msgs/msg/Vector3Stamped', _serialized(k), k * 10 ** 9)
     bag.close()
@@ -244,10 +248,10 @@ def test_split_parts_are_complete_bags_read_in_order(split, tmp_path):
     for part in bag.parts:
         messages, _ = read(part)
         counts.append(len(messages['/state']))
-        assert [m.data for _, m in messages[rec.SCENARIO_TOPIC]] == ['name: demo\n']
+        assert [m.data for _, m in messages[bag_topics.SCENARIO_TOPIC]] == ['name: demo\n']
         meta = yaml.safe_load((part / 'metadata.yaml').read_text())
         assert meta['rosbag2_bagfile_information']['custom_data'] == {
-            rec.SCENARIO_KEY: 'name: demo\n'}
+            bag_topics.SCENARIO_KEY: 'name: demo\n'}
     assert sum(counts) == 100
     data = read_bag(bag.path)
     values = [m.vector.x for _, topic, m in data.messages if topic == '/state']
@@ -266,8 +270,8 @@ def _publish_until(executor, publisher, sent, predicate):  # noqa: F811
 def _start(tmp_path, storage, name, *extra):
     # A name of its own: the in-process recorders of earlier tests may linger in the graph
     # cache for a moment, and recorder_ready must see this one.
-    cmd = rec.recorder_command(tmp_path / 'bags', ['/'], storage=storage,
-                               node_name=name) + list(extra)
+    cmd = recording.recorder_command(tmp_path / 'bags', ['/'], storage=storage,
+                                     node_name=name) + list(extra)
     assert cmd[:4] == [sys.executable, '-m', 't3mpc_ros.nodes.recorder', '--ros-args']
     proc = subprocess.Popen(cmd, env=child_env(), cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
@@ -280,8 +284,8 @@ def _start(tmp_path, storage, name, *extra):
 def test_a_signal_leaves_a_complete_bag(sig, storage, executor, probe, tmp_path):  # noqa: F811
     proc, output = _start(tmp_path, storage, 'recorder_signal')
     try:
-        assert spin_until(executor, lambda: rec.recorder_ready(probe, ['/'],
-                                                               'recorder_signal'))
+        assert spin_until(executor, lambda: recording.recorder_ready(
+            probe, ['/'], 'recorder_signal'))
         pub = probe.create_publisher(Vector3Stamped, 'state', QOS_DATA)
         assert spin_until(executor, lambda: pub.get_subscription_count() == 1)
         sent = []
@@ -295,7 +299,7 @@ def test_a_signal_leaves_a_complete_bag(sig, storage, executor, probe, tmp_path)
             proc.wait()
     closed = output.wait_for(r'closed .*: \d+ messages')
     assert closed is not None, '\n'.join(output.lines)
-    (path,) = rec.recordings(tmp_path / 'bags')
+    (path,) = recording.recordings(tmp_path / 'bags')
     assert (path / 'metadata.yaml').is_file()
     messages, _ = read(path)
     assert '/state' in messages, '\n'.join(output.lines)
@@ -312,8 +316,9 @@ def test_a_signal_leaves_a_complete_bag(sig, storage, executor, probe, tmp_path)
 def test_a_crash_leaves_a_recoverable_bag(storage, executor, probe, tmp_path):  # noqa: F811
     proc, output = _start(tmp_path, storage, 'recorder_crash', '-p', 'flush_period:=0.1')
     try:
-        assert spin_until(executor, lambda: rec.recorder_ready(probe, ['/'], 'recorder_crash'))
-        (path,) = rec.recordings(tmp_path / 'bags')
+        assert spin_until(executor, lambda: recording.recorder_ready(
+            probe, ['/'], 'recorder_crash'))
+        (path,) = recording.recordings(tmp_path / 'bags')
         pub = probe.create_publisher(Vector3Stamped, 'state', QOS_DATA)
         assert spin_until(executor, lambda: pub.get_subscription_count() == 1)
         sent = []
@@ -321,7 +326,7 @@ def test_a_crash_leaves_a_recoverable_bag(storage, executor, probe, tmp_path):  
         def durable():
             """Return how many /state messages a crash now would leave recoverable."""
             if storage == 'mcap':
-                return sum(1 for item in rec.read_unfinished(path) if item[0] == '/state')
+                return sum(1 for item in bag_recovery.read_unfinished(path) if item[0] == '/state')
             # A consistent read of the live database (shared lock): the committed rows.
             db = sqlite3.connect('file:{}?mode=ro'.format(next(path.glob('*.db3'))), uri=True)
             try:
@@ -349,7 +354,7 @@ def test_a_crash_leaves_a_recoverable_bag(storage, executor, probe, tmp_path):  
                              str(path)], env=child_env(), capture_output=True, text=True,
                             timeout=60)
     assert result.returncode == 0, result.stderr
-    recovered = path.with_name(path.name + rec.RECOVERED_SUFFIX)
+    recovered = path.with_name(path.name + bag_recovery.RECOVERED_SUFFIX)
     assert str(recovered) in result.stdout
     messages, connections = read(recovered)
     values = [int(m.vector.x) for _, m in messages['/state']]
@@ -366,23 +371,23 @@ def test_a_crash_leaves_a_recoverable_bag(storage, executor, probe, tmp_path):  
 
 
 def test_recover_refuses_what_is_not_an_unfinished_bag(tmp_path):
-    with pytest.raises(rec.RecoveryError, match='not a directory'):
-        rec.recover(tmp_path / 'missing')
-    with pytest.raises(rec.RecoveryError, match='0 .mcap/.db3 files'):
-        rec.recover(tmp_path)
+    with pytest.raises(bag_recovery.RecoveryError, match='not a directory'):
+        bag_recovery.recover(tmp_path / 'missing')
+    with pytest.raises(bag_recovery.RecoveryError, match='0 .mcap/.db3 files'):
+        bag_recovery.recover(tmp_path)
     (tmp_path / 'x.mcap').write_bytes(b'not mcap')
-    with pytest.raises(rec.RecoveryError, match='bad magic'):
-        rec.recover(tmp_path, tmp_path / 'out')
+    with pytest.raises(bag_recovery.RecoveryError, match='bad magic'):
+        bag_recovery.recover(tmp_path, tmp_path / 'out')
     assert not (tmp_path / 'out').exists()
 
 
 def test_qos_conversion_and_adaptation():
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
-    assert rec.adapted_qos([reliable], 50).reliability == ReliabilityPolicy.RELIABLE
-    assert rec.adapted_qos([reliable, best_effort], 50).reliability == \
+    assert bag_qos.adapted_qos([reliable], 50).reliability == ReliabilityPolicy.RELIABLE
+    assert bag_qos.adapted_qos([reliable, best_effort], 50).reliability == \
         ReliabilityPolicy.BEST_EFFORT
-    assert rec.adapted_qos([reliable], 50).depth == 50
-    qos = rec.to_rosbags_qos(reliable)
+    assert bag_qos.adapted_qos([reliable], 50).depth == 50
+    qos = bag_qos.to_rosbags_qos(reliable)
     assert qos.reliability == QosReliability.RELIABLE and qos.depth == 10
     assert qos.durability == QosDurability.VOLATILE

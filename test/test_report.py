@@ -31,11 +31,12 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from ros_helpers import child_env, fresh_context, spin_until
 from rosbags.rosbag2 import Reader
-from t3mpc_ros.bags import report
+from t3mpc_ros.bags import (recovery as bag_recovery, report, topics as bag_topics,
+                            writer as bag_writer)
 from t3mpc_ros.cli import report as report_cli
 from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.scenario import scenario_from_mapping, with_overrides
-from t3mpc_ros.nodes import recorder as rec
+from t3mpc_ros.graph import recording
 from t3mpc_ros.nodes.common import FINAL_KEY, QOS_DATA
 from t3mpc_ros.nodes.layouts import estimate_message
 from t3mpc_ros.nodes.messages import seconds_to_stamp
@@ -88,7 +89,7 @@ def run(tmp_path_factory):
     scenario_file.write_text(yaml.safe_dump(mapping), encoding='utf-8')
     # state subscribers: estimator, controller, the probe below and the recorders.
     files = _write_params(scenario, work, 3 + len(STORAGES))
-    recorders = {storage: subprocess.Popen(rec.recorder_command(
+    recorders = {storage: subprocess.Popen(recording.recorder_command(
         work / storage, ['/'], use_sim_time=True, scenario_file=scenario_file,
         storage=storage, node_name='recorder_' + storage), env=child_env(), cwd=work,
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for storage in STORAGES}
@@ -105,7 +106,7 @@ def run(tmp_path_factory):
                 QOS_DATA)
             try:
                 assert spin_until(spinner, lambda: all(
-                    rec.recorder_ready(probe, ['/'], 'recorder_' + s) for s in STORAGES))
+                    recording.recorder_ready(probe, ['/'], 'recorder_' + s) for s in STORAGES))
                 for stage in (NODES[:-1], NODES[-1:]):
                     for node in stage:
                         nodes.append(subprocess.Popen(
@@ -131,7 +132,7 @@ def run(tmp_path_factory):
     assert codes == dict.fromkeys(STORAGES, 0)
     bags = {}
     for storage in STORAGES:
-        (bags[storage],) = rec.recordings(work / storage)
+        (bags[storage],) = recording.recordings(work / storage)
     return work, bags
 
 
@@ -182,7 +183,7 @@ def test_bag_holds_every_sample_in_order(storage, run):
     samples, stamps = {}, {}
     with Reader(bags[storage]) as reader:
         for conn, stamp, raw in reader.messages():
-            msg = rec.TYPESTORE.deserialize_cdr(raw, conn.msgtype)
+            msg = bag_writer.TYPESTORE.deserialize_cdr(raw, conn.msgtype)
             stamps.setdefault(conn.topic, []).append(stamp)
             if conn.msgtype == 'geometry_msgs/msg/Vector3Stamped':
                 t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
@@ -225,7 +226,7 @@ def test_bag_holds_exactly_what_the_nodes_published(storage, run, tmp_path):
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
             if conn.topic != '/diagnostics':
                 continue
-            for status in rec.TYPESTORE.deserialize_cdr(raw, conn.msgtype).status:
+            for status in bag_writer.TYPESTORE.deserialize_cdr(raw, conn.msgtype).status:
                 values = status_values(status)
                 if status.name in NODE_STATUSES and values.get(FINAL_KEY) is True:
                     assert status.name not in finals, status.name      # one final each
@@ -291,7 +292,7 @@ def test_report_reads_a_bag_where_rclpy_cannot_be_imported(run, simulated, tmp_p
 
 def _copy_messages(bag, out, keep):
     """Write the chosen topics of a bag into a new one with BagWriter (no scenario)."""
-    writer = rec.BagWriter(out, 'mcap', scenario=None)
+    writer = bag_writer.BagWriter(out, 'mcap', scenario=None)
     with Reader(bag) as reader:
         for conn, stamp, raw in reader.messages():
             if keep(conn.topic):
@@ -345,7 +346,7 @@ def test_a_bag_without_scenario_needs_one(run, simulated, tmp_path, capsys):
     _, bags = run
     scenario, expected = simulated
     plain = _copy_messages(bags['mcap'], tmp_path / 'plain',
-                           lambda t: t != rec.SCENARIO_TOPIC)
+                           lambda t: t != bag_topics.SCENARIO_TOPIC)
     _fails([plain], capsys, 'holds no scenario', '--scenario')
     scenario_file = tmp_path / 'run.yaml'
     scenario_file.write_text(yaml.safe_dump(_scenario_mapping()))
@@ -359,23 +360,23 @@ def test_a_bag_without_scenario_needs_one(run, simulated, tmp_path, capsys):
 def test_split_and_recovered_parts_are_read_as_one_run(run, simulated, tmp_path):
     _, bags = run
     scenario, expected = simulated
-    writer = rec.BagWriter(tmp_path, 'mcap', split_bytes=20000,
-                           scenario=yaml.safe_dump(_scenario_mapping()))
+    writer = bag_writer.BagWriter(tmp_path, 'mcap', split_bytes=20000,
+                                  scenario=yaml.safe_dump(_scenario_mapping()))
     with Reader(bags['mcap']) as reader:
         for conn, stamp, raw in reader.messages():
-            if conn.topic != rec.SCENARIO_TOPIC:
+            if conn.topic != bag_topics.SCENARIO_TOPIC:
                 writer.write(conn.topic, conn.msgtype, bytes(raw), stamp)
     writer.close()
     assert len(writer.parts) >= 3
     # Make the middle part look crashed-then-recovered: report takes NAME_recovered.
     middle = writer.parts[1]
-    middle.rename(middle.with_name(middle.name + rec.RECOVERED_SUFFIX))
+    middle.rename(middle.with_name(middle.name + bag_recovery.RECOVERED_SUFFIX))
     middle.mkdir()
     (middle / (middle.name + '.mcap')).write_bytes(b'\x89MCAP0\r\n')
     (result,) = report.report_bag(writer.path, tmp_path / 'out', plots=False)['results']
     for key in COMPARED:
         assert _close(result[key], expected[key]), key
-    shutil.rmtree(middle.with_name(middle.name + rec.RECOVERED_SUFFIX))
+    shutil.rmtree(middle.with_name(middle.name + bag_recovery.RECOVERED_SUFFIX))
     with pytest.raises(report.ReportError, match='recorder --recover'):
         report.report_bag(writer.path, tmp_path / 'out2', plots=False)
 

@@ -1,1 +1,6 @@
-"""Bags of a run without rclpy: the reader and the report (the recorder node writes them)."""
+"""
+Bags of a run: topics, QoS, the writer and recovery (the recorder's), the reader and report.
+
+The reader and the report need no rclpy (``report`` runs where rclpy cannot be imported);
+the writer and the QoS conversion take rclpy's QoS profiles.
+"""

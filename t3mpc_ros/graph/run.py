@@ -331,7 +331,7 @@ def _fallbacks_note(result) -> str:
 def _start_recorder(args, recorder, monitor_node, executor, spaces, out, lockstep, limit,
                     start, interrupted) -> Optional[str]:
     """Start the recorder and wait until it has subscribed; return a failure or None."""
-    from t3mpc_ros.nodes.recorder import recorder_command, recorder_ready
+    from t3mpc_ros.graph.recording import recorder_command, recorder_ready
     recorder.start('recorder', recorder_command(
         Path(args.record), spaces, use_sim_time=lockstep, storage=args.storage,
         scenario_file=out / 'params' / 'scenario.yaml', state_last=True))
@@ -349,7 +349,7 @@ def _report(args) -> Optional[str]:
     """Write the report of the newest recording under --record; return a failure or None."""
     from t3mpc_ros.bags.reader import ReportError
     from t3mpc_ros.bags.report import report_bag
-    from t3mpc_ros.nodes.recorder import recordings
+    from t3mpc_ros.graph.recording import recordings
     bags = recordings(Path(args.record))
     if not bags:
         return 'no recording found under {}'.format(args.record)

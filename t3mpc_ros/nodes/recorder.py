@@ -77,70 +77,32 @@ message up to the last flush, i.e. all but at most the last ``flush_period`` sec
 recording.
 """
 
-import datetime
 import importlib
-import os
 from pathlib import Path
 import re
-import shutil
 import sqlite3
-import struct
 import sys
-import tempfile
-from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
-                                QosReliability, QosTime)
-from rosbags.rosbag2 import Writer, WriterError
-from rosbags.rosbag2.enums import StoragePlugin
-from rosbags.rosbag2.metadata import parse_qos
-from rosbags.rosbag2.storage_mcap import McapWriter
-from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
-from rosbags.typesys import get_typestore, Stores
+from rclpy.qos import QoSProfile
+from rosbags.interfaces import Qos
+from rosbags.rosbag2 import WriterError
 
+from t3mpc_ros.bags.qos import adapted_qos, documented_qos, OFFERED_DEPTH, to_rosbags_qos
+from t3mpc_ros.bags.recovery import recover, RecoveryError
+from t3mpc_ros.bags.topics import (DEFAULT_TOPICS, expected_topics, robot_topic, ROBOT_TOPICS,
+                                   state_namespace, TopicFilter)
+from t3mpc_ros.bags.writer import BagWriter, STORAGES, TYPESTORE
 from t3mpc_ros.cli.parser import OneLineParser
 from t3mpc_ros.nodes.common import Diagnostics, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
-
-#: The t3mpc_ros topics of one robot (relative names) and their types (docs/graph.md).
-ROBOT_TOPICS: Dict[str, str] = {
-    'state': 'geometry_msgs/msg/Vector3Stamped',
-    'odom': 'nav_msgs/msg/Odometry',
-    'reference': 'geometry_msgs/msg/Vector3Stamped',
-    'reference_preview': 'std_msgs/msg/Float64MultiArray',
-    'estimate': 'std_msgs/msg/Float64MultiArray',
-    'control': 'geometry_msgs/msg/Vector3Stamped',
-    'cmd_vel': 'geometry_msgs/msg/TwistStamped',
-    'truth': 'std_msgs/msg/Float64MultiArray',
-}
-#: The global topics the graph uses.
-GLOBAL_TOPICS: Dict[str, str] = {
-    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
-    '/clock': 'rosgraph_msgs/msg/Clock',
-}
-DEFAULT_TOPICS = list(ROBOT_TOPICS) + list(GLOBAL_TOPICS)
-#: Bag-only topic holding the scenario YAML (std_msgs/String), written by the recorder.
-SCENARIO_TOPIC = '/t3mpc_ros/scenario'
-SCENARIO_TYPE = 'std_msgs/msg/String'
-SCENARIO_KEY = 't3mpc_ros.scenario'
-STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
-BAG_VERSION = 9                 # rosbag2 metadata version of Jazzy
-RECOVERED_SUFFIX = '_recovered'
 DIAGNOSTICS_PERIOD = 1.0        # [s, wall]
 #: state_last: the topics of a namespace heard before its state is subscribed (the writers
 #: of the other nodes; the plant's own writers, state and truth, are matched by the plant).
 STATE_AFTER = ('reference', 'estimate', 'control')
 STATE_AFTER_PERIOD = 0.02       # [s, wall] between checks while a state waits
-
-#: rosbags' type definitions for Jazzy: message definitions and RIHS01 hashes for the bag.
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-
-# QoS of the eager subscriptions (what the topics are published with, docs/graph.md); the
-# depth is the recorder's queue_depth.  /clock: the plant publishes it RELIABLE (depth 10).
-_OFFERED_DEPTH = 10
 
 
 def _regex_reason(value: str) -> Optional[str]:
@@ -206,124 +168,12 @@ SPECS = [
               'nodes, so not even their first messages are lost to discovery; false: at '
               'start-up', read_only=True),
 ]
-
-
 # --------------------------------------------------------------------------------------------
 # Topic selection
 # --------------------------------------------------------------------------------------------
-
-class TopicFilter:
-    """
-    Decide which topics are recorded.
-
-    :param topics: names to record; without a leading ``/`` a name matches that last
-        component in any namespace, with it the absolute name only.
-    :param regex: if not empty, used instead of ``topics``: a topic is recorded when the
-        regex matches its whole name (``re.fullmatch``).
-    """
-
-    def __init__(self, topics: Sequence[str], regex: str = ''):
-        self.absolute = {t for t in topics if t.startswith('/')}
-        self.relative = {t for t in topics if not t.startswith('/')}
-        self.regex = re.compile(regex) if regex else None
-
-    def __call__(self, name: str) -> bool:
-        """Return whether topic ``name`` (fully qualified) is recorded."""
-        if self.regex is not None:
-            return self.regex.fullmatch(name) is not None
-        if name in self.absolute:
-            return True
-        return any(name == '/' + rel or name.endswith('/' + rel) for rel in self.relative)
-
-
-def _topic(ns: str, name: str) -> str:
-    ns = '' if ns in ('', '/') else ns.rstrip('/')
-    return '{}/{}'.format(ns, name)
-
-
-def _state_namespace(topic: str) -> Optional[str]:
-    """Return the namespace of a robot's ``state`` topic (``'/'`` for ``/state``), else None."""
-    if topic == '/state':
-        return '/'
-    if topic.endswith('/state'):
-        return topic[:-len('/state')]
-    return None
-
-
-def expected_topics(namespaces: Sequence[str],
-                    selected: Optional[Callable[[str], bool]] = None) -> List[Tuple[str, str]]:
-    """
-    Return the (topic, type) pairs subscribed at start-up for these robot namespaces.
-
-    The global topics come first and every ``state`` topic last (see the module docstring).
-
-    :param namespaces: robot namespaces, ``'/'`` or ``''`` for the root namespace.
-    :param selected: topic filter (default: all of them).
-    """
-    pairs = list(GLOBAL_TOPICS.items())
-    for ns in namespaces:
-        pairs += [(_topic(ns, name), kind) for name, kind in ROBOT_TOPICS.items()
-                  if name != 'state']
-    pairs += [(_topic(ns, 'state'), ROBOT_TOPICS['state']) for ns in namespaces]
-    seen, out = set(), []
-    for pair in pairs:
-        if pair not in seen and (selected is None or selected(pair[0])):
-            seen.add(pair)
-            out.append(pair)
-    return out
-
-
 # --------------------------------------------------------------------------------------------
 # QoS conversion
 # --------------------------------------------------------------------------------------------
-
-def _enum(kind, policy) -> object:
-    """Map an rclpy QoS policy enum to the rosbags enum of the same name (UNKNOWN if none)."""
-    return kind.__members__.get(getattr(policy, 'name', ''), kind.UNKNOWN)
-
-
-def _qos_time(duration) -> QosTime:
-    nanoseconds = int(duration.nanoseconds)
-    return QosTime(nanoseconds // 1_000_000_000, nanoseconds % 1_000_000_000)
-
-
-def to_rosbags_qos(profile: QoSProfile) -> Qos:
-    """
-    Return an rclpy QoS profile as a rosbags :class:`~rosbags.interfaces.Qos`.
-
-    Durations keep their nanoseconds (rmw's "infinite", 2^63 - 1 ns, becomes
-    sec 9223372036, nsec 854775807, as rosbag2 writes it).
-    """
-    return Qos(history=_enum(QosHistory, profile.history), depth=int(profile.depth),
-               reliability=_enum(QosReliability, profile.reliability),
-               durability=_enum(QosDurability, profile.durability),
-               deadline=_qos_time(profile.deadline), lifespan=_qos_time(profile.lifespan),
-               liveliness=_enum(QosLiveliness, profile.liveliness),
-               liveliness_lease_duration=_qos_time(profile.liveliness_lease_duration),
-               avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
-
-
-def _documented_qos(depth: int) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-
-
-def adapted_qos(offered: Sequence[QoSProfile], depth: int) -> QoSProfile:
-    """
-    Return the subscription QoS that matches every offered profile (as ``ros2 bag`` does).
-
-    RELIABLE only if every publisher is RELIABLE, TRANSIENT_LOCAL only if every one is;
-    otherwise BEST_EFFORT / VOLATILE, which every publisher serves.
-    """
-    reliable = bool(offered) and all(
-        p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
-    latched = bool(offered) and all(
-        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered)
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
 
 def message_class(msgtype: str):
@@ -333,169 +183,9 @@ def message_class(msgtype: str):
         raise ValueError('{!r} is not a type name like pkg/msg/Name'.format(msgtype))
     module = importlib.import_module('{}.{}'.format(parts[0], parts[1]))
     return getattr(module, parts[2])
-
-
 # --------------------------------------------------------------------------------------------
 # Bag writing (no rclpy)
 # --------------------------------------------------------------------------------------------
-
-def _stamp_name(prefix: str) -> str:
-    return '{}_{}'.format(prefix, datetime.datetime.now().strftime('%Y%m%d_%H%M%S_%f'))
-
-
-class BagWriter:
-    """
-    Write messages into a fresh recording directory, in parts when split limits are set.
-
-    :param parent: directory under which the recording directory is created (made if
-        needed).
-    :param storage: ``'mcap'`` or ``'sqlite3'``.
-    :param prefix: name prefix of the recording directory.
-    :param split_bytes: start a new part when a part would exceed this many message bytes
-        (0: never).
-    :param split_ns: start a new part when a message is this many ns after the part's
-        first one (0: never).
-    :param scenario: scenario YAML text stored in every part, or None.
-    :param start_ns: time stamp of the scenario message of the first part [ns].
-    :raises OSError: when the directory cannot be created.
-    """
-
-    def __init__(self, parent: Path, storage: str = 'mcap', prefix: str = 't3mpc',
-                 split_bytes: int = 0, split_ns: int = 0, scenario: Optional[str] = None,
-                 start_ns: int = 0):
-        if storage not in STORAGES:
-            raise ValueError('storage {!r} is not one of {}'.format(storage, ', '.join(STORAGES)))
-        self.parent = Path(parent)
-        self.storage = storage
-        self.split_bytes = int(split_bytes)
-        self.split_ns = int(split_ns)
-        self.scenario = scenario
-        self.split = self.split_bytes > 0 or self.split_ns > 0
-        self.parts: List[Path] = []
-        self.counts: Dict[str, int] = {}        # topic -> messages written, over all parts
-        self.messages = 0
-        self.closed = False
-        self._writer: Optional[Writer] = None
-        self._connections = {}
-        self._part_bytes = 0
-        self._part_start: Optional[int] = None
-        self._dirty = False
-        self.parent.mkdir(parents=True, exist_ok=True)
-        stem = _stamp_name(prefix)
-        if self.split:
-            self.path = self._fresh(lambda p: p.mkdir(), stem)
-            self._open_part(start_ns)
-        else:
-            self.path = self._fresh(self._open_writer, stem)
-            self._after_open(start_ns)
-
-    def _fresh(self, create: Callable[[Path], None], stem: str) -> Path:
-        """Create the first free ``stem``, ``stem_1``, ... (atomically: mkdir) and return it."""
-        for i in range(1000):
-            path = self.parent / (stem if i == 0 else '{}_{}'.format(stem, i))
-            try:
-                create(path)
-            except (FileExistsError, WriterError):
-                if path.exists():
-                    continue
-                raise
-            return path
-        raise FileExistsError('no free name {}_N under {}'.format(stem, self.parent))
-
-    def _open_writer(self, path: Path) -> None:
-        writer = Writer(path, version=BAG_VERSION, storage_plugin=STORAGES[self.storage])
-        writer.open()           # mkdir: raises WriterError if the path appeared meanwhile
-        self._writer = writer
-        self.parts.append(path)
-
-    def _open_part(self, start_ns: int) -> None:
-        name = '{}_{:04d}'.format(self.path.name, len(self.parts))
-        self._open_writer(self.path / name)
-        self._after_open(start_ns)
-
-    def _after_open(self, start_ns: int) -> None:
-        self._connections = {}
-        self._part_bytes = 0
-        self._part_start = None
-        if self.scenario is not None:
-            self._writer.set_custom_data(SCENARIO_KEY, self.scenario)
-            qos = to_rosbags_qos(QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-            conn = self._writer.add_connection(SCENARIO_TOPIC, SCENARIO_TYPE,
-                                               typestore=TYPESTORE, offered_qos_profiles=[qos])
-            text = TYPESTORE.types[SCENARIO_TYPE](data=self.scenario)
-            self._writer.write(conn, int(start_ns),
-                               bytes(TYPESTORE.serialize_cdr(text, SCENARIO_TYPE)))
-            self._dirty = True
-
-    @property
-    def bag_path(self) -> Path:
-        """Return the path to hand to ``report``: the bag, or the folder of its parts."""
-        return self.path
-
-    def write(self, topic: str, msgtype: str, data: bytes, timestamp: int,
-              offered: Callable[[], Sequence[Qos]] = tuple) -> None:
-        """
-        Write one serialized message.
-
-        :param topic: topic name.
-        :param msgtype: type name (``geometry_msgs/msg/Vector3Stamped``), known to TYPESTORE.
-        :param data: CDR bytes (with the 4-byte encapsulation header, as rclpy gives them).
-        :param timestamp: bag time stamp [ns].
-        :param offered: returns the offered QoS profiles; called when the topic's connection
-            is added to the current part (its first message there).
-        """
-        if self.closed:
-            raise WriterError('bag {} is closed'.format(self.path))
-        if self.split and self._part_start is not None and (
-                (self.split_bytes and self._part_bytes + len(data) > self.split_bytes) or
-                (self.split_ns and timestamp - self._part_start >= self.split_ns)):
-            self._writer.close()
-            self._open_part(timestamp)
-        key = (topic, msgtype)
-        conn = self._connections.get(key)
-        if conn is None:
-            conn = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE,
-                                               offered_qos_profiles=list(offered()))
-            self._connections[key] = conn
-        self._writer.write(conn, int(timestamp), data)
-        if self._part_start is None:
-            self._part_start = int(timestamp)
-        self._part_bytes += len(data)
-        self.counts[topic] = self.counts.get(topic, 0) + 1
-        self.messages += 1
-        self._dirty = True
-
-    def flush(self) -> None:
-        """
-        Make everything written so far durable (what survives a crash).
-
-        rosbags 0.11 has no public flush: for mcap the pending chunk (kept in memory up to
-        1 MiB) is closed into the file, which is flushed and fsynced; for sqlite3 the open
-        transaction is committed (rosbags commits only on close).
-        """
-        if self.closed or not self._dirty:
-            return
-        storage = self._writer.storage
-        if isinstance(storage, McapWriter):
-            if storage.chunk.msgs:
-                storage.close_chunk()
-            storage.bio.flush()
-            os.fsync(storage.bio.fileno())
-        elif isinstance(storage, Sqlite3Writer):
-            storage.conn.commit()
-        self._dirty = False
-
-    def close(self) -> None:
-        """Close the current part (writes its summary and metadata.yaml); idempotent."""
-        if self.closed:
-            return
-        self.closed = True
-        writer, self._writer = self._writer, None
-        try:
-            writer.close()
-        except (OSError, WriterError):
-            writer.abort()
-            raise
 
 
 # --------------------------------------------------------------------------------------------
@@ -537,11 +227,11 @@ class RecorderNode(Node):
             # namespace -> its state topic, while the state subscription waits (state_last)
             self.pending_state: Dict[str, str] = {}
             for topic, msgtype in expected_topics(values['namespaces'], self.filter):
-                ns = _state_namespace(topic)
+                ns = state_namespace(topic)
                 if self.state_after and ns is not None:
                     self.pending_state[ns] = topic
                     continue
-                self._subscribe(topic, msgtype, _documented_qos(self.depth))
+                self._subscribe(topic, msgtype, documented_qos(self.depth))
             self._state_timer = None
             if self.pending_state:
                 self._state_timer = self.create_timer(
@@ -573,9 +263,9 @@ class RecorderNode(Node):
     def _subscribe_state_when_heard(self) -> None:
         """Subscribe each pending ``state`` once its namespace's STATE_AFTER topics are heard."""
         for ns, state_topic in list(self.pending_state.items()):
-            if all(self._heard(_topic(ns, name)) for name in self.state_after):
+            if all(self._heard(robot_topic(ns, name)) for name in self.state_after):
                 del self.pending_state[ns]
-                self._subscribe(state_topic, ROBOT_TOPICS['state'], _documented_qos(self.depth))
+                self._subscribe(state_topic, ROBOT_TOPICS['state'], documented_qos(self.depth))
                 self.get_logger().info('subscribed {}: {} matched'.format(
                     state_topic, ', '.join(self.state_after)))
         if not self.pending_state:
@@ -618,7 +308,7 @@ class RecorderNode(Node):
         offered = [to_rosbags_qos(info.qos_profile)
                    for info in self.get_publishers_info_by_topic(topic)
                    if info.topic_type == msgtype]
-        return offered or [to_rosbags_qos(_documented_qos(_OFFERED_DEPTH))]
+        return offered or [to_rosbags_qos(documented_qos(OFFERED_DEPTH))]
 
     # ------------------------------------------------------------------ writing
     def _on_message(self, key: Tuple[str, str], data: bytes) -> None:
@@ -700,279 +390,12 @@ class RecorderNode(Node):
             'parts': len(self.bag.parts), 'storage': self.bag.storage,
             'subscriptions': len(self.subscriptions_by_key), 'skipped_topics': len(self.skipped),
             'clamped_stamps': self.clamped})
-
-
 # --------------------------------------------------------------------------------------------
 # Launching from bringup
 # --------------------------------------------------------------------------------------------
-
-def _yaml_string(text: str) -> str:
-    """Return text as a single-quoted YAML scalar (``-p name:=value`` parses YAML)."""
-    return "'{}'".format(str(text).replace("'", "''"))
-
-
-def recorder_command(out_dir, namespaces: Sequence[str], params_file=None, *,
-                     use_sim_time: bool = False, scenario_file=None,
-                     storage: Optional[str] = None, node_name: str = 'recorder',
-                     state_last: bool = False, python: str = sys.executable) -> List[str]:
-    """
-    Return the argv that starts the recorder as a child process.
-
-    ``python -m t3mpc_ros.nodes.recorder --ros-args -r __node:=NAME [--params-file FILE]
-    -p output_dir:=DIR -p namespaces:=[...] [-p use_sim_time:=true] ...``; ``-p`` values
-    win over the parameter file.  Start it before the graph and wait for
-    :func:`recorder_ready` before starting the nodes (see the module docstring).
-
-    :param out_dir: directory under which the bag directory is created.
-    :param namespaces: robot namespaces (``''`` or ``'/'`` for the root namespace).
-    :param params_file: optional parameter file (keyed ``/**/recorder`` or the node name).
-    :param use_sim_time: stamp with sim time (lockstep runs).
-    :param scenario_file: scenario YAML to store in the bag for ``report``.
-    :param storage: ``'mcap'`` (default) or ``'sqlite3'``.
-    :param node_name: node name (two recorders need two names).
-    :param state_last: set the ``state_last`` parameter (see the module docstring).
-    :param python: interpreter to run.
-    """
-    spaces = [ns if ns not in ('', '/') else '/' for ns in namespaces] or ['/']
-    cmd = [python, '-m', 't3mpc_ros.nodes.recorder', '--ros-args', '-r',
-           '__node:=' + node_name]
-    if params_file is not None:
-        cmd += ['--params-file', str(params_file)]
-    cmd += ['-p', 'output_dir:=' + _yaml_string(out_dir),
-            '-p', 'namespaces:=[{}]'.format(', '.join(_yaml_string(ns) for ns in spaces))]
-    if use_sim_time:
-        cmd += ['-p', 'use_sim_time:=true']
-    if state_last:
-        cmd += ['-p', 'state_last:=true']
-    if scenario_file is not None:
-        cmd += ['-p', 'scenario_file:=' + _yaml_string(scenario_file)]
-    if storage is not None:
-        cmd += ['-p', 'storage:=' + _yaml_string(storage)]
-    return cmd
-
-
-def recorder_ready(node: Node, namespaces: Sequence[str], node_name: str = 'recorder',
-                   selected: Optional[Callable[[str], bool]] = None,
-                   state_last: bool = False) -> bool:
-    """
-    Return whether the recorder's start-up subscriptions are visible in the graph.
-
-    Call it from any node (e.g. bringup's monitor) in a spin loop after starting the
-    recorder and before starting the graph's nodes.  It checks every (topic, type) of
-    :func:`expected_topics` for a subscription of the node named ``node_name``.
-
-    :param node: a node of the caller's context (its graph cache is used).
-    :param namespaces: the namespaces given to :func:`recorder_command`.
-    :param node_name: the recorder's node name.
-    :param selected: the recorder's :class:`TopicFilter` if it was started with other
-        ``topics`` / ``regex`` than the defaults.
-    :param state_last: the recorder runs with ``state_last``: its ``state`` subscriptions
-        come later, so they are not waited for.
-    """
-    for topic, _ in expected_topics(namespaces, selected):
-        if state_last and _state_namespace(topic) is not None:
-            continue
-        if not any(info.node_name == node_name
-                   for info in node.get_subscriptions_info_by_topic(topic)):
-            return False
-    return True
-
-
-def recordings(out_dir) -> List[Path]:
-    """Return the recording directories under out_dir, oldest first (by their time stamp)."""
-    out = Path(out_dir)
-    if not out.is_dir():
-        return []
-    pattern = re.compile(r'.+_\d{8}_\d{6}_\d{6}(_\d+)?$')
-    return sorted((p for p in out.iterdir() if p.is_dir() and pattern.match(p.name)),
-                  key=lambda p: re.sub(r'^.*?_(\d{8}_\d{6}_\d{6})', r'\1', p.name))
-
-
 # --------------------------------------------------------------------------------------------
 # Recovery of a bag that was not closed
 # --------------------------------------------------------------------------------------------
-
-class RecoveryError(Exception):
-    """The path is not an unfinished bag, or its data cannot be read."""
-
-
-_MCAP_MAGIC = b'\x89MCAP0\r\n'
-
-
-def _str(buf: bytes, pos: int) -> Tuple[str, int]:
-    (size,) = struct.unpack_from('<I', buf, pos)
-    return buf[pos + 4:pos + 4 + size].decode('utf-8'), pos + 4 + size
-
-
-def _records(buf: bytes, pos: int) -> Iterator[Tuple[int, bytes]]:
-    """Yield (opcode, body) of the complete MCAP records from pos; stop at a cut one."""
-    while pos + 9 <= len(buf):
-        opcode = buf[pos]
-        (size,) = struct.unpack_from('<Q', buf, pos + 1)
-        end = pos + 9 + size
-        if end > len(buf):
-            return              # the crash cut this record
-        yield opcode, buf[pos + 9:end]
-        pos = end
-
-
-def _mcap_messages(path: Path):
-    """
-    Yield ('schema'|'channel'|'message', ...) items of the complete records of a .mcap.
-
-    Handles what rosbags' writer writes: schema, channel and message records inside
-    uncompressed chunks (and, for robustness, at the top level); stops at the footer or at
-    the first incomplete record.
-    """
-    buf = path.read_bytes()
-    if not buf.startswith(_MCAP_MAGIC):
-        raise RecoveryError('{} is not an MCAP file (bad magic)'.format(path))
-
-    def inner(records):
-        for opcode, body in records:
-            if opcode == 0x03:                  # schema: id, name, encoding, data
-                (sid,) = struct.unpack_from('<H', body, 0)
-                name, pos = _str(body, 2)
-                _, pos = _str(body, pos)
-                yield 'schema', sid, name
-            elif opcode == 0x04:                # channel: id, schema id, topic, enc, meta
-                cid, sid = struct.unpack_from('<HH', body, 0)
-                topic, pos = _str(body, 4)
-                _, pos = _str(body, pos)
-                (size,) = struct.unpack_from('<I', body, pos)
-                meta, end, pos = {}, pos + 4 + size, pos + 4
-                while pos < end:
-                    key, pos = _str(body, pos)
-                    meta[key], pos = _str(body, pos)
-                yield 'channel', cid, sid, topic, meta.get('offered_qos_profiles', '')
-            elif opcode == 0x05:                # message: channel, sequence, log time, ...
-                cid, _, log_time, _ = struct.unpack_from('<HIQQ', body, 0)
-                yield 'message', cid, log_time, body[22:]
-            elif opcode == 0x06:                # chunk
-                pos = 28
-                compression, pos = _str(body, pos)
-                (size,) = struct.unpack_from('<Q', body, pos)
-                if compression:
-                    raise RecoveryError('{}: compressed chunks ({}) are not supported'.format(
-                        path, compression))
-                data = body[pos + 8:pos + 8 + size]
-                yield from inner(_records(data, 0))
-            elif opcode in (0x02, 0x0F):        # footer / data end: the file was closed
-                return
-
-    yield from inner(_records(buf, len(_MCAP_MAGIC)))
-
-
-def _read_mcap(path: Path):
-    schemas, channels = {}, {}
-    for item in _mcap_messages(path):
-        if item[0] == 'schema':
-            schemas[item[1]] = item[2]
-        elif item[0] == 'channel':
-            _, cid, sid, topic, qos = item
-            channels[cid] = (topic, schemas.get(sid, ''), qos)
-        elif item[1] in channels:
-            topic, msgtype, qos = channels[item[1]]
-            yield topic, msgtype, qos, item[2], item[3]
-
-
-def _read_sqlite(path: Path):
-    # Open a copy: the crash left a hot rollback journal; sqlite rolls the uncommitted
-    # transaction back on open, which needs write access, and the original stays as it is.
-    with tempfile.TemporaryDirectory() as tmp:
-        copy = Path(tmp) / path.name
-        shutil.copy2(path, copy)
-        journal = path.with_name(path.name + '-journal')
-        if journal.exists():
-            shutil.copy2(journal, copy.with_name(copy.name + '-journal'))
-        conn = sqlite3.connect(str(copy))
-        try:
-            topics = {row[0]: row[1:] for row in conn.execute(
-                'SELECT id, name, type, offered_qos_profiles FROM topics')}
-            for topic_id, stamp, data in conn.execute(
-                    'SELECT topic_id, timestamp, data FROM messages ORDER BY id'):
-                if topic_id in topics:
-                    name, msgtype, qos = topics[topic_id]
-                    yield name, msgtype, qos, int(stamp), bytes(data)
-        finally:
-            conn.close()
-
-
-def _storage_file(path: Path) -> Path:
-    if not path.is_dir():
-        raise RecoveryError('{} is not a directory'.format(path))
-    if (path / 'metadata.yaml').exists():
-        raise RecoveryError('{} has a metadata.yaml: it was closed and needs no '
-                            'recovery'.format(path))
-    files = sorted(path.glob('*.mcap')) + sorted(path.glob('*.db3'))
-    if len(files) != 1:
-        raise RecoveryError('{} holds {} .mcap/.db3 files; expected the one a recorder '
-                            'writes'.format(path, len(files)))
-    return files[0]
-
-
-def read_unfinished(path) -> Iterator[Tuple[str, str, str, int, bytes]]:
-    """
-    Yield the recoverable messages of an unfinished bag, in the order they were written.
-
-    :param path: the bag directory left by a crashed recorder (no metadata.yaml).
-    :returns: iterator of (topic, type, offered QoS YAML, stamp [ns], CDR bytes).
-    :raises RecoveryError: not an unfinished bag.
-    """
-    source = _storage_file(Path(path))
-    reader = _read_mcap if source.suffix == '.mcap' else _read_sqlite
-    yield from reader(source)
-
-
-def recover(path, out: Optional[Path] = None) -> Tuple[Path, int]:
-    """
-    Rewrite an unfinished bag (no metadata.yaml) into a new complete bag.
-
-    :param path: the bag directory left by a crashed recorder (holding ``NAME.mcap`` or
-        ``NAME.db3``).
-    :param out: the new bag directory (default ``PATH_recovered``); must not exist.
-    :returns: (new bag path, number of messages recovered).
-    :raises RecoveryError: not an unfinished bag, nothing readable, or ``out`` exists.
-    """
-    path = Path(path)
-    source = _storage_file(path)
-    out = Path(out) if out is not None else path.with_name(path.name + RECOVERED_SUFFIX)
-    if out.exists():
-        raise RecoveryError('{} exists already; remove it or choose another --out'.format(out))
-    storage = 'mcap' if source.suffix == '.mcap' else 'sqlite3'
-    writer = Writer(out, version=BAG_VERSION, storage_plugin=STORAGES[storage])
-    count = 0
-    try:
-        writer.open()
-        connections = {}
-        for topic, msgtype, qos, stamp, data in read_unfinished(path):
-            key = (topic, msgtype)
-            if key not in connections:
-                if msgtype not in TYPESTORE.fielddefs:
-                    connections[key] = None
-                else:
-                    connections[key] = writer.add_connection(
-                        topic, msgtype, typestore=TYPESTORE,
-                        offered_qos_profiles=parse_qos(qos) if qos else [])
-            if connections[key] is not None:
-                writer.write(connections[key], stamp, data)
-                count += 1
-        writer.close()
-    except (struct.error, UnicodeDecodeError, sqlite3.Error, RecoveryError) as err:
-        _discard(writer, out)
-        if isinstance(err, RecoveryError):
-            raise
-        raise RecoveryError('{}: unreadable data: {}'.format(source, err)) from None
-    except BaseException:
-        _discard(writer, out)
-        raise
-    return out, count
-
-
-def _discard(writer: Writer, out: Path) -> None:
-    """Abort a recovery and remove its output (created by it: it did not exist before)."""
-    writer.abort()
-    shutil.rmtree(out, ignore_errors=True)
 
 
 def recover_main(argv: Sequence[str]) -> int:
