@@ -18,6 +18,8 @@ import pytest
 from scipy import sparse
 from t3mpc_ros.bench import compute as bench_compute
 from t3mpc_ros.core import fuzzy
+from t3mpc_ros.core.fuzzy.compiled import pairwise_sum
+from t3mpc_ros.core.fuzzy.system import JACOBIAN_STEP
 from t3mpc_ros.core.mpc import PaperMPC, PaperMPCSettings
 from t3mpc_ros.core.mpc.qp import FastOSQP, OSQP_INFTY
 from t3mpc_ros.core.plants import (Disturbance, DisturbanceSettings, Term, UnknownDynamics,
@@ -28,7 +30,7 @@ from t3mpc_ros.core.plants import (Disturbance, DisturbanceSettings, Term, Unkno
 def test_pairwise_sum_adds_in_numpys_order(n):
     rng = np.random.default_rng(n)
     values = rng.normal(size=n) * np.exp(rng.uniform(-20.0, 20.0, n))
-    assert fuzzy._pairwise_sum(values.tolist()) == float(np.sum(values))
+    assert pairwise_sum(values.tolist()) == float(np.sum(values))
 
 
 @pytest.mark.parametrize('kind', ['t3', 'it2', 't1'])
@@ -82,7 +84,7 @@ def test_jacobian_equals_the_batched_central_difference_to_the_last_bit(kind, kw
     fast = set(system._exponent_list) <= {2.0, 0.5, 1.0}
     assert (system._compiled_jacobian is None) == (not fast or system.n_rules > 32)
     assert fast or (kind == 't3' and kwargs.get('alpha_lower') == 0.3)
-    h = fuzzy._JACOBIAN_STEP * system._scale
+    h = JACOBIAN_STEP * system._scale
     # Random points, signed zeros, centres and points beyond the clip range.
     points = np.vstack([np.random.default_rng(5).uniform(-3, 3, (40, n)), np.zeros((1, n)),
                         -np.zeros((1, n)), np.ones((1, n)), -np.ones((1, n)),
