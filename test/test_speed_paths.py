@@ -17,6 +17,8 @@ import osqp
 import pytest
 from scipy import sparse
 from t3mpc_ros.bench import compute as bench_compute
+from t3mpc_ros.bench import cores as bench_cores
+from t3mpc_ros.bench import peers as bench_peers
 from t3mpc_ros.core import fuzzy
 from t3mpc_ros.core.fuzzy.compiled import pairwise_sum
 from t3mpc_ros.core.fuzzy.system import JACOBIAN_STEP
@@ -254,7 +256,7 @@ def test_paper_bounds_in_place_equal_the_concatenated_ones(y):
 
 
 def test_core_at_a_revision_loads_beside_the_current_core():
-    old = bench_compute.core_at('HEAD')
+    old = bench_cores.core_at('HEAD')
     assert old.fuzzy is not fuzzy and old.fuzzy.__name__.startswith('bench_core_')
     x = np.array([0.3, -0.2, 0.5])
     assert np.allclose(old.fuzzy.FuzzySystem(old.fuzzy.FuzzySettings()).basis(x),
@@ -279,7 +281,7 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     for name in ('chaotic', 'robot_perturbed'):
         run = res['offline_run']['new'][name]
         assert run['steps'] == 150 and run['x_real_time'] > 0
-    peers = set(bench_compute.DENSE_SOLVERS)
+    peers = set(bench_peers.DENSE_SOLVERS)
     for size in ('ny=10', 'ny=20'):
         qp = res['paper_qp_solvers'][size]
         # Every peer solver, measured on every QP: a figure, an error against quadprog and
@@ -338,7 +340,7 @@ def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     assert '| do-mpc make_step (CasADi + IPOPT) |' in text and 'do-mpc / package: ' in text
     for name in names:
         assert '| {} |'.format(name) in text
-    for name in bench_compute.DENSE_SOLVERS:
+    for name in bench_peers.DENSE_SOLVERS:
         assert text.count('| {} |'.format(name)) == 3      # two paper-mode QPs and robot
     assert '| chaotic (150 samples) |' in text
 
@@ -358,7 +360,7 @@ def test_pyit2fls_on_the_same_rule_base_gives_the_packages_it2_with_nie_tan(alph
     system = fuzzy.FuzzySystem(settings)
     rng = np.random.default_rng(3)
     c = rng.uniform(-1.0, 1.0, system.n_rules)
-    tsk = bench_compute.pyit2fls_rule_base(settings, c)
+    tsk = bench_peers.pyit2fls_rule_base(settings, c)
     assert len(tsk.rules) == system.n_rules == 8
     est = fuzzy.OnlineEstimator(settings, fuzzy.EstimatorSettings())
     est._theta = np.concatenate([c, c])
@@ -366,7 +368,7 @@ def test_pyit2fls_on_the_same_rule_base_gives_the_packages_it2_with_nie_tan(alph
     # Inputs in the package's clip range [-2.95, 3.45] (pyit2fls does not clip).
     for x in rng.uniform(-2.95, 3.45, (60, 3)):
         d = {'x1': x[0], 'x2': x[1], 'x3': x[2]}
-        tsk.algorithm = bench_compute._nie_tan
+        tsk.algorithm = bench_peers._nie_tan
         nie_tan = tsk.evaluate(d)['f']
         assert abs(nie_tan - est.predict(x)) < 1e-12
         assert abs(nie_tan - system.output(x, np.concatenate([c, c]))) < 1e-12
@@ -387,9 +389,9 @@ def test_pyit2fls_on_the_same_rule_base_gives_the_packages_it2_with_nie_tan(alph
     # The two type reductions differ (by up to about 0.3 on this rule base) at most points.
     assert km_differs > 30
     with pytest.raises(ValueError, match='unit input scales'):
-        bench_compute.pyit2fls_rule_base(fuzzy.FuzzySettings(kind='t3'), c)
+        bench_peers.pyit2fls_rule_base(fuzzy.FuzzySettings(kind='t3'), c)
     with pytest.raises(ValueError, match='7 consequents for 8 rules'):
-        bench_compute.pyit2fls_rule_base(settings, c[:7])
+        bench_peers.pyit2fls_rule_base(settings, c[:7])
 
 
 def _rollout_reference(x0, ub, f0, g0, T, clip):
@@ -474,10 +476,10 @@ def test_robot_qps_condensed_for_the_dense_solvers_have_the_packages_solution():
     # With tight OSQP tolerances the package's first moves are the exact solutions of its
     # sparse QPs; quadprog on the condensed QPs must find the same moves.
     import quadprog
-    qps, times, statuses, _, n, m = bench_compute.record_robot_qps(
+    qps, times, statuses, _, n, m = bench_peers.record_robot_qps(
         8, {'eps_abs': 1e-10, 'eps_rel': 1e-10, 'max_iter': 1000000})
     assert statuses == {'solved': 8} and len(times) == 8 and (n, m) == (75, 175)
     for H, f, G, lo, hi, first in qps:
-        C, b = bench_compute._inequalities(G, lo, hi)
+        C, b = bench_peers._inequalities(G, lo, hi)
         w = quadprog.solve_qp(H, -f, C.T, b)[0]
         assert np.max(np.abs(w[:2] - first)) < 1e-6

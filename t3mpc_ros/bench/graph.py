@@ -140,8 +140,8 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
         and, sampling RSS, ``rss``: label -> list of [wall seconds since the start, KiB].
     :raises RunFailed: bringup exited non-zero or wrote no result.
     """
-    from t3mpc_ros.graph.processes import child_env
     from t3mpc_ros.graph.proc import process_cpu_seconds
+    from t3mpc_ros.graph.processes import child_env
     cmd = [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario', SCENARIO,
            '--duration', str(duration), '--out', str(out),
            '--timeout', str(TIMEOUT_FACTOR * duration + TIMEOUT_SEC)] + COMPOSITIONS[compose]
@@ -309,7 +309,7 @@ def monitor_bytes_per_sample(samples: int) -> float:
 
 def measure(mode: str, out: Path, log=print) -> dict:
     """Run every figure of ``mode``; return the report (what graph.json holds)."""
-    from t3mpc_ros.bench.compute import machine_reference
+    from t3mpc_ros.bench.stats import machine_reference
     m = MODES[mode]
     report = {'mode': mode, 'scenario': SCENARIO,
               'machine': dict(machine_reference(3 if mode == 'full' else 1),

@@ -355,5 +355,5 @@ def _radio_rows(args, duration: float, out: Path):
 
 def _reference() -> float:
     """Return the machine reference: 10^6 Python additions [ms] (bench_compute)."""
-    from t3mpc_ros.bench.compute import machine_reference
+    from t3mpc_ros.bench.stats import machine_reference
     return round(machine_reference(5)['python_1e6_additions_ms'], 1)
