@@ -185,9 +185,10 @@ def run_graph(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                 for monitor in monitors.values():
                     monitor.subscribe_state()
         steps = scenario.steps
-        print('bringup: {} robot(s), {} mode, scenario {}, {:.1f} s simulated'.format(
+        print('bringup: {} robot(s), {} mode, scenario {}, {:.1f} s {}'.format(
             len(spaces), 'lockstep' if lockstep else 'real-time', scenario.name,
-            scenario.duration), flush=True)
+            scenario.duration, 'simulated' if lockstep else 'of patrol in real time'),
+            flush=True)
         while not interrupted and not failure:
             _spin_for(executor, CHECK_PERIOD)
             if first_sample is None and all(m.states_seen() for m in monitors.values()):
