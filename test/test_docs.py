@@ -36,7 +36,7 @@ def test_the_readme_front_page_commands_run_as_written(tmp_path):
             continue        # the suite itself: this test is part of it
         if argv[2] == 'run':
             # The main job, shortened through its documented flags.
-            argv += ['--duration', '2', '--out', str(tmp_path / 'main')]
+            argv += ['--duration', '3', '--out', str(tmp_path / 'main')]
         argv[0] = sys.executable
         proc = subprocess.run(argv, cwd=str(ROOT), capture_output=True, text=True,
                               timeout=900)
