@@ -141,6 +141,20 @@ def test_bad_value_is_rejected_with_reason_and_nothing_changes(demo, client, nam
     assert dict(demo.params.values) == DEFAULTS
 
 
+def test_a_rejected_value_names_the_parameter_that_was_set(demo, client):
+    # The cross-check's rule reads after u_min; setting u_max must still name u_max first.
+    result = client.set_one('u_max', -2.0)
+    assert not result.successful and result.reason.startswith('u_max: ')
+
+
+def test_use_sim_time_is_fixed_at_start_up(demo, client):
+    result = client.set_one('use_sim_time', True)
+    assert not result.successful
+    assert result.reason.startswith('use_sim_time: fixed at start-up (it is false)')
+    assert demo.get_parameter('use_sim_time').value is False
+    assert client.set_one('use_sim_time', False).successful      # the same value: no change
+
+
 def test_our_rejections_are_counted(demo, client):
     assert demo.params.rejected == 0
     assert not client.set_one('mode', 'bogus').successful       # our check

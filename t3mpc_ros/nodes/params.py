@@ -349,6 +349,10 @@ class ParamStore:
         self.specs: Mapping[str, ParamSpec] = MappingProxyType({s.name: s for s in specs})
         self.rejected = 0
         self._node_name = node.get_fully_qualified_name()
+        # use_sim_time is fixed once the node runs: switched live, a real-time node's clock
+        # (and its diagnostics stamps) would jump to 0 and its timers stop.
+        self._sim_time = bool(node.get_parameter('use_sim_time').value) \
+            if node.has_parameter('use_sim_time') else None
         self._cross_check = cross_check
         self._lock = threading.Lock()
         self._declaring = True
@@ -391,6 +395,11 @@ class ParamStore:
 
     def _on_set(self, parameters: List[Parameter]) -> SetParametersResult:
         """Check proposed values (rclpy already checked type, read_only and ranges)."""
+        for parameter in parameters:
+            if parameter.name == 'use_sim_time' and self._sim_time is not None and \
+                    parameter.value is not None and bool(parameter.value) != self._sim_time:
+                return self._reject('use_sim_time: fixed at start-up (it is {}); restart the '
+                                    'node to change it'.format(str(self._sim_time).lower()))
         ours = [p for p in parameters if p.name in self.specs]
         if not ours:
             # Not ours (use_sim_time, or parameters the node declares itself): leave them to
@@ -409,7 +418,9 @@ class ParamStore:
             proposed.update((p.name, _freeze(p.value)) for p in ours)
             reason = self._cross_check(proposed)
             if reason is not None:
-                return self._reject(reason)
+                # Name what was set first: the rule may be phrased after its other side
+                # (setting mpc.u_max below mpc.u_min reads 'u_min ... must be < u_max').
+                return self._reject('{}: {}'.format(', '.join(p.name for p in ours), reason))
         return SetParametersResult(successful=True)
 
     def _on_accepted(self, parameters: List[Parameter]) -> None:
