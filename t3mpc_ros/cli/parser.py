@@ -25,7 +25,7 @@ class OneLineParser(argparse.ArgumentParser):
             name = arg.split('=', 1)[0]
             if len(name) > 1 and name[0] == '-' and not name[1].isdigit() and \
                     not self._known(name):
-                self.error('unrecognized argument {}'.format(name))
+                self.error('unrecognized arguments: {}'.format(arg))
         return super().parse_known_args(argv, namespace)
 
     def _known(self, name: str) -> bool:
