@@ -287,7 +287,7 @@ def test_report_reads_a_bag_where_rclpy_cannot_be_imported(run, simulated, tmp_p
         assert _close(got[key], expected[key]), (key, got[key], expected[key])
     blocked = subprocess.run([sys.executable, '-c', BLOCK_RCLPY + 'import rclpy.node\n'],
                              env=child_env(), capture_output=True, text=True, timeout=60)
-    assert blocked.returncode != 0 and 'ImportError' in blocked.stderr
+    assert blocked.returncode != 0 and "No module named 'rclpy.node'" in blocked.stderr
 
 
 def _copy_messages(bag, out, keep):
