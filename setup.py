@@ -11,18 +11,19 @@ version = '0.1.0'  # keep equal to package.xml and t3mpc_ros/__init__.py (a test
 # name -> module:function; installed to lib/t3mpc_ros/ (setup.cfg), where `ros2 run` looks.
 executables = {
     'simulate': 't3mpc_ros.cli.simulate:main',
-    'bringup': 't3mpc_ros.bringup:main',
+    'bringup': 't3mpc_ros.cli.bringup:main',
     'reference': 't3mpc_ros.nodes.reference:main',
     'estimator': 't3mpc_ros.nodes.estimator:main',
     'controller': 't3mpc_ros.nodes.controller:main',
     'plant': 't3mpc_ros.nodes.plant:main',
     'recorder': 't3mpc_ros.nodes.recorder:main',
-    'report': 't3mpc_ros.report:main',
+    'report': 't3mpc_ros.cli.report:main',
     'serial_bridge': 't3mpc_ros.nodes.serial_bridge:main',
     'robot_emulator': 't3mpc_ros.cli.robot_emulator:main',
-    'benchmark': 't3mpc_ros.benchmark:main',
+    'benchmark': 't3mpc_ros.cli.benchmark:main',
     'compare': 't3mpc_ros.cli.compare:main',
     'patrol_security': 't3mpc_ros.cli.patrol_security:main',
+    'reproduce': 't3mpc_ros.cli.reproduce:main',
 }
 
 setup(

@@ -35,18 +35,17 @@ the size at the first sample, at the end (the last sampling before the nodes sto
 the growth per simulated hour over the whole run and over its second half (the start-up's
 allocations are in the first).  What a run keeps by design is reported beside it: the
 monitor in bringup's process keeps every sample (measured here, in bytes per sample, by
-feeding the real :class:`t3mpc_ros.bringup.Monitor` messages), the controller's rings are
+feeding the real :class:`t3mpc_ros.graph.monitors.Monitor` messages), the controller's rings are
 preallocated (``Ring``, 4096 values each) and its pairing queues bounded, so a node
 process's growth beyond its start-up is not by design.
 
 Full mode: 5 repetitions of the 25 s scenario, a 3600 s soak (about 15-20 minutes on a
 2-core VM).  ``--quick``: 1 run of 5 s per composition, a 30 s soak.  Writes
 ``DIR/graph.json`` and ``DIR/graph.md`` (the tables, with the machine reference of
-``bench_compute.machine_reference`` and the load average) and prints the tables.  Exit 0;
+``bench.compute.machine_reference`` and the load average) and prints the tables.  Exit 0;
 1 when a run failed (one line naming it and its log); 2 for bad arguments.
 """
 
-import argparse
 import json
 import os
 from pathlib import Path
@@ -54,6 +53,8 @@ import subprocess
 import sys
 import time
 from typing import Dict, List, Optional
+
+from t3mpc_ros.cli.parser import OneLineParser
 
 SCENARIO = 'chaotic'
 #: composition -> bringup's options.
@@ -139,9 +140,9 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
         and, sampling RSS, ``rss``: label -> list of [wall seconds since the start, KiB].
     :raises RunFailed: bringup exited non-zero or wrote no result.
     """
-    from t3mpc_ros.benchmark import _child_env
-    from t3mpc_ros.bringup import process_cpu_seconds
-    cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', SCENARIO,
+    from t3mpc_ros.graph.proc import process_cpu_seconds
+    from t3mpc_ros.graph.processes import child_env
+    cmd = [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario', SCENARIO,
            '--duration', str(duration), '--out', str(out),
            '--timeout', str(TIMEOUT_FACTOR * duration + TIMEOUT_SEC)] + COMPOSITIONS[compose]
     log = out.with_name(out.name + '.log')
@@ -151,7 +152,7 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
     next_rss = 0.0
     with open(log, 'w', encoding='utf-8') as handle:
         start = time.monotonic()
-        proc = subprocess.Popen(cmd, env=_child_env(), stdout=handle,
+        proc = subprocess.Popen(cmd, env=child_env(), stdout=handle,
                                 stderr=subprocess.STDOUT)
         while True:
             try:
@@ -284,9 +285,9 @@ def monitor_bytes_per_sample(samples: int) -> float:
     """
     import tracemalloc
     from geometry_msgs.msg import Vector3Stamped
-    from t3mpc_ros.bringup import Monitor
     from t3mpc_ros.cli.files import load_scenario_mapping
     from t3mpc_ros.core.scenario import scenario_from_mapping
+    from t3mpc_ros.graph.monitors import Monitor
     scenario = scenario_from_mapping(load_scenario_mapping(SCENARIO), SCENARIO)
     monitor = Monitor(_Subscriber(), '', scenario, subscribe_state=False)
     msg = Vector3Stamped()
@@ -308,7 +309,7 @@ def monitor_bytes_per_sample(samples: int) -> float:
 
 def measure(mode: str, out: Path, log=print) -> dict:
     """Run every figure of ``mode``; return the report (what graph.json holds)."""
-    from t3mpc_ros.bench_compute import machine_reference
+    from t3mpc_ros.bench.stats import machine_reference
     m = MODES[mode]
     report = {'mode': mode, 'scenario': SCENARIO,
               'machine': dict(machine_reference(3 if mode == 'full' else 1),
@@ -431,8 +432,8 @@ def markdown(report: dict) -> str:
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Run ``benchmark graph``; return the exit status."""
-    parser = argparse.ArgumentParser(prog='benchmark graph',
-                                     description=__doc__.split('\n\n')[0])
+    parser = OneLineParser(prog='benchmark graph',
+                           description=__doc__.split('\n\n')[0])
     parser.add_argument('--quick', action='store_true',
                         help='1 run of 5 s per composition, a 30 s soak (CI)')
     parser.add_argument('--out', default='out/benchmark', help='output directory')
