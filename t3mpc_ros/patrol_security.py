@@ -17,7 +17,7 @@ over one segment.  Writes ``DIR/patrol_security.json`` (every horizon), ``DIR/ta
 and ``DIR/horizon.png``; prints the table.  The key is derived from ``--seed`` and is
 nothing but a test key.  ``--quick``: 4 patrols, 2 window ends, sigma 0 and 0.01, a 30 s
 cap.  ``--tracking K`` also runs each scenario's closed loop (simulate's) on K keys in both
-forms and tabulates the RMSE after settling (root mean square over the keys).  Exit status
+forms and tabulates the RMSE after settling (the median over the keys).  Exit status
 0; 2 for bad arguments; 1 if a keyed-horizon horizon exceeded its bound.
 """
 
@@ -64,8 +64,9 @@ def tracking_rows(name: str, scenario, keys: int, seed: int) -> List[Dict[str, A
     """
     Run the scenario's closed loop (simulate's) on ``keys`` keys in both forms.
 
-    :returns: one row per form: RMSE after settling per state (root mean square over the
-        keys, and the mean), fallbacks summed, and the keys' count.
+    :returns: one row per form: RMSE after settling per state (the median over the keys,
+        the root mean square over them, and every key's), fallbacks summed, and the keys'
+        count.
     """
     import numpy as np
     from t3mpc_ros.core.scenario import ClosedLoop, metrics
@@ -82,24 +83,25 @@ def tracking_rows(name: str, scenario, keys: int, seed: int) -> List[Dict[str, A
             fallbacks += int(result['fallbacks'])
         rmse = np.array(rmse)
         rows.append({'scenario': name, 'form': form, 'keys': keys,
+                     'median_after_settle': np.median(rmse, axis=0).tolist(),
                      'rms_after_settle': np.sqrt(np.mean(rmse ** 2, axis=0)).tolist(),
-                     'mean_after_settle': rmse.mean(axis=0).tolist(), 'fallbacks': fallbacks})
+                     'per_key_after_settle': rmse.tolist(), 'fallbacks': fallbacks})
     return rows
 
 
 def format_tracking(rows: List[Dict[str, Any]]) -> str:
     """Return the Markdown table of the tracking rows (with the keyed/plain ratio)."""
-    lines = ['RMSE after settling, root mean square over the keys (x1 / x2 / x3).', '',
+    lines = ['RMSE after settling, median over the keys (x1 / x2 / x3).', '',
              '| scenario | form | keys | RMSE x1 / x2 / x3 | ratio to the initial-condition '
              'form | fallbacks |', '|---|---|---|---|---|---|']
     for row in rows:
         base = next(r for r in rows if r['scenario'] == row['scenario']
                     and r['form'] == 'initial condition keyed')
         ratio = ' / '.join('{:.2f}'.format(a / b) if b > 0 else '-' for a, b in zip(
-            row['rms_after_settle'], base['rms_after_settle']))
+            row['median_after_settle'], base['median_after_settle']))
         lines.append('| {} | {} | {} | {} | {} | {} |'.format(
             row['scenario'], row['form'], row['keys'],
-            ' / '.join('{:.4f}'.format(v) for v in row['rms_after_settle']), ratio,
+            ' / '.join('{:.4f}'.format(v) for v in row['median_after_settle']), ratio,
             row['fallbacks']))
     return '\n'.join(lines)
 

@@ -30,7 +30,7 @@ reference:
   offset: [0.0, 0.0, 0.0]
   key_horizon: 3.0
   key_blend: 2.0
-  key_kick: 20.0
+  key_kick: 10.0
   key_spread: 0.3
 mpc:
   alpha: 2.0

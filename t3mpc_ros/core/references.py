@@ -87,6 +87,13 @@ CACHED_CHUNKS = 8
 MAX_KICK = 40.0
 #: Keyed horizon: keyed candidates tried per re-seed before the farthest-moving one is taken.
 KICK_ATTEMPTS = 16
+#: Keyed horizon: growth of the smallest |change| from one candidate to the next.
+KICK_GROWTH = 1.25
+#: Keyed horizon: a candidate is taken only if the route with it is no faster (largest
+#: |r[k+1] - r[k]| over the segment) than this times the route without the re-seed.  Measured
+#: (docs/patrol.md): without the rule a re-seed made the robot-mode route exceed v_max 5.1 %
+#: of the time against 4.0 % without re-seeds, and its x1 tracking error 1.4 x.
+KEY_PACE = 1.0
 
 
 def _coefficient(form: str) -> float:
@@ -559,31 +566,43 @@ class Reference:
             return values, None, None
         return np.tile(np.array(st.constant_value), (CHUNK, 1)), None, None
 
+    def _orbit(self, s: Tuple[float, ...], n: int) -> np.ndarray:
+        """Return gain * (mapped states) of the orbit from s over n samples, shape (n, 3)."""
+        out = np.empty((n, 4))
+        for i in range(n):
+            out[i] = s
+            s = _rk4(s, self._hsub, self._nsub, self._c25)
+        return self._gain * out[:, self._channels]
+
     def _reseed(self, segment: int, s: Tuple[float, ...]) -> Tuple[float, ...]:
-        """Return the re-seeded state of ``segment`` from the state s at its start."""
+        """
+        Return the re-seeded state of ``segment`` from the state s at its start.
+
+        The first keyed candidate that moves the route by key_spread within the blend and
+        keeps it no faster than the route without the re-seed (:data:`KEY_PACE`) over the
+        segment; else the slowest of those that move it by key_spread; else the farthest.
+        """
         st = self.settings
-        n_blend = self.blend_samples
-        ch = self._channels
-        best, farthest = s, -1.0
+        n_blend, n_seg = self.blend_samples, self.segment_samples
+        old = self._orbit(s, n_seg + 1)
+        pace = KEY_PACE * float(np.max(np.linalg.norm(np.diff(old, axis=0), axis=1)))
+        weight = smoothstep(np.arange(n_seg + 1) / n_blend)[:, None]
+        found = []
         for attempt in range(KICK_ATTEMPTS):
             # Where the orbit hardly answers a change of x14, later candidates are larger
-            # (x 1.25 each, up to MAX_KICK), so that the route still moves.
-            low = min(MAX_KICK, st.key_kick * 1.25 ** attempt)
+            # (x KICK_GROWTH each, up to MAX_KICK), so that the route still moves.
+            low = min(MAX_KICK, st.key_kick * KICK_GROWTH ** attempt)
             kick = segment_kick(self._key, self._patrol_id, segment, s[3], low, attempt)
             start = (s[0], s[1], s[2], s[3] + kick)
-            x, y, moved = s, start, 0.0
-            # The route moves by w |map(new) - map(old)|: follow the blend until key_spread.
-            for i in range(1, n_blend + 1):
-                x = _rk4(x, self._hsub, self._nsub, self._c25)
-                y = _rk4(y, self._hsub, self._nsub, self._c25)
-                gap = self._gain * (np.array(y)[ch] - np.array(x)[ch])
-                moved = max(moved, float(smoothstep(i / n_blend)) * math.sqrt(
-                    float(gap @ gap)))
-                if moved >= st.key_spread:
-                    return start
-            if moved > farthest:
-                best, farthest = start, moved
-        return best
+            route = old + weight * (self._orbit(start, n_seg + 1) - old)
+            moved = float(np.max(np.linalg.norm(route[:n_blend + 1] - old[:n_blend + 1],
+                                                axis=1)))
+            fast = float(np.max(np.linalg.norm(np.diff(route, axis=0), axis=1)))
+            seen = moved >= st.key_spread
+            if seen and fast <= pace:
+                return start
+            found.append((seen, -fast if seen else moved, attempt, start))
+        return max(found)[3]
 
     def _generate_horizon(self, c: int) -> Tuple[np.ndarray, None, Any]:
         """Generate chunk c of the keyed-horizon chaotic reference (see the class doc)."""
