@@ -162,10 +162,10 @@ def test_keyed_horizon_stays_smooth_in_the_workspace_and_as_fast(name):
     hi = gain * (np.array([r[1] for r in ATTRACTOR_RANGES[:3]]) - centre)
     margin = 0.1 * (hi - lo)
     assert np.all(keyed.min(axis=0) > lo - margin) and np.all(keyed.max(axis=0) < hi + margin)
-    # Rates and accelerations near those of the plain chaotic reference (docs/patrol.md:
-    # |r'| p99 up to 1.46 x on these patrols, peaks up to 1.4 x; |r''| p99 up to 1.5 x,
-    # peaks up to 1.6 x): the blend is C2, so a re-seed makes no jump (a 0.3 m step would
-    # make |r''| 750 m/s^2, 80 x the peaks).
+    # Rates and accelerations near those of the plain chaotic reference (docs/patrol.md,
+    # 8 patrols: |r'| p99 up to 1.11 x, peaks up to 1.43 x; |r''| p99 up to 1.18 x, peaks
+    # up to 1.69 x): the blend is C2, so a re-seed makes no jump (a 0.3 m step would make
+    # |r''| 750 m/s^2, 80 x the peaks).
     for order, p99_ratio, peak_ratio in ((1, 1.55, 1.6), (2, 1.7, 1.8)):
         rk = np.abs(np.diff(keyed, order, axis=0)) / T ** order
         rp = np.abs(np.diff(plain, order, axis=0)) / T ** order
@@ -176,8 +176,7 @@ def test_keyed_horizon_stays_smooth_in_the_workspace_and_as_fast(name):
 @pytest.mark.parametrize('name', ['chaotic_keyed', 'robot_chaotic_keyed'])
 def test_keyed_horizon_tracks_within_1_2_of_the_keyed_initial_condition(name):
     """
-    Issue 24: tracking after settling within 1.2 x of today's chaotic reference, no added
-    fallbacks.
+    Issue 24: tracking after settling within 1.2 x of today's reference, no added fallbacks.
 
     The offline closed loop (deterministic) on the first 8 of patrol_security's 20 tracking
     keys, medians over the keys; measured ratios 0.90 / 0.90 / 1.07 (paper) and 1.15 / 1.05 /
