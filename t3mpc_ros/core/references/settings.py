@@ -79,8 +79,9 @@ class ReferenceSettings:
     :param key_spread: chaotic, keyed horizon: distance (m, over the three outputs) by which
         each re-seed must move the route from where it would be without it, within the
         blend, in [0, 10]: the re-seed takes the first of up to 16 keyed candidates that does
-        (the later ones larger, key_kick x 1.25 each up to 40; else the one that moves it
-        farthest), so that no re-seed is too small to notice.
+        and keeps the route's largest rate and acceleration within those it would have
+        without it (the later ones larger, key_kick x 1.25 each up to 40; else the one that
+        moves it farthest), so that no re-seed is too small to notice.
     :param levels_low: pulse: per-output low level, three finite numbers.
     :param levels_high: pulse: per-output high level, three finite numbers.
     :param period: pulse: period, s, in [1e-3, 1e4].
