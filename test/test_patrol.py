@@ -21,6 +21,7 @@ from t3mpc_ros.core.references import (ATTRACTOR_CENTRE, ATTRACTOR_RANGES, make_
 import t3mpc_ros.core.references.reference as references
 from t3mpc_ros.core.scenario import scenario_from_mapping
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.offline.patrol import tracking_rows
 
 KEY = b'patrol-test-key-0123456789'
 
@@ -161,15 +162,32 @@ def test_keyed_horizon_stays_smooth_in_the_workspace_and_as_fast(name):
     hi = gain * (np.array([r[1] for r in ATTRACTOR_RANGES[:3]]) - centre)
     margin = 0.1 * (hi - lo)
     assert np.all(keyed.min(axis=0) > lo - margin) and np.all(keyed.max(axis=0) < hi + margin)
-    # Rates and accelerations near those of the plain chaotic reference (docs/patrol.md:
-    # |r'| p99 up to 1.46 x on these patrols, peaks up to 1.4 x; |r''| p99 up to 1.5 x,
-    # peaks up to 1.6 x): the blend is C2, so a re-seed makes no jump (a 0.3 m step would
-    # make |r''| 750 m/s^2, 80 x the peaks).
+    # Rates and accelerations near those of the plain chaotic reference (docs/patrol.md,
+    # 8 patrols: |r'| p99 up to 1.11 x, peaks up to 1.43 x; |r''| p99 up to 1.18 x, peaks
+    # up to 1.69 x): the blend is C2, so a re-seed makes no jump (a 0.3 m step would make
+    # |r''| 750 m/s^2, 80 x the peaks).
     for order, p99_ratio, peak_ratio in ((1, 1.55, 1.6), (2, 1.7, 1.8)):
         rk = np.abs(np.diff(keyed, order, axis=0)) / T ** order
         rp = np.abs(np.diff(plain, order, axis=0)) / T ** order
         assert np.all(np.percentile(rk, 99, axis=0) < p99_ratio * np.percentile(rp, 99, axis=0))
         assert np.all(rk.max(axis=0) < peak_ratio * rp.max(axis=0))
+
+
+@pytest.mark.parametrize('name', ['chaotic_keyed', 'robot_chaotic_keyed'])
+def test_keyed_horizon_tracks_within_1_2_of_the_keyed_initial_condition(name):
+    """
+    Issue 24: tracking after settling within 1.2 x of today's reference, no added fallbacks.
+
+    The offline closed loop (deterministic) on the first 8 of patrol_security's 20 tracking
+    keys, medians over the keys; measured ratios 0.90 / 0.90 / 1.07 (paper) and 1.15 / 1.05 /
+    0.86 (robot); over all 20 keys docs/patrol.md.
+    """
+    scenario = scenario_from_mapping(load_scenario_mapping(name), name)
+    plain, keyed = tracking_rows(name, scenario, 8, 0)
+    assert (plain['form'], keyed['form']) == ('initial condition keyed', 'keyed horizon')
+    ratio = np.array(keyed['median_after_settle']) / np.array(plain['median_after_settle'])
+    assert np.all(ratio <= 1.2), ratio
+    assert keyed['fallbacks'] <= plain['fallbacks']
 
 
 # -- the observer -----------------------------------------------------------------------
@@ -186,7 +204,8 @@ def test_route_model_reproduces_the_reference_exactly():
     states = [x[0]]
     for _ in range(150):
         states.append(model.step(states[-1][None, :])[0])
-    kick1 = segment_kick(KEY, 'a', 1, states[150][3], settings.key_kick)
+    # The re-seed's candidate rule is the reference's; the kick it took is public here.
+    kick1 = ref._reseed(1, tuple(states[150]))[3] - states[150][3]
     run = model.run(x, np.array([[kick1, 0.0]]), 0, 300, events[:1])
     np.testing.assert_allclose(run[:, 0], truth[:300], rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match='channels'):

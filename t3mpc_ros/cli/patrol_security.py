@@ -17,7 +17,7 @@ over one segment.  Writes ``DIR/patrol_security.json`` (every horizon), ``DIR/ta
 and ``DIR/horizon.png``; prints the table.  The key is derived from ``--seed`` and is
 nothing but a test key.  ``--quick``: 4 patrols, 2 window ends, sigma 0 and 0.01, a 30 s
 cap.  ``--tracking K`` also runs each scenario's closed loop (simulate's) on K keys in both
-forms and tabulates the RMSE after settling (root mean square over the keys).  Exit status
+forms and tabulates the RMSE after settling (the median over the keys).  Exit status
 0; 2 for bad arguments; 1 if a keyed-horizon horizon exceeded its bound.
 """
 

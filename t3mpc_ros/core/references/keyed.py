@@ -28,6 +28,14 @@ MAX_KICK = 40.0
 
 #: Keyed horizon: keyed candidates tried per re-seed before the farthest-moving one is taken.
 KICK_ATTEMPTS = 16
+#: Keyed horizon: growth of the smallest |change| from one candidate to the next.
+KICK_GROWTH = 1.25
+#: Keyed horizon: a candidate is taken only if the route with it is no faster and no more
+#: accelerated (largest first and second difference over the segment) than this times the
+#: route without the re-seed.  Measured (docs/patrol.md): without the rule the re-seeds made
+#: the robot-mode route exceed v_max 5.1 % of the time against 4.0 % without them, and its
+#: x1 tracking error 1.4 x.
+KEY_PACE = 1.0
 
 
 def keyed_initial_condition(key: bytes, patrol_id: str) -> np.ndarray:

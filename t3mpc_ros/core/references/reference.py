@@ -50,8 +50,8 @@ import numpy as np
 
 from t3mpc_ros.core.references.chaotic import (ATTRACTOR_CENTRE, form_coefficient,
                                                MAX_CHAOTIC_STEP, rk4, WARMUP_STEP)
-from t3mpc_ros.core.references.keyed import (keyed_initial_condition, KICK_ATTEMPTS, MAX_KICK,
-                                             segment_kick)
+from t3mpc_ros.core.references.keyed import (KEY_PACE, keyed_initial_condition, KICK_ATTEMPTS,
+                                             KICK_GROWTH, MAX_KICK, segment_kick)
 from t3mpc_ros.core.references.settings import ReferenceSettings
 from t3mpc_ros.core.settings import from_mapping
 
@@ -83,6 +83,12 @@ def horizon_samples(settings: 'ReferenceSettings') -> Tuple[int, int]:
         return 0, 0
     segment = max(2, int(round(settings.key_horizon / settings.T)))
     return segment, max(1, min(segment, int(round(settings.key_blend / settings.T))))
+
+
+def _pace(route: np.ndarray) -> np.ndarray:
+    """Return the largest |r[k+1] - r[k]| and |r[k+1] - 2 r[k] + r[k-1]| of route (n, 3)."""
+    return np.array([np.max(np.linalg.norm(np.diff(route, order, axis=0), axis=1))
+                     for order in (1, 2)])
 
 
 class Reference:
@@ -196,31 +202,45 @@ class Reference:
             return values, None, None
         return np.tile(np.array(st.constant_value), (CHUNK, 1)), None, None
 
+    def _orbit(self, s: Tuple[float, ...], n: int) -> np.ndarray:
+        """Return gain * (mapped states) of the orbit from s over n samples, shape (n, 3)."""
+        out = np.empty((n, 4))
+        for i in range(n):
+            out[i] = s
+            s = rk4(s, self._hsub, self._nsub, self._c25)
+        return self._gain * out[:, self._channels]
+
     def _reseed(self, segment: int, s: Tuple[float, ...]) -> Tuple[float, ...]:
-        """Return the re-seeded state of ``segment`` from the state s at its start."""
+        """
+        Return the re-seeded state of ``segment`` from the state s at its start.
+
+        The first keyed candidate that moves the route by key_spread within the blend and
+        keeps its largest rate and acceleration within :data:`KEY_PACE` times those of the
+        route without the re-seed over the segment; else, of those that move it by
+        key_spread, the one that exceeds them least; else the farthest.
+        """
         st = self.settings
-        n_blend = self.blend_samples
-        ch = self._channels
-        best, farthest = s, -1.0
+        n_blend, n_seg = self.blend_samples, self.segment_samples
+        old = self._orbit(s, n_seg + 1)
+        pace = KEY_PACE * _pace(old)
+        weight = smoothstep(np.arange(n_seg + 1) / n_blend)[:, None]
+        found = []
         for attempt in range(KICK_ATTEMPTS):
             # Where the orbit hardly answers a change of x14, later candidates are larger
-            # (x 1.25 each, up to MAX_KICK), so that the route still moves.
-            low = min(MAX_KICK, st.key_kick * 1.25 ** attempt)
+            # (x KICK_GROWTH each, up to MAX_KICK), so that the route still moves.
+            low = min(MAX_KICK, st.key_kick * KICK_GROWTH ** attempt)
             kick = segment_kick(self._key, self._patrol_id, segment, s[3], low, attempt)
             start = (s[0], s[1], s[2], s[3] + kick)
-            x, y, moved = s, start, 0.0
-            # The route moves by w |map(new) - map(old)|: follow the blend until key_spread.
-            for i in range(1, n_blend + 1):
-                x = rk4(x, self._hsub, self._nsub, self._c25)
-                y = rk4(y, self._hsub, self._nsub, self._c25)
-                gap = self._gain * (np.array(y)[ch] - np.array(x)[ch])
-                moved = max(moved, float(smoothstep(i / n_blend)) * math.sqrt(
-                    float(gap @ gap)))
-                if moved >= st.key_spread:
-                    return start
-            if moved > farthest:
-                best, farthest = start, moved
-        return best
+            route = old + weight * (self._orbit(start, n_seg + 1) - old)
+            moved = float(np.max(np.linalg.norm(route[:n_blend + 1] - old[:n_blend + 1],
+                                                axis=1)))
+            fast = _pace(route)
+            seen = moved >= st.key_spread
+            if seen and np.all(fast <= pace):
+                return start
+            found.append((seen, -float(np.max(fast / pace)) if seen else moved, attempt,
+                          start))
+        return max(found)[3]
 
     def _generate_horizon(self, c: int) -> Tuple[np.ndarray, None, Any]:
         """Generate chunk c of the keyed-horizon chaotic reference (see the class doc)."""
