@@ -731,7 +731,7 @@ def test_pty_link_follows_replug(tmp_path):
 def test_bringup_radio_path_closes_the_loop_over_the_emulator(tmp_path):
     out = tmp_path / 'radio_run'
     proc = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.bringup', '--plant', 'radio', '--scenario',
+        [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--plant', 'radio', '--scenario',
          'robot_perturbed', '--duration', '6', '--out', str(out)],
         env=child_env(), cwd=tmp_path, capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -757,7 +757,7 @@ def test_bringup_radio_path_closes_the_loop_over_the_emulator(tmp_path):
 
 
 def test_bringup_gives_each_radio_robot_its_own_key_id_and_counter_file(tmp_path):
-    from t3mpc_ros import bringup
+    from t3mpc_ros.graph import params as bringup
     from t3mpc_ros.cli.files import load_scenario_mapping
     from t3mpc_ros.core.scenario import scenario_from_mapping
     import yaml
@@ -784,7 +784,7 @@ def test_bringup_gives_each_radio_robot_its_own_key_id_and_counter_file(tmp_path
 
 def test_bringup_radio_needs_robot_mode(tmp_path):
     proc = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.bringup', '--plant', 'radio', '--scenario',
+        [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--plant', 'radio', '--scenario',
          'chaotic', '--out', str(tmp_path / 'x')],
         env=child_env(), cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2

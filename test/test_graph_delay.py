@@ -29,7 +29,7 @@ def test_a_delayed_lockstep_run_equals_simulate(tmp_path, name):
     path.write_text(yaml.safe_dump(data))
     env = child_env()
     bringup = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', str(path), '--out',
+        [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario', str(path), '--out',
          str(tmp_path / 'bringup')], env=env, cwd=tmp_path, capture_output=True, text=True,
         timeout=240)
     assert bringup.returncode == 0, bringup.stdout + bringup.stderr
@@ -61,7 +61,7 @@ def test_the_radio_path_measures_its_delay_and_the_controller_takes_it(tmp_path)
     """
     out = tmp_path / 'radio'
     run = subprocess.run(
-        [sys.executable, '-m', 't3mpc_ros.bringup', '--plant', 'radio', '--scenario',
+        [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--plant', 'radio', '--scenario',
          'robot_perturbed', '--duration', '6', '--delay-samples', 'auto', '--out', str(out)],
         env=child_env(), cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert (out / 'result.json').exists(), run.stdout + run.stderr

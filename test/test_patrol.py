@@ -302,7 +302,7 @@ def test_bringup_runs_the_keyed_horizon_patrol_as_the_offline_loop(tmp_path):
     from t3mpc_ros.core.scenario import ClosedLoop, metrics
     from t3mpc_ros.link import load_key
     out = tmp_path / 'bringup'
-    proc = subprocess.run([sys.executable, '-m', 't3mpc_ros.bringup', '--scenario',
+    proc = subprocess.run([sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario',
                            'chaotic_keyed', '--duration', '4', '--out', str(out)],
                           env=child_env(), cwd=tmp_path, capture_output=True, text=True,
                           timeout=300)

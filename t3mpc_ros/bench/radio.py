@@ -45,7 +45,7 @@ def radio_run(scenario: str, duration: float, delay: str, out: Path, run) -> Tup
     :param run: the benchmark's child runner, ``run(cmd, what, log, check) -> failure``.
     """
     out.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, '-m', 't3mpc_ros.bringup', '--scenario', scenario, '--plant',
+    cmd = [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario', scenario, '--plant',
            'radio', '--duration', str(duration), '--delay-samples', str(delay), '--out',
            str(out), '--timeout', str(3.0 * duration + 60.0)]
     failure = run(cmd, 'bringup --plant radio --scenario {} --delay-samples {}'.format(
