@@ -95,29 +95,7 @@ class PaperMPC:
         self.delay = check_delay(delay_samples)
         self._inflight = deque([(0.0, 0.0, 0.0)] * self.delay, maxlen=max(self.delay, 1))
         n, p, q, ny, nu = self.n, self.p, self.q, s.ny, s.nu
-        Ad, Bd, Dd_unit = discrete_model(s)
-        # Augmented model (32).
-        At = np.block([[Ad, Bd], [np.zeros((p, n)), np.eye(p)]])
-        Bt = np.vstack([Bd, np.eye(p)])
-        Ct = np.hstack([np.eye(q), np.zeros((q, p))])
-        Dt = np.concatenate([Dd_unit, np.zeros(p)])
-        # Prediction matrices (39)-(41): Phi = [Ct At; ...; Ct At^ny], Gamma lower
-        # block-triangular with blocks Ct At^(i-j) Bt, moves beyond nu held at zero.
-        self.Phi = np.zeros((ny * q, n + p))
-        self.Gamma = np.zeros((ny * q, nu * p))
-        self.Psi_unit = np.zeros(ny * q)   # response of Y to a unit d over the horizon
-        power = np.eye(n + p)
-        markov = []                        # Ct At^i Bt, i = 0..ny-1
-        dist = np.zeros(n + p)
-        for i in range(ny):
-            markov.append(Ct @ power @ Bt)
-            dist = At @ dist + Dt
-            power = At @ power
-            self.Phi[i * q:(i + 1) * q] = Ct @ power
-            self.Psi_unit[i * q:(i + 1) * q] = Ct @ dist
-        for i in range(ny):
-            for j in range(min(i + 1, nu)):
-                self.Gamma[i * q:(i + 1) * q, j * p:(j + 1) * p] = markov[i - j]
+        self._build_prediction()
         self.Q = np.diag(np.tile(np.asarray(s.q_weights, float), ny))
         self.R = np.diag(np.tile(np.asarray(s.r_weights, float), nu))
         self.R2 = np.diag(np.tile(np.asarray(s.r2_weights, float), nu))
@@ -180,6 +158,39 @@ class PaperMPC:
         self.v_prev = np.zeros(p)
 
     # ---------------------------------------------------------------- helpers
+    def _build_prediction(self):
+        """
+        Build the augmented model (32) and the prediction matrices Phi, Gamma and Psi_unit.
+
+        Sets ``Phi``, ``Gamma`` and ``Psi_unit`` (the output response to a unit d) from
+        :func:`discrete_model` of the settings.
+        """
+        s = self.settings
+        n, p, q, ny, nu = self.n, self.p, self.q, s.ny, s.nu
+        Ad, Bd, Dd_unit = discrete_model(s)
+        # Augmented model (32).
+        At = np.block([[Ad, Bd], [np.zeros((p, n)), np.eye(p)]])
+        Bt = np.vstack([Bd, np.eye(p)])
+        Ct = np.hstack([np.eye(q), np.zeros((q, p))])
+        Dt = np.concatenate([Dd_unit, np.zeros(p)])
+        # Prediction matrices (39)-(41): Phi = [Ct At; ...; Ct At^ny], Gamma lower
+        # block-triangular with blocks Ct At^(i-j) Bt, moves beyond nu held at zero.
+        self.Phi = np.zeros((ny * q, n + p))
+        self.Gamma = np.zeros((ny * q, nu * p))
+        self.Psi_unit = np.zeros(ny * q)   # response of Y to a unit d over the horizon
+        power = np.eye(n + p)
+        markov = []                        # Ct At^i Bt, i = 0..ny-1
+        dist = np.zeros(n + p)
+        for i in range(ny):
+            markov.append(Ct @ power @ Bt)
+            dist = At @ dist + Dt
+            power = At @ power
+            self.Phi[i * q:(i + 1) * q] = Ct @ power
+            self.Psi_unit[i * q:(i + 1) * q] = Ct @ dist
+        for i in range(ny):
+            for j in range(min(i + 1, nu)):
+                self.Gamma[i * q:(i + 1) * q, j * p:(j + 1) * p] = markov[i - j]
+
     def _free_response(self, x, v_prev, d_hat):
         if x.shape != (self.n,) or v_prev.shape != (self.p,):
             raise ValueError('PaperMPC: x and v_prev must have shape (3,), got {} and {}'.format(

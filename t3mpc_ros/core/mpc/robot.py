@@ -348,29 +348,11 @@ class RobotMPC(RobotQP):
         :raises ValueError: on wrong shapes or an estimate of the wrong type.
         """
         t_start = time.perf_counter()
-        s, N = self.settings, self.N
-        x = np.asarray(x, float)
-        ref = np.asarray(ref_preview, float)
-        if x.shape != (3,):
-            raise ValueError('RobotMPC.step: x has shape {}, expected (3,)'.format(x.shape))
-        if ref.shape != (N, 3):
-            raise ValueError('RobotMPC.step: ref_preview has shape {}, expected ({}, 3)'.format(
-                ref.shape, N))
-        uref = None
-        if u_ref_preview is not None:
-            uref = np.asarray(u_ref_preview, float)
-            if uref.shape != (N, 2):
-                raise ValueError('RobotMPC.step: u_ref_preview has shape {}, expected '
-                                 '({}, 2)'.format(uref.shape, N))
-        est = self._parse_estimate(estimate)
+        s = self.settings
+        x, ref, uref, est = self._checked(x, ref_preview, u_ref_preview, estimate)
         self.counters.steps += 1
         self._plan_shift += 1
-        # np.isfinite(...).all() on floats (the same test, without numpy's reductions).
-        isfinite = math.isfinite
-        finite = (all(map(isfinite, x.tolist())) and all(map(isfinite, ref.ravel().tolist()))
-                  and (uref is None or all(map(isfinite, uref.ravel().tolist())))
-                  and isfinite(est[1]) and all(map(isfinite, est[2].tolist())))
-        if not finite:
+        if not self._finite(x, ref, uref, est):
             return self._reject(t_start)
         if self.delay:
             x, est = self._predict(x, est)
@@ -388,7 +370,68 @@ class RobotMPC(RobotQP):
         if manoeuvre:
             infeasible_m = kinematic_residual(ref, s.T)
             infeasibility = max(infeasibility, infeasible_m)
+        solution = self._solve(x, ref, uref, est)
+        if solution is None:
+            return self._reject(t_start)
+        xb, ub, solved, status, iterations, lin, solve_time = solution
+        v_raw, w_raw, fallback, status, pred_x, pred_u = self._command(x, xb, ub, solved,
+                                                                       status)
+        v, w, clip = self._limit(v_raw, w_raw, float(x[1]))
+        return self._finish(v, w, float(x[1]), status, fallback, iterations, lin, solve_time,
+                            t_start, pred_x, pred_u, standstill, manoeuvre, infeasible,
+                            infeasibility, clip)
 
+    def _checked(self, x, ref_preview, u_ref_preview, estimate):
+        """
+        Check the shapes of :meth:`step`'s inputs and parse its estimate.
+
+        :param x: chained state, shape (3,).
+        :param ref_preview: references, shape (N, 3).
+        :param u_ref_preview: reference inputs, shape (N, 2), or None.
+        :param estimate: None, callable or (fhat, grad), as in :meth:`step`.
+        :returns: (x, ref, uref, est) as float arrays (uref None if not given) and the parsed
+            estimate (:meth:`_parse_estimate`).
+        :raises ValueError: on wrong shapes or an estimate of the wrong type.
+        """
+        N = self.N
+        x = np.asarray(x, float)
+        ref = np.asarray(ref_preview, float)
+        if x.shape != (3,):
+            raise ValueError('RobotMPC.step: x has shape {}, expected (3,)'.format(x.shape))
+        if ref.shape != (N, 3):
+            raise ValueError('RobotMPC.step: ref_preview has shape {}, expected ({}, 3)'.format(
+                ref.shape, N))
+        uref = None
+        if u_ref_preview is not None:
+            uref = np.asarray(u_ref_preview, float)
+            if uref.shape != (N, 2):
+                raise ValueError('RobotMPC.step: u_ref_preview has shape {}, expected '
+                                 '({}, 2)'.format(uref.shape, N))
+        return x, ref, uref, self._parse_estimate(estimate)
+
+    @staticmethod
+    def _finite(x, ref, uref, est):
+        """Tell whether the checked inputs of a step (:meth:`_checked`) are all finite."""
+        # np.isfinite(...).all() on floats (the same test, without numpy's reductions).
+        isfinite = math.isfinite
+        return (all(map(isfinite, x.tolist())) and all(map(isfinite, ref.ravel().tolist()))
+                and (uref is None or all(map(isfinite, uref.ravel().tolist())))
+                and isfinite(est[1]) and all(map(isfinite, est[2].tolist())))
+
+    def _solve(self, x, ref, uref, est):
+        """
+        Linearize about a trajectory and solve the QP, settings.iterations times.
+
+        :param x: chained state at the start of the horizon, shape (3,).
+        :param ref: references r_{k+1}..r_{k+N}, shape (N, 3).
+        :param uref: reference inputs, shape (N, 2).
+        :param est: the parsed estimate (:meth:`_parse_estimate`).
+        :returns: None if a rollout failed, else (xb, ub, solved, status, iterations, lin,
+            solve_time): the last linearization (xb None if there was none), the QP's
+            solution (None if the last solve was not usable), the solver status, the OSQP
+            iterations summed, the linearizations done and the time in the solver [s].
+        """
+        s, N = self.settings, self.N
         # Linearization inputs: the shifted previous plan, or the reference inputs.
         if self._plan_u is not None and self._plan_shift < N:
             ub = self._plan_u[self._shift_index[self._plan_shift]]
@@ -400,7 +443,7 @@ class RobotMPC(RobotQP):
         for _ in range(s.iterations):
             rolled = self._rollout(x, ub, est)
             if rolled is None:
-                return self._reject(t_start)
+                return None
             xb, fb, gb = rolled
             self._fill(xb, ub, fb, gb, self.cmd_prev)
             q = self._linear_term(ref, uref, self.u_prev)
@@ -417,6 +460,22 @@ class RobotMPC(RobotQP):
                 break
             solved = z
             ub = z[3 * N:5 * N].reshape(N, 2)
+        return xb, ub, solved, status, iterations, lin, solve_time
+
+    def _command(self, x, xb, ub, solved, status):
+        """
+        Turn the QP's solution, or its failure, into the raw command and the prediction.
+
+        :param x: chained state at the start of the horizon, shape (3,).
+        :param xb: the last linearization states, shape (N + 1, 3), or None.
+        :param ub: the last linearization inputs, shape (N, 2).
+        :param solved: the QP's solution, or None to fall back.
+        :param status: the solver status of the last solve.
+        :returns: (v_raw, w_raw, fallback, status, pred_x, pred_u): the command before the
+            limits, whether it is a fallback, the status reported and the predicted
+            states and inputs.  A solution becomes the new plan.
+        """
+        s, N = self.settings, self.N
         c0 = math.sqrt(1.0 + x[1] * x[1])
         if solved is not None:
             plan_x = np.empty((N + 1, 3))             # vstack([x, states]) in place
@@ -439,10 +498,7 @@ class RobotMPC(RobotQP):
                 w_raw = s.fallback_decay * self.cmd_prev[1]
             pred_x = xb if xb is not None else np.tile(x, (N + 1, 1))
             pred_u = ub
-        v, w, clip = self._limit(v_raw, w_raw, float(x[1]))
-        return self._finish(v, w, float(x[1]), status, fallback, iterations, lin, solve_time,
-                            t_start, pred_x, pred_u, standstill, manoeuvre, infeasible,
-                            infeasibility, clip)
+        return v_raw, w_raw, fallback, status, pred_x, pred_u
 
     # ------------------------------------------------------------------ internals
     def _finish(self, v, w, x2, status, fallback, iterations, lin, solve_time, t_start,

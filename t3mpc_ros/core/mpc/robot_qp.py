@@ -44,8 +44,7 @@ class RobotQP:
         self._q[5 * N:] = s.theta_slack_l1
 
     def _build_constraints(self):
-        from scipy import sparse
-        s, N, T = self.settings, self.N, self.settings.T
+        N, T = self.N, self.settings.T
         i_all = np.arange(N)
         i_pos = np.arange(1, N)
 
@@ -112,6 +111,19 @@ class RobotQP:
         add(None, r0 + i_st - 1, isl(i_st), 1.0)   # s_i >= 0
         r0 += N
         self._n_rows = r0
+        self._set_up_pattern(rows, cols, vals)
+
+    def _set_up_pattern(self, rows, cols, vals):
+        """
+        Fix the CSC pattern of A from its entries and build A at a generic linearization.
+
+        :param rows: the row indices of the entries, a list of arrays.
+        :param cols: their column indices, a list of arrays.
+        :param vals: their values, a list of arrays.
+        :raises RuntimeError: if two entries share a position.
+        """
+        from scipy import sparse
+        s, N, r0 = self.settings, self.N, self._n_rows
         rows = np.concatenate(rows)
         cols = np.concatenate(cols)
         self._vals = np.concatenate(vals)
