@@ -207,19 +207,20 @@ def _ratio(old: Optional[dict], new: dict) -> str:
     return '{:.2f}'.format(old['median_us'] / new['median_us'])
 
 
-def markdown(results: Dict[str, Any]) -> str:
-    """Format the results as Markdown tables (medians / p99 in microseconds)."""
-    m = results['machine']
-    lines = ['Machine reference: 10^6 Python additions {:.1f} ms, numpy 32 x 32 matvec '
-             '{:.2f} us. Mode: {}.'.format(m['python_1e6_additions_ms'],
-                                           m['numpy_matvec_32_us'], results['mode']), '']
+def _step_rows(results: Dict[str, Any]) -> List[str]:
+    """
+    Return the table of the step and FLS timings, header included.
+
+    :param results: the results of :func:`run`.
+    :returns: the Markdown lines (medians / p99 in microseconds, and the --against columns).
+    """
     against = results['against']
     head = '| figure | median [us] | p99 [us] |'
     rule = '|---|---|---|'
     if against:
         head += ' {} median [us] | ratio {} / now |'.format(against, against)
         rule += '---|---|'
-    lines += [head, rule]
+    lines = [head, rule]
 
     def row(label, new, old=None):
         text = '| {} | {:.1f} | {:.1f} |'.format(label, new['median_us'], new['p99_us'])
@@ -241,7 +242,18 @@ def markdown(results: Dict[str, Any]) -> str:
     for kind, res in results['fls_predict_update']['new'].items():
         row('{} FLS predict + RLS update'.format(kind.upper()), res,
             results['fls_predict_update'].get('old', {}).get(kind))
-    lines += ['', '| offline closed loop | x real time (wall) | x real time (CPU) | {} |'.format(
+    return lines
+
+
+def _real_time_rows(results: Dict[str, Any]) -> List[str]:
+    """
+    Return the tables of the offline closed loop and of ClosedLoop.run as x real time.
+
+    :param results: the results of :func:`run`.
+    :returns: the Markdown lines, each table after an empty line.
+    """
+    against = results['against']
+    lines = ['', '| offline closed loop | x real time (wall) | x real time (CPU) | {} |'.format(
         'at {}: wall / CPU'.format(against) if against else ''), '|---|---|---|---|']
     for group in ('paper_step', 'robot_step'):
         for size, res in results[group].items():
@@ -257,57 +269,111 @@ def markdown(results: Dict[str, Any]) -> str:
         lines.append('| {} ({} samples) | {:.0f} | {} |'.format(
             name, res['steps'], res['x_real_time'],
             '{:.0f}'.format(runs['old'][name]['x_real_time']) if 'old' in runs else ''))
+    return lines
 
-    def solver_table(caption, res):
-        lines.extend(['', caption, '',
-                      '| solver | median [us] | p99 [us] | first move: max error vs quadprog '
-                      '| statuses |',
-                      '|---|---|---|---|---|'])
-        for name, value in res.items():
-            if isinstance(value, dict):
-                err = value['max_error_vs_quadprog']
-                lines.append('| {} | {:.1f} | {:.1f} | {} | {} |'.format(
-                    name, value['median_us'], value['p99_us'],
-                    '' if err is None else '{:.1e}'.format(err),
-                    ', '.join('{} {}'.format(k, v) for k, v in value['statuses'].items())))
 
+def _solver_table(caption: str, res: Dict[str, Any]) -> List[str]:
+    """
+    Return one table of QP solvers under its caption.
+
+    :param caption: the sentence above the table.
+    :param res: one entry of ``paper_qp_solvers`` or ``robot_qp_solvers``; its dict values
+        are the solvers' rows.
+    :returns: the Markdown lines, after an empty line.
+    """
+    lines = ['', caption, '',
+             '| solver | median [us] | p99 [us] | first move: max error vs quadprog '
+             '| statuses |',
+             '|---|---|---|---|---|']
+    for name, value in res.items():
+        if isinstance(value, dict):
+            err = value['max_error_vs_quadprog']
+            lines.append('| {} | {:.1f} | {:.1f} | {} | {} |'.format(
+                name, value['median_us'], value['p99_us'],
+                '' if err is None else '{:.1e}'.format(err),
+                ', '.join('{} {}'.format(k, v) for k, v in value['statuses'].items())))
+    return lines
+
+
+def _solver_tables(results: Dict[str, Any]) -> List[str]:
+    """
+    Return the tables of the paper-mode and robot-mode QP solvers.
+
+    :param results: the results of :func:`run`.
+    :returns: the Markdown lines.
+    """
+    lines = []
     for size, res in results['paper_qp_solvers'].items():
-        solver_table('Paper-mode QP, {}: {} variables, {} constraints, {:.0f} % of steps with '
-                     'an active bound at the first move.'.format(
-                         size, res['variables'], res['constraints'],
-                         100 * res['active_constraint_fraction']), res)
+        lines += _solver_table(
+            'Paper-mode QP, {}: {} variables, {} constraints, {:.0f} % of steps with '
+            'an active bound at the first move.'.format(
+                size, res['variables'], res['constraints'],
+                100 * res['active_constraint_fraction']), res)
     res = results['robot_qp_solvers']
-    solver_table('Robot-mode QP, N = 25, robot_perturbed: condensed onto the inputs and heading '
-                 'slacks for the dense solvers, {} variables, {} constraints (the package '
-                 'solves the sparse form).'.format(res['variables'], res['constraints']), res)
-    dm = results['do_mpc']
-    lines += ['', '| paper-mode QP, ny = 10, pulse run | median [us] | p99 [us] |',
-              '|---|---|---|',
-              '| do-mpc make_step (CasADi + IPOPT) | {:.0f} | {:.0f} |'.format(
-                  dm['do_mpc_make_step']['median_us'], dm['do_mpc_make_step']['p99_us']),
-              '| the package (OSQP updated, warm start), after each do-mpc step | {:.0f} | '
-              '{:.0f} |'.format(dm['package_solve']['median_us'], dm['package_solve']['p99_us']),
-              '| the package on the same states, back to back | {:.0f} | {:.0f} |'.format(
-                  dm['package_solve_back_to_back']['median_us'],
-                  dm['package_solve_back_to_back']['p99_us']), '',
-              'do-mpc / package: {:.0f} x interleaved, {:.0f} x back to back ({} steps); '
-              'largest difference of the first moves {:.1e}; against the exact solution of '
-              'the package QP (quadprog): do-mpc {:.1e}, the package {:.1e}.'.format(
-                  dm['do_mpc_make_step']['median_us'] / dm['package_solve']['median_us'],
-                  dm['do_mpc_make_step']['median_us']
-                  / dm['package_solve_back_to_back']['median_us'],
-                  dm['do_mpc_make_step']['n'], dm['max_first_move_difference'],
-                  dm['max_first_move_error_vs_quadprog']['do_mpc'],
-                  dm['max_first_move_error_vs_quadprog']['package'])]
-    lines += pyit2fls_table(results['pyit2fls'])
-    lines += ['', '| node module | import [ms] | loads scipy.sparse / osqp / matplotlib |',
-              '|---|---|---|']
-    for node, res in results['node_imports'].items():
+    lines += _solver_table(
+        'Robot-mode QP, N = 25, robot_perturbed: condensed onto the inputs and heading '
+        'slacks for the dense solvers, {} variables, {} constraints (the package '
+        'solves the sparse form).'.format(res['variables'], res['constraints']), res)
+    return lines
+
+
+def _do_mpc_rows(dm: Dict[str, Any]) -> List[str]:
+    """
+    Return the table and the summary sentence of the do-mpc comparison.
+
+    :param dm: the ``do_mpc`` entry of the results (:func:`do_mpc_comparison`).
+    :returns: the Markdown lines, after an empty line.
+    """
+    return ['', '| paper-mode QP, ny = 10, pulse run | median [us] | p99 [us] |',
+            '|---|---|---|',
+            '| do-mpc make_step (CasADi + IPOPT) | {:.0f} | {:.0f} |'.format(
+                dm['do_mpc_make_step']['median_us'], dm['do_mpc_make_step']['p99_us']),
+            '| the package (OSQP updated, warm start), after each do-mpc step | {:.0f} | '
+            '{:.0f} |'.format(dm['package_solve']['median_us'], dm['package_solve']['p99_us']),
+            '| the package on the same states, back to back | {:.0f} | {:.0f} |'.format(
+                dm['package_solve_back_to_back']['median_us'],
+                dm['package_solve_back_to_back']['p99_us']), '',
+            'do-mpc / package: {:.0f} x interleaved, {:.0f} x back to back ({} steps); '
+            'largest difference of the first moves {:.1e}; against the exact solution of '
+            'the package QP (quadprog): do-mpc {:.1e}, the package {:.1e}.'.format(
+                dm['do_mpc_make_step']['median_us'] / dm['package_solve']['median_us'],
+                dm['do_mpc_make_step']['median_us']
+                / dm['package_solve_back_to_back']['median_us'],
+                dm['do_mpc_make_step']['n'], dm['max_first_move_difference'],
+                dm['max_first_move_error_vs_quadprog']['do_mpc'],
+                dm['max_first_move_error_vs_quadprog']['package'])]
+
+
+def _import_rows(node_imports: Dict[str, Any]) -> List[str]:
+    """
+    Return the table of the node modules' import times.
+
+    :param node_imports: the ``node_imports`` entry of the results (:func:`imports`).
+    :returns: the Markdown lines, after an empty line.
+    """
+    lines = ['', '| node module | import [ms] | loads scipy.sparse / osqp / matplotlib |',
+             '|---|---|---|']
+    for node, res in node_imports.items():
         if 'error' in res:
             lines.append('| {} | error: {} | |'.format(node, ' '.join(res['error'])))
         else:
             lines.append('| {} | {:.0f} | {} |'.format(node, res['import_ms'], ' / '.join(
                 'yes' if v else 'no' for v in res['loads'].values())))
+    return lines
+
+
+def markdown(results: Dict[str, Any]) -> str:
+    """Format the results as Markdown tables (medians / p99 in microseconds)."""
+    m = results['machine']
+    lines = ['Machine reference: 10^6 Python additions {:.1f} ms, numpy 32 x 32 matvec '
+             '{:.2f} us. Mode: {}.'.format(m['python_1e6_additions_ms'],
+                                           m['numpy_matvec_32_us'], results['mode']), '']
+    lines += _step_rows(results)
+    lines += _real_time_rows(results)
+    lines += _solver_tables(results)
+    lines += _do_mpc_rows(results['do_mpc'])
+    lines += pyit2fls_table(results['pyit2fls'])
+    lines += _import_rows(results['node_imports'])
     return '\n'.join(lines) + '\n'
 
 

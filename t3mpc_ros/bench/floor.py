@@ -38,19 +38,38 @@ START_TIMEOUT_SEC = 60.0   # [s] bound for the three nodes to match (an upper bo
 ROLES = ('source', 'relay', 'sink')
 
 
-def _nodes(roles: List[str], duration: float, out: Optional[Path]):
-    """Return factories of the nodes of these roles (rclpy imported here, in the child)."""
+def _stamped(stamp_ns: int, msg):
+    """
+    Set the header stamp of a message and return the message.
+
+    :param stamp_ns: the stamp [ns since the epoch].
+    :param msg: a message with a header (Vector3Stamped here).
+    :returns: ``msg``, stamped.
+    """
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    return msg
+
+
+def _ns_of(msg) -> int:
+    """
+    Return the header stamp of a message.
+
+    :param msg: a message with a header.
+    :returns: the stamp [ns since the epoch].
+    """
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def _source_class(duration: float):
+    """
+    Return the class of the ``source`` node (rclpy imported here, in the child).
+
+    :param duration: how long it publishes states [s] (``duration / PERIOD`` samples).
+    :returns: the Node subclass, built without arguments.
+    """
     from geometry_msgs.msg import Vector3Stamped
-    import numpy as np
     from rclpy.node import Node
     from t3mpc_ros.nodes.common import QOS_DATA
-
-    def stamped(stamp_ns: int, msg: Vector3Stamped) -> Vector3Stamped:
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-        return msg
-
-    def ns_of(msg) -> int:
-        return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
     class Source(Node):
         def __init__(self):
@@ -78,11 +97,24 @@ def _nodes(roles: List[str], duration: float, out: Optional[Path]):
                 self.grid_t0 -= stamp - now
                 stamp = now
             if self.sent < self.limit:
-                self.pub.publish(stamped(stamp, self.msg))
+                self.pub.publish(_stamped(stamp, self.msg))
                 self.sent += 1
 
         def _on_control(self, msg):
             self.answered += 1
+
+    return Source
+
+
+def _relay_class():
+    """
+    Return the class of the ``relay`` node (rclpy imported here, in the child).
+
+    :returns: the Node subclass, built without arguments.
+    """
+    from geometry_msgs.msg import Vector3Stamped
+    from rclpy.node import Node
+    from t3mpc_ros.nodes.common import QOS_DATA
 
     class Relay(Node):
         def __init__(self):
@@ -92,7 +124,22 @@ def _nodes(roles: List[str], duration: float, out: Optional[Path]):
             self.msg = Vector3Stamped()
 
         def _on_state(self, msg):
-            self.pub.publish(stamped(ns_of(msg), self.msg))
+            self.pub.publish(_stamped(_ns_of(msg), self.msg))
+
+    return Relay
+
+
+def _sink_class(out: Optional[Path]):
+    """
+    Return the class of the ``sink`` node (rclpy imported here, in the child).
+
+    :param out: the file of the result (JSON) written on shutdown, or None for none.
+    :returns: the Node subclass, built without arguments.
+    """
+    from geometry_msgs.msg import Vector3Stamped
+    import numpy as np
+    from rclpy.node import Node
+    from t3mpc_ros.nodes.common import QOS_DATA
 
     class Sink(Node):
         def __init__(self):
@@ -111,13 +158,13 @@ def _nodes(roles: List[str], duration: float, out: Optional[Path]):
                 self.cpu_start = (time.process_time(), time.monotonic())
                 if out is not None:
                     out.with_suffix('.started').touch()   # the parent's CPU window opens
-            self.waiting = ns_of(msg)
+            self.waiting = _ns_of(msg)
 
         def _on_estimate(self, msg):
-            stamp = ns_of(msg)
+            stamp = _ns_of(msg)
             if stamp == self.waiting:
                 self.waiting = None
-                self.pub.publish(stamped(stamp, self.msg))
+                self.pub.publish(_stamped(stamp, self.msg))
                 self.latencies.append(time.time_ns() - stamp)
 
         def on_shutdown(self):
@@ -134,7 +181,13 @@ def _nodes(roles: List[str], duration: float, out: Optional[Path]):
                               latency_max_ms=round(float(lat.max()), 3))
             out.write_text(json.dumps(result), encoding='utf-8')
 
-    kinds = {'source': Source, 'relay': Relay, 'sink': Sink}
+    return Sink
+
+
+def _nodes(roles: List[str], duration: float, out: Optional[Path]):
+    """Return factories of the nodes of these roles (rclpy imported here, in the child)."""
+    kinds = {'source': _source_class(duration), 'relay': _relay_class(),
+             'sink': _sink_class(out)}
     return [kinds[role] for role in roles]
 
 

@@ -259,25 +259,21 @@ def do_mpc_comparison(steps: int) -> Dict[str, Any]:
         return _do_mpc_comparison(steps)
 
 
-def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
+def _do_mpc_controller(peers: Dict[str, Any], s, Ad: np.ndarray, Bd: np.ndarray, pulse,
+                       now: Dict[str, int]):
     """
-    Time do-mpc (CasADi + IPOPT) against the package on the paper-mode pulse run, ny = 10.
+    Return do-mpc's controller of the delta-u augmented paper-mode model, set up.
 
-    do-mpc gets the same problem: the delta-u augmented model (32) as its discrete model
-    with du as input, the weights 100 on y - r and 0.1 on du over the same horizon, |du|
-    <= 0.5 as input bounds and |v| <= 2 as bounds on the state's v part; each step both
-    solve from the same state (the package's closed loop drives it).  The first moves
-    (the package's as applied) are checked against quadprog's exact solution of the
-    package's QP, and the package is timed again alone on the same states.
+    :param peers: the peer modules (:func:`require_peers`): ``casadi`` and ``do_mpc``.
+    :param s: the PaperMPCSettings of the package's controller (horizon ny, period T).
+    :param Ad: the discrete state matrix (3 x 3).
+    :param Bd: the discrete input matrix (3 x 3).
+    :param pulse: ``pulse(k)``, the reference (3,) at sample k.
+    :param now: ``{'k': sample}``, read by the time-varying reference at each make_step.
+    :returns: the do_mpc.controller.MPC, its x0 not yet set.
     """
-    peers = require_peers()
     casadi, do_mpc = peers['casadi'], peers['do_mpc']
-    from t3mpc_ros.core.mpc import discrete_model, PaperMPC, PaperMPCSettings
-    ny = 10
-    s = PaperMPCSettings(ny=ny, nu=ny, u_min=(-2.0,) * 3, u_max=(2.0,) * 3,
-                         du_min=(-0.5,) * 3, du_max=(0.5,) * 3)
-    mpc = PaperMPC(s)
-    Ad, Bd, _ = discrete_model(s)
+    ny = s.ny
     At = np.block([[Ad, Bd], [np.zeros((3, 3)), np.eye(3)]])
     Bt = np.vstack([Bd, np.eye(3)])
     model = do_mpc.model.Model('discrete')
@@ -302,11 +298,6 @@ def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
     dm.bounds['lower', '_x', 'xi'] = np.array([-1e20] * 3 + [-2.0] * 3)
     dm.bounds['upper', '_x', 'xi'] = np.array([1e20] * 3 + [2.0] * 3)
     template = dm.get_tvp_template()
-    now = {'k': 0}
-
-    def pulse(k):
-        t = k * s.T
-        return np.array([np.sign(np.sin(0.8 * t + j)) for j in range(3)])
 
     def tvp(t_now):
         for i in range(ny + 1):
@@ -314,6 +305,34 @@ def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
         return template
     dm.set_tvp_fun(tvp)
     dm.setup()
+    return dm
+
+
+def _do_mpc_comparison(steps: int) -> Dict[str, Any]:
+    """
+    Time do-mpc (CasADi + IPOPT) against the package on the paper-mode pulse run, ny = 10.
+
+    do-mpc gets the same problem: the delta-u augmented model (32) as its discrete model
+    with du as input, the weights 100 on y - r and 0.1 on du over the same horizon, |du|
+    <= 0.5 as input bounds and |v| <= 2 as bounds on the state's v part; each step both
+    solve from the same state (the package's closed loop drives it).  The first moves
+    (the package's as applied) are checked against quadprog's exact solution of the
+    package's QP, and the package is timed again alone on the same states.
+    """
+    peers = require_peers()
+    from t3mpc_ros.core.mpc import discrete_model, PaperMPC, PaperMPCSettings
+    ny = 10
+    s = PaperMPCSettings(ny=ny, nu=ny, u_min=(-2.0,) * 3, u_max=(2.0,) * 3,
+                         du_min=(-0.5,) * 3, du_max=(0.5,) * 3)
+    mpc = PaperMPC(s)
+    Ad, Bd, _ = discrete_model(s)
+    now = {'k': 0}
+
+    def pulse(k):
+        t = k * s.T
+        return np.array([np.sign(np.sin(0.8 * t + j)) for j in range(3)])
+
+    dm = _do_mpc_controller(peers, s, Ad, Bd, pulse, now)
     x = np.array([0.5, -0.5, 1.5])
     dm.x0 = np.concatenate([x, np.zeros(3)])
     dm.set_initial_guess()

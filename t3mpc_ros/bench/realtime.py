@@ -236,8 +236,12 @@ def floor_table(floors: List[dict]) -> str:
     return '\n'.join(lines)
 
 
-def realtime_main(argv: Optional[List[str]] = None) -> int:
-    """Run ``benchmark realtime``; return the exit status."""
+def _realtime_parser() -> OneLineParser:
+    """
+    Return the argument parser of ``benchmark realtime``.
+
+    :returns: the parser (not yet run on any argv).
+    """
     parser = OneLineParser(prog='benchmark realtime',
                            description='real-time figures against lockstep')
     parser.add_argument('--quick', action='store_true',
@@ -264,7 +268,12 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
                         help='the radio rows alone (no simulated-plant rows, no floor)')
     parser.add_argument('--radio-delay', default='auto',
                         help='delay_samples of the compensated radio runs (N or auto)')
-    args = parser.parse_args(argv)
+    return parser
+
+
+def realtime_main(argv: Optional[List[str]] = None) -> int:
+    """Run ``benchmark realtime``; return the exit status."""
+    args = _realtime_parser().parse_args(argv)
     try:
         counts = _robot_counts(args.robots)
         scenarios = [s for s in args.scenarios.split(',') if s.strip()]
@@ -312,9 +321,24 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
               'python_1e6_additions_ms': _reference()}
     with open(out / 'realtime.json', 'w', encoding='utf-8') as handle:
         json.dump(report, handle, indent=2, sort_keys=True)
+    _print_tables(report, load, radio_load)
+    print('\nwritten: {} ({:.0f} s)'.format((out / 'realtime.json').resolve(),
+                                            report['wall_s']))
+    return 1 if any(row.get('failure') for row in rows + radio_rows) else 0
+
+
+def _print_tables(report: dict, load, radio_load) -> None:
+    """
+    Print the tables of a ``benchmark realtime`` report and the runs left incomplete.
+
+    :param report: the report written to ``realtime.json`` (rows, floor, radio, cpu_hog).
+    :param load: the load average at the start (three floats).
+    :param radio_load: the load average before the radio rows.
+    """
+    rows, floors, radio_rows = report['rows'], report['floor'], report['radio']
     print()
     if rows:
-        print(table(rows, load, args.cpu_hog))
+        print(table(rows, load, report['cpu_hog']))
     if floors:
         print()
         print(floor_table(floors))
@@ -325,9 +349,6 @@ def realtime_main(argv: Optional[List[str]] = None) -> int:
         if row.get('failure'):
             print('incomplete: {} robots {}: {}'.format(
                 row['scenario'], row.get('robots', '1 (radio)'), row['failure']))
-    print('\nwritten: {} ({:.0f} s)'.format((out / 'realtime.json').resolve(),
-                                            report['wall_s']))
-    return 1 if any(row.get('failure') for row in rows + radio_rows) else 0
 
 
 def _radio_rows(args, duration: float, out: Path):
