@@ -388,7 +388,7 @@ def test_fixed_point_rounds_and_saturates_as_python(plain_cli):
     values += [(k + 0.5) / scale for k in range(-300, 300, 7) for scale, _ in SCALES]
     for value in values:
         for scale, limit in SCALES + ((1.0, 32767),):
-            code, saturated = p._fixed(value, scale, limit)
+            code, saturated = p.to_fixed(value, scale, limit)
             assert plain_cli.ask('fixed', value.hex(), scale.hex(), limit) == '{} {}'.format(
                 code, int(saturated)), (value, scale)
 

@@ -11,9 +11,9 @@ import stat
 import struct
 from typing import List, Optional, Tuple
 
-from t3mpc_ros.link.wire import (_DOMAIN_CIPHER, _DOMAIN_COMMAND, _DOMAIN_EPOCH, _DOMAIN_ROBOT,
-                                 _DOMAIN_ROBOT_KEY, _require_robot_id, _require_u, _U16, _U32,
-                                 COUNTER_MAX, KEY_MAX_LEN, KEY_MIN_LEN, MAC_LEN, ProtocolError)
+from t3mpc_ros.link.wire import (COUNTER_MAX, DOMAIN_CIPHER, DOMAIN_COMMAND, DOMAIN_EPOCH,
+                                 DOMAIN_ROBOT, DOMAIN_ROBOT_KEY, KEY_MAX_LEN, KEY_MIN_LEN, MAC_LEN,
+                                 ProtocolError, require_robot_id, require_u, U16, U32)
 
 
 def mac4(key: bytes, message: bytes) -> bytes:
@@ -30,7 +30,7 @@ def command_mac_input(robot_id: int, epoch: int, counter: int, echo_tick: int,
     echo_tick = 0.  ``body`` is the frame as sent (command values encrypted): 21 bytes for
     NORMAL, 25 for SYNC / HELLO, one SHA-256 block after the key's pads.
     """
-    return _DOMAIN_COMMAND + struct.pack('<HIII', robot_id, epoch, counter, echo_tick) + body
+    return DOMAIN_COMMAND + struct.pack('<HIII', robot_id, epoch, counter, echo_tick) + body
 
 
 def seal_mac_input(robot_id: int, epoch: int, tick: int, bodies: List[bytes],
@@ -42,10 +42,10 @@ def seal_mac_input(robot_id: int, epoch: int, tick: int, bodies: List[bytes],
     as sent (encrypted), in tick order (ticks tick-9 .. tick-1; none at tick 0) || the seal's
     own body || (ANNOUNCE page only) the full 32-bit echoed counter.
     """
-    message = _DOMAIN_ROBOT + struct.pack('<HII', robot_id, epoch, tick) + b''.join(bodies) \
+    message = DOMAIN_ROBOT + struct.pack('<HII', robot_id, epoch, tick) + b''.join(bodies) \
         + seal_body
     if echo_counter is not None:
-        message += _U32.pack(echo_counter)
+        message += U32.pack(echo_counter)
     return message
 
 
@@ -63,8 +63,8 @@ def robot_key(master: bytes, robot_id: int) -> bytes:
     :param master: the master key (16..64 bytes, the key file format).
     :param robot_id: 0..65535 (a fleet of N uses 1..N).
     """
-    _check_key(master, True, 'robot_key')
-    return hmac.digest(bytes(master), _DOMAIN_ROBOT_KEY + _U16.pack(_require_robot_id(robot_id)),
+    check_key(master, True, 'robot_key')
+    return hmac.digest(bytes(master), DOMAIN_ROBOT_KEY + U16.pack(require_robot_id(robot_id)),
                        'sha256')
 
 
@@ -83,15 +83,15 @@ def derive_epoch(key: bytes, robot_id: int, boot_count: int, sub: int,
     :param entropy: 8 bytes gathered at boot (watchdog jitter on the chip), so an erased
         EEPROM that repeats a boot count does not repeat an epoch.
     """
-    _check_key(key, True, 'derive_epoch')
-    _require_u('boot_count', boot_count, 0, COUNTER_MAX)
-    _require_u('sub', sub, 0, 0xFFFF)
+    check_key(key, True, 'derive_epoch')
+    require_u('boot_count', boot_count, 0, COUNTER_MAX)
+    require_u('sub', sub, 0, 0xFFFF)
     if not isinstance(entropy, (bytes, bytearray)) or len(entropy) != 8:
         raise ProtocolError('entropy must be 8 bytes, got {!r} of length {}'.format(
             type(entropy).__name__, len(entropy) if hasattr(entropy, '__len__') else '?'))
-    message = _DOMAIN_EPOCH + struct.pack('<HIH', _require_robot_id(robot_id), boot_count,
-                                          sub) + bytes(entropy)
-    epoch = _U32.unpack(hmac.digest(bytes(key), message, 'sha256')[:4])[0]
+    message = DOMAIN_EPOCH + struct.pack('<HIH', require_robot_id(robot_id), boot_count,
+                                         sub) + bytes(entropy)
+    epoch = U32.unpack(hmac.digest(bytes(key), message, 'sha256')[:4])[0]
     return epoch or 1
 
 
@@ -126,7 +126,7 @@ def chacha20_block(key: bytes, counter: int, nonce: bytes) -> bytes:
     if len(key) != 32 or len(nonce) != 12:
         raise ProtocolError('ChaCha20 needs a 32-byte key and a 12-byte nonce, got {} and '
                             '{} bytes'.format(len(key), len(nonce)))
-    _require_u('counter', counter, 0, _MASK32)
+    require_u('counter', counter, 0, _MASK32)
     initial = list(_CHACHA_CONSTANTS) + list(struct.unpack('<8I', key)) + [counter] + \
         list(struct.unpack('<3I', nonce))
     state = list(initial)
@@ -158,7 +158,8 @@ def chacha20_xor(key: bytes, counter: int, nonce: bytes, data: bytes) -> bytes:
     return bytes(out)
 
 
-def _xor(data: bytes, stream: bytes) -> bytes:
+def xor(data: bytes, stream: bytes) -> bytes:
+    """Return data XOR stream, byte by byte (as long as the shorter of the two)."""
     return bytes(a ^ b for a, b in zip(data, stream))
 
 
@@ -177,8 +178,8 @@ class LinkKeys:
 
     def __init__(self, key: bytes):
         self.mac = bytes(key)
-        self.k_cmd = hmac.digest(self.mac, _DOMAIN_CIPHER + b'C', 'sha256')
-        self.k_tlm = hmac.digest(self.mac, _DOMAIN_CIPHER + b'T', 'sha256')
+        self.k_cmd = hmac.digest(self.mac, DOMAIN_CIPHER + b'C', 'sha256')
+        self.k_tlm = hmac.digest(self.mac, DOMAIN_CIPHER + b'T', 'sha256')
         self._cmd_block: Tuple[Optional[int], bytes] = (None, b'')
         self._tlm_block: Tuple[Optional[Tuple[int, int]], bytes] = (None, b'')
 
@@ -194,7 +195,7 @@ class LinkKeys:
         """Return the 8 keystream bytes of the telemetry frame of ``tick`` in ``epoch``."""
         index = (epoch, tick >> 3)
         if self._tlm_block[0] != index:
-            nonce = _U32.pack(epoch) + bytes(8)
+            nonce = U32.pack(epoch) + bytes(8)
             self._tlm_block = (index, chacha20_block(self.k_tlm, tick >> 3, nonce))
         offset = 8 * (tick & 7)
         return self._tlm_block[1][offset:offset + 8]
@@ -206,10 +207,10 @@ def telemetry_cipher(body: bytes, keys: LinkKeys, epoch: int, tick: int) -> byte
 
     Header and seq stay in clear.  The same call undoes it.
     """
-    return body[:2] + _xor(body[2:], keys.telemetry_stream(epoch, tick))
+    return body[:2] + xor(body[2:], keys.telemetry_stream(epoch, tick))
 
 
-def _check_key(key, authenticate, who: str) -> Optional[bytes]:
+def check_key(key, authenticate, who: str) -> Optional[bytes]:
     """Validate the (key, authenticate) pair of an end of the link; never echo the key."""
     if not isinstance(authenticate, bool):
         raise ProtocolError('{}: authenticate must be True or False, got {!r}'.format(

@@ -10,13 +10,13 @@ import math
 from typing import Callable, Dict, List, Optional, Tuple, Union
 
 from t3mpc_ros.core.settings import fail
-from t3mpc_ros.link.auth import (_check_key, LinkKeys, mac4, seal_mac_input, telemetry_cipher)
-from t3mpc_ros.link.codec import (_command_codes, command_frame, CommandWire, FrameReader,
+from t3mpc_ros.link.auth import (check_key, LinkKeys, mac4, seal_mac_input, telemetry_cipher)
+from t3mpc_ros.link.codec import (command_codes, command_frame, CommandWire, FrameReader,
                                   parse_payload, SealWire, TelemetryFrame)
 from t3mpc_ros.link.framing import SeqTracker
 from t3mpc_ros.link.settings import LinkSettings
-from t3mpc_ros.link.wire import (_ANNOUNCE, _PAGE_STRUCT, _require_robot_id, _require_u,
-                                 BLOCK_FRAMES, CommandKind, COUNTER_MAX, ProtocolError, RATE_HZ,
+from t3mpc_ros.link.wire import (ANNOUNCE_STRUCT, BLOCK_FRAMES, CommandKind, COUNTER_MAX,
+                                 PAGE_STRUCT, ProtocolError, RATE_HZ, require_robot_id, require_u,
                                  STATUS_PAGES)
 
 
@@ -111,13 +111,13 @@ class BridgeLink:
                  settings: LinkSettings = LinkSettings(), counter_start: int = 0,
                  before_use: Optional[Callable[[int], None]] = None,
                  limits: PoseLimits = PoseLimits(), robot_id: int = 0):
-        self._key = _check_key(key, authenticate, 'BridgeLink')
+        self._key = check_key(key, authenticate, 'BridgeLink')
         self._keys = LinkKeys(self._key) if self._key is not None else None
-        self.robot_id = _require_robot_id(robot_id)
+        self.robot_id = require_robot_id(robot_id)
         if not isinstance(settings, LinkSettings):
             raise ProtocolError('BridgeLink: settings must be a LinkSettings')
         self.settings = settings
-        self.counter = _require_u('counter_start', counter_start, 0, COUNTER_MAX - 1)
+        self.counter = require_u('counter_start', counter_start, 0, COUNTER_MAX - 1)
         self._before_use = before_use
         self.limits = limits
         self.counts: Dict[str, int] = dict.fromkeys(BRIDGE_COUNTERS, 0)
@@ -226,7 +226,7 @@ class BridgeLink:
         :raises OverflowError: when the 32-bit counter is exhausted (rotate the key).
         :raises OSError: from ``before_use`` (the counter could not be persisted).
         """
-        _command_codes(v, omega, stop)       # validate before using up anything
+        command_codes(v, omega, stop)       # validate before using up anything
         if now is not None:
             self._now = now
         self._cycles += 1
@@ -381,7 +381,7 @@ class BridgeLink:
         if self._now is not None:
             self.page_verified_at[seal.page] = self._now
         page = STATUS_PAGES[seal.page - 1]
-        values = _PAGE_STRUCT.unpack(seal.payload)
+        values = PAGE_STRUCT.unpack(seal.payload)
         return StatusPage(epoch=self.epoch, page=seal.page, failsafe=seal.failsafe,
                           values={name: ~value & ((1 << width) - 1)
                                   for (name, width), value in zip(page, values)})
@@ -393,7 +393,7 @@ class BridgeLink:
 
     def _announce(self, seal: SealWire, index: int,
                   bodies: Optional[List[bytes]]) -> None:
-        epoch, tick_hi, echo = _ANNOUNCE.unpack(seal.payload)
+        epoch, tick_hi, echo = ANNOUNCE_STRUCT.unpack(seal.payload)
         tick = tick_hi << 8 | seal.seq
         if tick == 0:
             bodies = []

@@ -7,9 +7,9 @@ Wire bytes per frame and per cycle, and the byte rates the laptop measures again
 
 from typing import List, Optional
 
-from t3mpc_ros.link.wire import (_CMD_BODY, _CMD_SYNC_BODY, _SEAL_BODY, _TLM_BODY, BLOCK_FRAMES,
-                                 BUDGET_LIMIT, CommandKind, CRC_LEN, FrameType, MAC_LEN,
-                                 ProtocolError, SYNC_EVERY)
+from t3mpc_ros.link.wire import (BLOCK_FRAMES, BUDGET_LIMIT, CMD_BODY, CMD_SYNC_BODY, CommandKind,
+                                 CRC_LEN, FrameType, MAC_LEN, ProtocolError, SEAL_BODY, SYNC_EVERY,
+                                 TLM_BODY)
 
 
 def wire_length(frame_type: FrameType, kind: Optional[CommandKind] = None) -> int:
@@ -22,15 +22,15 @@ def wire_length(frame_type: FrameType, kind: Optional[CommandKind] = None) -> in
     """
     frame_type = FrameType(frame_type)
     if frame_type == FrameType.TELEMETRY:
-        raw = _TLM_BODY.size + CRC_LEN
+        raw = TLM_BODY.size + CRC_LEN
     elif frame_type == FrameType.SEAL:
-        raw = _SEAL_BODY.size + MAC_LEN + CRC_LEN
+        raw = SEAL_BODY.size + MAC_LEN + CRC_LEN
     elif kind == CommandKind.PLAIN:
-        raw = _CMD_BODY.size + CRC_LEN
+        raw = CMD_BODY.size + CRC_LEN
     elif kind == CommandKind.NORMAL:
-        raw = _CMD_BODY.size + MAC_LEN + CRC_LEN
+        raw = CMD_BODY.size + MAC_LEN + CRC_LEN
     elif kind in (CommandKind.SYNC, CommandKind.HELLO):
-        raw = _CMD_SYNC_BODY.size + MAC_LEN + CRC_LEN
+        raw = CMD_SYNC_BODY.size + MAC_LEN + CRC_LEN
     else:
         raise ProtocolError('wire_length: a COMMAND needs its kind')
     # COBS adds exactly one byte below 254 bytes; the sender writes both delimiters.

@@ -9,26 +9,28 @@ import dataclasses
 import math
 from typing import Dict, List, Optional, Tuple, Union
 
-from t3mpc_ros.link.auth import (_check_key, _xor, command_mac_input, LinkKeys, mac4,
-                                 seal_mac_input, telemetry_cipher)
-from t3mpc_ros.link.framing import (_frame, Deframer)
-from t3mpc_ros.link.wire import (_ANNOUNCE, _CMD_BODY, _CMD_BODY_HEAD, _CMD_SYNC_BODY,
-                                 _CMD_SYNC_HEAD, _finite, _fixed, _header, _NIBBLE, _PAGE_MASK,
-                                 _PAGE_STRUCT, _require_robot_id, _require_u, _RESERVED_TLM,
-                                 _SEAL_BODY, _TLM_BODY, _TYPE_SHIFT, _VALUES, _VERSION_SHIFT,
-                                 BLOCK_FRAMES, CMD_OMEGA_SCALE, CMD_V_SCALE, CommandKind,
-                                 COUNTER_MAX, FLAG_AUTH, FLAG_FAILSAFE, FLAG_HELLO, FLAG_SATURATED,
-                                 FLAG_STOP, FLAG_SYNC, FrameType, INT16_LIMIT, INT8_LIMIT, MAC_LEN,
-                                 ProtocolError, STATUS_PAGES, TICK_LIMIT, TLM_OMEGA_SCALE,
-                                 TLM_POS_SCALE, TLM_THETA_SCALE, TLM_V_SCALE, VERSION)
+from t3mpc_ros.link.auth import (check_key, command_mac_input, LinkKeys, mac4, seal_mac_input,
+                                 telemetry_cipher, xor)
+from t3mpc_ros.link.framing import (Deframer, encode_frame)
+from t3mpc_ros.link.wire import (ANNOUNCE_STRUCT, BLOCK_FRAMES, CMD_BODY, CMD_BODY_HEAD,
+                                 CMD_OMEGA_SCALE, CMD_SYNC_BODY, CMD_SYNC_HEAD, CMD_V_SCALE,
+                                 CommandKind, COUNTER_MAX, FLAG_AUTH, FLAG_FAILSAFE, FLAG_HELLO,
+                                 FLAG_SATURATED, FLAG_STOP, FLAG_SYNC, FrameType, header_byte,
+                                 INT16_LIMIT, INT8_LIMIT, MAC_LEN, NIBBLE, PAGE_MASK, PAGE_STRUCT,
+                                 ProtocolError, require_finite, require_robot_id, require_u,
+                                 RESERVED_TLM, SEAL_BODY, STATUS_PAGES, TICK_LIMIT, TLM_BODY,
+                                 TLM_OMEGA_SCALE, TLM_POS_SCALE, TLM_THETA_SCALE, TLM_V_SCALE,
+                                 to_fixed, TYPE_SHIFT, VALUES, VERSION, VERSION_SHIFT)
 
 
-def _command_codes(v: float, omega: float, stop: bool) -> Tuple[int, int]:
-    v = _finite('v', v)
-    omega = _finite('omega', omega)
+def command_codes(v: float, omega: float, stop: bool) -> Tuple[int, int]:
+    """Return the int16 wire codes of (v, omega); (0, 0) when stop is set."""
+    v = require_finite('v', v)
+    omega = require_finite('omega', omega)
     if stop:
         return 0, 0
-    return _fixed(v, CMD_V_SCALE, INT16_LIMIT)[0], _fixed(omega, CMD_OMEGA_SCALE, INT16_LIMIT)[0]
+    return (to_fixed(v, CMD_V_SCALE, INT16_LIMIT)[0],
+            to_fixed(omega, CMD_OMEGA_SCALE, INT16_LIMIT)[0])
 
 
 def command_frame(kind: CommandKind, v: float, omega: float, *, counter: int,
@@ -51,35 +53,35 @@ def command_frame(kind: CommandKind, v: float, omega: float, *, counter: int,
         counter's keystream (section 6.3), then MACed as sent.
     :raises ProtocolError: on non-finite values or arguments out of range.
     """
-    _require_u('counter', counter, 1, COUNTER_MAX)
+    require_u('counter', counter, 1, COUNTER_MAX)
     if kind == CommandKind.HELLO:
         stop, v, omega, epoch, echo_tick = True, 0.0, 0.0, 0, 0
-    v_code, w_code = _command_codes(v, omega, stop)
+    v_code, w_code = command_codes(v, omega, stop)
     stop_flag = FLAG_STOP if stop else 0
     if kind == CommandKind.PLAIN:
-        return _frame(_CMD_BODY.pack(_header(FrameType.COMMAND, stop_flag), counter & 0xFF,
-                                     v_code, w_code))
+        return encode_frame(CMD_BODY.pack(header_byte(FrameType.COMMAND, stop_flag),
+                                          counter & 0xFF, v_code, w_code))
     if key is None:
         raise ProtocolError('{} command frames are authenticated: key required'.format(
             kind.value))
-    keys = key if isinstance(key, LinkKeys) else LinkKeys(_check_key(key, True, 'command'))
-    _require_robot_id(robot_id)
+    keys = key if isinstance(key, LinkKeys) else LinkKeys(check_key(key, True, 'command'))
+    require_robot_id(robot_id)
     if kind != CommandKind.HELLO:
-        _require_u('epoch', epoch, 1, COUNTER_MAX)
-        _require_u('echo_tick', echo_tick, 0, TICK_LIMIT - 1)
-    ce = (counter & _NIBBLE) << 4 | (echo_tick & _NIBBLE)
-    values = _VALUES.pack(v_code, w_code)
+        require_u('epoch', epoch, 1, COUNTER_MAX)
+        require_u('echo_tick', echo_tick, 0, TICK_LIMIT - 1)
+    ce = (counter & NIBBLE) << 4 | (echo_tick & NIBBLE)
+    values = VALUES.pack(v_code, w_code)
     if kind != CommandKind.HELLO:
-        values = _xor(values, keys.command_stream(counter))
+        values = xor(values, keys.command_stream(counter))
     if kind == CommandKind.NORMAL:
-        body = _CMD_BODY_HEAD.pack(_header(FrameType.COMMAND, FLAG_AUTH | stop_flag), ce)
+        body = CMD_BODY_HEAD.pack(header_byte(FrameType.COMMAND, FLAG_AUTH | stop_flag), ce)
     else:
         flags = FLAG_AUTH | stop_flag | FLAG_SYNC | (FLAG_HELLO if kind == CommandKind.HELLO
                                                      else 0)
-        body = _CMD_SYNC_HEAD.pack(_header(FrameType.COMMAND, flags), counter, ce)
+        body = CMD_SYNC_HEAD.pack(header_byte(FrameType.COMMAND, flags), counter, ce)
     body += values
-    return _frame(body + mac4(keys.mac, command_mac_input(robot_id, epoch, counter,
-                                                          echo_tick, body)))
+    return encode_frame(body + mac4(keys.mac, command_mac_input(robot_id, epoch, counter,
+                                                                echo_tick, body)))
 
 
 def telemetry_body(seq: int, x: float, y: float, theta: float, v: float,
@@ -95,18 +97,18 @@ def telemetry_body(seq: int, x: float, y: float, theta: float, v: float,
     :param omega: measured angular rate [rad/s]; int8 in 25 mrad/s units (+-3.175 rad/s).
     :raises ProtocolError: on non-finite values or a bad seq.
     """
-    _require_u('seq', seq, 0, 0xFF)
-    x, y, theta = _finite('x', x), _finite('y', y), _finite('theta', theta)
-    v, omega = _finite('v', v), _finite('omega', omega)
-    x_code, sat_x = _fixed(x, TLM_POS_SCALE, INT16_LIMIT)
-    y_code, sat_y = _fixed(y, TLM_POS_SCALE, INT16_LIMIT)
+    require_u('seq', seq, 0, 0xFF)
+    x, y, theta = require_finite('x', x), require_finite('y', y), require_finite('theta', theta)
+    v, omega = require_finite('v', v), require_finite('omega', omega)
+    x_code, sat_x = to_fixed(x, TLM_POS_SCALE, INT16_LIMIT)
+    y_code, sat_y = to_fixed(y, TLM_POS_SCALE, INT16_LIMIT)
     # remainder() is exact and lands in [-pi, pi]; 1000 * pi rounds to 3142 < 32767.
-    t_code, _ = _fixed(math.remainder(theta, 2.0 * math.pi), TLM_THETA_SCALE, INT16_LIMIT)
-    v_code, sat_v = _fixed(v, TLM_V_SCALE, INT8_LIMIT)
-    w_code, sat_w = _fixed(omega, TLM_OMEGA_SCALE, INT8_LIMIT)
+    t_code, _ = to_fixed(math.remainder(theta, 2.0 * math.pi), TLM_THETA_SCALE, INT16_LIMIT)
+    v_code, sat_v = to_fixed(v, TLM_V_SCALE, INT8_LIMIT)
+    w_code, sat_w = to_fixed(omega, TLM_OMEGA_SCALE, INT8_LIMIT)
     flags = FLAG_SATURATED if (sat_x or sat_y or sat_v or sat_w) else 0
-    return _TLM_BODY.pack(_header(FrameType.TELEMETRY, flags), seq, x_code, y_code, t_code,
-                          v_code, w_code)
+    return TLM_BODY.pack(header_byte(FrameType.TELEMETRY, flags), seq, x_code, y_code, t_code,
+                         v_code, w_code)
 
 
 def telemetry_frame(seq: int, x: float, y: float, theta: float, v: float, omega: float, *,
@@ -120,13 +122,13 @@ def telemetry_frame(seq: int, x: float, y: float, theta: float, v: float, omega:
     """
     body = telemetry_body(seq, x, y, theta, v, omega)
     if key is None:
-        return _frame(body)
-    keys = key if isinstance(key, LinkKeys) else LinkKeys(_check_key(key, True, 'telemetry'))
-    _require_u('epoch', epoch, 1, COUNTER_MAX)
-    _require_u('tick', tick, 0, TICK_LIMIT - 1)
+        return encode_frame(body)
+    keys = key if isinstance(key, LinkKeys) else LinkKeys(check_key(key, True, 'telemetry'))
+    require_u('epoch', epoch, 1, COUNTER_MAX)
+    require_u('tick', tick, 0, TICK_LIMIT - 1)
     if tick & 0xFF != seq:
         raise ProtocolError('tick = {} does not end in seq = {}'.format(tick, seq))
-    return _frame(telemetry_cipher(body, keys, epoch, tick))
+    return encode_frame(telemetry_cipher(body, keys, epoch, tick))
 
 
 def status_payload(page: int, counters: Dict[str, int]) -> bytes:
@@ -137,13 +139,13 @@ def status_payload(page: int, counters: Dict[str, int]) -> bytes:
     no zero byte (3 is FC FF, not 03 00), which keeps the frame clear of COBS re-framing.
     """
     fields = STATUS_PAGES[page - 1]
-    return _PAGE_STRUCT.pack(*(~counters.get(name, 0) & ((1 << width) - 1)
-                               for name, width in fields))
+    return PAGE_STRUCT.pack(*(~counters.get(name, 0) & ((1 << width) - 1)
+                              for name, width in fields))
 
 
 def announce_payload(epoch: int, tick: int, echo_counter: int) -> bytes:
     """Return the 7-byte payload of an ANNOUNCE page: epoch, tick bits 8..23, echo's low byte."""
-    return _ANNOUNCE.pack(epoch, (tick >> 8) & 0xFFFF, echo_counter & 0xFF)
+    return ANNOUNCE_STRUCT.pack(epoch, (tick >> 8) & 0xFFFF, echo_counter & 0xFF)
 
 
 def seal_page(tick: int) -> int:
@@ -176,21 +178,21 @@ def seal_frame(tick: int, payload: bytes, bodies: List[bytes], *, key: Optional[
     :param robot_id: the robot's id (in the MAC only).
     :returns: the wire bytes (18 of them).
     """
-    _require_u('tick', tick, 0, TICK_LIMIT - 1)
+    require_u('tick', tick, 0, TICK_LIMIT - 1)
     if tick % BLOCK_FRAMES:
         raise ProtocolError('tick = {} is not a seal tick (a multiple of 10)'.format(tick))
     if len(payload) != 7 or len(bodies) != (BLOCK_FRAMES - 1 if tick else 0):
         raise ProtocolError('a seal needs a 7-byte payload and the 9 telemetry bodies of '
                             'its block (none at tick 0)')
     page = seal_page(tick)
-    header = _header(FrameType.SEAL, page | (FLAG_FAILSAFE if failsafe else 0))
-    body = _SEAL_BODY.pack(header, tick & 0xFF, payload)
+    header = header_byte(FrameType.SEAL, page | (FLAG_FAILSAFE if failsafe else 0))
+    body = SEAL_BODY.pack(header, tick & 0xFF, payload)
     if key is None:
-        return _frame(body + bytes(MAC_LEN))
+        return encode_frame(body + bytes(MAC_LEN))
     key = key.mac if isinstance(key, LinkKeys) else key
-    message = seal_mac_input(_require_robot_id(robot_id), epoch, tick, bodies, body,
+    message = seal_mac_input(require_robot_id(robot_id), epoch, tick, bodies, body,
                              echo_counter if page == 0 else None)
-    return _frame(body + mac4(key, message))
+    return encode_frame(body + mac4(key, message))
 
 
 # --------------------------------------------------------------------------------------------
@@ -285,28 +287,28 @@ def parse_payload(payload: bytes) -> Optional[WireFrame]:
     Checks version, type, reserved bits and the exact length for the flags.
     """
     header = payload[0]
-    if header >> _VERSION_SHIFT != VERSION:
+    if header >> VERSION_SHIFT != VERSION:
         return None
-    frame_type = (header >> _TYPE_SHIFT) & 0x03
+    frame_type = (header >> TYPE_SHIFT) & 0x03
     flags = header & 0x0F
     if frame_type == FrameType.COMMAND:
         return _parse_command(flags, payload)
     if frame_type == FrameType.TELEMETRY:
-        if flags & _RESERVED_TLM or len(payload) != _TLM_BODY.size:
+        if flags & RESERVED_TLM or len(payload) != TLM_BODY.size:
             return None
-        _, seq, x, y, theta, v, omega = _TLM_BODY.unpack(payload)
+        _, seq, x, y, theta, v, omega = TLM_BODY.unpack(payload)
         return TelemetryFrame(seq=seq, x=x / TLM_POS_SCALE, y=y / TLM_POS_SCALE,
                               theta=theta / TLM_THETA_SCALE, v=v / TLM_V_SCALE,
                               omega=omega / TLM_OMEGA_SCALE,
                               saturated=bool(flags & FLAG_SATURATED), body=bytes(payload))
     if frame_type == FrameType.SEAL:
-        page = flags & _PAGE_MASK
-        if page > len(STATUS_PAGES) or len(payload) != _SEAL_BODY.size + MAC_LEN:
+        page = flags & PAGE_MASK
+        if page > len(STATUS_PAGES) or len(payload) != SEAL_BODY.size + MAC_LEN:
             return None
-        body = bytes(payload[:_SEAL_BODY.size])
-        _, seq, page_bytes = _SEAL_BODY.unpack(body)
+        body = bytes(payload[:SEAL_BODY.size])
+        _, seq, page_bytes = SEAL_BODY.unpack(body)
         return SealWire(seq=seq, page=page, failsafe=bool(flags & FLAG_FAILSAFE),
-                        payload=page_bytes, body=body, mac=bytes(payload[_SEAL_BODY.size:]))
+                        payload=page_bytes, body=body, mac=bytes(payload[SEAL_BODY.size:]))
     return None
 
 
@@ -314,31 +316,31 @@ def _parse_command(flags: int, payload: bytes) -> Optional[CommandWire]:
     auth, stop = bool(flags & FLAG_AUTH), bool(flags & FLAG_STOP)
     sync, hello = bool(flags & FLAG_SYNC), bool(flags & FLAG_HELLO)
     if not auth:
-        if sync or hello or len(payload) != _CMD_BODY.size:
+        if sync or hello or len(payload) != CMD_BODY.size:
             return None
-        _, seq, v, omega = _CMD_BODY.unpack(payload)
+        _, seq, v, omega = CMD_BODY.unpack(payload)
         kind, counter, nibble, echo, body, tag = CommandKind.PLAIN, None, seq, 0, payload, b''
     elif sync:
-        if len(payload) != _CMD_SYNC_BODY.size + MAC_LEN or (hello and not stop):
+        if len(payload) != CMD_SYNC_BODY.size + MAC_LEN or (hello and not stop):
             return None
-        body, tag = payload[:_CMD_SYNC_BODY.size], payload[_CMD_SYNC_BODY.size:]
-        _, counter, ce, v, omega = _CMD_SYNC_BODY.unpack(body)
-        nibble, echo = ce >> 4, ce & _NIBBLE
+        body, tag = payload[:CMD_SYNC_BODY.size], payload[CMD_SYNC_BODY.size:]
+        _, counter, ce, v, omega = CMD_SYNC_BODY.unpack(body)
+        nibble, echo = ce >> 4, ce & NIBBLE
         kind = CommandKind.HELLO if hello else CommandKind.SYNC
         # The SYNC frame repeats the counter's low nibble; HELLO echoes nothing.
-        if nibble != counter & _NIBBLE or counter == 0 or (hello and (echo or v or omega)):
+        if nibble != counter & NIBBLE or counter == 0 or (hello and (echo or v or omega)):
             return None
     else:
-        if hello or len(payload) != _CMD_BODY.size + MAC_LEN:
+        if hello or len(payload) != CMD_BODY.size + MAC_LEN:
             return None
-        body, tag = payload[:_CMD_BODY.size], payload[_CMD_BODY.size:]
-        _, ce, v, omega = _CMD_BODY.unpack(body)
-        kind, counter, nibble, echo = CommandKind.NORMAL, None, ce >> 4, ce & _NIBBLE
+        body, tag = payload[:CMD_BODY.size], payload[CMD_BODY.size:]
+        _, ce, v, omega = CMD_BODY.unpack(body)
+        kind, counter, nibble, echo = CommandKind.NORMAL, None, ce >> 4, ce & NIBBLE
     if stop and not auth:
         v, omega = 0, 0     # a receiver applies zero whatever the fields hold
     return CommandWire(kind=kind, stop=stop, counter=counter, nibble=nibble, echo=echo,
                        v_code=v, omega_code=omega, body=bytes(body), mac=bytes(tag),
-                       values=bytes(body[-_VALUES.size:]))
+                       values=bytes(body[-VALUES.size:]))
 
 
 class FrameReader(Deframer):

@@ -8,7 +8,7 @@ and the 8-bit sequence rule.  No frame layouts and no keys here.
 import binascii
 from typing import Any, Dict, Iterator, Optional
 
-from t3mpc_ros.link.wire import (_CRC, CRC_LEN)
+from t3mpc_ros.link.wire import (CRC_LEN, CRC_STRUCT)
 
 
 def crc16(data: bytes) -> int:
@@ -89,9 +89,9 @@ def cobs_decode(data: bytes) -> bytes:
     return bytes(out)
 
 
-def _frame(raw_without_crc: bytes) -> bytes:
+def encode_frame(raw_without_crc: bytes) -> bytes:
     """Append the CRC, COBS-encode and add both delimiters: the exact bytes a sender writes."""
-    raw = raw_without_crc + _CRC.pack(crc16(raw_without_crc))
+    raw = raw_without_crc + CRC_STRUCT.pack(crc16(raw_without_crc))
     return b'\x00' + cobs_encode(raw) + b'\x00'
 
 
@@ -162,7 +162,7 @@ class Deframer:
         if len(raw) < 1 + CRC_LEN:
             self.counts['malformed'] += 1
             return None
-        payload, crc = raw[:-CRC_LEN], _CRC.unpack(raw[-CRC_LEN:])[0]
+        payload, crc = raw[:-CRC_LEN], CRC_STRUCT.unpack(raw[-CRC_LEN:])[0]
         if crc16(payload) != crc:
             self.counts['crc_errors'] += 1
             return None

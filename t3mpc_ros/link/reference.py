@@ -21,7 +21,7 @@ from t3mpc_ros.link.counters import (COUNTER_RESERVE, CounterStore, RobotCounter
 from t3mpc_ros.link.framing import (cobs_decode, cobs_encode, crc16, Deframer, SeqTracker)
 from t3mpc_ros.link.robot import (Command, ROBOT_COUNTERS, RobotLink)
 from t3mpc_ros.link.settings import LinkSettings
-from t3mpc_ros.link.wire import (_fixed, BAUD, BLOCK_FRAMES, BUDGET_BYTES_PER_CYCLE, BUDGET_LIMIT,
+from t3mpc_ros.link.wire import (BAUD, BLOCK_FRAMES, BUDGET_BYTES_PER_CYCLE, BUDGET_LIMIT,
                                  CMD_OMEGA_SCALE, CMD_V_SCALE, CommandKind, COUNTER_MAX,
                                  COUNTER_WINDOW, CRC_LEN, FLAG_AUTH, FLAG_FAILSAFE, FLAG_HELLO,
                                  FLAG_SATURATED, FLAG_STOP, FLAG_SYNC, FrameType, INT16_LIMIT,
@@ -29,10 +29,10 @@ from t3mpc_ros.link.wire import (_fixed, BAUD, BLOCK_FRAMES, BUDGET_BYTES_PER_CY
                                  MAX_ENCODED_LEN, MAX_FRAME_LEN, ProtocolError, RADIO_PAYLOAD_MAX,
                                  RATE_HZ, ROBOT_ID_MAX, STATUS_FIELDS, STATUS_PAGES, SYNC_EVERY,
                                  TICK_LIMIT, TLM_OMEGA_SCALE, TLM_POS_SCALE, TLM_THETA_SCALE,
-                                 TLM_V_SCALE, VERSION)
+                                 TLM_V_SCALE, to_fixed, VERSION)
 
 __all__ = [
-    '_fixed', 'announce_payload', 'BAUD', 'BLOCK_FRAMES', 'BRIDGE_COUNTERS', 'BridgeLink',
+    'announce_payload', 'BAUD', 'BLOCK_FRAMES', 'BRIDGE_COUNTERS', 'BridgeLink',
     'BUDGET_BYTES_PER_CYCLE', 'BUDGET_LIMIT', 'chacha20_block', 'chacha20_xor', 'CMD_OMEGA_SCALE',
     'CMD_V_SCALE', 'cobs_decode', 'cobs_encode', 'Command', 'command_frame', 'command_mac_input',
     'CommandKind', 'CommandWire', 'COUNTER_MAX', 'COUNTER_RESERVE', 'COUNTER_WINDOW',
@@ -46,6 +46,6 @@ __all__ = [
     'ROLLBACK_SEARCH', 'seal_frame', 'seal_mac_input', 'seal_page', 'SealWire', 'SeqTracker',
     'STATUS_FIELDS', 'STATUS_PAGES', 'status_payload', 'StatusPage', 'SYNC_EVERY',
     'telemetry_body', 'telemetry_cipher', 'telemetry_frame', 'TelemetryFrame', 'TICK_LIMIT',
-    'TLM_OMEGA_SCALE', 'TLM_POS_SCALE', 'TLM_THETA_SCALE', 'TLM_V_SCALE', 'VERSION', 'wire_length',
-    'WireFrame',
+    'TLM_OMEGA_SCALE', 'TLM_POS_SCALE', 'TLM_THETA_SCALE', 'TLM_V_SCALE', 'to_fixed', 'VERSION',
+    'wire_length', 'WireFrame',
 ]

@@ -6,15 +6,15 @@ import hmac
 import random
 from typing import Callable, Deque, Dict, List, Optional
 
-from t3mpc_ros.link.auth import (_check_key, _xor, command_mac_input, LinkKeys, mac4,
-                                 telemetry_cipher)
+from t3mpc_ros.link.auth import (check_key, command_mac_input, LinkKeys, mac4, telemetry_cipher,
+                                 xor)
 from t3mpc_ros.link.codec import (announce_payload, CommandWire, FrameReader, seal_frame,
                                   seal_page, status_payload, telemetry_body)
-from t3mpc_ros.link.framing import (_frame, SeqTracker)
+from t3mpc_ros.link.framing import (encode_frame, SeqTracker)
 from t3mpc_ros.link.settings import LinkSettings
-from t3mpc_ros.link.wire import (_NIBBLE, _require_robot_id, _require_u, _VALUES, BLOCK_FRAMES,
-                                 CMD_OMEGA_SCALE, CMD_V_SCALE, CommandKind, COUNTER_MAX,
-                                 ProtocolError, STATUS_FIELDS, TICK_LIMIT)
+from t3mpc_ros.link.wire import (BLOCK_FRAMES, CMD_OMEGA_SCALE, CMD_V_SCALE, CommandKind,
+                                 COUNTER_MAX, NIBBLE, ProtocolError, require_robot_id, require_u,
+                                 STATUS_FIELDS, TICK_LIMIT, VALUES)
 
 
 #: The robot's link counters: those of :data:`STATUS_FIELDS`, plus what is not on the wire
@@ -71,13 +71,13 @@ class RobotLink:
                  settings: LinkSettings = LinkSettings(), epoch: Optional[int] = None,
                  rng: Optional[random.Random] = None, robot_id: int = 0,
                  epoch_fn: Optional[Callable[[int], int]] = None):
-        key = _check_key(key, authenticate, 'RobotLink')
+        key = check_key(key, authenticate, 'RobotLink')
         self._keys = LinkKeys(key) if key is not None else None
         self._key = key
         if not isinstance(settings, LinkSettings):
             raise ProtocolError('RobotLink: settings must be a LinkSettings')
         self.settings = settings
-        self.robot_id = _require_robot_id(robot_id)
+        self.robot_id = require_robot_id(robot_id)
         self._rng = rng if rng is not None else random.SystemRandom()
         self._epoch_fn = epoch_fn
         self._sub = 0                   # epochs started so far (the epoch function's sub)
@@ -101,7 +101,7 @@ class RobotLink:
             else:
                 epoch = self._rng.randrange(1, COUNTER_MAX + 1)
         self._sub += 1
-        self.epoch = _require_u('epoch', epoch, 1, COUNTER_MAX)
+        self.epoch = require_u('epoch', epoch, 1, COUNTER_MAX)
         epochs = self.counts['epochs'] + 1
         for name in ROBOT_COUNTERS:
             if name != 'bytes_in':
@@ -145,7 +145,7 @@ class RobotLink:
             if self._keys is not None:
                 body = telemetry_cipher(body, self._keys, self.epoch, tick)
             self._bodies.append(body)
-            frame = _frame(body)
+            frame = encode_frame(body)
         self._macs_left = self.settings.mac_budget     # a new tick: a new MAC budget
         self.tick += 1
         if self.tick >= TICK_LIMIT:
@@ -185,7 +185,7 @@ class RobotLink:
                 self.echo_counter = max(self.echo_counter, frame.counter)
             return None
         now = self.tick - 1                  # the robot's newest frame
-        echo_tick = now - ((now - frame.echo) & _NIBBLE)
+        echo_tick = now - ((now - frame.echo) & NIBBLE)
         # Candidates that failed the CRC or the layout may have been frames with counters too.
         received = self._since_accept + self.counts['crc_errors'] + self.counts['malformed'] \
             - self._bad_at_accept
@@ -202,7 +202,7 @@ class RobotLink:
             self.counts['unsynced'] += 1     # waiting for a SYNC frame; no MAC computed
             return None
         else:
-            counter = self._last + ((frame.nibble - self._last) & _NIBBLE)
+            counter = self._last + ((frame.nibble - self._last) & NIBBLE)
         if counter > COUNTER_MAX:
             self._since_accept += 1          # beyond the counter's range: cannot be placed
             return None
@@ -233,8 +233,8 @@ class RobotLink:
                 self.counts['failsafe_held'] += 1
                 return None
             self.failsafe = False
-        v_code, w_code = (0, 0) if frame.stop else _VALUES.unpack(
-            _xor(frame.values, self._keys.command_stream(counter)))
+        v_code, w_code = (0, 0) if frame.stop else VALUES.unpack(
+            xor(frame.values, self._keys.command_stream(counter)))
         return Command(counter=counter, v=v_code / CMD_V_SCALE,
                        omega=w_code / CMD_OMEGA_SCALE, stop=frame.stop,
                        echo_tick=echo_tick, age_ticks=now - echo_tick)

@@ -4,8 +4,8 @@ import dataclasses
 
 from t3mpc_ros.core.settings import fail
 from t3mpc_ros.link.budget import mean_command_bytes
-from t3mpc_ros.link.wire import (_NIBBLE, BUDGET_BYTES_PER_CYCLE, BUDGET_LIMIT, COUNTER_MAX,
-                                 COUNTER_WINDOW, MAX_ENCODED_LEN)
+from t3mpc_ros.link.wire import (BUDGET_BYTES_PER_CYCLE, BUDGET_LIMIT, COUNTER_MAX, COUNTER_WINDOW,
+                                 MAX_ENCODED_LEN, NIBBLE)
 
 
 def _require_int(obj, field: str, value, low: int, high: int) -> None:
@@ -67,7 +67,7 @@ class LinkSettings:
 
     def __post_init__(self):
         """Validate every field once."""
-        _require_int(self, 'freshness_ticks', self.freshness_ticks, 1, _NIBBLE)
+        _require_int(self, 'freshness_ticks', self.freshness_ticks, 1, NIBBLE)
         _require_int(self, 'placement_ticks', self.placement_ticks, 1, COUNTER_WINDOW - 1)
         _require_int(self, 'sync_every', self.sync_every, 1, COUNTER_WINDOW + 1)
         if mean_command_bytes(self.sync_every) > BUDGET_LIMIT * BUDGET_BYTES_PER_CYCLE:

@@ -34,8 +34,8 @@ RADIO_PAYLOAD_MAX = 32
 # --------------------------------------------------------------------------------------------
 
 VERSION = 3
-_VERSION_SHIFT = 6
-_TYPE_SHIFT = 4
+VERSION_SHIFT = 6
+TYPE_SHIFT = 4
 # Commands
 FLAG_AUTH = 0x08
 FLAG_STOP = 0x04
@@ -43,10 +43,10 @@ FLAG_SYNC = 0x02
 FLAG_HELLO = 0x01
 # Telemetry
 FLAG_SATURATED = 0x04
-_RESERVED_TLM = 0x0B
+RESERVED_TLM = 0x0B
 # Seal: bit 3 FAILSAFE, bits 2-0 page (0..4; 5..7 malformed)
 FLAG_FAILSAFE = 0x08
-_PAGE_MASK = 0x07
+PAGE_MASK = 0x07
 
 MAC_LEN = 4
 CRC_LEN = 2
@@ -59,15 +59,15 @@ TICK_LIMIT = 1 << 24
 #: authenticates none: it announces the new epoch at once).
 BLOCK_FRAMES = 10
 #: Width of the counter and echo fields of a normal authenticated command (4 bits each).
-_NIBBLE = 0x0F
+NIBBLE = 0x0F
 #: Normal authenticated commands are placed within 15 counters of the last accepted one.
 COUNTER_WINDOW = 15
 #: Domain-separation bytes at the start of every MAC input.
-_DOMAIN_COMMAND = b'C'
-_DOMAIN_ROBOT = b'R'
-_DOMAIN_EPOCH = b'E'
-_DOMAIN_ROBOT_KEY = b'I'
-_DOMAIN_CIPHER = b'K'
+DOMAIN_COMMAND = b'C'
+DOMAIN_ROBOT = b'R'
+DOMAIN_EPOCH = b'E'
+DOMAIN_ROBOT_KEY = b'I'
+DOMAIN_CIPHER = b'K'
 #: Robot ids are u16: 0 for a lone robot, 1..N for a fleet of N (never on the wire).
 ROBOT_ID_MAX = 0xFFFF
 
@@ -100,17 +100,17 @@ class CommandKind(enum.Enum):
 
 
 # Bodies (header included, MAC and CRC excluded), see docs/protocol.md section 5.
-_CMD_BODY = struct.Struct('<BBhh')         # header, ce (counter4 << 4 | echo4), v, omega
-_CMD_SYNC_BODY = struct.Struct('<BIBhh')   # header, counter, ce, v, omega
-_CMD_BODY_HEAD = struct.Struct('<BB')      # header, ce (the values follow)
-_CMD_SYNC_HEAD = struct.Struct('<BIB')     # header, counter, ce
-_VALUES = struct.Struct('<hh')             # v, omega: encrypted on an authenticated link
-_TLM_BODY = struct.Struct('<BBhhhbb')      # header, seq, x, y, theta, v, omega
-_SEAL_BODY = struct.Struct('<BB7s')        # header, seq, page payload
-_ANNOUNCE = struct.Struct('<IHB')          # epoch, tick bits 8..23, echo (low byte)
-_CRC = struct.Struct('<H')
-_U32 = struct.Struct('<I')
-_U16 = struct.Struct('<H')
+CMD_BODY = struct.Struct('<BBhh')         # header, ce (counter4 << 4 | echo4), v, omega
+CMD_SYNC_BODY = struct.Struct('<BIBhh')   # header, counter, ce, v, omega
+CMD_BODY_HEAD = struct.Struct('<BB')      # header, ce (the values follow)
+CMD_SYNC_HEAD = struct.Struct('<BIB')     # header, counter, ce
+VALUES = struct.Struct('<hh')             # v, omega: encrypted on an authenticated link
+TLM_BODY = struct.Struct('<BBhhhbb')      # header, seq, x, y, theta, v, omega
+SEAL_BODY = struct.Struct('<BB7s')        # header, seq, page payload
+ANNOUNCE_STRUCT = struct.Struct('<IHB')          # epoch, tick bits 8..23, echo (low byte)
+CRC_STRUCT = struct.Struct('<H')
+U32 = struct.Struct('<I')
+U16 = struct.Struct('<H')
 
 #: Counters of the four STATUS pages of SEAL frames (pages 1-4), in wire order, with their
 #: widths in bits.  Each is sent bit-inverted modulo 2**width (docs/protocol.md 5.6).
@@ -121,10 +121,10 @@ STATUS_PAGES = (
     (('dropped', 16), ('overruns', 16), ('failsafe_held', 16), ('hello', 8)),
 )
 STATUS_FIELDS = tuple(field for page in STATUS_PAGES for field in page)
-_PAGE_STRUCT = struct.Struct('<HHHB')
+PAGE_STRUCT = struct.Struct('<HHHB')
 
 #: Largest raw frame (SYNC command: 10 body + 4 MAC + 2 CRC) and its COBS form.
-MAX_FRAME_LEN = _CMD_SYNC_BODY.size + MAC_LEN + CRC_LEN
+MAX_FRAME_LEN = CMD_SYNC_BODY.size + MAC_LEN + CRC_LEN
 MAX_ENCODED_LEN = MAX_FRAME_LEN + 1
 
 KEY_MIN_LEN = 16
@@ -143,8 +143,9 @@ SYNC_EVERY = 16
 # Checks and fixed point
 # --------------------------------------------------------------------------------------------
 
-def _require_robot_id(robot_id) -> int:
-    return _require_u('robot_id', robot_id, 0, ROBOT_ID_MAX)
+def require_robot_id(robot_id) -> int:
+    """Return robot_id if it is an int in [0, ROBOT_ID_MAX]; raise ProtocolError otherwise."""
+    return require_u('robot_id', robot_id, 0, ROBOT_ID_MAX)
 
 
 def lround(x: float) -> int:
@@ -161,7 +162,7 @@ def lround(x: float) -> int:
     return code if x >= 0.0 else -code
 
 
-def _fixed(value: float, scale: float, limit: int) -> Tuple[int, bool]:
+def to_fixed(value: float, scale: float, limit: int) -> Tuple[int, bool]:
     """
     Return (code, saturated): lround(value * scale) clamped to +-limit.
 
@@ -178,7 +179,7 @@ def _fixed(value: float, scale: float, limit: int) -> Tuple[int, bool]:
     return code, False
 
 
-def _finite(name: str, value) -> float:
+def require_finite(name: str, value) -> float:
     """Return value as float; raise ProtocolError unless it is a finite real number."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ProtocolError('{} = {!r} is invalid: must be a finite real number'.format(
@@ -191,7 +192,7 @@ def _finite(name: str, value) -> float:
     return as_float
 
 
-def _require_u(name: str, value, low: int, high: int) -> int:
+def require_u(name: str, value, low: int, high: int) -> int:
     """Return value if it is an int in [low, high]; raise ProtocolError otherwise."""
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
         raise ProtocolError('{} = {!r} is invalid: must be an int in [{}, {}]'.format(
@@ -199,6 +200,6 @@ def _require_u(name: str, value, low: int, high: int) -> int:
     return value
 
 
-def _header(frame_type: FrameType, flags: int) -> int:
+def header_byte(frame_type: FrameType, flags: int) -> int:
     """Compose a header byte."""
-    return (VERSION << _VERSION_SHIFT) | (int(frame_type) << _TYPE_SHIFT) | flags
+    return (VERSION << VERSION_SHIFT) | (int(frame_type) << TYPE_SHIFT) | flags
