@@ -97,7 +97,243 @@ def _radio_summary(spaces, files) -> Dict[str, dict]:
     return summary
 
 
+def _start_stages(args, stages, radio, context, executor, supervisor, robots, monitors,
+                  composed, scenario, spaces, files, start, limit, interrupted) -> Optional[str]:
+    """
+    Start the graph stage by stage, each once the monitor sees the previous one's topics.
+
+    :param stages: (node names, topics waited for) pairs, in start order.
+    :param composed: list that the nodes composed in this process are appended to.
+    :returns: a failure message (a radio robot that did not come up) or None.
+    """
+    failure = None
+    for stage, waited in stages:
+        if radio and stage == ('serial_bridge',):
+            failure = _start_radio(robots, scenario, spaces, files, args.robot)
+            if failure:
+                break
+        if args.single_process:
+            composed += _compose(context, executor, spaces, files, stage)
+        elif args.per_robot:
+            # The whole robot in one process, started with the first stage: its
+            # plant then waits for the readers as in four processes (lockstep), and
+            # in real time its reference holds until the controller is ready.
+            for ns in spaces if stage == stages[0][0] else ():
+                supervisor.start(ROBOT_PREFIX + ns, [
+                    sys.executable, '-m', 't3mpc_ros.nodes.fleet', 'robot', ns or '/'] + [
+                    '{}={}'.format(node, files[ns][node]) for node in NODES])
+        elif args.per_kind:
+            for node in stage:
+                supervisor.start(FLEET_PREFIX + node, [
+                    sys.executable, '-m', 't3mpc_ros.nodes.fleet', node] + [
+                    '{}={}'.format(ns or '/', files[ns][node]) for ns in spaces])
+        else:
+            for ns in spaces:
+                for node in stage:
+                    supervisor.start('{}/{}'.format(ns, node), [
+                        sys.executable, '-m', 't3mpc_ros.nodes.' + node, '--ros-args',
+                        '-r', '__ns:=' + (ns or '/'), '--params-file',
+                        str(files[ns][node])])
+        if args.per_robot:
+            waited = MONITORED
+        while waited and not interrupted and not supervisor.failed() and \
+                time.monotonic() - start < limit and not all(
+                    monitors[ns].matched(waited) for ns in spaces):
+            executor.spin_once(timeout_sec=0.05)
+        if args.per_robot:
+            # Every robot's process is up: now the plants get their last reader.
+            for monitor in monitors.values():
+                monitor.subscribe_state()
+    return failure
+
+
+def _wait_run(executor, monitors, watch, cpu, supervisor, robots, scenario, lockstep,
+              start, limit, interrupted, failure):
+    """
+    Spin until every robot has run the scenario, diverged, a child failed or time ran out.
+
+    :param failure: a failure from the start-up; the loop does not run when it is set.
+    :returns: (failure or None, first_sample, last_sample): the two are wall seconds since
+        the process start to every robot's first state and to the run's end, or None.
+    """
+    first_sample = last_sample = None
+    steps = scenario.steps
+    while not interrupted and not failure:
+        _spin_for(executor, CHECK_PERIOD)
+        if first_sample is None and all(m.states_seen() for m in monitors.values()):
+            first_sample = since_process_start()
+        watch.poll()
+        # A robot that diverged is done (the others run on); checked before the
+        # children, since a node may die of the diverged state it was sent.
+        if watch.found and all(ns in watch.found or monitors[ns].complete() >= steps
+                               for ns in monitors):
+            cpu.stop()
+            break
+        failure = supervisor.failed() or robots.failed()
+        if failure:
+            break
+        elapsed = time.monotonic() - start
+        if not lockstep:
+            for monitor in monitors.values():
+                monitor.drop_preview()
+        if not lockstep and cpu.started is None and \
+                all(m.t0 is not None for m in monitors.values()):
+            cpu.start()         # every patrol has started: the measured window opens
+        # Real time: the run is the patrol, counted from each reference's start.
+        if all(m.complete() >= steps for m in monitors.values()):
+            cpu.stop()
+            last_sample = since_process_start()
+            break
+        if elapsed > limit:
+            failure = 'timed out after {:.0f} s of wall time'.format(elapsed)
+            break
+    return failure, first_sample, last_sample
+
+
+def _stop_graph(supervisor, robots, recorder, composed, executor, monitor_node,
+                controller_status, spaces) -> None:
+    """
+    Stop the processes and the composed nodes, then the radio robots and the recorder.
+
+    The monitor node and the executor are destroyed after the controllers' final statuses.
+    """
+    supervisor.stop()
+    # A controller that shut down cleanly published a last status with its final
+    # counters (and waited for the monitor to acknowledge it): wait for those.
+    clean = [ns for ns in spaces
+             if 0 in (supervisor.exit_code('{}/controller'.format(ns)),
+                      supervisor.exit_code(FLEET_PREFIX + 'controller'),
+                      supervisor.exit_code(ROBOT_PREFIX + ns))]
+    for node in composed:
+        executor.remove_node(node)
+        if node.get_name() == 'controller':
+            clean += [ns for ns in spaces if (ns or '/') == node.get_namespace()]
+        on_shutdown = getattr(node, 'on_shutdown', None)
+        if on_shutdown is not None:
+            on_shutdown()    # the serial bridge's STOP frames, the final statuses
+        node.destroy_node()
+    controller_status.wait_final(monitor_node, executor, clean)
+    robots.stop()
+    recorder.stop()
+    executor.shutdown()
+    monitor_node.destroy_node()
+
+
+def _robot_result(scenario, ns, monitor, watch, controller_status, lockstep,
+                  multi) -> Optional[dict]:
+    """
+    Return one robot's result (metrics, the controller's counters, the run's outcome).
+
+    :param multi: whether the run has more than one robot (its scenario is then its ns).
+    :returns: the result, or None when the robot recorded no sample.
+    """
+    # Radio: samples keep coming while the nodes stop; the run is its first `steps`.
+    trace = monitor.trace(None if lockstep else scenario.steps)
+    at, reason, why = stopped_at(scenario, trace)
+    if at is not None:
+        trace = trace_head(trace, at)
+    elif ns in watch.found:           # its stopping state came after the recorded ones
+        at, reason, why = watch.found[ns]
+        trace = trace if at is None else trace_head(trace, at)
+    if not trace.t:
+        return None
+    result = metrics(scenario, trace)
+    result['scenario'] = (ns or scenario.name) if multi else scenario.name
+    result['namespace'] = ns or '/'
+    result['mode'] = 'lockstep' if lockstep else 'realtime'
+    for key in ('compute_median_us', 'compute_p99_us', 'statuses', 'fallbacks'):
+        result.pop(key, None)
+    status = controller_status.latest.get(ns)
+    result['controller_diagnostics'] = status
+    result['fallbacks'] = status.get('fallbacks') if status else None
+    result['deadline_misses'] = status.get('deadline_misses') if status else None
+    # The controller's fallbacks over the steps it computed (its own counters).
+    result.update(run_outcome(scenario.max_fallback_share, reason, why,
+                              result['fallbacks'],
+                              status.get('steps') if status else None))
+    return result
+
+
+def _collect_results(scenario, spaces, files, monitors, watch, controller_status, cpu,
+                     lockstep, radio, first_sample, last_sample) -> List[dict]:
+    """
+    Return the result of every robot that recorded a sample, for result.json.
+
+    :param first_sample: wall seconds from the process start to every robot's first state.
+    :param last_sample: ... and to the run's last sample; None when it did not end so.
+    """
+    results = []
+    for ns, monitor in monitors.items():
+        result = _robot_result(scenario, ns, monitor, watch, controller_status, lockstep,
+                               len(spaces) > 1)
+        if result is None:
+            continue
+        # Wall seconds from the start of bringup's process to the first state of every
+        # robot at the monitor (imports, discovery and the waits included; to within
+        # CHECK_PERIOD).
+        result['first_sample_s'] = None if first_sample is None else round(first_sample, 2)
+        # ... and to the last sample of the run: the steady state lies between the two.
+        result['last_sample_s'] = None if last_sample is None else round(last_sample, 2)
+        if not lockstep:
+            result['missed_commands'] = monitor.missed
+            # Samples whose input the robot's drive limited (a late command's jump; a
+            # stop ramped), from the plant's newest status: null without a simulated plant.
+            plant_status = controller_status.plants.get(ns)
+            result['plant_diagnostics'] = plant_status
+            result['drive_limited'] = (plant_status or {}).get('drive_limited')
+            result['cpu'] = cpu.share(ns, len(spaces))
+        results.append(result)
+    if radio:
+        link_stats = _radio_summary(spaces, files)
+        for result in results:
+            result['radio'] = link_stats.get(result['namespace'])
+            # The state-to-application delay [samples] the bridge measured (core.delay).
+            link = controller_status.links.get('' if result['namespace'] == '/'
+                                               else result['namespace']) or {}
+            result['link_delay'] = {key[len('delay_'):]: value for key, value in link.items()
+                                    if key.startswith('delay_')} or None
+    return results
+
+
+def _verdict(args, results, out, failure, interrupted) -> int:
+    """
+    Write result.json, print the table and return bringup's exit code.
+
+    :param failure: the run's failure message, or None.
+    :param interrupted: the signals received (the first one sets the exit code).
+    :returns: 128 + the signal, 1 on a failure, else the results' overall exit code.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / 'result.json', 'w', encoding='utf-8') as handle:
+        json.dump(json_safe(results), handle, indent=2, sort_keys=True)
+    if results:
+        print(format_table([dict(r, fallbacks=r['fallbacks'] or 0) for r in results]))
+        for result in results:
+            print(_fallbacks_note(result))
+    print('results: {}'.format((out / 'result.json').resolve()))
+    if args.record and not failure:
+        report_failure = _report(args)
+        failure = failure or report_failure
+    if interrupted:
+        print('bringup: stopped by {}'.format(signal.Signals(interrupted[0]).name),
+              file=sys.stderr)
+        return 128 + interrupted[0]
+    if failure:
+        print('bringup: {}'.format(failure), file=sys.stderr)
+        return 1
+    for result in results:
+        line = failure_line(result)
+        if line:
+            print('bringup: ' + line, file=sys.stderr)
+    return overall_exit(r['exit_code'] for r in results)
+
+
 def run_graph(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
+    """
+    Run the graph once: start it, wait until the run is over, stop it, write the result.
+
+    :returns: bringup's exit code.
+    """
     import rclpy
     from rclpy.experimental.events_executor import EventsExecutor
     interrupted = []
@@ -127,7 +363,6 @@ def run_graph(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     robots = Supervisor()                     # the radio path's emulators, stopped last
     recorder = Supervisor()                   # stopped after the nodes: it gets every message
     composed = []
-    first_sample = last_sample = None
     failure = None
     try:
         limit = args.timeout or (10.0 * scenario.duration + 30.0)
@@ -145,176 +380,26 @@ def run_graph(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         if args.record:
             failure = _start_recorder(args, recorder, monitor_node, executor, spaces, out,
                                       lockstep, limit, start, interrupted)
-            if failure:
-                stages = ()
-        for stage, waited in stages:
-            if radio and stage == ('serial_bridge',):
-                failure = _start_radio(robots, scenario, spaces, files, args.robot)
-                if failure:
-                    break
-            if args.single_process:
-                composed += _compose(context, executor, spaces, files, stage)
-            elif args.per_robot:
-                # The whole robot in one process, started with the first stage: its
-                # plant then waits for the readers as in four processes (lockstep), and
-                # in real time its reference holds until the controller is ready.
-                for ns in spaces if stage == stages[0][0] else ():
-                    supervisor.start(ROBOT_PREFIX + ns, [
-                        sys.executable, '-m', 't3mpc_ros.nodes.fleet', 'robot', ns or '/'] + [
-                        '{}={}'.format(node, files[ns][node]) for node in NODES])
-            elif args.per_kind:
-                for node in stage:
-                    supervisor.start(FLEET_PREFIX + node, [
-                        sys.executable, '-m', 't3mpc_ros.nodes.fleet', node] + [
-                        '{}={}'.format(ns or '/', files[ns][node]) for ns in spaces])
-            else:
-                for ns in spaces:
-                    for node in stage:
-                        supervisor.start('{}/{}'.format(ns, node), [
-                            sys.executable, '-m', 't3mpc_ros.nodes.' + node, '--ros-args',
-                            '-r', '__ns:=' + (ns or '/'), '--params-file',
-                            str(files[ns][node])])
-            if args.per_robot:
-                waited = MONITORED
-            while waited and not interrupted and not supervisor.failed() and \
-                    time.monotonic() - start < limit and not all(
-                        monitors[ns].matched(waited) for ns in spaces):
-                executor.spin_once(timeout_sec=0.05)
-            if args.per_robot:
-                # Every robot's process is up: now the plants get their last reader.
-                for monitor in monitors.values():
-                    monitor.subscribe_state()
-        steps = scenario.steps
+        if not failure:
+            failure = _start_stages(args, stages, radio, context, executor, supervisor,
+                                    robots, monitors, composed, scenario, spaces, files,
+                                    start, limit, interrupted)
         print('bringup: {} robot(s), {} mode, scenario {}, {:.1f} s {}'.format(
             len(spaces), 'lockstep' if lockstep else 'real-time', scenario.name,
             scenario.duration, 'simulated' if lockstep else 'of patrol in real time'),
             flush=True)
-        while not interrupted and not failure:
-            _spin_for(executor, CHECK_PERIOD)
-            if first_sample is None and all(m.states_seen() for m in monitors.values()):
-                first_sample = since_process_start()
-            watch.poll()
-            # A robot that diverged is done (the others run on); checked before the
-            # children, since a node may die of the diverged state it was sent.
-            if watch.found and all(ns in watch.found or monitors[ns].complete() >= steps
-                                   for ns in spaces):
-                cpu.stop()
-                break
-            failure = supervisor.failed() or robots.failed()
-            if failure:
-                break
-            elapsed = time.monotonic() - start
-            if not lockstep:
-                for monitor in monitors.values():
-                    monitor.drop_preview()
-            if not lockstep and cpu.started is None and \
-                    all(m.t0 is not None for m in monitors.values()):
-                cpu.start()         # every patrol has started: the measured window opens
-            # Real time: the run is the patrol, counted from each reference's start.
-            if all(m.complete() >= steps for m in monitors.values()):
-                cpu.stop()
-                last_sample = since_process_start()
-                break
-            if elapsed > limit:
-                failure = 'timed out after {:.0f} s of wall time'.format(elapsed)
-                break
+        failure, first_sample, last_sample = _wait_run(
+            executor, monitors, watch, cpu, supervisor, robots, scenario, lockstep, start,
+            limit, interrupted, failure)
     finally:
-        supervisor.stop()
-        # A controller that shut down cleanly published a last status with its final
-        # counters (and waited for the monitor to acknowledge it): wait for those.
-        clean = [ns for ns in spaces
-                 if 0 in (supervisor.exit_code('{}/controller'.format(ns)),
-                          supervisor.exit_code(FLEET_PREFIX + 'controller'),
-                          supervisor.exit_code(ROBOT_PREFIX + ns))]
-        for node in composed:
-            executor.remove_node(node)
-            if node.get_name() == 'controller':
-                clean += [ns for ns in spaces if (ns or '/') == node.get_namespace()]
-            on_shutdown = getattr(node, 'on_shutdown', None)
-            if on_shutdown is not None:
-                on_shutdown()    # the serial bridge's STOP frames, the final statuses
-            node.destroy_node()
-        controller_status.wait_final(monitor_node, executor, clean)
-        robots.stop()
-        recorder.stop()
-        executor.shutdown()
-        monitor_node.destroy_node()
+        _stop_graph(supervisor, robots, recorder, composed, executor, monitor_node,
+                    controller_status, spaces)
         rclpy.shutdown(context=context)
         for s, handler in old.items():
             signal.signal(s, handler)
-    results = []
-    for ns, monitor in monitors.items():
-        # Radio: samples keep coming while the nodes stop; the run is its first `steps`.
-        trace = monitor.trace(None if lockstep else scenario.steps)
-        at, reason, why = stopped_at(scenario, trace)
-        if at is not None:
-            trace = trace_head(trace, at)
-        elif ns in watch.found:           # its stopping state came after the recorded ones
-            at, reason, why = watch.found[ns]
-            trace = trace if at is None else trace_head(trace, at)
-        if not trace.t:
-            continue
-        result = metrics(scenario, trace)
-        result['scenario'] = (ns or scenario.name) if len(spaces) > 1 else scenario.name
-        result['namespace'] = ns or '/'
-        result['mode'] = 'lockstep' if lockstep else 'realtime'
-        for key in ('compute_median_us', 'compute_p99_us', 'statuses', 'fallbacks'):
-            result.pop(key, None)
-        status = controller_status.latest.get(ns)
-        result['controller_diagnostics'] = status
-        result['fallbacks'] = status.get('fallbacks') if status else None
-        result['deadline_misses'] = status.get('deadline_misses') if status else None
-        # The controller's fallbacks over the steps it computed (its own counters).
-        result.update(run_outcome(scenario.max_fallback_share, reason, why,
-                                  result['fallbacks'],
-                                  status.get('steps') if status else None))
-        # Wall seconds from the start of bringup's process to the first state of every
-        # robot at the monitor (imports, discovery and the waits included; to within
-        # CHECK_PERIOD).
-        result['first_sample_s'] = None if first_sample is None else round(first_sample, 2)
-        # ... and to the last sample of the run: the steady state lies between the two.
-        result['last_sample_s'] = None if last_sample is None else round(last_sample, 2)
-        if not lockstep:
-            result['missed_commands'] = monitor.missed
-            # Samples whose input the robot's drive limited (a late command's jump; a
-            # stop ramped), from the plant's newest status: null without a simulated plant.
-            plant_status = controller_status.plants.get(ns)
-            result['plant_diagnostics'] = plant_status
-            result['drive_limited'] = (plant_status or {}).get('drive_limited')
-            result['cpu'] = cpu.share(ns, len(spaces))
-        results.append(result)
-    if radio:
-        link_stats = _radio_summary(spaces, files)
-        for result in results:
-            result['radio'] = link_stats.get(result['namespace'])
-            # The state-to-application delay [samples] the bridge measured (core.delay).
-            link = controller_status.links.get('' if result['namespace'] == '/'
-                                               else result['namespace']) or {}
-            result['link_delay'] = {key[len('delay_'):]: value for key, value in link.items()
-                                    if key.startswith('delay_')} or None
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / 'result.json', 'w', encoding='utf-8') as handle:
-        json.dump(json_safe(results), handle, indent=2, sort_keys=True)
-    if results:
-        print(format_table([dict(r, fallbacks=r['fallbacks'] or 0) for r in results]))
-        for result in results:
-            print(_fallbacks_note(result))
-    print('results: {}'.format((out / 'result.json').resolve()))
-    if args.record and not failure:
-        report_failure = _report(args)
-        failure = failure or report_failure
-    if interrupted:
-        print('bringup: stopped by {}'.format(signal.Signals(interrupted[0]).name),
-              file=sys.stderr)
-        return 128 + interrupted[0]
-    if failure:
-        print('bringup: {}'.format(failure), file=sys.stderr)
-        return 1
-    for result in results:
-        line = failure_line(result)
-        if line:
-            print('bringup: ' + line, file=sys.stderr)
-    return overall_exit(r['exit_code'] for r in results)
+    results = _collect_results(scenario, spaces, files, monitors, watch, controller_status,
+                               cpu, lockstep, radio, first_sample, last_sample)
+    return _verdict(args, results, out, failure, interrupted)
 
 
 def _fallbacks_note(result) -> str:

@@ -143,26 +143,7 @@ class SerialBridgeNode(BridgeStatus, Node):
         self.baud = values['baud']
         self.budget = self.baud / 10.0              # bytes/s each way, 8N1
         self._key = self._load_key(values)
-        self._counters = None
-        counter_start = 0
-        if values['counter_file']:
-            try:
-                self._counters = CounterStore(values['counter_file'],
-                                              reserve=values['counter_reserve'],
-                                              create=values['counter_file_init'])
-            except (ValueError, OSError) as err:
-                raise ParameterError("node '{}': {}".format(
-                    self.get_fully_qualified_name(), err)) from None
-            counter_start = self._counters.start
-        try:
-            limits = protocol.PoseLimits(values['pose_v_max'], values['pose_omega_max'])
-        except ValueError as err:
-            raise ParameterError("node '{}': {}".format(
-                self.get_fully_qualified_name(), err)) from None
-        self.link = protocol.BridgeLink(
-            self._key, values['authenticate'], counter_start=counter_start, limits=limits,
-            before_use=None if self._counters is None else self._counters.before_use,
-            robot_id=values['robot_id'])
+        self.link = self._make_link(values)
         self._persist_error = ''              # set while the counter cannot be persisted
         # The robot's counters (kept over reconnections: it is the same robot).
         self.robot = protocol.RobotCounters()
@@ -221,6 +202,33 @@ class SerialBridgeNode(BridgeStatus, Node):
                                    if values['authenticate'] else 'OFF'))
 
     # ------------------------------------------------------------------ set-up
+    def _make_link(self, values) -> protocol.BridgeLink:
+        """
+        Open the counter file (if named) and return the link, numbering frames on from it.
+
+        :raises ParameterError: when the counter file or the pose limits are unusable.
+        """
+        self._counters = None
+        counter_start = 0
+        if values['counter_file']:
+            try:
+                self._counters = CounterStore(values['counter_file'],
+                                              reserve=values['counter_reserve'],
+                                              create=values['counter_file_init'])
+            except (ValueError, OSError) as err:
+                raise ParameterError("node '{}': {}".format(
+                    self.get_fully_qualified_name(), err)) from None
+            counter_start = self._counters.start
+        try:
+            limits = protocol.PoseLimits(values['pose_v_max'], values['pose_omega_max'])
+        except ValueError as err:
+            raise ParameterError("node '{}': {}".format(
+                self.get_fully_qualified_name(), err)) from None
+        return protocol.BridgeLink(
+            self._key, values['authenticate'], counter_start=counter_start, limits=limits,
+            before_use=None if self._counters is None else self._counters.before_use,
+            robot_id=values['robot_id'])
+
     def _load_key(self, values) -> Optional[bytes]:
         """Load the key named by key_file / key_env (errors name the source, not the key)."""
         if not values['authenticate']:
