@@ -860,6 +860,23 @@ def test_attack_spoofed_telemetry_first_is_detected_within_a_tick():
     assert bridge.counts['bad_seals'] == 1
 
 
+def test_after_a_long_jam_poses_wait_for_a_verified_seal():
+    # Found by HostileLink: after a jam of 34-38 ticks the plausibility bound is wide
+    # enough that a forged CRC-only frame's noise passed it and was published.  Now a frame
+    # more than two blocks after the last verified tick waits for its own block's SEAL.
+    robot, bridge, _, _, _ = run_session(200)
+    continue_session(robot, bridge, 2)               # ticks 200 (a seal, verified) and 201
+    for _ in range(38):                              # ticks 202..239 never arrive
+        robot.next_frame(1.2, 0.5, 0.1, 0.0, 0.0)
+        bridge.command(0.3, 0.1)
+    withheld = bridge.counts['poses_withheld']
+    events = continue_session(robot, bridge, 20)     # ticks 240..259
+    ticks = [e.tick for e in events if isinstance(e, p.TelemetryFrame)]
+    assert ticks == list(range(251, 260))            # after the seal of tick 250 verifies
+    assert bridge.counts['poses_withheld'] - withheld == 9
+    assert bridge.trusted and bridge.counts['bad_seals'] == 0
+
+
 def test_attack_spoofed_block_fails_the_seal_and_a_forged_status_is_not_taken():
     robot, bridge, _, _, _ = run_session(200)
     fake = p.RobotLink(OTHER_KEY, epoch=bridge.epoch)    # the attacker has no key
@@ -1301,4 +1318,5 @@ def test_hostile_link_machine_drives_genuine_sessions_through():
     machine.genuine_cycles(80)
     machine.second_robot(10)
     machine.genuine_cycles(60)
-    assert machine.accepted > 250 and machine.published > 250
+    # (after the 30-tick jam, the poses up to the next verified SEAL are withheld: up to 19)
+    assert machine.accepted > 250 and machine.published > 230

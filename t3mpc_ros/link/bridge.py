@@ -88,6 +88,10 @@ class StatusPage:
 
 RobotEvent = Union[TelemetryFrame, StatusPage]
 
+#: Ticks after the last verified tick within which a telemetry frame is published before
+#: its block's SEAL verifies: two blocks, so that one lost SEAL costs no pose (8.0).
+UNVERIFIED_SPAN = 2 * BLOCK_FRAMES
+
 
 class BridgeLink:
     """
@@ -340,6 +344,13 @@ class BridgeLink:
             return None
         frame = self._decrypted(wire.body, index)
         if frame is None:
+            self.counts['poses_withheld'] += 1
+            return None
+        if self._key is not None and (self._verified_tick is None or index + self._offset
+                                      - self._verified_tick > UNVERIFIED_SPAN):
+            # A CRC-only frame is published before its SEAL only close behind a verified
+            # one: the plausibility bound grows with the ticks since the last accepted pose,
+            # and after a long jam it is wide enough for a forged frame's noise to pass.
             self.counts['poses_withheld'] += 1
             return None
         bound = self._tick_bound()
