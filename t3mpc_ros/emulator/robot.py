@@ -37,31 +37,8 @@ behaves as real firmware must:
   ``flip_rate`` (seeded, reproducible); and :meth:`RobotEmulator.inject` hands the robot's
   decoder frames as an attacker's radio would (forged, replayed), past the serial leg.
 
-Usage::
-
-    robot_emulator (--pty LINK | --port PATH|URL) (--key-file F | --key-env VAR | --no-auth)
-                   [--scenario NAME|FILE] [--x0 X Y THETA] [--F-terms TEXT]
-                   [--d-constant C] [--d-sinusoids TEXT] [--d-noise-std S] [--d-seed N]
-                   [--baud 9600] [--timeout 0.2] [--v-max 1.27] [--omega-max 3.175]
-                   [--a-max 0] [--alpha-max 0] [--hard-stop]
-                   [--drop-rate P] [--flip-rate P] [--fault-seed N]
-                   [--faults both|commands|telemetry]
-                   [--stats-file FILE] [--report-period S] [--duration S]
-
-``--pty LINK`` creates a pseudo-terminal pair, keeps the master and points the symlink
-LINK at the slave (like ``/dev/serial/by-id/...``); the bridge opens LINK::
-
-    robot_emulator --pty /tmp/robot.tty --key-file link.key --scenario robot_perturbed &
-    ros2 run t3mpc_ros serial_bridge --ros-args -p port:=/tmp/robot.tty \
-        -p key_file:=link.key
-
-``--port`` opens an existing port with ``serial.serial_for_url`` (a USB adapter wired to
-the laptop's, a socat pty, ``socket://host:port``).  The scenario's ``plant`` section (model
-unicycle) gives the initial pose, F, d and T; the options override it.  The key comes from
-a file or an environment variable (never from a scenario); authentication is off only with
-``--no-auth``.  It runs until SIGINT/SIGTERM (or ``--duration``), then writes its
-statistics (JSON) to ``--stats-file`` and prints a summary.  Exit 0 after a clean stop,
-2 on bad input (the message says what and where).
+The command line (``robot_emulator``, its options and a pty example) is
+:mod:`t3mpc_ros.cli.robot_emulator`.
 
 Pure Python on the core and pyserial: no rclpy.
 """

@@ -47,30 +47,17 @@ def node_name_of(factory: Callable[..., Any], default: str = 't3mpc_ros') -> str
     return parameter.default
 
 
-def _ros_args(argv: Sequence[str]) -> List[str]:
-    """Return the arguments inside ``--ros-args ... [--]`` sections."""
-    out, inside = [], False
+def _split_args(argv: Sequence[str]) -> Tuple[List[str], List[str]]:
+    """Return (the arguments inside ``--ros-args ... [--]`` sections, those outside)."""
+    ros, user, inside = [], [], False
     for arg in argv:
         if arg == '--ros-args':
             inside = True
         elif arg == '--' and inside:
             inside = False
-        elif inside:
-            out.append(arg)
-    return out
-
-
-def _user_args(argv: Sequence[str]) -> List[str]:
-    """Return the arguments outside ``--ros-args ... [--]`` sections (rclpy ignores them)."""
-    out, inside = [], False
-    for arg in argv:
-        if arg == '--ros-args':
-            inside = True
-        elif arg == '--' and inside:
-            inside = False
-        elif not inside:
-            out.append(arg)
-    return out
+        else:
+            (ros if inside else user).append(arg)
+    return ros, user
 
 
 def parse_ros_args(argv: Sequence[str], node: str) -> Tuple[List[str], Dict[str, str], str, str]:
@@ -80,7 +67,7 @@ def parse_ros_args(argv: Sequence[str], node: str) -> Tuple[List[str], Dict[str,
     Remappings of ``__node`` and ``__ns`` (global or for this node) change the name and
     namespace the parameter file entries are matched against.
     """
-    args = _ros_args(argv)
+    args = _split_args(argv)[0]
     files: List[str] = []
     overrides: Dict[str, str] = {}
     name, namespace = node, '/'
@@ -242,7 +229,7 @@ def check_startup(node: str, specs: Iterable[Any], args: Optional[List[str]] = N
     specs = list(specs)
     # rclpy ignores what is outside --ros-args, so `controller --help` or a misspelt flag
     # would start the node silently: answer --help with the usage, refuse anything else.
-    extra = _user_args(argv[1:])
+    extra = _split_args(argv[1:])[1]
     if '--help' in extra or '-h' in extra:
         print(node_usage(node, specs))
         raise SystemExit(EXIT_OK)
