@@ -322,6 +322,30 @@ def test_record_writes_a_bag_and_its_report(bringups, tmp_path):
         _compare(report[key], mine[key], 1e-9, 1e-12, key)
 
 
+def test_realtime_record_report_equals_bringup(bringups, tmp_path):
+    """
+    A real-time run's result.json and the report of its bag agree (one sample pairing).
+
+    bringup's monitor and report feed the same pairing (core.pairing) with the messages
+    each received (the monitor live, the recorder's bag in its order) and take the same
+    running figures (core.run_metrics): the same samples give the same bits.  (Before, the
+    report closed a sample at each control message, from the recording's first, with the
+    newest reference: a 20 s chaotic run gave x1 0.0196 where bringup gave 0.0022.)
+    """
+    run = bringups(['--scenario', 'chaotic', '--realtime', '--duration', '4', '--record',
+                    str(tmp_path / 'bags')], tmp_path / 'bringup')
+    assert run.wait(timeout=240) == 0, run.text()
+    bags = [p for p in (tmp_path / 'bags').iterdir() if not p.name.endswith('_report')]
+    report = json.loads((bags[0].with_name(bags[0].name + '_report') /
+                         'result.json').read_text())[0]
+    mine = json.loads((tmp_path / 'bringup' / 'result.json').read_text())[0]
+    assert report['mode'] == mine['mode'] == 'realtime'
+    assert report['steps'] == mine['steps'] == 200
+    for key in ('rmse', 'rmse_after_settle', 'estimator_rmse', 'estimator_rmse_after_settle',
+                'max_abs_u', 'max_bound_violation', 'max_output_violation'):
+        _compare(report[key], mine[key], 1e-9, 1e-12, key)
+
+
 # --------------------------------------------------------------------------------------------
 # Failures and signals
 # --------------------------------------------------------------------------------------------

@@ -58,7 +58,7 @@ def _monitor(with_applied=True):
     mapping = load_scenario_mapping('robot_perturbed')
     scenario = scenario_from_mapping(mapping, 'robot_perturbed')
     assert scenario.plant.model == 'unicycle' and scenario.robot_mpc.a_max == 1.0
-    monitor = RealtimeMonitor(_Node(), '', scenario)
+    monitor = RealtimeMonitor(_Node(), '', scenario, keep_trace=True)
     monitor._preview(SimpleNamespace(data=[1.0, T0 + T]))         # t_0 = T0
     speeds, stopped = _speeds()
     for j in range(-1, 11):
@@ -78,7 +78,8 @@ def _monitor(with_applied=True):
 
 def test_the_trace_has_the_inputs_the_robot_got():
     scenario, monitor, speeds = _monitor()
-    trace = monitor.trace()
+    monitor.finish()
+    trace = monitor.run.trace
     assert len(trace.t) == 11                        # states 0..10 (10 is answered)
     assert monitor.missed == 2                       # the watchdog's two samples
     v = np.asarray(trace.u)[:, 0]
@@ -92,7 +93,8 @@ def test_the_trace_has_the_inputs_the_robot_got():
 def test_without_the_plant_report_the_watchdog_ramp_reads_as_one_jump():
     """The radio path (no truth): commands only, held over the stops (the old measure)."""
     scenario, monitor, speeds = _monitor(with_applied=False)
-    got = robot_violations(scenario, monitor.trace())
+    monitor.finish()
+    got = robot_violations(scenario, monitor.run.trace)
     # v held at sample 3's over 4 and 5, then sample 6's: three a_max T steps in one.
     assert got['max_accel_violation'] == pytest.approx(2.0, abs=1e-9)
 
@@ -118,7 +120,7 @@ def test_rates_over_a_late_tick_are_taken_over_the_samples_it_caught_up():
     """
     mapping = load_scenario_mapping('robot_perturbed')
     scenario = scenario_from_mapping(mapping, 'robot_perturbed')
-    monitor = RealtimeMonitor(_Node(), '', scenario)
+    monitor = RealtimeMonitor(_Node(), '', scenario, keep_trace=True)
     monitor._preview(SimpleNamespace(data=[1.0, T0 + T]))
     published = [-1, 0, 1, 2, 3, 4, 7, 8, 9, 10]
     for j in published:
@@ -128,7 +130,8 @@ def test_rates_over_a_late_tick_are_taken_over_the_samples_it_caught_up():
         chained = command_to_chained(X2, (v + 0.02, OMEGA))
         monitor._control(_vector3(t, (chained[0], chained[1], 0.0)))
         monitor._truth(truth_message(j + 1, t, 0.0, (v, OMEGA, 0.0)))
-    trace = monitor.trace()
+    monitor.finish()
+    trace = monitor.run.trace
     assert len(trace.t) == 9 and trace.gaps == [1, 1, 1, 1, 3, 1, 1, 1, 1]
     got = robot_violations(scenario, trace)
     assert got['max_accel_violation'] <= 1e-9, got

@@ -26,6 +26,7 @@ import subprocess
 import sys
 
 from geometry_msgs.msg import Vector3Stamped
+import numpy as np
 import pytest
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -38,8 +39,7 @@ from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.scenario import scenario_from_mapping, with_overrides
 from t3mpc_ros.graph import recording
 from t3mpc_ros.nodes.common import FINAL_KEY, QOS_DATA
-from t3mpc_ros.nodes.layouts import estimate_message
-from t3mpc_ros.nodes.messages import seconds_to_stamp
+from t3mpc_ros.nodes.layouts import estimate_message, preview_message, truth_message
 from t3mpc_ros.nodes.scenario_params import node_parameters
 from t3mpc_ros.nodes.status import published_counts, status_values
 from t3mpc_ros.offline.simulate import apply_cli_overrides, run_one
@@ -404,33 +404,77 @@ def test_markdown_cells():
     assert report._cell([1.0, 2.5]) == '(1.0000, 2.5000)'
 
 
-def _vec(k, value):
+def _vec(stamp_ns, values):
     msg = Vector3Stamped()
-    msg.header.stamp = seconds_to_stamp(100.0 + 0.021 * k)     # wall-like, not k T
-    msg.vector.x = msg.vector.y = msg.vector.z = float(value)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 10 ** 9)
+    msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in values)
     return msg
 
 
-def test_real_time_pairing_closes_samples_on_control(simulated):
-    scenario, _ = simulated
-    data = report.BagData([], 'mcap')
+def _realtime_bag(scenario, rng):
+    """Return (BagData, messages) of a synthetic real-time run in the order of its bag."""
+    period = int(round(scenario.plant.T * 1e9))
+    base = 1_798_074_292_000_000_000
+    t0 = base + 300_000_000
     order = []
-    for k in range(4):          # state and reference twice per control, estimate once
-        order += [('/state', _vec(k, 10 * k)), ('/reference', _vec(k, 10 * k + 1)),
-                  ('/state', _vec(k, 10 * k + 2)),
-                  ('/estimate', estimate_message(k, 0.0, 0.5 * k, [0.0, 0.0, 0.0])),
-                  ('/control', _vec(k, 10 * k + 3))]
-    data.messages = [(i, topic, msg) for i, (topic, msg) in enumerate(order)]
-    for topic, kind in report.ROBOT_INPUTS.items():
-        if topic != 'truth':
-            data.counts['/' + topic] = 4
-            data.types['/' + topic] = kind
-    samples = report.pair_samples(data, '', scenario.plant.T, lockstep=False)
-    assert samples.complete == 4 and not samples.has_truth
-    trace = report.build_trace(scenario, samples)
-    assert [z[0] for z in trace.z] == [2.0, 12.0, 22.0, 32.0]          # the newest state
-    assert [r[0] for r in trace.r] == [1.0, 11.0, 21.0, 31.0]
-    assert trace.fhat == [0.0, 0.5, 1.0, 1.5]
-    assert all(math.isnan(v) for v in trace.truth)
+    for i in range(scenario.steps + 40):
+        stamp = base + 7_000_000 + i * period
+        order.append((stamp + 1, '/reference', _vec(stamp, rng.normal(0.0, 0.3, 3))))
+        if stamp >= t0:
+            k = round((stamp - t0) / period)
+            order.append((stamp + 2, '/reference_preview', preview_message(
+                k, stamp * 1e-9, np.zeros((3, 3)), None)))
+    for i in range(scenario.steps + 30):
+        stamp = base + i * period + int(rng.integers(-200_000, 200_000))
+        order.append((stamp, '/state', _vec(stamp, rng.normal(0.0, 0.2, 3))))
+        order.append((stamp + int(rng.integers(1e6, 5e6)), '/control',
+                      _vec(stamp, rng.normal(0.0, 0.5, 3))))
+        order.append((stamp + int(rng.integers(1e6, 5e6)), '/estimate', estimate_message(
+            i, stamp * 1e-9, float(rng.normal()), [0.0, 0.0, 0.0])))
+        order.append((stamp + int(rng.integers(1e5, 5e6)), '/truth', truth_message(
+            i, stamp * 1e-9, float(rng.normal()), rng.normal(0.0, 0.5, 3))))
+    order.sort(key=lambda message: message[0])
+    data = report.BagData([], 'mcap')
+    data.messages = order
+    for _, topic, _ in order:
+        data.counts[topic] = data.counts.get(topic, 0) + 1
+        data.types[topic] = report.ROBOT_INPUTS[topic[1:]]
+    return data
+
+
+class _Node:
+    """Stands for the monitor's node: its callbacks are fed directly here."""
+
+    def create_subscription(self, *args):
+        return None
+
+
+def test_real_time_report_pairs_as_bringups_monitor():
+    """
+    ``report`` of a real-time bag gives the numbers bringup's monitor gives the same messages.
+
+    Both feed core.pairing (the patrol from t_0, the applied input, the reference at each
+    state's time) and core.run_metrics; the monitor gets the messages through its callbacks.
+    """
+    from t3mpc_ros.graph.monitors import RealtimeMonitor
+    scenario = scenario_from_mapping(load_scenario_mapping('chaotic'), 'chaotic')
+    data = _realtime_bag(scenario, np.random.default_rng(7))
+    samples = report.pair_samples(data, '', scenario, lockstep=False)
+    monitor = RealtimeMonitor(_Node(), '', scenario)
+    feed = {'/state': monitor._state, '/control': monitor._control,
+            '/reference': monitor._reference, '/reference_preview': monitor._preview,
+            '/estimate': monitor._estimate, '/truth': monitor._truth}
+    for _, topic, msg in data.messages:
+        feed[topic](msg)
+    monitor.finish()
+    assert samples.complete >= scenario.steps and samples.has_truth
+    got, want = samples.run.result(), monitor.result()
+    assert got['steps'] == scenario.steps
+    assert json.dumps(got, sort_keys=True) == json.dumps(want, sort_keys=True)
+    # The samples start at t_0 (0.3 s after the first state): not the approach before it.
+    assert samples.run.trace.z_before is not None
     with pytest.raises(report.ReportError, match='not a multiple of T'):
-        report.pair_samples(data, '', scenario.plant.T, lockstep=True)
+        report.pair_samples(data, '', scenario, lockstep=True)
+    del data.counts['/reference_preview']
+    with pytest.raises(report.ReportError, match='reference_preview'):
+        report.pair_samples(data, '', scenario, lockstep=False)

@@ -29,9 +29,10 @@ DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
 STRING = 'std_msgs/msg/String'
 
 
-#: Topics of one robot the trace is built from, and their types; truth is optional.
+#: Topics of one robot the trace is built from, and their types; truth is optional, the
+#: preview gives a real-time patrol's start t_0.
 ROBOT_INPUTS = {'state': VECTOR, 'reference': VECTOR, 'control': VECTOR, 'estimate': ARRAY,
-                'truth': ARRAY}
+                'truth': ARRAY, 'reference_preview': ARRAY}
 
 
 REQUIRED = ('state', 'reference', 'control', 'estimate')

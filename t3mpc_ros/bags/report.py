@@ -18,10 +18,11 @@ from t3mpc_ros.bags.reader import (bag_namespace, BagData, read_bag, ReportError
                                    ROBOT_INPUTS, SCENARIO_TOPIC, VECTOR)
 from t3mpc_ros.cli.errors import InputError
 from t3mpc_ros.cli.files import load_scenario_mapping
-from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, Trace,
-                                     trace_from_samples, with_overrides)
+from t3mpc_ros.core.pairing import LockstepPairing, RealtimePairing, sample_index
+from t3mpc_ros.core.run_metrics import RunMetrics
+from t3mpc_ros.core.scenario import Scenario, scenario_from_mapping, Trace, with_overrides
 from t3mpc_ros.core.settings import SettingsError
-from t3mpc_ros.nodes.layouts import parse_estimate, parse_truth
+from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview, parse_truth
 from t3mpc_ros.nodes.status import FINAL_KEY, published_counts, status_values
 from t3mpc_ros.output import json_safe
 import yaml
@@ -44,101 +45,132 @@ def robot_namespaces(data: BagData) -> List[str]:
     return sorted(ns for ns in spaces if ns is not None)
 
 
-def _stamp(msg) -> float:
-    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+def _stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
 def _vector(msg) -> np.ndarray:
     return np.array([msg.vector.x, msg.vector.y, msg.vector.z], dtype=np.float64)
 
 
-def _value(name: str, msg) -> Tuple[Optional[float], Any]:
-    """Return (time, value) of one message: header stamp or t_k of the array layout."""
-    if name == 'estimate':
-        k, t, fhat, _ = parse_estimate(msg)
-        return t, (k, fhat)
-    if name == 'truth':
-        k, t, value, _ = parse_truth(msg)
-        return t, (k, value)
-    return _stamp(msg), _vector(msg)
-
-
 @dataclass
 class Samples:
-    """The per-sample tables of one robot and how they were paired."""
+    """One robot's samples paired from a bag: their figures and trace, and how they paired."""
 
-    tables: Dict[str, Dict[int, Any]]
-    complete: int               # leading samples with every input
+    run: RunMetrics             # the figures (and the trace, for the plots)
+    complete: int               # samples paired (at most the scenario's are taken)
     resent: int = 0             # messages of a sample already recorded (lockstep re-sends)
     rejected: int = 0           # arrays with a wrong layout
     has_truth: bool = True
 
 
-def pair_samples(data: BagData, ns: str, T: float, lockstep: bool) -> Samples:
-    """
-    Pair one robot's messages into samples, as bringup's Monitor does.
-
-    :raises ReportError: a needed topic is missing, or lockstep stamps are not multiples
-        of T (wrong scenario).
-    """
+def _check_topics(data: BagData, ns: str, lockstep: bool) -> bool:
+    """Raise ReportError when a needed topic is missing; return whether truth is recorded."""
     prefix = ns + '/'
-    names = {prefix + name: name for name in ROBOT_INPUTS}
-    missing = [name for name in REQUIRED if data.counts.get(prefix + name, 0) == 0 or
+    required = REQUIRED + (() if lockstep else ('reference_preview',))
+    missing = [name for name in required if data.counts.get(prefix + name, 0) == 0 or
                data.types.get(prefix + name) != ROBOT_INPUTS[name]]
     if missing:
-        raise ReportError('robot {}: the bag has no messages on {} (a report needs {} of '
+        raise ReportError('robot {}: the bag has no messages on {} (a {} report needs {} of '
                           'types {}); its topics: {}'.format(
                               ns or '/', ', '.join(prefix + m for m in missing),
-                              ', '.join(prefix + m for m in REQUIRED),
-                              ', '.join(sorted({ROBOT_INPUTS[m] for m in REQUIRED})),
+                              'lockstep' if lockstep else 'real-time',
+                              ', '.join(prefix + m for m in required),
+                              ', '.join(sorted({ROBOT_INPUTS[m] for m in required})),
                               ', '.join(data.topics)))
-    has_truth = data.counts.get(prefix + 'truth', 0) > 0
-    needed = list(REQUIRED) + (['truth'] if has_truth else [])
-    samples = Samples({name: {} for name in needed}, 0, has_truth=has_truth)
-    newest: Dict[str, Any] = {}
+    return data.counts.get(prefix + 'truth', 0) > 0
+
+
+def _feed_lockstep(data: BagData, prefix: str, T: float, pairing: LockstepPairing,
+                   run: RunMetrics) -> int:
+    """Feed the bag's messages to the lockstep pairing; return the rejected arrays."""
+    rejected = 0
     for _, topic, msg in data.messages:
-        name = names.get(topic)
-        if name not in samples.tables:
+        name = topic[len(prefix):] if topic.startswith(prefix) else None
+        if name not in pairing.names:
             continue
         try:
-            t, value = _value(name, msg)
+            if name == 'estimate':
+                k, _, value, _ = parse_estimate(msg)
+            elif name == 'truth':
+                k, _, value, _ = parse_truth(msg)
+            else:
+                t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+                k, value = sample_index(t, T), _vector(msg)
+                if abs(t / T - k) > _ALIGNMENT:
+                    raise ReportError('{}: stamp {:.9f} s is not a multiple of T = {} s, the '
+                                      "scenario's sample time (wrong --scenario?)".format(
+                                          topic, t, T))
         except ValueError:
-            samples.rejected += 1
+            rejected += 1
             continue
-        if name in ('estimate', 'truth'):
-            k, value = value
-        else:
-            k = int(round(t / T))
-            if lockstep and abs(t / T - k) > _ALIGNMENT:
-                raise ReportError('{}: stamp {:.9f} s is not a multiple of T = {} s, the '
-                                  "scenario's sample time (wrong --scenario?)".format(
-                                      topic, t, T))
-        if lockstep:
-            if k in samples.tables[name]:
-                samples.resent += 1
-            samples.tables[name][k] = value
+        pairing.add(name, k, value)
+        for sample in pairing.take():
+            run.add(sample)
+    return rejected
+
+
+def _feed_realtime(data: BagData, prefix: str, pairing: RealtimePairing,
+                   run: RunMetrics) -> int:
+    """Feed the bag's messages, in its order, to the real-time pairing; return the rejected."""
+    rejected = 0
+    adders = {'state': pairing.add_state, 'control': pairing.add_control,
+              'reference': pairing.add_reference}
+    for _, topic, msg in data.messages:
+        name = topic[len(prefix):] if topic.startswith(prefix) else None
+        try:
+            if name in adders:
+                adders[name](_stamp_ns(msg), _vector(msg))
+            elif name == 'reference_preview':
+                if pairing.t0 is None:
+                    k, t, _, _ = parse_preview(msg)
+                    pairing.add_preview(k, t)
+            elif name == 'estimate':
+                _, t, fhat, _ = parse_estimate(msg)
+                pairing.add_estimate(t, fhat)
+            elif name == 'truth' and pairing.truth:
+                _, t, value, applied = parse_truth(msg)
+                pairing.add_truth(t, value, applied)
+            else:
+                continue
+        except ValueError:
+            rejected += 1
             continue
-        newest[name] = value
-        if name == 'control' and len(newest) == len(needed):
-            index = len(samples.tables['control'])
-            for key, item in newest.items():
-                samples.tables[key][index] = item
-    k = 0
-    while all(k in table for table in samples.tables.values()):
-        k += 1
-    samples.complete = k
-    if k == 0:
+        for sample in pairing.take():
+            run.add(sample)
+    for sample in pairing.finish():
+        run.add(sample)
+    return rejected
+
+
+def pair_samples(data: BagData, ns: str, scenario: Scenario, lockstep: bool) -> Samples:
+    """
+    Pair one robot's messages into samples with bringup's pairing (core.pairing), in bag order.
+
+    :raises ReportError: a needed topic is missing, or lockstep stamps are not multiples
+        of T (wrong scenario), or no sample could be paired.
+    """
+    has_truth = _check_topics(data, ns, lockstep)
+    prefix = ns + '/'
+    run = RunMetrics(scenario, keep_trace=True)
+    if lockstep:
+        pairing = LockstepPairing(truth=has_truth)
+        rejected = _feed_lockstep(data, prefix, scenario.plant.T, pairing, run)
+        resent = pairing.resent
+    else:
+        pairing = RealtimePairing(scenario.plant.T, scenario.plant.model == 'unicycle',
+                                  has_truth)
+        rejected = _feed_realtime(data, prefix, pairing, run)
+        resent = 0
+    if run.count == 0:
+        needed = list(REQUIRED) + (['truth'] if has_truth else [])
+        where = ' k' if lockstep else ' of the patrol, from t_0 of reference_preview'
         raise ReportError('robot {}: no complete sample (state, reference, control, estimate{} '
-                          'of one sample k); messages per topic: {}'.format(
-                              ns or '/', ', truth' if has_truth else '',
+                          'of one sample{}); messages per topic: {}'.format(
+                              ns or '/', ', truth' if has_truth else '', where,
                               ', '.join('{} {}'.format(prefix + n, data.counts.get(prefix + n, 0))
                                         for n in needed)))
-    return samples
-
-
-def build_trace(scenario: Scenario, samples: Samples) -> Trace:
-    """Build the Trace of the paired samples exactly as bringup's monitor does."""
-    return trace_from_samples(scenario, samples.tables, samples.complete)
+    return Samples(run, pairing.count, resent, rejected, has_truth)
 
 
 def controller_diagnostics(data: BagData, ns: str) -> Optional[Dict[str, Any]]:
@@ -211,11 +243,9 @@ def load_scenario(data: BagData, name_or_path: Optional[str]) -> Tuple[Scenario,
 
 def _robot_result(data: BagData, ns: str, scenario: Scenario, lockstep: bool,
                   multiple: bool) -> Tuple[Dict[str, Any], Trace, Samples]:
-    samples = pair_samples(data, ns, scenario.plant.T, lockstep)
-    trace = build_trace(scenario, samples)
-    result = metrics(scenario, trace)
-    for key in ('compute_median_us', 'compute_p99_us', 'statuses', 'fallbacks'):
-        result.pop(key, None)
+    samples = pair_samples(data, ns, scenario, lockstep)
+    trace = samples.run.trace
+    result = samples.run.result()
     if not samples.has_truth:
         result['estimator_rmse'] = math.nan
         result['estimator_rmse_after_settle'] = math.nan
@@ -229,6 +259,8 @@ def _robot_result(data: BagData, ns: str, scenario: Scenario, lockstep: bool,
         'resent_messages': samples.resent,
         'rejected_messages': samples.rejected,
         'truth_recorded': samples.has_truth,
+        # Where simulate (and bringup) would have stopped the run: the samples end there.
+        'stop_reason': samples.run.stopped[1] if samples.run.stopped else '',
         'u_min': u.min(axis=0).tolist(),
         'u_max': u.max(axis=0).tolist(),
         'bounds': _bounds(scenario),
@@ -342,7 +374,9 @@ def format_markdown(data: BagData, scenario: Scenario, source: str, lockstep: bo
                 scenario.plant.T, scenario.settle_time),
         '- pairing: {}'.format(
             'lockstep, by sample index k = round(stamp / T)' if lockstep else
-            'real time, each control message closes a sample with the newest inputs'),
+            "real time, bringup's: the patrol's states from t_0, each with the input the "
+            'plant reports having applied after it, the estimate and truth of its stamp and '
+            'the reference interpolated at its time'),
         '',
         '## Tracking, estimation and constraints', '',
         '| robot | samples | RMSE x1 | RMSE x2 | RMSE x3 | x1 after settling | x2 after '

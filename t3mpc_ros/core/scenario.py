@@ -308,6 +308,43 @@ class ClosedLoop:
         return self.trace
 
 
+def sample_commands(scenario: Scenario, z: Any, control: Any, fhat: float) -> tuple:
+    """
+    Return (MPC decision vector, command sent, unicycle pose or None) of one recorded sample.
+
+    :param z: the chained state (3,); :param control: the ``control`` message's (u1, u2, u3);
+    :param fhat: the estimate.  Paper mode recovers the decision vector from
+        u3 = V + alpha z1 - fhat; a unicycle's (v, omega) and pose come from the chained
+        inputs at the state's heading.
+    """
+    z = np.asarray(z, float)
+    n_u = 3 if scenario.plant.model == 'paper' else 2
+    u = np.asarray(control, float)[:n_u]
+    v = np.array([u[0], u[1], u[2] - scenario.mpc.alpha * z[0] + float(fhat)]) \
+        if scenario.model == 'paper' and n_u == 3 else u
+    if scenario.plant.model != 'unicycle':
+        return v, u, None
+    theta = math.atan(z[1])
+    c = math.cos(theta)
+    return v, np.array([u[0] / c, u[1] * c * c]), np.array([z[0], z[2], theta])
+
+
+def append_sample(trace: Trace, t: float, z: Any, r: Any, fhat: float, truth: float, v, u,
+                  pose) -> None:
+    """Append one recorded sample (its :func:`sample_commands` v, u, pose) to a Trace."""
+    trace.t.append(t)
+    trace.z.append(np.asarray(z, float))
+    trace.r.append(np.asarray(r, float))
+    trace.fhat.append(float(fhat))
+    trace.truth.append(float(truth))
+    trace.compute.append(0.0)        # a recorded run carries no compute times
+    trace.status.append('solved')
+    trace.v.append(v)
+    trace.u.append(u)
+    if pose is not None:
+        trace.pose.append(pose)
+
+
 def trace_from_samples(scenario: Scenario, tables: Mapping[str, Mapping[int, Any]],
                        count: int) -> Trace:
     """
@@ -328,36 +365,16 @@ def trace_from_samples(scenario: Scenario, tables: Mapping[str, Mapping[int, Any
     """
     trace = Trace()
     T = scenario.plant.T
-    n_u = 3 if scenario.plant.model == 'paper' else 2
-    alpha = scenario.mpc.alpha
     truth = tables.get('truth', {})
 
     def commands(k):
-        # (MPC decision vector, command sent, unicycle pose or None) of sample k.
-        z = np.asarray(tables['state'][k], float)
-        u = np.asarray(tables['control'][k], float)[:n_u]
-        fhat = float(tables['estimate'][k])
-        v = np.array([u[0], u[1], u[2] - alpha * z[0] + fhat]) \
-            if scenario.model == 'paper' and n_u == 3 else u
-        if scenario.plant.model != 'unicycle':
-            return v, u, None
-        theta = math.atan(z[1])
-        c = math.cos(theta)
-        return v, np.array([u[0] / c, u[1] * c * c]), np.array([z[0], z[2], theta])
+        return sample_commands(scenario, tables['state'][k], tables['control'][k],
+                               tables['estimate'][k])
 
     for k in range(min(count, scenario.steps)):
-        v, u, pose = commands(k)
-        trace.t.append(k * T)
-        trace.z.append(np.asarray(tables['state'][k], float))
-        trace.r.append(np.asarray(tables['reference'][k], float))
-        trace.fhat.append(float(tables['estimate'][k]))
-        trace.truth.append(float(truth[k]) if k in truth else math.nan)
-        trace.compute.append(0.0)
-        trace.status.append('solved')
-        trace.v.append(v)
-        trace.u.append(u)
-        if pose is not None:
-            trace.pose.append(pose)
+        append_sample(trace, k * T, tables['state'][k], tables['reference'][k],
+                      tables['estimate'][k], truth[k] if k in truth else math.nan,
+                      *commands(k))
     if all(-1 in tables[name] for name in ('state', 'control', 'estimate')):
         trace.v_before, trace.u_before, _ = commands(-1)
         trace.z_before = np.asarray(tables['state'][-1], float)
@@ -369,7 +386,9 @@ def rmse(err: np.ndarray) -> List[float]:
     err = np.asarray(err, float)
     if err.size == 0:
         return [math.nan] * (err.shape[1] if err.ndim == 2 else 1)
-    return np.sqrt(np.mean(err * err, axis=0)).tolist()
+    # Summed in sample order (np.mean sums one column pairwise), so that a running sum over
+    # the samples as they come (core.run_metrics, bringup's monitor) gives the same bits.
+    return np.sqrt(np.add.accumulate(err * err, axis=0)[-1] / len(err)).tolist()
 
 
 def _violation(values: np.ndarray, low, high) -> float:

@@ -1,18 +1,20 @@
 """
-The run's monitors: every sample of the chained state, reference, command, estimate, truth.
+The run's monitors: one robot's messages paired into samples and their figures, as they come.
 
-:class:`Monitor` pairs lockstep samples by their index; :class:`RealtimeMonitor` pairs real-time
-states with the command, estimate and truth carrying their stamp and the reference at their
-time.
+:class:`Monitor` (lockstep) and :class:`RealtimeMonitor` feed the one pairing of
+:mod:`t3mpc_ros.core.pairing` (``report`` feeds it a bag) and hand each final sample to a
+:class:`t3mpc_ros.core.run_metrics.RunMetrics`, so that what they keep does not grow with the
+run's duration.  Each state is checked as it comes for where simulate would stop
+(``found``; :class:`t3mpc_ros.graph.watch.DivergenceWatch` reads it).
 """
 
-import bisect
-from typing import List, Optional
+from typing import Optional
 
 import numpy as np
 
-from t3mpc_ros.core.mpc import command_to_chained
-from t3mpc_ros.core.scenario import Scenario, Trace, trace_from_samples
+from t3mpc_ros.core.pairing import LockstepPairing, RealtimePairing, sample_index
+from t3mpc_ros.core.run_metrics import RunMetrics, stop_reason
+from t3mpc_ros.core.scenario import Scenario
 
 
 def _matched(node, prefix: str, subscriptions, names) -> bool:
@@ -36,21 +38,28 @@ def _matched(node, prefix: str, subscriptions, names) -> bool:
 
 class Monitor:
     """
-    A node's subscriptions that record every sample of one robot in lockstep.
+    A node's subscriptions that pair one robot's lockstep samples and take their figures.
 
     Samples are keyed by k = round(stamp / T), so they pair exactly, and the command of
-    sample k is the ``control`` message stamped t_k.  (Real time: :class:`RealtimeMonitor`.)
+    sample k is the ``control`` message stamped t_k (:class:`LockstepPairing`).  State k
+    (k >= 1) is checked against reference k as simulate checks it.  (Real time:
+    :class:`RealtimeMonitor`.)
+
+    :param keep_trace: also keep the Trace (``run.trace``; tests): memory then grows.
     """
 
-    def __init__(self, node, ns: str, scenario: Scenario, subscribe_state: bool = True):
+    def __init__(self, node, ns: str, scenario: Scenario, subscribe_state: bool = True,
+                 keep_trace: bool = False):
         from geometry_msgs.msg import Vector3Stamped
         from std_msgs.msg import Float64MultiArray
         from t3mpc_ros.nodes.common import QOS_DATA
         self.scenario = scenario
         self.T = scenario.plant.T
-        names = ('state', 'reference', 'control', 'estimate', 'truth')
-        self.data = {name: {} for name in names}
-        self._complete = 0
+        self.pairing = LockstepPairing()
+        self.run = RunMetrics(scenario, keep_trace)
+        #: (sample k, stop reason, why) of the first state where simulate would stop.
+        self.found = None
+        self._seen = False
         prefix = (ns + '/') if ns else ''
         self._node, self._prefix = node, prefix
         self.subscriptions = {}
@@ -78,11 +87,21 @@ class Monitor:
         return _matched(self._node, self._prefix, self.subscriptions, names)
 
     def _put(self, name, k, value):
-        self.data[name][k] = value
+        pairing = self.pairing
+        pairing.add(name, k, value)
+        if name in ('state', 'reference'):
+            self._seen = self._seen or name == 'state'
+            z, r = pairing.value('state', k), pairing.value('reference', k)
+            if self.found is None and k >= 1 and z is not None and r is not None:
+                reason, why = stop_reason(self.scenario, k * self.T, z, r)
+                if reason:
+                    self.found = (k, reason, why)
+        for sample in pairing.take():
+            self.run.add(sample)
 
     def _vector(self, name, msg):
         stamp = msg.header.stamp
-        k = int(round((stamp.sec + stamp.nanosec * 1e-9) / self.T))
+        k = sample_index(stamp.sec + stamp.nanosec * 1e-9, self.T)
         self._put(name, k, np.array([msg.vector.x, msg.vector.y, msg.vector.z]))
 
     def _estimate(self, msg):
@@ -97,44 +116,29 @@ class Monitor:
 
     def states_seen(self) -> bool:
         """Return whether a state has come in."""
-        return bool(self.data['state'])
+        return self._seen
 
     def complete(self) -> int:
         """Return the number of leading samples for which everything was recorded."""
-        # Incremental: called after every spin slice, so it must not rescan from k = 0
-        # (a rescan made the monitor fall behind and lose samples on long runs).
-        k = self._complete
-        while all(k in table for table in self.data.values()):
-            k += 1
-        self._complete = k
-        return k
+        return self.pairing.count
 
-    def trace(self, limit: Optional[int] = None) -> Trace:
-        """Build the Trace of the recorded samples (at most ``limit``), as ClosedLoop does."""
-        count = self.complete() if limit is None else min(self.complete(), limit)
-        return trace_from_samples(self.scenario, self.data, count)
+    def finish(self) -> None:
+        """End the run (lockstep: every sample is final as it completes)."""
+
+    def result(self) -> Optional[dict]:
+        """Return the run's figures (``metrics`` keys; None without a sample)."""
+        return self.run.result()
 
 
 class RealtimeMonitor:
     """
     Record one robot's real-time run, paired by the stamp of each state.
 
-    The run is the patrol: it starts at the reference's t_0 (known from the first preview
-    with k >= 1: t_0 = t_k - k T; before it the reference holds its first sample) and its
-    samples are the states stamped t >= t_0, in order.  Sample j pairs state j with the
-    input the robot got after it, the estimate and the truth carrying its stamp, and the
-    reference at its time, interpolated between the reference samples around it (the
-    plant's clock and the reference's grid are independent).  The input is the one the
-    plant reports having integrated, in the truth of the next state it published: a
-    command that came late (the one before held), a watchdog stop (stamped with the
-    controller's time, not a state's: the command table never pairs it) and the plant's
-    own timeout zero are all what they were, so the rates are those the robot went
-    through.  Without that truth (the radio path, or the last sample before the next
-    state is in) it is the command stamped like state j, or the one before when there is
-    none.  States left without their command (late or lost) are counted in ``missed``.
-    The state before the first of the patrol is sample -1: the robot is already moving
-    when the patrol starts (it drove to the held first reference sample), so the rates
-    of the first sample are measured from the input it had then, not from rest.
+    The pairing is :class:`t3mpc_ros.core.pairing.RealtimePairing` (the run is the patrol
+    from the reference's t_0; each state with the input the plant reports having applied
+    after it, the estimate and truth of its stamp and the reference at its time); each
+    state is checked against the newest reference received.  States whose own command
+    never came are counted in ``missed``.
 
     :param node: the monitor node.
     :param ns: the robot namespace.
@@ -143,25 +147,22 @@ class RealtimeMonitor:
     :param subscribe_state: subscribe ``state`` now; False: at :meth:`subscribe_state`
         (``--per-robot``: the plants, which wait for this reader, start together once every
         robot's process is up, not while the others still start).
+    :param keep_trace: also keep the Trace (``run.trace``; tests): memory then grows.
     """
 
     def __init__(self, node, ns: str, scenario: Scenario, truth: bool = True,
-                 subscribe_state: bool = True):
+                 subscribe_state: bool = True, keep_trace: bool = False):
         from geometry_msgs.msg import Vector3Stamped
         from std_msgs.msg import Float64MultiArray
         from t3mpc_ros.nodes.common import QOS_DATA
         self.scenario = scenario
         self.T = scenario.plant.T
         self.truth = truth
-        self.t0 = None
-        self.states = {}          # stamp [ns] -> z
-        self._order = []          # state stamps in arrival order (= stamp order: one writer)
-        self._first = None        # index in _order of the first state of the patrol
-        self.controls = {}        # stamp [ns] -> u (the stamp of the state it answers)
-        self.estimates = {}       # round(t / PAIR) -> fhat
-        self.truths = {}          # round(t / PAIR) -> F + d
-        self.applied = {}         # round(t / PAIR) -> the input integrated up to t (3,)
-        self.references = []      # (t [s], r) in arrival order
+        self.pairing = RealtimePairing(self.T, scenario.plant.model == 'unicycle', truth)
+        self.run = RunMetrics(scenario, keep_trace)
+        #: (None, stop reason, why) of the first state received where simulate would stop.
+        self.found = None
+        self._first = None        # stamp [ns] of the first state received
         prefix = (ns + '/') if ns else ''
         self._node, self._prefix = node, prefix
         create = node.create_subscription
@@ -176,7 +177,6 @@ class RealtimeMonitor:
                 ('truth', Float64MultiArray, self._truth)):
             if name != 'truth' or truth:
                 self.subscriptions[name] = create(kind, prefix + name, callback, QOS_DATA)
-        self.missed = 0
 
     def subscribe_state(self) -> None:
         """Subscribe ``state`` (once): a plant that waits for its readers then starts."""
@@ -190,6 +190,16 @@ class RealtimeMonitor:
         """Return whether each of these topics has a publisher matched to this monitor."""
         return _matched(self._node, self._prefix, self.subscriptions, names)
 
+    @property
+    def t0(self) -> Optional[float]:
+        """Return the patrol's start t_0 [s] once a preview gave it, else None."""
+        return self.pairing.t0
+
+    @property
+    def missed(self) -> int:
+        """Return the samples of the run whose own command never came."""
+        return self.run.missed
+
     def drop_preview(self) -> None:
         """
         Unsubscribe ``reference_preview`` once t_0 is known (called between spin slices).
@@ -200,10 +210,6 @@ class RealtimeMonitor:
         if self.t0 is not None and 'reference_preview' in self.subscriptions:
             self._node.destroy_subscription(self.subscriptions.pop('reference_preview'))
 
-    # Estimates and truths carry t as float64 seconds (resolution ~0.4 us today): they are
-    # keyed to 10 us, and looked up at the state's key and its neighbours.
-    _PAIR = 1e-5
-
     @staticmethod
     def _ns(stamp) -> int:
         return stamp.sec * 1_000_000_000 + stamp.nanosec
@@ -212,22 +218,33 @@ class RealtimeMonitor:
     def _xyz(msg) -> np.ndarray:
         return np.array([msg.vector.x, msg.vector.y, msg.vector.z])
 
+    def _feed(self) -> None:
+        for sample in self.pairing.take():
+            self.run.add(sample)
+
     def _state(self, msg):
-        stamp = self._ns(msg.header.stamp)
-        if stamp not in self.states:
-            self._order.append(stamp)
-        self.states[stamp] = self._xyz(msg)
+        stamp, z = self._ns(msg.header.stamp), self._xyz(msg)
+        self._first = stamp if self._first is None else self._first
+        r = self.pairing.newest_reference
+        if self.found is None and r is not None:
+            reason, why = stop_reason(self.scenario, (stamp - self._first) * 1e-9, z, r)
+            if reason:
+                self.found = (None, reason,
+                              why and why + ' (of the states received, t from the first)')
+        self.pairing.add_state(stamp, z)
+        self._feed()
 
     def _control(self, msg):
-        self.controls[self._ns(msg.header.stamp)] = self._xyz(msg)
+        self.pairing.add_control(self._ns(msg.header.stamp), self._xyz(msg))
+        self._feed()
 
     def _reference(self, msg):
-        self.references.append((self._ns(msg.header.stamp) * 1e-9, self._xyz(msg)))
+        self.pairing.add_reference(self._ns(msg.header.stamp), self._xyz(msg))
+        self._feed()
 
     def _preview(self, msg):
-        k, t = msg.data[0], msg.data[1]
-        if self.t0 is None and k >= 1:
-            self.t0 = t - k * self.T
+        self.pairing.add_preview(msg.data[0], msg.data[1])
+        self._feed()
 
     # The monitor takes every message of every robot (a fleet of 10: 3000 a second), so it
     # reads t_k and the first value where the layouts put them (docs/graph.md: k, t_k,
@@ -235,136 +252,29 @@ class RealtimeMonitor:
     def _estimate(self, msg):
         data = msg.data
         if len(data) >= 3:
-            self.estimates[int(round(data[1] / self._PAIR))] = data[2]
+            self.pairing.add_estimate(data[1], data[2])
+            self._feed()
 
     def _truth(self, msg):
         data = msg.data
         if len(data) >= 3:
-            key = int(round(data[1] / self._PAIR))
-            self.truths[key] = data[2]
-            if len(data) >= 6:
-                self.applied[key] = np.array(data[3:6])
-
-    def _lookup(self, table, stamp_ns):
-        key = int(round(stamp_ns * 1e-9 / self._PAIR))
-        for candidate in (key, key - 1, key + 1):
-            if candidate in table:
-                return table[candidate]
-        return None
-
-    def _run_stamps(self) -> List[int]:
-        if self.t0 is None:
-            return []
-        if self._first is None:
-            start = int(round(self.t0 * 1e9)) - 1000    # 1 us: t_0 itself is in
-            self._first = bisect.bisect_left(self._order, start)
-        return self._order[self._first:]
+            self.pairing.add_truth(data[1], data[2],
+                                   np.array(data[3:6]) if len(data) >= 6 else None)
+            self._feed()
 
     def states_seen(self) -> bool:
         """Return whether a state has come in."""
-        return bool(self._order)
-
-    def _before_patrol(self) -> Optional[int]:
-        """Return the stamp of the newest answered state before the patrol, if any."""
-        for stamp in reversed(self._order[:self._first or 0]):
-            if stamp in self.controls:
-                return stamp
-        return None
-
-    def _applied_after(self, index: int) -> Optional[np.ndarray]:
-        """
-        Return the chained input the robot got after state ``_order[index]``, if reported.
-
-        The plant's truth of the next state it published carries the input it integrated
-        over the last sample before it (after a late tick, the last of those it caught up;
-        they share one command unless its timeout zeroed the rest, and then the zero is what
-        came last).  A unicycle's (v, omega) is mapped to the chained inputs at the state's
-        heading, as the controller maps its commands (and as the trace maps them back).
-        """
-        if index + 1 >= len(self._order):
-            return None
-        applied = self._lookup(self.applied, self._order[index + 1])
-        if applied is None:
-            return None
-        if self.scenario.plant.model != 'unicycle':
-            return np.array(applied, float)
-        z = self.states[self._order[index]]
-        return np.append(command_to_chained(z[1], applied[:2]), 0.0)
+        return self._first is not None
 
     def complete(self) -> int:
-        """Return the number of samples of the patrol whose state has been answered or passed."""
-        if self.t0 is None or not self._order:
-            return 0
-        self._run_stamps()
-        count = len(self._order) - self._first
-        return max(0, count - (0 if self._order[-1] in self.controls else 1))
+        """Return the number of samples of the patrol paired so far."""
+        return self.pairing.count
 
-    def _reference_at(self, t: float, times: np.ndarray, values: np.ndarray) -> np.ndarray:
-        i = int(np.searchsorted(times, t, side='right'))
-        if i == 0:
-            return values[0]
-        if i == len(times):
-            return values[-1]
-        t_a, t_b = times[i - 1], times[i]
-        w = (t - t_a) / (t_b - t_a) if t_b > t_a else 0.0
-        return values[i - 1] + w * (values[i] - values[i - 1])
+    def finish(self) -> None:
+        """End the run: pair the samples still open with what came."""
+        for sample in self.pairing.finish():
+            self.run.add(sample)
 
-    def trace(self, limit: Optional[int] = None) -> Trace:
-        """Build the Trace of the patrol's samples (at most ``limit`` and the scenario's steps)."""
-        stamps = self._run_stamps()[:self.complete()]
-        if limit is not None:
-            stamps = stamps[:limit]
-        # Reference samples by time (held samples before t_0 are r_0 too); a re-sent stamp
-        # keeps its newest value.
-        by_time = dict(self.references)
-        times = np.array(sorted(by_time))
-        values = np.array([by_time[t] for t in times]) if len(times) else np.zeros((1, 3))
-        data = {name: {} for name in ('state', 'reference', 'control', 'estimate', 'truth')}
-        u_prev, fhat_prev = np.zeros(3), 0.0
-        first = self._first or 0
-        # Sample -1 is the state before the patrol with the input the plant reports after
-        # it; without that report, the newest answered state before the patrol.
-        u_before = self._applied_after(first - 1) if first >= 1 and stamps else None
-        before = self._order[first - 1] if u_before is not None else self._before_patrol()
-        if u_before is None and before is not None:
-            u_before = self.controls[before]
-        if before is not None:
-            # Sample -1: the robot is moving when the patrol starts (it drove to the held
-            # first reference sample), so the first rates are measured from this input.
-            u_prev = u_before
-            fhat = self._lookup(self.estimates, before)
-            fhat_prev = 0.0 if fhat is None else fhat
-            data['state'][-1] = self.states[before]
-            data['control'][-1] = u_prev
-            data['estimate'][-1] = fhat_prev
-        self.missed = 0
-        # Entry j's input is the one reported with the next state; a plant that caught up
-        # after a late tick published only the last of the samples it integrated, so the
-        # inputs of entries j - 1 and j are that many samples apart, and the rates are taken
-        # over them (gaps).
-        gaps, period = [], self.T * 1e9
-        for j, stamp in enumerate(stamps):
-            u = self.controls.get(stamp)
-            if u is None:
-                self.missed += 1
-            applied = self._applied_after(first + j)
-            gap = 1
-            if applied is not None:
-                u = applied
-                gap = max(1, int(round((self._order[first + j + 1] - stamp) / period)))
-            elif u is None:
-                u = u_prev
-            gaps.append(gap)
-            fhat = self._lookup(self.estimates, stamp)
-            fhat = fhat_prev if fhat is None else fhat
-            truth = self._lookup(self.truths, stamp) if self.truth else None
-            data['state'][j] = self.states[stamp]
-            data['reference'][j] = self._reference_at(stamp * 1e-9, times, values)
-            data['control'][j] = u
-            data['estimate'][j] = fhat
-            if truth is not None:
-                data['truth'][j] = truth
-            u_prev, fhat_prev = u, fhat
-        trace = trace_from_samples(self.scenario, data, len(stamps))
-        trace.gaps = gaps[:len(trace.t)]
-        return trace
+    def result(self) -> Optional[dict]:
+        """Return the run's figures (``metrics`` keys; None without a sample)."""
+        return self.run.result()

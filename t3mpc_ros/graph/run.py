@@ -15,12 +15,12 @@ import time
 from typing import Dict, List, Optional
 
 from t3mpc_ros.cli.verdict import failure_line, overall_exit, run_outcome
-from t3mpc_ros.core.scenario import metrics, Scenario
+from t3mpc_ros.core.scenario import Scenario
 from t3mpc_ros.graph.monitors import Monitor, RealtimeMonitor
 from t3mpc_ros.graph.params import drive_limits, NODES
 from t3mpc_ros.graph.proc import CpuMeter, FLEET_PREFIX, ROBOT_PREFIX, since_process_start
 from t3mpc_ros.graph.processes import Supervisor
-from t3mpc_ros.graph.watch import ControllerStatus, DivergenceWatch, stopped_at, trace_head
+from t3mpc_ros.graph.watch import ControllerStatus, DivergenceWatch
 from t3mpc_ros.offline.simulate import format_table
 from t3mpc_ros.output import json_safe
 
@@ -227,22 +227,21 @@ def _robot_result(scenario, ns, monitor, watch, controller_status, lockstep,
     :param multi: whether the run has more than one robot (its scenario is then its ns).
     :returns: the result, or None when the robot recorded no sample.
     """
-    # Radio: samples keep coming while the nodes stop; the run is its first `steps`.
-    trace = monitor.trace(None if lockstep else scenario.steps)
-    at, reason, why = stopped_at(scenario, trace)
-    if at is not None:
-        trace = trace_head(trace, at)
-    elif ns in watch.found:           # its stopping state came after the recorded ones
-        at, reason, why = watch.found[ns]
-        trace = trace if at is None else trace_head(trace, at)
-    if not trace.t:
+    # Real time: the samples still open are paired with what came (radio: samples keep
+    # coming while the nodes stop; the run is its first `steps`, as RunMetrics takes).
+    monitor.finish()
+    result = monitor.result()
+    if result is None:
         return None
-    result = metrics(scenario, trace)
+    if monitor.run.stopped is not None:
+        _, reason, why = monitor.run.stopped
+    elif ns in watch.found:           # its stopping state came after the paired ones
+        _, reason, why = watch.found[ns]
+    else:
+        reason = why = ''
     result['scenario'] = (ns or scenario.name) if multi else scenario.name
     result['namespace'] = ns or '/'
     result['mode'] = 'lockstep' if lockstep else 'realtime'
-    for key in ('compute_median_us', 'compute_p99_us', 'statuses', 'fallbacks'):
-        result.pop(key, None)
     status = controller_status.latest.get(ns)
     result['controller_diagnostics'] = status
     result['fallbacks'] = status.get('fallbacks') if status else None
@@ -356,7 +355,7 @@ def run_graph(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
                     for ns in spaces}
 
     controller_status = ControllerStatus(monitor_node, spaces)
-    watch = DivergenceWatch(monitors, scenario, lockstep)
+    watch = DivergenceWatch(monitors)
     executor.add_node(monitor_node)
     supervisor = Supervisor()
     cpu = CpuMeter(supervisor, args.single_process)

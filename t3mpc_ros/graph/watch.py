@@ -1,114 +1,36 @@
 """Watching a run: divergence as each state arrives, and the controllers' /diagnostics status."""
 
-import dataclasses
-import itertools
-import math
 import time
-from typing import Dict, List, Tuple
-
-import numpy as np
-
-from t3mpc_ros.core.scenario import divergence, Scenario, Trace
+from typing import Dict, List
 
 
 class DivergenceWatch:
     """
     Every robot's states checked as they come, so that a diverging run stops at once.
 
-    The check is simulate's (:func:`_stop`): a non-finite state (the plant then holds it,
-    and the run would only end at its timeout), a chained state farther than
-    ``divergence_error`` from the reference, or a unicycle beyond ``theta_limit_deg`` (the
-    plant stops there too).  :meth:`poll` checks the states the monitors recorded since its
-    last call; it has no subscription of its own (the plant starts once it counts its
-    expected subscribers on ``state``).  Lockstep: state k (k >= 1) against reference k,
-    exactly as simulate checks it.  Real time: each state against the newest reference
-    received (the monitor's ``states`` and ``references``); the recorded patrol is checked
-    again after the run (:func:`stopped_at`), with the reference at each state's time.
+    The check is simulate's (:func:`t3mpc_ros.core.run_metrics.stop_reason`): a non-finite
+    state (the plant then holds it, and the run would only end at its timeout), a chained
+    state farther than ``divergence_error`` from the reference, or a unicycle beyond
+    ``theta_limit_deg`` (the plant stops there too).  The monitors check each state as it
+    arrives (``found``); :meth:`poll` collects what they found.  Lockstep: state k (k >= 1)
+    against reference k, exactly as simulate checks it.  Real time: each state against the
+    newest reference received; the patrol's samples are checked again as they are paired,
+    with the reference at each state's time (``RunMetrics.stopped``).
 
     :param monitors: ns -> the robot's :class:`Monitor` or :class:`RealtimeMonitor`.
-    :param scenario: the scenario run.
-    :param lockstep: the mode.
     """
 
-    def __init__(self, monitors: Dict[str, object], scenario: Scenario, lockstep: bool):
-        self.scenario = scenario
+    def __init__(self, monitors: Dict[str, object]):
         self.monitors = monitors
-        self.lockstep = lockstep
         #: ns -> (sample k in lockstep, else None; stop reason; why) of its first state
         #: that stops the run.
         self.found: Dict[str, tuple] = {}
-        # Lockstep: the next sample to check; real time: the states checked so far.
-        self._next = dict.fromkeys(monitors, 1 if lockstep else 0)
 
     def poll(self) -> None:
-        """Check the states the monitors recorded since the last call."""
+        """Collect the stopping states the monitors found since the last call."""
         for ns, monitor in self.monitors.items():
-            if ns not in self.found:
-                (self._poll_lockstep if self.lockstep else self._poll_realtime)(ns, monitor)
-
-    def _poll_lockstep(self, ns: str, monitor) -> None:
-        states, references = monitor.data['state'], monitor.data['reference']
-        k = self._next[ns]
-        while ns not in self.found and k in states and k in references:
-            reason, why = _stop(self.scenario, k * self.scenario.plant.T, states[k],
-                                references[k])
-            if reason:
-                self.found[ns] = (k, reason, why)
-            k += 1
-        self._next[ns] = k
-
-    def _poll_realtime(self, ns: str, monitor) -> None:
-        states = monitor.states               # stamp [ns] -> z, in arrival order
-        new = len(states) - self._next[ns]
-        if new <= 0 or not monitor.references:
-            return
-        self._next[ns] = len(states)
-        r = monitor.references[-1][1]
-        first = next(iter(states))
-        # The newest `new` states, oldest first (reversed() of a dict does not copy it).
-        for stamp, z in reversed(list(itertools.islice(reversed(states.items()), new))):
-            reason, why = _stop(self.scenario, (stamp - first) * 1e-9, z, r)
-            if reason:
-                self.found[ns] = (None, reason,
-                                  why and why + ' (of the states received, t from the first)')
-                return
-
-
-def trace_head(trace: Trace, count: int) -> Trace:
-    """Return the first ``count`` samples of a trace."""
-    return dataclasses.replace(trace, **{
-        f.name: getattr(trace, f.name)[:count] for f in dataclasses.fields(Trace)
-        if isinstance(getattr(trace, f.name), list)})      # the per-sample lists
-
-
-def _stop(scenario: Scenario, t: float, z, r) -> Tuple[str, str]:
-    """
-    Return (stop reason, why) if simulate would stop at state z (time t, reference r).
-
-    ('theta_limit', '') when a unicycle's heading atan(z2) is beyond ``theta_limit_deg``
-    (where ``Plant.step`` flags the step and the plant node stops); ('diverged', why) for
-    :func:`t3mpc_ros.core.scenario.divergence`; else ('', '').
-    """
-    plant = scenario.plant
-    if plant.model == 'unicycle' and np.isfinite(z[1]) and \
-            abs(math.atan(z[1])) > math.radians(plant.theta_limit_deg):
-        return 'theta_limit', ''
-    why = divergence(scenario, t, z, r)
-    return ('diverged', why) if why else ('', '')
-
-
-def stopped_at(scenario: Scenario, trace: Trace) -> tuple:
-    """
-    Return (j, reason, why) of the first sample j >= 1 of a trace that stops the run.
-
-    That is, where simulate would have stopped (:func:`_stop`); (None, '', '') if none.
-    simulate's run of the same scenario then has j samples.
-    """
-    for j in range(1, len(trace.t)):
-        reason, why = _stop(scenario, trace.t[j], trace.z[j], trace.r[j])
-        if reason:
-            return j, reason, why
-    return None, '', ''
+            if ns not in self.found and monitor.found is not None:
+                self.found[ns] = monitor.found
 
 
 class ControllerStatus:
