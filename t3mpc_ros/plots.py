@@ -14,6 +14,11 @@ import matplotlib.pyplot as plt  # noqa: E402,I100 (backend must be chosen first
 import numpy as np  # noqa: E402,I100
 
 
+#: How a reference (or the true F + d) is drawn: dashed, dark, above the line compared with it.
+REFERENCE = {'color': 'k', 'linestyle': (0, (4, 3)), 'lw': 1.0, 'zorder': 3,
+             'label': 'reference'}
+
+
 def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.ndarray,
              title: str, u_labels: Optional[List[str]] = None,
              fhat: Optional[np.ndarray] = None,
@@ -37,8 +42,10 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
     files = {}
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for i, ax in enumerate(axes):
-        ax.plot(t, r[:, i], 'k--', lw=1.2, label='reference')
-        ax.plot(t, z[:, i], lw=1.2, label='x{}'.format(i + 1))
+        # The reference dashed on top of a wider state line: a state that tracks it
+        # (lockstep: to the plot's resolution) would otherwise hide it.
+        ax.plot(t, z[:, i], lw=2.2, alpha=0.75, label='x{}'.format(i + 1))
+        ax.plot(t, r[:, i], **REFERENCE)
         ax.set_ylabel('x{}'.format(i + 1))
         ax.grid(True, alpha=0.3)
         ax.legend(loc='upper right', fontsize=8)
@@ -58,8 +65,8 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 4))
     for ax, (i, j) in zip(axes, ((0, 1), (0, 2), (1, 2))):
-        ax.plot(r[:, i], r[:, j], 'k--', lw=1.0, label='reference')
-        ax.plot(z[:, i], z[:, j], lw=1.0, label='state')
+        ax.plot(z[:, i], z[:, j], lw=1.8, alpha=0.75, label='state')
+        ax.plot(r[:, i], r[:, j], **REFERENCE)
         ax.set_xlabel('x{}'.format(i + 1))
         ax.set_ylabel('x{}'.format(j + 1))
         ax.grid(True, alpha=0.3)
@@ -69,8 +76,8 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
 
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection='3d')
-    ax.plot(r[:, 0], r[:, 1], r[:, 2], 'k--', lw=1.0, label='reference')
-    ax.plot(z[:, 0], z[:, 1], z[:, 2], lw=1.0, label='state')
+    ax.plot(z[:, 0], z[:, 1], z[:, 2], lw=1.8, alpha=0.75, label='state')
+    ax.plot(r[:, 0], r[:, 1], r[:, 2], **REFERENCE)
     ax.set_xlabel('x1')
     ax.set_ylabel('x2')
     ax.set_zlabel('x3')
@@ -80,8 +87,8 @@ def plot_run(out_dir: Path, t: np.ndarray, z: np.ndarray, r: np.ndarray, u: np.n
 
     if fhat is not None and truth is not None:
         fig, ax = plt.subplots(figsize=(8, 3))
-        ax.plot(t, truth, 'k--', lw=1.0, label='F + d (true)')
-        ax.plot(t, fhat, lw=1.0, label='estimate')
+        ax.plot(t, fhat, lw=1.8, alpha=0.75, label='estimate')
+        ax.plot(t, truth, **dict(REFERENCE, label='F + d (true)'))
         ax.set_xlabel('t [s]')
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)

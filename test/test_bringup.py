@@ -364,6 +364,31 @@ def test_a_child_that_dies_makes_bringup_fail_naming_it(bringups, probe, executo
     assert 'Traceback' not in run.text()
 
 
+def test_a_recorder_that_dies_fails_the_run_naming_its_bag(  # noqa: F811
+        bringups, probe, executor, tmp_path):  # noqa: F811
+    """
+    A requested recording that failed fails the run: the recorder killed mid-run.
+
+    Its bag is left unclosed (no metadata.yaml); bringup stops the run, exits 1 and says in
+    one line which bag and that ``recorder --recover`` restores it.
+    """
+    out = tmp_path / 'bringup'
+    run = bringups(['--scenario', 'chaotic', '--duration', '60', '--record',
+                    str(tmp_path / 'bags')], out)
+    _wait_running(run, probe, executor)
+    (recorder,) = [pid for pid in _node_processes(str(tmp_path / 'bags'))
+                   if 't3mpc_ros.nodes.recorder' in _cmdline(pid)]
+    os.kill(recorder, signal.SIGKILL)
+    assert run.wait() == 1, run.text()
+    (bag,) = (tmp_path / 'bags').iterdir()
+    assert not (bag / 'metadata.yaml').exists()
+    lines = [line for line in run.output.lines if line.startswith('bringup: the recording')]
+    assert len(lines) == 1, run.text()
+    assert 'pid {}'.format(recorder) in lines[0] and str(bag) in lines[0], lines
+    assert '`recorder --recover {}`'.format(bag) in lines[0], lines
+    assert _wait_no_nodes(str(out)) == [] and 'Traceback' not in run.text()
+
+
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_a_signal_stops_everything_cleanly(bringups, probe, executor, tmp_path,  # noqa: F811
                                            sig):

@@ -253,6 +253,12 @@ def test_split_parts_are_complete_bags_read_in_order(split, tmp_path):
         assert meta['rosbag2_bagfile_information']['custom_data'] == {
             bag_topics.SCENARIO_KEY: 'name: demo\n'}
     assert sum(counts) == 100
+    # The writer's counts (the recorder's closing line) are the bag's: the scenario included.
+    totals = [yaml.safe_load((part / 'metadata.yaml').read_text())[
+        'rosbag2_bagfile_information']['message_count'] for part in bag.parts]
+    assert bag.messages == sum(totals) == 100 + len(bag.parts)
+    assert set(bag.counts) == {'/state', bag_topics.SCENARIO_TOPIC}
+    assert bag.counts[bag_topics.SCENARIO_TOPIC] == len(bag.parts)
     data = read_bag(bag.path)
     values = [m.vector.x for _, topic, m in data.messages if topic == '/state']
     assert values == [float(k) for k in range(100)]

@@ -478,3 +478,20 @@ def test_real_time_report_pairs_as_bringups_monitor():
     del data.counts['/reference_preview']
     with pytest.raises(report.ReportError, match='reference_preview'):
         report.pair_samples(data, '', scenario, lockstep=False)
+
+
+def test_the_states_plot_draws_the_reference_visibly_on_top(tmp_path, monkeypatch):
+    """A state on its reference (lockstep) hid it: it is drawn dashed, above the state."""
+    from t3mpc_ros import plots
+    figures = []
+    monkeypatch.setattr(plots, 'save', lambda fig, path, tight=True: figures.append(fig) or
+                        str(path))
+    t = np.linspace(0.0, 1.0, 50)
+    z = np.stack([np.sin(t), np.cos(t), t], axis=1)
+    plots.plot_run(tmp_path, t, z, z.copy(), np.zeros((50, 3)), 'on top', fhat=t, truth=t)
+    states = figures[0]
+    for ax in states.axes:
+        state, reference = ax.get_lines()
+        assert reference.get_label() == 'reference' and reference.get_linestyle() == '--'
+        assert reference.get_zorder() > state.get_zorder()
+        assert reference.get_linewidth() < state.get_linewidth()

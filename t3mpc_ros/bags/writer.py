@@ -59,7 +59,7 @@ class BagWriter:
         self.scenario = scenario
         self.split = self.split_bytes > 0 or self.split_ns > 0
         self.parts: List[Path] = []
-        self.counts: Dict[str, int] = {}        # topic -> messages written, over all parts
+        self.counts: Dict[str, int] = {}        # topic -> messages in the bag, all parts
         self.messages = 0
         self.closed = False
         self._writer: Optional[Writer] = None
@@ -112,6 +112,9 @@ class BagWriter:
             text = TYPESTORE.types[SCENARIO_TYPE](data=self.scenario)
             self._writer.write(conn, int(start_ns),
                                bytes(TYPESTORE.serialize_cdr(text, SCENARIO_TYPE)))
+            # Counted with the others: the counts are what the bag holds (its metadata's).
+            self.counts[SCENARIO_TOPIC] = self.counts.get(SCENARIO_TOPIC, 0) + 1
+            self.messages += 1
             self._dirty = True
 
     @property

@@ -90,3 +90,62 @@ def recordings(out_dir) -> List[Path]:
     pattern = re.compile(r'.+_\d{8}_\d{6}_\d{6}(_\d+)?$')
     return sorted((p for p in out.iterdir() if p.is_dir() and pattern.match(p.name)),
                   key=lambda p: re.sub(r'^.*?_(\d{8}_\d{6}_\d{6})', r'\1', p.name))
+
+
+class Recording:
+    """
+    A run's requested recording: its recorder child and the bag it writes, and their fate.
+
+    A recording that failed fails the run: a recorder that exits while the run goes on, or
+    one whose bag is not closed when it stopped (killed, crashed), leaves a bag that
+    ``report`` refuses until ``recorder --recover`` rewrites it.
+
+    :param supervisor: the Supervisor that started (or will start) the recorder.
+    :param out_dir: the directory the recorder writes its bag under (``--record``).
+    :param label: the recorder's label in ``supervisor``.
+    """
+
+    def __init__(self, supervisor, out_dir, label: str = 'recorder'):
+        self.supervisor = supervisor
+        self.out_dir = Path(out_dir)
+        self.label = label
+        self._before = set(recordings(self.out_dir))     # earlier runs' bags
+
+    def bag(self) -> Optional[Path]:
+        """Return the bag this run's recorder created, or None (not yet)."""
+        new = [p for p in recordings(self.out_dir) if p not in self._before]
+        return new[-1] if new else None
+
+    def _unclosed(self) -> str:
+        from t3mpc_ros.bags.reader import bag_parts, ReportError
+        bag = self.bag()
+        if bag is None:
+            return 'it created no bag under {}'.format(self.out_dir)
+        try:
+            bag_parts(bag)
+        except ReportError as err:
+            return str(err)
+        return ''
+
+    def failed(self) -> Optional[str]:
+        """Return why the recording failed if its recorder exited during the run, else None."""
+        if self.supervisor.stopping:
+            return None
+        for label, proc in self.supervisor.children:
+            code = proc.poll()
+            if label == self.label and code is not None:
+                return 'the recording failed: the recorder (pid {}) exited with code {} ' \
+                    'during the run; {}'.format(proc.pid, code, self._unclosed() or
+                                                'its bag {} is closed'.format(self.bag()))
+        return None
+
+    def closed_failure(self) -> Optional[str]:
+        """After the recorder was stopped: why the recording failed (exit code, bag), or None."""
+        codes = [proc.poll() for label, proc in self.supervisor.children if label == self.label]
+        unclosed = self._unclosed()
+        if unclosed:
+            return 'the recording failed: {}'.format(unclosed)
+        if codes and codes[-1] != 0:
+            return 'the recording failed: the recorder exited with code {} (bag {})'.format(
+                codes[-1], self.bag())
+        return None

@@ -147,10 +147,13 @@ def _start_stages(args, stages, radio, context, executor, supervisor, robots, mo
     return failure
 
 
-def _wait_run(executor, monitors, watch, cpu, supervisor, robots, scenario, lockstep,
-              start, limit, interrupted, failure):
+def _wait_run(executor, monitors, watch, cpu, supervisor, robots, recording, scenario,
+              lockstep, start, limit, interrupted, failure):
     """
     Spin until every robot has run the scenario, diverged, a child failed or time ran out.
+
+    :param recording: the requested :class:`Recording` (its recorder dying fails the run), or
+        None.
 
     :param failure: a failure from the start-up; the loop does not run when it is set.
     :returns: (failure or None, first_sample, last_sample): the two are wall seconds since
@@ -169,7 +172,8 @@ def _wait_run(executor, monitors, watch, cpu, supervisor, robots, scenario, lock
                                for ns in monitors):
             cpu.stop()
             break
-        failure = supervisor.failed() or robots.failed()
+        failure = supervisor.failed() or robots.failed() or (
+            recording.failed() if recording is not None else None)
         if failure:
             break
         elapsed = time.monotonic() - start
@@ -294,12 +298,13 @@ def _collect_results(scenario, spaces, files, monitors, watch, controller_status
     return results
 
 
-def _verdict(args, results, out, failure, interrupted) -> int:
+def _verdict(args, results, out, failure, interrupted, recording=None) -> int:
     """
     Write result.json, print the table and return bringup's exit code.
 
     :param failure: the run's failure message, or None.
     :param interrupted: the signals received (the first one sets the exit code).
+    :param recording: the requested :class:`Recording` (a failed one fails the run), or None.
     :returns: 128 + the signal, 1 on a failure, else the results' overall exit code.
     """
     out.mkdir(parents=True, exist_ok=True)
@@ -310,9 +315,8 @@ def _verdict(args, results, out, failure, interrupted) -> int:
         for result in results:
             print(_fallbacks_note(result))
     print('results: {}'.format((out / 'result.json').resolve()))
-    if args.record and not failure:
-        report_failure = _report(args)
-        failure = failure or report_failure
+    if recording is not None and not failure:
+        failure = recording.closed_failure() or _report(recording.bag())
     if interrupted:
         print('bringup: stopped by {}'.format(signal.Signals(interrupted[0]).name),
               file=sys.stderr)
@@ -361,6 +365,7 @@ def run_graph(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
     cpu = CpuMeter(supervisor, args.single_process)
     robots = Supervisor()                     # the radio path's emulators, stopped last
     recorder = Supervisor()                   # stopped after the nodes: it gets every message
+    recording = None
     composed = []
     failure = None
     try:
@@ -377,6 +382,8 @@ def run_graph(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
         # that the RMSE would charge to the controller.
         stages = RADIO_STAGES if radio else ((NODES[:-1], MONITORED), (NODES[-1:], ()))
         if args.record:
+            from t3mpc_ros.graph.recording import Recording
+            recording = Recording(recorder, args.record)
             failure = _start_recorder(args, recorder, monitor_node, executor, spaces, out,
                                       lockstep, limit, start, interrupted)
         if not failure:
@@ -388,8 +395,8 @@ def run_graph(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             scenario.duration, 'simulated' if lockstep else 'of patrol in real time'),
             flush=True)
         failure, first_sample, last_sample = _wait_run(
-            executor, monitors, watch, cpu, supervisor, robots, scenario, lockstep, start,
-            limit, interrupted, failure)
+            executor, monitors, watch, cpu, supervisor, robots, recording, scenario, lockstep,
+            start, limit, interrupted, failure)
     finally:
         _stop_graph(supervisor, robots, recorder, composed, executor, monitor_node,
                     controller_status, spaces)
@@ -398,7 +405,7 @@ def run_graph(args, scenario, spaces, files, out, lockstep, radio=False) -> int:
             signal.signal(s, handler)
     results = _collect_results(scenario, spaces, files, monitors, watch, controller_status,
                                cpu, lockstep, radio, first_sample, last_sample)
-    return _verdict(args, results, out, failure, interrupted)
+    return _verdict(args, results, out, failure, interrupted, recording)
 
 
 def _fallbacks_note(result) -> str:
@@ -430,19 +437,15 @@ def _start_recorder(args, recorder, monitor_node, executor, spaces, out, lockste
     return None
 
 
-def _report(args) -> Optional[str]:
-    """Write the report of the newest recording under --record; return a failure or None."""
+def _report(bag: Path) -> Optional[str]:
+    """Write the report of this run's (closed) bag; return a failure or None."""
     from t3mpc_ros.bags.reader import ReportError
     from t3mpc_ros.bags.report import report_bag
-    from t3mpc_ros.graph.recording import recordings
-    bags = recordings(Path(args.record))
-    if not bags:
-        return 'no recording found under {}'.format(args.record)
     try:
-        written = report_bag(bags[-1])
+        written = report_bag(bag)
     except ReportError as err:
-        return 'report of {} failed: {}'.format(bags[-1], err)
-    print('bag: {}'.format(bags[-1].resolve()))
+        return 'report of {} failed: {}'.format(bag, err)
+    print('bag: {}'.format(bag.resolve()))
     print('report: {}'.format(Path(written['markdown']).resolve()))
     return None
 

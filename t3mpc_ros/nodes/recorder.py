@@ -93,7 +93,7 @@ from rosbags.rosbag2 import WriterError
 from t3mpc_ros.bags.qos import adapted_qos, documented_qos, OFFERED_DEPTH, to_rosbags_qos
 from t3mpc_ros.bags.recovery import recover, RecoveryError
 from t3mpc_ros.bags.topics import (DEFAULT_TOPICS, expected_topics, robot_topic, ROBOT_TOPICS,
-                                   state_namespace, TopicFilter)
+                                   SCENARIO_TOPIC, state_namespace, TopicFilter)
 from t3mpc_ros.bags.writer import BagWriter, STORAGES, TYPESTORE
 from t3mpc_ros.cli.parser import OneLineParser
 from t3mpc_ros.nodes.common import Diagnostics, run_node
@@ -370,8 +370,11 @@ class RecorderNode(Node):
                 bag.path, err, bag.parts[-1]))
             return bag.path
         received = sum(self.received.values())
-        self.get_logger().info('closed {}: {} messages on {} topics (received {}){}'.format(
+        stored = bag.counts.get(SCENARIO_TOPIC, 0)
+        # What the bag holds (its metadata's counts), the stored scenario included.
+        self.get_logger().info('closed {}: {} messages on {} topics (received {}{}){}'.format(
             bag.path, bag.messages, len(bag.counts), received,
+            ', and the scenario stored in {} part(s)'.format(stored) if stored else '',
             ', {} parts'.format(len(bag.parts)) if bag.split else ''))
         return bag.path
 
