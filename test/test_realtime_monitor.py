@@ -137,3 +137,39 @@ def test_rates_over_a_late_tick_are_taken_over_the_samples_it_caught_up():
     assert got['max_accel_violation'] <= 1e-9, got
     trace.gaps = None                       # as if every entry were one sample apart
     assert robot_violations(scenario, trace)['max_accel_violation'] == pytest.approx(2.0)
+
+
+def test_the_lockstep_monitor_keeps_running_figures_only():
+    """
+    bringup's lockstep Monitor: the old full-sample figures, in storage that does not grow.
+
+    Fed through its own handlers (as bench/graph.py measures it): after 1,000 and after
+    10,000 samples it holds as many messages (those of the sample in flight), and its figures
+    equal ``metrics`` of the Trace of every sample fed (the old computation) bit for bit.
+    """
+    import json
+    from t3mpc_ros.core.scenario import metrics, trace_from_samples
+    from t3mpc_ros.graph.monitors import Monitor
+    mapping = load_scenario_mapping('chaotic')
+    mapping['duration'] = 200.0                         # 10,000 samples
+    scenario = scenario_from_mapping(mapping, 'chaotic')
+    monitor = Monitor(_Node(), '', scenario, subscribe_state=False)
+    rng = np.random.default_rng(8)
+    tables = {name: {} for name in ('state', 'reference', 'control', 'estimate', 'truth')}
+    held = []
+    for k in range(scenario.steps):
+        for name in ('reference', 'state', 'control'):
+            values = rng.normal(0.0, 0.3, 3)
+            monitor._vector(name, _vector3(k * T, values))
+            tables[name][k] = values
+        for name in ('estimate', 'truth'):
+            tables[name][k] = float(rng.normal())
+            monitor._put(name, k, tables[name][k])
+        if k + 1 in (1_000, 10_000):
+            held.append(monitor.pairing.retained())
+    assert held == [0, 0] and monitor.complete() == scenario.steps
+    assert monitor.run.trace is None
+    want = metrics(scenario, trace_from_samples(scenario, tables, scenario.steps))
+    for key in ('compute_median_us', 'compute_p99_us', 'statuses', 'fallbacks'):
+        want.pop(key)
+    assert json.dumps(monitor.result(), sort_keys=True) == json.dumps(want, sort_keys=True)

@@ -11,9 +11,11 @@ of a split recording (``NAME_0000``, ``NAME_0001``, ...; a part recovered with
 Reader and deserialized with the rosbags typestore for Jazzy (``Stores.ROS2_JAZZY``; a
 connection whose type hash differs from Jazzy's is refused), not with rclpy.
 
-For each robot namespace with a ``state`` topic, the per-sample trace is built as bringup's
-monitor builds it, and its numbers come from :func:`t3mpc_ros.core.scenario.metrics`, so
-they equal ``simulate``'s for the same lockstep scenario:
+For each robot namespace with a ``state`` topic, the messages are paired into samples by
+bringup's own pairing (:mod:`t3mpc_ros.core.pairing`) and their numbers taken as bringup
+takes them (:mod:`t3mpc_ros.core.run_metrics`, the figures of
+:func:`t3mpc_ros.core.scenario.metrics`), so they are bringup's for the run recorded and
+``simulate``'s for the same lockstep scenario:
 
 * lockstep bags (``/clock`` recorded): messages are paired by sample index, k = round(stamp
   / T) for ``state``, ``reference`` and ``control`` (header stamps) and k from the data of
@@ -21,8 +23,11 @@ they equal ``simulate``'s for the same lockstep scenario:
   once; the trace holds the leading samples for which all of them are recorded, at most
   the scenario's duration / T (as simulate; the command the nodes compute for the plant's
   final state z_N is never applied);
-* real-time bags: in bag order, each ``control`` message closes a sample with the newest
-  ``state``, ``reference``, ``estimate`` (and ``truth``).
+* real-time bags: the patrol from the reference's start t_0 (``reference_preview``): the
+  states stamped t >= t_0, each with the input the plant reports having applied after it
+  (the next state's ``truth``; without truth, the command stamped like the state), the
+  estimate and truth of its stamp and the reference interpolated at its time; at most the
+  scenario's duration / T samples, ending where simulate would stop a diverging run.
 
 Reported: per-state RMSE of z - r over the run and for t >= the settling time, control
 extremes (min, max, max |u| per channel), the largest bound violation of the constrained
