@@ -141,7 +141,7 @@ def test_rates_over_a_late_tick_are_taken_over_the_samples_it_caught_up():
 
 def test_the_lockstep_monitor_keeps_running_figures_only():
     """
-    bringup's lockstep Monitor: the old full-sample figures, in storage that does not grow.
+    The lockstep Monitor of bringup: the old full-sample figures, in storage that stays put.
 
     Fed through its own handlers (as bench/graph.py measures it): after 1,000 and after
     10,000 samples it holds as many messages (those of the sample in flight), and its figures
