@@ -14,17 +14,18 @@ FILE``), each with a parameter file generated from the scenario (kept under
 ``DIR/params``), plus a monitor node in this process that pairs the chained state,
 reference, command, estimate and true F + d of every sample as they come and keeps only
 running sums of them (``core.pairing``, ``core.run_metrics``: memory does not grow with the
-duration; ``report`` of the run's bag pairs it the same way and gives the same numbers), and
-the controller's ``/diagnostics`` status.  When the run ends it prints the same RMSE table
-as ``simulate`` and writes ``DIR/result.json``.  ``--record DIR``: a recorder beside the
-graph writes a bag, then its report; a recording that failed (the recorder died, or its bag
-was not closed) fails the run (exit 1, one line naming the bag and ``recorder --recover``).
-Its ``fallbacks`` (the fallbk column) and ``deadline_misses`` are the controller's own
-counters: from the last status it publishes as it shuts down (``controller_diagnostics.final`` true; it counts every step the controller
-computed, the command for the final state included), which bringup waits for after stopping
-the nodes; if that status never came (a controller that died), from the newest 1 Hz status
-(``final`` false; ``controller_diagnostics.steps`` says how many steps it covers); null when
-none was received.
+duration; ``report`` of the run's bag pairs it the same way and gives the same numbers),
+and the controller's ``/diagnostics`` status.  When the run ends it prints the same RMSE
+table as ``simulate`` and writes ``DIR/result.json``.  ``--record DIR``: a recorder beside
+the graph writes a bag, then its report; a recording that failed (the recorder died, or its
+bag was not closed) fails the run (exit 1, one line naming the bag and
+``recorder --recover``).  Its ``fallbacks`` (the fallbk column) and ``deadline_misses`` are
+the controller's own counters: from the last status it publishes as it shuts down
+(``controller_diagnostics.final`` true; it counts every step the controller computed, the
+command for the final state included), which bringup waits for after stopping the nodes; if
+that status never came (a controller that died), from the newest 1 Hz status (``final``
+false; ``controller_diagnostics.steps`` says how many steps it covers); null when none was
+received.
 
 Lockstep (the default): the plant owns ``/clock`` and advances one sample per command, the
 other nodes use sim time; the run is deterministic and faster than real time, and its
