@@ -224,8 +224,9 @@ def test_what_pairing_and_figures_keep_does_not_grow_with_the_run():
         part = 'start' if index < len(messages) // 10 else 'rest'
         most[part] = max(most.get(part, 0), pairing.retained())
     # Before t_0 is known: at most WINDOW states, their four kinds of message and the
-    # references around them; then a few states in flight, their messages and references.
-    assert most['start'] <= 7 * WINDOW and most['rest'] <= 30, most
+    # references around them; then the states in flight (up to WINDOW behind one whose
+    # command never came), their messages and references.
+    assert most['start'] <= 7 * WINDOW and most['rest'] <= 7 * WINDOW, most
     assert pairing.count > 19_000 and run.trace is None
 
 

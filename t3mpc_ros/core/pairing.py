@@ -21,9 +21,9 @@ the next state (a late command, a watchdog stop and the plant's own timeout zero
 they were); without it (the radio path), the command stamped like state j, else the one
 before.  The state before the first of the patrol is sample -1 (the robot is already moving
 then): the rates of sample 0 are taken from its input.  A sample is final once everything
-it pairs is in (its estimate and truth, the next state and its truth, a reference after it;
-without truth, its command), or :data:`WINDOW` states later with what came (a lost or very
-late message); a command not in by then counts as missed.
+it pairs is in (its command, estimate and truth, the next state and its truth, a reference
+after it), or :data:`WINDOW` states later with what came (a lost or very late message; a
+command not in by then counts as missed).
 """
 
 import bisect
@@ -232,14 +232,15 @@ class RealtimePairing:
         if index + 1 >= len(self._pending):
             return False
         stamp = self._pending[index]
-        if self._lookup(self._estimates, stamp) is None:
+        # Its own command too, though the input is the applied one when truth is there: a
+        # state whose command never comes (a watchdog stop is stamped with the controller's
+        # time, never a state's) waits WINDOW states, and then counts as missed.
+        if stamp not in self._controls or self._lookup(self._estimates, stamp) is None:
             return False
         if not self._ref_stamps or self._ref_stamps[-1] <= stamp:
             return False
         if not self.truth:
-            return stamp in self._controls
-        # The input is the applied one: a command not in by then (a watchdog stop is
-        # stamped with the controller's time, never a state's) counts as missed.
+            return True
         return (self._lookup(self._truths, stamp) is not None and
                 self._lookup(self._applied, self._pending[index + 1]) is not None)
 
