@@ -208,14 +208,14 @@ def test_a_scenario_rejects_a_bad_delay():
         scenario_from_mapping(chained, 'x')
 
 
-def _run(name, plant_delay, compensated, eps=None):
+def _run(name, plant_delay, compensated, eps=None, **gaps):
     data = copy.deepcopy(load_scenario_mapping(name))
     data['plant']['input_delay'] = plant_delay
     data['delay_samples'] = compensated
     if eps is not None:
         data.setdefault('robot_mpc', {}).update(eps_abs=eps, eps_rel=eps)
     scenario = scenario_from_mapping(data, name)
-    loop = ClosedLoop(scenario)
+    loop = ClosedLoop(scenario, **gaps)
     trace = loop.run()
     assert loop.ok, loop.stop_reason
     # A robot whose commands act D samples late cannot start before t = D T: after
@@ -260,3 +260,72 @@ def test_paper_mode_compensates_a_delay_on_the_three_input_plant():
     assert (ratio[:2] <= 1.2).all() and ratio[2] <= 2.5, ratio
     assert fallbacks == 0
     assert uncompensated[2] / plain[2] > 100.0
+
+
+# --------------------------------------------------------------- samples without a state
+def _planned(delay=0):
+    mpc = RobotMPC(RobotMPCSettings(), delay)
+    for k in range(5):
+        step = mpc.step(np.array([0.0, 0.0, 0.0]), _feasible_preview(k, mpc.N),
+                        None, (0.0, np.zeros(3)))
+    return mpc, step
+
+
+def test_the_planned_next_move_is_the_plans_second_and_changes_nothing():
+    mpc, step = _planned()
+    before = (mpc.cmd_prev, mpc.u_prev.copy(), mpc.counters.steps)
+    move = mpc.planned_next()
+    assert (mpc.cmd_prev, mpc.counters.steps) == (before[0], before[2])
+    assert np.array_equal(mpc.u_prev, before[1])
+    x2 = step.predicted_x[1][1]
+    c0 = math.sqrt(1.0 + x2 * x2)
+    u1, u2 = step.predicted_u[1]
+    # The limits of a first move (the heading guard) may move it, by little here.
+    assert move == pytest.approx([c0 * u1, u2 / (c0 * c0)], abs=1e-4)
+    s = mpc.settings
+    assert abs(move[0] - mpc.cmd_prev[0]) <= s.a_max * s.T + 1e-12
+    assert abs(move[1] - mpc.cmd_prev[1]) <= s.alpha_max * s.T + 1e-12
+
+
+def test_hold_records_the_sample_in_flight_and_checks_its_command():
+    mpc, _ = _planned(delay=2)
+    move = mpc.planned_next()
+    mpc.hold(move)
+    assert mpc.cmd_prev == tuple(move) and list(mpc._inflight)[-1] == tuple(move)
+    mpc.hold()
+    assert list(mpc._inflight) == [tuple(move), tuple(move)]
+    with pytest.raises(ValueError, match='hold: cmd'):
+        mpc.hold([math.nan, 0.0])
+    fresh = RobotMPC(RobotMPCSettings())
+    assert fresh.planned_next().tolist() == [0.0, 0.0]      # no plan: the last command
+
+
+def test_a_bad_state_gap_period_is_refused_naming_it():
+    scenario = scenario_from_mapping(load_scenario_mapping('robot_feasible'), 'robot_feasible')
+    for value in (1, -1, 2.5, True):
+        with pytest.raises(ValueError, match='state_gap_period'):
+            ClosedLoop(scenario, state_gap_period=value)
+    with pytest.raises(ValueError, match='gap_fill'):
+        ClosedLoop(scenario, state_gap_period=10, gap_fill='zero')
+
+
+# Every tenth sample without a state, as the radio's SEAL ticks, with the 2-sample delay
+# compensated: the plan's next move for that sample keeps the robot within 1.35 x of the
+# loop with a state at every sample and no delay; the robot holding its last command over
+# it (what the radio did before) does not.  Measured (25 s): robot_perturbed 1.30 / 1.02 /
+# 1.20 x planned, 1.25 / 1.02 / 1.18 x when the controller is given the true state at the
+# gap (what the plan cannot know: the rest is the estimator, which learns from neither
+# sample beside the gap), held 1.25 / 1.03 / 1.94 x; robot_chaotic 1.01 / 1.01 / 0.99 x
+# planned, held 1.46 / 1.05 / 0.93 x.
+@pytest.mark.parametrize('name', ['robot_perturbed', 'robot_chaotic'])
+def test_a_sample_without_a_state_is_driven_with_the_plans_next_move(name):
+    plain, _ = _run(name, 0, 0)
+    planned, fallbacks = _run(name, 2, 2, state_gap_period=10)
+    held, _ = _run(name, 2, 2, state_gap_period=10, gap_fill='hold')
+    print('{}: plain {}, gaps planned {} (x {}), held {} (x {})'.format(
+        name, np.round(plain, 5).tolist(), np.round(planned, 5).tolist(),
+        np.round(planned / plain, 2).tolist(), np.round(held, 5).tolist(),
+        np.round(held / plain, 2).tolist()))
+    assert (planned / plain <= 1.35).all(), planned / plain
+    assert fallbacks == 0
+    assert (held / plain).max() > (planned / plain).max() + 0.15

@@ -753,6 +753,29 @@ def test_robot_infeasible_reference_is_reported(spawn, probe, executor):  # noqa
     assert values['standstill_detected'] == '0'
 
 
+@pytest.mark.parametrize('gaps', ['plan', 'hold'])
+def test_a_robot_controller_answers_a_state_gap_with_its_plans_next_move(
+        spawn, probe, executor, gaps):  # noqa: F811
+    # Every other state missing (as a SEAL tick every other sample): each gap is one
+    # sample the MPC is told of (state_gaps), and with 'plan' every command comes with the
+    # plan's next move on cmd_vel_next, stamped one period after it.
+    node, feeder, _ = _realtime_controller(spawn, probe, 'robot', state_gaps=gaps)
+    feeder.preview = np.array([[0.2 * T * (i + 1), 0.0, 0.0] for i in range(node.n)])
+    feeder.every['state'] = 2
+    commands = Recorder(probe, TwistStamped, 'cmd_vel')
+    moves = Recorder(probe, TwistStamped, 'cmd_vel_next')
+    assert spin_until(executor, lambda: node.counts['steps'] >= 12)
+    assert node.counts['state_gaps'] >= 8 and node.counts['long_gaps'] == 0
+    if gaps == 'hold':
+        assert len(moves) == 0 and node.next_pub is None
+        return
+    assert spin_until(executor, lambda: len(moves) >= 8)
+    answered = [stamp for stamp, _ in commands.items]
+    for stamp, msg in moves.items[:8]:
+        assert min(abs(stamp - T - a) for a in answered) < 1e-5, stamp
+        assert np.isfinite([msg.twist.linear.x, msg.twist.angular.z]).all()
+
+
 def test_paper_mode_reports_softened_output_bounds(spawn, probe, executor):  # noqa: F811
     # x3 = 1 with |x3| <= 0.5 and |v| <= 2: no plan gets the next prediction inside, so the
     # soft bounds' slack is used; the status says so (a hard QP would be infeasible here).

@@ -436,6 +436,46 @@ def test_newest_command_wins_and_nothing_queues(link, make_bridge, probe, execut
     assert all(b >= a for a, b in zip(sent, sent[1:])) and sent[-1] == 0.032
 
 
+def _publish_twist(publisher, v: float, stamp_ns: int) -> None:
+    msg = TwistStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 10 ** 9)
+    msg.twist.linear.x = v
+    publisher.publish(msg)
+
+
+@pytest.mark.parametrize('fill', [True, False])
+def test_a_cycle_with_no_newer_command_sends_the_plans_next_move_once(
+        link, make_bridge, probe, executor, fill):  # noqa: F811
+    # A sample without a state (a SEAL tick) has no command of its own: the cycle after
+    # the one that carried the newest command sends the controller's next move for it (its
+    # stamp is the command's + T), and then keeps it, never the older command again.  A
+    # move stamped for another sample is never sent; fill_state_gaps false sends none.
+    node = make_bridge(link.path, command_timeout=5.0, fill_state_gaps=fill)
+    pub = probe.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
+    nxt = probe.create_publisher(TwistStamped, 'cmd_vel_next', QOS_DATA)
+    wire = Wire(link)
+    assert spin_until(executor, wire.until(
+        lambda: pub.get_subscription_count() >= 1 and len(wire.commands()) >= 5 and
+        (nxt.get_subscription_count() >= 1) is fill))
+    base = probe.get_clock().now().nanoseconds
+    period = int(T * 1e9)
+    _publish_twist(pub, 0.1, base)
+    _publish_twist(nxt, 0.9, base + 2 * period)         # not the next sample's
+    assert spin_until(executor, wire.until(
+        lambda: sum(1 for f in wire.commands() if not f.stop and f.v == 0.1) >= 3))
+    _publish_twist(nxt, 0.2, base + period)
+    start = len(wire.commands())
+    assert spin_until(executor, wire.until(lambda: len(wire.commands()) >= start + 4))
+    sent = [round(f.v, 3) for f in wire.commands() if not f.stop]
+    assert 0.9 not in sent
+    if fill:
+        assert node.counts['planned_moves_sent'] == 1
+        tail = sent[sent.index(0.2):]
+        assert set(sent[:sent.index(0.2)]) == {0.1} and set(tail) == {0.2} and len(tail) >= 3
+    else:
+        assert node.counts['planned_moves_sent'] == 0 and set(sent) == {0.1}
+
+
 def test_a_jammed_status_page_and_junk_at_the_robot_make_the_link_warn(
         link, make_bridge, probe, executor):  # noqa: F811
     node = make_bridge(link.path, status_page_timeout=2.0)
@@ -804,7 +844,9 @@ def radio_run(tmp_path_factory):
         nodes = []
         try:
             bridge = SerialBridgeNode(context=context, parameter_overrides=_overrides(
-                {'port': link.path, 'key_file': str(key_file), **_counter(directory)}))
+                {'port': link.path, 'key_file': str(key_file), **_counter(directory),
+                 # The emulator reports the pose after its tick's step (as bringup sets).
+                 'delay_pose_lead': 1}))
             watcher = Node('radio_probe', context=context)
             nodes += [bridge, watcher]
             diagnostics = DiagnosticsLog(watcher)

@@ -258,6 +258,17 @@ class LinkDelayMeter:
         return delay
 
     # -- what it tells ---------------------------------------------------------------------
+    def pose_time(self, tick: int) -> Optional[float]:
+        """
+        Return the time [s, our clock] of the pose the telemetry of ``tick`` carries.
+
+        Tick ``tick``'s time on our clock, from the earliest reads (the offset), plus
+        ``pose_lead`` periods; None before any telemetry frame.
+        """
+        if not self._offsets:
+            return None
+        return self._offsets[0][1] + (int(tick) + self.pose_lead) * self.T
+
     @property
     def recommended(self) -> Optional[int]:
         """Return the 75th percentile of the recent delays [samples] (None before any)."""

@@ -165,9 +165,26 @@ class ClosedLoop:
     :param scenario: a validated :class:`Scenario`.
     :param key: optional secret for a keyed chaotic reference (never stored in YAML).
     :param patrol_id: patrol id for the keyed reference.
+    :param state_gap_period: every ``state_gap_period``-th sample (k > 0) has no state, as
+        the radio's SEAL ticks (10; docs/protocol.md): nothing answers it, the estimator
+        learns from neither sample beside it, and the plant gets the robot-mode plan's next
+        move (:meth:`RobotMPC.planned_next`) or, with ``gap_fill`` 'hold' and in paper
+        mode, the last command again.  0 (default): a state at every sample.
+    :param gap_fill: 'plan' or 'hold', as above.
     """
 
-    def __init__(self, scenario: Scenario, key: Optional[bytes] = None, patrol_id: str = ''):
+    def __init__(self, scenario: Scenario, key: Optional[bytes] = None, patrol_id: str = '',
+                 state_gap_period: int = 0, gap_fill: str = 'plan'):
+        if isinstance(state_gap_period, bool) or not isinstance(state_gap_period, int) or \
+                not 0 <= state_gap_period <= 1000 or state_gap_period == 1:
+            raise ValueError('state_gap_period = {!r} is invalid: must be 0 (none) or an '
+                             'integer in [2, 1000]'.format(state_gap_period))
+        if gap_fill not in ('plan', 'hold'):
+            raise ValueError("gap_fill = {!r} is invalid: must be 'plan' or 'hold'".format(
+                gap_fill))
+        self.state_gap_period = state_gap_period
+        self.gap_fill = gap_fill
+        self.gaps = 0                 # samples without a state so far
         self.scenario = scenario
         self.plant = make_plant(scenario.plant)
         self.reference = make_reference(scenario.reference, key=key, patrol_id=patrol_id)
@@ -231,13 +248,36 @@ class ClosedLoop:
         return (np.asarray(result.u, float), np.asarray(result.u, float), result.status,
                 result.clip_amount)
 
+    def _gap(self, k: int) -> bool:
+        """Tell whether sample k has no state (``state_gap_period``)."""
+        return bool(self.state_gap_period) and k > 0 and k % self.state_gap_period == 0
+
+    def _gap_command(self, z: np.ndarray):
+        """Return (command, decision vector, status, clip) for a sample without a state."""
+        self.gaps += 1
+        tr = self.trace
+        if self.scenario.model == 'robot' and self.gap_fill == 'plan':
+            cmd = self.controller.planned_next()
+            self.controller.hold(cmd)
+            u = cmd if self.scenario.plant.model == 'unicycle' else \
+                command_to_chained(float(z[1]), cmd)
+            return u, u, 'planned_next', 0.0
+        if self.scenario.model == 'robot':
+            self.controller.hold()
+        return self.u_prev.copy(), tr.v[-1], 'held', 0.0
+
     def step(self) -> bool:
         """Advance one sample; return False when the plant refused to go on or it diverged."""
         k = self.k
         z = self.plant.chained_state
         start = time.perf_counter()
-        fhat, grad = self.estimate(z)
-        u, v, status, clip = self.command(k, z, fhat, grad)
+        gap = self._gap(k)
+        if gap:
+            fhat = self.trace.fhat[-1]
+            u, v, status, clip = self._gap_command(z)
+        else:
+            fhat, grad = self.estimate(z)
+            u, v, status, clip = self.command(k, z, fhat, grad)
         compute = time.perf_counter() - start
         tr = self.trace
         tr.t.append(k * self.scenario.plant.T)
@@ -262,7 +302,7 @@ class ClosedLoop:
         # F(z_k) + d(t_k), which the plant evaluates for its step (plant.truth() before it).
         tr.truth.append(plant_step.truth)
         start = time.perf_counter()
-        if self.estimator is not None:
+        if self.estimator is not None and not gap and not self._gap(k + 1):
             target = identification_target(z, u_chained, self.plant.chained_state,
                                            self.scenario.plant.T,
                                            target_model(self.scenario.plant.model))

@@ -343,12 +343,17 @@ class RealtimeMonitor:
         # inputs of entries j - 1 and j are that many samples apart, and the rates are taken
         # over them (gaps).
         gaps, period = [], self.T * 1e9
+        last = before
         for j, stamp in enumerate(stamps):
             u = self.controls.get(stamp)
             if u is None:
                 self.missed += 1
             applied = self._applied_after(first + j)
-            gap = 1
+            # Without the plant's report (the radio path) the input of entry j is the
+            # command answering state j, and the one before answered the state before: a
+            # sample without a state between them (a SEAL tick) makes them two apart.
+            gap = 1 if last is None else max(1, int(round((stamp - last) / period)))
+            last = stamp
             if applied is not None:
                 u = applied
                 gap = max(1, int(round((self._order[first + j + 1] - stamp) / period)))

@@ -2,22 +2,23 @@
 ``controller``: the constrained MPC (paper mode or robot mode) at T = 0.02 s.
 
 Subscribes ``state``, ``reference_preview``, ``estimate`` and, in lockstep, ``reference``
-(in real time the references come from the preview alone); publishes
-``control`` (geometry_msgs/Vector3Stamped: the chained inputs u1, u2, u3 applied, u3 = 0 for
-a two-input plant) and, in robot mode, ``cmd_vel`` (TwistStamped by default, Twist with
-``cmd_vel_stamped: false``).  Diagnostics on /diagnostics at 1 Hz: solver status counts,
-compute time per step (median, p99 and max over the last 500 steps), deadline misses
-(compute > T), fallbacks, rejected inputs, watchdog trips and the messages published per
-topic.  In robot mode also the hard cases the core detects (core.mpc.robot, "Hard cases"):
-the standstill with a lateral offset (Brockett's condition: a smooth MPC at rest would
-output zero forever), the manoeuvres run against it, and kinematically infeasible
-references.  The status is WARN, with a message naming the condition, when at the last
-step or at any step since the previous status a manoeuvre ran, the manoeuvres had given up
-(the robot at rest off the goal and no attempts left: never silent), or the reference was
-infeasible; each also gives a throttled warning in the log.  In paper mode the status
-counts the steps whose plan had to exceed the soft output bounds (``output_softened``,
-WARN when it grew since the previous status) and the largest change the bounds made to the
-QP's own first move (``max_clip``).
+(in real time the references come from the preview alone); publishes ``control``
+(geometry_msgs/Vector3Stamped: the chained inputs u1, u2, u3 applied, u3 = 0 for a
+two-input plant) and, in robot mode, ``cmd_vel`` (TwistStamped by default, Twist with
+``cmd_vel_stamped: false``) and, in real time, ``cmd_vel_next`` (the plan's next move for a
+sample without a state, nodes.controller_gaps).  Diagnostics on /diagnostics at 1 Hz:
+solver status counts, compute time per step (median, p99 and max over the last 500 steps),
+deadline misses (compute > T), fallbacks, rejected inputs, watchdog trips and the messages
+published per topic.  In robot mode also the hard cases the core detects (core.mpc.robot,
+"Hard cases"): the standstill with a lateral offset (Brockett's condition: a smooth MPC at
+rest would output zero forever), the manoeuvres run against it, and kinematically
+infeasible references.  The status is WARN, with a message naming the condition, when at
+the last step or at any step since the previous status a manoeuvre ran, the manoeuvres had
+given up (the robot at rest off the goal and no attempts left: never silent), or the
+reference was infeasible; each also gives a throttled warning in the log.  In paper mode
+the status counts the steps whose plan had to exceed the soft output bounds
+(``output_softened``, WARN when it grew since the previous status) and the largest change
+the bounds made to the QP's own first move (``max_clip``).
 
 Lockstep (use_sim_time): the command for sample k is computed as soon as state, reference,
 preview and estimate for k are all in (paired by stamp), as the offline loop does.
@@ -69,6 +70,7 @@ from t3mpc_ros.core.mpc import command_to_chained, PaperMPC, RobotMPC
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
                                     PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC, Ring,
                                     run_node, Watchdog)
+from t3mpc_ros.nodes.controller_gaps import StateGaps
 from t3mpc_ros.nodes.controller_params import SPECS
 from t3mpc_ros.nodes.controller_report import ControllerReport
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview
@@ -99,7 +101,7 @@ def _interpolate(rows, base, n, frac):
     return part[:n] + frac * (part[1:] - part[:n])
 
 
-class ControllerNode(ControllerReport, FinalStatus, Node):
+class ControllerNode(StateGaps, ControllerReport, FinalStatus, Node):
     """
     The MPC controller.
 
@@ -163,6 +165,8 @@ class ControllerNode(ControllerReport, FinalStatus, Node):
                        'bad_messages': 0, 'startup_stale': 0, 'late_estimates': 0,
                        'superseded_states': 0, 'preview_gaps': 0, 'preview_short': 0,
                        'old_states': 0}
+        self.qos_data = QOS_DATA
+        self._setup_gaps(values, create)
         self.compute = Ring()
         self.latency = Ring()        # real time: state stamp -> command published [ns]
         self.watchdog_tripped = False
@@ -384,7 +388,9 @@ class ControllerNode(ControllerReport, FinalStatus, Node):
         if self.watchdog_tripped:
             self.get_logger().info('inputs fresh again; control resumes')
             self.watchdog_tripped = False
+        self._account_gap(t)
         self._step(z, preview, estimate, stamp)
+        self._publish_next(stamp)
         latency = time.time_ns() - Time.from_msg(stamp).nanoseconds
         self.latency.add(latency)
         if latency > self.T * 1e9:
@@ -420,6 +426,7 @@ class ControllerNode(ControllerReport, FinalStatus, Node):
         counted as ``startup_stale``); afterwards a watchdog trip (counted, WARN, logged).
         """
         self._set_ready(False)
+        self._forget_gaps()
         if not self.ever_ready:
             self.counts['startup_stale'] += 1
             self.last_status = 'waiting for inputs: ' + reason
@@ -448,6 +455,7 @@ class ControllerNode(ControllerReport, FinalStatus, Node):
         """Apply accepted parameter changes (at a step boundary), rebuilding the MPC."""
         if self.params.apply_pending():
             self._build()
+            self._forget_gaps()
 
     def _step(self, z, preview, estimate, stamp):
         self._apply_changes()

@@ -37,5 +37,10 @@ SPECS = [
               'plans from the state predicted over the commands in flight); 0 = none, -1 = '
               "auto (the serial bridge's measurement of this namespace, delay_auto on "
               '/diagnostics; 0 until one comes)', range=(AUTO, MAX_DELAY), read_only=True),
+    ParamSpec('state_gaps', 'plan', 'real time, robot mode: a sample without a state (the '
+              "radio's SEAL ticks) is driven with the plan's next move, published on "
+              'cmd_vel_next for the serial bridge (plan), or the robot holds the last command '
+              '(hold; the bridge then needs fill_state_gaps false)', choices=('plan', 'hold'),
+              read_only=True),
 ] + settings_specs(PaperMPCSettings, 'mpc', read_only=('T', 'ny', 'nu', 'discretization')) + \
     settings_specs(RobotMPCSettings, 'robot_mpc', read_only=('T', 'horizon'))

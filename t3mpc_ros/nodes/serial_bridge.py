@@ -24,7 +24,8 @@ Topics (relative, as the plant's):
   y) of the telemetry pose, core.plants.unicycle_to_chained) and ``odom``
   (nav_msgs/Odometry, ``odom`` -> ``base_link``: pose and the measured v, omega, with the
   quantisation variances of the wire format), one of each per accepted telemetry frame,
-  stamped with the arrival time (the robot sends no clock).  A pose the robot flagged
+  stamped with the pose's time on the robot's clock (``state_stamp``,
+  :mod:`t3mpc_ros.nodes.serial_bridge_commands`).  A pose the robot flagged
   SATURATED is not published; a heading beyond ``theta_limit_deg`` gives odom but no state
   (the chained map needs |theta| < 90 deg).
 * ``/diagnostics`` at 1 Hz and at every (dis)connection: status ``<node>: link``, its
@@ -33,10 +34,11 @@ Topics (relative, as the plant's):
 Behaviour:
 
 * Sending: a wall-clock timer at 50 Hz encodes the newest command (newest value wins, no
-  queue).  A command older than ``command_timeout`` (or none yet, or a non-finite one)
-  makes it stream STOP frames (v = omega = 0), never the last command.  If the port still
-  holds more than a frame of unsent bytes, the cycle is skipped (a slow adapter must not
-  build a queue of old commands).
+  queue), or the controller's next move for a sample without a state (``fill_state_gaps``,
+  subscribed on ``cmd_vel_next``, geometry_msgs/TwistStamped).  A command older than
+  ``command_timeout`` (or none yet, or a non-finite one) makes it stream STOP frames (v =
+  omega = 0), never the last command.  If the port still holds more than a frame of unsent
+  bytes, the cycle is skipped (a slow adapter must not build a queue of old commands).
 * Receiving: a timer every ``poll_period`` reads what the port holds (``in_waiting``, at
   least one byte so that a hang-up shows up as an error); the executor never blocks.
 * Unplug/replug: any serial.SerialException / OSError of the port closes it, reports ERROR
@@ -89,16 +91,19 @@ import serial
 
 from t3mpc_ros import link as protocol
 from t3mpc_ros.core.delay import LinkDelayMeter
-from t3mpc_ros.core.plants import chained_to_unicycle_inputs, unicycle_to_chained
+from t3mpc_ros.core.plants import unicycle_to_chained
 from t3mpc_ros.link import budget
 from t3mpc_ros.link.counters import CounterStore
 from t3mpc_ros.nodes.common import Diagnostics, LogThrottle, QOS_DATA, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParameterError
+from t3mpc_ros.nodes.serial_bridge_commands import BridgeCommands
 from t3mpc_ros.nodes.serial_bridge_params import cross_check, SPECS
 from t3mpc_ros.nodes.serial_bridge_status import BridgeStatus
 
 #: Send period: one command per cycle of the link (50 Hz).
 SEND_PERIOD = 1.0 / protocol.RATE_HZ
+#: Telemetry frames over which the robot's tick offset is the earliest read (1 s).
+OFFSET_FRAMES = 50
 #: Bytes read per poll at most (a pty or adapter never holds more in normal operation).
 READ_MAX = 4096
 #: Unsent bytes in the port above which a cycle is skipped (one SYNC frame).  Writes are
@@ -125,7 +130,7 @@ _REJECTIONS = ('mac_errors', 'replays', 'auth_mismatch', 'window_rejects', 'fail
 _NOISE = ('unsynced', 'malformed', 'crc_errors', 'dropped', 'failsafe_held')
 
 
-class SerialBridgeNode(BridgeStatus, Node):
+class SerialBridgeNode(BridgeCommands, BridgeStatus, Node):
     """
     The laptop end of the radio link.
 
@@ -162,6 +167,13 @@ class SerialBridgeNode(BridgeStatus, Node):
         else:
             kind = TwistStamped if values['cmd_vel_stamped'] else Twist
             self.create_subscription(kind, 'cmd_vel', self._on_cmd_vel, QOS_DATA)
+        self._fill_gaps = values['fill_state_gaps'] and not self.control_input and \
+            values['cmd_vel_stamped']
+        if self._fill_gaps:
+            self.create_subscription(TwistStamped, 'cmd_vel_next', self._on_cmd_vel_next,
+                                     QOS_DATA)
+        self._period_ns = int(round(1e9 / protocol.RATE_HZ))
+        self._tick_stamps = values['state_stamp'] == 'tick'
         self.diagnostics = Diagnostics(self, self.port_name)
         self.throttled = LogThrottle(self.get_logger())
         self.port = None
@@ -170,7 +182,7 @@ class SerialBridgeNode(BridgeStatus, Node):
         self._connected_at: Optional[float] = None
         self._zeros_left = 0
         self._sent_at: Optional[float] = None
-        self._command: Optional[Tuple[float, float, float]] = None   # (a, b, arrival)
+        self._reset_commands()
         self._z = None                       # newest chained state (for control input)
         self._telemetry_at: Optional[float] = None
         self._sent_stop = False
@@ -180,15 +192,18 @@ class SerialBridgeNode(BridgeStatus, Node):
              'status_frames', 'commands_received', 'bad_commands', 'pose_saturated',
              'pose_beyond_limit', 'short_writes', 'send_skipped',
              'bytes_skipped_at_connect', 'connections', 'disconnections', 'send_stalls',
-             'counter_file_errors'), 0)
+             'counter_file_errors', 'planned_moves_sent'), 0)
         self._syncing = True
         # (time, bytes_out, bytes_in) at each report, for the rates over RATE_WINDOW.
         self._load = protocol.LoadMeter(self.budget, LARGEST_FRAME, RATE_WINDOW)
         self._since_connect = (time.monotonic(), 0, 0)
         # Issue 23: the state-to-application delay, from the link's own facts (core.delay).
+        # The offset is the earliest read of the newest 50 frames (1 s), so that the stamps
+        # follow a robot whose ticks slipped (an emulator or simulated chip behind the wall
+        # clock) within a second.
         self.delay_meter = LinkDelayMeter(
             protocol.RATE_HZ ** -1.0, budget.wire_length(protocol.FrameType.TELEMETRY) *
-            10.0 / self.baud, pose_lead=values['delay_pose_lead'])
+            10.0 / self.baud, pose_lead=values['delay_pose_lead'], window=OFFSET_FRAMES)
         self._open(startup=True)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(SEND_PERIOD, self._on_send, clock=wall)
@@ -274,7 +289,7 @@ class SerialBridgeNode(BridgeStatus, Node):
         self._connected_at = now
         self._backoff = values['reconnect_min']
         self._zeros_left = values['zero_frames_after_connect']
-        self._command = None
+        self._reset_commands()
         self._z = None
         self._telemetry_at = None
         self._syncing = True                  # skip to the first delimiter (see _on_poll)
@@ -315,50 +330,6 @@ class SerialBridgeNode(BridgeStatus, Node):
         return self.port is not None
 
     # ------------------------------------------------------------------ commands
-    def _set_command(self, a: float, b: float) -> None:
-        if not (math.isfinite(a) and math.isfinite(b)):
-            self.counts['bad_commands'] += 1
-            self._command = None              # send STOP from the next cycle on
-            self.throttled.log('nonfinite_command', 1.0, 'error',
-                               'non-finite command ({}, {}) ignored; sending STOP'.format(a, b))
-            return
-        self.counts['commands_received'] += 1
-        self._command = (a, b, time.monotonic())
-
-    def _on_cmd_vel(self, msg) -> None:
-        twist = msg.twist if isinstance(msg, TwistStamped) else msg
-        self._set_command(twist.linear.x, twist.angular.z)
-        if isinstance(msg, TwistStamped) and self._command is not None:
-            self.delay_meter.command(Time.from_msg(msg.header.stamp).nanoseconds)
-
-    def _on_control(self, msg: Vector3Stamped) -> None:
-        self._set_command(msg.vector.x, msg.vector.y)
-
-    def command_to_send(self, now: float) -> Tuple[float, float, bool, str]:
-        """
-        Return (v m/s, omega rad/s, stop, reason) for the frame sent at ``now``.
-
-        ``reason`` is '' for a command and names why a STOP frame is sent otherwise:
-        'after connect', 'no command', 'stale', 'no heading' (control input, no telemetry).
-        """
-        if self._zeros_left > 0:
-            return 0.0, 0.0, True, 'after connect'
-        if self._command is None:
-            return 0.0, 0.0, True, 'no command'
-        a, b, arrival = self._command
-        if now - arrival > self.params.values['command_timeout']:
-            return 0.0, 0.0, True, 'stale'
-        if not self.control_input:
-            return a, b, False, ''
-        if self._z is None:
-            return 0.0, 0.0, True, 'no heading'
-        try:
-            v, omega = chained_to_unicycle_inputs(self._z, (a, b),
-                                                  self.params.values['theta_limit_deg'])
-        except ValueError:
-            return 0.0, 0.0, True, 'no heading'
-        return v, omega, False, ''
-
     def _on_send(self) -> None:
         self.params.apply_pending()
         if self.port is None:
@@ -426,6 +397,8 @@ class SerialBridgeNode(BridgeStatus, Node):
             self.counts['short_writes'] += 1
             return False
         self.counts['frames_sent'] += 1
+        if not stop:
+            self._carried()
         if not stop:
             self.delay_meter.sent(written_at, len(frame) * 10.0 / self.baud)
         if stop:
@@ -524,7 +497,8 @@ class SerialBridgeNode(BridgeStatus, Node):
         self.delay_meter.telemetry(frame.tick, self._telemetry_at)
         if not self.context.ok():
             return
-        stamp = self.get_clock().now().to_msg()
+        stamp = self._pose_stamp(frame.tick) if self._tick_stamps else \
+            self.get_clock().now().to_msg()
         self._publish_odom(frame, stamp)
         try:
             z = unicycle_to_chained((frame.x, frame.y, frame.theta),

@@ -84,6 +84,14 @@ SPECS = [
               'firmware), 1 when it carries the pose after the step of the tick '
               '(robot_emulator; bringup --plant radio sets it)', range=(0, 1),
               read_only=True),
+    ParamSpec('state_stamp', 'tick', "stamp of state and odom: tick (the pose's time on the "
+              "robot's clock, tick + delay_pose_lead, placed on ours by the earliest reads; "
+              'nodes.serial_bridge_commands) or arrival (when the frame was read)',
+              choices=('tick', 'arrival'), read_only=True),
+    ParamSpec('fill_state_gaps', True, "send the controller's next move (cmd_vel_next) at a "
+              'cycle with no command newer than the last one sent: the sample of a SEAL '
+              'frame has no state, so nothing answers it (stamped cmd_vel only)',
+              read_only=True),
     ParamSpec('theta_limit_deg', 89.0, 'a telemetry heading beyond this is not published as '
               'state (the chained map z2 = tan(theta) needs |theta| < 90 deg)',
               range=(1.0, 89.9), unit='deg'),

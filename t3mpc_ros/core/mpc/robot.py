@@ -149,6 +149,7 @@ import numpy as np
 
 from t3mpc_ros.core.delay import check_delay
 from t3mpc_ros.core.mpc.chained import command_to_chained, kinematic_residual, reference_inputs
+from t3mpc_ros.core.mpc.robot_delay import DelayCompensation
 from t3mpc_ros.core.mpc.robot_qp import RobotQP
 from t3mpc_ros.core.mpc.robot_settings import (CLIP_FLAG, Estimate, OSQP_SCALING, RobotMPCCounters,
                                                RobotMPCSettings, RobotStep, USABLE)
@@ -157,7 +158,7 @@ from t3mpc_ros.core.mpc.standstill import goal_heading_deg, goal_reachable, Stan
 
 
 # ------------------------------------------------------------------------------ the MPC
-class RobotMPC(RobotQP):
+class RobotMPC(DelayCompensation, RobotQP):
     """
     Linear time-varying MPC of the two-input chained robot, solved with OSQP (module docs).
 
@@ -193,64 +194,6 @@ class RobotMPC(RobotQP):
         self.reset()
 
     # ----------------------------------------------------------------------- public
-    def set_delay(self, delay_samples: int) -> None:
-        """
-        Compensate ``delay_samples`` from the next step on (``auto``: the link's measurement).
-
-        The commands in flight are the newest ones returned; a longer delay than before
-        assumes the oldest of them was in force before (the robot held it).
-        """
-        delay = check_delay(delay_samples)
-        if delay == self.delay:
-            return
-        old = list(self._inflight)[-delay:] if delay else []
-        pad = [old[0] if old else self.cmd_prev] * (delay - len(old))
-        self.delay = delay
-        self._inflight = deque(pad + old, maxlen=max(delay, 1))
-
-    def predict_delayed(self, x: np.ndarray, estimate: Estimate = None) -> np.ndarray:
-        """
-        Return the state D samples after x, through the commands in flight (module docs).
-
-        :param x: measured chained state, shape (3,).
-        :param estimate: as for :meth:`step`.
-        """
-        est = self._parse_estimate(estimate)
-        return self._predict(np.asarray(x, float), est)[0]
-
-    def _predict(self, x, est):
-        """Return (x_{k+D}, the estimate re-anchored there) from x_k (module docs)."""
-        if not self.delay:
-            return x, est
-        T, clip = self.settings.T, self.settings.gradient_clip
-        kind, f0, g0, fn = est
-        g = [min(max(v, -clip), clip) for v in g0.tolist()]
-        px, pt, py = float(x[0]), math.atan(float(x[1])), float(x[2])
-        x10, x20, x30 = x.tolist()
-        for v, w in self._inflight:
-            x2 = math.tan(pt)
-            if kind == 'callable':
-                f = float(fn(np.array([px, x2, py]))[0])
-            else:
-                f = f0 + g[0] * (px - x10) + g[1] * (x2 - x20) + g[2] * (py - x30)
-            if not math.isfinite(f):
-                return None, est
-            # Exact over a sample with (v, omega) held: the chord at the mean heading,
-            # sin(a) / a of the half turn a = omega T / 2.
-            a = 0.5 * w * T
-            chord = v * T * (math.sin(a) / a if abs(a) > 1e-9 else 1.0 - a * a / 6.0)
-            mid = pt + a
-            px += chord * math.cos(mid)
-            py += chord * math.sin(mid) + T * f
-            pt += w * T
-        if abs(pt) >= 0.5 * math.pi:
-            return None, est           # beyond the chained map: rejected as non-finite
-        xp = np.array([px, math.tan(pt), py])
-        if kind == 'value':
-            f0 = f0 + g[0] * (xp[0] - x10) + g[1] * (xp[1] - x20) + g[2] * (xp[2] - x30)
-            est = (kind, f0, g0, fn)
-        return xp, est
-
     def set_time_limit(self, seconds: float) -> None:
         """Bound each QP's solve time [s, wall] (0: no bound); see :func:`osqp_time_limit`."""
         osqp_time_limit(self._solver, seconds)
