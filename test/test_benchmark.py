@@ -209,6 +209,7 @@ def test_radio_rows_count_fallbacks_by_cause_and_show_the_delay():
     assert fallback_causes('') == {}
     result = {'rmse_after_settle': [0.02, 0.8, 0.03],
               'controller_diagnostics': {'delay_samples': 2, 'fallbacks': 3, 'steps': 1000,
+                                         'state_gaps': 99,
                                          'statuses': 'fallback_max_iter_reached=3 solved=997',
                                          'compute_p99_us': 4200.0, 'latency_median_ms': 4.1,
                                          'latency_p99_ms': 9.0},
@@ -218,11 +219,12 @@ def test_radio_rows_count_fallbacks_by_cause_and_show_the_delay():
     assert row['ratio'] == pytest.approx([2.0, 1.0, 1.5])
     assert row['fallback_causes'] == {'max_iter_reached': 3} and row['compensated'] == 2
     line = radio_table([row], (1.0, 2.0, 3.0), 90.0).splitlines()[-1]
-    assert line.startswith('| robot_perturbed | auto | 2 | 0.0200 / 0.8000 / 0.0300 |')
+    assert line.startswith('| robot_perturbed | auto | 2 | 99 plan | 0.0200 / 0.8000 / 0.0300 |')
     assert '| 2.00 / 1.00 / 1.50 | 0.0100 / 0.0000 / 0.0100 |' in line
     assert '2 / 3 (2:700 3:150)' in line and '3 (max_iter_reached 3)' in line
     assert '| 4.2 | 4.1 / 9.0 |' in line
     # A run with no result keeps its row, marked.
     empty = radio_row('robot_feasible', '0', {}, {'rmse_after_settle': [0.1, 0.1, 0.1]},
-                      'exited with code 3')
-    assert 'robot_feasible (incomplete)' in radio_table([empty], (0.0, 0.0, 0.0), None)
+                      'exited with code 3', 'hold')
+    assert '| robot_feasible (incomplete) | 0 | n/a | n/a hold |' in radio_table(
+        [empty], (0.0, 0.0, 0.0), None)

@@ -494,3 +494,23 @@ def test_bad_arguments_exit_2_with_a_clear_message(tmp_path, args, fragments):
         assert fragment in result.stderr, result.stderr
     assert 'Traceback' not in result.stderr
     assert not (tmp_path / 'out').exists()          # nothing was started or written
+
+
+@pytest.mark.parametrize('gaps', ['plan', 'hold'])
+def test_state_gaps_reach_the_controller_and_the_bridge(tmp_path, gaps):
+    # --state-gaps: the controller's state_gaps and the bridge's fill_state_gaps agree (a
+    # controller that counts on the plan's next move needs a bridge that sends it).
+    from t3mpc_ros.cli.files import load_scenario_mapping
+    from t3mpc_ros.core.scenario import scenario_from_mapping
+    from t3mpc_ros.graph.params import write_link_key, write_params, write_radio_files
+    scenario = scenario_from_mapping(load_scenario_mapping('robot_chaotic'), 'robot_chaotic')
+    files = write_params(scenario, '', False, tmp_path / 'params', state_gaps=gaps)
+    files.update(write_radio_files(scenario, '', tmp_path / 'radio',
+                                   write_link_key(tmp_path / 'key'), gaps == 'plan'))
+
+    def values(path):
+        with open(path, encoding='utf-8') as handle:
+            return next(iter(yaml.safe_load(handle).values()))['ros__parameters']
+
+    assert values(files['controller'])['state_gaps'] == gaps
+    assert values(files['serial_bridge'])['fill_state_gaps'] is (gaps == 'plan')

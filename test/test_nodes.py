@@ -1006,6 +1006,38 @@ def test_estimator_learns_only_across_one_sample(spawn, probe, executor):  # noq
     assert node.estimator.n_updates + node.estimator.n_rejected == 3
 
 
+@pytest.mark.parametrize('delay, learnt', [(0, 4), (1, 2)])
+def test_estimator_pairs_each_sample_with_the_command_by_its_stamp(
+        spawn, probe, executor, delay, learnt):  # noqa: F811
+    """
+    Real time: the input over [z_j, z_k] is the command answering the state D before z_j.
+
+    States 0, 1, 2, 4, 5, 6 (sample 3 has none, as a SEAL tick), each answered by a command
+    stamped like it.  D = 0 learns [0, 1], [1, 2], [4, 5], [5, 6]; D = 1 only [1, 2] and
+    [5, 6]: [0, 1] and [4, 5] were driven by commands answering states -1 and 3, which
+    never came (counting commands instead would have paired them with others).
+    """
+    node = spawn('estimator', {'delay_samples': delay, 'plant_model': 'unicycle'})
+    states = probe.create_publisher(Vector3Stamped, 'state', QOS_DATA)
+    controls = probe.create_publisher(Vector3Stamped, 'control', QOS_DATA)
+    estimates = Recorder(probe, Float64MultiArray, 'estimate')
+    start = probe.get_clock().now().nanoseconds
+    for i, k in enumerate((0, 1, 2, 4, 5, 6)):
+        stamp = Time(nanoseconds=start + k * int(T * 1e9)).to_msg()
+        for publisher, values in ((states, (0.1 * k, 0.2, 0.05 * k)),
+                                  (controls, (0.3, 0.01 * k, 0.0))):
+            msg = Vector3Stamped()
+            msg.header.stamp = stamp
+            msg.vector.x, msg.vector.y, msg.vector.z = values
+            publisher.publish(msg)
+            if publisher is states:
+                assert spin_until(executor, lambda: len(estimates) > i)
+        assert spin_until(executor, lambda: len(node._answers) > i)
+    assert node.skipped_updates == 1
+    assert node.estimator.n_updates + node.estimator.n_rejected == learnt
+    assert node.unpaired_updates == 4 - learnt
+
+
 @pytest.mark.parametrize('model', ['chained', 'unicycle'])
 def test_nan_command_leaves_the_plant_state_finite(spawn, probe, executor,  # noqa: F811
                                                    model):

@@ -366,10 +366,11 @@ def _radio_rows(args, duration: float, out: Path):
     rows = []
     for scenario in scenarios:
         lockstep = lockstep_result(scenario, duration, out / 'lockstep')
-        for samples in ('0', delay):
+        for samples, gaps in (('0', 'hold'), (delay, 'plan')):
             result, failure = radio_run(scenario, duration, samples,
-                                        out / 'radio_{}_{}'.format(scenario, samples), _run)
-            rows.append(radio_row(scenario, samples, result, lockstep, failure))
+                                        out / 'radio_{}_{}'.format(scenario, samples), _run,
+                                        gaps)
+            rows.append(radio_row(scenario, samples, result, lockstep, failure, gaps))
             print(radio_table(rows[-1:], os.getloadavg(), None).splitlines()[-1], flush=True)
     return rows, load
 

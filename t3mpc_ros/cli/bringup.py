@@ -119,6 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help='the input delay the controller compensates (and the estimator '
                         "pairs with): N samples (the scenario's delay_samples), or auto: "
                         "the serial bridge's measurement (--plant radio)")
+    parser.add_argument('--state-gaps', choices=('plan', 'hold'), default='plan',
+                        help='with --plant radio: a sample without a state (a SEAL tick) '
+                        "is driven with the plan's next move (plan, default) or the last "
+                        'command held (hold: as before issue 23)')
     parser.add_argument('--out', default='out/bringup', help='output directory')
     parser.add_argument('--record', metavar='DIR',
                         help='record the run to a bag under DIR and write its report')
@@ -217,7 +221,7 @@ def main(argv: Optional[List[str]] = None) -> int:
               'the delay)', file=sys.stderr)
         return 2
     files = {ns: write_params(scenario, ns, lockstep, out / 'params', bool(args.record),
-                              delay_auto) for ns in spaces}
+                              delay_auto, args.state_gaps) for ns in spaces}
     if scenario.reference.kind == 'chaotic' and scenario.reference.key_horizon > 0.0:
         # The keyed horizon (docs/patrol.md) needs a patrol key: a fresh one per run.
         add_patrol_key(files, write_link_key(out / 'patrol'))
@@ -232,7 +236,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         # own derived key and id; each bridge derives the same key from the master.
         key_file = write_link_key(out / 'radio')
         for robot_id, ns in enumerate(spaces, start=1):
-            files[ns].update(write_radio_files(scenario, ns, out / 'radio', key_file))
+            files[ns].update(write_radio_files(scenario, ns, out / 'radio', key_file,
+                                               args.state_gaps == 'plan'))
             files[ns].update(write_robot_key(files[ns], key_file, robot_id))
     return run_graph(args, scenario, spaces, files, out, lockstep, radio)
 

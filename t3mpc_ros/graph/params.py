@@ -36,15 +36,18 @@ def drive_limits(scenario: Scenario) -> Optional[Tuple[float, float]]:
 
 
 def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path,
-                 recording: bool = False, delay_auto: bool = False) -> Dict[str, Path]:
+                 recording: bool = False, delay_auto: bool = False,
+                 state_gaps: str = 'plan') -> Dict[str, Path]:
     """
     Write one parameter file per node for robot namespace ns; return node -> path.
 
     ``delay_auto``: the controller and the estimator take their delay_samples from the
     link's measurement (-1), and the reference previews AUTO_PREVIEW_ROWS more rows.
+    ``state_gaps``: the controller's (nodes.controller_gaps).
     """
     directory.mkdir(parents=True, exist_ok=True)
     params = node_parameters(scenario)
+    params['controller']['state_gaps'] = state_gaps
     if delay_auto:
         params['controller']['delay_samples'] = params['estimator']['delay_samples'] = -1
         params['reference']['preview_length'] += AUTO_PREVIEW_ROWS
@@ -87,9 +90,11 @@ def plain(value):
 
 
 def write_radio_files(scenario: Scenario, ns: str, directory: Path,
-                      key_file: Path) -> Dict[str, Path]:
+                      key_file: Path, fill_state_gaps: bool = True) -> Dict[str, Path]:
     """
     Write what the radio path of robot ns needs; return name -> path.
+
+    ``fill_state_gaps``: the bridge's (nodes.serial_bridge_commands).
 
     ``serial_bridge``: the bridge's parameter file (port = the emulator's pty link, key
     file); ``robot``: a scenario file holding the plant section, for ``robot_emulator
@@ -106,7 +111,7 @@ def write_radio_files(scenario: Scenario, ns: str, directory: Path,
               'counter_file': str((directory / '{}.counter'.format(tag)).resolve()),
               'counter_file_init': True,
               # The emulator reports the pose after its tick's step (core.delay).
-              'delay_pose_lead': 1}
+              'delay_pose_lead': 1, 'fill_state_gaps': fill_state_gaps}
     with open(bridge, 'w', encoding='utf-8') as handle:
         yaml.safe_dump({'/**/serial_bridge': {'ros__parameters': values}}, handle,
                        default_flow_style=None, sort_keys=True)

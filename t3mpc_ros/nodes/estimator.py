@@ -7,19 +7,20 @@ For each new state z_k it first learns from the last sample, with the measured
 F + d = identification_target(z_{k-1}, u_{k-1}, z_k) (recursive least squares with
 forgetting, core.fuzzy), then publishes fhat(z_k) and its gradient.  With use_sim_time
 (lockstep) states and controls are paired by their stamps, exactly as the offline loop
-does; in real time the newest control is used, and a state that does not follow the
-previous one by T (+-T/2, from the stamps) is predicted at but not learnt from
-(``skipped_updates``).  With an input delay (``delay_samples`` = D, as the controller's)
-the input that acted over a sample is the command answering the state D samples earlier,
-and each sample is paired with that one (lockstep: the control stamped t_{k-D}; real time:
-the command D before the newest); -1 (auto) takes D from the link's measurement, as the
-controller does.  ``~/reset`` (std_srvs/Trigger) forgets
-what was learnt (theta = 0, P = p0 I).  ``estimator: none`` publishes zeros.  Its status
-on /diagnostics counts the messages published per topic (and a last one at shutdown has
-the final counts).
+does; in real time by stamps too: the control answering the previous state (D samples
+before it with a delay), and a state that does not follow the previous one by T (+-T/2,
+from the stamps) is predicted at but not learnt from (``skipped_updates``), nor is one
+whose acting command never came (``unpaired_updates``: a sample without a state, driven
+by the plan's next move, or a command that came late).  With an input delay
+(``delay_samples`` = D, as the controller's) the input that acted over a sample is the
+command answering the state D samples earlier (lockstep: the control stamped t_{k-D});
+-1 (auto) takes D from the link's measurement, as the controller does.  ``~/reset``
+(std_srvs/Trigger) forgets what was learnt (theta = 0, P = p0 I).  ``estimator: none``
+publishes zeros.  Its status on /diagnostics counts the messages published per topic (and
+a last one at shutdown has the final counts).
 """
 
-from collections import deque
+from collections import deque, OrderedDict
 import math
 
 from geometry_msgs.msg import Vector3Stamped
@@ -98,6 +99,8 @@ class EstimatorNode(FinalStatus, Node):
         # Real time: the newest commands, oldest first (the one D before the newest acted).
         self.recent_controls = deque(maxlen=MAX_DELAY + 1)
         self._headings = {}      # state stamp [ns] -> its x2 (what its command was made at)
+        # Real time: stamp of the state each command answered [ns] -> (x2, u), newest last.
+        self._answers = OrderedDict()
         if self.delay_auto:
             from diagnostic_msgs.msg import DiagnosticArray
             from t3mpc_ros.nodes.common import DIAGNOSTICS_TOPIC, QOS_DIAGNOSTICS
@@ -118,6 +121,7 @@ class EstimatorNode(FinalStatus, Node):
         self.bad_messages = 0
         self.resets = 0
         self.skipped_updates = 0   # real time: states not one sample after the previous
+        self.unpaired_updates = 0  # real time: no command answered the state D before
         self._prev_ns = None       # real time: stamp of the previous state [ns]
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._report, clock=wall)
@@ -153,6 +157,9 @@ class EstimatorNode(FinalStatus, Node):
             self.recent_controls.append(sent)
             if len(self.recent_controls) > self.delay:
                 self.last_control = self.recent_controls[-1 - self.delay]
+            self._answers[stamp_ns] = sent
+            while len(self._answers) > MAX_DELAY + 8:
+                self._answers.popitem(last=False)
 
     def _on_diagnostics(self, msg):
         delay = auto_delay(((st.name, self._status_values(st)) for st in msg.status),
@@ -178,12 +185,35 @@ class EstimatorNode(FinalStatus, Node):
         # previous one by T (a sample lost, or a plant that caught up after a stall) is
         # not learnt from, only predicted at.
         stamp_ns = Time.from_msg(msg.header.stamp).nanoseconds
-        gap = None if self._prev_ns is None else (stamp_ns - self._prev_ns) * 1e-9
-        self._prev_ns = stamp_ns
+        prev_ns, self._prev_ns = self._prev_ns, stamp_ns
+        gap = None if prev_ns is None else (stamp_ns - prev_ns) * 1e-9
         learn = gap is not None and abs(gap - self.T) <= 0.5 * self.T
         if gap is not None and not learn:
             self.skipped_updates += 1
+        if learn and self._answers:
+            # The command that acted over [previous state, this one] answered the state D
+            # samples before the previous one, found by its stamp (the states are on the
+            # robot's tick grid): counting commands would shift by one after every sample
+            # without a state (a SEAL tick) for the next D samples.  When none did (that
+            # sample had no state: the plan's next move acted, or a command came late),
+            # this sample is not learnt from.  Before any command the robot is at rest.
+            sent = self._answer_to(prev_ns - int(round(self.delay * self.T * 1e9)))
+            if sent is None:
+                learn = False
+                self.unpaired_updates += 1
+            else:
+                u = self._applied(sent)
         self._sample(k, z, msg.header.stamp, u, learn)
+
+    def _answer_to(self, stamp_ns: int):
+        """Return the (x2, u) of the command answering the state stamped ``stamp_ns``."""
+        slack = 0.25 * self.T * 1e9
+        for stamp, sent in reversed(self._answers.items()):
+            if abs(stamp - stamp_ns) <= slack:
+                return sent
+            if stamp < stamp_ns - slack:
+                return None
+        return None
 
     def _applied(self, sent):
         """
@@ -260,6 +290,7 @@ class EstimatorNode(FinalStatus, Node):
                   'bad_messages': self.bad_messages}
         if not self.lockstep:
             values['skipped_updates'] = self.skipped_updates
+            values['unpaired_updates'] = self.unpaired_updates
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
         level, message = 'OK', 'stopped' if final else 'learning'
