@@ -132,6 +132,27 @@ def test_a_new_clock_keeps_the_distribution():
     assert meter.summary()['count'] == 20
 
 
+def test_the_meter_places_ticks_targets_and_measures_held_commands():
+    meter = LinkDelayMeter(T, 0.0125, pose_lead=1, window=50)
+    assert meter.act_tick(0.0, 0.0) is None and meter.tick_time(3) is None
+    assert meter.target is None
+    for n in range(60):      # reads 0..2 ms late: the earliest place the ticks
+        meter.telemetry(n, 100.0 + n * T + 0.0125 + 0.001 * (n % 3))
+    assert meter.tick_time(10) == pytest.approx(100.0 + 10 * T)
+    # A frame acts at the first tick at or after its end.
+    assert meter.act_tick(100.0 + 10 * T - 0.0166, 0.0156) == 10
+    assert meter.act_tick(100.0 + 10 * T - 0.0146, 0.0156) == 11
+    for delay in [1] * 85 + [2] * 15:
+        meter.offered(delay)
+    assert meter.target == 2                      # the 90th percentile
+    assert meter.recommended is None              # no command measured yet
+    meter.holding = meter.target
+    assert meter.recommended == 2                 # what the commands are held to
+    # Held: the command answering tick 5, written to reach the robot before tick 8.
+    assert meter.applied(5, 100.0 + 8 * T - 0.02, 0.0156) == 8 - 1 - 5
+    assert meter.histogram == {2: 1}
+
+
 def test_histogram_summary():
     assert histogram_summary({}) == {'count': 0, 'min': None, 'median': None, 'p75': None,
                                      'p90': None, 'max': None, 'mean': None, 'histogram': ''}

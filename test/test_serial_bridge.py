@@ -476,6 +476,38 @@ def test_a_cycle_with_no_newer_command_sends_the_plans_next_move_once(
         assert node.counts['planned_moves_sent'] == 0 and set(sent) == {0.1}
 
 
+def test_held_commands_act_at_one_delay_and_a_stop_goes_at_once(
+        link, make_bridge, probe, executor):  # noqa: F811
+    # delay_target 2: the probe answers every state at once (as a fast controller), and
+    # every command acts exactly 2 samples after its state (the bridge's own measurement:
+    # its frames are paced one per robot tick, so none is a matter of a millisecond); a
+    # command that answers no state (a watchdog stop) is not held.
+    node = make_bridge(link.path, command_timeout=5.0, delay_target=2, delay_pose_lead=1)
+    pub = probe.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
+    answered = []
+
+    def answer(msg):
+        answered.append(msg.header.stamp)
+        _publish_twist(pub, 0.1, msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec)
+
+    answering = probe.create_subscription(Vector3Stamped, 'state', answer, QOS_DATA)
+    wire = Wire(link)
+    assert spin_until(executor, wire.until(lambda: sum(node.delay_meter.histogram.values())
+                                           >= 150), timeout_sec=60.0)
+    histogram = dict(node.delay_meter.histogram)
+    assert histogram.get(2, 0) >= 0.9 * sum(histogram.values()), histogram
+    assert node.delay_meter.recommended == 2 and node._paced()
+    # The stop: stamped with no state's time, it is the next frame's command (and no
+    # command planned before it goes after it).
+    probe.destroy_subscription(answering)
+    sent = len(wire.commands())
+    assert spin_until(executor, wire.until(lambda: len(wire.commands()) >= sent + 2))
+    sent = len(wire.commands())
+    _publish_twist(pub, 0.0, 1)
+    assert spin_until(executor, wire.until(lambda: len(wire.commands()) >= sent + 4))
+    assert [f.v for f in wire.commands()[-2:]] == [0.0, 0.0]
+
+
 def test_a_jammed_status_page_and_junk_at_the_robot_make_the_link_warn(
         link, make_bridge, probe, executor):  # noqa: F811
     node = make_bridge(link.path, status_page_timeout=2.0)

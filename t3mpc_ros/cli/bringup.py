@@ -236,8 +236,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         # own derived key and id; each bridge derives the same key from the master.
         key_file = write_link_key(out / 'radio')
         for robot_id, ns in enumerate(spaces, start=1):
+            # The bridge holds each command to the delay the controller compensates.
             files[ns].update(write_radio_files(scenario, ns, out / 'radio', key_file,
-                                               args.state_gaps == 'plan'))
+                                               args.state_gaps == 'plan',
+                                               -1 if delay_auto else scenario.delay_samples))
             files[ns].update(write_robot_key(files[ns], key_file, robot_id))
     return run_graph(args, scenario, spaces, files, out, lockstep, radio)
 

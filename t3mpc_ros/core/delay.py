@@ -200,6 +200,12 @@ class LinkDelayMeter:
         self._recent: Deque[int] = collections.deque(maxlen=self.recent)
         self.unknown_stamps = 0                # commands whose state stamp was not ours
         self.superseded = 0                    # commands replaced before a frame carried them
+        # Holding to a target (a bridge's delay_target): the delays the commands would have
+        # had at the first cycle after they came, whose 90th percentile is the target.
+        self._earliest: Deque[int] = collections.deque(maxlen=self.recent)
+        self._target: Optional[int] = None
+        #: The delay a bridge holds the commands to [samples], None when it does not.
+        self.holding: Optional[int] = None
 
     def new_clock(self) -> None:
         """Forget the robot's ticks (a new connection: its ticks may have started over)."""
@@ -257,7 +263,49 @@ class LinkDelayMeter:
         self._recent.append(delay)
         return delay
 
+    def act_tick(self, written: float, air: float) -> Optional[int]:
+        """Return the robot tick a frame written at ``written`` [s] acts at (None: no offset)."""
+        if not self._offsets:
+            return None
+        return math.ceil((written + air - self._offsets[0][1]) / self.T - 1e-9)
+
+    def tick_time(self, tick: int) -> Optional[float]:
+        """Return the time [s, our clock] of robot tick ``tick`` (None: no offset yet)."""
+        if not self._offsets:
+            return None
+        return self._offsets[0][1] + int(tick) * self.T
+
+    def tick_of(self, stamp_ns: int) -> Optional[int]:
+        """Return the robot tick of the state stamped ``stamp_ns`` (None: not one of ours)."""
+        return self._stamps.get(int(stamp_ns))
+
+    def offered(self, delay: int) -> None:
+        """Take the delay a command would have had at the first cycle after it came."""
+        self._earliest.append(max(0, int(delay)))
+        self._target = None
+
+    def applied(self, state_tick: int, written: float, air: float) -> Optional[int]:
+        """
+        Take the first frame carrying the command answering ``state_tick`` (when holding).
+
+        :returns: its delay [samples], or None before the offset is known.
+        """
+        tick = self.act_tick(written, air)
+        if tick is None:
+            return None
+        delay = max(0, tick - self.pose_lead - int(state_tick))
+        self.histogram[delay] = self.histogram.get(delay, 0) + 1
+        self._recent.append(delay)
+        return delay
+
     # -- what it tells ---------------------------------------------------------------------
+    @property
+    def target(self) -> Optional[int]:
+        """Return the 90th percentile of the earliest delays (None before any)."""
+        if self._target is None and self._earliest:
+            self._target = histogram_summary(collections.Counter(self._earliest))['p90']
+        return self._target
+
     def pose_time(self, tick: int) -> Optional[float]:
         """
         Return the time [s, our clock] of the pose the telemetry of ``tick`` carries.
@@ -271,7 +319,15 @@ class LinkDelayMeter:
 
     @property
     def recommended(self) -> Optional[int]:
-        """Return the 75th percentile of the recent delays [samples] (None before any)."""
+        """
+        Return the delay a controller with ``auto`` compensates [samples] (None before any).
+
+        The 75th percentile of the recent delays; when holding (:attr:`holding`), the
+        delay the commands are held to (the delays themselves never go below it, so they
+        would only ratchet it up).
+        """
+        if self.holding is not None:
+            return self.holding
         return histogram_summary(collections.Counter(self._recent))['p75']
 
     def summary(self) -> Dict[str, Any]:

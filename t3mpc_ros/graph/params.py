@@ -90,11 +90,13 @@ def plain(value):
 
 
 def write_radio_files(scenario: Scenario, ns: str, directory: Path,
-                      key_file: Path, fill_state_gaps: bool = True) -> Dict[str, Path]:
+                      key_file: Path, fill_state_gaps: bool = True,
+                      delay_target: int = 0) -> Dict[str, Path]:
     """
     Write what the radio path of robot ns needs; return name -> path.
 
-    ``fill_state_gaps``: the bridge's (nodes.serial_bridge_commands).
+    ``fill_state_gaps``, ``delay_target``: the bridge's (nodes.serial_bridge_commands): the
+    delay the controller compensates (-1: auto).
 
     ``serial_bridge``: the bridge's parameter file (port = the emulator's pty link, key
     file); ``robot``: a scenario file holding the plant section, for ``robot_emulator
@@ -111,7 +113,8 @@ def write_radio_files(scenario: Scenario, ns: str, directory: Path,
               'counter_file': str((directory / '{}.counter'.format(tag)).resolve()),
               'counter_file_init': True,
               # The emulator reports the pose after its tick's step (core.delay).
-              'delay_pose_lead': 1, 'fill_state_gaps': fill_state_gaps}
+              'delay_pose_lead': 1, 'fill_state_gaps': fill_state_gaps,
+              'delay_target': delay_target}
     with open(bridge, 'w', encoding='utf-8') as handle:
         yaml.safe_dump({'/**/serial_bridge': {'ros__parameters': values}}, handle,
                        default_flow_style=None, sort_keys=True)

@@ -173,6 +173,10 @@ class SerialBridgeNode(BridgeCommands, BridgeStatus, Node):
             self.create_subscription(TwistStamped, 'cmd_vel_next', self._on_cmd_vel_next,
                                      QOS_DATA)
         self._period_ns = int(round(1e9 / protocol.RATE_HZ))
+        self._period = SEND_PERIOD
+        # Air time of a command frame [s] (a NORMAL one: what a cycle sends when in sync).
+        self._command_air = budget.wire_length(protocol.FrameType.COMMAND,
+                                               protocol.CommandKind.NORMAL) * 10.0 / self.baud
         self._tick_stamps = values['state_stamp'] == 'tick'
         self.diagnostics = Diagnostics(self, self.port_name)
         self.throttled = LogThrottle(self.get_logger())
@@ -207,6 +211,7 @@ class SerialBridgeNode(BridgeCommands, BridgeStatus, Node):
         self._open(startup=True)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(SEND_PERIOD, self._on_send, clock=wall)
+        self._paced_tick: Optional[int] = None    # the tick the last paced frame acts at
         self.create_timer(values['poll_period'], self._on_poll, clock=wall)
         self.create_timer(1.0, self._report, clock=wall)
         self.get_logger().info('serial_bridge on {} at {} baud, commands from {}, '
@@ -330,7 +335,10 @@ class SerialBridgeNode(BridgeCommands, BridgeStatus, Node):
         return self.port is not None
 
     # ------------------------------------------------------------------ commands
-    def _on_send(self) -> None:
+    def _on_send(self, paced: bool = False) -> None:
+        """Send this cycle's frame: from the 50 Hz timer, or paced to the robot's ticks."""
+        if self._paced() is not paced:
+            return                            # the other scheduler sends now
         self.params.apply_pending()
         if self.port is None:
             return
@@ -398,7 +406,7 @@ class SerialBridgeNode(BridgeCommands, BridgeStatus, Node):
             return False
         self.counts['frames_sent'] += 1
         if not stop:
-            self._carried()
+            self._carried(written_at)
         if not stop:
             self.delay_meter.sent(written_at, len(frame) * 10.0 / self.baud)
         if stop:
@@ -409,6 +417,11 @@ class SerialBridgeNode(BridgeCommands, BridgeStatus, Node):
     # ------------------------------------------------------------------ telemetry
     def _on_poll(self) -> None:
         self._load.poll(time.monotonic())
+        if self._paced():
+            tick = self._pace_due(time.monotonic())
+            if tick is not None:
+                self._paced_tick = tick
+                self._on_send(paced=True)
         if self.port is None:
             if time.monotonic() >= self._next_attempt:
                 self._open()

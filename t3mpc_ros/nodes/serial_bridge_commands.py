@@ -17,6 +17,16 @@ The serial bridge's commands: what each 50 Hz cycle sends, and the stamps of the
   with the next sample's time); with ``fill_state_gaps`` a cycle that has no command newer
   than the one it last sent sends that move instead, once (``planned_moves_sent``).  The
   controller takes it as the command of the sample it skipped (core.mpc.robot_delay).
+* **One delay for every command** (``delay_target``, issue 23).  The bridge's 50 Hz cycle
+  runs on its own clock, so a command that came a few milliseconds after its state acted
+  a sample earlier than one that came later, and the share of each changed from run to
+  run with the cycle's phase (measured: 1:625 2:170 in one run, 2:954 in another), while
+  the controller compensates one delay.  With a target D (or -1, auto: the 90th
+  percentile of the delays the commands would have had at the first cycle after they
+  came) each command is held until the cycle whose frame acts at its state's tick +
+  ``delay_pose_lead`` + D, and the plan's next move one tick later; a command that comes
+  too late for it goes at once (its delay is above the target, in the histogram).  0
+  sends the newest command at each cycle.
 * **States on the robot's clock.**  The robot's tick of every telemetry frame places its
   ticks on the laptop's clock (core.delay.LinkDelayMeter: a frame of tick n is not read
   before tick n's time plus its air time, so the earliest reads give the offset), and
@@ -28,16 +38,24 @@ The serial bridge's commands: what each 50 Hz cycle sends, and the stamps of the
 
 import math
 import time
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 from geometry_msgs.msg import TwistStamped
 from rclpy.time import Time
 
+from t3mpc_ros.core.delay import AUTO
 from t3mpc_ros.core.plants import chained_to_unicycle_inputs
 
 #: A planned move is the next one of the newest command when its stamp is the command's plus
 #: one period within this [ns] (both come from the same state stamp).
 _STAMP_SLACK_NS = 1_000_000
+#: Holding: each frame is written when its end reaches the robot between these [s] before
+#: the tick it acts at.  The lower bound is the robot's margin: the emulator reads its port
+#: every 2 ms, and the firmware on a simulated ATmega328P reads nothing within 3 ms of its
+#: tick and verifies a command in 3.2-4.3 ms, so a frame must land 6 ms before the tick to
+#: act at it (measured with a probe sweeping the phase, firmware/README.md).  The window is
+#: wider than the bridge's poll period (5 ms), so that every tick gets its frame.
+PACE_WINDOW = (0.008, 0.016)
 
 
 class BridgeCommands:
@@ -52,6 +70,11 @@ class BridgeCommands:
         # arrival, stamp [ns]), until a frame carries it.
         self._next: Optional[Tuple[float, float, float, int]] = None
         self._choice = ''               # what the last command_to_send chose: command, next
+        # Holding (delay_target): robot tick it is planned to act at -> (v, omega, arrival,
+        # the state's tick or None for a next move), and the one the robot has now.
+        self._plans: Dict[int, Tuple[float, float, float, Optional[int]]] = {}
+        self._held: Optional[Tuple[float, float, float, Optional[int]]] = None
+        self._held_new = False          # the held entry was chosen this cycle
 
     def _set_command(self, a: float, b: float, stamp_ns: Optional[int] = None) -> None:
         if not (math.isfinite(a) and math.isfinite(b)):
@@ -70,7 +93,7 @@ class BridgeCommands:
         stamp_ns = Time.from_msg(msg.header.stamp).nanoseconds if stamped else None
         self._set_command(twist.linear.x, twist.angular.z, stamp_ns)
         if stamped and self._command is not None:
-            self.delay_meter.command(stamp_ns)
+            self._plan(self._command, stamp_ns, 0)
 
     def _on_cmd_vel_next(self, msg: TwistStamped) -> None:
         v, w = msg.twist.linear.x, msg.twist.angular.z
@@ -78,7 +101,99 @@ class BridgeCommands:
             self.counts['bad_commands'] += 1
             self._next = None
             return
-        self._next = (v, w, time.monotonic(), Time.from_msg(msg.header.stamp).nanoseconds)
+        stamp_ns = Time.from_msg(msg.header.stamp).nanoseconds
+        self._next = (v, w, time.monotonic(), stamp_ns)
+        if self._fill_gaps:
+            self._plan(self._next, stamp_ns - self._period_ns, 1)
+
+    def _target(self) -> Optional[int]:
+        """Return the delay commands are held to [samples], or None (no holding now)."""
+        if self.control_input:
+            return None
+        target = self.params.values['delay_target']
+        if target == AUTO:
+            target = self.delay_meter.target
+        return target or None
+
+    def _plan(self, entry, stamp_ns: int, lead: int) -> None:
+        """
+        Plan a command (``lead`` 0) or a next move (1) answering the state stamped ``stamp_ns``.
+
+        Without a target (or a stamp not of ours: a watchdog stop) nothing is planned and
+        the cycles send the newest command.  A command's earliest delay (what it would have
+        at the next cycle) feeds the auto target.
+        """
+        meter = self.delay_meter
+        state_tick = meter.tick_of(stamp_ns)
+        if state_tick is None:
+            if lead == 0:
+                meter.command(stamp_ns)       # counted as an unknown stamp
+                if self._held is not None:
+                    # Not an answer to a state: a stop (the controller's watchdog) goes at
+                    # once, and replaces every plan.
+                    self._plans.clear()
+                    self._held = (entry[0], entry[1], entry[2], -1)
+            return
+        if lead == 0:
+            now = time.monotonic()
+            cycle = now if self._paced() or self._sent_at is None else \
+                max(now, self._sent_at + self._period)
+            earliest = meter.act_tick(cycle + PACE_WINDOW[0], self._command_air)
+            if earliest is not None:
+                meter.offered(earliest - meter.pose_lead - state_tick)
+        target = self._target()
+        meter.holding = target
+        if target is None:
+            if lead == 0:
+                meter.command(stamp_ns)       # measured at its first frame (meter.sent)
+            return
+        tick = state_tick + meter.pose_lead + target + lead
+        if lead == 0 or tick not in self._plans:       # a command wins over a move
+            self._plans[tick] = (entry[0], entry[1], entry[2], state_tick if lead == 0 else None)
+
+    def _paced(self) -> bool:
+        """Tell whether frames are paced to the robot's ticks (holding, its ticks placed)."""
+        return self._target() is not None and self.delay_meter.act_tick(0.0, 0.0) is not None
+
+    def _pace_due(self, now: float) -> Optional[int]:
+        """
+        Return the tick a frame written now acts at when it is time to write it, else None.
+
+        Paced (holding): one frame per robot tick, written when it reaches the robot within
+        ``PACE_WINDOW`` before the tick, so that the tick a frame acts at is never a
+        matter of a millisecond (a free-running 50 Hz cycle sat wherever it started).
+        """
+        low, high = PACE_WINDOW
+        arrival = now + self._command_air
+        tick = self.delay_meter.act_tick(now + low, self._command_air)
+        if tick is None or tick == self._paced_tick:
+            return None
+        margin = self.delay_meter.tick_time(tick) - arrival
+        return tick if margin < high else None
+
+    def _due(self, now: float) -> Optional[Tuple[float, float, float, Optional[int]]]:
+        """
+        Return the entry for the frame written now (holding), or None when not holding.
+
+        The one planned for the tick the frame acts at, else the newest planned before it
+        (late: it goes at once), else the one the robot has (hold it one cycle more).
+        """
+        if self._target() is None:
+            self._plans.clear()
+            return None
+        tick = self.delay_meter.act_tick(now + PACE_WINDOW[0], self._command_air)
+        if tick is None:
+            return None
+        due = [t for t in self._plans if t <= tick]
+        self._held_new = bool(due)
+        if due:
+            chosen = max(due)
+            self._held = self._plans[chosen]
+            for t in due:
+                if t < chosen and self._plans[t][3] is not None:
+                    self.delay_meter.superseded += 1
+                del self._plans[t]
+        return self._held
 
     def _on_control(self, msg) -> None:
         self._set_command(msg.vector.x, msg.vector.y)
@@ -111,6 +226,12 @@ class BridgeCommands:
         if now - arrival > self.params.values['command_timeout']:
             return 0.0, 0.0, True, 'stale'
         if not self.control_input:
+            held = self._due(now)
+            if held is not None:
+                if now - held[2] > self.params.values['command_timeout']:
+                    return 0.0, 0.0, True, 'stale'
+                self._choice = 'held'
+                return held[0], held[1], False, ''
             planned = self._planned_move(now) if self._fill_gaps else None
             self._choice = 'command' if planned is None else 'next'
             return (a, b, False, '') if planned is None else (planned[0], planned[1],
@@ -125,9 +246,16 @@ class BridgeCommands:
         self._choice = 'command'
         return v, omega, False, ''
 
-    def _carried(self) -> None:
-        """Take note that a frame carried the cycle's command (command_to_send's choice)."""
-        if self._choice == 'next':
+    def _carried(self, written: float) -> None:
+        """Take note that a frame written at ``written`` carried the cycle's command."""
+        if self._choice == 'held':
+            if self._held_new:
+                self._held_new = False
+                if self._held[3] is None:
+                    self.counts['planned_moves_sent'] += 1
+                elif self._held[3] >= 0:
+                    self.delay_meter.applied(self._held[3], written, self._command_air)
+        elif self._choice == 'next':
             # The move is the robot's command now: the next cycles repeat it, not the older
             # command, until a newer one comes (the controller holds it too).  The older
             # command's arrival still decides when it is stale.

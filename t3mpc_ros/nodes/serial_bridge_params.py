@@ -7,6 +7,7 @@ The serial bridge node's parameters, with descriptors, and their cross-parameter
 from typing import Any, Dict, Optional
 
 from t3mpc_ros import link as protocol
+from t3mpc_ros.core.delay import MAX_DELAY
 from t3mpc_ros.link import wire
 from t3mpc_ros.link.counters import COUNTER_RESERVE
 from t3mpc_ros.nodes.params import ParamSpec
@@ -92,6 +93,12 @@ SPECS = [
               'cycle with no command newer than the last one sent: the sample of a SEAL '
               'frame has no state, so nothing answers it (stamped cmd_vel only)',
               read_only=True),
+    ParamSpec('delay_target', 0, 'hold each command until the cycle whose frame acts this '
+              'many samples after the state it answers (the delay the controller compensates; '
+              'its next move one sample later), so that every command has one delay; -1 = '
+              'auto (the 90th percentile of the delays the commands would have had without '
+              'holding, published as delay_auto); 0 = send the newest command at each cycle',
+              range=(-1, MAX_DELAY), read_only=True),
     ParamSpec('theta_limit_deg', 89.0, 'a telemetry heading beyond this is not published as '
               'state (the chained map z2 = tan(theta) needs |theta| < 90 deg)',
               range=(1.0, 89.9), unit='deg'),
