@@ -753,6 +753,29 @@ def test_robot_infeasible_reference_is_reported(spawn, probe, executor):  # noqa
     assert values['standstill_detected'] == '0'
 
 
+@pytest.mark.parametrize('gaps', ['plan', 'hold'])
+def test_a_robot_controller_answers_a_state_gap_with_its_plans_next_move(
+        spawn, probe, executor, gaps):  # noqa: F811
+    # Every other state missing (as a SEAL tick every other sample): each gap is one
+    # sample the MPC is told of (state_gaps), and with 'plan' every command comes with the
+    # plan's next move on cmd_vel_next, stamped one period after it.
+    node, feeder, _ = _realtime_controller(spawn, probe, 'robot', state_gaps=gaps)
+    feeder.preview = np.array([[0.2 * T * (i + 1), 0.0, 0.0] for i in range(node.n)])
+    feeder.every['state'] = 2
+    commands = Recorder(probe, TwistStamped, 'cmd_vel')
+    moves = Recorder(probe, TwistStamped, 'cmd_vel_next')
+    assert spin_until(executor, lambda: node.counts['steps'] >= 12)
+    assert node.counts['state_gaps'] >= 8 and node.counts['long_gaps'] == 0
+    if gaps == 'hold':
+        assert len(moves) == 0 and node.next_pub is None
+        return
+    assert spin_until(executor, lambda: len(moves) >= 8)
+    answered = [stamp for stamp, _ in commands.items]
+    for stamp, msg in moves.items[:8]:
+        assert min(abs(stamp - T - a) for a in answered) < 1e-5, stamp
+        assert np.isfinite([msg.twist.linear.x, msg.twist.angular.z]).all()
+
+
 def test_paper_mode_reports_softened_output_bounds(spawn, probe, executor):  # noqa: F811
     # x3 = 1 with |x3| <= 0.5 and |v| <= 2: no plan gets the next prediction inside, so the
     # soft bounds' slack is used; the status says so (a hard QP would be infeasible here).
@@ -981,6 +1004,38 @@ def test_estimator_learns_only_across_one_sample(spawn, probe, executor):  # noq
         assert spin_until(executor, lambda: len(estimates) > i)
     assert node.skipped_updates == 1
     assert node.estimator.n_updates + node.estimator.n_rejected == 3
+
+
+@pytest.mark.parametrize('delay, learnt', [(0, 4), (1, 2)])
+def test_estimator_pairs_each_sample_with_the_command_by_its_stamp(
+        spawn, probe, executor, delay, learnt):  # noqa: F811
+    """
+    Real time: the input over [z_j, z_k] is the command answering the state D before z_j.
+
+    States 0, 1, 2, 4, 5, 6 (sample 3 has none, as a SEAL tick), each answered by a command
+    stamped like it.  D = 0 learns [0, 1], [1, 2], [4, 5], [5, 6]; D = 1 only [1, 2] and
+    [5, 6]: [0, 1] and [4, 5] were driven by commands answering states -1 and 3, which
+    never came (counting commands instead would have paired them with others).
+    """
+    node = spawn('estimator', {'delay_samples': delay, 'plant_model': 'unicycle'})
+    states = probe.create_publisher(Vector3Stamped, 'state', QOS_DATA)
+    controls = probe.create_publisher(Vector3Stamped, 'control', QOS_DATA)
+    estimates = Recorder(probe, Float64MultiArray, 'estimate')
+    start = probe.get_clock().now().nanoseconds
+    for i, k in enumerate((0, 1, 2, 4, 5, 6)):
+        stamp = Time(nanoseconds=start + k * int(T * 1e9)).to_msg()
+        for publisher, values in ((states, (0.1 * k, 0.2, 0.05 * k)),
+                                  (controls, (0.3, 0.01 * k, 0.0))):
+            msg = Vector3Stamped()
+            msg.header.stamp = stamp
+            msg.vector.x, msg.vector.y, msg.vector.z = values
+            publisher.publish(msg)
+            if publisher is states:
+                assert spin_until(executor, lambda: len(estimates) > i)
+        assert spin_until(executor, lambda: len(node._answers) > i)
+    assert node.skipped_updates == 1
+    assert node.estimator.n_updates + node.estimator.n_rejected == learnt
+    assert node.unpaired_updates == 4 - learnt
 
 
 @pytest.mark.parametrize('model', ['chained', 'unicycle'])

@@ -144,6 +144,7 @@ class RealtimePairing:
         self._ref_stamps: List[int] = []        # sorted
         self._refs: Dict[int, np.ndarray] = {}
         self._started = False                   # the patrol's first state is known
+        self._last_stamp: Optional[int] = None   # the state of the entry handed on last
         self._u_prev = np.zeros(3)
         self._fhat_prev = 0.0
         self._out: List[Sample] = []
@@ -278,6 +279,7 @@ class RealtimePairing:
                     before = self._pending[index]
                     u_before = self._controls[before]
                     break
+        self._last_stamp = before
         if before is not None:
             fhat = self._lookup(self._estimates, before)
             self._u_prev, self._fhat_prev = u_before, 0.0 if fhat is None else fhat
@@ -293,7 +295,11 @@ class RealtimePairing:
         u = self._controls.get(stamp)
         answered = u is not None
         applied = self._applied_after(0)
-        gap = 1
+        # Without the plant's report (the radio path) the input of this entry is the
+        # command answering its state, and the one before answered the state before: a
+        # sample without a state between them (a SEAL tick) makes them two apart.
+        last, self._last_stamp = self._last_stamp, stamp
+        gap = 1 if last is None else max(1, int(round((stamp - last) / (self.T * 1e9))))
         if applied is not None:
             u = applied
             gap = max(1, int(round((self._pending[1] - stamp) / (self.T * 1e9))))
