@@ -27,6 +27,7 @@ exact hex floats), so every comparison is of bytes and integers:
   (RMSE within the factor documented for the Python emulator).
 """
 
+import contextlib
 import hashlib
 import hmac
 import json
@@ -39,7 +40,8 @@ import signal
 import struct
 import subprocess
 import time
-from typing import Dict, List, Tuple
+from typing import Dict, Iterator, List, Tuple
+import warnings
 
 import firmware                  # noqa: I100 (tools/, on the path through conftest)
 from geometry_msgs.msg import TwistStamped, Vector3Stamped
@@ -1199,6 +1201,44 @@ def test_the_host_robots_epochs_are_derived_from_its_boot_count(builds, plain_cl
     assert len(set(seen)) == 3 and eeprom.stat().st_size == 14
 
 
+#: SCHED_FIFO priority of a closed loop's laptop side and its simulated robot (low: the
+#: kernel's own threads and anything a user gives priority stay above it).
+LOOP_PRIORITY = 10
+
+
+@contextlib.contextmanager
+def loop_priority() -> Iterator[bool]:
+    """
+    Run this thread, and the threads and processes it starts meanwhile, at SCHED_FIFO.
+
+    Why: a closed loop's laptop side in one process (bridge, estimator, controller,
+    reference on one executor) waits for the CPU at each wake-up behind whatever else runs.
+    Beside two busy loops on the 2-core VM, a 20 ms timer woke up to 14 ms late (p99; 40 ms
+    at most), the controller's state-to-command latency went from 9 ms (median) to 28-73 ms,
+    the link's delay from 3 samples to 3..11, and robot_chaotic left the documented factor or
+    diverged in 4 of 6 runs, the robot's counters clean (stale 0, watchdog stops 0).  A
+    control loop gets real-time scheduling on a real laptop for the same reason (ros2_control
+    runs its update loop at SCHED_FIFO when it may); the simulated robot stands in for a
+    microcontroller that nothing else runs on.  The loop uses about a third of a core, so it
+    takes little from the rest.  Where the policy is refused (no CAP_SYS_NICE), the loop runs
+    as before, with a warning.
+
+    :returns: whether the priority was taken.
+    """
+    try:
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(LOOP_PRIORITY))
+    except (AttributeError, OSError) as err:
+        warnings.warn('closed loop without real-time priority ({}): two CPU hogs beside it '
+                      'can delay its laptop side past the tracking bound'.format(err))
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, old[0], old[1])
+
+
 class HostRobot:
     """t3robot_host on the master of a PtyLink; SIGTERM on exit, then its statistics."""
 
@@ -1296,7 +1336,7 @@ def host_robot_run(builds, tmp_path_factory):
     params['controller']['input_timeout'] = radio.CONTROLLER_INPUT_TIMEOUT
     run = radio.Run()
     host = builds['plain']['t3robot_host']
-    with HostRobot(host, directory, firmware.plant_args(sc.plant)) as robot, \
+    with loop_priority(), HostRobot(host, directory, firmware.plant_args(sc.plant)) as robot, \
             fresh_context() as context:
         spinner = EventsExecutor(context=context)
         bridge = SerialBridgeNode(context=context, parameter_overrides=radio._overrides(
@@ -1326,6 +1366,10 @@ def host_robot_run(builds, tmp_path_factory):
             reported = bridge.counts['status_frames']
             assert spin_until(spinner, lambda: bridge.counts['status_frames'] >= reported + 3)
             run.bridge['clean'] = bridge.link_stats()
+            run.bridge['delay'] = bridge.delay_meter.summary()
+            run.bridge['controller'] = dict(nodes[3].counts)
+            run.bridge['controller'].update(nodes[3].compute.summary('compute', 'us', 1e6))
+            run.bridge['controller'].update(nodes[3].latency.summary('latency', 'ms', 1e-6, 3))
             spinner.remove_node(nodes[3])                    # the controller
             run.marks['controller_stopped'] = radio._now(watcher)
             radio._spin_for(spinner, 1.0)
@@ -1348,8 +1392,15 @@ def test_the_host_robot_closes_the_loop_within_the_documented_factor(host_robot_
     start = host_robot_run.marks['start']
     measured = host_robot_run.rmse(start + radio.SETTLE_SEC, start + radio.CLEAN_SEC)
     offline = radio._offline_rmse(host_robot_run, radio.SETTLE_SEC, radio.CLEAN_SEC)
+    # What the laptop's side did, for a failure: the link's delay [samples], the bridge's
+    # send stalls, the controller's counters, compute and state-to-command latency.
+    laptop = {'delay': host_robot_run.bridge['delay']['histogram'],
+              'send_stalls': host_robot_run.bridge['clean']['send_stalls'],
+              'controller': host_robot_run.bridge['controller']}
+    print('host robot closed loop: RMSE / offline', (measured / offline).tolist(), laptop)
     assert np.all(np.isfinite(measured))
-    assert np.all(measured <= radio.RADIO_RMSE_FACTOR * offline), (measured, offline)
+    assert np.all(measured <= radio.RADIO_RMSE_FACTOR * offline), (measured, offline,
+                                                                   laptop)
 
 
 def test_the_host_robot_and_the_bridge_agree_on_the_link(host_robot_run):

@@ -10,7 +10,9 @@ The robot's firmware on its chip: a 16 MHz ATmega328P simulated by simavr (issue
   than 2 ms late over 10 s, and the motors at zero within one tick of the fail-safe.
 * The closed loop on the simulated chip: firmware/avr/robot_main.c in firmware/sim/t3sim.c
   (the unicycle on the plant port, UART0 on a pty) against the real serial_bridge node,
-  reference, estimator and controller of robot_chaotic, in real time.
+  reference, estimator and controller of robot_chaotic, in real time; and the same loop with
+  the Python robot_emulator program in the chip's place, at the same send phase: the chip's
+  tracking within 1.5 x of the emulator's.
 
 No AVR tool chain or simavr is a test failure naming the apt-get line (tools/dev.py
 installs them when it runs as root), never a skip.
@@ -20,23 +22,27 @@ import json
 from pathlib import Path
 import signal
 import subprocess
+import sys
+import time
 from typing import Dict, List
 
 import firmware                  # noqa: I100 (tools/, on the path through conftest)
 from geometry_msgs.msg import TwistStamped, Vector3Stamped
+from nav_msgs.msg import Odometry
 import numpy as np
 import pytest
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
-from ros_helpers import fresh_context, spin_until
+from ros_helpers import child_env, fresh_context, spin_until
 from t3mpc_ros.core.scenario import ClosedLoop
+from t3mpc_ros.link import budget, reference as protocol
 from t3mpc_ros.nodes.common import QOS_DATA
 from t3mpc_ros.nodes.controller import ControllerNode
 from t3mpc_ros.nodes.estimator import EstimatorNode
 from t3mpc_ros.nodes.reference import ReferenceNode
 from t3mpc_ros.nodes.scenario_params import node_parameters
-from t3mpc_ros.nodes.serial_bridge import SerialBridgeNode
-from test_firmware import KEY
+from t3mpc_ros.nodes.serial_bridge import SEND_PERIOD, SerialBridgeNode
+from test_firmware import KEY, loop_priority
 import test_serial_bridge as radio   # the radio closed loop's helpers and documented factor
 
 CPU_HZ = 16000000
@@ -273,7 +279,7 @@ def test_the_hardware_watchdog_resets_a_hung_firmware_with_the_motors_off(tmp_pa
 # --------------------------------------------------------------------------------------------
 
 class SimulatedRobot:
-    """t3sim with the robot firmware; its pty for the bridge; SIGTERM on exit, then stats."""
+    """t3sim with the robot firmware (built now, started on enter); SIGTERM on exit, stats."""
 
     def __init__(self, directory: Path, plant: List[str]):
         self.key_file = directory / 'link.key'
@@ -282,15 +288,15 @@ class SimulatedRobot:
         built = firmware.sim_build(str(self.key_file), directory / 'sim')
         self._stats_file = directory / 'sim.json'
         self._stderr = directory / 't3sim.err'     # a file: nobody reads a pipe while it runs
-        with open(self._stderr, 'w') as err:
-            self.proc = subprocess.Popen(
-                [str(built['t3sim']), '--elf', str(built['elf']), '--stats',
-                 str(self._stats_file)] + list(plant), stdout=subprocess.PIPE, stderr=err,
-                text=True)
+        self._command = [str(built['t3sim']), '--elf', str(built['elf']), '--stats',
+                         str(self._stats_file)] + list(plant)
         self.path = ''
         self.stats: Dict = {}
 
     def __enter__(self) -> 'SimulatedRobot':
+        with open(self._stderr, 'w') as err:
+            self.proc = subprocess.Popen(self._command, stdout=subprocess.PIPE, stderr=err,
+                                         text=True)
         for line in self.proc.stdout:
             if line.startswith('ready '):
                 self.path = line.split()[1]
@@ -303,26 +309,135 @@ class SimulatedRobot:
         self.stats = json.loads(self._stats_file.read_text())
 
 
-def closed_loop(directory: Path) -> 'radio.Run':
+class EmulatorProcess:
+    """The Python robot_emulator program on a pty (started on enter), as bringup starts it."""
+
+    def __init__(self, directory: Path, scenario_name: str):
+        self.key_file = directory / 'link.key'
+        self.key_file.write_text(KEY.hex() + '\n')
+        self.key_file.chmod(0o600)
+        self.path = str(directory / 'robot.tty')
+        self._stats_file = directory / 'emulator.json'
+        self._stderr = directory / 'emulator.err'
+        self._command = [sys.executable, '-m', 't3mpc_ros.cli.robot_emulator', '--pty',
+                         self.path, '--key-file', str(self.key_file), '--scenario',
+                         scenario_name, '--stats-file', str(self._stats_file)]
+        self.stats: Dict = {}
+
+    def __enter__(self) -> 'EmulatorProcess':
+        with open(self._stderr, 'w') as err:
+            self.proc = subprocess.Popen(self._command, stdout=subprocess.PIPE, stderr=err,
+                                         text=True, env=child_env())
+        line = self.proc.stdout.readline()
+        assert line.startswith('robot_emulator: ready'), line + self._stderr.read_text()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        assert self.proc.wait(timeout=30) == 0, self._stderr.read_text()
+        self.stats = json.loads(self._stats_file.read_text())
+
+
+#: Where the bridge's command frames land in the robot's tick, in both loops: this long
+#: before a tick [s].  The phase of the bridge's 50 Hz send timer against the robot's ticks
+#: is otherwise chance, and it decides the tick a command acts at: the chip verifies a
+#: command (one HMAC-SHA256, 2.8 ms) and reads nothing within T3_ROBOT_GUARD_MS of its
+#: tick, so a frame must land about 5 ms before the tick to act at it (the emulator: 1 ms),
+#: and one tick more of delay doubles robot_chaotic's x error (offline, input delay 3 -> 4
+#: samples: 0.042 -> 0.085).  10 ms is inside both robots' window with room for the
+#: executor's jitter.
+LANDING_LEAD = 0.010
+#: A command frame's air time at 9600 baud (a NORMAL frame; a SYNC is 2 bytes longer).
+COMMAND_AIR = budget.wire_length(protocol.FrameType.COMMAND,
+                                 protocol.CommandKind.NORMAL) * 10.0 / 9600
+
+
+class TickClock:
+    """The robot's ticks on this process's monotonic clock, from the odometry's arrivals."""
+
+    def __init__(self, node: Node, period: float):
+        self.period = period
+        self.arrivals: List[float] = []
+        node.create_subscription(Odometry, 'odom', lambda m: self.arrivals.append(
+            time.monotonic()), QOS_DATA)
+
+    def phase(self) -> float:
+        """
+        Return the phase [s, mod period] at which telemetry frames arrive, earliest first.
+
+        A frame arrives its air time (and the bridge's poll, the executor) after its tick;
+        the earliest arrivals are the least delayed, so the phase is the circular minimum
+        of the newest arrivals after their median, where the latencies bunch.
+        """
+        phases = np.mod(np.array(self.arrivals[-250:]), self.period)
+        # Rotate so that the bunch does not straddle 0: centre it on its circular mean.
+        angle = np.angle(np.mean(np.exp(2j * np.pi * phases / self.period)))
+        centre = (angle / (2 * np.pi)) * self.period
+        rel = np.mod(phases - centre + self.period / 2, self.period) - self.period / 2
+        return float(np.mod(centre + np.percentile(rel, 5), self.period))
+
+
+def send_timer(bridge: SerialBridgeNode):
+    """Return the bridge's 50 Hz send timer (its only timer of that period)."""
+    return next(t for t in bridge.timers if t.timer_period_ns == round(SEND_PERIOD * 1e9))
+
+
+def send_lead(bridge: SerialBridgeNode, ticks: TickClock) -> float:
+    """Return how long before a tick the bridge's next command frame lands [s]."""
+    tick_phase = ticks.phase() - budget.wire_length(protocol.FrameType.TELEMETRY) * 10.0 / 9600
+    send = time.monotonic() + send_timer(bridge).time_until_next_call() * 1e-9
+    return float(np.mod(tick_phase - (send + COMMAND_AIR), ticks.period))
+
+
+def pin_send_phase(spinner, bridge: SerialBridgeNode, ticks: TickClock) -> float:
     """
-    Run the radio closed loop of robot_chaotic with the chip on the pty the bridge opens.
+    Reset the bridge's send timer so that its frames land LANDING_LEAD before a tick.
+
+    :returns: the lead achieved [s] (the timer's next call against the ticks).
+    """
+    timer = send_timer(bridge)
+    period = ticks.period
+    for _ in range(5):
+        achieved = send_lead(bridge, ticks)
+        if abs(achieved - LANDING_LEAD) <= 0.002:
+            return achieved
+        # Send earlier by (LANDING_LEAD - achieved): reset the timer one period before.
+        shift = float(np.mod(LANDING_LEAD - achieved, period))
+        send = time.monotonic() + timer.time_until_next_call() * 1e-9
+        reset_at = send - shift
+        while reset_at < time.monotonic() + 0.005:
+            reset_at += period
+        spin_until(spinner, lambda: time.monotonic() >= reset_at - 0.003, slice_sec=0.001)
+        while time.monotonic() < reset_at:
+            pass                          # the last 3 ms on the clock, not the executor
+        timer.reset()
+        spin_until(spinner, lambda: False, timeout_sec=0.5)
+    return send_lead(bridge, ticks)
+
+
+def closed_loop(directory: Path, robot) -> 'radio.Run':
+    """
+    Run the radio closed loop of robot_chaotic with ``robot`` on the pty the bridge opens.
 
     As test_firmware's host_robot_run: reference, estimator, controller and the
-    serial_bridge node in this process; clean for radio.CLEAN_SEC after the first driving
-    command, then the controller is removed and the robot must stop.
+    serial_bridge node in this process, with the robot, at real-time priority
+    (test_firmware.loop_priority); the send phase pinned (pin_send_phase) before the
+    controller starts; clean for radio.CLEAN_SEC after the first driving command, then the
+    controller is removed and the robot must stop.
 
     """
     sc = radio.scenario(40.0)
     params = node_parameters(sc)
     params['controller']['input_timeout'] = radio.CONTROLLER_INPUT_TIMEOUT
     run = radio.Run()
-    robot = SimulatedRobot(directory, firmware.plant_args(sc.plant))
-    with robot, fresh_context() as context:
+    with loop_priority(), robot, fresh_context() as context:
         spinner = EventsExecutor(context=context)
         bridge = SerialBridgeNode(context=context, parameter_overrides=radio._overrides(
             {'port': robot.path, 'key_file': str(robot.key_file),
-             'counter_file': str(directory / 'counter'), 'counter_file_init': True}))
+             'counter_file': str(directory / 'counter'), 'counter_file_init': True,
+             'delay_pose_lead': 1}))
         watcher = Node('avr_robot_probe', context=context)
+        ticks = TickClock(watcher, sc.plant.T)
         nodes = [bridge, watcher]
         for topic, into in (('state', run.states), ('reference', run.references)):
             watcher.create_subscription(Vector3Stamped, topic, lambda m, into=into: into.append(
@@ -332,8 +447,10 @@ def closed_loop(directory: Path) -> 'radio.Run':
         try:
             for node in nodes:
                 spinner.add_node(node)
-            # The chip boots (entropy, boot counter) before its first frame.
-            assert spin_until(spinner, lambda: len(run.states) > 5, timeout_sec=30.0)
+            # The chip boots (entropy, boot counter) before its first frame; 2 s of frames
+            # place its ticks.
+            assert spin_until(spinner, lambda: len(ticks.arrivals) > 100, timeout_sec=30.0)
+            run.marks['lead'] = pin_send_phase(spinner, bridge, ticks)
             for cls, name in ((EstimatorNode, 'estimator'), (ControllerNode, 'controller'),
                               (ReferenceNode, 'reference')):
                 node = cls(context=context, parameter_overrides=radio._overrides(params[name]))
@@ -346,6 +463,8 @@ def closed_loop(directory: Path) -> 'radio.Run':
             reported = bridge.counts['status_frames']
             assert spin_until(spinner, lambda: bridge.counts['status_frames'] >= reported + 4)
             run.bridge['clean'] = bridge.link_stats()
+            run.bridge['delay'] = bridge.delay_meter.summary()
+            run.marks['lead_end'] = send_lead(bridge, ticks)
             spinner.remove_node(nodes[3])                    # the controller
             run.marks['controller_stopped'] = radio._now(watcher)
             radio._spin_for(spinner, 1.0)
@@ -368,18 +487,26 @@ def closed_loop(directory: Path) -> 'radio.Run':
 @pytest.fixture(scope='module')
 def chip_run(tmp_path_factory) -> 'radio.Run':
     """Run the closed loop with the simulated chip once for the module."""
-    return closed_loop(tmp_path_factory.mktemp('avr_robot'))
+    directory = tmp_path_factory.mktemp('avr_robot')
+    return closed_loop(directory, SimulatedRobot(
+        directory, firmware.plant_args(radio.scenario().plant)))
+
+
+@pytest.fixture(scope='module')
+def emulator_run(tmp_path_factory, chip_run) -> 'radio.Run':
+    """Run the same loop with the Python robot_emulator program in the chip's place."""
+    directory = tmp_path_factory.mktemp('emulated_robot')
+    return closed_loop(directory, EmulatorProcess(directory, 'robot_chaotic'))
 
 
 def test_the_simulated_chip_closes_the_loop_with_serial_bridge(chip_run):
     robot, clean = chip_run.robot, chip_run.bridge['clean']
-    start = chip_run.marks['start']
-    measured = chip_run.rmse(start + radio.SETTLE_SEC, start + radio.CLEAN_SEC)
     offline = radio._offline_rmse(chip_run, radio.SETTLE_SEC, radio.CLEAN_SEC)
-    print('closed-loop RMSE (x, tan theta, y): chip', measured.tolist(), 'offline',
-          offline.tolist(), 'chip', robot)
+    print('closed-loop RMSE (x, tan theta, y): chip', chip_run.measured.tolist(), 'offline',
+          offline.tolist(), 'lead', chip_run.marks['lead'], 'delay', chip_run.bridge['delay'],
+          'chip', robot)
     # The loop closed: states all through the clean phase, and the robot drove.
-    assert np.all(np.isfinite(measured)) and np.all(np.isfinite(offline))
+    assert np.all(np.isfinite(chip_run.measured)) and np.all(np.isfinite(offline))
     assert robot['steps'] > 500 and robot['parked_periods'] < robot['steps']
     # One boot, no halt, no crash; every tick 20 ms of the chip's clock apart (within 2 ms:
     # the tick's own bound, whatever the laptop's load did to the byte stream).
@@ -394,5 +521,41 @@ def test_the_simulated_chip_closes_the_loop_with_serial_bridge(chip_run):
     assert clean['robot_commands_accepted'] > 200
     assert clean['robot_mac_errors'] == 0
     assert clean['robot_watchdog_stops'] == 0
+    # The chip's own counters (read from its RAM at the end): one epoch, every command the
+    # bridge saw accepted and more, no watchdog stop in the whole run (the STOP frames
+    # after the controller are stops, not the watchdog's), nothing forged.  A frame beyond
+    # the MAC budget of a tick (2) is dropped and counted: the bridge's shutdown writes its
+    # STOP frames (stop_frames, 3) at once, and frames queued in the pty while the chip
+    # booted or paused come in close together (1 dropped while the controller ran in one
+    # of four runs, 1 after it in another).
+    counts = robot['counts']
+    assert counts['epochs'] == 1 and counts['watchdog_stops'] == 0
+    assert counts['accepted'] >= clean['robot_commands_accepted']
+    assert counts['mac_errors'] == counts['failsafe_trips'] == 0
+    assert clean['robot_dropped'] <= 2 and counts['dropped'] <= 3
+    # Every tick of the chip stepped the body or counted it parked; the rest are the steps
+    # the body coasted while this machine did not run the simulation.
+    assert robot['loop']['ticks'] >= robot['steps'] - robot['coasted_steps'] + \
+        robot['parked_periods']
     # Once the controller was gone the bridge streamed STOP and the chip stood still.
     assert robot['applied'] == [0.0, 0.0] and robot['stops'] >= 1
+
+
+def test_the_chip_tracks_within_1_5_of_the_emulators_loop(chip_run, emulator_run):
+    """
+    Issue 19: the chip's closed loop tracks robot_chaotic within 1.5 x of the emulator's.
+
+    RMSE after settling per chained state, both loops with the same harness and the same
+    landing lead, one after the other in this test (so on the same machine load).
+    """
+    chip, emulated = chip_run.measured, emulator_run.measured
+    print('closed-loop RMSE after settling (x, tan theta, y): chip', chip.tolist(),
+          'emulator', emulated.tolist(), 'leads', [(run.marks['lead'], run.marks['lead_end'])
+                                                   for run in (chip_run, emulator_run)],
+          'delays', chip_run.bridge['delay']['histogram'],
+          emulator_run.bridge['delay']['histogram'])
+    assert abs(chip_run.marks['lead'] - LANDING_LEAD) <= 0.003
+    assert abs(emulator_run.marks['lead'] - LANDING_LEAD) <= 0.003
+    assert np.all(np.isfinite(chip)) and np.all(np.isfinite(emulated))
+    assert np.all(chip <= 1.5 * emulated), (chip, emulated)
+    assert emulator_run.bridge['clean']['robot_watchdog_stops'] == 0

@@ -67,6 +67,9 @@
 #define PORT_HALT 3         /* GPIOR0: init failed, halted with the motors off */
 #define PORT_EPOCH 4        /* GPIOR0: GPIOR1 had the boot count, the epoch (u32 LE each) and
                              * how many entropy samples the watchdog's interrupt took */
+#define PORT_COUNTERS 5     /* GPIOR0: GPIOR1 had the addresses of the link's counters and of
+                             * the loop's (u16 LE each) and sizeof(t3_counts), for the
+                             * harness's statistics (it reads them from RAM at its exit) */
 
 /* ---- clock: Timer2, 1 ms ----------------------------------------------------------- */
 static volatile uint32_t ms;
@@ -231,6 +234,15 @@ int main(void)
     if (init != 0) halt(3);
     t3_robot_init(&robot, &uart, motors, NULL, T3_SIM_V_MAX, T3_SIM_OMEGA_MAX, T3_SIM_A_MAX,
                   T3_SIM_ALPHA_MAX, 0, 20);
+    {
+        uint16_t where[2];
+        uint8_t size = sizeof robot.link.counts;
+        where[0] = (uint16_t)&robot.link.counts;
+        where[1] = (uint16_t)&robot.ticks;
+        port_bytes(where, sizeof where);
+        GPIOR1 = size;
+        GPIOR0 = PORT_COUNTERS;
+    }
     set_sleep_mode(SLEEP_MODE_IDLE);
     for (;;) {
         uint32_t polled = now_ms(NULL);

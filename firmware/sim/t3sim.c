@@ -9,8 +9,13 @@
  * (firmware/plant/t3plant.h, the one t3robot_host runs, with the same options; parked until
  * the first driving command) takes one step, and the new pose goes back through GPIOR2.
  * The chip runs paced to the wall clock: it sleeps when ahead; when it falls more than
- * 20 ms behind (this process not scheduled) it goes on at real speed from there rather than
- * race (the statistics count these pauses and their largest and total length).
+ * 20 ms behind (this process not scheduled) it pauses for whole ticks rather than race, and
+ * goes on at real speed with its ticks at the same phase of the wall clock as before, while
+ * the body coasts through the pause: one step per tick missed, at the speeds last applied,
+ * as motors keep their PWM and as the Python emulator integrates the steps it missed (the
+ * statistics count these pauses, their largest and total length, and the coasted steps).  At exit the
+ * statistics also hold the link's counters and the loop's, read from the chip's RAM at the
+ * addresses the firmware gave at boot ("counts", "loop").
  *
  *   t3sim --elf FIRMWARE.elf [--x0 X Y THETA] [--F KIND COEF I J]... [--d-constant C]
  *         [--d-sin AMPLITUDE FREQ_HZ PHASE]... [--T 0.02] [--substeps 4]
@@ -49,9 +54,20 @@
 #define PORT_BOOT 2
 #define PORT_HALT 3
 #define PORT_EPOCH 4
+#define PORT_COUNTERS 5
 #define MAX_BOOTS 16
 #define EEPROM_BYTES 1024
 #define CATCH_UP_S 0.02   /* the chip runs ahead of its pace to make up at most this */
+#define TICK_S 0.02       /* the firmware's tick: a pause is a whole number of them */
+/* t3_counts (t3link.h), 20 uint32_t in this order, and t3_robot's loop counters. */
+static const char *const COUNT_NAMES[] = {
+    "accepted", "crc_errors", "mac_errors", "sequence_gaps", "replays", "stale",
+    "auth_mismatch", "watchdog_stops", "unsynced", "window_rejects", "malformed",
+    "failsafe_trips", "bytes_in", "overruns", "hello", "failsafe_held", "frames_lost",
+    "largest_gap", "epochs", "dropped"};
+static const char *const LOOP_NAMES[] = {"ticks", "late_ticks", "units", "capped", "guarded"};
+#define N_COUNTS (sizeof COUNT_NAMES / sizeof COUNT_NAMES[0])
+#define N_LOOP (sizeof LOOP_NAMES / sizeof LOOP_NAMES[0])
 #define PROGRAM "t3sim"
 
 static t3plant model;
@@ -65,7 +81,7 @@ static struct {
     uint8_t pose_out[12];
     int n_out;
     int parked, driving;
-    unsigned long steps, parked_periods, boots, halts, stops, port_errors, boots_motors_off,
+    unsigned long steps, coasted, parked_periods, boots, halts, stops, port_errors, boots_motors_off,
         halts_motors_off;
     uint64_t last_step_cycle;
     uint64_t step_gap_max, step_gap_min;
@@ -73,6 +89,8 @@ static struct {
     uint32_t boot_count[MAX_BOOTS], epoch[MAX_BOOTS];
     uint8_t entropy_samples[MAX_BOOTS];
     int n_epochs;
+    /* PORT_COUNTERS: where the link's and the loop's counters are in the chip's RAM. */
+    uint16_t counts_addr, loop_addr;
 } plant = {.parked = 1, .step_gap_min = UINT64_MAX};
 
 static volatile sig_atomic_t stop_requested;
@@ -139,6 +157,17 @@ static void port_command(struct avr_t *avr, avr_io_addr_t addr, uint8_t v, void 
         plant.n_in = 0;
         return;
     }
+    if (v == PORT_COUNTERS) {
+        /* The two addresses (u16 LE) and sizeof(t3_counts), which must be this layout's. */
+        if (plant.n_in != 5 || plant.port_in[4] != 4 * N_COUNTS) {
+            plant.port_errors++;
+        } else {
+            plant.counts_addr = (uint16_t)(plant.port_in[0] | plant.port_in[1] << 8);
+            plant.loop_addr = (uint16_t)(plant.port_in[2] | plant.port_in[3] << 8);
+        }
+        plant.n_in = 0;
+        return;
+    }
     if (v != PORT_STEP) return;
     if (plant.n_in != (int)sizeof plant.port_in) {
         plant.port_errors++;
@@ -192,6 +221,14 @@ static void no_sleep(struct avr_t *avr, avr_cycle_count_t how_long)
 {
     (void)avr;
     (void)how_long;
+}
+
+/* A uint32_t of the chip's RAM (little endian), at a data-space address. */
+static uint32_t ram32(const avr_t *avr, uint16_t addr)
+{
+    const uint8_t *p = avr->data + addr;
+    if (addr + 4u > avr->ramend + 1u) return 0;
+    return (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 | (uint32_t)p[3] << 24;
 }
 
 static double now_s(void)
@@ -313,13 +350,27 @@ int main(int argc, char **argv)
              * which would squeeze the laptop's 50 Hz commands into fewer of its ticks and
              * trip its watchdog; it goes on at real speed from now, as after a pause. */
             double behind = wall - chip;
+            /* The pause is rounded up to whole ticks, so that the chip's ticks keep their
+             * phase against the wall clock, and so against the laptop's 50 Hz sends:
+             * where a command lands in the tick decides the tick it acts at. */
+            double pause = ceil(behind / TICK_S - 1e-9) * TICK_S;
             behind_events++;
-            behind_total += behind;
+            behind_total += pause;
             if (behind > behind_max) behind_max = behind;
             if (behind > 0.1)
                 fprintf(stderr, "t3sim: the chip fell %.0f ms behind the wall clock (not "
                                 "scheduled); it goes on from now\n", 1000.0 * behind);
-            t0 += behind;
+            t0 += pause;
+            /* The body does not stop with the simulation: it moves on at the applied speeds
+             * for the ticks the chip missed (the laptop's reference goes on meanwhile). */
+            if (!plant.parked) {
+                int missed = (int)(pause / TICK_S + 0.5);
+                while (missed-- > 0) {
+                    t3plant_step(&model, plant.x, plant.steps * model.T, plant.v, plant.omega);
+                    plant.steps++;
+                    plant.coasted++;
+                }
+            }
         }
     }
     wall = now_s() - t0;
@@ -354,8 +405,16 @@ int main(int argc, char **argv)
         fprintf(f, "], \"entropy_samples\": [");
         for (k = 0; k < plant.n_epochs; ++k)
             fprintf(f, "%s%u", k ? ", " : "", (unsigned)plant.entropy_samples[k]);
-        fprintf(f, "], ");
-        fprintf(f, "\"steps\": %lu, \"parked_periods\": %lu, \"boots\": %lu, "
+        fprintf(f, "], \"counts\": {");
+        for (k = 0; k < (int)N_COUNTS && plant.counts_addr; ++k)
+            fprintf(f, "%s\"%s\": %lu", k ? ", " : "", COUNT_NAMES[k],
+                    (unsigned long)ram32(avr, plant.counts_addr + 4 * k));
+        fprintf(f, "}, \"loop\": {");
+        for (k = 0; k < (int)N_LOOP && plant.loop_addr; ++k)
+            fprintf(f, "%s\"%s\": %lu", k ? ", " : "", LOOP_NAMES[k],
+                    (unsigned long)ram32(avr, plant.loop_addr + 4 * k));
+        fprintf(f, "}, ");
+        fprintf(f, "\"steps\": %lu, \"coasted_steps\": %lu, \"parked_periods\": %lu, \"boots\": %lu, "
                    "\"boots_motors_off\": %lu, \"halts\": %lu, \"halts_motors_off\": %lu, "
                    "\"stops\": %lu, \"port_errors\": %lu, \"driving\": %d, "
                    "\"pose\": [%.17g, %.17g, %.17g], \"applied\": [%.17g, %.17g], "
@@ -363,8 +422,8 @@ int main(int argc, char **argv)
                    "\"chip_seconds\": %.6f, \"wall_seconds\": %.6f, "
                    "\"behind_max_s\": %.6f, \"behind_total_s\": %.6f, \"behind_events\": %lu, "
                    "\"crashed\": %d}\n",
-                plant.steps, plant.parked_periods, plant.boots, plant.boots_motors_off,
-                plant.halts, plant.halts_motors_off, plant.stops,
+                plant.steps, plant.coasted, plant.parked_periods, plant.boots,
+                plant.boots_motors_off, plant.halts, plant.halts_motors_off, plant.stops,
                 plant.port_errors, plant.driving, plant.x[0], plant.x[1], plant.x[2],
                 plant.v, plant.omega, (unsigned long long)plant.step_gap_max,
                 (unsigned long long)(plant.step_gap_min == UINT64_MAX ? 0 : plant.step_gap_min),

@@ -31,11 +31,23 @@ extern "C" {
 #endif
 #define T3_ROBOT_UNIT 32           /* largest unit: an NRF24 payload */
 #ifndef T3_ROBOT_GUARD_MS
-/* No unit is read this close to the tick (more than this many ms must be left): a unit
- * costs at most one MAC check and a decryption (5.6 ms, 89,400 cycles measured on the
- * ATmega328P, firmware/README.md), so it ends before the tick is due.  (4 ms would let it
- * end up to 1.6 ms late, plus interrupts: 2.0 ms measured on the simulated chip.) */
-#define T3_ROBOT_GUARD_MS 6
+/* No unit is read this close to the tick: more than this many ms must be left (on the ms
+ * clock, so more than GUARD ms of real time).  A unit costs at most one MAC check and a
+ * decryption, so it ends at most (that cost - GUARD) after the tick was due, within the
+ * tick's 2 ms: on the ATmega328P 68,100 cycles (4.3 ms) with the assembly compression,
+ * 89,300 (5.6 ms) with the portable C one (firmware/README.md), on a PC microseconds.
+ * The guard is also how early a command must arrive to act at the coming tick (a frame
+ * that lands later waits for the tick after, a tick more of delay for the laptop's loop):
+ * on the simulated chip a frame had to land 8-9 ms before the tick with a guard of 6 ms,
+ * 5-6 ms with 3 (the laptop's view, ticks placed by the telemetry's arrivals; the Python
+ * emulator: 1 ms; firmware/README.md). */
+#if defined(__AVR__) && defined(T3_SHA256_PORTABLE)
+#define T3_ROBOT_GUARD_MS 4
+#elif defined(__AVR__)
+#define T3_ROBOT_GUARD_MS 3
+#else
+#define T3_ROBOT_GUARD_MS 1
+#endif
 #endif
 
 typedef struct {

@@ -12,7 +12,7 @@
 // goes out over the radio.  Between ticks the received payloads are fed to the link.
 //
 // The loop is t3_robot.h's, the same the simulated chip runs (firmware/avr/robot_main.c):
-// the tick first, then at most 4 payloads per pass and none within 6 ms of the tick, so no
+// the tick first, then at most 4 payloads per pass and none within 3 ms of the tick, so no
 // flood delays a tick by more than 2 ms (firmware/README.md, "Cycles on the chip"); the
 // fail-safe drops the set-points at once.  Fail safe at boot and on failure: the motor pins
 // low before anything else (and a watchdog reset ends in the same setup), the hardware
