@@ -342,7 +342,7 @@ class EmulatorProcess:
 #: before a tick [s].  The phase of the bridge's 50 Hz send timer against the robot's ticks
 #: is otherwise chance, and it decides the tick a command acts at: the chip verifies a
 #: command (one HMAC-SHA256, 2.8 ms) and reads nothing within T3_ROBOT_GUARD_MS of its
-#: tick, so a frame must land about 5 ms before the tick to act at it (the emulator: 1 ms),
+#: tick, so a frame must land 5-6 ms before the tick to act at it (the emulator: 1 ms),
 #: and one tick more of delay doubles robot_chaotic's x error (offline, input delay 3 -> 4
 #: samples: 0.042 -> 0.085).  10 ms is inside both robots' window with room for the
 #: executor's jitter.
@@ -366,8 +366,9 @@ class TickClock:
         Return the phase [s, mod period] at which telemetry frames arrive, earliest first.
 
         A frame arrives its air time (and the bridge's poll, the executor) after its tick;
-        the earliest arrivals are the least delayed, so the phase is the circular minimum
-        of the newest arrivals after their median, where the latencies bunch.
+        the earliest arrivals are the least delayed, so the phase is the 5th percentile of
+        the newest 250 arrivals' phases, taken around their circular mean (where the
+        latencies bunch, wherever that falls in the period).
         """
         phases = np.mod(np.array(self.arrivals[-250:]), self.period)
         # Rotate so that the bunch does not straddle 0: centre it on its circular mean.
