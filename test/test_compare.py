@@ -316,6 +316,48 @@ def test_measurement_noise_reaches_the_controller_and_the_estimator_not_the_plan
         cmp.family_mapping('chaotic_noise_9', base)
 
 
+def test_drift_of_f_moves_the_coefficients_as_specified_and_leaves_the_other_rows():
+    base = load_scenario_mapping('chaotic')
+    terms = base['plant']['F']['terms']
+    data = cmp.family_mapping('chaotic_fdrift_0.5', base)
+    period = cmp.DRIFT_PERIOD_S
+    assert data['plant']['F']['drift'] == [[0.5, 1.0 / period, 0.0]] * len(terms)
+    assert 'drift' not in base['plant']['F']                          # the base is unchanged
+    # The seed draws a phase per term from a stream of its own: everything else it draws
+    # is what it draws for the scenario without the drift.
+    a, b, again = (cmp.seeded_mapping(data, s) for s in (0, 1, 0))
+    assert a == again and a['plant']['F'] != b['plant']['F']
+    phases = [p for _, _, p in a['plant']['F']['drift']]
+    assert len(set(phases)) == len(terms) and all(0.0 <= p < 2 * math.pi for p in phases)
+    plain = cmp.seeded_mapping(base, 0)
+    assert {k: v for k, v in a['plant'].items() if k != 'F'} == \
+        {k: v for k, v in plain['plant'].items() if k != 'F'}
+    # The old members of the family have no drift of F (their rows are those of before).
+    for name, (_, _, _, f_drift) in cmp.UNCERTAINTY.items():
+        assert ('drift' in cmp.family_mapping(name, base)['plant']['F']) == (f_drift > 0.0)
+    # Over a run the plant's coefficients are c (1 + a sin(2 pi t / period + p)), held over
+    # each sample.
+    params = cmp.nominal('mpc-t3', 'paper')
+    mapping = cmp.configure('mpc-t3', a, params)
+    mapping.pop('measurement_noise')
+    mapping['duration'] = 4.0
+    loop = cmp.VariantLoop(scenario_from_mapping(mapping, 'fdrift'), 'mpc-t3')
+    trace = loop.run()
+    t_last = (len(trace.t) - 1) * loop.scenario.plant.T
+    assert loop.plant.F.coefficients() == pytest.approx(
+        [term['coef'] * (1.0 + 0.5 * math.sin(2 * math.pi * t_last / period + p))
+         for term, p in zip(terms, phases)], abs=1e-12)
+    drifted = cmp.run('mpc-t3', data, params, 0, 4.0)
+    still = cmp.run('mpc-t3', base, params, 0, 4.0)
+    assert drifted['completed'] and drifted['rmse'] != still['rmse']
+    # A drift of zero amplitude reproduces the run without drift bit for bit.
+    zero = cmp.json_copy(base)
+    zero['plant']['F']['drift'] = [[0.0, 1.0 / period, 0.0]] * len(terms)
+    for key in ('rmse', 'rmse_after_settle', 'max_abs_u', 'mean_abs_du',
+                'estimator_rmse_after_settle'):
+        assert cmp.run('mpc-t3', zero, params, 0, 4.0)[key] == still[key]
+
+
 def test_compare_quick_covers_every_controller_and_scenario(tmp_path):
     # --budget 1 (the nominal candidates, no training runs) keeps the test small; the
     # tuning itself is covered above.

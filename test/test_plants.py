@@ -296,3 +296,54 @@ def test_drive_limiter_limits_a_chained_plant_in_v_and_omega():
     out = drive(np.array([0.8 * 0.5, 0.05 / 0.64]), x2)     # v = 0.5, omega = 0.05
     assert out[0] == pytest.approx(0.8 * 0.02) and out[1] == pytest.approx(0.05 / 0.64)
     assert drive.prev == pytest.approx([0.02, 0.05])
+
+
+def test_drift_of_f_holds_each_samples_coefficients_and_zero_drift_changes_nothing():
+    terms = (Term('sin', 0.5, 1), Term('prod', 0.3, 2, 3), Term('square', 0.2, 2))
+    drift = ((0.5, 0.05, 0.3), (1.0, 0.05, 2.0), (2.0, 0.1, 4.0))
+    settings = PlantSettings(model='paper', x0=(0.5, -0.5, 0.5),
+                             F=UnknownDynamicsSettings(terms=terms, drift=drift))
+    plant = make_plant(settings)
+    rng = np.random.default_rng(3)
+    T = settings.T
+    for k in range(60):
+        u = tuple(rng.uniform(-1.0, 1.0, 3))
+        x, t = plant.state, k * T
+        # As specified: term j's coefficient over the sample that starts at t.
+        coefs = [term.coef * (1.0 + a * math.sin(2.0 * math.pi * f * t + p))
+                 for term, (a, f, p) in zip(terms, drift)]
+        fixed = make_plant(PlantSettings(model='paper', x0=tuple(x), F=UnknownDynamicsSettings(
+            terms=tuple(Term(s.kind, c, s.i, s.j) for s, c in zip(terms, coefs)))))
+        res, expected = plant.step(u), fixed.step(u)
+        assert plant.F.coefficients() == tuple(coefs)
+        assert np.array_equal(res.state, expected.state) and res.truth == expected.truth
+        g = plant.F.gradient(x)
+        assert np.array_equal(g, fixed.F.gradient(x))
+    # The coefficients moved: the drift changes the plant over time.
+    assert abs(plant.F.coefficients()[2] - 0.2) > 0.05
+    # A drift of zero amplitude is the plant without drift, bit for bit (and the default).
+    still = make_plant(PlantSettings(model='paper', x0=(0.5, -0.5, 0.5),
+                                     F=UnknownDynamicsSettings(
+                                         terms=terms, drift=((0.0, 0.05, 0.3),) * 3)))
+    plain = make_plant(PlantSettings(model='paper', x0=(0.5, -0.5, 0.5),
+                                     F=UnknownDynamicsSettings(terms=terms)))
+    assert not plain.F.drifting and plain.F.coefficients() == (0.5, 0.3, 0.2)
+    for k in range(60):
+        u = (0.3, -0.2, 0.1 * k)
+        a, b = still.step(u), plain.step(u)
+        assert np.array_equal(a.state, b.state) and a.truth == b.truth
+
+
+def test_drift_of_f_is_validated():
+    terms = (Term('sin', 0.5, 1), Term('const', 0.1))
+    with pytest.raises(SettingsError, match='one .* triple per term'):
+        UnknownDynamicsSettings(terms=terms, drift=((0.5, 0.01, 0.0),))
+    with pytest.raises(SettingsError, match='relative_amplitude'):
+        UnknownDynamicsSettings(terms=terms, drift=((11.0, 0.01, 0.0), (0.1, 0.01, 0.0)))
+    with pytest.raises(SettingsError, match='frequency_hz'):
+        UnknownDynamicsSettings(terms=terms, drift=((1.0, -0.01, 0.0), (0.1, 0.01, 0.0)))
+    with pytest.raises(SettingsError, match='finite numbers'):
+        UnknownDynamicsSettings(terms=terms, drift=((1.0, math.nan, 0.0), (0.1, 0.01, 0.0)))
+    s = from_mapping(PlantSettings, {'F': {'terms': [{'kind': 'const', 'coef': 1}],
+                                           'drift': [[0.5, 0.01, 1]]}})
+    assert s.F.drift == ((0.5, 0.01, 1.0),)

@@ -16,8 +16,9 @@ Controllers (:data:`CONTROLLERS`), all on the identical plant, reference, limits
 * ``asmc-t1``, ``asmc-it2``: the adaptive fuzzy SMCs as the literature builds them
   (:mod:`t3mpc_ros.core.adaptive_smc`: Lyapunov adaptive law, robust term, boundary layer).
 
-On the uncertainty family (:data:`UNCERTAINTY`: the chaotic scenario with measurement noise
-or a slow drift of d) the estimators run against each other (:data:`UNCERTAINTY_CONTROLLERS`).
+On the uncertainty family (:data:`UNCERTAINTY`: the chaotic scenario with measurement noise,
+a slow drift of d or a slow drift of F's coefficients) the estimators run against each
+other (:data:`UNCERTAINTY_CONTROLLERS`).
 
 Seeds (:func:`seeded_mapping`).  Seed n draws, from ``numpy.random.default_rng((SALT, n))``:
 an offset of the initial state (uniform in +-0.5 per chained state in paper mode; +-0.1 m,
@@ -75,13 +76,19 @@ PREVIEWED = ('smc-t1-pv', 'smc-it2-pv')
 #: The comparison's scenarios: the paper's three (paper mode) and two robot-mode ones.
 SCENARIOS = ('unconstrained', 'constrained_pulse', 'chaotic', 'robot_feasible', 'robot_chaotic')
 #: The uncertainty family, where the paper's case for type 3 lies: name -> (base scenario,
-#: measurement noise std on every chained state, amplitude of a slow drift of d).  The drift
-#: is a sinusoid of period DRIFT_PERIOD_S (a quarter period per 25 s run) whose phase the
-#: seed draws, so its direction and shape differ between seeds.
-UNCERTAINTY = {'chaotic_noise_0.02': ('chaotic', 0.02, 0.0),
-               'chaotic_noise_0.1': ('chaotic', 0.1, 0.0),
-               'chaotic_drift_0.5': ('chaotic', 0.0, 0.5),
-               'chaotic_drift_2': ('chaotic', 0.0, 2.0)}
+#: measurement noise std on every chained state, amplitude of a slow drift of d, relative
+#: amplitude of a slow drift of F's coefficients).  A drift of d is a sinusoid of period
+#: DRIFT_PERIOD_S (a quarter period per 25 s run) whose phase the seed draws, so its
+#: direction and shape differ between seeds.  A drift of F moves every term's coefficient
+#: c to c (1 + a sin(2 pi t / DRIFT_PERIOD_S + p)), with a phase p per term that the seed
+#: draws (:func:`seeded_mapping`): the shape of F changes over a run, not only its scale.
+UNCERTAINTY = {'chaotic_noise_0.02': ('chaotic', 0.02, 0.0, 0.0),
+               'chaotic_noise_0.1': ('chaotic', 0.1, 0.0, 0.0),
+               'chaotic_drift_0.5': ('chaotic', 0.0, 0.5, 0.0),
+               'chaotic_drift_2': ('chaotic', 0.0, 2.0, 0.0),
+               'chaotic_fdrift_0.25': ('chaotic', 0.0, 0.0, 0.25),
+               'chaotic_fdrift_0.5': ('chaotic', 0.0, 0.0, 0.5),
+               'chaotic_fdrift_1': ('chaotic', 0.0, 0.0, 1.0)}
 DRIFT_PERIOD_S = 100.0
 #: What runs on the uncertainty family: the estimators against each other (and none).
 UNCERTAINTY_CONTROLLERS = ('mpc-t3', 'mpc-it2', 'mpc-t1', 'mpc-none')
@@ -113,6 +120,9 @@ SMC_KIND = {'smc-t1': 't1', 'smc-it2': 'it2', 'smc-t1-pv': 't1', 'smc-it2-pv': '
             'asmc-t1': 't1', 'asmc-it2': 't1'}
 #: Stream of the measurement noise in default_rng((SALT, NOISE_STREAM, seed)).
 NOISE_STREAM = 7
+#: Stream of the phases of F's drift in default_rng((SALT, F_DRIFT_STREAM, seed)): its own,
+#: so that a scenario without a drift of F draws what it drew before there was one.
+F_DRIFT_STREAM = 8
 
 
 # ------------------------------------------------------------------------------ scenarios
@@ -138,6 +148,12 @@ def seeded_mapping(data: Mapping[str, Any], seed: int) -> Dict[str, Any]:
     d['noise_std'] = NOISE_STD[model]
     d['seed'] = int(seed)
     plant['d'] = d
+    f = plant.get('F') or {}
+    if f.get('drift'):
+        phases = np.random.default_rng((SALT, F_DRIFT_STREAM, int(seed))).uniform(
+            0.0, 2.0 * math.pi, len(f['drift']))
+        plant['F'] = dict(f, drift=[[float(a), float(fr), float(p)]
+                                    for (a, fr, _), p in zip(f['drift'], phases)])
     out['plant'] = plant
     return out
 
@@ -163,13 +179,14 @@ def family_mapping(name: str, base: Mapping[str, Any]) -> Dict[str, Any]:
 
     :param name: a key of :data:`UNCERTAINTY`.
     :param base: the base scenario's mapping (as read from its YAML file).
-    :returns: the base with its name, a slow drift sinusoid added to d, and the key
-        ``measurement_noise`` (read by :func:`run`, not by the scenario loader).
+    :returns: the base with its name, a slow drift sinusoid added to d or a drift of every
+        coefficient of F (``plant.F.drift``, its phases drawn by :func:`seeded_mapping`),
+        and the key ``measurement_noise`` (read by :func:`run`, not by the scenario loader).
     """
     if name not in UNCERTAINTY:
         raise ValueError('unknown uncertainty scenario {!r}; known: {}'.format(
             name, ', '.join(UNCERTAINTY)))
-    _, noise, drift = UNCERTAINTY[name]
+    _, noise, drift, f_drift = UNCERTAINTY[name]
     out = json_copy(base)
     out['name'] = name
     out['description'] = '{} with measurement noise std {} and a drift of d of {}'.format(
@@ -178,6 +195,11 @@ def family_mapping(name: str, base: Mapping[str, Any]) -> Dict[str, Any]:
         plant = out.setdefault('plant', {})
         d = plant.setdefault('d', {})
         d['sinusoids'] = list(d.get('sinusoids', ())) + [[drift, 1.0 / DRIFT_PERIOD_S, 0.0]]
+    if f_drift > 0.0:
+        out['description'] += ' and a relative drift of the coefficients of F of {}'.format(
+            f_drift)
+        f = out.setdefault('plant', {}).setdefault('F', {})
+        f['drift'] = [[f_drift, 1.0 / DRIFT_PERIOD_S, 0.0] for _ in f.get('terms', ())]
     out['measurement_noise'] = float(noise)
     return out
 

@@ -5,8 +5,9 @@ The chained form of the paper, eqs. (1) and (21), is::
 
     z1' = u1,   z2' = u2,   z3' = F(z) + z2 u1 + d(t)
 
-with an unknown nonlinearity ``F`` (:class:`UnknownDynamics`, a sum of simple terms) and a
-perturbation ``d`` (:class:`Disturbance`: constant + sinusoids + sample-held white noise).
+with an unknown nonlinearity ``F`` (:class:`UnknownDynamics`, a sum of simple terms whose
+coefficients may drift, held over each sample) and a perturbation ``d``
+(:class:`Disturbance`: constant + sinusoids + sample-held white noise).
 
 Three plants share that unknown part (ERRATA sections 2 and 3):
 
@@ -230,6 +231,8 @@ class Plant:
         """F(z) + d(t) at the current state and time."""
         z = self._chained(self._x)
         t = self.t
+        if self.F.drifting:
+            self.F.set_time(t)
         return self.F.fast3(*z) + self.d.fast_smooth(t) + self.d.noise(self._k)
 
     # -- integration -------------------------------------------------------------------------
@@ -273,6 +276,9 @@ class Plant:
         t0 = k * self.T
         noise = self.d.noise(k)
         x = self._x
+        if self.F.drifting:
+            # F's coefficients of this sample, held over it (the integrator reads them).
+            self.F.set_time(t0)
         truth = self.F.fast3(*self._chained(x)) + self.d.fast_smooth(t0) + noise
         try:
             x = self._integrate(t0, x, uu, noise)

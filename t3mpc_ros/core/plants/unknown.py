@@ -1,14 +1,15 @@
 """
 The plants' unknown part: the nonlinearity F(z) and the perturbation d(t).
 
-F is a sum of simple terms (:class:`UnknownDynamics`), d a constant, sinusoids and
-sample-held white noise (:class:`Disturbance`).
+F is a sum of simple terms (:class:`UnknownDynamics`) whose coefficients may drift in time
+(a sinusoid per term, held over each sample), d a constant, sinusoids and sample-held white
+noise (:class:`Disturbance`).
 """
 
 from dataclasses import dataclass
 import math
 import numbers
-from typing import Any, Dict, Mapping, Sequence, Tuple
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -25,6 +26,11 @@ MAX_D_AMPLITUDE = 100.0
 
 
 MAX_D_FREQUENCY = 1.0e3
+
+
+#: Largest relative amplitude of a coefficient's drift (10: the coefficient moves within
+#: -9 c .. 11 c, far beyond any level the comparison uses).
+MAX_DRIFT = 10.0
 
 
 # Samples of white noise drawn at once per (seed, block) stream; one Generator per block.
@@ -74,9 +80,14 @@ class UnknownDynamicsSettings:
 
     :param terms: tuple of :class:`Term`, or of mappings ``{kind, coef, i, j}`` (from YAML),
         converted on construction.  Empty means F = 0.
+    :param drift: empty (the coefficients are constant), or one (relative amplitude a,
+        frequency_hz f, phase_rad p) triple per term: term j's coefficient over the sample
+        that starts at t is c_j (1 + a_j sin(2 pi f_j t + p_j)), |a| <= 10,
+        0 <= f <= 1000.  Offline studies only (the nodes' ``F.terms`` carries no drift).
     """
 
     terms: tuple = ()
+    drift: tuple = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.terms, (str, bytes, Mapping)) or not isinstance(
@@ -99,6 +110,19 @@ class UnknownDynamicsSettings:
             else:
                 fail(self, where, term, 'a Term or a mapping {kind, coef, i, j}')
         object.__setattr__(self, 'terms', tuple(converted))
+        if isinstance(self.drift, (str, bytes, Mapping)) or not isinstance(
+                self.drift, (Sequence, np.ndarray)) or len(self.drift) not in (
+                    0, len(converted)):
+            fail(self, 'drift', self.drift, 'empty or one (relative_amplitude, frequency_hz, '
+                 'phase_rad) triple per term ({} terms)'.format(len(converted)))
+        triples = []
+        for n, triple in enumerate(self.drift):
+            amp, freq, phase = require_vector(self, 'drift[{}]'.format(n), triple, 3)
+            if not (abs(amp) <= MAX_DRIFT and 0.0 <= freq <= MAX_D_FREQUENCY):
+                fail(self, 'drift[{}]'.format(n), triple, 'a triple with |relative_amplitude| '
+                     '<= {} and frequency_hz in [0, {}]'.format(MAX_DRIFT, MAX_D_FREQUENCY))
+            triples.append((amp, freq, phase))
+        object.__setattr__(self, 'drift', tuple(triples))
 
 
 _KIND_CODE = {kind: n for n, kind in enumerate(TERM_KINDS)}
@@ -109,7 +133,7 @@ _TERM_CODE = {'const': '{c!r}', 'linear': '{c!r} * x{i}', 'sin': '{c!r} * sin(x{
               'prod': '{c!r} * x{i} * x{j}'}
 
 
-def _compile_sum(args: str, first: str, terms) -> Any:
+def _compile_sum(args: str, first: str, terms, names: Optional[Dict[str, Any]] = None) -> Any:
     """
     Return ``lambda args: (((first + t1) + t2) + ...)``, the terms as Python source.
 
@@ -117,28 +141,66 @@ def _compile_sum(args: str, first: str, terms) -> Any:
     dispatches on their kind costs several times the arithmetic.  The source is built only
     from validated settings (floats written with repr, which reads back exactly, and
     integer indices), so the compiled sum adds the same products in the same order as the
-    loop it replaces: the same value to the last bit.
+    loop it replaces: the same value to the last bit.  ``names``: further globals of the
+    lambda (a drifting F's list of coefficients).
     """
     body = first
     for term in terms:
         body = '({} + {})'.format(body, term)
-    return eval('lambda {}: {}'.format(args, body), {'sin': math.sin, 'cos': math.cos})
+    return eval('lambda {}: {}'.format(args, body),
+                dict(names or {}, sin=math.sin, cos=math.cos))
 
 
 class UnknownDynamics:
     """
     The unknown nonlinearity F(x) of the chained form, a sum of :class:`Term`.
 
+    Without drift F is fixed.  With ``settings.drift`` the coefficients are those of the
+    last :meth:`set_time` (the plants call it at the start of every sample, so a
+    coefficient is held over the sample, like the noise of d); before any call they are the
+    values at t = 0.
+
     :param settings: :class:`UnknownDynamicsSettings`.
     """
 
     def __init__(self, settings: UnknownDynamicsSettings = UnknownDynamicsSettings()) -> None:
         self.settings = settings
+        #: True when the coefficients drift (the plants then call :meth:`set_time`).
+        self.drifting = bool(settings.drift)
+        self._base = [t.coef for t in settings.terms]
+        self._drift = [(a, 2.0 * math.pi * f, p) for a, f, p in settings.drift]
         # (code, coef, i0, j0) with 0-based indices, for a tight evaluation loop.
         self._terms = [(_KIND_CODE[t.kind], t.coef, t.i - 1, t.j - 1) for t in settings.terms]
-        #: F(x1, x2, x3) on floats, compiled from the terms (:func:`_compile_sum`).
-        self.fast3 = _compile_sum('x1, x2, x3', '0.0', [
-            _TERM_CODE[t.kind].format(c=t.coef, i=t.i, j=t.j) for t in settings.terms])
+        if not self.drifting:
+            #: F(x1, x2, x3) on floats, compiled from the terms (:func:`_compile_sum`).
+            self.fast3 = _compile_sum('x1, x2, x3', '0.0', [
+                _TERM_CODE[t.kind].format(c=t.coef, i=t.i, j=t.j) for t in settings.terms])
+            return
+        # The coefficients live in one list that set_time rewrites in place, so the
+        # compiled sum (and the plant's integrator, which binds it once) reads the current
+        # ones.
+        self._coef = list(self._base)
+        self.fast3 = _compile_sum('x1, x2, x3, _c=_c', '0.0', [
+            _TERM_CODE[t.kind].replace('{c!r}', '_c[{n}]').format(n=n, i=t.i, j=t.j)
+            for n, t in enumerate(settings.terms)], {'_c': self._coef})
+        self.set_time(0.0)
+
+    def coefficients(self) -> Tuple[float, ...]:
+        """Return the coefficients in force, one per term."""
+        return tuple(c for _, c, _, _ in self._terms)
+
+    def set_time(self, t: float) -> None:
+        """
+        Put the coefficients of time t in force (no effect without drift).
+
+        :param t: time in seconds.
+        """
+        if not self.drifting:
+            return
+        for n, ((a, w, p), c) in enumerate(zip(self._drift, self._base)):
+            self._coef[n] = c * (1.0 + a * math.sin(w * t + p))
+        self._terms = [(code, self._coef[n], i, j)
+                       for n, (code, _, i, j) in enumerate(self._terms)]
 
     def value3(self, x1: float, x2: float, x3: float) -> float:
         """F at (x1, x2, x3) given as floats (the fast path used by the integrators)."""
