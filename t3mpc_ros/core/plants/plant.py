@@ -33,8 +33,8 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from t3mpc_ros.core.delay import InputDelay, MAX_DELAY
-from t3mpc_ros.core.plants.unknown import (Disturbance, DisturbanceSettings, require_vector,
-                                           UnknownDynamics, UnknownDynamicsSettings)
+from t3mpc_ros.core.plants.unknown import (Disturbance, DisturbanceSettings, make_dynamics,
+                                           require_vector, UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import (bounded, fail, from_mapping, require_choice,
                                      require_magnitude, require_ranges, SettingsError)
 #: Caps on magnitudes (docs/errors.md): beyond them a run only overflows.  |x0| [m, or
@@ -165,7 +165,7 @@ class Plant:
         self.T = settings.T
         self._substeps = settings.substeps
         self._h = settings.T / settings.substeps
-        self.F = UnknownDynamics(settings.F)
+        self.F = make_dynamics(settings.F)
         self.d = Disturbance(settings.d, settings.T)
         self._x: Tuple[float, float, float] = settings.x0
         self._k = 0

@@ -155,35 +155,22 @@ class UnknownDynamics:
     """
     The unknown nonlinearity F(x) of the chained form, a sum of :class:`Term`.
 
-    Without drift F is fixed.  With ``settings.drift`` the coefficients are those of the
-    last :meth:`set_time` (the plants call it at the start of every sample, so a
-    coefficient is held over the sample, like the noise of d); before any call they are the
-    values at t = 0.
+    Its coefficients are fixed; :class:`DriftingDynamics` is F with ``settings.drift``
+    (:func:`make_dynamics` picks the one the settings need).
 
     :param settings: :class:`UnknownDynamicsSettings`.
     """
 
+    #: True when the coefficients drift (the plants then call :meth:`set_time`).
+    drifting = False
+
     def __init__(self, settings: UnknownDynamicsSettings = UnknownDynamicsSettings()) -> None:
         self.settings = settings
-        #: True when the coefficients drift (the plants then call :meth:`set_time`).
-        self.drifting = bool(settings.drift)
-        self._base = [t.coef for t in settings.terms]
-        self._drift = [(a, 2.0 * math.pi * f, p) for a, f, p in settings.drift]
         # (code, coef, i0, j0) with 0-based indices, for a tight evaluation loop.
         self._terms = [(_KIND_CODE[t.kind], t.coef, t.i - 1, t.j - 1) for t in settings.terms]
-        if not self.drifting:
-            #: F(x1, x2, x3) on floats, compiled from the terms (:func:`_compile_sum`).
-            self.fast3 = _compile_sum('x1, x2, x3', '0.0', [
-                _TERM_CODE[t.kind].format(c=t.coef, i=t.i, j=t.j) for t in settings.terms])
-            return
-        # The coefficients live in one list that set_time rewrites in place, so the
-        # compiled sum (and the plant's integrator, which binds it once) reads the current
-        # ones.
-        self._coef = list(self._base)
-        self.fast3 = _compile_sum('x1, x2, x3, _c=_c', '0.0', [
-            _TERM_CODE[t.kind].replace('{c!r}', '_c[{n}]').format(n=n, i=t.i, j=t.j)
-            for n, t in enumerate(settings.terms)], {'_c': self._coef})
-        self.set_time(0.0)
+        #: F(x1, x2, x3) on floats, compiled from the terms (:func:`_compile_sum`).
+        self.fast3 = _compile_sum('x1, x2, x3', '0.0', [
+            _TERM_CODE[t.kind].format(c=t.coef, i=t.i, j=t.j) for t in settings.terms])
 
     def coefficients(self) -> Tuple[float, ...]:
         """Return the coefficients in force, one per term."""
@@ -191,16 +178,10 @@ class UnknownDynamics:
 
     def set_time(self, t: float) -> None:
         """
-        Put the coefficients of time t in force (no effect without drift).
+        Put the coefficients of time t in force (fixed coefficients: nothing to do).
 
         :param t: time in seconds.
         """
-        if not self.drifting:
-            return
-        for n, ((a, w, p), c) in enumerate(zip(self._drift, self._base)):
-            self._coef[n] = c * (1.0 + a * math.sin(w * t + p))
-        self._terms = [(code, self._coef[n], i, j)
-                       for n, (code, _, i, j) in enumerate(self._terms)]
 
     def value3(self, x1: float, x2: float, x3: float) -> float:
         """F at (x1, x2, x3) given as floats (the fast path used by the integrators)."""
@@ -254,6 +235,51 @@ class UnknownDynamics:
                 g[i] += c * xv[j]
                 g[j] += c * xv[i]
         return g
+
+
+class DriftingDynamics(UnknownDynamics):
+    """
+    F whose coefficients drift: term j's is c_j (1 + a_j sin(2 pi f_j t + p_j)).
+
+    The coefficients are those of the last :meth:`set_time` (the plants call it at the
+    start of every sample, so a coefficient is held over the sample, like the noise of d);
+    before any call they are the values at t = 0.
+
+    :param settings: :class:`UnknownDynamicsSettings` with a non-empty ``drift``.
+    """
+
+    drifting = True
+
+    def __init__(self, settings: UnknownDynamicsSettings) -> None:
+        super().__init__(settings)
+        if not settings.drift:
+            raise ValueError('DriftingDynamics: settings.drift is empty (use UnknownDynamics)')
+        self._base = [t.coef for t in settings.terms]
+        self._drift = [(a, 2.0 * math.pi * f, p) for a, f, p in settings.drift]
+        # The coefficients live in one list that set_time rewrites in place, so the
+        # compiled sum (and the plant's integrator, which binds it once) reads the current
+        # ones.
+        self._coef = list(self._base)
+        self.fast3 = _compile_sum('x1, x2, x3, _c=_c', '0.0', [
+            _TERM_CODE[t.kind].replace('{c!r}', '_c[{n}]').format(n=n, i=t.i, j=t.j)
+            for n, t in enumerate(settings.terms)], {'_c': self._coef})
+        self.set_time(0.0)
+
+    def set_time(self, t: float) -> None:
+        """
+        Put the coefficients of time t in force.
+
+        :param t: time in seconds.
+        """
+        for n, ((a, w, p), c) in enumerate(zip(self._drift, self._base)):
+            self._coef[n] = c * (1.0 + a * math.sin(w * t + p))
+        self._terms = [(code, self._coef[n], i, j)
+                       for n, (code, _, i, j) in enumerate(self._terms)]
+
+
+def make_dynamics(settings: UnknownDynamicsSettings) -> UnknownDynamics:
+    """Return F for its settings: :class:`DriftingDynamics` with a drift, else fixed."""
+    return DriftingDynamics(settings) if settings.drift else UnknownDynamics(settings)
 
 
 @dataclass(frozen=True)
