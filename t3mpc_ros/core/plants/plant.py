@@ -5,8 +5,9 @@ The chained form of the paper, eqs. (1) and (21), is::
 
     z1' = u1,   z2' = u2,   z3' = F(z) + z2 u1 + d(t)
 
-with an unknown nonlinearity ``F`` (:class:`UnknownDynamics`, a sum of simple terms) and a
-perturbation ``d`` (:class:`Disturbance`: constant + sinusoids + sample-held white noise).
+with an unknown nonlinearity ``F`` (:class:`UnknownDynamics`, a sum of simple terms whose
+coefficients may drift, held over each sample) and a perturbation ``d``
+(:class:`Disturbance`: constant + sinusoids + sample-held white noise).
 
 Three plants share that unknown part (ERRATA sections 2 and 3):
 
@@ -32,8 +33,8 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from t3mpc_ros.core.delay import InputDelay, MAX_DELAY
-from t3mpc_ros.core.plants.unknown import (Disturbance, DisturbanceSettings, require_vector,
-                                           UnknownDynamics, UnknownDynamicsSettings)
+from t3mpc_ros.core.plants.unknown import (Disturbance, DisturbanceSettings, make_dynamics,
+                                           require_vector, UnknownDynamicsSettings)
 from t3mpc_ros.core.settings import (bounded, fail, from_mapping, require_choice,
                                      require_magnitude, require_ranges, SettingsError)
 #: Caps on magnitudes (docs/errors.md): beyond them a run only overflows.  |x0| [m, or
@@ -164,7 +165,7 @@ class Plant:
         self.T = settings.T
         self._substeps = settings.substeps
         self._h = settings.T / settings.substeps
-        self.F = UnknownDynamics(settings.F)
+        self.F = make_dynamics(settings.F)
         self.d = Disturbance(settings.d, settings.T)
         self._x: Tuple[float, float, float] = settings.x0
         self._k = 0
@@ -230,6 +231,8 @@ class Plant:
         """F(z) + d(t) at the current state and time."""
         z = self._chained(self._x)
         t = self.t
+        if self.F.drifting:
+            self.F.set_time(t)
         return self.F.fast3(*z) + self.d.fast_smooth(t) + self.d.noise(self._k)
 
     # -- integration -------------------------------------------------------------------------
@@ -273,6 +276,9 @@ class Plant:
         t0 = k * self.T
         noise = self.d.noise(k)
         x = self._x
+        if self.F.drifting:
+            # F's coefficients of this sample, held over it (the integrator reads them).
+            self.F.set_time(t0)
         truth = self.F.fast3(*self._chained(x)) + self.d.fast_smooth(t0) + noise
         try:
             x = self._integrate(t0, x, uu, noise)
