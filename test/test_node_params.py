@@ -144,7 +144,9 @@ def test_bad_value_is_rejected_with_reason_and_nothing_changes(demo, client, nam
 def test_a_rejected_value_names_the_parameter_that_was_set(demo, client):
     # The cross-check's rule reads after u_min; setting u_max must still name u_max first.
     result = client.set_one('u_max', -2.0)
-    assert not result.successful and result.reason.startswith('u_max: ')
+    assert not result.successful
+    assert result.reason == 'u_max = -2.0 rejected: u_min = -2.0 must be < u_max = -2.0', \
+        result.reason
 
 
 def test_use_sim_time_is_fixed_at_start_up(demo, client):

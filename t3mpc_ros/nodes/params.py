@@ -23,7 +23,12 @@ range; the on-set callback then checks the rest (finiteness, choices, element ra
 validator) and the cross-check on the proposed set (the values accepted so far, staged ones
 included, with the proposed change).  A rejection returns the reason and leaves everything
 unchanged.  An accepted change is *staged*: :attr:`ParamStore.values` changes only when the
-node calls :meth:`ParamStore.apply_pending` at the start of a control step.
+node calls :meth:`ParamStore.apply_pending` at the start of a control step.  Every rejection
+names the parameter: ours as ``name = value ...``, rclpy's read-only and range ones too
+(rclpy's wrong-type one does not: ``ros2 param set`` / ``load`` print the name beside it).
+
+A pre-set callback gives back the doubles that ``ros2 param load`` / ``set`` turn into text
+(``1e-05``, ``inf``; :mod:`t3mpc_ros.nodes.param_text`), so a ``ros2 param dump`` loads.
 """
 
 import array
@@ -39,6 +44,8 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+
+from t3mpc_ros.nodes.param_text import numbers_from_text
 
 #: A validator or cross-check returns the reason for rejecting, or None to accept.
 Reason = Optional[str]
@@ -391,7 +398,23 @@ class ParamStore:
             self._pending.clear()
         return {name for name, value in self._values.items() if old[name] != value}
 
-    # The two callbacks below are registered on the node before any parameter is declared.
+    # The callbacks below are registered on the node before any parameter is declared.
+
+    def _from_text(self, parameters: List[Parameter]) -> List[Parameter]:
+        """Pre-set: give back the doubles that rclpy's re-parsing turned into text."""
+        out = []
+        for parameter in parameters:
+            spec = self.specs.get(parameter.name)
+            numbers = None if spec is None or parameter.type_ not in (
+                Parameter.Type.STRING, Parameter.Type.STRING_ARRAY) else \
+                numbers_from_text(spec.type_name, parameter.value)
+            if numbers is None:
+                out.append(parameter)
+                continue
+            kind = Parameter.Type.DOUBLE if spec.kind is _DOUBLE else \
+                Parameter.Type.DOUBLE_ARRAY
+            out.append(Parameter(parameter.name, kind, _declared_value(numbers)))
+        return out
 
     def _on_set(self, parameters: List[Parameter]) -> SetParametersResult:
         """Check proposed values (rclpy already checked type, read_only and ranges)."""
@@ -418,9 +441,10 @@ class ParamStore:
             proposed.update((p.name, _freeze(p.value)) for p in ours)
             reason = self._cross_check(proposed)
             if reason is not None:
-                # Name what was set first: the rule may be phrased after its other side
-                # (setting mpc.u_max below mpc.u_min reads 'u_min ... must be < u_max').
-                return self._reject('{}: {}'.format(', '.join(p.name for p in ours), reason))
+                # Name what was set, with its value, first: the rule may be phrased after
+                # its other side (mpc.u_max = [-1.0, ...] breaks 'u_min <= 0 <= u_max').
+                return self._reject('{} rejected: {}'.format(', '.join(
+                    '{} = {}'.format(p.name, _format(_freeze(p.value))) for p in ours), reason))
         return SetParametersResult(successful=True)
 
     def _on_accepted(self, parameters: List[Parameter]) -> None:
@@ -498,6 +522,9 @@ def declare_parameters(node: Node, specs: Iterable[ParamSpec],
         allowed.
     """
     store = ParamStore(node, list(specs), cross_check)
+    # rclpy hands every pre-set callback the original list and joins their results, so a
+    # node registers this one only (no node here registers another).
+    node.add_pre_set_parameters_callback(store._from_text)
     node.add_on_set_parameters_callback(store._on_set)
     node.add_post_set_parameters_callback(store._on_accepted)
     store._declare(node)
