@@ -5,7 +5,8 @@ The package's shape, measured with ast: sizes, private names, import cycles, exe
 * no module imports a private name (``_x``) of another module;
 * no import cycle among the package's modules, imports inside functions included;
 * every executable of setup.py answers a bad flag with one line on stderr and exit 2, and
-  ``--help`` with exit 0 (benchmark's subcommands too).
+  ``--help`` with exit 0 (benchmark's subcommands too); the nodes the same inside
+  ``--ros-args`` (what rcl reads), and the fleet process bringup starts.
 """
 
 import ast
@@ -168,3 +169,37 @@ def test_every_executable_answers_help_with_exit_0(command):
     proc = _run(command, '--help')
     assert proc.returncode == 0, (proc.returncode, proc.stderr)
     assert 'usage' in proc.stdout.lower(), proc.stdout
+
+
+# Nodes: also what rcl reads (inside --ros-args), and the fleet process bringup starts.
+NODE_COMMANDS = sorted(name for name, target in EXECUTABLES.items()
+                       if target.startswith('t3mpc_ros.nodes.'))
+
+
+@pytest.mark.parametrize('command', NODE_COMMANDS)
+def test_a_node_refuses_a_bad_ros_argument_in_one_line_with_exit_2(command):
+    # rcl would end in an UnknownROSArgsError traceback inside rclpy.init.
+    proc = _run([command], '--ros-args', '--no-such-flag')
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert len(lines) == 1 and '--no-such-flag' in lines[0], proc.stderr
+    assert 'Traceback' not in proc.stderr
+
+
+@pytest.mark.parametrize('command', NODE_COMMANDS)
+def test_a_node_answers_help_inside_ros_args_too(command):
+    proc = _run([command], '--ros-args', '--help')
+    assert proc.returncode == 0, (proc.returncode, proc.stderr)
+    assert proc.stdout.startswith('usage: ros2 run t3mpc_ros {} '.format(command)), proc.stdout
+    assert 'Traceback' not in proc.stderr
+
+
+def test_the_fleet_process_answers_help_and_refuses_a_bad_flag():
+    fleet = [sys.executable, '-m', 't3mpc_ros.nodes.fleet']
+    proc = subprocess.run(fleet + ['--help'], env=child_env(), capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and proc.stdout.startswith('usage: fleet KIND'), proc
+    proc = subprocess.run(fleet + ['--no-such-flag'], env=child_env(), capture_output=True,
+                          text=True, timeout=120)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and '--no-such-flag' in lines[0], proc

@@ -8,6 +8,7 @@ from typing import Dict, List, Optional, Tuple
 
 from t3mpc_ros.core.scenario import Scenario
 from t3mpc_ros.link import load_key, robot_key
+from t3mpc_ros.nodes.fleet import KINDS
 from t3mpc_ros.nodes.scenario_params import node_parameters
 import yaml
 
@@ -165,7 +166,7 @@ def add_patrol_key(files: Dict[str, Dict[str, Path]], key_file: Path) -> None:
             yaml.safe_dump(data, handle, default_flow_style=None, sort_keys=True)
 
 
-NODES = ('reference', 'estimator', 'controller', 'plant')
+NODES = KINDS       # the nodes of one robot, the plant last (nodes/fleet.py's table)
 
 
 WAITED_SUBSCRIBERS = ('estimator', 'controller', 'bringup_monitor')

@@ -466,18 +466,11 @@ def _spin_for(executor, seconds: float) -> None:
 
 def _compose(context, executor, spaces, files, names=NODES):
     """Create the given nodes of every robot in this process (``--single-process``)."""
-    from t3mpc_ros.nodes.controller import ControllerNode
-    from t3mpc_ros.nodes.estimator import EstimatorNode
-    from t3mpc_ros.nodes.plant import PlantNode
-    from t3mpc_ros.nodes.reference import ReferenceNode
-    from t3mpc_ros.nodes.serial_bridge import SerialBridgeNode
-    classes = {'reference': ReferenceNode, 'estimator': EstimatorNode,
-               'controller': ControllerNode, 'plant': PlantNode,
-               'serial_bridge': SerialBridgeNode}
+    from t3mpc_ros.nodes.fleet import node_class
     nodes = []
     for ns in spaces:
         for name in names:
-            node = classes[name](name, context=context, cli_args=[
+            node = node_class(name)(name, context=context, cli_args=[
                 '--ros-args', '-r', '__ns:=' + (ns or '/'), '--params-file',
                 str(files[ns][name])], use_global_arguments=False)
             executor.add_node(node)

@@ -19,28 +19,29 @@ so, against 26-40 % in four processes (docs/realtime.md).  Bad arguments: one li
 code 2.
 """
 
+import importlib
 import sys
 from typing import List, Optional
 
-from t3mpc_ros.nodes.common import EXIT_BAD_INPUT, run_nodes
+from t3mpc_ros.cli.errors import EXIT_BAD_INPUT, EXIT_OK
 
+#: The node kinds of one robot, in the order bringup starts them (the plant last), and the
+#: one table of their classes (module, class), which bringup's composition uses too.
 KINDS = ('reference', 'estimator', 'controller', 'plant')
+CLASSES = {'reference': ('t3mpc_ros.nodes.reference', 'ReferenceNode'),
+           'estimator': ('t3mpc_ros.nodes.estimator', 'EstimatorNode'),
+           'controller': ('t3mpc_ros.nodes.controller', 'ControllerNode'),
+           'plant': ('t3mpc_ros.nodes.plant', 'PlantNode'),
+           'serial_bridge': ('t3mpc_ros.nodes.serial_bridge', 'SerialBridgeNode')}
 ROBOT = 'robot'
+USAGE = ('usage: fleet KIND NS=PARAMS_FILE [NS=PARAMS_FILE ...] or fleet robot NS '
+         'KIND=PARAMS_FILE [KIND=PARAMS_FILE ...], with KIND one of {}'.format(', '.join(KINDS)))
 
 
 def node_class(kind: str):
     """Return the node class of a kind (imported on demand: a process needs one kind)."""
-    if kind == 'reference':
-        from t3mpc_ros.nodes.reference import ReferenceNode
-        return ReferenceNode
-    if kind == 'estimator':
-        from t3mpc_ros.nodes.estimator import EstimatorNode
-        return EstimatorNode
-    if kind == 'controller':
-        from t3mpc_ros.nodes.controller import ControllerNode
-        return ControllerNode
-    from t3mpc_ros.nodes.plant import PlantNode
-    return PlantNode
+    module, name = CLASSES[kind]
+    return getattr(importlib.import_module(module), name)
 
 
 def _factory(cls, kind: str, ns: str, path: str):
@@ -51,15 +52,17 @@ def _factory(cls, kind: str, ns: str, path: str):
 
 
 def _usage(argv: List[str]) -> int:
-    print('fleet: usage: fleet KIND NS=PARAMS_FILE [NS=PARAMS_FILE ...] or fleet robot NS '
-          'KIND=PARAMS_FILE [KIND=PARAMS_FILE ...], with KIND one of {}; got {}'.format(
-              ', '.join(KINDS), ' '.join(argv) or 'nothing'), file=sys.stderr)
+    print('fleet: {}; got {}'.format(USAGE, ' '.join(argv) or 'nothing'), file=sys.stderr)
     return EXIT_BAD_INPUT
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Run one kind's nodes for the robots given, or one robot's nodes; return the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if '--help' in argv or '-h' in argv:
+        print(USAGE)
+        return EXIT_OK
+    from t3mpc_ros.nodes.common import run_nodes    # rclpy: only for a process that runs
     if len(argv) >= 3 and argv[0] == ROBOT and '=' not in argv[1] and \
             all('=' in item for item in argv[2:]):
         ns, entries = argv[1], [item.split('=', 1) for item in argv[2:]]

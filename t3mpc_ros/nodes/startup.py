@@ -25,7 +25,9 @@ import re
 import sys
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.logging import get_logger
+from rclpy.utilities import remove_ros_args
 
 from t3mpc_ros.cli.errors import EXIT_BAD_INPUT, EXIT_OK, InputError
 from t3mpc_ros.cli.files import load_yaml
@@ -201,6 +203,19 @@ def startup_problem(node: str, declared: Iterable[str], argv: Sequence[str]) -> 
     return None
 
 
+def ros_args_problem(argv: Sequence[str]) -> Optional[str]:
+    """Return what rcl refuses in the ``--ros-args`` sections (one line), or None."""
+    try:
+        remove_ros_args(list(argv))
+    except rclpy_implementation.UnknownROSArgsError as err:
+        return 'unknown ROS argument(s) {}'.format(err)
+    except rclpy_implementation.RCLInvalidROSArgsError as err:
+        # rcl's text ends in the C source position ('..., at .../arguments.c:356').
+        text = str(err).split(', at ')[0].replace('Failed to parse ROS arguments: ', '')
+        return 'bad ROS arguments: {}'.format(text)
+    return None
+
+
 def node_usage(node: str, specs: Sequence[Any]) -> str:
     """Return a node's ``--help``: how to start it and its parameters with their defaults."""
     lines = ['usage: ros2 run t3mpc_ros {} [--ros-args [-r __ns:=NS] [-p NAME:=VALUE ...] '
@@ -228,18 +243,25 @@ def check_startup(node: str, specs: Iterable[Any], args: Optional[List[str]] = N
     argv = list(sys.argv if args is None else args)
     specs = list(specs)
     # rclpy ignores what is outside --ros-args, so `controller --help` or a misspelt flag
-    # would start the node silently: answer --help with the usage, refuse anything else.
-    extra = _split_args(argv[1:])[1]
-    if '--help' in extra or '-h' in extra:
+    # would start the node silently: answer --help (also inside --ros-args, where rcl
+    # would end in a traceback) with the usage, refuse anything else.
+    if '--help' in argv[1:] or '-h' in argv[1:]:
         print(node_usage(node, specs))
         raise SystemExit(EXIT_OK)
+    extra = _split_args(argv[1:])[1]
     if extra:
-        print('{}: unknown argument {!r}: a node takes ROS arguments only (--ros-args -p '
-              'NAME:=VALUE, --params-file FILE; see {} --help)'.format(node, extra[0], node),
-              file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _refuse(node, 'unknown argument {!r}'.format(extra[0]))
     problem = startup_problem(node, (s.name for s in specs), argv)
-    if problem is None:
-        return None
-    get_logger(node).fatal('cannot start: {}'.format(problem))
+    if problem is not None:
+        get_logger(node).fatal('cannot start: {}'.format(problem))
+        return EXIT_BAD_INPUT
+    # What rcl itself refuses (an unknown flag inside --ros-args), before rclpy.init turns
+    # it into a traceback.
+    bad = ros_args_problem(argv)
+    return None if bad is None else _refuse(node, bad)
+
+
+def _refuse(node: str, problem: str) -> int:
+    print('{}: {} (a node takes ROS arguments only: --ros-args -p NAME:=VALUE, --params-file '
+          'FILE; see {} --help)'.format(node, problem, node), file=sys.stderr)
     return EXIT_BAD_INPUT
