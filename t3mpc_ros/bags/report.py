@@ -23,7 +23,7 @@ from t3mpc_ros.core.scenario import (metrics, Scenario, scenario_from_mapping, T
 from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.nodes.layouts import parse_estimate, parse_truth
 from t3mpc_ros.nodes.status import FINAL_KEY, published_counts, status_values
-from t3mpc_ros.output import json_safe
+from t3mpc_ros.output import cell as _cell, json_safe
 import yaml
 
 
@@ -305,18 +305,6 @@ def report_bag(bag, out_dir=None, scenario: Optional[str] = None,
                         encoding='utf-8')
     return {'results': results, 'markdown': markdown, 'result_file': result_file,
             'out_dir': out}
-
-
-def _cell(value: Any, digits: int = 4) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return 'n/a'
-    if isinstance(value, float) and math.isinf(value):
-        return 'inf' if value > 0 else '-inf'
-    if isinstance(value, float):
-        return '{:.{}f}'.format(value, digits)
-    if isinstance(value, (list, tuple)):
-        return '(' + ', '.join(_cell(v, digits) for v in value) + ')'
-    return str(value)
 
 
 def _counter(res: Dict[str, Any], key: str) -> str:

@@ -139,6 +139,7 @@ def _sink_class(out: Optional[Path]):
     from geometry_msgs.msg import Vector3Stamped
     import numpy as np
     from rclpy.node import Node
+    from t3mpc_ros.core.stats import median_p99
     from t3mpc_ros.nodes.common import QOS_DATA
 
     class Sink(Node):
@@ -176,8 +177,8 @@ def _sink_class(out: Optional[Path]):
                 cpu, wall = cpu - self.cpu_start[0], wall - self.cpu_start[1]
             result = {'samples': int(lat.size), 'sink_cpu_share': cpu / wall if wall else 0.0}
             if lat.size:
-                result.update(latency_median_ms=round(float(np.median(lat)), 3),
-                              latency_p99_ms=round(float(np.percentile(lat, 99)), 3),
+                med, p99 = median_p99(lat)
+                result.update(latency_median_ms=round(med, 3), latency_p99_ms=round(p99, 3),
                               latency_max_ms=round(float(lat.max()), 3))
             out.write_text(json.dumps(result), encoding='utf-8')
 

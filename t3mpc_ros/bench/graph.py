@@ -55,6 +55,8 @@ import time
 from typing import Dict, List, Optional
 
 from t3mpc_ros.cli.parser import OneLineParser
+from t3mpc_ros.core.stats import median
+from t3mpc_ros.output import cell
 
 SCENARIO = 'chaotic'
 #: composition -> bringup's options.
@@ -76,47 +78,10 @@ class RunFailed(RuntimeError):
     """A bringup run that did not complete (exit code 1 of the benchmark)."""
 
 
-def _median(values):
-    ordered = sorted(v for v in values if v is not None)
-    n = len(ordered)
-    if not n:
-        return None
-    return ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
-
-
-def _children(pid: int) -> List[int]:
-    """Return the pids of the direct children of pid (every thread's children)."""
-    found = []
-    try:
-        tasks = list(Path('/proc/{}/task'.format(pid)).iterdir())
-    except OSError:
-        return found
-    for task in tasks:
-        try:
-            found += [int(p) for p in (task / 'children').read_text().split()]
-        except OSError:
-            continue
-    return found
-
-
-def rss_kib(pid) -> Optional[int]:
-    """Return the resident size of a process [KiB] (VmRSS of /proc/PID/status), or None."""
-    try:
-        with open('/proc/{}/status'.format(pid), 'r', encoding='ascii') as handle:
-            for line in handle:
-                if line.startswith('VmRSS:'):
-                    return int(line.split()[1])
-    except (OSError, ValueError):
-        return None
-    return None
-
-
 def _label(pid: int) -> Optional[str]:
     """Return the node module a child runs (``t3mpc_ros.nodes.NAME``: NAME), or None."""
-    try:
-        argv = Path('/proc/{}/cmdline'.format(pid)).read_bytes().decode().split('\0')
-    except (OSError, UnicodeDecodeError):
-        return None
+    from t3mpc_ros.graph.proc import command_line
+    argv = command_line(pid) or []
     for i, arg in enumerate(argv):
         if arg.startswith('t3mpc_ros.nodes.'):
             name = arg[len('t3mpc_ros.nodes.'):]
@@ -140,7 +105,7 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
         and, sampling RSS, ``rss``: label -> list of [wall seconds since the start, KiB].
     :raises RunFailed: bringup exited non-zero or wrote no result.
     """
-    from t3mpc_ros.graph.proc import process_cpu_seconds
+    from t3mpc_ros.graph.proc import child_pids, process_cpu_seconds, rss_kib
     from t3mpc_ros.graph.processes import child_env
     cmd = [sys.executable, '-m', 't3mpc_ros.cli.bringup', '--scenario', SCENARIO,
            '--duration', str(duration), '--out', str(out),
@@ -165,7 +130,7 @@ def run_bringup(duration: float, compose: str, out: Path, rss_period: Optional[f
                 if sample_rss:
                     next_rss = now + rss_period
                 for pid, label in [(proc.pid, 'bringup')] + [
-                        (c, _label(c)) for c in _children(proc.pid)]:
+                        (c, _label(c)) for c in child_pids(proc.pid)]:
                     if label is None:
                         continue
                     used += process_cpu_seconds(pid) or 0.0
@@ -331,7 +296,7 @@ def measure(mode: str, out: Path, log=print) -> dict:
         row = {'composition': compose, 'options': COMPOSITIONS[compose], 'runs': each}
         for key in ('wall_s', 'first_sample_s', 'steady_x_real_time', 'ms_per_sample',
                     'cpu_ms_per_sample', 'shutdown_s'):
-            row[key] = _median(r[key] for r in each)
+            row[key] = median(r[key] for r in each)
             row[key + '_range'] = [min(r[key] for r in each), max(r[key] for r in each)] \
                 if all(r[key] is not None for r in each) else None
         rows.append(row)
@@ -360,7 +325,7 @@ def measure(mode: str, out: Path, log=print) -> dict:
 
 
 def _cell(value, digits=2):
-    return 'n/a' if value is None else '{:.{}f}'.format(value, digits)
+    return cell(value, digits)
 
 
 def markdown(report: dict) -> str:

@@ -14,7 +14,9 @@ from typing import List, Optional
 
 from t3mpc_ros.bench.radio import radio_row, radio_run, RADIO_SCENARIOS, radio_table
 from t3mpc_ros.cli.parser import OneLineParser
+from t3mpc_ros.core.stats import median
 from t3mpc_ros.graph.processes import child_env
+from t3mpc_ros.output import cell
 
 STATES = ('x1', 'x2', 'x3')
 DEFAULT_SCENARIOS = ('robot_perturbed', 'robot_chaotic', 'chaotic')
@@ -114,14 +116,6 @@ def realtime_results(scenario: str, robots: int, duration: float, compose: str,
     return results, failure
 
 
-def _median(values):
-    ordered = sorted(values)
-    n = len(ordered)
-    if not n:
-        return None
-    return ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
-
-
 def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -> dict:
     """Return the row of one run: ratios to lockstep, latency, CPU and counts."""
     results = [r for r in results if r.get('rmse_after_settle')]
@@ -144,12 +138,12 @@ def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -
         'scenario': scenario, 'robots': robots,
         'lockstep_rmse_after_settle': base,
         'realtime_rmse_after_settle': [r['rmse_after_settle'] for r in results],
-        'ratio_median': [_median([q[i] for q in ratios if q[i] is not None])
+        'ratio_median': [median([q[i] for q in ratios if q[i] is not None])
                          for i in range(3)],
         'ratio_worst': [max((q[i] for q in ratios if q[i] is not None), default=None)
                         for i in range(3)],
-        'latency_median_ms': _median([s['latency_median_ms'] for s in status
-                                      if 'latency_median_ms' in s]),
+        'latency_median_ms': median([s['latency_median_ms'] for s in status
+                                     if 'latency_median_ms' in s]),
         'latency_p99_ms': max((s['latency_p99_ms'] for s in status if 'latency_p99_ms' in s),
                               default=None),
         'cpu_per_robot': (sum(cpu) / len(cpu)) if cpu else None,
@@ -173,11 +167,7 @@ def summarize(scenario: str, robots: int, results: List[dict], lockstep: dict) -
 
 
 def _cell(value, digits=2):
-    if value is None:
-        return 'n/a'
-    if isinstance(value, float):
-        return '{:.{}f}'.format(value, digits)
-    return str(value)
+    return cell(value, digits)
 
 
 def _percent(share) -> str:

@@ -5,12 +5,13 @@ from typing import Dict, List
 
 import numpy as np
 
+from t3mpc_ros.core.stats import median_p99
+
 
 def stats(seconds) -> Dict[str, float]:
     """Return median and p99 in microseconds of a list of durations in seconds."""
-    a = np.asarray(seconds, float) * 1e6
-    return {'median_us': float(np.median(a)), 'p99_us': float(np.percentile(a, 99)),
-            'n': int(a.size)}
+    median_us, p99_us = median_p99(seconds, 1e6)
+    return {'median_us': median_us, 'p99_us': p99_us, 'n': int(np.size(seconds))}
 
 
 def machine_reference(repeats: int) -> Dict[str, float]:

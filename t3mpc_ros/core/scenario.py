@@ -51,6 +51,7 @@ from t3mpc_ros.core.references import make_reference
 from t3mpc_ros.core.scenario_settings import (DIVERGENCE_ERROR, DIVERGENCE_ERROR_RANGE,  # noqa
                                               ESTIMATORS, MAX_DURATION, MAX_FALLBACK_SHARE,
                                               MODELS, Scenario, scenario_from_mapping)
+from t3mpc_ros.core.stats import median_p99
 
 
 @dataclass
@@ -415,9 +416,8 @@ def metrics(scenario: Scenario, trace: Trace) -> Dict[str, Any]:
         'estimator_rmse': rmse((a['fhat'] - a['truth'])[:, None])[0] if n else math.nan,
         'estimator_rmse_after_settle':
             rmse((a['fhat'] - a['truth'])[after][:, None])[0] if n else math.nan,
-        'compute_median_us': float(np.median(a['compute']) * 1e6) if n else math.nan,
-        'compute_p99_us': float(np.percentile(a['compute'], 99) * 1e6) if n else math.nan,
     }
+    out['compute_median_us'], out['compute_p99_us'] = median_p99(a['compute'], 1e6)
     statuses: Dict[str, int] = {}
     for s in trace.status:
         statuses[s] = statuses.get(s, 0) + 1

@@ -1,6 +1,12 @@
-"""CPU time from /proc: per process, and each node's share of a core over a run."""
+"""
+What /proc says of a process: CPU time, start time, children, resident size, command line.
+
+And each node's share of a core over a run (:class:`CpuMeter`).  The one place that reads
+/proc (bringup and the benchmarks).
+"""
 
 import os
+from pathlib import Path
 import time
 from typing import Dict, List, Optional
 
@@ -23,6 +29,41 @@ def process_cpu_seconds(pid: int) -> Optional[float]:
         return None
     # utime is field 14 of stat(5), stime 15.
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def child_pids(pid: int) -> List[int]:
+    """Return the pids of the direct children of pid (every thread's children)."""
+    found: List[int] = []
+    try:
+        tasks = list(Path('/proc/{}/task'.format(pid)).iterdir())
+    except OSError:
+        return found
+    for task in tasks:
+        try:
+            found += [int(p) for p in (task / 'children').read_text().split()]
+        except OSError:
+            continue
+    return found
+
+
+def rss_kib(pid) -> Optional[int]:
+    """Return the resident size of a process [KiB] (VmRSS of /proc/PID/status), or None."""
+    try:
+        with open('/proc/{}/status'.format(pid), 'r', encoding='ascii') as handle:
+            for line in handle:
+                if line.startswith('VmRSS:'):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def command_line(pid: int) -> Optional[List[str]]:
+    """Return the argv of a process (/proc/PID/cmdline), or None if it cannot be read."""
+    try:
+        return Path('/proc/{}/cmdline'.format(pid)).read_bytes().decode().split('\0')
+    except (OSError, UnicodeDecodeError):
+        return None
 
 
 class CpuMeter:

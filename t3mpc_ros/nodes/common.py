@@ -39,6 +39,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from t3mpc_ros.core.settings import SettingsError
+from t3mpc_ros.core.stats import median_p99
 from t3mpc_ros.nodes.params import ParameterError
 from t3mpc_ros.nodes.startup import node_name_of
 from t3mpc_ros.nodes.status import FINAL_KEY, PUBLISHED_PREFIX, status_values
@@ -452,8 +453,7 @@ class Ring:
         if not kept.size:
             return {}
         kept *= scale
-        stats = (('median', np.median(kept)), ('p99', np.percentile(kept, 99)),
-                 ('max', kept.max()))
+        stats = tuple(zip(('median', 'p99'), median_p99(kept))) + (('max', kept.max()),)
         return {'{}_{}_{}'.format(name, what, unit): round(float(value), digits)
                 for what, value in stats}
 

@@ -12,6 +12,7 @@ from typing import Any, Dict, List, Sequence, Tuple
 import numpy as np
 from t3mpc_ros.core import comparison as cmp
 from t3mpc_ros.core import comparison_stats as cst
+from t3mpc_ros.output import cell
 
 #: Table 3 of the paper (RMSE of x1, x2, x3); the paper does not say on which scenario.
 PUBLISHED = {'smc-t1': (1.3157, 1.0981, 1.5175), 'smc-it2': (1.2871, 0.2107, 0.1289),
@@ -123,11 +124,8 @@ def draw_rows(table: Cells) -> List[Dict[str, Any]]:
 # ------------------------------------------------------------------------------ markdown
 def num(value: float) -> str:
     """Four decimals as in Table 3, or two significant digits below 1e-3."""
-    if not math.isfinite(value):
-        return 'n/a'
-    if value != 0.0 and abs(value) < 1e-3:
-        return '{:.1e}'.format(value)
-    return '{:.4f}'.format(value)
+    # An infinite RMSE (a run that overflowed) is no figure either: n/a, as NaN is.
+    return cell(float(value) if math.isfinite(value) else None, 4, exponent_below=1e-3)
 
 
 def _mark(table: Cells, controller: str, scenario: str, j: int) -> str:
