@@ -113,6 +113,22 @@ def test_compute_is_a_subcommand_and_rejects_bad_arguments(capsys):
     assert 'benchmark compute' in capsys.readouterr().err
 
 
+@pytest.mark.parametrize('flag', ['--json', '--markdown'])
+def test_compute_writes_into_out_like_its_siblings_and_has_no_file_flags(flag, capsys):
+    # One way: --out DIR (compute.json, compute.md), as realtime and graph take.
+    with pytest.raises(SystemExit) as stop:
+        benchmark_cli.main(['compute', flag, 'x'])
+    assert stop.value.code == 2 and flag in capsys.readouterr().err
+
+
+def test_compute_refuses_an_unusable_out_before_running(tmp_path, capsys):
+    occupied = tmp_path / 'a_file'
+    occupied.write_text('')
+    assert benchmark_cli.main(['compute', '--quick', '--out', str(occupied)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith('benchmark compute: --out {}'.format(occupied))
+
+
 @pytest.mark.parametrize('compose, processes', [('processes', 3), ('one', 1)])
 def test_transport_floor_answers_the_states_and_reports_its_figures(tmp_path, compose,
                                                                     processes):

@@ -266,8 +266,7 @@ def test_core_at_a_revision_loads_beside_the_current_core():
 
 def test_quick_compute_benchmark_writes_every_figure(tmp_path, capsys):
     out_json, out_md = tmp_path / 'compute.json', tmp_path / 'compute.md'
-    assert bench_compute.main(['--quick', '--json', str(out_json),
-                               '--markdown', str(out_md)]) == 0
+    assert bench_compute.main(['--quick', '--out', str(tmp_path)]) == 0
     res = json.loads(out_json.read_text())
     assert set(res['machine']) == {'python_1e6_additions_ms', 'numpy_matvec_32_us'}
     for group, sizes in (('paper_step', ('ny=10', 'ny=20')), ('robot_step', ('N=25', 'N=50'))):

@@ -3,16 +3,20 @@ Compute benchmark: controller steps, estimator, offline simulation, QP solvers, 
 
 Usage::
 
-    benchmark compute [--quick] [--json FILE] [--markdown FILE] [--against REV]
+    benchmark compute [--quick] [--out DIR] [--against REV]
 
-(also ``python -m t3mpc_ros.bench.compute``).  Every figure is a median and p99 over many
-repetitions on real closed-loop data (the QPs have the active sets of a real run), with
-a machine reference (a Python loop and a numpy matvec) so that figures from two machines
-can be compared.  ``--against REV`` also runs the core of git revision REV (read with
-``git show`` into a package of its own in this process) side by side, step by step
-interleaved, so that machine noise hits both alike, and reports the ratio old / new;
-it needs the git repository this file is in.  ``--quick`` (for CI) uses short runs; the
-full mode (for docs/performance.md) runs the 25 s scenarios.
+(also ``python -m t3mpc_ros.bench.compute``).  It prints the Markdown tables and
+writes them to ``DIR/compute.md``, the results to ``DIR/compute.json`` (``--out``,
+default out/benchmark, as the other benchmarks; checked before anything runs).
+
+Every figure is a median and p99 over many repetitions on real closed-loop data (the QPs
+have the active sets of a real run), with a machine reference (a Python loop and a numpy
+matvec) so that figures from two machines can be compared.  ``--against REV`` also runs
+the core of git revision REV (read with ``git show`` into a package of its own in this
+process) side by side, step by step interleaved, so that machine noise hits both alike,
+and reports the ratio old / new; it needs the git repository this file is in.
+``--quick`` (for CI) uses short runs; the full mode (for docs/performance.md) runs the
+25 s scenarios.
 
 Figures: paper-mode step (estimate + QP + RLS update) at ny = 10 and 20; robot-mode step
 with the estimate at N = 25 and 50 (and the OSQP part of each step); T3 / IT2 / T1 predict
@@ -30,7 +34,6 @@ is an error.  Exit status 0, or 2 for bad arguments or a missing peer.
 """
 
 import json
-from pathlib import Path
 import subprocess
 import sys
 import time
@@ -42,6 +45,8 @@ from t3mpc_ros.bench.cores import core_at, current_core, ROOT, scenario_mapping,
 from t3mpc_ros.bench.peers import (do_mpc_comparison, pyit2fls_comparison, pyit2fls_table,
                                    require_peers, robot_solver_comparison, solver_comparison)
 from t3mpc_ros.bench.stats import machine_reference, stats, time_solver
+from t3mpc_ros.cli.errors import InputError, one_line
+from t3mpc_ros.cli.files import check_output_dir
 from t3mpc_ros.cli.parser import OneLineParser
 NODE_MODULES = ('reference', 'estimator', 'controller', 'plant')
 
@@ -382,22 +387,21 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser = OneLineParser(prog='benchmark compute',
                            description=__doc__.split('\n\n')[0])
     parser.add_argument('--quick', action='store_true', help='short runs (CI)')
-    parser.add_argument('--json', help='write the results to this JSON file')
-    parser.add_argument('--markdown', help='write the tables to this Markdown file')
+    parser.add_argument('--out', default='out/benchmark',
+                        help='output directory: compute.json and compute.md')
     parser.add_argument('--against', metavar='REV',
                         help='also time the core of this git revision, side by side')
     args = parser.parse_args(argv)
     try:
+        out = check_output_dir(args.out)
         results = run(args.quick, args.against)
-    except RuntimeError as err:
-        print('benchmark compute: {}'.format(err), file=sys.stderr)
+    except (InputError, RuntimeError) as err:
+        print('benchmark compute: {}'.format(one_line(err)), file=sys.stderr)
         return 2
     text = markdown(results)
     print(text, end='')
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2) + '\n')
-    if args.markdown:
-        Path(args.markdown).write_text(text)
+    (out / 'compute.json').write_text(json.dumps(results, indent=2) + '\n', encoding='utf-8')
+    (out / 'compute.md').write_text(text, encoding='utf-8')
     return 0
 
 

@@ -8,7 +8,7 @@ Usage::
                        [--compose auto|processes|per-kind|per-robot|single] [--cpu-hog]
                        [--no-floor] [--radio NAME,...] [--no-radio | --only-radio]
                        [--radio-delay N|auto]
-    benchmark compute [--quick] [--json FILE] [--markdown FILE] [--against REV]
+    benchmark compute [--quick] [--out DIR] [--against REV]
     benchmark graph [--quick] [--out DIR]
 
 ``realtime`` runs ``bringup --realtime`` for each robot count (``--compose``: ``processes``
@@ -45,7 +45,8 @@ complete (a plant that stopped at its theta limit, a timeout) is kept with what 
 measured, marked
 ``(incomplete)``, and the command exits 1 once everything is written.
 
-``compute`` (t3mpc_ros.bench.compute): the core's step times, solvers and imports.
+``compute`` (t3mpc_ros.bench.compute): the core's step times, solvers and imports; writes
+``DIR/compute.json`` and ``DIR/compute.md``.
 ``graph`` (t3mpc_ros.bench.graph): lockstep bringup of ``chaotic`` per composition (one
 process per node, per robot, single process): wall time, time to the first sample and
 steady-state speed, and the resident size of every node process over a 1-hour soak
