@@ -203,3 +203,13 @@ def test_the_fleet_process_answers_help_and_refuses_a_bad_flag():
                           text=True, timeout=120)
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert proc.returncode == 2 and len(lines) == 1 and '--no-such-flag' in lines[0], proc
+
+
+@pytest.mark.parametrize('flag', ['--help', '--no-such-flag'])
+def test_the_recorder_given_help_or_a_bad_flag_records_nothing(flag, tmp_path):
+    # `recorder --help` used to start recording into ./bags/.
+    module = EXECUTABLES['recorder'].split(':')[0]
+    proc = subprocess.run([sys.executable, '-m', module, flag], env=child_env(), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == (0 if flag == '--help' else 2), proc.stderr
+    assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())
