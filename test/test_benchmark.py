@@ -129,6 +129,39 @@ def test_compute_refuses_an_unusable_out_before_running(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith('benchmark compute: --out {}'.format(occupied))
 
 
+# ---------------------------------------------- the shared median / p99 and the table cell
+def test_median_and_p99_are_numpys_and_skip_missing_values():
+    import math
+    import numpy as np
+    from t3mpc_ros.core.stats import median, median_p99
+    assert median([3.0, None, 1.0, 2.0]) == 2.0
+    assert median([4.0, 1.0, 3.0, 2.0]) == 2.5             # the mean of the middle two
+    assert median([None]) is None and median([]) is None
+    values = np.random.default_rng(1).exponential(size=501)
+    med, p99 = median_p99(values, 1e6)
+    assert med == float(np.median(values)) * 1e6
+    assert p99 == float(np.percentile(values, 99)) * 1e6
+    assert all(math.isnan(v) for v in median_p99([]))
+
+
+@pytest.mark.parametrize('value, kwargs, text', [
+    (None, {}, 'n/a'), (float('nan'), {}, 'n/a'), (float('inf'), {}, 'inf'),
+    (-float('inf'), {}, '-inf'), (0.123456, {}, '0.1235'), (0.123456, {'digits': 2}, '0.12'),
+    (3, {}, '3'), ('robot', {}, 'robot'), ([0.5, None, 2], {'digits': 1}, '(0.5, n/a, 2)'),
+    (1.234e-5, {'exponent_below': 1e-3}, '1.2e-05'), (0.0, {'exponent_below': 1e-3}, '0.0000'),
+    (0.002, {'exponent_below': 1e-3}, '0.0020'),
+])
+def test_one_table_cell_format(value, kwargs, text):
+    from t3mpc_ros.output import cell
+    assert cell(value, **kwargs) == text
+
+
+def test_compare_keeps_its_number_format():
+    from t3mpc_ros.offline.compare_table import num
+    assert [num(v) for v in (0.01244, 2.5e-4, 0.0, float('inf'), float('nan'))] == \
+        ['0.0124', '2.5e-04', '0.0000', 'n/a', 'n/a']
+
+
 @pytest.mark.parametrize('compose, processes', [('processes', 3), ('one', 1)])
 def test_transport_floor_answers_the_states_and_reports_its_figures(tmp_path, compose,
                                                                     processes):
@@ -242,36 +275,3 @@ def test_radio_rows_count_fallbacks_by_cause_and_show_the_delay():
     empty = radio_row('robot_feasible', '0', {}, {'rmse_after_settle': [0.1, 0.1, 0.1]},
                       'exited with code 3')
     assert 'robot_feasible (incomplete)' in radio_table([empty], (0.0, 0.0, 0.0), None)
-
-
-# ---------------------------------------------- the shared median / p99 and the table cell
-def test_median_and_p99_are_numpys_and_skip_missing_values():
-    import math
-    import numpy as np
-    from t3mpc_ros.core.stats import median, median_p99
-    assert median([3.0, None, 1.0, 2.0]) == 2.0
-    assert median([4.0, 1.0, 3.0, 2.0]) == 2.5             # the mean of the middle two
-    assert median([None]) is None and median([]) is None
-    values = np.random.default_rng(1).exponential(size=501)
-    med, p99 = median_p99(values, 1e6)
-    assert med == float(np.median(values)) * 1e6
-    assert p99 == float(np.percentile(values, 99)) * 1e6
-    assert all(math.isnan(v) for v in median_p99([]))
-
-
-@pytest.mark.parametrize('value, kwargs, text', [
-    (None, {}, 'n/a'), (float('nan'), {}, 'n/a'), (float('inf'), {}, 'inf'),
-    (-float('inf'), {}, '-inf'), (0.123456, {}, '0.1235'), (0.123456, {'digits': 2}, '0.12'),
-    (3, {}, '3'), ('robot', {}, 'robot'), ([0.5, None, 2], {'digits': 1}, '(0.5, n/a, 2)'),
-    (1.234e-5, {'exponent_below': 1e-3}, '1.2e-05'), (0.0, {'exponent_below': 1e-3}, '0.0000'),
-    (0.002, {'exponent_below': 1e-3}, '0.0020'),
-])
-def test_one_table_cell_format(value, kwargs, text):
-    from t3mpc_ros.output import cell
-    assert cell(value, **kwargs) == text
-
-
-def test_compare_keeps_its_number_format():
-    from t3mpc_ros.offline.compare_table import num
-    assert [num(v) for v in (0.01244, 2.5e-4, 0.0, float('inf'), float('nan'))] == \
-        ['0.0124', '2.5e-04', '0.0000', 'n/a', 'n/a']
