@@ -5,7 +5,7 @@ Set up (on first use) and run t3mpc_ros from a fresh clone with nothing but pyth
 Usage::
 
     python3 tools/dev.py run [ARGS...]    # the main job (see README)
-    python3 tools/dev.py test [PYTEST_ARGS...]
+    python3 tools/dev.py test [PYTEST_ARGS...]  # the suite, or only the test files named
     python3 tools/dev.py shell CMD...     # run CMD inside the environment
 
 The first call creates ``.venv`` in the repository and installs the pinned requirements
@@ -166,7 +166,11 @@ def main(argv=None) -> int:
     if command == 'run':
         cmd = [py, '-m', 't3mpc_ros.cli.reproduce'] + rest
     elif command == 'test':
-        cmd = [py, '-m', 'pytest', str(ROOT / 'test')] + rest
+        # The whole suite, or only the test files or directories named (pytest's own
+        # options pass through either way).
+        named = [a for a in rest if not a.startswith('-') and
+                 (ROOT / a.split('::')[0]).exists()]
+        cmd = [py, '-m', 'pytest'] + ([] if named else [str(ROOT / 'test')]) + rest
     else:
         if not rest:
             print('[dev] shell needs a command', file=sys.stderr)
