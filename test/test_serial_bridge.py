@@ -454,9 +454,12 @@ def test_a_cycle_with_no_newer_command_sends_the_plans_next_move_once(
     pub = probe.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
     nxt = probe.create_publisher(TwistStamped, 'cmd_vel_next', QOS_DATA)
     wire = Wire(link)
+    # (Without fill the bridge does not subscribe; another test's bridge may still be
+    # known to discovery, so its count is not what this one did.)
+    assert node._fill_gaps is fill
     assert spin_until(executor, wire.until(
         lambda: pub.get_subscription_count() >= 1 and len(wire.commands()) >= 5 and
-        (nxt.get_subscription_count() >= 1) is fill))
+        (nxt.get_subscription_count() >= 1 or not fill)))
     base = probe.get_clock().now().nanoseconds
     period = int(T * 1e9)
     _publish_twist(pub, 0.1, base)

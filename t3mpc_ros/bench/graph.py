@@ -34,8 +34,9 @@ machine's noise hits them alike.  Then a soak (one process per node): ``bringup`
 the size at the first sample, at the end (the last sampling before the nodes stop), and
 the growth per simulated hour over the whole run and over its second half (the start-up's
 allocations are in the first).  What a run keeps by design is reported beside it: the
-monitor in bringup's process keeps every sample (measured here, in bytes per sample, by
-feeding the real :class:`t3mpc_ros.graph.monitors.Monitor` messages), the controller's rings are
+monitor in bringup's process keeps running figures, not the samples (measured here, in
+bytes per sample, by feeding the real :class:`t3mpc_ros.graph.monitors.Monitor`
+messages), the controller's rings are
 preallocated (``Ring``, 4096 values each) and its pairing queues bounded, so a node
 process's growth beyond its start-up is not by design.
 
