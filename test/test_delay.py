@@ -165,6 +165,9 @@ def test_histogram_summary():
 
 def test_auto_reads_the_link_of_its_own_namespace():
     meter = _link(3, commands=10)
+    # Fewer than MIN_DELAYS measured: no recommendation yet (-1 on /diagnostics).
+    assert link_status_values(meter.summary())['delay_auto'] == -1
+    _link(3, commands=50, meter=meter, first=10)
     values = link_status_values(meter.summary())
     assert values['delay_auto'] == 2 and values['delay_median'] == 2
     statuses = [('/robot2/serial_bridge: link', {'delay_auto': 5}),

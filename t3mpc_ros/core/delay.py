@@ -44,6 +44,10 @@ import numpy as np
 
 #: Largest delay [samples] (and jitter) accepted anywhere: 1 s at T = 0.02 s.
 MAX_DELAY = 50
+#: Delays measured before the meter recommends one (1 s of commands): the first commands
+#: answer the states the graph queued while it started, up to 20 samples late, and the
+#: upper quantiles of a handful of them held a whole patrol's start to 11 samples (measured).
+MIN_DELAYS = 50
 
 
 def _count(name: str, value: Any, low: int, high: int) -> int:
@@ -301,8 +305,8 @@ class LinkDelayMeter:
     # -- what it tells ---------------------------------------------------------------------
     @property
     def target(self) -> Optional[int]:
-        """Return the 90th percentile of the earliest delays (None before any)."""
-        if self._target is None and self._earliest:
+        """Return the 90th percentile of the earliest delays (None before MIN_DELAYS)."""
+        if self._target is None and len(self._earliest) >= MIN_DELAYS:
             self._target = histogram_summary(collections.Counter(self._earliest))['p90']
         return self._target
 
@@ -320,7 +324,8 @@ class LinkDelayMeter:
     @property
     def recommended(self) -> Optional[int]:
         """
-        Return the delay a controller with ``auto`` compensates [samples] (None before any).
+        Return the delay a controller with ``auto`` compensates [samples] (None before
+        MIN_DELAYS were measured).
 
         The 75th percentile of the recent delays; when holding (:attr:`holding`), the
         delay the commands are held to (the delays themselves never go below it, so they
@@ -328,6 +333,8 @@ class LinkDelayMeter:
         """
         if self.holding is not None:
             return self.holding
+        if len(self._recent) < MIN_DELAYS:
+            return None
         return histogram_summary(collections.Counter(self._recent))['p75']
 
     def summary(self) -> Dict[str, Any]:
