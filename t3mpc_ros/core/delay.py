@@ -324,12 +324,11 @@ class LinkDelayMeter:
     @property
     def recommended(self) -> Optional[int]:
         """
-        Return the delay a controller with ``auto`` compensates [samples] (None before
-        MIN_DELAYS were measured).
+        Return the delay a controller with ``auto`` compensates [samples], or None.
 
-        The 75th percentile of the recent delays; when holding (:attr:`holding`), the
-        delay the commands are held to (the delays themselves never go below it, so they
-        would only ratchet it up).
+        None before MIN_DELAYS were measured.  The 75th percentile of the recent delays;
+        when holding (:attr:`holding`), the delay the commands are held to (the delays
+        themselves never go below it, so they would only ratchet it up).
         """
         if self.holding is not None:
             return self.holding
