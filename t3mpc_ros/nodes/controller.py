@@ -21,14 +21,16 @@ the status counts the steps whose plan had to exceed the soft output bounds
 the bounds made to the QP's own first move (``max_clip``).
 
 Lockstep (use_sim_time): the command for sample k is computed as soon as state, reference,
-preview and estimate for k are all in (paired by stamp), as the offline loop does.
+preview and estimate for k are all in (paired by stamp), as the offline loop does (the
+inputs' callbacks and this pairing: nodes.controller_inputs).
 
 Real time, event-driven: the command for a state is computed as soon as the state and its
 estimate (the estimate message carrying the state's stamp) are in, with the reference at
 the state's time taken from the newest preview (published ahead of time, interpolated
 between its rows), and published stamped with the state's stamp; the state-to-command
 latency (now - that stamp) is reported as ``latency_*_ms``.  A state whose estimate is
-later than ``estimate_wait`` is answered with the newest estimate (``late_estimates``).
+later than ``estimate_wait`` is answered with the newest estimate (``late_estimates``;
+the answer path, the deadline and the stops are in nodes.controller_realtime).
 The timer at 1/T is only the deadline and the watchdog: when an input arrived longer
 than ``input_timeout`` ago (or never came), or a state is older than that by its stamp (a
 backlog behind a stalled process: ``old_states``), it publishes a stop, never the last
@@ -62,46 +64,27 @@ from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped
 import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.time import Time
 from std_msgs.msg import Bool, Float64MultiArray
 
-from t3mpc_ros.core.delay import AUTO, auto_delay
+from t3mpc_ros.core.delay import AUTO
 from t3mpc_ros.core.mpc import command_to_chained, PaperMPC, RobotMPC
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
                                     PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC, Ring,
                                     run_node, Watchdog)
 from t3mpc_ros.nodes.controller_gaps import StateGaps
+from t3mpc_ros.nodes.controller_inputs import ControllerInputs, INPUTS
 from t3mpc_ros.nodes.controller_params import SPECS
+from t3mpc_ros.nodes.controller_realtime import ControllerRealtime
 from t3mpc_ros.nodes.controller_report import ControllerReport
-from t3mpc_ros.nodes.layouts import parse_estimate, parse_preview
 from t3mpc_ros.nodes.params import declare_parameters, reason_from
 from t3mpc_ros.nodes.scenario_params import paper_mpc_settings, robot_mpc_settings
 
-INPUTS = ('state', 'reference', 'reference_preview', 'estimate')
 REALTIME_INPUTS = ('state', 'reference_preview', 'estimate')     # watched in real time
-MAX_PENDING = 200
 KEPT = 8                 # real time: newest previews and estimates kept for pairing
-# [s] an estimate answers the state whose stamp it carries; the layout holds t as float64
-# seconds (~0.4 us resolution at today's epoch), so equality is to within this.
-PAIR_TOLERANCE = 1e-4
 
 
-def _interpolate(rows, base, n, frac):
-    """
-    Return rows base..base+n-1 moved ``frac`` (in [0, 1)) of a row on, linearly.
-
-    Rows past the end of the preview repeat its last row (a preview that is late by more
-    than its lead: the horizon's tail is held).
-    """
-    part = rows[base:base + n + 1]
-    if part.shape[0] < n + 1:
-        part = np.vstack([part, np.repeat(part[-1:], n + 1 - part.shape[0], axis=0)])
-    if not frac:
-        return part[:n]
-    return part[:n] + frac * (part[1:] - part[:n])
-
-
-class ControllerNode(StateGaps, ControllerReport, FinalStatus, Node):
+class ControllerNode(ControllerInputs, ControllerRealtime, StateGaps, ControllerReport,
+                     FinalStatus, Node):
     """
     The MPC controller.
 
@@ -230,227 +213,7 @@ class ControllerNode(StateGaps, ControllerReport, FinalStatus, Node):
         if hasattr(self, 'watchdog'):
             self.watchdog.timeout_sec = values['input_timeout']
 
-    # ------------------------------------------------------------- messages
-    def _k(self, t):
-        return int(round(t / self.T))
-
-    def _store(self, name, k, payload):
-        table = self.pending[name]
-        table[k] = payload
-        while len(table) > MAX_PENDING:
-            del table[min(table)]
-        self._try_lockstep(k)
-
-    @staticmethod
-    def _vector(msg):
-        return np.array([msg.vector.x, msg.vector.y, msg.vector.z], float)
-
-    def _on_state(self, msg):
-        t = Time.from_msg(msg.header.stamp).nanoseconds * 1e-9
-        if self.lockstep:
-            self._store('state', self._k(t), (self._vector(msg), msg.header.stamp))
-            return
-        self.watchdog.feed('state')
-        if self.waiting is not None:
-            # Its estimate never came before the next state: that state got no command.
-            self.counts['superseded_states'] += 1
-            self.counts['deadline_misses'] += 1
-        self.waiting = (self._vector(msg), msg.header.stamp, t, time.monotonic())
-        self._answer_if_paired()
-
-    def _on_reference(self, msg):
-        t = Time.from_msg(msg.header.stamp).nanoseconds * 1e-9      # lockstep only
-        self._store('reference', self._k(t), self._vector(msg))
-
-    def _on_preview(self, msg):
-        try:
-            k, t, preview, inputs = parse_preview(msg)
-        except ValueError as err:
-            self._bad('reference_preview', err)
-            return
-        need = self.n + (self.delay if self.lockstep else 0)
-        if preview.shape[0] < need:
-            self._bad('reference_preview', 'has {} samples, the horizon needs {}{}'.format(
-                preview.shape[0], need, ' (delay_samples included)' if self.delay else ''))
-            return
-        if self.lockstep:
-            rows = slice(self.delay, self.delay + self.n)   # from the sample it will act at
-            self._store('reference_preview', k, (preview[rows],
-                                                 None if inputs is None else inputs[rows]))
-            return
-        self.watchdog.feed('reference_preview')
-        self.previews.append((t, preview, inputs))
-
-    def _on_estimate(self, msg):
-        try:
-            k, t, fhat, grad = parse_estimate(msg)
-        except ValueError as err:
-            self._bad('estimate', err)
-            return
-        if self.lockstep:
-            self._store('estimate', k, (fhat, grad))
-            return
-        self.watchdog.feed('estimate')
-        self.estimates.append((t, (fhat, grad)))
-        self._answer_if_paired()
-
-    def _on_diagnostics(self, msg):
-        """delay_samples auto: take the link's measured delay (at a step boundary)."""
-        from t3mpc_ros.nodes.common import status_values
-        delay = auto_delay(((st.name, status_values(st)) for st in msg.status),
-                           self.get_namespace())
-        if delay is not None and delay != self.delay and \
-                (self.model == 'robot' or self.plant_model == 'paper'):
-            self.get_logger().info('delay_samples auto: compensating {} sample(s), the '
-                                   "link's measurement (delay_auto)".format(delay))
-            self.delay = delay
-            self.mpc.set_delay(delay)
-
-    def _bad(self, topic, reason):
-        self.counts['bad_messages'] += 1
-        self.throttled.log('bad_' + topic, 1.0, 'warning',
-                           'dropped an invalid {} message: {}'.format(topic, reason))
-
     # ---------------------------------------------------------------- steps
-    def _try_lockstep(self, k):
-        if k == self.done_k and self.last_command is not None:
-            self._publish(*self.last_command)     # the plant re-sent sample k: answer again
-            return
-        if k < self.done_k or not all(k in self.pending[name] for name in INPUTS):
-            return
-        payload = {name: self.pending[name].pop(k) for name in INPUTS}
-        for table in self.pending.values():
-            for old in [j for j in table if j <= k]:
-                del table[old]
-        self.done_k = k
-        z, stamp = payload['state']
-        self._step(z, payload['reference_preview'], payload['estimate'], stamp)
-
-    # ------------------------------------------------------------ real time
-    def _answer_if_paired(self):
-        """Answer the waiting state once the estimate carrying its stamp is in."""
-        if self.waiting is None:
-            return
-        t = self.waiting[2]
-        for t_est, estimate in reversed(self.estimates):
-            if abs(t_est - t) <= PAIR_TOLERANCE:
-                self._answer(estimate)
-                return
-
-    def _preview_at(self, t):
-        """
-        Return (r_{t+T..t+nT} (n, 3), inputs (n, 2) or None) from the newest fitting preview.
-
-        The preview of sample k (stamp t_k) holds r at t_k + (i + 1) T, i = 0, 1, ...; a
-        state at t needs r at t + j T, j = 1..n: rows s + j - 1 with s = (t - t_k) / T,
-        interpolated linearly between neighbouring rows (s is fractional: the plant's clock
-        and the reference's grid are independent).  The newest preview with t_k <= t is
-        used; None when the state time is past its last row (the reference is more than
-        its whole preview late); rows missing at the end are held (``preview_short``).
-        """
-        for t_k, rows, inputs in reversed(self.previews):
-            shift = (t - t_k) / self.T
-            if shift < -PAIR_TOLERANCE / self.T:
-                continue                   # published ahead: for a later state
-            shift = max(shift, 0.0)
-            base = int(shift)
-            frac = shift - base
-            if frac < PAIR_TOLERANCE / self.T:
-                frac = 0.0
-            if base >= rows.shape[0]:
-                return None
-            if base + self.n + (frac > 0.0) > rows.shape[0]:
-                self.counts['preview_short'] += 1
-            return (_interpolate(rows, base, self.n, frac),
-                    None if inputs is None else _interpolate(inputs, base, self.n, frac))
-        return None
-
-    def _answer(self, estimate):
-        """Compute and publish the command for the waiting state (real time)."""
-        z, stamp, t, _ = self.waiting
-        self.waiting = None
-        self._apply_changes()
-        if self.watchdog.stale():
-            return                       # the deadline timer stops the robot
-        age = time.time_ns() - Time.from_msg(stamp).nanoseconds
-        if age > self.params.values['input_timeout'] * 1e9:
-            # Arrived in time order but late (a backlog behind a stalled process): a command
-            # for it would act on where the robot was, not where it is.
-            self.counts['old_states'] += 1
-            self.counts['deadline_misses'] += 1
-            self._stop(stamp, 'state {:.0f} ms old'.format(age * 1e-6))
-            return
-        preview = self._preview_at(t + self.delay * self.T)
-        if preview is None:
-            self.counts['preview_gaps'] += 1
-            self._stop(stamp, 'no reference preview reaches the state time')
-            return
-        if self.watchdog_tripped:
-            self.get_logger().info('inputs fresh again; control resumes')
-            self.watchdog_tripped = False
-        self._account_gap(t)
-        self._step(z, preview, estimate, stamp)
-        self._publish_next(stamp)
-        latency = time.time_ns() - Time.from_msg(stamp).nanoseconds
-        self.latency.add(latency)
-        if latency > self.T * 1e9:
-            self.counts['deadline_misses'] += 1
-        self.ever_ready = True
-        self._set_ready(True)
-
-    def _set_ready(self, ready):
-        if self.ready is not ready and self.context.ok() and not self.shut_down:
-            self.ready = ready
-            self.ready_pub.publish(Bool(data=ready))
-
-    def _on_timer(self):
-        """Deadline and watchdog (real time): the commands themselves are event-driven."""
-        # The step boundary: apply staged changes here too, so that a change to
-        # input_timeout also reaches a controller whose watchdog holds the command.
-        self._apply_changes()
-        stale = self.watchdog.stale()
-        if stale:
-            self._stop(self.get_clock().now().to_msg(), 'stale input: ' + ', '.join(stale))
-            return
-        waiting = self.waiting
-        if waiting is not None and self.estimates and \
-                time.monotonic() - waiting[3] > self.params.values['estimate_wait']:
-            self.counts['late_estimates'] += 1
-            self._answer(self.estimates[-1][1])
-
-    def _stop(self, stamp, reason):
-        """
-        Stop for stale inputs: zero, or a ramp down at the acceleration limits (robot mode).
-
-        Before the controller was first ready this is the start-up wait (zero commands,
-        counted as ``startup_stale``); afterwards a watchdog trip (counted, WARN, logged).
-        """
-        self._set_ready(False)
-        self._forget_gaps()
-        if not self.ever_ready:
-            self.counts['startup_stale'] += 1
-            self.last_status = 'waiting for inputs: ' + reason
-            self.mpc.reset()
-            self._publish(np.zeros(3), np.zeros(2), stamp)
-            return
-        self.counts['watchdog'] += 1
-        ramp = self.model == 'robot' and self.params.values['watchdog_stop'] == 'ramp'
-        if not self.watchdog_tripped:
-            self.get_logger().warning('watchdog: {}; {}'.format(
-                reason, 'ramping down at the acceleration limits' if ramp
-                else 'publishing zero commands'))
-        self.watchdog_tripped = True
-        self.last_status = 'watchdog: ' + reason
-        # The stop forgets any manoeuvre: the last step's hard cases no longer hold.
-        self.hard_case = dict(self.hard_case, standstill=False, manoeuvre=False,
-                              infeasible=False)
-        if ramp:
-            cmd = self.mpc.ramp_down()
-            self._publish(np.append(self.mpc.u_prev, 0.0), cmd, stamp)
-            return
-        self.mpc.reset()
-        self._publish(np.zeros(3), np.zeros(2), stamp)
-
     def _apply_changes(self):
         """Apply accepted parameter changes (at a step boundary), rebuilding the MPC."""
         if self.params.apply_pending():

@@ -2,7 +2,9 @@
 The serial bridge's link statistics and its /diagnostics status (ROS-free).
 
 :class:`BridgeStatus` is a base of :class:`t3mpc_ros.nodes.serial_bridge.SerialBridgeNode`:
-it turns the link's counters, the robot's STATUS pages and the delay measurement into the
+it turns the link's counters, the robot's STATUS pages (``_on_status`` takes each verified
+page from the port, :mod:`t3mpc_ros.nodes.serial_bridge_port`, and keeps the rejections
+and the noise it reports for ``robot_rejection_hold``) and the delay measurement into the
 values and the level of the status:
 
 * ``/diagnostics`` at 1 Hz and at every (dis)connection: status ``<node>: link`` with the
@@ -46,8 +48,9 @@ values and the level of the status:
 
 import collections
 import time
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Tuple
 
+from t3mpc_ros import link as protocol
 from t3mpc_ros.core.delay import link_status_values
 from t3mpc_ros.link import budget, wire
 from t3mpc_ros.link.bridge import BRIDGE_COUNTERS
@@ -62,6 +65,13 @@ _STATS_KEYS = tuple(f for f in BRIDGE_COUNTERS
 _ROBOT_KEYS = tuple(('commands_accepted' if name == 'accepted' else name, name)
                     for name, _ in wire.STATUS_FIELDS)
 
+# Robot counters that mean someone sent the robot commands it rejected (an attack, a wrong
+# key, a replay).  Stale commands are reported apart: a stall of the laptop makes them too.
+_REJECTIONS = ('mac_errors', 'replays', 'auth_mismatch', 'window_rejects', 'failsafe_trips')
+# Robot counters of junk that costs the link frames without a MAC failure (13 three-byte
+# payloads a cycle made genuine NORMAL frames "unsynced"; a flood beyond the MAC budget is
+# "dropped"), and of authentic commands a latched fail-safe held.
+_NOISE = ('unsynced', 'malformed', 'crc_errors', 'dropped', 'failsafe_held')
 
 #: WARN when the robot reports at least this many of _NOISE within robot_rejection_hold
 #: (genuine traffic: a few unsynced frames after an outage, a CRC error per bit flip).
@@ -203,3 +213,34 @@ class BridgeStatus:
         since = self._connected_at
         return [page for page in range(1, len(wire.STATUS_PAGES) + 1)
                 if now - max(self.link.page_verified_at.get(page, since), since) > timeout]
+
+    def _on_status(self, page: protocol.StatusPage) -> None:
+        """Take a verified page of the robot's counters; remember new rejections."""
+        self.counts['status_frames'] += 1
+        now = time.monotonic()
+        self._status_at = now
+        new = self.robot.update(page)
+        noise = {key: new[key] for key in _NOISE if new.get(key)}
+        if noise:
+            self._noise.append((now, noise))
+        rejected = {key: new[key] for key in _REJECTIONS + ('stale',) if new.get(key)}
+        if rejected:
+            self._rejections.append((now, rejected))
+            self.throttled.log(
+                'robot_rejections', 5.0, 'warning',
+                'the robot rejected commands ({}): possible forgery or replay attack'.format(
+                    ', '.join('{} {}'.format(n, key) for key, n in rejected.items())))
+
+    def _recent(self, now: float) -> Tuple[Dict[str, int], Dict[str, int]]:
+        """Return the rejections and the alarms (by kind) within robot_rejection_hold."""
+        hold = self.params.values['robot_rejection_hold']
+        while self._rejections and now - self._rejections[0][0] > hold:
+            self._rejections.popleft()
+        while self._alarms and now - self._alarms[0][0] > hold:
+            self._alarms.popleft()
+        while self._noise and now - self._noise[0][0] > hold:
+            self._noise.popleft()
+        rejections: Dict[str, int] = collections.Counter()
+        for _, item in self._rejections:
+            rejections.update(item)
+        return dict(rejections), dict(collections.Counter(kind for _, kind in self._alarms))
