@@ -31,21 +31,34 @@ def _colour(controller: str):
     return plt.get_cmap('tab20')(cmp.CONTROLLERS.index(controller) % 20)
 
 
-def plot_states(out: Path, name: str, runs: Mapping[str, Dict[str, Any]]) -> str:
-    """Write every controller's states against the reference; return the file."""
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    first = next(iter(runs.values()))
+def _finish(fig, axes, title: str, path: Path, legend: Dict[str, Any]) -> str:
+    """Label, lay out and write one of the stacked figures; return the file."""
+    axes[0].legend(loc='upper right', **legend)
+    axes[-1].set_xlabel('t [s]')
+    fig.suptitle(title)
+    fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
+    return save(fig, path, tight=False)
+
+
+def _plot_state_lines(out: Path, file: str, title: str, lines, height: float,
+                      legend: Dict[str, Any]) -> str:
+    """Write states x1..x3 of (label, arrays, colour or None) lines and the reference."""
+    fig, axes = plt.subplots(3, 1, figsize=(9, height), sharex=True)
+    first = lines[0][1]
     for i, ax in enumerate(axes):
         ax.plot(first['t'], first['r'][:, i], 'k--', lw=1.4, label='reference')
-        for controller, a in runs.items():
-            ax.plot(a['t'], a['z'][:, i], lw=0.9, color=_colour(controller), label=controller)
+        for label, a, colour in lines:
+            ax.plot(a['t'], a['z'][:, i], lw=0.9, color=colour, label=label)
         ax.set_ylabel('x{}'.format(i + 1))
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=6, ncol=4, loc='upper right')
-    axes[-1].set_xlabel('t [s]')
-    fig.suptitle('{}: states of every controller (draw 0, seed 0)'.format(name))
-    fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
-    return save(fig, out / 'states.png', tight=False)
+    return _finish(fig, axes, title, out / file, legend)
+
+
+def plot_states(out: Path, name: str, runs: Mapping[str, Dict[str, Any]]) -> str:
+    """Write every controller's states against the reference; return the file."""
+    lines = [(controller, a, _colour(controller)) for controller, a in runs.items()]
+    return _plot_state_lines(out, 'states.png', '{}: states of every controller (draw 0, '
+                             'seed 0)'.format(name), lines, 8, {'fontsize': 6, 'ncol': 4})
 
 
 def plot_controls(out: Path, name: str, runs: Mapping[str, Dict[str, Any]],
@@ -64,28 +77,16 @@ def plot_controls(out: Path, name: str, runs: Mapping[str, Dict[str, Any]],
     for ax, label in zip(axes, labels):
         ax.set_ylabel(label, fontsize=8)
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=6, ncol=4, loc='upper right')
-    axes[-1].set_xlabel('t [s]')
-    fig.suptitle('{}: control signals (red dotted: the bounds on v = (u1, u2, V))'.format(name))
-    fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
-    return save(fig, out / 'controls.png', tight=False)
+    return _finish(fig, axes, '{}: control signals (red dotted: the bounds on v = (u1, u2, '
+                   'V))'.format(name), out / 'controls.png', {'fontsize': 6, 'ncol': 4})
 
 
 def plot_initialisations(out: Path, name: str, seeds: Mapping[Any, Dict[str, Any]]) -> str:
     """Write mpc-t3's states from every held-out seed's initial state; return the file."""
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
-    for i, ax in enumerate(axes):
-        first = next(iter(seeds.values()))
-        ax.plot(first['t'], first['r'][:, i], 'k--', lw=1.4, label='reference')
-        for seed, a in sorted(seeds.items()):
-            ax.plot(a['t'], a['z'][:, i], lw=0.9, label='seed {}'.format(seed))
-        ax.set_ylabel('x{}'.format(i + 1))
-        ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=7, ncol=3, loc='upper right')
-    axes[-1].set_xlabel('t [s]')
-    fig.suptitle('{}: mpc-t3 from each held-out initial state (draw 0)'.format(name))
-    fig.subplots_adjust(left=0.1, right=0.98, top=0.94, bottom=0.07, hspace=0.15)
-    return save(fig, out / 'initialisations.png', tight=False)
+    lines = [('seed {}'.format(seed), a, None) for seed, a in sorted(seeds.items())]
+    return _plot_state_lines(out, 'initialisations.png', '{}: mpc-t3 from each held-out '
+                             'initial state (draw 0)'.format(name), lines, 7,
+                             {'fontsize': 7, 'ncol': 3})
 
 
 def write_figures(out: Path, runs, traces: Mapping[str, Dict[str, Any]],
