@@ -24,5 +24,11 @@ robot_mpc:
   a_max: 1.0
   alpha_max: 5.0
   theta_max_deg: 60.0
+  # Solved to 1e-6, not the robot MPC's default 1e-4: this scenario's errors after settling
+  # (1e-4 .. 1e-3) are the size of that tolerance, and x2 moved between 0.001 and 0.009
+  # with where OSQP stopped (issue 23). Measured offline: median 0.69 ms, p99 4.1 ms per
+  # sample against 0.56 / 1.9 ms at 1e-4.
+  eps_abs: 1.0e-6
+  eps_rel: 1.0e-6
 rls:
   forgetting: 0.98
