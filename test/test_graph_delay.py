@@ -75,3 +75,6 @@ def test_the_radio_path_measures_its_delay_and_the_controller_takes_it(tmp_path)
     assert status['delay_from'] == 'link' and status['delay_samples'] >= 1
     params = yaml.safe_load((out / 'params' / 'root_controller.yaml').read_text())
     assert params['/**/controller']['ros__parameters']['delay_samples'] == -1
+    # The estimator learns from what the telemetry's 1 mm / 1 mrad poses allow.
+    params = yaml.safe_load((out / 'params' / 'root_estimator.yaml').read_text())
+    assert params['/**/estimator']['ros__parameters']['state_resolution'] == 0.001

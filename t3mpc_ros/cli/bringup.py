@@ -92,6 +92,7 @@ from t3mpc_ros.core.settings import SettingsError
 from t3mpc_ros.graph.params import (add_patrol_key, namespaces, plain, write_link_key,
                                     write_params, write_radio_files, write_robot_key)
 from t3mpc_ros.graph.run import run_graph
+from t3mpc_ros.link.wire import TLM_RESOLUTION
 from t3mpc_ros.offline.simulate import apply_cli_overrides, duration_error
 import yaml
 
@@ -225,8 +226,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         print('bringup: --delay-samples auto needs --plant radio (the serial bridge measures '
               'the delay)', file=sys.stderr)
         return 2
+    # The radio's poses come in 1 mm / 1 mrad steps: the estimator learns from what they
+    # allow (core.quantised), not from the rounding.
+    resolution = TLM_RESOLUTION if radio else 0.0
     files = {ns: write_params(scenario, ns, lockstep, out / 'params', bool(args.record),
-                              delay_auto, args.state_gaps) for ns in spaces}
+                              delay_auto, args.state_gaps, resolution) for ns in spaces}
     if scenario.reference.kind == 'chaotic' and scenario.reference.key_horizon > 0.0:
         # The keyed horizon (docs/patrol.md) needs a patrol key: a fresh one per run.
         add_patrol_key(files, write_link_key(out / 'patrol'))

@@ -44,7 +44,8 @@ import numpy as np
 
 from t3mpc_ros.core.fuzzy import identification_target, OnlineEstimator
 from t3mpc_ros.core.mpc import chained_to_command, command_to_chained, PaperMPC, RobotMPC
-from t3mpc_ros.core.plants import make_plant
+from t3mpc_ros.core.plants import make_plant, unicycle_to_chained
+from t3mpc_ros.core.quantised import quantised_pose, QuantisedState
 from t3mpc_ros.core.references import make_reference
 # The settings and their parsing live in core.scenario_settings; their names stay importable
 # from here (noqa: re-exported, not used in this module).
@@ -172,10 +173,18 @@ class ClosedLoop:
         move (:meth:`RobotMPC.planned_next`) or, with ``gap_fill`` 'hold' and in paper
         mode, the last command again.  0 (default): a state at every sample.
     :param gap_fill: 'plan' or 'hold', as above.
+    :param state_resolution: the quantum of the pose the states come from, as the radio's
+        telemetry (0.001: 1 mm, 1 mrad); the controller sees the rounded pose, the estimator
+        learns from :class:`~t3mpc_ros.core.quantised.QuantisedState` over the inputs
+        applied, as the estimator node with ``state_resolution``.  Unicycle plants only;
+        0 (default): the exact state.
+    :param filter_states: False: the estimator learns from the rounded states themselves
+        (the contrast; as the node with ``state_resolution`` 0 on the radio path).
     """
 
     def __init__(self, scenario: Scenario, key: Optional[bytes] = None, patrol_id: str = '',
-                 state_gap_period: int = 0, gap_fill: str = 'plan'):
+                 state_gap_period: int = 0, gap_fill: str = 'plan',
+                 state_resolution: float = 0.0, filter_states: bool = True):
         if isinstance(state_gap_period, bool) or not isinstance(state_gap_period, int) or \
                 not 0 <= state_gap_period <= 1000 or state_gap_period == 1:
             raise ValueError('state_gap_period = {!r} is invalid: must be 0 (none) or an '
@@ -183,8 +192,16 @@ class ClosedLoop:
         if gap_fill not in ('plan', 'hold'):
             raise ValueError("gap_fill = {!r} is invalid: must be 'plan' or 'hold'".format(
                 gap_fill))
+        if state_resolution and scenario.plant.model != 'unicycle':
+            raise ValueError('state_resolution = {!r} needs a unicycle plant (a pose to '
+                             'round), not {!r}'.format(state_resolution, scenario.plant.model))
         self.state_gap_period = state_gap_period
         self.gap_fill = gap_fill
+        # The estimator's view of a rounded pose (None: it sees the state as it is).
+        self.resolution = float(state_resolution)
+        self.quantised = QuantisedState(self.resolution if filter_states else 0.0,
+                                        scenario.plant.T) if state_resolution else None
+        self._z_estimator: Optional[np.ndarray] = None
         self.gaps = 0                 # samples without a state so far
         self.scenario = scenario
         self.plant = make_plant(scenario.plant)
@@ -267,17 +284,29 @@ class ClosedLoop:
             self.controller.hold()
         return self.u_prev.copy(), tr.v[-1], 'held', 0.0
 
+    def _state(self) -> np.ndarray:
+        """Return the plant's chained state as the controller receives it (rounded pose)."""
+        if self.quantised is None:
+            return self.plant.chained_state
+        return unicycle_to_chained(quantised_pose(self.plant.state, self.resolution))
+
     def step(self) -> bool:
         """Advance one sample; return False when the plant refused to go on or it diverged."""
         k = self.k
-        z = self.plant.chained_state
+        z = self._state()
+        if self.quantised is None:
+            z_est = z
+        else:
+            if self._z_estimator is None:
+                self._z_estimator = self.quantised.update(z, ())
+            z_est = self._z_estimator
         start = time.perf_counter()
         gap = self._gap(k)
         if gap:
             fhat = self.trace.fhat[-1]
             u, v, status, clip = self._gap_command(z)
         else:
-            fhat, grad = self.estimate(z)
+            fhat, grad = self.estimate(z_est)
             u, v, status, clip = self.command(k, z, fhat, grad)
         compute = time.perf_counter() - start
         tr = self.trace
@@ -303,11 +332,16 @@ class ClosedLoop:
         # F(z_k) + d(t_k), which the plant evaluates for its step (plant.truth() before it).
         tr.truth.append(plant_step.truth)
         start = time.perf_counter()
+        z_next = self._state()
+        if self.quantised is not None:
+            self._z_estimator = self.quantised.update(
+                None if self._gap(k + 1) else z_next, (u_chained,))
+            z_next = self._z_estimator
         if self.estimator is not None and not gap and not self._gap(k + 1):
-            target = identification_target(z, u_chained, self.plant.chained_state,
+            target = identification_target(z_est, u_chained, z_next,
                                            self.scenario.plant.T,
                                            target_model(self.scenario.plant.model))
-            self.estimator.update(z, u_before, target)
+            self.estimator.update(z_est, u_before, target)
         tr.compute.append(compute + time.perf_counter() - start)
         self.u_prev = np.asarray(u, float)
         self.u_chained_prev = u_chained

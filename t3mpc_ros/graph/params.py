@@ -38,17 +38,19 @@ def drive_limits(scenario: Scenario) -> Optional[Tuple[float, float]]:
 
 def write_params(scenario: Scenario, ns: str, lockstep: bool, directory: Path,
                  recording: bool = False, delay_auto: bool = False,
-                 state_gaps: str = 'plan') -> Dict[str, Path]:
+                 state_gaps: str = 'plan', state_resolution: float = 0.0) -> Dict[str, Path]:
     """
     Write one parameter file per node for robot namespace ns; return node -> path.
 
     ``delay_auto``: the controller and the estimator take their delay_samples from the
     link's measurement (-1), and the reference previews AUTO_PREVIEW_ROWS more rows.
-    ``state_gaps``: the controller's (nodes.controller_gaps).
+    ``state_gaps``: the controller's (nodes.controller_gaps).  ``state_resolution``: the
+    estimator's, the quantum of the poses the states come from (the radio's telemetry).
     """
     directory.mkdir(parents=True, exist_ok=True)
     params = node_parameters(scenario)
     params['controller']['state_gaps'] = state_gaps
+    params['estimator']['state_resolution'] = float(state_resolution)
     if delay_auto:
         params['controller']['delay_samples'] = params['estimator']['delay_samples'] = -1
         params['reference']['preview_length'] += AUTO_PREVIEW_ROWS

@@ -76,6 +76,9 @@ CMD_V_SCALE = 1000.0      # mm/s per m/s
 CMD_OMEGA_SCALE = 1000.0  # mrad/s per rad/s
 TLM_POS_SCALE = 1000.0    # mm per m
 TLM_THETA_SCALE = 1000.0  # mrad per rad
+#: The telemetry pose's quantum: x and y in m, theta in rad (the two scales are equal; the
+#: estimator's state_resolution on the radio path, core.quantised).
+TLM_RESOLUTION = 1.0 / TLM_POS_SCALE
 TLM_V_SCALE = 100.0       # units of 10 mm/s per m/s
 TLM_OMEGA_SCALE = 40.0    # units of 25 mrad/s per rad/s
 INT16_LIMIT = 32767       # symmetric saturation: -32768 is never emitted

@@ -10,13 +10,19 @@ forgetting, core.fuzzy), then publishes fhat(z_k) and its gradient.  With use_si
 does; in real time by stamps too: the control answering the previous state (D samples
 before it with a delay), and a state that does not follow the previous one by T (+-T/2,
 from the stamps) is predicted at but not learnt from (``skipped_updates``), nor is one
-whose acting command never came (``unpaired_updates``: a sample without a state, driven
-by the plan's next move, or a command that came late).  With an input delay
+whose acting command never came or is unsure (``unpaired_updates``: a sample without a
+state, driven by the plan's next move, a command that came late, or with auto the samples
+before the link's first delay and the D + 1 after it changes).  With an input delay
 (``delay_samples`` = D, as the controller's) the input that acted over a sample is the
 command answering the state D samples earlier (lockstep: the control stamped t_{k-D});
 -1 (auto) takes D from the link's measurement, as the controller does.  ``~/reset``
-(std_srvs/Trigger) forgets what was learnt (theta = 0, P = p0 I).  ``estimator: none``
-publishes zeros.  Its status on /diagnostics counts the messages published per topic (and
+(std_srvs/Trigger) forgets what was learnt (theta = 0, P = p0 I).  With
+``state_resolution`` (the radio's 1 mm / 1 mrad pose: bringup sets it for --plant radio)
+it learns from and predicts at the state the rounded pose allows, predicted over the inputs
+applied (core.quantised.QuantisedState; across a sample without a state too, with the
+last input known where a command is missing), instead of the rounded state itself
+(diagnostics: ``quantised_states``, ``quantised_clipped``).  ``estimator: none`` publishes
+zeros.  Its status on /diagnostics counts the messages published per topic (and
 a last one at shutdown has the final counts).
 """
 
@@ -35,6 +41,7 @@ from t3mpc_ros.core.delay import AUTO, auto_delay, MAX_DELAY
 from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identification_target,
                                   OnlineEstimator)
 from t3mpc_ros.core.plants import PLANT_MODELS
+from t3mpc_ros.core.quantised import QuantisedState
 from t3mpc_ros.core.scenario import applied_chained
 from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts, QOS_DATA,
                                     run_node)
@@ -44,6 +51,9 @@ from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import estimator_settings, settings_specs
 
 MAX_PENDING = 200      # samples of state/control kept while waiting for their partner
+#: state_resolution: samples between two states across which the estimate is predicted
+#: (a SEAL tick makes two); a longer loss restarts it from the measurement.
+MAX_STATE_GAP = 5
 
 SPECS = [
     ParamSpec('estimator', 't3', 'fuzzy system: t3 (type-3, the paper), it2 (interval '
@@ -62,6 +72,11 @@ SPECS = [
               'before (the input that acted over it); 0 = none, -1 = auto (the serial '
               "bridge's measurement of this namespace, delay_auto on /diagnostics)",
               range=(AUTO, MAX_DELAY), read_only=True),
+    ParamSpec('state_resolution', 0.0, 'the quantum of the pose the states come from (x, y '
+              'in m, theta in rad; the radio telemetry: 0.001): learn from the state the '
+              'rounded pose allows, predicted over the inputs applied '
+              '(core.quantised); 0 = the states are exact', range=(0.0, 0.1),
+              unit='m, rad', read_only=True),
 ] + settings_specs(FuzzySettings, 'fuzzy', skip=('kind',),
                    read_only=('n_inputs', 'centers', 'spread_left', 'spread_right',
                               'alpha_lower', 'alpha_upper', 'input_scale', 'clip_margin'),
@@ -96,6 +111,12 @@ class EstimatorNode(FinalStatus, Node):
         self.plant_model = values['plant_model']
         self.delay_auto = values['delay_samples'] == AUTO
         self.delay = 0 if self.delay_auto else values['delay_samples']
+        # auto: no sample is learnt from before the link's first delay, nor for the few
+        # samples after it changes (_on_diagnostics); they count as unpaired updates.
+        self._delay_known = not self.delay_auto
+        self._unsure = 0
+        resolution = float(values['state_resolution'])
+        self.quantised = QuantisedState(resolution, self.T) if resolution > 0.0 else None
         # Real time: the newest commands, oldest first (the one D before the newest acted).
         self.recent_controls = deque(maxlen=MAX_DELAY + 1)
         self._headings = {}      # state stamp [ns] -> its x2 (what its command was made at)
@@ -164,8 +185,14 @@ class EstimatorNode(FinalStatus, Node):
     def _on_diagnostics(self, msg):
         delay = auto_delay(((st.name, self._status_values(st)) for st in msg.status),
                            self.get_namespace())
-        if delay is not None:
+        if delay is not None and (delay != self.delay or not self._delay_known):
+            # Which command acted over a sample is unsure until the commands answering
+            # states before the change have acted: not learnt from (measured: learning
+            # through a start-up's changes 0 -> 3 -> 2 left fhat 0.015 rms for 3 s where
+            # it is 2e-4 after, on robot_feasible where F + d = 0).
+            self._unsure = max(self.delay, delay) + 1
             self.delay = delay
+            self._delay_known = True
 
     def _on_state(self, msg: Vector3Stamped):
         z = self._vector(msg)
@@ -190,6 +217,11 @@ class EstimatorNode(FinalStatus, Node):
         learn = gap is not None and abs(gap - self.T) <= 0.5 * self.T
         if gap is not None and not learn:
             self.skipped_updates += 1
+        if learn and (not self._delay_known or self._unsure > 0):
+            learn = False
+            self.unpaired_updates += 1
+        if self._unsure > 0:
+            self._unsure -= 1
         if learn and self._answers:
             # The command that acted over [previous state, this one] answered the state D
             # samples before the previous one, found by its stamp (the states are on the
@@ -203,7 +235,30 @@ class EstimatorNode(FinalStatus, Node):
                 self.unpaired_updates += 1
             else:
                 u = self._applied(sent)
-        self._sample(k, z, msg.header.stamp, u, learn)
+        inputs = None
+        if self.quantised is not None and gap is not None:
+            inputs = self._inputs_over(prev_ns, gap, u)
+        self._sample(k, z, msg.header.stamp, u, learn, inputs)
+
+    def _inputs_over(self, prev_ns: int, gap: float, u_first):
+        """
+        Return the inputs applied over each sample between the previous state and this one.
+
+        One per sample of ``gap`` [s] (two across a sample without a state): the command
+        answering the state D samples before each, else the one before it (a sample the
+        plan's next move drove); () beyond MAX_STATE_GAP samples (the estimate restarts
+        from the measurement).
+        """
+        samples = int(round(gap / self.T))
+        if samples < 1 or samples > MAX_STATE_GAP:
+            self.quantised.reset()
+            return ()
+        inputs = [u_first]
+        period_ns = int(round(self.T * 1e9))
+        for j in range(1, samples):
+            sent = self._answer_to(prev_ns + (j - self.delay) * period_ns)
+            inputs.append(inputs[-1] if sent is None else self._applied(sent))
+        return inputs
 
     def _answer_to(self, stamp_ns: int):
         """Return the (x2, u) of the command answering the state stamped ``stamp_ns``."""
@@ -243,9 +298,16 @@ class EstimatorNode(FinalStatus, Node):
             self._sample(k, z, stamp, u)
             self.k_next = k + 1
 
-    def _sample(self, k, z, stamp, u_last, learn=True):
-        """Learn from (z_{k-1}, u_{k-1}, z_k) (if ``learn``), then publish the estimate at z_k."""
+    def _sample(self, k, z, stamp, u_last, learn=True, inputs=None):
+        """
+        Learn from (z_{k-1}, u_{k-1}, z_k) (if ``learn``), then publish the estimate at z_k.
+
+        ``inputs``: those applied since the previous state, for ``state_resolution``
+        (None: u_last over one sample).
+        """
         self._apply_changes()
+        if self.quantised is not None and np.isfinite(z).all():
+            z = self.quantised.update(z, (u_last,) if inputs is None else inputs)
         if not np.isfinite(z).all():
             self.bad_messages += 1
         est = self.estimator
@@ -291,6 +353,11 @@ class EstimatorNode(FinalStatus, Node):
         if not self.lockstep:
             values['skipped_updates'] = self.skipped_updates
             values['unpaired_updates'] = self.unpaired_updates
+        if self.quantised is not None:
+            # States taken after an earlier one, and coordinates whose prediction was
+            # outside the rounded pose's box (an unknown drift, or an input not known).
+            values['quantised_states'] = self.quantised.measured
+            values['quantised_clipped'] = self.quantised.clipped
         values.update(self.publish_counts.values())
         values[FINAL_KEY] = final
         level, message = 'OK', 'stopped' if final else 'learning'
