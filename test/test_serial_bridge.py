@@ -511,6 +511,33 @@ def test_held_commands_act_at_one_delay_and_a_stop_goes_at_once(
     assert [f.v for f in wire.commands()[-2:]] == [0.0, 0.0]
 
 
+def test_the_delay_commands_are_held_to_is_on_diagnostics_at_once(
+        link, make_bridge, probe, executor):  # noqa: F811
+    # The controller and the estimator take the delay from /diagnostics: the bridge
+    # publishes its status when it starts holding (and at each change), not at its next
+    # 1 Hz report (its timer calls the bound method; this counts the other calls).
+    node = make_bridge(link.path, command_timeout=5.0, delay_target=2, delay_pose_lead=1)
+    diagnostics = DiagnosticsLog(probe)
+    reports = []
+    timer_report = node._report
+
+    def report():
+        reports.append(node.delay_meter.holding)
+        timer_report()
+
+    node._report = report
+    pub = probe.create_publisher(TwistStamped, 'cmd_vel', QOS_DATA)
+    probe.create_subscription(Vector3Stamped, 'state', lambda msg: _publish_twist(
+        pub, 0.1, msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec), QOS_DATA)
+    wire = Wire(link)
+    assert spin_until(executor, wire.until(lambda: reports and any(
+        item[3].get('delay_auto') == '2' for item in diagnostics.items)), timeout_sec=60.0)
+    assert reports[0] == 2
+    assert spin_until(executor, wire.until(
+        lambda: sum(node.delay_meter.histogram.values()) >= 20), timeout_sec=60.0)
+    assert reports == [2]             # one change, one report out of turn
+
+
 def test_a_jammed_status_page_and_junk_at_the_robot_make_the_link_warn(
         link, make_bridge, probe, executor):  # noqa: F811
     node = make_bridge(link.path, status_page_timeout=2.0)

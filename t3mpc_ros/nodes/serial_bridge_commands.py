@@ -26,7 +26,8 @@ The serial bridge's commands: what each 50 Hz cycle sends, and the stamps of the
   came) each command is held until the cycle whose frame acts at its state's tick +
   ``delay_pose_lead`` + D, and the plan's next move one tick later; a command that comes
   too late for it goes at once (its delay is above the target, in the histogram).  0
-  sends the newest command at each cycle.
+  sends the newest command at each cycle.  When the target changes (auto: first known, or
+  moved by the recent delays), /diagnostics carries it at once.
 * **States on the robot's clock.**  The robot's tick of every telemetry frame places its
   ticks on the laptop's clock (core.delay.LinkDelayMeter: a frame of tick n is not read
   before tick n's time plus its air time, so the earliest reads give the offset), and
@@ -142,7 +143,13 @@ class BridgeCommands:
             if earliest is not None:
                 meter.offered(earliest - meter.pose_lead - state_tick)
         target = self._target()
-        meter.holding = target
+        if target != meter.holding:
+            meter.holding = target
+            # The controller and the estimator compensate the delay the commands are held
+            # to (delay_auto on /diagnostics): at once, not at the next 1 Hz report, or for
+            # up to a second the commands act at one delay while both assume another
+            # (measured: a change 3 -> 2 at start-up, x2 0.038 after settling).
+            self._report()
         if target is None:
             if lead == 0:
                 meter.command(stamp_ns)       # measured at its first frame (meter.sent)
