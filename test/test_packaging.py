@@ -10,6 +10,7 @@ and the executable at <prefix>/lib/t3mpc_ros/EXE.  The build is conftest's sessi
 """
 
 import ast
+import importlib.util
 import os
 from pathlib import Path
 import re
@@ -17,7 +18,7 @@ import subprocess
 import sys
 import xml.etree.ElementTree as ET
 
-from ros_helpers import ros2_run_lookup
+from ros_helpers import child_env, ros2_run_lookup
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -85,3 +86,23 @@ def test_ros2_run_lookup_starts_simulate(colcon_install, tmp_path):
                             capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'chaotic' in result.stdout.split()
+
+
+def test_the_dev_shell_launchers_run_a_worker_pool(tmp_path):
+    """
+    ``dev.py shell compare --jobs 2``: the workers import the launcher as their main module.
+
+    multiprocessing's spawn runs a child's main module again under another name; a launcher
+    without the ``__main__`` guard (setuptools' console scripts have one) ran compare in
+    every worker, and the pool broke (BrokenProcessPool).
+    """
+    spec = importlib.util.spec_from_file_location('dev_tool', ROOT / 'tools' / 'dev.py')
+    dev = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(dev)
+    launcher = dev.executables_dir() / 'compare'
+    out = tmp_path / 'compare'
+    run = subprocess.run([str(launcher), '--quick', '--jobs', '2', '--scenarios',
+                          'unconstrained', '--out', str(out)], env=child_env(), cwd=tmp_path,
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert (out / 'compare.json').exists() and 'BrokenProcessPool' not in run.stderr

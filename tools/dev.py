@@ -144,8 +144,10 @@ def executables_dir() -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     for name, target in table.items():
         module, function = target.split(':')
-        text = ('#!{}\nimport sys\nfrom {} import {}\nsys.exit({}())\n'.format(
-            _python(), module, function, function))
+        # The __main__ guard, as setuptools' console scripts have: a multiprocessing
+        # child (spawn: compare --jobs 2) imports the launcher as its main module.
+        text = ('#!{}\nimport sys\nfrom {} import {}\n\n'.format(_python(), module, function)
+                + "if __name__ == '__main__':\n    sys.exit({}())\n".format(function))
         path = directory / name
         if not path.exists() or path.read_text(encoding='utf-8') != text:
             path.write_text(text, encoding='utf-8')
