@@ -110,7 +110,10 @@ def test_simulate_warns_of_a_refused_goal_in_one_line(tmp_path):
         data.update(name=name, reference={'kind': 'constant',
                                           'constant_value': _goal(heading, 1.0).tolist()})
         data['plant'] = dict(data['plant'], model='unicycle', x0=[0.0, 0.0, 0.0])
-        data['robot_mpc'] = dict(data.get('robot_mpc') or {}, theta_max_deg=theta_max)
+        # At the robot MPC's default tolerance: robot_feasible's own 1e-6 is not reached
+        # within max_iter on a goal no manoeuvre can end at (every step a fallback).
+        data['robot_mpc'] = dict(data.get('robot_mpc') or {}, theta_max_deg=theta_max,
+                                 eps_abs=1.0e-4, eps_rel=1.0e-4)
         paths.append(tmp_path / (name + '.yaml'))
         paths[-1].write_text(yaml.safe_dump(data))
     err = io.StringIO()
