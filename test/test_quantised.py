@@ -60,8 +60,14 @@ def test_a_right_prediction_removes_the_rounding_and_stays_in_the_box():
     kept = np.abs(np.diff(est[:, 2]) / T - 0.3 * 0.5 * (est[:-1, 1] + est[1:, 1]))
     # The targets F + d (= 0 here) from the rounded states against those from the estimate.
     assert raw.mean() > 0.01 and kept.mean() < 0.05 * raw.mean(), (raw.mean(), kept.mean())
-    # The estimate is never further from the truth than the rounding.
-    assert np.abs(est - np.array(true)).max(axis=0)[[0, 2]].max() <= Q
+    # With the prediction right, the estimate is never further from the truth than half a
+    # quantum (the first measurement's error, cut at each clip), and on average nearer
+    # than the rounded states.
+    error = np.abs(est - np.array(true))
+    rounding = np.abs(np.array(measured) - np.array(true))
+    assert error[:, [0, 2]].max() <= Q / 2 + 1e-12
+    assert (error[20:].mean(axis=0) < 0.5 * rounding[20:].mean(axis=0)).all(), (
+        error[20:].mean(axis=0), rounding[20:].mean(axis=0))
     assert filt.measured == 200 and filt.clipped < 60
 
 
@@ -94,6 +100,16 @@ def test_a_sample_without_a_state_is_predicted_and_bad_values_restart_it():
     assert after.tolist() == pytest.approx([0.02, 0.0, 0.0])
     # A non-finite input: the measurement as it is (nothing is predicted from it).
     assert filt.update([0.5, 0.1, 0.2], [(math.nan, 0.0)]).tolist() == [0.5, 0.1, 0.2]
+    # A non-finite measurement is returned and forgets the estimate: the next finite one
+    # starts it again (it never sticks at NaN).
+    assert np.isnan(filt.update([math.nan, 0.0, 0.2], [(0.5, 0.0)])[0])
+    assert filt.update([0.6, 0.0, 0.2], [(0.5, 0.0)]).tolist() == [0.6, 0.0, 0.2]
+    assert filt.update([0.61, 0.0, 0.2], [(0.5, 0.0)]).tolist() == pytest.approx(
+        [0.61, 0.0, 0.2])
+    # Within q/2 of a right angle tan(theta) has no bound on that side (the box stays
+    # ordered; the chained map refuses such headings long before).
+    low, high = filt.box([0.0, math.tan(0.5 * math.pi - 0.0002), 0.0])
+    assert (low <= high).all() and high[1] == math.inf
     # No resolution: a pass-through.
     plain = QuantisedState(0.0, T)
     plain.update([0.0, 0.0, 0.0], ())
@@ -132,11 +148,19 @@ def test_robot_feasible_as_over_the_radio_is_within_0_003_of_lockstep_offline():
     plain, _ = _loop('robot_feasible', 0, 0.0, 0)
     radio, loop = _loop('robot_feasible', 2, Q, 10)
     rounded, _ = _loop('robot_feasible', 2, Q, 10, filter_states=False)
-    print('lockstep', plain.round(5), 'radio-like', radio.round(5), 'rounded states',
-          rounded.round(5))
-    assert (radio - plain <= 0.003).all(), (plain, radio)
+    assert (radio - plain <= 0.003).all(), (plain, radio, rounded)
     assert loop.quantised.measured > 500
     assert (rounded - plain).max() > 0.003
+
+
+def test_a_pose_the_rounding_cannot_take_is_passed_on_as_it_is():
+    # A non-finite pose (a diverged plant): the loop reads the state as it is, so the run
+    # stops as it does without the rounding (diverged), never with an exception.
+    scenario = scenario_from_mapping(load_scenario_mapping('robot_feasible'), 'x')
+    loop = ClosedLoop(scenario, state_resolution=Q)
+    assert loop._state().tolist() == [0.0, 0.0, 0.1]         # x0 = (0, 0.1, 0) rounded
+    loop.plant._x = (math.nan, 0.0, 0.0)
+    assert np.isnan(loop._state()[0])
 
 
 def test_a_resolution_needs_a_unicycle():
@@ -189,18 +213,48 @@ def _feed(probe, executor, nodes, states, inputs, skip=(), start=None, first=0):
     return start
 
 
+def _drive_delayed(commands, delay, skip, z0=(0.0, 0.1, 0.0)):
+    """
+    Return the rounded states of a robot whose input over [k, k + 1] is the command of k - D.
+
+    At rest before the first; a command that was never sent (its state was skipped) leaves
+    the one before it acting, as a robot holds its last command.
+    """
+    filt = QuantisedState(0.0, T)
+    z, acting, measured = np.array(z0, float), (0.0, 0.0), []
+    for k in range(len(commands)):
+        measured.append(unicycle_to_chained(quantised_pose(
+            (z[0], z[2], math.atan(z[1])), Q)))
+        if k - delay >= 0 and k - delay not in skip:
+            acting = commands[k - delay]
+        z = filt.predict(z, [acting])
+    return measured
+
+
 def test_the_node_learns_from_the_state_the_rounded_pose_allows(
         ros_context, executor, probe):  # noqa: F811
     # Two estimators side by side, fed the same rounded states of a robot with F + d = 0
-    # and the commands that drove it: the one told the resolution sees targets 20 x
-    # smaller, across a sample without a state too.
-    _, measured = _drive(80)
-    inputs = [(0.3, 0.4)] * len(measured)
-    rounded = _estimator(ros_context, executor)
-    allowed = _estimator(ros_context, executor, state_resolution=Q)
-    _feed(probe, executor, [rounded, allowed], measured, inputs, skip=(40,))
+    # driven one sample late by commands that change every sample: the one told the
+    # resolution, pairing each sample with the command that acted over it (across the
+    # sample without a state, and the one after it whose command never came), sees
+    # targets 20 x smaller.  A shift by one command would leave it targets of 0.01-0.1.
+    commands = [(0.3 + 0.1 * math.sin(k / 2.0), 0.4 * math.cos(k / 3.0)) for k in range(80)]
+    measured = _drive_delayed(commands, 1, skip=(40,))
+    rounded = _estimator(ros_context, executor, delay_samples=1)
+    allowed = _estimator(ros_context, executor, delay_samples=1, state_resolution=Q)
+    start = _feed(probe, executor, [rounded, allowed], measured, commands, skip=(40,))
     assert allowed.quantised.measured == len(measured) - 2
+    # Across the gap after state 39: the first input as given, the second the command
+    # answering state 39 (D = 1), at the heading where it acted.
+    first = np.array([9.0, 9.0])
+    across = allowed._inputs_over(start + 39 * int(T * 1e9), 2 * T, first)
+    assert across[0] is first and len(across) == 2
+    assert across[1] == pytest.approx(commands[39], abs=0.01)
+    assert abs(across[1][0] - commands[38][0]) > 0.03
     assert allowed.skipped_updates == rounded.skipped_updates == 1
+    # Not learnt from: [0, 1] (at rest, no command answered a state before 0) and [41, 42]
+    # (driven by the command of 39, the one of 40 never came).
+    assert allowed.unpaired_updates == rounded.unpaired_updates == 2
     assert np.mean(allowed.errors) < 0.05 * np.mean(rounded.errors), (
         np.mean(allowed.errors), np.mean(rounded.errors))
 

@@ -81,11 +81,18 @@ class QuantisedState:
         self.clipped = 0
 
     def box(self, z: Sequence[float]):
-        """Return (low, high) of the chained states whose pose rounds to that of z."""
+        """
+        Return (low, high) of the chained states whose pose rounds to that of z.
+
+        z2 = tan(theta) is increasing on (-pi/2, pi/2); a heading within q/2 of +-pi/2 has
+        no upper (lower) bound on z2 there.
+        """
         half = 0.5 * self.resolution
         theta = math.atan(float(z[1]))
-        return (np.array([z[0] - half, math.tan(theta - half), z[2] - half]),
-                np.array([z[0] + half, math.tan(theta + half), z[2] + half]))
+        low = math.tan(theta - half) if theta - half > -0.5 * math.pi else -math.inf
+        high = math.tan(theta + half) if theta + half < 0.5 * math.pi else math.inf
+        return (np.array([z[0] - half, low, z[2] - half]),
+                np.array([z[0] + half, high, z[2] + half]))
 
     def predict(self, z: np.ndarray, inputs: Iterable[Sequence[float]]) -> np.ndarray:
         """Return z moved over one sample per entry of ``inputs`` (chained (u1, u2) each)."""
@@ -109,14 +116,16 @@ class QuantisedState:
             oldest first (one for consecutive samples).
         :returns: the estimate, shape (3,); the measurement itself without a resolution,
             without an earlier estimate, or when an input or the measurement is not
-            finite; None when neither an estimate nor a measurement exists.
+            finite (a non-finite measurement also forgets the estimate); None when neither
+            an estimate nor a measurement exists.
         """
         z_meas = None if measured is None else np.asarray(measured, float)
         inputs = [np.asarray(u, float)[:2] for u in inputs]
+        if z_meas is not None and not np.isfinite(z_meas).all():
+            self.z = None            # nothing is predicted from it
+            return z_meas.copy()
         usable = self.z is not None and self.resolution > 0.0 and \
             all(np.isfinite(u).all() for u in inputs)
-        if z_meas is not None and not np.isfinite(z_meas).all():
-            usable = False
         if not usable:
             self.z = None if z_meas is None else z_meas.copy()
             return None if self.z is None else self.z.copy()

@@ -288,7 +288,12 @@ class ClosedLoop:
         """Return the plant's chained state as the controller receives it (rounded pose)."""
         if self.quantised is None:
             return self.plant.chained_state
-        return unicycle_to_chained(quantised_pose(self.plant.state, self.resolution))
+        try:
+            return unicycle_to_chained(quantised_pose(self.plant.state, self.resolution))
+        except (ValueError, OverflowError):
+            # A non-finite pose, or a heading the chained map refuses: the state as it is,
+            # so that the run stops as without the rounding (diverged, theta_limit).
+            return self.plant.chained_state
 
     def step(self) -> bool:
         """Advance one sample; return False when the plant refused to go on or it diverged."""

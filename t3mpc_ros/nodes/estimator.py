@@ -12,7 +12,8 @@ before it with a delay), and a state that does not follow the previous one by T 
 from the stamps) is predicted at but not learnt from (``skipped_updates``), nor is one
 whose acting command never came or is unsure (``unpaired_updates``: a sample without a
 state, driven by the plan's next move, a command that came late, or with auto the samples
-before the link's first delay and the D + 1 after it changes).  With an input delay
+before the link's first delay and, after it changes, as many as the larger of the old and
+the new delay, plus one).  With an input delay
 (``delay_samples`` = D, as the controller's) the input that acted over a sample is the
 command answering the state D samples earlier (lockstep: the control stamped t_{k-D});
 -1 (auto) takes D from the link's measurement, as the controller does.  ``~/reset``
@@ -306,7 +307,9 @@ class EstimatorNode(FinalStatus, Node):
         (None: u_last over one sample).
         """
         self._apply_changes()
-        if self.quantised is not None and np.isfinite(z).all():
+        received_x2 = float(z[1])
+        if self.quantised is not None:
+            # (A non-finite state restarts the estimate from the next one.)
             z = self.quantised.update(z, (u_last,) if inputs is None else inputs)
         if not np.isfinite(z).all():
             self.bad_messages += 1
@@ -332,7 +335,7 @@ class EstimatorNode(FinalStatus, Node):
         self.published += 1
         self.prev = (k, z, u_last)
         if self.delay or self.delay_auto:
-            self._headings[Time.from_msg(stamp).nanoseconds] = float(z[1])
+            self._headings[Time.from_msg(stamp).nanoseconds] = received_x2
             self._trim(self._headings)
 
     def _on_reset(self, request, response):
