@@ -41,6 +41,8 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
+from t3mpc_ros.core.mpc.chained import chained_step
+
 
 def quantised_pose(pose: Sequence[float], resolution: float) -> np.ndarray:
     """
@@ -96,14 +98,10 @@ class QuantisedState:
 
     def predict(self, z: np.ndarray, inputs: Iterable[Sequence[float]]) -> np.ndarray:
         """Return z moved over one sample per entry of ``inputs`` (chained (u1, u2) each)."""
-        z1, z2, z3 = (float(c) for c in z)
-        T = self.T
+        z = np.asarray(z, float)
         for u in inputs:
-            u1, u2 = float(u[0]), float(u[1])
-            z2_next = z2 + T * u2
-            z1, z3 = z1 + T * u1, z3 + T * u1 * 0.5 * (z2 + z2_next)
-            z2 = z2_next
-        return np.array([z1, z2, z3])
+            z = chained_step(z, u, self.T)        # the MPC's exact held-input map, f = 0
+        return z
 
     def update(self, measured: Optional[Sequence[float]],
                inputs: Sequence[Sequence[float]]) -> Optional[np.ndarray]:
