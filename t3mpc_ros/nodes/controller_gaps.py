@@ -68,6 +68,8 @@ class StateGaps:
         if self.next_pub is None or not self.context.ok() or self.shut_down:
             return
         self._next_cmd = cmd = self.mpc.planned_next()
+        if self.next_pub.get_subscription_count() == 0:
+            return          # the simulated plant: nothing reads it, no message to build
         msg = self._next_msg
         msg.header.stamp = Time(nanoseconds=Time.from_msg(stamp).nanoseconds +
                                 int(round(self.T * 1e9))).to_msg()
