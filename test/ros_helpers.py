@@ -9,13 +9,15 @@ Launch-free test toolkit for rclpy nodes (after ros2/rclpy's own tests).
 * :class:`ParamClient`: the node's real parameter services (list, get, set, set atomically,
   describe) through ``rclpy.parameter_client.AsyncParameterClient``.
 * :func:`topic_types`: topics and types as ``ros2 topic list -t`` shows them (graph API).
-* :func:`spinning`: add a node to the executor for the duration of a with-block (fixtures).
+* :func:`spinning`: add a node to the executor for the duration of a with-block (fixtures);
+  :func:`spun` the same for the nodes a test builds as it goes.
 * Processes: :func:`child_env`, :class:`LineReader` and :func:`inet_sockets` (the UDP/TCP
   sockets a process holds, from /proc); :func:`ros2_run_lookup` finds an executable in an
   install prefix the way ``ros2 run`` does.
 """
 
 import contextlib
+import gc
 import os
 from pathlib import Path
 import queue
@@ -30,6 +32,7 @@ import pytest
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 import rclpy
 from rclpy.context import Context
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
@@ -49,13 +52,52 @@ REQUEST_TRIES = 4
 
 @contextlib.contextmanager
 def fresh_context(args: Optional[List[str]] = None) -> Iterator[Context]:
-    """Initialize a new rclpy Context and shut it down afterwards, whatever happens."""
+    """
+    Initialize a new rclpy Context and shut it down afterwards, whatever happens.
+
+    A node still alive on it when the block ends is destroyed and, if the block itself did
+    not fail, fails it: shutting the context down does not remove a node from the graph, so
+    a forgotten node kept its topics in this process's participant until the garbage
+    collector happened to free it, and a later test saw its publishers (seen in CI: an
+    estimator left by one test gave the recorder's tests an /estimate writer and a second
+    /state reader).
+    """
     context = Context()
     rclpy.init(args=args, context=context)
     try:
         yield context
+    except BaseException:
+        _destroy_nodes(context)
+        raise
+    else:
+        leaked = _destroy_nodes(context)
+        assert not leaked, 'the test left nodes alive (destroy them): {}'.format(leaked)
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def _destroy_nodes(context: Context) -> List[str]:
+    """
+    Destroy every node on ``context`` not yet destroyed; return their names.
+
+    Unreachable nodes count too: gc.get_referrers sees them until a collection, and until
+    then they are on the graph.
+    """
+    names = []
+    for holder in gc.get_referrers(context):
+        if not isinstance(holder, dict):
+            continue
+        for node in gc.get_referrers(holder):
+            if not isinstance(node, Node) or getattr(node, '__dict__', None) is not holder:
+                continue
+            try:
+                with node.handle:
+                    pass
+            except InvalidHandle:
+                continue                    # already destroyed
+            names.append(node.get_fully_qualified_name())
+            node.destroy_node()
+    return sorted(names)
 
 
 @pytest.fixture
@@ -80,6 +122,31 @@ def probe(ros_context: Context, executor: Executor) -> Iterator[Node]:
     """Yield a probe node (spun by ``executor``) to look at the node under test."""
     with spinning(executor, Node('probe', context=ros_context)) as node:
         yield node
+
+
+@contextlib.contextmanager
+def spun(executor: Executor, shut_down: bool = False) -> Iterator[Callable[[Node], Node]]:
+    """
+    Yield add(node): spin ``node`` on ``executor`` (returns it) until the block ends.
+
+    Then every node added is removed and destroyed, newest first; with ``shut_down`` its
+    ``on_shutdown`` (last status, as run_node sends it) runs before.
+    """
+    nodes: List[Node] = []
+
+    def add(node: Node) -> Node:
+        executor.add_node(node)
+        nodes.append(node)
+        return node
+
+    try:
+        yield add
+    finally:
+        for node in reversed(nodes):
+            executor.remove_node(node)
+            if shut_down:
+                node.on_shutdown()
+            node.destroy_node()
 
 
 @contextlib.contextmanager

@@ -135,8 +135,9 @@ def test_two_node_processes_talk_over_loopback_only():
         for child in children:
             child.kill()
             child.wait()
-    for child in children:
-        assert child.returncode == 0, child.stderr.read()
+    for name, child in zip(('listener', 'talker'), children):
+        # -14 (SIGALRM): its shutdown hung and run_node's bound ended it; stderr has where.
+        assert child.returncode == 0, (name, child.returncode, child.stderr.read()[-4000:])
 
 
 @pytest.mark.parametrize('labels, sizes, padding, message', [

@@ -19,8 +19,10 @@ from ros_helpers import (child_env, executor, probe, ros_context, spin_until,  #
                          spinning)
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from t3mpc_ros.nodes.common import Diagnostics, PublishCounts, QOS_DATA, wait_for_acks, Watchdog
+from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, PublishCounts, QOS_DATA,
+                                    wait_for_acks, Watchdog)
 from t3mpc_ros.nodes.messages import seconds_to_stamp, stamp_to_seconds
+from t3mpc_ros.nodes.params import ParameterError
 from t3mpc_ros.nodes.status import published_counts
 
 
@@ -187,6 +189,8 @@ def test_a_shutdown_that_hangs_is_ended_by_the_kernel(tmp_path):
     proc = subprocess.run([sys.executable, str(script)], env=child_env(), cwd=tmp_path,
                           capture_output=True, text=True, timeout=50)
     assert proc.returncode == -signal.SIGALRM, (proc.returncode, proc.stderr[-2000:])
+    # Where it hung, from faulthandler: the main thread's stack down to the sleep.
+    assert 'Current thread' in proc.stderr and 'in on_shutdown' in proc.stderr, proc.stderr
 
 
 def test_watchdog_on_the_system_clock(ros_context):  # noqa: F811
@@ -232,3 +236,36 @@ def test_log_throttle_logs_once_per_period():
     assert logger.lines[:3] == ['a0', 'b0', 'c0']
     assert logger.lines.count('a0') == 1 and not any(x in logger.lines for x in ('a1', 'b1'))
     assert sum(line.startswith('c') for line in logger.lines) == 50
+
+
+class _HalfBuilt(Node):
+    """A node whose start-up fails after it subscribed (as a bad serial_bridge port)."""
+
+    @destroy_on_failure
+    def __init__(self, node_name: str = 'half_built', fail: bool = True, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.create_subscription(Vector3Stamped, 'state', self._on_state, QOS_DATA)
+        if fail:
+            raise ParameterError('bad value')
+
+    def _on_state(self, msg):
+        pass
+
+
+def test_a_node_that_fails_to_start_leaves_nothing_on_the_graph(
+        ros_context, probe):  # noqa: F811
+    with pytest.raises(ParameterError, match='bad value'):
+        _HalfBuilt(context=ros_context)
+    # The subscription's callback refers back to the node: without the decorator it stays
+    # on the graph until a garbage collection (the context's teardown would name it).
+    assert probe.count_subscribers('state') == 0
+    assert 'half_built' not in probe.get_node_names()
+    kept = _HalfBuilt(context=ros_context, fail=False)
+    assert probe.count_subscribers('state') == 1
+    kept.destroy_node()
+
+
+def test_a_node_that_rclpy_refuses_gives_rclpys_own_error(ros_context):  # noqa: F811
+    # Node.__init__ itself raised: nothing was built, nothing to destroy.
+    with pytest.raises(Exception, match='node name'):
+        _HalfBuilt('not a valid name', context=ros_context)

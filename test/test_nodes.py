@@ -36,7 +36,7 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rclpy.time import Time
 from ros_helpers import (child_env, DEADLINE_SEC, executor, LineReader,  # noqa: F401
                          ParamClient, probe, ros2_run_lookup, ros_context, spin_until,
-                         topic_types, wait_for_future)
+                         spun, topic_types, wait_for_future)
 from std_msgs.msg import Bool, Float64MultiArray
 from std_srvs.srv import Trigger
 from t3mpc_ros.nodes import controller as controller_module
@@ -72,19 +72,13 @@ RCLPY_OWN = {'use_sim_time', 'start_type_description_service'}
 @pytest.fixture
 def spawn(ros_context, executor):  # noqa: F811
     """Return make(name, overrides=None, **kwargs): build a node on the test's Context."""
-    nodes = []
+    with spun(executor) as add:
+        def make(name: str, overrides: Optional[Dict[str, Any]] = None, **kwargs):
+            parameters = [Parameter(k, value=v) for k, v in (overrides or {}).items()]
+            return add(CLASSES[name](context=ros_context, parameter_overrides=parameters,
+                                     **kwargs))
 
-    def make(name: str, overrides: Optional[Dict[str, Any]] = None, **kwargs):
-        parameters = [Parameter(k, value=v) for k, v in (overrides or {}).items()]
-        node = CLASSES[name](context=ros_context, parameter_overrides=parameters, **kwargs)
-        executor.add_node(node)
-        nodes.append(node)
-        return node
-
-    yield make
-    for node in reversed(nodes):
-        executor.remove_node(node)
-        node.destroy_node()
+        yield make
 
 
 def _seconds(stamp) -> float:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from rclpy.time import Time
-from ros_helpers import executor, probe, ros_context, spin_until  # noqa: F401
+from ros_helpers import executor, probe, ros_context, spin_until, spun  # noqa: F401
 from std_msgs.msg import Float64MultiArray
 from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.delay import AUTO_KEY
@@ -171,13 +171,14 @@ def test_a_resolution_needs_a_unicycle():
 
 # -- the estimator node ------------------------------------------------------------------------
 
-def _estimator(ros_context, executor, **overrides):  # noqa: F811
-    values = {'plant_model': 'unicycle'}
-    values.update(overrides)
-    node = EstimatorNode(context=ros_context, parameter_overrides=[
-        Parameter(k, value=v) for k, v in values.items()])
-    executor.add_node(node)
-    return node
+@pytest.fixture
+def estimators(ros_context, executor):  # noqa: F811
+    """Yield a maker of spun estimator nodes; destroy them after the test."""
+    with spun(executor) as add:
+        yield lambda **overrides: add(EstimatorNode(
+            context=ros_context, parameter_overrides=[
+                Parameter(k, value=v) for k, v in dict(plant_model='unicycle',
+                                                       **overrides).items()]))
 
 
 def _feed(probe, executor, nodes, states, inputs, skip=(), start=None, first=0):  # noqa
@@ -232,7 +233,7 @@ def _drive_delayed(commands, delay, skip, z0=(0.0, 0.1, 0.0)):
 
 
 def test_the_node_learns_from_the_state_the_rounded_pose_allows(
-        ros_context, executor, probe):  # noqa: F811
+        estimators, executor, probe):  # noqa: F811
     # Two estimators side by side, fed the same rounded states of a robot with F + d = 0
     # driven one sample late by commands that change every sample: the one told the
     # resolution, pairing each sample with the command that acted over it (across the
@@ -240,8 +241,8 @@ def test_the_node_learns_from_the_state_the_rounded_pose_allows(
     # targets 20 x smaller.  A shift by one command would leave it targets of 0.01-0.1.
     commands = [(0.3 + 0.1 * math.sin(k / 2.0), 0.4 * math.cos(k / 3.0)) for k in range(80)]
     measured = _drive_delayed(commands, 1, skip=(40,))
-    rounded = _estimator(ros_context, executor, delay_samples=1)
-    allowed = _estimator(ros_context, executor, delay_samples=1, state_resolution=Q)
+    rounded = estimators(delay_samples=1)
+    allowed = estimators(delay_samples=1, state_resolution=Q)
     start = _feed(probe, executor, [rounded, allowed], measured, commands, skip=(40,))
     assert allowed.quantised.measured == len(measured) - 2
     # Across the gap after state 39: the first input as given, the second the command
@@ -268,8 +269,8 @@ def _link_status(delay: int) -> DiagnosticArray:
 
 
 def test_auto_learns_nothing_before_the_links_delay_nor_just_after_it_changes(
-        ros_context, executor, probe):  # noqa: F811
-    node = _estimator(ros_context, executor, delay_samples=-1)
+        estimators, executor, probe):  # noqa: F811
+    node = estimators(delay_samples=-1)
     _, measured = _drive(29)            # 30 states
     inputs = [(0.3, 0.4)] * len(measured)
     start = _feed(probe, executor, [node], measured[:10], inputs[:10])

@@ -56,7 +56,8 @@ from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import (child_env, DEADLINE_SEC, executor, fresh_context,  # noqa: F401
-                         has_topics, LineReader, ParamClient, probe, ros_context, spin_until)
+                         has_topics, LineReader, ParamClient, probe, ros_context, spin_until,
+                         spun)
 from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.scenario import ClosedLoop, rmse, scenario_from_mapping
 from t3mpc_ros.emulator import EmulatorSettings, EmulatorThread, RobotEmulator
@@ -178,24 +179,20 @@ def link(tmp_path):
 @pytest.fixture
 def make_bridge(ros_context, executor, tmp_path):  # noqa: F811
     """Return make(port, **overrides): a SerialBridgeNode spun by ``executor``."""
-    nodes = []
     key_file = _key_file(tmp_path)
+    made = [0]
 
-    def make(port: str, **values):
-        params = {'port': port, 'key_file': str(key_file),
-                  'counter_file': str(tmp_path / 'counter{}'.format(len(nodes))),
-                  'counter_file_init': True}
-        params.update(values)
-        node = SerialBridgeNode(context=ros_context, parameter_overrides=_overrides(params))
-        executor.add_node(node)
-        nodes.append(node)
-        return node
+    with spun(executor, shut_down=True) as add:
+        def make(port: str, **values):
+            params = {'port': port, 'key_file': str(key_file),
+                      'counter_file': str(tmp_path / 'counter{}'.format(made[0])),
+                      'counter_file_init': True}
+            params.update(values)
+            made[0] += 1
+            return add(SerialBridgeNode(context=ros_context,
+                                        parameter_overrides=_overrides(params)))
 
-    yield make
-    for node in nodes:
-        executor.remove_node(node)
-        node.on_shutdown()
-        node.destroy_node()
+        yield make
 
 
 class CmdPublisher:

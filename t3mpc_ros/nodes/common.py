@@ -19,8 +19,11 @@ What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnost
 * The real-time start gate: :data:`READY_TOPIC` with :data:`QOS_READY` (latched).
 """
 
+import faulthandler
+import functools
 import gc
 import signal
+import sys
 import threading
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -45,10 +48,11 @@ from t3mpc_ros.nodes.startup import node_name_of
 from t3mpc_ros.nodes.status import FINAL_KEY, PUBLISHED_PREFIX, status_values
 
 # FINAL_KEY and status_values: nodes import them from here (their home is nodes.status).
-__all__ = ['CountedPublisher', 'Diagnostics', 'DIAGNOSTICS_TOPIC', 'EXIT_BAD_INPUT', 'EXIT_OK',
-           'FINAL_KEY', 'FinalStatus', 'LogThrottle', 'PublishCounts', 'QOS_DATA',
-           'QOS_DIAGNOSTICS', 'QOS_READY', 'READY_TOPIC', 'Ring', 'run_node', 'run_nodes',
-           'SHUTDOWN_ACK_SEC', 'STARTUP_ERRORS', 'status_values', 'wait_for_acks', 'Watchdog']
+__all__ = ['CountedPublisher', 'destroy_on_failure', 'Diagnostics', 'DIAGNOSTICS_TOPIC',
+           'EXIT_BAD_INPUT', 'EXIT_OK', 'FINAL_KEY', 'FinalStatus', 'LogThrottle',
+           'PublishCounts', 'QOS_DATA', 'QOS_DIAGNOSTICS', 'QOS_READY', 'READY_TOPIC', 'Ring',
+           'run_node', 'run_nodes', 'SHUTDOWN_ACK_SEC', 'STARTUP_ERRORS', 'status_values',
+           'wait_for_acks', 'Watchdog']
 
 # --------------------------------------------------------------------------------------------
 # QoS
@@ -94,6 +98,28 @@ QOS_READY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 
 #: Start-up errors that mean "bad input", not "bug": logged as one line, exit code 2.
 STARTUP_ERRORS = (ParameterError, SettingsError, OSError)
+
+
+def destroy_on_failure(init: Callable[..., None]) -> Callable[..., None]:
+    """
+    Wrap a node's ``__init__`` so that a node that fails to start is destroyed at once.
+
+    A constructor that raises after ``Node.__init__`` leaves a node whose subscriptions and
+    timers refer back to it: only the garbage collector frees it, and until then its topics
+    stay on the graph of the process (an in-process user, or a test, saw a half-built
+    serial_bridge's /state publisher).  Nothing to destroy if ``Node.__init__`` itself
+    failed.
+    """
+    @functools.wraps(init)
+    def wrapper(self, *args, **kwargs):
+        try:
+            init(self, *args, **kwargs)
+        except BaseException:
+            if hasattr(self, 'handle'):     # False when Node.__init__ itself raised
+                self.destroy_node()
+            raise
+    return wrapper
+
 
 #: Exit codes of run_node.
 EXIT_OK = 0
@@ -210,9 +236,10 @@ class _BoundedShutdown:
     holding the GIL), so neither Python code nor a Python thread could end it; a kernel
     alarm can.  The last status and the acknowledgements come before (``on_shutdown``,
     bounded per publisher), so a process ended this way has sent what it had to; its exit
-    status says it was killed.  A timer set by someone else in this process (pytest-timeout
-    uses the same ITIMER_REAL) is paused and restored.  Only in the main thread, where
-    signals are handled.
+    status says it was killed, and its stderr has every thread's Python stack at that moment
+    (faulthandler, chained to the default action), to say where it hung.  A timer set by
+    someone else in this process (pytest-timeout uses the same ITIMER_REAL) is paused and
+    restored.  Only in the main thread, where signals are handled.
     """
 
     def __init__(self, seconds: float):
@@ -225,12 +252,15 @@ class _BoundedShutdown:
         remaining, _ = signal.setitimer(signal.ITIMER_REAL, 0.0)
         self._saved = (signal.signal(signal.SIGALRM, signal.SIG_DFL), remaining,
                        time.monotonic())
+        # Written from the signal handler in C, so it works while a thread holds the GIL.
+        faulthandler.register(signal.SIGALRM, file=sys.stderr, all_threads=True, chain=True)
         signal.setitimer(signal.ITIMER_REAL, self.seconds)
         return self
 
     def __exit__(self, *exc):
         if self._saved is not None:
             signal.setitimer(signal.ITIMER_REAL, 0.0)
+            faulthandler.unregister(signal.SIGALRM)
             handler, remaining, started = self._saved
             signal.signal(signal.SIGALRM, handler)
             if remaining > 0.0:

@@ -68,9 +68,9 @@ from std_msgs.msg import Bool, Float64MultiArray
 
 from t3mpc_ros.core.delay import AUTO
 from t3mpc_ros.core.mpc import command_to_chained, PaperMPC, RobotMPC
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
-                                    PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC, Ring,
-                                    run_node, Watchdog)
+from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, FINAL_KEY, FinalStatus,
+                                    LogThrottle, PublishCounts, QOS_DATA, QOS_READY,
+                                    READY_TOPIC, Ring, run_node, Watchdog)
 from t3mpc_ros.nodes.controller_gaps import StateGaps
 from t3mpc_ros.nodes.controller_inputs import ControllerInputs, INPUTS
 from t3mpc_ros.nodes.controller_params import SPECS
@@ -92,6 +92,7 @@ class ControllerNode(ControllerInputs, ControllerRealtime, StateGaps, Controller
     :param kwargs: passed to rclpy Node.
     """
 
+    @destroy_on_failure
     def __init__(self, node_name: str = 'controller', **kwargs):
         super().__init__(node_name, **kwargs)
         self.params = declare_parameters(self, SPECS, cross_check=self._cross_check)

@@ -44,8 +44,8 @@ from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identificati
 from t3mpc_ros.core.plants import PLANT_MODELS
 from t3mpc_ros.core.quantised import QuantisedState
 from t3mpc_ros.core.scenario import applied_chained
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts, QOS_DATA,
-                                    run_node)
+from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, FINAL_KEY, FinalStatus,
+                                    PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import ESTIMATE_LABELS, estimate_message
 from t3mpc_ros.nodes.messages import MultiArrayBuffer
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
@@ -93,6 +93,7 @@ class EstimatorNode(FinalStatus, Node):
     :param kwargs: passed to rclpy Node.
     """
 
+    @destroy_on_failure
     def __init__(self, node_name: str = 'estimator', **kwargs):
         super().__init__(node_name, **kwargs)
         self.params = declare_parameters(self, SPECS, cross_check=reason_from(estimator_settings))

@@ -45,8 +45,8 @@ from std_msgs.msg import Float64MultiArray
 from t3mpc_ros.core.delay import MAX_DELAY
 from t3mpc_ros.core.plants import (Disturbance, DriveLimiter, make_plant, PLANT_MODELS,
                                    UnknownDynamics)
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
-                                    PublishCounts, QOS_DATA, run_node)
+from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, FINAL_KEY, FinalStatus,
+                                    LogThrottle, PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import TRUTH_LABELS, truth_message
 from t3mpc_ros.nodes.messages import MultiArrayBuffer
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
@@ -145,6 +145,7 @@ class PlantNode(FinalStatus, Node):
     :param kwargs: passed to rclpy Node (context, parameter_overrides, cli_args, ...).
     """
 
+    @destroy_on_failure
     def __init__(self, node_name: str = 'plant', **kwargs):
         super().__init__(node_name, **kwargs)
         self.params = declare_parameters(self, SPECS, cross_check=_cross_check)

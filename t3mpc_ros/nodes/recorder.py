@@ -96,7 +96,7 @@ from t3mpc_ros.bags.topics import (DEFAULT_TOPICS, expected_topics, robot_topic,
                                    SCENARIO_TOPIC, state_namespace, TopicFilter)
 from t3mpc_ros.bags.writer import BagWriter, STORAGES, TYPESTORE
 from t3mpc_ros.cli.parser import OneLineParser
-from t3mpc_ros.nodes.common import Diagnostics, run_node
+from t3mpc_ros.nodes.common import destroy_on_failure, Diagnostics, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
 DIAGNOSTICS_PERIOD = 1.0        # [s, wall]
 #: state_last: the topics of a namespace heard before its state is subscribed (the writers
@@ -202,6 +202,7 @@ class RecorderNode(Node):
         file cannot be used (both end the process with exit code 2 in ``main``).
     """
 
+    @destroy_on_failure
     def __init__(self, node_name: str = 'recorder', **kwargs):
         super().__init__(node_name, **kwargs)
         self.params = declare_parameters(self, SPECS)

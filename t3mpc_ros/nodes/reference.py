@@ -37,8 +37,8 @@ from std_msgs.msg import Bool, Float64MultiArray
 
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
 from t3mpc_ros.link import load_key
-from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts, QOS_DATA,
-                                    QOS_READY, READY_TOPIC, run_node)
+from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, FINAL_KEY, FinalStatus,
+                                    PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC, run_node)
 from t3mpc_ros.nodes.layouts import PREVIEW_LABELS, preview_message
 from t3mpc_ros.nodes.messages import MultiArrayBuffer
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
@@ -79,6 +79,7 @@ class ReferenceNode(FinalStatus, Node):
     :param kwargs: passed to rclpy Node.
     """
 
+    @destroy_on_failure
     def __init__(self, node_name: str = 'reference', **kwargs):
         super().__init__(node_name, **kwargs)
         self.params = declare_parameters(self, SPECS, cross_check=reason_from(reference_settings))

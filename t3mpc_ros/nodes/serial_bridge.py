@@ -95,7 +95,8 @@ from t3mpc_ros.core.delay import LinkDelayMeter
 from t3mpc_ros.core.plants import unicycle_to_chained
 from t3mpc_ros.link import budget
 from t3mpc_ros.link.counters import CounterStore
-from t3mpc_ros.nodes.common import Diagnostics, LogThrottle, QOS_DATA, run_node
+from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, LogThrottle, QOS_DATA,
+                                    run_node)
 from t3mpc_ros.nodes.params import declare_parameters, ParameterError
 from t3mpc_ros.nodes.serial_bridge_commands import BridgeCommands
 from t3mpc_ros.nodes.serial_bridge_params import cross_check, SPECS
@@ -126,6 +127,7 @@ class SerialBridgeNode(BridgePort, BridgeCommands, BridgeStatus, Node):
         counter_file or a port URL pyserial does not know (run_node: exit code 2).
     """
 
+    @destroy_on_failure
     def __init__(self, node_name: str = 'serial_bridge', **kwargs):
         super().__init__(node_name, **kwargs)
         self.params = declare_parameters(self, SPECS, cross_check=cross_check)
