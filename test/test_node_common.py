@@ -19,10 +19,10 @@ from ros_helpers import (child_env, executor, probe, ros_context, spin_until,  #
                          spinning)
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, PublishCounts, QOS_DATA,
-                                    wait_for_acks, Watchdog)
+from t3mpc_ros.nodes.common import Diagnostics, PublishCounts, QOS_DATA, wait_for_acks, Watchdog
 from t3mpc_ros.nodes.messages import seconds_to_stamp, stamp_to_seconds
 from t3mpc_ros.nodes.params import ParameterError
+from t3mpc_ros.nodes.startup import destroy_on_failure
 from t3mpc_ros.nodes.status import published_counts
 
 

@@ -20,7 +20,6 @@ What every t3mpc_ros node shares: the canonical main, QoS, conversions, diagnost
 """
 
 import faulthandler
-import functools
 import gc
 import signal
 import sys
@@ -48,11 +47,10 @@ from t3mpc_ros.nodes.startup import node_name_of
 from t3mpc_ros.nodes.status import FINAL_KEY, PUBLISHED_PREFIX, status_values
 
 # FINAL_KEY and status_values: nodes import them from here (their home is nodes.status).
-__all__ = ['CountedPublisher', 'destroy_on_failure', 'Diagnostics', 'DIAGNOSTICS_TOPIC',
-           'EXIT_BAD_INPUT', 'EXIT_OK', 'FINAL_KEY', 'FinalStatus', 'LogThrottle',
-           'PublishCounts', 'QOS_DATA', 'QOS_DIAGNOSTICS', 'QOS_READY', 'READY_TOPIC', 'Ring',
-           'run_node', 'run_nodes', 'SHUTDOWN_ACK_SEC', 'STARTUP_ERRORS', 'status_values',
-           'wait_for_acks', 'Watchdog']
+__all__ = ['CountedPublisher', 'Diagnostics', 'DIAGNOSTICS_TOPIC', 'EXIT_BAD_INPUT', 'EXIT_OK',
+           'FINAL_KEY', 'FinalStatus', 'LogThrottle', 'PublishCounts', 'QOS_DATA',
+           'QOS_DIAGNOSTICS', 'QOS_READY', 'READY_TOPIC', 'Ring', 'run_node', 'run_nodes',
+           'SHUTDOWN_ACK_SEC', 'STARTUP_ERRORS', 'status_values', 'wait_for_acks', 'Watchdog']
 
 # --------------------------------------------------------------------------------------------
 # QoS
@@ -98,28 +96,6 @@ QOS_READY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 
 #: Start-up errors that mean "bad input", not "bug": logged as one line, exit code 2.
 STARTUP_ERRORS = (ParameterError, SettingsError, OSError)
-
-
-def destroy_on_failure(init: Callable[..., None]) -> Callable[..., None]:
-    """
-    Wrap a node's ``__init__`` so that a node that fails to start is destroyed at once.
-
-    A constructor that raises after ``Node.__init__`` leaves a node whose subscriptions and
-    timers refer back to it: only the garbage collector frees it, and until then its topics
-    stay on the graph of the process (an in-process user, or a test, saw a half-built
-    serial_bridge's /state publisher).  Nothing to destroy if ``Node.__init__`` itself
-    failed.
-    """
-    @functools.wraps(init)
-    def wrapper(self, *args, **kwargs):
-        try:
-            init(self, *args, **kwargs)
-        except BaseException:
-            if hasattr(self, 'handle'):     # False when Node.__init__ itself raised
-                self.destroy_node()
-            raise
-    return wrapper
-
 
 #: Exit codes of run_node.
 EXIT_OK = 0

@@ -68,9 +68,9 @@ from std_msgs.msg import Bool, Float64MultiArray
 
 from t3mpc_ros.core.delay import AUTO
 from t3mpc_ros.core.mpc import command_to_chained, PaperMPC, RobotMPC
-from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, FINAL_KEY, FinalStatus,
-                                    LogThrottle, PublishCounts, QOS_DATA, QOS_READY,
-                                    READY_TOPIC, Ring, run_node, Watchdog)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
+                                    PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC, Ring,
+                                    run_node, Watchdog)
 from t3mpc_ros.nodes.controller_gaps import StateGaps
 from t3mpc_ros.nodes.controller_inputs import ControllerInputs, INPUTS
 from t3mpc_ros.nodes.controller_params import SPECS
@@ -78,6 +78,7 @@ from t3mpc_ros.nodes.controller_realtime import ControllerRealtime
 from t3mpc_ros.nodes.controller_report import ControllerReport
 from t3mpc_ros.nodes.params import declare_parameters, reason_from
 from t3mpc_ros.nodes.scenario_params import paper_mpc_settings, robot_mpc_settings
+from t3mpc_ros.nodes.startup import destroy_on_failure
 
 REALTIME_INPUTS = ('state', 'reference_preview', 'estimate')     # watched in real time
 KEPT = 8                 # real time: newest previews and estimates kept for pairing

@@ -44,12 +44,13 @@ from t3mpc_ros.core.fuzzy import (EstimatorSettings, FuzzySettings, identificati
 from t3mpc_ros.core.plants import PLANT_MODELS
 from t3mpc_ros.core.quantised import QuantisedState
 from t3mpc_ros.core.scenario import applied_chained
-from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, FINAL_KEY, FinalStatus,
-                                    PublishCounts, QOS_DATA, run_node)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts, QOS_DATA,
+                                    run_node)
 from t3mpc_ros.nodes.layouts import ESTIMATE_LABELS, estimate_message
 from t3mpc_ros.nodes.messages import MultiArrayBuffer
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import estimator_settings, settings_specs
+from t3mpc_ros.nodes.startup import destroy_on_failure
 
 MAX_PENDING = 200      # samples of state/control kept while waiting for their partner
 #: state_resolution: samples between two states across which the estimate is predicted

@@ -45,12 +45,13 @@ from std_msgs.msg import Float64MultiArray
 from t3mpc_ros.core.delay import MAX_DELAY
 from t3mpc_ros.core.plants import (Disturbance, DriveLimiter, make_plant, PLANT_MODELS,
                                    UnknownDynamics)
-from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, FINAL_KEY, FinalStatus,
-                                    LogThrottle, PublishCounts, QOS_DATA, run_node)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, LogThrottle,
+                                    PublishCounts, QOS_DATA, run_node)
 from t3mpc_ros.nodes.layouts import TRUTH_LABELS, truth_message
 from t3mpc_ros.nodes.messages import MultiArrayBuffer
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import parse_sinusoids, parse_terms, plant_settings
+from t3mpc_ros.nodes.startup import destroy_on_failure
 
 RESEND_PERIOD = 0.5     # [s, wall] re-send the held sample while waiting for a command
 CATCH_UP_SAMPLES = 50   # real time: most samples one late tick integrates (1 s)

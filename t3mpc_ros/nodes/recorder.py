@@ -96,8 +96,9 @@ from t3mpc_ros.bags.topics import (DEFAULT_TOPICS, expected_topics, robot_topic,
                                    SCENARIO_TOPIC, state_namespace, TopicFilter)
 from t3mpc_ros.bags.writer import BagWriter, STORAGES, TYPESTORE
 from t3mpc_ros.cli.parser import OneLineParser
-from t3mpc_ros.nodes.common import destroy_on_failure, Diagnostics, run_node
+from t3mpc_ros.nodes.common import Diagnostics, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec
+from t3mpc_ros.nodes.startup import destroy_on_failure
 DIAGNOSTICS_PERIOD = 1.0        # [s, wall]
 #: state_last: the topics of a namespace heard before its state is subscribed (the writers
 #: of the other nodes; the plant's own writers, state and truth, are matched by the plant).

@@ -37,12 +37,13 @@ from std_msgs.msg import Bool, Float64MultiArray
 
 from t3mpc_ros.core.references import make_reference, ReferenceSettings
 from t3mpc_ros.link import load_key
-from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, FINAL_KEY, FinalStatus,
-                                    PublishCounts, QOS_DATA, QOS_READY, READY_TOPIC, run_node)
+from t3mpc_ros.nodes.common import (Diagnostics, FINAL_KEY, FinalStatus, PublishCounts, QOS_DATA,
+                                    QOS_READY, READY_TOPIC, run_node)
 from t3mpc_ros.nodes.layouts import PREVIEW_LABELS, preview_message
 from t3mpc_ros.nodes.messages import MultiArrayBuffer
 from t3mpc_ros.nodes.params import declare_parameters, ParamSpec, reason_from
 from t3mpc_ros.nodes.scenario_params import reference_settings, settings_specs
+from t3mpc_ros.nodes.startup import destroy_on_failure
 
 STRUCTURAL = ('kind', 'T', 'form', 'x0', 'time_scale', 'warmup', 'channels', 'feasible_x0',
               'key_horizon', 'key_blend', 'key_kick', 'key_spread')

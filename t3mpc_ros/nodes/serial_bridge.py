@@ -95,13 +95,13 @@ from t3mpc_ros.core.delay import LinkDelayMeter
 from t3mpc_ros.core.plants import unicycle_to_chained
 from t3mpc_ros.link import budget
 from t3mpc_ros.link.counters import CounterStore
-from t3mpc_ros.nodes.common import (destroy_on_failure, Diagnostics, LogThrottle, QOS_DATA,
-                                    run_node)
+from t3mpc_ros.nodes.common import Diagnostics, LogThrottle, QOS_DATA, run_node
 from t3mpc_ros.nodes.params import declare_parameters, ParameterError
 from t3mpc_ros.nodes.serial_bridge_commands import BridgeCommands
 from t3mpc_ros.nodes.serial_bridge_params import cross_check, SPECS
 from t3mpc_ros.nodes.serial_bridge_port import BridgePort, MAX_BACKLOG, SEND_PERIOD
 from t3mpc_ros.nodes.serial_bridge_status import BridgeStatus
+from t3mpc_ros.nodes.startup import destroy_on_failure
 
 #: Telemetry frames over which the robot's tick offset is the earliest read (1 s).
 OFFSET_FRAMES = 50

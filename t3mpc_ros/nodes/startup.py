@@ -17,9 +17,13 @@ and refuses, in one FATAL line on the node's own logger, with exit code 2:
   checked.
 
 Values are still checked by the parameter declarations (:mod:`t3mpc_ros.nodes.params`).
+
+And once the node is being built: :func:`destroy_on_failure`, so that a node whose
+constructor refuses its start-up leaves nothing on the graph.
 """
 
 import difflib
+import functools
 import inspect
 import re
 import sys
@@ -265,3 +269,24 @@ def _refuse(node: str, problem: str) -> int:
     print('{}: {} (a node takes ROS arguments only: --ros-args -p NAME:=VALUE, --params-file '
           'FILE; see {} --help)'.format(node, problem, node), file=sys.stderr)
     return EXIT_BAD_INPUT
+
+
+def destroy_on_failure(init: Callable[..., None]) -> Callable[..., None]:
+    """
+    Wrap a node's ``__init__`` so that a node that fails to start is destroyed at once.
+
+    A constructor that raises after ``Node.__init__`` leaves a node whose subscriptions and
+    timers refer back to it: only the garbage collector frees it, and until then its topics
+    stay on the graph of the process (an in-process user, or a test, saw a half-built
+    serial_bridge's /state publisher).  Nothing to destroy if ``Node.__init__`` itself
+    failed.
+    """
+    @functools.wraps(init)
+    def wrapper(self, *args, **kwargs):
+        try:
+            init(self, *args, **kwargs)
+        except BaseException:
+            if hasattr(self, 'handle'):     # False when Node.__init__ itself raised
+                self.destroy_node()
+            raise
+    return wrapper
