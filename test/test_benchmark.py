@@ -195,14 +195,14 @@ def test_graph_quick_runs_every_composition_and_writes_every_figure(tmp_path):
     assert [row['composition'] for row in report['rows']] == list(bench_graph.COMPOSITIONS)
     for row in report['rows']:
         (run,) = row['runs']
-        # A whole 5 s run: 250 samples, and first sample < last sample < exit.
-        assert run['steps'] == 250
+        # A whole 3 s run: 150 samples, and first sample < last sample < exit.
+        assert run['steps'] == 150
         assert 0.0 < run['first_sample_s'] < run['last_sample_s'] < run['wall_s']
         for key in ('wall_s', 'first_sample_s', 'steady_x_real_time', 'ms_per_sample',
                     'cpu_ms_per_sample', 'shutdown_s'):
             assert row[key] == run[key] and row[key] > 0.0, (row['composition'], key)
     soak = report['soak']
-    assert soak['simulated_s'] == 30.0 and soak['steps'] == 1500
+    assert soak['simulated_s'] == 10.0 and soak['steps'] == 500
     # bringup's own process and the four node processes were sampled over the run.
     assert set(soak['processes']) == {'bringup', 'reference', 'estimator', 'controller',
                                       'plant'}

@@ -473,7 +473,8 @@ def test_status_pages_report_what_the_robot_rejected():
 
 def test_status_counters_wrap_and_the_laptop_extends_them():
     # 70000 stale commands (no MAC computed, so no budget limits them) do not fit 16 bits;
-    # the laptop's totals stay exact.
+    # the laptop's totals stay exact.  Staleness is judged before the counter (the frame
+    # is not authenticated yet), so one frame sent 7000 times is 7000 stale commands.
     clock, port, emulator = make()
     laptop = Laptop(port)
     adopted(emulator, clock, port, laptop)
@@ -481,13 +482,10 @@ def test_status_counters_wrap_and_the_laptop_extends_them():
     laptop.active = False
     for _ in range(10):
         tick = int(round(clock.now / T)) - 1
-        frames = []
-        for i in range(7000):
-            counter += 1
-            frames.append(protocol.command_frame(
-                protocol.CommandKind.NORMAL, 0.1, 0.0, counter=counter, key=KEY,
-                epoch=emulator.stats.epoch, echo_tick=tick - 12))
-        emulator.inject(frames)
+        counter += 1
+        emulator.inject([protocol.command_frame(
+            protocol.CommandKind.NORMAL, 0.1, 0.0, counter=counter, key=KEY,
+            epoch=emulator.stats.epoch, echo_tick=tick - 12)] * 7000)
         drive(emulator, clock, port, clock.now + 1.7, laptop)   # every page once
     assert emulator.stats.link['stale'] == 70000
     counters = protocol.RobotCounters()

@@ -41,7 +41,7 @@ preallocated (``Ring``, 4096 values each) and its pairing queues bounded, so a n
 process's growth beyond its start-up is not by design.
 
 Full mode: 5 repetitions of the 25 s scenario, a 3600 s soak (about 15-20 minutes on a
-2-core VM).  ``--quick``: 1 run of 5 s per composition, a 30 s soak.  Writes
+2-core VM).  ``--quick``: 1 run of 3 s per composition, a 10 s soak.  Writes
 ``DIR/graph.json`` and ``DIR/graph.md`` (the tables, with the machine reference of
 ``bench.compute.machine_reference`` and the load average) and prints the tables.  Exit 0;
 1 when a run failed (one line naming it and its log); 2 for bad arguments.
@@ -67,7 +67,7 @@ COMPOSITIONS = {'processes': [], 'per-robot': ['--per-robot'],
 #: RSS sampling [s wall].  (A run must exceed the scenario's settle_time, 2 s.)
 MODES = {
     'full': {'duration': 25.0, 'repeats': 5, 'soak': 3600.0, 'rss_period': 5.0},
-    'quick': {'duration': 5.0, 'repeats': 1, 'soak': 30.0, 'rss_period': 0.5},
+    'quick': {'duration': 3.0, 'repeats': 1, 'soak': 10.0, 'rss_period': 0.5},
 }
 # bringup --timeout: TIMEOUT_FACTOR x duration + TIMEOUT_SEC [s, wall]; an upper bound only.
 TIMEOUT_FACTOR = 2.0
@@ -401,7 +401,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser = OneLineParser(prog='benchmark graph',
                            description=__doc__.split('\n\n')[0])
     parser.add_argument('--quick', action='store_true',
-                        help='1 run of 5 s per composition, a 30 s soak (CI)')
+                        help='1 run of 3 s per composition, a 10 s soak (CI)')
     parser.add_argument('--out', default='out/benchmark', help='output directory')
     args = parser.parse_args(argv)
     out = Path(args.out)

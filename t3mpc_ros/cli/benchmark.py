@@ -50,7 +50,7 @@ measured, marked
 ``graph`` (t3mpc_ros.bench.graph): lockstep bringup of ``chaotic`` per composition (one
 process per node, per robot, single process): wall time, time to the first sample and
 steady-state speed, and the resident size of every node process over a 1-hour soak
-(``--quick``: short runs, a 30 s soak); writes ``DIR/graph.json`` and ``DIR/graph.md``.
+(``--quick``: 3 s runs, a 10 s soak); writes ``DIR/graph.json`` and ``DIR/graph.md``.
 
 Subcommands are entries of :data:`SUBCOMMANDS` (name -> ``main(argv) -> exit code``), so a
 new kind of benchmark is one more entry.  Bad arguments: one line, exit code 2.
