@@ -361,7 +361,7 @@ def test_drift_of_f_moves_the_coefficients_as_specified_and_leaves_the_other_row
 def test_compare_quick_covers_every_controller_and_scenario(tmp_path):
     # --budget 1 (the nominal candidates, no training runs) keeps the test small; the
     # tuning itself is covered above.
-    assert compare.main(['--quick', '--budget', '1', '--out', str(tmp_path)]) == 0
+    assert compare.main(['--quick', '--budget', '1', '--jobs', '2', '--out', str(tmp_path)]) == 0
     result = json.loads((tmp_path / 'compare.json').read_text())
     runs, rows = result['runs'], result['rows']
     cells = {(c, s) for s in cmp.ALL_SCENARIOS for c in cmp.controllers_for(s)}

@@ -149,8 +149,8 @@ def test_a_trickle_of_forgeries_latches_holds_and_releases_as_section_7_4_says(c
     assert values['late_over_2ms'] == 0 and values['watchdog_stops'] == 0
 
 
-def test_the_cycles_command_prints_the_table_and_writes_json(cycles, tmp_path, capsys,
-                                                              monkeypatch):
+def test_the_cycles_command_prints_the_table_and_writes_json(
+        cycles, tmp_path, capsys, monkeypatch):
     # The command's own part, on the module's simavr run (running all of it again: 20 s).
     monkeypatch.setattr(firmware, 'avr_cycles', lambda: cycles)
     out = tmp_path / 'cycles.json'

@@ -183,11 +183,20 @@ def test_keyed_horizon_tracks_within_1_2_of_the_keyed_initial_condition(name):
     0.86 (robot); over all 20 keys docs/patrol.md.
     """
     scenario = scenario_from_mapping(load_scenario_mapping(name), name)
-    plain, keyed = tracking_rows(name, scenario, 8, 0)
+    plain, keyed = tracking_rows(name, scenario, 8, 0, jobs=2)
     assert (plain['form'], keyed['form']) == ('initial condition keyed', 'keyed horizon')
     ratio = np.array(keyed['median_after_settle']) / np.array(plain['median_after_settle'])
     assert np.all(ratio <= 1.2), ratio
     assert keyed['fallbacks'] <= plain['fallbacks']
+
+
+def test_tracking_rows_are_the_same_on_worker_processes():
+    scenario = scenario_from_mapping(load_scenario_mapping('chaotic_keyed'), 'chaotic_keyed')
+    short = dataclasses.replace(scenario, duration=3.0)
+    alone = tracking_rows('chaotic_keyed', short, 2, 0)
+    assert tracking_rows('chaotic_keyed', short, 2, 0, jobs=2) == alone
+    assert len(alone[0]['per_key_after_settle']) == 2
+    assert alone[0]['per_key_after_settle'] != alone[1]['per_key_after_settle']
 
 
 # -- the observer -----------------------------------------------------------------------
@@ -261,6 +270,7 @@ def test_patrol_security_writes_table_json_and_plot(tmp_path):
     assert (out / 'horizon.png').stat().st_size > 1000
     assert patrol_security.main(['--out', str(out), '--scenarios', 'chaotic']) == 2
     assert patrol_security.main(['--out', str(out), '--sigmas', '-1']) == 2
+    assert patrol_security.main(['--out', str(out), '--tracking', '1', '--jobs', '0']) == 2
 
 
 # -- simulate and bringup run the keyed-horizon patrol -----------------------------------

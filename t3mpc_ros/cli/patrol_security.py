@@ -5,7 +5,7 @@ Usage::
 
     patrol_security [--quick] [--out DIR] [--scenarios NAME ...] [--patrols N]
                     [--phases M] [--window W] [--sigmas S ...] [--distance D]
-                    [--max-horizon S] [--seed N] [--tracking K]
+                    [--max-horizon S] [--seed N] [--tracking K] [--jobs J]
 
 For each scenario (default ``chaotic_keyed`` and ``robot_chaotic_keyed``) the observer of
 :mod:`t3mpc_ros.core.patrol_observer` watches N keyed patrols for W seconds with noise sigma
@@ -17,7 +17,8 @@ over one segment.  Writes ``DIR/patrol_security.json`` (every horizon), ``DIR/ta
 and ``DIR/horizon.png``; prints the table.  The key is derived from ``--seed`` and is
 nothing but a test key.  ``--quick``: 4 patrols, 2 window ends, sigma 0 and 0.01, a 30 s
 cap.  ``--tracking K`` also runs each scenario's closed loop (simulate's) on K keys in both
-forms and tabulates the RMSE after settling (the median over the keys).  Exit status
+forms and tabulates the RMSE after settling (the median over the keys), on J worker
+processes with ``--jobs J`` (the same rows for any J).  Exit status
 0; 2 for bad arguments; 1 if a keyed-horizon horizon exceeded its bound.
 """
 
@@ -50,6 +51,8 @@ def build_parser() -> OneLineParser:
     parser.add_argument('--seed', type=int, default=0, help='seed of the test key and noise')
     parser.add_argument('--tracking', type=int, default=0, metavar='N',
                         help='also run the closed loop on N keys per form (tracking table)')
+    parser.add_argument('--jobs', type=int, default=1, metavar='J',
+                        help='worker processes for the --tracking runs (default 1)')
     return parser
 
 

@@ -6,8 +6,10 @@ patrols; :func:`format_table`, :func:`format_tracking` and :func:`plot` write it
 The executable is :mod:`t3mpc_ros.cli.patrol_security`.
 """
 
+from concurrent.futures import ProcessPoolExecutor
 import dataclasses
 import hashlib
+import multiprocessing
 from pathlib import Path
 import time
 from typing import Any, Dict, List
@@ -22,32 +24,46 @@ FULL = {'patrols': 20, 'phases': 4, 'sigmas': (0.0, 0.001, 0.01), 'max_horizon':
 QUICK = {'patrols': 4, 'phases': 2, 'sigmas': (0.0, 0.01), 'max_horizon': 30.0}
 
 
-def tracking_rows(name: str, scenario, keys: int, seed: int) -> List[Dict[str, Any]]:
+def _tracking_run(job) -> Dict[str, Any]:
+    """One key's closed loop: (scenario, key) -> its metrics (a worker's job)."""
+    from t3mpc_ros.core.scenario import ClosedLoop, metrics
+    run, key = job
+    return metrics(run, ClosedLoop(run, key=key, patrol_id='patrol').run())
+
+
+def tracking_rows(name: str, scenario, keys: int, seed: int,
+                  jobs: int = 1) -> List[Dict[str, Any]]:
     """
     Run the scenario's closed loop (simulate's) on ``keys`` keys in both forms.
 
+    :param jobs: worker processes (spawned) for the 2 ``keys`` runs, which are independent
+        and deterministic: the rows are the same for any ``jobs``.
     :returns: one row per form: RMSE after settling per state (the median over the keys,
         the root mean square over them, and every key's), fallbacks summed, and the keys'
         count.
     """
     import numpy as np
-    from t3mpc_ros.core.scenario import ClosedLoop, metrics
-    rows = []
+    forms = []
     for form, ref in (('initial condition keyed', dataclasses.replace(
             scenario.reference, key_horizon=0.0)), ('keyed horizon', scenario.reference)):
-        run = dataclasses.replace(scenario, reference=ref)
-        rmse, fallbacks = [], 0
-        for i in range(keys):
-            key = hashlib.sha256('patrol_security tracking key {} {}'.format(
-                seed, i).encode()).digest()
-            result = metrics(run, ClosedLoop(run, key=key, patrol_id='patrol').run())
-            rmse.append(result['rmse_after_settle'])
-            fallbacks += int(result['fallbacks'])
-        rmse = np.array(rmse)
+        forms.append((form, dataclasses.replace(scenario, reference=ref)))
+    work = [(run, hashlib.sha256('patrol_security tracking key {} {}'.format(
+        seed, i).encode()).digest()) for _, run in forms for i in range(keys)]
+    if jobs <= 1:
+        results = [_tracking_run(job) for job in work]
+    else:
+        # spawn: a fresh interpreter per worker, nothing inherited (tests run ROS threads).
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context('spawn')) as pool:
+            results = list(pool.map(_tracking_run, work, chunksize=1))
+    rows = []
+    for n, (form, _) in enumerate(forms):
+        mine = results[n * keys:(n + 1) * keys]
+        rmse = np.array([result['rmse_after_settle'] for result in mine])
         rows.append({'scenario': name, 'form': form, 'keys': keys,
                      'median_after_settle': np.median(rmse, axis=0).tolist(),
                      'rms_after_settle': np.sqrt(np.mean(rmse ** 2, axis=0)).tolist(),
-                     'per_key_after_settle': rmse.tolist(), 'fallbacks': fallbacks})
+                     'per_key_after_settle': rmse.tolist(),
+                     'fallbacks': sum(int(result['fallbacks']) for result in mine)})
     return rows
 
 
@@ -74,9 +90,10 @@ def _settings(args) -> Dict[str, Any]:
     for name in ('patrols', 'phases', 'sigmas', 'max_horizon'):
         if getattr(args, name) is not None:
             base[name] = getattr(args, name)
-    if base['patrols'] < 1 or base['phases'] < 1 or args.tracking < 0:
-        raise InputError('--patrols = {}, --phases = {} must be >= 1 and --tracking = {} >= 0'
-                         .format(base['patrols'], base['phases'], args.tracking))
+    if base['patrols'] < 1 or base['phases'] < 1 or args.tracking < 0 or args.jobs < 1:
+        raise InputError('--patrols = {}, --phases = {}, --jobs = {} must be >= 1 and '
+                         '--tracking = {} >= 0'.format(base['patrols'], base['phases'],
+                                                       args.jobs, args.tracking))
     base['observer'] = ObserverSettings(window=args.window, distance=args.distance,
                                         max_horizon=float(base['max_horizon']))
     for sigma in base['sigmas']:
@@ -102,7 +119,8 @@ def run(args) -> Dict[str, Any]:
     tracking = []
     for name, ref, scenario in references:
         if args.tracking > 0:
-            tracking.extend(tracking_rows(name, scenario, args.tracking, args.seed))
+            tracking.extend(tracking_rows(name, scenario, args.tracking, args.seed,
+                                          args.jobs))
         for form, settings in (('initial condition keyed', dataclasses.replace(
                 ref, key_horizon=0.0)), ('keyed horizon', ref)):
             for row in horizon_table(settings, cfg['observer'], key, cfg['patrols'],
