@@ -36,8 +36,8 @@ def tracking_rows(name: str, scenario, keys: int, seed: int,
     """
     Run the scenario's closed loop (simulate's) on ``keys`` keys in both forms.
 
-    :param jobs: worker processes (spawned) for the 2 ``keys`` runs, which are independent
-        and deterministic: the rows are the same for any ``jobs``.
+    :param jobs: worker processes (spawned) for the 2 x ``keys`` runs, which are
+        independent and deterministic: the rows are the same for any ``jobs``.
     :returns: one row per form: RMSE after settling per state (the median over the keys,
         the root mean square over them, and every key's), fallbacks summed, and the keys'
         count.
