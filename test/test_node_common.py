@@ -12,6 +12,7 @@ import sys
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 import pytest
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -266,6 +267,10 @@ def test_a_node_that_fails_to_start_leaves_nothing_on_the_graph(
 
 
 def test_a_node_that_rclpy_refuses_gives_rclpys_own_error(ros_context):  # noqa: F811
-    # Node.__init__ itself raised: nothing was built, nothing to destroy.
+    # Node.__init__ itself raised: before rcl made the node, and after (a half-built node
+    # that destroy_node cannot take apart).
     with pytest.raises(Exception, match='node name'):
         _HalfBuilt('not a valid name', context=ros_context)
+    with pytest.raises(InvalidParameterTypeException, match='use_sim_time'):
+        _HalfBuilt(context=ros_context, parameter_overrides=[
+            Parameter('use_sim_time', value='yes')])

@@ -278,15 +278,21 @@ def destroy_on_failure(init: Callable[..., None]) -> Callable[..., None]:
     A constructor that raises after ``Node.__init__`` leaves a node whose subscriptions and
     timers refer back to it: only the garbage collector frees it, and until then its topics
     stay on the graph of the process (an in-process user, or a test, saw a half-built
-    serial_bridge's /state publisher).  Nothing to destroy if ``Node.__init__`` itself
-    failed.
+    serial_bridge's /state publisher).  If ``Node.__init__`` itself failed, its own error is
+    the one raised.
     """
     @functools.wraps(init)
     def wrapper(self, *args, **kwargs):
         try:
             init(self, *args, **kwargs)
         except BaseException:
-            if hasattr(self, 'handle'):     # False when Node.__init__ itself raised
-                self.destroy_node()
+            if hasattr(self, 'handle'):     # False when rcl refused the node
+                try:
+                    self.destroy_node()
+                except AttributeError:
+                    # Node.__init__ itself raised after creating the handle (e.g. a
+                    # use_sim_time of the wrong type), so destroy_node stopped half-way:
+                    # the rcl node goes too, and the first error is the one to tell.
+                    self.handle.destroy_when_not_in_use()
             raise
     return wrapper
