@@ -36,6 +36,7 @@ command for a sample while the drift F + d keeps pushing, and the ratio then rea
 link's own fail-safes (bridge 0.1 s, robot 0.2 s) keep their defaults.
 """
 
+import itertools
 import math
 import os
 from pathlib import Path
@@ -180,15 +181,14 @@ def link(tmp_path):
 def make_bridge(ros_context, executor, tmp_path):  # noqa: F811
     """Return make(port, **overrides): a SerialBridgeNode spun by ``executor``."""
     key_file = _key_file(tmp_path)
-    made = [0]
+    numbers = itertools.count()
 
     with spun(executor, shut_down=True) as add:
         def make(port: str, **values):
             params = {'port': port, 'key_file': str(key_file),
-                      'counter_file': str(tmp_path / 'counter{}'.format(made[0])),
+                      'counter_file': str(tmp_path / 'counter{}'.format(next(numbers))),
                       'counter_file_init': True}
             params.update(values)
-            made[0] += 1
             return add(SerialBridgeNode(context=ros_context,
                                         parameter_overrides=_overrides(params)))
 

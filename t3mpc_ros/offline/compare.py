@@ -7,14 +7,13 @@ processes with ``jobs`` > 1); :mod:`t3mpc_ros.offline.compare_table` makes the t
 :mod:`t3mpc_ros.cli.compare`.
 """
 
-from concurrent.futures import ProcessPoolExecutor
 import math
-import multiprocessing
 from typing import Any, Dict, List, Optional
 
 import numpy as np
 from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core import comparison as cmp
+from t3mpc_ros.offline.workers import map_jobs
 
 FULL = {'draws': 5, 'seeds': 5, 'budget': 6, 'train_seeds': 2, 'train_duration': 8.0,
         'duration': None}
@@ -41,12 +40,7 @@ def _run_job(job: Dict[str, Any]) -> Dict[str, Any]:
 
 def run_jobs(jobs: List[Dict[str, Any]], workers: int) -> List[Dict[str, Any]]:
     """Run comparison jobs (keyword arguments of comparison.run), in order, on J processes."""
-    if workers <= 1:
-        return [_run_job(job) for job in jobs]
-    # spawn: a fresh interpreter per worker, nothing inherited from the caller (tests may
-    # have ROS threads running).
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context('spawn')) as pool:
-        return list(pool.map(_run_job, jobs, chunksize=1))
+    return map_jobs(_run_job, jobs, workers)
 
 
 def load_scenarios(names: List[str]) -> Dict[str, Dict[str, Any]]:

@@ -6,10 +6,8 @@ patrols; :func:`format_table`, :func:`format_tracking` and :func:`plot` write it
 The executable is :mod:`t3mpc_ros.cli.patrol_security`.
 """
 
-from concurrent.futures import ProcessPoolExecutor
 import dataclasses
 import hashlib
-import multiprocessing
 from pathlib import Path
 import time
 from typing import Any, Dict, List
@@ -18,6 +16,7 @@ from t3mpc_ros.cli.errors import InputError
 from t3mpc_ros.cli.files import check_output_dir, load_scenario_mapping
 from t3mpc_ros.core.patrol_observer import horizon_table, ObserverSettings
 from t3mpc_ros.core.scenario import scenario_from_mapping
+from t3mpc_ros.offline.workers import map_jobs
 
 SCENARIOS = ('chaotic_keyed', 'robot_chaotic_keyed')
 FULL = {'patrols': 20, 'phases': 4, 'sigmas': (0.0, 0.001, 0.01), 'max_horizon': 120.0}
@@ -49,12 +48,7 @@ def tracking_rows(name: str, scenario, keys: int, seed: int,
         forms.append((form, dataclasses.replace(scenario, reference=ref)))
     work = [(run, hashlib.sha256('patrol_security tracking key {} {}'.format(
         seed, i).encode()).digest()) for _, run in forms for i in range(keys)]
-    if jobs <= 1:
-        results = [_tracking_run(job) for job in work]
-    else:
-        # spawn: a fresh interpreter per worker, nothing inherited (tests run ROS threads).
-        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context('spawn')) as pool:
-            results = list(pool.map(_tracking_run, work, chunksize=1))
+    results = map_jobs(_tracking_run, work, jobs)
     rows = []
     for n, (form, _) in enumerate(forms):
         mine = results[n * keys:(n + 1) * keys]
