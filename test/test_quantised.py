@@ -20,6 +20,7 @@ from ros_helpers import executor, probe, ros_context, spin_until, spun  # noqa: 
 from std_msgs.msg import Float64MultiArray
 from t3mpc_ros.cli.files import load_scenario_mapping
 from t3mpc_ros.core.delay import AUTO_KEY
+from t3mpc_ros.core.mpc.chained import chained_step
 from t3mpc_ros.core.plants import unicycle_to_chained
 from t3mpc_ros.core.quantised import quantised_pose, QuantisedState
 from t3mpc_ros.core.scenario import ClosedLoop, metrics, scenario_from_mapping
@@ -221,14 +222,13 @@ def _drive_delayed(commands, delay, skip, z0=(0.0, 0.1, 0.0)):
     At rest before the first; a command that was never sent (its state was skipped) leaves
     the one before it acting, as a robot holds its last command.
     """
-    filt = QuantisedState(0.0, T)
     z, acting, measured = np.array(z0, float), (0.0, 0.0), []
     for k in range(len(commands)):
         measured.append(unicycle_to_chained(quantised_pose(
             (z[0], z[2], math.atan(z[1])), Q)))
         if k - delay >= 0 and k - delay not in skip:
             acting = commands[k - delay]
-        z = filt.predict(z, [acting])
+        z = chained_step(z, acting, T)
     return measured
 
 
